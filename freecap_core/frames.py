@@ -1,0 +1,265 @@
+"""Sensor and result frames: the data types that flow between FreeCap's stages.
+
+Each frame validates itself on creation and raises :class:`~freecap_core.errors.FrameError`
+with the field's name when something is wrong. They are plain containers of numpy arrays;
+the wire encoding (msgpack) lives in ``services/schema.py``.
+
+Frames and units:
+- LiDAR frames are in the world frame (= the LiDAR's own frame, z up), metres; their
+  timestamps are on the LiDAR clock, which is FreeCap's reference clock, in seconds.
+- Camera frames carry pixels and the camera's *own* clock (unknown offset to the LiDAR's).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import FrameError, ShapeError
+from .skeleton import NUM_COCO, NUM_JOINTS
+
+#: Sanity limits: a frame beyond these is rejected as absurd, never processed.
+MAX_PERSONS = 256
+MAX_POINTS = 2_000_000
+MAX_DETECTIONS = 256
+
+
+def _arr(name, value, shape, dtype=np.float64, finite=True, allow_nan=False):
+    """Check one field; ``allow_nan`` lets missing keypoints be NaN (but never inf)."""
+    try:
+        arr = np.ascontiguousarray(value, dtype=dtype)
+    except (TypeError, ValueError) as exc:
+        raise FrameError(f"{name}: cannot convert to {np.dtype(dtype).name} ({exc})") from None
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise FrameError(f"{name}: expected shape {want}, got {arr.shape}")
+    if finite and arr.dtype.kind == "f":
+        bad = np.isinf(arr) if allow_nan else ~np.isfinite(arr)
+        if np.any(bad):
+            raise FrameError(f"{name}: contains {'inf' if allow_nan else 'NaN or inf'}")
+    arr.setflags(write=False)
+    return arr
+
+
+def _check_time(name, t):
+    if not isinstance(t, (int, float, np.floating, np.integer)) or not np.isfinite(t):
+        raise FrameError(f"{name}: timestamp must be a finite number of seconds, got {t!r}")
+    return float(t)
+
+
+def _check_id(name, value):
+    if not isinstance(value, str) or not value or len(value) > 64 or not all(c.isalnum() or c in "-_." for c in value):
+        raise FrameError(f"{name}: ids are 1-64 characters of [A-Za-z0-9._-], got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class LidarSweep:
+    """One LiDAR sweep: ``points`` (N, 4) float32 x, y, z metres (world/LiDAR frame) and intensity."""
+
+    sensor_id: str
+    t: float
+    seq: int
+    points: np.ndarray
+
+    def __post_init__(self):
+        _check_id("sensor_id", self.sensor_id)
+        object.__setattr__(self, "t", _check_time("t", self.t))
+        p = _arr("points", self.points, (None, 4), np.float32)
+        if len(p) > MAX_POINTS:
+            raise FrameError(f"points: {len(p)} points exceeds the limit of {MAX_POINTS}")
+        object.__setattr__(self, "points", p)
+
+
+@dataclass(frozen=True)
+class LidarPersons:
+    """People found in one LiDAR sweep, with 3D keypoints.
+
+    track_ids (P,) int64 stable over time; joints (P, 24, 3) metres in the world frame
+    (SMPL-24 order); confidence (P, 24) in [0, 1]; centroids (P, 3) metres (of the person's
+    points); body_pose optional (P, 24, 3) local axis-angle (radians) from a 3D pose model.
+    """
+
+    sensor_id: str
+    t: float
+    seq: int
+    track_ids: np.ndarray
+    joints: np.ndarray
+    confidence: np.ndarray
+    centroids: np.ndarray
+    body_pose: np.ndarray | None = None
+
+    def __post_init__(self):
+        _check_id("sensor_id", self.sensor_id)
+        object.__setattr__(self, "t", _check_time("t", self.t))
+        ids = _arr("track_ids", self.track_ids, (None,), np.int64)
+        n = len(ids)
+        if n > MAX_PERSONS:
+            raise FrameError(f"track_ids: {n} persons exceeds the limit of {MAX_PERSONS}")
+        if len(np.unique(ids)) != n:
+            raise FrameError("track_ids: duplicate track ids in one frame")
+        object.__setattr__(self, "track_ids", ids)
+        object.__setattr__(self, "joints", _arr("joints", self.joints, (n, NUM_JOINTS, 3)))
+        conf = _arr("confidence", self.confidence, (n, NUM_JOINTS))
+        if np.any((conf < 0) | (conf > 1)):
+            raise FrameError("confidence: values must lie in [0, 1]")
+        object.__setattr__(self, "confidence", conf)
+        object.__setattr__(self, "centroids", _arr("centroids", self.centroids, (n, 3)))
+        if self.body_pose is not None:
+            object.__setattr__(self, "body_pose", _arr("body_pose", self.body_pose, (n, NUM_JOINTS, 3)))
+
+    @property
+    def num_persons(self) -> int:
+        return len(self.track_ids)
+
+
+@dataclass(frozen=True)
+class CameraKeypoints:
+    """2D people seen by one camera in one frame.
+
+    t is the capture time on the camera's own clock (s). image_size (width, height) px.
+    K (3, 3) px when the camera knows it, else None. keypoints (D, 17, 2) px COCO-17
+    (NaN where not detected); scores (D, 17) in [0, 1] (0 where not detected); boxes
+    optional (D, 4) x0, y0, x1, y1 px; track_ids optional (D,) when the producer tracks.
+    Detections come in no particular order and carry no identity otherwise.
+    """
+
+    camera_id: str
+    t: float
+    seq: int
+    image_size: tuple[int, int]
+    keypoints: np.ndarray
+    scores: np.ndarray
+    K: np.ndarray | None = None
+    boxes: np.ndarray | None = None
+    track_ids: np.ndarray | None = None
+
+    def __post_init__(self):
+        _check_id("camera_id", self.camera_id)
+        object.__setattr__(self, "t", _check_time("t", self.t))
+        try:
+            w, h = (int(v) for v in self.image_size)
+        except (TypeError, ValueError):
+            raise FrameError(f"image_size: expected (width, height), got {self.image_size!r}") from None
+        if not (0 < w <= 16384 and 0 < h <= 16384):
+            raise FrameError(f"image_size: {w}x{h} is not a plausible image size")
+        object.__setattr__(self, "image_size", (w, h))
+        kp = _arr("keypoints", self.keypoints, (None, NUM_COCO, 2), allow_nan=True)
+        d = len(kp)
+        if d > MAX_DETECTIONS:
+            raise FrameError(f"keypoints: {d} detections exceeds the limit of {MAX_DETECTIONS}")
+        object.__setattr__(self, "keypoints", kp)
+        sc = _arr("scores", self.scores, (d, NUM_COCO))
+        if np.any((sc < 0) | (sc > 1)):
+            raise FrameError("scores: values must lie in [0, 1]")
+        object.__setattr__(self, "scores", sc)
+        if self.K is not None:
+            K = _arr("K", self.K, (3, 3))
+            if K[0, 0] <= 0 or K[1, 1] <= 0:
+                raise FrameError("K: focal lengths must be > 0")
+            object.__setattr__(self, "K", K)
+        if self.boxes is not None:
+            object.__setattr__(self, "boxes", _arr("boxes", self.boxes, (d, 4)))
+        if self.track_ids is not None:
+            object.__setattr__(self, "track_ids", _arr("track_ids", self.track_ids, (d,), np.int64))
+
+    @property
+    def num_detections(self) -> int:
+        return len(self.keypoints)
+
+
+@dataclass(frozen=True)
+class CameraEstimate:
+    """What the matcher says about one camera frame.
+
+    t is the camera frame's capture time on the camera clock; t_lidar the same instant on the
+    LiDAR clock (t + clock_offset_s). matches (M, 2) int64 rows (LiDAR track id, camera
+    detection index in the frame); match_confidence (M,) in [0, 1]; cam_track_ids (M,) the 2D
+    track of each matched detection. R_cam_from_world (3, 3) and t_cam_from_world (3,) metres,
+    or None when there is no solution; K (3, 3) px as estimated; reproj_err_px the median
+    re-projection error of matched joints; inliers the number of PnP inlier joints.
+    """
+
+    camera_id: str
+    t: float
+    t_lidar: float
+    seq: int
+    matches: np.ndarray
+    match_confidence: np.ndarray
+    cam_track_ids: np.ndarray
+    R_cam_from_world: np.ndarray | None
+    t_cam_from_world: np.ndarray | None
+    K: np.ndarray
+    image_size: tuple[int, int]
+    clock_offset_s: float = 0.0
+    reproj_err_px: float = float("nan")
+    inliers: int = 0
+    status: str = "ok"  # ok | tracking | searching | lost | no_solution
+
+    def __post_init__(self):
+        _check_id("camera_id", self.camera_id)
+        m = _arr("matches", self.matches, (None, 2), np.int64)
+        object.__setattr__(self, "matches", m)
+        object.__setattr__(self, "match_confidence", _arr("match_confidence", self.match_confidence, (len(m),)))
+        object.__setattr__(self, "cam_track_ids", _arr("cam_track_ids", self.cam_track_ids, (len(m),), np.int64))
+        if (self.R_cam_from_world is None) != (self.t_cam_from_world is None):
+            raise FrameError("R_cam_from_world and t_cam_from_world must both be given or both be None")
+        if self.R_cam_from_world is not None:
+            object.__setattr__(self, "R_cam_from_world", _arr("R_cam_from_world", self.R_cam_from_world, (3, 3)))
+            object.__setattr__(self, "t_cam_from_world", _arr("t_cam_from_world", self.t_cam_from_world, (3,)))
+        object.__setattr__(self, "K", _arr("K", self.K, (3, 3)))
+
+    @property
+    def has_pose(self) -> bool:
+        return self.R_cam_from_world is not None
+
+
+@dataclass(frozen=True)
+class PersonResult:
+    """Fused joints and SMPL parameters of one person at one LiDAR time.
+
+    joints (24, 3) metres world frame; theta (24, 3) axis-angle radians (theta[0] global
+    orientation in the world frame); trans (3,) metres world (pelvis position); betas (10,)
+    when an SMPL model was used else None; bone_scale (23,) per-bone scale of the FreeCap
+    template for ``height_m``; sensors: ids of the sensors that contributed.
+    """
+
+    person_id: int
+    joints: np.ndarray
+    theta: np.ndarray
+    trans: np.ndarray
+    height_m: float
+    bone_scale: np.ndarray
+    betas: np.ndarray | None = None
+    sensors: tuple[str, ...] = ()
+    fit_err_m: float = float("nan")
+
+    def __post_init__(self):
+        object.__setattr__(self, "joints", _arr("joints", self.joints, (NUM_JOINTS, 3)))
+        object.__setattr__(self, "theta", _arr("theta", self.theta, (NUM_JOINTS, 3)))
+        object.__setattr__(self, "trans", _arr("trans", self.trans, (3,)))
+        object.__setattr__(self, "bone_scale", _arr("bone_scale", self.bone_scale, (NUM_JOINTS - 1,)))
+        if self.betas is not None:
+            object.__setattr__(self, "betas", _arr("betas", self.betas, (None,)))
+
+
+@dataclass(frozen=True)
+class PoseResults:
+    """All people's results at one LiDAR time ``t`` (LiDAR clock, s)."""
+
+    t: float
+    seq: int
+    persons: tuple[PersonResult, ...] = field(default_factory=tuple)
+    shape_model: str = "template"  # "template" (bone scales only) or "smpl" (betas + mesh)
+
+    def __post_init__(self):
+        object.__setattr__(self, "t", _check_time("t", self.t))
+        if len(self.persons) > MAX_PERSONS:
+            raise FrameError(f"persons: {len(self.persons)} exceeds the limit of {MAX_PERSONS}")
+
+
+__all__ = [
+    "LidarSweep", "LidarPersons", "CameraKeypoints", "CameraEstimate", "PersonResult", "PoseResults",
+    "FrameError", "ShapeError", "MAX_PERSONS", "MAX_POINTS", "MAX_DETECTIONS",
+]

@@ -1,0 +1,1 @@
+"""Benchmarks behind ``freecap bench NAME``: one module each with ``register(subparsers)``."""

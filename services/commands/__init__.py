@@ -1,0 +1,1 @@
+"""Subcommands of the ``freecap`` CLI, one module each with ``register(subparsers)``."""
