@@ -216,6 +216,42 @@ class CameraEstimate:
 
 
 @dataclass(frozen=True)
+class FusedPersons:
+    """Fused 3D joints of every person at one LiDAR time ``t`` (LiDAR clock, s).
+
+    person_ids (P,) int64 (= LiDAR track ids); joints (P, 24, 3) metres world frame;
+    confidence (P, 24) in [0, 1]; bone_lengths (P, 23) metres (the per-track estimate held
+    steady by the fuser); sensors: per person, the ids of the sensors that contributed.
+    """
+
+    t: float
+    seq: int
+    person_ids: np.ndarray
+    joints: np.ndarray
+    confidence: np.ndarray
+    bone_lengths: np.ndarray
+    sensors: tuple[tuple[str, ...], ...] = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "t", _check_time("t", self.t))
+        ids = _arr("person_ids", self.person_ids, (None,), np.int64)
+        n = len(ids)
+        if n > MAX_PERSONS:
+            raise FrameError(f"person_ids: {n} persons exceeds the limit of {MAX_PERSONS}")
+        object.__setattr__(self, "person_ids", ids)
+        object.__setattr__(self, "joints", _arr("joints", self.joints, (n, NUM_JOINTS, 3)))
+        conf = _arr("confidence", self.confidence, (n, NUM_JOINTS))
+        if np.any((conf < 0) | (conf > 1)):
+            raise FrameError("confidence: values must lie in [0, 1]")
+        object.__setattr__(self, "confidence", conf)
+        object.__setattr__(self, "bone_lengths", _arr("bone_lengths", self.bone_lengths, (n, NUM_JOINTS - 1)))
+        sensors = tuple(tuple(str(x) for x in s) for s in self.sensors) if self.sensors else tuple(() for _ in range(n))
+        if len(sensors) != n:
+            raise FrameError(f"sensors: {len(sensors)} entries for {n} persons")
+        object.__setattr__(self, "sensors", sensors)
+
+
+@dataclass(frozen=True)
 class PersonResult:
     """Fused joints and SMPL parameters of one person at one LiDAR time.
 
@@ -260,6 +296,6 @@ class PoseResults:
 
 
 __all__ = [
-    "LidarSweep", "LidarPersons", "CameraKeypoints", "CameraEstimate", "PersonResult", "PoseResults",
+    "LidarSweep", "LidarPersons", "CameraKeypoints", "CameraEstimate", "FusedPersons", "PersonResult", "PoseResults",
     "FrameError", "ShapeError", "MAX_PERSONS", "MAX_POINTS", "MAX_DETECTIONS",
 ]

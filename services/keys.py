@@ -9,7 +9,7 @@ one Zenoh network (default ``default``); sensor ids are ``[A-Za-z0-9._-]{1,64}``
 | ``freecap/<site>/lidar/<id>/persons`` | ``freecap.lidar_persons`` |
 | ``freecap/<site>/camera/<id>/keypoints`` | ``freecap.camera_keypoints`` |
 | ``freecap/<site>/camera/<id>/estimate`` | ``freecap.camera_estimate`` |
-| ``freecap/<site>/fused/joints`` | ``freecap.pose_results`` (joints only; theta zero) |
+| ``freecap/<site>/fused/joints`` | ``freecap.fused_persons`` |
 | ``freecap/<site>/results/smpl`` | ``freecap.pose_results`` |
 | ``freecap/<site>/alive/<kind>/<id>/<instance>`` | liveliness tokens (no payload) |
 | ``freecap/<site>/status/<service>/<instance>`` | JSON status of a service (msgpack map) |

@@ -24,6 +24,7 @@ from freecap_core.errors import FrameError
 from freecap_core.frames import (
     CameraEstimate,
     CameraKeypoints,
+    FusedPersons,
     LidarPersons,
     LidarSweep,
     PersonResult,
@@ -85,6 +86,7 @@ SCHEMA_VERSIONS: dict[str, tuple[int, int]] = {
     "freecap.lidar_persons": (1, 0),
     "freecap.camera_keypoints": (1, 0),
     "freecap.camera_estimate": (1, 0),
+    "freecap.fused_persons": (1, 0),
     "freecap.pose_results": (1, 0),
 }
 
@@ -125,6 +127,14 @@ def frame_to_dict(frame) -> dict:
             R_cam_from_world=_opt_enc(frame.R_cam_from_world), t_cam_from_world=_opt_enc(frame.t_cam_from_world),
             K=encode_array(frame.K), image_size=list(frame.image_size), clock_offset_s=float(frame.clock_offset_s),
             reproj_err_px=float(frame.reproj_err_px), inliers=int(frame.inliers), status=str(frame.status),
+        )
+    elif isinstance(frame, FusedPersons):
+        d = _header("freecap.fused_persons", frame.t, frame.seq)
+        d.update(
+            person_ids=encode_array(frame.person_ids), joints=encode_array(frame.joints.astype(np.float32)),
+            confidence=encode_array(frame.confidence.astype(np.float32)),
+            bone_lengths=encode_array(frame.bone_lengths.astype(np.float32)),
+            sensors=[list(s) for s in frame.sensors],
         )
     elif isinstance(frame, PoseResults):
         d = _header("freecap.pose_results", frame.t, frame.seq)
@@ -205,6 +215,12 @@ def dict_to_frame(d: dict):
                 _opt_array(d.get("t_cam_from_world"), "t_cam_from_world"),
                 decode_array(d["K"], "K"), tuple(d["image_size"]), float(d["clock_offset_s"]),
                 float(d["reproj_err_px"]), int(d["inliers"]), str(d["status"]),
+            )
+        if name == "freecap.fused_persons":
+            return FusedPersons(
+                t, seq, decode_array(d["person_ids"], "person_ids"), decode_array(d["joints"], "joints"),
+                decode_array(d["confidence"], "confidence"), decode_array(d["bone_lengths"], "bone_lengths"),
+                tuple(tuple(str(x) for x in s) for s in d.get("sensors", ())),
             )
         if name == "freecap.pose_results":
             persons = tuple(
