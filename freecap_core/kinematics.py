@@ -42,7 +42,7 @@ def heading_orientation(yaw_rad) -> np.ndarray:
     counter-clockwise seen from above.
     """
     yaw = np.asarray(yaw_rad, dtype=float)
-    rz = Rotation.from_euler("z", yaw.reshape(-1))
+    rz = Rotation.from_euler("z", yaw.reshape(-1, 1))  # (N, 1): one angle per rotation
     r = rz * Rotation.from_matrix(TEMPLATE_TO_ZUP)
     return r.as_rotvec().reshape(yaw.shape + (3,))
 
