@@ -1,0 +1,26 @@
+"""``freecap run SERVICE``: run one FreeCap service in this process (each has ``--help``)."""
+
+from __future__ import annotations
+
+import importlib
+
+#: service name -> (module, one-line help)
+SERVICES = {
+    "lidar-ingest": ("services.lidar_ingest", "publish LiDAR person frames (synthetic scene or recording)"),
+    "camera-ingest": ("services.camera_ingest", "publish camera keypoint frames (synthetic scene or recording)"),
+    "matcher": ("services.matcher", "match each camera's 2D people to the LiDAR tracks, estimate its pose"),
+    "fuser": ("services.fuser", "fuse LiDAR and camera views into 3D joints"),
+    "solver": ("services.solver", "fit SMPL pose and shape to the fused joints"),
+    "gateway": ("services.gateway", "REST + WebSocket gateway (FastAPI), http://127.0.0.1:8000/docs"),
+}
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="run one service of the live system")
+    ssub = p.add_subparsers(dest="service", metavar="SERVICE")
+    for name, (modname, help_) in SERVICES.items():
+        mod = importlib.import_module(modname)
+        sp = ssub.add_parser(name, help=help_, description=(mod.__doc__ or help_).strip().splitlines()[0])
+        mod.add_arguments(sp)
+        sp.set_defaults(func=mod.main)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

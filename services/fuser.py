@@ -1,0 +1,169 @@
+"""``freecap run fuser``: fuse each LiDAR persons frame with the cameras' views of that instant.
+
+Subscribes ``keys.lidar_persons`` (FIFO), ``keys.camera_keypoints`` and ``keys.camera_estimate``
+(FIFO, small per-camera buffers keyed by ``seq``) and the cameras' liveliness. For each LiDAR frame
+at LiDAR time ``t`` it waits until every live camera has an estimate at or past ``t`` — at most
+``--wait-ms`` (default 40 ms, about one camera period at 30 fps) after the LiDAR frame arrived —
+then, per camera, takes the estimate nearest in LiDAR time (``|t_lidar - t| <= --max-dt-ms``) and
+the keypoint frame with the same camera id and ``seq`` as a
+:class:`freecap_core.fusion.CameraView`, and publishes ``Fuser.process(lidar, views)`` on
+``keys.fused_joints``. With no live camera it fuses LiDAR only, at once.
+
+At most ``--max-pending`` LiDAR frames wait; beyond that the oldest is fused immediately (never an
+unbounded queue).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import time
+from collections.abc import Callable
+
+from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
+
+from . import keys, schema
+from .bus import BusConfig, Item, Service, add_bus_arguments, bus_config_from_args, parse_alive
+
+#: Camera frames / estimates kept per camera (about 2 s at 30 fps).
+PER_CAMERA_BUFFER = 64
+#: A camera with no estimate for this long (wall s) is not waited for.
+STALE_CAMERA_S = 1.0
+
+
+def default_fuser_factory():
+    from freecap_core.fusion import Fuser, FusionConfig
+
+    return Fuser(FusionConfig())
+
+
+def default_view_factory(frame, estimate):
+    from freecap_core.fusion import CameraView
+
+    return CameraView(frame=frame, estimate=estimate)
+
+
+class FuserService(Service):
+    """See the module docstring."""
+
+    name = "fuser"
+
+    def __init__(self, bus: BusConfig, *, wait_s: float = 0.04, max_dt_s: float = 0.05, max_pending: int = 8,
+                 factory: Callable[[], object] = default_fuser_factory,
+                 view_factory: Callable[[object, object], object] = default_view_factory):
+        super().__init__(bus)
+        self.wait_s, self.max_dt_s, self.max_pending = wait_s, max_dt_s, max_pending
+        self.fuser = factory()
+        self.view_factory = view_factory
+        self.pending: collections.deque = collections.deque()  # (LidarPersons, wall time received)
+        self.kp: dict[str, collections.OrderedDict] = {}
+        self.est: dict[str, collections.deque] = {}
+        self.est_wall: dict[str, float] = {}
+        self.alive: dict[str, set[str]] = collections.defaultdict(set)
+        self.fused = 0
+        self.last_views: dict[str, int] = {}
+
+    def setup(self) -> None:
+        self.lane("lidar", policy="fifo", maxlen=64, priority=1)
+        self.lane("estimate", policy="fifo", maxlen=1024, priority=0)
+        self.lane("keypoints", policy="fifo", maxlen=1024, priority=0)
+        self.subscribe(keys.lidar_persons(self.site), "lidar")
+        self.subscribe(keys.camera_estimate(self.site), "estimate")
+        self.subscribe(keys.camera_keypoints(self.site), "keypoints")
+        self.subscribe_liveliness(keys.alive(self.site, "camera", "*", "*"), self._on_alive)
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        p = parse_alive(key)
+        if p is not None:
+            (self.alive[p[1]].add if alive else self.alive[p[1]].discard)(p[2])
+
+    def live_cameras(self, now: float) -> list[str]:
+        """Cameras with a token and a recent estimate (the ones worth waiting for)."""
+        return [c for c, insts in list(self.alive.items())
+                if insts and c in self.est and now - self.est_wall.get(c, 0.0) < STALE_CAMERA_S]
+
+    def handle(self, item: Item) -> None:
+        if item.lane == "lidar":
+            fr = self.decode(item, LidarPersons)
+            if fr is not None:
+                self.pending.append((fr, item.t_recv))
+                while len(self.pending) > self.max_pending:
+                    self._fuse(*self.pending.popleft())
+        elif item.lane == "keypoints":
+            fr = self.decode(item, CameraKeypoints)
+            if fr is not None:
+                buf = self.kp.setdefault(fr.camera_id, collections.OrderedDict())
+                buf[fr.seq] = fr
+                while len(buf) > PER_CAMERA_BUFFER:
+                    buf.popitem(last=False)
+        else:
+            est = self.decode(item, CameraEstimate)
+            if est is not None:
+                buf = self.est.setdefault(est.camera_id, collections.deque(maxlen=PER_CAMERA_BUFFER))
+                buf.append(est)
+                self.est_wall[est.camera_id] = time.time()
+        self.flush()
+
+    def tick(self) -> None:
+        # forget cameras that left
+        for cam in [c for c, insts in list(self.alive.items()) if not insts]:
+            self.kp.pop(cam, None)
+            self.est.pop(cam, None)
+            self.est_wall.pop(cam, None)
+            self.alive.pop(cam, None)
+        self.flush()
+
+    def flush(self) -> None:
+        now = time.time()
+        while self.pending:
+            fr, t_recv = self.pending[0]
+            cams = self.live_cameras(now)
+            ready = all(self.est[c] and self.est[c][-1].t_lidar >= fr.t - 1e-3 for c in cams)
+            if not ready and now - t_recv < self.wait_s:
+                return
+            self.pending.popleft()
+            self._fuse(fr, t_recv)
+
+    def views_for(self, fr: LidarPersons) -> list:
+        views = []
+        for cam, buf in self.est.items():
+            if not self.alive.get(cam) or not buf:
+                continue
+            est = min(buf, key=lambda e: abs(e.t_lidar - fr.t))
+            if abs(est.t_lidar - fr.t) > self.max_dt_s:
+                continue
+            kp = self.kp.get(cam, {}).get(est.seq)
+            if kp is None or kp.t != est.t:
+                continue
+            views.append(self.view_factory(kp, est))
+        return views
+
+    def _fuse(self, fr: LidarPersons, t_recv: float) -> None:
+        t0 = time.perf_counter()
+        views = self.views_for(fr)
+        try:
+            fused = self.fuser.process(fr, views)
+        except Exception as exc:
+            self.counters.bad(f"lidar/{fr.sensor_id}", f"fusion failed: {type(exc).__name__}: {exc}")
+            self.rlog.warning("fuse", "fuser: frame t=%.3f failed: %s: %s", fr.t, type(exc).__name__, exc)
+            return
+        self.publish(keys.fused_joints(self.site), schema.encode(fused))
+        self.latency.add(time.perf_counter() - t0)
+        self.fused += 1
+        self.last_views = {"t": fr.t, "cameras": len(views)}
+
+    def status_extra(self) -> dict:
+        return {"pending": len(self.pending), "fused": self.fused, "cameras": sorted(c for c, i in self.alive.items() if i),
+                "last": self.last_views}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_bus_arguments(p)
+    p.add_argument("--wait-ms", type=float, default=40.0, help="longest wait for cameras per LiDAR frame (ms)")
+    p.add_argument("--max-dt-ms", type=float, default=50.0, help="largest LiDAR-time gap of a usable camera view (ms)")
+    p.add_argument("--max-pending", type=int, default=8, help="LiDAR frames allowed to wait for cameras")
+
+
+def main(args) -> int:
+    return FuserService(bus_config_from_args(args), wait_s=args.wait_ms / 1e3, max_dt_s=args.max_dt_ms / 1e3,
+                        max_pending=args.max_pending).run()

@@ -1,0 +1,91 @@
+"""The FastAPI gateway: REST and WebSocket access to the live system (``freecap run gateway``).
+
+``create_app(config, extra_routers=[...])`` builds the app; the Zenoh session is opened in the
+lifespan hook (never at import: zenoh is not fork-safe) and the :class:`GatewayState` is injected
+into the routers with ``Depends`` (``app.state.gateway``). Routers, one per domain: health/status,
+cameras, persons/poses, ws. Optional routers of other modules are mounted when their module
+exists and exposes ``router``: ``services.gateway_viewer``, ``services.gateway_metrics``,
+``services.gateway_export``, ``services.phone``. OpenAPI docs at ``/docs``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib
+import logging
+from collections.abc import Iterable
+
+from fastapi import APIRouter, FastAPI
+
+from ..bus import add_bus_arguments, bus_config_from_args
+from .state import GatewayConfig, GatewayState
+
+log = logging.getLogger("freecap.gateway")
+
+#: Optional router modules mounted when present (each exposes ``router``).
+OPTIONAL_ROUTER_MODULES = ("services.gateway_viewer", "services.gateway_metrics", "services.gateway_export",
+                           "services.phone")
+
+
+def optional_routers() -> list[APIRouter]:
+    out = []
+    for name in OPTIONAL_ROUTER_MODULES:
+        try:
+            mod = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        r = getattr(mod, "router", None)
+        if isinstance(r, APIRouter):
+            out.append(r)
+        else:
+            log.warning("%s has no APIRouter named router: not mounted", name)
+    return out
+
+
+def create_app(config: GatewayConfig | None = None, *, extra_routers: Iterable[APIRouter] = (),
+               discover: bool = True, session=None) -> FastAPI:
+    """The gateway app. ``session``: use an already-open Zenoh session (tests) instead of opening one."""
+    from . import cameras, health, persons, ws
+
+    config = config or GatewayConfig()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        state = GatewayState(config)
+        state.start(session=session)
+        app.state.gateway = state
+        log.info("gateway on site %r: http://%s:%d/docs", config.bus.site, config.host, config.port)
+        try:
+            yield
+        finally:
+            app.state.gateway = None
+            state.close()
+
+    app = FastAPI(title="FreeCap gateway", version="1.0",
+                  description="Live multi-person motion capture: status, cameras, people and their SMPL poses. "
+                              "Units: metres, radians, pixels, seconds (LiDAR clock).", lifespan=lifespan)
+    app.state.gateway = None
+    for r in (health.router, cameras.router, persons.router, ws.router, *extra_routers,
+              *(optional_routers() if discover else [])):
+        app.include_router(r)
+    return app
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_bus_arguments(p)
+    p.add_argument("--host", default="127.0.0.1", help="HTTP listen address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="HTTP port (default 8000)")
+
+
+def main(args) -> int:
+    import uvicorn
+
+    cfg = GatewayConfig(bus=bus_config_from_args(args), host=args.host, port=args.port)
+    uvicorn.run(create_app(cfg), host=cfg.host, port=cfg.port, log_level="warning")
+    return 0
+
+
+__all__ = ["create_app", "GatewayConfig", "GatewayState", "optional_routers"]

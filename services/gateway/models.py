@@ -1,0 +1,102 @@
+"""Typed response models of the gateway (pydantic; they make the OpenAPI schema at ``/docs``).
+
+Units: metres, radians, pixels, seconds; times ``t`` on the LiDAR clock; world = LiDAR frame.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, Field
+
+
+class Health(BaseModel):
+    ok: bool
+    site: str
+    uptime_s: float
+    bus_open: bool
+
+
+class ServiceStatus(BaseModel):
+    name: str
+    instance: str
+    alive: bool
+    status_age_s: float
+    pid: int | None = None
+    host: str | None = None
+    counters: dict[str, Any] = Field(default_factory=dict, description="in/out/dropped/bad per source, last_error")
+    latency: dict[str, Any] = Field(default_factory=dict, description="per-frame processing time p50/p99 ms")
+    queues: dict[str, int] = Field(default_factory=dict)
+    extra: dict[str, Any] = Field(default_factory=dict)
+
+
+class SensorStatus(BaseModel):
+    id: str
+    kind: str
+    alive: bool
+    fps: float
+
+
+class Latency(BaseModel):
+    n: int
+    p50_ms: float | None
+    p99_ms: float | None
+
+
+class CameraInfo(BaseModel):
+    camera_id: str
+    alive: bool
+    fps: float
+    status: str = Field(description="ok | tracking | searching | lost | no_solution | waiting")
+    t: float | None = None
+    t_lidar: float | None = None
+    R_cam_from_world: list[list[float]] | None = None
+    t_cam_from_world: list[float] | None = None
+    centre_world_m: list[float] | None = None
+    K: list[list[float]] | None = None
+    image_size: list[int] | None = None
+    matches: int = 0
+    match_confidence: float = 0.0
+    clock_offset_s: float | None = None
+    reproj_err_px: float | None = None
+    inliers: int = 0
+
+
+class Status(BaseModel):
+    site: str
+    services: list[ServiceStatus]
+    sensors: list[SensorStatus]
+    cameras: list[CameraInfo]
+    persons_tracked: int
+    results_received: int
+    latency: Latency = Field(description="LiDAR capture -> result at the gateway")
+    gateway: dict[str, Any]
+
+
+class PersonPose(BaseModel):
+    id: int
+    t: float = Field(description="LiDAR-clock time of the result, s")
+    theta: list[list[float]] = Field(description="(24, 3) axis-angle, radians; theta[0] global orientation")
+    trans: list[float] = Field(description="(3,) pelvis position, metres, world frame")
+    joints: list[list[float]] = Field(description="(24, 3) SMPL-24 joints, metres, world frame")
+    height_m: float
+    bone_scale: list[float] = Field(description="(23,) per-bone scale of the template")
+    betas: list[float] | None = Field(None, description="SMPL shape when an SMPL model was used")
+    sensors: list[str]
+    fit_err_m: float | None = None
+
+
+class Poses(BaseModel):
+    t: float | None
+    seq: int | None
+    shape_model: str | None
+    persons: list[PersonPose]
+
+
+class PersonSummary(BaseModel):
+    id: int
+    first_seen_t: float
+    last_seen_t: float
+    frames: int
+    active: bool
+    sensors: list[str]

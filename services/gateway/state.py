@@ -1,0 +1,335 @@
+"""The gateway's live state: one Zenoh session, a worker thread, the latest results and status.
+
+Zenoh callbacks only copy bytes into a bounded :class:`services.bus.Inbox`; one worker thread
+decodes them (bad frames are counted per source and dropped) and updates this object under a
+lock. WebSocket clients get a latest-wins slot each (:class:`PoseFeed`), filled from the worker
+through ``loop.call_soon_threadsafe`` — a slow client skips results, it never grows a queue.
+
+Latency: a result's LiDAR time ``t`` maps to wall time ``epoch_wall + t - t0`` with the time
+base the LiDAR ingestor publishes in its status (``time_base``); without one (a real LiDAR whose
+timestamps are wall clock) ``epoch_wall = t0 = 0``. ``latency = arrival wall time - that``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import keys, schema
+from ..bus import (
+    BusConfig,
+    Counters,
+    Inbox,
+    LatencyWindow,
+    RateLimitedLog,
+    declare_alive,
+    decode_status,
+    new_instance_id,
+    open_session,
+    parse_alive,
+    source_of_key,
+)
+
+log = logging.getLogger("freecap.gateway")
+
+#: A status older than this (s) marks its service as not alive.
+STATUS_STALE_S = 3.0
+#: People remembered after they were last seen (for /persons/{id}/pose), at most.
+MAX_REMEMBERED = 1024
+
+
+@dataclass(frozen=True)
+class GatewayConfig:
+    """bus: how to join the bus. host/port: where uvicorn listens. ws_max_clients: WebSocket cap."""
+
+    bus: BusConfig = BusConfig()
+    host: str = "127.0.0.1"
+    port: int = 8000
+    ws_max_clients: int = 64
+
+
+def person_to_json(p, t: float) -> dict:
+    """A :class:`PersonResult` as plain JSON (lists of floats, metres/radians, LiDAR-clock time)."""
+    return {
+        "id": int(p.person_id), "t": float(t), "theta": p.theta.tolist(), "trans": p.trans.tolist(),
+        "joints": p.joints.tolist(), "height_m": float(p.height_m), "bone_scale": p.bone_scale.tolist(),
+        "betas": None if p.betas is None else p.betas.tolist(), "sensors": list(p.sensors),
+        "fit_err_m": float(p.fit_err_m) if np.isfinite(p.fit_err_m) else None,
+    }
+
+
+class RateMeter:
+    """Frames per second of each source over the last few seconds."""
+
+    def __init__(self, window_s: float = 3.0):
+        self.window_s = window_s
+        self._t: dict[str, collections.deque] = collections.defaultdict(collections.deque)
+        self._lock = threading.Lock()
+
+    def tick(self, source: str, now: float) -> None:
+        with self._lock:
+            d = self._t[source]
+            d.append(now)
+            while d and d[0] < now - self.window_s:
+                d.popleft()
+
+    def rates(self, now: float) -> dict[str, float]:
+        with self._lock:
+            out = {}
+            for s, d in self._t.items():
+                while d and d[0] < now - self.window_s:
+                    d.popleft()
+                out[s] = len(d) / self.window_s
+            return out
+
+
+class PoseFeed:
+    """One WebSocket client's latest-wins slot."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop):
+        self.loop = loop
+        self.event = asyncio.Event()
+        self.latest: dict | None = None
+        self.skipped = 0
+
+    def offer(self, msg: dict) -> None:  # called in the event loop thread
+        if self.latest is not None:
+            self.skipped += 1
+        self.latest = msg
+        self.event.set()
+
+    async def next(self) -> dict:
+        await self.event.wait()
+        self.event.clear()
+        msg, self.latest = self.latest, None
+        return msg
+
+
+class GatewayState:
+    """Everything the routers read. ``start()`` opens the session; ``close()`` closes it."""
+
+    name = "gateway"
+
+    def __init__(self, config: GatewayConfig):
+        self.config = config
+        self.site = config.bus.site
+        self.instance = new_instance_id()
+        self.counters = Counters()
+        self.inbox = Inbox(self.counters, source_of_key)
+        self.inbox.add_lane("results", policy="fifo", maxlen=256, priority=0)
+        self.inbox.add_lane("estimate", policy="latest", maxlen=256, priority=1)
+        self.inbox.add_lane("status", policy="latest", maxlen=256, priority=2)
+        self.rlog = RateLimitedLog(log)
+        self.lock = threading.Lock()
+        self.latest = None  # PoseResults
+        self.latest_wall: float | None = None
+        self.results_received = 0
+        self.persons: dict[int, dict] = collections.OrderedDict()
+        self.cameras: dict[str, dict] = {}
+        self.status_by_key: dict[str, dict] = {}
+        self.alive: dict[tuple[str, str], set[str]] = collections.defaultdict(set)
+        self.latency = LatencyWindow(2000)
+        self.rates = RateMeter()
+        self.feeds: set[PoseFeed] = set()
+        self.started_wall = time.time()
+        self.session = None
+        self._subs: list = []
+        self._token = None
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self, session=None) -> None:
+        self.session = session or open_session(self.config.bus)
+        self._own_session = session is None
+        s, site = self.session, self.site
+        self._token = declare_alive(s, site, "service", self.name, self.instance)
+
+        def into(lane):
+            def cb(sample):
+                with contextlib.suppress(Exception):
+                    self.inbox.put(lane, str(sample.key_expr), sample.payload.to_bytes())
+            return cb
+
+        def count(sample):  # sensor rates: count only, never decode here
+            with contextlib.suppress(Exception):
+                self.rates.tick(source_of_key(str(sample.key_expr)), time.time())
+
+        def on_alive(sample):
+            import zenoh
+
+            with contextlib.suppress(Exception):
+                p = parse_alive(str(sample.key_expr))
+                if p is not None:
+                    with self.lock:
+                        insts = self.alive[(p[0], p[1])]
+                        (insts.add if sample.kind == zenoh.SampleKind.PUT else insts.discard)(p[2])
+
+        self._subs = [
+            s.declare_subscriber(keys.smpl_results(site), into("results")),
+            s.declare_subscriber(keys.camera_estimate(site), into("estimate")),
+            s.declare_subscriber(keys.status(site), into("status")),
+            s.declare_subscriber(keys.lidar_persons(site), count),
+            s.declare_subscriber(keys.camera_keypoints(site), count),
+            s.declare_subscriber(keys.fused_joints(site), count),
+            s.liveliness().declare_subscriber(keys.alive(site, "**"), on_alive, history=True),
+        ]
+        for target in (self._worker, self._status_loop):
+            t = threading.Thread(target=target, daemon=True, name=f"gateway-{target.__name__}")
+            t.start()
+            self._threads.append(t)
+
+    def close(self) -> None:
+        self._stop.set()
+        self.inbox.close()
+        for t in self._threads:
+            t.join(timeout=2)
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        if self._token is not None:
+            with contextlib.suppress(Exception):
+                self._token.undeclare()
+        if self.session is not None and self._own_session:
+            with contextlib.suppress(Exception):
+                self.session.close()
+        self.session = None
+
+    # ---------------------------------------------------------------- worker
+    def _worker(self) -> None:
+        while not self._stop.is_set():
+            item = self.inbox.get(timeout=0.1)
+            if item is None:
+                continue
+            src = source_of_key(item.key)
+            try:
+                if item.lane == "status":
+                    st = decode_status(item.payload)
+                    if st is None:
+                        self.counters.bad(src, "status is not a msgpack map")
+                        continue
+                    with self.lock:
+                        self.status_by_key[item.key] = {"received_wall": item.t_recv, **st}
+                    continue
+                frame = schema.decode(item.payload)
+                if item.lane == "results":
+                    self._on_results(frame, item.t_recv, src)
+                else:
+                    self._on_estimate(frame, src, item.key)
+            except Exception as exc:
+                self.counters.bad(src, str(exc))
+                self.rlog.warning(f"bad:{src}", "gateway: bad frame from %s dropped: %s", src, exc)
+
+    def time_base(self) -> tuple[float, float]:
+        """(epoch_wall, t0) of the LiDAR clock from the LiDAR ingestor's status, or (0, 0)."""
+        with self.lock:
+            for k, st in self.status_by_key.items():
+                tb = st.get("time_base")
+                if "/status/lidar-ingest/" in k and isinstance(tb, dict) and not st.get("stopped"):
+                    return float(tb.get("epoch_wall") or 0.0), float(tb.get("t0") or 0.0)
+        return 0.0, 0.0
+
+    def _on_results(self, res, t_recv: float, src: str) -> None:
+        from freecap_core.frames import PoseResults
+
+        if not isinstance(res, PoseResults):
+            raise schema.WireError(f"expected PoseResults, got {type(res).__name__}")
+        epoch, t0 = self.time_base()
+        self.latency.add(t_recv - (epoch + res.t - t0))
+        persons = [person_to_json(p, res.t) for p in res.persons]
+        msg = {"t": res.t, "seq": res.seq, "shape_model": res.shape_model, "persons": persons}
+        with self.lock:
+            self.latest, self.latest_wall = res, t_recv
+            self.latest_json = msg
+            self.results_received += 1
+            for pj in persons:
+                rec = self.persons.pop(pj["id"], None) or {"first_seen_t": res.t, "frames": 0}
+                rec.update(last_seen_t=res.t, last_seen_wall=t_recv, frames=rec["frames"] + 1, pose=pj)
+                self.persons[pj["id"]] = rec
+            while len(self.persons) > MAX_REMEMBERED:
+                self.persons.popitem(last=False)
+            feeds = list(self.feeds)
+        for f in feeds:
+            with contextlib.suppress(RuntimeError):  # loop closed
+                f.loop.call_soon_threadsafe(f.offer, msg)
+
+    def _on_estimate(self, est, src: str, key: str) -> None:
+        from freecap_core.frames import CameraEstimate
+
+        if not isinstance(est, CameraEstimate) or est.camera_id != keys.parse(key)["sensor"]:
+            raise schema.WireError("expected the CameraEstimate of the key's camera")
+        centre = None if not est.has_pose else (-est.R_cam_from_world.T @ est.t_cam_from_world).tolist()
+        with self.lock:
+            self.cameras[est.camera_id] = {
+                "camera_id": est.camera_id, "t": est.t, "t_lidar": est.t_lidar, "status": est.status,
+                "R_cam_from_world": None if not est.has_pose else est.R_cam_from_world.tolist(),
+                "t_cam_from_world": None if not est.has_pose else est.t_cam_from_world.tolist(),
+                "centre_world_m": centre, "K": est.K.tolist(), "image_size": list(est.image_size),
+                "matches": int(len(est.matches)),
+                "match_confidence": float(est.match_confidence.mean()) if len(est.matches) else 0.0,
+                "clock_offset_s": float(est.clock_offset_s),
+                "reproj_err_px": float(est.reproj_err_px) if np.isfinite(est.reproj_err_px) else None,
+                "inliers": int(est.inliers), "updated_wall": time.time(),
+            }
+
+    def _status_loop(self) -> None:
+        import msgpack
+
+        from ..bus import _jsonable
+
+        key = keys.status(self.site, self.name, self.instance)
+        while not self._stop.wait(1.0):
+            with contextlib.suppress(Exception):
+                self.session.put(key, msgpack.packb(_jsonable(self.own_status()), use_bin_type=True))
+
+    # ---------------------------------------------------------------- views for the routers
+    def own_status(self) -> dict:
+        return {"service": self.name, "instance": self.instance, "t_wall": time.time(),
+                "started_wall": self.started_wall, "counters": self.counters.snapshot(),
+                "latency": self.latency.summary(), "results_received": self.results_received,
+                "ws_clients": len(self.feeds)}
+
+    def alive_ids(self, kind: str) -> dict[str, int]:
+        with self.lock:
+            return {i: len(v) for (k, i), v in self.alive.items() if k == kind and v}
+
+    def services(self) -> list[dict]:
+        now = time.time()
+        alive_svc = {(i, inst) for (k, i), v in list(self.alive.items()) if k == "service" for inst in v}
+        out = []
+        with self.lock:
+            items = list(self.status_by_key.items())
+        for k, st in items:
+            parts = k.split("/")
+            name, inst = parts[3], parts[4] if len(parts) > 4 else ""
+            age = now - float(st.get("received_wall", 0))
+            if age > 60 and (name, inst) not in alive_svc:
+                continue  # long gone: forget
+            out.append({
+                "name": name, "instance": inst, "alive": (name, inst) in alive_svc and age < STATUS_STALE_S
+                and not st.get("stopped"), "status_age_s": age, "pid": st.get("pid"), "host": st.get("host"),
+                "counters": st.get("counters", {}), "latency": st.get("latency", {}), "queues": st.get("queues", {}),
+                "extra": {kk: v for kk, v in st.items() if kk not in (
+                    "service", "instance", "pid", "host", "counters", "latency", "queues", "received_wall")},
+            })
+        out.sort(key=lambda s: (s["name"], not s["alive"], s["instance"]))
+        return out
+
+    def cameras_view(self) -> list[dict]:
+        alive = self.alive_ids("camera")
+        rates = self.rates.rates(time.time())
+        with self.lock:
+            cams = {c: dict(v) for c, v in self.cameras.items()}
+        for c in alive:
+            cams.setdefault(c, {"camera_id": c, "status": "waiting"})
+        for c, v in cams.items():
+            v["alive"] = c in alive
+            v["fps"] = rates.get(f"camera/{c}", 0.0)
+        return sorted(cams.values(), key=lambda v: v["camera_id"])

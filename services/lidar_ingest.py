@@ -1,0 +1,187 @@
+"""``freecap run lidar-ingest``: publish LiDAR frames on the bus, paced in real time.
+
+Sources: a synthetic scene (``--scene NAME``, default) or a recording (``--replay DIR``). Each
+LiDAR person frame goes to ``keys.lidar_persons(site, sensor)`` (and sweeps to
+``keys.lidar_points`` with ``--points``) at wall time ``epoch + t`` where ``t`` is the frame's
+LiDAR time (s) relative to the first LiDAR frame. ``epoch`` (wall-clock seconds, ``--epoch``;
+default: now + 0.5 s) is published in the status (``time_base.epoch_wall``) so the gateway and
+the benchmark can turn a result's LiDAR time back into wall time and measure latency end to end.
+The sensor declares ``alive/lidar/<sensor>/<instance>`` while it streams.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from collections.abc import Iterator
+
+from freecap_core.frames import CameraKeypoints, LidarPersons, LidarSweep
+
+from . import keys, schema
+from .bus import BusConfig, Service, add_bus_arguments, bus_config_from_args, declare_alive
+from .recording import Recording
+
+log = logging.getLogger(__name__)
+
+
+def add_source_arguments(p: argparse.ArgumentParser) -> None:
+    """Source options shared by the LiDAR and camera ingestors (and ``freecap up``)."""
+    g = p.add_argument_group("source")
+    g.add_argument("--scene", default="mixed5", help="synthetic scene preset (default: mixed5)")
+    g.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    g.add_argument("--seconds", type=float, default=60.0, help="scene length, s (default 60)")
+    g.add_argument("--replay", default=None, metavar="DIR", help="replay this recording instead of a scene")
+    g.add_argument("--epoch", type=float, default=None,
+                   help="wall-clock time (s since 1970) of LiDAR time 0; default now + 0.5 s")
+    g.add_argument("--loop", action="store_true", help="start over at the end (times keep increasing)")
+    g.add_argument("--lidar-hz", type=float, default=None, help="override the scene's LiDAR rate (Hz)")
+    g.add_argument("--camera-fps", type=float, default=None, help="override every scene camera's frame rate")
+    g.add_argument("--persons", type=int, default=None, help="override the scene's number of people")
+    g.add_argument("--cameras", type=int, default=None, help="override the scene's number of cameras")
+
+
+def build_synthetic(args):
+    """The synthetic scene the source options describe (``freecap_core.synthetic.build_scene``)."""
+    from freecap_core.synthetic import build_scene
+
+    overrides = {}
+    for name in ("lidar_hz", "camera_fps", "persons", "cameras"):
+        v = getattr(args, name, None)
+        if v is not None:
+            overrides[name] = v
+    return build_scene(args.scene, seed=args.seed, seconds=args.seconds, **overrides)
+
+
+def frame_lidar_time(frame, camera_offsets: dict[str, float]) -> float:
+    """A frame's time on the LiDAR clock: LiDAR frames as is, camera frames ``t + offset`` (when known)."""
+    if isinstance(frame, CameraKeypoints):
+        return frame.t + camera_offsets.get(frame.camera_id, 0.0)
+    return frame.t
+
+
+def paced(frames: Iterator, *, epoch: float, t0: float, stop, camera_offsets: dict[str, float],
+          skip_late_s: float = 0.5) -> Iterator:
+    """Yield ``frames`` each at wall time ``epoch + (t_lidar - t0)``; stops early when ``stop()``.
+
+    Frames already more than ``skip_late_s`` overdue are skipped, so a process that starts (or
+    restarts) late against a shared epoch joins the stream *now* instead of bursting the past.
+    """
+    for fr in frames:
+        due = epoch + frame_lidar_time(fr, camera_offsets) - t0
+        if due < time.time() - skip_late_s:
+            continue
+        while True:
+            if stop():
+                return
+            wait = due - time.time()
+            if wait <= 0:
+                break
+            time.sleep(min(wait, 0.05))
+        yield fr
+
+
+def shift_time(frame, dt: float):
+    """The same frame ``dt`` seconds later (used by ``--loop``)."""
+    if dt == 0:
+        return frame
+    import dataclasses
+
+    return dataclasses.replace(frame, t=frame.t + dt)
+
+
+class SourceMixin:
+    """Frame iteration for the ingestors: scene or recording, optionally looped."""
+
+    def open_source(self, args, *, want) -> tuple[Iterator, dict[str, float], float]:
+        """(frames, camera clock offsets, t0); ``want(frame)`` filters the frames to publish."""
+        if args.replay:
+            rec = Recording(args.replay)
+            offsets = {k: float(v) for k, v in rec.metadata.get("camera_clock_offsets_s", {}).items()}
+            streams = [s for s in rec.streams if s.startswith(("lidar.", "camera.")) and not s.endswith(".estimate")]
+
+            def frames():
+                return (fr for _, fr in rec.iter_merged(streams) if want(fr))
+
+            first = [fr.t for s in streams if s.startswith("lidar.") for fr in _first(rec.iter_frames(s))]
+            t0 = min(first) if first else 0.0
+            length = float(rec.metadata.get("seconds", 0.0)) or None
+        else:
+            scene = build_synthetic(args)
+            self.scene = scene
+            offsets = {c.camera_id: float(getattr(c, "clock_offset_s", 0.0)) for c in scene.cameras}
+
+            def frames():
+                return (fr for fr in scene.iter_frames(points=getattr(args, "points", False)) if want(fr))
+
+            t0 = 0.0
+            length = float(args.seconds)
+
+        def looped():
+            k = 0
+            while True:
+                dt = k * (length or 0.0)
+                for fr in frames():
+                    yield shift_time(fr, dt)
+                if not args.loop or not length:
+                    return
+                k += 1
+
+        return looped(), offsets, t0
+
+
+def _first(it):
+    for x in it:
+        return [x]
+    return []
+
+
+class LidarIngest(SourceMixin, Service):
+    """Publishes LiDAR persons frames (and sweeps with ``--points``) paced in real time."""
+
+    name = "lidar-ingest"
+
+    def __init__(self, bus: BusConfig, args):
+        super().__init__(bus)
+        self.args = args
+        self.epoch = args.epoch if args.epoch is not None else time.time() + 0.5
+        self.published = 0
+        self.last_t: float | None = None
+        self.sensors: dict[str, object] = {}
+        self.done = False
+
+    def setup(self) -> None:
+        self.frames, self.offsets, self.t0 = self.open_source(
+            self.args, want=lambda fr: isinstance(fr, (LidarPersons, LidarSweep)))
+
+    def status_extra(self) -> dict:
+        return {"time_base": {"epoch_wall": self.epoch, "t0": self.t0}, "published": self.published,
+                "last_t": self.last_t, "sensors": sorted(self.sensors), "done": self.done,
+                "source": self.args.replay or f"scene:{self.args.scene}"}
+
+    def main_loop(self) -> None:
+        for fr in paced(self.frames, epoch=self.epoch, t0=self.t0, stop=lambda: self.stopping,
+                        camera_offsets=self.offsets):
+            if fr.sensor_id not in self.sensors:
+                self.sensors[fr.sensor_id] = declare_alive(self.session, self.site, "lidar", fr.sensor_id, self.instance)
+                self._tokens.append(self.sensors[fr.sensor_id])
+            if isinstance(fr, LidarPersons):
+                self.publish(keys.lidar_persons(self.site, fr.sensor_id), schema.encode(fr))
+                self.published += 1
+                self.last_t = fr.t
+            else:
+                self.publish(keys.lidar_points(self.site, fr.sensor_id), schema.encode(fr))
+        self.done = True
+        self.log.info("lidar-ingest: source finished after %d frames", self.published)
+        while not self.stopping:  # stay alive (status, token) until told to stop
+            time.sleep(0.1)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_bus_arguments(p)
+    add_source_arguments(p)
+    p.add_argument("--points", action="store_true", help="also publish raw point sweeps (bandwidth heavy)")
+
+
+def main(args) -> int:
+    return LidarIngest(bus_config_from_args(args), args).run()

@@ -1,0 +1,148 @@
+"""``freecap run matcher``: one :class:`freecap_core.matching.CameraMatcher` per live camera.
+
+Subscribes ``keys.lidar_persons`` (FIFO, every frame reaches every matcher: ``add_lidar``) and
+``keys.camera_keypoints`` (latest-wins per camera: a matcher that falls behind skips to the newest
+frame and counts the skipped ones as dropped), publishes each :class:`CameraEstimate` on
+``keys.camera_estimate(site, camera)``.
+
+Cameras come and go at runtime: a matcher is created when a camera's liveliness token (or its
+first frame) appears, and dropped when its last token vanishes. Several matcher processes share
+the cameras with ``--shard i/n``: process ``i`` handles the cameras whose stable hash (CRC-32 of
+the id) is ``i`` modulo ``n``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import time
+import zlib
+from collections.abc import Callable
+
+from freecap_core.frames import CameraKeypoints, LidarPersons
+
+from . import keys, schema
+from .bus import BusConfig, Item, Service, add_bus_arguments, bus_config_from_args, parse_alive
+
+#: LiDAR frames kept to warm up a matcher created for a newly joined camera, seconds.
+LIDAR_HISTORY_S = 2.0
+
+
+def shard_of(camera_id: str, n: int) -> int:
+    """Stable shard index of a camera (CRC-32, identical in every process and run)."""
+    return zlib.crc32(camera_id.encode()) % n
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard {text!r}: write it as i/n, e.g. 0/2") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise argparse.ArgumentTypeError(f"--shard {text!r}: need 0 <= i < n")
+    return i, n
+
+
+def default_matcher_factory(camera_id: str):
+    from freecap_core.matching import CameraMatcher, MatchingConfig
+
+    return CameraMatcher(camera_id, MatchingConfig())
+
+
+class MatcherService(Service):
+    """Per-camera matching; see the module docstring."""
+
+    name = "matcher"
+
+    def __init__(self, bus: BusConfig, *, shard: tuple[int, int] = (0, 1),
+                 factory: Callable[[str], object] = default_matcher_factory):
+        super().__init__(bus)
+        self.shard = shard
+        self.factory = factory
+        self.matchers: dict[str, object] = {}
+        self.alive: dict[str, set[str]] = collections.defaultdict(set)
+        self.history: collections.deque = collections.deque()
+        self.last_estimate: dict[str, dict] = {}
+        self._gone: collections.deque = collections.deque()  # cameras to drop (filled by liveliness callbacks)
+
+    def mine(self, camera_id: str) -> bool:
+        return shard_of(camera_id, self.shard[1]) == self.shard[0]
+
+    def setup(self) -> None:
+        self.lane("lidar", policy="fifo", maxlen=256, priority=0)
+        self.lane("camera", policy="latest", maxlen=256, priority=1)
+        self.subscribe(keys.lidar_persons(self.site), "lidar")
+        self.subscribe(keys.camera_keypoints(self.site), "camera")
+        self.subscribe_liveliness(keys.alive(self.site, "camera", "*", "*"), self._on_alive)
+
+    def _on_alive(self, key: str, alive: bool) -> None:  # zenoh thread: record only
+        p = parse_alive(key)
+        if p is None:
+            return
+        _, cam, inst = p
+        if alive:
+            self.alive[cam].add(inst)
+        else:
+            self.alive[cam].discard(inst)
+            if not self.alive[cam]:
+                self._gone.append(cam)
+
+    def _matcher(self, cam: str):
+        m = self.matchers.get(cam)
+        if m is None:
+            m = self.matchers[cam] = self.factory(cam)
+            for fr in self.history:  # warm up on recent LiDAR frames
+                m.add_lidar(fr)
+            self.log.info("matcher for camera %s created", cam)
+        return m
+
+    def tick(self) -> None:
+        while self._gone:
+            cam = self._gone.popleft()
+            if not self.alive.get(cam) and cam in self.matchers:
+                del self.matchers[cam]
+                self.last_estimate.pop(cam, None)
+                self.log.info("camera %s left: matcher dropped", cam)
+        for cam, insts in list(self.alive.items()):  # a token seen before any frame: create eagerly
+            if insts and cam not in self.matchers and self.mine(cam):
+                self._matcher(cam)
+
+    def handle(self, item: Item) -> None:
+        if item.lane == "lidar":
+            fr = self.decode(item, LidarPersons)
+            if fr is None:
+                return
+            self.history.append(fr)
+            while self.history and self.history[0].t < fr.t - LIDAR_HISTORY_S:
+                self.history.popleft()
+            for m in self.matchers.values():
+                m.add_lidar(fr)
+            return
+        cam = keys.parse(item.key)["sensor"]
+        if not self.mine(cam):
+            return
+        fr = self.decode(item, CameraKeypoints)
+        if fr is None:
+            return
+        t0 = time.perf_counter()
+        est = self._matcher(fr.camera_id).process(fr)
+        self.latency.add(time.perf_counter() - t0)
+        self.publish(keys.camera_estimate(self.site, fr.camera_id), schema.encode(est))
+        self.last_estimate[fr.camera_id] = {
+            "t": est.t, "t_lidar": est.t_lidar, "status": est.status, "matches": int(len(est.matches)),
+            "confidence": float(est.match_confidence.mean()) if len(est.match_confidence) else 0.0,
+            "clock_offset_s": est.clock_offset_s, "reproj_err_px": est.reproj_err_px, "inliers": est.inliers,
+        }
+
+    def status_extra(self) -> dict:
+        return {"shard": list(self.shard), "cameras": sorted(self.matchers), "estimates": dict(self.last_estimate)}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_bus_arguments(p)
+    p.add_argument("--shard", type=parse_shard, default=(0, 1), metavar="i/n",
+                   help="handle only the cameras of shard i out of n (default 0/1: all)")
+
+
+def main(args) -> int:
+    return MatcherService(bus_config_from_args(args), shard=args.shard).run()
