@@ -1,0 +1,189 @@
+"""``freecap export RECORDING_OR_RESULTS --format bvh|smpl|json -o OUT``: motion files per person.
+
+Reads the ``results.smpl`` stream (``freecap.pose_results`` frames) of a recording directory
+made by ``freecap record`` (or a ``.fcr`` stream file directly) and writes one file per
+person into the directory OUT: ``person_<id>.bvh`` / ``.npz`` / ``.json``
+(formats in ``docs/exports.md``). Files are written atomically (temp file, fsync, rename).
+A progress bar goes to stderr; ``--json`` prints ``{"rows": [...]}`` (one row per file) on stdout.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+from freecap_core.errors import FreeCapError
+from freecap_core.export import SUFFIX, collect_tracks, export_bytes
+from freecap_core.frames import PoseResults
+from services import schema
+from services.recording import Recording
+
+RESULTS_STREAM = "results.smpl"
+_LEN = struct.Struct("<I")
+
+
+class ExportError(Exception):
+    """The input cannot be exported (not a recording, no results stream)."""
+
+
+def _iter_fcr(path: Path) -> Iterator[bytes]:
+    with open(path, "rb") as f:
+        while True:
+            head = f.read(4)
+            if len(head) < 4:
+                return
+            (n,) = _LEN.unpack(head)
+            if n > schema.MAX_FRAME_BYTES:
+                return
+            payload = f.read(n)
+            if len(payload) < n:
+                return
+            yield payload
+
+
+def open_results(source: str | os.PathLike) -> tuple[Iterator[bytes], int | None]:
+    """Raw ``freecap.pose_results`` frames of a recording directory or ``.fcr`` file, and their count.
+
+    The count comes from the recording's manifest (None when unknown).
+    """
+    p = Path(source)
+    if p.is_dir():
+        try:
+            rec = Recording(p)
+        except (FileNotFoundError, ValueError) as exc:
+            raise ExportError(str(exc)) from None
+        if RESULTS_STREAM not in rec.streams:
+            raise ExportError(f"{p}: the recording has no {RESULTS_STREAM!r} stream (streams: {rec.streams}); "
+                              "record while the solver runs (freecap up + freecap record)")
+        count = rec.manifest.get("streams", {}).get(RESULTS_STREAM, {}).get("frames")
+        return rec.iter_bytes(RESULTS_STREAM), count
+    if p.is_file() and p.suffix == ".fcr":
+        return _iter_fcr(p), None
+    raise ExportError(f"{p}: neither a recording directory nor a .fcr stream file")
+
+
+class Progress:
+    """A one-line progress bar on stderr, redrawn at most 10 times a second."""
+
+    def __init__(self, total: int | None, label: str, stream=None):
+        self.total, self.label, self.n = total, label, 0
+        self.stream = stream or sys.stderr
+        self._last = 0.0
+
+    def update(self, k: int = 1) -> None:
+        self.n += k
+        now = time.monotonic()
+        if now - self._last >= 0.1:
+            self._last = now
+            self._draw()
+
+    def _draw(self) -> None:
+        if self.total:
+            frac = min(1.0, self.n / self.total)
+            bar = "#" * int(30 * frac)
+            self.stream.write(f"\r{self.label} [{bar:<30}] {self.n}/{self.total}")
+        else:
+            self.stream.write(f"\r{self.label} {self.n} frames")
+        self.stream.flush()
+
+    def close(self) -> None:
+        self._draw()
+        self.stream.write("\n")
+        self.stream.flush()
+
+
+def read_results(source, *, progress: bool = True) -> list[PoseResults]:
+    """Every decodable PoseResults frame of ``source`` (others are skipped and counted on stderr)."""
+    payloads, count = open_results(source)
+    bar = Progress(count, "reading results") if progress else None
+    out, bad = [], 0
+    for payload in payloads:
+        try:
+            fr = schema.decode(payload)
+        except schema.WireError:
+            bad += 1
+            continue
+        if isinstance(fr, PoseResults):
+            out.append(fr)
+        else:
+            bad += 1
+        if bar:
+            bar.update()
+    if bar:
+        bar.close()
+    if bad:
+        print(f"export: skipped {bad} frames that are not freecap.pose_results", file=sys.stderr)
+    return out
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temp file, fsync and rename (no half-written files)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def export(source, out_dir, fmt: str, *, persons=None, units: str = "cm", fps=None, progress: bool = True) -> list[dict]:
+    """Export every person (or those in ``persons``) of ``source`` into ``out_dir``; rows per file."""
+    results = read_results(source, progress=progress)
+    if not results:
+        raise ExportError(f"{source}: no pose results to export")
+    tracks = collect_tracks(results, fps=fps)
+    if persons:
+        missing = sorted(set(persons) - set(tracks))
+        if missing:
+            raise ExportError(f"persons {missing} not in the recording (has {sorted(tracks)})")
+        tracks = {k: v for k, v in tracks.items() if k in set(persons)}
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    bar = Progress(len(tracks), f"writing {fmt}") if progress else None
+    for pid in sorted(tracks):
+        tr = tracks[pid]
+        path = out / f"person_{pid}{SUFFIX[fmt]}"
+        data = export_bytes(tr, fmt, units=units)
+        write_atomic(path, data)
+        rows.append({"person_id": pid, "file": str(path), "format": fmt, "frames": tr.num_frames,
+                     "observed_frames": int(tr.observed.sum()), "fps": tr.fps, "bytes": len(data)})
+        if bar:
+            bar.update()
+    if bar:
+        bar.close()
+    return rows
+
+
+def _run(args) -> int:
+    try:
+        rows = export(args.source, args.output, args.format, persons=args.person, units=args.units,
+                      fps=args.fps, progress=not args.quiet)
+    except (ExportError, FreeCapError) as exc:
+        print(f"freecap export: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({"rows": rows}))
+    else:
+        for r in rows:
+            print(f"person {r['person_id']}: {r['file']} ({r['frames']} frames at {r['fps']:g} Hz, {r['bytes']} bytes)")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("export", help="export captured motion per person as BVH, SMPL (.npz) or JSON",
+                       description=__doc__.split("\n\n")[1] if __doc__ else None)
+    p.add_argument("source", metavar="RECORDING_OR_RESULTS", help="a recording directory or a results .fcr file")
+    p.add_argument("--format", "-f", choices=("bvh", "smpl", "json"), required=True)
+    p.add_argument("-o", "--output", required=True, help="output directory (one file per person)")
+    p.add_argument("--person", type=int, action="append", help="only this person id (repeatable)")
+    p.add_argument("--units", choices=("cm", "m"), default="cm", help="BVH length unit (default cm)")
+    p.add_argument("--fps", type=float, default=None, help="capture rate in Hz (default: from the timestamps)")
+    p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
