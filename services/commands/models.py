@@ -1,0 +1,417 @@
+"""``freecap models``: the published 2D pose ONNX models, and tiny generated stand-ins.
+
+- ``freecap models list`` — the catalogue (name, role, input size, URL, pinned checksum).
+- ``freecap models download [--dir DIR] [NAME ...]`` — fetches the published RTMPose / RTMDet /
+  YOLOX ONNX archives (OpenMMLab's ``onnx_sdk`` zips holding ``end2end.onnx``), checks their
+  SHA-256, and writes ``DIR/<name>.onnx`` atomically. Without network it fails with a clear
+  message; nothing else in FreeCap depends on it (model paths are plain configuration).
+- ``freecap models overhead`` — per-frame cost of the 2D pipeline *outside* the models (letter-box
+  and normalise, box decoding + NMS, affine crops, SimCC decoding, 2D tracking) measured with
+  generated models of the real input/output signatures whose own compute is negligible.
+
+Checksums: OpenMMLab publishes no SHA-256 for these archives. An entry whose ``sha256`` is
+``None`` is verified trust-on-first-use: the first download records its digest in
+``DIR/SHA256SUMS`` (and prints it); every later download must match it. ``--sha256 NAME=HEX``
+pins a digest you obtained elsewhere.
+
+The generators :func:`make_box_detector_onnx` and :func:`make_blob_pose_onnx` build models with
+the detector's and RTMPose's signatures and exactly known outputs (used by the tests and by
+``overhead``); they need the ``onnx`` package, which only these tools import.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import sys
+import tempfile
+import time
+import urllib.error
+import urllib.request
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+_SDK = "https://download.openmmlab.com/mmpose/v1/projects/rtmposev1/onnx_sdk/"
+
+
+@dataclass(frozen=True)
+class PublishedModel:
+    """One published ONNX model: role "detector" or "pose"; input_size (width, height) px."""
+
+    name: str
+    role: str
+    url: str
+    input_size: tuple[int, int]
+    sha256: str | None
+    note: str
+
+
+CATALOGUE: tuple[PublishedModel, ...] = (
+    PublishedModel("rtmpose-m", "pose", _SDK + "rtmpose-m_simcc-body7_pt-body7_420e-256x192-e48f03d0_20230504.zip",
+                   (192, 256), None, "RTMPose-m body7, COCO-17, SimCC split 2.0 (default pose model)"),
+    PublishedModel("rtmpose-l", "pose", _SDK + "rtmpose-l_simcc-body7_pt-body7_420e-256x192-4dba18fc_20230504.zip",
+                   (192, 256), None, "RTMPose-l body7, COCO-17 (more accurate, ~2x slower)"),
+    PublishedModel("yolox-m", "detector", _SDK + "yolox_m_8xb8-300e_humanart-c2c7a14a.zip",
+                   (640, 640), None, "YOLOX-m person detector (Human-Art), end2end with NMS; raw pixels (no mean/std)"),
+    PublishedModel("rtmdet-nano", "detector", _SDK + "rtmdet_nano_8xb32-100e_coco-obj365-person-05d8511e.zip",
+                   (320, 320), None, "RTMDet-nano person detector, end2end with NMS (fast)"),
+)
+
+
+def _by_name() -> dict[str, PublishedModel]:
+    return {m.name: m for m in CATALOGUE}
+
+
+# --------------------------------------------------------------------------- download
+def _fetch(url: str, timeout: float) -> bytes:
+    try:
+        with urllib.request.urlopen(url, timeout=timeout) as resp:  # noqa: S310 (fixed https URLs)
+            return resp.read()
+    except (urllib.error.URLError, TimeoutError, OSError) as exc:
+        reason = getattr(exc, "reason", exc)
+        raise RuntimeError(
+            f"cannot download {url}: {reason}. This machine seems to have no internet access; download the file "
+            "on a machine that has, unzip it, and put its end2end.onnx where the configuration's model path points"
+        ) from None
+
+
+def _extract_onnx(name: str, blob: bytes) -> bytes:
+    if blob[:2] != b"PK":
+        return blob  # a bare .onnx file
+    with zipfile.ZipFile(io.BytesIO(blob)) as zf:
+        onnx_names = [n for n in zf.namelist() if n.endswith(".onnx")]
+        if not onnx_names:
+            raise RuntimeError(f"{name}: the archive holds no .onnx file ({zf.namelist()[:5]} ...)")
+        return zf.read(sorted(onnx_names, key=lambda n: (not n.endswith("end2end.onnx"), n))[0])
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _read_sums(path: Path) -> dict[str, str]:
+    if not path.exists():
+        return {}
+    out = {}
+    for line in path.read_text().splitlines():
+        parts = line.split()
+        if len(parts) == 2:
+            out[parts[1]] = parts[0]
+    return out
+
+
+def download(names: list[str], directory: Path, *, pins: dict[str, str] | None = None, timeout: float = 60.0) -> list[dict]:
+    """Fetch, verify and store models; returns one row per model (name, path, sha256, verified)."""
+    cat = _by_name()
+    unknown = [n for n in names if n not in cat]
+    if unknown:
+        raise RuntimeError(f"unknown model(s) {unknown}; known: {sorted(cat)} (see `freecap models list`)")
+    sums_path = directory / "SHA256SUMS"
+    sums = _read_sums(sums_path)
+    rows = []
+    for n in names:
+        m = cat[n]
+        print(f"downloading {n} from {m.url}", file=sys.stderr)
+        blob = _fetch(m.url, timeout)
+        digest = hashlib.sha256(blob).hexdigest()
+        expected = (pins or {}).get(n) or m.sha256 or sums.get(Path(m.url).name)
+        if expected is not None and digest != expected.lower():
+            raise RuntimeError(f"{n}: SHA-256 {digest} does not match the expected {expected}; the download is "
+                               "corrupt or the published file changed — nothing was written")
+        onnx_bytes = _extract_onnx(n, blob)
+        out = directory / f"{n}.onnx"
+        _atomic_write(out, onnx_bytes)
+        if expected is None:
+            sums[Path(m.url).name] = digest
+            print(f"{n}: no published checksum; recorded sha256 {digest} in {sums_path} (trust on first use)",
+                  file=sys.stderr)
+        rows.append({"name": n, "path": str(out), "sha256": digest, "verified": expected is not None})
+    _atomic_write(sums_path, "".join(f"{v}  {k}\n" for k, v in sorted(sums.items())).encode())
+    return rows
+
+
+# --------------------------------------------------------------------------- generated models
+def make_box_detector_onnx(
+    path, *, input_wh: tuple[int, int] = (64, 64), threshold: float = 0.5, dynamic: bool = False
+) -> None:
+    """A detector with YOLOX/RTMDet end2end outputs whose boxes are known functions of the input.
+
+    Input ``input`` (1, 3, H, W) float32 (normalised). For each channel c the model returns the
+    bounding box of the pixels whose value exceeds ``threshold`` — ``x0, y0, x1, y1`` in input
+    pixels (pixel centres, inclusive) — and score 1 (0 when no pixel does): ``dets`` (1, 3, 5)
+    float32 and ``labels`` (1, 3) int64 zeros (all "person"). ``dynamic`` leaves H, W symbolic.
+    """
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    W, H = input_wh
+    big = 1e6
+    xs = np.arange(W, dtype=np.float32)
+    ys = np.arange(H, dtype=np.float32)
+    inits = [
+        numpy_helper.from_array(np.array(threshold, np.float32), "thr"),
+        numpy_helper.from_array(xs, "xs"),
+        numpy_helper.from_array(ys, "ys"),
+        numpy_helper.from_array(np.array(big, np.float32), "big"),
+        numpy_helper.from_array(np.array(1.0, np.float32), "one"),
+        numpy_helper.from_array(np.zeros((1, 3), np.int64), "labels_const"),
+    ]
+    n = helper.make_node
+    nodes = [
+        n("Greater", ["input", "thr"], ["gt"]),
+        n("Cast", ["gt"], ["mask"], to=TensorProto.FLOAT),
+        n("ReduceMax", ["mask"], ["col"], axes=[2], keepdims=0),  # (1, 3, W)
+        n("ReduceMax", ["mask"], ["row"], axes=[3], keepdims=0),  # (1, 3, H)
+    ]
+    for axis_name, prof, coords in (("x", "col", "xs"), ("y", "row", "ys")):
+        nodes += [
+            n("Sub", ["one", prof], [f"not_{prof}"]),
+            n("Mul", [prof, coords], [f"{axis_name}_in"]),
+            n("Mul", [f"not_{prof}", "big"], [f"{axis_name}_pen"]),
+            n("Add", [f"{axis_name}_in", f"{axis_name}_pen"], [f"{axis_name}_lo"]),
+            n("Sub", [f"{axis_name}_in", f"{axis_name}_pen"], [f"{axis_name}_hi"]),
+            n("ReduceMin", [f"{axis_name}_lo"], [f"{axis_name}0"], axes=[2], keepdims=1),
+            n("ReduceMax", [f"{axis_name}_hi"], [f"{axis_name}1"], axes=[2], keepdims=1),
+        ]
+    nodes += [
+        n("ReduceMax", ["col"], ["score"], axes=[2], keepdims=1),
+        n("Concat", ["x0", "y0", "x1", "y1", "score"], ["dets"], axis=2),
+        n("Identity", ["labels_const"], ["labels"]),
+    ]
+    hw = ["H", "W"] if dynamic else [H, W]
+    graph = helper.make_graph(
+        nodes, "box_detector",
+        [helper.make_tensor_value_info("input", TensorProto.FLOAT, [1, 3, *hw])],
+        [helper.make_tensor_value_info("dets", TensorProto.FLOAT, [1, 3, 5]),
+         helper.make_tensor_value_info("labels", TensorProto.INT64, [1, 3])],
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="freecap-test")
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    onnx.save(model, os.fspath(path))
+
+
+def make_blob_pose_onnx(
+    path,
+    *,
+    input_wh: tuple[int, int] = (30, 40),
+    split: int = 2,
+    channel: int = 1,
+    shifts=None,
+    weights=None,
+    batch: int | None = None,
+    num_keypoints: int = 17,
+) -> None:
+    """An RTMPose-like model: SimCC peaks at the brightest column/row of one input channel.
+
+    Input ``input`` (N, 3, H, W) float32 (N symbolic unless ``batch``). With ``p_x`` the max over
+    rows of channel ``channel`` (a profile over the W columns), keypoint k's ``simcc_x`` (N, K,
+    W*split) has ``weights[k] * p_x[c]`` at bin ``split*c + shifts[k]`` and 0 in bins no column
+    maps to; ``simcc_y`` (N, K, H*split) likewise over rows. So for a single bright pixel (value
+    1.0 after normalisation) at crop column c, row r, keypoint k decodes to crop
+    ``(c + shifts[k]/split, r + shifts[k]/split)`` with score ``weights[k]``.
+    """
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    W, H = input_wh
+    K = num_keypoints
+    shifts = np.zeros(K, np.int64) if shifts is None else np.asarray(shifts, np.int64)
+    weights = np.ones(K, np.float32) if weights is None else np.asarray(weights, np.float32)
+
+    def upsample(n_px):
+        U = np.zeros((K, n_px, n_px * split), np.float32)
+        for k in range(K):
+            c = np.arange(n_px)
+            b = split * c + shifts[k]
+            ok = (b >= 0) & (b < n_px * split)
+            U[k, c[ok], b[ok]] = weights[k]
+        return U
+
+    inits = [
+        numpy_helper.from_array(np.array(channel, np.int64), "chan"),
+        numpy_helper.from_array(upsample(W), "Ux"),
+        numpy_helper.from_array(upsample(H), "Uy"),
+        numpy_helper.from_array(np.array([1], np.int64), "ax1"),
+        numpy_helper.from_array(np.array([2], np.int64), "ax2"),
+    ]
+    n = helper.make_node
+    nodes = [
+        n("Gather", ["input", "chan"], ["g"], axis=1),               # (N, H, W)
+        n("ReduceMax", ["g"], ["px"], axes=[1], keepdims=1),          # (N, 1, W)
+        n("ReduceMax", ["g"], ["py_t"], axes=[2], keepdims=1),        # (N, H, 1)
+        n("Transpose", ["py_t"], ["py"], perm=[0, 2, 1]),             # (N, 1, H)
+        n("Unsqueeze", ["px", "ax1"], ["px4"]),                       # (N, 1, 1, W)
+        n("Unsqueeze", ["py", "ax1"], ["py4"]),
+        n("MatMul", ["px4", "Ux"], ["sx4"]),                          # (N, K, 1, W*split)
+        n("MatMul", ["py4", "Uy"], ["sy4"]),
+        n("Squeeze", ["sx4", "ax2"], ["simcc_x"]),
+        n("Squeeze", ["sy4", "ax2"], ["simcc_y"]),
+    ]
+    b = batch if batch is not None else "N"
+    graph = helper.make_graph(
+        nodes, "blob_pose",
+        [helper.make_tensor_value_info("input", TensorProto.FLOAT, [b, 3, H, W])],
+        [helper.make_tensor_value_info("simcc_x", TensorProto.FLOAT, [b, K, W * split]),
+         helper.make_tensor_value_info("simcc_y", TensorProto.FLOAT, [b, K, H * split])],
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="freecap-test")
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    onnx.save(model, os.fspath(path))
+
+
+# --------------------------------------------------------------------------- overhead
+def measure_overhead(*, frames: int = 50, persons: int = 4, image_wh=(1280, 720), threads: int = 1, seed: int = 0) -> dict:
+    """Per-frame pipeline cost outside the model runs, ms (median over ``frames``).
+
+    Builds real-signature models (detector 640x640 end2end, RTMPose 192x256, SimCC split 2) whose
+    compute is a few reductions, renders ``persons`` coloured boxes into a ``image_wh`` BGR frame
+    (JPEG-encoded, so JPEG decoding is part of the cost as for phones/streams), and times: JPEG
+    decode, detector pre/post (letter-box, normalise, NMS), crop (affine warps, normalise), SimCC
+    decode and the 2D tracker when ``freecap_core.tracking2d`` is present.
+    """
+    import cv2
+
+    from freecap_core.pose2d import DetectorConfig, Pose2DConfig, PoseModelConfig, TopDownPose
+
+    rng = np.random.default_rng(seed)
+    w, h = image_wh
+    with tempfile.TemporaryDirectory() as d:
+        det_p, pose_p = Path(d) / "det.onnx", Path(d) / "pose.onnx"
+        make_box_detector_onnx(det_p, input_wh=(640, 640))
+        make_blob_pose_onnx(pose_p, input_wh=(192, 256))
+        cfg = Pose2DConfig(
+            DetectorConfig(str(det_p), mean=(100, 100, 100), std=(100, 100, 100)),
+            PoseModelConfig(str(pose_p)),
+            intra_op_threads=threads,
+        )
+        pipe = TopDownPose(cfg)
+        try:
+            from freecap_core.tracking2d import Tracker2D, Tracker2DConfig  # type: ignore[import-not-found]
+
+            tracker = Tracker2D(Tracker2DConfig())
+        except ImportError:
+            tracker = None
+        rows = {k: [] for k in ("jpeg_decode", "detector_pre", "detector_post", "crop", "decode", "track",
+                                "detector_run", "pose_run")}
+        for i in range(frames):
+            img = np.zeros((h, w, 3), np.uint8)
+            for p in range(min(persons, 3)):
+                x0 = int(rng.integers(0, w - 200))
+                y0 = int(rng.integers(0, h - 400))
+                img[y0:y0 + 380, x0:x0 + 160, p] = 230
+            ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])
+            t0 = time.perf_counter()
+            frame = cv2.imdecode(jpg, cv2.IMREAD_COLOR)
+            t1 = time.perf_counter()
+            tm: dict = {}
+            boxes, _ = pipe.detect(frame, tm)
+            # the generated detector finds one box per colour channel; top up to `persons` crops
+            extra = np.tile(boxes[:1], (max(0, persons - len(boxes)), 1)) if len(boxes) else np.zeros((0, 4))
+            boxes = np.concatenate([boxes, extra])
+            kp, sc = pipe.estimate(frame, boxes, tm)
+            t2 = time.perf_counter()
+            if tracker is not None:
+                tracker.update(kp, sc, i / 30.0)
+            t3 = time.perf_counter()
+            rows["jpeg_decode"].append(1e3 * (t1 - t0))
+            rows["track"].append(1e3 * (t3 - t2))
+            for k in ("detector_pre", "detector_post", "crop", "decode", "detector_run", "pose_run"):
+                rows[k].append(tm.get(k, 0.0))
+    med = {k: float(np.median(v)) for k, v in rows.items()}
+    med["overhead_total"] = sum(med[k] for k in ("jpeg_decode", "detector_pre", "detector_post", "crop", "decode", "track"))
+    med["tracker"] = tracker is not None
+    return med
+
+
+# --------------------------------------------------------------------------- CLI
+def _cmd_list(args) -> int:
+    rows = [{"name": m.name, "role": m.role, "input_size": list(m.input_size), "url": m.url,
+             "sha256": m.sha256, "note": m.note} for m in CATALOGUE]
+    if args.json:
+        print(json.dumps({"rows": rows}))
+        return 0
+    for r in rows:
+        print(f"{r['name']:<12} {r['role']:<9} {r['input_size'][0]}x{r['input_size'][1]:<5} {r['note']}")
+        print(f"{'':<12} {r['url']}  sha256: {r['sha256'] or 'not published (recorded on first download)'}")
+    return 0
+
+
+def _cmd_download(args) -> int:
+    pins = {}
+    for item in args.sha256 or []:
+        name, _, hexd = item.partition("=")
+        if not hexd or len(hexd) != 64:
+            print(f"freecap models download: --sha256 expects NAME=<64 hex digits>, got {item!r}", file=sys.stderr)
+            return 2
+        pins[name] = hexd.lower()
+    names = args.names or ["rtmpose-m", "rtmdet-nano"]
+    try:
+        rows = download(names, Path(args.dir), pins=pins, timeout=args.timeout)
+    except RuntimeError as exc:
+        print(f"freecap models download: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps({"rows": rows}))
+    else:
+        for r in rows:
+            print(f"{r['name']}: {r['path']} sha256 {r['sha256']}{'' if r['verified'] else ' (recorded)'}")
+    return 0
+
+
+def _cmd_overhead(args) -> int:
+    print(f"measuring {args.frames} frames, {args.persons} persons, {args.width}x{args.height} ...", file=sys.stderr)
+    med = measure_overhead(frames=args.frames, persons=args.persons, image_wh=(args.width, args.height),
+                           threads=args.threads)
+    if args.json:
+        print(json.dumps({"rows": [med]}))
+        return 0
+    for k, v in med.items():
+        print(f"{k:<16} {v:8.2f} ms" if isinstance(v, float) else f"{k:<16} {v}")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("models", help="list / download the published 2D pose ONNX models; measure pipeline overhead")
+    msub = p.add_subparsers(dest="models_command", metavar="ACTION")
+    pl = msub.add_parser("list", help="the catalogue of published models")
+    pl.add_argument("--json", action="store_true")
+    pl.set_defaults(func=_cmd_list)
+    pd = msub.add_parser("download", help="fetch ONNX models (needs internet), verify SHA-256, store as DIR/NAME.onnx")
+    pd.add_argument("names", nargs="*", help="models to fetch (default: rtmpose-m rtmdet-nano)")
+    pd.add_argument("--dir", default=os.path.join("~", ".cache", "freecap", "models").replace("~", str(Path.home())))
+    pd.add_argument("--sha256", action="append", metavar="NAME=HEX", help="pin a digest")
+    pd.add_argument("--timeout", type=float, default=60.0, help="network timeout, s")
+    pd.add_argument("--json", action="store_true")
+    pd.set_defaults(func=_cmd_download)
+    po = msub.add_parser("overhead", help="per-frame ms of the 2D pipeline outside the models")
+    po.add_argument("--frames", type=int, default=50)
+    po.add_argument("--persons", type=int, default=4)
+    po.add_argument("--width", type=int, default=1280)
+    po.add_argument("--height", type=int, default=720)
+    po.add_argument("--threads", type=int, default=1)
+    po.add_argument("--json", action="store_true")
+    po.set_defaults(func=_cmd_overhead)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+__all__ = ["CATALOGUE", "PublishedModel", "download", "make_box_detector_onnx", "make_blob_pose_onnx",
+           "measure_overhead", "register"]
