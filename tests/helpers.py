@@ -40,3 +40,76 @@ def rotvec(axis: str, deg: float) -> np.ndarray:
 def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
     """``n`` uniformly random rotation matrices (n, 3, 3) from a seeded generator."""
     return Rotation.random(n, random_state=rng).as_matrix()
+
+
+# ----------------------------------------------------------------------- sample frames
+def sample_frames(rng: np.random.Generator, *, optional: bool = True) -> list:
+    """One valid frame of every type (LidarSweep ... PoseResults), with the optional fields set
+    (``optional=True``) or left None. Values are random but plausible."""
+    from freecap_core.frames import (
+        CameraEstimate,
+        CameraKeypoints,
+        FusedPersons,
+        LidarPersons,
+        LidarSweep,
+        PersonResult,
+        PoseResults,
+    )
+
+    P, D = 3, 4
+    sweep = LidarSweep("lidar0", 10.05, 101, rng.normal(size=(50, 4)).astype(np.float32))
+    persons = LidarPersons(
+        "lidar0", 10.05, 101, np.array([3, 7, 11]), rng.normal(size=(P, 24, 3)), rng.uniform(size=(P, 24)),
+        rng.normal(size=(P, 3)), rng.normal(scale=0.2, size=(P, 24, 3)) if optional else None,
+    )
+    kp = rng.uniform(0, 640, size=(D, 17, 2))
+    kp[1, 3] = np.nan  # a missing keypoint
+    sc = rng.uniform(size=(D, 17))
+    sc[1, 3] = 0.0
+    K = np.array([[900.0, 0, 320], [0, 900, 240], [0, 0, 1]])
+    cam = CameraKeypoints(
+        "cam-0", 3.25, 42, (640, 480), kp, sc, K if optional else None,
+        rng.uniform(0, 400, size=(D, 4)) if optional else None, np.arange(D) + 100 if optional else None,
+    )
+    R = random_rotations(rng, 1)[0]
+    est = CameraEstimate(
+        "cam-0", 3.25, 10.05, 42, np.array([[3, 0], [7, 2]]), np.array([0.9, 0.6]), np.array([100, 102]),
+        R if optional else None, rng.normal(size=3) if optional else None, K, (640, 480), 6.8, 2.5, 17, "ok",
+    )
+    fused = FusedPersons(10.05, 101, np.array([3, 7, 11]), rng.normal(size=(P, 24, 3)), rng.uniform(size=(P, 24)),
+                         rng.uniform(0.05, 0.5, size=(P, 23)), (("lidar0",), ("lidar0", "cam-0"), ()))
+    res = PoseResults(10.05, 101, tuple(
+        PersonResult(int(i), rng.normal(size=(24, 3)), rng.normal(scale=0.3, size=(24, 3)), rng.normal(size=3),
+                     1.6 + 0.1 * k, rng.uniform(0.9, 1.1, size=23), rng.normal(size=10) if optional else None,
+                     ("lidar0", "cam-0"), 0.012)
+        for k, i in enumerate((3, 7))
+    ), "smpl" if optional else "template")
+    return [sweep, persons, cam, est, fused, res]
+
+
+def frames_equal(a, b, *, float32: bool = True) -> None:
+    """Assert two frames are equal field by field (floats to float32 precision when ``float32``)."""
+    import dataclasses
+
+    assert type(a) is type(b), (type(a), type(b))
+    for f in dataclasses.fields(a):
+        va, vb = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(va, tuple) and va and dataclasses.is_dataclass(va[0]):
+            assert len(va) == len(vb)
+            for x, y in zip(va, vb):
+                frames_equal(x, y, float32=float32)
+        elif isinstance(va, np.ndarray) or isinstance(vb, np.ndarray):
+            assert va is not None and vb is not None, f.name
+            np.testing.assert_allclose(vb, va, rtol=1e-6 if float32 else 0, atol=1e-6 if float32 else 0,
+                                       equal_nan=True, err_msg=f.name)
+            assert va.shape == vb.shape, f.name
+        elif isinstance(va, float):
+            assert (np.isnan(va) and np.isnan(vb)) or va == pytest_approx(vb), f.name
+        else:
+            assert va == vb, (f.name, va, vb)
+
+
+def pytest_approx(v):
+    import pytest
+
+    return pytest.approx(v, rel=1e-12)

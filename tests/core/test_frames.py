@@ -1,0 +1,167 @@
+"""Frame validation (freecap_core/frames.py): bad shapes, NaN, inf and absurd sizes -> FrameError."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from helpers import sample_frames
+
+from freecap_core.errors import FrameError
+from freecap_core.frames import (
+    MAX_DETECTIONS,
+    MAX_PERSONS,
+    MAX_POINTS,
+    CameraEstimate,
+    CameraKeypoints,
+    FusedPersons,
+    LidarPersons,
+    LidarSweep,
+    PersonResult,
+    PoseResults,
+)
+
+
+@pytest.fixture
+def frames():
+    return sample_frames(np.random.default_rng(0))
+
+
+def _replace(frame, **kw):
+    return dataclasses.replace(frame, **kw)
+
+
+def test_valid_frames_are_frozen_and_read_only(frames):
+    sweep, persons, cam, est, fused, res = frames
+    assert sweep.points.dtype == np.float32 and persons.track_ids.dtype == np.int64
+    assert persons.num_persons == 3 and cam.num_detections == 4 and est.has_pose
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sweep.t = 0.0
+    with pytest.raises(ValueError):
+        persons.joints[0, 0, 0] = 1.0
+
+
+@pytest.mark.xfail(strict=True, reason="frames._arr aliases a contiguous input of the right dtype and sets the "
+                   "CALLER's array read-only (np.ascontiguousarray does not copy); needs copy=True in frames.py")
+def test_frames_do_not_alias_or_freeze_the_callers_arrays():
+    pts = np.zeros((2, 4), np.float32)
+    s = LidarSweep("l", 0.0, 0, pts)
+    pts[0, 0] = 9.0
+    assert s.points[0, 0] == 0.0
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "x" * 65, "cam 0", None, 3])
+def test_bad_ids(bad, frames):
+    with pytest.raises(FrameError, match="id"):
+        _replace(frames[0], sensor_id=bad)
+    with pytest.raises(FrameError, match="id"):
+        _replace(frames[2], camera_id=bad)
+
+
+@pytest.mark.parametrize("t", [float("nan"), float("inf"), "1.0", None])
+def test_bad_timestamps(t, frames):
+    for fr in (frames[0], frames[1], frames[2], frames[4], frames[5]):
+        with pytest.raises(FrameError, match="timestamp"):
+            _replace(fr, t=t)
+
+
+def test_lidar_sweep(frames):
+    s = frames[0]
+    with pytest.raises(FrameError, match=r"points: expected shape \(N, 4\)"):
+        _replace(s, points=np.zeros((10, 3)))
+    with pytest.raises(FrameError, match="NaN or inf"):
+        _replace(s, points=np.full((2, 4), np.nan))
+    with pytest.raises(FrameError, match="cannot convert"):
+        _replace(s, points=[["a", "b", "c", "d"]])
+    big = np.broadcast_to(np.zeros(4, np.float32), (MAX_POINTS + 1, 4))
+    with pytest.raises(FrameError, match="exceeds the limit"):
+        _replace(s, points=big)
+    assert len(_replace(s, points=np.zeros((0, 4))).points) == 0  # an empty sweep is valid
+
+
+def test_lidar_persons(frames):
+    p = frames[1]
+    with pytest.raises(FrameError, match=r"joints: expected shape \(3, 24, 3\)"):
+        _replace(p, joints=np.zeros((2, 24, 3)))
+    with pytest.raises(FrameError, match="joints: contains NaN"):
+        j = p.joints.copy()
+        j[0, 0, 0] = np.nan
+        _replace(p, joints=j)
+    with pytest.raises(FrameError, match="confidence: values must lie in"):
+        _replace(p, confidence=np.full((3, 24), 1.5))
+    with pytest.raises(FrameError, match="duplicate"):
+        _replace(p, track_ids=np.array([1, 1, 2]))
+    with pytest.raises(FrameError, match="centroids"):
+        _replace(p, centroids=np.zeros((3, 2)))
+    with pytest.raises(FrameError, match="body_pose"):
+        _replace(p, body_pose=np.zeros((3, 23, 3)))
+    n = MAX_PERSONS + 1
+    with pytest.raises(FrameError, match="exceeds the limit"):
+        LidarPersons("l", 0.0, 0, np.arange(n), np.zeros((n, 24, 3)), np.zeros((n, 24)), np.zeros((n, 3)))
+    empty = LidarPersons("l", 0.0, 0, np.zeros(0, int), np.zeros((0, 24, 3)), np.zeros((0, 24)), np.zeros((0, 3)))
+    assert empty.num_persons == 0
+
+
+def test_camera_keypoints(frames):
+    c = frames[2]
+    kp = c.keypoints.copy()
+    kp[0, 0, 0] = np.inf
+    with pytest.raises(FrameError, match="keypoints: contains inf"):
+        _replace(c, keypoints=kp)  # NaN (missing) is allowed, inf never
+    with pytest.raises(FrameError, match="keypoints"):
+        _replace(c, keypoints=np.zeros((4, 24, 2)))
+    with pytest.raises(FrameError, match=r"scores: expected shape \(4, 17\)"):
+        _replace(c, scores=np.zeros((3, 17)))
+    with pytest.raises(FrameError, match="scores: contains NaN"):
+        _replace(c, scores=np.full((4, 17), np.nan))
+    with pytest.raises(FrameError, match="scores: values"):
+        _replace(c, scores=np.full((4, 17), -0.1))
+    for size in [(0, 480), (640, 20000), (640,), "640x480", None]:
+        with pytest.raises(FrameError, match="image_size"):
+            _replace(c, image_size=size)
+    with pytest.raises(FrameError, match="K: focal"):
+        _replace(c, K=np.diag([-1.0, 1.0, 1.0]))
+    with pytest.raises(FrameError, match="boxes"):
+        _replace(c, boxes=np.zeros((4, 5)))
+    with pytest.raises(FrameError, match="track_ids"):
+        _replace(c, track_ids=np.zeros(3, int))
+    d = MAX_DETECTIONS + 1
+    with pytest.raises(FrameError, match="exceeds the limit"):
+        CameraKeypoints("c", 0.0, 0, (640, 480), np.zeros((d, 17, 2)), np.zeros((d, 17)))
+
+
+def test_camera_estimate(frames):
+    e = frames[3]
+    with pytest.raises(FrameError, match="both"):
+        _replace(e, t_cam_from_world=None)
+    with pytest.raises(FrameError, match="matches"):
+        _replace(e, matches=np.zeros((2, 3), int))
+    with pytest.raises(FrameError, match="match_confidence"):
+        _replace(e, match_confidence=np.zeros(3))
+    with pytest.raises(FrameError, match="R_cam_from_world: contains NaN"):
+        _replace(e, R_cam_from_world=np.full((3, 3), np.nan))
+    with pytest.raises(FrameError, match="K"):
+        _replace(e, K=np.eye(2))
+    lost = _replace(e, R_cam_from_world=None, t_cam_from_world=None, status="lost")
+    assert not lost.has_pose
+
+
+def test_fused_persons_and_results(frames):
+    f, r = frames[4], frames[5]
+    with pytest.raises(FrameError, match="bone_lengths"):
+        _replace(f, bone_lengths=np.zeros((3, 24)))
+    with pytest.raises(FrameError, match="sensors"):
+        _replace(f, sensors=(("a",),))
+    assert _replace(f, sensors=()).sensors == ((), (), ())
+    p = r.persons[0]
+    for name, bad in [("joints", np.zeros((17, 3))), ("theta", np.full((24, 3), np.nan)), ("trans", np.zeros(2)),
+                      ("bone_scale", np.ones(24)), ("betas", np.ones((2, 10)))]:
+        with pytest.raises(FrameError, match=name):
+            _replace(p, **{name: bad})
+    too_many = tuple(p for _ in range(MAX_PERSONS + 1))
+    with pytest.raises(FrameError, match="exceeds"):
+        PoseResults(0.0, 0, too_many)
+    assert isinstance(PersonResult(1, p.joints, p.theta, p.trans, 1.7, p.bone_scale).fit_err_m, float)
+    assert FusedPersons(0.0, 0, np.zeros(0, int), np.zeros((0, 24, 3)), np.zeros((0, 24)), np.zeros((0, 23))).sensors == ()
+    assert isinstance(frames[3], CameraEstimate)
