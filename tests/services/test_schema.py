@@ -1,0 +1,183 @@
+"""The wire schema (services/schema.py): round trips, versioning, hostile input, golden bytes."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+from helpers import frames_equal, sample_frames
+
+from freecap_core.frames import LidarSweep
+from services import schema
+from services.schema import WireError
+
+#: One small frame, byte for byte, as docs/formats.md shows it: LidarSweep("lidar0", t=1.5,
+#: seq=7, points [[1, 2, -0.5, 0.25], [10, 0, -1.75, 1]] float32). If this changes, the wire
+#: format changed: bump the schema version and update docs/formats.md.
+GOLDEN_SWEEP_HEX = (
+    "86"                                          # map of 6
+    "a6736368656d61" "b3667265656361702e6c696461725f7377656570"  # "schema": "freecap.lidar_sweep"
+    "a176" "920100"                               # "v": [1, 0]
+    "a174" "cb3ff8000000000000"                   # "t": 1.5 (float64)
+    "a3736571" "07"                               # "seq": 7
+    "a673656e736f72" "a66c6964617230"             # "sensor": "lidar0"
+    "a6706f696e7473" "83"                         # "points": map of 3
+    "a26e64" "a33c6634"                           #   "nd": "<f4"
+    "a57368617065" "920204"                       #   "shape": [2, 4]
+    "a464617461" "c420"                           #   "data": bin 32 bytes
+    "0000803f00000040000000bf0000803e"            #   1.0 2.0 -0.5 0.25
+    "00002041000000000000e0bf0000803f"            #   10.0 0.0 -1.75 1.0
+)
+
+
+def _golden_frame():
+    pts = np.array([[1.0, 2.0, -0.5, 0.25], [10.0, 0.0, -1.75, 1.0]], np.float32)
+    return LidarSweep("lidar0", 1.5, 7, pts)
+
+
+def test_golden_bytes():
+    assert schema.encode(_golden_frame()).hex() == GOLDEN_SWEEP_HEX
+    frames_equal(schema.decode(bytes.fromhex(GOLDEN_SWEEP_HEX)), _golden_frame(), float32=False)
+
+
+@pytest.mark.parametrize("optional", [True, False])
+def test_round_trip_every_frame_type(optional):
+    frames = sample_frames(np.random.default_rng(1), optional=optional)
+    names = set()
+    for fr in frames:
+        payload = schema.encode(fr)
+        back = schema.decode(payload)
+        frames_equal(fr, back)  # joints etc. travel as float32: 1e-6 relative
+        names.add(schema.unpack(payload)["schema"])
+        assert schema.encode(back) == payload  # decode/encode is a fixed point
+    assert names == set(schema.SCHEMA_VERSIONS)
+
+
+def test_float64_fields_stay_exact():
+    est = sample_frames(np.random.default_rng(2))[3]
+    back = schema.decode(schema.encode(est))
+    np.testing.assert_array_equal(back.R_cam_from_world, est.R_cam_from_world)  # poses travel as <f8
+    np.testing.assert_array_equal(back.K, est.K)
+    assert back.t == est.t and back.t_lidar == est.t_lidar and back.clock_offset_s == est.clock_offset_s
+
+
+def _wire(frame=None) -> dict:
+    return schema.unpack(schema.encode(frame or _golden_frame()))
+
+
+def _pack(d) -> bytes:
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def test_versioning():
+    d = _wire()
+    d["v"] = [1, 7]  # newer minor: accepted, unknown fields ignored
+    d["new_field_from_the_future"] = {"x": 1}
+    frames_equal(schema.decode(_pack(d)), _golden_frame(), float32=False)
+    d["v"] = [2, 0]
+    with pytest.raises(WireError, match="unsupported major version 2"):
+        schema.decode(_pack(d))
+    d["v"] = [0, 9]
+    with pytest.raises(WireError, match="major"):
+        schema.decode(_pack(d))
+    for bad in ("1.0", [1], [1, "0"], None):
+        d["v"] = bad
+        with pytest.raises(WireError, match="version"):
+            schema.decode(_pack(d))
+    d = _wire()
+    d["schema"] = "freecap.lidar_sweeps"
+    with pytest.raises(WireError, match="unknown schema"):
+        schema.decode(_pack(d))
+    del d["schema"]
+    with pytest.raises(WireError, match="unknown schema"):
+        schema.decode(_pack(d))
+
+
+@pytest.mark.parametrize("payload", [b"", b"\xc1", b"\x92\x01", b"\x86\xa6sch", "not bytes", b"\xff" * 10,
+                                     _pack([1, 2, 3]), _pack("freecap.lidar_sweep")])
+def test_malformed_msgpack(payload):
+    with pytest.raises(WireError):
+        schema.decode(payload)
+
+
+def test_bad_fields():
+    d = _wire()
+    del d["points"]
+    with pytest.raises(WireError, match="missing or malformed"):
+        schema.decode(_pack(d))
+    d = _wire()
+    d["seq"] = 7.5
+    with pytest.raises(WireError, match="seq"):
+        schema.decode(_pack(d))
+    d = _wire()
+    d["t"] = "soon"
+    with pytest.raises(WireError, match="timestamp"):
+        schema.decode(_pack(d))
+    d = _wire()
+    d["sensor"] = "../../etc"
+    with pytest.raises(WireError, match="id"):
+        schema.decode(_pack(d))
+
+
+@pytest.mark.parametrize("mutate, match", [
+    (lambda a: a.update(nd="|O"), "not allowed"),                 # object arrays (pickle) never
+    (lambda a: a.update(nd=">f4"), "not allowed"),                # big-endian is not the wire format
+    (lambda a: a.update(nd="<c16"), "not allowed"),
+    (lambda a: a.update(shape=[2, 5]), "do not match"),           # 32 bytes are not 2x5 float32
+    (lambda a: a.update(shape=[3, 4]), "do not match"),
+    (lambda a: a.update(shape=[2, -4]), "bad shape"),
+    (lambda a: a.update(shape="2x4"), "bad shape"),
+    (lambda a: a.update(shape=[1] * 7), "bad shape"),
+    (lambda a: a.update(shape=[1 << 20, 1 << 20]), "exceeds the limit"),
+    (lambda a: a.update(data="0000"), "bytes"),
+    (lambda a: a.pop("data"), "nd, shape, data"),
+    (lambda a: a.update(nd="<f8", data=a["data"] * 2, shape=[4, 2]), r"points: expected shape \(N, 4\)"),
+])
+def test_bad_arrays(mutate, match):
+    d = _wire()
+    mutate(d["points"])
+    with pytest.raises(WireError, match=match):
+        schema.decode(_pack(d))
+
+
+def test_wrong_dtype_and_shape_for_the_field():
+    d = _wire(sample_frames(np.random.default_rng(3))[1])  # LidarPersons
+    d["joints"] = schema.encode_array(np.zeros((3, 17, 3), np.float32))
+    with pytest.raises(WireError, match="joints: expected shape"):
+        schema.decode(_pack(d))
+    d = _wire(sample_frames(np.random.default_rng(3))[1])
+    d["track_ids"] = schema.encode_array(np.array([1.5, 2.5, 3.5]))  # float ids are converted... to 1, 2, 3
+    fr = schema.decode(_pack(d))
+    assert fr.track_ids.dtype == np.int64
+    d["joints"] = schema.encode_array(np.full((3, 24, 3), np.inf, np.float32))
+    with pytest.raises(WireError, match="NaN or inf"):
+        schema.decode(_pack(d))
+
+
+def test_absurd_sizes():
+    with pytest.raises(WireError, match="exceeds the limit"):
+        schema.unpack(b"\x00" * (schema.MAX_FRAME_BYTES + 1))
+    # a shape whose element count overflows int64 must not slip through the limit check
+    d = _wire()
+    d["points"].update(shape=[1 << 32, 1 << 32], data=b"")
+    with pytest.raises(WireError):
+        schema.decode(_pack(d))
+    # more persons than a frame may hold
+    n = 300
+    d = _wire(sample_frames(np.random.default_rng(4))[1])
+    d.update(track_ids=schema.encode_array(np.arange(n)), joints=schema.encode_array(np.zeros((n, 24, 3), np.float32)),
+             confidence=schema.encode_array(np.zeros((n, 24), np.float32)),
+             centroids=schema.encode_array(np.zeros((n, 3), np.float32)), body_pose=None)
+    with pytest.raises(WireError, match="exceeds the limit"):
+        schema.decode(_pack(d))
+
+
+def test_encode_array_is_little_endian_c_order():
+    a = np.arange(6, dtype=">i4").reshape(2, 3).T  # big-endian, Fortran order
+    enc = schema.encode_array(a)
+    assert enc["nd"] == "<i4" and enc["shape"] == [3, 2]
+    np.testing.assert_array_equal(schema.decode_array(enc), a)
+    assert schema.decode_array(enc).flags.writeable
+    assert schema.encode_array(np.zeros(2, np.float16))["nd"] == "<f8"
+    with pytest.raises(TypeError, match="not a FreeCap frame"):
+        schema.encode(object())
