@@ -1,0 +1,327 @@
+"""SMPL solver: inverse kinematics from fused 3D joints to SMPL pose θ, translation T and shape.
+
+Stand-in for the paper's learned SMPL solver. Per person and frame (vectorised over people):
+
+1. **Shape.** The fuser's per-track bone lengths (held steady) give the person's height
+   ``height_m`` (the ankle-to-head chain against the template's fractions) and the per-bone
+   scale of :func:`freecap_core.skeleton.template_offsets`. With a user SMPL model
+   (``SolverConfig.smpl_model_path``) β is fitted to the bone lengths
+   (:func:`freecap_core.smpl_model.fit_betas`) and the model's own skeleton is used instead.
+2. **Analytic swing initialisation**, level by level down the tree: a joint with one child
+   gets the smallest rotation taking its rest bone onto the observed bone, composed onto its
+   parent's rotation (its twist about the bone is not observable from joints and is kept at
+   rest relative to the parent); the pelvis and spine3 (three children each) get the
+   orthogonal-Procrustes (Kabsch) rotation of their child bones. Leaves (feet, head, hands)
+   keep θ = 0.
+3. **Least-squares refinement**: Gauss-Newton on confidence-weighted joint residuals, with a
+   temporal prior to the previous frame's θ (std ``temporal_sigma_rad`` per frame at 20 Hz,
+   scaled with the time step), a weak prior to the swing solution (keeps the unobservable
+   twists at rest), and per-joint angle limits (|θ_j| clamped to ``JOINT_LIMITS_RAD``). Each
+   step rotates joint j's subtree by a small world-frame rotation δ_j about joint j, whose
+   Jacobian is ``-[p_k - p_j]x`` for every descendant k, then updates
+   ``R_j <- exp(G_parent^T δ_j) R_j``.
+4. **No flips**: each axis-angle is replaced by its equivalent closest to the previous frame's.
+
+``PersonResult.joints`` are the fused joints (what the sensors say); ``fit_err_m`` is the
+median distance between FK(θ) and them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import FrameError
+from .frames import FusedPersons, PersonResult, PoseResults
+from .kinematics import forward_kinematics, matrix_to_rotvec, rotvec_to_matrix
+from .skeleton import NUM_BONES, NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, template_joints, template_offsets
+
+CHILDREN: tuple[tuple[int, ...], ...] = tuple(tuple(int(c) for c in np.flatnonzero(SMPL_PARENTS == j)) for j in range(NUM_JOINTS))
+#: Joints whose rotation moves other joints (θ of the others, the leaves, stays 0).
+FREE_JOINTS = np.array([j for j in range(NUM_JOINTS) if CHILDREN[j]], dtype=np.int64)
+LEAF_JOINTS = np.array([j for j in range(NUM_JOINTS) if not CHILDREN[j]], dtype=np.int64)
+#: Maximum rotation angle (radians) of each joint relative to its parent (a coarse joint-limit prior).
+JOINT_LIMITS_RAD = np.deg2rad(np.array([
+    180, 130, 130, 60, 160, 160, 45, 90, 90, 45, 60, 60,
+    70, 45, 45, 70, 160, 160, 165, 165, 110, 110, 60, 60,
+], dtype=float))
+_TMPL_FRAC = np.linalg.norm(template_joints(1.0)[1:] - template_joints(1.0)[SMPL_PARENTS[1:]], axis=-1)
+#: Bones along ankle -> knee -> hip -> pelvis -> spine -> neck -> head (both legs averaged) for height.
+_HEIGHT_CHAIN_LEGS = (np.array([6, 3, 0]), np.array([7, 4, 1]))
+_HEIGHT_CHAIN_TRUNK = np.array([2, 5, 8, 11, 14])
+_HEIGHT_FRAC = 0.5 * (_TMPL_FRAC[_HEIGHT_CHAIN_LEGS[0]].sum() + _TMPL_FRAC[_HEIGHT_CHAIN_LEGS[1]].sum()) + _TMPL_FRAC[_HEIGHT_CHAIN_TRUNK].sum()
+
+# descendant mask D[k, j] = k is in j's subtree (k != j)
+_DESC = np.zeros((NUM_JOINTS, NUM_JOINTS), bool)
+for _k in range(NUM_JOINTS):
+    _a = SMPL_PARENTS[_k]
+    while _a >= 0:
+        _DESC[_k, _a] = True
+        _a = SMPL_PARENTS[_a]
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """IK settings. smpl_model_path: a user's licensed SMPL file (.npz/.pkl) or None (template).
+
+    ik_sigma_m: joint residual scale; temporal_sigma_rad: per-joint θ change std per 0.05 s;
+    rest_sigma_rad: std of the prior to the swing (zero-twist) solution; iterations: Gauss-Newton
+    steps; max_gap_s: a person unseen longer restarts its temporal prior; num_betas: β size;
+    beta_reg: Tikhonov weight of |β|² in the bone-length fit (m² per unit β²).
+    """
+
+    smpl_model_path: str | None = None
+    ik_sigma_m: float = 0.01
+    temporal_sigma_rad: float = 0.35
+    rest_sigma_rad: float = 1.0
+    iterations: int = 4
+    max_gap_s: float = 0.5
+    num_betas: int = 10
+    beta_reg: float = 1e-5
+
+    def __post_init__(self):
+        for name in ("ik_sigma_m", "temporal_sigma_rad", "rest_sigma_rad", "max_gap_s"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise FrameError(f"SolverConfig.{name}: must be a finite number > 0, got {v!r}")
+        if self.iterations < 0 or self.num_betas < 1:
+            raise FrameError("SolverConfig: iterations must be >= 0 and num_betas >= 1")
+
+
+@dataclass
+class _PersonState:
+    t: float = -np.inf
+    theta: np.ndarray | None = None
+    extras: dict = field(default_factory=dict)
+
+
+def shape_from_bone_lengths(bone_lengths_m) -> tuple[np.ndarray, np.ndarray]:
+    """Height (...,) metres and per-bone scale (..., 23) of the FreeCap template from bone lengths (..., 23) m.
+
+    >>> from freecap_core.skeleton import template_offsets
+    >>> ell = np.linalg.norm(template_offsets(1.8)[1:], axis=-1)
+    >>> h, s = shape_from_bone_lengths(ell)
+    >>> round(float(h), 3), bool(np.allclose(s, 1.0))
+    (1.8, True)
+    """
+    ell = np.asarray(bone_lengths_m, dtype=float)
+    if ell.shape[-1] != NUM_BONES:
+        raise FrameError(f"bone_lengths_m: expected (..., 23), got {ell.shape}")
+    legs = 0.5 * (ell[..., _HEIGHT_CHAIN_LEGS[0]].sum(-1) + ell[..., _HEIGHT_CHAIN_LEGS[1]].sum(-1))
+    h = np.clip((legs + ell[..., _HEIGHT_CHAIN_TRUNK].sum(-1)) / _HEIGHT_FRAC, 0.5, 2.6)
+    scale = np.clip(ell / (h[..., None] * _TMPL_FRAC), 0.5, 2.0)
+    return h, scale
+
+
+def _skew(v):
+    z = np.zeros(v.shape[:-1])
+    return np.stack([
+        np.stack([z, -v[..., 2], v[..., 1]], -1),
+        np.stack([v[..., 2], z, -v[..., 0]], -1),
+        np.stack([-v[..., 1], v[..., 0], z], -1),
+    ], -2)
+
+
+def _min_rotation(a, b):
+    """Smallest rotations (..., 3, 3) taking directions a onto b (..., 3)."""
+    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis, axis=-1)
+    c = np.sum(a * b, axis=-1)
+    ang = np.arctan2(s, c)
+    # antiparallel: any axis perpendicular to a
+    perp = np.cross(a, np.where(np.abs(a[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
+    axis = np.where((s < 1e-9)[..., None], perp, axis)
+    axis = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-12)
+    return rotvec_to_matrix(axis * ang[..., None])
+
+
+def _kabsch(src, dst, w):
+    """Rotations (P, 3, 3) minimising sum_i w_i |R src_i - dst_i|^2; src (3, n) rows... (P, n, 3)."""
+    M = np.einsum("pn,pni,pnj->pij", w, dst, src)
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.ones(U.shape[:-1])
+    D[..., -1] = d
+    return (U * D[..., None, :]) @ Vt
+
+
+def swing_init(joints_m: np.ndarray, offsets_m: np.ndarray, confidence=None) -> np.ndarray:
+    """Analytic θ (P, 24, 3) that points every bone of ``offsets_m`` (P, 24, 3) at ``joints_m`` (P, 24, 3).
+
+    Twists about single-child bones are at rest relative to the parent; leaves get θ = 0.
+    """
+    X = np.asarray(joints_m, float)
+    O = np.asarray(offsets_m, float)
+    P = X.shape[0]
+    w = np.ones(X.shape[:2]) if confidence is None else np.maximum(np.asarray(confidence, float), 1e-3)
+    G = np.broadcast_to(np.eye(3), (P, NUM_JOINTS, 3, 3)).copy()
+    for level in SMPL_LEVELS:
+        for j in level:
+            ch = CHILDREN[j]
+            Gp = G[:, SMPL_PARENTS[j]] if j > 0 else np.broadcast_to(np.eye(3), (P, 3, 3))
+            if not ch:
+                G[:, j] = Gp
+            elif len(ch) == 1:
+                c = ch[0]
+                a = np.einsum("pij,pj->pi", Gp, O[:, c])
+                G[:, j] = _min_rotation(a, X[:, c] - X[:, j]) @ Gp
+            else:
+                ch = list(ch)
+                src = O[:, ch]
+                dst = X[:, ch] - X[:, j, None]
+                G[:, j] = _kabsch(src, dst, w[:, ch])
+    local = G.copy()
+    local[:, 1:] = np.swapaxes(G[:, SMPL_PARENTS[1:]], -1, -2) @ G[:, 1:]
+    return matrix_to_rotvec(local)
+
+
+def _unflip(theta, ref):
+    """Equivalent axis-angles of ``theta`` (..., 3) closest to ``ref`` (..., 3)."""
+    ang = np.linalg.norm(theta, axis=-1, keepdims=True)
+    alt = theta * (1.0 - 2.0 * np.pi / np.maximum(ang, 1e-12))
+    use = (np.linalg.norm(alt - ref, axis=-1) < np.linalg.norm(theta - ref, axis=-1)) & (ang[..., 0] > 1e-6)
+    return np.where(use[..., None], alt, theta)
+
+
+def _clamp_angles(theta):
+    ang = np.linalg.norm(theta, axis=-1)
+    lim = np.broadcast_to(JOINT_LIMITS_RAD, ang.shape)
+    f = np.where(ang > lim, lim / np.maximum(ang, 1e-12), 1.0)
+    f[..., 0] = 1.0  # global orientation is unlimited
+    return theta * f[..., None]
+
+
+def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_w=None, config: SolverConfig | None = None):
+    """θ (P, 24, 3) and T (P, 3) whose FK with ``offsets_m`` (P, 24, 3) reproduces ``joints_m`` (P, 24, 3).
+
+    confidence (P, 24) weights the joints; theta_prev (P, 24, 3) with temporal_w (P,) (0 = no prior)
+    is the temporal prior. Returns (theta, trans, fk_joints).
+    """
+    cfg = config or SolverConfig()
+    X = np.asarray(joints_m, float)
+    O = np.asarray(offsets_m, float)
+    P = X.shape[0]
+    conf = np.ones((P, NUM_JOINTS)) if confidence is None else np.clip(np.asarray(confidence, float), 0.0, 1.0)
+    wj = np.maximum(conf, 0.02) / cfg.ik_sigma_m**2  # (P, 24)
+    theta0 = swing_init(X, O, conf)
+    theta = theta0.copy()
+    T = X[:, 0].copy()
+    tw = np.zeros(P) if temporal_w is None or theta_prev is None else np.asarray(temporal_w, float)
+    tprev = theta0 if theta_prev is None else np.asarray(theta_prev, float)
+    w_rest = 1.0 / cfg.rest_sigma_rad**2
+    F = len(FREE_JOINTS)
+    n = 3 * F + 3
+    sw = np.sqrt(wj)
+    for _ in range(cfg.iterations):
+        p, G = forward_kinematics(theta, T, O, return_rotations=True)
+        r = sw[..., None] * (p - X)  # (P, 24, 3)
+        diff = p[:, :, None, :] - p[:, None, FREE_JOINTS, :]  # (P, 24, F, 3)
+        Jr = -_skew(diff) * _DESC[None, :, FREE_JOINTS, None, None]  # (P, 24, F, 3, 3)
+        Jr = Jr * sw[:, :, None, None, None]
+        Jfull = np.zeros((P, NUM_JOINTS, 3, n))
+        Jfull[..., : 3 * F] = np.moveaxis(Jr, 3, 2).reshape(P, NUM_JOINTS, 3, 3 * F)
+        Jfull[..., 3 * F:] = sw[..., None, None] * np.eye(3)
+        Jfull = Jfull.reshape(P, 3 * NUM_JOINTS, n)
+        H = np.einsum("pri,prj->pij", Jfull, Jfull)
+        g = np.einsum("pri,pr->pi", Jfull, r.reshape(P, -1))
+        # priors on local rotations: d(theta_j)/d(delta_j) ~ G_parent^T, whose normal matrix is I
+        Gp = np.where((FREE_JOINTS > 0)[None, :, None, None], G[:, np.maximum(SMPL_PARENTS[FREE_JOINTS], 0)], np.eye(3))
+        wprior = np.broadcast_to(tw[:, None] + w_rest, (P, F))
+        resid = (tw[:, None, None] * (theta[:, FREE_JOINTS] - tprev[:, FREE_JOINTS])
+                 + w_rest * (theta[:, FREE_JOINTS] - theta0[:, FREE_JOINTS]))
+        g[:, : 3 * F] += np.einsum("pfij,pfj->pfi", Gp, resid).reshape(P, -1)
+        idx = np.arange(3 * F)
+        H[:, idx, idx] += np.repeat(wprior, 3, axis=1) + 1e-6
+        H[:, 3 * F + np.arange(3), 3 * F + np.arange(3)] += 1e-6
+        step = -np.linalg.solve(H, g[..., None])[..., 0]
+        delta = step[:, : 3 * F].reshape(P, F, 3)
+        dlocal = np.einsum("pfji,pfj->pfi", Gp, delta)  # G_parent^T delta
+        Rl = rotvec_to_matrix(theta[:, FREE_JOINTS])
+        theta[:, FREE_JOINTS] = matrix_to_rotvec(rotvec_to_matrix(dlocal) @ Rl)
+        T = T + step[:, 3 * F:]
+        theta = _clamp_angles(theta)
+        if np.max(np.abs(step)) < 1e-6:
+            break
+    theta = _unflip(theta, tprev)
+    p = forward_kinematics(theta, T, O)
+    return theta, T, p
+
+
+class SmplSolver:
+    """Stateful IK per person id (temporal prior, flip prevention); see the module docstring.
+
+    ``process(fused) -> PoseResults``; ``shape_model`` is ``"smpl"`` with a user model (β set,
+    :meth:`vertices` gives the mesh) and ``"template"`` otherwise (θ, T and bone scales only).
+    """
+
+    def __init__(self, config: SolverConfig | None = None):
+        self.config = config or SolverConfig()
+        self._state: dict[int, _PersonState] = {}
+        self.model = None
+        if self.config.smpl_model_path is not None:
+            from .smpl_model import load_smpl_model
+
+            self.model = load_smpl_model(self.config.smpl_model_path)
+
+    @property
+    def shape_model(self) -> str:
+        return "template" if self.model is None else "smpl"
+
+    def process(self, fused: FusedPersons) -> PoseResults:
+        """Solve θ, T and shape for every person of one fused frame."""
+        if not isinstance(fused, FusedPersons):
+            raise FrameError(f"fused: expected FusedPersons, got {type(fused).__name__}")
+        cfg = self.config
+        t = fused.t
+        P = len(fused.person_ids)
+        for pid in [k for k, s in self._state.items() if t - s.t > 60.0]:
+            del self._state[pid]
+        if P == 0:
+            return PoseResults(t, fused.seq, (), self.shape_model)
+        height, scale = shape_from_bone_lengths(fused.bone_lengths)
+        betas = None
+        if self.model is not None:
+            from .smpl_model import fit_betas
+
+            betas = fit_betas(self.model, fused.bone_lengths, num_betas=cfg.num_betas, reg=cfg.beta_reg)
+            offsets = self.model.offsets(betas)
+        else:
+            offsets = template_offsets(height, scale)
+        states = [self._state.setdefault(int(i), _PersonState()) for i in fused.person_ids]
+        theta_prev = np.zeros((P, NUM_JOINTS, 3))
+        tw = np.zeros(P)
+        for k, s in enumerate(states):
+            dt = t - s.t
+            if s.theta is not None and 0 <= dt <= cfg.max_gap_s:
+                theta_prev[k] = s.theta
+                sig = cfg.temporal_sigma_rad * max(dt, 1e-3) / 0.05
+                tw[k] = 1.0 / sig**2
+        theta, T, fk = solve_ik(fused.joints, offsets, confidence=fused.confidence,
+                                theta_prev=theta_prev if np.any(tw > 0) else None, temporal_w=tw, config=cfg)
+        err = np.median(np.linalg.norm(fk - fused.joints, axis=-1), axis=1)
+        persons = []
+        for k, s in enumerate(states):
+            s.t = t
+            s.theta = theta[k].copy()
+            persons.append(PersonResult(
+                person_id=int(fused.person_ids[k]), joints=fused.joints[k], theta=theta[k], trans=T[k],
+                height_m=float(height[k]), bone_scale=scale[k], betas=None if betas is None else betas[k],
+                sensors=fused.sensors[k], fit_err_m=float(err[k]),
+            ))
+        return PoseResults(t, fused.seq, tuple(persons), self.shape_model)
+
+    def vertices(self, result: PersonResult) -> np.ndarray:
+        """Mesh vertices (V, 3) metres, world frame, of one result; needs a user SMPL model."""
+        if self.model is None or result.betas is None:
+            from .errors import ModelError
+
+            raise ModelError("vertices need an SMPL model: set SolverConfig.smpl_model_path to your licensed SMPL file")
+        v, _ = self.model.forward(result.theta, result.trans, result.betas)
+        return v
+
+
+__all__ = ["SmplSolver", "SolverConfig", "solve_ik", "swing_init", "shape_from_bone_lengths", "JOINT_LIMITS_RAD",
+           "FREE_JOINTS", "LEAF_JOINTS", "CHILDREN"]
