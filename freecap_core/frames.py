@@ -31,6 +31,8 @@ def _arr(name, value, shape, dtype=np.float64, finite=True, allow_nan=False):
         arr = np.ascontiguousarray(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
         raise FrameError(f"{name}: cannot convert to {np.dtype(dtype).name} ({exc})") from None
+    if isinstance(value, np.ndarray) and np.may_share_memory(arr, value):
+        arr = arr.copy()  # never alias (and freeze) the caller's array
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
         want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise FrameError(f"{name}: expected shape {want}, got {arr.shape}")

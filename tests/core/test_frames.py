@@ -42,8 +42,6 @@ def test_valid_frames_are_frozen_and_read_only(frames):
         persons.joints[0, 0, 0] = 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="frames._arr aliases a contiguous input of the right dtype and sets the "
-                   "CALLER's array read-only (np.ascontiguousarray does not copy); needs copy=True in frames.py")
 def test_frames_do_not_alias_or_freeze_the_callers_arrays():
     pts = np.zeros((2, 4), np.float32)
     s = LidarSweep("l", 0.0, 0, pts)
