@@ -42,15 +42,21 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_synthetic(args):
-    """The synthetic scene the source options describe (``freecap_core.synthetic.build_scene``)."""
-    from freecap_core.synthetic import build_scene
+    """The synthetic scene the source options describe (a preset, optionally with overrides)."""
+    from dataclasses import replace
 
-    overrides = {}
-    for name in ("lidar_hz", "camera_fps", "persons", "cameras"):
-        v = getattr(args, name, None)
-        if v is not None:
-            overrides[name] = v
-    return build_scene(args.scene, seed=args.seed, seconds=args.seconds, **overrides)
+    from freecap_core.synthetic import build_scene, preset_config
+
+    cfg = preset_config(args.scene, args.seconds)
+    if getattr(args, "lidar_hz", None):
+        cfg = replace(cfg, lidar_hz=float(args.lidar_hz))
+    if getattr(args, "persons", None):
+        cfg = replace(cfg, people=(), num_people=int(args.persons))
+    if getattr(args, "cameras", None) is not None:
+        cfg = replace(cfg, cameras=tuple(cfg.cameras)[: int(args.cameras)])
+    if getattr(args, "camera_fps", None):
+        cfg = replace(cfg, cameras=tuple(replace(c, fps=float(args.camera_fps)) for c in cfg.cameras))
+    return build_scene(cfg, seed=args.seed, seconds=args.seconds)
 
 
 def frame_lidar_time(frame, camera_offsets: dict[str, float]) -> float:

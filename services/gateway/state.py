@@ -16,6 +16,8 @@ import asyncio
 import collections
 import contextlib
 import logging
+import os
+import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -179,7 +181,7 @@ class GatewayState:
             s.declare_subscriber(keys.lidar_persons(site), count),
             s.declare_subscriber(keys.camera_keypoints(site), count),
             s.declare_subscriber(keys.fused_joints(site), count),
-            s.liveliness().declare_subscriber(keys.alive(site, "**"), on_alive, history=True),
+            s.liveliness().declare_subscriber(keys.alive(site, "*", "*", "*"), on_alive, history=True),
         ]
         for target in (self._worker, self._status_loop):
             t = threading.Thread(target=target, daemon=True, name=f"gateway-{target.__name__}")
@@ -227,22 +229,26 @@ class GatewayState:
                 self.counters.bad(src, str(exc))
                 self.rlog.warning(f"bad:{src}", "gateway: bad frame from %s dropped: %s", src, exc)
 
-    def time_base(self) -> tuple[float, float]:
-        """(epoch_wall, t0) of the LiDAR clock from the LiDAR ingestor's status, or (0, 0)."""
+    def time_base(self) -> tuple[float, float] | None:
+        """(epoch_wall, t0) of the LiDAR clock from the LiDAR ingestor's status; (0, 0) (wall-clock LiDAR)
+        when no ingestor status arrived within 3 s of start; None while still unknown."""
         with self.lock:
             for k, st in self.status_by_key.items():
                 tb = st.get("time_base")
                 if "/status/lidar-ingest/" in k and isinstance(tb, dict) and not st.get("stopped"):
                     return float(tb.get("epoch_wall") or 0.0), float(tb.get("t0") or 0.0)
-        return 0.0, 0.0
+        return (0.0, 0.0) if time.time() - self.started_wall > 3.0 else None
 
     def _on_results(self, res, t_recv: float, src: str) -> None:
         from freecap_core.frames import PoseResults
 
         if not isinstance(res, PoseResults):
             raise schema.WireError(f"expected PoseResults, got {type(res).__name__}")
-        epoch, t0 = self.time_base()
-        self.latency.add(t_recv - (epoch + res.t - t0))
+        tb = self.time_base()
+        if tb is not None:
+            lat = t_recv - (tb[0] + res.t - tb[1])
+            if 0.0 <= lat < 30.0:  # outside: the LiDAR clock is not wall time (no time base): no latency
+                self.latency.add(lat)
         persons = [person_to_json(p, res.t) for p in res.persons]
         msg = {"t": res.t, "seq": res.seq, "shape_model": res.shape_model, "persons": persons}
         with self.lock:
@@ -291,7 +297,8 @@ class GatewayState:
 
     # ---------------------------------------------------------------- views for the routers
     def own_status(self) -> dict:
-        return {"service": self.name, "instance": self.instance, "t_wall": time.time(),
+        return {"service": self.name, "instance": self.instance, "t_wall": time.time(), "pid": os.getpid(),
+                "host": socket.gethostname(),
                 "started_wall": self.started_wall, "counters": self.counters.snapshot(),
                 "latency": self.latency.summary(), "results_received": self.results_received,
                 "ws_clients": len(self.feeds)}

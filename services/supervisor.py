@@ -1,0 +1,223 @@
+"""The supervisor behind ``freecap up``: every service a separate process, restarted when it crashes.
+
+Each child is ``python -m services.cli run <service> ...`` started with :mod:`subprocess` (a fresh
+interpreter: no Zenoh session is ever inherited across a fork). A child that exits while the
+system runs is restarted after a back-off that doubles from ``backoff_s`` up to ``max_backoff_s``
+and resets once the child has stayed up ``healthy_s``. Every exit is logged and visible in
+``/status`` through the supervisor's own status on ``keys.status(site, "supervisor", instance)``
+(per child: state, pid, restarts, last exit code and time).
+
+The supervisor's own Zenoh session is opened *first*, so it is the loopback hub the children
+connect to; it also prints a progress line every ``progress_s`` (people tracked, cameras alive,
+results per second). SIGINT/SIGTERM stop everything: children get SIGTERM, then SIGKILL after
+``stop_timeout_s``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import msgpack
+
+from . import keys, schema
+from .bus import BusConfig, _jsonable, declare_alive, new_instance_id, open_session, parse_alive
+
+log = logging.getLogger("freecap.supervisor")
+
+
+@dataclass(frozen=True)
+class ChildSpec:
+    """One supervised process: ``name`` (unique), ``argv`` after ``python -m <module...>``."""
+
+    name: str
+    argv: tuple[str, ...]
+    env: tuple[tuple[str, str], ...] = ()
+    module: tuple[str, ...] = ("services.cli", "run")
+
+
+@dataclass
+class _Child:
+    spec: ChildSpec
+    proc: subprocess.Popen | None = None
+    state: str = "starting"
+    restarts: int = 0
+    started: float = 0.0
+    next_start: float = 0.0
+    backoff: float = 0.0
+    exits: list = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    backoff_s: float = 0.5
+    max_backoff_s: float = 10.0
+    healthy_s: float = 20.0
+    stop_timeout_s: float = 5.0
+    progress_s: float = 1.0
+    python: str = sys.executable
+
+
+class Supervisor:
+    """Start, watch and restart the children; see the module docstring."""
+
+    def __init__(self, specs: list[ChildSpec], bus: BusConfig, config: SupervisorConfig = SupervisorConfig(),
+                 *, progress=None):
+        names = [s.name for s in specs]
+        if len(set(names)) != len(names):
+            raise ValueError(f"duplicate child names in {names}")
+        self.bus, self.config = bus, config
+        self.children = {s.name: _Child(s, backoff=config.backoff_s) for s in specs}
+        self.instance = new_instance_id()
+        self._stop = threading.Event()
+        self.session = None
+        self.progress = progress if progress is not None else (lambda line: print(line, file=sys.stderr, flush=True))
+        self._lock = threading.Lock()
+        self._persons = 0
+        self._results = 0
+        self._cams: dict[str, set] = {}
+        self._subs: list = []
+
+    # ------------------------------------------------------------ children
+    def _spawn(self, ch: _Child) -> None:
+        env = dict(os.environ)
+        env.update(dict(ch.spec.env))
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        cmd = [self.config.python, "-m", *ch.spec.module, *ch.spec.argv]
+        ch.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL)
+        ch.started = time.monotonic()
+        ch.state = "running"
+        log.info("started %s (pid %d)", ch.spec.name, ch.proc.pid)
+
+    def _check(self, ch: _Child, now: float) -> None:
+        if ch.state == "running" and ch.proc is not None:
+            rc = ch.proc.poll()
+            if rc is None:
+                if now - ch.started > self.config.healthy_s:
+                    ch.backoff = self.config.backoff_s
+                return
+            ch.exits.append({"code": rc, "wall": time.time(), "uptime_s": now - ch.started})
+            del ch.exits[:-10]
+            ch.state = "backoff"
+            ch.next_start = now + ch.backoff
+            log.warning("%s (pid %d) exited with code %s after %.1f s; restarting in %.1f s",
+                        ch.spec.name, ch.proc.pid, rc, now - ch.started, ch.backoff)
+            ch.backoff = min(ch.backoff * 2, self.config.max_backoff_s)
+        if ch.state == "backoff" and now >= ch.next_start and not self._stop.is_set():
+            ch.restarts += 1
+            self._spawn(ch)
+
+    def child_status(self) -> dict:
+        out = {}
+        for name, ch in self.children.items():
+            out[name] = {"state": ch.state, "pid": ch.proc.pid if ch.proc else None, "restarts": ch.restarts,
+                         "last_exit": ch.exits[-1] if ch.exits else None, "argv": list(ch.spec.argv)}
+        return out
+
+    def pid_of(self, name: str) -> int | None:
+        ch = self.children[name]
+        return ch.proc.pid if ch.proc and ch.proc.poll() is None else None
+
+    # ------------------------------------------------------------ bus side
+    def _open_bus(self) -> None:
+        import zenoh
+
+        self.session = open_session(self.bus)
+        self._token = declare_alive(self.session, self.bus.site, "service", "supervisor", self.instance)
+
+        def on_results(sample):
+            with contextlib.suppress(Exception):
+                res = schema.decode(sample.payload.to_bytes())
+                with self._lock:
+                    self._results += 1
+                    self._persons = len(res.persons)
+
+        def on_alive(sample):
+            with contextlib.suppress(Exception):
+                p = parse_alive(str(sample.key_expr))
+                if p and p[0] == "camera":
+                    with self._lock:
+                        s = self._cams.setdefault(p[1], set())
+                        (s.add if sample.kind == zenoh.SampleKind.PUT else s.discard)(p[2])
+
+        self._subs = [self.session.declare_subscriber(keys.smpl_results(self.bus.site), on_results),
+                      self.session.liveliness().declare_subscriber(keys.alive(self.bus.site, "camera", "*", "*"),
+                                                                    on_alive, history=True)]
+
+    def _publish_status(self) -> None:
+        st = {"service": "supervisor", "instance": self.instance, "pid": os.getpid(), "t_wall": time.time(),
+              "children": self.child_status(), "counters": {}}
+        with contextlib.suppress(Exception):
+            self.session.put(keys.status(self.bus.site, "supervisor", self.instance),
+                             msgpack.packb(_jsonable(st), use_bin_type=True))
+
+    def progress_line(self, results_per_s: float) -> str:
+        with self._lock:
+            cams = sorted(c for c, s in self._cams.items() if s)
+            persons = self._persons
+        down = [n for n, ch in self.children.items() if ch.state != "running"]
+        return (f"people tracked {persons:2d} | cameras alive {len(cams)} {','.join(cams)} | "
+                f"results {results_per_s:4.1f}/s" + (f" | restarting: {','.join(down)}" if down else ""))
+
+    # ------------------------------------------------------------ lifecycle
+    def stop(self, *_a) -> None:
+        self._stop.set()
+
+    def run(self, *, install_signals: bool = True, until=None) -> int:
+        """Run until SIGINT/SIGTERM, :meth:`stop`, or ``until()`` returns True."""
+        if install_signals and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self.stop)
+            signal.signal(signal.SIGTERM, self.stop)
+        self._open_bus()
+        try:
+            for ch in self.children.values():
+                self._spawn(ch)
+            last_prog, last_res = time.monotonic(), 0
+            while not self._stop.is_set():
+                now = time.monotonic()
+                for ch in self.children.values():
+                    self._check(ch, now)
+                if now - last_prog >= self.config.progress_s:
+                    with self._lock:
+                        n = self._results
+                    self.progress(self.progress_line((n - last_res) / (now - last_prog)))
+                    self._publish_status()
+                    last_prog, last_res = now, n
+                if until is not None and until():
+                    break
+                self._stop.wait(0.1)
+        finally:
+            self.shutdown()
+        return 0
+
+    def shutdown(self) -> None:
+        procs = [ch.proc for ch in self.children.values() if ch.proc is not None and ch.proc.poll() is None]
+        for p in procs:
+            with contextlib.suppress(ProcessLookupError):
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + self.config.stop_timeout_s
+        for p in procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("pid %d did not stop in %.0f s: killed", p.pid, self.config.stop_timeout_s)
+                p.kill()
+                p.wait(timeout=5)
+        for ch in self.children.values():
+            ch.state = "stopped"
+        if self.session is not None:
+            for s in self._subs:
+                with contextlib.suppress(Exception):
+                    s.undeclare()
+            with contextlib.suppress(Exception):
+                self._token.undeclare()
+            with contextlib.suppress(Exception):
+                self.session.close()
+            self.session = None
