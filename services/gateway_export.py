@@ -1,0 +1,159 @@
+"""``GET /export/{person_id}.bvh|.npz|.json``: the session so far of one person, from the live gateway.
+
+Mounted by the gateway's app factory (``services.gateway.optional_routers``). The router's
+lifespan runs inside the gateway's (FastAPI merges router lifespans), after
+``app.state.gateway`` exists, and attaches a :class:`SessionHistory` to it: every
+:class:`~freecap_core.frames.PoseResults` the gateway accepts is appended to a bounded history
+(``max_frames``, oldest dropped and counted), from which the exports are built with
+:mod:`freecap_core.export` (same bytes as ``freecap export``; formats in ``docs/exports.md``).
+
+How results reach the history: if the gateway state offers ``add_results_listener(fn)`` it is
+used; otherwise :func:`add_results_listener` wraps the state's ``_on_results(res, t_recv, src)``
+once (listeners run on the gateway's worker thread after the gateway has taken the result;
+they must be quick and never raise into it).
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import threading
+from collections.abc import Callable, Iterable
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Path, Query, Request
+from fastapi.responses import Response
+
+from freecap_core.export import collect_tracks, export_bytes
+from freecap_core.frames import PoseResults
+
+log = logging.getLogger("freecap.gateway.export")
+
+#: Results kept per session by default: 20 minutes at 10 Hz. A PoseResults of 10 people holds
+#: ~14 kB of float64 arrays (~20 kB with Python overhead), so the default is ~250 MB at most;
+#: set FREECAP_EXPORT_MAX_FRAMES for longer captures (or record and use ``freecap export``).
+DEFAULT_MAX_FRAMES = 12_000
+
+MEDIA_TYPES = {"bvh": "text/plain; charset=us-ascii", "npz": "application/octet-stream",
+               "json": "application/json"}
+_FORMAT_OF_EXT = {"bvh": "bvh", "npz": "smpl", "json": "json"}
+
+
+def add_results_listener(state, fn: Callable[[PoseResults, float], None]) -> None:
+    """Call ``fn(results, t_recv_wall)`` for every PoseResults the gateway ``state`` accepts.
+
+    Uses ``state.add_results_listener`` when the gateway provides one; else wraps
+    ``state._on_results`` (once per state) and keeps the listeners in ``state._freecap_listeners``.
+    """
+    native = getattr(state, "add_results_listener", None)
+    if callable(native):
+        native(fn)
+        return
+    listeners = getattr(state, "_freecap_listeners", None)
+    if listeners is None:
+        listeners = []
+        state._freecap_listeners = listeners
+        original = state._on_results
+
+        def on_results(res, t_recv, src, *a, **k):
+            out = original(res, t_recv, src, *a, **k)
+            for f in list(listeners):
+                try:
+                    f(res, t_recv)
+                except Exception as exc:  # a listener must never break the gateway's worker
+                    log.warning("results listener %r failed: %s", f, exc)
+            return out
+
+        state._on_results = on_results
+    listeners.append(fn)
+
+
+class SessionHistory:
+    """A bounded, thread-safe history of the PoseResults of this session (oldest dropped, counted)."""
+
+    def __init__(self, max_frames: int = DEFAULT_MAX_FRAMES):
+        self._d: collections.deque[PoseResults] = collections.deque(maxlen=max_frames)
+        self._lock = threading.Lock()
+        self.dropped = 0
+
+    def add(self, res: PoseResults, t_recv: float | None = None) -> None:
+        if not isinstance(res, PoseResults):
+            return
+        with self._lock:
+            if len(self._d) == self._d.maxlen:
+                self.dropped += 1
+            self._d.append(res)
+
+    def snapshot(self) -> list[PoseResults]:
+        with self._lock:
+            return list(self._d)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._d)
+
+
+def export_person(results: Iterable[PoseResults], person_id: int, fmt: str, *, units: str = "cm",
+                  fps: float | None = None) -> bytes:
+    """One person's motion over ``results`` as the bytes of a .bvh ("bvh"), .npz ("smpl") or .json file.
+
+    Raises KeyError when the person is in none of the results.
+    """
+    tracks = collect_tracks(results, fps=fps)
+    if person_id not in tracks:
+        raise KeyError(person_id)
+    return export_bytes(tracks[person_id], fmt, units=units)
+
+
+def history_of(app) -> SessionHistory | None:
+    return getattr(app.state, "export_history", None)
+
+
+@contextlib.asynccontextmanager
+async def _lifespan(app):
+    import os
+
+    state = getattr(app.state, "gateway", None)
+    if state is not None and history_of(app) is None:
+        hist = SessionHistory(int(os.environ.get("FREECAP_EXPORT_MAX_FRAMES", DEFAULT_MAX_FRAMES)))
+        add_results_listener(state, hist.add)
+        app.state.export_history = hist
+    try:
+        yield
+    finally:
+        app.state.export_history = None
+
+
+router = APIRouter(tags=["export"], lifespan=_lifespan)
+
+
+@router.get(
+    "/export/{person_id}.{ext}",
+    summary="One person's motion this session: BVH (.bvh), AMASS-style SMPL (.npz) or JSON (.json)",
+    responses={200: {"content": {"text/plain": {}, "application/octet-stream": {}, "application/json": {}}},
+               404: {"description": "person not seen this session"}, 422: {"description": "unknown extension"},
+               503: {"description": "gateway not started"}},
+    response_class=Response,
+)
+def export_route(
+    request: Request,
+    person_id: Annotated[int, Path(ge=0, description="LiDAR track id (GET /persons)")],
+    ext: Annotated[str, Path(description="bvh, npz or json")],
+    units: Annotated[str, Query(pattern="^(cm|m)$", description="BVH length unit")] = "cm",
+) -> Response:
+    if ext not in _FORMAT_OF_EXT:
+        raise HTTPException(status_code=422, detail=f"unknown export extension {ext!r}: use .bvh, .npz or .json")
+    hist = history_of(request.app)
+    if hist is None:
+        raise HTTPException(status_code=503, detail="gateway is starting: no session history yet")
+    try:
+        data = export_person(hist.snapshot(), person_id, _FORMAT_OF_EXT[ext], units=units)
+    except KeyError:
+        raise HTTPException(status_code=404, detail=f"person {person_id} has no results this session "
+                                                    "(GET /persons lists the ids)") from None
+    return Response(content=data, media_type=MEDIA_TYPES[ext],
+                    headers={"Content-Disposition": f'attachment; filename="person_{person_id}.{ext}"'})
+
+
+__all__ = ["router", "export_person", "SessionHistory", "add_results_listener"]
