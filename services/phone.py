@@ -1,0 +1,547 @@
+"""Phones as cameras: a join page, a JPEG-over-WebSocket stream, and the hub the ingestor drains.
+
+A phone opens ``http(s)://HOST:PORT/phone?token=TOKEN`` (printed at start-up with a QR code,
+:meth:`PhoneHub.announce`), grants camera access and streams JPEG frames to ``/phone/ws``. Each
+connected phone becomes a new camera id (``phone-1``, ``phone-2``, ...; a phone that reconnects in
+the same browser tab gets its id back). The page shows that it is connected and how many people
+the server sees (the consumer reports it with :meth:`PhoneHub.report_people`).
+
+Wire protocol (one WebSocket per phone; documented in docs/cameras.md):
+
+- ``/phone/ws?token=TOKEN``. A wrong or missing token: the socket is closed with code 4403
+  ("invalid join token") before any frame is read, and counted (``stats()['refused']``).
+- phone -> server, first: a text JSON ``{"type": "hello", "client_id", "width", "height",
+  "fov_deg", "user_agent"}``.
+- server -> phone: ``{"type": "welcome", "camera_id"}``.
+- phone -> server, per frame: one binary message ``u32 little-endian header length | header JSON
+  (utf-8) | JPEG bytes``; header ``{"seq", "t", "width", "height", "focal_px"}``: ``t`` the capture
+  time on the phone's clock (s, epoch), width/height of the JPEG (px), ``focal_px`` the focal
+  length in pixels of that JPEG when known (browsers expose no focal length today; the page
+  derives it from a ``fov_deg=`` URL parameter when given) else null.
+- server -> phone, per frame: ``{"type": "ack", "seq", "people", "dropped"}``. The page keeps at
+  most two frames in flight, so a slow network or server slows the phone instead of queueing.
+
+:class:`PhoneHub` keeps a bounded queue per phone (oldest frames dropped and counted); the camera
+ingestor drains it (``hub.get(camera_id)`` or ``PhoneSource(hub, camera_id).frames()``, the same
+``(t, image)`` iteration as :mod:`services.camera_sources`), runs ``freecap_core.pose2d`` + the 2D
+tracker and publishes CameraKeypoints. The gateway mounts :data:`router` (it finds it by name); the
+hub is injected from ``app.state.phone_hub``.
+
+getUserMedia needs a secure context: on a phone, serve the page over **HTTPS** (uvicorn
+``--ssl-keyfile/--ssl-certfile``, a self-signed certificate is fine on a venue network);
+plain http works only for ``localhost``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import logging
+import secrets
+import socket
+import struct
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import HTMLResponse
+
+log = logging.getLogger("freecap.phone")
+
+#: Largest accepted frame message (header + JPEG), bytes.
+MAX_FRAME_BYTES = 4 * 1024 * 1024
+REFUSED_CODE = 4403
+
+
+@dataclass(frozen=True)
+class PhoneFrame:
+    """One JPEG frame from a phone.
+
+    t: capture time on the phone's clock (s); received_t: host wall clock on arrival (s);
+    width, height: of the JPEG (px); focal_px: focal length in pixels of this JPEG or None.
+    """
+
+    camera_id: str
+    seq: int
+    t: float
+    width: int
+    height: int
+    jpeg: bytes
+    received_t: float
+    focal_px: float | None = None
+
+    def decode(self) -> np.ndarray | None:
+        """The (height, width, 3) uint8 BGR image, or None if the JPEG does not decode."""
+        img = cv2.imdecode(np.frombuffer(self.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        return img
+
+    @property
+    def K(self) -> np.ndarray | None:
+        """(3, 3) px intrinsics when the focal length is known: principal point at the image centre
+        ((w - 1) / 2, (h - 1) / 2 with (0, 0) the centre of the top-left pixel)."""
+        if self.focal_px is None:
+            return None
+        f = float(self.focal_px)
+        return np.array([[f, 0, (self.width - 1) / 2], [0, f, (self.height - 1) / 2], [0, 0, 1.0]])
+
+
+def parse_frame_message(camera_id: str, data: bytes, received_t: float | None = None) -> PhoneFrame:
+    """Decode one binary frame message (see the module docstring); raises ValueError if malformed."""
+    if len(data) > MAX_FRAME_BYTES:
+        raise ValueError(f"frame of {len(data)} bytes exceeds {MAX_FRAME_BYTES}")
+    if len(data) < 4:
+        raise ValueError("frame shorter than its 4-byte header length")
+    (n,) = struct.unpack_from("<I", data, 0)
+    if n > 4096 or 4 + n > len(data):
+        raise ValueError(f"header length {n} does not fit the {len(data)}-byte message")
+    try:
+        hdr = json.loads(data[4:4 + n].decode("utf-8"))
+        seq, t = int(hdr["seq"]), float(hdr["t"])
+        w, h = int(hdr["width"]), int(hdr["height"])
+        f = hdr.get("focal_px")
+        f = None if f is None else float(f)
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"bad frame header ({exc})") from None
+    if not (np.isfinite(t) and 0 < w <= 16384 and 0 < h <= 16384):
+        raise ValueError(f"implausible frame header t={t} size={w}x{h}")
+    if f is not None and not (np.isfinite(f) and f > 0):
+        f = None
+    jpeg = bytes(data[4 + n:])
+    if jpeg[:2] != b"\xff\xd8":
+        raise ValueError("payload is not a JPEG")
+    return PhoneFrame(camera_id, seq, t, w, h, jpeg, time.time() if received_t is None else received_t, f)
+
+
+def encode_frame_message(*, seq: int, t: float, jpeg: bytes, width: int, height: int,
+                         focal_px: float | None = None) -> bytes:
+    """The binary frame message a phone sends (for tests and non-browser clients)."""
+    hdr = json.dumps({"seq": seq, "t": t, "width": width, "height": height, "focal_px": focal_px}).encode()
+    return struct.pack("<I", len(hdr)) + hdr + jpeg
+
+
+class PhoneHub:
+    """Join token, connected phones and one bounded frame queue per phone. Thread-safe.
+
+    token: the per-capture join token (random if None); queue_size: frames kept per phone (the
+    oldest is dropped and counted when full); id_prefix: camera ids are ``<prefix>-<n>``.
+    """
+
+    def __init__(self, token: str | None = None, *, queue_size: int = 2, id_prefix: str = "phone"):
+        if queue_size < 1:
+            raise ValueError("PhoneHub: queue_size must be >= 1")
+        self.token = token or secrets.token_urlsafe(16)
+        self.queue_size = queue_size
+        self.id_prefix = id_prefix
+        self._cond = threading.Condition()
+        self._queues: dict[str, deque] = {}
+        self._info: dict[str, dict] = {}
+        self._by_client: dict[str, str] = {}
+        self._people: dict[str, int] = {}
+        self._next = 1
+        self._version = 0
+        self._counts = {"refused": 0, "bad_frames": 0, "joined": 0, "left": 0}
+
+    # ------------------------------------------------------------------ access control
+    def check_token(self, token: str | None) -> bool:
+        """Constant-time comparison with the join token."""
+        return bool(token) and hmac.compare_digest(str(token).encode(), self.token.encode())
+
+    def count_refused(self) -> None:
+        with self._cond:
+            self._counts["refused"] += 1
+
+    def count_bad_frame(self) -> None:
+        with self._cond:
+            self._counts["bad_frames"] += 1
+
+    # ------------------------------------------------------------------ membership
+    def join(self, client_id: str | None = None, info: dict | None = None) -> str:
+        """A phone connected: its camera id (the previous one again for a known, disconnected client)."""
+        with self._cond:
+            cid = self._by_client.get(client_id) if client_id else None
+            if cid is None or cid in self._queues:
+                cid = f"{self.id_prefix}-{self._next}"
+                self._next += 1
+            if client_id:
+                self._by_client[str(client_id)[:64]] = cid
+            self._queues[cid] = deque(maxlen=self.queue_size)
+            self._info[cid] = {"joined_t": time.time(), "frames": 0, "dropped": 0, "last_t": None,
+                               "width": None, "height": None, "focal_px": None, **(info or {})}
+            self._counts["joined"] += 1
+            self._version += 1
+            self._cond.notify_all()
+        log.info("phone %s joined", cid)
+        return cid
+
+    def leave(self, camera_id: str) -> None:
+        """A phone disconnected: its queue is discarded and it no longer appears in :meth:`cameras`."""
+        with self._cond:
+            if self._queues.pop(camera_id, None) is not None:
+                self._info.pop(camera_id, None)
+                self._people.pop(camera_id, None)
+                self._counts["left"] += 1
+                self._version += 1
+                self._cond.notify_all()
+        log.info("phone %s left", camera_id)
+
+    def cameras(self) -> list[str]:
+        """Ids of the phones connected now."""
+        with self._cond:
+            return sorted(self._queues)
+
+    def wait_for_change(self, version: int, timeout: float | None = None) -> int:
+        """Block until the set of phones differs from ``version`` (or timeout); returns the new version.
+
+        Start with ``v = hub.version`` and loop ``v = hub.wait_for_change(v, 1.0)``."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._version != version, timeout)
+            return self._version
+
+    @property
+    def version(self) -> int:
+        with self._cond:
+            return self._version
+
+    # ------------------------------------------------------------------ frames
+    def put(self, frame: PhoneFrame) -> bool:
+        """Queue a frame of a connected phone; False if that phone is not connected."""
+        with self._cond:
+            q = self._queues.get(frame.camera_id)
+            if q is None:
+                return False
+            info = self._info[frame.camera_id]
+            if len(q) == q.maxlen:
+                info["dropped"] += 1
+            q.append(frame)
+            info["frames"] += 1
+            info.update(last_t=frame.t, width=frame.width, height=frame.height, focal_px=frame.focal_px)
+            self._cond.notify_all()
+            return True
+
+    def get(self, camera_id: str, timeout: float | None = None) -> PhoneFrame | None:
+        """The oldest queued frame of a phone, waiting up to ``timeout`` s; None if none came or the
+        phone is gone."""
+        with self._cond:
+            self._cond.wait_for(lambda: camera_id not in self._queues or self._queues[camera_id], timeout)
+            q = self._queues.get(camera_id)
+            return q.popleft() if q else None
+
+    def report_people(self, camera_id: str, count: int) -> None:
+        """How many people the consumer found in the phone's latest frame (shown on the page)."""
+        with self._cond:
+            if camera_id in self._queues:
+                self._people[camera_id] = int(count)
+
+    def people(self, camera_id: str) -> int | None:
+        with self._cond:
+            return self._people.get(camera_id)
+
+    def dropped(self, camera_id: str) -> int:
+        with self._cond:
+            return int(self._info.get(camera_id, {}).get("dropped", 0))
+
+    def stats(self) -> dict:
+        """For ``/status``: counts (refused, bad_frames, joined, left) and each connected phone's
+        frames, drops, last capture time, resolution, focal length and people count. No token."""
+        with self._cond:
+            phones = {cid: {**self._info[cid], "people": self._people.get(cid), "queued": len(q)}
+                      for cid, q in self._queues.items()}
+            return {**self._counts, "connected": len(phones), "phones": phones}
+
+    # ------------------------------------------------------------------ start-up banner
+    def join_url(self, base_url: str) -> str:
+        """``base_url`` (e.g. ``https://192.168.1.20:8000``) -> the join URL with the token."""
+        return f"{base_url.rstrip('/')}/phone?token={self.token}"
+
+    def announce(self, base_url: str, stream=None, qr: bool = True) -> str:
+        """Print the join URL (and a terminal QR code of it) to ``stream`` (stderr); returns the URL."""
+        url = self.join_url(base_url)
+        out = stream or sys.stderr
+        text = f"\nPhones join at: {url}\n"
+        if qr:
+            try:
+                text += qr_terminal(url) + "\n"
+            except RuntimeError as exc:
+                text += f"(no QR code: {exc})\n"
+        out.write(text)
+        out.flush()
+        return url
+
+
+class PhoneSource:
+    """One phone as a camera source: ``frames()`` yields ``(t, image)`` like
+    :class:`services.camera_sources.CameraSource` until the phone leaves (or :meth:`stop`).
+
+    t is the phone's capture time (its own clock, s); undecodable JPEGs are skipped and counted.
+    ``last_frame`` is the :class:`PhoneFrame` of the latest yielded image (for its K, size).
+    """
+
+    def __init__(self, hub: PhoneHub, camera_id: str, poll_s: float = 0.2):
+        self.hub, self.camera_id, self.poll_s = hub, camera_id, poll_s
+        self._stop = threading.Event()
+        self.frames_read = 0
+        self.skipped = 0
+        self.last_frame: PhoneFrame | None = None
+
+    def frames(self) -> Iterator[tuple[float, np.ndarray]]:
+        while not self._stop.is_set():
+            fr = self.hub.get(self.camera_id, timeout=self.poll_s)
+            if fr is None:
+                if self.camera_id not in self.hub.cameras():
+                    return
+                continue
+            img = fr.decode()
+            if img is None:
+                self.skipped += 1
+                self.hub.count_bad_frame()
+                continue
+            self.frames_read += 1
+            self.last_frame = fr
+            yield fr.t, img
+
+    def status(self) -> dict:
+        st = self.hub.stats()["phones"].get(self.camera_id)
+        return {"camera_id": self.camera_id, "kind": "phone", "state": "ok" if st else "ended",
+                "frames": self.frames_read, "skipped": self.skipped, "dropped": (st or {}).get("dropped", 0)}
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    close = stop
+
+
+# --------------------------------------------------------------------------- terminal QR code
+def qr_matrix(text: str) -> np.ndarray:
+    """QR code modules of ``text`` as a (n, n) bool array (True = dark), quiet zone included.
+
+    Uses OpenCV's QR encoder (already a dependency). Raises RuntimeError if this build lacks it."""
+    enc = getattr(cv2, "QRCodeEncoder", None)
+    if enc is None:
+        raise RuntimeError("this OpenCV build has no QRCodeEncoder")
+    img = enc.create().encode(text)
+    if img is None or img.size == 0:
+        raise RuntimeError("OpenCV could not encode the URL as a QR code")
+    return np.asarray(img) < 128
+
+
+def qr_terminal(text: str) -> str:
+    """A QR code of ``text`` drawn with Unicode half blocks (two module rows per line), dark on light."""
+    m = qr_matrix(text)
+    if len(m) % 2:
+        m = np.vstack([m, np.zeros((1, m.shape[1]), bool)])
+    chars = {(False, False): "\u2588", (True, False): "\u2584", (False, True): "\u2580", (True, True): " "}
+    return "\n".join("".join(chars[(bool(a), bool(b))] for a, b in zip(m[r], m[r + 1])) for r in range(0, len(m), 2))
+
+
+def lan_base_url(port: int, scheme: str = "https") -> str:
+    """``scheme://<this host's LAN address>:port`` (a UDP socket 'connect' picks the outgoing
+    interface without sending anything); falls back to 127.0.0.1."""
+    ip = "127.0.0.1"
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.connect(("10.255.255.255", 1))
+            ip = s.getsockname()[0]
+    except OSError:
+        pass
+    return f"{scheme}://{ip}:{port}"
+
+
+# --------------------------------------------------------------------------- HTTP / WebSocket
+router = APIRouter(tags=["phone"])
+
+
+def _hub(app) -> PhoneHub | None:
+    return getattr(app.state, "phone_hub", None)
+
+
+@router.get("/phone", response_class=HTMLResponse, summary="the phone join page")
+async def phone_page() -> HTMLResponse:
+    """The self-contained join page (no CDN). The token stays in the URL; the page holds no secret."""
+    return HTMLResponse(PAGE_HTML, headers={"Cache-Control": "no-store"})
+
+
+@router.get("/phone/status", summary="connected phones, refused connections, drops")
+async def phone_status(request: Request) -> dict:
+    hub = _hub(request.app)
+    if hub is None:
+        raise HTTPException(status_code=404, detail="phone cameras are not enabled (start with --camera phone)")
+    return hub.stats()
+
+
+@router.websocket("/phone/ws")
+async def phone_ws(websocket: WebSocket, token: str = ""):
+    hub = _hub(websocket.app)
+    await websocket.accept()
+    if hub is None:
+        await websocket.close(code=1013, reason="phone cameras are not enabled on this capture")
+        return
+    if not hub.check_token(token):
+        hub.count_refused()
+        log.warning("phone connection from %s refused: invalid join token",
+                    websocket.client.host if websocket.client else "?")
+        await websocket.close(code=REFUSED_CODE, reason="invalid join token")
+        return
+    try:
+        hello = json.loads(await asyncio.wait_for(websocket.receive_text(), timeout=15.0))
+        if not isinstance(hello, dict) or hello.get("type") != "hello":
+            raise ValueError("first message must be a hello")
+    except (TimeoutError, ValueError, KeyError, WebSocketDisconnect, RuntimeError):
+        hub.count_bad_frame()
+        with _suppress():
+            await websocket.close(code=1002, reason="expected a hello message")
+        return
+    info = {k: hello.get(k) for k in ("width", "height", "fov_deg", "user_agent") if k in hello}
+    cam = hub.join(client_id=str(hello.get("client_id") or "") or None, info=info)
+    try:
+        await websocket.send_json({"type": "welcome", "camera_id": cam})
+        while True:
+            msg = await websocket.receive()
+            if msg["type"] == "websocket.disconnect":
+                break
+            data = msg.get("bytes")
+            if data is None:
+                continue  # text messages after hello are ignored (keep-alives)
+            try:
+                frame = parse_frame_message(cam, data)
+            except ValueError as exc:
+                hub.count_bad_frame()
+                log.debug("phone %s: bad frame: %s", cam, exc)
+                continue
+            hub.put(frame)
+            await websocket.send_json({"type": "ack", "seq": frame.seq, "people": hub.people(cam),
+                                       "dropped": hub.dropped(cam)})
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        hub.leave(cam)
+
+
+class _suppress:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return True
+
+
+def make_phone_app(hub: PhoneHub):
+    """A minimal FastAPI app serving only the phone router with ``hub`` (standalone ingestor, tests)."""
+    from fastapi import FastAPI
+
+    app = FastAPI(title="FreeCap phone cameras")
+    app.state.phone_hub = hub
+    app.include_router(router)
+    return app
+
+
+PAGE_HTML = r"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>FreeCap camera</title>
+<style>
+ body{font-family:system-ui,sans-serif;margin:0;background:#111;color:#eee;text-align:center}
+ #status{font-size:1.4em;padding:.6em}
+ .connected{background:#185c2a}.refused,.error{background:#7a1d1d}.connecting,.disconnected{background:#5c4d18}
+ video{max-width:100%;max-height:70vh}
+ #info{font-size:.9em;color:#aaa;padding:.3em}
+</style></head>
+<body>
+<div id="status" class="connecting">starting camera&hellip;</div>
+<div id="people"></div>
+<video id="preview" autoplay muted playsinline></video>
+<div id="info"></div>
+<canvas id="canvas" style="display:none"></canvas>
+<script>
+"use strict";
+const params = new URLSearchParams(location.search);
+const token = params.get("token") || "";
+const maxFps = Math.max(1, Math.min(30, Number(params.get("fps")) || 10));
+const maxWidth = Math.max(160, Number(params.get("width")) || 640);
+const fovDeg = Number(params.get("fov_deg")) || null;
+const state = {status: "starting", detail: "", cameraId: null, people: null, sent: 0, acked: 0, width: 0, height: 0};
+window.freecap = state;
+let clientId = sessionStorage.getItem("freecap-client");
+if (!clientId) { clientId = Math.random().toString(36).slice(2) + Date.now().toString(36); sessionStorage.setItem("freecap-client", clientId); }
+function setStatus(s, detail) {
+  state.status = s; state.detail = detail || "";
+  const el = document.getElementById("status");
+  el.className = s;
+  el.textContent = s === "connected" ? ("connected as " + state.cameraId) : (s + (detail ? ": " + detail : ""));
+}
+function showPeople() {
+  const p = state.people;
+  document.getElementById("people").textContent = p === null ? "" : (p + (p === 1 ? " person" : " people") + " seen");
+  document.getElementById("info").textContent = state.width + "x" + state.height + " @ <=" + maxFps + " fps, frames sent " + state.sent;
+}
+async function start() {
+  if (!navigator.mediaDevices || !navigator.mediaDevices.getUserMedia) {
+    setStatus("error", "camera access needs HTTPS (open the https:// address)"); return;
+  }
+  let stream;
+  try {
+    stream = await navigator.mediaDevices.getUserMedia({audio: false,
+      video: {facingMode: {ideal: "environment"}, width: {ideal: 1280}, height: {ideal: 720}}});
+  } catch (e) { setStatus("error", "camera access denied (" + e.name + ")"); return; }
+  const video = document.getElementById("preview");
+  video.srcObject = stream;
+  await video.play().catch(() => {});
+  while (!video.videoWidth) await new Promise(r => setTimeout(r, 50));
+  connect(video);
+}
+function connect(video) {
+  setStatus("connecting");
+  const wsUrl = (location.protocol === "https:" ? "wss://" : "ws://") + location.host +
+      location.pathname.replace(/\/$/, "") + "/ws?token=" + encodeURIComponent(token);
+  const ws = new WebSocket(wsUrl);
+  ws.binaryType = "arraybuffer";
+  const canvas = document.getElementById("canvas");
+  const ctx = canvas.getContext("2d");
+  let inflight = 0, seq = 0, timer = null, busy = false;
+  ws.onopen = () => ws.send(JSON.stringify({type: "hello", client_id: clientId, width: video.videoWidth,
+      height: video.videoHeight, fov_deg: fovDeg, user_agent: navigator.userAgent}));
+  ws.onmessage = (ev) => {
+    let m; try { m = JSON.parse(ev.data); } catch (e) { return; }
+    if (m.type === "welcome") { state.cameraId = m.camera_id; setStatus("connected"); timer = setInterval(tick, 1000 / maxFps); }
+    else if (m.type === "ack") { inflight = Math.max(0, inflight - 1); state.acked++; if (m.people !== null && m.people !== undefined) state.people = m.people; showPeople(); }
+  };
+  ws.onclose = (ev) => {
+    if (timer) clearInterval(timer);
+    if (ev.code === 4403) { setStatus("refused", ev.reason || "invalid join token"); return; }
+    setStatus("disconnected", (ev.reason || "connection lost") + ", retrying");
+    setTimeout(() => connect(video), 2000);
+  };
+  function tick() {
+    if (busy || inflight >= 2 || ws.readyState !== WebSocket.OPEN || !video.videoWidth) return;
+    busy = true;
+    const w = Math.min(maxWidth, video.videoWidth), h = Math.round(video.videoHeight * w / video.videoWidth);
+    if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+    ctx.drawImage(video, 0, 0, w, h);
+    const t = (performance.timeOrigin + performance.now()) / 1000;
+    const focal = fovDeg ? (w / 2) / Math.tan(fovDeg * Math.PI / 360) : null;
+    canvas.toBlob(async (blob) => {
+      try {
+        if (!blob || ws.readyState !== WebSocket.OPEN) return;
+        const jpg = new Uint8Array(await blob.arrayBuffer());
+        const hdr = new TextEncoder().encode(JSON.stringify({seq: seq, t: t, width: w, height: h, focal_px: focal}));
+        const buf = new Uint8Array(4 + hdr.length + jpg.length);
+        new DataView(buf.buffer).setUint32(0, hdr.length, true);
+        buf.set(hdr, 4); buf.set(jpg, 4 + hdr.length);
+        ws.send(buf); seq++; inflight++; state.sent++; state.width = w; state.height = h;
+      } finally { busy = false; }
+    }, "image/jpeg", 0.75);
+  }
+}
+start();
+</script>
+</body></html>
+"""
+
+__all__ = ["PhoneHub", "PhoneFrame", "PhoneSource", "router", "make_phone_app", "parse_frame_message",
+           "encode_frame_message", "qr_matrix", "qr_terminal", "lan_base_url", "PAGE_HTML", "REFUSED_CODE"]

@@ -1,0 +1,312 @@
+"""Phone cameras: the hub, the WebSocket protocol, the QR code, and the page in real Chromium."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import socket
+import subprocess
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from starlette.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from services.phone import (
+    REFUSED_CODE,
+    PhoneHub,
+    PhoneSource,
+    encode_frame_message,
+    make_phone_app,
+    parse_frame_message,
+    qr_matrix,
+    qr_terminal,
+)
+
+
+def _jpeg(img):
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return buf.tobytes()
+
+
+def test_frame_message_round_trip_and_rejects():
+    img = np.zeros((48, 64, 3), np.uint8)
+    msg = encode_frame_message(seq=7, t=1700000000.25, jpeg=_jpeg(img), width=64, height=48, focal_px=50.0)
+    fr = parse_frame_message("phone-1", msg, received_t=1.0)
+    assert (fr.seq, fr.t, fr.width, fr.height, fr.focal_px) == (7, 1700000000.25, 64, 48, 50.0)
+    assert fr.decode().shape == (48, 64, 3)
+    np.testing.assert_allclose(fr.K, [[50, 0, 31.5], [0, 50, 23.5], [0, 0, 1]])  # centre of a 64x48 image
+    for bad in (b"", b"\x05\x00\x00\x00{}", msg[:4] + b"x" * 10, encode_frame_message(
+            seq=1, t=0.0, jpeg=b"not a jpeg", width=1, height=1)):
+        with pytest.raises(ValueError):
+            parse_frame_message("phone-1", bad)
+
+
+def test_hub_queue_is_bounded_and_counts_drops():
+    hub = PhoneHub(token="tok", queue_size=2)
+    cid = hub.join("client-a")
+    jpg = _jpeg(np.zeros((8, 8, 3), np.uint8))
+    for i in range(5):
+        hub.put(parse_frame_message(cid, encode_frame_message(seq=i, t=float(i), jpeg=jpg, width=8, height=8)))
+    assert hub.dropped(cid) == 3
+    assert [hub.get(cid, 0.1).seq for _ in range(2)] == [3, 4]  # only the newest two were kept
+    assert hub.get(cid, 0.01) is None
+    hub.leave(cid)
+    assert hub.join("client-a") == cid           # same browser tab reconnecting keeps its camera id
+    assert hub.join("client-b") == "phone-2"
+    assert hub.join("client-a") == "phone-3"     # already connected elsewhere: a new id
+    assert not hub.check_token("wrong") and not hub.check_token(None) and hub.check_token("tok")
+
+
+def test_websocket_protocol_and_refused_token():
+    hub = PhoneHub(token="secret-token")
+    client = TestClient(make_phone_app(hub))
+    page = client.get("/phone?token=anything")
+    assert page.status_code == 200 and "getUserMedia" in page.text and "<script src" not in page.text  # no CDN
+    with client.websocket_connect("/phone/ws?token=nope") as ws:
+        with pytest.raises(WebSocketDisconnect) as exc:
+            ws.send_bytes(b"\x00" * 8)
+            ws.receive_text()
+        assert exc.value.code == REFUSED_CODE
+    assert hub.stats()["refused"] == 1 and hub.cameras() == []
+
+    img = np.full((48, 64, 3), 128, np.uint8)
+    with client.websocket_connect("/phone/ws?token=secret-token") as ws:
+        ws.send_text(json.dumps({"type": "hello", "client_id": "c1", "width": 64, "height": 48}))
+        welcome = ws.receive_json()
+        assert welcome == {"type": "welcome", "camera_id": "phone-1"}
+        ws.send_bytes(encode_frame_message(seq=0, t=10.0, jpeg=_jpeg(img), width=64, height=48))
+        assert ws.receive_json()["people"] is None        # nothing reported yet
+        fr = hub.get("phone-1", 1.0)
+        assert fr.seq == 0 and fr.t == 10.0 and fr.decode().shape == (48, 64, 3)
+        hub.report_people("phone-1", 3)
+        ws.send_bytes(b"garbage")                           # counted, no ack, connection stays
+        ws.send_bytes(encode_frame_message(seq=1, t=10.1, jpeg=_jpeg(img), width=64, height=48))
+        ack = ws.receive_json()
+        assert ack["seq"] == 1 and ack["people"] == 3
+        assert client.get("/phone/status").json()["phones"]["phone-1"]["frames"] == 2
+    deadline = time.monotonic() + 5
+    while hub.cameras() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    st = hub.stats()
+    assert hub.cameras() == [] and st["bad_frames"] == 1 and st["left"] == 1
+
+
+def test_phone_source_yields_until_phone_leaves():
+    hub = PhoneHub(token="t", queue_size=8)
+    cid = hub.join()
+    rng = np.random.default_rng(0)
+    ramp = np.linspace(0, 200, 24)[None, :, None] * np.ones((16, 1, 3))
+    imgs = [(ramp + rng.uniform(0, 50)).astype(np.uint8) for _ in range(3)]  # smooth: JPEG keeps it
+    for i, im in enumerate(imgs):
+        hub.put(parse_frame_message(cid, encode_frame_message(seq=i, t=5.0 + i, jpeg=_jpeg(im), width=24, height=16)))
+    hub.leave(cid)  # queued frames of a phone that left are discarded
+    assert list(PhoneSource(hub, cid).frames()) == []
+    cid = hub.join()
+    src = PhoneSource(hub, cid, poll_s=0.05)
+    jpg = _jpeg(imgs[0])
+    threading.Timer(0.1, lambda: hub.put(parse_frame_message(
+        cid, encode_frame_message(seq=0, t=9.0, jpeg=jpg, width=24, height=16)))).start()
+    threading.Timer(0.3, lambda: hub.leave(cid)).start()
+    got = list(src.frames())
+    assert [t for t, _ in got] == [9.0]
+    # JPEG q90 of a smooth grey ramp: within a few levels (measured < 2)
+    assert np.abs(got[0][1].astype(int) - imgs[0]).mean() < 4
+
+
+def test_qr_code_decodes_back_to_the_join_url():
+    hub = PhoneHub(token="Zq3-abc_123")
+    url = hub.join_url("https://192.168.1.20:8000/")
+    assert url == "https://192.168.1.20:8000/phone?token=Zq3-abc_123"
+    m = qr_matrix(url)
+    img = np.where(np.kron(m, np.ones((8, 8), bool)), 0, 255).astype(np.uint8)
+    decoded, _, _ = cv2.QRCodeDetector().detectAndDecode(img)
+    assert decoded == url
+    # the terminal rendering is the same matrix, two module rows per character row
+    lines = qr_terminal(url).splitlines()
+    assert len(lines) == (len(m) + 1) // 2 and all(len(line) == m.shape[1] for line in lines)
+    top = np.array([[c in "\u2588\u2580" for c in line] for line in lines])  # light upper half
+    np.testing.assert_array_equal(~top, m[0::2])
+
+
+# --------------------------------------------------------------------------- real Chromium
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+VW, VH, N_PEOPLE = 320, 240, 3
+
+
+def _write_y4m(path: Path, frames: int = 10):
+    """A fake camera: N_PEOPLE white bars on black (4:2:0 YUV4MPEG2, what Chromium's fake capture reads)."""
+    with open(path, "wb") as f:
+        f.write(f"YUV4MPEG2 W{VW} H{VH} F10:1 Ip A1:1 C420jpeg\n".encode())
+        for i in range(frames):
+            y = np.full((VH, VW), 16, np.uint8)
+            for p in range(N_PEOPLE):
+                x0 = 30 + 100 * p + (i % 5)
+                y[40:200, x0:x0 + 40] = 235
+            f.write(b"FRAME\n" + y.tobytes() + np.full(VW * VH // 2, 128, np.uint8).tobytes())
+
+
+def _count_people(img):
+    """Stand-in for pose2d: bright connected regions of a decoded phone frame."""
+    mask = (cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) > 128).astype(np.uint8)
+    n, _, stats, _ = cv2.connectedComponentsWithStats(mask)
+    return int(np.sum(stats[1:, cv2.CC_STAT_AREA] > 200))
+
+
+class _Cdp:
+    """Minimal Chrome DevTools Protocol client (flattened sessions) over the websockets package."""
+
+    def __init__(self, ws_url):
+        from websockets.sync.client import connect
+
+        self.ws = connect(ws_url, max_size=None, open_timeout=20)
+        self._id = 0
+
+    def call(self, method, params=None, session=None, timeout=20.0):
+        self._id += 1
+        msg = {"id": self._id, "method": method, "params": params or {}}
+        if session:
+            msg["sessionId"] = session
+        self.ws.send(json.dumps(msg))
+        deadline = time.monotonic() + timeout
+        while True:
+            reply = json.loads(self.ws.recv(timeout=max(0.1, deadline - time.monotonic())))
+            if reply.get("id") == self._id:
+                if "error" in reply:
+                    raise RuntimeError(f"CDP {method}: {reply['error']}")
+                return reply.get("result", {})
+
+    def open_page(self, url):
+        tid = self.call("Target.createTarget", {"url": url})["targetId"]
+        sid = self.call("Target.attachToTarget", {"targetId": tid, "flatten": True})["sessionId"]
+        return tid, sid
+
+    def state(self, sid):
+        r = self.call("Runtime.evaluate", {"expression": "JSON.stringify({s: window.freecap || null, "
+                      "text: document.getElementById('status') && document.getElementById('status').textContent, "
+                      "people: document.getElementById('people') && document.getElementById('people').textContent})",
+                      "returnByValue": True}, session=sid)
+        return json.loads(r["result"]["value"])
+
+
+def _wait(pred, timeout, what):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed (apt-get install -y chromium); "
+                    "the phone page end-to-end test needs a real browser")
+def test_phone_page_end_to_end_in_headless_chromium(tmp_path):
+    import uvicorn
+
+    hub = PhoneHub(queue_size=2)
+    app = make_phone_app(hub)
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off", ws="websockets"))
+    st = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    st.start()
+
+    # the camera ingestor stand-in: drains every phone, checks frames, reports people seen
+    seen: dict[str, list] = {}
+    stop = threading.Event()
+
+    def consume():
+        while not stop.is_set():
+            cams = hub.cameras()
+            if not cams:
+                time.sleep(0.02)
+            for cid in cams:
+                fr = hub.get(cid, timeout=0.02)
+                if fr is None:
+                    continue
+                img = fr.decode()
+                seen.setdefault(cid, []).append((fr.t, fr.received_t, img.shape, fr.width, fr.height))
+                hub.report_people(cid, _count_people(img))
+
+    ct = threading.Thread(target=consume, daemon=True)
+    ct.start()
+
+    y4m = tmp_path / "fake.y4m"
+    _write_y4m(y4m)
+    profile = tempfile.mkdtemp(prefix="freecap-chromium-")
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+           "--disable-dev-shm-usage", f"--user-data-dir={profile}", "--remote-debugging-port=0",
+           "--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream",
+           f"--use-file-for-fake-video-capture={y4m}", "about:blank"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    cdp = None
+    try:
+        ws_url = None
+        deadline = time.monotonic() + 60
+        while ws_url is None and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            if not line and proc.poll() is not None:
+                break
+            m = re.search(r"DevTools listening on (ws://\S+)", line)
+            ws_url = m.group(1) if m else None
+        assert ws_url, f"chromium did not start (exit {proc.poll()})"
+        threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep the pipe drained
+        cdp = _Cdp(ws_url)
+        base = f"http://127.0.0.1:{port}/phone?fps=8&token="
+        (t1, s1), (_t2, s2) = cdp.open_page(base + hub.token), cdp.open_page(base + hub.token)  # two at once
+
+        def both_see_people():
+            a, b = cdp.state(s1), cdp.state(s2)
+            ok = all(x["s"] and x["s"]["status"] == "connected" and x["s"]["people"] == N_PEOPLE for x in (a, b))
+            return (a, b) if ok else None
+
+        a, b = _wait(both_see_people, 60, "both pages connected and showing the people count")
+        assert {a["s"]["cameraId"], b["s"]["cameraId"]} == {"phone-1", "phone-2"}
+        assert a["text"].startswith("connected as phone-") and a["people"] == f"{N_PEOPLE} people seen"
+        assert sorted(hub.cameras()) == ["phone-1", "phone-2"]
+        for cid in ("phone-1", "phone-2"):
+            frames = seen[cid]
+            assert len(frames) >= 2
+            t = np.array([f[0] for f in frames])
+            assert np.all(np.diff(t) > 0)                     # capture times increase
+            # the phone's clock is this machine's here: capture precedes arrival by < 2 s
+            recv = np.array([f[1] for f in frames])
+            assert np.all((recv - t > -0.5) & (recv - t < 2.0))
+            assert all(f[2] == (VH, VW, 3) and (f[3], f[4]) == (VW, VH) for f in frames)  # 320 <= max width 640
+
+        # one page closes: its camera leaves, the other keeps streaming
+        cdp.call("Target.closeTarget", {"targetId": t1})
+        _wait(lambda: len(hub.cameras()) == 1, 20, "the closed page's camera to leave")
+        left = hub.cameras()[0]
+        n_before = len(seen[left])
+        _wait(lambda: len(seen[left]) > n_before + 2, 20, "the remaining page to keep streaming")
+
+        # a page with a wrong token is refused, counted, and says so
+        _, s3 = cdp.open_page(f"http://127.0.0.1:{port}/phone?token=wrong")
+        bad = _wait(lambda: (x := cdp.state(s3))["s"] and x["s"]["status"] == "refused" and x, 30, "refusal")
+        assert "invalid join token" in bad["text"]
+        assert hub.stats()["refused"] == 1 and len(hub.cameras()) == 1
+    finally:
+        stop.set()
+        if cdp is not None:
+            try:
+                cdp.call("Browser.close", timeout=5)
+            except Exception:
+                pass
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+        server.should_exit = True
+        st.join(10)
+        shutil.rmtree(profile, ignore_errors=True)
