@@ -74,10 +74,34 @@ def evaluate(recording_dir: str | os.PathLike, results_dir: str | os.PathLike) -
     if not poses and not estimates:
         raise EvaluationError(f"{Path(results_dir)}: no '{RESULTS_STREAM}' stream and no 'camera.<id>.estimate' "
                               f"streams to evaluate (has {Recording(results_dir).streams})")
-    report = evaluate_truth(load_ground_truth(gt_path), poses, estimates)
+    gt = load_ground_truth(gt_path)
+    report = evaluate_truth(gt, poses, estimates, lidar_seen=lidar_presence(rec, gt))
     report["recording"] = str(recording_dir)
     report["results"] = str(results_dir)
     return report
+
+
+def lidar_presence(rec: Recording, gt) -> np.ndarray | None:
+    """(F, P) bool: which true persons the recording's LiDAR person streams report at each sweep.
+
+    Read from the ``lidar.<id>.persons`` streams (track id = true person id, frame = nearest
+    sweep within half a period); None when the recording has no such stream.
+    """
+    streams = [s for s in rec.streams if s.startswith("lidar.") and s.endswith(".persons")]
+    if not streams:
+        return None
+    F, P = np.asarray(gt.present).shape
+    col = {int(p): i for i, p in enumerate(np.asarray(gt.person_ids, np.int64))}
+    seen = np.zeros((F, P), bool)
+    period = lidar_period_s(gt)
+    for s in streams:
+        frames = list(rec.iter_frames(s))
+        idx = nearest_frames([f.t for f in frames], gt.lidar_t, 0.5 * period)
+        for f, fr in zip(idx, frames):
+            if f >= 0:
+                cols = [col[int(t)] for t in getattr(fr, "track_ids", ()) if int(t) in col]
+                seen[f, cols] = True
+    return seen
 
 
 # --------------------------------------------------------------------------- alignment
@@ -186,15 +210,18 @@ def evaluate_persons(gt, poses: Iterable[PoseResults]) -> dict:
     }
 
 
-def true_pairs(gt, camera_id: str, frame_indices: Iterable[int]) -> np.ndarray:
+def true_pairs(gt, camera_id: str, frame_indices: Iterable[int], lidar_seen: np.ndarray | None = None) -> np.ndarray:
     """Ground-truth (frame, person id, detection index) rows (N, 3) of one camera's frames.
 
     A detection of true person p in camera frame f is a true pair when p is present at the
-    LiDAR sweep nearest to the frame's LiDAR time (so the LiDAR side can have the person);
-    false-positive detections (-1) are never true pairs.
+    LiDAR sweep nearest to the frame's true LiDAR time and, with ``lidar_seen`` (F, P) bool,
+    the LiDAR person stream reported p at that sweep (a person the LiDAR side never had cannot
+    be matched); false-positive detections (-1) are never true pairs.
     """
     cam = gt.cameras[camera_id]
     present = np.asarray(gt.present, bool)
+    if lidar_seen is not None:
+        present = present & np.asarray(lidar_seen, bool)
     col = {int(p): i for i, p in enumerate(np.asarray(gt.person_ids, np.int64))}
     frames = np.asarray(sorted(set(int(f) for f in frame_indices)), np.int64)
     sweep = nearest_frames(np.asarray(cam.t_lidar, float)[frames] if len(frames) else np.zeros(0), gt.lidar_t,
@@ -209,10 +236,11 @@ def true_pairs(gt, camera_id: str, frame_indices: Iterable[int]) -> np.ndarray:
     return np.array(rows, np.int64).reshape(-1, 3)
 
 
-def evaluate_camera(gt, camera_id: str, estimates: Iterable[CameraEstimate]) -> dict:
+def evaluate_camera(gt, camera_id: str, estimates: Iterable[CameraEstimate], lidar_seen: np.ndarray | None = None) -> dict:
     """Matching and pose metrics of one camera's estimates.
 
-    Keys: match_accuracy, matches_correct, matches_false, pairs_true, pairs_predicted,
+    Matching is scored on the frames whose true LiDAR time has a sweep within half a period
+    (``match_frames``); pose on every frame of the truth. Keys: match_accuracy, matches_correct, matches_false, pairs_true, pairs_predicted,
     rot_err_deg / center_err_cm (mean over frames with a pose) and their medians, pose_frames
     (share of evaluated frames with a pose), clock_err_ms (mean |estimated - true offset| over
     frames with a pose; NaN when the truth has no offset), frames (evaluated), truth_frames,
@@ -225,9 +253,13 @@ def evaluate_camera(gt, camera_id: str, estimates: Iterable[CameraEstimate]) -> 
     est = [e for e in estimates if 0 <= e.seq < nfc]
     bad = sum(1 for e in estimates if not 0 <= e.seq < nfc)
     seqs = np.array([e.seq for e in est], np.int64)
-    pred = [np.column_stack([np.full(len(e.matches), e.seq), e.matches]) for e in est if len(e.matches)]
+    # matching is scored on frames with a LiDAR sweep within half a period of their true time
+    sweep = nearest_frames(np.asarray(cam.t_lidar, float)[seqs] if len(seqs) else np.zeros(0), gt.lidar_t,
+                           0.5 * lidar_period_s(gt))
+    scorable = [e for e, sw in zip(est, sweep) if sw >= 0]
+    pred = [np.column_stack([np.full(len(e.matches), e.seq), e.matches]) for e in scorable if len(e.matches)]
     pred_rows = np.concatenate(pred).astype(np.int64) if pred else np.zeros((0, 3), np.int64)
-    score = metrics.matching_scores(pred_rows, true_pairs(gt, camera_id, seqs))
+    score = metrics.matching_scores(pred_rows, true_pairs(gt, camera_id, [e.seq for e in scorable], lidar_seen))
     with_pose = [e for e in est if e.has_pose]
     if with_pose:
         s = np.array([e.seq for e in with_pose])
@@ -255,19 +287,23 @@ def evaluate_camera(gt, camera_id: str, estimates: Iterable[CameraEstimate]) -> 
         "clock_err_ms": metrics.nanmean(clock),
         "pose_frames": len(with_pose) / len(est) if est else float("nan"),
         "frames": len(np.unique(seqs)),
+        "match_frames": len(scorable),
         "truth_frames": nfc,
         "bad_frames": bad,
     }
 
 
-def evaluate_truth(gt, poses: Iterable[PoseResults], estimates: Mapping[str, Iterable[CameraEstimate]]) -> dict:
+def evaluate_truth(gt, poses: Iterable[PoseResults], estimates: Mapping[str, Iterable[CameraEstimate]], *,
+                   lidar_seen: np.ndarray | None = None) -> dict:
     """The full report: ``{"persons": {...} or None, "cameras": {id: {...}}, "rows": [...]}``.
 
-    ``rows`` is the table :func:`format_table` prints and ``freecap eval --json`` emits.
+    ``lidar_seen`` (F, P) bool: persons the LiDAR stream reported per sweep (:func:`lidar_presence`),
+    restricting the true matching pairs. ``rows`` is the table :func:`format_table` prints and
+    ``freecap eval --json`` emits.
     """
     poses = list(poses)
     persons = evaluate_persons(gt, poses) if poses else None
-    cameras = {cid: evaluate_camera(gt, cid, est) for cid, est in sorted(estimates.items())}
+    cameras = {cid: evaluate_camera(gt, cid, est, lidar_seen) for cid, est in sorted(estimates.items())}
     return {"persons": persons, "cameras": cameras, "rows": report_rows(persons, cameras)}
 
 

@@ -211,3 +211,104 @@ def test_read_results_and_missing_truth(tmp_path):
     (tmp_path / "empty" / "ground_truth.npz").write_bytes(b"")
     with pytest.raises(ev.EvaluationError, match="nothing|no 'results.smpl'"):
         ev.evaluate(tmp_path / "empty", tmp_path / "empty")
+
+
+# ----------------------------------------------------------------------- end to end, synthetic scene
+def _record_scene(path, scene):
+    """A recording of a synthetic scene as `freecap simulate` lays it out (streams + ground_truth.npz)."""
+    from freecap_core.frames import CameraKeypoints, LidarPersons
+
+    with RecordingWriter(path, metadata={"scene": scene.config.name}) as w:
+        for fr in scene.iter_frames(points=False):
+            if isinstance(fr, LidarPersons):
+                w.append(f"lidar.{fr.sensor_id}.persons", fr)
+            elif isinstance(fr, CameraKeypoints):
+                w.append(f"camera.{fr.camera_id}.keypoints", fr)
+    scene.ground_truth.save(path / "ground_truth.npz")
+
+
+def _scene_results(scene, *, offset=0.0, R_err=None):
+    """The truth written as pipeline results: pose results per sweep, estimates per camera frame."""
+    gt = scene.ground_truth
+    poses = []
+    for f, t in enumerate(gt.lidar_t):
+        persons = tuple(PersonResult(int(pid), gt.joints[f, p] + offset, gt.theta[f, p], gt.trans[f, p] + offset,
+                                     float(gt.heights_m[p]), gt.bone_scale[p])
+                        for p, pid in enumerate(gt.person_ids) if gt.present[f, p])
+        poses.append(PoseResults(float(t), f, persons))
+    emitted = {f: set(scene.lidar_persons(f).track_ids.tolist()) for f in range(len(gt.lidar_t))}
+    estimates = {}
+    for cid, cam in gt.cameras.items():
+        out = []
+        for i in range(cam.num_frames):
+            s = int(np.argmin(np.abs(gt.lidar_t - cam.t_lidar[i])))
+            m = np.array([(p, d) for d, p in enumerate(cam.detection_persons(i)) if p >= 0 and p in emitted[s]],
+                         np.int64).reshape(-1, 2)
+            R = cam.R_cam_from_world[i] if R_err is None else R_err @ cam.R_cam_from_world[i]
+            c = cam.center_world()[i]
+            out.append(CameraEstimate(cid, float(cam.t_cam[i]), float(cam.t_lidar[i]), i, m, np.ones(len(m)),
+                                      np.arange(len(m)), R, -R @ c, cam.K, (cam.width, cam.height),
+                                      cam.clock_offset_s))
+        estimates[cid] = out
+    return poses, estimates
+
+
+@pytest.mark.parametrize("same_dir", [True, False])
+def test_end_to_end_on_a_synthetic_scene(tmp_path, same_dir, capsys):
+    synthetic = pytest.importorskip("freecap_core.synthetic")
+    from services.cli import main
+
+    scene = synthetic.build_scene("mixed5", seed=0, seconds=2.0)
+    rec = tmp_path / "rec"
+    _record_scene(rec, scene)
+    res = rec if same_dir else tmp_path / "res"
+    poses, estimates = _scene_results(scene)
+    if same_dir:  # results appended to the recording itself (RecordingWriter refuses an existing one)
+        _append_results(rec, poses, estimates)
+    else:
+        _write_results(res, poses, estimates)
+    rep = ev.evaluate(rec, res)
+    p = rep["persons"]
+    assert p["j_err_pst_mm"] < 0.01 and p["j_err_ps_mm"] < 0.01 and p["pa_mpjpe_mm"] < 0.01
+    assert p["ang_err_livehps_deg"] < 1e-3 and p["ang_err_global_deg"] < 1e-3 and p["accel_err_mps2"] < 0.01
+    assert p["coverage"] == 1.0 and p["person_frames"] == 20 * 5
+    for cid, c in rep["cameras"].items():
+        assert c["match_accuracy"] == 1.0 and c["matches_false"] == 0 and c["pairs_true"] > 0, cid
+        assert c["rot_err_deg"] < 1e-6 and c["center_err_cm"] < 1e-6 and c["clock_err_ms"] < 1e-6
+    # the CLI prints the same numbers
+    assert main(["eval", str(rec), str(res), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert {r["section"] for r in rows} == {"persons", "camera cam0", "camera cam1", "cameras (all)"}
+    assert main(["eval", str(rec), str(res)]) == 0
+    assert "J Err (PST)" in capsys.readouterr().out
+
+
+def test_end_to_end_known_perturbations(tmp_path):
+    synthetic = pytest.importorskip("freecap_core.synthetic")
+    scene = synthetic.build_scene("mixed5", seed=1, seconds=2.0)
+    _record_scene(tmp_path / "rec", scene)
+    poses, estimates = _scene_results(scene, offset=np.array([0.0, 0.0, 0.010]), R_err=rot("x", 1.5))
+    _write_results(tmp_path / "res", poses, estimates)
+    rep = ev.evaluate(tmp_path / "rec", tmp_path / "res")
+    assert rep["persons"]["j_err_pst_mm"] == pytest.approx(10.0, abs=0.01)  # +10 mm -> 10 mm (float32 wire)
+    assert rep["persons"]["j_err_ps_mm"] < 0.01
+    for c in rep["cameras"].values():
+        assert c["rot_err_deg"] == pytest.approx(1.5, abs=1e-6)
+        # the centre was kept, only the rotation changed
+        assert c["center_err_cm"] < 1e-6
+
+
+def _append_results(path, poses, estimates):
+    """Append result streams to an existing recording (what a live pipeline recording does)."""
+    from services import schema
+
+    streams = path / "streams"
+    with open(streams / "results.smpl.fcr", "ab") as f:
+        for fr in poses:
+            b = schema.encode(fr)
+            f.write(len(b).to_bytes(4, "little") + b)
+    for cid, est in estimates.items():
+        with open(streams / f"camera.{cid}.estimate.fcr", "ab") as f:
+            for e in est:
+                b = schema.encode(e)
+                f.write(len(b).to_bytes(4, "little") + b)
