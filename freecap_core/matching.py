@@ -1,0 +1,1013 @@
+"""Pose-aware Cross-sensor Matching (PCM, the paper's Alg. 1 and 2), streaming, one camera at a time.
+
+:class:`CameraMatcher` takes every LiDAR persons frame (:meth:`CameraMatcher.add_lidar`) and
+every camera keypoints frame of ONE camera (:meth:`CameraMatcher.process`) and says, per camera
+frame, which 2D person is which LiDAR track and where the camera is (world -> camera), with
+no calibration: no extrinsics, no clock sync, and no intrinsics when the camera reports none.
+Cameras are independent: run one matcher per camera. See ``docs/matching.md`` for the
+algorithm, its states and its tuning; units and frames as in ``docs/conventions.md``.
+
+Outline (full method, ``method="P&T&K"``):
+
+* Every camera frame is associated with LiDAR joints interpolated to ``t + clock_offset_s``
+  (:class:`~freecap_core.timesync.LidarBuffer`); 2D detections get track ids from a per-camera
+  :class:`~freecap_core.tracking2d.Tracker2D`, and evidence is accumulated per
+  (LiDAR track, 2D track), never per detection.
+* **searching** (no pose yet): body-pose similarity
+  (:mod:`freecap_core.bodypose`) averaged over the window gives C_init by Hungarian assignment
+  and M_init by robust PnP; if M_init's camera centre varies less than ``delta_m2`` over the
+  window, C_init is accepted. Otherwise OptMatch runs on each frame -- one SQPnP proposal from
+  every (LiDAR person, camera person) pair, projection of all LiDAR people under all proposals
+  at once, Hungarian assignment on normalised re-projection error + ``lambda0`` x body-pose
+  cost, ``n_iter`` refinements of the best proposals, best total cost -- and its per-pair costs
+  are accumulated into Q over the window; Hungarian on Q gives the match.
+* At acquisition the clock offset and (without K) the focal length are estimated by 1-D
+  searches minimising the re-projection error pooled over the window (per-frame poses, so the
+  camera may move).
+* **tracking**: a constant-velocity Kalman filter on the pose predicts the next frame; all
+  LiDAR people are projected, assigned (Hungarian, gated), and the pose is refined by LM on the
+  inlier joints of every matched person. The full proposal search runs again only when the
+  tracked fit degrades for a few frames; when nobody fits for ``lost_after_s`` the camera is
+  **lost**, its pose is dropped and the search restarts.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment, minimize_scalar
+
+from .bodypose import (
+    NUM_PCM,
+    CameraBodyPose,
+    OrthoViewSimilarity,
+    body_pose_similarity,
+    camera_pcm_keypoints,
+    lidar_pcm_joints,
+)
+from .camera import project_points_batch
+from .errors import ShapeError
+from .frames import CameraEstimate, CameraKeypoints, LidarPersons
+from .pnp import MIN_POINTS, pose_jacobian, refine_lm, rodrigues, rvec_of, solve_pnp_robust, solve_sqpnp
+from .timesync import LidarBuffer, search_offset
+from .tracking2d import Tracker2D, Tracker2DConfig
+
+log = logging.getLogger(__name__)
+
+METHODS = ("P", "P&T", "KP", "KPs", "P&K", "P&T&K")
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Tuning of :class:`CameraMatcher` (defaults: the full method).
+
+    method: one of :data:`METHODS` -- "P" body pose per frame, "P&T" body pose over the window,
+    "KP" key-point proposals from one LiDAR person, "KPs" exhaustive assignments (small scenes),
+    "P&K" pose + key points per frame (OptMatch, no temporal evidence, no tracking), "P&T&K" the
+    full streaming method.
+    Costs are normalised re-projection errors: the score-weighted mean distance of a person's
+    joints, each divided by the 2D person's size (keypoint-box diagonal, px) and capped at 1.
+    gate: largest cost of a tracked match; search_gate: the same while searching (offset and
+    focal not yet estimated); lambda0: weight of the body-pose cost (1 - similarity) in OptMatch;
+    n_iter: OptMatch refinements of each of the ``refine_top`` best proposals.
+    window: frames of evidence kept while searching; min_acquire_frames: OptMatch frames before a
+    match is committed; min_hit_ratio: how often a pair must win OptMatch to be committed.
+    delta_m2: the variance threshold (m^2) of M_init's camera centre (the paper's delta).
+    estimate_offset / max_offset_s: clock-offset search range; estimate_focal: None = only when
+    the camera reports no K; focal_range: search range as multiples of the initial guess.
+    lost_after_s: with no fitting person this long, the camera is lost; degrade_frames: bad
+    tracked frames before a full search; inlier_frac: a joint is an inlier of the pose when its
+    error is below this fraction of its person's size.
+    accel_rot / accel_trans: process noise of the pose filter (white acceleration spectral
+    density, rad^2/s^3 and m^2/s^3); large values follow a hand-held camera without lag.
+    body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
+    use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
+    """
+
+    method: str = "P&T&K"
+    gate: float = 0.15
+    search_gate: float = 0.3
+    lambda0: float = 0.1
+    n_iter: int = 2
+    refine_top: int = 4
+    window: int = 10
+    min_acquire_frames: int = 4
+    min_hit_ratio: float = 0.6
+    delta_m2: float = 0.01
+    estimate_offset: bool = True
+    max_offset_s: float = 0.3
+    estimate_focal: bool | None = None
+    focal_range: tuple[float, float] = (0.4, 2.5)
+    calib_window: int = 90
+    calib_frames: int = 14
+    lost_after_s: float = 0.5
+    degrade_frames: int = 3
+    inlier_frac: float = 0.25
+    min_joints: int = MIN_POINTS
+    accel_rot: float = 2.0
+    accel_trans: float = 2.0
+    body_pose: CameraBodyPose | None = None
+    body_pose_views: int = 64
+    use_frame_track_ids: bool = True
+    tracker: Tracker2DConfig = field(default_factory=Tracker2DConfig)
+    lidar_horizon_s: float = 4.0
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ShapeError(f"MatchingConfig.method: {self.method!r} is not one of {METHODS}")
+        if not (0 < self.gate <= 1 and 0 < self.search_gate <= 1):
+            raise ShapeError("MatchingConfig: gate and search_gate are normalised costs in (0, 1]")
+        if self.window < 1 or self.min_acquire_frames < 1 or self.n_iter < 0 or self.refine_top < 1:
+            raise ShapeError("MatchingConfig: window, min_acquire_frames, refine_top >= 1 and n_iter >= 0")
+        if not 0 <= self.max_offset_s <= 1.0:
+            raise ShapeError("MatchingConfig.max_offset_s: 0-1 s")
+        lo, hi = self.focal_range
+        if not 0 < lo < 1 < hi:
+            raise ShapeError("MatchingConfig.focal_range: (lo, hi) with 0 < lo < 1 < hi")
+
+
+@dataclass(frozen=True)
+class MatcherState:
+    """A small summary of one camera's matcher for /status.
+
+    status: the last frame's status; clock_offset_s; focal_px (fx as estimated); reproj_err_px
+    of the last frame; matched: number of matched people in the last frame; frames: camera
+    frames processed; searches: full proposal searches run; acquisitions: times a pose was
+    (re-)acquired.
+    """
+
+    camera_id: str
+    status: str
+    clock_offset_s: float
+    focal_px: float
+    reproj_err_px: float
+    matched: int
+    frames: int
+    searches: int
+    acquisitions: int
+    focal_estimated: bool
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def person_sizes(x2: np.ndarray, w2: np.ndarray) -> np.ndarray:
+    """2D person size (D,) px: diagonal of the box of its weighted keypoints (at least 10 px)."""
+    if len(x2) == 0:
+        return np.zeros(0)
+    m = w2 > 0
+    lo = np.where(m[..., None], x2, np.inf).min(1)
+    hi = np.where(m[..., None], x2, -np.inf).max(1)
+    d = hi - lo
+    diag = np.sqrt(np.where(np.isfinite(d), d, 0.0).__pow__(2).sum(-1))
+    return np.maximum(diag, 10.0)
+
+
+def reprojection_costs(proj: np.ndarray, w3: np.ndarray, x2: np.ndarray, w2: np.ndarray, size: np.ndarray,
+                       min_joints: int = MIN_POINTS) -> np.ndarray:
+    """Normalised re-projection cost of LiDAR people against camera people under N poses.
+
+    proj (N, P, J, 2) projected LiDAR joints px (NaN behind the camera); w3 (P, J); x2 (D, J, 2)
+    px; w2 (D, J); size (D,) px -> cost (N, P, D) in [0, 1]: the weighted mean over joints of
+    min(distance / size, 1); 1 where fewer than ``min_joints`` joints are seen by both.
+    """
+    N, P = proj.shape[:2]
+    D = len(x2)
+    if N == 0 or P == 0 or D == 0:
+        return np.ones((N, P, D))
+    diff = proj[:, :, None] - x2[None, None]                       # (N, P, D, J, 2)
+    d = np.sqrt((diff * diff).sum(-1)) / size[None, None, :, None]
+    d = np.minimum(np.nan_to_num(d, nan=1.0), 1.0)
+    W = w3[:, None, :] * w2[None]                                  # (P, D, J)
+    sw = W.sum(-1)
+    cnt = ((w3[:, None, :] > 0) & (w2[None] > 0)).sum(-1)
+    cost = np.einsum("npdj,pdj->npd", d, W) / np.maximum(sw, 1e-12)
+    return np.where((cnt >= min_joints)[None], cost, 1.0)
+
+
+def assign(cost: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Hungarian assignment on a (P, D) cost with gating -> (rows, cols, total).
+
+    Pairs at or above ``gate`` are left unmatched; the total charges ``gate`` for every camera
+    person left unmatched, so totals of different proposals for the same frame compare.
+    """
+    P, D = cost.shape
+    if P == 0 or D == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), gate * D
+    c = np.minimum(cost, gate)
+    r, k = linear_sum_assignment(c)
+    keep = cost[r, k] < gate
+    total = float(c[r, k].sum() + gate * (D - len(r)))
+    return r[keep].astype(np.int64), k[keep].astype(np.int64), total
+
+
+def _gather(X3, w3, x2, w2, rows, cols, mask=None):
+    """Pooled correspondences of matched pairs: (X (N, 3), x (N, 2))."""
+    if len(rows) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 2))
+    m = (w3[rows] > 0) & (w2[cols] > 0)
+    if mask is not None:
+        m &= mask
+    return np.ascontiguousarray(X3[rows][m]), np.ascontiguousarray(x2[cols][m])
+
+
+class PoseFilter:
+    """Constant-velocity Kalman filter on the camera pose (rvec, tvec) (6,) with velocity (6,).
+
+    Measurements come with their covariance (6, 6) from the LM fit. A measurement whose
+    normalised innovation is implausible (the camera jerked) resets the filter onto it, so a
+    hand-held camera is followed without lag; a static camera's poses are averaged over time.
+    """
+
+    def __init__(self, accel_rot: float, accel_trans: float):
+        self.q = np.array([accel_rot] * 3 + [accel_trans] * 3)
+        self.x: np.ndarray | None = None
+        self.P: np.ndarray | None = None
+        self.t: float | None = None
+
+    def reset(self):
+        self.x = self.P = self.t = None
+
+    @property
+    def ready(self) -> bool:
+        return self.x is not None
+
+    def init(self, t, z, S):
+        self.x = np.concatenate([z, np.zeros(6)])
+        self.P = np.zeros((12, 12))
+        self.P[:6, :6] = S
+        self.P[6:, 6:] = np.diag(np.array([0.5] * 3 + [2.0] * 3) ** 2)
+        self.t = float(t)
+
+    def predict(self, t) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted pose at t -> (x (12,), P (12, 12)), without committing."""
+        dt = max(0.0, float(t) - self.t)
+        F = np.eye(12)
+        F[:6, 6:] = dt * np.eye(6)
+        q = self.q
+        Q = np.zeros((12, 12))
+        i6 = np.arange(6)
+        Q[i6, i6] = q * dt ** 3 / 3
+        Q[i6, i6 + 6] = Q[i6 + 6, i6] = q * dt ** 2 / 2
+        Q[i6 + 6, i6 + 6] = q * dt
+        return F @ self.x, F @ self.P @ F.T + Q
+
+    def update(self, t, z, S) -> np.ndarray:
+        x, P = self.predict(t)
+        z = z.copy()
+        # rvec is a chart: keep the measurement on the same branch as the prediction
+        y = z - x[:6]
+        H_P = P[:6]
+        Sy = P[:6, :6] + S
+        try:
+            nis = float(y @ np.linalg.solve(Sy, y))
+            K = np.linalg.solve(Sy, H_P).T
+        except np.linalg.LinAlgError:
+            nis = np.inf
+        if not np.isfinite(nis) or nis > 40.0:
+            dt = max(1e-3, float(t) - self.t)
+            vel = (z - self.x[:6]) / dt if nis < 400.0 else np.zeros(6)
+            self.x = np.concatenate([z, vel])
+            self.P = np.zeros((12, 12))
+            self.P[:6, :6] = S
+            self.P[6:, 6:] = np.diag(np.array([0.5] * 3 + [2.0] * 3) ** 2)
+        else:
+            self.x = x + K @ y
+            self.P = P - K @ H_P
+        self.t = float(t)
+        return self.x[:6]
+
+
+@dataclass
+class _Record:
+    """One camera frame kept in the window (camera clock t)."""
+
+    t: float
+    tids: np.ndarray
+    x2: np.ndarray
+    w2: np.ndarray
+    size: np.ndarray
+    pose: tuple[np.ndarray, np.ndarray] | None = None
+    pairs: dict | None = None  # tid -> lidar id matched in this frame
+
+
+# ----------------------------------------------------------------------------- matcher
+
+
+class CameraMatcher:
+    """Streaming PCM for one camera (module docstring). Never raises from :meth:`process`."""
+
+    def __init__(self, camera_id: str, config: MatchingConfig | None = None):
+        self.camera_id = str(camera_id)
+        self.config = config or MatchingConfig()
+        cfg = self.config
+        self._lidar = LidarBuffer(horizon_s=cfg.lidar_horizon_s, max_extrapolation_s=cfg.max_offset_s + 0.2)
+        self._tracker = Tracker2D(cfg.tracker)
+        self._ortho = OrthoViewSimilarity(num_views=cfg.body_pose_views)
+        self._filter = PoseFilter(cfg.accel_rot, cfg.accel_trans)
+        self._rng = np.random.default_rng(cfg.seed)
+        self._offset = 0.0
+        self._f_est: float | None = None       # estimated focal (when K is not reported)
+        self._f_calibrated = False
+        self._pairs: dict[int, int] = {}         # 2D track id -> LiDAR track id (committed)
+        self._hits: dict[tuple[int, int], float] = {}
+        self._window: deque[_Record] = deque(maxlen=max(cfg.window, cfg.calib_window))
+        self._search_Q: dict[tuple[int, int], list] = {}
+        self._search_frames = 0
+        self._init_centres: deque = deque(maxlen=cfg.window)
+        self._last_good_t: float | None = None
+        self._bad_frames = 0
+        self._tracked_frames = 0
+        self._next_calib = 0
+        self._status = "searching"
+        self._last_err = float("nan")
+        self._last_matched = 0
+        self._frames = 0
+        self._searches = 0
+        self._acquisitions = 0
+        self._last_t: float | None = None
+
+    # ------------------------------------------------------------------ public API
+    def add_lidar(self, frame: LidarPersons) -> None:
+        """Feed one LiDAR persons frame (LiDAR clock). Frames must come in time order."""
+        try:
+            self._lidar.push(frame.t, frame.track_ids, frame.joints, frame.confidence)
+        except Exception as exc:  # never let a bad frame break the matcher
+            log.warning("camera %s: LiDAR frame %s ignored (%s)", self.camera_id, getattr(frame, "seq", "?"), exc)
+
+    @property
+    def state(self) -> MatcherState:
+        return MatcherState(
+            camera_id=self.camera_id, status=self._status, clock_offset_s=float(self._offset),
+            focal_px=float(self._f_est) if self._f_est is not None else float("nan"),
+            reproj_err_px=float(self._last_err), matched=int(self._last_matched), frames=self._frames,
+            searches=self._searches, acquisitions=self._acquisitions, focal_estimated=self._f_calibrated,
+        )
+
+    @property
+    def clock_offset_s(self) -> float:
+        return float(self._offset)
+
+    def reset(self) -> None:
+        """Forget everything but the LiDAR buffer (e.g. the camera was restarted)."""
+        lidar = self._lidar
+        self.__init__(self.camera_id, self.config)
+        self._lidar = lidar
+
+    def process(self, frame: CameraKeypoints) -> CameraEstimate:
+        """Match one camera frame and estimate the camera pose. Never raises.
+
+        Returns a :class:`~freecap_core.frames.CameraEstimate`: matches (LiDAR track id, detection
+        index), their confidence and 2D track ids, the pose (None unless status is "ok" or
+        "tracking"), K as estimated, the clock offset, the median re-projection error (px) and
+        the inlier count. Bad input (no LiDAR yet, empty frame, NaN keypoints, too few points)
+        gives status "no_solution" / "searching" / "lost" and no pose.
+        """
+        self._frames += 1
+        try:
+            return self._process(frame)
+        except Exception as exc:  # the contract: a clear "no solution", never an exception escaping
+            log.exception("camera %s: frame %s failed: %s", self.camera_id, getattr(frame, "seq", "?"), exc)
+            self._status = "no_solution"
+            return self._estimate(frame, self._K_for(frame), status="no_solution")
+
+    # ------------------------------------------------------------------ plumbing
+    def _K_for(self, frame: CameraKeypoints) -> np.ndarray:
+        if frame.K is not None and not self._estimate_focal(frame):
+            return np.asarray(frame.K, float)
+        w, h = frame.image_size
+        if self._f_est is None:
+            self._f_est = float(math.hypot(w, h)) if frame.K is None else float(frame.K[0, 0])
+        cx, cy = (w / 2.0 - 0.5, h / 2.0 - 0.5) if frame.K is None else (frame.K[0, 2], frame.K[1, 2])
+        return np.array([[self._f_est, 0.0, cx], [0.0, self._f_est, cy], [0.0, 0.0, 1.0]])
+
+    def _estimate_focal(self, frame) -> bool:
+        ef = self.config.estimate_focal
+        return (frame.K is None) if ef is None else bool(ef)
+
+    def _estimate(self, frame, K, *, status, rows=None, cols=None, lids=None, tids=None, costs=None, pose=None,
+                  err=float("nan"), inliers=0) -> CameraEstimate:
+        if rows is None or len(rows) == 0:
+            matches = np.zeros((0, 2), np.int64)
+            conf = np.zeros(0)
+            ctids = np.zeros(0, np.int64)
+        else:
+            matches = np.stack([lids[rows], cols], axis=1).astype(np.int64)
+            gate = self.config.gate if self.config.method == "P&T&K" else self.config.search_gate
+            conf = np.clip(1.0 - np.asarray(costs, float) / gate, 0.0, 1.0) if costs is not None else np.ones(len(rows))
+            if self.config.method == "P&T&K" and tids is not None:
+                h = np.array([self._hits.get((int(lids[r]), int(tids[c])), 0.0) for r, c in zip(rows, cols)])
+                conf = conf * np.minimum(1.0, 0.5 + h / 10.0)
+            ctids = tids[cols].astype(np.int64) if tids is not None else np.full(len(rows), -1, np.int64)
+        R = t = None
+        if pose is not None:
+            R, t = pose
+        self._status = status
+        self._last_err = float(err)
+        self._last_matched = len(matches)
+        try:
+            return CameraEstimate(
+                camera_id=frame.camera_id, t=frame.t, t_lidar=frame.t + self._offset, seq=frame.seq, matches=matches,
+                match_confidence=conf, cam_track_ids=ctids, R_cam_from_world=R, t_cam_from_world=t, K=K,
+                image_size=frame.image_size, clock_offset_s=float(self._offset), reproj_err_px=float(err),
+                inliers=int(inliers), status=status)
+        except Exception:  # a non-finite pose slipped through: report it as no solution
+            return CameraEstimate(
+                camera_id=frame.camera_id, t=frame.t, t_lidar=frame.t + self._offset, seq=frame.seq,
+                matches=np.zeros((0, 2), np.int64), match_confidence=np.zeros(0), cam_track_ids=np.zeros(0, np.int64),
+                R_cam_from_world=None, t_cam_from_world=None, K=np.eye(3) if not np.all(np.isfinite(K)) else K,
+                image_size=frame.image_size, clock_offset_s=float(self._offset), status="no_solution")
+
+    def _lidar_at(self, t_cam: float, offset: float | None = None):
+        ids, J, C = self._lidar.at(t_cam + (self._offset if offset is None else offset))
+        X3, w3 = lidar_pcm_joints(J, C)
+        return ids, X3, w3
+
+    # ------------------------------------------------------------------ main step
+    def _process(self, frame: CameraKeypoints) -> CameraEstimate:
+        cfg = self.config
+        if self._last_t is not None and frame.t < self._last_t - 1.0:
+            self.reset()  # camera clock jumped back (restart / loop): start over
+        self._last_t = frame.t
+        K = self._K_for(frame)
+        kp, sc = frame.keypoints, frame.scores
+        if frame.track_ids is not None and cfg.use_frame_track_ids:
+            tids = np.asarray(frame.track_ids, np.int64)
+        else:
+            tids = self._tracker.update(kp, sc, frame.t)
+        x2, w2 = camera_pcm_keypoints(kp, sc)
+        w2 = np.where((tids >= 0)[:, None], w2, 0.0)
+        size = person_sizes(x2, w2)
+        if len(self._lidar) == 0:
+            return self._estimate(frame, K, status="no_solution")
+        lids, X3, w3 = self._lidar_at(frame.t)
+        rec = _Record(frame.t, tids, x2, w2, size)
+        self._window.append(rec)
+        m = cfg.method
+        if m == "P&T&K":
+            if self._filter.ready:
+                return self._track(frame, K, rec, lids, X3, w3)
+            return self._search(frame, K, rec, lids, X3, w3)
+        return self._per_frame(frame, K, rec, lids, X3, w3)
+
+    # ------------------------------------------------------------------ ablations (per frame)
+    def _per_frame(self, frame, K, rec, lids, X3, w3):
+        cfg = self.config
+        x2, w2, size, tids = rec.x2, rec.w2, rec.size, rec.tids
+        usable = (w2 > 0).sum(1) >= cfg.min_joints
+        if len(lids) == 0 or not usable.any():
+            return self._estimate(frame, K, status="no_solution")
+        m = cfg.method
+        if m in ("P", "P&T"):
+            sim = self._bp_sim(X3, w3, x2, w2, K, frame.image_size)
+            if m == "P&T":
+                rec.pairs = {"sim": sim, "lids": lids}
+                sim = self._window_sim(lids, tids, n=cfg.window)
+            cost = np.where(usable[None], 1.0 - sim, 1.0)
+            rows, cols, _ = assign(cost, 0.5)
+            pose, err, inl = self._pose_from_pairs(X3, w3, x2, w2, rows, cols, K)
+            return self._estimate(frame, K, status="ok" if pose else "no_solution", rows=rows, cols=cols, lids=lids,
+                                  tids=tids, costs=cost[rows, cols] * cfg.search_gate / 0.5, pose=pose, err=err,
+                                  inliers=inl)
+        if m == "KPs":
+            res = self._exhaustive(X3, w3, x2, w2, size, K)
+        else:
+            bp = None
+            if m == "P&K":
+                bp = np.where(usable[None], 1.0 - self._bp_sim(X3, w3, x2, w2, K, frame.image_size), 1.0)
+            only = [int(self._rng.integers(len(lids)))] if m == "KP" else None
+            res = self.opt_match(X3, w3, x2, w2, size, K, bp_cost=bp, gate=cfg.search_gate, only_lidar=only)
+        if res is None:
+            return self._estimate(frame, K, status="no_solution")
+        rows, cols, pose, total, costs = res
+        pose2, err, inl = self._pose_from_pairs(X3, w3, x2, w2, rows, cols, K, init=pose)
+        return self._estimate(frame, K, status="ok" if pose2 else "no_solution", rows=rows, cols=cols, lids=lids,
+                              tids=tids, costs=costs, pose=pose2, err=err, inliers=inl)
+
+    def _bp_sim(self, X3, w3, x2, w2, K, image_size):
+        return body_pose_similarity(X3, w3, x2, w2, estimator=self.config.body_pose, K=K, image_size=image_size,
+                                    ortho=self._ortho)
+
+    def _window_sim(self, lids, tids, n):
+        """Body-pose similarity (P, D) of the current LiDAR tracks and 2D tracks averaged over the last n records."""
+        acc = np.zeros((len(lids), len(tids)))
+        cnt = np.zeros((len(lids), len(tids)))
+        recs = list(self._window)[-n:]
+        for r in recs:
+            if not r.pairs or "sim" not in r.pairs:
+                continue
+            rl = r.pairs["lids"]
+            li = np.searchsorted(lids, rl)
+            lok = (li < len(lids)) & (lids[np.minimum(li, len(lids) - 1)] == rl) if len(lids) else np.zeros(len(rl), bool)
+            order = np.argsort(r.tids)
+            st = r.tids[order]
+            if len(st) == 0:
+                continue
+            ti = np.searchsorted(st, tids)
+            tok = (ti < len(st)) & (st[np.minimum(ti, len(st) - 1)] == tids) & (tids >= 0)
+            if not lok.any() or not tok.any():
+                continue
+            src_t = order[np.minimum(ti, len(st) - 1)]
+            sub = r.pairs["sim"][np.ix_(np.flatnonzero(lok), src_t[tok])]
+            acc[np.ix_(li[lok], np.flatnonzero(tok))] += sub
+            cnt[np.ix_(li[lok], np.flatnonzero(tok))] += 1
+        return np.where(cnt > 0, acc / np.maximum(cnt, 1), 0.0)
+
+    # ------------------------------------------------------------------ OptMatch (Alg. 2)
+    def opt_match(self, X3, w3, x2, w2, size, K, *, bp_cost=None, gate=None, extra=(), only_lidar=None):
+        """One frame's OptMatch -> (rows, cols, (R, t), total, per-pair costs) or None.
+
+        X3 (P, J, 3) m, w3 (P, J): LiDAR PCM joints at the frame's time; x2 (D, J, 2) px, w2 (D, J),
+        size (D,) px: camera people; K (3, 3); bp_cost (P, D) body-pose cost (1 - similarity) or
+        None. A proposal pose comes from SQPnP on every (LiDAR person, camera person) pair (only
+        LiDAR people ``only_lidar`` when given: the KP ablation) plus the poses in ``extra``; all
+        LiDAR people are projected under every proposal at once, each proposal is scored by a gated
+        Hungarian assignment on re-projection + lambda0 x body-pose cost, and the ``refine_top``
+        best are refined ``n_iter`` times (pose from all their matched pairs, re-assign).
+        """
+        cfg = self.config
+        gate = cfg.search_gate if gate is None else gate
+        P, D = len(X3), len(x2)
+        if P == 0 or D == 0:
+            return None
+        self._searches += 1
+        common = (w3[:, None, :] > 0) & (w2[None] > 0)                # (P, D, J)
+        ok_pairs = np.argwhere(common.sum(-1) >= cfg.min_joints)
+        if only_lidar is not None:
+            ok_pairs = ok_pairs[np.isin(ok_pairs[:, 0], only_lidar)]
+        Rs, ts = [], []
+        for i, j in ok_pairs:
+            mk = common[i, j]
+            pose = solve_sqpnp(X3[i][mk], x2[j][mk], K)
+            if pose is not None:
+                Rs.append(pose[0])
+                ts.append(pose[1])
+        for R, t in extra:
+            Rs.append(np.asarray(R, float))
+            ts.append(np.asarray(t, float))
+        if not Rs:
+            return None
+        Rs, ts = np.stack(Rs), np.stack(ts)
+        bp = 0.0 if bp_cost is None else cfg.lambda0 * bp_cost
+
+        def score(R, t):
+            proj = project_points_batch(X3.reshape(-1, 3), R, t, K).reshape(len(R), P, NUM_PCM, 2)
+            return reprojection_costs(proj, w3, x2, w2, size, cfg.min_joints) + bp
+
+        costs = score(Rs, ts)
+        results = [assign(c, gate) for c in costs]
+        totals = np.array([r[2] for r in results])
+        order = np.argsort(totals, kind="stable")[: cfg.refine_top]
+        best = None
+        for n in order:
+            rows, cols, total = results[n]
+            R, t = Rs[n], ts[n]
+            cand = (rows, cols, (R, t), total, costs[n][rows, cols])
+            if best is None or total < best[3]:
+                best = cand
+            for _ in range(cfg.n_iter):
+                if len(rows) == 0:
+                    break
+                pose = self._fit_pairs(X3, w3, x2, w2, size, rows, cols, K, (R, t))
+                if pose is None:
+                    break
+                R, t = pose
+                c = score(R[None], t[None])[0]
+                rows, cols, total = assign(c, gate)
+                if total < best[3] - 1e-12:
+                    best = (rows, cols, (R, t), total, c[rows, cols])
+        return best
+
+    def _fit_pairs(self, X3, w3, x2, w2, size, rows, cols, K, init):
+        """LM from ``init`` on matched pairs' joints with a trimmed inlier set -> (R, t) or None."""
+        X, x = _gather(X3, w3, x2, w2, rows, cols)
+        if len(X) < MIN_POINTS:
+            return None
+        pose = refine_lm(X, x, K, *init, iterations=10)
+        if pose is None:
+            return None
+        m = (w3[rows] > 0) & (w2[cols] > 0)
+        sz = np.broadcast_to(size[cols][:, None], m.shape)[m]
+        err = np.linalg.norm(_project(X, *pose, K) - x, axis=-1) / sz
+        inl = err < self.config.inlier_frac
+        if inl.sum() >= MIN_POINTS and not inl.all():
+            pose2 = refine_lm(X[inl], x[inl], K, *pose, iterations=10)
+            pose = pose2 if pose2 is not None else pose
+        return pose
+
+    def _exhaustive(self, X3, w3, x2, w2, size, K, limit=20000):
+        """KPs ablation: every injective assignment of camera people to LiDAR people, PnP on all of them."""
+        cfg = self.config
+        P = len(X3)
+        usable = np.flatnonzero((w2 > 0).sum(1) >= cfg.min_joints)
+        if P == 0 or len(usable) == 0:
+            return None
+        n = min(P, len(usable))
+        best = None
+        self._searches += 1
+        for count, perm in enumerate(itertools.permutations(range(P), n)):
+            if count >= limit:
+                break
+            rows = np.array(perm, np.int64)
+            cols = usable[:n]
+            X, x = _gather(X3, w3, x2, w2, rows, cols)
+            pose = solve_sqpnp(X, x, K)
+            if pose is None:
+                continue
+            proj = project_points_batch(X3.reshape(-1, 3), pose[0][None], pose[1][None], K).reshape(1, P, NUM_PCM, 2)
+            c = reprojection_costs(proj, w3, x2, w2, size, cfg.min_joints)[0]
+            r, k, total = assign(c, cfg.search_gate)
+            if best is None or total < best[3]:
+                best = (r, k, pose, total, c[r, k])
+        return best
+
+    def _pose_from_pairs(self, X3, w3, x2, w2, rows, cols, K, init=None):
+        """Robust pose (RANSAC + LM on inliers) from all matched pairs -> ((R, t) | None, median err px, inliers)."""
+        X, x = _gather(X3, w3, x2, w2, rows, cols)
+        if len(X) < MIN_POINTS:
+            return None, float("nan"), 0
+        thr = self._px_threshold(x2, w2, cols)
+        res = solve_pnp_robust(X, x, K, init=init, threshold_px=thr, rng_seed=self.config.seed)
+        if not res.ok and init is not None:
+            res = solve_pnp_robust(X, x, K, threshold_px=thr, rng_seed=self.config.seed)
+        if not res.ok:
+            return None, float("nan"), 0
+        return (res.R_cam_from_world, res.t_cam_from_world), res.median_err_px, res.num_inliers
+
+    def _px_threshold(self, x2, w2, cols):
+        if len(cols) == 0:
+            return 8.0
+        return float(max(4.0, self.config.inlier_frac * np.median(person_sizes(x2[cols], w2[cols]))))
+
+    # ------------------------------------------------------------------ full method: searching (Alg. 1)
+    def _search(self, frame, K, rec, lids, X3, w3):
+        cfg = self.config
+        x2, w2, size, tids = rec.x2, rec.w2, rec.size, rec.tids
+        usable = (w2 > 0).sum(1) >= cfg.min_joints
+        if len(lids) == 0 or not usable.any():
+            return self._estimate(frame, K, status="searching")
+        sim = self._bp_sim(X3, w3, x2, w2, K, frame.image_size)
+        rec.pairs = {"sim": sim, "lids": lids}
+        # --- C_init, M_init from body pose averaged over the window; the variance check
+        avg = self._window_sim(lids, tids, n=cfg.window)
+        bp_cost = np.where(usable[None], 1.0 - avg, 1.0)
+        r0, c0, _ = assign(bp_cost, 0.5)
+        pose0, _, _ = self._pose_from_pairs(X3, w3, x2, w2, r0, c0, K)
+        if pose0 is not None:
+            self._init_centres.append(-pose0[0].T @ pose0[1])
+        extra = [pose0] if pose0 is not None else []
+        if pose0 is not None and len(self._init_centres) >= cfg.min_acquire_frames:
+            C = np.array(self._init_centres)[-cfg.min_acquire_frames:]
+            v = float(((C - C.mean(0)) ** 2).sum(1).mean())
+            if v < cfg.delta_m2:
+                # C_init is consistent over the window: accept it (verified by projection on commit)
+                return self._commit(frame, K, rec, lids, X3, w3, pose0)
+        # --- OptMatch on this frame, accumulated into Q per (LiDAR track, 2D track)
+        res = self.opt_match(X3, w3, x2, w2, size, K, bp_cost=bp_cost, gate=cfg.search_gate, extra=extra)
+        if res is None:
+            return self._estimate(frame, K, status="searching")
+        rows, cols, pose, total, costs = res
+        self._search_frames += 1
+        present = set()
+        for r, c, cst in zip(rows, cols, costs):
+            key = (int(lids[r]), int(tids[c]))
+            q = self._search_Q.setdefault(key, [0.0, 0])
+            q[0] += cfg.search_gate - float(cst)
+            q[1] += 1
+            present.add(key)
+        rec.pairs["opt"] = {int(tids[c]): int(lids[r]) for r, c in zip(rows, cols)}
+        if self._search_frames < cfg.min_acquire_frames:
+            return self._estimate(frame, K, status="searching")
+        # Hungarian on the accumulated Q of the tracks present now
+        Q = np.zeros((len(lids), len(tids)))
+        H = np.zeros((len(lids), len(tids)))
+        for a, lid in enumerate(lids):
+            for b, tid in enumerate(tids):
+                q = self._search_Q.get((int(lid), int(tid)))
+                if q is not None:
+                    Q[a, b], H[a, b] = q
+        if not Q.any():
+            return self._estimate(frame, K, status="searching")
+        seen = np.array([self._frames_seen(int(t)) for t in tids], float)
+        ratio = H / np.maximum(seen[None], 1.0)
+        r, c = linear_sum_assignment(-Q)
+        keep = (Q[r, c] > 0) & (ratio[r, c] >= cfg.min_hit_ratio) & (H[r, c] >= min(cfg.min_acquire_frames, 3))
+        r, c = r[keep], c[keep]
+        if len(r) == 0:
+            self._trim_search()
+            return self._estimate(frame, K, status="searching")
+        pose1, _, _ = self._pose_from_pairs(X3, w3, x2, w2, r, c, K, init=pose)
+        if pose1 is None:
+            return self._estimate(frame, K, status="searching")
+        for a, b in zip(r, c):
+            self._pairs[int(tids[b])] = int(lids[a])
+        return self._commit(frame, K, rec, lids, X3, w3, pose1)
+
+    def _frames_seen(self, tid: int) -> int:
+        n = 0
+        for r in list(self._window)[-self._search_frames:] if self._search_frames else []:
+            if r.pairs is not None and "opt" in r.pairs and np.any(r.tids == tid):
+                n += 1
+        return n
+
+    def _trim_search(self):
+        """Keep Q to the evidence of the last ``window`` search frames (decay)."""
+        if self._search_frames > self.config.window:
+            for q in self._search_Q.values():
+                q[0] *= 0.8
+                q[1] *= 0.8
+
+    def _commit(self, frame, K, rec, lids, X3, w3, pose):
+        """Acquisition: calibrate offset / focal over the window, start the pose filter, emit this frame."""
+        cfg = self.config
+        self._acquisitions += 1
+        rows, cols, _ = self._assign_tracked(X3, w3, rec, K, pose, cfg.search_gate)
+        for a, b in zip(rows, cols):
+            self._pairs[int(rec.tids[b])] = int(lids[a])
+            self._hits[(int(lids[a]), int(rec.tids[b]))] = max(3.0, self._hits.get((int(lids[a]), int(rec.tids[b])), 0))
+        rec.pose = pose
+        rec.pairs = {**(rec.pairs or {}), "match": {int(rec.tids[b]): int(lids[a]) for a, b in zip(rows, cols)}}
+        # store per-frame matches in the window from the evidence, for calibration
+        for r in self._window:
+            if r is rec or r.pairs is None:
+                continue
+            opt = r.pairs.get("opt") or {}
+            r.pairs["match"] = {t: lid for t, lid in opt.items() if self._pairs.get(t) == lid}
+        if self._calibrate(frame, K, coarse=True):
+            K = self._K_for(frame)
+            lids, X3, w3 = self._lidar_at(frame.t)
+        self._search_Q.clear()
+        self._search_frames = 0
+        self._init_centres.clear()
+        self._filter.reset()
+        self._tracked_frames = 0
+        self._next_calib = 30
+        res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True)
+        if res is None:
+            self._filter.reset()
+            return self._estimate(frame, K, status="searching")
+        rows, cols, costs, pose, err, inl = res
+        self._last_good_t = frame.t
+        return self._estimate(frame, K, status="ok", rows=rows, cols=cols, lids=lids, tids=rec.tids, costs=costs,
+                              pose=pose, err=err, inliers=inl)
+
+    # ------------------------------------------------------------------ full method: tracking
+    def _assign_tracked(self, X3, w3, rec, K, pose, gate, lids=None):
+        R, t = pose
+        proj = project_points_batch(X3.reshape(-1, 3), R[None], t[None], K).reshape(1, len(X3), NUM_PCM, 2)
+        cost = reprojection_costs(proj, w3, rec.x2, rec.w2, rec.size, self.config.min_joints)[0]
+        if lids is not None and self._pairs:
+            # hysteresis: a committed (LiDAR track, 2D track) pair is cheaper to keep
+            for b, tid in enumerate(rec.tids):
+                lid = self._pairs.get(int(tid))
+                if lid is not None:
+                    a = np.searchsorted(lids, lid)
+                    if a < len(lids) and lids[a] == lid:
+                        cost[a, b] *= 0.7
+        rows, cols, _ = assign(cost, gate)
+        return rows, cols, cost[rows, cols]
+
+    def _refine(self, frame, K, rec, lids, X3, w3, pose, gate, init_filter=False):
+        """Assign under ``pose``, refine the pose on all inlier joints, update the filter.
+
+        -> (rows, cols, costs, pose, median err px, inliers) or None when nothing fits."""
+        cfg = self.config
+        rows, cols, costs = self._assign_tracked(X3, w3, rec, K, pose, gate, lids)
+        if len(rows) == 0:
+            return None
+        X, x = _gather(X3, w3, rec.x2, rec.w2, rows, cols)
+        if len(X) < MIN_POINTS:
+            return None
+        new = refine_lm(X, x, K, *pose, iterations=8)
+        if new is None:
+            return None
+        m = (w3[rows] > 0) & (rec.w2[cols] > 0)
+        sz = np.broadcast_to(rec.size[cols][:, None], m.shape)[m]
+        e = np.linalg.norm(_project(X, *new, K) - x, axis=-1)
+        inl = e / sz < cfg.inlier_frac
+        if inl.sum() < MIN_POINTS:
+            return None
+        if not inl.all():
+            again = refine_lm(X[inl], x[inl], K, *new, iterations=8)
+            if again is not None:
+                new = again
+                e = np.linalg.norm(_project(X, *new, K) - x, axis=-1)
+        Xi = X[inl]
+        ei = e[inl]
+        sigma2 = max(float(np.mean(ei ** 2)) / 2.0, 0.25)
+        J = pose_jacobian(Xi, *new, K)
+        try:
+            S = sigma2 * np.linalg.inv(J.T @ J + 1e-9 * np.eye(6))
+        except np.linalg.LinAlgError:
+            return None
+        z = np.concatenate([rvec_of(new[0]), new[1]])
+        if init_filter or not self._filter.ready:
+            self._filter.init(frame.t, z, S)
+            zf = z
+        else:
+            pred = self._filter.predict(frame.t)[0][:6]
+            z[:3] = _same_branch(z[:3], pred[:3])
+            zf = self._filter.update(frame.t, z, S)
+        pose_f = (rodrigues(zf[:3]), zf[3:].copy())
+        err = float(np.median(ei))
+        rec.pose = pose_f
+        rec.pairs = {**(rec.pairs or {}), "match": {int(rec.tids[b]): int(lids[a]) for a, b in zip(rows, cols)}}
+        return rows, cols, costs, pose_f, err, int(inl.sum())
+
+    def _track(self, frame, K, rec, lids, X3, w3):
+        cfg = self.config
+        xp = self._filter.predict(frame.t)[0]
+        pred = (rodrigues(xp[:3]), xp[3:6].copy())
+        usable = (rec.w2 > 0).sum(1) >= cfg.min_joints
+        res = None
+        if len(lids) and usable.any():
+            res = self._refine(frame, K, rec, lids, X3, w3, pred, cfg.gate)
+        good = res is not None and len(res[0]) >= max(1, int(0.5 * self._expected(rec, lids, X3, w3, K, pred)))
+        if res is not None and good:
+            self._bad_frames = 0
+        elif usable.any() and len(lids):
+            self._bad_frames += 1
+        if self._bad_frames >= cfg.degrade_frames and len(lids) and usable.any():
+            # the tracked solution degraded: full proposal search, the prediction as one proposal
+            self._bad_frames = 0
+            sim = self._bp_sim(X3, w3, rec.x2, rec.w2, K, frame.image_size)
+            bp = np.where(usable[None], 1.0 - sim, 1.0)
+            om = self.opt_match(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=cfg.gate, extra=[pred])
+            if om is not None and len(om[0]):
+                rows, cols, pose, total, costs = om
+                pose1, _, _ = self._pose_from_pairs(X3, w3, rec.x2, rec.w2, rows, cols, K, init=pose)
+                if pose1 is not None:
+                    for a, b in zip(rows, cols):
+                        self._pairs[int(rec.tids[b])] = int(lids[a])
+                    res2 = self._refine(frame, K, rec, lids, X3, w3, pose1, cfg.gate, init_filter=True)
+                    if res2 is not None and (res is None or len(res2[0]) >= len(res[0])):
+                        res = res2
+        if res is None:
+            if self._last_good_t is None or frame.t - self._last_good_t > cfg.lost_after_s:
+                self._lose()
+                return self._estimate(frame, K, status="lost")
+            # coasting on the prediction: people briefly out of view or undetected
+            return self._estimate(frame, K, status="tracking", pose=pred)
+        rows, cols, costs, pose, err, inl = res
+        self._last_good_t = frame.t
+        self._tracked_frames += 1
+        for a, b in zip(rows, cols):
+            key = (int(lids[a]), int(rec.tids[b]))
+            self._hits[key] = min(self._hits.get(key, 0.0) + 1.0, 30.0)
+            self._pairs[int(rec.tids[b])] = int(lids[a])
+        if len(self._hits) > 4096:
+            self._hits = dict(sorted(self._hits.items(), key=lambda kv: -kv[1])[:1024])
+        if self._tracked_frames >= self._next_calib:
+            self._next_calib = self._tracked_frames * 3 if self._tracked_frames < 300 else self._tracked_frames + 900
+            if self._calibrate(frame, K, coarse=False):
+                K = self._K_for(frame)
+                lids, X3, w3 = self._lidar_at(frame.t)
+                res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True) or res
+                rows, cols, costs, pose, err, inl = res
+        return self._estimate(frame, K, status="ok", rows=rows, cols=cols, lids=lids, tids=rec.tids, costs=costs,
+                              pose=pose, err=err, inliers=inl)
+
+    def _expected(self, rec, lids, X3, w3, K, pose) -> int:
+        """How many usable camera people could be matched: min(usable detections, LiDAR people in view)."""
+        R, t = pose
+        c = X3[:, -3] @ R.T + t  # mid-hip in the camera
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K[0, 0] * c[:, 0] / c[:, 2] + K[0, 2]
+            v = K[1, 1] * c[:, 1] / c[:, 2] + K[1, 2]
+        w, h = 2 * K[0, 2], 2 * K[1, 2]
+        inview = int(np.sum((c[:, 2] > 0.5) & (u > 0) & (u < w) & (v > 0) & (v < h)))
+        usable = int(((rec.w2 > 0).sum(1) >= self.config.min_joints).sum())
+        return min(inview, usable)
+
+    def _lose(self):
+        self._filter.reset()
+        self._pairs.clear()
+        self._search_Q.clear()
+        self._search_frames = 0
+        self._init_centres.clear()
+        self._bad_frames = 0
+        self._last_good_t = None
+
+    # ------------------------------------------------------------------ clock offset and focal length
+    def _calib_records(self):
+        recs = [r for r in self._window if r.pairs and r.pairs.get("match")]
+        n = self.config.calib_frames
+        if len(recs) > n:
+            idx = np.linspace(0, len(recs) - 1, n).round().astype(int)
+            recs = [recs[i] for i in idx]
+        return recs
+
+    def _calib_cost(self, recs, offset, f, Kc):
+        """Pooled re-projection objective over records: per-record pose by LM, mean of squared errors (px^2)."""
+        K = Kc.copy()
+        K[0, 0] = K[1, 1] = f
+        tot, n = 0.0, 0
+        for r in recs:
+            ids, J, C = self._lidar.at(r.t + offset)
+            if len(ids) == 0:
+                continue
+            X3, w3 = lidar_pcm_joints(J, C)
+            rows, cols = [], []
+            for c_i, tid in enumerate(r.tids):
+                lid = r.pairs["match"].get(int(tid))
+                if lid is None:
+                    continue
+                a = np.searchsorted(ids, lid)
+                if a < len(ids) and ids[a] == lid:
+                    rows.append(a)
+                    cols.append(c_i)
+            if not rows:
+                continue
+            X, x = _gather(X3, w3, r.x2, r.w2, np.array(rows), np.array(cols))
+            if len(X) < MIN_POINTS:
+                continue
+            init = r.pose
+            pose = refine_lm(X, x, K, *init, iterations=10) if init is not None else None
+            if pose is None:
+                pose = solve_sqpnp(X, x, K)
+                pose = refine_lm(X, x, K, *pose) if pose is not None else None
+            if pose is None:
+                continue
+            e2 = ((_project(X, *pose, K) - x) ** 2).sum(-1)
+            e2 = np.minimum(e2, np.quantile(e2, 0.8) * 4.0 + 1e-9)  # trim outlier joints
+            tot += float(e2.sum())
+            n += len(e2)
+        return tot / n if n else float("inf")
+
+    def _calibrate(self, frame, K, coarse: bool) -> bool:
+        """Estimate the clock offset and (without K) the focal length over the window. -> changed?"""
+        cfg = self.config
+        recs = self._calib_records()
+        if len(recs) < 3:
+            return False
+        est_f = self._estimate_focal(frame)
+        est_o = cfg.estimate_offset and cfg.max_offset_s > 0
+        if not (est_f or est_o):
+            return False
+        f = float(K[0, 0])
+        off = self._offset
+        f0 = float(math.hypot(*frame.image_size))
+        for it in range(2 if coarse else 1):
+            if est_f:
+                if coarse and it == 0:
+                    lo, hi = math.log(f0 * cfg.focal_range[0]), math.log(f0 * cfg.focal_range[1])
+                    grid = np.linspace(lo, hi, 13)
+                    vals = [self._calib_cost(recs, off, math.exp(g), K) for g in grid]
+                    k = int(np.argmin(vals))
+                    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+                else:
+                    lo, hi = math.log(f) - 0.1, math.log(f) + 0.1
+                r = minimize_scalar(lambda g, off=off: self._calib_cost(recs, off, math.exp(g), K), bounds=(lo, hi),
+                                    method="bounded", options={"xatol": 2e-3})
+                if np.isfinite(r.fun):
+                    f = float(math.exp(r.x))
+            if est_o:
+                if coarse:
+                    lo, hi, cs = -cfg.max_offset_s, cfg.max_offset_s, 0.03
+                else:
+                    lo, hi, cs = off - 0.05, off + 0.05, 0.025
+                lo, hi = max(lo, -cfg.max_offset_s), min(hi, cfg.max_offset_s)
+                o, val = search_offset(lambda o, f=f: self._calib_cost(recs, o, f, K), lo, hi, coarse_step=cs,
+                                       fine_step=0.004)
+                if np.isfinite(val):
+                    off = o
+        changed = abs(off - self._offset) > 1e-9 or (est_f and abs(f - K[0, 0]) > 1e-6)
+        self._offset = float(off)
+        if est_f:
+            self._f_est = float(f)
+            self._f_calibrated = True
+        return changed
+
+
+def _project(X, R, t, K):
+    pc = X @ R.T + t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(pc[:, 2] > 1e-3, pc[:, 2], np.nan)
+        return np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]], axis=-1)
+
+
+def _same_branch(r, ref):
+    """The rotation vector equivalent to ``r`` closest to ``ref`` (rvec charts wrap at pi)."""
+    th = float(np.linalg.norm(r))
+    if th < 1e-9:
+        return r
+    axis = r / th
+    best = r
+    for k in (-1, 1):
+        cand = axis * (th + 2 * np.pi * k)
+        if np.linalg.norm(cand - ref) < np.linalg.norm(best - ref):
+            best = cand
+    return best
+
+
+__all__ = ["CameraMatcher", "MatchingConfig", "MatcherState", "METHODS", "PoseFilter", "assign",
+           "reprojection_costs", "person_sizes"]

@@ -1,0 +1,208 @@
+"""Robust Perspective-n-Point helpers for body keypoints (world -> camera, OpenCV conventions).
+
+Every function takes world points ``X`` (N, 3) metres and image points ``x`` (N, 2) pixels
+with intrinsics ``K`` (3, 3) pixels (no distortion) and returns poses as
+``R_cam_from_world`` (3, 3), ``t_cam_from_world`` (3,) metres (see docs/conventions.md).
+None of them raises on degenerate input: too few points, NaN, a failed OpenCV call or a
+solution with points behind the camera all give ``None`` / ``ok=False``.
+
+Measured behaviour on this machine (/work/shared/notes/pnp.md): SQPnP is the cheap, reliable
+proposal solver on clean joints (~45 us for 12 points); with outlier joints use
+:func:`solve_pnp_robust` (RANSAC on SQPnP proposals, then Levenberg-Marquardt on inliers).
+
+>>> import numpy as np
+>>> rng = np.random.default_rng(0)
+>>> X = rng.uniform(-1, 1, (20, 3)) + [0, 0, 8]
+>>> K = np.array([[1000.0, 0, 640], [0, 1000, 360], [0, 0, 1]])
+>>> x = project(X, np.eye(3), np.zeros(3), K)
+>>> res = solve_pnp_robust(X, x, K)
+>>> bool(res.ok), round(float(np.abs(res.t_cam_from_world).max()), 6)
+(True, 0.0)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+#: SQPnP/EPnP need at least this many correspondences to give a meaningful pose.
+MIN_POINTS = 6
+
+
+@dataclass(frozen=True)
+class PnPResult:
+    """A camera pose from PnP with its quality.
+
+    ok: a pose was found. R_cam_from_world (3, 3); t_cam_from_world (3,) metres; inliers (N,)
+    bool over the input points; err_px (N,) re-projection error of every input point (NaN
+    where not finite); median_err_px over the inliers; reason: why not ok (empty when ok).
+    """
+
+    ok: bool
+    R_cam_from_world: np.ndarray | None = None
+    t_cam_from_world: np.ndarray | None = None
+    inliers: np.ndarray | None = None
+    err_px: np.ndarray | None = None
+    median_err_px: float = float("nan")
+    reason: str = ""
+
+    @property
+    def num_inliers(self) -> int:
+        return 0 if self.inliers is None else int(self.inliers.sum())
+
+
+def _fail(reason: str) -> PnPResult:
+    return PnPResult(ok=False, reason=reason)
+
+
+def _clean(X, x):
+    X = np.ascontiguousarray(X, dtype=np.float64).reshape(-1, 3)
+    x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 2)
+    good = np.isfinite(X).all(1) & np.isfinite(x).all(1)
+    return X, x, good
+
+
+def rodrigues(rvec: np.ndarray) -> np.ndarray:
+    """OpenCV rvec (3,) -> rotation matrix (3, 3)."""
+    return cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3, 1))[0]
+
+
+def rvec_of(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) -> OpenCV rvec (3,)."""
+    return cv2.Rodrigues(np.ascontiguousarray(R, np.float64))[0].ravel()
+
+
+def project(X: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """World points (..., 3) metres -> pixels (..., 2) under one pose; NaN behind the camera."""
+    pc = np.asarray(X, float) @ np.asarray(R, float).T + np.asarray(t, float)
+    z = pc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / np.where(z > 1e-3, z, np.nan)
+    u = K[0, 0] * pc[..., 0] * inv + K[0, 2]
+    v = K[1, 1] * pc[..., 1] * inv + K[1, 2]
+    return np.stack([u, v], axis=-1)
+
+
+def reprojection_errors(X, x, K, R, t) -> np.ndarray:
+    """Per-point re-projection error (N,) pixels of world points X (N, 3) against pixels x (N, 2)."""
+    return np.linalg.norm(project(X, R, t, K) - np.asarray(x, float), axis=-1)
+
+
+def solve_sqpnp(X: np.ndarray, x: np.ndarray, K: np.ndarray):
+    """SQPnP on clean correspondences -> (R (3, 3), t (3,)) or None (too few points, failure,
+    or the scene's centroid behind the camera). The cheap proposal solver."""
+    X, x, good = _clean(X, x)
+    if good.sum() < MIN_POINTS:
+        return None
+    if not good.all():
+        X, x = np.ascontiguousarray(X[good]), np.ascontiguousarray(x[good])
+    try:
+        ok, rvec, tvec = cv2.solvePnP(X, x, K, None, flags=cv2.SOLVEPNP_SQPNP)
+    except cv2.error:
+        return None
+    if not ok or not np.all(np.isfinite(rvec)) or not np.all(np.isfinite(tvec)):
+        return None
+    R = rodrigues(rvec)
+    t = tvec.ravel()
+    if (X.mean(0) @ R[2] + t[2]) <= 0.0:
+        return None
+    return R, t
+
+
+def refine_lm(X, x, K, R, t, *, iterations: int = 20):
+    """Levenberg-Marquardt refinement of (R, t) on the given correspondences -> (R, t) or None."""
+    X, x, good = _clean(X, x)
+    if good.sum() < MIN_POINTS:
+        return None
+    if not good.all():
+        X, x = np.ascontiguousarray(X[good]), np.ascontiguousarray(x[good])
+    rvec = rvec_of(R).reshape(3, 1)
+    tvec = np.asarray(t, np.float64).reshape(3, 1).copy()
+    try:
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, iterations, 1e-10)
+        rvec, tvec = cv2.solvePnPRefineLM(X, x, K, None, rvec, tvec, criteria=crit)
+    except cv2.error:
+        return None
+    if not np.all(np.isfinite(rvec)) or not np.all(np.isfinite(tvec)):
+        return None
+    return rodrigues(rvec), tvec.ravel()
+
+
+def solve_pnp_robust(
+    X: np.ndarray,
+    x: np.ndarray,
+    K: np.ndarray,
+    *,
+    init: tuple[np.ndarray, np.ndarray] | None = None,
+    threshold_px: float = 8.0,
+    iterations: int = 100,
+    rng_seed: int = 0,
+) -> PnPResult:
+    """Robust pose of world points X (N, 3) m seen at pixels x (N, 2): RANSAC then LM on inliers.
+
+    With ``init`` (R, t), the RANSAC stage is replaced by LM from that pose followed by an
+    inlier selection at ``threshold_px`` (the steady-state path of a tracked camera). Without
+    it, ``cv2.solvePnPRansac`` with the SQPnP kernel runs first. The inlier set is re-selected
+    after refinement, and LM runs once more on it. Never raises: degenerate input gives
+    ``ok=False`` with a reason such as ``"4 points, PnP needs 6"``.
+    """
+    X, x, good = _clean(X, x)
+    n = int(good.sum())
+    if n < MIN_POINTS:
+        return _fail(f"{n} points, PnP needs {MIN_POINTS}")
+    idx = np.flatnonzero(good)
+    Xg, xg = np.ascontiguousarray(X[idx]), np.ascontiguousarray(x[idx])
+    K = np.ascontiguousarray(K, np.float64)
+    if init is not None:
+        pose = refine_lm(Xg, xg, K, init[0], init[1])
+        if pose is None:
+            return _fail("LM refinement from the initial pose failed")
+    else:
+        try:
+            cv2.setRNGSeed(int(rng_seed))
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(
+                Xg, xg, K, None, iterationsCount=int(iterations), reprojectionError=float(threshold_px),
+                confidence=0.999, flags=cv2.SOLVEPNP_SQPNP)
+        except cv2.error:
+            ok = False
+        if not ok or inl is None or len(inl) < MIN_POINTS:
+            pose = solve_sqpnp(Xg, xg, K)
+            if pose is None:
+                return _fail("RANSAC found no consistent pose")
+        else:
+            inl = inl.ravel()
+            pose = refine_lm(Xg[inl], xg[inl], K, rodrigues(rvec), tvec.ravel())
+            if pose is None:
+                return _fail("LM refinement after RANSAC failed")
+    R, t = pose
+    for _ in range(2):
+        err = reprojection_errors(Xg, xg, K, R, t)
+        inl = np.isfinite(err) & (err < threshold_px)
+        if inl.sum() < MIN_POINTS:
+            return _fail(f"{int(inl.sum())} inliers below {threshold_px:g} px, PnP needs {MIN_POINTS}")
+        pose = refine_lm(Xg[inl], xg[inl], K, R, t)
+        if pose is None:
+            return _fail("LM refinement on inliers failed")
+        R, t = pose
+    err_all = np.full(len(X), np.nan)
+    err_all[idx] = reprojection_errors(Xg, xg, K, R, t)
+    inliers = np.zeros(len(X), bool)
+    inliers[idx] = np.isfinite(err_all[idx]) & (err_all[idx] < threshold_px)
+    if inliers.sum() < MIN_POINTS:
+        return _fail(f"{int(inliers.sum())} inliers after refinement, PnP needs {MIN_POINTS}")
+    return PnPResult(True, R, t, inliers, err_all, float(np.median(err_all[inliers])))
+
+
+def pose_jacobian(X: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Jacobian (2N, 6) of the projections of X (N, 3) with respect to (rvec, tvec)."""
+    X = np.ascontiguousarray(X, np.float64).reshape(-1, 3)
+    _, J = cv2.projectPoints(X, rvec_of(R), np.asarray(t, np.float64), K, None)
+    return J[:, :6]
+
+
+__all__ = [
+    "MIN_POINTS", "PnPResult", "project", "reprojection_errors", "solve_sqpnp", "refine_lm", "solve_pnp_robust",
+    "pose_jacobian", "rodrigues", "rvec_of",
+]

@@ -1,0 +1,179 @@
+"""LiDAR keypoints at any instant, and clock-offset search.
+
+LiDAR and cameras are not synchronised and run at different rates. :class:`LidarBuffer` keeps
+a bounded history of LiDAR persons frames (LiDAR clock, seconds) and returns every track's
+joints at an arbitrary time: linear interpolation between the two bracketing frames, or
+constant-velocity extrapolation past the newest frame (bounded by ``max_extrapolation_s``),
+per track id. :func:`search_offset` is the 1-D coarse-to-fine search used to estimate a
+camera's clock offset (``t_lidar = t_camera + offset``) from any objective.
+
+>>> import numpy as np
+>>> buf = LidarBuffer(horizon_s=2.0)
+>>> j = np.zeros((1, 24, 3))
+>>> buf.push(0.0, np.array([7]), j, np.ones((1, 24)))
+>>> buf.push(0.1, np.array([7]), j + 1.0, np.ones((1, 24)))
+>>> ids, joints, conf = buf.at(0.05)
+>>> ids.tolist(), round(float(joints[0, 0, 0]), 3)
+([7], 0.5)
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .skeleton import NUM_JOINTS
+
+
+@dataclass(frozen=True)
+class _LidarFrame:
+    t: float
+    ids: np.ndarray      # (P,) int64, sorted
+    joints: np.ndarray   # (P, 24, 3) metres, world
+    conf: np.ndarray     # (P, 24)
+
+
+class LidarBuffer:
+    """Bounded, time-ordered history of LiDAR persons frames with per-track interpolation.
+
+    horizon_s: how much history to keep (seconds of LiDAR clock); max_extrapolation_s: how far
+    past the newest (or before the oldest) frame :meth:`at` still answers, using the velocity
+    of the last two frames of each track; max_gap_s: two bracketing frames further apart than
+    this are not interpolated (the nearer one is used instead).
+    """
+
+    def __init__(self, horizon_s: float = 3.0, max_extrapolation_s: float = 0.35, max_gap_s: float = 0.5):
+        self.horizon_s = float(horizon_s)
+        self.max_extrapolation_s = float(max_extrapolation_s)
+        self.max_gap_s = float(max_gap_s)
+        self._frames: deque[_LidarFrame] = deque()
+        self._times = np.zeros(0)
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    @property
+    def t_range(self) -> tuple[float, float] | None:
+        """(oldest, newest) LiDAR time held, or None when empty."""
+        if not self._frames:
+            return None
+        return self._frames[0].t, self._frames[-1].t
+
+    def push(self, t: float, track_ids, joints, confidence) -> None:
+        """Add one frame: track_ids (P,), joints (P, 24, 3) metres, confidence (P, 24).
+
+        Frames older than the newest are ignored (time order is required); non-finite joints get
+        confidence 0. Never raises on a well-formed :class:`~freecap_core.frames.LidarPersons`.
+        """
+        t = float(t)
+        if self._frames and t <= self._frames[-1].t:
+            return
+        ids = np.asarray(track_ids, np.int64).reshape(-1)
+        order = np.argsort(ids, kind="stable")
+        J = np.asarray(joints, float).reshape(len(ids), NUM_JOINTS, 3)[order]
+        C = np.asarray(confidence, float).reshape(len(ids), NUM_JOINTS)[order].copy()
+        bad = ~np.isfinite(J).all(-1)
+        if bad.any():
+            C[bad] = 0.0
+            J = np.where(bad[..., None], 0.0, J)
+        self._frames.append(_LidarFrame(t, ids[order], J, C))
+        while len(self._frames) > 2 and self._frames[-1].t - self._frames[1].t >= self.horizon_s:
+            self._frames.popleft()
+        self._times = np.fromiter((f.t for f in self._frames), float, len(self._frames))
+
+    def clear(self) -> None:
+        self._frames.clear()
+        self._times = np.zeros(0)
+
+    def at(self, t: float):
+        """Every track's joints at LiDAR time ``t``.
+
+        Returns (track_ids (P,), joints (P, 24, 3) metres, confidence (P, 24)); empty arrays
+        when ``t`` lies outside the buffer by more than ``max_extrapolation_s``. Tracks seen in
+        both bracketing frames are interpolated; a track in only one of them is taken as is
+        (it appeared or left in between); past the newest frame, tracks are extrapolated with
+        the velocity between their last two frames.
+        """
+        n = len(self._frames)
+        empty = (np.zeros(0, np.int64), np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS)))
+        if n == 0 or not np.isfinite(t):
+            return empty
+        times = self._times
+        k = int(np.searchsorted(times, t, side="right"))  # times[k-1] <= t < times[k]
+        if k == 0:
+            if times[0] - t > self.max_extrapolation_s:
+                return empty
+            f = self._frames[0]
+            return f.ids, f.joints, f.conf
+        if k == n:
+            f1 = self._frames[-1]
+            dt = t - f1.t
+            if dt > self.max_extrapolation_s:
+                return empty
+            if n == 1 or dt <= 0.0:
+                return f1.ids, f1.joints, f1.conf
+            f0 = self._frames[-2]
+            if f1.t - f0.t > self.max_gap_s:
+                return f1.ids, f1.joints, f1.conf
+            return self._blend(f0, f1, 1.0 + dt / (f1.t - f0.t), keep="b")
+        f0, f1 = self._frames[k - 1], self._frames[k]
+        if f1.t - f0.t > self.max_gap_s:
+            f = f0 if t - f0.t <= f1.t - t else f1
+            return f.ids, f.joints, f.conf
+        return self._blend(f0, f1, (t - f0.t) / (f1.t - f0.t), keep="near")
+
+    @staticmethod
+    def _blend(f0: _LidarFrame, f1: _LidarFrame, a: float, keep: str):
+        """(1 - a) f0 + a f1 for common tracks; other tracks copied from the frame they are in."""
+        common, i0, i1 = np.intersect1d(f0.ids, f1.ids, assume_unique=True, return_indices=True)
+        J = (1.0 - a) * f0.joints[i0] + a * f1.joints[i1]
+        C = np.minimum(f0.conf[i0], f1.conf[i1])
+        if keep == "b":  # extrapolation: only tracks in the newest frame exist now
+            only1 = np.setdiff1d(np.arange(len(f1.ids)), i1, assume_unique=True)
+            ids = np.concatenate([common, f1.ids[only1]])
+            J = np.concatenate([J, f1.joints[only1]])
+            C = np.concatenate([C, f1.conf[only1]])
+        else:  # interpolation: tracks in one frame only come from the nearer frame if it is theirs
+            near = f0 if a < 0.5 else f1
+            inear = i0 if a < 0.5 else i1
+            only = np.setdiff1d(np.arange(len(near.ids)), inear, assume_unique=True)
+            ids = np.concatenate([common, near.ids[only]])
+            J = np.concatenate([J, near.joints[only]])
+            C = np.concatenate([C, near.conf[only]])
+        order = np.argsort(ids, kind="stable")
+        return ids[order], J[order], C[order]
+
+
+def search_offset(objective, lo: float, hi: float, *, coarse_step: float, fine_step: float) -> tuple[float, float]:
+    """Minimise a 1-D ``objective(offset_s) -> float`` over [lo, hi] seconds, coarse to fine.
+
+    Evaluates a grid at ``coarse_step``, then a grid at ``fine_step`` within one coarse step of
+    the best coarse point. Non-finite objective values count as +inf. Returns (best offset,
+    its objective value); (nan, inf) when every value is non-finite.
+
+    >>> search_offset(lambda o: (o - 0.123) ** 2, -0.3, 0.3, coarse_step=0.05, fine_step=0.005)[0]
+    0.125
+    """
+    def grid(a, b, step):
+        m = max(1, int(round((b - a) / step)))
+        return np.linspace(a, b, m + 1)
+
+    best_x, best_f = float("nan"), float("inf")
+    for xs in (grid(lo, hi, coarse_step),):
+        for x in xs:
+            f = float(objective(float(x)))
+            if np.isfinite(f) and f < best_f:
+                best_x, best_f = float(x), f
+    if not np.isfinite(best_f):
+        return best_x, best_f
+    a, b = max(lo, best_x - coarse_step), min(hi, best_x + coarse_step)
+    for x in grid(a, b, fine_step):
+        f = float(objective(float(x)))
+        if np.isfinite(f) and f < best_f:
+            best_x, best_f = float(x), f
+    return round(best_x, 9), best_f
+
+
+__all__ = ["LidarBuffer", "search_offset"]

@@ -1,0 +1,326 @@
+"""Tests of freecap_core.matching: PCM recovers matches, camera pose, focal length and clock offset.
+
+The scenes are generated here (forward-kinematics people with sinusoidal articulation walking
+in an 8 x 8 m area 6-14 m from the LiDAR; a pinhole camera ~12 m from them; COCO keypoints from
+``smpl_to_coco`` with Gaussian pixel noise; LiDAR joints with Gaussian noise), so every test
+knows the true identity of every detection and the true pose of every camera frame.
+Tolerances were checked over seeds 0-4; each test says where its numbers come from.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from freecap_core.camera import CameraPose
+from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
+from freecap_core.kinematics import TEMPLATE_TO_ZUP, forward_kinematics
+from freecap_core.matching import CameraMatcher, MatchingConfig
+from freecap_core.skeleton import COCO17_MIRROR, smpl_to_coco, template_offsets
+
+
+# ----------------------------------------------------------------------------- scene generator
+@dataclass
+class MiniScene:
+    lidar: list
+    camera: list
+    det_person: list  # per camera frame: (D,) true person id (= LiDAR track id) or -1
+    R: np.ndarray     # (F, 3, 3) true R_cam_from_world per camera frame
+    t: np.ndarray     # (F, 3)
+    K: np.ndarray
+    offset: float     # t_lidar = t_camera + offset
+
+    def iter_frames(self):
+        """LiDAR and camera frames in order of their true (LiDAR-clock) time."""
+        ev = [(f.t, 0, f) for f in self.lidar] + [(c.t + self.offset, 1, c) for c in self.camera]
+        ev.sort(key=lambda e: (e[0], e[1]))
+        for _, _, f in ev:
+            yield f
+
+
+def people_joints(rng, P, times, *, sync=False, area=(10.0, 0.0), spread=4.0, speed=1.2, symmetric=False):
+    """SMPL joints (T, P, 24, 3) of P people walking with sinusoidal joint angles, and heights (P,)."""
+    T = len(times)
+    h = rng.uniform(1.55, 1.9, P)
+    off = template_offsets(h)
+    yaw = rng.uniform(-np.pi, np.pi, P)
+    start = np.c_[rng.uniform(area[0] - spread, area[0] + spread, P), rng.uniform(area[1] - spread, area[1] + spread, P)]
+    vel = speed * np.c_[np.cos(yaw + np.pi / 2), np.sin(yaw + np.pi / 2)] * rng.uniform(0.3, 1.0, (P, 1))
+    freq = rng.uniform(0.5, 1.2, (P, 24, 3))
+    ph = rng.uniform(0, 2 * np.pi, (P, 24, 3))
+    amp = rng.uniform(0.1, 0.6, (P, 24, 3))
+    if sync:  # everyone does the same thing at the same time, in the same direction
+        freq[:], ph[:], amp[:], vel[:], yaw[:] = freq[0], ph[0], amp[0], vel[0], yaw[0]
+    if symmetric:  # everyone stands still in the (left/right symmetric) rest pose
+        amp[:] = 0.0
+        vel[:] = 0.0
+    amp[:, 0] = 0.0
+    amp[:, [3, 6, 9]] *= 0.3
+    theta = amp[None] * np.sin(2 * np.pi * freq[None] * times[:, None, None, None] + ph[None])
+    glob = Rotation.from_euler("z", yaw[:, None]) * Rotation.from_matrix(TEMPLATE_TO_ZUP)
+    theta[:, :, 0] = np.broadcast_to(glob.as_rotvec(), (T, P, 3))
+    xy = start[None] + vel[None] * times[:, None, None]
+    root = np.concatenate([xy, np.broadcast_to(-1.8 + 0.53 * h[None, :, None], (T, P, 1))], -1)
+    return forward_kinematics(theta, root, off[None]), h
+
+
+def make_scene(seed=0, P=5, seconds=3.0, *, lidar_hz=10.0, fps=30.0, offset=0.0, cam_center=(0.0, -2.0, 0.0),
+               moving=False, report_K=True, noise_px=1.5, lidar_sigma=0.02, miss=0.0, fp=0.0, visible=None,
+               sync=False, symmetric=False, blackout=None, size=(1280, 720), flip_rate=0.0, lidar_drop=()):
+    rng = np.random.default_rng(seed)
+    W, H = size
+    f = 0.9 * np.hypot(W, H)
+    K = np.array([[f, 0, W / 2 - 0.5], [0, f, H / 2 - 0.5], [0, 0, 1.0]])
+    t_l = np.arange(0, seconds, 1 / lidar_hz)
+    t_c = np.arange(0.02, seconds - abs(offset) - 0.05, 1 / fps)  # camera clock
+    t_true = t_c + offset
+    J, h = people_joints(rng, P, np.concatenate([t_l, t_true]), sync=sync, symmetric=symmetric)
+    JL, JC = J[: len(t_l)], J[len(t_l):]
+    keep = np.setdiff1d(np.arange(P), lidar_drop)
+    lidar = []
+    for k, t in enumerate(t_l):
+        jn = (JL[k] + rng.normal(0, lidar_sigma, JL[k].shape))[keep]
+        lidar.append(LidarPersons("lidar0", float(t), k, keep.astype(np.int64), jn, np.ones((len(keep), 24)), jn.mean(1)))
+    cams, dets, Rs, ts = [], [], [], []
+    target = JC[0, :, 0].mean(0)
+    for k, t in enumerate(t_c):
+        c = np.array(cam_center, float)
+        aim = target
+        if moving:  # orbit at 0.25 rad/s, 10 m from the group, with a 7 Hz wobble and a nodding aim
+            a = 0.25 * t_true[k] - np.pi / 2 - 0.2
+            c = target + np.array([10 * np.cos(a), 10 * np.sin(a), -0.3]) + 0.05 * np.sin(7 * t_true[k])
+            aim = target + [0, 0, 0.3 * np.sin(3 * t_true[k])]
+        pose = CameraPose.look_at(c, aim)
+        R, tv = pose.R_cam_from_world, pose.t_cam_from_world
+        pc = smpl_to_coco(JC[k], height_m=h) @ R.T + tv
+        uv = pc[..., :2] / pc[..., 2:3] * K[[0, 1], [0, 1]] + K[:2, 2]
+        ids = np.arange(P)
+        vis = (pc[..., 2] > 0.5).all(1) & (uv[..., 0].min(1) > -50) & (uv[..., 0].max(1) < W + 50) \
+            & (uv[..., 1].min(1) > -50) & (uv[..., 1].max(1) < H + 50)
+        if visible is not None:
+            vis &= np.isin(ids, visible)
+        if blackout is not None and blackout[0] <= t_true[k] < blackout[1]:
+            vis[:] = False
+        vis &= rng.random(P) >= miss
+        kp = uv[vis] + rng.normal(0, noise_px, uv[vis].shape)
+        sc = np.full(kp.shape[:2], 0.9)
+        pid = ids[vis]
+        if flip_rate:  # the detector swaps left and right of some people
+            fl = rng.random(len(kp)) < flip_rate
+            kp[fl] = kp[fl][:, COCO17_MIRROR]
+        nfp = rng.poisson(fp)
+        if nfp:  # false positives: random skeletons
+            fk = rng.uniform([0, 0], [W, H], (nfp, 1, 2)) + rng.normal(0, 40, (nfp, 17, 2))
+            kp = np.concatenate([kp, fk])
+            sc = np.concatenate([sc, np.full((nfp, 17), 0.5)])
+            pid = np.concatenate([pid, -np.ones(nfp, int)])
+        perm = rng.permutation(len(kp))
+        cams.append(CameraKeypoints("cam0", float(t), k, (W, H), kp[perm].reshape(-1, 17, 2),
+                                    sc[perm].reshape(-1, 17), K=K if report_K else None))
+        dets.append(pid[perm])
+        Rs.append(R)
+        ts.append(tv)
+    return MiniScene(lidar, cams, dets, np.array(Rs), np.array(ts), K, offset)
+
+
+def run(matcher, scene):
+    ests = []
+    for f in scene.iter_frames():
+        if isinstance(f, LidarPersons):
+            matcher.add_lidar(f)
+        else:
+            ests.append(matcher.process(f))
+    return ests
+
+
+def score(scene, ests, skip_s=1.0, lidar_ids=None):
+    """Accuracy (correct / detections of LiDAR-tracked people), false-match rate, median pose errors."""
+    correct = wrong = total = 0
+    rot, cen = [], []
+    for k, (e, pid) in enumerate(zip(ests, scene.det_person)):
+        if e.t < skip_s:
+            continue
+        tracked = pid >= 0 if lidar_ids is None else np.isin(pid, lidar_ids)
+        total += int(tracked.sum())
+        for lid, d in e.matches:
+            if pid[d] == lid:
+                correct += 1
+            else:
+                wrong += 1
+        if e.R_cam_from_world is not None:
+            dR = e.R_cam_from_world @ scene.R[k].T
+            rot.append(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+            cen.append(np.linalg.norm(-e.R_cam_from_world.T @ e.t_cam_from_world + scene.R[k].T @ scene.t[k]))
+    return dict(acc=correct / max(total, 1), false=wrong / max(correct + wrong, 1),
+                rot=float(np.median(rot)) if rot else np.nan, cen=float(np.median(cen)) if cen else np.nan,
+                posed=len(rot))
+
+
+# ----------------------------------------------------------------------------- tests
+def test_static_camera_recovers_matches_and_pose():
+    # 5 people, 1.5 px noise, 2 cm LiDAR noise at ~12 m: over seeds 0-4 accuracy was 100%,
+    # median rotation error 0.2-0.4 deg and centre error 3-7 cm; tolerances leave ~2x margin.
+    sc = make_scene(0, P=5, seconds=3.0)
+    m = CameraMatcher("cam0")
+    ests = run(m, sc)
+    s = score(sc, ests)
+    assert s["acc"] >= 0.98 and s["false"] <= 0.005
+    assert s["rot"] < 1.0 and s["cen"] < 0.15
+    assert all(isinstance(e, CameraEstimate) for e in ests)
+    # acquired within the first 10 frames (0.33 s)
+    assert next(i for i, e in enumerate(ests) if e.status == "ok") < 10
+    assert m.state.status == "ok" and m.state.acquisitions == 1
+
+
+def test_clock_offset_estimated_within_one_frame():
+    # true offset 180 ms; the estimate must be within one camera frame (33 ms). Seeds 0-4 gave
+    # errors of 0-6 ms.
+    sc = make_scene(1, P=5, seconds=3.5, offset=0.18)
+    m = CameraMatcher("cam0")
+    ests = run(m, sc)
+    assert abs(m.clock_offset_s - 0.18) < 1 / 30
+    assert abs(ests[-1].t_lidar - ests[-1].t - 0.18) < 1 / 30
+    s = score(sc, ests)
+    assert s["acc"] >= 0.98 and s["false"] <= 0.005
+
+
+def test_focal_length_estimated_without_K():
+    # no K reported: start at f = diag = 1469 px, truth 0.9 diag = 1322 px. Target: within 3%;
+    # seeds 0-4 gave 0.1-1.5%.
+    sc = make_scene(2, P=8, seconds=3.0, report_K=False)
+    m = CameraMatcher("cam0")
+    ests = run(m, sc)
+    f_true = sc.K[0, 0]
+    assert abs(m.state.focal_px - f_true) / f_true < 0.03
+    assert abs(ests[-1].K[0, 0] - f_true) / f_true < 0.03
+    s = score(sc, ests)
+    assert s["acc"] >= 0.98 and s["false"] <= 0.005 and s["rot"] < 1.0
+
+
+def test_moving_camera_is_tracked():
+    # orbiting camera (0.25 rad/s, 10 m) with a 7 Hz wobble and nodding aim, offset -120 ms, no K.
+    # Seeds 0-4: accuracy 100%, rotation 0.15-0.35 deg, centre 4-8 cm; bounds ~2x.
+    sc = make_scene(3, P=8, seconds=3.5, moving=True, offset=-0.12, report_K=False)
+    m = CameraMatcher("cam0")
+    ests = run(m, sc)
+    s = score(sc, ests)
+    assert s["acc"] >= 0.98 and s["false"] <= 0.005
+    assert s["rot"] < 1.0 and s["cen"] < 0.2
+    assert abs(m.clock_offset_s + 0.12) < 1 / 30
+
+
+def test_missing_and_extra_people():
+    # 10% missed detections, ~0.5 false positives per frame, one person the LiDAR does not track
+    # (id 4) and one the camera never sees (id 0). Nobody may be matched to a false positive or to
+    # the untracked person: false matches <= 0.5%; accuracy over the LiDAR-tracked detections.
+    sc = make_scene(4, P=7, seconds=3.0, miss=0.1, fp=0.5, lidar_drop=(4,), visible=[1, 2, 3, 4, 5, 6])
+    ests = run(CameraMatcher("cam0"), sc)
+    s = score(sc, ests, lidar_ids=[1, 2, 3, 5, 6])
+    assert s["acc"] >= 0.97 and s["false"] <= 0.005
+    assert s["rot"] < 1.0
+
+
+def test_camera_seeing_one_person_only():
+    # the LiDAR tracks 5 people, the camera sees only person 2: the match must still be found
+    # from body pose over time and key points; one person at ~12 m constrains the pose weakly
+    # (seeds 0-4: rotation 1-3 deg, centre 0.2-0.6 m), so only the matching is held tight.
+    sc = make_scene(1, P=5, seconds=3.0, visible=[2])
+    ests = run(CameraMatcher("cam0"), sc)
+    s = score(sc, ests)
+    assert s["acc"] >= 0.95 and s["false"] <= 0.005
+    assert s["rot"] < 6.0
+
+
+def test_symmetric_poses_and_left_right_flips():
+    # everyone stands still in the symmetric rest pose (body pose is useless, the camera could be
+    # mirrored front/back from any single person) and the detector swaps left/right of 10% of
+    # detections: key points over all people must still give the right matches and pose.
+    sc = make_scene(2, P=6, seconds=3.0, symmetric=True, flip_rate=0.1)
+    ests = run(CameraMatcher("cam0"), sc)
+    s = score(sc, ests)
+    assert s["false"] <= 0.005
+    assert s["acc"] >= 0.85  # flipped detections (10%) may go unmatched: gated, not mismatched
+    assert s["rot"] < 1.0 and s["cen"] < 0.2
+
+
+def test_synchronised_crowd():
+    # 10 people doing the same motion in the same direction: body pose alone is ambiguous, key
+    # points decide. Seeds 0-4: 100%.
+    sc = make_scene(5, P=10, seconds=3.0, sync=True)
+    ests = run(CameraMatcher("cam0"), sc)
+    s = score(sc, ests)
+    assert s["acc"] >= 0.97 and s["false"] <= 0.005
+
+
+def test_lost_and_reacquired():
+    # everyone leaves the view for 2 s (1.5-3.5 s): the camera is reported lost (no pose) and is
+    # re-acquired within 1 s after people reappear (seen: ~0.1 s).
+    sc = make_scene(6, P=5, seconds=5.0, blackout=(1.5, 3.5))
+    ests = run(CameraMatcher("cam0"), sc)
+    t_true = np.array([e.t for e in ests]) + sc.offset
+    st = np.array([e.status for e in ests])
+    assert "lost" in st[(t_true > 1.5) & (t_true < 3.5)]
+    assert all(e.R_cam_from_world is None for e, s in zip(ests, st) if s in ("lost", "searching"))
+    after = np.flatnonzero((t_true >= 3.5) & (st == "ok"))
+    assert len(after) and t_true[after[0]] - 3.5 < 1.0
+    late = [e for e, tt in zip(ests, t_true) if tt > 4.5]
+    assert all(e.status == "ok" for e in late)
+    s = score(sc, ests)
+    assert s["false"] <= 0.005
+
+
+def test_bad_input_never_raises():
+    m = CameraMatcher("cam0")
+    W, H = 640, 480
+    K = np.array([[700.0, 0, 320], [0, 700, 240], [0, 0, 1]])
+    empty = CameraKeypoints("cam0", 0.0, 0, (W, H), np.zeros((0, 17, 2)), np.zeros((0, 17)), K=K)
+    # no LiDAR yet
+    e = m.process(empty)
+    assert e.status == "no_solution" and e.R_cam_from_world is None and len(e.matches) == 0
+    sc = make_scene(0, P=3, seconds=1.0)
+    for f in sc.lidar:
+        m.add_lidar(f)
+    # empty frame, all-NaN keypoints, 3 keypoints only (PnP needs 6)
+    nan = CameraKeypoints("cam0", 0.1, 1, (W, H), np.full((2, 17, 2), np.nan), np.zeros((2, 17)), K=K)
+    kp = np.full((1, 17, 2), np.nan)
+    kp[0, :3] = [[100, 100], [120, 100], [110, 130]]
+    sc3 = np.zeros((1, 17))
+    sc3[0, :3] = 0.9
+    few = CameraKeypoints("cam0", 0.2, 2, (W, H), kp, sc3, K=K)
+    for fr in (empty, nan, few):
+        e = m.process(fr)
+        assert e.R_cam_from_world is None and len(e.matches) == 0
+        assert e.status in ("no_solution", "searching")
+    # an empty LiDAR frame and a LiDAR frame going back in time are ignored
+    m.add_lidar(LidarPersons("lidar0", 0.05, 99, np.zeros(0, np.int64), np.zeros((0, 24, 3)), np.zeros((0, 24)),
+                             np.zeros((0, 3))))
+    # a camera seeing nobody the LiDAR knows (random far-away skeletons) never gets a pose
+    rng = np.random.default_rng(0)
+    junk = CameraKeypoints("cam0", 0.3, 3, (W, H), rng.uniform(0, 50, (2, 17, 2)), np.full((2, 17), 0.9), K=K)
+    for _ in range(3):
+        e = m.process(junk)
+    assert e.status in ("no_solution", "searching")
+
+
+@pytest.mark.parametrize("method", ["P", "P&T", "KP", "KPs", "P&K"])
+def test_ablation_methods_run_and_match(method):
+    # the paper's ablations on an easy 3-person static scene; they are per-frame methods without
+    # clock or focal estimation. P and P&T use body pose only; KP one LiDAR person's proposals.
+    sc = make_scene(7, P=3, seconds=1.5)
+    ests = run(CameraMatcher("cam0", MatchingConfig(method=method)), sc)
+    s = score(sc, ests, skip_s=0.5)
+    floor = {"P": 0.6, "P&T": 0.7, "KP": 0.6, "KPs": 0.95, "P&K": 0.95}[method]
+    assert s["acc"] >= floor, s
+    assert s["false"] <= {"P": 0.4, "P&T": 0.3, "KP": 0.4, "KPs": 0.03, "P&K": 0.03}[method], s
+
+
+def test_config_validation():
+    from freecap_core.errors import ShapeError
+
+    with pytest.raises(ShapeError):
+        MatchingConfig(method="magic")
+    with pytest.raises(ShapeError):
+        MatchingConfig(gate=0.0)

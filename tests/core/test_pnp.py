@@ -1,0 +1,84 @@
+"""Tests of freecap_core.pnp: robust PnP on body-like points with outliers, and degenerate input."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from freecap_core.camera import CameraPose
+from freecap_core.pnp import project, refine_lm, reprojection_errors, solve_pnp_robust, solve_sqpnp
+
+K = np.array([[1000.0, 0, 640], [0, 1000, 360], [0, 0, 1]])
+
+
+def _people(rng, n_people=4, joints=15):
+    """Body-sized point clouds (0.5 x 0.4 x 1.7 m) of several people 6-14 m in front of a camera."""
+    centres = np.c_[rng.uniform(-3, 3, n_people), rng.uniform(-1, 1, n_people), rng.uniform(6, 14, n_people)]
+    pts = centres[:, None] + rng.uniform([-0.25, -0.85, -0.2], [0.25, 0.85, 0.2], (n_people, joints, 3))
+    return pts.reshape(-1, 3)
+
+
+def _pose(rng):
+    c = rng.uniform([-5, -5, 0], [5, 5, 2])
+    return CameraPose.look_at(c + [0, -10, 0], c + rng.normal(0, 0.5, 3))
+
+
+def test_robust_pnp_with_outliers_recovers_pose():
+    # 60 points of 4 people, 2 px noise, 12% gross outliers (shifted 30-80 px): the measured facts
+    # (notes/pnp.md) say RANSAC + LM stays at ~10 cm; over seeds 0-9 the centre error here was
+    # 1-6 cm (one seed 21 cm: people on one side of the image) and the rotation 0.04-0.64 deg.
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        pose = _pose(rng)
+        Xc = _people(rng)
+        X = (Xc - pose.t_cam_from_world) @ pose.R_cam_from_world  # camera -> world
+        x = project(X, pose.R_cam_from_world, pose.t_cam_from_world, K) + rng.normal(0, 2.0, (len(X), 2))
+        out = rng.random(len(X)) < 0.12
+        x[out] += rng.uniform(30, 80, (out.sum(), 2)) * rng.choice([-1, 1], (out.sum(), 2))
+        res = solve_pnp_robust(X, x, K, threshold_px=8.0)
+        assert res.ok, res.reason
+        c = -res.R_cam_from_world.T @ res.t_cam_from_world
+        assert np.linalg.norm(c - pose.center_world) < 0.3
+        dR = res.R_cam_from_world @ pose.R_cam_from_world.T
+        assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 1.0
+        # outliers are rejected: at most a few of them (those shifted little) count as inliers
+        assert res.inliers[out].mean() < 0.2 and res.inliers[~out].mean() > 0.95
+        assert res.median_err_px < 3.5
+
+
+def test_refine_from_initial_guess_and_sqpnp_on_clean_points():
+    rng = np.random.default_rng(3)
+    pose = _pose(rng)
+    X = (_people(rng, 2) - pose.t_cam_from_world) @ pose.R_cam_from_world
+    x = project(X, pose.R_cam_from_world, pose.t_cam_from_world, K)
+    R, t = solve_sqpnp(X, x, K)
+    assert np.allclose(R, pose.R_cam_from_world, atol=1e-6) and np.allclose(t, pose.t_cam_from_world, atol=1e-4)
+    # LM from a pose off by 2 degrees and 30 cm converges to the truth on noiseless points
+    from scipy.spatial.transform import Rotation
+
+    R0 = Rotation.from_rotvec([0.02, -0.03, 0.01]).as_matrix() @ pose.R_cam_from_world
+    R1, t1 = refine_lm(X, x, K, R0, pose.t_cam_from_world + [0.3, -0.2, 0.1])
+    assert reprojection_errors(X, x, K, R1, t1).max() < 1e-3  # px; LM stops at its tolerance (~1e-5 px seen)
+    res = solve_pnp_robust(X, x, K, init=(R0, pose.t_cam_from_world + 0.1))
+    assert res.ok and res.num_inliers == len(X)
+
+
+def test_degenerate_input_gives_reason_not_exception():
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (4, 3)) + [0, 0, 8]
+    x = project(X, np.eye(3), np.zeros(3), K)
+    res = solve_pnp_robust(X, x, K)
+    assert not res.ok and "4 points, PnP needs 6" in res.reason
+    assert solve_sqpnp(X, x, K) is None
+    # NaN points are dropped, not propagated
+    X8 = rng.uniform(-1, 1, (8, 3)) + [0, 0, 8]
+    x8 = project(X8, np.eye(3), np.zeros(3), K)
+    x8[:3] = np.nan
+    res = solve_pnp_robust(X8, x8, K)
+    assert not res.ok and "5 points" in res.reason
+    # strided (non-contiguous) input is fine
+    X20 = rng.uniform(-1, 1, (40, 3)) + [0, 0, 8]
+    x20 = project(X20, np.eye(3), np.zeros(3), K)
+    assert solve_pnp_robust(X20[::2], x20[::2], K).ok
+    # all points at the same place: no pose, no exception
+    res = solve_pnp_robust(np.ones((10, 3)), np.ones((10, 2)), K)
+    assert not res.ok or np.isfinite(res.median_err_px)

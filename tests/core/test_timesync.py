@@ -1,0 +1,65 @@
+"""Tests of freecap_core.timesync: interpolation, extrapolation, gaps, appearing tracks, offset search."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from freecap_core.timesync import LidarBuffer, search_offset
+
+
+VEL = np.array([1.0, -0.5, 0.2])  # m/s
+
+
+def _frame(t, ids, v=VEL):
+    """Joints moving at constant velocity v m/s: exactly linear in t, so interpolation is exact."""
+    ids = np.asarray(ids)
+    base = ids[:, None, None] * 10.0 + np.arange(24)[None, :, None] * 0.01
+    return ids, base + v * t, np.ones((len(ids), 24))
+
+
+def test_interpolation_and_extrapolation_are_exact_on_linear_motion():
+    buf = LidarBuffer(horizon_s=2.0, max_extrapolation_s=0.3)
+    for k in range(10):
+        buf.push(0.1 * k, *_frame(0.1 * k, [3, 1, 2]))
+    for t in (0.0, 0.234, 0.55, 0.9, 1.05, 1.15):  # 1.05 / 1.15: beyond the newest frame (0.9)
+        ids, J, C = buf.at(t)
+        _, want, _ = _frame(t, [1, 2, 3])
+        assert ids.tolist() == [1, 2, 3]
+        assert np.allclose(J, want, atol=1e-9)
+    ids, J, C = buf.at(1.3)  # 0.4 s past the newest frame: beyond max_extrapolation_s
+    assert len(ids) == 0 and J.shape == (0, 24, 3)
+
+
+def test_tracks_appearing_and_leaving_and_bounded_history():
+    buf = LidarBuffer(horizon_s=1.0)
+    buf.push(0.0, *_frame(0.0, [1, 2]))
+    buf.push(0.1, *_frame(0.1, [2, 3]))
+    ids, J, _ = buf.at(0.03)  # nearer to the first frame: 1 (only there), 2 interpolated
+    assert ids.tolist() == [1, 2]
+    ids, J, _ = buf.at(0.08)
+    assert ids.tolist() == [2, 3]
+    ids, _, _ = buf.at(0.2)  # extrapolating: only tracks of the newest frame
+    assert ids.tolist() == [2, 3]
+    for k in range(2, 40):
+        buf.push(0.1 * k, *_frame(0.1 * k, [2]))
+    lo, hi = buf.t_range
+    assert hi - lo <= 1.1 and len(buf) <= 12
+    buf.push(0.5, *_frame(0.5, [9]))  # older than the newest: ignored
+    assert buf.t_range[1] == hi
+
+
+def test_nan_joints_get_zero_confidence():
+    buf = LidarBuffer()
+    ids, J, C = _frame(0.0, [1])
+    J[0, 5] = np.nan
+    buf.push(0.0, ids, J, C)
+    _, J2, C2 = buf.at(0.0)
+    assert C2[0, 5] == 0 and np.isfinite(J2).all()
+
+
+def test_search_offset_finds_minimum():
+    rng = np.random.default_rng(0)
+    for true in rng.uniform(-0.28, 0.28, 5):
+        best, val = search_offset(lambda o, tr=true: abs(o - tr), -0.3, 0.3, coarse_step=0.03, fine_step=0.002)
+        assert abs(best - true) <= 0.001 + 1e-9  # half the fine step
+    assert search_offset(lambda o: float("nan"), -0.3, 0.3, coarse_step=0.1, fine_step=0.01)[1] == float("inf")
