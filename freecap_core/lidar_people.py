@@ -1,0 +1,466 @@
+"""People from LiDAR points: ground, background, clusters, a human-shape filter, stable tracks.
+
+Per sweep (:class:`LidarPeople.process`), all in the LiDAR/world frame (metres, z up, see
+docs/conventions.md):
+
+1. **Ground**: RANSAC over near-horizontal planes below the sensor (normals within
+   ``ground_max_tilt_deg`` of +z), refined by least squares on its inliers; the previous
+   sweep's plane competes with the new hypotheses, so a steady floor stays put. Points within
+   ``ground_threshold_m`` of the plane, below it, or higher than ``max_height_m`` above it are
+   dropped.
+2. **Background**: a voxel occupancy model (``background_voxel_m``) learned over the first
+   ``background_seconds`` of sweeps; voxels occupied in at least ``background_occupancy`` of
+   those sweeps are static background (dilated by one voxel in x/y) and their points are removed
+   from then on, except within ``keep_near_track_m`` of the predicted position of a *confirmed*
+   track (one matched, after the background was learnt, to a detection made mostly of
+   non-background points): a person who walks back to where somebody stood during start-up
+   stays visible, while a static person-sized object (a pillar, a coat stand) is removed once
+   learnt. Somebody standing still during start-up is invisible until they step away.
+3. **Clusters**: connected components of the foreground points' x/y projection with
+   neighbourhood ``cluster_radius_m`` (``scipy.spatial.cKDTree``). Clustering in the ground
+   plane is insensitive to the vertical gaps between beams at long range.
+4. **Merges**: a cluster that holds the predicted positions of two or more live tracks is
+   split among them by a few k-means steps seeded at the predictions (people walking past
+   each other keep their ids).
+5. **Human-shape filter**: top of the cluster ``min_height_m``..``max_height_m`` above the
+   ground, footprint extent ``min_extent_m``..``max_extent_m`` (arms spread included), at least
+   ``min_points`` points.
+6. **Tracking**: constant-velocity alpha-beta tracks in x/y, Hungarian assignment
+   (``scipy.optimize.linear_sum_assignment``) gated at ``gate_m``; unmatched detections start
+   new ids; tracks coast ``max_missed`` sweeps before they end. When a cluster splits in two,
+   the nearer part keeps the id and the other gets a new one.
+
+Each person comes out as its centroid (mean of its points), its track id and a fixed-size
+**normalised point set** (:func:`normalise_points`): ``num_points`` points chosen by
+farthest-point sampling, minus the centroid, rotated about z by ``-yaw`` where ``yaw`` is the
+centroid's azimuth seen from the sensor (so the sensor always lies towards -x of the person).
+This is the input contract of :mod:`freecap_core.lidar_pose`.
+
+Degenerate cases: an empty sweep, or one with no plausible ground (fewer than 3 points below
+the sensor), yields no people and keeps the last ground plane; tracks then coast.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from .errors import FrameError, ShapeError
+from .frames import LidarSweep
+
+
+@dataclass(frozen=True)
+class PeopleConfig:
+    """Segmentation and tracking settings (metres, seconds, degrees where ``_deg``)."""
+
+    ground_threshold_m: float = 0.08
+    ground_max_tilt_deg: float = 12.0
+    ransac_iterations: int = 48
+    ransac_sample: int = 3000
+    max_height_m: float = 2.4
+    max_range_m: float = 40.0
+    background_seconds: float = 2.0
+    background_voxel_m: float = 0.2
+    background_occupancy: float = 0.6
+    keep_near_track_m: float = 0.6
+    cluster_radius_m: float = 0.25
+    min_points: int = 8
+    min_height_m: float = 0.8
+    min_extent_m: float = 0.15
+    max_extent_m: float = 1.9
+    num_points: int = 128
+    gate_m: float = 1.2
+    max_missed: int = 5
+    alpha: float = 0.7
+    beta: float = 0.3
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("ground_threshold_m", "max_height_m", "max_range_m", "background_voxel_m", "cluster_radius_m",
+                     "gate_m"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ShapeError(f"{name}: must be a positive number of metres, got {v!r}")
+        if not 0 < self.background_occupancy <= 1:
+            raise ShapeError(f"background_occupancy: {self.background_occupancy} outside (0, 1]")
+        if self.num_points < 8:
+            raise ShapeError(f"num_points: {self.num_points}; the pose model needs at least 8 points")
+
+
+@dataclass(frozen=True)
+class PeopleFrame:
+    """People found in one sweep.
+
+    track_ids (P,) int64; centroids (P, 3) metres world; points (P, num_points, 3) float32
+    normalised (see :func:`normalise_points`); yaw_rad (P,) the normalisation rotation;
+    num_raw_points (P,) points in each person's cluster; labels (M,) int64 per input point: its
+    person's track id or -1; ground (4,) plane ``n . p + d = 0`` with ``|n| = 1``, ``n_z > 0``.
+    """
+
+    sensor_id: str
+    t: float
+    seq: int
+    track_ids: np.ndarray
+    centroids: np.ndarray
+    points: np.ndarray
+    yaw_rad: np.ndarray
+    num_raw_points: np.ndarray
+    labels: np.ndarray
+    ground: np.ndarray
+
+    @property
+    def num_persons(self) -> int:
+        return len(self.track_ids)
+
+
+# ----------------------------------------------------------------------------- helpers
+def fit_ground_plane(xyz: np.ndarray, *, threshold_m: float = 0.08, max_tilt_deg: float = 12.0, iterations: int = 48,
+                     sample: int = 3000, rng: np.random.Generator | None = None, prior: np.ndarray | None = None):
+    """RANSAC ground plane of points ``xyz`` (N, 3) metres -> (4,) ``[nx, ny, nz, d]`` or None.
+
+    Only planes below the origin (the sensor) whose normal is within ``max_tilt_deg`` of +z are
+    hypotheses; ``prior`` (a previous plane) competes with them. The winner is refined by least
+    squares (SVD) on its inliers. Returns None when fewer than 3 points lie below the sensor.
+
+    >>> rng = np.random.default_rng(0)
+    >>> g = np.c_[rng.uniform(-10, 10, (500, 2)), np.full(500, -1.8)]
+    >>> np.round(fit_ground_plane(g, rng=rng), 3).tolist()
+    [0.0, 0.0, 1.0, 1.8]
+    """
+    rng = rng if rng is not None else np.random.default_rng(0)
+    cand = xyz[xyz[:, 2] < -0.2]
+    if len(cand) < 3:
+        return None
+    if len(cand) > sample:
+        cand = cand[rng.choice(len(cand), sample, replace=False)]
+    # favour the lowest points as seeds: the ground is the lowest large surface
+    low = cand[cand[:, 2] <= np.quantile(cand[:, 2], 0.5)] if len(cand) > 30 else cand
+    idx = rng.integers(0, len(low), (iterations, 3))
+    a, b, c = low[idx[:, 0]], low[idx[:, 1]], low[idx[:, 2]]
+    n = np.cross(b - a, c - a)
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    n = n[ok] / norm[ok, None]
+    n *= np.sign(n[:, 2:3] + 1e-12)
+    d = -np.einsum("ij,ij->i", n, a[ok])
+    cos_tilt = np.cos(np.deg2rad(max_tilt_deg))
+    good = (n[:, 2] >= cos_tilt) & (d > 0.2)  # plane below the sensor: n . 0 + d > 0
+    planes = np.c_[n[good], d[good]]
+    if prior is not None:
+        planes = np.vstack([planes, np.asarray(prior, float)[None]])
+    if len(planes) == 0:
+        return None
+    dist = np.abs(cand @ planes[:, :3].T + planes[:, 3])
+    score = (dist < threshold_m).sum(axis=0)
+    best = planes[int(np.argmax(score))]
+    inl = cand[np.abs(cand @ best[:3] + best[3]) < threshold_m]
+    if len(inl) >= 3:
+        mu = inl.mean(axis=0)
+        _, _, vt = np.linalg.svd(inl - mu, full_matrices=False)
+        nn = vt[-1] * np.sign(vt[-1][2] + 1e-12)
+        if nn[2] >= cos_tilt:
+            best = np.r_[nn, -nn @ mu]
+    return best
+
+
+def farthest_point_sample(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
+    """Batched farthest-point sampling: points (P, M, 3) padded, counts (P,) valid rows -> (P, num) indices.
+
+    Starts at each set's point farthest from its mean; sets with fewer than ``num`` points
+    repeat points once all have been picked (their indices cycle). Vectorised over people.
+    """
+    P, M, _ = points.shape
+    out = np.zeros((P, num), dtype=np.int64)
+    if P == 0:
+        return out
+    valid = np.arange(M)[None, :] < counts[:, None]
+    mean = np.where(valid[..., None], points, 0).sum(1) / np.maximum(counts, 1)[:, None]
+    d0 = np.where(valid, np.linalg.norm(points - mean[:, None], axis=-1), -np.inf)
+    cur = np.argmax(d0, axis=1)
+    mind = np.where(valid, np.inf, -np.inf)
+    rows = np.arange(P)
+    for k in range(num):
+        out[:, k] = cur
+        d = np.sum((points - points[rows, cur][:, None]) ** 2, axis=-1)
+        mind = np.minimum(mind, d)
+        mind[rows, cur] = np.where(valid[rows, cur], -1.0, -np.inf)
+        # once every point is picked (all -1), restart the cycle so small sets repeat evenly
+        exhausted = np.max(mind, axis=1) <= 0
+        mind[exhausted] = np.where(valid[exhausted], np.inf, -np.inf)
+        cur = np.argmax(mind, axis=1)
+    return out
+
+
+def normalise_points(person_points: list[np.ndarray], num_points: int = 256):
+    """Fixed-size normalised point sets for the pose model (the :mod:`lidar_pose` input contract).
+
+    person_points: list of P arrays (n_i, 3) metres world. Returns ``(points (P, num_points, 3)
+    float32, centroids (P, 3), yaw_rad (P,))``: farthest-point samples minus the centroid (mean
+    of all the person's points), rotated about z by ``-yaw`` with ``yaw = atan2(cy, cx)`` (the
+    sensor then lies towards -x). World coordinates are recovered by
+    :func:`denormalise_points`.
+    """
+    P = len(person_points)
+    if P == 0:
+        return np.zeros((0, num_points, 3), np.float32), np.zeros((0, 3)), np.zeros(0)
+    counts = np.array([len(p) for p in person_points])
+    if np.any(counts == 0):
+        raise FrameError("normalise_points: a person has no points")
+    M = int(counts.max())
+    pad = np.zeros((P, M, 3))
+    for i, p in enumerate(person_points):
+        pad[i, : len(p)] = p
+    centroids = pad.sum(1) / counts[:, None]
+    idx = farthest_point_sample(pad, counts, num_points)
+    sel = pad[np.arange(P)[:, None], idx] - centroids[:, None]
+    yaw = np.arctan2(centroids[:, 1], centroids[:, 0])
+    c, s = np.cos(-yaw), np.sin(-yaw)
+    x = c[:, None] * sel[..., 0] - s[:, None] * sel[..., 1]
+    y = s[:, None] * sel[..., 0] + c[:, None] * sel[..., 1]
+    out = np.stack([x, y, sel[..., 2]], axis=-1).astype(np.float32)
+    return out, centroids, yaw
+
+
+def denormalise_points(local: np.ndarray, centroids: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`normalise_points`: (P, K, 3) normalised -> world metres."""
+    local = np.asarray(local, dtype=float)
+    c, s = np.cos(yaw_rad)[:, None], np.sin(yaw_rad)[:, None]
+    x = c * local[..., 0] - s * local[..., 1]
+    y = s * local[..., 0] + c * local[..., 1]
+    return np.stack([x, y, local[..., 2]], axis=-1) + np.asarray(centroids, float)[:, None, :]
+
+
+def _voxel_keys(xyz: np.ndarray, size: float) -> np.ndarray:
+    v = np.floor(xyz / size).astype(np.int64) + (1 << 20)
+    return (v[:, 0] << 42) | (v[:, 1] << 21) | v[:, 2]
+
+
+@dataclass
+class _Track:
+    tid: int
+    pos: np.ndarray
+    vel: np.ndarray
+    t: float
+    hits: int = 1
+    missed: int = 0
+    confirmed: bool = False
+
+
+# --------------------------------------------------------------------------- the stage
+class LidarPeople:
+    """Stateful per-sensor segmentation + tracking. ``process(sweep) -> PeopleFrame``.
+
+    ``stats``: sweeps, empty (sweeps with no points), no_ground, clusters, rejected (clusters
+    failing the shape filter), merges_split (clusters split among tracks), tracks_started.
+    """
+
+    def __init__(self, config: PeopleConfig | None = None):
+        self.config = config or PeopleConfig()
+        self._rng = np.random.default_rng(self.config.seed)
+        self._ground: np.ndarray | None = None
+        self._t0: float | None = None
+        self._bg_counts: dict[int, int] = {}
+        self._bg_sweeps = 0
+        self._bg_keys: np.ndarray | None = None  # sorted keys once learnt
+        self._tracks: list[_Track] = []
+        self._next_id = 0
+        self.stats = {"sweeps": 0, "empty": 0, "no_ground": 0, "clusters": 0, "rejected": 0, "merges_split": 0,
+                      "tracks_started": 0}
+
+    @property
+    def background_ready(self) -> bool:
+        return self._bg_keys is not None
+
+    @property
+    def ground(self) -> np.ndarray | None:
+        return None if self._ground is None else self._ground.copy()
+
+    # ------------------------------------------------------------------ background
+    def _learn_background(self, keys_static: np.ndarray, t: float) -> None:
+        cfg = self.config
+        uniq = np.unique(keys_static)
+        for k in uniq.tolist():
+            self._bg_counts[k] = self._bg_counts.get(k, 0) + 1
+        self._bg_sweeps += 1
+        if t - self._t0 >= cfg.background_seconds:
+            need = cfg.background_occupancy * self._bg_sweeps
+            keys = np.array([k for k, c in self._bg_counts.items() if c >= need], dtype=np.int64)
+            # dilate by one voxel in x and y
+            off = np.array([(dx << 42) + (dy << 21) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], dtype=np.int64)
+            self._bg_keys = np.unique((keys[:, None] + off[None, :]).reshape(-1)) if len(keys) else keys
+            self._bg_counts = {}
+
+    def _is_background(self, xyz: np.ndarray) -> np.ndarray:
+        if self._bg_keys is None or len(self._bg_keys) == 0:
+            return np.zeros(len(xyz), bool)
+        k = _voxel_keys(xyz, self.config.background_voxel_m)
+        i = np.clip(np.searchsorted(self._bg_keys, k), 0, len(self._bg_keys) - 1)
+        return self._bg_keys[i] == k
+
+    # ------------------------------------------------------------------ main
+    def process(self, sweep: LidarSweep) -> PeopleFrame:
+        """Segment and track the people in one sweep (see the module docstring)."""
+        if not isinstance(sweep, LidarSweep):
+            raise FrameError(f"LidarPeople.process: expected a LidarSweep, got {type(sweep).__name__}")
+        cfg = self.config
+        self.stats["sweeps"] += 1
+        if self._t0 is None:
+            self._t0 = sweep.t
+        pts = sweep.points
+        labels = np.full(len(pts), -1, dtype=np.int64)
+        xyz = pts[:, :3].astype(np.float64)
+        rng_xy = np.hypot(xyz[:, 0], xyz[:, 1])
+        if len(xyz) == 0:
+            self.stats["empty"] += 1
+        plane = fit_ground_plane(xyz[rng_xy < cfg.max_range_m], threshold_m=cfg.ground_threshold_m,
+                                 max_tilt_deg=cfg.ground_max_tilt_deg, iterations=cfg.ransac_iterations,
+                                 sample=cfg.ransac_sample, rng=self._rng, prior=self._ground) if len(xyz) else None
+        if plane is None:
+            if len(xyz):
+                self.stats["no_ground"] += 1
+            plane = self._ground
+        if plane is None:
+            return self._output(sweep, [], [], labels, np.array([0.0, 0.0, 1.0, 0.0]))
+        self._ground = plane
+        h = xyz @ plane[:3] + plane[3]
+        keep = (h > cfg.ground_threshold_m) & (h < cfg.max_height_m) & (rng_xy < cfg.max_range_m)
+        fg_idx = np.flatnonzero(keep)
+        learning = self._bg_keys is None
+        is_bg = np.zeros(len(xyz), bool)
+        if not learning:
+            bg = self._is_background(xyz[fg_idx])
+            is_bg[fg_idx[bg]] = True
+            real = [tr for tr in self._tracks if tr.confirmed]
+            if real and bg.any():
+                pred = np.array([tr.pos + tr.vel * (sweep.t - tr.t) for tr in real])
+                near, _ = cKDTree(pred).query(xyz[fg_idx[bg], :2], distance_upper_bound=cfg.keep_near_track_m)
+                keep_bg = np.isfinite(near)
+                bg[np.flatnonzero(bg)[keep_bg]] = False
+            fg_idx = fg_idx[~bg]
+        clusters = self._cluster(xyz[fg_idx, :2])
+        clusters = self._split_merged(xyz[fg_idx, :2], clusters, sweep.t)
+        people, person_pts = [], []
+        for members in clusters:
+            self.stats["clusters"] += 1
+            idx = fg_idx[members]
+            if self._human_shaped(xyz[idx], h[idx]):
+                people.append(idx)
+                person_pts.append(xyz[idx])
+            else:
+                self.stats["rejected"] += 1
+        if learning:
+            self._learn_background(_voxel_keys(xyz[keep], cfg.background_voxel_m), sweep.t)
+        fresh = np.array([not learning and float(is_bg[idx].mean()) < 0.5 for idx in people], dtype=bool)
+        return self._output(sweep, people, person_pts, labels, plane, fresh)
+
+    def _cluster(self, xy: np.ndarray) -> list[np.ndarray]:
+        n = len(xy)
+        if n == 0:
+            return []
+        pairs = cKDTree(xy).query_pairs(self.config.cluster_radius_m, output_type="ndarray")
+        g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else \
+            coo_matrix((n, n))
+        ncomp, lab = connected_components(g, directed=False)
+        order = np.argsort(lab, kind="stable")
+        splits = np.flatnonzero(np.diff(lab[order])) + 1
+        groups = np.split(order, splits)
+        return [g_ for g_ in groups if len(g_) >= max(3, self.config.min_points // 2)]
+
+    def _predict(self, t: float) -> np.ndarray:
+        if not self._tracks:
+            return np.zeros((0, 2))
+        return np.array([tr.pos + tr.vel * (t - tr.t) for tr in self._tracks])
+
+    def _split_merged(self, xy: np.ndarray, clusters: list[np.ndarray], t: float) -> list[np.ndarray]:
+        pred = self._predict(t)
+        if len(pred) < 2 or not clusters:
+            return clusters
+        lab = np.full(len(xy), -1)
+        for ci, m in enumerate(clusters):
+            lab[m] = ci
+        dist, near = cKDTree(xy).query(pred)
+        owner = np.where(dist < 0.4, lab[near], -1)
+        out = []
+        for ci, m in enumerate(clusters):
+            seeds = pred[owner == ci]
+            if len(seeds) < 2:
+                out.append(m)
+                continue
+            p = xy[m]
+            cent = seeds.copy()
+            for _ in range(5):  # k-means seeded at the predicted positions
+                a = np.argmin(((p[:, None] - cent[None]) ** 2).sum(-1), axis=1)
+                for k in range(len(cent)):
+                    if np.any(a == k):
+                        cent[k] = p[a == k].mean(0)
+            self.stats["merges_split"] += 1
+            out.extend(m[a == k] for k in range(len(cent)) if np.sum(a == k) >= 3)
+        return out
+
+    def _human_shaped(self, xyz: np.ndarray, h: np.ndarray) -> bool:
+        cfg = self.config
+        if len(xyz) < cfg.min_points:
+            return False
+        top = float(h.max())
+        if not cfg.min_height_m <= top <= cfg.max_height_m:
+            return False
+        xy = xyz[:, :2] - xyz[:, :2].mean(0)
+        # footprint extent along its principal axes
+        ev, evec = np.linalg.eigh(xy.T @ xy)
+        proj = xy @ evec
+        extent = proj.max(0) - proj.min(0)
+        return bool(cfg.min_extent_m <= extent.max() <= cfg.max_extent_m)
+
+    def _track(self, centroids: np.ndarray, t: float, fresh: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        pred = self._predict(t)
+        n, m = len(centroids), len(self._tracks)
+        ids = np.full(n, -1, dtype=np.int64)
+        matched_tracks = set()
+        if n and m:
+            cost = np.linalg.norm(centroids[:, None, :2] - pred[None], axis=-1)
+            big = 1e6
+            c = np.where(cost <= cfg.gate_m, cost, big)
+            r, col = linear_sum_assignment(c)
+            for i, j in zip(r, col):
+                if c[i, j] >= big:
+                    continue
+                tr = self._tracks[j]
+                dt = max(t - tr.t, 1e-3)
+                innov = centroids[i, :2] - pred[j]
+                tr.pos = pred[j] + cfg.alpha * innov
+                tr.vel = tr.vel + cfg.beta * innov / dt
+                tr.t, tr.hits, tr.missed = t, tr.hits + 1, 0
+                tr.confirmed = tr.confirmed or bool(fresh[i])
+                ids[i] = tr.tid
+                matched_tracks.add(j)
+        for j, tr in enumerate(self._tracks):
+            if j not in matched_tracks:
+                tr.missed += 1
+        self._tracks = [tr for tr in self._tracks if tr.missed <= cfg.max_missed]
+        for i in np.flatnonzero(ids < 0):
+            self._tracks.append(_Track(self._next_id, centroids[i, :2].copy(), np.zeros(2), t,
+                                       confirmed=bool(fresh[i])))
+            ids[i] = self._next_id
+            self._next_id += 1
+            self.stats["tracks_started"] += 1
+        return ids
+
+    def _output(self, sweep, people, person_pts, labels, plane, fresh=None) -> PeopleFrame:
+        pts_n, centroids, yaw = normalise_points(person_pts, self.config.num_points)
+        fresh = np.zeros(len(people), bool) if fresh is None else fresh
+        ids = self._track(centroids, sweep.t, fresh)
+        for tid, idx in zip(ids, people):
+            labels[idx] = tid
+        labels.setflags(write=False)
+        return PeopleFrame(sweep.sensor_id, sweep.t, sweep.seq, ids, centroids, pts_n, yaw,
+                           np.array([len(p) for p in people], dtype=np.int64), labels, np.asarray(plane, float))
+
+
+__all__ = ["PeopleConfig", "PeopleFrame", "LidarPeople", "fit_ground_plane", "farthest_point_sample",
+           "normalise_points", "denormalise_points"]

@@ -1,0 +1,152 @@
+"""Segmentation and tracking on ray-cast scenes with known per-point labels and trajectories."""
+
+import numpy as np
+import pytest
+
+from freecap_core.errors import FrameError
+from freecap_core.frames import LidarSweep
+from freecap_core.lidar_people import (
+    LidarPeople,
+    PeopleConfig,
+    denormalise_points,
+    farthest_point_sample,
+    fit_ground_plane,
+    normalise_points,
+)
+from freecap_core.lidar_pose import ScanConfig, body_spheres, posed_people, scan_spheres
+
+GROUND = -1.8
+
+
+def _static_objects(S):
+    """A person-sized pillar (r 0.2 m, 1.9 m tall) and a car-sized blob (4 m long), padded to S spheres."""
+    pillar = np.c_[np.full(10, 6.0), np.full(10, -3.0), np.linspace(GROUND + 0.2, GROUND + 1.7, 10)]
+    car = np.c_[np.linspace(9.0, 13.0, 8), np.full(8, 5.0), np.full(8, GROUND + 0.75)]
+    c = np.stack([np.resize(pillar, (S, 3)), np.resize(car, (S, 3))])
+    r = np.stack([np.full(S, 0.2), np.full(S, 0.75)])
+    return c, r
+
+
+def walking_scene(seed, starts, velocities, seconds=5.0, hz=10.0, beams=32):
+    """People walking straight lines past a static pillar and car. Yields (sweep, labels, gt_xy, t)."""
+    rng = np.random.default_rng(seed)
+    starts, velocities = np.asarray(starts, float), np.asarray(velocities, float)
+    n = len(starts)
+    heights = rng.uniform(1.55, 1.9, n)
+    for k in range(int(seconds * hz)):
+        t = k / hz
+        xy = starts + velocities * t
+        yaw = np.arctan2(velocities[:, 1], velocities[:, 0]) + np.pi / 2  # yaw 0 faces -y
+        joints, _, _ = posed_people(rng, n, ground_z_m=GROUND, positions_xy=xy, heights_m=heights, yaw_rad=yaw,
+                                    kinds=("walk",))
+        c, r = body_spheres(joints, heights)
+        sc, sr = _static_objects(c.shape[1])
+        pts, lab = scan_spheres(np.concatenate([c, sc]), np.concatenate([r, sr]), ground_z_m=GROUND,
+                                config=ScanConfig(beams=beams), rng=rng, full_ground=True)
+        yield LidarSweep("lidar0", t, k, pts), np.where(lab < n, lab, -1 - (lab >= n)), xy, t
+
+
+def _run(scene, cfg=None):
+    seg = LidarPeople(cfg or PeopleConfig())
+    return seg, [(seg.process(sw), lab, xy, t) for sw, lab, xy, t in scene]
+
+
+def _id_map(out, n, after_t):
+    """Per GT person, the set of track ids whose points are mostly that person's (after after_t)."""
+    ids = [set() for _ in range(n)]
+    for fr, lab, _, t in out:
+        if t < after_t:
+            continue
+        for tid in fr.track_ids:
+            mine = lab[fr.labels == tid]
+            vals, cnt = np.unique(mine, return_counts=True)
+            if vals[np.argmax(cnt)] >= 0:
+                ids[int(vals[np.argmax(cnt)])].add(int(tid))
+    return ids
+
+
+def test_three_walkers_segmented_and_tracked_past_static_objects():
+    starts = [(4.0, -4.0), (8.0, 3.0), (12.0, -1.0)]
+    vel = [(0.0, 1.2), (0.3, -1.0), (-1.1, 0.2)]
+    seg, out = _run(walking_scene(1, starts, vel))
+    assert seg.background_ready
+    tp = fp = fn = 0
+    for fr, lab, xy, t in out:
+        if t <= 2.05:  # background still being learnt (the sweep at 2.0 s completes it)
+            continue
+        person = lab >= 0
+        found = fr.labels >= 0
+        tp += int((person & found).sum())
+        fp += int((~person & found).sum())
+        fn += int((person & ~found).sum())
+        # every walker found once, none of the static objects after the background is learnt
+        assert fr.num_persons == 3
+        d = np.linalg.norm(fr.centroids[:, None, :2] - xy[None], axis=-1)
+        # the centroid of the visible (near) side is within a body radius of the pelvis
+        assert np.all(d.min(axis=0) < 0.25)
+    precision, recall = tp / (tp + fp), tp / (tp + fn)
+    # losses are the points within 8 cm of the ground (feet) and dropout-free: > 0.9 both
+    assert precision > 0.97 and recall > 0.9, (precision, recall)
+    ids = _id_map(out, 3, 2.0)
+    assert all(len(s) == 1 for s in ids) and len(set.union(*ids)) == 3, ids  # no id switches
+
+
+def test_merge_and_split_keep_ids():
+    # two people walk towards each other on lines 0.55 m apart: their clusters merge as they pass
+    starts = [(7.0, -3.0), (7.55, 3.0)]
+    vel = [(0.0, 1.2), (0.0, -1.2)]
+    seg, out = _run(walking_scene(2, starts, vel, seconds=5.0))
+    merged = [fr for fr, lab, xy, t in out if abs(xy[0, 1] - xy[1, 1]) < 0.3]
+    assert merged, "the scene must contain the crossing"
+    assert seg.stats["merges_split"] > 0
+    ids = _id_map(out, 2, 0.0)
+    assert all(len(s) == 1 for s in ids) and ids[0] != ids[1], ids
+
+
+def test_empty_and_groundless_sweeps_are_counted_not_fatal():
+    seg = LidarPeople()
+    fr = seg.process(LidarSweep("l", 0.0, 0, np.zeros((0, 4), np.float32)))
+    assert fr.num_persons == 0 and seg.stats["empty"] == 1
+    sky = np.random.default_rng(3).uniform(1, 5, (50, 4)).astype(np.float32)  # nothing below the sensor
+    fr = seg.process(LidarSweep("l", 0.1, 1, sky))
+    assert fr.num_persons == 0 and seg.stats["no_ground"] == 1
+    with pytest.raises(FrameError):
+        seg.process(np.zeros((3, 4)))
+
+
+def test_ground_plane_tilted_with_clutter():
+    rng = np.random.default_rng(4)
+    n_true = np.array([0.05, -0.03, 1.0]) / np.linalg.norm([0.05, -0.03, 1.0])
+    xy = rng.uniform(-15, 15, (4000, 2))
+    z = -(1.5 + n_true[0] * xy[:, 0] + n_true[1] * xy[:, 1]) / n_true[2] + rng.normal(0, 0.01, 4000)
+    clutter = rng.uniform([-15, -15, -1.5], [15, 15, 1.0], (2000, 3))
+    plane = fit_ground_plane(np.vstack([np.c_[xy, z], clutter]), rng=rng)
+    # 1 cm range noise over 4000 points: the least-squares normal is good to ~0.2 deg
+    assert np.degrees(np.arccos(plane[:3] @ n_true)) < 0.3
+    assert abs(plane[3] - 1.5 * n_true[2] / n_true[2] * 1.0 / 1.0) < 0.02
+
+
+def test_farthest_point_sampling_and_normalisation_round_trip():
+    rng = np.random.default_rng(5)
+    big = rng.normal(size=(400, 3))
+    small = rng.normal(size=(20, 3)) + 5
+    pad = np.zeros((2, 400, 3))
+    pad[0], pad[1, :20] = big, small
+    idx = farthest_point_sample(pad, np.array([400, 20]), 64)
+    assert len(np.unique(idx[0])) == 64  # distinct picks from a large set
+    assert set(idx[1].tolist()) == set(range(20))  # small sets cycle through all their points
+    # FPS covers the set: every point lies within the largest gap of a random subset of twice the size
+    cover = np.linalg.norm(big[:, None] - big[idx[0]][None], axis=-1).min(1).max()
+    rand = np.linalg.norm(big[:, None] - big[rng.choice(400, 128, replace=False)][None], axis=-1).min(1).max()
+    assert cover < rand
+    pts = [rng.normal(size=(100, 3)) + [8.0, -6.0, -1.0], rng.normal(size=(30, 3)) + [-2.0, 3.0, -1.0]]
+    norm, cent, yaw = normalise_points(pts, 32)
+    np.testing.assert_allclose(cent, [p.mean(0) for p in pts])
+    back = denormalise_points(norm, cent, yaw)
+    for b, p in zip(back, pts):
+        assert np.abs(np.linalg.norm(b[:, None] - p[None], axis=-1).min(1)).max() < 1e-5
+    # the sensor (origin) lies towards -x in the normalised frame
+    origin = denormalise_points(np.zeros((2, 1, 3)), np.zeros((2, 3)), -yaw)  # rotate the origin direction
+    rel = -cent
+    c, s = np.cos(-yaw), np.sin(-yaw)
+    assert np.all(c * rel[:, 0] - s * rel[:, 1] < 0) and origin.shape == (2, 1, 3)

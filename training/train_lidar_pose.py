@@ -1,0 +1,244 @@
+"""Train FreeCap's default LiDAR pose model and export it to ONNX (dev-only: needs PyTorch).
+
+    pip install torch==2.13.0          # the CPU build; never imported at run time
+    python training/train_lidar_pose.py --minutes 15 --out freecap_core/models/lidar_pose.onnx
+
+Data: scans made by FreeCap's own simulator (:mod:`freecap_core.lidar_pose`: sphere-swept SMPL
+bodies ray-cast by a spinning multi-beam LiDAR), many people per scene (occluding each other),
+heights 1.5-1.95 m, builds 0.85-1.2, walking/standing/gesturing/crouching/random poses, ranges
+1.5-22 m, sensor heights 0.6-3.0 m, 16/32/64/128 beams, azimuth steps 0.1-0.4 deg, range noise
+and dropout. Each person is preprocessed exactly as at run time (points > 0.08 m above the
+ground, :func:`freecap_core.lidar_people.normalise_points`). The test split is drawn from a
+disjoint seed stream (other people, poses and sensor placements) and reported per beam count
+and range bin in the sidecar JSON.
+
+Network: a compact two-stage PointNet (per-point MLP 3-64-128, max-pool, the global feature
+concatenated back onto every point, MLP 256-256, max-pool, head 256-256-72) regressing the 24
+joints in the normalised frame. Loss: mean per-joint Euclidean error; mirror augmentation
+(y -> -y with left/right joints swapped) and 5 mm point jitter. Reproducible from ``--seed``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from freecap_core.lidar_people import normalise_points  # noqa: E402
+from freecap_core.lidar_pose import (  # noqa: E402
+    ScanConfig,
+    body_spheres,
+    person_points,
+    posed_people,
+    scan_spheres,
+)
+from freecap_core.skeleton import SMPL_MIRROR  # noqa: E402
+
+BEAMS = (16, 32, 64, 128)
+BEAM_P = (0.2, 0.4, 0.2, 0.2)
+GROUND_THRESHOLD_M = 0.08
+
+
+def make_scene_samples(args):
+    """One random scene -> list of (points (N, 3) normalised, joints (24, 3) normalised, beams, range)."""
+    seed, num_points, min_pts = args
+    rng = np.random.default_rng(seed)
+    beams = int(rng.choice(BEAMS, p=BEAM_P))
+    cfg = ScanConfig(beams=beams, azimuth_res_deg=float(rng.choice([0.1, 0.2, 0.2, 0.35])),
+                     range_noise_m=float(rng.uniform(0.005, 0.03)), dropout=float(rng.uniform(0.0, 0.08)))
+    ground = -float(rng.uniform(0.6, 3.0))
+    n = int(rng.integers(1, 6))
+    # a cluster of people around one bearing, so some occlude others
+    bearing = rng.uniform(-np.pi, np.pi)
+    rr = rng.uniform(1.5, 22.0, n) ** 1.0
+    rr = np.where(rng.random(n) < 0.5, rng.uniform(2.0, 16.0, n), rr)
+    bb = bearing + rng.normal(0, 0.12, n)
+    pos = np.c_[rr * np.cos(bb), rr * np.sin(bb)]
+    joints, _, heights = posed_people(rng, n, ground_z_m=ground, positions_xy=pos)
+    girth = rng.uniform(0.85, 1.2, n)
+    c, r = body_spheres(joints, heights, girth)
+    pts, lab = scan_spheres(c, r, ground_z_m=ground, config=cfg, rng=rng)
+    sets, keep = [], []
+    for p in range(n):
+        pp = person_points(pts, lab, p, ground, GROUND_THRESHOLD_M)
+        if len(pp) >= min_pts:
+            sets.append(pp)
+            keep.append(p)
+    if not sets:
+        return []
+    norm, cent, yaw = normalise_points(sets, num_points)
+    cy, sy = np.cos(-yaw), np.sin(-yaw)
+    out = []
+    for i, p in enumerate(keep):
+        j = joints[p] - cent[i]
+        jl = np.c_[cy[i] * j[:, 0] - sy[i] * j[:, 1], sy[i] * j[:, 0] + cy[i] * j[:, 1], j[:, 2]]
+        out.append((norm[i], jl.astype(np.float32), beams, float(np.hypot(*cent[i, :2]))))
+    return out
+
+
+def build_dataset(first_seed, scenes, num_points, workers, min_pts=6):
+    tasks = [(first_seed + k, num_points, min_pts) for k in range(scenes)]
+    with mp.get_context("fork").Pool(workers) as pool:
+        res = pool.map(make_scene_samples, tasks, chunksize=64)
+    flat = [s for r in res for s in r]
+    X = np.stack([s[0] for s in flat]).astype(np.float32)
+    Y = np.stack([s[1] for s in flat]).astype(np.float32)
+    beams = np.array([s[2] for s in flat])
+    rng_m = np.array([s[3] for s in flat])
+    return X, Y, beams, rng_m
+
+
+def build_net(torch, nn):
+    class PointPose(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.f1 = nn.Sequential(nn.Conv1d(3, 64, 1), nn.BatchNorm1d(64), nn.ReLU(),
+                                    nn.Conv1d(64, 128, 1), nn.BatchNorm1d(128), nn.ReLU())
+            self.f2 = nn.Sequential(nn.Conv1d(256, 256, 1), nn.BatchNorm1d(256), nn.ReLU(),
+                                    nn.Conv1d(256, 256, 1), nn.BatchNorm1d(256), nn.ReLU())
+            self.head = nn.Sequential(nn.Linear(256, 256), nn.BatchNorm1d(256), nn.ReLU(), nn.Linear(256, 72))
+
+        def forward(self, points):
+            x = points.transpose(1, 2)
+            loc = self.f1(x)
+            g = loc.max(dim=2, keepdim=True).values
+            x = self.f2(torch.cat([loc, g.expand_as(loc)], dim=1))
+            g2 = x.max(dim=2).values
+            return self.head(g2).view(-1, 24, 3)
+
+    return PointPose()
+
+
+def mpjpe_mm(pred, gt, root_relative=True):
+    if root_relative:
+        pred = pred - pred[:, :1]
+        gt = gt - gt[:, :1]
+    return 1000.0 * np.linalg.norm(pred - gt, axis=-1).mean(axis=1)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--train-scenes", type=int, default=16000)
+    ap.add_argument("--test-scenes", type=int, default=1500)
+    ap.add_argument("--num-points", type=int, default=128)
+    ap.add_argument("--minutes", type=float, default=15.0, help="training wall-time budget (data generation excluded)")
+    ap.add_argument("--max-epochs", type=int, default=60)
+    ap.add_argument("--batch", type=int, default=128)
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default=str(ROOT / "freecap_core/models/lidar_pose.onnx"))
+    args = ap.parse_args(argv)
+
+    import torch
+    from torch import nn
+
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    t0 = time.time()
+    # train seeds: [seed * 10^7, ...); test seeds: a disjoint block far away
+    Xtr, Ytr, btr, rtr = build_dataset(args.seed * 10_000_000, args.train_scenes, args.num_points, args.workers)
+    Xte, Yte, bte, rte = build_dataset(args.seed * 10_000_000 + 5_000_000, args.test_scenes, args.num_points,
+                                       args.workers)
+    t_data = time.time() - t0
+    print(f"data: {len(Xtr)} train / {len(Xte)} test persons in {t_data:.0f} s", file=sys.stderr, flush=True)
+
+    net = build_net(torch, nn)
+    opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
+    steps_per_epoch = int(np.ceil(len(Xtr) / args.batch))
+    rng = np.random.default_rng(args.seed)
+    mirror = torch.as_tensor(SMPL_MIRROR)
+    Xt, Yt = torch.as_tensor(Xtr), torch.as_tensor(Ytr)
+    budget = args.minutes * 60.0
+    t_train = time.time()
+    est_total = None
+    epoch = 0
+    history = []
+    while epoch < args.max_epochs:
+        net.train()
+        perm = torch.as_tensor(rng.permutation(len(Xtr)))
+        losses = []
+        for s in range(steps_per_epoch):
+            elapsed = time.time() - t_train
+            if est_total is None and epoch == 0 and s == 20:
+                est_total = elapsed / 20 * steps_per_epoch
+            frac = min(elapsed / budget, 1.0)
+            for gp in opt.param_groups:  # cosine schedule over the time budget
+                gp["lr"] = args.lr * 0.5 * (1 + np.cos(np.pi * frac)) + 1e-5
+            idx = perm[s * args.batch:(s + 1) * args.batch]
+            if len(idx) < 2:
+                continue
+            x, y = Xt[idx].clone(), Yt[idx].clone()
+            flip = torch.rand(len(idx)) < 0.5
+            x[flip, :, 1] *= -1
+            y[flip] = y[flip][:, mirror]
+            y[flip, :, 1] *= -1
+            x = x + 0.005 * torch.randn_like(x)
+            pred = net(x)
+            loss = torch.linalg.norm(pred - y, dim=-1).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss))
+        epoch += 1
+        history.append(float(np.mean(losses)) * 1000)
+        print(f"epoch {epoch}: train {history[-1]:.1f} mm/joint, {time.time() - t_train:.0f} s", file=sys.stderr,
+              flush=True)
+        if time.time() - t_train > budget:
+            break
+    t_fit = time.time() - t_train
+
+    net.eval()
+    with torch.no_grad():
+        pte = np.concatenate([net(torch.as_tensor(Xte[i:i + 512])).numpy() for i in range(0, len(Xte), 512)])
+    err = mpjpe_mm(pte, Yte)
+    err_abs = mpjpe_mm(pte, Yte, root_relative=False)
+    figures = {"test_persons": int(len(Xte)), "mpjpe_mm": float(err.mean()), "abs_mpjpe_mm": float(err_abs.mean()),
+               "by_beams": {}, "by_range_32_beams": {}}
+    for b in BEAMS:
+        m = bte == b
+        if m.any():
+            figures["by_beams"][str(b)] = {"persons": int(m.sum()), "mpjpe_mm": float(err[m].mean())}
+    for lo, hi in ((0, 5), (5, 10), (10, 15), (15, 20), (0, 15)):
+        m = (bte == 32) & (rte >= lo) & (rte < hi)
+        if m.any():
+            figures["by_range_32_beams"][f"{lo}-{hi}m"] = {"persons": int(m.sum()), "mpjpe_mm": float(err[m].mean())}
+    print(json.dumps(figures, indent=1), file=sys.stderr)
+
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    dummy = torch.zeros(4, args.num_points, 3)
+    torch.onnx.export(net, (dummy,), str(out), input_names=["points"], output_names=["joints"],
+                      dynamic_axes={"points": {0: "batch"}, "joints": {0: "batch"}}, opset_version=17, dynamo=False)
+    meta = {
+        "contract": "points (B, N, 3) float32 normalised (freecap_core.lidar_people.normalise_points) -> "
+                    "joints (B, 24, 3) float32 SMPL-24 metres in the same frame",
+        "input_name": "points", "joints_output": "joints", "num_points": args.num_points,
+        "normalisation": "centroid_sensor_yaw", "ground_threshold_m": GROUND_THRESHOLD_M,
+        "network": "two-stage PointNet 3-64-128 | max | concat 256-256 | max | 256-256-72",
+        "parameters": int(sum(p.numel() for p in net.parameters())),
+        "training": {"seed": args.seed, "train_scenes": args.train_scenes, "train_persons": int(len(Xtr)),
+                     "test_scenes": args.test_scenes, "epochs": epoch, "batch": args.batch, "lr": args.lr,
+                     "minutes_budget": args.minutes, "fit_s": round(t_fit, 1), "data_s": round(t_data, 1),
+                     "threads": args.threads, "train_mm_per_joint_by_epoch": [round(h, 1) for h in history],
+                     "data": "freecap_core.lidar_pose scan simulator (sphere-swept SMPL bodies), seeds "
+                             f"{args.seed * 10_000_000}+k train, {args.seed * 10_000_000 + 5_000_000}+k test",
+                     "torch": torch.__version__},
+        "test_figures": figures,
+    }
+    out.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
