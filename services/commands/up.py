@@ -52,7 +52,7 @@ def register(sub) -> None:
     add_bus_arguments(p)
     p.add_argument("--scene", default="mixed5", help="synthetic scene preset (default mixed5)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--seconds", type=float, default=60.0, help="scene length before it loops, s (default 60)")
+    p.add_argument("--seconds", type=float, default=20.0, help="scene length before it loops, s (default 20: builds in seconds)")
     p.add_argument("--once", action="store_true", help="play the scene once instead of looping")
     p.add_argument("--replay", default=None, metavar="DIR", help="replay a recording instead of a scene")
     p.add_argument("--port", type=int, default=8000, help="gateway HTTP port (default 8000)")

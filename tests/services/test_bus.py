@@ -1,0 +1,157 @@
+"""services.bus: bounded inboxes, hub/peer sessions, liveliness, the thin-service base over real Zenoh."""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import livekit as lk  # noqa: E402
+
+from freecap_core.frames import LidarPersons  # noqa: E402
+from services import keys, schema  # noqa: E402
+from services.bus import (  # noqa: E402
+    BusConfig,
+    Counters,
+    Inbox,
+    RateLimitedLog,
+    Service,
+    declare_alive,
+    open_session,
+    parse_alive,
+    source_of_key,
+)
+
+
+def _persons(rng, t, seq, n=2):
+    j = rng.normal(size=(n, 24, 3))
+    return LidarPersons("lidar0", t, seq, np.arange(n) + 1, j, np.ones((n, 24)), j.mean(1))
+
+
+def test_fifo_lane_keeps_newest_and_counts_drops():
+    c = Counters()
+    box = Inbox(c, source_of_key)
+    box.add_lane("lidar", policy="fifo", maxlen=3)
+    key = keys.lidar_persons("default", "lidar0")
+    for i in range(5):
+        box.put("lidar", key, bytes([i]))
+    got = [box.get(timeout=0).payload for _ in range(3)]
+    assert got == [b"\x02", b"\x03", b"\x04"]  # the two oldest were dropped
+    assert box.get(timeout=0) is None
+    assert c.get("dropped", "lidar/lidar0") == 2 and c.get("in", "lidar/lidar0") == 5
+
+
+def test_latest_lane_is_latest_wins_per_source_and_priorities_order_lanes():
+    c = Counters()
+    box = Inbox(c, source_of_key)
+    box.add_lane("lidar", policy="fifo", maxlen=8, priority=0)
+    box.add_lane("camera", policy="latest", maxlen=8, priority=1)
+    k0, k1 = keys.camera_keypoints("default", "cam0"), keys.camera_keypoints("default", "cam1")
+    for i in range(3):
+        box.put("camera", k0, b"c0-%d" % i)
+    box.put("camera", k1, b"c1-0")
+    box.put("lidar", keys.lidar_persons("default", "lidar0"), b"L")
+    assert box.get(timeout=0).payload == b"L"  # higher-priority lane first, though it arrived last
+    assert [box.get(timeout=0).payload for _ in range(2)] == [b"c0-2", b"c1-0"]
+    assert c.get("dropped", "camera/cam0") == 2 and c.get("dropped", "camera/cam1") == 0
+
+
+def test_rate_limited_log_suppresses_floods(caplog):
+    rl = RateLimitedLog(logging.getLogger("t.rl"), period_s=10.0)
+    with caplog.at_level(logging.WARNING, logger="t.rl"):
+        logged = [rl.warning("bad:x", "bad %d", i) for i in range(100)]
+    assert sum(logged) == 1 and len(caplog.records) == 1
+
+
+def test_hub_then_peer_sessions_exchange_and_liveliness_tracks_instances():
+    hub = lk.hub_endpoint()
+    a = open_session(BusConfig(hub=hub))  # takes the hub endpoint
+    b = open_session(BusConfig(hub=hub))  # port in use: listens elsewhere and joins the hub
+    try:
+        got, alive = [], []
+        sub = a.declare_subscriber("freecap/default/fused/joints", lambda s: got.append(s.payload.to_bytes()))
+        lsub = a.liveliness().declare_subscriber(keys.alive("default", "*", "*", "*"),
+                                                 lambda s: alive.append((parse_alive(str(s.key_expr)), str(s.kind))),
+                                                 history=True)
+        time.sleep(0.3)
+        b.put("freecap/default/fused/joints", b"x")
+        tok = declare_alive(b, "default", "camera", "cam7", "123-abc")
+        lk.wait_for(lambda: got and alive, 5, what="sample and token")
+        assert got == [b"x"]
+        assert alive[0] == (("camera", "cam7", "123-abc"), "SampleKind.PUT")
+        tok.undeclare()
+        lk.wait_for(lambda: len(alive) == 2, 5, what="token delete")
+        assert alive[1][1] == "SampleKind.DELETE"
+        del sub, lsub
+    finally:
+        b.close()
+        a.close()
+
+
+class EchoService(Service):
+    """A minimal service for the base-class test: LiDAR persons in -> the same frame out on fused/joints."""
+
+    name = "echo"
+
+    def setup(self):
+        self.lane("in", policy="fifo", maxlen=64)
+        self.subscribe(keys.lidar_persons(self.site), "in")
+
+    def handle(self, item):
+        fr = self.decode(item, LidarPersons)
+        if fr is not None:
+            self.publish(keys.fused_joints(self.site), schema.encode(fr))
+
+
+def test_service_base_drops_and_counts_bad_frames_and_keeps_serving():
+    rng = np.random.default_rng(0)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    svc = EchoService(BusConfig(hub=hub))
+    th = threading.Thread(target=svc.run, kwargs={"install_signals": False}, daemon=True)
+    th.start()
+    try:
+        out = lk.Collector(s, keys.fused_joints("default"))
+        lk.wait_for(lambda: svc.session is not None and svc._subs, 10, what="service up")
+        time.sleep(0.3)
+        key = keys.lidar_persons("default", "lidar0")
+        good = _persons(rng, 1.0, 1)
+        d = schema.frame_to_dict(good)
+        bad_version = dict(d, v=[9, 0])
+        import msgpack
+
+        for payload in (b"\xc1garbage", msgpack.packb(bad_version), schema.encode(good).replace(b"lidar0", b"lidar1"),
+                        msgpack.packb({**d, "joints": {"nd": "<f4", "shape": [2, 24, 3], "data": b"\x00" * 7}})):
+            s.put(key, payload)
+        nan = _persons(rng, 2.0, 2)
+        dn = schema.frame_to_dict(nan)
+        arr = np.full((2, 24, 3), np.nan, np.float32)
+        dn["joints"] = schema.encode_array(arr)
+        s.put(key, msgpack.packb(dn))
+        s.put(key, schema.encode(good))
+        lk.wait_for(lambda: len(out) >= 1, 10, what="the good frame")
+        time.sleep(0.2)
+        assert len(out) == 1  # only the valid frame came out, unchanged (float32 on the wire)
+        np.testing.assert_allclose(out.frames()[0].joints, good.joints, atol=1e-6)
+        st = lk.latest_status(s, "default", "echo")
+        assert st["counters"]["bad"]["lidar/lidar0"] == 5  # garbage, version, sensor mismatch, size, NaN
+        assert st["counters"]["in"]["lidar/lidar0"] == 6 and st["counters"]["out"]["fused"] == 1
+        assert th.is_alive()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
+    assert not th.is_alive()
+
+
+def test_bus_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="site"):
+        BusConfig(site="bad site")
+    with pytest.raises(ValueError, match="tcp/HOST:PORT"):
+        BusConfig(connect=("localhost",))

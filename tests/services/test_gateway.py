@@ -1,0 +1,108 @@
+"""The gateway app in-process (TestClient runs its lifespan) against a real Zenoh session on loopback."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+from fastapi import APIRouter
+from fastapi.testclient import TestClient
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import livekit as lk  # noqa: E402
+
+from freecap_core.frames import CameraEstimate, PersonResult, PoseResults  # noqa: E402
+from services import keys, schema  # noqa: E402
+from services.bus import BusConfig  # noqa: E402
+from services.gateway import GatewayConfig, create_app  # noqa: E402
+
+
+def _results(rng, t, seq, ids):
+    persons = tuple(PersonResult(int(i), rng.normal(size=(24, 3)), rng.normal(0, 0.3, size=(24, 3)),
+                                 rng.normal(size=3), 1.7, np.ones(23), None, ("lidar0", "cam0"), 0.01) for i in ids)
+    return PoseResults(t, seq, persons)
+
+
+def _gateway(hub):
+    extra = APIRouter()
+
+    @extra.get("/extra-ping")
+    def ping():
+        return {"pong": True}
+
+    return create_app(GatewayConfig(bus=BusConfig(hub=hub)), extra_routers=[extra], discover=False)
+
+
+def test_rest_endpoints_serve_what_was_published():
+    rng = np.random.default_rng(3)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    try:
+        with TestClient(_gateway(hub)) as client:
+            assert client.get("/health").json()["ok"] is True
+            assert client.get("/poses/latest").json()["persons"] == []
+            time.sleep(0.3)
+            # time base as the LiDAR ingestor publishes it: LiDAR t maps to wall epoch + t
+            epoch = time.time() - 5.0
+            s.put(keys.status("default", "lidar-ingest", "1-a"), msgpack.packb(
+                {"service": "lidar-ingest", "time_base": {"epoch_wall": epoch, "t0": 0.0}, "counters": {}}))
+            R = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+            est = CameraEstimate("cam0", 4.9, 5.0, 7, np.array([[3, 0]]), np.array([0.8]), np.array([0]), R,
+                                 np.array([0.0, 1.0, 2.0]), np.eye(3) * 800 + np.diag([0, 0, -799]), (640, 480), 0.1,
+                                 2.5, 30, "ok")
+            s.put(keys.camera_estimate("default", "cam0"), schema.encode(est))
+            time.sleep(0.2)
+            res = _results(rng, 5.0, 50, [3, 8])
+            s.put(keys.smpl_results("default"), schema.encode(res))
+            lk.wait_for(lambda: client.get("/poses/latest").json()["seq"] == 50, 5, what="results at the gateway")
+            latest = client.get("/poses/latest").json()
+            assert [p["id"] for p in latest["persons"]] == [3, 8]
+            # float32 on the wire: values within 1e-6 relative
+            np.testing.assert_allclose(latest["persons"][1]["theta"], res.persons[1].theta, rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(latest["persons"][0]["joints"], res.persons[0].joints, rtol=1e-6, atol=1e-6)
+            assert latest["persons"][0]["sensors"] == ["lidar0", "cam0"]
+            pose = client.get("/persons/8/pose").json()
+            np.testing.assert_allclose(pose["trans"], res.persons[1].trans, rtol=1e-12)  # trans travels float64
+            assert [p["id"] for p in client.get("/persons").json()] == [3, 8]
+            r404 = client.get("/persons/99/pose")
+            assert r404.status_code == 404 and "GET /persons" in r404.json()["detail"]
+            assert client.get("/persons/abc/pose").status_code == 422
+            assert client.get("/persons/-1/pose").status_code == 422
+            cams = client.get("/cameras").json()
+            assert cams[0]["camera_id"] == "cam0" and cams[0]["clock_offset_s"] == 0.1
+            np.testing.assert_allclose(cams[0]["centre_world_m"], -R.T @ np.array([0.0, 1.0, 2.0]))
+            assert client.get("/cameras/nope").status_code == 404
+            st = client.get("/status").json()
+            # latency = arrival - (epoch + t): the result of t=5.0 arrived right after epoch + 5 s (< 2 s late
+            # on this loaded machine); the first sample is exact enough to pin the time-base mapping
+            assert st["latency"]["n"] == 1 and 0.0 <= st["latency"]["p50_ms"] < 2000.0
+            assert st["persons_tracked"] == 2 and st["results_received"] == 1
+            assert client.get("/extra-ping").json() == {"pong": True}
+            assert "/poses/latest" in client.get("/openapi.json").json()["paths"]
+            assert client.get("/docs").status_code == 200
+    finally:
+        s.close()
+
+
+def test_websocket_pushes_new_results_and_bad_frames_are_counted():
+    rng = np.random.default_rng(4)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    try:
+        with TestClient(_gateway(hub)) as client, client.websocket_connect("/ws/poses") as ws:
+            time.sleep(0.4)
+            s.put(keys.smpl_results("default"), b"\x00not msgpack")
+            s.put(keys.camera_estimate("default", "cam1"), msgpack.packb({"schema": "freecap.camera_estimate",
+                                                                          "v": [1, 0]}))
+            for seq in (1, 2):
+                s.put(keys.smpl_results("default"), schema.encode(_results(rng, 0.1 * seq, seq, [seq])))
+                msg = ws.receive_json()
+                assert msg["seq"] == seq and msg["persons"][0]["id"] == seq
+            st = client.get("/status").json()
+            bad = st["gateway"]["counters"]["bad"]
+            assert bad["results"] == 1 and bad["camera/cam1"] == 1
+    finally:
+        s.close()
