@@ -456,7 +456,80 @@ class FrameGrabber:
         self.source.close()
 
 
+class LiveCamera:
+    """One live camera end to end on its own threads: source -> newest frame -> pose -> publish.
+
+    ``source``: a :class:`CameraSource` or :class:`services.phone.PhoneSource` (anything with
+    ``camera_id``, ``frames()``, ``stop()``, ``close()``); ``producer``: a
+    ``freecap_core.pose2d.CameraPose2D`` (``process(image, t) -> CameraKeypoints``); ``publish``:
+    called with each CameraKeypoints (e.g. ``lambda f: bus.put(keys.camera_keypoints(site,
+    f.camera_id), schema.encode(f))``). Frames the pose model is too slow for are dropped and
+    counted (:class:`FrameGrabber`). A phone's focal length (``source.last_frame.K``) is passed on
+    as the frame's K. A failing model call or publish is logged and counted, never fatal; a
+    source that fails for good ends the camera with its error in ``status()``.
+    """
+
+    def __init__(self, source, producer, publish, *, maxlen: int = 1):
+        self.source, self.producer, self.publish = source, producer, publish
+        self.camera_id = source.camera_id
+        self._grabber: FrameGrabber | None = None
+        self._maxlen = maxlen
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.published = 0
+        self.errors = 0
+        self.last_error: str | None = None
+
+    def start(self) -> LiveCamera:
+        self._grabber = FrameGrabber(self.source, maxlen=self._maxlen)
+        self._thread = threading.Thread(target=self._run, name=f"live-{self.camera_id}", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self):
+        g = self._grabber
+        while not self._stop.is_set():
+            item = g.get(timeout=0.2)
+            if item is None:
+                if g.done.is_set():
+                    break
+                continue
+            t, img = item
+            last = getattr(self.source, "last_frame", None)
+            if last is not None and getattr(last, "K", None) is not None:
+                self.producer.K = last.K
+            try:
+                frame = self.producer.process(img, t)
+                self.publish(frame)
+                self.published += 1
+            except Exception as exc:  # a bad frame or a bus hiccup must not kill the camera
+                self.errors += 1
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                log.warning("camera %s: frame at t=%.3f failed: %s", self.camera_id, t, self.last_error)
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def status(self) -> dict:
+        """Source status plus published frames, pose/publish errors, dropped frames, source error."""
+        st = dict(self.source.status()) if hasattr(self.source, "status") else {"camera_id": self.camera_id}
+        g = self._grabber
+        st.update(published=self.published, errors=self.errors, pose_error=self.last_error,
+                  dropped=g.dropped if g else 0, running=self.running)
+        if g is not None and g.error is not None:
+            st.update(state="failed", last_error=str(g.error))
+        return st
+
+    def stop(self, join_timeout: float = 5.0) -> None:
+        self._stop.set()
+        if self._grabber is not None:
+            self._grabber.stop(join_timeout)
+        if self._thread is not None:
+            self._thread.join(join_timeout)
+
+
 __all__ = [
     "SourceError", "SourceSpec", "parse_camera_spec", "CameraSource", "VideoFileSource", "ImageFolderSource",
-    "StreamSource", "FrameGrabber", "KINDS",
+    "StreamSource", "FrameGrabber", "LiveCamera", "KINDS",
 ]

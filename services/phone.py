@@ -361,9 +361,15 @@ def _hub(app) -> PhoneHub | None:
     return getattr(app.state, "phone_hub", None)
 
 
+_NOT_HERE = ("phone cameras are not served by this process: start the capture with `--camera phone` and open "
+             "the join URL it prints (with its QR code)")
+
+
 @router.get("/phone", response_class=HTMLResponse, summary="the phone join page")
-async def phone_page() -> HTMLResponse:
+async def phone_page(request: Request) -> HTMLResponse:
     """The self-contained join page (no CDN). The token stays in the URL; the page holds no secret."""
+    if _hub(request.app) is None:
+        return HTMLResponse(f"<!doctype html><p>{_NOT_HERE}</p>", status_code=404)
     return HTMLResponse(PAGE_HTML, headers={"Cache-Control": "no-store"})
 
 
@@ -371,7 +377,7 @@ async def phone_page() -> HTMLResponse:
 async def phone_status(request: Request) -> dict:
     hub = _hub(request.app)
     if hub is None:
-        raise HTTPException(status_code=404, detail="phone cameras are not enabled (start with --camera phone)")
+        raise HTTPException(status_code=404, detail=_NOT_HERE)
     return hub.stats()
 
 
@@ -380,7 +386,7 @@ async def phone_ws(websocket: WebSocket, token: str = ""):
     hub = _hub(websocket.app)
     await websocket.accept()
     if hub is None:
-        await websocket.close(code=1013, reason="phone cameras are not enabled on this capture")
+        await websocket.close(code=1013, reason="phone cameras are not served here")
         return
     if not hub.check_token(token):
         hub.count_refused()
@@ -439,6 +445,59 @@ def make_phone_app(hub: PhoneHub):
     app.state.phone_hub = hub
     app.include_router(router)
     return app
+
+
+class PhoneServer:
+    """Serves the phone page and WebSocket for ``hub`` with uvicorn on a background thread.
+
+    ``PhoneServer(hub, host="0.0.0.0", port=8443, ssl_certfile=..., ssl_keyfile=...).start()``;
+    ``port=0`` picks a free port (``.port`` after start). Phones need HTTPS (see the module
+    docstring); without certificates the page works from ``localhost`` only. ``base_url`` is the
+    LAN address to print (:meth:`PhoneHub.announce`).
+    """
+
+    def __init__(self, hub: PhoneHub, *, host: str = "0.0.0.0", port: int = 8443,
+                 ssl_certfile: str | None = None, ssl_keyfile: str | None = None):
+        self.hub, self.host, self.port = hub, host, port
+        self._ssl = (ssl_certfile, ssl_keyfile)
+        self._server = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def scheme(self) -> str:
+        return "https" if self._ssl[0] else "http"
+
+    @property
+    def base_url(self) -> str:
+        if self.host in ("127.0.0.1", "localhost"):
+            return f"{self.scheme}://127.0.0.1:{self.port}"
+        return lan_base_url(self.port, self.scheme)
+
+    def start(self, timeout_s: float = 10.0) -> PhoneServer:
+        import uvicorn
+
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((self.host, self.port))
+        self.port = sock.getsockname()[1]
+        cfg = uvicorn.Config(make_phone_app(self.hub), log_level="warning", lifespan="off", ws="websockets",
+                             ssl_certfile=self._ssl[0], ssl_keyfile=self._ssl[1])
+        self._server = uvicorn.Server(cfg)
+        self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [sock]},
+                                        name="phone-server", daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + timeout_s
+        while not self._server.started and self._thread.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if not self._server.started:
+            raise RuntimeError(f"phone server on {self.host}:{self.port} did not start (see the log)")
+        return self
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(timeout_s)
 
 
 PAGE_HTML = r"""<!doctype html>
@@ -543,5 +602,5 @@ start();
 </body></html>
 """
 
-__all__ = ["PhoneHub", "PhoneFrame", "PhoneSource", "router", "make_phone_app", "parse_frame_message",
+__all__ = ["PhoneHub", "PhoneFrame", "PhoneSource", "PhoneServer", "router", "make_phone_app", "parse_frame_message",
            "encode_frame_message", "qr_matrix", "qr_terminal", "lan_base_url", "PAGE_HTML", "REFUSED_CODE"]

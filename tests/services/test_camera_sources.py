@@ -204,3 +204,48 @@ def test_frame_grabber_keeps_newest_and_counts_drops(video):
         kept.append(item[0])
     grab.stop()
     assert kept == pytest.approx([1.0, 1.1]) and grab.dropped == N_FRAMES - 2 and grab.error is None
+
+
+def test_live_camera_video_to_tracked_keypoints(tmp_path):
+    """Video file -> LiveCamera (generated detector + RTMPose-like models, 2D tracker) -> published frames."""
+    pytest.importorskip("freecap_core.tracking2d", reason="the 2D tracker is not in this build")
+    from freecap_core.pose2d import CameraPose2D, DetectorConfig, Pose2DConfig, PoseModelConfig, TopDownPose
+    from services.camera_sources import LiveCamera
+    from services.commands.models import make_blob_pose_onnx, make_box_detector_onnx
+
+    make_box_detector_onnx(tmp_path / "det.onnx", input_wh=(64, 64), threshold=0.5)
+    make_blob_pose_onnx(tmp_path / "pose.onnx", input_wh=(30, 40), channel=1)
+    # normalisation as in tests/core/test_pose2d.py: R/B rectangles reach the detector, green does not
+    pose = TopDownPose(Pose2DConfig(
+        DetectorConfig(str(tmp_path / "det.onnx"), mean=(100, 50, 20), std=(155, 1000, 235), to_rgb=True),
+        PoseModelConfig(str(tmp_path / "pose.onnx"), mean=(100, 50, 20), std=(155, 205, 235))))
+    path = tmp_path / "two.avi"
+    wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (128, 96))
+    for i in range(6):
+        img = np.zeros((96, 128, 3), np.uint8)
+        img[10:70, 8 + i:40 + i] = (0, 0, 200)
+        img[20:90, 70 + i:110 + i] = (200, 0, 0)
+        img[28:33, 18 + i:23 + i] = (0, 255, 0)
+        wr.write(img)
+    wr.release()
+    published, fail_once = [], [True]
+
+    def publish(frame):
+        if fail_once[0]:  # a bus hiccup on the first frame: counted, the camera carries on
+            fail_once[0] = False
+            raise ConnectionError("bus down")
+        published.append(frame)
+
+    live = LiveCamera(CameraSource.open(f"video:{path}", camera_id="hall", realtime=True),
+                      CameraPose2D("hall", pose), publish, maxlen=8).start()
+    _wait = time.monotonic() + 20
+    while live.running and time.monotonic() < _wait:
+        time.sleep(0.05)
+    live.stop()
+    st = live.status()
+    assert st["errors"] == 1 and "bus down" in st["pose_error"] and st["published"] == 5
+    assert [f.seq for f in published] == [1, 2, 3, 4, 5]
+    for f in published:
+        assert f.camera_id == "hall" and f.num_detections == 2 and f.image_size == (128, 96)
+    ids = [dict(zip((f.boxes[:, 0] > 60).tolist(), f.track_ids.tolist())) for f in published]
+    assert all(d == ids[0] for d in ids)  # each person keeps its track over the clip

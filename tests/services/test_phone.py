@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import socket
 import subprocess
 import tempfile
 import threading
@@ -21,6 +20,7 @@ from starlette.websockets import WebSocketDisconnect
 from services.phone import (
     REFUSED_CODE,
     PhoneHub,
+    PhoneServer,
     PhoneSource,
     encode_frame_message,
     make_phone_app,
@@ -66,6 +66,13 @@ def test_hub_queue_is_bounded_and_counts_drops():
 
 def test_websocket_protocol_and_refused_token():
     hub = PhoneHub(token="secret-token")
+    from fastapi import FastAPI
+
+    from services.phone import router
+
+    bare = FastAPI()
+    bare.include_router(router)  # mounted (as the gateway does) but no hub in this process
+    assert TestClient(bare).get("/phone").status_code == 404
     client = TestClient(make_phone_app(hub))
     page = client.get("/phone?token=anything")
     assert page.status_code == 200 and "getUserMedia" in page.text and "<script src" not in page.text  # no CDN
@@ -208,16 +215,9 @@ def _wait(pred, timeout, what):
 @pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed (apt-get install -y chromium); "
                     "the phone page end-to-end test needs a real browser")
 def test_phone_page_end_to_end_in_headless_chromium(tmp_path):
-    import uvicorn
-
     hub = PhoneHub(queue_size=2)
-    app = make_phone_app(hub)
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off", ws="websockets"))
-    st = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    st.start()
+    server = PhoneServer(hub, host="127.0.0.1", port=0).start()
+    port = server.port
 
     # the camera ingestor stand-in: drains every phone, checks frames, reports people seen
     seen: dict[str, list] = {}
@@ -307,6 +307,5 @@ def test_phone_page_end_to_end_in_headless_chromium(tmp_path):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(5)
-        server.should_exit = True
-        st.join(10)
+        server.stop()
         shutil.rmtree(profile, ignore_errors=True)
