@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -86,3 +87,36 @@ def test_export_cli_subprocess_with_progress(tmp_path):
     assert "reading results" in proc.stderr and "writing bvh" in proc.stderr
     back = bvh_to_smpl(read_bvh((tmp_path / "out" / "person_1.bvh").read_text()), units="m")
     np.testing.assert_allclose(back.joints_m, truth[1]["joints"], atol=1e-6)
+
+
+def test_export_a_recording_made_by_freecap_record(tmp_path, capsys):
+    """``freecap record``'s Recorder on a real (in-process) Zenoh session records the results the
+    solver would publish; ``freecap export`` turns that recording back into the same motion."""
+    zenoh = pytest.importorskip("zenoh")
+    from services import keys
+    from services.bus import BusConfig
+    from services.commands.record import Recorder
+
+    rng = np.random.default_rng(8)
+    src = write_recording(tmp_path / "truth", rng, persons=2, frames=20)  # the motion to publish
+    conf = {"mode": "peer", "listen": {"endpoints": []}, "connect": {"endpoints": []},
+            "scouting": {"multicast": {"enabled": False}}}
+    session = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    try:
+        rec = Recorder(BusConfig(site="exporttest"), tmp_path / "rec", session=session)
+        rec.start()
+        from services.recording import Recording
+
+        for payload in Recording(tmp_path / "truth").iter_bytes("results.smpl"):
+            session.put(keys.smpl_results("exporttest"), payload)
+        deadline = time.monotonic() + 10
+        while rec.frames < 20 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        rec.close()
+    finally:
+        session.close()
+    assert rec.frames == 20
+    assert main(["export", str(tmp_path / "rec"), "-f", "bvh", "-o", str(tmp_path / "out"), "-q"]) == 0
+    for pid in (0, 1):
+        back = bvh_to_smpl(read_bvh((tmp_path / "out" / f"person_{pid}.bvh").read_text()))
+        np.testing.assert_allclose(back.joints_m, src[pid]["joints"], atol=1e-6)  # file precision
