@@ -78,8 +78,9 @@ class CameraPose:
     t_cam_from_world: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def __post_init__(self):
-        R = check_array("R_cam_from_world", self.R_cam_from_world, shape=(3, 3))
-        t = check_array("t_cam_from_world", self.t_cam_from_world, shape=(3,))
+        # copies: freezing below must not make the caller's arrays read-only
+        R = check_array("R_cam_from_world", self.R_cam_from_world, shape=(3, 3)).copy()
+        t = check_array("t_cam_from_world", self.t_cam_from_world, shape=(3,)).copy()
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
             raise ShapeError("R_cam_from_world: not a rotation matrix (R R^T != I or det < 0)")
         R.setflags(write=False)

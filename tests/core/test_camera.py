@@ -152,3 +152,12 @@ def test_distortion_formula_by_hand():
     # p1 only: x_d = x + 2 p1 x y, y_d = y + p1 (r^2 + 2 y^2)
     out = distort_normalized(np.array([0.3, 0.4]), np.array([0, 0, 0.01, 0, 0]))
     np.testing.assert_allclose(out, [0.3 + 2 * 0.01 * 0.12, 0.4 + 0.01 * (0.25 + 0.32)])
+
+
+def test_pose_does_not_freeze_the_callers_arrays():
+    """CameraPose froze the caller's R and t in place (check_array does not copy); fixed with a copy."""
+    R, t = np.eye(3), np.zeros(3)
+    pose = CameraPose(R, t)
+    R[0, 0] = 5.0  # the caller's arrays stay writable ...
+    t[0] = 1.0
+    assert pose.R_cam_from_world[0, 0] == 1.0 and pose.t_cam_from_world[0] == 0.0  # ... and the pose unchanged

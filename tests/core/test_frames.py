@@ -163,3 +163,11 @@ def test_fused_persons_and_results(frames):
     assert isinstance(PersonResult(1, p.joints, p.theta, p.trans, 1.7, p.bone_scale).fit_err_m, float)
     assert FusedPersons(0.0, 0, np.zeros(0, int), np.zeros((0, 24, 3)), np.zeros((0, 24)), np.zeros((0, 23))).sensors == ()
     assert isinstance(frames[3], CameraEstimate)
+
+
+@pytest.mark.xfail(strict=True, reason="CameraEstimate validates neither t / t_lidar (NaN, strings pass) nor "
+                   "image_size; frames.py needs the same _check_time / image_size checks as CameraKeypoints")
+@pytest.mark.parametrize("field, bad", [("t", float("nan")), ("t_lidar", "soon"), ("image_size", (0, -5))])
+def test_camera_estimate_validates_times_and_image_size(frames, field, bad):
+    with pytest.raises(FrameError):
+        _replace(frames[3], **{field: bad})
