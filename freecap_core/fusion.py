@@ -1,0 +1,509 @@
+"""Sensor-expandable fusion: the best SMPL-24 joints per person from one LiDAR and any cameras.
+
+Stand-in for the paper's Sensor-expandable Pose Optimizer (SPO): instead of a learned
+transformer, a per-person, per-frame weighted least-squares problem, solved by hand-written
+Gauss-Newton vectorised over people (one batched 72x72 solve per iteration), warm-started from
+the previous frame. See ``docs/fusion.md`` for the derivation and every weight.
+
+Objective for person p at LiDAR time t (unknown X, (24, 3) metres, world = LiDAR frame)::
+
+    sum_j  c_j / s3d^2        |X_j - L_j|^2                         (LiDAR 3D keypoints)
+  + sum_c sum_j  rho( q_cj |proj_c(X_j) - u_cj|^2 / s_c^2 )          (2D keypoints, Cauchy)
+  + sum_b  1 / sb^2  (|X_child(b) - X_parent(b)| - l_b)^2            (bone lengths, held steady)
+  + sum_j  1 / st^2   |X_j - Xpred_j|^2                              (temporal smoothness)
+
+``Xpred`` is a damped constant-velocity prediction from the track's last two fused frames
+(a short causal window); ``l_b`` is a robust running estimate (median of de-biased samples)
+of each bone's length per LiDAR track. Camera terms use each camera's *estimated* pose and K
+(from :class:`~freecap_core.matching.CameraMatcher`), so no calibration is needed.
+
+Sensor handling:
+- Zero cameras, or none matching a person: the LiDAR, bone and temporal terms alone
+  (the LiDAR-only fallback).
+- A camera view is used only when its estimate has a pose and a usable status; its pixel
+  scale ``s_c`` grows with the matcher's re-projection error, and a camera whose 2D keypoints
+  disagree with the LiDAR joints beyond what LiDAR noise explains (median normalised residual
+  above ``FusionConfig.gate``) is left out for that person and frame: a bad camera (wrong
+  intrinsics, wrong pose, heavy noise, wrong match) cannot drag the result.
+- Time alignment: views arrive up to half a camera period away from the LiDAR time. For each
+  camera the fuser keeps the previous view it was given; when two views of a camera bracket
+  (or precede) the LiDAR time, the matched tracks' 2D keypoints and the camera pose are
+  interpolated (extrapolated at most ``max_extrapolation`` periods) to ``lidar.t``; a single
+  view is used as is, down-weighted by ``1 / (1 + (dt / time_tau_s)^2)``.
+
+A learned refiner (:mod:`freecap_core.refiner`) can be plugged in after the optimisation
+through ``FusionConfig.refiner_path``.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from .errors import FrameError
+from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
+from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS
+
+#: Camera estimate statuses whose pose the fuser trusts (others are ignored).
+USABLE_STATUSES = ("ok", "tracking")
+
+#: Rigid links held at a steady length: the 23 bones (child, parent), then the sibling pairs of
+#: the two joints with three children (pelvis: hips + spine1; spine3: neck + collars), which
+#: make those groups rigid so that the pelvis and neck follow the well-observed hips/shoulders.
+LINKS = np.concatenate([
+    np.c_[np.arange(1, NUM_JOINTS), SMPL_PARENTS[1:]],
+    np.array([[1, 2], [1, 3], [2, 3], [12, 13], [12, 14], [13, 14]]),
+]).astype(np.int64)
+NUM_LINKS = len(LINKS)
+# Link incidence matrix (NL, 24): +1 at the first joint, -1 at the second.
+_INCIDENCE = np.zeros((NUM_LINKS, NUM_JOINTS))
+_INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 0]] = 1.0
+_INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 1]] = -1.0
+_BB = np.einsum("bj,bk->bjk", _INCIDENCE, _INCIDENCE)  # (NL, 24, 24)
+#: 2D joints derived from COCO points (SMPL index, COCO indices averaged, pixel-std factor for
+#: the anatomical offset between them: the neck sits ~1.5 cm above the shoulders' midpoint, the
+#: head joint ~1.7 cm below the ears' midpoint on a 1.7 m person).
+DERIVED_2D = ((12, (5, 6), 1.5), (15, (3, 4), 1.5))
+#: Joints whose 2D detections are noisier (wrists and ankles).
+EXTREMITY_JOINTS = np.array([7, 8, 20, 21], dtype=np.int64)
+
+
+def _EXTREMITY_SCALE(factor: float) -> np.ndarray:
+    s = np.ones(NUM_JOINTS)
+    s[EXTREMITY_JOINTS] = factor
+    return s
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Weights and gates of the fusion objective (units in each name).
+
+    lidar_sigma_m: std of a LiDAR joint at confidence 1. camera_sigma_m: std of a detected 2D
+    keypoint at score 1, expressed in metres at the person (2D detectors err in proportion to
+    the person's size in the image: ``sigma_px = f * camera_sigma_m / depth``, at least
+    camera_floor_px); extremity_factor multiplies it at wrists and ankles. reproj_ref_px: a
+    camera's pixel std is scaled by ``max(1, reproj_err_px / reproj_ref_px)``. cauchy_k: Cauchy loss scale in normalised units.
+    gate: a camera whose median normalised residual against the LiDAR joints exceeds this is
+    left out for that person. bone_sigma_m: std of the bone-length term. bone_window /
+    bone_min_samples: history length and samples needed before the bone term is used.
+    smooth_accel_mps2: acceleration std of the constant-velocity prior (its std is
+    ``smooth_accel_mps2 * dt^2``, floored by smooth_floor_m). velocity_damping: fraction of the
+    last velocity kept in the prediction. max_gap_s: a track unseen longer than this restarts.
+    time_tau_s / max_extrapolation: time alignment of camera views (see module doc).
+    min_score: 2D keypoints below this score are ignored. consistency_alpha: smoothing of each
+    camera's running consistency with the LiDAR (its pixel std is scaled by
+    ``max(1, running median normalised residual / 1.18)``). iterations: Gauss-Newton steps.
+    refiner_path: optional ONNX refiner run after the optimisation.
+    """
+
+    lidar_sigma_m: float = 0.036
+    camera_sigma_m: float = 0.035
+    extremity_factor: float = 1.6
+    camera_floor_px: float = 1.0
+    reproj_ref_px: float = 12.0
+    cauchy_k: float = 3.0
+    gate: float = 4.0
+    bone_sigma_m: float = 0.01
+    bone_window: int = 120
+    bone_min_samples: int = 3
+    smooth_accel_mps2: float = 30.0
+    smooth_floor_m: float = 0.004
+    velocity_damping: float = 0.8
+    max_gap_s: float = 0.5
+    time_tau_s: float = 0.04
+    max_extrapolation: float = 1.0
+    min_score: float = 0.2
+    iterations: int = 4
+    consistency_alpha: float = 0.1
+    refiner_path: str | None = None
+
+    def __post_init__(self):
+        for name in ("lidar_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
+                     "smooth_accel_mps2", "smooth_floor_m", "max_gap_s", "time_tau_s"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise FrameError(f"FusionConfig.{name}: must be a finite number > 0, got {v!r}")
+        if self.iterations < 1 or self.bone_window < 1 or self.bone_min_samples < 1:
+            raise FrameError("FusionConfig: iterations, bone_window and bone_min_samples must be >= 1")
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """One camera frame and what the matcher said about it (same camera, same seq)."""
+
+    frame: CameraKeypoints
+    estimate: CameraEstimate
+
+    def __post_init__(self):
+        if self.frame.camera_id != self.estimate.camera_id:
+            raise FrameError(f"CameraView: frame of {self.frame.camera_id!r} with the estimate of {self.estimate.camera_id!r}")
+        if self.frame.seq != self.estimate.seq:
+            raise FrameError(f"CameraView {self.frame.camera_id}: frame seq {self.frame.seq} != estimate seq {self.estimate.seq}")
+
+
+@dataclass
+class _Track:
+    """Per-LiDAR-track state: last fused frames (for the temporal prior) and bone-length history."""
+
+    times: deque = field(default_factory=lambda: deque(maxlen=2))
+    joints: deque = field(default_factory=lambda: deque(maxlen=2))
+    bone_samples: deque = field(default_factory=lambda: deque(maxlen=120))
+    bone_lengths: np.ndarray | None = None  # (NUM_LINKS,): the 23 bones, then the sibling links
+    window: deque | None = None  # fused joints/conf for the refiner
+    last_seen: float = -np.inf
+
+
+@dataclass(frozen=True)
+class _CamObs:
+    """One camera's observations aligned to the LiDAR time, for the people of this frame."""
+
+    camera_id: str
+    R: np.ndarray  # (3, 3) R_cam_from_world
+    t: np.ndarray  # (3,)
+    K: np.ndarray  # (3, 3)
+    uv: np.ndarray  # (P, 24, 2) px, NaN where none
+    w: np.ndarray  # (P, 24) weights (score x match confidence x time weight)
+    quality: float  # multiplies the pixel std (>= 1)
+
+
+def _view_obs(view: CameraView, index_of: dict, P: int, min_score: float):
+    """Matched 2D keypoints of one view in SMPL slots: uv (P, 24, 2) px, w (P, 24)."""
+    uv = np.full((P, NUM_JOINTS, 2), np.nan)
+    w = np.zeros((P, NUM_JOINTS))
+    est, fr = view.estimate, view.frame
+    for (tid, det), mc in zip(est.matches, est.match_confidence):
+        p = index_of.get(int(tid))
+        if p is None or not 0 <= det < fr.num_detections:
+            continue
+        kp = fr.keypoints[det][COCO_TO_SMPL_DIRECT[:, 0]]
+        sc = fr.scores[det][COCO_TO_SMPL_DIRECT[:, 0]]
+        ok = np.all(np.isfinite(kp), axis=1) & (sc >= min_score)
+        slots = COCO_TO_SMPL_DIRECT[:, 1]
+        uv[p, slots] = np.where(ok[:, None], kp, np.nan)
+        w[p, slots] = np.where(ok, sc * float(mc), 0.0)
+        for j, (a, b), factor in DERIVED_2D:
+            ka, kb = fr.keypoints[det][a], fr.keypoints[det][b]
+            s2 = min(fr.scores[det][a], fr.scores[det][b])
+            if s2 >= min_score and np.all(np.isfinite(ka)) and np.all(np.isfinite(kb)):
+                uv[p, j] = 0.5 * (ka + kb)
+                w[p, j] = s2 * float(mc) / factor**2
+    return uv, w
+
+
+class Fuser:
+    """Stateful multi-person fuser (one per site). See the module docstring for the objective.
+
+    >>> import numpy as np
+    >>> from freecap_core.frames import LidarPersons
+    >>> L = np.zeros((1, 24, 3)); L[0, :, 2] = np.linspace(0, 1, 24)
+    >>> f = Fuser().process(LidarPersons("lidar0", 0.0, 0, [7], L, np.ones((1, 24)), L.mean(1)), [])
+    >>> f.person_ids.tolist(), f.sensors
+    ([7], (('lidar0',),))
+    """
+
+    def __init__(self, config: FusionConfig | None = None):
+        self.config = config or FusionConfig()
+        self._tracks: dict[int, _Track] = {}
+        self._last_view: dict[str, CameraView] = {}
+        self._consistency: dict[str, float] = {}
+        self._refiner = None
+        if self.config.refiner_path is not None:
+            from .refiner import OnnxRefiner
+
+            self._refiner = OnnxRefiner(self.config.refiner_path)
+
+    # ------------------------------------------------------------------ camera alignment
+    def _camera_obs(self, views: Sequence[CameraView], t: float, ids: np.ndarray) -> list[_CamObs]:
+        cfg = self.config
+        index_of = {int(i): k for k, i in enumerate(ids)}
+        P = len(ids)
+        by_cam: dict[str, list[CameraView]] = {}
+        for v in views:
+            by_cam.setdefault(v.estimate.camera_id, []).append(v)
+        out = []
+        for cid, vs in by_cam.items():
+            prev = self._last_view.get(cid)
+            cand = sorted({v.estimate.seq: v for v in ([prev] if prev is not None else []) + vs}.values(),
+                          key=lambda v: v.estimate.t_lidar)
+            self._last_view[cid] = max(vs, key=lambda v: v.estimate.t_lidar)
+            usable = [v for v in cand if v.estimate.has_pose and v.estimate.status in USABLE_STATUSES]
+            if not usable:
+                continue
+            # the two usable views nearest to t, preferring a pair that brackets it
+            dts = np.array([v.estimate.t_lidar - t for v in usable])
+            order = np.argsort(np.abs(dts))
+            b = usable[order[0]]
+            pair = None
+            if len(usable) >= 2:
+                other = [k for k in order[1:] if np.sign(dts[k]) != np.sign(dts[order[0]])]
+                a = usable[other[0]] if other else usable[order[1]]
+                period = abs(a.estimate.t_lidar - b.estimate.t_lidar)
+                if 1e-6 < period <= 0.25:
+                    pair = (a, b) if a.estimate.t_lidar < b.estimate.t_lidar else (b, a)
+            if pair is None:
+                uv, w = _view_obs(b, index_of, P, cfg.min_score)
+                dt = b.estimate.t_lidar - t
+                w = w / (1.0 + (dt / cfg.time_tau_s) ** 2)
+                R, tc, est = b.estimate.R_cam_from_world, b.estimate.t_cam_from_world, b.estimate
+            else:
+                va, vb = pair
+                ta, tb = va.estimate.t_lidar, vb.estimate.t_lidar
+                alpha = float(np.clip((t - ta) / (tb - ta), -cfg.max_extrapolation, 1.0 + cfg.max_extrapolation))
+                uva, wa = _view_obs(va, index_of, P, cfg.min_score)
+                uvb, wb = _view_obs(vb, index_of, P, cfg.min_score)
+                both = (wa > 0) & (wb > 0)
+                uv = np.where(both[..., None], (1 - alpha) * uva + alpha * uvb, np.nan)
+                w = np.where(both, np.minimum(wa, wb), 0.0)
+                # tracks only in the nearer view: use it with its time weight
+                near_uv, near_w, dt_near = (uvb, wb, tb - t) if abs(tb - t) <= abs(ta - t) else (uva, wa, ta - t)
+                only = ~both & (near_w > 0)
+                uv[only] = near_uv[only]
+                w[only] = near_w[only] / (1.0 + (dt_near / cfg.time_tau_s) ** 2)
+                tq = np.clip(ta + alpha * (tb - ta), ta, tb)
+                rots = Rotation.from_matrix(np.stack([va.estimate.R_cam_from_world, vb.estimate.R_cam_from_world]))
+                R = Slerp([ta, tb], rots)([tq]).as_matrix()[0]
+                tc = (1 - alpha) * va.estimate.t_cam_from_world + alpha * vb.estimate.t_cam_from_world
+                est = vb.estimate
+            if not np.any(w > 0):
+                continue
+            q = est.reproj_err_px / cfg.reproj_ref_px if np.isfinite(est.reproj_err_px) else 1.0
+            out.append(_CamObs(cid, np.asarray(R, float), np.asarray(tc, float), np.asarray(est.K, float), uv, w, max(1.0, q)))
+        return out
+
+    # ------------------------------------------------------------------ main entry point
+    def process(self, lidar: LidarPersons, views: Sequence[CameraView] = ()) -> FusedPersons:
+        """Fuse one LiDAR persons frame with the camera views nearest to ``lidar.t``.
+
+        lidar: people with SMPL-24 joints (P, 24, 3) metres, world frame. views: any number
+        of :class:`CameraView` (possibly none; two views of one camera are used as a bracketing
+        pair). Returns :class:`~freecap_core.frames.FusedPersons` with the fused joints, per-track
+        bone lengths (23 per person, metres) and the contributing sensor ids.
+        """
+        if not isinstance(lidar, LidarPersons):
+            raise FrameError(f"lidar: expected LidarPersons, got {type(lidar).__name__}")
+        for v in views:
+            if not isinstance(v, CameraView):
+                raise FrameError(f"views: expected CameraView items, got {type(v).__name__}")
+        cfg = self.config
+        t = lidar.t
+        ids = lidar.track_ids
+        P = len(ids)
+        self._prune(t)
+        cams = self._camera_obs(views, t, ids) if P else []
+        if P == 0:
+            return FusedPersons(t, lidar.seq, ids, np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS)),
+                                np.zeros((0, NUM_BONES)), ())
+        L = lidar.joints
+        cL = lidar.confidence
+        tracks = [self._tracks.setdefault(int(i), _Track(bone_samples=deque(maxlen=cfg.bone_window))) for i in ids]
+
+        # ---- temporal prediction
+        pred = L.copy()
+        w_t = np.zeros(P)
+        for k, tr in enumerate(tracks):
+            if len(tr.times) == 0:
+                continue
+            dt = t - tr.times[-1]
+            if dt <= 0:
+                pred[k] = tr.joints[-1]
+                w_t[k] = 1.0 / cfg.smooth_floor_m**2
+                continue
+            if len(tr.times) == 2 and tr.times[-1] > tr.times[0]:
+                vel = (tr.joints[-1] - tr.joints[0]) / (tr.times[-1] - tr.times[0])
+                pred[k] = tr.joints[-1] + cfg.velocity_damping * vel * dt
+                s = max(cfg.smooth_accel_mps2 * dt * dt, cfg.smooth_floor_m)
+            else:
+                pred[k] = tr.joints[-1]
+                s = max(2.0 * dt, cfg.smooth_floor_m)  # unknown velocity: up to ~2 m/s
+            w_t[k] = 1.0 / s**2
+
+        # ---- LiDAR term (per joint isotropic information)
+        wL = cL / cfg.lidar_sigma_m**2  # (P, 24)
+
+        # ---- gate cameras against the LiDAR joints, per person; track each camera's consistency
+        used = np.zeros((P, len(cams)), bool)
+        for c, cam in enumerate(list(cams)):
+            pc = L @ cam.R.T + cam.t
+            z = pc[..., 2]
+            valid = (cam.w > 0) & (z > 0.1) & (cL > 0.05)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                uvL = pc[..., :2] / z[..., None] * np.diag(cam.K)[:2] + cam.K[:2, 2]
+                f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+                sig_c = self._pixel_sigma(cam, z)
+                sig = np.sqrt((cfg.lidar_sigma_m * f / np.maximum(z, 0.1)) ** 2 / np.maximum(cL, 0.05) + sig_c**2)
+                r = np.linalg.norm(uvL - cam.uv, axis=-1) / sig
+            r = np.where(valid, r, np.nan)
+            cnt = valid.sum(1)
+            with np.errstate(all="ignore"):
+                med = np.nanmedian(np.where(cnt[:, None] > 0, r, 0.0), axis=1)
+            used[:, c] = (cnt >= 3) & (med <= cfg.gate)
+            # camera-level consistency: running median normalised residual over all its people;
+            # a consistent camera sits at the Rayleigh median 1.18, a wrong K/pose/noisy one above
+            if np.any(valid):
+                frame_med = float(np.nanmedian(r[valid]))
+                ema = self._consistency.get(cam.camera_id, frame_med)
+                ema = ema + cfg.consistency_alpha * (frame_med - ema)
+                self._consistency[cam.camera_id] = ema
+                q = max(1.0, ema / 1.18)
+                cams[c] = replace(cam, quality=cam.quality * q)
+                used[:, c] &= med <= cfg.gate * min(q, 2.0) / q  # a doubtful camera gets a tighter gate
+
+        # ---- stage 1: data-only estimate (block diagonal: LiDAR + cameras), for bone samples
+        x = np.where(cL[..., None] > 0, L, pred)
+        eps = 1e-2 / cfg.lidar_sigma_m**2  # keeps unobserved joints near the prediction
+        for _ in range(2):
+            H, g = self._data_terms(x, L, wL, cams, used)
+            H = H + eps * np.eye(3)
+            g = g + eps * (x - pred)
+            x = x - np.linalg.solve(H, g[..., None])[..., 0]
+        cov = np.linalg.inv(H)  # (P, 24, 3, 3) data-only joint covariance
+        self._update_bones(tracks, x, cov)
+
+        # ---- stage 2: full objective with bone and temporal terms (dense 72x72 per person)
+        ell = np.array([tr.bone_lengths if tr.bone_lengths is not None else np.full(NUM_LINKS, np.nan) for tr in tracks])
+        have_bones = np.all(np.isfinite(ell), axis=1)
+        ell = np.where(np.isfinite(ell), ell, 0.0)
+        wb = have_bones.astype(float) / cfg.bone_sigma_m**2
+        for _ in range(cfg.iterations):
+            Hd, g = self._data_terms(x, L, wL, cams, used)
+            Hd = Hd + (w_t[:, None] + eps)[..., None, None] * np.eye(3)
+            g = g + (w_t[:, None] + eps)[..., None] * (x - pred)
+            H = np.zeros((P, NUM_JOINTS, 3, NUM_JOINTS, 3))
+            idx = np.arange(NUM_JOINTS)
+            H[:, idx, :, idx, :] = np.moveaxis(Hd, 0, 1)
+            d = x[:, LINKS[:, 0]] - x[:, LINKS[:, 1]]  # (P, NL, 3)
+            n = np.linalg.norm(d, axis=-1)
+            u = d / np.maximum(n, 1e-9)[..., None]
+            rb = n - ell  # (P, 23)
+            Wb = wb[:, None, None, None] * np.einsum("pbx,pby->pbxy", u, u)
+            H = H + np.einsum("bjk,pbxy->pjxky", _BB, Wb)
+            g = g + np.einsum("bj,pbx->pjx", _INCIDENCE, (wb[:, None] * rb)[..., None] * u)
+            H = H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS)
+            step = np.linalg.solve(H, g.reshape(P, -1, 1))[..., 0].reshape(P, NUM_JOINTS, 3)
+            x = x - step
+            if np.max(np.abs(step)) < 1e-5:
+                break
+
+        # ---- outputs and state
+        cam_conf = np.zeros((P, NUM_JOINTS))
+        for c, cam in enumerate(cams):
+            cam_conf += np.where(used[:, c, None], np.clip(cam.w, 0, 1), 0.0)
+        conf = np.clip(cL + 0.5 * cam_conf, 0.0, 1.0)
+        if self._refiner is not None:
+            x = self._refine(tracks, x, conf)
+        for k, tr in enumerate(tracks):
+            tr.times.append(t)
+            tr.joints.append(x[k].copy())
+            tr.last_seen = t
+        bones_out = _lengths(x)
+        for k, tr in enumerate(tracks):
+            if tr.bone_lengths is not None:
+                held = tr.bone_lengths[:NUM_BONES]
+                bones_out[k] = np.where(np.isfinite(held), held, bones_out[k])
+        sensors = tuple((lidar.sensor_id,) + tuple(cam.camera_id for c, cam in enumerate(cams) if used[k, c]) for k in range(P))
+        return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors)
+
+    # ------------------------------------------------------------------ pieces
+    def _data_terms(self, x, L, wL, cams, used):
+        """Block-diagonal Gauss-Newton system of the LiDAR and camera terms.
+
+        Returns H (P, 24, 3, 3) and gradient g (P, 24, 3) (of 0.5 * sum of squared residuals).
+        """
+        cfg = self.config
+        H = wL[..., None, None] * np.eye(3)
+        g = wL[..., None] * (x - L)
+        for c, cam in enumerate(cams):
+            pc = x @ cam.R.T + cam.t
+            z = pc[..., 2]
+            ok = used[:, c, None] & (cam.w > 0) & (z > 0.1)
+            if not np.any(ok):
+                continue
+            zs = np.where(ok, z, 1.0)
+            fx, fy = cam.K[0, 0], cam.K[1, 1]
+            u = fx * pc[..., 0] / zs + cam.K[0, 2]
+            v = fy * pc[..., 1] / zs + cam.K[1, 2]
+            sig = self._pixel_sigma(cam, zs)[..., None]  # (P, 24, 1)
+            r = np.stack([u, v], -1) - np.where(ok[..., None], cam.uv, 0.0)
+            r = np.where(ok[..., None], r, 0.0) / sig
+            # d(u, v)/d(pc) (P, 24, 2, 3), then through R
+            A = np.zeros(x.shape[:-1] + (2, 3))
+            A[..., 0, 0] = fx / zs
+            A[..., 0, 2] = -fx * pc[..., 0] / zs**2
+            A[..., 1, 1] = fy / zs
+            A[..., 1, 2] = -fy * pc[..., 1] / zs**2
+            A = A @ cam.R / sig[..., None]
+            r2 = np.sum(r * r, axis=-1)
+            irls = 1.0 / (1.0 + r2 / cfg.cauchy_k**2)  # Cauchy weights
+            w = np.where(ok, cam.w * irls, 0.0)
+            H = H + w[..., None, None] * np.einsum("pjki,pjkl->pjil", A, A)
+            g = g + w[..., None] * np.einsum("pjki,pjk->pji", A, r)
+        return H, g
+
+    def _pixel_sigma(self, cam: _CamObs, z: np.ndarray) -> np.ndarray:
+        """Pixel std (P, 24) of the 2D keypoints at depth z (P, 24) metres."""
+        cfg = self.config
+        f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+        s = np.maximum(f * cfg.camera_sigma_m / np.maximum(z, 0.1), cfg.camera_floor_px)
+        return s * _EXTREMITY_SCALE(cfg.extremity_factor) * cam.quality
+
+    def _update_bones(self, tracks, x, cov):
+        """Add de-biased bone-length samples from the data-only estimate; update the medians."""
+        cfg = self.config
+        d = x[:, LINKS[:, 0]] - x[:, LINKS[:, 1]]
+        var = np.trace(cov, axis1=-2, axis2=-1)  # (P, 24)
+        vd = var[:, LINKS[:, 0]] + var[:, LINKS[:, 1]]
+        n2 = np.sum(d * d, axis=-1)
+        sample = np.sqrt(np.maximum(n2 - vd, 0.25 * n2))
+        ok = vd < (2.0 * cfg.lidar_sigma_m) ** 2 * 4  # both joints actually observed
+        sample = np.where(ok, sample, np.nan)
+        for k, tr in enumerate(tracks):
+            tr.bone_samples.append(sample[k])
+            hist = np.array(tr.bone_samples)
+            cnt = np.sum(np.isfinite(hist), axis=0)
+            with np.errstate(all="ignore"):
+                med = np.nanmedian(np.where(cnt[None] > 0, hist, 0.0), axis=0)
+            if tr.bone_lengths is None:
+                tr.bone_lengths = np.full(NUM_LINKS, np.nan)
+            tr.bone_lengths = np.where(cnt >= cfg.bone_min_samples, med, tr.bone_lengths)
+
+    def _refine(self, tracks, x, conf):
+        ref = self._refiner
+        for k, tr in enumerate(tracks):
+            if tr.window is None or tr.window.maxlen != ref.window:
+                tr.window = deque(maxlen=ref.window)
+            tr.window.append((x[k].copy(), conf[k].copy()))
+        ready = [k for k, tr in enumerate(tracks) if len(tr.window) == ref.window]
+        if not ready:
+            return x
+        J = np.stack([np.stack([w[0] for w in tracks[k].window]) for k in ready])
+        C = np.stack([np.stack([w[1] for w in tracks[k].window]) for k in ready])
+        out = x.copy()
+        out[ready] = ref.refine(J, C)
+        for k in ready:
+            tracks[k].window[-1] = (out[k].copy(), conf[k].copy())
+        return out
+
+    def _prune(self, t: float) -> None:
+        gap = self.config.max_gap_s
+        for tid, tr in list(self._tracks.items()):
+            if t - tr.last_seen > 60.0:  # long gone: forget it (its bone estimate too)
+                del self._tracks[tid]
+            elif t - tr.last_seen > gap:  # a gap: restart the temporal prior, keep the bones
+                tr.times.clear()
+                tr.joints.clear()
+
+    def bone_lengths(self, track_id: int) -> np.ndarray | None:
+        """The current bone-length estimate (23,) metres of a track (NaN where not yet known), or None."""
+        tr = self._tracks.get(int(track_id))
+        return None if tr is None or tr.bone_lengths is None else tr.bone_lengths[:NUM_BONES].copy()
+
+
+def _lengths(j: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(j[..., 1:, :] - j[..., SMPL_PARENTS[1:], :], axis=-1)
+
+
+__all__ = ["Fuser", "FusionConfig", "CameraView", "USABLE_STATUSES"]

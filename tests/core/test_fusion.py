@@ -1,0 +1,244 @@
+"""Fusion of LiDAR joints with any number of cameras, on a small self-contained generator.
+
+The generator: people from forward kinematics of the FreeCap template (walking, limbs
+swinging), LiDAR joints = truth + N(0, 3.6 cm) per axis (the synthetic scenes' figure at
+10 m), cameras that see COCO-17 keypoints with per-axis noise of 2% of the person's pixel
+height (wrists/ankles x1.6), each frame's CameraEstimate built from the TRUE camera pose
+(the calibration-based setting) unless a test perturbs it.
+"""
+
+import time
+
+import numpy as np
+import pytest
+
+from freecap_core.camera import CameraPose, Intrinsics, project_points
+from freecap_core.errors import FrameError
+from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
+from freecap_core.fusion import CameraView, Fuser, FusionConfig
+from freecap_core.kinematics import forward_kinematics, heading_orientation
+from freecap_core.skeleton import bone_lengths, smpl_to_coco, template_offsets
+
+LEAVES = [10, 11, 15, 22, 23]
+
+
+def make_people(rng, P, times):
+    """Truth joints (F, P, 24, 3) metres of P people walking with swinging limbs."""
+    h = rng.uniform(1.55, 1.9, P)
+    O = template_offsets(h)
+    base = rng.normal(0, 0.15, (P, 24, 3))
+    amp = rng.normal(0, 0.35, (P, 24, 3))
+    base[:, LEAVES] = amp[:, LEAVES] = 0.0
+    phase = rng.uniform(0, 2 * np.pi, P)
+    yaw = rng.uniform(-np.pi, np.pi, P)
+    start = np.c_[rng.uniform(6, 12, P), rng.uniform(-3, 3, P), np.full(P, -0.85)]
+    vel = 1.2 * np.c_[-np.sin(yaw), np.cos(yaw) * 0 - np.cos(yaw), np.zeros(P)] * 0.5
+    t = np.asarray(times)[:, None, None, None]
+    theta = base + amp * np.sin(2 * np.pi * 0.9 * t + phase[None, :, None, None])
+    theta[..., 0, :] = heading_orientation(yaw)[None]
+    T = start[None] + vel[None] * np.asarray(times)[:, None, None]
+    return forward_kinematics(theta, T, O[None]), h
+
+
+def make_cameras(n, f=1200.0, center=(9.0, 0.0), dist=8.0):
+    intr = Intrinsics(f, f, 639.5, 359.5, 1280, 720)
+    cams = []
+    for k in range(n):
+        az = np.deg2rad(-90 + 360.0 * k / max(n, 1) + 20)
+        c = np.array([center[0] + dist * np.cos(az), center[1] + dist * np.sin(az), -0.2])
+        cams.append((f"cam{k}", CameraPose.look_at(c, [center[0], center[1], -0.8]), intr))
+    return cams
+
+
+def lidar_frame(rng, t, seq, joints, ids, sigma=0.036, conf=None):
+    L = joints + rng.normal(0, sigma, joints.shape)
+    c = np.ones(joints.shape[:2]) if conf is None else conf
+    return LidarPersons("lidar0", t, seq, ids, L, c, L.mean(1))
+
+
+def camera_view(rng, cam, t, seq, joints, ids, *, noise_frac=0.02, est_pose=None, est_K=None, t_lidar=None):
+    """A CameraView of truth joints (P, 24, 3) with the matches known; estimate pose = est_pose or the truth."""
+    cid, pose, intr = cam
+    coco = smpl_to_coco(joints)
+    uv, depth = project_points(coco, pose, intr)
+    pix_h = intr.fy * 1.7 / np.maximum(depth[:, :1], 0.1)
+    sig = noise_frac * pix_h[..., None] * np.where(np.isin(np.arange(17), [9, 10, 15, 16]), 1.6, 1.0)[None, :, None]
+    uv = uv + rng.normal(0, 1, uv.shape) * sig
+    vis = (depth > 0.5) & (uv[..., 0] > 0) & (uv[..., 0] < 1280) & (uv[..., 1] > 0) & (uv[..., 1] < 720)
+    keep = np.flatnonzero(vis.sum(1) >= 6)
+    order = rng.permutation(keep)
+    kp = np.where(vis[order, :, None], uv[order], np.nan)
+    sc = np.where(vis[order], 0.9, 0.0)
+    fr = CameraKeypoints(cid, t, seq, (1280, 720), kp, sc, intr.K)
+    matches = np.c_[ids[order], np.arange(len(order))].astype(np.int64)
+    p = est_pose or pose
+    est = CameraEstimate(cid, t, t if t_lidar is None else t_lidar, seq, matches, np.ones(len(order)), ids[order],
+                         p.R_cam_from_world, p.t_cam_from_world, intr.K if est_K is None else est_K, (1280, 720),
+                         reproj_err_px=3.0, inliers=12 * len(order))
+    return CameraView(fr, est)
+
+
+def run(seed=0, P=4, F=40, n_cams=4, *, bad=None, config=None, dt=0.05, cam_offset_s=0.0, drop_pose=False):
+    """Fuse a sequence; returns (per-frame mean error of fused, of raw LiDAR) in metres, and the last fused frame."""
+    rng = np.random.default_rng(seed)
+    times = np.arange(F) * dt
+    truth, _ = make_people(rng, P, times)
+    truth_cam, _ = make_people(np.random.default_rng(seed), P, times + cam_offset_s)
+    cams = make_cameras(n_cams)
+    ids = np.arange(P, dtype=np.int64) * 3 + 1
+    fuser = Fuser(config or FusionConfig())
+    # separate noise streams: the LiDAR noise is the same whatever cameras a test adds
+    rng_cam, rng_bad = np.random.default_rng(seed + 1000), np.random.default_rng(seed + 2000)
+    e_f, e_l, sensors = [], [], []
+    for f, t in enumerate(times):
+        lid = lidar_frame(rng, t, f, truth[f], ids)
+        views = [camera_view(rng_cam, c, t + cam_offset_s, f, truth_cam[f], ids) for c in cams]
+        if bad is not None:
+            views.append(bad(rng_bad, t, f, truth[f], ids))
+        if drop_pose:
+            views = [CameraView(v.frame, CameraEstimate(
+                v.estimate.camera_id, v.estimate.t, v.estimate.t_lidar, v.estimate.seq, v.estimate.matches,
+                v.estimate.match_confidence, v.estimate.cam_track_ids, None, None, v.estimate.K, (1280, 720),
+                status="searching")) for v in views]
+        out = fuser.process(lid, views)
+        e_f.append(np.linalg.norm(out.joints - truth[f], axis=-1).mean())
+        e_l.append(np.linalg.norm(lid.joints - truth[f], axis=-1).mean())
+        sensors.append(out.sensors)
+    warm = F // 4  # skip the first frames (bone estimates and temporal prior warming up)
+    return np.mean(e_f[warm:]), np.mean(e_l[warm:]), out, sensors
+
+
+def test_lidar_only_fallback_beats_raw_lidar():
+    ef, el, out, sensors = run(n_cams=0)
+    # bones + temporal prior alone: per-joint noise of 3.6 cm/axis (mean 5.8 cm 3D) drops by > 25%
+    assert ef < 0.75 * el
+    assert all(s == ("lidar0",) for s in sensors[-1])
+
+
+def test_four_true_cameras_cut_the_error_well_below_lidar_only():
+    e4, el, out, sensors = run(n_cams=4)
+    e0, _, _, _ = run(n_cams=0)
+    # 4 views of ~3.4 cm (2% of 1.7 m) detector noise, 2 DOF each, on the 14 joints COCO sees
+    # (the other 10 only through bones): measured -21% over seeds 0-4; require the issue's -15%
+    assert e4 < 0.85 * e0
+    assert any(len(s) > 1 for s in sensors[-1])
+
+
+def test_more_cameras_are_better():
+    e = [run(seed=3, n_cams=n)[0] for n in (0, 1, 2, 4)]
+    # each added view adds independent 2D evidence: strictly decreasing errors
+    assert e[0] > e[1] > e[2] > e[3]
+
+
+def _bad_intrinsics(rng, t, f, joints, ids):
+    cam = make_cameras(5)[4]
+    # the estimate believes f = 1.6x the true focal length: every projection is off by tens of px
+    K = cam[2].K.copy()
+    K[0, 0] *= 1.6
+    K[1, 1] *= 1.6
+    return camera_view(rng, (cam[0].replace("cam", "bad"), cam[1], cam[2]), t, f, joints, ids, est_K=K)
+
+
+def _bad_noise(rng, t, f, joints, ids):
+    cam = make_cameras(5)[4]
+    return camera_view(rng, ("noisy", cam[1], cam[2]), t, f, joints, ids, noise_frac=0.25)
+
+
+def _bad_pose(rng, t, f, joints, ids):
+    cid, pose, intr = make_cameras(5)[4]
+    wrong = CameraPose.look_at(pose.center_world + np.array([1.5, -1.0, 0.4]), [9.5, 1.0, -0.8])
+    return camera_view(rng, ("badpose", pose, intr), t, f, joints, ids, est_pose=wrong)
+
+
+@pytest.mark.parametrize("bad", [_bad_intrinsics, _bad_noise, _bad_pose])
+@pytest.mark.parametrize("n_cams", [0, 2])
+def test_a_bad_camera_never_makes_things_worse(bad, n_cams):
+    base, _, _, _ = run(seed=5, n_cams=n_cams)
+    with_bad, _, _, _ = run(seed=5, n_cams=n_cams, bad=bad)
+    # gate + Cauchy loss: the bad view is left out or down-weighted (same noise elsewhere);
+    # 1% margin for the rare frames where it slips through the gate
+    assert with_bad <= base * 1.01
+
+
+def test_views_without_pose_are_ignored():
+    ef, _, _, sensors = run(n_cams=3, drop_pose=True)
+    e0, _, _, _ = run(n_cams=0)
+    assert all(s == ("lidar0",) for s in sensors[-1])
+    np.testing.assert_allclose(ef, e0, rtol=1e-9)
+
+
+def test_half_period_time_offset_is_interpolated():
+    # cameras sampled 25 ms (half a LiDAR period, people moving ~0.6 m/s + limbs) after the LiDAR
+    e_sync, _, _, _ = run(seed=7, n_cams=4)
+    e_off, _, _, _ = run(seed=7, n_cams=4, cam_offset_s=0.025)
+    e0, _, _, _ = run(seed=7, n_cams=0)
+    # interpolating between the previous and current view keeps most of the camera gain
+    assert e_off < e0 * 0.85
+    assert e_off < e_sync * 1.25
+
+
+def test_bone_lengths_converge_to_truth():
+    rng = np.random.default_rng(11)
+    times = np.arange(60) * 0.05
+    truth, _ = make_people(rng, 3, times)
+    ids = np.array([5, 6, 7])
+    fuser = Fuser()
+    cams = make_cameras(2)
+    for f, t in enumerate(times):
+        out = fuser.process(lidar_frame(rng, t, f, truth[f], ids), [camera_view(rng, c, t, f, truth[f], ids) for c in cams])
+    err = np.abs(out.bone_lengths - bone_lengths(truth[0]))
+    # median of 60 de-biased samples of ~2-3 cm noisy lengths: within 1.5 cm median, 4 cm worst
+    assert np.median(err) < 0.015 and err.max() < 0.04
+    np.testing.assert_allclose(fuser.bone_lengths(5), out.bone_lengths[0])
+
+
+def test_bad_input_one_frame_person_missing_joints_and_empty():
+    rng = np.random.default_rng(12)
+    truth, _ = make_people(rng, 2, [0.0, 0.05])
+    fuser = Fuser()
+    # a person seen for one frame only, with half the LiDAR joints missing (confidence 0)
+    conf = np.ones((2, 24))
+    conf[1, ::2] = 0.0
+    out = fuser.process(lidar_frame(rng, 0.0, 0, truth[0], np.array([1, 2]), conf=conf), [])
+    assert np.all(np.isfinite(out.joints)) and np.all(np.isfinite(out.bone_lengths))
+    # missing joints fall back to the (LiDAR-initialised) estimate, never to NaN
+    assert np.linalg.norm(out.joints - truth[0], axis=-1)[0].mean() < 0.1
+    # 2D keypoints with NaN and zero scores, one camera without pose, next frame new ids
+    cam = make_cameras(1)[0]
+    v = camera_view(rng, cam, 0.05, 1, truth[1], np.array([3, 4]))
+    kp = v.frame.keypoints.copy()
+    kp[:, :5] = np.nan
+    sc = v.frame.scores.copy()
+    sc[:, :5] = 0.0
+    fr = CameraKeypoints("cam0", 0.05, 1, (1280, 720), kp, sc, v.frame.K)
+    out = fuser.process(lidar_frame(rng, 0.05, 1, truth[1], np.array([3, 4])), [CameraView(fr, v.estimate)])
+    assert np.all(np.isfinite(out.joints))
+    empty = LidarPersons("lidar0", 0.1, 2, np.zeros(0, np.int64), np.zeros((0, 24, 3)), np.zeros((0, 24)), np.zeros((0, 3)))
+    assert fuser.process(empty, [v]).joints.shape == (0, 24, 3)
+    with pytest.raises(FrameError):
+        fuser.process(empty, ["not a view"])
+    with pytest.raises(FrameError):
+        CameraView(fr, CameraEstimate("cam9", 0.0, 0.0, 1, np.zeros((0, 2)), np.zeros(0), np.zeros(0), None, None,
+                                      np.eye(3), (1280, 720)))
+    with pytest.raises(FrameError):
+        FusionConfig(lidar_sigma_m=-1.0)
+
+
+def test_speed_is_linear_in_people_and_cameras():
+    """Fusion cost per person-frame (10 people x 4 cameras): reported, loosely bounded (shared machine)."""
+    rng = np.random.default_rng(13)
+    P, F = 10, 12
+    times = np.arange(F) * 0.05
+    truth, _ = make_people(rng, P, times)
+    ids = np.arange(P)
+    cams = make_cameras(4)
+    frames = [(lidar_frame(rng, t, f, truth[f], ids), [camera_view(rng, c, t, f, truth[f], ids) for c in cams])
+              for f, t in enumerate(times)]
+    fuser = Fuser()
+    t0 = time.process_time()
+    for lid, views in frames:
+        fuser.process(lid, views)
+    per = (time.process_time() - t0) / (P * F)
+    # target 200 person-frames/s for fusion + solver on one core; fusion alone must stay well
+    # inside that even on this loaded machine (measured ~1 ms per person-frame)
+    assert per < 0.005
