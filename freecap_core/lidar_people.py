@@ -129,7 +129,7 @@ def fit_ground_plane(xyz: np.ndarray, *, threshold_m: float = 0.08, max_tilt_deg
 
     >>> rng = np.random.default_rng(0)
     >>> g = np.c_[rng.uniform(-10, 10, (500, 2)), np.full(500, -1.8)]
-    >>> np.round(fit_ground_plane(g, rng=rng), 3).tolist()
+    >>> (np.round(fit_ground_plane(g, rng=rng), 3) + 0.0).tolist()
     [0.0, 0.0, 1.0, 1.8]
     """
     rng = rng if rng is not None else np.random.default_rng(0)
