@@ -176,7 +176,12 @@ def _canonical_coco(crowd: Crowd) -> np.ndarray:
 
 def camera_detections(spec: CameraSpec, config: SceneConfig, crowd: Crowd, seconds: float,
                       rng: np.random.Generator, poses_fn) -> CameraTrack:
-    """Simulate one camera's 2D detector output over the scene (see the module docstring)."""
+    """Simulate one camera's 2D detector output over the scene (see the module docstring).
+
+    ``poses_fn(t_lidar (Fc,)) -> (R (Fc, 3, 3), t (Fc, 3))`` gives the camera's true pose.
+    Everything is vectorised over a chunk of frames x people x keypoints; only the final
+    assembly (false positives, shuffling) runs per frame.
+    """
     t_cam, t_lidar = camera_frame_times(spec, seconds, rng)
     R, tv = poses_fn(t_lidar)
     Fc, P = len(t_lidar), crowd.num_people
@@ -184,16 +189,17 @@ def camera_detections(spec: CameraSpec, config: SceneConfig, crowd: Crowd, secon
     W, H = spec.intrinsics.width, spec.intrinsics.height
     canon = _canonical_coco(crowd)
     kps, scs, bxs, pers = [], [], [], []
-    chunk = 64
+    chunk = 128
     for f0 in range(0, Fc, chunk):
         sl = slice(f0, min(Fc, f0 + chunk))
-        pb: PoseBatch = crowd.evaluate(t_lidar[sl])
+        pb: PoseBatch = crowd.evaluate(t_lidar[sl], need_theta=False)
         n = len(pb.t)
         Rs, ts = R[sl], tv[sl]
         coco = smpl_to_coco(pb.joints, pb.head_rot, crowd.heights_m[None, :])  # (n, P, 17, 3)
 
         def proj(X, Rs=Rs, ts=ts):
-            pc = np.einsum("fij,fp...j->fp...i", Rs, X) + ts[:, None, None, :]
+            sh = X.shape
+            pc = (X.reshape(len(Rs), -1, 3) @ Rs.transpose(0, 2, 1) + ts[:, None, :]).reshape(sh)
             z = pc[..., 2]
             with np.errstate(divide="ignore", invalid="ignore"):
                 u = K[0, 0] * pc[..., 0] / z + K[0, 2]
@@ -215,65 +221,63 @@ def camera_detections(spec: CameraSpec, config: SceneConfig, crowd: Crowd, secon
         view /= np.linalg.norm(view, axis=-1, keepdims=True)
         facing_away = np.einsum("fpi,fpi->fp", pb.head_rot[..., :, 2], view) > 0.25
         occ[..., 0:3] |= facing_away[..., None]
-        # person pixel height: head top (~0.1 H above the head joint) to the lowest ankle
+        # person pixel height: head top (~0.1 H above the head joint) to the lowest keypoint
         top = pb.joints[:, :, J["head"]] + np.array([0, 0, 0.1]) * crowd.heights_m[None, :, None]
         uvt, zt = proj(top[:, :, None, :])
         with np.errstate(invalid="ignore"):
             h_px = np.abs(np.nanmax(uv[..., 1], axis=-1) - uvt[..., 0, 1])
-        h_px = np.where(np.isfinite(h_px) & (zt[..., 0] > 0.2), h_px, 0.0)
+        h_px = np.where(np.isfinite(h_px) & (zt[..., 0] > 0.2), h_px, 0.0)  # (n, P)
         ok = inview & ~occ
+        good = ok.sum(axis=-1)
+        occ_frac = (inview & occ).sum(-1) / np.maximum(inview.sum(-1), 1)
+        miss = spec.miss_rate + 0.5 * occ_frac**2 + np.where(h_px < 60, 0.2, 0.0)
+        det = (good >= 5) & (h_px >= 24) & (rng.uniform(size=(n, P)) >= miss)
+        sig = spec.kp_noise_frac * h_px[..., None] * COCO_NOISE_MULT  # (n, P, 17)
+        kp_occ = occ & inview
+        keep_occ = kp_occ & (rng.uniform(size=kp_occ.shape) < 0.4)
+        sig = np.where(kp_occ, 3.0 * sig, sig)
+        shift = rng.normal(0.0, 0.3 * spec.kp_noise_frac, (n, P, 1, 2)) * h_px[..., None, None]
+        kp = uv + shift + rng.normal(0.0, 1.0, uv.shape) * sig[..., None]
+        sc = np.clip(0.93 - 0.2 * (COCO_NOISE_MULT - 1.0) + rng.normal(0.0, 0.05, sig.shape), 0.35, 1.0)
+        sc = np.where(keep_occ, rng.uniform(0.05, 0.35, sig.shape), sc)
+        valid = (ok | keep_occ) & inview
+        # noise may push a keypoint just outside the image: keep it inside, like a detector would
+        kp[..., 0] = np.clip(kp[..., 0], 0, W - 1)
+        kp[..., 1] = np.clip(kp[..., 1], 0, H - 1)
+        kp = np.where(valid[..., None], kp, np.nan)
+        sc = np.where(valid, sc, 0.0)
+        with np.errstate(invalid="ignore"), np.errstate(all="ignore"):
+            lo = np.nanmin(np.where(valid[..., None], kp, np.inf), axis=2)
+            hi = np.nanmax(np.where(valid[..., None], kp, -np.inf), axis=2)
+        pad = 0.08 * (hi - lo) + 4.0
+        box = np.concatenate([np.maximum(lo - pad, 0), np.minimum(hi + pad, [W - 1, H - 1])], -1)  # (n, P, 4)
+        nfp = rng.poisson(spec.fp_rate, n)
         for k in range(n):
-            good = ok[k].sum(axis=-1)
-            occ_frac = (inview[k] & occ[k]).sum(-1) / np.maximum(inview[k].sum(-1), 1)
-            miss = spec.miss_rate + 0.5 * occ_frac**2 + np.where(h_px[k] < 60, 0.2, 0.0)
-            det = (good >= 5) & (h_px[k] >= 24) & (rng.uniform(size=P) >= miss)
-            idx = np.flatnonzero(det)
-            D = len(idx)
-            sig = spec.kp_noise_frac * h_px[k, idx, None] * COCO_NOISE_MULT[None, :]  # (D, 17)
-            kp_occ = occ[k, idx] & inview[k, idx]
-            keep_occ = kp_occ & (rng.uniform(size=(D, NUM_COCO)) < 0.4)
-            sig = np.where(kp_occ, 3.0 * sig, sig)
-            shift = rng.normal(0.0, 0.3 * spec.kp_noise_frac, (D, 1, 2)) * h_px[k, idx, None, None]
-            kp = uv[k, idx] + shift + rng.normal(0.0, 1.0, (D, NUM_COCO, 2)) * sig[..., None]
-            sc = np.clip(0.93 - 0.2 * (COCO_NOISE_MULT - 1.0) + rng.normal(0.0, 0.05, (D, NUM_COCO)), 0.35, 1.0)
-            sc = np.where(keep_occ, rng.uniform(0.05, 0.35, (D, NUM_COCO)), sc)
-            valid = (ok[k, idx] | keep_occ) & inview[k, idx]
-            # noise may push a keypoint just outside the image: keep it inside, like a detector would
-            kp[..., 0] = np.clip(kp[..., 0], 0, W - 1)
-            kp[..., 1] = np.clip(kp[..., 1], 0, H - 1)
-            kp = np.where(valid[..., None], kp, np.nan)
-            sc = np.where(valid, sc, 0.0)
-            pid = crowd.person_ids[idx]
-            # false positives: random plausible skeletons, low scores
-            nfp = rng.poisson(spec.fp_rate)
-            if nfp:
-                hh = rng.uniform(40.0, 0.5 * H, nfp)
-                org = rng.uniform([0, 0], [W, H], (nfp, 2))
-                fkp = org[:, None, :] + canon[None] * hh[:, None, None] \
-                    + rng.normal(0, 0.06, (nfp, NUM_COCO, 2)) * hh[:, None, None]
-                fsc = rng.uniform(0.15, 0.6, (nfp, NUM_COCO))
-                fval = (rng.uniform(size=(nfp, NUM_COCO)) > 0.3) & (fkp[..., 0] >= 0) & (fkp[..., 0] <= W - 1) \
+            idx = np.flatnonzero(det[k])
+            fk, fs, fb, pid = kp[k, idx], sc[k, idx], box[k, idx], crowd.person_ids[idx]
+            if nfp[k]:  # false positives: random plausible skeletons, low scores
+                m = int(nfp[k])
+                hh = rng.uniform(40.0, 0.5 * H, m)
+                org = rng.uniform([0, 0], [W, H], (m, 2))
+                fkp = org[:, None, :] + (canon[None] + rng.normal(0, 0.06, (m, NUM_COCO, 2))) * hh[:, None, None]
+                fval = (rng.uniform(size=(m, NUM_COCO)) > 0.3) & (fkp[..., 0] >= 0) & (fkp[..., 0] <= W - 1) \
                     & (fkp[..., 1] >= 0) & (fkp[..., 1] <= H - 1)
-                keepfp = fval.sum(-1) >= 5
-                if keepfp.any():
-                    fkp = np.where(fval[keepfp, :, None], fkp[keepfp], np.nan)
-                    kp = np.concatenate([kp, fkp])
-                    sc = np.concatenate([sc, np.where(fval[keepfp], fsc[keepfp], 0.0)])
-                    pid = np.concatenate([pid, np.full(int(keepfp.sum()), -1, np.int64)])
+                keep = fval.sum(-1) >= 5
+                if keep.any():
+                    fkp, fval = fkp[keep], fval[keep]
+                    flo = np.where(fval[..., None], fkp, np.inf).min(axis=1)
+                    fhi = np.where(fval[..., None], fkp, -np.inf).max(axis=1)
+                    fpad = 0.08 * (fhi - flo) + 4.0
+                    fk = np.concatenate([fk, np.where(fval[..., None], fkp, np.nan)])
+                    fs = np.concatenate([fs, np.where(fval, rng.uniform(0.15, 0.6, fval.shape), 0.0)])
+                    fb = np.concatenate([fb, np.concatenate([np.maximum(flo - fpad, 0),
+                                                             np.minimum(fhi + fpad, [W - 1, H - 1])], -1)])
+                    pid = np.concatenate([pid, np.full(int(keep.sum()), -1, np.int64)])
             order = rng.permutation(len(pid))
-            kp, sc, pid = kp[order], sc[order], pid[order]
-            with np.errstate(invalid="ignore"), np.errstate(all="ignore"):
-                if len(pid):
-                    lo = np.nanmin(kp, axis=1)
-                    hi = np.nanmax(kp, axis=1)
-                    pad = 0.08 * (hi - lo) + 4.0
-                    box = np.concatenate([np.maximum(lo - pad, 0), np.minimum(hi + pad, [W - 1, H - 1])], -1)
-                else:
-                    box = np.zeros((0, 4))
-            kps.append(kp)
-            scs.append(sc)
-            bxs.append(box)
-            pers.append(pid.astype(np.int64))
+            kps.append(fk[order])
+            scs.append(fs[order])
+            bxs.append(fb[order])
+            pers.append(pid[order].astype(np.int64))
     return CameraTrack(spec, t_cam, t_lidar, R, tv, tuple(kps), tuple(scs), tuple(bxs), tuple(pers))
 
 

@@ -41,6 +41,7 @@ class SpinningLidar:
         with np.errstate(divide="ignore"):
             tg = np.where(self.dirs[..., 2] < -1e-6, -h / self.dirs[..., 2], np.inf)
         self.ground_t = np.where(tg <= config.lidar_max_range_m, tg, np.inf)  # (A, B)
+        self.dirs32 = self.dirs.reshape(-1, 3).astype(np.float32)
 
     @property
     def num_rays(self) -> int:
@@ -80,49 +81,65 @@ class SpinningLidar:
         Returns the :class:`LidarSweep` and per-point labels (N,) int64 (person id, -1 ground).
         """
         cfg = self.config
-        best = self.ground_t.copy()
+        A, Bn = self.ground_t.shape
+        best = self.ground_t.reshape(-1).copy()
         label = np.full(best.shape, -1, np.int64)
         a_all, b_all = capsule_endpoints(joints)  # (P, S, 3)
-        for p in range(len(person_ids)):  # per person (its rays only), vectorised over rays x capsules
-            az_idx, beam_idx, far = self._person_window(a_all[p], b_all[p], radii[p])
-            if len(beam_idx) == 0 or len(az_idx) == 0:
-                continue
-            u = self.dirs[az_idx[:, None], beam_idx[None, :]].reshape(-1, 1, 3)  # (R, 1, 3)
-            a = a_all[p][None]  # (1, S, 3)
-            v = b_all[p][None] - a
-            r = radii[p][None]
-            C = np.maximum(np.sum(v * v, -1), 1e-12)
-            vn = v / np.sqrt(C)[..., None]
-            B = np.sum(u * v, -1)
-            D = -np.sum(u * a, -1)
-            E = -np.sum(v * a, -1)
-            den = np.maximum(C - B * B, 1e-12)
-            s_raw = (E - B * D) / den
-            s = np.clip(s_raw, 0.0, 1.0)
-            q = a + s[..., None] * v  # closest axis point
-            tc = np.sum(q * u, -1)  # ray parameter closest to q
-            d2 = np.sum((q - tc[..., None] * u) ** 2, -1)
-            inside = (d2 < r * r) & (tc > 0)
-            chord = np.sqrt(np.clip(r * r - d2, 0.0, None))
-            cos_t = np.sum(u * vn, -1)
-            sin_t = np.sqrt(np.clip(1.0 - cos_t * cos_t, 0.04, 1.0))  # cylinder: chord / sin(angle)
+        rays, owner = [], []
+        for p in range(len(person_ids)):  # candidate rays of each person (a small window of the turn)
+            az_idx, beam_idx, _ = self._person_window(a_all[p], b_all[p], radii[p])
+            if len(beam_idx) and len(az_idx):
+                flat = (az_idx[:, None] * Bn + beam_idx[None, :]).reshape(-1)
+                rays.append(flat)
+                owner.append(np.full(len(flat), p))
+        if rays:
+            ray = np.concatenate(rays)
+            own = np.concatenate(owner)
+            # every candidate ray against all capsules of its person: (R, S)
+            # component-wise float32 maths (sums over a size-3 axis are slow in numpy)
+            f32 = np.float32
+            d = self.dirs32[ray]
+            ux, uy, uz = d[:, 0, None], d[:, 1, None], d[:, 2, None]  # (R, 1)
+            A32 = a_all.astype(f32)
+            V32 = (b_all - a_all).astype(f32)
+            ax, ay, az = A32[..., 0][own], A32[..., 1][own], A32[..., 2][own]  # (R, S)
+            vx, vy, vz = V32[..., 0][own], V32[..., 1][own], V32[..., 2][own]
+            r2 = (radii.astype(f32) ** 2)[own]
+            C = np.maximum(vx * vx + vy * vy + vz * vz, f32(1e-12))
+            B = vx * ux + vy * uy + vz * uz
+            D = -(ax * ux + ay * uy + az * uz)
+            E = -(vx * ax + vy * ay + vz * az)
+            s_raw = (E - B * D) / np.maximum(C - B * B, f32(1e-12))
+            s = np.clip(s_raw, f32(0.0), f32(1.0))
+            qx, qy, qz = ax + s * vx, ay + s * vy, az + s * vz  # closest axis point
+            tc = qx * ux + qy * uy + qz * uz  # ray parameter closest to q
+            d2 = qx * qx + qy * qy + qz * qz - tc * tc
+            inside = (d2 < r2) & (tc > 0)
+            chord = np.sqrt(np.clip(r2 - d2, f32(0.0), None))
+            sin_t = np.sqrt(np.clip(1.0 - B * B / C, f32(0.04), f32(1.0)))  # cylinder: chord / sin(angle)
             cyl = (s_raw > 0.0) & (s_raw < 1.0)
             th = tc - np.where(cyl, chord / sin_t, chord)
-            th = np.where(inside & (th > 0.05), th, np.inf).min(axis=1)  # (R,)
-            th = th.reshape(len(az_idx), len(beam_idx))
-            ia, ib = az_idx[:, None], beam_idx[None, :]
-            cur = best[ia, ib]
-            closer = th < cur
-            best[ia, ib] = np.where(closer, th, cur)
-            label[ia, ib] = np.where(closer, person_ids[p], label[ia, ib])
-        hit = np.isfinite(best) & (best <= cfg.lidar_max_range_m)
-        hit &= rng.uniform(size=best.shape) >= cfg.lidar_dropout
-        idx = np.flatnonzero(hit.reshape(-1))
-        rng_t = best.reshape(-1)[idx] + rng.normal(0.0, cfg.lidar_range_noise_m, len(idx))
-        dirs = self.dirs.reshape(-1, 3)[idx]
-        xyz = dirs * rng_t[:, None]
-        lab = label.reshape(-1)[idx]
-        inten = np.where(lab >= 0, 0.45, 0.15) * (1.0 - 0.3 * np.clip(rng_t / cfg.lidar_max_range_m, 0, 1)) \
-            + rng.normal(0.0, 0.03, len(idx))
-        pts = np.concatenate([xyz, np.clip(inten, 0.0, 1.0)[:, None]], axis=1).astype(np.float32)
+            th = np.where(inside & (th > 0.05), th, np.float32(np.inf))
+            th = np.minimum.reduce(th.T)  # (R,) nearest capsule hit per ray
+            hitp = np.isfinite(th)
+            ray, own, th = ray[hitp], own[hitp], th[hitp]
+            # z-buffer across people and the ground: nearest hit per ray wins
+            order = np.lexsort((th, ray))
+            ray, own, th = ray[order], own[order], th[order]
+            first = np.ones(len(ray), bool)
+            first[1:] = ray[1:] != ray[:-1]
+            ray, own, th = ray[first], own[first], th[first]
+            closer = th < best[ray]
+            best[ray[closer]] = th[closer]
+            label[ray[closer]] = person_ids[own[closer]]
+        idx = np.flatnonzero(best <= cfg.lidar_max_range_m)
+        idx = idx[rng.random(len(idx), dtype=np.float32) >= cfg.lidar_dropout]
+        rng_t = best[idx].astype(np.float32) + cfg.lidar_range_noise_m * rng.standard_normal(len(idx), dtype=np.float32)
+        lab = label[idx]
+        pts = np.empty((len(idx), 4), np.float32)
+        pts[:, :3] = self.dirs32[idx] * rng_t[:, None]
+        inten = np.where(lab >= 0, np.float32(0.45), np.float32(0.15)) \
+            * (1.0 - 0.3 * np.clip(rng_t / np.float32(cfg.lidar_max_range_m), 0, 1)) \
+            + np.float32(0.03) * rng.standard_normal(len(idx), dtype=np.float32)
+        pts[:, 3] = np.clip(inten, 0.0, 1.0)
         return LidarSweep(self.sensor_id, float(t), int(seq), pts), lab

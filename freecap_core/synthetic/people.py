@@ -12,13 +12,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..errors import ShapeError
-from ..kinematics import TEMPLATE_TO_ZUP, forward_kinematics
-from ..skeleton import NUM_BONES, SMPL_JOINT_INDEX, SMPL_MIRROR, template_offsets
+from ..kinematics import TEMPLATE_TO_ZUP
+from ..skeleton import NUM_BONES, SMPL_JOINT_INDEX, SMPL_LEVELS, SMPL_MIRROR, SMPL_PARENTS, template_offsets
+from ._rot import euler_zyx_to_matrix, matrix_to_rotvec, rot_z
 from .config import MOVING_MOTIONS, PersonSpec, SceneConfig
-from .motions import MotionParams, euler_to_theta, motion_euler
+from .motions import MotionParams, motion_euler
 
 J = SMPL_JOINT_INDEX
 GRID_DT_S = 0.04
@@ -47,6 +47,26 @@ def capsule_endpoints(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     head_top = joints[..., J["head"], :] + 0.6 * (joints[..., J["head"], :] - joints[..., J["neck"], :])
     ext = np.concatenate([joints, head_top[..., None, :]], axis=-2)
     return ext[..., CAPSULE_A, :], ext[..., CAPSULE_B, :]
+
+
+def fk_matrices(local: np.ndarray, root_m: np.ndarray, offsets_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forward kinematics from local rotation matrices (..., 24, 3, 3): joints (..., 24, 3) m and global rotations.
+
+    Same recursion as :func:`freecap_core.kinematics.forward_kinematics` (``p_j = p_parent +
+    G_parent offset_j``, ``G_j = G_parent R_j``) without the axis-angle conversion.
+    """
+    batch = local.shape[:-3]
+    glob = np.empty_like(local)
+    pos = np.empty(batch + (24, 3))
+    offsets = np.broadcast_to(offsets_m, batch + (24, 3))
+    glob[..., 0, :, :] = local[..., 0, :, :]
+    pos[..., 0, :] = root_m
+    for level in SMPL_LEVELS[1:]:
+        par = SMPL_PARENTS[level]
+        gp = glob[..., par, :, :]
+        glob[..., level, :, :] = gp @ local[..., level, :, :]
+        pos[..., level, :] = pos[..., par, :] + np.einsum("...ij,...j->...i", gp, offsets[..., level, :])
+    return pos, glob
 
 
 @dataclass(frozen=True)
@@ -234,8 +254,11 @@ class Crowd:
         """Pelvis ground position (T, P, 2) world metres at LiDAR-clock times t (T,)."""
         return self._interp(np.atleast_1d(np.asarray(t, float)), self.grid_xy)
 
-    def evaluate(self, t) -> PoseBatch:
-        """Everyone's exact pose at LiDAR-clock times ``t`` (T,) seconds -> :class:`PoseBatch`."""
+    def evaluate(self, t, *, need_theta: bool = True) -> PoseBatch:
+        """Everyone's exact pose at LiDAR-clock times ``t`` (T,) seconds -> :class:`PoseBatch`.
+
+        With ``need_theta=False`` the axis-angle pose is skipped (``theta`` is None): faster.
+        """
         t = np.atleast_1d(np.asarray(t, dtype=float))
         T, P = len(t), self.num_people
         xy = self._interp(t, self.grid_xy)
@@ -251,13 +274,11 @@ class Crowd:
             if self.moving[i]:
                 gait = 2 * np.pi * (dist[:, i] / (prm.stride_per_height * self.heights_m[i]) + prm.phase)
             E[:, i], pelvis[:, i], lift[:, i], dyaw[:, i] = motion_euler(self.motions[i], t, gait, prm)
-        theta = euler_to_theta(E)
-        r_pelvis = Rotation.from_euler("zyx", pelvis.reshape(-1, 3), degrees=True)
-        r_yaw = Rotation.from_euler("z", (yaw + dyaw).reshape(-1, 1))
-        r0 = r_yaw * Rotation.from_matrix(TEMPLATE_TO_ZUP) * r_pelvis
-        theta[:, :, 0, :] = r0.as_rotvec().reshape(T, P, 3)
+        local = euler_zyx_to_matrix(E)  # (T, P, 24, 3, 3)
+        local[:, :, 0] = rot_z(yaw + dyaw) @ TEMPLATE_TO_ZUP @ euler_zyx_to_matrix(pelvis)
+        theta = matrix_to_rotvec(local) if need_theta else None
         root = np.concatenate([xy, np.zeros((T, P, 1))], axis=-1)
-        joints, glob = forward_kinematics(theta, root, self.offsets[None], return_rotations=True)
+        joints, glob = fk_matrices(local, root, self.offsets[None])
         # keep the lowest sole point on the ground: ankle joint 0.039 H and toe joint 0.012 H above it
         H = self.heights_m[None, :]
         sole = np.minimum(

@@ -1,0 +1,98 @@
+"""Simulate a synthetic scene into a recording (what ``freecap simulate`` runs).
+
+The streams are written exactly as they travel the bus (``services.schema`` msgpack frames via
+:class:`services.recording.RecordingWriter`): ``lidar.lidar0.persons``, ``lidar.lidar0.points``
+(unless ``points=False``) and ``camera.<id>.keypoints``; the ground truth goes to
+``DIR/ground_truth.npz`` (:class:`freecap_core.synthetic.GroundTruth`).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from freecap_core.frames import CameraKeypoints, LidarPersons, LidarSweep
+from freecap_core.synthetic import SceneConfig, build_scene
+
+from . import keys
+from .recording import RecordingWriter, stream_name
+
+
+@dataclass(frozen=True)
+class SimulationStats:
+    """What one simulation wrote and how fast: frames per stream, wall time s, speed x real time."""
+
+    seconds: float
+    wall_s: float
+    cpu_s: float
+    frames: dict
+    points: int
+
+    @property
+    def speed(self) -> float:
+        return self.seconds / max(self.wall_s, 1e-9)
+
+
+class ProgressBar:
+    """A one-line text progress bar on a stream (stderr), redrawn at most every 0.1 s."""
+
+    def __init__(self, total: float, *, stream=None, width: int = 30, label: str = "simulating"):
+        self.total = max(float(total), 1e-9)
+        self.stream = sys.stderr if stream is None else stream
+        self.width = width
+        self.label = label
+        self._last = -1.0
+
+    def update(self, done: float, *, force: bool = False) -> None:
+        now = time.perf_counter()
+        if not force and now - self._last < 0.1:
+            return
+        self._last = now
+        frac = min(max(done / self.total, 0.0), 1.0)
+        n = int(round(frac * self.width))
+        self.stream.write(f"\r{self.label} [{'#' * n}{'.' * (self.width - n)}] {100 * frac:5.1f}% "
+                          f"{done:6.1f}/{self.total:.1f} s")
+        self.stream.flush()
+
+    def close(self) -> None:
+        self.update(self.total, force=True)
+        self.stream.write("\n")
+        self.stream.flush()
+
+
+def simulate_recording(scene: str | SceneConfig, out_dir, *, seed: int = 0, seconds: float = 10.0,
+                       points: bool = True, site: str = "default", overwrite: bool = False,
+                       progress: bool = True) -> SimulationStats:
+    """Build scene ``scene`` and write its streams and ground truth into the recording ``out_dir``."""
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    bar = ProgressBar(seconds) if progress else None
+    if bar:
+        bar.update(0.0, force=True)
+    sc = build_scene(scene, seed=seed, seconds=seconds)
+    out = Path(out_dir)
+    meta = {"scene": sc.config.name, "seed": int(seed), "seconds": float(seconds), "points": bool(points),
+            "site": site, "source": "freecap simulate", "config": sc.config.summary(),
+            "lidar_sensor_id": sc.lidar_sensor_id, "lidar_hz": sc.lidar_hz}
+    s_persons = stream_name(keys.lidar_persons(site, sc.lidar_sensor_id))
+    s_points = stream_name(keys.lidar_points(site, sc.lidar_sensor_id))
+    s_cam = {c.camera_id: stream_name(keys.camera_keypoints(site, c.camera_id)) for c in sc.cameras}
+    n_points = 0
+    with RecordingWriter(out, metadata=meta, overwrite=overwrite) as w:
+        for fr in sc.iter_frames(points=points):
+            if isinstance(fr, LidarPersons):
+                w.append(s_persons, fr)
+                if bar:
+                    bar.update(fr.t)
+            elif isinstance(fr, LidarSweep):
+                w.append(s_points, fr)
+                n_points += len(fr.points)
+            elif isinstance(fr, CameraKeypoints):
+                w.append(s_cam[fr.camera_id], fr)
+        sc.ground_truth.save(out / "ground_truth.npz")
+        frames = dict(w._counts)
+    if bar:
+        bar.close()
+    return SimulationStats(float(seconds), time.perf_counter() - t0, time.process_time() - c0, frames, n_points)
