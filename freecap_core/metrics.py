@@ -26,7 +26,10 @@ Ang Err (degree), Accel Err (m/s^2)"):
 - **Ang Err (global geodesic)** :func:`ang_err_global_deg` — the geodesic angle between
   predicted and true *global* joint rotations from forward kinematics; a true distance.
 - **Accel Err** :func:`accel_err_mps2` — second differences of joint positions at the true
-  frame rate; mean over joints of ``|a_pred - a_gt|``, m/s^2.
+  frame rate; mean over joints of ``|a_pred - a_gt|``, m/s^2 (the usual HMR/VIBE definition).
+  LiveHPS's released ``test.py`` instead prints a "jitter" (third differences of the predicted
+  root-relative joints only, at dt = 0.1 s, divided by 100); the paper's table does not say
+  which it reports, so this is the definition that compares prediction with truth.
 - **Matching accuracy** :func:`matching_scores` — the share of ground-truth (LiDAR person,
   camera detection) pairs assigned correctly, and the count of false matches.
 - **Camera pose error** :func:`rotation_error_deg` (geodesic, degrees) and

@@ -6,8 +6,10 @@ import msgpack
 import numpy as np
 import pytest
 from helpers import frames_equal, sample_frames
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from freecap_core.frames import LidarSweep
+from freecap_core.frames import CameraKeypoints, LidarPersons, LidarSweep
 from services import schema
 from services.schema import WireError
 
@@ -181,3 +183,20 @@ def test_encode_array_is_little_endian_c_order():
     assert schema.encode_array(np.zeros(2, np.float16))["nd"] == "<f8"
     with pytest.raises(TypeError, match="not a FreeCap frame"):
         schema.encode(object())
+
+
+# ----------------------------------------------------------------------- property: any valid frame round-trips
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(0, 12), d=st.integers(0, 9), seed=st.integers(0, 2**32 - 1),
+       t=st.floats(-1e6, 1e6, allow_nan=False), seq=st.integers(0, 2**62))
+def test_random_frames_round_trip(n, d, seed, t, seq):
+    rng = np.random.default_rng(seed)
+    persons = LidarPersons("lidar_0", t, seq, rng.choice(10_000, size=n, replace=False), rng.normal(size=(n, 24, 3)) * 30,
+                           rng.uniform(size=(n, 24)), rng.normal(size=(n, 3)))
+    kp = rng.uniform(-100, 5000, size=(d, 17, 2))
+    kp[rng.uniform(size=(d, 17)) < 0.2] = np.nan  # missing keypoints travel as NaN
+    cam = CameraKeypoints("c.1", t, seq, (4000, 3000), kp, rng.uniform(size=(d, 17)))
+    for fr in (persons, cam):
+        back = schema.decode(schema.encode(fr))
+        frames_equal(fr, back)  # float32 on the wire: 1e-6 relative
+        assert back.seq == seq and back.t == t
