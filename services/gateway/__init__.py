@@ -16,10 +16,8 @@ import importlib
 import logging
 from collections.abc import Iterable
 
-from fastapi import APIRouter, FastAPI
-
 from ..bus import add_bus_arguments, bus_config_from_args
-from .state import GatewayConfig, GatewayState
+from .state import GatewayConfig, GatewayState  # light: no fastapi import
 
 log = logging.getLogger("freecap.gateway")
 
@@ -28,7 +26,10 @@ OPTIONAL_ROUTER_MODULES = ("services.gateway_viewer", "services.gateway_metrics"
                            "services.phone")
 
 
-def optional_routers() -> list[APIRouter]:
+def optional_routers() -> list:
+    """The optional routers (``APIRouter``) of the modules that exist."""
+    from fastapi import APIRouter
+
     out = []
     for name in OPTIONAL_ROUTER_MODULES:
         try:
@@ -45,15 +46,18 @@ def optional_routers() -> list[APIRouter]:
     return out
 
 
-def create_app(config: GatewayConfig | None = None, *, extra_routers: Iterable[APIRouter] = (),
-               discover: bool = True, session=None) -> FastAPI:
-    """The gateway app. ``session``: use an already-open Zenoh session (tests) instead of opening one."""
+def create_app(config: GatewayConfig | None = None, *, extra_routers: Iterable = (),
+               discover: bool = True, session=None):
+    """The gateway app (``FastAPI``). ``extra_routers``: more ``APIRouter`` to mount. ``session``: use an
+    already-open Zenoh session (tests) instead of opening one in the lifespan hook."""
+    from fastapi import FastAPI
+
     from . import cameras, health, persons, ws
 
     config = config or GatewayConfig()
 
     @contextlib.asynccontextmanager
-    async def lifespan(app: FastAPI):
+    async def lifespan(app):
         state = GatewayState(config)
         state.start(session=session)
         app.state.gateway = state

@@ -205,6 +205,26 @@ def latest_status(session, site: str, service: str, timeout: float = 5.0) -> dic
         sub.undeclare()
 
 
+def wait_services(session, site: str, names, timeout: float = 60.0) -> dict:
+    """Wait until every service in ``names`` published a status (= it is subscribed and running)."""
+    from services import keys
+    from services.bus import decode_status
+
+    seen: dict = {}
+
+    def cb(sample):
+        st = decode_status(sample.payload.to_bytes())
+        if st and not st.get("stopped"):
+            seen[st.get("service")] = st
+
+    sub = session.declare_subscriber(keys.status(site), cb)
+    try:
+        wait_for(lambda: set(names) <= set(seen), timeout, what=f"services {sorted(set(names) - set(seen))}")
+        return dict(seen)
+    finally:
+        sub.undeclare()
+
+
 # --------------------------------------------------------------------------- recordings with known answers
 def person_joints(t: np.ndarray, persons: int, seed: int) -> np.ndarray:
     """Deterministic joints (T, P, 24, 3) m: people walking slowly on circles, z up."""
