@@ -260,12 +260,14 @@ def livehps_chain_rotations(theta) -> np.ndarray:
     return M[..., LIVEHPS_ANGLE_JOINTS, :, :]
 
 
-def ang_err_livehps_deg(pred_theta, gt_theta) -> float:
+def ang_err_livehps_deg(pred_theta, gt_theta, *, chain: bool = True) -> float:
     """Ang Err, LiveHPS-compatible form, degrees: mean over the 19 joints of ``| |θ_pred| - |θ_gt| |``.
 
     θ here is the rotation angle of LiveHPS's chain product (:func:`livehps_chain_rotations`),
-    in [0, 180] degrees. pred_theta, gt_theta: (..., 24, 3) local axis-angle, radians (θ[0] the
-    global orientation). Person-frames with NaN theta are excluded.
+    in [0, 180] degrees — what LiveHPS's released code computes. With ``chain=False`` it is the
+    angle of each joint's own local rotation ``|theta_j|`` instead (the literal reading of
+    "difference of axis-angle magnitudes"). pred_theta, gt_theta: (..., 24, 3) local
+    axis-angle, radians (θ[0] the global orientation). Person-frames with NaN theta are excluded.
 
     >>> g = np.zeros((24, 3)); p = g.copy(); p[20] = [0.0, 0.0, np.radians(19.0)]
     >>> round(ang_err_livehps_deg(p, g), 6)  # left wrist 19 deg: in M_20, M_18, M_16, M_13 -> 4 * 19 / 19
@@ -274,8 +276,13 @@ def ang_err_livehps_deg(pred_theta, gt_theta) -> float:
     p = _arr("pred_theta", pred_theta, (NUM_JOINTS, 3))
     g = _arr("gt_theta", gt_theta, (NUM_JOINTS, 3))
     _same_shape("pred_theta", p, "gt_theta", g)
-    ap = np.degrees(rotation_angle(livehps_chain_rotations(p)))
-    ag = np.degrees(rotation_angle(livehps_chain_rotations(g)))
+    if chain:
+        ap = np.degrees(rotation_angle(livehps_chain_rotations(p)))
+        ag = np.degrees(rotation_angle(livehps_chain_rotations(g)))
+    else:
+        j = LIVEHPS_ANGLE_JOINTS
+        ap = np.degrees(rotation_angle(_rotmats("pred_theta", p[..., j, :])))
+        ag = np.degrees(rotation_angle(_rotmats("gt_theta", g[..., j, :])))
     return nanmean(np.abs(ap - ag))
 
 

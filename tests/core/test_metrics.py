@@ -159,9 +159,17 @@ def test_livehps_chain_products_by_hand():
     # M_9 is R_9 R_12 (the head chain wins in LiveHPS's cache), untouched by the arm
     assert ang[idx[9]] == pytest.approx(0.0, abs=1e-9)
     assert M.ang_err_livehps_deg(th, np.zeros((24, 3))) == pytest.approx((40 + 3 * 70) / 19)
+    # the local form: |theta_18| = 30, |theta_20| = 40 over 19 joints
+    assert M.ang_err_livehps_deg(th, np.zeros((24, 3)), chain=False) == pytest.approx(70.0 / 19)
     # opposite wrist: the elbow-down products cancel; only M_20 differs
     th[20] = rotvec("z", -30.0)
     assert M.ang_err_livehps_deg(th, np.zeros((24, 3))) == pytest.approx(30.0 / 19)
+    assert M.ang_err_livehps_deg(th, np.zeros((24, 3)), chain=False) == pytest.approx(60.0 / 19)
+    # a rotated leaf (the left foot, 10) is not one of the 19 joints in either form
+    th2 = np.zeros((24, 3))
+    th2[10] = rotvec("x", 50.0)
+    assert M.ang_err_livehps_deg(th2, np.zeros((24, 3))) == 0.0
+    assert M.ang_err_livehps_deg(th2, np.zeros((24, 3)), chain=False) == 0.0
 
 
 def test_two_angle_forms_differ_on_axis_errors():
