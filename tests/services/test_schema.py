@@ -200,3 +200,13 @@ def test_random_frames_round_trip(n, d, seed, t, seq):
         back = schema.decode(schema.encode(fr))
         frames_equal(fr, back)  # float32 on the wire: 1e-6 relative
         assert back.seq == seq and back.t == t
+
+
+@pytest.mark.xfail(strict=True, reason="schema.decode_array: `set(obj) < {...}` misses maps with an extra key and no "
+                   "'data' (KeyError), and np.prod overflows int64 for huge shapes (ValueError from reshape); "
+                   "decode() still turns both into WireError, decode_array alone does not")
+@pytest.mark.parametrize("obj", [{"nd": "<f4", "shape": [1], "x": 1},
+                                 {"nd": "<f4", "shape": [1 << 32, 1 << 32], "data": b""}])
+def test_decode_array_alone_raises_wire_error(obj):
+    with pytest.raises(WireError):
+        schema.decode_array(obj)
