@@ -66,6 +66,21 @@ class DetectorConfig:
     nms_iou: float = 0.65
     max_persons: int = 32
 
+    @classmethod
+    def preset(cls, family: str, path: str, input_size: tuple[int, int] | None = None, **kw) -> DetectorConfig:
+        """Normalisation of the published families: ``"rtmdet"`` (BGR mean/std, 640x640 or 320x320
+        for nano) or ``"yolox"`` (raw 0..255 BGR pixels, 640x640). Other fields via ``kw``."""
+        fam = family.lower()
+        if fam == "rtmdet":
+            base = dict(mean=(103.53, 116.28, 123.675), std=(57.375, 57.12, 58.395), to_rgb=False)
+        elif fam == "yolox":
+            base = dict(mean=None, std=None, to_rgb=False)
+        else:
+            raise ShapeError(f"detector: unknown family {family!r}; 'rtmdet' or 'yolox' (or set mean/std yourself)")
+        if input_size is not None:
+            base["input_size"] = tuple(input_size)
+        return cls(path=path, **{**base, **kw})
+
     def __post_init__(self):
         _check_common("detector", self.input_size, self.mean, self.std)
         if not 0.0 <= self.score_threshold <= 1.0:
@@ -381,8 +396,12 @@ class TopDownPose:
         dets = np.asarray(out[self._det_dets], dtype=np.float64)
         if dets.ndim == 3:
             dets = dets[0]
-        if dets.ndim != 2 or dets.shape[1] < 5:
-            raise ModelError(f"detector: output {self._det_dets!r} has shape {dets.shape}; expected (1, N, 5) x0,y0,x1,y1,score")
+        if dets.ndim != 2 or dets.shape[1] != 5:
+            raise ModelError(
+                f"detector: output {self._det_dets!r} has shape {dets.shape}; expected (1, N, 5) x0, y0, x1, y1, score "
+                "of a detector exported with NMS (mmdeploy end2end, as the published YOLOX / RTMDet files); raw "
+                "YOLOX grids without NMS are not supported"
+            )
         keep = np.isfinite(dets[:, :5]).all(axis=1) & (dets[:, 4] >= dc.score_threshold)
         if self._det_labels is not None:
             labels = np.asarray(out[self._det_labels]).reshape(-1)

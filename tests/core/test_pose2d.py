@@ -190,6 +190,12 @@ def test_missing_and_corrupt_models_raise_model_error(tmp_path, models):
 
 
 def test_input_checks():
+    y = DetectorConfig.preset("yolox", "y.onnx")
+    assert y.mean is None and y.input_size == (640, 640)
+    r = DetectorConfig.preset("rtmdet", "r.onnx", input_size=(320, 320), score_threshold=0.4)
+    assert r.mean[0] == 103.53 and not r.to_rgb and r.input_size == (320, 320) and r.score_threshold == 0.4
+    with pytest.raises(ShapeError, match="unknown family"):
+        DetectorConfig.preset("ssd", "s.onnx")
     with pytest.raises(ShapeError):
         PoseModelConfig("x.onnx", padding=0.5)
     with pytest.raises(ShapeError):
