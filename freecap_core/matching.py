@@ -173,17 +173,19 @@ def person_sizes(x2: np.ndarray, w2: np.ndarray) -> np.ndarray:
 
 
 def reprojection_costs(proj: np.ndarray, w3: np.ndarray, x2: np.ndarray, w2: np.ndarray, size: np.ndarray,
-                       min_joints: int = MIN_POINTS) -> np.ndarray:
+                       min_joints: int = MIN_POINTS, *, return_dist: bool = False):
     """Normalised re-projection cost of LiDAR people against camera people under N poses.
 
     proj (N, P, J, 2) projected LiDAR joints px (NaN behind the camera); w3 (P, J); x2 (D, J, 2)
     px; w2 (D, J); size (D,) px -> cost (N, P, D) in [0, 1]: the weighted mean over joints of
-    min(distance / size, 1); 1 where fewer than ``min_joints`` joints are seen by both.
+    min(distance / size, 1); 1 where fewer than ``min_joints`` joints are seen by both. With
+    ``return_dist`` also the normalised per-joint distances (N, P, D, J).
     """
     N, P = proj.shape[:2]
     D = len(x2)
     if N == 0 or P == 0 or D == 0:
-        return np.ones((N, P, D))
+        return (np.ones((N, P, D)), np.ones((N, P, D, x2.shape[1] if x2.ndim == 3 else NUM_PCM))) if return_dist \
+            else np.ones((N, P, D))
     diff = proj[:, :, None] - x2[None, None]                       # (N, P, D, J, 2)
     d = np.sqrt((diff * diff).sum(-1)) / size[None, None, :, None]
     d = np.minimum(np.nan_to_num(d, nan=1.0), 1.0)
@@ -191,7 +193,8 @@ def reprojection_costs(proj: np.ndarray, w3: np.ndarray, x2: np.ndarray, w2: np.
     sw = W.sum(-1)
     cnt = ((w3[:, None, :] > 0) & (w2[None] > 0)).sum(-1)
     cost = np.einsum("npdj,pdj->npd", d, W) / np.maximum(sw, 1e-12)
-    return np.where((cnt >= min_joints)[None], cost, 1.0)
+    cost = np.where((cnt >= min_joints)[None], cost, 1.0)
+    return (cost, d) if return_dist else cost
 
 
 def assign(cost: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray, float]:
@@ -730,7 +733,7 @@ class CameraMatcher:
         """Acquisition: calibrate offset / focal over the window, start the pose filter, emit this frame."""
         cfg = self.config
         self._acquisitions += 1
-        rows, cols, _ = self._assign_tracked(X3, w3, rec, K, pose, cfg.search_gate)
+        rows, cols, _, _ = self._assign_tracked(X3, w3, rec, K, pose, cfg.search_gate)
         for a, b in zip(rows, cols):
             self._pairs[int(rec.tids[b])] = int(lids[a])
             self._hits[(int(lids[a]), int(rec.tids[b]))] = max(3.0, self._hits.get((int(lids[a]), int(rec.tids[b])), 0))
@@ -762,49 +765,45 @@ class CameraMatcher:
 
     # ------------------------------------------------------------------ full method: tracking
     def _assign_tracked(self, X3, w3, rec, K, pose, gate, lids=None):
+        """Project every LiDAR person under ``pose`` and assign (gated Hungarian, hysteresis on committed
+        pairs) -> (rows, cols, costs (M,), normalised joint distances (M, J))."""
         R, t = pose
         proj = project_points_batch(X3.reshape(-1, 3), R[None], t[None], K).reshape(1, len(X3), NUM_PCM, 2)
-        cost = reprojection_costs(proj, w3, rec.x2, rec.w2, rec.size, self.config.min_joints)[0]
-        if lids is not None and self._pairs:
+        cost, dist = reprojection_costs(proj, w3, rec.x2, rec.w2, rec.size, self.config.min_joints, return_dist=True)
+        cost, dist = cost[0], dist[0]
+        c = cost
+        if lids is not None and self._pairs and len(lids):
             # hysteresis: a committed (LiDAR track, 2D track) pair is cheaper to keep
-            for b, tid in enumerate(rec.tids):
-                lid = self._pairs.get(int(tid))
-                if lid is not None:
-                    a = np.searchsorted(lids, lid)
-                    if a < len(lids) and lids[a] == lid:
-                        cost[a, b] *= 0.7
-        rows, cols, _ = assign(cost, gate)
-        return rows, cols, cost[rows, cols]
+            want = np.array([self._pairs.get(int(tid), -1) for tid in rec.tids], np.int64)
+            c = np.where(lids[:, None] == want[None, :], cost * 0.7, cost)
+        rows, cols, _ = assign(c, gate)
+        keep = cost[rows, cols] < gate
+        rows, cols = rows[keep], cols[keep]
+        return rows, cols, cost[rows, cols], dist[rows, cols]
 
     def _refine(self, frame, K, rec, lids, X3, w3, pose, gate, init_filter=False):
-        """Assign under ``pose``, refine the pose on all inlier joints, update the filter.
-
-        -> (rows, cols, costs, pose, median err px, inliers) or None when nothing fits."""
+        """Assign under ``pose``, refine the pose by LM on the inlier joints of every matched person, update
+        the pose filter -> (rows, cols, costs, pose, median err px, inliers) or None when nothing fits."""
         cfg = self.config
-        rows, cols, costs = self._assign_tracked(X3, w3, rec, K, pose, gate, lids)
+        rows, cols, costs, dist = self._assign_tracked(X3, w3, rec, K, pose, gate, lids)
         if len(rows) == 0:
             return None
-        X, x = _gather(X3, w3, rec.x2, rec.w2, rows, cols)
-        if len(X) < MIN_POINTS:
+        m = (w3[rows] > 0) & (rec.w2[cols] > 0) & (dist < cfg.inlier_frac)
+        if m.sum() < MIN_POINTS:
             return None
-        new = refine_lm(X, x, K, *pose, iterations=8)
+        X = np.ascontiguousarray(X3[rows][m])
+        x = np.ascontiguousarray(rec.x2[cols][m])
+        new = refine_lm(X, x, K, *pose, iterations=6)
         if new is None:
             return None
-        m = (w3[rows] > 0) & (rec.w2[cols] > 0)
-        sz = np.broadcast_to(rec.size[cols][:, None], m.shape)[m]
         e = np.linalg.norm(_project(X, *new, K) - x, axis=-1)
+        sz = np.broadcast_to(rec.size[cols][:, None], m.shape)[m]
         inl = e / sz < cfg.inlier_frac
         if inl.sum() < MIN_POINTS:
             return None
-        if not inl.all():
-            again = refine_lm(X[inl], x[inl], K, *new, iterations=8)
-            if again is not None:
-                new = again
-                e = np.linalg.norm(_project(X, *new, K) - x, axis=-1)
-        Xi = X[inl]
         ei = e[inl]
         sigma2 = max(float(np.mean(ei ** 2)) / 2.0, 0.25)
-        J = pose_jacobian(Xi, *new, K)
+        J = pose_jacobian(X[inl], *new, K)
         try:
             S = sigma2 * np.linalg.inv(J.T @ J + 1e-9 * np.eye(6))
         except np.linalg.LinAlgError:

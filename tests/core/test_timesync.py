@@ -6,7 +6,6 @@ import numpy as np
 
 from freecap_core.timesync import LidarBuffer, search_offset
 
-
 VEL = np.array([1.0, -0.5, 0.2])  # m/s
 
 

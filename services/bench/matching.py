@@ -1,0 +1,299 @@
+"""``freecap bench matching``: cross-sensor matching and camera pose on synthetic scenes (paper Table 3).
+
+For every (method, scene) it streams the scene's LiDAR persons frames and camera keypoints
+frames through one :class:`~freecap_core.matching.CameraMatcher` per camera, in capture order,
+and scores every camera frame after a 1 s warm-up against the scene's ground truth:
+
+- ``accuracy`` (%): correct matches / detections of people the LiDAR reported in that frame's
+  bracketing sweeps (a detection left unmatched counts as a miss);
+- ``false_matches`` (%): wrong matches / all matches emitted (a match to a false-positive
+  detection or to the wrong track);
+- ``fps``: camera frames processed per second of ``process()`` time on one core, frames after
+  the warm-up (steady state for the full method; includes its periodic clock/focal refits);
+- ``rot_err_deg`` / ``center_err_cm``: medians over frames with a pose; ``center_err_static_cm`` and
+  ``center_err_moving_cm`` split by camera trajectory; ``focal_err_pct``: |f - f_true| / f_true
+  at the end, for cameras that report no K; ``offset_err_ms``: |offset - true| at the end, max over
+  cameras; ``reacquire_s`` (blackout scene): time from people reappearing to the first "ok" frame.
+
+The "blackout" scene blanks every camera frame (no detections) for 2 s from t = 3 s: the
+camera pointed away. Ablations (P, P&T, KP, KPs, P&K) are per-frame methods without clock or focal
+estimation; to bound the run time they process every ``stride``-th camera frame. ``--json``
+prints exactly ``{"rows": [...]}`` on stdout; progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from freecap_core.frames import CameraKeypoints, LidarPersons
+from freecap_core.matching import METHODS, CameraMatcher, MatchingConfig
+
+WARMUP_S = 1.0
+BLACKOUT = (3.0, 5.0)
+
+
+def _scenes(quick: bool):
+    """(name, SceneConfig, seconds, options) of the benchmark scenes."""
+    from freecap_core.synthetic import CameraSpec, SceneConfig, make_intrinsics, preset_config
+
+    secs = 5.0 if quick else 8.0
+
+    def cam(cid, **kw):
+        w, h = kw.pop("size", (1280, 720))
+        return CameraSpec(camera_id=cid, intrinsics=make_intrinsics(w, h, kw.pop("f", 0.75)), **kw)
+
+    scenes = [
+        ("people2", SceneConfig(name="people2", num_people=2, area_center_m=(8.0, 0.0), area_size_m=(6.0, 6.0),
+                                cameras=[cam("static0", distance_m=7.0, azimuth_deg=20.0),
+                                         cam("orbit0", trajectory="orbit", distance_m=7.0, azimuth_deg=-60.0)]),
+         secs, {}),
+        ("people5", preset_config("mixed5", secs), secs, {}),
+        ("people10", preset_config("ten_people_4cams", secs), secs, {}),
+        ("people20", preset_config("crowd20", secs), secs, {}),
+        ("sync_crowd", preset_config("sync_crowd", secs), secs, {}),
+        ("no_K", SceneConfig(name="no_K", num_people=6, area_center_m=(9.0, 0.0), area_size_m=(8.0, 8.0),
+                             cameras=[cam("static_noK", reports_K=False, f=0.6, azimuth_deg=10.0),
+                                      cam("orbit_noK", reports_K=False, f=1.1, size=(1920, 1080),
+                                          trajectory="orbit", azimuth_deg=-70.0)]),
+         secs, {}),
+        ("offset", SceneConfig(name="offset", num_people=6, area_center_m=(9.0, 0.0), area_size_m=(8.0, 8.0),
+                               cameras=[cam("static_p250", clock_offset_s=0.25, azimuth_deg=15.0),
+                                        cam("handheld_m200", clock_offset_s=-0.2, trajectory="handheld",
+                                            azimuth_deg=-45.0, distance_m=7.0)]),
+         secs, {}),
+        ("blackout", SceneConfig(name="blackout", num_people=5, area_center_m=(9.0, 0.0), area_size_m=(8.0, 8.0),
+                                 cameras=[cam("static0", azimuth_deg=15.0),
+                                          cam("orbit0", trajectory="orbit", azimuth_deg=-50.0)]),
+         max(secs, 7.0), {"blackout": BLACKOUT}),
+    ]
+    if quick:
+        keep = {"people5", "people10", "sync_crowd", "no_K", "blackout"}
+        scenes = [s for s in scenes if s[0] in keep]
+        scenes = [(n, replace(c, cameras=c.cameras[:2]), s, o) for n, c, s, o in scenes]
+    return scenes
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: MatchingConfig | None = None) -> dict:
+    """Run one method over every camera of a built scene; returns the row (without method/scene names)."""
+    gt = scene.ground_truth
+    cfg = config or MatchingConfig(method=method)
+    matchers = {c.camera_id: CameraMatcher(c.camera_id, cfg) for c in scene.cameras}
+    lidar_present: list[tuple[float, set]] = []
+    correct = wrong = total = 0
+    rot, cen_static, cen_moving = [], [], []
+    proc_t, proc_n = 0.0, 0
+    reacq = []
+    seen_after_blackout: dict[str, float | None] = {cid: None for cid in matchers}
+    counters = {cid: 0 for cid in matchers}
+    for f in scene.iter_frames():
+        if isinstance(f, LidarPersons):
+            lidar_present.append((f.t, set(f.track_ids.tolist())))
+            for m in matchers.values():
+                m.add_lidar(f)
+            continue
+        if not isinstance(f, CameraKeypoints):
+            continue
+        cid = f.camera_id
+        counters[cid] += 1
+        if stride > 1 and counters[cid] % stride:
+            continue
+        ct = gt.cameras[cid]
+        t_l = float(ct.t_lidar[f.seq])
+        blank = blackout is not None and blackout[0] <= t_l < blackout[1]
+        if blank:
+            f = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, np.zeros((0, 17, 2)), np.zeros((0, 17)), K=f.K)
+        t0 = time.perf_counter()
+        est = matchers[cid].process(f)
+        dt = time.perf_counter() - t0
+        if t_l < ct.t_lidar[0] + WARMUP_S:
+            continue
+        proc_t += dt
+        proc_n += 1
+        if blank:
+            continue
+        pid = ct.detection_persons(f.seq)
+        # people the LiDAR reported around this instant (the sweeps bracketing t_l)
+        near = set()
+        for tl, ids in lidar_present[-3:]:
+            if abs(tl - t_l) <= 0.15:
+                near |= ids
+        total += int(np.isin(pid, list(near)).sum()) if near else 0
+        for lid, d in est.matches:
+            if pid[d] == lid:
+                correct += 1
+            else:
+                wrong += 1
+        if blackout is not None and t_l >= blackout[1] and seen_after_blackout[cid] is None and est.status == "ok":
+            seen_after_blackout[cid] = t_l - blackout[1]
+        if est.R_cam_from_world is not None:
+            R, t = ct.R_cam_from_world[f.seq], ct.t_cam_from_world[f.seq]
+            dR = est.R_cam_from_world @ R.T
+            rot.append(float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))))
+            c_err = float(np.linalg.norm(-est.R_cam_from_world.T @ est.t_cam_from_world + R.T @ t)) * 100
+            (cen_static if ct.trajectory == "static" else cen_moving).append(c_err)
+    if blackout is not None:
+        reacq = [v if v is not None else float("inf") for v in seen_after_blackout.values()]
+    focal, offset = [], []
+    for cid, m in matchers.items():
+        ct = gt.cameras[cid]
+        if not ct.reports_K and method == "P&T&K":
+            focal.append(abs(m.state.focal_px / ct.K[0, 0] - 1) * 100)
+        if method == "P&T&K":
+            offset.append(abs(m.clock_offset_s - ct.clock_offset_s) * 1000)
+
+    def med(v):
+        return round(float(np.median(v)), 3) if v else None
+
+    return {
+        "persons": int(len(gt.person_ids)), "cameras": len(matchers),
+        "accuracy": round(100.0 * correct / max(total, 1), 2),
+        "false_matches": round(100.0 * wrong / max(correct + wrong, 1), 3),
+        "fps": round(proc_n / proc_t, 1) if proc_t > 0 else None,
+        "rot_err_deg": med(rot), "center_err_cm": med(cen_static + cen_moving),
+        "center_err_static_cm": med(cen_static), "center_err_moving_cm": med(cen_moving),
+        "focal_err_pct": round(max(focal), 2) if focal else None,
+        "offset_err_ms": round(max(offset), 1) if offset else None,
+        "reacquire_s": round(max(reacq), 3) if reacq else None,
+        "frames": proc_n, "correct": correct, "wrong": wrong, "truth": total,
+    }
+
+
+def timing_sweep(counts, *, seconds: float, seed: int = 0) -> list[dict]:
+    """ms per camera frame of the full method (steady state) and of one full proposal search, vs people."""
+    from freecap_core.bodypose import camera_pcm_keypoints
+    from freecap_core.matching import person_sizes
+    from freecap_core.synthetic import CameraSpec, SceneConfig, build_scene, make_intrinsics
+
+    rows = []
+    for n in counts:
+        cfg = SceneConfig(name=f"sweep{n}", num_people=n, motion_mix=(("walk", 0.5), ("wave", 0.25), ("dance", 0.25)),
+                          area_center_m=(10.0, 0.0), area_size_m=(9.0, 9.0),
+                          cameras=[CameraSpec("cam0", make_intrinsics(1920, 1080, 0.7), distance_m=11.0,
+                                              miss_rate=0.0, fp_rate=0.0)])
+        scene = build_scene(cfg, seed=seed, seconds=seconds)
+        m = CameraMatcher("cam0")
+        times, search = [], []
+        for f in scene.iter_frames():
+            if isinstance(f, LidarPersons):
+                m.add_lidar(f)
+            elif isinstance(f, CameraKeypoints):
+                n_search = m.state.searches
+                t0 = time.perf_counter()
+                est = m.process(f)
+                dt = time.perf_counter() - t0
+                if f.t > WARMUP_S and m.state.searches == n_search and est.status == "ok":
+                    times.append(dt)
+                if f.t > WARMUP_S and len(search) < 5 and len(m._lidar):
+                    lids, X3, w3 = m._lidar_at(f.t)
+                    x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
+                    K = est.K
+                    t0 = time.perf_counter()
+                    m.opt_match(X3, w3, x2, w2, person_sizes(x2, w2), K)
+                    search.append(time.perf_counter() - t0)
+        rows.append({"persons": n, "ms_per_frame": round(1e3 * float(np.median(times)), 3) if times else None,
+                     "fps": round(1.0 / float(np.median(times)), 1) if times else None,
+                     "full_search_ms": round(1e3 * float(np.median(search)), 2) if search else None,
+                     "detections": int(np.median([len(scene.camera_frame("cam0", i).keypoints) for i in range(5)]))})
+        _progress(f"  timing {n:2d} people: {rows[-1]}")
+    return rows
+
+
+def run(args) -> int:
+    from freecap_core.synthetic import build_scene
+
+    quick = bool(args.quick)
+    methods = [m for m in (args.methods.split(",") if args.methods else METHODS)]
+    for m in methods:
+        if m not in METHODS:
+            print(f"unknown method {m!r}; methods: {', '.join(METHODS)}", file=sys.stderr)
+            return 2
+    scenes = _scenes(quick)
+    if args.scenes:
+        want = set(args.scenes.split(","))
+        scenes = [s for s in scenes if s[0] in want]
+    stride = args.stride or (6 if quick else 3)
+    rows = []
+    jobs = [(m, s) for s in scenes for m in methods if not (m == "KPs" and s[1].total_people > 5)]
+    t_start = time.perf_counter()
+    built = {}
+    for k, (method, (name, cfg, secs, opts)) in enumerate(jobs, 1):
+        if name not in built:
+            built.clear()
+            built[name] = build_scene(cfg, seed=args.seed, seconds=secs)
+        scene = built[name]
+        t0 = time.perf_counter()
+        row = evaluate(scene, method, stride=1 if method == "P&T&K" else stride, blackout=opts.get("blackout"))
+        row = {"method": method, "scene": name, **row}
+        rows.append(row)
+        bar = "#" * int(30 * k / len(jobs))
+        _progress(f"[{bar:<30}] {k}/{len(jobs)} {method:6s} {name:11s} acc {row['accuracy']:6.2f}% "
+                  f"false {row['false_matches']:.3f}% ({time.perf_counter() - t0:.1f}s, total "
+                  f"{time.perf_counter() - t_start:.0f}s)")
+    full = [r for r in rows if r["method"] == "P&T&K"]
+    if full:
+        c = sum(r["correct"] for r in full)
+        w = sum(r["wrong"] for r in full)
+        tot = sum(r["truth"] for r in full)
+        rows.append({"method": "P&T&K", "scene": "all", "persons": None, "cameras": sum(r["cameras"] for r in full),
+                     "accuracy": round(100.0 * c / max(tot, 1), 2), "false_matches": round(100.0 * w / max(c + w, 1), 3),
+                     "fps": None, "rot_err_deg": None, "center_err_cm": None, "center_err_static_cm": None,
+                     "center_err_moving_cm": None, "focal_err_pct": None, "offset_err_ms": None, "reacquire_s": None,
+                     "frames": sum(r["frames"] for r in full), "correct": c, "wrong": w, "truth": tot})
+    sweep = [] if args.no_timing else timing_sweep((1, 5, 10, 20) if quick else (1, 2, 5, 10, 15, 20),
+                                                   seconds=3.0 if quick else 4.0, seed=args.seed)
+    for r in sweep:
+        rows.append({"method": "P&T&K", "scene": f"timing{r['persons']}", **r})
+    if args.json:
+        print(json.dumps({"rows": rows}))
+    else:
+        _print_table(rows)
+    _progress(f"done in {time.perf_counter() - t_start:.0f}s")
+    return 0
+
+
+def _fmt(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+def _print_table(rows) -> None:
+    head = (f"{'method':7s} {'scene':11s} {'pers':>4s} {'cams':>4s} {'acc%':>7s} {'false%':>7s} {'fps':>7s} "
+            f"{'rot°':>6s} {'ctr cm':>7s} {'static':>7s} {'moving':>7s} {'f err%':>6s} {'off ms':>6s} {'reacq s':>7s}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        if "ms_per_frame" in r:
+            continue
+        print(f"{r['method']:7s} {r['scene']:11s} {_fmt(r['persons'], '4d')} {_fmt(r['cameras'], '4d')} "
+              f"{_fmt(r['accuracy'], '7.2f')} {_fmt(r['false_matches'], '7.3f')} {_fmt(r['fps'], '7.1f')} "
+              f"{_fmt(r['rot_err_deg'], '6.2f')} {_fmt(r['center_err_cm'], '7.1f')} "
+              f"{_fmt(r['center_err_static_cm'], '7.1f')} {_fmt(r['center_err_moving_cm'], '7.1f')} "
+              f"{_fmt(r['focal_err_pct'], '6.2f')} {_fmt(r['offset_err_ms'], '6.1f')} {_fmt(r['reacquire_s'], '7.2f')}")
+    sweep = [r for r in rows if "ms_per_frame" in r]
+    if sweep:
+        print()
+        print("full method, static 1080p camera: ms per camera frame (steady state) and one full proposal search")
+        print(f"{'people':>6s} {'dets':>5s} {'ms/frame':>9s} {'fps':>8s} {'search ms':>10s}")
+        for r in sweep:
+            print(f"{r['persons']:6d} {r['detections']:5d} {_fmt(r['ms_per_frame'], '9.3f')} {_fmt(r['fps'], '8.1f')} "
+                  f"{_fmt(r['full_search_ms'], '10.2f')}")
+
+
+def register(bench_subparsers) -> None:
+    p = bench_subparsers.add_parser("matching", help="cross-sensor matching + camera pose on synthetic scenes (Table 3)")
+    p.add_argument("--quick", action="store_true", help="a ~1 minute version (fewer, shorter scenes)")
+    p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
+    p.add_argument("--methods", default="", help=f"comma-separated subset of {','.join(METHODS)}")
+    p.add_argument("--scenes", default="", help="comma-separated subset of the scene names")
+    p.add_argument("--stride", type=int, default=0, help="ablations process every n-th camera frame (default 3, quick 6)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-timing", action="store_true", help="skip the ms-per-frame vs people sweep")
+    p.set_defaults(func=run)
