@@ -1,0 +1,235 @@
+"""The offline pipeline: a scene's or recording's frames -> per-camera matching -> fusion -> SMPL solver.
+
+``run_offline(frames)`` consumes any time-ordered iterable of
+:class:`~freecap_core.frames.LidarPersons` and :class:`~freecap_core.frames.CameraKeypoints`
+(``LidarSweep`` and other frames are skipped), e.g. ``build_scene(...).iter_frames()`` or the
+merged streams of a recording, and returns every :class:`~freecap_core.frames.PoseResults`,
+the :class:`~freecap_core.frames.FusedPersons` and each camera's
+:class:`~freecap_core.frames.CameraEstimate` list.
+
+Flow per frame:
+- LiDAR persons: fed to every camera's matcher (``add_lidar``) and queued for fusion.
+- Camera keypoints: matched by that camera's matcher (created on first sight and primed with
+  the recent LiDAR frames); the :class:`~freecap_core.fusion.CameraView` is kept (a few per
+  camera).
+- A queued LiDAR frame at time t is fused once every camera has delivered a view at or after
+  t on the LiDAR clock (so its views bracket t and the fuser interpolates), or once the stream
+  has moved ``max_wait_s`` past t; then the solver runs on the fused frame. At the end of the
+  stream everything queued is flushed. Results come out in LiDAR time order.
+
+The "calibration-based" setting of the benchmark replaces the matchers with
+:class:`OracleMatcher` (true camera poses, true clock offsets and true detection identities
+from a synthetic scene's ground truth).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons, PoseResults
+from .fusion import CameraView, Fuser, FusionConfig
+from .smpl_solver import SmplSolver, SolverConfig
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """cameras: camera ids to use (None = all, () = LiDAR only); max_wait_s: how long (LiDAR
+    clock, s) a LiDAR frame waits for the cameras' next views; history: views kept per camera."""
+
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    matching: object | None = None  # freecap_core.matching.MatchingConfig; None = its defaults
+    cameras: tuple[str, ...] | None = None
+    max_wait_s: float = 0.12
+    history: int = 6
+
+
+@dataclass(frozen=True)
+class OfflineResult:
+    """Everything the pipeline produced, in LiDAR time order.
+
+    fusion_s / solver_s: process time (s, this thread) spent in Fuser.process and
+    SmplSolver.process; person_frames: number of (person, LiDAR frame) pairs fused.
+    """
+
+    results: tuple[PoseResults, ...]
+    fused: tuple[FusedPersons, ...]
+    estimates: dict[str, tuple[CameraEstimate, ...]]
+    fusion_s: float
+    solver_s: float
+    person_frames: int
+
+    @property
+    def person_frames_per_s(self) -> float:
+        """Fusion + solver throughput, person-frames per second of process time."""
+        total = self.fusion_s + self.solver_s
+        return float(self.person_frames / total) if total > 0 else float("nan")
+
+
+class OracleMatcher:
+    """A stand-in matcher that knows the truth of a synthetic camera (the calibration-based method).
+
+    ``truth``: a :class:`freecap_core.synthetic.truth.CameraTruth`. Each frame's estimate has the
+    true pose and K, the true clock offset, and every detection of a real person matched to that
+    person's LiDAR track id (when the LiDAR saw the person recently).
+    """
+
+    def __init__(self, camera_id: str, truth):
+        self.camera_id = camera_id
+        self.truth = truth
+        self._seen: deque = deque(maxlen=4)
+
+    def add_lidar(self, frame: LidarPersons) -> None:
+        self._seen.append(set(int(i) for i in frame.track_ids))
+
+    def process(self, frame: CameraKeypoints) -> CameraEstimate:
+        tr = self.truth
+        k = int(frame.seq)
+        persons = tr.detection_persons(k)
+        seen = set().union(*self._seen) if self._seen else set()
+        det = np.array([d for d, p in enumerate(persons) if p >= 0 and int(p) in seen], dtype=np.int64)
+        matches = np.c_[persons[det], det].astype(np.int64) if len(det) else np.zeros((0, 2), np.int64)
+        return CameraEstimate(
+            camera_id=frame.camera_id, t=frame.t, t_lidar=float(tr.t_lidar[k]), seq=k, matches=matches,
+            match_confidence=np.ones(len(matches)), cam_track_ids=matches[:, 0].copy(),
+            R_cam_from_world=tr.R_cam_from_world[k], t_cam_from_world=tr.t_cam_from_world[k], K=tr.K,
+            image_size=frame.image_size, clock_offset_s=float(tr.clock_offset_s), reproj_err_px=float("nan"),
+            inliers=int(12 * len(matches)), status="ok")
+
+
+def _default_factory(matching_config):
+    def make(camera_id: str):
+        from .matching import CameraMatcher
+
+        return CameraMatcher(camera_id, matching_config)
+
+    return make
+
+
+def run_offline(
+    frames: Iterable,
+    *,
+    config: PipelineConfig | None = None,
+    matcher_factory: Callable[[str], object] | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> OfflineResult:
+    """Run matching + fusion + solver over time-ordered frames; see the module docstring.
+
+    matcher_factory(camera_id) -> an object with ``add_lidar(LidarPersons)`` and
+    ``process(CameraKeypoints) -> CameraEstimate`` (default: :class:`~freecap_core.matching.CameraMatcher`).
+    progress(t) is called with each fused LiDAR time (s).
+    """
+    cfg = config or PipelineConfig()
+    factory = matcher_factory or _default_factory(cfg.matching)
+    fuser = Fuser(cfg.fusion)
+    solver = SmplSolver(cfg.solver)
+    matchers: dict[str, object] = {}
+    views: dict[str, deque] = {}
+    estimates: dict[str, list] = {}
+    recent_lidar: deque = deque(maxlen=40)
+    pending: deque = deque()
+    results, fused_all = [], []
+    clock = {"fusion": 0.0, "solver": 0.0, "pf": 0, "now": -np.inf}
+
+    def fuse(lid: LidarPersons) -> None:
+        t = lid.t
+        chosen = []
+        for vs in views.values():
+            before = [v for v in vs if v.estimate.t_lidar <= t]
+            after = [v for v in vs if v.estimate.t_lidar > t]
+            if before:
+                chosen.append(before[-1])
+            if after:
+                chosen.append(after[0])
+        t0 = time.process_time()
+        fused = fuser.process(lid, chosen)
+        t1 = time.process_time()
+        res = solver.process(fused)
+        t2 = time.process_time()
+        clock["fusion"] += t1 - t0
+        clock["solver"] += t2 - t1
+        clock["pf"] += len(fused.person_ids)
+        fused_all.append(fused)
+        results.append(res)
+        if progress is not None:
+            progress(t)
+
+    def flush(final: bool = False) -> None:
+        while pending:
+            t = pending[0].t
+            ready = final or clock["now"] > t + cfg.max_wait_s or all(
+                vs and vs[-1].estimate.t_lidar >= t for vs in views.values())
+            if not ready:
+                return
+            fuse(pending.popleft())
+
+    for fr in frames:
+        if isinstance(fr, LidarPersons):
+            for m in matchers.values():
+                m.add_lidar(fr)
+            recent_lidar.append(fr)
+            pending.append(fr)
+            clock["now"] = max(clock["now"], fr.t)
+        elif isinstance(fr, CameraKeypoints):
+            cid = fr.camera_id
+            if cfg.cameras is not None and cid not in cfg.cameras:
+                continue
+            if cid not in matchers:
+                m = factory(cid)
+                for lf in recent_lidar:
+                    m.add_lidar(lf)
+                matchers[cid] = m
+                views[cid] = deque(maxlen=cfg.history)
+                estimates[cid] = []
+            est = matchers[cid].process(fr)
+            estimates[cid].append(est)
+            views[cid].append(CameraView(fr, est))
+            clock["now"] = max(clock["now"], est.t_lidar)
+        else:
+            continue
+        flush()
+    flush(final=True)
+    return OfflineResult(tuple(results), tuple(fused_all), {k: tuple(v) for k, v in estimates.items()},
+                         clock["fusion"], clock["solver"], int(clock["pf"]))
+
+
+def oracle_factory(ground_truth) -> Callable[[str], OracleMatcher]:
+    """Matcher factory for the calibration-based setting (true poses) of a synthetic ground truth."""
+
+    def make(camera_id: str) -> OracleMatcher:
+        return OracleMatcher(camera_id, ground_truth.cameras[camera_id])
+
+    return make
+
+
+def results_to_arrays(results: Iterable[PoseResults], lidar_t: np.ndarray, person_ids: np.ndarray):
+    """Stack results onto a ground truth's grid: joints (F, P, 24, 3), theta (F, P, 24, 3), trans (F, P, 3).
+
+    Frames are matched by time (nearest ``lidar_t`` within 1 ms), people by id; absent = NaN.
+    """
+    lidar_t = np.asarray(lidar_t, float)
+    pid = {int(p): k for k, p in enumerate(person_ids)}
+    F, P = len(lidar_t), len(person_ids)
+    J = np.full((F, P, 24, 3), np.nan)
+    TH = np.full((F, P, 24, 3), np.nan)
+    TR = np.full((F, P, 3), np.nan)
+    for res in results:
+        f = int(np.argmin(np.abs(lidar_t - res.t)))
+        if abs(lidar_t[f] - res.t) > 1e-3:
+            continue
+        for pr in res.persons:
+            k = pid.get(pr.person_id)
+            if k is None:
+                continue
+            J[f, k] = pr.joints
+            TH[f, k] = pr.theta
+            TR[f, k] = pr.trans
+    return J, TH, TR
+
+
+__all__ = ["run_offline", "PipelineConfig", "OfflineResult", "OracleMatcher", "oracle_factory", "results_to_arrays"]

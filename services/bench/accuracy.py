@@ -1,0 +1,191 @@
+"""``freecap bench accuracy``: the paper's Table 1 on the synthetic presets.
+
+Runs the offline pipeline (matching + fusion + SMPL solver, ``freecap_core.pipeline``) for
+each method and scene, and scores it against the scene's ground truth with
+``freecap_core.metrics`` (LiveHPS's metrics). Methods:
+
+- ``lidar_raw``: the LiDAR person stand-in's joints as they come (input reference, no θ).
+- ``lidar_only``: fusion + solver with no camera (LiveHPS's setting: LiDAR alone).
+- ``calibration_based``: fusion with the TRUE camera poses, clock offsets and identities.
+- ``freecap_1cam`` / ``freecap_2cam`` / ``freecap_4cam``: calibration-free (PCM matcher), the
+  first 1, 2 or all 4 cameras of the scene; ``freecap_4cam`` is "FreeCap" in the paper's table.
+- ``freecap_bad_cam``: the 4 cameras plus a fifth with heavy detector noise (25% of the
+  person's height) -- it must not make the result worse than ``freecap_4cam``.
+- ``freecap_novel_view``: the same people with the 4 cameras placed differently from every
+  preset used while developing (other azimuths, distances, heights, trajectories).
+
+Columns: j_err_ps_mm / j_err_pst_mm (MPJPE pelvis-aligned / world), pa_mpjpe_mm,
+ang_err_deg (LiveHPS form), accel_err (m/s^2), ik_fit_mm (median |FK(θ) - fused joints|),
+person_frames_per_s (fusion + solver, process time of this one thread).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+QUICK_SECONDS = 3.0
+DEFAULT_SECONDS = 10.0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("accuracy", help="fusion + solver accuracy (paper Table 1) on synthetic presets")
+    p.add_argument("--quick", action="store_true", help=f"{QUICK_SECONDS:.0f} s scenes, main scene only (~1 min)")
+    p.add_argument("--seconds", type=float, default=None, help="scene length (default 10 s, 3 s with --quick)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenes", default=None, help="comma-separated presets (default ten_people_4cams,mixed5)")
+    p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
+    p.set_defaults(func=run)
+
+
+def _novel_view(cfg):
+    """The scene's people with cameras placed unlike any development preset."""
+    from freecap_core.synthetic import CameraSpec, make_intrinsics
+
+    cams = [
+        CameraSpec("nv0", make_intrinsics(1920, 1080, 0.85), fps=30.0, azimuth_deg=160.0, distance_m=7.0, height_m=2.8),
+        CameraSpec("nv1", make_intrinsics(1280, 720, 0.6), fps=25.0, trajectory="orbit", azimuth_deg=60.0,
+                   distance_m=11.0, height_m=1.2, orbit_deg_per_s=-6.0, clock_offset_s=-0.1),
+        CameraSpec("nv2", make_intrinsics(1080, 1920, 0.7), fps=30.0, trajectory="handheld", azimuth_deg=-100.0,
+                   distance_m=6.5, height_m=1.6, shake_deg=1.0),
+        CameraSpec("nv3", make_intrinsics(1920, 1080, 1.0), fps=24.0, azimuth_deg=-20.0, distance_m=12.0,
+                   height_m=3.5, clock_offset_s=0.12),
+    ]
+    return replace(cfg, cameras=cams, name=cfg.name + "_nv")
+
+
+def _bad_cam(cfg):
+    from freecap_core.synthetic import CameraSpec, make_intrinsics
+
+    bad = CameraSpec("badcam", make_intrinsics(1280, 720, 0.7), fps=30.0, azimuth_deg=-20.0, distance_m=8.0,
+                     kp_noise_frac=0.25, fp_rate=0.5)
+    return replace(cfg, cameras=tuple(cfg.cameras) + (bad,), name=cfg.name + "_badcam")
+
+
+def _score(method, scene_name, n_cams, gt, res, frames_lidar=None):
+    from freecap_core import metrics as M
+    from freecap_core.pipeline import results_to_arrays
+
+    G = gt.joints
+    dt = 1.0 / gt.lidar_hz
+    if frames_lidar is not None:  # raw LiDAR joints
+        J = frames_lidar
+        return dict(method=method, scene=scene_name, cameras=0, j_err_ps_mm=M.j_err_ps_mm(J, G),
+                    j_err_pst_mm=M.j_err_pst_mm(J, G), pa_mpjpe_mm=M.pa_mpjpe_mm(J, G), ang_err_deg=float("nan"),
+                    accel_err=M.accel_err_mps2(J, G, dt), ik_fit_mm=float("nan"), person_frames_per_s=float("nan"))
+    J, TH, _ = results_to_arrays(res.results, gt.lidar_t, gt.person_ids)
+    fit = [p.fit_err_m for r in res.results for p in r.persons]
+    return dict(
+        method=method, scene=scene_name, cameras=n_cams,
+        j_err_ps_mm=M.j_err_ps_mm(J, G), j_err_pst_mm=M.j_err_pst_mm(J, G), pa_mpjpe_mm=M.pa_mpjpe_mm(J, G),
+        ang_err_deg=M.ang_err_livehps_deg(TH, gt.theta), accel_err=M.accel_err_mps2(J, G, dt),
+        ik_fit_mm=1000.0 * float(np.median(fit)) if fit else float("nan"),
+        person_frames_per_s=res.person_frames_per_s,
+    )
+
+
+def _raw_lidar(frames, gt):
+    from freecap_core.frames import LidarPersons
+
+    J = np.full(gt.joints.shape, np.nan)
+    col = {int(p): k for k, p in enumerate(gt.person_ids)}
+    for fr in frames:
+        if isinstance(fr, LidarPersons):
+            for k, i in enumerate(fr.track_ids):
+                if int(i) in col:
+                    J[fr.seq, col[int(i)]] = fr.joints[k]
+    return J
+
+
+def _plan(quick: bool, scenes):
+    """(method, scene variant, camera subset or None, use oracle) runs."""
+    plan = []
+    for s in scenes:
+        plan.append(("lidar_raw", s, "raw", (), False))
+        plan.append(("lidar_only", s, "base", (), False))
+        plan.append(("calibration_based", s, "base", None, True))
+        if s == scenes[0]:
+            plan.append(("freecap_1cam", s, "base", 1, False))
+            plan.append(("freecap_2cam", s, "base", 2, False))
+        plan.append(("freecap_4cam", s, "base", None, False))
+        if s == scenes[0]:
+            plan.append(("freecap_bad_cam", s, "bad", None, False))
+            plan.append(("freecap_novel_view", s, "nv", None, False))
+    return plan
+
+
+def run(args) -> int:
+    from freecap_core.pipeline import PipelineConfig, oracle_factory, run_offline
+    from freecap_core.synthetic import build_scene, preset_config
+
+    seconds = args.seconds or (QUICK_SECONDS if args.quick else DEFAULT_SECONDS)
+    scenes = args.scenes.split(",") if args.scenes else (["ten_people_4cams"] if args.quick else ["ten_people_4cams", "mixed5"])
+    plan = _plan(args.quick, scenes)
+    built: dict = {}
+    rows = []
+    t_start = time.time()
+    for i, (method, sname, variant, cams, oracle) in enumerate(plan):
+        key = (sname, variant if variant != "raw" else "base")
+        if key not in built:
+            cfg = preset_config(sname, seconds)
+            if variant == "nv":
+                cfg = _novel_view(cfg)
+            elif variant == "bad":
+                cfg = _bad_cam(cfg)
+            scene = build_scene(cfg, seed=args.seed, seconds=seconds)
+            built[key] = (scene, list(scene.iter_frames()))
+        scene, frames = built[key]
+        gt = scene.ground_truth
+        ids = list(gt.cameras)
+        if isinstance(cams, int):
+            cams = tuple(ids[:cams])
+        n_cams = len(ids) if cams is None else len(cams)
+        label = f"[{i + 1}/{len(plan)}] {method:<20s} {scene.config.name:<22s}"
+        print(f"{label} ...", file=sys.stderr, flush=True)
+        t0 = time.time()
+        if variant == "raw":
+            row = _score(method, sname, 0, gt, None, frames_lidar=_raw_lidar(frames, gt))
+        else:
+            last = [0.0]
+
+            def progress(t, label=label, last=last):
+                if time.time() - last[0] > 2.0:
+                    last[0] = time.time()
+                    frac = min(1.0, t / max(seconds, 1e-9))
+                    bar = "#" * int(30 * frac)
+                    print(f"\r{label} [{bar:<30s}] {100 * frac:3.0f}%", end="", file=sys.stderr, flush=True)
+
+            res = run_offline(frames, config=PipelineConfig(cameras=cams),
+                              matcher_factory=oracle_factory(gt) if oracle else None, progress=progress)
+            row = _score(method, scene.config.name if variant == "nv" else sname, n_cams, gt, res)
+            print("", file=sys.stderr)
+        row["seconds"] = seconds
+        rows.append(row)
+        print(f"{label} done in {time.time() - t0:5.1f} s  J Err (PS) {row['j_err_ps_mm']:.1f} mm", file=sys.stderr, flush=True)
+    print(f"total {time.time() - t_start:.0f} s", file=sys.stderr)
+    if args.json:
+        print(json.dumps({"rows": [{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in r.items()}
+                                   for r in rows]}))
+    else:
+        print(format_table(rows))
+    return 0
+
+
+def format_table(rows) -> str:
+    head = ("method", "scene", "cams", "J Err PS", "J Err PST", "PA-MPJPE", "Ang Err", "Accel Err", "IK fit", "pf/s")
+    lines = ["{:<20s} {:<22s} {:>4s} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>6s}".format(*head),
+             "{:<20s} {:<22s} {:>4s} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>6s}".format(
+                 "", "", "", "mm", "mm", "mm", "deg", "m/s^2", "mm", "")]
+
+    def f(v, d=1):
+        return "-" if v is None or not np.isfinite(v) else f"{v:.{d}f}"
+
+    for r in rows:
+        lines.append("{:<20s} {:<22s} {:>4d} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>6s}".format(
+            r["method"], r["scene"], r["cameras"], f(r["j_err_ps_mm"]), f(r["j_err_pst_mm"]), f(r["pa_mpjpe_mm"]),
+            f(r["ang_err_deg"], 2), f(r["accel_err"], 2), f(r["ik_fit_mm"]), f(r["person_frames_per_s"], 0)))
+    return "\n".join(lines)
