@@ -333,7 +333,8 @@ class TopDownPose:
     >>> # pose = TopDownPose(Pose2DConfig(DetectorConfig("rtmdet-m.onnx"), PoseModelConfig("rtmpose-m.onnx")))
     >>> # res = pose.process(image_bgr)            # res.keypoints (D, 17, 2) px, res.scores (D, 17)
 
-    Not thread-safe (one instance per camera thread); onnxruntime sessions themselves are.
+    Holds no per-call state, so one instance (one copy of the models) can serve several camera
+    threads at once (onnxruntime sessions are thread-safe); :class:`CameraPose2D` is per camera.
     """
 
     def __init__(self, config: Pose2DConfig):

@@ -268,3 +268,32 @@ def test_models_download_records_then_verifies_checksum(tmp_path, monkeypatch, m
     # a pinned digest wins over trust-on-first-use
     with pytest.raises(RuntimeError, match="does not match"):
         mcmd.download(["rtmpose-m"], tmp_path / "fresh", pins={"rtmpose-m": "0" * 64})
+
+
+def test_one_pipeline_serves_several_camera_threads(models):
+    import threading
+
+    pipe = _pipeline(models)
+    img = np.zeros((96, 128, 3), np.uint8)
+    img[10:70, 8:40] = (0, 0, 200)
+    img[20:90, 70:110] = (200, 0, 0)
+    img[29:32, 19:22] = (0, 255, 0)
+    want = pipe.process(img)
+    results, errors = [], []
+
+    def worker():
+        try:
+            for _ in range(10):
+                results.append(pipe.process(img))
+        except Exception as exc:  # surfaced by the assertion below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert not errors and len(results) == 30
+    for r in results:  # deterministic models, no shared per-call state: identical every time
+        np.testing.assert_array_equal(r.boxes, want.boxes)
+        np.testing.assert_array_equal(r.keypoints, want.keypoints)
