@@ -51,11 +51,13 @@ class CameraIngest(SourceMixin, Service):
         return {"time_base": {"epoch_wall": self.epoch, "t0": self.t0}, "cameras": sorted(self.tokens),
                 "published": dict(self.published)}
 
-    def _retire(self, now_wall: float, *, grace_s: float = 0.3) -> None:
-        """Undeclare the token of a camera whose stream ended (past its stop time, or silent)."""
+    def _retire(self, now_wall: float, *, grace_s: float = 0.3, silent_s: float = 1.0) -> None:
+        """Undeclare the token of a camera whose stream ended: past its stop time, or silent for
+        ``silent_s`` while other cameras go on (a replayed camera that stops mid-recording)."""
         for cid in list(self.tokens):
             t_stop = self.stop_s.get(cid)
             ended = t_stop is not None and now_wall > self.epoch + t_stop - self.t0 + grace_s
+            ended = ended or now_wall - self.last_frame_wall.get(cid, now_wall) > silent_s
             if ended:
                 self.tokens.pop(cid).undeclare()
                 self.log.info("camera %s left (stream ended)", cid)

@@ -1,0 +1,52 @@
+"""camera-ingest as a real process: one liveliness token per camera, present only while it streams."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import livekit as lk  # noqa: E402
+
+from services import keys  # noqa: E402
+from services.bus import parse_alive  # noqa: E402
+from services.recording import Recording  # noqa: E402
+
+
+def test_cameras_join_and_leave_with_their_streams(tmp_path):
+    lk.make_recording(tmp_path / "rec", seconds=4.0, persons=2, cameras=("cam0", "cam1", "cam9"), seed=3,
+                      windows={"cam0": (0.0, 2.0), "cam1": (1.5, 4.0)})
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    col = lk.Collector(s, keys.camera_keypoints("default"))
+    events: list = []
+    sub = s.liveliness().declare_subscriber(
+        keys.alive("default", "camera", "*", "*"),
+        lambda x: events.append((parse_alive(str(x.key_expr))[1], str(x.kind), time.time())), history=True)
+    p = None
+    try:
+        epoch = time.time() + 4.0
+        p = lk.Proc(["camera-ingest", "--hub", hub, "--replay", str(tmp_path / "rec"), "--epoch", repr(epoch),
+                     "--only", "cam0,cam1"], name="camera-ingest", logdir=tmp_path)
+        lk.wait_for(lambda: sum(1 for e in events if e[1] == "SampleKind.DELETE") >= 2, 40, what="both cameras left")
+        put = {c: w for c, k, w in events if k == "SampleKind.PUT"}
+        assert set(put) == {"cam0", "cam1"}  # cam9 filtered out by --only
+        # cam1's first frame is at LiDAR t=1.5: its token appears then (0.3 s: process + delivery on loaded cores)
+        assert abs(put["cam1"] - (epoch + 1.5)) < 0.3 and abs(put["cam0"] - epoch) < 0.3
+        gone = {c: w for c, k, w in events if k == "SampleKind.DELETE"}
+        # cam0's frames stop at 2 s while cam1 goes on: it leaves after 1 s of silence, long before the end
+        assert epoch + 2.0 < gone["cam0"] < epoch + 3.5 and gone["cam1"] > epoch + 3.5
+        rec = Recording(tmp_path / "rec")
+        for cam in ("cam0", "cam1"):
+            ref = list(rec.iter_frames(f"camera.{cam}.keypoints"))
+            got = [f for k, f, _ in col.items if k.endswith(f"/{cam}/keypoints")]
+            assert [f.seq for f in got] == [f.seq for f in ref]
+            np.testing.assert_allclose(got[-1].keypoints, ref[-1].keypoints, atol=1e-4)  # float32 px
+    finally:
+        if p is not None:
+            p.stop()
+        sub.undeclare()
+        s.close()
