@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import os
+import zipfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -74,7 +75,10 @@ def evaluate(recording_dir: str | os.PathLike, results_dir: str | os.PathLike) -
     if not poses and not estimates:
         raise EvaluationError(f"{Path(results_dir)}: no '{RESULTS_STREAM}' stream and no 'camera.<id>.estimate' "
                               f"streams to evaluate (has {Recording(results_dir).streams})")
-    gt = load_ground_truth(gt_path)
+    try:
+        gt = load_ground_truth(gt_path)
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+        raise EvaluationError(f"{gt_path}: not a readable ground-truth file ({type(exc).__name__}: {exc})") from None
     report = evaluate_truth(gt, poses, estimates, lidar_seen=lidar_presence(rec, gt))
     report["recording"] = str(recording_dir)
     report["results"] = str(results_dir)

@@ -211,6 +211,8 @@ def test_read_results_and_missing_truth(tmp_path):
     (tmp_path / "empty" / "ground_truth.npz").write_bytes(b"")
     with pytest.raises(ev.EvaluationError, match="nothing|no 'results.smpl'"):
         ev.evaluate(tmp_path / "empty", tmp_path / "empty")
+    with pytest.raises(ev.EvaluationError, match="not a readable ground-truth file"):
+        ev.evaluate(tmp_path / "empty", tmp_path / "res")  # the empty ground_truth.npz
 
 
 # ----------------------------------------------------------------------- end to end, synthetic scene
