@@ -181,7 +181,7 @@ def motion_euler(motion: str, t: np.ndarray, gait_phase: np.ndarray | None, p: M
         E[:, J["spine3"], 1] = 12.0 * np.sin(0.5 * beat)
         E[:, J["neck"], 0] = 10.0 * np.sin(2 * beat)
         pelvis[:, 0] = 8.0 * a * step
-        lift = 0.03 * np.abs(np.sin(2 * beat))
+        lift = 0.025 * np.maximum(0.0, np.sin(2 * beat)) ** 2  # small hops on the beat
         yaw = 0.6 * np.sin(w * 0.08 * t + ph0)
     elif motion == "sit":
         u = (p.tempo * t / 9.0 + p.phase) % 1.0
