@@ -480,7 +480,7 @@ class PhoneServer:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.bind((self.host, self.port))
         self.port = sock.getsockname()[1]
-        cfg = uvicorn.Config(make_phone_app(self.hub), log_level="warning", lifespan="off", ws="websockets",
+        cfg = uvicorn.Config(make_phone_app(self.hub), log_level="warning", lifespan="off", ws="auto",
                              ssl_certfile=self._ssl[0], ssl_keyfile=self._ssl[1])
         self._server = uvicorn.Server(cfg)
         self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [sock]},

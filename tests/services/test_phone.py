@@ -142,6 +142,47 @@ def test_qr_code_decodes_back_to_the_join_url():
     np.testing.assert_array_equal(~top, m[0::2])
 
 
+def test_announce_prints_url_and_qr():
+    import io
+
+    hub = PhoneHub(token="abc")
+    out = io.StringIO()
+    url = hub.announce("https://10.1.2.3:8443", stream=out)
+    text = out.getvalue()
+    assert url == "https://10.1.2.3:8443/phone?token=abc" and url in text
+    assert text.count("\u2588") > 100  # the QR code's light modules (decoded in the test above)
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl CLI not installed (needed to make a test certificate)")
+def test_phone_server_over_https_with_self_signed_certificate(tmp_path):
+    """Phones need HTTPS for getUserMedia: the page and the WebSocket work over TLS."""
+    import ssl
+
+    import httpx
+    from websockets.sync.client import connect
+
+    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
+                    "-days", "1", "-subj", "/CN=freecap-test",
+                    "-addext", "subjectAltName=IP:127.0.0.1"], check=True, capture_output=True, timeout=60)
+    hub = PhoneHub(token="tls-token")
+    server = PhoneServer(hub, host="127.0.0.1", port=0, ssl_certfile=str(cert), ssl_keyfile=str(key)).start()
+    try:
+        assert server.base_url == f"https://127.0.0.1:{server.port}"
+        r = httpx.get(hub.join_url(server.base_url), verify=str(cert))
+        assert r.status_code == 200 and "getUserMedia" in r.text
+        ctx = ssl.create_default_context(cafile=str(cert))  # verified: the certificate names IP 127.0.0.1
+        with connect(f"wss://127.0.0.1:{server.port}/phone/ws?token=tls-token", ssl=ctx, open_timeout=10) as ws:
+            ws.send(json.dumps({"type": "hello", "client_id": "tls"}))
+            assert json.loads(ws.recv(timeout=10)) == {"type": "welcome", "camera_id": "phone-1"}
+            jpg = _jpeg(np.zeros((8, 8, 3), np.uint8))
+            ws.send(encode_frame_message(seq=0, t=1.0, jpeg=jpg, width=8, height=8))
+            assert json.loads(ws.recv(timeout=10))["seq"] == 0
+        assert hub.stats()["joined"] == 1
+    finally:
+        server.stop()
+
+
 # --------------------------------------------------------------------------- real Chromium
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 VW, VH, N_PEOPLE = 320, 240, 3
