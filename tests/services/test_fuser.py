@@ -1,0 +1,97 @@
+"""fuser service in-process over real Zenoh: which camera views go with which LiDAR frame, and when."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import livekit as lk  # noqa: E402
+
+from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons  # noqa: E402
+from services import keys, schema  # noqa: E402
+from services.bus import BusConfig, declare_alive  # noqa: E402
+from services.fuser import FuserService  # noqa: E402
+
+K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+
+
+class RecordingFuser(lk.DoubleFuser):
+    """Test double: remembers, per LiDAR frame, the (camera, seq) of the views it was given."""
+
+    def __init__(self):
+        self.calls: list = []
+
+    def process(self, lidar, views):
+        self.calls.append((lidar.seq, sorted((v.frame.camera_id, v.frame.seq) for v in views), time.time()))
+        return super().process(lidar, views)
+
+
+def _lidar(rng, t, seq):
+    j = rng.normal(size=(2, 24, 3))
+    return LidarPersons("lidar0", t, seq, np.array([1, 2]), j, np.ones((2, 24)), j.mean(1))
+
+
+def _camera(rng, cam, t_cam, seq, offset):
+    kp = CameraKeypoints(cam, t_cam, seq, (640, 480), rng.uniform(0, 600, (2, 17, 2)), np.full((2, 17), 0.9), K)
+    est = CameraEstimate(cam, t_cam, t_cam + offset, seq, np.array([[1, 0]]), np.array([0.9]), np.array([0]),
+                         np.eye(3), np.zeros(3), K, (640, 480), offset)
+    return kp, est
+
+
+def _run(svc):
+    th = threading.Thread(target=svc.run, kwargs={"install_signals": False}, daemon=True)
+    th.start()
+    lk.wait_for(lambda: svc.session is not None and len(svc._subs) >= 4, 20, what="fuser up")
+    time.sleep(0.3)
+    return th
+
+
+def test_views_nearest_in_lidar_time_and_bounded_wait():
+    rng = np.random.default_rng(2)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    double = RecordingFuser()
+    svc = FuserService(BusConfig(hub=hub), wait_s=0.3, max_dt_s=0.05, factory=lambda: double,
+                       view_factory=lk._View)
+    th = _run(svc)
+    try:
+        out = lk.Collector(s, keys.fused_joints("default"))
+        # no camera yet: LiDAR-only, at once
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 0.5, 5)))
+        lk.wait_for(lambda: len(out) == 1, 5, what="LiDAR-only frame")
+        assert double.calls[0][:2] == (5, [])
+        tok = declare_alive(s, "default", "camera", "cam0", "1-a")
+        # camera clock 0.2 s behind the LiDAR: camera t 0.78, 0.81, 0.84 are LiDAR t 0.98, 1.01, 1.04
+        for seq, tc in enumerate((0.72, 0.75, 0.78)):
+            for fr in _camera(rng, "cam0", tc, seq, 0.2):
+                s.put(keys.camera_keypoints("default", "cam0") if isinstance(fr, CameraKeypoints)
+                      else keys.camera_estimate("default", "cam0"), schema.encode(fr))
+        time.sleep(0.3)
+        t_pub = time.time()
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0, 10)))
+        time.sleep(0.1)  # the fuser waits for cam0 to pass LiDAR t=1.0 (its newest is 0.98)
+        assert len(out) == 1
+        for seq, tc in ((3, 0.81), (4, 0.84)):
+            for fr in _camera(rng, "cam0", tc, seq, 0.2):
+                s.put(keys.camera_keypoints("default", "cam0") if isinstance(fr, CameraKeypoints)
+                      else keys.camera_estimate("default", "cam0"), schema.encode(fr))
+        lk.wait_for(lambda: len(out) == 2, 5, what="fused frame with the camera")
+        seq, views, t_done = double.calls[1]
+        assert seq == 10 and views == [("cam0", 3)]  # LiDAR-time 1.01 is nearest to 1.0
+        assert out.frames()[1].sensors[0] == ("lidar0", "cam0")
+        # a camera that never catches up is waited for at most wait_s (0.3 s), then left out (> max_dt)
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.5, 15)))
+        t_pub = time.time()
+        lk.wait_for(lambda: len(out) == 3, 5, what="frame fused after the bounded wait")
+        seq, views, t_done = double.calls[2]
+        assert seq == 15 and views == [] and 0.25 < t_done - t_pub < 1.0  # 1 s: scheduling on loaded cores
+        tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
