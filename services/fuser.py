@@ -4,8 +4,8 @@ Subscribes ``keys.lidar_persons`` (FIFO), ``keys.camera_keypoints`` and ``keys.c
 (FIFO, small per-camera buffers keyed by ``seq``) and the cameras' liveliness. For each LiDAR frame
 at LiDAR time ``t`` it waits until every live camera has an estimate at or past ``t`` — at most
 ``--wait-ms`` (default 40 ms, about one camera period at 30 fps) after the LiDAR frame arrived —
-then, per camera, takes the estimate nearest in LiDAR time (``|t_lidar - t| <= --max-dt-ms``) and
-the keypoint frame with the same camera id and ``seq`` as a
+then, per camera, takes the estimates bracketing ``t`` in LiDAR time (the last at or before, the first
+after; each ``|t_lidar - t| <= --max-dt-ms``) with the keypoint frames of the same camera id and ``seq`` as
 :class:`freecap_core.fusion.CameraView`, and publishes ``Fuser.process(lidar, views)`` on
 ``keys.fused_joints``. With no live camera it fuses LiDAR only, at once.
 
@@ -125,17 +125,21 @@ class FuserService(Service):
             self._fuse(fr, t_recv)
 
     def views_for(self, fr: LidarPersons) -> list:
+        """Per live camera, the views bracketing LiDAR time ``t``: the last estimate at or before ``t`` and
+        the first after it (as the offline pipeline, ``freecap_core.pipeline``), each within ``max_dt_s``."""
         views = []
         for cam, buf in self.est.items():
             if not self.alive.get(cam) or not buf:
                 continue
-            est = min(buf, key=lambda e: abs(e.t_lidar - fr.t))
-            if abs(est.t_lidar - fr.t) > self.max_dt_s:
-                continue
-            kp = self.kp.get(cam, {}).get(est.seq)
-            if kp is None or kp.t != est.t:
-                continue
-            views.append(self.view_factory(kp, est))
+            before = [e for e in buf if e.t_lidar <= fr.t]
+            after = [e for e in buf if e.t_lidar > fr.t]
+            for est in (before[-1:] + after[:1]):
+                if abs(est.t_lidar - fr.t) > self.max_dt_s:
+                    continue
+                kp = self.kp.get(cam, {}).get(est.seq)
+                if kp is None or kp.t != est.t:
+                    continue
+                views.append(self.view_factory(kp, est))
         return views
 
     def _fuse(self, fr: LidarPersons, t_recv: float) -> None:

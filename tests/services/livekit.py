@@ -52,7 +52,7 @@ class DoubleFuser:
         from freecap_core.frames import FusedPersons
 
         n = lidar.num_persons
-        sensors = tuple(tuple([lidar.sensor_id, *sorted(v.frame.camera_id for v in views)]) for _ in range(n))
+        sensors = tuple(tuple([lidar.sensor_id, *sorted({v.frame.camera_id for v in views})]) for _ in range(n))
         return FusedPersons(lidar.t, lidar.seq, lidar.track_ids, lidar.joints, lidar.confidence,
                             np.full((n, 23), 0.3), sensors)
 

@@ -82,7 +82,7 @@ def test_views_nearest_in_lidar_time_and_bounded_wait():
                       else keys.camera_estimate("default", "cam0"), schema.encode(fr))
         lk.wait_for(lambda: len(out) == 2, 5, what="fused frame with the camera")
         seq, views, t_done = double.calls[1]
-        assert seq == 10 and views == [("cam0", 3)]  # LiDAR-time 1.01 is nearest to 1.0
+        assert seq == 10 and views == [("cam0", 2), ("cam0", 3)]  # LiDAR times 0.98 and 1.01 bracket 1.0
         assert out.frames()[1].sensors[0] == ("lidar0", "cam0")
         # a camera that never catches up is waited for at most wait_s (0.3 s), then left out (> max_dt)
         s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.5, 15)))
