@@ -111,6 +111,8 @@ class MatchingConfig:
     min_joints: int = MIN_POINTS
     accel_rot: float = 2.0
     accel_trans: float = 2.0
+    meas_inflation: float = 1.0
+    two_pass: bool = True
     body_pose: CameraBodyPose | None = None
     body_pose_views: int = 64
     use_frame_track_ids: bool = True
@@ -785,24 +787,28 @@ class CameraMatcher:
         """Assign under ``pose``, refine the pose by LM on the inlier joints of every matched person, update
         the pose filter -> (rows, cols, costs, pose, median err px, inliers) or None when nothing fits."""
         cfg = self.config
-        rows, cols, costs, dist = self._assign_tracked(X3, w3, rec, K, pose, gate, lids)
-        if len(rows) == 0:
-            return None
-        m = (w3[rows] > 0) & (rec.w2[cols] > 0) & (dist < cfg.inlier_frac)
-        if m.sum() < MIN_POINTS:
-            return None
-        X = np.ascontiguousarray(X3[rows][m])
-        x = np.ascontiguousarray(rec.x2[cols][m])
-        new = refine_lm(X, x, K, *pose, iterations=6)
-        if new is None:
-            return None
+        new = pose
+        # pass 1 with the loose gate corrects the prediction (a hand-held camera shakes), pass 2 gates tightly
+        for g in ((max(gate, cfg.search_gate), gate) if cfg.two_pass else (gate,)):
+            rows, cols, costs, dist = self._assign_tracked(X3, w3, rec, K, new, g, lids)
+            if len(rows) == 0:
+                return None
+            m = (w3[rows] > 0) & (rec.w2[cols] > 0) & (dist < (cfg.inlier_frac if g == gate else 2 * cfg.inlier_frac))
+            if m.sum() < MIN_POINTS:
+                return None
+            X = np.ascontiguousarray(X3[rows][m])
+            x = np.ascontiguousarray(rec.x2[cols][m])
+            new = refine_lm(X, x, K, *new, iterations=6)
+            if new is None:
+                return None
         e = np.linalg.norm(_project(X, *new, K) - x, axis=-1)
         sz = np.broadcast_to(rec.size[cols][:, None], m.shape)[m]
         inl = e / sz < cfg.inlier_frac
         if inl.sum() < MIN_POINTS:
             return None
         ei = e[inl]
-        sigma2 = max(float(np.mean(ei ** 2)) / 2.0, 0.25)
+        # residual variance per coordinate, inflated for errors correlated over joints and frames
+        sigma2 = cfg.meas_inflation * max(float(np.mean(ei ** 2)) / 2.0, 0.25)
         J = pose_jacobian(X[inl], *new, K)
         try:
             S = sigma2 * np.linalg.inv(J.T @ J + 1e-9 * np.eye(6))
