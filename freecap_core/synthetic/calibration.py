@@ -96,3 +96,39 @@ def camera_standin_error(scene, camera_id: str) -> dict:
 
 
 __all__ = ["points_vs_range", "lidar_standin_error", "camera_standin_error", "replace"]
+
+
+def main() -> int:  # pragma: no cover - prints the tables of docs/synthetic.md
+    """``python -m freecap_core.synthetic.calibration``: print the realism figures (takes ~1 min)."""
+    from .scenes import build_scene
+
+    ranges = (3.0, 5.0, 7.5, 10.0, 15.0, 20.0, 25.0)
+    print("points on one 1.75 m person vs range (m):", ranges)
+    for b in (16, 32, 64, 128):
+        print(f"  {b:3d} beams:", np.round(points_vs_range(b, ranges)).astype(int).tolist())
+    agg: dict[str, list[float]] = {}
+    for name, seeds in (("crowd20", (0, 1)), ("ten_people_4cams", (0, 1)), ("far_walkers", (0,))):
+        for sd in seeds:
+            sc = build_scene(name, seed=sd, seconds=10.0)
+            for r in lidar_standin_error(sc):
+                a = agg.setdefault(r["range_m"], [0, 0.0, 0.0, 0.0])
+                a[0] += r["n"]
+                a[1] += r["mpjpe_mm"] * r["n"]
+                a[2] += r["mpjpe_observed_mm"] * r["n"]
+                a[3] += r["observed_share"] * r["n"]
+            if sd == 0:
+                for cid, tr in sc.camera_tracks.items():
+                    e = camera_standin_error(sc, cid)
+                    nt = np.mean([np.sum(p >= 0) for p in tr.persons])
+                    nf = np.mean([np.sum(p < 0) for p in tr.persons])
+                    print(f"2D {name}/{cid}: " + ", ".join(f"{k} {v:.2f}%" for k, v in e.items())
+                          + f"; true detections/frame {nt:.2f}, false positives/frame {nf:.2f}")
+    print("LiDAR stand-in MPJPE by range: band, person-sweeps, all joints mm, observed joints mm, observed share")
+    for k in sorted(agg, key=lambda x: float(x.split("-")[0])):
+        n, a, b, c = agg[k]
+        print(f"  {k:>6} m  {int(n):5d}  {a / n:6.1f}  {b / n:6.1f}  {c / n:.3f}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -145,7 +145,7 @@ class SceneConfig:
     lidar_range_noise_m: float = 0.02
     lidar_max_range_m: float = 100.0
     lidar_dropout: float = 0.03
-    lidar_joint_sigma_m: float = 0.036
+    lidar_joint_sigma_m: float = 0.034
     persons_max_range_m: float = 30.0
     name: str = "custom"
 

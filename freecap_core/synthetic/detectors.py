@@ -11,7 +11,7 @@ calibrated noise (figures measured in ``docs/synthetic.md``):
   shuffled every frame.
 - :func:`lidar_person_estimates`: SMPL-24 joints per person with temporally correlated noise
   growing with range and beam sparsity; joints occluded from the LiDAR or outside its vertical
-  field of view get 2.5x noise and a low confidence; people beyond range or mostly occluded are
+  field of view get 2.2x noise and a low confidence; people beyond range or mostly occluded are
   not emitted.
 """
 
@@ -329,7 +329,7 @@ def lidar_person_estimates(config: SceneConfig, crowd: Crowd, pb: PoseBatch, rng
     for f in range(1, F):
         e[f] = rho * e[f - 1] + k * w[f]
     sig = lidar_noise_sigma(rng_m, config.lidar_beams, config.lidar_joint_sigma_m)[..., None]  # (F, P, 1)
-    mult = SMPL_NOISE_MULT[None, None, :] * np.where(observed, 1.0, 2.5) * (1.0 + 0.8 * (1.0 - vis[..., None]))
+    mult = SMPL_NOISE_MULT[None, None, :] * np.where(observed, 1.0, 2.2) * (1.0 + 0.8 * (1.0 - vis[..., None]))
     noise = e[:, :, :NUM_JOINTS] * (sig * mult)[..., None] + e[:, :, NUM_JOINTS:] * 0.5 * sig[..., None]
     est = joints + noise
     conf_obs = np.clip(0.95 - 0.012 * (rng_m[..., None] - 3.0) + rng.normal(0, 0.03, (F, P, NUM_JOINTS)), 0.3, 1.0)

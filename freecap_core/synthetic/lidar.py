@@ -47,32 +47,35 @@ class SpinningLidar:
     def num_rays(self) -> int:
         return self.dirs.shape[0] * self.dirs.shape[1]
 
-    def _person_window(self, a, b, r):
-        """Beam and azimuth index ranges that can hit a person with capsule endpoints a, b (S, 3), radii r (S,)."""
-        pts = np.concatenate([a, b])
-        rr = np.concatenate([r, r])
-        c = pts[:, :2].mean(axis=0)
-        d = np.linalg.norm(c)
-        rb = float(np.max(np.linalg.norm(pts[:, :2] - c, axis=1) + rr)) + 0.05
-        if d <= rb + 0.05:  # person around the sensor: test every azimuth
-            az_idx = np.arange(len(self.azimuths))
-            near = 0.05
-        else:
-            half = np.arcsin(min(1.0, rb / d))
-            phi = np.arctan2(c[1], c[0])
-            n = len(self.azimuths)
-            step = 2 * np.pi / n
-            i0 = int(np.floor((phi - half) / step))
-            i1 = int(np.ceil((phi + half) / step))
-            az_idx = np.arange(i0, i1 + 1) % n
-            near = d - rb
+    def _windows(self, a, b, r) -> list[np.ndarray]:
+        """Flat ray indices (azimuth * beams + beam) that can hit each person, from capsule endpoints
+        a, b (P, S, 3) and radii r (P, S): a conservative azimuth x elevation window per person."""
+        pts = np.concatenate([a, b], axis=1)  # (P, 2S, 3)
+        rr = np.concatenate([r, r], axis=1)
+        c = pts[..., :2].mean(axis=1)  # (P, 2)
+        d = np.linalg.norm(c, axis=-1)
+        rb = (np.linalg.norm(pts[..., :2] - c[:, None], axis=-1) + rr).max(axis=1) + 0.05
+        around = d <= rb + 0.05  # person around the sensor: every azimuth
+        half = np.arcsin(np.clip(rb / np.maximum(d, 1e-9), 0.0, 1.0))
+        phi = np.arctan2(c[:, 1], c[:, 0])
+        n = len(self.azimuths)
+        step = 2 * np.pi / n
+        i0 = np.floor((phi - half) / step).astype(np.int64)
+        i1 = np.ceil((phi + half) / step).astype(np.int64)
+        near = np.where(around, 0.05, d - rb)
         far = d + rb
-        zmin = float(np.min(pts[:, 2] - rr)) - 0.05
-        zmax = float(np.max(pts[:, 2] + rr)) + 0.05
-        cand = [np.arctan2(z, x) for z in (zmin, zmax) for x in (near, far)]
-        lo, hi = min(cand), max(cand)
-        beam_idx = np.flatnonzero((self.elevations >= lo) & (self.elevations <= hi))
-        return az_idx, beam_idx, far
+        zmin = (pts[..., 2] - rr).min(axis=1) - 0.05
+        zmax = (pts[..., 2] + rr).max(axis=1) + 0.05
+        cand = np.arctan2(np.stack([zmin, zmin, zmax, zmax], -1), np.stack([near, far, near, far], -1))
+        lo, hi = cand.min(axis=1), cand.max(axis=1)
+        beams_ok = (self.elevations[None, :] >= lo[:, None]) & (self.elevations[None, :] <= hi[:, None])
+        nb = self.dirs.shape[1]
+        out = []
+        for p in range(len(pts)):
+            beam_idx = np.flatnonzero(beams_ok[p])
+            az_idx = np.arange(n) if around[p] else np.arange(i0[p], i1[p] + 1) % n
+            out.append((az_idx[:, None] * nb + beam_idx[None, :]).reshape(-1))
+        return out
 
     def cast(self, joints: np.ndarray, radii: np.ndarray, person_ids: np.ndarray, rng: np.random.Generator,
              *, t: float = 0.0, seq: int = 0) -> tuple[LidarSweep, np.ndarray]:
@@ -85,13 +88,8 @@ class SpinningLidar:
         best = self.ground_t.reshape(-1).copy()
         label = np.full(best.shape, -1, np.int64)
         a_all, b_all = capsule_endpoints(joints)  # (P, S, 3)
-        rays, owner = [], []
-        for p in range(len(person_ids)):  # candidate rays of each person (a small window of the turn)
-            az_idx, beam_idx, _ = self._person_window(a_all[p], b_all[p], radii[p])
-            if len(beam_idx) and len(az_idx):
-                flat = (az_idx[:, None] * Bn + beam_idx[None, :]).reshape(-1)
-                rays.append(flat)
-                owner.append(np.full(len(flat), p))
+        rays = self._windows(a_all, b_all, radii) if len(person_ids) else []
+        owner = [np.full(len(w), p) for p, w in enumerate(rays)]
         if rays:
             ray = np.concatenate(rays)
             own = np.concatenate(owner)

@@ -189,6 +189,8 @@ class Crowd:
         phs = rng.uniform(0, 2 * np.pi, (P, 2))
         heading = np.arctan2(c[1] - start[:, 1], c[0] - start[:, 0]) + rng.uniform(-1.2, 1.2, P)
         base_yaw_static = rng.uniform(-np.pi, np.pi, P)
+        if cfg.synchronised:  # a dance class: everyone faces the same way (towards the LiDAR side)
+            base_yaw_static[:] = np.arctan2(-c[1], -c[0]) + np.pi / 2 + rng.uniform(-0.3, 0.3)
         pos = start.copy()
         xy = np.empty((G, P, 2))
         hd = np.empty((G, P))

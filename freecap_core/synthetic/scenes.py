@@ -49,7 +49,8 @@ def _mixed5(seconds):
 
 def _ten_people_4cams(seconds):
     return SceneConfig(
-        name="ten_people_4cams", num_people=10, area_center_m=(10.0, 0.0), area_size_m=(10.0, 10.0),
+        name="ten_people_4cams", people=[PersonSpec("walk")], num_people=9, area_center_m=(10.0, 0.0),
+        area_size_m=(10.0, 10.0),
         cameras=[
             _cam("cam0", 1920, 1080, 0.75, fps=30.0, trajectory="orbit", azimuth_deg=20.0, distance_m=9.0,
                  orbit_deg_per_s=5.0),
