@@ -84,7 +84,13 @@ class MatchingConfig:
     tracked frames before a full search; inlier_frac: a joint is an inlier of the pose when its
     error is below this fraction of its person's size.
     accel_rot / accel_trans: process noise of the pose filter (white acceleration spectral
-    density, rad^2/s^3 and m^2/s^3); large values follow a hand-held camera without lag.
+    density, rad^2/s^3 and m^2/s^3); large values follow a hand-held camera without lag;
+    adaptive_min: the filter scales its process noise down to this fraction while innovations stay
+    consistent (a steady camera: poses average over time) and back up at once when they do not;
+    meas_inflation: factor on the per-frame pose covariance (joint errors are correlated over joints
+    and frames, so the independent-noise covariance is overconfident: ~3x in standard deviation
+    measured on the synthetic scenes). two_pass: tracked frames assign with the loose gate first,
+    refine, then assign with the tight gate (robust to a poor prediction of a shaking camera).
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     """
@@ -111,7 +117,8 @@ class MatchingConfig:
     min_joints: int = MIN_POINTS
     accel_rot: float = 2.0
     accel_trans: float = 2.0
-    meas_inflation: float = 1.0
+    meas_inflation: float = 4.0
+    adaptive_min: float = 1e-2
     two_pass: bool = True
     body_pose: CameraBodyPose | None = None
     body_pose_views: int = 64
@@ -233,14 +240,17 @@ class PoseFilter:
     hand-held camera is followed without lag; a static camera's poses are averaged over time.
     """
 
-    def __init__(self, accel_rot: float, accel_trans: float):
+    def __init__(self, accel_rot: float, accel_trans: float, adaptive_min: float = 1.0):
         self.q = np.array([accel_rot] * 3 + [accel_trans] * 3)
+        self.adaptive_min = float(adaptive_min)
+        self.scale = 1.0
         self.x: np.ndarray | None = None
         self.P: np.ndarray | None = None
         self.t: float | None = None
 
     def reset(self):
         self.x = self.P = self.t = None
+        self.scale = 1.0
 
     @property
     def ready(self) -> bool:
@@ -258,7 +268,7 @@ class PoseFilter:
         dt = max(0.0, float(t) - self.t)
         F = np.eye(12)
         F[:6, 6:] = dt * np.eye(6)
-        q = self.q
+        q = self.q * self.scale
         Q = np.zeros((12, 12))
         i6 = np.arange(6)
         Q[i6, i6] = q * dt ** 3 / 3
@@ -278,6 +288,12 @@ class PoseFilter:
             K = np.linalg.solve(Sy, H_P).T
         except np.linalg.LinAlgError:
             nis = np.inf
+        # adaptive process noise: consistent innovations (a steady camera) shrink it towards
+        # ``adaptive_min`` so that poses average over time; surprising ones restore it at once
+        if np.isfinite(nis) and nis > 12.6:  # chi^2(6) 95%
+            self.scale = min(1.0, self.scale * 8.0)
+        else:
+            self.scale = max(self.adaptive_min, self.scale * 0.85)
         if not np.isfinite(nis) or nis > 40.0:
             dt = max(1e-3, float(t) - self.t)
             vel = (z - self.x[:6]) / dt if nis < 400.0 else np.zeros(6)
@@ -318,7 +334,7 @@ class CameraMatcher:
         self._lidar = LidarBuffer(horizon_s=cfg.lidar_horizon_s, max_extrapolation_s=cfg.max_offset_s + 0.2)
         self._tracker = Tracker2D(cfg.tracker)
         self._ortho = OrthoViewSimilarity(num_views=cfg.body_pose_views)
-        self._filter = PoseFilter(cfg.accel_rot, cfg.accel_trans)
+        self._filter = PoseFilter(cfg.accel_rot, cfg.accel_trans, cfg.adaptive_min)
         self._rng = np.random.default_rng(cfg.seed)
         self._offset = 0.0
         self._f_est: float | None = None       # estimated focal (when K is not reported)
