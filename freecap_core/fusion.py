@@ -46,7 +46,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
-from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS
+from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_MIRROR, SMPL_PARENTS, template_offsets
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
 USABLE_STATUSES = ("ok", "tracking")
@@ -110,6 +110,7 @@ class FusionConfig:
     bone_sigma_m: float = 0.01
     bone_window: int = 120
     bone_min_samples: int = 3
+    bone_prior_frac: float = 0.04
     smooth_accel_mps2: float = 30.0
     smooth_floor_m: float = 0.004
     velocity_damping: float = 0.8
@@ -365,9 +366,8 @@ class Fuser:
 
         # ---- stage 2: full objective with bone and temporal terms (dense 72x72 per person)
         ell = np.array([tr.bone_lengths if tr.bone_lengths is not None else np.full(NUM_LINKS, np.nan) for tr in tracks])
-        have_bones = np.all(np.isfinite(ell), axis=1)
+        wb = np.isfinite(ell) / cfg.bone_sigma_m**2  # (P, NL): links without an estimate yet are free
         ell = np.where(np.isfinite(ell), ell, 0.0)
-        wb = have_bones.astype(float) / cfg.bone_sigma_m**2
         for _ in range(cfg.iterations):
             Hd, g = self._data_terms(x, L, wL, cams, used)
             Hd = Hd + (w_t[:, None] + eps)[..., None, None] * np.eye(3)
@@ -379,9 +379,9 @@ class Fuser:
             n = np.linalg.norm(d, axis=-1)
             u = d / np.maximum(n, 1e-9)[..., None]
             rb = n - ell  # (P, 23)
-            Wb = wb[:, None, None, None] * np.einsum("pbx,pby->pbxy", u, u)
+            Wb = wb[..., None, None] * np.einsum("pbx,pby->pbxy", u, u)
             H = H + np.einsum("bjk,pbxy->pjxky", _BB, Wb)
-            g = g + np.einsum("bj,pbx->pjx", _INCIDENCE, (wb[:, None] * rb)[..., None] * u)
+            g = g + np.einsum("bj,pbx->pjx", _INCIDENCE, (wb * rb)[..., None] * u)
             H = H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS)
             step = np.linalg.solve(H, g.reshape(P, -1, 1))[..., 0].reshape(P, NUM_JOINTS, 3)
             x = x - step
@@ -451,24 +451,53 @@ class Fuser:
         return s * _EXTREMITY_SCALE(cfg.extremity_factor) * cam.quality
 
     def _update_bones(self, tracks, x, cov):
-        """Add de-biased bone-length samples from the data-only estimate; update the medians."""
+        """Add bone-length samples from the data-only estimate; update each track's link lengths.
+
+        A sample is the squared length |d|^2 with the joints' covariance trace subtracted
+        (E|d|^2 = l^2 + tr(cov_a + cov_b) for unbiased joints). Per bone: the square root of the
+        mean of the history's samples after dropping gross outliers (beyond 4x the median),
+        averaged with its mirror bone (left/right builds are symmetric), then shrunk towards
+        the template proportions at the person's estimated height in proportion to the two
+        precisions (``bone_prior_frac``). The sibling links follow from the bone lengths and the
+        template's directions, so the rigid groups are always geometrically consistent.
+        """
         cfg = self.config
-        d = x[:, LINKS[:, 0]] - x[:, LINKS[:, 1]]
+        d = x[:, 1:] - x[:, SMPL_PARENTS[1:]]
         var = np.trace(cov, axis1=-2, axis2=-1)  # (P, 24)
-        vd = var[:, LINKS[:, 0]] + var[:, LINKS[:, 1]]
+        vd = var[:, 1:] + var[:, SMPL_PARENTS[1:]]
         n2 = np.sum(d * d, axis=-1)
-        sample = np.sqrt(np.maximum(n2 - vd, 0.25 * n2))
-        ok = vd < (2.0 * cfg.lidar_sigma_m) ** 2 * 4  # both joints actually observed
-        sample = np.where(ok, sample, np.nan)
+        ok = vd < 0.05  # both joints observed (per-joint std below ~9 cm)
+        sample = np.where(ok[..., None], np.stack([n2, vd], -1), np.nan)  # (P, 23, 2)
         for k, tr in enumerate(tracks):
             tr.bone_samples.append(sample[k])
-            hist = np.array(tr.bone_samples)
-            cnt = np.sum(np.isfinite(hist), axis=0)
+            hist = np.array(tr.bone_samples)  # (W, 23, 2)
+            h2, hv = hist[..., 0], hist[..., 1]
+            cnt = np.sum(np.isfinite(h2), axis=0)
             with np.errstate(all="ignore"):
-                med = np.nanmedian(np.where(cnt[None] > 0, hist, 0.0), axis=0)
-            if tr.bone_lengths is None:
-                tr.bone_lengths = np.full(NUM_LINKS, np.nan)
-            tr.bone_lengths = np.where(cnt >= cfg.bone_min_samples, med, tr.bone_lengths)
+                med = np.nanmedian(np.where(cnt[None] > 0, h2, 1.0), axis=0)
+                keep = np.isfinite(h2) & (h2 <= 4.0 * med[None])
+            n = keep.sum(0).astype(float)
+            sq = np.sum(np.where(keep, h2 - hv, 0.0), 0)
+            sv = np.sum(np.where(keep, hv, 0.0), 0)
+            # symmetric builds: pool each bone's samples with its mirror's
+            n_sym = n + n[_MIRROR_BONE]
+            mean = (sq + sq[_MIRROR_BONE]) / np.maximum(n_sym, 1)
+            med_sym = np.maximum(0.5 * (med + med[_MIRROR_BONE]), 1e-6)
+            est = np.sqrt(np.maximum(mean, 0.09 * med_sym))
+            have = n_sym >= cfg.bone_min_samples
+            if not np.any(have[_HEIGHT_BONES]):
+                continue
+            # height from the long bones, then the template proportions as a prior
+            h = float(np.median(est[_HEIGHT_BONES][have[_HEIGHT_BONES]] / _TMPL_FRAC[_HEIGHT_BONES][have[_HEIGHT_BONES]]))
+            prior = h * _TMPL_FRAC
+            # precision-weighted blend: the estimate's variance ~ (mean joint-pair variance / 2) / n,
+            # the prior's (bone_prior_frac * prior)^2 -- short, noisy bones lean on the prior
+            vbar = (sv + sv[_MIRROR_BONE]) / np.maximum(n_sym, 1)
+            p_data = n_sym / np.maximum(0.5 * vbar, 1e-8)
+            p_prior = 1.0 / (cfg.bone_prior_frac * prior) ** 2
+            w = np.where(have, p_data / (p_data + p_prior), 0.0)
+            bones = w * est + (1.0 - w) * prior
+            tr.bone_lengths = np.concatenate([bones, _sibling_lengths(bones)])
 
     def _refine(self, tracks, x, conf):
         ref = self._refiner
@@ -500,6 +529,22 @@ class Fuser:
         """The current bone-length estimate (23,) metres of a track (NaN where not yet known), or None."""
         tr = self._tracks.get(int(track_id))
         return None if tr is None or tr.bone_lengths is None else tr.bone_lengths[:NUM_BONES].copy()
+
+
+_TMPL_OFF = template_offsets(1.0)  # (24, 3) rest offsets per metre of height
+_TMPL_FRAC = np.linalg.norm(_TMPL_OFF[1:], axis=-1)  # (23,) bone length / height
+_TMPL_DIR = _TMPL_OFF[1:] / _TMPL_FRAC[:, None]  # (23, 3) rest bone directions
+_MIRROR_BONE = SMPL_MIRROR[1:] - 1
+#: Long bones (thighs, shins, upper arms, forearms) that set a person's height estimate.
+_HEIGHT_BONES = np.array([3, 4, 6, 7, 17, 18, 19, 20], dtype=np.int64)
+
+
+def _sibling_lengths(bones: np.ndarray) -> np.ndarray:
+    """Lengths of the sibling links (LINKS[23:]) implied by bone lengths (23,) and the template directions."""
+    sib = LINKS[NUM_BONES:]
+    a = bones[sib[:, 0] - 1, None] * _TMPL_DIR[sib[:, 0] - 1]
+    b = bones[sib[:, 1] - 1, None] * _TMPL_DIR[sib[:, 1] - 1]
+    return np.linalg.norm(a - b, axis=-1)
 
 
 def _lengths(j: np.ndarray) -> np.ndarray:
