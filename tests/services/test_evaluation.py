@@ -217,16 +217,10 @@ def test_read_results_and_missing_truth(tmp_path):
 
 # ----------------------------------------------------------------------- end to end, synthetic scene
 def _record_scene(path, scene):
-    """A recording of a synthetic scene as `freecap simulate` lays it out (streams + ground_truth.npz)."""
-    from freecap_core.frames import CameraKeypoints, LidarPersons
+    """The recording `freecap simulate` writes for this scene (same preset, seed, seconds: same truth)."""
+    from services.simulate import simulate_recording
 
-    with RecordingWriter(path, metadata={"scene": scene.config.name}) as w:
-        for fr in scene.iter_frames(points=False):
-            if isinstance(fr, LidarPersons):
-                w.append(f"lidar.{fr.sensor_id}.persons", fr)
-            elif isinstance(fr, CameraKeypoints):
-                w.append(f"camera.{fr.camera_id}.keypoints", fr)
-    scene.ground_truth.save(path / "ground_truth.npz")
+    simulate_recording(scene.config.name, path, seed=scene.seed, seconds=scene.seconds, points=False, progress=False)
 
 
 def _scene_results(scene, *, offset=0.0, R_err=None):
