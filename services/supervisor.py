@@ -121,6 +121,15 @@ class Supervisor:
                          "last_exit": ch.exits[-1] if ch.exits else None, "argv": list(ch.spec.argv)}
         return out
 
+    def add(self, spec: ChildSpec) -> None:
+        """Start one more child while the supervisor runs (e.g. the sources once the stages listen)."""
+        if spec.name in self.children:
+            raise ValueError(f"child {spec.name!r} already supervised")
+        ch = _Child(spec, backoff=self.config.backoff_s)
+        self._spawn(ch)
+        with self._lock:
+            self.children = {**self.children, spec.name: ch}
+
     def pid_of(self, name: str) -> int | None:
         ch = self.children[name]
         return ch.proc.pid if ch.proc and ch.proc.poll() is None else None
@@ -182,7 +191,7 @@ class Supervisor:
             last_prog, last_res = time.monotonic(), 0
             while not self._stop.is_set():
                 now = time.monotonic()
-                for ch in self.children.values():
+                for ch in list(self.children.values()):
                     self._check(ch, now)
                 if now - last_prog >= self.config.progress_s:
                     with self._lock:

@@ -1,0 +1,224 @@
+"""``freecap bench live``: the whole live system as separate processes on a synthetic preset.
+
+Per configuration (persons, cameras, LiDAR rate, camera rate): the scene is simulated once into a
+recording with its ground truth (``services.simulate``), then replayed in real time through
+lidar-ingest, camera-ingest, matcher, fuser, solver and gateway processes under the supervisor,
+while an in-process recorder (``freecap record``) captures the bus. Reported per row:
+
+- ``latency_p50_ms`` / ``latency_p99_ms``: LiDAR capture time -> result at the gateway (the
+  gateway's own measurement, ``GET /status``; capture wall time = replay epoch + LiDAR time).
+- ``lidar_frames_dropped_pct``: LiDAR person frames published with no result recorded.
+- ``cpu_pct``: per service, CPU time / wall time over the run, from ``/proc/<pid>/stat`` (100 = one core).
+- ``j_err_ps_mm``: of the live results (``services.evaluation.evaluate`` on the recording), and
+  ``offline_j_err_ps_mm`` of ``freecap_core.pipeline.run_offline`` on the same frames (``--offline``).
+
+Default: two 60-s runs (10 people, 4 cameras at 30 fps, LiDAR 10 and 20 Hz), under 10 minutes;
+``--quick``: 15-s runs, about a minute or two. Progress goes to stderr; ``--json`` prints ``{"rows": [...]}``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from ..bus import BusConfig, free_port
+
+
+def _log(msg: str) -> None:
+    print(f"[bench live] {msg}", file=sys.stderr, flush=True)
+
+
+def proc_cpu_s(pid: int) -> float | None:
+    """utime + stime of a process, seconds (``/proc/<pid>/stat`` fields 14 and 15)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def scene_config(scene: str, seconds: float, *, lidar_hz=None, camera_fps=None, persons=None, cameras=None):
+    """A preset's SceneConfig with the benchmark's overrides."""
+    from freecap_core.synthetic import preset_config
+
+    cfg = preset_config(scene, seconds)
+    if lidar_hz:
+        cfg = replace(cfg, lidar_hz=float(lidar_hz))
+    if persons:
+        cfg = replace(cfg, people=(), num_people=int(persons))
+    if cameras is not None:
+        cfg = replace(cfg, cameras=tuple(cfg.cameras)[: int(cameras)])
+    if camera_fps:
+        cfg = replace(cfg, cameras=tuple(replace(c, fps=float(camera_fps)) for c in cfg.cameras))
+    return cfg
+
+
+def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float, workdir: Path, seed: int = 0,
+               offline: bool = False, matchers: int = 1) -> dict:
+    import httpx
+
+    from ..commands.record import Recorder
+    from ..commands.up import system_specs
+    from ..evaluation import evaluate
+    from ..recording import Recording
+    from ..simulate import simulate_recording
+    from ..supervisor import Supervisor, SupervisorConfig
+
+    cfg = scene_config(scene, seconds, lidar_hz=lidar_hz, camera_fps=camera_fps)
+    rec_dir, live_dir = workdir / "scene", workdir / "live"
+    _log(f"simulating {scene} {seconds:.0f} s, LiDAR {lidar_hz:g} Hz, cameras {camera_fps:g} fps ...")
+    simulate_recording(cfg, rec_dir, seed=seed, seconds=seconds, points=False, overwrite=True, progress=False)
+    rec = Recording(rec_dir)
+    n_lidar = sum(1 for s in rec.streams if s.startswith("lidar.") for _ in rec.iter_bytes(s))
+    n_cams = len([s for s in rec.streams if s.startswith("camera.")])
+    hub, port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    bus = BusConfig(hub=hub)
+    specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, matchers=matchers, epoch=0.0)
+    # the stages first; the sources once they listen, with an epoch a little ahead (no early frame lost)
+    stages = [s for s in specs if s.name not in ("lidar-ingest", "camera-ingest")]
+    sup = Supervisor(stages, bus, SupervisorConfig(progress_s=2.0), progress=lambda ln: _log(ln))
+    th = threading.Thread(target=sup.run, kwargs={"install_signals": False}, daemon=True)
+    th.start()
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.time() + 90
+    while time.time() < deadline:
+        try:
+            st = httpx.get(url + "/status", timeout=2).json()
+            up = {x["name"] for x in st["services"] if x["alive"]}
+            if {"fuser", "solver"} <= up and any(n.startswith("matcher") for n in up):
+                break
+        except Exception:
+            pass
+        time.sleep(0.5)
+    epoch = time.time() + 3.0
+    src_specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, epoch=epoch)
+    recorder = Recorder(bus, live_dir, overwrite=True, metadata={"bench": "live", "epoch": epoch})
+    recorder.start()
+    for s in src_specs[:2]:
+        sup.add(s)
+    t_start = epoch
+    _log(f"replaying from {time.strftime('%H:%M:%S', time.localtime(epoch))} for {seconds:.0f} s ...")
+    while time.time() < t_start:
+        time.sleep(0.05)
+    cpu0 = {n: proc_cpu_s(ch.proc.pid) for n, ch in sup.children.items()}
+    w0 = time.time()
+    while time.time() < t_start + seconds + 2.0:
+        time.sleep(0.2)
+    wall = time.time() - w0
+    cpu1 = {n: proc_cpu_s(ch.proc.pid) for n, ch in sup.children.items()}
+    status = httpx.get(url + "/status", timeout=10).json()
+    recorder.close()
+    sup.stop()
+    th.join(60)
+    lat = status["latency"]
+    n_results = len({fr.seq for fr in Recording(live_dir).iter_frames("results.smpl")}) \
+        if "results.smpl" in Recording(live_dir).streams else 0
+    cpu = {n: round(100.0 * (cpu1[n] - cpu0[n]) / wall, 1) for n in cpu0 if cpu0[n] is not None and cpu1[n] is not None}
+    restarts = {n: c["restarts"] for n, c in sup.child_status().items() if c["restarts"]}
+    row = {
+        "scene": scene, "persons": _persons(cfg),
+        "cameras": n_cams, "lidar_hz": lidar_hz, "camera_fps": camera_fps, "seconds": seconds,
+        "latency_p50_ms": _r(lat.get("p50_ms")), "latency_p99_ms": _r(lat.get("p99_ms")),
+        "lidar_frames": n_lidar, "results": n_results,
+        "lidar_frames_dropped_pct": round(100.0 * max(0, n_lidar - n_results) / max(1, n_lidar), 2),
+        "cpu_pct": cpu, "restarts": restarts,
+    }
+    try:
+        rep = evaluate(rec_dir, live_dir)
+        row["j_err_ps_mm"] = _r((rep.get("persons") or {}).get("j_err_ps_mm"))
+        row["coverage"] = _r((rep.get("persons") or {}).get("coverage"), 3)
+    except Exception as exc:  # keep the timing figures even if scoring fails
+        _log(f"evaluation failed: {type(exc).__name__}: {exc}")
+        row["j_err_ps_mm"] = None
+    if offline:
+        row["offline_j_err_ps_mm"] = _offline_j_err(rec_dir, workdir)
+    return row
+
+
+def _persons(cfg) -> int:
+    return len(cfg.people) + int(cfg.num_people)
+
+
+def _r(v, nd=1):
+    return None if v is None or v != v else round(float(v), nd)
+
+
+def _offline_j_err(rec_dir: Path, workdir: Path):
+    from freecap_core.pipeline import run_offline
+
+    from ..evaluation import evaluate
+    from ..recording import Recording, RecordingWriter
+
+    rec = Recording(rec_dir)
+    streams = [s for s in rec.streams if s.startswith(("lidar.", "camera.")) and s.endswith(("persons", "keypoints"))]
+    frames = (fr for _, fr in _lidar_time_merge(rec, streams))
+    _log("offline pipeline on the same frames ...")
+    res = run_offline(frames)
+    out = workdir / "offline"
+    with RecordingWriter(out, overwrite=True) as w:
+        for r in res.results:
+            w.append("results.smpl", r)
+    return _r((evaluate(rec_dir, out).get("persons") or {}).get("j_err_ps_mm"))
+
+
+def _lidar_time_merge(rec, streams):
+    """Frames of a recording merged in LiDAR time (camera t + the scene's clock offset)."""
+    offs = {}
+    cfg = rec.metadata.get("config", {})
+    for c in cfg.get("cameras", []) if isinstance(cfg, dict) else []:
+        if isinstance(c, dict) and "camera_id" in c:
+            offs[c["camera_id"]] = float(c.get("clock_offset_s", 0.0))
+    items = []
+    for s in streams:
+        for fr in rec.iter_frames(s):
+            off = offs.get(getattr(fr, "camera_id", None), 0.0)
+            items.append((fr.t + off, 0 if s.startswith("lidar.") else 1, s, fr))
+    items.sort(key=lambda x: (x[0], x[1]))
+    return [(s, fr) for _, _, s, fr in items]
+
+
+def register(sub) -> None:
+    p = sub.add_parser("live", help="latency, drops, CPU and accuracy of the live system (separate processes)",
+                       description=(__doc__ or "").strip().splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="15-s runs instead of 60-s runs")
+    p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
+    p.add_argument("--scene", default="ten_people_4cams", help="synthetic preset (default ten_people_4cams)")
+    p.add_argument("--seconds", type=float, default=None, help="run length per configuration, s")
+    p.add_argument("--lidar-hz", type=float, action="append", default=None,
+                   help="LiDAR rate(s) to run (repeatable; default 10 and 20)")
+    p.add_argument("--camera-fps", type=float, default=30.0, help="every camera's frame rate (default 30)")
+    p.add_argument("--offline", action="store_true", help="also score the offline pipeline on the same frames")
+    p.add_argument("--matchers", type=int, default=1, help="matcher processes (default 1)")
+    p.set_defaults(func=main)
+
+
+def main(args) -> int:
+    import logging
+
+    logging.getLogger("httpx").setLevel(logging.WARNING)
+    seconds = args.seconds or (15.0 if args.quick else 60.0)
+    rates = args.lidar_hz or [10.0, 20.0]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="freecap-bench-live-") as tmp:
+        for hz in rates:
+            wd = Path(tmp) / f"hz{hz:g}"
+            wd.mkdir()
+            rows.append(run_config(scene=args.scene, seconds=seconds, lidar_hz=hz, camera_fps=args.camera_fps,
+                                   workdir=wd, offline=args.offline, matchers=args.matchers))
+            _log(json.dumps(rows[-1]))
+    if args.json:
+        print(json.dumps({"rows": rows}))
+    else:
+        cols = ["persons", "cameras", "lidar_hz", "camera_fps", "latency_p50_ms", "latency_p99_ms",
+                "lidar_frames_dropped_pct", "j_err_ps_mm"] + (["offline_j_err_ps_mm"] if args.offline else [])
+        print(" | ".join(cols) + " | cpu_pct")
+        for r in rows:
+            print(" | ".join(str(r.get(c)) for c in cols) + " | " + ", ".join(f"{k} {v}" for k, v in r["cpu_pct"].items()))
+    return 0
