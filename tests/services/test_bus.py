@@ -155,3 +155,28 @@ def test_bus_config_rejects_bad_values():
         BusConfig(site="bad site")
     with pytest.raises(ValueError, match="tcp/HOST:PORT"):
         BusConfig(connect=("localhost",))
+
+
+def test_connect_joins_a_zenoh_router_as_clients():
+    import zenoh
+
+    from services.bus import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    conf = Path(__file__).resolve().parents[2] / "deploy" / "zenoh-router.json5"
+    router_cfg = zenoh.Config.from_json5(conf.read_text().replace("tcp/0.0.0.0:7447", ep))
+    router = zenoh.open(router_cfg)  # the deploy/ router configuration, on a free port
+    try:
+        a = open_session(BusConfig(connect=(ep,)))
+        b = open_session(BusConfig(connect=(ep,)))
+        got = []
+        sub = b.declare_subscriber("freecap/default/results/smpl", lambda s: got.append(s.payload.to_bytes()))
+        time.sleep(0.3)
+        a.put("freecap/default/results/smpl", b"via router")
+        lk.wait_for(lambda: got, 5, what="a sample through the router")
+        assert got == [b"via router"]
+        del sub
+        a.close()
+        b.close()
+    finally:
+        router.close()
