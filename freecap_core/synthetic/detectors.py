@@ -69,18 +69,21 @@ def occlusion_2d(uv, depth, seg_uv_a, seg_uv_b, seg_z_a, seg_z_b, seg_r_px):
     f, i, j = np.nonzero(cand)
     if len(f) == 0:
         return out
-    q = uv[f, i][:, :, None, :]  # (M, K, 1, 2)
-    a = seg_uv_a[f, j][:, None]  # (M, 1, S, 2)
-    b = seg_uv_b[f, j][:, None]
-    s = _seg_closest(q, a, b)
-    c = a + s[..., None] * (b - a)
-    d2 = np.sum((q - c) ** 2, axis=-1)
-    za = seg_z_a[f, j][:, None]
-    zb = seg_z_b[f, j][:, None]
+    f32 = np.float32
+    Q = uv[f, i].astype(f32)  # (M, K, 2)
+    qx, qy = Q[..., 0, None], Q[..., 1, None]  # (M, K, 1)
+    A = seg_uv_a[f, j].astype(f32)  # (M, S, 2)
+    V = seg_uv_b[f, j].astype(f32) - A
+    ax, ay = A[:, None, :, 0], A[:, None, :, 1]  # (M, 1, S)
+    vx, vy = V[:, None, :, 0], V[:, None, :, 1]
+    s = np.clip(((qx - ax) * vx + (qy - ay) * vy) / np.maximum(vx * vx + vy * vy, f32(1e-12)), f32(0.0), f32(1.0))
+    d2 = (qx - ax - s * vx) ** 2 + (qy - ay - s * vy) ** 2
+    za = seg_z_a[f, j].astype(f32)[:, None]
+    zb = seg_z_b[f, j].astype(f32)[:, None]
     z = za + s * (zb - za)
-    rr = r[f, j][:, None]
+    rr = r[f, j].astype(f32)[:, None]
     with np.errstate(invalid="ignore"):
-        hit = ((d2 < rr * rr) & (z < depth[f, i][:, :, None] - 0.15)).any(axis=-1)  # (M, K)
+        hit = ((d2 < rr * rr) & (z < depth[f, i].astype(f32)[:, :, None] - f32(0.15))).any(axis=-1)  # (M, K)
     acc = np.zeros((F, P, K), np.int64)
     np.add.at(acc, (f, i), hit.astype(np.int64))
     return acc > 0
@@ -111,22 +114,25 @@ def occlusion_3d(joints, seg_a, seg_b, radii):
     f, i, j = np.nonzero(cand)
     if len(f) == 0:
         return out
-    q = joints[f, i][:, :, None, :]  # (M, Jn, 1, 3)
-    L = np.linalg.norm(q, axis=-1)
-    u = q / np.maximum(L[..., None], 1e-9)
-    a = seg_a[f, j][:, None]  # (M, 1, S, 3)
-    v = seg_b[f, j][:, None] - a
-    B = np.sum(u * v, -1)
-    C = np.maximum(np.sum(v * v, -1), 1e-12)
-    D = -np.sum(u * a, -1)
-    E = -np.sum(v * a, -1)
-    den = np.maximum(C - B * B, 1e-9)
-    s = np.clip((E - B * D) / den, 0.0, 1.0)
-    p = a + s[..., None] * v
-    t = np.clip(np.sum(p * u, -1), 0.0, None)
-    d2 = np.sum((p - t[..., None] * u) ** 2, axis=-1)
-    r = radii[j][:, None, :]
-    hit = ((d2 < r * r) & (t < L - 0.1)).any(axis=-1)
+    f32 = np.float32
+    q = joints[f, i].astype(f32)  # (M, Jn, 3)
+    L = np.sqrt((q * q).sum(-1))[..., None]  # (M, Jn, 1)
+    u = q / np.maximum(L, f32(1e-9))[..., 0, None]
+    ux, uy, uz = u[..., 0, None], u[..., 1, None], u[..., 2, None]  # (M, Jn, 1)
+    A = seg_a[f, j].astype(f32)  # (M, S, 3)
+    V = seg_b[f, j].astype(f32) - A
+    ax, ay, az_ = A[:, None, :, 0], A[:, None, :, 1], A[:, None, :, 2]  # (M, 1, S)
+    vx, vy, vz = V[:, None, :, 0], V[:, None, :, 1], V[:, None, :, 2]
+    B = ux * vx + uy * vy + uz * vz
+    C = np.maximum(vx * vx + vy * vy + vz * vz, f32(1e-12))
+    D = -(ux * ax + uy * ay + uz * az_)
+    E = -(vx * ax + vy * ay + vz * az_)
+    s = np.clip((E - B * D) / np.maximum(C - B * B, f32(1e-9)), f32(0.0), f32(1.0))
+    px, py, pz = ax + s * vx, ay + s * vy, az_ + s * vz
+    t = np.maximum(px * ux + py * uy + pz * uz, f32(0.0))
+    d2 = (px - t * ux) ** 2 + (py - t * uy) ** 2 + (pz - t * uz) ** 2
+    r = radii[j].astype(f32)[:, None, :]
+    hit = ((d2 < r * r) & (t < L - f32(0.1))).any(axis=-1)
     acc = np.zeros((F, P, Jn), np.int64)
     np.add.at(acc, (f, i), hit.astype(np.int64))
     return acc > 0
