@@ -110,7 +110,7 @@ class MatchingConfig:
     estimate_focal: bool | None = None
     focal_range: tuple[float, float] = (0.4, 2.5)
     calib_window: int = 90
-    calib_frames: int = 14
+    calib_frames: int = 10
     lost_after_s: float = 0.5
     degrade_frames: int = 3
     inlier_frac: float = 0.25
@@ -356,6 +356,7 @@ class CameraMatcher:
         self._searches = 0
         self._acquisitions = 0
         self._last_t: float | None = None
+        self._calib_iters = 10
 
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
@@ -771,7 +772,7 @@ class CameraMatcher:
         self._init_centres.clear()
         self._filter.reset()
         self._tracked_frames = 0
-        self._next_calib = 30
+        self._next_calib = 10
         res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True)
         if res is None:
             self._filter.reset()
@@ -888,7 +889,8 @@ class CameraMatcher:
         if len(self._hits) > 4096:
             self._hits = dict(sorted(self._hits.items(), key=lambda kv: -kv[1])[:1024])
         if self._tracked_frames >= self._next_calib:
-            self._next_calib = self._tracked_frames * 3 if self._tracked_frames < 300 else self._tracked_frames + 900
+            # early refits while the window fills (offset / focal from few frames are rough), then rarely
+            self._next_calib = self._tracked_frames * 2 if self._tracked_frames < 240 else self._tracked_frames + 900
             if self._calibrate(frame, K, coarse=False):
                 K = self._K_for(frame)
                 lids, X3, w3 = self._lidar_at(frame.t)
@@ -952,7 +954,7 @@ class CameraMatcher:
             if len(X) < MIN_POINTS:
                 continue
             init = r.pose
-            pose = refine_lm(X, x, K, *init, iterations=10) if init is not None else None
+            pose = refine_lm(X, x, K, *init, iterations=self._calib_iters) if init is not None else None
             if pose is None:
                 pose = solve_sqpnp(X, x, K)
                 pose = refine_lm(X, x, K, *pose) if pose is not None else None
@@ -977,29 +979,33 @@ class CameraMatcher:
         f = float(K[0, 0])
         off = self._offset
         f0 = float(math.hypot(*frame.image_size))
+        def brent(fun, lo, hi, xatol):
+            r = minimize_scalar(fun, bounds=(lo, hi), method="bounded", options={"xatol": xatol})
+            return (float(r.x), float(r.fun)) if np.isfinite(r.fun) else (None, float("inf"))
+
         for it in range(2 if coarse else 1):
             if est_f:
-                if coarse and it == 0:
+                if coarse and it == 0:  # log-grid over the whole range, then Brent around the best
                     lo, hi = math.log(f0 * cfg.focal_range[0]), math.log(f0 * cfg.focal_range[1])
-                    grid = np.linspace(lo, hi, 13)
+                    grid = np.linspace(lo, hi, 9)
                     vals = [self._calib_cost(recs, off, math.exp(g), K) for g in grid]
                     k = int(np.argmin(vals))
                     lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
                 else:
-                    lo, hi = math.log(f) - 0.1, math.log(f) + 0.1
-                r = minimize_scalar(lambda g, off=off: self._calib_cost(recs, off, math.exp(g), K), bounds=(lo, hi),
-                                    method="bounded", options={"xatol": 2e-3})
-                if np.isfinite(r.fun):
-                    f = float(math.exp(r.x))
+                    lo, hi = math.log(f) - 0.15, math.log(f) + 0.15
+                g, _ = brent(lambda g, off=off: self._calib_cost(recs, off, math.exp(g), K), lo, hi, 2e-3)
+                if g is not None:
+                    f = float(math.exp(g))
             if est_o:
-                if coarse:
-                    lo, hi, cs = -cfg.max_offset_s, cfg.max_offset_s, 0.03
+                m = cfg.max_offset_s
+                if coarse and it == 0:  # grid over +-max_offset_s, then Brent within one grid step
+                    o, val = search_offset(lambda o, f=f: self._calib_cost(recs, o, f, K), -m, m, coarse_step=0.05,
+                                           fine_step=0.05)
+                    lo, hi = o - 0.05, o + 0.05
                 else:
-                    lo, hi, cs = off - 0.05, off + 0.05, 0.025
-                lo, hi = max(lo, -cfg.max_offset_s), min(hi, cfg.max_offset_s)
-                o, val = search_offset(lambda o, f=f: self._calib_cost(recs, o, f, K), lo, hi, coarse_step=cs,
-                                       fine_step=0.004)
-                if np.isfinite(val):
+                    lo, hi = off - 0.04, off + 0.04
+                o, val = brent(lambda o, f=f: self._calib_cost(recs, o, f, K), max(lo, -m), min(hi, m), 2e-3)
+                if o is not None:
                     off = o
         changed = abs(off - self._offset) > 1e-9 or (est_f and abs(f - K[0, 0]) > 1e-6)
         self._offset = float(off)

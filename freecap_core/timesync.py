@@ -130,18 +130,16 @@ class LidarBuffer:
         common, i0, i1 = np.intersect1d(f0.ids, f1.ids, assume_unique=True, return_indices=True)
         J = (1.0 - a) * f0.joints[i0] + a * f1.joints[i1]
         C = np.minimum(f0.conf[i0], f1.conf[i1])
-        if keep == "b":  # extrapolation: only tracks in the newest frame exist now
-            only1 = np.setdiff1d(np.arange(len(f1.ids)), i1, assume_unique=True)
-            ids = np.concatenate([common, f1.ids[only1]])
-            J = np.concatenate([J, f1.joints[only1]])
-            C = np.concatenate([C, f1.conf[only1]])
-        else:  # interpolation: tracks in one frame only come from the nearer frame if it is theirs
-            near = f0 if a < 0.5 else f1
-            inear = i0 if a < 0.5 else i1
-            only = np.setdiff1d(np.arange(len(near.ids)), inear, assume_unique=True)
-            ids = np.concatenate([common, near.ids[only]])
-            J = np.concatenate([J, near.joints[only]])
-            C = np.concatenate([C, near.conf[only]])
+        # extrapolation: only tracks of the newest frame exist now; interpolation: tracks in one
+        # frame only come from the nearer frame when it is theirs
+        near, inear = (f1, i1) if keep == "b" or a >= 0.5 else (f0, i0)
+        if len(inear) == len(near.ids):
+            return common, J, C  # the usual case: the same people in both frames
+        only = np.ones(len(near.ids), bool)
+        only[inear] = False
+        ids = np.concatenate([common, near.ids[only]])
+        J = np.concatenate([J, near.joints[only]])
+        C = np.concatenate([C, near.conf[only]])
         order = np.argsort(ids, kind="stable")
         return ids[order], J[order], C[order]
 
