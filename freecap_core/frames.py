@@ -50,6 +50,16 @@ def _check_time(name, t):
     return float(t)
 
 
+def _check_image_size(value) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in value)
+    except (TypeError, ValueError):
+        raise FrameError(f"image_size: expected (width, height), got {value!r}") from None
+    if not (0 < w <= 16384 and 0 < h <= 16384):
+        raise FrameError(f"image_size: {w}x{h} is not a plausible image size")
+    return w, h
+
+
 def _check_id(name, value):
     if not isinstance(value, str) or not value or len(value) > 64 or not all(c.isalnum() or c in "-_." for c in value):
         raise FrameError(f"{name}: ids are 1-64 characters of [A-Za-z0-9._-], got {value!r}")
@@ -140,13 +150,7 @@ class CameraKeypoints:
     def __post_init__(self):
         _check_id("camera_id", self.camera_id)
         object.__setattr__(self, "t", _check_time("t", self.t))
-        try:
-            w, h = (int(v) for v in self.image_size)
-        except (TypeError, ValueError):
-            raise FrameError(f"image_size: expected (width, height), got {self.image_size!r}") from None
-        if not (0 < w <= 16384 and 0 < h <= 16384):
-            raise FrameError(f"image_size: {w}x{h} is not a plausible image size")
-        object.__setattr__(self, "image_size", (w, h))
+        object.__setattr__(self, "image_size", _check_image_size(self.image_size))
         kp = _arr("keypoints", self.keypoints, (None, NUM_COCO, 2), allow_nan=True)
         d = len(kp)
         if d > MAX_DETECTIONS:
@@ -201,6 +205,9 @@ class CameraEstimate:
 
     def __post_init__(self):
         _check_id("camera_id", self.camera_id)
+        object.__setattr__(self, "t", _check_time("t", self.t))
+        object.__setattr__(self, "t_lidar", _check_time("t_lidar", self.t_lidar))
+        object.__setattr__(self, "image_size", _check_image_size(self.image_size))
         m = _arr("matches", self.matches, (None, 2), np.int64)
         object.__setattr__(self, "matches", m)
         object.__setattr__(self, "match_confidence", _arr("match_confidence", self.match_confidence, (len(m),)))

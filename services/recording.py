@@ -50,17 +50,33 @@ def _atomic_write_json(path: Path, obj) -> None:
 class RecordingWriter:
     """Append frames to a recording. Use as a context manager; flushes on close."""
 
-    def __init__(self, directory: str | os.PathLike, *, metadata: dict | None = None, overwrite: bool = False):
+    def __init__(self, directory: str | os.PathLike, *, metadata: dict | None = None, overwrite: bool = False,
+                 append: bool = False):
+        """Start a recording in ``directory``.
+
+        An existing recording there is an error unless ``overwrite`` (its streams are deleted)
+        or ``append`` (new frames go after the existing ones; e.g. results written beside the
+        sensor streams they came from).
+        """
         self.dir = Path(directory)
-        if (self.dir / "manifest.json").exists() and not overwrite:
-            raise FileExistsError(f"{self.dir} already holds a recording (pass overwrite=True to replace it)")
+        if overwrite and append:
+            raise ValueError("overwrite and append exclude each other")
+        exists = (self.dir / "manifest.json").exists()
+        if exists and not (overwrite or append):
+            raise FileExistsError(f"{self.dir} already holds a recording (pass overwrite=True to replace it, "
+                                  "or append=True to add to it)")
         (self.dir / "streams").mkdir(parents=True, exist_ok=True)
         if overwrite:
             for p in (self.dir / "streams").glob("*.fcr"):
                 p.unlink()
-        self.metadata = dict(metadata or {})
-        self._files: dict[str, object] = {}
+        self.metadata = {}
         self._counts: dict[str, int] = {}
+        if exists and append:
+            old = Recording(self.dir)
+            self.metadata = dict(old.metadata)
+            self._counts = {k: int(v.get("frames", 0)) for k, v in old.manifest.get("streams", {}).items()}
+        self.metadata.update(metadata or {})
+        self._files: dict[str, object] = {}
         self._write_manifest()
 
     def _write_manifest(self) -> None:

@@ -54,14 +54,16 @@ def encode_array(a: np.ndarray) -> dict:
 
 def decode_array(obj: Any, name: str = "array") -> np.ndarray:
     """``{"nd", "shape", "data"}`` -> numpy array (a copy: writable, owns its memory)."""
-    if not isinstance(obj, dict) or set(obj) < {"nd", "shape", "data"}:
+    if not isinstance(obj, dict) or not {"nd", "shape", "data"} <= set(obj):
         raise WireError(f"{name}: expected an array map with nd, shape, data")
     dt, shape, data = obj["nd"], obj["shape"], obj["data"]
     if dt not in _ALLOWED_DTYPES:
         raise WireError(f"{name}: dtype {dt!r} not allowed (use one of {sorted(_ALLOWED_DTYPES)})")
     if not isinstance(shape, (list, tuple)) or len(shape) > 6 or not all(isinstance(s, int) and s >= 0 for s in shape):
         raise WireError(f"{name}: bad shape {shape!r}")
-    n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    n = 1
+    for s in shape:  # Python ints: no overflow on absurd shapes
+        n *= s
     if n > MAX_ARRAY_ELEMENTS:
         raise WireError(f"{name}: {n} elements exceeds the limit of {MAX_ARRAY_ELEMENTS}")
     if not isinstance(data, (bytes, bytearray)):

@@ -165,8 +165,6 @@ def test_fused_persons_and_results(frames):
     assert isinstance(frames[3], CameraEstimate)
 
 
-@pytest.mark.xfail(strict=True, reason="CameraEstimate validates neither t / t_lidar (NaN, strings pass) nor "
-                   "image_size; frames.py needs the same _check_time / image_size checks as CameraKeypoints")
 @pytest.mark.parametrize("field, bad", [("t", float("nan")), ("t_lidar", "soon"), ("image_size", (0, -5))])
 def test_camera_estimate_validates_times_and_image_size(frames, field, bad):
     with pytest.raises(FrameError):

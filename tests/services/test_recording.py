@@ -137,3 +137,16 @@ def test_stream_names_follow_the_bus_keys():
     assert stream_name(keys.smpl_results("default")) == "results.smpl"
     assert stream_name(keys.fused_joints("x")) == "fused.joints"
     assert stream_name(keys.camera_estimate("default", "phone.1")) == "camera.phone.1.estimate"
+
+
+def test_append_mode_adds_after_existing_frames(tmp_path):
+    from services.recording import Recording, RecordingWriter
+    with RecordingWriter(tmp_path, metadata={"scene": "x"}) as w:
+        w.append_bytes("a", b"one")
+    with RecordingWriter(tmp_path, metadata={"results": True}, append=True) as w:
+        w.append_bytes("a", b"two")
+        w.append_bytes("results.smpl", b"r")
+    rec = Recording(tmp_path)
+    assert list(rec.iter_bytes("a")) == [b"one", b"two"]
+    assert rec.metadata == {"scene": "x", "results": True}
+    assert rec.manifest["streams"]["a"]["frames"] == 2 and rec.manifest["streams"]["results.smpl"]["frames"] == 1

@@ -202,9 +202,6 @@ def test_random_frames_round_trip(n, d, seed, t, seq):
         assert back.seq == seq and back.t == t
 
 
-@pytest.mark.xfail(strict=True, reason="schema.decode_array: `set(obj) < {...}` misses maps with an extra key and no "
-                   "'data' (KeyError), and np.prod overflows int64 for huge shapes (ValueError from reshape); "
-                   "decode() still turns both into WireError, decode_array alone does not")
 @pytest.mark.parametrize("obj", [{"nd": "<f4", "shape": [1], "x": 1},
                                  {"nd": "<f4", "shape": [1 << 32, 1 << 32], "data": b""}])
 def test_decode_array_alone_raises_wire_error(obj):
