@@ -286,7 +286,7 @@ class Inbox:
     ``fifo`` lanes keep up to ``maxlen`` items and drop the *oldest* when full; ``latest`` lanes keep
     one item per source key (a newer sample supersedes an unprocessed older one). Every drop is
     counted in ``counters`` as ``dropped`` for the sample's source. ``get`` returns the oldest item of
-    the highest-priority non-empty lane (lower number = first).
+    the highest-priority non-empty lanes (lower number = first; equal priorities in arrival order).
     """
 
     def __init__(self, counters: Counters, source_of: Callable[[str], str]):
@@ -330,9 +330,10 @@ class Inbox:
         with self._cv:
             end = None if timeout is None else time.monotonic() + timeout
             while not self.closed:
-                lanes = sorted((ln for ln in self._lanes.values() if len(ln)), key=lambda ln: ln.priority)
-                if lanes:
-                    ln = lanes[0]
+                full = [ln for ln in self._lanes.values() if len(ln)]
+                if full:
+                    top = min(ln.priority for ln in full)
+                    ln = min((ln for ln in full if ln.priority == top), key=self._head_order)
                     if ln.policy == "fifo":
                         return ln.fifo.popleft()
                     k = min(ln.latest, key=lambda k: ln.latest[k].order)
@@ -342,6 +343,10 @@ class Inbox:
                     return None
                 self._cv.wait(rem)
             return None
+
+    @staticmethod
+    def _head_order(ln: _Lane) -> int:
+        return ln.fifo[0].order if ln.policy == "fifo" else min(i.order for i in ln.latest.values())
 
     def sizes(self) -> dict[str, int]:
         with self._cv:

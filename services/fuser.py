@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import threading
 import time
 from collections.abc import Callable
 
@@ -60,6 +61,7 @@ class FuserService(Service):
         self.est: dict[str, collections.deque] = {}
         self.est_wall: dict[str, float] = {}
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
+        self._alive_lock = threading.Lock()
         self.fused = 0
         self.last_views: dict[str, int] = {}
 
@@ -72,15 +74,20 @@ class FuserService(Service):
         self.subscribe(keys.camera_keypoints(self.site), "keypoints")
         self.subscribe_liveliness(keys.alive(self.site, "camera", "*", "*"), self._on_alive)
 
-    def _on_alive(self, key: str, alive: bool) -> None:
+    def _on_alive(self, key: str, alive: bool) -> None:  # zenoh thread
         p = parse_alive(key)
         if p is not None:
-            (self.alive[p[1]].add if alive else self.alive[p[1]].discard)(p[2])
+            with self._alive_lock:
+                (self.alive[p[1]].add if alive else self.alive[p[1]].discard)(p[2])
+
+    def alive_cameras(self) -> set[str]:
+        with self._alive_lock:
+            return {c for c, insts in self.alive.items() if insts}
 
     def live_cameras(self, now: float) -> list[str]:
         """Cameras with a token and a recent estimate (the ones worth waiting for)."""
-        return [c for c, insts in list(self.alive.items())
-                if insts and c in self.est and now - self.est_wall.get(c, 0.0) < STALE_CAMERA_S]
+        alive = self.alive_cameras()
+        return [c for c in alive if c in self.est and now - self.est_wall.get(c, 0.0) < STALE_CAMERA_S]
 
     def handle(self, item: Item) -> None:
         if item.lane == "lidar":
@@ -106,11 +113,14 @@ class FuserService(Service):
 
     def tick(self) -> None:
         # forget cameras that left
-        for cam in [c for c, insts in list(self.alive.items()) if not insts]:
+        with self._alive_lock:
+            left = [c for c, insts in self.alive.items() if not insts]
+            for cam in left:
+                self.alive.pop(cam, None)
+        for cam in left:
             self.kp.pop(cam, None)
             self.est.pop(cam, None)
             self.est_wall.pop(cam, None)
-            self.alive.pop(cam, None)
         self.flush()
 
     def flush(self) -> None:
@@ -118,18 +128,24 @@ class FuserService(Service):
         while self.pending:
             fr, t_recv = self.pending[0]
             cams = self.live_cameras(now)
-            ready = all(self.est[c] and self.est[c][-1].t_lidar >= fr.t - 1e-3 for c in cams)
+            ready = all(self._passed(c, fr.t) for c in cams)
             if not ready and now - t_recv < self.wait_s:
                 return
             self.pending.popleft()
             self._fuse(fr, t_recv)
 
+    def _passed(self, cam: str, t: float) -> bool:
+        """Has camera ``cam`` a usable view (estimate + its keypoint frame) at or after LiDAR time ``t``?"""
+        kp = self.kp.get(cam, {})
+        return any(e.t_lidar >= t - 1e-3 and e.seq in kp for e in reversed(self.est[cam]))
+
     def views_for(self, fr: LidarPersons) -> list:
         """Per live camera, the views bracketing LiDAR time ``t``: the last estimate at or before ``t`` and
         the first after it (as the offline pipeline, ``freecap_core.pipeline``), each within ``max_dt_s``."""
         views = []
+        alive = self.alive_cameras()
         for cam, buf in self.est.items():
-            if not self.alive.get(cam) or not buf:
+            if cam not in alive or not buf:
                 continue
             before = [e for e in buf if e.t_lidar <= fr.t]
             after = [e for e in buf if e.t_lidar > fr.t]
@@ -157,7 +173,7 @@ class FuserService(Service):
         self.last_views = {"t": fr.t, "cameras": len(views)}
 
     def status_extra(self) -> dict:
-        return {"pending": len(self.pending), "fused": self.fused, "cameras": sorted(c for c, i in self.alive.items() if i),
+        return {"pending": len(self.pending), "fused": self.fused, "cameras": sorted(self.alive_cameras()),
                 "last": self.last_views}
 
 

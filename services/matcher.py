@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import threading
 import time
 import zlib
 from collections.abc import Callable
@@ -64,6 +65,7 @@ class MatcherService(Service):
         self.history: collections.deque = collections.deque()
         self.last_estimate: dict[str, dict] = {}
         self._gone: collections.deque = collections.deque()  # cameras to drop (filled by liveliness callbacks)
+        self._alive_lock = threading.Lock()
 
     def mine(self, camera_id: str) -> bool:
         return shard_of(camera_id, self.shard[1]) == self.shard[0]
@@ -80,12 +82,13 @@ class MatcherService(Service):
         if p is None:
             return
         _, cam, inst = p
-        if alive:
-            self.alive[cam].add(inst)
-        else:
-            self.alive[cam].discard(inst)
-            if not self.alive[cam]:
-                self._gone.append(cam)
+        with self._alive_lock:
+            if alive:
+                self.alive[cam].add(inst)
+            else:
+                self.alive[cam].discard(inst)
+                if not self.alive[cam]:
+                    self._gone.append(cam)
 
     def _matcher(self, cam: str):
         m = self.matchers.get(cam)
@@ -97,14 +100,16 @@ class MatcherService(Service):
         return m
 
     def tick(self) -> None:
-        while self._gone:
-            cam = self._gone.popleft()
-            if not self.alive.get(cam) and cam in self.matchers:
+        with self._alive_lock:
+            gone, self._gone = list(self._gone), collections.deque()
+            live = [c for c, insts in self.alive.items() if insts]
+        for cam in gone:
+            if cam not in live and cam in self.matchers:
                 del self.matchers[cam]
                 self.last_estimate.pop(cam, None)
                 self.log.info("camera %s left: matcher dropped", cam)
-        for cam, insts in list(self.alive.items()):  # a token seen before any frame: create eagerly
-            if insts and cam not in self.matchers and self.mine(cam):
+        for cam in live:  # a token seen before any frame: create eagerly
+            if cam not in self.matchers and self.mine(cam):
                 self._matcher(cam)
 
     def handle(self, item: Item) -> None:
