@@ -55,7 +55,7 @@ def _novel_view(cfg):
         CameraSpec("nv3", make_intrinsics(1920, 1080, 1.0), fps=24.0, azimuth_deg=-20.0, distance_m=12.0,
                    height_m=3.5, clock_offset_s=0.12),
     ]
-    return replace(cfg, cameras=cams, name=cfg.name + "_nv")
+    return replace(cfg, cameras=cams)  # same name: same people and LiDAR noise, only the cameras differ
 
 
 def _bad_cam(cfg):
@@ -63,7 +63,7 @@ def _bad_cam(cfg):
 
     bad = CameraSpec("badcam", make_intrinsics(1280, 720, 0.7), fps=30.0, azimuth_deg=-20.0, distance_m=8.0,
                      kp_noise_frac=0.25, fp_rate=0.5)
-    return replace(cfg, cameras=tuple(cfg.cameras) + (bad,), name=cfg.name + "_badcam")
+    return replace(cfg, cameras=tuple(cfg.cameras) + (bad,))  # same name: same people and noise
 
 
 def _score(method, scene_name, n_cams, gt, res, frames_lidar=None):
@@ -144,7 +144,7 @@ def run(args) -> int:
         if isinstance(cams, int):
             cams = tuple(ids[:cams])
         n_cams = len(ids) if cams is None else len(cams)
-        label = f"[{i + 1}/{len(plan)}] {method:<20s} {scene.config.name:<22s}"
+        label = f"[{i + 1}/{len(plan)}] {method:<20s} {sname:<22s}"
         print(f"{label} ...", file=sys.stderr, flush=True)
         t0 = time.time()
         if variant == "raw":
@@ -161,7 +161,7 @@ def run(args) -> int:
 
             res = run_offline(frames, config=PipelineConfig(cameras=cams),
                               matcher_factory=oracle_factory(gt) if oracle else None, progress=progress)
-            row = _score(method, scene.config.name if variant == "nv" else sname, n_cams, gt, res)
+            row = _score(method, sname + {"nv": "+novel_view", "bad": "+bad_cam"}.get(variant, ""), n_cams, gt, res)
             print("", file=sys.stderr)
         row["seconds"] = seconds
         rows.append(row)
