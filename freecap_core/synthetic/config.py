@@ -52,8 +52,12 @@ class PersonSpec:
     start_xy_m: tuple[float, float] | None = None
     speed_mps: float | None = None
     phase: float | None = None
+    enter_s: float | None = None
+    leave_s: float | None = None
 
     def __post_init__(self):
+        if self.enter_s is not None and self.leave_s is not None and self.leave_s <= self.enter_s:
+            raise ShapeError(f"PersonSpec: leave_s {self.leave_s} must be after enter_s {self.enter_s}")
         if self.motion not in MOTIONS:
             raise ShapeError(f"PersonSpec.motion: {self.motion!r} is not one of {MOTIONS}")
         if self.height_m is not None and not 1.2 <= self.height_m <= 2.2:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..skeleton import NUM_COCO, NUM_JOINTS, SMPL_JOINT_INDEX, smpl_to_coco
+from ..skeleton import NUM_COCO, NUM_JOINTS, SMPL_JOINT_INDEX, smpl_to_coco, template_joints
 from .config import CameraSpec, SceneConfig
 from .people import Crowd, PoseBatch, capsule_endpoints
 
@@ -171,9 +171,13 @@ def camera_frame_times(spec: CameraSpec, seconds: float, rng: np.random.Generato
 def _canonical_coco(crowd: Crowd) -> np.ndarray:
     """A plausible upright COCO-17 skeleton in image units (17, 2): x right, y down, height 1."""
     pb = crowd.evaluate(np.array([0.0]))
-    P = crowd.num_people
-    i = int(np.argmin([m in ("walk", "idle", "wave") for m in crowd.motions]) if P else 0)
-    coco = smpl_to_coco(pb.joints[0, i], pb.head_rot[0, i], crowd.heights_m[i])
+    ok = np.isfinite(pb.joints[0]).all(axis=(1, 2))
+    if ok.any():
+        i = int(np.flatnonzero(ok)[0])
+        coco = smpl_to_coco(pb.joints[0, i], pb.head_rot[0, i], crowd.heights_m[i])
+    else:  # nobody in the scene at t = 0: the upright template (y up -> z up)
+        tj = template_joints(1.7)
+        coco = smpl_to_coco(np.stack([tj[:, 0], tj[:, 2], tj[:, 1]], -1))
     c = coco - coco.mean(axis=0)
     xy = np.stack([c[:, 0] + c[:, 1], -c[:, 2]], axis=-1)  # rough frontal view
     h = xy[:, 1].max() - xy[:, 1].min()
@@ -231,7 +235,7 @@ def camera_detections(spec: CameraSpec, config: SceneConfig, crowd: Crowd, secon
         top = pb.joints[:, :, J["head"]] + np.array([0, 0, 0.1]) * crowd.heights_m[None, :, None]
         uvt, zt = proj(top[:, :, None, :])
         with np.errstate(invalid="ignore"):
-            h_px = np.abs(np.nanmax(uv[..., 1], axis=-1) - uvt[..., 0, 1])
+            h_px = np.abs(np.where(np.isnan(uv[..., 1]), -np.inf, uv[..., 1]).max(axis=-1) - uvt[..., 0, 1])
         h_px = np.where(np.isfinite(h_px) & (zt[..., 0] > 0.2), h_px, 0.0)  # (n, P)
         ok = inview & ~occ
         good = ok.sum(axis=-1)
@@ -323,9 +327,11 @@ def lidar_person_estimates(config: SceneConfig, crowd: Crowd, pb: PoseBatch, rng
     elev = np.arctan2(joints[..., 2], np.linalg.norm(joints[..., :2], axis=-1))
     in_fov = (elev >= lo - 0.01) & (elev <= hi + 0.01)
     rng_m = np.linalg.norm(pb.trans, axis=-1)
-    observed = ~occ & in_fov & (rng_m[..., None] <= config.lidar_max_range_m)
+    with np.errstate(invalid="ignore"):  # absent people have NaN joints: never observed, never emitted
+        observed = ~occ & in_fov & (rng_m[..., None] <= config.lidar_max_range_m)
     vis = observed.mean(axis=-1)
-    emitted = (rng_m <= config.persons_max_range_m) & (vis >= 0.25)
+    with np.errstate(invalid="ignore"):
+        emitted = (rng_m <= config.persons_max_range_m) & (vis >= 0.25) & np.isfinite(rng_m)
     # temporally correlated noise: AR(1) along sweeps, correlation 0.6 per 0.1 s
     rho = 0.6 ** (10.0 / config.lidar_hz)
     w = rng.normal(0.0, 1.0, (F, P, NUM_JOINTS + 1, 3))
@@ -351,5 +357,6 @@ def lidar_person_estimates(config: SceneConfig, crowd: Crowd, pb: PoseBatch, rng
     nsd = np.full(NUM_JOINTS, np.deg2rad(7.0))
     nsd[0] = np.deg2rad(4.0)
     rv = rng.normal(0.0, 1.0, (F, P, NUM_JOINTS, 3)) * nsd[None, None, :, None]
-    bp = (Rotation.from_rotvec(rv.reshape(-1, 3)) * Rotation.from_rotvec(pb.theta.reshape(-1, 3))).as_rotvec()
+    th = np.nan_to_num(pb.theta)  # absent people (NaN) are never emitted
+    bp = (Rotation.from_rotvec(rv.reshape(-1, 3)) * Rotation.from_rotvec(th.reshape(-1, 3))).as_rotvec()
     return LidarEstimates(est, conf, cen, bp.reshape(F, P, NUM_JOINTS, 3), observed, emitted, rng_m)

@@ -97,7 +97,8 @@ class Crowd:
             specs.append(PersonSpec(motion=str(rng.choice(mix_m, p=mix_w / mix_w.sum()))))
         if config.synchronised:
             m0 = specs[0].motion
-            specs = [PersonSpec(m0, s.height_m, s.start_xy_m, specs[0].speed_mps, specs[0].phase) for s in specs]
+            specs = [PersonSpec(m0, s.height_m, s.start_xy_m, specs[0].speed_mps, specs[0].phase, s.enter_s, s.leave_s)
+                     for s in specs]
         self.specs = tuple(specs)
         P = len(specs)
         self.num_people = P
@@ -252,6 +253,13 @@ class Crowd:
         w = w.reshape((-1,) + (1,) * (arr.ndim - 1))
         return arr[idx] * (1 - w) + arr[idx + 1] * w
 
+    def present(self, t) -> np.ndarray:
+        """(T, P) bool: who is in the scene at LiDAR-clock times t (PersonSpec.enter_s / leave_s)."""
+        t = np.atleast_1d(np.asarray(t, float))[:, None]
+        enter = np.array([-np.inf if s.enter_s is None else s.enter_s for s in self.specs])
+        leave = np.array([np.inf if s.leave_s is None else s.leave_s for s in self.specs])
+        return (t >= enter[None]) & (t < leave[None])
+
     def ground_xy(self, t) -> np.ndarray:
         """Pelvis ground position (T, P, 2) world metres at LiDAR-clock times t (T,)."""
         return self._interp(np.atleast_1d(np.asarray(t, float)), self.grid_xy)
@@ -260,6 +268,7 @@ class Crowd:
         """Everyone's exact pose at LiDAR-clock times ``t`` (T,) seconds -> :class:`PoseBatch`.
 
         With ``need_theta=False`` the axis-angle pose is skipped (``theta`` is None): faster.
+        People absent at a time (:meth:`present`) get NaN joints, theta, trans and head rotation.
         """
         t = np.atleast_1d(np.asarray(t, dtype=float))
         T, P = len(t), self.num_people
@@ -290,4 +299,12 @@ class Crowd:
         dz = self.config.ground_z_m - sole + lift
         joints[..., 2] += dz[..., None]
         root[..., 2] = dz
-        return PoseBatch(t, theta, root, joints, glob[:, :, J["head"]])
+        head = glob[:, :, J["head"]]
+        absent = ~self.present(t)
+        if absent.any():
+            joints[absent] = np.nan
+            root[absent] = np.nan
+            head[absent] = np.nan
+            if theta is not None:
+                theta[absent] = np.nan
+        return PoseBatch(t, theta, root, joints, head)

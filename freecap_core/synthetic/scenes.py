@@ -96,6 +96,19 @@ def _far_walkers(seconds):
         cameras=[_cam("cam0", 1920, 1080, 1.1, fps=30.0, azimuth_deg=10.0, distance_m=10.0, height_m=2.0)])
 
 
+def _come_and_go(seconds):
+    s = float(seconds)
+    return SceneConfig(
+        name="come_and_go",
+        people=[PersonSpec("walk"), PersonSpec("walk", enter_s=0.25 * s), PersonSpec("idle", leave_s=0.6 * s),
+                PersonSpec("wave", enter_s=0.4 * s, leave_s=0.9 * s), PersonSpec("run", enter_s=0.5 * s),
+                PersonSpec("dance")],
+        area_center_m=(9.0, 0.0), area_size_m=(8.0, 8.0),
+        cameras=[_cam("cam0", 1920, 1080, 0.8, fps=30.0, azimuth_deg=20.0, distance_m=8.0),
+                 _cam("phone0", 1080, 1920, 0.75, fps=30.0, trajectory="handheld", azimuth_deg=-60.0,
+                      distance_m=7.0, clock_offset_s=0.05)])
+
+
 _PRESETS = {
     "single_walker": ("one person walking curved paths at 5-11 m, one static 1080p camera", _single_walker),
     "mixed5": ("5 people (walk, wave, run, dance, squat), a static and an orbiting camera", _mixed5),
@@ -104,6 +117,8 @@ _PRESETS = {
     "crowd20": ("20 people with mixed motions at 5-17 m, 3 cameras (static, orbit, handheld phone)", _crowd20),
     "sync_crowd": ("12 people dancing in sync (same motion, same phase), 2 cameras", _sync_crowd),
     "camera_joins": ("4 people, a static camera plus a handheld one that joins halfway through", _camera_joins),
+    "come_and_go": ("6 people, 4 of whom enter or leave during the capture (absent = NaN truth), 2 cameras",
+                    _come_and_go),
     "far_walkers": ("6 walkers at 8-20 m from the LiDAR (range and sparsity), one long-lens camera", _far_walkers),
 }
 
@@ -177,7 +192,7 @@ class Scene:
             lidar_sensor_id=LIDAR_ID, lidar_hz=self.lidar_hz, person_ids=cr.person_ids.copy(),
             heights_m=cr.heights_m.copy(), bone_scale=cr.bone_scale.copy(), offsets=cr.offsets.copy(),
             lidar_t=self.lidar_t.copy(), joints=pb.joints, theta=pb.theta, trans=pb.trans,
-            present=np.ones(pb.joints.shape[:2], bool), cameras=cams, motions=cr.motions,
+            present=cr.present(self.lidar_t), cameras=cams, motions=cr.motions,
             metadata={"scene": name, "seed": self.seed, "seconds": self.seconds},
         )
 
@@ -193,7 +208,9 @@ class Scene:
         if not 0 <= seq < len(self.lidar_t):
             raise IndexError(f"sweep {seq} outside 0..{len(self.lidar_t) - 1}")
         rng = _rng(self.seed, self.config.name, "points", seq)
-        sweep, labels = self.lidar.cast(self._lidar_joints[seq], self.crowd.capsule_radii, self.crowd.person_ids,
+        j = self._lidar_joints[seq]
+        here = np.isfinite(j).all(axis=(1, 2))  # absent people are not in the sweep
+        sweep, labels = self.lidar.cast(j[here], self.crowd.capsule_radii[here], self.crowd.person_ids[here],
                                         rng, t=float(self.lidar_t[seq]), seq=seq)
         return sweep, labels
 

@@ -95,8 +95,34 @@ def test_frames_merge_in_lidar_clock_order_and_hold_no_leaks():
             assert np.isfinite(f.joints).all() and np.isfinite(f.centroids).all() and np.isfinite(f.body_pose).all()
     assert kinds == {"LidarPersons", "CameraKeypoints"}
     g = sc.ground_truth
-    for k in ("joints", "theta", "trans", "offsets", "bone_scale", "heights_m"):
+    for k in ("offsets", "bone_scale", "heights_m"):
         assert np.isfinite(getattr(g, k)).all()
+    for k in ("joints", "theta", "trans"):
+        assert np.isfinite(getattr(g, k)[g.present]).all()
+
+
+def test_people_who_come_and_go_are_absent_everywhere_outside_their_window():
+    sc = build_scene("come_and_go", seed=1, seconds=4.0)
+    g = sc.ground_truth
+    pres = g.present
+    # person 2 enters at 1 s, person 3 leaves at 2.4 s, person 4 is there 1.6-3.6 s (presets scale with seconds)
+    assert not pres[g.lidar_t < 1.0, 1].any() and pres[g.lidar_t >= 1.0, 1].all()
+    assert pres[g.lidar_t < 2.4, 2].all() and not pres[g.lidar_t >= 2.4, 2].any()
+    # truth is NaN exactly where absent
+    assert np.array_equal(np.isnan(g.joints).any(axis=(2, 3)), ~pres)
+    assert np.isnan(g.joints_at(0.5)[1]).all() and np.isfinite(g.joints_at(0.5)[0]).all()
+    for f in sc.iter_frames(points=True):
+        if isinstance(f, LidarPersons):
+            here = set(g.person_ids[pres[f.seq]].tolist())
+            assert set(f.track_ids.tolist()) <= here
+        elif isinstance(f, LidarSweep):
+            labels = set(np.unique(g.point_labels(f.seq)).tolist()) - {-1}
+            assert labels <= set(g.person_ids[pres[f.seq]].tolist())
+        else:
+            cam = g.cameras[f.camera_id]
+            here = sc.crowd.present(np.array([cam.t_lidar[f.seq]]))[0]
+            for pid in cam.detection_persons(f.seq):
+                assert pid < 0 or here[pid - 1]
 
 
 def test_gt_projects_onto_the_emitted_keypoints_and_association_is_true():
