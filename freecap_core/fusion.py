@@ -101,10 +101,10 @@ class FusionConfig:
     """
 
     lidar_sigma_m: float = 0.036
-    camera_sigma_m: float = 0.035
+    camera_sigma_m: float = 0.02
     extremity_factor: float = 1.6
     camera_floor_px: float = 1.0
-    reproj_ref_px: float = 12.0
+    reproj_ref_px: float = 30.0
     cauchy_k: float = 3.0
     gate: float = 4.0
     bone_sigma_m: float = 0.01
