@@ -24,7 +24,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import livekit as lk  # noqa: E402
 
 from services import keys  # noqa: E402
-from services.bus import free_port  # noqa: E402
+from services.bus import BusConfig, free_port  # noqa: E402
+from services.commands.record import Recorder  # noqa: E402
+from services.recording import Recording  # noqa: E402
 
 SECONDS = 18.0
 CAM1_JOINS_T = 5.0  # LiDAR time of cam1's first frame
@@ -63,6 +65,9 @@ def scenario(tmp_path_factory):
         procs["cams"] = lk.Proc(["camera-ingest", *b, *src, "--only", "cam0,cam1"], name="cams", logdir=d)
         procs["cam2"] = lk.Proc(["camera-ingest", *b, *src, "--only", "cam2"], name="cam2", logdir=d)
         obs = {"truth": truth, "results": results, "port": port, "epoch": epoch, "procs": procs, "session": s}
+        recorder = Recorder(BusConfig(hub=hub), d / "live", session=s)  # what `freecap record` runs
+        recorder.start()
+        obs["live_dir"] = d / "live"
         _wait_until(epoch + 3.0)
         ws_msgs: list = []
 
@@ -100,11 +105,16 @@ def scenario(tmp_path_factory):
         obs["pose1"] = httpx.get(url + "/persons/1/pose", timeout=5).json()
         obs["latest"] = httpx.get(url + "/poses/latest", timeout=5).json()
         obs["solver2_log"] = procs["solver"].output()
+        recorder.close()
         yield obs
     finally:
         for p in procs.values():
             p.stop()
         s.close()
+
+
+def _counters(scenario):
+    return {s["name"]: (s["counters"].get("dropped"), s["counters"].get("bad")) for s in scenario["status"]["services"]}
 
 
 def _truth_at(truth, t):
@@ -142,9 +152,13 @@ def test_killed_camera_is_dropped_within_2s(scenario):
 def test_solver_restart_loses_only_frames_in_flight(scenario):
     got = {round(fr.t, 3) for fr in scenario["results"].frames()}
     t_all = scenario["truth"]["t"]
-    # every LiDAR frame from 2 s after the start until just before the kill reached the collector ...
-    before = [t for t in t_all if 2.0 <= t < scenario["solver_killed_t"] - 0.3]
-    assert all(round(t, 3) in got for t in before)
+    # every LiDAR frame published (the ingestor may join a little late on loaded cores and skip the first
+    # ones: see the recording) until just before the kill reached the collector ...
+    first_t = next(Recording(scenario["live_dir"]).iter_frames("lidar.lidar0.persons")).t
+    assert first_t < 2.0
+    before = [t for t in t_all if first_t + 0.3 <= t < scenario["solver_killed_t"] - 0.3]
+    missing = [t for t in before if round(t, 3) not in got]
+    assert missing == [], _counters(scenario)
     # ... and once the restarted solver subscribed, all of them again (0.3 s: frames in flight)
     assert scenario["solver_up_t"] < SECONDS - 3.0, "the restarted solver came up too late to check"
     missing_after = [t for t in t_all if scenario["solver_up_t"] + 0.3 <= t < SECONDS - 1.0 and round(t, 3) not in got]
@@ -174,3 +188,22 @@ def test_websocket_pushes_successive_results(scenario):
     assert seqs == sorted(seqs) and len(set(seqs)) == 5
     for m in msgs:
         np.testing.assert_allclose(m["persons"][0]["joints"], _truth_at(scenario["truth"], m["t"])[0], atol=1e-5)
+
+
+def test_recorder_captured_the_bus(scenario):
+    rec = Recording(scenario["live_dir"])
+    assert {"lidar.lidar0.persons", "camera.cam0.keypoints", "camera.cam1.estimate", "fused.joints",
+            "results.smpl"} <= set(rec.streams)
+    lidar = list(rec.iter_frames("lidar.lidar0.persons"))
+    # the recorder started with the sources: every LiDAR frame published (from the first, which may be a few
+    # frames in when the ingestor came up late on loaded cores) to the end of the run is in it, in order
+    assert lidar[0].seq < 20 and [f.seq for f in lidar] == list(range(lidar[0].seq, lidar[0].seq + len(lidar)))
+    assert lidar[-1].seq >= len(scenario["truth"]["t"]) - 6
+    for f in lidar[::10]:
+        np.testing.assert_allclose(f.joints, _truth_at(scenario["truth"], f.t), atol=2e-5)
+    n_res = sum(1 for _ in rec.iter_bytes("results.smpl"))
+    assert abs(n_res - len(scenario["results"])) <= 3  # both saw the same stream; the ends differ by in-flight frames
+    md = rec.metadata
+    assert md["time_base"]["epoch_wall"] == pytest.approx(scenario["epoch"])
+    ev = {(e["id"], e["alive"]) for e in md["liveliness_events"] if e["kind"] == "camera"}
+    assert {("cam1", True), ("cam2", True), ("cam2", False)} <= ev
