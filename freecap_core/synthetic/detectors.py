@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..camera import distort_normalized
 from ..skeleton import NUM_COCO, NUM_JOINTS, SMPL_JOINT_INDEX, smpl_to_coco, template_joints
 from .config import CameraSpec, SceneConfig
 from .people import Crowd, PoseBatch, capsule_endpoints
@@ -196,6 +197,7 @@ def camera_detections(spec: CameraSpec, config: SceneConfig, crowd: Crowd, secon
     R, tv = poses_fn(t_lidar)
     Fc, P = len(t_lidar), crowd.num_people
     K = spec.intrinsics.K
+    dist = spec.intrinsics.dist_array if spec.intrinsics.dist is not None else None
     W, H = spec.intrinsics.width, spec.intrinsics.height
     canon = _canonical_coco(crowd)
     kps, scs, bxs, pers = [], [], [], []
@@ -212,8 +214,11 @@ def camera_detections(spec: CameraSpec, config: SceneConfig, crowd: Crowd, secon
             pc = (X.reshape(len(Rs), -1, 3) @ Rs.transpose(0, 2, 1) + ts[:, None, :]).reshape(sh)
             z = pc[..., 2]
             with np.errstate(divide="ignore", invalid="ignore"):
-                u = K[0, 0] * pc[..., 0] / z + K[0, 2]
-                v = K[1, 1] * pc[..., 1] / z + K[1, 2]
+                xy = pc[..., :2] / np.where(z > 1e-3, z, np.nan)[..., None]
+                if dist is not None:  # OpenCV (k1, k2, p1, p2, k3) lens distortion
+                    xy = distort_normalized(xy, dist)
+                u = K[0, 0] * xy[..., 0] + K[0, 2]
+                v = K[1, 1] * xy[..., 1] + K[1, 2]
             return np.stack([u, v], -1), z
 
         uv, z = proj(coco)

@@ -186,7 +186,8 @@ class Scene:
             det_person = np.concatenate(list(tr.persons) + [np.zeros(0, np.int64)])
             cams[cid] = CameraTruth(cid, float(s.fps), float(s.clock_offset_s), bool(s.reports_K),
                                     int(s.intrinsics.width), int(s.intrinsics.height), s.trajectory,
-                                    s.intrinsics.K, tr.t_cam, tr.t_lidar, tr.R, tr.t, det_frame, det_person)
+                                    s.intrinsics.K, tr.t_cam, tr.t_lidar, tr.R, tr.t, det_frame, det_person,
+                                    None if s.intrinsics.dist is None else s.intrinsics.dist_array)
         cr = self.crowd
         self.ground_truth = GroundTruth(
             lidar_sensor_id=LIDAR_ID, lidar_hz=self.lidar_hz, person_ids=cr.person_ids.copy(),

@@ -25,7 +25,7 @@ class CameraTruth:
     K (3, 3) true intrinsics px; t_cam (Fc,) camera clock s; t_lidar (Fc,) LiDAR clock s;
     R_cam_from_world (Fc, 3, 3); t_cam_from_world (Fc, 3) metres; det_frame / det_person
     (Dtot,) int64 flat: frame index and true person id (-1 = false positive) of every emitted
-    detection, in emission order.
+    detection, in emission order. dist: (5,) OpenCV distortion of the true lens, None = pinhole.
     """
 
     camera_id: str
@@ -42,6 +42,7 @@ class CameraTruth:
     t_cam_from_world: np.ndarray
     det_frame: np.ndarray
     det_person: np.ndarray
+    dist: np.ndarray | None = None
     _starts: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
@@ -139,6 +140,8 @@ class GroundTruth:
                                     "width": c.width, "height": c.height, "trajectory": c.trajectory}
             for k in _CAM_ARRAYS:
                 arrays[f"cam::{cid}::{k}"] = np.asarray(getattr(c, k))
+            if c.dist is not None:
+                arrays[f"cam::{cid}::dist"] = np.asarray(c.dist, float)
         if self.point_labels_by_seq:
             seqs = np.array(sorted(self.point_labels_by_seq), np.int64)
             arrays["points::seq"] = seqs
@@ -162,7 +165,9 @@ class GroundTruth:
             kw = {k: z[k] for k in _SCENE_ARRAYS}
             cams = {}
             for cid, m in meta["cameras"].items():
-                cams[cid] = CameraTruth(camera_id=cid, **m, **{k: z[f"cam::{cid}::{k}"] for k in _CAM_ARRAYS})
+                dist = z[f"cam::{cid}::dist"] if f"cam::{cid}::dist" in z.files else None
+                cams[cid] = CameraTruth(camera_id=cid, **m, **{k: z[f"cam::{cid}::{k}"] for k in _CAM_ARRAYS},
+                                        dist=dist)
             labels = {}
             if "points::seq" in z.files:
                 starts = np.concatenate([[0], np.cumsum(z["points::num_labelled"])])

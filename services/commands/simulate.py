@@ -20,8 +20,8 @@ def _run(args) -> int:
     except FreeCapError as exc:
         print(f"freecap simulate: {exc}", file=sys.stderr)
         return 2
-    print(f"simulated {st.seconds:g} s in {st.wall_s:.2f} s ({st.speed:.1f} x real time; "
-          f"CPU {st.cpu_s:.2f} s = {st.seconds / max(st.cpu_s, 1e-9):.1f} x real time on one core)", file=sys.stderr)
+    print(f"simulated {st.seconds:g} s in {st.wall_s:.2f} s ({st.speed:.1f} x real time)", file=sys.stderr)
+    print(f"CPU time {st.cpu_s:.2f} s ({st.seconds / max(st.cpu_s, 1e-9):.1f} x real time on one core)", file=sys.stderr)
     if args.json:
         print(json.dumps({"rows": [{"scene": args.scene, "seed": args.seed, "seconds": st.seconds,
                                     "wall_s": round(st.wall_s, 3), "speed_x": round(st.speed, 2),

@@ -237,3 +237,28 @@ def test_variants_via_replace():
     assert sc.lidar_hz == 20.0 and len(sc.ground_truth.lidar_t) == 10
     with pytest.raises(ShapeError):
         replace(cfg, lidar_beams=40)
+
+
+def test_lens_distortion_matches_opencv(tmp_path):
+    import cv2
+
+    from freecap_core.camera import Intrinsics
+
+    base = make_intrinsics(1280, 720, 0.7)
+    intr = Intrinsics(base.fx, base.fy, base.cx, base.cy, 1280, 720, dist=(-0.12, 0.03, 0.001, -0.0005, 0.0))
+    cam = CameraSpec("wide", intr, azimuth_deg=10.0, distance_m=6.0, miss_rate=0.0, fp_rate=0.0, kp_noise_frac=0.0)
+    cfg = SceneConfig(people=[PersonSpec("idle", 1.75, (8.0, 0.5))], cameras=[cam], area_center_m=(8.0, 0.0))
+    sc = build_scene(cfg, seed=0, seconds=0.5)
+    ct = sc.ground_truth.cameras["wide"]
+    k = 2
+    f = sc.camera_frame("wide", k)
+    pb = sc.crowd.evaluate(np.array([ct.t_lidar[k]]))
+    coco = smpl_to_coco(pb.joints[0, 0], pb.head_rot[0, 0], sc.crowd.heights_m[0])
+    rvec = cv2.Rodrigues(ct.R_cam_from_world[k])[0]
+    uv, _ = cv2.projectPoints(coco, rvec, ct.t_cam_from_world[k], ct.K, np.asarray(ct.dist))
+    ok = f.scores[0] > 0
+    # zero keypoint noise: only the per-detection shift (also scaled by the noise, so 0) remains;
+    # the stand-in's distortion agrees with OpenCV to float round-off
+    np.testing.assert_allclose(f.keypoints[0][ok], uv[:, 0][ok], atol=1e-6)
+    sc.ground_truth.save(tmp_path / "gt.npz")
+    np.testing.assert_array_equal(GroundTruth.load(tmp_path / "gt.npz").cameras["wide"].dist, ct.dist)
