@@ -357,6 +357,8 @@ class CameraMatcher:
         self._acquisitions = 0
         self._last_t: float | None = None
         self._calib_iters = 10
+        self._prev_matched = 0
+        self._coarse_refit_at = 40
 
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
@@ -773,6 +775,7 @@ class CameraMatcher:
         self._filter.reset()
         self._tracked_frames = 0
         self._next_calib = 10
+        self._coarse_refit_at = 40
         res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True)
         if res is None:
             self._filter.reset()
@@ -805,19 +808,29 @@ class CameraMatcher:
         the pose filter -> (rows, cols, costs, pose, median err px, inliers) or None when nothing fits."""
         cfg = self.config
         new = pose
-        # pass 1 with the loose gate corrects the prediction (a hand-held camera shakes), pass 2 gates tightly
-        for g in ((max(gate, cfg.search_gate), gate) if cfg.two_pass else (gate,)):
-            rows, cols, costs, dist = self._assign_tracked(X3, w3, rec, K, new, g, lids)
-            if len(rows) == 0:
-                return None
-            m = (w3[rows] > 0) & (rec.w2[cols] > 0) & (dist < (cfg.inlier_frac if g == gate else 2 * cfg.inlier_frac))
-            if m.sum() < MIN_POINTS:
-                return None
-            X = np.ascontiguousarray(X3[rows][m])
-            x = np.ascontiguousarray(rec.x2[cols][m])
-            new = refine_lm(X, x, K, *new, iterations=6)
-            if new is None:
-                return None
+        rows, cols, costs, dist = self._assign_tracked(X3, w3, rec, K, new, gate, lids)
+        if cfg.two_pass and (len(rows) < self._prev_matched or len(rows) == 0):
+            # fewer people fit than in the last frame: the prediction may be off (a hand-held camera
+            # shakes). Assign with the loose gate, correct the pose, then assign tightly again.
+            r1, c1, _, d1 = self._assign_tracked(X3, w3, rec, K, new, max(gate, cfg.search_gate), lids)
+            m1 = (w3[r1] > 0) & (rec.w2[c1] > 0) & (d1 < 2 * cfg.inlier_frac)
+            if m1.sum() >= MIN_POINTS:
+                corr = refine_lm(np.ascontiguousarray(X3[r1][m1]), np.ascontiguousarray(rec.x2[c1][m1]), K, *new,
+                                 iterations=3)
+                if corr is not None:
+                    new = corr
+                    rows, cols, costs, dist = self._assign_tracked(X3, w3, rec, K, new, gate, lids)
+        self._prev_matched = len(rows)
+        if len(rows) == 0:
+            return None
+        m = (w3[rows] > 0) & (rec.w2[cols] > 0) & (dist < cfg.inlier_frac)
+        if m.sum() < MIN_POINTS:
+            return None
+        X = np.ascontiguousarray(X3[rows][m])
+        x = np.ascontiguousarray(rec.x2[cols][m])
+        new = refine_lm(X, x, K, *new, iterations=4)
+        if new is None:
+            return None
         e = np.linalg.norm(_project(X, *new, K) - x, axis=-1)
         sz = np.broadcast_to(rec.size[cols][:, None], m.shape)[m]
         inl = e / sz < cfg.inlier_frac
@@ -891,7 +904,9 @@ class CameraMatcher:
         if self._tracked_frames >= self._next_calib:
             # early refits while the window fills (offset / focal from few frames are rough), then rarely
             self._next_calib = self._tracked_frames * 2 if self._tracked_frames < 240 else self._tracked_frames + 900
-            if self._calibrate(frame, K, coarse=False):
+            # the first refit after a second of tracking searches the whole offset range again: at
+            # acquisition only a few frames were there, and gait is periodic (a step ~0.5 s)
+            if self._calibrate(frame, K, coarse=self._tracked_frames == self._coarse_refit_at):
                 K = self._K_for(frame)
                 lids, X3, w3 = self._lidar_at(frame.t)
                 res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True) or res
@@ -933,6 +948,9 @@ class CameraMatcher:
         """Pooled re-projection objective over records: per-record pose by LM, mean of squared errors (px^2)."""
         K = Kc.copy()
         K[0, 0] = K[1, 1] = f
+        span = self._lidar.t_range
+        if span is None or recs[0].t + offset < span[0] - 0.02 or recs[-1].t + offset > span[1] + 0.2:
+            return float("inf")  # the LiDAR history does not cover this offset: no evidence either way
         tot, n = 0.0, 0
         for r in recs:
             ids, J, C = self._lidar.at(r.t + offset)
@@ -980,8 +998,14 @@ class CameraMatcher:
         off = self._offset
         f0 = float(math.hypot(*frame.image_size))
         def brent(fun, lo, hi, xatol):
-            r = minimize_scalar(fun, bounds=(lo, hi), method="bounded", options={"xatol": xatol})
-            return (float(r.x), float(r.fun)) if np.isfinite(r.fun) else (None, float("inf"))
+            big = 1e12  # Brent needs finite values: an uncovered offset is just very bad
+
+            def fin(v):
+                c = fun(v)
+                return c if np.isfinite(c) else big
+
+            r = minimize_scalar(fin, bounds=(lo, hi), method="bounded", options={"xatol": xatol})
+            return (float(r.x), float(r.fun)) if r.fun < big else (None, float("inf"))
 
         for it in range(2 if coarse else 1):
             if est_f:

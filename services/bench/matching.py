@@ -8,8 +8,10 @@ and scores every camera frame after a 1 s warm-up against the scene's ground tru
   bracketing sweeps (a detection left unmatched counts as a miss);
 - ``false_matches`` (%): wrong matches / all matches emitted (a match to a false-positive
   detection or to the wrong track);
-- ``fps``: camera frames processed per second of ``process()`` time on one core, frames after
-  the warm-up (steady state for the full method; includes its periodic clock/focal refits);
+- ``fps``: camera frames processed per second of ``process()`` CPU time (``time.process_time``,
+  OpenCV limited to one thread: one core; CPU time rather than wall time so that other load on a
+  shared machine does not count), frames after the warm-up (steady state for the full method,
+  including its periodic clock/focal refits);
 - ``rot_err_deg`` / ``center_err_cm``: medians over frames with a pose; ``center_err_static_cm`` and
   ``center_err_moving_cm`` split by camera trajectory; ``focal_err_pct``: |f - f_true| / f_true
   at the end, for cameras that report no K; ``offset_err_ms``: |offset - true| at the end, max over
@@ -111,9 +113,9 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         blank = blackout is not None and blackout[0] <= t_l < blackout[1]
         if blank:
             f = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, np.zeros((0, 17, 2)), np.zeros((0, 17)), K=f.K)
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         est = matchers[cid].process(f)
-        dt = time.perf_counter() - t0
+        dt = time.process_time() - t0
         if t_l < ct.t_lidar[0] + WARMUP_S:
             continue
         proc_t += dt
@@ -187,18 +189,18 @@ def timing_sweep(counts, *, seconds: float, seed: int = 0) -> list[dict]:
                 m.add_lidar(f)
             elif isinstance(f, CameraKeypoints):
                 n_search = m.state.searches
-                t0 = time.perf_counter()
+                t0 = time.process_time()
                 est = m.process(f)
-                dt = time.perf_counter() - t0
+                dt = time.process_time() - t0
                 if f.t > WARMUP_S and m.state.searches == n_search and est.status == "ok":
                     times.append(dt)
                 if f.t > WARMUP_S and len(search) < 5 and len(m._lidar):
                     lids, X3, w3 = m._lidar_at(f.t)
                     x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
                     K = est.K
-                    t0 = time.perf_counter()
+                    t0 = time.process_time()
                     m.opt_match(X3, w3, x2, w2, person_sizes(x2, w2), K)
-                    search.append(time.perf_counter() - t0)
+                    search.append(time.process_time() - t0)
         rows.append({"persons": n, "ms_per_frame": round(1e3 * float(np.median(times)), 3) if times else None,
                      "fps": round(1.0 / float(np.median(times)), 1) if times else None,
                      "full_search_ms": round(1e3 * float(np.median(search)), 2) if search else None,
@@ -208,7 +210,11 @@ def timing_sweep(counts, *, seconds: float, seed: int = 0) -> list[dict]:
 
 
 def run(args) -> int:
+    import cv2
+
     from freecap_core.synthetic import build_scene
+
+    cv2.setNumThreads(1)  # one core
 
     quick = bool(args.quick)
     methods = [m for m in (args.methods.split(",") if args.methods else METHODS)]
