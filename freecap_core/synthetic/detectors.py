@@ -327,7 +327,8 @@ def lidar_person_estimates(config: SceneConfig, crowd: Crowd, pb: PoseBatch, rng
     F, P = pb.joints.shape[:2]
     joints = pb.joints
     sa, sb = capsule_endpoints(joints)
-    occ = occlusion_3d(joints, sa, sb, crowd.capsule_radii)
+    occ = np.concatenate([occlusion_3d(joints[i:i + 128], sa[i:i + 128], sb[i:i + 128], crowd.capsule_radii)
+                          for i in range(0, max(F, 1), 128)]) if F else np.zeros((0, P, NUM_JOINTS), bool)
     lo, hi = np.deg2rad(config.vfov_deg)
     elev = np.arctan2(joints[..., 2], np.linalg.norm(joints[..., :2], axis=-1))
     in_fov = (elev >= lo - 0.01) & (elev <= hi + 0.01)

@@ -264,6 +264,15 @@ class Crowd:
         """Pelvis ground position (T, P, 2) world metres at LiDAR-clock times t (T,)."""
         return self._interp(np.atleast_1d(np.asarray(t, float)), self.grid_xy)
 
+    def evaluate_chunked(self, t, *, chunk: int = 256, need_theta: bool = True) -> PoseBatch:
+        """:meth:`evaluate` over many times in chunks (bounded temporaries for long scenes)."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if len(t) <= chunk:
+            return self.evaluate(t, need_theta=need_theta)
+        parts = [self.evaluate(t[i:i + chunk], need_theta=need_theta) for i in range(0, len(t), chunk)]
+        cat = lambda k: None if getattr(parts[0], k) is None else np.concatenate([getattr(p, k) for p in parts])  # noqa: E731
+        return PoseBatch(t, cat("theta"), cat("trans"), cat("joints"), cat("head_rot"))
+
     def evaluate(self, t, *, need_theta: bool = True) -> PoseBatch:
         """Everyone's exact pose at LiDAR-clock times ``t`` (T,) seconds -> :class:`PoseBatch`.
 

@@ -165,7 +165,7 @@ class Scene:
         self.crowd = Crowd(config, _rng(seed, name, "people"), self.seconds)
         n_sweeps = max(1, int(np.floor(self.seconds * self.lidar_hz - 1e-9)) + 1)
         self.lidar_t = np.arange(n_sweeps) / self.lidar_hz
-        pb = self.crowd.evaluate(self.lidar_t)
+        pb = self.crowd.evaluate_chunked(self.lidar_t)
         self._lidar_joints = pb.joints
         self.lidar_estimates = lidar_person_estimates(config, self.crowd, pb, _rng(seed, name, "lidar_persons"))
         self.camera_tracks: dict[str, CameraTrack] = {}
