@@ -207,3 +207,55 @@ def test_recorder_captured_the_bus(scenario):
     assert md["time_base"]["epoch_wall"] == pytest.approx(scenario["epoch"])
     ev = {(e["id"], e["alive"]) for e in md["liveliness_events"] if e["kind"] == "camera"}
     assert {("cam1", True), ("cam2", True), ("cam2", False)} <= ev
+
+
+@pytest.mark.slow
+def test_real_core_live_accuracy_matches_the_offline_pipeline(tmp_path):
+    """Scenario 2: the real matcher/fuser/solver processes on a replayed synthetic scene (via the benchmark)."""
+    from services.bench.live import run_config
+
+    row = run_config(scene="single_walker", seconds=6.0, lidar_hz=10.0, camera_fps=30.0, workdir=tmp_path,
+                     offline=True)
+    assert row["lidar_frames_dropped_pct"] <= 2.0  # 60 frames; at most one lost to start-up on loaded cores
+    assert row["coverage"] >= 0.9
+    # the live fuser sees the same views as the offline pipeline except when a camera frame is late: the
+    # issue's target is 2 %; 10 % here leaves room for this short run's start-up frames on a loaded machine
+    assert row["j_err_ps_mm"] <= 1.10 * row["offline_j_err_ps_mm"], row
+    assert set(row["cpu_pct"]) >= {"matcher", "fuser", "solver", "gateway", "lidar-ingest", "camera-ingest"}
+
+
+@pytest.mark.slow
+def test_freecap_up_captures_people_and_stops_cleanly(tmp_path):
+    import signal
+    import subprocess
+
+    hub, port = lk.hub_endpoint(), free_port()
+    log = open(tmp_path / "up.log", "w")
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--scene", "single_walker", "--seconds", "4",
+                          "--hub", hub, "--port", str(port)], cwd=lk.ROOT, stdout=subprocess.PIPE, stderr=log,
+                         text=True)
+    try:
+        head = [p.stdout.readline() for _ in range(4)]
+        assert f"http://127.0.0.1:{port}/docs" in "".join(head)
+        url = f"http://127.0.0.1:{port}"
+
+        def people():
+            try:
+                return httpx.get(url + "/poses/latest", timeout=2).json()["persons"]
+            except httpx.HTTPError:
+                return None
+        persons = lk.wait_for(people, 90, every=0.5, what="people at the gateway")
+        assert [q["id"] for q in persons] == [persons[0]["id"]] and len(persons[0]["joints"]) == 24
+        st = httpx.get(url + "/status", timeout=5).json()
+        sup = [sv for sv in st["services"] if sv["name"] == "supervisor"][0]
+        pids = [c["pid"] for c in sup["extra"]["children"].values()]
+        assert len(pids) == 6
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=30) == 0
+        for pid in pids:  # every child is gone (or a reaped zombie)
+            assert not Path(f"/proc/{pid}/status").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        log.close()
