@@ -20,6 +20,12 @@ MOTIONS: tuple[str, ...] = ("walk", "run", "jump", "wave", "squat", "dance", "id
 #: Motions that move the person along a curved path across the area.
 MOVING_MOTIONS = frozenset({"walk", "run"})
 TRAJECTORIES: tuple[str, ...] = ("static", "orbit", "follow", "handheld")
+#: Velodyne VLP-32C beam elevations (degrees): dense (0.33 deg) around the horizon, sparse at the edges.
+VLP32C_ELEVATIONS_DEG = (
+    -25.0, -15.639, -11.31, -8.843, -7.254, -6.148, -5.333, -4.667, -4.0, -3.667, -3.333, -3.0, -2.667, -2.333,
+    -2.0, -1.667, -1.333, -1.0, -0.667, -0.333, 0.0, 0.333, 0.667, 1.0, 1.333, 1.667, 2.333, 3.333, 4.667, 7.0,
+    10.333, 15.0,
+)
 #: Default vertical field of view (min, max) elevation in degrees for each beam count.
 DEFAULT_VFOV_DEG = {16: (-15.0, 15.0), 32: (-25.0, 15.0), 64: (-24.9, 2.0), 128: (-22.5, 22.5)}
 
@@ -125,7 +131,8 @@ class SceneConfig:
     Area: people start inside the rectangle ``area_center_m`` +- ``area_size_m / 2`` (world
     x, y metres) and at least ``min_range_m`` from the LiDAR; walkers stay inside it.
     LiDAR (at the world origin, ``lidar_height_m`` above the ground): beams 16/32/64/128,
-    ``lidar_hz`` 10-20, vertical FoV (deg) default per beam count, azimuth resolution,
+    ``lidar_hz`` 10-20, vertical FoV (deg) default per beam count, ``lidar_beam_layout``
+    "uniform" (evenly spaced over the FoV) or "vlp32c" (the VLP-32C's table, 32 beams), azimuth resolution,
     range noise (m, 1 sigma), max range, dropout probability per return.
     LiDAR person stand-in: ``lidar_joint_sigma_m`` per-axis joint noise at 10 m (grows with
     range), people beyond ``persons_max_range_m`` are not emitted.
@@ -145,6 +152,7 @@ class SceneConfig:
     lidar_hz: float = 10.0
     lidar_height_m: float = 1.8
     lidar_vfov_deg: tuple[float, float] | None = None
+    lidar_beam_layout: str = "uniform"
     lidar_azimuth_res_deg: float = 0.2
     lidar_range_noise_m: float = 0.02
     lidar_max_range_m: float = 100.0
@@ -167,6 +175,10 @@ class SceneConfig:
             raise ShapeError("motion_mix: weights sum to 0; give at least one positive weight")
         if self.lidar_beams not in DEFAULT_VFOV_DEG:
             raise ShapeError(f"lidar_beams: {self.lidar_beams}; use one of {sorted(DEFAULT_VFOV_DEG)}")
+        if self.lidar_beam_layout not in ("uniform", "vlp32c"):
+            raise ShapeError(f"lidar_beam_layout: {self.lidar_beam_layout!r}; use 'uniform' or 'vlp32c'")
+        if self.lidar_beam_layout == "vlp32c" and self.lidar_beams != 32:
+            raise ShapeError(f"lidar_beam_layout 'vlp32c' has 32 beams, got lidar_beams={self.lidar_beams}")
         if not 5.0 <= self.lidar_hz <= 30.0:
             raise ShapeError(f"lidar_hz: {self.lidar_hz} Hz outside 5-30 Hz (real spinning LiDARs run 10-20 Hz)")
         if not 0.3 <= self.lidar_height_m <= 5.0:

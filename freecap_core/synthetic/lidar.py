@@ -1,7 +1,8 @@
 """A spinning multi-beam LiDAR ray-cast against body capsules and the ground plane.
 
 The sensor sits at the world origin (the world *is* the LiDAR frame, z up). ``beams`` lasers at
-evenly spaced elevations over the vertical field of view fire every ``azimuth_res_deg`` over a
+evenly spaced elevations over the vertical field of view (or the VLP-32C's table with
+``lidar_beam_layout="vlp32c"``) fire every ``azimuth_res_deg`` over a
 full turn; each ray returns the nearest hit among every person's capsules
 (:data:`freecap_core.synthetic.people.CAPSULES`) and the ground ``z = -lidar_height_m``, so
 people occlude each other and the ground behind them. Returns get Gaussian range noise
@@ -18,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..frames import LidarSweep
-from .config import SceneConfig
+from .config import VLP32C_ELEVATIONS_DEG, SceneConfig
 from .people import capsule_endpoints
 
 
@@ -29,7 +30,10 @@ class SpinningLidar:
         self.config = config
         self.sensor_id = sensor_id
         lo, hi = config.vfov_deg
-        self.elevations = np.deg2rad(np.linspace(lo, hi, config.lidar_beams))  # (B,)
+        if config.lidar_beam_layout == "vlp32c":
+            self.elevations = np.deg2rad(np.array(VLP32C_ELEVATIONS_DEG))  # (B,)
+        else:
+            self.elevations = np.deg2rad(np.linspace(lo, hi, config.lidar_beams))  # (B,)
         n_az = int(round(360.0 / config.lidar_azimuth_res_deg))
         self.azimuths = np.arange(n_az) * (2 * np.pi / n_az)  # (A,)
         ce, se = np.cos(self.elevations), np.sin(self.elevations)
