@@ -39,7 +39,8 @@ from .smpl_solver import SmplSolver, SolverConfig
 @dataclass(frozen=True)
 class PipelineConfig:
     """cameras: camera ids to use (None = all, () = LiDAR only); max_wait_s: how long (LiDAR
-    clock, s) a LiDAR frame waits for the cameras' next views; history: views kept per camera."""
+    clock, s) a LiDAR frame waits for the cameras' next views; history: views kept per camera;
+    use_body_pose: pass the LiDAR frames' ``body_pose`` (when present) to the solver as its prior."""
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
@@ -47,6 +48,7 @@ class PipelineConfig:
     cameras: tuple[str, ...] | None = None
     max_wait_s: float = 0.12
     history: int = 6
+    use_body_pose: bool = True
 
 
 @dataclass(frozen=True)
@@ -149,7 +151,11 @@ def run_offline(
         t0 = time.process_time()
         fused = fuser.process(lid, chosen)
         t1 = time.process_time()
-        res = solver.process(fused)
+        bp = None
+        if cfg.use_body_pose and lid.body_pose is not None:
+            col = {int(i): k for k, i in enumerate(lid.track_ids)}
+            bp = lid.body_pose[[col[int(i)] for i in fused.person_ids]]
+        res = solver.process(fused, body_pose=bp)
         t2 = time.process_time()
         clock["fusion"] += t1 - t0
         clock["solver"] += t2 - t1

@@ -68,7 +68,8 @@ class SolverConfig:
     ik_sigma_m: joint residual scale; temporal_sigma_rad: per-joint θ change std per 0.05 s;
     rest_sigma_rad: std of the prior to the swing (zero-twist) solution; iterations: Gauss-Newton
     steps; max_gap_s: a person unseen longer restarts its temporal prior; num_betas: β size;
-    beta_reg: Tikhonov weight of |β|² in the bone-length fit (m² per unit β²).
+    beta_reg: Tikhonov weight of |β|² in the bone-length fit (m² per unit β²). ref_sigma_rad: std
+    of the prior to an external pose estimate passed as ``body_pose`` (the LiDAR pose model's).
     """
 
     smpl_model_path: str | None = None
@@ -79,9 +80,10 @@ class SolverConfig:
     max_gap_s: float = 0.5
     num_betas: int = 10
     beta_reg: float = 1e-5
+    ref_sigma_rad: float = 0.25
 
     def __post_init__(self):
-        for name in ("ik_sigma_m", "temporal_sigma_rad", "rest_sigma_rad", "max_gap_s"):
+        for name in ("ik_sigma_m", "temporal_sigma_rad", "rest_sigma_rad", "max_gap_s", "ref_sigma_rad"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"SolverConfig.{name}: must be a finite number > 0, got {v!r}")
@@ -194,11 +196,15 @@ def _clamp_angles(theta):
     return theta * f[..., None]
 
 
-def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_w=None, config: SolverConfig | None = None):
+def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_w=None, theta_ref=None,
+             config: SolverConfig | None = None):
     """θ (P, 24, 3) and T (P, 3) whose FK with ``offsets_m`` (P, 24, 3) reproduces ``joints_m`` (P, 24, 3).
 
     confidence (P, 24) weights the joints; theta_prev (P, 24, 3) with temporal_w (P,) (0 = no prior)
-    is the temporal prior. Returns (theta, trans, fk_joints).
+    is the temporal prior. theta_ref (P, 24, 3): an external pose estimate (e.g. the LiDAR 3D
+    pose model's ``body_pose``) used as the start and as the prior (std ``ref_sigma_rad``) in
+    place of the zero-twist swing solution; it supplies the twists joints cannot see.
+    Returns (theta, trans, fk_joints).
     """
     cfg = config or SolverConfig()
     X = np.asarray(joints_m, float)
@@ -207,11 +213,14 @@ def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_
     conf = np.ones((P, NUM_JOINTS)) if confidence is None else np.clip(np.asarray(confidence, float), 0.0, 1.0)
     wj = np.maximum(conf, 0.02) / cfg.ik_sigma_m**2  # (P, 24)
     theta0 = swing_init(X, O, conf)
+    w_rest = 1.0 / cfg.rest_sigma_rad**2
+    if theta_ref is not None:
+        theta0 = _unflip(np.asarray(theta_ref, float).copy(), theta0)
+        w_rest = 1.0 / cfg.ref_sigma_rad**2
     theta = theta0.copy()
     T = X[:, 0].copy()
     tw = np.zeros(P) if temporal_w is None or theta_prev is None else np.asarray(temporal_w, float)
     tprev = theta0 if theta_prev is None else np.asarray(theta_prev, float)
-    w_rest = 1.0 / cfg.rest_sigma_rad**2
     F = len(FREE_JOINTS)
     n = 3 * F + 3
     sw = np.sqrt(wj)
@@ -270,10 +279,19 @@ class SmplSolver:
     def shape_model(self) -> str:
         return "template" if self.model is None else "smpl"
 
-    def process(self, fused: FusedPersons) -> PoseResults:
-        """Solve θ, T and shape for every person of one fused frame."""
+    def process(self, fused: FusedPersons, body_pose: np.ndarray | None = None) -> PoseResults:
+        """Solve θ, T and shape for every person of one fused frame.
+
+        body_pose: optional (P, 24, 3) local axis-angle per person of ``fused`` (same order), e.g.
+        ``LidarPersons.body_pose`` from a LiDAR 3D pose model: the start and prior of the IK,
+        which then keeps that model's joint twists (unobservable from joints alone).
+        """
         if not isinstance(fused, FusedPersons):
             raise FrameError(f"fused: expected FusedPersons, got {type(fused).__name__}")
+        if body_pose is not None:
+            body_pose = np.asarray(body_pose, dtype=float)
+            if body_pose.shape != (len(fused.person_ids), NUM_JOINTS, 3) or not np.all(np.isfinite(body_pose)):
+                raise FrameError(f"body_pose: expected finite ({len(fused.person_ids)}, 24, 3), got {body_pose.shape}")
         cfg = self.config
         t = fused.t
         P = len(fused.person_ids)
@@ -300,7 +318,8 @@ class SmplSolver:
                 sig = cfg.temporal_sigma_rad * max(dt, 1e-3) / 0.05
                 tw[k] = 1.0 / sig**2
         theta, T, fk = solve_ik(fused.joints, offsets, confidence=fused.confidence,
-                                theta_prev=theta_prev if np.any(tw > 0) else None, temporal_w=tw, config=cfg)
+                                theta_prev=theta_prev if np.any(tw > 0) else None, temporal_w=tw,
+                                theta_ref=body_pose, config=cfg)
         err = np.median(np.linalg.norm(fk - fused.joints, axis=-1), axis=1)
         persons = []
         for k, s in enumerate(states):

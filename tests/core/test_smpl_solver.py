@@ -162,3 +162,27 @@ def test_solver_with_smpl_layout_model(tmp_path):
         # same pose on a skeleton within 2 mm per bone: mesh within 2 cm everywhere, 1 cm median
         d = np.linalg.norm(v - v_gt, axis=-1)
         assert np.max(d) < 0.02 and np.median(d) < 0.01
+
+
+def test_body_pose_prior_supplies_the_unobservable_twists():
+    rng = np.random.default_rng(7)
+    th, T, O, _, _ = random_people(rng, 4, 0.3)
+    th = within_limits(th)
+    X = forward_kinematics(th, T, O)
+    ell = bone_lengths(X)
+    fused = FusedPersons(0.0, 0, np.arange(4), X, np.ones((4, 24)), ell)
+    # a LiDAR pose model's estimate: the truth perturbed by ~3 deg per axis
+    noisy = th + rng.normal(0, np.deg2rad(3.0), th.shape)
+    res = SmplSolver().process(fused, body_pose=noisy)
+    theta = np.stack([p.theta for p in res.persons])
+    fk = forward_kinematics(theta, np.stack([p.trans for p in res.persons]), O)
+    # joints still fitted exactly (the prior only fixes what the joints leave free)
+    assert np.median(np.linalg.norm(fk - X, axis=-1)) < 0.003
+    # and the twisted truth is recovered to about the prior's noise (without it: tens of degrees)
+    err = np.degrees(geodesic(theta[:, FREE_JOINTS], th[:, FREE_JOINTS]))
+    assert np.median(err) < 6.0
+    base = SmplSolver().process(fused)
+    err0 = np.degrees(geodesic(np.stack([p.theta for p in base.persons])[:, FREE_JOINTS], th[:, FREE_JOINTS]))
+    assert np.median(err) < 0.5 * np.median(err0)
+    with pytest.raises(FrameError):
+        SmplSolver().process(fused, body_pose=np.zeros((3, 24, 3)))

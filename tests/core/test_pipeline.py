@@ -1,0 +1,87 @@
+"""The offline pipeline on seeded synthetic scenes: LiDAR only, calibration-based (true poses), calibration-free."""
+
+import numpy as np
+import pytest
+
+from freecap_core import metrics as M
+from freecap_core.kinematics import forward_kinematics
+from freecap_core.pipeline import PipelineConfig, oracle_factory, results_to_arrays, run_offline
+from freecap_core.skeleton import template_offsets
+from freecap_core.synthetic import build_scene
+
+
+@pytest.fixture(scope="module")
+def scene():
+    sc = build_scene("mixed5", seed=1, seconds=3.0)
+    return sc, list(sc.iter_frames())
+
+
+@pytest.fixture(scope="module")
+def lidar_only(scene):
+    sc, frames = scene
+    return run_offline(frames, config=PipelineConfig(cameras=()))
+
+
+def _ps(res, gt):
+    J, TH, _ = results_to_arrays(res.results, gt.lidar_t, gt.person_ids)
+    return M.j_err_ps_mm(J, gt.joints), J, TH
+
+
+def test_lidar_only_pipeline_recovers_joints_and_theta(scene, lidar_only):
+    sc, frames = scene
+    gt = sc.ground_truth
+    res = lidar_only
+    # one result per LiDAR frame, in time order, LiDAR as the only sensor
+    assert len(res.results) == len(gt.lidar_t)
+    assert np.all(np.diff([r.t for r in res.results]) > 0)
+    assert all(p.sensors == ("lidar0",) for r in res.results for p in r.persons)
+    assert all(r.shape_model == "template" for r in res.results)
+    ps, J, TH = _ps(res, gt)
+    raw = np.full(gt.joints.shape, np.nan)
+    col = {int(p): k for k, p in enumerate(gt.person_ids)}
+    for fr in frames:
+        if type(fr).__name__ == "LidarPersons":
+            for k, i in enumerate(fr.track_ids):
+                raw[fr.seq, col[int(i)]] = fr.joints[k]
+    # bones + temporal prior beat the raw LiDAR stand-in (3.6 cm/axis correlated noise) by > 15%
+    assert ps < 0.85 * M.j_err_ps_mm(raw, gt.joints)
+    # θ: global joint rotations within 25 deg mean with the LiDAR model's body pose as the IK
+    # prior (measured 19.8 deg; 28.8 without it: twists are unobservable from joints)
+    assert M.ang_err_global_deg(TH, gt.theta) < 25.0
+    # IK: FK(θ) with the reported height and bone scales reproduces the fused joints (late frames)
+    late = res.results[len(res.results) // 2:]
+    fit = [p.fit_err_m for r in late for p in r.persons]
+    assert np.median(fit) < 0.015
+    p = late[-1].persons[0]
+    fk = forward_kinematics(np.array(p.theta), np.array(p.trans), template_offsets(p.height_m, np.array(p.bone_scale)))
+    assert np.median(np.linalg.norm(fk - p.joints, axis=-1)) == pytest.approx(p.fit_err_m, abs=1e-9)
+
+
+def test_calibration_based_cameras_improve_on_lidar_only(scene, lidar_only):
+    sc, frames = scene
+    gt = sc.ground_truth
+    res = run_offline(frames, matcher_factory=oracle_factory(gt))
+    ps, _, _ = _ps(res, gt)
+    ps0, _, _ = _ps(lidar_only, gt)
+    # two true-pose cameras on 5 people: measured -15 to -25% over seeds 0-2; require -8%
+    assert ps < 0.92 * ps0
+    assert any(len(p.sensors) > 1 for r in res.results for p in r.persons)
+    assert res.person_frames > 0 and np.isfinite(res.person_frames_per_s)
+
+
+def test_calibration_free_pipeline_is_never_worse_than_lidar_only(scene, lidar_only):
+    sc, frames = scene
+    gt = sc.ground_truth
+    res = run_offline(frames)
+    assert set(res.estimates) == set(gt.cameras)
+    ps, _, _ = _ps(res, gt)
+    ps0, _, _ = _ps(lidar_only, gt)
+    # the matcher needs a few frames to acquire; after that its cameras only help (2% margin)
+    assert ps <= 1.02 * ps0
+
+
+def test_pipeline_skips_other_frames_and_handles_empty_input():
+    res = run_offline([])
+    assert res.results == () and res.person_frames == 0
+    res = run_offline(["not a frame", 3])
+    assert res.results == ()
