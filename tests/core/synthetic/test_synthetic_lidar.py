@@ -61,7 +61,7 @@ def test_ray_count_and_azimuth_resolution():
 def test_vlp32c_layout_is_denser_near_the_horizon():
     cfg = SceneConfig(people=[PersonSpec("idle")], lidar_beam_layout="vlp32c")
     el = np.rad2deg(SpinningLidar(cfg).elevations)
-    assert len(el) == 32 and el.min() == -25.0 and el.max() == 15.0
+    assert len(el) == 32 and np.isclose(el.min(), -25.0) and np.isclose(el.max(), 15.0)  # deg<->rad round-off
     assert np.min(np.diff(el)) < 0.34 and np.max(np.diff(el)) > 4.0  # 0.33 deg at the horizon, sparse edges
     # a person at 10 m spans -10..0 deg elevation, where the VLP-32C has ~19 beams against ~8 evenly
     # spaced ones: ~2.4x the points (measured 154 vs 64, docs/synthetic.md); 1.8x leaves headroom
