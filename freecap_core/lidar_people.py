@@ -80,7 +80,7 @@ class PeopleConfig:
     min_height_m: float = 0.8
     min_extent_m: float = 0.15
     max_extent_m: float = 1.9
-    num_points: int = 128
+    num_points: int = 64
     gate_m: float = 1.2
     max_missed: int = 5
     alpha: float = 0.7

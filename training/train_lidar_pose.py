@@ -13,7 +13,7 @@ disjoint seed stream (other people, poses and sensor placements) and reported pe
 and range bin in the sidecar JSON.
 
 Network: a compact two-stage PointNet (per-point MLP 3-64-128, max-pool, the global feature
-concatenated back onto every point, MLP 256-256, max-pool, head 256-256-72) regressing the 24
+concatenated back onto every point, MLP 256-128-128, max-pool, head 128-256-72) regressing the 24
 joints in the normalised frame. Loss: mean per-joint Euclidean error; mirror augmentation
 (y -> -y with left/right joints swapped) and 5 mm point jitter. Reproducible from ``--seed``.
 """
@@ -102,9 +102,9 @@ def build_net(torch, nn):
             super().__init__()
             self.f1 = nn.Sequential(nn.Conv1d(3, 64, 1), nn.BatchNorm1d(64), nn.ReLU(),
                                     nn.Conv1d(64, 128, 1), nn.BatchNorm1d(128), nn.ReLU())
-            self.f2 = nn.Sequential(nn.Conv1d(256, 256, 1), nn.BatchNorm1d(256), nn.ReLU(),
-                                    nn.Conv1d(256, 256, 1), nn.BatchNorm1d(256), nn.ReLU())
-            self.head = nn.Sequential(nn.Linear(256, 256), nn.BatchNorm1d(256), nn.ReLU(), nn.Linear(256, 72))
+            self.f2 = nn.Sequential(nn.Conv1d(256, 128, 1), nn.BatchNorm1d(128), nn.ReLU(),
+                                    nn.Conv1d(128, 128, 1), nn.BatchNorm1d(128), nn.ReLU())
+            self.head = nn.Sequential(nn.Linear(128, 256), nn.BatchNorm1d(256), nn.ReLU(), nn.Linear(256, 72))
 
         def forward(self, points):
             x = points.transpose(1, 2)
@@ -129,14 +129,15 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--train-scenes", type=int, default=16000)
     ap.add_argument("--test-scenes", type=int, default=1500)
-    ap.add_argument("--num-points", type=int, default=128)
+    ap.add_argument("--num-points", type=int, default=64)
     ap.add_argument("--minutes", type=float, default=15.0, help="training wall-time budget (data generation excluded)")
     ap.add_argument("--max-epochs", type=int, default=60)
-    ap.add_argument("--batch", type=int, default=128)
-    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "freecap_core/models/lidar_pose.onnx"))
+    ap.add_argument("--cache", default=None, help="npz to keep the generated data in (reused when it exists)")
     args = ap.parse_args(argv)
 
     import torch
@@ -146,9 +147,16 @@ def main(argv=None):
     torch.set_num_threads(args.threads)
     t0 = time.time()
     # train seeds: [seed * 10^7, ...); test seeds: a disjoint block far away
-    Xtr, Ytr, btr, rtr = build_dataset(args.seed * 10_000_000, args.train_scenes, args.num_points, args.workers)
-    Xte, Yte, bte, rte = build_dataset(args.seed * 10_000_000 + 5_000_000, args.test_scenes, args.num_points,
-                                       args.workers)
+    cache = Path(args.cache) if args.cache else None
+    if cache is not None and cache.is_file():
+        z = np.load(cache)
+        Xtr, Ytr, btr, rtr, Xte, Yte, bte, rte = (z[k] for k in ("Xtr", "Ytr", "btr", "rtr", "Xte", "Yte", "bte", "rte"))
+    else:
+        Xtr, Ytr, btr, rtr = build_dataset(args.seed * 10_000_000, args.train_scenes, args.num_points, args.workers)
+        Xte, Yte, bte, rte = build_dataset(args.seed * 10_000_000 + 5_000_000, args.test_scenes, args.num_points,
+                                           args.workers)
+        if cache is not None:
+            np.savez(cache, Xtr=Xtr, Ytr=Ytr, btr=btr, rtr=rtr, Xte=Xte, Yte=Yte, bte=bte, rte=rte)
     t_data = time.time() - t0
     print(f"data: {len(Xtr)} train / {len(Xte)} test persons in {t_data:.0f} s", file=sys.stderr, flush=True)
 
@@ -188,7 +196,7 @@ def main(argv=None):
             opt.zero_grad()
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
         epoch += 1
         history.append(float(np.mean(losses)) * 1000)
         print(f"epoch {epoch}: train {history[-1]:.1f} mm/joint, {time.time() - t_train:.0f} s", file=sys.stderr,
@@ -224,7 +232,7 @@ def main(argv=None):
                     "joints (B, 24, 3) float32 SMPL-24 metres in the same frame",
         "input_name": "points", "joints_output": "joints", "num_points": args.num_points,
         "normalisation": "centroid_sensor_yaw", "ground_threshold_m": GROUND_THRESHOLD_M,
-        "network": "two-stage PointNet 3-64-128 | max | concat 256-256 | max | 256-256-72",
+        "network": "two-stage PointNet 3-64-128 | max | concat 256-128-128 | max | 128-256-72",
         "parameters": int(sum(p.numel() for p in net.parameters())),
         "training": {"seed": args.seed, "train_scenes": args.train_scenes, "train_persons": int(len(Xtr)),
                      "test_scenes": args.test_scenes, "epochs": epoch, "batch": args.batch, "lr": args.lr,

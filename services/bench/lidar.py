@@ -1,0 +1,207 @@
+"""``freecap bench lidar``: LiDAR people segmentation, tracking and 3D pose on synthetic scenes.
+
+Per scene preset and beam count, the synthetic simulator (``freecap_core.synthetic``: capsule
+bodies, its own motions, people and sensor placement; none of it used to train the pose model,
+which learnt from ``freecap_core.lidar_pose``'s sphere-body scans) ray-casts every sweep;
+:class:`freecap_core.lidar_pose.LidarPersonsStage` segments, tracks and estimates joints; the
+rows compare against the ground truth:
+
+- ``persons``: people in the scene; ``beams``; ``sweeps`` evaluated;
+- ``seg_precision`` / ``seg_recall``: point-level, over sweeps after the background is learnt
+  (2 s), predicted person points vs the simulator's per-point labels (recall counts the foot
+  points within 8 cm of the ground that the segmenter drops by design);
+- ``det_recall``: fraction of (sweep, person) pairs with >= 8 returns matched to a track;
+- ``id_switches``: changes of the track matched to a person (majority of its points) between
+  the sweeps where it is matched;
+- ``mpjpe_mm``: root-relative (pelvis-aligned) MPJPE of matched persons; ``mpjpe_15m_mm`` only
+  people within 15 m of the sensor; ``abs_mpjpe_mm`` in the world frame; ``gtseg_mpjpe_mm`` the
+  same model on the simulator's own person labels (segmentation removed from the error);
+- ``persons_per_s``: pose-model throughput, people per second on one core (onnxruntime, one
+  intra-op thread), timing only the model on each sweep's batch; ``sweeps_per_s`` the whole stage.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+DEFAULT_SCENES = "mixed5,far_walkers"
+DEFAULT_BEAMS = "16,32,64"
+GROUND_THRESHOLD_M = 0.08
+
+
+def register(sub) -> None:
+    p = sub.add_parser("lidar", help="LiDAR segmentation, tracking and 3D pose per scene and beam count")
+    p.add_argument("--scenes", default=DEFAULT_SCENES, help=f"comma-separated presets (default {DEFAULT_SCENES})")
+    p.add_argument("--beams", default=DEFAULT_BEAMS, help=f"comma-separated beam counts (default {DEFAULT_BEAMS})")
+    p.add_argument("--seconds", type=float, default=6.0, help="scene length, s (default 6)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--model", default=None, help="ONNX pose model (default: the committed one)")
+    p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
+    p.set_defaults(func=run)
+
+
+def _match(labels_pred: np.ndarray, labels_gt: np.ndarray, track_ids: np.ndarray) -> dict[int, int]:
+    """GT person id -> track id, each track to the GT person owning most of its points (one-to-one)."""
+    best: dict[int, tuple[int, int]] = {}
+    for tid in track_ids.tolist():
+        g = labels_gt[labels_pred == tid]
+        g = g[g >= 0]
+        if len(g) == 0:
+            continue
+        vals, cnt = np.unique(g, return_counts=True)
+        k = int(np.argmax(cnt))
+        if cnt[k] * 2 < int((labels_pred == tid).sum()):
+            continue  # mostly not a person
+        gid = int(vals[k])
+        if gid not in best or cnt[k] > best[gid][1]:
+            best[gid] = (tid, int(cnt[k]))
+    return {g: t for g, (t, _) in best.items()}
+
+
+def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimator, progress=None) -> dict:
+    """One row of the benchmark (see the module docstring)."""
+    from freecap_core.lidar_people import normalise_points
+    from freecap_core.lidar_pose import LidarPersonsStage
+    from freecap_core.synthetic import build_scene, preset_config
+
+    cfg = replace(preset_config(scene_name, seconds), lidar_beams=beams)
+    scene = build_scene(cfg, seed=seed, seconds=seconds)
+    gt = scene.ground_truth
+    stage = LidarPersonsStage(estimator)
+    bg_s = stage.people.config.background_seconds
+    pid_index = {int(p): i for i, p in enumerate(gt.person_ids)}
+    tp = fp = fn = 0
+    det = det_total = 0
+    errs, errs15, errs_abs, errs_gt = [], [], [], []
+    last_track: dict[int, int] = {}
+    switches = 0
+    model_s = 0.0
+    model_persons = 0
+    stage_s = 0.0
+    n_sweeps = len(gt.lidar_t)
+    t0 = float(gt.lidar_t[0])
+    for seq in range(n_sweeps):
+        sweep, lab = scene.lidar_sweep(seq)
+        ts = time.perf_counter()
+        frame = stage.people.process(sweep)
+        tm = time.perf_counter()
+        persons = stage.estimator.persons(frame)
+        te = time.perf_counter()
+        stage_s += te - ts
+        model_s += te - tm
+        model_persons += frame.num_persons
+        joints_gt = gt.joints[seq]
+        if sweep.t - t0 <= bg_s + 1e-6:
+            continue
+        is_p, found = lab >= 0, frame.labels >= 0
+        tp += int((is_p & found).sum())
+        fp += int((~is_p & found).sum())
+        fn += int((is_p & ~found).sum())
+        m = _match(frame.labels, lab, frame.track_ids)
+        counts = np.bincount(lab[lab >= 0], minlength=int(gt.person_ids.max()) + 1) if is_p.any() else np.zeros(1)
+        for gid in gt.person_ids.tolist():
+            visible = gid < len(counts) and counts[gid] >= 8
+            det_total += int(visible)
+            if gid not in m:
+                continue
+            det += int(visible)
+            tid = m[gid]
+            if gid in last_track and last_track[gid] != tid:
+                switches += 1
+            last_track[gid] = tid
+            pj = persons.joints[int(np.flatnonzero(persons.track_ids == tid)[0])]
+            gj = joints_gt[pid_index[gid]]
+            if not np.all(np.isfinite(gj)):
+                continue
+            e = 1000 * np.linalg.norm((pj - pj[0]) - (gj - gj[0]), axis=1).mean()
+            errs.append(e)
+            if np.hypot(*gj[0, :2]) <= 15.0:
+                errs15.append(e)
+            errs_abs.append(1000 * np.linalg.norm(pj - gj, axis=1).mean())
+        # the same model on the simulator's own segmentation
+        ground_z = -cfg.lidar_height_m
+        sets, gts = [], []
+        for gid in gt.person_ids.tolist():
+            sel = (lab == gid) & (sweep.points[:, 2] - ground_z > GROUND_THRESHOLD_M)
+            gj = joints_gt[pid_index[gid]]
+            if sel.sum() >= 8 and np.all(np.isfinite(gj)):
+                sets.append(sweep.points[sel, :3].astype(np.float64))
+                gts.append(gj)
+        if sets:
+            pts, cent, yaw = normalise_points(sets, stage.estimator.num_points)
+            local, _ = stage.estimator.predict(pts)
+            for lj, gj, yw in zip(local, gts, yaw):
+                errs_gt.append(_root_relative_err_mm(lj, gj, yw))
+        if progress:
+            progress(seq + 1, n_sweeps)
+
+    def mean(v):
+        return float(np.mean(v)) if v else float("nan")
+
+    return {
+        "scene": scene_name, "beams": beams, "persons": int(gt.num_people), "sweeps": n_sweeps,
+        "seg_precision": tp / (tp + fp) if tp + fp else float("nan"),
+        "seg_recall": tp / (tp + fn) if tp + fn else float("nan"),
+        "det_recall": det / det_total if det_total else float("nan"),
+        "id_switches": switches,
+        "mpjpe_mm": mean(errs), "mpjpe_15m_mm": mean(errs15), "abs_mpjpe_mm": mean(errs_abs),
+        "gtseg_mpjpe_mm": mean(errs_gt),
+        "persons_per_s": model_persons / model_s if model_s > 0 else float("nan"),
+        "sweeps_per_s": n_sweeps / stage_s if stage_s > 0 else float("nan"),
+    }
+
+
+def _root_relative_err_mm(local_joints: np.ndarray, gt_world: np.ndarray, yaw: float) -> float:
+    """Root-relative MPJPE (mm) of one prediction in the normalised frame against world joints."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    lj = local_joints
+    wj = np.c_[c * lj[:, 0] - s * lj[:, 1], s * lj[:, 0] + c * lj[:, 1], lj[:, 2]]
+    return 1000 * float(np.linalg.norm((wj - wj[0]) - (gt_world - gt_world[0]), axis=1).mean())
+
+
+COLUMNS = ("scene", "beams", "persons", "seg_precision", "seg_recall", "det_recall", "id_switches", "mpjpe_mm",
+           "mpjpe_15m_mm", "abs_mpjpe_mm", "gtseg_mpjpe_mm", "persons_per_s", "sweeps_per_s")
+
+
+def format_table(rows) -> str:
+    out = ["  ".join(f"{c:>14s}" for c in COLUMNS)]
+    for r in rows:
+        cells = []
+        for c in COLUMNS:
+            v = r[c]
+            cells.append(f"{v:>14.3f}" if isinstance(v, float) and c.startswith(("seg", "det")) else
+                         f"{v:>14.1f}" if isinstance(v, float) else f"{v!s:>14s}")
+        out.append("  ".join(cells))
+    return "\n".join(out)
+
+
+def run(args) -> int:
+    from freecap_core.lidar_pose import LidarPoseEstimator
+
+    est = LidarPoseEstimator(args.model)
+    rows = []
+    t_start = time.time()
+    for name in [s for s in args.scenes.split(",") if s]:
+        for b in [int(x) for x in args.beams.split(",") if x]:
+            label = f"{name} {b} beams"
+            t0 = time.time()
+
+            def progress(k, n, label=label):
+                print(f"\r{label}: sweep {k}/{n}", end="", file=sys.stderr, flush=True)
+
+            row = evaluate(name, b, seconds=args.seconds, seed=args.seed, estimator=est, progress=progress)
+            print(f"\r{label}: done in {time.time() - t0:.0f} s, MPJPE {row['mpjpe_mm']:.0f} mm", file=sys.stderr,
+                  flush=True)
+            rows.append(row)
+    print(f"total {time.time() - t_start:.0f} s", file=sys.stderr)
+    if args.json:
+        clean = [{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in r.items()} for r in rows]
+        print(json.dumps({"rows": clean}))
+    else:
+        print(format_table(rows))
+    return 0
