@@ -15,13 +15,10 @@ docs/conventions.md):
    track (one matched, after the background was learnt, to a detection made mostly of
    non-background points): a person who walks back to where somebody stood during start-up
    stays visible, while a static person-sized object (a pillar, a coat stand) is removed once
-   learnt. People who are in the scene when learning ends are protected: the voxels of each
-   human-shaped cluster of the last learning sweep are kept out of the background unless the
-   cluster is *rigid*: at least ``rigid_fraction`` of its points lie in voxels occupied in at
-   least half of ``background_occupancy`` of the learning sweeps (a pillar scores 0.96-0.99, a
-   person gesturing in place 0.76-0.89 in the tests' scenes). Somebody standing perfectly still
-   through start-up is learnt as background and is invisible until they move; a static object
-   occluded for much of the learning window does not look rigid and stays a "person".
+   learnt. People in the scene when learning ends are never learnt: the voxels of every
+   human-shaped cluster of the last learning sweep are kept out of the background, so a group
+   standing still in a T-pose at start-up stays visible. The price: a static person-sized
+   object present then (a pillar, a coat stand) stays a "person" with a steady track id.
 3. **Clusters**: connected components of the foreground points' x/y projection with
    neighbourhood ``cluster_radius_m`` (``scipy.spatial.cKDTree``). Clustering in the ground
    plane is insensitive to the vertical gaps between beams at long range.
@@ -74,7 +71,6 @@ class PeopleConfig:
     background_voxel_m: float = 0.2
     background_occupancy: float = 0.6
     keep_near_track_m: float = 0.6
-    rigid_fraction: float = 0.93
     cluster_radius_m: float = 0.25
     min_points: int = 8
     min_height_m: float = 0.8
@@ -301,11 +297,9 @@ class LidarPeople:
             off = np.array([(dx << 42) + (dy << 21) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], dtype=np.int64)
             keys = np.unique((keys[:, None] + off[None, :]).reshape(-1)) if len(keys) else keys
             protect = []
-            for pk in people_keys:  # people present now: protect them unless rigid (a pillar)
-                uk, inv = np.unique(pk, return_inverse=True)
-                steady = np.array([self._bg_counts.get(k, 0) >= 0.5 * need for k in uk.tolist()])
-                if steady[inv].mean() < cfg.rigid_fraction:  # fraction of its points in steady voxels
-                    protect.append((uk[:, None] + off[None, :]).reshape(-1))
+            for pk in people_keys:  # people present now are never background
+                uk = np.unique(pk)
+                protect.append((uk[:, None] + off[None, :]).reshape(-1))
             if protect and len(keys):
                 keys = keys[~np.isin(keys, np.concatenate(protect))]
             self._bg_keys = keys
