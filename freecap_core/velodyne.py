@@ -210,7 +210,9 @@ class VelodyneDecoder:
         try:
             pk = decode_packet(payload, self.model)
         except FrameError as exc:
-            self._drop(str(exc).split(",")[0].split(" of ")[0])
+            msg = str(exc)
+            self._drop("wrong size" if "bytes" in msg else "bad block flag" if "flag" in msg else
+                       "bad azimuth" if "azimuth" in msg else "malformed")
             return []
         self.stats["packets"] += 1
         if len(pk.t) == 0:

@@ -101,6 +101,7 @@ def test_sweep_assembly_counts_and_drops():
     # first partial half turn discarded; then two full rotations (packets 75..224, 225..374 ends mid-stream)
     assert len(sweeps) == 1 and dec.stats["partial"] == 1
     assert dec.stats["dropped"] == 3 and dec.stats["packets"] == 375
+    assert dec.stats["dropped_reasons"] == {"wrong size": 2, "bad block flag": 1}
     # packets 75..224 exactly form one rotation: 0 deg at packet 75 (18000 + 20*12*75 = 36000)
     assert len(sweeps[0].points) == sum(npts[75:225])
     assert sweeps[0].seq == 0 and sweeps[0].sensor_id == "vlp"
