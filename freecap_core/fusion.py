@@ -97,6 +97,10 @@ class FusionConfig:
     min_score: 2D keypoints below this score are ignored. consistency_alpha: smoothing of each
     camera's running consistency with the LiDAR (its pixel std is scaled by
     ``max(1, running median normalised residual / 1.18)``). iterations: Gauss-Newton steps.
+    refine_cameras: refine each camera's pose on the fused joints every frame (a one-frame
+    bundle adjustment with the people as the target) and re-solve; refine_sigma_rad /
+    refine_sigma_m: prior std of that correction around the matcher's pose; refine_min_points:
+    joints a camera must see to be refined.
     refiner_path: optional ONNX refiner run after the optimisation.
     """
 
@@ -120,6 +124,10 @@ class FusionConfig:
     min_score: float = 0.2
     iterations: int = 4
     consistency_alpha: float = 0.1
+    refine_cameras: bool = True
+    refine_sigma_rad: float = 0.01
+    refine_sigma_m: float = 0.1
+    refine_min_points: int = 20
     refiner_path: str | None = None
 
     def __post_init__(self):
@@ -368,25 +376,12 @@ class Fuser:
         ell = np.array([tr.bone_lengths if tr.bone_lengths is not None else np.full(NUM_LINKS, np.nan) for tr in tracks])
         wb = np.isfinite(ell) / cfg.bone_sigma_m**2  # (P, NL): links without an estimate yet are free
         ell = np.where(np.isfinite(ell), ell, 0.0)
-        for _ in range(cfg.iterations):
-            Hd, g = self._data_terms(x, L, wL, cams, used)
-            Hd = Hd + (w_t[:, None] + eps)[..., None, None] * np.eye(3)
-            g = g + (w_t[:, None] + eps)[..., None] * (x - pred)
-            H = np.zeros((P, NUM_JOINTS, 3, NUM_JOINTS, 3))
-            idx = np.arange(NUM_JOINTS)
-            H[:, idx, :, idx, :] = np.moveaxis(Hd, 0, 1)
-            d = x[:, LINKS[:, 0]] - x[:, LINKS[:, 1]]  # (P, NL, 3)
-            n = np.linalg.norm(d, axis=-1)
-            u = d / np.maximum(n, 1e-9)[..., None]
-            rb = n - ell  # (P, 23)
-            Wb = wb[..., None, None] * np.einsum("pbx,pby->pbxy", u, u)
-            H = H + np.einsum("bjk,pbxy->pjxky", _BB, Wb)
-            g = g + np.einsum("bj,pbx->pjx", _INCIDENCE, (wb * rb)[..., None] * u)
-            H = H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS)
-            step = np.linalg.solve(H, g.reshape(P, -1, 1))[..., 0].reshape(P, NUM_JOINTS, 3)
-            x = x - step
-            if np.max(np.abs(step)) < 1e-5:
-                break
+        x = self._solve_full(x, L, wL, cams, used, w_t, pred, ell, wb, eps, cfg.iterations)
+        if cfg.refine_cameras and cams:
+            refined = [self._refine_camera(cam, x, used[:, c]) for c, cam in enumerate(cams)]
+            if any(r is not cam for r, cam in zip(refined, cams)):
+                cams = refined
+                x = self._solve_full(x, L, wL, cams, used, w_t, pred, ell, wb, eps, 2)
 
         # ---- outputs and state
         cam_conf = np.zeros((P, NUM_JOINTS))
@@ -408,6 +403,30 @@ class Fuser:
         return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors)
 
     # ------------------------------------------------------------------ pieces
+    def _solve_full(self, x, L, wL, cams, used, w_t, pred, ell, wb, eps, iterations):
+        """Gauss-Newton on the full objective (data, temporal, links): dense 72x72 per person."""
+        P = len(x)
+        for _ in range(iterations):
+            Hd, g = self._data_terms(x, L, wL, cams, used)
+            Hd = Hd + (w_t[:, None] + eps)[..., None, None] * np.eye(3)
+            g = g + (w_t[:, None] + eps)[..., None] * (x - pred)
+            H = np.zeros((P, NUM_JOINTS, 3, NUM_JOINTS, 3))
+            idx = np.arange(NUM_JOINTS)
+            H[:, idx, :, idx, :] = np.moveaxis(Hd, 0, 1)
+            d = x[:, LINKS[:, 0]] - x[:, LINKS[:, 1]]  # (P, NL, 3)
+            n = np.linalg.norm(d, axis=-1)
+            u = d / np.maximum(n, 1e-9)[..., None]
+            rb = n - ell  # (P, 23)
+            Wb = wb[..., None, None] * np.einsum("pbx,pby->pbxy", u, u)
+            H = H + np.einsum("bjk,pbxy->pjxky", _BB, Wb)
+            g = g + np.einsum("bj,pbx->pjx", _INCIDENCE, (wb * rb)[..., None] * u)
+            H = H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS)
+            step = np.linalg.solve(H, g.reshape(P, -1, 1))[..., 0].reshape(P, NUM_JOINTS, 3)
+            x = x - step
+            if np.max(np.abs(step)) < 1e-5:
+                break
+        return x
+
     def _data_terms(self, x, L, wL, cams, used):
         """Block-diagonal Gauss-Newton system of the LiDAR and camera terms.
 
@@ -442,6 +461,51 @@ class Fuser:
             H = H + w[..., None, None] * np.einsum("pjki,pjkl->pjil", A, A)
             g = g + w[..., None] * np.einsum("pjki,pjk->pji", A, r)
         return H, g
+
+    def _refine_camera(self, cam: _CamObs, x: np.ndarray, used_c: np.ndarray) -> _CamObs:
+        """Refine one camera's pose on the fused joints of this frame (the people as calibration target).
+
+        Gauss-Newton on the 6-DOF correction (world-frame rotation of the camera frame, then a
+        translation) of the Cauchy-robust re-projection error of every used person's fused
+        joints, with a prior keeping it near the matcher's pose (``refine_sigma_rad``,
+        ``refine_sigma_m``). Returns the camera unchanged when it sees too few joints.
+        """
+        cfg = self.config
+        m = used_c[:, None] & (cam.w > 0)
+        if int(m.sum()) < cfg.refine_min_points:
+            return cam
+        Xw, uv, w = x[m], cam.uv[m], cam.w[m]
+        R, t = cam.R, cam.t
+        fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
+        prior = np.r_[np.full(3, 1.0 / cfg.refine_sigma_rad**2), np.full(3, 1.0 / cfg.refine_sigma_m**2)]
+        total = np.zeros(6)
+        ext = _EXTREMITY_SCALE(cfg.extremity_factor)[np.nonzero(m)[1]]
+        for _ in range(3):
+            Xc = Xw @ R.T + t
+            z = np.maximum(Xc[:, 2], 0.1)
+            sig = np.maximum(0.5 * (fx + fy) * cfg.camera_sigma_m / z, cfg.camera_floor_px) * ext * cam.quality
+            r = (np.c_[fx * Xc[:, 0] / z + cx, fy * Xc[:, 1] / z + cy] - uv) / sig[:, None]
+            A = np.zeros((len(z), 2, 3))
+            A[:, 0, 0] = fx / z
+            A[:, 0, 2] = -fx * Xc[:, 0] / z**2
+            A[:, 1, 1] = fy / z
+            A[:, 1, 2] = -fy * Xc[:, 1] / z**2
+            A /= sig[:, None, None]
+            sk = np.zeros((len(z), 3, 3))  # d(exp(w) Xc)/dw = -[Xc]x
+            sk[:, 0, 1], sk[:, 0, 2], sk[:, 1, 2] = Xc[:, 2], -Xc[:, 1], Xc[:, 0]
+            sk[:, 1, 0], sk[:, 2, 0], sk[:, 2, 1] = -Xc[:, 2], Xc[:, 1], -Xc[:, 0]
+            Jm = np.concatenate([A @ sk, A], axis=2)  # (n, 2, 6)
+            irls = w / (1.0 + np.sum(r * r, -1) / cfg.cauchy_k**2)
+            H = np.einsum("n,nki,nkj->ij", irls, Jm, Jm) + np.diag(prior)
+            g = np.einsum("n,nki,nk->i", irls, Jm, r) + prior * total
+            step = -np.linalg.solve(H, g)
+            total += step
+            dR = Rotation.from_rotvec(step[:3]).as_matrix()
+            R = dR @ R
+            t = dR @ t + step[3:]
+            if np.max(np.abs(step)) < 1e-6:
+                break
+        return replace(cam, R=R, t=t)
 
     def _pixel_sigma(self, cam: _CamObs, z: np.ndarray) -> np.ndarray:
         """Pixel std (P, 24) of the 2D keypoints at depth z (P, 24) metres."""
