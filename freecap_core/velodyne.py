@@ -211,8 +211,8 @@ class VelodyneDecoder:
             pk = decode_packet(payload, self.model)
         except FrameError as exc:
             msg = str(exc)
-            self._drop("wrong size" if "bytes" in msg else "bad block flag" if "flag" in msg else
-                       "bad azimuth" if "azimuth" in msg else "malformed")
+            self._drop("bad block flag" if "flag" in msg else "bad azimuth" if "azimuth" in msg else
+                       "wrong size" if "bytes" in msg else "malformed")
             return []
         self.stats["packets"] += 1
         if len(pk.t) == 0:
