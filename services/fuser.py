@@ -9,8 +9,9 @@ after; each ``|t_lidar - t| <= --max-dt-ms``) with the keypoint frames of the sa
 :class:`freecap_core.fusion.CameraView`, and publishes ``Fuser.process(lidar, views)`` on
 ``keys.fused_joints``. With no live camera it fuses LiDAR only, at once.
 
-At most ``--max-pending`` LiDAR frames wait; beyond that the oldest is fused immediately (never an
-unbounded queue).
+At most ``--max-pending`` LiDAR frames wait for cameras; beyond that the oldest is fused immediately.
+When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
+dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing.
 """
 
 from __future__ import annotations
@@ -50,10 +51,12 @@ class FuserService(Service):
     name = "fuser"
 
     def __init__(self, bus: BusConfig, *, wait_s: float = 0.04, max_dt_s: float = 0.05, max_pending: int = 8,
+                 lidar_queue: int = 16,
                  factory: Callable[[], object] = default_fuser_factory,
                  view_factory: Callable[[object, object], object] = default_view_factory):
         super().__init__(bus)
         self.wait_s, self.max_dt_s, self.max_pending = wait_s, max_dt_s, max_pending
+        self.lidar_queue = lidar_queue
         self.fuser = factory()
         self.view_factory = view_factory
         self.pending: collections.deque = collections.deque()  # (LidarPersons, wall time received)
@@ -66,7 +69,7 @@ class FuserService(Service):
         self.last_views: dict[str, int] = {}
 
     def setup(self) -> None:
-        self.lane("lidar", policy="fifo", maxlen=64, priority=1)
+        self.lane("lidar", policy="fifo", maxlen=self.lidar_queue, priority=1)
         self.lane("estimate", policy="fifo", maxlen=1024, priority=0)
         self.lane("keypoints", policy="fifo", maxlen=1024, priority=0)
         self.subscribe(keys.lidar_persons(self.site), "lidar")
@@ -182,8 +185,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait-ms", type=float, default=40.0, help="longest wait for cameras per LiDAR frame (ms)")
     p.add_argument("--max-dt-ms", type=float, default=50.0, help="largest LiDAR-time gap of a usable camera view (ms)")
     p.add_argument("--max-pending", type=int, default=8, help="LiDAR frames allowed to wait for cameras")
+    p.add_argument("--lidar-queue", type=int, default=16,
+                   help="LiDAR frames queued when fusion falls behind (oldest dropped beyond: bounds latency)")
 
 
 def main(args) -> int:
     return FuserService(bus_config_from_args(args), wait_s=args.wait_ms / 1e3, max_dt_s=args.max_dt_ms / 1e3,
-                        max_pending=args.max_pending).run()
+                        max_pending=args.max_pending, lidar_queue=args.lidar_queue).run()

@@ -1,6 +1,6 @@
 """``freecap run solver``: SMPL fitting of every fused frame.
 
-Subscribes ``keys.fused_joints`` (FIFO of ``--queue`` frames; when the solver falls behind the
+Subscribes ``keys.fused_joints`` (FIFO of ``--queue`` frames, default 8; when the solver falls behind the
 oldest waiting frame is dropped and counted), publishes ``SmplSolver.process(fused)`` — a
 :class:`freecap_core.frames.PoseResults` — on ``keys.smpl_results``.
 """
@@ -26,7 +26,7 @@ def default_solver_factory():
 class SolverService(Service):
     name = "solver"
 
-    def __init__(self, bus: BusConfig, *, queue: int = 16, factory: Callable[[], object] = default_solver_factory):
+    def __init__(self, bus: BusConfig, *, queue: int = 8, factory: Callable[[], object] = default_solver_factory):
         super().__init__(bus)
         self.queue = queue
         self.solver = factory()
@@ -52,7 +52,7 @@ class SolverService(Service):
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
-    p.add_argument("--queue", type=int, default=16, help="fused frames allowed to wait (oldest dropped beyond)")
+    p.add_argument("--queue", type=int, default=8, help="fused frames allowed to wait (oldest dropped beyond)")
 
 
 def main(args) -> int:
