@@ -69,7 +69,7 @@ def test_real_solver_fits_the_fused_joints_of_a_synthetic_person():
     J = scene.ground_truth.joints  # (T, 1, 24, 3) metres, world
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
-    svc = SolverService(BusConfig(hub=hub))  # the real freecap_core.smpl_solver
+    svc = SolverService(BusConfig(hub=hub), queue=32)  # the real freecap_core.smpl_solver; room for every frame
     th = _run(svc)
     try:
         out = lk.Collector(s, keys.smpl_results("default"))
