@@ -140,6 +140,7 @@ class GatewayState:
         self.latency = LatencyWindow(2000)
         self.rates = RateMeter()
         self.feeds: set[PoseFeed] = set()
+        self._listeners: list = []
         self.started_wall = time.time()
         self.session = None
         self._subs: list = []
@@ -204,6 +205,12 @@ class GatewayState:
                 self.session.close()
         self.session = None
 
+    def add_results_listener(self, fn) -> None:
+        """Call ``fn(results: PoseResults, t_recv_wall: float)`` in the worker for every accepted result
+        (optional routers: export history, metrics). Keep it quick; exceptions are logged, never raised."""
+        with self.lock:
+            self._listeners = [*self._listeners, fn]
+
     # ---------------------------------------------------------------- worker
     def _worker(self) -> None:
         while not self._stop.is_set():
@@ -262,6 +269,12 @@ class GatewayState:
             while len(self.persons) > MAX_REMEMBERED:
                 self.persons.popitem(last=False)
             feeds = list(self.feeds)
+            listeners = self._listeners
+        for fn in listeners:
+            try:
+                fn(res, t_recv)
+            except Exception as exc:
+                self.rlog.warning("listener", "gateway: results listener %r failed: %s", fn, exc)
         for f in feeds:
             with contextlib.suppress(RuntimeError):  # loop closed
                 f.loop.call_soon_threadsafe(f.offer, msg)

@@ -106,3 +106,22 @@ def test_websocket_pushes_new_results_and_bad_frames_are_counted():
             assert bad["results"] == 1 and bad["camera/cam1"] == 1
     finally:
         s.close()
+
+
+def test_results_listeners_see_every_accepted_result():
+    rng = np.random.default_rng(5)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    seen: list = []
+    try:
+        app = _gateway(hub)
+        with TestClient(app) as client:
+            app.state.gateway.add_results_listener(lambda res, t: seen.append((res.seq, t)))
+            app.state.gateway.add_results_listener(lambda res, t: 1 / 0)  # a broken listener changes nothing
+            time.sleep(0.3)
+            for seq in (3, 4, 5):
+                s.put(keys.smpl_results("default"), schema.encode(_results(rng, 0.1 * seq, seq, [1])))
+            lk.wait_for(lambda: len(seen) == 3, 5, what="three results")
+            assert [q for q, _ in seen] == [3, 4, 5] and client.get("/poses/latest").json()["seq"] == 5
+    finally:
+        s.close()
