@@ -37,7 +37,11 @@ def optional_routers() -> list:
         except ModuleNotFoundError as exc:
             if exc.name == name:
                 continue
-            raise
+            log.warning("optional router %s not mounted: %s", name, exc)
+            continue
+        except Exception as exc:  # a broken optional router must not take the gateway down
+            log.warning("optional router %s not mounted: %s: %s", name, type(exc).__name__, exc)
+            continue
         r = getattr(mod, "router", None)
         if isinstance(r, APIRouter):
             out.append(r)
