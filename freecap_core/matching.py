@@ -91,6 +91,11 @@ class MatchingConfig:
     and frames, so the independent-noise covariance is overconfident: ~3x in standard deviation
     measured on the synthetic scenes). two_pass: tracked frames assign with the loose gate first,
     refine, then assign with the tight gate (robust to a poor prediction of a shaking camera).
+    track_min_joints: joints a tracked person needs to be assigned (the pose comes from everyone's
+    joints pooled, so a partly occluded person can still be matched); hysteresis: factor on the cost
+    of a committed (LiDAR track, 2D track) pair in the assignment (< 1: keeps matches through
+    occlusions); gate_hysteresis: the same factor for the gate test (< 1 widens the gate for committed
+    pairs; 1 by default: it also keeps a LiDAR person on an untracked look-alike).
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     """
@@ -120,6 +125,9 @@ class MatchingConfig:
     meas_inflation: float = 4.0
     adaptive_min: float = 1e-2
     two_pass: bool = True
+    track_min_joints: int = 4
+    hysteresis: float = 0.7
+    gate_hysteresis: float = 1.0
     body_pose: CameraBodyPose | None = None
     body_pose_views: int = 64
     use_frame_track_ids: bool = True
@@ -790,16 +798,22 @@ class CameraMatcher:
         """Project every LiDAR person under ``pose`` and assign (gated Hungarian, hysteresis on committed
         pairs) -> (rows, cols, costs (M,), normalised joint distances (M, J))."""
         R, t = pose
+        cfg = self.config
         proj = project_points_batch(X3.reshape(-1, 3), R[None], t[None], K).reshape(1, len(X3), NUM_PCM, 2)
-        cost, dist = reprojection_costs(proj, w3, rec.x2, rec.w2, rec.size, self.config.min_joints, return_dist=True)
+        cost, dist = reprojection_costs(proj, w3, rec.x2, rec.w2, rec.size, cfg.track_min_joints, return_dist=True)
         cost, dist = cost[0], dist[0]
         c = cost
         if lids is not None and self._pairs and len(lids):
-            # hysteresis: a committed (LiDAR track, 2D track) pair is cheaper to keep
+            # hysteresis: a committed (LiDAR track, 2D track) pair is cheaper to keep (and so passes a
+            # gate 1 / hysteresis wider: an occluded person keeps its match)
             want = np.array([self._pairs.get(int(tid), -1) for tid in rec.tids], np.int64)
-            c = np.where(lids[:, None] == want[None, :], cost * 0.7, cost)
+            committed = lids[:, None] == want[None, :]
+            c = np.where(committed, cost * cfg.hysteresis, cost)
+            g = np.where(committed, cost * cfg.gate_hysteresis, cost)
+        else:
+            g = cost
         rows, cols, _ = assign(c, gate)
-        keep = cost[rows, cols] < gate
+        keep = g[rows, cols] < gate
         rows, cols = rows[keep], cols[keep]
         return rows, cols, cost[rows, cols], dist[rows, cols]
 
@@ -820,8 +834,8 @@ class CameraMatcher:
                 if corr is not None:
                     new = corr
                     rows, cols, costs, dist = self._assign_tracked(X3, w3, rec, K, new, gate, lids)
-        self._prev_matched = len(rows)
         if len(rows) == 0:
+            self._prev_matched = 0
             return None
         m = (w3[rows] > 0) & (rec.w2[cols] > 0) & (dist < cfg.inlier_frac)
         if m.sum() < MIN_POINTS:
@@ -831,6 +845,17 @@ class CameraMatcher:
         new = refine_lm(X, x, K, *new, iterations=4)
         if new is None:
             return None
+        usable = int(((rec.w2 > 0).sum(1) >= cfg.track_min_joints).sum())
+        if len(rows) < min(usable, len(X3)):
+            # people left unmatched under the prediction may fit the refined pose
+            r2, c2, k2, d2 = self._assign_tracked(X3, w3, rec, K, new, gate, lids)
+            if len(r2) > len(rows):
+                rows, cols, costs, dist = r2, c2, k2, d2
+                m = (w3[rows] > 0) & (rec.w2[cols] > 0) & (dist < cfg.inlier_frac)
+                X = np.ascontiguousarray(X3[rows][m])
+                x = np.ascontiguousarray(rec.x2[cols][m])
+                new = refine_lm(X, x, K, *new, iterations=2) or new
+        self._prev_matched = len(rows)
         e = np.linalg.norm(_project(X, *new, K) - x, axis=-1)
         sz = np.broadcast_to(rec.size[cols][:, None], m.shape)[m]
         inl = e / sz < cfg.inlier_frac

@@ -93,8 +93,9 @@ class LidarBuffer:
         Returns (track_ids (P,), joints (P, 24, 3) metres, confidence (P, 24)); empty arrays
         when ``t`` lies outside the buffer by more than ``max_extrapolation_s``. Tracks seen in
         both bracketing frames are interpolated; a track in only one of them is taken as is
-        (it appeared or left in between); past the newest frame, tracks are extrapolated with
-        the velocity between their last two frames.
+        (it appeared, left, or the LiDAR missed it once); past the newest frame, tracks are
+        extrapolated with the velocity between their last two frames (a track missing from the
+        newest frame is held at its previous position).
         """
         n = len(self._frames)
         empty = (np.zeros(0, np.int64), np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS)))
@@ -117,7 +118,8 @@ class LidarBuffer:
             f0 = self._frames[-2]
             if f1.t - f0.t > self.max_gap_s:
                 return f1.ids, f1.joints, f1.conf
-            return self._blend(f0, f1, 1.0 + dt / (f1.t - f0.t), keep="b")
+            # a track the newest sweep missed is held at its previous position (a one-sweep dropout)
+            return self._blend(f0, f1, 1.0 + dt / (f1.t - f0.t), keep="both")
         f0, f1 = self._frames[k - 1], self._frames[k]
         if f1.t - f0.t > self.max_gap_s:
             f = f0 if t - f0.t <= f1.t - t else f1
@@ -130,16 +132,20 @@ class LidarBuffer:
         common, i0, i1 = np.intersect1d(f0.ids, f1.ids, assume_unique=True, return_indices=True)
         J = (1.0 - a) * f0.joints[i0] + a * f1.joints[i1]
         C = np.minimum(f0.conf[i0], f1.conf[i1])
-        # extrapolation: only tracks of the newest frame exist now; interpolation: tracks in one
-        # frame only come from the nearer frame when it is theirs
-        near, inear = (f1, i1) if keep == "b" or a >= 0.5 else (f0, i0)
-        if len(inear) == len(near.ids):
+        # extrapolation: only tracks of the newest frame exist now; interpolation: a track in one
+        # of the two frames only (it appeared, left, or the LiDAR missed it once) is taken as is
+        parts = [(f1, i1)] if keep == "b" else [(f0, i0), (f1, i1)]  # "both": any track of either frame
+        extra = []
+        for f, idx in parts:
+            if len(idx) < len(f.ids):
+                only = np.ones(len(f.ids), bool)
+                only[idx] = False
+                extra.append((f.ids[only], f.joints[only], f.conf[only]))
+        if not extra:
             return common, J, C  # the usual case: the same people in both frames
-        only = np.ones(len(near.ids), bool)
-        only[inear] = False
-        ids = np.concatenate([common, near.ids[only]])
-        J = np.concatenate([J, near.joints[only]])
-        C = np.concatenate([C, near.conf[only]])
+        ids = np.concatenate([common] + [e[0] for e in extra])
+        J = np.concatenate([J] + [e[1] for e in extra])
+        C = np.concatenate([C] + [e[2] for e in extra])
         order = np.argsort(ids, kind="stable")
         return ids[order], J[order], C[order]
 

@@ -4,8 +4,9 @@ For every (method, scene) it streams the scene's LiDAR persons frames and camera
 frames through one :class:`~freecap_core.matching.CameraMatcher` per camera, in capture order,
 and scores every camera frame after a 1 s warm-up against the scene's ground truth:
 
-- ``accuracy`` (%): correct matches / detections of people the LiDAR reported in that frame's
-  bracketing sweeps (a detection left unmatched counts as a miss);
+- ``accuracy`` (%): correct matches / detections of people the LiDAR reported in the sweeps within
+  0.15 s of the frame (a detection left unmatched counts as a miss; a correct match of a person the
+  LiDAR last reported a little earlier counts on both sides);
 - ``false_matches`` (%): wrong matches / all matches emitted (a match to a false-positive
   detection or to the wrong track);
 - ``fps``: camera frames processed per second of ``process()`` CPU time (``time.process_time``,
@@ -128,12 +129,16 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         for tl, ids in lidar_present[-3:]:
             if abs(tl - t_l) <= 0.15:
                 near |= ids
-        total += int(np.isin(pid, list(near)).sum()) if near else 0
+        ok = np.zeros(len(pid), bool)
         for lid, d in est.matches:
             if pid[d] == lid:
-                correct += 1
+                ok[d] = True
             else:
                 wrong += 1
+        correct += int(ok.sum())
+        # truth: detections of people the LiDAR reported in the sweeps within 0.15 s, plus correct
+        # matches of people it reported a little earlier (a one-sweep LiDAR dropout held over)
+        total += int((ok | np.isin(pid, list(near))).sum()) if near else int(ok.sum())
         if blackout is not None and t_l >= blackout[1] and seen_after_blackout[cid] is None and est.status == "ok":
             seen_after_blackout[cid] = t_l - blackout[1]
         if est.R_cam_from_world is not None:

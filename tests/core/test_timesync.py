@@ -33,12 +33,14 @@ def test_tracks_appearing_and_leaving_and_bounded_history():
     buf = LidarBuffer(horizon_s=1.0)
     buf.push(0.0, *_frame(0.0, [1, 2]))
     buf.push(0.1, *_frame(0.1, [2, 3]))
-    ids, J, _ = buf.at(0.03)  # nearer to the first frame: 1 (only there), 2 interpolated
-    assert ids.tolist() == [1, 2]
-    ids, J, _ = buf.at(0.08)
-    assert ids.tolist() == [2, 3]
-    ids, _, _ = buf.at(0.2)  # extrapolating: only tracks of the newest frame
-    assert ids.tolist() == [2, 3]
+    ids, J, _ = buf.at(0.03)  # 2 interpolated; 1 and 3 (one frame each) taken as they are
+    assert ids.tolist() == [1, 2, 3]
+    _, want1, _ = _frame(0.0, [1])
+    _, want2, _ = _frame(0.03, [2])
+    assert np.allclose(J[0], want1[0]) and np.allclose(J[1], want2[0], atol=1e-9)
+    ids, J, _ = buf.at(0.2)  # extrapolating; track 1 (missed by the newest sweep) is held where it was
+    assert ids.tolist() == [1, 2, 3]
+    assert np.allclose(J[0], _frame(0.0, [1])[1][0]) and np.allclose(J[1], _frame(0.2, [2])[1][0])
     for k in range(2, 40):
         buf.push(0.1 * k, *_frame(0.1 * k, [2]))
     lo, hi = buf.t_range
