@@ -9,6 +9,8 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
   gateway's own measurement, ``GET /status``; capture wall time = replay epoch + LiDAR time).
 - ``lidar_frames_dropped_pct``: LiDAR person frames published with no result recorded.
 - ``cpu_pct``: per service, CPU time / wall time over the run, from ``/proc/<pid>/stat`` (100 = one core).
+- ``stage_ms_p50_p99``: per-frame processing time of each stage (matcher per camera frame, fuser per
+  LiDAR frame, solver per fused frame), from the services' status; ``dropped``: their drop counters.
 - ``j_err_ps_mm``: of the live results (``services.evaluation.evaluate`` on the recording), and
   ``offline_j_err_ps_mm`` of ``freecap_core.pipeline.run_offline`` on the same frames (``--offline``).
 
@@ -129,6 +131,11 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
         "lidar_frames": n_lidar, "results": n_results,
         "lidar_frames_dropped_pct": round(100.0 * max(0, n_lidar - n_results) / max(1, n_lidar), 2),
         "cpu_pct": cpu, "restarts": restarts,
+        "stage_ms_p50_p99": {sv["name"]: [_r(sv["latency"].get("p50_ms")), _r(sv["latency"].get("p99_ms"))]
+                             for sv in status["services"] if sv["alive"] and (sv.get("latency") or {}).get("n")
+                             and sv["name"] != "gateway"},
+        "dropped": {sv["name"]: sv["counters"].get("dropped", {}) for sv in status["services"]
+                    if sv["alive"] and sv["counters"].get("dropped")},
     }
     try:
         rep = evaluate(rec_dir, live_dir)
