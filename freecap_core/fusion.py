@@ -37,6 +37,7 @@ through ``FusionConfig.refiner_path``.
 
 from __future__ import annotations
 
+import warnings
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -64,6 +65,7 @@ _INCIDENCE = np.zeros((NUM_LINKS, NUM_JOINTS))
 _INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 0]] = 1.0
 _INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 1]] = -1.0
 _BB = np.einsum("bj,bk->bjk", _INCIDENCE, _INCIDENCE)  # (NL, 24, 24)
+_BB_FLAT = _BB.reshape(len(_BB), -1)  # (NL, 576), for one matmul per iteration
 #: 2D joints derived from COCO points (SMPL index, COCO indices averaged, pixel-std factor for
 #: the anatomical offset between them: the neck sits ~1.5 cm above the shoulders' midpoint, the
 #: head joint ~1.7 cm below the ears' midpoint on a 1.7 m person).
@@ -417,9 +419,10 @@ class Fuser:
             n = np.linalg.norm(d, axis=-1)
             u = d / np.maximum(n, 1e-9)[..., None]
             rb = n - ell  # (P, 23)
-            Wb = wb[..., None, None] * np.einsum("pbx,pby->pbxy", u, u)
-            H = H + np.einsum("bjk,pbxy->pjxky", _BB, Wb)
-            g = g + np.einsum("bj,pbx->pjx", _INCIDENCE, (wb * rb)[..., None] * u)
+            Wb = (wb[..., None, None] * (u[..., :, None] * u[..., None, :])).reshape(P, -1, 9)  # (P, NL, 9)
+            Hb = (np.swapaxes(Wb, 1, 2) @ _BB_FLAT).reshape(P, 3, 3, NUM_JOINTS, NUM_JOINTS)
+            H = H + Hb.transpose(0, 3, 1, 4, 2)
+            g = g + _INCIDENCE.T @ ((wb * rb)[..., None] * u)
             H = H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS)
             step = np.linalg.solve(H, g.reshape(P, -1, 1))[..., 0].reshape(P, NUM_JOINTS, 3)
             x = x - step
@@ -458,8 +461,9 @@ class Fuser:
             r2 = np.sum(r * r, axis=-1)
             irls = 1.0 / (1.0 + r2 / cfg.cauchy_k**2)  # Cauchy weights
             w = np.where(ok, cam.w * irls, 0.0)
-            H = H + w[..., None, None] * np.einsum("pjki,pjkl->pjil", A, A)
-            g = g + w[..., None] * np.einsum("pjki,pjk->pji", A, r)
+            At = np.swapaxes(A, -1, -2)
+            H = H + w[..., None, None] * (At @ A)
+            g = g + w[..., None] * (At @ r[..., None])[..., 0]
         return H, g
 
     def _refine_camera(self, cam: _CamObs, x: np.ndarray, used_c: np.ndarray) -> _CamObs:
@@ -534,34 +538,43 @@ class Fuser:
         sample = np.where(ok[..., None], np.stack([n2, vd], -1), np.nan)  # (P, 23, 2)
         for k, tr in enumerate(tracks):
             tr.bone_samples.append(sample[k])
-            hist = np.array(tr.bone_samples)  # (W, 23, 2)
-            h2, hv = hist[..., 0], hist[..., 1]
-            cnt = np.sum(np.isfinite(h2), axis=0)
-            with np.errstate(all="ignore"):
-                med = np.nanmedian(np.where(cnt[None] > 0, h2, 1.0), axis=0)
-                keep = np.isfinite(h2) & (h2 <= 4.0 * med[None])
-            n = keep.sum(0).astype(float)
-            sq = np.sum(np.where(keep, h2 - hv, 0.0), 0)
-            sv = np.sum(np.where(keep, hv, 0.0), 0)
-            # symmetric builds: pool each bone's samples with its mirror's
-            n_sym = n + n[_MIRROR_BONE]
-            mean = (sq + sq[_MIRROR_BONE]) / np.maximum(n_sym, 1)
-            med_sym = np.maximum(0.5 * (med + med[_MIRROR_BONE]), 1e-6)
-            est = np.sqrt(np.maximum(mean, 0.09 * med_sym))
-            have = n_sym >= cfg.bone_min_samples
-            if not np.any(have[_HEIGHT_BONES]):
-                continue
-            # height from the long bones, then the template proportions as a prior
-            h = float(np.median(est[_HEIGHT_BONES][have[_HEIGHT_BONES]] / _TMPL_FRAC[_HEIGHT_BONES][have[_HEIGHT_BONES]]))
-            prior = h * _TMPL_FRAC
-            # precision-weighted blend: the estimate's variance ~ (mean joint-pair variance / 2) / n,
-            # the prior's (bone_prior_frac * prior)^2 -- short, noisy bones lean on the prior
-            vbar = (sv + sv[_MIRROR_BONE]) / np.maximum(n_sym, 1)
-            p_data = n_sym / np.maximum(0.5 * vbar, 1e-8)
-            p_prior = 1.0 / (cfg.bone_prior_frac * prior) ** 2
-            w = np.where(have, p_data / (p_data + p_prior), 0.0)
-            bones = w * est + (1.0 - w) * prior
-            tr.bone_lengths = np.concatenate([bones, _sibling_lengths(bones)])
+        # every track's history at once, padded with NaN: (P, W, 23, 2)
+        W = max(len(tr.bone_samples) for tr in tracks)
+        hist = np.full((len(tracks), W, NUM_BONES, 2), np.nan)
+        for k, tr in enumerate(tracks):
+            hist[k, : len(tr.bone_samples)] = np.asarray(tr.bone_samples)
+        h2, hv = hist[..., 0], hist[..., 1]
+        cnt = np.sum(np.isfinite(h2), axis=1)
+        with np.errstate(all="ignore"):
+            med = np.nanmedian(np.where(cnt[:, None] > 0, h2, 1.0), axis=1)  # (P, 23)
+            keep = np.isfinite(h2) & (h2 <= 4.0 * med[:, None])
+        n = keep.sum(1).astype(float)
+        sq = np.sum(np.where(keep, h2 - hv, 0.0), 1)
+        sv = np.sum(np.where(keep, hv, 0.0), 1)
+        # symmetric builds: pool each bone's samples with its mirror's
+        n_sym = n + n[:, _MIRROR_BONE]
+        mean = (sq + sq[:, _MIRROR_BONE]) / np.maximum(n_sym, 1)
+        med_sym = np.maximum(0.5 * (med + med[:, _MIRROR_BONE]), 1e-6)
+        est = np.sqrt(np.maximum(mean, 0.09 * med_sym))
+        have = n_sym >= cfg.bone_min_samples
+        hb = have[:, _HEIGHT_BONES]
+        # height from the long bones, then the template proportions as a prior
+        ratio = np.where(hb, est[:, _HEIGHT_BONES] / _TMPL_FRAC[_HEIGHT_BONES], np.nan)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # rows without any long bone yet
+            h = np.nanmedian(ratio, axis=1)
+        prior = np.where(np.isfinite(h), h, 1.7)[:, None] * _TMPL_FRAC
+        # precision-weighted blend: the estimate's variance ~ (mean joint-pair variance / 2) / n,
+        # the prior's (bone_prior_frac * prior)^2 -- short, noisy bones lean on the prior
+        vbar = (sv + sv[:, _MIRROR_BONE]) / np.maximum(n_sym, 1)
+        p_data = n_sym / np.maximum(0.5 * vbar, 1e-8)
+        p_prior = 1.0 / (cfg.bone_prior_frac * prior) ** 2
+        w = np.where(have, p_data / (p_data + p_prior), 0.0)
+        bones = w * est + (1.0 - w) * prior
+        links = np.concatenate([bones, _sibling_lengths(bones)], axis=1)
+        for k, tr in enumerate(tracks):
+            if np.any(hb[k]):
+                tr.bone_lengths = links[k]
 
     def _refine(self, tracks, x, conf):
         ref = self._refiner
@@ -604,10 +617,10 @@ _HEIGHT_BONES = np.array([3, 4, 6, 7, 17, 18, 19, 20], dtype=np.int64)
 
 
 def _sibling_lengths(bones: np.ndarray) -> np.ndarray:
-    """Lengths of the sibling links (LINKS[23:]) implied by bone lengths (23,) and the template directions."""
+    """Lengths of the sibling links (LINKS[23:]) implied by bone lengths (..., 23) and the template directions."""
     sib = LINKS[NUM_BONES:]
-    a = bones[sib[:, 0] - 1, None] * _TMPL_DIR[sib[:, 0] - 1]
-    b = bones[sib[:, 1] - 1, None] * _TMPL_DIR[sib[:, 1] - 1]
+    a = bones[..., sib[:, 0] - 1, None] * _TMPL_DIR[sib[:, 0] - 1]
+    b = bones[..., sib[:, 1] - 1, None] * _TMPL_DIR[sib[:, 1] - 1]
     return np.linalg.norm(a - b, axis=-1)
 
 

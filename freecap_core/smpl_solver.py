@@ -234,8 +234,9 @@ def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_
         Jfull[..., : 3 * F] = np.moveaxis(Jr, 3, 2).reshape(P, NUM_JOINTS, 3, 3 * F)
         Jfull[..., 3 * F:] = sw[..., None, None] * np.eye(3)
         Jfull = Jfull.reshape(P, 3 * NUM_JOINTS, n)
-        H = np.einsum("pri,prj->pij", Jfull, Jfull)
-        g = np.einsum("pri,pr->pi", Jfull, r.reshape(P, -1))
+        Jt = np.swapaxes(Jfull, 1, 2)
+        H = Jt @ Jfull
+        g = (Jt @ r.reshape(P, -1, 1))[..., 0]
         # priors on local rotations: d(theta_j)/d(delta_j) ~ G_parent^T, whose normal matrix is I
         Gp = np.where((FREE_JOINTS > 0)[None, :, None, None], G[:, np.maximum(SMPL_PARENTS[FREE_JOINTS], 0)], np.eye(3))
         wprior = np.broadcast_to(tw[:, None] + w_rest, (P, F))

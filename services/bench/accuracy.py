@@ -177,15 +177,15 @@ def run(args) -> int:
 
 def format_table(rows) -> str:
     head = ("method", "scene", "cams", "J Err PS", "J Err PST", "PA-MPJPE", "Ang Err", "Accel Err", "IK fit", "pf/s")
-    lines = ["{:<20s} {:<22s} {:>4s} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>6s}".format(*head),
-             "{:<20s} {:<22s} {:>4s} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>6s}".format(
+    lines = ["{:<20s} {:<28s} {:>4s} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>6s}".format(*head),
+             "{:<20s} {:<28s} {:>4s} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>6s}".format(
                  "", "", "", "mm", "mm", "mm", "deg", "m/s^2", "mm", "")]
 
     def f(v, d=1):
         return "-" if v is None or not np.isfinite(v) else f"{v:.{d}f}"
 
     for r in rows:
-        lines.append("{:<20s} {:<22s} {:>4d} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>6s}".format(
+        lines.append("{:<20s} {:<28s} {:>4d} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>6s}".format(
             r["method"], r["scene"], r["cameras"], f(r["j_err_ps_mm"]), f(r["j_err_pst_mm"]), f(r["pa_mpjpe_mm"]),
             f(r["ang_err_deg"], 2), f(r["accel_err"], 2), f(r["ik_fit_mm"]), f(r["person_frames_per_s"], 0)))
     return "\n".join(lines)
