@@ -7,6 +7,11 @@ and undeclares it after its last one (a scene camera's ``stop_s``), which is how
 fuser learn that a camera joined or left. Frames go to ``keys.camera_keypoints(site, id)`` at the
 wall time of their LiDAR-clock instant (``epoch + t + clock_offset``, same epoch as the LiDAR).
 
+Local cameras: ``--source SPEC`` (``video:PATH``, ``images:DIR``, ``webcam:N``, ``rtsp://...``; see
+:mod:`services.camera_sources`) with ``--detector`` and ``--pose-model`` ONNX files runs the top-down
+2D pose pipeline (:class:`freecap_core.pose2d.CameraPose2D`) on every image and publishes its keypoints
+with the capture time on the camera's own clock (``freecap models download`` fetches the models).
+
 Anything else that publishes the same frames and token is a camera too (a phone: ``docs/bus.md``).
 """
 
@@ -93,11 +98,81 @@ class CameraIngest(SourceMixin, Service):
             time.sleep(0.1)
 
 
+class LiveCameraIngest(Service):
+    """One local camera (OpenCV source) -> 2D pose ONNX pipeline -> keypoint frames on the bus."""
+
+    name = "camera-ingest"
+
+    def __init__(self, bus: BusConfig, args):
+        super().__init__(bus)
+        self.args = args
+        self.source = None
+        self.token = None
+
+    def setup(self) -> None:
+        import numpy as np
+
+        from freecap_core.pose2d import CameraPose2D, DetectorConfig, Pose2DConfig, PoseModelConfig, TopDownPose
+
+        from .camera_sources import CameraSource, parse_camera_spec
+
+        a = self.args
+        if not a.detector or not a.pose_model:
+            raise SystemExit("camera-ingest --source needs --detector DET.onnx and --pose-model POSE.onnx "
+                             "(`freecap models download` fetches rtmdet-nano and rtmpose-m)")
+        spec = parse_camera_spec(a.source, camera_id=a.camera_id)
+        self.camera_id = keys._check("camera", spec.camera_id)
+        det = DetectorConfig.preset(a.detector_family, a.detector)
+        pose = TopDownPose(Pose2DConfig(det, PoseModelConfig(a.pose_model)))
+        self.K = None
+        if a.fx:
+            self.K = np.array([[a.fx, 0.0, 0.0], [0.0, a.fx, 0.0], [0.0, 0.0, 1.0]])
+        self.pose = CameraPose2D(self.camera_id, pose, K=None)
+        self.source = CameraSource.open(spec)
+
+    def status_extra(self) -> dict:
+        return {"camera": getattr(self, "camera_id", None), "source": self.source.status() if self.source else None}
+
+    def main_loop(self) -> None:
+        import dataclasses
+
+        key = keys.camera_keypoints(self.site, self.camera_id)
+        try:
+            for t, image in self.source.frames():
+                if self.stopping:
+                    break
+                t0 = time.perf_counter()
+                fr = self.pose.process(image, t)
+                if self.K is not None:  # principal point at the image centre of the actual frame size
+                    h, w = image.shape[:2]
+                    K = self.K.copy()
+                    K[0, 2], K[1, 2] = w / 2.0 - 0.5, h / 2.0 - 0.5
+                    fr = dataclasses.replace(fr, K=K)
+                self.latency.add(time.perf_counter() - t0)
+                if self.token is None:
+                    self.token = declare_alive(self.session, self.site, "camera", self.camera_id, self.instance)
+                    self._tokens.append(self.token)
+                    self.log.info("camera %s joined (%s)", self.camera_id, self.args.source)
+                self.publish(key, schema.encode(fr))
+        finally:
+            self.source.close()
+        self.log.info("camera %s: source ended", self.camera_id)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
     add_source_arguments(p)
     p.add_argument("--only", default="", metavar="CAM,CAM", help="publish only these camera ids")
+    g = p.add_argument_group("local camera (instead of a scene or recording)")
+    g.add_argument("--source", default=None, metavar="SPEC", help="video:PATH, images:DIR, webcam:N, rtsp://...")
+    g.add_argument("--camera-id", default=None, help="camera id on the bus (default: from the source)")
+    g.add_argument("--detector", default=None, metavar="DET.onnx", help="person detector ONNX (RTMDet/YOLOX end2end)")
+    g.add_argument("--detector-family", default="rtmdet", choices=("rtmdet", "yolox"), help="detector normalisation")
+    g.add_argument("--pose-model", default=None, metavar="POSE.onnx", help="RTMPose-style SimCC ONNX model")
+    g.add_argument("--fx", type=float, default=None, help="focal length, px, when known (reported as K)")
 
 
 def main(args) -> int:
+    if args.source:
+        return LiveCameraIngest(bus_config_from_args(args), args).run()
     return CameraIngest(bus_config_from_args(args), args).run()

@@ -50,3 +50,47 @@ def test_cameras_join_and_leave_with_their_streams(tmp_path):
             p.stop()
         sub.undeclare()
         s.close()
+
+
+def test_local_camera_source_runs_the_2d_pose_pipeline(tmp_path):
+    """--source images:DIR with generated ONNX models whose boxes are known functions of the image."""
+    import cv2
+
+    from services.commands.models import make_blob_pose_onnx, make_box_detector_onnx
+
+    det, pose = tmp_path / "det.onnx", tmp_path / "pose.onnx"
+    make_box_detector_onnx(det, input_wh=(640, 640))  # one box per colour channel: the bright pixels
+    make_blob_pose_onnx(pose, input_wh=(192, 256))
+    (tmp_path / "img").mkdir()
+    rng = np.random.default_rng(7)
+    boxes = []
+    for i in range(4):
+        img = np.zeros((480, 640, 3), np.uint8)
+        bx = []
+        for c in range(2):
+            x0, y0 = int(rng.integers(20 + 300 * c, 120 + 300 * c)), int(rng.integers(20, 150))
+            img[y0:y0 + 260, x0:x0 + 110, c] = 230
+            bx.append((x0, y0, x0 + 109, y0 + 259))
+        cv2.imwrite(str(tmp_path / "img" / f"{i:03d}.png"), img)
+        boxes.append(bx)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    col = lk.Collector(s, keys.camera_keypoints("default"))
+    p = None
+    try:
+        p = lk.Proc(["camera-ingest", "--hub", hub, "--source", f"images:{tmp_path / 'img'}", "--camera-id", "door",
+                     "--detector", str(det), "--pose-model", str(pose), "--fx", "800"], name="cam-live",
+                    logdir=tmp_path)
+        lk.wait_for(lambda: len(col) >= 4, 60, what="four keypoint frames")
+        for k, fr, _ in col.items[:4]:
+            assert k.endswith("/camera/door/keypoints") and fr.camera_id == "door"
+            assert fr.image_size == (640, 480) and fr.K[0, 0] == 800.0 and fr.K[0, 2] == 319.5
+            assert fr.num_detections == 2
+            got = sorted(fr.boxes.tolist())
+            want = sorted(boxes[fr.seq])
+            # the detector's box is the bright region (letter-boxed to 640x640 and back): within 2 px
+            np.testing.assert_allclose(got, want, atol=2.0)
+    finally:
+        if p is not None:
+            p.stop()
+        s.close()
