@@ -122,8 +122,8 @@ class MatchingConfig:
     min_joints: int = MIN_POINTS
     accel_rot: float = 2.0
     accel_trans: float = 2.0
-    meas_inflation: float = 4.0
-    adaptive_min: float = 1e-2
+    meas_inflation: float = 2.0
+    adaptive_min: float = 0.1
     two_pass: bool = True
     track_min_joints: int = 4
     hysteresis: float = 0.7
@@ -961,8 +961,16 @@ class CameraMatcher:
         self._last_good_t = None
 
     # ------------------------------------------------------------------ clock offset and focal length
-    def _calib_records(self):
+    def _calib_records(self, max_offset: float):
+        """Window frames with matches for the refits: only frames whose LiDAR data is interpolated (not
+        extrapolated) for every offset up to ``max_offset`` -- extrapolated joints are noisier, which
+        would bias the search towards small offsets -- unless fewer than 3 such frames exist yet."""
         recs = [r for r in self._window if r.pairs and r.pairs.get("match")]
+        span = self._lidar.t_range
+        if span is not None:
+            inner = [r for r in recs if r.t + max_offset <= span[1]]
+            if len(inner) >= 3:
+                recs = inner
         n = self.config.calib_frames
         if len(recs) > n:
             idx = np.linspace(0, len(recs) - 1, n).round().astype(int)
@@ -1012,7 +1020,7 @@ class CameraMatcher:
     def _calibrate(self, frame, K, coarse: bool) -> bool:
         """Estimate the clock offset and (without K) the focal length over the window. -> changed?"""
         cfg = self.config
-        recs = self._calib_records()
+        recs = self._calib_records(cfg.max_offset_s if coarse else self._offset + 0.05)
         if len(recs) < 3:
             return False
         est_f = self._estimate_focal(frame)
