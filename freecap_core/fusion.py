@@ -106,17 +106,18 @@ class FusionConfig:
     refiner_path: optional ONNX refiner run after the optimisation.
     """
 
-    lidar_sigma_m: float = 0.036
+    lidar_sigma_m: float = 0.045
     camera_sigma_m: float = 0.02
     extremity_factor: float = 1.6
     camera_floor_px: float = 1.0
     reproj_ref_px: float = 30.0
     cauchy_k: float = 3.0
     gate: float = 4.0
-    bone_sigma_m: float = 0.01
+    bone_sigma_m: float = 0.005
     bone_window: int = 120
     bone_min_samples: int = 3
     bone_prior_frac: float = 0.04
+    bone_noise_sigma_m: float = 0.03
     smooth_accel_mps2: float = 30.0
     smooth_floor_m: float = 0.004
     velocity_damping: float = 0.8
@@ -133,7 +134,7 @@ class FusionConfig:
     refiner_path: str | None = None
 
     def __post_init__(self):
-        for name in ("lidar_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
+        for name in ("lidar_sigma_m", "bone_noise_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
                      "smooth_accel_mps2", "smooth_floor_m", "max_gap_s", "time_tau_s"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
@@ -371,7 +372,9 @@ class Fuser:
             H = H + eps * np.eye(3)
             g = g + eps * (x - pred)
             x = x - np.linalg.solve(H, g[..., None])[..., 0]
-        cov = np.linalg.inv(H)  # (P, 24, 3, 3) data-only joint covariance
+        # data-only joint covariance (P, 24, 3, 3), rescaled to the LiDAR's nominal per-joint noise
+        # for de-biasing bone samples (the weighting sigma also absorbs correlated noise)
+        cov = np.linalg.inv(H) * (cfg.bone_noise_sigma_m / cfg.lidar_sigma_m) ** 2
         self._update_bones(tracks, x, cov)
 
         # ---- stage 2: full objective with bone and temporal terms (dense 72x72 per person)
