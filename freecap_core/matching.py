@@ -92,7 +92,8 @@ class MatchingConfig:
     measured on the synthetic scenes). two_pass: tracked frames assign with the loose gate first,
     refine, then assign with the tight gate (robust to a poor prediction of a shaking camera).
     track_min_joints: joints a tracked person needs to be assigned (the pose comes from everyone's
-    joints pooled, so a partly occluded person can still be matched); hysteresis: factor on the cost
+    joints pooled, so a partly occluded person can still be matched); max_lm_points: the tracked LM
+    refinement uses at most this many joints, evenly spread (speed); hysteresis: factor on the cost
     of a committed (LiDAR track, 2D track) pair in the assignment (< 1: keeps matches through
     occlusions); gate_hysteresis: the same factor for the gate test (< 1 widens the gate for committed
     pairs; 1 by default: it also keeps a LiDAR person on an untracked look-alike).
@@ -126,6 +127,7 @@ class MatchingConfig:
     adaptive_min: float = 0.1
     two_pass: bool = True
     track_min_joints: int = 4
+    max_lm_points: int = 80
     hysteresis: float = 0.7
     gate_hysteresis: float = 1.0
     body_pose: CameraBodyPose | None = None
@@ -284,8 +286,8 @@ class PoseFilter:
         Q[i6 + 6, i6 + 6] = q * dt
         return F @ self.x, F @ self.P @ F.T + Q
 
-    def update(self, t, z, S) -> np.ndarray:
-        x, P = self.predict(t)
+    def update(self, t, z, S, prediction=None) -> np.ndarray:
+        x, P = self.predict(t) if prediction is None else prediction
         z = z.copy()
         # rvec is a chart: keep the measurement on the same branch as the prediction
         y = z - x[:6]
@@ -366,6 +368,7 @@ class CameraMatcher:
         self._last_t: float | None = None
         self._calib_iters = 10
         self._prev_matched = 0
+        self._prediction = None
         self._coarse_refit_at = 40
 
     # ------------------------------------------------------------------ public API
@@ -842,7 +845,7 @@ class CameraMatcher:
             return None
         X = np.ascontiguousarray(X3[rows][m])
         x = np.ascontiguousarray(rec.x2[cols][m])
-        new = refine_lm(X, x, K, *new, iterations=4)
+        new = refine_lm(*_subsample(X, x, cfg.max_lm_points), K, *new, iterations=4)
         if new is None:
             return None
         usable = int(((rec.w2 > 0).sum(1) >= cfg.track_min_joints).sum())
@@ -864,7 +867,9 @@ class CameraMatcher:
         ei = e[inl]
         # residual variance per coordinate, inflated for errors correlated over joints and frames
         sigma2 = cfg.meas_inflation * max(float(np.mean(ei ** 2)) / 2.0, 0.25)
-        J = pose_jacobian(X[inl], *new, K)
+        if inl.sum() > cfg.max_lm_points:  # the Jacobian below uses a subsample: scale to all points
+            sigma2 *= cfg.max_lm_points / float(inl.sum())
+        J = pose_jacobian(_subsample(X[inl], X[inl], cfg.max_lm_points)[0], *new, K)
         try:
             S = sigma2 * np.linalg.inv(J.T @ J + 1e-9 * np.eye(6))
         except np.linalg.LinAlgError:
@@ -874,9 +879,9 @@ class CameraMatcher:
             self._filter.init(frame.t, z, S)
             zf = z
         else:
-            pred = self._filter.predict(frame.t)[0][:6]
-            z[:3] = _same_branch(z[:3], pred[:3])
-            zf = self._filter.update(frame.t, z, S)
+            prediction = self._prediction if self._prediction is not None else self._filter.predict(frame.t)
+            z[:3] = _same_branch(z[:3], prediction[0][:3])
+            zf = self._filter.update(frame.t, z, S, prediction)
         pose_f = (rodrigues(zf[:3]), zf[3:].copy())
         err = float(np.median(ei))
         rec.pose = pose_f
@@ -885,13 +890,17 @@ class CameraMatcher:
 
     def _track(self, frame, K, rec, lids, X3, w3):
         cfg = self.config
-        xp = self._filter.predict(frame.t)[0]
+        self._prediction = self._filter.predict(frame.t)
+        xp = self._prediction[0]
         pred = (rodrigues(xp[:3]), xp[3:6].copy())
         usable = (rec.w2 > 0).sum(1) >= cfg.min_joints
         res = None
         if len(lids) and usable.any():
             res = self._refine(frame, K, rec, lids, X3, w3, pred, cfg.gate)
-        good = res is not None and len(res[0]) >= max(1, int(0.5 * self._expected(rec, lids, X3, w3, K, pred)))
+        self._prediction = None  # valid for the first refinement of this frame only
+        n_usable = int(usable.sum())
+        good = res is not None and (2 * len(res[0]) >= n_usable
+                                    or len(res[0]) >= max(1, int(0.5 * self._expected(rec, lids, X3, w3, K, pred))))
         if res is not None and good:
             self._bad_frames = 0
         elif usable.any() and len(lids):
@@ -1070,6 +1079,15 @@ class CameraMatcher:
             self._f_est = float(f)
             self._f_calibrated = True
         return changed
+
+
+def _subsample(X, x, n):
+    """At most n evenly spread rows of the correspondences (LM cost grows with the points; 60-odd
+    joints of several people pin a pose as well as 300)."""
+    if len(X) <= n:
+        return X, x
+    idx = np.linspace(0, len(X) - 1, n).round().astype(np.int64)
+    return np.ascontiguousarray(X[idx]), np.ascontiguousarray(x[idx])
 
 
 def _project(X, R, t, K):
