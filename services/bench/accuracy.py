@@ -9,8 +9,9 @@ each method and scene, and scores it against the scene's ground truth with
 - ``calibration_based``: fusion with the TRUE camera poses, clock offsets and identities.
 - ``freecap_1cam`` / ``freecap_2cam`` / ``freecap_4cam``: calibration-free (PCM matcher), the
   first 1, 2 or all 4 cameras of the scene; ``freecap_4cam`` is "FreeCap" in the paper's table.
-- ``freecap_bad_cam``: the 4 cameras plus a fifth with heavy detector noise (25% of the
-  person's height) -- it must not make the result worse than ``freecap_4cam``.
+- ``freecap_bad_cam``: the 4 cameras plus a fifth with 4x their detector noise (8% of the
+  person's height per axis) and many false positives; the matcher acquires it (at 25% it never
+  does), so the fuser must keep it from making the result worse than ``freecap_4cam``.
 - ``freecap_novel_view``: the same people with the 4 cameras placed differently from every
   preset used while developing (other azimuths, distances, heights, trajectories).
 
@@ -62,7 +63,7 @@ def _bad_cam(cfg):
     from freecap_core.synthetic import CameraSpec, make_intrinsics
 
     bad = CameraSpec("badcam", make_intrinsics(1280, 720, 0.7), fps=30.0, azimuth_deg=-20.0, distance_m=8.0,
-                     kp_noise_frac=0.25, fp_rate=0.5)
+                     kp_noise_frac=0.08, fp_rate=0.5)
     return replace(cfg, cameras=tuple(cfg.cameras) + (bad,))  # same name: same people and noise
 
 
