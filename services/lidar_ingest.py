@@ -59,6 +59,19 @@ def build_synthetic(args):
     return build_scene(cfg, seed=args.seed, seconds=args.seconds)
 
 
+def recording_clock_offsets(rec: Recording) -> dict[str, float]:
+    """Camera id -> clock offset (s, ``t_lidar = t_camera + offset``) a recording's metadata knows: its
+    ``camera_clock_offsets_s`` map or a synthetic scene's ``config.cameras`` (``freecap simulate``)."""
+    md = rec.metadata
+    out = {str(k): float(v) for k, v in (md.get("camera_clock_offsets_s") or {}).items()}
+    cfg = md.get("config")
+    for c in (cfg.get("cameras") or []) if isinstance(cfg, dict) else []:
+        cid = isinstance(c, dict) and (c.get("id") or c.get("camera_id"))
+        if cid and cid not in out:
+            out[str(cid)] = float(c.get("clock_offset_s") or 0.0)
+    return out
+
+
 def frame_lidar_time(frame, camera_offsets: dict[str, float]) -> float:
     """A frame's time on the LiDAR clock: LiDAR frames as is, camera frames ``t + offset`` (when known)."""
     if isinstance(frame, CameraKeypoints):
@@ -103,7 +116,7 @@ class SourceMixin:
         """(frames, camera clock offsets, t0); ``want(frame)`` filters the frames to publish."""
         if args.replay:
             rec = Recording(args.replay)
-            offsets = {k: float(v) for k, v in rec.metadata.get("camera_clock_offsets_s", {}).items()}
+            offsets = recording_clock_offsets(rec)
             streams = [s for s in rec.streams if s.startswith(("lidar.", "camera.")) and not s.endswith(".estimate")]
 
             def frames():

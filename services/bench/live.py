@@ -177,11 +177,9 @@ def _offline_j_err(rec_dir: Path, workdir: Path):
 
 def _lidar_time_merge(rec, streams):
     """Frames of a recording merged in LiDAR time (camera t + the scene's clock offset)."""
-    offs = {}
-    cfg = rec.metadata.get("config", {})
-    for c in cfg.get("cameras", []) if isinstance(cfg, dict) else []:
-        if isinstance(c, dict) and "camera_id" in c:
-            offs[c["camera_id"]] = float(c.get("clock_offset_s", 0.0))
+    from ..lidar_ingest import recording_clock_offsets
+
+    offs = recording_clock_offsets(rec)
     items = []
     for s in streams:
         for fr in rec.iter_frames(s):

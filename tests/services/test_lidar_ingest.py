@@ -76,3 +76,23 @@ def test_synthetic_scene_frames_match_the_scene(tmp_path):
         if p is not None:
             p.stop()
         s.close()
+
+
+def test_replay_paces_camera_frames_at_their_lidar_time(tmp_path):
+    """Camera frames carry their own clock: a replay must publish them at t_camera + clock offset."""
+    from freecap_core.frames import CameraKeypoints
+    from services.lidar_ingest import paced, recording_clock_offsets
+    from services.recording import Recording, RecordingWriter
+
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    with RecordingWriter(tmp_path / "r", metadata={"config": {"cameras": [{"id": "cam3", "clock_offset_s": 0.18}]},
+                                                   "camera_clock_offsets_s": {"cam9": -0.1}}) as w:
+        w.append("camera.cam3.keypoints", CameraKeypoints("cam3", 0.02, 0, (640, 480), np.zeros((0, 17, 2)),
+                                                          np.zeros((0, 17)), K))
+    offs = recording_clock_offsets(Recording(tmp_path / "r"))
+    assert offs == {"cam3": 0.18, "cam9": -0.1}
+    fr = next(Recording(tmp_path / "r").iter_frames("camera.cam3.keypoints"))
+    epoch = time.time() + 0.1
+    out = list(paced(iter([fr]), epoch=epoch, t0=0.0, stop=lambda: False, camera_offsets=offs))
+    # LiDAR time of the frame = 0.02 + 0.18 = 0.2 s: published at epoch + 0.2 (not epoch + 0.02); 50 ms slack
+    assert out == [fr] and abs(time.time() - (epoch + 0.2)) < 0.05
