@@ -60,8 +60,28 @@ def register(sub) -> None:
     p.set_defaults(func=main)
 
 
+def _port_in_use(host: str, port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sk:
+        try:
+            sk.bind((host, port))
+        except OSError:
+            return True
+    return False
+
+
 def main(args: argparse.Namespace) -> int:
+    import sys
+
     bus = bus_config_from_args(args)
+    if _port_in_use("127.0.0.1", args.port):
+        print(f"freecap up: port {args.port} is in use (another gateway?); pick another with --port", file=sys.stderr)
+        return 2
+    hub_host, _, hub_port = bus.hub.split("/", 1)[1].rpartition(":")
+    if not bus.connect and hub_port.isdigit() and _port_in_use(hub_host or "127.0.0.1", int(hub_port)):
+        print(f"freecap up: warning: {bus.hub} is taken (another FreeCap bus?): joining it; use "
+              "--hub tcp/127.0.0.1:PORT (and --site) for a separate system", file=sys.stderr)
     specs, _ = system_specs(bus, scene=args.scene, seed=args.seed, seconds=args.seconds, replay=args.replay,
                             loop=not args.once, port=args.port, matchers=args.matchers)
     print(f"FreeCap up on site {bus.site!r} ({'router ' + ','.join(bus.connect) if bus.connect else 'hub ' + bus.hub})",
