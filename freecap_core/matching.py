@@ -369,6 +369,7 @@ class CameraMatcher:
         self._calib_iters = 10
         self._prev_matched = 0
         self._prediction = None
+        self._tid_seen: dict[int, float] = {}
         self._coarse_refit_at = 40
 
     # ------------------------------------------------------------------ public API
@@ -479,6 +480,10 @@ class CameraMatcher:
             tids = np.asarray(frame.track_ids, np.int64)
         else:
             tids = self._tracker.update(kp, sc, frame.t)
+        for tid in tids.tolist():
+            self._tid_seen[tid] = frame.t
+        if len(self._tid_seen) > 512:
+            self._tid_seen = {k: v for k, v in self._tid_seen.items() if v >= frame.t - 5.0}
         x2, w2 = camera_pcm_keypoints(kp, sc)
         w2 = np.where((tids >= 0)[:, None], w2, 0.0)
         size = person_sizes(x2, w2)
@@ -703,8 +708,8 @@ class CameraMatcher:
         if pose0 is not None and len(self._init_centres) >= cfg.min_acquire_frames:
             C = np.array(self._init_centres)[-cfg.min_acquire_frames:]
             v = float(((C - C.mean(0)) ** 2).sum(1).mean())
-            if v < cfg.delta_m2:
-                # C_init is consistent over the window: accept it (verified by projection on commit)
+            if v < cfg.delta_m2 and self._verify(rec, lids, X3, w3, K, pose0, r0, c0, usable):
+                # C_init is consistent over the window and its pose explains the frame: accept it
                 return self._commit(frame, K, rec, lids, X3, w3, pose0)
         # --- OptMatch on this frame, accumulated into Q per (LiDAR track, 2D track)
         res = self.opt_match(X3, w3, x2, w2, size, K, bp_cost=bp_cost, gate=cfg.search_gate, extra=extra)
@@ -746,6 +751,18 @@ class CameraMatcher:
         for a, b in zip(r, c):
             self._pairs[int(tids[b])] = int(lids[a])
         return self._commit(frame, K, rec, lids, X3, w3, pose1)
+
+    def _verify(self, rec, lids, X3, w3, K, pose, rows, cols, usable) -> bool:
+        """Does ``pose`` explain the frame? Under it, the tight-gate assignment must reproduce at least
+        80% of the pairs (rows, cols), with a mean cost below half the gate, and match at least half of
+        the usable camera people. Guards the variance-check shortcut: a static scene is consistent
+        over time under a wrong solution too."""
+        r, c, costs, _ = self._assign_tracked(X3, w3, rec, K, pose, self.config.gate)
+        if len(r) == 0 or 2 * len(r) < int(usable.sum()):
+            return False
+        got = set(zip(r.tolist(), c.tolist()))
+        same = sum((int(a), int(b)) in got for a, b in zip(rows, cols))
+        return same >= 0.8 * len(rows) and float(np.mean(costs)) < 0.5 * self.config.gate
 
     def _frames_seen(self, tid: int) -> int:
         n = 0
@@ -811,8 +828,15 @@ class CameraMatcher:
             # gate 1 / hysteresis wider: an occluded person keeps its match)
             want = np.array([self._pairs.get(int(tid), -1) for tid in rec.tids], np.int64)
             committed = lids[:, None] == want[None, :]
-            c = np.where(committed, cost * cfg.hysteresis, cost)
-            g = np.where(committed, cost * cfg.gate_hysteresis, cost)
+            # a LiDAR person committed to another live 2D track (missed in this frame) is dearer to
+            # hand to a new track: an untracked look-alike nearby must not take its place
+            now = set(rec.tids.tolist())
+            recent = rec.t - cfg.tracker.max_age_s
+            held = np.isin(lids, [lid for tid, lid in self._pairs.items()
+                                  if tid not in now and self._tid_seen.get(tid, -np.inf) >= recent])
+            other = held[:, None] & ~committed
+            c = np.where(committed, cost * cfg.hysteresis, np.where(other, cost / cfg.hysteresis, cost))
+            g = np.where(committed, cost * cfg.gate_hysteresis, np.where(other, cost / cfg.hysteresis, cost))
         else:
             g = cost
         rows, cols, _ = assign(c, gate)
