@@ -230,7 +230,9 @@ class FusedPersons:
 
     person_ids (P,) int64 (= LiDAR track ids); joints (P, 24, 3) metres world frame;
     confidence (P, 24) in [0, 1]; bone_lengths (P, 23) metres (the per-track estimate held
-    steady by the fuser); sensors: per person, the ids of the sensors that contributed.
+    steady by the fuser); sensors: per person, the ids of the sensors that contributed;
+    body_pose optional (P, 24, 3) local axis-angle (radians) passed through from the LiDAR
+    pose model (the SMPL solver's prior for twists that joints cannot show).
     """
 
     t: float
@@ -240,6 +242,7 @@ class FusedPersons:
     confidence: np.ndarray
     bone_lengths: np.ndarray
     sensors: tuple[tuple[str, ...], ...] = ()
+    body_pose: np.ndarray | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "t", _check_time("t", self.t))
@@ -258,6 +261,8 @@ class FusedPersons:
         if len(sensors) != n:
             raise FrameError(f"sensors: {len(sensors)} entries for {n} persons")
         object.__setattr__(self, "sensors", sensors)
+        if self.body_pose is not None:
+            object.__setattr__(self, "body_pose", _arr("body_pose", self.body_pose, (n, NUM_JOINTS, 3)))
 
 
 @dataclass(frozen=True)

@@ -405,7 +405,7 @@ class Fuser:
                 held = tr.bone_lengths[:NUM_BONES]
                 bones_out[k] = np.where(np.isfinite(held), held, bones_out[k])
         sensors = tuple((lidar.sensor_id,) + tuple(cam.camera_id for c, cam in enumerate(cams) if used[k, c]) for k in range(P))
-        return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors)
+        return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors, lidar.body_pose)
 
     # ------------------------------------------------------------------ pieces
     def _solve_full(self, x, L, wL, cams, used, w_t, pred, ell, wb, eps, iterations):

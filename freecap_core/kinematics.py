@@ -24,14 +24,14 @@ TEMPLATE_TO_ZUP = Rotation.from_euler("x", 90, degrees=True).as_matrix()
 
 def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
     """Axis-angle (..., 3) radians -> rotation matrices (..., 3, 3)."""
-    rv = np.asarray(rotvec, dtype=float)
+    rv = np.array(rotvec, dtype=float)  # a writable copy: scipy rejects read-only buffers
     flat = rv.reshape(-1, 3)
     return Rotation.from_rotvec(flat).as_matrix().reshape(rv.shape[:-1] + (3, 3))
 
 
 def matrix_to_rotvec(matrix: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) -> axis-angle (..., 3) radians, angles in [0, pi]."""
-    m = np.asarray(matrix, dtype=float)
+    m = np.array(matrix, dtype=float)
     return Rotation.from_matrix(m.reshape(-1, 3, 3)).as_rotvec().reshape(m.shape[:-2] + (3,))
 
 

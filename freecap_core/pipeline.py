@@ -24,6 +24,7 @@ from a synthetic scene's ground truth).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -151,11 +152,9 @@ def run_offline(
         t0 = time.process_time()
         fused = fuser.process(lid, chosen)
         t1 = time.process_time()
-        bp = None
-        if cfg.use_body_pose and lid.body_pose is not None:
-            col = {int(i): k for k, i in enumerate(lid.track_ids)}
-            bp = lid.body_pose[[col[int(i)] for i in fused.person_ids]]
-        res = solver.process(fused, body_pose=bp)
+        if not cfg.use_body_pose and fused.body_pose is not None:
+            fused = dataclasses.replace(fused, body_pose=None)
+        res = solver.process(fused)  # the fused frame carries the LiDAR body_pose prior
         t2 = time.process_time()
         clock["fusion"] += t1 - t0
         clock["solver"] += t2 - t1

@@ -285,10 +285,13 @@ class SmplSolver:
 
         body_pose: optional (P, 24, 3) local axis-angle per person of ``fused`` (same order), e.g.
         ``LidarPersons.body_pose`` from a LiDAR 3D pose model: the start and prior of the IK,
-        which then keeps that model's joint twists (unobservable from joints alone).
+        which then keeps that model's joint twists (unobservable from joints alone). Defaults to
+        ``fused.body_pose`` (the fuser passes the LiDAR frame's through).
         """
         if not isinstance(fused, FusedPersons):
             raise FrameError(f"fused: expected FusedPersons, got {type(fused).__name__}")
+        if body_pose is None:
+            body_pose = fused.body_pose
         if body_pose is not None:
             body_pose = np.asarray(body_pose, dtype=float)
             if body_pose.shape != (len(fused.person_ids), NUM_JOINTS, 3) or not np.all(np.isfinite(body_pose)):

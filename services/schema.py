@@ -137,6 +137,7 @@ def frame_to_dict(frame) -> dict:
             confidence=encode_array(frame.confidence.astype(np.float32)),
             bone_lengths=encode_array(frame.bone_lengths.astype(np.float32)),
             sensors=[list(s) for s in frame.sensors],
+            body_pose=_opt_enc(None if frame.body_pose is None else frame.body_pose.astype(np.float32)),
         )
     elif isinstance(frame, PoseResults):
         d = _header("freecap.pose_results", frame.t, frame.seq)
@@ -223,6 +224,7 @@ def dict_to_frame(d: dict):
                 t, seq, decode_array(d["person_ids"], "person_ids"), decode_array(d["joints"], "joints"),
                 decode_array(d["confidence"], "confidence"), decode_array(d["bone_lengths"], "bone_lengths"),
                 tuple(tuple(str(x) for x in s) for s in d.get("sensors", ())),
+                _opt_array(d.get("body_pose"), "body_pose"),
             )
         if name == "freecap.pose_results":
             persons = tuple(
