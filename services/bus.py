@@ -270,21 +270,27 @@ class Item:
 @dataclass
 class _Lane:
     name: str
-    policy: str  # "fifo" | "latest"
+    policy: str  # "fifo" | "latest" | "keyed"
     maxlen: int
     priority: int
     fifo: collections.deque = field(default_factory=collections.deque)
     latest: dict = field(default_factory=dict)
 
     def __len__(self):
-        return len(self.fifo) if self.policy == "fifo" else len(self.latest)
+        if self.policy == "fifo":
+            return len(self.fifo)
+        if self.policy == "keyed":
+            return sum(len(d) for d in self.latest.values())
+        return len(self.latest)
 
 
 class Inbox:
     """Bounded lanes of received samples, filled by Zenoh callbacks and drained by one worker.
 
     ``fifo`` lanes keep up to ``maxlen`` items and drop the *oldest* when full; ``latest`` lanes keep
-    one item per source key (a newer sample supersedes an unprocessed older one). Every drop is
+    one item per source key (a newer sample supersedes an unprocessed older one); ``keyed`` lanes keep
+    a FIFO of up to ``maxlen`` items *per source key* (a slow stage skips a camera's oldest frames, never
+    another camera's). At most 256 keys per lane (``latest``: ``maxlen`` keys). Every drop is
     counted in ``counters`` as ``dropped`` for the sample's source. ``get`` returns the oldest item of
     the highest-priority non-empty lanes (lower number = first; equal priorities in arrival order).
     """
@@ -298,8 +304,8 @@ class Inbox:
         self.closed = False
 
     def add_lane(self, name: str, *, policy: str = "fifo", maxlen: int = 64, priority: int = 10) -> None:
-        if policy not in ("fifo", "latest"):
-            raise ValueError(f"lane {name}: policy must be fifo or latest")
+        if policy not in ("fifo", "latest", "keyed"):
+            raise ValueError(f"lane {name}: policy must be fifo, latest or keyed")
         if maxlen < 1:
             raise ValueError(f"lane {name}: maxlen must be >= 1")
         self._lanes[name] = _Lane(name, policy, int(maxlen), int(priority))
@@ -317,6 +323,17 @@ class Inbox:
                     old = ln.fifo.popleft()
                     self.counters.add("dropped", self.source_of(old.key))
                 ln.fifo.append(item)
+            elif ln.policy == "keyed":
+                d = ln.latest.get(key)
+                if d is None:
+                    if len(ln.latest) >= 256:
+                        self.counters.add("dropped", src)
+                        return
+                    d = ln.latest[key] = collections.deque()
+                if len(d) >= ln.maxlen:
+                    d.popleft()
+                    self.counters.add("dropped", src)
+                d.append(item)
             else:
                 if key in ln.latest:
                     self.counters.add("dropped", src)
@@ -336,6 +353,9 @@ class Inbox:
                     ln = min((ln for ln in full if ln.priority == top), key=self._head_order)
                     if ln.policy == "fifo":
                         return ln.fifo.popleft()
+                    if ln.policy == "keyed":
+                        k = min((k for k, d in ln.latest.items() if d), key=lambda k: ln.latest[k][0].order)
+                        return ln.latest[k].popleft()
                     k = min(ln.latest, key=lambda k: ln.latest[k].order)
                     return ln.latest.pop(k)
                 rem = None if end is None else end - time.monotonic()
@@ -346,7 +366,11 @@ class Inbox:
 
     @staticmethod
     def _head_order(ln: _Lane) -> int:
-        return ln.fifo[0].order if ln.policy == "fifo" else min(i.order for i in ln.latest.values())
+        if ln.policy == "fifo":
+            return ln.fifo[0].order
+        if ln.policy == "keyed":
+            return min(d[0].order for d in ln.latest.values() if d)
+        return min(i.order for i in ln.latest.values())
 
     def sizes(self) -> dict[str, int]:
         with self._cv:

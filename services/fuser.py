@@ -3,7 +3,7 @@
 Subscribes ``keys.lidar_persons`` (FIFO), ``keys.camera_keypoints`` and ``keys.camera_estimate``
 (FIFO, small per-camera buffers keyed by ``seq``) and the cameras' liveliness. For each LiDAR frame
 at LiDAR time ``t`` it waits until every live camera has an estimate at or past ``t`` — at most
-``--wait-ms`` (default 40 ms, about one camera period at 30 fps) after the LiDAR frame arrived —
+``--wait-ms`` (default 60 ms: one 30-fps camera period plus matching) after the LiDAR frame arrived —
 then, per camera, takes the estimates bracketing ``t`` in LiDAR time (the last at or before, the first
 after; each ``|t_lidar - t| <= --max-dt-ms``) with the keypoint frames of the same camera id and ``seq`` as
 :class:`freecap_core.fusion.CameraView`, and publishes ``Fuser.process(lidar, views)`` on
@@ -50,7 +50,7 @@ class FuserService(Service):
 
     name = "fuser"
 
-    def __init__(self, bus: BusConfig, *, wait_s: float = 0.04, max_dt_s: float = 0.05, max_pending: int = 8,
+    def __init__(self, bus: BusConfig, *, wait_s: float = 0.06, max_dt_s: float = 0.05, max_pending: int = 8,
                  lidar_queue: int = 16,
                  factory: Callable[[], object] = default_fuser_factory,
                  view_factory: Callable[[object, object], object] = default_view_factory):
@@ -182,7 +182,7 @@ class FuserService(Service):
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
-    p.add_argument("--wait-ms", type=float, default=40.0, help="longest wait for cameras per LiDAR frame (ms)")
+    p.add_argument("--wait-ms", type=float, default=60.0, help="longest wait for cameras per LiDAR frame (ms)")
     p.add_argument("--max-dt-ms", type=float, default=50.0, help="largest LiDAR-time gap of a usable camera view (ms)")
     p.add_argument("--max-pending", type=int, default=8, help="LiDAR frames allowed to wait for cameras")
     p.add_argument("--lidar-queue", type=int, default=16,

@@ -1,8 +1,8 @@
 """``freecap run matcher``: one :class:`freecap_core.matching.CameraMatcher` per live camera.
 
 Subscribes ``keys.lidar_persons`` (FIFO, every frame reaches every matcher: ``add_lidar``) and
-``keys.camera_keypoints`` (latest-wins per camera: a matcher that falls behind skips to the newest
-frame and counts the skipped ones as dropped), publishes each :class:`CameraEstimate` on
+``keys.camera_keypoints`` (a FIFO of ``--camera-queue`` frames per camera, default 4: a matcher that
+falls behind by more skips that camera's oldest frames and counts them as dropped), publishes each :class:`CameraEstimate` on
 ``keys.camera_estimate(site, camera)``.
 
 Cameras come and go at runtime: a matcher is created when a camera's liveliness token (or its
@@ -56,9 +56,10 @@ class MatcherService(Service):
     name = "matcher"
 
     def __init__(self, bus: BusConfig, *, shard: tuple[int, int] = (0, 1),
-                 factory: Callable[[str], object] = default_matcher_factory):
+                 factory: Callable[[str], object] = default_matcher_factory, camera_queue: int = 4):
         super().__init__(bus)
         self.shard = shard
+        self.camera_queue = camera_queue
         self.factory = factory
         self.matchers: dict[str, object] = {}
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
@@ -72,7 +73,7 @@ class MatcherService(Service):
 
     def setup(self) -> None:
         self.lane("lidar", policy="fifo", maxlen=256, priority=0)
-        self.lane("camera", policy="latest", maxlen=256, priority=1)
+        self.lane("camera", policy="keyed", maxlen=self.camera_queue, priority=1)
         self.subscribe(keys.lidar_persons(self.site), "lidar")
         self.subscribe(keys.camera_keypoints(self.site), "camera")
         self.subscribe_liveliness(keys.alive(self.site, "camera", "*", "*"), self._on_alive)
@@ -147,7 +148,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
     p.add_argument("--shard", type=parse_shard, default=(0, 1), metavar="i/n",
                    help="handle only the cameras of shard i out of n (default 0/1: all)")
+    p.add_argument("--camera-queue", type=int, default=4,
+                   help="frames queued per camera when matching falls behind (oldest dropped beyond)")
 
 
 def main(args) -> int:
-    return MatcherService(bus_config_from_args(args), shard=args.shard).run()
+    return MatcherService(bus_config_from_args(args), shard=args.shard, camera_queue=args.camera_queue).run()

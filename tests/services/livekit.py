@@ -89,7 +89,7 @@ def run_double(argv: list[str]) -> int:
     args = p.parse_args(rest)
     bus = bus_config_from_args(args)
     if name == "matcher":
-        svc = matcher.MatcherService(bus, shard=args.shard, factory=DoubleMatcher)
+        svc = matcher.MatcherService(bus, shard=args.shard, factory=DoubleMatcher, camera_queue=args.camera_queue)
     elif name == "fuser":
         svc = fuser.FuserService(bus, wait_s=args.wait_ms / 1e3, max_dt_s=args.max_dt_ms / 1e3,
                                  max_pending=args.max_pending, lidar_queue=args.lidar_queue, factory=DoubleFuser, view_factory=_View)

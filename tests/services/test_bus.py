@@ -180,3 +180,16 @@ def test_connect_joins_a_zenoh_router_as_clients():
         b.close()
     finally:
         router.close()
+
+
+def test_keyed_lane_bounds_each_source_separately():
+    c = Counters()
+    box = Inbox(c, source_of_key)
+    box.add_lane("camera", policy="keyed", maxlen=2)
+    k0, k1 = keys.camera_keypoints("default", "cam0"), keys.camera_keypoints("default", "cam1")
+    for i in range(4):
+        box.put("camera", k0, b"a%d" % i)
+    box.put("camera", k1, b"b0")
+    # cam0 keeps its 2 newest (a2, a3), cam1 loses nothing; served in arrival order across cameras
+    assert [box.get(timeout=0).payload for _ in range(3)] == [b"a2", b"a3", b"b0"]
+    assert c.get("dropped", "camera/cam0") == 2 and c.get("dropped", "camera/cam1") == 0
