@@ -87,38 +87,43 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
     stages = [s for s in specs if s.name not in ("lidar-ingest", "camera-ingest")]
     sup = Supervisor(stages, bus, SupervisorConfig(progress_s=2.0), progress=lambda ln: _log(ln))
     th = threading.Thread(target=sup.run, kwargs={"install_signals": False}, daemon=True)
-    th.start()
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 90
-    while time.time() < deadline:
-        try:
-            st = httpx.get(url + "/status", timeout=2).json()
-            up = {x["name"] for x in st["services"] if x["alive"]}
-            if {"fuser", "solver"} <= up and any(n.startswith("matcher") for n in up):
-                break
-        except Exception:
-            pass
-        time.sleep(0.5)
-    epoch = time.time() + 3.0
-    src_specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, epoch=epoch)
-    recorder = Recorder(bus, live_dir, overwrite=True, metadata={"bench": "live", "epoch": epoch})
-    recorder.start()
-    for s in src_specs[:2]:
-        sup.add(s)
-    t_start = epoch
-    _log(f"replaying from {time.strftime('%H:%M:%S', time.localtime(epoch))} for {seconds:.0f} s ...")
-    while time.time() < t_start:
-        time.sleep(0.05)
-    cpu0 = {n: proc_cpu_s(ch.proc.pid) for n, ch in sup.children.items()}
-    w0 = time.time()
-    while time.time() < t_start + seconds + 2.0:
-        time.sleep(0.2)
-    wall = time.time() - w0
-    cpu1 = {n: proc_cpu_s(ch.proc.pid) for n, ch in sup.children.items()}
-    status = httpx.get(url + "/status", timeout=10).json()
-    recorder.close()
-    sup.stop()
-    th.join(60)
+    recorder = None
+    try:
+        th.start()
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.time() + 90
+        while time.time() < deadline:
+            try:
+                st = httpx.get(url + "/status", timeout=2).json()
+                up = {x["name"] for x in st["services"] if x["alive"]}
+                if {"fuser", "solver"} <= up and any(n.startswith("matcher") for n in up):
+                    break
+            except Exception:
+                pass
+            time.sleep(0.5)
+        epoch = time.time() + 3.0
+        src_specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, epoch=epoch)
+        recorder = Recorder(bus, live_dir, overwrite=True, metadata={"bench": "live", "epoch": epoch})
+        recorder.start()
+        for s in src_specs[:2]:
+            sup.add(s)
+        t_start = epoch
+        _log(f"replaying from {time.strftime('%H:%M:%S', time.localtime(epoch))} for {seconds:.0f} s ...")
+        while time.time() < t_start:
+            time.sleep(0.05)
+        cpu0 = {n: proc_cpu_s(ch.proc.pid) for n, ch in sup.children.items()}
+        w0 = time.time()
+        while time.time() < t_start + seconds + 2.0:
+            time.sleep(0.2)
+        wall = time.time() - w0
+        cpu1 = {n: proc_cpu_s(ch.proc.pid) for n, ch in sup.children.items()}
+        status = httpx.get(url + "/status", timeout=10).json()
+    finally:  # never leave children behind (Ctrl-C, an exception)
+        if recorder is not None:
+            recorder.close()
+        sup.stop()
+        th.join(60)
+
     lat = status["latency"]
     n_results = len({fr.seq for fr in Recording(live_dir).iter_frames("results.smpl")}) \
         if "results.smpl" in Recording(live_dir).streams else 0
