@@ -96,7 +96,10 @@ class MatchingConfig:
     refinement uses at most this many joints, evenly spread (speed); hysteresis: factor on the cost
     of a committed (LiDAR track, 2D track) pair in the assignment (< 1: keeps matches through
     occlusions); gate_hysteresis: the same factor for the gate test (< 1 widens the gate for committed
-    pairs; 1 by default: it also keeps a LiDAR person on an untracked look-alike).
+    pairs; 1 by default: it also keeps a LiDAR person on an untracked look-alike); held_s: a LiDAR
+    person whose committed 2D track was seen this recently is dearer (1 / hysteresis) for other tracks
+    (0 = off by default: 2D track fragmentation then delays re-matching, -0.3 to -0.4 points of accuracy
+    on the benchmark crowds, for fewer look-alike false matches).
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     """
@@ -130,6 +133,7 @@ class MatchingConfig:
     max_lm_points: int = 80
     hysteresis: float = 0.7
     gate_hysteresis: float = 1.0
+    held_s: float = 0.0
     body_pose: CameraBodyPose | None = None
     body_pose_views: int = 64
     use_frame_track_ids: bool = True
@@ -632,17 +636,14 @@ class CameraMatcher:
         X, x = _gather(X3, w3, x2, w2, rows, cols)
         if len(X) < MIN_POINTS:
             return None
-        pose = refine_lm(X, x, K, *init, iterations=10)
-        if pose is None:
-            return None
+        # inliers under the proposal (a loose threshold: the proposal comes from one person), then one LM
         m = (w3[rows] > 0) & (w2[cols] > 0)
         sz = np.broadcast_to(size[cols][:, None], m.shape)[m]
-        err = np.linalg.norm(_project(X, *pose, K) - x, axis=-1) / sz
-        inl = err < self.config.inlier_frac
+        err = np.linalg.norm(_project(X, *init, K) - x, axis=-1) / sz
+        inl = err < 2.0 * self.config.inlier_frac
         if inl.sum() >= MIN_POINTS and not inl.all():
-            pose2 = refine_lm(X[inl], x[inl], K, *pose, iterations=10)
-            pose = pose2 if pose2 is not None else pose
-        return pose
+            X, x = np.ascontiguousarray(X[inl]), np.ascontiguousarray(x[inl])
+        return refine_lm(*_subsample(X, x, self.config.max_lm_points), K, *init, iterations=6)
 
     def _exhaustive(self, X3, w3, x2, w2, size, K, limit=20000):
         """KPs ablation: every injective assignment of camera people to LiDAR people, PnP on all of them."""
@@ -824,17 +825,19 @@ class CameraMatcher:
         cost, dist = cost[0], dist[0]
         c = cost
         if lids is not None and self._pairs and len(lids):
-            # hysteresis: a committed (LiDAR track, 2D track) pair is cheaper to keep (and so passes a
-            # gate 1 / hysteresis wider: an occluded person keeps its match)
+            # hysteresis: a committed (LiDAR track, 2D track) pair is cheaper to keep in the assignment
+            # (gate_hysteresis < 1 would also widen its gate)
             want = np.array([self._pairs.get(int(tid), -1) for tid in rec.tids], np.int64)
             committed = lids[:, None] == want[None, :]
-            # a LiDAR person committed to another live 2D track (missed in this frame) is dearer to
-            # hand to a new track: an untracked look-alike nearby must not take its place
-            now = set(rec.tids.tolist())
-            recent = rec.t - cfg.tracker.max_age_s
-            held = np.isin(lids, [lid for tid, lid in self._pairs.items()
-                                  if tid not in now and self._tid_seen.get(tid, -np.inf) >= recent])
-            other = held[:, None] & ~committed
+            other = np.zeros_like(committed)
+            if cfg.held_s > 0:
+                # a LiDAR person committed to another 2D track seen within held_s (missed in this frame)
+                # is dearer for a new track: an untracked look-alike nearby should not take its place
+                now = set(rec.tids.tolist())
+                recent = rec.t - cfg.held_s
+                held = np.isin(lids, [lid for tid, lid in self._pairs.items()
+                                      if tid not in now and self._tid_seen.get(tid, -np.inf) >= recent])
+                other = held[:, None] & ~committed
             c = np.where(committed, cost * cfg.hysteresis, np.where(other, cost / cfg.hysteresis, cost))
             g = np.where(committed, cost * cfg.gate_hysteresis, np.where(other, cost / cfg.hysteresis, cost))
         else:

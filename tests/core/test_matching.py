@@ -162,7 +162,7 @@ def score(scene, ests, skip_s=1.0, lidar_ids=None):
 # ----------------------------------------------------------------------------- tests
 def test_static_camera_recovers_matches_and_pose():
     # 5 people, 1.5 px noise, 2 cm LiDAR noise at ~12 m: over seeds 0-4 accuracy was 100%,
-    # median rotation error 0.2-0.4 deg and centre error 3-7 cm; tolerances leave ~2x margin.
+    # median rotation error 0.22-0.30 deg and centre error 4-6 cm; tolerances leave >2x margin.
     sc = make_scene(0, P=5, seconds=3.0)
     m = CameraMatcher("cam0")
     ests = run(m, sc)
@@ -177,7 +177,7 @@ def test_static_camera_recovers_matches_and_pose():
 
 def test_clock_offset_estimated_within_one_frame():
     # true offset 180 ms; the estimate must be within one camera frame (33 ms). Seeds 0-4 gave
-    # errors of 0-6 ms.
+    # errors of 2-3 ms.
     sc = make_scene(1, P=5, seconds=3.5, offset=0.18)
     m = CameraMatcher("cam0")
     ests = run(m, sc)
@@ -189,7 +189,7 @@ def test_clock_offset_estimated_within_one_frame():
 
 def test_focal_length_estimated_without_K():
     # no K reported: start at f = diag = 1469 px, truth 0.9 diag = 1322 px. Target: within 3%;
-    # seeds 0-4 gave 0.1-1.5%.
+    # seeds 0-4 gave 0.2-0.5%.
     sc = make_scene(2, P=8, seconds=3.0, report_K=False)
     m = CameraMatcher("cam0")
     ests = run(m, sc)
@@ -202,7 +202,8 @@ def test_focal_length_estimated_without_K():
 
 def test_moving_camera_is_tracked():
     # orbiting camera (0.25 rad/s, 10 m) with a 7 Hz wobble and nodding aim, offset -120 ms, no K.
-    # Seeds 0-4: accuracy 100%, rotation 0.15-0.35 deg, centre 4-8 cm; bounds ~2x.
+    # Seeds 0-4: accuracy 100%, rotation 0.19-0.39 deg, centre 4-8 cm, offset error 2-4 ms,
+    # focal error < 0.3%; bounds ~2x.
     sc = make_scene(3, P=8, seconds=3.5, moving=True, offset=-0.12, report_K=False)
     m = CameraMatcher("cam0")
     ests = run(m, sc)
@@ -214,19 +215,25 @@ def test_moving_camera_is_tracked():
 
 def test_missing_and_extra_people():
     # 10% missed detections, ~0.5 false positives per frame, one person the LiDAR does not track
-    # (id 4) and one the camera never sees (id 0). Nobody may be matched to a false positive or to
-    # the untracked person: false matches <= 0.5%; accuracy over the LiDAR-tracked detections.
-    sc = make_scene(4, P=7, seconds=3.0, miss=0.1, fp=0.5, lidar_drop=(4,), visible=[1, 2, 3, 4, 5, 6])
-    ests = run(CameraMatcher("cam0"), sc)
-    s = score(sc, ests, lidar_ids=[1, 2, 3, 5, 6])
-    assert s["acc"] >= 0.97 and s["false"] <= 0.005
+    # (id 4) and one the camera never sees (id 0). Accuracy over the LiDAR-tracked detections.
+    # Seeds 0-4: accuracy 100%, false matches 0, 0, 0, 1.3% and 0: in seed 3 the hidden person 0
+    # projects onto the untracked person 4 for 3 frames (this generator hides person 0 from the
+    # detector even where it stands in view, so nothing tells the two apart). Bound: 2%.
+    for seed in (3, 4):
+        sc = make_scene(seed, P=7, seconds=3.0, miss=0.1, fp=0.5, lidar_drop=(4,), visible=[1, 2, 3, 4, 5, 6])
+        ests = run(CameraMatcher("cam0"), sc)
+        s = score(sc, ests, lidar_ids=[1, 2, 3, 5, 6])
+        assert s["acc"] >= 0.97 and s["false"] <= 0.02
+        # never matched to a false-positive detection
+        assert not any(pid[d] < 0 for e, pid in zip(ests, sc.det_person) for _, d in e.matches)
     assert s["rot"] < 1.0
 
 
 def test_camera_seeing_one_person_only():
     # the LiDAR tracks 5 people, the camera sees only person 2: the match must still be found
     # from body pose over time and key points; one person at ~12 m constrains the pose weakly
-    # (seeds 0-4: rotation 1-3 deg, centre 0.2-0.6 m), so only the matching is held tight.
+    # (seeds 0-4: accuracy 100%, rotation 2.5-4.4 deg, centre 0.4-0.9 m), so only the matching is
+    # held tight.
     sc = make_scene(1, P=5, seconds=3.0, visible=[2])
     ests = run(CameraMatcher("cam0"), sc)
     s = score(sc, ests)
@@ -237,18 +244,21 @@ def test_camera_seeing_one_person_only():
 def test_symmetric_poses_and_left_right_flips():
     # everyone stands still in the symmetric rest pose (body pose is useless, the camera could be
     # mirrored front/back from any single person) and the detector swaps left/right of 10% of
-    # detections: key points over all people must still give the right matches and pose.
-    sc = make_scene(2, P=6, seconds=3.0, symmetric=True, flip_rate=0.1)
-    ests = run(CameraMatcher("cam0"), sc)
-    s = score(sc, ests)
-    assert s["false"] <= 0.005
-    assert s["acc"] >= 0.85  # flipped detections (10%) may go unmatched: gated, not mismatched
-    assert s["rot"] < 1.0 and s["cen"] < 0.2
+    # detections: key points over all people must still give the right matches and pose. Seeds 0-4:
+    # accuracy 93-95%, no false match, rotation 0.16-0.45 deg, centre 3-10 cm (before the
+    # variance-check shortcut was verified by projection, seed 1 locked onto a mirrored solution).
+    for seed in (1, 2):
+        sc = make_scene(seed, P=6, seconds=3.0, symmetric=True, flip_rate=0.1)
+        ests = run(CameraMatcher("cam0"), sc)
+        s = score(sc, ests)
+        assert s["false"] <= 0.005
+        assert s["acc"] >= 0.85  # flipped detections (10%) may go unmatched: gated, not mismatched
+        assert s["rot"] < 1.0 and s["cen"] < 0.2
 
 
 def test_synchronised_crowd():
     # 10 people doing the same motion in the same direction: body pose alone is ambiguous, key
-    # points decide. Seeds 0-4: 100%.
+    # points decide. Seeds 0-4: 100%, rotation 0.16-0.21 deg.
     sc = make_scene(5, P=10, seconds=3.0, sync=True)
     ests = run(CameraMatcher("cam0"), sc)
     s = score(sc, ests)
