@@ -8,6 +8,7 @@ import pytest
 from freecap_core.errors import ModelError, ShapeError
 from freecap_core.lidar_people import PeopleFrame, normalise_points
 from freecap_core.lidar_pose import (
+    LidarPersonsStage,
     LidarPoseEstimator,
     ScanConfig,
     body_spheres,
@@ -106,3 +107,47 @@ def _heldout_scans(seed, n_scenes, beams, ranges):
                 sets.append(pp)
                 gts.append(joints[p])
     return sets, np.array(gts)
+
+
+# Tolerances: the default model's root-relative MPJPE measured over 3 seeds each (32 beams:
+# 73-80 mm; 64 beams: 65-71 mm; the synthetic capsule walker at 6-10 m: 51-58 mm) plus ~15 mm,
+# the spread of a 40-scene mean between seeds being ~5 mm.
+TOL_32, TOL_64, TOL_SYN = 95.0, 85.0, 75.0
+
+
+def _root_rel_mm(pred, gt):
+    return 1000 * np.linalg.norm((pred - pred[:, :1]) - (gt - gt[:, :1]), axis=-1).mean(axis=1)
+
+
+@pytest.mark.parametrize("beams,ranges,tol_mm", [(32, (3.0, 15.0), TOL_32), (64, (3.0, 15.0), TOL_64)])
+def test_default_model_on_unseen_scans(beams, ranges, tol_mm):
+    est = LidarPoseEstimator()
+    sets, gts = _heldout_scans(424242 + beams, 40, beams, ranges)
+    pts, cent, yaw = normalise_points(sets, est.num_points)
+    local, _ = est.predict(pts)
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    world = np.stack([c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1], local[..., 2]],
+                     -1) + cent[:, None]
+    err = _root_rel_mm(world, gts)
+    assert len(err) > 50 and err.mean() < tol_mm, err.mean()
+
+
+def test_stage_on_a_synthetic_capsule_scene():
+    """Bodies, motions and placement of freecap_core.synthetic, never seen in training."""
+    from dataclasses import replace
+
+    from freecap_core.synthetic import build_scene, preset_config
+
+    scene = build_scene(replace(preset_config("single_walker", 4.0), lidar_beams=32), seed=3, seconds=4.0)
+    gt = scene.ground_truth
+    stage = LidarPersonsStage()
+    ids, errs = set(), []
+    for seq in range(len(gt.lidar_t)):
+        sweep, _ = scene.lidar_sweep(seq)
+        persons = stage.process(sweep)
+        if sweep.t - gt.lidar_t[0] <= 2.05:
+            continue
+        assert persons.num_persons == 1
+        ids.add(int(persons.track_ids[0]))
+        errs.append(_root_rel_mm(persons.joints, gt.joints[seq][:1])[0])
+    assert len(ids) == 1 and np.mean(errs) < TOL_SYN, np.mean(errs)

@@ -139,3 +139,36 @@ def test_assembler_drops_incomplete_frames():
 def test_bad_specs(spec):
     with pytest.raises(FrameError):
         open_lidar_source(spec)
+
+
+def test_pcd_folder_to_lidar_persons_end_to_end(tmp_path):
+    """What `freecap up --lidar pcd:DIR` runs: folder playback -> LidarPersonsStage -> LidarPersons."""
+    from freecap_core.lidar_pose import LidarPersonsStage, ScanConfig, body_spheres, posed_people, scan_spheres
+
+    rng = np.random.default_rng(3)
+    gts = []
+    for k in range(30):  # 3 s at 10 Hz, two walkers at 6-9 m
+        xy = np.array([[6.0, -2.0 + 1.1 * k / 10], [9.0, 2.0 - 1.0 * k / 10]])
+        joints, _, h = posed_people(rng, 2, ground_z_m=-1.8, positions_xy=xy, heights_m=[1.7, 1.8],
+                                    yaw_rad=[np.pi, 0.0], kinds=("walk",))
+        c, r = body_spheres(joints, h)
+        pts, _ = scan_spheres(c, r, ground_z_m=-1.8, config=ScanConfig(beams=32), rng=rng, full_ground=True)
+        (tmp_path / f"{k:04d}.pcd").write_bytes(encode_pcd(pts))
+        gts.append(joints)
+    stage = LidarPersonsStage()
+    ids = set()
+    errs = []
+    for sweep in open_lidar_source(f"pcd:{tmp_path}", realtime=False):
+        persons = stage.process(sweep)
+        if sweep.t <= 2.05:
+            continue
+        assert persons.num_persons == 2
+        ids |= set(persons.track_ids.tolist())
+        gt = gts[sweep.seq]
+        d = np.linalg.norm(persons.joints[:, None, 0, :2] - gt[None, :, 0, :2], axis=-1)
+        for i, j in enumerate(d.argmin(axis=1)):
+            errs.append(np.linalg.norm(persons.joints[i] - gt[j], axis=1).mean())
+    assert len(ids) == 2  # stable ids
+    # world-frame joint error of our model on unseen walkers at 6-9 m with 32 beams; measured
+    # 0.055-0.070 m over seeds 3-5; 0.15 m leaves room for a retrained model
+    assert np.mean(errs) < 0.15, np.mean(errs)
