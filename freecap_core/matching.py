@@ -159,7 +159,8 @@ class MatchingConfig:
 class MatcherState:
     """A small summary of one camera's matcher for /status.
 
-    status: the last frame's status; clock_offset_s; focal_px (fx as estimated); reproj_err_px
+    status: the last frame's status; clock_offset_s; focal_px (fx as estimated, or as reported by
+    the camera); reproj_err_px
     of the last frame; matched: number of matched people in the last frame; frames: camera
     frames processed; searches: full proposal searches run; acquisitions: times a pose was
     (re-)acquired.
@@ -175,6 +176,7 @@ class MatcherState:
     searches: int
     acquisitions: int
     focal_estimated: bool
+    refits: int = 0
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -372,6 +374,8 @@ class CameraMatcher:
         self._last_t: float | None = None
         self._calib_iters = 10
         self._prev_matched = 0
+        self._refits = 0
+        self._last_fx = float("nan")
         self._prediction = None
         self._tid_seen: dict[int, float] = {}
         self._coarse_refit_at = 40
@@ -388,9 +392,10 @@ class CameraMatcher:
     def state(self) -> MatcherState:
         return MatcherState(
             camera_id=self.camera_id, status=self._status, clock_offset_s=float(self._offset),
-            focal_px=float(self._f_est) if self._f_est is not None else float("nan"),
+            focal_px=float(self._f_est) if self._f_est is not None else float(self._last_fx),
             reproj_err_px=float(self._last_err), matched=int(self._last_matched), frames=self._frames,
             searches=self._searches, acquisitions=self._acquisitions, focal_estimated=self._f_calibrated,
+            refits=self._refits,
         )
 
     @property
@@ -452,6 +457,7 @@ class CameraMatcher:
         if pose is not None:
             R, t = pose
         self._status = status
+        self._last_fx = float(K[0, 0])
         self._last_err = float(err)
         self._last_matched = len(matches)
         try:
@@ -1056,6 +1062,7 @@ class CameraMatcher:
     def _calibrate(self, frame, K, coarse: bool) -> bool:
         """Estimate the clock offset and (without K) the focal length over the window. -> changed?"""
         cfg = self.config
+        self._refits += 1
         recs = self._calib_records(cfg.max_offset_s if coarse else self._offset + 0.05)
         if len(recs) < 3:
             return False

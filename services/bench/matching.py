@@ -175,7 +175,8 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
 
 
 def timing_sweep(counts, *, seconds: float, seed: int = 0) -> list[dict]:
-    """ms per camera frame of the full method (steady state) and of one full proposal search, vs people."""
+    """CPU ms per tracked camera frame of the full method (median over frames without a proposal search or a
+    clock/focal refit), of one full proposal search (all pairs, no body-pose term) and of one refit, vs people."""
     from freecap_core.bodypose import camera_pcm_keypoints
     from freecap_core.matching import person_sizes
     from freecap_core.synthetic import CameraSpec, SceneConfig, build_scene, make_intrinsics
@@ -188,17 +189,20 @@ def timing_sweep(counts, *, seconds: float, seed: int = 0) -> list[dict]:
                                               miss_rate=0.0, fp_rate=0.0)])
         scene = build_scene(cfg, seed=seed, seconds=seconds)
         m = CameraMatcher("cam0")
-        times, search = [], []
+        times, search, refit = [], [], []
         for f in scene.iter_frames():
             if isinstance(f, LidarPersons):
                 m.add_lidar(f)
             elif isinstance(f, CameraKeypoints):
-                n_search = m.state.searches
+                n_search, n_refit = m.state.searches, m.state.refits
                 t0 = time.process_time()
                 est = m.process(f)
                 dt = time.process_time() - t0
-                if f.t > WARMUP_S and m.state.searches == n_search and est.status == "ok":
-                    times.append(dt)
+                if f.t > WARMUP_S and est.status == "ok":
+                    if m.state.searches == n_search and m.state.refits == n_refit:
+                        times.append(dt)
+                    elif m.state.refits != n_refit:
+                        refit.append(dt)
                 if f.t > WARMUP_S and len(search) < 5 and len(m._lidar):
                     lids, X3, w3 = m._lidar_at(f.t)
                     x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
@@ -209,6 +213,7 @@ def timing_sweep(counts, *, seconds: float, seed: int = 0) -> list[dict]:
         rows.append({"persons": n, "ms_per_frame": round(1e3 * float(np.median(times)), 3) if times else None,
                      "fps": round(1.0 / float(np.median(times)), 1) if times else None,
                      "full_search_ms": round(1e3 * float(np.median(search)), 2) if search else None,
+                     "refit_ms": round(1e3 * float(np.median(refit)), 1) if refit else None,
                      "detections": int(np.median([len(scene.camera_frame("cam0", i).keypoints) for i in range(5)]))})
         _progress(f"  timing {n:2d} people: {rows[-1]}")
     return rows
@@ -291,11 +296,12 @@ def _print_table(rows) -> None:
     sweep = [r for r in rows if "ms_per_frame" in r]
     if sweep:
         print()
-        print("full method, static 1080p camera: ms per camera frame (steady state) and one full proposal search")
-        print(f"{'people':>6s} {'dets':>5s} {'ms/frame':>9s} {'fps':>8s} {'search ms':>10s}")
+        print("full method, static 1080p camera, CPU ms: per tracked frame (median, frames without a search or a "
+              "clock/focal refit), one full proposal search, one refit (runs after 10-320 tracked frames, then every 900)")
+        print(f"{'people':>6s} {'dets':>5s} {'ms/frame':>9s} {'fps':>8s} {'search ms':>10s} {'refit ms':>9s}")
         for r in sweep:
             print(f"{r['persons']:6d} {r['detections']:5d} {_fmt(r['ms_per_frame'], '9.3f')} {_fmt(r['fps'], '8.1f')} "
-                  f"{_fmt(r['full_search_ms'], '10.2f')}")
+                  f"{_fmt(r['full_search_ms'], '10.2f')} {_fmt(r['refit_ms'], '9.1f')}")
 
 
 def register(bench_subparsers) -> None:
