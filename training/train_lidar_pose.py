@@ -131,7 +131,9 @@ def main(argv=None):
     ap.add_argument("--test-scenes", type=int, default=1500)
     ap.add_argument("--num-points", type=int, default=64)
     ap.add_argument("--minutes", type=float, default=15.0, help="training wall-time budget (data generation excluded)")
-    ap.add_argument("--max-epochs", type=int, default=60)
+    ap.add_argument("--max-epochs", type=int, default=24)
+    ap.add_argument("--time-schedule", action="store_true",
+                    help="cosine learning rate over --minutes instead of --max-epochs (not reproducible)")
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--threads", type=int, default=2)
@@ -179,8 +181,11 @@ def main(argv=None):
             elapsed = time.time() - t_train
             if est_total is None and epoch == 0 and s == 20:
                 est_total = elapsed / 20 * steps_per_epoch
-            frac = min(elapsed / budget, 1.0)
-            for gp in opt.param_groups:  # cosine schedule over the time budget
+            # cosine schedule over max_epochs (deterministic); the time budget only truncates it
+            frac = min((epoch * steps_per_epoch + s) / (args.max_epochs * steps_per_epoch), 1.0)
+            if args.time_schedule:  # the committed v1 model: cosine over the wall-time budget
+                frac = min(elapsed / budget, 1.0)
+            for gp in opt.param_groups:
                 gp["lr"] = args.lr * 0.5 * (1 + np.cos(np.pi * frac)) + 1e-5
             idx = perm[s * args.batch:(s + 1) * args.batch]
             if len(idx) < 2:
@@ -236,7 +241,8 @@ def main(argv=None):
         "parameters": int(sum(p.numel() for p in net.parameters())),
         "training": {"seed": args.seed, "train_scenes": args.train_scenes, "train_persons": int(len(Xtr)),
                      "test_scenes": args.test_scenes, "epochs": epoch, "batch": args.batch, "lr": args.lr,
-                     "minutes_budget": args.minutes, "fit_s": round(t_fit, 1), "data_s": round(t_data, 1),
+                     "minutes_budget": args.minutes, "max_epochs": args.max_epochs,
+                     "time_truncated": epoch < args.max_epochs, "fit_s": round(t_fit, 1), "data_s": round(t_data, 1),
                      "threads": args.threads, "train_mm_per_joint_by_epoch": [round(h, 1) for h in history],
                      "data": "freecap_core.lidar_pose scan simulator (sphere-swept SMPL bodies), seeds "
                              f"{args.seed * 10_000_000}+k train, {args.seed * 10_000_000 + 5_000_000}+k test",

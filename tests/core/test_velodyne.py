@@ -132,3 +132,19 @@ def test_decode_packet_rejects(bad):
     from freecap_core.errors import FrameError
     with pytest.raises(FrameError):
         decode_packet(bad)
+
+
+def test_vlp16_dual_return_pairs():
+    # dual mode: blocks 2k and 2k+1 are the strongest and last returns of one firing cycle and
+    # share its azimuth; consecutive pairs are one cycle (0.2 deg at 600 rpm) apart
+    az = 4500 + 20 * (np.arange(12) // 2)
+    dist = np.zeros((12, 32), int)
+    refl = np.zeros((12, 32), int)
+    dist[2, 3], dist[3, 3] = 4000, 4500  # two different returns of laser 3 in cycle 1
+    dist[2, 4], dist[3, 4] = 3000, 3000  # identical returns are kept once
+    pk = decode_packet(build_packet(az, dist, refl, 0, mode=0x39), "VLP-16")
+    assert pk.return_mode == "dual" and len(pk.xyz) == 3
+    np.testing.assert_allclose(np.linalg.norm(pk.xyz, axis=1), [8.0, 6.0, 9.0], atol=0.02)  # vertical offsets
+    frac3 = 3 * 2.304 / 110.592
+    np.testing.assert_allclose(pk.azimuth_deg[[0, 2]], 45.2 + 0.2 * frac3, atol=1e-9)
+    np.testing.assert_allclose(pk.t[[0, 2]], (110.592 + 3 * 2.304) * 1e-6, atol=1e-12)
