@@ -228,7 +228,8 @@ def main(args) -> int:
     else:
         cols = ["persons", "cameras", "lidar_hz", "camera_fps", "latency_p50_ms", "latency_p99_ms",
                 "lidar_frames_dropped_pct", "j_err_ps_mm"] + (["offline_j_err_ps_mm"] if args.offline else [])
-        print(" | ".join(cols) + " | cpu_pct")
+        print(" | ".join(cols) + " | cpu_pct | restarts")
         for r in rows:
-            print(" | ".join(str(r.get(c)) for c in cols) + " | " + ", ".join(f"{k} {v}" for k, v in r["cpu_pct"].items()))
+            print(" | ".join(str(r.get(c)) for c in cols) + " | " + ", ".join(f"{k} {v}" for k, v in r["cpu_pct"].items())
+                  + " | " + (", ".join(f"{k} {v}" for k, v in r["restarts"].items()) or "none"))
     return 0
