@@ -246,8 +246,10 @@ def test_freecap_up_captures_people_and_stops_cleanly(tmp_path):
                 return None
         persons = lk.wait_for(people, 90, every=0.5, what="people at the gateway")
         assert [q["id"] for q in persons] == [persons[0]["id"]] and len(persons[0]["joints"]) == 24
-        st = httpx.get(url + "/status", timeout=5).json()
-        sup = [sv for sv in st["services"] if sv["name"] == "supervisor"][0]
+        def supervisor():  # its status comes once a second
+            st = httpx.get(url + "/status", timeout=5).json()
+            return [sv for sv in st["services"] if sv["name"] == "supervisor"]
+        sup = lk.wait_for(supervisor, 10, every=0.3, what="the supervisor in /status")[0]
         pids = [c["pid"] for c in sup["extra"]["children"].values()]
         assert len(pids) == 6
         p.send_signal(signal.SIGINT)
