@@ -12,6 +12,7 @@ The sensor declares ``alive/lidar/<sensor>/<instance>`` while it streams.
 from __future__ import annotations
 
 import argparse
+import heapq
 import logging
 import time
 from collections.abc import Iterator
@@ -119,8 +120,13 @@ class SourceMixin:
             offsets = recording_clock_offsets(rec)
             streams = [s for s in rec.streams if s.startswith(("lidar.", "camera.")) and not s.endswith(".estimate")]
 
-            def frames():
-                return (fr for _, fr in rec.iter_merged(streams) if want(fr))
+            def frames():  # merged in LiDAR time (a camera's own clock is offset): pacing stays in order
+                def keyed(s):
+                    for fr in rec.iter_frames(s):
+                        if want(fr):
+                            yield frame_lidar_time(fr, offsets), s, fr
+
+                return (fr for _, _, fr in heapq.merge(*(keyed(s) for s in streams), key=lambda x: (x[0], x[1])))
 
             first = [fr.t for s in streams if s.startswith("lidar.") for fr in _first(rec.iter_frames(s))]
             t0 = min(first) if first else 0.0

@@ -94,3 +94,27 @@ def test_local_camera_source_runs_the_2d_pose_pipeline(tmp_path):
         if p is not None:
             p.stop()
         s.close()
+
+
+def test_replay_merges_cameras_in_lidar_time_so_an_offset_camera_delays_no_other(tmp_path):
+    """cam_late's clock is 0.2 s behind the LiDAR's: its frames must not hold back cam0's (same LiDAR times)."""
+    import types
+
+    from freecap_core.frames import CameraKeypoints
+    from services.bus import BusConfig
+    from services.camera_ingest import CameraIngest
+    from services.recording import RecordingWriter
+
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    with RecordingWriter(tmp_path / "r", metadata={"camera_clock_offsets_s": {"cam_late": 0.2}}) as w:
+        for i in range(10):
+            w.append("camera.cam0.keypoints", CameraKeypoints("cam0", 0.1 * i, i, (640, 480), np.zeros((0, 17, 2)),
+                                                              np.zeros((0, 17)), K))
+            w.append("camera.cam_late.keypoints", CameraKeypoints("cam_late", 0.1 * i - 0.2, i, (640, 480),
+                                                                  np.zeros((0, 17, 2)), np.zeros((0, 17)), K))
+    args = types.SimpleNamespace(replay=str(tmp_path / "r"), loop=False, only="", epoch=0.0, scene="x", seed=0,
+                                 seconds=1.0, points=False)
+    ing = CameraIngest(BusConfig(), args)
+    frames, offs, _ = ing.open_source(args, want=ing.want)
+    lidar_t = [round(f.t + offs.get(f.camera_id, 0.0), 6) for f in frames]
+    assert lidar_t == sorted(lidar_t) and len(lidar_t) == 20  # LiDAR-time order across both cameras
