@@ -211,15 +211,47 @@ def reprojection_costs(proj: np.ndarray, w3: np.ndarray, x2: np.ndarray, w2: np.
     if N == 0 or P == 0 or D == 0:
         return (np.ones((N, P, D)), np.ones((N, P, D, x2.shape[1] if x2.ndim == 3 else NUM_PCM))) if return_dist \
             else np.ones((N, P, D))
-    diff = proj[:, :, None] - x2[None, None]                       # (N, P, D, J, 2)
-    d = np.sqrt((diff * diff).sum(-1)) / size[None, None, :, None]
-    d = np.minimum(np.nan_to_num(d, nan=1.0), 1.0)
-    W = w3[:, None, :] * w2[None]                                  # (P, D, J)
-    sw = W.sum(-1)
-    cnt = ((w3[:, None, :] > 0) & (w2[None] > 0)).sum(-1)
-    cost = np.einsum("npdj,pdj->npd", d, W) / np.maximum(sw, 1e-12)
-    cost = np.where((cnt >= min_joints)[None], cost, 1.0)
+    W, sw, ok = _pair_weights(w3, w2, min_joints)
+    d = _joint_dist(proj[..., 0], proj[..., 1], x2, size)       # (N, P, D, J)
+    cost = np.where(ok[None], (d * W).sum(-1) / sw, 1.0)
     return (cost, d) if return_dist else cost
+
+
+def _pair_weights(w3: np.ndarray, w2: np.ndarray, min_joints: int):
+    """Joint weights of every (LiDAR person, camera person) pair: W (P, D, J) = w3 w2, their sum
+    sw (P, D) (at least 1e-12) and ok (P, D): at least ``min_joints`` joints seen by both."""
+    W = w3[:, None, :] * w2[None]
+    ok = ((w3[:, None, :] > 0) & (w2[None] > 0)).sum(-1) >= min_joints
+    return W, np.maximum(W.sum(-1), 1e-12), ok
+
+
+def _joint_dist(u: np.ndarray, v: np.ndarray, x2: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Normalised joint distances min(|proj - x| / size, 1) (..., P, D, J) of projected LiDAR joints
+    u, v (..., P, J) px (NaN behind the camera: distance 1) against camera people x2 (D, J, 2) px of
+    sizes (D,) px."""
+    du = u[..., :, None, :] - x2[:, :, 0]
+    dv = v[..., :, None, :] - x2[:, :, 1]
+    d = np.sqrt(du * du + dv * dv)
+    d /= size[:, None]
+    return np.fmin(d, 1.0)  # fmin: NaN (behind the camera) -> 1
+
+
+def _project_uv(X3: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """LiDAR joints X3 (P, J, 3) m under N poses R (N, 3, 3), t (N, 3) -> pixels u, v (N, P, J)
+    (NaN behind the camera). The batched projection of the proposal search and of tracking."""
+    P, J = X3.shape[:2]
+    pc = np.matmul(X3.reshape(1, P * J, 3), R.transpose(0, 2, 1))
+    pc += t[:, None, :]
+    z = pc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iz = 1.0 / np.where(z > 1e-3, z, np.nan)
+    u = pc[..., 0] * iz
+    u *= K[0, 0]
+    u += K[0, 2]
+    v = pc[..., 1] * iz
+    v *= K[1, 1]
+    v += K[1, 2]
+    return u.reshape(-1, P, J), v.reshape(-1, P, J)
 
 
 def assign(cost: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray, float]:
@@ -263,6 +295,7 @@ class PoseFilter:
         self.x: np.ndarray | None = None
         self.P: np.ndarray | None = None
         self.t: float | None = None
+        self._fq = None  # ((dt, scale), F, Q) of the last prediction
 
     def reset(self):
         self.x = self.P = self.t = None
@@ -282,14 +315,18 @@ class PoseFilter:
     def predict(self, t) -> tuple[np.ndarray, np.ndarray]:
         """Predicted pose at t -> (x (12,), P (12, 12)), without committing."""
         dt = max(0.0, float(t) - self.t)
-        F = np.eye(12)
-        F[:6, 6:] = dt * np.eye(6)
-        q = self.q * self.scale
-        Q = np.zeros((12, 12))
-        i6 = np.arange(6)
-        Q[i6, i6] = q * dt ** 3 / 3
-        Q[i6, i6 + 6] = Q[i6 + 6, i6] = q * dt ** 2 / 2
-        Q[i6 + 6, i6 + 6] = q * dt
+        key = (dt, self.scale)
+        if self._fq is None or self._fq[0] != key:  # camera frames come at a steady rate: dt repeats
+            F = np.eye(12)
+            F[:6, 6:] = dt * np.eye(6)
+            q = self.q * self.scale
+            Q = np.zeros((12, 12))
+            i6 = np.arange(6)
+            Q[i6, i6] = q * dt ** 3 / 3
+            Q[i6, i6 + 6] = Q[i6 + 6, i6] = q * dt ** 2 / 2
+            Q[i6 + 6, i6 + 6] = q * dt
+            self._fq = (key, F, Q)
+        _, F, Q = self._fq
         return F @ self.x, F @ self.P @ F.T + Q
 
     def update(self, t, z, S, prediction=None) -> np.ndarray:
@@ -300,8 +337,9 @@ class PoseFilter:
         H_P = P[:6]
         Sy = P[:6, :6] + S
         try:
-            nis = float(y @ np.linalg.solve(Sy, y))
-            K = np.linalg.solve(Sy, H_P).T
+            Z = np.linalg.solve(Sy, np.concatenate([y[:, None], H_P], axis=1))  # one factorisation
+            nis = float(y @ Z[:, 0])
+            K = Z[:, 1:].T
         except np.linalg.LinAlgError:
             nis = np.inf
         # adaptive process noise: consistent innovations (a steady camera) shrink it towards
@@ -379,6 +417,7 @@ class CameraMatcher:
         self._prediction = None
         self._tid_seen: dict[int, float] = {}
         self._coarse_refit_at = 40
+        self._pw_cache = None
 
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
@@ -595,9 +634,10 @@ class CameraMatcher:
         if only_lidar is not None:
             ok_pairs = ok_pairs[np.isin(ok_pairs[:, 0], only_lidar)]
         Rs, ts = [], []
-        for i, j in ok_pairs:
+        Kc = np.ascontiguousarray(K, np.float64)
+        for i, j in ok_pairs.tolist():
             mk = common[i, j]
-            pose = solve_sqpnp(X3[i][mk], x2[j][mk], K)
+            pose = solve_sqpnp(X3[i][mk], x2[j][mk], Kc, clean=True)
             if pose is not None:
                 Rs.append(pose[0])
                 ts.append(pose[1])
@@ -608,10 +648,12 @@ class CameraMatcher:
             return None
         Rs, ts = np.stack(Rs), np.stack(ts)
         bp = 0.0 if bp_cost is None else cfg.lambda0 * bp_cost
+        W, sw, okp = _pair_weights(w3, w2, cfg.min_joints)
 
         def score(R, t):
-            proj = project_points_batch(X3.reshape(-1, 3), R, t, K).reshape(len(R), P, NUM_PCM, 2)
-            return reprojection_costs(proj, w3, x2, w2, size, cfg.min_joints) + bp
+            u, v = _project_uv(X3, R, t, K)
+            d = _joint_dist(u, v, x2, size)                              # (N, P, D, J)
+            return np.where(okp[None], (d * W).sum(-1) / sw, 1.0) + bp
 
         costs = score(Rs, ts)
         results = [assign(c, gate) for c in costs]
@@ -826,9 +868,17 @@ class CameraMatcher:
         pairs) -> (rows, cols, costs (M,), normalised joint distances (M, J))."""
         R, t = pose
         cfg = self.config
-        proj = project_points_batch(X3.reshape(-1, 3), R[None], t[None], K).reshape(1, len(X3), NUM_PCM, 2)
-        cost, dist = reprojection_costs(proj, w3, rec.x2, rec.w2, rec.size, cfg.track_min_joints, return_dist=True)
-        cost, dist = cost[0], dist[0]
+        if len(X3) == 0 or len(rec.x2) == 0:
+            e = np.zeros(0, np.int64)
+            return e, e, np.zeros(0), np.zeros((0, NUM_PCM))
+        pw = self._pw_cache
+        if pw is None or pw[0] is not w3 or pw[1] is not rec:
+            # the pair weights depend on the frame only: computed once for the (up to 4) assignments of a frame
+            pw = self._pw_cache = (w3, rec, *_pair_weights(w3, rec.w2, cfg.track_min_joints))
+        W, sw, okp = pw[2:]
+        u, v = _project_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], K)
+        dist = _joint_dist(u[0], v[0], rec.x2, rec.size)                     # (P, D, J)
+        cost = np.where(okp, (dist * W).sum(-1) / sw, 1.0)
         c = cost
         if lids is not None and self._pairs and len(lids):
             # hysteresis: a committed (LiDAR track, 2D track) pair is cheaper to keep in the assignment
@@ -916,7 +966,7 @@ class CameraMatcher:
             z[:3] = _same_branch(z[:3], prediction[0][:3])
             zf = self._filter.update(frame.t, z, S, prediction)
         pose_f = (rodrigues(zf[:3]), zf[3:].copy())
-        err = float(np.median(ei))
+        err = _median(ei)
         rec.pose = pose_f
         rec.pairs = {**(rec.pairs or {}), "match": {int(rec.tids[b]): int(lids[a]) for a, b in zip(rows, cols)}}
         return rows, cols, costs, pose_f, err, int(inl.sum())
@@ -1115,13 +1165,28 @@ class CameraMatcher:
         return changed
 
 
+_SUBSAMPLE_IDX: dict[tuple[int, int], np.ndarray] = {}
+
+
 def _subsample(X, x, n):
     """At most n evenly spread rows of the correspondences (LM cost grows with the points; 60-odd
     joints of several people pin a pose as well as 300)."""
-    if len(X) <= n:
+    N = len(X)
+    if N <= n:
         return X, x
-    idx = np.linspace(0, len(X) - 1, n).round().astype(np.int64)
-    return np.ascontiguousarray(X[idx]), np.ascontiguousarray(x[idx])
+    idx = _SUBSAMPLE_IDX.get((N, n))
+    if idx is None:
+        if len(_SUBSAMPLE_IDX) > 4096:
+            _SUBSAMPLE_IDX.clear()
+        idx = _SUBSAMPLE_IDX[(N, n)] = np.linspace(0, N - 1, n).round().astype(np.int64)
+    return X[idx], x[idx]  # fancy indexing copies: contiguous
+
+
+def _median(v: np.ndarray) -> float:
+    """np.median of a 1-D array without its overhead (a sort; the steady-state path calls it per frame)."""
+    s = np.sort(v)
+    k = len(s)
+    return float(s[k // 2]) if k % 2 else float(0.5 * (s[k // 2 - 1] + s[k // 2]))
 
 
 def _project(X, R, t, K):
@@ -1133,15 +1198,17 @@ def _project(X, R, t, K):
 
 def _same_branch(r, ref):
     """The rotation vector equivalent to ``r`` closest to ``ref`` (rvec charts wrap at pi)."""
-    th = float(np.linalg.norm(r))
+    th = math.sqrt(float(r @ r))
     if th < 1e-9:
         return r
     axis = r / th
     best = r
+    bd = float((r - ref) @ (r - ref))
     for k in (-1, 1):
         cand = axis * (th + 2 * np.pi * k)
-        if np.linalg.norm(cand - ref) < np.linalg.norm(best - ref):
-            best = cand
+        dc = float((cand - ref) @ (cand - ref))
+        if dc < bd:
+            best, bd = cand, dc
     return best
 
 

@@ -90,23 +90,30 @@ def reprojection_errors(X, x, K, R, t) -> np.ndarray:
     return np.linalg.norm(project(X, R, t, K) - np.asarray(x, float), axis=-1)
 
 
-def solve_sqpnp(X: np.ndarray, x: np.ndarray, K: np.ndarray):
+def solve_sqpnp(X: np.ndarray, x: np.ndarray, K: np.ndarray, *, clean: bool = False):
     """SQPnP on clean correspondences -> (R (3, 3), t (3,)) or None (too few points, failure,
-    or the scene's centroid behind the camera). The cheap proposal solver."""
-    X, x, good = _clean(X, x)
-    if good.sum() < MIN_POINTS:
-        return None
-    if not good.all():
-        X, x = np.ascontiguousarray(X[good]), np.ascontiguousarray(x[good])
+    or the scene's centroid behind the camera). The cheap proposal solver.
+
+    ``clean=True`` skips the finiteness check: the caller guarantees finite float64 arrays X (N, 3),
+    x (N, 2) and K (3, 3) (the proposal loop of the matcher, ~100 calls per search)."""
+    if clean:
+        if len(X) < MIN_POINTS:
+            return None
+    else:
+        X, x, good = _clean(X, x)
+        if good.sum() < MIN_POINTS:
+            return None
+        if not good.all():
+            X, x = np.ascontiguousarray(X[good]), np.ascontiguousarray(x[good])
     try:
         ok, rvec, tvec = cv2.solvePnP(X, x, K, None, flags=cv2.SOLVEPNP_SQPNP)
     except cv2.error:
         return None
     if not ok or not np.all(np.isfinite(rvec)) or not np.all(np.isfinite(tvec)):
         return None
-    R = rodrigues(rvec)
+    R = cv2.Rodrigues(rvec)[0]
     t = tvec.ravel()
-    if (X.mean(0) @ R[2] + t[2]) <= 0.0:
+    if (X.sum(0) @ R[2]) / len(X) + t[2] <= 0.0:
         return None
     return R, t
 

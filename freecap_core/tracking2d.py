@@ -109,13 +109,16 @@ class Tracker2D:
             pred = self._kp + self._vel * dt[:, None, None]                 # (T, 17, 2)
             size = self._size(self._kp, self._w)                            # (T,)
             Wp = self._w[:, None, :] * w[det][None, :, :]                   # (T, Dd, 17)
-            dist = np.linalg.norm(pred[:, None] - kp0[det][None], axis=-1)  # (T, Dd, 17)
+            kd = kp0[det]
+            du = pred[:, None, :, 0] - kd[None, :, :, 0]
+            dv = pred[:, None, :, 1] - kd[None, :, :, 1]
+            dist = np.sqrt(du * du + dv * dv)                              # (T, Dd, 17)
             n = Wp.sum(-1)
             with np.errstate(invalid="ignore", divide="ignore"):
                 cost = (Wp * dist).sum(-1) / n / size[:, None]
-            cost = np.where(n >= cfg.min_keypoints, cost, np.inf)
             big = 1e6
-            c = np.where(np.isfinite(cost), np.minimum(cost, big), big)
+            # fmin: NaN (no common keypoint) -> big; too few common keypoints -> big
+            c = np.where(n >= cfg.min_keypoints, np.fmin(cost, big), big)
             r, k = linear_sum_assignment(c)
             good = c[r, k] <= cfg.gate
             r, k = r[good], k[good]
@@ -151,12 +154,13 @@ class Tracker2D:
 
     @staticmethod
     def _size(kp, w):
-        big = np.where(w[..., None] > 0, kp, np.nan)
-        with np.errstate(invalid="ignore"), np.errstate(all="ignore"):
-            lo = np.nanmin(np.where(np.isnan(big), np.inf, big), axis=1)
-            hi = np.nanmax(np.where(np.isnan(big), -np.inf, big), axis=1)
-        diag = np.linalg.norm(np.where(np.isfinite(hi - lo), hi - lo, 0.0), axis=-1)
-        return np.maximum(diag, 10.0)
+        """Diagonal (T,) px of the box of each track's known keypoints (at least 10 px)."""
+        known = (w > 0)[..., None]
+        with np.errstate(invalid="ignore"):
+            ext = np.where(known, kp, np.inf).min(1)
+            d = np.where(known, kp, -np.inf).max(1) - ext               # (T, 2); -inf - inf = -inf, nan never
+        d = np.where(np.isfinite(d), d, 0.0)
+        return np.maximum(np.sqrt((d * d).sum(-1)), 10.0)
 
 
 __all__ = ["Tracker2D", "Tracker2DConfig"]
