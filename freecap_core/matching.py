@@ -385,7 +385,9 @@ class CameraMatcher:
         self.camera_id = str(camera_id)
         self.config = config or MatchingConfig()
         cfg = self.config
-        self._lidar = LidarBuffer(horizon_s=cfg.lidar_horizon_s, max_extrapolation_s=cfg.max_offset_s + 0.2)
+        # the buffer keeps the 15 PCM joints (reduced once per LiDAR frame, then interpolated)
+        self._lidar = LidarBuffer(horizon_s=cfg.lidar_horizon_s, max_extrapolation_s=cfg.max_offset_s + 0.2,
+                                  reduce=lidar_pcm_joints)
         self._tracker = Tracker2D(cfg.tracker)
         self._ortho = OrthoViewSimilarity(num_views=cfg.body_pose_views)
         self._filter = PoseFilter(cfg.accel_rot, cfg.accel_trans, cfg.adaptive_min)
@@ -513,8 +515,9 @@ class CameraMatcher:
                 image_size=frame.image_size, clock_offset_s=float(self._offset), status="no_solution")
 
     def _lidar_at(self, t_cam: float, offset: float | None = None):
-        ids, J, C = self._lidar.at(t_cam + (self._offset if offset is None else offset))
-        X3, w3 = lidar_pcm_joints(J, C)
+        ids, X3, w3 = self._lidar.at(t_cam + (self._offset if offset is None else offset))  # PCM joints
+        if X3.shape[1] != NUM_PCM:  # the empty answer of a buffer with nothing in it
+            X3, w3 = np.zeros((0, NUM_PCM, 3)), np.zeros((0, NUM_PCM))
         return ids, X3, w3
 
     # ------------------------------------------------------------------ main step
@@ -928,7 +931,7 @@ class CameraMatcher:
             return None
         X = np.ascontiguousarray(X3[rows][m])
         x = np.ascontiguousarray(rec.x2[cols][m])
-        new = refine_lm(*_subsample(X, x, cfg.max_lm_points), K, *new, iterations=4)
+        new = refine_lm(*_subsample(X, x, cfg.max_lm_points), K, *new, iterations=4, clean=True)
         if new is None:
             return None
         usable = int(((rec.w2 > 0).sum(1) >= cfg.track_min_joints).sum())
@@ -1078,10 +1081,9 @@ class CameraMatcher:
             return float("inf")  # the LiDAR history does not cover this offset: no evidence either way
         tot, n = 0.0, 0
         for r in recs:
-            ids, J, C = self._lidar.at(r.t + offset)
+            ids, X3, w3 = self._lidar.at(r.t + offset)  # PCM joints
             if len(ids) == 0:
                 continue
-            X3, w3 = lidar_pcm_joints(J, C)
             rows, cols = [], []
             for c_i, tid in enumerate(r.tids):
                 lid = r.pairs["match"].get(int(tid))

@@ -118,23 +118,30 @@ def solve_sqpnp(X: np.ndarray, x: np.ndarray, K: np.ndarray, *, clean: bool = Fa
     return R, t
 
 
-def refine_lm(X, x, K, R, t, *, iterations: int = 20):
-    """Levenberg-Marquardt refinement of (R, t) on the given correspondences -> (R, t) or None."""
-    X, x, good = _clean(X, x)
-    if good.sum() < MIN_POINTS:
-        return None
-    if not good.all():
-        X, x = np.ascontiguousarray(X[good]), np.ascontiguousarray(x[good])
-    rvec = rvec_of(R).reshape(3, 1)
-    tvec = np.asarray(t, np.float64).reshape(3, 1).copy()
+def refine_lm(X, x, K, R, t, *, iterations: int = 20, clean: bool = False):
+    """Levenberg-Marquardt refinement of (R, t) on the given correspondences -> (R, t) or None.
+
+    ``clean=True`` skips the finiteness check: the caller guarantees finite, C-contiguous float64
+    X (N, 3), x (N, 2), K (3, 3) and R (the matcher's per-frame path)."""
+    if clean:
+        if len(X) < MIN_POINTS:
+            return None
+    else:
+        X, x, good = _clean(X, x)
+        if good.sum() < MIN_POINTS:
+            return None
+        if not good.all():
+            X, x = np.ascontiguousarray(X[good]), np.ascontiguousarray(x[good])
+    rvec = cv2.Rodrigues(np.ascontiguousarray(R, np.float64))[0]
+    tvec = np.array(t, np.float64).reshape(3, 1)
     try:
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, iterations, 1e-10)
         rvec, tvec = cv2.solvePnPRefineLM(X, x, K, None, rvec, tvec, criteria=crit)
     except cv2.error:
         return None
-    if not np.all(np.isfinite(rvec)) or not np.all(np.isfinite(tvec)):
+    if not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
         return None
-    return rodrigues(rvec), tvec.ravel()
+    return cv2.Rodrigues(rvec)[0], tvec.ravel()
 
 
 def solve_pnp_robust(

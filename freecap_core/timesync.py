@@ -41,10 +41,17 @@ class LidarBuffer:
     horizon_s: how much history to keep (seconds of LiDAR clock); max_extrapolation_s: how far
     past the newest (or before the oldest) frame :meth:`at` still answers, using the velocity
     of the last two frames of each track; max_gap_s: two bracketing frames further apart than
-    this are not interpolated (the nearer one is used instead).
+    this are not interpolated (the nearer one is used instead). reduce: optional
+    ``f(joints (P, 24, 3), confidence (P, 24)) -> (joints (P, J, 3), confidence (P, J))`` applied once
+    per pushed frame (after non-finite joints got confidence 0); :meth:`at` then returns the reduced
+    joints. It must commute with linear interpolation -- selecting joints, averaging them, taking
+    minima of confidences -- e.g. :func:`~freecap_core.bodypose.lidar_pcm_joints` (the matcher
+    interpolates its 15 PCM joints instead of reducing 24 interpolated joints every camera frame).
     """
 
-    def __init__(self, horizon_s: float = 3.0, max_extrapolation_s: float = 0.35, max_gap_s: float = 0.5):
+    def __init__(self, horizon_s: float = 3.0, max_extrapolation_s: float = 0.35, max_gap_s: float = 0.5,
+                 reduce=None):
+        self.reduce = reduce
         self.horizon_s = float(horizon_s)
         self.max_extrapolation_s = float(max_extrapolation_s)
         self.max_gap_s = float(max_gap_s)
@@ -78,6 +85,8 @@ class LidarBuffer:
         if bad.any():
             C[bad] = 0.0
             J = np.where(bad[..., None], 0.0, J)
+        if self.reduce is not None:
+            J, C = self.reduce(J, C)
         self._frames.append(_LidarFrame(t, ids[order], J, C))
         while len(self._frames) > 2 and self._frames[-1].t - self._frames[1].t >= self.horizon_s:
             self._frames.popleft()
@@ -98,7 +107,8 @@ class LidarBuffer:
         newest frame is held at its previous position).
         """
         n = len(self._frames)
-        empty = (np.zeros(0, np.int64), np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS)))
+        nj = self._frames[0].joints.shape[1] if n else NUM_JOINTS
+        empty = (np.zeros(0, np.int64), np.zeros((0, nj, 3)), np.zeros((0, nj)))
         if n == 0 or not np.isfinite(t):
             return empty
         times = self._times
