@@ -931,7 +931,10 @@ class CameraMatcher:
             return None
         X = np.ascontiguousarray(X3[rows][m])
         x = np.ascontiguousarray(rec.x2[cols][m])
-        new = refine_lm(*_subsample(X, x, cfg.max_lm_points), K, *new, iterations=4, clean=True)
+        # from the filter's prediction LM has converged to ~1e-6 m after 2 iterations (each ~30-50 us);
+        # a fresh start (acquisition, a search's pose) gets 4
+        new = refine_lm(*_subsample(X, x, cfg.max_lm_points), K, *new, iterations=4 if init_filter else 2,
+                        clean=True)
         if new is None:
             return None
         usable = int(((rec.w2 > 0).sum(1) >= cfg.track_min_joints).sum())
