@@ -110,8 +110,8 @@ def _heldout_scans(seed, n_scenes, beams, ranges):
 
 
 # Tolerances: the default model's root-relative MPJPE measured over 3 seeds each (32 beams:
-# 73-80 mm; 64 beams: 65-71 mm; the synthetic capsule walker at 6-10 m: 51-58 mm) plus ~15 mm,
-# the spread of a 40-scene mean between seeds being ~5 mm.
+# 66-72 mm; 64 beams: 57-64 mm; the synthetic capsule walker at 6-10 m: 45-53 mm; the previous,
+# shorter-trained model: 73-80, 65-71, 51-58) plus a margin for a retrained model.
 TOL_32, TOL_64, TOL_SYN = 95.0, 85.0, 75.0
 
 

@@ -170,5 +170,5 @@ def test_pcd_folder_to_lidar_persons_end_to_end(tmp_path):
             errs.append(np.linalg.norm(persons.joints[i] - gt[j], axis=1).mean())
     assert len(ids) == 2  # stable ids
     # world-frame joint error of our model on unseen walkers at 6-9 m with 32 beams; measured
-    # 0.055-0.070 m over seeds 3-5; 0.15 m leaves room for a retrained model
+    # 0.048-0.056 m over seeds 3-5 (0.055-0.070 with the previous model); 0.15 m leaves room
     assert np.mean(errs) < 0.15, np.mean(errs)
