@@ -1,7 +1,8 @@
 """Train FreeCap's default LiDAR pose model and export it to ONNX (dev-only: needs PyTorch).
 
     pip install torch==2.13.0          # the CPU build; never imported at run time
-    python training/train_lidar_pose.py --minutes 15 --out freecap_core/models/lidar_pose.onnx
+    python training/train_lidar_pose.py --train-scenes 18000 --test-scenes 1500 --minutes 18 --max-epochs 24 \
+        --cache /tmp/lidar_data.npz --out freecap_core/models/lidar_pose.onnx   # the committed model
 
 Data: scans made by FreeCap's own simulator (:mod:`freecap_core.lidar_pose`: sphere-swept SMPL
 bodies ray-cast by a spinning multi-beam LiDAR), many people per scene (occluding each other),
