@@ -7,10 +7,13 @@ and undeclares it after its last one (a scene camera's ``stop_s``), which is how
 fuser learn that a camera joined or left. Frames go to ``keys.camera_keypoints(site, id)`` at the
 wall time of their LiDAR-clock instant (``epoch + t + clock_offset``, same epoch as the LiDAR).
 
-Local cameras: ``--source SPEC`` (``video:PATH``, ``images:DIR``, ``webcam:N``, ``rtsp://...``; see
-:mod:`services.camera_sources`) with ``--detector`` and ``--pose-model`` ONNX files runs the top-down
-2D pose pipeline (:class:`freecap_core.pose2d.CameraPose2D`) on every image and publishes its keypoints
-with the capture time on the camera's own clock (``freecap models download`` fetches the models).
+Real cameras: ``--camera SPEC`` (repeatable; ``video:PATH``, ``images:DIR``, ``webcam:N``, ``rtsp://...``,
+``phone``, ``ID=SPEC`` to name one; see :mod:`services.camera_sources`; ``--source`` is an alias) with
+``--det-model`` and ``--pose-model`` ONNX files runs :class:`LiveCameraIngest` (service ``camera-live``):
+the top-down 2D pose pipeline (:class:`freecap_core.pose2d.CameraPose2D`) on every image, keypoints
+published with the capture time on the camera's own clock (``freecap models download`` fetches the
+models). ``phone`` serves the phone page (``--phone-port``, ``--ssl-certfile``/``--ssl-keyfile``) and
+every phone that joins becomes a camera (docs/cameras.md).
 
 Anything else that publishes the same frames and token is a camera too (a phone: ``docs/bus.md``).
 """
@@ -18,6 +21,9 @@ Anything else that publishes the same frames and token is a camera too (a phone:
 from __future__ import annotations
 
 import argparse
+import contextlib
+import sys
+import threading
 import time
 
 from freecap_core.frames import CameraKeypoints
@@ -99,80 +105,235 @@ class CameraIngest(SourceMixin, Service):
 
 
 class LiveCameraIngest(Service):
-    """One local camera (OpenCV source) -> 2D pose ONNX pipeline -> keypoint frames on the bus."""
+    """Real cameras (``--camera SPEC``, repeatable; phones with ``--camera phone``) -> one shared 2D pose
+    pipeline -> keypoint frames on the bus.
 
-    name = "camera-ingest"
+    One :class:`services.camera_sources.LiveCamera` per camera (own threads), all sharing one
+    :class:`freecap_core.pose2d.TopDownPose`. A camera declares ``alive/camera/<id>/<instance>`` with its
+    first frame and withdraws it when its stream ends (or its phone leaves). Nothing here is fatal:
+    a missing or corrupt model file, a source that cannot be opened, a dropped stream are errors in the
+    log and in ``/status`` (``status_extra``: ``cameras`` {id: state, frames, published, last_error, ...},
+    ``errors``, ``model_error``, ``phone`` = the hub's counters) and the other cameras carry on.
+    """
+
+    name = "camera-live"
 
     def __init__(self, bus: BusConfig, args):
         super().__init__(bus)
         self.args = args
-        self.source = None
-        self.token = None
+        self.specs = list(args.cameras or [])
+        self.pose = None
+        self.model_error: str | None = None
+        self.errors: list[str] = []
+        self.failed: dict[str, dict] = {}
+        self.live: dict[str, object] = {}
+        self.cam_tokens: dict[str, object] = {}
+        self.hub = None
+        self.server = None
+        self.phone_ids: set[str] = set()
+        self._lock = threading.Lock()
 
-    def setup(self) -> None:
-        import numpy as np
+    # -- helpers
+    def _error(self, msg: str) -> None:
+        self.errors.append(msg)
+        del self.errors[:-20]
+        self.log.error("camera-live: %s", msg)
 
-        from freecap_core.pose2d import CameraPose2D, DetectorConfig, Pose2DConfig, PoseModelConfig, TopDownPose
-
-        from .camera_sources import CameraSource, parse_camera_spec
-
-        a = self.args
-        if not a.detector or not a.pose_model:
-            raise SystemExit("camera-ingest --source needs --detector DET.onnx and --pose-model POSE.onnx "
-                             "(`freecap models download` fetches rtmdet-nano and rtmpose-m)")
-        spec = parse_camera_spec(a.source, camera_id=a.camera_id)
-        self.camera_id = keys._check("camera", spec.camera_id)
-        det = DetectorConfig.preset(a.detector_family, a.detector)
-        pose = TopDownPose(Pose2DConfig(det, PoseModelConfig(a.pose_model)))
-        self.K = None
-        if a.fx:
-            self.K = np.array([[a.fx, 0.0, 0.0], [0.0, a.fx, 0.0], [0.0, 0.0, 1.0]])
-        self.pose = CameraPose2D(self.camera_id, pose, K=None)
-        self.source = CameraSource.open(spec)
-
-    def status_extra(self) -> dict:
-        return {"camera": getattr(self, "camera_id", None), "source": self.source.status() if self.source else None}
-
-    def main_loop(self) -> None:
+    def _with_fx(self, fr):
+        fx = getattr(self.args, "fx", None)
+        if not fx or fr.K is not None:
+            return fr
         import dataclasses
 
-        key = keys.camera_keypoints(self.site, self.camera_id)
+        import numpy as np
+
+        w, h = fr.image_size  # principal point at the centre of the actual frame
+        K = np.array([[fx, 0.0, w / 2.0 - 0.5], [0.0, fx, h / 2.0 - 0.5], [0.0, 0.0, 1.0]])
+        return dataclasses.replace(fr, K=K)
+
+    def _publish(self, fr) -> None:
+        """LiveCamera callback (its thread): alive token on the first frame, then the frame."""
+        fr = self._with_fx(fr)
+        cid = fr.camera_id
+        with self._lock:
+            if cid not in self.cam_tokens:
+                self.cam_tokens[cid] = declare_alive(self.session, self.site, "camera", cid, self.instance)
+                self.log.info("camera %s joined", cid)
+            self.publish(keys.camera_keypoints(self.site, cid), schema.encode(fr))
+
+    def _withdraw(self, cid: str) -> None:
+        with self._lock:
+            tok = self.cam_tokens.pop(cid, None)
+        if tok is not None:
+            with contextlib.suppress(Exception):
+                tok.undeclare()
+            self.log.info("camera %s left", cid)
+
+    # -- service
+    def setup(self) -> None:
+        from freecap_core.errors import FreeCapError
+        from freecap_core.pose2d import CameraPose2D, DetectorConfig, Pose2DConfig, PoseModelConfig, TopDownPose
+
+        from .camera_sources import CameraSource, LiveCamera, SourceError, parse_camera_spec
+
+        a = self.args
+        if not a.det_model or not a.pose_model:
+            self.model_error = ("real cameras need --det-model DET.onnx and --pose-model POSE.onnx "
+                                "(`freecap models download` fetches rtmdet-nano and rtmpose-m)")
+        else:
+            try:
+                self.pose = TopDownPose(Pose2DConfig(DetectorConfig.preset(a.det_family, a.det_model),
+                                                     PoseModelConfig(a.pose_model),
+                                                     intra_op_threads=int(a.pose_threads)))
+            except (FreeCapError, OSError, ValueError) as exc:
+                self.model_error = f"2D pose models: {exc}"
+        if self.model_error:
+            self._error(self.model_error)
+        self._CameraPose2D, self._LiveCamera = CameraPose2D, LiveCamera
+        ids: set[str] = set()
+        for text in self.specs:
+            cid, spec_text = _split_camera_id(text)
+            if len(self.specs) == 1 and a.camera_id and cid is None:
+                cid = a.camera_id
+            if spec_text.strip().lower() == "phone":
+                self._start_phone()
+                continue
+            try:
+                spec = parse_camera_spec(spec_text, camera_id=cid, realtime=True, loop=bool(a.loop))
+                if spec.camera_id in ids:
+                    raise SourceError(f"camera {spec.camera_id}: id used twice; name it with ID=SPEC")
+                keys._check("camera", spec.camera_id)
+                ids.add(spec.camera_id)
+            except (FreeCapError, ValueError) as exc:
+                self._fail(cid or spec_text, spec_text, f"{exc}")
+                continue
+            if self.pose is None:
+                self._fail(spec.camera_id, spec_text, f"not started: {self.model_error}")
+                continue
+            try:
+                src = CameraSource.open(spec)
+            except (FreeCapError, OSError) as exc:
+                self._fail(spec.camera_id, spec_text, str(exc))
+                continue
+            self.live[spec.camera_id] = LiveCamera(src, CameraPose2D(spec.camera_id, self.pose), self._publish).start()
+            self.log.info("camera %s: %s opened", spec.camera_id, src.status().get("target"))
+
+    def _fail(self, cid: str, spec_text: str, msg: str) -> None:
+        self.failed[cid] = {"camera_id": cid, "spec": spec_text, "state": "failed", "last_error": msg}
+        self._error(f"camera {cid}: {msg}")
+
+    def _start_phone(self) -> None:
+        from .phone import PhoneHub, PhoneServer
+
+        if self.hub is not None:
+            return
+        if self.pose is None:
+            self._fail("phone", "phone", f"phones not served: {self.model_error}")
+            return
+        a = self.args
         try:
-            for t, image in self.source.frames():
-                if self.stopping:
-                    break
-                t0 = time.perf_counter()
-                fr = self.pose.process(image, t)
-                if self.K is not None:  # principal point at the image centre of the actual frame size
-                    h, w = image.shape[:2]
-                    K = self.K.copy()
-                    K[0, 2], K[1, 2] = w / 2.0 - 0.5, h / 2.0 - 0.5
-                    fr = dataclasses.replace(fr, K=K)
-                self.latency.add(time.perf_counter() - t0)
-                if self.token is None:
-                    self.token = declare_alive(self.session, self.site, "camera", self.camera_id, self.instance)
-                    self._tokens.append(self.token)
-                    self.log.info("camera %s joined (%s)", self.camera_id, self.args.source)
-                self.publish(key, schema.encode(fr))
+            self.hub = PhoneHub()
+            self.server = PhoneServer(self.hub, host=a.phone_host, port=int(a.phone_port), ssl_certfile=a.ssl_certfile,
+                                      ssl_keyfile=a.ssl_keyfile).start()
+            self.hub.announce(self.server.base_url, stream=sys.stderr)
+        except Exception as exc:  # a port in use, a bad certificate: phones are off, the rest carries on
+            self.hub, self.server = None, None
+            self._fail("phone", "phone", f"phone server on port {a.phone_port}: {type(exc).__name__}: {exc}")
+
+    def _sync_phones(self, version: int) -> int:
+        from .phone import PhoneSource
+
+        version = self.hub.wait_for_change(version, 0.2)
+        now = set(self.hub.cameras())
+        for cid in now - set(self.live):
+            hub = self.hub
+
+            def publish_and_report(fr, _hub=hub):
+                self._publish(fr)
+                _hub.report_people(fr.camera_id, fr.num_detections)
+
+            if cid in self.live:  # a video camera already has this id
+                continue
+            self.live[cid] = self._LiveCamera(PhoneSource(hub, cid), self._CameraPose2D(cid, self.pose),
+                                              publish_and_report).start()
+            self.phone_ids.add(cid)
+            self.log.info("phone %s joined", cid)
+        for cid in [c for c in self.phone_ids if c not in now]:
+            self.phone_ids.discard(cid)
+            self.live.pop(cid).stop(join_timeout=2.0)
+            self._withdraw(cid)
+        return version
+
+    def status_extra(self) -> dict:
+        cams = {cid: dict(v) for cid, v in self.failed.items()}
+        for cid, live in list(self.live.items()):
+            with contextlib.suppress(Exception):
+                cams[cid] = {**live.status(), "alive": cid in self.cam_tokens}
+        out = {"cameras": cams, "errors": list(self.errors), "model_error": self.model_error}
+        if self.hub is not None:
+            out["phone"] = {**self.hub.stats(), "url": self.server.base_url if self.server else None}
+        return out
+
+    def main_loop(self) -> None:
+        version = 0
+        try:
+            while not self.stopping:
+                if self.hub is not None:
+                    version = self._sync_phones(version)
+                else:
+                    time.sleep(0.2)
+                for cid, live in list(self.live.items()):  # ended or failed streams leave the bus
+                    if not live.running and cid in self.cam_tokens:
+                        st = live.status()
+                        if st.get("state") == "failed" or st.get("last_error"):
+                            self.log.error("camera %s: %s", cid, st.get("last_error"))
+                        self._withdraw(cid)
         finally:
-            self.source.close()
-        self.log.info("camera %s: source ended", self.camera_id)
+            for cid, live in list(self.live.items()):
+                with contextlib.suppress(Exception):
+                    live.stop(join_timeout=2.0)
+                self._withdraw(cid)
+            if self.server is not None:
+                with contextlib.suppress(Exception):
+                    self.server.stop(timeout_s=3.0)
+
+
+def _split_camera_id(text: str) -> tuple[str | None, str]:
+    """``ID=SPEC`` names a camera (``door=rtsp://...``); a plain spec keeps its default id."""
+    head, sep, rest = str(text).partition("=")
+    if sep and head and all(c.isalnum() or c in "-_." for c in head):
+        return head, rest
+    return None, str(text)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
     add_source_arguments(p)
     p.add_argument("--only", default="", metavar="CAM,CAM", help="publish only these camera ids")
-    g = p.add_argument_group("local camera (instead of a scene or recording)")
-    g.add_argument("--source", default=None, metavar="SPEC", help="video:PATH, images:DIR, webcam:N, rtsp://...")
-    g.add_argument("--camera-id", default=None, help="camera id on the bus (default: from the source)")
-    g.add_argument("--detector", default=None, metavar="DET.onnx", help="person detector ONNX (RTMDet/YOLOX end2end)")
-    g.add_argument("--detector-family", default="rtmdet", choices=("rtmdet", "yolox"), help="detector normalisation")
+    add_camera_arguments(p)
+
+
+def add_camera_arguments(p: argparse.ArgumentParser, *, with_id: bool = True) -> None:
+    """Real-camera options (shared with ``freecap up``)."""
+    g = p.add_argument_group("real cameras (instead of a scene or recording)")
+    g.add_argument("--camera", "--source", dest="cameras", action="append", default=None, metavar="SPEC",
+                   help="video:PATH, images:DIR, webcam:N, rtsp://..., phone; ID=SPEC names it (repeatable)")
+    if with_id:
+        g.add_argument("--camera-id", default=None, help="bus id of a single --camera (default: from the source)")
+    g.add_argument("--det-model", "--detector", dest="det_model", default=None, metavar="DET.onnx",
+                   help="person detector ONNX (RTMDet/YOLOX end2end)")
+    g.add_argument("--det-family", "--detector-family", dest="det_family", default="rtmdet",
+                   choices=("rtmdet", "yolox"), help="detector normalisation (default rtmdet)")
     g.add_argument("--pose-model", default=None, metavar="POSE.onnx", help="RTMPose-style SimCC ONNX model")
-    g.add_argument("--fx", type=float, default=None, help="focal length, px, when known (reported as K)")
+    g.add_argument("--pose-threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
+    g.add_argument("--fx", type=float, default=None, help="focal length, px, of the video cameras when known (K)")
+    g.add_argument("--phone-port", type=int, default=8443, help="port of the phone page (default 8443)")
+    g.add_argument("--phone-host", default="0.0.0.0", help="address the phone page listens on")
+    g.add_argument("--ssl-certfile", default=None, help="TLS certificate of the phone page (phones need HTTPS)")
+    g.add_argument("--ssl-keyfile", default=None, help="TLS key of the phone page")
 
 
 def main(args) -> int:
-    if args.source:
+    if args.cameras:
         return LiveCameraIngest(bus_config_from_args(args), args).run()
     return CameraIngest(bus_config_from_args(args), args).run()

@@ -3,6 +3,15 @@
 Starts lidar-ingest, camera-ingest, ``--matchers`` matcher shards, fuser, solver and the gateway
 as separate processes on one loopback Zenoh mesh (or a router with ``--connect``), prints where
 the gateway is and a progress line per second; Ctrl-C stops everything.
+
+Real sensors: ``--camera SPEC`` (repeatable: ``video:PATH``, ``images:DIR``, ``webcam:N``, ``rtsp://...``,
+``phone``; ``ID=SPEC`` names one) adds a ``camera-live`` process running the 2D pose pipeline
+(``--det-model``, ``--det-family``, ``--pose-model``, ``--pose-threads``; phones: ``--phone-port``,
+``--ssl-certfile``, ``--ssl-keyfile``), besides the synthetic scene's cameras or instead of them
+(``--no-synthetic-cameras``). ``--lidar SPEC`` (``pcd:DIR``, ``velodyne:PORT[:MODEL]``, ``udp:PORT``, ...)
+replaces the synthetic LiDAR stand-in by the real LiDAR ingestor (segmentation + tracking + the
+committed pose model unless ``--lidar-model PATH``). A source or model that fails is an error in the
+log and in ``/status`` (the service's ``extra``); the rest of the system carries on.
 """
 
 from __future__ import annotations
@@ -11,6 +20,7 @@ import argparse
 import time
 
 from ..bus import BusConfig, add_bus_arguments, bus_argv, bus_config_from_args
+from ..camera_ingest import add_camera_arguments
 from ..supervisor import ChildSpec, Supervisor, SupervisorConfig
 
 
@@ -29,14 +39,29 @@ def source_argv(*, scene: str, seed: int, seconds: float, replay: str | None, ep
 def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, seconds: float = 60.0,
                  replay: str | None = None, epoch: float | None = None, loop: bool = True, port: int = 8000,
                  matchers: int = 1, gateway: bool = True, overrides: dict | None = None,
-                 fuser_args: tuple[str, ...] = ()) -> tuple[list[ChildSpec], float]:
-    """The children of a full system and the shared LiDAR-time epoch (wall s of LiDAR time 0)."""
+                 fuser_args: tuple[str, ...] = (), cameras: tuple[str, ...] = (), camera_args: tuple[str, ...] = (),
+                 synthetic_cameras: bool = True, lidar: str | None = None,
+                 lidar_args: tuple[str, ...] = ()) -> tuple[list[ChildSpec], float]:
+    """The children of a full system and the shared LiDAR-time epoch (wall s of LiDAR time 0).
+
+    cameras: real camera specs for one ``camera-live`` child (with ``camera_args``: model options);
+    synthetic_cameras: keep the scene's (or recording's) cameras; lidar: a real LiDAR spec replacing
+    the synthetic ``lidar-ingest`` source (``lidar_args``: ``--lidar-model`` etc.).
+    """
     epoch = time.time() + 4.0 if epoch is None else epoch  # leave the children time to import and subscribe
     b = bus_argv(bus)
     src = source_argv(scene=scene, seed=seed, seconds=seconds, replay=replay, epoch=epoch, loop=loop,
                       overrides=overrides)
-    specs = [ChildSpec("lidar-ingest", ("lidar-ingest", *b, *src)),
-             ChildSpec("camera-ingest", ("camera-ingest", *b, *src))]
+    if lidar:
+        lidar_src = ["--epoch", repr(epoch), "--lidar", lidar, *lidar_args] + (["--loop"] if loop else [])
+        specs = [ChildSpec("lidar-ingest", ("lidar-ingest", *b, *lidar_src))]
+    else:
+        specs = [ChildSpec("lidar-ingest", ("lidar-ingest", *b, *src))]
+    if synthetic_cameras:
+        specs.append(ChildSpec("camera-ingest", ("camera-ingest", *b, *src)))
+    if cameras:
+        cam = [a for c in cameras for a in ("--camera", c)] + (["--loop"] if loop else [])
+        specs.append(ChildSpec("camera-live", ("camera-ingest", *b, *cam, *camera_args)))
     for i in range(matchers):
         name = "matcher" if matchers == 1 else f"matcher-{i}"
         specs.append(ChildSpec(name, ("matcher", *b, "--shard", f"{i}/{matchers}")))
@@ -57,7 +82,34 @@ def register(sub) -> None:
     p.add_argument("--replay", default=None, metavar="DIR", help="replay a recording instead of a scene")
     p.add_argument("--port", type=int, default=8000, help="gateway HTTP port (default 8000)")
     p.add_argument("--matchers", type=int, default=1, help="matcher processes sharing the cameras (default 1)")
+    add_camera_arguments(p, with_id=False)
+    p.add_argument("--no-synthetic-cameras", action="store_true",
+                   help="only the real --camera sources (no scene/recording cameras)")
+    g = p.add_argument_group("real LiDAR (instead of the synthetic stand-in)")
+    g.add_argument("--lidar", default=None, metavar="SPEC", help="pcd:DIR, ply:DIR, bin:DIR, velodyne:PORT[:MODEL], udp:PORT")
+    g.add_argument("--lidar-model", default=None, metavar="MODEL.onnx", help="point-cloud pose model (default: committed)")
+    g.add_argument("--lidar-rate", type=float, default=None, help="sweep rate of a folder without timestamps, Hz")
     p.set_defaults(func=main)
+
+
+def camera_argv(args: argparse.Namespace) -> tuple[str, ...]:
+    """The model / phone options of ``up`` passed on to the camera-live child."""
+    out: list[str] = []
+    for opt in ("det_model", "det_family", "pose_model", "pose_threads", "fx", "phone_port", "phone_host", "ssl_certfile",
+                "ssl_keyfile"):
+        v = getattr(args, opt, None)
+        if v is not None:
+            out += [f"--{opt.replace('_', '-')}", str(v)]
+    return tuple(out)
+
+
+def lidar_argv(args: argparse.Namespace) -> tuple[str, ...]:
+    out: list[str] = []
+    if getattr(args, "lidar_model", None):
+        out += ["--lidar-model", args.lidar_model]
+    if getattr(args, "lidar_rate", None):
+        out += ["--lidar-rate", repr(float(args.lidar_rate))]
+    return tuple(out)
 
 
 def _port_in_use(host: str, port: int) -> bool:
@@ -82,11 +134,21 @@ def main(args: argparse.Namespace) -> int:
     if not bus.connect and hub_port.isdigit() and _port_in_use(hub_host or "127.0.0.1", int(hub_port)):
         print(f"freecap up: warning: {bus.hub} is taken (another FreeCap bus?): joining it; use "
               "--hub tcp/127.0.0.1:PORT (and --site) for a separate system", file=sys.stderr)
+    if args.no_synthetic_cameras and not args.cameras:
+        print("freecap up: --no-synthetic-cameras without any --camera: the system would have no camera",
+              file=sys.stderr)
+        return 2
     specs, _ = system_specs(bus, scene=args.scene, seed=args.seed, seconds=args.seconds, replay=args.replay,
-                            loop=not args.once, port=args.port, matchers=args.matchers)
+                            loop=not args.once, port=args.port, matchers=args.matchers,
+                            cameras=tuple(args.cameras or ()), camera_args=camera_argv(args),
+                            synthetic_cameras=not args.no_synthetic_cameras, lidar=args.lidar,
+                            lidar_args=lidar_argv(args))
     print(f"FreeCap up on site {bus.site!r} ({'router ' + ','.join(bus.connect) if bus.connect else 'hub ' + bus.hub})",
           flush=True)
     print(f"  gateway: http://127.0.0.1:{args.port}/docs   (GET /status, /poses/latest; WS /ws/poses)", flush=True)
-    print("  source:  " + (f"recording {args.replay}" if args.replay else f"synthetic scene {args.scene!r}"), flush=True)
+    synth = f"recording {args.replay}" if args.replay else f"synthetic scene {args.scene!r}"
+    print("  source:  " + (f"LiDAR {args.lidar}" if args.lidar else f"LiDAR of the {synth}") + "; cameras: "
+          + ", ".join(([] if args.no_synthetic_cameras else [f"those of the {synth}"]) + list(args.cameras or [])),
+          flush=True)
     print("  running: " + ", ".join(s.name for s in specs) + "   (Ctrl-C stops everything)", flush=True)
     return Supervisor(specs, bus, SupervisorConfig()).run()

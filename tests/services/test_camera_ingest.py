@@ -79,7 +79,7 @@ def test_local_camera_source_runs_the_2d_pose_pipeline(tmp_path):
     p = None
     try:
         p = lk.Proc(["camera-ingest", "--hub", hub, "--source", f"images:{tmp_path / 'img'}", "--camera-id", "door",
-                     "--detector", str(det), "--pose-model", str(pose), "--fx", "800"], name="cam-live",
+                     "--detector", str(det), "--pose-model", str(pose), "--fx", "800", "--loop"], name="cam-live",
                     logdir=tmp_path)
         lk.wait_for(lambda: len(col) >= 4, 60, what="four keypoint frames")
         for k, fr, _ in col.items[:4]:
@@ -87,7 +87,8 @@ def test_local_camera_source_runs_the_2d_pose_pipeline(tmp_path):
             assert fr.image_size == (640, 480) and fr.K[0, 0] == 800.0 and fr.K[0, 2] == 319.5
             assert fr.num_detections == 2
             got = sorted(fr.boxes.tolist())
-            want = sorted(boxes[fr.seq])
+            # live: a frame the model is late for is dropped, so the image comes from t (10 fps, looped)
+            want = sorted(boxes[round(fr.t * 10) % 4])
             # the detector's box is the bright region (letter-boxed to 640x640 and back): within 2 px
             np.testing.assert_allclose(got, want, atol=2.0)
     finally:
