@@ -189,12 +189,10 @@ def person_sizes(x2: np.ndarray, w2: np.ndarray) -> np.ndarray:
     """2D person size (D,) px: diagonal of the box of its weighted keypoints (at least 10 px)."""
     if len(x2) == 0:
         return np.zeros(0)
-    m = w2 > 0
-    lo = np.where(m[..., None], x2, np.inf).min(1)
-    hi = np.where(m[..., None], x2, -np.inf).max(1)
-    d = hi - lo
-    diag = np.sqrt(np.where(np.isfinite(d), d, 0.0).__pow__(2).sum(-1))
-    return np.maximum(diag, 10.0)
+    m = np.broadcast_to((w2 > 0)[..., None], x2.shape)
+    d = x2.max(1, where=m, initial=-np.inf) - x2.min(1, where=m, initial=np.inf)
+    d = np.where(np.isfinite(d), d, 0.0)  # no weighted keypoint: -inf - inf
+    return np.maximum(np.sqrt((d * d).sum(-1)), 10.0)
 
 
 def reprojection_costs(proj: np.ndarray, w3: np.ndarray, x2: np.ndarray, w2: np.ndarray, size: np.ndarray,
@@ -420,6 +418,7 @@ class CameraMatcher:
         self._tid_seen: dict[int, float] = {}
         self._coarse_refit_at = 40
         self._pw_cache = None
+        self._last_gate_cost = np.ones((0, 0))  # gate-test costs (P, D) of the last _assign_tracked
 
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
@@ -491,7 +490,8 @@ class CameraMatcher:
             gate = self.config.gate if self.config.method == "P&T&K" else self.config.search_gate
             conf = np.clip(1.0 - np.asarray(costs, float) / gate, 0.0, 1.0) if costs is not None else np.ones(len(rows))
             if self.config.method == "P&T&K" and tids is not None:
-                h = np.array([self._hits.get((int(lids[r]), int(tids[c])), 0.0) for r, c in zip(rows, cols)])
+                hits = self._hits
+                h = np.array([hits.get(k, 0.0) for k in zip(lids[rows].tolist(), tids[cols].tolist())])
                 conf = conf * np.minimum(1.0, 0.5 + h / 10.0)
             ctids = tids[cols].astype(np.int64) if tids is not None else np.full(len(rows), -1, np.int64)
         R = t = None
@@ -886,7 +886,8 @@ class CameraMatcher:
         if lids is not None and self._pairs and len(lids):
             # hysteresis: a committed (LiDAR track, 2D track) pair is cheaper to keep in the assignment
             # (gate_hysteresis < 1 would also widen its gate)
-            want = np.array([self._pairs.get(int(tid), -1) for tid in rec.tids], np.int64)
+            pairs = self._pairs
+            want = np.array([pairs.get(tid, -1) for tid in rec.tids.tolist()], np.int64)
             committed = lids[:, None] == want[None, :]
             other = np.zeros_like(committed)
             if cfg.held_s > 0:
@@ -904,6 +905,7 @@ class CameraMatcher:
         rows, cols, _ = assign(c, gate)
         keep = g[rows, cols] < gate
         rows, cols = rows[keep], cols[keep]
+        self._last_gate_cost = g
         return rows, cols, cost[rows, cols], dist[rows, cols]
 
     def _refine(self, frame, K, rec, lids, X3, w3, pose, gate, init_filter=False):
@@ -912,9 +914,11 @@ class CameraMatcher:
         cfg = self.config
         new = pose
         rows, cols, costs, dist = self._assign_tracked(X3, w3, rec, K, new, gate, lids)
-        if cfg.two_pass and (len(rows) < self._prev_matched or len(rows) == 0):
-            # fewer people fit than in the last frame: the prediction may be off (a hand-held camera
-            # shakes). Assign with the loose gate, correct the pose, then assign tightly again.
+        n_dets = int(((rec.w2 > 0).sum(1) >= cfg.track_min_joints).sum())
+        if cfg.two_pass and (len(rows) == 0 or len(rows) < self._prev_matched):
+            # fewer people fit than in the last frame, and not because fewer were detected: the prediction
+            # may be off (a hand-held camera shakes). Assign with the loose gate, correct the pose, then
+            # assign tightly again.
             r1, c1, _, d1 = self._assign_tracked(X3, w3, rec, K, new, max(gate, cfg.search_gate), lids)
             m1 = (w3[r1] > 0) & (rec.w2[c1] > 0) & (d1 < 2 * cfg.inlier_frac)
             if m1.sum() >= MIN_POINTS:
@@ -937,9 +941,12 @@ class CameraMatcher:
                         clean=True)
         if new is None:
             return None
-        usable = int(((rec.w2 > 0).sum(1) >= cfg.track_min_joints).sum())
-        if len(rows) < min(usable, len(X3)):
-            # people left unmatched under the prediction may fit the refined pose
+        usable = n_dets
+        free = np.ones(len(rec.x2), bool)
+        free[cols] = False
+        # people left unmatched under the prediction may fit the refined pose -- if one of them was near
+        # the gate at all (the refinement moves projections by a few px, not by a person's size)
+        if len(rows) < min(usable, len(X3)) and (self._last_gate_cost[:, free] < 2.0 * gate).any():
             r2, c2, k2, d2 = self._assign_tracked(X3, w3, rec, K, new, gate, lids)
             if len(r2) > len(rows):
                 rows, cols, costs, dist = r2, c2, k2, d2
@@ -974,7 +981,7 @@ class CameraMatcher:
         pose_f = (rodrigues(zf[:3]), zf[3:].copy())
         err = _median(ei)
         rec.pose = pose_f
-        rec.pairs = {**(rec.pairs or {}), "match": {int(rec.tids[b]): int(lids[a]) for a, b in zip(rows, cols)}}
+        rec.pairs = {**(rec.pairs or {}), "match": dict(zip(rec.tids[cols].tolist(), lids[rows].tolist()))}
         return rows, cols, costs, pose_f, err, int(inl.sum())
 
     def _track(self, frame, K, rec, lids, X3, w3):
@@ -1018,10 +1025,10 @@ class CameraMatcher:
         rows, cols, costs, pose, err, inl = res
         self._last_good_t = frame.t
         self._tracked_frames += 1
-        for a, b in zip(rows, cols):
-            key = (int(lids[a]), int(rec.tids[b]))
-            self._hits[key] = min(self._hits.get(key, 0.0) + 1.0, 30.0)
-            self._pairs[int(rec.tids[b])] = int(lids[a])
+        hits = self._hits
+        for lid, tid in zip(lids[rows].tolist(), rec.tids[cols].tolist()):
+            hits[(lid, tid)] = min(hits.get((lid, tid), 0.0) + 1.0, 30.0)
+            self._pairs[tid] = lid
         if len(self._hits) > 4096:
             self._hits = dict(sorted(self._hits.items(), key=lambda kv: -kv[1])[:1024])
         if self._tracked_frames >= self._next_calib:

@@ -174,11 +174,13 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
     }
 
 
-def timing_sweep(counts, *, seconds: float, seed: int = 0) -> list[dict]:
+def timing_sweep(counts, *, seconds: float, seed: int = 0, repeats: int = 2) -> list[dict]:
     """CPU ms per tracked camera frame of the full method (median over frames without a proposal search or a
-    clock/focal refit), of one full proposal search (all pairs, no body-pose term) and of one refit, vs people."""
-    from freecap_core.bodypose import camera_pcm_keypoints
-    from freecap_core.matching import person_sizes
+    clock/focal refit), of one full proposal search (all pairs, no body-pose term) and of one refit, vs people.
+
+    Each scene is streamed ``repeats`` times and the smallest median is reported (CPU time still grows
+    with other load on a shared machine: caches, memory bandwidth, hyper-threads); ``ms_per_frame_runs``
+    holds every run's median."""
     from freecap_core.synthetic import CameraSpec, SceneConfig, build_scene, make_intrinsics
 
     rows = []
@@ -188,35 +190,50 @@ def timing_sweep(counts, *, seconds: float, seed: int = 0) -> list[dict]:
                           cameras=[CameraSpec("cam0", make_intrinsics(1920, 1080, 0.7), distance_m=11.0,
                                               miss_rate=0.0, fp_rate=0.0)])
         scene = build_scene(cfg, seed=seed, seconds=seconds)
-        m = CameraMatcher("cam0")
-        times, search, refit = [], [], []
-        for f in scene.iter_frames():
-            if isinstance(f, LidarPersons):
-                m.add_lidar(f)
-            elif isinstance(f, CameraKeypoints):
-                n_search, n_refit = m.state.searches, m.state.refits
-                t0 = time.process_time()
-                est = m.process(f)
-                dt = time.process_time() - t0
-                if f.t > WARMUP_S and est.status == "ok":
-                    if m.state.searches == n_search and m.state.refits == n_refit:
-                        times.append(dt)
-                    elif m.state.refits != n_refit:
-                        refit.append(dt)
-                if f.t > WARMUP_S and len(search) < 5 and len(m._lidar):
-                    lids, X3, w3 = m._lidar_at(f.t)
-                    x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
-                    K = est.K
-                    t0 = time.process_time()
-                    m.opt_match(X3, w3, x2, w2, person_sizes(x2, w2), K)
-                    search.append(time.process_time() - t0)
-        rows.append({"persons": n, "ms_per_frame": round(1e3 * float(np.median(times)), 3) if times else None,
-                     "fps": round(1.0 / float(np.median(times)), 1) if times else None,
-                     "full_search_ms": round(1e3 * float(np.median(search)), 2) if search else None,
-                     "refit_ms": round(1e3 * float(np.median(refit)), 1) if refit else None,
+        runs = [_time_stream(scene) for _ in range(max(1, repeats))]
+        med = [float(np.median(r[0])) if r[0] else None for r in runs]
+        ok = [v for v in med if v is not None]
+        search = [float(np.median(r[1])) for r in runs if r[1]]
+        refit = [float(np.median(r[2])) for r in runs if r[2]]
+        best = min(ok) if ok else None
+        rows.append({"persons": n, "ms_per_frame": round(1e3 * best, 3) if best else None,
+                     "fps": round(1.0 / best, 1) if best else None,
+                     "ms_per_frame_runs": [round(1e3 * v, 3) if v else None for v in med],
+                     "full_search_ms": round(1e3 * min(search), 2) if search else None,
+                     "refit_ms": round(1e3 * min(refit), 1) if refit else None,
                      "detections": int(np.median([len(scene.camera_frame("cam0", i).keypoints) for i in range(5)]))})
         _progress(f"  timing {n:2d} people: {rows[-1]}")
     return rows
+
+
+def _time_stream(scene):
+    """Stream one timing scene through a fresh matcher -> CPU seconds of (tracked frames, full searches, refits)."""
+    from freecap_core.bodypose import camera_pcm_keypoints
+    from freecap_core.matching import person_sizes
+
+    m = CameraMatcher("cam0")
+    times, search, refit = [], [], []
+    for f in scene.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+        elif isinstance(f, CameraKeypoints):
+            n_search, n_refit = m.state.searches, m.state.refits
+            t0 = time.process_time()
+            est = m.process(f)
+            dt = time.process_time() - t0
+            if f.t > WARMUP_S and est.status == "ok":
+                if m.state.searches == n_search and m.state.refits == n_refit:
+                    times.append(dt)
+                elif m.state.refits != n_refit:
+                    refit.append(dt)
+            if f.t > WARMUP_S and len(search) < 5 and len(m._lidar):
+                lids, X3, w3 = m._lidar_at(f.t)
+                x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
+                K = est.K
+                t0 = time.process_time()
+                m.opt_match(X3, w3, x2, w2, person_sizes(x2, w2), K)
+                search.append(time.process_time() - t0)
+    return times, search, refit
 
 
 def run(args) -> int:
