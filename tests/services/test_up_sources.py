@@ -1,0 +1,183 @@
+"""``freecap up`` with real sources, end to end over real Zenoh on loopback in real processes.
+
+One supervised system: the LiDAR is a folder of PCD files written from a synthetic scene's sweeps
+(plus a corrupt and an empty file), one real camera is a small video with generated ONNX models,
+another names a video that does not exist; the scene's own synthetic camera stays on. People must
+reach the gateway, LiDAR persons must match the scene's truth, the video camera's keypoint frames
+must be on the bus with the drawn boxes, and the missing video and dropped files must show in
+/status while the rest carries on. A second, cheaper check: a corrupt model file keeps the camera
+process up with the error in its status.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+import types
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import livekit as lk  # noqa: E402
+
+from services import keys  # noqa: E402
+from services.bus import BusConfig, free_port  # noqa: E402
+
+SECONDS = 4.0
+BOX = (200, 120, 200 + 119, 120 + 239)  # x0, y0, x1, y1 px (inclusive) of the bright "person" in the video
+
+
+def _write_pcds(directory: Path):
+    from freecap_core.pointcloud_io import encode_pcd
+    from freecap_core.synthetic import build_scene
+
+    scene = build_scene("single_walker", seed=0, seconds=SECONDS)
+    directory.mkdir()
+    for k in range(len(scene.lidar_t)):
+        sweep, _ = scene.lidar_sweep(k)
+        (directory / f"{k:04d}.pcd").write_bytes(encode_pcd(sweep.points))
+    # after the good ones in name order, so the good sweeps keep t = k / 10 s (no timestamps file)
+    (directory / "9998_empty.pcd").write_bytes(b"")
+    (directory / "9999_corrupt.pcd").write_bytes(b"# .PCD v0.7\nFIELDS x y\ngarbage\x00\x01")
+    return scene
+
+
+def _write_video(path: Path, frames: int = 30) -> None:
+    import cv2
+
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (640, 480))
+    assert w.isOpened()
+    for _ in range(frames):
+        img = np.zeros((480, 640, 3), np.uint8)
+        x0, y0, x1, y1 = BOX
+        img[y0:y1 + 1, x0:x1 + 1, 1] = 230  # one channel: one box from the generated detector
+        w.write(img)
+    w.release()
+
+
+def _models(tmp_path: Path):
+    from services.commands.models import make_blob_pose_onnx, make_box_detector_onnx
+
+    det, pose = tmp_path / "det.onnx", tmp_path / "pose.onnx"
+    make_box_detector_onnx(det, input_wh=(640, 640))
+    make_blob_pose_onnx(pose, input_wh=(192, 256))
+    return det, pose
+
+
+def _service(st: dict, name: str) -> dict | None:
+    alive = [s for s in st["services"] if s["name"] == name and s["alive"]]
+    return alive[0] if alive else None
+
+
+def test_up_with_pcd_lidar_and_video_camera_reaches_the_gateway(tmp_path):
+    scene = _write_pcds(tmp_path / "pcd")
+    _write_video(tmp_path / "cam.avi")
+    det, pose = _models(tmp_path)
+    hub, port = lk.hub_endpoint(), free_port()
+    log = open(tmp_path / "up.log", "w")
+    argv = [sys.executable, "-m", "services.cli", "up", "--scene", "single_walker", "--seconds", str(SECONDS),
+            "--hub", hub, "--port", str(port), "--lidar", f"pcd:{tmp_path / 'pcd'}",
+            "--camera", f"video:{tmp_path / 'cam.avi'}", "--camera", f"gone=video:{tmp_path / 'missing.avi'}",
+            "--det-model", str(det), "--pose-model", str(pose)]
+    p = subprocess.Popen(argv, cwd=lk.ROOT, stdout=subprocess.PIPE, stderr=log, text=True)
+    s = None
+    try:
+        head = [p.stdout.readline() for _ in range(4)]
+        assert "camera-live" in "".join(head) and f"LiDAR pcd:{tmp_path / 'pcd'}" in "".join(head)
+        s = lk.open_hub_session(hub)  # joins the supervisor's hub
+        lidar = lk.Collector(s, keys.lidar_persons("default"))
+        cam = lk.Collector(s, keys.camera_keypoints("default", "cam"))
+        url = f"http://127.0.0.1:{port}"
+
+        def people():
+            try:
+                return httpx.get(url + "/poses/latest", timeout=2).json()["persons"]
+            except (httpx.HTTPError, ValueError, KeyError):
+                return None
+        persons = lk.wait_for(people, 90, every=0.5, what="people at the gateway")
+        assert len(persons) == 1 and len(persons[0]["joints"]) == 24  # single_walker: one person
+
+        def ready():
+            st = httpx.get(url + "/status", timeout=5).json()
+            li, cl = _service(st, "lidar-ingest"), _service(st, "camera-live")
+            if not li or not cl or not li["extra"].get("source_stats") or li["extra"]["source_stats"]["dropped"] < 2:
+                return None  # the two bad files come at the end of the first pass (4 s)
+            return st, li, cl
+        st, li, cl = lk.wait_for(ready, 30, every=0.5, what="dropped files and cameras in /status")
+        reasons = li["extra"]["source_stats"]["dropped_reasons"]
+        assert reasons.get("corrupt file", 0) + reasons.get("empty sweep", 0) >= 2
+        assert li["extra"]["errors"] == [] and li["extra"]["model"].endswith("lidar_pose.onnx")  # default model
+        cams = cl["extra"]["cameras"]
+        assert cams["cam"]["published"] > 0 and cams["cam"]["state"] in ("ok", "ended")
+        assert cams["gone"]["state"] == "failed" and "no such file" in cams["gone"]["last_error"]
+        assert any("missing.avi" in e for e in cl["extra"]["errors"])
+        sensors = {(x["kind"], x["id"]) for x in st["sensors"]}
+        assert {("lidar", "lidar0"), ("camera", "cam"), ("camera", "cam0")} <= sensors  # real + synthetic camera
+
+        # LiDAR persons from the PCD sweeps: the walker's mean joint within 0.3 m of the truth (the
+        # segmented centroid of a one-sided scan plus the model's ~0.1 m joint error)
+        frames = [f for f in lidar.frames() if len(f.track_ids)]
+        assert len(frames) >= 10
+        gt = scene.ground_truth.joints
+        err = [np.linalg.norm(f.joints[0].mean(0) - gt[int(round(f.t * 10)) % len(gt), 0].mean(0)) for f in frames]
+        assert np.median(err) < 0.3, np.median(err)
+        # video camera frames: the drawn box (MJPEG-compressed, letter-boxed and back) within 3 px
+        kf = cam.frames()
+        assert len(kf) >= 3 and all(f.image_size == (640, 480) for f in kf)
+        for f in kf[:3]:
+            assert f.num_detections == 1
+            np.testing.assert_allclose(f.boxes[0], BOX, atol=3.0)
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=30) == 0
+    finally:
+        if s is not None:
+            s.close()
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        log.close()
+
+
+def test_corrupt_model_file_is_reported_and_the_process_stays_up(tmp_path):
+    _write_video(tmp_path / "cam.avi", frames=5)
+    _, pose = _models(tmp_path)
+    bad = tmp_path / "det.onnx"
+    bad.write_bytes(b"not an onnx file")
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    proc = None
+    try:
+        proc = lk.Proc(["camera-ingest", "--hub", hub, "--camera", f"video:{tmp_path / 'cam.avi'}",
+                        "--det-model", str(bad), "--pose-model", str(pose)], name="cam-bad-model", logdir=tmp_path)
+        st = lk.latest_status(s, "default", "camera-live", timeout=30)
+        assert "det.onnx" in st["model_error"] and st["cameras"]["cam"]["state"] == "failed"
+        time.sleep(0.5)
+        assert proc.alive() and "det.onnx" in proc.output()  # in the log too
+    finally:
+        if proc is not None:
+            proc.stop()
+        s.close()
+
+
+def test_missing_lidar_folder_and_model_are_errors_not_crashes(tmp_path):
+    from services.camera_ingest import LiveCameraIngest
+    from services.lidar_ingest import LiveLidarIngest
+
+    args = types.SimpleNamespace(lidar=f"pcd:{tmp_path / 'none'}", lidar_model=str(tmp_path / "x.onnx"),
+                                 lidar_threads=1, lidar_rate=10.0, sensor_id="lidar0", loop=False, epoch=None,
+                                 points=False)
+    ing = LiveLidarIngest(BusConfig(), args)
+    ing.setup()  # no bus needed: nothing opens
+    assert len(ing.errors) == 2 and "x.onnx" in ing.errors[0] and "none" in ing.errors[1]
+    assert ing.status_extra()["errors"] == ing.errors
+    cargs = types.SimpleNamespace(cameras=["video:/nonexistent.avi"], det_model=None, pose_model=None,
+                                  det_family="rtmdet", pose_threads=1, camera_id=None, loop=False, fx=None)
+    cam = LiveCameraIngest(BusConfig(), cargs)
+    cam.setup()
+    extra = cam.status_extra()
+    assert "--det-model" in extra["model_error"]
+    assert extra["cameras"]["nonexistent"]["state"] == "failed"
