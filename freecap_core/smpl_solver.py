@@ -34,7 +34,6 @@ import numpy as np
 
 from .errors import FrameError
 from .frames import FusedPersons, PersonResult, PoseResults
-from .kinematics import forward_kinematics, matrix_to_rotvec, rotvec_to_matrix
 from .skeleton import NUM_BONES, NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, template_joints, template_offsets
 
 CHILDREN: tuple[tuple[int, ...], ...] = tuple(tuple(int(c) for c in np.flatnonzero(SMPL_PARENTS == j)) for j in range(NUM_JOINTS))
@@ -59,6 +58,84 @@ for _k in range(NUM_JOINTS):
     while _a >= 0:
         _DESC[_k, _a] = True
         _a = SMPL_PARENTS[_a]
+
+
+_FREE_PARENTS = np.maximum(SMPL_PARENTS[FREE_JOINTS], 0)
+_FREE_IS_ROOT = FREE_JOINTS == 0
+_DESC_FREE = _DESC[:, FREE_JOINTS]  # (24, F): k in free joint f's subtree
+# per level of the tree: (single-child joints, their children), (three-child joints), leaves
+_LEVEL_PLAN = tuple(
+    (np.array([j for j in lv if len(CHILDREN[j]) == 1], dtype=np.int64),
+     np.array([CHILDREN[j][0] for j in lv if len(CHILDREN[j]) == 1], dtype=np.int64),
+     tuple(int(j) for j in lv if len(CHILDREN[j]) > 1),
+     np.array([j for j in lv if not CHILDREN[j]], dtype=np.int64))
+    for lv in SMPL_LEVELS
+)
+
+
+def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
+    """Axis-angle (..., 3) radians -> rotation matrices (..., 3, 3), in plain numpy (no Rotation objects).
+
+    R = I + a [r]x + b [r]x^2 with a = sin(θ)/θ and b = (1 - cos θ)/θ², series below θ = 1e-4.
+    """
+    r = np.asarray(rotvec, dtype=float)
+    th2 = np.sum(r * r, axis=-1)
+    th = np.sqrt(th2)
+    small = th < 1e-4
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / (ths * ths))
+    x, y, z = r[..., 0], r[..., 1], r[..., 2]
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    R = np.empty(r.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1.0 - b * (yy + zz)
+    R[..., 1, 1] = 1.0 - b * (xx + zz)
+    R[..., 2, 2] = 1.0 - b * (xx + yy)
+    R[..., 0, 1] = b * xy - a * z
+    R[..., 1, 0] = b * xy + a * z
+    R[..., 0, 2] = b * xz + a * y
+    R[..., 2, 0] = b * xz - a * y
+    R[..., 1, 2] = b * yz - a * x
+    R[..., 2, 1] = b * yz + a * x
+    return R
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) -> axis-angle (..., 3), angle in [0, π] (quaternion, Shepperd's method)."""
+    m = np.asarray(R, dtype=float)
+    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    # the four candidate quaternions (x, y, z, w) scaled by 4 * (largest component), pick the stablest
+    c = np.stack([
+        np.stack([1 + 2 * m[..., 0, 0] - tr, m[..., 1, 0] + m[..., 0, 1], m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] - m[..., 1, 2]], -1),
+        np.stack([m[..., 1, 0] + m[..., 0, 1], 1 + 2 * m[..., 1, 1] - tr, m[..., 2, 1] + m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0]], -1),
+        np.stack([m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] + m[..., 1, 2], 1 + 2 * m[..., 2, 2] - tr, m[..., 1, 0] - m[..., 0, 1]], -1),
+        np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + tr], -1),
+    ], -2)  # (..., 4, 4)
+    k = np.argmax(np.stack([m[..., 0, 0], m[..., 1, 1], m[..., 2, 2], tr], -1), axis=-1)
+    q = np.take_along_axis(c, k[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(q[..., 3:4] < 0, -q, q)
+    vn = np.linalg.norm(q[..., :3], axis=-1)
+    ang = 2.0 * np.arctan2(vn, q[..., 3])
+    scale = np.where(vn > 1e-12, ang / np.maximum(vn, 1e-300), 2.0)
+    return q[..., :3] * scale[..., None]
+
+
+def _fk(theta, T, O, local=None):
+    """Positions (P, 24, 3) and global rotations (P, 24, 3, 3) (same as kinematics.forward_kinematics);
+    ``local`` (P, 24, 3, 3) reuses the already computed local rotations of ``theta``."""
+    if local is None:
+        local = _rodrigues(theta)
+    glob = np.empty_like(local)
+    pos = np.empty(theta.shape)
+    glob[:, 0] = local[:, 0]
+    pos[:, 0] = T
+    for level in SMPL_LEVELS[1:]:
+        par = SMPL_PARENTS[level]
+        gp = glob[:, par]
+        glob[:, level] = gp @ local[:, level]
+        pos[:, level] = pos[:, par] + (gp @ O[:, level, :, None])[..., 0]
+    return pos, glob
 
 
 @dataclass(frozen=True)
@@ -137,7 +214,7 @@ def _min_rotation(a, b):
     perp = np.cross(a, np.where(np.abs(a[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
     axis = np.where((s < 1e-9)[..., None], perp, axis)
     axis = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-12)
-    return rotvec_to_matrix(axis * ang[..., None])
+    return _rodrigues(axis * ang[..., None])
 
 
 def _kabsch(src, dst, w):
@@ -160,24 +237,20 @@ def swing_init(joints_m: np.ndarray, offsets_m: np.ndarray, confidence=None) -> 
     P = X.shape[0]
     w = np.ones(X.shape[:2]) if confidence is None else np.maximum(np.asarray(confidence, float), 1e-3)
     G = np.broadcast_to(np.eye(3), (P, NUM_JOINTS, 3, 3)).copy()
-    for level in SMPL_LEVELS:
-        for j in level:
-            ch = CHILDREN[j]
-            Gp = G[:, SMPL_PARENTS[j]] if j > 0 else np.broadcast_to(np.eye(3), (P, 3, 3))
-            if not ch:
-                G[:, j] = Gp
-            elif len(ch) == 1:
-                c = ch[0]
-                a = np.einsum("pij,pj->pi", Gp, O[:, c])
-                G[:, j] = _min_rotation(a, X[:, c] - X[:, j]) @ Gp
-            else:
-                ch = list(ch)
-                src = O[:, ch]
-                dst = X[:, ch] - X[:, j, None]
-                G[:, j] = _kabsch(src, dst, w[:, ch])
+    for single, child, multi, leaves in _LEVEL_PLAN:  # one batched step per level of the tree
+        if len(single):
+            par = SMPL_PARENTS[single]
+            Gp = np.where((single > 0)[None, :, None, None], G[:, np.maximum(par, 0)], np.eye(3))
+            a = (Gp @ O[:, child, :, None])[..., 0]
+            G[:, single] = _min_rotation(a, X[:, child] - X[:, single]) @ Gp
+        if len(leaves):
+            G[:, leaves] = G[:, SMPL_PARENTS[leaves]]
+        for j in multi:
+            ch = list(CHILDREN[j])
+            G[:, j] = _kabsch(O[:, ch], X[:, ch] - X[:, j, None], w[:, ch])
     local = G.copy()
     local[:, 1:] = np.swapaxes(G[:, SMPL_PARENTS[1:]], -1, -2) @ G[:, 1:]
-    return matrix_to_rotvec(local)
+    return _rotvec(local)
 
 
 def _unflip(theta, ref):
@@ -224,39 +297,40 @@ def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_
     F = len(FREE_JOINTS)
     n = 3 * F + 3
     sw = np.sqrt(wj)
+    Jfull = np.zeros((P, NUM_JOINTS, 3, F + 1, 3))  # rows (joint, xyz), columns (free joint or T, xyz)
+    ax = np.arange(3)
+    Jfull[:, :, ax, F, ax] = sw[..., None]
+    mask_sw = _DESC_FREE[None] * sw[:, :, None]  # (P, 24, F)
+    diag = np.arange(3 * F)
     for _ in range(cfg.iterations):
-        p, G = forward_kinematics(theta, T, O, return_rotations=True)
+        p, G = _fk(theta, T, O)
         r = sw[..., None] * (p - X)  # (P, 24, 3)
-        diff = p[:, :, None, :] - p[:, None, FREE_JOINTS, :]  # (P, 24, F, 3)
-        Jr = -_skew(diff) * _DESC[None, :, FREE_JOINTS, None, None]  # (P, 24, F, 3, 3)
-        Jr = Jr * sw[:, :, None, None, None]
-        Jfull = np.zeros((P, NUM_JOINTS, 3, n))
-        Jfull[..., : 3 * F] = np.moveaxis(Jr, 3, 2).reshape(P, NUM_JOINTS, 3, 3 * F)
-        Jfull[..., 3 * F:] = sw[..., None, None] * np.eye(3)
-        Jfull = Jfull.reshape(P, 3 * NUM_JOINTS, n)
-        Jt = np.swapaxes(Jfull, 1, 2)
-        H = Jt @ Jfull
+        d = (p[:, :, None, :] - p[:, None, FREE_JOINTS, :]) * mask_sw[..., None]  # (P, 24, F, 3)
+        # -[d]x: rows x, y, z of the moved joint, columns the world-frame δ of the free joint
+        Jfull[:, :, 0, :F, 1], Jfull[:, :, 0, :F, 2] = d[..., 2], -d[..., 1]
+        Jfull[:, :, 1, :F, 0], Jfull[:, :, 1, :F, 2] = -d[..., 2], d[..., 0]
+        Jfull[:, :, 2, :F, 0], Jfull[:, :, 2, :F, 1] = d[..., 1], -d[..., 0]
+        J = Jfull.reshape(P, 3 * NUM_JOINTS, n)
+        Jt = np.swapaxes(J, 1, 2)
+        H = Jt @ J
         g = (Jt @ r.reshape(P, -1, 1))[..., 0]
         # priors on local rotations: d(theta_j)/d(delta_j) ~ G_parent^T, whose normal matrix is I
-        Gp = np.where((FREE_JOINTS > 0)[None, :, None, None], G[:, np.maximum(SMPL_PARENTS[FREE_JOINTS], 0)], np.eye(3))
-        wprior = np.broadcast_to(tw[:, None] + w_rest, (P, F))
+        Gp = np.where(_FREE_IS_ROOT[None, :, None, None], np.eye(3), G[:, _FREE_PARENTS])
         resid = (tw[:, None, None] * (theta[:, FREE_JOINTS] - tprev[:, FREE_JOINTS])
                  + w_rest * (theta[:, FREE_JOINTS] - theta0[:, FREE_JOINTS]))
-        g[:, : 3 * F] += np.einsum("pfij,pfj->pfi", Gp, resid).reshape(P, -1)
-        idx = np.arange(3 * F)
-        H[:, idx, idx] += np.repeat(wprior, 3, axis=1) + 1e-6
-        H[:, 3 * F + np.arange(3), 3 * F + np.arange(3)] += 1e-6
+        g[:, : 3 * F] += (Gp @ resid[..., None]).reshape(P, -1)
+        H[:, diag, diag] += (tw + w_rest + 1e-6)[:, None]
+        H[:, 3 * F + ax, 3 * F + ax] += 1e-6
         step = -np.linalg.solve(H, g[..., None])[..., 0]
         delta = step[:, : 3 * F].reshape(P, F, 3)
-        dlocal = np.einsum("pfji,pfj->pfi", Gp, delta)  # G_parent^T delta
-        Rl = rotvec_to_matrix(theta[:, FREE_JOINTS])
-        theta[:, FREE_JOINTS] = matrix_to_rotvec(rotvec_to_matrix(dlocal) @ Rl)
+        dlocal = (np.swapaxes(Gp, -1, -2) @ delta[..., None])[..., 0]  # G_parent^T delta
+        theta[:, FREE_JOINTS] = _rotvec(_rodrigues(dlocal) @ _rodrigues(theta[:, FREE_JOINTS]))
         T = T + step[:, 3 * F:]
         theta = _clamp_angles(theta)
         if np.max(np.abs(step)) < 1e-6:
             break
     theta = _unflip(theta, tprev)
-    p = forward_kinematics(theta, T, O)
+    p = _fk(theta, T, O)[0]
     return theta, T, p
 
 
