@@ -2,7 +2,10 @@
 
 Mounted by the gateway's app factory. The page (plain canvas code, no CDN, no network beyond
 this gateway; see ``docs/viewer.md``) follows ``WebSocket /ws/poses`` and polls ``GET /cameras``
-(the gateway's) and ``GET /viewer/points.bin`` (here).
+(the gateway's) and ``GET /viewer/points.bin`` (here). ``GET /viewer/config`` (here) tells the page
+whether the gateway has an SMPL model: then it fetches ``GET /mesh/faces`` once and each person's
+``GET /persons/{id}/mesh`` at most ``mesh_hz`` times a second (one request per person in flight,
+latest wins) and draws shaded meshes instead of skeletons.
 
 ``/viewer/points.bin`` is the latest LiDAR sweep downsampled to at most ``max_points`` points
 on a 10 cm voxel grid, as little-endian float32 ``x y z`` triples (metres, world = LiDAR frame;
@@ -33,6 +36,8 @@ STATIC = {"viewer.js": "text/javascript; charset=utf-8", "viewer.css": "text/css
 #: Points sent to the browser per sweep, at most.
 MAX_POINTS = 6000
 VOXEL_M = 0.10
+#: Mesh fetches per person per second, at most (the page never queues them).
+MESH_HZ = 5.0
 
 
 def downsample_points(points: np.ndarray, *, max_points: int = MAX_POINTS, voxel_m: float = VOXEL_M) -> np.ndarray:
@@ -142,6 +147,14 @@ def viewer_points(request: Request) -> Response:
     if t is not None:
         headers["X-FreeCap-T"] = f"{t:.6f}"
     return Response(content=data, media_type="application/octet-stream", headers=headers)
+
+
+@router.get("/viewer/config", summary="What the viewer can draw: mesh availability and rates")
+def viewer_config(request: Request) -> dict:
+    state = getattr(request.app.state, "gateway", None)
+    mesh = state.mesh_info() if state is not None and hasattr(state, "mesh_info") else {"loaded": False}
+    return {"mesh": bool(mesh.get("loaded")), "mesh_vertices": int(mesh.get("vertices", 0)),
+            "mesh_faces": int(mesh.get("faces", 0)), "mesh_hz": MESH_HZ, "points_hz": 2.0, "cameras_hz": 1.0}
 
 
 @router.get("/viewer/{name}", include_in_schema=False)

@@ -49,12 +49,14 @@ MAX_REMEMBERED = 1024
 
 @dataclass(frozen=True)
 class GatewayConfig:
-    """bus: how to join the bus. host/port: where uvicorn listens. ws_max_clients: WebSocket cap."""
+    """bus: how to join the bus. host/port: where uvicorn listens. ws_max_clients: WebSocket cap.
+    smpl_model_path: the user's licensed SMPL file (.npz/.pkl) for ``GET /persons/{id}/mesh``, or None."""
 
     bus: BusConfig = BusConfig()
     host: str = "127.0.0.1"
     port: int = 8000
     ws_max_clients: int = 64
+    smpl_model_path: str | None = None
 
 
 def person_to_json(p, t: float) -> dict:
@@ -119,8 +121,11 @@ class GatewayState:
 
     name = "gateway"
 
-    def __init__(self, config: GatewayConfig):
+    def __init__(self, config: GatewayConfig, *, smpl_model=None):
         self.config = config
+        #: the loaded :class:`freecap_core.smpl_model.SmplModel` (meshes) or None
+        self.smpl_model = smpl_model
+        self.mesh_cache: dict[int, tuple[float, bytes]] = {}  # person id -> (t, float32 vertex bytes)
         self.site = config.bus.site
         self.instance = new_instance_id()
         self.counters = Counters()
@@ -314,7 +319,14 @@ class GatewayState:
                 "host": socket.gethostname(),
                 "started_wall": self.started_wall, "counters": self.counters.snapshot(),
                 "latency": self.latency.summary(), "results_received": self.results_received,
-                "ws_clients": len(self.feeds)}
+                "ws_clients": len(self.feeds), "mesh": self.mesh_info()}
+
+    def mesh_info(self) -> dict:
+        """Whether meshes are served: ``{"loaded", "vertices", "faces"}`` (counts; 0 without a model)."""
+        m = self.smpl_model
+        if m is None:
+            return {"loaded": False, "vertices": 0, "faces": 0}
+        return {"loaded": True, "vertices": int(m.num_vertices), "faces": 0 if m.faces is None else int(len(m.faces))}
 
     def alive_ids(self, kind: str) -> dict[str, int]:
         with self.lock:

@@ -4,6 +4,11 @@
 //   WebSocket /ws/poses   every new result {t, seq, persons: [{id, joints (24x3 m, world), sensors}]}
 //   GET /cameras          ~1 Hz: estimated poses (R_cam_from_world, t_cam_from_world, K), health, rates
 //   GET /viewer/points.bin ~2 Hz: the latest LiDAR sweep, downsampled, float32 xyz little-endian
+//   GET /viewer/config    once: {mesh: bool, mesh_hz}. With an SMPL model at the gateway:
+//   GET /mesh/faces       once: uint32 (F, 3) triangles;  GET /persons/{id}/mesh <= mesh_hz per person:
+//                         float32 (V, 3) vertices, metres, world (both: uint32 H + H-byte JSON header + data)
+//   A person with a mesh is drawn as flat-shaded triangles in its colour (headlight, back faces culled,
+//   SMPL's counter-clockwise outward winding); without one, as a skeleton.
 // World frame = LiDAR frame: z up, metres (docs/conventions.md).
 //
 // Stale updates are dropped, never queued: onmessage only keeps the newest raw message; the
@@ -15,18 +20,24 @@ const PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 1
 // One colour per person id (id % 12); none is close to the frustum or point colours.
 const PALETTE = [[255, 59, 59], [59, 139, 255], [255, 210, 59], [59, 255, 139], [210, 59, 255], [255, 139, 59],
                  [59, 255, 255], [255, 59, 210], [160, 255, 59], [139, 59, 255], [255, 160, 200], [200, 160, 100]];
+// Shade levels of a person's colour on its mesh (1 = facing the viewer); the browser test mirrors them.
+const SHADES = [1.0, 0.84, 0.68, 0.52, 0.4];
 const HEALTH = { ok: "#6cc080", tracking: "#6cc080", searching: "#e0b050", waiting: "#808080",
                  lost: "#e06c5a", no_solution: "#e06c5a", dead: "#e06c5a" };
 
 const canvas = document.getElementById("scene");
 const ctx = canvas.getContext("2d");
 const stats = { updates: 0, rendered: 0, dropped: 0, frames: 0, updateRate: 0, renderRate: 0, lastSeq: null,
-                persons: 0, cameras: 0, points: 0, errors: 0 };
+                persons: 0, cameras: 0, points: 0, errors: 0,
+                meshEnabled: false, meshes: 0, meshFetches: 0, meshTriangles: 0 };
 const view = { target: [0, 0, -1], dist: 9, az: -2.2, el: 0.45, fov: 0.9, framed: false };
 let pendingMsg = null;   // newest raw WebSocket message not yet drawn
 let scene = { persons: [], t: null };
 let cameras = [];
 let points = new Float32Array(0);
+let config = { mesh: false, mesh_hz: 5 };
+let faces = null;        // Uint32Array (3F) or null (no model / no faces: vertices drawn as points)
+const meshes = new Map(); // person id -> {t, verts: Float32Array (3V)}
 const arrivals = [];     // update arrival times (ms) over the last 2 s
 const draws = [];
 
@@ -139,6 +150,61 @@ function drawPerson(P, person) {
   if (head) ctx.fillText(String(person.id), head[0] - 4, head[1]);
 }
 
+function shadeColour(c, k) {
+  const s = SHADES[k];
+  return `rgb(${Math.round(c[0] * s)},${Math.round(c[1] * s)},${Math.round(c[2] * s)})`;
+}
+
+function drawMesh(b, person, verts) {
+  // project every vertex once: screen x, y (NaN behind the eye)
+  const w = canvas.width, h = canvas.height, f = 0.5 * h / Math.tan(0.5 * view.fov);
+  const n = verts.length / 3, scr = new Float32Array(2 * n);
+  for (let i = 0; i < n; i++) {
+    const dx = verts[3 * i] - b.eye[0], dy = verts[3 * i + 1] - b.eye[1], dz = verts[3 * i + 2] - b.eye[2];
+    const zc = dx * b.fwd[0] + dy * b.fwd[1] + dz * b.fwd[2];
+    if (zc < 0.05) { scr[2 * i] = NaN; scr[2 * i + 1] = NaN; continue; }
+    scr[2 * i] = 0.5 * w + f * (dx * b.right[0] + dy * b.right[1] + dz * b.right[2]) / zc;
+    scr[2 * i + 1] = 0.5 * h - f * (dx * b.up[0] + dy * b.up[1] + dz * b.up[2]) / zc;
+  }
+  const col = colourOf(person.id);
+  if (!faces) {                                      // no triangles in the model file: dense points
+    ctx.fillStyle = css(col);
+    for (let i = 0; i < n; i++) if (scr[2 * i] === scr[2 * i]) ctx.fillRect(scr[2 * i] - 1, scr[2 * i + 1] - 1, 3, 3);
+    return;
+  }
+  const paths = SHADES.map(() => new Path2D());
+  let drawn = 0;
+  for (let k = 0; k + 2 < faces.length; k += 3) {
+    const a = faces[k], c1 = faces[k + 1], c2 = faces[k + 2];
+    if (a >= n || c1 >= n || c2 >= n) continue;
+    const ax = verts[3 * a], ay = verts[3 * a + 1], az = verts[3 * a + 2];
+    const ux = verts[3 * c1] - ax, uy = verts[3 * c1 + 1] - ay, uz = verts[3 * c1 + 2] - az;
+    const vx = verts[3 * c2] - ax, vy = verts[3 * c2 + 1] - ay, vz = verts[3 * c2 + 2] - az;
+    const nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
+    const ex = b.eye[0] - ax, ey = b.eye[1] - ay, ez = b.eye[2] - az;
+    const dot = nx * ex + ny * ey + nz * ez;
+    if (!(dot > 0)) continue;                          // back face (or degenerate)
+    const cos = dot / (Math.hypot(nx, ny, nz) * Math.hypot(ex, ey, ez));
+    const lvl = Math.min(SHADES.length - 1, Math.floor((1 - cos) * SHADES.length));
+    const x0 = scr[2 * a], x1 = scr[2 * c1], x2 = scr[2 * c2];
+    if (x0 !== x0 || x1 !== x1 || x2 !== x2) continue;
+    const p = paths[lvl];
+    p.moveTo(x0, scr[2 * a + 1]); p.lineTo(x1, scr[2 * c1 + 1]); p.lineTo(x2, scr[2 * c2 + 1]); p.closePath();
+    drawn += 1;
+  }
+  for (let l = SHADES.length - 1; l >= 0; l--) { ctx.fillStyle = shadeColour(col, l); ctx.fill(paths[l]); }
+  stats.meshTriangles += drawn;
+}
+
+function drawPersonOrMesh(P, b, person) {
+  const m = config.mesh ? meshes.get(person.id) : undefined;
+  if (!m) { drawPerson(P, person); return false; }
+  drawMesh(b, person, m.verts);
+  const J = person.joints, head = P(J[15][0], J[15][1], J[15][2] + 0.35);
+  if (head) { ctx.fillStyle = css(colourOf(person.id)); ctx.fillText(String(person.id), head[0] - 4, head[1]); }
+  return true;
+}
+
 function frameScene() {
   if (!scene.persons.length) return;
   const c = [0, 0, 0];
@@ -181,7 +247,13 @@ function render(now) {
   drawGrid(P);
   drawPoints(P);
   for (const c of cameras) drawCamera(P, c);
-  for (const p of scene.persons) drawPerson(P, p);
+  const b = basis();
+  const dist2 = (p) => (p.joints[0][0] - b.eye[0]) ** 2 + (p.joints[0][1] - b.eye[1]) ** 2 + (p.joints[0][2] - b.eye[2]) ** 2;
+  const order = config.mesh ? [...scene.persons].sort((p, q) => dist2(q) - dist2(p)) : scene.persons;  // far first
+  let nm = 0;
+  stats.meshTriangles = 0;
+  for (const p of order) if (drawPersonOrMesh(P, b, p)) nm += 1;
+  stats.meshes = nm;
   stats.frames += 1;
   stats.updateRate = rate(arrivals, now);
   stats.renderRate = rate(draws, now);
@@ -258,6 +330,49 @@ async function poll(url, every_ms, handle, binary) {
   }
 }
 
+// header-framed binary arrays of the gateway: uint32 H, H bytes of JSON, then the data
+function unpack(buf, Typed) {
+  const n = new DataView(buf).getUint32(0, true);
+  const header = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n)));
+  return { header, data: new Typed(buf, 4 + n) };
+}
+
+async function meshLoop() {
+  // one round of fetches (one per person, in parallel) at a time, at most mesh_hz rounds a second:
+  // a slow gateway makes rounds rarer, requests never pile up; each answer replaces the last (latest wins)
+  const every = 1000 / Math.max(0.2, config.mesh_hz || 5);
+  for (;;) {
+    const start = performance.now();
+    const ids = scene.persons.map((p) => p.id);
+    for (const id of [...meshes.keys()]) if (!ids.includes(id)) meshes.delete(id);
+    await Promise.all(ids.map(async (id) => {
+      try {
+        const r = await fetch(`/persons/${id}/mesh`, { cache: "no-store" });
+        if (!r.ok) { meshes.delete(id); return; }      // e.g. 409: this result has no betas -> skeleton
+        const { header, data } = unpack(await r.arrayBuffer(), Float32Array);
+        const old = meshes.get(id);
+        if (!old || header.t >= old.t) meshes.set(id, { t: header.t, verts: data });
+        stats.meshFetches += 1;
+      } catch (e) { stats.errors += 1; }
+    }));
+    await new Promise((res) => setTimeout(res, Math.max(0, every - (performance.now() - start))));
+  }
+}
+
+async function startMeshes() {
+  try {
+    const r = await fetch("/viewer/config", { cache: "no-store" });
+    if (r.ok) config = { ...config, ...(await r.json()) };
+  } catch (e) { stats.errors += 1; }
+  if (!config.mesh) return;                          // no SMPL model at the gateway: skeletons only
+  try {
+    const r = await fetch("/mesh/faces");
+    if (r.ok) faces = unpack(await r.arrayBuffer(), Uint32Array).data;
+  } catch (e) { stats.errors += 1; }
+  stats.meshEnabled = true;
+  meshLoop();
+}
+
 // ------------------------------------------------------------------ orbit / zoom / pan
 let drag = null;
 canvas.addEventListener("contextmenu", (e) => e.preventDefault());
@@ -281,8 +396,9 @@ canvas.addEventListener("wheel", (e) => {
 }, { passive: false });
 canvas.addEventListener("dblclick", () => frameScene());
 
-window.freecapViewer = { stats, view, colourOf, PALETTE };
+window.freecapViewer = { stats, view, colourOf, PALETTE, SHADES };
 connect();
+startMeshes();
 poll("/cameras", 1000, (cs) => { cameras = cs; updateCameras(); });
 poll("/viewer/points.bin", 500, (buf) => { points = new Float32Array(buf); stats.points = points.length / 3; }, true);
 requestAnimationFrame(render);

@@ -84,3 +84,54 @@ def test_real_solver_fits_the_fused_joints_of_a_synthetic_person():
         svc.stop()
         th.join(10)
         s.close()
+
+
+def test_solver_with_an_smpl_model_publishes_betas_and_shape_model_smpl(tmp_path):
+    from test_mesh import write_tiny_model
+
+    from freecap_core.smpl_model import load_smpl_model
+    from services.solver import default_solver_factory
+
+    rng = np.random.default_rng(42)
+    path = write_tiny_model(tmp_path / "tiny_smpl.npz", seed=42)
+    m = load_smpl_model(path)
+    beta = rng.normal(0, 1, 10)
+    _, J = m.forward(rng.normal(0, 0.2, (3, 24, 3)), np.c_[rng.uniform(2, 6, (3, 2)), np.zeros(3)], beta)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    svc = SolverService(BusConfig(hub=hub), queue=8, factory=lambda: default_solver_factory(str(path)))
+    th = _run(svc)
+    try:
+        out = lk.Collector(s, keys.smpl_results("default"))
+        for k in range(3):
+            s.put(keys.fused_joints("default"), schema.encode(_fused(J[k:k + 1], 0.05 * k, k)))
+        lk.wait_for(lambda: len(out) == 3, 20, what="every frame solved")
+        for f in out.frames():
+            assert f.shape_model == "smpl" and f.persons[0].betas is not None and f.persons[0].betas.shape == (10,)
+            # the fitted shape reproduces the person's bones: the model's rest skeleton at the published betas
+            got = np.linalg.norm(m.offsets(f.persons[0].betas)[1:], axis=-1)
+            want = bone_lengths(J[f.seq])
+            # fit_betas with the default Tikhonov weight on a random model: bones within 5 mm
+            assert np.abs(got - want).max() < 0.005, np.abs(got - want).max()
+        assert svc.status_extra()["shape_model"] == "smpl"
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
+
+
+def test_solver_refuses_to_start_with_a_missing_or_corrupt_model(tmp_path, monkeypatch, caplog):
+    import argparse
+
+    from services.solver import EXIT_BAD_MODEL, add_arguments, main
+
+    bad = tmp_path / "corrupt.pkl"
+    bad.write_bytes(b"\x80\x04garbage")
+    monkeypatch.setenv("FREECAP_SMPL_MODEL", str(tmp_path / "missing.npz"))
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert p.parse_args([]).smpl_model == str(tmp_path / "missing.npz")  # the environment gives the default
+    with caplog.at_level("ERROR", logger="freecap.solver"):
+        assert main(p.parse_args([])) == EXIT_BAD_MODEL  # the missing file from the environment: no fallback
+        assert main(p.parse_args(["--smpl-model", str(bad)])) == EXIT_BAD_MODEL
+    assert "missing.npz" in caplog.text and "corrupt.pkl" in caplog.text and "not found" in caplog.text

@@ -6,7 +6,9 @@ would put on the bus: 10 people's PoseResults at 20 Hz (walking a circle, known 
 LiDAR sweep at 5 Hz, camera estimates for cam0, and cam1 joining 2.5 s in. Chromium (Debian's
 ``chromium``; skipped with the reason when it is absent) is driven over the DevTools protocol
 (websockets). Checks: every person's colour is on the screenshot and moves between two
-screenshots; the update rate measured in the page is >= 15/s; cam1 appears in the panel.
+screenshots; the update rate measured in the page is >= 15/s; cam1 appears in the panel. With a
+(tiny random, SMPL-layout) model loaded at the gateway and results carrying betas, every person is
+drawn as a shaded mesh in its colour instead of a skeleton.
 
 ``FREECAP_WRITE_VIEWER_PNG=1`` also writes the screenshot to ``docs/viewer.png``.
 """
@@ -89,8 +91,9 @@ def camera_estimate(cam: str, centre, seq: int) -> CameraEstimate:
 
 
 class Publisher(threading.Thread):
-    def __init__(self, session):
+    def __init__(self, session, betas=None):
         super().__init__(daemon=True)
+        self.betas = betas
         self.session, self.stop = session, threading.Event()
         rng = np.random.default_rng(31)
         self.phase, self.heights = rng.uniform(0, 2 * np.pi, N_PEOPLE), rng.uniform(1.55, 1.9, N_PEOPLE)
@@ -108,7 +111,8 @@ class Publisher(threading.Thread):
                 return
             theta, trans, joints = people_at(t - t0, self.phase, self.heights)
             res = PoseResults(t, k, tuple(PersonResult(i, joints[i], theta[i], trans[i], float(self.heights[i]),
-                                                       np.ones(23), sensors=("lidar0", "cam0") if i % 2 else ("lidar0",))
+                                                       np.ones(23), betas=self.betas,
+                                                       sensors=("lidar0", "cam0") if i % 2 else ("lidar0",))
                                           for i in range(N_PEOPLE)))
             self.session.put(keys.smpl_results(SITE), schema.encode(res))
             if k % 2 == 0:  # 10 Hz keypoint frames: the gateway counts camera rates from them
@@ -166,7 +170,7 @@ class Cdp:
 
 
 @contextlib.contextmanager
-def gateway_server():
+def gateway_server(smpl_model_path=None):
     import uvicorn
     import zenoh
 
@@ -176,7 +180,7 @@ def gateway_server():
             "scouting": {"multicast": {"enabled": False}}}
     session = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
     port = free_port()
-    app = create_app(GatewayConfig(bus=BusConfig(site=SITE)), session=session)
+    app = create_app(GatewayConfig(bus=BusConfig(site=SITE), smpl_model_path=smpl_model_path), session=session)
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws="websockets"))
     th = threading.Thread(target=server.run, daemon=True)
     th.start()
@@ -290,6 +294,48 @@ def test_viewer_in_headless_chromium(tmp_path):
                     small = cv2.resize(shot2[:, :, ::-1], (shot2.shape[1] * 2 // 3, shot2.shape[0] * 2 // 3),
                                        interpolation=cv2.INTER_AREA)
                     cv2.imwrite(str(REPO / "docs" / "viewer.png"), small, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        finally:
+            pub.close()
+
+
+def shade_mask(img: np.ndarray, rgb, levels, tol: int = 6) -> np.ndarray:
+    """Pixels of ``rgb`` scaled by any of ``levels`` (viewer.js SHADES), each within ``tol``."""
+    m = np.zeros(img.shape[:2], bool)
+    for s in levels:
+        m |= colour_mask(img, [round(c * s) for c in rgb], tol)
+    return m
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (Debian: apt-get install -y chromium)")
+@pytest.mark.timeout(120)
+def test_viewer_draws_shaded_meshes_when_the_gateway_has_an_smpl_model(tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from test_mesh import write_tiny_model
+
+    path = write_tiny_model(tmp_path / "tiny_smpl.npz", seed=43)
+    with gateway_server(str(path)) as (session, port):
+        pub = Publisher(session, betas=np.zeros(10))
+        pub.start()
+        try:
+            with chromium(f"http://127.0.0.1:{port}/viewer", tmp_path / "profile") as cdp:
+                assert wait_eval(cdp, "window.freecapViewer && window.freecapViewer.stats.meshes === 10"), \
+                    cdp.eval("JSON.stringify(window.freecapViewer && window.freecapViewer.stats)")
+                stats = json.loads(cdp.eval("JSON.stringify(window.freecapViewer.stats)"))
+                shades = cdp.eval("window.freecapViewer.SHADES")
+                print(f"viewer mesh stats in Chromium: {stats}", file=sys.stderr)
+                assert stats["meshEnabled"] and stats["meshTriangles"] > 0
+                time.sleep(0.5)
+                f0 = cdp.eval("window.freecapViewer.stats.meshFetches")
+                time.sleep(1.0)
+                f1 = cdp.eval("window.freecapViewer.stats.meshFetches")
+                # bounded rate: <= mesh_hz (5) rounds/s of 10 people, plus one round in flight at each end
+                assert 0 < f1 - f0 <= 10 * (5 + 2), (f0, f1)
+                shot = cdp.screenshot()
+                for pid in range(N_PEOPLE):
+                    dark = shade_mask(shot, PALETTE[pid], shades[1:])
+                    # the darker shades exist only on meshes (skeletons use the exact colour): a mesh of
+                    # ~150 triangles 5-10 cm wide, ~6 m away, covers hundreds of shaded pixels
+                    assert dark.sum() > 40, (pid, int(dark.sum()))
         finally:
             pub.close()
 
