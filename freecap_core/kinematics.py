@@ -70,10 +70,24 @@ def forward_kinematics(
     theta = np.asarray(theta, dtype=float)
     if theta.shape[-2:] != (NUM_JOINTS, 3):
         raise ShapeError(f"theta: expected shape (..., 24, 3), got {theta.shape}")
-    batch = theta.shape[:-2]
+    pos, glob = forward_kinematics_from_matrices(rotvec_to_matrix(theta), root_m, offsets_m)
+    if return_rotations:
+        return pos, glob
+    return pos
+
+
+def forward_kinematics_from_matrices(local: np.ndarray, root_m: np.ndarray, offsets_m: np.ndarray):
+    """Forward kinematics from local rotation matrices (..., 24, 3, 3) -> (joints (..., 24, 3) m, global rotations).
+
+    The recursion of :func:`forward_kinematics` without the axis-angle conversion, level by
+    level of the tree (vectorised over the batch and over the joints of one level).
+    """
+    local = np.asarray(local, dtype=float)
+    if local.shape[-3:] != (NUM_JOINTS, 3, 3):
+        raise ShapeError(f"local rotations: expected shape (..., 24, 3, 3), got {local.shape}")
+    batch = local.shape[:-3]
     root = np.broadcast_to(np.asarray(root_m, dtype=float), batch + (3,))
     offsets = np.broadcast_to(np.asarray(offsets_m, dtype=float), batch + (NUM_JOINTS, 3))
-    local = rotvec_to_matrix(theta)  # (..., 24, 3, 3)
     glob = np.empty_like(local)
     pos = np.empty(batch + (NUM_JOINTS, 3))
     glob[..., 0, :, :] = local[..., 0, :, :]
@@ -83,6 +97,4 @@ def forward_kinematics(
         gp = glob[..., par, :, :]
         glob[..., level, :, :] = gp @ local[..., level, :, :]
         pos[..., level, :] = pos[..., par, :] + np.einsum("...ij,...j->...i", gp, offsets[..., level, :])
-    if return_rotations:
-        return pos, glob
-    return pos
+    return pos, glob

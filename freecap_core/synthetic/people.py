@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ShapeError
-from ..kinematics import TEMPLATE_TO_ZUP
-from ..skeleton import NUM_BONES, SMPL_JOINT_INDEX, SMPL_LEVELS, SMPL_MIRROR, SMPL_PARENTS, template_offsets
+from ..kinematics import TEMPLATE_TO_ZUP, forward_kinematics_from_matrices
+from ..skeleton import NUM_BONES, SMPL_JOINT_INDEX, SMPL_MIRROR, template_offsets
 from ._rot import euler_zyx_to_matrix, matrix_to_rotvec, rot_z
 from .config import MOVING_MOTIONS, PersonSpec, SceneConfig
 from .motions import MotionParams, motion_euler
@@ -49,24 +49,8 @@ def capsule_endpoints(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ext[..., CAPSULE_A, :], ext[..., CAPSULE_B, :]
 
 
-def fk_matrices(local: np.ndarray, root_m: np.ndarray, offsets_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Forward kinematics from local rotation matrices (..., 24, 3, 3): joints (..., 24, 3) m and global rotations.
-
-    Same recursion as :func:`freecap_core.kinematics.forward_kinematics` (``p_j = p_parent +
-    G_parent offset_j``, ``G_j = G_parent R_j``) without the axis-angle conversion.
-    """
-    batch = local.shape[:-3]
-    glob = np.empty_like(local)
-    pos = np.empty(batch + (24, 3))
-    offsets = np.broadcast_to(offsets_m, batch + (24, 3))
-    glob[..., 0, :, :] = local[..., 0, :, :]
-    pos[..., 0, :] = root_m
-    for level in SMPL_LEVELS[1:]:
-        par = SMPL_PARENTS[level]
-        gp = glob[..., par, :, :]
-        glob[..., level, :, :] = gp @ local[..., level, :, :]
-        pos[..., level, :] = pos[..., par, :] + np.einsum("...ij,...j->...i", gp, offsets[..., level, :])
-    return pos, glob
+#: Forward kinematics from local rotation matrices (the simulator builds poses as matrices).
+fk_matrices = forward_kinematics_from_matrices
 
 
 @dataclass(frozen=True)
