@@ -96,3 +96,49 @@ def test_replay_paces_camera_frames_at_their_lidar_time(tmp_path):
     out = list(paced(iter([fr]), epoch=epoch, t0=0.0, stop=lambda: False, camera_offsets=offs))
     # LiDAR time of the frame = 0.02 + 0.18 = 0.2 s: published at epoch + 0.2 (not epoch + 0.02); 50 ms slack
     assert out == [fr] and abs(time.time() - (epoch + 0.2)) < 0.05
+
+
+def test_live_udp_lidar_runs_the_pose_stage_and_counts_truncated_packets(tmp_path):
+    """--lidar udp:PORT: FreeCap point frames of a synthetic scene's sweeps -> LidarPersons; a truncated
+    datagram is dropped and counted in the status, the stream carries on."""
+    import socket
+
+    from freecap_core.synthetic import build_scene
+    from services.bus import free_port
+    from services.lidar_sources import encode_point_frame
+
+    scene = build_scene("single_walker", seed=0, seconds=3.0)
+    hub, port = lk.hub_endpoint(), free_port()
+    s = lk.open_hub_session(hub)
+    col = lk.Collector(s, keys.lidar_persons("default"))
+    p = None
+    sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        p = lk.Proc(["lidar-ingest", "--hub", hub, "--lidar", f"udp:{port}"], name="lidar-udp", logdir=tmp_path)
+        lk.latest_status(s, "default", "lidar-ingest", timeout=30)  # up and listening
+        for k in range(len(scene.lidar_t)):
+            sweep, _ = scene.lidar_sweep(k)
+            grams = encode_point_frame(sweep.points, float(scene.lidar_t[k]), k)
+            if k == 5:
+                sk.sendto(grams[0][:-7], ("127.0.0.1", port))  # truncated: dropped, frame 5 never completes
+                grams = grams[1:]
+            for g in grams:
+                sk.sendto(g, ("127.0.0.1", port))
+            time.sleep(0.1)
+        lk.wait_for(lambda: len(col) >= len(scene.lidar_t) - 2, 20, what="LiDAR persons from UDP")
+        st = lk.wait_for(lambda: (lambda x: x if (x.get("source_stats") or {}).get("dropped", 0) >= 1 else None)(
+            lk.latest_status(s, "default", "lidar-ingest")), 10, what="the dropped datagram in the status")
+        assert "truncated or inconsistent datagram" in st["source_stats"]["dropped_reasons"]
+        frames = col.frames()
+        gt = scene.ground_truth.joints
+        # one walker, its mean joint within 0.3 m of the truth (one-sided scan centroid + ~0.1 m model error)
+        err = [np.linalg.norm(f.joints[0].mean(0) - gt[int(round(f.t * 10)), 0].mean(0)) for f in frames
+               if len(f.track_ids) == 1]
+        assert len(err) >= len(frames) - 3 and np.median(err) < 0.3
+        assert all(len(f.track_ids) <= 1 for f in frames) and 5 not in [round(f.t * 10) for f in frames]
+        assert p.alive()
+    finally:
+        sk.close()
+        if p is not None:
+            p.stop()
+        s.close()
