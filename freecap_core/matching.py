@@ -99,7 +99,8 @@ class MatchingConfig:
     pairs; 1 by default: it also keeps a LiDAR person on an untracked look-alike); held_s: a LiDAR
     person whose committed 2D track was seen this recently is dearer (1 / hysteresis) for other tracks
     (0 = off by default: 2D track fragmentation then delays re-matching, -0.3 to -0.4 points of accuracy
-    on the benchmark crowds, for fewer look-alike false matches).
+    on the benchmark crowds, for fewer look-alike false matches). relock_s: for this long after a loss,
+    the pose held before it is tried first when people reappear (a camera pointed away and back); 0 = off.
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     """
@@ -134,6 +135,7 @@ class MatchingConfig:
     hysteresis: float = 0.7
     gate_hysteresis: float = 1.0
     held_s: float = 0.0
+    relock_s: float = 10.0
     body_pose: CameraBodyPose | None = None
     body_pose_views: int = 64
     use_frame_track_ids: bool = True
@@ -419,6 +421,7 @@ class CameraMatcher:
         self._coarse_refit_at = 40
         self._pw_cache = None
         self._last_gate_cost = np.ones((0, 0))  # gate-test costs (P, D) of the last _assign_tracked
+        self._lost_pose = None  # (R, t, t_last_good) of the pose before the last loss
 
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
@@ -747,6 +750,15 @@ class CameraMatcher:
         usable = (w2 > 0).sum(1) >= cfg.min_joints
         if len(lids) == 0 or not usable.any():
             return self._estimate(frame, K, status="searching")
+        lp = self._lost_pose
+        if lp is not None:
+            if frame.t - lp[2] > cfg.relock_s:
+                self._lost_pose = None
+            elif self._relock(rec, lids, X3, w3, K, lp[:2], usable):
+                # the pose before the loss explains this frame at once (the camera did not move): resume
+                # without the evidence window of a fresh search
+                self._lost_pose = None
+                return self._commit(frame, K, rec, lids, X3, w3, lp[:2])
         sim = self._bp_sim(X3, w3, x2, w2, K, frame.image_size)
         rec.pairs = {"sim": sim, "lids": lids}
         # --- C_init, M_init from body pose averaged over the window; the variance check
@@ -815,6 +827,14 @@ class CameraMatcher:
         got = set(zip(r.tolist(), c.tolist()))
         same = sum((int(a), int(b)) in got for a, b in zip(rows, cols))
         return same >= 0.8 * len(rows) and float(np.mean(costs)) < 0.5 * self.config.gate
+
+    def _relock(self, rec, lids, X3, w3, K, pose, usable) -> bool:
+        """Does the pose held before a loss explain this frame? Under it, the tight-gate assignment must
+        match at least 2 and at least 60% of the usable camera people with a mean cost below 40% of the
+        gate (a camera that moved meanwhile fails this and searches from scratch)."""
+        r, c, costs, _ = self._assign_tracked(X3, w3, rec, K, pose, self.config.gate)
+        n = int(usable.sum())
+        return len(r) >= 2 and len(r) >= 0.6 * n and float(np.mean(costs)) < 0.4 * self.config.gate
 
     def _frames_seen(self, tid: int) -> int:
         n = 0
@@ -1057,6 +1077,10 @@ class CameraMatcher:
         return min(inview, usable)
 
     def _lose(self):
+        if self._filter.ready and self._last_good_t is not None:
+            # remembered for a quick re-lock when people reappear (a camera that was only pointed away)
+            x = self._filter.x
+            self._lost_pose = (rodrigues(x[:3]), x[3:6].copy(), self._last_good_t)
         self._filter.reset()
         self._pairs.clear()
         self._search_Q.clear()

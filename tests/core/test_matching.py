@@ -282,6 +282,27 @@ def test_lost_and_reacquired():
     assert s["false"] <= 0.005
 
 
+def test_static_camera_relocks_on_the_first_frame_after_a_loss():
+    # a static camera loses everyone for 2 s: the pose held before the loss explains the first frame
+    # in which people reappear, so that frame is already "ok" and every detection is matched (5 people
+    # at ~8 m: all 5 fit the tight gate), with no wrong match. A moving camera (orbit, 10 m, 0.25 rad/s:
+    # ~0.5 rad in 2 s) fails the re-lock and searches from scratch -- still without wrong matches.
+    sc = make_scene(6, P=5, seconds=5.0, blackout=(1.5, 3.5))
+    ests = run(CameraMatcher("cam0"), sc)
+    t_true = np.array([e.t for e in ests]) + sc.offset
+    k = int(np.flatnonzero(t_true >= 3.5)[0])
+    assert ests[k].status == "ok"
+    pid = sc.det_person[k]
+    assert len(ests[k].matches) == len(pid) and all(pid[d] == lid for lid, d in ests[k].matches)
+    mv = make_scene(7, P=5, seconds=6.0, blackout=(1.5, 3.5), moving=True)
+    m = CameraMatcher("cam0")
+    ests = run(m, mv)
+    t_true = np.array([e.t for e in ests]) + mv.offset
+    k = int(np.flatnonzero(t_true >= 3.5)[0])
+    assert ests[k].status == "searching" and len(ests[k].matches) == 0
+    assert score(mv, ests)["false"] <= 0.005 and m.state.acquisitions >= 2
+
+
 def test_bad_input_never_raises():
     m = CameraMatcher("cam0")
     W, H = 640, 480
