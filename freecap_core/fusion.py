@@ -37,17 +37,16 @@ through ``FusionConfig.refiner_path``.
 
 from __future__ import annotations
 
-import warnings
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_MIRROR, SMPL_PARENTS, template_offsets
+from .smpl_solver import _rodrigues, _rotvec
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
 USABLE_STATUSES = ("ok", "tracking")
@@ -64,8 +63,7 @@ NUM_LINKS = len(LINKS)
 _INCIDENCE = np.zeros((NUM_LINKS, NUM_JOINTS))
 _INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 0]] = 1.0
 _INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 1]] = -1.0
-_BB = np.einsum("bj,bk->bjk", _INCIDENCE, _INCIDENCE)  # (NL, 24, 24)
-_BB_FLAT = _BB.reshape(len(_BB), -1)  # (NL, 576), for one matmul per iteration
+_ABS_INCIDENCE_T = np.abs(_INCIDENCE).T  # (24, NL): a link's block adds to both joints' diagonal blocks
 #: 2D joints derived from COCO points (SMPL index, COCO indices averaged, pixel-std factor for
 #: the anatomical offset between them: the neck sits ~1.5 cm above the shoulders' midpoint, the
 #: head joint ~1.7 cm below the ears' midpoint on a 1.7 m person).
@@ -183,27 +181,67 @@ class _CamObs:
 
 
 def _view_obs(view: CameraView, index_of: dict, P: int, min_score: float):
-    """Matched 2D keypoints of one view in SMPL slots: uv (P, 24, 2) px, w (P, 24)."""
+    """Matched 2D keypoints of one view in SMPL slots: uv (P, 24, 2) px, w (P, 24) (all matches at once)."""
     uv = np.full((P, NUM_JOINTS, 2), np.nan)
     w = np.zeros((P, NUM_JOINTS))
     est, fr = view.estimate, view.frame
-    for (tid, det), mc in zip(est.matches, est.match_confidence):
-        p = index_of.get(int(tid))
-        if p is None or not 0 <= det < fr.num_detections:
-            continue
-        kp = fr.keypoints[det][COCO_TO_SMPL_DIRECT[:, 0]]
-        sc = fr.scores[det][COCO_TO_SMPL_DIRECT[:, 0]]
-        ok = np.all(np.isfinite(kp), axis=1) & (sc >= min_score)
-        slots = COCO_TO_SMPL_DIRECT[:, 1]
-        uv[p, slots] = np.where(ok[:, None], kp, np.nan)
-        w[p, slots] = np.where(ok, sc * float(mc), 0.0)
-        for j, (a, b), factor in DERIVED_2D:
-            ka, kb = fr.keypoints[det][a], fr.keypoints[det][b]
-            s2 = min(fr.scores[det][a], fr.scores[det][b])
-            if s2 >= min_score and np.all(np.isfinite(ka)) and np.all(np.isfinite(kb)):
-                uv[p, j] = 0.5 * (ka + kb)
-                w[p, j] = s2 * float(mc) / factor**2
+    if len(est.matches) == 0:
+        return uv, w
+    m = np.asarray(est.matches, dtype=np.int64).reshape(-1, 2)
+    mc = np.asarray(est.match_confidence, dtype=float)[: len(m)]
+    m = m[: len(mc)]
+    p = np.array([index_of.get(int(tid), -1) for tid in m[:, 0]], dtype=np.int64)
+    keep = (p >= 0) & (m[:, 1] >= 0) & (m[:, 1] < fr.num_detections)
+    if not np.any(keep):
+        return uv, w
+    p, det, mc = p[keep], m[keep, 1], mc[keep]
+    kp_all = np.asarray(fr.keypoints[det], dtype=float)  # (M, 17, 2)
+    sc_all = np.asarray(fr.scores[det], dtype=float)  # (M, 17)
+    kp = kp_all[:, COCO_TO_SMPL_DIRECT[:, 0]]
+    sc = sc_all[:, COCO_TO_SMPL_DIRECT[:, 0]]
+    ok = np.all(np.isfinite(kp), axis=-1) & (sc >= min_score)
+    slots = COCO_TO_SMPL_DIRECT[:, 1]
+    uv[p[:, None], slots] = np.where(ok[..., None], kp, np.nan)
+    w[p[:, None], slots] = np.where(ok, sc * mc[:, None], 0.0)
+    fin = np.all(np.isfinite(kp_all), axis=-1)  # (M, 17)
+    for j, (ia, ib), factor in DERIVED_2D:
+        s2 = np.minimum(sc_all[:, ia], sc_all[:, ib])
+        good = (s2 >= min_score) & fin[:, ia] & fin[:, ib]
+        uv[p[good], j] = 0.5 * (kp_all[good, ia] + kp_all[good, ib])
+        w[p[good], j] = s2[good] * mc[good] / factor**2
     return uv, w
+
+
+def _nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
+    """np.nanmedian along ``axis`` by one sort (NaN sorts last), without its masked-array path; NaN where all NaN."""
+    a = np.moveaxis(np.asarray(a, dtype=float), axis, -1)
+    srt = np.sort(a, axis=-1)
+    n = np.sum(~np.isnan(a), axis=-1)
+    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(srt, np.maximum(n // 2, 0)[..., None].clip(max=max(a.shape[-1] - 1, 0)), -1)[..., 0]
+    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
+
+
+@dataclass(frozen=True)
+class _CamStack:
+    """The cameras of one frame stacked for vectorised terms (C cameras, P people).
+
+    R (C, 3, 3) R_cam_from_world, t (C, 3), fx/fy/cx/cy (C,) px, uv0 (C, P, 24, 2) px (0 where
+    unobserved), w (C, P, 24), has (C, P, 24) observed and used, sig0 (C, 24) the pixel-std
+    factor per joint (f * camera_sigma_m * extremity * quality), floor (C, 24) its floor in px.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    fx: np.ndarray
+    fy: np.ndarray
+    cx: np.ndarray
+    cy: np.ndarray
+    uv0: np.ndarray
+    w: np.ndarray
+    has: np.ndarray
+    sig0: np.ndarray
+    floor: np.ndarray
 
 
 class Fuser:
@@ -276,8 +314,9 @@ class Fuser:
                 uv[only] = near_uv[only]
                 w[only] = near_w[only] / (1.0 + (dt_near / cfg.time_tau_s) ** 2)
                 tq = np.clip(ta + alpha * (tb - ta), ta, tb)
-                rots = Rotation.from_matrix(np.stack([va.estimate.R_cam_from_world, vb.estimate.R_cam_from_world]))
-                R = Slerp([ta, tb], rots)([tq]).as_matrix()[0]
+                Ra = np.asarray(va.estimate.R_cam_from_world, float)
+                Rb = np.asarray(vb.estimate.R_cam_from_world, float)
+                R = Ra @ _rodrigues(_rotvec(Ra.T @ Rb) * ((tq - ta) / (tb - ta)))  # slerp
                 tc = (1 - alpha) * va.estimate.t_cam_from_world + alpha * vb.estimate.t_cam_from_world
                 est = vb.estimate
             if not np.any(w > 0):
@@ -350,13 +389,12 @@ class Fuser:
                 r = np.linalg.norm(uvL - cam.uv, axis=-1) / sig
             r = np.where(valid, r, np.nan)
             cnt = valid.sum(1)
-            with np.errstate(all="ignore"):
-                med = np.nanmedian(np.where(cnt[:, None] > 0, r, 0.0), axis=1)
+            med = _nanmedian(np.where(cnt[:, None] > 0, r, 0.0), axis=1)
             used[:, c] = (cnt >= 3) & (med <= cfg.gate)
             # camera-level consistency: running median normalised residual over all its people;
             # a consistent camera sits at the Rayleigh median 1.18, a wrong K/pose/noisy one above
             if np.any(valid):
-                frame_med = float(np.nanmedian(r[valid]))
+                frame_med = float(np.median(r[valid]))
                 ema = self._consistency.get(cam.camera_id, frame_med)
                 ema = ema + cfg.consistency_alpha * (frame_med - ema)
                 self._consistency[cam.camera_id] = ema
@@ -366,9 +404,10 @@ class Fuser:
 
         # ---- stage 1: data-only estimate (block diagonal: LiDAR + cameras), for bone samples
         x = np.where(cL[..., None] > 0, L, pred)
+        stack = self._stack(cams, used)
         eps = 1e-2 / cfg.lidar_sigma_m**2  # keeps unobserved joints near the prediction
         for _ in range(2):
-            H, g = self._data_terms(x, L, wL, cams, used)
+            H, g = self._data_terms(x, L, wL, stack)
             H = H + eps * np.eye(3)
             g = g + eps * (x - pred)
             x = x - np.linalg.solve(H, g[..., None])[..., 0]
@@ -381,12 +420,12 @@ class Fuser:
         ell = np.array([tr.bone_lengths if tr.bone_lengths is not None else np.full(NUM_LINKS, np.nan) for tr in tracks])
         wb = np.isfinite(ell) / cfg.bone_sigma_m**2  # (P, NL): links without an estimate yet are free
         ell = np.where(np.isfinite(ell), ell, 0.0)
-        x = self._solve_full(x, L, wL, cams, used, w_t, pred, ell, wb, eps, cfg.iterations)
+        x = self._solve_full(x, L, wL, stack, w_t, pred, ell, wb, eps, cfg.iterations)
         if cfg.refine_cameras and cams:
             refined = [self._refine_camera(cam, x, used[:, c]) for c, cam in enumerate(cams)]
             if any(r is not cam for r, cam in zip(refined, cams)):
                 cams = refined
-                x = self._solve_full(x, L, wL, cams, used, w_t, pred, ell, wb, eps, 2)
+                x = self._solve_full(x, L, wL, self._stack(cams, used), w_t, pred, ell, wb, eps, 2)
 
         # ---- outputs and state
         cam_conf = np.zeros((P, NUM_JOINTS))
@@ -408,65 +447,91 @@ class Fuser:
         return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors, lidar.body_pose)
 
     # ------------------------------------------------------------------ pieces
-    def _solve_full(self, x, L, wL, cams, used, w_t, pred, ell, wb, eps, iterations):
-        """Gauss-Newton on the full objective (data, temporal, links): dense 72x72 per person."""
+    def _solve_full(self, x, L, wL, stack, w_t, pred, ell, wb, eps, iterations):
+        """Gauss-Newton on the full objective (data, temporal, links): dense 72x72 per person.
+
+        The 3x3 blocks are written in place each iteration (the data + temporal + link-sum
+        blocks on the diagonal, minus each link's block at its two off-diagonal positions:
+        links join distinct joint pairs), so the (P, 72, 72) matrix is allocated once.
+        """
         P = len(x)
+        H = np.zeros((P, NUM_JOINTS, 3, NUM_JOINTS, 3))
+        jd = np.arange(NUM_JOINTS)
+        la, lb = LINKS[:, 0], LINKS[:, 1]
+        wte = (w_t[:, None] + eps)  # (P, 1)
         for _ in range(iterations):
-            Hd, g = self._data_terms(x, L, wL, cams, used)
-            Hd = Hd + (w_t[:, None] + eps)[..., None, None] * np.eye(3)
-            g = g + (w_t[:, None] + eps)[..., None] * (x - pred)
-            H = np.zeros((P, NUM_JOINTS, 3, NUM_JOINTS, 3))
-            idx = np.arange(NUM_JOINTS)
-            H[:, idx, :, idx, :] = np.moveaxis(Hd, 0, 1)
-            d = x[:, LINKS[:, 0]] - x[:, LINKS[:, 1]]  # (P, NL, 3)
+            Hd, g = self._data_terms(x, L, wL, stack)
+            g = g + wte[..., None] * (x - pred)
+            d = x[:, la] - x[:, lb]  # (P, NL, 3)
             n = np.linalg.norm(d, axis=-1)
             u = d / np.maximum(n, 1e-9)[..., None]
-            rb = n - ell  # (P, 23)
-            Wb = (wb[..., None, None] * (u[..., :, None] * u[..., None, :])).reshape(P, -1, 9)  # (P, NL, 9)
-            Hb = (np.swapaxes(Wb, 1, 2) @ _BB_FLAT).reshape(P, 3, 3, NUM_JOINTS, NUM_JOINTS)
-            H = H + Hb.transpose(0, 3, 1, 4, 2)
+            rb = n - ell  # (P, NL)
+            Wb = wb[..., None, None] * (u[..., :, None] * u[..., None, :])  # (P, NL, 3, 3)
+            diag = Hd + (_ABS_INCIDENCE_T @ Wb.reshape(P, NUM_LINKS, 9)).reshape(P, NUM_JOINTS, 3, 3)
+            diag[..., [0, 1, 2], [0, 1, 2]] += wte[..., None]
+            H[:, jd, :, jd, :] = np.moveaxis(diag, 1, 0)
+            nW = np.moveaxis(-Wb, 1, 0)  # (NL, P, 3, 3), symmetric blocks
+            H[:, la, :, lb, :] = nW
+            H[:, lb, :, la, :] = nW
             g = g + _INCIDENCE.T @ ((wb * rb)[..., None] * u)
-            H = H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS)
-            step = np.linalg.solve(H, g.reshape(P, -1, 1))[..., 0].reshape(P, NUM_JOINTS, 3)
+            step = np.linalg.solve(H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS), g.reshape(P, -1, 1))[..., 0].reshape(P, NUM_JOINTS, 3)
             x = x - step
             if np.max(np.abs(step)) < 1e-5:
                 break
         return x
 
-    def _data_terms(self, x, L, wL, cams, used):
-        """Block-diagonal Gauss-Newton system of the LiDAR and camera terms.
+    def _stack(self, cams: list[_CamObs], used: np.ndarray) -> _CamStack | None:
+        """Stack the cameras (and the per-person gate ``used`` (P, C)) for :meth:`_data_terms`."""
+        if not cams:
+            return None
+        cfg = self.config
+        K = np.stack([c.K for c in cams])
+        f = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
+        q = np.array([c.quality for c in cams])
+        ext = _EXTREMITY_SCALE(cfg.extremity_factor)
+        uv = np.stack([c.uv for c in cams])
+        w = np.stack([c.w for c in cams])
+        has = used.T[:, :, None] & (w > 0)
+        return _CamStack(
+            R=np.stack([c.R for c in cams]), t=np.stack([c.t for c in cams]),
+            fx=K[:, 0, 0], fy=K[:, 1, 1], cx=K[:, 0, 2], cy=K[:, 1, 2],
+            uv0=np.where(has[..., None], uv, 0.0), w=w, has=has,
+            sig0=(f * cfg.camera_sigma_m * q)[:, None] * ext, floor=(cfg.camera_floor_px * q)[:, None] * ext,
+        )
 
-        Returns H (P, 24, 3, 3) and gradient g (P, 24, 3) (of 0.5 * sum of squared residuals).
+    def _data_terms(self, x, L, wL, st: _CamStack | None):
+        """Block-diagonal Gauss-Newton system of the LiDAR and camera terms, all cameras at once.
+
+        x, L (P, 24, 3) metres, wL (P, 24) per-joint LiDAR information. Returns H (P, 24, 3, 3)
+        and gradient g (P, 24, 3) (of 0.5 * sum of squared residuals). The pixel std is
+        ``max(f * camera_sigma_m / z, camera_floor_px) * extremity * quality``; residuals
+        are Cauchy-reweighted (IRLS, scale ``cauchy_k``).
         """
         cfg = self.config
         H = wL[..., None, None] * np.eye(3)
         g = wL[..., None] * (x - L)
-        for c, cam in enumerate(cams):
-            pc = x @ cam.R.T + cam.t
-            z = pc[..., 2]
-            ok = used[:, c, None] & (cam.w > 0) & (z > 0.1)
-            if not np.any(ok):
-                continue
-            zs = np.where(ok, z, 1.0)
-            fx, fy = cam.K[0, 0], cam.K[1, 1]
-            u = fx * pc[..., 0] / zs + cam.K[0, 2]
-            v = fy * pc[..., 1] / zs + cam.K[1, 2]
-            sig = self._pixel_sigma(cam, zs)[..., None]  # (P, 24, 1)
-            r = np.stack([u, v], -1) - np.where(ok[..., None], cam.uv, 0.0)
-            r = np.where(ok[..., None], r, 0.0) / sig
-            # d(u, v)/d(pc) (P, 24, 2, 3), then through R
-            A = np.zeros(x.shape[:-1] + (2, 3))
-            A[..., 0, 0] = fx / zs
-            A[..., 0, 2] = -fx * pc[..., 0] / zs**2
-            A[..., 1, 1] = fy / zs
-            A[..., 1, 2] = -fy * pc[..., 1] / zs**2
-            A = A @ cam.R / sig[..., None]
-            r2 = np.sum(r * r, axis=-1)
-            irls = 1.0 / (1.0 + r2 / cfg.cauchy_k**2)  # Cauchy weights
-            w = np.where(ok, cam.w * irls, 0.0)
-            At = np.swapaxes(A, -1, -2)
-            H = H + w[..., None, None] * (At @ A)
-            g = g + w[..., None] * (At @ r[..., None])[..., 0]
+        if st is None:
+            return H, g
+        pc = np.einsum("pjk,cik->cpji", x, st.R) + st.t[:, None, None, :]  # (C, P, 24, 3)
+        z = pc[..., 2]
+        ok = st.has & (z > 0.1)
+        zs = np.where(ok, z, 1.0)
+        a = pc[..., 0] / zs
+        b = pc[..., 1] / zs
+        fx, fy = st.fx[:, None, None], st.fy[:, None, None]
+        sig = np.maximum(st.sig0[:, None] / np.maximum(zs, 0.1), st.floor[:, None])  # (C, P, 24)
+        okf = ok / sig
+        r0 = (fx * a + st.cx[:, None, None] - st.uv0[..., 0]) * okf  # normalised residuals
+        r1 = (fy * b + st.cy[:, None, None] - st.uv0[..., 1]) * okf
+        # rows of d(u, v)/dx / sig: (f / z) (R_row - (x_c / z) R_2) / sig
+        R0, R1, R2 = st.R[:, None, None, 0], st.R[:, None, None, 1], st.R[:, None, None, 2]  # (C, 1, 1, 3)
+        B0 = (fx / (zs * sig))[..., None] * (R0 - a[..., None] * R2)
+        B1 = (fy / (zs * sig))[..., None] * (R1 - b[..., None] * R2)
+        irls = 1.0 / (1.0 + (r0 * r0 + r1 * r1) / cfg.cauchy_k**2)  # Cauchy weights
+        w = np.where(ok, st.w * irls, 0.0)
+        wB0, wB1 = w[..., None] * B0, w[..., None] * B1
+        H = H + np.sum(wB0[..., :, None] * B0[..., None, :] + wB1[..., :, None] * B1[..., None, :], axis=0)
+        g = g + np.sum(wB0 * r0[..., None] + wB1 * r1[..., None], axis=0)
         return H, g
 
     def _refine_camera(self, cam: _CamObs, x: np.ndarray, used_c: np.ndarray) -> _CamObs:
@@ -507,7 +572,7 @@ class Fuser:
             g = np.einsum("n,nki,nk->i", irls, Jm, r) + prior * total
             step = -np.linalg.solve(H, g)
             total += step
-            dR = Rotation.from_rotvec(step[:3]).as_matrix()
+            dR = _rodrigues(step[:3])
             R = dR @ R
             t = dR @ t + step[3:]
             if np.max(np.abs(step)) < 1e-6:
@@ -549,7 +614,7 @@ class Fuser:
         h2, hv = hist[..., 0], hist[..., 1]
         cnt = np.sum(np.isfinite(h2), axis=1)
         with np.errstate(all="ignore"):
-            med = np.nanmedian(np.where(cnt[:, None] > 0, h2, 1.0), axis=1)  # (P, 23)
+            med = _nanmedian(np.where(cnt[:, None] > 0, h2, 1.0), axis=1)  # (P, 23)
             keep = np.isfinite(h2) & (h2 <= 4.0 * med[:, None])
         n = keep.sum(1).astype(float)
         sq = np.sum(np.where(keep, h2 - hv, 0.0), 1)
@@ -563,9 +628,7 @@ class Fuser:
         hb = have[:, _HEIGHT_BONES]
         # height from the long bones, then the template proportions as a prior
         ratio = np.where(hb, est[:, _HEIGHT_BONES] / _TMPL_FRAC[_HEIGHT_BONES], np.nan)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # rows without any long bone yet
-            h = np.nanmedian(ratio, axis=1)
+        h = _nanmedian(ratio, axis=1)  # NaN for rows without any long bone yet
         prior = np.where(np.isfinite(h), h, 1.7)[:, None] * _TMPL_FRAC
         # precision-weighted blend: the estimate's variance ~ (mean joint-pair variance / 2) / n,
         # the prior's (bone_prior_frac * prior)^2 -- short, noisy bones lean on the prior
