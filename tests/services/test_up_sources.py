@@ -20,6 +20,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import livekit as lk  # noqa: E402
@@ -181,3 +182,69 @@ def test_missing_lidar_folder_and_model_are_errors_not_crashes(tmp_path):
     extra = cam.status_extra()
     assert "--det-model" in extra["model_error"]
     assert extra["cameras"]["nonexistent"]["state"] == "failed"
+
+
+def test_phone_joins_camera_live_streams_keypoints_and_leaves(tmp_path):
+    """--camera phone: a (non-browser) phone client with the printed join token becomes camera phone-1 on
+    the bus with its frames' boxes; a wrong token is refused and counted; closing withdraws the camera."""
+    import json
+    import re
+
+    import cv2
+    from websockets.sync.client import connect
+
+    from services.bus import parse_alive
+    from services.phone import encode_frame_message
+
+    _, pose = _models(tmp_path)
+    det = tmp_path / "det.onnx"
+    hub, pport = lk.hub_endpoint(), free_port()
+    s = lk.open_hub_session(hub)
+    col = lk.Collector(s, keys.camera_keypoints("default", "phone-1"))
+    events: list = []
+    tsub = s.liveliness().declare_subscriber(keys.alive("default", "camera", "*", "*"),
+                                             lambda x: events.append((parse_alive(str(x.key_expr))[1], str(x.kind))),
+                                             history=True)
+    proc = None
+    try:
+        proc = lk.Proc(["camera-ingest", "--hub", hub, "--camera", "phone", "--det-model", str(det), "--pose-model",
+                        str(pose), "--phone-port", str(pport), "--phone-host", "127.0.0.1"], name="cam-phone",
+                       logdir=tmp_path)
+        m = lk.wait_for(lambda: re.search(r"Phones join at: (\S+)\?token=(\S+)", proc.output()), 30, what="join URL")
+        assert m.group(1) == f"http://127.0.0.1:{pport}/phone"
+        from websockets.exceptions import ConnectionClosed
+
+        with pytest.raises(ConnectionClosed) as refused, connect(f"ws://127.0.0.1:{pport}/phone/ws?token=wrong") as bad:
+            bad.send(json.dumps({"type": "hello"}))
+            bad.recv(timeout=5)
+        assert refused.value.rcvd.code == 4403  # a wrong token is refused before any frame is read
+        img = np.zeros((480, 640, 3), np.uint8)
+        x0, y0, x1, y1 = BOX
+        img[y0:y1 + 1, x0:x1 + 1, 1] = 230
+        jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+        acks = []
+        with connect(f"ws://127.0.0.1:{pport}/phone/ws?token={m.group(2)}") as ws:
+            ws.send(json.dumps({"type": "hello", "client_id": "t1", "width": 640, "height": 480}))
+            assert json.loads(ws.recv(timeout=10))["camera_id"] == "phone-1"
+            for i in range(40):
+                ws.send(encode_frame_message(seq=i, t=1000.0 + 0.1 * i, jpeg=jpeg, width=640, height=480,
+                                             focal_px=500.0))
+                acks.append(json.loads(ws.recv(timeout=10)))
+                time.sleep(0.05)
+                if len(col) >= 3 and acks[-1]["people"] == 1:
+                    break
+            assert acks[-1]["people"] == 1  # the page's "1 people seen", reported back by the ingestor
+            st = lk.latest_status(s, "default", "camera-live", timeout=10)
+            assert st["phone"]["refused"] >= 1 and "phone-1" in st["cameras"]
+        frames = col.frames()
+        assert len(frames) >= 3
+        for f in frames:
+            assert f.num_detections == 1 and f.K[0, 0] == 500.0  # the phone's focal length becomes K
+            np.testing.assert_allclose(f.boxes[0], BOX, atol=3.0)  # JPEG-compressed, letter-boxed and back
+        lk.wait_for(lambda: ("phone-1", "SampleKind.DELETE") in events, 10, what="phone-1 leaving the bus")
+        assert ("phone-1", "SampleKind.PUT") in events and proc.alive()
+    finally:
+        if proc is not None:
+            proc.stop()
+        tsub.undeclare()
+        s.close()
