@@ -29,7 +29,7 @@ const canvas = document.getElementById("scene");
 const ctx = canvas.getContext("2d");
 const stats = { updates: 0, rendered: 0, dropped: 0, frames: 0, updateRate: 0, renderRate: 0, lastSeq: null,
                 persons: 0, cameras: 0, points: 0, errors: 0,
-                meshEnabled: false, meshes: 0, meshFetches: 0, meshTriangles: 0 };
+                meshEnabled: false, meshes: 0, meshFetches: 0, meshTriangles: 0, meshBuildMs: 0 };
 const view = { target: [0, 0, -1], dist: 9, az: -2.2, el: 0.45, fov: 0.9, framed: false };
 let pendingMsg = null;   // newest raw WebSocket message not yet drawn
 let scene = { persons: [], t: null };
@@ -155,7 +155,21 @@ function shadeColour(c, k) {
   return `rgb(${Math.round(c[0] * s)},${Math.round(c[1] * s)},${Math.round(c[2] * s)})`;
 }
 
-function drawMesh(b, person, verts) {
+// Drawing a mesh means projecting its vertices and building its triangles' paths (a full SMPL mesh:
+// ~40-75 ms per person in headless Chromium on this loaded 2-core machine), then filling them. So
+// each person's mesh is drawn once into its own layer (an offscreen canvas) and the frame only
+// composites the layers. A layer is redrawn when the person's mesh or the view changed, at most one
+// per frame and only after as much time without building as the last build took (so building takes
+// at most about half of the time and the frame rate holds), the stalest first. A person whose layer
+// is for another view (while orbiting) is drawn as a skeleton until it is redrawn.
+const meshLayers = new Map();  // person id -> {mesh, viewKey, canvas, triangles, built}
+let lastBuild = { end: -Infinity, ms: 0 };
+
+function viewKey() {
+  return `${view.target.join(",")},${view.dist},${view.az},${view.el},${canvas.width}x${canvas.height}`;
+}
+
+function buildMeshPaths(b, verts) {
   // project every vertex once: screen x, y (NaN behind the eye)
   const w = canvas.width, h = canvas.height, f = 0.5 * h / Math.tan(0.5 * view.fov);
   const n = verts.length / 3, scr = new Float32Array(2 * n);
@@ -166,11 +180,10 @@ function drawMesh(b, person, verts) {
     scr[2 * i] = 0.5 * w + f * (dx * b.right[0] + dy * b.right[1] + dz * b.right[2]) / zc;
     scr[2 * i + 1] = 0.5 * h - f * (dx * b.up[0] + dy * b.up[1] + dz * b.up[2]) / zc;
   }
-  const col = colourOf(person.id);
   if (!faces) {                                      // no triangles in the model file: dense points
-    ctx.fillStyle = css(col);
-    for (let i = 0; i < n; i++) if (scr[2 * i] === scr[2 * i]) ctx.fillRect(scr[2 * i] - 1, scr[2 * i + 1] - 1, 3, 3);
-    return;
+    const dots = new Path2D();
+    for (let i = 0; i < n; i++) if (scr[2 * i] === scr[2 * i]) dots.rect(scr[2 * i] - 1, scr[2 * i + 1] - 1, 3, 3);
+    return { paths: null, dots, triangles: 0 };
   }
   const paths = SHADES.map(() => new Path2D());
   let drawn = 0;
@@ -184,7 +197,7 @@ function drawMesh(b, person, verts) {
     const ex = b.eye[0] - ax, ey = b.eye[1] - ay, ez = b.eye[2] - az;
     const dot = nx * ex + ny * ey + nz * ez;
     if (!(dot > 0)) continue;                          // back face (or degenerate)
-    const cos = dot / (Math.hypot(nx, ny, nz) * Math.hypot(ex, ey, ez));
+    const cos = dot / Math.sqrt((nx * nx + ny * ny + nz * nz) * (ex * ex + ey * ey + ez * ez));
     const lvl = Math.min(SHADES.length - 1, Math.floor((1 - cos) * SHADES.length));
     const x0 = scr[2 * a], x1 = scr[2 * c1], x2 = scr[2 * c2];
     if (x0 !== x0 || x1 !== x1 || x2 !== x2) continue;
@@ -192,16 +205,48 @@ function drawMesh(b, person, verts) {
     p.moveTo(x0, scr[2 * a + 1]); p.lineTo(x1, scr[2 * c1 + 1]); p.lineTo(x2, scr[2 * c2 + 1]); p.closePath();
     drawn += 1;
   }
-  for (let l = SHADES.length - 1; l >= 0; l--) { ctx.fillStyle = shadeColour(col, l); ctx.fill(paths[l]); }
-  stats.meshTriangles += drawn;
+  return { paths, dots: null, triangles: drawn };
 }
 
-function drawPersonOrMesh(P, b, person) {
-  const m = config.mesh ? meshes.get(person.id) : undefined;
-  if (!m) { drawPerson(P, person); return false; }
-  drawMesh(b, person, m.verts);
+function renderLayer(b, id, m, key, now) {
+  const t0 = performance.now();
+  const built = buildMeshPaths(b, m.verts);
+  const old = meshLayers.get(id);
+  const layer = old ? old.canvas : document.createElement("canvas");
+  if (layer.width !== canvas.width || layer.height !== canvas.height) { layer.width = canvas.width; layer.height = canvas.height; }
+  const lc = layer.getContext("2d"), col = colourOf(id);
+  lc.clearRect(0, 0, layer.width, layer.height);
+  if (built.dots) { lc.fillStyle = css(col); lc.fill(built.dots); }
+  else for (let l = SHADES.length - 1; l >= 0; l--) { lc.fillStyle = shadeColour(col, l); lc.fill(built.paths[l]); }
+  meshLayers.set(id, { mesh: m, viewKey: key, canvas: layer, triangles: built.triangles, built: now });
+  const t1 = performance.now();
+  lastBuild = { end: t1, ms: t1 - t0 };
+  stats.meshBuildMs = Math.round(t1 - t0);
+}
+
+function updateMeshLayers(b, persons, now) {
+  const key = viewKey();
+  for (const id of [...meshLayers.keys()]) if (!meshes.has(id)) meshLayers.delete(id);
+  if (performance.now() - lastBuild.end < lastBuild.ms) return key;   // building <= ~half the time
+  let best = null;
+  for (const p of persons) {
+    const m = meshes.get(p.id), c = meshLayers.get(p.id);
+    if (!m || (c && c.mesh === m && c.viewKey === key)) continue;
+    const age = c ? (c.viewKey !== key ? -1e12 : 0) + c.built : -Infinity;  // wrong view first, then stalest
+    if (best === null || age < best[0]) best = [age, p.id, m];
+  }
+  if (best) renderLayer(b, best[1], best[2], key, now);
+  return key;
+}
+
+function drawPersonOrMesh(P, key, person) {
+  const c = config.mesh ? meshLayers.get(person.id) : undefined;
+  if (!c || c.viewKey !== key) { drawPerson(P, person); return false; }
+  const col = colourOf(person.id);
+  ctx.drawImage(c.canvas, 0, 0);
+  stats.meshTriangles += c.triangles;
   const J = person.joints, head = P(J[15][0], J[15][1], J[15][2] + 0.35);
-  if (head) { ctx.fillStyle = css(colourOf(person.id)); ctx.fillText(String(person.id), head[0] - 4, head[1]); }
+  if (head) { ctx.fillStyle = css(col); ctx.fillText(String(person.id), head[0] - 4, head[1]); }
   return true;
 }
 
@@ -250,9 +295,10 @@ function render(now) {
   const b = basis();
   const dist2 = (p) => (p.joints[0][0] - b.eye[0]) ** 2 + (p.joints[0][1] - b.eye[1]) ** 2 + (p.joints[0][2] - b.eye[2]) ** 2;
   const order = config.mesh ? [...scene.persons].sort((p, q) => dist2(q) - dist2(p)) : scene.persons;  // far first
+  const key = config.mesh ? updateMeshLayers(b, scene.persons, now) : null;
   let nm = 0;
   stats.meshTriangles = 0;
-  for (const p of order) if (drawPersonOrMesh(P, b, p)) nm += 1;
+  for (const p of order) if (drawPersonOrMesh(P, key, p)) nm += 1;
   stats.meshes = nm;
   stats.frames += 1;
   stats.updateRate = rate(arrivals, now);
