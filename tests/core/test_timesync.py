@@ -64,3 +64,29 @@ def test_search_offset_finds_minimum():
         best, val = search_offset(lambda o, tr=true: abs(o - tr), -0.3, 0.3, coarse_step=0.03, fine_step=0.002)
         assert abs(best - true) <= 0.001 + 1e-9  # half the fine step
     assert search_offset(lambda o: float("nan"), -0.3, 0.3, coarse_step=0.1, fine_step=0.01)[1] == float("inf")
+
+
+def test_reduced_buffer_equals_reducing_the_interpolated_joints():
+    # reduce=lidar_pcm_joints stores the 15 PCM joints per frame; interpolating them must give what
+    # reducing the interpolated 24 joints gives (selection, means and minima commute with linear
+    # interpolation): equal to float rounding (1e-12 m), with random motion, confidences and a track
+    # that appears and one the newest sweep misses (held / extrapolated).
+    from freecap_core.bodypose import NUM_PCM, lidar_pcm_joints
+
+    rng = np.random.default_rng(3)
+    full = LidarBuffer(horizon_s=2.0, max_extrapolation_s=0.3)
+    red = LidarBuffer(horizon_s=2.0, max_extrapolation_s=0.3, reduce=lidar_pcm_joints)
+    assert len(red.at(0.0)[0]) == 0
+    for k in range(8):
+        ids = np.array([1, 2, 5]) if k < 4 else (np.array([1, 2, 7]) if k < 7 else np.array([2, 7]))
+        J = rng.normal(0, 1, (len(ids), 24, 3))
+        C = rng.uniform(0.2, 1.0, (len(ids), 24))
+        full.push(0.1 * k, ids, J, C)
+        red.push(0.1 * k, ids, J, C)
+    for t in (0.05, 0.33, 0.41, 0.68, 0.75, 0.9):
+        i0, J0, C0 = full.at(t)
+        i1, J1, C1 = red.at(t)
+        X0, w0 = lidar_pcm_joints(J0, C0)
+        assert i0.tolist() == i1.tolist() and J1.shape == (len(i1), NUM_PCM, 3)
+        assert np.allclose(J1, X0, atol=1e-12) and np.allclose(C1, w0, atol=1e-12)
+    assert red.at(5.0)[1].shape == (0, NUM_PCM, 3)
