@@ -99,7 +99,11 @@ def test_up_with_pcd_lidar_and_video_camera_reaches_the_gateway(tmp_path):
                 return httpx.get(url + "/poses/latest", timeout=2).json()["persons"]
             except (httpx.HTTPError, ValueError, KeyError):
                 return None
-        persons = lk.wait_for(people, 90, every=0.5, what="people at the gateway")
+        try:
+            persons = lk.wait_for(people, 90, every=0.5, what="people at the gateway")
+        except TimeoutError:
+            log.flush()
+            raise AssertionError("no people at the gateway; up log:\n" + (tmp_path / "up.log").read_text()[-4000:]) from None
         assert len(persons) == 1 and len(persons[0]["joints"]) == 24  # single_walker: one person
 
         def ready():
@@ -121,10 +125,11 @@ def test_up_with_pcd_lidar_and_video_camera_reaches_the_gateway(tmp_path):
 
         # LiDAR persons from the PCD sweeps: the walker's mean joint within 0.3 m of the truth (the
         # segmented centroid of a one-sided scan plus the model's ~0.1 m joint error)
-        frames = [f for f in lidar.frames() if len(f.track_ids)]
-        assert len(frames) >= 10
         gt = scene.ground_truth.joints
-        err = [np.linalg.norm(f.joints[0].mean(0) - gt[int(round(f.t * 10)) % len(gt), 0].mean(0)) for f in frames]
+        n_files = len(gt) + 2  # the folder loops with its two bad files: sweep k of a pass is at k / 10 s
+        frames = [(f, int(round(f.t * 10)) % n_files) for f in lidar.frames() if len(f.track_ids)]
+        assert len(frames) >= 10 and all(k < len(gt) for _, k in frames)
+        err = [np.linalg.norm(f.joints[0].mean(0) - gt[k, 0].mean(0)) for f, k in frames]
         assert np.median(err) < 0.3, np.median(err)
         # video camera frames: the drawn box (MJPEG-compressed, letter-boxed and back) within 3 px
         kf = cam.frames()
