@@ -121,7 +121,7 @@ class LiveCameraIngest(Service):
     def __init__(self, bus: BusConfig, args):
         super().__init__(bus)
         self.args = args
-        self.specs = list(args.cameras or [])
+        self.specs = list(args.camera_specs or [])
         self.pose = None
         self.model_error: str | None = None
         self.errors: list[str] = []
@@ -316,7 +316,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def add_camera_arguments(p: argparse.ArgumentParser, *, with_id: bool = True) -> None:
     """Real-camera options (shared with ``freecap up``)."""
     g = p.add_argument_group("real cameras (instead of a scene or recording)")
-    g.add_argument("--camera", "--source", dest="cameras", action="append", default=None, metavar="SPEC",
+    g.add_argument("--camera", "--source", dest="camera_specs", action="append", default=None, metavar="SPEC",
                    help="video:PATH, images:DIR, webcam:N, rtsp://..., phone; ID=SPEC names it (repeatable)")
     if with_id:
         g.add_argument("--camera-id", default=None, help="bus id of a single --camera (default: from the source)")
@@ -334,6 +334,6 @@ def add_camera_arguments(p: argparse.ArgumentParser, *, with_id: bool = True) ->
 
 
 def main(args) -> int:
-    if args.cameras:
+    if getattr(args, "camera_specs", None):
         return LiveCameraIngest(bus_config_from_args(args), args).run()
     return CameraIngest(bus_config_from_args(args), args).run()

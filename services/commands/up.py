@@ -134,13 +134,13 @@ def main(args: argparse.Namespace) -> int:
     if not bus.connect and hub_port.isdigit() and _port_in_use(hub_host or "127.0.0.1", int(hub_port)):
         print(f"freecap up: warning: {bus.hub} is taken (another FreeCap bus?): joining it; use "
               "--hub tcp/127.0.0.1:PORT (and --site) for a separate system", file=sys.stderr)
-    if args.no_synthetic_cameras and not args.cameras:
+    if args.no_synthetic_cameras and not args.camera_specs:
         print("freecap up: --no-synthetic-cameras without any --camera: the system would have no camera",
               file=sys.stderr)
         return 2
     specs, _ = system_specs(bus, scene=args.scene, seed=args.seed, seconds=args.seconds, replay=args.replay,
                             loop=not args.once, port=args.port, matchers=args.matchers,
-                            cameras=tuple(args.cameras or ()), camera_args=camera_argv(args),
+                            cameras=tuple(args.camera_specs or ()), camera_args=camera_argv(args),
                             synthetic_cameras=not args.no_synthetic_cameras, lidar=args.lidar,
                             lidar_args=lidar_argv(args))
     print(f"FreeCap up on site {bus.site!r} ({'router ' + ','.join(bus.connect) if bus.connect else 'hub ' + bus.hub})",
@@ -148,7 +148,7 @@ def main(args: argparse.Namespace) -> int:
     print(f"  gateway: http://127.0.0.1:{args.port}/docs   (GET /status, /poses/latest; WS /ws/poses)", flush=True)
     synth = f"recording {args.replay}" if args.replay else f"synthetic scene {args.scene!r}"
     print("  source:  " + (f"LiDAR {args.lidar}" if args.lidar else f"LiDAR of the {synth}") + "; cameras: "
-          + ", ".join(([] if args.no_synthetic_cameras else [f"those of the {synth}"]) + list(args.cameras or [])),
+          + ", ".join(([] if args.no_synthetic_cameras else [f"those of the {synth}"]) + list(args.camera_specs or [])),
           flush=True)
     print("  running: " + ", ".join(s.name for s in specs) + "   (Ctrl-C stops everything)", flush=True)
     return Supervisor(specs, bus, SupervisorConfig()).run()

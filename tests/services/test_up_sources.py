@@ -180,7 +180,7 @@ def test_missing_lidar_folder_and_model_are_errors_not_crashes(tmp_path):
     ing.setup()  # no bus needed: nothing opens
     assert len(ing.errors) == 2 and "x.onnx" in ing.errors[0] and "none" in ing.errors[1]
     assert ing.status_extra()["errors"] == ing.errors
-    cargs = types.SimpleNamespace(cameras=["video:/nonexistent.avi"], det_model=None, pose_model=None,
+    cargs = types.SimpleNamespace(camera_specs=["video:/nonexistent.avi"], det_model=None, pose_model=None,
                                   det_family="rtmdet", pose_threads=1, camera_id=None, loop=False, fx=None)
     cam = LiveCameraIngest(BusConfig(), cargs)
     cam.setup()
@@ -253,3 +253,30 @@ def test_phone_joins_camera_live_streams_keypoints_and_leaves(tmp_path):
             proc.stop()
         tsub.undeclare()
         s.close()
+
+
+def test_system_specs_with_real_sources_and_option_parsing():
+    import argparse
+
+    from services.camera_ingest import add_arguments
+    from services.commands.up import system_specs
+
+    specs, _ = system_specs(BusConfig(hub="tcp/127.0.0.1:7999"), epoch=10.0, lidar="pcd:/d",
+                            lidar_args=("--lidar-model", "m.onnx"), cameras=("video:a.mp4", "phone"),
+                            camera_args=("--det-model", "d.onnx"), synthetic_cameras=False)
+    by = {s.name: s.argv for s in specs}
+    assert list(by) == ["lidar-ingest", "camera-live", "matcher", "fuser", "solver", "gateway"]  # no synthetic cams
+    li = by["lidar-ingest"]
+    assert li[li.index("--lidar") + 1] == "pcd:/d" and "--scene" not in li and li[li.index("--epoch") + 1] == "10.0"
+    cl = by["camera-live"]
+    assert [cl[i + 1] for i, a in enumerate(cl) if a == "--camera"] == ["video:a.mp4", "phone"] and "d.onnx" in cl
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    a = p.parse_args(["--cameras", "2"])  # the synthetic override is not a real camera
+    assert a.cameras == 2 and a.camera_specs is None
+    a = p.parse_args(["--camera", "door=rtsp://h/x?a=b", "--source", "video:v.mp4", "--detector", "d.onnx"])
+    assert a.camera_specs == ["door=rtsp://h/x?a=b", "video:v.mp4"] and a.det_model == "d.onnx"
+    from services.camera_ingest import _split_camera_id
+
+    assert _split_camera_id("door=rtsp://h/x?a=b") == ("door", "rtsp://h/x?a=b")
+    assert _split_camera_id("rtsp://h/x?a=b") == (None, "rtsp://h/x?a=b")
