@@ -220,7 +220,7 @@ class LiveCameraIngest(Service):
 
     def _fail(self, cid: str, spec_text: str, msg: str) -> None:
         self.failed[cid] = {"camera_id": cid, "spec": spec_text, "state": "failed", "last_error": msg}
-        self._error(f"camera {cid}: {msg}")
+        self._error(msg if msg.startswith(f"camera {cid}:") else f"camera {cid}: {msg}")
 
     def _start_phone(self) -> None:
         from .phone import PhoneHub, PhoneServer

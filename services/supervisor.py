@@ -9,7 +9,9 @@ and resets once the child has stayed up ``healthy_s``. Every exit is logged and 
 
 The supervisor's own Zenoh session is opened *first*, so it is the loopback hub the children
 connect to; it also prints a progress line every ``progress_s`` (people tracked, cameras alive,
-results per second). SIGINT/SIGTERM stop everything: children get SIGTERM, then SIGKILL after
+results per second, and how many source errors a service reports: a camera or LiDAR that could not
+be opened, a missing model; the messages are in its status and in ``source_errors`` of the
+supervisor's own status). SIGINT/SIGTERM stop everything: children get SIGTERM, then SIGKILL after
 ``stop_timeout_s``.
 """
 
@@ -83,6 +85,7 @@ class Supervisor:
         self._persons = 0
         self._results = 0
         self._cams: dict[str, set] = {}
+        self._source_errors: dict[str, list] = {}
         self._subs: list = []
 
     # ------------------------------------------------------------ children
@@ -156,13 +159,23 @@ class Supervisor:
                         s = self._cams.setdefault(p[1], set())
                         (s.add if sample.kind == zenoh.SampleKind.PUT else s.discard)(p[2])
 
+        def on_status(sample):  # sources that failed to open (a missing model, an unreadable video)
+            with contextlib.suppress(Exception):
+                st = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+                if isinstance(st, dict) and "errors" in st and st.get("service") != "supervisor":
+                    with self._lock:
+                        self._source_errors[str(st.get("service"))] = [str(e) for e in (st.get("errors") or [])][-5:]
+
         self._subs = [self.session.declare_subscriber(keys.smpl_results(self.bus.site), on_results),
+                      self.session.declare_subscriber(keys.status(self.bus.site), on_status),
                       self.session.liveliness().declare_subscriber(keys.alive(self.bus.site, "camera", "*", "*"),
                                                                     on_alive, history=True)]
 
     def _publish_status(self) -> None:
         st = {"service": "supervisor", "instance": self.instance, "pid": os.getpid(), "t_wall": time.time(),
               "children": self.child_status(), "counters": {}}
+        with self._lock:
+            st["source_errors"] = {k: list(v) for k, v in self._source_errors.items() if v}
         with contextlib.suppress(Exception):
             self.session.put(keys.status(self.bus.site, "supervisor", self.instance),
                              msgpack.packb(_jsonable(st), use_bin_type=True))
@@ -171,9 +184,12 @@ class Supervisor:
         with self._lock:
             cams = sorted(c for c, s in self._cams.items() if s)
             persons = self._persons
+            errs = {k: len(v) for k, v in self._source_errors.items() if v}
         down = [n for n, ch in self.children.items() if ch.state != "running"]
         return (f"people tracked {persons:2d} | cameras alive {len(cams)} {','.join(cams)} | "
-                f"results {results_per_s:4.1f}/s" + (f" | restarting: {','.join(down)}" if down else ""))
+                f"results {results_per_s:4.1f}/s" + (f" | restarting: {','.join(down)}" if down else "")
+                + (" | source errors: " + ", ".join(f"{k} {n}" for k, n in sorted(errs.items())) + " (see /status)"
+                   if errs else ""))
 
     # ------------------------------------------------------------ lifecycle
     def stop(self, *_a) -> None:

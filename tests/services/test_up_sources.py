@@ -108,9 +108,11 @@ def test_up_with_pcd_lidar_and_video_camera_reaches_the_gateway(tmp_path):
 
         def ready():
             st = httpx.get(url + "/status", timeout=5).json()
-            li, cl = _service(st, "lidar-ingest"), _service(st, "camera-live")
+            li, cl, sup = _service(st, "lidar-ingest"), _service(st, "camera-live"), _service(st, "supervisor")
             if not li or not cl or not li["extra"].get("source_stats") or li["extra"]["source_stats"]["dropped"] < 2:
                 return None  # the two bad files come at the end of the first pass (4 s)
+            if not sup or "camera-live" not in sup["extra"].get("source_errors", {}):
+                return None
             return st, li, cl
         st, li, cl = lk.wait_for(ready, 30, every=0.5, what="dropped files and cameras in /status")
         reasons = li["extra"]["source_stats"]["dropped_reasons"]
@@ -120,6 +122,8 @@ def test_up_with_pcd_lidar_and_video_camera_reaches_the_gateway(tmp_path):
         assert cams["cam"]["published"] > 0 and cams["cam"]["state"] in ("ok", "ended")
         assert cams["gone"]["state"] == "failed" and "no such file" in cams["gone"]["last_error"]
         assert any("missing.avi" in e for e in cl["extra"]["errors"])
+        sup = _service(st, "supervisor")  # the supervisor relays it (and its progress line counts it)
+        assert any("missing.avi" in e for e in sup["extra"]["source_errors"]["camera-live"])
         sensors = {(x["kind"], x["id"]) for x in st["sensors"]}
         assert {("lidar", "lidar0"), ("camera", "cam"), ("camera", "cam0")} <= sensors  # real + synthetic camera
 
