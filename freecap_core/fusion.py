@@ -37,6 +37,7 @@ through ``FusionConfig.refiner_path``.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -46,7 +47,7 @@ import numpy as np
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_MIRROR, SMPL_PARENTS, template_offsets
-from .smpl_solver import _rodrigues, _rotvec
+from .smpl_solver import _rodrigues, _rotvec, _spd_solve
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
 USABLE_STATUSES = ("ok", "tracking")
@@ -210,6 +211,22 @@ def _view_obs(view: CameraView, index_of: dict, P: int, min_score: float):
         uv[p[good], j] = 0.5 * (kp_all[good, ia] + kp_all[good, ib])
         w[p[good], j] = s2[good] * mc[good] / factor**2
     return uv, w
+
+
+def _rodrigues1(v: np.ndarray) -> np.ndarray:
+    """One axis-angle (3,) radians -> rotation matrix (3, 3) (Rodrigues in scalar arithmetic, for tiny inputs)."""
+    x, y, z = float(v[0]), float(v[1]), float(v[2])
+    th2 = x * x + y * y + z * z
+    th = math.sqrt(th2)
+    if th < 1e-4:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return np.array([
+        [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+        [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+        [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+    ])
 
 
 def _nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
@@ -474,7 +491,7 @@ class Fuser:
             H[:, la, :, lb, :] = nW
             H[:, lb, :, la, :] = nW
             g = g + _INCIDENCE.T @ ((wb * rb)[..., None] * u)
-            step = np.linalg.solve(H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS), g.reshape(P, -1, 1))[..., 0].reshape(P, NUM_JOINTS, 3)
+            step = _spd_solve(H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS), g.reshape(P, -1)).reshape(P, NUM_JOINTS, 3)
             x = x - step
             if np.max(np.abs(step)) < 1e-5:
                 break
@@ -557,22 +574,22 @@ class Fuser:
             z = np.maximum(Xc[:, 2], 0.1)
             sig = np.maximum(0.5 * (fx + fy) * cfg.camera_sigma_m / z, cfg.camera_floor_px) * ext * cam.quality
             r = (np.c_[fx * Xc[:, 0] / z + cx, fy * Xc[:, 1] / z + cy] - uv) / sig[:, None]
-            A = np.zeros((len(z), 2, 3))
-            A[:, 0, 0] = fx / z
-            A[:, 0, 2] = -fx * Xc[:, 0] / z**2
-            A[:, 1, 1] = fy / z
-            A[:, 1, 2] = -fy * Xc[:, 1] / z**2
-            A /= sig[:, None, None]
-            sk = np.zeros((len(z), 3, 3))  # d(exp(w) Xc)/dw = -[Xc]x
-            sk[:, 0, 1], sk[:, 0, 2], sk[:, 1, 2] = Xc[:, 2], -Xc[:, 1], Xc[:, 0]
-            sk[:, 1, 0], sk[:, 2, 0], sk[:, 2, 1] = -Xc[:, 2], Xc[:, 1], -Xc[:, 0]
-            Jm = np.concatenate([A @ sk, A], axis=2)  # (n, 2, 6)
+            X, Y, Z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+            a0, a2 = fx / z / sig, -fx * X / z**2 / sig  # d(u, v)/d(Xc) / sig, rows (a0, 0, a2), (0, b1, b2)
+            b1, b2 = fy / z / sig, -fy * Y / z**2 / sig
+            zero = np.zeros_like(z)
+            # [d(u,v)/d(rotation) = A (-[Xc]x), d(u,v)/d(translation) = A] (n, 2, 6)
+            Jm = np.stack([
+                np.stack([a2 * Y, a0 * Z - a2 * X, -a0 * Y, a0, zero, a2], -1),
+                np.stack([b2 * Y - b1 * Z, -b2 * X, b1 * X, zero, b1, b2], -1),
+            ], 1)
             irls = w / (1.0 + np.sum(r * r, -1) / cfg.cauchy_k**2)
-            H = np.einsum("n,nki,nkj->ij", irls, Jm, Jm) + np.diag(prior)
-            g = np.einsum("n,nki,nk->i", irls, Jm, r) + prior * total
+            Jw = (Jm * irls[:, None, None]).reshape(-1, 6)
+            H = Jw.T @ Jm.reshape(-1, 6) + np.diag(prior)
+            g = Jw.T @ r.reshape(-1) + prior * total
             step = -np.linalg.solve(H, g)
             total += step
-            dR = _rodrigues(step[:3])
+            dR = _rodrigues1(step[:3])
             R = dR @ R
             t = dR @ t + step[3:]
             if np.max(np.abs(step)) < 1e-6:
