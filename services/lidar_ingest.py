@@ -332,8 +332,10 @@ class LiveLidarIngest(Service):
                 self.t0, self.epoch = sweep.t, time.time()
             sid = sweep.sensor_id
             try:
+                t_start = time.perf_counter()
                 persons = self._stage(sid).process(sweep)
                 payload = schema.encode(persons)
+                self.latency.add(time.perf_counter() - t_start)  # segmentation + tracking + model + encode
             except Exception as exc:  # a sweep the stage cannot handle is dropped, never fatal
                 self._drop("processing error")
                 self.rlog.warning("stage", "lidar-ingest: sweep %d dropped: %s: %s", sweep.seq,
