@@ -529,7 +529,7 @@ class Fuser:
         g = wL[..., None] * (x - L)
         if st is None:
             return H, g
-        pc = np.einsum("pjk,cik->cpji", x, st.R) + st.t[:, None, None, :]  # (C, P, 24, 3)
+        pc = x[None] @ np.swapaxes(st.R, -1, -2)[:, None] + st.t[:, None, None, :]  # (C, P, 24, 3)
         z = pc[..., 2]
         ok = st.has & (z > 0.1)
         zs = np.where(ok, z, 1.0)
@@ -546,9 +546,13 @@ class Fuser:
         B1 = (fy / (zs * sig))[..., None] * (R1 - b[..., None] * R2)
         irls = 1.0 / (1.0 + (r0 * r0 + r1 * r1) / cfg.cauchy_k**2)  # Cauchy weights
         w = np.where(ok, st.w * irls, 0.0)
-        wB0, wB1 = w[..., None] * B0, w[..., None] * B1
-        H = H + np.sum(wB0[..., :, None] * B0[..., None, :] + wB1[..., :, None] * B1[..., None, :], axis=0)
-        g = g + np.sum(wB0 * r0[..., None] + wB1 * r1[..., None], axis=0)
+        # sum over cameras and (u, v) rows as one (P, 24, 3, 2C) @ (P, 24, 2C, 3) product
+        C, P = B0.shape[:2]
+        Bs = np.moveaxis(np.stack([B0, B1], -2), 0, 2).reshape(P, NUM_JOINTS, 2 * C, 3)
+        wr = np.moveaxis(np.stack([w * r0, w * r1], -1), 0, 2).reshape(P, NUM_JOINTS, 2 * C)
+        wBt = np.swapaxes(Bs * np.moveaxis(np.repeat(w[..., None], 2, -1), 0, 2).reshape(P, NUM_JOINTS, 2 * C, 1), -1, -2)
+        H = H + wBt @ Bs
+        g = g + (np.swapaxes(Bs, -1, -2) @ wr[..., None])[..., 0]
         return H, g
 
     def _refine_camera(self, cam: _CamObs, x: np.ndarray, used_c: np.ndarray) -> _CamObs:
@@ -566,14 +570,14 @@ class Fuser:
         Xw, uv, w = x[m], cam.uv[m], cam.w[m]
         R, t = cam.R, cam.t
         fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
-        prior = np.r_[np.full(3, 1.0 / cfg.refine_sigma_rad**2), np.full(3, 1.0 / cfg.refine_sigma_m**2)]
+        prior = np.array([1.0 / cfg.refine_sigma_rad**2] * 3 + [1.0 / cfg.refine_sigma_m**2] * 3)
         total = np.zeros(6)
         ext = _EXTREMITY_SCALE(cfg.extremity_factor)[np.nonzero(m)[1]]
         for _ in range(3):
             Xc = Xw @ R.T + t
             z = np.maximum(Xc[:, 2], 0.1)
             sig = np.maximum(0.5 * (fx + fy) * cfg.camera_sigma_m / z, cfg.camera_floor_px) * ext * cam.quality
-            r = (np.c_[fx * Xc[:, 0] / z + cx, fy * Xc[:, 1] / z + cy] - uv) / sig[:, None]
+            r = (np.stack([fx * Xc[:, 0] / z + cx, fy * Xc[:, 1] / z + cy], -1) - uv) / sig[:, None]
             X, Y, Z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
             a0, a2 = fx / z / sig, -fx * X / z**2 / sig  # d(u, v)/d(Xc) / sig, rows (a0, 0, a2), (0, b1, b2)
             b1, b2 = fy / z / sig, -fy * Y / z**2 / sig

@@ -102,21 +102,27 @@ def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) -> axis-angle (..., 3), angle in [0, π] (quaternion, Shepperd's method)."""
+    """Rotation matrices (..., 3, 3) -> axis-angle (..., 3), angle in [0, π].
+
+    Quaternion from the trace (w = sqrt(1 + tr) / 2, stable while the angle is below ~150°);
+    the few rotations beyond take Shepperd's largest-component branch.
+    """
     m = np.asarray(R, dtype=float)
     tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    # the four candidate quaternions (x, y, z, w) scaled by 4 * (largest component), pick the stablest
-    c = np.stack([
-        np.stack([1 + 2 * m[..., 0, 0] - tr, m[..., 1, 0] + m[..., 0, 1], m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] - m[..., 1, 2]], -1),
-        np.stack([m[..., 1, 0] + m[..., 0, 1], 1 + 2 * m[..., 1, 1] - tr, m[..., 2, 1] + m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0]], -1),
-        np.stack([m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] + m[..., 1, 2], 1 + 2 * m[..., 2, 2] - tr, m[..., 1, 0] - m[..., 0, 1]], -1),
-        np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + tr], -1),
-    ], -2)  # (..., 4, 4)
-    k = np.argmax(np.stack([m[..., 0, 0], m[..., 1, 1], m[..., 2, 2], tr], -1), axis=-1)
-    q = np.take_along_axis(c, k[..., None, None], axis=-2)[..., 0, :]
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1.0 + tr], -1)
+    big = tr < -0.7  # angle above ~148°: the w branch loses precision
+    if np.any(big):
+        mb = m[big]
+        c = np.stack([
+            np.stack([1 + 2 * mb[:, 0, 0] - tr[big], mb[:, 1, 0] + mb[:, 0, 1], mb[:, 2, 0] + mb[:, 0, 2], mb[:, 2, 1] - mb[:, 1, 2]], -1),
+            np.stack([mb[:, 1, 0] + mb[:, 0, 1], 1 + 2 * mb[:, 1, 1] - tr[big], mb[:, 2, 1] + mb[:, 1, 2], mb[:, 0, 2] - mb[:, 2, 0]], -1),
+            np.stack([mb[:, 2, 0] + mb[:, 0, 2], mb[:, 2, 1] + mb[:, 1, 2], 1 + 2 * mb[:, 2, 2] - tr[big], mb[:, 1, 0] - mb[:, 0, 1]], -1),
+        ], -2)  # (n, 3, 4): the x, y and z branches
+        k = np.argmax(np.stack([mb[:, 0, 0], mb[:, 1, 1], mb[:, 2, 2]], -1), axis=-1)
+        q[big] = c[np.arange(len(mb)), k]
+    q = q / np.sqrt(np.sum(q * q, axis=-1, keepdims=True))
     q = np.where(q[..., 3:4] < 0, -q, q)
-    vn = np.linalg.norm(q[..., :3], axis=-1)
+    vn = np.sqrt(np.sum(q[..., :3] ** 2, axis=-1))
     ang = 2.0 * np.arctan2(vn, q[..., 3])
     scale = np.where(vn > 1e-12, ang / np.maximum(vn, 1e-300), 2.0)
     return q[..., :3] * scale[..., None]
