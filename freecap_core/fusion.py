@@ -243,17 +243,16 @@ def _nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
 class _CamStack:
     """The cameras of one frame stacked for vectorised terms (C cameras, P people).
 
-    R (C, 3, 3) R_cam_from_world, t (C, 3), fx/fy/cx/cy (C,) px, uv0 (C, P, 24, 2) px (0 where
+    R (C, 3, 3) R_cam_from_world, t (C, 3), f2 (C, 2) focal lengths (fx, fy) px, c2 (C, 2)
+    principal point px, uv0 (C, P, 24, 2) px (0 where
     unobserved), w (C, P, 24), has (C, P, 24) observed and used, sig0 (C, 24) the pixel-std
     factor per joint (f * camera_sigma_m * extremity * quality), floor (C, 24) its floor in px.
     """
 
     R: np.ndarray
     t: np.ndarray
-    fx: np.ndarray
-    fy: np.ndarray
-    cx: np.ndarray
-    cy: np.ndarray
+    f2: np.ndarray
+    c2: np.ndarray
     uv0: np.ndarray
     w: np.ndarray
     has: np.ndarray
@@ -511,7 +510,7 @@ class Fuser:
         has = used.T[:, :, None] & (w > 0)
         return _CamStack(
             R=np.stack([c.R for c in cams]), t=np.stack([c.t for c in cams]),
-            fx=K[:, 0, 0], fy=K[:, 1, 1], cx=K[:, 0, 2], cy=K[:, 1, 2],
+            f2=np.stack([K[:, 0, 0], K[:, 1, 1]], -1), c2=K[:, :2, 2],
             uv0=np.where(has[..., None], uv, 0.0), w=w, has=has,
             sig0=(f * cfg.camera_sigma_m * q)[:, None] * ext, floor=(cfg.camera_floor_px * q)[:, None] * ext,
         )
@@ -533,26 +532,21 @@ class Fuser:
         z = pc[..., 2]
         ok = st.has & (z > 0.1)
         zs = np.where(ok, z, 1.0)
-        a = pc[..., 0] / zs
-        b = pc[..., 1] / zs
-        fx, fy = st.fx[:, None, None], st.fy[:, None, None]
-        sig = np.maximum(st.sig0[:, None] / np.maximum(zs, 0.1), st.floor[:, None])  # (C, P, 24)
-        okf = ok / sig
-        r0 = (fx * a + st.cx[:, None, None] - st.uv0[..., 0]) * okf  # normalised residuals
-        r1 = (fy * b + st.cy[:, None, None] - st.uv0[..., 1]) * okf
-        # rows of d(u, v)/dx / sig: (f / z) (R_row - (x_c / z) R_2) / sig
-        R0, R1, R2 = st.R[:, None, None, 0], st.R[:, None, None, 1], st.R[:, None, None, 2]  # (C, 1, 1, 3)
-        B0 = (fx / (zs * sig))[..., None] * (R0 - a[..., None] * R2)
-        B1 = (fy / (zs * sig))[..., None] * (R1 - b[..., None] * R2)
-        irls = 1.0 / (1.0 + (r0 * r0 + r1 * r1) / cfg.cauchy_k**2)  # Cauchy weights
+        ab = pc[..., :2] / zs[..., None]  # (C, P, 24, 2) normalised image coordinates
+        f2 = st.f2[:, None, None, :]  # (C, 1, 1, 2)
+        sig = np.maximum(st.sig0[:, None] / np.maximum(zs, 0.1), st.floor[:, None])  # (C, P, 24) px
+        r = (f2 * ab + st.c2[:, None, None, :] - st.uv0) * (ok / sig)[..., None]  # normalised residuals
+        # rows of d(u, v)/dx / sig: (f / z) (R_row - (x_c / z) R_2) / sig, (C, P, 24, 2, 3)
+        B = (f2 / (zs * sig)[..., None])[..., None] * (st.R[:, None, None, :2] - ab[..., None] * st.R[:, None, None, None, 2])
+        irls = 1.0 / (1.0 + np.sum(r * r, -1) / cfg.cauchy_k**2)  # Cauchy weights
         w = np.where(ok, st.w * irls, 0.0)
         # sum over cameras and (u, v) rows as one (P, 24, 3, 2C) @ (P, 24, 2C, 3) product
-        C, P = B0.shape[:2]
-        Bs = np.moveaxis(np.stack([B0, B1], -2), 0, 2).reshape(P, NUM_JOINTS, 2 * C, 3)
-        wr = np.moveaxis(np.stack([w * r0, w * r1], -1), 0, 2).reshape(P, NUM_JOINTS, 2 * C)
-        wBt = np.swapaxes(Bs * np.moveaxis(np.repeat(w[..., None], 2, -1), 0, 2).reshape(P, NUM_JOINTS, 2 * C, 1), -1, -2)
-        H = H + wBt @ Bs
-        g = g + (np.swapaxes(Bs, -1, -2) @ wr[..., None])[..., 0]
+        C, P = B.shape[:2]
+        Bs = np.moveaxis(B, 0, 2).reshape(P, NUM_JOINTS, 2 * C, 3)
+        wB = np.moveaxis(B * w[..., None, None], 0, 2).reshape(P, NUM_JOINTS, 2 * C, 3)
+        wr = np.moveaxis(r * w[..., None], 0, 2).reshape(P, NUM_JOINTS, 2 * C, 1)
+        H = H + np.swapaxes(wB, -1, -2) @ Bs
+        g = g + (np.swapaxes(Bs, -1, -2) @ wr)[..., 0]
         return H, g
 
     def _refine_camera(self, cam: _CamObs, x: np.ndarray, used_c: np.ndarray) -> _CamObs:
@@ -573,6 +567,7 @@ class Fuser:
         prior = np.array([1.0 / cfg.refine_sigma_rad**2] * 3 + [1.0 / cfg.refine_sigma_m**2] * 3)
         total = np.zeros(6)
         ext = _EXTREMITY_SCALE(cfg.extremity_factor)[np.nonzero(m)[1]]
+        Jm = np.zeros((len(Xw), 2, 6))
         for _ in range(3):
             Xc = Xw @ R.T + t
             z = np.maximum(Xc[:, 2], 0.1)
@@ -581,12 +576,9 @@ class Fuser:
             X, Y, Z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
             a0, a2 = fx / z / sig, -fx * X / z**2 / sig  # d(u, v)/d(Xc) / sig, rows (a0, 0, a2), (0, b1, b2)
             b1, b2 = fy / z / sig, -fy * Y / z**2 / sig
-            zero = np.zeros_like(z)
             # [d(u,v)/d(rotation) = A (-[Xc]x), d(u,v)/d(translation) = A] (n, 2, 6)
-            Jm = np.stack([
-                np.stack([a2 * Y, a0 * Z - a2 * X, -a0 * Y, a0, zero, a2], -1),
-                np.stack([b2 * Y - b1 * Z, -b2 * X, b1 * X, zero, b1, b2], -1),
-            ], 1)
+            Jm[:, 0, 0], Jm[:, 0, 1], Jm[:, 0, 2], Jm[:, 0, 3], Jm[:, 0, 5] = a2 * Y, a0 * Z - a2 * X, -a0 * Y, a0, a2
+            Jm[:, 1, 0], Jm[:, 1, 1], Jm[:, 1, 2], Jm[:, 1, 4], Jm[:, 1, 5] = b2 * Y - b1 * Z, -b2 * X, b1 * X, b1, b2
             irls = w / (1.0 + np.sum(r * r, -1) / cfg.cauchy_k**2)
             Jw = (Jm * irls[:, None, None]).reshape(-1, 6)
             H = Jw.T @ Jm.reshape(-1, 6) + np.diag(prior)
