@@ -242,3 +242,89 @@ def test_speed_is_linear_in_people_and_cameras():
     # target 200 person-frames/s for fusion + solver on one core; fusion alone must stay well
     # inside that even on this loaded machine (measured ~1 ms per person-frame)
     assert per < 0.005
+
+
+def test_vectorised_camera_terms_match_finite_differences_and_a_per_camera_reference():
+    """The stacked (all cameras at once) data terms against an independent per-camera, per-joint
+    reference: g = sum w_irls * J^T r of the normalised pixel residuals (pixel std held at the
+    current depth), H = sum w_irls * J^T J, with J from central finite differences of the pinhole
+    projection. Tolerance: FD error ~1e-7 relative (step 1e-6 m on ~10 m depths)."""
+    from freecap_core.fusion import _EXTREMITY_SCALE, _CamObs
+
+    rng = np.random.default_rng(21)
+    P = 3
+    truth, _ = make_people(rng, P, [0.0])
+    x = truth[0] + rng.normal(0, 0.03, truth[0].shape)
+    L = truth[0] + rng.normal(0, 0.036, truth[0].shape)
+    wL = rng.uniform(0.2, 1.0, (P, 24)) / 0.045**2
+    cfg = FusionConfig()
+    fuser = Fuser(cfg)
+    cams, raw = [], make_cameras(3)
+    for cid, pose, intr in raw:
+        uv, _ = project_points(truth[0], pose, intr)
+        uv = uv + rng.normal(0, 4.0, uv.shape)
+        w = rng.uniform(0.0, 1.0, (P, 24)) * (rng.random((P, 24)) > 0.2)
+        cams.append(_CamObs(cid, pose.R_cam_from_world, pose.t_cam_from_world, intr.K, np.where(w[..., None] > 0, uv, np.nan), w,
+                            float(rng.uniform(1.0, 2.0))))
+    used = rng.random((P, 3)) > 0.2
+    H, g = fuser._data_terms(x, L, wL, fuser._stack(cams, used))
+
+    def proj(cam, X):
+        pc = X @ cam.R.T + cam.t
+        return np.stack([cam.K[0, 0] * pc[..., 0] / pc[..., 2] + cam.K[0, 2], cam.K[1, 1] * pc[..., 1] / pc[..., 2] + cam.K[1, 2]], -1)
+
+    H_ref = wL[..., None, None] * np.eye(3)
+    g_ref = wL[..., None] * (x - L)
+    ext = _EXTREMITY_SCALE(cfg.extremity_factor)
+    for c, cam in enumerate(cams):
+        z = (x @ cam.R.T + cam.t)[..., 2]
+        f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+        sig = np.maximum(f * cfg.camera_sigma_m / z, cfg.camera_floor_px) * ext * cam.quality
+        J = np.zeros((P, 24, 2, 3))
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = 1e-6
+            J[..., k] = (proj(cam, x + e) - proj(cam, x - e)) / 2e-6
+        for p in range(P):
+            for j in range(24):
+                if not (used[p, c] and cam.w[p, j] > 0):
+                    continue
+                r = (proj(cam, x[p, j]) - cam.uv[p, j]) / sig[p, j]
+                Jn = J[p, j] / sig[p, j]
+                wi = cam.w[p, j] / (1.0 + r @ r / cfg.cauchy_k**2)
+                H_ref[p, j] += wi * Jn.T @ Jn
+                g_ref[p, j] += wi * Jn.T @ r
+    np.testing.assert_allclose(H, H_ref, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-5, atol=1e-3)
+
+
+def test_nanmedian_and_view_slotting_match_numpy_reference():
+    """The sort-based median equals np.nanmedian (all-NaN rows give NaN); the vectorised 2D slotting
+    puts every matched detection's COCO points in the right person's SMPL slots (exact copies)."""
+    from freecap_core.fusion import _nanmedian, _view_obs
+    from freecap_core.skeleton import COCO_TO_SMPL_DIRECT
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(7, 31, 5))
+    a[rng.random(a.shape) < 0.3] = np.nan
+    a[2, :, 1] = np.nan
+    with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
+        ref = np.nanmedian(a, axis=1)
+    np.testing.assert_allclose(_nanmedian(a, axis=1), ref, rtol=0, atol=1e-15, equal_nan=True)
+
+    truth, _ = make_people(rng, 4, [0.0])
+    ids = np.array([3, 8, 11, 20])
+    v = camera_view(rng, make_cameras(1)[0], 0.0, 0, truth[0], ids)
+    uv, w = _view_obs(v, {3: 0, 8: 1, 20: 3}, 4, 0.2)  # track 11 is not in this frame
+    for (tid, det), mc in zip(v.estimate.matches, v.estimate.match_confidence):
+        if tid not in (3, 8, 20):
+            continue
+        p = {3: 0, 8: 1, 20: 3}[int(tid)]
+        kp, sc = v.frame.keypoints[det], v.frame.scores[det]
+        for coco, smpl in COCO_TO_SMPL_DIRECT:
+            if np.all(np.isfinite(kp[coco])) and sc[coco] >= 0.2:
+                np.testing.assert_array_equal(uv[p, smpl], kp[coco])
+                assert w[p, smpl] == sc[coco] * mc
+            else:
+                assert w[p, smpl] == 0.0 and np.all(np.isnan(uv[p, smpl]))
+    assert np.all(w[2] == 0.0) and np.all(np.isnan(uv[2]))
