@@ -2,8 +2,8 @@
 
 Stand-in for the paper's Sensor-expandable Pose Optimizer (SPO): instead of a learned
 transformer, a per-person, per-frame weighted least-squares problem, solved by hand-written
-Gauss-Newton vectorised over people (one batched 72x72 solve per iteration), warm-started from
-the previous frame. See ``docs/fusion.md`` for the derivation and every weight.
+Gauss-Newton vectorised over people (one 72x72 Cholesky solve per person and iteration, all
+cameras' terms in one vectorised pass), warm-started from the data-only estimate. See ``docs/fusion.md`` for the derivation and every weight.
 
 Objective for person p at LiDAR time t (unknown X, (24, 3) metres, world = LiDAR frame)::
 
