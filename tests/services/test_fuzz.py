@@ -70,8 +70,10 @@ _bad_arrays = st.sampled_from([
     {"nd": "<f4", "shape": [2, 24, 3], "data": b"\0" * 5},  # bytes do not match
     [1, 2, 3], "not an array", None, 7,
 ])
-_bad_values = st.one_of(_bad_arrays, st.integers(), st.floats(allow_nan=True), st.text(max_size=20),
-                        st.binary(max_size=64), st.lists(st.integers(), max_size=5))
+#: msgpack encodes integers in [-2**63, 2**64 - 1]; a sender cannot put anything else on the wire
+_wire_ints = st.integers(-(2**63), 2**64 - 1)
+_bad_values = st.one_of(_bad_arrays, _wire_ints, st.floats(allow_nan=True), st.text(max_size=20),
+                        st.binary(max_size=64), st.lists(_wire_ints, max_size=5))
 
 
 @st.composite
@@ -82,7 +84,7 @@ def payloads(draw, kind):
     if choice == 0:
         return sensor, draw(st.binary(max_size=2048))
     if choice == 1:
-        obj = draw(st.recursive(st.none() | st.integers() | st.floats() | st.text(max_size=8) | st.binary(max_size=32),
+        obj = draw(st.recursive(st.none() | _wire_ints | st.floats() | st.text(max_size=8) | st.binary(max_size=32),
                                 lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c, max_size=4),
                                 max_leaves=12))
         return sensor, msgpack.packb(obj)
