@@ -158,7 +158,7 @@ class GatewayMetrics:
 def _latency_listener(state, metrics: GatewayMetrics):
     def on_result(res, t_recv):
         tb = state.time_base()  # None while the LiDAR clock's time base is still unknown
-        if tb is None:
+        if tb is None or t_recv is None:  # t_recv None: restored by a restarted gateway, no latency
             return
         lat = t_recv - (tb[0] + res.t - tb[1])
         if 0.0 <= lat < 30.0:  # as the gateway: outside, the LiDAR clock is not wall time

@@ -101,9 +101,13 @@ class RecordingWriter:
         """Encode a core frame and append it."""
         self.append_bytes(stream, schema.encode(frame))
 
-    def flush(self) -> None:
+    def flush_streams(self) -> None:
+        """Hand buffered frames to the OS (they survive a killed process) without rewriting the manifest."""
         for f in self._files.values():
             f.flush()
+
+    def flush(self) -> None:
+        self.flush_streams()
         self._write_manifest()
 
     def close(self) -> None:

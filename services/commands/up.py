@@ -17,6 +17,10 @@ log and in ``/status`` (the service's ``extra``); the rest of the system carries
 from __future__ import annotations
 
 import argparse
+import atexit
+import os
+import shutil
+import tempfile
 import time
 
 from ..bus import BusConfig, add_bus_arguments, bus_argv, bus_config_from_args
@@ -138,6 +142,11 @@ def main(args: argparse.Namespace) -> int:
         print("freecap up: --no-synthetic-cameras without any --camera: the system would have no camera",
               file=sys.stderr)
         return 2
+    if not os.environ.get("FREECAP_GATEWAY_RESULTS"):
+        # the gateway appends accepted results here and a restarted gateway restores them (removed at exit)
+        results_dir = tempfile.mkdtemp(prefix="freecap-up-results-")
+        os.environ["FREECAP_GATEWAY_RESULTS"] = results_dir
+        atexit.register(shutil.rmtree, results_dir, True)
     specs, _ = system_specs(bus, scene=args.scene, seed=args.seed, seconds=args.seconds, replay=args.replay,
                             loop=not args.once, port=args.port, matchers=args.matchers,
                             cameras=tuple(args.camera_specs or ()), camera_args=camera_argv(args),

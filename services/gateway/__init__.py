@@ -101,6 +101,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
     p.add_argument("--host", default="127.0.0.1", help="HTTP listen address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="HTTP port (default 8000)")
+    p.add_argument("--results-dir", default=os.environ.get("FREECAP_GATEWAY_RESULTS") or None, metavar="DIR",
+                   help="append every accepted result to this recording directory and restore them after a "
+                        "restart (default $FREECAP_GATEWAY_RESULTS; none: memory only)")
     p.add_argument("--smpl-model", default=os.environ.get(SMPL_MODEL_ENV) or None, metavar="PATH",
                    help=f"your licensed SMPL model file (.npz/.pkl): serves GET /persons/{{id}}/mesh "
                         f"(default ${SMPL_MODEL_ENV})")
@@ -112,7 +115,8 @@ def main(args) -> int:
     from freecap_core.errors import ModelError
 
     cfg = GatewayConfig(bus=bus_config_from_args(args), host=args.host, port=args.port,
-                        smpl_model_path=getattr(args, "smpl_model", None) or None)
+                        smpl_model_path=getattr(args, "smpl_model", None) or None,
+                        results_dir=getattr(args, "results_dir", None) or None)
     try:
         app = create_app(cfg)
     except ModelError as exc:

@@ -45,18 +45,23 @@ log = logging.getLogger("freecap.gateway")
 STATUS_STALE_S = 3.0
 #: People remembered after they were last seen (for /persons/{id}/pose), at most.
 MAX_REMEMBERED = 1024
+#: Results restored from ``results_dir`` kept for late listeners (20 min at 10 Hz).
+RESTORED_MAX_FRAMES = 12000
 
 
 @dataclass(frozen=True)
 class GatewayConfig:
     """bus: how to join the bus. host/port: where uvicorn listens. ws_max_clients: WebSocket cap.
-    smpl_model_path: the user's licensed SMPL file (.npz/.pkl) for ``GET /persons/{id}/mesh``, or None."""
+    smpl_model_path: the user's licensed SMPL file (.npz/.pkl) for ``GET /persons/{id}/mesh``, or None.
+    results_dir: a recording directory where every accepted result is appended (stream
+    ``results.smpl``) and from which a restarted gateway restores its results, or None (memory only)."""
 
     bus: BusConfig = BusConfig()
     host: str = "127.0.0.1"
     port: int = 8000
     ws_max_clients: int = 64
     smpl_model_path: str | None = None
+    results_dir: str | None = None
 
 
 def person_to_json(p, t: float) -> dict:
@@ -152,9 +157,54 @@ class GatewayState:
         self._token = None
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._writer = None  # RecordingWriter of accepted results (config.results_dir)
+        #: raw results restored from results_dir, replayed to listeners that attach later (export history)
+        self._restored: collections.deque = collections.deque(maxlen=RESTORED_MAX_FRAMES)
 
     # ---------------------------------------------------------------- lifecycle
+    def restore(self, directory: str) -> int:
+        """Reload the results a previous gateway accepted into ``directory``, then append new ones there.
+
+        Returns the number of results restored. Undecodable records are skipped (logged by the reader).
+        """
+        from pathlib import Path
+
+        from freecap_core.frames import PoseResults
+
+        from ..recording import Recording, RecordingWriter
+
+        d = Path(directory)
+        n = 0
+        if (d / "manifest.json").exists():
+            rec = Recording(d)
+            if "results.smpl" in rec.streams:
+                for payload in rec.iter_bytes("results.smpl"):
+                    try:
+                        res = schema.decode(payload)
+                    except schema.WireError:
+                        continue
+                    if isinstance(res, PoseResults):
+                        self._on_results(res, None, "restored")
+                        self._restored.append(payload)
+                        n += 1
+            self._writer = RecordingWriter(d, append=True)
+        else:
+            self._writer = RecordingWriter(d, metadata={"written_by": "freecap gateway", "site": self.site})
+        if n:
+            log.info("gateway: restored %d results from %s", n, d)
+        return n
+
+    def _persist(self, payload: bytes) -> None:
+        if self._writer is not None:
+            try:
+                self._writer.append_bytes("results.smpl", payload)
+                self._writer.flush_streams()
+            except OSError as exc:
+                self.rlog.warning("persist", "gateway: cannot append a result to %s: %s", self._writer.dir, exc)
+
     def start(self, session=None) -> None:
+        if self.config.results_dir and self._writer is None:
+            self.restore(self.config.results_dir)
         self.session = session or open_session(self.config.bus)
         self._own_session = session is None
         s, site = self.session, self.site
@@ -209,12 +259,22 @@ class GatewayState:
             with contextlib.suppress(Exception):
                 self.session.close()
         self.session = None
+        if self._writer is not None:
+            with contextlib.suppress(OSError):
+                self._writer.close()
+            self._writer = None
 
     def add_results_listener(self, fn) -> None:
         """Call ``fn(results: PoseResults, t_recv_wall: float)`` in the worker for every accepted result
         (optional routers: export history, metrics). Keep it quick; exceptions are logged, never raised."""
         with self.lock:
             self._listeners = [*self._listeners, fn]
+            restored = list(self._restored)
+        for payload in restored:  # what a previous gateway accepted comes first
+            try:
+                fn(schema.decode(payload), None)
+            except Exception as exc:
+                self.rlog.warning("listener", "gateway: results listener %r failed on a restored result: %s", fn, exc)
 
     # ---------------------------------------------------------------- worker
     def _worker(self) -> None:
@@ -235,6 +295,7 @@ class GatewayState:
                 frame = schema.decode(item.payload)
                 if item.lane == "results":
                     self._on_results(frame, item.t_recv, src)
+                    self._persist(item.payload)
                 else:
                     self._on_estimate(frame, src, item.key)
             except Exception as exc:
@@ -256,7 +317,7 @@ class GatewayState:
 
         if not isinstance(res, PoseResults):
             raise schema.WireError(f"expected PoseResults, got {type(res).__name__}")
-        tb = self.time_base()
+        tb = self.time_base() if t_recv is not None else None
         if tb is not None:
             lat = t_recv - (tb[0] + res.t - tb[1])
             if 0.0 <= lat < 30.0:  # outside: the LiDAR clock is not wall time (no time base): no latency
@@ -269,7 +330,7 @@ class GatewayState:
             self.results_received += 1
             for pj in persons:
                 rec = self.persons.pop(pj["id"], None) or {"first_seen_t": res.t, "frames": 0}
-                rec.update(last_seen_t=res.t, last_seen_wall=t_recv, frames=rec["frames"] + 1, pose=pj)
+                rec.update(last_seen_t=res.t, last_seen_wall=0.0 if t_recv is None else t_recv, frames=rec["frames"] + 1, pose=pj)
                 self.persons[pj["id"]] = rec
             while len(self.persons) > MAX_REMEMBERED:
                 self.persons.popitem(last=False)

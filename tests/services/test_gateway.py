@@ -125,3 +125,38 @@ def test_results_listeners_see_every_accepted_result():
             assert [q for q, _ in seen] == [3, 4, 5] and client.get("/poses/latest").json()["seq"] == 5
     finally:
         s.close()
+
+
+def test_a_restarted_gateway_restores_the_results_it_had_accepted(tmp_path):
+    """Kill the gateway (here: close its app) and start a new one on the same results directory:
+    every accepted result is back (latest pose, persons, the export history), and new ones append."""
+    rng = np.random.default_rng(11)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    cfg = GatewayConfig(bus=BusConfig(hub=hub), results_dir=str(tmp_path / "results"))
+    published = [_results(rng, 1.0 + 0.1 * k, k, [2, 5]) for k in range(12)]
+    try:
+        with TestClient(create_app(cfg, discover=False)) as client:
+            time.sleep(0.3)
+            for res in published:
+                s.put(keys.smpl_results("default"), schema.encode(res))
+            lk.wait_for(lambda: client.get("/poses/latest").json()["seq"] == 11, 5, what="results at the gateway")
+        with TestClient(create_app(cfg)) as client:  # a new gateway process would do the same
+            latest = client.get("/poses/latest").json()
+            assert latest["seq"] == 11
+            got = {p["id"]: np.array(p["joints"]) for p in latest["persons"]}
+            want = {p.person_id: p.joints for p in published[-1].persons}
+            assert set(got) == {2, 5}
+            for pid in want:  # float32 on the wire
+                np.testing.assert_allclose(got[pid], want[pid], atol=1e-5)
+            persons = {p["id"]: p for p in client.get("/persons").json()}
+            assert persons[2]["frames"] == 12 and persons[5]["frames"] == 12
+            # the export history of the session includes the restored results
+            bvh = client.get("/export/2.bvh")
+            assert bvh.status_code == 200 and "Frames: 12" in bvh.text
+            s.put(keys.smpl_results("default"), schema.encode(_results(rng, 2.2, 12, [2])))
+            lk.wait_for(lambda: client.get("/poses/latest").json()["seq"] == 12, 5, what="a new result")
+        from services.recording import Recording
+        assert [f.seq for f in Recording(tmp_path / "results").iter_frames("results.smpl")] == list(range(13))
+    finally:
+        s.close()
