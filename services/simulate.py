@@ -8,7 +8,6 @@ The streams are written exactly as they travel the bus (``services.schema`` msgp
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +16,7 @@ from freecap_core.frames import CameraKeypoints, LidarPersons, LidarSweep
 from freecap_core.synthetic import SceneConfig, build_scene
 
 from . import keys
+from .progress import ProgressBar
 from .recording import RecordingWriter, stream_name
 
 
@@ -35,40 +35,13 @@ class SimulationStats:
         return self.seconds / max(self.wall_s, 1e-9)
 
 
-class ProgressBar:
-    """A one-line text progress bar on a stream (stderr), redrawn at most every 0.1 s."""
-
-    def __init__(self, total: float, *, stream=None, width: int = 30, label: str = "simulating"):
-        self.total = max(float(total), 1e-9)
-        self.stream = sys.stderr if stream is None else stream
-        self.width = width
-        self.label = label
-        self._last = -1.0
-
-    def update(self, done: float, *, force: bool = False) -> None:
-        now = time.perf_counter()
-        if not force and now - self._last < 0.1:
-            return
-        self._last = now
-        frac = min(max(done / self.total, 0.0), 1.0)
-        n = int(round(frac * self.width))
-        self.stream.write(f"\r{self.label} [{'#' * n}{'.' * (self.width - n)}] {100 * frac:5.1f}% "
-                          f"{done:6.1f}/{self.total:.1f} s")
-        self.stream.flush()
-
-    def close(self) -> None:
-        self.update(self.total, force=True)
-        self.stream.write("\n")
-        self.stream.flush()
-
-
 def simulate_recording(scene: str | SceneConfig, out_dir, *, seed: int = 0, seconds: float = 10.0,
                        points: bool = True, site: str = "default", overwrite: bool = False,
                        progress: bool = True) -> SimulationStats:
     """Build scene ``scene`` and write its streams and ground truth into the recording ``out_dir``."""
     t0 = time.perf_counter()
     c0 = time.process_time()
-    bar = ProgressBar(seconds) if progress else None
+    bar = ProgressBar(seconds, "simulating", unit=" s") if progress else None
     if bar:
         bar.update(0.0, force=True)
     sc = build_scene(scene, seed=seed, seconds=seconds)
@@ -94,5 +67,6 @@ def simulate_recording(scene: str | SceneConfig, out_dir, *, seed: int = 0, seco
         sc.ground_truth.save(out / "ground_truth.npz")
         frames = dict(w._counts)
     if bar:
+        bar.update(seconds, force=True)
         bar.close()
     return SimulationStats(float(seconds), time.perf_counter() - t0, time.process_time() - c0, frames, n_points)

@@ -13,7 +13,6 @@ import json
 import os
 import struct
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from freecap_core.errors import FreeCapError
 from freecap_core.export import SUFFIX, collect_tracks, export_bytes
 from freecap_core.frames import PoseResults
 from services import schema
+from services.progress import ProgressBar
 from services.recording import Recording
 
 RESULTS_STREAM = "results.smpl"
@@ -67,40 +67,10 @@ def open_results(source: str | os.PathLike) -> tuple[Iterator[bytes], int | None
     raise ExportError(f"{p}: neither a recording directory nor a .fcr stream file")
 
 
-class Progress:
-    """A one-line progress bar on stderr, redrawn at most 10 times a second."""
-
-    def __init__(self, total: int | None, label: str, stream=None):
-        self.total, self.label, self.n = total, label, 0
-        self.stream = stream or sys.stderr
-        self._last = 0.0
-
-    def update(self, k: int = 1) -> None:
-        self.n += k
-        now = time.monotonic()
-        if now - self._last >= 0.1:
-            self._last = now
-            self._draw()
-
-    def _draw(self) -> None:
-        if self.total:
-            frac = min(1.0, self.n / self.total)
-            bar = "#" * int(30 * frac)
-            self.stream.write(f"\r{self.label} [{bar:<30}] {self.n}/{self.total}")
-        else:
-            self.stream.write(f"\r{self.label} {self.n} frames")
-        self.stream.flush()
-
-    def close(self) -> None:
-        self._draw()
-        self.stream.write("\n")
-        self.stream.flush()
-
-
 def read_results(source, *, progress: bool = True) -> list[PoseResults]:
     """Every decodable PoseResults frame of ``source`` (others are skipped and counted on stderr)."""
     payloads, count = open_results(source)
-    bar = Progress(count, "reading results") if progress else None
+    bar = ProgressBar(count, "reading results") if progress else None
     out, bad = [], 0
     for payload in payloads:
         try:
@@ -113,7 +83,7 @@ def read_results(source, *, progress: bool = True) -> list[PoseResults]:
         else:
             bad += 1
         if bar:
-            bar.update()
+            bar.advance()
     if bar:
         bar.close()
     if bad:
@@ -145,7 +115,7 @@ def export(source, out_dir, fmt: str, *, persons=None, units: str = "cm", fps=No
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    bar = Progress(len(tracks), f"writing {fmt}") if progress else None
+    bar = ProgressBar(len(tracks), f"writing {fmt}") if progress else None
     for pid in sorted(tracks):
         tr = tracks[pid]
         path = out / f"person_{pid}{SUFFIX[fmt]}"
@@ -154,7 +124,7 @@ def export(source, out_dir, fmt: str, *, persons=None, units: str = "cm", fps=No
         rows.append({"person_id": pid, "file": str(path), "format": fmt, "frames": tr.num_frames,
                      "observed_frames": int(tr.observed.sum()), "fps": tr.fps, "bytes": len(data)})
         if bar:
-            bar.update()
+            bar.advance()
     if bar:
         bar.close()
     return rows
