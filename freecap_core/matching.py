@@ -101,6 +101,15 @@ class MatchingConfig:
     (0 = off by default: 2D track fragmentation then delays re-matching, -0.3 to -0.4 points of accuracy
     on the benchmark crowds, for fewer look-alike false matches). relock_s: for this long after a loss,
     the pose held before it is tried first when people reappear (a camera pointed away and back); 0 = off.
+    static_window_s: a camera whose tracked poses show no drift over this window (s) is static: its
+    reported pose is the information-weighted mean of the per-frame LM poses of the window (pooling
+    every matched person of every frame; 0 = off). static_min_frames / static_min_span_s: frames and
+    seconds of tracking needed first; static_drift_m / static_drift_deg: largest drift of the camera
+    centre (m) and of its axes (deg) over the window, from a linear fit of the per-frame poses, that
+    still counts as static (measured on the quick benchmark: static cameras' fitted drift is 0.04-0.2 m /
+    0.4-1.3 deg at the median, an orbit's 1-1.6 m / 7-11 deg; a hand-held camera drifts 0.1-0.4 m /
+    2-6 deg per 2 s, and looser angle thresholds (1.2-1.5 deg) let its slow phases pass as static:
+    +0.5-0.9 cm of centre error on it).
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     """
@@ -136,6 +145,11 @@ class MatchingConfig:
     gate_hysteresis: float = 1.0
     held_s: float = 0.0
     relock_s: float = 10.0
+    static_window_s: float = 3.0
+    static_min_frames: int = 15
+    static_min_span_s: float = 0.8
+    static_drift_m: float = 0.35
+    static_drift_deg: float = 1.0
     body_pose: CameraBodyPose | None = None
     body_pose_views: int = 64
     use_frame_track_ids: bool = True
@@ -152,6 +166,10 @@ class MatchingConfig:
             raise ShapeError("MatchingConfig: window, min_acquire_frames, refine_top >= 1 and n_iter >= 0")
         if not 0 <= self.max_offset_s <= 1.0:
             raise ShapeError("MatchingConfig.max_offset_s: 0-1 s")
+        if self.static_window_s < 0 or self.static_drift_m <= 0 or self.static_drift_deg <= 0 \
+                or self.static_min_frames < 2:
+            raise ShapeError("MatchingConfig: static_window_s >= 0 (0 = off), static_drift_m and static_drift_deg > 0, "
+                             "static_min_frames >= 2")
         lo, hi = self.focal_range
         if not 0 < lo < 1 < hi:
             raise ShapeError("MatchingConfig.focal_range: (lo, hi) with 0 < lo < 1 < hi")
@@ -296,6 +314,7 @@ class PoseFilter:
         self.P: np.ndarray | None = None
         self.t: float | None = None
         self._fq = None  # ((dt, scale), F, Q) of the last prediction
+        self.resets = 0  # times the filter jumped onto a measurement (implausible innovation)
 
     def reset(self):
         self.x = self.P = self.t = None
@@ -349,6 +368,7 @@ class PoseFilter:
         else:
             self.scale = max(self.adaptive_min, self.scale * 0.85)
         if not np.isfinite(nis) or nis > 40.0:
+            self.resets += 1
             dt = max(1e-3, float(t) - self.t)
             vel = (z - self.x[:6]) / dt if nis < 400.0 else np.zeros(6)
             self.x = np.concatenate([z, vel])
@@ -360,6 +380,97 @@ class PoseFilter:
             self.P = P - K @ H_P
         self.t = float(t)
         return self.x[:6]
+
+
+class StaticPool:
+    """Per-frame pose measurements of the last ``window_s`` seconds and the pooled pose of a static camera.
+
+    Every tracked frame pushes its LM pose z = (rvec, tvec) (6,) with its information H (6, 6) =
+    J^T J / sigma^2 (the inverse of the LM covariance) and its geometry g = (R row 0, R row 2, camera
+    centre) (9,). When a linear fit of g over the window shows no drift (centre < ``drift_m``, axes <
+    ``drift_rad`` over the window), the camera is static and :meth:`push` returns the pooled pose: the
+    H-weighted mean of the window's z (to first order the Gauss-Newton solution over every matched
+    joint of every frame), with one Huber re-weighting of frames whose Mahalanobis distance to the
+    mean is implausible. Otherwise None (the caller keeps its filtered pose). Fixed-size ring
+    buffers; the test and the pooled solve run every ``every`` frames (~150 us each on the shared
+    2-core machine), in between the last answer is returned (a static camera's pooled pose moves by
+    far less than its noise in a few frames).
+    """
+
+    def __init__(self, window_s: float, min_frames: int, min_span_s: float, drift_m: float, drift_rad: float,
+                 capacity: int = 256, every: int = 8):
+        self.window_s, self.min_frames, self.min_span_s = float(window_s), int(min_frames), float(min_span_s)
+        self.drift_m, self.drift_rad = float(drift_m), float(drift_rad)
+        self.cap = int(capacity)
+        self.t = np.full(self.cap, -np.inf)
+        self.z = np.zeros((self.cap, 6))
+        self.H = np.zeros((self.cap, 6, 6))
+        self.g = np.zeros((self.cap, 9))
+        self.k = 0
+        self.static = False
+        self.every = int(every)
+        self._last: np.ndarray | None = None
+        self.last_drift = (float("nan"), float("nan"))
+
+    def clear(self):
+        self.t[:] = -np.inf
+        self.k = 0
+        self.static = False
+        self._last = None
+
+    def push(self, t: float, z: np.ndarray, H: np.ndarray, R: np.ndarray, tvec: np.ndarray) -> np.ndarray | None:
+        """Add one frame's measurement; -> pooled z (6,) when the camera is static, else None."""
+        if self.k and self.t[(self.k - 1) % self.cap] == t:
+            self.k -= 1  # the same frame again (refined after a refit): replace it
+        i = self.k % self.cap
+        self.k += 1
+        self.t[i] = t
+        self.z[i] = z
+        self.H[i] = H
+        g = self.g[i]
+        g[0:3] = R[0]
+        g[3:6] = R[2]
+        g[6:9] = -R.T @ tvec
+        if self.k % self.every and self._last is not None:
+            return self._last.copy() if self.static else None  # re-solved every ``every`` frames (speed)
+        self._last = self._solve(t)
+        return None if self._last is None else self._last.copy()
+
+    def _solve(self, t: float) -> np.ndarray | None:
+        sel = self.t >= t - self.window_s
+        n = int(sel.sum())
+        self.static = False
+        if n < self.min_frames:
+            return None
+        ts = self.t[sel]
+        span = float(ts.max() - ts.min())
+        if span < self.min_span_s:
+            return None
+        tau = ts - ts.mean()
+        G = self.g[sel]
+        slope = tau @ (G - G.mean(0)) / float(tau @ tau)  # (9,) per second
+        drift = slope * span
+        dc2 = float(drift[6:9] @ drift[6:9])
+        dr2 = max(float(drift[0:3] @ drift[0:3]), float(drift[3:6] @ drift[3:6]))
+        self.last_drift = (dc2, dr2)  # squared centre (m^2) and axis (rad^2) drift over the window
+        if dc2 > self.drift_m ** 2 or dr2 > self.drift_rad ** 2:
+            return None
+        Z = self.z[sel]
+        Hs = self.H[sel]
+        HZ = np.matmul(Hs, Z[:, :, None])[:, :, 0]
+        try:
+            zbar = np.linalg.solve(Hs.sum(0), HZ.sum(0))
+            r = Z - zbar
+            d2 = (r * np.matmul(Hs, r[:, :, None])[:, :, 0]).sum(1)
+            w = np.minimum(1.0, np.sqrt(12.6 / np.maximum(d2, 1e-12)))  # Huber on chi^2(6) 95%
+            if (w < 1.0).any():
+                zbar = np.linalg.solve(np.tensordot(w, Hs, axes=1), w @ HZ)
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(zbar)):
+            return None
+        self.static = True
+        return zbar
 
 
 @dataclass
@@ -391,6 +502,10 @@ class CameraMatcher:
         self._tracker = Tracker2D(cfg.tracker)
         self._ortho = OrthoViewSimilarity(num_views=cfg.body_pose_views)
         self._filter = PoseFilter(cfg.accel_rot, cfg.accel_trans, cfg.adaptive_min)
+        self._pool = StaticPool(cfg.static_window_s, cfg.static_min_frames, cfg.static_min_span_s,
+                                cfg.static_drift_m, math.radians(cfg.static_drift_deg))
+        self._pool_resets = 0
+        self._pool_pose = None  # the last pooled pose while the camera counts as static
         self._rng = np.random.default_rng(cfg.seed)
         self._offset = 0.0
         self._f_est: float | None = None       # estimated focal (when K is not reported)
@@ -928,7 +1043,7 @@ class CameraMatcher:
         self._last_gate_cost = g
         return rows, cols, cost[rows, cols], dist[rows, cols]
 
-    def _refine(self, frame, K, rec, lids, X3, w3, pose, gate, init_filter=False):
+    def _refine(self, frame, K, rec, lids, X3, w3, pose, gate, init_filter=False, keep_pool=False):
         """Assign under ``pose``, refine the pose by LM on the inlier joints of every matched person, update
         the pose filter -> (rows, cols, costs, pose, median err px, inliers) or None when nothing fits."""
         cfg = self.config
@@ -986,19 +1101,31 @@ class CameraMatcher:
         if inl.sum() > cfg.max_lm_points:  # the Jacobian below uses a subsample: scale to all points
             sigma2 *= cfg.max_lm_points / float(inl.sum())
         J = pose_jacobian(_subsample(X[inl], X[inl], cfg.max_lm_points)[0], *new, K)
+        JtJ = J.T @ J + 1e-9 * np.eye(6)
         try:
-            S = sigma2 * np.linalg.inv(J.T @ J + 1e-9 * np.eye(6))
+            S = sigma2 * np.linalg.inv(JtJ)
         except np.linalg.LinAlgError:
             return None
         z = np.concatenate([rvec_of(new[0]), new[1]])
         if init_filter or not self._filter.ready:
             self._filter.init(frame.t, z, S)
+            if not keep_pool:
+                self._pool.clear()
             zf = z
         else:
             prediction = self._prediction if self._prediction is not None else self._filter.predict(frame.t)
             z[:3] = _same_branch(z[:3], prediction[0][:3])
             zf = self._filter.update(frame.t, z, S, prediction)
+        if cfg.static_window_s > 0:
+            if self._filter.resets != self._pool_resets:  # the camera jerked: earlier frames are stale
+                self._pool_resets = self._filter.resets
+                self._pool.clear()
+            zs = self._pool.push(frame.t, z, JtJ / sigma2, new[0], new[1])
+            if zs is not None:
+                zs[:3] = _same_branch(zs[:3], zf[:3])
+                zf = zs  # a static camera: the pose pooled over the window
         pose_f = (rodrigues(zf[:3]), zf[3:].copy())
+        self._pool_pose = pose_f if self._pool.static else None
         err = _median(ei)
         rec.pose = pose_f
         rec.pairs = {**(rec.pairs or {}), "match": dict(zip(rec.tids[cols].tolist(), lids[rows].tolist()))}
@@ -1040,7 +1167,9 @@ class CameraMatcher:
             if self._last_good_t is None or frame.t - self._last_good_t > cfg.lost_after_s:
                 self._lose()
                 return self._estimate(frame, K, status="lost")
-            # coasting on the prediction: people briefly out of view or undetected
+            # coasting on the prediction (a static camera: on its pooled pose): people briefly out of view
+            if self._pool.static and self._pool_pose is not None:
+                pred = self._pool_pose
             return self._estimate(frame, K, status="tracking", pose=pred)
         rows, cols, costs, pose, err, inl = res
         self._last_good_t = frame.t
@@ -1056,10 +1185,15 @@ class CameraMatcher:
             self._next_calib = self._tracked_frames * 2 if self._tracked_frames < 240 else self._tracked_frames + 900
             # the first refit after a second of tracking searches the whole offset range again: at
             # acquisition only a few frames were there, and gait is periodic (a step ~0.5 s)
+            off0, f0 = self._offset, float(K[0, 0])
             if self._calibrate(frame, K, coarse=self._tracked_frames == self._coarse_refit_at):
                 K = self._K_for(frame)
                 lids, X3, w3 = self._lidar_at(frame.t)
-                res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True) or res
+                # a refit that moved the offset by < 5 ms (LiDAR joints shift < 1 cm) and the focal length by
+                # < 0.1% (~1 cm along the axis at 10 m) leaves the pooled static poses valid
+                keep = abs(self._offset - off0) < 0.005 and abs(float(K[0, 0]) - f0) < 1e-3 * f0
+                res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True,
+                                   keep_pool=keep) or res
                 rows, cols, costs, pose, err, inl = res
         return self._estimate(frame, K, status="ok", rows=rows, cols=cols, lids=lids, tids=rec.tids, costs=costs,
                               pose=pose, err=err, inliers=inl)
@@ -1082,6 +1216,7 @@ class CameraMatcher:
             x = self._filter.x
             self._lost_pose = (rodrigues(x[:3]), x[3:6].copy(), self._last_good_t)
         self._filter.reset()
+        self._pool.clear()
         self._pairs.clear()
         self._search_Q.clear()
         self._search_frames = 0
@@ -1248,5 +1383,5 @@ def _same_branch(r, ref):
     return best
 
 
-__all__ = ["CameraMatcher", "MatchingConfig", "MatcherState", "METHODS", "PoseFilter", "assign",
+__all__ = ["CameraMatcher", "MatchingConfig", "MatcherState", "METHODS", "PoseFilter", "StaticPool", "assign",
            "reprojection_costs", "person_sizes"]

@@ -355,3 +355,72 @@ def test_config_validation():
         MatchingConfig(method="magic")
     with pytest.raises(ShapeError):
         MatchingConfig(gate=0.0)
+
+
+def _pool_frames(rng, n, fps, sigma_rot, sigma_t, velocity=(0.0, 0.0, 0.0)):
+    """n noisy per-frame pose measurements of a camera ~10 m from the origin: true (rvec, tvec) at each
+    frame time (the centre moving at ``velocity`` m/s), measurements with independent Gaussian noise
+    sigma_rot rad / sigma_t m per axis, their information H = diag(1 / sigma^2)."""
+    from freecap_core.pnp import rodrigues
+
+    R0 = CameraPose.look_at(np.array([0.0, -10.0, 1.5]), np.array([0.0, 0.0, 1.0])).R_cam_from_world
+    rv0 = Rotation.from_matrix(R0).as_rotvec()
+    H = np.diag([1 / sigma_rot ** 2] * 3 + [1 / sigma_t ** 2] * 3)
+    out = []
+    for k in range(n):
+        t = k / fps
+        c = np.array([0.0, -10.0, 1.5]) + np.asarray(velocity) * t
+        z_true = np.concatenate([rv0, -R0 @ c])
+        z = z_true + np.concatenate([rng.normal(0, sigma_rot, 3), rng.normal(0, sigma_t, 3)])
+        out.append((t, z, H, rodrigues(z[:3]), z[3:], z_true))
+    return out
+
+
+def test_static_pool_averages_a_static_camera_and_rejects_a_moving_one():
+    # 60 frames (2 s at 30 fps) of a static camera measured with 0.3 deg / 5 cm noise per axis: the pooled
+    # pose is the mean of 60 independent measurements, so its error is ~1/sqrt(60) of one frame's; over
+    # seeds 0-4 the pooled tvec error was 0.8-2.0 cm against a median 6.6-8.3 cm per frame, rotation
+    # 0.02-0.13 deg (0.52 deg per frame). Bounds: 3 cm and a third of the per-frame median; 0.25 deg.
+    from freecap_core.matching import StaticPool
+
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        pool = StaticPool(2.0, 15, 0.8, 0.12, np.radians(0.6))
+        frames = _pool_frames(rng, 60, 30.0, np.radians(0.3), 0.05)
+        for t, z, H, R, tv, _zt in frames:
+            zs = pool.push(t, z, H, R, tv)
+        assert zs is not None and pool.static
+        per_frame = np.median([np.linalg.norm(f[1][3:] - f[5][3:]) for f in frames])
+        err = np.linalg.norm(zs[3:] - frames[-1][5][3:])
+        assert err < 0.03 and err < per_frame / 3
+        assert np.degrees(np.linalg.norm(zs[:3] - frames[-1][5][:3])) < 0.25
+    # the same camera moving at 0.3 m/s (0.6 m over the window; the fitted drift's noise is ~3 cm): not
+    # static, no pooled pose (the caller keeps its filtered one)
+    rng = np.random.default_rng(0)
+    pool = StaticPool(2.0, 15, 0.8, 0.12, np.radians(0.6))
+    res = [pool.push(t, z, H, R, tv) for t, z, H, R, tv, _ in _pool_frames(rng, 60, 30.0, np.radians(0.3), 0.05,
+                                                                           velocity=(0.3, 0.0, 0.0))]
+    assert all(r is None for r in res) and not pool.static
+    # an outlier frame (1 m off) is down-weighted: the pooled pose moves by < 2 cm (unweighted: 1.7 cm
+    # for 1 m / 60 frames, Huber-weighted ~0.2 cm)
+    rng = np.random.default_rng(1)
+    pool = StaticPool(2.0, 15, 0.8, 0.12, np.radians(0.6))
+    frames = _pool_frames(rng, 60, 30.0, np.radians(0.3), 0.05)
+    for k, (t, z, H, R, tv, _zt) in enumerate(frames):
+        if k == 40:
+            z = z + np.array([0, 0, 0, 1.0, 0, 0])
+        zs = pool.push(t, z, H, R, tv)
+    assert np.linalg.norm(zs[3:] - frames[-1][5][3:]) < 0.02
+
+
+def test_static_camera_pose_pooled_over_the_window():
+    # 10 people, 2 cm LiDAR noise, a static camera 12 m away, 4 s, scored after 2 s: pooling every matched
+    # person over the 3 s window must beat the pose filter alone (static_window_s=0) with the same matches.
+    # Seeds 8/9/10: centre error 1.2/1.0/3.0 cm pooled against 3.9/4.3/3.7 cm filtered, rotation
+    # 0.06/0.04/0.11 deg against 0.17-0.20 deg; seed 8 is used, bounds 0.8x the filter's and 5 cm.
+    sc = make_scene(8, P=10, seconds=4.0)
+    s_pool = score(sc, run(CameraMatcher("cam0"), sc), skip_s=2.0)
+    s_kf = score(sc, run(CameraMatcher("cam0", MatchingConfig(static_window_s=0.0)), sc), skip_s=2.0)
+    assert s_pool["acc"] >= s_kf["acc"] - 1e-9 and s_pool["false"] <= s_kf["false"] + 1e-9
+    assert s_pool["cen"] < 0.8 * s_kf["cen"] and s_pool["rot"] < s_kf["rot"] * 1.05
+    assert s_pool["cen"] < 0.05
