@@ -64,6 +64,18 @@ def _clean(X, x):
     return X, x, good
 
 
+def _usable(X, x, clean: bool):
+    """The finite correspondences as contiguous float64 (X (N, 3), x (N, 2)), or (None, None) when fewer
+    than MIN_POINTS. ``clean=True``: the caller guarantees finite contiguous float64 input (no copy)."""
+    if not clean:
+        X, x, good = _clean(X, x)
+        if not good.all():
+            X, x = np.ascontiguousarray(X[good]), np.ascontiguousarray(x[good])
+    if len(X) < MIN_POINTS:
+        return None, None
+    return X, x
+
+
 def rodrigues(rvec: np.ndarray) -> np.ndarray:
     """OpenCV rvec (3,) -> rotation matrix (3, 3)."""
     return cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3, 1))[0]
@@ -96,15 +108,9 @@ def solve_sqpnp(X: np.ndarray, x: np.ndarray, K: np.ndarray, *, clean: bool = Fa
 
     ``clean=True`` skips the finiteness check: the caller guarantees finite float64 arrays X (N, 3),
     x (N, 2) and K (3, 3) (the proposal loop of the matcher, ~100 calls per search)."""
-    if clean:
-        if len(X) < MIN_POINTS:
-            return None
-    else:
-        X, x, good = _clean(X, x)
-        if good.sum() < MIN_POINTS:
-            return None
-        if not good.all():
-            X, x = np.ascontiguousarray(X[good]), np.ascontiguousarray(x[good])
+    X, x = _usable(X, x, clean)
+    if X is None:
+        return None
     try:
         ok, rvec, tvec = cv2.solvePnP(X, x, K, None, flags=cv2.SOLVEPNP_SQPNP)
     except cv2.error:
@@ -123,15 +129,9 @@ def refine_lm(X, x, K, R, t, *, iterations: int = 20, clean: bool = False):
 
     ``clean=True`` skips the finiteness check: the caller guarantees finite, C-contiguous float64
     X (N, 3), x (N, 2), K (3, 3) and R (the matcher's per-frame path)."""
-    if clean:
-        if len(X) < MIN_POINTS:
-            return None
-    else:
-        X, x, good = _clean(X, x)
-        if good.sum() < MIN_POINTS:
-            return None
-        if not good.all():
-            X, x = np.ascontiguousarray(X[good]), np.ascontiguousarray(x[good])
+    X, x = _usable(X, x, clean)
+    if X is None:
+        return None
     rvec = cv2.Rodrigues(np.ascontiguousarray(R, np.float64))[0]
     tvec = np.array(t, np.float64).reshape(3, 1)
     try:
