@@ -3,7 +3,10 @@
 Each child is ``python -m services.cli run <service> ...`` started with :mod:`subprocess` (a fresh
 interpreter: no Zenoh session is ever inherited across a fork). A child that exits while the
 system runs is restarted after a back-off that doubles from ``backoff_s`` up to ``max_backoff_s``
-and resets once the child has stayed up ``healthy_s``. Every exit is logged and visible in
+and resets once the child has stayed up ``healthy_s``. A child that exits with
+:data:`EXIT_CONFIG_ERROR` (2: a bad argument or model file, which a restart cannot fix) is not
+restarted: it is marked ``failed``, the reason is logged, and the whole system stops with that
+code (``SupervisorConfig.stop_on_config_error``; False keeps the others running). Every exit is logged and visible in
 ``/status`` through the supervisor's own status on ``keys.status(site, "supervisor", instance)``
 (per child: state, pid, restarts, last exit code and time).
 
@@ -33,6 +36,10 @@ from . import keys, schema
 from .bus import BusConfig, _jsonable, declare_alive, new_instance_id, open_session, parse_alive
 
 log = logging.getLogger("freecap.supervisor")
+
+#: Exit code of a service that cannot start with its arguments (argparse's code; the solver's bad
+#: ``--smpl-model``): restarting it would fail the same way.
+EXIT_CONFIG_ERROR = 2
 
 
 @dataclass(frozen=True)
@@ -65,6 +72,7 @@ class SupervisorConfig:
     stop_timeout_s: float = 5.0
     progress_s: float = 1.0
     python: str = sys.executable
+    stop_on_config_error: bool = True
 
 
 class Supervisor:
@@ -87,6 +95,7 @@ class Supervisor:
         self._cams: dict[str, set] = {}
         self._source_errors: dict[str, list] = {}
         self._subs: list = []
+        self.exit_code = 0
 
     # ------------------------------------------------------------ children
     def _spawn(self, ch: _Child) -> None:
@@ -108,6 +117,15 @@ class Supervisor:
                 return
             ch.exits.append({"code": rc, "wall": time.time(), "uptime_s": now - ch.started})
             del ch.exits[:-10]
+            if rc == EXIT_CONFIG_ERROR and not self._stop.is_set():
+                ch.state = "failed"
+                log.error("%s (pid %d) exited with code %d (a configuration error: see its log above); not "
+                          "restarted%s", ch.spec.name, ch.proc.pid, rc,
+                          ": stopping the system" if self.config.stop_on_config_error else "")
+                if self.config.stop_on_config_error:
+                    self.exit_code = EXIT_CONFIG_ERROR
+                    self._stop.set()
+                return
             ch.state = "backoff"
             ch.next_start = now + ch.backoff
             log.warning("%s (pid %d) exited with code %s after %.1f s; restarting in %.1f s",
@@ -185,9 +203,11 @@ class Supervisor:
             cams = sorted(c for c, s in self._cams.items() if s)
             persons = self._persons
             errs = {k: len(v) for k, v in self._source_errors.items() if v}
-        down = [n for n, ch in self.children.items() if ch.state != "running"]
+        down = [n for n, ch in self.children.items() if ch.state not in ("running", "failed")]
+        failed = [n for n, ch in self.children.items() if ch.state == "failed"]
         return (f"people tracked {persons:2d} | cameras alive {len(cams)} {','.join(cams)} | "
                 f"results {results_per_s:4.1f}/s" + (f" | restarting: {','.join(down)}" if down else "")
+                + (f" | failed: {','.join(failed)}" if failed else "")
                 + (" | source errors: " + ", ".join(f"{k} {n}" for k, n in sorted(errs.items())) + " (see /status)"
                    if errs else ""))
 
@@ -220,7 +240,7 @@ class Supervisor:
                 self._stop.wait(0.1)
         finally:
             self.shutdown()
-        return 0
+        return self.exit_code
 
     def shutdown(self) -> None:
         procs = [ch.proc for ch in self.children.values() if ch.proc is not None and ch.proc.poll() is None]
@@ -236,7 +256,8 @@ class Supervisor:
                 p.kill()
                 p.wait(timeout=5)
         for ch in self.children.values():
-            ch.state = "stopped"
+            if ch.state != "failed":
+                ch.state = "stopped"
         if self.session is not None:
             for s in self._subs:
                 with contextlib.suppress(Exception):

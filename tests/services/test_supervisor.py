@@ -14,7 +14,7 @@ import livekit as lk  # noqa: E402
 from services import keys  # noqa: E402
 from services.bus import BusConfig, decode_status  # noqa: E402
 from services.commands.up import system_specs  # noqa: E402
-from services.supervisor import ChildSpec, Supervisor, SupervisorConfig  # noqa: E402
+from services.supervisor import EXIT_CONFIG_ERROR, ChildSpec, Supervisor, SupervisorConfig  # noqa: E402
 
 
 def _pid_alive(pid: int) -> bool:
@@ -73,3 +73,26 @@ def test_system_specs_share_one_epoch_and_shard_the_matchers():
     assert [s.argv[s.argv.index("--shard") + 1] for s in specs[2:5]] == ["0/3", "1/3", "2/3"]
     assert all(s.argv[s.argv.index("--hub") + 1] == "tcp/127.0.0.1:7999" for s in specs)
     assert specs[-1].argv[-2:] == ("--port", "8123")
+
+
+def test_a_child_with_a_configuration_error_is_not_restarted_and_stops_the_system(tmp_path):
+    """A solver given an unreadable SMPL model exits with code 2; restarting it would fail the same way,
+    so the supervisor marks it failed, stops the other children and returns that code (not a loop)."""
+    hub = lk.hub_endpoint()
+    bad = tmp_path / "smpl.npz"
+    bad.write_bytes(b"not a model")
+    solver = ChildSpec("solver", ("solver", "--hub", hub, "--smpl-model", str(bad)))
+    other = ChildSpec("fuser", ("fuser", "--hub", hub))
+    lines: list[str] = []
+    sup = Supervisor([solver, other], BusConfig(hub=hub), SupervisorConfig(backoff_s=0.2, progress_s=0.5),
+                     progress=lines.append)
+    result: list[int] = []
+    th = threading.Thread(target=lambda: result.append(sup.run(install_signals=False)), daemon=True)
+    th.start()
+    th.join(60)
+    assert not th.is_alive(), "the supervisor kept running after a configuration error"
+    assert result == [EXIT_CONFIG_ERROR]
+    st = sup.child_status()
+    assert st["solver"]["state"] == "failed" and st["solver"]["restarts"] == 0
+    assert st["solver"]["last_exit"]["code"] == EXIT_CONFIG_ERROR
+    assert st["fuser"]["state"] == "stopped" and not _pid_alive(st["fuser"]["pid"])
