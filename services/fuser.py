@@ -7,7 +7,9 @@ at LiDAR time ``t`` it waits until every live camera has an estimate at or past 
 then, per camera, takes the estimates bracketing ``t`` in LiDAR time (the last at or before, the first
 after; each ``|t_lidar - t| <= --max-dt-ms``) with the keypoint frames of the same camera id and ``seq`` as
 :class:`freecap_core.fusion.CameraView`, and publishes ``Fuser.process(lidar, views)`` on
-``keys.fused_joints``. With no live camera it fuses LiDAR only, at once.
+``keys.fused_joints``. With no live camera it fuses LiDAR only, at once. A camera whose newest
+estimate has no usable pose (still searching, lost, no solution) is not waited for either: it could
+not contribute, and waiting for it would only add latency while it acquires.
 
 At most ``--max-pending`` LiDAR frames wait for cameras; beyond that the oldest is fused immediately.
 When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
@@ -31,6 +33,13 @@ from .bus import BusConfig, Item, Service, add_bus_arguments, bus_config_from_ar
 PER_CAMERA_BUFFER = 64
 #: A camera with no estimate for this long (wall s) is not waited for.
 STALE_CAMERA_S = 1.0
+
+
+def _usable(est: CameraEstimate) -> bool:
+    """Can this estimate contribute to fusion (a pose, a matched or coasting status)?"""
+    from freecap_core.fusion import USABLE_STATUSES
+
+    return est.has_pose and est.status in USABLE_STATUSES
 
 
 def default_fuser_factory():
@@ -88,9 +97,10 @@ class FuserService(Service):
             return {c for c, insts in self.alive.items() if insts}
 
     def live_cameras(self, now: float) -> list[str]:
-        """Cameras with a token and a recent estimate (the ones worth waiting for)."""
+        """Cameras with a token and a recent estimate that has a usable pose (the ones worth waiting for)."""
         alive = self.alive_cameras()
-        return [c for c in alive if c in self.est and now - self.est_wall.get(c, 0.0) < STALE_CAMERA_S]
+        return [c for c in alive if self.est.get(c) and now - self.est_wall.get(c, 0.0) < STALE_CAMERA_S
+                and _usable(self.est[c][-1])]
 
     def handle(self, item: Item) -> None:
         if item.lane == "lidar":

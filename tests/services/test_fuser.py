@@ -90,6 +90,18 @@ def test_views_nearest_in_lidar_time_and_bounded_wait():
         lk.wait_for(lambda: len(out) == 3, 5, what="frame fused after the bounded wait")
         seq, views, t_done = double.calls[2]
         assert seq == 15 and views == [] and 0.25 < t_done - t_pub < 1.0  # 1 s: scheduling on loaded cores
+        # a camera still searching (no pose) could not contribute: it is not waited for
+        kp, est = _camera(rng, "cam0", 1.4, 5, 0.2)
+        est = CameraEstimate("cam0", 1.4, 1.6, 5, np.zeros((0, 2), int), np.zeros(0), np.zeros(0, int), None, None,
+                             K, (640, 480), 0.2, status="searching")
+        s.put(keys.camera_keypoints("default", "cam0"), schema.encode(kp))
+        s.put(keys.camera_estimate("default", "cam0"), schema.encode(est))
+        lk.wait_for(lambda: svc.est.get("cam0") and svc.est["cam0"][-1].seq == 5, 5, what="the searching estimate")
+        t_pub = time.time()
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 2.0, 20)))
+        lk.wait_for(lambda: len(out) == 4, 5, what="frame fused without waiting for a searching camera")
+        seq, views, t_done = double.calls[3]
+        assert seq == 20 and views == [] and t_done - t_pub < 0.25  # well under the 0.3 s wait
         tok.undeclare()
     finally:
         svc.stop()
