@@ -11,6 +11,12 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
 - ``cpu_pct``: per service, CPU time / wall time over the run, from ``/proc/<pid>/stat`` (100 = one core).
 - ``stage_ms_p50_p99``: per-frame processing time of each stage (matcher per camera frame, fuser per
   LiDAR frame, solver per fused frame), from the services' status; ``dropped``: their drop counters.
+- ``stage_arrival_ms``: where the latency goes, from the wall time each frame reached the bench's
+  recorder minus its LiDAR capture wall time, per LiDAR frame with a result: ``lidar`` (the LiDAR
+  persons frame), ``cameras`` (the last camera's first estimate at or past that LiDAR time: what
+  the fuser waits for), ``fused`` and ``result``; each ``[p50, p99]``, and ``tail`` the medians of
+  the same four over the frames at or above the result's p99 (which stage the slowest frames lost
+  their time in).
 - ``j_err_ps_mm``: of the live results (``services.evaluation.evaluate`` on the recording), and
   ``offline_j_err_ps_mm`` of ``freecap_core.pipeline.run_offline`` on the same frames (``--offline``).
 
@@ -103,7 +109,8 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
             time.sleep(0.5)
         epoch = time.time() + 3.0
         src_specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, epoch=epoch)
-        recorder = Recorder(bus, live_dir, overwrite=True, metadata={"bench": "live", "epoch": epoch})
+        recorder = Recorder(bus, live_dir, overwrite=True, metadata={"bench": "live", "epoch": epoch},
+                            arrivals=True)
         recorder.start()
         for s in src_specs[:2]:
             sup.add(s)
@@ -143,6 +150,10 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
                     if sv["alive"] and sv["counters"].get("dropped")},
     }
     try:
+        row["stage_arrival_ms"] = stage_arrivals(Recording(live_dir), recorder.arrivals, epoch)
+    except Exception as exc:  # a breakdown is a diagnostic: never lose the row for it
+        _log(f"stage breakdown failed: {type(exc).__name__}: {exc}")
+    try:
         rep = evaluate(rec_dir, live_dir)
         row["j_err_ps_mm"] = _r((rep.get("persons") or {}).get("j_err_ps_mm"))
         row["coverage"] = _r((rep.get("persons") or {}).get("coverage"), 3)
@@ -152,6 +163,51 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
     if offline:
         row["offline_j_err_ps_mm"] = _offline_j_err(rec_dir, workdir)
     return row
+
+
+def stage_arrivals(rec, arrivals: dict[str, list[float]], epoch: float) -> dict | None:
+    """Per-stage arrival latency (ms after LiDAR capture) of the LiDAR frames that got a result; see the
+    module docstring (``stage_arrival_ms``). ``arrivals``: the recorder's per-stream wall times, in the
+    order of the recording's frames. None when nothing was recorded."""
+    import numpy as np
+
+    def timed(stream):
+        if stream not in rec.streams or stream not in arrivals:
+            return []
+        return list(zip(rec.iter_frames(stream), arrivals[stream]))
+
+    first: dict[str, dict[float, float]] = {"lidar": {}, "fused": {}, "result": {}}
+    for name, stream in (("fused", "fused.joints"), ("result", "results.smpl")):
+        for fr, wall in timed(stream):
+            first[name].setdefault(round(fr.t, 6), wall)
+    for stream in [s for s in rec.streams if s.startswith("lidar.") and s.endswith(".persons")]:
+        for fr, wall in timed(stream):
+            first["lidar"].setdefault(round(fr.t, 6), wall)
+    # per camera: estimates in arrival order -> the first arrival at or past each LiDAR time
+    cams = []
+    for stream in [s for s in rec.streams if s.startswith("camera.") and s.endswith(".estimate")]:
+        tl = np.array([fr.t_lidar for fr, _ in timed(stream)])
+        wall = np.array(arrivals[stream][: len(tl)])
+        if len(tl):
+            # the earliest arrival among the estimates at or past t: a suffix minimum over t_lidar order
+            order = np.argsort(tl, kind="stable")
+            cams.append((tl[order], np.minimum.accumulate(wall[order][::-1])[::-1]))
+    rows = []
+    for t, w_res in first["result"].items():
+        cap = epoch + t
+        ready = [w[np.searchsorted(tls, t - 1e-3)] for tls, w in cams if tls[-1] >= t - 1e-3]
+        rows.append([first["lidar"].get(t, np.nan) - cap, max(ready) - cap if ready else np.nan,
+                     first["fused"].get(t, np.nan) - cap, w_res - cap])
+    if not rows:
+        return None
+    a = 1e3 * np.array(rows)
+    tail = a[a[:, 3] >= np.percentile(a[:, 3], 99)]
+    out = {}
+    for k, name in enumerate(("lidar", "cameras", "fused", "result")):
+        col = a[:, k][np.isfinite(a[:, k])]
+        out[name] = [_r(np.percentile(col, 50)), _r(np.percentile(col, 99))] if len(col) else None
+    out["tail"] = [_r(np.nanmedian(tail[:, k])) if np.isfinite(tail[:, k]).any() else None for k in range(4)]
+    return out
 
 
 def _persons(cfg) -> int:
@@ -232,4 +288,9 @@ def main(args) -> int:
         for r in rows:
             print(" | ".join(str(r.get(c)) for c in cols) + " | " + ", ".join(f"{k} {v}" for k, v in r["cpu_pct"].items())
                   + " | " + (", ".join(f"{k} {v}" for k, v in r["restarts"].items()) or "none"))
+        for r in rows:
+            sa = r.get("stage_arrival_ms")
+            if sa:
+                print(f"{r['lidar_hz']:g} Hz, ms after capture [p50, p99]: " + ", ".join(
+                    f"{k} {sa[k]}" for k in ("lidar", "cameras", "fused", "result")) + f"; slowest 1% (medians): {sa['tail']}")
     return 0

@@ -28,8 +28,11 @@ class Recorder:
     """Record a site until :meth:`stop`. ``start()`` subscribes; ``close()`` finishes the files."""
 
     def __init__(self, bus: BusConfig, directory, *, overwrite: bool = False, metadata: dict | None = None,
-                 max_queue: int = 20000, session=None):
+                 max_queue: int = 20000, session=None, arrivals: bool = False):
         self.bus, self.dir = bus, directory
+        #: with ``arrivals=True``: per stream, the wall time (s) each recorded frame reached this process,
+        #: in the order the frames are written (``freecap bench live`` derives per-stage latencies from it)
+        self.arrivals: dict[str, list[float]] | None = {} if arrivals else None
         self.q: queue.Queue = queue.Queue(maxsize=max_queue)
         self.writer = RecordingWriter(directory, overwrite=overwrite,
                                       metadata={"site": bus.site, "recorded_by": "freecap record", **(metadata or {})})
@@ -58,7 +61,7 @@ class Recorder:
                         if st and isinstance(st.get("time_base"), dict):
                             self.time_base = st["time_base"]
                     return
-                self.q.put_nowait((k, sample.payload.to_bytes()))
+                self.q.put_nowait((k, sample.payload.to_bytes(), time.time()))
             except queue.Full:
                 self.dropped += 1
             except Exception:
@@ -80,9 +83,12 @@ class Recorder:
         last_flush = time.monotonic()
         while not (self._stop.is_set() and self.q.empty()):
             try:
-                k, payload = self.q.get(timeout=0.1)
-                self.writer.append_bytes(stream_name(k), payload)
+                k, payload, wall = self.q.get(timeout=0.1)
+                stream = stream_name(k)
+                self.writer.append_bytes(stream, payload)
                 self.frames += 1
+                if self.arrivals is not None:
+                    self.arrivals.setdefault(stream, []).append(wall)
             except queue.Empty:
                 pass
             if time.monotonic() - last_flush > 1.0:
