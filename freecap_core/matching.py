@@ -36,11 +36,12 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import time
 from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment, minimize_scalar
+from scipy.optimize import linear_sum_assignment
 
 from .bodypose import (
     NUM_PCM,
@@ -54,7 +55,7 @@ from .camera import project_points_batch
 from .errors import ShapeError
 from .frames import CameraEstimate, CameraKeypoints, LidarPersons
 from .pnp import MIN_POINTS, pose_jacobian, refine_lm, rodrigues, rvec_of, solve_pnp_robust, solve_sqpnp
-from .timesync import LidarBuffer, search_offset
+from .timesync import LidarBuffer, minimize_bounded_steps, run_steps, search_offset_steps
 from .tracking2d import Tracker2D, Tracker2DConfig
 
 log = logging.getLogger(__name__)
@@ -110,6 +111,17 @@ class MatchingConfig:
     0.4-1.3 deg at the median, an orbit's 1-1.6 m / 7-11 deg; a hand-held camera drifts 0.1-0.4 m /
     2-6 deg per 2 s, and looser angle thresholds (1.2-1.5 deg) let its slow phases pass as static:
     +0.5-0.9 cm of centre error on it).
+    refit_budget_ms: the clock-offset / focal refits while tracking (a bounded 1-D search, 30-250 ms of
+    work) run time-sliced: each :meth:`CameraMatcher.process` call advances a running refit by at most
+    about this many milliseconds (wall clock; one step -- one window frame's LM pose at one candidate
+    offset / focal, ~0.2-0.6 ms -- is always done, and a step is never interrupted), over a snapshot of the
+    window and of the LiDAR history taken when the refit started; the result is applied when the search
+    ends. 0 or None: run every refit to completion in the frame that starts it (the blocking behaviour;
+    offline use, tests). The refit at (re-)acquisition always runs to completion (tracking needs its offset
+    and focal length), and so do those scheduled within ``refit_blocking_frames`` tracked frames of it (at
+    10, 20, 40: they correct the rough estimate from the few frames of an acquisition; delayed by slicing, a
+    rough focal length tracked for a second or two can lead the next searches astray -- seen on the
+    benchmark: a 10-person camera ended 150% off in one of five seeds); 0: only the acquisition's.
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     """
@@ -150,6 +162,8 @@ class MatchingConfig:
     static_min_span_s: float = 0.8
     static_drift_m: float = 0.35
     static_drift_deg: float = 1.0
+    refit_budget_ms: float | None = 3.0
+    refit_blocking_frames: int = 40
     body_pose: CameraBodyPose | None = None
     body_pose_views: int = 64
     use_frame_track_ids: bool = True
@@ -170,6 +184,9 @@ class MatchingConfig:
                 or self.static_min_frames < 2:
             raise ShapeError("MatchingConfig: static_window_s >= 0 (0 = off), static_drift_m and static_drift_deg > 0, "
                              "static_min_frames >= 2")
+        if self.refit_budget_ms is not None and not (self.refit_budget_ms >= 0 and math.isfinite(self.refit_budget_ms)):
+            raise ShapeError("MatchingConfig.refit_budget_ms: milliseconds >= 0 per process() call, or 0 / None = "
+                             "run refits to completion")
         lo, hi = self.focal_range
         if not 0 < lo < 1 < hi:
             raise ShapeError("MatchingConfig.focal_range: (lo, hi) with 0 < lo < 1 < hi")
@@ -183,7 +200,9 @@ class MatcherState:
     the camera); reproj_err_px
     of the last frame; matched: number of matched people in the last frame; frames: camera
     frames processed; searches: full proposal searches run; acquisitions: times a pose was
-    (re-)acquired.
+    (re-)acquired; refits: clock/focal refits started; refit_running: one is in progress (time-sliced);
+    refit_steps: refit steps done in all (one step = one window frame's LM pose at one candidate value);
+    refit_steps_last: steps done during the last :meth:`CameraMatcher.process` call.
     """
 
     camera_id: str
@@ -197,6 +216,9 @@ class MatcherState:
     acquisitions: int
     focal_estimated: bool
     refits: int = 0
+    refit_running: bool = False
+    refit_steps: int = 0
+    refit_steps_last: int = 0
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -534,6 +556,10 @@ class CameraMatcher:
         self._prediction = None
         self._tid_seen: dict[int, float] = {}
         self._coarse_refit_at = 40
+        self._refit: _Refit | None = None  # the time-sliced refit in progress
+        self._refit_steps = 0
+        self._refit_steps_last = 0
+        self._clock = time.perf_counter  # the refit budget's clock (s); tests replace it
         self._pw_cache = None
         self._last_gate_cost = np.ones((0, 0))  # gate-test costs (P, D) of the last _assign_tracked
         self._lost_pose = None  # (R, t, t_last_good) of the pose before the last loss
@@ -553,7 +579,8 @@ class CameraMatcher:
             focal_px=float(self._f_est) if self._f_est is not None else float(self._last_fx),
             reproj_err_px=float(self._last_err), matched=int(self._last_matched), frames=self._frames,
             searches=self._searches, acquisitions=self._acquisitions, focal_estimated=self._f_calibrated,
-            refits=self._refits,
+            refits=self._refits, refit_running=self._refit is not None, refit_steps=self._refit_steps,
+            refit_steps_last=self._refit_steps_last,
         )
 
     @property
@@ -576,6 +603,7 @@ class CameraMatcher:
         gives status "no_solution" / "searching" / "lost" and no pose.
         """
         self._frames += 1
+        self._refit_steps_last = 0
         try:
             return self._process(frame)
         except Exception as exc:  # the contract: a clear "no solution", never an exception escaping
@@ -981,7 +1009,8 @@ class CameraMatcher:
                 continue
             opt = r.pairs.get("opt") or {}
             r.pairs["match"] = {t: lid for t, lid in opt.items() if self._pairs.get(t) == lid}
-        if self._calibrate(frame, K, coarse=True):
+        self._refit = None
+        if self._calibrate(frame, K, coarse=True):  # run to completion: tracking starts from its answer
             K = self._K_for(frame)
             lids, X3, w3 = self._lidar_at(frame.t)
         self._search_Q.clear()
@@ -1180,21 +1209,30 @@ class CameraMatcher:
             self._pairs[tid] = lid
         if len(self._hits) > 4096:
             self._hits = dict(sorted(self._hits.items(), key=lambda kv: -kv[1])[:1024])
-        if self._tracked_frames >= self._next_calib:
+        if self._refit is None and self._tracked_frames >= self._next_calib:
             # early refits while the window fills (offset / focal from few frames are rough), then rarely
-            self._next_calib = self._tracked_frames * 2 if self._tracked_frames < 240 else self._tracked_frames + 900
+            slot = self._next_calib
+            self._next_calib = slot * 2 if slot < 240 else self._tracked_frames + 900
             # the first refit after a second of tracking searches the whole offset range again: at
             # acquisition only a few frames were there, and gait is periodic (a step ~0.5 s)
-            off0, f0 = self._offset, float(K[0, 0])
-            if self._calibrate(frame, K, coarse=self._tracked_frames == self._coarse_refit_at):
-                K = self._K_for(frame)
-                lids, X3, w3 = self._lidar_at(frame.t)
-                # a refit that moved the offset by < 5 ms (LiDAR joints shift < 1 cm) and the focal length by
-                # < 0.1% (~1 cm along the axis at 10 m) leaves the pooled static poses valid
-                keep = abs(self._offset - off0) < 0.005 and abs(float(K[0, 0]) - f0) < 1e-3 * f0
-                res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True,
-                                   keep_pool=keep) or res
-                rows, cols, costs, pose, err, inl = res
+            self._refit = self._start_refit(frame, K, coarse=slot == self._coarse_refit_at)
+            if self._refit is not None:
+                self._refit.slot = slot
+        if self._refit is not None:
+            # the early refits right after an acquisition (offset / focal still rough) run to completion
+            early = self._refit.slot <= cfg.refit_blocking_frames
+            out = self._advance_refit(0 if early else cfg.refit_budget_ms)
+            if out is not None:
+                off0, f0 = self._offset, float(K[0, 0])
+                if self._apply_refit(out, K):
+                    K = self._K_for(frame)
+                    lids, X3, w3 = self._lidar_at(frame.t)
+                    # a refit that moved the offset by < 5 ms (LiDAR joints shift < 1 cm) and the focal length by
+                    # < 0.1% (~1 cm along the axis at 10 m) leaves the pooled static poses valid
+                    keep = abs(self._offset - off0) < 0.005 and abs(float(K[0, 0]) - f0) < 1e-3 * f0
+                    res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True,
+                                       keep_pool=keep) or res
+                    rows, cols, costs, pose, err, inl = res
         return self._estimate(frame, K, status="ok", rows=rows, cols=cols, lids=lids, tids=rec.tids, costs=costs,
                               pose=pose, err=err, inliers=inl)
 
@@ -1217,6 +1255,7 @@ class CameraMatcher:
             self._lost_pose = (rodrigues(x[:3]), x[3:6].copy(), self._last_good_t)
         self._filter.reset()
         self._pool.clear()
+        self._refit = None  # a refit in progress is about the tracking just given up
         self._pairs.clear()
         self._search_Q.clear()
         self._search_frames = 0
@@ -1225,12 +1264,13 @@ class CameraMatcher:
         self._last_good_t = None
 
     # ------------------------------------------------------------------ clock offset and focal length
-    def _calib_records(self, max_offset: float):
-        """Window frames with matches for the refits: only frames whose LiDAR data is interpolated (not
-        extrapolated) for every offset up to ``max_offset`` -- extrapolated joints are noisier, which
-        would bias the search towards small offsets -- unless fewer than 3 such frames exist yet."""
+    def _calib_records(self, max_offset: float, lidar: LidarBuffer | None = None):
+        """Window frames with matches for the refits, as frozen tuples (t, tids, x2, w2, pose, match): only
+        frames whose LiDAR data is interpolated (not extrapolated) for every offset up to ``max_offset`` --
+        extrapolated joints are noisier, which would bias the search towards small offsets -- unless fewer
+        than 3 such frames exist yet."""
         recs = [r for r in self._window if r.pairs and r.pairs.get("match")]
-        span = self._lidar.t_range
+        span = (lidar or self._lidar).t_range
         if span is not None:
             inner = [r for r in recs if r.t + max_offset <= span[1]]
             if len(inner) >= 3:
@@ -1239,101 +1279,185 @@ class CameraMatcher:
         if len(recs) > n:
             idx = np.linspace(0, len(recs) - 1, n).round().astype(int)
             recs = [recs[i] for i in idx]
-        return recs
+        return [(r.t, r.tids, r.x2, r.w2, r.pose, r.pairs["match"]) for r in recs]
 
-    def _calib_cost(self, recs, offset, f, Kc):
-        """Pooled re-projection objective over records: per-record pose by LM, mean of squared errors (px^2)."""
+    def _calib_cost(self, recs, offset, f, Kc, lidar: LidarBuffer | None = None) -> float:
+        """Pooled re-projection objective over records (mean of squared errors, px^2), run to completion."""
+        return run_steps(self._calib_cost_steps(recs, offset, f, Kc, lidar or self._lidar))
+
+    def _calib_cost_steps(self, recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None = None):
+        """:meth:`_calib_cost` as a generator: yields after each record's LM pose (one refit step).
+
+        recs: tuples of :meth:`_calib_records`; offset s; f px; Kc (3, 3) whose fx, fy are replaced by f;
+        lidar: the buffer (a snapshot) the LiDAR joints come from. Per record, the pose is refined by LM
+        from the record's tracked pose (SQPnP + LM without one) on its matched pairs' joints; the
+        objective is the mean squared re-projection error (px^2) over all records' joints, each record's
+        worst joints trimmed (at 4x its 80th percentile); inf without evidence. ``cache``: a dict kept over
+        one refit for the pooled correspondences per (record, offset) (the focal searches revisit offsets)."""
         K = Kc.copy()
         K[0, 0] = K[1, 1] = f
-        span = self._lidar.t_range
-        if span is None or recs[0].t + offset < span[0] - 0.02 or recs[-1].t + offset > span[1] + 0.2:
+        span = lidar.t_range
+        if span is None or recs[0][0] + offset < span[0] - 0.02 or recs[-1][0] + offset > span[1] + 0.2:
             return float("inf")  # the LiDAR history does not cover this offset: no evidence either way
         tot, n = 0.0, 0
-        for r in recs:
-            ids, X3, w3 = self._lidar.at(r.t + offset)  # PCM joints
-            if len(ids) == 0:
+        for i, (t, tids, x2, w2, init, match) in enumerate(recs):
+            key = (i, offset)
+            Xx = cache.get(key) if cache is not None else None
+            if Xx is None:
+                Xx = self._calib_pairs(lidar, t + offset, tids, x2, w2, match)
+                if cache is not None:
+                    cache[key] = Xx
+            if not Xx:
                 continue
-            rows, cols = [], []
-            for c_i, tid in enumerate(r.tids):
-                lid = r.pairs["match"].get(int(tid))
-                if lid is None:
-                    continue
-                a = np.searchsorted(ids, lid)
-                if a < len(ids) and ids[a] == lid:
-                    rows.append(a)
-                    cols.append(c_i)
-            if not rows:
-                continue
-            X, x = _gather(X3, w3, r.x2, r.w2, np.array(rows), np.array(cols))
-            if len(X) < MIN_POINTS:
-                continue
-            init = r.pose
+            X, x = Xx
             pose = refine_lm(X, x, K, *init, iterations=self._calib_iters) if init is not None else None
             if pose is None:
                 pose = solve_sqpnp(X, x, K)
                 pose = refine_lm(X, x, K, *pose) if pose is not None else None
+            self._refit_steps += 1
+            self._refit_steps_last += 1
+            yield
             if pose is None:
                 continue
             e2 = ((_project(X, *pose, K) - x) ** 2).sum(-1)
-            e2 = np.minimum(e2, np.quantile(e2, 0.8) * 4.0 + 1e-9)  # trim outlier joints
+            e2 = np.minimum(e2, _quantile80(e2) * 4.0 + 1e-9)  # trim outlier joints
             tot += float(e2.sum())
             n += len(e2)
         return tot / n if n else float("inf")
 
+    @staticmethod
+    def _calib_pairs(lidar, t_lidar, tids, x2, w2, match):
+        """Pooled correspondences (X (N, 3), x (N, 2)) of a record's matched pairs at LiDAR time t_lidar,
+        or () when there are fewer than PnP needs."""
+        ids, X3, w3 = lidar.at(t_lidar)  # PCM joints
+        if len(ids) == 0:
+            return ()
+        rows, cols = [], []
+        for c_i, tid in enumerate(tids):
+            lid = match.get(int(tid))
+            if lid is None:
+                continue
+            a = np.searchsorted(ids, lid)
+            if a < len(ids) and ids[a] == lid:
+                rows.append(a)
+                cols.append(c_i)
+        if not rows:
+            return ()
+        X, x = _gather(X3, w3, x2, w2, np.array(rows), np.array(cols))
+        return (X, x) if len(X) >= MIN_POINTS else ()
+
     def _calibrate(self, frame, K, coarse: bool) -> bool:
-        """Estimate the clock offset and (without K) the focal length over the window. -> changed?"""
+        """Estimate the clock offset and (without K) the focal length over the window, now. -> changed?"""
+        refit = self._start_refit(frame, K, coarse)
+        return self._apply_refit(run_steps(refit.steps), K) if refit is not None else False
+
+    def _start_refit(self, frame, K, coarse: bool) -> _Refit | None:
+        """Begin a refit over a snapshot of the window and of the LiDAR history (None: nothing to do)."""
         cfg = self.config
         self._refits += 1
-        recs = self._calib_records(cfg.max_offset_s if coarse else self._offset + 0.05)
+        lidar = self._lidar.snapshot()  # the live buffer drops old frames while a time-sliced refit runs
+        recs = self._calib_records(cfg.max_offset_s if coarse else self._offset + 0.05, lidar)
         if len(recs) < 3:
-            return False
+            return None
         est_f = self._estimate_focal(frame)
         est_o = cfg.estimate_offset and cfg.max_offset_s > 0
         if not (est_f or est_o):
-            return False
-        f = float(K[0, 0])
-        off = self._offset
+            return None
         f0 = float(math.hypot(*frame.image_size))
-        def brent(fun, lo, hi, xatol):
-            big = 1e12  # Brent needs finite values: an uncovered offset is just very bad
+        steps = self._calibrate_steps(recs, lidar, np.array(K, float), self._offset, f0, est_f, est_o, coarse)
+        return _Refit(steps, coarse)
 
-            def fin(v):
-                c = fun(v)
-                return c if np.isfinite(c) else big
+    def _advance_refit(self, budget_ms):
+        """Run the refit in progress for about ``budget_ms`` ms of wall clock (None / 0: to completion; at
+        least one step either way). -> its result (offset, focal, est_f) once it has finished (the refit is
+        then closed), else None."""
+        r = self._refit
+        clock = self._clock
+        t_end = clock() + budget_ms * 1e-3 if budget_ms else None
+        try:
+            while True:
+                next(r.steps)
+                if t_end is not None and clock() >= t_end:
+                    return None
+        except StopIteration as stop:
+            self._refit = None
+            return stop.value
+        except Exception as exc:  # never let a refit break tracking
+            log.warning("camera %s: clock/focal refit abandoned (%s)", self.camera_id, exc)
+            self._refit = None
+            return None
 
-            r = minimize_scalar(fin, bounds=(lo, hi), method="bounded", options={"xatol": xatol})
-            return (float(r.x), float(r.fun)) if r.fun < big else (None, float("inf"))
-
-        for it in range(2 if coarse else 1):
-            if est_f:
-                if coarse and it == 0:  # log-grid over the whole range, then Brent around the best
-                    lo, hi = math.log(f0 * cfg.focal_range[0]), math.log(f0 * cfg.focal_range[1])
-                    grid = np.linspace(lo, hi, 9)
-                    vals = [self._calib_cost(recs, off, math.exp(g), K) for g in grid]
-                    k = int(np.argmin(vals))
-                    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
-                else:
-                    lo, hi = math.log(f) - 0.15, math.log(f) + 0.15
-                g, _ = brent(lambda g, off=off: self._calib_cost(recs, off, math.exp(g), K), lo, hi, 2e-3)
-                if g is not None:
-                    f = float(math.exp(g))
-            if est_o:
-                m = cfg.max_offset_s
-                if coarse and it == 0:  # grid over +-max_offset_s, then Brent within one grid step
-                    o, val = search_offset(lambda o, f=f: self._calib_cost(recs, o, f, K), -m, m, coarse_step=0.05,
-                                           fine_step=0.05)
-                    lo, hi = o - 0.05, o + 0.05
-                else:
-                    lo, hi = off - 0.04, off + 0.04
-                o, val = brent(lambda o, f=f: self._calib_cost(recs, o, f, K), max(lo, -m), min(hi, m), 2e-3)
-                if o is not None:
-                    off = o
+    def _apply_refit(self, out, K) -> bool:
+        """Take a finished refit's (offset s, focal px, est_f); K (3, 3) the intrinsics in use. -> changed?"""
+        off, f, est_f = out
         changed = abs(off - self._offset) > 1e-9 or (est_f and abs(f - K[0, 0]) > 1e-6)
         self._offset = float(off)
         if est_f:
             self._f_est = float(f)
             self._f_calibrated = True
         return changed
+
+    def _calibrate_steps(self, recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: bool):
+        """The refit's searches as a generator (a step per record LM): 1-D searches (grid, then Brent)
+        minimising :meth:`_calib_cost` pooled over ``recs``, alternating focal and offset (coarse: the
+        whole ranges, twice). K (3, 3) and ``off`` (s) are the values when the refit started; f0 =
+        sqrt(w^2 + h^2) px, the focal range's reference. Returns (offset s, focal px, est_f)."""
+        cfg = self.config
+        f = float(K[0, 0])
+        big = 1e12  # Brent needs finite values: an uncovered offset is just very bad
+
+        cache: dict = {}
+
+        def cost(o, fv):
+            c = yield from self._calib_cost_steps(recs, o, fv, K, lidar, cache)
+            return c
+
+        def brent(fun, lo, hi, xatol):
+            def fin(v):
+                c = yield from fun(v)
+                return c if np.isfinite(c) else big
+
+            x, fx = yield from minimize_bounded_steps(fin, lo, hi, xatol=xatol)
+            return (float(x), float(fx)) if fx < big else (None, float("inf"))
+
+        for it in range(2 if coarse else 1):
+            if est_f:
+                if coarse and it == 0:  # log-grid over the whole range, then Brent around the best
+                    lo, hi = math.log(f0 * cfg.focal_range[0]), math.log(f0 * cfg.focal_range[1])
+                    grid = np.linspace(lo, hi, 9)
+                    vals = []
+                    for g in grid:
+                        vals.append((yield from cost(off, math.exp(g))))
+                    k = int(np.argmin(vals))
+                    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+                else:
+                    lo, hi = math.log(f) - 0.15, math.log(f) + 0.15
+                g, _ = yield from brent(lambda g, off=off: cost(off, math.exp(g)), lo, hi, 2e-3)
+                if g is not None:
+                    f = float(math.exp(g))
+            if est_o:
+                m = cfg.max_offset_s
+                if coarse and it == 0:  # grid over +-max_offset_s, then Brent within one grid step
+                    o, val = yield from search_offset_steps(lambda o, f=f: cost(o, f), -m, m, coarse_step=0.05,
+                                                            fine_step=0.05)
+                    if not math.isfinite(o):
+                        continue  # no offset in the range is covered by the LiDAR history: keep the offset
+                    lo, hi = o - 0.05, o + 0.05
+                else:
+                    lo, hi = off - 0.04, off + 0.04
+                o, val = yield from brent(lambda o, f=f: cost(o, f), max(lo, -m), min(hi, m), 2e-3)
+                if o is not None:
+                    off = o
+        return float(off), float(f), bool(est_f)
+
+
+@dataclass
+class _Refit:
+    """A clock/focal refit in progress: its step generator (returns (offset s, focal px, est_f)) and kind."""
+
+    steps: object
+    coarse: bool
+    slot: int = 0  # the tracked-frame count it was scheduled at (0: acquisition)
 
 
 _SUBSAMPLE_IDX: dict[tuple[int, int], np.ndarray] = {}
@@ -1351,6 +1475,19 @@ def _subsample(X, x, n):
             _SUBSAMPLE_IDX.clear()
         idx = _SUBSAMPLE_IDX[(N, n)] = np.linspace(0, N - 1, n).round().astype(np.int64)
     return X[idx], x[idx]  # fancy indexing copies: contiguous
+
+
+def _quantile80(v: np.ndarray) -> float:
+    """np.quantile(v, 0.8) (linear interpolation) of a 1-D array by partial sort, without its overhead."""
+    n = len(v)
+    h = 0.8 * (n - 1)
+    lo = int(h)
+    hi = min(lo + 1, n - 1)
+    p = np.partition(v, (lo, hi)) if hi > lo else np.partition(v, lo)
+    a, b = float(p[lo]), float(p[hi])
+    g = h - lo
+    d = b - a
+    return b - d * (1.0 - g) if g >= 0.5 else a + d * g  # numpy's lerp
 
 
 def _median(v: np.ndarray) -> float:

@@ -7,6 +7,13 @@ constant-velocity extrapolation past the newest frame (bounded by ``max_extrapol
 per track id. :func:`search_offset` is the 1-D coarse-to-fine search used to estimate a
 camera's clock offset (``t_lidar = t_camera + offset``) from any objective.
 
+Resumable searches: :func:`search_offset_steps` and :func:`minimize_bounded_steps` are the same
+searches written as generators over an objective that is itself a generator (it may ``yield``
+between pieces of its work and ``return`` its value), so a caller can run a search a few
+milliseconds at a time (``next()`` advances it to the objective's next ``yield``) and
+:func:`run_steps` runs one to completion. The matcher's clock/focal refits run this way, time-sliced
+over camera frames.
+
 >>> import numpy as np
 >>> buf = LidarBuffer(horizon_s=2.0)
 >>> j = np.zeros((1, 24, 3))
@@ -19,6 +26,7 @@ camera's clock offset (``t_lidar = t_camera + offset``) from any objective.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -92,6 +100,17 @@ class LidarBuffer:
             self._frames.popleft()
         self._times = np.fromiter((f.t for f in self._frames), float, len(self._frames))
 
+    def snapshot(self) -> LidarBuffer:
+        """A frozen copy of the history held now (O(frames): frames are immutable and shared).
+
+        Later :meth:`push` calls on either buffer do not affect the other, so a search that runs over
+        many camera frames (the matcher's time-sliced refits) keeps exactly the history it started with,
+        however much of it the live buffer has dropped meanwhile."""
+        out = LidarBuffer(self.horizon_s, self.max_extrapolation_s, self.max_gap_s, reduce=self.reduce)
+        out._frames = deque(self._frames)
+        out._times = self._times  # replaced, never modified in place
+        return out
+
     def clear(self) -> None:
         self._frames.clear()
         self._times = np.zeros(0)
@@ -160,6 +179,23 @@ class LidarBuffer:
         return ids[order], J[order], C[order]
 
 
+def run_steps(gen):
+    """Run a step generator (an objective or a search below) to completion -> its return value."""
+    while True:
+        try:
+            next(gen)
+        except StopIteration as stop:
+            return stop.value
+
+
+def _plain(objective):
+    """A plain ``f(x) -> float`` as a step generator function (no intermediate steps)."""
+    def steps(x):
+        return float(objective(x))
+        yield  # pragma: no cover -- makes this a generator function
+    return steps
+
+
 def search_offset(objective, lo: float, hi: float, *, coarse_step: float, fine_step: float) -> tuple[float, float]:
     """Minimise a 1-D ``objective(offset_s) -> float`` over [lo, hi] seconds, coarse to fine.
 
@@ -170,24 +206,108 @@ def search_offset(objective, lo: float, hi: float, *, coarse_step: float, fine_s
     >>> search_offset(lambda o: (o - 0.123) ** 2, -0.3, 0.3, coarse_step=0.05, fine_step=0.005)[0]
     0.125
     """
+    return run_steps(search_offset_steps(_plain(objective), lo, hi, coarse_step=coarse_step, fine_step=fine_step))
+
+
+def search_offset_steps(objective_steps, lo: float, hi: float, *, coarse_step: float, fine_step: float):
+    """:func:`search_offset` as a generator: ``objective_steps(x)`` is a generator function whose
+    return value is the objective; its yields pass through. Returns (best offset, value)."""
     def grid(a, b, step):
         m = max(1, int(round((b - a) / step)))
         return np.linspace(a, b, m + 1)
 
     best_x, best_f = float("nan"), float("inf")
-    for xs in (grid(lo, hi, coarse_step),):
-        for x in xs:
-            f = float(objective(float(x)))
-            if np.isfinite(f) and f < best_f:
-                best_x, best_f = float(x), f
+    for x in grid(lo, hi, coarse_step):
+        f = float((yield from objective_steps(float(x))))
+        if np.isfinite(f) and f < best_f:
+            best_x, best_f = float(x), f
     if not np.isfinite(best_f):
         return best_x, best_f
     a, b = max(lo, best_x - coarse_step), min(hi, best_x + coarse_step)
     for x in grid(a, b, fine_step):
-        f = float(objective(float(x)))
+        f = float((yield from objective_steps(float(x))))
         if np.isfinite(f) and f < best_f:
             best_x, best_f = float(x), f
     return round(best_x, 9), best_f
 
 
-__all__ = ["LidarBuffer", "search_offset"]
+_GOLDEN = 0.5 * (3.0 - math.sqrt(5.0))
+_SQRT_EPS = math.sqrt(2.2e-16)
+
+
+def minimize_bounded_steps(objective_steps, lo: float, hi: float, *, xatol: float = 1e-5, max_evals: int = 500):
+    """Bounded 1-D minimisation (Brent: golden sections with parabolic steps) as a generator.
+
+    ``objective_steps(x)`` is a generator function returning the objective at x (its yields pass
+    through, so the search can be run a slice at a time); it must return finite values. The steps,
+    tolerances and stopping rule are those of ``scipy.optimize.minimize_scalar(method="bounded")``
+    (``options={"xatol": xatol}``), so the same objective gives the same evaluations and the same
+    answer. Returns (x, objective at x); at most ``max_evals`` evaluations.
+    """
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+        raise ValueError(f"minimize_bounded_steps: bounds ({lo}, {hi}) must be finite with lo <= hi")
+    a, b = float(lo), float(hi)
+    fulc = a + _GOLDEN * (b - a)
+    nfc = xf = fulc
+    rat = e = 0.0
+    fx = float((yield from objective_steps(xf)))
+    num = 1
+    ffulc = fnfc = fx
+    xm = 0.5 * (a + b)
+    tol1 = _SQRT_EPS * abs(xf) + xatol / 3.0
+    tol2 = 2.0 * tol1
+    while abs(xf - xm) > tol2 - 0.5 * (b - a):
+        golden = True
+        if abs(e) > tol1:  # try a parabola through the three best points
+            golden = False
+            r = (xf - nfc) * (fx - ffulc)
+            q = (xf - fulc) * (fx - fnfc)
+            p = (xf - fulc) * q - (xf - nfc) * r
+            q = 2.0 * (q - r)
+            if q > 0.0:
+                p = -p
+            q = abs(q)
+            r = e
+            e = rat
+            if abs(p) < abs(0.5 * q * r) and p > q * (a - xf) and p < q * (b - xf):
+                rat = (p + 0.0) / q
+                x = xf + rat
+                if (x - a) < tol2 or (b - x) < tol2:
+                    si = float(np.sign(xm - xf)) + ((xm - xf) == 0)
+                    rat = tol1 * si
+            else:
+                golden = True
+        if golden:
+            e = (a - xf) if xf >= xm else (b - xf)
+            rat = _GOLDEN * e
+        si = float(np.sign(rat)) + (rat == 0)
+        x = xf + si * max(abs(rat), tol1)
+        fu = float((yield from objective_steps(x)))
+        num += 1
+        if fu <= fx:
+            if x >= xf:
+                a = xf
+            else:
+                b = xf
+            fulc, ffulc = nfc, fnfc
+            nfc, fnfc = xf, fx
+            xf, fx = x, fu
+        else:
+            if x < xf:
+                a = x
+            else:
+                b = x
+            if fu <= fnfc or nfc == xf:
+                fulc, ffulc = nfc, fnfc
+                nfc, fnfc = x, fu
+            elif fu <= ffulc or fulc == xf or fulc == nfc:
+                fulc, ffulc = x, fu
+        xm = 0.5 * (a + b)
+        tol1 = _SQRT_EPS * abs(xf) + xatol / 3.0
+        tol2 = 2.0 * tol1
+        if num >= max_evals:
+            break
+    return xf, fx
+
+
+__all__ = ["LidarBuffer", "minimize_bounded_steps", "run_steps", "search_offset", "search_offset_steps"]

@@ -16,7 +16,10 @@ and scores every camera frame after a 1 s warm-up against the scene's ground tru
 - ``rot_err_deg`` / ``center_err_cm``: medians over frames with a pose; ``center_err_static_cm`` and
   ``center_err_moving_cm`` split by camera trajectory; ``focal_err_pct``: |f - f_true| / f_true
   at the end, for cameras that report no K; ``offset_err_ms``: |offset - true| at the end, max over
-  cameras; ``reacquire_s`` (blackout scene): time from people reappearing to the first "ok" frame.
+  cameras; ``reacquire_s`` (blackout scene): time from people reappearing to the first "ok" frame;
+  ``max_call_ms`` / ``refit_call_ms_max``: the longest ``process()`` call (CPU ms) after the warm-up, of all
+  calls and of calls that did clock/focal refit work (the refits are time-sliced, ``refit_budget_ms``);
+  ``refit_steps_call_max``: the most refit steps (one window frame's LM pose each) done in one call.
 
 The "blackout" scene blanks every camera frame (no detections) for 2 s from t = 3 s: the
 camera pointed away. Ablations (P, P&T, KP, KPs, P&K) are per-frame methods without clock or focal
@@ -97,6 +100,8 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
     reacq = []
     seen_after_blackout: dict[str, float | None] = {cid: None for cid in matchers}
     counters = {cid: 0 for cid in matchers}
+    max_call = refit_call = 0.0
+    refit_steps = 0
     for f in scene.iter_frames():
         if isinstance(f, LidarPersons):
             lidar_present.append((f.t, set(f.track_ids.tolist())))
@@ -121,6 +126,11 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
             continue
         proc_t += dt
         proc_n += 1
+        max_call = max(max_call, dt)
+        steps = matchers[cid].state.refit_steps_last
+        if steps:
+            refit_call = max(refit_call, dt)
+            refit_steps = max(refit_steps, steps)
         if blank:
             continue
         pid = ct.detection_persons(f.seq)
@@ -170,13 +180,18 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         "focal_err_pct": round(max(focal), 2) if focal else None,
         "offset_err_ms": round(max(offset), 1) if offset else None,
         "reacquire_s": round(max(reacq), 3) if reacq else None,
+        "max_call_ms": round(1e3 * max_call, 2), "refit_call_ms_max": round(1e3 * refit_call, 2),
+        "refit_steps_call_max": refit_steps,
         "frames": proc_n, "correct": correct, "wrong": wrong, "truth": total,
     }
 
 
-def timing_sweep(counts, *, seconds: float, seed: int = 0, repeats: int = 2) -> list[dict]:
-    """CPU ms per tracked camera frame of the full method (median over frames without a proposal search or a
-    clock/focal refit), of one full proposal search (all pairs, no body-pose term) and of one refit, vs people.
+def timing_sweep(counts, *, seconds: float, seed: int = 0, repeats: int = 2,
+                 config: MatchingConfig | None = None) -> list[dict]:
+    """CPU ms per tracked camera frame of the full method (median over frames without a proposal search or
+    clock/focal refit work), of one full proposal search (all pairs, no body-pose term), of one refit run to
+    completion (``refit_ms``: the work, time-sliced over frames in the live matcher) and the median of the
+    calls that carried refit slices (``refit_call_ms``), vs people.
 
     Each scene is streamed ``repeats`` times and the smallest median is reported (CPU time still grows
     with other load on a shared machine: caches, memory bandwidth, hyper-threads); ``ms_per_frame_runs``
@@ -190,29 +205,34 @@ def timing_sweep(counts, *, seconds: float, seed: int = 0, repeats: int = 2) -> 
                           cameras=[CameraSpec("cam0", make_intrinsics(1920, 1080, 0.7), distance_m=11.0,
                                               miss_rate=0.0, fp_rate=0.0)])
         scene = build_scene(cfg, seed=seed, seconds=seconds)
-        runs = [_time_stream(scene) for _ in range(max(1, repeats))]
+        runs = [_time_stream(scene, config) for _ in range(max(1, repeats))]
         med = [float(np.median(r[0])) if r[0] else None for r in runs]
         ok = [v for v in med if v is not None]
         search = [float(np.median(r[1])) for r in runs if r[1]]
         refit = [float(np.median(r[2])) for r in runs if r[2]]
+        refit_call = [float(np.median(r[3])) for r in runs if r[3]]
         best = min(ok) if ok else None
         rows.append({"persons": n, "ms_per_frame": round(1e3 * best, 3) if best else None,
                      "fps": round(1.0 / best, 1) if best else None,
                      "ms_per_frame_runs": [round(1e3 * v, 3) if v else None for v in med],
                      "full_search_ms": round(1e3 * min(search), 2) if search else None,
                      "refit_ms": round(1e3 * min(refit), 1) if refit else None,
+                     "refit_call_ms": round(1e3 * min(refit_call), 2) if refit_call else None,
                      "detections": int(np.median([len(scene.camera_frame("cam0", i).keypoints) for i in range(5)]))})
         _progress(f"  timing {n:2d} people: {rows[-1]}")
     return rows
 
 
-def _time_stream(scene):
-    """Stream one timing scene through a fresh matcher -> CPU seconds of (tracked frames, full searches, refits)."""
+def _time_stream(scene, config=None):
+    """Stream one timing scene through a fresh matcher -> CPU seconds of (tracked frames, full searches, refits
+    run to completion, calls carrying refit slices)."""
     from freecap_core.bodypose import camera_pcm_keypoints
     from freecap_core.matching import person_sizes
+    from freecap_core.timesync import run_steps
 
-    m = CameraMatcher("cam0")
-    times, search, refit = [], [], []
+    m = CameraMatcher("cam0", config)
+    times, search, refit, refit_call = [], [], [], []
+    last = None
     for f in scene.iter_frames():
         if isinstance(f, LidarPersons):
             m.add_lidar(f)
@@ -221,11 +241,13 @@ def _time_stream(scene):
             t0 = time.process_time()
             est = m.process(f)
             dt = time.process_time() - t0
+            st = m.state
             if f.t > WARMUP_S and est.status == "ok":
-                if m.state.searches == n_search and m.state.refits == n_refit:
+                last = (f, est.K)
+                if st.searches == n_search and st.refits == n_refit and not st.refit_steps_last:
                     times.append(dt)
-                elif m.state.refits != n_refit:
-                    refit.append(dt)
+                elif st.refit_steps_last and st.searches == n_search:
+                    refit_call.append(dt)
             if f.t > WARMUP_S and len(search) < 5 and len(m._lidar):
                 lids, X3, w3 = m._lidar_at(f.t)
                 x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
@@ -233,7 +255,13 @@ def _time_stream(scene):
                 t0 = time.process_time()
                 m.opt_match(X3, w3, x2, w2, person_sizes(x2, w2), K)
                 search.append(time.process_time() - t0)
-    return times, search, refit
+    for _ in range(3 if last is not None else 0):  # a tracked-frame refit run to completion (not applied)
+        t0 = time.process_time()
+        r = m._start_refit(last[0], last[1], coarse=False)
+        if r is not None:
+            run_steps(r.steps)
+            refit.append(time.process_time() - t0)
+    return times, search, refit, refit_call
 
 
 def run(args) -> int:
@@ -254,6 +282,7 @@ def run(args) -> int:
         want = set(args.scenes.split(","))
         scenes = [s for s in scenes if s[0] in want]
     stride = args.stride or (6 if quick else 3)
+    budget = {} if args.refit_budget_ms is None else {"refit_budget_ms": args.refit_budget_ms}
     rows = []
     jobs = [(m, s) for s in scenes for m in methods if not (m == "KPs" and s[1].total_people > 5)]
     t_start = time.perf_counter()
@@ -264,7 +293,8 @@ def run(args) -> int:
             built[name] = build_scene(cfg, seed=args.seed, seconds=secs)
         scene = built[name]
         t0 = time.perf_counter()
-        row = evaluate(scene, method, stride=1 if method == "P&T&K" else stride, blackout=opts.get("blackout"))
+        row = evaluate(scene, method, stride=1 if method == "P&T&K" else stride, blackout=opts.get("blackout"),
+                       config=MatchingConfig(method=method, **budget))
         row = {"method": method, "scene": name, **row}
         rows.append(row)
         bar = "#" * int(30 * k / len(jobs))
@@ -282,7 +312,8 @@ def run(args) -> int:
                      "center_err_moving_cm": None, "focal_err_pct": None, "offset_err_ms": None, "reacquire_s": None,
                      "frames": sum(r["frames"] for r in full), "correct": c, "wrong": w, "truth": tot})
     sweep = [] if args.no_timing else timing_sweep((1, 5, 10, 20) if quick else (1, 2, 5, 10, 15, 20),
-                                                   seconds=3.0 if quick else 4.0, seed=args.seed)
+                                                   seconds=3.0 if quick else 4.0, seed=args.seed,
+                                                   config=MatchingConfig(**budget))
     for r in sweep:
         rows.append({"method": "P&T&K", "scene": f"timing{r['persons']}", **r})
     if args.json:
@@ -299,7 +330,8 @@ def _fmt(v, spec):
 
 def _print_table(rows) -> None:
     head = (f"{'method':7s} {'scene':11s} {'pers':>4s} {'cams':>4s} {'acc%':>7s} {'false%':>7s} {'fps':>7s} "
-            f"{'rot°':>6s} {'ctr cm':>7s} {'static':>7s} {'moving':>7s} {'f err%':>6s} {'off ms':>6s} {'reacq s':>7s}")
+            f"{'rot°':>6s} {'ctr cm':>7s} {'static':>7s} {'moving':>7s} {'f err%':>6s} {'off ms':>6s} {'reacq s':>7s} "
+            f"{'max ms':>7s}")
     print(head)
     print("-" * len(head))
     for r in rows:
@@ -309,16 +341,20 @@ def _print_table(rows) -> None:
               f"{_fmt(r['accuracy'], '7.2f')} {_fmt(r['false_matches'], '7.3f')} {_fmt(r['fps'], '7.1f')} "
               f"{_fmt(r['rot_err_deg'], '6.2f')} {_fmt(r['center_err_cm'], '7.1f')} "
               f"{_fmt(r['center_err_static_cm'], '7.1f')} {_fmt(r['center_err_moving_cm'], '7.1f')} "
-              f"{_fmt(r['focal_err_pct'], '6.2f')} {_fmt(r['offset_err_ms'], '6.1f')} {_fmt(r['reacquire_s'], '7.2f')}")
+              f"{_fmt(r['focal_err_pct'], '6.2f')} {_fmt(r['offset_err_ms'], '6.1f')} {_fmt(r['reacquire_s'], '7.2f')} "
+              f"{_fmt(r.get('max_call_ms'), '7.1f')}")
     sweep = [r for r in rows if "ms_per_frame" in r]
     if sweep:
         print()
         print("full method, static 1080p camera, CPU ms: per tracked frame (median, frames without a search or a "
-              "clock/focal refit), one full proposal search, one refit (runs after 10-320 tracked frames, then every 900)")
-        print(f"{'people':>6s} {'dets':>5s} {'ms/frame':>9s} {'fps':>8s} {'search ms':>10s} {'refit ms':>9s}")
+              "clock/focal refit work), one full proposal search, one refit's work (after 10-320 tracked frames, then every 900; "
+              "time-sliced: median call carrying refit slices in the last column)")
+        print(f"{'people':>6s} {'dets':>5s} {'ms/frame':>9s} {'fps':>8s} {'search ms':>10s} {'refit ms':>9s} "
+              f"{'refit call':>10s}")
         for r in sweep:
             print(f"{r['persons']:6d} {r['detections']:5d} {_fmt(r['ms_per_frame'], '9.3f')} {_fmt(r['fps'], '8.1f')} "
-                  f"{_fmt(r['full_search_ms'], '10.2f')} {_fmt(r['refit_ms'], '9.1f')}")
+                  f"{_fmt(r['full_search_ms'], '10.2f')} {_fmt(r['refit_ms'], '9.1f')} "
+                  f"{_fmt(r.get('refit_call_ms'), '10.2f')}")
 
 
 def register(bench_subparsers) -> None:
@@ -330,4 +366,7 @@ def register(bench_subparsers) -> None:
     p.add_argument("--stride", type=int, default=0, help="ablations process every n-th camera frame (default 3, quick 6)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-timing", action="store_true", help="skip the ms-per-frame vs people sweep")
+    p.add_argument("--refit-budget-ms", type=float, default=None,
+                   help="MatchingConfig.refit_budget_ms (ms of clock/focal refit work per camera frame; 0 = "
+                        "blocking refits; default: the config's)")
     p.set_defaults(func=run)

@@ -424,3 +424,111 @@ def test_static_camera_pose_pooled_over_the_window():
     assert s_pool["acc"] >= s_kf["acc"] - 1e-9 and s_pool["false"] <= s_kf["false"] + 1e-9
     assert s_pool["cen"] < 0.8 * s_kf["cen"] and s_pool["rot"] < s_kf["rot"] * 1.05
     assert s_pool["cen"] < 0.05
+
+
+class _FakeClock:
+    """A clock that advances ``step_s`` every time it is read: the refit budget then allows a fixed number of
+    refit steps per call, whatever the machine's load (wall time on this shared machine is not repeatable)."""
+
+    def __init__(self, step_s):
+        self.t, self.step_s = 0.0, step_s
+
+    def __call__(self):
+        self.t += self.step_s
+        return self.t
+
+
+def test_refits_are_time_sliced_and_still_recover_offset_and_focal():
+    # the orbiting no-K camera of test_moving_camera_is_tracked (offset -120 ms), 5 s. Each clock read costs
+    # 0.3 ms (a refit step is ~0.2-0.6 ms of LM here), so a 2.9 ms budget allows 10 steps per process() call
+    # (the clock is read once before and once after each step; the call stops at the first read past the
+    # budget). The coarse refit at acquisition runs to
+    # completion by design (tracking needs its answer): that frame is excluded; so would the early refits
+    # within 40 tracked frames of it by default (refit_blocking_frames), here sliced too. Every later refit must be
+    # spread over several frames with <= 10 steps per call, and the offset / focal length still recovered:
+    # seeds 3/4/5 gave offset errors 1-4 ms and focal errors 0.1-0.4% sliced, the same as blocking refits
+    # (budget 0); bounds: one camera frame (33 ms) and 3% (the issue's targets), and sliced within 10 ms /
+    # 1% of blocking.
+    sc = make_scene(3, P=8, seconds=5.0, moving=True, offset=-0.12, report_K=False)
+    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=2.9, refit_blocking_frames=0))
+    m._clock = _FakeClock(3e-4)
+    steps, running, acq = [], [], []
+    ests = []
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        a0 = m.state.acquisitions
+        ests.append(m.process(f))
+        st = m.state
+        steps.append(st.refit_steps_last)
+        running.append(st.refit_running)
+        acq.append(st.acquisitions != a0)
+    steps, running, acq = np.array(steps), np.array(running), np.array(acq)
+    assert m.state.refits >= 4  # acquisition + tracked refits at 10, 20, 40 (coarse), ... tracked frames
+    assert steps[~acq].max() <= 10 and steps[~acq].sum() > 200
+    # refits span frames: the longest run of frames with a refit in progress is well over one frame
+    longest = max(len(r) for r in "".join("1" if v else "0" for v in running).split("0"))
+    assert longest >= 10
+    f_true = sc.K[0, 0]
+    assert abs(m.clock_offset_s + 0.12) < 1 / 30
+    assert abs(m.state.focal_px - f_true) / f_true < 0.03
+    s = score(sc, ests)
+    assert s["acc"] >= 0.98 and s["false"] <= 0.005 and s["rot"] < 1.0
+    # blocking refits on the same scene: the same answers within 10 ms / 1%
+    mb = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=0))
+    run(mb, sc)
+    assert abs(mb.clock_offset_s - m.clock_offset_s) < 0.01
+    assert abs(mb.state.focal_px - m.state.focal_px) / f_true < 0.01
+
+
+def test_blocking_refits_and_cancelled_refits():
+    # budget 0: every refit runs in the frame that starts it (nothing left running after any call); a
+    # refit in progress is dropped by reset() and when the camera is lost (the blackout of
+    # test_lost_and_reacquired, 1.5-3.5 s), and tracking after re-acquisition refits again.
+    sc = make_scene(6, P=5, seconds=5.0, blackout=(1.5, 3.5))
+    mb = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=0))
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            mb.add_lidar(f)
+        else:
+            mb.process(f)
+            assert not mb.state.refit_running
+    assert mb.state.refits >= 4
+    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=3.0, refit_blocking_frames=0))
+    m._clock = _FakeClock(1.5e-3)  # 2 steps per call: refits run for many frames
+    seen_running = lost_running = False
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        e = m.process(f)
+        seen_running |= m.state.refit_running
+        if e.status == "lost":
+            lost_running |= m.state.refit_running
+    assert seen_running and not lost_running
+    assert m.state.status == "ok" and m.state.acquisitions >= 2
+    # reset() while a refit runs: dropped; the matcher then acquires again from scratch
+    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=3.0, refit_blocking_frames=0))
+    m._clock = _FakeClock(1.5e-3)
+    was_reset = False
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        m.process(f)
+        if m.state.refit_running and not was_reset:
+            m.reset()
+            was_reset = True
+            assert not m.state.refit_running and m.state.refit_steps == 0 and m.state.acquisitions == 0
+    assert was_reset and m.state.status == "ok" and m.state.acquisitions >= 1
+
+
+def test_refit_budget_validation():
+    from freecap_core.errors import ShapeError
+
+    with pytest.raises(ShapeError):
+        MatchingConfig(refit_budget_ms=-1.0)
+    with pytest.raises(ShapeError):
+        MatchingConfig(refit_budget_ms=float("nan"))
+    assert MatchingConfig(refit_budget_ms=None).refit_budget_ms is None

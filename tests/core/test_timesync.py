@@ -90,3 +90,63 @@ def test_reduced_buffer_equals_reducing_the_interpolated_joints():
         assert i0.tolist() == i1.tolist() and J1.shape == (len(i1), NUM_PCM, 3)
         assert np.allclose(J1, X0, atol=1e-12) and np.allclose(C1, w0, atol=1e-12)
     assert red.at(5.0)[1].shape == (0, NUM_PCM, 3)
+
+
+def test_resumable_bounded_minimisation_matches_scipy():
+    # the generator version of the bounded Brent search must make exactly scipy's evaluations and give its
+    # answer (the matcher's blocking refits, budget 0, reproduce the earlier scipy-based ones bit for bit)
+    from scipy.optimize import minimize_scalar
+
+    from freecap_core.timesync import minimize_bounded_steps, run_steps
+
+    rng = np.random.default_rng(0)
+    for k in range(60):
+        c, a = rng.uniform(-1, 1), rng.uniform(0.5, 3)
+
+        def f(x, c=c, a=a, k=k):
+            return a * (x - c) ** 2 + 0.1 * np.sin(7 * x) + (abs(x) ** 3 if k % 2 else 0.0)
+
+        lo, hi = sorted(rng.uniform(-2, 2, 2))
+        xatol = (2e-3, 1e-5, 0.1)[k % 3]
+        seen_scipy, seen_ours = [], []
+        ref = minimize_scalar(lambda x, seen=seen_scipy: (seen.append(x), f(x))[1], bounds=(lo, hi), method="bounded",
+                              options={"xatol": xatol})
+
+        def steps(x, seen=seen_ours, f=f):
+            seen.append(x)
+            yield  # a step: the search is resumed after it
+            return f(x)
+
+        gen = minimize_bounded_steps(steps, lo, hi, xatol=xatol)
+        n_yields = 0
+        while True:
+            try:
+                next(gen)
+                n_yields += 1
+            except StopIteration as stop:
+                x, fx = stop.value
+                break
+        assert seen_ours == seen_scipy and x == ref.x and fx == ref.fun
+        assert n_yields == len(seen_ours)  # every evaluation's step passed through to the caller
+        assert run_steps(minimize_bounded_steps(steps, lo, hi, xatol=xatol)) == (x, fx)
+
+
+def test_offset_search_steps_and_snapshot():
+    from freecap_core.timesync import run_steps, search_offset_steps
+
+    def steps(o):
+        yield
+        return (o - 0.123) ** 2
+
+    assert run_steps(search_offset_steps(steps, -0.3, 0.3, coarse_step=0.05, fine_step=0.005))[0] == 0.125
+    # a snapshot keeps its history while the live buffer moves on and drops old frames
+    buf = LidarBuffer(horizon_s=0.5)
+    for k in range(6):
+        buf.push(0.1 * k, *_frame(0.1 * k, [1, 2]))
+    snap = buf.snapshot()
+    for k in range(6, 20):
+        buf.push(0.1 * k, *_frame(0.1 * k, [1, 2]))
+    assert snap.t_range == (0.0, 0.5) and buf.t_range[0] > 1.0
+    ids, J, _ = snap.at(0.25)
+    assert ids.tolist() == [1, 2] and np.allclose(J, _frame(0.25, [1, 2])[1], atol=1e-9)
+    assert len(buf.at(0.25)[0]) == 0  # the live buffer no longer holds t = 0.25
