@@ -118,10 +118,15 @@ class MatchingConfig:
     window and of the LiDAR history taken when the refit started; the result is applied when the search
     ends. 0 or None: run every refit to completion in the frame that starts it (the blocking behaviour;
     offline use, tests). The refit at (re-)acquisition always runs to completion (tracking needs its offset
-    and focal length), and so do those scheduled within ``refit_blocking_frames`` tracked frames of it (at
-    10, 20, 40: they correct the rough estimate from the few frames of an acquisition; delayed by slicing, a
-    rough focal length tracked for a second or two can lead the next searches astray -- seen on the
-    benchmark: a 10-person camera ended 150% off in one of five seeds); 0: only the acquisition's.
+    and focal length). refit_early_frames / refit_early_budget_ms: the refits scheduled within this many
+    tracked frames of an acquisition (at 10, 20, 40: they correct the rough estimate from the few frames of
+    an acquisition) get this budget instead; 0 = they run to completion (the default: sliced, a rough focal
+    length tracked a second longer sent the next searches astray on some benchmark seeds).
+    refit_local_focal: once the focal length has been estimated, the coarse refits (40 tracked frames after
+    an acquisition, and re-acquisitions) search it locally (Brent within +-16%) instead of over the whole
+    ``focal_range`` grid, which can pick a far minimum when the offset is still poor (benchmark, 5 seeds:
+    no_K accuracy 95.1 -> 97.2%, focal error 6.9 -> 5.3%; a 10-person camera once went to 2.7x the focal
+    length with the grid).
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     """
@@ -163,7 +168,9 @@ class MatchingConfig:
     static_drift_m: float = 0.35
     static_drift_deg: float = 1.0
     refit_budget_ms: float | None = 3.0
-    refit_blocking_frames: int = 40
+    refit_early_frames: int = 40
+    refit_early_budget_ms: float | None = 0.0
+    refit_local_focal: bool = True
     body_pose: CameraBodyPose | None = None
     body_pose_views: int = 64
     use_frame_track_ids: bool = True
@@ -1220,8 +1227,8 @@ class CameraMatcher:
                 self._refit.slot = slot
         if self._refit is not None:
             # the early refits right after an acquisition (offset / focal still rough) run to completion
-            early = self._refit.slot <= cfg.refit_blocking_frames
-            out = self._advance_refit(0 if early else cfg.refit_budget_ms)
+            early = self._refit.slot <= cfg.refit_early_frames
+            out = self._advance_refit(cfg.refit_early_budget_ms if early else cfg.refit_budget_ms)
             if out is not None:
                 off0, f0 = self._offset, float(K[0, 0])
                 if self._apply_refit(out, K):
@@ -1364,7 +1371,8 @@ class CameraMatcher:
         if not (est_f or est_o):
             return None
         f0 = float(math.hypot(*frame.image_size))
-        steps = self._calibrate_steps(recs, lidar, np.array(K, float), self._offset, f0, est_f, est_o, coarse)
+        steps = self._calibrate_steps(recs, lidar, np.array(K, float), self._offset, f0, est_f, est_o, coarse,
+                                      focal_grid=not (coarse and self._f_calibrated and self.config.refit_local_focal))
         return _Refit(steps, coarse)
 
     def _advance_refit(self, budget_ms):
@@ -1397,7 +1405,8 @@ class CameraMatcher:
             self._f_calibrated = True
         return changed
 
-    def _calibrate_steps(self, recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: bool):
+    def _calibrate_steps(self, recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: bool,
+                         focal_grid: bool = True):
         """The refit's searches as a generator (a step per record LM): 1-D searches (grid, then Brent)
         minimising :meth:`_calib_cost` pooled over ``recs``, alternating focal and offset (coarse: the
         whole ranges, twice). K (3, 3) and ``off`` (s) are the values when the refit started; f0 =
@@ -1422,7 +1431,7 @@ class CameraMatcher:
 
         for it in range(2 if coarse else 1):
             if est_f:
-                if coarse and it == 0:  # log-grid over the whole range, then Brent around the best
+                if coarse and it == 0 and focal_grid:  # log-grid over the whole range, then Brent around the best
                     lo, hi = math.log(f0 * cfg.focal_range[0]), math.log(f0 * cfg.focal_range[1])
                     grid = np.linspace(lo, hi, 9)
                     vals = []

@@ -450,7 +450,7 @@ def test_refits_are_time_sliced_and_still_recover_offset_and_focal():
     # (budget 0); bounds: one camera frame (33 ms) and 3% (the targets), and sliced within 10 ms /
     # 1% of blocking.
     sc = make_scene(3, P=8, seconds=5.0, moving=True, offset=-0.12, report_K=False)
-    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=2.9, refit_blocking_frames=0))
+    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=2.9, refit_early_frames=0))
     m._clock = _FakeClock(3e-4)
     steps, running, acq = [], [], []
     ests = []
@@ -480,6 +480,21 @@ def test_refits_are_time_sliced_and_still_recover_offset_and_focal():
     run(mb, sc)
     assert abs(mb.clock_offset_s - m.clock_offset_s) < 0.01
     assert abs(mb.state.focal_px - m.state.focal_px) / f_true < 0.01
+    # the default: the refits of the first 40 tracked frames (1.3 s) after an acquisition block, the later
+    # ones (at 80 and 160 tracked frames here) are sliced
+    md = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=2.9))
+    md._clock = _FakeClock(3e-4)
+    t_ok, late = None, []
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            md.add_lidar(f)
+            continue
+        e = md.process(f)
+        if t_ok is None and e.status == "ok":
+            t_ok = f.t
+        if t_ok is not None and f.t > t_ok + 1.6:
+            late.append(md.state.refit_steps_last)
+    assert max(late) <= 10 and sum(late) > 100
 
 
 def test_blocking_refits_and_cancelled_refits():
@@ -495,7 +510,7 @@ def test_blocking_refits_and_cancelled_refits():
             mb.process(f)
             assert not mb.state.refit_running
     assert mb.state.refits >= 4
-    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=3.0, refit_blocking_frames=0))
+    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=3.0, refit_early_frames=0))
     m._clock = _FakeClock(1.5e-3)  # 2 steps per call: refits run for many frames
     seen_running = lost_running = False
     for f in sc.iter_frames():
@@ -509,7 +524,7 @@ def test_blocking_refits_and_cancelled_refits():
     assert seen_running and not lost_running
     assert m.state.status == "ok" and m.state.acquisitions >= 2
     # reset() while a refit runs: dropped; the matcher then acquires again from scratch
-    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=3.0, refit_blocking_frames=0))
+    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=3.0, refit_early_frames=0))
     m._clock = _FakeClock(1.5e-3)
     was_reset = False
     for f in sc.iter_frames():
