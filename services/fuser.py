@@ -9,7 +9,10 @@ after; each ``|t_lidar - t| <= --max-dt-ms``) with the keypoint frames of the sa
 :class:`freecap_core.fusion.CameraView`, and publishes ``Fuser.process(lidar, views)`` on
 ``keys.fused_joints``. With no live camera it fuses LiDAR only, at once. A camera whose newest
 estimate has no usable pose (still searching, lost, no solution) is not waited for either: it could
-not contribute, and waiting for it would only add latency while it acquires.
+not contribute, and waiting for it would only add latency while it acquires. Nor is a camera in its
+first ``--settle-s`` (2 s) of usable estimates: right after an acquisition the matcher refines that
+camera's clock offset and focal length in a few blocking searches, so its estimates come late; they
+are fused whenever they are there in time, and the camera is waited for once it has settled.
 
 At most ``--max-pending`` LiDAR frames wait for cameras; beyond that the oldest is fused immediately.
 When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
@@ -33,6 +36,8 @@ from .bus import BusConfig, Item, Service, add_bus_arguments, bus_config_from_ar
 PER_CAMERA_BUFFER = 64
 #: A camera with no estimate for this long (wall s) is not waited for.
 STALE_CAMERA_S = 1.0
+#: A camera is waited for only after this long (wall s) of usable estimates (see the module docstring).
+SETTLE_S = 2.0
 
 
 def _usable(est: CameraEstimate) -> bool:
@@ -60,12 +65,14 @@ class FuserService(Service):
     name = "fuser"
 
     def __init__(self, bus: BusConfig, *, wait_s: float = 0.06, max_dt_s: float = 0.05, max_pending: int = 8,
-                 lidar_queue: int = 16,
+                 lidar_queue: int = 16, settle_s: float = SETTLE_S,
                  factory: Callable[[], object] = default_fuser_factory,
                  view_factory: Callable[[object, object], object] = default_view_factory):
         super().__init__(bus)
         self.wait_s, self.max_dt_s, self.max_pending = wait_s, max_dt_s, max_pending
         self.lidar_queue = lidar_queue
+        self.settle_s = settle_s
+        self.usable_since: dict[str, float] = {}  # camera -> wall time of its first usable estimate in a row
         self.fuser = factory()
         self.view_factory = view_factory
         self.pending: collections.deque = collections.deque()  # (LidarPersons, wall time received)
@@ -97,10 +104,11 @@ class FuserService(Service):
             return {c for c, insts in self.alive.items() if insts}
 
     def live_cameras(self, now: float) -> list[str]:
-        """Cameras with a token and a recent estimate that has a usable pose (the ones worth waiting for)."""
+        """Cameras with a token and a recent estimate that has a usable pose, settled for ``settle_s``
+        (the ones worth waiting for)."""
         alive = self.alive_cameras()
         return [c for c in alive if self.est.get(c) and now - self.est_wall.get(c, 0.0) < STALE_CAMERA_S
-                and _usable(self.est[c][-1])]
+                and _usable(self.est[c][-1]) and now - self.usable_since.get(c, now) >= self.settle_s]
 
     def handle(self, item: Item) -> None:
         if item.lane == "lidar":
@@ -121,7 +129,11 @@ class FuserService(Service):
             if est is not None:
                 buf = self.est.setdefault(est.camera_id, collections.deque(maxlen=PER_CAMERA_BUFFER))
                 buf.append(est)
-                self.est_wall[est.camera_id] = time.time()
+                self.est_wall[est.camera_id] = now = time.time()
+                if _usable(est):
+                    self.usable_since.setdefault(est.camera_id, now)
+                else:
+                    self.usable_since.pop(est.camera_id, None)
         self.flush()
 
     def tick(self) -> None:
@@ -134,6 +146,7 @@ class FuserService(Service):
             self.kp.pop(cam, None)
             self.est.pop(cam, None)
             self.est_wall.pop(cam, None)
+            self.usable_since.pop(cam, None)
         self.flush()
 
     def flush(self) -> None:
@@ -195,10 +208,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait-ms", type=float, default=60.0, help="longest wait for cameras per LiDAR frame (ms)")
     p.add_argument("--max-dt-ms", type=float, default=50.0, help="largest LiDAR-time gap of a usable camera view (ms)")
     p.add_argument("--max-pending", type=int, default=8, help="LiDAR frames allowed to wait for cameras")
+    p.add_argument("--settle-s", type=float, default=SETTLE_S,
+                   help="a camera is waited for after this long of usable estimates (s; its early refits block)")
     p.add_argument("--lidar-queue", type=int, default=16,
                    help="LiDAR frames queued when fusion falls behind (oldest dropped beyond: bounds latency)")
 
 
 def main(args) -> int:
     return FuserService(bus_config_from_args(args), wait_s=args.wait_ms / 1e3, max_dt_s=args.max_dt_ms / 1e3,
-                        max_pending=args.max_pending, lidar_queue=args.lidar_queue).run()
+                        max_pending=args.max_pending, lidar_queue=args.lidar_queue,
+                        settle_s=args.settle_s).run()

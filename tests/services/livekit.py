@@ -92,7 +92,8 @@ def run_double(argv: list[str]) -> int:
         svc = matcher.MatcherService(bus, shard=args.shard, factory=DoubleMatcher, camera_queue=args.camera_queue)
     elif name == "fuser":
         svc = fuser.FuserService(bus, wait_s=args.wait_ms / 1e3, max_dt_s=args.max_dt_ms / 1e3,
-                                 max_pending=args.max_pending, lidar_queue=args.lidar_queue, factory=DoubleFuser, view_factory=_View)
+                                 max_pending=args.max_pending, lidar_queue=args.lidar_queue, settle_s=args.settle_s,
+                                 factory=DoubleFuser, view_factory=_View)
     else:
         svc = solver.SolverService(bus, queue=args.queue, factory=DoubleSolver)
     return svc.run()

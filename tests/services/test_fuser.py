@@ -56,7 +56,7 @@ def test_views_nearest_in_lidar_time_and_bounded_wait():
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
     double = RecordingFuser()
-    svc = FuserService(BusConfig(hub=hub), wait_s=0.3, max_dt_s=0.05, factory=lambda: double,
+    svc = FuserService(BusConfig(hub=hub), wait_s=0.3, max_dt_s=0.05, settle_s=0.0, factory=lambda: double,
                        view_factory=lk._View)
     th = _run(svc)
     try:
@@ -102,6 +102,51 @@ def test_views_nearest_in_lidar_time_and_bounded_wait():
         lk.wait_for(lambda: len(out) == 4, 5, what="frame fused without waiting for a searching camera")
         seq, views, t_done = double.calls[3]
         assert seq == 20 and views == [] and t_done - t_pub < 0.25  # well under the 0.3 s wait
+        tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
+
+
+def _put_camera(s, rng, cam, tc, seq, offset):
+    for fr in _camera(rng, cam, tc, seq, offset):
+        s.put(keys.camera_keypoints("default", cam) if isinstance(fr, CameraKeypoints)
+              else keys.camera_estimate("default", cam), schema.encode(fr))
+
+
+def test_a_camera_is_waited_for_only_once_it_has_settled():
+    """Right after acquisition a camera's estimates come late (the matcher's blocking refits): for its
+    first settle_s of usable estimates the fuser uses its views when they are there but does not wait."""
+    rng = np.random.default_rng(3)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    double = RecordingFuser()
+    svc = FuserService(BusConfig(hub=hub), wait_s=0.3, max_dt_s=0.05, settle_s=1.0, factory=lambda: double,
+                       view_factory=lk._View)
+    th = _run(svc)
+    try:
+        out = lk.Collector(s, keys.fused_joints("default"))
+        tok = declare_alive(s, "default", "camera", "cam0", "1-a")
+        _put_camera(s, rng, "cam0", 0.78, 0, 0.2)  # LiDAR t 0.98: the camera's first usable estimate
+        lk.wait_for(lambda: svc.est.get("cam0"), 5, what="the first estimate")
+        # not settled: a LiDAR frame past the camera's newest view is fused at once, with that view
+        t_pub = time.time()
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0, 10)))
+        lk.wait_for(lambda: len(out) == 1, 5, what="frame fused without waiting")
+        seq, views, t_done = double.calls[0]
+        assert seq == 10 and views == [("cam0", 0)] and t_done - t_pub < 0.25  # < the 0.3 s wait
+        time.sleep(1.1)  # settled now (and the estimate stays recent: STALE_CAMERA_S is 1 s)
+        _put_camera(s, rng, "cam0", 1.78, 1, 0.2)  # LiDAR t 1.98
+        lk.wait_for(lambda: svc.est["cam0"][-1].seq == 1, 5, what="a settled camera's estimate")
+        t_pub = time.time()
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 2.0, 20)))
+        time.sleep(0.1)
+        assert len(out) == 1  # waited for: cam0's newest is at 1.98 < 2.0
+        _put_camera(s, rng, "cam0", 1.81, 2, 0.2)  # LiDAR t 2.01: passes it
+        lk.wait_for(lambda: len(out) == 2, 5, what="frame fused once the settled camera passed it")
+        seq, views, _ = double.calls[1]
+        assert seq == 20 and views == [("cam0", 1), ("cam0", 2)]
         tok.undeclare()
     finally:
         svc.stop()

@@ -223,10 +223,11 @@ def test_real_core_live_accuracy_matches_the_offline_pipeline(tmp_path):
     assert row["j_err_ps_mm"] <= 1.10 * row["offline_j_err_ps_mm"], row
     assert set(row["cpu_pct"]) >= {"matcher", "fuser", "solver", "gateway", "lidar-ingest", "camera-ingest"}
     # the per-stage breakdown follows the pipeline's causality: a frame is fused after its LiDAR frame
-    # arrived and solved after it was fused; the result's p50 is the gateway's latency within scheduling
+    # arrived and solved after it was fused (a camera is not always waited for: not while it settles);
+    # the result's p50 is the gateway's latency within scheduling
     sa = row["stage_arrival_ms"]
     assert 0 <= sa["lidar"][0] <= sa["fused"][0] <= sa["result"][0], sa
-    assert sa["cameras"][0] <= sa["result"][0] and sa["result"][0] == pytest.approx(row["latency_p50_ms"], abs=15)
+    assert sa["result"][0] == pytest.approx(row["latency_p50_ms"], abs=15)
 
 
 @pytest.mark.slow
