@@ -1086,7 +1086,7 @@ class CameraMatcher:
         new = pose
         rows, cols, costs, dist = self._assign_tracked(X3, w3, rec, K, new, gate, lids)
         n_dets = int(((rec.w2 > 0).sum(1) >= cfg.track_min_joints).sum())
-        if cfg.two_pass and (len(rows) == 0 or len(rows) < self._prev_matched):
+        if cfg.two_pass and (len(rows) == 0 or len(rows) < min(self._prev_matched, n_dets)):
             # fewer people fit than in the last frame, and not because fewer were detected: the prediction
             # may be off (a hand-held camera shakes). Assign with the loose gate, correct the pose, then
             # assign tightly again.

@@ -158,6 +158,9 @@ class LidarBuffer:
     @staticmethod
     def _blend(f0: _LidarFrame, f1: _LidarFrame, a: float, keep: str):
         """(1 - a) f0 + a f1 for common tracks; other tracks copied from the frame they are in."""
+        if len(f0.ids) == len(f1.ids) and (f0.ids == f1.ids).all():
+            # the usual case, the same people in both frames (ids sorted): no set intersection needed
+            return f1.ids, (1.0 - a) * f0.joints + a * f1.joints, np.minimum(f0.conf, f1.conf)
         common, i0, i1 = np.intersect1d(f0.ids, f1.ids, assume_unique=True, return_indices=True)
         J = (1.0 - a) * f0.joints[i0] + a * f1.joints[i1]
         C = np.minimum(f0.conf[i0], f1.conf[i1])

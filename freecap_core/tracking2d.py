@@ -64,6 +64,7 @@ class Tracker2D:
         self._w = np.zeros((0, NUM_COCO))         # 1 where the keypoint is known
         self._vel = np.zeros((0, NUM_COCO, 2))    # px / s
         self._t = np.zeros(0)                     # last time seen, s
+        self._sz = np.zeros(0)                    # size of the last keypoints, px (``_size``)
         self._last_t: float | None = None
 
     @property
@@ -107,7 +108,7 @@ class Tracker2D:
         if T and len(det):
             dt = np.clip(t - self._t, 0.0, cfg.max_predict_s)               # (T,)
             pred = self._kp + self._vel * dt[:, None, None]                 # (T, 17, 2)
-            size = self._size(self._kp, self._w)                            # (T,)
+            size = self._sz                                                 # (T,) kept up to date
             Wp = self._w[:, None, :] * w[det][None, :, :]                   # (T, Dd, 17)
             kd = kp0[det]
             du = pred[:, None, :, 0] - kd[None, :, :, 0]
@@ -133,6 +134,7 @@ class Tracker2D:
                 self._vel[r] = (1 - a) * self._vel[r] + a * v_new
                 self._kp[r] = np.where(w[di][..., None] > 0, kp0[di], pred[r])
                 self._w[r] = np.maximum(w[di], self._w[r])
+                self._sz[r] = self._size(self._kp[r], self._w[r])
                 self._t[r] = t
                 out[di] = self._ids[r]
                 assigned_det[k] = True
@@ -145,12 +147,13 @@ class Tracker2D:
             self._w = np.concatenate([self._w, w[new]])
             self._vel = np.concatenate([self._vel, np.zeros((len(new), NUM_COCO, 2))])
             self._t = np.concatenate([self._t, np.full(len(new), t)])
+            self._sz = np.concatenate([self._sz, self._size(kp0[new], w[new])])
             out[new] = ids
         return out
 
     def _keep(self, mask):
         self._ids, self._kp, self._w = self._ids[mask], self._kp[mask], self._w[mask]
-        self._vel, self._t = self._vel[mask], self._t[mask]
+        self._vel, self._t, self._sz = self._vel[mask], self._t[mask], self._sz[mask]
 
     @staticmethod
     def _size(kp, w):
