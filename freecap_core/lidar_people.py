@@ -102,7 +102,9 @@ class PeopleFrame:
     track_ids (P,) int64; centroids (P, 3) metres world; points (P, num_points, 3) float32
     normalised (see :func:`normalise_points`); yaw_rad (P,) the normalisation rotation;
     num_raw_points (P,) points in each person's cluster; labels (M,) int64 per input point: its
-    person's track id or -1; ground (4,) plane ``n . p + d = 0`` with ``|n| = 1``, ``n_z > 0``.
+    person's track id or -1; ground (4,) plane ``n . p + d = 0`` with ``|n| = 1``, ``n_z > 0``;
+    velocities_xy (P, 2) m/s world, each track's filtered ground velocity (zero for a new track;
+    None when not known, e.g. a frame built by hand).
     """
 
     sensor_id: str
@@ -115,6 +117,7 @@ class PeopleFrame:
     num_raw_points: np.ndarray
     labels: np.ndarray
     ground: np.ndarray
+    velocities_xy: np.ndarray | None = None
 
     @property
     def num_persons(self) -> int:
@@ -469,8 +472,11 @@ class LidarPeople:
         for tid, idx in zip(ids, people):
             labels[idx] = tid
         labels.setflags(write=False)
+        vel = {tr.tid: tr.vel for tr in self._tracks}
+        vxy = np.array([vel[int(i)] for i in ids], dtype=float).reshape(len(ids), 2)
         return PeopleFrame(sweep.sensor_id, sweep.t, sweep.seq, ids, centroids, pts_n, yaw,
-                           np.array([len(p) for p in people], dtype=np.int64), labels, np.asarray(plane, float))
+                           np.array([len(p) for p in people], dtype=np.int64), labels, np.asarray(plane, float),
+                           vxy)
 
 
 __all__ = ["PeopleConfig", "PeopleFrame", "LidarPeople", "fit_ground_plane", "farthest_point_sample",

@@ -27,7 +27,7 @@ test data (and the tests' scenes): bodies as spheres swept along the SMPL bones
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +36,7 @@ from .errors import ModelError, ShapeError
 from .frames import LidarPersons, LidarSweep
 from .kinematics import forward_kinematics, heading_orientation, rotvec_to_matrix
 from .lidar_people import LidarPeople, PeopleConfig, PeopleFrame, denormalise_points
-from .skeleton import NUM_JOINTS, SMPL_JOINT_INDEX, SMPL_PARENTS, template_offsets
+from .skeleton import NUM_JOINTS, SMPL_JOINT_INDEX, SMPL_JOINT_NAMES, SMPL_MIRROR, SMPL_PARENTS, template_offsets
 
 DEFAULT_MODEL_PATH = Path(__file__).with_name("models") / "lidar_pose.onnx"
 
@@ -50,7 +50,7 @@ class LidarPoseEstimator:
     has the wrong input/output layout.
     """
 
-    def __init__(self, model_path: str | Path | None = None, *, threads: int = 1):
+    def __init__(self, model_path: str | Path | None = None, *, threads: int = 1, mirror_average: bool | None = None):
         import onnxruntime as ort
 
         path = Path(model_path) if model_path is not None else DEFAULT_MODEL_PATH
@@ -82,19 +82,37 @@ class LidarPoseEstimator:
             raise ModelError(f"{path}: input {inputs[0].name} has shape {shape}, the contract is (B, N, 3)")
         n = shape[1] if isinstance(shape[1], int) else None
         self.num_points = int(self.metadata.get("num_points", n or 256))
+        #: test-time mirror averaging (see :meth:`predict`); the sidecar's ``test_time_mirror`` by default
+        self.mirror_average = bool(self.metadata.get("test_time_mirror", False) if mirror_average is None
+                                   else mirror_average)
         self.path = path
 
     def predict(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """Normalised points (B, N, 3) metres -> joints (B, 24, 3) metres, same frame; body_pose (B, 24, 3) or None."""
+        """Normalised points (B, N, 3) metres -> joints (B, 24, 3) metres, same frame; body_pose (B, 24, 3) or None.
+
+        With ``mirror_average`` the model also sees the left/right mirror image of each person
+        (``y -> -y``; the sensor stays at -x), its answer is mirrored back (``y -> -y``, left and
+        right joints swapped) and the two are averaged; when the two disagree on which way the
+        person faces (front/back), the mirrored answer is first turned to the direct one's
+        facing (:func:`front_back_flip`). body_pose then comes from the direct pass only.
+        """
         p = np.ascontiguousarray(points, dtype=np.float32)
         if p.ndim != 3 or p.shape[2] != 3 or p.shape[1] != self.num_points:
             raise ShapeError(f"points: expected (B, {self.num_points}, 3), got {p.shape}")
-        if len(p) == 0:
+        B = len(p)
+        if B == 0:
             return np.zeros((0, NUM_JOINTS, 3)), None
+        if self.mirror_average:
+            p = np.concatenate([p, p * np.array([1.0, -1.0, 1.0], np.float32)])
         names = [self.joints_output] + ([self.body_pose_output] if self.body_pose_output else [])
         out = self._sess.run(names, {self.input_name: p})
         joints = np.asarray(out[0], dtype=np.float64).reshape(len(p), NUM_JOINTS, 3)
-        body = np.asarray(out[1], dtype=np.float64).reshape(len(p), NUM_JOINTS, 3) if len(out) > 1 else None
+        body = np.asarray(out[1], dtype=np.float64).reshape(len(p), NUM_JOINTS, 3)[:B] if len(out) > 1 else None
+        if self.mirror_average:
+            direct, mirrored = joints[:B], joints[B:][:, SMPL_MIRROR] * np.array([1.0, -1.0, 1.0])
+            disagree = np.sum(body_facing_xy(direct) * body_facing_xy(mirrored), axis=-1) < 0.0
+            mirrored[disagree] = front_back_flip(mirrored[disagree])
+            joints = 0.5 * (direct + mirrored)
         return joints, body
 
     def persons(self, frame: PeopleFrame) -> LidarPersons:
@@ -114,29 +132,146 @@ class LidarPoseEstimator:
                             body)
 
 
-class LidarPersonsStage:
-    """``LidarSweep -> LidarPersons``: segmentation + tracking + the pose model, per sensor.
+def body_facing_xy(joints: np.ndarray) -> np.ndarray:
+    """Which way a body faces: joints (..., 24, 3) metres, z up -> unit forward (..., 2) in x/y.
 
-    ``last_frame`` keeps the latest :class:`PeopleFrame` (per-point labels for benchmarks);
-    ``stats`` merges the segmenter's counters with ``persons`` (estimates made).
+    Forward is ``left x up`` with ``left`` the sum of the right->left hip and shoulder vectors
+    projected on the ground plane (a zero vector when the body is degenerate).
+    """
+    j = np.asarray(joints, float)
+    left = (j[..., 1, :2] - j[..., 2, :2]) + (j[..., 16, :2] - j[..., 17, :2])
+    fwd = np.stack([left[..., 1], -left[..., 0]], axis=-1)
+    n = np.linalg.norm(fwd, axis=-1, keepdims=True)
+    return np.where(n > 1e-9, fwd / np.maximum(n, 1e-9), 0.0)
+
+
+def front_back_flip(joints: np.ndarray) -> np.ndarray:
+    """The other answer of a one-sided scan: joints (..., 24, 3) -> the body facing the other way.
+
+    Reflects the joints in the vertical plane through the pelvis across the facing direction
+    (:func:`body_facing_xy`) and swaps left and right, so the result is a real body (not a
+    mirror image) whose front is where the back was. Applying it twice gives the input back.
+    """
+    j = np.asarray(joints, float)
+    f = body_facing_xy(j)
+    d = np.sum((j[..., :2] - j[..., :1, :2]) * f[..., None, :], axis=-1)
+    out = j.copy()
+    out[..., :2] -= 2.0 * d[..., None] * f[..., None, :]
+    return out[..., SMPL_MIRROR, :]
+
+
+def front_back_flip_body_pose(body_pose: np.ndarray) -> np.ndarray:
+    """Local axis-angle pose (..., 24, 3) of the body turned round: the local rotations mirrored
+    left/right (template x = 0 plane), the global orientation (row 0) turned by pi about the
+    vertical (world z). Its joints are :func:`front_back_flip`'s exactly when the hips and
+    shoulders face the pelvis's way (an upright pelvis, no spine or collar turn), else nearly."""
+    from scipy.spatial.transform import Rotation
+
+    bp = np.asarray(body_pose, float)
+    out = bp[..., SMPL_MIRROR, :] * np.array([1.0, -1.0, -1.0])
+    root = Rotation.from_rotvec(bp[..., 0, :].reshape(-1, 3))
+    out[..., 0, :] = (Rotation.from_rotvec([0.0, 0.0, np.pi]) * root).as_rotvec().reshape(bp[..., 0, :].shape)
+    return out
+
+
+@dataclass(frozen=True)
+class FacingConfig:
+    """Per-track front/back consistency of :class:`LidarPersonsStage`.
+
+    A one-sided scan often fits the body facing either way (the front/back ambiguity); people
+    walk forwards, and which way someone faces changes slowly once they stand. Each track
+    keeps a facing evidence vector F (world x/y, units: seconds of evidence):
+
+    - walking (track speed >= ``walk_speed_mps``): a prediction facing against the velocity
+      (cosine below ``flip_below``) is turned round (:func:`front_back_flip`), and F is set to
+      ``walk_weight`` along the velocity;
+    - otherwise F decays with time constant ``memory_s``, a prediction whose facing has a
+      cosine below ``flip_below`` with F is turned round once ``|F| >= min_evidence``, and a
+      prediction that agrees (or no F yet) adds ``model_weight`` per second of its own facing.
+      So a person who walked and stopped keeps their walking facing until the model has
+      disagreed for long enough for F to decay (about ``memory_s * ln(walk_weight /
+      min_evidence)``, 18 s; someone who turns round on the spot is wrong that long), and a
+      person never seen walking keeps the model's majority facing (no flicker).
+
+    Tracks unseen for ``forget_after_s`` are forgotten.
     """
 
-    def __init__(self, estimator: LidarPoseEstimator | None = None, people_config: PeopleConfig | None = None):
+    enabled: bool = True
+    walk_speed_mps: float = 0.6
+    walk_weight: float = 3.0
+    model_weight: float = 0.5
+    memory_s: float = 10.0
+    min_evidence: float = 0.5
+    flip_below: float = -0.3
+    forget_after_s: float = 5.0
+
+
+class LidarPersonsStage:
+    """``LidarSweep -> LidarPersons``: segmentation + tracking + the pose model, per sensor,
+    with per-track front/back consistency (:class:`FacingConfig`).
+
+    ``last_frame`` keeps the latest :class:`PeopleFrame` (per-point labels for benchmarks);
+    ``stats`` merges the segmenter's counters with ``persons`` (estimates made) and
+    ``facing_flips`` (predictions turned round by the track's facing).
+    """
+
+    def __init__(self, estimator: LidarPoseEstimator | None = None, people_config: PeopleConfig | None = None,
+                 facing: FacingConfig | None = None):
         self.estimator = estimator or LidarPoseEstimator()
         cfg = people_config or PeopleConfig(num_points=self.estimator.num_points)
         self.people = LidarPeople(cfg)
+        self.facing = facing or FacingConfig()
         self.last_frame: PeopleFrame | None = None
         self._persons = 0
+        self._flips = 0
+        self._facing_state: dict[int, tuple[np.ndarray, float]] = {}
 
     def process(self, sweep: LidarSweep) -> LidarPersons:
         frame = self.people.process(sweep)
         self.last_frame = frame
         self._persons += frame.num_persons
-        return self.estimator.persons(frame)
+        return self.resolve_facing(frame, self.estimator.persons(frame))
+
+    def resolve_facing(self, frame: PeopleFrame, persons: LidarPersons) -> LidarPersons:
+        """Apply the per-track facing consistency to one sweep's estimates (updates the tracks' state)."""
+        cfg = self.facing
+        t = float(frame.t)
+        self._facing_state = {k: v for k, v in self._facing_state.items() if t - v[1] <= cfg.forget_after_s}
+        if not cfg.enabled or persons.num_persons == 0:
+            return persons
+        fwd = body_facing_xy(persons.joints)
+        vel = frame.velocities_xy if frame.velocities_xy is not None else np.zeros((persons.num_persons, 2))
+        speed = np.linalg.norm(vel, axis=1)
+        flip = np.zeros(persons.num_persons, bool)
+        for i, tid in enumerate(persons.track_ids.tolist()):  # a handful of people; state is per track
+            F, t_last = self._facing_state.get(tid, (np.zeros(2), t - 0.1))
+            dt = float(np.clip(t - t_last, 0.02, 0.5))
+            if speed[i] >= cfg.walk_speed_mps:
+                ref = vel[i] / speed[i]
+                flip[i] = float(fwd[i] @ ref) < cfg.flip_below
+                self._facing_state[tid] = (cfg.walk_weight * ref, t)
+                continue
+            F = F * np.exp(-max(t - t_last, 0.0) / cfg.memory_s)
+            nF = float(np.linalg.norm(F))
+            if nF >= cfg.min_evidence and float(fwd[i] @ F) / nF < cfg.flip_below:
+                flip[i] = True
+            else:
+                F = F + cfg.model_weight * dt * fwd[i]
+            self._facing_state[tid] = (F, t)
+        if not flip.any():
+            return persons
+        self._flips += int(flip.sum())
+        joints = persons.joints.copy()
+        joints[flip] = front_back_flip(joints[flip])
+        body = persons.body_pose
+        if body is not None:
+            body = body.copy()
+            body[flip] = front_back_flip_body_pose(body[flip])
+        return replace(persons, joints=joints, body_pose=body)
 
     @property
     def stats(self) -> dict:
-        return {**self.people.stats, "persons": self._persons}
+        return {**self.people.stats, "persons": self._persons, "facing_flips": self._flips}
 
 
 # ===================================================================== scan simulator
@@ -173,11 +308,12 @@ def _sphere_layout():
 _SPH_PARENT, _SPH_CHILD, _SPH_FRAC, _SPH_R = _sphere_layout()
 
 
-def body_spheres(joints: np.ndarray, height_m, girth=1.0) -> tuple[np.ndarray, np.ndarray]:
+def body_spheres(joints: np.ndarray, height_m, girth=1.0, shape=None) -> tuple[np.ndarray, np.ndarray]:
     """Sphere-swept body volume: joints (P, 24, 3) metres -> centres (P, S, 3), radii (P, S) metres.
 
-    Radii scale with ``height_m`` (P,) and a build factor ``girth`` (P,) (1 = average). The head
-    joint sits at the skull's base; its sweep extends along the neck->head direction.
+    Radii scale with ``height_m`` (P,), a build factor ``girth`` (P,) (1 = average) and, if
+    given, per-sphere multipliers ``shape`` (P, S) (:func:`random_build`). The head joint sits
+    at the skull's base; its sweep extends along the neck->head direction.
     """
     j = np.asarray(joints, dtype=float)
     h = np.broadcast_to(np.asarray(height_m, float), j.shape[:1])
@@ -196,7 +332,10 @@ def body_spheres(joints: np.ndarray, height_m, girth=1.0) -> tuple[np.ndarray, n
         0.5 * (j[:, [13, 14]] + j[:, [1, 2]]),
     ], axis=1)
     extra_r = np.repeat(np.array([[0.060, 0.060, 0.062, 0.062, 0.058, 0.058]]), len(j), 0) * (h * g)[:, None]
-    return np.concatenate([centres, extra_c], 1), np.concatenate([radii, extra_r], 1)
+    radii = np.concatenate([radii, extra_r], 1)
+    if shape is not None:
+        radii = radii * np.asarray(shape, float)
+    return np.concatenate([centres, extra_c], 1), radii
 
 
 #: Default vertical fields of view (deg) per beam count (Velodyne VLP-16 / VLP-32C / HDL-64 / Ouster OS1-128 like).
@@ -289,16 +428,71 @@ def scan_spheres(centres: np.ndarray, radii: np.ndarray, *, ground_z_m: float | 
     return np.c_[xyz, inten].astype(np.float32), owners.astype(np.int64)
 
 
-def random_body_pose(rng: np.random.Generator, n: int, *, kinds=("walk", "stand", "gesture", "crouch", "random")):
+#: Pose kinds of :func:`random_body_pose` and the default mix (weights sum to 1).
+POSE_KINDS = ("walk", "run", "stand", "gesture", "crouch", "step", "random")
+POSE_KIND_WEIGHTS = (0.17, 0.12, 0.10, 0.22, 0.14, 0.10, 0.15)
+_ARM_JOINTS = ("left_shoulder", "right_shoulder", "left_elbow", "right_elbow")
+
+
+def _mirror_rotvec(rv: np.ndarray) -> np.ndarray:
+    """Left/right mirror of local rotations (..., 3) in the template (mirror plane x = 0)."""
+    return rv * np.array([1.0, -1.0, -1.0])
+
+
+def random_arms(rng: np.random.Generator, n: int, *, symmetric_p: float = 0.3) -> np.ndarray:
+    """``n`` random arm poses: (n, 4, 3) local axis-angle (radians) for left shoulder, right
+    shoulder, left elbow, right elbow (template axes, see :func:`random_body_pose`).
+
+    The upper arm points anywhere in the shoulder's reachable cone: elevation 3-172 deg from
+    hanging straight down, horizontal direction from 29 deg behind the lateral axis to 42 deg
+    across the front; then a twist about the upper arm (-97..57 deg: forearm up .. down when
+    the elbow bends) and an elbow flexion of 0-138 deg. With probability ``symmetric_p`` both
+    arms mirror each other (raised both hands, T-poses, arms forward), else they are drawn
+    independently.
+    """
+    from scipy.spatial.transform import Rotation
+
+    def one_side(m):
+        phi = rng.uniform(0.05, 3.0, m)  # elevation from straight down
+        psi = rng.uniform(-0.5, 2.3, m)  # 0 lateral (+x), pi/2 forward (+z)
+        d = np.c_[np.sin(phi) * np.cos(psi), -np.cos(phi), np.sin(phi) * np.sin(psi)]
+        axis = np.c_[np.zeros(m), -d[:, 2], d[:, 1]]  # (1, 0, 0) x d
+        s = np.linalg.norm(axis, axis=1)
+        ang = np.arccos(np.clip(d[:, 0], -1.0, 1.0))
+        rv_min = axis / np.maximum(s, 1e-9)[:, None] * ang[:, None]
+        tw = rng.uniform(-1.7, 1.0, m)
+        sh = (Rotation.from_rotvec(d * tw[:, None]) * Rotation.from_rotvec(rv_min)).as_rotvec()
+        flex = np.where(rng.random(m) < 0.3, rng.uniform(0.0, 0.3, m), rng.uniform(0.0, 2.4, m))
+        el = np.c_[np.zeros(m), -flex, np.zeros(m)]
+        return sh, el
+
+    sh_l, el_l = one_side(n)
+    sh_r, el_r = one_side(n)
+    sym = rng.random(n) < symmetric_p
+    sh_r[sym], el_r[sym] = sh_l[sym], el_l[sym]
+    return np.stack([sh_l, _mirror_rotvec(sh_r), el_l, _mirror_rotvec(el_r)], axis=1)
+
+
+def random_body_pose(rng: np.random.Generator, n: int, *, kinds=POSE_KINDS, weights=None, arm_mix: float = 0.0):
     """``n`` random body poses (n, 24, 3) axis-angle (radians), global orientation zero (y-up template).
 
-    Mixes a walking gait at a random phase, upright standing, arm gestures, crouching/bending and
-    random joint angles inside anatomical ranges. SMPL template axes: +y up, facing +z, left at
-    +x (hip flexion forward = negative x rotation, knee flexion positive x, left shoulder
-    lowering negative z, left elbow flexion negative y; mirrored on the right).
+    Kinds (``kinds``, drawn with ``weights``; default :data:`POSE_KIND_WEIGHTS` for the default
+    kinds, else uniform): ``walk`` (gait at a random phase), ``run`` (longer strides, bent
+    elbows, forward lean), ``stand`` (upright, arms down, weight shifts), ``gesture`` (standing
+    with :func:`random_arms`), ``crouch`` (squats/bends, arms down or anywhere), ``step`` (one
+    leg lifted or stepping out, dance-like), ``random`` (joint angles inside anatomical ranges).
+    ``arm_mix``: probability that a walk/stand/crouch/step pose gets :func:`random_arms`
+    instead of its own arms (legs and arms drawn independently). SMPL template axes: +y up,
+    facing +z, left at +x (hip flexion forward = negative x rotation, knee flexion positive x,
+    left shoulder raising positive z, swinging forward negative y, left elbow flexion negative
+    y; mirrored on the right).
     """
     th = np.zeros((n, NUM_JOINTS, 3))
-    kind = rng.choice(len(kinds), n)
+    kinds = tuple(kinds)
+    if weights is None:
+        weights = POSE_KIND_WEIGHTS if kinds == POSE_KINDS else np.full(len(kinds), 1.0 / len(kinds))
+    w = np.asarray(weights, float)
+    kind = rng.choice(len(kinds), n, p=w / w.sum())
     J = SMPL_JOINT_INDEX
     u = lambda lo, hi, m=n: rng.uniform(lo, hi, m)  # noqa: E731
     # arms down to the side by default (T-pose is rare in real life)
@@ -306,41 +500,65 @@ def random_body_pose(rng: np.random.Generator, n: int, *, kinds=("walk", "stand"
     th[:, J["right_shoulder"], 2] = u(0.9, 1.45)
     th[:, J["left_elbow"], 1] = u(-0.5, 0.0)
     th[:, J["right_elbow"], 1] = u(0.0, 0.5)
+    arm_idx = [J[a] for a in _ARM_JOINTS]
     for ki, name in enumerate(kinds):
         m = np.flatnonzero(kind == ki)
         k = len(m)
         if k == 0:
             continue
-        if name == "walk":
+        if name in ("walk", "run"):
+            run = name == "run"
             ph = rng.uniform(0, 2 * np.pi, k)
-            amp = rng.uniform(0.25, 0.55, k)
+            amp = rng.uniform(0.45, 0.85, k) if run else rng.uniform(0.25, 0.55, k)
             s = np.sin(ph)
-            th[m, J["left_hip"], 0] = -amp * s
-            th[m, J["right_hip"], 0] = amp * s
-            th[m, J["left_knee"], 0] = amp * 1.4 * np.maximum(0, np.sin(ph + 1.2)) + 0.05
-            th[m, J["right_knee"], 0] = amp * 1.4 * np.maximum(0, np.sin(ph + 1.2 + np.pi)) + 0.05
-            th[m, J["left_shoulder"], 1] = -0.6 * amp * s * -1
-            th[m, J["right_shoulder"], 1] = -0.6 * amp * s
-            th[m, J["left_elbow"], 1] = -rng.uniform(0.1, 0.8, k)
-            th[m, J["right_elbow"], 1] = rng.uniform(0.1, 0.8, k)
-            th[m, J["spine1"], 0] = rng.uniform(0.0, 0.15, k)
+            flex0 = -rng.uniform(0.1, 0.35, k) if run else 0.0  # hips flexed on average when running
+            th[m, J["left_hip"], 0] = -amp * s + flex0
+            th[m, J["right_hip"], 0] = amp * s + flex0
+            kg = 1.9 if run else 1.4
+            k0 = rng.uniform(0.2, 0.45, k) if run else 0.05
+            th[m, J["left_knee"], 0] = amp * kg * np.maximum(0, np.sin(ph + 1.2)) + k0
+            th[m, J["right_knee"], 0] = amp * kg * np.maximum(0, np.sin(ph + 1.2 + np.pi)) + k0
+            arm = (1.0 if run else 0.6) * amp * s
+            th[m, J["left_shoulder"], 1] = arm
+            th[m, J["right_shoulder"], 1] = -arm
+            lo, hi = (1.0, 1.9) if run else (0.1, 0.8)
+            th[m, J["left_elbow"], 1] = -rng.uniform(lo, hi, k)
+            th[m, J["right_elbow"], 1] = rng.uniform(lo, hi, k)
+            th[m, J["spine1"], 0] = rng.uniform(0.05, 0.35, k) if run else rng.uniform(0.0, 0.15, k)
+        elif name == "stand":
+            th[m, J["left_hip"]] = np.c_[u(-0.15, 0.1, k), u(-0.2, 0.2, k), u(-0.05, 0.2, k)]
+            th[m, J["right_hip"]] = np.c_[u(-0.15, 0.1, k), u(-0.2, 0.2, k), u(-0.2, 0.05, k)]
+            th[m, J["left_knee"], 0] = u(0.0, 0.25, k)
+            th[m, J["right_knee"], 0] = u(0.0, 0.25, k)
         elif name == "gesture":
-            th[m, J["left_shoulder"], 2] = u(-1.5, 1.3, k)
-            th[m, J["right_shoulder"], 2] = u(-1.3, 1.5, k)
-            th[m, J["left_shoulder"], 1] = u(-1.4, 0.4, k)
-            th[m, J["right_shoulder"], 1] = u(-0.4, 1.4, k)
-            th[m, J["left_elbow"], 1] = u(-2.3, 0.0, k)
-            th[m, J["right_elbow"], 1] = u(0.0, 2.3, k)
+            th[m[:, None], arm_idx] = random_arms(rng, k)
             th[m, J["left_hip"], 2] = u(-0.05, 0.35, k)
             th[m, J["right_hip"], 2] = u(-0.35, 0.05, k)
+            th[m, J["left_knee"], 0] = u(0.0, 0.3, k)
+            th[m, J["right_knee"], 0] = u(0.0, 0.3, k)
+            th[m, J["spine2"]] = np.c_[u(-0.1, 0.2, k), u(-0.3, 0.3, k), u(-0.15, 0.15, k)]
         elif name == "crouch":
             f = rng.uniform(0.2, 1.0, k)
-            th[m, J["left_hip"], 0] = -1.6 * f + u(-0.2, 0.2, k)
-            th[m, J["right_hip"], 0] = -1.6 * f + u(-0.2, 0.2, k)
-            th[m, J["left_knee"], 0] = 2.0 * f * u(0.3, 1.0, k)
-            th[m, J["right_knee"], 0] = 2.0 * f * u(0.3, 1.0, k)
+            th[m, J["left_hip"], 0] = -1.8 * f + u(-0.2, 0.2, k)
+            th[m, J["right_hip"], 0] = -1.8 * f + u(-0.2, 0.2, k)
+            th[m, J["left_hip"], 2] = u(-0.05, 0.4, k)
+            th[m, J["right_hip"], 2] = u(-0.4, 0.05, k)
+            th[m, J["left_knee"], 0] = 2.2 * f * u(0.4, 1.0, k)
+            th[m, J["right_knee"], 0] = 2.2 * f * u(0.4, 1.0, k)
             th[m, J["spine1"], 0] = u(0.0, 0.6, k)
             th[m, J["spine2"], 0] = u(0.0, 0.3, k)
+        elif name == "step":
+            lift = rng.random(k) < 0.5  # which leg moves
+            hip = np.c_[u(-1.3, 0.4, k), u(-0.4, 0.4, k), u(-0.1, 0.6, k)]
+            knee = u(0.0, 1.8, k)
+            other = np.c_[u(-0.2, 0.15, k), u(-0.2, 0.2, k), u(-0.05, 0.25, k)]
+            lh = np.where(lift[:, None], hip, other)
+            rh = _mirror_rotvec(np.where(lift[:, None], other, hip))
+            th[m, J["left_hip"]] = lh
+            th[m, J["right_hip"]] = rh
+            th[m, J["left_knee"], 0] = np.where(lift, knee, u(0.0, 0.4, k))
+            th[m, J["right_knee"], 0] = np.where(lift, u(0.0, 0.4, k), knee)
+            th[m, J["spine2"]] = np.c_[u(-0.15, 0.2, k), u(-0.35, 0.35, k), u(-0.2, 0.2, k)]
         elif name == "random":
             th[m, J["left_hip"]] = np.c_[u(-1.6, 0.4, k), u(-0.4, 0.4, k), u(-0.1, 0.6, k)]
             th[m, J["right_hip"]] = np.c_[u(-1.6, 0.4, k), u(-0.4, 0.4, k), u(-0.6, 0.1, k)]
@@ -353,6 +571,12 @@ def random_body_pose(rng: np.random.Generator, n: int, *, kinds=("walk", "stand"
             for sp in ("spine1", "spine2", "spine3"):
                 th[m, J[sp]] = np.c_[u(-0.15, 0.4, k), u(-0.3, 0.3, k), u(-0.2, 0.2, k)]
             th[m, J["neck"]] = np.c_[u(-0.3, 0.5, k), u(-0.6, 0.6, k), u(-0.3, 0.3, k)]
+        else:
+            raise ShapeError(f"random_body_pose: unknown pose kind {name!r}; use some of {POSE_KINDS}")
+        if arm_mix > 0 and name in ("walk", "stand", "crouch", "step"):
+            mm = m[rng.random(k) < arm_mix]
+            if len(mm):
+                th[mm[:, None], arm_idx] = random_arms(rng, len(mm))
     # small variation everywhere (spine twist, ankles, wrists, head)
     for jn, s in (("spine3", 0.08), ("head", 0.15), ("left_ankle", 0.15), ("right_ankle", 0.15),
                   ("left_wrist", 0.3), ("right_wrist", 0.3), ("left_collar", 0.08), ("right_collar", 0.08)):
@@ -360,24 +584,67 @@ def random_body_pose(rng: np.random.Generator, n: int, *, kinds=("walk", "stand"
     return th
 
 
+#: Bone groups of :func:`random_bone_scale` (bone b ends at joint b + 1).
+_BONE_GROUPS = {
+    "legs": ("left_knee", "right_knee", "left_ankle", "right_ankle"),
+    "hips": ("left_hip", "right_hip"),
+    "spine": ("spine1", "spine2", "spine3", "neck"),
+    "shoulders": ("left_collar", "right_collar"),
+    "arms": ("left_elbow", "right_elbow", "left_wrist", "right_wrist"),
+}
+
+
+def random_bone_scale(rng: np.random.Generator, n: int, sd: float = 0.06) -> np.ndarray:
+    """Per-person bone-length multipliers (n, 23) for :func:`posed_people` (body proportions):
+    one log-normal factor per group (legs, hip width, spine, shoulder width, arms; sd ``sd``,
+    1.6x for the widths), left and right alike."""
+    out = np.ones((n, NUM_JOINTS - 1))
+    for g, names in _BONE_GROUPS.items():
+        f = np.exp(rng.normal(0.0, sd * (1.6 if g in ("hips", "shoulders") else 1.0), n))
+        out[:, [SMPL_JOINT_INDEX[j] - 1 for j in names]] = f[:, None]
+    return out
+
+
+def random_build(rng: np.random.Generator, n: int, sd: float = 0.1) -> np.ndarray:
+    """Per-person, per-sphere radius multipliers (n, S) for :func:`body_spheres` (body shape):
+    log-normal factors per body part (torso, arms, legs, head; sd ``sd``) times 4 % per sphere."""
+    parts = np.array([_sphere_part(c) for c in _SPH_CHILD] + [0] * 6)
+    f = np.exp(rng.normal(0.0, sd, (n, 4)))[:, parts]
+    return f * np.exp(rng.normal(0.0, 0.04, f.shape))
+
+
+def _sphere_part(child: int) -> int:
+    name = SMPL_JOINT_NAMES[child]
+    if name in ("head", "neck"):
+        return 3
+    if any(k in name for k in ("shoulder", "elbow", "wrist", "hand")):
+        return 1
+    if any(k in name for k in ("knee", "ankle", "foot")):
+        return 2
+    return 0
+
+
 def posed_people(rng: np.random.Generator, n: int, *, ground_z_m: float, positions_xy: np.ndarray,
-                 heights_m: np.ndarray | None = None, yaw_rad: np.ndarray | None = None, kinds=None):
+                 heights_m: np.ndarray | None = None, yaw_rad: np.ndarray | None = None, kinds=None,
+                 arm_mix: float = 0.0, bone_scale: np.ndarray | None = None):
     """``n`` people standing on the ground at ``positions_xy`` (n, 2): returns joints (n, 24, 3)
     world metres, theta (n, 24, 3) (θ[0] the world orientation), heights (n,).
 
-    The pelvis height is set so the lowest foot/ankle joint clears the ground by the foot's
-    radius (people stand on the ground, also when crouching).
+    ``kinds``/``arm_mix``: see :func:`random_body_pose`; ``bone_scale`` (n, 23) body
+    proportions (:func:`random_bone_scale`), None for the template's. The pelvis height is set
+    so the lowest foot/ankle joint clears the ground by the foot's radius (people stand on the
+    ground, also when crouching).
     """
     heights = rng.uniform(1.5, 1.95, n) if heights_m is None else np.asarray(heights_m, float)
     yaw = rng.uniform(-np.pi, np.pi, n) if yaw_rad is None else np.asarray(yaw_rad, float)
-    theta = random_body_pose(rng, n, **({} if kinds is None else {"kinds": kinds}))
+    theta = random_body_pose(rng, n, **({} if kinds is None else {"kinds": kinds}), arm_mix=arm_mix)
     theta[:, 0] = heading_orientation(yaw)
     # a little whole-body lean
     lean = rotvec_to_matrix(np.c_[rng.normal(0, 0.04, (n, 2)), np.zeros(n)])
     from scipy.spatial.transform import Rotation
 
     theta[:, 0] = Rotation.from_matrix(lean @ rotvec_to_matrix(theta[:, 0])).as_rotvec()
-    off = template_offsets(heights)
+    off = template_offsets(heights, bone_scale)
     j0 = forward_kinematics(theta, np.zeros((n, 3)), off)
     foot = j0[:, [7, 8, 10, 11], 2].min(1) - 0.025 * heights
     root = np.c_[positions_xy, ground_z_m - foot]
@@ -392,5 +659,7 @@ def person_points(scan_points: np.ndarray, labels: np.ndarray, person: int, grou
     return scan_points[sel, :3].astype(np.float64)
 
 
-__all__ = ["LidarPoseEstimator", "LidarPersonsStage", "DEFAULT_MODEL_PATH", "ScanConfig", "BEAM_VFOV_DEG",
-           "body_spheres", "scan_spheres", "random_body_pose", "posed_people", "person_points"]
+__all__ = ["LidarPoseEstimator", "LidarPersonsStage", "FacingConfig", "body_facing_xy", "front_back_flip",
+           "front_back_flip_body_pose", "DEFAULT_MODEL_PATH", "ScanConfig", "BEAM_VFOV_DEG",
+           "body_spheres", "scan_spheres", "random_body_pose", "random_arms", "random_bone_scale", "random_build",
+           "posed_people", "person_points", "POSE_KINDS", "POSE_KIND_WEIGHTS"]

@@ -36,9 +36,13 @@ sys.path.insert(0, str(ROOT))
 from freecap_core.lidar_people import normalise_points  # noqa: E402
 from freecap_core.lidar_pose import (  # noqa: E402
     ScanConfig,
+    body_facing_xy,
     body_spheres,
+    front_back_flip,
     person_points,
     posed_people,
+    random_bone_scale,
+    random_build,
     scan_spheres,
 )
 from freecap_core.skeleton import SMPL_MIRROR  # noqa: E402
@@ -50,7 +54,7 @@ GROUND_THRESHOLD_M = 0.08
 
 def make_scene_samples(args):
     """One random scene -> list of (points (N, 3) normalised, joints (24, 3) normalised, beams, range)."""
-    seed, num_points, min_pts = args
+    seed, num_points, min_pts, arm_mix = args
     rng = np.random.default_rng(seed)
     beams = int(rng.choice(BEAMS, p=BEAM_P))
     cfg = ScanConfig(beams=beams, azimuth_res_deg=float(rng.choice([0.1, 0.2, 0.2, 0.35])),
@@ -63,9 +67,10 @@ def make_scene_samples(args):
     rr = np.where(rng.random(n) < 0.5, rng.uniform(2.0, 16.0, n), rr)
     bb = bearing + rng.normal(0, 0.12, n)
     pos = np.c_[rr * np.cos(bb), rr * np.sin(bb)]
-    joints, _, heights = posed_people(rng, n, ground_z_m=ground, positions_xy=pos)
+    joints, _, heights = posed_people(rng, n, ground_z_m=ground, positions_xy=pos, arm_mix=arm_mix,
+                                      bone_scale=random_bone_scale(rng, n))
     girth = rng.uniform(0.85, 1.2, n)
-    c, r = body_spheres(joints, heights, girth)
+    c, r = body_spheres(joints, heights, girth, shape=random_build(rng, n))
     pts, lab = scan_spheres(c, r, ground_z_m=ground, config=cfg, rng=rng)
     sets, keep = [], []
     for p in range(n):
@@ -85,8 +90,8 @@ def make_scene_samples(args):
     return out
 
 
-def build_dataset(first_seed, scenes, num_points, workers, min_pts=6):
-    tasks = [(first_seed + k, num_points, min_pts) for k in range(scenes)]
+def build_dataset(first_seed, scenes, num_points, workers, arm_mix, min_pts=6):
+    tasks = [(first_seed + k, num_points, min_pts, arm_mix) for k in range(scenes)]
     with mp.get_context("fork").Pool(workers) as pool:
         res = pool.map(make_scene_samples, tasks, chunksize=64)
     flat = [s for r in res for s in r]
@@ -97,15 +102,28 @@ def build_dataset(first_seed, scenes, num_points, workers, min_pts=6):
     return X, Y, beams, rng_m
 
 
-def build_net(torch, nn):
+NET_WIDTHS = {"f1": (64, 128), "f2": (256, 256), "head": 512}
+
+
+def describe_net(w=NET_WIDTHS) -> str:
+    (a, b), (c, d), h = w["f1"], w["f2"], w["head"]
+    return (f"two-stage PointNet 3-{a}-{b} | max | concat {2 * b}-{c}-{d} | max, concat the first max "
+            f"({d + b}) | {d + b}-{h}-72")
+
+
+def build_net(torch, nn, w=NET_WIDTHS):
+    (a, b), (c, d), h = w["f1"], w["f2"], w["head"]
+
     class PointPose(nn.Module):
+        """Per-point MLP, global max; global feature back onto every point, MLP, max; both maxima -> head."""
+
         def __init__(self):
             super().__init__()
-            self.f1 = nn.Sequential(nn.Conv1d(3, 64, 1), nn.BatchNorm1d(64), nn.ReLU(),
-                                    nn.Conv1d(64, 128, 1), nn.BatchNorm1d(128), nn.ReLU())
-            self.f2 = nn.Sequential(nn.Conv1d(256, 128, 1), nn.BatchNorm1d(128), nn.ReLU(),
-                                    nn.Conv1d(128, 128, 1), nn.BatchNorm1d(128), nn.ReLU())
-            self.head = nn.Sequential(nn.Linear(128, 256), nn.BatchNorm1d(256), nn.ReLU(), nn.Linear(256, 72))
+            self.f1 = nn.Sequential(nn.Conv1d(3, a, 1), nn.BatchNorm1d(a), nn.ReLU(),
+                                    nn.Conv1d(a, b, 1), nn.BatchNorm1d(b), nn.ReLU())
+            self.f2 = nn.Sequential(nn.Conv1d(2 * b, c, 1), nn.BatchNorm1d(c), nn.ReLU(),
+                                    nn.Conv1d(c, d, 1), nn.BatchNorm1d(d), nn.ReLU())
+            self.head = nn.Sequential(nn.Linear(d + b, h), nn.BatchNorm1d(h), nn.ReLU(), nn.Linear(h, 72))
 
         def forward(self, points):
             x = points.transpose(1, 2)
@@ -113,9 +131,14 @@ def build_net(torch, nn):
             g = loc.max(dim=2, keepdim=True).values
             x = self.f2(torch.cat([loc, g.expand_as(loc)], dim=1))
             g2 = x.max(dim=2).values
-            return self.head(g2).view(-1, 24, 3)
+            return self.head(torch.cat([g2, g[:, :, 0]], dim=1)).view(-1, 24, 3)
 
     return PointPose()
+
+
+def mirror_joints(j):
+    """Left/right mirror (y -> -y, left and right joints swapped) of joints (B, 24, 3), numpy."""
+    return j[:, SMPL_MIRROR] * np.array([1.0, -1.0, 1.0], np.float32)
 
 
 def mpjpe_mm(pred, gt, root_relative=True):
@@ -130,7 +153,12 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--train-scenes", type=int, default=16000)
     ap.add_argument("--test-scenes", type=int, default=1500)
-    ap.add_argument("--num-points", type=int, default=64)
+    ap.add_argument("--num-points", type=int, default=96, help="points per person the model takes")
+    ap.add_argument("--store-points", type=int, default=128,
+                    help="farthest-point samples kept in the data (>= --num-points; FPS prefixes are FPS sets)")
+    ap.add_argument("--arm-mix", type=float, default=0.4,
+                    help="probability that a walk/stand/crouch/step pose gets independently drawn arms")
+    ap.add_argument("--data-only", action="store_true", help="generate the --cache file and stop")
     ap.add_argument("--minutes", type=float, default=15.0, help="training wall-time budget (data generation excluded)")
     ap.add_argument("--max-epochs", type=int, default=24)
     ap.add_argument("--time-schedule", action="store_true",
@@ -141,6 +169,11 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "freecap_core/models/lidar_pose.onnx"))
     ap.add_argument("--cache", default=None, help="npz to keep the generated data in (reused when it exists)")
+    ap.add_argument("--auto-epochs", action="store_true",
+                    help="after 60 steps, cut --max-epochs to what fits in --minutes (the cosine schedule follows)")
+    ap.add_argument("--checkpoint", default=None, help="save the weights here after every epoch")
+    ap.add_argument("--export-only", action="store_true",
+                    help="load --checkpoint, evaluate and export (no training; keeps the sidecar's training record)")
     args = ap.parse_args(argv)
 
     import torch
@@ -155,13 +188,22 @@ def main(argv=None):
         z = np.load(cache)
         Xtr, Ytr, btr, rtr, Xte, Yte, bte, rte = (z[k] for k in ("Xtr", "Ytr", "btr", "rtr", "Xte", "Yte", "bte", "rte"))
     else:
-        Xtr, Ytr, btr, rtr = build_dataset(args.seed * 10_000_000, args.train_scenes, args.num_points, args.workers)
-        Xte, Yte, bte, rte = build_dataset(args.seed * 10_000_000 + 5_000_000, args.test_scenes, args.num_points,
-                                           args.workers)
+        Xtr, Ytr, btr, rtr = build_dataset(args.seed * 10_000_000, args.train_scenes, args.store_points,
+                                           args.workers, args.arm_mix)
+        print(f"train data: {len(Xtr)} persons in {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
+        Xte, Yte, bte, rte = build_dataset(args.seed * 10_000_000 + 5_000_000, args.test_scenes, args.store_points,
+                                           args.workers, args.arm_mix)
         if cache is not None:
             np.savez(cache, Xtr=Xtr, Ytr=Ytr, btr=btr, rtr=rtr, Xte=Xte, Yte=Yte, bte=bte, rte=rte)
     t_data = time.time() - t0
     print(f"data: {len(Xtr)} train / {len(Xte)} test persons in {t_data:.0f} s", file=sys.stderr, flush=True)
+    if args.data_only:
+        return 0
+    if Xtr.shape[1] < args.num_points:
+        print(f"the data holds {Xtr.shape[1]} points per person, fewer than --num-points {args.num_points}",
+              file=sys.stderr)
+        return 2
+    Xtr, Xte = np.ascontiguousarray(Xtr[:, :args.num_points]), np.ascontiguousarray(Xte[:, :args.num_points])
 
     net = build_net(torch, nn)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
@@ -170,22 +212,49 @@ def main(argv=None):
     mirror = torch.as_tensor(SMPL_MIRROR)
     Xt, Yt = torch.as_tensor(Xtr), torch.as_tensor(Ytr)
     budget = args.minutes * 60.0
+    max_epochs = args.max_epochs
     t_train = time.time()
-    est_total = None
     epoch = 0
-    history = []
-    while epoch < args.max_epochs:
+    history, val_history = [], []
+    ckpt = Path(args.checkpoint) if args.checkpoint else None
+
+    def predict(x, mirror_average=False):
+        net.eval()
+        with torch.no_grad():
+            out = np.concatenate([net(torch.as_tensor(x[i:i + 1024])).numpy() for i in range(0, len(x), 1024)])
+            if mirror_average:
+                xm = x * np.array([1.0, -1.0, 1.0], np.float32)
+                om = mirror_joints(np.concatenate([net(torch.as_tensor(xm[i:i + 1024])).numpy()
+                                                   for i in range(0, len(xm), 1024)]))
+                disagree = np.sum(body_facing_xy(out) * body_facing_xy(om), axis=-1) < 0
+                om[disagree] = front_back_flip(om[disagree])
+                out = 0.5 * (out + om)
+        return out
+
+    old_training = {}
+    if args.export_only:
+        net.load_state_dict(torch.load(ckpt))
+        meta_old = json.loads(Path(args.out).with_suffix(".json").read_text()) if Path(args.out).with_suffix(
+            ".json").is_file() else {}
+        old_training = meta_old.get("training", {})
+        history = old_training.get("train_mm_per_joint_by_epoch", [])
+        val_history = old_training.get("val_mm_per_joint_by_epoch", [])
+        epoch = old_training.get("epochs", 0)
+        max_epochs = old_training.get("max_epochs", max_epochs)
+    while not args.export_only and epoch < max_epochs:
         net.train()
         perm = torch.as_tensor(rng.permutation(len(Xtr)))
         losses = []
         for s in range(steps_per_epoch):
-            elapsed = time.time() - t_train
-            if est_total is None and epoch == 0 and s == 20:
-                est_total = elapsed / 20 * steps_per_epoch
+            if args.auto_epochs and epoch == 0 and s == 60:
+                per_epoch = (time.time() - t_train) / 60 * steps_per_epoch
+                max_epochs = int(max(2, min(args.max_epochs, np.floor(0.96 * budget / per_epoch))))
+                print(f"~{per_epoch:.0f} s per epoch: {max_epochs} epochs in the {args.minutes} min budget",
+                      file=sys.stderr, flush=True)
             # cosine schedule over max_epochs (deterministic); the time budget only truncates it
-            frac = min((epoch * steps_per_epoch + s) / (args.max_epochs * steps_per_epoch), 1.0)
+            frac = min((epoch * steps_per_epoch + s) / (max_epochs * steps_per_epoch), 1.0)
             if args.time_schedule:  # the committed v1 model: cosine over the wall-time budget
-                frac = min(elapsed / budget, 1.0)
+                frac = min((time.time() - t_train) / budget, 1.0)
             for gp in opt.param_groups:
                 gp["lr"] = args.lr * 0.5 * (1 + np.cos(np.pi * frac)) + 1e-5
             idx = perm[s * args.batch:(s + 1) * args.batch]
@@ -205,27 +274,36 @@ def main(argv=None):
             losses.append(float(loss.detach()))
         epoch += 1
         history.append(float(np.mean(losses)) * 1000)
-        print(f"epoch {epoch}: train {history[-1]:.1f} mm/joint, {time.time() - t_train:.0f} s", file=sys.stderr,
-              flush=True)
+        val_history.append(float(mpjpe_mm(predict(Xte[:1500]), Yte[:1500], root_relative=False).mean()))
+        print(f"epoch {epoch}/{max_epochs}: train {history[-1]:.1f} mm/joint, held-out {val_history[-1]:.1f}, "
+              f"{time.time() - t_train:.0f} s", file=sys.stderr, flush=True)
+        if ckpt is not None:
+            torch.save(net.state_dict(), ckpt)
         if time.time() - t_train > budget:
             break
     t_fit = time.time() - t_train
 
-    net.eval()
-    with torch.no_grad():
-        pte = np.concatenate([net(torch.as_tensor(Xte[i:i + 512])).numpy() for i in range(0, len(Xte), 512)])
-    err = mpjpe_mm(pte, Yte)
-    err_abs = mpjpe_mm(pte, Yte, root_relative=False)
-    figures = {"test_persons": int(len(Xte)), "mpjpe_mm": float(err.mean()), "abs_mpjpe_mm": float(err_abs.mean()),
-               "by_beams": {}, "by_range_32_beams": {}}
-    for b in BEAMS:
-        m = bte == b
-        if m.any():
-            figures["by_beams"][str(b)] = {"persons": int(m.sum()), "mpjpe_mm": float(err[m].mean())}
-    for lo, hi in ((0, 5), (5, 10), (10, 15), (15, 20), (0, 15)):
-        m = (bte == 32) & (rte >= lo) & (rte < hi)
-        if m.any():
-            figures["by_range_32_beams"][f"{lo}-{hi}m"] = {"persons": int(m.sum()), "mpjpe_mm": float(err[m].mean())}
+    figures = {}
+    for tta in (False, True):
+        pte = predict(Xte, mirror_average=tta)
+        err = mpjpe_mm(pte, Yte)
+        err_abs = mpjpe_mm(pte, Yte, root_relative=False)
+        wrong = mpjpe_mm(pte, front_back_flip(Yte)) < err
+        fig = {"test_persons": int(len(Xte)), "mpjpe_mm": float(err.mean()), "abs_mpjpe_mm": float(err_abs.mean()),
+               "facing_wrong": float(wrong.mean()), "by_beams": {}, "by_range_32_beams": {}}
+        for b in BEAMS:
+            m = bte == b
+            if m.any():
+                fig["by_beams"][str(b)] = {"persons": int(m.sum()), "mpjpe_mm": float(err[m].mean())}
+        for lo, hi in ((0, 5), (5, 10), (10, 15), (15, 20), (0, 15)):
+            m = (bte == 32) & (rte >= lo) & (rte < hi)
+            if m.any():
+                fig["by_range_32_beams"][f"{lo}-{hi}m"] = {"persons": int(m.sum()), "mpjpe_mm": float(err[m].mean())}
+        figures["mirror_average" if tta else "direct"] = fig
+    use_tta = figures["mirror_average"]["mpjpe_mm"] < figures["direct"]["mpjpe_mm"]
+    figures = {**figures["mirror_average" if use_tta else "direct"],
+               "other": {"mirror_average" if not use_tta else "direct":
+                         figures["mirror_average" if not use_tta else "direct"]}}
     print(json.dumps(figures, indent=1), file=sys.stderr)
 
     out = Path(args.out)
@@ -238,18 +316,25 @@ def main(argv=None):
                     "joints (B, 24, 3) float32 SMPL-24 metres in the same frame",
         "input_name": "points", "joints_output": "joints", "num_points": args.num_points,
         "normalisation": "centroid_sensor_yaw", "ground_threshold_m": GROUND_THRESHOLD_M,
-        "network": "two-stage PointNet 3-64-128 | max | concat 256-128-128 | max | 128-256-72",
+        "network": describe_net(),
+        "test_time_mirror": bool(use_tta),
         "parameters": int(sum(p.numel() for p in net.parameters())),
         "training": {"seed": args.seed, "train_scenes": args.train_scenes, "train_persons": int(len(Xtr)),
                      "test_scenes": args.test_scenes, "epochs": epoch, "batch": args.batch, "lr": args.lr,
-                     "minutes_budget": args.minutes, "max_epochs": args.max_epochs,
-                     "time_truncated": epoch < args.max_epochs, "fit_s": round(t_fit, 1), "data_s": round(t_data, 1),
+                     "minutes_budget": args.minutes, "max_epochs": max_epochs,
+                     "epochs_chosen_by_time": bool(args.auto_epochs), "arm_mix": args.arm_mix,
+                     "time_truncated": epoch < max_epochs, "fit_s": round(t_fit, 1), "data_s": round(t_data, 1),
                      "threads": args.threads, "train_mm_per_joint_by_epoch": [round(h, 1) for h in history],
+                     "val_mm_per_joint_by_epoch": [round(h, 1) for h in val_history],
                      "data": "freecap_core.lidar_pose scan simulator (sphere-swept SMPL bodies), seeds "
                              f"{args.seed * 10_000_000}+k train, {args.seed * 10_000_000 + 5_000_000}+k test",
                      "torch": torch.__version__},
         "test_figures": figures,
     }
+    meta["training"]["command"] = "python training/train_lidar_pose.py " + " ".join(argv if argv is not None
+                                                                                  else sys.argv[1:])
+    if args.export_only and old_training:
+        meta["training"] = old_training
     out.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)", file=sys.stderr)
     return 0

@@ -16,8 +16,14 @@ rows compare against the ground truth:
 - ``mpjpe_mm``: root-relative (pelvis-aligned) MPJPE of matched persons; ``mpjpe_15m_mm`` only
   people within 15 m of the sensor; ``abs_mpjpe_mm`` in the world frame; ``gtseg_mpjpe_mm`` the
   same model on the simulator's own person labels (segmentation removed from the error);
+- ``facing_wrong``: fraction of matched estimates nearer (root-relative) to the person turned
+  round (:func:`freecap_core.lidar_pose.front_back_flip` of the truth) than to the truth: the
+  front/back ambiguity of one-sided scans; ``facing_flips``: estimates the stage's per-track
+  facing consistency turned round;
+- ``mpjpe_by_motion_mm`` (JSON only): ``mpjpe_mm`` per motion of the scene's people;
 - ``persons_per_s``: pose-model throughput, people per second on one core (onnxruntime, one
-  intra-op thread), timing only the model on each sweep's batch; ``sweeps_per_s`` the whole stage.
+  intra-op thread), timing only the model on each sweep's batch (with the model's test-time
+  mirror averaging when its sidecar asks for it); ``sweeps_per_s`` the whole stage.
 """
 
 from __future__ import annotations
@@ -66,7 +72,7 @@ def _match(labels_pred: np.ndarray, labels_gt: np.ndarray, track_ids: np.ndarray
 def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimator, progress=None) -> dict:
     """One row of the benchmark (see the module docstring)."""
     from freecap_core.lidar_people import normalise_points
-    from freecap_core.lidar_pose import LidarPersonsStage
+    from freecap_core.lidar_pose import LidarPersonsStage, front_back_flip
     from freecap_core.synthetic import build_scene, preset_config
 
     cfg = replace(preset_config(scene_name, seconds), lidar_beams=beams)
@@ -78,6 +84,9 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
     tp = fp = fn = 0
     det = det_total = 0
     errs, errs15, errs_abs, errs_gt = [], [], [], []
+    wrong_facing = []
+    by_motion: dict[str, list[float]] = {}
+    motions = tuple(gt.motions)
     last_track: dict[int, int] = {}
     switches = 0
     model_s = 0.0
@@ -92,6 +101,7 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
         tm = time.perf_counter()
         persons = stage.estimator.persons(frame)
         te = time.perf_counter()
+        persons = stage.resolve_facing(frame, persons)
         stage_s += te - ts
         model_s += te - tm
         model_persons += frame.num_persons
@@ -120,6 +130,10 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
                 continue
             e = 1000 * np.linalg.norm((pj - pj[0]) - (gj - gj[0]), axis=1).mean()
             errs.append(e)
+            gf = front_back_flip(gj)
+            wrong_facing.append(1000 * np.linalg.norm((pj - pj[0]) - (gf - gf[0]), axis=1).mean() < e)
+            motion = motions[pid_index[gid]] if pid_index[gid] < len(motions) else "?"
+            by_motion.setdefault(motion, []).append(e)
             if np.hypot(*gj[0, :2]) <= 15.0:
                 errs15.append(e)
             errs_abs.append(1000 * np.linalg.norm(pj - gj, axis=1).mean())
@@ -151,6 +165,8 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
         "id_switches": switches,
         "mpjpe_mm": mean(errs), "mpjpe_15m_mm": mean(errs15), "abs_mpjpe_mm": mean(errs_abs),
         "gtseg_mpjpe_mm": mean(errs_gt),
+        "facing_wrong": mean(wrong_facing), "facing_flips": int(stage.stats["facing_flips"]),
+        "mpjpe_by_motion_mm": {k: round(float(np.mean(v)), 1) for k, v in sorted(by_motion.items())},
         "persons_per_s": model_persons / model_s if model_s > 0 else float("nan"),
         "sweeps_per_s": n_sweeps / stage_s if stage_s > 0 else float("nan"),
     }
@@ -165,7 +181,8 @@ def _root_relative_err_mm(local_joints: np.ndarray, gt_world: np.ndarray, yaw: f
 
 
 COLUMNS = ("scene", "beams", "persons", "seg_precision", "seg_recall", "det_recall", "id_switches", "mpjpe_mm",
-           "mpjpe_15m_mm", "abs_mpjpe_mm", "gtseg_mpjpe_mm", "persons_per_s", "sweeps_per_s")
+           "mpjpe_15m_mm", "abs_mpjpe_mm", "gtseg_mpjpe_mm", "facing_wrong", "facing_flips", "persons_per_s",
+           "sweeps_per_s")
 
 
 def format_table(rows) -> str:
@@ -174,7 +191,7 @@ def format_table(rows) -> str:
         cells = []
         for c in COLUMNS:
             v = r[c]
-            cells.append(f"{v:>14.3f}" if isinstance(v, float) and c.startswith(("seg", "det")) else
+            cells.append(f"{v:>14.3f}" if isinstance(v, float) and c.startswith(("seg", "det", "facing")) else
                          f"{v:>14.1f}" if isinstance(v, float) else f"{v!s:>14s}")
         out.append("  ".join(cells))
     return "\n".join(out)

@@ -77,6 +77,7 @@ def test_three_walkers_segmented_and_tracked_past_static_objects():
     seg, out = _run(walking_scene(1, starts, vel))
     assert seg.background_ready
     tp = fp = fn = 0
+    vel_err = []
     for fr, lab, xy, t in out:
         if t <= 2.05:  # background still being learnt (the sweep at 2.0 s completes it)
             continue
@@ -95,6 +96,11 @@ def test_three_walkers_segmented_and_tracked_past_static_objects():
         # the centroid of the visible (near) side is off the pelvis by up to a body half-depth
         # (~0.15 m) plus the swing of the legs and arms mid-stride: 0.35 m (max seen 0.26 m)
         assert np.all(d.min(axis=0) < 0.35)
+        if t > 2.0:  # the tracker's velocities, once settled (alpha-beta), per walker
+            vel_err.extend(np.abs(fr.velocities_xy[np.argmin(d, axis=0)] - vel).max(axis=1))
+    # the visible side's centroid sways with the gait (~0.1 m); walkers 2 and 3 cross at 3.2 s and
+    # the occlusion shifts the centroid for a few sweeps (seen: median 0.07, 95 % 0.24, max 0.99 m/s)
+    assert np.median(vel_err) < 0.15 and np.percentile(vel_err, 95) < 0.4, np.percentile(vel_err, [50, 95])
     precision, recall = tp / (tp + fp), tp / (tp + fn)
     # losses are the points within 8 cm of the ground (feet) and dropout-free: > 0.9 both
     assert precision > 0.97 and recall > 0.9, (precision, recall)

@@ -11,7 +11,10 @@ from freecap_core.lidar_pose import (
     LidarPersonsStage,
     LidarPoseEstimator,
     ScanConfig,
+    body_facing_xy,
     body_spheres,
+    front_back_flip,
+    front_back_flip_body_pose,
     person_points,
     posed_people,
     scan_spheres,
@@ -151,3 +154,199 @@ def test_stage_on_a_synthetic_capsule_scene():
         ids.add(int(persons.track_ids[0]))
         errs.append(_root_rel_mm(persons.joints, gt.joints[seq][:1])[0])
     assert len(ids) == 1 and np.mean(errs) < TOL_SYN, np.mean(errs)
+
+
+# ----------------------------------------------------------------- facing, mirror averaging, pose sampler
+def test_facing_and_front_back_flip_of_posed_people():
+    rng = np.random.default_rng(5)
+    yaw = rng.uniform(-np.pi, np.pi, 12)
+    joints, theta, h = posed_people(rng, 12, ground_z_m=-1.5, positions_xy=rng.uniform(-9, 9, (12, 2)),
+                                    heights_m=np.full(12, 1.75), yaw_rad=yaw)
+    f = body_facing_xy(joints)
+    # heading_orientation: yaw 0 faces world -y, counter-clockwise; the hips/shoulders of varied
+    # poses (gestures, twists, steps) turn the measured facing by up to ~35 deg (max seen 31)
+    cos = np.sum(f * np.c_[np.sin(yaw), -np.cos(yaw)], axis=1)
+    assert np.all(cos > np.cos(np.deg2rad(40))), cos
+    flipped = front_back_flip(joints)
+    np.testing.assert_allclose(body_facing_xy(flipped), -f, atol=1e-9)
+    np.testing.assert_allclose(front_back_flip(flipped), joints, atol=1e-9)  # an involution
+    np.testing.assert_allclose(flipped[:, 0], joints[:, 0], atol=1e-12)  # turned about the pelvis
+    # a real body, not a mirror image: the same bone lengths (template bodies are symmetric)
+    from freecap_core.skeleton import bone_lengths
+
+    np.testing.assert_allclose(bone_lengths(flipped), bone_lengths(joints), atol=1e-9)
+    # the local pose: forward kinematics of the flipped body_pose gives the flipped joints, exactly
+    # when the hips and shoulders face the pelvis's way (upright pelvis, no spine or collar turn)
+    from freecap_core.kinematics import forward_kinematics, heading_orientation
+    from freecap_core.lidar_pose import random_body_pose
+    from freecap_core.skeleton import template_offsets
+
+    th = random_body_pose(rng, 12)
+    th[:, [3, 6, 9, 13, 14]] = 0.0
+    th[:, 0] = heading_orientation(yaw)
+    off = template_offsets(np.full(12, 1.75))
+    j = forward_kinematics(th, joints[:, 0], off)
+    fk = forward_kinematics(front_back_flip_body_pose(th), joints[:, 0], off)
+    np.testing.assert_allclose(fk, front_back_flip(j), atol=1e-9)
+
+
+def _asymmetric_body_facing_sensor():
+    """Joints (24, 3) in the model frame: a template body facing -x (the sensor), left arm raised."""
+    from freecap_core.kinematics import forward_kinematics, heading_orientation
+    from freecap_core.skeleton import template_offsets
+
+    th = np.zeros((1, 24, 3))
+    th[0, 0] = heading_orientation(-np.pi / 2)  # yaw 0 faces -y; -pi/2 turns it to face -x
+    th[0, 16, 2] = 1.0  # left shoulder up
+    return forward_kinematics(th, np.zeros((1, 3)), template_offsets(1.7))[0]
+
+
+def test_mirror_average_mirrors_back_and_averages(tmp_path):
+    from freecap_core.skeleton import SMPL_MIRROR
+
+    off = _asymmetric_body_facing_sensor()
+    assert body_facing_xy(off) @ [-1.0, 0.0] > 0.99
+    _mean_plus_offsets_model(tmp_path / "user.onnx", off)
+    rng = np.random.default_rng(2)
+    pts = rng.normal(0, 0.2, (3, 16, 3)).astype(np.float32)
+    direct, _ = LidarPoseEstimator(tmp_path / "user.onnx").predict(pts)
+    est = LidarPoseEstimator(tmp_path / "user.onnx", mirror_average=True)
+    assert est.mirror_average and not LidarPoseEstimator(tmp_path / "user.onnx").mirror_average
+    avg, _ = est.predict(pts)
+    # the mirrored pass sees mirror(points): mean(mirror) + off; mirrored back: mean + mirror(off),
+    # facing the sensor as well (a y-mirror keeps a body facing -x facing -x): no flip involved
+    mirrored_off = off[SMPL_MIRROR] * [1.0, -1.0, 1.0]
+    want = pts.mean(1)[:, None] + 0.5 * (off + mirrored_off)
+    np.testing.assert_allclose(avg, want, atol=1e-5)  # float32 model arithmetic
+    np.testing.assert_allclose(direct, pts.mean(1)[:, None] + off, atol=1e-5)
+    # the averaged body is left/right symmetric: both arms half raised
+    np.testing.assert_allclose(avg[:, 20, 2], avg[:, 21, 2], atol=1e-5)
+
+
+class _FixedBodyEstimator:
+    """A stand-in pose model: every person gets ``body`` (24, 3, world offsets from the centroid),
+    turned round (front_back_flip) in the sweeps listed in ``flip_seq``."""
+
+    def __init__(self, body, flip_seq=()):
+        self.num_points = 64
+        self.body = body
+        self.flip_seq = set(flip_seq)
+
+    def persons(self, frame):
+        from freecap_core.frames import LidarPersons
+
+        b = front_back_flip(self.body) if frame.seq in self.flip_seq else self.body
+        joints = frame.centroids[:, None, :] + b[None]
+        n = frame.num_persons
+        return LidarPersons(frame.sensor_id, frame.t, frame.seq, frame.track_ids, joints, np.full((n, 24), 0.5),
+                            frame.centroids)
+
+
+def _one_person_sweeps(seed, xy_of_t, yaw, seconds=6.0, hz=10.0):
+    from freecap_core.frames import LidarSweep
+
+    rng = np.random.default_rng(seed)
+    for k in range(int(seconds * hz)):
+        t = k / hz
+        j, _, h = posed_people(rng, 1, ground_z_m=-1.6, positions_xy=np.array([xy_of_t(t)]), heights_m=[1.75],
+                               yaw_rad=[yaw], kinds=("walk",))
+        c, r = body_spheres(j, h)
+        pts, _ = scan_spheres(c, r, ground_z_m=-1.6, config=ScanConfig(beams=32), rng=rng, full_ground=True)
+        yield LidarSweep("l0", t, k, pts)
+
+
+def test_stage_turns_round_a_walker_seen_backwards():
+    # the walker heads +y (yaw pi/2 faces +x ... so yaw = pi faces +y); the stand-in model always
+    # answers a body facing -y: once the track's speed (alpha-beta) passes 0.6 m/s, every answer
+    # is turned to face the walking direction
+    body = _asymmetric_body_facing_sensor()
+    body = body @ np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]).T  # now facing -y
+    assert body_facing_xy(body) @ [0.0, -1.0] > 0.99
+    stage = LidarPersonsStage(_FixedBodyEstimator(body))
+    facing = []
+    for sweep in _one_person_sweeps(1, lambda t: (7.0, -3.0 + 1.2 * t), np.pi):
+        out = stage.process(sweep)
+        if sweep.t > 3.0:  # background learnt (2 s), track velocity settled
+            assert out.num_persons == 1
+            facing.append(body_facing_xy(out.joints[0]))
+    assert np.all(np.asarray(facing) @ [0.0, 1.0] > 0.99)
+    assert stage.stats["facing_flips"] >= len(facing)
+    # disabled: the answers stay as the model gave them
+    from freecap_core.lidar_pose import FacingConfig
+
+    stage = LidarPersonsStage(_FixedBodyEstimator(body), facing=FacingConfig(enabled=False))
+    outs = [stage.process(s) for s in _one_person_sweeps(1, lambda t: (7.0, -3.0 + 1.2 * t), np.pi)]
+    assert all(body_facing_xy(o.joints[0]) @ [0.0, -1.0] > 0.99 for o in outs[30:])
+    assert stage.stats["facing_flips"] == 0
+
+
+def test_stage_keeps_a_standing_persons_majority_facing():
+    # standing still (no walking cue); the stand-in model turns round in 30 % of the sweeps: once
+    # the model's own votes (0.5 per s) reach the evidence threshold (0.5) the minority answers
+    # are turned back, so after 3 s every answer faces the majority way
+    rng = np.random.default_rng(4)
+    flip_seq = np.flatnonzero(rng.random(60) < 0.3)
+    body = _asymmetric_body_facing_sensor()  # faces -x, towards the sensor at the origin
+    stage = LidarPersonsStage(_FixedBodyEstimator(body, flip_seq))
+    ok = []
+    for sweep in _one_person_sweeps(2, lambda t: (8.0, 0.5), -np.pi / 2):
+        out = stage.process(sweep)
+        if sweep.t > 3.0 and out.num_persons:
+            ok.append(body_facing_xy(out.joints[0]) @ [-1.0, 0.0] > 0.99)
+    assert len(ok) >= 25 and all(ok), ok
+    assert stage.stats["facing_flips"] > 0
+
+
+def test_random_arms_cover_the_reachable_cone():
+    from freecap_core.kinematics import forward_kinematics
+    from freecap_core.lidar_pose import random_arms
+    from freecap_core.skeleton import template_offsets
+
+    rng = np.random.default_rng(8)
+    n = 4000
+    th = np.zeros((n, 24, 3))
+    th[:, [16, 17, 18, 19]] = random_arms(rng, n)
+    j = forward_kinematics(th, np.zeros((n, 3)), template_offsets(1.7))
+    # template axes: x left, y up, z forward
+    for s, side in ((16, 1.0), (17, -1.0)):
+        d = j[:, s + 2] - j[:, s]
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        elev = np.degrees(np.arccos(-d[:, 1]))  # from hanging straight down: sampled 2.9-171.9 deg,
+        assert elev.min() > 0.5 and elev.max() < 174.5 and np.percentile(elev, 90) > 140  # +-2.5 rest tilt
+        psi = np.degrees(np.arctan2(d[:, 2], side * d[:, 0]))  # 0 lateral, 90 forward
+        # sampled -28.6..131.8 deg; measured away from straight down/up (where the horizontal
+        # direction is ill-defined), with 3 deg for the template's upper arm being ~2 deg off +x
+        side_on = (elev > 40) & (elev < 140)
+        assert -31.6 < psi[side_on].min() < -20 and 120 < psi[side_on].max() < 134.8, (psi[side_on].min(),
+                                                                                        psi[side_on].max())
+        # elbows bend 0-138 deg (+ the template's rest forearm, ~4 deg off the upper arm's line)
+        u, f = j[:, s + 2] - j[:, s], j[:, s + 4] - j[:, s + 2]
+        bend = np.degrees(np.arccos(np.sum(u * f, 1) / np.linalg.norm(u, axis=1) / np.linalg.norm(f, axis=1)))
+        assert bend.max() < 142.5 and np.percentile(bend, 90) > 100
+    # about 30 % mirror each other (within the sampler's float noise)
+    sym = np.linalg.norm(j[:, 20] * [-1, 1, 1] - j[:, 21], axis=1) < 1e-9
+    assert 0.26 < sym.mean() < 0.34
+
+
+def test_pose_sampler_options():
+    from freecap_core.kinematics import forward_kinematics
+    from freecap_core.lidar_pose import random_body_pose, random_bone_scale, random_build
+    from freecap_core.skeleton import bone_lengths, template_offsets
+
+    rng = np.random.default_rng(9)
+    with pytest.raises(ShapeError):
+        random_body_pose(rng, 3, kinds=("moonwalk",))
+    scale = random_bone_scale(rng, 5)
+    assert scale.shape == (5, 23) and np.all((scale > 0.7) & (scale < 1.4))
+    np.testing.assert_allclose(scale[:, 3], scale[:, 4])  # left and right knees alike
+    th = random_body_pose(rng, 5, kinds=("run", "step"))
+    L = bone_lengths(forward_kinematics(th, np.zeros((5, 3)), template_offsets(np.full(5, 1.7), scale)))
+    L0 = bone_lengths(forward_kinematics(th, np.zeros((5, 3)), template_offsets(np.full(5, 1.7))))
+    np.testing.assert_allclose(L / L0, scale, rtol=1e-9)
+    j, _, h = posed_people(rng, 5, ground_z_m=-1.0, positions_xy=np.zeros((5, 2)))
+    shape = random_build(rng, 5)
+    c0, r0 = body_spheres(j, h)
+    c1, r1 = body_spheres(j, h, shape=shape)
+    assert shape.shape == r0.shape and np.all((shape > 0.5) & (shape < 2.0))
+    np.testing.assert_allclose(r1, r0 * shape)
+    np.testing.assert_allclose(c1, c0)
