@@ -52,6 +52,12 @@ PCM_MIRROR = np.array([1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 12, 13, 14], dtype=
 
 _SMPL_DIRECT = COCO_TO_SMPL_DIRECT[:, 1]
 _COCO_DIRECT = COCO_TO_SMPL_DIRECT[:, 0]
+# (15, 17): PCM points as combinations of COCO keypoints (direct ones, mid-hip, mid-shoulder, ears' mean)
+_COCO_TO_PCM = np.zeros((NUM_PCM, 17))
+_COCO_TO_PCM[np.arange(12), _COCO_DIRECT] = 1.0
+_COCO_TO_PCM[12, [11, 12]] = 0.5
+_COCO_TO_PCM[13, [5, 6]] = 0.5
+_COCO_TO_PCM[14, [3, 4]] = 0.5
 _SMPL_HIPS = np.array([SMPL_JOINT_INDEX["left_hip"], SMPL_JOINT_INDEX["right_hip"]])
 _SMPL_SHOULDERS = np.array([SMPL_JOINT_INDEX["left_shoulder"], SMPL_JOINT_INDEX["right_shoulder"]])
 _SMPL_HEAD = SMPL_JOINT_INDEX["head"]
@@ -86,17 +92,17 @@ def camera_pcm_keypoints(keypoints: np.ndarray, scores: np.ndarray) -> tuple[np.
     bad = ~np.isfinite(kp).all(-1)
     sc = np.where(bad, 0.0, sc)
     kp = np.where(bad[..., None], 0.0, kp)
-    out = np.empty(kp.shape[:-2] + (NUM_PCM, 2))
+    # every PCM point is a fixed combination of COCO points (weights 1 and 0.5: exact in floating point),
+    # one matmul; the head row is the ears' mean, replaced by the nose where the ears are not seen
+    out = _COCO_TO_PCM @ kp
     w = np.empty(sc.shape[:-1] + (NUM_PCM,))
-    out[..., :12, :] = kp[..., _COCO_DIRECT, :]
     w[..., :12] = sc[..., _COCO_DIRECT]
-    out[..., 12, :] = 0.5 * (kp[..., 11, :] + kp[..., 12, :])
     w[..., 12] = np.minimum(sc[..., 11], sc[..., 12])
-    out[..., 13, :] = 0.5 * (kp[..., 5, :] + kp[..., 6, :])
     w[..., 13] = np.minimum(sc[..., 5], sc[..., 6])
     ears = np.minimum(sc[..., 3], sc[..., 4])
     use_ears = ears >= 0.5 * sc[..., 0]
-    out[..., 14, :] = np.where(use_ears[..., None], 0.5 * (kp[..., 3, :] + kp[..., 4, :]), kp[..., 0, :])
+    if not use_ears.all():
+        out[..., 14, :] = np.where(use_ears[..., None], out[..., 14, :], kp[..., 0, :])
     w[..., 14] = np.where(use_ears, ears, 0.5 * sc[..., 0])
     return out, w
 

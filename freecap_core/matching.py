@@ -94,7 +94,8 @@ class MatchingConfig:
     refine, then assign with the tight gate (robust to a poor prediction of a shaking camera).
     track_min_joints: joints a tracked person needs to be assigned (the pose comes from everyone's
     joints pooled, so a partly occluded person can still be matched); max_lm_points: the tracked LM
-    refinement uses at most this many joints, evenly spread (speed); hysteresis: factor on the cost
+    refinement uses at most this many joints, evenly spread (speed); track_lm_iterations: its LM iterations
+    from the filter's prediction; hysteresis: factor on the cost
     of a committed (LiDAR track, 2D track) pair in the assignment (< 1: keeps matches through
     occlusions); gate_hysteresis: the same factor for the gate test (< 1 widens the gate for committed
     pairs; 1 by default: it also keeps a LiDAR person on an untracked look-alike); held_s: a LiDAR
@@ -158,6 +159,7 @@ class MatchingConfig:
     two_pass: bool = True
     track_min_joints: int = 4
     max_lm_points: int = 80
+    track_lm_iterations: int = 2
     hysteresis: float = 0.7
     gate_hysteresis: float = 1.0
     held_s: float = 0.0
@@ -1106,10 +1108,11 @@ class CameraMatcher:
             return None
         X = np.ascontiguousarray(X3[rows][m])
         x = np.ascontiguousarray(rec.x2[cols][m])
-        # from the filter's prediction LM has converged to ~1e-6 m after 2 iterations (each ~30-50 us);
-        # a fresh start (acquisition, a search's pose) gets 4
-        new = refine_lm(*_subsample(X, x, cfg.max_lm_points), K, *new, iterations=4 if init_filter else 2,
-                        clean=True)
+        # from the filter's prediction LM has converged to ~2 um of camera centre after 2 iterations (each
+        # ~30-50 us; 1 iteration: 0.7 mm median, 4 mm max at 10 people, but -0.2 points of accuracy and +0.04
+        # of false matches over 5 benchmark seeds); a fresh start (acquisition, a search's pose) gets 4
+        new = refine_lm(*_subsample(X, x, cfg.max_lm_points), K, *new,
+                        iterations=4 if init_filter else cfg.track_lm_iterations, clean=True)
         if new is None:
             return None
         usable = n_dets

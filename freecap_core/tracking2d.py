@@ -115,11 +115,10 @@ class Tracker2D:
             dv = pred[:, None, :, 1] - kd[None, :, :, 1]
             dist = np.sqrt(du * du + dv * dv)                              # (T, Dd, 17)
             n = Wp.sum(-1)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                cost = (Wp * dist).sum(-1) / n / size[:, None]
+            cost = (Wp * dist).sum(-1) / np.maximum(n, 1e-12) / size[:, None]
             big = 1e6
-            # fmin: NaN (no common keypoint) -> big; too few common keypoints -> big
-            c = np.where(n >= cfg.min_keypoints, np.fmin(cost, big), big)
+            # too few common keypoints (none: cost 0 / 1e-12 = 0) -> big
+            c = np.where(n >= max(cfg.min_keypoints, 1), np.fmin(cost, big), big)
             r, k = linear_sum_assignment(c)
             good = c[r, k] <= cfg.gate
             r, k = r[good], k[good]
@@ -127,8 +126,7 @@ class Tracker2D:
                 di = det[k]
                 dtr = t - self._t[r]
                 a = cfg.velocity_smoothing
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    v_new = (kp0[di] - self._kp[r]) / np.maximum(dtr, 1e-3)[:, None, None]
+                v_new = (kp0[di] - self._kp[r]) / np.maximum(dtr, 1e-3)[:, None, None]
                 both = (self._w[r] * w[di])[..., None] > 0
                 v_new = np.where(both & (dtr[:, None, None] > 0), v_new, self._vel[r])
                 self._vel[r] = (1 - a) * self._vel[r] + a * v_new
