@@ -172,6 +172,9 @@ def main(argv=None):
     ap.add_argument("--auto-epochs", action="store_true",
                     help="after 60 steps, cut --max-epochs to what fits in --minutes (the cosine schedule follows)")
     ap.add_argument("--checkpoint", default=None, help="save the weights here after every epoch")
+    ap.add_argument("--init", default=None,
+                    help="start from these weights (a --checkpoint of an earlier run: a warm restart of the "
+                         "cosine schedule; its training record is kept under 'previous' in the sidecar)")
     ap.add_argument("--export-only", action="store_true",
                     help="load --checkpoint, evaluate and export (no training; keeps the sidecar's training record)")
     args = ap.parse_args(argv)
@@ -232,6 +235,11 @@ def main(argv=None):
         return out
 
     old_training = {}
+    previous = None
+    if args.init:
+        net.load_state_dict(torch.load(args.init))
+        prev_meta = Path(args.init).with_suffix(".json")
+        previous = json.loads(prev_meta.read_text()).get("training") if prev_meta.is_file() else str(args.init)
     if args.export_only:
         net.load_state_dict(torch.load(ckpt))
         meta_old = json.loads(Path(args.out).with_suffix(".json").read_text()) if Path(args.out).with_suffix(
@@ -333,6 +341,8 @@ def main(argv=None):
     }
     meta["training"]["command"] = "python training/train_lidar_pose.py " + " ".join(argv if argv is not None
                                                                                   else sys.argv[1:])
+    if previous is not None:
+        meta["training"]["previous"] = previous
     if args.export_only and old_training:
         meta["training"] = old_training
     out.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
