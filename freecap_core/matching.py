@@ -91,7 +91,11 @@ class MatchingConfig:
     meas_inflation: factor on the per-frame pose covariance (joint errors are correlated over joints
     and frames, so the independent-noise covariance is overconfident: ~3x in standard deviation
     measured on the synthetic scenes). two_pass: tracked frames assign with the loose gate first,
-    refine, then assign with the tight gate (robust to a poor prediction of a shaking camera).
+    refine, then assign with the tight gate (robust to a poor prediction of a shaking camera), when fewer
+    people fit than in the last frame -- unless every usable detection is matched with costs below
+    ``two_pass_fit`` x gate (fewer people detected, not a poor prediction: skipped, ~7% of tracked frames
+    at 10 people; skipping it whenever every detection is matched cost 5 more wrong matches over 5
+    benchmark seeds).
     track_min_joints: joints a tracked person needs to be assigned (the pose comes from everyone's
     joints pooled, so a partly occluded person can still be matched); max_lm_points: the tracked LM
     refinement uses at most this many joints, evenly spread (speed); track_lm_iterations: its LM iterations
@@ -111,7 +115,13 @@ class MatchingConfig:
     still counts as static (measured on the quick benchmark: static cameras' fitted drift is 0.04-0.2 m /
     0.4-1.3 deg at the median, an orbit's 1-1.6 m / 7-11 deg; a hand-held camera drifts 0.1-0.4 m /
     2-6 deg per 2 s, and looser angle thresholds (1.2-1.5 deg) let its slow phases pass as static:
-    +0.5-0.9 cm of centre error on it).
+    +0.5-0.9 cm of centre error on it). pool_keep_offset_s / pool_keep_focal: a refit that moves the clock
+    offset by less than this (s) and the focal length by less than this fraction keeps the pooled frames
+    (their poses stay valid to ~1-4 cm: joints move ~1.4 cm per 10 ms at walking speed, in different
+    directions for different people; the refits' own scatter is 5-15 ms / 0.5-2%, so tighter thresholds
+    cleared the pool at nearly every refit: 5 benchmark seeds, static centre 7.6 -> 5.8 cm on people5,
+    6.1 -> 3.7 on offset, 9.3 -> 7.7 on blackout with 30 ms / 0.5% instead of 5 ms / 0.1%, and a 5 s
+    window instead of 3 s).
     refit_budget_ms: the clock-offset / focal refits while tracking (a bounded 1-D search, 30-250 ms of
     work) run time-sliced: each :meth:`CameraMatcher.process` call advances a running refit by at most
     about this many milliseconds (wall clock; one step -- one window frame's LM pose at one candidate
@@ -157,6 +167,7 @@ class MatchingConfig:
     meas_inflation: float = 2.0
     adaptive_min: float = 0.1
     two_pass: bool = True
+    two_pass_fit: float = 0.5
     track_min_joints: int = 4
     max_lm_points: int = 80
     track_lm_iterations: int = 2
@@ -164,11 +175,13 @@ class MatchingConfig:
     gate_hysteresis: float = 1.0
     held_s: float = 0.0
     relock_s: float = 10.0
-    static_window_s: float = 3.0
+    static_window_s: float = 5.0
     static_min_frames: int = 15
     static_min_span_s: float = 0.8
     static_drift_m: float = 0.35
     static_drift_deg: float = 1.0
+    pool_keep_offset_s: float = 0.03
+    pool_keep_focal: float = 5e-3
     refit_budget_ms: float | None = 3.0
     refit_early_frames: int = 40
     refit_early_budget_ms: float | None = 0.0
@@ -1088,7 +1101,8 @@ class CameraMatcher:
         new = pose
         rows, cols, costs, dist = self._assign_tracked(X3, w3, rec, K, new, gate, lids)
         n_dets = int(((rec.w2 > 0).sum(1) >= cfg.track_min_joints).sum())
-        if cfg.two_pass and (len(rows) == 0 or len(rows) < min(self._prev_matched, n_dets)):
+        if cfg.two_pass and (len(rows) == 0 or (len(rows) < self._prev_matched and (
+                len(rows) < n_dets or float(costs.max()) >= cfg.two_pass_fit * gate))):
             # fewer people fit than in the last frame, and not because fewer were detected: the prediction
             # may be off (a hand-held camera shakes). Assign with the loose gate, correct the pose, then
             # assign tightly again.
@@ -1239,7 +1253,8 @@ class CameraMatcher:
                     lids, X3, w3 = self._lidar_at(frame.t)
                     # a refit that moved the offset by < 5 ms (LiDAR joints shift < 1 cm) and the focal length by
                     # < 0.1% (~1 cm along the axis at 10 m) leaves the pooled static poses valid
-                    keep = abs(self._offset - off0) < 0.005 and abs(float(K[0, 0]) - f0) < 1e-3 * f0
+                    keep = abs(self._offset - off0) < cfg.pool_keep_offset_s and \
+                        abs(float(K[0, 0]) - f0) < cfg.pool_keep_focal * f0
                     res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True,
                                        keep_pool=keep) or res
                     rows, cols, costs, pose, err, inl = res
