@@ -253,8 +253,8 @@ def person_sizes(x2: np.ndarray, w2: np.ndarray) -> np.ndarray:
     """2D person size (D,) px: diagonal of the box of its weighted keypoints (at least 10 px)."""
     if len(x2) == 0:
         return np.zeros(0)
-    m = np.broadcast_to((w2 > 0)[..., None], x2.shape)
-    d = x2.max(1, where=m, initial=-np.inf) - x2.min(1, where=m, initial=np.inf)
+    m = (w2 > 0)[..., None]
+    d = np.where(m, x2, -np.inf).max(1) - np.where(m, x2, np.inf).min(1)
     d = np.where(np.isfinite(d), d, 0.0)  # no weighted keypoint: -inf - inf
     return np.maximum(np.sqrt((d * d).sum(-1)), 10.0)
 

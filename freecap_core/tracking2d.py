@@ -156,8 +156,8 @@ class Tracker2D:
     @staticmethod
     def _size(kp, w):
         """Diagonal (T,) px of the box of each track's known keypoints (at least 10 px)."""
-        known = np.broadcast_to((w > 0)[..., None], kp.shape)
-        d = kp.max(1, where=known, initial=-np.inf) - kp.min(1, where=known, initial=np.inf)  # (T, 2)
+        known = (w > 0)[..., None]
+        d = np.where(known, kp, -np.inf).max(1) - np.where(known, kp, np.inf).min(1)  # (T, 2)
         d = np.where(np.isfinite(d), d, 0.0)  # no known keypoint: -inf - inf
         return np.maximum(np.sqrt((d * d).sum(-1)), 10.0)
 
