@@ -112,10 +112,11 @@ def _heldout_scans(seed, n_scenes, beams, ranges):
     return sets, np.array(gts)
 
 
-# Tolerances: the default model's root-relative MPJPE measured over 3 seeds each (32 beams:
-# 66-72 mm; 64 beams: 57-64 mm; the synthetic capsule walker at 6-10 m: 45-53 mm; the previous,
-# shorter-trained model: 73-80, 65-71, 51-58) plus a margin for a retrained model.
-TOL_32, TOL_64, TOL_SYN = 95.0, 85.0, 75.0
+# Tolerances: the default model's root-relative MPJPE measured over 3 seeds each (seeds 424242+b,
+# 1000+b, 2000+b; poses from the broadened sampler: 32 beams 57-62 mm, 64 beams 52-53 mm; the
+# synthetic capsule walker at 6-10 m, seeds 3-5: 35-44 mm; the previous 64-point model on the same
+# scans: 71-93, 72-81, 45-53 mm) plus a margin of ~18 mm for a retrained model.
+TOL_32, TOL_64, TOL_SYN = 80.0, 70.0, 60.0
 
 
 def _root_rel_mm(pred, gt):
