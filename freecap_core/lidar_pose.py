@@ -16,7 +16,8 @@ Model contract (any ONNX file that follows it drops in, e.g. an exported LiveHPS
 :class:`LidarPoseEstimator` runs such a model with onnxruntime on the CPU (one intra-op thread
 by default, as the live services run one estimator per core); :class:`LidarPersonsStage`
 chains :class:`freecap_core.lidar_people.LidarPeople` and the estimator:
-``LidarSweep -> LidarPersons``.
+``LidarSweep -> LidarPersons``, keeping each track's front/back facing consistent
+(:class:`FacingConfig`, :func:`front_back_flip`).
 
 The second half of this module is the **scan simulator** that makes our model's training and
 test data (and the tests' scenes): bodies as spheres swept along the SMPL bones
