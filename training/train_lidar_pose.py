@@ -1,22 +1,31 @@
 """Train FreeCap's default LiDAR pose model and export it to ONNX (dev-only: needs PyTorch).
 
     pip install torch==2.13.0          # the CPU build; never imported at run time
-    python training/train_lidar_pose.py --train-scenes 18000 --test-scenes 1500 --minutes 18 --max-epochs 24 \
-        --cache /tmp/lidar_data.npz --out freecap_core/models/lidar_pose.onnx   # the committed model
+    # the committed model (docs/lidar.md): data once, then a run and a warm restart
+    python training/train_lidar_pose.py --train-scenes 40000 --test-scenes 2000 --cache DATA.npz --data-only
+    python training/train_lidar_pose.py --train-scenes 40000 --test-scenes 2000 --cache DATA.npz --num-points 96 \
+        --minutes 44 --max-epochs 40 --auto-epochs --checkpoint run1.pt --out run1.onnx
+    python training/train_lidar_pose.py --train-scenes 40000 --test-scenes 2000 --cache DATA.npz --num-points 96 \
+        --minutes 34 --max-epochs 14 --auto-epochs --lr 1.5e-3 --init run1.pt --checkpoint run2.pt --out run2.onnx
 
 Data: scans made by FreeCap's own simulator (:mod:`freecap_core.lidar_pose`: sphere-swept SMPL
 bodies ray-cast by a spinning multi-beam LiDAR), many people per scene (occluding each other),
-heights 1.5-1.95 m, builds 0.85-1.2, walking/standing/gesturing/crouching/random poses, ranges
-1.5-22 m, sensor heights 0.6-3.0 m, 16/32/64/128 beams, azimuth steps 0.1-0.4 deg, range noise
+facing every way, heights 1.5-1.95 m, builds 0.85-1.2 with per-part shape factors and body
+proportions, the pose kinds of ``POSE_KINDS`` (walk, run, stand, gesture, crouch, step, random)
+with independently drawn arms for ``--arm-mix`` of the walk/stand/crouch/step poses, ranges
+1.5-22 m, sensor heights 0.6-3.0 m, 16/32/64/128 beams, azimuth steps 0.1-0.35 deg, range noise
 and dropout. Each person is preprocessed exactly as at run time (points > 0.08 m above the
-ground, :func:`freecap_core.lidar_people.normalise_points`). The test split is drawn from a
-disjoint seed stream (other people, poses and sensor placements) and reported per beam count
-and range bin in the sidecar JSON.
+ground, :func:`freecap_core.lidar_people.normalise_points`, ``--store-points`` samples kept,
+the first ``--num-points`` used). The test split is drawn from a disjoint seed stream (other
+people, poses and sensor placements) and reported per beam count and range bin in the sidecar
+JSON, with and without test-time mirror averaging (the better one sets ``test_time_mirror``).
 
-Network: a compact two-stage PointNet (per-point MLP 3-64-128, max-pool, the global feature
-concatenated back onto every point, MLP 256-128-128, max-pool, head 128-256-72) regressing the 24
-joints in the normalised frame. Loss: mean per-joint Euclidean error; mirror augmentation
-(y -> -y with left/right joints swapped) and 5 mm point jitter. Reproducible from ``--seed``.
+Network: a two-stage PointNet (per-point MLP 3-64-128, max-pool, the global feature concatenated
+back onto every point, MLP 256-256-256, max-pool, both pooled features into a head 384-512-72)
+regressing the 24 joints in the normalised frame. Loss: mean per-joint Euclidean error; mirror
+augmentation (y -> -y with left/right joints swapped) and 5 mm point jitter; AdamW with a
+cosine learning rate over the epochs. Reproducible from ``--seed`` (``--auto-epochs`` picks the
+epoch count from the machine's speed; pass ``--max-epochs`` for a fixed schedule).
 """
 
 from __future__ import annotations
