@@ -1219,27 +1219,20 @@ class CameraMatcher:
         hit = free_d & (want >= 0)
         if not hit.any():
             return rows, cols, costs
-        d = np.flatnonzero(hit)
-        order = np.argsort(lids, kind="stable")
-        k = np.minimum(np.searchsorted(lids[order], want[d]), len(lids) - 1)
-        i = order[k]
-        ok = lids[i] == want[d]
-        d, i = d[ok], i[ok]
-        # the committed LiDAR person must be free, within the wide gate, this detection's best fit, and the pair
-        # an established one (evidence of keep_min_hits frames)
-        ci = c[i, d]
-        ok = free_l[i] & (ci < wide) & (ci <= c[:, d].min(0))
-        d, i = d[ok], i[ok]
-        if len(d):
-            hits = self._hits
-            ok = np.array([hits.get((int(a), int(b)), 0.0) >= self.config.keep_min_hits
-                           for a, b in zip(lids[i].tolist(), rec.tids[d].tolist())], bool)
-            d, i = d[ok], i[ok]
-            i, first = np.unique(i, return_index=True)  # one detection per LiDAR person
-            d = d[first]
-        if not len(d):
+        add_r, add_c = [], []
+        # a Python loop over the few unmatched committed detections: cheaper (~40 us per call at 20 people, loaded
+        # machine) than the equivalent dozen small numpy operations (~60-75 us)
+        for d in np.flatnonzero(hit).tolist():
+            i = np.flatnonzero(lids == want[d])
+            # the committed LiDAR person must be this detection's best fit, and the pair an established one
+            if len(i) and free_l[i[0]] and c[i[0], d] < wide and c[i[0], d] <= c[:, d].min() and \
+                    self._hits.get((int(want[d]), int(rec.tids[d])), 0.0) >= self.config.keep_min_hits:
+                add_r.append(int(i[0]))
+                add_c.append(d)
+                free_l[i[0]] = False
+        if not add_r:
             return rows, cols, costs
-        ar, ac = i.astype(np.int64), d.astype(np.int64)
+        ar, ac = np.array(add_r, np.int64), np.array(add_c, np.int64)
         return np.concatenate([rows, ar]), np.concatenate([cols, ac]), np.concatenate([costs, c[ar, ac]])
 
     def _track(self, frame, K, rec, lids, X3, w3):
