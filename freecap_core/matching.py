@@ -224,6 +224,8 @@ class MatchingConfig:
         if self.refit_budget_ms is not None and not (self.refit_budget_ms >= 0 and math.isfinite(self.refit_budget_ms)):
             raise ShapeError("MatchingConfig.refit_budget_ms: milliseconds >= 0 per process() call, or 0 / None = "
                              "run refits to completion")
+        if not (self.keep_gate >= 1.0 and self.keep_min_hits >= 0):
+            raise ShapeError("MatchingConfig: keep_gate >= 1 (a factor on the gate; 1 = off) and keep_min_hits >= 0")
         lo, hi = self.focal_range
         if not 0 < lo < 1 < hi:
             raise ShapeError("MatchingConfig.focal_range: (lo, hi) with 0 < lo < 1 < hi")

@@ -16,6 +16,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from freecap_core.camera import CameraPose
+from freecap_core.errors import ShapeError
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
 from freecap_core.kinematics import TEMPLATE_TO_ZUP, forward_kinematics
 from freecap_core.matching import CameraMatcher, MatchingConfig
@@ -547,3 +548,38 @@ def test_refit_budget_validation():
     with pytest.raises(ShapeError):
         MatchingConfig(refit_budget_ms=float("nan"))
     assert MatchingConfig(refit_budget_ms=None).refit_budget_ms is None
+
+
+def test_keep_gate_reports_established_pairs_just_above_the_gate():
+    # 5 people at ~12 m, static camera; after 1.5 s, 30% of detections get their four leg keypoints (knees,
+    # ankles) pushed sideways by 0.8 x the person's keypoint-box diagonal: a cost of ~0.2 (4 of the 15 PCM
+    # joints at min(d / size, 1) ~ 0.8), above the 0.15 gate, below keep_gate x gate = 0.225. Measured
+    # (scene seeds 1-3): keep_gate 1.5 kept 78-95% of these detections on the right person, keep_gate 1 (off)
+    # 3-5%, no wrong match either way; tolerances leave ~0.1 of margin.
+    rng = np.random.default_rng(3)
+    sc = make_scene(1, P=5, seconds=3.0)
+    hit = []
+    for i, f in enumerate(sc.camera):
+        bad = np.zeros(len(f.keypoints), bool)
+        if f.t > 1.5:
+            bad = rng.random(len(f.keypoints)) < 0.3
+            kp = np.array(f.keypoints)
+            box = np.linalg.norm(kp.max(1) - kp.min(1), axis=-1)
+            kp[bad, 13:17, 0] += 0.8 * box[bad, None]
+            sc.camera[i] = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, kp, f.scores, K=f.K)
+        hit.append(bad)
+    out = {}
+    for kg in (1.0, 1.5):
+        ests = run(CameraMatcher("cam0", MatchingConfig(keep_gate=kg)), sc)
+        kept = tot = wrong = 0
+        for e, pid, bad in zip(ests, sc.det_person, hit):
+            got = {d: lid for lid, d in e.matches}
+            wrong += sum(pid[d] != lid for d, lid in got.items())
+            tot += int(bad.sum())
+            kept += sum(got.get(d) == pid[d] for d in np.flatnonzero(bad))
+        out[kg] = (kept / max(tot, 1), wrong)
+    assert tot > 50
+    assert out[1.5][0] >= 0.65 and out[1.5][1] == 0
+    assert out[1.0][0] <= 0.15  # without it the tight gate drops them
+    with pytest.raises(ShapeError):
+        MatchingConfig(keep_gate=0.5)
