@@ -187,7 +187,7 @@ class MatchingConfig:
     search_max_jump_deg: float = 0.0
     coast_decay: float = 1.0
     keep_gate: float = 1.5
-    keep_min_hits: float = 10.0
+    keep_min_hits: float = 25.0
     search_min_people_frac: float = 0.6
     relock_s: float = 10.0
     static_window_s: float = 5.0
