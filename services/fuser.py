@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable
 
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
+from freecap_core.fusion import USABLE_STATUSES
 
 from . import keys, schema
 from .bus import BusConfig, Item, Service, add_bus_arguments, bus_config_from_args, parse_alive
@@ -42,8 +43,6 @@ SETTLE_S = 2.0
 
 def _usable(est: CameraEstimate) -> bool:
     """Can this estimate contribute to fusion (a pose, a matched or coasting status)?"""
-    from freecap_core.fusion import USABLE_STATUSES
-
     return est.has_pose and est.status in USABLE_STATUSES
 
 
@@ -72,7 +71,8 @@ class FuserService(Service):
         self.wait_s, self.max_dt_s, self.max_pending = wait_s, max_dt_s, max_pending
         self.lidar_queue = lidar_queue
         self.settle_s = settle_s
-        self.usable_since: dict[str, float] = {}  # camera -> wall time of its first usable estimate in a row
+        #: camera -> wall time of its first usable estimate in a row (absent: its newest is not usable)
+        self.usable_since: dict[str, float] = {}
         self.fuser = factory()
         self.view_factory = view_factory
         self.pending: collections.deque = collections.deque()  # (LidarPersons, wall time received)
@@ -107,8 +107,8 @@ class FuserService(Service):
         """Cameras with a token and a recent estimate that has a usable pose, settled for ``settle_s``
         (the ones worth waiting for)."""
         alive = self.alive_cameras()
-        return [c for c in alive if self.est.get(c) and now - self.est_wall.get(c, 0.0) < STALE_CAMERA_S
-                and _usable(self.est[c][-1]) and now - self.usable_since.get(c, now) >= self.settle_s]
+        return [c for c in alive if c in self.usable_since and now - self.est_wall[c] < STALE_CAMERA_S
+                and now - self.usable_since[c] >= self.settle_s]
 
     def handle(self, item: Item) -> None:
         if item.lane == "lidar":

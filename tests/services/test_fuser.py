@@ -43,6 +43,13 @@ def _camera(rng, cam, t_cam, seq, offset):
     return kp, est
 
 
+def _put_camera(s, rng, cam, tc, seq, offset):
+    """Publish one camera frame and its estimate (LiDAR time ``tc + offset``)."""
+    for fr in _camera(rng, cam, tc, seq, offset):
+        s.put(keys.camera_keypoints("default", cam) if isinstance(fr, CameraKeypoints)
+              else keys.camera_estimate("default", cam), schema.encode(fr))
+
+
 def _run(svc):
     th = threading.Thread(target=svc.run, kwargs={"install_signals": False}, daemon=True)
     th.start()
@@ -68,18 +75,14 @@ def test_views_nearest_in_lidar_time_and_bounded_wait():
         tok = declare_alive(s, "default", "camera", "cam0", "1-a")
         # camera clock 0.2 s behind the LiDAR: camera t 0.78, 0.81, 0.84 are LiDAR t 0.98, 1.01, 1.04
         for seq, tc in enumerate((0.72, 0.75, 0.78)):
-            for fr in _camera(rng, "cam0", tc, seq, 0.2):
-                s.put(keys.camera_keypoints("default", "cam0") if isinstance(fr, CameraKeypoints)
-                      else keys.camera_estimate("default", "cam0"), schema.encode(fr))
+            _put_camera(s, rng, "cam0", tc, seq, 0.2)
         time.sleep(0.3)
         t_pub = time.time()
         s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0, 10)))
         time.sleep(0.1)  # the fuser waits for cam0 to pass LiDAR t=1.0 (its newest is 0.98)
         assert len(out) == 1
         for seq, tc in ((3, 0.81), (4, 0.84)):
-            for fr in _camera(rng, "cam0", tc, seq, 0.2):
-                s.put(keys.camera_keypoints("default", "cam0") if isinstance(fr, CameraKeypoints)
-                      else keys.camera_estimate("default", "cam0"), schema.encode(fr))
+            _put_camera(s, rng, "cam0", tc, seq, 0.2)
         lk.wait_for(lambda: len(out) == 2, 5, what="fused frame with the camera")
         seq, views, t_done = double.calls[1]
         assert seq == 10 and views == [("cam0", 2), ("cam0", 3)]  # LiDAR times 0.98 and 1.01 bracket 1.0
@@ -108,11 +111,6 @@ def test_views_nearest_in_lidar_time_and_bounded_wait():
         th.join(10)
         s.close()
 
-
-def _put_camera(s, rng, cam, tc, seq, offset):
-    for fr in _camera(rng, cam, tc, seq, offset):
-        s.put(keys.camera_keypoints("default", cam) if isinstance(fr, CameraKeypoints)
-              else keys.camera_estimate("default", cam), schema.encode(fr))
 
 
 def test_a_camera_is_waited_for_only_once_it_has_settled():
