@@ -6,8 +6,8 @@ system runs is restarted after a back-off that doubles from ``backoff_s`` up to 
 and resets once the child has stayed up ``healthy_s``. A child that exits with
 :data:`EXIT_CONFIG_ERROR` (2: a bad argument or model file, which a restart cannot fix) is not
 restarted: it is marked ``failed``, the reason is logged, and the whole system stops with that
-code (``SupervisorConfig.stop_on_config_error``; False keeps the others running). Every exit is logged and visible in
-``/status`` through the supervisor's own status on ``keys.status(site, "supervisor", instance)``
+code (``SupervisorConfig.stop_on_config_error``; False keeps the others running). Every exit is
+logged and visible in ``/status`` through the supervisor's own status on ``keys.status(site, "supervisor", instance)``
 (per child: state, pid, restarts, last exit code and time).
 
 The supervisor's own Zenoh session is opened *first*, so it is the loopback hub the children

@@ -58,14 +58,19 @@ def _run(svc):
     return th
 
 
-def test_views_nearest_in_lidar_time_and_bounded_wait():
-    rng = np.random.default_rng(2)
+def _start_fuser(settle_s: float):
+    """A fuser (0.3 s wait, 50 ms max dt) around a RecordingFuser on a fresh hub, and a session on it."""
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
     double = RecordingFuser()
-    svc = FuserService(BusConfig(hub=hub), wait_s=0.3, max_dt_s=0.05, settle_s=0.0, factory=lambda: double,
+    svc = FuserService(BusConfig(hub=hub), wait_s=0.3, max_dt_s=0.05, settle_s=settle_s, factory=lambda: double,
                        view_factory=lk._View)
-    th = _run(svc)
+    return s, double, svc, _run(svc)
+
+
+def test_views_nearest_in_lidar_time_and_bounded_wait():
+    rng = np.random.default_rng(2)
+    s, double, svc, th = _start_fuser(settle_s=0.0)
     try:
         out = lk.Collector(s, keys.fused_joints("default"))
         # no camera yet: LiDAR-only, at once
@@ -112,17 +117,11 @@ def test_views_nearest_in_lidar_time_and_bounded_wait():
         s.close()
 
 
-
 def test_a_camera_is_waited_for_only_once_it_has_settled():
     """Right after acquisition a camera's estimates come late (the matcher's blocking refits): for its
     first settle_s of usable estimates the fuser uses its views when they are there but does not wait."""
     rng = np.random.default_rng(3)
-    hub = lk.hub_endpoint()
-    s = lk.open_hub_session(hub)
-    double = RecordingFuser()
-    svc = FuserService(BusConfig(hub=hub), wait_s=0.3, max_dt_s=0.05, settle_s=1.0, factory=lambda: double,
-                       view_factory=lk._View)
-    th = _run(svc)
+    s, double, svc, th = _start_fuser(settle_s=1.0)
     try:
         out = lk.Collector(s, keys.fused_joints("default"))
         tok = declare_alive(s, "default", "camera", "cam0", "1-a")
