@@ -110,11 +110,8 @@ class MatchingConfig:
     reported while its cost is below keep_gate x gate and its LiDAR person is the detection's best fit; the
     pose is fitted without it (widening the gate of the fit itself, gate_hysteresis 0.8, raised 5-seed
     accuracy too but let hand-held cameras' poses drift onto wrong people: false matches 0.37 -> 0.61%);
-    1 = off. Off by default, tried on hand-held cameras seeing 2-5 people and rejected (5-seed accuracy
-    down, docs/matching.md): track_max_jump_deg (a tracked LM pose rotating further from the prediction is
-    no fit), search_max_jump_deg (a degraded-tracking search that far from the prediction needs the support
-    of ``max(min(3, usable), search_min_people_frac x usable)`` people), coast_decay < 1 (the filter's
-    velocity is multiplied by it on every coasting frame). relock_s: for this long after a loss,
+    1 = off. (Jump tests on the tracked / searched pose and a decaying coasting velocity were tried on
+    hand-held cameras seeing 2-5 people and rejected: docs/matching.md.) relock_s: for this long after a loss,
     the pose held before it is tried first when people reappear (a camera pointed away and back); 0 = off.
     static_window_s: a camera whose tracked poses show no drift over this window (s) is static: its
     reported pose is the information-weighted mean of the per-frame LM poses of the window (pooling
@@ -183,12 +180,8 @@ class MatchingConfig:
     hysteresis: float = 0.7
     gate_hysteresis: float = 1.0
     held_s: float = 0.0
-    track_max_jump_deg: float = 0.0
-    search_max_jump_deg: float = 0.0
-    coast_decay: float = 1.0
     keep_gate: float = 1.5
     keep_min_hits: float = 25.0
-    search_min_people_frac: float = 0.6
     relock_s: float = 10.0
     static_window_s: float = 5.0
     static_min_frames: int = 15
@@ -1146,9 +1139,6 @@ class CameraMatcher:
                         iterations=4 if init_filter else cfg.track_lm_iterations, clean=True)
         if new is None:
             return None
-        if not init_filter and cfg.track_max_jump_deg > 0 and \
-                _rot_angle_deg(new[0], pose[0]) > cfg.track_max_jump_deg:
-            return None  # an implausible jump from the prediction: few people fitted a wrong pose
         usable = n_dets
         free = np.ones(len(rec.x2), bool)
         free[cols] = False
@@ -1263,14 +1253,11 @@ class CameraMatcher:
             if om is not None and len(om[0]):
                 rows, cols, pose, total, costs = om
                 pose1, _, _ = self._pose_from_pairs(X3, w3, rec.x2, rec.w2, rows, cols, K, init=pose)
-                far = pose1 is not None and cfg.search_max_jump_deg > 0 and \
-                    _rot_angle_deg(pose1[0], pred[0]) > cfg.search_max_jump_deg
-                need = max(min(3, n_usable), math.ceil(cfg.search_min_people_frac * n_usable)) if far else 0
-                if pose1 is not None and len(rows) >= need:  # a far pose needs the support of enough people
+                if pose1 is not None:
                     for a, b in zip(rows, cols):
                         self._pairs[int(rec.tids[b])] = int(lids[a])
                     res2 = self._refine(frame, K, rec, lids, X3, w3, pose1, cfg.gate, init_filter=True)
-                    if res2 is not None and len(res2[0]) >= need and (res is None or len(res2[0]) >= len(res[0])):
+                    if res2 is not None and (res is None or len(res2[0]) >= len(res[0])):
                         res = res2
         if res is None:
             if self._last_good_t is None or frame.t - self._last_good_t > cfg.lost_after_s:
@@ -1279,11 +1266,6 @@ class CameraMatcher:
             # coasting on the prediction (a static camera: on its pooled pose): people briefly out of view
             if self._pool.static and self._pool_pose is not None:
                 pred = self._pool_pose
-            elif cfg.coast_decay < 1.0 and self._filter.ready:
-                # hold the pose instead of extrapolating the velocity: a shaking hand-held camera's velocity
-                # reverses within ~0.1 s, and extrapolated for a few frames it drifted by 10-40 deg, so that
-                # nobody fitted again before the camera was lost
-                self._filter.x[6:] *= cfg.coast_decay
             return self._estimate(frame, K, status="tracking", pose=pred)
         rows, cols, costs, pose, err, inl = res
         self._last_good_t = frame.t
@@ -1576,12 +1558,6 @@ def _quantile80(v: np.ndarray) -> float:
     g = h - lo
     d = b - a
     return b - d * (1.0 - g) if g >= 0.5 else a + d * g  # numpy's lerp
-
-
-def _rot_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    """Angle (deg) of the rotation between two rotation matrices (3, 3)."""
-    c = (float(np.sum(Ra * Rb)) - 1.0) / 2.0  # trace(Ra Rb^T)
-    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
 def _median(v: np.ndarray) -> float:
