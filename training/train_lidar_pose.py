@@ -140,9 +140,21 @@ def build_net(torch, nn, w=NET_WIDTHS):
             g = loc.max(dim=2, keepdim=True).values
             x = self.f2(torch.cat([loc, g.expand_as(loc)], dim=1))
             g2 = x.max(dim=2).values
-            return self.head(torch.cat([g2, g[:, :, 0]], dim=1)).view(-1, 24, 3)
+            hidden = self.head[:-1](torch.cat([g2, g[:, :, 0]], dim=1))
+            # the output layer always runs in float32: under bf16 autocast (training) the joints
+            # would otherwise be rounded to ~4 mm at 1 m
+            with torch.autocast("cpu", enabled=False):
+                return self.head[-1](hidden.float()).view(-1, 24, 3)
 
     return PointPose()
+
+
+def cpu_supports_bf16(torch) -> bool:
+    """True where oneDNN runs bfloat16 natively (AMX / AVX512-BF16); elsewhere bf16 is emulated and slow."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 def mirror_joints(j):
@@ -175,6 +187,10 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
+                    help="training matmul precision: bf16 autocast (about 2.2x faster on CPUs with AMX or "
+                         "AVX512-BF16; weights, loss and the output layer stay float32) or fp32; auto picks "
+                         "bf16 where the CPU supports it. Evaluation and the exported model are float32.")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "freecap_core/models/lidar_pose.onnx"))
     ap.add_argument("--cache", default=None, help="npz to keep the generated data in (reused when it exists)")
@@ -193,6 +209,8 @@ def main(argv=None):
 
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
+    bf16 = args.precision == "bf16" or (args.precision == "auto" and cpu_supports_bf16(torch))
+    print(f"training precision: {'bf16 autocast' if bf16 else 'fp32'}", file=sys.stderr, flush=True)
     t0 = time.time()
     # train seeds: [seed * 10^7, ...); test seeds: a disjoint block far away
     cache = Path(args.cache) if args.cache else None
@@ -283,8 +301,9 @@ def main(argv=None):
             y[flip] = y[flip][:, mirror]
             y[flip, :, 1] *= -1
             x = x + 0.005 * torch.randn_like(x)
-            pred = net(x)
-            loss = torch.linalg.norm(pred - y, dim=-1).mean()
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                pred = net(x)
+            loss = torch.linalg.norm(pred.float() - y, dim=-1).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -341,7 +360,8 @@ def main(argv=None):
                      "minutes_budget": args.minutes, "max_epochs": max_epochs,
                      "epochs_chosen_by_time": bool(args.auto_epochs), "arm_mix": args.arm_mix,
                      "time_truncated": epoch < max_epochs, "fit_s": round(t_fit, 1), "data_s": round(t_data, 1),
-                     "threads": args.threads, "train_mm_per_joint_by_epoch": [round(h, 1) for h in history],
+                     "threads": args.threads, "precision": "bf16" if bf16 else "fp32",
+                     "train_mm_per_joint_by_epoch": [round(h, 1) for h in history],
                      "val_mm_per_joint_by_epoch": [round(h, 1) for h in val_history],
                      "data": "freecap_core.lidar_pose scan simulator (sphere-swept SMPL bodies), seeds "
                              f"{args.seed * 10_000_000}+k train, {args.seed * 10_000_000 + 5_000_000}+k test",
@@ -354,8 +374,10 @@ def main(argv=None):
         meta["training"]["previous"] = previous
     if args.export_only and old_training:
         meta["training"] = old_training
+    meta["training"].setdefault("total_s", round(time.time() - t0, 1))
     out.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)", file=sys.stderr)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB); {time.time() - t0:.0f} s from start "
+          "(data, training, evaluation and export)", file=sys.stderr)
     return 0
 
 
