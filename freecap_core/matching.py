@@ -121,7 +121,12 @@ class MatchingConfig:
     still counts as static (measured on the quick benchmark: static cameras' fitted drift is 0.04-0.2 m /
     0.4-1.3 deg at the median, an orbit's 1-1.6 m / 7-11 deg; a hand-held camera drifts 0.1-0.4 m /
     2-6 deg per 2 s, and looser angle thresholds (1.2-1.5 deg) let its slow phases pass as static:
-    +0.5-0.9 cm of centre error on it). pool_keep_offset_s / pool_keep_focal: a refit that moves the clock
+    +0.5-0.9 cm of centre error on it). static_drift_sigmas: the drift limits widen to this many standard
+    errors of the fitted drift (from the poses' scatter about the linear fit), so a static camera seeing
+    few people, whose per-frame poses scatter by metres and degrees, still pools (people2's static
+    camera: static 0 -> 38 % of its frames, 5-seed median centre error 29 -> 21 cm with the pool kept
+    through filter resets it explains, :meth:`StaticPool.consistent`); 0 = the fixed limits only.
+    pool_keep_offset_s / pool_keep_focal: a refit that moves the clock
     offset by less than this (s) and the focal length by less than this fraction keeps the pooled frames
     (their poses stay valid to ~1-4 cm: joints move ~1.4 cm per 10 ms at walking speed, in different
     directions for different people; the refits' own scatter is 5-15 ms / 0.5-2%, so tighter thresholds
@@ -188,6 +193,7 @@ class MatchingConfig:
     static_min_span_s: float = 0.8
     static_drift_m: float = 0.35
     static_drift_deg: float = 1.0
+    static_drift_sigmas: float = 2.0
     pool_keep_offset_s: float = 0.03
     pool_keep_focal: float = 5e-3
     refit_budget_ms: float | None = 3.0
@@ -452,9 +458,10 @@ class StaticPool:
     """
 
     def __init__(self, window_s: float, min_frames: int, min_span_s: float, drift_m: float, drift_rad: float,
-                 capacity: int = 256, every: int = 8):
+                 capacity: int = 256, every: int = 8, drift_sigmas: float = 0.0):
         self.window_s, self.min_frames, self.min_span_s = float(window_s), int(min_frames), float(min_span_s)
         self.drift_m, self.drift_rad = float(drift_m), float(drift_rad)
+        self.drift_sigmas = float(drift_sigmas)
         self.cap = int(capacity)
         self.t = np.full(self.cap, -np.inf)
         self.z = np.zeros((self.cap, 6))
@@ -471,6 +478,22 @@ class StaticPool:
         self.k = 0
         self.static = False
         self._last = None
+
+    def consistent(self, z: np.ndarray, S: np.ndarray, max_d2: float = 40.0) -> bool:
+        """Whether a static camera's pooled pose explains the measurement z (6,) of covariance S (6, 6).
+
+        The pose filter resets on an implausible innovation (the camera jerked); its prediction is far
+        more confident than the per-frame fit, so a static camera's noisier frames (few people) reset it
+        too. Such a frame, within ``max_d2`` (the filter's reset threshold) of the pooled pose, keeps the
+        pool."""
+        if not self.static or self._last is None:
+            return False
+        r = z - self._last
+        r[:3] = _same_branch(z[:3], self._last[:3]) - self._last[:3]
+        try:
+            return float(r @ np.linalg.solve(S, r)) < max_d2
+        except np.linalg.LinAlgError:
+            return False
 
     def push(self, t: float, z: np.ndarray, H: np.ndarray, R: np.ndarray, tvec: np.ndarray) -> np.ndarray | None:
         """Add one frame's measurement; -> pooled z (6,) when the camera is static, else None."""
@@ -507,7 +530,16 @@ class StaticPool:
         dc2 = float(drift[6:9] @ drift[6:9])
         dr2 = max(float(drift[0:3] @ drift[0:3]), float(drift[3:6] @ drift[3:6]))
         self.last_drift = (dc2, dr2)  # squared centre (m^2) and axis (rad^2) drift over the window
-        if dc2 > self.drift_m ** 2 or dr2 > self.drift_rad ** 2:
+        lim_c2, lim_r2 = self.drift_m ** 2, self.drift_rad ** 2
+        if self.drift_sigmas > 0 and (dc2 > lim_c2 or dr2 > lim_r2):
+            # few people: per-frame poses are noisy and so is the fitted drift; the limits widen to
+            # drift_sigmas x the drift's standard error (from the scatter about the linear fit)
+            res = G - G.mean(0) - tau[:, None] * slope
+            se2 = (res * res).sum(0) / max(n - 2, 1) / float(tau @ tau) * span * span  # (9,)
+            k2 = self.drift_sigmas ** 2
+            lim_c2 = max(lim_c2, k2 * float(se2[6:9].sum()))
+            lim_r2 = max(lim_r2, k2 * max(float(se2[0:3].sum()), float(se2[3:6].sum())))
+        if dc2 > lim_c2 or dr2 > lim_r2:
             return None
         Z = self.z[sel]
         Hs = self.H[sel]
@@ -557,7 +589,8 @@ class CameraMatcher:
         self._ortho = OrthoViewSimilarity(num_views=cfg.body_pose_views)
         self._filter = PoseFilter(cfg.accel_rot, cfg.accel_trans, cfg.adaptive_min)
         self._pool = StaticPool(cfg.static_window_s, cfg.static_min_frames, cfg.static_min_span_s,
-                                cfg.static_drift_m, math.radians(cfg.static_drift_deg))
+                                cfg.static_drift_m, math.radians(cfg.static_drift_deg),
+                                drift_sigmas=cfg.static_drift_sigmas)
         self._pool_resets = 0
         self._pool_pose = None  # the last pooled pose while the camera counts as static
         self._rng = np.random.default_rng(cfg.seed)
@@ -1180,9 +1213,10 @@ class CameraMatcher:
             z[:3] = _same_branch(z[:3], prediction[0][:3])
             zf = self._filter.update(frame.t, z, S, prediction)
         if cfg.static_window_s > 0:
-            if self._filter.resets != self._pool_resets:  # the camera jerked: earlier frames are stale
-                self._pool_resets = self._filter.resets
-                self._pool.clear()
+            if self._filter.resets != self._pool_resets:  # the camera jerked: earlier frames are stale --
+                self._pool_resets = self._filter.resets   # unless it still sits where the pool puts it
+                if not self._pool.consistent(z, S):
+                    self._pool.clear()
             zs = self._pool.push(frame.t, z, JtJ / sigma2, new[0], new[1])
             if zs is not None:
                 zs[:3] = _same_branch(zs[:3], zf[:3])

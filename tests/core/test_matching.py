@@ -414,6 +414,38 @@ def test_static_pool_averages_a_static_camera_and_rejects_a_moving_one():
     assert np.linalg.norm(zs[3:] - frames[-1][5][3:]) < 0.02
 
 
+def test_static_pool_limits_widen_with_per_frame_noise():
+    # A camera seeing two people: per-frame poses scatter by ~3 deg / 40 cm per axis. Over a 5 s window
+    # (150 frames) the fitted drift of a static camera is then mostly noise (0.1-0.6 m), above the fixed
+    # limits (0.35 m / 1 deg): with drift_sigmas=0 it counted as static in 5-62 % of its last 60 frames
+    # (seeds 0-4), with the limits widened to 2 standard errors of the fitted drift in 100 % (pooled
+    # centre error 2-9 cm against ~70 cm per frame). The same camera moving at 0.5 m/s (2.5 m over the
+    # window; the drift's standard error is ~0.1 m per axis) is not static once it has moved 1.25 m (2.5 s).
+    from freecap_core.matching import StaticPool
+
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        pool = StaticPool(5.0, 15, 0.8, 0.35, np.radians(1.0), drift_sigmas=2.0)
+        frames = _pool_frames(rng, 150, 30.0, np.radians(3.0), 0.4)
+        static = []
+        for t, z, H, R, tv, _zt in frames:
+            zs = pool.push(t, z, H, R, tv)
+            static.append(pool.static)
+        assert all(static[-60:]) and np.linalg.norm(zs[3:] - frames[-1][5][3:]) < 0.15
+        # a frame near the pooled pose is consistent with it (kept through a filter reset); one 4 m off (10
+        # sigma of one frame) is not
+        S = np.linalg.inv(frames[-1][2])
+        assert pool.consistent(zs + np.r_[0, 0, 0, 0.3, 0, 0], S)
+        assert not pool.consistent(zs + np.r_[0, 0, 0, 4.0, 0, 0], S)
+        rng = np.random.default_rng(seed)
+        pool = StaticPool(5.0, 15, 0.8, 0.35, np.radians(1.0), drift_sigmas=2.0)
+        for t, z, H, R, tv, _zt in _pool_frames(rng, 150, 30.0, np.radians(3.0), 0.4, velocity=(0.5, 0.0, 0.0)):
+            zs = pool.push(t, z, H, R, tv)
+            if t >= 2.5:  # 1.25 m moved; up to 1.5-2.1 s (seeds 0-4) the motion is within the noise
+                assert zs is None
+        assert not pool.consistent(z, S)  # not static: nothing to be consistent with
+
+
 def test_static_camera_pose_pooled_over_the_window():
     # 10 people, 2 cm LiDAR noise, a static camera 12 m away, 4 s, scored after 2 s: pooling every matched
     # person over the 3 s window must beat the pose filter alone (static_window_s=0) with the same matches.
