@@ -183,6 +183,14 @@ class MatchingConfig:
     keep_gate: float = 1.5
     keep_min_hits: float = 25.0
     relock_s: float = 10.0
+    guard_interval_s: float = 0.2
+    guard_min_usable: int = 3
+    guard_min_gain: int = 2
+    guard_max_cost: float = 0.8
+    guard_gate: float = 0.3
+    guard_good_s: float = 3.0
+    guard_near_deg: float = 15.0
+    guard_same_deg: float = 2.0
     static_window_s: float = 5.0
     static_min_frames: int = 15
     static_min_span_s: float = 0.8
@@ -595,6 +603,10 @@ class CameraMatcher:
         self._pw_cache = None
         self._last_gate_cost = np.ones((0, 0))  # gate-test costs (P, D) of the last _assign_tracked
         self._lost_pose = None  # (R, t, t_last_good) of the pose before the last loss
+        self._guard_t = -np.inf  # camera time of the last few-people guard search
+        self._good_pose = None  # the last tracked pose that explained most usable detections
+        self._guard_counts = {"fired": 0, "switched": 0}
+        self._guard_armed = True  # the guard may fire at once (the last frame was good)
 
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
@@ -1196,6 +1208,89 @@ class CameraMatcher:
         rec.pairs = {**(rec.pairs or {}), "match": dict(zip(rec.tids[cols].tolist(), lids[rows].tolist()))}
         return rows, cols, costs, pose_f, err, int(inl.sum())
 
+    def _guard(self, frame, K, rec, lids, X3, w3, res, n_usable, pred, usable):
+        """The few-people guard of a tracked frame -> ``res``, or a pose that explains clearly more people.
+
+        A hand-held camera seeing 2-10 people can lock onto a wrong pose (35-165 deg off) that fits 1-2 of
+        the usable detections, and LM and the filter's velocity keep it there for 1-2 s. On a frame where at
+        most half of at least ``guard_min_usable`` usable detections are matched (or nobody is, while
+        people are in view), the guard tries (1) the last pose that explained most detections (at most
+        ``guard_good_s`` old), refined on the people it matches under the loose gate ``guard_gate``, and if
+        that does not explain the frame, (2) a full proposal search with the loose gate (the prediction,
+        this frame's pose and that good pose as extra proposals). A candidate is counted under the tight gate
+        without hysteresis; it replaces the tracked pose when it matches a strict majority of the usable
+        detections, at least one person more than the tracked pose -- ``guard_min_gain`` more when it is
+        over ``guard_near_deg`` from the good pose -- with a mean cost below ``guard_max_cost`` x gate.
+        It runs on the first bad frame after a good one, then at most once per ``guard_interval_s`` while
+        the frames stay bad (counted in ``_guard_counts``).
+        """
+        cfg = self.config
+        m = 0 if res is None else len(res[0])
+        if res is not None and 2 * m > n_usable:
+            if 4 * m >= 3 * n_usable and m >= 2:
+                self._good_pose = (res[3], frame.t)
+            self._guard_armed = True
+            return res
+        if n_usable < cfg.guard_min_usable or not len(lids) or \
+                (not self._guard_armed and frame.t - self._guard_t < cfg.guard_interval_s):
+            return res
+        self._guard_armed = False
+        self._guard_t = frame.t
+        counts = self._guard_counts
+        counts["fired"] += 1
+        good = self._good_pose if self._good_pose is not None and \
+            frame.t - self._good_pose[1] <= cfg.guard_good_s else None
+        base = max(m + 1, n_usable // 2 + 1)
+        gate = cfg.gate
+
+        def judge(pose):
+            """-> (rows, cols, costs) under the tight gate when ``pose`` passes, else None."""
+            r1, c1, k1, _ = self._assign_tracked(X3, w3, rec, K, pose, gate)  # no hysteresis: a fair count
+            need = base if good is not None and _rot_deg(pose[0], good[0][0]) <= cfg.guard_near_deg \
+                else max(base, m + cfg.guard_min_gain)
+            if len(r1) < need or float(np.mean(k1)) >= cfg.guard_max_cost * gate:
+                return None
+            return r1, c1, k1
+
+        cand = None
+        if good is not None:
+            pose = good[0]
+            for _ in range(2):
+                r0, c0, _, _ = self._assign_tracked(X3, w3, rec, K, pose, cfg.guard_gate)
+                pose = self._fit_pairs(X3, w3, rec.x2, rec.w2, rec.size, r0, c0, K, pose) if len(r0) else None
+                if pose is None:
+                    break
+            if pose is not None and judge(pose) is not None:
+                cand = pose
+                counts["good"] = counts.get("good", 0) + 1
+        if cand is None:
+            counts["search"] = counts.get("search", 0) + 1
+            extra = [pred] + ([res[3]] if res is not None else []) + ([good[0]] if good is not None else [])
+            sim = self._bp_sim(X3, w3, rec.x2, rec.w2, K, frame.image_size)
+            bp = np.where(usable[None], 1.0 - sim, 1.0)
+            om = self.opt_match(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=cfg.guard_gate, extra=extra)
+            if om is None or len(om[0]) < base - 1:
+                return res
+            pose1, _, _ = self._pose_from_pairs(X3, w3, rec.x2, rec.w2, om[0], om[1], K, init=om[2])
+            if pose1 is None or judge(pose1) is None:
+                return res
+            cand = pose1
+        r1, c1, _ = judge(cand)
+        if res is not None and (_rot_deg(cand[0], res[3][0]) < cfg.guard_same_deg or (
+                len(r1) < m + cfg.guard_min_gain and
+                set(zip(res[0].tolist(), res[1].tolist())) <= set(zip(r1.tolist(), c1.tolist())))):
+            # the tracked solution itself, a person missing, not a wrong pose (the candidate keeps every tracked
+            # match and adds one): keep its filter and static pool; one extra match is no better evidence
+            counts["same"] = counts.get("same", 0) + 1
+            return res
+        for a, b in zip(r1, c1):
+            self._pairs[int(rec.tids[b])] = int(lids[a])
+        res2 = self._refine(frame, K, rec, lids, X3, w3, cand, gate, init_filter=True)
+        if res2 is None:
+            return res
+        counts["switched"] += 1
+        return res2
+
     def _keep_committed(self, rec, lids, rows, cols, costs, wide):
         """Add the committed (LiDAR track, 2D track) pairs left unmatched by the tight gate whose cost in the
         frame's last assignment is below ``wide`` -> (rows, cols, costs). Reported matches only: the pose was
@@ -1244,9 +1339,11 @@ class CameraMatcher:
             self._bad_frames = 0
         elif usable.any() and len(lids):
             self._bad_frames += 1
+        searched = False
         if self._bad_frames >= cfg.degrade_frames and len(lids) and usable.any():
             # the tracked solution degraded: full proposal search, the prediction as one proposal
             self._bad_frames = 0
+            searched = True
             sim = self._bp_sim(X3, w3, rec.x2, rec.w2, K, frame.image_size)
             bp = np.where(usable[None], 1.0 - sim, 1.0)
             om = self.opt_match(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=cfg.gate, extra=[pred])
@@ -1259,6 +1356,8 @@ class CameraMatcher:
                     res2 = self._refine(frame, K, rec, lids, X3, w3, pose1, cfg.gate, init_filter=True)
                     if res2 is not None and (res is None or len(res2[0]) >= len(res[0])):
                         res = res2
+        if not searched and cfg.guard_interval_s > 0 and usable.any():
+            res = self._guard(frame, K, rec, lids, X3, w3, res, n_usable, pred, usable)
         if res is None:
             if self._last_good_t is None or frame.t - self._last_good_t > cfg.lost_after_s:
                 self._lose()
@@ -1572,6 +1671,12 @@ def _project(X, R, t, K):
     with np.errstate(divide="ignore", invalid="ignore"):
         z = np.where(pc[:, 2] > 1e-3, pc[:, 2], np.nan)
         return np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]], axis=-1)
+
+
+def _rot_deg(Ra, Rb) -> float:
+    """Angle (deg) between two rotation matrices (3, 3)."""
+    c = (float(np.trace(Ra @ Rb.T)) - 1.0) / 2.0
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
 def _same_branch(r, ref):
