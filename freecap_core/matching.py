@@ -1277,10 +1277,10 @@ class CameraMatcher:
             cand = pose1
         r1, c1, _ = judge(cand)
         if res is not None and (_rot_deg(cand[0], res[3][0]) < cfg.guard_same_deg or (
-                len(r1) < m + cfg.guard_min_gain and
+                len(r1) < m + cfg.guard_min_gain and m >= 3 and
                 set(zip(res[0].tolist(), res[1].tolist())) <= set(zip(r1.tolist(), c1.tolist())))):
-            # the tracked solution itself, a person missing, not a wrong pose (the candidate keeps every tracked
-            # match and adds one): keep its filter and static pool; one extra match is no better evidence
+            # the tracked solution itself, a person missing, not a wrong pose (the candidate keeps the >= 3
+            # tracked matches and adds one): keep its filter and static pool; one extra match is no better evidence
             counts["same"] = counts.get("same", 0) + 1
             return res
         for a, b in zip(r1, c1):
