@@ -111,7 +111,18 @@ class MatchingConfig:
     pose is fitted without it (widening the gate of the fit itself, gate_hysteresis 0.8, raised 5-seed
     accuracy too but let hand-held cameras' poses drift onto wrong people: false matches 0.37 -> 0.61%);
     1 = off. (Jump tests on the tracked / searched pose and a decaying coasting velocity were tried on
-    hand-held cameras seeing 2-5 people and rejected: docs/matching.md.) relock_s: for this long after a loss,
+    hand-held cameras seeing 2-5 people and rejected: docs/matching.md.)
+    guard_*: the few-people guard of tracked frames (:meth:`CameraMatcher._guard`; a hand-held camera whose pose
+    locked onto a wrong solution that fits 1-2 of the people it sees): when at most half of at least
+    guard_min_usable usable detections fit (or none does), on the first such frame after a good one and then
+    at most once per guard_interval_s (s; 0 = off), the last pose that explained >= 75% of the usable
+    detections (at most guard_good_s old) is re-fitted on the people it matches under the loose gate
+    guard_gate, else a full proposal search with that gate runs; the candidate replaces the tracked pose only
+    when, under the tight gate, it matches a strict majority of the usable detections and more people than
+    the tracked pose -- guard_min_gain more when it is over guard_near_deg from that good pose -- with a mean
+    cost below guard_max_cost x gate, and is not the tracked solution itself (within guard_same_deg, or it
+    keeps all of >= 3 tracked matches and adds one). Benchmark, 5 seeds, blocking refits: accuracy 98.13 ->
+    98.82%, false matches 0.451 -> 0.280% (docs/matching.md). relock_s: for this long after a loss,
     the pose held before it is tried first when people reappear (a camera pointed away and back); 0 = off.
     static_window_s: a camera whose tracked poses show no drift over this window (s) is static: its
     reported pose is the information-weighted mean of the per-frame LM poses of the window (pooling
@@ -227,6 +238,12 @@ class MatchingConfig:
                              "run refits to completion")
         if not (self.keep_gate >= 1.0 and self.keep_min_hits >= 0):
             raise ShapeError("MatchingConfig: keep_gate >= 1 (a factor on the gate; 1 = off) and keep_min_hits >= 0")
+        if not (self.guard_interval_s >= 0 and self.guard_min_usable >= 2 and self.guard_min_gain >= 1
+                and 0 < self.guard_max_cost <= 1 and 0 < self.guard_gate <= 1 and self.guard_good_s >= 0
+                and self.guard_near_deg >= 0 and self.guard_same_deg >= 0):
+            raise ShapeError("MatchingConfig: guard_interval_s >= 0 s (0 = off), guard_min_usable >= 2, guard_min_gain "
+                             ">= 1, guard_max_cost and guard_gate in (0, 1], guard_good_s, guard_near_deg and "
+                             "guard_same_deg >= 0")
         lo, hi = self.focal_range
         if not 0 < lo < 1 < hi:
             raise ShapeError("MatchingConfig.focal_range: (lo, hi) with 0 < lo < 1 < hi")

@@ -583,3 +583,48 @@ def test_keep_gate_reports_established_pairs_just_above_the_gate():
     assert out[1.0][0] <= 0.15  # without it the tight gate drops them
     with pytest.raises(ShapeError):
         MatchingConfig(keep_gate=0.5)
+
+
+def test_guard_recovers_a_pose_locked_onto_a_wrong_solution():
+    # orbiting camera, 5 people; at t = 2 s the pose filter is turned 30 deg about the camera's vertical axis
+    # (centre kept, velocity zeroed): the state of a hand-held camera whose LM locked onto a wrong pose. Under
+    # it nobody fits, so the guard fires on that frame, re-fits from the last pose that explained most people
+    # and switches back. Measured on scene seeds 0-2 (also with a 10 deg turn): with the guard every frame
+    # after the turn has all 5 people right and the guard fired exactly once (never on the normal frames
+    # before); without it (guard_interval_s = 0) the first two frames after the turn match nobody correctly
+    # (the degraded-tracking search needs degrade_frames bad frames).
+    from freecap_core.pnp import rodrigues, rvec_of
+
+    for seed in (0, 1):
+        sc = make_scene(seed, P=5, seconds=3.0, moving=True)
+        after = {}
+        for interval in (0.2, 0.0):
+            m = CameraMatcher("cam0", MatchingConfig(guard_interval_s=interval))
+            ests, k_turn = [], None
+            for f in sc.iter_frames():
+                if isinstance(f, LidarPersons):
+                    m.add_lidar(f)
+                    continue
+                if k_turn is None and f.t >= 2.0:
+                    assert m._guard_counts["fired"] == 0  # steady state: the guard costs no search
+                    x = m._filter.x
+                    R = rodrigues(x[:3])
+                    R2 = Rotation.from_euler("y", 30, degrees=True).as_matrix() @ R
+                    m._filter.x = np.concatenate([rvec_of(R2), R2 @ (R.T @ x[3:6]), np.zeros(6)])
+                    k_turn = len(ests)
+                ests.append(m.process(f))
+            after[interval] = [sum(int(pid[d] == lid) for lid, d in e.matches)
+                               for e, pid in zip(ests[k_turn:k_turn + 8], sc.det_person[k_turn:k_turn + 8])]
+            if interval:
+                assert m._guard_counts["fired"] == 1 and m._guard_counts["switched"] == 1
+                assert score(sc, ests)["false"] == 0.0
+        assert all(c >= 4 for c in after[0.2]), after
+        assert max(after[0.0][:2]) == 0, after  # the failure the guard removes
+
+
+def test_guard_config_validation():
+    MatchingConfig(guard_interval_s=0.0)  # 0 = off
+    for bad in ({"guard_interval_s": -1.0}, {"guard_min_usable": 1}, {"guard_min_gain": 0}, {"guard_max_cost": 0.0},
+                {"guard_gate": 1.5}, {"guard_good_s": -1.0}, {"guard_near_deg": -1.0}, {"guard_same_deg": -1.0}):
+        with pytest.raises(ShapeError):
+            MatchingConfig(**bad)
