@@ -113,9 +113,9 @@ def _heldout_scans(seed, n_scenes, beams, ranges):
 
 
 # Tolerances: the default model's root-relative MPJPE measured over 3 seeds each (seeds 424242+b,
-# 1000+b, 2000+b; poses from the broadened sampler: 32 beams 57-62 mm, 64 beams 52-53 mm; the
-# synthetic capsule walker at 6-10 m, seeds 3-5: 35-44 mm; the previous 64-point model on the same
-# scans: 71-93, 72-81, 45-53 mm) plus a margin of ~18 mm for a retrained model.
+# 1000+b, 2000+b; poses from the broadened sampler: 32 beams 56-61 mm, 64 beams 48-50 mm; the
+# synthetic capsule walker at 6-10 m, seeds 3-5: 33-41 mm; v3 on the same scans: 57-62, 52-53,
+# 35-44 mm; the 64-point model: 71-93, 72-81, 45-53 mm) plus a margin of ~18 mm for a retrained model.
 TOL_32, TOL_64, TOL_SYN = 80.0, 70.0, 60.0
 
 
