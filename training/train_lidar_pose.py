@@ -1,12 +1,9 @@
 """Train FreeCap's default LiDAR pose model and export it to ONNX (dev-only: needs PyTorch).
 
     pip install torch==2.13.0          # the CPU build; never imported at run time
-    # the committed model (docs/lidar.md): data once, then a run and a warm restart
-    python training/train_lidar_pose.py --train-scenes 40000 --test-scenes 2000 --cache DATA.npz --data-only
-    python training/train_lidar_pose.py --train-scenes 40000 --test-scenes 2000 --cache DATA.npz --num-points 96 \
-        --minutes 44 --max-epochs 40 --auto-epochs --checkpoint run1.pt --out run1.onnx
-    python training/train_lidar_pose.py --train-scenes 40000 --test-scenes 2000 --cache DATA.npz --num-points 96 \
-        --minutes 34 --max-epochs 14 --auto-epochs --lr 1.5e-3 --init run1.pt --checkpoint run2.pt --out run2.onnx
+    # the committed model (docs/lidar.md): one run, data included, 35.9 min on the 2-core dev machine
+    python training/train_lidar_pose.py --train-scenes 40000 --test-scenes 2000 --cache DATA.npz \
+        --num-points 96 --max-epochs 32 --minutes 55 --lr 3e-3 --checkpoint ckpt.pt --out lidar_pose.onnx
 
 Data: scans made by FreeCap's own simulator (:mod:`freecap_core.lidar_pose`: sphere-swept SMPL
 bodies ray-cast by a spinning multi-beam LiDAR), many people per scene (occluding each other),
@@ -24,7 +21,7 @@ Network: a two-stage PointNet (per-point MLP 3-64-128, max-pool, the global feat
 back onto every point, MLP 256-256-256, max-pool, both pooled features into a head 384-512-72)
 regressing the 24 joints in the normalised frame. Loss: mean per-joint Euclidean error; mirror
 augmentation (y -> -y with left/right joints swapped) and 5 mm point jitter; AdamW with a
-cosine learning rate over the epochs. Reproducible from ``--seed`` (``--auto-epochs`` picks the
+cosine learning rate over the epochs; bf16 autocast where the CPU runs it natively (``--precision``). Reproducible from ``--seed`` (``--auto-epochs`` picks the
 epoch count from the machine's speed; pass ``--max-epochs`` for a fixed schedule).
 """
 
