@@ -264,12 +264,68 @@ def _time_stream(scene, config=None):
     return times, search, refit, refit_call
 
 
+def _overall(rows: list[dict]) -> tuple[float, float, int, int, int]:
+    """(accuracy %, false %, correct, wrong, truth) summed over rows of ``evaluate``."""
+    c = sum(r["correct"] for r in rows)
+    w = sum(r["wrong"] for r in rows)
+    tot = sum(r["truth"] for r in rows)
+    return round(100.0 * c / max(tot, 1), 2), round(100.0 * w / max(c + w, 1), 3), c, w, tot
+
+
+def run_seeds(args, seeds: list[int]) -> int:
+    """The full method over every scene for each seed: per-seed overall accuracy / false matches and their
+    mean (the figure the issue's >= 99 % target is judged on; one seed flatters or punishes)."""
+    from freecap_core.synthetic import build_scene
+
+    scenes = _scenes(bool(args.quick))
+    if args.scenes:
+        want = set(args.scenes.split(","))
+        scenes = [s for s in scenes if s[0] in want]
+    budget = {} if args.refit_budget_ms is None else {"refit_budget_ms": args.refit_budget_ms}
+    rows, per_seed = [], []
+    t_start = time.perf_counter()
+    jobs = [(seed, sc) for seed in seeds for sc in scenes]
+    for k, (seed, (name, cfg, secs, opts)) in enumerate(jobs, 1):
+        row = evaluate(build_scene(cfg, seed=seed, seconds=secs), "P&T&K", blackout=opts.get("blackout"),
+                       config=MatchingConfig(**budget))
+        rows.append({"method": "P&T&K", "seed": seed, "scene": name, **row})
+        bar = "#" * int(30 * k / len(jobs))
+        _progress(f"[{bar:<30}] {k}/{len(jobs)} seed {seed} {name:11s} acc {row['accuracy']:6.2f}% "
+                  f"false {row['false_matches']:.3f}% (total {time.perf_counter() - t_start:.0f}s)")
+        if k == len(jobs) or jobs[k][0] != seed:
+            acc, false, c, w, tot = _overall([r for r in rows if r.get("seed") == seed and r["scene"] != "all"])
+            per_seed.append((acc, false))
+            rows.append({"method": "P&T&K", "seed": seed, "scene": "all", "accuracy": acc, "false_matches": false,
+                         "correct": c, "wrong": w, "truth": tot})
+    mean = {"method": "P&T&K", "seed": None, "scene": "mean over seeds",
+            "accuracy": round(float(np.mean([a for a, _ in per_seed])), 2),
+            "false_matches": round(float(np.mean([f for _, f in per_seed])), 3)}
+    rows.append(mean)
+    if args.json:
+        print(json.dumps({"rows": rows}))
+    else:
+        print(f"{'seed':>4s} {'scene':16s} {'acc%':>7s} {'false%':>7s} {'rot°':>6s} {'static cm':>9s} {'moving cm':>9s}")
+        for r in rows:
+            print(f"{_fmt(r['seed'], '4d')} {r['scene']:16s} {r['accuracy']:7.2f} {r['false_matches']:7.3f} "
+                  f"{_fmt(r.get('rot_err_deg'), '6.2f')} {_fmt(r.get('center_err_static_cm'), '9.1f')} "
+                  f"{_fmt(r.get('center_err_moving_cm'), '9.1f')}")
+    _progress(f"done in {time.perf_counter() - t_start:.0f}s")
+    return 0
+
+
 def run(args) -> int:
     import cv2
 
     from freecap_core.synthetic import build_scene
 
     cv2.setNumThreads(1)  # one core
+    if args.seeds:
+        try:
+            seeds = [int(v) for v in args.seeds.split(",")]
+        except ValueError:
+            print(f"--seeds wants comma-separated integers, got {args.seeds!r}", file=sys.stderr)
+            return 2
+        return run_seeds(args, seeds)
 
     quick = bool(args.quick)
     methods = [m for m in (args.methods.split(",") if args.methods else METHODS)]
@@ -303,11 +359,9 @@ def run(args) -> int:
                   f"{time.perf_counter() - t_start:.0f}s)")
     full = [r for r in rows if r["method"] == "P&T&K"]
     if full:
-        c = sum(r["correct"] for r in full)
-        w = sum(r["wrong"] for r in full)
-        tot = sum(r["truth"] for r in full)
+        acc, false, c, w, tot = _overall(full)
         rows.append({"method": "P&T&K", "scene": "all", "persons": None, "cameras": sum(r["cameras"] for r in full),
-                     "accuracy": round(100.0 * c / max(tot, 1), 2), "false_matches": round(100.0 * w / max(c + w, 1), 3),
+                     "accuracy": acc, "false_matches": false,
                      "fps": None, "rot_err_deg": None, "center_err_cm": None, "center_err_static_cm": None,
                      "center_err_moving_cm": None, "focal_err_pct": None, "offset_err_ms": None, "reacquire_s": None,
                      "frames": sum(r["frames"] for r in full), "correct": c, "wrong": w, "truth": tot})
@@ -365,6 +419,9 @@ def register(bench_subparsers) -> None:
     p.add_argument("--scenes", default="", help="comma-separated subset of the scene names")
     p.add_argument("--stride", type=int, default=0, help="ablations process every n-th camera frame (default 3, quick 6)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", default="",
+                   help="comma-separated seeds (e.g. 0,1,2,3,4): the full method only, every scene per seed, "
+                        "per-seed overall accuracy and the mean over seeds (no ablations, no timing)")
     p.add_argument("--no-timing", action="store_true", help="skip the ms-per-frame vs people sweep")
     p.add_argument("--refit-budget-ms", type=float, default=None,
                    help="MatchingConfig.refit_budget_ms (ms of clock/focal refit work per camera frame; 0 = "
