@@ -159,7 +159,12 @@ class MatchingConfig:
     an acquisition, and re-acquisitions) search it locally (Brent within +-16%) instead of over the whole
     ``focal_range`` grid, which can pick a far minimum when the offset is still poor (benchmark, 5 seeds:
     no_K accuracy 95.1 -> 97.2%, focal error 6.9 -> 5.3%; a 10-person camera once went to 2.7x the focal
-    length with the grid).
+    length with the grid). focal_walk_steps / focal_walk_after: a local focal search whose minimum sits on
+    a bound of its window walks on downhill by up to this many 0.3 (log) steps, within ``focal_range``, in
+    the refits scheduled from this many tracked frames on (earlier ones may still fit wrong matches: from
+    the second refit on, a follow camera acquired on 2 wrong people walked to 2.7x its focal length). An
+    acquisition 60 % off then converges in one refit instead of creeping by 16 % per refit (benchmark,
+    5 seeds, blocking refits: no_K seed 1 92.3 -> 95.8 %, every other scene and seed identical).
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     """
@@ -219,6 +224,8 @@ class MatchingConfig:
     refit_early_frames: int = 40
     refit_early_budget_ms: float | None = 0.0
     refit_local_focal: bool = True
+    focal_walk_steps: int = 3
+    focal_walk_after: int = 80
     body_pose: CameraBodyPose | None = None
     body_pose_views: int = 64
     use_frame_track_ids: bool = True
@@ -1432,7 +1439,8 @@ class CameraMatcher:
             self._next_calib = slot * 2 if slot < 240 else self._tracked_frames + 900
             # the first refit after a second of tracking searches the whole offset range again: at
             # acquisition only a few frames were there, and gait is periodic (a step ~0.5 s)
-            self._refit = self._start_refit(frame, K, coarse=slot == self._coarse_refit_at)
+            self._refit = self._start_refit(frame, K, coarse=slot == self._coarse_refit_at,
+                                            walk=slot >= cfg.focal_walk_after)
             if self._refit is not None:
                 self._refit.slot = slot
         if self._refit is not None:
@@ -1569,7 +1577,7 @@ class CameraMatcher:
         refit = self._start_refit(frame, K, coarse)
         return self._apply_refit(run_steps(refit.steps), K) if refit is not None else False
 
-    def _start_refit(self, frame, K, coarse: bool) -> _Refit | None:
+    def _start_refit(self, frame, K, coarse: bool, walk: bool = False) -> _Refit | None:
         """Begin a refit over a snapshot of the window and of the LiDAR history (None: nothing to do)."""
         cfg = self.config
         self._refits += 1
@@ -1583,7 +1591,8 @@ class CameraMatcher:
             return None
         f0 = float(math.hypot(*frame.image_size))
         steps = self._calibrate_steps(recs, lidar, np.array(K, float), self._offset, f0, est_f, est_o, coarse,
-                                      focal_grid=not (coarse and self._f_calibrated and self.config.refit_local_focal))
+                                      focal_grid=not (coarse and self._f_calibrated and self.config.refit_local_focal),
+                                      walk=walk)
         return _Refit(steps, coarse)
 
     def _advance_refit(self, budget_ms):
@@ -1617,7 +1626,7 @@ class CameraMatcher:
         return changed
 
     def _calibrate_steps(self, recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: bool,
-                         focal_grid: bool = True):
+                         focal_grid: bool = True, walk: bool = False):
         """The refit's searches as a generator (a step per record LM): 1-D searches (grid, then Brent)
         minimising :meth:`_calib_cost` pooled over ``recs``, alternating focal and offset (coarse: the
         whole ranges, twice). K (3, 3) and ``off`` (s) are the values when the refit started; f0 =
@@ -1652,7 +1661,21 @@ class CameraMatcher:
                     lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
                 else:
                     lo, hi = math.log(f) - 0.15, math.log(f) + 0.15
-                g, _ = yield from brent(lambda g, off=off: cost(off, math.exp(g)), lo, hi, 2e-3)
+                g, val = yield from brent(lambda g, off=off: cost(off, math.exp(g)), lo, hi, 2e-3)
+                # a local search whose minimum sits on a bound: the focal length is further off (an
+                # acquisition from few frames can be 60 % off); walk on downhill, within focal_range
+                flo, fhi = math.log(f0 * cfg.focal_range[0]), math.log(f0 * cfg.focal_range[1])
+                for _walk in range(cfg.focal_walk_steps if g is not None and walk else 0):
+                    if g >= hi - 5e-3 and hi < fhi:
+                        lo, hi = hi - 0.02, min(hi + 0.3, fhi)
+                    elif g <= lo + 5e-3 and lo > flo:
+                        lo, hi = max(lo - 0.3, flo), lo + 0.02
+                    else:
+                        break
+                    g2, val2 = yield from brent(lambda g, off=off: cost(off, math.exp(g)), lo, hi, 2e-3)
+                    if g2 is None or val2 >= val:
+                        break
+                    g, val = g2, val2
                 if g is not None:
                     f = float(math.exp(g))
             if est_o:

@@ -660,3 +660,27 @@ def test_guard_config_validation():
                 {"guard_gate": 1.5}, {"guard_good_s": -1.0}, {"guard_near_deg": -1.0}, {"guard_same_deg": -1.0}):
         with pytest.raises(ShapeError):
             MatchingConfig(**bad)
+
+
+def test_focal_refit_walks_past_its_local_window():
+    # The benchmark's no_K scene, seed 1: the static camera (no K, true f = 0.6 x 1280 px, the guess
+    # sqrt(w^2 + h^2) 1.67x that) is acquired 60-69 % off. Each later refit searches +-16 % around the
+    # estimate, so without walking on (focal_walk_steps=0) the estimate only creeps down: 40 % off at 3 s,
+    # 20.7 % at the end of the 8 s. Walking on downhill from a bound of the window (the refits from 80
+    # tracked frames on) gives 18 % at 3 s and 0.5 % from 5.5 s on. Bound: 3 % (the focal target).
+    from freecap_core.synthetic import CameraSpec, SceneConfig, build_scene, make_intrinsics
+
+    cfg = SceneConfig(name="no_K", num_people=6, area_center_m=(9.0, 0.0), area_size_m=(8.0, 8.0),
+                      cameras=[CameraSpec(camera_id="static_noK", intrinsics=make_intrinsics(1280, 720, 0.6),
+                                          reports_K=False, azimuth_deg=10.0),
+                               CameraSpec(camera_id="orbit_noK", intrinsics=make_intrinsics(1920, 1080, 1.1),
+                                          reports_K=False, trajectory="orbit", azimuth_deg=-70.0)])
+    sc = build_scene(cfg, seed=1, seconds=8.0)
+    f_true = sc.ground_truth.cameras["static_noK"].K[0, 0]
+    m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0))
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+        elif f.camera_id == "static_noK":
+            m.process(f)
+    assert m.state.focal_estimated and abs(m.state.focal_px / f_true - 1) < 0.03
