@@ -162,7 +162,7 @@ class MatchingConfig:
     length with the grid). focal_walk_steps / focal_walk_after: a local focal search whose minimum sits on
     a bound of its window walks on downhill by up to this many 0.3 (log) steps, within ``focal_range``, in
     the refits scheduled from this many tracked frames on (earlier ones may still fit wrong matches: from
-    the second refit on, a follow camera acquired on 2 wrong people walked to 2.7x its focal length). An
+    the second refit on, a follow camera acquired on 2 wrong people walked to 3.7x its focal length). An
     acquisition 60 % off then converges in one refit instead of creeping by 16 % per refit (benchmark,
     5 seeds, blocking refits: no_K seed 1 92.3 -> 95.8 %, every other scene and seed identical).
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
