@@ -135,8 +135,11 @@ class MatchingConfig:
     +0.5-0.9 cm of centre error on it). static_drift_sigmas: the drift limits widen to this many standard
     errors of the fitted drift (from the poses' scatter about the linear fit), so a static camera seeing
     few people, whose per-frame poses scatter by metres and degrees, still pools (people2's static
-    camera: static 0 -> 38 % of its frames, 5-seed median centre error 29 -> 21 cm with the pool kept
-    through filter resets it explains, :meth:`StaticPool.consistent`); 0 = the fixed limits only.
+    camera: static 0 -> 38 % of its frames at 2 sigmas, 5-seed median centre error 29 -> 21 cm with the pool
+    kept through filter resets it explains, :meth:`StaticPool.consistent`); 0 = the fixed limits only.
+    5 seeds, blocking refits, 2 -> 3 sigmas: static centre people2 20.5 -> 17.1, people5 5.4 -> 5.1, blackout
+    8.8 -> 5.1, no_K 15.7 -> 14.7 cm, a hand-held camera's centre 10.2 -> 10.6 cm (its slow phases pool);
+    4 sigmas: 16.8 / 4.7 / 5.1 / 14.4 cm static, hand-held 11.0 cm.
     pool_keep_offset_s / pool_keep_focal: a refit that moves the clock
     offset by less than this (s) and the focal length by less than this fraction keeps the pooled frames
     (their poses stay valid to ~1-4 cm: joints move ~1.4 cm per 10 ms at walking speed, in different
@@ -217,7 +220,7 @@ class MatchingConfig:
     static_min_span_s: float = 0.8
     static_drift_m: float = 0.35
     static_drift_deg: float = 1.0
-    static_drift_sigmas: float = 2.0
+    static_drift_sigmas: float = 3.0
     pool_keep_offset_s: float = 0.03
     pool_keep_focal: float = 5e-3
     refit_budget_ms: float | None = 3.0
