@@ -21,8 +21,9 @@ Network: a two-stage PointNet (per-point MLP 3-64-128, max-pool, the global feat
 back onto every point, MLP 256-256-256, max-pool, both pooled features into a head 384-512-72)
 regressing the 24 joints in the normalised frame. Loss: mean per-joint Euclidean error; mirror
 augmentation (y -> -y with left/right joints swapped) and 5 mm point jitter; AdamW with a
-cosine learning rate over the epochs; bf16 autocast where the CPU runs it natively (``--precision``). Reproducible from ``--seed`` (``--auto-epochs`` picks the
-epoch count from the machine's speed; pass ``--max-epochs`` for a fixed schedule).
+cosine learning rate over the epochs; bf16 autocast where the CPU runs it natively
+(``--precision``). Reproducible from ``--seed`` (``--auto-epochs`` picks the epoch count from the
+machine's speed; pass ``--max-epochs`` for a fixed schedule).
 """
 
 from __future__ import annotations

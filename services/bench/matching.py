@@ -264,6 +264,20 @@ def _time_stream(scene, config=None):
     return times, search, refit, refit_call
 
 
+def _selected_scenes(args) -> list:
+    """The benchmark scenes (quick or full), narrowed to ``--scenes`` when given."""
+    scenes = _scenes(bool(args.quick))
+    if args.scenes:
+        want = set(args.scenes.split(","))
+        scenes = [s for s in scenes if s[0] in want]
+    return scenes
+
+
+def _budget(args) -> dict:
+    """MatchingConfig keyword for ``--refit-budget-ms`` (empty: the config's default)."""
+    return {} if args.refit_budget_ms is None else {"refit_budget_ms": args.refit_budget_ms}
+
+
 def _overall(rows: list[dict]) -> tuple[float, float, int, int, int]:
     """(accuracy %, false %, correct, wrong, truth) summed over rows of ``evaluate``."""
     c = sum(r["correct"] for r in rows)
@@ -277,11 +291,7 @@ def run_seeds(args, seeds: list[int]) -> int:
     mean (the figure the issue's >= 99 % target is judged on; one seed flatters or punishes)."""
     from freecap_core.synthetic import build_scene
 
-    scenes = _scenes(bool(args.quick))
-    if args.scenes:
-        want = set(args.scenes.split(","))
-        scenes = [s for s in scenes if s[0] in want]
-    budget = {} if args.refit_budget_ms is None else {"refit_budget_ms": args.refit_budget_ms}
+    scenes, budget = _selected_scenes(args), _budget(args)
     rows, per_seed = [], []
     t_start = time.perf_counter()
     jobs = [(seed, sc) for seed in seeds for sc in scenes]
@@ -333,12 +343,9 @@ def run(args) -> int:
         if m not in METHODS:
             print(f"unknown method {m!r}; methods: {', '.join(METHODS)}", file=sys.stderr)
             return 2
-    scenes = _scenes(quick)
-    if args.scenes:
-        want = set(args.scenes.split(","))
-        scenes = [s for s in scenes if s[0] in want]
+    scenes = _selected_scenes(args)
     stride = args.stride or (6 if quick else 3)
-    budget = {} if args.refit_budget_ms is None else {"refit_budget_ms": args.refit_budget_ms}
+    budget = _budget(args)
     rows = []
     jobs = [(m, s) for s in scenes for m in methods if not (m == "KPs" and s[1].total_people > 5)]
     t_start = time.perf_counter()
