@@ -85,7 +85,14 @@ class MatchingConfig:
     tracked frames before a full search; inlier_frac: a joint is an inlier of the pose when its
     error is below this fraction of its person's size.
     accel_rot / accel_trans: process noise of the pose filter (white acceleration spectral
-    density, rad^2/s^3 and m^2/s^3); large values follow a hand-held camera without lag;
+    density, rad^2/s^3 and m^2/s^3, of the rotation vector and of the camera centre); large values
+    follow a hand-held camera without lag. filter_centre: the filter's state is (rvec, camera centre in
+    world metres) rather than (rvec, tvec): a hand-held camera shakes in rotation while its centre drifts
+    slowly, and tvec = -R c couples the two (0.8 deg of shake moves tvec by ~14 cm at 10 m), so only a
+    centre state can be smoothed without lagging the rotation (benchmark, 5 seeds, blocking refits,
+    against (rvec, tvec) at accel 2 / 2: moving-camera centre medians people5 11.5 -> 9.2, people10
+    11.7 -> 10.4, people20 9.7 -> 8.4, offset 10.6 -> 8.7 cm; people2 accuracy 98.1 -> 99.4 %, rotation
+    1.91 -> 1.22 deg; overall 98.88 -> 98.93 %, false 0.29 -> 0.30 %; no_K 98.8 -> 98.5 %);
     adaptive_min: the filter scales its process noise down to this fraction while innovations stay
     consistent (a steady camera: poses average over time) and back up at once when they do not;
     meas_inflation: factor on the per-frame pose covariance (joint errors are correlated over joints
@@ -193,7 +200,7 @@ class MatchingConfig:
     inlier_frac: float = 0.25
     min_joints: int = MIN_POINTS
     accel_rot: float = 2.0
-    accel_trans: float = 2.0
+    accel_trans: float = 0.5
     meas_inflation: float = 2.0
     adaptive_min: float = 0.1
     two_pass: bool = True
@@ -221,6 +228,7 @@ class MatchingConfig:
     static_drift_m: float = 0.35
     static_drift_deg: float = 1.0
     static_drift_sigmas: float = 3.0
+    filter_centre: bool = True
     pool_keep_offset_s: float = 0.03
     pool_keep_focal: float = 5e-3
     refit_budget_ms: float | None = 3.0
@@ -401,8 +409,9 @@ class PoseFilter:
     hand-held camera is followed without lag; a static camera's poses are averaged over time.
     """
 
-    def __init__(self, accel_rot: float, accel_trans: float, adaptive_min: float = 1.0):
+    def __init__(self, accel_rot: float, accel_trans: float, adaptive_min: float = 1.0, centre: bool = False):
         self.q = np.array([accel_rot] * 3 + [accel_trans] * 3)
+        self.centre = bool(centre)
         self.adaptive_min = float(adaptive_min)
         self.scale = 1.0
         self.x: np.ndarray | None = None
@@ -419,7 +428,41 @@ class PoseFilter:
     def ready(self) -> bool:
         return self.x is not None
 
+    def _to_state(self, z, S):
+        """Measurement (rvec, tvec) with covariance S (6, 6) -> the state's coordinates: (rvec, camera centre
+        in world metres) and the propagated covariance when ``centre``, else unchanged."""
+        if not self.centre:
+            return z, S
+        r, tv = z[:3], z[3:6]
+        R = rodrigues(r)
+        c = -R.T @ tv
+        # dc/dr = -R^T [t]x Jr(-r), Jr the right Jacobian of SO(3); dc/dt = -R^T
+        th2 = float(r @ r)
+        W = _skew(-r)
+        if th2 < 1e-12:
+            Jr = np.eye(3) - 0.5 * W
+        else:
+            th = math.sqrt(th2)
+            Jr = np.eye(3) - (1 - math.cos(th)) / th2 * W + (th - math.sin(th)) / (th2 * th) * (W @ W)
+        J = np.zeros((6, 6))
+        J[:3, :3] = np.eye(3)
+        J[3:, :3] = -R.T @ _skew(tv) @ Jr
+        J[3:, 3:] = -R.T
+        return np.concatenate([r, c]), J @ S @ J.T
+
+    def _to_pose_vec(self, x) -> np.ndarray:
+        """State x (>= 6,) -> (rvec, tvec) (6,)."""
+        if not self.centre:
+            return x[:6].copy()
+        return np.concatenate([x[:3], -rodrigues(x[:3]) @ x[3:6]])
+
+    def pose(self, x=None) -> tuple[np.ndarray, np.ndarray]:
+        """(R world->camera (3, 3), tvec (3,) m) of the state x (12,) (default: the current state)."""
+        v = self._to_pose_vec(self.x if x is None else x)
+        return rodrigues(v[:3]), v[3:6]
+
     def init(self, t, z, S):
+        z, S = self._to_state(z, S)
         self.x = np.concatenate([z, np.zeros(6)])
         self.P = np.zeros((12, 12))
         self.P[:6, :6] = S
@@ -445,7 +488,7 @@ class PoseFilter:
 
     def update(self, t, z, S, prediction=None) -> np.ndarray:
         x, P = self.predict(t) if prediction is None else prediction
-        z = z.copy()
+        z, S = self._to_state(z.copy(), S)
         # rvec is a chart: keep the measurement on the same branch as the prediction
         y = z - x[:6]
         H_P = P[:6]
@@ -474,7 +517,7 @@ class PoseFilter:
             self.x = x + K @ y
             self.P = P - K @ H_P
         self.t = float(t)
-        return self.x[:6]
+        return self._to_pose_vec(self.x)
 
 
 class StaticPool:
@@ -622,7 +665,7 @@ class CameraMatcher:
                                   reduce=lidar_pcm_joints)
         self._tracker = Tracker2D(cfg.tracker)
         self._ortho = OrthoViewSimilarity(num_views=cfg.body_pose_views)
-        self._filter = PoseFilter(cfg.accel_rot, cfg.accel_trans, cfg.adaptive_min)
+        self._filter = PoseFilter(cfg.accel_rot, cfg.accel_trans, cfg.adaptive_min, centre=cfg.filter_centre)
         self._pool = StaticPool(cfg.static_window_s, cfg.static_min_frames, cfg.static_min_span_s,
                                 cfg.static_drift_m, math.radians(cfg.static_drift_deg),
                                 drift_sigmas=cfg.static_drift_sigmas)
@@ -1386,8 +1429,7 @@ class CameraMatcher:
     def _track(self, frame, K, rec, lids, X3, w3):
         cfg = self.config
         self._prediction = self._filter.predict(frame.t)
-        xp = self._prediction[0]
-        pred = (rodrigues(xp[:3]), xp[3:6].copy())
+        pred = self._filter.pose(self._prediction[0])
         usable = (rec.w2 > 0).sum(1) >= cfg.min_joints
         res = None
         if len(lids) and usable.any():
@@ -1480,8 +1522,7 @@ class CameraMatcher:
     def _lose(self):
         if self._filter.ready and self._last_good_t is not None:
             # remembered for a quick re-lock when people reappear (a camera that was only pointed away)
-            x = self._filter.x
-            self._lost_pose = (rodrigues(x[:3]), x[3:6].copy(), self._last_good_t)
+            self._lost_pose = (*self._filter.pose(), self._last_good_t)
         self._filter.reset()
         self._pool.clear()
         self._refit = None  # a refit in progress is about the tracking just given up
@@ -1748,6 +1789,10 @@ def _project(X, R, t, K):
     with np.errstate(divide="ignore", invalid="ignore"):
         z = np.where(pc[:, 2] > 1e-3, pc[:, 2], np.nan)
         return np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]], axis=-1)
+
+
+def _skew(v) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _rot_deg(Ra, Rb) -> float:
