@@ -117,7 +117,9 @@ class MatchingConfig:
     reported while its cost is below keep_gate x gate and its LiDAR person is the detection's best fit; the
     pose is fitted without it (widening the gate of the fit itself, gate_hysteresis 0.8, raised 5-seed
     accuracy too but let hand-held cameras' poses drift onto wrong people: false matches 0.37 -> 0.61%);
-    1 = off. (Jump tests on the tracked / searched pose and a decaying coasting velocity were tried on
+    1 = off. 2.0 and 10 frames since the centre-state filter (benchmark, 5 seeds, blocking refits: 98.93 ->
+    99.12 %, false matches 0.304 -> 0.327 %; 1.5 and 25 before, when 2.0 / 10 cost 0.03 points of false
+    matches more for less gain). (Jump tests on the tracked / searched pose and a decaying coasting velocity were tried on
     hand-held cameras seeing 2-5 people and rejected: docs/matching.md.)
     guard_*: the few-people guard of tracked frames (:meth:`CameraMatcher._guard`; a hand-held camera whose pose
     locked onto a wrong solution that fits 1-2 of the people it sees): when at most half of at least
@@ -211,8 +213,8 @@ class MatchingConfig:
     hysteresis: float = 0.7
     gate_hysteresis: float = 1.0
     held_s: float = 0.0
-    keep_gate: float = 1.5
-    keep_min_hits: float = 25.0
+    keep_gate: float = 2.0
+    keep_min_hits: float = 10.0
     relock_s: float = 10.0
     guard_interval_s: float = 0.2
     guard_min_usable: int = 3
