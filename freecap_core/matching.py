@@ -430,25 +430,27 @@ class PoseFilter:
     def ready(self) -> bool:
         return self.x is not None
 
-    def _to_state(self, z, S):
+    def _to_state(self, z, S, R=None):
         """Measurement (rvec, tvec) with covariance S (6, 6) -> the state's coordinates: (rvec, camera centre
-        in world metres) and the propagated covariance when ``centre``, else unchanged."""
+        in world metres) and the propagated covariance when ``centre``, else unchanged. R: rodrigues(rvec)
+        when the caller has it."""
         if not self.centre:
             return z, S
-        r, tv = z[:3], z[3:6]
-        R = rodrigues(r)
-        c = -R.T @ tv
-        # dc/dr = -R^T [t]x Jr(-r), Jr the right Jacobian of SO(3); dc/dt = -R^T
+        r = z[:3]
+        if R is None:
+            R = rodrigues(r)
+        c = -R.T @ z[3:6]
+        # dc/dr = [c]x Jr(r) (Jr the right Jacobian of SO(3)), dc/dt = -R^T
         th2 = float(r @ r)
-        W = _skew(-r)
+        W = _skew(r)
         if th2 < 1e-12:
-            Jr = np.eye(3) - 0.5 * W
+            Jr = _EYE3 - 0.5 * W
         else:
             th = math.sqrt(th2)
-            Jr = np.eye(3) - (1 - math.cos(th)) / th2 * W + (th - math.sin(th)) / (th2 * th) * (W @ W)
+            Jr = _EYE3 - ((1 - math.cos(th)) / th2) * W + ((th - math.sin(th)) / (th2 * th)) * (W @ W)
         J = np.zeros((6, 6))
-        J[:3, :3] = np.eye(3)
-        J[3:, :3] = -R.T @ _skew(tv) @ Jr
+        J[0, 0] = J[1, 1] = J[2, 2] = 1.0
+        J[3:, :3] = _skew(c) @ Jr
         J[3:, 3:] = -R.T
         return np.concatenate([r, c]), J @ S @ J.T
 
@@ -463,8 +465,8 @@ class PoseFilter:
         v = self._to_pose_vec(self.x if x is None else x)
         return rodrigues(v[:3]), v[3:6]
 
-    def init(self, t, z, S):
-        z, S = self._to_state(z, S)
+    def init(self, t, z, S, R=None):
+        z, S = self._to_state(z, S, R)
         self.x = np.concatenate([z, np.zeros(6)])
         self.P = np.zeros((12, 12))
         self.P[:6, :6] = S
@@ -488,9 +490,9 @@ class PoseFilter:
         _, F, Q = self._fq
         return F @ self.x, F @ self.P @ F.T + Q
 
-    def update(self, t, z, S, prediction=None) -> np.ndarray:
+    def update(self, t, z, S, prediction=None, R=None) -> np.ndarray:
         x, P = self.predict(t) if prediction is None else prediction
-        z, S = self._to_state(z.copy(), S)
+        z, S = self._to_state(z.copy(), S, R)
         # rvec is a chart: keep the measurement on the same branch as the prediction
         y = z - x[:6]
         H_P = P[:6]
@@ -1288,14 +1290,14 @@ class CameraMatcher:
             return None
         z = np.concatenate([rvec_of(new[0]), new[1]])
         if init_filter or not self._filter.ready:
-            self._filter.init(frame.t, z, S)
+            self._filter.init(frame.t, z, S, new[0])
             if not keep_pool:
                 self._pool.clear()
             zf = z
         else:
             prediction = self._prediction if self._prediction is not None else self._filter.predict(frame.t)
             z[:3] = _same_branch(z[:3], prediction[0][:3])
-            zf = self._filter.update(frame.t, z, S, prediction)
+            zf = self._filter.update(frame.t, z, S, prediction, new[0])
         if cfg.static_window_s > 0:
             if self._filter.resets != self._pool_resets:  # the camera jerked: earlier frames are stale --
                 self._pool_resets = self._filter.resets   # unless it still sits where the pool puts it
@@ -1791,6 +1793,9 @@ def _project(X, R, t, K):
     with np.errstate(divide="ignore", invalid="ignore"):
         z = np.where(pc[:, 2] > 1e-3, pc[:, 2], np.nan)
         return np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]], axis=-1)
+
+
+_EYE3 = np.eye(3)
 
 
 def _skew(v) -> np.ndarray:
