@@ -177,6 +177,10 @@ class MatchingConfig:
     the second refit on, a follow camera acquired on 2 wrong people walked to 3.7x its focal length). An
     acquisition 60 % off then converges in one refit instead of creeping by 16 % per refit (benchmark,
     5 seeds, blocking refits: no_K seed 1 92.3 -> 95.8 %, every other scene and seed identical).
+    calib_joint_static: the refits of a camera the static pool holds static fit one pose to all their frames
+    instead of one per frame (benchmark, 5 seeds, blocking refits: no_K static centre 14.7 -> 9.6 cm, rotation
+    0.93 -> 0.74 deg; clock offset error people5 10 -> 6, people2 13 -> 6, people20 15 -> 12 ms; accuracy
+    99.12 -> 99.09 %, all of it no_K seed 1, a camera acquired with its focal length 67 % off).
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     """
@@ -231,6 +235,7 @@ class MatchingConfig:
     static_drift_deg: float = 1.0
     static_drift_sigmas: float = 3.0
     filter_centre: bool = True
+    calib_joint_static: bool = True
     pool_keep_offset_s: float = 0.03
     pool_keep_focal: float = 5e-3
     refit_budget_ms: float | None = 3.0
@@ -1559,7 +1564,7 @@ class CameraMatcher:
         """Pooled re-projection objective over records (mean of squared errors, px^2), run to completion."""
         return run_steps(self._calib_cost_steps(recs, offset, f, Kc, lidar or self._lidar))
 
-    def _calib_cost_steps(self, recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None = None):
+    def _calib_cost_steps(self, recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None = None, joint=None):
         """:meth:`_calib_cost` as a generator: yields after each record's LM pose (one refit step).
 
         recs: tuples of :meth:`_calib_records`; offset s; f px; Kc (3, 3) whose fx, fy are replaced by f;
@@ -1567,20 +1572,39 @@ class CameraMatcher:
         from the record's tracked pose (SQPnP + LM without one) on its matched pairs' joints; the
         objective is the mean squared re-projection error (px^2) over all records' joints, each record's
         worst joints trimmed (at 4x its 80th percentile); inf without evidence. ``cache``: a dict kept over
-        one refit for the pooled correspondences per (record, offset) (the focal searches revisit offsets)."""
+        one refit for the pooled correspondences per (record, offset) (the focal searches revisit offsets).
+        ``joint`` (R, t): the camera is static -- one LM pose for all records, from this start (the pooled
+        pose), instead of one per record: a clock offset or focal length can then no longer be absorbed by
+        per-frame poses."""
         K = Kc.copy()
         K[0, 0] = K[1, 1] = f
         span = lidar.t_range
         if span is None or recs[0][0] + offset < span[0] - 0.02 or recs[-1][0] + offset > span[1] + 0.2:
             return float("inf")  # the LiDAR history does not cover this offset: no evidence either way
         tot, n = 0.0, 0
-        for i, (t, tids, x2, w2, init, match) in enumerate(recs):
-            key = (i, offset)
-            Xx = cache.get(key) if cache is not None else None
-            if Xx is None:
-                Xx = self._calib_pairs(lidar, t + offset, tids, x2, w2, match)
-                if cache is not None:
-                    cache[key] = Xx
+        if joint is not None:
+            # a static camera: one pose for every record (a clock offset then cannot hide in per-frame poses)
+            Xs, xs = [], []
+            for i, rec in enumerate(recs):
+                Xx = self._calib_pairs_cached(cache, i, rec, offset, lidar)
+                if Xx:
+                    Xs.append(Xx[0])
+                    xs.append(Xx[1])
+                self._refit_steps += 1
+                self._refit_steps_last += 1
+                yield
+            if not Xs:
+                return float("inf")
+            X, x = np.concatenate(Xs), np.concatenate(xs)
+            pose = refine_lm(*_subsample(X, x, 4 * self.config.max_lm_points), K, *joint, iterations=self._calib_iters)
+            if pose is None:
+                return float("inf")
+            e2 = ((_project(X, *pose, K) - x) ** 2).sum(-1)
+            e2 = np.minimum(e2, _quantile80(e2) * 4.0 + 1e-9)
+            return float(e2.mean())
+        for i, rec in enumerate(recs):
+            init = rec[4]
+            Xx = self._calib_pairs_cached(cache, i, rec, offset, lidar)
             if not Xx:
                 continue
             X, x = Xx
@@ -1598,6 +1622,16 @@ class CameraMatcher:
             tot += float(e2.sum())
             n += len(e2)
         return tot / n if n else float("inf")
+
+    def _calib_pairs_cached(self, cache: dict | None, i: int, rec, offset: float, lidar: LidarBuffer):
+        """:meth:`_calib_pairs` of record ``rec`` (the i-th of a refit) at ``offset``, through the refit's cache."""
+        Xx = cache.get((i, offset)) if cache is not None else None
+        if Xx is None:
+            t, tids, x2, w2, _, match = rec
+            Xx = self._calib_pairs(lidar, t + offset, tids, x2, w2, match)
+            if cache is not None:
+                cache[(i, offset)] = Xx
+        return Xx
 
     @staticmethod
     def _calib_pairs(lidar, t_lidar, tids, x2, w2, match):
@@ -1638,9 +1672,10 @@ class CameraMatcher:
         if not (est_f or est_o):
             return None
         f0 = float(math.hypot(*frame.image_size))
+        joint = self._pool_pose if (cfg.calib_joint_static and self._pool.static) else None
         steps = self._calibrate_steps(recs, lidar, np.array(K, float), self._offset, f0, est_f, est_o, coarse,
                                       focal_grid=not (coarse and self._f_calibrated and self.config.refit_local_focal),
-                                      walk=walk)
+                                      walk=walk, joint=joint)
         return _Refit(steps, coarse)
 
     def _advance_refit(self, budget_ms):
@@ -1674,7 +1709,7 @@ class CameraMatcher:
         return changed
 
     def _calibrate_steps(self, recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: bool,
-                         focal_grid: bool = True, walk: bool = False):
+                         focal_grid: bool = True, walk: bool = False, joint=None):
         """The refit's searches as a generator (a step per record LM): 1-D searches (grid, then Brent)
         minimising :meth:`_calib_cost` pooled over ``recs``, alternating focal and offset (coarse: the
         whole ranges, twice). K (3, 3) and ``off`` (s) are the values when the refit started; f0 =
@@ -1686,7 +1721,7 @@ class CameraMatcher:
         cache: dict = {}
 
         def cost(o, fv):
-            c = yield from self._calib_cost_steps(recs, o, fv, K, lidar, cache)
+            c = yield from self._calib_cost_steps(recs, o, fv, K, lidar, cache, joint=joint)
             return c
 
         def brent(fun, lo, hi, xatol):
