@@ -141,7 +141,10 @@ class MatchingConfig:
     still counts as static (measured on the quick benchmark: static cameras' fitted drift is 0.04-0.2 m /
     0.4-1.3 deg at the median, an orbit's 1-1.6 m / 7-11 deg; a hand-held camera drifts 0.1-0.4 m /
     2-6 deg per 2 s, and looser angle thresholds (1.2-1.5 deg) let its slow phases pass as static:
-    +0.5-0.9 cm of centre error on it). static_drift_sigmas: the drift limits widen to this many standard
+    +0.5-0.9 cm of centre error on it -- with the (rvec, tvec) filter; since the centre-state filter, 2 deg
+    leaves every moving camera's figures unchanged and keeps people5's static camera pooled: 5 seeds,
+    blocking refits, its median centre error 5.0 -> 3.8 cm; 2.5 deg: people20's hand-held camera
+    8.3 -> 8.6 cm). static_drift_sigmas: the drift limits widen to this many standard
     errors of the fitted drift (from the poses' scatter about the linear fit), so a static camera seeing
     few people, whose per-frame poses scatter by metres and degrees, still pools (people2's static
     camera: static 0 -> 38 % of its frames at 2 sigmas, 5-seed median centre error 29 -> 21 cm with the pool
@@ -232,7 +235,7 @@ class MatchingConfig:
     static_min_frames: int = 15
     static_min_span_s: float = 0.8
     static_drift_m: float = 0.35
-    static_drift_deg: float = 1.0
+    static_drift_deg: float = 2.0
     static_drift_sigmas: float = 3.0
     filter_centre: bool = True
     calib_joint_static: bool = True
