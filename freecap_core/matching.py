@@ -159,6 +159,9 @@ class MatchingConfig:
     cleared the pool at nearly every refit: 5 benchmark seeds, static centre 7.6 -> 5.8 cm on people5,
     6.1 -> 3.7 on offset, 9.3 -> 7.7 on blackout with 30 ms / 0.5% instead of 5 ms / 0.1%, and a 5 s
     window instead of 3 s).
+    pool_keep_relock: a static camera that is lost keeps its pool, and a re-lock on the pose it held (see
+    relock_s) resumes it (benchmark, blocking refits: blackout seed 0 static centre 8.5 -> 7.3 cm, seeds 1-4
+    within 0.1 cm).
     refit_budget_ms: the clock-offset / focal refits while tracking (a bounded 1-D search, 30-250 ms of
     work) run time-sliced: each :meth:`CameraMatcher.process` call advances a running refit by at most
     about this many milliseconds (wall clock; one step -- one window frame's LM pose at one candidate
@@ -241,6 +244,7 @@ class MatchingConfig:
     calib_joint_static: bool = True
     pool_keep_offset_s: float = 0.03
     pool_keep_focal: float = 5e-3
+    pool_keep_relock: bool = True
     refit_budget_ms: float | None = 3.0
     refit_early_frames: int = 40
     refit_early_budget_ms: float | None = 0.0
@@ -1060,7 +1064,7 @@ class CameraMatcher:
                 # the pose before the loss explains this frame at once (the camera did not move): resume
                 # without the evidence window of a fresh search
                 self._lost_pose = None
-                return self._commit(frame, K, rec, lids, X3, w3, lp[:2])
+                return self._commit(frame, K, rec, lids, X3, w3, lp[:2], relock=True)
         sim = self._bp_sim(X3, w3, x2, w2, K, frame.image_size)
         rec.pairs = {"sim": sim, "lids": lids}
         # --- C_init, M_init from body pose averaged over the window; the variance check
@@ -1152,10 +1156,13 @@ class CameraMatcher:
                 q[0] *= 0.8
                 q[1] *= 0.8
 
-    def _commit(self, frame, K, rec, lids, X3, w3, pose):
-        """Acquisition: calibrate offset / focal over the window, start the pose filter, emit this frame."""
+    def _commit(self, frame, K, rec, lids, X3, w3, pose, relock: bool = False):
+        """Acquisition: calibrate offset / focal over the window, start the pose filter, emit this frame.
+        ``relock``: the pose held before a loss explained the frame -- a static camera keeps the pool of its
+        poses from before the loss (unless the calibration below moves the offset or focal length)."""
         cfg = self.config
         self._acquisitions += 1
+        off0, f0 = self._offset, float(K[0, 0])
         rows, cols, _, _ = self._assign_tracked(X3, w3, rec, K, pose, cfg.search_gate)
         for a, b in zip(rows, cols):
             self._pairs[int(rec.tids[b])] = int(lids[a])
@@ -1179,7 +1186,11 @@ class CameraMatcher:
         self._tracked_frames = 0
         self._next_calib = 10
         self._coarse_refit_at = 40
-        res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True)
+        keep_pool = relock and cfg.pool_keep_relock and abs(self._offset - off0) < cfg.pool_keep_offset_s \
+            and abs(float(K[0, 0]) - f0) < cfg.pool_keep_focal * f0
+        if not keep_pool:
+            self._pool.clear()
+        res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True, keep_pool=keep_pool)
         if res is None:
             self._filter.reset()
             return self._estimate(frame, K, status="searching")
@@ -1536,7 +1547,8 @@ class CameraMatcher:
             # remembered for a quick re-lock when people reappear (a camera that was only pointed away)
             self._lost_pose = (*self._filter.pose(), self._last_good_t)
         self._filter.reset()
-        self._pool.clear()
+        if not (self.config.pool_keep_relock and self._pool.static):
+            self._pool.clear()  # a static camera's pool is kept for a re-lock on the pose held (_commit)
         self._refit = None  # a refit in progress is about the tracking just given up
         self._pairs.clear()
         self._search_Q.clear()
