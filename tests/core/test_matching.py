@@ -289,13 +289,25 @@ def test_static_camera_relocks_on_the_first_frame_after_a_loss():
     # in which people reappear, so that frame is already "ok" and every detection is matched (5 people
     # at ~8 m: all 5 fit the tight gate), with no wrong match. A moving camera (orbit, 10 m, 0.25 rad/s:
     # ~0.5 rad in 2 s) fails the re-lock and searches from scratch -- still without wrong matches.
+    # The static camera's pool of poses is kept through the loss and resumed by the re-lock
+    # (pool_keep_relock): on the re-lock frame the reported pose is the pooled one already.
     sc = make_scene(6, P=5, seconds=5.0, blackout=(1.5, 3.5))
-    ests = run(CameraMatcher("cam0"), sc)
-    t_true = np.array([e.t for e in ests]) + sc.offset
-    k = int(np.flatnonzero(t_true >= 3.5)[0])
-    assert ests[k].status == "ok"
-    pid = sc.det_person[k]
-    assert len(ests[k].matches) == len(pid) and all(pid[d] == lid for lid, d in ests[k].matches)
+    for keep in (True, False):
+        m = CameraMatcher("cam0", MatchingConfig(pool_keep_relock=keep))
+        ests, static = [], []
+        for f in sc.iter_frames():
+            if isinstance(f, LidarPersons):
+                m.add_lidar(f)
+            else:
+                ests.append(m.process(f))
+                static.append(m._pool.static)
+        t_true = np.array([e.t for e in ests]) + sc.offset
+        k = int(np.flatnonzero(t_true >= 3.5)[0])
+        assert ests[k].status == "ok"
+        pid = sc.det_person[k]
+        assert len(ests[k].matches) == len(pid) and all(pid[d] == lid for lid, d in ests[k].matches)
+        assert static[int(np.flatnonzero(t_true < 1.5)[-1])]  # pooled before the loss
+        assert static[k] == keep
     mv = make_scene(7, P=5, seconds=6.0, blackout=(1.5, 3.5), moving=True)
     m = CameraMatcher("cam0")
     ests = run(m, mv)
