@@ -187,6 +187,14 @@ class MatchingConfig:
     instead of one per frame (benchmark, 5 seeds, blocking refits: no_K static centre 14.7 -> 9.6 cm, rotation
     0.93 -> 0.74 deg; clock offset error people5 10 -> 6, people2 13 -> 6, people20 15 -> 12 ms; accuracy
     99.12 -> 99.09 %, all of it no_K seed 1, a camera acquired with its focal length 67 % off).
+    acquire_focal_search / acquire_focal_steps / acquire_focal_ratio: a camera without K, at its first
+    acquisition, runs OptMatch on the acquisition frame under this many focal lengths spread (log) over
+    ``focal_range`` and takes the one whose best assignment costs less than this fraction of the current
+    guess's, with its pose, before the pairs are committed: under the guess sqrt(w^2 + h^2) (up to 1.9x a
+    phone's focal length) a LiDAR person the camera does not see can project onto a detected neighbour,
+    and the wrong pair then holds every refit's focal length far off (benchmark no_K seed 1: +60 % for
+    5 s; with the search 1.4 % off by 0.5 s, scene accuracy 91.7 -> 98.6 %, 5-seed mean 99.09 -> 99.21 %,
+    every other scene identical). Cost: 9 extra OptMatch calls once per camera (~5 ms each at 6 people).
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     """
@@ -245,6 +253,9 @@ class MatchingConfig:
     pool_keep_offset_s: float = 0.03
     pool_keep_focal: float = 5e-3
     pool_keep_relock: bool = True
+    acquire_focal_search: bool = True
+    acquire_focal_steps: int = 9
+    acquire_focal_ratio: float = 0.8
     refit_budget_ms: float | None = 3.0
     refit_early_frames: int = 40
     refit_early_budget_ms: float | None = 0.0
@@ -1156,12 +1167,39 @@ class CameraMatcher:
                 q[0] *= 0.8
                 q[1] *= 0.8
 
+    def _acquire_focal(self, frame, K, rec, X3, w3, pose):
+        """A camera without K at its first acquisition: OptMatch on this frame under focal lengths over
+        ``focal_range``; a focal length whose best assignment costs clearly less than the current guess's
+        is taken, with its pose -> (K, pose)."""
+        cfg = self.config
+        f_cur = float(K[0, 0])
+        base = self.opt_match(X3, w3, rec.x2, rec.w2, rec.size, K, extra=[pose])
+        if base is None:
+            return K, pose
+        best_total, best_f, best_pose = base[3], f_cur, pose
+        f_ref = float(math.hypot(*frame.image_size))
+        for g in np.linspace(math.log(cfg.focal_range[0]), math.log(cfg.focal_range[1]), cfg.acquire_focal_steps):
+            f = f_ref * math.exp(g)
+            if abs(math.log(f / f_cur)) < 0.05:
+                continue
+            Kf = K.copy()
+            Kf[0, 0] = Kf[1, 1] = f
+            r = self.opt_match(X3, w3, rec.x2, rec.w2, rec.size, Kf)
+            if r is not None and r[3] < best_total:
+                best_total, best_f, best_pose = r[3], f, r[2]
+        if best_f != f_cur and best_total < cfg.acquire_focal_ratio * base[3]:
+            self._f_est = best_f
+            return self._K_for(frame), best_pose
+        return K, pose
+
     def _commit(self, frame, K, rec, lids, X3, w3, pose, relock: bool = False):
         """Acquisition: calibrate offset / focal over the window, start the pose filter, emit this frame.
         ``relock``: the pose held before a loss explained the frame -- a static camera keeps the pool of its
         poses from before the loss (unless the calibration below moves the offset or focal length)."""
         cfg = self.config
         self._acquisitions += 1
+        if cfg.acquire_focal_search and not relock and self._estimate_focal(frame) and not self._f_calibrated:
+            K, pose = self._acquire_focal(frame, K, rec, X3, w3, pose)
         off0, f0 = self._offset, float(K[0, 0])
         rows, cols, _, _ = self._assign_tracked(X3, w3, rec, K, pose, cfg.search_gate)
         for a, b in zip(rows, cols):

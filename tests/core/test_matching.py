@@ -690,13 +690,49 @@ def test_focal_refit_walks_past_its_local_window():
                                           reports_K=False, trajectory="orbit", azimuth_deg=-70.0)])
     sc = build_scene(cfg, seed=1, seconds=8.0)
     f_true = sc.ground_truth.cameras["static_noK"].K[0, 0]
-    m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0))
+    # (the acquisition's own focal search, acquire_focal_search, would fix this camera at once: off here)
+    m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0, acquire_focal_search=False))
     for f in sc.iter_frames():
         if isinstance(f, LidarPersons):
             m.add_lidar(f)
         elif f.camera_id == "static_noK":
             m.process(f)
     assert m.state.focal_estimated and abs(m.state.focal_px / f_true - 1) < 0.03
+
+
+def test_acquisition_searches_the_focal_length_of_a_camera_without_K():
+    # The same camera as above: acquired under the guess sqrt(w^2 + h^2) (1.67x the truth), it committed
+    # one wrong pair (a LiDAR person it does not see, projected onto a neighbour) that pulled every refit
+    # to +58-60 % (without the search: +60 % at 0.6 s and at 3 s, 32 wrong matches in 0.5-3 s). OptMatch on
+    # the acquisition frame under 9 focal lengths over focal_range takes one whose best assignment costs
+    # less than 0.8x the guess's: +1.4 % at 0.6 s, -2.6 % at 3 s, no wrong match.
+    from freecap_core.synthetic import CameraSpec, SceneConfig, build_scene, make_intrinsics
+
+    cfg = SceneConfig(name="no_K", num_people=6, area_center_m=(9.0, 0.0), area_size_m=(8.0, 8.0),
+                      cameras=[CameraSpec(camera_id="static_noK", intrinsics=make_intrinsics(1280, 720, 0.6),
+                                          reports_K=False, azimuth_deg=10.0),
+                               CameraSpec(camera_id="orbit_noK", intrinsics=make_intrinsics(1920, 1080, 1.1),
+                                          reports_K=False, trajectory="orbit", azimuth_deg=-70.0)])
+    sc = build_scene(cfg, seed=1, seconds=8.0)
+    ct = sc.ground_truth.cameras["static_noK"]
+    m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0))
+    wrong, early = 0, None
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        if f.camera_id != "static_noK":
+            continue
+        if f.t > 3.0:
+            break
+        est = m.process(f)
+        pid = ct.detection_persons(f.seq)
+        if f.t >= 0.5:
+            wrong += sum(1 for lid, d in est.matches if pid[d] != lid)
+        if early is None and f.t >= 0.6:
+            early = m.state.focal_px / ct.K[0, 0] - 1
+    assert abs(early) < 0.03 and abs(m.state.focal_px / ct.K[0, 0] - 1) < 0.05
+    assert wrong == 0
 
 
 def test_pose_filter_centre_state():
