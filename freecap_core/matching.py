@@ -81,6 +81,11 @@ class MatchingConfig:
     delta_m2: the variance threshold (m^2) of M_init's camera centre (the paper's delta).
     estimate_offset / max_offset_s: clock-offset search range; estimate_focal: None = only when
     the camera reports no K; focal_range: search range as multiples of the initial guess.
+    calib_window / calib_frames: the refits use up to calib_frames frames spread over the last
+    calib_window frames (15 since 2026-12-15, 10 before; benchmark, 5 seeds, blocking refits: 99.21 ->
+    99.29 %, false 0.303 -> 0.283 %, no_K focal error 2.7 -> 0.9 %, worst offset errors people10 61 -> 38,
+    people2 109 -> 72 ms; static centre no_K 8.1 -> 10.5, blackout 5.2 -> 5.7 cm; 20 frames: 99.15 %;
+    each refit costs 1.5x the CPU).
     lost_after_s: with no fitting person this long, the camera is lost; degrade_frames: bad
     tracked frames before a full search; inlier_frac: a joint is an inlier of the pose when its
     error is below this fraction of its person's size.
@@ -214,7 +219,7 @@ class MatchingConfig:
     estimate_focal: bool | None = None
     focal_range: tuple[float, float] = (0.4, 2.5)
     calib_window: int = 90
-    calib_frames: int = 10
+    calib_frames: int = 15
     lost_after_s: float = 0.5
     degrade_frames: int = 3
     inlier_frac: float = 0.25
