@@ -9,6 +9,7 @@ Tolerances were checked over seeds 0-4; each test says where its numbers come fr
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -675,12 +676,9 @@ def test_guard_config_validation():
             MatchingConfig(**bad)
 
 
-def test_focal_refit_walks_past_its_local_window():
-    # The benchmark's no_K scene, seed 1: the static camera (no K, true f = 0.6 x 1280 px, the guess
-    # sqrt(w^2 + h^2) 1.67x that) is acquired 60-69 % off. Each later refit searches +-16 % around the
-    # estimate, so without walking on (focal_walk_steps=0) the estimate only creeps down: 40 % off at 3 s,
-    # 20.7 % at the end of the 8 s. Walking on downhill from a bound of the window (the refits from 80
-    # tracked frames on) gives 18 % at 3 s and 0.5 % from 5.5 s on. Bound: 3 % (the issue's focal target).
+@functools.lru_cache(maxsize=1)
+def _no_k_scene_seed1():
+    """The benchmark's no_K scene (seed 1, 8 s): a static and an orbiting camera, neither reporting K."""
     from freecap_core.synthetic import CameraSpec, SceneConfig, build_scene, make_intrinsics
 
     cfg = SceneConfig(name="no_K", num_people=6, area_center_m=(9.0, 0.0), area_size_m=(8.0, 8.0),
@@ -688,7 +686,16 @@ def test_focal_refit_walks_past_its_local_window():
                                           reports_K=False, azimuth_deg=10.0),
                                CameraSpec(camera_id="orbit_noK", intrinsics=make_intrinsics(1920, 1080, 1.1),
                                           reports_K=False, trajectory="orbit", azimuth_deg=-70.0)])
-    sc = build_scene(cfg, seed=1, seconds=8.0)
+    return build_scene(cfg, seed=1, seconds=8.0)
+
+
+def test_focal_refit_walks_past_its_local_window():
+    # The benchmark's no_K scene, seed 1: the static camera (no K, true f = 0.6 x 1280 px, the guess
+    # sqrt(w^2 + h^2) 1.67x that) is acquired 60-69 % off. Each later refit searches +-16 % around the
+    # estimate, so without walking on (focal_walk_steps=0) the estimate only creeps down: 40 % off at 3 s,
+    # 20.7 % at the end of the 8 s. Walking on downhill from a bound of the window (the refits from 80
+    # tracked frames on) gives 18 % at 3 s and 0.5 % from 5.5 s on. Bound: 3 % (the issue's focal target).
+    sc = _no_k_scene_seed1()
     f_true = sc.ground_truth.cameras["static_noK"].K[0, 0]
     # (the acquisition's own focal search, acquire_focal_search, would fix this camera at once: off here)
     m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0, acquire_focal_search=False))
@@ -706,14 +713,7 @@ def test_acquisition_searches_the_focal_length_of_a_camera_without_K():
     # to +58-60 % (without the search: +60 % at 0.6 s and at 3 s, 32 wrong matches in 0.5-3 s). OptMatch on
     # the acquisition frame under 9 focal lengths over focal_range takes one whose best assignment costs
     # less than 0.8x the guess's: +1.4 % at 0.6 s, -2.6 % at 3 s, no wrong match.
-    from freecap_core.synthetic import CameraSpec, SceneConfig, build_scene, make_intrinsics
-
-    cfg = SceneConfig(name="no_K", num_people=6, area_center_m=(9.0, 0.0), area_size_m=(8.0, 8.0),
-                      cameras=[CameraSpec(camera_id="static_noK", intrinsics=make_intrinsics(1280, 720, 0.6),
-                                          reports_K=False, azimuth_deg=10.0),
-                               CameraSpec(camera_id="orbit_noK", intrinsics=make_intrinsics(1920, 1080, 1.1),
-                                          reports_K=False, trajectory="orbit", azimuth_deg=-70.0)])
-    sc = build_scene(cfg, seed=1, seconds=8.0)
+    sc = _no_k_scene_seed1()
     ct = sc.ground_truth.cameras["static_noK"]
     m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0))
     wrong, early = 0, None
