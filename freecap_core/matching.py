@@ -292,6 +292,8 @@ class MatchingConfig:
                              "run refits to completion")
         if not (self.keep_gate >= 1.0 and self.keep_min_hits >= 0):
             raise ShapeError("MatchingConfig: keep_gate >= 1 (a factor on the gate; 1 = off) and keep_min_hits >= 0")
+        if self.acquire_focal_steps < 2 or not (0.0 < self.acquire_focal_ratio <= 1.0) or self.calib_frames < 3:
+            raise ShapeError("MatchingConfig: acquire_focal_steps >= 2, 0 < acquire_focal_ratio <= 1, calib_frames >= 3")
         if not (self.guard_interval_s >= 0 and self.guard_min_usable >= 2 and self.guard_min_gain >= 1
                 and 0 < self.guard_max_cost <= 1 and 0 < self.guard_gate <= 1 and self.guard_good_s >= 0
                 and self.guard_near_deg >= 0 and self.guard_same_deg >= 0):

@@ -370,6 +370,10 @@ def test_config_validation():
         MatchingConfig(method="magic")
     with pytest.raises(ShapeError):
         MatchingConfig(gate=0.0)
+    for bad in ({"acquire_focal_steps": 1}, {"acquire_focal_ratio": 0.0}, {"acquire_focal_ratio": 1.5},
+                {"calib_frames": 2}):
+        with pytest.raises(ShapeError):
+            MatchingConfig(**bad)
 
 
 def _pool_frames(rng, n, fps, sigma_rot, sigma_t, velocity=(0.0, 0.0, 0.0)):
