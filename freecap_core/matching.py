@@ -54,7 +54,7 @@ from .bodypose import (
 from .camera import project_points_batch
 from .errors import ShapeError
 from .frames import CameraEstimate, CameraKeypoints, LidarPersons
-from .pnp import MIN_POINTS, pose_jacobian, refine_lm, rodrigues, rvec_of, solve_pnp_robust, solve_sqpnp
+from .pnp import MIN_POINTS, pose_jacobian, refine_lm, rodrigues, rvec_of, skew, solve_pnp_robust, solve_sqpnp
 from .timesync import LidarBuffer, minimize_bounded_steps, run_steps, search_offset_steps
 from .tracking2d import Tracker2D, Tracker2DConfig
 
@@ -472,7 +472,7 @@ class PoseFilter:
         c = -R.T @ z[3:6]
         # dc/dr = [c]x Jr(r) (Jr the right Jacobian of SO(3)), dc/dt = -R^T
         th2 = float(r @ r)
-        W = _skew(r)
+        W = skew(r)
         if th2 < 1e-12:
             Jr = _EYE3 - 0.5 * W
         else:
@@ -480,7 +480,7 @@ class PoseFilter:
             Jr = _EYE3 - ((1 - math.cos(th)) / th2) * W + ((th - math.sin(th)) / (th2 * th)) * (W @ W)
         J = np.zeros((6, 6))
         J[0, 0] = J[1, 1] = J[2, 2] = 1.0
-        J[3:, :3] = _skew(c) @ Jr
+        J[3:, :3] = skew(c) @ Jr
         J[3:, 3:] = -R.T
         return np.concatenate([r, c]), J @ S @ J.T
 
@@ -1891,10 +1891,6 @@ def _project(X, R, t, K):
 
 
 _EYE3 = np.eye(3)
-
-
-def _skew(v) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _rot_deg(Ra, Rb) -> float:

@@ -216,10 +216,15 @@ def pose_jacobian(X: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) ->
     return J[:, :6]
 
 
+def skew(v) -> np.ndarray:
+    """Cross-product matrix (3, 3) of v (3,): skew(v) @ u == np.cross(v, u)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) of the rotation vector w (3,) radians."""
     th = float(np.linalg.norm(w))
-    Wx = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    Wx = skew(w)
     if th < 1e-8:
         return np.eye(3) + Wx
     return np.eye(3) + np.sin(th) / th * Wx + (1.0 - np.cos(th)) / th ** 2 * (Wx @ Wx)
@@ -296,5 +301,5 @@ def gauss_newton_pose(X: np.ndarray, x: np.ndarray, K: np.ndarray, R: np.ndarray
 
 __all__ = [
     "MIN_POINTS", "PnPResult", "project", "reprojection_errors", "solve_sqpnp", "refine_lm", "solve_pnp_robust",
-    "pose_jacobian", "rodrigues", "rvec_of", "so3_exp", "so3_log", "gauss_newton_pose",
+    "pose_jacobian", "rodrigues", "rvec_of", "skew", "so3_exp", "so3_log", "gauss_newton_pose",
 ]

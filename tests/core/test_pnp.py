@@ -82,3 +82,12 @@ def test_degenerate_input_gives_reason_not_exception():
     # all points at the same place: no pose, no exception
     res = solve_pnp_robust(np.ones((10, 3)), np.ones((10, 2)), K)
     assert not res.ok or np.isfinite(res.median_err_px)
+
+
+def test_skew_is_the_cross_product_matrix():
+    from freecap_core.pnp import skew, so3_exp
+
+    rng = np.random.default_rng(0)
+    v, u = rng.normal(size=3), rng.normal(size=3)
+    assert np.allclose(skew(v) @ u, np.cross(v, u))
+    assert np.allclose(so3_exp(v) @ so3_exp(-v), np.eye(3))
