@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from freecap_core.camera import CameraPose
-from freecap_core.pnp import project, refine_lm, reprojection_errors, solve_pnp_robust, solve_sqpnp
+from freecap_core.pnp import project, refine_gn, refine_lm, reprojection_errors, solve_pnp_robust, solve_sqpnp
 
 K = np.array([[1000.0, 0, 640], [0, 1000, 360], [0, 0, 1]])
 
@@ -91,3 +91,30 @@ def test_skew_is_the_cross_product_matrix():
     v, u = rng.normal(size=3), rng.normal(size=3)
     assert np.allclose(skew(v) @ u, np.cross(v, u))
     assert np.allclose(so3_exp(v) @ so3_exp(-v), np.eye(3))
+
+
+def test_gauss_newton_refinement_matches_the_lm_from_a_tracked_start_and_falls_back_when_far():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(5)
+    pose = _pose(rng)
+    X = (_people(rng, 5) - pose.t_cam_from_world) @ pose.R_cam_from_world
+    x = project(X, pose.R_cam_from_world, pose.t_cam_from_world, K) + rng.normal(0, 2.0, (len(X), 2))
+    ref = refine_lm(X, x, K, pose.R_cam_from_world, pose.t_cam_from_world, iterations=50)
+    # a tracked camera's prediction: 0.3 deg and 5 cm off. 2 Gauss-Newton steps land where the LM converges
+    R0 = Rotation.from_rotvec([0.004, -0.003, 0.002]).as_matrix() @ pose.R_cam_from_world
+    t0 = pose.t_cam_from_world + [0.05, -0.03, 0.04]
+    R1, t1 = refine_gn(X, x, K, R0, t0, iterations=2)
+    assert np.abs(t1 - ref[1]).max() < 1e-4 and np.abs(R1 - ref[0]).max() < 1e-6
+    # from far off (30 deg, 3 m) the undamped steps are checked; the answer is never worse than the LM's
+    Rf = Rotation.from_rotvec([0.5, 0.1, -0.2]).as_matrix() @ pose.R_cam_from_world
+    tf = pose.t_cam_from_world + [3.0, -2.0, 1.0]
+    gn = refine_gn(X, x, K, Rf, tf, iterations=4)
+    lm = refine_lm(X, x, K, Rf, tf, iterations=4)
+    assert gn is not None and lm is not None
+    def err(p):
+        return float(np.mean(reprojection_errors(X, x, K, *p) ** 2))
+    assert err(gn) <= err(lm) * 1.0001
+    # too few points or NaN-only input: None, never an exception
+    assert refine_gn(X[:5], x[:5], K, R0, t0) is None
+    assert refine_gn(np.full((8, 3), np.nan), x[:8], K, R0, t0) is None
