@@ -12,6 +12,7 @@ Frames and units:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -219,9 +220,48 @@ class CameraEstimate:
             object.__setattr__(self, "t_cam_from_world", _arr("t_cam_from_world", self.t_cam_from_world, (3,)))
         object.__setattr__(self, "K", _arr("K", self.K, (3, 3)))
 
+    @classmethod
+    def from_own_arrays(cls, *, matches, match_confidence, cam_track_ids, R_cam_from_world, t_cam_from_world, K,
+                        **scalars) -> CameraEstimate:
+        """Build an estimate with a pose from arrays the caller made itself, skipping most of the checks.
+
+        For the matcher's per-frame output (about 25 us less than the checked constructor): the
+        scalar fields come from an already validated camera frame, the arrays are the caller's own
+        (int64 matches (M, 2), float64 everything else). Shapes and finiteness are still checked in
+        one pass; the pose and K are copied. Raises :class:`FrameError` like the constructor.
+        """
+        R = np.array(R_cam_from_world, np.float64)
+        t = np.array(t_cam_from_world, np.float64)
+        K = np.array(K, np.float64)
+        m = len(matches)
+        if (R.shape != (3, 3) or t.shape != (3,) or K.shape != (3, 3) or matches.shape != (m, 2)
+                or matches.dtype != np.int64 or cam_track_ids.dtype != np.int64
+                or match_confidence.shape != (m,) or cam_track_ids.shape != (m,)):
+            return cls(matches=matches, match_confidence=match_confidence, cam_track_ids=cam_track_ids,
+                       R_cam_from_world=R, t_cam_from_world=t, K=K, **scalars)  # the checked path says what is wrong
+        if not np.isfinite(R.sum() + t.sum() + K.sum() + match_confidence.sum()):
+            raise FrameError("R_cam_from_world, t_cam_from_world, K or match_confidence: not finite")
+        obj = object.__new__(cls)
+        fields = dict(scalars, matches=matches, match_confidence=match_confidence, cam_track_ids=cam_track_ids,
+                      R_cam_from_world=R, t_cam_from_world=t, K=K)
+        for f in _CAMERA_ESTIMATE_FIELDS:
+            if f in fields:
+                object.__setattr__(obj, f, fields.pop(f))
+            elif _CAMERA_ESTIMATE_DEFAULTS[f] is dataclasses.MISSING:
+                raise TypeError(f"CameraEstimate.from_own_arrays: missing field {f!r}")
+            else:
+                object.__setattr__(obj, f, _CAMERA_ESTIMATE_DEFAULTS[f])
+        if fields:
+            raise TypeError(f"CameraEstimate.from_own_arrays: unknown fields {sorted(fields)}")
+        return obj
+
     @property
     def has_pose(self) -> bool:
         return self.R_cam_from_world is not None
+
+
+_CAMERA_ESTIMATE_FIELDS = tuple(f.name for f in dataclasses.fields(CameraEstimate))
+_CAMERA_ESTIMATE_DEFAULTS = {f.name: f.default for f in dataclasses.fields(CameraEstimate)}
 
 
 @dataclass(frozen=True)

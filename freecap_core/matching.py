@@ -54,7 +54,17 @@ from .bodypose import (
 from .camera import project_points_batch
 from .errors import ShapeError
 from .frames import CameraEstimate, CameraKeypoints, LidarPersons
-from .pnp import MIN_POINTS, pose_jacobian, refine_lm, rodrigues, rvec_of, skew, solve_pnp_robust, solve_sqpnp
+from .pnp import (
+    MIN_POINTS,
+    pose_jacobian,
+    refine_gn,
+    refine_lm,
+    rodrigues,
+    rvec_of,
+    skew,
+    solve_pnp_robust,
+    solve_sqpnp,
+)
 from .timesync import LidarBuffer, minimize_bounded_steps, run_steps, search_offset_steps
 from .tracking2d import Tracker2D, Tracker2DConfig
 
@@ -829,7 +839,10 @@ class CameraMatcher:
         self._last_err = float(err)
         self._last_matched = len(matches)
         try:
-            return CameraEstimate(
+            # the frame's fields were checked when it arrived, the arrays are built above: a pose takes the
+            # lighter constructor (it still checks shapes and finiteness)
+            build = CameraEstimate.from_own_arrays if R is not None else CameraEstimate
+            return build(
                 camera_id=frame.camera_id, t=frame.t, t_lidar=frame.t + self._offset, seq=frame.seq, matches=matches,
                 match_confidence=conf, cam_track_ids=ctids, R_cam_from_world=R, t_cam_from_world=t, K=K,
                 image_size=frame.image_size, clock_offset_s=float(self._offset), reproj_err_px=float(err),
@@ -1315,11 +1328,16 @@ class CameraMatcher:
             return None
         X = np.ascontiguousarray(X3[rows][m])
         x = np.ascontiguousarray(rec.x2[cols][m])
-        # from the filter's prediction LM has converged to ~2 um of camera centre after 2 iterations (each
-        # ~30-50 us; 1 iteration: 0.7 mm median, 4 mm max at 10 people, but -0.2 points of accuracy and +0.04
-        # of false matches over 5 benchmark seeds); a fresh start (acquisition, a search's pose) gets 4
-        new = refine_lm(*_subsample(X, x, cfg.max_lm_points), K, *new,
-                        iterations=4 if init_filter else cfg.track_lm_iterations, clean=True)
+        # from the filter's prediction 2 iterations converge to ~2 um of camera centre (1 iteration: 0.7 mm
+        # median, 4 mm max at 10 people, but -0.2 points of accuracy and +0.04 of false matches over 5
+        # benchmark seeds). Undamped Gauss-Newton takes half the time of OpenCV's LM for the same result
+        # (it falls back to the LM when a step fails); a fresh start (acquisition, a search's pose) gets 4
+        # damped LM iterations
+        if init_filter:
+            new = refine_lm(*_subsample(X, x, cfg.max_lm_points), K, *new, iterations=4, clean=True)
+        else:
+            new = refine_gn(*_subsample(X, x, cfg.max_lm_points), K, *new, iterations=cfg.track_lm_iterations,
+                            clean=True)
         if new is None:
             return None
         usable = n_dets
@@ -1334,7 +1352,7 @@ class CameraMatcher:
                 m = (w3[rows] > 0) & (rec.w2[cols] > 0) & (dist < cfg.inlier_frac)
                 X = np.ascontiguousarray(X3[rows][m])
                 x = np.ascontiguousarray(rec.x2[cols][m])
-                new = refine_lm(X, x, K, *new, iterations=2) or new
+                new = refine_gn(X, x, K, *new, iterations=2, clean=True) or new
         self._prev_matched = len(rows)
         e = np.linalg.norm(_project(X, *new, K) - x, axis=-1)
         sz = np.broadcast_to(rec.size[cols][:, None], m.shape)[m]

@@ -169,3 +169,38 @@ def test_fused_persons_and_results(frames):
 def test_camera_estimate_validates_times_and_image_size(frames, field, bad):
     with pytest.raises(FrameError):
         _replace(frames[3], **{field: bad})
+
+
+def _fields(e):
+    return {f.name: getattr(e, f.name) for f in dataclasses.fields(e)}
+
+
+def test_camera_estimate_from_own_arrays_equals_the_checked_constructor(frames):
+    e = frames[3]
+    kw = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in _fields(e).items()}
+    fast = CameraEstimate.from_own_arrays(**kw)
+    for name, want in _fields(e).items():
+        got = getattr(fast, name)
+        if isinstance(want, np.ndarray):
+            assert got.dtype == want.dtype and got.shape == want.shape and np.array_equal(got, want), name
+        else:
+            assert got == want, name
+    # the pose and K are copied: the caller's arrays stay writable and unshared
+    assert not np.may_share_memory(fast.R_cam_from_world, kw["R_cam_from_world"])
+    # fields left out take the dataclass defaults
+    short = {k: v for k, v in kw.items() if k not in ("status", "inliers")}
+    assert CameraEstimate.from_own_arrays(**short).status == "ok"
+
+
+def test_camera_estimate_from_own_arrays_still_rejects_bad_fields(frames):
+    kw = _fields(frames[3])
+    with pytest.raises(FrameError, match="not finite"):
+        CameraEstimate.from_own_arrays(**{**kw, "t_cam_from_world": np.array([0.0, np.inf, 1.0])})
+    with pytest.raises(FrameError, match="not finite"):
+        CameraEstimate.from_own_arrays(**{**kw, "match_confidence": np.full(len(kw["matches"]), np.nan)})
+    with pytest.raises(FrameError, match="matches"):  # a wrong shape takes the checked path, which names it
+        CameraEstimate.from_own_arrays(**{**kw, "matches": np.zeros((2, 3), np.int64)})
+    with pytest.raises(TypeError, match="unknown"):
+        CameraEstimate.from_own_arrays(**kw, colour="red")
+    with pytest.raises(TypeError, match="missing"):
+        CameraEstimate.from_own_arrays(**{k: v for k, v in kw.items() if k != "seq"})
