@@ -210,6 +210,20 @@ class MatchingConfig:
     and the wrong pair then holds every refit's focal length far off (benchmark no_K seed 1: +60 % for
     5 s; with the search 1.4 % off by 0.5 s, scene accuracy 91.7 -> 98.6 %, 5-seed mean 99.09 -> 99.21 %,
     every other scene identical). Cost: 9 extra OptMatch calls once per camera (~5 ms each at 6 people).
+    focal_prior / focal_prior_decay / focal_prior_settle: a camera without K fuses its refits' focal lengths
+    instead of taking each window's alone. Each refit's focal search minimises its window's objective plus
+    a quadratic prior: the fused log focal length with its information (inverse variance), and adds its own
+    window's information (chi^2 curvature / 2 = n c'' / (2 c) at its minimum, c the mean squared error over
+    n joints). The information is multiplied by ``focal_prior_decay`` per refit (windows overlap, and a
+    camera may zoom). A refit that moves the focal length beyond the prior's 2 sigma (without information:
+    by more than ``focal_prior_settle``, log units) is still converging from a poor start and keeps no
+    information, so the next refit searches freely. Why: with 2-3 people in view, a moving camera's window
+    objective is nearly flat in the focal length -- even with the true matches and clock the truth and
+    +20 % differ by 1-2 % of cost -- and one refit walked from +13.5 % to +106 % (ten_people_4cams seed 9).
+    Benchmark, 20 seeds, blocking refits: people10 98.04 -> 98.35 %, no_K 99.51 -> 99.48 %, all scenes
+    98.89 -> 98.95 %; people10 seeds with a median focal error > 3 %: 8 -> 5 of 20. The price: windows that
+    agree on a wrong focal length (a wrong pair held them there) lock it in -- the walk test's camera, with
+    the acquisition's focal search off, stays 53 % off instead of walking to 0.5 %.
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     """
@@ -277,6 +291,9 @@ class MatchingConfig:
     refit_local_focal: bool = True
     focal_walk_steps: int = 3
     focal_walk_after: int = 80
+    focal_prior: bool = True
+    focal_prior_decay: float = 0.8
+    focal_prior_settle: float = 0.05
     body_pose: CameraBodyPose | None = None
     body_pose_views: int = 64
     use_frame_track_ids: bool = True
@@ -304,6 +321,8 @@ class MatchingConfig:
             raise ShapeError("MatchingConfig: keep_gate >= 1 (a factor on the gate; 1 = off) and keep_min_hits >= 0")
         if self.acquire_focal_steps < 2 or not (0.0 < self.acquire_focal_ratio <= 1.0) or self.calib_frames < 3:
             raise ShapeError("MatchingConfig: acquire_focal_steps >= 2, 0 < acquire_focal_ratio <= 1, calib_frames >= 3")
+        if not (0.0 < self.focal_prior_decay <= 1.0 and self.focal_prior_settle > 0.0):
+            raise ShapeError("MatchingConfig: 0 < focal_prior_decay <= 1 and focal_prior_settle > 0")
         if not (self.guard_interval_s >= 0 and self.guard_min_usable >= 2 and self.guard_min_gain >= 1
                 and 0 < self.guard_max_cost <= 1 and 0 < self.guard_gate <= 1 and self.guard_good_s >= 0
                 and self.guard_near_deg >= 0 and self.guard_same_deg >= 0):
@@ -719,6 +738,7 @@ class CameraMatcher:
         self._offset = 0.0
         self._f_est: float | None = None       # estimated focal (when K is not reported)
         self._f_calibrated = False
+        self._f_prior: tuple[float, float] = (0.0, 0.0)  # (log focal px, information) fused over refits
         self._pairs: dict[int, int] = {}         # 2D track id -> LiDAR track id (committed)
         self._hits: dict[tuple[int, int], float] = {}
         self._window: deque[_Record] = deque(maxlen=max(cfg.window, cfg.calib_window))
@@ -1577,10 +1597,11 @@ class CameraMatcher:
         if self._refit is not None:
             # the early refits right after an acquisition (offset / focal still rough) run to completion
             early = self._refit.slot <= cfg.refit_early_frames
+            slot = self._refit.slot
             out = self._advance_refit(cfg.refit_early_budget_ms if early else cfg.refit_budget_ms)
             if out is not None:
                 off0, f0 = self._offset, float(K[0, 0])
-                if self._apply_refit(out, K):
+                if self._apply_refit(out, K, slot):
                     K = self._K_for(frame)
                     lids, X3, w3 = self._lidar_at(frame.t)
                     # a refit that moved the offset by < 5 ms (LiDAR joints shift < 1 cm) and the focal length by
@@ -1679,6 +1700,8 @@ class CameraMatcher:
                 return float("inf")
             e2 = ((_project(X, *pose, K) - x) ** 2).sum(-1)
             e2 = np.minimum(e2, _quantile80(e2) * 4.0 + 1e-9)
+            if cache is not None:
+                cache["n"] = len(e2)
             return float(e2.mean())
         for i, rec in enumerate(recs):
             init = rec[4]
@@ -1699,6 +1722,8 @@ class CameraMatcher:
             e2 = np.minimum(e2, _quantile80(e2) * 4.0 + 1e-9)  # trim outlier joints
             tot += float(e2.sum())
             n += len(e2)
+        if cache is not None:
+            cache["n"] = n
         return tot / n if n else float("inf")
 
     def _calib_pairs_cached(self, cache: dict | None, i: int, rec, offset: float, lidar: LidarBuffer):
@@ -1753,12 +1778,13 @@ class CameraMatcher:
         joint = self._pool_pose if (cfg.calib_joint_static and self._pool.static) else None
         steps = self._calibrate_steps(recs, lidar, np.array(K, float), self._offset, f0, est_f, est_o, coarse,
                                       focal_grid=not (coarse and self._f_calibrated and self.config.refit_local_focal),
-                                      walk=walk, joint=joint)
+                                      walk=walk, joint=joint,
+                                      focal_prior=self._f_prior if (est_f and cfg.focal_prior) else None)
         return _Refit(steps, coarse)
 
     def _advance_refit(self, budget_ms):
         """Run the refit in progress for about ``budget_ms`` ms of wall clock (None / 0: to completion; at
-        least one step either way). -> its result (offset, focal, est_f) once it has finished (the refit is
+        least one step either way). -> its result (offset, focal, est_f, focal information) once it has finished (the refit is
         then closed), else None."""
         r = self._refit
         clock = self._clock
@@ -1776,22 +1802,28 @@ class CameraMatcher:
             self._refit = None
             return None
 
-    def _apply_refit(self, out, K) -> bool:
-        """Take a finished refit's (offset s, focal px, est_f); K (3, 3) the intrinsics in use. -> changed?"""
-        off, f, est_f = out
+    def _apply_refit(self, out, K, slot: int = 0) -> bool:
+        """Take a finished refit's (offset s, focal px, est_f, (log f, information) or None); K (3, 3) the
+        intrinsics in use; slot: the tracked-frame count it was scheduled at (0: acquisition). -> changed?"""
+        off, f, est_f, info = out
         changed = abs(off - self._offset) > 1e-9 or (est_f and abs(f - K[0, 0]) > 1e-6)
         self._offset = float(off)
         if est_f:
             self._f_est = float(f)
             self._f_calibrated = True
+            if info is not None:
+                self._f_prior = (info[0], info[1] * self.config.focal_prior_decay)
         return changed
 
     def _calibrate_steps(self, recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: bool,
-                         focal_grid: bool = True, walk: bool = False, joint=None):
+                         focal_grid: bool = True, walk: bool = False, joint=None, focal_prior=None):
         """The refit's searches as a generator (a step per record LM): 1-D searches (grid, then Brent)
         minimising :meth:`_calib_cost` pooled over ``recs``, alternating focal and offset (coarse: the
         whole ranges, twice). K (3, 3) and ``off`` (s) are the values when the refit started; f0 =
-        sqrt(w^2 + h^2) px, the focal range's reference. Returns (offset s, focal px, est_f)."""
+        sqrt(w^2 + h^2) px, the focal range's reference. ``focal_prior`` (log f, information): the focal
+        length fused over earlier refits and its inverse variance (1 / log-units^2); the focal searches
+        then minimise the objective plus that prior, and the information grows by this window's. Returns
+        (offset s, focal px, est_f, (log f, information) or None)."""
         cfg = self.config
         f = float(K[0, 0])
         big = 1e12  # Brent needs finite values: an uncovered offset is just very bad
@@ -1810,19 +1842,31 @@ class CameraMatcher:
             x, fx = yield from minimize_bounded_steps(fin, lo, hi, xatol=xatol)
             return (float(x), float(fx)) if fx < big else (None, float("inf"))
 
+        def focal_cost(g, off, pen):
+            c = yield from cost(off, math.exp(g))
+            return c + pen[1] * (g - pen[0]) ** 2 if pen is not None and math.isfinite(c) else c
+
+        info = None
         for it in range(2 if coarse else 1):
             if est_f:
+                pen = None
+                if focal_prior is not None and focal_prior[1] > 0:
+                    # the focal length fused over earlier refits, as a quadratic penalty in this objective's
+                    # units: chi^2 = n c / sigma^2 with sigma^2 ~ c at the prior's focal length
+                    c0 = yield from cost(off, math.exp(focal_prior[0]))
+                    if math.isfinite(c0) and cache.get("n"):
+                        pen = (focal_prior[0], c0 * focal_prior[1] / cache["n"])
                 if coarse and it == 0 and focal_grid:  # log-grid over the whole range, then Brent around the best
                     lo, hi = math.log(f0 * cfg.focal_range[0]), math.log(f0 * cfg.focal_range[1])
                     grid = np.linspace(lo, hi, 9)
                     vals = []
                     for g in grid:
-                        vals.append((yield from cost(off, math.exp(g))))
+                        vals.append((yield from focal_cost(g, off, pen)))
                     k = int(np.argmin(vals))
                     lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
                 else:
                     lo, hi = math.log(f) - 0.15, math.log(f) + 0.15
-                g, val = yield from brent(lambda g, off=off: cost(off, math.exp(g)), lo, hi, 2e-3)
+                g, val = yield from brent(lambda g, off=off, pen=pen: focal_cost(g, off, pen), lo, hi, 2e-3)
                 # a local search whose minimum sits on a bound: the focal length is further off (an
                 # acquisition from few frames can be 60 % off); walk on downhill, within focal_range
                 flo, fhi = math.log(f0 * cfg.focal_range[0]), math.log(f0 * cfg.focal_range[1])
@@ -1833,7 +1877,7 @@ class CameraMatcher:
                         lo, hi = max(lo - 0.3, flo), lo + 0.02
                     else:
                         break
-                    g2, val2 = yield from brent(lambda g, off=off: cost(off, math.exp(g)), lo, hi, 2e-3)
+                    g2, val2 = yield from brent(lambda g, off=off, pen=pen: focal_cost(g, off, pen), lo, hi, 2e-3)
                     if g2 is None or val2 >= val:
                         break
                     g, val = g2, val2
@@ -1852,12 +1896,27 @@ class CameraMatcher:
                 o, val = yield from brent(lambda o, f=f: cost(o, f), max(lo, -m), min(hi, m), 2e-3)
                 if o is not None:
                     off = o
-        return float(off), float(f), bool(est_f)
+        if est_f and focal_prior is not None:
+            # this window's information about log f (chi^2 curvature / 2 = n c'' / (2 c)), added to the prior's
+            g, h = math.log(f), 0.05
+            cc = yield from cost(off, f)
+            n = cache.get("n", 0)
+            cp = yield from cost(off, math.exp(g + h))
+            cm = yield from cost(off, math.exp(g - h))
+            curv = (cp + cm - 2.0 * cc) / (h * h)
+            gain = n * curv / (2.0 * cc) if all(map(math.isfinite, (cc, cp, cm))) and cc > 0 and curv > 0 else 0.0
+            # a refit that moved the focal length by more than the prior's 2 sigma (or, without a prior, by more
+            # than focal_prior_settle) is still converging from a poor start -- its per-record poses began at the
+            # old focal length: no information is kept, the next refit searches freely
+            i0 = focal_prior[1]
+            reach = max(cfg.focal_prior_settle, 2.0 / math.sqrt(i0)) if i0 > 0 else cfg.focal_prior_settle
+            info = (g, i0 + gain if abs(g - focal_prior[0]) < reach else 0.0)
+        return float(off), float(f), bool(est_f), info
 
 
 @dataclass
 class _Refit:
-    """A clock/focal refit in progress: its step generator (returns (offset s, focal px, est_f)) and kind."""
+    """A clock/focal refit in progress: its step generator (returns (offset s, focal px, est_f, focal information)) and kind."""
 
     steps: object
     coarse: bool

@@ -10,6 +10,7 @@ Tolerances were checked over seeds 0-4; each test says where its numbers come fr
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +23,7 @@ from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
 from freecap_core.kinematics import TEMPLATE_TO_ZUP, forward_kinematics
 from freecap_core.matching import CameraMatcher, MatchingConfig
 from freecap_core.skeleton import COCO17_MIRROR, smpl_to_coco, template_offsets
+from freecap_core.timesync import run_steps
 
 
 # ----------------------------------------------------------------------------- scene generator
@@ -371,7 +373,8 @@ def test_config_validation():
     with pytest.raises(ShapeError):
         MatchingConfig(gate=0.0)
     for bad in ({"acquire_focal_steps": 1}, {"acquire_focal_ratio": 0.0}, {"acquire_focal_ratio": 1.5},
-                {"calib_frames": 2}):
+                {"calib_frames": 2}, {"focal_prior_decay": 0.0}, {"focal_prior_decay": 1.5},
+                {"focal_prior_settle": 0.0}):
         with pytest.raises(ShapeError):
             MatchingConfig(**bad)
 
@@ -701,8 +704,10 @@ def test_focal_refit_walks_past_its_local_window():
     # tracked frames on) gives 18 % at 3 s and 0.5 % from 5.5 s on. Bound: 3 % (the issue's focal target).
     sc = _no_k_scene_seed1()
     f_true = sc.ground_truth.cameras["static_noK"].K[0, 0]
-    # (the acquisition's own focal search, acquire_focal_search, would fix this camera at once: off here)
-    m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0, acquire_focal_search=False))
+    # (the acquisition's own focal search, acquire_focal_search, would fix this camera at once: off here; so is
+    # the focal prior: the refits up to 80 frames agree on +58-69 % -- the wrong pair holds them there -- and
+    # their fused information, sigma 1.4 %, then keeps the walk from leaving: 53 % off at the end)
+    m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0, acquire_focal_search=False, focal_prior=False))
     for f in sc.iter_frames():
         if isinstance(f, LidarPersons):
             m.add_lidar(f)
@@ -801,3 +806,69 @@ def test_pose_filter_centre_state():
         # per-frame centre noise: 5 cm per axis (~8 cm in norm)
         assert c_new < 0.05 and c_new < 0.7 * c_old
         assert r_new < 0.6 * shake  # the rotation still follows the 1 deg shake
+
+
+def test_focal_prior_holds_a_poorly_observed_focal_length():
+    # ten_people_4cams seed 9, "cam1": a camera without K following one person at 5 m, seeing 2-3 people. Its
+    # per-window focal objective is nearly flat (even with the true matches and clock: 1-2 % of cost between the
+    # truth and +20 %), and at 2.8 s the walking refit followed it from +13.5 % to +106 %. Fusing the refits'
+    # focal lengths (each weighted by its window's curvature) keeps it within the earlier windows' evidence.
+    from freecap_core.synthetic import build_scene, preset_config
+
+    sc = build_scene(preset_config("ten_people_4cams", 8.0), seed=9, seconds=8.0)
+    ct = sc.ground_truth.cameras["cam1"]
+    assert not ct.reports_K
+    out = {}
+    for prior in (False, True):
+        m = CameraMatcher("cam1", MatchingConfig(refit_budget_ms=0, focal_prior=prior))
+        for f in sc.iter_frames():
+            if isinstance(f, LidarPersons):
+                m.add_lidar(f)
+                continue
+            if f.camera_id != "cam1":
+                continue
+            if f.t > 3.2:
+                break
+            m.process(f)
+        out[prior] = m.state.focal_px / ct.K[0, 0] - 1
+        if prior:
+            g, info = m._f_prior
+            assert abs(math.exp(g) - m.state.focal_px) < 1e-6 * m.state.focal_px and 20.0 < info < 1e4
+    assert out[False] > 0.8  # without the prior: +106 %
+    assert abs(out[True]) < 0.3  # with it: +23.5 %
+
+
+def test_focal_prior_penalty_and_information():
+    # the refit's focal search minimises its window's objective plus the prior; a strong prior at a wrong focal
+    # length keeps the answer there, no prior lets it reach the truth; the returned information adds the
+    # window's (chi^2 curvature) to the prior's, and a refit moving by more than the prior's reach keeps none
+    sc = _no_k_scene_seed1()
+    ct = sc.ground_truth.cameras["static_noK"]
+    m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0))
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        if f.camera_id != "static_noK":
+            continue
+        if f.t > 3.0:
+            break
+        frame = f
+        m.process(f)
+    K = m._K_for(frame)
+    f_true = float(ct.K[0, 0])
+    recs = m._calib_records(m._offset + 0.05)
+    lidar = m._lidar.snapshot()
+    f0 = math.hypot(*frame.image_size)
+
+    def refit(prior):
+        steps = m._calibrate_steps(recs, lidar, K, m._offset, f0, True, False, False, focal_prior=prior)
+        return run_steps(steps)
+
+    _, f_free, _, info_free = refit((math.log(f_true * 1.08), 0.0))
+    assert abs(f_free / f_true - 1) < 0.05
+    # no prior information: the 8 % move is beyond focal_prior_settle, so nothing is kept
+    assert info_free[1] == 0.0
+    _, f_held, _, info_held = refit((math.log(f_true * 1.08), 1e6))
+    assert abs(f_held / (f_true * 1.08) - 1) < 0.01
+    assert info_held[1] > 1e6
