@@ -224,6 +224,15 @@ class MatchingConfig:
     98.89 -> 98.95 %; people10 seeds with a median focal error > 3 %: 8 -> 5 of 20. The price: windows that
     agree on a wrong focal length (a wrong pair held them there) lock it in -- the walk test's camera, with
     the acquisition's focal search off, stays 53 % off instead of walking to 0.5 %.
+    offset_jump_check / offset_jump_s / offset_jump_ratio: a coarse refit of a camera whose clock offset was
+    already estimated (the re-search 40 tracked frames after an acquisition, a re-acquisition) that lands
+    more than ``offset_jump_s`` from the current offset keeps the best offset within 40 ms of the current
+    one unless the far one costs less than ``offset_jump_ratio`` times as much. Why: gait is periodic, and
+    with few people the objective's aliases are within a percent of each other -- the true offset's cost is
+    often no lower -- so 12 of the 17 such jumps over 20 seeds went the wrong way (people2 seed 11: +15 ->
+    +267 ms, true 0, scene accuracy 69.8 %); the wrong ones gained 0.1-5 % of cost, the one real alias fix
+    12 % (people20 seed 14: +174 -> +10 ms). Benchmark, 20 seeds, blocking: people2 96.35 -> 97.98 %, all
+    scenes 98.95 -> 98.98 %; worst offset error people2 279 -> 82, blackout 188 -> 101 ms.
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     """
@@ -294,6 +303,9 @@ class MatchingConfig:
     focal_prior: bool = True
     focal_prior_decay: float = 0.8
     focal_prior_settle: float = 0.05
+    offset_jump_check: bool = True
+    offset_jump_s: float = 0.06
+    offset_jump_ratio: float = 0.9
     body_pose: CameraBodyPose | None = None
     body_pose_views: int = 64
     use_frame_track_ids: bool = True
@@ -323,6 +335,8 @@ class MatchingConfig:
             raise ShapeError("MatchingConfig: acquire_focal_steps >= 2, 0 < acquire_focal_ratio <= 1, calib_frames >= 3")
         if not (0.0 < self.focal_prior_decay <= 1.0 and self.focal_prior_settle > 0.0):
             raise ShapeError("MatchingConfig: 0 < focal_prior_decay <= 1 and focal_prior_settle > 0")
+        if not (self.offset_jump_s > 0.0 and 0.0 < self.offset_jump_ratio <= 1.0):
+            raise ShapeError("MatchingConfig: offset_jump_s > 0 and 0 < offset_jump_ratio <= 1")
         if not (self.guard_interval_s >= 0 and self.guard_min_usable >= 2 and self.guard_min_gain >= 1
                 and 0 < self.guard_max_cost <= 1 and 0 < self.guard_gate <= 1 and self.guard_good_s >= 0
                 and self.guard_near_deg >= 0 and self.guard_same_deg >= 0):
@@ -738,6 +752,7 @@ class CameraMatcher:
         self._offset = 0.0
         self._f_est: float | None = None       # estimated focal (when K is not reported)
         self._f_calibrated = False
+        self._o_calibrated = False  # the clock offset comes from a refit
         self._f_prior: tuple[float, float] = (0.0, 0.0)  # (log focal px, information) fused over refits
         self._pairs: dict[int, int] = {}         # 2D track id -> LiDAR track id (committed)
         self._hits: dict[tuple[int, int], float] = {}
@@ -1779,7 +1794,8 @@ class CameraMatcher:
         steps = self._calibrate_steps(recs, lidar, np.array(K, float), self._offset, f0, est_f, est_o, coarse,
                                       focal_grid=not (coarse and self._f_calibrated and self.config.refit_local_focal),
                                       walk=walk, joint=joint,
-                                      focal_prior=self._f_prior if (est_f and cfg.focal_prior) else None)
+                                      focal_prior=self._f_prior if (est_f and cfg.focal_prior) else None,
+                                      offset_known=self._o_calibrated)
         return _Refit(steps, coarse)
 
     def _advance_refit(self, budget_ms):
@@ -1808,6 +1824,7 @@ class CameraMatcher:
         off, f, est_f, info = out
         changed = abs(off - self._offset) > 1e-9 or (est_f and abs(f - K[0, 0]) > 1e-6)
         self._offset = float(off)
+        self._o_calibrated = True
         if est_f:
             self._f_est = float(f)
             self._f_calibrated = True
@@ -1816,14 +1833,16 @@ class CameraMatcher:
         return changed
 
     def _calibrate_steps(self, recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: bool,
-                         focal_grid: bool = True, walk: bool = False, joint=None, focal_prior=None):
+                         focal_grid: bool = True, walk: bool = False, joint=None, focal_prior=None,
+                         offset_known: bool = False):
         """The refit's searches as a generator (a step per record LM): 1-D searches (grid, then Brent)
         minimising :meth:`_calib_cost` pooled over ``recs``, alternating focal and offset (coarse: the
         whole ranges, twice). K (3, 3) and ``off`` (s) are the values when the refit started; f0 =
         sqrt(w^2 + h^2) px, the focal range's reference. ``focal_prior`` (log f, information): the focal
         length fused over earlier refits and its inverse variance (1 / log-units^2); the focal searches
         then minimise the objective plus that prior, and the information grows by this window's. Returns
-        (offset s, focal px, est_f, (log f, information) or None)."""
+        (offset s, focal px, est_f, (log f, information) or None). ``offset_known``: ``off`` comes from an
+        earlier refit (a coarse re-search then keeps it unless a far offset is clearly better)."""
         cfg = self.config
         f = float(K[0, 0])
         big = 1e12  # Brent needs finite values: an uncovered offset is just very bad
@@ -1894,6 +1913,14 @@ class CameraMatcher:
                 else:
                     lo, hi = off - 0.04, off + 0.04
                 o, val = yield from brent(lambda o, f=f: cost(o, f), max(lo, -m), min(hi, m), 2e-3)
+                if coarse and it == 0 and offset_known and cfg.offset_jump_check and o is not None \
+                        and abs(o - off) > cfg.offset_jump_s:
+                    # a re-search of a calibrated offset found a far minimum: gait is periodic, and with few
+                    # people the objective has aliases within a percent of each other (even the true offset's
+                    # cost is no lower), so a far jump must clearly beat the best offset near the current one
+                    o2, val2 = yield from brent(lambda o, f=f: cost(o, f), max(off - 0.04, -m), min(off + 0.04, m), 2e-3)
+                    if o2 is not None and not val < cfg.offset_jump_ratio * val2:
+                        o, val = o2, val2
                 if o is not None:
                     off = o
         if est_f and focal_prior is not None:

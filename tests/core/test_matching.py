@@ -374,7 +374,8 @@ def test_config_validation():
         MatchingConfig(gate=0.0)
     for bad in ({"acquire_focal_steps": 1}, {"acquire_focal_ratio": 0.0}, {"acquire_focal_ratio": 1.5},
                 {"calib_frames": 2}, {"focal_prior_decay": 0.0}, {"focal_prior_decay": 1.5},
-                {"focal_prior_settle": 0.0}):
+                {"focal_prior_settle": 0.0}, {"offset_jump_s": 0.0}, {"offset_jump_ratio": 0.0},
+                {"offset_jump_ratio": 1.2}):
         with pytest.raises(ShapeError):
             MatchingConfig(**bad)
 
@@ -872,3 +873,40 @@ def test_focal_prior_penalty_and_information():
     _, f_held, _, info_held = refit((math.log(f_true * 1.08), 1e6))
     assert abs(f_held / (f_true * 1.08) - 1) < 0.01
     assert info_held[1] > 1e6
+
+
+def _people2_scene(seed):
+    """The benchmark's 2-person scene (services/bench/matching.py): a static and an orbiting camera."""
+    from freecap_core.synthetic import CameraSpec, SceneConfig, build_scene, make_intrinsics
+
+    def cam(cid, **kw):
+        return CameraSpec(camera_id=cid, intrinsics=make_intrinsics(1280, 720, 0.75), **kw)
+
+    cfg = SceneConfig(name="people2", num_people=2, area_center_m=(8.0, 0.0), area_size_m=(6.0, 6.0),
+                      cameras=[cam("static0", distance_m=7.0, azimuth_deg=20.0),
+                               cam("orbit0", trajectory="orbit", distance_m=7.0, azimuth_deg=-60.0)])
+    return build_scene(cfg, seed=seed, seconds=8.0)
+
+
+def test_a_coarse_re_search_keeps_a_calibrated_offset_against_a_barely_better_alias():
+    # people2 seed 11, the static camera (clock offset 0): the re-search of the whole offset range 40 tracked
+    # frames after the acquisition found +267 ms, 0.1 % cheaper than the best offset near the current +15 ms
+    # (the true offset's cost is 0.8 % higher than both: two walking people's gait makes near-equal aliases).
+    # The far minimum now has to be 10 % cheaper; it is not, and the offset stays near the truth.
+    sc = _people2_scene(11)
+    ct = sc.ground_truth.cameras["static0"]
+    out = {}
+    for check in (False, True):
+        m = CameraMatcher("static0", MatchingConfig(refit_budget_ms=0, offset_jump_check=check))
+        for f in sc.iter_frames():
+            if isinstance(f, LidarPersons):
+                m.add_lidar(f)
+                continue
+            if f.camera_id != "static0":
+                continue
+            if f.t > 2.0:
+                break
+            m.process(f)
+        out[check] = m.state.clock_offset_s - ct.clock_offset_s
+    assert out[False] > 0.2
+    assert abs(out[True]) < 0.05
