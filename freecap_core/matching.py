@@ -224,6 +224,11 @@ class MatchingConfig:
     98.89 -> 98.95 %; people10 seeds with a median focal error > 3 %: 8 -> 5 of 20. The price: windows that
     agree on a wrong focal length (a wrong pair held them there) lock it in -- the walk test's camera, with
     the acquisition's focal search off, stays 53 % off instead of walking to 0.5 %.
+    degrade_static_near: the full search of a degraded frame does not move a camera the pool holds static to a
+    pose over ``guard_near_deg`` from its pooled one unless that pose explains more than half of the usable
+    detections (people2 seed 5: two people crossing, neither matched for two frames, and the search found the
+    mirrored camera 176 deg off fitting one of them; 0.6 s of wrong poses. Benchmark, 20 seeds, blocking:
+    people2 97.98 -> 98.19 %, that seed 86.9 -> 91.2 %, nothing else changed).
     offset_jump_check / offset_jump_s / offset_jump_ratio: a coarse refit of a camera whose clock offset was
     already estimated (the re-search 40 tracked frames after an acquisition, a re-acquisition) that lands
     more than ``offset_jump_s`` from the current offset keeps the best offset within 40 ms of the current
@@ -303,6 +308,7 @@ class MatchingConfig:
     focal_prior: bool = True
     focal_prior_decay: float = 0.8
     focal_prior_settle: float = 0.05
+    degrade_static_near: bool = True
     offset_jump_check: bool = True
     offset_jump_s: float = 0.06
     offset_jump_ratio: float = 0.9
@@ -1574,6 +1580,12 @@ class CameraMatcher:
             if om is not None and len(om[0]):
                 rows, cols, pose, total, costs = om
                 pose1, _, _ = self._pose_from_pairs(X3, w3, rec.x2, rec.w2, rows, cols, K, init=pose)
+                if pose1 is not None and cfg.degrade_static_near and self._pool.static and self._pool_pose is not None \
+                        and 2 * len(rows) <= n_usable and _rot_deg(pose1[0], self._pool_pose[0]) > cfg.guard_near_deg:
+                    # a camera the pool holds static, and a pose far from the pooled one that explains no more
+                    # than half of the people in view (2 people crossing: the mirrored camera fits one of them)
+                    self._guard_counts["static_kept"] = self._guard_counts.get("static_kept", 0) + 1
+                    pose1 = None
                 if pose1 is not None:
                     for a, b in zip(rows, cols):
                         self._pairs[int(rec.tids[b])] = int(lids[a])

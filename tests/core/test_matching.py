@@ -910,3 +910,35 @@ def test_a_coarse_re_search_keeps_a_calibrated_offset_against_a_barely_better_al
         out[check] = m.state.clock_offset_s - ct.clock_offset_s
     assert out[False] > 0.2
     assert abs(out[True]) < 0.05
+
+
+def test_a_static_camera_does_not_flip_to_a_mirrored_pose_that_fits_one_of_two_people():
+    # people2 seed 5, the static camera: at 1.1 s the two people cross and neither matches for two frames; the
+    # degrade search then found the mirrored camera (176 deg off, 14.6 m away) fitting one person with the other's
+    # LiDAR track, and kept it for 0.6 s. A camera the pool holds static now takes a far pose from that search
+    # only when it explains more than half of the people in view; otherwise it coasts on its pooled pose.
+    sc = _people2_scene(5)
+    ct = sc.ground_truth.cameras["static0"]
+    centres = ct.center_world()
+    out = {}
+    for keep in (False, True):
+        m = CameraMatcher("static0", MatchingConfig(refit_budget_ms=0, degrade_static_near=keep))
+        wrong, far = 0, 0
+        for f in sc.iter_frames():
+            if isinstance(f, LidarPersons):
+                m.add_lidar(f)
+                continue
+            if f.camera_id != "static0":
+                continue
+            if f.t > 2.0:
+                break
+            est = m.process(f)
+            if f.t >= 1.0:
+                pid = ct.detection_persons(f.seq)
+                wrong += sum(1 for lid, d in est.matches if pid[d] != lid)
+                if est.has_pose:
+                    c = -est.R_cam_from_world.T @ est.t_cam_from_world
+                    far += bool(np.linalg.norm(c - centres[f.seq]) > 2.0)
+        out[keep] = (wrong, far)
+    assert out[False][0] >= 10 and out[False][1] >= 10
+    assert out[True] == (0, 0)
