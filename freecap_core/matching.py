@@ -229,6 +229,13 @@ class MatchingConfig:
     detections (people2 seed 5: two people crossing, neither matched for two frames, and the search found the
     mirrored camera 176 deg off fitting one of them; 0.6 s of wrong poses. Benchmark, 20 seeds, blocking:
     people2 97.98 -> 98.19 %, that seed 86.9 -> 91.2 %, nothing else changed).
+    reacquire_single_near / reacquire_single_deg / reacquire_single_m: within ``relock_s`` of a loss, an
+    acquisition from a single (LiDAR person, camera person) pair must be within this rotation and camera-centre
+    distance of the pose held before the loss; otherwise the search goes on until more people are seen. One
+    person fits almost any LiDAR person under some pose (blackout seed 17: the mirrored camera, 162 deg off, for
+    1.3 s. Benchmark, 20 seeds, blocking: blackout 98.07 -> 98.08 %, its wrong matches after the blackout
+    34 -> 0, worst offset error 101 -> 26 ms, that seed's re-acquisition 0.16 s (wrong) -> 0.96 s; all scenes'
+    false matches 0.425 -> 0.418 %).
     offset_jump_check / offset_jump_s / offset_jump_ratio: a coarse refit of a camera whose clock offset was
     already estimated (the re-search 40 tracked frames after an acquisition, a re-acquisition) that lands
     more than ``offset_jump_s`` from the current offset keeps the best offset within 40 ms of the current
@@ -309,6 +316,9 @@ class MatchingConfig:
     focal_prior_decay: float = 0.8
     focal_prior_settle: float = 0.05
     degrade_static_near: bool = True
+    reacquire_single_near: bool = True
+    reacquire_single_deg: float = 45.0
+    reacquire_single_m: float = 4.0
     offset_jump_check: bool = True
     offset_jump_s: float = 0.06
     offset_jump_ratio: float = 0.9
@@ -341,6 +351,8 @@ class MatchingConfig:
             raise ShapeError("MatchingConfig: acquire_focal_steps >= 2, 0 < acquire_focal_ratio <= 1, calib_frames >= 3")
         if not (0.0 < self.focal_prior_decay <= 1.0 and self.focal_prior_settle > 0.0):
             raise ShapeError("MatchingConfig: 0 < focal_prior_decay <= 1 and focal_prior_settle > 0")
+        if not (self.reacquire_single_deg > 0.0 and self.reacquire_single_m > 0.0):
+            raise ShapeError("MatchingConfig: reacquire_single_deg and reacquire_single_m > 0")
         if not (self.offset_jump_s > 0.0 and 0.0 < self.offset_jump_ratio <= 1.0):
             raise ShapeError("MatchingConfig: offset_jump_s > 0 and 0 < offset_jump_ratio <= 1")
         if not (self.guard_interval_s >= 0 and self.guard_min_usable >= 2 and self.guard_min_gain >= 1
@@ -1150,7 +1162,8 @@ class CameraMatcher:
         if pose0 is not None and len(self._init_centres) >= cfg.min_acquire_frames:
             C = np.array(self._init_centres)[-cfg.min_acquire_frames:]
             v = float(((C - C.mean(0)) ** 2).sum(1).mean())
-            if v < cfg.delta_m2 and self._verify(rec, lids, X3, w3, K, pose0, r0, c0, usable):
+            if v < cfg.delta_m2 and self._verify(rec, lids, X3, w3, K, pose0, r0, c0, usable) \
+                    and not (len(r0) == 1 and self._far_from_lost(pose0)):
                 # C_init is consistent over the window and its pose explains the frame: accept it
                 return self._commit(frame, K, rec, lids, X3, w3, pose0)
         # --- OptMatch on this frame, accumulated into Q per (LiDAR track, 2D track)
@@ -1188,11 +1201,26 @@ class CameraMatcher:
             self._trim_search()
             return self._estimate(frame, K, status="searching")
         pose1, _, _ = self._pose_from_pairs(X3, w3, x2, w2, r, c, K, init=pose)
-        if pose1 is None:
+        if pose1 is None or (len(r) == 1 and self._far_from_lost(pose1)):
             return self._estimate(frame, K, status="searching")
         for a, b in zip(r, c):
             self._pairs[int(tids[b])] = int(lids[a])
         return self._commit(frame, K, rec, lids, X3, w3, pose1)
+
+    def _far_from_lost(self, pose) -> bool:
+        """Is ``pose`` implausibly far from the pose held before a recent loss (over ``reacquire_single_deg``
+        or ``reacquire_single_m`` away)? One matched person fits almost any LiDAR person under some pose -- the
+        mirrored camera, on the far side of the scene, among them -- so a re-acquisition from one pair has to be
+        near where the camera was (people2/blackout: an orbiting camera seeing one person after a 2 s blackout
+        took another LiDAR person under a pose 162 deg off and kept it for 1.3 s)."""
+        lp = self._lost_pose
+        cfg = self.config
+        if lp is None or not cfg.reacquire_single_near:
+            return False
+        c_new = -pose[0].T @ pose[1]
+        c_old = -lp[0].T @ lp[1]
+        return _rot_deg(pose[0], lp[0]) > cfg.reacquire_single_deg or \
+            float(np.linalg.norm(c_new - c_old)) > cfg.reacquire_single_m
 
     def _verify(self, rec, lids, X3, w3, K, pose, rows, cols, usable) -> bool:
         """Does ``pose`` explain the frame? Under it, the tight-gate assignment must reproduce at least

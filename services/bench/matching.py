@@ -88,6 +88,17 @@ def _progress(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def benchmark_scene(name: str, seed: int, quick: bool = False):
+    """Build benchmark scene ``name`` (see :func:`_scenes`) for ``seed`` -> (scene, options); options holds
+    ``"blackout": (t0, t1)`` (LiDAR clock, s) for the blackout scene. For tests that pin a benchmark case."""
+    from freecap_core.synthetic import build_scene
+
+    for n, cfg, secs, opts in _scenes(quick):
+        if n == name:
+            return build_scene(cfg, seed=seed, seconds=secs), dict(opts)
+    raise KeyError(f"no benchmark scene {name!r}")
+
+
 def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: MatchingConfig | None = None) -> dict:
     """Run one method over every camera of a built scene; returns the row (without method/scene names)."""
     gt = scene.ground_truth

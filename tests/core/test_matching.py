@@ -375,7 +375,7 @@ def test_config_validation():
     for bad in ({"acquire_focal_steps": 1}, {"acquire_focal_ratio": 0.0}, {"acquire_focal_ratio": 1.5},
                 {"calib_frames": 2}, {"focal_prior_decay": 0.0}, {"focal_prior_decay": 1.5},
                 {"focal_prior_settle": 0.0}, {"offset_jump_s": 0.0}, {"offset_jump_ratio": 0.0},
-                {"offset_jump_ratio": 1.2}):
+                {"offset_jump_ratio": 1.2}, {"reacquire_single_deg": 0.0}, {"reacquire_single_m": -1.0}):
         with pytest.raises(ShapeError):
             MatchingConfig(**bad)
 
@@ -876,16 +876,10 @@ def test_focal_prior_penalty_and_information():
 
 
 def _people2_scene(seed):
-    """The benchmark's 2-person scene (services/bench/matching.py): a static and an orbiting camera."""
-    from freecap_core.synthetic import CameraSpec, SceneConfig, build_scene, make_intrinsics
+    """The benchmark's 2-person scene: a static and an orbiting camera."""
+    from services.bench.matching import benchmark_scene
 
-    def cam(cid, **kw):
-        return CameraSpec(camera_id=cid, intrinsics=make_intrinsics(1280, 720, 0.75), **kw)
-
-    cfg = SceneConfig(name="people2", num_people=2, area_center_m=(8.0, 0.0), area_size_m=(6.0, 6.0),
-                      cameras=[cam("static0", distance_m=7.0, azimuth_deg=20.0),
-                               cam("orbit0", trajectory="orbit", distance_m=7.0, azimuth_deg=-60.0)])
-    return build_scene(cfg, seed=seed, seconds=8.0)
+    return benchmark_scene("people2", seed)[0]
 
 
 def test_a_coarse_re_search_keeps_a_calibrated_offset_against_a_barely_better_alias():
@@ -942,3 +936,39 @@ def test_a_static_camera_does_not_flip_to_a_mirrored_pose_that_fits_one_of_two_p
         out[keep] = (wrong, far)
     assert out[False][0] >= 10 and out[False][1] >= 10
     assert out[True] == (0, 0)
+
+
+def test_a_re_acquisition_from_one_person_stays_near_the_pose_held_before_the_loss():
+    # blackout seed 17, the orbiting camera: after the 2 s blackout it saw one of the 5 people, and the search
+    # committed another LiDAR person under the mirrored camera (162 deg off, 12 m away) for 1.3 s (34 wrong
+    # matches). A one-pair acquisition now has to be within 45 deg and 4 m of the pose held before the loss; the
+    # camera waits for a second person instead (re-acquired 0.96 s after the blackout, no wrong match).
+    from services.bench.matching import benchmark_scene
+
+    sc, opts = benchmark_scene("blackout", 17)
+    t0, t1 = opts["blackout"]
+    ct = sc.ground_truth.cameras["orbit0"]
+    out = {}
+    for near in (False, True):
+        m = CameraMatcher("orbit0", MatchingConfig(refit_budget_ms=0, reacquire_single_near=near))
+        wrong, first_ok = 0, None
+        for f in sc.iter_frames():
+            if isinstance(f, LidarPersons):
+                m.add_lidar(f)
+                continue
+            if f.camera_id != "orbit0":
+                continue
+            tl = float(ct.t_lidar[f.seq])
+            if tl > 6.5:
+                break
+            if t0 <= tl < t1:
+                f = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, np.zeros((0, 17, 2)), np.zeros((0, 17)), K=f.K)
+            est = m.process(f)
+            if tl >= t1:
+                pid = ct.detection_persons(f.seq)
+                wrong += sum(1 for lid, d in est.matches if pid[d] != lid)
+                if first_ok is None and est.status == "ok":
+                    first_ok = tl - t1
+        out[near] = (wrong, first_ok)
+    assert out[False][0] >= 20
+    assert out[True][0] == 0 and out[True][1] is not None and out[True][1] < 1.0
