@@ -109,13 +109,17 @@ class Tracker2D:
             dt = np.clip(t - self._t, 0.0, cfg.max_predict_s)               # (T,)
             pred = self._kp + self._vel * dt[:, None, None]                 # (T, 17, 2)
             size = self._sz                                                 # (T,) kept up to date
-            Wp = self._w[:, None, :] * w[det][None, :, :]                   # (T, Dd, 17)
+            wd = w[det]                                                     # (Dd, 17)
             kd = kp0[det]
-            du = pred[:, None, :, 0] - kd[None, :, :, 0]
+            du = pred[:, None, :, 0] - kd[None, :, :, 0]                    # (T, Dd, 17)
             dv = pred[:, None, :, 1] - kd[None, :, :, 1]
-            dist = np.sqrt(du * du + dv * dv)                              # (T, Dd, 17)
-            n = Wp.sum(-1)
-            cost = (Wp * dist).sum(-1) / np.maximum(n, 1e-12) / size[:, None]
+            du *= du
+            dv *= dv
+            du += dv
+            dist = np.sqrt(du, out=du)                                      # (T, Dd, 17) px
+            n = self._w @ wd.T                                              # (T, Dd) keypoints known to both
+            num = np.einsum("tk,dk,tdk->td", self._w, wd, dist)             # sum_k w_t w_d dist
+            cost = num / (np.maximum(n, 1e-12) * size[:, None])
             big = 1e6
             # too few common keypoints (none: cost 0 / 1e-12 = 0) -> big
             c = np.where(n >= max(cfg.min_keypoints, 1), np.fmin(cost, big), big)
@@ -156,9 +160,13 @@ class Tracker2D:
     @staticmethod
     def _size(kp, w):
         """Diagonal (T,) px of the box of each track's known keypoints (at least 10 px)."""
-        known = (w > 0)[..., None]
-        d = np.where(known, kp, -np.inf).max(1) - np.where(known, kp, np.inf).min(1)  # (T, 2)
-        d = np.where(np.isfinite(d), d, 0.0)  # no known keypoint: -inf - inf
+        known = w > 0
+        if known.all():  # the usual case (a track's keypoints stay known once seen): no masking
+            d = kp.max(1) - kp.min(1)
+        else:
+            known = known[..., None]
+            d = np.where(known, kp, -1e12).max(1) - np.where(known, kp, 1e12).min(1)  # (T, 2)
+            d = np.maximum(d, 0.0)  # no known keypoint: -2e12
         return np.maximum(np.sqrt((d * d).sum(-1)), 10.0)
 
 
