@@ -708,12 +708,7 @@ def test_focal_refit_walks_past_its_local_window():
     # (the acquisition's own focal search, acquire_focal_search, would fix this camera at once: off here; so is
     # the focal prior: the refits up to 80 frames agree on +58-69 % -- the wrong pair holds them there -- and
     # their fused information, sigma 1.4 %, then keeps the walk from leaving: 53 % off at the end)
-    m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0, acquire_focal_search=False, focal_prior=False))
-    for f in sc.iter_frames():
-        if isinstance(f, LidarPersons):
-            m.add_lidar(f)
-        elif f.camera_id == "static_noK":
-            m.process(f)
+    m = _stream_camera(sc, "static_noK", MatchingConfig(refit_budget_ms=0, acquire_focal_search=False, focal_prior=False))
     assert m.state.focal_estimated and abs(m.state.focal_px / f_true - 1) < 0.03
 
 
@@ -821,16 +816,7 @@ def test_focal_prior_holds_a_poorly_observed_focal_length():
     assert not ct.reports_K
     out = {}
     for prior in (False, True):
-        m = CameraMatcher("cam1", MatchingConfig(refit_budget_ms=0, focal_prior=prior))
-        for f in sc.iter_frames():
-            if isinstance(f, LidarPersons):
-                m.add_lidar(f)
-                continue
-            if f.camera_id != "cam1":
-                continue
-            if f.t > 3.2:
-                break
-            m.process(f)
+        m = _stream_camera(sc, "cam1", MatchingConfig(refit_budget_ms=0, focal_prior=prior), 3.2)
         out[prior] = m.state.focal_px / ct.K[0, 0] - 1
         if prior:
             g, info = m._f_prior
@@ -845,17 +831,9 @@ def test_focal_prior_penalty_and_information():
     # window's (chi^2 curvature) to the prior's, and a refit moving by more than the prior's reach keeps none
     sc = _no_k_scene_seed1()
     ct = sc.ground_truth.cameras["static_noK"]
-    m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0))
-    for f in sc.iter_frames():
-        if isinstance(f, LidarPersons):
-            m.add_lidar(f)
-            continue
-        if f.camera_id != "static_noK":
-            continue
-        if f.t > 3.0:
-            break
-        frame = f
-        m.process(f)
+    last = []
+    m = _stream_camera(sc, "static_noK", MatchingConfig(refit_budget_ms=0), 3.0, lambda f, est: last.append(f))
+    frame = last[-1]
     K = m._K_for(frame)
     f_true = float(ct.K[0, 0])
     recs = m._calib_records(m._offset + 0.05)
@@ -875,6 +853,28 @@ def test_focal_prior_penalty_and_information():
     assert info_held[1] > 1e6
 
 
+def _stream_camera(sc, camera_id, config, t_max=None, each=None, blank=None):
+    """Feed scene ``sc``'s LiDAR frames and camera ``camera_id``'s frames (camera clock up to ``t_max`` s) to a
+    fresh matcher -> the matcher. ``each(frame, estimate)`` is called per camera frame; ``blank`` (t0, t1):
+    frames whose true LiDAR time falls in it arrive with no detections (a blackout)."""
+    m = CameraMatcher(camera_id, config)
+    ct = sc.ground_truth.cameras[camera_id]
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        if f.camera_id != camera_id:
+            continue
+        if t_max is not None and f.t > t_max:
+            break
+        if blank is not None and blank[0] <= float(ct.t_lidar[f.seq]) < blank[1]:
+            f = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, np.zeros((0, 17, 2)), np.zeros((0, 17)), K=f.K)
+        est = m.process(f)
+        if each is not None:
+            each(f, est)
+    return m
+
+
 def _people2_scene(seed):
     """The benchmark's 2-person scene: a static and an orbiting camera."""
     from services.bench.matching import benchmark_scene
@@ -891,16 +891,7 @@ def test_a_coarse_re_search_keeps_a_calibrated_offset_against_a_barely_better_al
     ct = sc.ground_truth.cameras["static0"]
     out = {}
     for check in (False, True):
-        m = CameraMatcher("static0", MatchingConfig(refit_budget_ms=0, offset_jump_check=check))
-        for f in sc.iter_frames():
-            if isinstance(f, LidarPersons):
-                m.add_lidar(f)
-                continue
-            if f.camera_id != "static0":
-                continue
-            if f.t > 2.0:
-                break
-            m.process(f)
+        m = _stream_camera(sc, "static0", MatchingConfig(refit_budget_ms=0, offset_jump_check=check), 2.0)
         out[check] = m.state.clock_offset_s - ct.clock_offset_s
     assert out[False] > 0.2
     assert abs(out[True]) < 0.05
@@ -916,24 +907,18 @@ def test_a_static_camera_does_not_flip_to_a_mirrored_pose_that_fits_one_of_two_p
     centres = ct.center_world()
     out = {}
     for keep in (False, True):
-        m = CameraMatcher("static0", MatchingConfig(refit_budget_ms=0, degrade_static_near=keep))
-        wrong, far = 0, 0
-        for f in sc.iter_frames():
-            if isinstance(f, LidarPersons):
-                m.add_lidar(f)
-                continue
-            if f.camera_id != "static0":
-                continue
-            if f.t > 2.0:
-                break
-            est = m.process(f)
+        count = {"wrong": 0, "far": 0}
+
+        def check(f, est, count=count):
             if f.t >= 1.0:
                 pid = ct.detection_persons(f.seq)
-                wrong += sum(1 for lid, d in est.matches if pid[d] != lid)
+                count["wrong"] += sum(1 for lid, d in est.matches if pid[d] != lid)
                 if est.has_pose:
                     c = -est.R_cam_from_world.T @ est.t_cam_from_world
-                    far += bool(np.linalg.norm(c - centres[f.seq]) > 2.0)
-        out[keep] = (wrong, far)
+                    count["far"] += bool(np.linalg.norm(c - centres[f.seq]) > 2.0)
+
+        _stream_camera(sc, "static0", MatchingConfig(refit_budget_ms=0, degrade_static_near=keep), 2.0, check)
+        out[keep] = (count["wrong"], count["far"])
     assert out[False][0] >= 10 and out[False][1] >= 10
     assert out[True] == (0, 0)
 
@@ -950,25 +935,20 @@ def test_a_re_acquisition_from_one_person_stays_near_the_pose_held_before_the_lo
     ct = sc.ground_truth.cameras["orbit0"]
     out = {}
     for near in (False, True):
-        m = CameraMatcher("orbit0", MatchingConfig(refit_budget_ms=0, reacquire_single_near=near))
-        wrong, first_ok = 0, None
-        for f in sc.iter_frames():
-            if isinstance(f, LidarPersons):
-                m.add_lidar(f)
-                continue
-            if f.camera_id != "orbit0":
-                continue
+        count = {"wrong": 0, "first_ok": None}
+
+        def check(f, est, count=count):
             tl = float(ct.t_lidar[f.seq])
-            if tl > 6.5:
-                break
-            if t0 <= tl < t1:
-                f = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, np.zeros((0, 17, 2)), np.zeros((0, 17)), K=f.K)
-            est = m.process(f)
             if tl >= t1:
                 pid = ct.detection_persons(f.seq)
-                wrong += sum(1 for lid, d in est.matches if pid[d] != lid)
-                if first_ok is None and est.status == "ok":
-                    first_ok = tl - t1
-        out[near] = (wrong, first_ok)
+                count["wrong"] += sum(1 for lid, d in est.matches if pid[d] != lid)
+                if count["first_ok"] is None and est.status == "ok":
+                    count["first_ok"] = tl - t1
+
+        # the camera clock equals the LiDAR's here (offset 0): stop at 6.5 s
+        assert ct.clock_offset_s == 0.0
+        _stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0, reacquire_single_near=near), 6.5, check,
+                       blank=(t0, t1))
+        out[near] = (count["wrong"], count["first_ok"])
     assert out[False][0] >= 20
     assert out[True][0] == 0 and out[True][1] is not None and out[True][1] < 1.0
