@@ -771,7 +771,9 @@ class CameraMatcher:
         self._f_est: float | None = None       # estimated focal (when K is not reported)
         self._f_calibrated = False
         self._o_calibrated = False  # the clock offset comes from a refit
-        self._f_prior: tuple[float, float] = (0.0, 0.0)  # (log focal px, information) fused over refits
+        # (log focal px, information) fused over refits; (0, 0) before the first: no information, and that
+        # refit's move from log f = 0 counts as far, so it keeps none (it converges from the guess)
+        self._f_prior: tuple[float, float] = (0.0, 0.0)
         self._pairs: dict[int, int] = {}         # 2D track id -> LiDAR track id (committed)
         self._hits: dict[tuple[int, int], float] = {}
         self._window: deque[_Record] = deque(maxlen=max(cfg.window, cfg.calib_window))
@@ -1652,11 +1654,10 @@ class CameraMatcher:
         if self._refit is not None:
             # the early refits right after an acquisition (offset / focal still rough) run to completion
             early = self._refit.slot <= cfg.refit_early_frames
-            slot = self._refit.slot
             out = self._advance_refit(cfg.refit_early_budget_ms if early else cfg.refit_budget_ms)
             if out is not None:
                 off0, f0 = self._offset, float(K[0, 0])
-                if self._apply_refit(out, K, slot):
+                if self._apply_refit(out, K):
                     K = self._K_for(frame)
                     lids, X3, w3 = self._lidar_at(frame.t)
                     # a refit that moved the offset by < 5 ms (LiDAR joints shift < 1 cm) and the focal length by
@@ -1858,9 +1859,9 @@ class CameraMatcher:
             self._refit = None
             return None
 
-    def _apply_refit(self, out, K, slot: int = 0) -> bool:
+    def _apply_refit(self, out, K) -> bool:
         """Take a finished refit's (offset s, focal px, est_f, (log f, information) or None); K (3, 3) the
-        intrinsics in use; slot: the tracked-frame count it was scheduled at (0: acquisition). -> changed?"""
+        intrinsics in use. -> changed?"""
         off, f, est_f, info = out
         changed = abs(off - self._offset) > 1e-9 or (est_f and abs(f - K[0, 0]) > 1e-6)
         self._offset = float(off)
