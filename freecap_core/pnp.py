@@ -282,71 +282,7 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return rvec_of(R)
 
 
-def gauss_newton_pose(X: np.ndarray, x: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, *,
-                      iterations: int = 3, huber_px: float | None = None):
-    """A few Gauss-Newton steps on the re-projection error, with optional Huber weights.
-
-    X (N, 3) world metres, x (N, 2) px, K (3, 3), start (R, t). The pose is perturbed on the left,
-    ``R <- exp(d_theta) R``, ``t <- t + d_t``. Returns (R, t, cov (6, 6), err (N,) px) where cov is
-    the covariance of (d_theta, d_t) estimated from the residuals (sigma^2 (J^T W J)^-1), or None
-    when the system is degenerate (fewer than 6 points, points behind the camera). The cheap
-    steady-state refinement of a tracked camera: ~0.1 ms for 150 points and 3 steps.
-    """
-    X = np.asarray(X, float)
-    x = np.asarray(x, float)
-    N = len(X)
-    if N < MIN_POINTS:
-        return None
-    fx, fy = K[0, 0], K[1, 1]
-    R = np.asarray(R, float).copy()
-    t = np.asarray(t, float).copy()
-    for it in range(iterations + 1):
-        Pc = X @ R.T + t
-        Z = Pc[:, 2]
-        if np.any(Z < 1e-3):
-            return None
-        iz = 1.0 / Z
-        u = fx * Pc[:, 0] * iz + K[0, 2]
-        v = fy * Pc[:, 1] * iz + K[1, 2]
-        r = np.concatenate([u - x[:, 0], v - x[:, 1]])           # (2N,)
-        e = np.hypot(r[:N], r[N:])
-        w = np.ones(N)
-        if huber_px is not None:
-            w = np.where(e > huber_px, huber_px / np.maximum(e, 1e-12), 1.0)
-        # d(u, v)/d(Pc) and d(Pc)/d(theta) = -[Pc - t]x, d(Pc)/d(t) = I
-        q = Pc - t
-        a = fx * iz
-        b = -fx * Pc[:, 0] * iz * iz
-        c = fy * iz
-        d = -fy * Pc[:, 1] * iz * iz
-        # rows of -[q]x: [[0, q2, -q1], [-q2, 0, q0], [q1, -q0, 0]]
-        Ju = np.stack([b * q[:, 1], a * q[:, 2] - b * q[:, 0], -a * q[:, 1], a, np.zeros(N), b], axis=1)
-        Jv = np.stack([-c * q[:, 2] + d * q[:, 1], -d * q[:, 0], c * q[:, 0], np.zeros(N), c, d], axis=1)
-        J = np.concatenate([Ju, Jv])                              # (2N, 6)
-        W2 = np.concatenate([w, w])
-        JtW = J.T * W2
-        H = JtW @ J
-        if it == iterations:
-            break
-        g = JtW @ r
-        try:
-            step = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
-        except np.linalg.LinAlgError:
-            return None
-        R = so3_exp(step[:3]) @ R
-        t = t + step[3:]
-        if np.abs(step).max() < 1e-7:
-            break
-    dof = max(2 * N - 6, 1)
-    sigma2 = max(float((W2 * r * r).sum()) / dof, 1e-4)
-    try:
-        cov = sigma2 * np.linalg.inv(H + 1e-9 * np.eye(6))
-    except np.linalg.LinAlgError:
-        return None
-    return R, t, cov, e
-
-
 __all__ = [
     "MIN_POINTS", "PnPResult", "project", "reprojection_errors", "solve_sqpnp", "refine_lm", "solve_pnp_robust",
-    "refine_gn", "pose_jacobian", "rodrigues", "rvec_of", "skew", "so3_exp", "so3_log", "gauss_newton_pose",
+    "refine_gn", "pose_jacobian", "rodrigues", "rvec_of", "skew", "so3_exp", "so3_log",
 ]
