@@ -1889,9 +1889,17 @@ class CameraMatcher:
         big = 1e12  # Brent needs finite values: an uncovered offset is just very bad
 
         cache: dict = {}
+        seen: dict = {}
 
         def cost(o, fv):
+            # the searches revisit points (the prior's focal length, the curvature's centre): each (offset,
+            # focal) is evaluated once per refit, with its joint count
+            hit = seen.get((o, fv))
+            if hit is not None:
+                cache["n"] = hit[1]
+                return hit[0]
             c = yield from self._calib_cost_steps(recs, o, fv, K, lidar, cache, joint=joint)
+            seen[(o, fv)] = (c, cache.get("n", 0))
             return c
 
         def brent(fun, lo, hi, xatol):
