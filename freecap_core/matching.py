@@ -210,6 +210,12 @@ class MatchingConfig:
     and the wrong pair then holds every refit's focal length far off (benchmark no_K seed 1: +60 % for
     5 s; with the search 1.4 % off by 0.5 s, scene accuracy 91.7 -> 98.6 %, 5-seed mean 99.09 -> 99.21 %,
     every other scene identical). Cost: 9 extra OptMatch calls once per camera (~5 ms each at 6 people).
+    acquire_retries: a camera without K whose focal length no refit has estimated yet drops an acquisition
+    whose pose matches, under the tight gate, fewer than half of the usable people in view, and searches
+    again -- at most this many times (then it commits anyway; 0 = off): under a guessed focal length a wrong
+    pairing of few people fits as well as the right one (benchmark people10 seed 2, the follow camera 43 %
+    long: 1 of 3 people matched, wrongly). 20 seeds, blocking refits: people10 98.25 -> 98.47 %, the mean
+    98.99 -> 99.03 %, false matches 0.418 -> 0.400 %, every other scene identical.
     focal_prior / focal_prior_decay / focal_prior_settle: a camera without K fuses its refits' focal lengths
     instead of taking each window's alone. Each refit's focal search minimises its window's objective plus
     a quadratic prior: the fused log focal length with its information (inverse variance), and adds its own
@@ -306,6 +312,7 @@ class MatchingConfig:
     acquire_focal_search: bool = True
     acquire_focal_steps: int = 9
     acquire_focal_ratio: float = 0.8
+    acquire_retries: int = 2
     refit_budget_ms: float | None = 3.0
     refit_early_frames: int = 40
     refit_early_budget_ms: float | None = 0.0
@@ -349,6 +356,8 @@ class MatchingConfig:
             raise ShapeError("MatchingConfig: keep_gate >= 1 (a factor on the gate; 1 = off) and keep_min_hits >= 0")
         if self.acquire_focal_steps < 2 or not (0.0 < self.acquire_focal_ratio <= 1.0) or self.calib_frames < 3:
             raise ShapeError("MatchingConfig: acquire_focal_steps >= 2, 0 < acquire_focal_ratio <= 1, calib_frames >= 3")
+        if self.acquire_retries < 0:
+            raise ShapeError("MatchingConfig: acquire_retries >= 0")
         if not (0.0 < self.focal_prior_decay <= 1.0 and self.focal_prior_settle > 0.0):
             raise ShapeError("MatchingConfig: 0 < focal_prior_decay <= 1 and focal_prior_settle > 0")
         if not (self.reacquire_single_deg > 0.0 and self.reacquire_single_m > 0.0):
@@ -790,6 +799,7 @@ class CameraMatcher:
         self._frames = 0
         self._searches = 0
         self._acquisitions = 0
+        self._acquire_retries = 0
         self._last_t: float | None = None
         self._calib_iters = 10
         self._prev_matched = 0
@@ -1288,10 +1298,22 @@ class CameraMatcher:
         ``relock``: the pose held before a loss explained the frame -- a static camera keeps the pool of its
         poses from before the loss (unless the calibration below moves the offset or focal length)."""
         cfg = self.config
-        self._acquisitions += 1
-        if cfg.acquire_focal_search and not relock and self._estimate_focal(frame) and not self._f_calibrated:
+        uncalibrated_focal = not relock and self._estimate_focal(frame) and not self._f_calibrated
+        if cfg.acquire_focal_search and uncalibrated_focal:
             K, pose = self._acquire_focal(frame, K, rec, X3, w3, pose)
         off0, f0 = self._offset, float(K[0, 0])
+        if uncalibrated_focal and cfg.acquire_retries > self._acquire_retries:
+            # under a guessed focal length, a pose that explains fewer than half of the usable people in view
+            # (tight gate) is likely a wrong pairing: drop the evidence and search again
+            n_usable = int(((rec.w2 > 0).sum(1) >= cfg.min_joints).sum())
+            if 2 * len(self._assign_tracked(X3, w3, rec, K, pose, cfg.gate)[0]) < n_usable:
+                self._acquire_retries += 1
+                self._pairs.clear()
+                self._search_Q.clear()
+                self._search_frames = 0
+                self._init_centres.clear()
+                return self._estimate(frame, K, status="searching")
+        self._acquisitions += 1
         rows, cols, _, _ = self._assign_tracked(X3, w3, rec, K, pose, cfg.search_gate)
         for a, b in zip(rows, cols):
             self._pairs[int(rec.tids[b])] = int(lids[a])

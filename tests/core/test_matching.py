@@ -375,7 +375,8 @@ def test_config_validation():
     for bad in ({"acquire_focal_steps": 1}, {"acquire_focal_ratio": 0.0}, {"acquire_focal_ratio": 1.5},
                 {"calib_frames": 2}, {"focal_prior_decay": 0.0}, {"focal_prior_decay": 1.5},
                 {"focal_prior_settle": 0.0}, {"offset_jump_s": 0.0}, {"offset_jump_ratio": 0.0},
-                {"offset_jump_ratio": 1.2}, {"reacquire_single_deg": 0.0}, {"reacquire_single_m": -1.0}):
+                {"offset_jump_ratio": 1.2}, {"reacquire_single_deg": 0.0}, {"reacquire_single_m": -1.0},
+                {"acquire_retries": -1}):
         with pytest.raises(ShapeError):
             MatchingConfig(**bad)
 
@@ -809,6 +810,7 @@ def test_focal_prior_holds_a_poorly_observed_focal_length():
     # per-window focal objective is nearly flat (even with the true matches and clock: 1-2 % of cost between the
     # truth and +20 %), and at 2.8 s the walking refit followed it from +13.5 % to +106 %. Fusing the refits'
     # focal lengths (each weighted by its window's curvature) keeps it within the earlier windows' evidence.
+    # (Acquisition retries off: with them this seed acquires later, on a path where the prior is not tested.)
     from freecap_core.synthetic import build_scene, preset_config
 
     sc = build_scene(preset_config("ten_people_4cams", 8.0), seed=9, seconds=8.0)
@@ -816,7 +818,8 @@ def test_focal_prior_holds_a_poorly_observed_focal_length():
     assert not ct.reports_K
     out = {}
     for prior in (False, True):
-        m = _stream_camera(sc, "cam1", MatchingConfig(refit_budget_ms=0, focal_prior=prior), 3.2)
+        m = _stream_camera(sc, "cam1", MatchingConfig(refit_budget_ms=0, focal_prior=prior, acquire_retries=0),
+                           3.2)
         out[prior] = m.state.focal_px / ct.K[0, 0] - 1
         if prior:
             g, info = m._f_prior
@@ -952,3 +955,28 @@ def test_a_re_acquisition_from_one_person_stays_near_the_pose_held_before_the_lo
         out[near] = (count["wrong"], count["first_ok"])
     assert out[False][0] >= 20
     assert out[True][0] == 0 and out[True][1] is not None and out[True][1] < 1.0
+
+
+def test_an_acquisition_under_a_guessed_focal_length_that_explains_under_half_the_people_searches_again():
+    # people10 seed 2, the follow camera without K (guessed focal length 43 % long): the search committed at
+    # 0.11 s on a pose under which the tight gate matched 1 of the 3 usable people (a wrong pair). Such a
+    # commit now drops its evidence and searches again (at most ``acquire_retries`` times). This seed's later
+    # commit is still wrong (2 of 3 people, both misassigned): the check is about the mechanism; the gain was
+    # measured over 20 benchmark seeds (docs/matching.md).
+    from services.bench.matching import benchmark_scene
+
+    sc = benchmark_scene("people10", 2)[0]
+    assert not sc.ground_truth.cameras["cam1"].reports_K
+    first, retried = {}, {}
+    for retries in (0, 2):
+        seen = first[retries] = []
+
+        def check(f, est, seen=seen):
+            if est.status == "ok" and not seen:
+                seen.append((f.t, len(est.matches)))
+
+        m = _stream_camera(sc, "cam1", MatchingConfig(refit_budget_ms=0, acquire_retries=retries), 0.5, check)
+        retried[retries] = m._acquire_retries
+    (t0, n0), (t2, n2) = first[0][0], first[2][0]
+    assert retried[0] == 0 and n0 == 1  # the commit without retries: one matched person of three
+    assert retried[2] >= 1 and t2 > t0 and n2 >= 2  # searched again; its commit explains two or more
