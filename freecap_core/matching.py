@@ -146,7 +146,14 @@ class MatchingConfig:
     the tracked pose -- guard_min_gain more when it is over guard_near_deg from that good pose -- with a mean
     cost below guard_max_cost x gate, and is not the tracked solution itself (within guard_same_deg, or it
     keeps all of >= 3 tracked matches and adds one). Benchmark, 5 seeds, blocking refits: accuracy 98.13 ->
-    98.82%, false matches 0.451 -> 0.280% (docs/matching.md). relock_s: for this long after a loss,
+    98.82%, false matches 0.451 -> 0.280% (docs/matching.md). guard_near_m / guard_near_speed: for a camera
+    with K, "near the good pose" also needs the candidate's centre within this many metres plus this speed
+    (m/s) x the good pose's age of the good pose's centre (0 = angle only; people10 seed 18: the hand-held
+    phone, 2 of its 5 people missed and one not seen by the LiDAR, took a search pose 3 deg but 2.2 m off that
+    paired 2 people wrongly, and kept it for 1 s). 20 seeds, blocking refits: 99.03 -> 99.055 %, false
+    matches 0.400 -> 0.376 %, people10 98.47 -> 98.57 %, every other scene identical; with the check on
+    cameras without K too, the follow camera's guard recoveries were blocked (people10 seed 13 96.4 -> 90.2 %).
+    relock_s: for this long after a loss,
     the pose held before it is tried first when people reappear (a camera pointed away and back); 0 = off.
     static_window_s: a camera whose tracked poses show no drift over this window (s) is static: its
     reported pose is the information-weighted mean of the per-frame LM poses of the window (pooling
@@ -297,6 +304,8 @@ class MatchingConfig:
     guard_gate: float = 0.3
     guard_good_s: float = 3.0
     guard_near_deg: float = 15.0
+    guard_near_m: float = 1.0
+    guard_near_speed: float = 2.0
     guard_same_deg: float = 2.0
     static_window_s: float = 5.0
     static_min_frames: int = 15
@@ -366,10 +375,11 @@ class MatchingConfig:
             raise ShapeError("MatchingConfig: offset_jump_s > 0 and 0 < offset_jump_ratio <= 1")
         if not (self.guard_interval_s >= 0 and self.guard_min_usable >= 2 and self.guard_min_gain >= 1
                 and 0 < self.guard_max_cost <= 1 and 0 < self.guard_gate <= 1 and self.guard_good_s >= 0
-                and self.guard_near_deg >= 0 and self.guard_same_deg >= 0):
+                and self.guard_near_deg >= 0 and self.guard_same_deg >= 0
+                and self.guard_near_m >= 0 and self.guard_near_speed >= 0):
             raise ShapeError("MatchingConfig: guard_interval_s >= 0 s (0 = off), guard_min_usable >= 2, guard_min_gain "
                              ">= 1, guard_max_cost and guard_gate in (0, 1], guard_good_s, guard_near_deg and "
-                             "guard_same_deg >= 0")
+                             "guard_same_deg >= 0, guard_near_m and guard_near_speed >= 0")
         lo, hi = self.focal_range
         if not 0 < lo < 1 < hi:
             raise ShapeError("MatchingConfig.focal_range: (lo, hi) with 0 < lo < 1 < hi")
@@ -1521,6 +1531,8 @@ class CameraMatcher:
         self._guard_t = frame.t
         counts = self._guard_counts
         counts["fired"] += 1
+        # a camera without K: the depth of its centre follows its focal length estimate, so "near" is by angle only
+        centre_near = cfg.guard_near_m > 0 and not self._estimate_focal(frame)
         good = self._good_pose if self._good_pose is not None and \
             frame.t - self._good_pose[1] <= cfg.guard_good_s else None
         base = max(m + 1, n_usable // 2 + 1)
@@ -1530,6 +1542,7 @@ class CameraMatcher:
             """-> (rows, cols, costs) under the tight gate when ``pose`` passes, else None."""
             r1, c1, k1, _ = self._assign_tracked(X3, w3, rec, K, pose, gate)  # no hysteresis: a fair count
             need = base if good is not None and _rot_deg(pose[0], good[0][0]) <= cfg.guard_near_deg \
+                and (not centre_near or self._guard_near_centre(pose, good, frame.t)) \
                 else max(base, m + cfg.guard_min_gain)
             if len(r1) < need or float(np.mean(k1)) >= cfg.guard_max_cost * gate:
                 return None
@@ -1573,6 +1586,14 @@ class CameraMatcher:
             return res
         counts["switched"] += 1
         return res2
+
+    def _guard_near_centre(self, pose, good, t: float) -> bool:
+        """Is the camera centre of ``pose`` within ``guard_near_m`` + ``guard_near_speed`` x the good pose's age
+        (m) of the good pose's centre? ``good``: ((R, t), camera time s)."""
+        cfg = self.config
+        c = -pose[0].T @ pose[1]
+        cg = -good[0][0].T @ good[0][1]
+        return float(np.linalg.norm(c - cg)) <= cfg.guard_near_m + cfg.guard_near_speed * max(0.0, t - good[1])
 
     def _keep_committed(self, rec, lids, rows, cols, costs, wide):
         """Add the committed (LiDAR track, 2D track) pairs left unmatched by the tight gate whose cost in the

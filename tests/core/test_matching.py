@@ -376,7 +376,7 @@ def test_config_validation():
                 {"calib_frames": 2}, {"focal_prior_decay": 0.0}, {"focal_prior_decay": 1.5},
                 {"focal_prior_settle": 0.0}, {"offset_jump_s": 0.0}, {"offset_jump_ratio": 0.0},
                 {"offset_jump_ratio": 1.2}, {"reacquire_single_deg": 0.0}, {"reacquire_single_m": -1.0},
-                {"acquire_retries": -1}):
+                {"acquire_retries": -1}, {"guard_near_m": -1.0}, {"guard_near_speed": -0.5}):
         with pytest.raises(ShapeError):
             MatchingConfig(**bad)
 
@@ -980,3 +980,30 @@ def test_an_acquisition_under_a_guessed_focal_length_that_explains_under_half_th
     (t0, n0), (t2, n2) = first[0][0], first[2][0]
     assert retried[0] == 0 and n0 == 1  # the commit without retries: one matched person of three
     assert retried[2] >= 1 and t2 > t0 and n2 >= 2  # searched again; its commit explains two or more
+
+
+def test_the_guard_does_not_take_a_pose_metres_from_the_good_one_as_near_it():
+    # people10 seed 18, the hand-held phone (K known): at 2.08 s two of its five people were missed, one of the
+    # rest was not in the LiDAR's list and one detection was a false positive, so the tracked pose matched 2 of
+    # 4 usable people and the guard searched. The search's pose was 3 deg but 2.2 m from the good pose of 0.03 s
+    # before, paired 2 people wrongly, and was taken as "near" (angle only) for 1 s. Near now also means within
+    # 1 m + 2 m/s x the good pose's age.
+    from services.bench.matching import benchmark_scene
+
+    sc = benchmark_scene("people10", 18)[0]
+    ct = sc.ground_truth.cameras["phone0"]
+    assert ct.reports_K
+    out = {}
+    for near_m in (0.0, 1.0):
+        count = {"wrong": 0, "right": 0}
+
+        def check(f, est, count=count):
+            if 2.0 <= float(ct.t_lidar[f.seq]) <= 3.0:
+                pid = ct.detection_persons(f.seq)
+                for lid, d in est.matches:
+                    count["right" if pid[d] == lid else "wrong"] += 1
+
+        _stream_camera(sc, "phone0", MatchingConfig(refit_budget_ms=0, guard_near_m=near_m), 3.1, check)
+        out[near_m] = count
+    assert out[0.0]["wrong"] >= 30
+    assert out[1.0]["wrong"] <= 3 and out[1.0]["right"] > out[0.0]["right"] + 30
