@@ -155,6 +155,15 @@ class MatchingConfig:
     cameras without K too, the follow camera's guard recoveries were blocked (people10 seed 13 96.4 -> 90.2 %).
     relock_s: for this long after a loss,
     the pose held before it is tried first when people reappear (a camera pointed away and back); 0 = off.
+    relock_motion / relock_motion_window_s / relock_motion_max_s: a camera that was moving when it lost
+    everyone (a blackout, people out of view) is then tried on its motion carried on: a straight-line fit of
+    its filtered (rvec, centre) over the last window_s of tracked frames, extrapolated to the frame (at most
+    max_s after the last tracked one), refined three times on the people it matches under ``guard_gate`` and
+    accepted under the held pose's test (:meth:`CameraMatcher._relock`). Benchmark blackout, 20 seeds,
+    blocking refits: the orbiting camera re-locks on the first frame after the 2 s blackout instead of
+    searching 3-4 frames; scene 98.08 -> 99.61 %, worst offset error 26 -> 11 ms, 20-seed mean 99.055 ->
+    99.134 %, every other scene identical; blackout moving-centre error (median over seeds) 10.7 -> 11.6 cm,
+    the first frames after a re-lock now count.
     static_window_s: a camera whose tracked poses show no drift over this window (s) is static: its
     reported pose is the information-weighted mean of the per-frame LM poses of the window (pooling
     every matched person of every frame; 0 = off). static_min_frames / static_min_span_s: frames and
@@ -297,6 +306,9 @@ class MatchingConfig:
     keep_gate: float = 2.0
     keep_min_hits: float = 10.0
     relock_s: float = 10.0
+    relock_motion: bool = True
+    relock_motion_window_s: float = 1.5
+    relock_motion_max_s: float = 3.0
     guard_interval_s: float = 0.2
     guard_min_usable: int = 3
     guard_min_gain: int = 2
@@ -367,6 +379,9 @@ class MatchingConfig:
             raise ShapeError("MatchingConfig: acquire_focal_steps >= 2, 0 < acquire_focal_ratio <= 1, calib_frames >= 3")
         if self.acquire_retries < 0:
             raise ShapeError("MatchingConfig: acquire_retries >= 0")
+        if not (self.relock_motion_window_s >= 0.8 and self.relock_motion_max_s > 0.0):
+            raise ShapeError("MatchingConfig: relock_motion_window_s >= 0.8 s (the fit needs 0.8 s of frames) and "
+                             "relock_motion_max_s > 0")
         if not (0.0 < self.focal_prior_decay <= 1.0 and self.focal_prior_settle > 0.0):
             raise ShapeError("MatchingConfig: 0 < focal_prior_decay <= 1 and focal_prior_settle > 0")
         if not (self.reacquire_single_deg > 0.0 and self.reacquire_single_m > 0.0):
@@ -825,6 +840,8 @@ class CameraMatcher:
         self._pw_cache = None
         self._last_gate_cost = np.ones((0, 0))  # gate-test costs (P, D) of the last _assign_tracked
         self._lost_pose = None  # (R, t, t_last_good) of the pose before the last loss
+        self._lost_state = None  # (filter state (12,), its time s) at the last loss
+        self._state_hist: deque = deque(maxlen=64)  # (t, filter state (6,)) of the last tracked frames
         self._guard_t = -np.inf  # camera time of the last few-people guard search
         self._good_pose = None  # the last tracked pose that explained most usable detections
         self._guard_counts = {"fired": 0, "switched": 0}
@@ -1171,6 +1188,11 @@ class CameraMatcher:
                 # without the evidence window of a fresh search
                 self._lost_pose = None
                 return self._commit(frame, K, rec, lids, X3, w3, lp[:2], relock=True)
+            else:
+                pose_x = self._relock_extrapolated(frame, K, rec, lids, X3, w3, usable)
+                if pose_x is not None:
+                    self._lost_pose = None
+                    return self._commit(frame, K, rec, lids, X3, w3, pose_x)
         sim = self._bp_sim(X3, w3, x2, w2, K, frame.image_size)
         rec.pairs = {"sim": sim, "lids": lids}
         # --- C_init, M_init from body pose averaged over the window; the variance check
@@ -1263,6 +1285,50 @@ class CameraMatcher:
         r, c, costs, _ = self._assign_tracked(X3, w3, rec, K, pose, self.config.gate)
         n = int(usable.sum())
         return len(r) >= 2 and len(r) >= 0.6 * n and float(np.mean(costs)) < 0.4 * self.config.gate
+
+    def _fit_motion(self):
+        """A straight-line fit of the filter's (rvec, camera centre) over the tracked frames of the last
+        ``relock_motion_window_s`` -> (state (12,): pose at the last frame and its velocity per s, that frame's
+        time s), or None with fewer than 10 frames over 0.8 s."""
+        h = list(self._state_hist)
+        if len(h) < 10:
+            return None
+        t_last = h[-1][0]
+        h = [e for e in h if e[0] >= t_last - self.config.relock_motion_window_s]
+        ts = np.array([e[0] for e in h])
+        if len(h) < 10 or ts[-1] - ts[0] < 0.8:
+            return None
+        Z = np.array([e[1] for e in h])
+        ref = Z[-1, :3]
+        Z[:, :3] = np.array([_same_branch(r, ref) for r in Z[:, :3]])  # one rvec chart
+        A = np.stack([np.ones_like(ts), ts - t_last], 1)
+        coef = np.linalg.lstsq(A, Z, rcond=None)[0]
+        return np.concatenate([coef[0], coef[1]]), t_last
+
+    def _relock_extrapolated(self, frame, K, rec, lids, X3, w3, usable):
+        """A moving camera lost for a while (people out of view, a blackout): its motion before the loss
+        (:meth:`_fit_motion`) carried on to this frame, refined three times on the people it matches under the
+        loose gate ``guard_gate`` -> that pose when it passes :meth:`_relock`, else None."""
+        cfg = self.config
+        if not cfg.relock_motion or self._lost_state is None:
+            return None
+        x, t0 = self._lost_state
+        dt = frame.t - t0
+        if not (0.0 < dt <= cfg.relock_motion_max_s):
+            return None
+        if float(np.linalg.norm(x[9:12])) < 0.05 and float(np.linalg.norm(x[6:9])) < 0.005:
+            return None  # it was not moving (< 5 cm/s, < 0.3 deg/s): the held pose was tried
+        xp = x.copy()
+        xp[:6] += dt * x[6:12]
+        pose = self._filter.pose(xp)
+        for _ in range(3):
+            r0, c0, _, _ = self._assign_tracked(X3, w3, rec, K, pose, cfg.guard_gate)
+            if len(r0) < 2:
+                return None
+            pose = self._fit_pairs(X3, w3, rec.x2, rec.w2, rec.size, r0, c0, K, pose)
+            if pose is None:
+                return None
+        return pose if self._relock(rec, lids, X3, w3, K, pose, usable) else None
 
     def _frames_seen(self, tid: int) -> int:
         n = 0
@@ -1678,6 +1744,8 @@ class CameraMatcher:
         rows, cols, costs, pose, err, inl = res
         self._last_good_t = frame.t
         self._tracked_frames += 1
+        if self._filter.x is not None:
+            self._state_hist.append((frame.t, self._filter.x[:6].copy()))
         hits = self._hits
         for lid, tid in zip(lids[rows].tolist(), rec.tids[cols].tolist()):
             hits[(lid, tid)] = min(hits.get((lid, tid), 0.0) + 1.0, 30.0)
@@ -1729,6 +1797,8 @@ class CameraMatcher:
         if self._filter.ready and self._last_good_t is not None:
             # remembered for a quick re-lock when people reappear (a camera that was only pointed away)
             self._lost_pose = (*self._filter.pose(), self._last_good_t)
+            self._lost_state = self._fit_motion()
+        self._state_hist.clear()
         self._filter.reset()
         if not (self.config.pool_keep_relock and self._pool.static):
             self._pool.clear()  # a static camera's pool is kept for a re-lock on the pose held (_commit)

@@ -376,7 +376,8 @@ def test_config_validation():
                 {"calib_frames": 2}, {"focal_prior_decay": 0.0}, {"focal_prior_decay": 1.5},
                 {"focal_prior_settle": 0.0}, {"offset_jump_s": 0.0}, {"offset_jump_ratio": 0.0},
                 {"offset_jump_ratio": 1.2}, {"reacquire_single_deg": 0.0}, {"reacquire_single_m": -1.0},
-                {"acquire_retries": -1}, {"guard_near_m": -1.0}, {"guard_near_speed": -0.5}):
+                {"acquire_retries": -1}, {"guard_near_m": -1.0}, {"guard_near_speed": -0.5},
+                {"relock_motion_window_s": 0.5}, {"relock_motion_max_s": 0.0}):
         with pytest.raises(ShapeError):
             MatchingConfig(**bad)
 
@@ -950,8 +951,9 @@ def test_a_re_acquisition_from_one_person_stays_near_the_pose_held_before_the_lo
 
         # the camera clock equals the LiDAR's here (offset 0): stop at 6.5 s
         assert ct.clock_offset_s == 0.0
-        _stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0, reacquire_single_near=near), 6.5, check,
-                       blank=(t0, t1))
+        # (re-locking on the camera's motion off: it now re-locks this camera before any one-pair search)
+        _stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0, reacquire_single_near=near, relock_motion=False),
+                       6.5, check, blank=(t0, t1))
         out[near] = (count["wrong"], count["first_ok"])
     assert out[False][0] >= 20
     assert out[True][0] == 0 and out[True][1] is not None and out[True][1] < 1.0
@@ -1007,3 +1009,59 @@ def test_the_guard_does_not_take_a_pose_metres_from_the_good_one_as_near_it():
         out[near_m] = count
     assert out[0.0]["wrong"] >= 30
     assert out[1.0]["wrong"] <= 3 and out[1.0]["right"] > out[0.0]["right"] + 30
+
+
+def test_a_moving_camera_re_locks_on_its_motion_carried_through_a_blackout():
+    # blackout seed 0, the orbiting camera: after the 2 s blackout the pose held before it is 13 deg and 1.8 m
+    # off, so the camera used to search afresh (first "ok" 0.12 s after the blackout, 14 people missed). Its
+    # straight-line motion over the 1.5 s before the loss, carried on to the frame and refined on the people it
+    # matches, explains the first frame after the blackout.
+    from services.bench.matching import benchmark_scene
+
+    sc, opts = benchmark_scene("blackout", 0)
+    t0, t1 = opts["blackout"]
+    ct = sc.ground_truth.cameras["orbit0"]
+    assert ct.clock_offset_s == 0.0 and ct.trajectory == "orbit"
+    out = {}
+    for motion in (False, True):
+        count = {"wrong": 0, "first_ok": None, "err": None}
+
+        def check(f, est, count=count):
+            tl = float(ct.t_lidar[f.seq])
+            if tl >= t1:
+                pid = ct.detection_persons(f.seq)
+                count["wrong"] += sum(1 for lid, d in est.matches if pid[d] != lid)
+                if count["first_ok"] is None and est.status == "ok":
+                    count["first_ok"] = tl - t1
+                    R, t = ct.R_cam_from_world[f.seq], ct.t_cam_from_world[f.seq]
+                    c = -est.R_cam_from_world.T @ est.t_cam_from_world
+                    count["err"] = float(np.linalg.norm(c + R.T @ t))
+
+        _stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0, relock_motion=motion), 5.6, check,
+                       blank=(t0, t1))
+        out[motion] = count
+    assert out[False]["first_ok"] >= 0.09
+    assert out[True]["first_ok"] < 0.04 and out[True]["err"] < 0.3
+    assert out[False]["wrong"] == 0 and out[True]["wrong"] == 0
+
+
+def test_fit_motion_recovers_a_constant_velocity_and_ignores_a_short_history():
+    # the filter states of tracked frames (rvec, camera centre): a camera turning 6 deg/s about z while its
+    # centre moves 1 m/s along x, 30 fps for 1.5 s, with 5 mm / 0.05 deg noise
+    rng = np.random.default_rng(3)
+    m = CameraMatcher("c", MatchingConfig())
+    w = np.array([0.0, 0.0, np.radians(6.0)])
+    v = np.array([1.0, 0.0, 0.0])
+    r0, c0 = np.array([0.1, 0.2, 0.3]), np.array([5.0, 2.0, 1.5])
+    for k in range(46):
+        t = k / 30.0
+        z = np.concatenate([r0 + w * t + rng.normal(0, np.radians(0.05), 3), c0 + v * t + rng.normal(0, 0.005, 3)])
+        m._state_hist.append((t, z))
+    x, t_last = m._fit_motion()
+    assert t_last == 45 / 30.0
+    assert np.allclose(x[6:9], w, atol=np.radians(0.2)) and np.allclose(x[9:12], v, atol=0.02)
+    assert np.allclose(x[3:6], c0 + v * t_last, atol=0.005)
+    m._state_hist.clear()
+    for k in range(8):
+        m._state_hist.append((k / 30.0, np.zeros(6)))
+    assert m._fit_motion() is None
