@@ -246,6 +246,17 @@ class MatchingConfig:
     98.89 -> 98.95 %; people10 seeds with a median focal error > 3 %: 8 -> 5 of 20. The price: windows that
     agree on a wrong focal length (a wrong pair held them there) lock it in -- the walk test's camera, with
     the acquisition's focal search off, stays 53 % off instead of walking to 0.5 %.
+    offset_prior / offset_prior_decay / offset_prior_step_s: the clock offset is fused over refits the same
+    way: the local offset searches minimise the window's objective plus a quadratic prior at the fused offset
+    (information from the chi^2 curvature at +-offset_prior_step_s s), decayed per refit (a clock may drift;
+    refits come every ~30 s in the steady state). A refit that moves the offset beyond the prior's 2 sigma (at
+    least 20 ms: an alias fixed by a coarse re-search), or runs while a camera without K has no settled focal
+    length (its offset then is biased by the wrong focal length: no_K seed 1 +17 ms held while the focal
+    length converged from -47 %), keeps no information. Benchmark, 20 seeds, blocking refits: clock offset
+    error median / max over seeds people5 7 / 39 -> 4 / 10, people10 21 / 98 -> 12 / 98, people20 19 / 34 ->
+    8 / 27, sync_crowd 13 / 22 -> 6 / 10, offset 11 / 29 -> 6 / 15, no_K 9 / 30 -> 8 / 14 ms; accuracy 99.134 ->
+    99.167 %, false matches 0.376 -> 0.363 % (people2 98.19 -> 98.07 %, blackout 99.61 -> 99.54 %, the other
+    scenes up to +0.1).
     degrade_static_near: the full search of a degraded frame does not move a camera the pool holds static to a
     pose over ``guard_near_deg`` from its pooled one unless that pose explains more than half of the usable
     detections (people2 seed 5: two people crossing, neither matched for two frames, and the search found the
@@ -343,6 +354,9 @@ class MatchingConfig:
     focal_prior: bool = True
     focal_prior_decay: float = 0.8
     focal_prior_settle: float = 0.05
+    offset_prior: bool = True
+    offset_prior_decay: float = 0.8
+    offset_prior_step_s: float = 0.01
     degrade_static_near: bool = True
     reacquire_single_near: bool = True
     reacquire_single_deg: float = 45.0
@@ -377,6 +391,8 @@ class MatchingConfig:
             raise ShapeError("MatchingConfig: keep_gate >= 1 (a factor on the gate; 1 = off) and keep_min_hits >= 0")
         if self.acquire_focal_steps < 2 or not (0.0 < self.acquire_focal_ratio <= 1.0) or self.calib_frames < 3:
             raise ShapeError("MatchingConfig: acquire_focal_steps >= 2, 0 < acquire_focal_ratio <= 1, calib_frames >= 3")
+        if not (0.0 < self.offset_prior_decay <= 1.0 and self.offset_prior_step_s > 0.0):
+            raise ShapeError("MatchingConfig: 0 < offset_prior_decay <= 1 and offset_prior_step_s > 0")
         if self.acquire_retries < 0:
             raise ShapeError("MatchingConfig: acquire_retries >= 0")
         if not (self.relock_motion_window_s >= 0.8 and self.relock_motion_max_s > 0.0):
@@ -808,6 +824,7 @@ class CameraMatcher:
         # (log focal px, information) fused over refits; (0, 0) before the first: no information, and that
         # refit's move from log f = 0 counts as far, so it keeps none (it converges from the guess)
         self._f_prior: tuple[float, float] = (0.0, 0.0)
+        self._o_prior: tuple[float, float] = (0.0, 0.0)  # fused clock offset (s) and its information (1 / s^2)
         self._pairs: dict[int, int] = {}         # 2D track id -> LiDAR track id (committed)
         self._hits: dict[tuple[int, int], float] = {}
         self._window: deque[_Record] = deque(maxlen=max(cfg.window, cfg.calib_window))
@@ -1949,13 +1966,14 @@ class CameraMatcher:
                                       focal_grid=not (coarse and self._f_calibrated and self.config.refit_local_focal),
                                       walk=walk, joint=joint,
                                       focal_prior=self._f_prior if (est_f and cfg.focal_prior) else None,
+                                      offset_prior=self._o_prior if (est_o and cfg.offset_prior) else None,
                                       offset_known=self._o_calibrated)
         return _Refit(steps, coarse)
 
     def _advance_refit(self, budget_ms):
         """Run the refit in progress for about ``budget_ms`` ms of wall clock (None / 0: to completion; at
-        least one step either way). -> its result (offset, focal, est_f, focal information) once it has finished (the refit is
-        then closed), else None."""
+        least one step either way). -> its result (offset, focal, est_f, focal and offset information) once it has
+        finished (the refit is then closed), else None."""
         r = self._refit
         clock = self._clock
         t_end = clock() + budget_ms * 1e-3 if budget_ms else None
@@ -1973,9 +1991,11 @@ class CameraMatcher:
             return None
 
     def _apply_refit(self, out, K) -> bool:
-        """Take a finished refit's (offset s, focal px, est_f, (log f, information) or None); K (3, 3) the
-        intrinsics in use. -> changed?"""
-        off, f, est_f, info = out
+        """Take a finished refit's (offset s, focal px, est_f, (log f, information) or None, (offset s,
+        information) or None); K (3, 3) the intrinsics in use. -> changed?"""
+        off, f, est_f, info, o_info = out
+        if o_info is not None:
+            self._o_prior = (o_info[0], o_info[1] * self.config.offset_prior_decay)
         changed = abs(off - self._offset) > 1e-9 or (est_f and abs(f - K[0, 0]) > 1e-6)
         self._offset = float(off)
         self._o_calibrated = True
@@ -1988,15 +2008,17 @@ class CameraMatcher:
 
     def _calibrate_steps(self, recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: bool,
                          focal_grid: bool = True, walk: bool = False, joint=None, focal_prior=None,
-                         offset_known: bool = False):
+                         offset_known: bool = False, offset_prior=None):
         """The refit's searches as a generator (a step per record LM): 1-D searches (grid, then Brent)
         minimising :meth:`_calib_cost` pooled over ``recs``, alternating focal and offset (coarse: the
         whole ranges, twice). K (3, 3) and ``off`` (s) are the values when the refit started; f0 =
         sqrt(w^2 + h^2) px, the focal range's reference. ``focal_prior`` (log f, information): the focal
         length fused over earlier refits and its inverse variance (1 / log-units^2); the focal searches
-        then minimise the objective plus that prior, and the information grows by this window's. Returns
-        (offset s, focal px, est_f, (log f, information) or None). ``offset_known``: ``off`` comes from an
-        earlier refit (a coarse re-search then keeps it unless a far offset is clearly better)."""
+        then minimise the objective plus that prior, and the information grows by this window's.
+        ``offset_prior`` (offset s, information 1 / s^2): the same for the clock offset, in the local offset
+        searches. Returns (offset s, focal px, est_f, (log f, information) or None, (offset s, information)
+        or None). ``offset_known``: ``off`` comes from an earlier refit (a coarse re-search then keeps it
+        unless a far offset is clearly better)."""
         cfg = self.config
         f = float(K[0, 0])
         big = 1e12  # Brent needs finite values: an uncovered offset is just very bad
@@ -2072,9 +2094,20 @@ class CameraMatcher:
                     if not math.isfinite(o):
                         continue  # no offset in the range is covered by the LiDAR history: keep the offset
                     lo, hi = o - 0.05, o + 0.05
+                    o_pen = None
                 else:
                     lo, hi = off - 0.04, off + 0.04
-                o, val = yield from brent(lambda o, f=f: cost(o, f), max(lo, -m), min(hi, m), 2e-3)
+                    o_pen = None
+                    if offset_prior is not None and offset_prior[1] > 0:
+                        c0 = yield from cost(offset_prior[0], f)
+                        if math.isfinite(c0) and cache.get("n"):
+                            o_pen = (offset_prior[0], c0 * offset_prior[1] / cache["n"])
+
+                def off_cost(o, f=f, pen=o_pen):
+                    c = yield from cost(o, f)
+                    return c + pen[1] * (o - pen[0]) ** 2 if pen is not None and math.isfinite(c) else c
+
+                o, val = yield from brent(off_cost, max(lo, -m), min(hi, m), 2e-3)
                 if coarse and it == 0 and offset_known and cfg.offset_jump_check and o is not None \
                         and abs(o - off) > cfg.offset_jump_s:
                     # a re-search of a calibrated offset found a far minimum: gait is periodic, and with few
@@ -2100,12 +2133,28 @@ class CameraMatcher:
             i0 = focal_prior[1]
             reach = max(cfg.focal_prior_settle, 2.0 / math.sqrt(i0)) if i0 > 0 else cfg.focal_prior_settle
             info = (g, i0 + gain if abs(g - focal_prior[0]) < reach else 0.0)
-        return float(off), float(f), bool(est_f), info
+        o_info = None
+        if est_o and offset_prior is not None:
+            h = cfg.offset_prior_step_s
+            cc = yield from cost(off, f)
+            n = cache.get("n", 0)
+            cp = yield from cost(off + h, f)
+            cm = yield from cost(off - h, f)
+            curv = (cp + cm - 2.0 * cc) / (h * h)
+            gain = n * curv / (2.0 * cc) if all(map(math.isfinite, (cc, cp, cm))) and cc > 0 and curv > 0 else 0.0
+            i0 = offset_prior[1]
+            reach = max(0.02, 2.0 / math.sqrt(i0)) if i0 > 0 else 1e9
+            if (i0 > 0 and abs(off - offset_prior[0]) >= reach) or (est_f and (info is None or info[1] <= 0)):
+                o_info = (off, 0.0)  # a jump (an alias fixed), or a focal length still converging: start over
+            else:
+                o_info = (off, i0 + gain)  # the penalised minimum is the fused estimate
+        return float(off), float(f), bool(est_f), info, o_info
 
 
 @dataclass
 class _Refit:
-    """A clock/focal refit in progress: its step generator (returns (offset s, focal px, est_f, focal information)) and kind."""
+    """A clock/focal refit in progress: its step generator (returns (offset s, focal px, est_f, focal information,
+    offset information)) and kind."""
 
     steps: object
     coarse: bool
