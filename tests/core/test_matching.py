@@ -964,6 +964,27 @@ def test_a_static_camera_does_not_flip_to_a_mirrored_pose_that_fits_one_of_two_p
     assert out[True] == (0, 0)
 
 
+def _after_blackout(ct, t1):
+    """A per-frame check for :func:`_stream_camera` -> (count, check): from true LiDAR time ``t1`` (the end of a
+    blackout) on, camera ``ct``'s wrong matches, the delay of its first "ok" frame (s) and that frame's camera
+    centre error (m)."""
+    count = {"wrong": 0, "first_ok": None, "err": None}
+
+    def check(f, est):
+        tl = float(ct.t_lidar[f.seq])
+        if tl < t1:
+            return
+        pid = ct.detection_persons(f.seq)
+        count["wrong"] += sum(1 for lid, d in est.matches if pid[d] != lid)
+        if count["first_ok"] is None and est.status == "ok":
+            count["first_ok"] = tl - t1
+            R, t = ct.R_cam_from_world[f.seq], ct.t_cam_from_world[f.seq]
+            c = -est.R_cam_from_world.T @ est.t_cam_from_world
+            count["err"] = float(np.linalg.norm(c + R.T @ t))
+
+    return count, check
+
+
 def test_a_re_acquisition_from_one_person_stays_near_the_pose_held_before_the_loss():
     # blackout seed 17, the orbiting camera: after the 2 s blackout it saw one of the 5 people, and the search
     # committed another LiDAR person under the mirrored camera (162 deg off, 12 m away) for 1.3 s (34 wrong
@@ -976,16 +997,7 @@ def test_a_re_acquisition_from_one_person_stays_near_the_pose_held_before_the_lo
     ct = sc.ground_truth.cameras["orbit0"]
     out = {}
     for near in (False, True):
-        count = {"wrong": 0, "first_ok": None}
-
-        def check(f, est, count=count):
-            tl = float(ct.t_lidar[f.seq])
-            if tl >= t1:
-                pid = ct.detection_persons(f.seq)
-                count["wrong"] += sum(1 for lid, d in est.matches if pid[d] != lid)
-                if count["first_ok"] is None and est.status == "ok":
-                    count["first_ok"] = tl - t1
-
+        count, check = _after_blackout(ct, t1)
         # the camera clock equals the LiDAR's here (offset 0): stop at 6.5 s
         assert ct.clock_offset_s == 0.0
         # (re-locking on the camera's motion off: it now re-locks this camera before any one-pair search)
@@ -1064,19 +1076,7 @@ def test_a_moving_camera_re_locks_on_its_motion_carried_through_a_blackout():
     assert ct.clock_offset_s == 0.0 and ct.trajectory == "orbit"
     out = {}
     for motion in (False, True):
-        count = {"wrong": 0, "first_ok": None, "err": None}
-
-        def check(f, est, count=count):
-            tl = float(ct.t_lidar[f.seq])
-            if tl >= t1:
-                pid = ct.detection_persons(f.seq)
-                count["wrong"] += sum(1 for lid, d in est.matches if pid[d] != lid)
-                if count["first_ok"] is None and est.status == "ok":
-                    count["first_ok"] = tl - t1
-                    R, t = ct.R_cam_from_world[f.seq], ct.t_cam_from_world[f.seq]
-                    c = -est.R_cam_from_world.T @ est.t_cam_from_world
-                    count["err"] = float(np.linalg.norm(c + R.T @ t))
-
+        count, check = _after_blackout(ct, t1)
         _stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0, relock_motion=motion), 5.6, check,
                        blank=(t0, t1))
         out[motion] = count
