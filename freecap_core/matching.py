@@ -2049,16 +2049,30 @@ class CameraMatcher:
             c = yield from cost(off, math.exp(g))
             return c + pen[1] * (g - pen[0]) ** 2 if pen is not None and math.isfinite(c) else c
 
+        def prior_penalty(prior, o, fv):
+            # a prior (centre, information) as a quadratic penalty in this objective's units: chi^2 = n c / sigma^2
+            # with sigma^2 ~ c at the prior's centre, evaluated at (offset o, focal fv) -> (centre, weight) or None
+            if prior is None or prior[1] <= 0:
+                return None
+            c0 = yield from cost(o, fv)
+            return (prior[0], c0 * prior[1] / cache["n"]) if math.isfinite(c0) and cache.get("n") else None
+
+        def window_information(at, h):
+            # this window's information about a parameter at its minimum: chi^2 curvature / 2 = n c'' / (2 c), from
+            # the objective at the minimum and +-h around it (``at(k)``: the objective at minimum + k h)
+            cc = yield from at(0)
+            n = cache.get("n", 0)
+            cp = yield from at(1)
+            cm = yield from at(-1)
+            curv = (cp + cm - 2.0 * cc) / (h * h)
+            return n * curv / (2.0 * cc) if all(map(math.isfinite, (cc, cp, cm))) and cc > 0 and curv > 0 else 0.0
+
         info = None
         for it in range(2 if coarse else 1):
             if est_f:
-                pen = None
-                if focal_prior is not None and focal_prior[1] > 0:
-                    # the focal length fused over earlier refits, as a quadratic penalty in this objective's
-                    # units: chi^2 = n c / sigma^2 with sigma^2 ~ c at the prior's focal length
-                    c0 = yield from cost(off, math.exp(focal_prior[0]))
-                    if math.isfinite(c0) and cache.get("n"):
-                        pen = (focal_prior[0], c0 * focal_prior[1] / cache["n"])
+                # the focal length fused over earlier refits, as a penalty
+                pen = (yield from prior_penalty(focal_prior, off, math.exp(focal_prior[0]))) \
+                    if focal_prior is not None else None
                 if coarse and it == 0 and focal_grid:  # log-grid over the whole range, then Brent around the best
                     lo, hi = math.log(f0 * cfg.focal_range[0]), math.log(f0 * cfg.focal_range[1])
                     grid = np.linspace(lo, hi, 9)
@@ -2095,13 +2109,10 @@ class CameraMatcher:
                         continue  # no offset in the range is covered by the LiDAR history: keep the offset
                     lo, hi = o - 0.05, o + 0.05
                     o_pen = None
-                else:
+                else:  # a local search: the offset fused over earlier refits as a penalty
                     lo, hi = off - 0.04, off + 0.04
-                    o_pen = None
-                    if offset_prior is not None and offset_prior[1] > 0:
-                        c0 = yield from cost(offset_prior[0], f)
-                        if math.isfinite(c0) and cache.get("n"):
-                            o_pen = (offset_prior[0], c0 * offset_prior[1] / cache["n"])
+                    o_pen = (yield from prior_penalty(offset_prior, offset_prior[0], f)) \
+                        if offset_prior is not None else None
 
                 def off_cost(o, f=f, pen=o_pen):
                     c = yield from cost(o, f)
@@ -2121,12 +2132,7 @@ class CameraMatcher:
         if est_f and focal_prior is not None:
             # this window's information about log f (chi^2 curvature / 2 = n c'' / (2 c)), added to the prior's
             g, h = math.log(f), 0.05
-            cc = yield from cost(off, f)
-            n = cache.get("n", 0)
-            cp = yield from cost(off, math.exp(g + h))
-            cm = yield from cost(off, math.exp(g - h))
-            curv = (cp + cm - 2.0 * cc) / (h * h)
-            gain = n * curv / (2.0 * cc) if all(map(math.isfinite, (cc, cp, cm))) and cc > 0 and curv > 0 else 0.0
+            gain = yield from window_information(lambda k: cost(off, f if k == 0 else math.exp(g + k * h)), h)
             # a refit that moved the focal length by more than the prior's 2 sigma (or, without a prior, by more
             # than focal_prior_settle) is still converging from a poor start -- its per-record poses began at the
             # old focal length: no information is kept, the next refit searches freely
@@ -2136,12 +2142,7 @@ class CameraMatcher:
         o_info = None
         if est_o and offset_prior is not None:
             h = cfg.offset_prior_step_s
-            cc = yield from cost(off, f)
-            n = cache.get("n", 0)
-            cp = yield from cost(off + h, f)
-            cm = yield from cost(off - h, f)
-            curv = (cp + cm - 2.0 * cc) / (h * h)
-            gain = n * curv / (2.0 * cc) if all(map(math.isfinite, (cc, cp, cm))) and cc > 0 and curv > 0 else 0.0
+            gain = yield from window_information(lambda k: cost(off + k * h, f), h)
             i0 = offset_prior[1]
             reach = max(0.02, 2.0 / math.sqrt(i0)) if i0 > 0 else 1e9
             if (i0 > 0 and abs(off - offset_prior[0]) >= reach) or (est_f and (info is None or info[1] <= 0)):
