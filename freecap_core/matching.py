@@ -1278,10 +1278,8 @@ class CameraMatcher:
         cfg = self.config
         if lp is None or not cfg.reacquire_single_near:
             return False
-        c_new = -pose[0].T @ pose[1]
-        c_old = -lp[0].T @ lp[1]
         return _rot_deg(pose[0], lp[0]) > cfg.reacquire_single_deg or \
-            float(np.linalg.norm(c_new - c_old)) > cfg.reacquire_single_m
+            _centre_distance(pose, lp) > cfg.reacquire_single_m
 
     def _verify(self, rec, lids, X3, w3, K, pose, rows, cols, usable) -> bool:
         """Does ``pose`` explain the frame? Under it, the tight-gate assignment must reproduce at least
@@ -1674,9 +1672,7 @@ class CameraMatcher:
         """Is the camera centre of ``pose`` within ``guard_near_m`` + ``guard_near_speed`` x the good pose's age
         (m) of the good pose's centre? ``good``: ((R, t), camera time s)."""
         cfg = self.config
-        c = -pose[0].T @ pose[1]
-        cg = -good[0][0].T @ good[0][1]
-        return float(np.linalg.norm(c - cg)) <= cfg.guard_near_m + cfg.guard_near_speed * max(0.0, t - good[1])
+        return _centre_distance(pose, good[0]) <= cfg.guard_near_m + cfg.guard_near_speed * max(0.0, t - good[1])
 
     def _keep_committed(self, rec, lids, rows, cols, costs, wide):
         """Add the committed (LiDAR track, 2D track) pairs left unmatched by the tight gate whose cost in the
@@ -2213,6 +2209,11 @@ def _rot_deg(Ra, Rb) -> float:
     """Angle (deg) between two rotation matrices (3, 3)."""
     c = (float(np.trace(Ra @ Rb.T)) - 1.0) / 2.0
     return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
+
+def _centre_distance(a, b) -> float:
+    """Distance (m) between the camera centres of poses a and b ((R world->camera, t, ...))."""
+    return float(np.linalg.norm(-a[0].T @ a[1] + b[0].T @ b[1]))
 
 
 def _same_branch(r, ref):
