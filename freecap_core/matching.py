@@ -56,6 +56,7 @@ from .errors import ShapeError
 from .frames import CameraEstimate, CameraKeypoints, LidarPersons
 from .pnp import (
     MIN_POINTS,
+    pose_focal_jacobian,
     pose_jacobian,
     refine_gn,
     refine_lm,
@@ -166,7 +167,10 @@ class MatchingConfig:
     the first frames after a re-lock now count.
     static_window_s: a camera whose tracked poses show no drift over this window (s) is static: its
     reported pose is the information-weighted mean of the per-frame LM poses of the window (pooling
-    every matched person of every frame; 0 = off). static_min_frames / static_min_span_s: frames and
+    every matched person of every frame; 0 = off; the pool holds at most 256 frames, 8.5 s at 30 fps).
+    8 s instead of 5 (20 seeds, blocking refits, with ``pool_focal``): median static-centre error no_K
+    5.7 -> 4.6, people5 2.6 -> 2.5, offset 2.6 -> 2.5, blackout 4.5 -> 4.5 (seed 0: 6.1 -> 4.5), people20
+    1.72 -> 1.79 cm, moving cameras and accuracy unchanged. static_min_frames / static_min_span_s: frames and
     seconds of tracking needed first; static_drift_m / static_drift_deg: largest drift of the camera
     centre (m) and of its axes (deg) over the window, from a linear fit of the per-frame poses, that
     still counts as static (measured on the quick benchmark: static cameras' fitted drift is 0.04-0.2 m /
@@ -190,6 +194,13 @@ class MatchingConfig:
     cleared the pool at nearly every refit: 5 benchmark seeds, static centre 7.6 -> 5.8 cm on people5,
     6.1 -> 3.7 on offset, 9.3 -> 7.7 on blackout with 30 ms / 0.5% instead of 5 ms / 0.1%, and a 5 s
     window instead of 3 s).
+    pool_focal / pool_focal_sigma: a camera without K also pushes each frame's (rvec, tvec, f) information
+    and cost gradient, and its pool solves for the focal length with the pose (one Gauss-Newton step on
+    the sum of the frames' quadratic costs, :class:`StaticPool`); once the pooled focal length is known to
+    ``pool_focal_sigma`` (relative, 1 sigma) and at least as well as the refits' fused prior, it becomes the
+    estimate and the prior. Benchmark no_K, 20 seeds, blocking refits: median static-centre error 10.4 ->
+    5.7 cm (seed 0: 7.6 -> 3.2 cm, focal error 1.21 -> 0.51 %), accuracy unchanged; with ``static_window_s``
+    8 instead of 5, 4.6 cm (the refits see 15 frames, the pool every frame of the window).
     pool_keep_relock: a static camera that is lost keeps its pool, and a re-lock on the pose it held (see
     relock_s) resumes it (benchmark, blocking refits: blackout seed 0 static centre 8.5 -> 7.3 cm, seeds 1-4
     within 0.1 cm).
@@ -330,7 +341,7 @@ class MatchingConfig:
     guard_near_m: float = 1.0
     guard_near_speed: float = 2.0
     guard_same_deg: float = 2.0
-    static_window_s: float = 5.0
+    static_window_s: float = 8.0
     static_min_frames: int = 15
     static_min_span_s: float = 0.8
     static_drift_m: float = 0.35
@@ -340,6 +351,8 @@ class MatchingConfig:
     calib_joint_static: bool = True
     pool_keep_offset_s: float = 0.03
     pool_keep_focal: float = 5e-3
+    pool_focal: bool = True
+    pool_focal_sigma: float = 0.02
     pool_keep_relock: bool = True
     acquire_focal_search: bool = True
     acquire_focal_steps: int = 9
@@ -695,12 +708,20 @@ class StaticPool:
         self.every = int(every)
         self._last: np.ndarray | None = None
         self.last_drift = (float("nan"), float("nan"))
+        # a camera without K: each frame's focal length f0 (px), the (rvec, tvec, f) information H7 (7, 7) and
+        # cost gradient g7 (7,) at (z, f0); with them the pooled solve also gives the focal length
+        self.f0 = np.zeros(self.cap)
+        self.H7 = np.zeros((self.cap, 7, 7))
+        self.g7 = np.zeros((self.cap, 7))
+        self.has_f = np.zeros(self.cap, bool)
+        self.focal: tuple[float, float] | None = None  # pooled (f px, information 1 / px^2) while static
 
     def clear(self):
         self.t[:] = -np.inf
         self.k = 0
         self.static = False
         self._last = None
+        self.focal = None
 
     def consistent(self, z: np.ndarray, S: np.ndarray, max_d2: float = 40.0) -> bool:
         """Whether a static camera's pooled pose explains the measurement z (6,) of covariance S (6, 6).
@@ -718,8 +739,14 @@ class StaticPool:
         except np.linalg.LinAlgError:
             return False
 
-    def push(self, t: float, z: np.ndarray, H: np.ndarray, R: np.ndarray, tvec: np.ndarray) -> np.ndarray | None:
-        """Add one frame's measurement; -> pooled z (6,) when the camera is static, else None."""
+    def push(self, t: float, z: np.ndarray, H: np.ndarray, R: np.ndarray, tvec: np.ndarray,
+             focal: tuple[float, np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
+        """Add one frame's measurement; -> pooled z (6,) when the camera is static, else None.
+
+        ``focal`` (f0 px, H7 (7, 7), g7 (7,)): the frame's focal length and the information and gradient of its
+        re-projection cost in (rvec, tvec, f) at (z, f0). When every frame of the window has them, the pooled
+        solve is one Gauss-Newton step on the sum of the frames' quadratic costs -- the camera's focal length
+        from every pooled joint of every frame (:attr:`focal`), and its pose at that focal length."""
         if self.k and self.t[(self.k - 1) % self.cap] == t:
             self.k -= 1  # the same frame again (refined after a refit): replace it
         i = self.k % self.cap
@@ -727,6 +754,9 @@ class StaticPool:
         self.t[i] = t
         self.z[i] = z
         self.H[i] = H
+        self.has_f[i] = focal is not None
+        if focal is not None:
+            self.f0[i], self.H7[i], self.g7[i] = focal
         g = self.g[i]
         g[0:3] = R[0]
         g[3:6] = R[2]
@@ -764,6 +794,9 @@ class StaticPool:
             lim_r2 = max(lim_r2, k2 * max(float(se2[0:3].sum()), float(se2[3:6].sum())))
         if dc2 > lim_c2 or dr2 > lim_r2:
             return None
+        if self.has_f[sel].all():
+            return self._solve_focal(sel)
+        self.focal = None
         Z = self.z[sel]
         Hs = self.H[sel]
         HZ = np.matmul(Hs, Z[:, :, None])[:, :, 0]
@@ -780,6 +813,32 @@ class StaticPool:
             return None
         self.static = True
         return zbar
+
+    def _solve_focal(self, sel: np.ndarray) -> np.ndarray | None:
+        """The pooled (rvec, tvec, f) minimising the sum of the window frames' quadratic costs, with one Huber
+        re-weighting of frames whose own optimum is implausibly far from it -> pooled z (6,); sets :attr:`focal`."""
+        self.focal = None
+        th = np.concatenate([self.z[sel], self.f0[sel][:, None]], axis=1)  # (n, 7) expansion points
+        H7, g7 = self.H7[sel], self.g7[sel]
+        b = np.matmul(H7, th[:, :, None])[:, :, 0] - g7  # sum_i H_i (theta - th_i) + g_i = 0
+        try:
+            Hsum = H7.sum(0)
+            theta = np.linalg.solve(Hsum, b.sum(0))
+            opt = th - np.linalg.solve(H7, g7[:, :, None])[:, :, 0]  # each frame's own optimum
+            r = theta - opt
+            d2 = (r * np.matmul(H7, r[:, :, None])[:, :, 0]).sum(1)
+            w = np.minimum(1.0, np.sqrt(14.07 / np.maximum(d2, 1e-12)))  # Huber on chi^2(7) 95%
+            if (w < 1.0).any():
+                Hsum = np.tensordot(w, H7, axes=1)
+                theta = np.linalg.solve(Hsum, w @ b)
+            var_f = float(np.linalg.inv(Hsum)[6, 6])
+        except np.linalg.LinAlgError:
+            return None
+        if not (np.all(np.isfinite(theta)) and theta[6] > 0 and var_f > 0):
+            return None
+        self.static = True
+        self.focal = (float(theta[6]), 1.0 / var_f)
+        return theta[:6].copy()
 
 
 @dataclass
@@ -1548,7 +1607,16 @@ class CameraMatcher:
         sigma2 = cfg.meas_inflation * max(float(np.mean(ei ** 2)) / 2.0, 0.25)
         if inl.sum() > cfg.max_lm_points:  # the Jacobian below uses a subsample: scale to all points
             sigma2 *= cfg.max_lm_points / float(inl.sum())
-        J = pose_jacobian(_subsample(X[inl], X[inl], cfg.max_lm_points)[0], *new, K)
+        pool_f = None
+        if cfg.pool_focal and cfg.static_window_s > 0 and self._estimate_focal(frame):
+            # a camera without K: the (rvec, tvec, f) information and gradient of this frame's cost, so a
+            # static camera's pool also estimates the focal length (StaticPool.push)
+            Xs, xs = _subsample(X[inl], x[inl], cfg.max_lm_points)
+            uv, J7 = pose_focal_jacobian(Xs, *new, K)
+            J = J7[:, :6]
+            pool_f = (float(K[0, 0]), (J7.T @ J7 + 1e-9 * np.eye(7)) / sigma2, J7.T @ (uv - xs).ravel() / sigma2)
+        else:
+            J = pose_jacobian(_subsample(X[inl], X[inl], cfg.max_lm_points)[0], *new, K)
         JtJ = J.T @ J + 1e-9 * np.eye(6)
         try:
             S = sigma2 * np.linalg.inv(JtJ)
@@ -1569,10 +1637,12 @@ class CameraMatcher:
                 self._pool_resets = self._filter.resets   # unless it still sits where the pool puts it
                 if not self._pool.consistent(z, S):
                     self._pool.clear()
-            zs = self._pool.push(frame.t, z, JtJ / sigma2, new[0], new[1])
+            zs = self._pool.push(frame.t, z, JtJ / sigma2, new[0], new[1], focal=pool_f)
             if zs is not None:
                 zs[:3] = _same_branch(zs[:3], zf[:3])
                 zf = zs  # a static camera: the pose pooled over the window
+                if pool_f is not None and self._pool.focal is not None:
+                    self._take_pooled_focal(*self._pool.focal)
         pose_f = (rodrigues(zf[:3]), zf[3:].copy())
         self._pool_pose = pose_f if self._pool.static else None
         err = _median(ei)
@@ -1985,6 +2055,17 @@ class CameraMatcher:
             log.warning("camera %s: clock/focal refit abandoned (%s)", self.camera_id, exc)
             self._refit = None
             return None
+
+    def _take_pooled_focal(self, f: float, info: float) -> None:
+        """A static camera without K: the focal length (px) pooled over the window, of information ``info``
+        (1 / px^2), becomes the estimate when it is at least as certain as the refits' fused prior (which it
+        then replaces: the pool holds more frames than a refit's window)."""
+        lf, li = math.log(f), info * f * f  # in log focal: 1 / (relative error)^2
+        if li < self._f_prior[1] or li < 1.0 / self.config.pool_focal_sigma ** 2:
+            return
+        self._f_est = f
+        self._f_calibrated = True
+        self._f_prior = (lf, li)
 
     def _apply_refit(self, out, K) -> bool:
         """Take a finished refit's (offset s, focal px, est_f, (log f, information) or None, (offset s,

@@ -263,6 +263,14 @@ def pose_jacobian(X: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) ->
     return J[:, :6]
 
 
+def pose_focal_jacobian(X: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Projections (N, 2) px of X (N, 3) world and their Jacobian (2N, 7) with respect to (rvec, tvec, f),
+    for intrinsics K with one focal length f = fx = fy px (the principal point held)."""
+    X = np.ascontiguousarray(X, np.float64).reshape(-1, 3)
+    uv, J = cv2.projectPoints(X, rvec_of(R), np.asarray(t, np.float64), K, None)
+    return uv.reshape(-1, 2), np.concatenate([J[:, :6], J[:, 6:7] + J[:, 7:8]], axis=1)
+
+
 def skew(v) -> np.ndarray:
     """Cross-product matrix (3, 3) of v (3,): skew(v) @ u == np.cross(v, u)."""
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
@@ -284,5 +292,5 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 
 __all__ = [
     "MIN_POINTS", "PnPResult", "project", "reprojection_errors", "solve_sqpnp", "refine_lm", "solve_pnp_robust",
-    "refine_gn", "pose_jacobian", "rodrigues", "rvec_of", "skew", "so3_exp", "so3_log",
+    "refine_gn", "pose_jacobian", "pose_focal_jacobian", "rodrigues", "rvec_of", "skew", "so3_exp", "so3_log",
 ]

@@ -439,6 +439,56 @@ def test_static_pool_averages_a_static_camera_and_rejects_a_moving_one():
     assert np.linalg.norm(zs[3:] - frames[-1][5][3:]) < 0.02
 
 
+def _focal_pool_run(seed, f_guesses, with_focal=True, n=90):
+    """A static camera (f = 1000 px, 1280 x 720) seeing 60 points 6-14 m away per frame with 3 px noise;
+    each frame's pose is fitted by LM under a wrong focal length (cycling through ``f_guesses``) and pushed
+    to a StaticPool with (or without) its (rvec, tvec, f) information -> (pool, pooled z, true centre)."""
+    from freecap_core.matching import StaticPool
+    from freecap_core.pnp import pose_focal_jacobian, project, refine_lm, rvec_of
+
+    rng = np.random.default_rng(seed)
+    f_true, c = 1000.0, np.array([639.5, 359.5])
+    pose = CameraPose.look_at(np.array([0.0, -10.0, 1.5]), np.array([0.0, 0.0, 1.0]))
+    R, t = pose.R_cam_from_world, pose.t_cam_from_world
+    K_true = np.array([[f_true, 0, c[0]], [0, f_true, c[1]], [0, 0, 1.0]])
+    pool = StaticPool(5.0, 15, 0.8, 0.35, np.radians(2.0))
+    zs = None
+    for k in range(n):
+        pc = rng.uniform([-4.0, -1.5, 6.0], [4.0, 1.5, 14.0], (60, 3))  # camera frame
+        X = (pc - t) @ R  # world
+        x = project(X, R, t, K_true) + rng.normal(0.0, 3.0, (60, 2))
+        f0 = f_true * f_guesses[k % len(f_guesses)]
+        K0 = np.array([[f0, 0, c[0]], [0, f0, c[1]], [0, 0, 1.0]])
+        Rk, tk = refine_lm(X, x, K0, R, t)
+        uv, J7 = pose_focal_jacobian(X, Rk, tk, K0)
+        H7, g7 = J7.T @ J7 / 9.0, J7.T @ (uv - x).ravel() / 9.0
+        z = np.concatenate([rvec_of(Rk), tk])
+        zs = pool.push(k / 30.0, z, H7[:6, :6], Rk, tk, focal=(f0, H7, g7) if with_focal else None)
+    return pool, zs, -R.T @ t
+
+
+def test_static_pool_estimates_the_focal_length_of_a_camera_without_K():
+    # Every frame's pose is fitted 3 % long in focal length, so its depth is 3 % long: ~30 cm at 10 m. The
+    # plain pool averages that bias (seeds 0-2: 24 cm off); pooling each frame's (rvec, tvec, f) cost
+    # recovers the focal length to 0.02-0.19 % (its own sigma 0.7 px) and the centre to 0.4-1.5 cm
+    # (measured), also from frames fitted at different focal lengths (+3 % and -2 %: the frames' costs are
+    # expanded about their own f0).
+    from freecap_core.pnp import rodrigues
+
+    for seed in range(3):
+        for guesses in ((1.03,), (1.03, 0.98)):
+            pool, zs, centre = _focal_pool_run(seed, guesses)
+            assert pool.static and pool.focal is not None
+            f, info = pool.focal
+            assert abs(f / 1000.0 - 1) < 0.005
+            assert 1.0 / math.sqrt(info) < 2.0  # its own 1-sigma, px
+            err = np.linalg.norm(-rodrigues(zs[:3]).T @ zs[3:] - centre)
+            assert err < 0.04
+        pool, zs, centre = _focal_pool_run(seed, (1.03,), with_focal=False)
+        assert pool.focal is None
+        assert np.linalg.norm(-rodrigues(zs[:3]).T @ zs[3:] - centre) > 0.15
+
+
 def test_static_pool_limits_widen_with_per_frame_noise():
     # A camera seeing two people: per-frame poses scatter by ~3 deg / 40 cm per axis. Over a 5 s window
     # (150 frames) the fitted drift of a static camera is then mostly noise (0.1-0.6 m), above the fixed

@@ -118,3 +118,25 @@ def test_gauss_newton_refinement_matches_the_lm_from_a_tracked_start_and_falls_b
     # too few points or NaN-only input: None, never an exception
     assert refine_gn(X[:5], x[:5], K, R0, t0) is None
     assert refine_gn(np.full((8, 3), np.nan), x[:8], K, R0, t0) is None
+
+
+def test_pose_focal_jacobian_matches_finite_differences():
+    from freecap_core.pnp import pose_focal_jacobian, rodrigues, rvec_of
+
+    rng = np.random.default_rng(0)
+    pose = CameraPose.look_at(np.array([0.0, -10.0, 1.5]), np.array([0.0, 0.0, 1.0]))
+    R, t = pose.R_cam_from_world, pose.t_cam_from_world
+    X = rng.uniform([-3, -3, 0], [3, 3, 2], (20, 3))
+    K = np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]])
+    uv, J = pose_focal_jacobian(X, R, t, K)
+    assert np.allclose(uv, project(X, R, t, K)) and J.shape == (40, 7)
+    p = np.concatenate([rvec_of(R), t, [K[0, 0]]])
+
+    def proj(q):
+        Kq = K.copy()
+        Kq[0, 0] = Kq[1, 1] = q[6]
+        return project(X, rodrigues(q[:3]), q[3:6], Kq).ravel()
+
+    eps = np.array([1e-6] * 6 + [1e-3])
+    num = np.stack([(proj(p + e) - proj(p - e)) / (2 * e[k]) for k, e in enumerate(np.diag(eps))], axis=1)
+    assert np.allclose(J, num, rtol=1e-4, atol=1e-3)
