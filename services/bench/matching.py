@@ -289,6 +289,115 @@ def _budget(args) -> dict:
     return {} if args.refit_budget_ms is None else {"refit_budget_ms": args.refit_budget_ms}
 
 
+def pose_floor(scene, *, blackout=None, min_score: float = 0.3) -> list[dict]:
+    """What camera pose the scene's keypoints allow at best: each camera's pose fitted with the true person
+    pairs and the true clock (the matcher knows neither), on the matcher's 15 PCM points (LiDAR joints
+    interpolated to each camera frame's true LiDAR time; points of score >= ``min_score`` on both sides).
+
+    A static camera: one pose -- and, without K, one focal length -- fitted offline to every frame of the
+    scene (a causal estimator has less); a moving camera: one pose per frame, median over the frames after
+    the warm-up. Huber loss (5 px), started from the truth. -> one row per camera: camera, trajectory,
+    reports_K, frames, points, rot_err_deg, center_err_cm (m -> cm), focal_err_pct (None with K)."""
+    from scipy.optimize import least_squares
+
+    from freecap_core.bodypose import camera_pcm_keypoints, lidar_pcm_joints
+    from freecap_core.pnp import project, rodrigues, rvec_of
+    from freecap_core.timesync import LidarBuffer
+
+    gt = scene.ground_truth
+    buf = LidarBuffer(horizon_s=1e6, reduce=lidar_pcm_joints)
+    frames: dict[str, list] = {}
+    for f in scene.iter_frames():
+        if isinstance(f, LidarPersons):
+            buf.push(f.t, f.track_ids, f.joints, f.confidence)
+        elif isinstance(f, CameraKeypoints):
+            frames.setdefault(f.camera_id, []).append(f)
+
+    def pairs(cid, f):
+        ct = gt.cameras[cid]
+        t_l = float(ct.t_lidar[f.seq])
+        if blackout is not None and blackout[0] <= t_l < blackout[1]:
+            return None
+        ids, X3, w3 = buf.at(t_l)
+        x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
+        pid = ct.detection_persons(f.seq)
+        Xs, xs = [], []
+        for d, p in enumerate(pid):
+            k = np.flatnonzero(ids == p)
+            if len(k):
+                ok = (w3[k[0]] >= min_score) & (w2[d] >= min_score)
+                Xs.append(X3[k[0]][ok])
+                xs.append(x2[d][ok])
+        return (np.concatenate(Xs), np.concatenate(xs)) if Xs else None
+
+    def fit(X, x, K, R, t, free_f):
+        c = K[:2, 2]
+
+        def res(q):
+            fk = q[6] if free_f else K[0, 0]
+            return (project(X, rodrigues(q[:3]), q[3:6], np.array([[fk, 0, c[0]], [0, fk, c[1]], [0, 0, 1]]))
+                    - x).ravel()
+
+        q0 = np.concatenate([rvec_of(R), t] + ([[K[0, 0]]] if free_f else []))
+        q = least_squares(res, q0, loss="huber", f_scale=5.0, x_scale="jac").x
+        return rodrigues(q[:3]), q[3:6], (q[6] if free_f else None)
+
+    def errors(R, t, Rg, tg):
+        dR = R @ Rg.T
+        rot = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+        return rot, float(np.linalg.norm(-R.T @ t + Rg.T @ tg)) * 100
+
+    rows = []
+    for cid, fr in frames.items():
+        ct = gt.cameras[cid]
+        data = [(f.seq, pairs(cid, f)) for f in fr if ct.t_lidar[f.seq] >= ct.t_lidar[0] + WARMUP_S
+                or ct.trajectory == "static"]
+        data = [(seq, d) for seq, d in data if d is not None and len(d[0]) >= 6]
+        if not data:
+            continue
+        row = {"camera": cid, "trajectory": ct.trajectory, "reports_K": bool(ct.reports_K), "frames": len(data),
+               "points": int(sum(len(d[0]) for _, d in data)), "focal_err_pct": None}
+        if ct.trajectory == "static":
+            X = np.concatenate([d[0] for _, d in data])
+            x = np.concatenate([d[1] for _, d in data])
+            R, t, f = fit(X, x, ct.K, ct.R_cam_from_world[0], ct.t_cam_from_world[0], not ct.reports_K)
+            row["rot_err_deg"], row["center_err_cm"] = (round(v, 3) for v in errors(
+                R, t, ct.R_cam_from_world[0], ct.t_cam_from_world[0]))
+            if f is not None:
+                row["focal_err_pct"] = round(abs(f / ct.K[0, 0] - 1) * 100, 2)
+        else:
+            errs = [errors(*fit(X, x, ct.K, ct.R_cam_from_world[seq], ct.t_cam_from_world[seq], False)[:2],
+                           ct.R_cam_from_world[seq], ct.t_cam_from_world[seq]) for seq, (X, x) in data]
+            row["rot_err_deg"], row["center_err_cm"] = (round(float(v), 3) for v in np.median(errs, axis=0))
+        rows.append(row)
+    return rows
+
+
+def run_floor(args) -> int:
+    """``--floor``: :func:`pose_floor` for every camera of the selected scenes."""
+    from freecap_core.synthetic import build_scene
+
+    rows = []
+    t_start = time.perf_counter()
+    scenes = _selected_scenes(args)
+    for k, (name, cfg, secs, opts) in enumerate(scenes, 1):
+        for r in pose_floor(build_scene(cfg, seed=args.seed, seconds=secs), blackout=opts.get("blackout")):
+            rows.append({"scene": name, "seed": args.seed, **r})
+        _progress(f"[{'#' * int(30 * k / len(scenes)):<30}] {k}/{len(scenes)} {name} "
+                  f"(total {time.perf_counter() - t_start:.0f}s)")
+    if args.json:
+        print(json.dumps({"rows": rows}))
+    else:
+        print("camera pose with the true pairs and clock (static: one fit to all frames; moving: per frame)")
+        print(f"{'scene':11s} {'camera':14s} {'trajectory':10s} {'K':>3s} {'frames':>6s} {'rot°':>6s} {'ctr cm':>7s} "
+              f"{'f err%':>6s}")
+        for r in rows:
+            print(f"{r['scene']:11s} {r['camera']:14s} {r['trajectory']:10s} {'yes' if r['reports_K'] else 'no':>3s} "
+                  f"{r['frames']:6d} {r['rot_err_deg']:6.2f} {r['center_err_cm']:7.1f} {_fmt(r['focal_err_pct'], '6.2f')}")
+    _progress(f"done in {time.perf_counter() - t_start:.0f}s")
+    return 0
+
+
 def _overall(rows: list[dict]) -> tuple[float, float, int, int, int]:
     """(accuracy %, false %, correct, wrong, truth) summed over rows of ``evaluate``."""
     c = sum(r["correct"] for r in rows)
@@ -340,6 +449,8 @@ def run(args) -> int:
     from freecap_core.synthetic import build_scene
 
     cv2.setNumThreads(1)  # one core
+    if args.floor:
+        return run_floor(args)
     if args.seeds:
         try:
             seeds = [int(v) for v in args.seeds.split(",")]
@@ -441,6 +552,9 @@ def register(bench_subparsers) -> None:
                    help="comma-separated seeds (e.g. 0,1,2,3,4): the full method only, every scene per seed, "
                         "per-seed overall accuracy and the mean over seeds (no ablations, no timing)")
     p.add_argument("--no-timing", action="store_true", help="skip the ms-per-frame vs people sweep")
+    p.add_argument("--floor", action="store_true",
+                   help="instead: each camera's pose fitted with the true pairs and clock (what the keypoints "
+                        "allow at best; static cameras: one fit to every frame)")
     p.add_argument("--refit-budget-ms", type=float, default=None,
                    help="MatchingConfig.refit_budget_ms (ms of clock/focal refit work per camera frame; 0 = "
                         "blocking refits; default: the config's)")

@@ -10,7 +10,7 @@ from services.bench import matching
 
 def _args(**kw):
     ns = dict(quick=True, json=True, methods="", scenes="people5", stride=0, seed=0, no_timing=True,
-              refit_budget_ms=0.0, seeds="0,1")
+              refit_budget_ms=0.0, seeds="0,1", floor=False)
     ns.update(kw)
     return argparse.Namespace(**ns)
 
@@ -36,3 +36,26 @@ def test_seeds_rows_sum_per_seed_and_average_over_seeds(capsys):
 def test_seeds_must_be_integers(capsys):
     assert matching.run(_args(seeds="0,x")) == 2
     assert "--seeds" in capsys.readouterr().err
+
+
+def test_pose_floor_recovers_the_true_pose_of_noise_free_keypoints_and_is_printed(capsys):
+    # `--floor`: each camera's pose fitted with the true pairs and clock. Quick people5 (5 s, a static and an
+    # orbiting camera): without keypoint or LiDAR noise the fits are exact up to the interpolation of 10 Hz
+    # LiDAR joints to the camera frames (measured 0.26 cm static, 0.99 cm per orbit frame); with the scene's
+    # noise 3.6 cm (one fit to all frames) and 8.8 cm (per frame)
+    from dataclasses import replace
+
+    from freecap_core.synthetic import build_scene
+
+    cfg, secs = next((c, s) for n, c, s, _ in matching._scenes(True) if n == "people5")
+    clean = replace(cfg, lidar_joint_sigma_m=0.0,
+                    cameras=[replace(c, kp_noise_frac=0.0, miss_rate=0.0, fp_rate=0.0) for c in cfg.cameras])
+    rows = {r["trajectory"]: r for r in matching.pose_floor(build_scene(clean, seed=0, seconds=secs))}
+    assert set(rows) == {"static", "orbit"}
+    assert rows["static"]["center_err_cm"] < 1.0 and rows["static"]["rot_err_deg"] < 0.05
+    assert rows["orbit"]["center_err_cm"] < 2.5 and rows["orbit"]["rot_err_deg"] < 0.2
+    noisy = {r["trajectory"]: r for r in matching.pose_floor(build_scene(cfg, seed=0, seconds=secs))}
+    assert 1.0 < noisy["static"]["center_err_cm"] < 8.0 and 3.0 < noisy["orbit"]["center_err_cm"] < 20.0
+    assert matching.run(_args(seeds="", floor=True, json=False)) == 0
+    out = capsys.readouterr().out
+    assert "true pairs and clock" in out and "people5" in out and "static" in out
