@@ -201,6 +201,13 @@ class MatchingConfig:
     estimate and the prior. Benchmark no_K, 20 seeds, blocking refits: median static-centre error 10.4 ->
     5.7 cm (seed 0: 7.6 -> 3.2 cm, focal error 1.21 -> 0.51 %), accuracy unchanged; with ``static_window_s``
     8 instead of 5, 4.6 cm (the refits see 15 frames, the pool every frame of the window).
+    pool_focal_rules: while the pool holds the focal length, a finished refit takes the clock offset only
+    (its frames are among the pool's: no new focal information, and its focal move -- 0.6 % on no_K seed 0
+    at 3 s, against the pool's 0.34 % sigma -- would clear the pool). 20 seeds, time-sliced refits: no_K
+    static centre 5.0-5.2 -> 4.6 cm, people10 98.63 -> 98.72 %; blocking: people10 seed 13 95.9 -> 94.8 %.
+    pool_focal_gate: ... unless the pool's focal length is uncertain (sigma over ``pool_focal_sigma``) or the
+    refit's lies beyond this many of its sigmas: a pool built from frames fitted 50 % long (no_K seed 1
+    without the acquisition's focal search) put f 10 % short, sigma 2.8 %, where the refit found +1.1 %.
     pool_keep_relock: a static camera that is lost keeps its pool, and a re-lock on the pose it held (see
     relock_s) resumes it (benchmark, blocking refits: blackout seed 0 static centre 8.5 -> 7.3 cm, seeds 1-4
     within 0.1 cm).
@@ -353,6 +360,8 @@ class MatchingConfig:
     pool_keep_focal: float = 5e-3
     pool_focal: bool = True
     pool_focal_sigma: float = 0.02
+    pool_focal_rules: bool = True
+    pool_focal_gate: float = 5.0
     pool_keep_relock: bool = True
     acquire_focal_search: bool = True
     acquire_focal_steps: int = 9
@@ -1487,8 +1496,7 @@ class CameraMatcher:
         self._tracked_frames = 0
         self._next_calib = 10
         self._coarse_refit_at = 40
-        keep_pool = relock and cfg.pool_keep_relock and abs(self._offset - off0) < cfg.pool_keep_offset_s \
-            and abs(float(K[0, 0]) - f0) < cfg.pool_keep_focal * f0
+        keep_pool = relock and cfg.pool_keep_relock and self._pool_survives(off0, f0, K)
         if not keep_pool:
             self._pool.clear()
         res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True, keep_pool=keep_pool)
@@ -1854,10 +1862,7 @@ class CameraMatcher:
                 if self._apply_refit(out, K):
                     K = self._K_for(frame)
                     lids, X3, w3 = self._lidar_at(frame.t)
-                    # a refit that moved the offset by < 5 ms (LiDAR joints shift < 1 cm) and the focal length by
-                    # < 0.1% (~1 cm along the axis at 10 m) leaves the pooled static poses valid
-                    keep = abs(self._offset - off0) < cfg.pool_keep_offset_s and \
-                        abs(float(K[0, 0]) - f0) < cfg.pool_keep_focal * f0
+                    keep = self._pool_survives(off0, f0, K)
                     res = self._refine(frame, K, rec, lids, X3, w3, pose, cfg.gate, init_filter=True,
                                        keep_pool=keep) or res
                     rows, cols, costs, pose, err, inl = res
@@ -2056,6 +2061,27 @@ class CameraMatcher:
             self._refit = None
             return None
 
+    def _pool_survives(self, off0: float, f0: float, K: np.ndarray) -> bool:
+        """Whether the static pool's frames stay valid after the clock offset moved from ``off0`` (s) and the
+        focal length from ``f0`` (px) to K's: an offset move under ``pool_keep_offset_s`` shifts the LiDAR
+        joints by ~1-4 cm; a focal move under ``pool_keep_focal`` moves depths by as little."""
+        cfg = self.config
+        return abs(self._offset - off0) < cfg.pool_keep_offset_s and abs(float(K[0, 0]) - f0) < cfg.pool_keep_focal * f0
+
+    def _pool_focal_rules(self, f_refit: float) -> bool:
+        """Whether a finished refit keeps the focal length the static pool holds (it still takes the refit's
+        offset): the refit's frames are among the pool's, so it brings no new focal information, and its
+        focal move would clear the pool -- when the pool's focal length is certain (``pool_focal_sigma``, as
+        for taking it) and the refit's ``f_refit`` (px) lies within ``pool_focal_gate`` of its sigmas. Else the
+        pool may be wrong (built under a wrong pair, or from frames fitted under a focal length far off: its
+        expansion is first order) and the refit wins."""
+        cfg = self.config
+        if not (cfg.pool_focal_rules and self._pool.static and self._pool.focal is not None):
+            return False
+        f, info = self._pool.focal
+        sigma = 1.0 / (f * math.sqrt(info))  # relative
+        return sigma < cfg.pool_focal_sigma and abs(math.log(f_refit / f)) < cfg.pool_focal_gate * sigma
+
     def _take_pooled_focal(self, f: float, info: float) -> None:
         """A static camera without K: the focal length (px) pooled over the window, of information ``info``
         (1 / px^2), becomes the estimate when it is at least as certain as the refits' fused prior (which it
@@ -2073,9 +2099,12 @@ class CameraMatcher:
         off, f, est_f, info, o_info = out
         if o_info is not None:
             self._o_prior = (o_info[0], o_info[1] * self.config.offset_prior_decay)
-        changed = abs(off - self._offset) > 1e-9 or (est_f and abs(f - K[0, 0]) > 1e-6)
+        moved = abs(off - self._offset) > 1e-9
+        changed = moved or (est_f and abs(f - K[0, 0]) > 1e-6)
         self._offset = float(off)
         self._o_calibrated = True
+        if est_f and self._pool_focal_rules(f):
+            return moved  # the pool's focal length stands
         if est_f:
             self._f_est = float(f)
             self._f_calibrated = True
