@@ -289,14 +289,14 @@ def _budget(args) -> dict:
     return {} if args.refit_budget_ms is None else {"refit_budget_ms": args.refit_budget_ms}
 
 
-def pose_floor(scene, *, blackout=None, min_score: float = 0.3) -> list[dict]:
+def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "huber") -> list[dict]:
     """What camera pose the scene's keypoints allow at best: each camera's pose fitted with the true person
     pairs and the true clock (the matcher knows neither), on the matcher's 15 PCM points (LiDAR joints
     interpolated to each camera frame's true LiDAR time; points of score >= ``min_score`` on both sides).
 
     A static camera: one pose -- and, without K, one focal length -- fitted offline to every frame of the
     scene (a causal estimator has less); a moving camera: one pose per frame, median over the frames after
-    the warm-up. Huber loss (5 px), started from the truth. -> one row per camera: camera, trajectory,
+    the warm-up. ``loss``: scipy least_squares loss (scale 5 px), started from the truth. -> one row per camera: camera, trajectory,
     reports_K, frames, points, rot_err_deg, center_err_cm (m -> cm), focal_err_pct (None with K)."""
     from scipy.optimize import least_squares
 
@@ -325,7 +325,7 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3) -> list[dict]:
         for d, p in enumerate(pid):
             k = np.flatnonzero(ids == p)
             if len(k):
-                ok = (w3[k[0]] >= min_score) & (w2[d] >= min_score)
+                ok = (w3[k[0]] >= min_score) & (w2[d] >= min_score) & np.isfinite(X3[k[0]]).all(-1)
                 Xs.append(X3[k[0]][ok])
                 xs.append(x2[d][ok])
         return (np.concatenate(Xs), np.concatenate(xs)) if Xs else None
@@ -335,11 +335,12 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3) -> list[dict]:
 
         def res(q):
             fk = q[6] if free_f else K[0, 0]
-            return (project(X, rodrigues(q[:3]), q[3:6], np.array([[fk, 0, c[0]], [0, fk, c[1]], [0, 0, 1]]))
-                    - x).ravel()
+            r = (project(X, rodrigues(q[:3]), q[3:6], np.array([[fk, 0, c[0]], [0, fk, c[1]], [0, 0, 1]]))
+                 - x).ravel()
+            return np.nan_to_num(r, nan=1e3)  # a point behind the camera (NaN projection): a large residual
 
         q0 = np.concatenate([rvec_of(R), t] + ([[K[0, 0]]] if free_f else []))
-        q = least_squares(res, q0, loss="huber", f_scale=5.0, x_scale="jac").x
+        q = least_squares(res, q0, loss=loss, f_scale=5.0, x_scale="jac").x
         return rodrigues(q[:3]), q[3:6], (q[6] if free_f else None)
 
     def errors(R, t, Rg, tg):
