@@ -208,6 +208,14 @@ class MatchingConfig:
     pool_focal_gate: ... unless the pool's focal length is uncertain (sigma over ``pool_focal_sigma``) or the
     refit's lies beyond this many of its sigmas: a pool built from frames fitted 50 % long (no_K seed 1
     without the acquisition's focal search) put f 10 % short, sigma 2.8 %, where the refit found +1.1 %.
+    extrapolation_tau_s: a camera frame past the newest LiDAR sweep (horizon h on the LiDAR clock, 0-100 ms
+    at 10 Hz) is matched against joints extrapolated at constant velocity, whose error grows with h: its
+    pose measurement's variance (pose filter and static pool) is multiplied by 1 + (h / tau)^2 (0 = off).
+    20 seeds, blocking refits, tau 50 ms against off: mean accuracy 99.168 -> 99.178 %, false 0.362 ->
+    0.348 % (people2 98.07 -> 98.94, people10 98.67 -> 98.63, people20 98.85 -> 98.79 %); moving-camera
+    centre medians 0.4-1.1 cm lower on every scene (people2 33.3 -> 30.5, people5 9.2 -> 8.1, people20 8.2
+    -> 7.6, blackout 11.0 -> 10.2 cm), static ones 0.03-2 cm lower (people2 9.6 -> 7.6, blackout 4.5 -> 4.0
+    cm), rotation 0-0.28 deg lower. tau 76 ms: people2 98.77 %, 35 ms: people2 static 11.3 cm.
     pool_keep_relock: a static camera that is lost keeps its pool, and a re-lock on the pose it held (see
     relock_s) resumes it (benchmark, blocking refits: blackout seed 0 static centre 8.5 -> 7.3 cm, seeds 1-4
     within 0.1 cm).
@@ -362,6 +370,7 @@ class MatchingConfig:
     pool_focal_sigma: float = 0.02
     pool_focal_rules: bool = True
     pool_focal_gate: float = 5.0
+    extrapolation_tau_s: float = 0.05
     pool_keep_relock: bool = True
     acquire_focal_search: bool = True
     acquire_focal_steps: int = 9
@@ -1613,6 +1622,8 @@ class CameraMatcher:
         ei = e[inl]
         # residual variance per coordinate, inflated for errors correlated over joints and frames
         sigma2 = cfg.meas_inflation * max(float(np.mean(ei ** 2)) / 2.0, 0.25)
+        if cfg.extrapolation_tau_s > 0:
+            sigma2 *= self._extrapolation_inflation(frame.t)
         if inl.sum() > cfg.max_lm_points:  # the Jacobian below uses a subsample: scale to all points
             sigma2 *= cfg.max_lm_points / float(inl.sum())
         pool_f = None
@@ -2060,6 +2071,17 @@ class CameraMatcher:
             log.warning("camera %s: clock/focal refit abandoned (%s)", self.camera_id, exc)
             self._refit = None
             return None
+
+    def _extrapolation_inflation(self, t_cam: float) -> float:
+        """Variance factor of a frame whose LiDAR joints are extrapolated past the newest sweep: 1 + (h / tau)^2
+        for a horizon h = t_cam + offset - newest sweep (s) > 0, else 1. Constant-velocity extrapolation of
+        walking limbs errs more the further it reaches: the matcher's per-frame pose error at 75-100 ms
+        past a sweep is 1.35-1.55x that at 0-25 ms (people2 / people5 / blackout orbits, seeds 0-2)."""
+        rng = self._lidar.t_range
+        if rng is None:
+            return 1.0
+        h = t_cam + self._offset - rng[1]
+        return 1.0 + (h / self.config.extrapolation_tau_s) ** 2 if h > 0 else 1.0
 
     def _pool_survives(self, off0: float, f0: float, K: np.ndarray) -> bool:
         """Whether the static pool's frames stay valid after the clock offset moved from ``off0`` (s) and the

@@ -862,7 +862,8 @@ def test_focal_prior_holds_a_poorly_observed_focal_length():
     # per-window focal objective is nearly flat (even with the true matches and clock: 1-2 % of cost between the
     # truth and +20 %), and at 2.8 s the walking refit followed it from +13.5 % to +106 %. Fusing the refits'
     # focal lengths (each weighted by its window's curvature) keeps it within the earlier windows' evidence.
-    # (Acquisition retries off: with them this seed acquires later, on a path where the prior is not tested.)
+    # (Acquisition retries off: with them this seed acquires later, on a path where the prior is not tested;
+    # the extrapolation weighting too: with it the walk without the prior stops at +40 %.)
     from freecap_core.synthetic import build_scene, preset_config
 
     sc = build_scene(preset_config("ten_people_4cams", 8.0), seed=9, seconds=8.0)
@@ -870,8 +871,8 @@ def test_focal_prior_holds_a_poorly_observed_focal_length():
     assert not ct.reports_K
     out = {}
     for prior in (False, True):
-        m = _stream_camera(sc, "cam1", MatchingConfig(refit_budget_ms=0, focal_prior=prior, acquire_retries=0),
-                           3.2)
+        m = _stream_camera(sc, "cam1", MatchingConfig(refit_budget_ms=0, focal_prior=prior, acquire_retries=0,
+                                                      extrapolation_tau_s=0.0), 3.2)
         out[prior] = m.state.focal_px / ct.K[0, 0] - 1
         if prior:
             g, info = m._f_prior
@@ -1006,9 +1007,10 @@ def test_a_static_camera_does_not_flip_to_a_mirrored_pose_that_fits_one_of_two_p
                     count["far"] += bool(np.linalg.norm(c - centres[f.seq]) > 2.0)
 
         # (offset prior off: with it this seed's offset is 6 instead of 31 ms at 0.8 s, and the crossing then
-        # takes another path -- a degrade search pose 11 deg / 1.9 m off that explains both people)
-        _stream_camera(sc, "static0", MatchingConfig(refit_budget_ms=0, degrade_static_near=keep, offset_prior=False),
-                       2.0, check)
+        # takes another path -- a degrade search pose 11 deg / 1.9 m off that explains both people; the
+        # extrapolation weighting too: with it the crossing passes without a wrong match even without the rule)
+        _stream_camera(sc, "static0", MatchingConfig(refit_budget_ms=0, degrade_static_near=keep, offset_prior=False,
+                                                     extrapolation_tau_s=0.0), 2.0, check)
         out[keep] = (count["wrong"], count["far"])
     assert out[False][0] >= 10 and out[False][1] >= 10
     assert out[True] == (0, 0)
@@ -1155,3 +1157,18 @@ def test_fit_motion_recovers_a_constant_velocity_and_ignores_a_short_history():
     for k in range(8):
         m._state_hist.append((k / 30.0, np.zeros(6)))
     assert m._fit_motion() is None
+
+
+def test_frames_past_the_newest_lidar_sweep_count_less():
+    # LiDAR sweeps at 0.0 and 0.1 s: a camera frame between them is interpolated (factor 1); one 50 ms past
+    # the newest sweep (camera clock + the estimated offset) has its pose variance doubled at tau = 50 ms
+    m = CameraMatcher("cam0", MatchingConfig(extrapolation_tau_s=0.05))
+    assert m._extrapolation_inflation(0.2) == 1.0  # no LiDAR yet
+    J = np.zeros((1, 24, 3)) + np.array([5.0, 0.0, 1.0])
+    for k, t in enumerate((0.0, 0.1)):
+        m.add_lidar(LidarPersons("lidar0", t, k, np.array([1], np.int64), J, np.ones((1, 24)), J.mean(1)))
+    assert m._extrapolation_inflation(0.05) == 1.0
+    assert m._extrapolation_inflation(0.15) == pytest.approx(2.0)
+    m._offset = 0.03  # the camera clock runs 30 ms behind the LiDAR's
+    assert m._extrapolation_inflation(0.12) == pytest.approx(2.0)
+    assert CameraMatcher("cam1", MatchingConfig(extrapolation_tau_s=0.0)).config.extrapolation_tau_s == 0.0
