@@ -205,8 +205,8 @@ class MatchingConfig:
     (its frames are among the pool's: no new focal information, and its focal move -- 0.6 % on no_K seed 0
     at 3 s, against the pool's 0.34 % sigma -- would clear the pool). 20 seeds, time-sliced refits: no_K
     static centre 5.0-5.2 -> 4.6 cm, people10 98.63 -> 98.72 %; blocking: people10 seed 13 95.9 -> 94.8 %.
-    pool_focal_gate: ... unless the pool's focal length is uncertain (sigma over ``pool_focal_sigma``) or the
-    refit's lies beyond this many of its sigmas: a pool built from frames fitted 50 % long (no_K seed 1
+    pool_focal_gate: the refit's focal length still wins when the pool's is uncertain (sigma over
+    ``pool_focal_sigma``) or the refit's lies beyond this many of the pool's sigmas: a pool built from frames fitted 50 % long (no_K seed 1
     without the acquisition's focal search) put f 10 % short, sigma 2.8 %, where the refit found +1.1 %.
     extrapolation_tau_s: a camera frame past the newest LiDAR sweep (horizon h on the LiDAR clock, 0-100 ms
     at 10 Hz) is matched against joints extrapolated at constant velocity, whose error grows with h: its

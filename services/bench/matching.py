@@ -296,8 +296,9 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
 
     A static camera: one pose -- and, without K, one focal length -- fitted offline to every frame of the
     scene (a causal estimator has less); a moving camera: one pose per frame, median over the frames after
-    the warm-up. ``loss``: scipy least_squares loss (scale 5 px), started from the truth. -> one row per camera: camera, trajectory,
-    reports_K, frames, points, rot_err_deg, center_err_cm (m -> cm), focal_err_pct (None with K)."""
+    the warm-up. ``loss``: the scipy ``least_squares`` loss (scale 5 px); every fit starts from the truth.
+    -> one row per camera: camera, trajectory, reports_K, frames, points, rot_err_deg, center_err_cm,
+    focal_err_pct (None with K)."""
     from scipy.optimize import least_squares
 
     from freecap_core.bodypose import camera_pcm_keypoints, lidar_pcm_joints
