@@ -204,7 +204,8 @@ class MatchingConfig:
     pool_focal_rules: while the pool holds the focal length, a finished refit takes the clock offset only
     (its frames are among the pool's: no new focal information, and its focal move -- 0.6 % on no_K seed 0
     at 3 s, against the pool's 0.34 % sigma -- would clear the pool). 20 seeds, time-sliced refits: no_K
-    static centre 5.0-5.2 -> 4.6 cm, people10 98.63 -> 98.72 %; blocking: people10 seed 13 95.9 -> 94.8 %.
+    static centre 5.0-5.2 -> 4.6 cm, people10 98.63 -> 98.72 %; blocking, without the gate below: people10
+    seed 13 95.9 -> 94.8 % (with it: unchanged).
     pool_focal_gate: the refit's focal length still wins when the pool's is uncertain (sigma over
     ``pool_focal_sigma``) or the refit's lies beyond this many of the pool's sigmas: a pool built from frames fitted 50 % long (no_K seed 1
     without the acquisition's focal search) put f 10 % short, sigma 2.8 %, where the refit found +1.1 %.
