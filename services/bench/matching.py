@@ -99,6 +99,13 @@ def benchmark_scene(name: str, seed: int, quick: bool = False):
     raise KeyError(f"no benchmark scene {name!r}")
 
 
+def _pose_errors(R, t, R_true, t_true) -> tuple[float, float]:
+    """Rotation error (deg) and camera-centre error (cm) of the pose (R world->camera, t metres) against the truth."""
+    dR = R @ R_true.T
+    rot = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+    return rot, float(np.linalg.norm(-R.T @ t + R_true.T @ t_true)) * 100
+
+
 def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: MatchingConfig | None = None) -> dict:
     """Run one method over every camera of a built scene; returns the row (without method/scene names)."""
     gt = scene.ground_truth
@@ -164,9 +171,8 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
             seen_after_blackout[cid] = t_l - blackout[1]
         if est.R_cam_from_world is not None:
             R, t = ct.R_cam_from_world[f.seq], ct.t_cam_from_world[f.seq]
-            dR = est.R_cam_from_world @ R.T
-            rot.append(float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))))
-            c_err = float(np.linalg.norm(-est.R_cam_from_world.T @ est.t_cam_from_world + R.T @ t)) * 100
+            r_err, c_err = _pose_errors(est.R_cam_from_world, est.t_cam_from_world, R, t)
+            rot.append(r_err)
             (cen_static if ct.trajectory == "static" else cen_moving).append(c_err)
     if blackout is not None:
         reacq = [v if v is not None else float("inf") for v in seen_after_blackout.values()]
@@ -344,11 +350,6 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
         q = least_squares(res, q0, loss=loss, f_scale=5.0, x_scale="jac").x
         return rodrigues(q[:3]), q[3:6], (q[6] if free_f else None)
 
-    def errors(R, t, Rg, tg):
-        dR = R @ Rg.T
-        rot = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
-        return rot, float(np.linalg.norm(-R.T @ t + Rg.T @ tg)) * 100
-
     rows = []
     for cid, fr in frames.items():
         ct = gt.cameras[cid]
@@ -363,12 +364,12 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
             X = np.concatenate([d[0] for _, d in data])
             x = np.concatenate([d[1] for _, d in data])
             R, t, f = fit(X, x, ct.K, ct.R_cam_from_world[0], ct.t_cam_from_world[0], not ct.reports_K)
-            row["rot_err_deg"], row["center_err_cm"] = (round(v, 3) for v in errors(
+            row["rot_err_deg"], row["center_err_cm"] = (round(v, 3) for v in _pose_errors(
                 R, t, ct.R_cam_from_world[0], ct.t_cam_from_world[0]))
             if f is not None:
                 row["focal_err_pct"] = round(abs(f / ct.K[0, 0] - 1) * 100, 2)
         else:
-            errs = [errors(*fit(X, x, ct.K, ct.R_cam_from_world[seq], ct.t_cam_from_world[seq], False)[:2],
+            errs = [_pose_errors(*fit(X, x, ct.K, ct.R_cam_from_world[seq], ct.t_cam_from_world[seq], False)[:2],
                            ct.R_cam_from_world[seq], ct.t_cam_from_world[seq]) for seq, (X, x) in data]
             row["rot_err_deg"], row["center_err_cm"] = (round(float(v), 3) for v in np.median(errs, axis=0))
         rows.append(row)
