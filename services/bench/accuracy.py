@@ -40,6 +40,9 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--scenes", default=None, help="comma-separated presets (default ten_people_4cams,mixed5)")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
+    p.add_argument("--refit-budget-ms", type=float, default=None,
+                   help="MatchingConfig.refit_budget_ms for the calibration-free rows (0 = blocking refits, "
+                        "deterministic; default: the config's time-sliced default)")
     p.set_defaults(func=run)
 
 
@@ -128,6 +131,11 @@ def run(args) -> int:
     plan = _plan(args.quick, scenes)
     built: dict = {}
     rows = []
+    matching = None
+    if args.refit_budget_ms is not None:
+        from freecap_core.matching import MatchingConfig
+
+        matching = MatchingConfig(refit_budget_ms=args.refit_budget_ms)
     t_start = time.time()
     for i, (method, sname, variant, cams, oracle) in enumerate(plan):
         key = (sname, variant if variant != "raw" else "base")
@@ -160,7 +168,7 @@ def run(args) -> int:
                     bar = "#" * int(30 * frac)
                     print(f"\r{label} [{bar:<30s}] {100 * frac:3.0f}%", end="", file=sys.stderr, flush=True)
 
-            res = run_offline(frames, config=PipelineConfig(cameras=cams),
+            res = run_offline(frames, config=PipelineConfig(cameras=cams, matching=matching),
                               matcher_factory=oracle_factory(gt) if oracle else None, progress=progress)
             row = _score(method, sname + {"nv": "+novel_view", "bad": "+bad_cam"}.get(variant, ""), n_cams, gt, res)
             print("", file=sys.stderr)
