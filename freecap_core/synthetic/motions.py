@@ -5,7 +5,7 @@ returns per-joint local rotations in the template's rest frame (+y up, +z forwar
 subject's left; see ``docs/conventions.md``). Angles are set as extrinsic z-y-x Euler angles
 per joint, ``R_j = Rx(x) Ry(y) Rz(z)``, so for a hanging limb ``Rz`` first brings the arm
 down from the T-pose and ``Rx`` then swings it. Sign conventions used below (checked in
-``tests/core/synthetic/test_motions.py``):
+``tests/core/synthetic/test_synthetic_people.py``):
 
 - hip flexion (thigh forward): x < 0; knee flexion (shin back): x > 0; ankle dorsiflexion: x < 0
 - spine/neck bending forward: x > 0; arm down from the T-pose: left shoulder z < 0, right z > 0
