@@ -37,7 +37,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import FrameError, ShapeError, check_array
-from .kinematics import matrix_to_rotvec, rotvec_to_matrix
+from .geometry import matrix_to_rotvec, rotvec_to_matrix_scipy
 from .skeleton import NUM_JOINTS, SMPL_JOINT_NAMES, SMPL_PARENTS
 
 #: Rotation (3, 3) taking FreeCap world vectors (z up) into the BVH file frame (y up): -90 deg about x.
@@ -166,7 +166,7 @@ def write_bvh(
     if decimals is None:
         decimals = 6 if units == "cm" else 8
 
-    rot = rotvec_to_matrix(th)  # (F, 24, 3, 3)
+    rot = rotvec_to_matrix_scipy(th)  # (F, 24, 3, 3)
     rot[:, 0] = R_BVH_FROM_WORLD @ rot[:, 0]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # gimbal lock: the angles still compose to R

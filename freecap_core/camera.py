@@ -11,9 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .errors import ShapeError, check_array
+from .geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix, project_pinhole
 
 
 @dataclass(frozen=True)
@@ -96,12 +96,12 @@ class CameraPose:
     @property
     def rvec(self) -> np.ndarray:
         """OpenCV rvec (axis-angle of R_cam_from_world)."""
-        return Rotation.from_matrix(self.R_cam_from_world).as_rotvec()
+        return opencv_matrix_to_rvec(self.R_cam_from_world)
 
     @classmethod
     def from_rvec_tvec(cls, rvec, tvec) -> CameraPose:
         r = np.asarray(rvec, float).reshape(3)
-        return cls(Rotation.from_rotvec(r).as_matrix(), np.asarray(tvec, float).reshape(3))
+        return cls(opencv_rvec_to_matrix(r), np.asarray(tvec, float).reshape(3))
 
     @classmethod
     def look_at(cls, center_world, target_world, up_world=(0.0, 0.0, 1.0)) -> CameraPose:
@@ -156,22 +156,17 @@ def project_points(points_world: np.ndarray, pose: CameraPose, intrinsics: Intri
 
 
 def project_points_batch(points_world: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Project points under many poses at once, no distortion.
+    """Project points under many poses, no distortion: :func:`freecap_core.geometry.project_pinhole` per pose.
 
-    points_world (P, N, 3) or (N, 3); R (P, 3, 3); t (P, 3); K (3, 3) or (P, 3, 3) -> (P, N, 2) pixels
-    (NaN behind the camera). The hot path of the matching proposal search.
+    points_world (P, N, 3) or (N, 3) metres; R (P, 3, 3), t (P, 3) world->camera; K (3, 3) or (P, 3, 3)
+    -> (P, N, 2) pixels (NaN behind the camera).
     """
     pts = np.asarray(points_world, float)
-    pc = np.einsum("pij,p...j->p...i", R, np.broadcast_to(pts, (R.shape[0],) + pts.shape[-2:])) + t[:, None, :]
-    z = pc[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / np.where(z > 1e-3, z, np.nan)
+    pts = np.broadcast_to(pts, (R.shape[0],) + pts.shape[-2:])
     K = np.asarray(K, float)
     if K.ndim == 2:
         K = np.broadcast_to(K, (R.shape[0], 3, 3))
-    u = K[:, 0, 0, None] * pc[..., 0] * inv + K[:, 0, 2, None]
-    v = K[:, 1, 1, None] * pc[..., 1] * inv + K[:, 1, 2, None]
-    return np.stack([u, v], axis=-1)
+    return np.stack([project_pinhole(pts[i], R[i], t[i], K[i]) for i in range(len(R))])
 
 
 def visible_mask(uv: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, *, margin_px: float = 0.0) -> np.ndarray:

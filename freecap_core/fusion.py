@@ -37,7 +37,6 @@ through ``FusionConfig.refiner_path``.
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -46,8 +45,8 @@ import numpy as np
 
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
+from .geometry import matrix_to_rotvec, rotvec_to_matrix, spd_solve
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_MIRROR, SMPL_PARENTS, template_offsets
-from .smpl_solver import _rodrigues, _rotvec, _spd_solve
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
 USABLE_STATUSES = ("ok", "tracking")
@@ -213,22 +212,6 @@ def _view_obs(view: CameraView, index_of: dict, P: int, min_score: float):
     return uv, w
 
 
-def _rodrigues1(v: np.ndarray) -> np.ndarray:
-    """One axis-angle (3,) radians -> rotation matrix (3, 3) (Rodrigues in scalar arithmetic, for tiny inputs)."""
-    x, y, z = float(v[0]), float(v[1]), float(v[2])
-    th2 = x * x + y * y + z * z
-    th = math.sqrt(th2)
-    if th < 1e-4:
-        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
-    else:
-        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-    return np.array([
-        [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
-        [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
-        [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
-    ])
-
-
 def _nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
     """np.nanmedian along ``axis`` by one sort (NaN sorts last), without its masked-array path; NaN where all NaN."""
     a = np.moveaxis(np.asarray(a, dtype=float), axis, -1)
@@ -332,7 +315,7 @@ class Fuser:
                 tq = np.clip(ta + alpha * (tb - ta), ta, tb)
                 Ra = np.asarray(va.estimate.R_cam_from_world, float)
                 Rb = np.asarray(vb.estimate.R_cam_from_world, float)
-                R = Ra @ _rodrigues(_rotvec(Ra.T @ Rb) * ((tq - ta) / (tb - ta)))  # slerp
+                R = Ra @ rotvec_to_matrix(matrix_to_rotvec(Ra.T @ Rb) * ((tq - ta) / (tb - ta)))  # slerp
                 tc = (1 - alpha) * va.estimate.t_cam_from_world + alpha * vb.estimate.t_cam_from_world
                 est = vb.estimate
             if not np.any(w > 0):
@@ -490,7 +473,7 @@ class Fuser:
             H[:, la, :, lb, :] = nW
             H[:, lb, :, la, :] = nW
             g = g + _INCIDENCE.T @ ((wb * rb)[..., None] * u)
-            step = _spd_solve(H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS), g.reshape(P, -1)).reshape(P, NUM_JOINTS, 3)
+            step = spd_solve(H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS), g.reshape(P, -1)).reshape(P, NUM_JOINTS, 3)
             x = x - step
             if np.max(np.abs(step)) < 1e-5:
                 break
@@ -585,7 +568,7 @@ class Fuser:
             g = Jw.T @ r.reshape(-1) + prior * total
             step = -np.linalg.solve(H, g)
             total += step
-            dR = _rodrigues1(step[:3])
+            dR = rotvec_to_matrix(step[:3])
             R = dR @ R
             t = dR @ t + step[3:]
             if np.max(np.abs(step)) < 1e-6:

@@ -16,23 +16,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import ShapeError
+from .geometry import rotvec_to_matrix_scipy
 from .skeleton import NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS
 
 #: Rotation (3, 3) taking the SMPL template's +y (up) to world +z: +90 deg about x.
 TEMPLATE_TO_ZUP = Rotation.from_euler("x", 90, degrees=True).as_matrix()
-
-
-def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
-    """Axis-angle (..., 3) radians -> rotation matrices (..., 3, 3)."""
-    rv = np.array(rotvec, dtype=float)  # a writable copy: scipy rejects read-only buffers
-    flat = rv.reshape(-1, 3)
-    return Rotation.from_rotvec(flat).as_matrix().reshape(rv.shape[:-1] + (3, 3))
-
-
-def matrix_to_rotvec(matrix: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) -> axis-angle (..., 3) radians, angles in [0, pi]."""
-    m = np.array(matrix, dtype=float)
-    return Rotation.from_matrix(m.reshape(-1, 3, 3)).as_rotvec().reshape(m.shape[:-2] + (3,))
 
 
 def heading_orientation(yaw_rad) -> np.ndarray:
@@ -70,7 +58,7 @@ def forward_kinematics(
     theta = np.asarray(theta, dtype=float)
     if theta.shape[-2:] != (NUM_JOINTS, 3):
         raise ShapeError(f"theta: expected shape (..., 24, 3), got {theta.shape}")
-    pos, glob = forward_kinematics_from_matrices(rotvec_to_matrix(theta), root_m, offsets_m)
+    pos, glob = forward_kinematics_from_matrices(rotvec_to_matrix_scipy(theta), root_m, offsets_m)
     if return_rotations:
         return pos, glob
     return pos

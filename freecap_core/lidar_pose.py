@@ -35,7 +35,8 @@ import numpy as np
 
 from .errors import ModelError, ShapeError
 from .frames import LidarPersons, LidarSweep
-from .kinematics import forward_kinematics, heading_orientation, rotvec_to_matrix
+from .geometry import rotvec_to_matrix_scipy
+from .kinematics import forward_kinematics, heading_orientation
 from .lidar_people import LidarPeople, PeopleConfig, PeopleFrame, denormalise_points
 from .skeleton import NUM_JOINTS, SMPL_JOINT_INDEX, SMPL_JOINT_NAMES, SMPL_MIRROR, SMPL_PARENTS, template_offsets
 
@@ -641,10 +642,10 @@ def posed_people(rng: np.random.Generator, n: int, *, ground_z_m: float, positio
     theta = random_body_pose(rng, n, **({} if kinds is None else {"kinds": kinds}), arm_mix=arm_mix)
     theta[:, 0] = heading_orientation(yaw)
     # a little whole-body lean
-    lean = rotvec_to_matrix(np.c_[rng.normal(0, 0.04, (n, 2)), np.zeros(n)])
+    lean = rotvec_to_matrix_scipy(np.c_[rng.normal(0, 0.04, (n, 2)), np.zeros(n)])
     from scipy.spatial.transform import Rotation
 
-    theta[:, 0] = Rotation.from_matrix(lean @ rotvec_to_matrix(theta[:, 0])).as_rotvec()
+    theta[:, 0] = Rotation.from_matrix(lean @ rotvec_to_matrix_scipy(theta[:, 0])).as_rotvec()
     off = template_offsets(heights, bone_scale)
     j0 = forward_kinematics(theta, np.zeros((n, 3)), off)
     foot = j0[:, [7, 8, 10, 11], 2].min(1) - 0.025 * heights

@@ -42,8 +42,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import geometry
 from .errors import ShapeError
-from .kinematics import forward_kinematics, rotvec_to_matrix
+from .geometry import rotation_angle, rotvec_to_matrix_scipy
+from .kinematics import forward_kinematics
 from .skeleton import NUM_JOINTS
 
 #: The 19 SMPL joints of LiveHPS's Ang Err: 0-9, 12, 13, 14, 16-21 (the joints whose rotation
@@ -98,25 +100,11 @@ def count_valid(values) -> int:
     return int(np.isfinite(np.asarray(values, dtype=float)).sum())
 
 
-def rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Rotation angle (...,) radians in [0, pi] of rotation matrices (..., 3, 3); NaN in, NaN out.
-
-    Uses ``atan2(|vee(R - R^T)|, tr R - 1)``, accurate near 0 and near pi alike.
-
-    >>> round(float(np.degrees(rotation_angle(rotvec_to_matrix([0.0, 0.0, np.pi / 2])))), 6)
-    90.0
-    """
-    R = np.asarray(R, dtype=float)
-    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
-    tr = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
-    return np.arctan2(np.linalg.norm(v, axis=-1), tr - 1.0)
-
-
 def _rotmats(name: str, theta_or_R) -> np.ndarray:
     """Axis-angle (..., 3) -> (..., 3, 3) with NaN kept (scipy rejects NaN)."""
     th = np.asarray(theta_or_R, dtype=float)
     bad = ~np.all(np.isfinite(th), axis=-1)
-    R = rotvec_to_matrix(np.where(bad[..., None], 0.0, th))
+    R = rotvec_to_matrix_scipy(np.where(bad[..., None], 0.0, th))
     R[bad] = np.nan
     return R
 
@@ -301,10 +289,10 @@ def global_rotations(theta) -> np.ndarray:
 
 
 def geodesic_deg(R_a, R_b) -> np.ndarray:
-    """Geodesic distance (...,) degrees between rotation matrices (..., 3, 3): angle of ``R_a^T R_b``."""
-    a = _arr("R_a", R_a, (3, 3))
-    b = _arr("R_b", R_b, (3, 3))
-    return np.degrees(rotation_angle(np.swapaxes(a, -1, -2) @ b))
+    """Geodesic distance (...,) degrees between rotation matrices (..., 3, 3): angle of ``R_a^T R_b``.
+
+    :func:`freecap_core.geometry.geodesic_deg` with the metrics' input checks (ShapeError on bad shapes)."""
+    return geometry.geodesic_deg(_arr("R_a", R_a, (3, 3)), _arr("R_b", R_b, (3, 3)))
 
 
 def ang_err_global_deg(pred_theta, gt_theta, *, joints=LIVEHPS_ANGLE_JOINTS) -> float:

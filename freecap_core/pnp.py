@@ -6,15 +6,15 @@ with intrinsics ``K`` (3, 3) pixels (no distortion) and returns poses as
 None of them raises on degenerate input: too few points, NaN, a failed OpenCV call or a
 solution with points behind the camera all give ``None`` / ``ok=False``.
 
-Measured behaviour on this machine (/work/shared/notes/pnp.md): SQPnP is the cheap, reliable
-proposal solver on clean joints (~45 us for 12 points); with outlier joints use
-:func:`solve_pnp_robust` (RANSAC on SQPnP proposals, then Levenberg-Marquardt on inliers).
+Measured behaviour: SQPnP is the cheap, reliable proposal solver on clean joints (~45 us for 12
+points); with outlier joints use :func:`solve_pnp_robust` (RANSAC on SQPnP proposals, then Levenberg-Marquardt on inliers).
 
 >>> import numpy as np
 >>> rng = np.random.default_rng(0)
 >>> X = rng.uniform(-1, 1, (20, 3)) + [0, 0, 8]
 >>> K = np.array([[1000.0, 0, 640], [0, 1000, 360], [0, 0, 1]])
->>> x = project(X, np.eye(3), np.zeros(3), K)
+>>> from freecap_core.geometry import project_pinhole
+>>> x = project_pinhole(X, np.eye(3), np.zeros(3), K)
 >>> res = solve_pnp_robust(X, x, K)
 >>> bool(res.ok), round(float(np.abs(res.t_cam_from_world).max()), 6)
 (True, 0.0)
@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from .geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix, project_pinhole, skew
 
 #: SQPnP/EPnP need at least this many correspondences to give a meaningful pose.
 MIN_POINTS = 6
@@ -76,30 +78,16 @@ def _usable(X, x, clean: bool):
     return X, x
 
 
-def rodrigues(rvec: np.ndarray) -> np.ndarray:
-    """OpenCV rvec (3,) -> rotation matrix (3, 3)."""
-    return cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3, 1))[0]
-
-
-def rvec_of(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) -> OpenCV rvec (3,)."""
-    return cv2.Rodrigues(np.ascontiguousarray(R, np.float64))[0].ravel()
-
-
-def project(X: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """World points (..., 3) metres -> pixels (..., 2) under one pose; NaN behind the camera."""
-    pc = np.asarray(X, float) @ np.asarray(R, float).T + np.asarray(t, float)
-    z = pc[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / np.where(z > 1e-3, z, np.nan)
-    u = K[0, 0] * pc[..., 0] * inv + K[0, 2]
-    v = K[1, 1] * pc[..., 1] * inv + K[1, 2]
-    return np.stack([u, v], axis=-1)
+# The geometry floor's names under their former pnp names, for the callers not yet switched
+# (matching.py imports rodrigues, rvec_of and skew from here): the same functions, not copies.
+rodrigues = opencv_rvec_to_matrix
+rvec_of = opencv_matrix_to_rvec
+project = project_pinhole
 
 
 def reprojection_errors(X, x, K, R, t) -> np.ndarray:
     """Per-point re-projection error (N,) pixels of world points X (N, 3) against pixels x (N, 2)."""
-    return np.linalg.norm(project(X, R, t, K) - np.asarray(x, float), axis=-1)
+    return np.linalg.norm(project_pinhole(X, R, t, K) - np.asarray(x, float), axis=-1)
 
 
 def solve_sqpnp(X: np.ndarray, x: np.ndarray, K: np.ndarray, *, clean: bool = False):
@@ -117,7 +105,7 @@ def solve_sqpnp(X: np.ndarray, x: np.ndarray, K: np.ndarray, *, clean: bool = Fa
         return None
     if not ok or not np.all(np.isfinite(rvec)) or not np.all(np.isfinite(tvec)):
         return None
-    R = cv2.Rodrigues(rvec)[0]
+    R = opencv_rvec_to_matrix(rvec)
     t = tvec.ravel()
     if (X.sum(0) @ R[2]) / len(X) + t[2] <= 0.0:
         return None
@@ -132,7 +120,7 @@ def refine_lm(X, x, K, R, t, *, iterations: int = 20, clean: bool = False):
     X, x = _usable(X, x, clean)
     if X is None:
         return None
-    rvec = cv2.Rodrigues(np.ascontiguousarray(R, np.float64))[0]
+    rvec = opencv_matrix_to_rvec(R).reshape(3, 1)
     tvec = np.array(t, np.float64).reshape(3, 1)
     try:
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, iterations, 1e-10)
@@ -141,7 +129,7 @@ def refine_lm(X, x, K, R, t, *, iterations: int = 20, clean: bool = False):
         return None
     if not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
         return None
-    return cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return opencv_rvec_to_matrix(rvec), tvec.ravel()
 
 
 def refine_gn(X, x, K, R, t, *, iterations: int = 2, clean: bool = False):
@@ -157,7 +145,7 @@ def refine_gn(X, x, K, R, t, *, iterations: int = 2, clean: bool = False):
     X, x = _usable(X, x, clean)
     if X is None:
         return None
-    rvec = cv2.Rodrigues(np.ascontiguousarray(R, np.float64))[0]
+    rvec = opencv_matrix_to_rvec(R).reshape(3, 1)
     tvec = np.array(t, np.float64).reshape(3, 1)
     xf = x.reshape(-1)
     prev = np.inf
@@ -179,7 +167,7 @@ def refine_gn(X, x, K, R, t, *, iterations: int = 2, clean: bool = False):
             last, step = step, float(np.abs(d).max())
     except cv2.error:
         return None
-    Rn = cv2.Rodrigues(rvec)[0]
+    Rn = opencv_rvec_to_matrix(rvec)
     tn = tvec.ravel()
     if not step < 0.5 * last:
         # the last step was not checked by a cost evaluation, and did not shrink the way converging
@@ -234,7 +222,7 @@ def solve_pnp_robust(
                 return _fail("RANSAC found no consistent pose")
         else:
             inl = inl.ravel()
-            pose = refine_lm(Xg[inl], xg[inl], K, rodrigues(rvec), tvec.ravel())
+            pose = refine_lm(Xg[inl], xg[inl], K, opencv_rvec_to_matrix(rvec), tvec.ravel())
             if pose is None:
                 return _fail("LM refinement after RANSAC failed")
     R, t = pose
@@ -259,7 +247,7 @@ def solve_pnp_robust(
 def pose_jacobian(X: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Jacobian (2N, 6) of the projections of X (N, 3) with respect to (rvec, tvec)."""
     X = np.ascontiguousarray(X, np.float64).reshape(-1, 3)
-    _, J = cv2.projectPoints(X, rvec_of(R), np.asarray(t, np.float64), K, None)
+    _, J = cv2.projectPoints(X, opencv_matrix_to_rvec(R), np.asarray(t, np.float64), K, None)
     return J[:, :6]
 
 
@@ -267,30 +255,11 @@ def pose_focal_jacobian(X: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarr
     """Projections (N, 2) px of X (N, 3) world and their Jacobian (2N, 7) with respect to (rvec, tvec, f),
     for intrinsics K with one focal length f = fx = fy px (the principal point held)."""
     X = np.ascontiguousarray(X, np.float64).reshape(-1, 3)
-    uv, J = cv2.projectPoints(X, rvec_of(R), np.asarray(t, np.float64), K, None)
+    uv, J = cv2.projectPoints(X, opencv_matrix_to_rvec(R), np.asarray(t, np.float64), K, None)
     return uv.reshape(-1, 2), np.concatenate([J[:, :6], J[:, 6:7] + J[:, 7:8]], axis=1)
-
-
-def skew(v) -> np.ndarray:
-    """Cross-product matrix (3, 3) of v (3,): skew(v) @ u == np.cross(v, u)."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def so3_exp(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of the rotation vector w (3,) radians."""
-    th = float(np.linalg.norm(w))
-    Wx = skew(w)
-    if th < 1e-8:
-        return np.eye(3) + Wx
-    return np.eye(3) + np.sin(th) / th * Wx + (1.0 - np.cos(th)) / th ** 2 * (Wx @ Wx)
-
-
-def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) of the rotation matrix R (3, 3)."""
-    return rvec_of(R)
 
 
 __all__ = [
     "MIN_POINTS", "PnPResult", "project", "reprojection_errors", "solve_sqpnp", "refine_lm", "solve_pnp_robust",
-    "refine_gn", "pose_jacobian", "pose_focal_jacobian", "rodrigues", "rvec_of", "skew", "so3_exp", "so3_log",
+    "refine_gn", "pose_jacobian", "pose_focal_jacobian", "rodrigues", "rvec_of", "skew",
 ]

@@ -31,7 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ModelError, ShapeError
-from .kinematics import forward_kinematics, rotvec_to_matrix
+from .geometry import rotvec_to_matrix_scipy
+from .kinematics import forward_kinematics
 from .skeleton import NUM_JOINTS, SMPL_PARENTS
 
 NUM_POSE_FEATURES = 9 * (NUM_JOINTS - 1)
@@ -128,7 +129,7 @@ class SmplModel:
         b = np.array(np.broadcast_to(b, batch + b.shape[-1:]))
         v_shaped = self.shaped_vertices(b)
         J = np.einsum("jv,...vc->...jc", self.J_regressor, v_shaped)
-        R = rotvec_to_matrix(theta)
+        R = rotvec_to_matrix_scipy(theta)
         feat = (R[..., 1:, :, :] - np.eye(3)).reshape(batch + (NUM_POSE_FEATURES,))
         v_posed = v_shaped + np.einsum("vcp,...p->...vc", self.posedirs, feat)
         off = J - J[..., np.maximum(SMPL_PARENTS, 0), :]

@@ -31,10 +31,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import lapack
 
 from .errors import FrameError
 from .frames import FusedPersons, PersonResult, PoseResults
+from .geometry import matrix_to_rotvec, rotvec_to_matrix, spd_solve
 from .skeleton import NUM_BONES, NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, template_joints, template_offsets
 
 CHILDREN: tuple[tuple[int, ...], ...] = tuple(tuple(int(c) for c in np.flatnonzero(SMPL_PARENTS == j)) for j in range(NUM_JOINTS))
@@ -74,81 +74,11 @@ _LEVEL_PLAN = tuple(
 )
 
 
-def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
-    """Axis-angle (..., 3) radians -> rotation matrices (..., 3, 3), in plain numpy (no Rotation objects).
-
-    R = I + a [r]x + b [r]x^2 with a = sin(θ)/θ and b = (1 - cos θ)/θ², series below θ = 1e-4.
-    """
-    r = np.asarray(rotvec, dtype=float)
-    th2 = np.sum(r * r, axis=-1)
-    th = np.sqrt(th2)
-    small = th < 1e-4
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / (ths * ths))
-    x, y, z = r[..., 0], r[..., 1], r[..., 2]
-    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
-    R = np.empty(r.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1.0 - b * (yy + zz)
-    R[..., 1, 1] = 1.0 - b * (xx + zz)
-    R[..., 2, 2] = 1.0 - b * (xx + yy)
-    R[..., 0, 1] = b * xy - a * z
-    R[..., 1, 0] = b * xy + a * z
-    R[..., 0, 2] = b * xz + a * y
-    R[..., 2, 0] = b * xz - a * y
-    R[..., 1, 2] = b * yz - a * x
-    R[..., 2, 1] = b * yz + a * x
-    return R
-
-
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) -> axis-angle (..., 3), angle in [0, π].
-
-    Quaternion from the trace (w = sqrt(1 + tr) / 2, stable while the angle is below ~150°);
-    the few rotations beyond take Shepperd's largest-component branch.
-    """
-    m = np.asarray(R, dtype=float)
-    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    q = np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1.0 + tr], -1)
-    big = tr < -0.7  # angle above ~148°: the w branch loses precision
-    if np.any(big):
-        mb = m[big]
-        c = np.stack([
-            np.stack([1 + 2 * mb[:, 0, 0] - tr[big], mb[:, 1, 0] + mb[:, 0, 1], mb[:, 2, 0] + mb[:, 0, 2], mb[:, 2, 1] - mb[:, 1, 2]], -1),
-            np.stack([mb[:, 1, 0] + mb[:, 0, 1], 1 + 2 * mb[:, 1, 1] - tr[big], mb[:, 2, 1] + mb[:, 1, 2], mb[:, 0, 2] - mb[:, 2, 0]], -1),
-            np.stack([mb[:, 2, 0] + mb[:, 0, 2], mb[:, 2, 1] + mb[:, 1, 2], 1 + 2 * mb[:, 2, 2] - tr[big], mb[:, 1, 0] - mb[:, 0, 1]], -1),
-        ], -2)  # (n, 3, 4): the x, y and z branches
-        k = np.argmax(np.stack([mb[:, 0, 0], mb[:, 1, 1], mb[:, 2, 2]], -1), axis=-1)
-        q[big] = c[np.arange(len(mb)), k]
-    q = q / np.sqrt(np.sum(q * q, axis=-1, keepdims=True))
-    q = np.where(q[..., 3:4] < 0, -q, q)
-    vn = np.sqrt(np.sum(q[..., :3] ** 2, axis=-1))
-    ang = 2.0 * np.arctan2(vn, q[..., 3])
-    scale = np.where(vn > 1e-12, ang / np.maximum(vn, 1e-300), 2.0)
-    return q[..., :3] * scale[..., None]
-
-
-def _spd_solve(H: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """Solve the symmetric positive-definite systems H (P, n, n) x = g (P, n) -> x (P, n).
-
-    Cholesky (LAPACK potrf/potrs) per system: at n = 60-72 about 1.8x faster than the batched LU
-    of np.linalg.solve; a system that is not numerically positive definite falls back to LU.
-    """
-    out = np.empty(g.shape)
-    for i in range(len(H)):
-        c, info = lapack.dpotrf(H[i], lower=True, clean=False)
-        if info == 0:
-            out[i], info = lapack.dpotrs(c, g[i], lower=True)
-        if info != 0:
-            out[i] = np.linalg.solve(H[i], g[i])
-    return out
-
-
 def _fk(theta, T, O, local=None):
     """Positions (P, 24, 3) and global rotations (P, 24, 3, 3) (same as kinematics.forward_kinematics);
     ``local`` (P, 24, 3, 3) reuses the already computed local rotations of ``theta``."""
     if local is None:
-        local = _rodrigues(theta)
+        local = rotvec_to_matrix(theta)
     glob = np.empty_like(local)
     pos = np.empty(theta.shape)
     glob[:, 0] = local[:, 0]
@@ -214,15 +144,6 @@ def shape_from_bone_lengths(bone_lengths_m) -> tuple[np.ndarray, np.ndarray]:
     h = np.clip((legs + ell[..., _HEIGHT_CHAIN_TRUNK].sum(-1)) / _HEIGHT_FRAC, 0.5, 2.6)
     scale = np.clip(ell / (h[..., None] * _TMPL_FRAC), 0.5, 2.0)
     return h, scale
-
-
-def _skew(v):
-    z = np.zeros(v.shape[:-1])
-    return np.stack([
-        np.stack([z, -v[..., 2], v[..., 1]], -1),
-        np.stack([v[..., 2], z, -v[..., 0]], -1),
-        np.stack([-v[..., 1], v[..., 0], z], -1),
-    ], -2)
 
 
 def _min_rotation(a, b):
@@ -292,7 +213,7 @@ def swing_init(joints_m: np.ndarray, offsets_m: np.ndarray, confidence=None) -> 
             G[:, j] = _kabsch(O[:, ch], X[:, ch] - X[:, j, None], w[:, ch])
     local = G.copy()
     local[:, 1:] = np.swapaxes(G[:, SMPL_PARENTS[1:]], -1, -2) @ G[:, 1:]
-    return _rotvec(local)
+    return matrix_to_rotvec(local)
 
 
 def _unflip(theta, ref):
@@ -344,7 +265,7 @@ def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_
     Jfull[:, :, ax, F, ax] = sw[..., None]
     mask_sw = _DESC_FREE[None] * sw[:, :, None]  # (P, 24, F)
     diag = np.arange(3 * F)
-    local = _rodrigues(theta)  # (P, 24, 3, 3), kept equal to theta's rotations
+    local = rotvec_to_matrix(theta)  # (P, 24, 3, 3), kept equal to theta's rotations
     for _ in range(cfg.iterations):
         p, G = _fk(theta, T, O, local)
         r = sw[..., None] * (p - X)  # (P, 24, 3)
@@ -364,13 +285,13 @@ def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_
         g[:, : 3 * F] += (Gp @ resid[..., None]).reshape(P, -1)
         H[:, diag, diag] += (tw + w_rest + 1e-6)[:, None]
         H[:, 3 * F + ax, 3 * F + ax] += 1e-6
-        step = -_spd_solve(H, g)
+        step = -spd_solve(H, g)
         delta = step[:, : 3 * F].reshape(P, F, 3)
         dlocal = (np.swapaxes(Gp, -1, -2) @ delta[..., None])[..., 0]  # G_parent^T delta
-        theta[:, FREE_JOINTS] = _rotvec(_rodrigues(dlocal) @ local[:, FREE_JOINTS])
+        theta[:, FREE_JOINTS] = matrix_to_rotvec(rotvec_to_matrix(dlocal) @ local[:, FREE_JOINTS])
         T = T + step[:, 3 * F:]
         theta = _clamp_angles(theta)
-        local = _rodrigues(theta)
+        local = rotvec_to_matrix(theta)
         if np.max(np.abs(step)) < 1e-6:
             break
     theta = _unflip(theta, tprev)  # equivalent axis-angles: the same rotations as ``local``

@@ -14,9 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ShapeError
+from ..geometry import matrix_to_rotvec_shepperd
 from ..kinematics import TEMPLATE_TO_ZUP, forward_kinematics_from_matrices
 from ..skeleton import NUM_BONES, SMPL_JOINT_INDEX, SMPL_MIRROR, template_offsets
-from ._rot import euler_zyx_to_matrix, matrix_to_rotvec, rot_z
+from ._rot import euler_zyx_to_matrix, rot_z
 from .config import MOVING_MOTIONS, PersonSpec, SceneConfig
 from .motions import MotionParams, motion_euler
 
@@ -280,7 +281,7 @@ class Crowd:
             E[:, i], pelvis[:, i], lift[:, i], dyaw[:, i] = motion_euler(self.motions[i], t, gait, prm)
         local = euler_zyx_to_matrix(E)  # (T, P, 24, 3, 3)
         local[:, :, 0] = rot_z(yaw + dyaw) @ TEMPLATE_TO_ZUP @ euler_zyx_to_matrix(pelvis)
-        theta = matrix_to_rotvec(local) if need_theta else None
+        theta = matrix_to_rotvec_shepperd(local) if need_theta else None
         root = np.concatenate([xy, np.zeros((T, P, 1))], axis=-1)
         joints, glob = fk_matrices(local, root, self.offsets[None])
         # keep the lowest sole point on the ground: ankle joint 0.039 H and toe joint 0.012 H above it

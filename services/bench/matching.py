@@ -37,6 +37,7 @@ from dataclasses import replace
 import numpy as np
 
 from freecap_core.frames import CameraKeypoints, LidarPersons
+from freecap_core.geometry import angle_between_deg
 from freecap_core.matching import METHODS, CameraMatcher, MatchingConfig
 
 WARMUP_S = 1.0
@@ -101,9 +102,7 @@ def benchmark_scene(name: str, seed: int, quick: bool = False):
 
 def _pose_errors(R, t, R_true, t_true) -> tuple[float, float]:
     """Rotation error (deg) and camera-centre error (cm) of the pose (R world->camera, t metres) against the truth."""
-    dR = R @ R_true.T
-    rot = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
-    return rot, float(np.linalg.norm(-R.T @ t + R_true.T @ t_true)) * 100
+    return angle_between_deg(R, R_true), float(np.linalg.norm(-R.T @ t + R_true.T @ t_true)) * 100
 
 
 def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: MatchingConfig | None = None) -> dict:
@@ -308,7 +307,7 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
     from scipy.optimize import least_squares
 
     from freecap_core.bodypose import camera_pcm_keypoints, lidar_pcm_joints
-    from freecap_core.pnp import project, rodrigues, rvec_of
+    from freecap_core.geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix, project_pinhole
     from freecap_core.timesync import LidarBuffer
 
     gt = scene.ground_truth
@@ -342,13 +341,13 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
 
         def res(q):
             fk = q[6] if free_f else K[0, 0]
-            r = (project(X, rodrigues(q[:3]), q[3:6], np.array([[fk, 0, c[0]], [0, fk, c[1]], [0, 0, 1]]))
+            r = (project_pinhole(X, opencv_rvec_to_matrix(q[:3]), q[3:6], np.array([[fk, 0, c[0]], [0, fk, c[1]], [0, 0, 1]]))
                  - x).ravel()
             return np.nan_to_num(r, nan=1e3)  # a point behind the camera (NaN projection): a large residual
 
-        q0 = np.concatenate([rvec_of(R), t] + ([[K[0, 0]]] if free_f else []))
+        q0 = np.concatenate([opencv_matrix_to_rvec(R), t] + ([[K[0, 0]]] if free_f else []))
         q = least_squares(res, q0, loss=loss, f_scale=5.0, x_scale="jac").x
-        return rodrigues(q[:3]), q[3:6], (q[6] if free_f else None)
+        return opencv_rvec_to_matrix(q[:3]), q[3:6], (q[6] if free_f else None)
 
     rows = []
     for cid, fr in frames.items():

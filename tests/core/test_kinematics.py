@@ -7,13 +7,8 @@ import pytest
 from helpers import rot, rotation_error_deg, rotvec
 
 from freecap_core.errors import ShapeError
-from freecap_core.kinematics import (
-    TEMPLATE_TO_ZUP,
-    forward_kinematics,
-    heading_orientation,
-    matrix_to_rotvec,
-    rotvec_to_matrix,
-)
+from freecap_core.geometry import matrix_to_rotvec, rotvec_to_matrix
+from freecap_core.kinematics import TEMPLATE_TO_ZUP, forward_kinematics, heading_orientation
 from freecap_core.skeleton import SMPL_JOINT_INDEX, template_joints, template_offsets
 
 J = SMPL_JOINT_INDEX

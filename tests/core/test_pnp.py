@@ -84,15 +84,6 @@ def test_degenerate_input_gives_reason_not_exception():
     assert not res.ok or np.isfinite(res.median_err_px)
 
 
-def test_skew_is_the_cross_product_matrix():
-    from freecap_core.pnp import skew, so3_exp
-
-    rng = np.random.default_rng(0)
-    v, u = rng.normal(size=3), rng.normal(size=3)
-    assert np.allclose(skew(v) @ u, np.cross(v, u))
-    assert np.allclose(so3_exp(v) @ so3_exp(-v), np.eye(3))
-
-
 def test_gauss_newton_refinement_matches_the_lm_from_a_tracked_start_and_falls_back_when_far():
     from scipy.spatial.transform import Rotation
 
@@ -121,7 +112,8 @@ def test_gauss_newton_refinement_matches_the_lm_from_a_tracked_start_and_falls_b
 
 
 def test_pose_focal_jacobian_matches_finite_differences():
-    from freecap_core.pnp import pose_focal_jacobian, rodrigues, rvec_of
+    from freecap_core.geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix
+    from freecap_core.pnp import pose_focal_jacobian
 
     rng = np.random.default_rng(0)
     pose = CameraPose.look_at(np.array([0.0, -10.0, 1.5]), np.array([0.0, 0.0, 1.0]))
@@ -130,12 +122,12 @@ def test_pose_focal_jacobian_matches_finite_differences():
     K = np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]])
     uv, J = pose_focal_jacobian(X, R, t, K)
     assert np.allclose(uv, project(X, R, t, K)) and J.shape == (40, 7)
-    p = np.concatenate([rvec_of(R), t, [K[0, 0]]])
+    p = np.concatenate([opencv_matrix_to_rvec(R), t, [K[0, 0]]])
 
     def proj(q):
         Kq = K.copy()
         Kq[0, 0] = Kq[1, 1] = q[6]
-        return project(X, rodrigues(q[:3]), q[3:6], Kq).ravel()
+        return project(X, opencv_rvec_to_matrix(q[:3]), q[3:6], Kq).ravel()
 
     eps = np.array([1e-6] * 6 + [1e-3])
     num = np.stack([(proj(p + e) - proj(p - e)) / (2 * e[k]) for k, e in enumerate(np.diag(eps))], axis=1)

@@ -11,7 +11,8 @@ import pytest
 import scipy.sparse
 
 from freecap_core.errors import ModelError
-from freecap_core.kinematics import forward_kinematics, rotvec_to_matrix
+from freecap_core.geometry import rotvec_to_matrix
+from freecap_core.kinematics import forward_kinematics
 from freecap_core.skeleton import NUM_JOINTS, SMPL_PARENTS, bone_lengths, template_joints
 from freecap_core.smpl_model import NUM_POSE_FEATURES, SmplModel, fit_betas, load_smpl_model
 

@@ -5,7 +5,8 @@ import pytest
 
 from freecap_core.errors import FrameError
 from freecap_core.frames import FusedPersons
-from freecap_core.kinematics import forward_kinematics, heading_orientation, rotvec_to_matrix
+from freecap_core.geometry import matrix_to_rotvec, rotvec_to_matrix
+from freecap_core.kinematics import forward_kinematics, heading_orientation
 from freecap_core.skeleton import bone_lengths, template_offsets
 from freecap_core.smpl_solver import (
     FREE_JOINTS,
@@ -188,23 +189,12 @@ def test_body_pose_prior_supplies_the_unobservable_twists():
         SmplSolver().process(fused, body_pose=np.zeros((3, 24, 3)))
 
 
-def test_numpy_rotation_helpers_match_scipy_including_edge_angles():
-    """The solver's Rotation-free helpers against scipy: Rodrigues and axis-angle round trips at
-    random, tiny (1e-9 rad), near-π and exactly-π angles (agreement to 1e-12, float rounding), the
-    minimal rotation mapping a onto b (also antiparallel), and the Cholesky solve (with its LU
-    fallback on an indefinite matrix) against np.linalg.solve."""
-    from scipy.spatial.transform import Rotation
-
-    from freecap_core.smpl_solver import _min_rotation, _rodrigues, _rotvec, _spd_solve
+def test_min_rotation_maps_a_onto_b_by_the_angle_between_them():
+    """The minimal rotation mapping a onto b (also antiparallel and parallel pairs): orthonormal,
+    exact to float rounding, and turning by the angle between a and b."""
+    from freecap_core.smpl_solver import _min_rotation
 
     rng = np.random.default_rng(8)
-    rv = Rotation.random(500, random_state=8).as_rotvec()
-    rv[:6] = [[np.pi, 0, 0], [0, np.pi - 1e-7, 0], [1e-9, 0, 0], [0, 0, 0], [2.0, 2.0, -1.5], [0, -np.pi, 0]]
-    M = Rotation.from_rotvec(rv).as_matrix()
-    np.testing.assert_allclose(_rodrigues(rv), M, atol=1e-12)
-    back = _rotvec(M)
-    np.testing.assert_allclose(_rodrigues(back), M, atol=1e-12)  # same rotation (at π the sign is free)
-    np.testing.assert_allclose(np.linalg.norm(back, axis=-1), np.linalg.norm(Rotation.from_matrix(M).as_rotvec(), axis=-1), atol=1e-9)
     a = rng.normal(size=(200, 3))
     b = rng.normal(size=(200, 3))
     b[0], b[1] = -3.0 * a[0], 2.0 * a[1]  # antiparallel, parallel
@@ -214,10 +204,5 @@ def test_numpy_rotation_helpers_match_scipy_including_edge_angles():
     np.testing.assert_allclose(np.einsum("nij,nj->ni", R, an), bn, atol=1e-12)
     np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
     # minimal: the rotation angle is the angle between a and b
-    ang = np.linalg.norm(_rotvec(R), axis=-1)
+    ang = np.linalg.norm(matrix_to_rotvec(R), axis=-1)
     np.testing.assert_allclose(ang, np.arccos(np.clip(np.sum(an * bn, -1), -1, 1)), atol=1e-7)
-    A = rng.normal(size=(4, 60, 60))
-    H = A @ np.swapaxes(A, -1, -2) + 1e-3 * np.eye(60)
-    H[3] = A[3] + A[3].T  # indefinite: the LU fallback
-    g = rng.normal(size=(4, 60))
-    np.testing.assert_allclose(_spd_solve(H, g), np.linalg.solve(H, g[..., None])[..., 0], rtol=1e-8, atol=1e-8)

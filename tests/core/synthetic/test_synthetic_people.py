@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from freecap_core.geometry import matrix_to_rotvec_shepperd, rotvec_to_matrix
 from freecap_core.kinematics import forward_kinematics
 from freecap_core.skeleton import SMPL_JOINT_INDEX as J
 from freecap_core.skeleton import bone_lengths
 from freecap_core.synthetic import MOTIONS, PersonSpec, SceneConfig
-from freecap_core.synthetic._rot import euler_zyx_to_matrix, matrix_to_rotvec, rotvec_to_matrix
+from freecap_core.synthetic._rot import euler_zyx_to_matrix
 from freecap_core.synthetic.people import Crowd
 
 
@@ -26,11 +27,11 @@ def test_fast_rotations_match_scipy():
     R = euler_zyx_to_matrix(e)
     # extrinsic z, then y, then x: scipy's "zyx" with angles in the same order; float64 round-off only
     np.testing.assert_allclose(R, Rotation.from_euler("zyx", e, degrees=True).as_matrix(), atol=1e-12)
-    rv = matrix_to_rotvec(R)
+    rv = matrix_to_rotvec_shepperd(R)
     np.testing.assert_allclose(rotvec_to_matrix(rv), R, atol=1e-12)
     near_pi = rng.normal(size=(200, 3))
     near_pi *= (np.pi - 1e-7) / np.linalg.norm(near_pi, axis=1, keepdims=True)
-    np.testing.assert_allclose(rotvec_to_matrix(matrix_to_rotvec(rotvec_to_matrix(near_pi))),
+    np.testing.assert_allclose(rotvec_to_matrix(matrix_to_rotvec_shepperd(rotvec_to_matrix(near_pi))),
                                rotvec_to_matrix(near_pi), atol=1e-9)
 
 
