@@ -3,13 +3,23 @@
 Every other module calls these instead of writing its own. Units: radians for rotation vectors,
 metres for points, pixels for image coordinates. Camera poses are ``R_cam_from_world`` (3, 3) and
 ``t_cam_from_world`` (3,) metres: a world point X is ``R X + t`` in the camera frame (OpenCV
-conventions, +z forward; see docs/conventions.md). Intrinsics ``K`` (3, 3) pixels, no distortion.
+conventions, +z forward; see docs/conventions.md). Intrinsics ``K`` (3, 3) pixels, no distortion
+(the lens model with distortion is :func:`freecap_core.camera.project_points`).
 
-Where two implementations of one concept differ in floating-point arithmetic and the benchmark
-figures depend on the exact bits, each is one named function here (e.g. :func:`rotvec_to_matrix`
-in closed form next to :func:`opencv_rvec_to_matrix`, which is what OpenCV's solvers use), never a
-private copy in the caller. Keep the operation order of a function when editing it: the synthetic
-scenes and the matcher's hot paths are bit-for-bit reproducible through them.
+One function per concept, except where two call sites' arithmetic differs and the benchmark figures
+depend on the exact bits; then each flavour is one named function here, never a private copy:
+
+- rotation vector -> matrix: :func:`rotvec_to_matrix` (closed form; the IK solver, fusion),
+  :func:`rotvec_to_matrix_scipy` (forward kinematics, metrics, synthetic cameras),
+  :func:`opencv_rvec_to_matrix` (rvecs to and from OpenCV calls);
+- matrix -> rotation vector: :func:`matrix_to_rotvec`, :func:`matrix_to_rotvec_shepperd` (the synthetic
+  people), :func:`opencv_matrix_to_rvec`;
+- rotation distance: :func:`rotation_angle` / :func:`geodesic_deg` (vectorised, atan2) and
+  :func:`angle_between_deg` (one pair, acos);
+- projection: :func:`project_pinhole` (one pose) and :func:`project_pinhole_uv` (N poses, hot path).
+
+Keep a function's operation order when editing it: the synthetic scenes and the matcher's hot paths
+are bit-for-bit reproducible through them.
 """
 
 from __future__ import annotations

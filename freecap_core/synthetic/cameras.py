@@ -8,8 +8,8 @@ they go to the ground truth only.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from ..geometry import rotvec_to_matrix_scipy
 from .config import CameraSpec, SceneConfig
 from .people import Crowd
 
@@ -72,6 +72,6 @@ def camera_poses(spec: CameraSpec, config: SceneConfig, crowd: Crowd, t_lidar: n
         fs = rng.uniform(0.05, 0.2, 3)
         slow = np.sin(2 * np.pi * fs * t[:, None] + rng.uniform(0, 2 * np.pi, 3))
         jitter = np.deg2rad(spec.shake_deg / 1.22 * fast + 2.5 * slow)
-        R = Rotation.from_rotvec(jitter).as_matrix() @ R
+        R = rotvec_to_matrix_scipy(jitter) @ R
     tvec = -np.einsum("tij,tj->ti", R, centers)
     return R, tvec
