@@ -1,14 +1,17 @@
-"""The ``freecap`` command. Each subcommand lives in ``services/commands/<name>.py`` and
-defines ``register(subparsers)``; the benchmarks live in ``services/bench/<name>.py``."""
+"""The ``freecap`` command. Each subcommand lives in ``services/commands/<name>.py`` and defines
+``register(subparsers)``; the benchmarks live in ``services/offline/bench/<name>.py``."""
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
 
-COMMAND_MODULES = ("scenes", "simulate", "eval", "bench", "run", "up", "record", "export", "models")
+from .commands import bench, export, models, record, run, scenes, simulate, up
+from .commands import eval as eval_command
+
+#: The subcommands, in the order ``freecap --help`` lists them.
+COMMANDS = (scenes, simulate, eval_command, bench, run, up, record, export, models)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,13 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        try:
-            mod = importlib.import_module(f"services.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"services.commands.{name}":
-                continue  # command not part of this build
-            raise
+    for mod in COMMANDS:
         mod.register(sub)
     return parser
 

@@ -32,8 +32,9 @@ from dataclasses import dataclass, field
 
 import msgpack
 
-from . import keys, schema
-from .bus import BusConfig, _jsonable, declare_alive, new_instance_id, open_session, parse_alive
+from .bus import keys, schema
+from .bus.service import jsonable
+from .bus.session import BusConfig, declare_alive, new_instance_id, open_session, parse_alive
 
 log = logging.getLogger("freecap.supervisor")
 
@@ -196,7 +197,7 @@ class Supervisor:
             st["source_errors"] = {k: list(v) for k, v in self._source_errors.items() if v}
         with contextlib.suppress(Exception):
             self.session.put(keys.status(self.bus.site, "supervisor", self.instance),
-                             msgpack.packb(_jsonable(st), use_bin_type=True))
+                             msgpack.packb(jsonable(st), use_bin_type=True))
 
     def progress_line(self, results_per_s: float) -> str:
         with self._lock:

@@ -3,7 +3,7 @@
 Layout: ``freecap/<site>/<domain>/<sensor>/<stream>``. ``site`` separates captures sharing
 one Zenoh network (default ``default``); sensor ids are ``[A-Za-z0-9._-]{1,64}``.
 
-| key | payload (``services.schema``) |
+| key | payload (``services.bus.schema``) |
 |---|---|
 | ``freecap/<site>/lidar/<id>/points`` | ``freecap.lidar_sweep`` |
 | ``freecap/<site>/lidar/<id>/persons`` | ``freecap.lidar_persons`` |

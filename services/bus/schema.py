@@ -9,7 +9,7 @@ little-endian numpy dtype string, the shape, and the C-order raw bytes. No pickl
 
 A decoder rejects an unknown schema name or an unknown MAJOR version with
 :class:`WireError`; a newer MINOR version of a known schema is accepted (new fields are
-ignored). Documented in ``docs/formats.md``; golden bytes in ``tests/services/test_schema.py``
+ignored). Documented in ``docs/formats.md``; golden bytes in ``tests/services/bus/test_schema.py``
 pin it.
 """
 

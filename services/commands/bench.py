@@ -2,20 +2,15 @@
 
 from __future__ import annotations
 
-import importlib
+from ..offline.bench import accuracy, lidar, live, matching
 
-BENCH_MODULES = ("matching", "accuracy", "live", "lidar")
+#: The benchmarks, in the order ``freecap bench --help`` lists them.
+BENCHMARKS = (matching, accuracy, live, lidar)
 
 
 def register(sub) -> None:
     p = sub.add_parser("bench", help="run a benchmark and print its table (--json for machines)")
     bsub = p.add_subparsers(dest="bench", metavar="NAME")
-    for name in BENCH_MODULES:
-        try:
-            mod = importlib.import_module(f"services.bench.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"services.bench.{name}":
-                continue
-            raise
+    for mod in BENCHMARKS:
         mod.register(bsub)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

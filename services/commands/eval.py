@@ -7,7 +7,7 @@ import sys
 
 
 def _run(args) -> int:
-    from services.evaluation import EvaluationError, evaluate, format_table
+    from services.offline.evaluation import EvaluationError, evaluate, format_table
 
     try:
         report = evaluate(args.recording, args.results)

@@ -19,9 +19,9 @@ from pathlib import Path
 from freecap_core.errors import FreeCapError
 from freecap_core.export import SUFFIX, collect_tracks, export_bytes
 from freecap_core.frames import PoseResults
-from services import schema
+from services.bus import schema
+from services.bus.recording import Recording
 from services.progress import ProgressBar
-from services.recording import Recording
 
 RESULTS_STREAM = "results.smpl"
 _LEN = struct.Struct("<I")

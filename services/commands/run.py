@@ -6,12 +6,12 @@ import importlib
 
 #: service name -> (module, one-line help)
 SERVICES = {
-    "lidar-ingest": ("services.lidar_ingest", "publish LiDAR person frames (synthetic scene or recording)"),
-    "camera-ingest": ("services.camera_ingest", "publish camera keypoint frames (synthetic scene or recording)"),
-    "matcher": ("services.matcher", "match each camera's 2D people to the LiDAR tracks, estimate its pose"),
-    "fuser": ("services.fuser", "fuse LiDAR and camera views into 3D joints"),
-    "solver": ("services.solver", "fit SMPL pose and shape to the fused joints"),
-    "gateway": ("services.gateway", "REST + WebSocket gateway (FastAPI), http://127.0.0.1:8000/docs"),
+    "lidar-ingest": ("services.stages.lidar_ingest", "publish LiDAR person frames (synthetic scene or recording)"),
+    "camera-ingest": ("services.stages.camera_ingest", "publish camera keypoint frames (synthetic scene or recording)"),
+    "matcher": ("services.stages.matcher", "match each camera's 2D people to the LiDAR tracks, estimate its pose"),
+    "fuser": ("services.stages.fuser", "fuse LiDAR and camera views into 3D joints"),
+    "solver": ("services.stages.solver", "fit SMPL pose and shape to the fused joints"),
+    "gateway": ("services.gateway.app", "REST + WebSocket gateway (FastAPI), http://127.0.0.1:8000/docs"),
 }
 
 

@@ -8,7 +8,7 @@ import sys
 
 def _run(args) -> int:
     from freecap_core.errors import FreeCapError
-    from services.simulate import simulate_recording
+    from services.offline.simulate import simulate_recording
 
     try:
         st = simulate_recording(args.scene, args.out, seed=args.seed, seconds=args.seconds,

@@ -23,8 +23,8 @@ import shutil
 import tempfile
 import time
 
-from ..bus import BusConfig, add_bus_arguments, bus_argv, bus_config_from_args
-from ..camera_ingest import add_camera_arguments
+from ..bus.session import BusConfig, add_bus_arguments, bus_argv, bus_config_from_args
+from ..stages.camera_ingest import add_camera_arguments
 from ..supervisor import ChildSpec, Supervisor, SupervisorConfig
 
 

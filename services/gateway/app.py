@@ -1,25 +1,24 @@
 """The FastAPI gateway: REST and WebSocket access to the live system (``freecap run gateway``).
 
-``create_app(config, extra_routers=[...])`` builds the app; the Zenoh session is opened in the
-lifespan hook (never at import: zenoh is not fork-safe) and the :class:`GatewayState` is injected
-into the routers with ``Depends`` (``app.state.gateway``). Routers, one per domain: health/status,
-cameras, persons/poses, mesh (``GET /persons/{id}/mesh``, ``GET /mesh/faces`` with an SMPL model:
-``--smpl-model PATH`` or ``$FREECAP_SMPL_MODEL``, loaded once by ``create_app``), ws. Optional routers
-of other modules are mounted when their module exists and exposes ``router``: ``services.gateway_viewer``,
-``services.gateway_metrics``, ``services.gateway_export``, ``services.phone``. OpenAPI docs at ``/docs``.
+``create_app(config)`` builds the app; the Zenoh session is opened in the lifespan hook (never at
+import: zenoh is not fork-safe) and the :class:`GatewayState` is injected into the routers with
+``Depends`` (``app.state.gateway``). The routers, one per domain, are listed once, in :func:`routers`:
+health/status, cameras, persons/poses, mesh (``GET /persons/{id}/mesh``, ``GET /mesh/faces`` with an
+SMPL model: ``--smpl-model PATH`` or ``$FREECAP_SMPL_MODEL``, loaded once by ``create_app``), ws,
+viewer (``GET /viewer``), metrics (``GET /metrics``) and export (``GET /export/{id}.bvh``). OpenAPI
+docs at ``/docs``.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib
 import logging
 import os
 from collections.abc import Iterable
 
-from ..bus import add_bus_arguments, bus_config_from_args
-from .state import GatewayConfig, GatewayState  # light: no fastapi import
+from ..bus.session import add_bus_arguments, bus_config_from_args
+from .state import GatewayConfig, GatewayState
 
 log = logging.getLogger("freecap.gateway")
 
@@ -28,45 +27,22 @@ SMPL_MODEL_ENV = "FREECAP_SMPL_MODEL"
 #: Exit code of ``main`` when the SMPL model cannot be loaded.
 EXIT_BAD_MODEL = 2
 
-#: Optional router modules mounted when present (each exposes ``router``).
-OPTIONAL_ROUTER_MODULES = ("services.gateway_viewer", "services.gateway_metrics", "services.gateway_export",
-                           "services.phone")
+
+def routers() -> tuple:
+    """Every router of the gateway (``APIRouter``), in mounting order."""
+    from . import cameras, export, health, mesh, metrics, persons, viewer, ws
+
+    return (health.router, cameras.router, persons.router, mesh.router, ws.router, viewer.router, metrics.router,
+            export.router)
 
 
-def optional_routers() -> list:
-    """The optional routers (``APIRouter``) of the modules that exist."""
-    from fastapi import APIRouter
-
-    out = []
-    for name in OPTIONAL_ROUTER_MODULES:
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:
-                continue
-            log.warning("optional router %s not mounted: %s", name, exc)
-            continue
-        except Exception as exc:  # a broken optional router must not take the gateway down
-            log.warning("optional router %s not mounted: %s: %s", name, type(exc).__name__, exc)
-            continue
-        r = getattr(mod, "router", None)
-        if isinstance(r, APIRouter):
-            out.append(r)
-        else:
-            log.warning("%s has no APIRouter named router: not mounted", name)
-    return out
-
-
-def create_app(config: GatewayConfig | None = None, *, extra_routers: Iterable = (),
-               discover: bool = True, session=None):
-    """The gateway app (``FastAPI``). ``extra_routers``: more ``APIRouter`` to mount. ``session``: use an
-    already-open Zenoh session (tests) instead of opening one in the lifespan hook.
+def create_app(config: GatewayConfig | None = None, *, extra_routers: Iterable = (), session=None):
+    """The gateway app (``FastAPI``) with :func:`routers`. ``extra_routers``: more ``APIRouter`` to mount
+    (tests). ``session``: use an already-open Zenoh session (tests) instead of opening one in the lifespan hook.
 
     Raises :class:`freecap_core.errors.ModelError` when ``config.smpl_model_path`` is set and the file
     is missing or not a valid SMPL model (checked here, before the server starts)."""
     from fastapi import FastAPI
-
-    from . import cameras, health, mesh, persons, ws
 
     config = config or GatewayConfig()
     smpl_model = None
@@ -91,8 +67,7 @@ def create_app(config: GatewayConfig | None = None, *, extra_routers: Iterable =
                   description="Live multi-person motion capture: status, cameras, people and their SMPL poses. "
                               "Units: metres, radians, pixels, seconds (LiDAR clock).", lifespan=lifespan)
     app.state.gateway = None
-    for r in (health.router, cameras.router, persons.router, mesh.router, ws.router, *extra_routers,
-              *(optional_routers() if discover else [])):
+    for r in (*routers(), *extra_routers):
         app.include_router(r)
     return app
 
@@ -126,4 +101,4 @@ def main(args) -> int:
     return 0
 
 
-__all__ = ["create_app", "GatewayConfig", "GatewayState", "optional_routers"]
+__all__ = ["create_app", "routers", "add_arguments", "main", "GatewayConfig", "GatewayState"]

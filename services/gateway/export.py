@@ -1,16 +1,11 @@
 """``GET /export/{person_id}.bvh|.npz|.json``: the session so far of one person, from the live gateway.
 
-Mounted by the gateway's app factory (``services.gateway.optional_routers``). The router's
+Mounted by the gateway's app factory (``services.gateway.app.routers``). The router's
 lifespan runs inside the gateway's (FastAPI merges router lifespans), after
-``app.state.gateway`` exists, and attaches a :class:`SessionHistory` to it: every
-:class:`~freecap_core.frames.PoseResults` the gateway accepts is appended to a bounded history
+``app.state.gateway`` exists, and attaches a :class:`SessionHistory` to it
+(``GatewayState.add_results_listener``): every :class:`~freecap_core.frames.PoseResults` the gateway accepts is appended to a bounded history
 (``max_frames``, oldest dropped and counted), from which the exports are built with
 :mod:`freecap_core.export` (same bytes as ``freecap export``; formats in ``docs/exports.md``).
-
-How results reach the history: if the gateway state offers ``add_results_listener(fn)`` it is
-used; otherwise :func:`add_results_listener` wraps the state's ``_on_results(res, t_recv, src)``
-once (listeners run on the gateway's worker thread after the gateway has taken the result;
-they must be quick and never raise into it).
 """
 
 from __future__ import annotations
@@ -19,7 +14,7 @@ import collections
 import contextlib
 import logging
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request
@@ -38,35 +33,6 @@ DEFAULT_MAX_FRAMES = 12_000
 MEDIA_TYPES = {"bvh": "text/plain; charset=us-ascii", "npz": "application/octet-stream",
                "json": "application/json"}
 _FORMAT_OF_EXT = {"bvh": "bvh", "npz": "smpl", "json": "json"}
-
-
-def add_results_listener(state, fn: Callable[[PoseResults, float], None]) -> None:
-    """Call ``fn(results, t_recv_wall)`` for every PoseResults the gateway ``state`` accepts.
-
-    Uses ``state.add_results_listener`` when the gateway provides one; else wraps
-    ``state._on_results`` (once per state) and keeps the listeners in ``state._freecap_listeners``.
-    """
-    native = getattr(state, "add_results_listener", None)
-    if callable(native):
-        native(fn)
-        return
-    listeners = getattr(state, "_freecap_listeners", None)
-    if listeners is None:
-        listeners = []
-        state._freecap_listeners = listeners
-        original = state._on_results
-
-        def on_results(res, t_recv, src, *a, **k):
-            out = original(res, t_recv, src, *a, **k)
-            for f in list(listeners):
-                try:
-                    f(res, t_recv)
-                except Exception as exc:  # a listener must never break the gateway's worker
-                    log.warning("results listener %r failed: %s", f, exc)
-            return out
-
-        state._on_results = on_results
-    listeners.append(fn)
 
 
 class SessionHistory:
@@ -117,7 +83,7 @@ async def _lifespan(app):
     state = getattr(app.state, "gateway", None)
     if state is not None and history_of(app) is None:
         hist = SessionHistory(int(os.environ.get("FREECAP_EXPORT_MAX_FRAMES", DEFAULT_MAX_FRAMES)))
-        add_results_listener(state, hist.add)
+        state.add_results_listener(hist.add)
         app.state.export_history = hist
     try:
         yield
@@ -156,4 +122,4 @@ def export_route(
                     headers={"Content-Disposition": f'attachment; filename="person_{person_id}.{ext}"'})
 
 
-__all__ = ["router", "export_person", "SessionHistory", "add_results_listener"]
+__all__ = ["router", "export_person", "SessionHistory"]

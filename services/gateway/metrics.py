@@ -37,8 +37,6 @@ from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
-from .gateway_export import add_results_listener
-
 #: Latency histogram buckets, seconds (targets: p99 <= 100 ms at 10 Hz, 150 ms at 20 Hz).
 LATENCY_BUCKETS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0)
 _KINDS = ("in", "out", "dropped", "bad")
@@ -171,7 +169,7 @@ async def _lifespan(app):
     state = getattr(app.state, "gateway", None)
     if state is not None:
         metrics = GatewayMetrics(lambda: status_snapshot(state))
-        add_results_listener(state, _latency_listener(state, metrics))
+        state.add_results_listener(_latency_listener(state, metrics))
         app.state.metrics = metrics
     try:
         yield

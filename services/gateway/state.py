@@ -1,6 +1,6 @@
 """The gateway's live state: one Zenoh session, a worker thread, the latest results and status.
 
-Zenoh callbacks only copy bytes into a bounded :class:`services.bus.Inbox`; one worker thread
+Zenoh callbacks only copy bytes into a bounded :class:`services.bus.inbox.Inbox`; one worker thread
 decodes them (bad frames are counted per source and dropped) and updates this object under a
 lock. WebSocket clients get a latest-wins slot each (:class:`PoseFeed`), filled from the worker
 through ``loop.call_soon_threadsafe`` — a slow client skips results, it never grows a queue.
@@ -24,20 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import keys, schema
-from ..bus import (
-    BusConfig,
-    Counters,
-    Inbox,
-    LatencyWindow,
-    RateLimitedLog,
-    declare_alive,
-    decode_status,
-    new_instance_id,
-    open_session,
-    parse_alive,
-    source_of_key,
-)
+from ..bus import keys, schema
+from ..bus.inbox import Counters, Inbox
+from ..bus.service import LatencyWindow, RateLimitedLog, decode_status, source_of_key
+from ..bus.session import BusConfig, declare_alive, new_instance_id, open_session, parse_alive
 
 log = logging.getLogger("freecap.gateway")
 
@@ -171,7 +161,7 @@ class GatewayState:
 
         from freecap_core.frames import PoseResults
 
-        from ..recording import Recording, RecordingWriter
+        from ..bus.recording import Recording, RecordingWriter
 
         d = Path(directory)
         n = 0
@@ -367,12 +357,12 @@ class GatewayState:
     def _status_loop(self) -> None:
         import msgpack
 
-        from ..bus import _jsonable
+        from ..bus.service import jsonable
 
         key = keys.status(self.site, self.name, self.instance)
         while not self._stop.wait(1.0):
             with contextlib.suppress(Exception):
-                self.session.put(key, msgpack.packb(_jsonable(self.own_status()), use_bin_type=True))
+                self.session.put(key, msgpack.packb(jsonable(self.own_status()), use_bin_type=True))
 
     # ---------------------------------------------------------------- views for the routers
     def own_status(self) -> dict:

@@ -27,11 +27,11 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse, Response
 
-from . import keys, schema
+from ..bus import keys, schema
 
 log = logging.getLogger("freecap.gateway.viewer")
 
-VIEWER_DIR = Path(__file__).resolve().parent / "viewer"
+VIEWER_DIR = Path(__file__).resolve().parent / "static"
 STATIC = {"viewer.js": "text/javascript; charset=utf-8", "viewer.css": "text/css; charset=utf-8"}
 #: Points sent to the browser per sweep, at most.
 MAX_POINTS = 6000

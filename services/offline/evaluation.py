@@ -1,6 +1,6 @@
 """``freecap eval``: score a pipeline's RESULTS against a recording's ground truth.
 
-RECORDING is a recording directory (:class:`services.recording.Recording`) holding
+RECORDING is a recording directory (:class:`services.bus.recording.Recording`) holding
 ``ground_truth.npz`` (``freecap_core.synthetic`` ``GroundTruth``). RESULTS is a recording
 directory too (it may be the same one) holding the pipeline's outputs (``docs/formats.md``,
 "Results"):
@@ -31,7 +31,7 @@ from freecap_core import metrics
 from freecap_core.frames import CameraEstimate, PoseResults
 from freecap_core.skeleton import NUM_JOINTS
 
-from .recording import Recording
+from ..bus.recording import Recording
 
 RESULTS_STREAM = "results.smpl"
 ESTIMATE_PREFIX, ESTIMATE_SUFFIX = "camera.", ".estimate"

@@ -1,7 +1,7 @@
 """Simulate a synthetic scene into a recording (what ``freecap simulate`` runs).
 
-The streams are written exactly as they travel the bus (``services.schema`` msgpack frames via
-:class:`services.recording.RecordingWriter`): ``lidar.lidar0.persons``, ``lidar.lidar0.points``
+The streams are written exactly as they travel the bus (``services.bus.schema`` msgpack frames via
+:class:`services.bus.recording.RecordingWriter`): ``lidar.lidar0.persons``, ``lidar.lidar0.points``
 (unless ``points=False``) and ``camera.<id>.keypoints``; the ground truth goes to
 ``DIR/ground_truth.npz`` (:class:`freecap_core.synthetic.GroundTruth`).
 """
@@ -15,9 +15,9 @@ from pathlib import Path
 from freecap_core.frames import CameraKeypoints, LidarPersons, LidarSweep
 from freecap_core.synthetic import SceneConfig, build_scene
 
-from . import keys
-from .progress import ProgressBar
-from .recording import RecordingWriter, stream_name
+from ..bus import keys
+from ..bus.recording import RecordingWriter, stream_name
+from ..progress import ProgressBar
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ is re-opened with exponential back-off (``reconnect_initial_s`` doubling up to
 ``reconnect_max_s``); after ``max_reconnects`` consecutive failed attempts ``frames()`` raises
 :class:`SourceError`. ``status()`` is a plain dict for the service's ``/status`` (state, frames,
 reconnects, last error). Phones are not OpenCV sources: ``phone`` specs are served by
-:class:`services.phone.PhoneHub` (docs/cameras.md).
+:class:`services.sources.phone.PhoneHub` (docs/cameras.md).
 """
 
 from __future__ import annotations
@@ -159,7 +159,7 @@ class CameraSource:
             return StreamSource(spec)
         raise SourceError(
             f"camera {spec.camera_id}: 'phone' cameras join through the phone page, not OpenCV; "
-            "use services.phone.PhoneHub (see docs/cameras.md)"
+            "use services.sources.phone.PhoneHub (see docs/cameras.md)"
         )
 
     def frames(self) -> Iterator[tuple[float, np.ndarray]]:
@@ -459,7 +459,7 @@ class FrameGrabber:
 class LiveCamera:
     """One live camera end to end on its own threads: source -> newest frame -> pose -> publish.
 
-    ``source``: a :class:`CameraSource` or :class:`services.phone.PhoneSource` (anything with
+    ``source``: a :class:`CameraSource` or :class:`services.sources.phone.PhoneSource` (anything with
     ``camera_id``, ``frames()``, ``stop()``, ``close()``); ``producer``: a
     ``freecap_core.pose2d.CameraPose2D`` (``process(image, t) -> CameraKeypoints``); ``publish``:
     called with each CameraKeypoints (e.g. ``lambda f: bus.put(keys.camera_keypoints(site,

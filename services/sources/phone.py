@@ -23,18 +23,13 @@ Wire protocol (one WebSocket per phone; documented in docs/cameras.md):
 
 :class:`PhoneHub` keeps a bounded queue per phone (oldest frames dropped and counted); the camera
 ingestor drains it (``hub.get(camera_id)`` or ``PhoneSource(hub, camera_id).frames()``, the same
-``(t, image)`` iteration as :mod:`services.camera_sources`), runs ``freecap_core.pose2d`` + the 2D
-tracker and publishes CameraKeypoints. The gateway mounts :data:`router` (it finds it by name); the
-hub is injected from ``app.state.phone_hub``.
-
-getUserMedia needs a secure context: on a phone, serve the page over **HTTPS** (uvicorn
-``--ssl-keyfile/--ssl-certfile``, a self-signed certificate is fine on a venue network);
-plain http works only for ``localhost``.
+``(t, image)`` iteration as :mod:`services.sources.camera`), runs ``freecap_core.pose2d`` + the 2D
+tracker and publishes CameraKeypoints. The page and the WebSocket are served by
+:class:`services.sources.phone_server.PhoneServer` in the ingestor's process.
 """
 
 from __future__ import annotations
 
-import asyncio
 import hmac
 import json
 import logging
@@ -50,8 +45,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
-from fastapi.responses import HTMLResponse
 
 log = logging.getLogger("freecap.phone")
 
@@ -277,7 +270,7 @@ class PhoneHub:
 
 class PhoneSource:
     """One phone as a camera source: ``frames()`` yields ``(t, image)`` like
-    :class:`services.camera_sources.CameraSource` until the phone leaves (or :meth:`stop`).
+    :class:`services.sources.camera.CameraSource` until the phone leaves (or :meth:`stop`).
 
     t is the phone's capture time (its own clock, s); undecodable JPEGs are skipped and counted.
     ``last_frame`` is the :class:`PhoneFrame` of the latest yielded image (for its K, size).
@@ -353,254 +346,5 @@ def lan_base_url(port: int, scheme: str = "https") -> str:
     return f"{scheme}://{ip}:{port}"
 
 
-# --------------------------------------------------------------------------- HTTP / WebSocket
-router = APIRouter(tags=["phone"])
-
-
-def _hub(app) -> PhoneHub | None:
-    return getattr(app.state, "phone_hub", None)
-
-
-_NOT_HERE = ("phone cameras are not served by this process: start the capture with `--camera phone` and open "
-             "the join URL it prints (with its QR code)")
-
-
-@router.get("/phone", response_class=HTMLResponse, summary="the phone join page")
-async def phone_page(request: Request) -> HTMLResponse:
-    """The self-contained join page (no CDN). The token stays in the URL; the page holds no secret."""
-    if _hub(request.app) is None:
-        return HTMLResponse(f"<!doctype html><p>{_NOT_HERE}</p>", status_code=404)
-    return HTMLResponse(PAGE_HTML, headers={"Cache-Control": "no-store"})
-
-
-@router.get("/phone/status", summary="connected phones, refused connections, drops")
-async def phone_status(request: Request) -> dict:
-    hub = _hub(request.app)
-    if hub is None:
-        raise HTTPException(status_code=404, detail=_NOT_HERE)
-    return hub.stats()
-
-
-@router.websocket("/phone/ws")
-async def phone_ws(websocket: WebSocket, token: str = ""):
-    hub = _hub(websocket.app)
-    await websocket.accept()
-    if hub is None:
-        await websocket.close(code=1013, reason="phone cameras are not served here")
-        return
-    if not hub.check_token(token):
-        hub.count_refused()
-        log.warning("phone connection from %s refused: invalid join token",
-                    websocket.client.host if websocket.client else "?")
-        await websocket.close(code=REFUSED_CODE, reason="invalid join token")
-        return
-    try:
-        hello = json.loads(await asyncio.wait_for(websocket.receive_text(), timeout=15.0))
-        if not isinstance(hello, dict) or hello.get("type") != "hello":
-            raise ValueError("first message must be a hello")
-    except (TimeoutError, ValueError, KeyError, WebSocketDisconnect, RuntimeError):
-        hub.count_bad_frame()
-        with _suppress():
-            await websocket.close(code=1002, reason="expected a hello message")
-        return
-    info = {k: hello.get(k) for k in ("width", "height", "fov_deg", "user_agent") if k in hello}
-    cam = hub.join(client_id=str(hello.get("client_id") or "") or None, info=info)
-    try:
-        await websocket.send_json({"type": "welcome", "camera_id": cam})
-        while True:
-            msg = await websocket.receive()
-            if msg["type"] == "websocket.disconnect":
-                break
-            data = msg.get("bytes")
-            if data is None:
-                continue  # text messages after hello are ignored (keep-alives)
-            try:
-                frame = parse_frame_message(cam, data)
-            except ValueError as exc:
-                hub.count_bad_frame()
-                log.debug("phone %s: bad frame: %s", cam, exc)
-                continue
-            hub.put(frame)
-            await websocket.send_json({"type": "ack", "seq": frame.seq, "people": hub.people(cam),
-                                       "dropped": hub.dropped(cam)})
-    except (WebSocketDisconnect, RuntimeError):
-        pass
-    finally:
-        hub.leave(cam)
-
-
-class _suppress:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return True
-
-
-def make_phone_app(hub: PhoneHub):
-    """A minimal FastAPI app serving only the phone router with ``hub`` (standalone ingestor, tests)."""
-    from fastapi import FastAPI
-
-    app = FastAPI(title="FreeCap phone cameras")
-    app.state.phone_hub = hub
-    app.include_router(router)
-    return app
-
-
-class PhoneServer:
-    """Serves the phone page and WebSocket for ``hub`` with uvicorn on a background thread.
-
-    ``PhoneServer(hub, host="0.0.0.0", port=8443, ssl_certfile=..., ssl_keyfile=...).start()``;
-    ``port=0`` picks a free port (``.port`` after start). Phones need HTTPS (see the module
-    docstring); without certificates the page works from ``localhost`` only. ``base_url`` is the
-    LAN address to print (:meth:`PhoneHub.announce`).
-    """
-
-    def __init__(self, hub: PhoneHub, *, host: str = "0.0.0.0", port: int = 8443,
-                 ssl_certfile: str | None = None, ssl_keyfile: str | None = None):
-        self.hub, self.host, self.port = hub, host, port
-        self._ssl = (ssl_certfile, ssl_keyfile)
-        self._server = None
-        self._thread: threading.Thread | None = None
-
-    @property
-    def scheme(self) -> str:
-        return "https" if self._ssl[0] else "http"
-
-    @property
-    def base_url(self) -> str:
-        if self.host in ("127.0.0.1", "localhost"):
-            return f"{self.scheme}://127.0.0.1:{self.port}"
-        return lan_base_url(self.port, self.scheme)
-
-    def start(self, timeout_s: float = 10.0) -> PhoneServer:
-        import uvicorn
-
-        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        sock.bind((self.host, self.port))
-        self.port = sock.getsockname()[1]
-        cfg = uvicorn.Config(make_phone_app(self.hub), log_level="warning", lifespan="off", ws="auto",
-                             ssl_certfile=self._ssl[0], ssl_keyfile=self._ssl[1])
-        self._server = uvicorn.Server(cfg)
-        self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [sock]},
-                                        name="phone-server", daemon=True)
-        self._thread.start()
-        deadline = time.monotonic() + timeout_s
-        while not self._server.started and self._thread.is_alive() and time.monotonic() < deadline:
-            time.sleep(0.01)
-        if not self._server.started:
-            raise RuntimeError(f"phone server on {self.host}:{self.port} did not start (see the log)")
-        return self
-
-    def stop(self, timeout_s: float = 10.0) -> None:
-        if self._server is not None:
-            self._server.should_exit = True
-        if self._thread is not None:
-            self._thread.join(timeout_s)
-
-
-PAGE_HTML = r"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8">
-<meta name="viewport" content="width=device-width, initial-scale=1">
-<title>FreeCap camera</title>
-<style>
- body{font-family:system-ui,sans-serif;margin:0;background:#111;color:#eee;text-align:center}
- #status{font-size:1.4em;padding:.6em}
- .connected{background:#185c2a}.refused,.error{background:#7a1d1d}.connecting,.disconnected{background:#5c4d18}
- video{max-width:100%;max-height:70vh}
- #info{font-size:.9em;color:#aaa;padding:.3em}
-</style></head>
-<body>
-<div id="status" class="connecting">starting camera&hellip;</div>
-<div id="people"></div>
-<video id="preview" autoplay muted playsinline></video>
-<div id="info"></div>
-<canvas id="canvas" style="display:none"></canvas>
-<script>
-"use strict";
-const params = new URLSearchParams(location.search);
-const token = params.get("token") || "";
-const maxFps = Math.max(1, Math.min(30, Number(params.get("fps")) || 10));
-const maxWidth = Math.max(160, Number(params.get("width")) || 640);
-const fovDeg = Number(params.get("fov_deg")) || null;
-const state = {status: "starting", detail: "", cameraId: null, people: null, sent: 0, acked: 0, width: 0, height: 0};
-window.freecap = state;
-let clientId = sessionStorage.getItem("freecap-client");
-if (!clientId) { clientId = Math.random().toString(36).slice(2) + Date.now().toString(36); sessionStorage.setItem("freecap-client", clientId); }
-function setStatus(s, detail) {
-  state.status = s; state.detail = detail || "";
-  const el = document.getElementById("status");
-  el.className = s;
-  el.textContent = s === "connected" ? ("connected as " + state.cameraId) : (s + (detail ? ": " + detail : ""));
-}
-function showPeople() {
-  const p = state.people;
-  document.getElementById("people").textContent = p === null ? "" : (p + (p === 1 ? " person" : " people") + " seen");
-  document.getElementById("info").textContent = state.width + "x" + state.height + " @ <=" + maxFps + " fps, frames sent " + state.sent;
-}
-async function start() {
-  if (!navigator.mediaDevices || !navigator.mediaDevices.getUserMedia) {
-    setStatus("error", "camera access needs HTTPS (open the https:// address)"); return;
-  }
-  let stream;
-  try {
-    stream = await navigator.mediaDevices.getUserMedia({audio: false,
-      video: {facingMode: {ideal: "environment"}, width: {ideal: 1280}, height: {ideal: 720}}});
-  } catch (e) { setStatus("error", "camera access denied (" + e.name + ")"); return; }
-  const video = document.getElementById("preview");
-  video.srcObject = stream;
-  await video.play().catch(() => {});
-  while (!video.videoWidth) await new Promise(r => setTimeout(r, 50));
-  connect(video);
-}
-function connect(video) {
-  setStatus("connecting");
-  const wsUrl = (location.protocol === "https:" ? "wss://" : "ws://") + location.host +
-      location.pathname.replace(/\/$/, "") + "/ws?token=" + encodeURIComponent(token);
-  const ws = new WebSocket(wsUrl);
-  ws.binaryType = "arraybuffer";
-  const canvas = document.getElementById("canvas");
-  const ctx = canvas.getContext("2d");
-  let inflight = 0, seq = 0, timer = null, busy = false;
-  ws.onopen = () => ws.send(JSON.stringify({type: "hello", client_id: clientId, width: video.videoWidth,
-      height: video.videoHeight, fov_deg: fovDeg, user_agent: navigator.userAgent}));
-  ws.onmessage = (ev) => {
-    let m; try { m = JSON.parse(ev.data); } catch (e) { return; }
-    if (m.type === "welcome") { state.cameraId = m.camera_id; setStatus("connected"); timer = setInterval(tick, 1000 / maxFps); }
-    else if (m.type === "ack") { inflight = Math.max(0, inflight - 1); state.acked++; if (m.people !== null && m.people !== undefined) state.people = m.people; showPeople(); }
-  };
-  ws.onclose = (ev) => {
-    if (timer) clearInterval(timer);
-    if (ev.code === 4403) { setStatus("refused", ev.reason || "invalid join token"); return; }
-    setStatus("disconnected", (ev.reason || "connection lost") + ", retrying");
-    setTimeout(() => connect(video), 2000);
-  };
-  function tick() {
-    if (busy || inflight >= 2 || ws.readyState !== WebSocket.OPEN || !video.videoWidth) return;
-    busy = true;
-    const w = Math.min(maxWidth, video.videoWidth), h = Math.round(video.videoHeight * w / video.videoWidth);
-    if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
-    ctx.drawImage(video, 0, 0, w, h);
-    const t = (performance.timeOrigin + performance.now()) / 1000;
-    const focal = fovDeg ? (w / 2) / Math.tan(fovDeg * Math.PI / 360) : null;
-    canvas.toBlob(async (blob) => {
-      try {
-        if (!blob || ws.readyState !== WebSocket.OPEN) return;
-        const jpg = new Uint8Array(await blob.arrayBuffer());
-        const hdr = new TextEncoder().encode(JSON.stringify({seq: seq, t: t, width: w, height: h, focal_px: focal}));
-        const buf = new Uint8Array(4 + hdr.length + jpg.length);
-        new DataView(buf.buffer).setUint32(0, hdr.length, true);
-        buf.set(hdr, 4); buf.set(jpg, 4 + hdr.length);
-        ws.send(buf); seq++; inflight++; state.sent++; state.width = w; state.height = h;
-      } finally { busy = false; }
-    }, "image/jpeg", 0.75);
-  }
-}
-start();
-</script>
-</body></html>
-"""
-
-__all__ = ["PhoneHub", "PhoneFrame", "PhoneSource", "PhoneServer", "router", "make_phone_app", "parse_frame_message",
-           "encode_frame_message", "qr_matrix", "qr_terminal", "lan_base_url", "PAGE_HTML", "REFUSED_CODE"]
+__all__ = ["PhoneHub", "PhoneFrame", "PhoneSource", "parse_frame_message", "encode_frame_message", "qr_matrix",
+           "qr_terminal", "lan_base_url", "MAX_FRAME_BYTES", "REFUSED_CODE"]

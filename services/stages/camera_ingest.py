@@ -8,7 +8,7 @@ fuser learn that a camera joined or left. Frames go to ``keys.camera_keypoints(s
 wall time of their LiDAR-clock instant (``epoch + t + clock_offset``, same epoch as the LiDAR).
 
 Real cameras: ``--camera SPEC`` (repeatable; ``video:PATH``, ``images:DIR``, ``webcam:N``, ``rtsp://...``,
-``phone``, ``ID=SPEC`` to name one; see :mod:`services.camera_sources`; ``--source`` is an alias) with
+``phone``, ``ID=SPEC`` to name one; see :mod:`services.sources.camera`; ``--source`` is an alias) with
 ``--det-model`` and ``--pose-model`` ONNX files runs :class:`LiveCameraIngest` (service ``camera-live``):
 the top-down 2D pose pipeline (:class:`freecap_core.pose2d.CameraPose2D`) on every image, keypoints
 published with the capture time on the camera's own clock (``freecap models download`` fetches the
@@ -28,9 +28,10 @@ import time
 
 from freecap_core.frames import CameraKeypoints
 
-from . import keys, schema
-from .bus import BusConfig, Service, add_bus_arguments, bus_config_from_args, declare_alive
-from .lidar_ingest import SourceMixin, add_source_arguments, paced
+from ..bus import keys, schema
+from ..bus.service import Service
+from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive
+from ..sources.replay import SourceMixin, add_source_arguments, paced
 
 
 class CameraIngest(SourceMixin, Service):
@@ -108,7 +109,7 @@ class LiveCameraIngest(Service):
     """Real cameras (``--camera SPEC``, repeatable; phones with ``--camera phone``) -> one shared 2D pose
     pipeline -> keypoint frames on the bus.
 
-    One :class:`services.camera_sources.LiveCamera` per camera (own threads), all sharing one
+    One :class:`services.sources.camera.LiveCamera` per camera (own threads), all sharing one
     :class:`freecap_core.pose2d.TopDownPose`. A camera declares ``alive/camera/<id>/<instance>`` with its
     first frame and withdraws it when its stream ends (or its phone leaves). Nothing here is fatal:
     a missing or corrupt model file, a source that cannot be opened, a dropped stream are errors in the
@@ -174,7 +175,7 @@ class LiveCameraIngest(Service):
         from freecap_core.errors import FreeCapError
         from freecap_core.pose2d import CameraPose2D, DetectorConfig, Pose2DConfig, PoseModelConfig, TopDownPose
 
-        from .camera_sources import CameraSource, LiveCamera, SourceError, parse_camera_spec
+        from ..sources.camera import CameraSource, LiveCamera, SourceError, parse_camera_spec
 
         a = self.args
         if not a.det_model or not a.pose_model:
@@ -223,7 +224,8 @@ class LiveCameraIngest(Service):
         self._error(msg if msg.startswith(f"camera {cid}:") else f"camera {cid}: {msg}")
 
     def _start_phone(self) -> None:
-        from .phone import PhoneHub, PhoneServer
+        from ..sources.phone import PhoneHub
+        from ..sources.phone_server import PhoneServer
 
         if self.hub is not None:
             return
@@ -241,7 +243,7 @@ class LiveCameraIngest(Service):
             self._fail("phone", "phone", f"phone server on port {a.phone_port}: {type(exc).__name__}: {exc}")
 
     def _sync_phones(self, version: int) -> int:
-        from .phone import PhoneSource
+        from ..sources.phone import PhoneSource
 
         version = self.hub.wait_for_change(version, 0.2)
         now = set(self.hub.cameras())

@@ -30,8 +30,10 @@ from collections.abc import Callable
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
 from freecap_core.fusion import USABLE_STATUSES
 
-from . import keys, schema
-from .bus import BusConfig, Item, Service, add_bus_arguments, bus_config_from_args, parse_alive
+from ..bus import keys, schema
+from ..bus.inbox import Item
+from ..bus.service import Service
+from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, parse_alive
 
 #: Camera frames / estimates kept per camera (about 2 s at 30 fps).
 PER_CAMERA_BUFFER = 64

@@ -9,7 +9,7 @@ the benchmark can turn a result's LiDAR time back into wall time and measure lat
 The sensor declares ``alive/lidar/<sensor>/<instance>`` while it streams.
 
 A real LiDAR: ``--lidar SPEC`` (``pcd:DIR``, ``velodyne:PORT[:MODEL]``, ``udp:PORT``; see
-:func:`services.lidar_sources.open_lidar_source`) runs :class:`LiveLidarIngest`: every sweep goes
+:func:`services.sources.lidar.open_lidar_source`) runs :class:`LiveLidarIngest`: every sweep goes
 through people segmentation + tracking + the pose model (:class:`freecap_core.lidar_pose.LidarPersonsStage`,
 the committed default model unless ``--lidar-model PATH``) and its ``LidarPersons`` are published.
 File sweeps are paced at ``epoch + (t - t_first)`` (so they line up with synthetic cameras on the same
@@ -22,154 +22,18 @@ error in the log and in ``/status`` (``errors``) while the process stays up.
 from __future__ import annotations
 
 import argparse
-import heapq
 import logging
 import threading
 import time
-from collections.abc import Iterator
 
-from freecap_core.frames import CameraKeypoints, LidarPersons, LidarSweep
+from freecap_core.frames import LidarPersons, LidarSweep
 
-from . import keys, schema
-from .bus import BusConfig, Service, add_bus_arguments, bus_config_from_args, declare_alive
-from .recording import Recording
+from ..bus import keys, schema
+from ..bus.service import Service
+from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive
+from ..sources.replay import SourceMixin, add_source_arguments, paced
 
 log = logging.getLogger(__name__)
-
-
-def add_source_arguments(p: argparse.ArgumentParser) -> None:
-    """Source options shared by the LiDAR and camera ingestors (and ``freecap up``)."""
-    g = p.add_argument_group("source")
-    g.add_argument("--scene", default="mixed5", help="synthetic scene preset (default: mixed5)")
-    g.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
-    g.add_argument("--seconds", type=float, default=60.0, help="scene length, s (default 60)")
-    g.add_argument("--replay", default=None, metavar="DIR", help="replay this recording instead of a scene")
-    g.add_argument("--epoch", type=float, default=None,
-                   help="wall-clock time (s since 1970) of LiDAR time 0; default now + 0.5 s")
-    g.add_argument("--loop", action="store_true", help="start over at the end (times keep increasing)")
-    g.add_argument("--lidar-hz", type=float, default=None, help="override the scene's LiDAR rate (Hz)")
-    g.add_argument("--camera-fps", type=float, default=None, help="override every scene camera's frame rate")
-    g.add_argument("--persons", type=int, default=None, help="override the scene's number of people")
-    g.add_argument("--cameras", type=int, default=None, help="override the scene's number of cameras")
-
-
-def build_synthetic(args):
-    """The synthetic scene the source options describe (a preset, optionally with overrides)."""
-    from dataclasses import replace
-
-    from freecap_core.synthetic import build_scene, preset_config
-
-    cfg = preset_config(args.scene, args.seconds)
-    if getattr(args, "lidar_hz", None):
-        cfg = replace(cfg, lidar_hz=float(args.lidar_hz))
-    if getattr(args, "persons", None):
-        cfg = replace(cfg, people=(), num_people=int(args.persons))
-    if getattr(args, "cameras", None) is not None:
-        cfg = replace(cfg, cameras=tuple(cfg.cameras)[: int(args.cameras)])
-    if getattr(args, "camera_fps", None):
-        cfg = replace(cfg, cameras=tuple(replace(c, fps=float(args.camera_fps)) for c in cfg.cameras))
-    return build_scene(cfg, seed=args.seed, seconds=args.seconds)
-
-
-def recording_clock_offsets(rec: Recording) -> dict[str, float]:
-    """Camera id -> clock offset (s, ``t_lidar = t_camera + offset``) a recording's metadata knows: its
-    ``camera_clock_offsets_s`` map or a synthetic scene's ``config.cameras`` (``freecap simulate``)."""
-    md = rec.metadata
-    out = {str(k): float(v) for k, v in (md.get("camera_clock_offsets_s") or {}).items()}
-    cfg = md.get("config")
-    for c in (cfg.get("cameras") or []) if isinstance(cfg, dict) else []:
-        cid = isinstance(c, dict) and (c.get("id") or c.get("camera_id"))
-        if cid and cid not in out:
-            out[str(cid)] = float(c.get("clock_offset_s") or 0.0)
-    return out
-
-
-def frame_lidar_time(frame, camera_offsets: dict[str, float]) -> float:
-    """A frame's time on the LiDAR clock: LiDAR frames as is, camera frames ``t + offset`` (when known)."""
-    if isinstance(frame, CameraKeypoints):
-        return frame.t + camera_offsets.get(frame.camera_id, 0.0)
-    return frame.t
-
-
-def paced(frames: Iterator, *, epoch: float, t0: float, stop, camera_offsets: dict[str, float],
-          skip_late_s: float = 0.5) -> Iterator:
-    """Yield ``frames`` each at wall time ``epoch + (t_lidar - t0)``; stops early when ``stop()``.
-
-    Frames already more than ``skip_late_s`` overdue are skipped, so a process that starts (or
-    restarts) late against a shared epoch joins the stream *now* instead of bursting the past.
-    """
-    for fr in frames:
-        due = epoch + frame_lidar_time(fr, camera_offsets) - t0
-        if due < time.time() - skip_late_s:
-            continue
-        while True:
-            if stop():
-                return
-            wait = due - time.time()
-            if wait <= 0:
-                break
-            time.sleep(min(wait, 0.05))
-        yield fr
-
-
-def shift_time(frame, dt: float):
-    """The same frame ``dt`` seconds later (used by ``--loop``)."""
-    if dt == 0:
-        return frame
-    import dataclasses
-
-    return dataclasses.replace(frame, t=frame.t + dt)
-
-
-class SourceMixin:
-    """Frame iteration for the ingestors: scene or recording, optionally looped."""
-
-    def open_source(self, args, *, want) -> tuple[Iterator, dict[str, float], float]:
-        """(frames, camera clock offsets, t0); ``want(frame)`` filters the frames to publish."""
-        if args.replay:
-            rec = Recording(args.replay)
-            offsets = recording_clock_offsets(rec)
-            streams = [s for s in rec.streams if s.startswith(("lidar.", "camera.")) and not s.endswith(".estimate")]
-
-            def frames():  # merged in LiDAR time (a camera's own clock is offset): pacing stays in order
-                def keyed(s):
-                    for fr in rec.iter_frames(s):
-                        if want(fr):
-                            yield frame_lidar_time(fr, offsets), s, fr
-
-                return (fr for _, _, fr in heapq.merge(*(keyed(s) for s in streams), key=lambda x: (x[0], x[1])))
-
-            first = [fr.t for s in streams if s.startswith("lidar.") for fr in _first(rec.iter_frames(s))]
-            t0 = min(first) if first else 0.0
-            length = float(rec.metadata.get("seconds", 0.0)) or None
-        else:
-            scene = build_synthetic(args)
-            self.scene = scene
-            offsets = {c.camera_id: float(getattr(c, "clock_offset_s", 0.0)) for c in scene.cameras}
-
-            def frames():
-                return (fr for fr in scene.iter_frames(points=getattr(args, "points", False)) if want(fr))
-
-            t0 = 0.0
-            length = float(args.seconds)
-
-        def looped():
-            k = 0
-            while True:
-                dt = k * (length or 0.0)
-                for fr in frames():
-                    yield shift_time(fr, dt)
-                if not args.loop or not length:
-                    return
-                k += 1
-
-        return looped(), offsets, t0
-
-
-def _first(it):
-    for x in it:
-        return [x]
-    return []
 
 
 class LidarIngest(SourceMixin, Service):
@@ -256,7 +120,7 @@ class LiveLidarIngest(Service):
         from freecap_core.errors import FreeCapError
         from freecap_core.lidar_pose import LidarPoseEstimator
 
-        from .lidar_sources import open_lidar_source
+        from ..sources.lidar import open_lidar_source
 
         a = self.args
         try:

@@ -22,8 +22,10 @@ from collections.abc import Callable
 
 from freecap_core.frames import CameraKeypoints, LidarPersons
 
-from . import keys, schema
-from .bus import BusConfig, Item, Service, add_bus_arguments, bus_config_from_args, parse_alive
+from ..bus import keys, schema
+from ..bus.inbox import Item
+from ..bus.service import Service
+from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, parse_alive
 
 #: LiDAR frames kept to warm up a matcher created for a newly joined camera, seconds.
 LIDAR_HISTORY_S = 2.0

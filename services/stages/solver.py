@@ -21,8 +21,10 @@ from collections.abc import Callable
 
 from freecap_core.frames import FusedPersons
 
-from . import keys, schema
-from .bus import BusConfig, Item, Service, add_bus_arguments, bus_config_from_args
+from ..bus import keys, schema
+from ..bus.inbox import Item
+from ..bus.service import Service
+from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args
 
 log = logging.getLogger("freecap.solver")
 

@@ -913,7 +913,7 @@ def test_offset_prior_penalty_and_information():
     # the local offset search minimises its window's objective plus the fused offset; a strong prior 25 ms off
     # holds the answer there, a weak one lets the window reach the truth (a static camera with K, true offset
     # +250 ms); the returned information adds the window's chi^2 curvature, and a far move keeps none
-    from services.bench.matching import benchmark_scene
+    from services.offline.bench.matching import benchmark_scene
 
     sc = benchmark_scene("offset", 0)[0]
     ct = sc.ground_truth.cameras["static_p250"]
@@ -966,7 +966,7 @@ def _stream_camera(sc, camera_id, config, t_max=None, each=None, blank=None):
 
 def _people2_scene(seed):
     """The benchmark's 2-person scene: a static and an orbiting camera."""
-    from services.bench.matching import benchmark_scene
+    from services.offline.bench.matching import benchmark_scene
 
     return benchmark_scene("people2", seed)[0]
 
@@ -1042,7 +1042,7 @@ def test_a_re_acquisition_from_one_person_stays_near_the_pose_held_before_the_lo
     # committed another LiDAR person under the mirrored camera (162 deg off, 12 m away) for 1.3 s (34 wrong
     # matches). A one-pair acquisition now has to be within 45 deg and 4 m of the pose held before the loss; the
     # camera waits for a second person instead (re-acquired 0.96 s after the blackout, no wrong match).
-    from services.bench.matching import benchmark_scene
+    from services.offline.bench.matching import benchmark_scene
 
     sc, opts = benchmark_scene("blackout", 17)
     t0, t1 = opts["blackout"]
@@ -1066,7 +1066,7 @@ def test_an_acquisition_under_a_guessed_focal_length_that_explains_under_half_th
     # commit now drops its evidence and searches again (at most ``acquire_retries`` times). This seed's later
     # commit is still wrong (2 of 3 people, both misassigned): the check is about the mechanism; the gain was
     # measured over 20 benchmark seeds (docs/matching.md).
-    from services.bench.matching import benchmark_scene
+    from services.offline.bench.matching import benchmark_scene
 
     sc = benchmark_scene("people10", 2)[0]
     assert not sc.ground_truth.cameras["cam1"].reports_K
@@ -1091,7 +1091,7 @@ def test_the_guard_does_not_take_a_pose_metres_from_the_good_one_as_near_it():
     # 4 usable people and the guard searched. The search's pose was 3 deg but 2.2 m from the good pose of 0.03 s
     # before, paired 2 people wrongly, and was taken as "near" (angle only) for 1 s. Near now also means within
     # 1 m + 2 m/s x the good pose's age.
-    from services.bench.matching import benchmark_scene
+    from services.offline.bench.matching import benchmark_scene
 
     sc = benchmark_scene("people10", 18)[0]
     ct = sc.ground_truth.cameras["phone0"]
@@ -1120,7 +1120,7 @@ def test_a_moving_camera_re_locks_on_its_motion_carried_through_a_blackout():
     # off, so the camera used to search afresh (first "ok" 0.12 s after the blackout, 14 people missed). Its
     # straight-line motion over the 1.5 s before the loss, carried on to the frame and refined on the people it
     # matches, explains the first frame after the blackout.
-    from services.bench.matching import benchmark_scene
+    from services.offline.bench.matching import benchmark_scene
 
     sc, opts = benchmark_scene("blackout", 0)
     t0, t1 = opts["blackout"]

@@ -1,7 +1,7 @@
 """Test kit for the live-system tests: free hubs, service processes, recordings with known answers.
 
 Also runnable: ``python -m tests.services.livekit SERVICE [options]`` runs the real service class
-(``services.matcher.MatcherService`` ...) with **test doubles** of the core stages (pass-through
+(``services.stages.matcher.MatcherService`` ...) with **test doubles** of the core stages (pass-through
 ``DoubleMatcher`` / ``DoubleFuser`` / ``DoubleSolver``) so the bus mechanics can be checked against
 exact answers: the results carry the LiDAR joints through unchanged. These doubles live in
 tests only; the shipped services always use ``freecap_core``.
@@ -79,8 +79,8 @@ def run_double(argv: list[str]) -> int:
     """Entry point of ``python -m tests.services.livekit``: a real service with double core stages."""
     import argparse
 
-    from services import fuser, matcher, solver
-    from services.bus import bus_config_from_args
+    from services.bus.session import bus_config_from_args
+    from services.stages import fuser, matcher, solver
 
     name, rest = argv[0], argv[1:]
     p = argparse.ArgumentParser(prog=f"livekit {name}")
@@ -101,7 +101,7 @@ def run_double(argv: list[str]) -> int:
 
 # --------------------------------------------------------------------------- processes
 def hub_endpoint() -> str:
-    from services.bus import free_port
+    from services.bus.session import free_port
 
     return f"tcp/127.0.0.1:{free_port()}"
 
@@ -150,7 +150,7 @@ class Proc:
 
 def open_hub_session(hub: str, site: str = "default"):
     """The test's own session: it takes the hub endpoint, so the service processes join it."""
-    from services.bus import BusConfig, open_session
+    from services.bus.session import BusConfig, open_session
 
     return open_session(BusConfig(site=site, hub=hub))
 
@@ -170,7 +170,7 @@ class Collector:
     fine for test volumes)."""
 
     def __init__(self, session, key_expr: str):
-        from services import schema
+        from services.bus import schema
 
         self.items: list = []
         self.lock = threading.Lock()
@@ -194,8 +194,8 @@ class Collector:
 
 def latest_status(session, site: str, service: str, timeout: float = 5.0) -> dict:
     """The newest status map of ``service`` (waits for one)."""
-    from services import keys
-    from services.bus import decode_status
+    from services.bus import keys
+    from services.bus.service import decode_status
 
     got: list = []
     sub = session.declare_subscriber(keys.status(site, service), lambda s: got.append(s.payload.to_bytes()))
@@ -208,8 +208,8 @@ def latest_status(session, site: str, service: str, timeout: float = 5.0) -> dic
 
 def wait_services(session, site: str, names, timeout: float = 60.0) -> dict:
     """Wait until every service in ``names`` published a status (= it is subscribed and running)."""
-    from services import keys
-    from services.bus import decode_status
+    from services.bus import keys
+    from services.bus.service import decode_status
 
     seen: dict = {}
 
@@ -249,7 +249,7 @@ def make_recording(directory, *, seconds: float = 6.0, persons: int = 3, cameras
     ``{"t": (T,), "joints": (T, P, 24, 3), "ids": (P,)}`` for the LiDAR frames.
     """
     from freecap_core.frames import CameraKeypoints, LidarPersons
-    from services.recording import RecordingWriter
+    from services.bus.recording import RecordingWriter
 
     windows = windows or {}
     t = np.arange(0.0, seconds, 1.0 / lidar_hz)

@@ -32,8 +32,8 @@ from freecap_core.frames import (  # noqa: E402
     PersonResult,
     PoseResults,
 )
-from services import keys, schema  # noqa: E402
-from services.bus import free_port  # noqa: E402
+from services.bus import keys, schema  # noqa: E402
+from services.bus.session import free_port  # noqa: E402
 
 K = np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]])
 

@@ -23,10 +23,10 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import livekit as lk  # noqa: E402
 
-from services import keys  # noqa: E402
-from services.bus import BusConfig, free_port  # noqa: E402
-from services.commands.record import Recorder  # noqa: E402
-from services.recording import Recording  # noqa: E402
+from services.bus import keys  # noqa: E402
+from services.bus.recorder import Recorder  # noqa: E402
+from services.bus.recording import Recording  # noqa: E402
+from services.bus.session import BusConfig, free_port  # noqa: E402
 
 SECONDS = 18.0
 CAM1_JOINS_T = 5.0  # LiDAR time of cam1's first frame
@@ -212,7 +212,7 @@ def test_recorder_captured_the_bus(scenario):
 @pytest.mark.slow
 def test_real_core_live_accuracy_matches_the_offline_pipeline(tmp_path):
     """Scenario 2: the real matcher/fuser/solver processes on a replayed synthetic scene (via the benchmark)."""
-    from services.bench.live import run_config
+    from services.offline.bench.live import run_config
 
     row = run_config(scene="single_walker", seconds=6.0, lidar_hz=10.0, camera_fps=30.0, workdir=tmp_path,
                      offline=True)

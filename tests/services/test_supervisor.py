@@ -11,8 +11,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import livekit as lk  # noqa: E402
 
-from services import keys  # noqa: E402
-from services.bus import BusConfig, decode_status  # noqa: E402
+from services.bus import keys  # noqa: E402
+from services.bus.service import decode_status  # noqa: E402
+from services.bus.session import BusConfig  # noqa: E402
 from services.commands.up import system_specs  # noqa: E402
 from services.supervisor import EXIT_CONFIG_ERROR, ChildSpec, Supervisor, SupervisorConfig  # noqa: E402
 

@@ -25,8 +25,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import livekit as lk  # noqa: E402
 
-from services import keys  # noqa: E402
-from services.bus import BusConfig, free_port  # noqa: E402
+from services.bus import keys  # noqa: E402
+from services.bus.session import BusConfig, free_port  # noqa: E402
 
 SECONDS = 4.0
 BOX = (200, 120, 200 + 119, 120 + 239)  # x0, y0, x1, y1 px (inclusive) of the bright "person" in the video
@@ -174,8 +174,8 @@ def test_corrupt_model_file_is_reported_and_the_process_stays_up(tmp_path):
 
 
 def test_missing_lidar_folder_and_model_are_errors_not_crashes(tmp_path):
-    from services.camera_ingest import LiveCameraIngest
-    from services.lidar_ingest import LiveLidarIngest
+    from services.stages.camera_ingest import LiveCameraIngest
+    from services.stages.lidar_ingest import LiveLidarIngest
 
     args = types.SimpleNamespace(lidar=f"pcd:{tmp_path / 'none'}", lidar_model=str(tmp_path / "x.onnx"),
                                  lidar_threads=1, lidar_rate=10.0, sensor_id="lidar0", loop=False, epoch=None,
@@ -202,8 +202,8 @@ def test_phone_joins_camera_live_streams_keypoints_and_leaves(tmp_path):
     import cv2
     from websockets.sync.client import connect
 
-    from services.bus import parse_alive
-    from services.phone import encode_frame_message
+    from services.bus.session import parse_alive
+    from services.sources.phone import encode_frame_message
 
     _, pose = _models(tmp_path)
     det = tmp_path / "det.onnx"
@@ -262,8 +262,8 @@ def test_phone_joins_camera_live_streams_keypoints_and_leaves(tmp_path):
 def test_system_specs_with_real_sources_and_option_parsing():
     import argparse
 
-    from services.camera_ingest import add_arguments
     from services.commands.up import system_specs
+    from services.stages.camera_ingest import add_arguments
 
     specs, _ = system_specs(BusConfig(hub="tcp/127.0.0.1:7999"), epoch=10.0, lidar="pcd:/d",
                             lidar_args=("--lidar-model", "m.onnx"), cameras=("video:a.mp4", "phone"),
@@ -280,7 +280,7 @@ def test_system_specs_with_real_sources_and_option_parsing():
     assert a.cameras == 2 and a.camera_specs is None
     a = p.parse_args(["--camera", "door=rtsp://h/x?a=b", "--source", "video:v.mp4", "--detector", "d.onnx"])
     assert a.camera_specs == ["door=rtsp://h/x?a=b", "video:v.mp4"] and a.det_model == "d.onnx"
-    from services.camera_ingest import _split_camera_id
+    from services.stages.camera_ingest import _split_camera_id
 
     assert _split_camera_id("door=rtsp://h/x?a=b") == ("door", "rtsp://h/x?a=b")
     assert _split_camera_id("rtsp://h/x?a=b") == (None, "rtsp://h/x?a=b")

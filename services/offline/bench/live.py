@@ -1,7 +1,7 @@
 """``freecap bench live``: the whole live system as separate processes on a synthetic preset.
 
 Per configuration (persons, cameras, LiDAR rate, camera rate): the scene is simulated once into a
-recording with its ground truth (``services.simulate``), then replayed in real time through
+recording with its ground truth (``services.offline.simulate``), then replayed in real time through
 lidar-ingest, camera-ingest, matcher, fuser, solver and gateway processes under the supervisor,
 while an in-process recorder (``freecap record``) captures the bus. Reported per row:
 
@@ -17,7 +17,7 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
   the fuser waits for), ``fused`` and ``result``; each ``[p50, p99]``, and ``tail`` the medians of
   the same four over the frames at or above the result's p99 (which stage the slowest frames lost
   their time in).
-- ``j_err_ps_mm``: of the live results (``services.evaluation.evaluate`` on the recording), and
+- ``j_err_ps_mm``: of the live results (``services.offline.evaluation.evaluate`` on the recording), and
   ``offline_j_err_ps_mm`` of ``freecap_core.pipeline.run_offline`` on the same frames (``--offline``).
 
 Default: two 60-s runs (10 people, 4 cameras at 30 fps, LiDAR 10 and 20 Hz), under 10 minutes;
@@ -35,7 +35,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from ..bus import BusConfig, free_port
+from ...bus.session import BusConfig, free_port
 
 
 def _log(msg: str) -> None:
@@ -72,12 +72,12 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
                offline: bool = False, matchers: int = 1) -> dict:
     import httpx
 
-    from ..commands.record import Recorder
-    from ..commands.up import system_specs
+    from ...bus.recorder import Recorder
+    from ...bus.recording import Recording
+    from ...commands.up import system_specs
+    from ...supervisor import Supervisor, SupervisorConfig
     from ..evaluation import evaluate
-    from ..recording import Recording
     from ..simulate import simulate_recording
-    from ..supervisor import Supervisor, SupervisorConfig
 
     cfg = scene_config(scene, seconds, lidar_hz=lidar_hz, camera_fps=camera_fps)
     rec_dir, live_dir = workdir / "scene", workdir / "live"
@@ -221,8 +221,8 @@ def _r(v, nd=1):
 def _offline_j_err(rec_dir: Path, workdir: Path):
     from freecap_core.pipeline import run_offline
 
+    from ...bus.recording import Recording, RecordingWriter
     from ..evaluation import evaluate
-    from ..recording import Recording, RecordingWriter
 
     rec = Recording(rec_dir)
     streams = [s for s in rec.streams if s.startswith(("lidar.", "camera.")) and s.endswith(("persons", "keypoints"))]
@@ -238,7 +238,7 @@ def _offline_j_err(rec_dir: Path, workdir: Path):
 
 def _lidar_time_merge(rec, streams):
     """Frames of a recording merged in LiDAR time (camera t + the scene's clock offset)."""
-    from ..lidar_ingest import recording_clock_offsets
+    from ...sources.replay import recording_clock_offsets
 
     offs = recording_clock_offsets(rec)
     items = []

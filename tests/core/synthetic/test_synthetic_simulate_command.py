@@ -8,8 +8,8 @@ import numpy as np
 
 from freecap_core.frames import CameraKeypoints, LidarPersons, LidarSweep
 from freecap_core.synthetic import GroundTruth, build_scene
+from services.bus.recording import Recording
 from services.cli import main
-from services.recording import Recording
 
 
 def test_simulate_writes_a_readable_recording(tmp_path, capsys):

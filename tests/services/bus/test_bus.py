@@ -1,4 +1,4 @@
-"""services.bus: bounded inboxes, hub/peer sessions, liveliness, the thin-service base over real Zenoh."""
+"""services.bus (session, inbox, service): bounded inboxes, hub/peer sessions, liveliness, the thin-service base over real Zenoh."""
 
 from __future__ import annotations
 
@@ -11,22 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # livekit
 import livekit as lk  # noqa: E402
 
 from freecap_core.frames import LidarPersons  # noqa: E402
-from services import keys, schema  # noqa: E402
-from services.bus import (  # noqa: E402
-    BusConfig,
-    Counters,
-    Inbox,
-    RateLimitedLog,
-    Service,
-    declare_alive,
-    open_session,
-    parse_alive,
-    source_of_key,
-)
+from services.bus import keys, schema  # noqa: E402
+from services.bus.inbox import Counters, Inbox
+from services.bus.service import RateLimitedLog, Service, source_of_key
+from services.bus.session import BusConfig, declare_alive, open_session, parse_alive
 
 
 def _persons(rng, t, seq, n=2):
@@ -160,10 +152,10 @@ def test_bus_config_rejects_bad_values():
 def test_connect_joins_a_zenoh_router_as_clients():
     import zenoh
 
-    from services.bus import free_port
+    from services.bus.session import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    conf = Path(__file__).resolve().parents[2] / "deploy" / "zenoh-router.json5"
+    conf = Path(__file__).resolve().parents[3] / "deploy" / "zenoh-router.json5"
     router_cfg = zenoh.Config.from_json5(conf.read_text().replace("tcp/0.0.0.0:7447", ep))
     router = zenoh.open(router_cfg)  # the deploy/ router configuration, on a free port
     try:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from services import keys
+from services.bus import keys
 
 
 def test_layout():

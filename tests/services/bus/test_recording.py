@@ -10,8 +10,8 @@ import pytest
 from helpers import frames_equal, sample_frames
 
 from freecap_core.frames import LidarSweep
-from services import keys, schema
-from services.recording import FORMAT, Recording, RecordingWriter, stream_name
+from services.bus import keys, schema
+from services.bus.recording import FORMAT, Recording, RecordingWriter, stream_name
 
 
 def _sweep(t, seq, sensor="lidar0"):
@@ -66,7 +66,7 @@ def test_truncated_tail_is_skipped_with_a_warning(tmp_path, caplog, cut):
     one = len(data) // 3
     # cut=1..3: a partial length header; 4: a header with no payload; 10: a partial payload
     path.write_bytes(data[: 2 * one] + data[2 * one : 2 * one + cut])
-    with caplog.at_level(logging.WARNING, logger="services.recording"):
+    with caplog.at_level(logging.WARNING, logger="services.bus.recording"):
         seqs = [f.seq for f in Recording(tmp_path).iter_frames("lidar.lidar0.points")]
     assert seqs == [0, 1]
     assert "truncated" in caplog.text
@@ -140,7 +140,7 @@ def test_stream_names_follow_the_bus_keys():
 
 
 def test_append_mode_adds_after_existing_frames(tmp_path):
-    from services.recording import Recording, RecordingWriter
+    from services.bus.recording import Recording, RecordingWriter
     with RecordingWriter(tmp_path, metadata={"scene": "x"}) as w:
         w.append_bytes("a", b"one")
     with RecordingWriter(tmp_path, metadata={"results": True}, append=True) as w:

@@ -10,8 +10,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from freecap_core.frames import CameraKeypoints, LidarPersons, LidarSweep
-from services import schema
-from services.schema import WireError
+from services.bus import schema
+from services.bus.schema import WireError
 
 #: One small frame, byte for byte, as docs/formats.md shows it: LidarSweep("lidar0", t=1.5,
 #: seq=7, points [[1, 2, -0.5, 0.25], [10, 0, -1.75, 1]] float32). If this changes, the wire

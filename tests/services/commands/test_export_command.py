@@ -16,10 +16,10 @@ from freecap_core.bvh import bvh_to_smpl, read_bvh
 from freecap_core.frames import LidarPersons, PersonResult, PoseResults
 from freecap_core.kinematics import TEMPLATE_TO_ZUP, forward_kinematics
 from freecap_core.skeleton import template_offsets
+from services.bus.recording import RecordingWriter
 from services.cli import main
-from services.recording import RecordingWriter
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def write_recording(path: Path, rng, *, persons=3, frames=30, fps=10.0):
@@ -93,9 +93,9 @@ def test_export_a_recording_made_by_freecap_record(tmp_path, capsys):
     """``freecap record``'s Recorder on a real (in-process) Zenoh session records the results the
     solver would publish; ``freecap export`` turns that recording back into the same motion."""
     zenoh = pytest.importorskip("zenoh")
-    from services import keys
-    from services.bus import BusConfig
-    from services.commands.record import Recorder
+    from services.bus import keys
+    from services.bus.recorder import Recorder
+    from services.bus.session import BusConfig
 
     rng = np.random.default_rng(8)
     src = write_recording(tmp_path / "truth", rng, persons=2, frames=20)  # the motion to publish
@@ -105,7 +105,7 @@ def test_export_a_recording_made_by_freecap_record(tmp_path, capsys):
     try:
         rec = Recorder(BusConfig(site="exporttest"), tmp_path / "rec", session=session)
         rec.start()
-        from services.recording import Recording
+        from services.bus.recording import Recording
 
         for payload in Recording(tmp_path / "truth").iter_bytes("results.smpl"):
             session.put(keys.smpl_results("exporttest"), payload)

@@ -11,13 +11,13 @@ import numpy as np
 from fastapi import APIRouter
 from fastapi.testclient import TestClient
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # livekit
 import livekit as lk  # noqa: E402
 
 from freecap_core.frames import CameraEstimate, PersonResult, PoseResults  # noqa: E402
-from services import keys, schema  # noqa: E402
-from services.bus import BusConfig  # noqa: E402
-from services.gateway import GatewayConfig, create_app  # noqa: E402
+from services.bus import keys, schema  # noqa: E402
+from services.bus.session import BusConfig  # noqa: E402
+from services.gateway.app import GatewayConfig, create_app  # noqa: E402
 
 
 def _results(rng, t, seq, ids):
@@ -33,7 +33,7 @@ def _gateway(hub):
     def ping():
         return {"pong": True}
 
-    return create_app(GatewayConfig(bus=BusConfig(hub=hub)), extra_routers=[extra], discover=False)
+    return create_app(GatewayConfig(bus=BusConfig(hub=hub)), extra_routers=[extra])
 
 
 def test_rest_endpoints_serve_what_was_published():
@@ -136,7 +136,7 @@ def test_a_restarted_gateway_restores_the_results_it_had_accepted(tmp_path):
     cfg = GatewayConfig(bus=BusConfig(hub=hub), results_dir=str(tmp_path / "results"))
     published = [_results(rng, 1.0 + 0.1 * k, k, [2, 5]) for k in range(12)]
     try:
-        with TestClient(create_app(cfg, discover=False)) as client:
+        with TestClient(create_app(cfg)) as client:
             time.sleep(0.3)
             for res in published:
                 s.put(keys.smpl_results("default"), schema.encode(res))
@@ -156,7 +156,7 @@ def test_a_restarted_gateway_restores_the_results_it_had_accepted(tmp_path):
             assert bvh.status_code == 200 and "Frames: 12" in bvh.text
             s.put(keys.smpl_results("default"), schema.encode(_results(rng, 2.2, 12, [2])))
             lk.wait_for(lambda: client.get("/poses/latest").json()["seq"] == 12, 5, what="a new result")
-        from services.recording import Recording
+        from services.bus.recording import Recording
         assert [f.seq for f in Recording(tmp_path / "results").iter_frames("results.smpl")] == list(range(13))
     finally:
         s.close()

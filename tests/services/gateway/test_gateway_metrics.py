@@ -23,10 +23,10 @@ from freecap_core.bvh import bvh_to_smpl, read_bvh  # noqa: E402
 from freecap_core.frames import CameraEstimate, PersonResult, PoseResults  # noqa: E402
 from freecap_core.kinematics import TEMPLATE_TO_ZUP, forward_kinematics  # noqa: E402
 from freecap_core.skeleton import template_offsets  # noqa: E402
-from services import keys, schema  # noqa: E402
-from services.bus import BusConfig, declare_alive  # noqa: E402
-from services.gateway import GatewayConfig, create_app  # noqa: E402
-from services.gateway_metrics import LATENCY_BUCKETS, metric_families  # noqa: E402
+from services.bus import keys, schema  # noqa: E402
+from services.bus.session import BusConfig, declare_alive  # noqa: E402
+from services.gateway.app import GatewayConfig, create_app  # noqa: E402
+from services.gateway.metrics import LATENCY_BUCKETS, metric_families  # noqa: E402
 
 SITE = "metricstest"
 

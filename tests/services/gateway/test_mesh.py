@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # livekit
 import livekit as lk  # noqa: E402
 
 from freecap_core.errors import ModelError  # noqa: E402
@@ -25,9 +25,9 @@ from freecap_core.frames import FusedPersons, PersonResult, PoseResults  # noqa:
 from freecap_core.skeleton import NUM_JOINTS, SMPL_PARENTS, bone_lengths, template_joints  # noqa: E402
 from freecap_core.smpl_model import NUM_POSE_FEATURES, load_smpl_model  # noqa: E402
 from freecap_core.smpl_solver import SmplSolver, SolverConfig  # noqa: E402
-from services import keys, schema  # noqa: E402
-from services.bus import BusConfig  # noqa: E402
-from services.gateway import GatewayConfig, create_app  # noqa: E402
+from services.bus import keys, schema  # noqa: E402
+from services.bus.session import BusConfig  # noqa: E402
+from services.gateway.app import GatewayConfig, create_app  # noqa: E402
 from services.gateway.mesh import unpack_array  # noqa: E402
 
 
@@ -75,10 +75,7 @@ def solved_results(model_path, rng, ids=(3, 8), t=5.0, seq=50) -> PoseResults:
 
 
 def _app(hub, model_path=None):
-    from services.gateway_viewer import router as viewer_router
-
-    return create_app(GatewayConfig(bus=BusConfig(hub=hub), smpl_model_path=None if model_path is None else str(model_path)),
-                      extra_routers=[viewer_router], discover=False)
+    return create_app(GatewayConfig(bus=BusConfig(hub=hub), smpl_model_path=None if model_path is None else str(model_path)))
 
 
 def test_mesh_endpoint_returns_the_models_forward_pass_of_the_latest_result(tmp_path):
@@ -144,7 +141,7 @@ def test_without_a_model_mesh_routes_say_how_to_load_one_and_results_without_bet
 
 
 def test_gateway_refuses_to_start_with_a_missing_or_corrupt_model(tmp_path, caplog):
-    from services.gateway import EXIT_BAD_MODEL, add_arguments, main
+    from services.gateway.app import EXIT_BAD_MODEL, add_arguments, main
 
     with pytest.raises(ModelError, match="not found"):
         create_app(GatewayConfig(smpl_model_path=str(tmp_path / "nope.npz")))
@@ -160,7 +157,7 @@ def test_gateway_refuses_to_start_with_a_missing_or_corrupt_model(tmp_path, capl
 
 
 def test_smpl_model_default_comes_from_the_environment(tmp_path, monkeypatch):
-    from services.gateway import add_arguments
+    from services.gateway.app import add_arguments
 
     monkeypatch.setenv("FREECAP_SMPL_MODEL", str(tmp_path / "x.npz"))
     p = argparse.ArgumentParser()

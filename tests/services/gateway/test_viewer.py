@@ -1,6 +1,6 @@
 """The live viewer in real headless Chromium against the real gateway app.
 
-The gateway (``services.gateway.create_app``, which mounts ``services.gateway_viewer``) runs under
+The gateway (``services.gateway.app.create_app``, which mounts ``services.gateway.viewer``) runs under
 uvicorn in a thread on an in-process Zenoh session; a publisher thread puts what the live system
 would put on the bus: 10 people's PoseResults at 20 Hz (walking a circle, known joints), a
 LiDAR sweep at 5 Hz, camera estimates for cam0, and cam1 joining 2.5 s in. Chromium (Debian's
@@ -40,12 +40,12 @@ websockets_sync = pytest.importorskip("websockets.sync.client")
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarSweep, PersonResult, PoseResults  # noqa: E402
 from freecap_core.kinematics import TEMPLATE_TO_ZUP, forward_kinematics  # noqa: E402
 from freecap_core.skeleton import template_offsets  # noqa: E402
-from services import keys, schema  # noqa: E402
-from services.bus import BusConfig, declare_alive  # noqa: E402
-from services.gateway_viewer import downsample_points  # noqa: E402
+from services.bus import keys, schema  # noqa: E402
+from services.bus.session import BusConfig, declare_alive  # noqa: E402
+from services.gateway.viewer import downsample_points  # noqa: E402
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 SITE = "viewertest"
 N_PEOPLE = 10
 RATE_HZ = 20.0
@@ -174,7 +174,7 @@ def gateway_server(smpl_model_path=None):
     import uvicorn
     import zenoh
 
-    from services.gateway import GatewayConfig, create_app
+    from services.gateway.app import GatewayConfig, create_app
 
     conf = {"mode": "peer", "listen": {"endpoints": []}, "connect": {"endpoints": []},
             "scouting": {"multicast": {"enabled": False}}}
@@ -309,7 +309,7 @@ def shade_mask(img: np.ndarray, rgb, levels, tol: int = 6) -> np.ndarray:
 @pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (Debian: apt-get install -y chromium)")
 @pytest.mark.timeout(120)
 def test_viewer_draws_shaded_meshes_when_the_gateway_has_an_smpl_model(tmp_path):
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # livekit
     from test_mesh import write_tiny_model
 
     path = write_tiny_model(tmp_path / "tiny_smpl.npz", seed=43)

@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 
-from services.bench import matching
+from services.offline.bench import matching
 
 
 def _args(**kw):

@@ -18,8 +18,8 @@ from helpers import rot
 from freecap_core.frames import CameraEstimate, PersonResult, PoseResults
 from freecap_core.kinematics import forward_kinematics, heading_orientation
 from freecap_core.skeleton import template_offsets
-from services import evaluation as ev
-from services.recording import RecordingWriter
+from services.bus.recording import RecordingWriter
+from services.offline import evaluation as ev
 
 
 @dataclass
@@ -218,7 +218,7 @@ def test_read_results_and_missing_truth(tmp_path):
 # ----------------------------------------------------------------------- end to end, synthetic scene
 def _record_scene(path, scene):
     """The recording `freecap simulate` writes for this scene (same preset, seed, seconds: same truth)."""
-    from services.simulate import simulate_recording
+    from services.offline.simulate import simulate_recording
 
     simulate_recording(scene.config.name, path, seed=scene.seed, seconds=scene.seconds, points=False, progress=False)
 
@@ -296,7 +296,7 @@ def test_end_to_end_known_perturbations(tmp_path):
 
 def _append_results(path, poses, estimates):
     """Append result streams to an existing recording (what a live pipeline recording does)."""
-    from services import schema
+    from services.bus import schema
 
     streams = path / "streams"
     with open(streams / "results.smpl.fcr", "ab") as f:

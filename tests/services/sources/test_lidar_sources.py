@@ -8,7 +8,7 @@ import pytest
 
 from freecap_core.errors import FrameError
 from freecap_core.pointcloud_io import encode_pcd, encode_ply
-from services.lidar_sources import (
+from services.sources.lidar import (
     POINT_HEADER_BYTES,
     FilePlayback,
     PointFrameAssembler,

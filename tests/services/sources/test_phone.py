@@ -17,17 +17,16 @@ import pytest
 from starlette.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
-from services.phone import (
+from services.sources.phone import (
     REFUSED_CODE,
     PhoneHub,
-    PhoneServer,
     PhoneSource,
     encode_frame_message,
-    make_phone_app,
     parse_frame_message,
     qr_matrix,
     qr_terminal,
 )
+from services.sources.phone_server import PhoneServer, make_phone_app
 
 
 def _jpeg(img):
@@ -66,13 +65,6 @@ def test_hub_queue_is_bounded_and_counts_drops():
 
 def test_websocket_protocol_and_refused_token():
     hub = PhoneHub(token="secret-token")
-    from fastapi import FastAPI
-
-    from services.phone import router
-
-    bare = FastAPI()
-    bare.include_router(router)  # mounted (as the gateway does) but no hub in this process
-    assert TestClient(bare).get("/phone").status_code == 404
     client = TestClient(make_phone_app(hub))
     page = client.get("/phone?token=anything")
     assert page.status_code == 200 and "getUserMedia" in page.text and "<script src" not in page.text  # no CDN

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # livekit
 import livekit as lk  # noqa: E402
 
-from services import keys  # noqa: E402
-from services.bus import parse_alive  # noqa: E402
-from services.recording import Recording  # noqa: E402
+from services.bus import keys  # noqa: E402
+from services.bus.recording import Recording  # noqa: E402
+from services.bus.session import parse_alive  # noqa: E402
 
 
 def test_cameras_join_and_leave_with_their_streams(tmp_path):
@@ -102,9 +102,9 @@ def test_replay_merges_cameras_in_lidar_time_so_an_offset_camera_delays_no_other
     import types
 
     from freecap_core.frames import CameraKeypoints
-    from services.bus import BusConfig
-    from services.camera_ingest import CameraIngest
-    from services.recording import RecordingWriter
+    from services.bus.recording import RecordingWriter
+    from services.bus.session import BusConfig
+    from services.stages.camera_ingest import CameraIngest
 
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     with RecordingWriter(tmp_path / "r", metadata={"camera_clock_offsets_s": {"cam_late": 0.2}}) as w:

@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # livekit
 import livekit as lk  # noqa: E402
 
-from services import keys  # noqa: E402
-from services.bus import parse_alive  # noqa: E402
+from services.bus import keys  # noqa: E402
+from services.bus.session import parse_alive  # noqa: E402
 
 
 def _tokens(session, site="default"):
@@ -81,8 +81,8 @@ def test_synthetic_scene_frames_match_the_scene(tmp_path):
 def test_replay_paces_camera_frames_at_their_lidar_time(tmp_path):
     """Camera frames carry their own clock: a replay must publish them at t_camera + clock offset."""
     from freecap_core.frames import CameraKeypoints
-    from services.lidar_ingest import paced, recording_clock_offsets
-    from services.recording import Recording, RecordingWriter
+    from services.bus.recording import Recording, RecordingWriter
+    from services.sources.replay import paced, recording_clock_offsets
 
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     with RecordingWriter(tmp_path / "r", metadata={"config": {"cameras": [{"id": "cam3", "clock_offset_s": 0.18}]},
@@ -104,8 +104,8 @@ def test_live_udp_lidar_runs_the_pose_stage_and_counts_truncated_packets(tmp_pat
     import socket
 
     from freecap_core.synthetic import build_scene
-    from services.bus import free_port
-    from services.lidar_sources import encode_point_frame
+    from services.bus.session import free_port
+    from services.sources.lidar import encode_point_frame
 
     scene = build_scene("single_walker", seed=0, seconds=3.0)
     hub, port = lk.hub_endpoint(), free_port()

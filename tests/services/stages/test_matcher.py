@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # livekit
 import livekit as lk  # noqa: E402
 
 from freecap_core.frames import CameraKeypoints, LidarPersons  # noqa: E402
-from services import keys, schema  # noqa: E402
-from services.bus import BusConfig, declare_alive  # noqa: E402
-from services.matcher import MatcherService, shard_of  # noqa: E402
+from services.bus import keys, schema  # noqa: E402
+from services.bus.session import BusConfig, declare_alive  # noqa: E402
+from services.stages.matcher import MatcherService, shard_of  # noqa: E402
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 

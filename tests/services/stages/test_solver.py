@@ -9,14 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # livekit
 import livekit as lk  # noqa: E402
 
 from freecap_core.frames import FusedPersons  # noqa: E402
 from freecap_core.skeleton import bone_lengths  # noqa: E402
-from services import keys, schema  # noqa: E402
-from services.bus import BusConfig  # noqa: E402
-from services.solver import SolverService  # noqa: E402
+from services.bus import keys, schema  # noqa: E402
+from services.bus.session import BusConfig  # noqa: E402
+from services.stages.solver import SolverService  # noqa: E402
 
 
 class SlowSolver(lk.DoubleSolver):
@@ -90,7 +90,7 @@ def test_solver_with_an_smpl_model_publishes_betas_and_shape_model_smpl(tmp_path
     from test_mesh import write_tiny_model
 
     from freecap_core.smpl_model import load_smpl_model
-    from services.solver import default_solver_factory
+    from services.stages.solver import default_solver_factory
 
     rng = np.random.default_rng(42)
     path = write_tiny_model(tmp_path / "tiny_smpl.npz", seed=42)
@@ -123,7 +123,7 @@ def test_solver_with_an_smpl_model_publishes_betas_and_shape_model_smpl(tmp_path
 def test_solver_refuses_to_start_with_a_missing_or_corrupt_model(tmp_path, monkeypatch, caplog):
     import argparse
 
-    from services.solver import EXIT_BAD_MODEL, add_arguments, main
+    from services.stages.solver import EXIT_BAD_MODEL, add_arguments, main
 
     bad = tmp_path / "corrupt.pkl"
     bad.write_bytes(b"\x80\x04garbage")

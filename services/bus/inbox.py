@@ -1,0 +1,171 @@
+"""Bounded inboxes: what Zenoh callbacks fill and one worker drains, with per-source counters.
+
+A subscriber callback only copies the payload into an :class:`Inbox` lane (bounded FIFO,
+latest-wins or per-key FIFO) and returns: a slow callback would stall every subscription on the
+link, liveliness included. Every drop is counted per source in :class:`Counters`.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+
+class Counters:
+    """Per-source counters (thread-safe): frames in/out, drops (queue full / superseded), bad frames."""
+
+    KINDS = ("in", "out", "dropped", "bad")
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._c = {k: collections.Counter() for k in self.KINDS}
+        self.last_error: dict[str, str] = {}
+
+    def add(self, kind: str, source: str, n: int = 1) -> None:
+        with self._lock:
+            self._c[kind][source] += n
+
+    def bad(self, source: str, reason: str) -> None:
+        with self._lock:
+            self._c["bad"][source] += 1
+            self.last_error[source] = reason[:200]
+
+    def get(self, kind: str, source: str) -> int:
+        with self._lock:
+            return self._c[kind][source]
+
+    def snapshot(self) -> dict:
+        with self._lock:
+            d = {k: dict(v) for k, v in self._c.items()}
+            d["last_error"] = dict(self.last_error)
+        return d
+
+
+# ------------------------------------------------------------------ inbox
+@dataclass
+class Item:
+    """One received sample: ``lane`` name, concrete ``key``, raw ``payload`` bytes, wall receive time."""
+
+    lane: str
+    key: str
+    payload: bytes
+    t_recv: float
+    order: int = 0
+
+
+@dataclass
+class _Lane:
+    name: str
+    policy: str  # "fifo" | "latest" | "keyed"
+    maxlen: int
+    priority: int
+    fifo: collections.deque = field(default_factory=collections.deque)
+    latest: dict = field(default_factory=dict)
+
+    def __len__(self):
+        if self.policy == "fifo":
+            return len(self.fifo)
+        if self.policy == "keyed":
+            return sum(len(d) for d in self.latest.values())
+        return len(self.latest)
+
+
+class Inbox:
+    """Bounded lanes of received samples, filled by Zenoh callbacks and drained by one worker.
+
+    ``fifo`` lanes keep up to ``maxlen`` items and drop the *oldest* when full; ``latest`` lanes keep
+    one item per source key (a newer sample supersedes an unprocessed older one); ``keyed`` lanes keep
+    a FIFO of up to ``maxlen`` items *per source key* (a slow stage skips a camera's oldest frames, never
+    another camera's). At most 256 keys per lane (``latest``: ``maxlen`` keys). Every drop is
+    counted in ``counters`` as ``dropped`` for the sample's source. ``get`` returns the oldest item of
+    the highest-priority non-empty lanes (lower number = first; equal priorities in arrival order).
+    """
+
+    def __init__(self, counters: Counters, source_of: Callable[[str], str]):
+        self._cv = threading.Condition()
+        self._lanes: dict[str, _Lane] = {}
+        self._order = 0
+        self.counters = counters
+        self.source_of = source_of
+        self.closed = False
+
+    def add_lane(self, name: str, *, policy: str = "fifo", maxlen: int = 64, priority: int = 10) -> None:
+        if policy not in ("fifo", "latest", "keyed"):
+            raise ValueError(f"lane {name}: policy must be fifo, latest or keyed")
+        if maxlen < 1:
+            raise ValueError(f"lane {name}: maxlen must be >= 1")
+        self._lanes[name] = _Lane(name, policy, int(maxlen), int(priority))
+
+    def put(self, lane: str, key: str, payload: bytes) -> None:
+        """Called from Zenoh callbacks: O(1), never blocks on work."""
+        src = self.source_of(key)
+        self.counters.add("in", src)
+        with self._cv:
+            ln = self._lanes[lane]
+            self._order += 1
+            item = Item(lane, key, payload, time.time(), self._order)
+            if ln.policy == "fifo":
+                if len(ln.fifo) >= ln.maxlen:
+                    old = ln.fifo.popleft()
+                    self.counters.add("dropped", self.source_of(old.key))
+                ln.fifo.append(item)
+            elif ln.policy == "keyed":
+                d = ln.latest.get(key)
+                if d is None:
+                    if len(ln.latest) >= 256:
+                        self.counters.add("dropped", src)
+                        return
+                    d = ln.latest[key] = collections.deque()
+                if len(d) >= ln.maxlen:
+                    d.popleft()
+                    self.counters.add("dropped", src)
+                d.append(item)
+            else:
+                if key in ln.latest:
+                    self.counters.add("dropped", src)
+                elif len(ln.latest) >= ln.maxlen:  # too many distinct sources: refuse the newcomer
+                    self.counters.add("dropped", src)
+                    return
+                ln.latest[key] = item
+            self._cv.notify()
+
+    def get(self, timeout: float | None = None) -> Item | None:
+        with self._cv:
+            end = None if timeout is None else time.monotonic() + timeout
+            while not self.closed:
+                full = [ln for ln in self._lanes.values() if len(ln)]
+                if full:
+                    top = min(ln.priority for ln in full)
+                    ln = min((ln for ln in full if ln.priority == top), key=self._head_order)
+                    if ln.policy == "fifo":
+                        return ln.fifo.popleft()
+                    if ln.policy == "keyed":
+                        k = min((k for k, d in ln.latest.items() if d), key=lambda k: ln.latest[k][0].order)
+                        return ln.latest[k].popleft()
+                    k = min(ln.latest, key=lambda k: ln.latest[k].order)
+                    return ln.latest.pop(k)
+                rem = None if end is None else end - time.monotonic()
+                if rem is not None and rem <= 0:
+                    return None
+                self._cv.wait(rem)
+            return None
+
+    @staticmethod
+    def _head_order(ln: _Lane) -> int:
+        if ln.policy == "fifo":
+            return ln.fifo[0].order
+        if ln.policy == "keyed":
+            return min(d[0].order for d in ln.latest.values() if d)
+        return min(i.order for i in ln.latest.values())
+
+    def sizes(self) -> dict[str, int]:
+        with self._cv:
+            return {n: len(ln) for n, ln in self._lanes.items()}
+
+    def close(self) -> None:
+        with self._cv:
+            self.closed = True
+            self._cv.notify_all()

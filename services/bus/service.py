@@ -1,0 +1,279 @@
+"""The thin-service base: subscribe -> bounded inbox -> ``handle`` -> publish, with status and counters.
+
+A :class:`Service` subclass declares lanes (``self.lane(...)``), subscribes keys into them and
+implements ``handle(item)``: decode with :mod:`services.bus.schema`, call :mod:`freecap_core`, encode,
+publish. The base counts frames in/out, drops and bad frames per source, publishes its status on
+``keys.status(site, name, instance)`` once a second and rate-limits its logs. Status maps are
+advisory msgpack maps (``docs/bus.md``); :data:`LIDAR_TIME_BASE` is the one field other processes
+read from them. See ``docs/bus.md``.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable
+
+import msgpack
+import numpy as np
+
+from . import keys, schema
+from .inbox import Counters, Inbox, Item
+from .session import BusConfig, declare_alive, import_zenoh, new_instance_id, open_session
+
+#: How often a service publishes its status, seconds.
+STATUS_PERIOD_S = 1.0
+
+
+class RateLimitedLog:
+    """Log at most one line per ``period_s`` per topic; the lines skipped in between are counted."""
+
+    def __init__(self, logger: logging.Logger, period_s: float = 5.0):
+        self.logger, self.period_s = logger, period_s
+        self._last: dict[str, float] = {}
+        self._skipped: collections.Counter = collections.Counter()
+        self._lock = threading.Lock()
+
+    def warning(self, topic: str, msg: str, *args) -> bool:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(topic, -1e9) < self.period_s:
+                self._skipped[topic] += 1
+                return False
+            skipped = self._skipped.pop(topic, 0)
+            self._last[topic] = now
+        self.logger.warning(msg + (f" (+{skipped} similar suppressed)" if skipped else ""), *args)
+        return True
+
+
+class LatencyWindow:
+    """The last ``n`` latencies (seconds) of one stage; p50/p99 in milliseconds."""
+
+    def __init__(self, n: int = 1000):
+        self._d = collections.deque(maxlen=n)
+        self._lock = threading.Lock()
+
+    def add(self, seconds: float) -> None:
+        if np.isfinite(seconds):
+            with self._lock:
+                self._d.append(float(seconds))
+
+    def summary(self) -> dict:
+        with self._lock:
+            a = np.array(self._d, dtype=float)
+        if len(a) == 0:
+            return {"n": 0, "p50_ms": None, "p99_ms": None}
+        return {"n": int(len(a)), "p50_ms": float(np.percentile(a, 50) * 1e3), "p99_ms": float(np.percentile(a, 99) * 1e3)}
+
+
+def source_of_key(key: str) -> str:
+    """Counter bucket of a key: ``camera/cam0``, ``lidar/lidar0``, ``fused``, ``results`` ..."""
+    try:
+        p = keys.parse(key)
+    except ValueError:
+        return "unknown"
+    return f"{p['domain']}/{p['sensor']}" if p["sensor"] else p["domain"]
+
+
+class Service:
+    """Base of one FreeCap process: subscribe -> bounded inbox -> ``handle`` -> publish.
+
+    Subclasses set ``name`` and implement :meth:`setup` (declare lanes and subscriptions) and
+    :meth:`handle` (one item). :meth:`decode` turns a payload into a validated frame or counts it as
+    bad (malformed msgpack, unknown schema/version, wrong dtype/shape, NaN/inf, absurd sizes) and
+    returns None, so a bad frame never reaches ``freecap_core``. Exceptions inside ``handle`` are
+    counted as bad for the item's source and logged rate-limited; the service carries on.
+    """
+
+    name = "service"
+    kind = "service"
+
+    def __init__(self, bus: BusConfig):
+        self.bus = bus
+        self.site = bus.site
+        self.instance = new_instance_id()
+        self.counters = Counters()
+        self.inbox = Inbox(self.counters, source_of_key)
+        self.latency = LatencyWindow()
+        self.rlog = RateLimitedLog(logging.getLogger(f"freecap.{self.name}"))
+        self.log = logging.getLogger(f"freecap.{self.name}")
+        self.session = None
+        self._subs: list = []
+        self._tokens: list = []
+        self._stop = threading.Event()
+        self.started_wall = time.time()
+        self._publishers: dict[str, object] = {}
+
+    # -- wiring helpers used in setup()
+    def lane(self, name: str, *, policy: str = "fifo", maxlen: int = 64, priority: int = 10) -> None:
+        self.inbox.add_lane(name, policy=policy, maxlen=maxlen, priority=priority)
+
+    def subscribe(self, key_expr: str, lane: str) -> None:
+        """Subscribe ``key_expr`` into inbox lane ``lane`` (the callback only copies bytes)."""
+        inbox = self.inbox
+
+        def cb(sample, _lane=lane):
+            try:
+                inbox.put(_lane, str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:  # never raise into zenoh's thread
+                pass
+
+        self._subs.append(self.session.declare_subscriber(key_expr, cb))
+
+    def subscribe_liveliness(self, key_expr: str, callback: Callable[[str, bool], None]) -> None:
+        """``callback(key, alive)`` for every liveliness PUT/DELETE (history included)."""
+        zenoh = import_zenoh()
+
+        def cb(sample):
+            try:
+                callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                pass
+
+        self._subs.append(self.session.liveliness().declare_subscriber(key_expr, cb, history=True))
+
+    def publish(self, key: str, payload: bytes, source: str | None = None) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = self.session.declare_publisher(key)
+        pub.put(payload)
+        self.counters.add("out", source or source_of_key(key))
+
+    def decode(self, item: Item, expect: type | tuple[type, ...]):
+        """Payload -> validated frame of type ``expect``, or None (counted as bad, logged rate-limited)."""
+        src = source_of_key(item.key)
+        try:
+            frame = schema.decode(item.payload)
+            if not isinstance(frame, expect):
+                raise schema.WireError(f"expected {getattr(expect, '__name__', expect)}, got {type(frame).__name__}")
+            sensor = keys.parse(item.key)["sensor"]
+            fid = getattr(frame, "sensor_id", None) or getattr(frame, "camera_id", None)
+            if sensor and fid is not None and fid != sensor:
+                raise schema.WireError(f"frame sensor {fid!r} published on the key of {sensor!r}")
+            return frame
+        except Exception as exc:
+            self.counters.bad(src, str(exc))
+            self.rlog.warning(f"bad:{src}", "%s: bad frame from %s dropped: %s", self.name, src, exc)
+            return None
+
+    # -- to override
+    def setup(self) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def handle(self, item: Item) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def tick(self) -> None:
+        """Called about every 50 ms from the worker (timeouts, housekeeping)."""
+
+    def status_extra(self) -> dict:
+        return {}
+
+    def status(self) -> dict:
+        c = self.counters.snapshot()
+        return {
+            "service": self.name, "instance": self.instance, "pid": os.getpid(), "host": socket.gethostname(),
+            "started_wall": self.started_wall, "t_wall": time.time(), "counters": c,
+            "queues": self.inbox.sizes(), "latency": self.latency.summary(), **self.status_extra(),
+        }
+
+    # -- lifecycle
+    def stop(self, *_args) -> None:
+        self._stop.set()
+        self.inbox.close()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def _status_loop(self) -> None:
+        key = keys.status(self.site, self.name, self.instance)
+        while not self._stop.wait(STATUS_PERIOD_S):
+            try:
+                self.session.put(key, msgpack.packb(jsonable(self.status()), use_bin_type=True))
+            except Exception as exc:
+                self.rlog.warning("status", "%s: status publish failed: %s", self.name, exc)
+
+    def run(self, *, install_signals: bool = True, session=None) -> int:
+        """Open the session, set up, then process items until SIGINT/SIGTERM or :meth:`stop`."""
+        if install_signals and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self.stop)
+            signal.signal(signal.SIGINT, self.stop)
+        own = session is None
+        self.session = open_session(self.bus) if own else session
+        try:
+            self._tokens.append(declare_alive(self.session, self.site, "service", self.name, self.instance))
+            self.setup()
+            self.log.info("%s %s up on site %r", self.name, self.instance, self.site)
+            st = threading.Thread(target=self._status_loop, name=f"{self.name}-status", daemon=True)
+            st.start()
+            self.main_loop()
+        finally:
+            self.stop()
+            with contextlib.suppress(Exception):
+                self.session.put(keys.status(self.site, self.name, self.instance),
+                                 msgpack.packb(jsonable({**self.status(), "stopped": True}), use_bin_type=True))
+            for s in self._subs:
+                with contextlib.suppress(Exception):
+                    s.undeclare()
+            for t in self._tokens:
+                with contextlib.suppress(Exception):
+                    t.undeclare()
+            self._subs.clear()
+            self._tokens.clear()
+            if own:
+                with contextlib.suppress(Exception):
+                    self.session.close()
+        return 0
+
+    def main_loop(self) -> None:
+        """Drain the inbox; subclasses that are sources (ingestors) override this."""
+        last_tick = 0.0
+        while not self._stop.is_set():
+            item = self.inbox.get(timeout=0.05)
+            if item is not None:
+                try:
+                    self.handle(item)
+                except Exception as exc:
+                    src = source_of_key(item.key)
+                    self.counters.bad(src, f"{type(exc).__name__}: {exc}")
+                    self.rlog.warning(f"err:{src}", "%s: frame from %s failed: %s: %s", self.name, src,
+                                      type(exc).__name__, exc)
+            now = time.monotonic()
+            if now - last_tick >= 0.05:
+                last_tick = now
+                try:
+                    self.tick()
+                except Exception as exc:
+                    self.rlog.warning("tick", "%s: tick failed: %s: %s", self.name, type(exc).__name__, exc)
+
+
+def jsonable(obj):
+    """Make a status map msgpack/JSON friendly (numpy scalars, tuples, non-finite floats -> None)."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        return f if np.isfinite(f) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def decode_status(payload: bytes) -> dict | None:
+    """A status payload -> map, or None when malformed (status is advisory: never raise)."""
+    try:
+        d = msgpack.unpackb(payload, raw=False, max_bin_len=1 << 20, max_str_len=1 << 20)
+    except Exception:
+        return None
+    return d if isinstance(d, dict) else None
