@@ -1,6 +1,6 @@
 """Top-down ONNX pose pipeline, checked end to end with generated models of known outputs.
 
-The models (``services.commands.models``): a detector whose boxes are the extents of the pixels
+The models (``services.offline.stand_in_models``): a detector whose boxes are the extents of the pixels
 above a threshold in each input channel, and an RTMPose-like model whose SimCC peaks sit at the
 brightest column / row of one channel, shifted by known bins per keypoint. So every expected
 keypoint below is computed by hand from where a bright pixel is drawn.
@@ -22,7 +22,7 @@ from freecap_core.pose2d import (
     decode_simcc,
     nms,
 )
-from services.commands.models import make_blob_pose_onnx, make_box_detector_onnx
+from services.offline.stand_in_models import make_blob_pose_onnx, make_box_detector_onnx
 
 SHIFTS = np.array([k % 5 - 2 for k in range(17)])           # bins; -2..2 -> -1..+1 crop px at split 2
 WEIGHTS = np.linspace(0.2, 1.0, 17).astype(np.float32)     # keypoint k's score
@@ -210,64 +210,6 @@ def test_bad_image_rejected(models):
         pipe.process(np.zeros((10, 10, 3), np.float32))
     with pytest.raises(ShapeError, match="height, width, 3"):
         pipe.process(np.zeros((10, 10), np.uint8))
-
-
-# --------------------------------------------------------------------------- model files (freecap models)
-# services/commands/models.py is exercised here, next to the pipeline that loads what it writes.
-def _zip_with(onnx_bytes: bytes) -> bytes:
-    import io
-    import zipfile
-
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as zf:
-        zf.writestr("rtmpose-m/end2end.onnx", onnx_bytes)
-        zf.writestr("rtmpose-m/pipeline.json", "{}")
-    return buf.getvalue()
-
-
-def test_models_download_offline_fails_clearly(tmp_path, monkeypatch, capsys):
-    import urllib.error
-    import urllib.request
-
-    from services.commands import models as mcmd
-
-    def no_network(*a, **k):
-        raise urllib.error.URLError("[Errno -2] Name or service not known")
-
-    monkeypatch.setattr(urllib.request, "urlopen", no_network)
-    from services.cli import main
-
-    assert main(["models", "download", "--dir", str(tmp_path), "rtmpose-m"]) == 1
-    err = capsys.readouterr().err
-    assert "no internet access" in err and "end2end.onnx" in err
-    assert not (tmp_path / "rtmpose-m.onnx").exists()
-    with pytest.raises(RuntimeError, match="unknown model"):
-        mcmd.download(["rtmpose-x"], tmp_path)
-
-
-def test_models_download_records_then_verifies_checksum(tmp_path, monkeypatch, models):
-    import hashlib
-
-    from services.commands import models as mcmd
-
-    good = _zip_with(models["pose"].read_bytes())
-    monkeypatch.setattr(mcmd, "_fetch", lambda url, timeout: good)
-    rows = mcmd.download(["rtmpose-m"], tmp_path)
-    assert rows[0]["sha256"] == hashlib.sha256(good).hexdigest() and not rows[0]["verified"]
-    out = tmp_path / "rtmpose-m.onnx"
-    assert out.read_bytes() == models["pose"].read_bytes()          # end2end.onnx extracted
-    assert hashlib.sha256(good).hexdigest() in (tmp_path / "SHA256SUMS").read_text()
-    # the written file loads as the pose model of the pipeline
-    TopDownPose(Pose2DConfig(DetectorConfig(str(models["det"])), PoseModelConfig(str(out))))
-    # second download: must match the recorded digest; a changed file is refused, nothing overwritten
-    assert mcmd.download(["rtmpose-m"], tmp_path)[0]["verified"]
-    monkeypatch.setattr(mcmd, "_fetch", lambda url, timeout: _zip_with(b"tampered"))
-    with pytest.raises(RuntimeError, match="does not match"):
-        mcmd.download(["rtmpose-m"], tmp_path)
-    assert out.read_bytes() == models["pose"].read_bytes()
-    # a pinned digest wins over trust-on-first-use
-    with pytest.raises(RuntimeError, match="does not match"):
-        mcmd.download(["rtmpose-m"], tmp_path / "fresh", pins={"rtmpose-m": "0" * 64})
 
 
 def test_one_pipeline_serves_several_camera_threads(models):

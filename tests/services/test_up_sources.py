@@ -61,7 +61,7 @@ def _write_video(path: Path, frames: int = 30) -> None:
 
 
 def _models(tmp_path: Path):
-    from services.commands.models import make_blob_pose_onnx, make_box_detector_onnx
+    from services.offline.stand_in_models import make_blob_pose_onnx, make_box_detector_onnx
 
     det, pose = tmp_path / "det.onnx", tmp_path / "pose.onnx"
     make_box_detector_onnx(det, input_wh=(640, 640))

@@ -204,7 +204,7 @@ def test_live_camera_video_to_tracked_keypoints(tmp_path):
     """Video file -> LiveCamera (generated detector + RTMPose-like models, 2D tracker) -> published frames."""
     pytest.importorskip("freecap_core.tracking2d", reason="the 2D tracker is not in this build")
     from freecap_core.pose2d import CameraPose2D, DetectorConfig, Pose2DConfig, PoseModelConfig, TopDownPose
-    from services.commands.models import make_blob_pose_onnx, make_box_detector_onnx
+    from services.offline.stand_in_models import make_blob_pose_onnx, make_box_detector_onnx
     from services.sources.camera import LiveCamera
 
     make_box_detector_onnx(tmp_path / "det.onnx", input_wh=(64, 64), threshold=0.5)

@@ -56,7 +56,7 @@ def test_local_camera_source_runs_the_2d_pose_pipeline(tmp_path):
     """--source images:DIR with generated ONNX models whose boxes are known functions of the image."""
     import cv2
 
-    from services.commands.models import make_blob_pose_onnx, make_box_detector_onnx
+    from services.offline.stand_in_models import make_blob_pose_onnx, make_box_detector_onnx
 
     det, pose = tmp_path / "det.onnx", tmp_path / "pose.onnx"
     make_box_detector_onnx(det, input_wh=(640, 640))  # one box per colour channel: the bright pixels
