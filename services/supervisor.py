@@ -1,5 +1,8 @@
 """The supervisor behind ``freecap up``: every service a separate process, restarted when it crashes.
 
+:func:`system_specs` lists the children of the whole live system (ingestors, matcher shards,
+fuser, solver, gateway) with their command lines; :class:`Supervisor` runs any such list.
+
 Each child is ``python -m services.cli run <service> ...`` started with :mod:`subprocess` (a fresh
 interpreter: no Zenoh session is ever inherited across a fork). A child that exits while the
 system runs is restarted after a back-off that doubles from ``backoff_s`` up to ``max_backoff_s``
@@ -34,7 +37,7 @@ import msgpack
 
 from .bus import keys, schema
 from .bus.service import jsonable
-from .bus.session import BusConfig, declare_alive, new_instance_id, open_session, parse_alive
+from .bus.session import BusConfig, bus_argv, declare_alive, new_instance_id, open_session, parse_alive
 
 log = logging.getLogger("freecap.supervisor")
 
@@ -51,6 +54,55 @@ class ChildSpec:
     argv: tuple[str, ...]
     env: tuple[tuple[str, str], ...] = ()
     module: tuple[str, ...] = ("services.cli", "run")
+
+
+# ------------------------------------------------------------ the live system's children
+def source_argv(*, scene: str, seed: int, seconds: float, replay: str | None, epoch: float, loop: bool,
+                overrides: dict | None = None) -> list[str]:
+    """The source options of the replaying ingestors: a scene (or recording) paced on ``epoch``."""
+    out = ["--epoch", repr(epoch)]
+    out += ["--replay", replay] if replay else ["--scene", scene, "--seed", str(seed), "--seconds", repr(seconds)]
+    if loop:
+        out.append("--loop")
+    for k, v in (overrides or {}).items():
+        if v is not None:
+            out += [f"--{k.replace('_', '-')}", str(v)]
+    return out
+
+
+def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, seconds: float = 60.0,
+                 replay: str | None = None, epoch: float | None = None, loop: bool = True, port: int = 8000,
+                 matchers: int = 1, gateway: bool = True, overrides: dict | None = None,
+                 fuser_args: tuple[str, ...] = (), cameras: tuple[str, ...] = (), camera_args: tuple[str, ...] = (),
+                 synthetic_cameras: bool = True, lidar: str | None = None,
+                 lidar_args: tuple[str, ...] = ()) -> tuple[list[ChildSpec], float]:
+    """The children of a full system and the shared LiDAR-time epoch (wall s of LiDAR time 0).
+
+    cameras: real camera specs for one ``camera-live`` child (with ``camera_args``: model options);
+    synthetic_cameras: keep the scene's (or recording's) cameras; lidar: a real LiDAR spec replacing
+    the synthetic ``lidar-ingest`` source (``lidar_args``: ``--lidar-model`` etc.).
+    """
+    epoch = time.time() + 4.0 if epoch is None else epoch  # leave the children time to import and subscribe
+    b = bus_argv(bus)
+    src = source_argv(scene=scene, seed=seed, seconds=seconds, replay=replay, epoch=epoch, loop=loop,
+                      overrides=overrides)
+    if lidar:
+        lidar_src = ["--epoch", repr(epoch), "--lidar", lidar, *lidar_args] + (["--loop"] if loop else [])
+        specs = [ChildSpec("lidar-ingest", ("lidar-ingest", *b, *lidar_src))]
+    else:
+        specs = [ChildSpec("lidar-ingest", ("lidar-ingest", *b, *src))]
+    if synthetic_cameras:
+        specs.append(ChildSpec("camera-ingest", ("camera-ingest", *b, *src)))
+    if cameras:
+        cam = [a for c in cameras for a in ("--camera", c)] + (["--loop"] if loop else [])
+        specs.append(ChildSpec("camera-live", ("camera-ingest", *b, *cam, *camera_args)))
+    for i in range(matchers):
+        name = "matcher" if matchers == 1 else f"matcher-{i}"
+        specs.append(ChildSpec(name, ("matcher", *b, "--shard", f"{i}/{matchers}")))
+    specs += [ChildSpec("fuser", ("fuser", *b, *fuser_args)), ChildSpec("solver", ("solver", *b))]
+    if gateway:
+        specs.append(ChildSpec("gateway", ("gateway", *b, "--port", str(port))))
+    return specs, epoch
 
 
 @dataclass

@@ -14,8 +14,13 @@ import livekit as lk  # noqa: E402
 from services.bus import keys  # noqa: E402
 from services.bus.service import decode_status  # noqa: E402
 from services.bus.session import BusConfig  # noqa: E402
-from services.commands.up import system_specs  # noqa: E402
-from services.supervisor import EXIT_CONFIG_ERROR, ChildSpec, Supervisor, SupervisorConfig  # noqa: E402
+from services.supervisor import (  # noqa: E402
+    EXIT_CONFIG_ERROR,
+    ChildSpec,
+    Supervisor,
+    SupervisorConfig,
+    system_specs,  # noqa: E402
+)
 
 
 def _pid_alive(pid: int) -> bool:

@@ -262,8 +262,8 @@ def test_phone_joins_camera_live_streams_keypoints_and_leaves(tmp_path):
 def test_system_specs_with_real_sources_and_option_parsing():
     import argparse
 
-    from services.commands.up import system_specs
     from services.stages.camera_ingest import add_arguments
+    from services.supervisor import system_specs
 
     specs, _ = system_specs(BusConfig(hub="tcp/127.0.0.1:7999"), epoch=10.0, lidar="pcd:/d",
                             lidar_args=("--lidar-model", "m.onnx"), cameras=("video:a.mp4", "phone"),

@@ -74,8 +74,7 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
 
     from ...bus.recorder import Recorder
     from ...bus.recording import Recording
-    from ...commands.up import system_specs
-    from ...supervisor import Supervisor, SupervisorConfig
+    from ...supervisor import Supervisor, SupervisorConfig, system_specs
     from ..evaluation import evaluate
     from ..simulate import simulate_recording
 
