@@ -15,7 +15,9 @@ Flow per frame:
 - A queued LiDAR frame at time t is fused once every camera has delivered a view at or after
   t on the LiDAR clock (so its views bracket t and the fuser interpolates), or once the stream
   has moved ``max_wait_s`` past t; then the solver runs on the fused frame. At the end of the
-  stream everything queued is flushed. Results come out in LiDAR time order.
+  stream everything queued is flushed. Results come out in LiDAR time order. The timing policy
+  (views kept, which bracket t, how long to wait) is :class:`~freecap_core.view_timing.ViewSelector`,
+  shared with the live fuser service.
 
 The "calibration-based" setting of the benchmark replaces the matchers with
 :class:`OracleMatcher` (true camera poses, true clock offsets and true detection identities
@@ -35,6 +37,7 @@ import numpy as np
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons, PoseResults
 from .fusion import CameraView, Fuser, FusionConfig
 from .smpl_solver import SmplSolver, SolverConfig
+from .view_timing import ViewSelector
 
 
 @dataclass(frozen=True)
@@ -132,23 +135,15 @@ def run_offline(
     fuser = Fuser(cfg.fusion)
     solver = SmplSolver(cfg.solver)
     matchers: dict[str, object] = {}
-    views: dict[str, deque] = {}
+    views = ViewSelector(history=cfg.history, max_wait_s=cfg.max_wait_s)  # waits on the stream's LiDAR clock
     estimates: dict[str, list] = {}
     recent_lidar: deque = deque(maxlen=40)
-    pending: deque = deque()
     results, fused_all = [], []
     clock = {"fusion": 0.0, "solver": 0.0, "pf": 0, "now": -np.inf}
 
     def fuse(lid: LidarPersons) -> None:
         t = lid.t
-        chosen = []
-        for vs in views.values():
-            before = [v for v in vs if v.estimate.t_lidar <= t]
-            after = [v for v in vs if v.estimate.t_lidar > t]
-            if before:
-                chosen.append(before[-1])
-            if after:
-                chosen.append(after[0])
+        chosen = views.views_at(t)
         t0 = time.process_time()
         fused = fuser.process(lid, chosen)
         t1 = time.process_time()
@@ -165,20 +160,15 @@ def run_offline(
             progress(t)
 
     def flush(final: bool = False) -> None:
-        while pending:
-            t = pending[0].t
-            ready = final or clock["now"] > t + cfg.max_wait_s or all(
-                vs and vs[-1].estimate.t_lidar >= t for vs in views.values())
-            if not ready:
-                return
-            fuse(pending.popleft())
+        for lid in views.pop_ready(clock["now"], final=final):
+            fuse(lid)
 
     for fr in frames:
         if isinstance(fr, LidarPersons):
             for m in matchers.values():
                 m.add_lidar(fr)
             recent_lidar.append(fr)
-            pending.append(fr)
+            views.wait(fr, t=fr.t, since=fr.t)
             clock["now"] = max(clock["now"], fr.t)
         elif isinstance(fr, CameraKeypoints):
             cid = fr.camera_id
@@ -189,11 +179,10 @@ def run_offline(
                 for lf in recent_lidar:
                     m.add_lidar(lf)
                 matchers[cid] = m
-                views[cid] = deque(maxlen=cfg.history)
                 estimates[cid] = []
             est = matchers[cid].process(fr)
             estimates[cid].append(est)
-            views[cid].append(CameraView(fr, est))
+            views.add(cid, CameraView(fr, est))
             clock["now"] = max(clock["now"], est.t_lidar)
         else:
             continue

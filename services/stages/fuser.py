@@ -14,6 +14,11 @@ first ``--settle-s`` (2 s) of usable estimates: right after an acquisition the m
 camera's clock offset and focal length in a few blocking searches, so its estimates come late; they
 are fused whenever they are there in time, and the camera is waited for once it has settled.
 
+The timing policy (views kept per camera, the bracketing views, the bounded wait) is
+:class:`freecap_core.view_timing.ViewSelector`, the same as the offline pipeline's; this service adds
+the transport: a view is a camera's estimate paired with its keypoint frame (same camera, ``seq`` and
+``t``), whichever arrives last, and which cameras are worth waiting for (above).
+
 At most ``--max-pending`` LiDAR frames wait for cameras; beyond that the oldest is fused immediately.
 When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
 dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing.
@@ -29,6 +34,7 @@ from collections.abc import Callable
 
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
 from freecap_core.fusion import USABLE_STATUSES
+from freecap_core.view_timing import ViewSelector
 
 from ..bus import keys, schema
 from ..bus.inbox import Item
@@ -41,11 +47,20 @@ PER_CAMERA_BUFFER = 64
 STALE_CAMERA_S = 1.0
 #: A camera is waited for only after this long (wall s) of usable estimates (see the module docstring).
 SETTLE_S = 2.0
+#: A camera whose newest view is this close before a LiDAR frame (s, LiDAR clock) has passed it.
+PASSED_TOLERANCE_S = 1e-3
 
 
 def _usable(est: CameraEstimate) -> bool:
     """Can this estimate contribute to fusion (a pose, a matched or coasting status)?"""
     return est.has_pose and est.status in USABLE_STATUSES
+
+
+def _bounded_put(buf: collections.OrderedDict, key, value) -> None:
+    """``buf[key] = value``, forgetting the oldest entries beyond ``PER_CAMERA_BUFFER``."""
+    buf[key] = value
+    while len(buf) > PER_CAMERA_BUFFER:
+        buf.popitem(last=False)
 
 
 def default_fuser_factory():
@@ -77,9 +92,11 @@ class FuserService(Service):
         self.usable_since: dict[str, float] = {}
         self.fuser = factory()
         self.view_factory = view_factory
-        self.pending: collections.deque = collections.deque()  # (LidarPersons, wall time received)
-        self.kp: dict[str, collections.OrderedDict] = {}
-        self.est: dict[str, collections.deque] = {}
+        #: camera views and the LiDAR frames waiting for them (the wait runs on the wall clock of arrival)
+        self.views = ViewSelector(history=PER_CAMERA_BUFFER, max_wait_s=wait_s, max_dt_s=max_dt_s,
+                                  tolerance_s=PASSED_TOLERANCE_S)
+        self.kp: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraKeypoints
+        self.unpaired: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraEstimate before its frame
         self.est_wall: dict[str, float] = {}
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
         self._alive_lock = threading.Lock()
@@ -116,27 +133,35 @@ class FuserService(Service):
         if item.lane == "lidar":
             fr = self.decode(item, LidarPersons)
             if fr is not None:
-                self.pending.append((fr, item.t_recv))
-                while len(self.pending) > self.max_pending:
-                    self._fuse(*self.pending.popleft())
+                self.views.wait(fr, t=fr.t, since=item.t_recv)
+                while self.views.pending > self.max_pending:
+                    self._fuse(self.views.pop_oldest())
         elif item.lane == "keypoints":
             fr = self.decode(item, CameraKeypoints)
             if fr is not None:
-                buf = self.kp.setdefault(fr.camera_id, collections.OrderedDict())
-                buf[fr.seq] = fr
-                while len(buf) > PER_CAMERA_BUFFER:
-                    buf.popitem(last=False)
+                _bounded_put(self.kp.setdefault(fr.camera_id, collections.OrderedDict()), fr.seq, fr)
+                est = self.unpaired.get(fr.camera_id, {}).pop(fr.seq, None)
+                if est is not None:
+                    self._pair(fr, est)
         else:
             est = self.decode(item, CameraEstimate)
             if est is not None:
-                buf = self.est.setdefault(est.camera_id, collections.deque(maxlen=PER_CAMERA_BUFFER))
-                buf.append(est)
+                kp = self.kp.get(est.camera_id, {}).get(est.seq)
+                if kp is not None:
+                    self._pair(kp, est)
+                else:
+                    _bounded_put(self.unpaired.setdefault(est.camera_id, collections.OrderedDict()), est.seq, est)
                 self.est_wall[est.camera_id] = now = time.time()
                 if _usable(est):
                     self.usable_since.setdefault(est.camera_id, now)
                 else:
                     self.usable_since.pop(est.camera_id, None)
         self.flush()
+
+    def _pair(self, kp: CameraKeypoints, est: CameraEstimate) -> None:
+        """A camera view: the estimate with its own keypoint frame (same seq and capture time)."""
+        if kp.t == est.t:
+            self.views.add(est.camera_id, self.view_factory(kp, est))
 
     def tick(self) -> None:
         # forget cameras that left
@@ -146,47 +171,23 @@ class FuserService(Service):
                 self.alive.pop(cam, None)
         for cam in left:
             self.kp.pop(cam, None)
-            self.est.pop(cam, None)
+            self.unpaired.pop(cam, None)
+            self.views.drop_camera(cam)
             self.est_wall.pop(cam, None)
             self.usable_since.pop(cam, None)
         self.flush()
 
     def flush(self) -> None:
+        """Fuse the waiting LiDAR frames the live cameras have passed, or that waited ``wait_s``."""
         now = time.time()
-        while self.pending:
-            fr, t_recv = self.pending[0]
-            cams = self.live_cameras(now)
-            ready = all(self._passed(c, fr.t) for c in cams)
-            if not ready and now - t_recv < self.wait_s:
-                return
-            self.pending.popleft()
-            self._fuse(fr, t_recv)
-
-    def _passed(self, cam: str, t: float) -> bool:
-        """Has camera ``cam`` a usable view (estimate + its keypoint frame) at or after LiDAR time ``t``?"""
-        kp = self.kp.get(cam, {})
-        return any(e.t_lidar >= t - 1e-3 and e.seq in kp for e in reversed(self.est[cam]))
+        for fr in self.views.pop_ready(now, cameras=self.live_cameras(now)):
+            self._fuse(fr)
 
     def views_for(self, fr: LidarPersons) -> list:
-        """Per live camera, the views bracketing LiDAR time ``t``: the last estimate at or before ``t`` and
-        the first after it (as the offline pipeline, ``freecap_core.pipeline``), each within ``max_dt_s``."""
-        views = []
-        alive = self.alive_cameras()
-        for cam, buf in self.est.items():
-            if cam not in alive or not buf:
-                continue
-            before = [e for e in buf if e.t_lidar <= fr.t]
-            after = [e for e in buf if e.t_lidar > fr.t]
-            for est in (before[-1:] + after[:1]):
-                if abs(est.t_lidar - fr.t) > self.max_dt_s:
-                    continue
-                kp = self.kp.get(cam, {}).get(est.seq)
-                if kp is None or kp.t != est.t:
-                    continue
-                views.append(self.view_factory(kp, est))
-        return views
+        """Per alive camera, the views bracketing the frame's LiDAR time (``ViewSelector.views_at``)."""
+        return self.views.views_at(fr.t, cameras=self.alive_cameras())
 
-    def _fuse(self, fr: LidarPersons, t_recv: float) -> None:
+    def _fuse(self, fr: LidarPersons) -> None:
         t0 = time.perf_counter()
         views = self.views_for(fr)
         try:
@@ -201,7 +202,7 @@ class FuserService(Service):
         self.last_views = {"t": fr.t, "cameras": len(views)}
 
     def status_extra(self) -> dict:
-        return {"pending": len(self.pending), "fused": self.fused, "cameras": sorted(self.alive_cameras()),
+        return {"pending": self.views.pending, "fused": self.fused, "cameras": sorted(self.alive_cameras()),
                 "last": self.last_views}
 
 

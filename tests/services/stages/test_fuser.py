@@ -50,6 +50,12 @@ def _put_camera(s, rng, cam, tc, seq, offset):
               else keys.camera_estimate("default", cam), schema.encode(fr))
 
 
+def _newest_seq(svc, cam):
+    """``seq`` of the camera's newest view at the fuser (estimate paired with its frame), or None."""
+    view = svc.views.newest(cam)
+    return None if view is None else view.estimate.seq
+
+
 def _run(svc):
     th = threading.Thread(target=svc.run, kwargs={"install_signals": False}, daemon=True)
     th.start()
@@ -104,7 +110,7 @@ def test_views_nearest_in_lidar_time_and_bounded_wait():
                              K, (640, 480), 0.2, status="searching")
         s.put(keys.camera_keypoints("default", "cam0"), schema.encode(kp))
         s.put(keys.camera_estimate("default", "cam0"), schema.encode(est))
-        lk.wait_for(lambda: svc.est.get("cam0") and svc.est["cam0"][-1].seq == 5, 5, what="the searching estimate")
+        lk.wait_for(lambda: _newest_seq(svc, "cam0") == 5, 5, what="the searching estimate")
         t_pub = time.time()
         s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 2.0, 20)))
         lk.wait_for(lambda: len(out) == 4, 5, what="frame fused without waiting for a searching camera")
@@ -126,7 +132,7 @@ def test_a_camera_is_waited_for_only_once_it_has_settled():
         out = lk.Collector(s, keys.fused_joints("default"))
         tok = declare_alive(s, "default", "camera", "cam0", "1-a")
         _put_camera(s, rng, "cam0", 0.78, 0, 0.2)  # LiDAR t 0.98: the camera's first usable estimate
-        lk.wait_for(lambda: svc.est.get("cam0"), 5, what="the first estimate")
+        lk.wait_for(lambda: _newest_seq(svc, "cam0") is not None, 5, what="the first estimate")
         # not settled: a LiDAR frame past the camera's newest view is fused at once, with that view
         t_pub = time.time()
         s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0, 10)))
@@ -135,7 +141,7 @@ def test_a_camera_is_waited_for_only_once_it_has_settled():
         assert seq == 10 and views == [("cam0", 0)] and t_done - t_pub < 0.25  # < the 0.3 s wait
         time.sleep(1.1)  # settled now (and the estimate stays recent: STALE_CAMERA_S is 1 s)
         _put_camera(s, rng, "cam0", 1.78, 1, 0.2)  # LiDAR t 1.98
-        lk.wait_for(lambda: svc.est["cam0"][-1].seq == 1, 5, what="a settled camera's estimate")
+        lk.wait_for(lambda: _newest_seq(svc, "cam0") == 1, 5, what="a settled camera's estimate")
         t_pub = time.time()
         s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 2.0, 20)))
         time.sleep(0.1)
