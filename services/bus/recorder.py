@@ -17,7 +17,7 @@ import time
 
 from . import keys
 from .recording import RecordingWriter, stream_name
-from .service import decode_status
+from .service import LIDAR_TIME_BASE, decode_status
 from .session import BusConfig, open_session, parse_alive
 
 
@@ -53,10 +53,10 @@ class Recorder:
             try:
                 k = str(sample.key_expr)
                 if k.startswith(status_prefix):
-                    if "/status/lidar-ingest/" in k and self.time_base is None:
+                    if self.time_base is None:
                         st = decode_status(sample.payload.to_bytes())
-                        if st and isinstance(st.get("time_base"), dict):
-                            self.time_base = st["time_base"]
+                        if st and isinstance(st.get(LIDAR_TIME_BASE), dict):
+                            self.time_base = st[LIDAR_TIME_BASE]
                     return
                 self.q.put_nowait((k, sample.payload.to_bytes(), time.time()))
             except queue.Full:

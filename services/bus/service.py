@@ -29,6 +29,10 @@ from .session import BusConfig, declare_alive, import_zenoh, new_instance_id, op
 
 #: How often a service publishes its status, seconds.
 STATUS_PERIOD_S = 1.0
+#: Status field declared by the service that owns the LiDAR clock (the LiDAR ingestor):
+#: ``{"epoch_wall", "t0"}``, LiDAR time ``t`` was captured at wall time ``epoch_wall + t - t0`` (s).
+#: Readers (gateway latency, recorder manifest) take it from whichever status declares it.
+LIDAR_TIME_BASE = "lidar_time_base"
 
 
 class RateLimitedLog:
@@ -277,3 +281,12 @@ def decode_status(payload: bytes) -> dict | None:
     except Exception:
         return None
     return d if isinstance(d, dict) else None
+
+
+def lidar_time_base(status: dict) -> tuple[float, float] | None:
+    """``(epoch_wall, t0)`` a status map declares in :data:`LIDAR_TIME_BASE`, or None when it declares
+    none or its service has stopped."""
+    tb = status.get(LIDAR_TIME_BASE)
+    if not isinstance(tb, dict) or status.get("stopped"):
+        return None
+    return float(tb.get("epoch_wall") or 0.0), float(tb.get("t0") or 0.0)

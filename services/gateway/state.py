@@ -6,8 +6,8 @@ lock. WebSocket clients get a latest-wins slot each (:class:`PoseFeed`), filled 
 through ``loop.call_soon_threadsafe`` — a slow client skips results, it never grows a queue.
 
 Latency: a result's LiDAR time ``t`` maps to wall time ``epoch_wall + t - t0`` with the time
-base the LiDAR ingestor publishes in its status (``time_base``); without one (a real LiDAR whose
-timestamps are wall clock) ``epoch_wall = t0 = 0``. ``latency = arrival wall time - that``.
+base the LiDAR ingestor declares in its status (field ``lidar_time_base``); without one (a real LiDAR
+whose timestamps are wall clock) ``epoch_wall = t0 = 0``. ``latency = arrival wall time - that``.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import numpy as np
 
 from ..bus import keys, schema
 from ..bus.inbox import Counters, Inbox
-from ..bus.service import LatencyWindow, RateLimitedLog, decode_status, source_of_key
+from ..bus.service import LatencyWindow, RateLimitedLog, decode_status, lidar_time_base, source_of_key
 from ..bus.session import BusConfig, declare_alive, new_instance_id, open_session, parse_alive
 
 log = logging.getLogger("freecap.gateway")
@@ -293,13 +293,13 @@ class GatewayState:
                 self.rlog.warning(f"bad:{src}", "gateway: bad frame from %s dropped: %s", src, exc)
 
     def time_base(self) -> tuple[float, float] | None:
-        """(epoch_wall, t0) of the LiDAR clock from the LiDAR ingestor's status; (0, 0) (wall-clock LiDAR)
-        when no ingestor status arrived within 3 s of start; None while still unknown."""
+        """(epoch_wall, t0) of the LiDAR clock, from the status that declares it (``lidar_time_base``, the
+        LiDAR ingestor's); (0, 0) (wall-clock LiDAR) when none did within 3 s of start; None while unknown."""
         with self.lock:
-            for k, st in self.status_by_key.items():
-                tb = st.get("time_base")
-                if "/status/lidar-ingest/" in k and isinstance(tb, dict) and not st.get("stopped"):
-                    return float(tb.get("epoch_wall") or 0.0), float(tb.get("t0") or 0.0)
+            for st in self.status_by_key.values():
+                tb = lidar_time_base(st)
+                if tb is not None:
+                    return tb
         return (0.0, 0.0) if time.time() - self.started_wall > 3.0 else None
 
     def _on_results(self, res, t_recv: float, src: str) -> None:

@@ -4,8 +4,9 @@ Sources: a synthetic scene (``--scene NAME``, default) or a recording (``--repla
 LiDAR person frame goes to ``keys.lidar_persons(site, sensor)`` (and sweeps to
 ``keys.lidar_points`` with ``--points``) at wall time ``epoch + t`` where ``t`` is the frame's
 LiDAR time (s) relative to the first LiDAR frame. ``epoch`` (wall-clock seconds, ``--epoch``;
-default: now + 0.5 s) is published in the status (``time_base.epoch_wall``) so the gateway and
-the benchmark can turn a result's LiDAR time back into wall time and measure latency end to end.
+default: now + 0.5 s) is declared in the status (field ``lidar_time_base``: ``epoch_wall``, ``t0``) so
+the gateway and the benchmark can turn a result's LiDAR time back into wall time and measure latency end
+to end.
 The sensor declares ``alive/lidar/<sensor>/<instance>`` while it streams.
 
 A real LiDAR: ``--lidar SPEC`` (``pcd:DIR``, ``velodyne:PORT[:MODEL]``, ``udp:PORT``; see
@@ -13,7 +14,7 @@ A real LiDAR: ``--lidar SPEC`` (``pcd:DIR``, ``velodyne:PORT[:MODEL]``, ``udp:PO
 through people segmentation + tracking + the pose model (:class:`freecap_core.lidar_pose.LidarPersonsStage`,
 the committed default model unless ``--lidar-model PATH``) and its ``LidarPersons`` are published.
 File sweeps are paced at ``epoch + (t - t_first)`` (so they line up with synthetic cameras on the same
-epoch); live sensors publish as sweeps complete, with ``time_base`` taken from the first sweep. A corrupt
+epoch); live sensors publish as sweeps complete, with ``lidar_time_base`` taken from the first sweep. A corrupt
 file, a truncated packet, an empty sweep or a sweep the stage cannot process is dropped and counted
 (``/status``: ``source.dropped_reasons``, ``dropped``); a source or model that cannot be opened is an
 error in the log and in ``/status`` (``errors``) while the process stays up.
@@ -29,7 +30,7 @@ import time
 from freecap_core.frames import LidarPersons, LidarSweep
 
 from ..bus import keys, schema
-from ..bus.service import Service
+from ..bus.service import LIDAR_TIME_BASE, Service
 from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive
 from ..sources.replay import SourceMixin, add_source_arguments, paced
 
@@ -55,7 +56,7 @@ class LidarIngest(SourceMixin, Service):
             self.args, want=lambda fr: isinstance(fr, (LidarPersons, LidarSweep)))
 
     def status_extra(self) -> dict:
-        return {"time_base": {"epoch_wall": self.epoch, "t0": self.t0}, "published": self.published,
+        return {LIDAR_TIME_BASE: {"epoch_wall": self.epoch, "t0": self.t0}, "published": self.published,
                 "last_t": self.last_t, "sensors": sorted(self.sensors), "done": self.done,
                 "source": self.args.replay or f"scene:{self.args.scene}"}
 
@@ -86,7 +87,7 @@ class LiveLidarIngest(Service):
     Never fatal on data: see the module docstring. ``status_extra``: ``source`` (the source's
     counters: sweeps, points, dropped, dropped_reasons, last_error), ``stage`` (per sensor: the
     segmenter's counters and persons), ``dropped`` (sweeps dropped here: late, processing error),
-    ``errors`` (source / model that could not be opened), ``model``, ``time_base``.
+    ``errors`` (source / model that could not be opened), ``model``, ``lidar_time_base``.
     """
 
     name = "lidar-ingest"
@@ -135,7 +136,7 @@ class LiveLidarIngest(Service):
 
     def status_extra(self) -> dict:
         src = self.source.stats if self.source is not None else None
-        return {"time_base": {"epoch_wall": self.epoch or 0.0, "t0": self.t0 or 0.0}, "published": self.published,
+        return {LIDAR_TIME_BASE: {"epoch_wall": self.epoch or 0.0, "t0": self.t0 or 0.0}, "published": self.published,
                 "last_t": self.last_t, "sensors": sorted(self.sensors), "done": self.done, "source": self.spec,
                 "source_stats": dict(src) if src else None,
                 "model": str(self.estimator.path) if self.estimator is not None else None,

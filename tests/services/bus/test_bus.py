@@ -17,7 +17,7 @@ import livekit as lk  # noqa: E402
 from freecap_core.frames import LidarPersons  # noqa: E402
 from services.bus import keys, schema  # noqa: E402
 from services.bus.inbox import Counters, Inbox
-from services.bus.service import RateLimitedLog, Service, source_of_key
+from services.bus.service import LIDAR_TIME_BASE, RateLimitedLog, Service, lidar_time_base, source_of_key
 from services.bus.session import BusConfig, declare_alive, open_session, parse_alive
 
 
@@ -185,3 +185,12 @@ def test_keyed_lane_bounds_each_source_separately():
     # cam0 keeps its 2 newest (a2, a3), cam1 loses nothing; served in arrival order across cameras
     assert [box.get(timeout=0).payload for _ in range(3)] == [b"a2", b"a3", b"b0"]
     assert c.get("dropped", "camera/cam0") == 2 and c.get("dropped", "camera/cam1") == 0
+
+
+def test_the_lidar_time_base_is_a_declared_status_field_whoever_declares_it():
+    tb = {"epoch_wall": 1700000000.5, "t0": 2.0}
+    assert LIDAR_TIME_BASE == "lidar_time_base"
+    assert lidar_time_base({"service": "lidar-live", LIDAR_TIME_BASE: tb}) == (1700000000.5, 2.0)
+    assert lidar_time_base({"service": "lidar-ingest", LIDAR_TIME_BASE: tb, "stopped": True}) is None
+    assert lidar_time_base({"service": "camera-ingest", "time_base": tb}) is None  # pacing, not the LiDAR clock
+    assert lidar_time_base({"service": "lidar-ingest", LIDAR_TIME_BASE: "garbage"}) is None

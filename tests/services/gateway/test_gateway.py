@@ -48,7 +48,7 @@ def test_rest_endpoints_serve_what_was_published():
             # time base as the LiDAR ingestor publishes it: LiDAR t maps to wall epoch + t
             epoch = time.time() - 5.0
             s.put(keys.status("default", "lidar-ingest", "1-a"), msgpack.packb(
-                {"service": "lidar-ingest", "time_base": {"epoch_wall": epoch, "t0": 0.0}, "counters": {}}))
+                {"service": "lidar-ingest", "lidar_time_base": {"epoch_wall": epoch, "t0": 0.0}, "counters": {}}))
             R = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
             est = CameraEstimate("cam0", 4.9, 5.0, 7, np.array([[3, 0]]), np.array([0.8]), np.array([0]), R,
                                  np.array([0.0, 1.0, 2.0]), np.eye(3) * 800 + np.diag([0, 0, -799]), (640, 480), 0.1,

@@ -87,7 +87,7 @@ def test_metrics_and_export_from_the_bus(session):
         session.put(keys.status(SITE, "matcher", "m1"), msgpack.packb(status, use_bin_type=True))
         # the LiDAR clock is wall time here (time base epoch 0, t0 0), as for a real LiDAR
         session.put(keys.status(SITE, "lidar-ingest", "l1"), msgpack.packb(
-            {"service": "lidar-ingest", "instance": "l1", "time_base": {"epoch_wall": 0.0, "t0": 0.0}}))
+            {"service": "lidar-ingest", "instance": "l1", "lidar_time_base": {"epoch_wall": 0.0, "t0": 0.0}}))
         assert wait_for(lambda: app.state.gateway.time_base() == (0.0, 0.0))
         est = CameraEstimate("cam0", 10.0, 10.25, 1, np.array([[0, 0], [1, 1]]), np.array([0.9, 0.7]),
                              np.array([5, 6]), np.eye(3), np.array([0.0, 0.0, 4.0]),

@@ -40,7 +40,7 @@ def test_replay_publishes_every_frame_unchanged_at_its_time(tmp_path):
         assert toks[("lidar", "lidar0")] == "SampleKind.PUT"
         items = list(col.items)
         st = lk.latest_status(s, "default", "lidar-ingest")
-        epoch = st["time_base"]["epoch_wall"]
+        epoch = st["lidar_time_base"]["epoch_wall"]
         assert [fr.seq for _, fr, _ in items] == list(range(len(truth["t"])))
         for _, fr, _ in items:
             np.testing.assert_allclose(fr.joints, truth["joints"][fr.seq], atol=1e-5)  # float32 on the wire
