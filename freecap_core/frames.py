@@ -2,7 +2,7 @@
 
 Each frame validates itself on creation and raises :class:`~freecap_core.errors.FrameError`
 with the field's name when something is wrong. They are plain containers of numpy arrays;
-the wire encoding (msgpack) lives in ``services/schema.py``.
+the wire encoding (msgpack) lives in ``services/bus/schema.py``.
 
 Frames and units:
 - LiDAR frames are in the world frame (= the LiDAR's own frame, z up), metres; their
