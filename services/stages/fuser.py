@@ -2,7 +2,7 @@
 
 Subscribes ``keys.lidar_persons`` (FIFO), ``keys.camera_keypoints`` and ``keys.camera_estimate``
 (FIFO, small per-camera buffers keyed by ``seq``) and the cameras' liveliness. For each LiDAR frame
-at LiDAR time ``t`` it waits until every live camera has an estimate at or past ``t`` — at most
+at LiDAR time ``t`` it waits until every live camera's newest view is at or past ``t`` — at most
 ``--wait-ms`` (default 60 ms: one 30-fps camera period plus matching) after the LiDAR frame arrived —
 then, per camera, takes the estimates bracketing ``t`` in LiDAR time (the last at or before, the first
 after; each ``|t_lidar - t| <= --max-dt-ms``) with the keypoint frames of the same camera id and ``seq`` as
