@@ -44,7 +44,6 @@ class Counters:
         return d
 
 
-# ------------------------------------------------------------------ inbox
 @dataclass
 class Item:
     """One received sample: ``lane`` name, concrete ``key``, raw ``payload`` bytes, wall receive time."""
