@@ -265,8 +265,8 @@ def _time_stream(scene, config=None):
                     times.append(dt)
                 elif st.refit_steps_last and st.searches == n_search:
                     refit_call.append(dt)
-            if f.t > WARMUP_S and len(search) < 5 and len(m._lidar):
-                lids, X3, w3 = m._lidar_at(f.t)
+            if f.t > WARMUP_S and len(search) < 5 and len(m.lidar_buffer):
+                lids, X3, w3 = m.lidar_people_at(f.t)
                 x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
                 K = est.K
                 t0 = time.process_time()
@@ -274,7 +274,7 @@ def _time_stream(scene, config=None):
                 search.append(time.process_time() - t0)
     for _ in range(3 if last is not None else 0):  # a tracked-frame refit run to completion (not applied)
         t0 = time.process_time()
-        r = m._start_refit(last[0], last[1], coarse=False)
+        r = m.start_refit(last[0], last[1], coarse=False)
         if r is not None:
             run_steps(r.steps)
             refit.append(time.process_time() - t0)

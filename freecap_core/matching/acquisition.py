@@ -1,0 +1,258 @@
+"""The searching state (the paper's Alg. 1): evidence over a window of frames until a match is committed.
+
+Per searched frame: a re-lock on the pose held before a recent loss (or on the motion it had) is tried
+first; then body-pose similarity averaged over the window gives C_init by Hungarian assignment and
+M_init by robust PnP -- if M_init's camera centre varies less than ``search.delta_m2`` over the window
+and the pose explains the frame, C_init is accepted; otherwise OptMatch runs on the frame and its
+per-pair costs are accumulated into Q per (LiDAR track, 2D track); Hungarian on Q gives the match.
+:class:`Acquisition` owns that evidence and the memory of the last loss; the commit itself (refits,
+filter start) is the matcher's transition to tracking.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import NamedTuple
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from .config import MatchingConfig
+from .costs import MIN_JOINTS, assign, centre_distance, rot_deg
+from .optmatch import window_similarity
+from .tracking import PoseTracker
+from .types import FrameContext, HeldPose, MotionState
+
+RELOCK_MOTION_MAX_S = 3.0  # the motion before a loss is carried on for at most this long (s)
+REACQUIRE_SINGLE_DEG = 45.0  # within relock_s of a loss, an acquisition from one pair must be this near (deg) ...
+REACQUIRE_SINGLE_M = 4.0  # ... and this near (m, camera centre) the pose held before the loss
+ACQUIRE_FOCAL_STEPS = 9  # focal lengths tried (log-spread over refit.focal_range) at a first acquisition without K
+ACQUIRE_FOCAL_RATIO = 0.8  # one is taken when its best assignment costs less than this x the guess's
+
+
+class Acquired(NamedTuple):
+    """A search's answer: the pose to commit, and whether it is the pose held before a loss (a re-lock)."""
+
+    pose: tuple
+    relock: bool = False
+
+
+class Acquisition:
+    """The searching camera's evidence: Q per (LiDAR track, 2D track), the frames searched, M_init's camera
+    centres; and the memory of the last loss (the pose held, the motion it had) for a quick re-lock."""
+
+    def __init__(self, config: MatchingConfig, tracker: PoseTracker):
+        self.config = config
+        self.tracker = tracker
+        self.search_Q: dict[tuple[int, int], list] = {}
+        self.search_frames = 0
+        self.init_centres: deque = deque(maxlen=config.search.window)
+        self.lost_pose: HeldPose | None = None  # the pose before the last loss, with its last good time
+        self.lost_state: MotionState | None = None  # the motion at the last loss
+        self.retries = 0  # acquisitions dropped under a guessed focal length
+
+    def clear_evidence(self) -> None:
+        self.search_Q.clear()
+        self.search_frames = 0
+        self.init_centres.clear()
+
+    def remember_loss(self, held: HeldPose | None, motion: MotionState | None) -> None:
+        self.lost_pose = held
+        self.lost_state = motion
+
+    # ------------------------------------------------------------------ the search
+    def search(self, ctx: FrameContext, window) -> Acquired | None:
+        """One searched frame -> the pose to commit, or None (still searching). ``window``: the matcher's
+        window records (this frame's last)."""
+        cfg = self.config
+        scfg = cfg.search
+        tracker = self.tracker
+        ps = tracker.search
+        frame, K, rec, X3, w3, lids = ctx.frame, ctx.K, ctx.rec, ctx.X3, ctx.w3, ctx.lids
+        x2, w2, size, tids = rec.x2, rec.w2, rec.size, rec.tids
+        usable = (w2 > 0).sum(1) >= MIN_JOINTS
+        if len(lids) == 0 or not usable.any():
+            return None
+        lp = self.lost_pose
+        if lp is not None:
+            if frame.t - lp.t > scfg.relock_s:
+                self.lost_pose = None
+            elif self.relocks(ctx, lp.pose, usable):
+                # the pose before the loss explains this frame at once (the camera did not move): resume
+                # without the evidence window of a fresh search
+                self.lost_pose = None
+                return Acquired(lp.pose, relock=True)
+            else:
+                pose_x = self._relock_extrapolated(ctx, usable)
+                if pose_x is not None:
+                    self.lost_pose = None
+                    return Acquired(pose_x)
+        sim = ps.similarity(X3, w3, x2, w2, K, frame.image_size)
+        rec.sim, rec.sim_lids = sim, lids
+        # --- C_init, M_init from body pose averaged over the window; the variance check
+        avg = window_similarity(list(window)[-scfg.window:], lids, tids)
+        bp_cost = np.where(usable[None], 1.0 - avg, 1.0)
+        r0, c0, _ = assign(bp_cost, 0.5)
+        pose0, _, _ = ps.pose_from_pairs(X3, w3, x2, w2, r0, c0, K)
+        if pose0 is not None:
+            self.init_centres.append(-pose0[0].T @ pose0[1])
+        extra = [pose0] if pose0 is not None else []
+        if pose0 is not None and len(self.init_centres) >= scfg.min_acquire_frames:
+            C = np.array(self.init_centres)[-scfg.min_acquire_frames:]
+            v = float(((C - C.mean(0)) ** 2).sum(1).mean())
+            if v < scfg.delta_m2 and self._verify(ctx, pose0, r0, c0, usable) \
+                    and not (len(r0) == 1 and self.far_from_lost(pose0)):
+                # C_init is consistent over the window and its pose explains the frame: accept it
+                return Acquired(pose0)
+        # --- OptMatch on this frame, accumulated into Q per (LiDAR track, 2D track)
+        res = ps.opt_match(X3, w3, x2, w2, size, K, bp_cost=bp_cost, gate=cfg.search_gate, extra=extra)
+        if res is None:
+            return None
+        rows, cols, pose, total, costs = res
+        self.search_frames += 1
+        for r, c, cst in zip(rows, cols, costs):
+            key = (int(lids[r]), int(tids[c]))
+            q = self.search_Q.setdefault(key, [0.0, 0])
+            q[0] += cfg.search_gate - float(cst)
+            q[1] += 1
+        rec.opt = {int(tids[c]): int(lids[r]) for r, c in zip(rows, cols)}
+        if self.search_frames < scfg.min_acquire_frames:
+            return None
+        # Hungarian on the accumulated Q of the tracks present now
+        Q = np.zeros((len(lids), len(tids)))
+        H = np.zeros((len(lids), len(tids)))
+        for a, lid in enumerate(lids):
+            for b, tid in enumerate(tids):
+                q = self.search_Q.get((int(lid), int(tid)))
+                if q is not None:
+                    Q[a, b], H[a, b] = q
+        if not Q.any():
+            return None
+        seen = np.array([self._frames_seen(window, int(t)) for t in tids], float)
+        ratio = H / np.maximum(seen[None], 1.0)
+        r, c = linear_sum_assignment(-Q)
+        keep = (Q[r, c] > 0) & (ratio[r, c] >= scfg.min_hit_ratio) & (H[r, c] >= min(scfg.min_acquire_frames, 3))
+        r, c = r[keep], c[keep]
+        if len(r) == 0:
+            self._trim_search()
+            return None
+        pose1, _, _ = ps.pose_from_pairs(X3, w3, x2, w2, r, c, K, init=pose)
+        if pose1 is None or (len(r) == 1 and self.far_from_lost(pose1)):
+            return None
+        for a, b in zip(r, c):
+            tracker.pairs.pairs[int(tids[b])] = int(lids[a])
+        return Acquired(pose1)
+
+    def far_from_lost(self, pose) -> bool:
+        """Is ``pose`` implausibly far from the pose held before a recent loss (over
+        :data:`REACQUIRE_SINGLE_DEG` or :data:`REACQUIRE_SINGLE_M` away)? One matched person fits almost any
+        LiDAR person under some pose -- the mirrored camera, on the far side of the scene, among them -- so a
+        re-acquisition from one pair has to be near where the camera was."""
+        lp = self.lost_pose
+        if lp is None:
+            return False
+        return rot_deg(pose[0], lp.pose[0]) > REACQUIRE_SINGLE_DEG or \
+            centre_distance(pose, lp.pose) > REACQUIRE_SINGLE_M
+
+    def _verify(self, ctx: FrameContext, pose, rows, cols, usable) -> bool:
+        """Does ``pose`` explain the frame? Under it, the tight-gate assignment must reproduce at least
+        80% of the pairs (rows, cols), with a mean cost below half the gate, and match at least half of
+        the usable camera people. Guards the variance-check shortcut: a static scene is consistent
+        over time under a wrong solution too."""
+        r, c, costs, _ = self.tracker.assign(ctx, pose, self.config.gate)
+        if len(r) == 0 or 2 * len(r) < int(usable.sum()):
+            return False
+        got = set(zip(r.tolist(), c.tolist()))
+        same = sum((int(a), int(b)) in got for a, b in zip(rows, cols))
+        return same >= 0.8 * len(rows) and float(np.mean(costs)) < 0.5 * self.config.gate
+
+    def relocks(self, ctx: FrameContext, pose, usable) -> bool:
+        """Does the pose held before a loss explain this frame? Under it, the tight-gate assignment must
+        match at least 2 and at least 60% of the usable camera people with a mean cost below 40% of the
+        gate (a camera that moved meanwhile fails this and searches from scratch)."""
+        r, c, costs, _ = self.tracker.assign(ctx, pose, self.config.gate)
+        n = int(usable.sum())
+        return len(r) >= 2 and len(r) >= 0.6 * n and float(np.mean(costs)) < 0.4 * self.config.gate
+
+    def _relock_extrapolated(self, ctx: FrameContext, usable):
+        """A moving camera lost for a while (people out of view, a blackout): its motion before the loss
+        carried on to this frame, refined three times on the people it matches under the loose gate
+        ``guards.gate`` -> that pose when it passes :meth:`relocks`, else None."""
+        if self.lost_state is None:
+            return None
+        tracker = self.tracker
+        rec, K, X3, w3 = ctx.rec, ctx.K, ctx.X3, ctx.w3
+        x, t0 = self.lost_state
+        dt = ctx.frame.t - t0
+        if not (0.0 < dt <= RELOCK_MOTION_MAX_S):
+            return None
+        if float(np.linalg.norm(x[9:12])) < 0.05 and float(np.linalg.norm(x[6:9])) < 0.005:
+            return None  # it was not moving (< 5 cm/s, < 0.3 deg/s): the held pose was tried
+        xp = x.copy()
+        xp[:6] += dt * x[6:12]
+        pose = tracker.filter.pose(xp)
+        for _ in range(3):
+            r0, c0, _, _ = tracker.assign(ctx, pose, self.config.guards.gate)
+            if len(r0) < 2:
+                return None
+            pose = tracker.search.fit_pairs(X3, w3, rec.x2, rec.w2, rec.size, r0, c0, K, pose)
+            if pose is None:
+                return None
+        return pose if self.relocks(ctx, pose, usable) else None
+
+    def _frames_seen(self, window, tid: int) -> int:
+        n = 0
+        for r in list(window)[-self.search_frames:] if self.search_frames else []:
+            if r.opt is not None and np.any(r.tids == tid):
+                n += 1
+        return n
+
+    def _trim_search(self):
+        """Keep Q to the evidence of the last ``search.window`` search frames (decay)."""
+        if self.search_frames > self.config.search.window:
+            for q in self.search_Q.values():
+                q[0] *= 0.8
+                q[1] *= 0.8
+
+    # ------------------------------------------------------------------ at the commit
+    def acquire_focal(self, ctx: FrameContext, pose):
+        """A camera without K at its first acquisition: OptMatch on this frame under focal lengths over
+        ``refit.focal_range``; a focal length whose best assignment costs clearly less than the current
+        guess's is taken (into the calibration), with its pose -> (K, pose)."""
+        cfg = self.config
+        ps, calib = self.tracker.search, self.tracker.calib
+        frame, K, rec, X3, w3 = ctx.frame, ctx.K, ctx.rec, ctx.X3, ctx.w3
+        f_cur = float(K[0, 0])
+        base = ps.opt_match(X3, w3, rec.x2, rec.w2, rec.size, K, extra=[pose])
+        if base is None:
+            return K, pose
+        best_total, best_f, best_pose = base.total, f_cur, pose
+        f_ref = float(math.hypot(*frame.image_size))
+        lo, hi = cfg.refit.focal_range
+        for g in np.linspace(math.log(lo), math.log(hi), ACQUIRE_FOCAL_STEPS):
+            f = f_ref * math.exp(g)
+            if abs(math.log(f / f_cur)) < 0.05:
+                continue
+            Kf = K.copy()
+            Kf[0, 0] = Kf[1, 1] = f
+            r = ps.opt_match(X3, w3, rec.x2, rec.w2, rec.size, Kf)
+            if r is not None and r.total < best_total:
+                best_total, best_f, best_pose = r.total, f, r.pose
+        if best_f != f_cur and best_total < ACQUIRE_FOCAL_RATIO * base.total:
+            calib.f_est = best_f
+            return calib.intrinsics(frame), best_pose
+        return K, pose
+
+    def retry_under_guessed_focal(self, ctx: FrameContext, pose) -> bool:
+        """Under a guessed focal length, is ``pose`` likely a wrong pairing (it explains, tight gate, fewer than
+        half of the usable people in view) with retries left? Then the evidence is dropped (search again)."""
+        if self.config.search.acquire_retries <= self.retries:
+            return False
+        n_usable = int(((ctx.rec.w2 > 0).sum(1) >= MIN_JOINTS).sum())
+        if 2 * len(self.tracker.assign(ctx, pose, self.config.gate).rows) >= n_usable:
+            return False
+        self.retries += 1
+        self.tracker.pairs.pairs.clear()
+        self.clear_evidence()
+        return True

@@ -1,0 +1,186 @@
+"""The matcher's costs: person sizes, normalised re-projection costs, gated assignment, joint distances.
+
+Pure functions of LiDAR joints, camera keypoints, poses and intrinsics. A normalised cost is the
+score-weighted mean over a person's joints of min(distance / person size, 1), in [0, 1]: comparable
+across people of any size in the image and across proposals. Also the small numeric helpers the
+parts share (projection, subsampling, a fast median, rotation angles).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from ..bodypose import NUM_PCM
+from ..pnp import MIN_POINTS
+
+MIN_JOINTS = MIN_POINTS  # joints a (LiDAR person, camera person) pair must share to be scored: what PnP needs
+MAX_LM_POINTS = 80  # LM refinements use at most this many joints, evenly spread: 60-odd joints pin a pose as well as 300
+
+
+def person_sizes(x2: np.ndarray, w2: np.ndarray) -> np.ndarray:
+    """2D person size (D,) px: diagonal of the box of its weighted keypoints (at least 10 px)."""
+    if len(x2) == 0:
+        return np.zeros(0)
+    m = (w2 > 0)[..., None]
+    d = np.where(m, x2, -np.inf).max(1) - np.where(m, x2, np.inf).min(1)
+    d = np.where(np.isfinite(d), d, 0.0)  # no weighted keypoint: -inf - inf
+    return np.maximum(np.sqrt((d * d).sum(-1)), 10.0)
+
+
+def reprojection_costs(proj: np.ndarray, w3: np.ndarray, x2: np.ndarray, w2: np.ndarray, size: np.ndarray,
+                       min_joints: int = MIN_JOINTS, *, return_dist: bool = False):
+    """Normalised re-projection cost of LiDAR people against camera people under N poses.
+
+    proj (N, P, J, 2) projected LiDAR joints px (NaN behind the camera); w3 (P, J); x2 (D, J, 2)
+    px; w2 (D, J); size (D,) px -> cost (N, P, D) in [0, 1]: the weighted mean over joints of
+    min(distance / size, 1); 1 where fewer than ``min_joints`` joints are seen by both. With
+    ``return_dist`` also the normalised per-joint distances (N, P, D, J).
+    """
+    N, P = proj.shape[:2]
+    D = len(x2)
+    if N == 0 or P == 0 or D == 0:
+        return (np.ones((N, P, D)), np.ones((N, P, D, x2.shape[1] if x2.ndim == 3 else NUM_PCM))) if return_dist \
+            else np.ones((N, P, D))
+    W, sw, ok = pair_weights(w3, w2, min_joints)
+    d = joint_distances(proj[..., 0], proj[..., 1], x2, size)       # (N, P, D, J)
+    cost = np.where(ok[None], (d * W).sum(-1) / sw, 1.0)
+    return (cost, d) if return_dist else cost
+
+
+def pair_weights(w3: np.ndarray, w2: np.ndarray, min_joints: int):
+    """Joint weights of every (LiDAR person, camera person) pair: W (P, D, J) = w3 w2, their sum
+    sw (P, D) (at least 1e-12) and ok (P, D): at least ``min_joints`` joints seen by both."""
+    W = w3[:, None, :] * w2[None]
+    ok = ((w3[:, None, :] > 0) & (w2[None] > 0)).sum(-1) >= min_joints
+    return W, np.maximum(W.sum(-1), 1e-12), ok
+
+
+def joint_distances(u: np.ndarray, v: np.ndarray, x2: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Normalised joint distances min(|proj - x| / size, 1) (..., P, D, J) of projected LiDAR joints
+    u, v (..., P, J) px (NaN behind the camera: distance 1) against camera people x2 (D, J, 2) px of
+    sizes (D,) px."""
+    du = u[..., :, None, :] - x2[:, :, 0]
+    dv = v[..., :, None, :] - x2[:, :, 1]
+    d = np.sqrt(du * du + dv * dv)
+    d /= size[:, None]
+    return np.fmin(d, 1.0)  # fmin: NaN (behind the camera) -> 1
+
+
+def project_uv(X3: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """LiDAR joints X3 (P, J, 3) m under N poses R (N, 3, 3), t (N, 3) -> pixels u, v (N, P, J)
+    (NaN behind the camera). The batched projection of the proposal search and of tracking."""
+    P, J = X3.shape[:2]
+    pc = np.matmul(X3.reshape(1, P * J, 3), R.transpose(0, 2, 1))
+    pc += t[:, None, :]
+    z = pc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iz = 1.0 / np.where(z > 1e-3, z, np.nan)
+    u = pc[..., 0] * iz
+    u *= K[0, 0]
+    u += K[0, 2]
+    v = pc[..., 1] * iz
+    v *= K[1, 1]
+    v += K[1, 2]
+    return u.reshape(-1, P, J), v.reshape(-1, P, J)
+
+
+def assign(cost: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Hungarian assignment on a (P, D) cost with gating -> (rows, cols, total).
+
+    Pairs at or above ``gate`` are left unmatched; the total charges ``gate`` for every camera
+    person left unmatched, so totals of different proposals for the same frame compare.
+    """
+    P, D = cost.shape
+    if P == 0 or D == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), gate * D
+    c = np.minimum(cost, gate)
+    r, k = linear_sum_assignment(c)
+    keep = cost[r, k] < gate
+    total = float(c[r, k].sum() + gate * (D - len(r)))
+    return r[keep].astype(np.int64), k[keep].astype(np.int64), total
+
+
+def gather_pairs(X3, w3, x2, w2, rows, cols, mask=None):
+    """Pooled correspondences of matched pairs: (X (N, 3), x (N, 2))."""
+    if len(rows) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 2))
+    m = (w3[rows] > 0) & (w2[cols] > 0)
+    if mask is not None:
+        m &= mask
+    return np.ascontiguousarray(X3[rows][m]), np.ascontiguousarray(x2[cols][m])
+
+
+
+_SUBSAMPLE_IDX: dict[tuple[int, int], np.ndarray] = {}
+
+
+def subsample(X, x, n):
+    """At most n evenly spread rows of the correspondences (LM cost grows with the points; 60-odd
+    joints of several people pin a pose as well as 300)."""
+    N = len(X)
+    if N <= n:
+        return X, x
+    idx = _SUBSAMPLE_IDX.get((N, n))
+    if idx is None:
+        if len(_SUBSAMPLE_IDX) > 4096:
+            _SUBSAMPLE_IDX.clear()
+        idx = _SUBSAMPLE_IDX[(N, n)] = np.linspace(0, N - 1, n).round().astype(np.int64)
+    return X[idx], x[idx]  # fancy indexing copies: contiguous
+
+
+def quantile80(v: np.ndarray) -> float:
+    """np.quantile(v, 0.8) (linear interpolation) of a 1-D array by partial sort, without its overhead."""
+    n = len(v)
+    h = 0.8 * (n - 1)
+    lo = int(h)
+    hi = min(lo + 1, n - 1)
+    p = np.partition(v, (lo, hi)) if hi > lo else np.partition(v, lo)
+    a, b = float(p[lo]), float(p[hi])
+    g = h - lo
+    d = b - a
+    return b - d * (1.0 - g) if g >= 0.5 else a + d * g  # numpy's lerp
+
+
+def fast_median(v: np.ndarray) -> float:
+    """np.median of a 1-D array without its overhead (a sort; the steady-state path calls it per frame)."""
+    s = np.sort(v)
+    k = len(s)
+    return float(s[k // 2]) if k % 2 else float(0.5 * (s[k // 2 - 1] + s[k // 2]))
+
+
+def project(X, R, t, K):
+    """Points X (N, 3) m under one pose R (3, 3), t (3,) -> pixels (N, 2) (NaN behind the camera)."""
+    pc = X @ R.T + t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(pc[:, 2] > 1e-3, pc[:, 2], np.nan)
+        return np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]], axis=-1)
+
+
+def rot_deg(Ra, Rb) -> float:
+    """Angle (deg) between two rotation matrices (3, 3)."""
+    c = (float(np.trace(Ra @ Rb.T)) - 1.0) / 2.0
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
+
+def centre_distance(a, b) -> float:
+    """Distance (m) between the camera centres of poses a and b ((R world->camera, t, ...))."""
+    return float(np.linalg.norm(-a[0].T @ a[1] + b[0].T @ b[1]))
+
+
+def same_branch(r, ref):
+    """The rotation vector equivalent to ``r`` closest to ``ref`` (rvec charts wrap at pi)."""
+    th = math.sqrt(float(r @ r))
+    if th < 1e-9:
+        return r
+    axis = r / th
+    best = r
+    bd = float((r - ref) @ (r - ref))
+    for k in (-1, 1):
+        cand = axis * (th + 2 * np.pi * k)
+        dc = float((cand - ref) @ (cand - ref))
+        if dc < bd:
+            best, bd = cand, dc
+    return best

@@ -1,0 +1,378 @@
+"""The streaming matcher of one camera: the searching -> tracking -> lost state machine.
+
+:class:`CameraMatcher` takes every LiDAR persons frame (:meth:`CameraMatcher.add_lidar`) and every camera
+keypoints frame of ONE camera (:meth:`CameraMatcher.process`) and says, per camera frame, which 2D person
+is which LiDAR track and where the camera is (world -> camera). It owns one of each part:
+
+* the LiDAR buffer (joints interpolated to camera time + clock offset) and the 2D tracker;
+* :class:`~freecap_core.matching.optmatch.ProposalSearch` (OptMatch and the pose fits);
+* :class:`~freecap_core.matching.refit.Calibration` (clock offset, focal length, their refits);
+* :class:`~freecap_core.matching.tracking.PairBook` and :class:`~freecap_core.matching.tracking.PoseTracker`
+  (committed pairs; pose filter, static pool, per-frame refinement);
+* :class:`~freecap_core.matching.guards.FewPeopleGuard` and
+  :class:`~freecap_core.matching.acquisition.Acquisition` (the searching state's evidence).
+
+States: **searching** (no pose: :meth:`Acquisition.search` until a match is committed; the commit
+refits offset / focal length over the window and starts the filter), **tracking** (predict, refine; a
+degraded fit triggers a full search, the guard watches for wrong locks; scheduled refits), **lost**
+(nobody fits for ``tracking.lost_after_s``: the pose is dropped, the search restarts with a re-lock
+on the pose and motion held before the loss).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..bodypose import NUM_PCM, camera_pcm_keypoints, lidar_pcm_joints
+from ..frames import CameraEstimate, CameraKeypoints, LidarPersons
+from ..timesync import LidarBuffer
+from ..tracking2d import Tracker2D
+from .ablations import per_frame
+from .acquisition import Acquisition
+from .config import MatchingConfig
+from .costs import MIN_JOINTS, person_sizes
+from .guards import FewPeopleGuard
+from .optmatch import ProposalSearch
+from .refit import Calibration, Refit
+from .static_pool import pool_survives
+from .tracking import PairBook, PoseTracker
+from .types import FrameContext, HeldPose, LidarPeople, Pose, WindowRecord
+
+log = logging.getLogger(__name__)
+
+LIDAR_HORIZON_S = 4.0  # LiDAR history kept (s): the refits' window (90 frames at 30 fps) plus the offset range
+
+
+@dataclass(frozen=True)
+class MatcherState:
+    """A small summary of one camera's matcher for /status.
+
+    status: the last frame's status; clock_offset_s; focal_px (fx as estimated, or as reported by the
+    camera); reproj_err_px of the last frame; matched: number of matched people in the last frame; frames:
+    camera frames processed; searches: full proposal searches run; acquisitions: times a pose was
+    (re-)acquired; refits: clock/focal refits started; refit_running: one is in progress (time-sliced);
+    refit_steps: refit steps done in all (one step = one window frame's LM pose at one candidate value);
+    refit_steps_last: steps done during the last :meth:`CameraMatcher.process` call.
+    """
+
+    camera_id: str
+    status: str
+    clock_offset_s: float
+    focal_px: float
+    reproj_err_px: float
+    matched: int
+    frames: int
+    searches: int
+    acquisitions: int
+    focal_estimated: bool
+    refits: int = 0
+    refit_running: bool = False
+    refit_steps: int = 0
+    refit_steps_last: int = 0
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+class CameraMatcher:
+    """Streaming PCM for one camera (module docstring). Never raises from :meth:`process`.
+
+    ``clock``: the refit budget's wall clock (s; tests pass a fake one).
+    """
+
+    def __init__(self, camera_id: str, config: MatchingConfig | None = None, *, clock=time.perf_counter):
+        self.camera_id = str(camera_id)
+        self.config = config or MatchingConfig()
+        # the buffer keeps the 15 PCM joints (reduced once per LiDAR frame, then interpolated)
+        self._lidar = LidarBuffer(horizon_s=LIDAR_HORIZON_S, max_extrapolation_s=self.config.refit.max_offset_s + 0.2,
+                                  reduce=lidar_pcm_joints)
+        self._start(clock)
+
+    def _start(self, clock) -> None:
+        cfg = self.config
+        self._tracker2d = Tracker2D(cfg.tracker)
+        self.proposals = ProposalSearch(cfg)
+        self.calibration = Calibration(cfg, self._lidar, clock, self.camera_id)
+        self.pairs = PairBook()
+        self.tracker = PoseTracker(cfg, self.calibration, self.pairs, self.proposals)
+        self.guard = FewPeopleGuard(cfg, self.tracker)
+        self.acquisition = Acquisition(cfg, self.tracker)
+        self._rng = np.random.default_rng(cfg.seed)
+        self._window: deque[WindowRecord] = deque(maxlen=max(cfg.search.window, cfg.refit.window))
+        self._status = "searching"
+        self._last_err = float("nan")
+        self._last_fx = float("nan")
+        self._last_matched = 0
+        self._frames = 0
+        self._acquisitions = 0
+        self._last_t: float | None = None
+
+    # ------------------------------------------------------------------ public API
+    def add_lidar(self, frame: LidarPersons) -> None:
+        """Feed one LiDAR persons frame (LiDAR clock). Frames must come in time order."""
+        try:
+            self._lidar.push(frame.t, frame.track_ids, frame.joints, frame.confidence)
+        except Exception as exc:  # never let a bad frame break the matcher
+            log.warning("camera %s: LiDAR frame %s ignored (%s)", self.camera_id, getattr(frame, "seq", "?"), exc)
+
+    @property
+    def state(self) -> MatcherState:
+        calib = self.calibration
+        return MatcherState(
+            camera_id=self.camera_id, status=self._status, clock_offset_s=float(calib.offset),
+            focal_px=float(calib.f_est) if calib.f_est is not None else float(self._last_fx),
+            reproj_err_px=float(self._last_err), matched=int(self._last_matched), frames=self._frames,
+            searches=self.proposals.searches, acquisitions=self._acquisitions, focal_estimated=calib.f_calibrated,
+            refits=calib.refits, refit_running=calib.running is not None, refit_steps=calib.steps,
+            refit_steps_last=calib.steps_last,
+        )
+
+    @property
+    def clock_offset_s(self) -> float:
+        return float(self.calibration.offset)
+
+    @property
+    def lidar_buffer(self) -> LidarBuffer:
+        """The LiDAR history (PCM joints, LiDAR clock) the matcher interpolates from."""
+        return self._lidar
+
+    @property
+    def window(self) -> list[WindowRecord]:
+        """The camera frames kept (oldest first), with what was matched in each."""
+        return list(self._window)
+
+    @property
+    def is_static(self) -> bool:
+        """Whether the static pool holds the camera static (its pose is pooled over the window)."""
+        return self.tracker.pool.static
+
+    @property
+    def static_pose(self):
+        """The pooled pose (R, t) while the camera counts as static, else None."""
+        return self.tracker.pool_pose
+
+    def intrinsics_for(self, frame: CameraKeypoints) -> np.ndarray:
+        """K (3, 3) the matcher uses for ``frame`` (the camera's, or with the estimated focal length)."""
+        return self.calibration.intrinsics(frame)
+
+    def lidar_people_at(self, t_cam: float, offset: float | None = None) -> LidarPeople:
+        """LiDAR people (PCM joints) at camera time ``t_cam`` + the clock offset (or ``offset`` s)."""
+        ids, X3, w3 = self._lidar.at(t_cam + (self.calibration.offset if offset is None else offset))
+        if X3.shape[1] != NUM_PCM:  # the empty answer of a buffer with nothing in it
+            X3, w3 = np.zeros((0, NUM_PCM, 3)), np.zeros((0, NUM_PCM))
+        return LidarPeople(ids, X3, w3)
+
+    def opt_match(self, X3, w3, x2, w2, size, K, **kw):
+        """One frame's OptMatch with this matcher's settings (:meth:`ProposalSearch.opt_match`)."""
+        return self.proposals.opt_match(X3, w3, x2, w2, size, K, **kw)
+
+    def start_refit(self, frame: CameraKeypoints, K, coarse: bool = False) -> Refit | None:
+        """Begin a clock/focal refit over the current window (not scheduled, not applied): its ``steps``
+        generator returns the :class:`~freecap_core.matching.types.RefitResult`."""
+        return self.calibration.start(frame, K, coarse, self._window, self.tracker.pool, self.tracker.pool_pose)
+
+    def reset(self) -> None:
+        """Forget everything but the LiDAR buffer (e.g. the camera was restarted)."""
+        self._start(self.calibration.clock)
+
+    def process(self, frame: CameraKeypoints) -> CameraEstimate:
+        """Match one camera frame and estimate the camera pose. Never raises.
+
+        Returns a :class:`~freecap_core.frames.CameraEstimate`: matches (LiDAR track id, detection
+        index), their confidence and 2D track ids, the pose (None unless status is "ok" or
+        "tracking"), K as estimated, the clock offset, the median re-projection error (px) and
+        the inlier count. Bad input (no LiDAR yet, empty frame, NaN keypoints, too few points)
+        gives status "no_solution" / "searching" / "lost" and no pose.
+        """
+        self._frames += 1
+        self.calibration.begin_frame()
+        try:
+            return self._process(frame)
+        except Exception as exc:  # the contract: a clear "no solution", never an exception escaping
+            log.exception("camera %s: frame %s failed: %s", self.camera_id, getattr(frame, "seq", "?"), exc)
+            self._status = "no_solution"
+            return self._estimate(frame, self.calibration.intrinsics(frame), status="no_solution")
+
+    # ------------------------------------------------------------------ one frame
+    def _process(self, frame: CameraKeypoints) -> CameraEstimate:
+        cfg = self.config
+        if self._last_t is not None and frame.t < self._last_t - 1.0:
+            self.reset()  # camera clock jumped back (restart / loop): start over
+        self._last_t = frame.t
+        K = self.calibration.intrinsics(frame)
+        kp, sc = frame.keypoints, frame.scores
+        if frame.track_ids is not None and cfg.use_frame_track_ids:
+            tids = np.asarray(frame.track_ids, np.int64)
+        else:
+            tids = self._tracker2d.update(kp, sc, frame.t)
+        x2, w2 = camera_pcm_keypoints(kp, sc)
+        w2 = np.where((tids >= 0)[:, None], w2, 0.0)
+        size = person_sizes(x2, w2)
+        if len(self._lidar) == 0:
+            return self._estimate(frame, K, status="no_solution")
+        rec = WindowRecord(frame.t, tids, x2, w2, size)
+        ctx = FrameContext(frame, K, rec, self.lidar_people_at(frame.t))
+        self._window.append(rec)
+        if cfg.method == "P&T&K":
+            if self.tracker.filter.ready:
+                return self._track(ctx)
+            acquired = self.acquisition.search(ctx, self._window)
+            if acquired is None:
+                return self._estimate(frame, K, status="searching")
+            return self._commit(ctx, acquired.pose, relock=acquired.relock)
+        a = per_frame(cfg.method, ctx, self.proposals, self._window, self._rng)
+        return self._estimate(frame, K, status=a.status, rows=a.rows, cols=a.cols, lids=ctx.lids, tids=tids,
+                              costs=a.costs, pose=a.pose, err=a.err, inliers=a.inliers)
+
+    def _commit(self, ctx: FrameContext, pose, relock: bool = False) -> CameraEstimate:
+        """searching -> tracking: calibrate offset / focal over the window, start the pose filter, emit this
+        frame. ``relock``: the pose held before a loss explained the frame -- a static camera keeps the pool of
+        its poses from before the loss (unless the calibration below moves the offset or focal length)."""
+        cfg = self.config
+        calib, tracker, acq, pairs = self.calibration, self.tracker, self.acquisition, self.pairs
+        frame, rec = ctx.frame, ctx.rec
+        uncalibrated_focal = not relock and calib.estimate_focal(frame) and not calib.f_calibrated
+        if uncalibrated_focal:
+            K, pose = acq.acquire_focal(ctx, pose)
+            ctx = FrameContext(frame, K, rec, ctx.lidar)
+        off0, f0 = calib.offset, float(ctx.K[0, 0])
+        if uncalibrated_focal and acq.retry_under_guessed_focal(ctx, pose):
+            return self._estimate(frame, ctx.K, status="searching")
+        self._acquisitions += 1
+        lids = ctx.lids
+        rows, cols, _, _ = tracker.assign(ctx, pose, cfg.search_gate)
+        for a, b in zip(rows, cols):
+            pairs.pairs[int(rec.tids[b])] = int(lids[a])
+            pairs.hits[(int(lids[a]), int(rec.tids[b]))] = max(3.0, pairs.hits.get((int(lids[a]), int(rec.tids[b])), 0))
+        rec.pose = pose
+        rec.match = {int(rec.tids[b]): int(lids[a]) for a, b in zip(rows, cols)}
+        # the window's per-frame matches from the evidence, for the refits
+        for r in self._window:
+            if r is rec or not r.has_evidence:
+                continue
+            opt = r.opt or {}
+            r.match = {t: lid for t, lid in opt.items() if pairs.pairs.get(t) == lid}
+        calib.running = None
+        if calib.calibrate(frame, ctx.K, True, self._window, tracker.pool, tracker.pool_pose):
+            # run to completion: tracking starts from its answer
+            ctx = FrameContext(frame, calib.intrinsics(frame), rec, self.lidar_people_at(frame.t))
+        acq.clear_evidence()
+        tracker.start()
+        calib.restart_schedule()
+        keep_pool = relock and pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]))
+        if not keep_pool:
+            tracker.pool.clear()
+        res = tracker.refine(ctx, pose, cfg.gate, init_filter=True, keep_pool=keep_pool)
+        if res is None:
+            tracker.filter.reset()
+            return self._estimate(frame, ctx.K, status="searching")
+        tracker.last_good_t = frame.t
+        return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
+                              costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers)
+
+    def _track(self, ctx: FrameContext) -> CameraEstimate:
+        """One tracked frame: refine from the prediction, search when degraded, guard, refits; or lose."""
+        cfg = self.config
+        tracker, calib = self.tracker, self.calibration
+        frame, rec, lids = ctx.frame, ctx.rec, ctx.lids
+        tracker.prediction = tracker.filter.predict(frame.t)
+        pred = tracker.filter.pose(tracker.prediction[0])
+        usable = (rec.w2 > 0).sum(1) >= MIN_JOINTS
+        res = None
+        if len(lids) and usable.any():
+            res = tracker.refine(ctx, pred, cfg.gate)
+        tracker.prediction = None  # valid for the first refinement of this frame only
+        n_usable = int(usable.sum())
+        good = res is not None and (2 * len(res.rows) >= n_usable
+                                    or len(res.rows) >= max(1, int(0.5 * tracker.expected(ctx, pred))))
+        if res is not None and good:
+            tracker.bad_frames = 0
+        elif usable.any() and len(lids):
+            tracker.bad_frames += 1
+        searched = False
+        if tracker.bad_frames >= cfg.tracking.degrade_frames and len(lids) and usable.any():
+            tracker.bad_frames = 0
+            searched = True
+            res = tracker.degraded_search(ctx, pred, usable, n_usable, res)
+        if not searched and cfg.guards.interval_s > 0 and usable.any():
+            res = self.guard.check(ctx, res, n_usable, pred, usable)
+        if res is None:
+            if tracker.last_good_t is None or frame.t - tracker.last_good_t > cfg.tracking.lost_after_s:
+                self._lose()
+                return self._estimate(frame, ctx.K, status="lost")
+            # coasting on the prediction (a static camera: on its pooled pose): people briefly out of view
+            if tracker.pool.static and tracker.pool_pose is not None:
+                pred = tracker.pool_pose
+            return self._estimate(frame, ctx.K, status="tracking", pose=pred)
+        tracker.last_good_t = frame.t
+        tracker.tracked_frames += 1
+        if tracker.filter.x is not None:
+            tracker.state_hist.append((frame.t, tracker.filter.x[:6].copy()))
+        self.pairs.count(lids[res.rows].tolist(), rec.tids[res.cols].tolist())
+        calib.schedule(frame, ctx.K, tracker.tracked_frames, self._window, tracker.pool, tracker.pool_pose)
+        out = calib.advance_scheduled()
+        if out is not None:
+            off0, f0 = calib.offset, float(ctx.K[0, 0])
+            if calib.apply(out, ctx.K, tracker.pool):
+                ctx = FrameContext(frame, calib.intrinsics(frame), rec, self.lidar_people_at(frame.t))
+                keep = pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]))
+                res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
+        return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
+                              costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers)
+
+    def _lose(self) -> None:
+        """tracking -> lost: remember the pose and motion for a re-lock, drop pose, pairs, refit and evidence."""
+        tracker = self.tracker
+        if tracker.filter.ready and tracker.last_good_t is not None:
+            # remembered for a quick re-lock when people reappear (a camera that was only pointed away)
+            self.acquisition.remember_loss(HeldPose(Pose(*tracker.filter.pose()), tracker.last_good_t),
+                                           tracker.fit_motion())
+        tracker.lose()
+        self.calibration.running = None  # a refit in progress is about the tracking just given up
+        self.pairs.pairs.clear()
+        self.acquisition.clear_evidence()
+
+    def _estimate(self, frame, K, *, status, rows=None, cols=None, lids=None, tids=None, costs=None, pose=None,
+                  err=float("nan"), inliers=0) -> CameraEstimate:
+        cfg = self.config
+        offset = self.calibration.offset
+        if rows is None or len(rows) == 0:
+            matches = np.zeros((0, 2), np.int64)
+            conf = np.zeros(0)
+            ctids = np.zeros(0, np.int64)
+        else:
+            matches = np.stack([lids[rows], cols], axis=1).astype(np.int64)
+            gate = cfg.gate if cfg.method == "P&T&K" else cfg.search_gate
+            conf = np.clip(1.0 - np.asarray(costs, float) / gate, 0.0, 1.0) if costs is not None else np.ones(len(rows))
+            if cfg.method == "P&T&K" and tids is not None:
+                hits = self.pairs.hits
+                h = np.array([hits.get(k, 0.0) for k in zip(lids[rows].tolist(), tids[cols].tolist())])
+                conf = conf * np.minimum(1.0, 0.5 + h / 10.0)
+            ctids = tids[cols].astype(np.int64) if tids is not None else np.full(len(rows), -1, np.int64)
+        R = t = None
+        if pose is not None:
+            R, t = pose
+        self._status = status
+        self._last_fx = float(K[0, 0])
+        self._last_err = float(err)
+        self._last_matched = len(matches)
+        try:
+            # the frame's fields were checked when it arrived, the arrays are built above: a pose takes the
+            # lighter constructor (it still checks shapes and finiteness)
+            build = CameraEstimate.from_own_arrays if R is not None else CameraEstimate
+            return build(
+                camera_id=frame.camera_id, t=frame.t, t_lidar=frame.t + offset, seq=frame.seq, matches=matches,
+                match_confidence=conf, cam_track_ids=ctids, R_cam_from_world=R, t_cam_from_world=t, K=K,
+                image_size=frame.image_size, clock_offset_s=float(offset), reproj_err_px=float(err),
+                inliers=int(inliers), status=status)
+        except Exception:  # a non-finite pose slipped through: report it as no solution
+            return CameraEstimate(
+                camera_id=frame.camera_id, t=frame.t, t_lidar=frame.t + offset, seq=frame.seq,
+                matches=np.zeros((0, 2), np.int64), match_confidence=np.zeros(0), cam_track_ids=np.zeros(0, np.int64),
+                R_cam_from_world=None, t_cam_from_world=None, K=np.eye(3) if not np.all(np.isfinite(K)) else K,
+                image_size=frame.image_size, clock_offset_s=float(offset), status="no_solution")

@@ -1,0 +1,194 @@
+"""OptMatch (the paper's Alg. 2) and the pose fits around it: pure functions of LiDAR people, camera
+people, the intrinsics K and the config, plus :class:`ProposalSearch`, which binds them to one
+matcher's config and counts the searches run.
+
+Shapes: X3 (P, 15, 3) m and w3 (P, 15) the LiDAR PCM joints at the frame's LiDAR time; x2 (D, 15, 2)
+px, w2 (D, 15) and size (D,) px the camera people; K (3, 3); poses (R world->camera, t m).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..bodypose import OrthoViewSimilarity, body_pose_similarity
+from ..pnp import MIN_POINTS, refine_lm, solve_pnp_robust, solve_sqpnp
+from .config import MatchingConfig
+from .costs import (
+    MAX_LM_POINTS,
+    MIN_JOINTS,
+    assign,
+    gather_pairs,
+    joint_distances,
+    pair_weights,
+    person_sizes,
+    project,
+    project_uv,
+    subsample,
+)
+from .types import Pose, Proposal, WindowRecord
+
+N_ITER = 2  # refinements of each of the best proposals (pose from all matched pairs, re-assign): 2 converge
+REFINE_TOP = 4  # proposals refined: the right one is among the 4 cheapest in every benchmark scene
+BODY_POSE_VIEWS = 64  # virtual views of the orthographic body-pose similarity
+
+
+def opt_match(X3, w3, x2, w2, size, K, *, gate: float, lambda0: float, inlier_frac: float, bp_cost=None, extra=(),
+              only_lidar=None) -> Proposal | None:
+    """One frame's OptMatch -> :class:`~freecap_core.matching.types.Proposal` or None.
+
+    bp_cost (P, D): body-pose cost (1 - similarity) or None. A proposal pose comes from SQPnP on every
+    (LiDAR person, camera person) pair (only LiDAR people ``only_lidar`` when given: the KP ablation) plus
+    the poses in ``extra``; all LiDAR people are projected under every proposal at once, each proposal is
+    scored by a gated Hungarian assignment on re-projection + lambda0 x body-pose cost, and the
+    :data:`REFINE_TOP` best are refined :data:`N_ITER` times (pose from all their matched pairs, re-assign).
+    """
+    P, D = len(X3), len(x2)
+    if P == 0 or D == 0:
+        return None
+    common = (w3[:, None, :] > 0) & (w2[None] > 0)                # (P, D, J)
+    ok_pairs = np.argwhere(common.sum(-1) >= MIN_JOINTS)
+    if only_lidar is not None:
+        ok_pairs = ok_pairs[np.isin(ok_pairs[:, 0], only_lidar)]
+    Rs, ts = [], []
+    Kc = np.ascontiguousarray(K, np.float64)
+    for i, j in ok_pairs.tolist():
+        mk = common[i, j]
+        pose = solve_sqpnp(X3[i][mk], x2[j][mk], Kc, clean=True)
+        if pose is not None:
+            Rs.append(pose[0])
+            ts.append(pose[1])
+    for R, t in extra:
+        Rs.append(np.asarray(R, float))
+        ts.append(np.asarray(t, float))
+    if not Rs:
+        return None
+    Rs, ts = np.stack(Rs), np.stack(ts)
+    bp = 0.0 if bp_cost is None else lambda0 * bp_cost
+    W, sw, okp = pair_weights(w3, w2, MIN_JOINTS)
+
+    def score(R, t):
+        u, v = project_uv(X3, R, t, K)
+        d = joint_distances(u, v, x2, size)                              # (N, P, D, J)
+        return np.where(okp[None], (d * W).sum(-1) / sw, 1.0) + bp
+
+    costs = score(Rs, ts)
+    results = [assign(c, gate) for c in costs]
+    totals = np.array([r[2] for r in results])
+    order = np.argsort(totals, kind="stable")[:REFINE_TOP]
+    best = None
+    for n in order:
+        rows, cols, total = results[n]
+        R, t = Rs[n], ts[n]
+        cand = (rows, cols, (R, t), total, costs[n][rows, cols])
+        if best is None or total < best[3]:
+            best = cand
+        for _ in range(N_ITER):
+            if len(rows) == 0:
+                break
+            pose = fit_pairs(X3, w3, x2, w2, size, rows, cols, K, (R, t), inlier_frac=inlier_frac)
+            if pose is None:
+                break
+            R, t = pose
+            c = score(R[None], t[None])[0]
+            rows, cols, total = assign(c, gate)
+            if total < best[3] - 1e-12:
+                best = (rows, cols, (R, t), total, c[rows, cols])
+    return Proposal(best[0], best[1], Pose(*best[2]), best[3], best[4])
+
+
+def fit_pairs(X3, w3, x2, w2, size, rows, cols, K, init, *, inlier_frac: float):
+    """LM from ``init`` on matched pairs' joints with a trimmed inlier set -> (R, t) or None."""
+    X, x = gather_pairs(X3, w3, x2, w2, rows, cols)
+    if len(X) < MIN_POINTS:
+        return None
+    # inliers under the proposal (a loose threshold: the proposal comes from one person), then one LM
+    m = (w3[rows] > 0) & (w2[cols] > 0)
+    sz = np.broadcast_to(size[cols][:, None], m.shape)[m]
+    err = np.linalg.norm(project(X, *init, K) - x, axis=-1) / sz
+    inl = err < 2.0 * inlier_frac
+    if inl.sum() >= MIN_POINTS and not inl.all():
+        X, x = np.ascontiguousarray(X[inl]), np.ascontiguousarray(x[inl])
+    return refine_lm(*subsample(X, x, MAX_LM_POINTS), K, *init, iterations=6)
+
+
+def pose_from_pairs(X3, w3, x2, w2, rows, cols, K, init=None, *, inlier_frac: float, seed: int):
+    """Robust pose (RANSAC + LM on inliers) from all matched pairs -> ((R, t) | None, median err px, inliers)."""
+    X, x = gather_pairs(X3, w3, x2, w2, rows, cols)
+    if len(X) < MIN_POINTS:
+        return None, float("nan"), 0
+    thr = px_threshold(x2, w2, cols, inlier_frac)
+    res = solve_pnp_robust(X, x, K, init=init, threshold_px=thr, rng_seed=seed)
+    if not res.ok and init is not None:
+        res = solve_pnp_robust(X, x, K, threshold_px=thr, rng_seed=seed)
+    if not res.ok:
+        return None, float("nan"), 0
+    return (res.R_cam_from_world, res.t_cam_from_world), res.median_err_px, res.num_inliers
+
+
+def px_threshold(x2, w2, cols, inlier_frac: float) -> float:
+    """RANSAC inlier threshold (px): ``inlier_frac`` of the matched people's median size, at least 4 px."""
+    if len(cols) == 0:
+        return 8.0
+    return float(max(4.0, inlier_frac * np.median(person_sizes(x2[cols], w2[cols]))))
+
+
+def window_similarity(records: list[WindowRecord], lids: np.ndarray, tids: np.ndarray) -> np.ndarray:
+    """Body-pose similarity (P, D) of the current LiDAR tracks ``lids`` and 2D tracks ``tids`` averaged over
+    ``records`` (those with a similarity; 0 for pairs never seen together)."""
+    acc = np.zeros((len(lids), len(tids)))
+    cnt = np.zeros((len(lids), len(tids)))
+    for r in records:
+        if r.sim is None:
+            continue
+        rl = r.sim_lids
+        li = np.searchsorted(lids, rl)
+        lok = (li < len(lids)) & (lids[np.minimum(li, len(lids) - 1)] == rl) if len(lids) else np.zeros(len(rl), bool)
+        order = np.argsort(r.tids)
+        st = r.tids[order]
+        if len(st) == 0:
+            continue
+        ti = np.searchsorted(st, tids)
+        tok = (ti < len(st)) & (st[np.minimum(ti, len(st) - 1)] == tids) & (tids >= 0)
+        if not lok.any() or not tok.any():
+            continue
+        src_t = order[np.minimum(ti, len(st) - 1)]
+        sub = r.sim[np.ix_(np.flatnonzero(lok), src_t[tok])]
+        acc[np.ix_(li[lok], np.flatnonzero(tok))] += sub
+        cnt[np.ix_(li[lok], np.flatnonzero(tok))] += 1
+    return np.where(cnt > 0, acc / np.maximum(cnt, 1), 0.0)
+
+
+class ProposalSearch:
+    """The pose searches of one matcher: OptMatch and the pose fits with its config, and the body-pose
+    similarity (its orthographic views are built once). ``searches`` counts the full searches run."""
+
+    def __init__(self, config: MatchingConfig):
+        self.config = config
+        self.searches = 0
+        self._ortho = OrthoViewSimilarity(num_views=BODY_POSE_VIEWS)
+
+    def opt_match(self, X3, w3, x2, w2, size, K, *, bp_cost=None, gate=None, extra=(), only_lidar=None):
+        """:func:`opt_match` with this matcher's settings (``gate`` default: the search gate), counted."""
+        cfg = self.config
+        if len(X3) == 0 or len(x2) == 0:
+            return None
+        self.searches += 1
+        return opt_match(X3, w3, x2, w2, size, K, gate=cfg.search_gate if gate is None else gate,
+                         lambda0=cfg.search.lambda0, inlier_frac=cfg.inlier_frac, bp_cost=bp_cost, extra=extra,
+                         only_lidar=only_lidar)
+
+    def fit_pairs(self, X3, w3, x2, w2, size, rows, cols, K, init):
+        return fit_pairs(X3, w3, x2, w2, size, rows, cols, K, init, inlier_frac=self.config.inlier_frac)
+
+    def pose_from_pairs(self, X3, w3, x2, w2, rows, cols, K, init=None):
+        return pose_from_pairs(X3, w3, x2, w2, rows, cols, K, init, inlier_frac=self.config.inlier_frac,
+                               seed=self.config.seed)
+
+    def similarity(self, X3, w3, x2, w2, K, image_size) -> np.ndarray:
+        """Body-pose similarity (P, D) in [0, 1] of every LiDAR person with every camera person."""
+        return body_pose_similarity(X3, w3, x2, w2, estimator=self.config.body_pose, K=K, image_size=image_size,
+                                    ortho=self._ortho)
+
+    def body_pose_cost(self, X3, w3, x2, w2, K, image_size, usable) -> np.ndarray:
+        """1 - similarity (P, D), 1 for camera people that are not ``usable`` (D,)."""
+        return np.where(usable[None], 1.0 - self.similarity(X3, w3, x2, w2, K, image_size), 1.0)

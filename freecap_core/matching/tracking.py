@@ -1,0 +1,347 @@
+"""The tracking state: committed pairs, the pose filter and static pool, the per-frame assign-and-refine.
+
+:class:`PairBook` holds which 2D track is which LiDAR track and the evidence behind each pair;
+:class:`PoseTracker` owns the pose filter (:class:`~freecap_core.matching.PoseFilter`) and the static
+pool (:class:`~freecap_core.matching.StaticPool`) and, per tracked frame, projects every LiDAR person
+under the predicted pose, assigns them (gated Hungarian, hysteresis on committed pairs), refines the
+pose by LM on the inlier joints of every matched person and updates filter and pool
+(:meth:`PoseTracker.refine`); when the fit degrades for a few frames it runs a full proposal search
+(:meth:`PoseTracker.degraded_search`).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from ..bodypose import NUM_PCM
+from ..pnp import MIN_POINTS, pose_focal_jacobian, pose_jacobian, refine_gn, refine_lm, rodrigues, rvec_of
+from .config import MatchingConfig
+from .costs import (
+    MAX_LM_POINTS,
+    MIN_JOINTS,
+    assign,
+    fast_median,
+    joint_distances,
+    pair_weights,
+    project,
+    project_uv,
+    rot_deg,
+    same_branch,
+    subsample,
+)
+from .optmatch import ProposalSearch
+from .pose_filter import PoseFilter
+from .refit import Calibration
+from .static_pool import StaticPool
+from .types import FrameContext, MotionState, Refined, TrackedAssignment
+
+TRACK_MIN_JOINTS = 4  # joints a tracked person needs to be assigned (the pose pools everyone's joints)
+TRACK_LM_ITERATIONS = 2  # Gauss-Newton iterations from the filter's prediction: ~2 um of camera centre
+TWO_PASS_FIT = 0.5  # a tracked frame whose every detection is matched below this x gate skips the loose pass
+MOTION_WINDOW_S = 1.5  # the motion carried through a loss is fitted over this many seconds of tracked frames
+MAX_HITS = 30.0  # evidence (frames) of a pair saturates here
+
+
+class PairBook:
+    """Committed pairs ``pairs`` (2D track id -> LiDAR track id) and the evidence ``hits`` (frames, capped)
+    of every (LiDAR track id, 2D track id) seen matched."""
+
+    def __init__(self):
+        self.pairs: dict[int, int] = {}
+        self.hits: dict[tuple[int, int], float] = {}
+
+    def count(self, lids, tids) -> None:
+        """One tracked frame's matches (LiDAR ids, 2D track ids): one more frame of evidence, and committed."""
+        hits = self.hits
+        for lid, tid in zip(lids, tids):
+            hits[(lid, tid)] = min(hits.get((lid, tid), 0.0) + 1.0, MAX_HITS)
+            self.pairs[tid] = lid
+        if len(self.hits) > 4096:
+            self.hits = dict(sorted(self.hits.items(), key=lambda kv: -kv[1])[:1024])
+
+
+class PoseTracker:
+    """The tracked camera's pose: filter, static pool and the frame's assignment and refinement.
+
+    ``calib``: the matcher's clock offset / focal length (a camera without K pushes focal information to
+    the pool, and takes the pooled focal length); ``pairs``: the committed pairs; ``search``: the proposal
+    search of a degraded frame.
+    """
+
+    def __init__(self, config: MatchingConfig, calib: Calibration, pairs: PairBook, search: ProposalSearch):
+        self.config = config
+        self.calib = calib
+        self.pairs = pairs
+        self.search = search
+        self.filter = PoseFilter(config.filter)
+        self.pool = StaticPool(config.static_pool)
+        self.pool_resets = 0  # the filter's resets the pool has seen
+        self.pool_pose = None  # the last pooled pose while the camera counts as static
+        self.prev_matched = 0
+        self.prediction = None  # the filter's prediction for the first refinement of a frame
+        self._pw_cache = None
+        self.last_gate_cost = np.ones((0, 0))  # gate-test costs (P, D) of the last assign()
+        self.state_hist: deque = deque(maxlen=64)  # (t, filter state (6,)) of the last tracked frames
+        self.bad_frames = 0
+        self.tracked_frames = 0
+        self.last_good_t: float | None = None
+        self.counts = {"static_kept": 0}  # degraded searches whose far pose a static camera refused
+
+    @property
+    def is_static(self) -> bool:
+        return self.pool.static
+
+    def lose(self) -> None:
+        """Tracking given up: the filter and its history go; a static camera's pool is kept for a re-lock on
+        the pose it held."""
+        self.state_hist.clear()
+        self.filter.reset()
+        if not self.pool.static:
+            self.pool.clear()
+        self.bad_frames = 0
+        self.last_good_t = None
+
+    def start(self) -> None:
+        """A new acquisition: the filter restarts and the tracked-frame count with it."""
+        self.filter.reset()
+        self.tracked_frames = 0
+
+    # ------------------------------------------------------------------ assignment
+    def assign(self, ctx: FrameContext, pose, gate: float, hysteresis: bool = False) -> TrackedAssignment:
+        """Project every LiDAR person under ``pose`` and assign (gated Hungarian; with ``hysteresis``, committed
+        pairs are cheaper to keep) -> rows, cols, costs (M,), normalised joint distances (M, J)."""
+        R, t = pose
+        rec, X3, w3, lids = ctx.rec, ctx.X3, ctx.w3, ctx.lids
+        K = ctx.K
+        if len(X3) == 0 or len(rec.x2) == 0:
+            e = np.zeros(0, np.int64)
+            return TrackedAssignment(e, e, np.zeros(0), np.zeros((0, NUM_PCM)))
+        pw = self._pw_cache
+        if pw is None or pw[0] is not w3 or pw[1] is not rec:
+            # the pair weights depend on the frame only: computed once for the (up to 4) assignments of a frame
+            pw = self._pw_cache = (w3, rec, *pair_weights(w3, rec.w2, TRACK_MIN_JOINTS))
+        W, sw, okp = pw[2:]
+        u, v = project_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], K)
+        dist = joint_distances(u[0], v[0], rec.x2, rec.size)                     # (P, D, J)
+        cost = np.where(okp, (dist * W).sum(-1) / sw, 1.0)
+        c = cost
+        pairs = self.pairs.pairs
+        if hysteresis and pairs and len(lids):
+            # hysteresis: a committed (LiDAR track, 2D track) pair is cheaper to keep in the assignment
+            want = np.array([pairs.get(tid, -1) for tid in rec.tids.tolist()], np.int64)
+            committed = lids[:, None] == want[None, :]
+            c = np.where(committed, cost * self.config.tracking.hysteresis, cost)
+        rows, cols, _ = assign(c, gate)
+        keep = cost[rows, cols] < gate
+        rows, cols = rows[keep], cols[keep]
+        self.last_gate_cost = cost
+        return TrackedAssignment(rows, cols, cost[rows, cols], dist[rows, cols])
+
+    def expected(self, ctx: FrameContext, pose) -> int:
+        """How many usable camera people could be matched: min(usable detections, LiDAR people in view)."""
+        R, t = pose
+        K = ctx.K
+        c = ctx.X3[:, -3] @ R.T + t  # mid-hip in the camera
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K[0, 0] * c[:, 0] / c[:, 2] + K[0, 2]
+            v = K[1, 1] * c[:, 1] / c[:, 2] + K[1, 2]
+        w, h = 2 * K[0, 2], 2 * K[1, 2]
+        inview = int(np.sum((c[:, 2] > 0.5) & (u > 0) & (u < w) & (v > 0) & (v < h)))
+        usable = int(((ctx.rec.w2 > 0).sum(1) >= MIN_JOINTS).sum())
+        return min(inview, usable)
+
+    # ------------------------------------------------------------------ refinement
+    def refine(self, ctx: FrameContext, pose, gate: float, init_filter: bool = False,
+               keep_pool: bool = False) -> Refined | None:
+        """Assign under ``pose``, refine the pose by LM on the inlier joints of every matched person, update
+        the pose filter and the static pool -> :class:`~freecap_core.matching.types.Refined`, or None when
+        nothing fits. ``init_filter``: restart the filter on this frame (an acquisition, a searched pose);
+        ``keep_pool``: the static pool survives that restart."""
+        cfg = self.config
+        frame, K, rec, X3, w3, lids = ctx.frame, ctx.K, ctx.rec, ctx.X3, ctx.w3, ctx.lids
+        inlier_frac = cfg.inlier_frac
+        new = pose
+        rows, cols, costs, dist = self.assign(ctx, new, gate, hysteresis=True)
+        n_dets = int(((rec.w2 > 0).sum(1) >= TRACK_MIN_JOINTS).sum())
+        if len(rows) == 0 or (len(rows) < self.prev_matched and (
+                len(rows) < n_dets or float(costs.max()) >= TWO_PASS_FIT * gate)):
+            # fewer people fit than in the last frame, and not because fewer were detected: the prediction
+            # may be off (a hand-held camera shakes). Assign with the loose gate, correct the pose, then
+            # assign tightly again.
+            r1, c1, _, d1 = self.assign(ctx, new, max(gate, cfg.search_gate), hysteresis=True)
+            m1 = (w3[r1] > 0) & (rec.w2[c1] > 0) & (d1 < 2 * inlier_frac)
+            if m1.sum() >= MIN_POINTS:
+                corr = refine_lm(np.ascontiguousarray(X3[r1][m1]), np.ascontiguousarray(rec.x2[c1][m1]), K, *new,
+                                 iterations=3)
+                if corr is not None:
+                    new = corr
+                    rows, cols, costs, dist = self.assign(ctx, new, gate, hysteresis=True)
+        if len(rows) == 0:
+            self.prev_matched = 0
+            return None
+        m = (w3[rows] > 0) & (rec.w2[cols] > 0) & (dist < inlier_frac)
+        if m.sum() < MIN_POINTS:
+            return None
+        X = np.ascontiguousarray(X3[rows][m])
+        x = np.ascontiguousarray(rec.x2[cols][m])
+        # from the filter's prediction 2 iterations converge to ~2 um of camera centre. Undamped Gauss-Newton
+        # takes half the time of OpenCV's LM for the same result (it falls back to the LM when a step fails); a
+        # fresh start (acquisition, a search's pose) gets 4 damped LM iterations
+        if init_filter:
+            new = refine_lm(*subsample(X, x, MAX_LM_POINTS), K, *new, iterations=4, clean=True)
+        else:
+            new = refine_gn(*subsample(X, x, MAX_LM_POINTS), K, *new, iterations=TRACK_LM_ITERATIONS, clean=True)
+        if new is None:
+            return None
+        usable = n_dets
+        free = np.ones(len(rec.x2), bool)
+        free[cols] = False
+        # people left unmatched under the prediction may fit the refined pose -- if one of them was near
+        # the gate at all (the refinement moves projections by a few px, not by a person's size)
+        if len(rows) < min(usable, len(X3)) and (self.last_gate_cost[:, free] < 2.0 * gate).any():
+            r2, c2, k2, d2 = self.assign(ctx, new, gate, hysteresis=True)
+            if len(r2) > len(rows):
+                rows, cols, costs, dist = r2, c2, k2, d2
+                m = (w3[rows] > 0) & (rec.w2[cols] > 0) & (dist < inlier_frac)
+                X = np.ascontiguousarray(X3[rows][m])
+                x = np.ascontiguousarray(rec.x2[cols][m])
+                new = refine_gn(X, x, K, *new, iterations=2, clean=True) or new
+        self.prev_matched = len(rows)
+        e = np.linalg.norm(project(X, *new, K) - x, axis=-1)
+        sz = np.broadcast_to(rec.size[cols][:, None], m.shape)[m]
+        inl = e / sz < inlier_frac
+        if inl.sum() < MIN_POINTS:
+            return None
+        ei = e[inl]
+        # residual variance per coordinate, inflated for errors correlated over joints and frames
+        sigma2 = cfg.filter.meas_inflation * max(float(np.mean(ei ** 2)) / 2.0, 0.25)
+        if cfg.filter.extrapolation_tau_s > 0:
+            sigma2 *= self.calib.extrapolation_inflation(frame.t, cfg.filter.extrapolation_tau_s)
+        if inl.sum() > MAX_LM_POINTS:  # the Jacobian below uses a subsample: scale to all points
+            sigma2 *= MAX_LM_POINTS / float(inl.sum())
+        pool_on = cfg.static_pool.window_s > 0
+        pool_f = None
+        if pool_on and self.calib.estimate_focal(frame):
+            # a camera without K: the (rvec, tvec, f) information and gradient of this frame's cost, so a
+            # static camera's pool also estimates the focal length (StaticPool.push)
+            Xs, xs = subsample(X[inl], x[inl], MAX_LM_POINTS)
+            uv, J7 = pose_focal_jacobian(Xs, *new, K)
+            J = J7[:, :6]
+            pool_f = (float(K[0, 0]), (J7.T @ J7 + 1e-9 * np.eye(7)) / sigma2, J7.T @ (uv - xs).ravel() / sigma2)
+        else:
+            J = pose_jacobian(subsample(X[inl], X[inl], MAX_LM_POINTS)[0], *new, K)
+        JtJ = J.T @ J + 1e-9 * np.eye(6)
+        try:
+            S = sigma2 * np.linalg.inv(JtJ)
+        except np.linalg.LinAlgError:
+            return None
+        z = np.concatenate([rvec_of(new[0]), new[1]])
+        if init_filter or not self.filter.ready:
+            self.filter.init(frame.t, z, S, new[0])
+            if not keep_pool:
+                self.pool.clear()
+            zf = z
+        else:
+            prediction = self.prediction if self.prediction is not None else self.filter.predict(frame.t)
+            z[:3] = same_branch(z[:3], prediction[0][:3])
+            zf = self.filter.update(frame.t, z, S, prediction, new[0])
+        if pool_on:
+            if self.filter.resets != self.pool_resets:  # the camera jerked: earlier frames are stale --
+                self.pool_resets = self.filter.resets   # unless it still sits where the pool puts it
+                if not self.pool.consistent(z, S):
+                    self.pool.clear()
+            zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1], focal=pool_f)
+            if zs is not None:
+                zs[:3] = same_branch(zs[:3], zf[:3])
+                zf = zs  # a static camera: the pose pooled over the window
+                if pool_f is not None and self.pool.focal is not None:
+                    self.calib.take_pooled_focal(*self.pool.focal)
+        pose_f = (rodrigues(zf[:3]), zf[3:].copy())
+        self.pool_pose = pose_f if self.pool.static else None
+        err = fast_median(ei)
+        if cfg.tracking.keep_gate > 1.0 and self.pairs.pairs and len(rows) < min(len(X3), len(rec.x2)):
+            rows, cols, costs = self._keep_committed(ctx, rows, cols, costs, gate * cfg.tracking.keep_gate)
+        rec.pose = pose_f
+        rec.match = dict(zip(rec.tids[cols].tolist(), lids[rows].tolist()))
+        return Refined(rows, cols, costs, pose_f, err, int(inl.sum()))
+
+    def _keep_committed(self, ctx: FrameContext, rows, cols, costs, wide):
+        """Add the committed (LiDAR track, 2D track) pairs left unmatched by the tight gate whose cost in the
+        frame's last assignment is below ``wide`` -> (rows, cols, costs). Reported matches only: the pose was
+        fitted without them (a wider gate in the fit let hand-held cameras' poses drift onto wrong people)."""
+        rec, lids = ctx.rec, ctx.lids
+        c = self.last_gate_cost
+        if c is None or c.shape != (len(lids), len(rec.x2)):
+            return rows, cols, costs
+        free_d = np.ones(len(rec.x2), bool)
+        free_d[cols] = False
+        free_l = np.ones(len(lids), bool)
+        free_l[rows] = False
+        pairs, hits = self.pairs.pairs, self.pairs.hits
+        want = np.array([pairs.get(tid, -1) for tid in rec.tids.tolist()], np.int64)
+        hit = free_d & (want >= 0)
+        if not hit.any():
+            return rows, cols, costs
+        add_r, add_c = [], []
+        min_hits = self.config.tracking.keep_min_hits
+        # a Python loop over the few unmatched committed detections: cheaper (~40 us per call at 20 people, loaded
+        # machine) than the equivalent dozen small numpy operations (~60-75 us)
+        for d in np.flatnonzero(hit).tolist():
+            i = np.flatnonzero(lids == want[d])
+            # the committed LiDAR person must be this detection's best fit, and the pair an established one
+            if len(i) and free_l[i[0]] and c[i[0], d] < wide and c[i[0], d] <= c[:, d].min() and \
+                    hits.get((int(want[d]), int(rec.tids[d])), 0.0) >= min_hits:
+                add_r.append(int(i[0]))
+                add_c.append(d)
+                free_l[i[0]] = False
+        if not add_r:
+            return rows, cols, costs
+        ar, ac = np.array(add_r, np.int64), np.array(add_c, np.int64)
+        return np.concatenate([rows, ar]), np.concatenate([cols, ac]), np.concatenate([costs, c[ar, ac]])
+
+    # ------------------------------------------------------------------ a degraded frame
+    def degraded_search(self, ctx: FrameContext, pred, usable, n_usable: int, res: Refined | None) -> Refined | None:
+        """The tracked fit degraded for a few frames: a full proposal search (the prediction as one proposal),
+        refined; its fit replaces ``res`` when it matches at least as many people. A camera the pool holds
+        static refuses a pose over ``guards.near_deg`` from its pooled one that explains no more than half of
+        the people in view (two people crossing: the mirrored camera fits one of them)."""
+        cfg = self.config
+        K, rec, X3, w3, lids = ctx.K, ctx.rec, ctx.X3, ctx.w3, ctx.lids
+        bp = self.search.body_pose_cost(X3, w3, rec.x2, rec.w2, K, ctx.frame.image_size, usable)
+        om = self.search.opt_match(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=cfg.gate, extra=[pred])
+        if om is not None and len(om.rows):
+            rows, cols = om.rows, om.cols
+            pose1, _, _ = self.search.pose_from_pairs(X3, w3, rec.x2, rec.w2, rows, cols, K, init=om.pose)
+            if pose1 is not None and self.pool.static and self.pool_pose is not None \
+                    and 2 * len(rows) <= n_usable and rot_deg(pose1[0], self.pool_pose[0]) > cfg.guards.near_deg:
+                self.counts["static_kept"] += 1
+                pose1 = None
+            if pose1 is not None:
+                for a, b in zip(rows, cols):
+                    self.pairs.pairs[int(rec.tids[b])] = int(lids[a])
+                res2 = self.refine(ctx, pose1, cfg.gate, init_filter=True)
+                if res2 is not None and (res is None or len(res2.rows) >= len(res.rows)):
+                    res = res2
+        return res
+
+    # ------------------------------------------------------------------ motion through a loss
+    def fit_motion(self) -> MotionState | None:
+        """A straight-line fit of the filter's (rvec, camera centre) over the tracked frames of the last
+        :data:`MOTION_WINDOW_S` -> (state (12,): pose at the last frame and its velocity per s, that frame's
+        time s), or None with fewer than 10 frames over 0.8 s."""
+        h = list(self.state_hist)
+        if len(h) < 10:
+            return None
+        t_last = h[-1][0]
+        h = [e for e in h if e[0] >= t_last - MOTION_WINDOW_S]
+        ts = np.array([e[0] for e in h])
+        if len(h) < 10 or ts[-1] - ts[0] < 0.8:
+            return None
+        Z = np.array([e[1] for e in h])
+        ref = Z[-1, :3]
+        Z[:, :3] = np.array([same_branch(r, ref) for r in Z[:, :3]])  # one rvec chart
+        A = np.stack([np.ones_like(ts), ts - t_last], 1)
+        coef = np.linalg.lstsq(A, Z, rcond=None)[0]
+        return MotionState(np.concatenate([coef[0], coef[1]]), t_last)

@@ -1,0 +1,107 @@
+"""Acquisition: re-locks after a loss, one-pair re-acquisitions, the focal search and retries of a camera without K."""
+
+from __future__ import annotations
+
+from fixtures.matching_scenes import (
+    LidarPersons,
+    after_blackout,
+    benchmark_scene,
+    make_scene,
+    no_k_scene_seed1,
+    run,
+    score,
+    stream_camera,
+)
+
+from freecap_core.matching import CameraMatcher, MatchingConfig, SearchConfig
+
+def test_acquisition_searches_the_focal_length_of_a_camera_without_K():
+    # The same camera as above: acquired under the guess sqrt(w^2 + h^2) (1.67x the truth), it committed
+    # one wrong pair (a LiDAR person it does not see, projected onto a neighbour) that pulled every refit
+    # to +58-60 % (without the search: +60 % at 0.6 s and at 3 s, 32 wrong matches in 0.5-3 s). OptMatch on
+    # the acquisition frame under 9 focal lengths over focal_range takes one whose best assignment costs
+    # less than 0.8x the guess's: +1.4 % at 0.6 s, -2.6 % at 3 s, no wrong match.
+    sc = no_k_scene_seed1()
+    ct = sc.ground_truth.cameras["static_noK"]
+    m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0))
+    wrong, early = 0, None
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        if f.camera_id != "static_noK":
+            continue
+        if f.t > 3.0:
+            break
+        est = m.process(f)
+        pid = ct.detection_persons(f.seq)
+        if f.t >= 0.5:
+            wrong += sum(1 for lid, d in est.matches if pid[d] != lid)
+        if early is None and f.t >= 0.6:
+            early = m.state.focal_px / ct.K[0, 0] - 1
+    assert abs(early) < 0.03 and abs(m.state.focal_px / ct.K[0, 0] - 1) < 0.05
+    assert wrong == 0
+
+
+def test_a_re_acquisition_from_one_person_stays_near_the_pose_held_before_the_loss():
+    # blackout seed 17, the orbiting camera: after the 2 s blackout it saw one of the 5 people, and the search
+    # committed another LiDAR person under the mirrored camera (162 deg off, 12 m away) for 1.3 s (34 wrong
+    # matches). A one-pair acquisition now has to be within 45 deg and 4 m of the pose held before the loss; the
+    # camera waits for a second person instead (re-acquired 0.96 s after the blackout, no wrong match).
+    sc, opts = benchmark_scene("blackout", 17)
+    t0, t1 = opts["blackout"]
+    ct = sc.ground_truth.cameras["orbit0"]
+    out = {}
+    for near in (False, True):
+        count, check = after_blackout(ct, t1)
+        # the camera clock equals the LiDAR's here (offset 0): stop at 6.5 s
+        assert ct.clock_offset_s == 0.0
+        # (re-locking on the camera's motion off: it now re-locks this camera before any one-pair search)
+        stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0, reacquire_single_near=near, relock_motion=False),
+                       6.5, check, blank=(t0, t1))
+        out[near] = (count["wrong"], count["first_ok"])
+    assert out[False][0] >= 20
+    assert out[True][0] == 0 and out[True][1] is not None and out[True][1] < 1.0
+
+
+def test_an_acquisition_under_a_guessed_focal_length_that_explains_under_half_the_people_searches_again():
+    # people10 seed 2, the follow camera without K (guessed focal length 43 % long): the search committed at
+    # 0.11 s on a pose under which the tight gate matched 1 of the 3 usable people (a wrong pair). Such a
+    # commit now drops its evidence and searches again (at most ``acquire_retries`` times). This seed's later
+    # commit is still wrong (2 of 3 people, both misassigned): the check is about the mechanism; the gain was
+    # measured over 20 benchmark seeds (docs/matching.md).
+    sc = benchmark_scene("people10", 2)[0]
+    assert not sc.ground_truth.cameras["cam1"].reports_K
+    first, retried = {}, {}
+    for retries in (0, 2):
+        seen = first[retries] = []
+
+        def check(f, est, seen=seen):
+            if est.status == "ok" and not seen:
+                seen.append((f.t, len(est.matches)))
+
+        m = stream_camera(sc, "cam1", MatchingConfig(refit_budget_ms=0, search=SearchConfig(acquire_retries=retries)), 0.5, check)
+        retried[retries] = m.acquisition.retries
+    (t0, n0), (t2, n2) = first[0][0], first[2][0]
+    assert retried[0] == 0 and n0 == 1  # the commit without retries: one matched person of three
+    assert retried[2] >= 1 and t2 > t0 and n2 >= 2  # searched again; its commit explains two or more
+
+
+def test_a_moving_camera_re_locks_on_its_motion_carried_through_a_blackout():
+    # blackout seed 0, the orbiting camera: after the 2 s blackout the pose held before it is 13 deg and 1.8 m
+    # off, so the camera used to search afresh (first "ok" 0.12 s after the blackout, 14 people missed). Its
+    # straight-line motion over the 1.5 s before the loss, carried on to the frame and refined on the people it
+    # matches, explains the first frame after the blackout.
+    sc, opts = benchmark_scene("blackout", 0)
+    t0, t1 = opts["blackout"]
+    ct = sc.ground_truth.cameras["orbit0"]
+    assert ct.clock_offset_s == 0.0 and ct.trajectory == "orbit"
+    out = {}
+    for motion in (False, True):
+        count, check = after_blackout(ct, t1)
+        stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0, relock_motion=motion), 5.6, check,
+                       blank=(t0, t1))
+        out[motion] = count
+    assert out[False]["first_ok"] >= 0.09
+    assert out[True]["first_ok"] < 0.04 and out[True]["err"] < 0.3
+    assert out[False]["wrong"] == 0 and out[True]["wrong"] == 0

@@ -1,0 +1,71 @@
+"""PoseFilter: the centre state's covariance and its smoothing of a hand-held camera."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from freecap_core.matching import FilterConfig, PoseFilter
+
+def test_pose_filter_centre_state():
+    # the centre-state filter: its covariance is the (rvec, tvec) covariance propagated to (rvec, centre) (checked
+    # against finite differences); a hand-held camera (centre fixed, 1 deg rotation shake at 5 Hz) measured with
+    # 5 cm / 0.3 deg noise comes out with its centre averaged over frames -- far below the per-frame noise --
+    # while the rotation still follows the shake
+    from freecap_core.pnp import rodrigues
+
+    f = PoseFilter(FilterConfig(accel_rot=2.0, accel_trans=0.5, adaptive_min=0.1))
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        z = np.r_[rng.normal(0, 1, 3), rng.normal(0, 5, 3)]
+        A = rng.normal(size=(6, 6))
+        S = A @ A.T
+        zs, Ss = f.to_state(z, S)
+        r, t = z[:3], z[3:]
+        c = -rodrigues(r).T @ t
+        assert np.allclose(zs[3:], c)
+        J = np.zeros((6, 6))
+        J[:3, :3] = np.eye(3)
+        J[3:, 3:] = -rodrigues(r).T
+        for k in range(3):
+            rp, rm = r.copy(), r.copy()
+            rp[k] += 1e-6
+            rm[k] -= 1e-6
+            J[3:, k] = (rodrigues(rm).T @ t - rodrigues(rp).T @ t) / 2e-6
+        assert np.allclose(Ss, J @ S @ J.T, rtol=1e-5, atol=1e-6)
+        assert np.allclose(f.pose_vector(zs), z)
+    centre = np.array([2.0, -8.0, 1.5])
+    base = Rotation.from_euler("xyz", [95.0, 0.0, 10.0], degrees=True)
+    S = np.diag([np.radians(0.3) ** 2] * 3 + [0.05 ** 2] * 3)
+
+    def run_filter(filt, seed):
+        g = np.random.default_rng(seed)
+        c_err, r_err, r_shake = [], [], []
+        for k, tt in enumerate(np.arange(120) / 30.0):
+            shake = Rotation.from_rotvec(np.radians(1.0) * np.sin(2 * np.pi * 5 * tt) * np.array([1.0, 0.0, 0.0]))
+            R = (shake * base).as_matrix()
+            rv = Rotation.from_matrix(R).as_rotvec() + g.normal(0, np.radians(0.3), 3)
+            Rm = rodrigues(rv)
+            z = np.r_[rv, -Rm @ (centre + g.normal(0, 0.05, 3))]
+            Jt = np.zeros((6, 6))  # the measurement covariance in (rvec, tvec) whose centre part is 5 cm per axis
+            Jt[:3, :3] = np.eye(3)
+            Jt[3:, 3:] = -Rm
+            Sz = Jt @ S @ Jt.T
+            if k == 0:
+                filt.init(tt, z, Sz)
+                continue
+            out = filt.update(tt, z, Sz)
+            Rf = rodrigues(out[:3])
+            if k >= 30:
+                c_err.append(np.linalg.norm(-Rf.T @ out[3:] - centre))
+                r_err.append(np.degrees(Rotation.from_matrix(Rf @ R.T).magnitude()))
+                r_shake.append(np.degrees(Rotation.from_matrix(R @ base.as_matrix().T).magnitude()))
+        return np.median(c_err), np.median(r_err), np.median(r_shake)
+
+    for seed in range(3):
+        c_new, r_new, shake = run_filter(PoseFilter(FilterConfig(accel_rot=2.0, accel_trans=0.5, adaptive_min=0.1)),
+                                         seed)
+        # per-frame centre noise: 5 cm per axis (~8.7 cm in norm); an (rvec, tvec) state, which the shake
+        # couples into tvec, averaged it to 6-7 cm (seeds 0-2), the centre state to < 5 cm
+        assert c_new < 0.05
+        assert r_new < 0.6 * shake  # the rotation still follows the 1 deg shake

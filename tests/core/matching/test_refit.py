@@ -1,0 +1,266 @@
+"""Clock offset and focal length refits: time slicing, priors, the focal walk, the offset jump check."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from fixtures.matching_scenes import (
+    FakeClock,
+    LidarPersons,
+    benchmark_scene,
+    make_scene,
+    no_k_scene_seed1,
+    run,
+    score,
+    stream_camera,
+)
+
+from freecap_core.errors import ShapeError
+from freecap_core.matching import CameraMatcher, FilterConfig, MatchingConfig, RefitConfig, SearchConfig
+from freecap_core.matching.refit import calibrate_steps, calibration_records
+from freecap_core.timesync import run_steps
+
+def test_refits_are_time_sliced_and_still_recover_offset_and_focal():
+    # the orbiting no-K camera of test_moving_camera_is_tracked (offset -120 ms), 5 s. Each clock read costs
+    # 0.3 ms (a refit step is ~0.2-0.6 ms of LM here), so a 2.9 ms budget allows 10 steps per process() call
+    # (the clock is read once before and once after each step; the call stops at the first read past the
+    # budget). The coarse refit at acquisition runs to
+    # completion by design (tracking needs its answer): that frame is excluded; so would the early refits
+    # within 40 tracked frames of it by default (refit.early_frames), here sliced too. Every later refit must be
+    # spread over several frames with <= 10 steps per call, and the offset / focal length still recovered:
+    # seeds 3/4/5 gave offset errors 1-4 ms and focal errors 0.1-0.4% sliced, the same as blocking refits
+    # (budget 0); bounds: one camera frame (33 ms) and 3% (the issue's targets), and sliced within 10 ms /
+    # 1% of blocking.
+    sc = make_scene(3, P=8, seconds=5.0, moving=True, offset=-0.12, report_K=False)
+    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=2.9, refit=RefitConfig(early_frames=0)),
+                      clock=FakeClock(3e-4))
+    steps, running, acq = [], [], []
+    ests = []
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        a0 = m.state.acquisitions
+        ests.append(m.process(f))
+        st = m.state
+        steps.append(st.refit_steps_last)
+        running.append(st.refit_running)
+        acq.append(st.acquisitions != a0)
+    steps, running, acq = np.array(steps), np.array(running), np.array(acq)
+    assert m.state.refits >= 4  # acquisition + tracked refits at 10, 20, 40 (coarse), ... tracked frames
+    assert steps[~acq].max() <= 10 and steps[~acq].sum() > 200
+    # refits span frames: the longest run of frames with a refit in progress is well over one frame
+    longest = max(len(r) for r in "".join("1" if v else "0" for v in running).split("0"))
+    assert longest >= 10
+    f_true = sc.K[0, 0]
+    assert abs(m.clock_offset_s + 0.12) < 1 / 30
+    assert abs(m.state.focal_px - f_true) / f_true < 0.03
+    s = score(sc, ests)
+    assert s["acc"] >= 0.98 and s["false"] <= 0.005 and s["rot"] < 1.0
+    # blocking refits on the same scene: the same answers within 10 ms / 1%
+    mb = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=0))
+    run(mb, sc)
+    assert abs(mb.clock_offset_s - m.clock_offset_s) < 0.01
+    assert abs(mb.state.focal_px - m.state.focal_px) / f_true < 0.01
+    # the default: the refits of the first 40 tracked frames (1.3 s) after an acquisition block, the later
+    # ones (at 80 and 160 tracked frames here) are sliced
+    md = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=2.9), clock=FakeClock(3e-4))
+    t_ok, late = None, []
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            md.add_lidar(f)
+            continue
+        e = md.process(f)
+        if t_ok is None and e.status == "ok":
+            t_ok = f.t
+        if t_ok is not None and f.t > t_ok + 1.6:
+            late.append(md.state.refit_steps_last)
+    assert max(late) <= 10 and sum(late) > 100
+
+
+def test_blocking_refits_and_cancelled_refits():
+    # budget 0: every refit runs in the frame that starts it (nothing left running after any call); a
+    # refit in progress is dropped by reset() and when the camera is lost (the blackout of
+    # test_lost_and_reacquired, 1.5-3.5 s), and tracking after re-acquisition refits again.
+    sc = make_scene(6, P=5, seconds=5.0, blackout=(1.5, 3.5))
+    mb = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=0))
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            mb.add_lidar(f)
+        else:
+            mb.process(f)
+            assert not mb.state.refit_running
+    assert mb.state.refits >= 4
+    # 2 steps per call: refits run for many frames
+    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=3.0, refit=RefitConfig(early_frames=0)),
+                      clock=FakeClock(1.5e-3))
+    seen_running = lost_running = False
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        e = m.process(f)
+        seen_running |= m.state.refit_running
+        if e.status == "lost":
+            lost_running |= m.state.refit_running
+    assert seen_running and not lost_running
+    assert m.state.status == "ok" and m.state.acquisitions >= 2
+    # reset() while a refit runs: dropped; the matcher then acquires again from scratch
+    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=3.0, refit=RefitConfig(early_frames=0)),
+                      clock=FakeClock(1.5e-3))
+    was_reset = False
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        m.process(f)
+        if m.state.refit_running and not was_reset:
+            m.reset()
+            was_reset = True
+            assert not m.state.refit_running and m.state.refit_steps == 0 and m.state.acquisitions == 0
+    assert was_reset and m.state.status == "ok" and m.state.acquisitions >= 1
+
+
+def test_refit_budget_validation():
+    with pytest.raises(ShapeError):
+        MatchingConfig(refit_budget_ms=-1.0)
+    with pytest.raises(ShapeError):
+        MatchingConfig(refit_budget_ms=float("nan"))
+    assert MatchingConfig(refit_budget_ms=None).refit_budget_ms is None
+
+
+def test_focal_refit_walks_past_its_local_window():
+    # The benchmark's no_K scene, seed 1: the static camera (no K, true f = 0.6 x 1280 px, the guess
+    # sqrt(w^2 + h^2) 1.67x that) is acquired 60-69 % off. Each later refit searches +-16 % around the
+    # estimate, so without walking on (focal_walk_steps=0) the estimate only creeps down: 40 % off at 3 s,
+    # 20.7 % at the end of the 8 s. Walking on downhill from a bound of the window (the refits from 80
+    # tracked frames on) gives 18 % at 3 s and 0.5 % from 5.5 s on. Bound: 3 % (the issue's focal target).
+    # (The matcher's own acquisition focal search now fixes this camera at once, so the walk is checked on the
+    # refit itself: the camera's window after 3 s, its refit started 60 % long, with and without the walk.)
+    sc = no_k_scene_seed1()
+    f_true = sc.ground_truth.cameras["static_noK"].K[0, 0]
+    last = []
+    m = stream_camera(sc, "static_noK", MatchingConfig(refit_budget_ms=0), 3.0, lambda f, est: last.append(f))
+    frame = last[-1]
+    K = m.intrinsics_for(frame).copy()
+    K[0, 0] = K[1, 1] = 1.6 * f_true
+    recs = calibration_records(m.window, m.clock_offset_s + 0.05, m.lidar_buffer, RefitConfig().frames)
+    lidar = m.lidar_buffer.snapshot()
+    f0 = math.hypot(*frame.image_size)
+    out = {}
+    for walk in (False, True):
+        res = run_steps(calibrate_steps(recs, lidar, K, m.clock_offset_s, f0, True, False, False, RefitConfig(),
+                                        walk=walk))
+        out[walk] = res.focal_px / f_true - 1
+    assert out[False] > 0.3  # a local search moves by at most +-16 %
+    assert abs(out[True]) < 0.03
+
+
+def test_focal_prior_holds_a_poorly_observed_focal_length():
+    # ten_people_4cams seed 9, "cam1": a camera without K following one person at 5 m, seeing 2-3 people. Its
+    # per-window focal objective is nearly flat (even with the true matches and clock: 1-2 % of cost between the
+    # truth and +20 %), and at 2.8 s the walking refit followed it from +13.5 % to +106 %. Fusing the refits'
+    # focal lengths (each weighted by its window's curvature) keeps it within the earlier windows' evidence.
+    # (Acquisition retries off: with them this seed acquires later, on a path where the prior is not tested;
+    # the extrapolation weighting too: with it the walk without the prior stops at +40 %.)
+    from freecap_core.synthetic import build_scene, preset_config
+
+    sc = build_scene(preset_config("ten_people_4cams", 8.0), seed=9, seconds=8.0)
+    ct = sc.ground_truth.cameras["cam1"]
+    assert not ct.reports_K
+    # (Without the prior this camera reached +106 %: see docs/experiments/matching-2026-12.md.)
+    m = stream_camera(sc, "cam1", MatchingConfig(refit_budget_ms=0, search=SearchConfig(acquire_retries=0),
+                                                 filter=FilterConfig(extrapolation_tau_s=0.0)), 3.2)
+    g, info = m.calibration.focal_prior
+    assert abs(math.exp(g) - m.state.focal_px) < 1e-6 * m.state.focal_px and 20.0 < info < 1e4
+    assert abs(m.state.focal_px / ct.K[0, 0] - 1) < 0.3  # with it: +23.5 %
+
+
+def test_focal_prior_penalty_and_information():
+    # the refit's focal search minimises its window's objective plus the prior; a strong prior at a wrong focal
+    # length keeps the answer there, no prior lets it reach the truth; the returned information adds the
+    # window's (chi^2 curvature) to the prior's, and a refit moving by more than the prior's reach keeps none
+    sc = no_k_scene_seed1()
+    ct = sc.ground_truth.cameras["static_noK"]
+    last = []
+    m = stream_camera(sc, "static_noK", MatchingConfig(refit_budget_ms=0), 3.0, lambda f, est: last.append(f))
+    frame = last[-1]
+    K = m.intrinsics_for(frame)
+    f_true = float(ct.K[0, 0])
+    recs = calibration_records(m.window, m.clock_offset_s + 0.05, m.lidar_buffer, RefitConfig().frames)
+    lidar = m.lidar_buffer.snapshot()
+    f0 = math.hypot(*frame.image_size)
+
+    def refit(prior):
+        steps = calibrate_steps(recs, lidar, K, m.clock_offset_s, f0, True, False, False, RefitConfig(), focal_prior=prior)
+        return run_steps(steps)
+
+    _, f_free, _, info_free, _ = refit((math.log(f_true * 1.08), 0.0))
+    assert abs(f_free / f_true - 1) < 0.05
+    # no prior information: the 8 % move is beyond focal_prior_settle, so nothing is kept
+    assert info_free[1] == 0.0
+    _, f_held, _, info_held, _ = refit((math.log(f_true * 1.08), 1e6))
+    assert abs(f_held / (f_true * 1.08) - 1) < 0.01
+    assert info_held[1] > 1e6
+
+
+def test_offset_prior_penalty_and_information():
+    # the local offset search minimises its window's objective plus the fused offset; a strong prior 25 ms off
+    # holds the answer there, a weak one lets the window reach the truth (a static camera with K, true offset
+    # +250 ms); the returned information adds the window's chi^2 curvature, and a far move keeps none
+    sc = benchmark_scene("offset", 0)[0]
+    ct = sc.ground_truth.cameras["static_p250"]
+    assert ct.reports_K and ct.clock_offset_s == 0.25
+    last = []
+    m = stream_camera(sc, "static_p250", MatchingConfig(refit_budget_ms=0), 3.0, lambda f, est: last.append(f))
+    frame = last[-1]
+    K = m.intrinsics_for(frame)
+    recs = calibration_records(m.window, m.clock_offset_s + 0.05, m.lidar_buffer, RefitConfig().frames)
+    lidar = m.lidar_buffer.snapshot()
+    f0 = math.hypot(*frame.image_size)
+    joint = m.static_pose if m.is_static else None
+
+    def refit(prior, start):
+        steps = calibrate_steps(recs, lidar, K, start, f0, False, True, False, RefitConfig(), joint=joint,
+                                offset_prior=prior)
+        return run_steps(steps)
+
+    off_free, _, _, _, info_free = refit((0.25, 1e-9), 0.25)
+    assert abs(off_free - 0.25) < 0.015  # 10 ms here: the window's noise is correlated over frames
+    assert info_free[1] > 1e3  # the window's information: a standard deviation of a few ms (1 / sqrt(info))
+    off_held, _, _, _, info_held = refit((0.275, 1e9), 0.275)
+    assert abs(off_held - 0.275) < 0.002 and info_held[1] > 1e9
+    # a prior whose reach (2 sigma, at least 20 ms) the window's minimum falls outside of (the local search spans
+    # +-40 ms around the current offset): no information is kept
+    off_far, _, _, _, info_far = refit((0.35, 1e4), 0.25)
+    assert abs(off_far - 0.35) > 0.05 and info_far == (off_far, 0.0)
+
+
+def test_a_coarse_re_search_keeps_a_calibrated_offset_against_a_barely_better_alias():
+    # people2 seed 11, the static camera (clock offset 0): the re-search of the whole offset range 40 tracked
+    # frames after the acquisition found +267 ms, 0.1 % cheaper than the best offset near the current +15 ms
+    # (the true offset's cost is 0.8 % higher than both: two walking people's gait makes near-equal aliases).
+    # The far minimum now has to be 10 % cheaper; it is not, and the offset stays near the truth.
+    # (Without the check the offset went to +267 ms: see docs/experiments/matching-2026-12.md.)
+    sc = benchmark_scene("people2", 11)[0]
+    ct = sc.ground_truth.cameras["static0"]
+    m = stream_camera(sc, "static0", MatchingConfig(refit_budget_ms=0), 2.0)
+    assert abs(m.state.clock_offset_s - ct.clock_offset_s) < 0.05
+
+
+def test_frames_past_the_newest_lidar_sweep_count_less():
+    # LiDAR sweeps at 0.0 and 0.1 s: a camera frame between them is interpolated (factor 1); one 50 ms past
+    # the newest sweep (camera clock + the estimated offset) has its pose variance doubled at tau = 50 ms
+    m = CameraMatcher("cam0", MatchingConfig(filter=FilterConfig(extrapolation_tau_s=0.05)))
+    assert m.calibration.extrapolation_inflation(0.2, 0.05) == 1.0  # no LiDAR yet
+    J = np.zeros((1, 24, 3)) + np.array([5.0, 0.0, 1.0])
+    for k, t in enumerate((0.0, 0.1)):
+        m.add_lidar(LidarPersons("lidar0", t, k, np.array([1], np.int64), J, np.ones((1, 24)), J.mean(1)))
+    assert m.calibration.extrapolation_inflation(0.05, 0.05) == 1.0
+    assert m.calibration.extrapolation_inflation(0.15, 0.05) == pytest.approx(2.0)
+    m.calibration.offset = 0.03  # the camera clock runs 30 ms behind the LiDAR's
+    assert m.calibration.extrapolation_inflation(0.12, 0.05) == pytest.approx(2.0)
+    with pytest.raises(ShapeError):
+        FilterConfig(extrapolation_tau_s=-0.01)

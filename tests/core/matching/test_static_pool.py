@@ -1,0 +1,189 @@
+"""StaticPool: pooled pose and focal length of a static camera, drift limits, and the matcher's use of it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from fixtures.matching_scenes import LidarPersons, make_scene, run, score
+from scipy.spatial.transform import Rotation
+
+from freecap_core.camera import CameraPose
+from freecap_core.matching import CameraMatcher, MatchingConfig, StaticPool, StaticPoolConfig
+
+def _pool_frames(rng, n, fps, sigma_rot, sigma_t, velocity=(0.0, 0.0, 0.0)):
+    """n noisy per-frame pose measurements of a camera ~10 m from the origin: true (rvec, tvec) at each
+    frame time (the centre moving at ``velocity`` m/s), measurements with independent Gaussian noise
+    sigma_rot rad / sigma_t m per axis, their information H = diag(1 / sigma^2)."""
+    from freecap_core.pnp import rodrigues
+
+    R0 = CameraPose.look_at(np.array([0.0, -10.0, 1.5]), np.array([0.0, 0.0, 1.0])).R_cam_from_world
+    rv0 = Rotation.from_matrix(R0).as_rotvec()
+    H = np.diag([1 / sigma_rot ** 2] * 3 + [1 / sigma_t ** 2] * 3)
+    out = []
+    for k in range(n):
+        t = k / fps
+        c = np.array([0.0, -10.0, 1.5]) + np.asarray(velocity) * t
+        z_true = np.concatenate([rv0, -R0 @ c])
+        z = z_true + np.concatenate([rng.normal(0, sigma_rot, 3), rng.normal(0, sigma_t, 3)])
+        out.append((t, z, H, rodrigues(z[:3]), z[3:], z_true))
+    return out
+
+
+def test_static_pool_averages_a_static_camera_and_rejects_a_moving_one():
+    # 60 frames (2 s at 30 fps) of a static camera measured with 0.3 deg / 5 cm noise per axis: the pooled
+    # pose is the mean of 60 independent measurements, so its error is ~1/sqrt(60) of one frame's; over
+    # seeds 0-4 the pooled tvec error was 0.8-2.0 cm against a median 6.6-8.3 cm per frame, rotation
+    # 0.02-0.13 deg (0.52 deg per frame). Bounds: 3 cm and a third of the per-frame median; 0.25 deg.
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        pool = StaticPool(StaticPoolConfig(window_s=2.0, drift_m=0.12, drift_deg=0.6, drift_sigmas=0.0))
+        frames = _pool_frames(rng, 60, 30.0, np.radians(0.3), 0.05)
+        for t, z, H, R, tv, _zt in frames:
+            zs = pool.push(t, z, H, R, tv)
+        assert zs is not None and pool.static
+        per_frame = np.median([np.linalg.norm(f[1][3:] - f[5][3:]) for f in frames])
+        err = np.linalg.norm(zs[3:] - frames[-1][5][3:])
+        assert err < 0.03 and err < per_frame / 3
+        assert np.degrees(np.linalg.norm(zs[:3] - frames[-1][5][:3])) < 0.25
+    # the same camera moving at 0.3 m/s (0.6 m over the window; the fitted drift's noise is ~3 cm): not
+    # static, no pooled pose (the caller keeps its filtered one)
+    rng = np.random.default_rng(0)
+    pool = StaticPool(StaticPoolConfig(window_s=2.0, drift_m=0.12, drift_deg=0.6, drift_sigmas=0.0))
+    res = [pool.push(t, z, H, R, tv) for t, z, H, R, tv, _ in _pool_frames(rng, 60, 30.0, np.radians(0.3), 0.05,
+                                                                           velocity=(0.3, 0.0, 0.0))]
+    assert all(r is None for r in res) and not pool.static
+    # an outlier frame (1 m off) is down-weighted: the pooled pose moves by < 2 cm (unweighted: 1.7 cm
+    # for 1 m / 60 frames, Huber-weighted ~0.2 cm)
+    rng = np.random.default_rng(1)
+    pool = StaticPool(StaticPoolConfig(window_s=2.0, drift_m=0.12, drift_deg=0.6, drift_sigmas=0.0))
+    frames = _pool_frames(rng, 60, 30.0, np.radians(0.3), 0.05)
+    for k, (t, z, H, R, tv, _zt) in enumerate(frames):
+        if k == 40:
+            z = z + np.array([0, 0, 0, 1.0, 0, 0])
+        zs = pool.push(t, z, H, R, tv)
+    assert np.linalg.norm(zs[3:] - frames[-1][5][3:]) < 0.02
+
+
+def _focal_pool_run(seed, f_guesses, with_focal=True, n=90):
+    """A static camera (f = 1000 px, 1280 x 720) seeing 60 points 6-14 m away per frame with 3 px noise;
+    each frame's pose is fitted by LM under a wrong focal length (cycling through ``f_guesses``) and pushed
+    to a StaticPool with (or without) its (rvec, tvec, f) information -> (pool, pooled z, true centre)."""
+    from freecap_core.pnp import pose_focal_jacobian, project, refine_lm, rvec_of
+
+    rng = np.random.default_rng(seed)
+    f_true, c = 1000.0, np.array([639.5, 359.5])
+    pose = CameraPose.look_at(np.array([0.0, -10.0, 1.5]), np.array([0.0, 0.0, 1.0]))
+    R, t = pose.R_cam_from_world, pose.t_cam_from_world
+    K_true = np.array([[f_true, 0, c[0]], [0, f_true, c[1]], [0, 0, 1.0]])
+    pool = StaticPool(StaticPoolConfig(window_s=5.0, drift_sigmas=0.0))
+    zs = None
+    for k in range(n):
+        pc = rng.uniform([-4.0, -1.5, 6.0], [4.0, 1.5, 14.0], (60, 3))  # camera frame
+        X = (pc - t) @ R  # world
+        x = project(X, R, t, K_true) + rng.normal(0.0, 3.0, (60, 2))
+        f0 = f_true * f_guesses[k % len(f_guesses)]
+        K0 = np.array([[f0, 0, c[0]], [0, f0, c[1]], [0, 0, 1.0]])
+        Rk, tk = refine_lm(X, x, K0, R, t)
+        uv, J7 = pose_focal_jacobian(X, Rk, tk, K0)
+        H7, g7 = J7.T @ J7 / 9.0, J7.T @ (uv - x).ravel() / 9.0
+        z = np.concatenate([rvec_of(Rk), tk])
+        zs = pool.push(k / 30.0, z, H7[:6, :6], Rk, tk, focal=(f0, H7, g7) if with_focal else None)
+    return pool, zs, -R.T @ t
+
+
+def test_static_pool_estimates_the_focal_length_of_a_camera_without_K():
+    # Every frame's pose is fitted 3 % long in focal length, so its depth is 3 % long: ~30 cm at 10 m. The
+    # plain pool averages that bias (seeds 0-2: 24 cm off); pooling each frame's (rvec, tvec, f) cost
+    # recovers the focal length to 0.02-0.19 % (its own sigma 0.7 px) and the centre to 0.4-1.5 cm
+    # (measured), also from frames fitted at different focal lengths (+3 % and -2 %: the frames' costs are
+    # expanded about their own f0).
+    from freecap_core.pnp import rodrigues
+
+    for seed in range(3):
+        for guesses in ((1.03,), (1.03, 0.98)):
+            pool, zs, centre = _focal_pool_run(seed, guesses)
+            assert pool.static and pool.focal is not None
+            f, info = pool.focal
+            assert abs(f / 1000.0 - 1) < 0.005
+            assert 1.0 / math.sqrt(info) < 2.0  # its own 1-sigma, px
+            err = np.linalg.norm(-rodrigues(zs[:3]).T @ zs[3:] - centre)
+            assert err < 0.04
+        pool, zs, centre = _focal_pool_run(seed, (1.03,), with_focal=False)
+        assert pool.focal is None
+        assert np.linalg.norm(-rodrigues(zs[:3]).T @ zs[3:] - centre) > 0.15
+
+
+def test_static_pool_limits_widen_with_per_frame_noise():
+    # A camera seeing two people: per-frame poses scatter by ~3 deg / 40 cm per axis. Over a 5 s window
+    # (150 frames) the fitted drift of a static camera is then mostly noise (0.1-0.6 m), above the fixed
+    # limits (0.35 m / 1 deg): with drift_sigmas=0 it counted as static in 5-62 % of its last 60 frames
+    # (seeds 0-4), with the limits widened to 2 standard errors of the fitted drift in 100 % (pooled
+    # centre error 2-9 cm against ~70 cm per frame). The same camera moving at 0.5 m/s (2.5 m over the
+    # window; the drift's standard error is ~0.1 m per axis) is not static once it has moved 1.25 m (2.5 s).
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        pool = StaticPool(StaticPoolConfig(window_s=5.0, drift_deg=1.0, drift_sigmas=2.0))
+        frames = _pool_frames(rng, 150, 30.0, np.radians(3.0), 0.4)
+        static = []
+        for t, z, H, R, tv, _zt in frames:
+            zs = pool.push(t, z, H, R, tv)
+            static.append(pool.static)
+        assert all(static[-60:]) and np.linalg.norm(zs[3:] - frames[-1][5][3:]) < 0.15
+        # a frame near the pooled pose is consistent with it (kept through a filter reset); one 4 m off (10
+        # sigma of one frame) is not
+        S = np.linalg.inv(frames[-1][2])
+        assert pool.consistent(zs + np.r_[0, 0, 0, 0.3, 0, 0], S)
+        assert not pool.consistent(zs + np.r_[0, 0, 0, 4.0, 0, 0], S)
+        rng = np.random.default_rng(seed)
+        pool = StaticPool(StaticPoolConfig(window_s=5.0, drift_deg=1.0, drift_sigmas=2.0))
+        for t, z, H, R, tv, _zt in _pool_frames(rng, 150, 30.0, np.radians(3.0), 0.4, velocity=(0.5, 0.0, 0.0)):
+            zs = pool.push(t, z, H, R, tv)
+            if t >= 2.5:  # 1.25 m moved; up to 1.5-2.1 s (seeds 0-4) the motion is within the noise
+                assert zs is None
+        assert not pool.consistent(z, S)  # not static: nothing to be consistent with
+
+
+def test_static_camera_pose_pooled_over_the_window():
+    # 10 people, 2 cm LiDAR noise, a static camera 12 m away, 4 s, scored after 2 s: pooling every matched
+    # person over the 3 s window must beat the pose filter alone (static_window_s=0) with the same matches.
+    # Seeds 8/9/10: centre error 1.2/1.0/3.0 cm pooled against 3.9/4.3/3.7 cm filtered, rotation
+    # 0.06/0.04/0.11 deg against 0.17-0.20 deg; seed 8 is used, bounds 0.8x the filter's and 5 cm.
+    sc = make_scene(8, P=10, seconds=4.0)
+    s_pool = score(sc, run(CameraMatcher("cam0"), sc), skip_s=2.0)
+    s_kf = score(sc, run(CameraMatcher("cam0", MatchingConfig(static_pool=StaticPoolConfig(window_s=0.0))), sc), skip_s=2.0)
+    assert s_pool["acc"] >= s_kf["acc"] - 1e-9 and s_pool["false"] <= s_kf["false"] + 1e-9
+    assert s_pool["cen"] < 0.8 * s_kf["cen"] and s_pool["rot"] < s_kf["rot"] * 1.05
+    assert s_pool["cen"] < 0.05
+
+
+def test_static_camera_relocks_on_the_first_frame_after_a_loss():
+    # a static camera loses everyone for 2 s: the pose held before the loss explains the first frame
+    # in which people reappear, so that frame is already "ok" and every detection is matched (5 people
+    # at ~8 m: all 5 fit the tight gate), with no wrong match. A moving camera (orbit, 10 m, 0.25 rad/s:
+    # ~0.5 rad in 2 s) fails the re-lock and searches from scratch -- still without wrong matches.
+    # The static camera's pool of poses is kept through the loss and resumed by the re-lock: on the re-lock
+    # frame the reported pose is the pooled one already (a pool cleared at the loss needs min_frames again).
+    sc = make_scene(6, P=5, seconds=5.0, blackout=(1.5, 3.5))
+    m = CameraMatcher("cam0")
+    ests, static = [], []
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+        else:
+            ests.append(m.process(f))
+            static.append(m.is_static)
+    t_true = np.array([e.t for e in ests]) + sc.offset
+    k = int(np.flatnonzero(t_true >= 3.5)[0])
+    assert ests[k].status == "ok"
+    pid = sc.det_person[k]
+    assert len(ests[k].matches) == len(pid) and all(pid[d] == lid for lid, d in ests[k].matches)
+    assert static[int(np.flatnonzero(t_true < 1.5)[-1])]  # pooled before the loss
+    assert static[k]
+    mv = make_scene(7, P=5, seconds=6.0, blackout=(1.5, 3.5), moving=True)
+    m = CameraMatcher("cam0")
+    ests = run(m, mv)
+    t_true = np.array([e.t for e in ests]) + mv.offset
+    k = int(np.flatnonzero(t_true >= 3.5)[0])
+    assert ests[k].status == "searching" and len(ests[k].matches) == 0
+    assert score(mv, ests)["false"] <= 0.005 and m.state.acquisitions >= 2

@@ -1,0 +1,92 @@
+"""Tracking: committed pairs kept past the gate, a static camera's degraded search, the motion fit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fixtures.matching_scenes import CameraKeypoints, benchmark_scene, make_scene, run, stream_camera
+
+from freecap_core.errors import ShapeError
+from freecap_core.matching import CameraMatcher, FilterConfig, MatchingConfig, TrackingConfig
+
+def test_keep_gate_reports_established_pairs_just_above_the_gate():
+    # 5 people at ~12 m, static camera; after 1.5 s, 30% of detections get their four leg keypoints (knees,
+    # ankles) pushed sideways by 0.8 x the person's keypoint-box diagonal: a cost of ~0.2 (4 of the 15 PCM
+    # joints at min(d / size, 1) ~ 0.8), above the 0.15 gate, below keep_gate x gate = 0.225. Measured
+    # (scene seeds 1-3): keep_gate 1.5 kept 78-95% of these detections on the right person, keep_gate 1 (off)
+    # 3-5%, no wrong match either way; tolerances leave ~0.1 of margin.
+    rng = np.random.default_rng(3)
+    sc = make_scene(1, P=5, seconds=3.0)
+    hit = []
+    for i, f in enumerate(sc.camera):
+        bad = np.zeros(len(f.keypoints), bool)
+        if f.t > 1.5:
+            bad = rng.random(len(f.keypoints)) < 0.3
+            kp = np.array(f.keypoints)
+            box = np.linalg.norm(kp.max(1) - kp.min(1), axis=-1)
+            kp[bad, 13:17, 0] += 0.8 * box[bad, None]
+            sc.camera[i] = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, kp, f.scores, K=f.K)
+        hit.append(bad)
+    out = {}
+    for kg in (1.0, 1.5):
+        ests = run(CameraMatcher("cam0", MatchingConfig(tracking=TrackingConfig(keep_gate=kg))), sc)
+        kept = tot = wrong = 0
+        for e, pid, bad in zip(ests, sc.det_person, hit):
+            got = {d: lid for lid, d in e.matches}
+            wrong += sum(pid[d] != lid for d, lid in got.items())
+            tot += int(bad.sum())
+            kept += sum(got.get(d) == pid[d] for d in np.flatnonzero(bad))
+        out[kg] = (kept / max(tot, 1), wrong)
+    assert tot > 50
+    assert out[1.5][0] >= 0.65 and out[1.5][1] == 0
+    assert out[1.0][0] <= 0.15  # without it the tight gate drops them
+    with pytest.raises(ShapeError):
+        TrackingConfig(keep_gate=0.5)
+
+
+def test_a_static_camera_does_not_flip_to_a_mirrored_pose_that_fits_one_of_two_people():
+    # people2 seed 5, the static camera: at 1.1 s the two people cross and neither matches for two frames; the
+    # degrade search then found the mirrored camera (176 deg off, 14.6 m away) fitting one person with the other's
+    # LiDAR track, and kept it for 0.6 s. A camera the pool holds static now takes a far pose from that search
+    # only when it explains more than half of the people in view; otherwise it coasts on its pooled pose.
+    sc = benchmark_scene("people2", 5)[0]
+    ct = sc.ground_truth.cameras["static0"]
+    centres = ct.center_world()
+    count = {"wrong": 0, "far": 0}
+
+    def check(f, est):
+        if f.t >= 1.0:
+            pid = ct.detection_persons(f.seq)
+            count["wrong"] += sum(1 for lid, d in est.matches if pid[d] != lid)
+            if est.has_pose:
+                c = -est.R_cam_from_world.T @ est.t_cam_from_world
+                count["far"] += bool(np.linalg.norm(c - centres[f.seq]) > 2.0)
+
+    for tau in (0.0, 0.05):  # (the extrapolation weighting on: the crossing then passes without the rule too)
+        count.update(wrong=0, far=0)
+        m = stream_camera(sc, "static0", MatchingConfig(refit_budget_ms=0, filter=FilterConfig(extrapolation_tau_s=tau)),
+                          2.0, check)
+        print(tau, count, m.tracker.counts)
+        assert (count["wrong"], count["far"]) == (0, 0)
+
+
+def test_fit_motion_recovers_a_constant_velocity_and_ignores_a_short_history():
+    # the filter states of tracked frames (rvec, camera centre): a camera turning 6 deg/s about z while its
+    # centre moves 1 m/s along x, 30 fps for 1.5 s, with 5 mm / 0.05 deg noise
+    rng = np.random.default_rng(3)
+    m = CameraMatcher("c", MatchingConfig())
+    w = np.array([0.0, 0.0, np.radians(6.0)])
+    v = np.array([1.0, 0.0, 0.0])
+    r0, c0 = np.array([0.1, 0.2, 0.3]), np.array([5.0, 2.0, 1.5])
+    for k in range(46):
+        t = k / 30.0
+        z = np.concatenate([r0 + w * t + rng.normal(0, np.radians(0.05), 3), c0 + v * t + rng.normal(0, 0.005, 3)])
+        m.tracker.state_hist.append((t, z))
+    x, t_last = m.tracker.fit_motion()
+    assert t_last == 45 / 30.0
+    assert np.allclose(x[6:9], w, atol=np.radians(0.2)) and np.allclose(x[9:12], v, atol=0.02)
+    assert np.allclose(x[3:6], c0 + v * t_last, atol=0.005)
+    m.tracker.state_hist.clear()
+    for k in range(8):
+        m.tracker.state_hist.append((k / 30.0, np.zeros(6)))
+    assert m.tracker.fit_motion() is None
