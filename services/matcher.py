@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import sys
 import threading
 import time
 import zlib
@@ -48,6 +49,13 @@ def default_matcher_factory(camera_id: str):
     from freecap_core.matching import CameraMatcher, MatchingConfig
 
     return CameraMatcher(camera_id, MatchingConfig())
+
+
+def matcher_factory(config) -> Callable[[str], object]:
+    """A factory of matchers sharing one :class:`freecap_core.matching.MatchingConfig`."""
+    from freecap_core.matching import CameraMatcher
+
+    return lambda camera_id: CameraMatcher(camera_id, config)
 
 
 class MatcherService(Service):
@@ -150,7 +158,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="handle only the cameras of shard i out of n (default 0/1: all)")
     p.add_argument("--camera-queue", type=int, default=4,
                    help="frames queued per camera when matching falls behind (oldest dropped beyond)")
+    p.add_argument("--matching-config", default=None, metavar="FILE",
+                   help="matcher tuning, TOML or JSON (tables as in docs/matching.md; default: the built-in config)")
 
 
 def main(args) -> int:
-    return MatcherService(bus_config_from_args(args), shard=args.shard, camera_queue=args.camera_queue).run()
+    factory = default_matcher_factory
+    if getattr(args, "matching_config", None):
+        from freecap_core.matching import ConfigError, load_matching_config
+
+        try:
+            factory = matcher_factory(load_matching_config(args.matching_config))
+        except ConfigError as exc:
+            print(f"freecap run matcher: {exc}", file=sys.stderr)
+            return 2
+    return MatcherService(bus_config_from_args(args), shard=args.shard, camera_queue=args.camera_queue,
+                          factory=factory).run()

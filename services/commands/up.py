@@ -45,12 +45,13 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
                  matchers: int = 1, gateway: bool = True, overrides: dict | None = None,
                  fuser_args: tuple[str, ...] = (), cameras: tuple[str, ...] = (), camera_args: tuple[str, ...] = (),
                  synthetic_cameras: bool = True, lidar: str | None = None,
-                 lidar_args: tuple[str, ...] = ()) -> tuple[list[ChildSpec], float]:
+                 lidar_args: tuple[str, ...] = (), matcher_args: tuple[str, ...] = ()) -> tuple[list[ChildSpec], float]:
     """The children of a full system and the shared LiDAR-time epoch (wall s of LiDAR time 0).
 
     cameras: real camera specs for one ``camera-live`` child (with ``camera_args``: model options);
     synthetic_cameras: keep the scene's (or recording's) cameras; lidar: a real LiDAR spec replacing
-    the synthetic ``lidar-ingest`` source (``lidar_args``: ``--lidar-model`` etc.).
+    the synthetic ``lidar-ingest`` source (``lidar_args``: ``--lidar-model`` etc.); matcher_args: extra options of
+    every matcher child (``--matching-config FILE``).
     """
     epoch = time.time() + 4.0 if epoch is None else epoch  # leave the children time to import and subscribe
     b = bus_argv(bus)
@@ -68,7 +69,7 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
         specs.append(ChildSpec("camera-live", ("camera-ingest", *b, *cam, *camera_args)))
     for i in range(matchers):
         name = "matcher" if matchers == 1 else f"matcher-{i}"
-        specs.append(ChildSpec(name, ("matcher", *b, "--shard", f"{i}/{matchers}")))
+        specs.append(ChildSpec(name, ("matcher", *b, "--shard", f"{i}/{matchers}", *matcher_args)))
     specs += [ChildSpec("fuser", ("fuser", *b, *fuser_args)), ChildSpec("solver", ("solver", *b))]
     if gateway:
         specs.append(ChildSpec("gateway", ("gateway", *b, "--port", str(port))))
@@ -86,6 +87,8 @@ def register(sub) -> None:
     p.add_argument("--replay", default=None, metavar="DIR", help="replay a recording instead of a scene")
     p.add_argument("--port", type=int, default=8000, help="gateway HTTP port (default 8000)")
     p.add_argument("--matchers", type=int, default=1, help="matcher processes sharing the cameras (default 1)")
+    p.add_argument("--matching-config", default=None, metavar="FILE",
+                   help="matcher tuning for every matcher, TOML or JSON (see docs/matching.md)")
     add_camera_arguments(p, with_id=False)
     p.add_argument("--no-synthetic-cameras", action="store_true",
                    help="only the real --camera sources (no scene/recording cameras)")
@@ -147,11 +150,21 @@ def main(args: argparse.Namespace) -> int:
         results_dir = tempfile.mkdtemp(prefix="freecap-up-results-")
         os.environ["FREECAP_GATEWAY_RESULTS"] = results_dir
         atexit.register(shutil.rmtree, results_dir, True)
+    matcher_args: tuple[str, ...] = ()
+    if args.matching_config:
+        from freecap_core.matching import ConfigError, load_matching_config
+
+        try:
+            load_matching_config(args.matching_config)  # fail here, not in every matcher child
+        except ConfigError as exc:
+            print(f"freecap up: {exc}", file=sys.stderr)
+            return 2
+        matcher_args = ("--matching-config", os.path.abspath(args.matching_config))
     specs, _ = system_specs(bus, scene=args.scene, seed=args.seed, seconds=args.seconds, replay=args.replay,
                             loop=not args.once, port=args.port, matchers=args.matchers,
                             cameras=tuple(args.camera_specs or ()), camera_args=camera_argv(args),
                             synthetic_cameras=not args.no_synthetic_cameras, lidar=args.lidar,
-                            lidar_args=lidar_argv(args))
+                            lidar_args=lidar_argv(args), matcher_args=matcher_args)
     print(f"FreeCap up on site {bus.site!r} ({'router ' + ','.join(bus.connect) if bus.connect else 'hub ' + bus.hub})",
           flush=True)
     print(f"  gateway: http://127.0.0.1:{args.port}/docs   (GET /status, /poses/latest; WS /ws/poses)", flush=True)

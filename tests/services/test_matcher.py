@@ -96,3 +96,27 @@ def test_two_shards_split_the_cameras_and_estimates_match_the_lidar_tracks():
         for th in ths:
             th.join(10)
         s.close()
+
+
+def test_matching_config_option(tmp_path):
+    # --matching-config FILE: a bad file is refused before the service starts (exit 2); a good one configures
+    # every matcher the service creates; `freecap up` passes it on to each matcher child
+    import argparse
+
+    from freecap_core.matching import load_matching_config
+    from services import matcher as svc
+    from services.commands.up import system_specs
+
+    p = argparse.ArgumentParser()
+    svc.add_arguments(p)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[tracking]\nnope = 1\n")
+    assert svc.main(p.parse_args(["--matching-config", str(bad)])) == 2
+    good = tmp_path / "good.toml"
+    good.write_text("[tracking]\nlost_after_s = 0.8\n")
+    m = svc.matcher_factory(load_matching_config(good))("cam0")
+    assert m.config.tracking.lost_after_s == 0.8
+    specs, _ = system_specs(BusConfig(hub="tcp/127.0.0.1:7999"), epoch=10.0, matchers=2,
+                            matcher_args=("--matching-config", str(good)))
+    argvs = [s.argv for s in specs if s.name.startswith("matcher")]
+    assert len(argvs) == 2 and all(a[-2:] == ("--matching-config", str(good)) for a in argvs)

@@ -7,6 +7,8 @@ from fixtures.matching_scenes import make_scene, run, score
 
 from freecap_core.matching import CameraMatcher, MatchingConfig
 
+
+@pytest.mark.parametrize("method", ["P", "P&T", "KP", "KPs", "P&K"])
 def test_ablation_methods_run_and_match(method):
     # the paper's ablations on an easy 3-person static scene; they are per-frame methods without
     # clock or focal estimation. P and P&T use body pose only; KP one LiDAR person's proposals.

@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import numpy as np
 from fixtures.matching_scenes import (
     LidarPersons,
     after_blackout,
     benchmark_scene,
-    make_scene,
     no_k_scene_seed1,
-    run,
-    score,
     stream_camera,
 )
+from scipy.spatial.transform import Rotation
 
+from freecap_core.camera import CameraPose
 from freecap_core.matching import CameraMatcher, MatchingConfig, SearchConfig
+from freecap_core.matching.types import HeldPose, Pose
+
 
 def test_acquisition_searches_the_focal_length_of_a_camera_without_K():
     # The same camera as above: acquired under the guess sqrt(w^2 + h^2) (1.67x the truth), it committed
@@ -45,23 +47,27 @@ def test_acquisition_searches_the_focal_length_of_a_camera_without_K():
 
 def test_a_re_acquisition_from_one_person_stays_near_the_pose_held_before_the_loss():
     # blackout seed 17, the orbiting camera: after the 2 s blackout it saw one of the 5 people, and the search
-    # committed another LiDAR person under the mirrored camera (162 deg off, 12 m away) for 1.3 s (34 wrong
-    # matches). A one-pair acquisition now has to be within 45 deg and 4 m of the pose held before the loss; the
-    # camera waits for a second person instead (re-acquired 0.96 s after the blackout, no wrong match).
+    # once committed another LiDAR person under the mirrored camera (162 deg off, 12 m away) for 1.3 s (34 wrong
+    # matches). A one-pair acquisition now has to be within 45 deg and 4 m of the pose held before the loss
+    # (and the motion re-lock catches this camera first): no wrong match after the blackout, re-acquired within
+    # 1 s. The rule itself: a pose far from the held one is refused, a near one is not.
     sc, opts = benchmark_scene("blackout", 17)
     t0, t1 = opts["blackout"]
     ct = sc.ground_truth.cameras["orbit0"]
-    out = {}
-    for near in (False, True):
-        count, check = after_blackout(ct, t1)
-        # the camera clock equals the LiDAR's here (offset 0): stop at 6.5 s
-        assert ct.clock_offset_s == 0.0
-        # (re-locking on the camera's motion off: it now re-locks this camera before any one-pair search)
-        stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0, reacquire_single_near=near, relock_motion=False),
-                       6.5, check, blank=(t0, t1))
-        out[near] = (count["wrong"], count["first_ok"])
-    assert out[False][0] >= 20
-    assert out[True][0] == 0 and out[True][1] is not None and out[True][1] < 1.0
+    assert ct.clock_offset_s == 0.0  # the camera clock equals the LiDAR's here: stop at 6.5 s
+    count, check = after_blackout(ct, t1)
+    stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0), 6.5, check, blank=(t0, t1))
+    assert count["wrong"] == 0 and count["first_ok"] is not None and count["first_ok"] < 1.0
+    acq = CameraMatcher("cam0").acquisition
+    R = CameraPose.look_at(np.array([0.0, -10.0, 1.5]), np.array([0.0, 0.0, 1.0])).R_cam_from_world
+    held = Pose(R, -R @ np.array([0.0, -10.0, 1.5]))
+    assert not acq.far_from_lost(held)  # no loss remembered: nothing is far
+    acq.remember_loss(HeldPose(held, 1.0), None)
+    turned = Rotation.from_euler("z", 60, degrees=True).as_matrix()
+    R2 = R @ turned.T  # the camera turned 60 deg about the world's vertical, centre kept
+    assert acq.far_from_lost((R2, -R2 @ np.array([0.0, -10.0, 1.5])))
+    assert acq.far_from_lost((R, -R @ np.array([5.0, -10.0, 1.5])))  # 5 m away
+    assert not acq.far_from_lost((R, -R @ np.array([1.0, -10.0, 1.5])))  # 1 m: near
 
 
 def test_an_acquisition_under_a_guessed_focal_length_that_explains_under_half_the_people_searches_again():
@@ -96,12 +102,7 @@ def test_a_moving_camera_re_locks_on_its_motion_carried_through_a_blackout():
     t0, t1 = opts["blackout"]
     ct = sc.ground_truth.cameras["orbit0"]
     assert ct.clock_offset_s == 0.0 and ct.trajectory == "orbit"
-    out = {}
-    for motion in (False, True):
-        count, check = after_blackout(ct, t1)
-        stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0, relock_motion=motion), 5.6, check,
-                       blank=(t0, t1))
-        out[motion] = count
-    assert out[False]["first_ok"] >= 0.09
-    assert out[True]["first_ok"] < 0.04 and out[True]["err"] < 0.3
-    assert out[False]["wrong"] == 0 and out[True]["wrong"] == 0
+    # (Before the motion re-lock this camera searched afresh: first "ok" 0.12 s after the blackout.)
+    count, check = after_blackout(ct, t1)
+    stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0), 5.6, check, blank=(t0, t1))
+    assert count["first_ok"] < 0.04 and count["err"] < 0.3 and count["wrong"] == 0

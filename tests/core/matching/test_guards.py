@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from freecap_core.errors import ShapeError
 from freecap_core.matching import CameraMatcher, GuardConfig, MatchingConfig
 
+
 def test_guard_recovers_a_pose_locked_onto_a_wrong_solution():
     # orbiting camera, 5 people; at t = 2 s the pose filter is turned 30 deg about the camera's vertical axis
     # (centre kept, velocity zeroed): the state of a hand-held camera whose LM locked onto a wrong pose. Under
@@ -63,17 +64,15 @@ def test_the_guard_does_not_take_a_pose_metres_from_the_good_one_as_near_it():
     sc = benchmark_scene("people10", 18)[0]
     ct = sc.ground_truth.cameras["phone0"]
     assert ct.reports_K
-    out = {}
-    for near_m in (0.0, 1.0):
-        count = {"wrong": 0, "right": 0}
+    # (Its before / after needed the offset prior off, now part of the method: with it, the frame at 2.08 s goes
+    # another way even without the centre check; docs/experiments/matching-2026-12.md.)
+    count = {"wrong": 0, "right": 0}
 
-        def check(f, est, count=count):
-            if 2.0 <= float(ct.t_lidar[f.seq]) <= 3.0:
-                pid = ct.detection_persons(f.seq)
-                for lid, d in est.matches:
-                    count["right" if pid[d] == lid else "wrong"] += 1
+    def check(f, est):
+        if 2.0 <= float(ct.t_lidar[f.seq]) <= 3.0:
+            pid = ct.detection_persons(f.seq)
+            for lid, d in est.matches:
+                count["right" if pid[d] == lid else "wrong"] += 1
 
-        stream_camera(sc, "phone0", MatchingConfig(refit_budget_ms=0, guards=GuardConfig(near_m=near_m)), 3.1, check)
-        out[near_m] = count
-    assert out[0.0]["wrong"] >= 30
-    assert out[1.0]["wrong"] <= 3 and out[1.0]["right"] > out[0.0]["right"] + 30
+    stream_camera(sc, "phone0", MatchingConfig(refit_budget_ms=0), 3.1, check)
+    assert count["wrong"] <= 3 and count["right"] > 100

@@ -11,6 +11,7 @@ from fixtures.matching_scenes import make_scene, run, score
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
 from freecap_core.matching import CameraMatcher
 
+
 def test_static_camera_recovers_matches_and_pose():
     # 5 people, 1.5 px noise, 2 cm LiDAR noise at ~12 m: over seeds 0-4 accuracy was 100%,
     # median rotation error 0.22-0.30 deg and centre error 4-6 cm; tolerances leave >2x margin.

@@ -7,6 +7,7 @@ from scipy.spatial.transform import Rotation
 
 from freecap_core.matching import FilterConfig, PoseFilter
 
+
 def test_pose_filter_centre_state():
     # the centre-state filter: its covariance is the (rvec, tvec) covariance propagated to (rvec, centre) (checked
     # against finite differences); a hand-held camera (centre fixed, 1 deg rotation shake at 5 Hz) measured with

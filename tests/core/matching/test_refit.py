@@ -22,6 +22,7 @@ from freecap_core.matching import CameraMatcher, FilterConfig, MatchingConfig, R
 from freecap_core.matching.refit import calibrate_steps, calibration_records
 from freecap_core.timesync import run_steps
 
+
 def test_refits_are_time_sliced_and_still_recover_offset_and_focal():
     # the orbiting no-K camera of test_moving_camera_is_tracked (offset -120 ms), 5 s. Each clock read costs
     # 0.3 ms (a refit step is ~0.2-0.6 ms of LM here), so a 2.9 ms budget allows 10 steps per process() call

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from freecap_core.camera import CameraPose
 from freecap_core.matching import CameraMatcher, MatchingConfig, StaticPool, StaticPoolConfig
 
+
 def _pool_frames(rng, n, fps, sigma_rot, sigma_t, velocity=(0.0, 0.0, 0.0)):
     """n noisy per-frame pose measurements of a camera ~10 m from the origin: true (rvec, tvec) at each
     frame time (the centre moving at ``velocity`` m/s), measurements with independent Gaussian noise
