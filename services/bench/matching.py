@@ -43,7 +43,7 @@ WARMUP_S = 1.0
 BLACKOUT = (3.0, 5.0)
 
 
-def _scenes(quick: bool):
+def scene_specs(quick: bool):
     """(name, SceneConfig, seconds, options) of the benchmark scenes."""
     from freecap_core.synthetic import CameraSpec, SceneConfig, make_intrinsics, preset_config
 
@@ -89,11 +89,11 @@ def _progress(msg: str) -> None:
 
 
 def benchmark_scene(name: str, seed: int, quick: bool = False):
-    """Build benchmark scene ``name`` (see :func:`_scenes`) for ``seed`` -> (scene, options); options holds
+    """Build benchmark scene ``name`` (see :func:`scene_specs`) for ``seed`` -> (scene, options); options holds
     ``"blackout": (t0, t1)`` (LiDAR clock, s) for the blackout scene. For tests that pin a benchmark case."""
     from freecap_core.synthetic import build_scene
 
-    for n, cfg, secs, opts in _scenes(quick):
+    for n, cfg, secs, opts in scene_specs(quick):
         if n == name:
             return build_scene(cfg, seed=seed, seconds=secs), dict(opts)
     raise KeyError(f"no benchmark scene {name!r}")
@@ -283,7 +283,7 @@ def _time_stream(scene, config=None):
 
 def _selected_scenes(args) -> list:
     """The benchmark scenes (quick or full), narrowed to ``--scenes`` when given."""
-    scenes = _scenes(bool(args.quick))
+    scenes = scene_specs(bool(args.quick))
     if args.scenes:
         want = set(args.scenes.split(","))
         scenes = [s for s in scenes if s[0] in want]

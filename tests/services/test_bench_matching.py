@@ -47,7 +47,7 @@ def test_pose_floor_recovers_the_true_pose_of_noise_free_keypoints_and_is_printe
 
     from freecap_core.synthetic import build_scene
 
-    cfg, secs = next((c, s) for n, c, s, _ in matching._scenes(True) if n == "people5")
+    cfg, secs = next((c, s) for n, c, s, _ in matching.scene_specs(True) if n == "people5")
     clean = replace(cfg, lidar_joint_sigma_m=0.0,
                     cameras=[replace(c, kp_noise_frac=0.0, miss_rate=0.0, fp_rate=0.0) for c in cfg.cameras])
     rows = {r["trajectory"]: r for r in matching.pose_floor(build_scene(clean, seed=0, seconds=secs))}
