@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ShapeError, check_array
-from .geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix, project_pinhole
+from .geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix
 
 
 @dataclass(frozen=True)
@@ -155,18 +155,6 @@ def project_points(points_world: np.ndarray, pose: CameraPose, intrinsics: Intri
     return uv, depth
 
 
-def project_points_batch(points_world: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Project points under many poses, no distortion: :func:`freecap_core.geometry.project_pinhole` per pose.
-
-    points_world (P, N, 3) or (N, 3) metres; R (P, 3, 3), t (P, 3) world->camera; K (3, 3) or (P, 3, 3)
-    -> (P, N, 2) pixels (NaN behind the camera).
-    """
-    pts = np.asarray(points_world, float)
-    pts = np.broadcast_to(pts, (R.shape[0],) + pts.shape[-2:])
-    K = np.asarray(K, float)
-    if K.ndim == 2:
-        K = np.broadcast_to(K, (R.shape[0], 3, 3))
-    return np.stack([project_pinhole(pts[i], R[i], t[i], K[i]) for i in range(len(R))])
 
 
 def visible_mask(uv: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, *, margin_px: float = 0.0) -> np.ndarray:

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix, project_pinhole, skew
+from .geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix, project_pinhole
 
 #: SQPnP/EPnP need at least this many correspondences to give a meaningful pose.
 MIN_POINTS = 6
@@ -76,13 +76,6 @@ def _usable(X, x, clean: bool):
     if len(X) < MIN_POINTS:
         return None, None
     return X, x
-
-
-# The geometry floor's names under their former pnp names, for the callers not yet switched
-# (matching.py imports rodrigues, rvec_of and skew from here): the same functions, not copies.
-rodrigues = opencv_rvec_to_matrix
-rvec_of = opencv_matrix_to_rvec
-project = project_pinhole
 
 
 def reprojection_errors(X, x, K, R, t) -> np.ndarray:
@@ -260,6 +253,6 @@ def pose_focal_jacobian(X: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarr
 
 
 __all__ = [
-    "MIN_POINTS", "PnPResult", "project", "reprojection_errors", "solve_sqpnp", "refine_lm", "solve_pnp_robust",
-    "refine_gn", "pose_jacobian", "pose_focal_jacobian", "rodrigues", "rvec_of", "skew",
+    "MIN_POINTS", "PnPResult", "reprojection_errors", "solve_sqpnp", "refine_lm", "solve_pnp_robust",
+    "refine_gn", "pose_jacobian", "pose_focal_jacobian",
 ]

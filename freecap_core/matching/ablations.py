@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..bodypose import NUM_PCM
-from ..camera import project_points_batch
+from ..geometry import project_pinhole
 from ..pnp import solve_sqpnp
 from .costs import MIN_JOINTS, assign, gather_pairs, reprojection_costs
 from .optmatch import ProposalSearch, window_similarity
@@ -52,7 +52,7 @@ def exhaustive(X3, w3, x2, w2, size, K, gate: float, limit: int = EXHAUSTIVE_LIM
         pose = solve_sqpnp(X, x, K)
         if pose is None:
             continue
-        proj = project_points_batch(X3.reshape(-1, 3), pose[0][None], pose[1][None], K).reshape(1, P, NUM_PCM, 2)
+        proj = project_pinhole(X3.reshape(-1, 3), pose[0], pose[1], K)[None].reshape(1, P, NUM_PCM, 2)
         c = reprojection_costs(proj, w3, x2, w2, size, MIN_JOINTS)[0]
         r, k, total = assign(c, gate)
         if best is None or total < best[3]:

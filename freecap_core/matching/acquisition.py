@@ -18,8 +18,9 @@ from typing import NamedTuple
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from ..geometry import angle_between_deg
 from .config import MatchingConfig
-from .costs import MIN_JOINTS, assign, centre_distance, rot_deg
+from .costs import MIN_JOINTS, assign, centre_distance
 from .optmatch import window_similarity
 from .tracking import PoseTracker
 from .types import FrameContext, HeldPose, MotionState
@@ -152,7 +153,7 @@ class Acquisition:
         lp = self.lost_pose
         if lp is None:
             return False
-        return rot_deg(pose[0], lp.pose[0]) > REACQUIRE_SINGLE_DEG or \
+        return angle_between_deg(pose[0], lp.pose[0]) > REACQUIRE_SINGLE_DEG or \
             centre_distance(pose, lp.pose) > REACQUIRE_SINGLE_M
 
     def _verify(self, ctx: FrameContext, pose, rows, cols, usable) -> bool:

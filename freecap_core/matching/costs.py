@@ -69,22 +69,6 @@ def joint_distances(u: np.ndarray, v: np.ndarray, x2: np.ndarray, size: np.ndarr
     return np.fmin(d, 1.0)  # fmin: NaN (behind the camera) -> 1
 
 
-def project_uv(X3: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """LiDAR joints X3 (P, J, 3) m under N poses R (N, 3, 3), t (N, 3) -> pixels u, v (N, P, J)
-    (NaN behind the camera). The batched projection of the proposal search and of tracking."""
-    P, J = X3.shape[:2]
-    pc = np.matmul(X3.reshape(1, P * J, 3), R.transpose(0, 2, 1))
-    pc += t[:, None, :]
-    z = pc[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        iz = 1.0 / np.where(z > 1e-3, z, np.nan)
-    u = pc[..., 0] * iz
-    u *= K[0, 0]
-    u += K[0, 2]
-    v = pc[..., 1] * iz
-    v *= K[1, 1]
-    v += K[1, 2]
-    return u.reshape(-1, P, J), v.reshape(-1, P, J)
 
 
 def assign(cost: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray, float]:
@@ -151,18 +135,8 @@ def fast_median(v: np.ndarray) -> float:
     return float(s[k // 2]) if k % 2 else float(0.5 * (s[k // 2 - 1] + s[k // 2]))
 
 
-def project(X, R, t, K):
-    """Points X (N, 3) m under one pose R (3, 3), t (3,) -> pixels (N, 2) (NaN behind the camera)."""
-    pc = X @ R.T + t
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z = np.where(pc[:, 2] > 1e-3, pc[:, 2], np.nan)
-        return np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]], axis=-1)
 
 
-def rot_deg(Ra, Rb) -> float:
-    """Angle (deg) between two rotation matrices (3, 3)."""
-    c = (float(np.trace(Ra @ Rb.T)) - 1.0) / 2.0
-    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
 def centre_distance(a, b) -> float:

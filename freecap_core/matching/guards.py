@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import angle_between_deg
 from .config import MatchingConfig
-from .costs import centre_distance, rot_deg
+from .costs import centre_distance
 from .tracking import PoseTracker
 from .types import FrameContext, HeldPose, Refined
 
@@ -81,7 +82,7 @@ class FewPeopleGuard:
         def judge(pose):
             """-> (rows, cols, costs) under the tight gate when ``pose`` passes, else None."""
             r1, c1, k1, _ = tracker.assign(ctx, pose, gate)  # no hysteresis: a fair count
-            need = base if good is not None and rot_deg(pose[0], good.pose[0]) <= gcfg.near_deg \
+            need = base if good is not None and angle_between_deg(pose[0], good.pose[0]) <= gcfg.near_deg \
                 and (not centre_near or self._near_centre(pose, good, frame.t)) \
                 else max(base, m + MIN_GAIN)
             if len(r1) < need or float(np.mean(k1)) >= MAX_COST * gate:
@@ -111,7 +112,7 @@ class FewPeopleGuard:
                 return res
             cand = pose1
         r1, c1, _ = judge(cand)
-        if res is not None and (rot_deg(cand[0], res.pose[0]) < SAME_DEG or (
+        if res is not None and (angle_between_deg(cand[0], res.pose[0]) < SAME_DEG or (
                 len(r1) < m + MIN_GAIN and m >= 3 and
                 set(zip(res.rows.tolist(), res.cols.tolist())) <= set(zip(r1.tolist(), c1.tolist())))):
             # the tracked solution itself, a person missing, not a wrong pose (the candidate keeps the >= 3

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..bodypose import OrthoViewSimilarity, body_pose_similarity
+from ..geometry import project_pinhole, project_pinhole_uv
 from ..pnp import MIN_POINTS, refine_lm, solve_pnp_robust, solve_sqpnp
 from .config import MatchingConfig
 from .costs import (
@@ -21,8 +22,6 @@ from .costs import (
     joint_distances,
     pair_weights,
     person_sizes,
-    project,
-    project_uv,
     subsample,
 )
 from .types import Pose, Proposal, WindowRecord
@@ -67,7 +66,7 @@ def opt_match(X3, w3, x2, w2, size, K, *, gate: float, lambda0: float, inlier_fr
     W, sw, okp = pair_weights(w3, w2, MIN_JOINTS)
 
     def score(R, t):
-        u, v = project_uv(X3, R, t, K)
+        u, v = project_pinhole_uv(X3, R, t, K)
         d = joint_distances(u, v, x2, size)                              # (N, P, D, J)
         return np.where(okp[None], (d * W).sum(-1) / sw, 1.0) + bp
 
@@ -104,7 +103,7 @@ def fit_pairs(X3, w3, x2, w2, size, rows, cols, K, init, *, inlier_frac: float):
     # inliers under the proposal (a loose threshold: the proposal comes from one person), then one LM
     m = (w3[rows] > 0) & (w2[cols] > 0)
     sz = np.broadcast_to(size[cols][:, None], m.shape)[m]
-    err = np.linalg.norm(project(X, *init, K) - x, axis=-1) / sz
+    err = np.linalg.norm(project_pinhole(X, *init, K) - x, axis=-1) / sz
     inl = err < 2.0 * inlier_frac
     if inl.sum() >= MIN_POINTS and not inl.all():
         X, x = np.ascontiguousarray(X[inl]), np.ascontiguousarray(x[inl])

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from ..pnp import rodrigues, skew
+from ..geometry import opencv_rvec_to_matrix, skew
 from .config import FilterConfig
 
 _EYE3 = np.eye(3)
@@ -51,10 +51,10 @@ class PoseFilter:
 
     def to_state(self, z, S, R=None):
         """Measurement (rvec, tvec) (6,) with covariance S (6, 6) -> the state's coordinates: (rvec, camera
-        centre in world metres) and the propagated covariance. R: rodrigues(rvec) when the caller has it."""
+        centre in world metres) and the propagated covariance. R: the rotation matrix of rvec when the caller has it."""
         r = z[:3]
         if R is None:
-            R = rodrigues(r)
+            R = opencv_rvec_to_matrix(r)
         c = -R.T @ z[3:6]
         # dc/dr = [c]x Jr(r) (Jr the right Jacobian of SO(3)), dc/dt = -R^T
         th2 = float(r @ r)
@@ -72,12 +72,12 @@ class PoseFilter:
 
     def pose_vector(self, x) -> np.ndarray:
         """State x (>= 6,) -> (rvec, tvec) (6,)."""
-        return np.concatenate([x[:3], -rodrigues(x[:3]) @ x[3:6]])
+        return np.concatenate([x[:3], -opencv_rvec_to_matrix(x[:3]) @ x[3:6]])
 
     def pose(self, x=None) -> tuple[np.ndarray, np.ndarray]:
         """(R world->camera (3, 3), tvec (3,) m) of the state x (12,) (default: the current state)."""
         v = self.pose_vector(self.x if x is None else x)
-        return rodrigues(v[:3]), v[3:6]
+        return opencv_rvec_to_matrix(v[:3]), v[3:6]
 
     def init(self, t, z, S, R=None):
         z, S = self.to_state(z, S, R)

@@ -18,10 +18,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..frames import CameraKeypoints
+from ..geometry import project_pinhole
 from ..pnp import MIN_POINTS, refine_lm, solve_sqpnp
 from ..timesync import LidarBuffer, minimize_bounded_steps, search_offset_steps
 from .config import MatchingConfig, RefitConfig
-from .costs import MAX_LM_POINTS, gather_pairs, project, quantile80, subsample
+from .costs import MAX_LM_POINTS, gather_pairs, quantile80, subsample
 from .static_pool import FOCAL_SIGMA, StaticPool
 from .types import CalibRecord, RefitResult, WindowRecord
 
@@ -274,7 +275,7 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
         pose = refine_lm(*subsample(X, x, 4 * MAX_LM_POINTS), K, *joint, iterations=CALIB_LM_ITERATIONS)
         if pose is None:
             return float("inf")
-        e2 = ((project(X, *pose, K) - x) ** 2).sum(-1)
+        e2 = ((project_pinhole(X, *pose, K) - x) ** 2).sum(-1)
         e2 = np.minimum(e2, quantile80(e2) * 4.0 + 1e-9)
         if cache is not None:
             cache["n"] = len(e2)
@@ -292,7 +293,7 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
         yield
         if pose is None:
             continue
-        e2 = ((project(X, *pose, K) - x) ** 2).sum(-1)
+        e2 = ((project_pinhole(X, *pose, K) - x) ** 2).sum(-1)
         e2 = np.minimum(e2, quantile80(e2) * 4.0 + 1e-9)  # trim outlier joints
         tot += float(e2.sum())
         n += len(e2)

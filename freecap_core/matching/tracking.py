@@ -16,7 +16,14 @@ from collections import deque
 import numpy as np
 
 from ..bodypose import NUM_PCM
-from ..pnp import MIN_POINTS, pose_focal_jacobian, pose_jacobian, refine_gn, refine_lm, rodrigues, rvec_of
+from ..geometry import (
+    angle_between_deg,
+    opencv_matrix_to_rvec,
+    opencv_rvec_to_matrix,
+    project_pinhole,
+    project_pinhole_uv,
+)
+from ..pnp import MIN_POINTS, pose_focal_jacobian, pose_jacobian, refine_gn, refine_lm
 from .config import MatchingConfig
 from .costs import (
     MAX_LM_POINTS,
@@ -25,9 +32,6 @@ from .costs import (
     fast_median,
     joint_distances,
     pair_weights,
-    project,
-    project_uv,
-    rot_deg,
     same_branch,
     subsample,
 )
@@ -123,7 +127,7 @@ class PoseTracker:
             # the pair weights depend on the frame only: computed once for the (up to 4) assignments of a frame
             pw = self._pw_cache = (w3, rec, *pair_weights(w3, rec.w2, TRACK_MIN_JOINTS))
         W, sw, okp = pw[2:]
-        u, v = project_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], K)
+        u, v = project_pinhole_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], K)
         dist = joint_distances(u[0], v[0], rec.x2, rec.size)                     # (P, D, J)
         cost = np.where(okp, (dist * W).sum(-1) / sw, 1.0)
         c = cost
@@ -209,7 +213,7 @@ class PoseTracker:
                 x = np.ascontiguousarray(rec.x2[cols][m])
                 new = refine_gn(X, x, K, *new, iterations=2, clean=True) or new
         self.prev_matched = len(rows)
-        e = np.linalg.norm(project(X, *new, K) - x, axis=-1)
+        e = np.linalg.norm(project_pinhole(X, *new, K) - x, axis=-1)
         sz = np.broadcast_to(rec.size[cols][:, None], m.shape)[m]
         inl = e / sz < inlier_frac
         if inl.sum() < MIN_POINTS:
@@ -237,7 +241,7 @@ class PoseTracker:
             S = sigma2 * np.linalg.inv(JtJ)
         except np.linalg.LinAlgError:
             return None
-        z = np.concatenate([rvec_of(new[0]), new[1]])
+        z = np.concatenate([opencv_matrix_to_rvec(new[0]), new[1]])
         if init_filter or not self.filter.ready:
             self.filter.init(frame.t, z, S, new[0])
             if not keep_pool:
@@ -258,7 +262,7 @@ class PoseTracker:
                 zf = zs  # a static camera: the pose pooled over the window
                 if pool_f is not None and self.pool.focal is not None:
                     self.calib.take_pooled_focal(*self.pool.focal)
-        pose_f = (rodrigues(zf[:3]), zf[3:].copy())
+        pose_f = (opencv_rvec_to_matrix(zf[:3]), zf[3:].copy())
         self.pool_pose = pose_f if self.pool.static else None
         err = fast_median(ei)
         if cfg.tracking.keep_gate > 1.0 and self.pairs.pairs and len(rows) < min(len(X3), len(rec.x2)):
@@ -315,7 +319,7 @@ class PoseTracker:
             rows, cols = om.rows, om.cols
             pose1, _, _ = self.search.pose_from_pairs(X3, w3, rec.x2, rec.w2, rows, cols, K, init=om.pose)
             if pose1 is not None and self.pool.static and self.pool_pose is not None \
-                    and 2 * len(rows) <= n_usable and rot_deg(pose1[0], self.pool_pose[0]) > cfg.guards.near_deg:
+                    and 2 * len(rows) <= n_usable and angle_between_deg(pose1[0], self.pool_pose[0]) > cfg.guards.near_deg:
                 self.counts["static_kept"] += 1
                 pose1 = None
             if pose1 is not None:

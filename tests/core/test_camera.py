@@ -12,10 +12,10 @@ from freecap_core.camera import (
     Intrinsics,
     distort_normalized,
     project_points,
-    project_points_batch,
     visible_mask,
 )
 from freecap_core.errors import ShapeError
+from freecap_core.geometry import project_pinhole_uv
 
 
 def _scene(rng, n=200):
@@ -42,21 +42,19 @@ def test_projection_matches_cv2(dist):
         np.testing.assert_allclose(depth, pose.transform(pw)[:, 2], atol=1e-12)
 
 
-def test_batch_projection_matches_single():
+def test_the_floor_batch_projection_matches_project_points():
     rng = np.random.default_rng(1)
     intr = Intrinsics(800.0, 800.0, 320.0, 240.0, 640, 480)
     poses = [_scene(rng)[0] for _ in range(4)]
     _, pw, _ = _scene(rng, 50)
     R = np.stack([p.R_cam_from_world for p in poses])
     t = np.stack([p.t_cam_from_world for p in poses])
-    uv = project_points_batch(pw, R, t, intr.K)
+    u, v = project_pinhole_uv(pw, R, t, intr.K)
+    uv = np.stack([u, v], axis=-1)
     assert uv.shape == (4, 50, 2)
     for i, p in enumerate(poses):
         single, _ = project_points(pw, p, intr)
         np.testing.assert_allclose(uv[i], single, atol=1e-9, equal_nan=True)
-    # (P, N, 3) points and per-pose K
-    uv2 = project_points_batch(np.broadcast_to(pw, (4, 50, 3)), R, t, np.broadcast_to(intr.K, (4, 3, 3)))
-    np.testing.assert_allclose(uv2, uv, equal_nan=True)
 
 
 def test_points_behind_the_camera_are_nan_and_invisible():

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from freecap_core.camera import project_points_batch
 from freecap_core.geometry import (
     angle_between_deg,
     geodesic_deg,
@@ -142,7 +141,6 @@ def test_projection_matches_opencv_and_flags_points_behind():
     for i in range(5):
         one = project_pinhole(X3, Rs[i], ts[i], K)
         np.testing.assert_allclose(np.stack([u[i], v[i]], -1), one, atol=1e-9)
-        np.testing.assert_array_equal(project_points_batch(X, Rs, ts, K)[i], project_pinhole(X, Rs[i], ts[i], K))
 
 
 def test_spd_solve_matches_lu_and_falls_back_on_indefinite_systems():

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from freecap_core.camera import CameraPose
-from freecap_core.pnp import project, refine_gn, refine_lm, reprojection_errors, solve_pnp_robust, solve_sqpnp
+from freecap_core.geometry import project_pinhole
+from freecap_core.pnp import refine_gn, refine_lm, reprojection_errors, solve_pnp_robust, solve_sqpnp
 
 K = np.array([[1000.0, 0, 640], [0, 1000, 360], [0, 0, 1]])
 
@@ -31,7 +32,7 @@ def test_robust_pnp_with_outliers_recovers_pose():
         pose = _pose(rng)
         Xc = _people(rng)
         X = (Xc - pose.t_cam_from_world) @ pose.R_cam_from_world  # camera -> world
-        x = project(X, pose.R_cam_from_world, pose.t_cam_from_world, K) + rng.normal(0, 2.0, (len(X), 2))
+        x = project_pinhole(X, pose.R_cam_from_world, pose.t_cam_from_world, K) + rng.normal(0, 2.0, (len(X), 2))
         out = rng.random(len(X)) < 0.12
         x[out] += rng.uniform(30, 80, (out.sum(), 2)) * rng.choice([-1, 1], (out.sum(), 2))
         res = solve_pnp_robust(X, x, K, threshold_px=8.0)
@@ -49,7 +50,7 @@ def test_refine_from_initial_guess_and_sqpnp_on_clean_points():
     rng = np.random.default_rng(3)
     pose = _pose(rng)
     X = (_people(rng, 2) - pose.t_cam_from_world) @ pose.R_cam_from_world
-    x = project(X, pose.R_cam_from_world, pose.t_cam_from_world, K)
+    x = project_pinhole(X, pose.R_cam_from_world, pose.t_cam_from_world, K)
     R, t = solve_sqpnp(X, x, K)
     assert np.allclose(R, pose.R_cam_from_world, atol=1e-6) and np.allclose(t, pose.t_cam_from_world, atol=1e-4)
     # LM from a pose off by 2 degrees and 30 cm converges to the truth on noiseless points
@@ -65,19 +66,19 @@ def test_refine_from_initial_guess_and_sqpnp_on_clean_points():
 def test_degenerate_input_gives_reason_not_exception():
     rng = np.random.default_rng(0)
     X = rng.uniform(-1, 1, (4, 3)) + [0, 0, 8]
-    x = project(X, np.eye(3), np.zeros(3), K)
+    x = project_pinhole(X, np.eye(3), np.zeros(3), K)
     res = solve_pnp_robust(X, x, K)
     assert not res.ok and "4 points, PnP needs 6" in res.reason
     assert solve_sqpnp(X, x, K) is None
     # NaN points are dropped, not propagated
     X8 = rng.uniform(-1, 1, (8, 3)) + [0, 0, 8]
-    x8 = project(X8, np.eye(3), np.zeros(3), K)
+    x8 = project_pinhole(X8, np.eye(3), np.zeros(3), K)
     x8[:3] = np.nan
     res = solve_pnp_robust(X8, x8, K)
     assert not res.ok and "5 points" in res.reason
     # strided (non-contiguous) input is fine
     X20 = rng.uniform(-1, 1, (40, 3)) + [0, 0, 8]
-    x20 = project(X20, np.eye(3), np.zeros(3), K)
+    x20 = project_pinhole(X20, np.eye(3), np.zeros(3), K)
     assert solve_pnp_robust(X20[::2], x20[::2], K).ok
     # all points at the same place: no pose, no exception
     res = solve_pnp_robust(np.ones((10, 3)), np.ones((10, 2)), K)
@@ -90,7 +91,7 @@ def test_gauss_newton_refinement_matches_the_lm_from_a_tracked_start_and_falls_b
     rng = np.random.default_rng(5)
     pose = _pose(rng)
     X = (_people(rng, 5) - pose.t_cam_from_world) @ pose.R_cam_from_world
-    x = project(X, pose.R_cam_from_world, pose.t_cam_from_world, K) + rng.normal(0, 2.0, (len(X), 2))
+    x = project_pinhole(X, pose.R_cam_from_world, pose.t_cam_from_world, K) + rng.normal(0, 2.0, (len(X), 2))
     ref = refine_lm(X, x, K, pose.R_cam_from_world, pose.t_cam_from_world, iterations=50)
     # a tracked camera's prediction: 0.3 deg and 5 cm off. 2 Gauss-Newton steps land where the LM converges
     R0 = Rotation.from_rotvec([0.004, -0.003, 0.002]).as_matrix() @ pose.R_cam_from_world
@@ -121,13 +122,13 @@ def test_pose_focal_jacobian_matches_finite_differences():
     X = rng.uniform([-3, -3, 0], [3, 3, 2], (20, 3))
     K = np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]])
     uv, J = pose_focal_jacobian(X, R, t, K)
-    assert np.allclose(uv, project(X, R, t, K)) and J.shape == (40, 7)
+    assert np.allclose(uv, project_pinhole(X, R, t, K)) and J.shape == (40, 7)
     p = np.concatenate([opencv_matrix_to_rvec(R), t, [K[0, 0]]])
 
     def proj(q):
         Kq = K.copy()
         Kq[0, 0] = Kq[1, 1] = q[6]
-        return project(X, opencv_rvec_to_matrix(q[:3]), q[3:6], Kq).ravel()
+        return project_pinhole(X, opencv_rvec_to_matrix(q[:3]), q[3:6], Kq).ravel()
 
     eps = np.array([1e-6] * 6 + [1e-3])
     num = np.stack([(proj(p + e) - proj(p - e)) / (2 * e[k]) for k, e in enumerate(np.diag(eps))], axis=1)

@@ -19,7 +19,7 @@ def test_guard_recovers_a_pose_locked_onto_a_wrong_solution():
     # after the turn has all 5 people right and the guard fired exactly once (never on the normal frames
     # before); without it (guard_interval_s = 0) the first two frames after the turn match nobody correctly
     # (the degraded-tracking search needs degrade_frames bad frames).
-    from freecap_core.pnp import rodrigues, rvec_of
+    from freecap_core.geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix
 
     for seed in (0, 1):
         sc = make_scene(seed, P=5, seconds=3.0, moving=True)
@@ -34,9 +34,9 @@ def test_guard_recovers_a_pose_locked_onto_a_wrong_solution():
                 if k_turn is None and f.t >= 2.0:
                     assert m.guard.counts["fired"] == 0  # steady state: the guard costs no search
                     x = m.tracker.filter.x
-                    R = rodrigues(x[:3])
+                    R = opencv_rvec_to_matrix(x[:3])
                     R2 = Rotation.from_euler("y", 30, degrees=True).as_matrix() @ R
-                    m.tracker.filter.x = np.concatenate([rvec_of(R2), R2 @ (R.T @ x[3:6]), np.zeros(6)])
+                    m.tracker.filter.x = np.concatenate([opencv_matrix_to_rvec(R2), R2 @ (R.T @ x[3:6]), np.zeros(6)])
                     k_turn = len(ests)
                 ests.append(m.process(f))
             after[interval] = [sum(int(pid[d] == lid) for lid, d in e.matches)

@@ -13,7 +13,7 @@ def test_pose_filter_centre_state():
     # against finite differences); a hand-held camera (centre fixed, 1 deg rotation shake at 5 Hz) measured with
     # 5 cm / 0.3 deg noise comes out with its centre averaged over frames -- far below the per-frame noise --
     # while the rotation still follows the shake
-    from freecap_core.pnp import rodrigues
+    from freecap_core.geometry import opencv_rvec_to_matrix
 
     f = PoseFilter(FilterConfig(accel_rot=2.0, accel_trans=0.5, adaptive_min=0.1))
     rng = np.random.default_rng(0)
@@ -23,16 +23,16 @@ def test_pose_filter_centre_state():
         S = A @ A.T
         zs, Ss = f.to_state(z, S)
         r, t = z[:3], z[3:]
-        c = -rodrigues(r).T @ t
+        c = -opencv_rvec_to_matrix(r).T @ t
         assert np.allclose(zs[3:], c)
         J = np.zeros((6, 6))
         J[:3, :3] = np.eye(3)
-        J[3:, 3:] = -rodrigues(r).T
+        J[3:, 3:] = -opencv_rvec_to_matrix(r).T
         for k in range(3):
             rp, rm = r.copy(), r.copy()
             rp[k] += 1e-6
             rm[k] -= 1e-6
-            J[3:, k] = (rodrigues(rm).T @ t - rodrigues(rp).T @ t) / 2e-6
+            J[3:, k] = (opencv_rvec_to_matrix(rm).T @ t - opencv_rvec_to_matrix(rp).T @ t) / 2e-6
         assert np.allclose(Ss, J @ S @ J.T, rtol=1e-5, atol=1e-6)
         assert np.allclose(f.pose_vector(zs), z)
     centre = np.array([2.0, -8.0, 1.5])
@@ -46,7 +46,7 @@ def test_pose_filter_centre_state():
             shake = Rotation.from_rotvec(np.radians(1.0) * np.sin(2 * np.pi * 5 * tt) * np.array([1.0, 0.0, 0.0]))
             R = (shake * base).as_matrix()
             rv = Rotation.from_matrix(R).as_rotvec() + g.normal(0, np.radians(0.3), 3)
-            Rm = rodrigues(rv)
+            Rm = opencv_rvec_to_matrix(rv)
             z = np.r_[rv, -Rm @ (centre + g.normal(0, 0.05, 3))]
             Jt = np.zeros((6, 6))  # the measurement covariance in (rvec, tvec) whose centre part is 5 cm per axis
             Jt[:3, :3] = np.eye(3)
@@ -56,7 +56,7 @@ def test_pose_filter_centre_state():
                 filt.init(tt, z, Sz)
                 continue
             out = filt.update(tt, z, Sz)
-            Rf = rodrigues(out[:3])
+            Rf = opencv_rvec_to_matrix(out[:3])
             if k >= 30:
                 c_err.append(np.linalg.norm(-Rf.T @ out[3:] - centre))
                 r_err.append(np.degrees(Rotation.from_matrix(Rf @ R.T).magnitude()))

@@ -16,7 +16,7 @@ def _pool_frames(rng, n, fps, sigma_rot, sigma_t, velocity=(0.0, 0.0, 0.0)):
     """n noisy per-frame pose measurements of a camera ~10 m from the origin: true (rvec, tvec) at each
     frame time (the centre moving at ``velocity`` m/s), measurements with independent Gaussian noise
     sigma_rot rad / sigma_t m per axis, their information H = diag(1 / sigma^2)."""
-    from freecap_core.pnp import rodrigues
+    from freecap_core.geometry import opencv_rvec_to_matrix
 
     R0 = CameraPose.look_at(np.array([0.0, -10.0, 1.5]), np.array([0.0, 0.0, 1.0])).R_cam_from_world
     rv0 = Rotation.from_matrix(R0).as_rotvec()
@@ -27,7 +27,7 @@ def _pool_frames(rng, n, fps, sigma_rot, sigma_t, velocity=(0.0, 0.0, 0.0)):
         c = np.array([0.0, -10.0, 1.5]) + np.asarray(velocity) * t
         z_true = np.concatenate([rv0, -R0 @ c])
         z = z_true + np.concatenate([rng.normal(0, sigma_rot, 3), rng.normal(0, sigma_t, 3)])
-        out.append((t, z, H, rodrigues(z[:3]), z[3:], z_true))
+        out.append((t, z, H, opencv_rvec_to_matrix(z[:3]), z[3:], z_true))
     return out
 
 
@@ -70,7 +70,8 @@ def _focal_pool_run(seed, f_guesses, with_focal=True, n=90):
     """A static camera (f = 1000 px, 1280 x 720) seeing 60 points 6-14 m away per frame with 3 px noise;
     each frame's pose is fitted by LM under a wrong focal length (cycling through ``f_guesses``) and pushed
     to a StaticPool with (or without) its (rvec, tvec, f) information -> (pool, pooled z, true centre)."""
-    from freecap_core.pnp import pose_focal_jacobian, project, refine_lm, rvec_of
+    from freecap_core.geometry import opencv_matrix_to_rvec, project_pinhole
+    from freecap_core.pnp import pose_focal_jacobian, refine_lm
 
     rng = np.random.default_rng(seed)
     f_true, c = 1000.0, np.array([639.5, 359.5])
@@ -82,13 +83,13 @@ def _focal_pool_run(seed, f_guesses, with_focal=True, n=90):
     for k in range(n):
         pc = rng.uniform([-4.0, -1.5, 6.0], [4.0, 1.5, 14.0], (60, 3))  # camera frame
         X = (pc - t) @ R  # world
-        x = project(X, R, t, K_true) + rng.normal(0.0, 3.0, (60, 2))
+        x = project_pinhole(X, R, t, K_true) + rng.normal(0.0, 3.0, (60, 2))
         f0 = f_true * f_guesses[k % len(f_guesses)]
         K0 = np.array([[f0, 0, c[0]], [0, f0, c[1]], [0, 0, 1.0]])
         Rk, tk = refine_lm(X, x, K0, R, t)
         uv, J7 = pose_focal_jacobian(X, Rk, tk, K0)
         H7, g7 = J7.T @ J7 / 9.0, J7.T @ (uv - x).ravel() / 9.0
-        z = np.concatenate([rvec_of(Rk), tk])
+        z = np.concatenate([opencv_matrix_to_rvec(Rk), tk])
         zs = pool.push(k / 30.0, z, H7[:6, :6], Rk, tk, focal=(f0, H7, g7) if with_focal else None)
     return pool, zs, -R.T @ t
 
@@ -99,7 +100,7 @@ def test_static_pool_estimates_the_focal_length_of_a_camera_without_K():
     # recovers the focal length to 0.02-0.19 % (its own sigma 0.7 px) and the centre to 0.4-1.5 cm
     # (measured), also from frames fitted at different focal lengths (+3 % and -2 %: the frames' costs are
     # expanded about their own f0).
-    from freecap_core.pnp import rodrigues
+    from freecap_core.geometry import opencv_rvec_to_matrix
 
     for seed in range(3):
         for guesses in ((1.03,), (1.03, 0.98)):
@@ -108,11 +109,11 @@ def test_static_pool_estimates_the_focal_length_of_a_camera_without_K():
             f, info = pool.focal
             assert abs(f / 1000.0 - 1) < 0.005
             assert 1.0 / math.sqrt(info) < 2.0  # its own 1-sigma, px
-            err = np.linalg.norm(-rodrigues(zs[:3]).T @ zs[3:] - centre)
+            err = np.linalg.norm(-opencv_rvec_to_matrix(zs[:3]).T @ zs[3:] - centre)
             assert err < 0.04
         pool, zs, centre = _focal_pool_run(seed, (1.03,), with_focal=False)
         assert pool.focal is None
-        assert np.linalg.norm(-rodrigues(zs[:3]).T @ zs[3:] - centre) > 0.15
+        assert np.linalg.norm(-opencv_rvec_to_matrix(zs[:3]).T @ zs[3:] - centre) > 0.15
 
 
 def test_static_pool_limits_widen_with_per_frame_noise():
