@@ -41,11 +41,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from freecap_core.lidar_people import normalise_points  # noqa: E402
-from freecap_core.lidar_pose import (  # noqa: E402
+from freecap_core.lidar_pose import body_facing_xy, front_back_flip  # noqa: E402
+from freecap_core.lidar_scan_sim import (  # noqa: E402
     ScanConfig,
-    body_facing_xy,
     body_spheres,
-    front_back_flip,
     person_points,
     posed_people,
     random_bone_scale,

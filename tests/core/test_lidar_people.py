@@ -13,7 +13,7 @@ from freecap_core.lidar_people import (
     fit_ground_plane,
     normalise_points,
 )
-from freecap_core.lidar_pose import ScanConfig, body_spheres, posed_people, scan_spheres
+from freecap_core.lidar_scan_sim import ScanConfig, body_spheres, posed_people, scan_spheres
 
 GROUND = -1.8
 

@@ -10,15 +10,11 @@ from freecap_core.lidar_people import PeopleFrame, normalise_points
 from freecap_core.lidar_pose import (
     LidarPersonsStage,
     LidarPoseEstimator,
-    ScanConfig,
     body_facing_xy,
-    body_spheres,
     front_back_flip,
     front_back_flip_body_pose,
-    person_points,
-    posed_people,
-    scan_spheres,
 )
+from freecap_core.lidar_scan_sim import ScanConfig, body_spheres, person_points, posed_people, scan_spheres
 from freecap_core.skeleton import template_joints
 
 
@@ -179,7 +175,7 @@ def test_facing_and_front_back_flip_of_posed_people():
     # the local pose: forward kinematics of the flipped body_pose gives the flipped joints, exactly
     # when the hips and shoulders face the pelvis's way (upright pelvis, no spine or collar turn)
     from freecap_core.kinematics import forward_kinematics, heading_orientation
-    from freecap_core.lidar_pose import random_body_pose
+    from freecap_core.lidar_scan_sim import random_body_pose
     from freecap_core.skeleton import template_offsets
 
     th = random_body_pose(rng, 12)
@@ -300,7 +296,7 @@ def test_stage_keeps_a_standing_persons_majority_facing():
 
 def test_random_arms_cover_the_reachable_cone():
     from freecap_core.kinematics import forward_kinematics
-    from freecap_core.lidar_pose import random_arms
+    from freecap_core.lidar_scan_sim import random_arms
     from freecap_core.skeleton import template_offsets
 
     rng = np.random.default_rng(8)
@@ -331,7 +327,7 @@ def test_random_arms_cover_the_reachable_cone():
 
 def test_pose_sampler_options():
     from freecap_core.kinematics import forward_kinematics
-    from freecap_core.lidar_pose import random_body_pose, random_bone_scale, random_build
+    from freecap_core.lidar_scan_sim import random_body_pose, random_bone_scale, random_build
     from freecap_core.skeleton import bone_lengths, template_offsets
 
     rng = np.random.default_rng(9)

@@ -143,7 +143,8 @@ def test_bad_specs(spec):
 
 def test_pcd_folder_to_lidar_persons_end_to_end(tmp_path):
     """What `freecap up --lidar pcd:DIR` runs: folder playback -> LidarPersonsStage -> LidarPersons."""
-    from freecap_core.lidar_pose import LidarPersonsStage, ScanConfig, body_spheres, posed_people, scan_spheres
+    from freecap_core.lidar_pose import LidarPersonsStage
+    from freecap_core.lidar_scan_sim import ScanConfig, body_spheres, posed_people, scan_spheres
 
     rng = np.random.default_rng(3)
     gts = []
