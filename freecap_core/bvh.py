@@ -37,6 +37,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import FrameError, ShapeError, check_array
+from .humanoid import MIXAMO_JOINT_NAMES
 from .kinematics import matrix_to_rotvec, rotvec_to_matrix
 from .skeleton import NUM_JOINTS, SMPL_JOINT_NAMES, SMPL_PARENTS
 
@@ -138,6 +139,7 @@ def write_bvh(
     units: str = "cm",
     height_m: float = 1.70,
     decimals: int | None = None,
+    joint_names: tuple[str, ...] = SMPL_JOINT_NAMES,
 ) -> str:
     """BVH text of one person's motion on the SMPL-24 hierarchy.
 
@@ -147,7 +149,9 @@ def write_bvh(
     bone_scale)`` or :func:`offsets_from_bone_lengths`); frame_time_s the interval between
     frames (1 / capture rate), seconds; units "cm" or "m" for lengths in the file;
     height_m sizes the End Site stubs only; decimals per number (default 6 in cm, 8 in m:
-    0.01 um either way).
+    0.01 um either way); joint_names (24,) the names written, in SMPL order (default SMPL's;
+    :data:`~freecap_core.humanoid.MIXAMO_JOINT_NAMES` for a Mixamo/Unity humanoid: the same tree,
+    rest pose and axes, see ``docs/exports.md``).
 
     Joint positions decoded from the file (:func:`bvh_joint_positions`) equal
     ``R_BVH_FROM_WORLD @ forward_kinematics(theta, trans_m, offsets_m)`` times the unit scale.
@@ -162,6 +166,10 @@ def write_bvh(
         raise ShapeError(f"frame_time_s: must be > 0 seconds, got {frame_time_s!r}")
     if units not in UNIT_SCALE:
         raise ShapeError(f"units: {units!r} is not one of {sorted(UNIT_SCALE)}")
+    names = tuple(joint_names)
+    if len(names) != NUM_JOINTS or len(set(names)) != NUM_JOINTS or any(not n or any(c.isspace() for c in n)
+                                                                        for n in names):
+        raise ShapeError("joint_names: 24 distinct names without white space, in SMPL order")
     scale = UNIT_SCALE[units]
     if decimals is None:
         decimals = 6 if units == "cm" else 8
@@ -180,7 +188,7 @@ def write_bvh(
     def emit(j: int, depth: int) -> None:
         ind = "\t" * depth
         kind = "ROOT" if j == 0 else "JOINT"
-        lines.append(f"{ind}{kind} {SMPL_JOINT_NAMES[j]}")
+        lines.append(f"{ind}{kind} {names[j]}")
         lines.append(f"{ind}{{")
         lines.append(f"{ind}\tOFFSET {_fmt(off[j] * scale, decimals)}")
         if j == 0:
@@ -368,16 +376,17 @@ class SmplMotion:
 def bvh_to_smpl(motion: BvhMotion, *, units: str = "cm") -> SmplMotion:
     """Undo :func:`write_bvh`: the SMPL-24 pose, translation and joints in the z-up world, metres.
 
-    The file must have the SMPL-24 joints (by name, any order); ``units`` is the file's
-    length unit ("cm" or "m").
+    The file must have the SMPL-24 joints by SMPL or by Mixamo name (the humanoid export), in any
+    order; ``units`` is the file's length unit ("cm" or "m").
     """
     if units not in UNIT_SCALE:
         raise ShapeError(f"units: {units!r} is not one of {sorted(UNIT_SCALE)}")
     index = {n: i for i, n in enumerate(motion.joint_names)}
-    missing = [n for n in SMPL_JOINT_NAMES if n not in index]
+    names = MIXAMO_JOINT_NAMES if MIXAMO_JOINT_NAMES[0] in index else SMPL_JOINT_NAMES
+    missing = [n for n in names if n not in index]
     if missing:
-        raise FrameError(f"BVH: not an SMPL-24 skeleton, missing joints {missing}")
-    order = np.array([index[n] for n in SMPL_JOINT_NAMES])
+        raise FrameError(f"BVH: not an SMPL-24 or humanoid skeleton, missing joints {missing}")
+    order = np.array([index[n] for n in names])
     scale = UNIT_SCALE[units]
     pos, _ = bvh_joint_positions(motion, return_rotations=True)
     rots, _ = _local_transforms(motion)

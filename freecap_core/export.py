@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 from .bvh import write_bvh
 from .errors import ShapeError
 from .frames import PoseResults
+from .humanoid import MIXAMO_JOINT_NAMES
 from .skeleton import NUM_JOINTS, SMPL_JOINT_NAMES, SMPL_PARENTS, template_offsets
 
 #: Version of the JSON motion format written by :func:`motion_json`.
@@ -238,20 +239,30 @@ def motion_json(track: PersonTrack, *, decimals: int = 5) -> dict:
     }
 
 
-def track_bvh(track: PersonTrack, *, units: str = "cm") -> str:
-    """BVH text of one track (``freecap_core.bvh`` axis convention, ``units`` "cm" or "m")."""
+#: BVH skeleton naming: SMPL's joint names or a Mixamo/Unity humanoid's (``docs/exports.md``).
+BVH_SKELETONS = {"smpl": SMPL_JOINT_NAMES, "humanoid": MIXAMO_JOINT_NAMES}
+
+
+def track_bvh(track: PersonTrack, *, units: str = "cm", skeleton: str = "smpl") -> str:
+    """BVH text of one track (``freecap_core.bvh`` axis convention, ``units`` "cm" or "m").
+
+    skeleton: "smpl" (SMPL joint names) or "humanoid" (Mixamo names, ``mixamorig:Hips`` ...; the same
+    tree, T-pose rest and y-up axes, so Blender, Unity and Unreal retarget it without hand mapping).
+    """
+    if skeleton not in BVH_SKELETONS:
+        raise ShapeError(f"skeleton {skeleton!r}: use one of {sorted(BVH_SKELETONS)}")
     return write_bvh(
         theta=track.theta, trans_m=track.trans_m, offsets_m=track.offsets_m(),
-        frame_time_s=1.0 / track.fps, units=units, height_m=track.height_m,
+        frame_time_s=1.0 / track.fps, units=units, height_m=track.height_m, joint_names=BVH_SKELETONS[skeleton],
     )
 
 
-def export_bytes(track: PersonTrack, fmt: str, *, units: str = "cm") -> bytes:
-    """One track in ``fmt`` ("bvh", "smpl" -> .npz, "json") as the file's bytes."""
+def export_bytes(track: PersonTrack, fmt: str, *, units: str = "cm", skeleton: str = "smpl") -> bytes:
+    """One track in ``fmt`` ("bvh", "smpl" -> .npz, "json") as the file's bytes (``skeleton``: BVH only)."""
     import json
 
     if fmt == "bvh":
-        return track_bvh(track, units=units).encode("ascii")
+        return track_bvh(track, units=units, skeleton=skeleton).encode("ascii")
     if fmt in ("smpl", "npz"):
         return npz_bytes(smpl_npz_arrays(track))
     if fmt == "json":
@@ -264,5 +275,5 @@ SUFFIX = {"bvh": ".bvh", "smpl": ".npz", "npz": ".npz", "json": ".json"}
 
 __all__ = [
     "PersonTrack", "collect_tracks", "estimate_fps", "smpl_npz_arrays", "npz_bytes", "motion_json",
-    "track_bvh", "export_bytes", "SUFFIX",
+    "track_bvh", "export_bytes", "SUFFIX", "BVH_SKELETONS",
 ]

@@ -101,7 +101,8 @@ def write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def export(source, out_dir, fmt: str, *, persons=None, units: str = "cm", fps=None, progress: bool = True) -> list[dict]:
+def export(source, out_dir, fmt: str, *, persons=None, units: str = "cm", fps=None, progress: bool = True,
+           skeleton: str = "smpl") -> list[dict]:
     """Export every person (or those in ``persons``) of ``source`` into ``out_dir``; rows per file."""
     results = read_results(source, progress=progress)
     if not results:
@@ -119,7 +120,7 @@ def export(source, out_dir, fmt: str, *, persons=None, units: str = "cm", fps=No
     for pid in sorted(tracks):
         tr = tracks[pid]
         path = out / f"person_{pid}{SUFFIX[fmt]}"
-        data = export_bytes(tr, fmt, units=units)
+        data = export_bytes(tr, fmt, units=units, skeleton=skeleton)
         write_atomic(path, data)
         rows.append({"person_id": pid, "file": str(path), "format": fmt, "frames": tr.num_frames,
                      "observed_frames": int(tr.observed.sum()), "fps": tr.fps, "bytes": len(data)})
@@ -133,7 +134,7 @@ def export(source, out_dir, fmt: str, *, persons=None, units: str = "cm", fps=No
 def _run(args) -> int:
     try:
         rows = export(args.source, args.output, args.format, persons=args.person, units=args.units,
-                      fps=args.fps, progress=not args.quiet)
+                      fps=args.fps, progress=not args.quiet, skeleton=args.skeleton)
     except (ExportError, FreeCapError) as exc:
         print(f"freecap export: {exc}", file=sys.stderr)
         return 2
@@ -153,6 +154,8 @@ def register(sub) -> None:
     p.add_argument("-o", "--output", required=True, help="output directory (one file per person)")
     p.add_argument("--person", type=int, action="append", help="only this person id (repeatable)")
     p.add_argument("--units", choices=("cm", "m"), default="cm", help="BVH length unit (default cm)")
+    p.add_argument("--skeleton", choices=("smpl", "humanoid"), default="smpl",
+                   help="BVH joint names: smpl (default) or humanoid (Mixamo/Unity: mixamorig:Hips ...)")
     p.add_argument("--fps", type=float, default=None, help="capture rate in Hz (default: from the timestamps)")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -133,3 +133,19 @@ def test_writer_rejects_bad_input():
     with pytest.raises(ShapeError, match="units"):
         write_bvh(theta=np.zeros((1, 24, 3)), trans_m=np.zeros((1, 3)), offsets_m=template_offsets(),
                   frame_time_s=0.1, units="in")
+
+
+def test_humanoid_names_same_motion():
+    """The humanoid BVH is the SMPL one with Mixamo names: same numbers, and our reader takes both."""
+    from freecap_core.humanoid import MIXAMO_JOINT_NAMES
+
+    rng = np.random.default_rng(5)
+    theta, trans, offsets = random_motion(rng, frames=5)
+    smpl = write_bvh(theta=theta, trans_m=trans, offsets_m=offsets, frame_time_s=0.1)
+    hum = write_bvh(theta=theta, trans_m=trans, offsets_m=offsets, frame_time_s=0.1, joint_names=MIXAMO_JOINT_NAMES)
+    m = read_bvh(hum)
+    assert m.joint_names[0] == "mixamorig:Hips" and set(m.joint_names) == set(MIXAMO_JOINT_NAMES)
+    np.testing.assert_array_equal(m.motion, read_bvh(smpl).motion)
+    np.testing.assert_allclose(bvh_to_smpl(m).joints_m, forward_kinematics(theta, trans, offsets), atol=1e-6)
+    with pytest.raises(ShapeError):
+        write_bvh(theta=theta, trans_m=trans, offsets_m=offsets, frame_time_s=0.1, joint_names=("a",) * 24)

@@ -1,5 +1,6 @@
 """A real consumer reads our BVH: Blender (headless) imports it and reports the joint world
-positions, which must equal ours within 1 mm; plus the round trip through our own reader.
+positions, which must equal ours within 1 mm, for the SMPL-named file and the humanoid one (Mixamo
+names, ``--skeleton humanoid``); plus the round trip through our own reader.
 
 Blender comes from Debian's ``blender`` package (``apt-get install -y blender``; 3.4.1 on
 bookworm, ~780 MB installed). Without it the Blender test is skipped with that reason.
@@ -22,10 +23,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from freecap_core.bvh import bvh_to_smpl, read_bvh
-from freecap_core.export import collect_tracks, export_bytes
+from freecap_core.export import BVH_SKELETONS, collect_tracks, export_bytes
 from freecap_core.frames import PersonResult, PoseResults
 from freecap_core.kinematics import TEMPLATE_TO_ZUP, forward_kinematics
-from freecap_core.skeleton import SMPL_JOINT_NAMES, template_offsets
+from freecap_core.skeleton import template_offsets
 
 BLENDER = shutil.which("blender")
 
@@ -64,21 +65,24 @@ def captured_person(rng, frames=30, fps=10.0):
     return res, joints
 
 
-def test_own_reader_round_trip():
+@pytest.mark.parametrize("skeleton", ["smpl", "humanoid"])
+def test_own_reader_round_trip(skeleton):
     rng = np.random.default_rng(11)
     results, joints = captured_person(rng)
-    text = export_bytes(collect_tracks(results)[7], "bvh").decode()
+    text = export_bytes(collect_tracks(results)[7], "bvh", skeleton=skeleton).decode()
     # file precision (6 decimals in cm, degrees) -> < 1e-7 m; 1e-6 m tolerance
     np.testing.assert_allclose(bvh_to_smpl(read_bvh(text)).joints_m, joints, atol=1e-6)
 
 
 @pytest.mark.skipif(BLENDER is None, reason="Blender is not installed (Debian: apt-get install -y blender)")
 @pytest.mark.timeout(180)
-def test_blender_imports_joint_positions_within_1mm(tmp_path: Path):
+@pytest.mark.parametrize("skeleton", ["smpl", "humanoid"])
+def test_blender_imports_joint_positions_within_1mm(tmp_path: Path, skeleton: str):
     rng = np.random.default_rng(12)
     results, joints = captured_person(rng)
     bvh = tmp_path / "person7.bvh"
-    bvh.write_bytes(export_bytes(collect_tracks(results)[7], "bvh"))
+    bvh.write_bytes(export_bytes(collect_tracks(results)[7], "bvh", skeleton=skeleton))
+    names = BVH_SKELETONS[skeleton]
     script = tmp_path / "import_bvh.py"
     script.write_text(BLENDER_SCRIPT)
     out = tmp_path / "blender.json"
@@ -89,9 +93,9 @@ def test_blender_imports_joint_positions_within_1mm(tmp_path: Path):
     assert proc.returncode == 0 and out.exists(), proc.stdout[-2000:] + proc.stderr[-2000:]
     got = json.loads(out.read_text())
     assert got["fps"] == pytest.approx(10.0)  # Blender took the capture rate from Frame Time
-    bl = np.array([[fr[name] for name in SMPL_JOINT_NAMES] for fr in got["frames"]])
+    bl = np.array([[fr[name] for name in names] for fr in got["frames"]])  # Blender's bones carry our names
     assert bl.shape == joints.shape
     # Blender stores bones in float32: ~1e-6 m at these coordinates; the issue's bar is 1 mm.
     err = np.abs(bl - joints).max()
     assert err < 1e-3, f"Blender joints differ by {err * 1000:.3f} mm"
-    print(f"blender max joint error: {err * 1e6:.2f} um", file=sys.stderr)
+    print(f"blender max joint error ({skeleton}): {err * 1e6:.2f} um", file=sys.stderr)
