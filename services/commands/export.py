@@ -1,10 +1,12 @@
-"""``freecap export RECORDING_OR_RESULTS --format bvh|smpl|json -o OUT``: motion files per person.
+"""``freecap export RECORDING_OR_RESULTS --format bvh|smpl|json|rrd -o OUT``: motion files per person.
 
 Reads the ``results.smpl`` stream (``freecap.pose_results`` frames) of a recording directory
 made by ``freecap record`` (or a ``.fcr`` stream file directly) and writes one file per
 person into the directory OUT: ``person_<id>.bvh`` / ``.npz`` / ``.json``
 (formats in ``docs/exports.md``). Files are written atomically (temp file, fsync, rename).
 A progress bar goes to stderr; ``--json`` prints ``{"rows": [...]}`` (one row per file) on stdout.
+``--format rrd`` writes one Rerun recording instead (``OUT`` ending in ``.rrd``, else ``OUT/recording.rrd``)
+with the results, the LiDAR sweeps and the camera estimates of the recording (``docs/rerun.md``).
 """
 
 from __future__ import annotations
@@ -131,7 +133,76 @@ def export(source, out_dir, fmt: str, *, persons=None, units: str = "cm", fps=No
     return rows
 
 
+#: Streams of a recording that go into a Rerun export besides the results (fnmatch patterns).
+RRD_STREAMS = ("lidar.*.points", "camera.*.estimate")
+
+
+def _smpl_mesh_fn(path: str | None):
+    """PersonResult -> (vertices, faces) with the user's SMPL model at ``path``, or None without one."""
+    if not path:
+        return None
+    from freecap_core.smpl_model import load_smpl_model
+
+    model = load_smpl_model(path)
+    if model.faces is None:
+        return None
+    return lambda p: (model.forward(p.theta, p.trans, p.betas)[0], model.faces)
+
+
+def export_rrd(source, out, *, progress: bool = True, smpl_model: str | None = None) -> dict:
+    """Write ``source``'s results (and, for a recording directory, its LiDAR sweeps and camera estimates)
+    into one ``.rrd`` file; returns the row of the written file."""
+    import fnmatch
+    import tempfile
+
+    from services.outputs.rerun_log import RerunLog, open_stream
+
+    out = Path(out)
+    path = out if out.suffix == ".rrd" else out / "recording.rrd"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    p = Path(source)
+    extra: list[str] = []
+    if p.is_dir():
+        try:
+            extra = [s for s in Recording(p).streams if any(fnmatch.fnmatch(s, pat) for pat in RRD_STREAMS)]
+        except (FileNotFoundError, ValueError) as exc:
+            raise ExportError(str(exc)) from None
+    results = read_results(source, progress=progress)
+    if not results:
+        raise ExportError(f"{source}: no pose results to export")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        stream = open_stream(f"save {tmp}")
+        log = RerunLog(stream, mesh_fn=_smpl_mesh_fn(smpl_model))
+        for r in results:
+            log.log_results(r)
+        rec = Recording(p) if extra else None
+        for name in extra:
+            for fr in rec.iter_frames(name):
+                log.log(fr)
+        stream.flush()
+        stream.disconnect()
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return {"file": str(path), "format": "rrd", "frames": len(results), **log.logged, "bytes": path.stat().st_size}
+
+
 def _run(args) -> int:
+    if args.format == "rrd":
+        try:
+            row = export_rrd(args.source, args.output, progress=not args.quiet, smpl_model=args.smpl_model)
+        except (ExportError, FreeCapError, RuntimeError) as exc:
+            print(f"freecap export: {exc}", file=sys.stderr)
+            return 2
+        print(json.dumps({"rows": [row]}) if args.json else
+              f"{row['file']}: {row['results']} results, {row['sweeps']} sweeps, {row['estimates']} camera estimates "
+              f"({row['bytes']} bytes)")
+        return 0
     try:
         rows = export(args.source, args.output, args.format, persons=args.person, units=args.units,
                       fps=args.fps, progress=not args.quiet, skeleton=args.skeleton)
@@ -147,16 +218,19 @@ def _run(args) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("export", help="export captured motion per person as BVH, SMPL (.npz) or JSON",
+    p = sub.add_parser("export", help="export captured motion per person as BVH, SMPL (.npz) or JSON, or a Rerun .rrd",
                        description=__doc__.split("\n\n")[1] if __doc__ else None)
     p.add_argument("source", metavar="RECORDING_OR_RESULTS", help="a recording directory or a results .fcr file")
-    p.add_argument("--format", "-f", choices=("bvh", "smpl", "json"), required=True)
-    p.add_argument("-o", "--output", required=True, help="output directory (one file per person)")
+    p.add_argument("--format", "-f", choices=("bvh", "smpl", "json", "rrd"), required=True)
+    p.add_argument("-o", "--output", required=True,
+                   help="output directory (one file per person); rrd: FILE.rrd or a directory")
     p.add_argument("--person", type=int, action="append", help="only this person id (repeatable)")
     p.add_argument("--units", choices=("cm", "m"), default="cm", help="BVH length unit (default cm)")
     p.add_argument("--skeleton", choices=("smpl", "humanoid"), default="smpl",
                    help="BVH joint names: smpl (default) or humanoid (Mixamo/Unity: mixamorig:Hips ...)")
     p.add_argument("--fps", type=float, default=None, help="capture rate in Hz (default: from the timestamps)")
+    p.add_argument("--smpl-model", default=os.environ.get("FREECAP_SMPL_MODEL") or None, metavar="PATH",
+                   help="rrd: your licensed SMPL file, to log meshes (default $FREECAP_SMPL_MODEL)")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
