@@ -116,6 +116,11 @@ class RateGate:
         self._due: float | None = None
         self._last: float | None = None
 
+    @property
+    def last_t(self) -> float | None:
+        """The timestamp of the last admitted frame (None before the first)."""
+        return self._last
+
     def admit(self, t: float) -> bool:
         t = float(t)
         if self._due is None or self._last is None or t < self._last:
@@ -220,6 +225,13 @@ class VmcPlanner:
             out.append(Outgoing(base + slot, slot, int(pid), pose_messages(pose, results.t)))
         for slot in gone:
             out.append(Outgoing(base + slot, slot, None, off_messages(results.t)))
+        return out
+
+    def all_off(self) -> list[Outgoing]:
+        """``OK 0`` for every slot in use, and forget them (the results stopped: no avatar stays frozen)."""
+        t = self.gate.last_t if self.gate.last_t is not None else 0.0
+        out = [Outgoing(self.config.base_port + k, k, None, off_messages(t)) for k in sorted(self.table.slots)]
+        self.table.slots.clear()
         return out
 
     def slot_map(self) -> dict[int, int]:

@@ -137,25 +137,13 @@ def export(source, out_dir, fmt: str, *, persons=None, units: str = "cm", fps=No
 RRD_STREAMS = ("lidar.*.points", "camera.*.estimate")
 
 
-def _smpl_mesh_fn(path: str | None):
-    """PersonResult -> (vertices, faces) with the user's SMPL model at ``path``, or None without one."""
-    if not path:
-        return None
-    from freecap_core.smpl_model import load_smpl_model
-
-    model = load_smpl_model(path)
-    if model.faces is None:
-        return None
-    return lambda p: (model.forward(p.theta, p.trans, p.betas)[0], model.faces)
-
-
 def export_rrd(source, out, *, progress: bool = True, smpl_model: str | None = None) -> dict:
     """Write ``source``'s results (and, for a recording directory, its LiDAR sweeps and camera estimates)
     into one ``.rrd`` file; returns the row of the written file."""
     import fnmatch
     import tempfile
 
-    from services.outputs.rerun_log import RerunLog, open_stream
+    from services.outputs.rerun_log import RerunLog, open_stream, smpl_mesh_fn
 
     out = Path(out)
     path = out if out.suffix == ".rrd" else out / "recording.rrd"
@@ -174,7 +162,7 @@ def export_rrd(source, out, *, progress: bool = True, smpl_model: str | None = N
     os.close(fd)
     try:
         stream = open_stream(f"save {tmp}")
-        log = RerunLog(stream, mesh_fn=_smpl_mesh_fn(smpl_model))
+        log = RerunLog(stream, mesh_fn=smpl_mesh_fn(smpl_model))
         for r in results:
             log.log_results(r)
         rec = Recording(p) if extra else None

@@ -12,6 +12,8 @@ SERVICES = {
     "fuser": ("services.fuser", "fuse LiDAR and camera views into 3D joints"),
     "solver": ("services.solver", "fit SMPL pose and shape to the fused joints"),
     "gateway": ("services.gateway", "REST + WebSocket gateway (FastAPI), http://127.0.0.1:8000/docs"),
+    "vmc-out": ("services.outputs.vmc_out", "send the results as VMC (OSC/UDP) to Unity, Unreal, Blender, VSeeFace"),
+    "rerun-out": ("services.outputs.rerun_out", "log results, LiDAR points and cameras to Rerun (spawn, connect, save)"),
 }
 
 

@@ -45,12 +45,15 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
                  matchers: int = 1, gateway: bool = True, overrides: dict | None = None,
                  fuser_args: tuple[str, ...] = (), cameras: tuple[str, ...] = (), camera_args: tuple[str, ...] = (),
                  synthetic_cameras: bool = True, lidar: str | None = None,
-                 lidar_args: tuple[str, ...] = ()) -> tuple[list[ChildSpec], float]:
+                 lidar_args: tuple[str, ...] = (), vmc: str | None = None, vmc_args: tuple[str, ...] = (),
+                 rerun: str | None = None) -> tuple[list[ChildSpec], float]:
     """The children of a full system and the shared LiDAR-time epoch (wall s of LiDAR time 0).
 
     cameras: real camera specs for one ``camera-live`` child (with ``camera_args``: model options);
     synthetic_cameras: keep the scene's (or recording's) cameras; lidar: a real LiDAR spec replacing
-    the synthetic ``lidar-ingest`` source (``lidar_args``: ``--lidar-model`` etc.).
+    the synthetic ``lidar-ingest`` source (``lidar_args``: ``--lidar-model`` etc.); vmc: ``HOST:PORT`` of a VMC
+    receiver for a ``vmc-out`` child (``vmc_args``: its options); rerun: a Rerun sink (``spawn``,
+    ``connect [URL]``, ``save FILE.rrd``) for a ``rerun-out`` child.
     """
     epoch = time.time() + 4.0 if epoch is None else epoch  # leave the children time to import and subscribe
     b = bus_argv(bus)
@@ -72,6 +75,10 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
     specs += [ChildSpec("fuser", ("fuser", *b, *fuser_args)), ChildSpec("solver", ("solver", *b))]
     if gateway:
         specs.append(ChildSpec("gateway", ("gateway", *b, "--port", str(port))))
+    if vmc:
+        specs.append(ChildSpec("vmc-out", ("vmc-out", *b, "--to", vmc, *vmc_args)))
+    if rerun:
+        specs.append(ChildSpec("rerun-out", ("rerun-out", *b, "--sink", rerun)))
     return specs, epoch
 
 
@@ -93,6 +100,14 @@ def register(sub) -> None:
     g.add_argument("--lidar", default=None, metavar="SPEC", help="pcd:DIR, ply:DIR, bin:DIR, velodyne:PORT[:MODEL], udp:PORT")
     g.add_argument("--lidar-model", default=None, metavar="MODEL.onnx", help="point-cloud pose model (default: committed)")
     g.add_argument("--lidar-rate", type=float, default=None, help="sweep rate of a folder without timestamps, Hz")
+    o = p.add_argument_group("outputs to other tools")
+    o.add_argument("--vmc", default=None, metavar="HOST:PORT",
+                   help="send VMC (OSC/UDP) to a receiver; person slot k goes to PORT + k (docs/vmc.md)")
+    o.add_argument("--vmc-rate", type=float, default=None, metavar="HZ", help="the VMC receiver's rate (default 60)")
+    o.add_argument("--floor-z", type=float, default=None, metavar="M",
+                   help="world z of the floor for VMC (default -1.8: the LiDAR 1.8 m above it)")
+    o.add_argument("--rerun", nargs="+", default=None, metavar="SINK",
+                   help="log to Rerun: spawn | connect [URL] | save FILE.rrd (docs/rerun.md)")
     p.set_defaults(func=main)
 
 
@@ -113,6 +128,15 @@ def lidar_argv(args: argparse.Namespace) -> tuple[str, ...]:
         out += ["--lidar-model", args.lidar_model]
     if getattr(args, "lidar_rate", None):
         out += ["--lidar-rate", repr(float(args.lidar_rate))]
+    return tuple(out)
+
+
+def vmc_argv(args: argparse.Namespace) -> tuple[str, ...]:
+    out: list[str] = []
+    if getattr(args, "vmc_rate", None):
+        out += ["--rate-hz", repr(float(args.vmc_rate))]
+    if getattr(args, "floor_z", None) is not None:
+        out += ["--floor-z", repr(float(args.floor_z))]
     return tuple(out)
 
 
@@ -151,7 +175,8 @@ def main(args: argparse.Namespace) -> int:
                             loop=not args.once, port=args.port, matchers=args.matchers,
                             cameras=tuple(args.camera_specs or ()), camera_args=camera_argv(args),
                             synthetic_cameras=not args.no_synthetic_cameras, lidar=args.lidar,
-                            lidar_args=lidar_argv(args))
+                            lidar_args=lidar_argv(args), vmc=args.vmc, vmc_args=vmc_argv(args),
+                            rerun=" ".join(args.rerun) if args.rerun else None)
     print(f"FreeCap up on site {bus.site!r} ({'router ' + ','.join(bus.connect) if bus.connect else 'hub ' + bus.hub})",
           flush=True)
     print(f"  gateway: http://127.0.0.1:{args.port}/docs   (GET /status, /poses/latest; WS /ws/poses)", flush=True)
@@ -159,5 +184,9 @@ def main(args: argparse.Namespace) -> int:
     print("  source:  " + (f"LiDAR {args.lidar}" if args.lidar else f"LiDAR of the {synth}") + "; cameras: "
           + ", ".join(([] if args.no_synthetic_cameras else [f"those of the {synth}"]) + list(args.camera_specs or [])),
           flush=True)
+    if args.vmc:
+        print(f"  vmc:     OSC/UDP to {args.vmc} (+1 port per person; docs/vmc.md)", flush=True)
+    if args.rerun:
+        print(f"  rerun:   {' '.join(args.rerun)}", flush=True)
     print("  running: " + ", ".join(s.name for s in specs) + "   (Ctrl-C stops everything)", flush=True)
     return Supervisor(specs, bus, SupervisorConfig()).run()

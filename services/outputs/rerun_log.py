@@ -144,6 +144,19 @@ class RerunLog:
         self.logged["estimates"] += 1
 
 
+def smpl_mesh_fn(path: str | None):
+    """``PersonResult -> (vertices (V, 3) m world, faces (F, 3))`` with the user's SMPL model file at
+    ``path``; None without a path or when the file has no faces."""
+    if not path:
+        return None
+    from freecap_core.smpl_model import load_smpl_model
+
+    model = load_smpl_model(path)
+    if model.faces is None:
+        return None
+    return lambda p: (model.forward(p.theta, p.trans, p.betas)[0], model.faces)
+
+
 def camera_health(est: CameraEstimate) -> dict[str, float]:
     """The per-camera health scalars logged under ``health/<camera>/``: re-projection error (px), PnP
     inliers, matched people, clock offset (ms)."""
@@ -151,4 +164,5 @@ def camera_health(est: CameraEstimate) -> dict[str, float]:
             "matches": float(len(est.matches)), "clock_offset_ms": float(est.clock_offset_s) * 1e3}
 
 
-__all__ = ["TIMELINE", "APPLICATION_ID", "DEFAULT_MAX_POINTS", "open_stream", "RerunLog", "camera_health"]
+__all__ = ["TIMELINE", "APPLICATION_ID", "DEFAULT_MAX_POINTS", "open_stream", "RerunLog", "camera_health",
+           "smpl_mesh_fn"]
