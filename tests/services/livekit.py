@@ -109,12 +109,17 @@ def hub_endpoint() -> str:
 class Proc:
     """A service process with its output in a log file; ``stop()`` SIGTERMs then kills."""
 
-    def __init__(self, argv: list[str], *, name: str, double: bool = False, logdir: str | None = None):
+    def __init__(self, argv: list[str], *, name: str, double: bool = False, logdir: str | None = None,
+                 module: str | None = None):
+        """``module``: run ``python -m module argv`` instead of a service (e.g. a test receiver)."""
         self.name = name
         self.logpath = Path(logdir or tempfile.gettempdir()) / f"{name}-{os.getpid()}-{time.monotonic_ns()}.log"
         self.log = open(self.logpath, "w")
-        mod = "tests.services.livekit" if double else "services.cli"
-        cmd = [sys.executable, "-m", mod, *([] if double else ["run"]), *argv]
+        if module:
+            cmd = [sys.executable, "-m", module, *argv]
+        else:
+            mod = "tests.services.livekit" if double else "services.cli"
+            cmd = [sys.executable, "-m", mod, *([] if double else ["run"]), *argv]
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
         self.p = subprocess.Popen(cmd, cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT, env=env,
                                   stdin=subprocess.DEVNULL)

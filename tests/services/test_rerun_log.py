@@ -28,7 +28,9 @@ def read_rrd(path, *, latest_at: bool = False) -> dict[str, dict[float, object]]
     ``latest_at``: what the viewer shows at each time (the latest value, or nothing after a Clear)."""
     store = rr.chunk.RrdReader(str(path)).stream().collect()
     table = store.reader(index=TIMELINE, fill_latest_at=latest_at).to_arrow_table()
-    times = [td.total_seconds() for td in table.column(TIMELINE).to_pylist()]
+    import pyarrow as pa
+
+    times = [ns * 1e-9 for ns in table.column(TIMELINE).cast(pa.int64()).to_pylist()]  # duration, ns
     out: dict[str, dict[float, object]] = {}
     for name in table.column_names:
         if name in (TIMELINE, "log_time"):
