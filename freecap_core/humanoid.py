@@ -170,12 +170,12 @@ def matrix_from_quat_xyzw(quat: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class HumanoidPose:
-    """One person's pose on the Unity humanoid rig (Unity frame, metres; see the module docstring).
+    """People's poses on the Unity humanoid rig (Unity frame, metres; see the module docstring).
 
-    root_pos_m (3,) the root (the floor under the pelvis) in Unity world; root_quat_xyzw (4,)
-    its rotation (identity); local_pos_m (24, 3) each bone's local position in its parent's
-    frame (the Hips': in the root's); local_quat_xyzw (24, 4) local rotations; bone i is
-    ``UNITY_BONE_NAMES[i]`` (SMPL joint i).
+    root_pos_m (..., 3) the root (the floor under the pelvis) in Unity world; root_quat_xyzw
+    (..., 4) its rotation (identity); local_pos_m (..., 24, 3) each bone's local position in its
+    parent's frame (the Hips': in the root's); local_quat_xyzw (..., 24, 4) local rotations; bone
+    i is ``UNITY_BONE_NAMES[i]`` (SMPL joint i). ``pose[k]`` is person k's pose of a batch.
     """
 
     root_pos_m: np.ndarray
@@ -183,32 +183,44 @@ class HumanoidPose:
     local_pos_m: np.ndarray
     local_quat_xyzw: np.ndarray
 
+    def __getitem__(self, k) -> HumanoidPose:
+        return HumanoidPose(self.root_pos_m[k], self.root_quat_xyzw[k], self.local_pos_m[k], self.local_quat_xyzw[k])
+
 
 def humanoid_pose(*, theta: np.ndarray, joints_m: np.ndarray,
                   floor_z_m: float = DEFAULT_FLOOR_Z_M) -> HumanoidPose:
-    """The Unity humanoid pose of one person from SMPL ``theta`` (24, 3) rad and world ``joints_m`` (24, 3) m.
+    """The Unity humanoid pose of people from SMPL ``theta`` (..., 24, 3) rad and world ``joints_m`` (..., 24, 3) m.
 
-    Rotations come from ``theta`` (``theta[0]`` the global orientation), positions from
+    Rotations come from ``theta`` (``theta[..., 0, :]`` the global orientation), positions from
     ``joints_m`` (``PersonResult.joints``), so :func:`rebuild_world_joints` returns ``joints_m``.
+    Leading axes (people) carry over to every field of the result (vectorised: one call per frame).
     """
-    th = check_array("theta", theta, shape=(NUM_JOINTS, 3))
-    j = check_array("joints_m", joints_m, shape=(NUM_JOINTS, 3))
-    local = rotvec_to_matrix(th)  # (24, 3, 3) SMPL basis
+    th = np.asarray(theta, dtype=float)
+    j = np.asarray(joints_m, dtype=float)
+    if th.shape[-2:] != (NUM_JOINTS, 3) or j.shape != th.shape:
+        raise ShapeError(f"theta {th.shape} and joints_m {j.shape}: expected the same shape (..., 24, 3)")
+    if not (np.all(np.isfinite(th)) and np.all(np.isfinite(j))):
+        raise ShapeError("theta, joints_m: contain NaN or inf")
+    local = rotvec_to_matrix(th)  # (..., 24, 3, 3) SMPL basis
     glob = np.empty_like(local)
-    glob[0] = local[0]
+    glob[..., 0, :, :] = local[..., 0, :, :]
     for level in SMPL_LEVELS[1:]:
-        glob[level] = glob[SMPL_PARENTS[level]] @ local[level]
-    q_glob = unity_from_world_rotation(glob)  # (24, 3, 3) Unity global rotations of the bones
+        glob[..., level, :, :] = glob[..., SMPL_PARENTS[level], :, :] @ local[..., level, :, :]
+    q_glob = unity_from_world_rotation(glob)  # Unity global rotations of the bones
     q_local = unity_from_local_rotation(local)
-    q_local[0] = q_glob[0]  # the Hips' local rotation is relative to the (identity) root
+    q_local[..., 0, :, :] = q_glob[..., 0, :, :]  # the Hips' local rotation is relative to the (identity) root
     ju = unity_from_world_points(j, floor_z_m)
-    root = np.array([ju[0, 0], 0.0, ju[0, 2]])
-    local_pos = np.empty((NUM_JOINTS, 3))
-    local_pos[0] = ju[0] - root
+    root = ju[..., 0, :].copy()
+    root[..., 1] = 0.0
+    local_pos = np.empty(ju.shape)
+    local_pos[..., 0, :] = ju[..., 0, :] - root
     par = SMPL_PARENTS[1:]
-    local_pos[1:] = np.einsum("nji,nj->ni", q_glob[par], ju[1:] - ju[par])  # Q_parent^T (p - p_parent)
-    return HumanoidPose(root_pos_m=root, root_quat_xyzw=np.array([0.0, 0.0, 0.0, 1.0]),
-                        local_pos_m=local_pos, local_quat_xyzw=quat_xyzw(q_local))
+    # Q_parent^T (p - p_parent)
+    local_pos[..., 1:, :] = np.einsum("...nji,...nj->...ni", q_glob[..., par, :, :], ju[..., 1:, :] - ju[..., par, :])
+    root_q = np.zeros(root.shape[:-1] + (4,))
+    root_q[..., 3] = 1.0
+    return HumanoidPose(root_pos_m=root, root_quat_xyzw=root_q, local_pos_m=local_pos,
+                        local_quat_xyzw=quat_xyzw(q_local))
 
 
 def rebuild_unity_joints(*, root_pos_m: np.ndarray, root_quat_xyzw: np.ndarray, local_pos_m: np.ndarray,

@@ -84,15 +84,13 @@ class VmcConfig:
             raise ShapeError(f"floor_z_m: must be finite, got {self.floor_z_m!r}")
 
 
-def _floats(a) -> list[float]:
-    return [float(v) for v in np.asarray(a, dtype=np.float64).ravel()]
-
-
 def pose_messages(pose: HumanoidPose, t: float) -> list[Message]:
     """The VMC messages of one person's frame (root, 24 bones, OK on, time); see the module docstring."""
-    out: list[Message] = [(ROOT_POS, ("root", *_floats(pose.root_pos_m), *_floats(pose.root_quat_xyzw)))]
-    for name, p, q in zip(UNITY_BONE_NAMES, pose.local_pos_m, pose.local_quat_xyzw):
-        out.append((BONE_POS, (name, *_floats(p), *_floats(q))))
+    root = np.concatenate([pose.root_pos_m, pose.root_quat_xyzw]).tolist()  # Python floats
+    bones = np.concatenate([pose.local_pos_m, pose.local_quat_xyzw], axis=1).tolist()
+    out: list[Message] = [(ROOT_POS, ("root", *root))]
+    for name, b in zip(UNITY_BONE_NAMES, bones):
+        out.append((BONE_POS, (name, *b)))
     out.append((OK, OK_ON))
     out.append((TIME, (float(t),)))
     return out
@@ -219,10 +217,13 @@ class VmcPlanner:
         live, gone = self.table.update(list(by_id), results.t)
         base = self.config.base_port
         out = []
-        for pid, slot in sorted(live.items(), key=lambda kv: kv[1]):
-            p = by_id[pid]
-            pose = humanoid_pose(theta=p.theta, joints_m=p.joints, floor_z_m=self.config.floor_z_m)
-            out.append(Outgoing(base + slot, slot, int(pid), pose_messages(pose, results.t)))
+        order = sorted(live.items(), key=lambda kv: kv[1])
+        if order:
+            people = [by_id[pid] for pid, _ in order]
+            poses = humanoid_pose(theta=np.stack([p.theta for p in people]), joints_m=np.stack([p.joints for p in people]),
+                                  floor_z_m=self.config.floor_z_m)  # one vectorised call for everyone
+            for k, (pid, slot) in enumerate(order):
+                out.append(Outgoing(base + slot, slot, int(pid), pose_messages(poses[k], results.t)))
         for slot in gone:
             out.append(Outgoing(base + slot, slot, None, off_messages(results.t)))
         return out

@@ -1,10 +1,10 @@
-"""``freecap bench NAME``: the benchmarks (matching, accuracy, live, lidar)."""
+"""``freecap bench NAME``: the benchmarks (matching, accuracy, live, lidar, vmc)."""
 
 from __future__ import annotations
 
 import importlib
 
-BENCH_MODULES = ("matching", "accuracy", "live", "lidar")
+BENCH_MODULES = ("matching", "accuracy", "live", "lidar", "vmc")
 
 
 def register(sub) -> None:

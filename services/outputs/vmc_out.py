@@ -26,19 +26,28 @@ from freecap_core.vmc import DEFAULT_VMC_PORT, Message, Outgoing, VmcConfig, Vmc
 from .. import keys
 from ..bus import BusConfig, Item, Service, add_bus_arguments, bus_config_from_args
 
+_OSC_TYPE = {str: "s", float: "f", int: "i"}
+
 
 def encode_bundle(messages: list[Message]) -> bytes:
-    """One OSC bundle (time tag "immediately") of ``messages`` with python-osc: str -> s, float -> f, int -> i."""
-    from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
-    from pythonosc.osc_message_builder import OscMessageBuilder
+    """One OSC bundle (time tag "immediately") of ``messages``, encoded by python-osc: str -> s, float -> f, int -> i.
 
-    bundle = OscBundleBuilder(IMMEDIATELY)
+    Each message is python-osc's ``OscMessageBuilder``; the bundle is joined with python-osc's own
+    ``write_date``/``write_int``, exactly what its ``OscBundleBuilder.build`` writes (tested byte for byte)
+    without the parse of the finished bundle that ``build`` adds (a third of the encoding time).
+    """
+    from pythonosc.osc_bundle_builder import IMMEDIATELY
+    from pythonosc.osc_message_builder import OscMessageBuilder
+    from pythonosc.parsing import osc_types
+
+    parts = [b"#bundle\x00", osc_types.write_date(IMMEDIATELY)]
     for address, args in messages:
         msg = OscMessageBuilder(address=address)
         for a in args:
-            msg.add_arg(a)
-        bundle.add_content(msg.build())
-    return bundle.build().dgram
+            msg.add_arg(a, _OSC_TYPE[type(a)])
+        dgram = msg.build().dgram
+        parts += [osc_types.write_int(len(dgram)), dgram]
+    return b"".join(parts)
 
 
 def parse_destination(text: str) -> tuple[str, int]:
