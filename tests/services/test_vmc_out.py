@@ -44,3 +44,48 @@ def test_parse_destination():
     assert parse_destination("[::1]:4000") == ("::1", 4000)
     with pytest.raises(ValueError):
         parse_destination("host:port")
+
+
+def test_up_adds_the_output_services():
+    from services.bus import BusConfig
+    from services.cli import build_parser
+    from services.commands.up import system_specs, vmc_argv
+
+    a = build_parser().parse_args(["up", "--vmc", "127.0.0.1:40000", "--vmc-rate", "30", "--floor-z", "-2.1",
+                                   "--rerun", "save", "x.rrd"])
+    specs, _ = system_specs(BusConfig(hub="tcp/127.0.0.1:7999"), epoch=1.0, vmc=a.vmc, vmc_args=vmc_argv(a),
+                            rerun=" ".join(a.rerun))
+    by = {s.name: list(s.argv) for s in specs}
+    assert by["vmc-out"][0] == "vmc-out" and by["vmc-out"][-6:] == ["--to", "127.0.0.1:40000", "--rate-hz", "30.0",
+                                                                   "--floor-z", "-2.1"]
+    assert by["rerun-out"][-2:] == ["--sink", "save x.rrd"]
+    run = build_parser().parse_args(["run", "vmc-out", "--to", "127.0.0.1:40000"])
+    assert run.to == "127.0.0.1:40000" and run.rate_hz == 60.0
+
+
+def test_service_counts_bad_frames_and_sends_good_ones():
+    """The service's handle() alone (no bus): garbage is counted as bad, a result becomes one UDP bundle."""
+    import socket
+    import time
+
+    from services import keys, schema
+    from services.bus import BusConfig, Item
+    from services.outputs.vmc_out import VmcOutService
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(5)
+    port = rx.getsockname()[1]
+    from freecap_core.vmc import VmcConfig
+
+    svc = VmcOutService(BusConfig(), host="127.0.0.1", config=VmcConfig(base_port=port, max_slots=1))
+    key = keys.smpl_results("default")
+    svc.handle(Item("results", key, b"\x93not a frame", time.time()))
+    assert svc.counters.get("bad", "results") == 1
+    svc.handle(Item("results", key, schema.encode(_frame()), time.time()))
+    data = rx.recv(65536)
+    assert [m.address for m in OscBundle(data)][-1] == "/VMC/Ext/T"
+    st = svc.status_extra()
+    assert st["bundles"] == 1 and st["frames_sent"] == 1 and st["ports"] == {"5": port}
+    svc.sock.close()
+    rx.close()
