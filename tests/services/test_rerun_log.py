@@ -124,3 +124,26 @@ def test_big_sweeps_are_thinned(tmp_path: Path):
 def test_bad_sink_is_an_error():
     with pytest.raises(ValueError, match="spawn"):
         open_stream("print")
+
+
+def test_meshes_with_an_smpl_model(tmp_path: Path):
+    """With a (tiny, SMPL-layout) model the mesh of each result is logged: the model's own forward pass."""
+    from test_mesh import write_tiny_model
+
+    from freecap_core.smpl_model import load_smpl_model
+    from services.outputs.rerun_log import smpl_mesh_fn
+
+    path = write_tiny_model(tmp_path / "tiny.npz")
+    model = load_smpl_model(path)
+    rng = np.random.default_rng(2)
+    theta, betas = rng.normal(0, 0.2, (24, 3)), rng.normal(0, 1, 10)
+    verts, joints = model.forward(theta, np.array([3.0, 1.0, -0.9]), betas)
+    res = PoseResults(2.0, 0, (PersonResult(4, joints, theta, joints[0], 1.7, np.ones(23), betas),))
+    stream = open_stream(f"save {tmp_path / 'm.rrd'}")
+    RerunLog(stream, mesh_fn=smpl_mesh_fn(str(path))).log_results(res)
+    stream.flush()
+    stream.disconnect()
+    got = read_rrd(tmp_path / "m.rrd")
+    np.testing.assert_allclose(got["/world/persons/4/mesh:Mesh3D:vertex_positions"][2.0], verts, atol=1e-6)
+    np.testing.assert_array_equal(np.reshape(got["/world/persons/4/mesh:Mesh3D:triangle_indices"][2.0], (-1, 3)),
+                                  model.faces)
