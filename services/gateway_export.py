@@ -95,7 +95,7 @@ class SessionHistory:
 
 
 def export_person(results: Iterable[PoseResults], person_id: int, fmt: str, *, units: str = "cm",
-                  fps: float | None = None) -> bytes:
+                  fps: float | None = None, skeleton: str = "smpl") -> bytes:
     """One person's motion over ``results`` as the bytes of a .bvh ("bvh"), .npz ("smpl") or .json file.
 
     Raises KeyError when the person is in none of the results.
@@ -103,7 +103,7 @@ def export_person(results: Iterable[PoseResults], person_id: int, fmt: str, *, u
     tracks = collect_tracks(results, fps=fps)
     if person_id not in tracks:
         raise KeyError(person_id)
-    return export_bytes(tracks[person_id], fmt, units=units)
+    return export_bytes(tracks[person_id], fmt, units=units, skeleton=skeleton)
 
 
 def history_of(app) -> SessionHistory | None:
@@ -141,6 +141,8 @@ def export_route(
     person_id: Annotated[int, Path(ge=0, description="LiDAR track id (GET /persons)")],
     ext: Annotated[str, Path(description="bvh, npz or json")],
     units: Annotated[str, Query(pattern="^(cm|m)$", description="BVH length unit")] = "cm",
+    skeleton: Annotated[str, Query(pattern="^(smpl|humanoid)$",
+                                   description="BVH joint names: smpl or humanoid (Mixamo/Unity)")] = "smpl",
 ) -> Response:
     if ext not in _FORMAT_OF_EXT:
         raise HTTPException(status_code=422, detail=f"unknown export extension {ext!r}: use .bvh, .npz or .json")
@@ -148,7 +150,7 @@ def export_route(
     if hist is None:
         raise HTTPException(status_code=503, detail="gateway is starting: no session history yet")
     try:
-        data = export_person(hist.snapshot(), person_id, _FORMAT_OF_EXT[ext], units=units)
+        data = export_person(hist.snapshot(), person_id, _FORMAT_OF_EXT[ext], units=units, skeleton=skeleton)
     except KeyError:
         raise HTTPException(status_code=404, detail=f"person {person_id} has no results this session "
                                                     "(GET /persons lists the ids)") from None

@@ -154,6 +154,9 @@ def test_a_restarted_gateway_restores_the_results_it_had_accepted(tmp_path):
             # the export history of the session includes the restored results
             bvh = client.get("/export/2.bvh")
             assert bvh.status_code == 200 and "Frames: 12" in bvh.text
+            hum = client.get("/export/2.bvh?skeleton=humanoid")  # Mixamo/Unity joint names, same motion
+            assert hum.status_code == 200 and "ROOT mixamorig:Hips" in hum.text and "MOTION" in hum.text
+            assert hum.text.split("MOTION")[1] == bvh.text.split("MOTION")[1]
             s.put(keys.smpl_results("default"), schema.encode(_results(rng, 2.2, 12, [2])))
             lk.wait_for(lambda: client.get("/poses/latest").json()["seq"] == 12, 5, what="a new result")
         from services.recording import Recording
