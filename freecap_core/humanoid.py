@@ -79,7 +79,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import ShapeError, check_array
-from .kinematics import rotvec_to_matrix
+from .geometry import rotvec_to_matrix
 from .skeleton import NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS
 
 #: (Unity HumanBodyBones name, Mixamo name) of each SMPL-24 joint, in SMPL order.

@@ -15,8 +15,10 @@ import os
 
 from freecap_core.frames import CameraEstimate, LidarSweep, PoseResults
 
-from .. import keys
-from ..bus import BusConfig, Item, Service, add_bus_arguments, bus_config_from_args
+from ..bus import keys
+from ..bus.inbox import Item
+from ..bus.service import Service
+from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args
 
 
 class RerunOutService(Service):

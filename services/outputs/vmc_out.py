@@ -23,8 +23,10 @@ import time
 from freecap_core.frames import PoseResults
 from freecap_core.vmc import DEFAULT_VMC_PORT, Message, Outgoing, VmcConfig, VmcPlanner
 
-from .. import keys
-from ..bus import BusConfig, Item, Service, add_bus_arguments, bus_config_from_args
+from ..bus import keys
+from ..bus.inbox import Item
+from ..bus.service import Service
+from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args
 
 _OSC_TYPE = {str: "s", float: "f", int: "i"}
 

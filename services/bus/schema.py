@@ -1,0 +1,251 @@
+"""The wire schema: every FreeCap frame as versioned msgpack, on the bus and on disk alike.
+
+A frame is a msgpack map with, at least::
+
+    {"schema": "freecap.<kind>", "v": [MAJOR, MINOR], "t": <capture time s>, "seq": <int>, ...}
+
+numpy arrays travel as maps ``{"nd": "<f4", "shape": [N, 3], "data": <bytes>}``: a
+little-endian numpy dtype string, the shape, and the C-order raw bytes. No pickle, ever.
+
+A decoder rejects an unknown schema name or an unknown MAJOR version with
+:class:`WireError`; a newer MINOR version of a known schema is accepted (new fields are
+ignored). Documented in ``docs/formats.md``; golden bytes in ``tests/services/bus/test_schema.py``
+pin it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from freecap_core.errors import FrameError
+from freecap_core.frames import (
+    CameraEstimate,
+    CameraKeypoints,
+    FusedPersons,
+    LidarPersons,
+    LidarSweep,
+    PersonResult,
+    PoseResults,
+)
+
+#: Largest frame a decoder accepts, bytes (a 2M-point sweep is 32 MB).
+MAX_FRAME_BYTES = 64 * 1024 * 1024
+#: Largest array (elements) inside a frame.
+MAX_ARRAY_ELEMENTS = 16 * 1024 * 1024
+_ALLOWED_DTYPES = {"<f4", "<f8", "<i4", "<i8", "<u1", "<u2", "<u4", "|u1", "|b1", "<i2"}
+
+
+class WireError(FrameError):
+    """A frame could not be decoded: not msgpack, unknown schema or version, bad field."""
+
+
+# ------------------------------------------------------------------ arrays
+def encode_array(a: np.ndarray) -> dict:
+    """numpy array -> ``{"nd", "shape", "data"}`` (little-endian, C order)."""
+    a = np.asarray(a)
+    if a.dtype.kind == "f" and a.dtype.itemsize not in (4, 8):
+        a = a.astype(np.float64)
+    a = np.ascontiguousarray(a.astype(a.dtype.newbyteorder("<"), copy=False))
+    return {"nd": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def decode_array(obj: Any, name: str = "array") -> np.ndarray:
+    """``{"nd", "shape", "data"}`` -> numpy array (a copy: writable, owns its memory)."""
+    if not isinstance(obj, dict) or not {"nd", "shape", "data"} <= set(obj):
+        raise WireError(f"{name}: expected an array map with nd, shape, data")
+    dt, shape, data = obj["nd"], obj["shape"], obj["data"]
+    if dt not in _ALLOWED_DTYPES:
+        raise WireError(f"{name}: dtype {dt!r} not allowed (use one of {sorted(_ALLOWED_DTYPES)})")
+    if not isinstance(shape, (list, tuple)) or len(shape) > 6 or not all(isinstance(s, int) and s >= 0 for s in shape):
+        raise WireError(f"{name}: bad shape {shape!r}")
+    n = 1
+    for s in shape:  # Python ints: no overflow on absurd shapes
+        n *= s
+    if n > MAX_ARRAY_ELEMENTS:
+        raise WireError(f"{name}: {n} elements exceeds the limit of {MAX_ARRAY_ELEMENTS}")
+    if not isinstance(data, (bytes, bytearray)):
+        raise WireError(f"{name}: data must be bytes")
+    dtype = np.dtype(dt)
+    if len(data) != n * dtype.itemsize:
+        raise WireError(f"{name}: {len(data)} bytes do not match shape {list(shape)} of {dt}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+
+
+def _opt_array(obj, name):
+    return None if obj is None else decode_array(obj, name)
+
+
+def _opt_enc(a):
+    return None if a is None else encode_array(a)
+
+
+# ------------------------------------------------------------------ schemas
+SCHEMA_VERSIONS: dict[str, tuple[int, int]] = {
+    "freecap.lidar_sweep": (1, 0),
+    "freecap.lidar_persons": (1, 0),
+    "freecap.camera_keypoints": (1, 0),
+    "freecap.camera_estimate": (1, 0),
+    "freecap.fused_persons": (1, 0),
+    "freecap.pose_results": (1, 0),
+}
+
+
+def _header(schema: str, t: float, seq: int) -> dict:
+    return {"schema": schema, "v": list(SCHEMA_VERSIONS[schema]), "t": float(t), "seq": int(seq)}
+
+
+def frame_to_dict(frame) -> dict:
+    """A core frame -> its wire map (before msgpack)."""
+    if isinstance(frame, LidarSweep):
+        d = _header("freecap.lidar_sweep", frame.t, frame.seq)
+        d.update(sensor=frame.sensor_id, points=encode_array(frame.points.astype(np.float32)))
+    elif isinstance(frame, LidarPersons):
+        d = _header("freecap.lidar_persons", frame.t, frame.seq)
+        d.update(
+            sensor=frame.sensor_id, track_ids=encode_array(frame.track_ids),
+            joints=encode_array(frame.joints.astype(np.float32)),
+            confidence=encode_array(frame.confidence.astype(np.float32)),
+            centroids=encode_array(frame.centroids.astype(np.float32)),
+            body_pose=_opt_enc(None if frame.body_pose is None else frame.body_pose.astype(np.float32)),
+        )
+    elif isinstance(frame, CameraKeypoints):
+        d = _header("freecap.camera_keypoints", frame.t, frame.seq)
+        d.update(
+            sensor=frame.camera_id, image_size=list(frame.image_size),
+            keypoints=encode_array(frame.keypoints.astype(np.float32)),
+            scores=encode_array(frame.scores.astype(np.float32)),
+            K=_opt_enc(frame.K), boxes=_opt_enc(None if frame.boxes is None else frame.boxes.astype(np.float32)),
+            track_ids=_opt_enc(frame.track_ids),
+        )
+    elif isinstance(frame, CameraEstimate):
+        d = _header("freecap.camera_estimate", frame.t, frame.seq)
+        d.update(
+            sensor=frame.camera_id, t_lidar=float(frame.t_lidar), matches=encode_array(frame.matches),
+            match_confidence=encode_array(frame.match_confidence.astype(np.float32)),
+            cam_track_ids=encode_array(frame.cam_track_ids),
+            R_cam_from_world=_opt_enc(frame.R_cam_from_world), t_cam_from_world=_opt_enc(frame.t_cam_from_world),
+            K=encode_array(frame.K), image_size=list(frame.image_size), clock_offset_s=float(frame.clock_offset_s),
+            reproj_err_px=float(frame.reproj_err_px), inliers=int(frame.inliers), status=str(frame.status),
+        )
+    elif isinstance(frame, FusedPersons):
+        d = _header("freecap.fused_persons", frame.t, frame.seq)
+        d.update(
+            person_ids=encode_array(frame.person_ids), joints=encode_array(frame.joints.astype(np.float32)),
+            confidence=encode_array(frame.confidence.astype(np.float32)),
+            bone_lengths=encode_array(frame.bone_lengths.astype(np.float32)),
+            sensors=[list(s) for s in frame.sensors],
+            body_pose=_opt_enc(None if frame.body_pose is None else frame.body_pose.astype(np.float32)),
+        )
+    elif isinstance(frame, PoseResults):
+        d = _header("freecap.pose_results", frame.t, frame.seq)
+        d.update(shape_model=frame.shape_model, persons=[
+            {
+                "id": int(p.person_id), "joints": encode_array(p.joints.astype(np.float32)),
+                "theta": encode_array(p.theta.astype(np.float32)), "trans": encode_array(p.trans),
+                "height_m": float(p.height_m), "bone_scale": encode_array(p.bone_scale.astype(np.float32)),
+                "betas": _opt_enc(p.betas), "sensors": list(p.sensors), "fit_err_m": float(p.fit_err_m),
+            }
+            for p in frame.persons
+        ])
+    else:
+        raise TypeError(f"not a FreeCap frame: {type(frame).__name__}")
+    return d
+
+
+def encode(frame) -> bytes:
+    """A core frame -> msgpack bytes, ready for the bus or a recording."""
+    return msgpack.packb(frame_to_dict(frame), use_bin_type=True)
+
+
+def peek_schema(d: dict) -> str:
+    """Check a decoded map's schema name and version; return the name."""
+    if not isinstance(d, dict):
+        raise WireError("frame is not a msgpack map")
+    name, v = d.get("schema"), d.get("v")
+    if name not in SCHEMA_VERSIONS:
+        raise WireError(f"unknown schema {name!r}")
+    if not isinstance(v, (list, tuple)) or len(v) != 2 or not all(isinstance(x, int) for x in v):
+        raise WireError(f"{name}: bad version field {v!r}")
+    if v[0] != SCHEMA_VERSIONS[name][0]:
+        raise WireError(f"{name}: unsupported major version {v[0]} (this build reads {SCHEMA_VERSIONS[name][0]}.x)")
+    return name
+
+
+def unpack(payload: bytes) -> dict:
+    """msgpack bytes -> map, with size limits; raises :class:`WireError`."""
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise WireError("payload is not bytes")
+    if len(payload) > MAX_FRAME_BYTES:
+        raise WireError(f"frame of {len(payload)} bytes exceeds the limit of {MAX_FRAME_BYTES}")
+    try:
+        return msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True,
+                               max_bin_len=MAX_FRAME_BYTES, max_str_len=1 << 20,
+                               max_array_len=1 << 20, max_map_len=1 << 16)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise WireError(f"not valid msgpack: {type(exc).__name__}: {exc}") from None
+
+
+def dict_to_frame(d: dict):
+    """A wire map -> a validated core frame. Raises :class:`WireError` / FrameError."""
+    name = peek_schema(d)
+    try:
+        t, seq = d["t"], d["seq"]
+        if not isinstance(seq, int):
+            raise WireError(f"{name}: seq must be an integer")
+        if name == "freecap.lidar_sweep":
+            return LidarSweep(d["sensor"], t, seq, decode_array(d["points"], "points"))
+        if name == "freecap.lidar_persons":
+            return LidarPersons(
+                d["sensor"], t, seq, decode_array(d["track_ids"], "track_ids"),
+                decode_array(d["joints"], "joints"), decode_array(d["confidence"], "confidence"),
+                decode_array(d["centroids"], "centroids"), _opt_array(d.get("body_pose"), "body_pose"),
+            )
+        if name == "freecap.camera_keypoints":
+            return CameraKeypoints(
+                d["sensor"], t, seq, tuple(d["image_size"]), decode_array(d["keypoints"], "keypoints"),
+                decode_array(d["scores"], "scores"), _opt_array(d.get("K"), "K"),
+                _opt_array(d.get("boxes"), "boxes"), _opt_array(d.get("track_ids"), "track_ids"),
+            )
+        if name == "freecap.camera_estimate":
+            return CameraEstimate(
+                d["sensor"], t, d["t_lidar"], seq, decode_array(d["matches"], "matches"),
+                decode_array(d["match_confidence"], "match_confidence"),
+                decode_array(d["cam_track_ids"], "cam_track_ids"),
+                _opt_array(d.get("R_cam_from_world"), "R_cam_from_world"),
+                _opt_array(d.get("t_cam_from_world"), "t_cam_from_world"),
+                decode_array(d["K"], "K"), tuple(d["image_size"]), float(d["clock_offset_s"]),
+                float(d["reproj_err_px"]), int(d["inliers"]), str(d["status"]),
+            )
+        if name == "freecap.fused_persons":
+            return FusedPersons(
+                t, seq, decode_array(d["person_ids"], "person_ids"), decode_array(d["joints"], "joints"),
+                decode_array(d["confidence"], "confidence"), decode_array(d["bone_lengths"], "bone_lengths"),
+                tuple(tuple(str(x) for x in s) for s in d.get("sensors", ())),
+                _opt_array(d.get("body_pose"), "body_pose"),
+            )
+        if name == "freecap.pose_results":
+            persons = tuple(
+                PersonResult(
+                    int(p["id"]), decode_array(p["joints"], "joints"), decode_array(p["theta"], "theta"),
+                    decode_array(p["trans"], "trans"), float(p["height_m"]),
+                    decode_array(p["bone_scale"], "bone_scale"), _opt_array(p.get("betas"), "betas"),
+                    tuple(str(s) for s in p.get("sensors", ())), float(p.get("fit_err_m", float("nan"))),
+                )
+                for p in d["persons"]
+            )
+            return PoseResults(t, seq, persons, str(d.get("shape_model", "template")))
+    except WireError:
+        raise
+    except FrameError as exc:
+        raise WireError(f"{name}: {exc}") from None
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise WireError(f"{name}: missing or malformed field ({type(exc).__name__}: {exc})") from None
+    raise WireError(f"no decoder for {name}")  # pragma: no cover
+
+
+def decode(payload: bytes):
+    """msgpack bytes -> a validated core frame; raises :class:`WireError` on anything wrong."""
+    return dict_to_frame(unpack(payload))

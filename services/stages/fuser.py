@@ -1,0 +1,223 @@
+"""``freecap run fuser``: fuse each LiDAR persons frame with the cameras' views of that instant.
+
+Subscribes ``keys.lidar_persons`` (FIFO), ``keys.camera_keypoints`` and ``keys.camera_estimate``
+(FIFO, small per-camera buffers keyed by ``seq``) and the cameras' liveliness. For each LiDAR frame
+at LiDAR time ``t`` it waits until every live camera's newest view is at or past ``t`` — at most
+``--wait-ms`` (default 60 ms: one 30-fps camera period plus matching) after the LiDAR frame arrived —
+then, per camera, takes the estimates bracketing ``t`` in LiDAR time (the last at or before, the first
+after; each ``|t_lidar - t| <= --max-dt-ms``) with the keypoint frames of the same camera id and ``seq`` as
+:class:`freecap_core.fusion.CameraView`, and publishes ``Fuser.process(lidar, views)`` on
+``keys.fused_joints``. With no live camera it fuses LiDAR only, at once. A camera whose newest
+estimate has no usable pose (still searching, lost, no solution) is not waited for either: it could
+not contribute, and waiting for it would only add latency while it acquires. Nor is a camera in its
+first ``--settle-s`` (2 s) of usable estimates: right after an acquisition the matcher refines that
+camera's clock offset and focal length in a few blocking searches, so its estimates come late; they
+are fused whenever they are there in time, and the camera is waited for once it has settled.
+
+The timing policy (views kept per camera, the bracketing views, the bounded wait) is
+:class:`freecap_core.view_timing.ViewSelector`, the same as the offline pipeline's; this service adds
+the transport: a view is a camera's estimate paired with its keypoint frame (same camera, ``seq`` and
+``t``), whichever arrives last, and which cameras are worth waiting for (above).
+
+At most ``--max-pending`` LiDAR frames wait for cameras; beyond that the oldest is fused immediately.
+When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
+dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import threading
+import time
+from collections.abc import Callable
+
+from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
+from freecap_core.fusion import USABLE_STATUSES
+from freecap_core.view_timing import ViewSelector
+
+from ..bus import keys, schema
+from ..bus.inbox import Item
+from ..bus.service import Service
+from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, parse_alive
+
+#: Camera frames / estimates kept per camera (about 2 s at 30 fps).
+PER_CAMERA_BUFFER = 64
+#: A camera with no estimate for this long (wall s) is not waited for.
+STALE_CAMERA_S = 1.0
+#: A camera is waited for only after this long (wall s) of usable estimates (see the module docstring).
+SETTLE_S = 2.0
+#: A camera whose newest view is this close before a LiDAR frame (s, LiDAR clock) has passed it.
+PASSED_TOLERANCE_S = 1e-3
+
+
+def _usable(est: CameraEstimate) -> bool:
+    """Can this estimate contribute to fusion (a pose, a matched or coasting status)?"""
+    return est.has_pose and est.status in USABLE_STATUSES
+
+
+def _bounded_put(buf: collections.OrderedDict, key, value) -> None:
+    """``buf[key] = value``, forgetting the oldest entries beyond ``PER_CAMERA_BUFFER``."""
+    buf[key] = value
+    while len(buf) > PER_CAMERA_BUFFER:
+        buf.popitem(last=False)
+
+
+def default_fuser_factory():
+    from freecap_core.fusion import Fuser, FusionConfig
+
+    return Fuser(FusionConfig())
+
+
+def default_view_factory(frame, estimate):
+    from freecap_core.fusion import CameraView
+
+    return CameraView(frame=frame, estimate=estimate)
+
+
+class FuserService(Service):
+    """See the module docstring."""
+
+    name = "fuser"
+
+    def __init__(self, bus: BusConfig, *, wait_s: float = 0.06, max_dt_s: float = 0.05, max_pending: int = 8,
+                 lidar_queue: int = 16, settle_s: float = SETTLE_S,
+                 factory: Callable[[], object] = default_fuser_factory,
+                 view_factory: Callable[[object, object], object] = default_view_factory):
+        super().__init__(bus)
+        self.wait_s, self.max_dt_s, self.max_pending = wait_s, max_dt_s, max_pending
+        self.lidar_queue = lidar_queue
+        self.settle_s = settle_s
+        #: camera -> wall time of its first usable estimate in a row (absent: its newest is not usable)
+        self.usable_since: dict[str, float] = {}
+        self.fuser = factory()
+        self.view_factory = view_factory
+        #: camera views and the LiDAR frames waiting for them (the wait runs on the wall clock of arrival)
+        self.views = ViewSelector(history=PER_CAMERA_BUFFER, max_wait_s=wait_s, max_dt_s=max_dt_s,
+                                  tolerance_s=PASSED_TOLERANCE_S)
+        self.kp: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraKeypoints
+        self.unpaired: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraEstimate before its frame
+        self.est_wall: dict[str, float] = {}
+        self.alive: dict[str, set[str]] = collections.defaultdict(set)
+        self._alive_lock = threading.Lock()
+        self.fused = 0
+        self.last_views: dict[str, int] = {}
+
+    def setup(self) -> None:
+        self.lane("lidar", policy="fifo", maxlen=self.lidar_queue, priority=1)
+        self.lane("estimate", policy="fifo", maxlen=1024, priority=0)
+        self.lane("keypoints", policy="fifo", maxlen=1024, priority=0)
+        self.subscribe(keys.lidar_persons(self.site), "lidar")
+        self.subscribe(keys.camera_estimate(self.site), "estimate")
+        self.subscribe(keys.camera_keypoints(self.site), "keypoints")
+        self.subscribe_liveliness(keys.alive(self.site, "camera", "*", "*"), self._on_alive)
+
+    def _on_alive(self, key: str, alive: bool) -> None:  # zenoh thread
+        p = parse_alive(key)
+        if p is not None:
+            with self._alive_lock:
+                (self.alive[p[1]].add if alive else self.alive[p[1]].discard)(p[2])
+
+    def alive_cameras(self) -> set[str]:
+        with self._alive_lock:
+            return {c for c, insts in self.alive.items() if insts}
+
+    def live_cameras(self, now: float) -> list[str]:
+        """Cameras with a token and a recent estimate that has a usable pose, settled for ``settle_s``
+        (the ones worth waiting for)."""
+        alive = self.alive_cameras()
+        return [c for c in alive if c in self.usable_since and now - self.est_wall[c] < STALE_CAMERA_S
+                and now - self.usable_since[c] >= self.settle_s]
+
+    def handle(self, item: Item) -> None:
+        if item.lane == "lidar":
+            fr = self.decode(item, LidarPersons)
+            if fr is not None:
+                self.views.wait(fr, t=fr.t, since=item.t_recv)
+                while self.views.pending > self.max_pending:
+                    self._fuse(self.views.pop_oldest())
+        elif item.lane == "keypoints":
+            fr = self.decode(item, CameraKeypoints)
+            if fr is not None:
+                _bounded_put(self.kp.setdefault(fr.camera_id, collections.OrderedDict()), fr.seq, fr)
+                est = self.unpaired.get(fr.camera_id, {}).pop(fr.seq, None)
+                if est is not None:
+                    self._pair(fr, est)
+        else:
+            est = self.decode(item, CameraEstimate)
+            if est is not None:
+                kp = self.kp.get(est.camera_id, {}).get(est.seq)
+                if kp is not None:
+                    self._pair(kp, est)
+                else:
+                    _bounded_put(self.unpaired.setdefault(est.camera_id, collections.OrderedDict()), est.seq, est)
+                self.est_wall[est.camera_id] = now = time.time()
+                if _usable(est):
+                    self.usable_since.setdefault(est.camera_id, now)
+                else:
+                    self.usable_since.pop(est.camera_id, None)
+        self.flush()
+
+    def _pair(self, kp: CameraKeypoints, est: CameraEstimate) -> None:
+        """A camera view: the estimate with its own keypoint frame (same seq and capture time)."""
+        if kp.t == est.t:
+            self.views.add(est.camera_id, self.view_factory(kp, est))
+
+    def tick(self) -> None:
+        # forget cameras that left
+        with self._alive_lock:
+            left = [c for c, insts in self.alive.items() if not insts]
+            for cam in left:
+                self.alive.pop(cam, None)
+        for cam in left:
+            self.kp.pop(cam, None)
+            self.unpaired.pop(cam, None)
+            self.views.drop_camera(cam)
+            self.est_wall.pop(cam, None)
+            self.usable_since.pop(cam, None)
+        self.flush()
+
+    def flush(self) -> None:
+        """Fuse the waiting LiDAR frames the live cameras have passed, or that waited ``wait_s``."""
+        now = time.time()
+        for fr in self.views.pop_ready(now, cameras=self.live_cameras(now)):
+            self._fuse(fr)
+
+    def views_for(self, fr: LidarPersons) -> list:
+        """Per alive camera, the views bracketing the frame's LiDAR time (``ViewSelector.views_at``)."""
+        return self.views.views_at(fr.t, cameras=self.alive_cameras())
+
+    def _fuse(self, fr: LidarPersons) -> None:
+        t0 = time.perf_counter()
+        views = self.views_for(fr)
+        try:
+            fused = self.fuser.process(fr, views)
+        except Exception as exc:
+            self.counters.bad(f"lidar/{fr.sensor_id}", f"fusion failed: {type(exc).__name__}: {exc}")
+            self.rlog.warning("fuse", "fuser: frame t=%.3f failed: %s: %s", fr.t, type(exc).__name__, exc)
+            return
+        self.publish(keys.fused_joints(self.site), schema.encode(fused))
+        self.latency.add(time.perf_counter() - t0)
+        self.fused += 1
+        self.last_views = {"t": fr.t, "cameras": len(views)}
+
+    def status_extra(self) -> dict:
+        return {"pending": self.views.pending, "fused": self.fused, "cameras": sorted(self.alive_cameras()),
+                "last": self.last_views}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_bus_arguments(p)
+    p.add_argument("--wait-ms", type=float, default=60.0, help="longest wait for cameras per LiDAR frame (ms)")
+    p.add_argument("--max-dt-ms", type=float, default=50.0, help="largest LiDAR-time gap of a usable camera view (ms)")
+    p.add_argument("--max-pending", type=int, default=8, help="LiDAR frames allowed to wait for cameras")
+    p.add_argument("--settle-s", type=float, default=SETTLE_S,
+                   help="a camera is waited for after this long of usable estimates (s; its early refits block)")
+    p.add_argument("--lidar-queue", type=int, default=16,
+                   help="LiDAR frames queued when fusion falls behind (oldest dropped beyond: bounds latency)")
+
+
+def main(args) -> int:
+    return FuserService(bus_config_from_args(args), wait_s=args.wait_ms / 1e3, max_dt_s=args.max_dt_ms / 1e3,
+                        max_pending=args.max_pending, lidar_queue=args.lidar_queue,
+                        settle_s=args.settle_s).run()

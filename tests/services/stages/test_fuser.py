@@ -1,0 +1,157 @@
+"""fuser service in-process over real Zenoh: which camera views go with which LiDAR frame, and when."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # livekit
+import livekit as lk  # noqa: E402
+
+from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons  # noqa: E402
+from services.bus import keys, schema  # noqa: E402
+from services.bus.session import BusConfig, declare_alive  # noqa: E402
+from services.stages.fuser import FuserService  # noqa: E402
+
+K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+
+
+class RecordingFuser(lk.DoubleFuser):
+    """Test double: remembers, per LiDAR frame, the (camera, seq) of the views it was given."""
+
+    def __init__(self):
+        self.calls: list = []
+
+    def process(self, lidar, views):
+        self.calls.append((lidar.seq, sorted((v.frame.camera_id, v.frame.seq) for v in views), time.time()))
+        return super().process(lidar, views)
+
+
+def _lidar(rng, t, seq):
+    j = rng.normal(size=(2, 24, 3))
+    return LidarPersons("lidar0", t, seq, np.array([1, 2]), j, np.ones((2, 24)), j.mean(1))
+
+
+def _camera(rng, cam, t_cam, seq, offset):
+    kp = CameraKeypoints(cam, t_cam, seq, (640, 480), rng.uniform(0, 600, (2, 17, 2)), np.full((2, 17), 0.9), K)
+    est = CameraEstimate(cam, t_cam, t_cam + offset, seq, np.array([[1, 0]]), np.array([0.9]), np.array([0]),
+                         np.eye(3), np.zeros(3), K, (640, 480), offset)
+    return kp, est
+
+
+def _put_camera(s, rng, cam, tc, seq, offset):
+    """Publish one camera frame and its estimate (LiDAR time ``tc + offset``)."""
+    for fr in _camera(rng, cam, tc, seq, offset):
+        s.put(keys.camera_keypoints("default", cam) if isinstance(fr, CameraKeypoints)
+              else keys.camera_estimate("default", cam), schema.encode(fr))
+
+
+def _newest_seq(svc, cam):
+    """``seq`` of the camera's newest view at the fuser (estimate paired with its frame), or None."""
+    view = svc.views.newest(cam)
+    return None if view is None else view.estimate.seq
+
+
+def _run(svc):
+    th = threading.Thread(target=svc.run, kwargs={"install_signals": False}, daemon=True)
+    th.start()
+    lk.wait_for(lambda: svc.session is not None and len(svc._subs) >= 4, 20, what="fuser up")
+    time.sleep(0.3)
+    return th
+
+
+def _start_fuser(settle_s: float):
+    """A fuser (0.3 s wait, 50 ms max dt) around a RecordingFuser on a fresh hub, and a session on it."""
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    double = RecordingFuser()
+    svc = FuserService(BusConfig(hub=hub), wait_s=0.3, max_dt_s=0.05, settle_s=settle_s, factory=lambda: double,
+                       view_factory=lk._View)
+    return s, double, svc, _run(svc)
+
+
+def test_views_nearest_in_lidar_time_and_bounded_wait():
+    rng = np.random.default_rng(2)
+    s, double, svc, th = _start_fuser(settle_s=0.0)
+    try:
+        out = lk.Collector(s, keys.fused_joints("default"))
+        # no camera yet: LiDAR-only, at once
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 0.5, 5)))
+        lk.wait_for(lambda: len(out) == 1, 5, what="LiDAR-only frame")
+        assert double.calls[0][:2] == (5, [])
+        tok = declare_alive(s, "default", "camera", "cam0", "1-a")
+        # camera clock 0.2 s behind the LiDAR: camera t 0.78, 0.81, 0.84 are LiDAR t 0.98, 1.01, 1.04
+        for seq, tc in enumerate((0.72, 0.75, 0.78)):
+            _put_camera(s, rng, "cam0", tc, seq, 0.2)
+        time.sleep(0.3)
+        t_pub = time.time()
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0, 10)))
+        time.sleep(0.1)  # the fuser waits for cam0 to pass LiDAR t=1.0 (its newest is 0.98)
+        assert len(out) == 1
+        for seq, tc in ((3, 0.81), (4, 0.84)):
+            _put_camera(s, rng, "cam0", tc, seq, 0.2)
+        lk.wait_for(lambda: len(out) == 2, 5, what="fused frame with the camera")
+        seq, views, t_done = double.calls[1]
+        assert seq == 10 and views == [("cam0", 2), ("cam0", 3)]  # LiDAR times 0.98 and 1.01 bracket 1.0
+        assert out.frames()[1].sensors[0] == ("lidar0", "cam0")
+        # a camera that never catches up is waited for at most wait_s (0.3 s), then left out (> max_dt)
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.5, 15)))
+        t_pub = time.time()
+        lk.wait_for(lambda: len(out) == 3, 5, what="frame fused after the bounded wait")
+        seq, views, t_done = double.calls[2]
+        assert seq == 15 and views == [] and 0.25 < t_done - t_pub < 1.0  # 1 s: scheduling on loaded cores
+        # a camera still searching (no pose) could not contribute: it is not waited for
+        kp, est = _camera(rng, "cam0", 1.4, 5, 0.2)
+        est = CameraEstimate("cam0", 1.4, 1.6, 5, np.zeros((0, 2), int), np.zeros(0), np.zeros(0, int), None, None,
+                             K, (640, 480), 0.2, status="searching")
+        s.put(keys.camera_keypoints("default", "cam0"), schema.encode(kp))
+        s.put(keys.camera_estimate("default", "cam0"), schema.encode(est))
+        lk.wait_for(lambda: _newest_seq(svc, "cam0") == 5, 5, what="the searching estimate")
+        t_pub = time.time()
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 2.0, 20)))
+        lk.wait_for(lambda: len(out) == 4, 5, what="frame fused without waiting for a searching camera")
+        seq, views, t_done = double.calls[3]
+        assert seq == 20 and views == [] and t_done - t_pub < 0.25  # well under the 0.3 s wait
+        tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
+
+
+def test_a_camera_is_waited_for_only_once_it_has_settled():
+    """Right after acquisition a camera's estimates come late (the matcher's blocking refits): for its
+    first settle_s of usable estimates the fuser uses its views when they are there but does not wait."""
+    rng = np.random.default_rng(3)
+    s, double, svc, th = _start_fuser(settle_s=1.0)
+    try:
+        out = lk.Collector(s, keys.fused_joints("default"))
+        tok = declare_alive(s, "default", "camera", "cam0", "1-a")
+        _put_camera(s, rng, "cam0", 0.78, 0, 0.2)  # LiDAR t 0.98: the camera's first usable estimate
+        lk.wait_for(lambda: _newest_seq(svc, "cam0") is not None, 5, what="the first estimate")
+        # not settled: a LiDAR frame past the camera's newest view is fused at once, with that view
+        t_pub = time.time()
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0, 10)))
+        lk.wait_for(lambda: len(out) == 1, 5, what="frame fused without waiting")
+        seq, views, t_done = double.calls[0]
+        assert seq == 10 and views == [("cam0", 0)] and t_done - t_pub < 0.25  # < the 0.3 s wait
+        time.sleep(1.1)  # settled now (and the estimate stays recent: STALE_CAMERA_S is 1 s)
+        _put_camera(s, rng, "cam0", 1.78, 1, 0.2)  # LiDAR t 1.98
+        lk.wait_for(lambda: _newest_seq(svc, "cam0") == 1, 5, what="a settled camera's estimate")
+        t_pub = time.time()
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 2.0, 20)))
+        time.sleep(0.1)
+        assert len(out) == 1  # waited for: cam0's newest is at 1.98 < 2.0
+        _put_camera(s, rng, "cam0", 1.81, 2, 0.2)  # LiDAR t 2.01: passes it
+        lk.wait_for(lambda: len(out) == 2, 5, what="frame fused once the settled camera passed it")
+        seq, views, _ = double.calls[1]
+        assert seq == 20 and views == [("cam0", 1), ("cam0", 2)]
+        tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
