@@ -30,7 +30,7 @@ class RerunOutService(Service):
 
         self.sink = sink
         self.stream = open_stream(sink)
-        self.rlog_rr = RerunLog(self.stream, mesh_fn=smpl_mesh_fn(smpl_model),
+        self.rerun = RerunLog(self.stream, mesh_fn=smpl_mesh_fn(smpl_model),
                                 max_points=max_points or DEFAULT_MAX_POINTS)
 
     def setup(self) -> None:
@@ -45,10 +45,10 @@ class RerunOutService(Service):
         expect = {"results": PoseResults, "estimates": CameraEstimate, "points": LidarSweep}[item.lane]
         fr = self.decode(item, expect)
         if fr is not None:
-            self.rlog_rr.log(fr)
+            self.rerun.log(fr)
 
     def status_extra(self) -> dict:
-        return {"sink": self.sink, "logged": dict(self.rlog_rr.logged)}
+        return {"sink": self.sink, "logged": dict(self.rerun.logged)}
 
     def run(self, **kwargs) -> int:
         try:

@@ -228,3 +228,46 @@ def test_rerun_live_recording_holds_the_gateways_values(live):
     assert "/world/cameras/cam0:Pinhole:image_from_camera" in got
     shown = read_rrd(live["rrd"], latest_at=True)["/world/persons/3/joints:Points3D:positions"]
     assert max(shown) < LEAVE_T + 0.05  # person 3 cleared once gone
+
+
+@pytest.mark.slow
+def test_freecap_up_with_vmc_and_rerun(tmp_path):
+    """``freecap up --vmc HOST:PORT --rerun save FILE`` on a synthetic scene: avatars arrive over VMC, the
+    recording holds skeletons, and stopping releases every avatar (OK 0)."""
+    import signal
+    import subprocess
+
+    pytest.importorskip("datafusion")
+    from test_rerun_log import read_rrd
+
+    hub, port, base = lk.hub_endpoint(), free_port(), free_udp_base(2)
+    rrd = tmp_path / "up.rrd"
+    rx = lk.Proc(["--base-port", str(base), "--ports", "2", "--out", str(tmp_path / "vmc.jsonl")], name="receiver",
+                 module="tests.services.outputs.vmc_receiver", logdir=tmp_path)
+    log = open(tmp_path / "up.log", "w")
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--scene", "single_walker", "--seconds", "4",
+                          "--hub", hub, "--port", str(port), "--vmc", f"127.0.0.1:{base}", "--rerun", "save", str(rrd)],
+                         cwd=lk.ROOT, stdout=log, stderr=subprocess.STDOUT, text=True)
+    try:
+        out = tmp_path / "vmc.jsonl"
+
+        def poses():
+            lines = out.read_text().splitlines() if out.exists() else []
+            return len([x for x in lines if '"joints": [' in x]) >= 20
+
+        lk.wait_for(poses, 120, every=0.5, what="VMC pose frames from freecap up")
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=40) == 0
+        time.sleep(0.5)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        log.close()
+        rx.stop()
+    frames = [json.loads(x) for x in out.read_text().splitlines()]
+    assert all(f["port"] == base for f in frames)  # one person: slot 0
+    assert frames[-1]["ok"] == [0, 0, 0, 0]  # vmc-out released the avatar when it stopped
+    got = read_rrd(rrd)
+    assert any(k.startswith("/world/persons/") and k.endswith("joints:Points3D:positions") for k in got)
+    assert any(k.startswith("/world/cameras/") for k in got)
