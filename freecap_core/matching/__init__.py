@@ -7,6 +7,7 @@ none. Cameras are independent: run one matcher per camera. See ``docs/matching.m
 its states, its knobs and the module table; units and frames as in ``docs/conventions.md``.
 """
 
+from .camera_pose_filter import PoseFilter
 from .config import (
     METHODS,
     ConfigError,
@@ -23,8 +24,7 @@ from .config import (
 )
 from .costs import assign, person_sizes, reprojection_costs
 from .matcher import CameraMatcher, MatcherState
-from .pose_filter import PoseFilter
-from .static_pool import StaticPool
+from .static_camera import StaticPool
 
 __all__ = ["CameraMatcher", "MatchingConfig", "MatcherState", "METHODS", "PoseFilter", "StaticPool", "assign",
            "reprojection_costs", "person_sizes", "SearchConfig", "TrackingConfig", "FilterConfig", "StaticPoolConfig",

@@ -158,7 +158,7 @@ class StaticPoolConfig:
 
 @dataclass(frozen=True)
 class RefitConfig:
-    """The clock-offset and focal-length refits (:mod:`~freecap_core.matching.refit`).
+    """The clock-offset and focal-length refits (:mod:`~freecap_core.matching.clock_offset_focal`).
 
     estimate_offset: search the clock offset (False: the camera is synchronised with the LiDAR).
     max_offset_s: the offset search range +-s, [0, 1] (raise for badly synchronised cameras; each 0.1 s

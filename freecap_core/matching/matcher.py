@@ -6,7 +6,7 @@ is which LiDAR track and where the camera is (world -> camera). It owns one of e
 
 * the LiDAR buffer (joints interpolated to camera time + clock offset) and the 2D tracker;
 * :class:`~freecap_core.matching.optmatch.ProposalSearch` (OptMatch and the pose fits);
-* :class:`~freecap_core.matching.refit.Calibration` (clock offset, focal length, their refits);
+* :class:`~freecap_core.matching.clock_offset_focal.Calibration` (clock offset, focal length, their refits);
 * :class:`~freecap_core.matching.tracking.PairBook` and :class:`~freecap_core.matching.tracking.PoseTracker`
   (committed pairs; pose filter, static pool, per-frame refinement);
 * :class:`~freecap_core.matching.guards.FewPeopleGuard` and
@@ -34,12 +34,12 @@ from ..timesync import LidarBuffer
 from ..tracking2d import Tracker2D
 from .ablations import per_frame
 from .acquisition import Acquisition
+from .clock_offset_focal import Calibration, Refit
 from .config import MatchingConfig
 from .costs import MIN_JOINTS, person_sizes
 from .guards import FewPeopleGuard
 from .optmatch import ProposalSearch
-from .refit import Calibration, Refit
-from .static_pool import pool_survives
+from .static_camera import pool_survives
 from .tracking import PairBook, PoseTracker
 from .types import FrameContext, HeldPose, LidarPeople, Pose, WindowRecord
 

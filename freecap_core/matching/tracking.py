@@ -24,6 +24,8 @@ from ..geometry import (
     project_pinhole_uv,
 )
 from ..pnp import MIN_POINTS, pose_focal_jacobian, pose_jacobian, refine_gn, refine_lm
+from .camera_pose_filter import PoseFilter
+from .clock_offset_focal import Calibration
 from .config import MatchingConfig
 from .costs import (
     MAX_LM_POINTS,
@@ -36,9 +38,7 @@ from .costs import (
     subsample,
 )
 from .optmatch import ProposalSearch
-from .pose_filter import PoseFilter
-from .refit import Calibration
-from .static_pool import StaticPool
+from .static_camera import StaticPool
 from .types import FrameContext, MotionState, Refined, TrackedAssignment
 
 TRACK_MIN_JOINTS = 4  # joints a tracked person needs to be assigned (the pose pools everyone's joints)

@@ -132,7 +132,8 @@ def main(args: argparse.Namespace) -> int:
                             loop=not args.once, port=args.port, matchers=args.matchers,
                             cameras=tuple(args.camera_specs or ()), camera_args=camera_argv(args),
                             synthetic_cameras=not args.no_synthetic_cameras, lidar=args.lidar,
-                            lidar_args=lidar_argv(args), matcher_args=matcher_args, vmc=args.vmc, vmc_args=vmc_argv(args),
+                            lidar_args=lidar_argv(args), matcher_args=matcher_args,
+                            vmc=args.vmc, vmc_args=vmc_argv(args),
                             rerun=" ".join(args.rerun) if args.rerun else None)
     print(f"FreeCap up on site {bus.site!r} ({'router ' + ','.join(bus.connect) if bus.connect else 'hub ' + bus.hub})",
           flush=True)

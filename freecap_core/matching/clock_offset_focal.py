@@ -23,7 +23,7 @@ from ..pnp import MIN_POINTS, refine_lm, solve_sqpnp
 from ..timesync import LidarBuffer, minimize_bounded_steps, search_offset_steps
 from .config import MatchingConfig, RefitConfig
 from .costs import MAX_LM_POINTS, gather_pairs, quantile80, subsample
-from .static_pool import FOCAL_SIGMA, StaticPool
+from .static_camera import FOCAL_SIGMA, StaticPool
 from .types import CalibRecord, RefitResult, WindowRecord
 
 log = logging.getLogger(__name__)

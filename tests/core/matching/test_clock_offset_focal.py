@@ -19,7 +19,7 @@ from fixtures.matching_scenes import (
 
 from freecap_core.errors import ShapeError
 from freecap_core.matching import CameraMatcher, FilterConfig, MatchingConfig, RefitConfig, SearchConfig
-from freecap_core.matching.refit import calibrate_steps, calibration_records
+from freecap_core.matching.clock_offset_focal import calibrate_steps, calibration_records
 from freecap_core.timesync import run_steps
 
 
