@@ -45,7 +45,7 @@ import numpy as np
 
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
-from .geometry import matrix_to_rotvec, rotvec_to_matrix, spd_solve
+from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one, spd_solve
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_MIRROR, SMPL_PARENTS, template_offsets
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
@@ -568,7 +568,7 @@ class Fuser:
             g = Jw.T @ r.reshape(-1) + prior * total
             step = -np.linalg.solve(H, g)
             total += step
-            dR = rotvec_to_matrix(step[:3])
+            dR = rotvec_to_matrix_one(step[:3])
             R = dR @ R
             t = dR @ t + step[3:]
             if np.max(np.abs(step)) < 1e-6:
