@@ -28,7 +28,6 @@ Model files come from local paths; a missing, corrupt or wrongly shaped model ra
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass, field
 
@@ -36,6 +35,7 @@ import cv2
 import numpy as np
 
 from .errors import ModelError, ShapeError
+from .model_contract import image_input, load_session, to_model_input
 from .skeleton import NUM_COCO
 
 #: ImageNet mean / std in RGB order (mmpose / mmdet defaults for RTMPose and RTMDet).
@@ -295,36 +295,15 @@ def _normalise(img: np.ndarray, mean, std, to_rgb: bool) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- sessions
-def _load_session(what: str, path: str, cfg: Pose2DConfig):
-    import onnxruntime as ort
-
-    p = os.fspath(path)
-    if not os.path.isfile(p):
-        raise ModelError(
-            f"{what}: model file {p!r} not found; set its path in the configuration "
-            "(or fetch the published models with `freecap models download`)"
-        )
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = cfg.intra_op_threads
-    opts.inter_op_num_threads = cfg.inter_op_threads
-    opts.log_severity_level = 3
-    available = set(ort.get_available_providers())
-    providers = [pr for pr in cfg.providers if pr in available] or ["CPUExecutionProvider"]
-    try:
-        return ort.InferenceSession(p, sess_options=opts, providers=providers)
-    except Exception as exc:  # onnxruntime raises its own (InvalidProtobuf, Fail, ...) types
-        raise ModelError(
-            f"{what}: cannot load {p!r} as an ONNX model ({type(exc).__name__}: {str(exc).strip()[:300]}); "
-            "the file is corrupt or not ONNX — download it again and check its checksum"
-        ) from None
-
-
-def _static_hw(what: str, path: str, inp) -> tuple[int | None, int | None, int | None]:
-    """(batch, height, width) of a (N, 3, H, W) input; None for dynamic axes."""
-    shape = list(inp.shape)
-    if len(shape) != 4 or (isinstance(shape[1], int) and shape[1] != 3):
-        raise ModelError(f"{what}: {path!r} input {inp.name!r} has shape {shape}; expected (N, 3, H, W)")
-    return tuple(v if isinstance(v, int) and v > 0 else None for v in (shape[0], shape[2], shape[3]))
+def _open(what: str, path: str, cfg: Pose2DConfig, norm_mean):
+    """Session + checked image-input contract; an integer input takes raw pixels only."""
+    sess = load_session(what, path, intra_op_threads=cfg.intra_op_threads, inter_op_threads=cfg.inter_op_threads,
+                        providers=cfg.providers)
+    spec = image_input(what, path, sess)
+    if spec.is_integer and norm_mean is not None:
+        raise ModelError(f"{what}: {path!r} takes {spec.dtype.__name__} pixels, so it cannot take a mean / std "
+                         "normalised input; set mean=None, std=None")
+    return sess, spec
 
 
 class TopDownPose:
@@ -340,14 +319,11 @@ class TopDownPose:
     def __init__(self, config: Pose2DConfig):
         self.config = config
         dc, pc = config.detector, config.pose
-        self._det = _load_session("detector", dc.path, config)
-        self._pose = _load_session("pose model", pc.path, config)
+        self._det, self._det_spec = _open("detector", dc.path, config, dc.mean)
+        self._pose, self._pose_spec = _open("pose model", pc.path, config, pc.mean)
         # detector signature
-        dins = self._det.get_inputs()
-        if len(dins) != 1:
-            raise ModelError(f"detector: {dc.path!r} has {len(dins)} inputs; expected one image tensor")
-        self._det_in = dins[0].name
-        _, h, w = _static_hw("detector", dc.path, dins[0])
+        self._det_in = self._det_spec.name
+        h, w = self._det_spec.height, self._det_spec.width
         self.detector_input_wh = (w or int(dc.input_size[0]), h or int(dc.input_size[1]))
         douts = {o.name: o for o in self._det.get_outputs()}
         self._det_dets = "dets" if "dets" in douts else self._det.get_outputs()[0].name
@@ -355,11 +331,8 @@ class TopDownPose:
         if len(self._det.get_outputs()) > 1 and self._det_labels is None:
             self._det_labels = self._det.get_outputs()[1].name
         # pose signature
-        pins = self._pose.get_inputs()
-        if len(pins) != 1:
-            raise ModelError(f"pose model: {pc.path!r} has {len(pins)} inputs; expected one image tensor")
-        self._pose_in = pins[0].name
-        batch, h, w = _static_hw("pose model", pc.path, pins[0])
+        self._pose_in = self._pose_spec.name
+        batch, h, w = self._pose_spec.batch, self._pose_spec.height, self._pose_spec.width
         self.pose_input_wh = (w or int(pc.input_size[0]), h or int(pc.input_size[1]))
         self._pose_batch1 = batch == 1
         pouts = {o.name: o for o in self._pose.get_outputs()}
@@ -388,7 +361,7 @@ class TopDownPose:
         nw, nh = max(1, min(W, int(round(w * r)))), max(1, min(H, int(round(h * r))))
         canvas = np.full((H, W, 3), np.clip(round(dc.pad_value), 0, 255), dtype=np.uint8)
         canvas[:nh, :nw] = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_LINEAR)
-        x = _normalise(canvas, dc.mean, dc.std, dc.to_rgb)[None]
+        x = to_model_input(_normalise(canvas, dc.mean, dc.std, dc.to_rgb)[None], self._det_spec)
         t1 = time.perf_counter()
         outs = self._det.run(None if self._det_labels else [self._det_dets], {self._det_in: x})
         t2 = time.perf_counter()
@@ -439,7 +412,7 @@ class TopDownPose:
             cv2.warpAffine(img, A[i], (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
             for i in range(d)
         ])
-        x = _normalise(crops, pc.mean, pc.std, pc.to_rgb)
+        x = to_model_input(_normalise(crops, pc.mean, pc.std, pc.to_rgb), self._pose_spec)
         t1 = time.perf_counter()
         if self._pose_batch1:
             parts = [self._pose.run(self._pose_outs, {self._pose_in: x[i : i + 1]}) for i in range(d)]

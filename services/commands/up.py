@@ -6,7 +6,8 @@ the gateway is and a progress line per second; Ctrl-C stops everything.
 
 Real sensors: ``--camera SPEC`` (repeatable: ``video:PATH``, ``images:DIR``, ``webcam:N``, ``rtsp://...``,
 ``phone``; ``ID=SPEC`` names one) adds a ``camera-live`` process running the 2D pose pipeline
-(``--det-model``, ``--det-family``, ``--pose-model``, ``--pose-threads``; phones: ``--phone-port``,
+(the shipped MoveNet by default; ``--pose-model``, ``--det-model``, ``--det-family``, ``--pose-threads``,
+``--pose-long-side``; phones: ``--phone-port``,
 ``--ssl-certfile``, ``--ssl-keyfile``), besides the synthetic scene's cameras or instead of them
 (``--no-synthetic-cameras``). ``--lidar SPEC`` (``pcd:DIR``, ``velodyne:PORT[:MODEL]``, ``udp:PORT``, ...)
 replaces the synthetic LiDAR stand-in by the real LiDAR ingestor (segmentation + tracking + the
@@ -51,7 +52,7 @@ def register(sub) -> None:
 def camera_argv(args: argparse.Namespace) -> tuple[str, ...]:
     """The model / phone options of ``up`` passed on to the camera-live child."""
     out: list[str] = []
-    for opt in ("det_model", "det_family", "pose_model", "pose_threads", "fx", "phone_port", "phone_host", "ssl_certfile",
+    for opt in ("det_model", "det_family", "pose_model", "pose_threads", "pose_long_side", "fx", "phone_port", "phone_host", "ssl_certfile",
                 "ssl_keyfile"):
         v = getattr(args, opt, None)
         if v is not None:

@@ -8,11 +8,11 @@ fuser learn that a camera joined or left. Frames go to ``keys.camera_keypoints(s
 wall time of their LiDAR-clock instant (``epoch + t + clock_offset``, same epoch as the LiDAR).
 
 Real cameras: ``--camera SPEC`` (repeatable; ``video:PATH``, ``images:DIR``, ``webcam:N``, ``rtsp://...``,
-``phone``, ``ID=SPEC`` to name one; see :mod:`services.sources.camera`; ``--source`` is an alias) with
-``--det-model`` and ``--pose-model`` ONNX files runs :class:`LiveCameraIngest` (service ``camera-live``):
-the top-down 2D pose pipeline (:class:`freecap_core.pose2d.CameraPose2D`) on every image, keypoints
-published with the capture time on the camera's own clock (``freecap models download`` fetches the
-models). ``phone`` serves the phone page (``--phone-port``, ``--ssl-certfile``/``--ssl-keyfile``) and
+``phone``, ``ID=SPEC`` to name one; see :mod:`services.sources.camera`; ``--source`` is an alias) runs
+:class:`LiveCameraIngest` (service ``camera-live``): the 2D pose pipeline (:func:`build_pose_pipeline`: the
+shipped MoveNet by default, no flag and no download; RTMPose with ``--det-model`` and ``--pose-model``)
+and the 2D tracker (:class:`freecap_core.pose2d.CameraPose2D`) on every image, keypoints published with
+the capture time on the camera's own clock. ``phone`` serves the phone page (``--phone-port``, ``--ssl-certfile``/``--ssl-keyfile``) and
 every phone that joins becomes a camera (docs/cameras.md).
 
 Anything else that publishes the same frames and token is a camera too (a phone: ``docs/bus.md``).
@@ -173,21 +173,16 @@ class LiveCameraIngest(Service):
     # -- service
     def setup(self) -> None:
         from freecap_core.errors import FreeCapError
-        from freecap_core.pose2d import CameraPose2D, DetectorConfig, Pose2DConfig, PoseModelConfig, TopDownPose
+        from freecap_core.pose2d import CameraPose2D
 
         from ..sources.camera import CameraSource, LiveCamera, SourceError, parse_camera_spec
 
         a = self.args
-        if not a.det_model or not a.pose_model:
-            self.model_error = ("real cameras need --det-model DET.onnx and --pose-model POSE.onnx "
-                                "(`freecap models download` fetches rtmdet-nano and rtmpose-m)")
-        else:
-            try:
-                self.pose = TopDownPose(Pose2DConfig(DetectorConfig.preset(a.det_family, a.det_model),
-                                                     PoseModelConfig(a.pose_model),
-                                                     intra_op_threads=int(a.pose_threads)))
-            except (FreeCapError, OSError, ValueError) as exc:
-                self.model_error = f"2D pose models: {exc}"
+        try:
+            self.pose = build_pose_pipeline(a)
+            self.log.info("camera-live: 2D pose %s", describe_pose_pipeline(self.pose))
+        except (FreeCapError, OSError, ValueError) as exc:
+            self.model_error = f"2D pose models: {exc}"
         if self.model_error:
             self._error(self.model_error)
         self._CameraPose2D, self._LiveCamera = CameraPose2D, LiveCamera
@@ -300,6 +295,48 @@ class LiveCameraIngest(Service):
                     self.server.stop(timeout_s=3.0)
 
 
+#: ``--pose-model`` names of the shipped MoveNet pipelines: multipose + its single-person refinement.
+SHIPPED_POSE = {"movenet": "movenet-lightning", "movenet-lightning": "movenet-lightning",
+                "movenet-thunder": "movenet-thunder", "movenet-multipose": None}
+
+
+def build_pose_pipeline(a):
+    """The camera's 2D pose pipeline from the options: by default the shipped MoveNet (multipose +
+    lightning on each person); ``--pose-model movenet-thunder | movenet-multipose`` the other shipped
+    variants, or a MoveNet multipose .onnx file; an RTMPose SimCC file with ``--det-model`` the
+    top-down RTMDet/YOLOX + RTMPose path. Raises ``ModelError`` naming the file and what was expected."""
+    from freecap_core.errors import ModelError
+    from freecap_core.movenet import MoveNetConfig, MoveNetPose
+    from freecap_core.pose2d import DetectorConfig, Pose2DConfig, PoseModelConfig, TopDownPose
+
+    pose_model = getattr(a, "pose_model", None) or "movenet"
+    threads = int(getattr(a, "pose_threads", 1))
+    long_side = int(getattr(a, "pose_long_side", None) or 256)
+    if getattr(a, "det_model", None):
+        if pose_model in SHIPPED_POSE:
+            raise ModelError("--det-model is the detector of the top-down RTMPose path: give --pose-model RTMPOSE.onnx "
+                             "too (the shipped MoveNet finds people itself)")
+        return TopDownPose(Pose2DConfig(DetectorConfig.preset(a.det_family, a.det_model), PoseModelConfig(pose_model),
+                                        intra_op_threads=threads))
+    if pose_model in SHIPPED_POSE:
+        return MoveNetPose(MoveNetConfig(refine=SHIPPED_POSE[pose_model], long_side=long_side,
+                                         intra_op_threads=threads))
+    if not str(pose_model).endswith(".onnx"):
+        raise ModelError(f"--pose-model {pose_model!r}: neither a shipped model ({', '.join(SHIPPED_POSE)}) nor an "
+                         ".onnx file")
+    try:  # a MoveNet multipose file of one's own (the multipose contract is checked on load)
+        return MoveNetPose(MoveNetConfig(multipose=pose_model, long_side=long_side, intra_op_threads=threads))
+    except ModelError as exc:
+        raise ModelError(f"{exc}. An RTMPose (SimCC) model needs a person detector: add --det-model DET.onnx") from None
+
+
+def describe_pose_pipeline(pose) -> str:
+    """One line for the log: which model files the pipeline runs."""
+    if hasattr(pose, "multipose_path"):
+        return f"MoveNet {pose.multipose_path} + refine {pose.refine_path}"
+    return f"top-down {pose.config.detector.path} + {pose.config.pose.path}"
+
+
 def _split_camera_id(text: str) -> tuple[str | None, str]:
     """``ID=SPEC`` names a camera (``door=rtsp://...``); a plain spec keeps its default id."""
     head, sep, rest = str(text).partition("=")
@@ -323,10 +360,14 @@ def add_camera_arguments(p: argparse.ArgumentParser, *, with_id: bool = True) ->
     if with_id:
         g.add_argument("--camera-id", default=None, help="bus id of a single --camera (default: from the source)")
     g.add_argument("--det-model", "--detector", dest="det_model", default=None, metavar="DET.onnx",
-                   help="person detector ONNX (RTMDet/YOLOX end2end)")
+                   help="person detector ONNX (RTMDet/YOLOX end2end) of the top-down RTMPose path (optional)")
     g.add_argument("--det-family", "--detector-family", dest="det_family", default="rtmdet",
                    choices=("rtmdet", "yolox"), help="detector normalisation (default rtmdet)")
-    g.add_argument("--pose-model", default=None, metavar="POSE.onnx", help="RTMPose-style SimCC ONNX model")
+    g.add_argument("--pose-model", default=None, metavar="NAME|POSE.onnx",
+                   help="2D pose model: shipped movenet (default: multipose + lightning), movenet-thunder, "
+                        "movenet-multipose; a MoveNet multipose .onnx; or an RTMPose SimCC .onnx with --det-model")
+    g.add_argument("--pose-long-side", type=int, default=256,
+                   help="MoveNet multipose input long side, px (multiple of 32; default 256)")
     g.add_argument("--pose-threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
     g.add_argument("--fx", type=float, default=None, help="focal length, px, of the video cameras when known (K)")
     g.add_argument("--phone-port", type=int, default=8443, help="port of the phone page (default 8443)")

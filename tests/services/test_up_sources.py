@@ -184,13 +184,20 @@ def test_missing_lidar_folder_and_model_are_errors_not_crashes(tmp_path):
     ing.setup()  # no bus needed: nothing opens
     assert len(ing.errors) == 2 and "x.onnx" in ing.errors[0] and "none" in ing.errors[1]
     assert ing.status_extra()["errors"] == ing.errors
-    cargs = types.SimpleNamespace(camera_specs=["video:/nonexistent.avi"], det_model=None, pose_model=None,
+    bad = tmp_path / "corrupt.onnx"
+    bad.write_bytes(b"not an onnx file")
+    cargs = types.SimpleNamespace(camera_specs=["video:/nonexistent.avi"], det_model=None, pose_model=str(bad),
                                   det_family="rtmdet", pose_threads=1, camera_id=None, loop=False, fx=None)
     cam = LiveCameraIngest(BusConfig(), cargs)
     cam.setup()
     extra = cam.status_extra()
-    assert "--det-model" in extra["model_error"]
+    assert "corrupt.onnx" in extra["model_error"] and "cannot load" in extra["model_error"]
     assert extra["cameras"]["nonexistent"]["state"] == "failed"
+    # no model flag: the shipped MoveNet loads; the missing video is the only error
+    cam = LiveCameraIngest(BusConfig(), types.SimpleNamespace(**{**vars(cargs), "pose_model": None}))
+    cam.setup()
+    extra = cam.status_extra()
+    assert extra["model_error"] is None and extra["cameras"]["nonexistent"]["state"] == "failed"
 
 
 def test_phone_joins_camera_live_streams_keypoints_and_leaves(tmp_path):

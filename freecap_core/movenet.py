@@ -1,0 +1,299 @@
+"""MoveNet (Google, Apache-2.0) 2D pose: native decoders of its multi-person and single-person models.
+
+The shipped default 2D model (``freecap_core/models/``, converted by ``training/convert_movenet.py``;
+credits in ``models/NOTICE``). Two families, both NHWC int32 RGB 0..255 inputs:
+
+- **multipose** (single-stage, people with boxes): input (1, H, W, 3), H and W dynamic multiples of 32;
+  output (1, 6, 56): per person 17 x (y, x, score) then ymin, xmin, ymax, xmax, score, all
+  normalised to the input. The image is letter-boxed (resized by ``r = min(W_in / w, H_in / h)``
+  with its long side at ``long_side`` px, placed top-left, zero padded to multiples of 32), so an
+  input coordinate maps back as ``u = x * W_in / r``.
+- **single-person** (top-down on a crop: lightning 192 x 192, thunder 256 x 256): output (1, 1, 17, 3)
+  y, x, score normalised to the crop. Each person box becomes a square crop of side
+  ``padding * max(w, h)`` about its centre, warped into the model input; back to the image with
+  ``u = x * side + c_x - side / 2``.
+
+More than 6 people (the multipose output's limit): when the whole-frame pass returns 6 confident
+people (or always with ``tiles="always"``), the frame is also run as ``tile_grid`` overlapping tiles
+(``tile_overlap`` of a tile's size shared with each neighbour) and all people are merged by
+suppressing a box that overlaps a stronger one by more than ``merge_overlap`` of the smaller box
+(a person cut by a tile edge is a part of its whole-frame box). Then each box is refined top-down
+with the single-person model when one is configured (``refine``), its keypoints replacing the
+multipose ones.
+
+Result: :class:`~freecap_core.pose2d.Pose2DResult`, COCO-17 keypoints in image px (pixel centres,
+NaN where the score is <= ``min_score``), boxes x0, y0, x1, y1 px.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .errors import ModelError, ShapeError
+from .model_contract import image_input, load_session, shipped_model
+from .pose2d import Pose2DResult, _check_image
+from .skeleton import NUM_COCO
+
+MULTIPOSE_SLOTS = 6
+
+
+@dataclass(frozen=True)
+class MoveNetConfig:
+    """The MoveNet pipeline. multipose / refine: model paths (None refine = multipose keypoints
+    only); long_side: multipose input long side, px (a multiple of 32; 256 documented, larger finds
+    smaller people at more cost); person_score: people below are dropped; min_score: keypoints at
+    or below are missing; tiles: "auto" (when the frame pass is full), "always" or "never";
+    tile_grid (columns, rows) for the frame's orientation (a portrait frame swaps them);
+    tile_overlap: fraction of a tile shared with a neighbour; merge_overlap: intersection over the
+    smaller box above which the weaker box is a duplicate; padding: refine crop side / box side;
+    max_persons caps the people of one frame; threads / providers: onnxruntime's."""
+
+    multipose: str | None = None
+    refine: str | None = "movenet-lightning"
+    long_side: int = 256
+    person_score: float = 0.25
+    min_score: float = 0.1
+    tiles: str = "auto"
+    tile_grid: tuple[int, int] = (2, 2)
+    tile_overlap: float = 0.25
+    merge_overlap: float = 0.6
+    padding: float = 1.25
+    max_persons: int = 32
+    intra_op_threads: int = 1
+    inter_op_threads: int = 1
+    providers: tuple[str, ...] = ("CPUExecutionProvider",)
+
+    def __post_init__(self):
+        if self.long_side % 32 or not 64 <= self.long_side <= 2048:
+            raise ShapeError(f"movenet: long_side must be a multiple of 32 in 64..2048, got {self.long_side}")
+        if self.tiles not in ("auto", "always", "never"):
+            raise ShapeError(f"movenet: tiles must be 'auto', 'always' or 'never', got {self.tiles!r}")
+        if not (0 <= self.person_score < 1 and 0 <= self.min_score < 1 and 0 <= self.tile_overlap < 0.9):
+            raise ShapeError("movenet: person_score, min_score in [0, 1), tile_overlap in [0, 0.9)")
+        if not 1.0 <= self.padding <= 3.0:
+            raise ShapeError(f"movenet: padding must lie in [1, 3], got {self.padding}")
+
+
+def _resolve(path_or_name: str) -> str:
+    return shipped_model(path_or_name) if not str(path_or_name).endswith(".onnx") else str(path_or_name)
+
+
+def letterbox_size(w: int, h: int, long_side: int) -> tuple[float, int, int]:
+    """Scale ``r`` and the padded input (W_in, H_in), multiples of 32, of a w x h image.
+
+    >>> letterbox_size(1088, 1920, 256)
+    (0.13333333333333333, 160, 256)
+    """
+    r = long_side / max(w, h)
+    return r, int(np.ceil(w * r / 32) * 32), int(np.ceil(h * r / 32) * 32)
+
+
+def decode_multipose(out: np.ndarray, *, scale: float, input_wh: tuple[int, int], offset=(0.0, 0.0),
+                     person_score: float = 0.0, min_score: float = 0.0):
+    """(1, N, 56) multipose output -> keypoints (D, 17, 2) px, scores (D, 17), boxes (D, 4) px, box scores (D,).
+
+    Coordinates normalised to the input (W_in, H_in) -> image px ``u = x * W_in / scale_u - 0.5 + offset_u``
+    (pixel centres); ``scale`` is r or (r_u, r_v). People scoring below ``person_score`` are dropped.
+
+    >>> o = np.zeros((1, 1, 56), np.float32); o[0, 0, 0:3] = (0.5, 0.25, 0.9); o[0, 0, 51:56] = (0.1, 0.2, 0.9, 0.3, 0.8)
+    >>> kp, sc, bx, bs = decode_multipose(o, scale=0.5, input_wh=(64, 32))
+    >>> kp[0, 0].tolist(), bx[0].round(1).tolist(), float(bs[0])
+    ([31.5, 31.5], [25.1, 5.9, 37.9, 57.1], 0.800000011920929)
+    """
+    o = np.asarray(out, np.float64)
+    if o.ndim != 3 or o.shape[0] != 1 or o.shape[2] != 56:
+        raise ModelError(f"movenet multipose: output shape {o.shape}; expected (1, N, 56)")
+    o = o[0]
+    o = o[np.isfinite(o).all(axis=1) & (o[:, 55] >= person_score)]
+    W, H = input_wh
+    ru, rv = (scale, scale) if np.isscalar(scale) else scale
+    fu, fv = W / ru, H / rv
+    kyx = o[:, :51].reshape(-1, NUM_COCO, 3)
+    kp = np.stack([kyx[..., 1] * fu - 0.5, kyx[..., 0] * fv - 0.5], axis=-1) + np.asarray(offset)
+    sc = np.clip(kyx[..., 2], 0.0, 1.0)
+    miss = sc <= min_score
+    kp[miss] = np.nan
+    sc = np.where(miss, 0.0, sc)
+    b = o[:, 51:55]
+    boxes = np.stack([b[:, 1] * fu, b[:, 0] * fv, b[:, 3] * fu, b[:, 2] * fv], axis=1) - 0.5
+    boxes = boxes + np.tile(np.asarray(offset, np.float64), 2)
+    return kp, sc, boxes, np.clip(o[:, 55], 0.0, 1.0)
+
+
+def decode_single(out: np.ndarray, *, center: np.ndarray, side: np.ndarray, min_score: float = 0.0):
+    """(D, 1, 17, 3) single-person outputs on square crops (centre (D, 2) px, side (D,) px) ->
+    keypoints (D, 17, 2) px and scores (D, 17).
+
+    >>> o = np.zeros((1, 1, 17, 3)); o[0, 0, :, :] = (0.25, 0.75, 0.5)
+    >>> kp, sc = decode_single(o, center=np.array([[100., 50.]]), side=np.array([40.]))
+    >>> kp[0, 0].tolist(), float(sc[0, 0])
+    ([110.0, 40.0], 0.5)
+    """
+    o = np.asarray(out, np.float64)
+    if o.ndim != 4 or o.shape[1:] != (1, NUM_COCO, 3):
+        raise ModelError(f"movenet single-person: output shape {o.shape}; expected (N, 1, 17, 3)")
+    o = o[:, 0]
+    s = np.asarray(side, np.float64)[:, None]
+    c = np.asarray(center, np.float64)
+    kp = np.stack([o[..., 1] * s + (c[:, :1] - s / 2), o[..., 0] * s + (c[:, 1:] - s / 2)], axis=-1)
+    sc = np.clip(o[..., 2], 0.0, 1.0)
+    miss = ~(sc > min_score)
+    kp[miss] = np.nan
+    return kp, np.where(miss, 0.0, sc)
+
+
+def merge_people(boxes: np.ndarray, scores: np.ndarray, overlap: float) -> np.ndarray:
+    """Indices kept (strongest first): a box whose intersection with a stronger kept box exceeds
+    ``overlap`` of the smaller of the two areas is a duplicate (or a tile-cut part) and is dropped."""
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    keep: list[int] = []
+    area = np.clip(boxes[:, 2] - boxes[:, 0], 0, None) * np.clip(boxes[:, 3] - boxes[:, 1], 0, None)
+    for i in order:
+        dup = False
+        for j in keep:
+            iw = min(boxes[i, 2], boxes[j, 2]) - max(boxes[i, 0], boxes[j, 0])
+            ih = min(boxes[i, 3], boxes[j, 3]) - max(boxes[i, 1], boxes[j, 1])
+            if iw > 0 and ih > 0 and iw * ih > overlap * max(min(area[i], area[j]), 1e-9):
+                dup = True
+                break
+        if not dup:
+            keep.append(int(i))
+    return np.asarray(keep, dtype=np.int64)
+
+
+def tile_windows(w: int, h: int, grid: tuple[int, int], overlap: float) -> list[tuple[int, int, int, int]]:
+    """Overlapping tiles x0, y0, x1, y1 px covering a w x h frame; ``grid`` (columns, rows) for a
+    landscape frame, swapped for a portrait one.
+
+    >>> tile_windows(100, 60, (2, 1), 0.2)
+    [(0, 0, 56, 60), (44, 0, 100, 60)]
+    """
+    cols, rows = grid if w >= h else grid[::-1]
+    out = []
+    for gy in range(rows):
+        for gx in range(cols):
+            tw = w / (cols - (cols - 1) * overlap) if cols > 1 else w
+            th = h / (rows - (rows - 1) * overlap) if rows > 1 else h
+            x0 = gx * tw * (1 - overlap)
+            y0 = gy * th * (1 - overlap)
+            out.append((int(round(x0)), int(round(y0)), int(round(min(w, x0 + tw))), int(round(min(h, y0 + th)))))
+    return out
+
+
+class MoveNetPose:
+    """MoveNet multipose (+ optional single-person refinement) -> :class:`Pose2DResult` per image.
+
+    ``process(image_bgr)`` like :class:`~freecap_core.pose2d.TopDownPose` (so
+    :class:`~freecap_core.pose2d.CameraPose2D` takes either); holds no per-call state.
+    """
+
+    def __init__(self, config: MoveNetConfig | None = None):
+        self.config = cfg = config or MoveNetConfig()
+        kw = dict(intra_op_threads=cfg.intra_op_threads, inter_op_threads=cfg.inter_op_threads, providers=cfg.providers)
+        self.multipose_path = _resolve(cfg.multipose or "movenet-multipose")
+        self._mp = load_session("movenet multipose", self.multipose_path, **kw)
+        self._mp_in = image_input("movenet multipose", self.multipose_path, self._mp, layouts=("NHWC",),
+                                  dtypes=(np.int32, np.float32))
+        outs = self._mp.get_outputs()
+        if len(outs) != 1 or len(outs[0].shape) != 3 or outs[0].shape[-1] != 56:
+            raise ModelError(f"movenet multipose: {self.multipose_path!r} outputs "
+                             f"{[(o.name, o.shape) for o in outs]}; expected one (1, N, 56) tensor (MoveNet multipose)")
+        self.refine_path = None if cfg.refine is None else _resolve(cfg.refine)
+        self._sp = self._sp_in = None
+        if self.refine_path is not None:
+            self._sp = load_session("movenet single-person", self.refine_path, **kw)
+            self._sp_in = image_input("movenet single-person", self.refine_path, self._sp, layouts=("NHWC",),
+                                      dtypes=(np.int32, np.float32))
+            so = self._sp.get_outputs()
+            if (len(so) != 1 or len(so[0].shape) != 4 or list(so[0].shape[1:]) != [1, NUM_COCO, 3]
+                    or self._sp_in.height is None or self._sp_in.width is None):
+                raise ModelError(f"movenet single-person: {self.refine_path!r} input {self._sp.get_inputs()[0].shape}, "
+                                 f"outputs {[(o.name, o.shape) for o in so]}; expected a static (1, S, S, 3) input and "
+                                 "one (1, 1, 17, 3) output (MoveNet lightning / thunder)")
+
+    # ------------------------------------------------------------------ multipose
+    def _multipose(self, img: np.ndarray, offset=(0, 0)):
+        h, w = img.shape[:2]
+        r, W, H = letterbox_size(w, h, self.config.long_side)
+        nw, nh = max(1, min(W, int(round(w * r)))), max(1, min(H, int(round(h * r))))
+        x = np.zeros((1, H, W, 3), dtype=self._mp_in.dtype)
+        x[0, :nh, :nw] = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)[:, :, ::-1]
+        (out,) = self._mp.run(None, {self._mp_in.name: x})
+        return decode_multipose(out, scale=(nw / w, nh / h), input_wh=(W, H), offset=offset,
+                                person_score=self.config.person_score, min_score=self.config.min_score)
+
+    def detect(self, image_bgr: np.ndarray, timings: dict | None = None):
+        """People (keypoints (D, 17, 2) px, scores (D, 17), boxes (D, 4) px, box scores (D,)) of the
+        multipose model on the frame and, when it is full (or ``tiles="always"``), on tiles."""
+        img = _check_image(image_bgr)
+        cfg = self.config
+        t0 = time.perf_counter()
+        parts = [self._multipose(img)]
+        n_tiles = 0
+        if cfg.tiles == "always" or (cfg.tiles == "auto" and len(parts[0][3]) >= MULTIPOSE_SLOTS):
+            h, w = img.shape[:2]
+            for x0, y0, x1, y1 in tile_windows(w, h, cfg.tile_grid, cfg.tile_overlap):
+                parts.append(self._multipose(img[y0:y1, x0:x1], offset=(x0, y0)))
+                n_tiles += 1
+        kp, sc, bx, bs = (np.concatenate([p[i] for p in parts]) for i in range(4))
+        if n_tiles:
+            k = merge_people(bx, bs, cfg.merge_overlap)
+            kp, sc, bx, bs = kp[k], sc[k], bx[k], bs[k]
+        k = np.argsort(-bs, kind="stable")[: cfg.max_persons]
+        if timings is not None:
+            timings.update(detector_run=1e3 * (time.perf_counter() - t0), tiles=n_tiles)
+        return kp[k], sc[k], bx[k], bs[k]
+
+    # ------------------------------------------------------------------ refinement
+    def refine(self, image_bgr: np.ndarray, boxes: np.ndarray, timings: dict | None = None):
+        """Single-person keypoints (D, 17, 2) px and scores (D, 17) on square crops of the boxes (D, 4) px."""
+        img = _check_image(image_bgr)
+        b = np.asarray(boxes, np.float64).reshape(-1, 4)
+        t0 = time.perf_counter()
+        if len(b) == 0 or self._sp is None:
+            return np.zeros((0, NUM_COCO, 2)), np.zeros((0, NUM_COCO))
+        S = self._sp_in.width
+        center = 0.5 * (b[:, :2] + b[:, 2:])
+        side = np.maximum(self.config.padding * np.max(b[:, 2:] - b[:, :2], axis=1), 8.0)
+        outs = []
+        for c, s in zip(center, side):
+            k = S / s  # crop px per image px; u_crop = (u - c + s / 2) * k - 0.5 (pixel centres)
+            A = np.array([[k, 0.0, (s / 2 - c[0]) * k - 0.5], [0.0, k, (s / 2 - c[1]) * k - 0.5]])
+            crop = cv2.warpAffine(img, A, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            x = crop[None, :, :, ::-1].astype(self._sp_in.dtype)
+            outs.append(self._sp.run(None, {self._sp_in.name: x})[0])
+        kp, sc = decode_single(np.concatenate(outs), center=center, side=side, min_score=self.config.min_score)
+        if timings is not None:
+            timings.update(pose_run=1e3 * (time.perf_counter() - t0))
+        return kp, sc
+
+    def process(self, image_bgr: np.ndarray) -> Pose2DResult:
+        """People of one (h, w, 3) uint8 BGR image."""
+        timings: dict = {}
+        kp, sc, boxes, bs = self.detect(image_bgr, timings)
+        if self._sp is not None and len(boxes):
+            rk, rs = self.refine(image_bgr, _keypoint_boxes(kp, boxes), timings)
+            better = rs.mean(axis=1) >= 0.5 * sc.mean(axis=1)  # a refinement that lost the person keeps multipose's
+            kp[better], sc[better] = rk[better], rs[better]
+        else:
+            timings.update(pose_run=0.0)
+        return Pose2DResult(keypoints=kp, scores=sc, boxes=boxes, box_scores=bs, timings_ms=timings)
+
+
+def _keypoint_boxes(kp: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """The union of each person's box and its found keypoints' extent, px."""
+    out = boxes.copy()
+    for i, k in enumerate(kp):
+        ok = np.isfinite(k).all(axis=1)
+        if ok.sum() >= 2:
+            out[i, :2] = np.minimum(out[i, :2], k[ok].min(axis=0))
+            out[i, 2:] = np.maximum(out[i, 2:], k[ok].max(axis=0))
+    return out
+
+
+__all__ = ["MULTIPOSE_SLOTS", "MoveNetConfig", "MoveNetPose", "decode_multipose", "decode_single", "letterbox_size",
+           "merge_people", "tile_windows"]
