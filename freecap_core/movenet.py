@@ -47,6 +47,7 @@ class MoveNetConfig:
     only); long_side: multipose input long side, px (a multiple of 32; 256 documented, larger finds
     smaller people at more cost); person_score: people below are dropped; min_score: keypoints at
     or below are missing; tiles: "auto" (when the frame pass is full), "always" or "never";
+    tile_trigger: "auto" tiles when all 6 slots of the frame pass score at least this;
     tile_grid (columns, rows) for the frame's orientation (a portrait frame swaps them);
     tile_overlap: fraction of a tile shared with a neighbour; merge_overlap: intersection over the
     smaller box above which the weaker box is a duplicate; padding: refine crop side / box side;
@@ -55,9 +56,10 @@ class MoveNetConfig:
     multipose: str | None = None
     refine: str | None = "movenet-lightning"
     long_side: int = 256
-    person_score: float = 0.25
+    person_score: float = 0.2
     min_score: float = 0.1
     tiles: str = "auto"
+    tile_trigger: float = 0.1
     tile_grid: tuple[int, int] = (2, 2)
     tile_overlap: float = 0.25
     merge_overlap: float = 0.6
@@ -216,7 +218,7 @@ class MoveNetPose:
                                  "one (1, 1, 17, 3) output (MoveNet lightning / thunder)")
 
     # ------------------------------------------------------------------ multipose
-    def _multipose(self, img: np.ndarray, offset=(0, 0)):
+    def _multipose(self, img: np.ndarray, offset=(0, 0), person_score: float | None = None):
         h, w = img.shape[:2]
         r, W, H = letterbox_size(w, h, self.config.long_side)
         nw, nh = max(1, min(W, int(round(w * r)))), max(1, min(H, int(round(h * r))))
@@ -224,7 +226,8 @@ class MoveNetPose:
         x[0, :nh, :nw] = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)[:, :, ::-1]
         (out,) = self._mp.run(None, {self._mp_in.name: x})
         return decode_multipose(out, scale=(nw / w, nh / h), input_wh=(W, H), offset=offset,
-                                person_score=self.config.person_score, min_score=self.config.min_score)
+                                person_score=self.config.person_score if person_score is None else person_score,
+                                min_score=self.config.min_score)
 
     def detect(self, image_bgr: np.ndarray, timings: dict | None = None):
         """People (keypoints (D, 17, 2) px, scores (D, 17), boxes (D, 4) px, box scores (D,)) of the
@@ -232,9 +235,12 @@ class MoveNetPose:
         img = _check_image(image_bgr)
         cfg = self.config
         t0 = time.perf_counter()
-        parts = [self._multipose(img)]
+        first = self._multipose(img, person_score=min(cfg.tile_trigger, cfg.person_score))
+        full = int(np.sum(first[3] >= cfg.tile_trigger)) >= MULTIPOSE_SLOTS
+        keep = first[3] >= cfg.person_score
+        parts = [tuple(a[keep] for a in first)]
         n_tiles = 0
-        if cfg.tiles == "always" or (cfg.tiles == "auto" and len(parts[0][3]) >= MULTIPOSE_SLOTS):
+        if cfg.tiles == "always" or (cfg.tiles == "auto" and full):
             h, w = img.shape[:2]
             for x0, y0, x1, y1 in tile_windows(w, h, cfg.tile_grid, cfg.tile_overlap):
                 parts.append(self._multipose(img[y0:y1, x0:x1], offset=(x0, y0)))

@@ -1,0 +1,137 @@
+"""The shipped MoveNet models on real pixels, their decoders, and the load-time model contracts.
+
+``tests/data/person_crop.jpg`` is one person cut from a frame of the pose2sim demo videos (BSD-3,
+``Demo_MultiPerson/videos/cam01.mp4``), 198 x 303 px.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper
+
+from freecap_core.errors import ModelError
+from freecap_core.model_contract import image_input, load_session, shipped_model, to_model_input
+from freecap_core.movenet import MULTIPOSE_SLOTS, MoveNetConfig, MoveNetPose, merge_people, tile_windows
+from freecap_core.pose2d import CameraPose2D
+
+CROP = Path(__file__).resolve().parents[1] / "data" / "person_crop.jpg"
+
+
+def _crowd(n_cols=4, n_rows=3):
+    person = cv2.imread(str(CROP))
+    frame = np.full((1080, 1920, 3), 200, np.uint8)
+    for r in range(n_rows):
+        for c in range(n_cols):
+            y, x = 40 + r * 350, 60 + c * 470
+            frame[y:y + person.shape[0], x:x + person.shape[1]] = person
+    return frame, n_rows * n_cols
+
+
+@pytest.fixture(scope="module")
+def movenet():
+    return MoveNetPose(MoveNetConfig())
+
+
+def test_shipped_models_are_there_and_small():
+    sizes = {n: Path(shipped_model(n)).stat().st_size / 1e6 for n in
+             ("movenet-multipose", "movenet-lightning", "movenet-thunder")}
+    assert sum(sizes.values()) < 40, sizes
+
+
+def test_one_real_person_is_found_with_a_plausible_skeleton(movenet):
+    img = cv2.imread(str(CROP))
+    canvas = np.full((480, 640, 3), 128, np.uint8)
+    canvas[100:403, 200:398] = img
+    res = movenet.process(canvas)
+    assert res.num_detections == 1
+    kp, sc = res.keypoints[0], res.scores[0]
+    x0, y0, x1, y1 = res.boxes[0]
+    assert 150 < x0 < 260 and 330 < x1 < 450 and 60 < y0 < 160 and 360 < y1 < 440
+    seen = sc > 0.3
+    assert seen.sum() >= 12
+    assert np.all((kp[seen, 0] > 180) & (kp[seen, 0] < 420) & (kp[seen, 1] > 80) & (kp[seen, 1] < 420))
+    # shoulders above hips above knees above ankles (image v grows downwards)
+    v = lambda a, b: np.nanmean(kp[[a, b], 1])  # noqa: E731
+    assert v(5, 6) < v(11, 12) < v(13, 14) < v(15, 16)
+
+
+def test_more_than_six_people_through_tiles():
+    frame, n = _crowd()
+    one_pass = MoveNetPose(MoveNetConfig(long_side=384, tiles="never")).process(frame)
+    assert one_pass.num_detections <= MULTIPOSE_SLOTS
+    tiled = MoveNetPose(MoveNetConfig(long_side=384)).process(frame)  # "auto": the full frame pass is full
+    assert tiled.timings_ms["tiles"] == 4
+    assert tiled.num_detections >= 10
+    assert merge_people(tiled.boxes, tiled.box_scores, 0.6).size == tiled.num_detections  # no duplicates left
+    forced = MoveNetPose(MoveNetConfig(long_side=256, tiles="always")).process(frame)
+    assert forced.num_detections >= 10 and n == 12
+
+
+def test_camera_pose2d_takes_movenet(movenet):
+    person = cv2.imread(str(CROP))
+    frame = np.full((480, 640, 3), 128, np.uint8)
+    frame[100:403, 60:258] = person
+    frame[100:403, 380:578] = person
+    cam = CameraPose2D("c0", movenet)
+    fr = cam.process(frame, t=0.5)
+    assert fr.num_detections == 2 and fr.track_ids is not None and fr.boxes.shape == (2, 4)
+
+
+def test_tiles_cover_the_frame():
+    for w, h in ((1920, 1080), (1088, 1920)):
+        wins = tile_windows(w, h, (2, 2), 0.25)
+        assert len(wins) == 4 and min(x[0] for x in wins) == 0 and max(x[2] for x in wins) == w
+        assert max(x[3] for x in wins) == h
+
+
+# --------------------------------------------------------------------------- contracts
+def _model(path, in_shape, in_type=TensorProto.FLOAT, out_shape=(1, 6, 56)):
+    """A tiny ONNX model: input -> ReduceMean -> Expand to out_shape (float)."""
+    inp = helper.make_tensor_value_info("image", in_type, list(in_shape))
+    out = helper.make_tensor_value_info("out", TensorProto.FLOAT, list(out_shape))
+    shape = helper.make_tensor("shape", TensorProto.INT64, [len(out_shape)], list(out_shape))
+    nodes = [helper.make_node("Cast", ["image"], ["f"], to=TensorProto.FLOAT),
+             helper.make_node("ReduceMean", ["f"], ["m"], keepdims=0),
+             helper.make_node("Expand", ["m", "shape"], ["out"])]
+    g = helper.make_graph(nodes, "g", [inp], [out], initializer=[shape])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    onnx.save(m, str(path))
+    return str(path)
+
+
+def test_input_contract_layouts_dtypes_sizes(tmp_path):
+    nchw = _model(tmp_path / "a.onnx", (1, 3, 64, 48))
+    spec = image_input("m", nchw, load_session("m", nchw))
+    assert (spec.layout, spec.dtype, spec.batch, spec.height, spec.width) == ("NCHW", np.float32, 1, 64, 48)
+    nhwc = _model(tmp_path / "b.onnx", ("N", "H", "W", 3), TensorProto.INT32)
+    spec = image_input("m", nhwc, load_session("m", nhwc))
+    assert (spec.layout, spec.dtype, spec.batch, spec.height, spec.width) == ("NHWC", np.int32, None, None, None)
+    x = to_model_input(np.full((1, 3, 4, 5), 7.6, np.float32), spec)
+    assert x.shape == (1, 4, 5, 3) and x.dtype == np.int32 and x[0, 0, 0, 0] == 8
+    with pytest.raises(ModelError, match=r"expected one of"):
+        bad = _model(tmp_path / "c.onnx", (1, 3, 8, 8), TensorProto.DOUBLE)
+        image_input("m", bad, load_session("m", bad))
+    with pytest.raises(ModelError, match=r"\(N, 3, H, W\) or \(N, H, W, 3\)"):
+        bad = _model(tmp_path / "d.onnx", (1, 8, 8))
+        image_input("m", bad, load_session("m", bad))
+
+
+def test_movenet_refuses_what_it_cannot_run(tmp_path):
+    nchw = _model(tmp_path / "nchw.onnx", (1, 3, 256, 256))
+    with pytest.raises(ModelError, match=r"movenet multipose: .*nchw\.onnx.*expected \(N, H, W, 3\)"):
+        MoveNetPose(MoveNetConfig(multipose=nchw))
+    wrong_out = _model(tmp_path / "out.onnx", (1, "H", "W", 3), TensorProto.INT32, out_shape=(1, 1, 17, 3))
+    with pytest.raises(ModelError, match=r"out\.onnx.*expected one \(1, N, 56\) tensor"):
+        MoveNetPose(MoveNetConfig(multipose=wrong_out))
+    corrupt = tmp_path / "corrupt.onnx"
+    corrupt.write_bytes(b"\x08\x01garbage")
+    with pytest.raises(ModelError, match=r"cannot load .*corrupt\.onnx"):
+        MoveNetPose(MoveNetConfig(multipose=str(corrupt)))
+    with pytest.raises(ModelError, match=r"shipped model 'nope' not found"):
+        MoveNetPose(MoveNetConfig(refine="nope"))
