@@ -1,11 +1,11 @@
-"""``freecap bench NAME``: the benchmarks (matching, accuracy, live, lidar)."""
+"""``freecap bench NAME``: the benchmarks (matching, accuracy, live, lidar, real)."""
 
 from __future__ import annotations
 
-from ..offline.bench import accuracy, lidar, live, matching
+from ..offline.bench import accuracy, lidar, live, matching, real
 
 #: The benchmarks, in the order ``freecap bench --help`` lists them.
-BENCHMARKS = (matching, accuracy, live, lidar)
+BENCHMARKS = (matching, accuracy, live, lidar, real)
 
 
 def register(sub) -> None:

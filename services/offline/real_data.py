@@ -112,7 +112,8 @@ def find_trials(data_dir) -> list[Trial]:
     """The demo trials under ``data_dir`` whose videos differ (Demo_Batch repeats the others')."""
     root = unpack_wheel(Path(data_dir)) / "Pose2Sim"
     trials, seen = [], set()
-    for vdir in sorted(root.glob("Demo_*/**/videos")):
+    order = {"Demo_SinglePerson": 0, "Demo_MultiPerson": 1}  # named trials first: Demo_Batch repeats them
+    for vdir in sorted(root.glob("Demo_*/**/videos"), key=lambda p: (order.get(p.relative_to(root).parts[0], 2), p)):
         vids = {p.stem: p for p in sorted(vdir.glob("*.mp4"))}
         calib = next((d / "calibration" / "Calib.qca.txt" for d in (vdir.parent, vdir.parent.parent)
                       if (d / "calibration" / "Calib.qca.txt").is_file()), None)
@@ -123,8 +124,7 @@ def find_trials(data_dir) -> list[Trial]:
             continue
         seen.add(key)
         trials.append(Trial(str(vdir.parent.relative_to(root)), vids, calib))
-    order = {"Demo_SinglePerson": 0, "Demo_MultiPerson": 1}
-    return sorted(trials, key=lambda t: (order.get(t.name, 2), t.name))
+    return trials
 
 
 # --------------------------------------------------------------------------- triangulation
