@@ -57,6 +57,8 @@ def camera_argv(args: argparse.Namespace) -> tuple[str, ...]:
         v = getattr(args, opt, None)
         if v is not None:
             out += [f"--{opt.replace('_', '-')}", str(v)]
+    if getattr(args, "phone_http", False):
+        out.append("--phone-http")
     return tuple(out)
 
 

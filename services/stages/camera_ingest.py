@@ -12,7 +12,9 @@ Real cameras: ``--camera SPEC`` (repeatable; ``video:PATH``, ``images:DIR``, ``w
 :class:`LiveCameraIngest` (service ``camera-live``): the 2D pose pipeline (:func:`build_pose_pipeline`: the
 shipped MoveNet by default, no flag and no download; RTMPose with ``--det-model`` and ``--pose-model``)
 and the 2D tracker (:class:`freecap_core.pose2d.CameraPose2D`) on every image, keypoints published with
-the capture time on the camera's own clock. ``phone`` serves the phone page (``--phone-port``, ``--ssl-certfile``/``--ssl-keyfile``) and
+the capture time on the camera's own clock. ``phone`` serves the phone page over HTTPS (a self-signed certificate made once in the user's config
+directory, :mod:`services.sources.tls_cert`; ``--ssl-certfile``/``--ssl-keyfile`` override, ``--phone-http``
+serves plain HTTP; ``--phone-port``) and
 every phone that joins becomes a camera (docs/cameras.md).
 
 Anything else that publishes the same frames and token is a camera too (a phone: ``docs/bus.md``).
@@ -230,8 +232,9 @@ class LiveCameraIngest(Service):
         a = self.args
         try:
             self.hub = PhoneHub()
-            self.server = PhoneServer(self.hub, host=a.phone_host, port=int(a.phone_port), ssl_certfile=a.ssl_certfile,
-                                      ssl_keyfile=a.ssl_keyfile).start()
+            certfile, keyfile = phone_tls_files(a)
+            self.server = PhoneServer(self.hub, host=a.phone_host, port=int(a.phone_port), ssl_certfile=certfile,
+                                      ssl_keyfile=keyfile).start()
             self.hub.announce(self.server.base_url, stream=sys.stderr)
         except Exception as exc:  # a port in use, a bad certificate: phones are off, the rest carries on
             self.hub, self.server = None, None
@@ -337,6 +340,22 @@ def describe_pose_pipeline(pose) -> str:
     return f"top-down {pose.config.detector.path} + {pose.config.pose.path}"
 
 
+def phone_tls_files(a) -> tuple[str | None, str | None]:
+    """The phone page's certificate and key: ``--ssl-certfile/--ssl-keyfile`` when given, none with
+    ``--phone-http``, else the self-signed one kept in the user's config directory
+    (:func:`services.sources.tls_cert.ensure_certificate`, made on the first start)."""
+    if getattr(a, "ssl_certfile", None) or getattr(a, "ssl_keyfile", None):
+        if not (a.ssl_certfile and a.ssl_keyfile):
+            raise ValueError("--ssl-certfile and --ssl-keyfile go together")
+        return a.ssl_certfile, a.ssl_keyfile
+    if getattr(a, "phone_http", False):
+        return None, None
+    from ..sources.tls_cert import ensure_certificate, lan_addresses
+
+    host = getattr(a, "phone_host", "0.0.0.0")
+    return ensure_certificate(lan_addresses() if host in ("0.0.0.0", "", None) else sorted({host, "127.0.0.1"}))
+
+
 def _split_camera_id(text: str) -> tuple[str | None, str]:
     """``ID=SPEC`` names a camera (``door=rtsp://...``); a plain spec keeps its default id."""
     head, sep, rest = str(text).partition("=")
@@ -372,8 +391,12 @@ def add_camera_arguments(p: argparse.ArgumentParser, *, with_id: bool = True) ->
     g.add_argument("--fx", type=float, default=None, help="focal length, px, of the video cameras when known (K)")
     g.add_argument("--phone-port", type=int, default=8443, help="port of the phone page (default 8443)")
     g.add_argument("--phone-host", default="0.0.0.0", help="address the phone page listens on")
-    g.add_argument("--ssl-certfile", default=None, help="TLS certificate of the phone page (phones need HTTPS)")
+    g.add_argument("--ssl-certfile", default=None,
+                   help="TLS certificate of the phone page (default: a self-signed one made once in the user's "
+                        "config directory; phones need HTTPS)")
     g.add_argument("--ssl-keyfile", default=None, help="TLS key of the phone page")
+    g.add_argument("--phone-http", action="store_true",
+                   help="serve the phone page over plain HTTP (camera access then works from localhost only)")
 
 
 def main(args) -> int:

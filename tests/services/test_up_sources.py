@@ -224,7 +224,7 @@ def test_phone_joins_camera_live_streams_keypoints_and_leaves(tmp_path):
     proc = None
     try:
         proc = lk.Proc(["camera-ingest", "--hub", hub, "--camera", "phone", "--det-model", str(det), "--pose-model",
-                        str(pose), "--phone-port", str(pport), "--phone-host", "127.0.0.1"], name="cam-phone",
+                        str(pose), "--phone-port", str(pport), "--phone-host", "127.0.0.1", "--phone-http"], name="cam-phone",
                        logdir=tmp_path)
         m = lk.wait_for(lambda: re.search(r"Phones join at: (\S+)\?token=(\S+)", proc.output()), 30, what="join URL")
         assert m.group(1) == f"http://127.0.0.1:{pport}/phone"

@@ -141,7 +141,7 @@ def stand_in(cams, kps, scs, frames):
     for f in frames:
         X, S, _, err = triangulate_people(cams, [k[f] for k in kps], [s[f] for s in scs])
         ids = np.full(len(X), -1, np.int64)
-        hips = np.nanmean(X[:, [11, 12]], axis=1) if len(X) else np.zeros((0, 3))
+        hips = X[:, [11, 12]].mean(axis=1) if len(X) else np.zeros((0, 3))  # NaN where a hip is missing
         free = dict(tracks)
         for i in np.argsort(-np.nan_to_num(S.mean(axis=1))) if len(X) else []:
             if not np.isfinite(hips[i]).all():
@@ -297,7 +297,7 @@ def run(args) -> int:
         return 2
     if args.trials:
         trials = [t for t in trials if t.name in args.trials.split(",")]
-    pose = MoveNetPose(MoveNetConfig(long_side=args.long_side))
+    pose = MoveNetPose(MoveNetConfig(long_side=args.long_side, refine=f"movenet-{args.refine}"))
     t_start = time.perf_counter()
     rows = []
     for trial in trials:
@@ -362,5 +362,7 @@ def register(sub) -> None:
     p.add_argument("--trials", default="", help="comma-separated subset (Demo_SinglePerson, Demo_MultiPerson)")
     p.add_argument("--loops", type=int, default=3, help="plays of each clip, alternately backwards (default 3)")
     p.add_argument("--long-side", type=int, default=256, help="MoveNet multipose input long side, px")
+    p.add_argument("--refine", default="lightning", choices=("lightning", "thunder"),
+                   help="MoveNet single-person model run on each person (default lightning)")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
     p.set_defaults(func=run)
