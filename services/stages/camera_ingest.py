@@ -236,6 +236,8 @@ class LiveCameraIngest(Service):
             self.server = PhoneServer(self.hub, host=a.phone_host, port=int(a.phone_port), ssl_certfile=certfile,
                                       ssl_keyfile=keyfile).start()
             self.hub.announce(self.server.base_url, stream=sys.stderr)
+            if certfile and not getattr(a, "ssl_certfile", None):
+                print(SELF_SIGNED_HINT, file=sys.stderr, flush=True)
         except Exception as exc:  # a port in use, a bad certificate: phones are off, the rest carries on
             self.hub, self.server = None, None
             self._fail("phone", "phone", f"phone server on port {a.phone_port}: {type(exc).__name__}: {exc}")
@@ -338,6 +340,13 @@ def describe_pose_pipeline(pose) -> str:
     if hasattr(pose, "multipose_path"):
         return f"MoveNet {pose.multipose_path} + refine {pose.refine_path}"
     return f"top-down {pose.config.detector.path} + {pose.config.pose.path}"
+
+
+SELF_SIGNED_HINT = (
+    "The phone page uses a self-signed certificate made for this machine, so each phone warns once that the\n"
+    "connection is not private / the certificate is not trusted. That is expected here: choose 'Advanced' then\n"
+    "'Proceed' (Chrome) or 'Show Details' then 'visit this website' (Safari). The same certificate is kept for\n"
+    "later starts, so a phone asks only once per address.")
 
 
 def phone_tls_files(a) -> tuple[str | None, str | None]:
