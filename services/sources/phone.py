@@ -46,6 +46,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .clock_sync import ClockSync
+
 log = logging.getLogger("freecap.phone")
 
 #: Largest accepted frame message (header + JPEG), bytes.
@@ -137,6 +139,7 @@ class PhoneHub:
         self._info: dict[str, dict] = {}
         self._by_client: dict[str, str] = {}
         self._people: dict[str, int] = {}
+        self._clocks: dict[str, ClockSync] = {}
         self._next = 1
         self._version = 0
         self._counts = {"refused": 0, "bad_frames": 0, "joined": 0, "left": 0}
@@ -232,6 +235,11 @@ class PhoneHub:
             if camera_id in self._queues:
                 self._people[camera_id] = int(count)
 
+    def clock(self, camera_id: str) -> ClockSync:
+        """The phone's clock against the host's (:mod:`services.sources.clock_sync`), kept per camera id."""
+        with self._cond:
+            return self._clocks.setdefault(camera_id, ClockSync())
+
     def people(self, camera_id: str) -> int | None:
         with self._cond:
             return self._people.get(camera_id)
@@ -272,7 +280,10 @@ class PhoneSource:
     """One phone as a camera source: ``frames()`` yields ``(t, image)`` like
     :class:`services.sources.camera.CameraSource` until the phone leaves (or :meth:`stop`).
 
-    t is the phone's capture time (its own clock, s); undecodable JPEGs are skipped and counted.
+    t is the capture time on the **host's clock** (s): the phone's capture time moved by its clock offset
+and drift from the WebSocket sync exchange (:mod:`services.sources.clock_sync`; uncertainty in
+``status()["clock"]``), or the frame's arrival time on the host until the first exchange has
+answered (``clock_source`` "arrival"). Undecodable JPEGs are skipped and counted.
     ``last_frame`` is the :class:`PhoneFrame` of the latest yielded image (for its K, size).
     """
 
@@ -282,6 +293,7 @@ class PhoneSource:
         self.frames_read = 0
         self.skipped = 0
         self.last_frame: PhoneFrame | None = None
+        self.clock_source, self.uncertainty_s = "arrival", None
 
     def frames(self) -> Iterator[tuple[float, np.ndarray]]:
         while not self._stop.is_set():
@@ -297,12 +309,22 @@ class PhoneSource:
                 continue
             self.frames_read += 1
             self.last_frame = fr
-            yield fr.t, img
+            yield self.host_time(fr), img
+
+    def host_time(self, fr: PhoneFrame) -> float:
+        """The frame's capture time on the host clock (arrival time before the clock is synced)."""
+        stamped = self.hub.clock(self.camera_id).to_host(fr.t)
+        if stamped is None or stamped[0] > fr.received_t + 0.05:  # never after its arrival (+ 50 ms slack)
+            self.clock_source, self.uncertainty_s = "arrival", None
+            return fr.received_t
+        self.clock_source, self.uncertainty_s = "sync", stamped[1]
+        return stamped[0]
 
     def status(self) -> dict:
         st = self.hub.stats()["phones"].get(self.camera_id)
         return {"camera_id": self.camera_id, "kind": "phone", "state": "ok" if st else "ended",
-                "frames": self.frames_read, "skipped": self.skipped, "dropped": (st or {}).get("dropped", 0)}
+                "frames": self.frames_read, "skipped": self.skipped, "dropped": (st or {}).get("dropped", 0),
+                "clock": {**self.hub.clock(self.camera_id).status(), "source": self.clock_source}}
 
     def stop(self) -> None:
         self._stop.set()

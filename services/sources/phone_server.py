@@ -23,6 +23,7 @@ import time
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import HTMLResponse
 
+from .clock_sync import BURST, sync_reply, sync_result
 from .phone import REFUSED_CODE, PhoneHub, lan_base_url, parse_frame_message
 
 log = logging.getLogger("freecap.phone")
@@ -73,8 +74,9 @@ async def phone_ws(websocket: WebSocket, token: str = ""):
             if msg["type"] == "websocket.disconnect":
                 break
             data = msg.get("bytes")
-            if data is None:
-                continue  # text messages after hello are ignored (keep-alives)
+            if data is None:  # text after hello: the clock exchange (clock_sync), anything else is a keep-alive
+                await _clock_message(websocket, hub, cam, msg.get("text"))
+                continue
             try:
                 frame = parse_frame_message(cam, data)
             except ValueError as exc:
@@ -88,6 +90,25 @@ async def phone_ws(websocket: WebSocket, token: str = ""):
         pass
     finally:
         hub.leave(cam)
+
+
+async def _clock_message(websocket: WebSocket, hub: PhoneHub, cam: str, text: str | None) -> None:
+    """Answer a ``sync`` at once (host receive and send times) or record a ``sync_result`` sample."""
+    t1 = time.time()
+    try:
+        m = json.loads(text or "")
+    except ValueError:
+        return
+    if not isinstance(m, dict):
+        return
+    reply = sync_reply(m, t1, time.time())
+    if reply is not None:
+        reply["t2"] = time.time()
+        await websocket.send_json(reply)
+        return
+    sample = sync_result(m)
+    if sample is not None:
+        hub.clock(cam).add_sample(*sample)
 
 
 class _suppress:
@@ -177,6 +198,8 @@ PAGE_HTML = r"""<!doctype html>
 <div id="people"></div>
 <video id="preview" autoplay muted playsinline></video>
 <div id="info"></div>
+<div id="tls" style="font-size:.8em;color:#888;padding:.5em">The capture machine serves this page with its own
+self-signed certificate: the browser's one-time "not private" warning before it was expected.</div>
 <canvas id="canvas" style="display:none"></canvas>
 <script>
 "use strict";
@@ -185,7 +208,17 @@ const token = params.get("token") || "";
 const maxFps = Math.max(1, Math.min(30, Number(params.get("fps")) || 10));
 const maxWidth = Math.max(160, Number(params.get("width")) || 640);
 const fovDeg = Number(params.get("fov_deg")) || null;
-const state = {status: "starting", detail: "", cameraId: null, people: null, sent: 0, acked: 0, width: 0, height: 0};
+const state = {status: "starting", detail: "", cameraId: null, people: null, sent: 0, acked: 0, width: 0, height: 0, syncs: 0};
+const SYNC_BURST = __SYNC_BURST__, SYNC_EVERY_MS = 3000;
+function nowS() { return (performance.timeOrigin + performance.now()) / 1000; }
+// capture time of the frame on screen: requestVideoFrameCallback's captureTime (or presentation time)
+let lastCaptureS = null;
+function watchFrames(video) {
+  if (!video.requestVideoFrameCallback) return;
+  const cb = (now, meta) => { const c = meta.captureTime || meta.presentationTime || now;
+    lastCaptureS = (performance.timeOrigin + c) / 1000; video.requestVideoFrameCallback(cb); };
+  video.requestVideoFrameCallback(cb);
+}
 window.freecap = state;
 let clientId = sessionStorage.getItem("freecap-client");
 if (!clientId) { clientId = Math.random().toString(36).slice(2) + Date.now().toString(36); sessionStorage.setItem("freecap-client", clientId); }
@@ -213,6 +246,7 @@ async function start() {
   video.srcObject = stream;
   await video.play().catch(() => {});
   while (!video.videoWidth) await new Promise(r => setTimeout(r, 50));
+  watchFrames(video);
   connect(video);
 }
 function connect(video) {
@@ -223,16 +257,22 @@ function connect(video) {
   ws.binaryType = "arraybuffer";
   const canvas = document.getElementById("canvas");
   const ctx = canvas.getContext("2d");
-  let inflight = 0, seq = 0, timer = null, busy = false;
+  let inflight = 0, seq = 0, timer = null, busy = false, syncTimer = null, syncLeft = 0;
+  // clock exchange (services/sources/clock_sync.py): a burst of sequential round trips now and every few s
+  function syncBurst() { if (ws.readyState !== WebSocket.OPEN) return; syncLeft = SYNC_BURST - 1; ws.send(JSON.stringify({type: "sync", t0: nowS()})); }
   ws.onopen = () => ws.send(JSON.stringify({type: "hello", client_id: clientId, width: video.videoWidth,
       height: video.videoHeight, fov_deg: fovDeg, user_agent: navigator.userAgent}));
   ws.onmessage = (ev) => {
     let m; try { m = JSON.parse(ev.data); } catch (e) { return; }
-    if (m.type === "welcome") { state.cameraId = m.camera_id; setStatus("connected"); timer = setInterval(tick, 1000 / maxFps); }
+    if (m.type === "welcome") { state.cameraId = m.camera_id; setStatus("connected"); timer = setInterval(tick, 1000 / maxFps);
+      syncBurst(); syncTimer = setInterval(syncBurst, SYNC_EVERY_MS); }
+    else if (m.type === "sync") { const t3 = nowS(); ws.send(JSON.stringify({type: "sync_result", t0: m.t0, t1: m.t1, t2: m.t2, t3: t3}));
+      state.syncs++; if (syncLeft > 0) { syncLeft--; ws.send(JSON.stringify({type: "sync", t0: nowS()})); } }
     else if (m.type === "ack") { inflight = Math.max(0, inflight - 1); state.acked++; if (m.people !== null && m.people !== undefined) state.people = m.people; showPeople(); }
   };
   ws.onclose = (ev) => {
     if (timer) clearInterval(timer);
+    if (syncTimer) clearInterval(syncTimer);
     if (ev.code === 4403) { setStatus("refused", ev.reason || "invalid join token"); return; }
     setStatus("disconnected", (ev.reason || "connection lost") + ", retrying");
     setTimeout(() => connect(video), 2000);
@@ -243,7 +283,7 @@ function connect(video) {
     const w = Math.min(maxWidth, video.videoWidth), h = Math.round(video.videoHeight * w / video.videoWidth);
     if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
     ctx.drawImage(video, 0, 0, w, h);
-    const t = (performance.timeOrigin + performance.now()) / 1000;
+    const t = lastCaptureS || nowS();
     const focal = fovDeg ? (w / 2) / Math.tan(fovDeg * Math.PI / 360) : null;
     canvas.toBlob(async (blob) => {
       try {
@@ -261,6 +301,6 @@ function connect(video) {
 start();
 </script>
 </body></html>
-"""
+""".replace("__SYNC_BURST__", str(BURST))
 
 __all__ = ["PhoneServer", "make_phone_app", "router", "PAGE_HTML"]

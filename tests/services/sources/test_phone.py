@@ -114,7 +114,8 @@ def test_phone_source_yields_until_phone_leaves():
         cid, encode_frame_message(seq=0, t=9.0, jpeg=jpg, width=24, height=16)))).start()
     threading.Timer(0.3, lambda: hub.leave(cid)).start()
     got = list(src.frames())
-    assert [t for t, _ in got] == [9.0]
+    assert len(got) == 1 and abs(got[0][0] - time.time()) < 1.0  # no clock exchange yet: stamped on arrival
+    assert src.clock_source == "arrival"
     # JPEG q90 of a smooth grey ramp: within a few levels (measured < 2)
     assert np.abs(got[0][1].astype(int) - imgs[0]).mean() < 4
 
