@@ -5,6 +5,8 @@
   YOLOX ONNX archives (OpenMMLab's ``onnx_sdk`` zips holding ``end2end.onnx``), checks their
   SHA-256, and writes ``DIR/<name>.onnx`` atomically. Without network it fails with a clear
   message; nothing else in FreeCap depends on it (model paths are plain configuration).
+- ``freecap models speed`` — ms per 1080p frame of the shipped MoveNet (the default 2D model) against
+  the people in the frame (copies of a real person, ``services/offline/data/person_crop.jpg``).
 - ``freecap models overhead`` — per-frame cost of the 2D pipeline *outside* the models (letter-box
   and normalise, box decoding + NMS, affine crops, SimCC decoding, 2D tracking) measured with
   generated models of the real input/output signatures whose own compute is negligible.
@@ -209,6 +211,70 @@ def measure_overhead(*, frames: int = 50, persons: int = 4, image_wh=(1280, 720)
     return med
 
 
+# --------------------------------------------------------------------------- shipped model speed
+PERSON_CROP = Path(__file__).resolve().parents[1] / "offline" / "data" / "person_crop.jpg"
+
+
+def crowd_frame(people: int, image_wh=(1920, 1080), person_h: int = 480) -> np.ndarray:
+    """A ``image_wh`` BGR frame with ``people`` copies of a real person (``offline/data/person_crop.jpg``,
+    scaled to ``person_h`` px) on a grey background, in rows of up to 6."""
+    import cv2
+
+    w, h = image_wh
+    crop = cv2.imread(str(PERSON_CROP))
+    crop = cv2.resize(crop, (int(round(crop.shape[1] * person_h / crop.shape[0])), person_h), interpolation=cv2.INTER_AREA)
+    frame = np.full((h, w, 3), 190, np.uint8)
+    cols = max(1, min(people, 6))
+    rows = max(1, -(-people // 6))
+    ph, pw = min(person_h, h // rows - 10), min(crop.shape[1], w // cols - 10)
+    for i in range(people):
+        r, c = divmod(i, 6)
+        y, x = 5 + r * (h // rows), 5 + c * (w // cols)
+        frame[y:y + ph, x:x + pw] = crop[:ph, :pw]
+    return frame
+
+
+def measure_speed(people_counts=(0, 1, 2, 4, 6, 10), *, frames: int = 20, refine: str | None = "movenet-lightning",
+                  long_side: int = 256, threads: int = 1) -> list[dict]:
+    """ms per 1920x1080 frame of the shipped MoveNet pipeline (one onnxruntime thread by default) against
+    the people in the frame: rows {people, found, tiles, ms_median, ms_p90, multipose_ms, refine_ms}."""
+    from freecap_core.movenet import MoveNetConfig, MoveNetPose
+
+    pose = MoveNetPose(MoveNetConfig(refine=refine, long_side=long_side, intra_op_threads=threads))
+    rows = []
+    for n in people_counts:
+        img = crowd_frame(n)
+        pose.process(img)  # warm-up
+        ms, det, ref, found, tiles = [], [], [], [], 0
+        for _ in range(frames):
+            t0 = time.perf_counter()
+            r = pose.process(img)
+            ms.append(1e3 * (time.perf_counter() - t0))
+            det.append(r.timings_ms.get("detector_run", 0.0))
+            ref.append(r.timings_ms.get("pose_run", 0.0))
+            found.append(r.num_detections)
+            tiles = r.timings_ms.get("tiles", 0)
+        rows.append({"people": n, "found": int(np.median(found)), "tiles": int(tiles),
+                     "ms_median": round(float(np.median(ms)), 1), "ms_p90": round(float(np.percentile(ms, 90)), 1),
+                     "multipose_ms": round(float(np.median(det)), 1), "refine_ms": round(float(np.median(ref)), 1)})
+    return rows
+
+
+def _cmd_speed(args) -> int:
+    counts = tuple(int(v) for v in args.people.split(","))
+    rows = measure_speed(counts, frames=args.frames, refine=None if args.refine == "none" else f"movenet-{args.refine}",
+                         long_side=args.long_side, threads=args.threads)
+    if args.json:
+        print(json.dumps({"rows": rows}))
+        return 0
+    print(f"shipped MoveNet multipose {args.long_side} px + {args.refine}, 1920x1080 frames, {args.threads} thread(s)")
+    print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'ms/frame':>8s} {'p90':>6s} {'multipose':>9s} {'refine':>7s}")
+    for r in rows:
+        print(f"{r['people']:6d} {r['found']:5d} {r['tiles']:5d} {r['ms_median']:8.1f} {r['ms_p90']:6.1f} "
+              f"{r['multipose_ms']:9.1f} {r['refine_ms']:7.1f}")
+    return 0
+
+
 # --------------------------------------------------------------------------- CLI
 def _cmd_list(args) -> int:
     rows = [{"name": m.name, "role": m.role, "input_size": list(m.input_size), "url": m.url,
@@ -269,6 +335,14 @@ def register(sub) -> None:
     pd.add_argument("--timeout", type=float, default=60.0, help="network timeout, s")
     pd.add_argument("--json", action="store_true")
     pd.set_defaults(func=_cmd_download)
+    ps = msub.add_parser("speed", help="ms per 1080p frame of the shipped MoveNet against the people in it")
+    ps.add_argument("--people", default="0,1,2,4,6,10", help="comma-separated people counts")
+    ps.add_argument("--frames", type=int, default=20)
+    ps.add_argument("--refine", default="lightning", choices=("lightning", "thunder", "none"))
+    ps.add_argument("--long-side", type=int, default=256)
+    ps.add_argument("--threads", type=int, default=1)
+    ps.add_argument("--json", action="store_true")
+    ps.set_defaults(func=_cmd_speed)
     po = msub.add_parser("overhead", help="per-frame ms of the 2D pipeline outside the models")
     po.add_argument("--frames", type=int, default=50)
     po.add_argument("--persons", type=int, default=4)
@@ -280,4 +354,4 @@ def register(sub) -> None:
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
-__all__ = ["CATALOGUE", "PublishedModel", "download", "measure_overhead", "register"]
+__all__ = ["CATALOGUE", "PublishedModel", "crowd_frame", "download", "measure_overhead", "measure_speed", "register"]

@@ -1,6 +1,6 @@
 """The shipped MoveNet models on real pixels, their decoders, and the load-time model contracts.
 
-``tests/data/person_crop.jpg`` is one person cut from a frame of the pose2sim demo videos (BSD-3,
+``services/offline/data/person_crop.jpg`` is one person cut from a frame of the pose2sim demo videos (BSD-3,
 ``Demo_MultiPerson/videos/cam01.mp4``), 198 x 303 px.
 """
 
@@ -14,12 +14,13 @@ import onnx
 import pytest
 from onnx import TensorProto, helper
 
+import services.offline
 from freecap_core.errors import ModelError
 from freecap_core.model_contract import image_input, load_session, shipped_model, to_model_input
 from freecap_core.movenet import MULTIPOSE_SLOTS, MoveNetConfig, MoveNetPose, merge_people, tile_windows
 from freecap_core.pose2d import CameraPose2D
 
-CROP = Path(__file__).resolve().parents[1] / "data" / "person_crop.jpg"
+CROP = Path(services.offline.__file__).resolve().parent / "data" / "person_crop.jpg"
 
 
 def _crowd(n_cols=4, n_rows=3):
