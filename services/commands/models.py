@@ -237,7 +237,9 @@ def crowd_frame(people: int, image_wh=(1920, 1080), person_h: int = 480) -> np.n
 def measure_speed(people_counts=(0, 1, 2, 4, 6, 10), *, frames: int = 20, refine: str | None = "movenet-lightning",
                   long_side: int = 256, threads: int = 1) -> list[dict]:
     """ms per 1920x1080 frame of the shipped MoveNet pipeline (one onnxruntime thread by default) against
-    the people in the frame: rows {people, found, tiles, ms_median, ms_p90, multipose_ms, refine_ms}."""
+    the people in the frame: rows {people, found, tiles, ms_median, ms_p90 (wall), cpu_ms (this process's CPU
+    time: the cost on one core, what a machine shared with other jobs still measures well), multipose_ms,
+    refine_ms (wall)}."""
     from freecap_core.movenet import MoveNetConfig, MoveNetPose
 
     pose = MoveNetPose(MoveNetConfig(refine=refine, long_side=long_side, intra_op_threads=threads))
@@ -245,17 +247,19 @@ def measure_speed(people_counts=(0, 1, 2, 4, 6, 10), *, frames: int = 20, refine
     for n in people_counts:
         img = crowd_frame(n)
         pose.process(img)  # warm-up
-        ms, det, ref, found, tiles = [], [], [], [], 0
+        ms, cpu, det, ref, found, tiles = [], [], [], [], [], 0
         for _ in range(frames):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             r = pose.process(img)
             ms.append(1e3 * (time.perf_counter() - t0))
+            cpu.append(1e3 * (time.process_time() - c0))
             det.append(r.timings_ms.get("detector_run", 0.0))
             ref.append(r.timings_ms.get("pose_run", 0.0))
             found.append(r.num_detections)
             tiles = r.timings_ms.get("tiles", 0)
         rows.append({"people": n, "found": int(np.median(found)), "tiles": int(tiles),
                      "ms_median": round(float(np.median(ms)), 1), "ms_p90": round(float(np.percentile(ms, 90)), 1),
+                     "cpu_ms": round(float(np.median(cpu)), 1),
                      "multipose_ms": round(float(np.median(det)), 1), "refine_ms": round(float(np.median(ref)), 1)})
     return rows
 
@@ -268,9 +272,10 @@ def _cmd_speed(args) -> int:
         print(json.dumps({"rows": rows}))
         return 0
     print(f"shipped MoveNet multipose {args.long_side} px + {args.refine}, 1920x1080 frames, {args.threads} thread(s)")
-    print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'ms/frame':>8s} {'p90':>6s} {'multipose':>9s} {'refine':>7s}")
+    print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'cpu ms':>7s} {'wall ms':>8s} {'p90':>6s} {'multipose':>9s} "
+          f"{'refine':>7s}")
     for r in rows:
-        print(f"{r['people']:6d} {r['found']:5d} {r['tiles']:5d} {r['ms_median']:8.1f} {r['ms_p90']:6.1f} "
+        print(f"{r['people']:6d} {r['found']:5d} {r['tiles']:5d} {r['cpu_ms']:7.1f} {r['ms_median']:8.1f} {r['ms_p90']:6.1f} "
               f"{r['multipose_ms']:9.1f} {r['refine_ms']:7.1f}")
     return 0
 
