@@ -283,6 +283,43 @@ def pose_floor(cam, kp, sc, people, *, k_given: bool):
     return round(r_e, 2), round(c_e, 2), (None if k_given else round(abs(q[6] / K[0, 0] - 1) * 100, 2))
 
 
+# --------------------------------------------------------------------------- a recording for the live system
+def write_recording(directory, trial_name: str, cam_name: str, cam, kp, sc, image_size, people, *, loops: int,
+                    k_given: bool = True) -> dict:
+    """One real-video case as a recording (``freecap up --replay DIR``): the LiDAR stand-in of camera
+    ``cam_name`` (triangulated from the other cameras) as the ``lidar0`` persons stream at 20 Hz and the
+    camera's real 2D keypoints at 60 fps (its reference K when ``k_given``), both on one clock."""
+    from freecap_core.frames import CameraKeypoints, LidarPersons
+
+    from ...bus import keys
+    from ...bus.recording import RecordingWriter, stream_name
+
+    order = _play_order(len(kp), loops)
+    lidar_stream = stream_name(keys.lidar_persons("default", "lidar0"))
+    cam_stream = stream_name(keys.camera_keypoints("default", cam_name))
+    n_lidar = 0
+    meta = {"source": f"freecap bench real: pose2sim {trial_name}, camera {cam_name}; LiDAR persons = the stand-in "
+                      "triangulated from the other cameras with the reference calibration",
+            "seconds": len(order) / FPS, "camera_clock_offsets_s": {cam_name: 0.0},
+            "reference": {"camera": cam_name, "R_cam_from_world": cam.R.tolist(), "t_cam_from_world": cam.t.tolist(),
+                          "K": cam.K.tolist()}}
+    with RecordingWriter(directory, metadata=meta, overwrite=True) as w:
+        for i, f in enumerate(order):
+            t = i / FPS
+            if i % LIDAR_EVERY == 0:
+                ids, X, S, _ = people[f]
+                sm = [_smpl_from_coco(X[p], S[p]) for p in range(len(ids))]
+                w.append(lidar_stream, LidarPersons(
+                    sensor_id="lidar0", t=t, seq=n_lidar, track_ids=ids,
+                    joints=np.stack([j for j, _ in sm]) if sm else np.zeros((0, 24, 3)),
+                    confidence=np.stack([c for _, c in sm]) if sm else np.zeros((0, 24)),
+                    centroids=np.stack([np.nanmean(X[p], axis=0) for p in range(len(ids))]) if sm else np.zeros((0, 3))))
+                n_lidar += 1
+            w.append(cam_stream, CameraKeypoints(camera_id=cam_name, t=t, seq=i, image_size=image_size, keypoints=kp[f],
+                                                 scores=sc[f], K=cam.K if k_given else None))
+    return {"lidar_frames": n_lidar, "camera_frames": len(order)}
+
+
 # --------------------------------------------------------------------------- the benchmark
 def run(args) -> int:
     from freecap_core.movenet import MoveNetConfig, MoveNetPose
@@ -316,6 +353,11 @@ def run(args) -> int:
             people = stand_in([cams[i] for i in others], [det[names[i]]["keypoints"] for i in others],
                               [det[names[i]]["scores"] for i in others], frames)
             kp, sc = det[n]["keypoints"], det[n]["scores"]
+            if args.record and trial is trials[0] and n == (args.record_camera or names[-1]):
+                info = write_recording(args.record, trial.name, n, cams[ci], kp, sc, det[n]["image_size"], people,
+                                       loops=args.loops)
+                _progress(f"recorded {trial.name}/{n} into {args.record} ({info}); replay: freecap up --replay "
+                          f"{args.record} --no-synthetic-cameras")
             ref_err = [e for f in frames for e in reference_pairs(cams[ci], people[f], kp[f], sc[f])[1]]
             own_err = [e for p in people for e in p[3]]
             for k_given in (True, False):
@@ -364,5 +406,9 @@ def register(sub) -> None:
     p.add_argument("--long-side", type=int, default=256, help="MoveNet multipose input long side, px")
     p.add_argument("--refine", default="lightning", choices=("lightning", "thunder"),
                    help="MoveNet single-person model run on each person (default lightning)")
+    p.add_argument("--record", default=None, metavar="DIR",
+                   help="also write the first trial's --record-camera case (stand-in LiDAR persons + real keypoints) "
+                        "as a recording for `freecap up --replay DIR`")
+    p.add_argument("--record-camera", default=None, help="camera of --record (default: the last one)")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
     p.set_defaults(func=run)
