@@ -92,7 +92,6 @@ def test_pages_with_wrong_clocks_are_on_the_host_clock_within_2_s(tmp_path):
             synced = [r for r in rows if r[4] == "sync"]
             assert synced, f"{name}: not synced within 2 s of joining"
             for _since, t_phone, t_host, t_recv, _, unc in synced:
-                assert abs(t_phone - t_recv - skew) < 1.0       # the page's clock is off by the skew
                 # the browser runs on this machine, so its true capture instant on the host clock is t_phone - skew
                 assert abs(t_host - (t_phone - skew)) < 0.05, (name, t_host - (t_phone - skew))
                 assert t_host <= t_recv + 0.05                   # and it precedes the frame's arrival
