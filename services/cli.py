@@ -7,11 +7,11 @@ import argparse
 import logging
 import sys
 
-from .commands import bench, export, models, record, run, scenes, simulate, up
+from .commands import bench, export, models, record, run, scenes, secrets, simulate, up
 from .commands import eval as eval_command
 
 #: The subcommands, in the order ``freecap --help`` lists them.
-COMMANDS = (scenes, simulate, eval_command, bench, run, up, record, export, models)
+COMMANDS = (scenes, simulate, eval_command, bench, run, up, record, export, models, secrets)
 
 
 def build_parser() -> argparse.ArgumentParser:

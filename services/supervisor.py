@@ -13,8 +13,9 @@ code (``SupervisorConfig.stop_on_config_error``; False keeps the others running)
 logged and visible in ``/status`` through the supervisor's own status on ``keys.status(site, "supervisor", instance)``
 (per child: state, pid, restarts, last exit code and time).
 
-The supervisor's own Zenoh session is opened *first*, so it is the loopback hub the children
-connect to; it also prints a progress line every ``progress_s`` (people tracked, cameras alive,
+The supervisor's own Zenoh session is opened *first*, so it is the hub the children connect to
+(:func:`hub_plan`: the loopback peer mesh's hub, or, with ``--listen``, the one Zenoh router of the
+system, listening for other hosts, with every child its client; secured off loopback); it also prints a progress line every ``progress_s`` (people tracked, cameras alive,
 results per second, and how many source errors a service reports: a camera or LiDAR that could not
 be opened, a missing model; the messages are in its status and in ``source_errors`` of the
 supervisor's own status). SIGINT/SIGTERM stop everything: children get SIGTERM, then SIGKILL after
@@ -31,13 +32,21 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import msgpack
 
 from .bus import keys, schema
 from .bus.service import jsonable
-from .bus.session import BusConfig, bus_argv, declare_alive, new_instance_id, open_session, parse_alive
+from .bus.session import (
+    BusConfig,
+    bus_argv,
+    declare_alive,
+    is_loopback_endpoint,
+    new_instance_id,
+    open_session,
+    parse_alive,
+)
 
 log = logging.getLogger("freecap.supervisor")
 
@@ -54,6 +63,54 @@ class ChildSpec:
     argv: tuple[str, ...]
     env: tuple[tuple[str, str], ...] = ()
     module: tuple[str, ...] = ("services.cli", "run")
+
+
+# ------------------------------------------------------------ the bus of the live system
+#: The bus role (credential, :mod:`services.bus.acl`) of each child, by the child's name up to a ``-<n>``.
+CHILD_ROLES = {"lidar-ingest": "lidar", "camera-ingest": "camera", "camera-live": "camera", "matcher": "matcher",
+               "fuser": "fuser", "solver": "solver", "gateway": "gateway"}
+
+
+def child_role(name: str) -> str:
+    """The role child ``name`` authenticates as (``matcher-3`` -> ``matcher``)."""
+    base = name if name in CHILD_ROLES else name.rsplit("-", 1)[0]
+    return CHILD_ROLES.get(base, "observer")
+
+
+def hub_plan(bus: BusConfig, *, secure: bool | None = None) -> tuple[BusConfig, BusConfig]:
+    """``(the supervisor's bus, the children's bus)`` of ``freecap up``.
+
+    - neither ``listen`` nor ``connect``: the loopback peer mesh, the supervisor first (the hub); with
+      ``secure=True`` the supervisor is a secured router on ``hub`` instead, as below.
+    - ``connect``: everyone is a client of that router (only the supervisor would listen: no one does).
+    - ``listen``: the supervisor is the system's one Zenoh router, on ``hub`` (loopback, for the children)
+      and the ``listen`` endpoints (for other hosts); every child is its client through ``hub``.
+
+    ``secure`` (default: whenever a ``listen`` endpoint is off loopback) makes the router enforce the
+    capture's secret (created if missing: :func:`services.bus.secrets.ensure_secret`): ``tcp/`` listeners off
+    loopback become ``tls/``, every link needs a user/password, every child authenticates as its role.
+    """
+    if bus.connect:
+        if not (bus.secret or bus.user or secure):
+            return bus, replace(bus, listen=())
+        from .bus.secrets import secret_dir
+
+        path = bus.secret or str(secret_dir(bus.site))
+        return replace(bus, user=bus.user or "observer", secret=path), replace(bus, listen=(), user=None, secret=path)
+    if secure is None:
+        secure = any(not is_loopback_endpoint(ep) for ep in bus.listen)
+    if not bus.listen and not secure:
+        return bus, bus
+    router = replace(bus, mode="router")
+    if secure:
+        from .bus.secrets import ensure_secret
+
+        sec = ensure_secret(bus.site, bus.secret)
+        listen = tuple("tls/" + ep.split("/", 1)[1] if ep.startswith("tcp/") and not is_loopback_endpoint(ep) else ep
+                       for ep in bus.listen)
+        router = replace(router, listen=listen, secret=str(sec.path), user=None)
+    children = replace(bus, mode="client", connect=(bus.hub,), listen=(), secret=router.secret, user=None)
+    return router, children
 
 
 # ------------------------------------------------------------ the live system's children
@@ -83,25 +140,28 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
     the synthetic ``lidar-ingest`` source (``lidar_args``: ``--lidar-model`` etc.).
     """
     epoch = time.time() + 4.0 if epoch is None else epoch  # leave the children time to import and subscribe
-    b = bus_argv(bus)
     src = source_argv(scene=scene, seed=seed, seconds=seconds, replay=replay, epoch=epoch, loop=loop,
                       overrides=overrides)
+
+    def b(name: str) -> list[str]:  # a secured bus: each child authenticates as its own role
+        return bus_argv(replace(bus, user=child_role(name)) if bus.secret and not bus.user else bus)
+
     if lidar:
         lidar_src = ["--epoch", repr(epoch), "--lidar", lidar, *lidar_args] + (["--loop"] if loop else [])
-        specs = [ChildSpec("lidar-ingest", ("lidar-ingest", *b, *lidar_src))]
+        specs = [ChildSpec("lidar-ingest", ("lidar-ingest", *b("lidar-ingest"), *lidar_src))]
     else:
-        specs = [ChildSpec("lidar-ingest", ("lidar-ingest", *b, *src))]
+        specs = [ChildSpec("lidar-ingest", ("lidar-ingest", *b("lidar-ingest"), *src))]
     if synthetic_cameras:
-        specs.append(ChildSpec("camera-ingest", ("camera-ingest", *b, *src)))
+        specs.append(ChildSpec("camera-ingest", ("camera-ingest", *b("camera-ingest"), *src)))
     if cameras:
         cam = [a for c in cameras for a in ("--camera", c)] + (["--loop"] if loop else [])
-        specs.append(ChildSpec("camera-live", ("camera-ingest", *b, *cam, *camera_args)))
+        specs.append(ChildSpec("camera-live", ("camera-ingest", *b("camera-live"), *cam, *camera_args)))
     for i in range(matchers):
         name = "matcher" if matchers == 1 else f"matcher-{i}"
-        specs.append(ChildSpec(name, ("matcher", *b, "--shard", f"{i}/{matchers}")))
-    specs += [ChildSpec("fuser", ("fuser", *b, *fuser_args)), ChildSpec("solver", ("solver", *b))]
+        specs.append(ChildSpec(name, ("matcher", *b(name), "--shard", f"{i}/{matchers}")))
+    specs += [ChildSpec("fuser", ("fuser", *b("fuser"), *fuser_args)), ChildSpec("solver", ("solver", *b("solver")))]
     if gateway:
-        specs.append(ChildSpec("gateway", ("gateway", *b, "--port", str(port))))
+        specs.append(ChildSpec("gateway", ("gateway", *b("gateway"), "--port", str(port))))
     return specs, epoch
 
 

@@ -5,8 +5,13 @@
   process holds it already, it listens on a free loopback port and connects to the hub instead. Zenoh's
   gossip then meshes all peers directly, so the first process to start is the hub and losing it does not
   split the others (they keep retrying the hub and re-attach to whichever process takes it next).
-  ``--connect tcp/HOST:PORT`` joins a Zenoh router as a *client* (``deploy/zenoh-router.json5``);
-  ``--zenoh-config FILE`` loads any Zenoh config verbatim.
+  ``--connect tcp/HOST:PORT`` (or ``tls/HOST:PORT``) joins a Zenoh router as a *client*
+  (``deploy/zenoh-router.json5``); ``--mode router --listen ...`` *is* one (``freecap up --listen`` makes its
+  supervisor the router and every child its client); ``--zenoh-config FILE`` loads any Zenoh config verbatim.
+- **Secured bus.** ``--user ROLE`` authenticates with that role's password from the capture's secret
+  (:mod:`services.bus.secrets`, ``--secret DIR``) and trusts only the capture's CA on ``tls/`` links; a
+  router with a secret (``BusConfig.secret``) takes TLS on its ``tls/`` listeners, refuses connections
+  without a valid user/password and enforces the roles of :mod:`services.bus.acl`.
 - **Sessions are always closed** (``with``/``finally``/signal handler), or the process hangs at exit.
 - **Never fork** with an open session: services are separate processes started with ``spawn`` or
   ``subprocess``.
@@ -49,6 +54,8 @@ class BusConfig:
     ``hub``, or client of ``connect``), ``peer``, ``client`` or ``router``. connect/listen:
     Zenoh endpoints (``tcp/HOST:PORT``). zenoh_config: path of a JSON5 Zenoh config used as is
     (overrides the rest). open_timeout_s: how long a client retries a router that is not up yet.
+    user: the role to authenticate as (its password from the secret). secret: the secret directory
+    (:func:`services.bus.secrets.secret_dir` of ``site`` when None); a router with a secret is secured.
     """
 
     site: str = "default"
@@ -58,6 +65,8 @@ class BusConfig:
     hub: str = DEFAULT_HUB
     zenoh_config: str | None = None
     open_timeout_s: float = 30.0
+    user: str | None = None
+    secret: str | None = None
 
     def __post_init__(self):
         keys._check("site", self.site)
@@ -67,14 +76,39 @@ class BusConfig:
             if "/" not in ep:
                 raise ValueError(f"zenoh endpoint {ep!r}: write it as tcp/HOST:PORT")
 
+    @property
+    def secured(self) -> bool:
+        """True when this process authenticates (``user``) or is a router enforcing a secret."""
+        return bool(self.user) or (self.mode == "router" and self.secret is not None)
+
     def zenoh_json(self, *, listen: Iterable[str], connect: Iterable[str], mode: str) -> dict:
         """The Zenoh config map (JSON5-compatible) for one concrete attempt."""
-        return {
+        from .schema import MAX_FRAME_BYTES
+
+        conf = {
             "mode": mode,
             "listen": {"endpoints": list(listen)},
             "connect": {"endpoints": list(connect)},
             "scouting": {"multicast": {"enabled": False}},
+            # a frame the schema refuses anyway is never reassembled (Zenoh's default is 1 GiB)
+            "transport": {"link": {"rx": {"max_message_size": MAX_FRAME_BYTES + (1 << 20)}}},
         }
+        if not self.secured:
+            return conf
+        from .acl import router_security
+        from .secrets import load_secret
+
+        sec = load_secret(self.site, self.secret)
+        if mode == "router" and self.secret is not None:
+            sec_conf = router_security(self.site, str(sec.path), sorted(sec.passwords))
+            conf["transport"]["auth"] = sec_conf["transport"]["auth"]
+            conf["transport"]["link"]["tls"] = sec_conf["transport"]["link"]["tls"]
+            conf["access_control"] = sec_conf["access_control"]
+        else:
+            conf["transport"]["auth"] = {"usrpwd": {"user": self.user, "password": sec.password(self.user)}}
+            # the CA is the capture's own and signs nothing but its router: trusting it is the check
+            conf["transport"]["link"]["tls"] = {"root_ca_certificate": sec.ca, "verify_name_on_connect": False}
+        return conf
 
 
 def add_bus_arguments(p: argparse.ArgumentParser) -> None:
@@ -90,11 +124,16 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mode", default="auto", choices=("auto", "peer", "client", "router"),
                    help="Zenoh mode (auto: peer on loopback, client with --connect)")
     g.add_argument("--zenoh-config", default=None, metavar="FILE.json5", help="use this Zenoh config verbatim")
+    g.add_argument("--user", default=os.environ.get("FREECAP_BUS_USER"), metavar="ROLE",
+                   help="authenticate as this role of the capture's secret (a secured bus; or $FREECAP_BUS_USER)")
+    g.add_argument("--secret", default=os.environ.get("FREECAP_SECRET"), metavar="DIR",
+                   help="the capture's secret directory (default: the user's config dir; `freecap secrets`)")
 
 
 def bus_config_from_args(args) -> BusConfig:
     return BusConfig(site=args.site, mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen),
-                     hub=args.hub, zenoh_config=args.zenoh_config)
+                     hub=args.hub, zenoh_config=args.zenoh_config, user=getattr(args, "user", None),
+                     secret=getattr(args, "secret", None))
 
 
 def bus_argv(cfg: BusConfig) -> list[str]:
@@ -106,6 +145,10 @@ def bus_argv(cfg: BusConfig) -> list[str]:
         out += ["--listen", ep]
     if cfg.zenoh_config:
         out += ["--zenoh-config", cfg.zenoh_config]
+    if cfg.user:
+        out += ["--user", cfg.user]
+    if cfg.secret:
+        out += ["--secret", cfg.secret]
     return out
 
 
@@ -126,6 +169,9 @@ def open_session(cfg: BusConfig):
                                           f"{cfg.open_timeout_s:.0f} s ({exc}); start one (deploy/README.md)") from None
                 time.sleep(0.5)
     mode = "peer" if cfg.mode in ("auto", "peer") else cfg.mode
+    if mode == "router" and not cfg.connect:  # a router owns its endpoints: "in use" is an error, never a join
+        return zenoh.open(zenoh.Config.from_json5(json.dumps(
+            cfg.zenoh_json(listen=[cfg.hub, *cfg.listen], connect=[], mode=mode))))
     if cfg.connect:
         return zenoh.open(zenoh.Config.from_json5(json.dumps(
             cfg.zenoh_json(listen=cfg.listen or ["tcp/127.0.0.1:0"], connect=cfg.connect, mode=mode))))
@@ -138,6 +184,19 @@ def open_session(cfg: BusConfig):
     # ... or join it
     return zenoh.open(zenoh.Config.from_json5(json.dumps(
         cfg.zenoh_json(listen=["tcp/127.0.0.1:0", *cfg.listen], connect=[cfg.hub], mode=mode))))
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True for ``tcp/127.x.x.x:PORT``, ``tcp/localhost:PORT``, ``tcp/[::1]:PORT`` (never reachable off-host)."""
+    import ipaddress
+
+    host = endpoint.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def free_port() -> int:

@@ -24,13 +24,18 @@ import tempfile
 
 from ..bus.session import add_bus_arguments, bus_config_from_args
 from ..stages.camera_ingest import add_camera_arguments
-from ..supervisor import Supervisor, SupervisorConfig, system_specs
+from ..supervisor import Supervisor, SupervisorConfig, hub_plan, system_specs
 
 
 def register(sub) -> None:
     p = sub.add_parser("up", help="start the whole live system (supervised processes) and the gateway",
                        description=__doc__.strip().splitlines()[0])
     add_bus_arguments(p)
+    g = p.add_argument_group("exposing the bus (--listen)")
+    g.add_argument("--secure", action="store_true",
+                   help="secure the bus even on loopback (TLS, user/password per role, access control)")
+    g.add_argument("--insecure", action="store_true",
+                   help="do NOT secure a bus listening off loopback (anyone on the network can read and publish)")
     p.add_argument("--scene", default="mixed5", help="synthetic scene preset (default mixed5)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--seconds", type=float, default=20.0, help="scene length before it loops, s (default 20: builds in seconds)")
@@ -82,12 +87,19 @@ def _port_in_use(host: str, port: int) -> bool:
 def main(args: argparse.Namespace) -> int:
     import sys
 
-    bus = bus_config_from_args(args)
+    if args.secure and args.insecure:
+        print("freecap up: --secure and --insecure contradict each other", file=sys.stderr)
+        return 2
+    sup_bus, bus = hub_plan(bus_config_from_args(args), secure=True if args.secure else False if args.insecure else None)
     if _port_in_use("127.0.0.1", args.port):
         print(f"freecap up: port {args.port} is in use (another gateway?); pick another with --port", file=sys.stderr)
         return 2
     hub_host, _, hub_port = bus.hub.split("/", 1)[1].rpartition(":")
-    if not bus.connect and hub_port.isdigit() and _port_in_use(hub_host or "127.0.0.1", int(hub_port)):
+    hub_taken = not sup_bus.connect and hub_port.isdigit() and _port_in_use(hub_host or "127.0.0.1", int(hub_port))
+    if hub_taken and sup_bus.mode == "router":
+        print(f"freecap up: {bus.hub} is in use (another FreeCap bus?); pick another with --hub", file=sys.stderr)
+        return 2
+    if hub_taken:
         print(f"freecap up: warning: {bus.hub} is taken (another FreeCap bus?): joining it; use "
               "--hub tcp/127.0.0.1:PORT (and --site) for a separate system", file=sys.stderr)
     if args.no_synthetic_cameras and not args.camera_specs:
@@ -104,12 +116,18 @@ def main(args: argparse.Namespace) -> int:
                             cameras=tuple(args.camera_specs or ()), camera_args=camera_argv(args),
                             synthetic_cameras=not args.no_synthetic_cameras, lidar=args.lidar,
                             lidar_args=lidar_argv(args))
-    print(f"FreeCap up on site {bus.site!r} ({'router ' + ','.join(bus.connect) if bus.connect else 'hub ' + bus.hub})",
-          flush=True)
+    where = ("router " + ",".join(sup_bus.connect) if sup_bus.connect else
+             f"router (this process) {bus.hub}" if sup_bus.mode == "router" else "hub " + bus.hub)
+    print(f"FreeCap up on site {bus.site!r} ({where})", flush=True)
+    if sup_bus.mode == "router":
+        print("  bus:     listening on " + ", ".join(sup_bus.listen or (sup_bus.hub,))
+              + (f"; secured (TLS off loopback, a user/password per role, access control): credentials in "
+                 f"{sup_bus.secret} (other hosts: `freecap secrets export`)" if sup_bus.secret else
+                 "; NOT secured: anyone who reaches it can read and publish"), flush=True)
     print(f"  gateway: http://127.0.0.1:{args.port}/docs   (GET /status, /poses/latest; WS /ws/poses)", flush=True)
     synth = f"recording {args.replay}" if args.replay else f"synthetic scene {args.scene!r}"
     print("  source:  " + (f"LiDAR {args.lidar}" if args.lidar else f"LiDAR of the {synth}") + "; cameras: "
           + ", ".join(([] if args.no_synthetic_cameras else [f"those of the {synth}"]) + list(args.camera_specs or [])),
           flush=True)
     print("  running: " + ", ".join(s.name for s in specs) + "   (Ctrl-C stops everything)", flush=True)
-    return Supervisor(specs, bus, SupervisorConfig()).run()
+    return Supervisor(specs, sup_bus, SupervisorConfig()).run()

@@ -1,0 +1,90 @@
+"""Who may put and subscribe what on a secured bus: the roles and the router's Zenoh ``access_control`` map.
+
+Each credential of :mod:`services.bus.secrets` is a role (its Zenoh ``usrpwd`` user name). The router denies
+everything by default and allows, per role, only the keys below (``P`` = ``freecap/<site>``):
+
+| role | puts | subscribes | liveliness tokens |
+|---|---|---|---|
+| ``lidar`` | ``P/lidar/*/points``, ``P/lidar/*/persons`` | — | ``alive/lidar/**`` |
+| ``camera`` | ``P/camera/*/keypoints`` | — | ``alive/camera/**`` |
+| ``camera-<id>`` | ``P/camera/<id>/keypoints`` only | — | ``alive/camera/<id>/*`` |
+| ``matcher`` | ``P/camera/*/estimate`` | LiDAR persons, camera keypoints | — |
+| ``fuser`` | ``P/fused/joints`` | LiDAR persons, camera keypoints and estimates | — |
+| ``solver`` | ``P/results/smpl`` (the only role that may) | ``P/fused/joints`` | — |
+| ``gateway`` | — | ``P/**`` | — |
+| ``observer`` | — | ``P/**`` (``freecap record``, a supervisor joining a router, tools) | — |
+
+Every role except ``camera-<id>`` also puts its own status (``P/status/<its services>/*``),
+declares ``alive/service/<its services>/*`` and may watch every liveliness token of the site. A connection
+without a valid user/password is refused by the router; a role's put outside its keys is dropped by the
+router and reaches no one.
+"""
+
+from __future__ import annotations
+
+from . import keys
+
+#: The services that run under each role (their status and ``alive/service`` keys).
+ROLE_SERVICES = {"lidar": ("lidar-ingest",), "camera": ("camera-ingest", "camera-live"), "matcher": ("matcher",),
+                 "fuser": ("fuser",), "solver": ("solver",), "gateway": ("gateway",), "observer": ("supervisor", "recorder")}
+
+
+def role_access(site: str, role: str) -> dict[str, list[str]]:
+    """``{"put", "sub", "token", "watch"}`` key expressions of ``role`` (see the module table)."""
+    p = f"{keys.PREFIX}/{keys._check('site', site)}"
+    if role.startswith("camera-"):
+        cam = keys._check("camera", role[len("camera-"):])
+        return {"put": [keys.camera_keypoints(site, cam)], "sub": [], "token": [f"{p}/alive/camera/{cam}/*"],
+                "watch": []}
+    if role not in ROLE_SERVICES:
+        raise ValueError(f"unknown role {role!r}")
+    put = {"lidar": [keys.lidar_points(site), keys.lidar_persons(site)], "camera": [keys.camera_keypoints(site)],
+           "matcher": [keys.camera_estimate(site)], "fuser": [keys.fused_joints(site)],
+           "solver": [keys.smpl_results(site)]}.get(role, [])
+    sub = {"matcher": [keys.lidar_persons(site), keys.camera_keypoints(site)],
+           "fuser": [keys.lidar_persons(site), keys.camera_keypoints(site), keys.camera_estimate(site)],
+           "solver": [keys.fused_joints(site)], "gateway": [keys.all_site(site)],
+           "observer": [keys.all_site(site)]}.get(role, [])
+    token = {"lidar": [f"{p}/alive/lidar/**"], "camera": [f"{p}/alive/camera/**"]}.get(role, [])
+    services = ROLE_SERVICES[role]
+    put += [keys.status(site, s) for s in services]
+    token += [keys.alive(site, "service", s) for s in services]
+    watch = [f"{p}/alive/**"]
+    return {"put": put, "sub": sub, "token": token, "watch": watch}
+
+
+def router_acl(site: str, users: list[str]) -> dict:
+    """The Zenoh ``access_control`` map of a router serving ``users`` (role names) on ``site``."""
+    rules, subjects, policies = [], [], []
+    for user in users:
+        a = role_access(site, user)
+        rid = user.replace(".", "_")
+        mine = []
+
+        def rule(suffix, messages, flows, exprs, _rid=rid, _mine=mine):
+            if exprs:
+                rules.append({"id": f"{_rid}-{suffix}", "messages": messages, "flows": flows, "permission": "allow",
+                              "key_exprs": sorted(set(exprs))})
+                _mine.append(f"{_rid}-{suffix}")
+
+        rule("put", ["put"], ["ingress"], a["put"])
+        # a client's publisher sends only while it knows of a matching subscriber: let it see them
+        rule("subscribers", ["declare_subscriber"], ["egress"], a["put"])
+        rule("sub", ["declare_subscriber"], ["ingress"], a["sub"])
+        rule("recv", ["put"], ["egress"], a["sub"])
+        rule("token", ["liveliness_token"], ["ingress"], a["token"])
+        rule("watch", ["declare_liveliness_subscriber", "liveliness_query"], ["ingress"], a["watch"])
+        rule("seen", ["liveliness_token", "reply"], ["egress"], a["watch"])
+        subjects.append({"id": f"user-{rid}", "usernames": [user]})
+        policies.append({"id": f"policy-{rid}", "rules": mine, "subjects": [f"user-{rid}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def router_security(site: str, secret_dir: str, users: list[str]) -> dict:
+    """The parts of a router's Zenoh config that enforce the secret in ``secret_dir`` (file names of
+    :mod:`services.bus.secrets`): ``{"transport": {"auth", "link": {"tls"}}, "access_control"}``."""
+    d = secret_dir.rstrip("/")
+    return {"transport": {"auth": {"usrpwd": {"dictionary_file": f"{d}/users.txt"}},
+                          "link": {"tls": {"root_ca_certificate": f"{d}/ca.pem", "listen_certificate": f"{d}/router.pem",
+                                           "listen_private_key": f"{d}/router.key", "verify_name_on_connect": False}}},
+            "access_control": router_acl(site, users)}

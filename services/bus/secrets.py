@@ -1,0 +1,204 @@
+"""The per-capture secret of a secured bus: a private CA, the router's TLS certificate, one password per role,
+the gateway and phone tokens; kept in the user's config directory with owner-only permissions.
+
+Layout of :func:`secret_dir` (``$FREECAP_CONFIG_DIR/sites/<site>/``, where ``$FREECAP_CONFIG_DIR`` defaults
+to ``$XDG_CONFIG_HOME/freecap`` or ``~/.config/freecap``); every file mode 0600, the directory 0700:
+
+| file | what |
+|---|---|
+| ``ca.pem`` / ``ca.key`` | the capture's own certificate authority (clients trust only it) |
+| ``router.pem`` / ``router.key`` | the router's TLS certificate, signed by the CA |
+| ``users.txt`` | ``role:password`` per line: Zenoh's ``transport.auth.usrpwd.dictionary_file`` |
+| ``tokens.json`` | ``{"gateway": ..., "phone": ...}``: the HTTP bearer token and the phone join token |
+
+:func:`ensure_secret` creates what is missing and never changes what exists, so the tokens and passwords
+last the whole capture (restarts included). :func:`export_secret` copies the part one host needs (the CA
+and some roles' passwords) for a machine that runs only those roles. The roles and what each may put
+and subscribe are in :mod:`services.bus.acl`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import ipaddress
+import json
+import os
+import secrets
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+
+from . import keys
+
+#: Every role a credential can be made for (the ACL of :mod:`services.bus.acl` knows each).
+ROLES = ("lidar", "camera", "matcher", "fuser", "solver", "gateway", "observer")
+_FILES = ("ca.pem", "ca.key", "router.pem", "router.key", "users.txt", "tokens.json")
+
+
+def config_root() -> Path:
+    """``$FREECAP_CONFIG_DIR``, else ``$XDG_CONFIG_HOME/freecap``, else ``~/.config/freecap``."""
+    if os.environ.get("FREECAP_CONFIG_DIR"):
+        return Path(os.environ["FREECAP_CONFIG_DIR"])
+    base = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
+    return Path(base) / "freecap"
+
+
+def secret_dir(site: str) -> Path:
+    """Where the secret of capture ``site`` lives (see the module docstring)."""
+    return config_root() / "sites" / keys._check("site", site)
+
+
+def _write_private(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` created with mode 0600 (never readable by others, even for an instant)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def _host_names() -> tuple[list[str], list[ipaddress._BaseAddress]]:
+    names = {"localhost", socket.gethostname()}
+    ips = {ipaddress.ip_address("127.0.0.1"), ipaddress.ip_address("::1")}
+    try:
+        for info in socket.getaddrinfo(socket.gethostname(), None):
+            ips.add(ipaddress.ip_address(info[4][0].split("%")[0]))
+    except OSError:
+        pass
+    return sorted(names), sorted(ips, key=str)
+
+
+def _make_certificates(site: str, extra_names: tuple[str, ...] = ()) -> dict[str, bytes]:
+    """A fresh CA and a router certificate it signs (EC P-256, 10 years): PEM bytes by file name."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    now = datetime.datetime.now(datetime.UTC)
+    until = now + datetime.timedelta(days=3650)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"FreeCap CA {site}")])
+    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number()).not_valid_before(now).not_valid_after(until)
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
+                                       key_encipherment=False, data_encipherment=False, key_agreement=False,
+                                       encipher_only=False, decipher_only=False), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    key = ec.generate_private_key(ec.SECP256R1())
+    names, ips = _host_names()
+    sans = [x509.DNSName(n) for n in sorted({*names, *extra_names})] + [x509.IPAddress(ip) for ip in ips]
+    cert = (x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"freecap-router-{site}")]))
+            .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now).not_valid_after(until)
+            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([x509.oid.ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
+            .sign(ca_key, hashes.SHA256()))
+
+    def pem_key(k):
+        return k.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                               serialization.NoEncryption())
+
+    return {"ca.pem": ca.public_bytes(serialization.Encoding.PEM), "ca.key": pem_key(ca_key),
+            "router.pem": cert.public_bytes(serialization.Encoding.PEM), "router.key": pem_key(key)}
+
+
+@dataclass(frozen=True)
+class Secret:
+    """The loaded secret of one capture (paths and the values a process needs)."""
+
+    site: str
+    path: Path
+    passwords: dict[str, str]
+    tokens: dict[str, str]
+
+    @property
+    def ca(self) -> str:
+        return str(self.path / "ca.pem")
+
+    @property
+    def router_cert(self) -> str:
+        return str(self.path / "router.pem")
+
+    @property
+    def router_key(self) -> str:
+        return str(self.path / "router.key")
+
+    @property
+    def users_file(self) -> str:
+        return str(self.path / "users.txt")
+
+    def password(self, role: str) -> str:
+        try:
+            return self.passwords[role]
+        except KeyError:
+            raise PermissionError(f"the secret in {self.path} holds no credential for role {role!r} "
+                                  f"(it has: {', '.join(sorted(self.passwords)) or 'none'})") from None
+
+
+def _parse_users(text: str) -> dict[str, str]:
+    out = {}
+    for line in text.splitlines():
+        user, sep, pwd = line.strip().partition(":")
+        if sep and user and pwd:
+            out[user] = pwd
+    return out
+
+
+def load_secret(site: str, path: str | Path | None = None) -> Secret:
+    """The secret of ``site`` (from ``path`` or :func:`secret_dir`); FileNotFoundError if there is none."""
+    d = Path(path) if path else secret_dir(site)
+    users = d / "users.txt"
+    if not users.exists():
+        raise FileNotFoundError(f"no FreeCap secret in {d}: create one with `freecap secrets init --site {site}`")
+    tokens_file = d / "tokens.json"
+    tokens = json.loads(tokens_file.read_text()) if tokens_file.exists() else {}
+    return Secret(site, d, _parse_users(users.read_text()), {str(k): str(v) for k, v in tokens.items()})
+
+
+def ensure_secret(site: str, path: str | Path | None = None, *, cameras: tuple[str, ...] = (),
+                  extra_names: tuple[str, ...] = ()) -> Secret:
+    """Create whatever part of the secret of ``site`` is missing (keeping what exists) and load it.
+
+    cameras: ids that get their own ``camera-<id>`` credential (may publish only ``camera/<id>/...``);
+    extra_names: more DNS names for the router certificate (made once, with the CA).
+    """
+    d = Path(path) if path else secret_dir(site)
+    d.mkdir(parents=True, exist_ok=True, mode=0o700)
+    os.chmod(d, 0o700)
+    if not all((d / f).exists() for f in ("ca.pem", "ca.key", "router.pem", "router.key")):
+        for name, data in _make_certificates(site, extra_names).items():
+            _write_private(d / name, data)
+    users_file = d / "users.txt"
+    users = _parse_users(users_file.read_text()) if users_file.exists() else {}
+    wanted = [*ROLES, *(f"camera-{keys._check('camera', c)}" for c in cameras)]
+    if any(r not in users for r in wanted):
+        for r in wanted:
+            users.setdefault(r, secrets.token_urlsafe(24))
+        _write_private(users_file, "".join(f"{u}:{p}\n" for u, p in users.items()).encode())
+    tokens_file = d / "tokens.json"
+    tokens = json.loads(tokens_file.read_text()) if tokens_file.exists() else {}
+    if not all(tokens.get(k) for k in ("gateway", "phone")):
+        tokens = {"gateway": secrets.token_urlsafe(24), "phone": secrets.token_urlsafe(12), **{
+            k: v for k, v in tokens.items() if v}}
+        _write_private(tokens_file, json.dumps(tokens, indent=1).encode())
+    for f in _FILES:
+        if (d / f).exists():
+            os.chmod(d / f, 0o600)
+    return load_secret(site, d)
+
+
+def export_secret(secret: Secret, out: str | Path, roles: tuple[str, ...]) -> Path:
+    """Copy the CA and the passwords of ``roles`` (nothing else: no CA key, no router key) to ``out``."""
+    d = Path(out)
+    d.mkdir(parents=True, exist_ok=True, mode=0o700)
+    os.chmod(d, 0o700)
+    _write_private(d / "ca.pem", Path(secret.ca).read_bytes())
+    _write_private(d / "users.txt", "".join(f"{r}:{secret.password(r)}\n" for r in roles).encode())
+    return d
