@@ -6,7 +6,8 @@ import: zenoh is not fork-safe) and the :class:`GatewayState` is injected into t
 health/status, cameras, persons/poses, mesh (``GET /persons/{id}/mesh``, ``GET /mesh/faces`` with an
 SMPL model: ``--smpl-model PATH`` or ``$FREECAP_SMPL_MODEL``, loaded once by ``create_app``), ws,
 viewer (``GET /viewer``), metrics (``GET /metrics``) and export (``GET /export/{id}.bvh``). OpenAPI
-docs at ``/docs``.
+docs at ``/docs`` when bound to loopback. Every route is behind :class:`services.gateway.security.Guard`
+(bearer token off loopback, trusted hosts, WebSocket Origin, security headers).
 """
 
 from __future__ import annotations
@@ -63,19 +64,49 @@ def create_app(config: GatewayConfig | None = None, *, extra_routers: Iterable =
             app.state.gateway = None
             state.close()
 
+    from .security import Guard, is_loopback_host
+
+    if config.token is None and not is_loopback_host(config.host):
+        raise ValueError(f"gateway on {config.host}: not loopback, a bearer token is required (GatewayConfig.token)")
+    docs = is_loopback_host(config.host) if config.docs is None else config.docs
     app = FastAPI(title="FreeCap gateway", version="1.0",
                   description="Live multi-person motion capture: status, cameras, people and their SMPL poses. "
-                              "Units: metres, radians, pixels, seconds (LiDAR clock).", lifespan=lifespan)
+                              "Units: metres, radians, pixels, seconds (LiDAR clock).", lifespan=lifespan,
+                  docs_url="/docs" if docs else None, redoc_url=None, openapi_url="/openapi.json" if docs else None)
     app.state.gateway = None
     for r in (*routers(), *extra_routers):
         app.include_router(r)
+    app.add_middleware(Guard, token=config.token, trusted_hosts=config.trusted_hosts,
+                       allowed_origins=config.allowed_origins)
     return app
+
+
+def gateway_token(args, bus) -> str | None:
+    """The bearer token of ``freecap run gateway``: ``--token`` / ``$FREECAP_GATEWAY_TOKEN``; bound off
+    loopback without one, the capture secret's ``gateway`` token (``freecap secrets token gateway``)."""
+    from .security import is_loopback_host
+
+    token = getattr(args, "token", None) or os.environ.get("FREECAP_GATEWAY_TOKEN") or None
+    if token is None and not is_loopback_host(args.host):
+        from ..bus.secrets import ensure_secret
+
+        sec = ensure_secret(bus.site, bus.secret)
+        token = sec.tokens["gateway"]
+        log.warning("gateway on %s (not loopback): every route needs 'Authorization: Bearer <token>' or "
+                    "?token=<token>; the token: freecap secrets token gateway --site %s", args.host, bus.site)
+    return token
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
     p.add_argument("--host", default="127.0.0.1", help="HTTP listen address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="HTTP port (default 8000)")
+    p.add_argument("--token", default=None, help="bearer token every route requires (default $FREECAP_GATEWAY_TOKEN; "
+                   "off loopback: the capture secret's, `freecap secrets token gateway`)")
+    p.add_argument("--trusted-host", action="append", default=[], metavar="NAME",
+                   help="a Host name the gateway answers to besides IP literals, localhost and its host name (repeatable)")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="URL",
+                   help="a web origin allowed to open WebSockets besides the gateway itself (repeatable)")
     p.add_argument("--results-dir", default=os.environ.get("FREECAP_GATEWAY_RESULTS") or None, metavar="DIR",
                    help="append every accepted result to this recording directory and restore them after a "
                         "restart (default $FREECAP_GATEWAY_RESULTS; none: memory only)")
@@ -89,15 +120,19 @@ def main(args) -> int:
 
     from freecap_core.errors import ModelError
 
-    cfg = GatewayConfig(bus=bus_config_from_args(args), host=args.host, port=args.port,
+    bus = bus_config_from_args(args)
+    cfg = GatewayConfig(bus=bus, host=args.host, port=args.port,
                         smpl_model_path=getattr(args, "smpl_model", None) or None,
-                        results_dir=getattr(args, "results_dir", None) or None)
+                        results_dir=getattr(args, "results_dir", None) or None, token=gateway_token(args, bus),
+                        trusted_hosts=tuple(getattr(args, "trusted_host", ()) or ()),
+                        allowed_origins=tuple(getattr(args, "allow_origin", ()) or ()))
     try:
         app = create_app(cfg)
     except ModelError as exc:
         log.error("gateway: cannot start with --smpl-model %r: %s", cfg.smpl_model_path, exc)
         return EXIT_BAD_MODEL
-    uvicorn.run(app, host=cfg.host, port=cfg.port, log_level="warning")
+    uvicorn.run(app, host=cfg.host, port=cfg.port, log_level="warning", limit_concurrency=256, timeout_keep_alive=10,
+                h11_max_incomplete_event_size=64 * 1024)
     return 0
 
 

@@ -6,6 +6,11 @@ lifespan runs inside the gateway's (FastAPI merges router lifespans), after
 (``GatewayState.add_results_listener``): every :class:`~freecap_core.frames.PoseResults` the gateway accepts is appended to a bounded history
 (``max_frames``, oldest dropped and counted), from which the exports are built with
 :mod:`freecap_core.export` (same bytes as ``freecap export``; formats in ``docs/exports.md``).
+
+An export is built at most once per history version (:class:`ExportCache`: asking again before a new
+result arrives is free) and at most ``GatewayConfig.export_concurrency`` are built at once: more get
+429 with ``Retry-After`` (building one holds the GIL for seconds after a long capture; unbounded, they
+starved the gateway's worker and results were dropped).
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ from fastapi.responses import Response
 
 from freecap_core.export import collect_tracks, export_bytes
 from freecap_core.frames import PoseResults
+
+from .state import GatewayConfig
 
 log = logging.getLogger("freecap.gateway.export")
 
@@ -42,6 +49,8 @@ class SessionHistory:
         self._d: collections.deque[PoseResults] = collections.deque(maxlen=max_frames)
         self._lock = threading.Lock()
         self.dropped = 0
+        #: results added so far (an export of the same version is the same bytes)
+        self.version = 0
 
     def add(self, res: PoseResults, t_recv: float | None = None) -> None:
         if not isinstance(res, PoseResults):
@@ -50,10 +59,42 @@ class SessionHistory:
             if len(self._d) == self._d.maxlen:
                 self.dropped += 1
             self._d.append(res)
+            self.version += 1
 
     def snapshot(self) -> list[PoseResults]:
         with self._lock:
             return list(self._d)
+
+    def versioned_snapshot(self) -> tuple[int, list[PoseResults]]:
+        with self._lock:
+            return self.version, list(self._d)
+
+
+class ExportCache:
+    """The last ``size`` exports built, by (person, format, units), each valid for one history version."""
+
+    def __init__(self, size: int = 32):
+        self.size = size
+        self._d: collections.OrderedDict = collections.OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = self.builds = 0
+
+    def get(self, key, version: int) -> bytes | None:
+        with self._lock:
+            hit = self._d.get(key)
+            if hit is None or hit[0] != version:
+                return None
+            self._d.move_to_end(key)
+            self.hits += 1
+            return hit[1]
+
+    def put(self, key, version: int, data: bytes) -> None:
+        with self._lock:
+            self._d[key] = (version, data)
+            self._d.move_to_end(key)
+            self.builds += 1
+            while len(self._d) > self.size:
+                self._d.popitem(last=False)
 
     def __len__(self) -> int:
         with self._lock:
@@ -85,6 +126,9 @@ async def _lifespan(app):
         hist = SessionHistory(int(os.environ.get("FREECAP_EXPORT_MAX_FRAMES", DEFAULT_MAX_FRAMES)))
         state.add_results_listener(hist.add)
         app.state.export_history = hist
+        cfg: GatewayConfig = state.config
+        app.state.export_cache = ExportCache()
+        app.state.export_slots = threading.BoundedSemaphore(max(1, cfg.export_concurrency))
     try:
         yield
     finally:
@@ -99,6 +143,7 @@ router = APIRouter(tags=["export"], lifespan=_lifespan)
     summary="One person's motion this session: BVH (.bvh), AMASS-style SMPL (.npz) or JSON (.json)",
     responses={200: {"content": {"text/plain": {}, "application/octet-stream": {}, "application/json": {}}},
                404: {"description": "person not seen this session"}, 422: {"description": "unknown extension"},
+               429: {"description": "too many exports being built: retry after Retry-After s"},
                503: {"description": "gateway not started"}},
     response_class=Response,
 )
@@ -113,13 +158,25 @@ def export_route(
     hist = history_of(request.app)
     if hist is None:
         raise HTTPException(status_code=503, detail="gateway is starting: no session history yet")
-    try:
-        data = export_person(hist.snapshot(), person_id, _FORMAT_OF_EXT[ext], units=units)
-    except KeyError:
-        raise HTTPException(status_code=404, detail=f"person {person_id} has no results this session "
-                                                    "(GET /persons lists the ids)") from None
+    cache: ExportCache = request.app.state.export_cache
+    key = (person_id, ext, units)
+    version, results = hist.versioned_snapshot()
+    data = cache.get(key, version)
+    if data is None:
+        slots: threading.BoundedSemaphore = request.app.state.export_slots
+        if not slots.acquire(blocking=False):
+            raise HTTPException(status_code=429, detail="too many exports being built at once: retry shortly",
+                                headers={"Retry-After": "1"})
+        try:
+            data = export_person(results, person_id, _FORMAT_OF_EXT[ext], units=units)
+        except KeyError:
+            raise HTTPException(status_code=404, detail=f"person {person_id} has no results this session "
+                                                        "(GET /persons lists the ids)") from None
+        finally:
+            slots.release()
+        cache.put(key, version, data)
     return Response(content=data, media_type=MEDIA_TYPES[ext],
                     headers={"Content-Disposition": f'attachment; filename="person_{person_id}.{ext}"'})
 
 
-__all__ = ["router", "export_person", "SessionHistory"]
+__all__ = ["router", "export_person", "SessionHistory", "ExportCache"]

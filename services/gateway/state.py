@@ -44,7 +44,11 @@ class GatewayConfig:
     """bus: how to join the bus. host/port: where uvicorn listens. ws_max_clients: WebSocket cap.
     smpl_model_path: the user's licensed SMPL file (.npz/.pkl) for ``GET /persons/{id}/mesh``, or None.
     results_dir: a recording directory where every accepted result is appended (stream
-    ``results.smpl``) and from which a restarted gateway restores its results, or None (memory only)."""
+    ``results.smpl``) and from which a restarted gateway restores its results, or None (memory only).
+    token: the bearer token every route requires (None: none, only allowed on loopback);
+    trusted_hosts / allowed_origins: more ``Host`` names and WebSocket ``Origin`` s accepted
+    (:mod:`services.gateway.security`); docs: serve ``/docs`` (None: only when bound to loopback).
+    export_concurrency: exports built at once (more get 429)."""
 
     bus: BusConfig = BusConfig()
     host: str = "127.0.0.1"
@@ -52,6 +56,11 @@ class GatewayConfig:
     ws_max_clients: int = 64
     smpl_model_path: str | None = None
     results_dir: str | None = None
+    token: str | None = None
+    trusted_hosts: tuple[str, ...] = ()
+    allowed_origins: tuple[str, ...] = ()
+    docs: bool | None = None
+    export_concurrency: int = 1
 
 
 def person_to_json(p, t: float) -> dict:
@@ -62,6 +71,36 @@ def person_to_json(p, t: float) -> dict:
         "betas": None if p.betas is None else p.betas.tolist(), "sensors": list(p.sensors),
         "fit_err_m": float(p.fit_err_m) if np.isfinite(p.fit_err_m) else None,
     }
+
+
+#: Limits of a stored status map (it is advisory: anything beyond is cut, never an error).
+STATUS_MAX_DEPTH, STATUS_MAX_ITEMS, STATUS_MAX_STR = 8, 256, 2048
+
+
+def sanitize_status(st, depth: int = 0):
+    """A status map made JSON-safe and bounded before it is stored: ``bytes`` become ``"<N bytes>"``,
+    strings are cut at :data:`STATUS_MAX_STR`, maps/lists at :data:`STATUS_MAX_ITEMS` items and nesting at
+    :data:`STATUS_MAX_DEPTH`, keys become strings, non-finite floats None. None stays None."""
+    if st is None:
+        return None
+    if isinstance(st, dict):
+        if depth >= STATUS_MAX_DEPTH:
+            return None
+        return {str(k)[:STATUS_MAX_STR] if not isinstance(k, bytes) else f"<{len(k)} bytes>":
+                sanitize_status(v, depth + 1) for k, v in list(st.items())[:STATUS_MAX_ITEMS]}
+    if isinstance(st, (list, tuple)):
+        return None if depth >= STATUS_MAX_DEPTH else [sanitize_status(v, depth + 1) for v in st[:STATUS_MAX_ITEMS]]
+    if isinstance(st, (bytes, bytearray, memoryview)):
+        return f"<{len(st)} bytes>"
+    if isinstance(st, str):
+        return st[:STATUS_MAX_STR]
+    if isinstance(st, bool) or st is None:
+        return st
+    if isinstance(st, int):
+        return st if -(1 << 63) <= st < (1 << 64) else None
+    if isinstance(st, float):
+        return st if np.isfinite(st) else None
+    return str(st)[:STATUS_MAX_STR]  # msgpack ext types and the like
 
 
 class RateMeter:
@@ -275,7 +314,7 @@ class GatewayState:
             src = source_of_key(item.key)
             try:
                 if item.lane == "status":
-                    st = decode_status(item.payload)
+                    st = sanitize_status(decode_status(item.payload))
                     if st is None:
                         self.counters.bad(src, "status is not a msgpack map")
                         continue

@@ -41,7 +41,7 @@ def test_rest_endpoints_serve_what_was_published():
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
     try:
-        with TestClient(_gateway(hub)) as client:
+        with TestClient(_gateway(hub), base_url="http://127.0.0.1") as client:
             assert client.get("/health").json()["ok"] is True
             assert client.get("/poses/latest").json()["persons"] == []
             time.sleep(0.3)
@@ -92,7 +92,7 @@ def test_websocket_pushes_new_results_and_bad_frames_are_counted():
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
     try:
-        with TestClient(_gateway(hub)) as client, client.websocket_connect("/ws/poses") as ws:
+        with TestClient(_gateway(hub), base_url="http://127.0.0.1") as client, client.websocket_connect("ws://127.0.0.1/ws/poses") as ws:
             time.sleep(0.4)
             s.put(keys.smpl_results("default"), b"\x00not msgpack")
             s.put(keys.camera_estimate("default", "cam1"), msgpack.packb({"schema": "freecap.camera_estimate",
@@ -115,7 +115,7 @@ def test_results_listeners_see_every_accepted_result():
     seen: list = []
     try:
         app = _gateway(hub)
-        with TestClient(app) as client:
+        with TestClient(app, base_url="http://127.0.0.1") as client:
             app.state.gateway.add_results_listener(lambda res, t: seen.append((res.seq, t)))
             app.state.gateway.add_results_listener(lambda res, t: 1 / 0)  # a broken listener changes nothing
             time.sleep(0.3)
@@ -136,12 +136,12 @@ def test_a_restarted_gateway_restores_the_results_it_had_accepted(tmp_path):
     cfg = GatewayConfig(bus=BusConfig(hub=hub), results_dir=str(tmp_path / "results"))
     published = [_results(rng, 1.0 + 0.1 * k, k, [2, 5]) for k in range(12)]
     try:
-        with TestClient(create_app(cfg)) as client:
+        with TestClient(create_app(cfg), base_url="http://127.0.0.1") as client:
             time.sleep(0.3)
             for res in published:
                 s.put(keys.smpl_results("default"), schema.encode(res))
             lk.wait_for(lambda: client.get("/poses/latest").json()["seq"] == 11, 5, what="results at the gateway")
-        with TestClient(create_app(cfg)) as client:  # a new gateway process would do the same
+        with TestClient(create_app(cfg), base_url="http://127.0.0.1") as client:  # a new gateway process would do the same
             latest = client.get("/poses/latest").json()
             assert latest["seq"] == 11
             got = {p["id"]: np.array(p["joints"]) for p in latest["persons"]}

@@ -78,7 +78,7 @@ def test_metrics_and_export_from_the_bus(session):
     frames, h, scale = 25, 1.75, rng.uniform(0.95, 1.05, 23)
     theta, trans = motion(rng, frames)
     joints = forward_kinematics(theta, trans, template_offsets(h, scale))
-    with TestClient(app) as client:
+    with TestClient(app, base_url="http://127.0.0.1") as client:
         tok = declare_alive(session, SITE, "camera", "cam0", "a1")
         svc_tok = declare_alive(session, SITE, "service", "matcher", "m1")
         status = {"service": "matcher", "instance": "m1", "counters": {

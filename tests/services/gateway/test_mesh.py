@@ -87,7 +87,7 @@ def test_mesh_endpoint_returns_the_models_forward_pass_of_the_latest_result(tmp_
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
     try:
-        with TestClient(_app(hub, path)) as client:
+        with TestClient(_app(hub, path), base_url="http://127.0.0.1") as client:
             cfg = client.get("/viewer/config").json()
             assert cfg["mesh"] is True and cfg["mesh_vertices"] == model.num_vertices and cfg["mesh_faces"] == len(model.faces)
             assert client.get("/status").json()["gateway"]["mesh"]["loaded"] is True
@@ -122,13 +122,13 @@ def test_without_a_model_mesh_routes_say_how_to_load_one_and_results_without_bet
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
     try:
-        with TestClient(_app(hub)) as client:
+        with TestClient(_app(hub), base_url="http://127.0.0.1") as client:
             assert client.get("/viewer/config").json()["mesh"] is False
             for url in ("/persons/3/mesh", "/mesh/faces"):
                 r = client.get(url)
                 assert r.status_code == 404 and "--smpl-model" in r.json()["detail"], r.text
         path = write_tiny_model(tmp_path / "m.npz", seed=41)
-        with TestClient(_app(hub, path)) as client:
+        with TestClient(_app(hub, path), base_url="http://127.0.0.1") as client:
             time.sleep(0.3)
             p = PersonResult(4, rng.normal(size=(24, 3)), rng.normal(0, 0.2, (24, 3)), rng.normal(size=3), 1.7,
                              np.ones(23), None, ("lidar0",), 0.01)  # a template-only solver: no betas
