@@ -57,7 +57,7 @@ def camera_argv(args: argparse.Namespace) -> tuple[str, ...]:
     """The model / phone options of ``up`` passed on to the camera-live child."""
     out: list[str] = []
     for opt in ("det_model", "det_family", "pose_model", "pose_threads", "fx", "phone_port", "phone_host", "ssl_certfile",
-                "ssl_keyfile"):
+                "ssl_keyfile", "max_phones"):
         v = getattr(args, opt, None)
         if v is not None:
             out += [f"--{opt.replace('_', '-')}", str(v)]

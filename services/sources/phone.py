@@ -9,7 +9,9 @@ the server sees (the consumer reports it with :meth:`PhoneHub.report_people`).
 Wire protocol (one WebSocket per phone; documented in docs/cameras.md):
 
 - ``/phone/ws?token=TOKEN``. A wrong or missing token: the socket is closed with code 4403
-  ("invalid join token") before any frame is read, and counted (``stats()['refused']``).
+  ("invalid join token") before any frame is read, and counted (``stats()['refused']``); five wrong
+  tokens from one address within a minute block it for a minute (4429, logged once per 5 s).
+  Beyond ``max_phones``: 4409. The page retries by itself (back-off up to 10 s; 30 s after 4403/4429).
 - phone -> server, first: a text JSON ``{"type": "hello", "client_id", "width", "height",
   "fov_deg", "user_agent"}``.
 - server -> phone: ``{"type": "welcome", "camera_id"}``.
@@ -17,7 +19,9 @@ Wire protocol (one WebSocket per phone; documented in docs/cameras.md):
   (utf-8) | JPEG bytes``; header ``{"seq", "t", "width", "height", "focal_px"}``: ``t`` the capture
   time on the phone's clock (s, epoch), width/height of the JPEG (px), ``focal_px`` the focal
   length in pixels of that JPEG when known (browsers expose no focal length today; the page
-  derives it from a ``fov_deg=`` URL parameter when given) else null.
+  derives it from a ``fov_deg=`` URL parameter when given) else null. The JPEG's own dimensions (its
+  SOF marker, read before decoding) must equal width/height, at most :data:`MAX_SIDE_PX` a side and
+  :data:`MAX_PIXELS` in all; otherwise the frame is dropped and counted (decompression bombs).
 - server -> phone, per frame: ``{"type": "ack", "seq", "people", "dropped"}``. The page keeps at
   most two frames in flight, so a slow network or server slows the phone instead of queueing.
 
@@ -50,7 +54,46 @@ log = logging.getLogger("freecap.phone")
 
 #: Largest accepted frame message (header + JPEG), bytes.
 MAX_FRAME_BYTES = 4 * 1024 * 1024
+#: Largest JPEG accepted, by the dimensions in its own header (read before any decoding): a 4K frame.
+MAX_SIDE_PX = 4096
+MAX_PIXELS = 3840 * 2160
 REFUSED_CODE = 4403
+#: Close code for a phone beyond ``max_phones`` / a client throttled after wrong tokens.
+FULL_CODE, THROTTLED_CODE = 4409, 4429
+#: ``hello`` fields kept (longer strings are cut).
+MAX_HELLO_STR = 256
+
+
+def jpeg_dimensions(data: bytes) -> tuple[int, int]:
+    """``(width, height)`` from a JPEG's SOF marker, without decoding it; ValueError if there is none.
+
+    Walks the marker segments from SOI (``FFD8``) to the first start-of-frame (``FFC0``-``FFCF`` except
+    ``C4``, ``C8``, ``CC``), whose payload is ``precision u8, height u16be, width u16be``."""
+    if data[:2] != b"\xff\xd8":
+        raise ValueError("payload is not a JPEG")
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            raise ValueError("corrupt JPEG marker stream")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        (seglen,) = struct.unpack_from(">H", data, i + 2)
+        if seglen < 2:
+            raise ValueError("corrupt JPEG segment length")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if i + 9 > n:
+                break
+            h, w = struct.unpack_from(">HH", data, i + 5)
+            return int(w), int(h)
+        if marker in (0xD9, 0xDA):  # end of image / start of scan before any frame header
+            break
+        i += 2 + seglen
+    raise ValueError("JPEG without a frame header (SOF)")
 
 
 @dataclass(frozen=True)
@@ -102,13 +145,15 @@ def parse_frame_message(camera_id: str, data: bytes, received_t: float | None = 
         f = None if f is None else float(f)
     except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
         raise ValueError(f"bad frame header ({exc})") from None
-    if not (np.isfinite(t) and 0 < w <= 16384 and 0 < h <= 16384):
-        raise ValueError(f"implausible frame header t={t} size={w}x{h}")
+    if not (np.isfinite(t) and 0 < w <= MAX_SIDE_PX and 0 < h <= MAX_SIDE_PX and w * h <= MAX_PIXELS):
+        raise ValueError(f"implausible frame header t={t} size={w}x{h} (at most {MAX_SIDE_PX} px a side, "
+                         f"{MAX_PIXELS} px)")
     if f is not None and not (np.isfinite(f) and f > 0):
         f = None
     jpeg = bytes(data[4 + n:])
-    if jpeg[:2] != b"\xff\xd8":
-        raise ValueError("payload is not a JPEG")
+    jw, jh = jpeg_dimensions(jpeg)  # the JPEG's own size, before anything decodes it (decompression bombs)
+    if (jw, jh) != (w, h):
+        raise ValueError(f"the JPEG is {jw}x{jh} px, its header says {w}x{h}")
     return PhoneFrame(camera_id, seq, t, w, h, jpeg, time.time() if received_t is None else received_t, f)
 
 
@@ -122,14 +167,19 @@ def encode_frame_message(*, seq: int, t: float, jpeg: bytes, width: int, height:
 class PhoneHub:
     """Join token, connected phones and one bounded frame queue per phone. Thread-safe.
 
-    token: the per-capture join token (random if None); queue_size: frames kept per phone (the
-    oldest is dropped and counted when full); id_prefix: camera ids are ``<prefix>-<n>``.
+    token: the per-capture join token (random if None; ``camera-live`` keeps the capture secret's,
+    so it survives restarts); queue_size: frames kept per phone (the oldest is dropped and counted when
+    full); id_prefix: camera ids are ``<prefix>-<n>``; max_phones: phones connected at once (None: any).
+    ``throttle`` (:class:`TokenThrottle`) refuses clients after repeated wrong tokens.
     """
 
-    def __init__(self, token: str | None = None, *, queue_size: int = 2, id_prefix: str = "phone"):
+    def __init__(self, token: str | None = None, *, queue_size: int = 2, id_prefix: str = "phone",
+                 max_phones: int | None = None):
         if queue_size < 1:
             raise ValueError("PhoneHub: queue_size must be >= 1")
         self.token = token or secrets.token_urlsafe(16)
+        self.max_phones = max_phones
+        self.throttle = TokenThrottle()
         self.queue_size = queue_size
         self.id_prefix = id_prefix
         self._cond = threading.Condition()
@@ -139,7 +189,7 @@ class PhoneHub:
         self._people: dict[str, int] = {}
         self._next = 1
         self._version = 0
-        self._counts = {"refused": 0, "bad_frames": 0, "joined": 0, "left": 0}
+        self._counts = {"refused": 0, "bad_frames": 0, "joined": 0, "left": 0, "full": 0}
 
     # ------------------------------------------------------------------ access control
     def check_token(self, token: str | None) -> bool:
@@ -155,15 +205,23 @@ class PhoneHub:
             self._counts["bad_frames"] += 1
 
     # ------------------------------------------------------------------ membership
-    def join(self, client_id: str | None = None, info: dict | None = None) -> str:
-        """A phone connected: its camera id (the previous one again for a known, disconnected client)."""
+    def join(self, client_id: str | None = None, info: dict | None = None) -> str | None:
+        """A phone connected: its camera id (the previous one again for a known, disconnected client), or
+        None when ``max_phones`` are connected already."""
+        client_id = str(client_id)[:64] if client_id else None
         with self._cond:
+            if self.max_phones is not None and len(self._queues) >= self.max_phones:
+                self._counts["full"] += 1
+                return None
             cid = self._by_client.get(client_id) if client_id else None
             if cid is None or cid in self._queues:
                 cid = f"{self.id_prefix}-{self._next}"
                 self._next += 1
             if client_id:
-                self._by_client[str(client_id)[:64]] = cid
+                self._by_client.pop(client_id, None)
+                self._by_client[client_id] = cid
+                while len(self._by_client) > 4096:  # remembered reconnects: bounded, oldest forgotten
+                    self._by_client.pop(next(iter(self._by_client)))
             self._queues[cid] = deque(maxlen=self.queue_size)
             self._info[cid] = {"joined_t": time.time(), "frames": 0, "dropped": 0, "last_t": None,
                                "width": None, "height": None, "focal_px": None, **(info or {})}
@@ -268,6 +326,60 @@ class PhoneHub:
         return url
 
 
+def clean_hello(hello: dict) -> dict:
+    """The ``hello`` fields kept for status: numbers as numbers (bounded), strings cut at :data:`MAX_HELLO_STR`."""
+    out: dict = {}
+    for k in ("width", "height"):
+        v = hello.get(k)
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v):
+            out[k] = int(min(max(v, 0), 1 << 16))
+    v = hello.get("fov_deg")
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and 0 < v < 180:
+        out["fov_deg"] = float(v)
+    if isinstance(hello.get("user_agent"), str):
+        out["user_agent"] = hello["user_agent"][:MAX_HELLO_STR]
+    return out
+
+
+class TokenThrottle:
+    """Per-client (address) count of wrong join tokens: ``max_failures`` within ``window_s`` block that
+    client for ``block_s``. Bounded: at most ``max_clients`` addresses remembered (oldest forgotten)."""
+
+    def __init__(self, max_failures: int = 5, window_s: float = 60.0, block_s: float = 60.0, max_clients: int = 4096):
+        self.max_failures, self.window_s, self.block_s, self.max_clients = max_failures, window_s, block_s, max_clients
+        self._d: dict[str, list] = {}  # client -> [first failure t, failures, blocked until]
+        self._lock = threading.Lock()
+        self.refused_blocked = 0
+
+    def blocked(self, client: str, now: float | None = None) -> bool:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            e = self._d.get(client)
+            hit = e is not None and e[2] > now
+            if hit:
+                self.refused_blocked += 1
+            return hit
+
+    def failure(self, client: str, now: float | None = None) -> bool:
+        """Count a wrong token; True when the client is now blocked."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            e = self._d.pop(client, None)
+            if e is None or now - e[0] > self.window_s:
+                e = [now, 0, 0.0]
+            e[1] += 1
+            if e[1] >= self.max_failures:
+                e[2] = now + self.block_s
+            self._d[client] = e
+            while len(self._d) > self.max_clients:
+                self._d.pop(next(iter(self._d)))
+            return e[2] > now
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._d)
+
+
 class PhoneSource:
     """One phone as a camera source: ``frames()`` yields ``(t, image)`` like
     :class:`services.sources.camera.CameraSource` until the phone leaves (or :meth:`stop`).
@@ -346,5 +458,6 @@ def lan_base_url(port: int, scheme: str = "https") -> str:
     return f"{scheme}://{ip}:{port}"
 
 
-__all__ = ["PhoneHub", "PhoneFrame", "PhoneSource", "parse_frame_message", "encode_frame_message", "qr_matrix",
-           "qr_terminal", "lan_base_url", "MAX_FRAME_BYTES", "REFUSED_CODE"]
+__all__ = ["PhoneHub", "PhoneFrame", "PhoneSource", "TokenThrottle", "parse_frame_message", "encode_frame_message",
+           "jpeg_dimensions", "clean_hello", "qr_matrix", "qr_terminal", "lan_base_url", "MAX_FRAME_BYTES",
+           "MAX_SIDE_PX", "MAX_PIXELS", "REFUSED_CODE", "FULL_CODE", "THROTTLED_CODE"]

@@ -9,6 +9,12 @@
 getUserMedia needs a secure context: on a phone, serve the page over **HTTPS** (uvicorn
 ``--ssl-keyfile/--ssl-certfile``, a self-signed certificate is fine on a venue network);
 plain http works only for ``localhost``.
+
+Limits (a venue network is shared with strangers): at most ``max_connections`` open connections
+(beyond: closed at once), a request head must arrive within ``header_timeout_s`` (half-open and
+slow-header connections are closed), 16 KiB of request head, idle keep-alive 5 s, WebSocket
+messages of at most :data:`~services.sources.phone.MAX_FRAME_BYTES`, pings every 10 s. No ``/docs``;
+``/phone/status`` needs the token. Refusals are logged at most once per 5 s per kind.
 """
 
 from __future__ import annotations
@@ -20,12 +26,25 @@ import socket
 import threading
 import time
 
-from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import HTMLResponse
 
-from .phone import REFUSED_CODE, PhoneHub, lan_base_url, parse_frame_message
+from ..bus.service import RateLimitedLog
+from .phone import (
+    FULL_CODE,
+    MAX_FRAME_BYTES,
+    REFUSED_CODE,
+    THROTTLED_CODE,
+    PhoneHub,
+    clean_hello,
+    lan_base_url,
+    parse_frame_message,
+)
 
 log = logging.getLogger("freecap.phone")
+rlog = RateLimitedLog(log)
+#: Largest ``hello`` message, bytes.
+MAX_HELLO_BYTES = 16 * 1024
 
 router = APIRouter(tags=["phone"])
 
@@ -40,23 +59,42 @@ async def phone_page(request: Request) -> HTMLResponse:
     return HTMLResponse(PAGE_HTML, headers={"Cache-Control": "no-store"})
 
 
-@router.get("/phone/status", summary="connected phones, refused connections, drops")
-async def phone_status(request: Request) -> dict:
-    return _hub(request.app).stats()
+@router.get("/phone/status", summary="connected phones, refused connections, drops (needs the token)")
+async def phone_status(request: Request, token: str = "") -> dict:
+    hub = _hub(request.app)
+    auth = request.headers.get("authorization", "")
+    given = auth[7:].strip() if auth[:7].lower() == "bearer " else token
+    client = request.client.host if request.client else "?"
+    if hub.throttle.blocked(client) or not hub.check_token(given):
+        if given and hub.throttle.failure(client):
+            rlog.warning("blocked", "phone page: %s blocked for %.0f s after repeated wrong tokens", client,
+                         hub.throttle.block_s)
+        raise HTTPException(status_code=401, detail="the join token is required")
+    return hub.stats()
 
 
 @router.websocket("/phone/ws")
 async def phone_ws(websocket: WebSocket, token: str = ""):
     hub = _hub(websocket.app)
+    client = websocket.client.host if websocket.client else "?"
+    if hub.throttle.blocked(client):  # after repeated wrong tokens: refused before anything is read
+        hub.count_refused()
+        await websocket.accept()
+        await websocket.close(code=THROTTLED_CODE, reason="too many wrong tokens: wait a minute")
+        return
     await websocket.accept()
     if not hub.check_token(token):
         hub.count_refused()
-        log.warning("phone connection from %s refused: invalid join token",
-                    websocket.client.host if websocket.client else "?")
+        blocked = hub.throttle.failure(client)
+        rlog.warning("refused", "phone connection from %s refused: invalid join token%s", client,
+                     f" (blocked for {hub.throttle.block_s:.0f} s)" if blocked else "")
         await websocket.close(code=REFUSED_CODE, reason="invalid join token")
         return
     try:
-        hello = json.loads(await asyncio.wait_for(websocket.receive_text(), timeout=15.0))
+        text = await asyncio.wait_for(websocket.receive_text(), timeout=15.0)
+        if len(text) > MAX_HELLO_BYTES:
+            raise ValueError("hello too long")
+        hello = json.loads(text)
         if not isinstance(hello, dict) or hello.get("type") != "hello":
             raise ValueError("first message must be a hello")
     except (TimeoutError, ValueError, KeyError, WebSocketDisconnect, RuntimeError):
@@ -64,8 +102,13 @@ async def phone_ws(websocket: WebSocket, token: str = ""):
         with _suppress():
             await websocket.close(code=1002, reason="expected a hello message")
         return
-    info = {k: hello.get(k) for k in ("width", "height", "fov_deg", "user_agent") if k in hello}
-    cam = hub.join(client_id=str(hello.get("client_id") or "") or None, info=info)
+    cid = hello.get("client_id")
+    cam = hub.join(client_id=cid[:64] if isinstance(cid, str) and cid else None, info=clean_hello(hello))
+    if cam is None:
+        rlog.warning("full", "phone from %s refused: %d phones connected already (--max-phones)", client,
+                     hub.max_phones)
+        await websocket.close(code=FULL_CODE, reason="too many phones connected")
+        return
     try:
         await websocket.send_json({"type": "welcome", "camera_id": cam})
         while True:
@@ -102,10 +145,47 @@ def make_phone_app(hub: PhoneHub):
     """A minimal FastAPI app serving only the phone router with ``hub`` (standalone ingestor, tests)."""
     from fastapi import FastAPI
 
-    app = FastAPI(title="FreeCap phone cameras")
+    app = FastAPI(title="FreeCap phone cameras", docs_url=None, redoc_url=None, openapi_url=None)
     app.state.phone_hub = hub
     app.include_router(router)
     return app
+
+
+def guarded_h11(max_connections: int, header_timeout_s: float):
+    """uvicorn's h11 protocol with a cap on open connections (closed at once beyond it) and a deadline
+    for the first request head (uvicorn has none: half-open and slow-header connections stayed)."""
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class GuardedH11Protocol(H11Protocol):
+        def connection_made(self, transport):
+            self._deadline = None
+            if len(self.server_state.connections) >= max_connections:
+                rlog.warning("connections", "phone page: %d connections open: refusing more", max_connections)
+                transport.close()
+                return
+            super().connection_made(transport)
+            self._deadline = self.loop.call_later(header_timeout_s, self._head_timeout)
+
+        def _head_timeout(self):
+            if self.cycle is None and self.transport.get_protocol() is self and not self.transport.is_closing():
+                rlog.warning("slow", "phone page: closed connection(s) without a request head after %.0f s",
+                             header_timeout_s)
+                self.transport.close()
+
+        def data_received(self, data):
+            super().data_received(data)
+            if self.cycle is not None and self._deadline is not None:
+                self._deadline.cancel()
+                self._deadline = None
+
+        def connection_lost(self, exc):
+            if getattr(self, "_deadline", None) is not None:
+                self._deadline.cancel()
+            if getattr(self, "transport", None) is None:
+                return  # refused in connection_made
+            super().connection_lost(exc)
+
+    return GuardedH11Protocol
 
 
 class PhoneServer:
@@ -118,8 +198,10 @@ class PhoneServer:
     """
 
     def __init__(self, hub: PhoneHub, *, host: str = "0.0.0.0", port: int = 8443,
-                 ssl_certfile: str | None = None, ssl_keyfile: str | None = None):
+                 ssl_certfile: str | None = None, ssl_keyfile: str | None = None, max_connections: int = 256,
+                 header_timeout_s: float = 10.0):
         self.hub, self.host, self.port = hub, host, port
+        self.max_connections, self.header_timeout_s = max_connections, header_timeout_s
         self._ssl = (ssl_certfile, ssl_keyfile)
         self._server = None
         self._thread: threading.Thread | None = None
@@ -142,7 +224,11 @@ class PhoneServer:
         sock.bind((self.host, self.port))
         self.port = sock.getsockname()[1]
         cfg = uvicorn.Config(make_phone_app(self.hub), log_level="warning", lifespan="off", ws="auto",
-                             ssl_certfile=self._ssl[0], ssl_keyfile=self._ssl[1])
+                             ssl_certfile=self._ssl[0], ssl_keyfile=self._ssl[1],
+                             http=guarded_h11(self.max_connections, self.header_timeout_s),
+                             timeout_keep_alive=5, h11_max_incomplete_event_size=16 * 1024,
+                             ws_max_size=MAX_FRAME_BYTES + 4096, ws_ping_interval=10.0, ws_ping_timeout=10.0,
+                             limit_concurrency=self.max_connections + 16)
         self._server = uvicorn.Server(cfg)
         self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [sock]},
                                         name="phone-server", daemon=True)
@@ -215,6 +301,7 @@ async function start() {
   while (!video.videoWidth) await new Promise(r => setTimeout(r, 50));
   connect(video);
 }
+let retryMs = 500;
 function connect(video) {
   setStatus("connecting");
   const wsUrl = (location.protocol === "https:" ? "wss://" : "ws://") + location.host +
@@ -228,14 +315,19 @@ function connect(video) {
       height: video.videoHeight, fov_deg: fovDeg, user_agent: navigator.userAgent}));
   ws.onmessage = (ev) => {
     let m; try { m = JSON.parse(ev.data); } catch (e) { return; }
-    if (m.type === "welcome") { state.cameraId = m.camera_id; setStatus("connected"); timer = setInterval(tick, 1000 / maxFps); }
+    if (m.type === "welcome") { retryMs = 500; state.cameraId = m.camera_id; setStatus("connected"); timer = setInterval(tick, 1000 / maxFps); }
     else if (m.type === "ack") { inflight = Math.max(0, inflight - 1); state.acked++; if (m.people !== null && m.people !== undefined) state.people = m.people; showPeople(); }
   };
   ws.onclose = (ev) => {
     if (timer) clearInterval(timer);
-    if (ev.code === 4403) { setStatus("refused", ev.reason || "invalid join token"); return; }
-    setStatus("disconnected", (ev.reason || "connection lost") + ", retrying");
-    setTimeout(() => connect(video), 2000);
+    // retry by itself: the server may be restarting (the token lasts the whole capture); back off
+    if (ev.code === 4403 || ev.code === 4429) {
+      setStatus("refused", (ev.reason || "invalid join token") + ", retrying in 30 s");
+      setTimeout(() => connect(video), 30000); return;
+    }
+    retryMs = Math.min(10000, retryMs * 2);
+    setStatus("disconnected", (ev.reason || "connection lost") + ", retrying in " + Math.round(retryMs / 1000) + " s");
+    setTimeout(() => connect(video), retryMs);
   };
   function tick() {
     if (busy || inflight >= 2 || ws.readyState !== WebSocket.OPEN || !video.videoWidth) return;

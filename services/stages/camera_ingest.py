@@ -234,7 +234,7 @@ class LiveCameraIngest(Service):
             return
         a = self.args
         try:
-            self.hub = PhoneHub()
+            self.hub = PhoneHub(phone_token(self.bus), max_phones=getattr(a, "max_phones", None))
             self.server = PhoneServer(self.hub, host=a.phone_host, port=int(a.phone_port), ssl_certfile=a.ssl_certfile,
                                       ssl_keyfile=a.ssl_keyfile).start()
             self.hub.announce(self.server.base_url, stream=sys.stderr)
@@ -315,6 +315,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_camera_arguments(p)
 
 
+def phone_token(bus: BusConfig) -> str:
+    """The phone join token: ``$FREECAP_PHONE_TOKEN``, else the capture secret's (made once per site and
+    kept in the user's config dir, :mod:`services.bus.secrets`): phones' URLs survive restarts."""
+    import os
+
+    from ..bus.secrets import ensure_secret
+
+    return os.environ.get("FREECAP_PHONE_TOKEN") or ensure_secret(bus.site, bus.secret).tokens["phone"]
+
+
 def add_camera_arguments(p: argparse.ArgumentParser, *, with_id: bool = True) -> None:
     """Real-camera options (shared with ``freecap up``)."""
     g = p.add_argument_group("real cameras (instead of a scene or recording)")
@@ -333,6 +343,7 @@ def add_camera_arguments(p: argparse.ArgumentParser, *, with_id: bool = True) ->
     g.add_argument("--phone-host", default="0.0.0.0", help="address the phone page listens on")
     g.add_argument("--ssl-certfile", default=None, help="TLS certificate of the phone page (phones need HTTPS)")
     g.add_argument("--ssl-keyfile", default=None, help="TLS key of the phone page")
+    g.add_argument("--max-phones", type=int, default=None, help="phones connected at once (default: any)")
 
 
 def main(args) -> int:

@@ -89,7 +89,7 @@ def test_websocket_protocol_and_refused_token():
         ws.send_bytes(encode_frame_message(seq=1, t=10.1, jpeg=_jpeg(img), width=64, height=48))
         ack = ws.receive_json()
         assert ack["seq"] == 1 and ack["people"] == 3
-        assert client.get("/phone/status").json()["phones"]["phone-1"]["frames"] == 2
+        assert client.get("/phone/status?token=secret-token").json()["phones"]["phone-1"]["frames"] == 2
     deadline = time.monotonic() + 5
     while hub.cameras() and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -341,4 +341,58 @@ def test_phone_page_end_to_end_in_headless_chromium(tmp_path):
             proc.kill()
             proc.wait(5)
         server.stop()
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed (apt-get install -y chromium); "
+                    "the phone page end-to-end test needs a real browser")
+def test_phone_page_rejoins_by_itself_after_a_server_restart(tmp_path):
+    """camera-live restarts (here: its phone server and hub are replaced, same port, same token: the
+    capture secret's): the open page re-joins by itself, nobody touches the phone."""
+    hub = PhoneHub(token="capture-token")
+    server = PhoneServer(hub, host="127.0.0.1", port=0).start()
+    port = server.port
+    y4m = tmp_path / "fake.y4m"
+    _write_y4m(y4m)
+    profile = tempfile.mkdtemp(prefix="freecap-chromium-")
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-sync",
+           "--disable-background-networking", "--disable-component-update", "--disable-dev-shm-usage",
+           f"--user-data-dir={profile}", "--remote-debugging-port=0", "--use-fake-device-for-media-stream",
+           "--use-fake-ui-for-media-stream", f"--use-file-for-fake-video-capture={y4m}", "about:blank"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    cdp, server2 = None, None
+    try:
+        ws_url, deadline = None, time.monotonic() + 60
+        while ws_url is None and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            if not line and proc.poll() is not None:
+                break
+            m = re.search(r"DevTools listening on (ws://\S+)", line)
+            ws_url = m.group(1) if m else None
+        assert ws_url, f"chromium did not start (exit {proc.poll()})"
+        threading.Thread(target=proc.stderr.read, daemon=True).start()
+        cdp = _Cdp(ws_url)
+        _, sid = cdp.open_page(f"http://127.0.0.1:{port}/phone?fps=5&token=capture-token")
+        _wait(lambda: hub.cameras() and cdp.state(sid)["s"]["status"] == "connected", 30, "the page connected")
+        server.stop()  # camera-live goes down ...
+        _wait(lambda: cdp.state(sid)["s"]["status"] == "disconnected", 20, "the page to notice")
+        hub2 = PhoneHub(token="capture-token")  # ... and a new one comes up with the same token
+        server2 = PhoneServer(hub2, host="127.0.0.1", port=port).start()
+        _wait(lambda: hub2.cameras() and cdp.state(sid)["s"]["status"] == "connected", 30, "the page re-joined")
+        cam = hub2.cameras()[0]
+        assert hub2.get(cam, timeout=5) is not None  # and streams again
+    finally:
+        if cdp is not None:
+            try:
+                cdp.call("Browser.close", timeout=5)
+            except Exception:
+                pass
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+        for s in (server, server2):
+            if s is not None:
+                s.stop()
         shutil.rmtree(profile, ignore_errors=True)
