@@ -289,6 +289,8 @@ class Supervisor:
                     with self._lock:
                         s = self._cams.setdefault(p[1], set())
                         (s.add if sample.kind == zenoh.SampleKind.PUT else s.discard)(p[2])
+                        if not s:
+                            del self._cams[p[1]]
 
         def on_status(sample):  # sources that failed to open (a missing model, an unreadable video)
             with contextlib.suppress(Exception):

@@ -13,25 +13,55 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+#: Sources a :class:`Counters` tracks one by one; beyond, the rest are summed under :data:`OTHER_SOURCES`.
+MAX_SOURCES = 512
+OTHER_SOURCES = "(others)"
+
 
 class Counters:
-    """Per-source counters (thread-safe): frames in/out, drops (queue full / superseded), bad frames."""
+    """Per-source counters (thread-safe): frames in/out, drops (queue full / superseded), bad frames.
+
+    Bounded: :meth:`forget` drops a source that left (a camera whose liveliness ended); at most
+    ``max_sources`` sources are tracked, newcomers beyond are summed under :data:`OTHER_SOURCES`."""
 
     KINDS = ("in", "out", "dropped", "bad")
 
-    def __init__(self):
+    def __init__(self, max_sources: int = MAX_SOURCES):
         self._lock = threading.Lock()
         self._c = {k: collections.Counter() for k in self.KINDS}
         self.last_error: dict[str, str] = {}
+        self.max_sources = max_sources
+        self._sources: set[str] = set()
+
+    def _bucket(self, source: str) -> str:  # under the lock
+        if source in self._sources:
+            return source
+        if len(self._sources) >= self.max_sources:
+            return OTHER_SOURCES
+        self._sources.add(source)
+        return source
 
     def add(self, kind: str, source: str, n: int = 1) -> None:
         with self._lock:
-            self._c[kind][source] += n
+            self._c[kind][self._bucket(source)] += n
 
     def bad(self, source: str, reason: str) -> None:
         with self._lock:
-            self._c["bad"][source] += 1
-            self.last_error[source] = reason[:200]
+            b = self._bucket(source)
+            self._c["bad"][b] += 1
+            self.last_error[b] = reason[:200]
+
+    def forget(self, source: str) -> None:
+        """Drop every count of ``source`` (it left: a camera's last liveliness token ended)."""
+        with self._lock:
+            self._sources.discard(source)
+            for c in self._c.values():
+                c.pop(source, None)
+            self.last_error.pop(source, None)
+
+    def sources(self) -> set[str]:
+        with self._lock:
+            return set(self._sources)
 
     def get(self, kind: str, source: str) -> int:
         with self._lock:
@@ -78,7 +108,8 @@ class Inbox:
     ``fifo`` lanes keep up to ``maxlen`` items and drop the *oldest* when full; ``latest`` lanes keep
     one item per source key (a newer sample supersedes an unprocessed older one); ``keyed`` lanes keep
     a FIFO of up to ``maxlen`` items *per source key* (a slow stage skips a camera's oldest frames, never
-    another camera's). At most 256 keys per lane (``latest``: ``maxlen`` keys). Every drop is
+    another camera's). At most 256 keys with items waiting per lane (``latest``: ``maxlen`` keys); a key
+    whose items are all taken leaves no entry. Every drop is
     counted in ``counters`` as ``dropped`` for the sample's source. ``get`` returns the oldest item of
     the highest-priority non-empty lanes (lower number = first; equal priorities in arrival order).
     """
@@ -143,7 +174,11 @@ class Inbox:
                         return ln.fifo.popleft()
                     if ln.policy == "keyed":
                         k = min((k for k, d in ln.latest.items() if d), key=lambda k: ln.latest[k][0].order)
-                        return ln.latest[k].popleft()
+                        d = ln.latest[k]
+                        item = d.popleft()
+                        if not d:  # an emptied source leaves no entry behind (the 257th camera is not refused)
+                            del ln.latest[k]
+                        return item
                     k = min(ln.latest, key=lambda k: ln.latest[k].order)
                     return ln.latest.pop(k)
                 rem = None if end is None else end - time.monotonic()
@@ -159,6 +194,11 @@ class Inbox:
         if ln.policy == "keyed":
             return min(d[0].order for d in ln.latest.values() if d)
         return min(i.order for i in ln.latest.values())
+
+    def keys_of(self, lane: str) -> list[str]:
+        """Source keys with items waiting in ``lane`` (``keyed``/``latest`` lanes)."""
+        with self._cv:
+            return list(self._lanes[lane].latest)
 
     def sizes(self) -> dict[str, int]:
         with self._cv:

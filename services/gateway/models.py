@@ -47,7 +47,8 @@ class CameraInfo(BaseModel):
     camera_id: str
     alive: bool
     fps: float
-    status: str = Field(description="ok | tracking | searching | lost | no_solution | waiting")
+    status: str = Field(description="ok | tracking | searching | lost | no_solution | waiting | starved "
+                                    "(frames arrive but the matcher drops them all)")
     t: float | None = None
     t_lidar: float | None = None
     R_cam_from_world: list[list[float]] | None = None
@@ -60,6 +61,7 @@ class CameraInfo(BaseModel):
     clock_offset_s: float | None = None
     reproj_err_px: float | None = None
     inliers: int = 0
+    all_frames_dropped: bool = Field(False, description="a matcher reports every recent frame of it dropped")
 
 
 class Status(BaseModel):

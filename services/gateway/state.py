@@ -33,6 +33,8 @@ log = logging.getLogger("freecap.gateway")
 
 #: A status older than this (s) marks its service as not alive.
 STATUS_STALE_S = 3.0
+#: Status maps and camera entries without a token are forgotten this long after their last update, s.
+FORGET_AFTER_S = 60.0
 #: People remembered after they were last seen (for /persons/{id}/pose), at most.
 MAX_REMEMBERED = 1024
 #: Results restored from ``results_dir`` kept for late listeners (20 min at 10 Hz).
@@ -121,11 +123,18 @@ class RateMeter:
     def rates(self, now: float) -> dict[str, float]:
         with self._lock:
             out = {}
-            for s, d in self._t.items():
+            for s, d in list(self._t.items()):
                 while d and d[0] < now - self.window_s:
                     d.popleft()
-                out[s] = len(d) / self.window_s
+                if d:
+                    out[s] = len(d) / self.window_s
+                else:  # silent for the whole window: no entry left behind
+                    del self._t[s]
             return out
+
+    def forget(self, source: str) -> None:
+        with self._lock:
+            self._t.pop(source, None)
 
 
 class PoseFeed:
@@ -176,6 +185,8 @@ class GatewayState:
         self.cameras: dict[str, dict] = {}
         self.status_by_key: dict[str, dict] = {}
         self.alive: dict[tuple[str, str], set[str]] = collections.defaultdict(set)
+        #: cameras whose last token ended (estimates still in flight for them are ignored)
+        self._left: collections.OrderedDict[str, float] = collections.OrderedDict()
         self.latency = LatencyWindow(2000)
         self.rates = RateMeter()
         self.feeds: set[PoseFeed] = set()
@@ -258,6 +269,18 @@ class GatewayState:
                     with self.lock:
                         insts = self.alive[(p[0], p[1])]
                         (insts.add if sample.kind == zenoh.SampleKind.PUT else insts.discard)(p[2])
+                        if sample.kind == zenoh.SampleKind.PUT:
+                            self._left.pop(p[1], None)
+                        if not insts:  # its last token ended: nothing of it stays (camera table, rates, counters)
+                            del self.alive[(p[0], p[1])]
+                            if p[0] == "camera":
+                                self.cameras.pop(p[1], None)
+                                self._left[p[1]] = time.time()
+                                while len(self._left) > 4096:
+                                    self._left.popitem(last=False)
+                    if not insts:
+                        self.rates.forget(f"{p[0]}/{p[1]}")
+                        self.counters.forget(f"{p[0]}/{p[1]}")
 
         self._subs = [
             s.declare_subscriber(keys.smpl_results(site), into("results")),
@@ -381,6 +404,8 @@ class GatewayState:
             raise schema.WireError("expected the CameraEstimate of the key's camera")
         centre = None if not est.has_pose else (-est.R_cam_from_world.T @ est.t_cam_from_world).tolist()
         with self.lock:
+            if est.camera_id in self._left:
+                return
             self.cameras[est.camera_id] = {
                 "camera_id": est.camera_id, "t": est.t, "t_lidar": est.t_lidar, "status": est.status,
                 "R_cam_from_world": None if not est.has_pose else est.R_cam_from_world.tolist(),
@@ -401,7 +426,30 @@ class GatewayState:
         key = keys.status(self.site, self.name, self.instance)
         while not self._stop.wait(1.0):
             with contextlib.suppress(Exception):
+                self.prune()
+            with contextlib.suppress(Exception):
                 self.session.put(key, msgpack.packb(jsonable(self.own_status()), use_bin_type=True))
+
+    def prune(self, now: float | None = None) -> None:
+        """Forget what is gone (bounded tables): status maps of services silent for
+        :data:`FORGET_AFTER_S` without a token, cameras without a token whose last estimate is that old,
+        meshes of people no longer remembered."""
+        now = time.time() if now is None else now
+        with self.lock:
+            alive_svc = {(i, inst) for (k, i), v in self.alive.items() if k == "service" for inst in v}
+            for k in [k for k, st in self.status_by_key.items()
+                      if now - float(st.get("received_wall") or 0) > FORGET_AFTER_S
+                      and tuple(k.split("/")[3:5]) not in alive_svc]:
+                del self.status_by_key[k]
+            alive_cams = {i for (k, i), v in self.alive.items() if k == "camera" and v}
+            for c in [c for c, v in self.cameras.items()
+                      if c not in alive_cams and now - float(v.get("updated_wall") or 0) > FORGET_AFTER_S]:
+                del self.cameras[c]
+            for pid in [pid for pid in self.mesh_cache if pid not in self.persons]:
+                del self.mesh_cache[pid]
+            gone = {f"camera/{c}" for c in self._left}
+        for src in self.counters.sources() & gone:  # estimates that were in flight when it left
+            self.counters.forget(src)
 
     # ---------------------------------------------------------------- views for the routers
     def own_status(self) -> dict:
@@ -444,9 +492,21 @@ class GatewayState:
         out.sort(key=lambda s: (s["name"], not s["alive"], s["instance"]))
         return out
 
+    def starved_cameras(self) -> set[str]:
+        """Cameras a live matcher reports as ``starved`` (frames arriving, all dropped)."""
+        now = time.time()
+        with self.lock:
+            sts = list(self.status_by_key.values())
+        out: set[str] = set()
+        for st in sts:
+            if now - float(st.get("received_wall") or 0) < STATUS_STALE_S and isinstance(st.get("starved"), list):
+                out |= {str(c) for c in st["starved"]}
+        return out
+
     def cameras_view(self) -> list[dict]:
         alive = self.alive_ids("camera")
         rates = self.rates.rates(time.time())
+        starved = self.starved_cameras()
         with self.lock:
             cams = {c: dict(v) for c, v in self.cameras.items()}
         for c in alive:
@@ -454,4 +514,7 @@ class GatewayState:
         for c, v in cams.items():
             v["alive"] = c in alive
             v["fps"] = rates.get(f"camera/{c}", 0.0)
+            v["all_frames_dropped"] = c in starved
+            if c in starved:
+                v["status"] = "starved"
         return sorted(cams.values(), key=lambda v: v["camera_id"])

@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -57,11 +58,22 @@ def downsample_points(points: np.ndarray, *, max_points: int = MAX_POINTS, voxel
     return np.ascontiguousarray(p, dtype=np.float32)
 
 
-class LatestPoints:
-    """Latest-wins holder of raw LiDAR sweep payloads (per sensor), decoded lazily and cached."""
+#: LiDAR sensors whose newest sweep the viewer keeps (the most recently heard first; others forgotten).
+MAX_SWEEP_SOURCES = 8
+#: A sensor silent this long is forgotten by the viewer, s.
+SWEEP_FORGET_S = 10.0
 
-    def __init__(self, max_points: int = MAX_POINTS):
+
+class LatestPoints:
+    """Latest-wins holder of raw LiDAR sweep payloads (per sensor), decoded lazily and cached.
+
+    Bounded: at most ``max_sources`` sensors (the least recently heard is forgotten) and none silent
+    for :data:`SWEEP_FORGET_S`."""
+
+    def __init__(self, max_points: int = MAX_POINTS, max_sources: int = MAX_SWEEP_SOURCES):
         self.max_points = max_points
+        self.max_sources = max_sources
+        self._heard: dict[str, float] = {}
         self._lock = threading.Lock()
         self._raw: dict[str, bytes] = {}
         self._cache: dict[str, tuple[int, float, bytes]] = {}  # sensor -> (id(raw), t, downsampled bytes)
@@ -72,8 +84,15 @@ class LatestPoints:
     def offer(self, source: str, payload: bytes) -> None:
         """Keep ``payload`` as the newest sweep of ``source`` (called from a Zenoh callback: cheap)."""
         with self._lock:
-            self._raw[source] = payload
+            self._raw.pop(source, None)
+            self._raw[source] = payload  # most recently heard last
+            self._heard[source] = time.monotonic()
             self.received += 1
+            while len(self._raw) > self.max_sources:
+                old = next(iter(self._raw))
+                del self._raw[old]
+                self._heard.pop(old, None)
+                self._cache.pop(old, None)
 
     def put_sweep(self, sweep) -> None:
         """Offer an already-decoded :class:`~freecap_core.frames.LidarSweep` (tests, replays)."""
@@ -82,7 +101,14 @@ class LatestPoints:
     def latest(self) -> tuple[float | None, bytes]:
         """(LiDAR time of the newest sweep or None, float32 xyz bytes of every sensor's newest sweep)."""
         with self._lock:
+            now = time.monotonic()
+            for src in [s for s, t in self._heard.items() if now - t > SWEEP_FORGET_S]:
+                self._raw.pop(src, None)
+                self._heard.pop(src, None)
+                self._cache.pop(src, None)
             raw = dict(self._raw)
+            for src in [s for s in self._cache if s not in raw]:
+                del self._cache[src]
         parts, t_max = [], None
         for src, payload in sorted(raw.items()):
             hit = self._cache.get(src)

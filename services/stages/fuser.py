@@ -170,6 +170,7 @@ class FuserService(Service):
             for cam in left:
                 self.alive.pop(cam, None)
         for cam in left:
+            self.counters.forget(f"camera/{cam}")
             self.kp.pop(cam, None)
             self.unpaired.pop(cam, None)
             self.views.drop_camera(cam)

@@ -5,8 +5,11 @@ Subscribes ``keys.lidar_persons`` (FIFO, every frame reaches every matcher: ``ad
 falls behind by more skips that camera's oldest frames and counts them as dropped), publishes each :class:`CameraEstimate` on
 ``keys.camera_estimate(site, camera)``.
 
-Cameras come and go at runtime: a matcher is created when a camera's liveliness token (or its
-first frame) appears, and dropped when its last token vanishes. Several matcher processes share
+Cameras come and go at runtime: a matcher is created on a camera's first valid frame (a token alone
+creates nothing), and dropped with the camera's counters when its last token vanishes, or when it has
+sent nothing for :data:`IDLE_DROP_S` without a token; at most :data:`MAX_MATCHERS` (the least recently
+fed one goes first). A camera whose frames are all dropped is listed in the status (``starved``) and
+shown as such by the gateway. Several matcher processes share
 the cameras with ``--shard i/n``: process ``i`` handles the cameras whose stable hash (CRC-32 of
 the id) is ``i`` modulo ``n``.
 """
@@ -29,6 +32,12 @@ from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, pa
 
 #: LiDAR frames kept to warm up a matcher created for a newly joined camera, seconds.
 LIDAR_HISTORY_S = 2.0
+#: A camera without a liveliness token and silent this long is forgotten, seconds.
+IDLE_DROP_S = 30.0
+#: Matchers kept at most (the least recently fed is dropped beyond).
+MAX_MATCHERS = 256
+#: A camera whose frames arrived but none was matched for this long is ``starved`` in the status, seconds.
+STARVED_S = 3.0
 
 
 def shard_of(camera_id: str, n: int) -> int:
@@ -63,7 +72,11 @@ class MatcherService(Service):
         self.shard = shard
         self.camera_queue = camera_queue
         self.factory = factory
-        self.matchers: dict[str, object] = {}
+        self.matchers: dict[str, object] = collections.OrderedDict()  # least recently fed first
+        self.fed_wall: dict[str, float] = {}
+        self._starve_prev: dict[str, tuple[int, int]] = {}
+        #: cameras whose last token ended (their frames still in flight are ignored until a new token)
+        self._left: collections.OrderedDict[str, float] = collections.OrderedDict()
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
         self.history: collections.deque = collections.deque()
         self.last_estimate: dict[str, dict] = {}
@@ -88,32 +101,74 @@ class MatcherService(Service):
         with self._alive_lock:
             if alive:
                 self.alive[cam].add(inst)
+                self._left.pop(cam, None)
             else:
                 self.alive[cam].discard(inst)
                 if not self.alive[cam]:
+                    del self.alive[cam]
                     self._gone.append(cam)
 
     def _matcher(self, cam: str):
         m = self.matchers.get(cam)
         if m is None:
+            while len(self.matchers) >= MAX_MATCHERS:
+                self._forget(next(iter(self.matchers)), "too many cameras: least recently fed dropped")
             m = self.matchers[cam] = self.factory(cam)
             for fr in self.history:  # warm up on recent LiDAR frames
                 m.add_lidar(fr)
             self.log.info("matcher for camera %s created", cam)
+        else:
+            self.matchers.move_to_end(cam)
+        self.fed_wall[cam] = time.time()
         return m
+
+    def _forget(self, cam: str, why: str) -> None:
+        had = self.matchers.pop(cam, None) is not None
+        self.last_estimate.pop(cam, None)
+        self.fed_wall.pop(cam, None)
+        self.counters.forget(f"camera/{cam}")
+        if had:
+            self.log.info("camera %s: matcher dropped (%s)", cam, why)
 
     def tick(self) -> None:
         with self._alive_lock:
             gone, self._gone = list(self._gone), collections.deque()
-            live = [c for c, insts in self.alive.items() if insts]
+            live = set(self.alive)
+        now = time.time()
         for cam in gone:
-            if cam not in live and cam in self.matchers:
-                del self.matchers[cam]
-                self.last_estimate.pop(cam, None)
-                self.log.info("camera %s left: matcher dropped", cam)
-        for cam in live:  # a token seen before any frame: create eagerly
-            if cam not in self.matchers and self.mine(cam):
-                self._matcher(cam)
+            if cam not in live:
+                with self._alive_lock:
+                    self._left[cam] = now
+                    while len(self._left) > 4096:
+                        self._left.popitem(last=False)
+                self._forget(cam, "left")
+        with self._alive_lock:
+            left = set(self._left)
+        for src in self.counters.sources():  # frames that were still in flight when it left
+            if src.startswith("camera/") and src[len("camera/"):] in left:
+                self.counters.forget(src)
+        for cam in [c for c, t in self.fed_wall.items() if now - t > IDLE_DROP_S and c not in live]:
+            self._forget(cam, f"silent for {IDLE_DROP_S:.0f} s without a token")
+
+    def starved(self) -> list[str]:
+        """Cameras of this shard whose frames keep arriving (since the previous call) and are dropped,
+        none matched for :data:`STARVED_S` s."""
+        now = time.time()
+        snap = self.counters.snapshot()
+        prev, self._starve_prev = self._starve_prev, {}
+        out = []
+        for src, n in snap["in"].items():
+            if not src.startswith("camera/"):
+                continue
+            cam = src[len("camera/"):]
+            if not self.mine(cam):
+                continue
+            d = snap["dropped"].get(src, 0)
+            self._starve_prev[src] = (n, d)
+            n0, d0 = prev.get(src, (0, 0))
+            if n > n0 and d > d0 and now - self.fed_wall.get(cam, 0.0) > STARVED_S:
+                out.append(cam)
+        return sorted(out)
 
     def handle(self, item: Item) -> None:
         if item.lane == "lidar":
@@ -129,6 +184,9 @@ class MatcherService(Service):
         cam = keys.parse(item.key)["sensor"]
         if not self.mine(cam):
             return
+        with self._alive_lock:
+            if cam in self._left:  # it left: what it sent before is no reason to bring it back
+                return
         fr = self.decode(item, CameraKeypoints)
         if fr is None:
             return
@@ -143,7 +201,8 @@ class MatcherService(Service):
         }
 
     def status_extra(self) -> dict:
-        return {"shard": list(self.shard), "cameras": sorted(self.matchers), "estimates": dict(self.last_estimate)}
+        return {"shard": list(self.shard), "cameras": sorted(self.matchers), "estimates": dict(self.last_estimate),
+                "starved": self.starved()}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -149,18 +149,24 @@ def test_bus_config_rejects_bad_values():
         BusConfig(connect=("localhost",))
 
 
-def test_connect_joins_a_zenoh_router_as_clients():
+def test_connect_joins_a_zenoh_router_as_clients(tmp_path):
+    import json
+
     import zenoh
 
+    from services.bus.secrets import ensure_secret
     from services.bus.session import free_port
 
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+    sec = ensure_secret("default", tmp_path / "secret")
     conf = Path(__file__).resolve().parents[3] / "deploy" / "zenoh-router.json5"
-    router_cfg = zenoh.Config.from_json5(conf.read_text().replace("tcp/0.0.0.0:7447", ep))
-    router = zenoh.open(router_cfg)  # the deploy/ router configuration, on a free port
+    text = conf.read_text().replace("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}").replace("/etc/freecap/secret", str(sec.path))
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(json.loads(
+        "\n".join(ln for ln in text.splitlines() if not ln.startswith("//"))))))  # deploy/'s router, a free port
     try:
-        a = open_session(BusConfig(connect=(ep,)))
-        b = open_session(BusConfig(connect=(ep,)))
+        ep = f"tls/127.0.0.1:{port}"
+        a = open_session(BusConfig(connect=(ep,), user="solver", secret=str(sec.path)))
+        b = open_session(BusConfig(connect=(ep,), user="gateway", secret=str(sec.path)))
         got = []
         sub = b.declare_subscriber("freecap/default/results/smpl", lambda s: got.append(s.payload.to_bytes()))
         time.sleep(0.3)

@@ -56,7 +56,11 @@ def test_camera_liveliness_creates_and_drops_its_matcher():
     th = _run(svc)
     try:
         tok = declare_alive(s, "default", "camera", "phone-1", "77-aa")
-        lk.wait_for(lambda: "phone-1" in svc.matchers, 5, what="matcher created on the token alone")
+        time.sleep(0.5)
+        assert "phone-1" not in svc.matchers  # a token alone creates nothing ...
+        s.put(keys.camera_keypoints("default", "phone-1"),
+              schema.encode(_kp(np.random.default_rng(0), "phone-1", 1.0, 1, 1)))
+        lk.wait_for(lambda: "phone-1" in svc.matchers, 5, what="matcher created on the first valid frame")
         t_gone = time.time()
         tok.undeclare()
         lk.wait_for(lambda: "phone-1" not in svc.matchers, 5, what="matcher dropped")
@@ -95,4 +99,109 @@ def test_two_shards_split_the_cameras_and_estimates_match_the_lidar_tracks():
             v.stop()
         for th in ths:
             th.join(10)
+        s.close()
+
+
+def test_300_cameras_joining_and_leaving_leave_no_residue_and_the_301st_works():
+    """The issue's finding: lanes kept every camera id ever seen and refused the 257th; 1,000 tokens
+    without frames created 1,072 matchers. Now: 300 phones come (token + frames) and go in waves, plus
+    1,000 tokens that never send a frame; afterwards no matcher, lane entry, counter or estimate of any
+    of them remains in the matcher or the gateway, and camera 301 gets its estimate."""
+    from fastapi.testclient import TestClient
+
+    from services.gateway.app import GatewayConfig, create_app
+
+    rng = np.random.default_rng(7)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    svc = MatcherService(BusConfig(hub=hub), factory=lk.DoubleMatcher)
+    th = _run(svc)
+    try:
+        with TestClient(create_app(GatewayConfig(bus=BusConfig(hub=hub))), base_url="http://127.0.0.1") as gw:
+            est = lk.Collector(s, keys.camera_estimate("default"))
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0, 1, [1, 2])))
+            idle = [declare_alive(s, "default", "camera", f"idle-{i}", "1-aa") for i in range(1000)]
+            for wave in range(10):
+                cams = [f"phone-{wave * 30 + i}" for i in range(30)]
+                toks = [declare_alive(s, "default", "camera", c, "1-aa") for c in cams]
+                for seq in range(3):
+                    for c in cams:
+                        s.put(keys.camera_keypoints("default", c), schema.encode(_kp(rng, c, 1.0 + seq / 30, seq, 1)))
+                lk.wait_for(lambda cams=cams: {f.camera_id for f in est.frames()} >= set(cams), 20,
+                            what=f"estimates of wave {wave}")
+                for t in toks:
+                    t.undeclare()
+            assert not svc.matchers.keys() & {f"idle-{i}" for i in range(1000)}  # tokens alone: no matcher
+            for t in idle:
+                t.undeclare()
+
+            def clean():
+                st = svc.status()
+                srcs = [k for kind in ("in", "out", "dropped", "bad") for k in st["counters"][kind] if "phone-" in k]
+                gst = gw.get("/status").json()
+                gsrcs = [k for kind in ("in", "dropped", "bad") for k in gst["gateway"]["counters"][kind]
+                         if "phone-" in k]
+                return (not svc.matchers and not svc.last_estimate and not svc.fed_wall and not svc.alive
+                        and not svc.inbox.keys_of("camera") and not srcs
+                        and not gst["cameras"] and not gsrcs) or None
+            try:
+                lk.wait_for(clean, 10, what="no residue of 1,300 cameras")
+            except TimeoutError:
+                st = svc.status()
+                gst = gw.get("/status").json()
+                raise AssertionError(repr(dict(m=list(svc.matchers)[:5], le=list(svc.last_estimate)[:5], fw=list(svc.fed_wall)[:5],
+                                               al=list(svc.alive)[:5], lane=svc.inbox.keys_of("camera")[:5],
+                                               c={k: list(v)[:5] for k, v in st["counters"].items()},
+                                               gc=[c["camera_id"] for c in gst["cameras"]][:5],
+                                               gcn={k: list(v)[:5] for k, v in gst["gateway"]["counters"].items()}))) from None
+            assert "phone-" not in gw.get("/metrics").text
+            # the 301st camera works
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 2.0, 2, [1, 2])))
+            tok = declare_alive(s, "default", "camera", "phone-300", "1-aa")
+            s.put(keys.camera_keypoints("default", "phone-300"), schema.encode(_kp(rng, "phone-300", 2.0, 1, 1)))
+            lk.wait_for(lambda: any(f.camera_id == "phone-300" for f in est.frames()), 10, what="camera 301")
+            assert svc.counters.get("dropped", "camera/phone-300") == 0
+            tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
+
+
+def test_a_camera_whose_frames_are_all_dropped_is_flagged():
+    from fastapi.testclient import TestClient
+
+    from services.gateway.app import GatewayConfig, create_app
+
+    rng = np.random.default_rng(8)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    release, blocked = threading.Event(), threading.Event()
+
+    class Stuck(lk.DoubleMatcher):  # a matcher that never finishes its first frame
+        def process(self, kp):
+            blocked.set()
+            release.wait(30)
+            return super().process(kp)
+
+    svc = MatcherService(BusConfig(hub=hub), factory=Stuck, camera_queue=2)
+    th = _run(svc)
+    try:
+        with TestClient(create_app(GatewayConfig(bus=BusConfig(hub=hub))), base_url="http://127.0.0.1") as gw:
+            tok = declare_alive(s, "default", "camera", "slow", "1-aa")
+            s.put(keys.camera_keypoints("default", "slow"), schema.encode(_kp(rng, "slow", 1.0, 0, 1)))
+            lk.wait_for(blocked.is_set, 5, what="the stuck matcher")
+
+            def flagged():
+                for seq in range(1, 6):  # everything after the first frame piles up and is dropped
+                    s.put(keys.camera_keypoints("default", "slow"), schema.encode(_kp(rng, "slow", 1.0 + seq, seq, 1)))
+                cams = {c["camera_id"]: c for c in gw.get("/status").json()["cameras"]}
+                return cams.get("slow", {}).get("status") == "starved" and cams["slow"]
+            cam = lk.wait_for(flagged, 15, every=0.2, what="the camera flagged in /status")
+            assert cam["all_frames_dropped"] is True
+            tok.undeclare()
+    finally:
+        release.set()
+        svc.stop()
+        th.join(10)
         s.close()
