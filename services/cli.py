@@ -27,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .lifeline import die_with_parent
+
+    die_with_parent()  # a child of `freecap up` stops when its supervisor dies, even by kill -9
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

@@ -215,6 +215,7 @@ class Supervisor:
         env = dict(os.environ)
         env.update(dict(ch.spec.env))
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env["FREECAP_SUPERVISOR_PID"] = str(os.getpid())  # services.lifeline: the child dies with us
         cmd = [self.config.python, "-m", *ch.spec.module, *ch.spec.argv]
         ch.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL)
         ch.started = time.monotonic()

@@ -167,6 +167,30 @@ class Recording:
                     return
                 yield payload
 
+    def tail_bytes(self, stream: str, n: int) -> list[bytes]:
+        """The last ``n`` raw frames of one stream, in order; the others are skipped by seeking, never read."""
+        import collections
+
+        path = self.dir / "streams" / f"{stream}.fcr"
+        if not path.exists():
+            raise KeyError(f"{self.dir}: no stream {stream!r} (has {self.streams})")
+        spans: collections.deque = collections.deque(maxlen=max(0, n))
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            pos = 0
+            while pos + 4 <= size:
+                f.seek(pos)
+                (m,) = _LEN.unpack(f.read(4))
+                if m > schema.MAX_FRAME_BYTES or pos + 4 + m > size:
+                    break  # corrupt or truncated from here (iter_bytes logs it)
+                spans.append((pos + 4, m))
+                pos += 4 + m
+            out = []
+            for off, m in spans:
+                f.seek(off)
+                out.append(f.read(m))
+        return out
+
     def iter_frames(self, stream: str) -> Iterator:
         """Decoded frames of one stream; undecodable frames are logged and skipped."""
         for i, payload in enumerate(self.iter_bytes(stream)):

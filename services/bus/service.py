@@ -29,6 +29,8 @@ from .session import BusConfig, declare_alive, import_zenoh, new_instance_id, op
 
 #: How often a service publishes its status, seconds.
 STATUS_PERIOD_S = 1.0
+#: Frames this large or larger are published with blocking congestion control (:meth:`Service.publish`).
+BIG_FRAME_BYTES = 1 << 20
 #: Status field declared by the service that owns the LiDAR clock (the LiDAR ingestor):
 #: ``{"epoch_wall", "t0"}``, LiDAR time ``t`` was captured at wall time ``epoch_wall + t - t0`` (s).
 #: Readers (gateway latency, recorder manifest) take it from whichever status declares it.
@@ -112,7 +114,7 @@ class Service:
         self._tokens: list = []
         self._stop = threading.Event()
         self.started_wall = time.time()
-        self._publishers: dict[str, object] = {}
+        self._publishers: dict[tuple[str, bool], object] = {}
 
     # -- wiring helpers used in setup()
     def lane(self, name: str, *, policy: str = "fifo", maxlen: int = 64, priority: int = 10) -> None:
@@ -143,9 +145,19 @@ class Service:
         self._subs.append(self.session.liveliness().declare_subscriber(key_expr, cb, history=True))
 
     def publish(self, key: str, payload: bytes, source: str | None = None) -> None:
-        pub = self._publishers.get(key)
+        """Put ``payload`` on ``key`` (one declared publisher per key). Frames of :data:`BIG_FRAME_BYTES` or
+        more, and LiDAR sweeps, go with *blocking* congestion control: under Zenoh's default (drop) a
+        fragment that meets a full queue is dropped and the whole frame vanishes uncounted (16 MiB sweeps
+        arrived 2 times in 3, 48 MiB never); blocking waits for the link instead."""
+        big = len(payload) >= BIG_FRAME_BYTES or key.endswith("/points")
+        pub = self._publishers.get((key, big))
         if pub is None:
-            pub = self._publishers[key] = self.session.declare_publisher(key)
+            if big:
+                zenoh = import_zenoh()
+                pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            else:
+                pub = self.session.declare_publisher(key)
+            self._publishers[(key, big)] = pub
         pub.put(payload)
         self.counters.add("out", source or source_of_key(key))
 

@@ -73,10 +73,50 @@ def lidar_argv(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(out)
 
 
+#: Prefix of the temporary results directory of one `freecap up` (then its pid and a random suffix).
+RESULTS_PREFIX = "freecap-up-results-"
+
+
+def remove_stale_results_dirs() -> list[str]:
+    """Remove the temporary results directories whose `freecap up` is no longer running; their paths."""
+    import glob
+
+    out = []
+    for d in glob.glob(os.path.join(tempfile.gettempdir(), RESULTS_PREFIX + "*")):
+        pid = os.path.basename(d)[len(RESULTS_PREFIX):].split("-", 1)[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # its owner runs
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        out.append(d)
+    return out
+
+
+def _wait_port_free(host: str, port: int, timeout_s: float = 10.0) -> bool:
+    """A previous system stopping (its children die with their supervisor) frees its ports in seconds."""
+    import time
+
+    end = time.monotonic() + timeout_s
+    while _port_in_use(host, port):
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.2)
+    return True
+
+
 def _port_in_use(host: str, port: int) -> bool:
+    """True when a server could not listen on ``host:port`` now (bound as Zenoh and uvicorn bind:
+    SO_REUSEADDR, so connections of a previous system in TIME_WAIT do not count)."""
     import socket
 
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sk:
+        sk.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             sk.bind((host, port))
         except OSError:
@@ -91,11 +131,12 @@ def main(args: argparse.Namespace) -> int:
         print("freecap up: --secure and --insecure contradict each other", file=sys.stderr)
         return 2
     sup_bus, bus = hub_plan(bus_config_from_args(args), secure=True if args.secure else False if args.insecure else None)
-    if _port_in_use("127.0.0.1", args.port):
+    if _port_in_use("127.0.0.1", args.port) and not _wait_port_free("127.0.0.1", args.port):
         print(f"freecap up: port {args.port} is in use (another gateway?); pick another with --port", file=sys.stderr)
         return 2
     hub_host, _, hub_port = bus.hub.split("/", 1)[1].rpartition(":")
-    hub_taken = not sup_bus.connect and hub_port.isdigit() and _port_in_use(hub_host or "127.0.0.1", int(hub_port))
+    hub_taken = (not sup_bus.connect and hub_port.isdigit()
+                 and not _wait_port_free(hub_host or "127.0.0.1", int(hub_port), 10.0 if sup_bus.mode == "router" else 0.0))
     if hub_taken and sup_bus.mode == "router":
         print(f"freecap up: {bus.hub} is in use (another FreeCap bus?); pick another with --hub", file=sys.stderr)
         return 2
@@ -107,9 +148,13 @@ def main(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     if not os.environ.get("FREECAP_GATEWAY_RESULTS"):
-        # the gateway appends accepted results here and a restarted gateway restores them (removed at exit)
-        results_dir = tempfile.mkdtemp(prefix="freecap-up-results-")
+        # the gateway appends accepted results here and a restarted gateway restores them. Removed at exit;
+        # after a kill -9 of this process by the gateway (orphaned, it removes it as it stops), and what
+        # two kill -9 left behind by the next `up` (the name holds the owner's pid)
+        remove_stale_results_dirs()
+        results_dir = tempfile.mkdtemp(prefix=f"{RESULTS_PREFIX}{os.getpid()}-")
         os.environ["FREECAP_GATEWAY_RESULTS"] = results_dir
+        os.environ["FREECAP_GATEWAY_RESULTS_TEMPORARY"] = "1"
         atexit.register(shutil.rmtree, results_dir, True)
     specs, _ = system_specs(bus, scene=args.scene, seed=args.seed, seconds=args.seconds, replay=args.replay,
                             loop=not args.once, port=args.port, matchers=args.matchers,

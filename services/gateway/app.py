@@ -37,6 +37,16 @@ def routers() -> tuple:
             export.router)
 
 
+def _remove_orphaned_results(config: GatewayConfig) -> None:
+    """`freecap up` died (kill -9) and this gateway stops with it: its temporary results go too."""
+    from ..lifeline import orphaned
+
+    if config.results_dir and os.environ.get("FREECAP_GATEWAY_RESULTS_TEMPORARY") and orphaned():
+        import shutil
+
+        shutil.rmtree(config.results_dir, ignore_errors=True)
+
+
 def create_app(config: GatewayConfig | None = None, *, extra_routers: Iterable = (), session=None):
     """The gateway app (``FastAPI``) with :func:`routers`. ``extra_routers``: more ``APIRouter`` to mount
     (tests). ``session``: use an already-open Zenoh session (tests) instead of opening one in the lifespan hook.
@@ -63,6 +73,7 @@ def create_app(config: GatewayConfig | None = None, *, extra_routers: Iterable =
         finally:
             app.state.gateway = None
             state.close()
+            _remove_orphaned_results(config)
 
     from .security import Guard, is_loopback_host
 
@@ -131,8 +142,8 @@ def main(args) -> int:
     except ModelError as exc:
         log.error("gateway: cannot start with --smpl-model %r: %s", cfg.smpl_model_path, exc)
         return EXIT_BAD_MODEL
-    uvicorn.run(app, host=cfg.host, port=cfg.port, log_level="warning", limit_concurrency=256, timeout_keep_alive=10,
-                h11_max_incomplete_event_size=64 * 1024)
+    uvicorn.run(app, host=cfg.host, port=cfg.port, log_level="warning", limit_concurrency=256,
+                timeout_keep_alive=10, h11_max_incomplete_event_size=64 * 1024)
     return 0
 
 

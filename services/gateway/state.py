@@ -37,7 +37,8 @@ STATUS_STALE_S = 3.0
 FORGET_AFTER_S = 60.0
 #: People remembered after they were last seen (for /persons/{id}/pose), at most.
 MAX_REMEMBERED = 1024
-#: Results restored from ``results_dir`` kept for late listeners (20 min at 10 Hz).
+#: Results a restarted gateway restores from ``results_dir`` (the newest; 20 min at 10 Hz), also kept
+#: for late listeners (export history).
 RESTORED_MAX_FRAMES = 12000
 
 
@@ -218,7 +219,7 @@ class GatewayState:
         if (d / "manifest.json").exists():
             rec = Recording(d)
             if "results.smpl" in rec.streams:
-                for payload in rec.iter_bytes("results.smpl"):
+                for payload in rec.tail_bytes("results.smpl", RESTORED_MAX_FRAMES):  # a bounded tail
                     try:
                         res = schema.decode(payload)
                     except schema.WireError:
@@ -243,8 +244,8 @@ class GatewayState:
                 self.rlog.warning("persist", "gateway: cannot append a result to %s: %s", self._writer.dir, exc)
 
     def start(self, session=None) -> None:
-        if self.config.results_dir and self._writer is None:
-            self.restore(self.config.results_dir)
+        """Join the bus and subscribe *first* (new results wait in the inbox), then restore the bounded
+        tail of ``results_dir``, then start the worker: a restart loses only frames in flight."""
         self.session = session or open_session(self.config.bus)
         self._own_session = session is None
         s, site = self.session, self.site
@@ -291,6 +292,8 @@ class GatewayState:
             s.declare_subscriber(keys.fused_joints(site), count),
             s.liveliness().declare_subscriber(keys.alive(site, "*", "*", "*"), on_alive, history=True),
         ]
+        if self.config.results_dir and self._writer is None:
+            self.restore(self.config.results_dir)
         for target in (self._worker, self._status_loop):
             t = threading.Thread(target=target, daemon=True, name=f"gateway-{target.__name__}")
             t.start()

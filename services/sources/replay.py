@@ -137,7 +137,12 @@ class SourceMixin:
             length = float(args.seconds)
 
         def looped():
+            # a (re)start long after the shared epoch seeks to the loop that is playing now, instead of
+            # walking (and skipping) every past loop frame by frame
+            epoch = getattr(self, "epoch", None)
             k = 0
+            if args.loop and length and epoch is not None:
+                k = max(0, int((time.time() - epoch) // length))
             while True:
                 dt = k * (length or 0.0)
                 for fr in frames():
