@@ -170,6 +170,8 @@ def ensure_secret(site: str, path: str | Path | None = None, *, cameras: tuple[s
     extra_names: more DNS names for the router certificate (made once, with the CA).
     """
     d = Path(path) if path else secret_dir(site)
+    if (d / "ca.pem").exists() and not (d / "ca.key").exists():
+        return load_secret(site, d)  # an exported part (another host's): never re-made here
     d.mkdir(parents=True, exist_ok=True, mode=0o700)
     os.chmod(d, 0o700)
     if not all((d / f).exists() for f in ("ca.pem", "ca.key", "router.pem", "router.key")):
@@ -194,11 +196,19 @@ def ensure_secret(site: str, path: str | Path | None = None, *, cameras: tuple[s
     return load_secret(site, d)
 
 
+#: The HTTP token a host running a role needs (exported with it).
+ROLE_TOKENS = {"gateway": "gateway", "camera": "phone"}
+
+
 def export_secret(secret: Secret, out: str | Path, roles: tuple[str, ...]) -> Path:
-    """Copy the CA and the passwords of ``roles`` (nothing else: no CA key, no router key) to ``out``."""
+    """Copy the CA, the passwords of ``roles`` and their tokens (the gateway's bearer token with
+    ``gateway``, the phone join token with ``camera``) to ``out``; never the CA's or the router's key.
+    :func:`ensure_secret` on such a directory only loads it."""
     d = Path(out)
     d.mkdir(parents=True, exist_ok=True, mode=0o700)
     os.chmod(d, 0o700)
     _write_private(d / "ca.pem", Path(secret.ca).read_bytes())
     _write_private(d / "users.txt", "".join(f"{r}:{secret.password(r)}\n" for r in roles).encode())
+    tokens = {ROLE_TOKENS[r]: secret.tokens[ROLE_TOKENS[r]] for r in roles if r in ROLE_TOKENS}
+    _write_private(d / "tokens.json", json.dumps(tokens, indent=1).encode())
     return d

@@ -102,7 +102,10 @@ def gateway_token(args, bus) -> str | None:
         from ..bus.secrets import ensure_secret
 
         sec = ensure_secret(bus.site, bus.secret)
-        token = sec.tokens["gateway"]
+        token = sec.tokens.get("gateway")
+        if not token:
+            raise SystemExit(f"gateway on {args.host}: no gateway token in {sec.path} "
+                             "(`freecap secrets export DIR --role gateway`, or --token)")
         log.warning("gateway on %s (not loopback): every route needs 'Authorization: Bearer <token>' or "
                     "?token=<token>; the token: freecap secrets token gateway --site %s", args.host, bus.site)
     return token

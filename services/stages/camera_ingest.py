@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import sys
 import threading
 import time
@@ -322,7 +323,14 @@ def phone_token(bus: BusConfig) -> str:
 
     from ..bus.secrets import ensure_secret
 
-    return os.environ.get("FREECAP_PHONE_TOKEN") or ensure_secret(bus.site, bus.secret).tokens["phone"]
+    token = os.environ.get("FREECAP_PHONE_TOKEN") or ensure_secret(bus.site, bus.secret).tokens.get("phone")
+    if not token:
+        import secrets
+
+        logging.getLogger("freecap.camera-live").warning("no phone token in the capture secret (export the camera role with it): a random one, "
+                    "valid until this process restarts")
+        token = secrets.token_urlsafe(16)
+    return token
 
 
 def add_camera_arguments(p: argparse.ArgumentParser, *, with_id: bool = True) -> None:

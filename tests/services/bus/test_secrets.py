@@ -30,8 +30,12 @@ def test_secret_is_owner_only_and_stable(tmp_path, monkeypatch):
     assert b.passwords["camera-door"] and {k: b.passwords[k] for k in a.passwords} == a.passwords
     assert b.tokens == a.tokens and Path(b.ca).read_bytes() == Path(a.ca).read_bytes()
     out = export_secret(b, tmp_path / "export", ("camera-door",))
-    assert sorted(p.name for p in out.iterdir()) == ["ca.pem", "users.txt"]
+    assert sorted(p.name for p in out.iterdir()) == ["ca.pem", "tokens.json", "users.txt"]
     assert load_secret("s1", out).passwords == {"camera-door": b.passwords["camera-door"]}
+    gw = export_secret(b, tmp_path / "gw", ("gateway",))
+    again = ensure_secret("s1", gw)  # on another host: only loaded, never re-made (no new CA)
+    assert again.tokens == {"gateway": a.tokens["gateway"]} and Path(again.ca).read_bytes() == Path(a.ca).read_bytes()
+    assert sorted(p.name for p in gw.iterdir()) == ["ca.pem", "tokens.json", "users.txt"]
 
 
 def test_shipped_router_config_matches_and_zenoh_accepts_it(tmp_path):
