@@ -238,7 +238,12 @@ def colour_mask(img: np.ndarray, rgb, tol: int = 6) -> np.ndarray:
 def wait_eval(cdp: Cdp, expr: str, timeout: float = 20.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        v = cdp.eval(expr)
+        try:
+            v = cdp.eval(expr)
+        except RuntimeError as exc:  # the page is still loading (a loaded machine): no context yet
+            if "execution context" not in str(exc):
+                raise
+            v = None
         if v:
             return v
         time.sleep(0.1)

@@ -143,7 +143,8 @@ def test_300_cameras_joining_and_leaving_leave_no_residue_and_the_301st_works():
                          if "phone-" in k]
                 return (not svc.matchers and not svc.last_estimate and not svc.fed_wall and not svc.alive
                         and not svc.inbox.keys_of("camera") and not srcs
-                        and not gst["cameras"] and not gsrcs) or None
+                        and not gst["cameras"] and not gsrcs
+                        and "phone-" not in gw.get("/metrics").text) or None  # the matcher's next status
             try:
                 lk.wait_for(clean, 10, what="no residue of 1,300 cameras")
             except TimeoutError:
@@ -154,7 +155,6 @@ def test_300_cameras_joining_and_leaving_leave_no_residue_and_the_301st_works():
                                                c={k: list(v)[:5] for k, v in st["counters"].items()},
                                                gc=[c["camera_id"] for c in gst["cameras"]][:5],
                                                gcn={k: list(v)[:5] for k, v in gst["gateway"]["counters"].items()}))) from None
-            assert "phone-" not in gw.get("/metrics").text
             # the 301st camera works
             s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 2.0, 2, [1, 2])))
             tok = declare_alive(s, "default", "camera", "phone-300", "1-aa")
