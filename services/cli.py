@@ -7,11 +7,11 @@ import argparse
 import logging
 import sys
 
-from .commands import bench, export, models, record, run, scenes, simulate, up
+from .commands import bench, export, models, record, run, scenes, secrets, simulate, up
 from .commands import eval as eval_command
 
 #: The subcommands, in the order ``freecap --help`` lists them.
-COMMANDS = (scenes, simulate, eval_command, bench, run, up, record, export, models)
+COMMANDS = (scenes, simulate, eval_command, bench, run, up, record, export, models, secrets)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .lifeline import die_with_parent
+
+    die_with_parent()  # a child of `freecap up` stops when its supervisor dies, even by kill -9
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

@@ -33,9 +33,12 @@ log = logging.getLogger("freecap.gateway")
 
 #: A status older than this (s) marks its service as not alive.
 STATUS_STALE_S = 3.0
+#: Status maps and camera entries without a token are forgotten this long after their last update, s.
+FORGET_AFTER_S = 60.0
 #: People remembered after they were last seen (for /persons/{id}/pose), at most.
 MAX_REMEMBERED = 1024
-#: Results restored from ``results_dir`` kept for late listeners (20 min at 10 Hz).
+#: Results a restarted gateway restores from ``results_dir`` (the newest; 20 min at 10 Hz), also kept
+#: for late listeners (export history).
 RESTORED_MAX_FRAMES = 12000
 
 
@@ -44,7 +47,11 @@ class GatewayConfig:
     """bus: how to join the bus. host/port: where uvicorn listens. ws_max_clients: WebSocket cap.
     smpl_model_path: the user's licensed SMPL file (.npz/.pkl) for ``GET /persons/{id}/mesh``, or None.
     results_dir: a recording directory where every accepted result is appended (stream
-    ``results.smpl``) and from which a restarted gateway restores its results, or None (memory only)."""
+    ``results.smpl``) and from which a restarted gateway restores its results, or None (memory only).
+    token: the bearer token every route requires (None: none, only allowed on loopback);
+    trusted_hosts / allowed_origins: more ``Host`` names and WebSocket ``Origin`` s accepted
+    (:mod:`services.gateway.security`); docs: serve ``/docs`` (None: only when bound to loopback).
+    export_concurrency: exports built at once (more get 429)."""
 
     bus: BusConfig = BusConfig()
     host: str = "127.0.0.1"
@@ -52,6 +59,11 @@ class GatewayConfig:
     ws_max_clients: int = 64
     smpl_model_path: str | None = None
     results_dir: str | None = None
+    token: str | None = None
+    trusted_hosts: tuple[str, ...] = ()
+    allowed_origins: tuple[str, ...] = ()
+    docs: bool | None = None
+    export_concurrency: int = 1
 
 
 def person_to_json(p, t: float) -> dict:
@@ -62,6 +74,36 @@ def person_to_json(p, t: float) -> dict:
         "betas": None if p.betas is None else p.betas.tolist(), "sensors": list(p.sensors),
         "fit_err_m": float(p.fit_err_m) if np.isfinite(p.fit_err_m) else None,
     }
+
+
+#: Limits of a stored status map (it is advisory: anything beyond is cut, never an error).
+STATUS_MAX_DEPTH, STATUS_MAX_ITEMS, STATUS_MAX_STR = 8, 256, 2048
+
+
+def sanitize_status(st, depth: int = 0):
+    """A status map made JSON-safe and bounded before it is stored: ``bytes`` become ``"<N bytes>"``,
+    strings are cut at :data:`STATUS_MAX_STR`, maps/lists at :data:`STATUS_MAX_ITEMS` items and nesting at
+    :data:`STATUS_MAX_DEPTH`, keys become strings, non-finite floats None. None stays None."""
+    if st is None:
+        return None
+    if isinstance(st, dict):
+        if depth >= STATUS_MAX_DEPTH:
+            return None
+        return {str(k)[:STATUS_MAX_STR] if not isinstance(k, bytes) else f"<{len(k)} bytes>":
+                sanitize_status(v, depth + 1) for k, v in list(st.items())[:STATUS_MAX_ITEMS]}
+    if isinstance(st, (list, tuple)):
+        return None if depth >= STATUS_MAX_DEPTH else [sanitize_status(v, depth + 1) for v in st[:STATUS_MAX_ITEMS]]
+    if isinstance(st, (bytes, bytearray, memoryview)):
+        return f"<{len(st)} bytes>"
+    if isinstance(st, str):
+        return st[:STATUS_MAX_STR]
+    if isinstance(st, bool) or st is None:
+        return st
+    if isinstance(st, int):
+        return st if -(1 << 63) <= st < (1 << 64) else None
+    if isinstance(st, float):
+        return st if np.isfinite(st) else None
+    return str(st)[:STATUS_MAX_STR]  # msgpack ext types and the like
 
 
 class RateMeter:
@@ -82,11 +124,18 @@ class RateMeter:
     def rates(self, now: float) -> dict[str, float]:
         with self._lock:
             out = {}
-            for s, d in self._t.items():
+            for s, d in list(self._t.items()):
                 while d and d[0] < now - self.window_s:
                     d.popleft()
-                out[s] = len(d) / self.window_s
+                if d:
+                    out[s] = len(d) / self.window_s
+                else:  # silent for the whole window: no entry left behind
+                    del self._t[s]
             return out
+
+    def forget(self, source: str) -> None:
+        with self._lock:
+            self._t.pop(source, None)
 
 
 class PoseFeed:
@@ -137,6 +186,8 @@ class GatewayState:
         self.cameras: dict[str, dict] = {}
         self.status_by_key: dict[str, dict] = {}
         self.alive: dict[tuple[str, str], set[str]] = collections.defaultdict(set)
+        #: cameras whose last token ended (estimates still in flight for them are ignored)
+        self._left: collections.OrderedDict[str, float] = collections.OrderedDict()
         self.latency = LatencyWindow(2000)
         self.rates = RateMeter()
         self.feeds: set[PoseFeed] = set()
@@ -168,7 +219,7 @@ class GatewayState:
         if (d / "manifest.json").exists():
             rec = Recording(d)
             if "results.smpl" in rec.streams:
-                for payload in rec.iter_bytes("results.smpl"):
+                for payload in rec.tail_bytes("results.smpl", RESTORED_MAX_FRAMES):  # a bounded tail
                     try:
                         res = schema.decode(payload)
                     except schema.WireError:
@@ -193,8 +244,8 @@ class GatewayState:
                 self.rlog.warning("persist", "gateway: cannot append a result to %s: %s", self._writer.dir, exc)
 
     def start(self, session=None) -> None:
-        if self.config.results_dir and self._writer is None:
-            self.restore(self.config.results_dir)
+        """Join the bus and subscribe *first* (new results wait in the inbox), then restore the bounded
+        tail of ``results_dir``, then start the worker: a restart loses only frames in flight."""
         self.session = session or open_session(self.config.bus)
         self._own_session = session is None
         s, site = self.session, self.site
@@ -219,6 +270,18 @@ class GatewayState:
                     with self.lock:
                         insts = self.alive[(p[0], p[1])]
                         (insts.add if sample.kind == zenoh.SampleKind.PUT else insts.discard)(p[2])
+                        if sample.kind == zenoh.SampleKind.PUT:
+                            self._left.pop(p[1], None)
+                        if not insts:  # its last token ended: nothing of it stays (camera table, rates, counters)
+                            del self.alive[(p[0], p[1])]
+                            if p[0] == "camera":
+                                self.cameras.pop(p[1], None)
+                                self._left[p[1]] = time.time()
+                                while len(self._left) > 4096:
+                                    self._left.popitem(last=False)
+                    if not insts:
+                        self.rates.forget(f"{p[0]}/{p[1]}")
+                        self.counters.forget(f"{p[0]}/{p[1]}")
 
         self._subs = [
             s.declare_subscriber(keys.smpl_results(site), into("results")),
@@ -229,6 +292,8 @@ class GatewayState:
             s.declare_subscriber(keys.fused_joints(site), count),
             s.liveliness().declare_subscriber(keys.alive(site, "*", "*", "*"), on_alive, history=True),
         ]
+        if self.config.results_dir and self._writer is None:
+            self.restore(self.config.results_dir)
         for target in (self._worker, self._status_loop):
             t = threading.Thread(target=target, daemon=True, name=f"gateway-{target.__name__}")
             t.start()
@@ -275,7 +340,7 @@ class GatewayState:
             src = source_of_key(item.key)
             try:
                 if item.lane == "status":
-                    st = decode_status(item.payload)
+                    st = sanitize_status(decode_status(item.payload))
                     if st is None:
                         self.counters.bad(src, "status is not a msgpack map")
                         continue
@@ -342,6 +407,8 @@ class GatewayState:
             raise schema.WireError("expected the CameraEstimate of the key's camera")
         centre = None if not est.has_pose else (-est.R_cam_from_world.T @ est.t_cam_from_world).tolist()
         with self.lock:
+            if est.camera_id in self._left:
+                return
             self.cameras[est.camera_id] = {
                 "camera_id": est.camera_id, "t": est.t, "t_lidar": est.t_lidar, "status": est.status,
                 "R_cam_from_world": None if not est.has_pose else est.R_cam_from_world.tolist(),
@@ -362,7 +429,30 @@ class GatewayState:
         key = keys.status(self.site, self.name, self.instance)
         while not self._stop.wait(1.0):
             with contextlib.suppress(Exception):
+                self.prune()
+            with contextlib.suppress(Exception):
                 self.session.put(key, msgpack.packb(jsonable(self.own_status()), use_bin_type=True))
+
+    def prune(self, now: float | None = None) -> None:
+        """Forget what is gone (bounded tables): status maps of services silent for
+        :data:`FORGET_AFTER_S` without a token, cameras without a token whose last estimate is that old,
+        meshes of people no longer remembered."""
+        now = time.time() if now is None else now
+        with self.lock:
+            alive_svc = {(i, inst) for (k, i), v in self.alive.items() if k == "service" for inst in v}
+            for k in [k for k, st in self.status_by_key.items()
+                      if now - float(st.get("received_wall") or 0) > FORGET_AFTER_S
+                      and tuple(k.split("/")[3:5]) not in alive_svc]:
+                del self.status_by_key[k]
+            alive_cams = {i for (k, i), v in self.alive.items() if k == "camera" and v}
+            for c in [c for c, v in self.cameras.items()
+                      if c not in alive_cams and now - float(v.get("updated_wall") or 0) > FORGET_AFTER_S]:
+                del self.cameras[c]
+            for pid in [pid for pid in self.mesh_cache if pid not in self.persons]:
+                del self.mesh_cache[pid]
+            gone = {f"camera/{c}" for c in self._left}
+        for src in self.counters.sources() & gone:  # estimates that were in flight when it left
+            self.counters.forget(src)
 
     # ---------------------------------------------------------------- views for the routers
     def own_status(self) -> dict:
@@ -405,9 +495,21 @@ class GatewayState:
         out.sort(key=lambda s: (s["name"], not s["alive"], s["instance"]))
         return out
 
+    def starved_cameras(self) -> set[str]:
+        """Cameras a live matcher reports as ``starved`` (frames arriving, all dropped)."""
+        now = time.time()
+        with self.lock:
+            sts = list(self.status_by_key.values())
+        out: set[str] = set()
+        for st in sts:
+            if now - float(st.get("received_wall") or 0) < STATUS_STALE_S and isinstance(st.get("starved"), list):
+                out |= {str(c) for c in st["starved"]}
+        return out
+
     def cameras_view(self) -> list[dict]:
         alive = self.alive_ids("camera")
         rates = self.rates.rates(time.time())
+        starved = self.starved_cameras()
         with self.lock:
             cams = {c: dict(v) for c, v in self.cameras.items()}
         for c in alive:
@@ -415,4 +517,7 @@ class GatewayState:
         for c, v in cams.items():
             v["alive"] = c in alive
             v["fps"] = rates.get(f"camera/{c}", 0.0)
+            v["all_frames_dropped"] = c in starved
+            if c in starved:
+                v["status"] = "starved"
         return sorted(cams.values(), key=lambda v: v["camera_id"])

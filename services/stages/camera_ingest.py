@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import sys
 import threading
 import time
@@ -231,7 +232,7 @@ class LiveCameraIngest(Service):
             return
         a = self.args
         try:
-            self.hub = PhoneHub()
+            self.hub = PhoneHub(phone_token(self.bus), max_phones=getattr(a, "max_phones", None))
             certfile, keyfile = phone_tls_files(a)
             self.server = PhoneServer(self.hub, host=a.phone_host, port=int(a.phone_port), ssl_certfile=certfile,
                                       ssl_keyfile=keyfile).start()
@@ -380,6 +381,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_camera_arguments(p)
 
 
+def phone_token(bus: BusConfig) -> str:
+    """The phone join token: ``$FREECAP_PHONE_TOKEN``, else the capture secret's (made once per site and
+    kept in the user's config dir, :mod:`services.bus.secrets`): phones' URLs survive restarts."""
+    import os
+
+    from ..bus.secrets import ensure_secret
+
+    token = os.environ.get("FREECAP_PHONE_TOKEN") or ensure_secret(bus.site, bus.secret).tokens.get("phone")
+    if not token:
+        import secrets
+
+        logging.getLogger("freecap.camera-live").warning("no phone token in the capture secret (export the camera role with it): a random one, "
+                    "valid until this process restarts")
+        token = secrets.token_urlsafe(16)
+    return token
+
+
 def add_camera_arguments(p: argparse.ArgumentParser, *, with_id: bool = True) -> None:
     """Real-camera options (shared with ``freecap up``)."""
     g = p.add_argument_group("real cameras (instead of a scene or recording)")
@@ -406,6 +424,7 @@ def add_camera_arguments(p: argparse.ArgumentParser, *, with_id: bool = True) ->
     g.add_argument("--ssl-keyfile", default=None, help="TLS key of the phone page")
     g.add_argument("--phone-http", action="store_true",
                    help="serve the phone page over plain HTTP (camera access then works from localhost only)")
+    g.add_argument("--max-phones", type=int, default=None, help="phones connected at once (default: any)")
 
 
 def main(args) -> int:
