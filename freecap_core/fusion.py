@@ -46,25 +46,14 @@ import numpy as np
 
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
+from .fusion_solve import LINKS, NUM_LINKS, CamStack, FusionObjective, SolveStats, data_terms, solve_damped
+from .posed_template import posed_template
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_MIRROR, SMPL_PARENTS, template_offsets
-from .smpl_solver import _rodrigues, _rotvec, _spd_solve
+from .smpl_solver import _rodrigues, _rotvec
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
 USABLE_STATUSES = ("ok", "tracking")
 
-#: Rigid links held at a steady length: the 23 bones (child, parent), then the sibling pairs of
-#: the two joints with three children (pelvis: hips + spine1; spine3: neck + collars), which
-#: make those groups rigid so that the pelvis and neck follow the well-observed hips/shoulders.
-LINKS = np.concatenate([
-    np.c_[np.arange(1, NUM_JOINTS), SMPL_PARENTS[1:]],
-    np.array([[1, 2], [1, 3], [2, 3], [12, 13], [12, 14], [13, 14]]),
-]).astype(np.int64)
-NUM_LINKS = len(LINKS)
-# Link incidence matrix (NL, 24): +1 at the first joint, -1 at the second.
-_INCIDENCE = np.zeros((NUM_LINKS, NUM_JOINTS))
-_INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 0]] = 1.0
-_INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 1]] = -1.0
-_ABS_INCIDENCE_T = np.abs(_INCIDENCE).T  # (24, NL): a link's block adds to both joints' diagonal blocks
 #: 2D joints derived from COCO points (SMPL index, COCO indices averaged, pixel-std factor for
 #: the anatomical offset between them: the neck sits ~1.5 cm above the shoulders' midpoint, the
 #: head joint ~1.7 cm below the ears' midpoint on a 1.7 m person).
@@ -97,7 +86,13 @@ class FusionConfig:
     time_tau_s / max_extrapolation: time alignment of camera views (see module doc).
     min_score: 2D keypoints below this score are ignored. consistency_alpha: smoothing of each
     camera's running consistency with the LiDAR (its pixel std is scaled by
-    ``max(1, running median normalised residual / 1.18)``). iterations: Gauss-Newton steps.
+    ``max(1, running median normalised residual / 1.18)``). max_iterations: work bound of the
+    damped (Levenberg-Marquardt) solve, in iterations; max_step_m: no joint moves more per
+    iteration; rel_tol / step_tol_m: its convergence test (relative cost decrease, largest
+    joint move). prior_sigma_m: std of the posed-template prior of the joints the LiDAR did not
+    give (confidence 0 or NaN). bound_sigmas / unobserved_bound_m: a fused joint stays within
+    ``bound_sigmas`` LiDAR stds (``lidar_sigma_m / sqrt(confidence)``) of its LiDAR joint, and a
+    joint the LiDAR did not give within ``unobserved_bound_m`` of its posed template.
     refine_cameras: refine each camera's pose on the fused joints every frame (a one-frame
     bundle adjustment with the people as the target) and re-solve; refine_sigma_rad /
     refine_sigma_m: prior std of that correction around the matcher's pose; refine_min_points:
@@ -124,7 +119,13 @@ class FusionConfig:
     time_tau_s: float = 0.04
     max_extrapolation: float = 1.0
     min_score: float = 0.2
-    iterations: int = 4
+    max_iterations: int = 30
+    max_step_m: float = 0.25
+    rel_tol: float = 1e-4
+    step_tol_m: float = 2e-5
+    prior_sigma_m: float = 0.08
+    bound_sigmas: float = 5.0
+    unobserved_bound_m: float = 0.3
     consistency_alpha: float = 0.1
     refine_cameras: bool = True
     refine_sigma_rad: float = 0.01
@@ -138,8 +139,12 @@ class FusionConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"FusionConfig.{name}: must be a finite number > 0, got {v!r}")
-        if self.iterations < 1 or self.bone_window < 1 or self.bone_min_samples < 1:
-            raise FrameError("FusionConfig: iterations, bone_window and bone_min_samples must be >= 1")
+        for name in ("max_step_m", "rel_tol", "step_tol_m", "prior_sigma_m", "bound_sigmas", "unobserved_bound_m"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise FrameError(f"FusionConfig.{name}: must be a finite number > 0, got {v!r}")
+        if self.max_iterations < 1 or self.bone_window < 1 or self.bone_min_samples < 1:
+            raise FrameError("FusionConfig: max_iterations, bone_window and bone_min_samples must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -239,27 +244,6 @@ def _nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
     return np.where(n > 0, 0.5 * (lo + hi), np.nan)
 
 
-@dataclass(frozen=True)
-class _CamStack:
-    """The cameras of one frame stacked for vectorised terms (C cameras, P people).
-
-    R (C, 3, 3) R_cam_from_world, t (C, 3), f2 (C, 2) focal lengths (fx, fy) px, c2 (C, 2)
-    principal point px, uv0 (C, P, 24, 2) px (0 where
-    unobserved), w (C, P, 24), has (C, P, 24) observed and used, sig0 (C, 24) the pixel-std
-    factor per joint (f * camera_sigma_m * extremity * quality), floor (C, 24) its floor in px.
-    """
-
-    R: np.ndarray
-    t: np.ndarray
-    f2: np.ndarray
-    c2: np.ndarray
-    uv0: np.ndarray
-    w: np.ndarray
-    has: np.ndarray
-    sig0: np.ndarray
-    floor: np.ndarray
-
-
 class Fuser:
     """Stateful multi-person fuser (one per site). See the module docstring for the objective.
 
@@ -277,6 +261,7 @@ class Fuser:
         self._last_view: dict[str, CameraView] = {}
         self._consistency: dict[str, float] = {}
         self._refiner = None
+        self.last_solve: SolveStats | None = None  # what the damped solve did on the last frame
         if self.config.refiner_path is not None:
             from .refiner import OnnxRefiner
 
@@ -364,12 +349,21 @@ class Fuser:
         if P == 0:
             return FusedPersons(t, lidar.seq, ids, np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS)),
                                 np.zeros((0, NUM_BONES)), ())
-        L = lidar.joints
-        cL = lidar.confidence
+        cL = np.where(np.all(np.isfinite(lidar.joints), axis=-1), lidar.confidence, 0.0)  # NaN joint = not seen
+        L = np.where(cL[..., None] > 0, lidar.joints, 0.0)
+        seen = cL > 0
         tracks = [self._tracks.setdefault(int(i), _Track(bone_samples=deque(maxlen=cfg.bone_window))) for i in ids]
 
-        # ---- temporal prediction
-        pred = L.copy()
+        # ---- the template posed by the observed joints: the prior of the joints the LiDAR did not give
+        bones = np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * _TMPL_FRAC
+                          for tr in tracks])
+        prior, prior_ok = posed_template(L, seen, bones, weights=cL)
+        centroid = (L * cL[..., None]).sum(1) / np.maximum(cL.sum(1), 1e-9)[:, None]
+        fallback = np.where(prior_ok[:, None, None], prior, centroid[:, None, :])
+        fallback = np.where(np.isfinite(fallback), fallback, centroid[:, None, :])
+
+        # ---- temporal prediction (a new track: the LiDAR joints, the posed template where none)
+        pred = np.where(seen[..., None], L, fallback)
         w_t = np.zeros(P)
         for k, tr in enumerate(tracks):
             if len(tr.times) == 0:
@@ -432,16 +426,27 @@ class Fuser:
         cov = np.linalg.inv(H) * (cfg.bone_noise_sigma_m / cfg.lidar_sigma_m) ** 2
         self._update_bones(tracks, x, cov)
 
-        # ---- stage 2: full objective with bone and temporal terms (dense 72x72 per person)
+        # ---- stage 2: the full objective (data, links, temporal, prior), damped and converged
         ell = np.array([tr.bone_lengths if tr.bone_lengths is not None else np.full(NUM_LINKS, np.nan) for tr in tracks])
         wb = np.isfinite(ell) / cfg.bone_sigma_m**2  # (P, NL): links without an estimate yet are free
         ell = np.where(np.isfinite(ell), ell, 0.0)
-        x = self._solve_full(x, L, wL, stack, w_t, pred, ell, wb, eps, cfg.iterations)
+        if np.any(~seen):  # refresh the prior with this frame's bone lengths
+            bones = np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * _TMPL_FRAC
+                              for tr in tracks])
+            prior, prior_ok = posed_template(L, seen, bones, weights=cL)
+        wP = np.where(~seen & prior_ok[:, None], 1.0 / cfg.prior_sigma_m**2, 0.0)
+        prior = np.where(wP[..., None] > 0, prior, 0.0)
+        objective = FusionObjective(L, wL, stack, cfg.cauchy_k, w_t + eps, pred, ell, wb, prior, wP)
+        x, stats = self._solve(x, objective)
         if cfg.refine_cameras and cams:
             refined = [self._refine_camera(cam, x, used[:, c]) for c, cam in enumerate(cams)]
             if any(r is not cam for r, cam in zip(refined, cams)):
                 cams = refined
-                x = self._solve_full(x, L, wL, self._stack(cams, used), w_t, pred, ell, wb, eps, 2)
+                objective = replace(objective, stack=self._stack(cams, used))
+                x, stats2 = self._solve(x, objective)
+                stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost)
+        x = self._bound(x, L, cL, np.where(wP[..., None] > 0, prior, pred), wP > 0)
+        self.last_solve = stats
 
         # ---- outputs and state
         cam_conf = np.zeros((P, NUM_JOINTS))
@@ -463,40 +468,31 @@ class Fuser:
         return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors, lidar.body_pose)
 
     # ------------------------------------------------------------------ pieces
-    def _solve_full(self, x, L, wL, stack, w_t, pred, ell, wb, eps, iterations):
-        """Gauss-Newton on the full objective (data, temporal, links): dense 72x72 per person.
+    def _solve(self, x, objective):
+        cfg = self.config
+        return solve_damped(x, objective, max_iterations=cfg.max_iterations, max_step_m=cfg.max_step_m,
+                            rel_tol=cfg.rel_tol, step_tol_m=cfg.step_tol_m)
 
-        The 3x3 blocks are written in place each iteration (the data + temporal + link-sum
-        blocks on the diagonal, minus each link's block at its two off-diagonal positions:
-        links join distinct joint pairs), so the (P, 72, 72) matrix is allocated once.
+    def _bound(self, x, L, cL, prior, has_prior):
+        """Keep every joint within what its evidence allows (metres, (P, 24, 3) in and out).
+
+        A LiDAR joint of confidence c: within ``bound_sigmas * lidar_sigma_m / sqrt(c)`` of the
+        LiDAR joint; a joint the LiDAR did not give: within ``unobserved_bound_m`` of its posed
+        template (or, without one, its temporal prediction).
         """
-        P = len(x)
-        H = np.zeros((P, NUM_JOINTS, 3, NUM_JOINTS, 3))
-        jd = np.arange(NUM_JOINTS)
-        la, lb = LINKS[:, 0], LINKS[:, 1]
-        wte = (w_t[:, None] + eps)  # (P, 1)
-        for _ in range(iterations):
-            Hd, g = self._data_terms(x, L, wL, stack)
-            g = g + wte[..., None] * (x - pred)
-            d = x[:, la] - x[:, lb]  # (P, NL, 3)
-            n = np.linalg.norm(d, axis=-1)
-            u = d / np.maximum(n, 1e-9)[..., None]
-            rb = n - ell  # (P, NL)
-            Wb = wb[..., None, None] * (u[..., :, None] * u[..., None, :])  # (P, NL, 3, 3)
-            diag = Hd + (_ABS_INCIDENCE_T @ Wb.reshape(P, NUM_LINKS, 9)).reshape(P, NUM_JOINTS, 3, 3)
-            diag[..., [0, 1, 2], [0, 1, 2]] += wte[..., None]
-            H[:, jd, :, jd, :] = np.moveaxis(diag, 1, 0)
-            nW = np.moveaxis(-Wb, 1, 0)  # (NL, P, 3, 3), symmetric blocks
-            H[:, la, :, lb, :] = nW
-            H[:, lb, :, la, :] = nW
-            g = g + _INCIDENCE.T @ ((wb * rb)[..., None] * u)
-            step = _spd_solve(H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS), g.reshape(P, -1)).reshape(P, NUM_JOINTS, 3)
-            x = x - step
-            if np.max(np.abs(step)) < 1e-5:
-                break
-        return x
+        cfg = self.config
+        seen = cL > 0
+        anchor = np.where(seen[..., None], L, prior)
+        radius = np.where(seen, cfg.bound_sigmas * cfg.lidar_sigma_m / np.sqrt(np.maximum(cL, 1e-12)),
+                          np.where(has_prior, cfg.unobserved_bound_m, 2.0 * cfg.unobserved_bound_m))
+        d = x - anchor
+        n = np.linalg.norm(d, axis=-1)
+        over = n > radius
+        if not np.any(over):
+            return x
+        return np.where(over[..., None], anchor + d * (radius / np.maximum(n, 1e-12))[..., None], x)
 
-    def _stack(self, cams: list[_CamObs], used: np.ndarray) -> _CamStack | None:
+    def _stack(self, cams: list[_CamObs], used: np.ndarray) -> CamStack | None:
         """Stack the cameras (and the per-person gate ``used`` (P, C)) for :meth:`_data_terms`."""
         if not cams:
             return None
@@ -508,45 +504,16 @@ class Fuser:
         uv = np.stack([c.uv for c in cams])
         w = np.stack([c.w for c in cams])
         has = used.T[:, :, None] & (w > 0)
-        return _CamStack(
+        return CamStack(
             R=np.stack([c.R for c in cams]), t=np.stack([c.t for c in cams]),
             f2=np.stack([K[:, 0, 0], K[:, 1, 1]], -1), c2=K[:, :2, 2],
             uv0=np.where(has[..., None], uv, 0.0), w=w, has=has,
             sig0=(f * cfg.camera_sigma_m * q)[:, None] * ext, floor=(cfg.camera_floor_px * q)[:, None] * ext,
         )
 
-    def _data_terms(self, x, L, wL, st: _CamStack | None):
-        """Block-diagonal Gauss-Newton system of the LiDAR and camera terms, all cameras at once.
-
-        x, L (P, 24, 3) metres, wL (P, 24) per-joint LiDAR information. Returns H (P, 24, 3, 3)
-        and gradient g (P, 24, 3) (of 0.5 * sum of squared residuals). The pixel std is
-        ``max(f * camera_sigma_m / z, camera_floor_px) * extremity * quality``; residuals
-        are Cauchy-reweighted (IRLS, scale ``cauchy_k``).
-        """
-        cfg = self.config
-        H = wL[..., None, None] * np.eye(3)
-        g = wL[..., None] * (x - L)
-        if st is None:
-            return H, g
-        pc = x[None] @ np.swapaxes(st.R, -1, -2)[:, None] + st.t[:, None, None, :]  # (C, P, 24, 3)
-        z = pc[..., 2]
-        ok = st.has & (z > 0.1)
-        zs = np.where(ok, z, 1.0)
-        ab = pc[..., :2] / zs[..., None]  # (C, P, 24, 2) normalised image coordinates
-        f2 = st.f2[:, None, None, :]  # (C, 1, 1, 2)
-        sig = np.maximum(st.sig0[:, None] / np.maximum(zs, 0.1), st.floor[:, None])  # (C, P, 24) px
-        r = (f2 * ab + st.c2[:, None, None, :] - st.uv0) * (ok / sig)[..., None]  # normalised residuals
-        # rows of d(u, v)/dx / sig: (f / z) (R_row - (x_c / z) R_2) / sig, (C, P, 24, 2, 3)
-        B = (f2 / (zs * sig)[..., None])[..., None] * (st.R[:, None, None, :2] - ab[..., None] * st.R[:, None, None, None, 2])
-        irls = 1.0 / (1.0 + np.sum(r * r, -1) / cfg.cauchy_k**2)  # Cauchy weights
-        w = np.where(ok, st.w * irls, 0.0)
-        # sum over cameras and (u, v) rows as one (P, 24, 3, 2C) @ (P, 24, 2C, 3) product
-        C, P = B.shape[:2]
-        Bs = np.moveaxis(B, 0, 2).reshape(P, NUM_JOINTS, 2 * C, 3)
-        wB = np.moveaxis(B * w[..., None, None], 0, 2).reshape(P, NUM_JOINTS, 2 * C, 3)
-        wr = np.moveaxis(r * w[..., None], 0, 2).reshape(P, NUM_JOINTS, 2 * C, 1)
-        H = H + np.swapaxes(wB, -1, -2) @ Bs
-        g = g + (np.swapaxes(Bs, -1, -2) @ wr)[..., 0]
+    def _data_terms(self, x, L, wL, st: CamStack | None):
+        """Block-diagonal LiDAR + camera system H (P, 24, 3, 3), g (P, 24, 3) (see :func:`fusion_solve.data_terms`)."""
+        H, g, _ = data_terms(x, L, wL, st, self.config.cauchy_k)
         return H, g
 
     def _refine_camera(self, cam: _CamObs, x: np.ndarray, used_c: np.ndarray) -> _CamObs:

@@ -1,0 +1,139 @@
+"""The template skeleton posed by a person's observed joints: a prior for the joints no sensor saw.
+
+A LiDAR pose model may give only some joints (COCO-17 has no spine, collars, feet or hands;
+any joint may drop out in a frame). The fuser needs a position to pull such a joint towards
+that is consistent with what *was* observed, so that it neither drifts nor runs away. This
+module builds it, per person, from three things: the observed joints ``X`` (P, 24, 3) metres
+(world frame) with a mask, the person's bone lengths (P, 23) metres, and the rest directions
+of the FreeCap template (:func:`freecap_core.skeleton.template_offsets`).
+
+1. **Torso**: the rest-pose torso (pelvis, hips, spine1-3, neck, collars, head, shoulders),
+   built from the bone lengths, is fitted rigidly (weighted Kabsch) to the observed torso
+   joints; its unobserved joints take the fitted template's positions. It needs three
+   observed torso joints that are not on one line (e.g. the two hips and the neck).
+2. **Limbs**, root to leaves: an unobserved limb joint is placed at its parent plus its rest
+   bone, rotated by the torso rotation followed by the smallest rotation that takes the
+   parent's rest bone onto the parent's placed bone (a foot continues the shin as the
+   template's foot does, a hand the forearm).
+
+Degenerate cases: fewer than three usable torso joints (or all on one line) -> the person
+gets no prior (``valid`` False) and the fuser falls back to the previous frame; an observed
+joint is returned unchanged. Orientation inside the torso plane comes from the observed
+joints only; a bent spine is not modelled (the prior's std absorbs it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .skeleton import NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, template_offsets
+
+#: Joints fitted rigidly as one torso block (pelvis, hips, spine1-3, neck, collars, head, shoulders).
+TORSO_JOINTS = np.array([0, 1, 2, 3, 6, 9, 12, 13, 14, 15, 16, 17], dtype=np.int64)
+_IS_TORSO = np.zeros(NUM_JOINTS, bool)
+_IS_TORSO[TORSO_JOINTS] = True
+_TMPL_OFF = template_offsets(1.0)  # (24, 3) rest offsets per metre of height
+_TMPL_DIR = _TMPL_OFF[1:] / np.linalg.norm(_TMPL_OFF[1:], axis=-1, keepdims=True)  # (23, 3) unit rest bones
+
+
+def rest_joints(bone_lengths: np.ndarray) -> np.ndarray:
+    """Rest-pose joints (P, 24, 3) metres (pelvis at the origin, template frame: +y up, facing +z)
+    of bone lengths (P, 23) metres along the template's rest directions."""
+    b = np.asarray(bone_lengths, float)
+    off = b[..., :, None] * _TMPL_DIR  # (P, 23, 3)
+    out = np.zeros(b.shape[:-1] + (NUM_JOINTS, 3))
+    for level in SMPL_LEVELS[1:]:
+        out[..., level, :] = out[..., SMPL_PARENTS[level], :] + off[..., level - 1, :]
+    return out
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray):
+    """Weighted rigid fit dst ~ R @ src + t per person: src, dst (P, K, 3), w (P, K) >= 0.
+
+    Returns R (P, 3, 3), t (P, 3) and ok (P,) (three or more weighted points not on one line).
+    """
+    ws = np.maximum(w.sum(-1), 1e-12)
+    cs = (src * w[..., None]).sum(-2) / ws[:, None]
+    cd = (dst * w[..., None]).sum(-2) / ws[:, None]
+    a = (src - cs[:, None]) * w[..., None]
+    M = np.swapaxes(a, -1, -2) @ (dst - cd[:, None])  # (P, 3, 3) = sum w s d^T
+    U, S, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
+    D = np.zeros_like(M)
+    D[:, 0, 0] = 1.0
+    D[:, 1, 1] = 1.0
+    D[:, 2, 2] = np.where(d == 0, 1.0, d)
+    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
+    t = cd - np.einsum("pij,pj->pi", R, cs)
+    n = (w > 0).sum(-1)
+    # a line of points has one non-zero singular value: require the second to be a real one
+    ok = (n >= 3) & (S[:, 1] > 1e-4 * np.maximum(S[:, 0], 1e-12)) & (S[:, 1] > 1e-6)
+    return R, t, ok
+
+
+def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest rotations (..., 3, 3) taking unit vectors a onto unit vectors b (identity if opposite or degenerate)."""
+    v = np.cross(a, b)
+    c = np.sum(a * b, -1)
+    k = 1.0 / np.maximum(1.0 + c, 1e-6)
+    vx = np.zeros(a.shape[:-1] + (3, 3))
+    vx[..., 0, 1], vx[..., 0, 2], vx[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    vx[..., 1, 0], vx[..., 2, 0], vx[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    R = np.eye(3) + vx + (vx @ vx) * k[..., None, None]
+    return np.where((c > -0.999)[..., None, None], R, np.eye(3))
+
+
+def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.ndarray,
+                   weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The template posed by the observed joints; see the module docstring.
+
+    joints (P, 24, 3) metres world (values where ``observed`` is False are ignored, NaN
+    allowed); observed (P, 24) bool; bone_lengths (P, 23) metres; weights (P, 24) optional
+    fit weights of the observed joints (e.g. confidences). Returns (prior (P, 24, 3) metres:
+    the observed joints themselves, every other joint placed; valid (P,) bool: False where the
+    torso could not be fitted, and then prior holds the observed joints and NaN elsewhere).
+
+    >>> from freecap_core.skeleton import bone_lengths as bl, template_joints
+    >>> X = template_joints(1.7)[None] + [1.0, 2.0, 0.0]
+    >>> obs = np.ones((1, 24), bool); obs[0, [3, 6, 9, 15, 22, 23]] = False
+    >>> prior, ok = posed_template(X, obs, bl(X))
+    >>> bool(ok[0]), float(np.abs(prior - X).max()) < 1e-9
+    (True, True)
+    """
+    X = np.asarray(joints, float)
+    obs = np.asarray(observed, bool) & np.all(np.isfinite(X), axis=-1)
+    w = obs.astype(float) if weights is None else np.where(obs, np.asarray(weights, float), 0.0)
+    rest = rest_joints(bone_lengths)
+    wt = w[:, TORSO_JOINTS]
+    R, t, ok = _kabsch(rest[:, TORSO_JOINTS], np.where(obs[:, TORSO_JOINTS, None], X[:, TORSO_JOINTS], 0.0), wt)
+    out = np.where(obs[..., None], X, np.nan)
+    placed = obs.copy()
+    fitted = np.einsum("pij,pkj->pki", R, rest) + t[:, None]  # (P, 24, 3) the whole rigid template
+    fill = ~obs & _IS_TORSO[None] & ok[:, None]
+    out[fill] = fitted[fill]
+    placed |= fill
+    b = np.asarray(bone_lengths, float)
+    for level in SMPL_LEVELS[1:]:
+        for j in level:
+            if _IS_TORSO[j]:
+                continue
+            p = SMPL_PARENTS[j]
+            need = ~placed[:, j] & placed[:, p] & ok
+            if not np.any(need):
+                continue
+            Rs = R
+            gp = SMPL_PARENTS[p]
+            if gp >= 0:  # follow the parent's bone: swing its rest direction onto its placed one
+                cur = out[:, p] - out[:, gp]
+                n = np.linalg.norm(cur, axis=-1, keepdims=True)
+                have = (placed[:, gp] & (n[:, 0] > 1e-6))
+                a = np.einsum("pij,j->pi", R, _TMPL_DIR[p - 1])
+                bdir = np.where(have[:, None], cur / np.maximum(n, 1e-9), a)
+                Rs = _min_rotation(a, bdir) @ R
+            pos = out[:, p] + np.einsum("pij,j->pi", Rs, _TMPL_DIR[j - 1]) * b[:, j - 1, None]
+            out[need, j] = pos[need]
+            placed[need, j] = True
+    return out, ok & np.all(placed, axis=-1)
+
+
+__all__ = ["posed_template", "rest_joints", "TORSO_JOINTS"]
