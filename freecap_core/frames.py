@@ -90,8 +90,12 @@ class LidarPersons:
     """People found in one LiDAR sweep, with 3D keypoints.
 
     track_ids (P,) int64 stable over time; joints (P, 24, 3) metres in the world frame
-    (SMPL-24 order); confidence (P, 24) in [0, 1]; centroids (P, 3) metres (of the person's
-    points); body_pose optional (P, 24, 3) local axis-angle (radians) from a 3D pose model.
+    (SMPL-24 order), NaN for a joint the source does not give (its confidence is then set to
+    0); confidence (P, 24) in [0, 1]; centroids (P, 3) metres (of the person's points), or
+    None / a NaN row where the source has none: then derived as the mean of the person's
+    given joints; body_pose optional (P, 24, 3) local axis-angle (radians) from a 3D pose
+    model. A source with fewer joints (COCO-17, a subset of SMPL-24) builds the frame with
+    :meth:`from_joint_set`.
     """
 
     sensor_id: str
@@ -100,7 +104,7 @@ class LidarPersons:
     track_ids: np.ndarray
     joints: np.ndarray
     confidence: np.ndarray
-    centroids: np.ndarray
+    centroids: np.ndarray | None = None
     body_pose: np.ndarray | None = None
 
     def __post_init__(self):
@@ -113,14 +117,52 @@ class LidarPersons:
         if len(np.unique(ids)) != n:
             raise FrameError("track_ids: duplicate track ids in one frame")
         object.__setattr__(self, "track_ids", ids)
-        object.__setattr__(self, "joints", _arr("joints", self.joints, (n, NUM_JOINTS, 3)))
+        joints = _arr("joints", self.joints, (n, NUM_JOINTS, 3), allow_nan=True)
+        object.__setattr__(self, "joints", joints)
         conf = _arr("confidence", self.confidence, (n, NUM_JOINTS))
         if np.any((conf < 0) | (conf > 1)):
             raise FrameError("confidence: values must lie in [0, 1]")
+        given = np.all(np.isfinite(joints), axis=-1)
+        if not np.all(given):  # a joint not given: all three coordinates NaN, confidence 0
+            joints = np.where(given[..., None], joints, np.nan)
+            joints.setflags(write=False)
+            object.__setattr__(self, "joints", joints)
+            conf = np.where(given, conf, 0.0)
+            conf.setflags(write=False)
         object.__setattr__(self, "confidence", conf)
-        object.__setattr__(self, "centroids", _arr("centroids", self.centroids, (n, 3)))
+        if self.centroids is None:
+            cen = np.full((n, 3), np.nan)
+        else:
+            cen = np.array(_arr("centroids", self.centroids, (n, 3), allow_nan=True))
+        missing = ~np.all(np.isfinite(cen), axis=-1)
+        if np.any(missing):
+            if np.any(missing & ~np.any(given, axis=-1)):
+                raise FrameError("centroids: a person has neither a centroid nor any joint to derive it from")
+            cnt = given.sum(-1)
+            mean = np.where(given[..., None], joints, 0.0).sum(1) / np.maximum(cnt, 1)[:, None]
+            cen[missing] = mean[missing]
+        cen.setflags(write=False)
+        object.__setattr__(self, "centroids", cen)
         if self.body_pose is not None:
             object.__setattr__(self, "body_pose", _arr("body_pose", self.body_pose, (n, NUM_JOINTS, 3)))
+
+    @classmethod
+    def from_joint_set(cls, sensor_id: str, t: float, seq: int, track_ids, joints, confidence, joint_set,
+                       centroids=None, body_pose=None) -> LidarPersons:
+        """A frame from a source with another joint set: joints (P, K, 3) metres world and confidence
+        (P, K) of ``joint_set`` (``"coco17"``, ``"smpl24"`` or a list of SMPL-24 joint names; the
+        mapping is :func:`freecap_core.joint_sets.to_smpl24`), missing joints NaN / confidence 0."""
+        from .joint_sets import to_smpl24
+
+        try:
+            J = np.asarray(joints, float)
+            c = np.asarray(confidence, float)
+        except (TypeError, ValueError) as exc:
+            raise FrameError(f"joints / confidence: cannot convert to float ({exc})") from None
+        if np.any(np.isinf(J)):
+            raise FrameError("joints: contains inf")
+        J24, c24 = to_smpl24(J, c, joint_set)
+        return cls(sensor_id, t, seq, track_ids, J24, c24, centroids, body_pose)
 
     @property
     def num_persons(self) -> int:
@@ -312,7 +354,9 @@ class PersonResult:
     joints (24, 3) metres world frame; theta (24, 3) axis-angle radians (theta[0] global
     orientation in the world frame); trans (3,) metres world (pelvis position); betas (10,)
     when an SMPL model was used else None; bone_scale (23,) per-bone scale of the FreeCap
-    template for ``height_m``; sensors: ids of the sensors that contributed.
+    template for ``height_m``; sensors: ids of the sensors that contributed; confidence
+    optional (24,) in [0, 1], the fused joints' (0: no sensor saw the joint, its position is
+    the template posed by the others).
     """
 
     person_id: int
@@ -324,9 +368,15 @@ class PersonResult:
     betas: np.ndarray | None = None
     sensors: tuple[str, ...] = ()
     fit_err_m: float = float("nan")
+    confidence: np.ndarray | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "joints", _arr("joints", self.joints, (NUM_JOINTS, 3)))
+        if self.confidence is not None:
+            conf = _arr("confidence", self.confidence, (NUM_JOINTS,))
+            if np.any((conf < 0) | (conf > 1)):
+                raise FrameError("confidence: values must lie in [0, 1]")
+            object.__setattr__(self, "confidence", conf)
         object.__setattr__(self, "theta", _arr("theta", self.theta, (NUM_JOINTS, 3)))
         object.__setattr__(self, "trans", _arr("trans", self.trans, (3,)))
         object.__setattr__(self, "bone_scale", _arr("bone_scale", self.bone_scale, (NUM_JOINTS - 1,)))

@@ -450,7 +450,7 @@ class SmplSolver:
             persons.append(PersonResult(
                 person_id=int(fused.person_ids[k]), joints=fused.joints[k], theta=theta[k], trans=T[k],
                 height_m=float(height[k]), bone_scale=scale[k], betas=None if betas is None else betas[k],
-                sensors=fused.sensors[k], fit_err_m=float(err[k]),
+                sensors=fused.sensors[k], fit_err_m=float(err[k]), confidence=fused.confidence[k],
             ))
         return PoseResults(t, fused.seq, tuple(persons), self.shape_model)
 

@@ -85,11 +85,11 @@ def _opt_enc(a):
 # ------------------------------------------------------------------ schemas
 SCHEMA_VERSIONS: dict[str, tuple[int, int]] = {
     "freecap.lidar_sweep": (1, 0),
-    "freecap.lidar_persons": (1, 0),
+    "freecap.lidar_persons": (1, 1),
     "freecap.camera_keypoints": (1, 0),
     "freecap.camera_estimate": (1, 0),
     "freecap.fused_persons": (1, 0),
-    "freecap.pose_results": (1, 0),
+    "freecap.pose_results": (1, 1),
 }
 
 
@@ -147,6 +147,7 @@ def frame_to_dict(frame) -> dict:
                 "theta": encode_array(p.theta.astype(np.float32)), "trans": encode_array(p.trans),
                 "height_m": float(p.height_m), "bone_scale": encode_array(p.bone_scale.astype(np.float32)),
                 "betas": _opt_enc(p.betas), "sensors": list(p.sensors), "fit_err_m": float(p.fit_err_m),
+                "confidence": _opt_enc(None if p.confidence is None else p.confidence.astype(np.float32)),
             }
             for p in frame.persons
         ])
@@ -198,11 +199,15 @@ def dict_to_frame(d: dict):
         if name == "freecap.lidar_sweep":
             return LidarSweep(d["sensor"], t, seq, decode_array(d["points"], "points"))
         if name == "freecap.lidar_persons":
-            return LidarPersons(
-                d["sensor"], t, seq, decode_array(d["track_ids"], "track_ids"),
-                decode_array(d["joints"], "joints"), decode_array(d["confidence"], "confidence"),
-                decode_array(d["centroids"], "centroids"), _opt_array(d.get("body_pose"), "body_pose"),
-            )
+            args = (d["sensor"], t, seq, decode_array(d["track_ids"], "track_ids"),
+                    decode_array(d["joints"], "joints"), decode_array(d["confidence"], "confidence"))
+            rest = (_opt_array(d.get("centroids"), "centroids"), _opt_array(d.get("body_pose"), "body_pose"))
+            joint_set = d.get("joint_set")
+            if joint_set is None:
+                return LidarPersons(*args, *rest)
+            if not isinstance(joint_set, (str, list)):
+                raise WireError(f"{name}: joint_set must be a name or a list of SMPL joint names")
+            return LidarPersons.from_joint_set(*args, joint_set, *rest)
         if name == "freecap.camera_keypoints":
             return CameraKeypoints(
                 d["sensor"], t, seq, tuple(d["image_size"]), decode_array(d["keypoints"], "keypoints"),
@@ -233,6 +238,7 @@ def dict_to_frame(d: dict):
                     decode_array(p["trans"], "trans"), float(p["height_m"]),
                     decode_array(p["bone_scale"], "bone_scale"), _opt_array(p.get("betas"), "betas"),
                     tuple(str(s) for s in p.get("sensors", ())), float(p.get("fit_err_m", float("nan"))),
+                    _opt_array(p.get("confidence"), "confidence"),
                 )
                 for p in d["persons"]
             )

@@ -82,10 +82,25 @@ def test_lidar_persons(frames):
     p = frames[1]
     with pytest.raises(FrameError, match=r"joints: expected shape \(3, 24, 3\)"):
         _replace(p, joints=np.zeros((2, 24, 3)))
-    with pytest.raises(FrameError, match="joints: contains NaN"):
-        j = p.joints.copy()
-        j[0, 0, 0] = np.nan
+    j = p.joints.copy()
+    j[0, 0, 0] = np.inf
+    with pytest.raises(FrameError, match="joints: contains inf"):
         _replace(p, joints=j)
+    # NaN = a joint the source does not give: the whole joint NaN, its confidence 0
+    j[0, 0, 0] = np.nan
+    q = _replace(p, joints=j)
+    assert np.all(np.isnan(q.joints[0, 0])) and q.confidence[0, 0] == 0.0 and q.confidence[0, 1] == p.confidence[0, 1]
+    np.testing.assert_array_equal(q.joints[1:], p.joints[1:])
+    # no centroids (or a NaN row): the mean of the given joints
+    j[1] = np.nan
+    with pytest.raises(FrameError, match="neither a centroid nor any joint"):
+        _replace(p, joints=j, centroids=None)
+    cen = p.centroids.copy()
+    cen[0] = np.nan
+    q = _replace(p, centroids=cen)
+    np.testing.assert_allclose(q.centroids[0], p.joints[0].mean(0))
+    np.testing.assert_array_equal(q.centroids[1:], p.centroids[1:])
+    np.testing.assert_allclose(_replace(p, centroids=None).centroids, p.joints.mean(1))
     with pytest.raises(FrameError, match="confidence: values must lie in"):
         _replace(p, confidence=np.full((3, 24), 1.5))
     with pytest.raises(FrameError, match="duplicate"):

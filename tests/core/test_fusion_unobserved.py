@@ -1,10 +1,10 @@
 """Joints no sensor observes: the fused skeleton stays bounded (the divergence of issue 19).
 
 A LiDAR pose model that gives no spine, collars, head, feet or hands sends those joints at
-confidence 0. Before the damped solve, a 4.7 m jumping person's fused spine3 ran 100 m from the
+confidence 0 (or NaN). Before the damped solve, a 4.7 m jumping person's fused spine3 ran 100 m from the
 neck within 4 s (LiDAR only). The scene: one person jumping for 12 s at 4.7 m from the LiDAR,
-the synthetic LiDAR stand-in's joints with those ten joints at confidence 0 (their values zeroed,
-i.e. garbage), LiDAR only and with two cameras at their true poses (the calibration-based
+the synthetic LiDAR stand-in's joints with those ten joints at confidence 0 (their values zeroed
+or 1 km away, i.e. garbage, or NaN), LiDAR only and with two cameras at their true poses (the calibration-based
 matcher). Bounds: every fused joint within 0.5 m of the truth (issue 19's target; measured
 max 0.23 m LiDAR only), no bone longer than twice its true length, the unobserved joints
 reported at confidence 0 when no camera sees them.
@@ -63,7 +63,7 @@ def check_bounded(fused, gt, *, unobserved_conf_zero):
     return worst
 
 
-@pytest.mark.parametrize("fill", [0.0, 1e3])
+@pytest.mark.parametrize("fill", [0.0, 1e3, np.nan])
 def test_unobserved_joints_stay_bounded_lidar_only(fill):
     scene = jump_scene()
     fuser = Fuser(FusionConfig())

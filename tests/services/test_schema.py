@@ -152,7 +152,42 @@ def test_wrong_dtype_and_shape_for_the_field():
     fr = schema.decode(_pack(d))
     assert fr.track_ids.dtype == np.int64
     d["joints"] = schema.encode_array(np.full((3, 24, 3), np.inf, np.float32))
-    with pytest.raises(WireError, match="NaN or inf"):
+    with pytest.raises(WireError, match="contains inf"):
+        schema.decode(_pack(d))
+
+
+def test_lidar_persons_nan_joints_joint_sets_and_no_centroids_on_the_wire():
+    """lidar_persons 1.1: NaN = a joint not given (confidence 0), centroids may be nil (derived), and
+    an outside producer may send another joint set (``joint_set``: "coco17" or SMPL joint names)."""
+    from freecap_core.skeleton import SMPL_JOINT_INDEX
+
+    rng = np.random.default_rng(4)
+    d = _wire(sample_frames(rng)[1])
+    J = schema.decode_array(d["joints"], "joints").copy()
+    J[0, [3, 6, 9]] = np.nan
+    d["joints"] = schema.encode_array(J)
+    d["centroids"] = None
+    d["v"] = [1, 0]  # an older producer's version: NaN joints decode the same
+    fr = schema.decode(_pack(d))
+    assert np.all(fr.confidence[0, [3, 6, 9]] == 0.0) and np.all(np.isnan(fr.joints[0, [3, 6, 9]]))
+    np.testing.assert_allclose(fr.centroids[0], np.nanmean(J[0], axis=0), rtol=1e-6)
+    again = schema.decode(schema.encode(fr))  # FreeCap re-encodes SMPL-24, NaN kept
+    np.testing.assert_array_equal(again.joints, fr.joints)
+    np.testing.assert_allclose(again.centroids, fr.centroids, rtol=1e-6)  # float32 on the wire
+    # a COCO-17 producer, and one sending a named subset
+    coco = rng.normal(size=(3, 17, 3)).astype(np.float32)
+    d.update(joints=schema.encode_array(coco), confidence=schema.encode_array(np.ones((3, 17), np.float32)),
+             joint_set="coco17")
+    fr = schema.decode(_pack(d))
+    assert fr.joints.shape == (3, 24, 3)
+    np.testing.assert_array_equal(fr.joints[:, SMPL_JOINT_INDEX["left_hip"]], coco[:, 11])
+    d.update(joints=schema.encode_array(coco[:, :2]), confidence=schema.encode_array(np.ones((3, 2), np.float32)),
+             joint_set=["neck", "pelvis"])
+    fr = schema.decode(_pack(d))
+    np.testing.assert_array_equal(fr.joints[:, 0], coco[:, 1])
+    assert int(np.isfinite(fr.joints[..., 0]).sum()) == 6
+    d["joint_set"] = ["neck", "nose"]
+    with pytest.raises(WireError, match="not SMPL-24 joints"):
         schema.decode(_pack(d))
 
 
