@@ -90,7 +90,8 @@ class FusionConfig:
     damped (Levenberg-Marquardt) solve, in iterations; max_step_m: no joint moves more per
     iteration; rel_tol / step_tol_m: its convergence test (relative cost decrease, largest
     joint move). prior_sigma_m: std of the posed-template prior of the joints the LiDAR did not
-    give (confidence 0 or NaN). bound_sigmas / unobserved_bound_m: a fused joint stays within
+    give (confidence 0 or NaN); prior_memory_s: a joint with evidence within this keeps the posture
+    of the previous frame, an older one takes the template's. bound_sigmas / unobserved_bound_m: a fused joint stays within
     ``bound_sigmas`` LiDAR stds (``lidar_sigma_m / sqrt(confidence)``) of its LiDAR joint, and a
     joint the LiDAR did not give within ``unobserved_bound_m`` of its posed template.
     refine_cameras: refine each camera's pose on the fused joints every frame (a one-frame
@@ -124,6 +125,7 @@ class FusionConfig:
     rel_tol: float = 1e-4
     step_tol_m: float = 2e-5
     prior_sigma_m: float = 0.08
+    prior_memory_s: float = 0.5
     bound_sigmas: float = 5.0
     unobserved_bound_m: float = 0.3
     consistency_alpha: float = 0.1
@@ -139,7 +141,8 @@ class FusionConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"FusionConfig.{name}: must be a finite number > 0, got {v!r}")
-        for name in ("max_step_m", "rel_tol", "step_tol_m", "prior_sigma_m", "bound_sigmas", "unobserved_bound_m"):
+        for name in ("max_step_m", "rel_tol", "step_tol_m", "prior_sigma_m", "bound_sigmas", "unobserved_bound_m",
+                     "prior_memory_s"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"FusionConfig.{name}: must be a finite number > 0, got {v!r}")
@@ -171,6 +174,7 @@ class _Track:
     bone_lengths: np.ndarray | None = None  # (NUM_LINKS,): the 23 bones, then the sibling links
     window: deque | None = None  # fused joints/conf for the refiner
     last_seen: float = -np.inf
+    evidence_t: np.ndarray = field(default_factory=lambda: np.full(NUM_JOINTS, -np.inf))  # (24,) last time with evidence
 
 
 @dataclass(frozen=True)
@@ -357,9 +361,11 @@ class Fuser:
         # ---- the template posed by the observed joints: the prior of the joints the LiDAR did not give
         bones = np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * _TMPL_FRAC
                           for tr in tracks])
-        prior, prior_ok = posed_template(L, seen, bones, weights=cL)
+        previous = np.array([tr.joints[-1] if len(tr.joints) else np.full((NUM_JOINTS, 3), np.nan) for tr in tracks])
+        recent = np.array([t - tr.evidence_t <= cfg.prior_memory_s for tr in tracks])  # (P, 24)
+        prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent)
         centroid = (L * cL[..., None]).sum(1) / np.maximum(cL.sum(1), 1e-9)[:, None]
-        fallback = np.where(prior_ok[:, None, None], prior, centroid[:, None, :])
+        fallback = np.where(prior_ok[..., None], prior, centroid[:, None, :])
         fallback = np.where(np.isfinite(fallback), fallback, centroid[:, None, :])
 
         # ---- temporal prediction (a new track: the LiDAR joints, the posed template where none)
@@ -433,8 +439,8 @@ class Fuser:
         if np.any(~seen):  # refresh the prior with this frame's bone lengths
             bones = np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * _TMPL_FRAC
                               for tr in tracks])
-            prior, prior_ok = posed_template(L, seen, bones, weights=cL)
-        wP = np.where(~seen & prior_ok[:, None], 1.0 / cfg.prior_sigma_m**2, 0.0)
+            prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent)
+        wP = np.where(~seen & prior_ok, 1.0 / cfg.prior_sigma_m**2, 0.0)
         prior = np.where(wP[..., None] > 0, prior, 0.0)
         objective = FusionObjective(L, wL, stack, cfg.cauchy_k, w_t + eps, pred, ell, wb, prior, wP)
         x, stats = self._solve(x, objective)
@@ -459,6 +465,7 @@ class Fuser:
             tr.times.append(t)
             tr.joints.append(x[k].copy())
             tr.last_seen = t
+            tr.evidence_t = np.where(conf[k] > 0, t, tr.evidence_t)
         bones_out = _lengths(x)
         for k, tr in enumerate(tracks):
             if tr.bone_lengths is not None:
@@ -468,6 +475,22 @@ class Fuser:
         return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors, lidar.body_pose)
 
     # ------------------------------------------------------------------ pieces
+    def _prior(self, L, seen, bones, cL, previous, recent):
+        """The prior (P, 24, 3) metres of the joints the LiDAR did not give, and where it holds (P, 24) bool.
+
+        The previous skeleton posed by this frame's joints for a joint that had evidence within
+        ``prior_memory_s`` (it keeps its posture), else the template posed by them (a joint never
+        seen follows the template, and does not drift with its own past estimates).
+        """
+        tmpl, ok_t = posed_template(L, seen, bones, weights=cL)
+        ok = np.broadcast_to(ok_t[:, None], seen.shape)
+        use_prev = recent & ~seen & np.all(np.isfinite(previous), axis=(1, 2))[:, None]
+        if not np.any(use_prev):
+            return tmpl, ok
+        prev, ok_p = posed_template(L, seen, bones, weights=cL, previous=previous)
+        use_prev &= ok_p[:, None]
+        return np.where(use_prev[..., None], prev, tmpl), ok | use_prev
+
     def _solve(self, x, objective):
         cfg = self.config
         return solve_damped(x, objective, max_iterations=cfg.max_iterations, max_step_m=cfg.max_step_m,

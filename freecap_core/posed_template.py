@@ -7,14 +7,19 @@ module builds it, per person, from three things: the observed joints ``X`` (P, 2
 (world frame) with a mask, the person's bone lengths (P, 23) metres, and the rest directions
 of the FreeCap template (:func:`freecap_core.skeleton.template_offsets`).
 
-1. **Torso**: the rest-pose torso (pelvis, hips, spine1-3, neck, collars, head, shoulders),
-   built from the bone lengths, is fitted rigidly (weighted Kabsch) to the observed torso
-   joints; its unobserved joints take the fitted template's positions. It needs three
-   observed torso joints that are not on one line (e.g. the two hips and the neck).
-2. **Limbs**, root to leaves: an unobserved limb joint is placed at its parent plus its rest
-   bone, rotated by the torso rotation followed by the smallest rotation that takes the
-   parent's rest bone onto the parent's placed bone (a foot continues the shin as the
-   template's foot does, a hand the forearm).
+The shape that is posed is the person's previous skeleton when there is one (so a joint that
+drops out keeps the posture it had), else the rest-pose template built from the bone lengths.
+
+1. **Torso**: the shape's torso (pelvis, hips, spine1-3, neck, collars, head, shoulders) is
+   fitted rigidly (weighted Kabsch) to the observed torso joints; its unobserved joints take
+   the fitted positions. It needs three observed torso joints that are not on one line (e.g.
+   the two hips and the neck).
+2. **Limbs**, root to leaves: an unobserved limb joint is placed at its parent plus the posed
+   shape's bone, swung by the smallest rotation that takes the shape's chain from the parent
+   to the next observed joint down the limb onto the observed one (a knee between an observed
+   hip and ankle). With no observed joint below it, the template's bone follows the parent's
+   placed bone (a foot continues the shin, a hand the forearm); the previous skeleton's bone
+   is kept as posed.
 
 Degenerate cases: fewer than three usable torso joints (or all on one line) -> the person
 gets no prior (``valid`` False) and the fuser falls back to the previous frame; an observed
@@ -83,15 +88,34 @@ def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where((c > -0.999)[..., None, None], R, np.eye(3))
 
 
+def _chain_descendants() -> dict[int, tuple[int, ...]]:
+    """Per limb joint, the joints below it on its single-child chain (knee -> ankle, foot)."""
+    children = {j: [k for k in range(NUM_JOINTS) if SMPL_PARENTS[k] == j] for j in range(NUM_JOINTS)}
+    out = {}
+    for j in range(NUM_JOINTS):
+        chain, k = [], j
+        while len(children[k]) == 1:
+            k = children[k][0]
+            chain.append(k)
+        out[j] = tuple(chain)
+    return out
+
+
+_CHAIN_DESC = _chain_descendants()
+
+
 def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.ndarray,
-                   weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The template posed by the observed joints; see the module docstring.
+                   weights: np.ndarray | None = None, previous: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The template (or the previous frame) posed by the observed joints; see the module docstring.
 
     joints (P, 24, 3) metres world (values where ``observed`` is False are ignored, NaN
     allowed); observed (P, 24) bool; bone_lengths (P, 23) metres; weights (P, 24) optional
-    fit weights of the observed joints (e.g. confidences). Returns (prior (P, 24, 3) metres:
-    the observed joints themselves, every other joint placed; valid (P,) bool: False where the
-    torso could not be fitted, and then prior holds the observed joints and NaN elsewhere).
+    fit weights of the observed joints (e.g. confidences); previous (P, 24, 3) optional, the
+    person's previous skeleton (metres world, NaN rows where there is none): it replaces the
+    template as the shape that is posed, so a joint keeps the posture it had. Returns (prior
+    (P, 24, 3) metres: the observed joints themselves, every other joint placed; valid (P,)
+    bool: False where the torso could not be fitted, and then prior holds the observed joints
+    and NaN elsewhere).
 
     >>> from freecap_core.skeleton import bone_lengths as bl, template_joints
     >>> X = template_joints(1.7)[None] + [1.0, 2.0, 0.0]
@@ -103,16 +127,19 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
     X = np.asarray(joints, float)
     obs = np.asarray(observed, bool) & np.all(np.isfinite(X), axis=-1)
     w = obs.astype(float) if weights is None else np.where(obs, np.asarray(weights, float), 0.0)
-    rest = rest_joints(bone_lengths)
-    wt = w[:, TORSO_JOINTS]
-    R, t, ok = _kabsch(rest[:, TORSO_JOINTS], np.where(obs[:, TORSO_JOINTS, None], X[:, TORSO_JOINTS], 0.0), wt)
+    src = rest_joints(bone_lengths)  # the shape that is posed: the template, or the previous skeleton
+    from_prev = np.zeros(len(X), bool)
+    if previous is not None:
+        prev = np.asarray(previous, float)
+        from_prev = np.all(np.isfinite(prev), axis=(1, 2))
+        src = np.where(from_prev[:, None, None], prev, src)
+    R, t, ok = _kabsch(src[:, TORSO_JOINTS], np.where(obs[:, TORSO_JOINTS, None], X[:, TORSO_JOINTS], 0.0),
+                       w[:, TORSO_JOINTS])
     out = np.where(obs[..., None], X, np.nan)
-    placed = obs.copy()
-    fitted = np.einsum("pij,pkj->pki", R, rest) + t[:, None]  # (P, 24, 3) the whole rigid template
+    fitted = np.einsum("pij,pkj->pki", R, src) + t[:, None]  # (P, 24, 3) the whole shape, rigidly posed
     fill = ~obs & _IS_TORSO[None] & ok[:, None]
     out[fill] = fitted[fill]
-    placed |= fill
-    b = np.asarray(bone_lengths, float)
+    placed = obs | fill
     for level in SMPL_LEVELS[1:]:
         for j in level:
             if _IS_TORSO[j]:
@@ -121,16 +148,35 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
             need = ~placed[:, j] & placed[:, p] & ok
             if not np.any(need):
                 continue
-            Rs = R
+            off = fitted[:, j] - fitted[:, p]  # the posed shape's bone
+            Rs = np.broadcast_to(np.eye(3), (len(X), 3, 3))
+            # an observed joint further down the chain: swing the shape's chain onto it
+            d_idx = np.full(len(X), -1)
+            for d in reversed(_CHAIN_DESC[j]):
+                d_idx = np.where(obs[:, d], d, d_idx)
+            has_d = d_idx >= 0
+            if np.any(has_d):
+                di = np.maximum(d_idx, 0)
+                rows = np.arange(len(X))
+                v = fitted[rows, di] - fitted[:, p]
+                tgt = X[rows, di] - out[:, p]
+                nv, nt = np.linalg.norm(v, axis=-1, keepdims=True), np.linalg.norm(tgt, axis=-1, keepdims=True)
+                good = has_d & (nv[:, 0] > 1e-6) & np.isfinite(nt[:, 0]) & (np.nan_to_num(nt[:, 0]) > 1e-6)
+                tgt = np.where(good[:, None], tgt, v)
+                nt = np.where(good[:, None], nt, nv)
+                Rd = _min_rotation(v / np.maximum(nv, 1e-9), tgt / np.maximum(nt, 1e-9))
+                Rs = np.where(good[:, None, None], Rd, Rs)
+            else:
+                good = np.zeros(len(X), bool)
             gp = SMPL_PARENTS[p]
-            if gp >= 0:  # follow the parent's bone: swing its rest direction onto its placed one
+            if not _IS_TORSO[p]:  # no such joint, template shape: follow the parent's (long) bone
                 cur = out[:, p] - out[:, gp]
-                n = np.linalg.norm(cur, axis=-1, keepdims=True)
-                have = (placed[:, gp] & (n[:, 0] > 1e-6))
-                a = np.einsum("pij,j->pi", R, _TMPL_DIR[p - 1])
-                bdir = np.where(have[:, None], cur / np.maximum(n, 1e-9), a)
-                Rs = _min_rotation(a, bdir) @ R
-            pos = out[:, p] + np.einsum("pij,j->pi", Rs, _TMPL_DIR[j - 1]) * b[:, j - 1, None]
+                base = fitted[:, p] - fitted[:, gp]
+                n_c, n_b = np.linalg.norm(cur, axis=-1, keepdims=True), np.linalg.norm(base, axis=-1, keepdims=True)
+                swing = ~good & ~from_prev & placed[:, gp] & (n_c[:, 0] > 1e-6) & (n_b[:, 0] > 1e-6)
+                Rp = _min_rotation(base / np.maximum(n_b, 1e-9), cur / np.maximum(n_c, 1e-9))
+                Rs = np.where(swing[:, None, None], Rp, Rs)
+            pos = out[:, p] + np.einsum("pij,pj->pi", Rs, off)
             out[need, j] = pos[need]
             placed[need, j] = True
     return out, ok & np.all(placed, axis=-1)

@@ -15,7 +15,13 @@ each method and scene, and scores it against the scene's ground truth with
 - ``freecap_novel_view``: the same people with the 4 cameras placed differently from every
   preset used while developing (other azimuths, distances, heights, trajectories).
 
+- ``+coco17`` scenes: the same scene whose LiDAR pose model gives only COCO-17 joints (the 12
+  body joints that are SMPL joints; no pelvis, spine, neck, collars, head, feet or hands).
+- ``+drop20`` scenes: the same scene with each LiDAR joint dropped (NaN) at random, 20 % per
+  joint and frame (seeded per frame).
+
 Columns: j_err_ps_mm / j_err_pst_mm (MPJPE pelvis-aligned / world), pa_mpjpe_mm,
+max_joint_err_mm (the largest |joint - truth| over every scored joint, person and frame, world),
 ang_err_deg (LiveHPS form), accel_err (m/s^2), ik_fit_mm (median |FK(θ) - fused joints|),
 person_frames_per_s (fusion + solver, process time of this one thread).
 """
@@ -70,6 +76,36 @@ def _bad_cam(cfg):
     return replace(cfg, cameras=tuple(cfg.cameras) + (bad,))  # same name: same people and noise
 
 
+def _partial_lidar(frames, variant, seed):
+    """The frames with each LidarPersons reduced to COCO-17 joints ("coco17") or with 20 % of its
+    joints dropped at random ("drop20"); other frames unchanged."""
+    from dataclasses import replace as dc_replace
+
+    from freecap_core.frames import LidarPersons
+    from freecap_core.skeleton import COCO_TO_SMPL_DIRECT, smpl_to_coco
+
+    out = []
+    for fr in frames:
+        if isinstance(fr, LidarPersons) and fr.num_persons:
+            if variant == "coco17":
+                conf17 = np.ones((fr.num_persons, 17))
+                conf17[:, COCO_TO_SMPL_DIRECT[:, 0]] = fr.confidence[:, COCO_TO_SMPL_DIRECT[:, 1]]
+                fr = LidarPersons.from_joint_set(fr.sensor_id, fr.t, fr.seq, fr.track_ids, smpl_to_coco(fr.joints),
+                                                 conf17, "coco17", fr.centroids, fr.body_pose)
+            else:
+                rng = np.random.default_rng([seed, 19, fr.seq])
+                J = np.array(fr.joints)
+                J[rng.random(J.shape[:2]) < 0.2] = np.nan
+                fr = dc_replace(fr, joints=J)
+        out.append(fr)
+    return out
+
+
+def _max_err_mm(J, G):
+    d = np.linalg.norm(np.asarray(J, float) - np.asarray(G, float), axis=-1)
+    return 1000.0 * float(np.nanmax(d)) if np.isfinite(d).any() else float("nan")
+
+
 def _score(method, scene_name, n_cams, gt, res, frames_lidar=None):
     from freecap_core import metrics as M
     from freecap_core.pipeline import results_to_arrays
@@ -80,7 +116,8 @@ def _score(method, scene_name, n_cams, gt, res, frames_lidar=None):
         J = frames_lidar
         return dict(method=method, scene=scene_name, cameras=0, j_err_ps_mm=M.j_err_ps_mm(J, G),
                     j_err_pst_mm=M.j_err_pst_mm(J, G), pa_mpjpe_mm=M.pa_mpjpe_mm(J, G), ang_err_deg=float("nan"),
-                    accel_err=M.accel_err_mps2(J, G, dt), ik_fit_mm=float("nan"), person_frames_per_s=float("nan"))
+                    accel_err=M.accel_err_mps2(J, G, dt), ik_fit_mm=float("nan"), person_frames_per_s=float("nan"),
+                    max_joint_err_mm=_max_err_mm(J, G))
     J, TH, _ = results_to_arrays(res.results, gt.lidar_t, gt.person_ids)
     fit = [p.fit_err_m for r in res.results for p in r.persons]
     return dict(
@@ -88,7 +125,7 @@ def _score(method, scene_name, n_cams, gt, res, frames_lidar=None):
         j_err_ps_mm=M.j_err_ps_mm(J, G), j_err_pst_mm=M.j_err_pst_mm(J, G), pa_mpjpe_mm=M.pa_mpjpe_mm(J, G),
         ang_err_deg=M.ang_err_livehps_deg(TH, gt.theta), accel_err=M.accel_err_mps2(J, G, dt),
         ik_fit_mm=1000.0 * float(np.median(fit)) if fit else float("nan"),
-        person_frames_per_s=res.person_frames_per_s,
+        person_frames_per_s=res.person_frames_per_s, max_joint_err_mm=_max_err_mm(J, G),
     )
 
 
@@ -119,6 +156,11 @@ def _plan(quick: bool, scenes):
         if s == scenes[0]:
             plan.append(("freecap_bad_cam", s, "bad", None, False))
             plan.append(("freecap_novel_view", s, "nv", None, False))
+    for part in ("coco17", "drop20"):  # partial LiDAR skeletons, on the main scene
+        plan.append(("lidar_raw", scenes[0], part + ":raw", (), False))
+        plan.append(("lidar_only", scenes[0], part, (), False))
+        plan.append(("calibration_based", scenes[0], part, None, True))
+        plan.append(("freecap_4cam", scenes[0], part, None, False))
     return plan
 
 
@@ -138,15 +180,24 @@ def run(args) -> int:
         matching = MatchingConfig(refit_budget_ms=args.refit_budget_ms)
     t_start = time.time()
     for i, (method, sname, variant, cams, oracle) in enumerate(plan):
-        key = (sname, variant if variant != "raw" else "base")
+        raw = variant.endswith("raw")
+        variant = variant.split(":")[0] if variant != "raw" else "base"
+        key = (sname, variant)
         if key not in built:
-            cfg = preset_config(sname, seconds)
-            if variant == "nv":
-                cfg = _novel_view(cfg)
-            elif variant == "bad":
-                cfg = _bad_cam(cfg)
-            scene = build_scene(cfg, seed=args.seed, seconds=seconds)
-            built[key] = (scene, list(scene.iter_frames()))
+            if variant in ("coco17", "drop20"):
+                scene, frames = built[(sname, "base")] if (sname, "base") in built else (None, None)
+                if scene is None:
+                    scene = build_scene(preset_config(sname, seconds), seed=args.seed, seconds=seconds)
+                    frames = list(scene.iter_frames())
+                built[key] = (scene, _partial_lidar(frames, variant, args.seed))
+            else:
+                cfg = preset_config(sname, seconds)
+                if variant == "nv":
+                    cfg = _novel_view(cfg)
+                elif variant == "bad":
+                    cfg = _bad_cam(cfg)
+                scene = build_scene(cfg, seed=args.seed, seconds=seconds)
+                built[key] = (scene, list(scene.iter_frames()))
         scene, frames = built[key]
         gt = scene.ground_truth
         ids = list(gt.cameras)
@@ -156,8 +207,9 @@ def run(args) -> int:
         label = f"[{i + 1}/{len(plan)}] {method:<20s} {sname:<22s}"
         print(f"{label} ...", file=sys.stderr, flush=True)
         t0 = time.time()
-        if variant == "raw":
-            row = _score(method, sname, 0, gt, None, frames_lidar=_raw_lidar(frames, gt))
+        suffix = {"nv": "+novel_view", "bad": "+bad_cam", "coco17": "+coco17", "drop20": "+drop20"}.get(variant, "")
+        if raw:
+            row = _score(method, sname + suffix, 0, gt, None, frames_lidar=_raw_lidar(frames, gt))
         else:
             last = [0.0]
 
@@ -170,7 +222,7 @@ def run(args) -> int:
 
             res = run_offline(frames, config=PipelineConfig(cameras=cams, matching=matching),
                               matcher_factory=oracle_factory(gt) if oracle else None, progress=progress)
-            row = _score(method, sname + {"nv": "+novel_view", "bad": "+bad_cam"}.get(variant, ""), n_cams, gt, res)
+            row = _score(method, sname + suffix, n_cams, gt, res)
             print("", file=sys.stderr)
         row["seconds"] = seconds
         rows.append(row)
@@ -185,16 +237,17 @@ def run(args) -> int:
 
 
 def format_table(rows) -> str:
-    head = ("method", "scene", "cams", "J Err PS", "J Err PST", "PA-MPJPE", "Ang Err", "Accel Err", "IK fit", "pf/s")
-    lines = ["{:<20s} {:<28s} {:>4s} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>6s}".format(*head),
-             "{:<20s} {:<28s} {:>4s} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>6s}".format(
-                 "", "", "", "mm", "mm", "mm", "deg", "m/s^2", "mm", "")]
+    head = ("method", "scene", "cams", "J Err PS", "J Err PST", "PA-MPJPE", "Ang Err", "Accel Err", "IK fit", "max err",
+            "pf/s")
+    row_fmt = "{:<20s} {:<28s} {:>4s} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>8s} {:>6s}"
+    lines = [row_fmt.format(*head), row_fmt.format("", "", "", "mm", "mm", "mm", "deg", "m/s^2", "mm", "mm", "")]
 
     def f(v, d=1):
         return "-" if v is None or not np.isfinite(v) else f"{v:.{d}f}"
 
     for r in rows:
-        lines.append("{:<20s} {:<28s} {:>4d} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>6s}".format(
-            r["method"], r["scene"], r["cameras"], f(r["j_err_ps_mm"]), f(r["j_err_pst_mm"]), f(r["pa_mpjpe_mm"]),
-            f(r["ang_err_deg"], 2), f(r["accel_err"], 2), f(r["ik_fit_mm"]), f(r["person_frames_per_s"], 0)))
+        lines.append(row_fmt.format(
+            r["method"], r["scene"], str(r["cameras"]), f(r["j_err_ps_mm"]), f(r["j_err_pst_mm"]), f(r["pa_mpjpe_mm"]),
+            f(r["ang_err_deg"], 2), f(r["accel_err"], 2), f(r["ik_fit_mm"]), f(r.get("max_joint_err_mm"), 0),
+            f(r["person_frames_per_s"], 0)))
     return "\n".join(lines)
