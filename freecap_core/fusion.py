@@ -123,6 +123,7 @@ class FusionConfig:
     max_iterations: int = 30
     max_step_m: float = 0.25
     rel_tol: float = 1e-4
+    abs_tol: float = 0.0
     step_tol_m: float = 2e-5
     prior_sigma_m: float = 0.08
     prior_memory_s: float = 0.5
@@ -443,6 +444,7 @@ class Fuser:
         wP = np.where(~seen & prior_ok, 1.0 / cfg.prior_sigma_m**2, 0.0)
         prior = np.where(wP[..., None] > 0, prior, 0.0)
         objective = FusionObjective(L, wL, stack, cfg.cauchy_k, w_t + eps, pred, ell, wb, prior, wP)
+        x = np.where(wP[..., None] > 0, prior, x)  # start the joints the LiDAR did not give at their prior
         x, stats = self._solve(x, objective)
         if cfg.refine_cameras and cams:
             refined = [self._refine_camera(cam, x, used[:, c]) for c, cam in enumerate(cams)]
@@ -494,7 +496,7 @@ class Fuser:
     def _solve(self, x, objective):
         cfg = self.config
         return solve_damped(x, objective, max_iterations=cfg.max_iterations, max_step_m=cfg.max_step_m,
-                            rel_tol=cfg.rel_tol, step_tol_m=cfg.step_tol_m)
+                            rel_tol=cfg.rel_tol, abs_tol=cfg.abs_tol, step_tol_m=cfg.step_tol_m)
 
     def _bound(self, x, L, cL, prior, has_prior):
         """Keep every joint within what its evidence allows (metres, (P, 24, 3) in and out).

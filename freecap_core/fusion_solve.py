@@ -177,7 +177,8 @@ class SolveStats:
 
 
 def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: int = 30, max_step_m: float = 0.25,
-                 rel_tol: float = 1e-4, step_tol_m: float = 2e-5, lambda0: float = 1e-4) -> tuple[np.ndarray, SolveStats]:
+                 rel_tol: float = 1e-4, abs_tol: float = 0.0, step_tol_m: float = 2e-5,
+                 lambda0: float = 1e-4) -> tuple[np.ndarray, SolveStats]:
     """Levenberg-Marquardt on ``objective`` from x0 (P, 24, 3) metres; see the module docstring.
 
     Returns the solution (P, 24, 3) metres (never with a higher cost than x0) and its
@@ -227,7 +228,7 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
         nu[ir] = nu[ir] * 2.0
         iters[active] += 1
         small = jn < step_tol_m
-        done = (acc & ((dec <= rel_tol * np.maximum(Ea, 1e-12)) | small)) | (~acc & small)
+        done = (acc & ((dec <= np.maximum(rel_tol * Ea, abs_tol)) | small)) | (~acc & small)
         conv[active[done]] = True
         active = active[~done]
     return x, SolveStats(iters, conv, E)

@@ -21,7 +21,8 @@ drops out keeps the posture it had), else the rest-pose template built from the 
    placed bone (a foot continues the shin, a hand the forearm); the previous skeleton's bone
    is kept as posed.
 
-Degenerate cases: fewer than three usable torso joints (or all on one line) -> the person
+Degenerate cases: fewer than three usable torso joints (or all on one line), or a fit that
+leaves the observed torso joints more than ``max_torso_rms_m`` (RMS) away -> the person
 gets no prior (``valid`` False) and the fuser falls back to the previous frame; an observed
 joint is returned unchanged. Orientation inside the torso plane comes from the observed
 joints only; a bent spine is not modelled (the prior's std absorbs it).
@@ -105,14 +106,17 @@ _CHAIN_DESC = _chain_descendants()
 
 
 def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.ndarray,
-                   weights: np.ndarray | None = None, previous: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   weights: np.ndarray | None = None, previous: np.ndarray | None = None,
+                   max_torso_rms_m: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
     """The template (or the previous frame) posed by the observed joints; see the module docstring.
 
     joints (P, 24, 3) metres world (values where ``observed`` is False are ignored, NaN
     allowed); observed (P, 24) bool; bone_lengths (P, 23) metres; weights (P, 24) optional
     fit weights of the observed joints (e.g. confidences); previous (P, 24, 3) optional, the
     person's previous skeleton (metres world, NaN rows where there is none): it replaces the
-    template as the shape that is posed, so a joint keeps the posture it had. Returns (prior
+    template as the shape that is posed, so a joint keeps the posture it had; max_torso_rms_m:
+    a torso fit whose weighted RMS residual on the observed torso joints is larger is rejected
+    (metres). Returns (prior
     (P, 24, 3) metres: the observed joints themselves, every other joint placed; valid (P,)
     bool: False where the torso could not be fitted, and then prior holds the observed joints
     and NaN elsewhere).
@@ -137,6 +141,11 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
                        w[:, TORSO_JOINTS])
     out = np.where(obs[..., None], X, np.nan)
     fitted = np.einsum("pij,pkj->pki", R, src) + t[:, None]  # (P, 24, 3) the whole shape, rigidly posed
+    # a fit that does not explain the observed torso (wrong rotation from few, noisy joints) is no prior
+    wt = w[:, TORSO_JOINTS]
+    res2 = np.sum(np.where(obs[:, TORSO_JOINTS], np.sum((fitted[:, TORSO_JOINTS] - np.nan_to_num(X[:, TORSO_JOINTS])) ** 2,
+                                                         -1), 0.0) * wt, -1) / np.maximum(wt.sum(-1), 1e-12)
+    ok = ok & (res2 <= max_torso_rms_m**2)
     fill = ~obs & _IS_TORSO[None] & ok[:, None]
     out[fill] = fitted[fill]
     placed = obs | fill
