@@ -41,7 +41,10 @@ from .smpl_solver import SmplSolver, SolverConfig
 class PipelineConfig:
     """cameras: camera ids to use (None = all, () = LiDAR only); max_wait_s: how long (LiDAR
     clock, s) a LiDAR frame waits for the cameras' next views; history: views kept per camera;
-    use_body_pose: pass the LiDAR frames' ``body_pose`` (when present) to the solver as its prior."""
+    use_body_pose: pass the LiDAR frames' ``body_pose`` (when present) to the solver as its prior;
+    camera_delay_s: how much later (LiDAR clock, s) than its capture instant a camera frame may
+    come in the input: a LiDAR frame waits ``max_wait_s + camera_delay_s`` for the views (a
+    :func:`freecap_core.replay.lookahead_order` replay with lookahead L: ``2 L``)."""
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
@@ -50,6 +53,7 @@ class PipelineConfig:
     max_wait_s: float = 0.12
     history: int = 6
     use_body_pose: bool = True
+    camera_delay_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -167,7 +171,7 @@ def run_offline(
     def flush(final: bool = False) -> None:
         while pending:
             t = pending[0].t
-            ready = final or clock["now"] > t + cfg.max_wait_s or all(
+            ready = final or clock["now"] > t + cfg.max_wait_s + cfg.camera_delay_s or all(
                 vs and vs[-1].estimate.t_lidar >= t for vs in views.values())
             if not ready:
                 return
