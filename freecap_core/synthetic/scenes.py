@@ -184,10 +184,10 @@ class Scene:
             det_frame = np.concatenate([np.full(len(p), i, np.int64) for i, p in enumerate(tr.persons)]
                                        + [np.zeros(0, np.int64)])
             det_person = np.concatenate(list(tr.persons) + [np.zeros(0, np.int64)])
-            cams[cid] = CameraTruth(cid, float(s.fps), float(s.clock_offset_s), bool(s.reports_K),
-                                    int(s.intrinsics.width), int(s.intrinsics.height), s.trajectory,
-                                    s.intrinsics.K, tr.t_cam, tr.t_lidar, tr.R, tr.t, det_frame, det_person,
-                                    None if s.intrinsics.dist is None else s.intrinsics.dist_array)
+            cams[cid] = CameraTruth(cid, tr.t_lidar, tr.R, tr.t, det_frame, det_person, float(s.clock_offset_s),
+                                    fps=float(s.fps), reports_K=bool(s.reports_K), width=int(s.intrinsics.width),
+                                    height=int(s.intrinsics.height), trajectory=s.trajectory, K=s.intrinsics.K,
+                                    t_cam=tr.t_cam, dist=None if s.intrinsics.dist is None else s.intrinsics.dist_array)
         cr = self.crowd
         self.ground_truth = GroundTruth(
             lidar_sensor_id=LIDAR_ID, lidar_hz=self.lidar_hz, person_ids=cr.person_ids.copy(),
