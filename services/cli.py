@@ -8,7 +8,7 @@ import importlib
 import logging
 import sys
 
-COMMAND_MODULES = ("scenes", "simulate", "eval", "bench", "run", "up", "record", "export", "models")
+COMMAND_MODULES = ("scenes", "simulate", "process", "eval", "bench", "run", "up", "record", "export", "models")
 
 
 def build_parser() -> argparse.ArgumentParser:
