@@ -64,8 +64,10 @@ def read_results(results_dir: str | os.PathLike) -> tuple[list[PoseResults], dic
     return poses, estimates
 
 
-def evaluate(recording_dir: str | os.PathLike, results_dir: str | os.PathLike) -> dict:
-    """Evaluate RESULTS against RECORDING's ground truth; see :func:`evaluate_truth` for the report."""
+def evaluate(recording_dir: str | os.PathLike, results_dir: str | os.PathLike, *, joints=None,
+             warmup_s: float = 0.0) -> dict:
+    """Evaluate RESULTS against RECORDING's ground truth; see :func:`evaluate_truth` for the report
+    and the options."""
     rec = Recording(recording_dir)
     gt_path = rec.ground_truth_path()
     if gt_path is None:
@@ -79,7 +81,7 @@ def evaluate(recording_dir: str | os.PathLike, results_dir: str | os.PathLike) -
         gt = load_ground_truth(gt_path)
     except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as exc:
         raise EvaluationError(f"{gt_path}: not a readable ground-truth file ({type(exc).__name__}: {exc})") from None
-    report = evaluate_truth(gt, poses, estimates, lidar_seen=lidar_presence(rec, gt))
+    report = evaluate_truth(gt, poses, estimates, lidar_seen=lidar_presence(rec, gt), joints=joints, warmup_s=warmup_s)
     report["recording"] = str(recording_dir)
     report["results"] = str(results_dir)
     return report
@@ -168,36 +170,85 @@ def align_pose_results(gt, poses: Iterable[PoseResults]) -> dict:
             "unmatched_frames": int(np.sum(idx < 0)), "unknown_persons": unknown, "duplicates": dup}
 
 
-def _truth_arrays(gt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    present = np.asarray(gt.present, bool)
-    joints = np.where(present[..., None, None], np.asarray(gt.joints, float), np.nan)
-    theta = np.where(present[..., None, None], np.asarray(gt.theta, float), np.nan)
-    return present, joints, theta
+def scored_joints(gt, joints=None) -> np.ndarray:
+    """(24,) bool: the SMPL-24 joints scored: those of ``joints`` (a joint set name of
+    :mod:`freecap_core.joint_sets`, e.g. ``"coco17"``, or SMPL joint names; None = all) that the
+    truth has (finite somewhere)."""
+    from freecap_core.joint_sets import smpl_slots
+
+    has = np.any(np.isfinite(np.asarray(gt.joints, float)).all(-1), axis=(0, 1))
+    if joints is None:
+        return has
+    want = np.zeros(NUM_JOINTS, bool)
+    want[smpl_slots(joints)[1]] = True
+    return has & want
+
+
+def warmup_mask(gt, warmup_s: float) -> np.ndarray:
+    """(F,) bool: the truth's sweeps at or after ``warmup_s`` s past the first sweep."""
+    t = np.asarray(gt.lidar_t, float)
+    return t >= (t[0] if len(t) else 0.0) + float(warmup_s) - 1e-9
+
+
+def _truth_arrays(gt, joints=None, warmup_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    present = np.asarray(gt.present, bool) & warmup_mask(gt, warmup_s)[:, None]
+    scored = scored_joints(gt, joints)
+    gj = np.where(scored[:, None], np.asarray(gt.joints, float), np.nan)
+    gj = np.where(present[..., None, None], gj, np.nan)
+    theta = None
+    if getattr(gt, "theta", None) is not None:
+        theta = np.where(present[..., None, None], np.asarray(gt.theta, float), np.nan)
+    return present, gj, theta
+
+
+def _root_aligned_mm(pj: np.ndarray, gj: np.ndarray) -> float:
+    """J Err (PS) when the truth may lack the pelvis: each skeleton's pelvis subtracted, or, where the
+    truth has no pelvis, the mid-point of the two hips (of the prediction and the truth alike)."""
+    pel_p, pel_g = pj[..., 0, :], gj[..., 0, :]
+    hip_p, hip_g = 0.5 * (pj[..., 1, :] + pj[..., 2, :]), 0.5 * (gj[..., 1, :] + gj[..., 2, :])
+    use_pel = np.all(np.isfinite(pel_g), -1, keepdims=True)
+    rp = np.where(use_pel, pel_p, hip_p)
+    rg = np.where(use_pel, pel_g, hip_g)
+    err = np.linalg.norm((pj - rp[..., None, :]) - (gj - rg[..., None, :]), axis=-1)
+    return 1000.0 * metrics.nanmean(err)
 
 
 # --------------------------------------------------------------------------- scoring
-def evaluate_persons(gt, poses: Iterable[PoseResults]) -> dict:
+def evaluate_persons(gt, poses: Iterable[PoseResults], *, joints=None, warmup_s: float = 0.0) -> dict:
     """Person metrics of pose results against the truth (means over the person-frames both have).
 
-    Keys: j_err_ps_mm, j_err_pst_mm, pa_mpjpe_mm, v_err_ps_mm / v_err_pst_mm (NaN: the results
-    carry no mesh vertices), ang_err_livehps_deg, ang_err_global_deg, accel_err_mps2,
-    coverage (share of present true person-frames with a result), person_frames (scored),
-    plus the alignment counts of :func:`align_pose_results`.
+    joints: the joints to score (:func:`scored_joints`; the truth's own by default, NaN truth
+    joints are skipped); warmup_s: sweeps in the first ``warmup_s`` s are not scored. Keys:
+    j_err_ps_mm (pelvis-aligned; mid-hip aligned where the truth has no pelvis), j_err_pst_mm,
+    pa_mpjpe_mm, max_joint_err_mm (largest world joint error), v_err_ps_mm / v_err_pst_mm
+    (NaN: the results carry no mesh vertices), ang_err_livehps_deg, ang_err_global_deg (NaN
+    without a truth theta), accel_err_mps2, coverage (share of present true person-frames with
+    a result), person_frames (scored), joints_scored, plus the alignment counts of
+    :func:`align_pose_results`.
     """
     al = align_pose_results(gt, poses)
-    present, gj, gth = _truth_arrays(gt)
+    present, gj, gth = _truth_arrays(gt, joints, warmup_s)
     pj, pth = al["joints"], al["theta"]
     both = present & np.all(np.isfinite(pj), axis=(-1, -2))
     pj = np.where(both[..., None, None], pj, np.nan)
     gj_b = np.where(both[..., None, None], gj, np.nan)
-    th_ok = both & np.all(np.isfinite(pth), axis=(-1, -2)) & np.all(np.isfinite(gth), axis=(-1, -2))
+    if gth is None:
+        th_ok = np.zeros_like(both)
+        gth = np.full(pth.shape, np.nan)
+    else:
+        th_ok = both & np.all(np.isfinite(pth), axis=(-1, -2)) & np.all(np.isfinite(gth), axis=(-1, -2))
     pth = np.where(th_ok[..., None, None], pth, np.nan)
     gth_b = np.where(th_ok[..., None, None], gth, np.nan)
     n_present = int(present.sum())
+    d = np.linalg.norm(pj - gj_b, axis=-1)
+    scored = scored_joints(gt, joints)
+    full = bool(scored[0])
     return {
-        "j_err_ps_mm": metrics.j_err_ps_mm(pj, gj_b),
+        "j_err_ps_mm": metrics.j_err_ps_mm(pj, gj_b) if full else _root_aligned_mm(pj, gj_b),
         "j_err_pst_mm": metrics.j_err_pst_mm(pj, gj_b),
         "pa_mpjpe_mm": metrics.pa_mpjpe_mm(pj, gj_b),
+        "max_joint_err_mm": 1000.0 * float(np.nanmax(d)) if np.isfinite(d).any() else float("nan"),
+        "joints_scored": int(scored.sum()),
         "v_err_ps_mm": float("nan"),
         "v_err_pst_mm": float("nan"),
         "ang_err_livehps_deg": metrics.ang_err_livehps_deg(pth, gth_b),
@@ -240,32 +291,42 @@ def true_pairs(gt, camera_id: str, frame_indices: Iterable[int], lidar_seen: np.
     return np.array(rows, np.int64).reshape(-1, 3)
 
 
-def evaluate_camera(gt, camera_id: str, estimates: Iterable[CameraEstimate], lidar_seen: np.ndarray | None = None) -> dict:
+def evaluate_camera(gt, camera_id: str, estimates: Iterable[CameraEstimate], lidar_seen: np.ndarray | None = None,
+                    *, warmup_s: float = 0.0) -> dict:
     """Matching and pose metrics of one camera's estimates.
 
     Matching is scored on the frames whose true LiDAR time has a sweep within half a period
     (``match_frames``); pose on every frame of the truth. Keys: match_accuracy, matches_correct, matches_false, pairs_true, pairs_predicted,
     rot_err_deg / center_err_cm (mean over frames with a pose) and their medians, pose_frames
     (share of evaluated frames with a pose), clock_err_ms (mean |estimated - true offset| over
-    frames with a pose; NaN when the truth has no offset), frames (evaluated), truth_frames,
-    bad_frames (estimates whose seq is not a frame of the truth).
+    frames with a pose; NaN when the truth has no offset) and clock_err_final_ms (the same for
+    the last frame with a pose), frames (evaluated), truth_frames, bad_frames (estimates whose
+    seq is not a frame of the truth). warmup_s: frames whose true LiDAR time is in the first
+    ``warmup_s`` s of the truth's sweeps are not scored. A truth without per-detection persons
+    gives no matching figures, one without poses no pose errors (NaN).
     """
     if camera_id not in gt.cameras:
         raise EvaluationError(f"camera {camera_id!r}: not in the ground truth (has {sorted(gt.cameras)})")
     cam = gt.cameras[camera_id]
     nfc = len(cam.t_lidar)
-    est = [e for e in estimates if 0 <= e.seq < nfc]
+    t0 = float(np.asarray(gt.lidar_t, float)[0]) if len(gt.lidar_t) else 0.0
+    tl = np.asarray(cam.t_lidar, float)
+    est = [e for e in estimates if 0 <= e.seq < nfc and tl[e.seq] >= t0 + warmup_s - 1e-9]
     bad = sum(1 for e in estimates if not 0 <= e.seq < nfc)
     seqs = np.array([e.seq for e in est], np.int64)
     # matching is scored on frames with a LiDAR sweep within half a period of their true time
     sweep = nearest_frames(np.asarray(cam.t_lidar, float)[seqs] if len(seqs) else np.zeros(0), gt.lidar_t,
                            0.5 * lidar_period_s(gt))
     scorable = [e for e, sw in zip(est, sweep) if sw >= 0]
-    pred = [np.column_stack([np.full(len(e.matches), e.seq), e.matches]) for e in scorable if len(e.matches)]
-    pred_rows = np.concatenate(pred).astype(np.int64) if pred else np.zeros((0, 3), np.int64)
-    score = metrics.matching_scores(pred_rows, true_pairs(gt, camera_id, [e.seq for e in scorable], lidar_seen))
-    with_pose = [e for e in est if e.has_pose]
-    if with_pose:
+    has_det = bool(getattr(cam, "has_detections", True))  # a hand-made truth with detection_persons() has them
+    if has_det:
+        pred = [np.column_stack([np.full(len(e.matches), e.seq), e.matches]) for e in scorable if len(e.matches)]
+        pred_rows = np.concatenate(pred).astype(np.int64) if pred else np.zeros((0, 3), np.int64)
+        score = metrics.matching_scores(pred_rows, true_pairs(gt, camera_id, [e.seq for e in scorable], lidar_seen))
+    else:
+        score = metrics.matching_scores(np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64))
+    with_pose = sorted((e for e in est if e.has_pose), key=lambda e: e.seq)
+    if with_pose and getattr(cam, "R_cam_from_world", None) is not None:
         s = np.array([e.seq for e in with_pose])
         R = np.stack([e.R_cam_from_world for e in with_pose])
         t = np.stack([e.t_cam_from_world for e in with_pose])
@@ -273,13 +334,13 @@ def evaluate_camera(gt, camera_id: str, estimates: Iterable[CameraEstimate], lid
         tg = np.asarray(cam.t_cam_from_world, float)[s]
         rot = metrics.rotation_error_deg(R, Rg)
         cen = metrics.center_error_cm(R, t, Rg, tg)
-        true_off = getattr(cam, "clock_offset_s", None)
-        clock = (1000.0 * np.abs(np.array([e.clock_offset_s for e in with_pose]) - float(true_off))
-                 if true_off is not None else np.array([np.nan]))
     else:
-        rot = cen = clock = np.array([np.nan])
+        rot = cen = np.array([np.nan])
+    true_off = getattr(cam, "clock_offset_s", None)
+    clock = (1000.0 * np.abs(np.array([e.clock_offset_s for e in with_pose]) - float(true_off))
+             if true_off is not None and with_pose else np.array([np.nan]))
     return {
-        "match_accuracy": score.accuracy,
+        "match_accuracy": score.accuracy if has_det else float("nan"),
         "matches_correct": score.num_correct,
         "matches_false": score.num_false,
         "pairs_true": score.num_gt,
@@ -289,6 +350,7 @@ def evaluate_camera(gt, camera_id: str, estimates: Iterable[CameraEstimate], lid
         "center_err_cm": metrics.nanmean(cen),
         "center_err_cm_median": float(np.nanmedian(cen)) if np.isfinite(cen).any() else float("nan"),
         "clock_err_ms": metrics.nanmean(clock),
+        "clock_err_final_ms": float(clock[-1]),
         "pose_frames": len(with_pose) / len(est) if est else float("nan"),
         "frames": len(np.unique(seqs)),
         "match_frames": len(scorable),
@@ -298,16 +360,21 @@ def evaluate_camera(gt, camera_id: str, estimates: Iterable[CameraEstimate], lid
 
 
 def evaluate_truth(gt, poses: Iterable[PoseResults], estimates: Mapping[str, Iterable[CameraEstimate]], *,
-                   lidar_seen: np.ndarray | None = None) -> dict:
+                   lidar_seen: np.ndarray | None = None, joints=None, warmup_s: float = 0.0) -> dict:
     """The full report: ``{"persons": {...} or None, "cameras": {id: {...}}, "rows": [...]}``.
 
     ``lidar_seen`` (F, P) bool: persons the LiDAR stream reported per sweep (:func:`lidar_presence`),
-    restricting the true matching pairs. ``rows`` is the table :func:`format_table` prints and
-    ``freecap eval --json`` emits.
+    restricting the true matching pairs. ``joints``: the joints to score (:func:`scored_joints`);
+    ``warmup_s``: the first seconds are not scored (persons and cameras). ``rows`` is the table
+    :func:`format_table` prints and ``freecap eval --json`` emits. Cameras the truth does not
+    have are left out.
     """
+    if not warmup_s >= 0:
+        raise EvaluationError(f"warmup_s: must be >= 0, got {warmup_s!r}")
     poses = list(poses)
-    persons = evaluate_persons(gt, poses) if poses else None
-    cameras = {cid: evaluate_camera(gt, cid, est, lidar_seen) for cid, est in sorted(estimates.items())}
+    persons = evaluate_persons(gt, poses, joints=joints, warmup_s=warmup_s) if poses else None
+    cameras = {cid: evaluate_camera(gt, cid, est, lidar_seen, warmup_s=warmup_s)
+               for cid, est in sorted(estimates.items()) if cid in gt.cameras}
     return {"persons": persons, "cameras": cameras, "rows": report_rows(persons, cameras)}
 
 
@@ -316,6 +383,8 @@ _PERSON_ROWS = (
     ("J Err (PS)", "j_err_ps_mm", "mm", "person_frames"),
     ("J Err (PST)", "j_err_pst_mm", "mm", "person_frames"),
     ("PA-MPJPE", "pa_mpjpe_mm", "mm", "person_frames"),
+    ("max joint error", "max_joint_err_mm", "mm", "person_frames"),
+    ("joints scored", "joints_scored", "count", None),
     ("V Err (PS)", "v_err_ps_mm", "mm", None),
     ("V Err (PST)", "v_err_pst_mm", "mm", None),
     ("Ang Err (LiveHPS, |angle| diff)", "ang_err_livehps_deg", "deg", "theta_person_frames"),
@@ -333,6 +402,7 @@ _CAMERA_ROWS = (
     ("centre error (mean)", "center_err_cm", "cm", None),
     ("centre error (median)", "center_err_cm_median", "cm", None),
     ("clock offset error", "clock_err_ms", "ms", None),
+    ("clock offset error (final)", "clock_err_final_ms", "ms", None),
     ("frames with a pose", "pose_frames", "share", "frames"),
     ("frames evaluated", "frames", "count", "truth_frames"),
 )

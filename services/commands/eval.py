@@ -10,7 +10,10 @@ def _run(args) -> int:
     from services.evaluation import EvaluationError, evaluate, format_table
 
     try:
-        report = evaluate(args.recording, args.results)
+        joints = None
+        if args.joints:
+            joints = args.joints if args.joints in ("coco17", "smpl24") else [j for j in args.joints.split(",") if j]
+        report = evaluate(args.recording, args.results, joints=joints, warmup_s=args.warmup_s)
     except (EvaluationError, FileNotFoundError, ValueError, KeyError) as exc:
         print(f"freecap eval: {exc}", file=sys.stderr)
         return 2
@@ -33,4 +36,9 @@ def register(sub) -> None:
     p.add_argument("recording", help="recording directory holding ground_truth.npz")
     p.add_argument("results", help="results directory (results.smpl, camera.<id>.estimate streams)")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} instead of the table')
+    p.add_argument("--joints", default=None,
+                   help="score only these joints: coco17, or comma-separated SMPL-24 names (default: every joint the "
+                        "truth has; without a pelvis in the truth, J Err (PS) aligns the mid-hips)")
+    p.add_argument("--warmup-s", type=float, default=0.0,
+                   help="leave the first seconds out of every figure (persons and cameras), default 0")
     p.set_defaults(func=_run)
