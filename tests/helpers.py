@@ -113,3 +113,36 @@ def pytest_approx(v):
     import pytest
 
     return pytest.approx(v, rel=1e-12)
+
+
+def coco17_recording(src, dst, *, drop: float = 0.1, seed: int = 0):
+    """Copy recording ``src`` to ``dst`` with every LiDAR persons frame re-sent as an outside COCO-17
+    LiDAR model would: ``joint_set`` "coco17" (the 12 body joints that are SMPL joints), a share
+    ``drop`` of them NaN at random, no centroids (wire schema lidar_persons 1.1). Ground truth copied."""
+    import shutil
+
+    import msgpack
+
+    from freecap_core.skeleton import COCO_TO_SMPL_DIRECT
+    from services import schema
+    from services.recording import Recording, RecordingWriter
+
+    rec = Recording(src)
+    rng = np.random.default_rng(seed)
+    with RecordingWriter(dst, metadata=rec.metadata) as w:
+        for s in rec.streams:
+            for payload in rec.iter_bytes(s):
+                if s.endswith(".persons"):
+                    d = schema.unpack(payload)
+                    fr = schema.decode(payload)
+                    coco = np.full((fr.num_persons, 17, 3), np.nan, np.float32)
+                    conf = np.zeros((fr.num_persons, 17), np.float32)
+                    coco[:, COCO_TO_SMPL_DIRECT[:, 0]] = fr.joints[:, COCO_TO_SMPL_DIRECT[:, 1]]
+                    conf[:, COCO_TO_SMPL_DIRECT[:, 0]] = fr.confidence[:, COCO_TO_SMPL_DIRECT[:, 1]]
+                    coco[rng.random(coco.shape[:2]) < drop] = np.nan
+                    d.update(joints=schema.encode_array(coco), confidence=schema.encode_array(conf),
+                             joint_set="coco17", centroids=None)
+                    payload = msgpack.packb(d, use_bin_type=True)
+                w.append_bytes(s, payload)
+    if (rec.dir / "ground_truth.npz").exists():
+        shutil.copy(rec.dir / "ground_truth.npz", dst / "ground_truth.npz")

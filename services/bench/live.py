@@ -69,7 +69,9 @@ def scene_config(scene: str, seconds: float, *, lidar_hz=None, camera_fps=None, 
 
 
 def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float, workdir: Path, seed: int = 0,
-               offline: bool = False, matchers: int = 1) -> dict:
+               offline: bool = False, matchers: int = 1, recording: Path | None = None) -> dict:
+    """One live run (see the module docstring); ``recording``: replay this recording (with its
+    ground truth) instead of simulating ``scene``."""
     import httpx
 
     from ..commands.record import Recorder
@@ -81,8 +83,11 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
 
     cfg = scene_config(scene, seconds, lidar_hz=lidar_hz, camera_fps=camera_fps)
     rec_dir, live_dir = workdir / "scene", workdir / "live"
-    _log(f"simulating {scene} {seconds:.0f} s, LiDAR {lidar_hz:g} Hz, cameras {camera_fps:g} fps ...")
-    simulate_recording(cfg, rec_dir, seed=seed, seconds=seconds, points=False, overwrite=True, progress=False)
+    if recording is not None:
+        rec_dir = Path(recording)
+    else:
+        _log(f"simulating {scene} {seconds:.0f} s, LiDAR {lidar_hz:g} Hz, cameras {camera_fps:g} fps ...")
+        simulate_recording(cfg, rec_dir, seed=seed, seconds=seconds, points=False, overwrite=True, progress=False)
     rec = Recording(rec_dir)
     n_lidar = sum(1 for s in rec.streams if s.startswith("lidar.") for _ in rec.iter_bytes(s))
     n_cams = len([s for s in rec.streams if s.startswith("camera.")])

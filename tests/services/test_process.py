@@ -4,15 +4,11 @@
 from __future__ import annotations
 
 import json
-import shutil
 
-import msgpack
 import numpy as np
 import pytest
+from helpers import coco17_recording
 
-from freecap_core.frames import LidarPersons
-from freecap_core.skeleton import COCO_TO_SMPL_DIRECT
-from services import schema
 from services.cli import main
 from services.evaluation import align_pose_results, load_ground_truth, read_results
 from services.process import ProcessError, process_recording
@@ -84,35 +80,16 @@ def test_errors(recording, tmp_path, capsys):
 
 
 def test_partial_skeletons_from_a_coco17_lidar_model(recording, tmp_path, capsys):
-    """An outside LiDAR model sending COCO-17 joints (joint_set on the wire, NaN where it lost a joint,
-    no centroids): processed like any recording, every fused joint near the truth."""
+    """An outside LiDAR model sending COCO-17 joints (joint_set on the wire, 10 % of them NaN, no
+    centroids): processed like any recording, every fused joint near the truth."""
     part = tmp_path / "coco"
-    rec = Recording(recording)
-    rng = np.random.default_rng(0)
-    with RecordingWriter(part, metadata=rec.metadata) as w:
-        for s in rec.streams:
-            for payload in rec.iter_bytes(s):
-                if s.endswith(".persons"):
-                    d = schema.unpack(payload)
-                    fr = schema.decode(payload)
-                    assert isinstance(fr, LidarPersons)
-                    coco = np.full((fr.num_persons, 17, 3), np.nan, np.float32)
-                    conf = np.zeros((fr.num_persons, 17), np.float32)
-                    coco[:, COCO_TO_SMPL_DIRECT[:, 0]] = fr.joints[:, COCO_TO_SMPL_DIRECT[:, 1]]
-                    conf[:, COCO_TO_SMPL_DIRECT[:, 0]] = fr.confidence[:, COCO_TO_SMPL_DIRECT[:, 1]]
-                    coco[rng.random(coco.shape[:2]) < 0.1] = np.nan
-                    d.update(joints=schema.encode_array(coco), confidence=schema.encode_array(conf),
-                             joint_set="coco17", centroids=None)
-                    payload = msgpack.packb(d, use_bin_type=True)
-                w.append_bytes(s, payload)
-        shutil.copy(recording / "ground_truth.npz", part / "ground_truth.npz")
+    coco17_recording(recording, part, drop=0.1)
     assert main(["process", str(part), "-o", str(tmp_path / "res"), "-q"]) == 0
     got = _eval(part, tmp_path / "res", capsys)
     assert got[("persons", "J Err (PS)")] < 65.0
     gt = load_ground_truth(part / "ground_truth.npz")
     poses, _ = read_results(tmp_path / "res")
     J = align_pose_results(gt, poses)["joints"]
-    err = np.linalg.norm(J - gt.joints, axis=-1)
-    assert np.nanmax(err) < 0.6
+    assert np.nanmax(np.linalg.norm(J - gt.joints, axis=-1)) < 0.6
     conf = np.array([p.confidence for fr in poses for p in fr.persons])
     assert np.all(conf[:, [3, 6, 9]] < 1.0)  # spine: only what the cameras add
