@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .geometry import spd_solve
 from .skeleton import NUM_JOINTS, SMPL_PARENTS
-from .smpl_solver import _spd_solve
 
 #: Rigid links held at a steady length: the 23 bones (child, parent), then the sibling pairs of
 #: the two joints with three children (pelvis: hips + spine1; spine3: neck + collars), which
@@ -204,7 +204,7 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
         dg = np.maximum(np.diagonal(Ha, axis1=1, axis2=2), 1e-9)  # (A, 72)
         A = Ha.copy()
         A[:, np.arange(_N), np.arange(_N)] += la[:, None] * dg
-        step = _spd_solve(A, ga)  # x_new = x - step, (H + lam D) step = g
+        step = spd_solve(A, ga)  # x_new = x - step, (H + lam D) step = g
         jn = np.linalg.norm(step.reshape(-1, NUM_JOINTS, 3), axis=-1).max(-1)  # largest joint move (A,)
         s = np.minimum(1.0, max_step_m / np.maximum(jn, 1e-12))
         # predicted decrease of the quadratic model for the step scaled by s, with step^T H step

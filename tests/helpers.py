@@ -124,8 +124,8 @@ def coco17_recording(src, dst, *, drop: float = 0.1, seed: int = 0):
     import msgpack
 
     from freecap_core.skeleton import COCO_TO_SMPL_DIRECT
-    from services import schema
-    from services.recording import Recording, RecordingWriter
+    from services.bus import schema
+    from services.bus.recording import Recording, RecordingWriter
 
     rec = Recording(src)
     rng = np.random.default_rng(seed)

@@ -2,7 +2,7 @@
 
 Writes a results recording (``results.smpl``, ``fused.joints``, ``camera.<id>.estimate``) that
 ``freecap eval RECORDING RESULTS`` and ``freecap export RESULTS`` read; replay order and
-determinism: ``services/process.py``.
+determinism: ``services/offline/process.py``.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import sys
 
 
 def _run(args) -> int:
-    from services.process import ProcessError, process_recording
+    from services.offline.process import ProcessError, process_recording
     from services.progress import ProgressBar
 
     cameras = [c for c in args.cameras.split(",") if c] if args.cameras else None

@@ -1,0 +1,563 @@
+"""``freecap bench matching``: cross-sensor matching and camera pose on synthetic scenes (paper Table 3).
+
+For every (method, scene) it streams the scene's LiDAR persons frames and camera keypoints
+frames through one :class:`~freecap_core.matching.CameraMatcher` per camera, in capture order,
+and scores every camera frame after a 1 s warm-up against the scene's ground truth:
+
+- ``accuracy`` (%): correct matches / detections of people the LiDAR reported in the sweeps within
+  0.15 s of the frame (a detection left unmatched counts as a miss; a correct match of a person the
+  LiDAR last reported a little earlier counts on both sides);
+- ``false_matches`` (%): wrong matches / all matches emitted (a match to a false-positive
+  detection or to the wrong track);
+- ``fps``: camera frames processed per second of ``process()`` CPU time (``time.process_time``,
+  OpenCV limited to one thread: one core; CPU time rather than wall time so that other load on a
+  shared machine does not count), frames after the warm-up (steady state for the full method,
+  including its periodic clock/focal refits);
+- ``rot_err_deg`` / ``center_err_cm``: medians over frames with a pose; ``center_err_static_cm`` and
+  ``center_err_moving_cm`` split by camera trajectory; ``focal_err_pct``: |f - f_true| / f_true
+  at the end, for cameras that report no K; ``offset_err_ms``: |offset - true| at the end, max over
+  cameras; ``reacquire_s`` (blackout scene): time from people reappearing to the first "ok" frame;
+  ``max_call_ms`` / ``refit_call_ms_max``: the longest ``process()`` call (CPU ms) after the warm-up, of all
+  calls and of calls that did clock/focal refit work (the refits are time-sliced, ``refit_budget_ms``);
+  ``refit_steps_call_max``: the most refit steps (one window frame's LM pose each) done in one call.
+
+The "blackout" scene blanks every camera frame (no detections) for 2 s from t = 3 s: the
+camera pointed away. Ablations (P, P&T, KP, KPs, P&K) are per-frame methods without clock or focal
+estimation; to bound the run time they process every ``stride``-th camera frame. ``--json``
+prints exactly ``{"rows": [...]}`` on stdout; progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from freecap_core.frames import CameraKeypoints, LidarPersons
+from freecap_core.geometry import angle_between_deg
+from freecap_core.matching import METHODS, CameraMatcher, MatchingConfig
+
+WARMUP_S = 1.0
+BLACKOUT = (3.0, 5.0)
+
+
+def _scenes(quick: bool):
+    """(name, SceneConfig, seconds, options) of the benchmark scenes."""
+    from freecap_core.synthetic import CameraSpec, SceneConfig, make_intrinsics, preset_config
+
+    secs = 5.0 if quick else 8.0
+
+    def cam(cid, **kw):
+        w, h = kw.pop("size", (1280, 720))
+        return CameraSpec(camera_id=cid, intrinsics=make_intrinsics(w, h, kw.pop("f", 0.75)), **kw)
+
+    scenes = [
+        ("people2", SceneConfig(name="people2", num_people=2, area_center_m=(8.0, 0.0), area_size_m=(6.0, 6.0),
+                                cameras=[cam("static0", distance_m=7.0, azimuth_deg=20.0),
+                                         cam("orbit0", trajectory="orbit", distance_m=7.0, azimuth_deg=-60.0)]),
+         secs, {}),
+        ("people5", preset_config("mixed5", secs), secs, {}),
+        ("people10", preset_config("ten_people_4cams", secs), secs, {}),
+        ("people20", preset_config("crowd20", secs), secs, {}),
+        ("sync_crowd", preset_config("sync_crowd", secs), secs, {}),
+        ("no_K", SceneConfig(name="no_K", num_people=6, area_center_m=(9.0, 0.0), area_size_m=(8.0, 8.0),
+                             cameras=[cam("static_noK", reports_K=False, f=0.6, azimuth_deg=10.0),
+                                      cam("orbit_noK", reports_K=False, f=1.1, size=(1920, 1080),
+                                          trajectory="orbit", azimuth_deg=-70.0)]),
+         secs, {}),
+        ("offset", SceneConfig(name="offset", num_people=6, area_center_m=(9.0, 0.0), area_size_m=(8.0, 8.0),
+                               cameras=[cam("static_p250", clock_offset_s=0.25, azimuth_deg=15.0),
+                                        cam("handheld_m200", clock_offset_s=-0.2, trajectory="handheld",
+                                            azimuth_deg=-45.0, distance_m=7.0)]),
+         secs, {}),
+        ("blackout", SceneConfig(name="blackout", num_people=5, area_center_m=(9.0, 0.0), area_size_m=(8.0, 8.0),
+                                 cameras=[cam("static0", azimuth_deg=15.0),
+                                          cam("orbit0", trajectory="orbit", azimuth_deg=-50.0)]),
+         max(secs, 7.0), {"blackout": BLACKOUT}),
+    ]
+    if quick:
+        keep = {"people5", "people10", "sync_crowd", "no_K", "blackout"}
+        scenes = [s for s in scenes if s[0] in keep]
+        scenes = [(n, replace(c, cameras=c.cameras[:2]), s, o) for n, c, s, o in scenes]
+    return scenes
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def benchmark_scene(name: str, seed: int, quick: bool = False):
+    """Build benchmark scene ``name`` (see :func:`_scenes`) for ``seed`` -> (scene, options); options holds
+    ``"blackout": (t0, t1)`` (LiDAR clock, s) for the blackout scene. For tests that pin a benchmark case."""
+    from freecap_core.synthetic import build_scene
+
+    for n, cfg, secs, opts in _scenes(quick):
+        if n == name:
+            return build_scene(cfg, seed=seed, seconds=secs), dict(opts)
+    raise KeyError(f"no benchmark scene {name!r}")
+
+
+def _pose_errors(R, t, R_true, t_true) -> tuple[float, float]:
+    """Rotation error (deg) and camera-centre error (cm) of the pose (R world->camera, t metres) against the truth."""
+    return angle_between_deg(R, R_true), float(np.linalg.norm(-R.T @ t + R_true.T @ t_true)) * 100
+
+
+def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: MatchingConfig | None = None) -> dict:
+    """Run one method over every camera of a built scene; returns the row (without method/scene names)."""
+    gt = scene.ground_truth
+    cfg = config or MatchingConfig(method=method)
+    matchers = {c.camera_id: CameraMatcher(c.camera_id, cfg) for c in scene.cameras}
+    lidar_present: list[tuple[float, set]] = []
+    correct = wrong = total = 0
+    rot, cen_static, cen_moving = [], [], []
+    proc_t, proc_n = 0.0, 0
+    reacq = []
+    seen_after_blackout: dict[str, float | None] = {cid: None for cid in matchers}
+    counters = {cid: 0 for cid in matchers}
+    max_call = refit_call = 0.0
+    refit_steps = 0
+    for f in scene.iter_frames():
+        if isinstance(f, LidarPersons):
+            lidar_present.append((f.t, set(f.track_ids.tolist())))
+            for m in matchers.values():
+                m.add_lidar(f)
+            continue
+        if not isinstance(f, CameraKeypoints):
+            continue
+        cid = f.camera_id
+        counters[cid] += 1
+        if stride > 1 and counters[cid] % stride:
+            continue
+        ct = gt.cameras[cid]
+        t_l = float(ct.t_lidar[f.seq])
+        blank = blackout is not None and blackout[0] <= t_l < blackout[1]
+        if blank:
+            f = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, np.zeros((0, 17, 2)), np.zeros((0, 17)), K=f.K)
+        t0 = time.process_time()
+        est = matchers[cid].process(f)
+        dt = time.process_time() - t0
+        if t_l < ct.t_lidar[0] + WARMUP_S:
+            continue
+        proc_t += dt
+        proc_n += 1
+        max_call = max(max_call, dt)
+        steps = matchers[cid].state.refit_steps_last
+        if steps:
+            refit_call = max(refit_call, dt)
+            refit_steps = max(refit_steps, steps)
+        if blank:
+            continue
+        pid = ct.detection_persons(f.seq)
+        # people the LiDAR reported around this instant (the sweeps bracketing t_l)
+        near = set()
+        for tl, ids in lidar_present[-3:]:
+            if abs(tl - t_l) <= 0.15:
+                near |= ids
+        ok = np.zeros(len(pid), bool)
+        for lid, d in est.matches:
+            if pid[d] == lid:
+                ok[d] = True
+            else:
+                wrong += 1
+        correct += int(ok.sum())
+        # truth: detections of people the LiDAR reported in the sweeps within 0.15 s, plus correct
+        # matches of people it reported a little earlier (a one-sweep LiDAR dropout held over)
+        total += int((ok | np.isin(pid, list(near))).sum()) if near else int(ok.sum())
+        if blackout is not None and t_l >= blackout[1] and seen_after_blackout[cid] is None and est.status == "ok":
+            seen_after_blackout[cid] = t_l - blackout[1]
+        if est.R_cam_from_world is not None:
+            R, t = ct.R_cam_from_world[f.seq], ct.t_cam_from_world[f.seq]
+            r_err, c_err = _pose_errors(est.R_cam_from_world, est.t_cam_from_world, R, t)
+            rot.append(r_err)
+            (cen_static if ct.trajectory == "static" else cen_moving).append(c_err)
+    if blackout is not None:
+        reacq = [v if v is not None else float("inf") for v in seen_after_blackout.values()]
+    focal, offset = [], []
+    for cid, m in matchers.items():
+        ct = gt.cameras[cid]
+        if not ct.reports_K and method == "P&T&K":
+            focal.append(abs(m.state.focal_px / ct.K[0, 0] - 1) * 100)
+        if method == "P&T&K":
+            offset.append(abs(m.clock_offset_s - ct.clock_offset_s) * 1000)
+
+    def med(v):
+        return round(float(np.median(v)), 3) if v else None
+
+    return {
+        "persons": int(len(gt.person_ids)), "cameras": len(matchers),
+        "accuracy": round(100.0 * correct / max(total, 1), 2),
+        "false_matches": round(100.0 * wrong / max(correct + wrong, 1), 3),
+        "fps": round(proc_n / proc_t, 1) if proc_t > 0 else None,
+        "rot_err_deg": med(rot), "center_err_cm": med(cen_static + cen_moving),
+        "center_err_static_cm": med(cen_static), "center_err_moving_cm": med(cen_moving),
+        "focal_err_pct": round(max(focal), 2) if focal else None,
+        "offset_err_ms": round(max(offset), 1) if offset else None,
+        "reacquire_s": round(max(reacq), 3) if reacq else None,
+        "max_call_ms": round(1e3 * max_call, 2), "refit_call_ms_max": round(1e3 * refit_call, 2),
+        "refit_steps_call_max": refit_steps,
+        "frames": proc_n, "correct": correct, "wrong": wrong, "truth": total,
+    }
+
+
+def timing_sweep(counts, *, seconds: float, seed: int = 0, repeats: int = 2,
+                 config: MatchingConfig | None = None) -> list[dict]:
+    """CPU ms per tracked camera frame of the full method (median over frames without a proposal search or
+    clock/focal refit work), of one full proposal search (all pairs, no body-pose term), of one refit run to
+    completion (``refit_ms``: the work, time-sliced over frames in the live matcher) and the median of the
+    calls that carried refit slices (``refit_call_ms``), vs people.
+
+    Each scene is streamed ``repeats`` times and the smallest median is reported (CPU time still grows
+    with other load on a shared machine: caches, memory bandwidth, hyper-threads); ``ms_per_frame_runs``
+    holds every run's median."""
+    from freecap_core.synthetic import CameraSpec, SceneConfig, build_scene, make_intrinsics
+
+    rows = []
+    for n in counts:
+        cfg = SceneConfig(name=f"sweep{n}", num_people=n, motion_mix=(("walk", 0.5), ("wave", 0.25), ("dance", 0.25)),
+                          area_center_m=(10.0, 0.0), area_size_m=(9.0, 9.0),
+                          cameras=[CameraSpec("cam0", make_intrinsics(1920, 1080, 0.7), distance_m=11.0,
+                                              miss_rate=0.0, fp_rate=0.0)])
+        scene = build_scene(cfg, seed=seed, seconds=seconds)
+        runs = [_time_stream(scene, config) for _ in range(max(1, repeats))]
+        med = [float(np.median(r[0])) if r[0] else None for r in runs]
+        ok = [v for v in med if v is not None]
+        search = [float(np.median(r[1])) for r in runs if r[1]]
+        refit = [float(np.median(r[2])) for r in runs if r[2]]
+        refit_call = [float(np.median(r[3])) for r in runs if r[3]]
+        best = min(ok) if ok else None
+        rows.append({"persons": n, "ms_per_frame": round(1e3 * best, 3) if best else None,
+                     "fps": round(1.0 / best, 1) if best else None,
+                     "ms_per_frame_runs": [round(1e3 * v, 3) if v else None for v in med],
+                     "full_search_ms": round(1e3 * min(search), 2) if search else None,
+                     "refit_ms": round(1e3 * min(refit), 1) if refit else None,
+                     "refit_call_ms": round(1e3 * min(refit_call), 2) if refit_call else None,
+                     "detections": int(np.median([len(scene.camera_frame("cam0", i).keypoints) for i in range(5)]))})
+        _progress(f"  timing {n:2d} people: {rows[-1]}")
+    return rows
+
+
+def _time_stream(scene, config=None):
+    """Stream one timing scene through a fresh matcher -> CPU seconds of (tracked frames, full searches, refits
+    run to completion, calls carrying refit slices)."""
+    from freecap_core.bodypose import camera_pcm_keypoints
+    from freecap_core.matching import person_sizes
+    from freecap_core.timesync import run_steps
+
+    m = CameraMatcher("cam0", config)
+    times, search, refit, refit_call = [], [], [], []
+    last = None
+    for f in scene.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+        elif isinstance(f, CameraKeypoints):
+            n_search, n_refit = m.state.searches, m.state.refits
+            t0 = time.process_time()
+            est = m.process(f)
+            dt = time.process_time() - t0
+            st = m.state
+            if f.t > WARMUP_S and est.status == "ok":
+                last = (f, est.K)
+                if st.searches == n_search and st.refits == n_refit and not st.refit_steps_last:
+                    times.append(dt)
+                elif st.refit_steps_last and st.searches == n_search:
+                    refit_call.append(dt)
+            if f.t > WARMUP_S and len(search) < 5 and len(m._lidar):
+                lids, X3, w3 = m._lidar_at(f.t)
+                x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
+                K = est.K
+                t0 = time.process_time()
+                m.opt_match(X3, w3, x2, w2, person_sizes(x2, w2), K)
+                search.append(time.process_time() - t0)
+    for _ in range(3 if last is not None else 0):  # a tracked-frame refit run to completion (not applied)
+        t0 = time.process_time()
+        r = m._start_refit(last[0], last[1], coarse=False)
+        if r is not None:
+            run_steps(r.steps)
+            refit.append(time.process_time() - t0)
+    return times, search, refit, refit_call
+
+
+def _selected_scenes(args) -> list:
+    """The benchmark scenes (quick or full), narrowed to ``--scenes`` when given."""
+    scenes = _scenes(bool(args.quick))
+    if args.scenes:
+        want = set(args.scenes.split(","))
+        scenes = [s for s in scenes if s[0] in want]
+    return scenes
+
+
+def _budget(args) -> dict:
+    """MatchingConfig keyword for ``--refit-budget-ms`` (empty: the config's default)."""
+    return {} if args.refit_budget_ms is None else {"refit_budget_ms": args.refit_budget_ms}
+
+
+def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "huber") -> list[dict]:
+    """What camera pose the scene's keypoints allow at best: each camera's pose fitted with the true person
+    pairs and the true clock (the matcher knows neither), on the matcher's 15 PCM points (LiDAR joints
+    interpolated to each camera frame's true LiDAR time; points of score >= ``min_score`` on both sides).
+
+    A static camera: one pose -- and, without K, one focal length -- fitted offline to every frame of the
+    scene (a causal estimator has less); a moving camera: one pose per frame, median over the frames after
+    the warm-up. ``loss``: the scipy ``least_squares`` loss (scale 5 px); every fit starts from the truth.
+    -> one row per camera: camera, trajectory, reports_K, frames, points, rot_err_deg, center_err_cm,
+    focal_err_pct (None with K)."""
+    from scipy.optimize import least_squares
+
+    from freecap_core.bodypose import camera_pcm_keypoints, lidar_pcm_joints
+    from freecap_core.geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix, project_pinhole
+    from freecap_core.timesync import LidarBuffer
+
+    gt = scene.ground_truth
+    buf = LidarBuffer(horizon_s=1e6, reduce=lidar_pcm_joints)
+    frames: dict[str, list] = {}
+    for f in scene.iter_frames():
+        if isinstance(f, LidarPersons):
+            buf.push(f.t, f.track_ids, f.joints, f.confidence)
+        elif isinstance(f, CameraKeypoints):
+            frames.setdefault(f.camera_id, []).append(f)
+
+    def pairs(cid, f):
+        ct = gt.cameras[cid]
+        t_l = float(ct.t_lidar[f.seq])
+        if blackout is not None and blackout[0] <= t_l < blackout[1]:
+            return None
+        ids, X3, w3 = buf.at(t_l)
+        x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
+        pid = ct.detection_persons(f.seq)
+        Xs, xs = [], []
+        for d, p in enumerate(pid):
+            k = np.flatnonzero(ids == p)
+            if len(k):
+                ok = (w3[k[0]] >= min_score) & (w2[d] >= min_score) & np.isfinite(X3[k[0]]).all(-1)
+                Xs.append(X3[k[0]][ok])
+                xs.append(x2[d][ok])
+        return (np.concatenate(Xs), np.concatenate(xs)) if Xs else None
+
+    def fit(X, x, K, R, t, free_f):
+        c = K[:2, 2]
+
+        def res(q):
+            fk = q[6] if free_f else K[0, 0]
+            r = (project_pinhole(X, opencv_rvec_to_matrix(q[:3]), q[3:6], np.array([[fk, 0, c[0]], [0, fk, c[1]], [0, 0, 1]]))
+                 - x).ravel()
+            return np.nan_to_num(r, nan=1e3)  # a point behind the camera (NaN projection): a large residual
+
+        q0 = np.concatenate([opencv_matrix_to_rvec(R), t] + ([[K[0, 0]]] if free_f else []))
+        q = least_squares(res, q0, loss=loss, f_scale=5.0, x_scale="jac").x
+        return opencv_rvec_to_matrix(q[:3]), q[3:6], (q[6] if free_f else None)
+
+    rows = []
+    for cid, fr in frames.items():
+        ct = gt.cameras[cid]
+        data = [(f.seq, pairs(cid, f)) for f in fr if ct.t_lidar[f.seq] >= ct.t_lidar[0] + WARMUP_S
+                or ct.trajectory == "static"]
+        data = [(seq, d) for seq, d in data if d is not None and len(d[0]) >= 6]
+        if not data:
+            continue
+        row = {"camera": cid, "trajectory": ct.trajectory, "reports_K": bool(ct.reports_K), "frames": len(data),
+               "points": int(sum(len(d[0]) for _, d in data)), "focal_err_pct": None}
+        if ct.trajectory == "static":
+            X = np.concatenate([d[0] for _, d in data])
+            x = np.concatenate([d[1] for _, d in data])
+            R, t, f = fit(X, x, ct.K, ct.R_cam_from_world[0], ct.t_cam_from_world[0], not ct.reports_K)
+            row["rot_err_deg"], row["center_err_cm"] = (round(v, 3) for v in _pose_errors(
+                R, t, ct.R_cam_from_world[0], ct.t_cam_from_world[0]))
+            if f is not None:
+                row["focal_err_pct"] = round(abs(f / ct.K[0, 0] - 1) * 100, 2)
+        else:
+            errs = [_pose_errors(*fit(X, x, ct.K, ct.R_cam_from_world[seq], ct.t_cam_from_world[seq], False)[:2],
+                           ct.R_cam_from_world[seq], ct.t_cam_from_world[seq]) for seq, (X, x) in data]
+            row["rot_err_deg"], row["center_err_cm"] = (round(float(v), 3) for v in np.median(errs, axis=0))
+        rows.append(row)
+    return rows
+
+
+def run_floor(args) -> int:
+    """``--floor``: :func:`pose_floor` for every camera of the selected scenes."""
+    from freecap_core.synthetic import build_scene
+
+    rows = []
+    t_start = time.perf_counter()
+    scenes = _selected_scenes(args)
+    for k, (name, cfg, secs, opts) in enumerate(scenes, 1):
+        for r in pose_floor(build_scene(cfg, seed=args.seed, seconds=secs), blackout=opts.get("blackout")):
+            rows.append({"scene": name, "seed": args.seed, **r})
+        _progress(f"[{'#' * int(30 * k / len(scenes)):<30}] {k}/{len(scenes)} {name} "
+                  f"(total {time.perf_counter() - t_start:.0f}s)")
+    if args.json:
+        print(json.dumps({"rows": rows}))
+    else:
+        print("camera pose with the true pairs and clock (static: one fit to all frames; moving: per frame)")
+        print(f"{'scene':11s} {'camera':14s} {'trajectory':10s} {'K':>3s} {'frames':>6s} {'rot°':>6s} {'ctr cm':>7s} "
+              f"{'f err%':>6s}")
+        for r in rows:
+            print(f"{r['scene']:11s} {r['camera']:14s} {r['trajectory']:10s} {'yes' if r['reports_K'] else 'no':>3s} "
+                  f"{r['frames']:6d} {r['rot_err_deg']:6.2f} {r['center_err_cm']:7.1f} {_fmt(r['focal_err_pct'], '6.2f')}")
+    _progress(f"done in {time.perf_counter() - t_start:.0f}s")
+    return 0
+
+
+def _overall(rows: list[dict]) -> tuple[float, float, int, int, int]:
+    """(accuracy %, false %, correct, wrong, truth) summed over rows of ``evaluate``."""
+    c = sum(r["correct"] for r in rows)
+    w = sum(r["wrong"] for r in rows)
+    tot = sum(r["truth"] for r in rows)
+    return round(100.0 * c / max(tot, 1), 2), round(100.0 * w / max(c + w, 1), 3), c, w, tot
+
+
+def run_seeds(args, seeds: list[int]) -> int:
+    """The full method over every scene for each seed: per-seed overall accuracy / false matches and their
+    mean (the figure the issue's >= 99 % target is judged on; one seed flatters or punishes)."""
+    from freecap_core.synthetic import build_scene
+
+    scenes, budget = _selected_scenes(args), _budget(args)
+    rows, per_seed = [], []
+    t_start = time.perf_counter()
+    jobs = [(seed, sc) for seed in seeds for sc in scenes]
+    for k, (seed, (name, cfg, secs, opts)) in enumerate(jobs, 1):
+        row = evaluate(build_scene(cfg, seed=seed, seconds=secs), "P&T&K", blackout=opts.get("blackout"),
+                       config=MatchingConfig(**budget))
+        rows.append({"method": "P&T&K", "seed": seed, "scene": name, **row})
+        bar = "#" * int(30 * k / len(jobs))
+        _progress(f"[{bar:<30}] {k}/{len(jobs)} seed {seed} {name:11s} acc {row['accuracy']:6.2f}% "
+                  f"false {row['false_matches']:.3f}% (total {time.perf_counter() - t_start:.0f}s)")
+        if k == len(jobs) or jobs[k][0] != seed:
+            acc, false, c, w, tot = _overall([r for r in rows if r.get("seed") == seed and r["scene"] != "all"])
+            per_seed.append((acc, false))
+            rows.append({"method": "P&T&K", "seed": seed, "scene": "all", "accuracy": acc, "false_matches": false,
+                         "correct": c, "wrong": w, "truth": tot})
+    mean = {"method": "P&T&K", "seed": None, "scene": "mean over seeds",
+            "accuracy": round(float(np.mean([a for a, _ in per_seed])), 2),
+            "false_matches": round(float(np.mean([f for _, f in per_seed])), 3)}
+    rows.append(mean)
+    if args.json:
+        print(json.dumps({"rows": rows}))
+    else:
+        print(f"{'seed':>4s} {'scene':16s} {'acc%':>7s} {'false%':>7s} {'rot°':>6s} {'static cm':>9s} {'moving cm':>9s}")
+        for r in rows:
+            print(f"{_fmt(r['seed'], '4d')} {r['scene']:16s} {r['accuracy']:7.2f} {r['false_matches']:7.3f} "
+                  f"{_fmt(r.get('rot_err_deg'), '6.2f')} {_fmt(r.get('center_err_static_cm'), '9.1f')} "
+                  f"{_fmt(r.get('center_err_moving_cm'), '9.1f')}")
+    _progress(f"done in {time.perf_counter() - t_start:.0f}s")
+    return 0
+
+
+def run(args) -> int:
+    import cv2
+
+    from freecap_core.synthetic import build_scene
+
+    cv2.setNumThreads(1)  # one core
+    if args.floor:
+        return run_floor(args)
+    if args.seeds:
+        try:
+            seeds = [int(v) for v in args.seeds.split(",")]
+        except ValueError:
+            print(f"--seeds wants comma-separated integers, got {args.seeds!r}", file=sys.stderr)
+            return 2
+        return run_seeds(args, seeds)
+
+    quick = bool(args.quick)
+    methods = [m for m in (args.methods.split(",") if args.methods else METHODS)]
+    for m in methods:
+        if m not in METHODS:
+            print(f"unknown method {m!r}; methods: {', '.join(METHODS)}", file=sys.stderr)
+            return 2
+    scenes = _selected_scenes(args)
+    stride = args.stride or (6 if quick else 3)
+    budget = _budget(args)
+    rows = []
+    jobs = [(m, s) for s in scenes for m in methods if not (m == "KPs" and s[1].total_people > 5)]
+    t_start = time.perf_counter()
+    built = {}
+    for k, (method, (name, cfg, secs, opts)) in enumerate(jobs, 1):
+        if name not in built:
+            built.clear()
+            built[name] = build_scene(cfg, seed=args.seed, seconds=secs)
+        scene = built[name]
+        t0 = time.perf_counter()
+        row = evaluate(scene, method, stride=1 if method == "P&T&K" else stride, blackout=opts.get("blackout"),
+                       config=MatchingConfig(method=method, **budget))
+        row = {"method": method, "scene": name, **row}
+        rows.append(row)
+        bar = "#" * int(30 * k / len(jobs))
+        _progress(f"[{bar:<30}] {k}/{len(jobs)} {method:6s} {name:11s} acc {row['accuracy']:6.2f}% "
+                  f"false {row['false_matches']:.3f}% ({time.perf_counter() - t0:.1f}s, total "
+                  f"{time.perf_counter() - t_start:.0f}s)")
+    full = [r for r in rows if r["method"] == "P&T&K"]
+    if full:
+        acc, false, c, w, tot = _overall(full)
+        rows.append({"method": "P&T&K", "scene": "all", "persons": None, "cameras": sum(r["cameras"] for r in full),
+                     "accuracy": acc, "false_matches": false,
+                     "fps": None, "rot_err_deg": None, "center_err_cm": None, "center_err_static_cm": None,
+                     "center_err_moving_cm": None, "focal_err_pct": None, "offset_err_ms": None, "reacquire_s": None,
+                     "frames": sum(r["frames"] for r in full), "correct": c, "wrong": w, "truth": tot})
+    sweep = [] if args.no_timing else timing_sweep((1, 5, 10, 20) if quick else (1, 2, 5, 10, 15, 20),
+                                                   seconds=3.0 if quick else 4.0, seed=args.seed,
+                                                   config=MatchingConfig(**budget))
+    for r in sweep:
+        rows.append({"method": "P&T&K", "scene": f"timing{r['persons']}", **r})
+    if args.json:
+        print(json.dumps({"rows": rows}))
+    else:
+        _print_table(rows)
+    _progress(f"done in {time.perf_counter() - t_start:.0f}s")
+    return 0
+
+
+def _fmt(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+def _print_table(rows) -> None:
+    head = (f"{'method':7s} {'scene':11s} {'pers':>4s} {'cams':>4s} {'acc%':>7s} {'false%':>7s} {'fps':>7s} "
+            f"{'rot°':>6s} {'ctr cm':>7s} {'static':>7s} {'moving':>7s} {'f err%':>6s} {'off ms':>6s} {'reacq s':>7s} "
+            f"{'max ms':>7s}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        if "ms_per_frame" in r:
+            continue
+        print(f"{r['method']:7s} {r['scene']:11s} {_fmt(r['persons'], '4d')} {_fmt(r['cameras'], '4d')} "
+              f"{_fmt(r['accuracy'], '7.2f')} {_fmt(r['false_matches'], '7.3f')} {_fmt(r['fps'], '7.1f')} "
+              f"{_fmt(r['rot_err_deg'], '6.2f')} {_fmt(r['center_err_cm'], '7.1f')} "
+              f"{_fmt(r['center_err_static_cm'], '7.1f')} {_fmt(r['center_err_moving_cm'], '7.1f')} "
+              f"{_fmt(r['focal_err_pct'], '6.2f')} {_fmt(r['offset_err_ms'], '6.1f')} {_fmt(r['reacquire_s'], '7.2f')} "
+              f"{_fmt(r.get('max_call_ms'), '7.1f')}")
+    sweep = [r for r in rows if "ms_per_frame" in r]
+    if sweep:
+        print()
+        print("full method, static 1080p camera, CPU ms: per tracked frame (median, frames without a search or a "
+              "clock/focal refit work), one full proposal search, one refit's work (after 10-320 tracked frames, then every 900; "
+              "time-sliced: median call carrying refit slices in the last column)")
+        print(f"{'people':>6s} {'dets':>5s} {'ms/frame':>9s} {'fps':>8s} {'search ms':>10s} {'refit ms':>9s} "
+              f"{'refit call':>10s}")
+        for r in sweep:
+            print(f"{r['persons']:6d} {r['detections']:5d} {_fmt(r['ms_per_frame'], '9.3f')} {_fmt(r['fps'], '8.1f')} "
+                  f"{_fmt(r['full_search_ms'], '10.2f')} {_fmt(r['refit_ms'], '9.1f')} "
+                  f"{_fmt(r.get('refit_call_ms'), '10.2f')}")
+
+
+def register(bench_subparsers) -> None:
+    p = bench_subparsers.add_parser("matching", help="cross-sensor matching + camera pose on synthetic scenes (Table 3)")
+    p.add_argument("--quick", action="store_true", help="a ~1 minute version (fewer, shorter scenes)")
+    p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
+    p.add_argument("--methods", default="", help=f"comma-separated subset of {','.join(METHODS)}")
+    p.add_argument("--scenes", default="", help="comma-separated subset of the scene names")
+    p.add_argument("--stride", type=int, default=0, help="ablations process every n-th camera frame (default 3, quick 6)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", default="",
+                   help="comma-separated seeds (e.g. 0,1,2,3,4): the full method only, every scene per seed, "
+                        "per-seed overall accuracy and the mean over seeds (no ablations, no timing)")
+    p.add_argument("--no-timing", action="store_true", help="skip the ms-per-frame vs people sweep")
+    p.add_argument("--floor", action="store_true",
+                   help="instead: each camera's pose fitted with the true pairs and clock (what the keypoints "
+                        "allow at best; static cameras: one fit to every frame)")
+    p.add_argument("--refit-budget-ms", type=float, default=None,
+                   help="MatchingConfig.refit_budget_ms (ms of clock/focal refit work per camera frame; 0 = "
+                        "blocking refits; default: the config's)")
+    p.set_defaults(func=run)
