@@ -45,10 +45,11 @@ import numpy as np
 
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
-from .fusion_solve import LINKS, NUM_LINKS, CamStack, FusionObjective, SolveStats, data_terms, solve_damped
+from .fusion_bones import TEMPLATE_BONE_FRACTION, nanmedian, update_track_bones
+from .fusion_solve import NUM_LINKS, CamStack, FusionObjective, SolveStats, data_terms, solve_damped
 from .geometry import matrix_to_rotvec, rotvec_to_matrix
 from .posed_template import posed_template
-from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_MIRROR, SMPL_PARENTS, template_offsets
+from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
 USABLE_STATUSES = ("ok", "tracking")
@@ -222,16 +223,6 @@ def _view_obs(view: CameraView, index_of: dict, P: int, min_score: float):
     return uv, w
 
 
-def _nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
-    """np.nanmedian along ``axis`` by one sort (NaN sorts last), without its masked-array path; NaN where all NaN."""
-    a = np.moveaxis(np.asarray(a, dtype=float), axis, -1)
-    srt = np.sort(a, axis=-1)
-    n = np.sum(~np.isnan(a), axis=-1)
-    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
-    hi = np.take_along_axis(srt, np.maximum(n // 2, 0)[..., None].clip(max=max(a.shape[-1] - 1, 0)), -1)[..., 0]
-    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
-
-
 class Fuser:
     """Stateful multi-person fuser (one per site). See the module docstring for the objective.
 
@@ -343,7 +334,7 @@ class Fuser:
         tracks = [self._tracks.setdefault(int(i), _Track(bone_samples=deque(maxlen=cfg.bone_window))) for i in ids]
 
         # ---- the template posed by the observed joints: the prior of the joints the LiDAR did not give
-        bones = np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * _TMPL_FRAC
+        bones = np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * TEMPLATE_BONE_FRACTION
                           for tr in tracks])
         previous = np.array([tr.joints[-1] if len(tr.joints) else np.full((NUM_JOINTS, 3), np.nan) for tr in tracks])
         recent = np.array([t - tr.evidence_t <= cfg.prior_memory_s for tr in tracks])  # (P, 24)
@@ -389,7 +380,7 @@ class Fuser:
                 r = np.linalg.norm(uvL - cam.uv, axis=-1) / sig
             r = np.where(valid, r, np.nan)
             cnt = valid.sum(1)
-            med = _nanmedian(np.where(cnt[:, None] > 0, r, 0.0), axis=1)
+            med = nanmedian(np.where(cnt[:, None] > 0, r, 0.0), axis=1)
             used[:, c] = (cnt >= 3) & (med <= cfg.gate)
             # camera-level consistency: running median normalised residual over all its people;
             # a consistent camera sits at the Rayleigh median 1.18, a wrong K/pose/noisy one above
@@ -421,7 +412,7 @@ class Fuser:
         wb = np.isfinite(ell) / cfg.bone_sigma_m**2  # (P, NL): links without an estimate yet are free
         ell = np.where(np.isfinite(ell), ell, 0.0)
         if np.any(~seen):  # refresh the prior with this frame's bone lengths
-            bones = np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * _TMPL_FRAC
+            bones = np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * TEMPLATE_BONE_FRACTION
                               for tr in tracks])
             prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent)
         wP = np.where(~seen & prior_ok, 1.0 / cfg.prior_sigma_m**2, 0.0)
@@ -575,60 +566,8 @@ class Fuser:
         return s * _EXTREMITY_SCALE(cfg.extremity_factor) * cam.quality
 
     def _update_bones(self, tracks, x, cov):
-        """Add bone-length samples from the data-only estimate; update each track's link lengths.
-
-        A sample is the squared length |d|^2 with the joints' covariance trace subtracted
-        (E|d|^2 = l^2 + tr(cov_a + cov_b) for unbiased joints). Per bone: the square root of the
-        mean of the history's samples after dropping gross outliers (beyond 4x the median),
-        averaged with its mirror bone (left/right builds are symmetric), then shrunk towards
-        the template proportions at the person's estimated height in proportion to the two
-        precisions (``bone_prior_frac``). The sibling links follow from the bone lengths and the
-        template's directions, so the rigid groups are always geometrically consistent.
-        """
         cfg = self.config
-        d = x[:, 1:] - x[:, SMPL_PARENTS[1:]]
-        var = np.trace(cov, axis1=-2, axis2=-1)  # (P, 24)
-        vd = var[:, 1:] + var[:, SMPL_PARENTS[1:]]
-        n2 = np.sum(d * d, axis=-1)
-        ok = vd < 0.05  # both joints observed (per-joint std below ~9 cm)
-        sample = np.where(ok[..., None], np.stack([n2, vd], -1), np.nan)  # (P, 23, 2)
-        for k, tr in enumerate(tracks):
-            tr.bone_samples.append(sample[k])
-        # every track's history at once, padded with NaN: (P, W, 23, 2)
-        W = max(len(tr.bone_samples) for tr in tracks)
-        hist = np.full((len(tracks), W, NUM_BONES, 2), np.nan)
-        for k, tr in enumerate(tracks):
-            hist[k, : len(tr.bone_samples)] = np.asarray(tr.bone_samples)
-        h2, hv = hist[..., 0], hist[..., 1]
-        cnt = np.sum(np.isfinite(h2), axis=1)
-        with np.errstate(all="ignore"):
-            med = _nanmedian(np.where(cnt[:, None] > 0, h2, 1.0), axis=1)  # (P, 23)
-            keep = np.isfinite(h2) & (h2 <= 4.0 * med[:, None])
-        n = keep.sum(1).astype(float)
-        sq = np.sum(np.where(keep, h2 - hv, 0.0), 1)
-        sv = np.sum(np.where(keep, hv, 0.0), 1)
-        # symmetric builds: pool each bone's samples with its mirror's
-        n_sym = n + n[:, _MIRROR_BONE]
-        mean = (sq + sq[:, _MIRROR_BONE]) / np.maximum(n_sym, 1)
-        med_sym = np.maximum(0.5 * (med + med[:, _MIRROR_BONE]), 1e-6)
-        est = np.sqrt(np.maximum(mean, 0.09 * med_sym))
-        have = n_sym >= cfg.bone_min_samples
-        hb = have[:, _HEIGHT_BONES]
-        # height from the long bones, then the template proportions as a prior
-        ratio = np.where(hb, est[:, _HEIGHT_BONES] / _TMPL_FRAC[_HEIGHT_BONES], np.nan)
-        h = _nanmedian(ratio, axis=1)  # NaN for rows without any long bone yet
-        prior = np.where(np.isfinite(h), h, 1.7)[:, None] * _TMPL_FRAC
-        # precision-weighted blend: the estimate's variance ~ (mean joint-pair variance / 2) / n,
-        # the prior's (bone_prior_frac * prior)^2 -- short, noisy bones lean on the prior
-        vbar = (sv + sv[:, _MIRROR_BONE]) / np.maximum(n_sym, 1)
-        p_data = n_sym / np.maximum(0.5 * vbar, 1e-8)
-        p_prior = 1.0 / (cfg.bone_prior_frac * prior) ** 2
-        w = np.where(have, p_data / (p_data + p_prior), 0.0)
-        bones = w * est + (1.0 - w) * prior
-        links = np.concatenate([bones, _sibling_lengths(bones)], axis=1)
-        for k, tr in enumerate(tracks):
-            if np.any(hb[k]):
-                tr.bone_lengths = links[k]
+        update_track_bones(tracks, x, cov, min_samples=cfg.bone_min_samples, prior_frac=cfg.bone_prior_frac)
 
     def _refine(self, tracks, x, conf):
         ref = self._refiner
@@ -660,22 +599,6 @@ class Fuser:
         """The current bone-length estimate (23,) metres of a track (NaN where not yet known), or None."""
         tr = self._tracks.get(int(track_id))
         return None if tr is None or tr.bone_lengths is None else tr.bone_lengths[:NUM_BONES].copy()
-
-
-_TMPL_OFF = template_offsets(1.0)  # (24, 3) rest offsets per metre of height
-_TMPL_FRAC = np.linalg.norm(_TMPL_OFF[1:], axis=-1)  # (23,) bone length / height
-_TMPL_DIR = _TMPL_OFF[1:] / _TMPL_FRAC[:, None]  # (23, 3) rest bone directions
-_MIRROR_BONE = SMPL_MIRROR[1:] - 1
-#: Long bones (thighs, shins, upper arms, forearms) that set a person's height estimate.
-_HEIGHT_BONES = np.array([3, 4, 6, 7, 17, 18, 19, 20], dtype=np.int64)
-
-
-def _sibling_lengths(bones: np.ndarray) -> np.ndarray:
-    """Lengths of the sibling links (LINKS[23:]) implied by bone lengths (..., 23) and the template directions."""
-    sib = LINKS[NUM_BONES:]
-    a = bones[..., sib[:, 0] - 1, None] * _TMPL_DIR[sib[:, 0] - 1]
-    b = bones[..., sib[:, 1] - 1, None] * _TMPL_DIR[sib[:, 1] - 1]
-    return np.linalg.norm(a - b, axis=-1)
 
 
 def _lengths(j: np.ndarray) -> np.ndarray:

@@ -301,7 +301,8 @@ def test_vectorised_camera_terms_match_finite_differences_and_a_per_camera_refer
 def test_nanmedian_and_view_slotting_match_numpy_reference():
     """The sort-based median equals np.nanmedian (all-NaN rows give NaN); the vectorised 2D slotting
     puts every matched detection's COCO points in the right person's SMPL slots (exact copies)."""
-    from freecap_core.fusion import _nanmedian, _view_obs
+    from freecap_core.fusion import _view_obs
+    from freecap_core.fusion_bones import nanmedian as _nanmedian
     from freecap_core.skeleton import COCO_TO_SMPL_DIRECT
 
     rng = np.random.default_rng(5)

@@ -1,0 +1,100 @@
+"""Per-track bone lengths of the fuser, estimated online (``docs/fusion.md``, "Bone lengths").
+
+Each frame adds, per bone, a de-biased squared-length sample of the data-only estimate; the
+held length is the square root of the window mean, pooled with the mirror bone and blended with
+the template proportions at the person's height by precision. The sibling links (pelvis and
+spine3 groups) follow from the bone lengths and the template's directions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .fusion_solve import LINKS
+from .skeleton import NUM_BONES, SMPL_MIRROR, SMPL_PARENTS, template_offsets
+
+_TMPL_OFF = template_offsets(1.0)  # (24, 3) rest offsets per metre of height
+TEMPLATE_BONE_FRACTION = np.linalg.norm(_TMPL_OFF[1:], axis=-1)  # (23,) bone length / height
+_TMPL_DIR = _TMPL_OFF[1:] / TEMPLATE_BONE_FRACTION[:, None]  # (23, 3) rest bone directions
+_MIRROR_BONE = SMPL_MIRROR[1:] - 1
+#: Long bones (thighs, shins, upper arms, forearms) that set a person's height estimate.
+_HEIGHT_BONES = np.array([3, 4, 6, 7, 17, 18, 19, 20], dtype=np.int64)
+
+
+def _sibling_lengths(bones: np.ndarray) -> np.ndarray:
+    """Lengths of the sibling links (LINKS[23:]) implied by bone lengths (..., 23) and the template directions."""
+    sib = LINKS[NUM_BONES:]
+    a = bones[..., sib[:, 0] - 1, None] * _TMPL_DIR[sib[:, 0] - 1]
+    b = bones[..., sib[:, 1] - 1, None] * _TMPL_DIR[sib[:, 1] - 1]
+    return np.linalg.norm(a - b, axis=-1)
+
+
+def nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
+    """np.nanmedian along ``axis`` by one sort (NaN sorts last), without its masked-array path; NaN where all NaN."""
+    a = np.moveaxis(np.asarray(a, dtype=float), axis, -1)
+    srt = np.sort(a, axis=-1)
+    n = np.sum(~np.isnan(a), axis=-1)
+    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(srt, np.maximum(n // 2, 0)[..., None].clip(max=max(a.shape[-1] - 1, 0)), -1)[..., 0]
+    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
+
+
+
+def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float) -> None:
+    """Add bone-length samples from the data-only estimate; update each track's link lengths.
+
+    A sample is the squared length |d|^2 with the joints' covariance trace subtracted
+    (E|d|^2 = l^2 + tr(cov_a + cov_b) for unbiased joints). Per bone: the square root of the
+    mean of the history's samples after dropping gross outliers (beyond 4x the median),
+    averaged with its mirror bone (left/right builds are symmetric), then shrunk towards
+    the template proportions at the person's estimated height in proportion to the two
+    precisions (``prior_frac``). The sibling links follow from the bone lengths and the
+    template's directions, so the rigid groups are always geometrically consistent.
+    """
+    d = x[:, 1:] - x[:, SMPL_PARENTS[1:]]
+    var = np.trace(cov, axis1=-2, axis2=-1)  # (P, 24)
+    vd = var[:, 1:] + var[:, SMPL_PARENTS[1:]]
+    n2 = np.sum(d * d, axis=-1)
+    ok = vd < 0.05  # both joints observed (per-joint std below ~9 cm)
+    sample = np.where(ok[..., None], np.stack([n2, vd], -1), np.nan)  # (P, 23, 2)
+    for k, tr in enumerate(tracks):
+        tr.bone_samples.append(sample[k])
+    # every track's history at once, padded with NaN: (P, W, 23, 2)
+    W = max(len(tr.bone_samples) for tr in tracks)
+    hist = np.full((len(tracks), W, NUM_BONES, 2), np.nan)
+    for k, tr in enumerate(tracks):
+        hist[k, : len(tr.bone_samples)] = np.asarray(tr.bone_samples)
+    h2, hv = hist[..., 0], hist[..., 1]
+    cnt = np.sum(np.isfinite(h2), axis=1)
+    with np.errstate(all="ignore"):
+        med = nanmedian(np.where(cnt[:, None] > 0, h2, 1.0), axis=1)  # (P, 23)
+        keep = np.isfinite(h2) & (h2 <= 4.0 * med[:, None])
+    n = keep.sum(1).astype(float)
+    sq = np.sum(np.where(keep, h2 - hv, 0.0), 1)
+    sv = np.sum(np.where(keep, hv, 0.0), 1)
+    # symmetric builds: pool each bone's samples with its mirror's
+    n_sym = n + n[:, _MIRROR_BONE]
+    mean = (sq + sq[:, _MIRROR_BONE]) / np.maximum(n_sym, 1)
+    med_sym = np.maximum(0.5 * (med + med[:, _MIRROR_BONE]), 1e-6)
+    est = np.sqrt(np.maximum(mean, 0.09 * med_sym))
+    have = n_sym >= min_samples
+    hb = have[:, _HEIGHT_BONES]
+    # height from the long bones, then the template proportions as a prior
+    ratio = np.where(hb, est[:, _HEIGHT_BONES] / TEMPLATE_BONE_FRACTION[_HEIGHT_BONES], np.nan)
+    h = nanmedian(ratio, axis=1)  # NaN for rows without any long bone yet
+    prior = np.where(np.isfinite(h), h, 1.7)[:, None] * TEMPLATE_BONE_FRACTION
+    # precision-weighted blend: the estimate's variance ~ (mean joint-pair variance / 2) / n,
+    # the prior's (bone_prior_frac * prior)^2 -- short, noisy bones lean on the prior
+    vbar = (sv + sv[:, _MIRROR_BONE]) / np.maximum(n_sym, 1)
+    p_data = n_sym / np.maximum(0.5 * vbar, 1e-8)
+    p_prior = 1.0 / (prior_frac * prior) ** 2
+    w = np.where(have, p_data / (p_data + p_prior), 0.0)
+    bones = w * est + (1.0 - w) * prior
+    links = np.concatenate([bones, _sibling_lengths(bones)], axis=1)
+    for k, tr in enumerate(tracks):
+        if np.any(hb[k]):
+            tr.bone_lengths = links[k]
+
+
+
+__all__ = ["update_track_bones", "nanmedian", "TEMPLATE_BONE_FRACTION"]
