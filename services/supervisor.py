@@ -75,12 +75,13 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
                  matchers: int = 1, gateway: bool = True, overrides: dict | None = None,
                  fuser_args: tuple[str, ...] = (), cameras: tuple[str, ...] = (), camera_args: tuple[str, ...] = (),
                  synthetic_cameras: bool = True, lidar: str | None = None,
-                 lidar_args: tuple[str, ...] = ()) -> tuple[list[ChildSpec], float]:
+                 lidar_args: tuple[str, ...] = (), matcher_args: tuple[str, ...] = ()) -> tuple[list[ChildSpec], float]:
     """The children of a full system and the shared LiDAR-time epoch (wall s of LiDAR time 0).
 
     cameras: real camera specs for one ``camera-live`` child (with ``camera_args``: model options);
     synthetic_cameras: keep the scene's (or recording's) cameras; lidar: a real LiDAR spec replacing
-    the synthetic ``lidar-ingest`` source (``lidar_args``: ``--lidar-model`` etc.).
+    the synthetic ``lidar-ingest`` source (``lidar_args``: ``--lidar-model`` etc.); matcher_args: extra options of
+    every matcher child (``--matching-config FILE``).
     """
     epoch = time.time() + 4.0 if epoch is None else epoch  # leave the children time to import and subscribe
     b = bus_argv(bus)
@@ -98,7 +99,7 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
         specs.append(ChildSpec("camera-live", ("camera-ingest", *b, *cam, *camera_args)))
     for i in range(matchers):
         name = "matcher" if matchers == 1 else f"matcher-{i}"
-        specs.append(ChildSpec(name, ("matcher", *b, "--shard", f"{i}/{matchers}")))
+        specs.append(ChildSpec(name, ("matcher", *b, "--shard", f"{i}/{matchers}", *matcher_args)))
     specs += [ChildSpec("fuser", ("fuser", *b, *fuser_args)), ChildSpec("solver", ("solver", *b))]
     if gateway:
         specs.append(ChildSpec("gateway", ("gateway", *b, "--port", str(port))))

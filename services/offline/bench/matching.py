@@ -44,7 +44,7 @@ WARMUP_S = 1.0
 BLACKOUT = (3.0, 5.0)
 
 
-def _scenes(quick: bool):
+def scene_specs(quick: bool):
     """(name, SceneConfig, seconds, options) of the benchmark scenes."""
     from freecap_core.synthetic import CameraSpec, SceneConfig, make_intrinsics, preset_config
 
@@ -90,11 +90,11 @@ def _progress(msg: str) -> None:
 
 
 def benchmark_scene(name: str, seed: int, quick: bool = False):
-    """Build benchmark scene ``name`` (see :func:`_scenes`) for ``seed`` -> (scene, options); options holds
+    """Build benchmark scene ``name`` (see :func:`scene_specs`) for ``seed`` -> (scene, options); options holds
     ``"blackout": (t0, t1)`` (LiDAR clock, s) for the blackout scene. For tests that pin a benchmark case."""
     from freecap_core.synthetic import build_scene
 
-    for n, cfg, secs, opts in _scenes(quick):
+    for n, cfg, secs, opts in scene_specs(quick):
         if n == name:
             return build_scene(cfg, seed=seed, seconds=secs), dict(opts)
     raise KeyError(f"no benchmark scene {name!r}")
@@ -264,8 +264,8 @@ def _time_stream(scene, config=None):
                     times.append(dt)
                 elif st.refit_steps_last and st.searches == n_search:
                     refit_call.append(dt)
-            if f.t > WARMUP_S and len(search) < 5 and len(m._lidar):
-                lids, X3, w3 = m._lidar_at(f.t)
+            if f.t > WARMUP_S and len(search) < 5 and len(m.lidar_buffer):
+                lids, X3, w3 = m.lidar_people_at(f.t)
                 x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
                 K = est.K
                 t0 = time.process_time()
@@ -273,7 +273,7 @@ def _time_stream(scene, config=None):
                 search.append(time.process_time() - t0)
     for _ in range(3 if last is not None else 0):  # a tracked-frame refit run to completion (not applied)
         t0 = time.process_time()
-        r = m._start_refit(last[0], last[1], coarse=False)
+        r = m.start_refit(last[0], last[1], coarse=False)
         if r is not None:
             run_steps(r.steps)
             refit.append(time.process_time() - t0)
@@ -282,7 +282,7 @@ def _time_stream(scene, config=None):
 
 def _selected_scenes(args) -> list:
     """The benchmark scenes (quick or full), narrowed to ``--scenes`` when given."""
-    scenes = _scenes(bool(args.quick))
+    scenes = scene_specs(bool(args.quick))
     if args.scenes:
         want = set(args.scenes.split(","))
         scenes = [s for s in scenes if s[0] in want]
