@@ -10,7 +10,7 @@ late; neither is the order in which a live system received them.
 frame captured at LiDAR time ``tau = t + offset`` is delivered at LiDAR time ``t + lookahead_s
 >= tau`` whenever ``|offset| <= lookahead_s``, i.e. after every LiDAR frame it can belong with,
 and at most ``2 * lookahead_s`` after ``tau``. With ``lookahead_s`` at least the matcher's
-offset search range (``MatchingConfig.max_offset_s``, 0.3 s) the order is right for every
+offset search range (``MatchingConfig.refit.max_offset_s``, 0.3 s) the order is right for every
 offset the matcher can find, and it is the same whatever the true offsets are. Consumers that
 wait for camera views (the offline pipeline's fusion) must wait ``2 * lookahead_s`` longer
 (``PipelineConfig.camera_delay_s``).

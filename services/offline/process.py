@@ -9,7 +9,7 @@ RECORDING RESULTS`` and ``freecap export RESULTS`` read.
 Replay order. A recording holds each stream in its own time order, camera frames on the
 camera's own clock, and no arrival order across streams. The frames are handed to the
 pipeline in :func:`freecap_core.replay.lookahead_order`: every camera frame delayed by the
-matcher's clock-offset search range (``MatchingConfig.max_offset_s``, 0.3 s), so it comes
+matcher's clock-offset search range (``MatchingConfig.refit.max_offset_s``, 0.3 s), so it comes
 after every LiDAR frame it can belong with whatever its unknown offset, and each LiDAR frame
 waits that much longer for the views (``PipelineConfig.camera_delay_s``). Merging by the
 cameras' own clocks instead matched 85 % of a +0.18 s camera's pairs against 96 %.
@@ -71,7 +71,7 @@ def process_recording(recording_dir: str | os.PathLike, results_dir: str | os.Pa
     lidar, cams = input_streams(rec, cameras, lidar_only)
     cfg = config or PipelineConfig()
     matching = replace(cfg.matching or MatchingConfig(), refit_budget_ms=0.0)
-    lookahead = float(matching.max_offset_s)
+    lookahead = float(matching.refit.max_offset_s)
     cfg = replace(cfg, matching=matching, cameras=tuple(cams), camera_delay_s=2.0 * lookahead)
     total = sum(int(rec.manifest.get("streams", {}).get(s, {}).get("frames", 0)) for s in lidar) or None
     streams = {s: rec.iter_frames(s) for s in lidar + list(cams.values())}
