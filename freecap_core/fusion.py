@@ -72,7 +72,11 @@ def _EXTREMITY_SCALE(factor: float) -> np.ndarray:
 class FusionConfig:
     """Weights and gates of the fusion objective (units in each name).
 
-    lidar_sigma_m: std of a LiDAR joint at confidence 1. camera_sigma_m: std of a detected 2D
+    lidar_sigma_m: std of a LiDAR joint at confidence 1; lidar_conf_power: a joint of confidence c
+    has std ``lidar_sigma_m / c ** (lidar_conf_power / 2)`` (1: information proportional to c;
+    1.5 because the stand-in's occluded, low-confidence joints err 2.5-3.5x more than its visible
+    ones: on bench accuracy --quick 1.5 lowered J Err (PS) on every row, 0.5-2 mm; 3 let bad
+    LiDAR-only joints run 0.8 m off). camera_sigma_m: std of a detected 2D
     keypoint at score 1, expressed in metres at the person (2D detectors err in proportion to
     the person's size in the image: ``sigma_px = f * camera_sigma_m / depth``, at least
     camera_floor_px); extremity_factor multiplies it at wrists and ankles. reproj_ref_px: a
@@ -102,6 +106,7 @@ class FusionConfig:
     """
 
     lidar_sigma_m: float = 0.045
+    lidar_conf_power: float = 1.5
     camera_sigma_m: float = 0.02
     extremity_factor: float = 1.6
     camera_floor_px: float = 1.0
@@ -137,7 +142,7 @@ class FusionConfig:
     refiner_path: str | None = None
 
     def __post_init__(self):
-        for name in ("lidar_sigma_m", "bone_noise_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
+        for name in ("lidar_sigma_m", "lidar_conf_power", "bone_noise_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
                      "smooth_accel_mps2", "smooth_floor_m", "max_gap_s", "time_tau_s"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
@@ -364,7 +369,7 @@ class Fuser:
             w_t[k] = 1.0 / s**2
 
         # ---- LiDAR term (per joint isotropic information)
-        wL = cL / cfg.lidar_sigma_m**2  # (P, 24)
+        wL = cL**cfg.lidar_conf_power / cfg.lidar_sigma_m**2  # (P, 24)
 
         # ---- gate cameras against the LiDAR joints, per person; track each camera's consistency
         used = np.zeros((P, len(cams)), bool)
