@@ -47,7 +47,7 @@ from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from .fusion_bones import TEMPLATE_BONE_FRACTION, nanmedian, update_track_bones
 from .fusion_solve import NUM_LINKS, CamStack, FusionObjective, SolveStats, data_terms, solve_damped
-from .geometry import matrix_to_rotvec, rotvec_to_matrix
+from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one
 from .posed_template import posed_template
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS
 
@@ -556,7 +556,7 @@ class Fuser:
             g = Jw.T @ r.reshape(-1) + prior * total
             step = -np.linalg.solve(H, g)
             total += step
-            dR = rotvec_to_matrix(step[:3])
+            dR = rotvec_to_matrix_one(step[:3])
             R = dR @ R
             t = dR @ t + step[3:]
             if np.max(np.abs(step)) < 1e-6:

@@ -75,13 +75,16 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
                  matchers: int = 1, gateway: bool = True, overrides: dict | None = None,
                  fuser_args: tuple[str, ...] = (), cameras: tuple[str, ...] = (), camera_args: tuple[str, ...] = (),
                  synthetic_cameras: bool = True, lidar: str | None = None,
-                 lidar_args: tuple[str, ...] = (), matcher_args: tuple[str, ...] = ()) -> tuple[list[ChildSpec], float]:
+                 lidar_args: tuple[str, ...] = (), matcher_args: tuple[str, ...] = (), vmc: str | None = None,
+                 vmc_args: tuple[str, ...] = (), rerun: str | None = None) -> tuple[list[ChildSpec], float]:
     """The children of a full system and the shared LiDAR-time epoch (wall s of LiDAR time 0).
 
     cameras: real camera specs for one ``camera-live`` child (with ``camera_args``: model options);
     synthetic_cameras: keep the scene's (or recording's) cameras; lidar: a real LiDAR spec replacing
     the synthetic ``lidar-ingest`` source (``lidar_args``: ``--lidar-model`` etc.); matcher_args: extra options of
-    every matcher child (``--matching-config FILE``).
+    every matcher child (``--matching-config FILE``); vmc: ``HOST:PORT`` of a VMC receiver for a ``vmc-out``
+    child (``vmc_args``: its options); rerun: a Rerun sink (``spawn``, ``connect [URL]``, ``save FILE.rrd``) for a
+    ``rerun-out`` child.
     """
     epoch = time.time() + 4.0 if epoch is None else epoch  # leave the children time to import and subscribe
     b = bus_argv(bus)
@@ -103,6 +106,10 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
     specs += [ChildSpec("fuser", ("fuser", *b, *fuser_args)), ChildSpec("solver", ("solver", *b))]
     if gateway:
         specs.append(ChildSpec("gateway", ("gateway", *b, "--port", str(port))))
+    if vmc:
+        specs.append(ChildSpec("vmc-out", ("vmc-out", *b, "--to", vmc, *vmc_args)))
+    if rerun:
+        specs.append(ChildSpec("rerun-out", ("rerun-out", *b, "--sink", rerun)))
     return specs, epoch
 
 

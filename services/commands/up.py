@@ -47,6 +47,14 @@ def register(sub) -> None:
     g.add_argument("--lidar", default=None, metavar="SPEC", help="pcd:DIR, ply:DIR, bin:DIR, velodyne:PORT[:MODEL], udp:PORT")
     g.add_argument("--lidar-model", default=None, metavar="MODEL.onnx", help="point-cloud pose model (default: committed)")
     g.add_argument("--lidar-rate", type=float, default=None, help="sweep rate of a folder without timestamps, Hz")
+    o = p.add_argument_group("outputs to other tools")
+    o.add_argument("--vmc", default=None, metavar="HOST:PORT",
+                   help="send VMC (OSC/UDP) to a receiver; person slot k goes to PORT + k (docs/vmc.md)")
+    o.add_argument("--vmc-rate", type=float, default=None, metavar="HZ", help="the VMC receiver's rate (default 60)")
+    o.add_argument("--floor-z", type=float, default=None, metavar="M",
+                   help="world z of the floor for VMC (default -1.8: the LiDAR 1.8 m above it)")
+    o.add_argument("--rerun", nargs="+", default=None, metavar="SINK",
+                   help="log to Rerun: spawn | connect [URL] | save FILE.rrd (docs/rerun.md)")
     p.set_defaults(func=main)
 
 
@@ -67,6 +75,15 @@ def lidar_argv(args: argparse.Namespace) -> tuple[str, ...]:
         out += ["--lidar-model", args.lidar_model]
     if getattr(args, "lidar_rate", None):
         out += ["--lidar-rate", repr(float(args.lidar_rate))]
+    return tuple(out)
+
+
+def vmc_argv(args: argparse.Namespace) -> tuple[str, ...]:
+    out: list[str] = []
+    if getattr(args, "vmc_rate", None):
+        out += ["--rate-hz", repr(float(args.vmc_rate))]
+    if getattr(args, "floor_z", None) is not None:
+        out += ["--floor-z", repr(float(args.floor_z))]
     return tuple(out)
 
 
@@ -115,7 +132,9 @@ def main(args: argparse.Namespace) -> int:
                             loop=not args.once, port=args.port, matchers=args.matchers,
                             cameras=tuple(args.camera_specs or ()), camera_args=camera_argv(args),
                             synthetic_cameras=not args.no_synthetic_cameras, lidar=args.lidar,
-                            lidar_args=lidar_argv(args), matcher_args=matcher_args)
+                            lidar_args=lidar_argv(args), matcher_args=matcher_args,
+                            vmc=args.vmc, vmc_args=vmc_argv(args),
+                            rerun=" ".join(args.rerun) if args.rerun else None)
     print(f"FreeCap up on site {bus.site!r} ({'router ' + ','.join(bus.connect) if bus.connect else 'hub ' + bus.hub})",
           flush=True)
     print(f"  gateway: http://127.0.0.1:{args.port}/docs   (GET /status, /poses/latest; WS /ws/poses)", flush=True)
@@ -123,5 +142,9 @@ def main(args: argparse.Namespace) -> int:
     print("  source:  " + (f"LiDAR {args.lidar}" if args.lidar else f"LiDAR of the {synth}") + "; cameras: "
           + ", ".join(([] if args.no_synthetic_cameras else [f"those of the {synth}"]) + list(args.camera_specs or [])),
           flush=True)
+    if args.vmc:
+        print(f"  vmc:     OSC/UDP to {args.vmc} (+1 port per person; docs/vmc.md)", flush=True)
+    if args.rerun:
+        print(f"  rerun:   {' '.join(args.rerun)}", flush=True)
     print("  running: " + ", ".join(s.name for s in specs) + "   (Ctrl-C stops everything)", flush=True)
     return Supervisor(specs, bus, SupervisorConfig()).run()
