@@ -1,16 +1,19 @@
 """Sensor-expandable fusion: the best SMPL-24 joints per person from one LiDAR and any cameras.
 
 Stand-in for the paper's Sensor-expandable Pose Optimizer (SPO): instead of a learned
-transformer, a per-person, per-frame weighted least-squares problem, solved by hand-written
-Gauss-Newton vectorised over people (one 72x72 Cholesky solve per person and iteration, all
-cameras' terms in one vectorised pass), warm-started from the data-only estimate. See ``docs/fusion.md`` for the derivation and every weight.
+transformer, a per-person, per-frame weighted least-squares problem, solved by a damped,
+bounded Gauss-Newton (Levenberg-Marquardt, :mod:`freecap_core.fusion_solve`) vectorised over people
+(one 72x72 Cholesky solve per person and iteration, all cameras' terms in one vectorised pass),
+warm-started from the data-only estimate and run to convergence. See ``docs/fusion.md`` for the
+derivation and every weight.
 
 Objective for person p at LiDAR time t (unknown X, (24, 3) metres, world = LiDAR frame)::
 
-    sum_j  c_j / s3d^2        |X_j - L_j|^2                         (LiDAR 3D keypoints)
+    sum_j  c_j^1.5 / s3d^2    |X_j - L_j|^2                         (LiDAR 3D keypoints)
   + sum_c sum_j  rho( q_cj |proj_c(X_j) - u_cj|^2 / s_c^2 )          (2D keypoints, Cauchy)
   + sum_b  1 / sb^2  (|X_child(b) - X_parent(b)| - l_b)^2            (bone lengths, held steady)
   + sum_j  1 / st^2   |X_j - Xpred_j|^2                              (temporal smoothness)
+  + sum_j  wP_j       |X_j - T_j|^2                                  (posed template, joints not given)
 
 ``Xpred`` is a damped constant-velocity prediction from the track's last two fused frames
 (a short causal window); ``l_b`` is a robust running estimate (median of de-biased samples)
@@ -92,8 +95,9 @@ class FusionConfig:
     camera's running consistency with the LiDAR (its pixel std is scaled by
     ``max(1, running median normalised residual / 1.18)``). max_iterations: work bound of the
     damped (Levenberg-Marquardt) solve, in iterations; max_step_m: no joint moves more per
-    iteration; rel_tol / step_tol_m: its convergence test (relative cost decrease, largest
-    joint move). prior_sigma_m: std of the posed-template prior of the joints the LiDAR did not
+    iteration; rel_tol / abs_tol / step_tol_m: its convergence test (an accepted step lowering the
+    cost by less than ``max(rel_tol * cost, abs_tol)``, cost in normalised squared residuals / 2,
+    or moving no joint more than step_tol_m). prior_sigma_m: std of the posed-template prior of the joints the LiDAR did not
     give (confidence 0 or NaN); prior_memory_s: a joint with evidence within this keeps the posture
     of the previous frame, an older one takes the template's. bound_sigmas / unobserved_bound_m: a fused joint stays within
     ``bound_sigmas`` LiDAR stds (``lidar_sigma_m / sqrt(confidence)``) of its LiDAR joint, and a
