@@ -1,16 +1,19 @@
 """Sensor-expandable fusion: the best SMPL-24 joints per person from one LiDAR and any cameras.
 
 Stand-in for the paper's Sensor-expandable Pose Optimizer (SPO): instead of a learned
-transformer, a per-person, per-frame weighted least-squares problem, solved by hand-written
-Gauss-Newton vectorised over people (one 72x72 Cholesky solve per person and iteration, all
-cameras' terms in one vectorised pass), warm-started from the data-only estimate. See ``docs/fusion.md`` for the derivation and every weight.
+transformer, a per-person, per-frame weighted least-squares problem, solved by a damped,
+bounded Gauss-Newton (Levenberg-Marquardt, :mod:`freecap_core.fusion_solve`) vectorised over people
+(one 72x72 Cholesky solve per person and iteration, all cameras' terms in one vectorised pass),
+warm-started from the data-only estimate and run to convergence. See ``docs/fusion.md`` for the
+derivation and every weight.
 
 Objective for person p at LiDAR time t (unknown X, (24, 3) metres, world = LiDAR frame)::
 
-    sum_j  c_j / s3d^2        |X_j - L_j|^2                         (LiDAR 3D keypoints)
+    sum_j  c_j^1.5 / s3d^2    |X_j - L_j|^2                         (LiDAR 3D keypoints)
   + sum_c sum_j  rho( q_cj |proj_c(X_j) - u_cj|^2 / s_c^2 )          (2D keypoints, Cauchy)
   + sum_b  1 / sb^2  (|X_child(b) - X_parent(b)| - l_b)^2            (bone lengths, held steady)
   + sum_j  1 / st^2   |X_j - Xpred_j|^2                              (temporal smoothness)
+  + sum_j  wP_j       |X_j - T_j|^2                                  (posed template, joints not given)
 
 ``Xpred`` is a damped constant-velocity prediction from the track's last two fused frames
 (a short causal window); ``l_b`` is a robust running estimate (median of de-biased samples)
@@ -45,25 +48,15 @@ import numpy as np
 
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
-from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one, spd_solve
-from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_MIRROR, SMPL_PARENTS, template_offsets
+from .fusion_bones import TEMPLATE_BONE_FRACTION, nanmedian, update_track_bones
+from .fusion_solve import NUM_LINKS, CamStack, FusionObjective, SolveStats, data_terms, solve_damped
+from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one
+from .posed_template import posed_template
+from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
 USABLE_STATUSES = ("ok", "tracking")
 
-#: Rigid links held at a steady length: the 23 bones (child, parent), then the sibling pairs of
-#: the two joints with three children (pelvis: hips + spine1; spine3: neck + collars), which
-#: make those groups rigid so that the pelvis and neck follow the well-observed hips/shoulders.
-LINKS = np.concatenate([
-    np.c_[np.arange(1, NUM_JOINTS), SMPL_PARENTS[1:]],
-    np.array([[1, 2], [1, 3], [2, 3], [12, 13], [12, 14], [13, 14]]),
-]).astype(np.int64)
-NUM_LINKS = len(LINKS)
-# Link incidence matrix (NL, 24): +1 at the first joint, -1 at the second.
-_INCIDENCE = np.zeros((NUM_LINKS, NUM_JOINTS))
-_INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 0]] = 1.0
-_INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 1]] = -1.0
-_ABS_INCIDENCE_T = np.abs(_INCIDENCE).T  # (24, NL): a link's block adds to both joints' diagonal blocks
 #: 2D joints derived from COCO points (SMPL index, COCO indices averaged, pixel-std factor for
 #: the anatomical offset between them: the neck sits ~1.5 cm above the shoulders' midpoint, the
 #: head joint ~1.7 cm below the ears' midpoint on a 1.7 m person).
@@ -82,7 +75,11 @@ def _EXTREMITY_SCALE(factor: float) -> np.ndarray:
 class FusionConfig:
     """Weights and gates of the fusion objective (units in each name).
 
-    lidar_sigma_m: std of a LiDAR joint at confidence 1. camera_sigma_m: std of a detected 2D
+    lidar_sigma_m: std of a LiDAR joint at confidence 1; lidar_conf_power: a joint of confidence c
+    has std ``lidar_sigma_m / c ** (lidar_conf_power / 2)`` (1: information proportional to c;
+    1.5 because the stand-in's occluded, low-confidence joints err 2.5-3.5x more than its visible
+    ones: on bench accuracy --quick 1.5 lowered J Err (PS) on every row, 0.5-2 mm; 3 let bad
+    LiDAR-only joints run 0.8 m off). camera_sigma_m: std of a detected 2D
     keypoint at score 1, expressed in metres at the person (2D detectors err in proportion to
     the person's size in the image: ``sigma_px = f * camera_sigma_m / depth``, at least
     camera_floor_px); extremity_factor multiplies it at wrists and ankles. reproj_ref_px: a
@@ -96,7 +93,15 @@ class FusionConfig:
     time_tau_s / max_extrapolation: time alignment of camera views (see module doc).
     min_score: 2D keypoints below this score are ignored. consistency_alpha: smoothing of each
     camera's running consistency with the LiDAR (its pixel std is scaled by
-    ``max(1, running median normalised residual / 1.18)``). iterations: Gauss-Newton steps.
+    ``max(1, running median normalised residual / 1.18)``). max_iterations: work bound of the
+    damped (Levenberg-Marquardt) solve, in iterations; max_step_m: no joint moves more per
+    iteration; rel_tol / abs_tol / step_tol_m: its convergence test (an accepted step lowering the
+    cost by less than ``max(rel_tol * cost, abs_tol)``, cost in normalised squared residuals / 2,
+    or moving no joint more than step_tol_m). prior_sigma_m: std of the posed-template prior of the joints the LiDAR did not
+    give (confidence 0 or NaN); prior_memory_s: a joint with evidence within this keeps the posture
+    of the previous frame, an older one takes the template's. bound_sigmas / unobserved_bound_m: a fused joint stays within
+    ``bound_sigmas`` LiDAR stds (``lidar_sigma_m / sqrt(confidence)``) of its LiDAR joint, and a
+    joint the LiDAR did not give within ``unobserved_bound_m`` of its posed template.
     refine_cameras: refine each camera's pose on the fused joints every frame (a one-frame
     bundle adjustment with the people as the target) and re-solve; refine_sigma_rad /
     refine_sigma_m: prior std of that correction around the matcher's pose; refine_min_points:
@@ -105,6 +110,7 @@ class FusionConfig:
     """
 
     lidar_sigma_m: float = 0.045
+    lidar_conf_power: float = 1.5
     camera_sigma_m: float = 0.02
     extremity_factor: float = 1.6
     camera_floor_px: float = 1.0
@@ -123,7 +129,15 @@ class FusionConfig:
     time_tau_s: float = 0.04
     max_extrapolation: float = 1.0
     min_score: float = 0.2
-    iterations: int = 4
+    max_iterations: int = 30
+    max_step_m: float = 0.25
+    rel_tol: float = 1e-4
+    abs_tol: float = 0.0
+    step_tol_m: float = 2e-5
+    prior_sigma_m: float = 0.08
+    prior_memory_s: float = 0.5
+    bound_sigmas: float = 5.0
+    unobserved_bound_m: float = 0.3
     consistency_alpha: float = 0.1
     refine_cameras: bool = True
     refine_sigma_rad: float = 0.01
@@ -132,13 +146,18 @@ class FusionConfig:
     refiner_path: str | None = None
 
     def __post_init__(self):
-        for name in ("lidar_sigma_m", "bone_noise_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
+        for name in ("lidar_sigma_m", "lidar_conf_power", "bone_noise_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
                      "smooth_accel_mps2", "smooth_floor_m", "max_gap_s", "time_tau_s"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"FusionConfig.{name}: must be a finite number > 0, got {v!r}")
-        if self.iterations < 1 or self.bone_window < 1 or self.bone_min_samples < 1:
-            raise FrameError("FusionConfig: iterations, bone_window and bone_min_samples must be >= 1")
+        for name in ("max_step_m", "rel_tol", "step_tol_m", "prior_sigma_m", "bound_sigmas", "unobserved_bound_m",
+                     "prior_memory_s"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise FrameError(f"FusionConfig.{name}: must be a finite number > 0, got {v!r}")
+        if self.max_iterations < 1 or self.bone_window < 1 or self.bone_min_samples < 1:
+            raise FrameError("FusionConfig: max_iterations, bone_window and bone_min_samples must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -165,6 +184,7 @@ class _Track:
     bone_lengths: np.ndarray | None = None  # (NUM_LINKS,): the 23 bones, then the sibling links
     window: deque | None = None  # fused joints/conf for the refiner
     last_seen: float = -np.inf
+    evidence_t: np.ndarray = field(default_factory=lambda: np.full(NUM_JOINTS, -np.inf))  # (24,) last time with evidence
 
 
 @dataclass(frozen=True)
@@ -212,37 +232,6 @@ def _view_obs(view: CameraView, index_of: dict, P: int, min_score: float):
     return uv, w
 
 
-def _nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
-    """np.nanmedian along ``axis`` by one sort (NaN sorts last), without its masked-array path; NaN where all NaN."""
-    a = np.moveaxis(np.asarray(a, dtype=float), axis, -1)
-    srt = np.sort(a, axis=-1)
-    n = np.sum(~np.isnan(a), axis=-1)
-    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
-    hi = np.take_along_axis(srt, np.maximum(n // 2, 0)[..., None].clip(max=max(a.shape[-1] - 1, 0)), -1)[..., 0]
-    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
-
-
-@dataclass(frozen=True)
-class _CamStack:
-    """The cameras of one frame stacked for vectorised terms (C cameras, P people).
-
-    R (C, 3, 3) R_cam_from_world, t (C, 3), f2 (C, 2) focal lengths (fx, fy) px, c2 (C, 2)
-    principal point px, uv0 (C, P, 24, 2) px (0 where
-    unobserved), w (C, P, 24), has (C, P, 24) observed and used, sig0 (C, 24) the pixel-std
-    factor per joint (f * camera_sigma_m * extremity * quality), floor (C, 24) its floor in px.
-    """
-
-    R: np.ndarray
-    t: np.ndarray
-    f2: np.ndarray
-    c2: np.ndarray
-    uv0: np.ndarray
-    w: np.ndarray
-    has: np.ndarray
-    sig0: np.ndarray
-    floor: np.ndarray
-
-
 class Fuser:
     """Stateful multi-person fuser (one per site). See the module docstring for the objective.
 
@@ -260,6 +249,7 @@ class Fuser:
         self._last_view: dict[str, CameraView] = {}
         self._consistency: dict[str, float] = {}
         self._refiner = None
+        self.last_solve: SolveStats | None = None  # what the damped solve did on the last frame
         if self.config.refiner_path is not None:
             from .refiner import OnnxRefiner
 
@@ -347,12 +337,23 @@ class Fuser:
         if P == 0:
             return FusedPersons(t, lidar.seq, ids, np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS)),
                                 np.zeros((0, NUM_BONES)), ())
-        L = lidar.joints
-        cL = lidar.confidence
+        cL = np.where(np.all(np.isfinite(lidar.joints), axis=-1), lidar.confidence, 0.0)  # NaN joint = not seen
+        L = np.where(cL[..., None] > 0, lidar.joints, 0.0)
+        seen = cL > 0
         tracks = [self._tracks.setdefault(int(i), _Track(bone_samples=deque(maxlen=cfg.bone_window))) for i in ids]
 
-        # ---- temporal prediction
-        pred = L.copy()
+        # ---- the template posed by the observed joints: the prior of the joints the LiDAR did not give
+        bones = np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * TEMPLATE_BONE_FRACTION
+                          for tr in tracks])
+        previous = np.array([tr.joints[-1] if len(tr.joints) else np.full((NUM_JOINTS, 3), np.nan) for tr in tracks])
+        recent = np.array([t - tr.evidence_t <= cfg.prior_memory_s for tr in tracks])  # (P, 24)
+        prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent)
+        centroid = (L * cL[..., None]).sum(1) / np.maximum(cL.sum(1), 1e-9)[:, None]
+        fallback = np.where(prior_ok[..., None], prior, centroid[:, None, :])
+        fallback = np.where(np.isfinite(fallback), fallback, centroid[:, None, :])
+
+        # ---- temporal prediction (a new track: the LiDAR joints, the posed template where none)
+        pred = np.where(seen[..., None], L, fallback)
         w_t = np.zeros(P)
         for k, tr in enumerate(tracks):
             if len(tr.times) == 0:
@@ -372,7 +373,7 @@ class Fuser:
             w_t[k] = 1.0 / s**2
 
         # ---- LiDAR term (per joint isotropic information)
-        wL = cL / cfg.lidar_sigma_m**2  # (P, 24)
+        wL = cL**cfg.lidar_conf_power / cfg.lidar_sigma_m**2  # (P, 24)
 
         # ---- gate cameras against the LiDAR joints, per person; track each camera's consistency
         used = np.zeros((P, len(cams)), bool)
@@ -388,7 +389,7 @@ class Fuser:
                 r = np.linalg.norm(uvL - cam.uv, axis=-1) / sig
             r = np.where(valid, r, np.nan)
             cnt = valid.sum(1)
-            med = _nanmedian(np.where(cnt[:, None] > 0, r, 0.0), axis=1)
+            med = nanmedian(np.where(cnt[:, None] > 0, r, 0.0), axis=1)
             used[:, c] = (cnt >= 3) & (med <= cfg.gate)
             # camera-level consistency: running median normalised residual over all its people;
             # a consistent camera sits at the Rayleigh median 1.18, a wrong K/pose/noisy one above
@@ -415,16 +416,28 @@ class Fuser:
         cov = np.linalg.inv(H) * (cfg.bone_noise_sigma_m / cfg.lidar_sigma_m) ** 2
         self._update_bones(tracks, x, cov)
 
-        # ---- stage 2: full objective with bone and temporal terms (dense 72x72 per person)
+        # ---- stage 2: the full objective (data, links, temporal, prior), damped and converged
         ell = np.array([tr.bone_lengths if tr.bone_lengths is not None else np.full(NUM_LINKS, np.nan) for tr in tracks])
         wb = np.isfinite(ell) / cfg.bone_sigma_m**2  # (P, NL): links without an estimate yet are free
         ell = np.where(np.isfinite(ell), ell, 0.0)
-        x = self._solve_full(x, L, wL, stack, w_t, pred, ell, wb, eps, cfg.iterations)
+        if np.any(~seen):  # refresh the prior with this frame's bone lengths
+            bones = np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * TEMPLATE_BONE_FRACTION
+                              for tr in tracks])
+            prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent)
+        wP = np.where(~seen & prior_ok, 1.0 / cfg.prior_sigma_m**2, 0.0)
+        prior = np.where(wP[..., None] > 0, prior, 0.0)
+        objective = FusionObjective(L, wL, stack, cfg.cauchy_k, w_t + eps, pred, ell, wb, prior, wP)
+        x = np.where(wP[..., None] > 0, prior, x)  # start the joints the LiDAR did not give at their prior
+        x, stats = self._solve(x, objective)
         if cfg.refine_cameras and cams:
             refined = [self._refine_camera(cam, x, used[:, c]) for c, cam in enumerate(cams)]
             if any(r is not cam for r, cam in zip(refined, cams)):
                 cams = refined
-                x = self._solve_full(x, L, wL, self._stack(cams, used), w_t, pred, ell, wb, eps, 2)
+                objective = replace(objective, stack=self._stack(cams, used))
+                x, stats2 = self._solve(x, objective)
+                stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost)
+        x = self._bound(x, L, cL, np.where(wP[..., None] > 0, prior, pred), wP > 0)
+        self.last_solve = stats
 
         # ---- outputs and state
         cam_conf = np.zeros((P, NUM_JOINTS))
@@ -437,6 +450,7 @@ class Fuser:
             tr.times.append(t)
             tr.joints.append(x[k].copy())
             tr.last_seen = t
+            tr.evidence_t = np.where(conf[k] > 0, t, tr.evidence_t)
         bones_out = _lengths(x)
         for k, tr in enumerate(tracks):
             if tr.bone_lengths is not None:
@@ -446,40 +460,47 @@ class Fuser:
         return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors, lidar.body_pose)
 
     # ------------------------------------------------------------------ pieces
-    def _solve_full(self, x, L, wL, stack, w_t, pred, ell, wb, eps, iterations):
-        """Gauss-Newton on the full objective (data, temporal, links): dense 72x72 per person.
+    def _prior(self, L, seen, bones, cL, previous, recent):
+        """The prior (P, 24, 3) metres of the joints the LiDAR did not give, and where it holds (P, 24) bool.
 
-        The 3x3 blocks are written in place each iteration (the data + temporal + link-sum
-        blocks on the diagonal, minus each link's block at its two off-diagonal positions:
-        links join distinct joint pairs), so the (P, 72, 72) matrix is allocated once.
+        The previous skeleton posed by this frame's joints for a joint that had evidence within
+        ``prior_memory_s`` (it keeps its posture), else the template posed by them (a joint never
+        seen follows the template, and does not drift with its own past estimates).
         """
-        P = len(x)
-        H = np.zeros((P, NUM_JOINTS, 3, NUM_JOINTS, 3))
-        jd = np.arange(NUM_JOINTS)
-        la, lb = LINKS[:, 0], LINKS[:, 1]
-        wte = (w_t[:, None] + eps)  # (P, 1)
-        for _ in range(iterations):
-            Hd, g = self._data_terms(x, L, wL, stack)
-            g = g + wte[..., None] * (x - pred)
-            d = x[:, la] - x[:, lb]  # (P, NL, 3)
-            n = np.linalg.norm(d, axis=-1)
-            u = d / np.maximum(n, 1e-9)[..., None]
-            rb = n - ell  # (P, NL)
-            Wb = wb[..., None, None] * (u[..., :, None] * u[..., None, :])  # (P, NL, 3, 3)
-            diag = Hd + (_ABS_INCIDENCE_T @ Wb.reshape(P, NUM_LINKS, 9)).reshape(P, NUM_JOINTS, 3, 3)
-            diag[..., [0, 1, 2], [0, 1, 2]] += wte[..., None]
-            H[:, jd, :, jd, :] = np.moveaxis(diag, 1, 0)
-            nW = np.moveaxis(-Wb, 1, 0)  # (NL, P, 3, 3), symmetric blocks
-            H[:, la, :, lb, :] = nW
-            H[:, lb, :, la, :] = nW
-            g = g + _INCIDENCE.T @ ((wb * rb)[..., None] * u)
-            step = spd_solve(H.reshape(P, 3 * NUM_JOINTS, 3 * NUM_JOINTS), g.reshape(P, -1)).reshape(P, NUM_JOINTS, 3)
-            x = x - step
-            if np.max(np.abs(step)) < 1e-5:
-                break
-        return x
+        tmpl, ok_t = posed_template(L, seen, bones, weights=cL)
+        ok = np.broadcast_to(ok_t[:, None], seen.shape)
+        use_prev = recent & ~seen & np.all(np.isfinite(previous), axis=(1, 2))[:, None]
+        if not np.any(use_prev):
+            return tmpl, ok
+        prev, ok_p = posed_template(L, seen, bones, weights=cL, previous=previous)
+        use_prev &= ok_p[:, None]
+        return np.where(use_prev[..., None], prev, tmpl), ok | use_prev
 
-    def _stack(self, cams: list[_CamObs], used: np.ndarray) -> _CamStack | None:
+    def _solve(self, x, objective):
+        cfg = self.config
+        return solve_damped(x, objective, max_iterations=cfg.max_iterations, max_step_m=cfg.max_step_m,
+                            rel_tol=cfg.rel_tol, abs_tol=cfg.abs_tol, step_tol_m=cfg.step_tol_m)
+
+    def _bound(self, x, L, cL, prior, has_prior):
+        """Keep every joint within what its evidence allows (metres, (P, 24, 3) in and out).
+
+        A LiDAR joint of confidence c: within ``bound_sigmas * lidar_sigma_m / sqrt(c)`` of the
+        LiDAR joint; a joint the LiDAR did not give: within ``unobserved_bound_m`` of its posed
+        template (or, without one, its temporal prediction).
+        """
+        cfg = self.config
+        seen = cL > 0
+        anchor = np.where(seen[..., None], L, prior)
+        radius = np.where(seen, cfg.bound_sigmas * cfg.lidar_sigma_m / np.sqrt(np.maximum(cL, 1e-12)),
+                          np.where(has_prior, cfg.unobserved_bound_m, 2.0 * cfg.unobserved_bound_m))
+        d = x - anchor
+        n = np.linalg.norm(d, axis=-1)
+        over = n > radius
+        if not np.any(over):
+            return x
+        return np.where(over[..., None], anchor + d * (radius / np.maximum(n, 1e-12))[..., None], x)
+
+    def _stack(self, cams: list[_CamObs], used: np.ndarray) -> CamStack | None:
         """Stack the cameras (and the per-person gate ``used`` (P, C)) for :meth:`_data_terms`."""
         if not cams:
             return None
@@ -491,45 +512,16 @@ class Fuser:
         uv = np.stack([c.uv for c in cams])
         w = np.stack([c.w for c in cams])
         has = used.T[:, :, None] & (w > 0)
-        return _CamStack(
+        return CamStack(
             R=np.stack([c.R for c in cams]), t=np.stack([c.t for c in cams]),
             f2=np.stack([K[:, 0, 0], K[:, 1, 1]], -1), c2=K[:, :2, 2],
             uv0=np.where(has[..., None], uv, 0.0), w=w, has=has,
             sig0=(f * cfg.camera_sigma_m * q)[:, None] * ext, floor=(cfg.camera_floor_px * q)[:, None] * ext,
         )
 
-    def _data_terms(self, x, L, wL, st: _CamStack | None):
-        """Block-diagonal Gauss-Newton system of the LiDAR and camera terms, all cameras at once.
-
-        x, L (P, 24, 3) metres, wL (P, 24) per-joint LiDAR information. Returns H (P, 24, 3, 3)
-        and gradient g (P, 24, 3) (of 0.5 * sum of squared residuals). The pixel std is
-        ``max(f * camera_sigma_m / z, camera_floor_px) * extremity * quality``; residuals
-        are Cauchy-reweighted (IRLS, scale ``cauchy_k``).
-        """
-        cfg = self.config
-        H = wL[..., None, None] * np.eye(3)
-        g = wL[..., None] * (x - L)
-        if st is None:
-            return H, g
-        pc = x[None] @ np.swapaxes(st.R, -1, -2)[:, None] + st.t[:, None, None, :]  # (C, P, 24, 3)
-        z = pc[..., 2]
-        ok = st.has & (z > 0.1)
-        zs = np.where(ok, z, 1.0)
-        ab = pc[..., :2] / zs[..., None]  # (C, P, 24, 2) normalised image coordinates
-        f2 = st.f2[:, None, None, :]  # (C, 1, 1, 2)
-        sig = np.maximum(st.sig0[:, None] / np.maximum(zs, 0.1), st.floor[:, None])  # (C, P, 24) px
-        r = (f2 * ab + st.c2[:, None, None, :] - st.uv0) * (ok / sig)[..., None]  # normalised residuals
-        # rows of d(u, v)/dx / sig: (f / z) (R_row - (x_c / z) R_2) / sig, (C, P, 24, 2, 3)
-        B = (f2 / (zs * sig)[..., None])[..., None] * (st.R[:, None, None, :2] - ab[..., None] * st.R[:, None, None, None, 2])
-        irls = 1.0 / (1.0 + np.sum(r * r, -1) / cfg.cauchy_k**2)  # Cauchy weights
-        w = np.where(ok, st.w * irls, 0.0)
-        # sum over cameras and (u, v) rows as one (P, 24, 3, 2C) @ (P, 24, 2C, 3) product
-        C, P = B.shape[:2]
-        Bs = np.moveaxis(B, 0, 2).reshape(P, NUM_JOINTS, 2 * C, 3)
-        wB = np.moveaxis(B * w[..., None, None], 0, 2).reshape(P, NUM_JOINTS, 2 * C, 3)
-        wr = np.moveaxis(r * w[..., None], 0, 2).reshape(P, NUM_JOINTS, 2 * C, 1)
-        H = H + np.swapaxes(wB, -1, -2) @ Bs
-        g = g + (np.swapaxes(Bs, -1, -2) @ wr)[..., 0]
+    def _data_terms(self, x, L, wL, st: CamStack | None):
+        """Block-diagonal LiDAR + camera system H (P, 24, 3, 3), g (P, 24, 3) (see :func:`fusion_solve.data_terms`)."""
+        H, g, _ = data_terms(x, L, wL, st, self.config.cauchy_k)
         return H, g
 
     def _refine_camera(self, cam: _CamObs, x: np.ndarray, used_c: np.ndarray) -> _CamObs:
@@ -583,60 +575,8 @@ class Fuser:
         return s * _EXTREMITY_SCALE(cfg.extremity_factor) * cam.quality
 
     def _update_bones(self, tracks, x, cov):
-        """Add bone-length samples from the data-only estimate; update each track's link lengths.
-
-        A sample is the squared length |d|^2 with the joints' covariance trace subtracted
-        (E|d|^2 = l^2 + tr(cov_a + cov_b) for unbiased joints). Per bone: the square root of the
-        mean of the history's samples after dropping gross outliers (beyond 4x the median),
-        averaged with its mirror bone (left/right builds are symmetric), then shrunk towards
-        the template proportions at the person's estimated height in proportion to the two
-        precisions (``bone_prior_frac``). The sibling links follow from the bone lengths and the
-        template's directions, so the rigid groups are always geometrically consistent.
-        """
         cfg = self.config
-        d = x[:, 1:] - x[:, SMPL_PARENTS[1:]]
-        var = np.trace(cov, axis1=-2, axis2=-1)  # (P, 24)
-        vd = var[:, 1:] + var[:, SMPL_PARENTS[1:]]
-        n2 = np.sum(d * d, axis=-1)
-        ok = vd < 0.05  # both joints observed (per-joint std below ~9 cm)
-        sample = np.where(ok[..., None], np.stack([n2, vd], -1), np.nan)  # (P, 23, 2)
-        for k, tr in enumerate(tracks):
-            tr.bone_samples.append(sample[k])
-        # every track's history at once, padded with NaN: (P, W, 23, 2)
-        W = max(len(tr.bone_samples) for tr in tracks)
-        hist = np.full((len(tracks), W, NUM_BONES, 2), np.nan)
-        for k, tr in enumerate(tracks):
-            hist[k, : len(tr.bone_samples)] = np.asarray(tr.bone_samples)
-        h2, hv = hist[..., 0], hist[..., 1]
-        cnt = np.sum(np.isfinite(h2), axis=1)
-        with np.errstate(all="ignore"):
-            med = _nanmedian(np.where(cnt[:, None] > 0, h2, 1.0), axis=1)  # (P, 23)
-            keep = np.isfinite(h2) & (h2 <= 4.0 * med[:, None])
-        n = keep.sum(1).astype(float)
-        sq = np.sum(np.where(keep, h2 - hv, 0.0), 1)
-        sv = np.sum(np.where(keep, hv, 0.0), 1)
-        # symmetric builds: pool each bone's samples with its mirror's
-        n_sym = n + n[:, _MIRROR_BONE]
-        mean = (sq + sq[:, _MIRROR_BONE]) / np.maximum(n_sym, 1)
-        med_sym = np.maximum(0.5 * (med + med[:, _MIRROR_BONE]), 1e-6)
-        est = np.sqrt(np.maximum(mean, 0.09 * med_sym))
-        have = n_sym >= cfg.bone_min_samples
-        hb = have[:, _HEIGHT_BONES]
-        # height from the long bones, then the template proportions as a prior
-        ratio = np.where(hb, est[:, _HEIGHT_BONES] / _TMPL_FRAC[_HEIGHT_BONES], np.nan)
-        h = _nanmedian(ratio, axis=1)  # NaN for rows without any long bone yet
-        prior = np.where(np.isfinite(h), h, 1.7)[:, None] * _TMPL_FRAC
-        # precision-weighted blend: the estimate's variance ~ (mean joint-pair variance / 2) / n,
-        # the prior's (bone_prior_frac * prior)^2 -- short, noisy bones lean on the prior
-        vbar = (sv + sv[:, _MIRROR_BONE]) / np.maximum(n_sym, 1)
-        p_data = n_sym / np.maximum(0.5 * vbar, 1e-8)
-        p_prior = 1.0 / (cfg.bone_prior_frac * prior) ** 2
-        w = np.where(have, p_data / (p_data + p_prior), 0.0)
-        bones = w * est + (1.0 - w) * prior
-        links = np.concatenate([bones, _sibling_lengths(bones)], axis=1)
-        for k, tr in enumerate(tracks):
-            if np.any(hb[k]):
-                tr.bone_lengths = links[k]
+        update_track_bones(tracks, x, cov, min_samples=cfg.bone_min_samples, prior_frac=cfg.bone_prior_frac)
 
     def _refine(self, tracks, x, conf):
         ref = self._refiner
@@ -668,22 +608,6 @@ class Fuser:
         """The current bone-length estimate (23,) metres of a track (NaN where not yet known), or None."""
         tr = self._tracks.get(int(track_id))
         return None if tr is None or tr.bone_lengths is None else tr.bone_lengths[:NUM_BONES].copy()
-
-
-_TMPL_OFF = template_offsets(1.0)  # (24, 3) rest offsets per metre of height
-_TMPL_FRAC = np.linalg.norm(_TMPL_OFF[1:], axis=-1)  # (23,) bone length / height
-_TMPL_DIR = _TMPL_OFF[1:] / _TMPL_FRAC[:, None]  # (23, 3) rest bone directions
-_MIRROR_BONE = SMPL_MIRROR[1:] - 1
-#: Long bones (thighs, shins, upper arms, forearms) that set a person's height estimate.
-_HEIGHT_BONES = np.array([3, 4, 6, 7, 17, 18, 19, 20], dtype=np.int64)
-
-
-def _sibling_lengths(bones: np.ndarray) -> np.ndarray:
-    """Lengths of the sibling links (LINKS[23:]) implied by bone lengths (..., 23) and the template directions."""
-    sib = LINKS[NUM_BONES:]
-    a = bones[..., sib[:, 0] - 1, None] * _TMPL_DIR[sib[:, 0] - 1]
-    b = bones[..., sib[:, 1] - 1, None] * _TMPL_DIR[sib[:, 1] - 1]
-    return np.linalg.norm(a - b, axis=-1)
 
 
 def _lengths(j: np.ndarray) -> np.ndarray:

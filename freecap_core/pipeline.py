@@ -44,7 +44,10 @@ from .view_timing import ViewSelector
 class PipelineConfig:
     """cameras: camera ids to use (None = all, () = LiDAR only); max_wait_s: how long (LiDAR
     clock, s) a LiDAR frame waits for the cameras' next views; history: views kept per camera;
-    use_body_pose: pass the LiDAR frames' ``body_pose`` (when present) to the solver as its prior."""
+    use_body_pose: pass the LiDAR frames' ``body_pose`` (when present) to the solver as its prior;
+    camera_delay_s: how much later (LiDAR clock, s) than its capture instant a camera frame may
+    come in the input: a LiDAR frame waits ``max_wait_s + camera_delay_s`` for the views (a
+    :func:`freecap_core.replay.lookahead_order` replay with lookahead L: ``2 L``)."""
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
@@ -53,6 +56,7 @@ class PipelineConfig:
     max_wait_s: float = 0.12
     history: int = 6
     use_body_pose: bool = True
+    camera_delay_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -135,7 +139,7 @@ def run_offline(
     fuser = Fuser(cfg.fusion)
     solver = SmplSolver(cfg.solver)
     matchers: dict[str, object] = {}
-    views = ViewSelector(history=cfg.history, max_wait_s=cfg.max_wait_s)  # waits on the stream's LiDAR clock
+    views = ViewSelector(history=cfg.history, max_wait_s=cfg.max_wait_s + cfg.camera_delay_s)  # stream's LiDAR clock
     estimates: dict[str, list] = {}
     recent_lidar: deque = deque(maxlen=40)
     results, fused_all = [], []

@@ -123,7 +123,7 @@ def test_service_base_drops_and_counts_bad_frames_and_keeps_serving():
             s.put(key, payload)
         nan = _persons(rng, 2.0, 2)
         dn = schema.frame_to_dict(nan)
-        arr = np.full((2, 24, 3), np.nan, np.float32)
+        arr = np.full((2, 24, 3), np.inf, np.float32)  # inf joints (NaN = a joint not given, valid since 1.1)
         dn["joints"] = schema.encode_array(arr)
         s.put(key, msgpack.packb(dn))
         s.put(key, schema.encode(good))
@@ -132,7 +132,7 @@ def test_service_base_drops_and_counts_bad_frames_and_keeps_serving():
         assert len(out) == 1  # only the valid frame came out, unchanged (float32 on the wire)
         np.testing.assert_allclose(out.frames()[0].joints, good.joints, atol=1e-6)
         st = lk.latest_status(s, "default", "echo")
-        assert st["counters"]["bad"]["lidar/lidar0"] == 5  # garbage, version, sensor mismatch, size, NaN
+        assert st["counters"]["bad"]["lidar/lidar0"] == 5  # garbage, version, sensor mismatch, size, inf
         assert st["counters"]["in"]["lidar/lidar0"] == 6 and st["counters"]["out"]["fused"] == 1
         assert th.is_alive()
     finally:
