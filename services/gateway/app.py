@@ -83,13 +83,35 @@ def create_app(config: GatewayConfig | None = None, *, extra_routers: Iterable =
     app = FastAPI(title="FreeCap gateway", version="1.0",
                   description="Live multi-person motion capture: status, cameras, people and their SMPL poses. "
                               "Units: metres, radians, pixels, seconds (LiDAR clock).", lifespan=lifespan,
-                  docs_url="/docs" if docs else None, redoc_url=None, openapi_url="/openapi.json" if docs else None)
+                  docs_url=None, redoc_url=None, openapi_url="/openapi.json" if docs else None)
     app.state.gateway = None
+    if docs:
+        _mount_offline_docs(app)
     for r in (*routers(), *extra_routers):
         app.include_router(r)
     app.add_middleware(Guard, token=config.token, trusted_hosts=config.trusted_hosts,
                        allowed_origins=config.allowed_origins)
     return app
+
+
+#: Where the gateway serves Swagger UI's own files (shipped by the ``swagger-ui-bundle`` package: no CDN).
+DOCS_STATIC = "/docs/static"
+
+
+def _mount_offline_docs(app) -> None:
+    """``/docs``: Swagger UI from the files the ``swagger-ui-bundle`` package ships, so the page works on a
+    venue network with no internet (FastAPI's default page loads it from a CDN)."""
+    from fastapi.openapi.docs import get_swagger_ui_html
+    from fastapi.staticfiles import StaticFiles
+    from swagger_ui_bundle import swagger_ui_path
+
+    app.mount(DOCS_STATIC, StaticFiles(directory=str(swagger_ui_path)), name="docs-static")
+
+    @app.get("/docs", include_in_schema=False)
+    def swagger_ui():
+        return get_swagger_ui_html(openapi_url="/openapi.json", title=f"{app.title} - API",
+                                   swagger_js_url=f"{DOCS_STATIC}/swagger-ui-bundle.js",
+                                   swagger_css_url=f"{DOCS_STATIC}/swagger-ui.css", swagger_favicon_url="data:,")
 
 
 def gateway_token(args, bus) -> str | None:

@@ -13,7 +13,8 @@
 - **Security headers** on every HTTP response: ``X-Content-Type-Options: nosniff``, ``X-Frame-Options:
   DENY``, ``Referrer-Policy: no-referrer``, ``Cross-Origin-Opener-Policy``/``-Resource-Policy: same-origin``,
   a ``Content-Security-Policy`` of ``'self'`` only (the viewer needs nothing else; ``/docs``, served
-  only on loopback, may load Swagger UI from its CDN), and ``Cache-Control: no-store``.
+  only on loopback, runs Swagger UI's inline start-up script from files the gateway serves itself, no
+  CDN), and ``Cache-Control: no-store``.
 """
 
 from __future__ import annotations
@@ -27,9 +28,8 @@ from urllib.parse import parse_qs, urlsplit
 TOKEN_COOKIE = "freecap_token"
 _CSP = ("default-src 'self'; img-src 'self' data: blob:; style-src 'self' 'unsafe-inline'; script-src 'self'; "
         "connect-src 'self' ws: wss:; frame-ancestors 'none'; base-uri 'none'; form-action 'self'")
-_CSP_DOCS = ("default-src 'self' https://cdn.jsdelivr.net; img-src 'self' data: https://fastapi.tiangolo.com; "
-             "script-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; style-src 'self' 'unsafe-inline' "
-             "https://cdn.jsdelivr.net; frame-ancestors 'none'")
+_CSP_DOCS = ("default-src 'self'; img-src 'self' data:; script-src 'self' 'unsafe-inline'; "
+             "style-src 'self' 'unsafe-inline'; frame-ancestors 'none'")
 _HEADERS = [(b"x-content-type-options", b"nosniff"), (b"x-frame-options", b"DENY"),
             (b"referrer-policy", b"no-referrer"), (b"cross-origin-opener-policy", b"same-origin"),
             (b"cross-origin-resource-policy", b"same-origin"), (b"cache-control", b"no-store")]

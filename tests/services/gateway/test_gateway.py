@@ -82,7 +82,12 @@ def test_rest_endpoints_serve_what_was_published():
             assert st["persons_tracked"] == 2 and st["results_received"] == 1
             assert client.get("/extra-ping").json() == {"pong": True}
             assert "/poses/latest" in client.get("/openapi.json").json()["paths"]
-            assert client.get("/docs").status_code == 200
+            page = client.get("/docs")
+            assert page.status_code == 200 and "cdn" not in page.text.lower()  # no network at a venue
+            assert "/docs/static/swagger-ui-bundle.js" in page.text
+            js = client.get("/docs/static/swagger-ui-bundle.js")
+            assert js.status_code == 200 and len(js.content) > 100_000
+            assert "cdn" not in page.headers["content-security-policy"]
     finally:
         s.close()
 
