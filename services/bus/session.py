@@ -206,6 +206,27 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def free_udp_base(n: int) -> int:
+    """A port P with P .. P+n-1 free for UDP on loopback (checked, then released): VMC's port per person."""
+    for _ in range(50):
+        base = free_port()
+        if base + n > 65535:
+            continue
+        socks = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no run of {n} free UDP ports on loopback")
+
+
 def new_instance_id() -> str:
     """An instance id for liveliness/status keys: ``<pid>-<6 hex>`` (a restart gets a new one)."""
     return f"{os.getpid()}-{secrets.token_hex(3)}"

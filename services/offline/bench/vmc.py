@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from ...bus.session import BusConfig, free_port, open_session
+from ...bus.session import BusConfig, free_port, free_udp_base, open_session
 from .live import proc_cpu_s
 
 
@@ -57,23 +57,6 @@ def _people_frames(people: int, n: int, hz: float, seed: int = 0):
         yield PoseResults(t, k, tuple(PersonResult(i + 1, joints[i], theta[i], trans[i], 1.75, np.ones(23))
                                       for i in range(people)))
 
-
-def _free_udp_base(n: int) -> int:
-    for _ in range(50):
-        base = free_port()
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no run of free UDP ports on loopback")
 
 
 class _Receiver(threading.Thread):
@@ -125,7 +108,7 @@ def run_config(*, people: int = 10, results_hz: float = 10.0, vmc_hz: float = 60
     from services.bus import keys, schema
 
     hub = f"tcp/127.0.0.1:{free_port()}"
-    base = _free_udp_base(people)
+    base = free_udp_base(people)
     rx = _Receiver(base, people)
     rx.start()
     session = open_session(BusConfig(hub=hub))

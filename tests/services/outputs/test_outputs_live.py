@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
 import sys
 import threading
 import time
@@ -27,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # livekit
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # test_rerun_log
 import livekit as lk  # noqa: E402
 
-from services.bus.session import free_port  # noqa: E402
+from services.bus.session import free_port, free_udp_base  # noqa: E402
 
 SECONDS = 8.0
 LEAVE_T = 4.0  # LiDAR time at which person 3 leaves
@@ -67,26 +66,6 @@ def write_recording(path: Path, seed: int = 4) -> dict:
             w.append("camera.cam0.keypoints", CameraKeypoints("cam0", tc, s, (640, 480), kp, np.full((3, 17), 0.8), K))
     return {"sweeps": sweeps}
 
-
-def free_udp_base(n: int) -> int:
-    """A port P with P .. P+n-1 free for UDP on loopback (checked, then released)."""
-    for _ in range(50):
-        base = free_port()
-        if base + n > 65535:
-            continue
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no run of free UDP ports")
 
 
 def _wait_until(wall: float) -> None:
