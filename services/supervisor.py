@@ -68,7 +68,7 @@ class ChildSpec:
 # ------------------------------------------------------------ the bus of the live system
 #: The bus role (credential, :mod:`services.bus.acl`) of each child, by the child's name up to a ``-<n>``.
 CHILD_ROLES = {"lidar-ingest": "lidar", "camera-ingest": "camera", "camera-live": "camera", "matcher": "matcher",
-               "fuser": "fuser", "solver": "solver", "gateway": "gateway"}
+               "fuser": "fuser", "solver": "solver", "merger": "solver", "gateway": "gateway"}
 
 
 def child_role(name: str) -> str:
@@ -129,7 +129,7 @@ def source_argv(*, scene: str, seed: int, seconds: float, replay: str | None, ep
 
 def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, seconds: float = 60.0,
                  replay: str | None = None, epoch: float | None = None, loop: bool = True, port: int = 8000,
-                 matchers: int = 1, gateway: bool = True, overrides: dict | None = None,
+                 matchers: int = 1, fusers: int = 1, solvers: int = 1, gateway: bool = True, overrides: dict | None = None,
                  fuser_args: tuple[str, ...] = (), cameras: tuple[str, ...] = (), camera_args: tuple[str, ...] = (),
                  synthetic_cameras: bool = True, lidar: str | None = None,
                  lidar_args: tuple[str, ...] = (), matcher_args: tuple[str, ...] = (), vmc: str | None = None,
@@ -141,7 +141,8 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
     the synthetic ``lidar-ingest`` source (``lidar_args``: ``--lidar-model`` etc.); matcher_args: extra options of
     every matcher child (``--matching-config FILE``); vmc: ``HOST:PORT`` of a VMC receiver for a ``vmc-out``
     child (``vmc_args``: its options); rerun: a Rerun sink (``spawn``, ``connect [URL]``, ``save FILE.rrd``) for a
-    ``rerun-out`` child.
+    ``rerun-out`` child. fusers, solvers: shards of each (``--shard i/n``); with more than one of either,
+    the solvers publish partial results and a ``merger`` child makes one result per LiDAR frame.
     """
     epoch = time.time() + 4.0 if epoch is None else epoch  # leave the children time to import and subscribe
     src = source_argv(scene=scene, seed=seed, seconds=seconds, replay=replay, epoch=epoch, loop=loop,
@@ -163,7 +164,18 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
     for i in range(matchers):
         name = "matcher" if matchers == 1 else f"matcher-{i}"
         specs.append(ChildSpec(name, ("matcher", *b(name), "--shard", f"{i}/{matchers}", *matcher_args)))
-    specs += [ChildSpec("fuser", ("fuser", *b("fuser"), *fuser_args)), ChildSpec("solver", ("solver", *b("solver")))]
+    if fusers == 1 and solvers == 1:
+        specs += [ChildSpec("fuser", ("fuser", *b("fuser"), *fuser_args)), ChildSpec("solver", ("solver", *b("solver")))]
+    else:
+        for i in range(fusers):
+            name = "fuser" if fusers == 1 else f"fuser-{i}"
+            specs.append(ChildSpec(name, ("fuser", *b(name), *fuser_args,
+                                          *(("--shard", f"{i}/{fusers}") if fusers > 1 else ()))))
+        for i in range(solvers):
+            name = "solver" if solvers == 1 else f"solver-{i}"
+            specs.append(ChildSpec(name, ("solver", *b(name), "--to-merger",
+                                          *(("--shard", f"{i}/{solvers}") if solvers > 1 else ()))))
+        specs.append(ChildSpec("merger", ("merger", *b("merger"))))
     if gateway:
         specs.append(ChildSpec("gateway", ("gateway", *b("gateway"), "--port", str(port))))
     if vmc:

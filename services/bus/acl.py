@@ -10,7 +10,8 @@ everything by default and allows, per role, only the keys below (``P`` = ``freec
 | ``camera-<id>`` | ``P/camera/<id>/keypoints`` only | — | ``alive/camera/<id>/*`` |
 | ``matcher`` | ``P/camera/*/estimate`` | LiDAR persons, camera keypoints | — |
 | ``fuser`` | ``P/fused/joints`` | LiDAR persons, camera keypoints and estimates | — |
-| ``solver`` | ``P/results/smpl`` (the only role that may) | ``P/fused/joints`` | — |
+| ``fuser`` (shards) | | | ``alive/shard/fuser-*/*`` |
+| ``solver`` | ``P/results/smpl`` (the only role that may), ``P/shards/smpl`` | ``P/fused/joints``, LiDAR persons and ``P/shards/smpl`` (the merger) | ``alive/shard/solver-*/*`` |
 | ``gateway`` | — | ``P/**`` | — |
 | ``observer`` | — | ``P/**`` (``freecap record``, a supervisor joining a router, the outputs ``vmc-out`` and ``rerun-out``, tools) | — |
 
@@ -26,7 +27,7 @@ from . import keys
 
 #: The services that run under each role (their status and ``alive/service`` keys).
 ROLE_SERVICES = {"lidar": ("lidar-ingest",), "camera": ("camera-ingest", "camera-live"), "matcher": ("matcher",),
-                 "fuser": ("fuser",), "solver": ("solver",), "gateway": ("gateway",), "observer": ("supervisor", "recorder", "vmc-out", "rerun-out")}
+                 "fuser": ("fuser",), "solver": ("solver", "merger"), "gateway": ("gateway",), "observer": ("supervisor", "recorder", "vmc-out", "rerun-out")}
 
 
 def role_access(site: str, role: str) -> dict[str, list[str]]:
@@ -40,12 +41,13 @@ def role_access(site: str, role: str) -> dict[str, list[str]]:
         raise ValueError(f"unknown role {role!r}")
     put = {"lidar": [keys.lidar_points(site), keys.lidar_persons(site)], "camera": [keys.camera_keypoints(site)],
            "matcher": [keys.camera_estimate(site)], "fuser": [keys.fused_joints(site)],
-           "solver": [keys.smpl_results(site)]}.get(role, [])
+           "solver": [keys.smpl_results(site), keys.smpl_shard_results(site)]}.get(role, [])
     sub = {"matcher": [keys.lidar_persons(site), keys.camera_keypoints(site)],
            "fuser": [keys.lidar_persons(site), keys.camera_keypoints(site), keys.camera_estimate(site)],
-           "solver": [keys.fused_joints(site)], "gateway": [keys.all_site(site)],
+           "solver": [keys.fused_joints(site), keys.lidar_persons(site), keys.smpl_shard_results(site)], "gateway": [keys.all_site(site)],
            "observer": [keys.all_site(site)]}.get(role, [])
-    token = {"lidar": [f"{p}/alive/lidar/**"], "camera": [f"{p}/alive/camera/**"]}.get(role, [])
+    token = {"lidar": [f"{p}/alive/lidar/**"], "camera": [f"{p}/alive/camera/**"],
+             "fuser": [f"{p}/alive/shard/fuser-$*/*"], "solver": [f"{p}/alive/shard/solver-$*/*"]}.get(role, [])
     services = ROLE_SERVICES[role]
     put += [keys.status(site, s) for s in services]
     token += [keys.alive(site, "service", s) for s in services]

@@ -53,6 +53,11 @@ def smpl_results(site: str) -> str:
     return f"{PREFIX}/{_check('site', site)}/results/smpl"
 
 
+def smpl_shard_results(site: str) -> str:
+    """Partial results of one solver shard (some persons of a LiDAR frame), for the merger."""
+    return f"{PREFIX}/{_check('site', site)}/shards/smpl"
+
+
 def alive(site: str, kind: str = "*", ident: str = "*", instance: str = "*") -> str:
     parts = [kind, ident, instance]
     parts = [p if p in ("*", "**") else _check("id", p) for p in parts]

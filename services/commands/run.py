@@ -11,6 +11,7 @@ SERVICES = {
     "matcher": ("services.stages.matcher", "match each camera's 2D people to the LiDAR tracks, estimate its pose"),
     "fuser": ("services.stages.fuser", "fuse LiDAR and camera views into 3D joints"),
     "solver": ("services.stages.solver", "fit SMPL pose and shape to the fused joints"),
+    "merger": ("services.stages.merger", "merge the solver shards' partial results into one per LiDAR frame"),
     "gateway": ("services.gateway.app", "REST + WebSocket gateway (FastAPI), http://127.0.0.1:8000/docs"),
     "vmc-out": ("services.outputs.vmc_out", "send the results as VMC (OSC/UDP) to Unity, Unreal, Blender, VSeeFace"),
     "rerun-out": ("services.outputs.rerun_out", "log results, LiDAR points and cameras to Rerun (spawn, connect, save)"),

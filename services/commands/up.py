@@ -44,6 +44,8 @@ def register(sub) -> None:
     p.add_argument("--replay", default=None, metavar="DIR", help="replay a recording instead of a scene")
     p.add_argument("--port", type=int, default=8000, help="gateway HTTP port (default 8000)")
     p.add_argument("--matchers", type=int, default=1, help="matcher processes sharing the cameras (default 1)")
+    p.add_argument("--fusers", type=int, default=1, help="fuser shards sharing the persons (default 1)")
+    p.add_argument("--solvers", type=int, default=1, help="solver shards sharing the persons (default 1)")
     p.add_argument("--matching-config", default=None, metavar="FILE",
                    help="matcher tuning for every matcher, TOML or JSON (see docs/matching.md)")
     add_camera_arguments(p, with_id=False)
@@ -190,6 +192,7 @@ def main(args: argparse.Namespace) -> int:
         matcher_args = ("--matching-config", os.path.abspath(args.matching_config))
     specs, _ = system_specs(bus, scene=args.scene, seed=args.seed, seconds=args.seconds, replay=args.replay,
                             loop=not args.once, port=args.port, matchers=args.matchers,
+                            fusers=args.fusers, solvers=args.solvers,
                             cameras=tuple(args.camera_specs or ()), camera_args=camera_argv(args),
                             synthetic_cameras=not args.no_synthetic_cameras, lidar=args.lidar,
                             lidar_args=lidar_argv(args), matcher_args=matcher_args,

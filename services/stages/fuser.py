@@ -22,6 +22,11 @@ the transport: a view is a camera's estimate paired with its keypoint frame (sam
 At most ``--max-pending`` LiDAR frames wait for cameras; beyond that the oldest is fused immediately.
 When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
 dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing.
+
+``--shard i/n`` (default: none, one fuser for everyone): this process fuses only the LiDAR tracks it owns
+among the live fuser shards (:class:`services.bus.shards.ShardSet`, rendezvous hashing of the track id,
+re-balanced as shards join or leave); each shard publishes its own persons of a frame, and
+:mod:`services.stages.merger` puts the frame back together for the gateway.
 """
 
 from __future__ import annotations
@@ -39,7 +44,8 @@ from freecap_core.view_timing import ViewSelector
 from ..bus import keys, schema
 from ..bus.inbox import Item
 from ..bus.service import Service
-from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, parse_alive
+from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive, parse_alive
+from ..bus.shards import ShardSet, parse_shard
 
 #: Camera frames / estimates kept per camera (about 2 s at 30 fps).
 PER_CAMERA_BUFFER = 64
@@ -63,6 +69,15 @@ def _bounded_put(buf: collections.OrderedDict, key, value) -> None:
         buf.popitem(last=False)
 
 
+def lidar_subset(fr: LidarPersons, mask) -> LidarPersons:
+    """The persons ``mask`` (P,) bool of a LiDAR frame (same sensor, time and seq)."""
+    def pick(a):
+        return None if a is None else a[mask]
+
+    return LidarPersons(fr.sensor_id, fr.t, fr.seq, fr.track_ids[mask], fr.joints[mask], fr.confidence[mask],
+                        pick(fr.centroids), pick(fr.body_pose))
+
+
 def default_fuser_factory():
     from freecap_core.fusion import Fuser, FusionConfig
 
@@ -81,7 +96,7 @@ class FuserService(Service):
     name = "fuser"
 
     def __init__(self, bus: BusConfig, *, wait_s: float = 0.06, max_dt_s: float = 0.05, max_pending: int = 8,
-                 lidar_queue: int = 16, settle_s: float = SETTLE_S,
+                 lidar_queue: int = 16, settle_s: float = SETTLE_S, shard: tuple[int, int] | None = None,
                  factory: Callable[[], object] = default_fuser_factory,
                  view_factory: Callable[[object, object], object] = default_view_factory):
         super().__init__(bus)
@@ -102,6 +117,8 @@ class FuserService(Service):
         self._alive_lock = threading.Lock()
         self.fused = 0
         self.last_views: dict[str, int] = {}
+        #: the fuser shards (None: this process fuses every person)
+        self.shards = ShardSet("fuser", *shard) if shard is not None else None
 
     def setup(self) -> None:
         self.lane("lidar", policy="fifo", maxlen=self.lidar_queue, priority=1)
@@ -111,6 +128,9 @@ class FuserService(Service):
         self.subscribe(keys.camera_estimate(self.site), "estimate")
         self.subscribe(keys.camera_keypoints(self.site), "keypoints")
         self.subscribe_liveliness(keys.alive(self.site, "camera", "*", "*"), self._on_alive)
+        if self.shards is not None:
+            self._tokens.append(declare_alive(self.session, self.site, "shard", self.shards.ident, self.instance))
+            self.subscribe_liveliness(ShardSet.watch_key(self.site), self.shards.on_alive)
 
     def _on_alive(self, key: str, alive: bool) -> None:  # zenoh thread
         p = parse_alive(key)
@@ -132,6 +152,9 @@ class FuserService(Service):
     def handle(self, item: Item) -> None:
         if item.lane == "lidar":
             fr = self.decode(item, LidarPersons)
+            if fr is not None and self.shards is not None:
+                mask = self.shards.mine(fr.track_ids)
+                fr = lidar_subset(fr, mask) if mask.any() else None  # none of ours: nothing to publish
             if fr is not None:
                 self.views.wait(fr, t=fr.t, since=item.t_recv)
                 while self.views.pending > self.max_pending:
@@ -204,7 +227,7 @@ class FuserService(Service):
 
     def status_extra(self) -> dict:
         return {"pending": self.views.pending, "fused": self.fused, "cameras": sorted(self.alive_cameras()),
-                "last": self.last_views}
+                "last": self.last_views, **(self.shards.status() if self.shards is not None else {})}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -216,9 +239,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a camera is waited for after this long of usable estimates (s; its early refits block)")
     p.add_argument("--lidar-queue", type=int, default=16,
                    help="LiDAR frames queued when fusion falls behind (oldest dropped beyond: bounds latency)")
+    p.add_argument("--shard", type=parse_shard, default=None, metavar="i/n",
+                   help="fuse only the persons this shard owns among the live fuser shards (default: all)")
 
 
 def main(args) -> int:
     return FuserService(bus_config_from_args(args), wait_s=args.wait_ms / 1e3, max_dt_s=args.max_dt_ms / 1e3,
                         max_pending=args.max_pending, lidar_queue=args.lidar_queue,
-                        settle_s=args.settle_s).run()
+                        settle_s=args.settle_s, shard=args.shard).run()

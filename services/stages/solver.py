@@ -8,6 +8,11 @@ oldest waiting frame is dropped and counted), publishes ``SmplSolver.process(fus
 passes on to its children unchanged) points the solver at the user's licensed SMPL file: results then
 carry β and ``shape_model == "smpl"``. A missing or corrupt file is fatal at start-up (logged, exit
 code 2, so a supervisor shows the crash); it never silently falls back to the template.
+
+``--shard i/n`` (default: none): solve only the persons this shard owns among the live solver shards
+(:class:`services.bus.shards.ShardSet`). With ``--shard`` (n > 1) or ``--to-merger`` — whenever more than
+one fuser or solver runs — the partial results go to ``keys.smpl_shard_results`` and
+:mod:`services.stages.merger` publishes one complete ``PoseResults`` per LiDAR frame on ``keys.smpl_results``.
 """
 
 from __future__ import annotations
@@ -24,7 +29,8 @@ from freecap_core.frames import FusedPersons
 from ..bus import keys, schema
 from ..bus.inbox import Item
 from ..bus.service import Service
-from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args
+from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive
+from ..bus.shards import ShardSet, parse_shard
 
 log = logging.getLogger("freecap.solver")
 
@@ -46,31 +52,52 @@ def smpl_model_from_env() -> str | None:
     return os.environ.get(SMPL_MODEL_ENV) or None
 
 
+def fused_subset(fr: FusedPersons, mask) -> FusedPersons:
+    """The persons ``mask`` (P,) bool of a fused frame (same time and seq)."""
+    sensors = tuple(s for s, m in zip(fr.sensors, mask) if m) if fr.sensors else ()
+    return FusedPersons(fr.t, fr.seq, fr.person_ids[mask], fr.joints[mask], fr.confidence[mask],
+                        fr.bone_lengths[mask], sensors, None if fr.body_pose is None else fr.body_pose[mask])
+
+
 class SolverService(Service):
     name = "solver"
 
-    def __init__(self, bus: BusConfig, *, queue: int = 8, factory: Callable[[], object] = default_solver_factory):
+    def __init__(self, bus: BusConfig, *, queue: int = 8, shard: tuple[int, int] | None = None,
+                 to_merger: bool = False, factory: Callable[[], object] = default_solver_factory):
         super().__init__(bus)
         self.queue = queue
         self.solver = factory()
         self.solved = 0
+        #: the solver shards (None: this process solves every person)
+        self.shards = ShardSet("solver", *shard) if shard is not None else None
+        self.to_merger = to_merger or (shard is not None and shard[1] > 1)
 
     def setup(self) -> None:
         self.lane("fused", policy="fifo", maxlen=self.queue, priority=0)
         self.subscribe(keys.fused_joints(self.site), "fused")
+        if self.shards is not None:
+            self._tokens.append(declare_alive(self.session, self.site, "shard", self.shards.ident, self.instance))
+            self.subscribe_liveliness(ShardSet.watch_key(self.site), self.shards.on_alive)
 
     def handle(self, item: Item) -> None:
         fr = self.decode(item, FusedPersons)
         if fr is None:
             return
+        if self.shards is not None:
+            mask = self.shards.mine(fr.person_ids)
+            if not mask.any():
+                return  # none of ours (the merger knows the frame's persons from the LiDAR)
+            fr = fused_subset(fr, mask)
         t0 = time.perf_counter()
         res = self.solver.process(fr)
         self.latency.add(time.perf_counter() - t0)
-        self.publish(keys.smpl_results(self.site), schema.encode(res))
+        key = keys.smpl_shard_results(self.site) if self.to_merger else keys.smpl_results(self.site)
+        self.publish(key, schema.encode(res))
         self.solved += 1
 
     def status_extra(self) -> dict:
-        return {"solved": self.solved, "shape_model": getattr(self.solver, "shape_model", None)}
+        return {"solved": self.solved, "shape_model": getattr(self.solver, "shape_model", None),
+                **(self.shards.status() if self.shards is not None else {})}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -78,6 +105,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--queue", type=int, default=8, help="fused frames allowed to wait (oldest dropped beyond)")
     p.add_argument("--smpl-model", default=smpl_model_from_env(), metavar="PATH",
                    help=f"your licensed SMPL model file (.npz/.pkl): results carry betas (default ${SMPL_MODEL_ENV})")
+    p.add_argument("--shard", type=parse_shard, default=None, metavar="i/n",
+                   help="solve only the persons this shard owns among the live solver shards (default: all)")
+    p.add_argument("--to-merger", action="store_true",
+                   help="publish partial results for the merger (implied by --shard i/n with n > 1)")
 
 
 def main(args) -> int:
@@ -86,7 +117,8 @@ def main(args) -> int:
     path = getattr(args, "smpl_model", None) or None
     factory = functools.partial(default_solver_factory, path)
     try:
-        svc = SolverService(bus_config_from_args(args), queue=args.queue, factory=factory)
+        svc = SolverService(bus_config_from_args(args), queue=args.queue, shard=args.shard,
+                            to_merger=args.to_merger, factory=factory)
     except ModelError as exc:
         log.error("solver: cannot start with --smpl-model %r: %s", path, exc)
         return EXIT_BAD_MODEL

@@ -93,9 +93,10 @@ def run_double(argv: list[str]) -> int:
     elif name == "fuser":
         svc = fuser.FuserService(bus, wait_s=args.wait_ms / 1e3, max_dt_s=args.max_dt_ms / 1e3,
                                  max_pending=args.max_pending, lidar_queue=args.lidar_queue, settle_s=args.settle_s,
-                                 factory=DoubleFuser, view_factory=_View)
+                                 shard=args.shard, factory=DoubleFuser, view_factory=_View)
     else:
-        svc = solver.SolverService(bus, queue=args.queue, factory=DoubleSolver)
+        svc = solver.SolverService(bus, queue=args.queue, shard=args.shard, to_merger=args.to_merger,
+                                   factory=DoubleSolver)
     return svc.run()
 
 

@@ -81,6 +81,18 @@ def test_system_specs_share_one_epoch_and_shard_the_matchers():
     assert specs[-1].argv[-2:] == ("--port", "8123")
 
 
+def test_system_specs_shard_the_fusers_and_solvers_with_a_merger():
+    specs, _ = system_specs(BusConfig(hub="tcp/127.0.0.1:7999"), fusers=2, solvers=3, epoch=1.0)
+    by = {s.name: s.argv for s in specs}
+    assert [n for n in by if n.startswith(("fuser", "solver", "merger"))] == [
+        "fuser-0", "fuser-1", "solver-0", "solver-1", "solver-2", "merger"]
+    assert by["fuser-1"][by["fuser-1"].index("--shard") + 1] == "1/2"
+    assert by["solver-2"][by["solver-2"].index("--shard") + 1] == "2/3"
+    assert all("--to-merger" in by[f"solver-{i}"] for i in range(3))
+    one, _ = system_specs(BusConfig(hub="tcp/127.0.0.1:7999"), epoch=1.0)  # the default: no shards, no merger
+    assert not any("--shard" in s.argv or s.name == "merger" for s in one if s.name in ("fuser", "solver", "merger"))
+
+
 def test_a_child_with_a_configuration_error_is_not_restarted_and_stops_the_system(tmp_path):
     """A solver given an unreadable SMPL model exits with code 2; restarting it would fail the same way,
     so the supervisor marks it failed, stops the other children and returns that code (not a loop)."""
