@@ -111,3 +111,28 @@ def test_a_killed_shard_loses_only_frames_in_flight(sharded):
     for t in missing:
         near_kill = any(kill - 0.05 <= t <= kill + IN_FLIGHT_S for kill in (FUSER_KILL_T, SOLVER_KILL_T))
         assert near_kill or t < 0.3, f"frame t={t:.1f} lost away from any kill (missing {missing})"
+
+
+def test_the_real_fuser_and_solver_split_by_person_give_the_whole_frames_persons():
+    """The real core on 6 people, LiDAR only: two shards' persons match one process's (people are
+    independent once matched; the damped solve's joint stopping test moves them by well under a millimetre)."""
+    from freecap_core.frames import LidarPersons
+    from freecap_core.fusion import Fuser
+    from freecap_core.smpl_solver import SmplSolver
+    from services.stages.fuser import lidar_subset
+
+    t = np.arange(0.0, 2.0, 0.1)
+    J = lk.person_joints(t, 6, seed=2)
+    ids = np.arange(1, 7)
+    whole, parts = (Fuser(), SmplSolver()), [(Fuser(), SmplSolver()) for _ in range(2)]
+    for k, tk in enumerate(t):
+        fr = LidarPersons("lidar0", tk, k, ids, J[k], np.ones((6, 24)), J[k].mean(axis=1))
+        ref = whole[1].process(whole[0].process(fr))
+        got = {}
+        for s, (f, sv) in enumerate(parts):
+            mask = np.array([owner_of(int(i), (0, 1)) == s for i in ids])
+            got.update({p.person_id: p for p in sv.process(f.process(lidar_subset(fr, mask))).persons})
+        assert sorted(got) == [p.person_id for p in ref.persons]
+        for p in ref.persons:
+            np.testing.assert_allclose(got[p.person_id].joints, p.joints, atol=1e-3)
+            np.testing.assert_allclose(got[p.person_id].theta, p.theta, atol=1e-2)
