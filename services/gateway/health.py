@@ -28,6 +28,9 @@ def status(state: StateDep) -> Status:
     with state.lock:
         tracked = len(state.latest.persons) if state.latest is not None else 0
         received = state.results_received
-    return Status(site=state.site, services=state.services(), sensors=sensors, cameras=state.cameras_view(),
+    services = state.services()
+    degraded = sorted({f"{sv['name']}: {why}" for sv in services if sv["alive"]
+                       for why in (sv["extra"].get("degraded") or []) if isinstance(why, str)})
+    return Status(site=state.site, services=services, sensors=sensors, cameras=state.cameras_view(),
                   persons_tracked=tracked, results_received=received, latency=state.latency.summary(),
-                  gateway=state.own_status())
+                  gateway=state.own_status(), degraded=degraded)

@@ -73,6 +73,9 @@ class Status(BaseModel):
     results_received: int
     latency: Latency = Field(description="LiDAR capture -> result at the gateway")
     gateway: dict[str, Any]
+    degraded: list[str] = Field(default_factory=list, description=(
+        "work shed under overload, per live service (e.g. 'fuser: camera refinement off', "
+        "'matcher: camera frames shed: 12'); empty when nothing is shed. LiDAR frames are never shed"))
 
 
 class PersonPose(BaseModel):

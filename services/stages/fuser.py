@@ -21,7 +21,9 @@ the transport: a view is a camera's estimate paired with its keypoint frame (sam
 
 At most ``--max-pending`` LiDAR frames wait for cameras; beyond that the oldest is fused immediately.
 When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
-dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing.
+dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing. Before that, under
+overload, :class:`services.stages.shedding.LoadShedder` sheds camera work (refinement, then cameras) by
+counted backlog and the status says so (``degraded``); ``--no-shedding`` turns it off.
 
 ``--shard i/n`` (default: none, one fuser for everyone): this process fuses only the LiDAR tracks it owns
 among the live fuser shards (:class:`services.bus.shards.ShardSet`, rendezvous hashing of the track id,
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import threading
 import time
 from collections.abc import Callable
@@ -46,6 +49,7 @@ from ..bus.inbox import Item
 from ..bus.service import Service
 from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive, parse_alive
 from ..bus.shards import ShardSet, parse_shard
+from .shedding import RECOVER_FRAMES, LoadShedder
 
 #: Camera frames / estimates kept per camera (about 2 s at 30 fps).
 PER_CAMERA_BUFFER = 64
@@ -97,6 +101,7 @@ class FuserService(Service):
 
     def __init__(self, bus: BusConfig, *, wait_s: float = 0.06, max_dt_s: float = 0.05, max_pending: int = 8,
                  lidar_queue: int = 16, settle_s: float = SETTLE_S, shard: tuple[int, int] | None = None,
+                 shedding: bool = True, recover_frames: int = RECOVER_FRAMES,
                  factory: Callable[[], object] = default_fuser_factory,
                  view_factory: Callable[[object, object], object] = default_view_factory):
         super().__init__(bus)
@@ -119,6 +124,11 @@ class FuserService(Service):
         self.last_views: dict[str, int] = {}
         #: the fuser shards (None: this process fuses every person)
         self.shards = ShardSet("fuser", *shard) if shard is not None else None
+        self.shedder = LoadShedder(recover_frames=recover_frames) if shedding else None
+        self._config = getattr(self.fuser, "config", None)  # the full-work configuration
+        #: the same without camera refinement (None: a core without that switch)
+        self._lean_config = (dataclasses.replace(self._config, refine_cameras=False)
+                             if getattr(self._config, "refine_cameras", False) else None)
 
     def setup(self) -> None:
         self.lane("lidar", policy="fifo", maxlen=self.lidar_queue, priority=1)
@@ -211,9 +221,30 @@ class FuserService(Service):
         """Per alive camera, the views bracketing the frame's LiDAR time (``ViewSelector.views_at``)."""
         return self.views.views_at(fr.t, cameras=self.alive_cameras())
 
+    def _shed(self, views: list) -> list:
+        """Apply the shedder's level for this frame: the views kept, refinement on or off."""
+        # backlog: LiDAR frames queued, and those waiting for cameras beyond the one being waited for
+        level = self.shedder.observe(self.inbox.sizes().get("lidar", 0) + max(0, self.views.pending - 1))
+        if self._lean_config is not None:
+            self.fuser.config = self._config if self.shedder.refine else self._lean_config
+        if level < 2:
+            return views
+        by_cam: dict[str, list] = {}
+        for v in views:
+            by_cam.setdefault(v.estimate.camera_id, []).append(v)
+
+        def err(c):
+            e = [float(v.estimate.reproj_err_px) for v in by_cam[c]]
+            return min(x if x == x else float("inf") for x in e)
+
+        keep = sorted(by_cam, key=lambda c: (err(c), c))[: self.shedder.camera_cap(len(by_cam))]
+        return [v for v in views if v.estimate.camera_id in keep]
+
     def _fuse(self, fr: LidarPersons) -> None:
         t0 = time.perf_counter()
         views = self.views_for(fr)
+        if self.shedder is not None:
+            views = self._shed(views)
         try:
             fused = self.fuser.process(fr, views)
         except Exception as exc:
@@ -227,7 +258,9 @@ class FuserService(Service):
 
     def status_extra(self) -> dict:
         return {"pending": self.views.pending, "fused": self.fused, "cameras": sorted(self.alive_cameras()),
-                "last": self.last_views, **(self.shards.status() if self.shards is not None else {})}
+                "last": self.last_views, **(self.shards.status() if self.shards is not None else {}),
+                "degraded": self.shedder.describe() if self.shedder is not None else [],
+                "shed_level": self.shedder.level if self.shedder is not None else 0}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -239,6 +272,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a camera is waited for after this long of usable estimates (s; its early refits block)")
     p.add_argument("--lidar-queue", type=int, default=16,
                    help="LiDAR frames queued when fusion falls behind (oldest dropped beyond: bounds latency)")
+    p.add_argument("--no-shedding", action="store_true",
+                   help="never shed camera work under overload (LiDAR frames are dropped instead)")
+    p.add_argument("--recover-frames", type=int, default=RECOVER_FRAMES,
+                   help="LiDAR frames fused without backlog before shedding one level less")
     p.add_argument("--shard", type=parse_shard, default=None, metavar="i/n",
                    help="fuse only the persons this shard owns among the live fuser shards (default: all)")
 
@@ -246,4 +283,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(args) -> int:
     return FuserService(bus_config_from_args(args), wait_s=args.wait_ms / 1e3, max_dt_s=args.max_dt_ms / 1e3,
                         max_pending=args.max_pending, lidar_queue=args.lidar_queue,
-                        settle_s=args.settle_s, shard=args.shard).run()
+                        settle_s=args.settle_s, shard=args.shard,
+                        shedding=not args.no_shedding, recover_frames=args.recover_frames).run()

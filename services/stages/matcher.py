@@ -83,6 +83,7 @@ class MatcherService(Service):
         self.matchers: dict[str, object] = collections.OrderedDict()  # least recently fed first
         self.fed_wall: dict[str, float] = {}
         self._starve_prev: dict[str, tuple[int, int]] = {}
+        self._shed_prev = 0
         #: cameras whose last token ended (their frames still in flight are ignored until a new token)
         self._left: collections.OrderedDict[str, float] = collections.OrderedDict()
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
@@ -208,9 +209,16 @@ class MatcherService(Service):
             "clock_offset_s": est.clock_offset_s, "reproj_err_px": est.reproj_err_px, "inliers": est.inliers,
         }
 
+    def shed(self) -> int:
+        """Camera frames of this shard dropped (shed: more than matching can take) since the previous call."""
+        d = sum(n for src, n in self.counters.snapshot()["dropped"].items() if src.startswith("camera/"))
+        prev, self._shed_prev = self._shed_prev, d
+        return max(0, d - prev)
+
     def status_extra(self) -> dict:
+        shed = self.shed()
         return {"shard": list(self.shard), "cameras": sorted(self.matchers), "estimates": dict(self.last_estimate),
-                "starved": self.starved()}
+                "starved": self.starved(), "degraded": [f"camera frames shed: {shed}"] if shed else []}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

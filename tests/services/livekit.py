@@ -16,6 +16,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +69,33 @@ class DoubleSolver:
         return PoseResults(fused.t, fused.seq, persons)
 
 
+@dataclass(frozen=True)
+class CostlyConfig:
+    refine_cameras: bool = True
+
+
+class CostlyDoubleFuser(DoubleFuser):
+    """DoubleFuser that burns CPU like the real fuser: ``per_camera_ms`` per camera view, ``refine_ms``
+    more with camera refinement on (``config.refine_cameras``, which the fuser service may switch off)."""
+
+    def __init__(self, per_camera_ms: float, refine_ms: float):
+        self.config = CostlyConfig()
+        self.per_camera_ms, self.refine_ms = per_camera_ms, refine_ms
+
+    def process(self, lidar, views):
+        cams = len({v.frame.camera_id for v in views})
+        burn_cpu_s(1e-3 * (self.per_camera_ms * cams + (self.refine_ms if self.config.refine_cameras and cams else 0)))
+        return super().process(lidar, views)
+
+
+def burn_cpu_s(seconds: float) -> None:
+    """Spin for ``seconds`` of this process's CPU time (slower in wall time when the CPU is shared)."""
+    end = time.process_time() + seconds
+    x = 0
+    while time.process_time() < end:
+        x += 1
+
+
 class _View:
     """Test double of CameraView (no seq checks)."""
 
@@ -91,9 +119,12 @@ def run_double(argv: list[str]) -> int:
     if name == "matcher":
         svc = matcher.MatcherService(bus, shard=args.shard, factory=DoubleMatcher, camera_queue=args.camera_queue)
     elif name == "fuser":
+        cost = os.environ.get("LIVEKIT_FUSER_COST_MS")  # "per_camera,refine": a CPU-burning double
+        factory = DoubleFuser if not cost else (lambda: CostlyDoubleFuser(*map(float, cost.split(","))))
         svc = fuser.FuserService(bus, wait_s=args.wait_ms / 1e3, max_dt_s=args.max_dt_ms / 1e3,
                                  max_pending=args.max_pending, lidar_queue=args.lidar_queue, settle_s=args.settle_s,
-                                 shard=args.shard, factory=DoubleFuser, view_factory=_View)
+                                 shard=args.shard, shedding=not args.no_shedding, recover_frames=args.recover_frames, factory=factory,
+                                 view_factory=_View)
     else:
         svc = solver.SolverService(bus, queue=args.queue, shard=args.shard, to_merger=args.to_merger,
                                    factory=DoubleSolver)
@@ -111,7 +142,7 @@ class Proc:
     """A service process with its output in a log file; ``stop()`` SIGTERMs then kills."""
 
     def __init__(self, argv: list[str], *, name: str, double: bool = False, logdir: str | None = None,
-                 module: str | None = None):
+                 module: str | None = None, env: dict | None = None):
         """``module``: run ``python -m module argv`` instead of a service (e.g. a test receiver)."""
         self.name = name
         self.logpath = Path(logdir or tempfile.gettempdir()) / f"{name}-{os.getpid()}-{time.monotonic_ns()}.log"
@@ -121,7 +152,7 @@ class Proc:
         else:
             mod = "tests.services.livekit" if double else "services.cli"
             cmd = [sys.executable, "-m", mod, *([] if double else ["run"]), *argv]
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT), **(env or {})}
         self.p = subprocess.Popen(cmd, cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT, env=env,
                                   stdin=subprocess.DEVNULL)
 
