@@ -223,8 +223,9 @@ class FuserService(Service):
 
     def _shed(self, views: list) -> list:
         """Apply the shedder's level for this frame: the views kept, refinement on or off."""
-        # backlog: LiDAR frames queued, and those waiting for cameras beyond the one being waited for
-        level = self.shedder.observe(self.inbox.sizes().get("lidar", 0) + max(0, self.views.pending - 1))
+        # backlog: LiDAR frames queued behind this one (not those waiting for late cameras: fusing fewer
+        # cameras would not make the matchers any faster)
+        level = self.shedder.observe(self.inbox.sizes().get("lidar", 0))
         if self._lean_config is not None:
             self.fuser.config = self._config if self.shedder.refine else self._lean_config
         if level < 2:

@@ -3,7 +3,7 @@
 Under overload the matcher already sheds the camera frames it cannot take (its per-camera queue keeps the
 newest, :mod:`services.stages.matcher`, and says so in its status). What remains is the fuser's own cost per
 LiDAR frame, which grows with the cameras fused and their refinement. :class:`LoadShedder` watches the
-LiDAR frames waiting at the fuser each time it fuses one (``backlog``: queued plus waiting for cameras)
+LiDAR frames queued at the fuser each time it fuses one (``backlog``; not those waiting for late cameras)
 and steps through levels, one step per :data:`STEP_FRAMES` fused frames at most:
 
 0. everything; 1. no camera refinement (nor the learned refiner); 2. and at most half the cameras

@@ -7,7 +7,9 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
 
 - ``latency_p50_ms`` / ``latency_p99_ms``: LiDAR capture time -> result at the gateway (the
   gateway's own measurement, ``GET /status``; capture wall time = replay epoch + LiDAR time).
-- ``lidar_frames_dropped_pct``: LiDAR person frames published with no result recorded.
+- ``lidar_frames_dropped_pct``: LiDAR person frames published with no result recorded;
+  ``camera_frames_dropped_pct``: camera frames the matchers shed (more than they could take), of those they
+  received; ``degraded``: the work shed at the end (``/status``).
 - ``cpu_pct``: per service, CPU time / wall time over the run, from ``/proc/<pid>/stat`` (100 = one core).
 - ``stage_ms_p50_p99``: per-frame processing time of each stage (matcher per camera frame, fuser per
   LiDAR frame, solver per fused frame), from the services' status; ``dropped``: their drop counters.
@@ -69,9 +71,11 @@ def scene_config(scene: str, seconds: float, *, lidar_hz=None, camera_fps=None, 
 
 
 def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float, workdir: Path, seed: int = 0,
-               offline: bool = False, matchers: int = 1, recording: Path | None = None) -> dict:
+               offline: bool = False, matchers: int = 1, recording: Path | None = None, config=None,
+               fusers: int = 1, solvers: int = 1, score: bool = True) -> dict:
     """One live run (see the module docstring); ``recording``: replay this recording (with its
-    ground truth) instead of simulating ``scene``."""
+    ground truth) instead of simulating ``scene``; ``config``: this SceneConfig instead of the preset's;
+    ``fusers``/``solvers``: shards of each (with a merger); ``score``: evaluate the accuracy."""
     import httpx
 
     from ...bus.recorder import Recorder
@@ -80,19 +84,20 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
     from ..evaluation import evaluate
     from ..simulate import simulate_recording
 
-    cfg = scene_config(scene, seconds, lidar_hz=lidar_hz, camera_fps=camera_fps)
+    cfg = config if config is not None else scene_config(scene, seconds, lidar_hz=lidar_hz, camera_fps=camera_fps)
     rec_dir, live_dir = workdir / "scene", workdir / "live"
     if recording is not None:
         rec_dir = Path(recording)
     else:
-        _log(f"simulating {scene} {seconds:.0f} s, LiDAR {lidar_hz:g} Hz, cameras {camera_fps:g} fps ...")
+        _log(f"simulating {cfg.name} {seconds:.0f} s, LiDAR {lidar_hz:g} Hz, cameras {camera_fps:g} fps ...")
         simulate_recording(cfg, rec_dir, seed=seed, seconds=seconds, points=False, overwrite=True, progress=False)
     rec = Recording(rec_dir)
     n_lidar = sum(1 for s in rec.streams if s.startswith("lidar.") for _ in rec.iter_bytes(s))
     n_cams = len([s for s in rec.streams if s.startswith("camera.")])
     hub, port = f"tcp/127.0.0.1:{free_port()}", free_port()
     bus = BusConfig(hub=hub)
-    specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, matchers=matchers, epoch=0.0)
+    specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, matchers=matchers, fusers=fusers,
+                            solvers=solvers, epoch=0.0)
     # the stages first; the sources once they listen, with an epoch a little ahead (no early frame lost)
     stages = [s for s in specs if s.name not in ("lidar-ingest", "camera-ingest")]
     sup = Supervisor(stages, bus, SupervisorConfig(progress_s=2.0), progress=lambda ln: _log(ln))
@@ -157,6 +162,15 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
         row["stage_arrival_ms"] = stage_arrivals(Recording(live_dir), recorder.arrivals, epoch)
     except Exception as exc:  # a breakdown is a diagnostic: never lose the row for it
         _log(f"stage breakdown failed: {type(exc).__name__}: {exc}")
+    cam_in = cam_drop = 0
+    for sv in status["services"]:
+        if sv["name"] == "matcher":
+            cam_in += sum(n for k, n in sv["counters"].get("in", {}).items() if k.startswith("camera/"))
+            cam_drop += sum(n for k, n in sv["counters"].get("dropped", {}).items() if k.startswith("camera/"))
+    row["camera_frames_dropped_pct"] = round(100.0 * cam_drop / max(1, cam_in), 2)
+    row["degraded"] = status.get("degraded", [])
+    if not score:
+        return row
     try:
         rep = evaluate(rec_dir, live_dir)
         row["j_err_ps_mm"] = _r((rep.get("persons") or {}).get("j_err_ps_mm"))
