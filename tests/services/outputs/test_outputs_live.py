@@ -235,6 +235,8 @@ def test_freecap_up_with_vmc_and_rerun(tmp_path):
             return len([x for x in lines if '"joints": [' in x]) >= 20
 
         lk.wait_for(poses, 120, every=0.5, what="VMC pose frames from freecap up")
+        # rerun-out imports the Rerun SDK (seconds on a loaded machine) before its sink exists: wait for it too
+        lk.wait_for(lambda: rrd.exists() and rrd.stat().st_size > 0, 60, every=0.5, what="the rerun-out recording")
         p.send_signal(signal.SIGINT)
         assert p.wait(timeout=40) == 0
         time.sleep(0.5)
