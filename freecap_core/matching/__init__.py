@@ -21,6 +21,7 @@ from .config import (
     load_matching_config,
     matching_config_from_dict,
     matching_config_to_dict,
+    refit_steps_for_ms,
 )
 from .costs import assign, person_sizes, reprojection_costs
 from .matcher import CameraMatcher, MatcherState
@@ -29,4 +30,4 @@ from .static_camera import StaticPool
 __all__ = ["CameraMatcher", "MatchingConfig", "MatcherState", "METHODS", "PoseFilter", "StaticPool", "assign",
            "reprojection_costs", "person_sizes", "SearchConfig", "TrackingConfig", "FilterConfig", "StaticPoolConfig",
            "RefitConfig", "GuardConfig", "ConfigError", "load_matching_config", "matching_config_from_dict",
-           "matching_config_to_dict"]
+           "matching_config_to_dict", "refit_steps_for_ms"]

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,17 +71,15 @@ def calibration_records(window, max_offset: float, lidar: LidarBuffer, frames: i
 class Calibration:
     """One camera's clock offset and focal length, and their refits.
 
-    ``lidar``: the matcher's LiDAR buffer (refits run over a snapshot of it); ``clock``: the refit budget's
-    wall clock (s). ``offset`` s; ``f_est`` px (None until a camera without K is first seen);
+    ``lidar``: the matcher's LiDAR buffer (refits run over a snapshot of it). ``offset`` s; ``f_est`` px (None until a camera without K is first seen);
     ``focal_prior`` / ``offset_prior``: (log focal px, information) and (offset s, information 1 / s^2)
     fused over refits ((0, 0) before the first: no information). ``steps`` / ``steps_last``: refit steps
     done in all / since :meth:`begin_frame`.
     """
 
-    def __init__(self, config: MatchingConfig, lidar: LidarBuffer, clock=time.perf_counter, name: str = ""):
+    def __init__(self, config: MatchingConfig, lidar: LidarBuffer, name: str = ""):
         self.config = config
         self.lidar = lidar
-        self.clock = clock
         self.name = name
         self.offset = 0.0
         self.f_est: float | None = None
@@ -172,18 +169,18 @@ class Calibration:
         if self.running is not None:
             self.running.slot = slot
 
-    def advance(self, budget_ms) -> RefitResult | None:
-        """Run the refit in progress for about ``budget_ms`` ms of wall clock (None / 0: to completion; at
-        least one step either way) -> its result once it has finished (the refit is then closed), else None."""
+    def advance(self, max_steps: int | None) -> RefitResult | None:
+        """Run the refit in progress for at most ``max_steps`` steps (None / 0: to completion) -> its result
+        once it has finished (the refit is then closed), else None. Counts work, never the clock."""
         r = self.running
-        clock = self.clock
-        t_end = clock() + budget_ms * 1e-3 if budget_ms else None
         try:
+            done = 0
             while True:
                 next(r.steps)
                 self.steps += 1
                 self.steps_last += 1
-                if t_end is not None and clock() >= t_end:
+                done += 1
+                if max_steps and done >= max_steps:
                     return None
         except StopIteration as stop:
             self.running = None
@@ -195,11 +192,11 @@ class Calibration:
 
     def advance_scheduled(self) -> RefitResult | None:
         """Advance the running refit with its budget: the early refits (within ``refit.early_frames`` tracked
-        frames of an acquisition) get ``refit.early_budget_ms``, the later ones ``refit_budget_ms``."""
+        frames of an acquisition) get ``refit.early_steps_per_frame``, the later ones ``refit_steps_per_frame``."""
         if self.running is None:
             return None
         early = self.running.slot <= self.config.refit.early_frames
-        return self.advance(self.config.refit.early_budget_ms if early else self.config.refit_budget_ms)
+        return self.advance(self.config.refit.early_steps_per_frame if early else self.config.refit_steps_per_frame)
 
     def run_now(self, refit: Refit) -> RefitResult:
         """Run a refit to completion (its steps counted)."""

@@ -7,7 +7,7 @@ the code that uses them. :func:`load_matching_config` reads a config from a TOML
 tables are the nested configs::
 
     method = "P&T&K"
-    refit_budget_ms = 3.0
+    refit_steps_per_frame = 10
 
     [tracking]
     lost_after_s = 0.8
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +29,15 @@ from ..errors import ShapeError
 from ..tracking2d import Tracker2DConfig
 
 METHODS = ("P", "P&T", "KP", "KPs", "P&K", "P&T&K")
+NOMINAL_REFIT_STEP_MS = 0.3  # CPU ms of one refit step at ~10 people (measured 0.2-0.6): maps a ms budget to steps
+
+
+def refit_steps_for_ms(budget_ms: float | None) -> int | None:
+    """The refit steps per frame that a budget of ``budget_ms`` ms per frame means at the nominal step cost
+    (None -> None, 0 -> 0 = blocking; at least 1 step otherwise). A mapping, never a clock: deterministic."""
+    if budget_ms is None or budget_ms <= 0:
+        return None if budget_ms is None else 0
+    return max(1, int(round(budget_ms / NOMINAL_REFIT_STEP_MS)))
 
 
 class ConfigError(ShapeError):
@@ -167,8 +175,9 @@ class RefitConfig:
     focal_range: (lo, hi) search range as multiples of sqrt(w^2 + h^2), 0 < lo < 1 < hi.
     window / frames: a refit uses up to ``frames`` (>= 3) frames spread over the last ``window`` camera
     frames (raise frames: steadier estimates, each refit costs proportionally more CPU).
-    early_frames / early_budget_ms: the refits scheduled within this many tracked frames of an acquisition
-    get this budget (ms per frame; 0 or None = run to completion) instead of ``refit_budget_ms``.
+    early_frames / early_steps_per_frame: the refits scheduled within this many tracked frames of an
+    acquisition get this budget (refit steps per frame; 0 or None = run to completion) instead of
+    ``refit_steps_per_frame``.
     """
 
     estimate_offset: bool = True
@@ -178,7 +187,7 @@ class RefitConfig:
     window: int = 90
     frames: int = 15
     early_frames: int = 40
-    early_budget_ms: float | None = 0.0
+    early_steps_per_frame: int | None = 0
 
     def __post_init__(self):
         if not 0 <= self.max_offset_s <= 1.0:
@@ -188,7 +197,7 @@ class RefitConfig:
             raise ConfigError("RefitConfig.focal_range: (lo, hi) with 0 < lo < 1 < hi")
         if self.frames < 3 or self.window < 1 or self.early_frames < 0:
             raise ConfigError("RefitConfig: frames >= 3, window >= 1, early_frames >= 0")
-        _check_budget("RefitConfig.early_budget_ms", self.early_budget_ms)
+        _check_budget("RefitConfig.early_steps_per_frame", self.early_steps_per_frame)
 
 
 @dataclass(frozen=True)
@@ -229,9 +238,11 @@ class MatchingConfig:
     search_gate: the same while searching (offset and focal length not yet estimated), (0, 1].
     inlier_frac: a joint is an inlier of the pose when its error is below this fraction of its person's
     size, (0, 1) (raise: more joints in the fit, more outliers).
-    refit_budget_ms: wall-clock ms per :meth:`~freecap_core.matching.CameraMatcher.process` call that a
-    running refit may use, >= 0; 0 or None: every refit runs to completion in the frame that starts it
-    (deterministic; offline use and benchmarks).
+    refit_steps_per_frame: refit steps (one window frame's LM pose at one candidate offset / focal length,
+    ~0.2-0.6 ms of CPU at 10 people) a running refit may take per
+    :meth:`~freecap_core.matching.CameraMatcher.process` call, >= 0; 0 or None: every refit runs to
+    completion in the frame that starts it. Work is counted, never the clock: the output is the same on
+    an idle and on a loaded machine.
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     tracker: the 2D tracker's config when it does not. seed: the RANSAC and ablation seed.
@@ -241,7 +252,7 @@ class MatchingConfig:
     gate: float = 0.15
     search_gate: float = 0.3
     inlier_frac: float = 0.25
-    refit_budget_ms: float | None = 3.0
+    refit_steps_per_frame: int | None = 10
     search: SearchConfig = field(default_factory=SearchConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -260,12 +271,13 @@ class MatchingConfig:
             raise ConfigError("MatchingConfig: gate and search_gate are normalised costs in (0, 1]")
         if not 0 < self.inlier_frac < 1:
             raise ConfigError("MatchingConfig.inlier_frac: in (0, 1)")
-        _check_budget("MatchingConfig.refit_budget_ms", self.refit_budget_ms)
+        _check_budget("MatchingConfig.refit_steps_per_frame", self.refit_steps_per_frame)
 
 
 def _check_budget(name: str, v) -> None:
-    if v is not None and not (v >= 0 and math.isfinite(v)):
-        raise ConfigError(f"{name}: milliseconds >= 0 per process() call, or 0 / None = run refits to completion")
+    if v is not None and not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+        raise ConfigError(f"{name}: refit steps (an int >= 0) per process() call, or 0 / None = run refits to "
+                          "completion")
 
 
 _SECTIONS = {"search": SearchConfig, "tracking": TrackingConfig, "filter": FilterConfig,

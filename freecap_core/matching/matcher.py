@@ -22,7 +22,6 @@ on the pose and motion held before the loss).
 from __future__ import annotations
 
 import logging
-import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -80,24 +79,22 @@ class MatcherState:
 
 
 class CameraMatcher:
-    """Streaming PCM for one camera (module docstring). Never raises from :meth:`process`.
+    """Streaming PCM for one camera (module docstring). Never raises from :meth:`process`; deterministic (the
+    same stream gives bit-identical estimates whatever the machine's load: work is sliced by counted steps)."""
 
-    ``clock``: the refit budget's wall clock (s; tests pass a fake one).
-    """
-
-    def __init__(self, camera_id: str, config: MatchingConfig | None = None, *, clock=time.perf_counter):
+    def __init__(self, camera_id: str, config: MatchingConfig | None = None):
         self.camera_id = str(camera_id)
         self.config = config or MatchingConfig()
         # the buffer keeps the 15 PCM joints (reduced once per LiDAR frame, then interpolated)
         self._lidar = LidarBuffer(horizon_s=LIDAR_HORIZON_S, max_extrapolation_s=self.config.refit.max_offset_s + 0.2,
                                   reduce=lidar_pcm_joints)
-        self._start(clock)
+        self._start()
 
-    def _start(self, clock) -> None:
+    def _start(self) -> None:
         cfg = self.config
         self._tracker2d = Tracker2D(cfg.tracker)
         self.proposals = ProposalSearch(cfg)
-        self.calibration = Calibration(cfg, self._lidar, clock, self.camera_id)
+        self.calibration = Calibration(cfg, self._lidar, self.camera_id)
         self.pairs = PairBook()
         self.tracker = PoseTracker(cfg, self.calibration, self.pairs, self.proposals)
         self.guard = FewPeopleGuard(cfg, self.tracker)
@@ -178,7 +175,7 @@ class CameraMatcher:
 
     def reset(self) -> None:
         """Forget everything but the LiDAR buffer (e.g. the camera was restarted)."""
-        self._start(self.calibration.clock)
+        self._start()
 
     def process(self, frame: CameraKeypoints) -> CameraEstimate:
         """Match one camera frame and estimate the camera pose. Never raises.

@@ -41,8 +41,8 @@ def register(sub) -> None:
     p.add_argument("--scenes", default=None, help="comma-separated presets (default ten_people_4cams,mixed5)")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
     p.add_argument("--refit-budget-ms", type=float, default=None,
-                   help="MatchingConfig.refit_budget_ms for the calibration-free rows (0 = blocking refits, "
-                        "deterministic; default: the config's time-sliced default)")
+                   help="the calibration-free rows' refit budget, ms per frame mapped to refit steps at 0.3 ms "
+                        "each (0 = blocking refits; every setting is deterministic; default: the config's)")
     p.set_defaults(func=run)
 
 
@@ -133,9 +133,9 @@ def run(args) -> int:
     rows = []
     matching = None
     if args.refit_budget_ms is not None:
-        from freecap_core.matching import MatchingConfig
+        from freecap_core.matching import MatchingConfig, refit_steps_for_ms
 
-        matching = MatchingConfig(refit_budget_ms=args.refit_budget_ms)
+        matching = MatchingConfig(refit_steps_per_frame=refit_steps_for_ms(args.refit_budget_ms))
     t_start = time.time()
     for i, (method, sname, variant, cams, oracle) in enumerate(plan):
         key = (sname, variant if variant != "raw" else "base")

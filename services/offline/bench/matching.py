@@ -18,7 +18,7 @@ and scores every camera frame after a 1 s warm-up against the scene's ground tru
   at the end, for cameras that report no K; ``offset_err_ms``: |offset - true| at the end, max over
   cameras; ``reacquire_s`` (blackout scene): time from people reappearing to the first "ok" frame;
   ``max_call_ms`` / ``refit_call_ms_max``: the longest ``process()`` call (CPU ms) after the warm-up, of all
-  calls and of calls that did clock/focal refit work (the refits are time-sliced, ``refit_budget_ms``);
+  calls and of calls that did clock/focal refit work (the refits are sliced, ``refit_steps_per_frame``);
   ``refit_steps_call_max``: the most refit steps (one window frame's LM pose each) done in one call.
 
 The "blackout" scene blanks every camera frame (no detections) for 2 s from t = 3 s: the
@@ -38,7 +38,7 @@ import numpy as np
 
 from freecap_core.frames import CameraKeypoints, LidarPersons
 from freecap_core.geometry import angle_between_deg
-from freecap_core.matching import METHODS, CameraMatcher, MatchingConfig
+from freecap_core.matching import METHODS, CameraMatcher, MatchingConfig, refit_steps_for_ms
 
 WARMUP_S = 1.0
 BLACKOUT = (3.0, 5.0)
@@ -290,8 +290,13 @@ def _selected_scenes(args) -> list:
 
 
 def _budget(args) -> dict:
-    """MatchingConfig keyword for ``--refit-budget-ms`` (empty: the config's default)."""
-    return {} if args.refit_budget_ms is None else {"refit_budget_ms": args.refit_budget_ms}
+    """MatchingConfig keyword for ``--refit-steps`` / ``--refit-budget-ms`` (empty: the config's default). A ms
+    budget maps to steps at the nominal step cost (``refit_steps_for_ms``): every run is deterministic."""
+    if getattr(args, "refit_steps", None) is not None:
+        return {"refit_steps_per_frame": args.refit_steps}
+    if args.refit_budget_ms is None:
+        return {}
+    return {"refit_steps_per_frame": refit_steps_for_ms(args.refit_budget_ms)}
 
 
 def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "huber") -> list[dict]:
@@ -557,7 +562,9 @@ def register(bench_subparsers) -> None:
     p.add_argument("--floor", action="store_true",
                    help="instead: each camera's pose fitted with the true pairs and clock (what the keypoints "
                         "allow at best; static cameras: one fit to every frame)")
+    p.add_argument("--refit-steps", type=int, default=None,
+                   help="MatchingConfig.refit_steps_per_frame (refit steps per camera frame; 0 = blocking refits; "
+                        "default: the config's)")
     p.add_argument("--refit-budget-ms", type=float, default=None,
-                   help="MatchingConfig.refit_budget_ms (ms of clock/focal refit work per camera frame; 0 = "
-                        "blocking refits; default: the config's)")
+                   help="the same as a ms budget, mapped to steps at 0.3 ms per step (never timed: deterministic)")
     p.set_defaults(func=run)

@@ -25,7 +25,7 @@ def test_acquisition_searches_the_focal_length_of_a_camera_without_K():
     # less than 0.8x the guess's: +1.4 % at 0.6 s, -2.6 % at 3 s, no wrong match.
     sc = no_k_scene_seed1()
     ct = sc.ground_truth.cameras["static_noK"]
-    m = CameraMatcher("static_noK", MatchingConfig(refit_budget_ms=0))
+    m = CameraMatcher("static_noK", MatchingConfig(refit_steps_per_frame=0))
     wrong, early = 0, None
     for f in sc.iter_frames():
         if isinstance(f, LidarPersons):
@@ -56,7 +56,7 @@ def test_a_re_acquisition_from_one_person_stays_near_the_pose_held_before_the_lo
     ct = sc.ground_truth.cameras["orbit0"]
     assert ct.clock_offset_s == 0.0  # the camera clock equals the LiDAR's here: stop at 6.5 s
     count, check = after_blackout(ct, t1)
-    stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0), 6.5, check, blank=(t0, t1))
+    stream_camera(sc, "orbit0", MatchingConfig(refit_steps_per_frame=0), 6.5, check, blank=(t0, t1))
     assert count["wrong"] == 0 and count["first_ok"] is not None and count["first_ok"] < 1.0
     acq = CameraMatcher("cam0").acquisition
     R = CameraPose.look_at(np.array([0.0, -10.0, 1.5]), np.array([0.0, 0.0, 1.0])).R_cam_from_world
@@ -86,7 +86,7 @@ def test_an_acquisition_under_a_guessed_focal_length_that_explains_under_half_th
             if est.status == "ok" and not seen:
                 seen.append((f.t, len(est.matches)))
 
-        m = stream_camera(sc, "cam1", MatchingConfig(refit_budget_ms=0, search=SearchConfig(acquire_retries=retries)), 0.5, check)
+        m = stream_camera(sc, "cam1", MatchingConfig(refit_steps_per_frame=0, search=SearchConfig(acquire_retries=retries)), 0.5, check)
         retried[retries] = m.acquisition.retries
     (t0, n0), (t2, n2) = first[0][0], first[2][0]
     assert retried[0] == 0 and n0 == 1  # the commit without retries: one matched person of three
@@ -104,5 +104,5 @@ def test_a_moving_camera_re_locks_on_its_motion_carried_through_a_blackout():
     assert ct.clock_offset_s == 0.0 and ct.trajectory == "orbit"
     # (Before the motion re-lock this camera searched afresh: first "ok" 0.12 s after the blackout.)
     count, check = after_blackout(ct, t1)
-    stream_camera(sc, "orbit0", MatchingConfig(refit_budget_ms=0), 5.6, check, blank=(t0, t1))
+    stream_camera(sc, "orbit0", MatchingConfig(refit_steps_per_frame=0), 5.6, check, blank=(t0, t1))
     assert count["first_ok"] < 0.04 and count["err"] < 0.3 and count["wrong"] == 0

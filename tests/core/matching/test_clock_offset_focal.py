@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 from fixtures.matching_scenes import (
-    FakeClock,
     LidarPersons,
     benchmark_scene,
     make_scene,
@@ -24,19 +23,16 @@ from freecap_core.timesync import run_steps
 
 
 def test_refits_are_time_sliced_and_still_recover_offset_and_focal():
-    # the orbiting no-K camera of test_moving_camera_is_tracked (offset -120 ms), 5 s. Each clock read costs
-    # 0.3 ms (a refit step is ~0.2-0.6 ms of LM here), so a 2.9 ms budget allows 10 steps per process() call
-    # (the clock is read once before and once after each step; the call stops at the first read past the
-    # budget). The coarse refit at acquisition runs to
+    # the orbiting no-K camera of test_moving_camera_is_tracked (offset -120 ms), 5 s, 10 refit steps per
+    # process() call (a refit step is ~0.2-0.6 ms of LM here). The coarse refit at acquisition runs to
     # completion by design (tracking needs its answer): that frame is excluded; so would the early refits
     # within 40 tracked frames of it by default (refit.early_frames), here sliced too. Every later refit must be
     # spread over several frames with <= 10 steps per call, and the offset / focal length still recovered:
     # seeds 3/4/5 gave offset errors 1-4 ms and focal errors 0.1-0.4% sliced, the same as blocking refits
-    # (budget 0); bounds: one camera frame (33 ms) and 3% (the targets), and sliced within 10 ms /
+    # (steps 0); bounds: one camera frame (33 ms) and 3% (the targets), and sliced within 10 ms /
     # 1% of blocking.
     sc = make_scene(3, P=8, seconds=5.0, moving=True, offset=-0.12, report_K=False)
-    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=2.9, refit=RefitConfig(early_frames=0)),
-                      clock=FakeClock(3e-4))
+    m = CameraMatcher("cam0", MatchingConfig(refit_steps_per_frame=10, refit=RefitConfig(early_frames=0)))
     steps, running, acq = [], [], []
     ests = []
     for f in sc.iter_frames():
@@ -61,13 +57,13 @@ def test_refits_are_time_sliced_and_still_recover_offset_and_focal():
     s = score(sc, ests)
     assert s["acc"] >= 0.98 and s["false"] <= 0.005 and s["rot"] < 1.0
     # blocking refits on the same scene: the same answers within 10 ms / 1%
-    mb = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=0))
+    mb = CameraMatcher("cam0", MatchingConfig(refit_steps_per_frame=0))
     run(mb, sc)
     assert abs(mb.clock_offset_s - m.clock_offset_s) < 0.01
     assert abs(mb.state.focal_px - m.state.focal_px) / f_true < 0.01
     # the default: the refits of the first 40 tracked frames (1.3 s) after an acquisition block, the later
     # ones (at 80 and 160 tracked frames here) are sliced
-    md = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=2.9), clock=FakeClock(3e-4))
+    md = CameraMatcher("cam0", MatchingConfig(refit_steps_per_frame=10))
     t_ok, late = None, []
     for f in sc.iter_frames():
         if isinstance(f, LidarPersons):
@@ -86,7 +82,7 @@ def test_blocking_refits_and_cancelled_refits():
     # refit in progress is dropped by reset() and when the camera is lost (the blackout of
     # test_lost_and_reacquired, 1.5-3.5 s), and tracking after re-acquisition refits again.
     sc = make_scene(6, P=5, seconds=5.0, blackout=(1.5, 3.5))
-    mb = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=0))
+    mb = CameraMatcher("cam0", MatchingConfig(refit_steps_per_frame=0))
     for f in sc.iter_frames():
         if isinstance(f, LidarPersons):
             mb.add_lidar(f)
@@ -95,8 +91,7 @@ def test_blocking_refits_and_cancelled_refits():
             assert not mb.state.refit_running
     assert mb.state.refits >= 4
     # 2 steps per call: refits run for many frames
-    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=3.0, refit=RefitConfig(early_frames=0)),
-                      clock=FakeClock(1.5e-3))
+    m = CameraMatcher("cam0", MatchingConfig(refit_steps_per_frame=2, refit=RefitConfig(early_frames=0)))
     seen_running = lost_running = False
     for f in sc.iter_frames():
         if isinstance(f, LidarPersons):
@@ -109,8 +104,7 @@ def test_blocking_refits_and_cancelled_refits():
     assert seen_running and not lost_running
     assert m.state.status == "ok" and m.state.acquisitions >= 2
     # reset() while a refit runs: dropped; the matcher then acquires again from scratch
-    m = CameraMatcher("cam0", MatchingConfig(refit_budget_ms=3.0, refit=RefitConfig(early_frames=0)),
-                      clock=FakeClock(1.5e-3))
+    m = CameraMatcher("cam0", MatchingConfig(refit_steps_per_frame=2, refit=RefitConfig(early_frames=0)))
     was_reset = False
     for f in sc.iter_frames():
         if isinstance(f, LidarPersons):
@@ -126,10 +120,10 @@ def test_blocking_refits_and_cancelled_refits():
 
 def test_refit_budget_validation():
     with pytest.raises(ShapeError):
-        MatchingConfig(refit_budget_ms=-1.0)
+        MatchingConfig(refit_steps_per_frame=-1)
     with pytest.raises(ShapeError):
-        MatchingConfig(refit_budget_ms=float("nan"))
-    assert MatchingConfig(refit_budget_ms=None).refit_budget_ms is None
+        MatchingConfig(refit_steps_per_frame=2.5)
+    assert MatchingConfig(refit_steps_per_frame=None).refit_steps_per_frame is None
 
 
 def test_focal_refit_walks_past_its_local_window():
@@ -143,7 +137,7 @@ def test_focal_refit_walks_past_its_local_window():
     sc = no_k_scene_seed1()
     f_true = sc.ground_truth.cameras["static_noK"].K[0, 0]
     last = []
-    m = stream_camera(sc, "static_noK", MatchingConfig(refit_budget_ms=0), 3.0, lambda f, est: last.append(f))
+    m = stream_camera(sc, "static_noK", MatchingConfig(refit_steps_per_frame=0), 3.0, lambda f, est: last.append(f))
     frame = last[-1]
     K = m.intrinsics_for(frame).copy()
     K[0, 0] = K[1, 1] = 1.6 * f_true
@@ -172,7 +166,7 @@ def test_focal_prior_holds_a_poorly_observed_focal_length():
     ct = sc.ground_truth.cameras["cam1"]
     assert not ct.reports_K
     # (Without the prior this camera reached +106 %: see docs/experiments/matching-2026-12.md.)
-    m = stream_camera(sc, "cam1", MatchingConfig(refit_budget_ms=0, search=SearchConfig(acquire_retries=0),
+    m = stream_camera(sc, "cam1", MatchingConfig(refit_steps_per_frame=0, search=SearchConfig(acquire_retries=0),
                                                  filter=FilterConfig(extrapolation_tau_s=0.0)), 3.2)
     g, info = m.calibration.focal_prior
     assert abs(math.exp(g) - m.state.focal_px) < 1e-6 * m.state.focal_px and 20.0 < info < 1e4
@@ -186,7 +180,7 @@ def test_focal_prior_penalty_and_information():
     sc = no_k_scene_seed1()
     ct = sc.ground_truth.cameras["static_noK"]
     last = []
-    m = stream_camera(sc, "static_noK", MatchingConfig(refit_budget_ms=0), 3.0, lambda f, est: last.append(f))
+    m = stream_camera(sc, "static_noK", MatchingConfig(refit_steps_per_frame=0), 3.0, lambda f, est: last.append(f))
     frame = last[-1]
     K = m.intrinsics_for(frame)
     f_true = float(ct.K[0, 0])
@@ -215,7 +209,7 @@ def test_offset_prior_penalty_and_information():
     ct = sc.ground_truth.cameras["static_p250"]
     assert ct.reports_K and ct.clock_offset_s == 0.25
     last = []
-    m = stream_camera(sc, "static_p250", MatchingConfig(refit_budget_ms=0), 3.0, lambda f, est: last.append(f))
+    m = stream_camera(sc, "static_p250", MatchingConfig(refit_steps_per_frame=0), 3.0, lambda f, est: last.append(f))
     frame = last[-1]
     K = m.intrinsics_for(frame)
     recs = calibration_records(m.window, m.clock_offset_s + 0.05, m.lidar_buffer, RefitConfig().frames)
@@ -247,7 +241,7 @@ def test_a_coarse_re_search_keeps_a_calibrated_offset_against_a_barely_better_al
     # (Without the check the offset went to +267 ms: see docs/experiments/matching-2026-12.md.)
     sc = benchmark_scene("people2", 11)[0]
     ct = sc.ground_truth.cameras["static0"]
-    m = stream_camera(sc, "static0", MatchingConfig(refit_budget_ms=0), 2.0)
+    m = stream_camera(sc, "static0", MatchingConfig(refit_steps_per_frame=0), 2.0)
     assert abs(m.state.clock_offset_s - ct.clock_offset_s) < 0.05
 
 

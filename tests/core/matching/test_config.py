@@ -26,7 +26,7 @@ from freecap_core.tracking2d import Tracker2DConfig
 def test_config_validation():
     with pytest.raises(ShapeError):
         MatchingConfig(method="magic")
-    for bad in ({"gate": 0.0}, {"search_gate": 1.5}, {"inlier_frac": 1.0}, {"refit_budget_ms": -1.0}):
+    for bad in ({"gate": 0.0}, {"search_gate": 1.5}, {"inlier_frac": 1.0}, {"refit_steps_per_frame": -1}):
         with pytest.raises(ShapeError):
             MatchingConfig(**bad)
     for cls, bad in ((SearchConfig, {"window": 0}), (SearchConfig, {"min_hit_ratio": 0.0}),
@@ -36,7 +36,7 @@ def test_config_validation():
                      (FilterConfig, {"adaptive_min": 0.0}), (StaticPoolConfig, {"min_frames": 1}),
                      (StaticPoolConfig, {"drift_m": 0.0}), (RefitConfig, {"frames": 2}),
                      (RefitConfig, {"focal_range": (1.2, 2.0)}), (RefitConfig, {"max_offset_s": 2.0}),
-                     (RefitConfig, {"early_budget_ms": float("nan")}), (GuardConfig, {"gate": 0.0})):
+                     (RefitConfig, {"early_steps_per_frame": 1.5}), (GuardConfig, {"gate": 0.0})):
         with pytest.raises(ShapeError):
             cls(**bad)
     # config errors are ShapeErrors (callers catching those keep working)
@@ -44,7 +44,7 @@ def test_config_validation():
 
 
 def _custom() -> MatchingConfig:
-    return MatchingConfig(gate=0.12, refit_budget_ms=None, search=SearchConfig(window=12, acquire_retries=0),
+    return MatchingConfig(gate=0.12, refit_steps_per_frame=None, search=SearchConfig(window=12, acquire_retries=0),
                           tracking=TrackingConfig(lost_after_s=0.8), filter=FilterConfig(accel_rot=3.0),
                           static_pool=StaticPoolConfig(window_s=0.0), refit=RefitConfig(focal_range=(0.5, 2.0)),
                           guards=GuardConfig(interval_s=0.0), tracker=Tracker2DConfig(gate=0.4))
@@ -62,7 +62,7 @@ def test_load_matching_config_round_trips_toml_and_json(tmp_path):
                     '[tracking]\nlost_after_s = 0.8\n\n[filter]\naccel_rot = 3.0\n\n[static_pool]\nwindow_s = 0.0\n\n'
                     '[refit]\nfocal_range = [0.5, 2.0]\n\n[guards]\ninterval_s = 0.0\n\n[tracker]\ngate = 0.4\n')
     got = load_matching_config(toml)
-    assert got == MatchingConfig(**{**cfg.__dict__, "refit_budget_ms": MatchingConfig().refit_budget_ms})
+    assert got == MatchingConfig(**{**cfg.__dict__, "refit_steps_per_frame": MatchingConfig().refit_steps_per_frame})
     # an empty file is the defaults
     empty = tmp_path / "e.toml"
     empty.write_text("")

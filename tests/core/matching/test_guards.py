@@ -74,5 +74,5 @@ def test_the_guard_does_not_take_a_pose_metres_from_the_good_one_as_near_it():
             for lid, d in est.matches:
                 count["right" if pid[d] == lid else "wrong"] += 1
 
-    stream_camera(sc, "phone0", MatchingConfig(refit_budget_ms=0), 3.1, check)
+    stream_camera(sc, "phone0", MatchingConfig(refit_steps_per_frame=0), 3.1, check)
     assert count["wrong"] <= 3 and count["right"] > 100

@@ -66,7 +66,7 @@ def test_a_static_camera_does_not_flip_to_a_mirrored_pose_that_fits_one_of_two_p
     # (The rule's before / after needed the offset prior and the extrapolation weighting off, both now part of the
     # method: docs/experiments/matching-2026-12.md. With the extrapolation weighting off this seed still takes a
     # degrade-search pose 11 deg / 1.9 m off that explains both people: a known limit, docs/matching.md.)
-    stream_camera(sc, "static0", MatchingConfig(refit_budget_ms=0), 2.0, check)
+    stream_camera(sc, "static0", MatchingConfig(refit_steps_per_frame=0), 2.0, check)
     assert (count["wrong"], count["far"]) == (0, 0)
 
 

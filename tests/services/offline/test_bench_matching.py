@@ -10,7 +10,7 @@ from services.offline.bench import matching
 
 def _args(**kw):
     ns = dict(quick=True, json=True, methods="", scenes="people5", stride=0, seed=0, no_timing=True,
-              refit_budget_ms=0.0, seeds="0,1", floor=False)
+              refit_steps=0, refit_budget_ms=None, seeds="0,1", floor=False)
     ns.update(kw)
     return argparse.Namespace(**ns)
 

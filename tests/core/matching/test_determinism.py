@@ -1,0 +1,40 @@
+"""The matcher is deterministic: work is sliced by counted steps, never by the clock, so the same stream gives
+bit-identical estimates on an idle and on a loaded machine."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+from fixtures.matching_scenes import make_scene, run
+
+from freecap_core.matching import CameraMatcher, MatchingConfig, RefitConfig
+
+
+def _fields(e):
+    return (e.status, e.matches.tolist(), e.match_confidence.tolist(), e.cam_track_ids.tolist(),
+            None if e.R_cam_from_world is None else e.R_cam_from_world.tobytes(),
+            None if e.t_cam_from_world is None else e.t_cam_from_world.tobytes(),
+            e.K.tobytes(), e.clock_offset_s, e.reproj_err_px, e.inliers)
+
+
+def test_same_stream_twice_under_load_is_bit_identical():
+    # a moving camera without K and a clock offset: sliced refits (4 steps per call, early ones too) run over
+    # many frames, so any wall-clock decision would show. Second run with a CPU hog beside it.
+    sc = make_scene(2, P=4, seconds=2.5, moving=True, offset=-0.08, report_K=False)
+    cfg = MatchingConfig(refit_steps_per_frame=4, refit=RefitConfig(early_steps_per_frame=4))
+    a = run(CameraMatcher("cam0", cfg), sc)
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        m = CameraMatcher("cam0", cfg)
+        b = run(m, sc)
+    finally:
+        hog.kill()
+        hog.wait()
+    assert m.state.refit_steps > 50  # refits did run, sliced
+    assert len(a) == len(b)
+    assert sum(e.status == "ok" for e in a) > len(a) // 2
+    for ea, eb in zip(a, b):
+        assert _fields(ea) == _fields(eb)
+    assert np.isfinite(m.clock_offset_s)
