@@ -186,6 +186,11 @@ class CameraEstimate:
     track of each matched detection. R_cam_from_world (3, 3) and t_cam_from_world (3,) metres,
     or None when there is no solution; K (3, 3) px as estimated; reproj_err_px the median
     re-projection error of matched joints; inliers the number of PnP inlier joints.
+    status: ``ok`` | ``ambiguous`` (a pose, but the data admit another: e.g. mirrored with one or two
+    people, or a focal length the data cannot pin yet; not for fusion) | ``tracking`` | ``searching`` |
+    ``lost`` | ``no_solution``. pose_cov (6, 6) or None: covariance of (rotation vector error rad, camera
+    centre m, world frame) of the reported pose, from the fit's information inflated by its residuals;
+    focal_sigma_px: the focal length's standard deviation, px (0 when K is given, NaN: unknown).
     """
 
     camera_id: str
@@ -202,7 +207,9 @@ class CameraEstimate:
     clock_offset_s: float = 0.0
     reproj_err_px: float = float("nan")
     inliers: int = 0
-    status: str = "ok"  # ok | tracking | searching | lost | no_solution
+    status: str = "ok"  # ok | ambiguous | tracking | searching | lost | no_solution
+    pose_cov: np.ndarray | None = None
+    focal_sigma_px: float = float("nan")
 
     def __post_init__(self):
         _check_id("camera_id", self.camera_id)
@@ -219,6 +226,8 @@ class CameraEstimate:
             object.__setattr__(self, "R_cam_from_world", _arr("R_cam_from_world", self.R_cam_from_world, (3, 3)))
             object.__setattr__(self, "t_cam_from_world", _arr("t_cam_from_world", self.t_cam_from_world, (3,)))
         object.__setattr__(self, "K", _arr("K", self.K, (3, 3)))
+        if self.pose_cov is not None:
+            object.__setattr__(self, "pose_cov", _arr("pose_cov", self.pose_cov, (6, 6)))
 
     @classmethod
     def from_own_arrays(cls, *, matches, match_confidence, cam_track_ids, R_cam_from_world, t_cam_from_world, K,

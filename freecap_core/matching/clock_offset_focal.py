@@ -196,7 +196,13 @@ class Calibration:
         if self.running is None:
             return None
         early = self.running.slot <= self.config.refit.early_frames
-        return self.advance(self.config.refit.early_steps_per_frame if early else self.config.refit_steps_per_frame)
+        return self.advance(self.early_steps() if early else self.config.refit_steps_per_frame)
+
+    def early_steps(self) -> int | None:
+        """Steps per frame of the acquisition's and the early refits (``refit.early_steps_per_frame``, None: the
+        general ``refit_steps_per_frame``)."""
+        e = self.config.refit.early_steps_per_frame
+        return self.config.refit_steps_per_frame if e is None else e
 
     def run_now(self, refit: Refit) -> RefitResult:
         """Run a refit to completion (its steps counted)."""

@@ -175,9 +175,9 @@ class RefitConfig:
     focal_range: (lo, hi) search range as multiples of sqrt(w^2 + h^2), 0 < lo < 1 < hi.
     window / frames: a refit uses up to ``frames`` (>= 3) frames spread over the last ``window`` camera
     frames (raise frames: steadier estimates, each refit costs proportionally more CPU).
-    early_frames / early_steps_per_frame: the refits scheduled within this many tracked frames of an
-    acquisition get this budget (refit steps per frame; 0 or None = run to completion) instead of
-    ``refit_steps_per_frame``.
+    early_frames / early_steps_per_frame: the refit at an acquisition and those scheduled within this many
+    tracked frames of it get this budget (refit steps per frame; 0 = run to completion in the frame that
+    starts them; None = ``refit_steps_per_frame``, so that 0 there makes every refit blocking).
     """
 
     estimate_offset: bool = True
@@ -187,7 +187,7 @@ class RefitConfig:
     window: int = 90
     frames: int = 15
     early_frames: int = 40
-    early_steps_per_frame: int | None = 0
+    early_steps_per_frame: int | None = None
 
     def __post_init__(self):
         if not 0 <= self.max_offset_s <= 1.0:

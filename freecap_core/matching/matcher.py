@@ -33,6 +33,7 @@ from ..timesync import LidarBuffer
 from ..tracking2d import Tracker2D
 from .ablations import per_frame
 from .acquisition import Acquisition
+from .ambiguity import FOCAL_REL_SIGMA, AmbiguityCheck, pose_widely_uncertain
 from .clock_offset_focal import Calibration, Refit
 from .config import MatchingConfig
 from .costs import MIN_JOINTS, person_sizes
@@ -44,6 +45,7 @@ from .types import FrameContext, HeldPose, LidarPeople, Pose, WindowRecord
 
 log = logging.getLogger(__name__)
 
+AMBIGUOUS_CONFIDENCE = 0.5  # match confidences of an ambiguous frame are scaled by this (a mirror swaps them)
 LIDAR_HORIZON_S = 4.0  # LiDAR history kept (s): the refits' window (90 frames at 30 fps) plus the offset range
 
 
@@ -99,6 +101,7 @@ class CameraMatcher:
         self.tracker = PoseTracker(cfg, self.calibration, self.pairs, self.proposals)
         self.guard = FewPeopleGuard(cfg, self.tracker)
         self.acquisition = Acquisition(cfg, self.tracker)
+        self.ambiguity = AmbiguityCheck(cfg.gate, cfg.inlier_frac)
         self._rng = np.random.default_rng(cfg.seed)
         self._window: deque[WindowRecord] = deque(maxlen=max(cfg.search.window, cfg.refit.window))
         self._status = "searching"
@@ -255,7 +258,11 @@ class CameraMatcher:
             opt = r.opt or {}
             r.match = {t: lid for t, lid in opt.items() if pairs.pairs.get(t) == lid}
         calib.running = None
-        if calib.calibrate(frame, ctx.K, True, self._window, tracker.pool, tracker.pool_pose):
+        if calib.early_steps():
+            # sliced like the tracked refits (no stall): tracking starts on the current offset / focal length and
+            # takes the refit's answer when it finishes (slot 0: an early refit)
+            calib.running = calib.start(frame, ctx.K, True, self._window, tracker.pool, tracker.pool_pose)
+        elif calib.calibrate(frame, ctx.K, True, self._window, tracker.pool, tracker.pool_pose):
             # run to completion: tracking starts from its answer
             ctx = FrameContext(frame, calib.intrinsics(frame), rec, self.lidar_people_at(frame.t))
         acq.clear_evidence()
@@ -269,6 +276,8 @@ class CameraMatcher:
             tracker.filter.reset()
             return self._estimate(frame, ctx.K, status="searching")
         tracker.last_good_t = frame.t
+        self.ambiguity.reset()
+        self.ambiguity.update(ctx, res.pose, len(res.rows))
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers)
 
@@ -319,6 +328,7 @@ class CameraMatcher:
                 ctx = FrameContext(frame, calib.intrinsics(frame), rec, self.lidar_people_at(frame.t))
                 keep = pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]))
                 res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
+        self.ambiguity.update(ctx, res.pose, len(res.rows))
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers)
 
@@ -330,9 +340,26 @@ class CameraMatcher:
             self.acquisition.remember_loss(HeldPose(Pose(*tracker.filter.pose()), tracker.last_good_t),
                                            tracker.fit_motion())
         tracker.lose()
+        self.ambiguity.reset()
         self.calibration.running = None  # a refit in progress is about the tracking just given up
         self.pairs.pairs.clear()
         self.acquisition.clear_evidence()
+
+    def _uncertainty(self, frame, K):
+        """(pose covariance (6, 6) of (rotation vector rad, centre m) or None, focal sigma px, doubt): the filter's
+        covariance (measurements weighted by the LM information inflated by the residuals); doubt: another
+        solution competes, the covariance is wider than a right pose, or the focal length is not pinned."""
+        P = self.tracker.filter.P
+        cov = None if P is None else np.array(P[:6, :6])
+        calib = self.calibration
+        f_sigma, focal_doubt = 0.0, False
+        if calib.estimate_focal(frame):
+            info = calib.focal_prior[1]
+            rel = 1.0 / np.sqrt(info) if info > 0 else float("nan")
+            f_sigma = float(K[0, 0] * rel)
+            focal_doubt = not rel <= FOCAL_REL_SIGMA
+        doubt = self.ambiguity.competing or pose_widely_uncertain(cov) or focal_doubt
+        return cov, f_sigma, doubt
 
     def _estimate(self, frame, K, *, status, rows=None, cols=None, lids=None, tids=None, costs=None, pose=None,
                   err=float("nan"), inliers=0) -> CameraEstimate:
@@ -345,15 +372,24 @@ class CameraMatcher:
         else:
             matches = np.stack([lids[rows], cols], axis=1).astype(np.int64)
             gate = cfg.gate if cfg.method == "P&T&K" else cfg.search_gate
-            conf = np.clip(1.0 - np.asarray(costs, float) / gate, 0.0, 1.0) if costs is not None else np.ones(len(rows))
+            # a probability-like score: (1 - (c / gate)^2) is ~0.9-0.96 at the costs of right matches (0.2-0.3 x the
+            # gate) and falls to 0 at the gate, where wrong ones sit; times the pair's evidence (hits) below
+            conf = (np.clip(1.0 - (np.asarray(costs, float) / gate) ** 2, 0.0, 1.0) if costs is not None
+                    else np.ones(len(rows)))
             if cfg.method == "P&T&K" and tids is not None:
                 hits = self.pairs.hits
                 h = np.array([hits.get(k, 0.0) for k in zip(lids[rows].tolist(), tids[cols].tolist())])
                 conf = conf * np.minimum(1.0, 0.5 + h / 10.0)
             ctids = tids[cols].astype(np.int64) if tids is not None else np.full(len(rows), -1, np.int64)
         R = t = None
+        cov, f_sigma = None, float("nan")
         if pose is not None:
             R, t = pose
+            if cfg.method == "P&T&K":
+                cov, f_sigma, doubt = self._uncertainty(frame, K)
+                if status == "ok" and doubt:
+                    status = "ambiguous"
+                    conf = conf * AMBIGUOUS_CONFIDENCE
         self._status = status
         self._last_fx = float(K[0, 0])
         self._last_err = float(err)
@@ -366,7 +402,7 @@ class CameraMatcher:
                 camera_id=frame.camera_id, t=frame.t, t_lidar=frame.t + offset, seq=frame.seq, matches=matches,
                 match_confidence=conf, cam_track_ids=ctids, R_cam_from_world=R, t_cam_from_world=t, K=K,
                 image_size=frame.image_size, clock_offset_s=float(offset), reproj_err_px=float(err),
-                inliers=int(inliers), status=status)
+                inliers=int(inliers), status=status, pose_cov=cov, focal_sigma_px=f_sigma)
         except Exception:  # a non-finite pose slipped through: report it as no solution
             return CameraEstimate(
                 camera_id=frame.camera_id, t=frame.t, t_lidar=frame.t + offset, seq=frame.seq,

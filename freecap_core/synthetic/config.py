@@ -16,9 +16,12 @@ from ..camera import Intrinsics
 from ..errors import ShapeError
 
 #: Motions a synthetic person can perform (see :mod:`freecap_core.synthetic.motions`).
-MOTIONS: tuple[str, ...] = ("walk", "run", "jump", "wave", "squat", "dance", "idle", "sit")
+MOTIONS: tuple[str, ...] = ("walk", "run", "jump", "wave", "squat", "dance", "idle", "sit", "freestyle", "wander")
+#: the procedural motions (a different generator: random smooth joint-angle signals, not the scripted curves),
+#: used by the validation scenes only (``freecap_core.synthetic.wide``)
+PROCEDURAL_MOTIONS = frozenset({"freestyle", "wander"})
 #: Motions that move the person along a curved path across the area.
-MOVING_MOTIONS = frozenset({"walk", "run"})
+MOVING_MOTIONS = frozenset({"walk", "run", "wander"})
 TRAJECTORIES: tuple[str, ...] = ("static", "orbit", "follow", "handheld")
 #: Velodyne VLP-32C beam elevations (degrees): dense (0.33 deg) around the horizon, sparse at the edges.
 VLP32C_ELEVATIONS_DEG = (

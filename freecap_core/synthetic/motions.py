@@ -197,9 +197,63 @@ def motion_euler(motion: str, t: np.ndarray, gait_phase: np.ndarray | None, p: M
         E[:, J["right_hip"], 0] = -6.0 * c
         E[:, J["spine1"], 2] = 5.0 * c + 30.0 * trans
         E[:, J["neck"], 2] = 5.0 - 10.0 * trans
+    elif motion in ("freestyle", "wander"):
+        pelvis, yaw = _procedural(E, t, gait_phase if motion == "wander" else None, p)
     else:  # pragma: no cover - validated by PersonSpec
         raise ValueError(motion)
     return E, pelvis, lift, yaw
+
+
+# (joint, column, centre deg, amplitude deg) of the procedural motions; columns z, y, x as in motion_euler
+_PROCEDURAL_DOF = (
+    ("left_shoulder", 0, -75.0, 25.0), ("right_shoulder", 0, 75.0, 25.0),
+    ("left_shoulder", 2, -10.0, 45.0), ("right_shoulder", 2, -10.0, 45.0),
+    ("left_shoulder", 1, 0.0, 25.0), ("right_shoulder", 1, 0.0, 25.0),
+    ("left_elbow", 1, -45.0, 40.0), ("right_elbow", 1, 45.0, 40.0),
+    ("spine1", 2, 6.0, 10.0), ("spine3", 1, 0.0, 15.0), ("spine2", 0, 0.0, 8.0),
+    ("neck", 1, 0.0, 25.0), ("neck", 2, 5.0, 12.0),
+)
+
+
+def _smooth_signal(rng, t, tempo, n=3, lo=0.15, hi=1.2):
+    """A random smooth signal in [-1, 1]: the normalised sum of ``n`` sinusoids of random frequency (Hz, in
+    [lo, hi] x tempo) and phase."""
+    f = rng.uniform(lo, hi, n) * tempo
+    ph = rng.uniform(0.0, 2.0 * np.pi, n)
+    a = rng.uniform(0.3, 1.0, n)
+    return (a[:, None] * np.sin(2.0 * np.pi * f[:, None] * t[None] + ph[:, None])).sum(0) / a.sum()
+
+
+def _procedural(E, t, gait_phase, p: MotionParams):
+    """Fill ``E`` with a procedural motion: every degree of freedom of :data:`_PROCEDURAL_DOF` an independent
+    random smooth signal (seeded by the person's phase), legs either shifting weight in place (``gait_phase``
+    None: "freestyle", with slow turns) or stepping with random per-joint harmonics locked to ``gait_phase``
+    ("wander") -> (pelvis_deg (T, 3), yaw_rad (T,)). A generator unrelated to the scripted curves above."""
+    rng = np.random.default_rng(int(p.phase * 2**31) + 7919)
+    a = p.amplitude
+    for name, col, centre, amp in _PROCEDURAL_DOF:
+        E[:, J[name], col] = centre + a * amp * _smooth_signal(rng, t, p.tempo)
+    yaw = np.zeros(len(t))
+    if gait_phase is None:
+        for side in ("left", "right"):
+            bend = 0.5 + 0.5 * _smooth_signal(rng, t, p.tempo, lo=0.1, hi=0.5)
+            E[:, J[f"{side}_hip"], 2] = -25.0 * a * bend + 5.0 * _smooth_signal(rng, t, p.tempo)
+            E[:, J[f"{side}_knee"], 2] = 40.0 * a * bend
+            E[:, J[f"{side}_ankle"], 2] = -10.0 * a * bend
+            E[:, J[f"{side}_hip"], 0] = (1.0 if side == "left" else -1.0) * 8.0 * _smooth_signal(rng, t, p.tempo)
+        yaw = 1.2 * _smooth_signal(rng, t, p.tempo, lo=0.03, hi=0.12)
+    else:
+        h = rng.uniform(0.0, 0.35, 3)  # harmonic weights
+        q = rng.uniform(0.0, 2.0 * np.pi, 3)
+        for side, ph in (("left", gait_phase), ("right", gait_phase + np.pi)):
+            wave = np.sin(ph) + h[0] * np.sin(2 * ph + q[0])
+            swing = np.maximum(0.0, np.cos(ph + 0.3 * h[1])) ** (1.0 + h[2])
+            E[:, J[f"{side}_hip"], 2] = -(rng.uniform(2.0, 10.0) + rng.uniform(15.0, 28.0) * a * wave)
+            E[:, J[f"{side}_knee"], 2] = 5.0 + rng.uniform(40.0, 70.0) * a * swing
+            E[:, J[f"{side}_ankle"], 2] = -rng.uniform(4.0, 12.0) * np.sin(ph + q[1])
+    pelvis = np.stack([3.0 * _smooth_signal(rng, t, p.tempo), 6.0 * _smooth_signal(rng, t, p.tempo),
+                       3.0 * _smooth_signal(rng, t, p.tempo)], axis=-1)
+    return pelvis, yaw
 
 
 def euler_to_theta(euler_deg: np.ndarray) -> np.ndarray:

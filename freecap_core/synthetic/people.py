@@ -124,7 +124,8 @@ class Crowd:
         self.params = tuple(params)
         speeds = np.array([
             s.speed_mps if s.speed_mps is not None
-            else (rng.uniform(2.4, 3.4) if s.motion == "run" else rng.uniform(1.0, 1.5) if s.motion == "walk" else 0.0)
+            else (rng.uniform(2.4, 3.4) if s.motion == "run" else rng.uniform(1.0, 1.5) if s.motion in ("walk", "wander")
+                  else 0.0)
             for s in specs
         ])
         self.speeds = speeds

@@ -87,7 +87,7 @@ SCHEMA_VERSIONS: dict[str, tuple[int, int]] = {
     "freecap.lidar_sweep": (1, 0),
     "freecap.lidar_persons": (1, 0),
     "freecap.camera_keypoints": (1, 0),
-    "freecap.camera_estimate": (1, 0),
+    "freecap.camera_estimate": (1, 1),  # 1.1: pose_cov, focal_sigma_px, status "ambiguous"
     "freecap.fused_persons": (1, 0),
     "freecap.pose_results": (1, 0),
 }
@@ -129,6 +129,7 @@ def frame_to_dict(frame) -> dict:
             R_cam_from_world=_opt_enc(frame.R_cam_from_world), t_cam_from_world=_opt_enc(frame.t_cam_from_world),
             K=encode_array(frame.K), image_size=list(frame.image_size), clock_offset_s=float(frame.clock_offset_s),
             reproj_err_px=float(frame.reproj_err_px), inliers=int(frame.inliers), status=str(frame.status),
+            pose_cov=_opt_enc(frame.pose_cov), focal_sigma_px=float(frame.focal_sigma_px),
         )
     elif isinstance(frame, FusedPersons):
         d = _header("freecap.fused_persons", frame.t, frame.seq)
@@ -218,6 +219,7 @@ def dict_to_frame(d: dict):
                 _opt_array(d.get("t_cam_from_world"), "t_cam_from_world"),
                 decode_array(d["K"], "K"), tuple(d["image_size"]), float(d["clock_offset_s"]),
                 float(d["reproj_err_px"]), int(d["inliers"]), str(d["status"]),
+                _opt_array(d.get("pose_cov"), "pose_cov"), float(d.get("focal_sigma_px", float("nan"))),
             )
         if name == "freecap.fused_persons":
             return FusedPersons(

@@ -47,7 +47,8 @@ class CameraInfo(BaseModel):
     camera_id: str
     alive: bool
     fps: float
-    status: str = Field(description="ok | tracking | searching | lost | no_solution | waiting")
+    status: str = Field(description="ok | ambiguous (a pose the data do not single out; not fused) | tracking | "
+                                    "searching | lost | no_solution | waiting")
     t: float | None = None
     t_lidar: float | None = None
     R_cam_from_world: list[list[float]] | None = None
@@ -60,6 +61,9 @@ class CameraInfo(BaseModel):
     clock_offset_s: float | None = None
     reproj_err_px: float | None = None
     inliers: int = 0
+    rotation_sigma_deg: float | None = Field(None, description="1 sigma of the rotation along its worst axis, deg")
+    centre_sigma_m: float | None = Field(None, description="1 sigma of the camera centre along its worst axis, m")
+    focal_sigma_px: float | None = Field(None, description="1 sigma of the focal length, px (0: K given)")
 
 
 class Status(BaseModel):

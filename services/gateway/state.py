@@ -341,6 +341,12 @@ class GatewayState:
         if not isinstance(est, CameraEstimate) or est.camera_id != keys.parse(key)["sensor"]:
             raise schema.WireError("expected the CameraEstimate of the key's camera")
         centre = None if not est.has_pose else (-est.R_cam_from_world.T @ est.t_cam_from_world).tolist()
+        cov = getattr(est, "pose_cov", None)
+        rot_sigma = centre_sigma = None
+        if cov is not None and np.all(np.isfinite(cov)):  # 1 sigma along the worst direction
+            rot_sigma = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3])[-1], 0.0))))
+            centre_sigma = float(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:])[-1], 0.0)))
+        f_sigma = float(getattr(est, "focal_sigma_px", float("nan")))
         with self.lock:
             self.cameras[est.camera_id] = {
                 "camera_id": est.camera_id, "t": est.t, "t_lidar": est.t_lidar, "status": est.status,
@@ -352,6 +358,9 @@ class GatewayState:
                 "clock_offset_s": float(est.clock_offset_s),
                 "reproj_err_px": float(est.reproj_err_px) if np.isfinite(est.reproj_err_px) else None,
                 "inliers": int(est.inliers), "updated_wall": time.time(),
+                # issue 18: how sure the matcher is ("ambiguous" cameras are left out of fusion)
+                "rotation_sigma_deg": rot_sigma, "centre_sigma_m": centre_sigma,
+                "focal_sigma_px": f_sigma if np.isfinite(f_sigma) else None,
             }
 
     def _status_loop(self) -> None:

@@ -17,9 +17,14 @@ and scores every camera frame after a 1 s warm-up against the scene's ground tru
   ``center_err_moving_cm`` split by camera trajectory; ``focal_err_pct``: |f - f_true| / f_true
   at the end, for cameras that report no K; ``offset_err_ms``: |offset - true| at the end, max over
   cameras; ``reacquire_s`` (blackout scene): time from people reappearing to the first "ok" frame;
-  ``max_call_ms`` / ``refit_call_ms_max``: the longest ``process()`` call (CPU ms) after the warm-up, of all
-  calls and of calls that did clock/focal refit work (the refits are sliced, ``refit_steps_per_frame``);
-  ``refit_steps_call_max``: the most refit steps (one window frame's LM pose each) done in one call.
+  ``fps_all_frames``: camera frames per CPU-second of ``process()`` over EVERY frame (acquisition and
+  refits included; CPU time is measured here only, the matcher never reads a clock);
+  ``max_call_ms``: the longest ``process()`` call (CPU ms) over every frame; ``max_call_ms_steady`` /
+  ``refit_call_ms_max``: the same after the warm-up, of all calls and of calls that did clock/focal refit work (the refits are sliced, ``refit_steps_per_frame``);
+  ``refit_steps_call_max``: the most refit steps (one window frame's LM pose each) done in one call;
+- ``status_ok_wrong_pct``: frames reported ``ok`` whose rotation error exceeds 5 deg, % of ``ok`` frames (a
+  confident wrong pose); ``ambiguous_pct``: frames reported ``ambiguous``, % of scored frames;
+  ``conf_bins``: [matches, right] per match-confidence bin (:data:`CONF_BINS`), the reliability table.
 
 The "blackout" scene blanks every camera frame (no detections) for 2 s from t = 3 s: the
 camera pointed away. Ablations (P, P&T, KP, KPs, P&K) are per-frame methods without clock or focal
@@ -42,6 +47,8 @@ from freecap_core.matching import METHODS, CameraMatcher, MatchingConfig, refit_
 
 WARMUP_S = 1.0
 BLACKOUT = (3.0, 5.0)
+CONF_BINS = (0.0, 0.5, 0.9, 0.99, 1.0001)  # the reliability table's confidence bins [lo, hi)
+WRONG_DEG = 5.0  # a pose reported ok with a larger rotation error is a confident wrong pose
 
 
 def scene_specs(quick: bool):
@@ -105,8 +112,10 @@ def _pose_errors(R, t, R_true, t_true) -> tuple[float, float]:
     return angle_between_deg(R, R_true), float(np.linalg.norm(-R.T @ t + R_true.T @ t_true)) * 100
 
 
-def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: MatchingConfig | None = None) -> dict:
-    """Run one method over every camera of a built scene; returns the row (without method/scene names)."""
+def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: MatchingConfig | None = None,
+             faults=None, fault_seed: int = 0) -> dict:
+    """Run one method over every camera of a built scene; returns the row (without method/scene names).
+    ``faults``: :class:`~freecap_core.synthetic.wide.DetectorFaults` applied to every camera frame."""
     gt = scene.ground_truth
     cfg = config or MatchingConfig(method=method)
     matchers = {c.camera_id: CameraMatcher(c.camera_id, cfg) for c in scene.cameras}
@@ -119,6 +128,10 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
     counters = {cid: 0 for cid in matchers}
     max_call = refit_call = 0.0
     refit_steps = 0
+    all_t, all_n, all_max = 0.0, 0, 0.0  # every frame, warm-up (acquisition) included
+    n_scored = n_ok = n_ok_wrong = n_amb = 0
+    conf_n = np.zeros(len(CONF_BINS) - 1, np.int64)
+    conf_right = np.zeros(len(CONF_BINS) - 1, np.int64)
     for f in scene.iter_frames():
         if isinstance(f, LidarPersons):
             lidar_present.append((f.t, set(f.track_ids.tolist())))
@@ -136,9 +149,19 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         blank = blackout is not None and blackout[0] <= t_l < blackout[1]
         if blank:
             f = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, np.zeros((0, 17, 2)), np.zeros((0, 17)), K=f.K)
+        pid = ct.detection_persons(f.seq)
+        if faults is not None:
+            from freecap_core.synthetic.wide import apply_faults
+
+            f, pid = apply_faults(f, pid, faults, fault_seed)
+            if f is None:  # a missed frame: it never arrives
+                continue
         t0 = time.process_time()
         est = matchers[cid].process(f)
         dt = time.process_time() - t0
+        all_t += dt
+        all_n += 1
+        all_max = max(all_max, dt)
         if t_l < ct.t_lidar[0] + WARMUP_S:
             continue
         proc_t += dt
@@ -150,18 +173,22 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
             refit_steps = max(refit_steps, steps)
         if blank:
             continue
-        pid = ct.detection_persons(f.seq)
         # people the LiDAR reported around this instant (the sweeps bracketing t_l)
         near = set()
         for tl, ids in lidar_present[-3:]:
             if abs(tl - t_l) <= 0.15:
                 near |= ids
         ok = np.zeros(len(pid), bool)
-        for lid, d in est.matches:
+        for (lid, d), c in zip(est.matches, est.match_confidence):
+            b = int(np.searchsorted(CONF_BINS, c, side="right")) - 1
+            conf_n[b] += 1
             if pid[d] == lid:
                 ok[d] = True
+                conf_right[b] += 1
             else:
                 wrong += 1
+        n_scored += 1
+        n_amb += est.status == "ambiguous"
         correct += int(ok.sum())
         # truth: detections of people the LiDAR reported in the sweeps within 0.15 s, plus correct
         # matches of people it reported a little earlier (a one-sweep LiDAR dropout held over)
@@ -172,6 +199,9 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
             R, t = ct.R_cam_from_world[f.seq], ct.t_cam_from_world[f.seq]
             r_err, c_err = _pose_errors(est.R_cam_from_world, est.t_cam_from_world, R, t)
             rot.append(r_err)
+            if est.status == "ok":
+                n_ok += 1
+                n_ok_wrong += r_err > WRONG_DEG
             (cen_static if ct.trajectory == "static" else cen_moving).append(c_err)
     if blackout is not None:
         reacq = [v if v is not None else float("inf") for v in seen_after_blackout.values()]
@@ -196,9 +226,15 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         "focal_err_pct": round(max(focal), 2) if focal else None,
         "offset_err_ms": round(max(offset), 1) if offset else None,
         "reacquire_s": round(max(reacq), 3) if reacq else None,
-        "max_call_ms": round(1e3 * max_call, 2), "refit_call_ms_max": round(1e3 * refit_call, 2),
+        "fps_all_frames": round(all_n / all_t, 1) if all_t > 0 else None, "frames_all": all_n,
+        "max_call_ms": round(1e3 * all_max, 2), "max_call_ms_steady": round(1e3 * max_call, 2),
+        "refit_call_ms_max": round(1e3 * refit_call, 2),
         "refit_steps_call_max": refit_steps,
+        "status_ok_wrong_pct": round(100.0 * n_ok_wrong / max(n_ok, 1), 3),
+        "ambiguous_pct": round(100.0 * n_amb / max(n_scored, 1), 2),
+        "conf_bins": [[int(a), int(b)] for a, b in zip(conf_n, conf_right)],
         "frames": proc_n, "correct": correct, "wrong": wrong, "truth": total,
+        "ok_frames": n_ok, "ok_wrong_frames": n_ok_wrong, "scored_frames": n_scored, "ambiguous_frames": n_amb,
     }
 
 
@@ -413,6 +449,98 @@ def _overall(rows: list[dict]) -> tuple[float, float, int, int, int]:
     return round(100.0 * c / max(tot, 1), 2), round(100.0 * w / max(c + w, 1), 3), c, w, tot
 
 
+WIDE_SECONDS = 6.0
+
+
+def wide_rows(n: int, *, seconds: float = WIDE_SECONDS, config: MatchingConfig | None = None,
+              floor: bool = True) -> list[dict]:
+    """The full method on ``n`` scenes of each split of the wide distribution
+    (:func:`~freecap_core.synthetic.wide.wide_scene_config`, seeds 0..n-1 of each split's own stream) with detector
+    faults; with ``floor`` each row also holds the scene's pose floor (:func:`pose_floor`, median over its
+    cameras, fault-free keypoints) and the matcher's errors as ratios to it."""
+    from freecap_core.synthetic import build_scene
+    from freecap_core.synthetic.wide import SPLITS, DetectorFaults, wide_scene_config
+
+    rows = []
+    t_start = time.perf_counter()
+    for split in SPLITS:
+        for i in range(n):
+            cfg = wide_scene_config(i, split)
+            scene = build_scene(cfg, seed=i, seconds=seconds)
+            row = evaluate(scene, "P&T&K", config=config or MatchingConfig(), faults=DetectorFaults(), fault_seed=i)
+            row = {"method": "P&T&K", "scene": f"wide{i}", "split": split, **row}
+            if floor:
+                fl = pose_floor(scene)
+                fr = [r["rot_err_deg"] for r in fl]
+                fc = [r["center_err_cm"] for r in fl]
+                row["floor_rot_deg"] = round(float(np.median(fr)), 3) if fr else None
+                row["floor_center_cm"] = round(float(np.median(fc)), 2) if fc else None
+                row["rot_ratio"] = (round(row["rot_err_deg"] / max(row["floor_rot_deg"], 1e-3), 2)
+                                    if row["rot_err_deg"] is not None and fr else None)
+                row["center_ratio"] = (round(row["center_err_cm"] / max(row["floor_center_cm"], 1e-2), 2)
+                                       if row["center_err_cm"] is not None and fc else None)
+            rows.append(row)
+            _progress(f"  {split:10s} wide{i} ({row['persons']:2d} people) acc {row['accuracy']:6.2f}% false "
+                      f"{row['false_matches']:.3f}% (total {time.perf_counter() - t_start:.0f}s)")
+    return rows
+
+
+def split_summary(rows: list[dict]) -> list[dict]:
+    """Per split: pooled accuracy / false matches, frames reported ok with a > 5 deg rotation error, ambiguous
+    frames, fps over every frame, the longest call, the reliability table, the median floor ratios."""
+    out = []
+    for split in ("train", "validation"):
+        rs = [r for r in rows if r.get("split") == split and r["scene"] != "all" and "conf_bins" in r]
+        if not rs:
+            continue
+        acc, false, c, w, tot = _overall(rs)
+        bins = np.sum([r["conf_bins"] for r in rs], axis=0)
+        cpu = sum(r["frames_all"] / r["fps_all_frames"] for r in rs if r.get("fps_all_frames"))
+        ratios_r = [r["rot_ratio"] for r in rs if r.get("rot_ratio") is not None]
+        ratios_c = [r["center_ratio"] for r in rs if r.get("center_ratio") is not None]
+        out.append({"split": split, "scenes": len(rs), "accuracy": acc, "false_matches": false,
+                    "status_ok_wrong_pct": round(100.0 * sum(r["ok_wrong_frames"] for r in rs)
+                                                 / max(sum(r["ok_frames"] for r in rs), 1), 3),
+                    "scenes_ok_wrong": sum(r["ok_wrong_frames"] > 0 for r in rs),
+                    "ambiguous_pct": round(100.0 * sum(r["ambiguous_frames"] for r in rs)
+                                           / max(sum(r["scored_frames"] for r in rs), 1), 2),
+                    "fps_all_frames": round(sum(r["frames_all"] for r in rs) / cpu, 1) if cpu else None,
+                    "max_call_ms": max(r["max_call_ms"] for r in rs),
+                    "conf_bins": bins.tolist(),
+                    "rot_ratio_median": round(float(np.median(ratios_r)), 2) if ratios_r else None,
+                    "center_ratio_median": round(float(np.median(ratios_c)), 2) if ratios_c else None,
+                    "rot_ratio_max": max(ratios_r) if ratios_r else None,
+                    "center_ratio_max": max(ratios_c) if ratios_c else None})
+    return out
+
+
+def _print_split_summary(summary: list[dict]) -> None:
+    if not summary:
+        return
+    print()
+    print("train vs validation (full method; validation scenes: the wide distribution's validation seeds and "
+          "motions, never tuned on)")
+    keys = [("scenes", "scenes", "d"), ("accuracy", "acc %", ".2f"), ("false_matches", "false %", ".3f"),
+            ("status_ok_wrong_pct", "ok but >5° wrong %", ".3f"), ("scenes_ok_wrong", "scenes with ok-wrong", "d"),
+            ("ambiguous_pct", "ambiguous %", ".2f"), ("fps_all_frames", "fps_all_frames", ".1f"),
+            ("max_call_ms", "max_call_ms", ".1f"), ("rot_ratio_median", "rot / floor (median)", ".2f"),
+            ("rot_ratio_max", "rot / floor (max)", ".2f"), ("center_ratio_median", "ctr / floor (median)", ".2f"),
+            ("center_ratio_max", "ctr / floor (max)", ".2f")]
+    print(f"{'':24s}" + "".join(f"{s['split']:>14s}" for s in summary))
+    for k, label, spec in keys:
+        print(f"{label:24s}" + "".join(f"{_fmt(s.get(k), spec):>14s}" for s in summary))
+    print()
+    print("reliability: matches per reported confidence bin, and the share that is right")
+    print(f"{'confidence':14s}" + "".join(f"{s['split'] + ' n':>14s}{'right %':>9s}" for s in summary))
+    for b in range(len(CONF_BINS) - 1):
+        lo, hi = CONF_BINS[b], min(CONF_BINS[b + 1], 1.0)
+        cells = ""
+        for s in summary:
+            n, right = s["conf_bins"][b]
+            cells += f"{n:14d}{_fmt(100.0 * right / n if n else None, '9.2f')}"
+        print(f"[{lo:.2f}, {hi:.2f}{']' if hi >= 1 else ')'}  " + cells)
+
+
 def run_seeds(args, seeds: list[int]) -> int:
     """The full method over every scene for each seed: per-seed overall accuracy / false matches and their
     mean (the figure the issue's >= 99 % target is judged on; one seed flatters or punishes)."""
@@ -487,7 +615,7 @@ def run(args) -> int:
         t0 = time.perf_counter()
         row = evaluate(scene, method, stride=1 if method == "P&T&K" else stride, blackout=opts.get("blackout"),
                        config=MatchingConfig(method=method, **budget))
-        row = {"method": method, "scene": name, **row}
+        row = {"method": method, "scene": name, "split": "train", **row}
         rows.append(row)
         bar = "#" * int(30 * k / len(jobs))
         _progress(f"[{bar:<30}] {k}/{len(jobs)} {method:6s} {name:11s} acc {row['accuracy']:6.2f}% "
@@ -496,20 +624,27 @@ def run(args) -> int:
     full = [r for r in rows if r["method"] == "P&T&K"]
     if full:
         acc, false, c, w, tot = _overall(full)
-        rows.append({"method": "P&T&K", "scene": "all", "persons": None, "cameras": sum(r["cameras"] for r in full),
+        rows.append({"method": "P&T&K", "scene": "all", "split": "train", "persons": None,
+                     "cameras": sum(r["cameras"] for r in full),
                      "accuracy": acc, "false_matches": false,
                      "fps": None, "rot_err_deg": None, "center_err_cm": None, "center_err_static_cm": None,
                      "center_err_moving_cm": None, "focal_err_pct": None, "offset_err_ms": None, "reacquire_s": None,
                      "frames": sum(r["frames"] for r in full), "correct": c, "wrong": w, "truth": tot})
+    n_wide = (2 if quick else 4) if args.wide is None else args.wide
+    if n_wide and "P&T&K" in methods:
+        rows.extend(wide_rows(n_wide, seconds=4.0 if quick else WIDE_SECONDS, config=MatchingConfig(**budget),
+                              floor=not quick))
+    summary = split_summary(rows)
     sweep = [] if args.no_timing else timing_sweep((1, 5, 10, 20) if quick else (1, 2, 5, 10, 15, 20),
                                                    seconds=3.0 if quick else 4.0, seed=args.seed,
                                                    config=MatchingConfig(**budget))
     for r in sweep:
         rows.append({"method": "P&T&K", "scene": f"timing{r['persons']}", **r})
     if args.json:
-        print(json.dumps({"rows": rows}))
+        print(json.dumps({"rows": rows, "splits": summary}))
     else:
         _print_table(rows)
+        _print_split_summary(summary)
     _progress(f"done in {time.perf_counter() - t_start:.0f}s")
     return 0
 
@@ -519,20 +654,22 @@ def _fmt(v, spec):
 
 
 def _print_table(rows) -> None:
-    head = (f"{'method':7s} {'scene':11s} {'pers':>4s} {'cams':>4s} {'acc%':>7s} {'false%':>7s} {'fps':>7s} "
+    head = (f"{'split':5s} {'method':7s} {'scene':11s} {'pers':>4s} {'cams':>4s} {'acc%':>7s} {'false%':>7s} {'fps':>7s} "
             f"{'rot°':>6s} {'ctr cm':>7s} {'static':>7s} {'moving':>7s} {'f err%':>6s} {'off ms':>6s} {'reacq s':>7s} "
-            f"{'max ms':>7s}")
+            f"{'max ms':>7s} {'fps_all':>7s} {'okwrong%':>8s} {'ambig%':>6s} {'rot/fl':>6s} {'ctr/fl':>6s}")
     print(head)
     print("-" * len(head))
     for r in rows:
         if "ms_per_frame" in r:
             continue
-        print(f"{r['method']:7s} {r['scene']:11s} {_fmt(r['persons'], '4d')} {_fmt(r['cameras'], '4d')} "
+        print(f"{r.get('split', 'train')[:5]:5s} {r['method']:7s} {r['scene']:11s} {_fmt(r['persons'], '4d')} {_fmt(r['cameras'], '4d')} "
               f"{_fmt(r['accuracy'], '7.2f')} {_fmt(r['false_matches'], '7.3f')} {_fmt(r['fps'], '7.1f')} "
               f"{_fmt(r['rot_err_deg'], '6.2f')} {_fmt(r['center_err_cm'], '7.1f')} "
               f"{_fmt(r['center_err_static_cm'], '7.1f')} {_fmt(r['center_err_moving_cm'], '7.1f')} "
               f"{_fmt(r['focal_err_pct'], '6.2f')} {_fmt(r['offset_err_ms'], '6.1f')} {_fmt(r['reacquire_s'], '7.2f')} "
-              f"{_fmt(r.get('max_call_ms'), '7.1f')}")
+              f"{_fmt(r.get('max_call_ms'), '7.1f')} {_fmt(r.get('fps_all_frames'), '7.1f')} "
+              f"{_fmt(r.get('status_ok_wrong_pct'), '8.3f')} {_fmt(r.get('ambiguous_pct'), '6.2f')} "
+              f"{_fmt(r.get('rot_ratio'), '6.2f')} {_fmt(r.get('center_ratio'), '6.2f')}")
     sweep = [r for r in rows if "ms_per_frame" in r]
     if sweep:
         print()
@@ -559,6 +696,9 @@ def register(bench_subparsers) -> None:
                    help="comma-separated seeds (e.g. 0,1,2,3,4): the full method only, every scene per seed, "
                         "per-seed overall accuracy and the mean over seeds (no ablations, no timing)")
     p.add_argument("--no-timing", action="store_true", help="skip the ms-per-frame vs people sweep")
+    p.add_argument("--wide", type=int, default=None,
+                   help="scenes per split (train, validation) of the wide distribution with detector faults, full "
+                        "method only (default 4, quick 2; 0 = none)")
     p.add_argument("--floor", action="store_true",
                    help="instead: each camera's pose fitted with the true pairs and clock (what the keypoints "
                         "allow at best; static cameras: one fit to every frame)")

@@ -83,7 +83,7 @@ def test_an_acquisition_under_a_guessed_focal_length_that_explains_under_half_th
         seen = first[retries] = []
 
         def check(f, est, seen=seen):
-            if est.status == "ok" and not seen:
+            if est.status in ("ok", "ambiguous") and not seen:  # a guessed focal length is ambiguous
                 seen.append((f.t, len(est.matches)))
 
         m = stream_camera(sc, "cam1", MatchingConfig(refit_steps_per_frame=0, search=SearchConfig(acquire_retries=retries)), 0.5, check)

@@ -61,19 +61,16 @@ def test_refits_are_time_sliced_and_still_recover_offset_and_focal():
     run(mb, sc)
     assert abs(mb.clock_offset_s - m.clock_offset_s) < 0.01
     assert abs(mb.state.focal_px - m.state.focal_px) / f_true < 0.01
-    # the default: the refits of the first 40 tracked frames (1.3 s) after an acquisition block, the later
-    # ones (at 80 and 160 tracked frames here) are sliced
-    md = CameraMatcher("cam0", MatchingConfig(refit_steps_per_frame=10))
-    t_ok, late = None, []
+    # the default: every refit sliced, the acquisition's and the early ones too (no stall): at most 10 steps in
+    # any process() call, and the work still done
+    md = CameraMatcher("cam0", MatchingConfig())
+    late = []
     for f in sc.iter_frames():
         if isinstance(f, LidarPersons):
             md.add_lidar(f)
             continue
-        e = md.process(f)
-        if t_ok is None and e.status == "ok":
-            t_ok = f.t
-        if t_ok is not None and f.t > t_ok + 1.6:
-            late.append(md.state.refit_steps_last)
+        md.process(f)
+        late.append(md.state.refit_steps_last)
     assert max(late) <= 10 and sum(late) > 100
 
 

@@ -34,7 +34,7 @@ def test_same_stream_twice_under_load_is_bit_identical():
         hog.wait()
     assert m.state.refit_steps > 50  # refits did run, sliced
     assert len(a) == len(b)
-    assert sum(e.status == "ok" for e in a) > len(a) // 2
+    assert sum(e.status in ("ok", "ambiguous") for e in a) > len(a) // 2
     for ea, eb in zip(a, b):
         assert _fields(ea) == _fields(eb)
     assert np.isfinite(m.clock_offset_s)

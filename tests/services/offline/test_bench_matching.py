@@ -59,3 +59,17 @@ def test_pose_floor_recovers_the_true_pose_of_noise_free_keypoints_and_is_printe
     assert matching.run(_args(seeds="", floor=True, json=False)) == 0
     out = capsys.readouterr().out
     assert "true pairs and clock" in out and "people5" in out and "static" in out
+
+
+def test_a_validation_scene_recovers_the_ground_truth():
+    # wide-distribution validation seed 4 (3 people doing procedural motions, two static cameras at 0.7 m and
+    # 2.0 m, detector faults), 4 s: measured 99.1 % accuracy, 0.9 % false matches (split detections and swaps),
+    # rotation error 1.0 deg, no frame reported ok with a rotation error over 5 deg
+    from freecap_core.synthetic import build_scene
+    from freecap_core.synthetic.wide import DetectorFaults, wide_scene_config
+
+    sc = build_scene(wide_scene_config(4, "validation"), seed=4, seconds=4.0)
+    row = matching.evaluate(sc, "P&T&K", faults=DetectorFaults(), fault_seed=4)
+    assert row["accuracy"] >= 97.0 and row["false_matches"] <= 2.0
+    assert row["rot_err_deg"] < 2.0 and row["center_err_cm"] < 40.0
+    assert row["status_ok_wrong_pct"] == 0.0
