@@ -107,7 +107,8 @@ class Acquisition:
                 # C_init is consistent over the window and its pose explains the frame: accept it
                 return Acquired(pose0)
         # --- OptMatch on this frame, accumulated into Q per (LiDAR track, 2D track)
-        res = ps.opt_match(X3, w3, x2, w2, size, K, bp_cost=bp_cost, gate=cfg.search_gate, extra=extra)
+        res = ps.opt_match(X3, w3, x2, w2, size, K, bp_cost=bp_cost, gate=cfg.search_gate, extra=extra,
+                           per_person=scfg.proposals_per_person)
         if res is None:
             return None
         rows, cols, pose, total, costs = res
@@ -221,13 +222,31 @@ class Acquisition:
         """A camera without K at its first acquisition: OptMatch on this frame under focal lengths over
         ``refit.focal_range``; a focal length whose best assignment costs clearly less than the current
         guess's is taken (into the calibration), with its pose -> (K, pose)."""
+        gen = self.acquire_focal_steps(ctx, pose)
+        while True:
+            try:
+                next(gen)
+            except StopIteration as stop:
+                return self.take_focal(ctx, *stop.value)
+
+    def take_focal(self, ctx: FrameContext, f, pose):
+        """The answer of :meth:`acquire_focal_steps` (focal px or None, pose) -> (K for ``ctx``'s frame, pose)."""
+        calib = self.tracker.calib
+        if f is not None:
+            calib.f_est = f
+        return calib.intrinsics(ctx.frame), pose
+
+    def acquire_focal_steps(self, ctx: FrameContext, pose):
+        """:meth:`acquire_focal` as a step generator (one OptMatch per step, on ``ctx``'s frame): returns (the
+        focal length to take (px) or None, its pose)."""
         cfg = self.config
-        ps, calib = self.tracker.search, self.tracker.calib
+        ps = self.tracker.search
         frame, K, rec, X3, w3 = ctx.frame, ctx.K, ctx.rec, ctx.X3, ctx.w3
         f_cur = float(K[0, 0])
         base = ps.opt_match(X3, w3, rec.x2, rec.w2, rec.size, K, extra=[pose])
         if base is None:
-            return K, pose
+            return None, pose
+        yield
         best_total, best_f, best_pose = base.total, f_cur, pose
         f_ref = float(math.hypot(*frame.image_size))
         lo, hi = cfg.refit.focal_range
@@ -240,10 +259,10 @@ class Acquisition:
             r = ps.opt_match(X3, w3, rec.x2, rec.w2, rec.size, Kf)
             if r is not None and r.total < best_total:
                 best_total, best_f, best_pose = r.total, f, r.pose
+            yield
         if best_f != f_cur and best_total < ACQUIRE_FOCAL_RATIO * base.total:
-            calib.f_est = best_f
-            return calib.intrinsics(frame), best_pose
-        return K, pose
+            return best_f, best_pose
+        return None, pose
 
     def retry_under_guessed_focal(self, ctx: FrameContext, pose) -> bool:
         """Under a guessed focal length, is ``pose`` likely a wrong pairing (it explains, tight gate, fewer than

@@ -61,6 +61,9 @@ class SearchConfig:
     >= 0 (0 = off).
     acquire_retries: a camera without K drops an acquisition under a guessed focal length whose pose matches
     fewer than half of the usable people, at most this many times, >= 0 (0 = off).
+    proposals_per_person: the searching state's OptMatch makes proposals only from the pairs of each camera
+    person with its this many most similar LiDAR people (window body pose), >= 0 (0 = every pair): bounds the
+    work of a searched frame (P x D SQPnP solves otherwise; lower: faster, more often the right pair is left out).
     """
 
     lambda0: float = 0.1
@@ -70,8 +73,11 @@ class SearchConfig:
     delta_m2: float = 0.01
     relock_s: float = 10.0
     acquire_retries: int = 2
+    proposals_per_person: int = 3
 
     def __post_init__(self):
+        if self.proposals_per_person < 0:
+            raise ConfigError("SearchConfig: proposals_per_person >= 0 (0 = every pair)")
         if self.window < 1 or self.min_acquire_frames < 1:
             raise ConfigError("SearchConfig: window and min_acquire_frames >= 1")
         if not (self.lambda0 >= 0 and 0 < self.min_hit_ratio <= 1 and self.delta_m2 > 0 and self.relock_s >= 0):

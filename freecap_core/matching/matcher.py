@@ -111,6 +111,7 @@ class CameraMatcher:
         self._frames = 0
         self._acquisitions = 0
         self._last_t: float | None = None
+        self._focal_search = None  # the step generator of a sliced first focal search (acquire_focal_steps)
 
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
@@ -221,6 +222,8 @@ class CameraMatcher:
         if cfg.method == "P&T&K":
             if self.tracker.filter.ready:
                 return self._track(ctx)
+            if self._focal_search is not None:
+                return self._advance_focal_search(ctx)
             acquired = self.acquisition.search(ctx, self._window)
             if acquired is None:
                 return self._estimate(frame, K, status="searching")
@@ -229,7 +232,30 @@ class CameraMatcher:
         return self._estimate(frame, K, status=a.status, rows=a.rows, cols=a.cols, lids=ctx.lids, tids=tids,
                               costs=a.costs, pose=a.pose, err=a.err, inliers=a.inliers)
 
-    def _commit(self, ctx: FrameContext, pose, relock: bool = False) -> CameraEstimate:
+    def _advance_focal_search(self, ctx: FrameContext) -> CameraEstimate:
+        """One step of the sliced first focal search of a camera without K (on the frame that started it) ->
+        "searching", or the commit on this frame ``ctx`` once the search has its answer."""
+        gen, t0 = self._focal_search
+        try:
+            next(gen)
+            return self._estimate(ctx.frame, ctx.K, status="searching")
+        except StopIteration as stop:
+            self._focal_search = None
+            K, pose = self.acquisition.take_focal(ctx, *stop.value)
+        # the pose is the search frame's: carry it over the frames seen since (a moving camera moved), one LM fit
+        # on the people it matches in each
+        for r in [r for r in self._window if r.t > t0]:
+            c = FrameContext(ctx.frame, K, r, self.lidar_people_at(r.t))
+            a = self.tracker.assign(c, pose, self.config.search_gate)
+            p = (self.proposals.fit_pairs(c.X3, c.w3, r.x2, r.w2, r.size, a.rows, a.cols, K, pose)
+                 if len(a.rows) else None)
+            if p is None:
+                break
+            pose = p
+        ctx = FrameContext(ctx.frame, K, ctx.rec, ctx.lidar)
+        return self._commit(ctx, pose, focal_done=True)
+
+    def _commit(self, ctx: FrameContext, pose, relock: bool = False, focal_done: bool = False) -> CameraEstimate:
         """searching -> tracking: calibrate offset / focal over the window, start the pose filter, emit this
         frame. ``relock``: the pose held before a loss explained the frame -- a static camera keeps the pool of
         its poses from before the loss (unless the calibration below moves the offset or focal length)."""
@@ -237,7 +263,11 @@ class CameraMatcher:
         calib, tracker, acq, pairs = self.calibration, self.tracker, self.acquisition, self.pairs
         frame, rec = ctx.frame, ctx.rec
         uncalibrated_focal = not relock and calib.estimate_focal(frame) and not calib.f_calibrated
-        if uncalibrated_focal:
+        if uncalibrated_focal and not focal_done:
+            if calib.early_steps():
+                # sliced: one OptMatch per frame on this frame's people, the commit follows when it is done
+                self._focal_search = (acq.acquire_focal_steps(ctx, pose), frame.t)
+                return self._estimate(frame, ctx.K, status="searching")
             K, pose = acq.acquire_focal(ctx, pose)
             ctx = FrameContext(frame, K, rec, ctx.lidar)
         off0, f0 = calib.offset, float(ctx.K[0, 0])

@@ -32,12 +32,13 @@ BODY_POSE_VIEWS = 64  # virtual views of the orthographic body-pose similarity
 
 
 def opt_match(X3, w3, x2, w2, size, K, *, gate: float, lambda0: float, inlier_frac: float, bp_cost=None, extra=(),
-              only_lidar=None) -> Proposal | None:
+              only_lidar=None, per_person: int = 0) -> Proposal | None:
     """One frame's OptMatch -> :class:`~freecap_core.matching.types.Proposal` or None.
 
     bp_cost (P, D): body-pose cost (1 - similarity) or None. A proposal pose comes from SQPnP on every
     (LiDAR person, camera person) pair (only LiDAR people ``only_lidar`` when given: the KP ablation) plus
-    the poses in ``extra``; all LiDAR people are projected under every proposal at once, each proposal is
+    the poses in ``extra``; ``per_person`` > 0 (with ``bp_cost``): only the pairs of each camera person with its
+    ``per_person`` lowest body-pose costs make proposals (bounded work); all LiDAR people are projected under every proposal at once, each proposal is
     scored by a gated Hungarian assignment on re-projection + lambda0 x body-pose cost, and the
     :data:`REFINE_TOP` best are refined :data:`N_ITER` times (pose from all their matched pairs, re-assign).
     """
@@ -48,6 +49,9 @@ def opt_match(X3, w3, x2, w2, size, K, *, gate: float, lambda0: float, inlier_fr
     ok_pairs = np.argwhere(common.sum(-1) >= MIN_JOINTS)
     if only_lidar is not None:
         ok_pairs = ok_pairs[np.isin(ok_pairs[:, 0], only_lidar)]
+    if per_person > 0 and bp_cost is not None and P > per_person:
+        rank = np.argsort(np.argsort(bp_cost, axis=0, kind="stable"), axis=0, kind="stable")  # (P, D) per column
+        ok_pairs = ok_pairs[rank[ok_pairs[:, 0], ok_pairs[:, 1]] < per_person]
     Rs, ts = [], []
     Kc = np.ascontiguousarray(K, np.float64)
     for i, j in ok_pairs.tolist():
@@ -166,7 +170,8 @@ class ProposalSearch:
         self.searches = 0
         self._ortho = OrthoViewSimilarity(num_views=BODY_POSE_VIEWS)
 
-    def opt_match(self, X3, w3, x2, w2, size, K, *, bp_cost=None, gate=None, extra=(), only_lidar=None):
+    def opt_match(self, X3, w3, x2, w2, size, K, *, bp_cost=None, gate=None, extra=(), only_lidar=None,
+                  per_person: int = 0):
         """:func:`opt_match` with this matcher's settings (``gate`` default: the search gate), counted."""
         cfg = self.config
         if len(X3) == 0 or len(x2) == 0:
@@ -174,7 +179,7 @@ class ProposalSearch:
         self.searches += 1
         return opt_match(X3, w3, x2, w2, size, K, gate=cfg.search_gate if gate is None else gate,
                          lambda0=cfg.search.lambda0, inlier_frac=cfg.inlier_frac, bp_cost=bp_cost, extra=extra,
-                         only_lidar=only_lidar)
+                         only_lidar=only_lidar, per_person=per_person)
 
     def fit_pairs(self, X3, w3, x2, w2, size, rows, cols, K, init):
         return fit_pairs(X3, w3, x2, w2, size, rows, cols, K, init, inlier_frac=self.config.inlier_frac)
