@@ -184,7 +184,7 @@ def test_camera_estimate_from_own_arrays_equals_the_checked_constructor(frames):
         if isinstance(want, np.ndarray):
             assert got.dtype == want.dtype and got.shape == want.shape and np.array_equal(got, want), name
         else:
-            assert got == want, name
+            assert got == want or (got != got and want != want), name  # NaN (focal_sigma_px unknown) equals NaN
     # the pose and K are copied: the caller's arrays stay writable and unshared
     assert not np.may_share_memory(fast.R_cam_from_world, kw["R_cam_from_world"])
     # fields left out take the dataclass defaults
