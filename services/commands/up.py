@@ -25,13 +25,18 @@ import tempfile
 
 from ..bus.session import add_bus_arguments, bus_config_from_args
 from ..stages.camera_ingest import add_camera_arguments
-from ..supervisor import Supervisor, SupervisorConfig, system_specs
+from ..supervisor import Supervisor, SupervisorConfig, hub_plan, system_specs
 
 
 def register(sub) -> None:
     p = sub.add_parser("up", help="start the whole live system (supervised processes) and the gateway",
                        description=__doc__.strip().splitlines()[0])
     add_bus_arguments(p)
+    g = p.add_argument_group("exposing the bus (--listen)")
+    g.add_argument("--secure", action="store_true",
+                   help="secure the bus even on loopback (TLS, user/password per role, access control)")
+    g.add_argument("--insecure", action="store_true",
+                   help="do NOT secure a bus listening off loopback (anyone on the network can read and publish)")
     p.add_argument("--scene", default="mixed5", help="synthetic scene preset (default mixed5)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--seconds", type=float, default=20.0, help="scene length before it loops, s (default 20: builds in seconds)")
@@ -62,8 +67,8 @@ def register(sub) -> None:
 def camera_argv(args: argparse.Namespace) -> tuple[str, ...]:
     """The model / phone options of ``up`` passed on to the camera-live child."""
     out: list[str] = []
-    for opt in ("det_model", "det_family", "pose_model", "pose_threads", "pose_long_side", "fx", "phone_port", "phone_host", "ssl_certfile",
-                "ssl_keyfile"):
+    for opt in ("det_model", "det_family", "pose_model", "pose_threads", "pose_long_side", "fx", "phone_port", "phone_host",
+                "ssl_certfile", "ssl_keyfile", "max_phones"):
         v = getattr(args, opt, None)
         if v is not None:
             out += [f"--{opt.replace('_', '-')}", str(v)]
@@ -90,10 +95,50 @@ def vmc_argv(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(out)
 
 
+#: Prefix of the temporary results directory of one `freecap up` (then its pid and a random suffix).
+RESULTS_PREFIX = "freecap-up-results-"
+
+
+def remove_stale_results_dirs() -> list[str]:
+    """Remove the temporary results directories whose `freecap up` is no longer running; their paths."""
+    import glob
+
+    out = []
+    for d in glob.glob(os.path.join(tempfile.gettempdir(), RESULTS_PREFIX + "*")):
+        pid = os.path.basename(d)[len(RESULTS_PREFIX):].split("-", 1)[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # its owner runs
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        out.append(d)
+    return out
+
+
+def _wait_port_free(host: str, port: int, timeout_s: float = 10.0) -> bool:
+    """A previous system stopping (its children die with their supervisor) frees its ports in seconds."""
+    import time
+
+    end = time.monotonic() + timeout_s
+    while _port_in_use(host, port):
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.2)
+    return True
+
+
 def _port_in_use(host: str, port: int) -> bool:
+    """True when a server could not listen on ``host:port`` now (bound as Zenoh and uvicorn bind:
+    SO_REUSEADDR, so connections of a previous system in TIME_WAIT do not count)."""
     import socket
 
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sk:
+        sk.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             sk.bind((host, port))
         except OSError:
@@ -104,12 +149,20 @@ def _port_in_use(host: str, port: int) -> bool:
 def main(args: argparse.Namespace) -> int:
     import sys
 
-    bus = bus_config_from_args(args)
-    if _port_in_use("127.0.0.1", args.port):
+    if args.secure and args.insecure:
+        print("freecap up: --secure and --insecure contradict each other", file=sys.stderr)
+        return 2
+    sup_bus, bus = hub_plan(bus_config_from_args(args), secure=True if args.secure else False if args.insecure else None)
+    if _port_in_use("127.0.0.1", args.port) and not _wait_port_free("127.0.0.1", args.port):
         print(f"freecap up: port {args.port} is in use (another gateway?); pick another with --port", file=sys.stderr)
         return 2
     hub_host, _, hub_port = bus.hub.split("/", 1)[1].rpartition(":")
-    if not bus.connect and hub_port.isdigit() and _port_in_use(hub_host or "127.0.0.1", int(hub_port)):
+    hub_taken = (not sup_bus.connect and hub_port.isdigit()
+                 and not _wait_port_free(hub_host or "127.0.0.1", int(hub_port), 10.0 if sup_bus.mode == "router" else 0.0))
+    if hub_taken and sup_bus.mode == "router":
+        print(f"freecap up: {bus.hub} is in use (another FreeCap bus?); pick another with --hub", file=sys.stderr)
+        return 2
+    if hub_taken:
         print(f"freecap up: warning: {bus.hub} is taken (another FreeCap bus?): joining it; use "
               "--hub tcp/127.0.0.1:PORT (and --site) for a separate system", file=sys.stderr)
     if args.no_synthetic_cameras and not args.camera_specs:
@@ -117,9 +170,13 @@ def main(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     if not os.environ.get("FREECAP_GATEWAY_RESULTS"):
-        # the gateway appends accepted results here and a restarted gateway restores them (removed at exit)
-        results_dir = tempfile.mkdtemp(prefix="freecap-up-results-")
+        # the gateway appends accepted results here and a restarted gateway restores them. Removed at exit;
+        # after a kill -9 of this process by the gateway (orphaned, it removes it as it stops), and what
+        # two kill -9 left behind by the next `up` (the name holds the owner's pid)
+        remove_stale_results_dirs()
+        results_dir = tempfile.mkdtemp(prefix=f"{RESULTS_PREFIX}{os.getpid()}-")
         os.environ["FREECAP_GATEWAY_RESULTS"] = results_dir
+        os.environ["FREECAP_GATEWAY_RESULTS_TEMPORARY"] = "1"
         atexit.register(shutil.rmtree, results_dir, True)
     matcher_args: tuple[str, ...] = ()
     if args.matching_config:
@@ -138,8 +195,14 @@ def main(args: argparse.Namespace) -> int:
                             lidar_args=lidar_argv(args), matcher_args=matcher_args,
                             vmc=args.vmc, vmc_args=vmc_argv(args),
                             rerun=" ".join(args.rerun) if args.rerun else None)
-    print(f"FreeCap up on site {bus.site!r} ({'router ' + ','.join(bus.connect) if bus.connect else 'hub ' + bus.hub})",
-          flush=True)
+    where = ("router " + ",".join(sup_bus.connect) if sup_bus.connect else
+             f"router (this process) {bus.hub}" if sup_bus.mode == "router" else "hub " + bus.hub)
+    print(f"FreeCap up on site {bus.site!r} ({where})", flush=True)
+    if sup_bus.mode == "router":
+        print("  bus:     listening on " + ", ".join(sup_bus.listen or (sup_bus.hub,))
+              + (f"; secured (TLS off loopback, a user/password per role, access control): credentials in "
+                 f"{sup_bus.secret} (other hosts: `freecap secrets export`)" if sup_bus.secret else
+                 "; NOT secured: anyone who reaches it can read and publish"), flush=True)
     print(f"  gateway: http://127.0.0.1:{args.port}/docs   (GET /status, /poses/latest; WS /ws/poses)", flush=True)
     synth = f"recording {args.replay}" if args.replay else f"synthetic scene {args.scene!r}"
     print("  source:  " + (f"LiDAR {args.lidar}" if args.lidar else f"LiDAR of the {synth}") + "; cameras: "
@@ -150,4 +213,4 @@ def main(args: argparse.Namespace) -> int:
     if args.rerun:
         print(f"  rerun:   {' '.join(args.rerun)}", flush=True)
     print("  running: " + ", ".join(s.name for s in specs) + "   (Ctrl-C stops everything)", flush=True)
-    return Supervisor(specs, bus, SupervisorConfig()).run()
+    return Supervisor(specs, sup_bus, SupervisorConfig()).run()

@@ -123,7 +123,7 @@ def test_service_base_drops_and_counts_bad_frames_and_keeps_serving():
             s.put(key, payload)
         nan = _persons(rng, 2.0, 2)
         dn = schema.frame_to_dict(nan)
-        arr = np.full((2, 24, 3), np.nan, np.float32)
+        arr = np.full((2, 24, 3), np.inf, np.float32)  # inf joints (NaN = a joint not given, valid since 1.1)
         dn["joints"] = schema.encode_array(arr)
         s.put(key, msgpack.packb(dn))
         s.put(key, schema.encode(good))
@@ -132,7 +132,7 @@ def test_service_base_drops_and_counts_bad_frames_and_keeps_serving():
         assert len(out) == 1  # only the valid frame came out, unchanged (float32 on the wire)
         np.testing.assert_allclose(out.frames()[0].joints, good.joints, atol=1e-6)
         st = lk.latest_status(s, "default", "echo")
-        assert st["counters"]["bad"]["lidar/lidar0"] == 5  # garbage, version, sensor mismatch, size, NaN
+        assert st["counters"]["bad"]["lidar/lidar0"] == 5  # garbage, version, sensor mismatch, size, inf
         assert st["counters"]["in"]["lidar/lidar0"] == 6 and st["counters"]["out"]["fused"] == 1
         assert th.is_alive()
     finally:
@@ -149,18 +149,24 @@ def test_bus_config_rejects_bad_values():
         BusConfig(connect=("localhost",))
 
 
-def test_connect_joins_a_zenoh_router_as_clients():
+def test_connect_joins_a_zenoh_router_as_clients(tmp_path):
+    import json
+
     import zenoh
 
+    from services.bus.secrets import ensure_secret
     from services.bus.session import free_port
 
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+    sec = ensure_secret("default", tmp_path / "secret")
     conf = Path(__file__).resolve().parents[3] / "deploy" / "zenoh-router.json5"
-    router_cfg = zenoh.Config.from_json5(conf.read_text().replace("tcp/0.0.0.0:7447", ep))
-    router = zenoh.open(router_cfg)  # the deploy/ router configuration, on a free port
+    text = conf.read_text().replace("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}").replace("/etc/freecap/secret", str(sec.path))
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(json.loads(
+        "\n".join(ln for ln in text.splitlines() if not ln.startswith("//"))))))  # deploy/'s router, a free port
     try:
-        a = open_session(BusConfig(connect=(ep,)))
-        b = open_session(BusConfig(connect=(ep,)))
+        ep = f"tls/127.0.0.1:{port}"
+        a = open_session(BusConfig(connect=(ep,), user="solver", secret=str(sec.path)))
+        b = open_session(BusConfig(connect=(ep,), user="gateway", secret=str(sec.path)))
         got = []
         sub = b.declare_subscriber("freecap/default/results/smpl", lambda s: got.append(s.payload.to_bytes()))
         time.sleep(0.3)

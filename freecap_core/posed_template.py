@@ -1,0 +1,194 @@
+"""The template skeleton posed by a person's observed joints: a prior for the joints no sensor saw.
+
+A LiDAR pose model may give only some joints (COCO-17 has no spine, collars, feet or hands;
+any joint may drop out in a frame). The fuser needs a position to pull such a joint towards
+that is consistent with what *was* observed, so that it neither drifts nor runs away. This
+module builds it, per person, from three things: the observed joints ``X`` (P, 24, 3) metres
+(world frame) with a mask, the person's bone lengths (P, 23) metres, and the rest directions
+of the FreeCap template (:func:`freecap_core.skeleton.template_offsets`).
+
+The shape that is posed is the person's previous skeleton when there is one (so a joint that
+drops out keeps the posture it had), else the rest-pose template built from the bone lengths.
+
+1. **Torso**: the shape's torso (pelvis, hips, spine1-3, neck, collars, head, shoulders) is
+   fitted rigidly (weighted Kabsch) to the observed torso joints; its unobserved joints take
+   the fitted positions. It needs three observed torso joints that are not on one line (e.g.
+   the two hips and the neck).
+2. **Limbs**, root to leaves: an unobserved limb joint is placed at its parent plus the posed
+   shape's bone, swung by the smallest rotation that takes the shape's chain from the parent
+   to the next observed joint down the limb onto the observed one (a knee between an observed
+   hip and ankle). With no observed joint below it, the template's bone follows the parent's
+   placed bone (a foot continues the shin, a hand the forearm); the previous skeleton's bone
+   is kept as posed.
+
+Degenerate cases: fewer than three usable torso joints (or all on one line), or a fit that
+leaves the observed torso joints more than ``max_torso_rms_m`` (RMS) away -> the person
+gets no prior (``valid`` False) and the fuser falls back to the previous frame; an observed
+joint is returned unchanged. Orientation inside the torso plane comes from the observed
+joints only; a bent spine is not modelled (the prior's std absorbs it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .skeleton import NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, template_offsets
+
+#: Joints fitted rigidly as one torso block (pelvis, hips, spine1-3, neck, collars, head, shoulders).
+TORSO_JOINTS = np.array([0, 1, 2, 3, 6, 9, 12, 13, 14, 15, 16, 17], dtype=np.int64)
+_IS_TORSO = np.zeros(NUM_JOINTS, bool)
+_IS_TORSO[TORSO_JOINTS] = True
+_TMPL_OFF = template_offsets(1.0)  # (24, 3) rest offsets per metre of height
+_TMPL_DIR = _TMPL_OFF[1:] / np.linalg.norm(_TMPL_OFF[1:], axis=-1, keepdims=True)  # (23, 3) unit rest bones
+
+
+def rest_joints(bone_lengths: np.ndarray) -> np.ndarray:
+    """Rest-pose joints (P, 24, 3) metres (pelvis at the origin, template frame: +y up, facing +z)
+    of bone lengths (P, 23) metres along the template's rest directions."""
+    b = np.asarray(bone_lengths, float)
+    off = b[..., :, None] * _TMPL_DIR  # (P, 23, 3)
+    out = np.zeros(b.shape[:-1] + (NUM_JOINTS, 3))
+    for level in SMPL_LEVELS[1:]:
+        out[..., level, :] = out[..., SMPL_PARENTS[level], :] + off[..., level - 1, :]
+    return out
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray):
+    """Weighted rigid fit dst ~ R @ src + t per person: src, dst (P, K, 3), w (P, K) >= 0.
+
+    Returns R (P, 3, 3), t (P, 3) and ok (P,) (three or more weighted points not on one line).
+    """
+    ws = np.maximum(w.sum(-1), 1e-12)
+    cs = (src * w[..., None]).sum(-2) / ws[:, None]
+    cd = (dst * w[..., None]).sum(-2) / ws[:, None]
+    a = (src - cs[:, None]) * w[..., None]
+    M = np.swapaxes(a, -1, -2) @ (dst - cd[:, None])  # (P, 3, 3) = sum w s d^T
+    U, S, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
+    D = np.zeros_like(M)
+    D[:, 0, 0] = 1.0
+    D[:, 1, 1] = 1.0
+    D[:, 2, 2] = np.where(d == 0, 1.0, d)
+    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
+    t = cd - np.einsum("pij,pj->pi", R, cs)
+    n = (w > 0).sum(-1)
+    # a line of points has one non-zero singular value: require the second to be a real one
+    ok = (n >= 3) & (S[:, 1] > 1e-4 * np.maximum(S[:, 0], 1e-12)) & (S[:, 1] > 1e-6)
+    return R, t, ok
+
+
+def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest rotations (..., 3, 3) taking unit vectors a onto unit vectors b (identity if opposite or degenerate)."""
+    v = np.cross(a, b)
+    c = np.sum(a * b, -1)
+    k = 1.0 / np.maximum(1.0 + c, 1e-6)
+    vx = np.zeros(a.shape[:-1] + (3, 3))
+    vx[..., 0, 1], vx[..., 0, 2], vx[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    vx[..., 1, 0], vx[..., 2, 0], vx[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    R = np.eye(3) + vx + (vx @ vx) * k[..., None, None]
+    return np.where((c > -0.999)[..., None, None], R, np.eye(3))
+
+
+def _chain_descendants() -> dict[int, tuple[int, ...]]:
+    """Per limb joint, the joints below it on its single-child chain (knee -> ankle, foot)."""
+    children = {j: [k for k in range(NUM_JOINTS) if SMPL_PARENTS[k] == j] for j in range(NUM_JOINTS)}
+    out = {}
+    for j in range(NUM_JOINTS):
+        chain, k = [], j
+        while len(children[k]) == 1:
+            k = children[k][0]
+            chain.append(k)
+        out[j] = tuple(chain)
+    return out
+
+
+_CHAIN_DESC = _chain_descendants()
+
+
+def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.ndarray,
+                   weights: np.ndarray | None = None, previous: np.ndarray | None = None,
+                   max_torso_rms_m: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+    """The template (or the previous frame) posed by the observed joints; see the module docstring.
+
+    joints (P, 24, 3) metres world (values where ``observed`` is False are ignored, NaN
+    allowed); observed (P, 24) bool; bone_lengths (P, 23) metres; weights (P, 24) optional
+    fit weights of the observed joints (e.g. confidences); previous (P, 24, 3) optional, the
+    person's previous skeleton (metres world, NaN rows where there is none): it replaces the
+    template as the shape that is posed, so a joint keeps the posture it had; max_torso_rms_m:
+    a torso fit whose weighted RMS residual on the observed torso joints is larger is rejected
+    (metres). Returns (prior
+    (P, 24, 3) metres: the observed joints themselves, every other joint placed; valid (P,)
+    bool: False where the torso could not be fitted, and then prior holds the observed joints
+    and NaN elsewhere).
+
+    >>> from freecap_core.skeleton import bone_lengths as bl, template_joints
+    >>> X = template_joints(1.7)[None] + [1.0, 2.0, 0.0]
+    >>> obs = np.ones((1, 24), bool); obs[0, [3, 6, 9, 15, 22, 23]] = False
+    >>> prior, ok = posed_template(X, obs, bl(X))
+    >>> bool(ok[0]), float(np.abs(prior - X).max()) < 1e-9
+    (True, True)
+    """
+    X = np.asarray(joints, float)
+    obs = np.asarray(observed, bool) & np.all(np.isfinite(X), axis=-1)
+    w = obs.astype(float) if weights is None else np.where(obs, np.asarray(weights, float), 0.0)
+    src = rest_joints(bone_lengths)  # the shape that is posed: the template, or the previous skeleton
+    from_prev = np.zeros(len(X), bool)
+    if previous is not None:
+        prev = np.asarray(previous, float)
+        from_prev = np.all(np.isfinite(prev), axis=(1, 2))
+        src = np.where(from_prev[:, None, None], prev, src)
+    R, t, ok = _kabsch(src[:, TORSO_JOINTS], np.where(obs[:, TORSO_JOINTS, None], X[:, TORSO_JOINTS], 0.0),
+                       w[:, TORSO_JOINTS])
+    out = np.where(obs[..., None], X, np.nan)
+    fitted = np.einsum("pij,pkj->pki", R, src) + t[:, None]  # (P, 24, 3) the whole shape, rigidly posed
+    # a fit that does not explain the observed torso (wrong rotation from few, noisy joints) is no prior
+    wt = w[:, TORSO_JOINTS]
+    res2 = np.sum(np.where(obs[:, TORSO_JOINTS], np.sum((fitted[:, TORSO_JOINTS] - np.nan_to_num(X[:, TORSO_JOINTS])) ** 2,
+                                                         -1), 0.0) * wt, -1) / np.maximum(wt.sum(-1), 1e-12)
+    ok = ok & (res2 <= max_torso_rms_m**2)
+    fill = ~obs & _IS_TORSO[None] & ok[:, None]
+    out[fill] = fitted[fill]
+    placed = obs | fill
+    for level in SMPL_LEVELS[1:]:
+        for j in level:
+            if _IS_TORSO[j]:
+                continue
+            p = SMPL_PARENTS[j]
+            need = ~placed[:, j] & placed[:, p] & ok
+            if not np.any(need):
+                continue
+            off = fitted[:, j] - fitted[:, p]  # the posed shape's bone
+            Rs = np.broadcast_to(np.eye(3), (len(X), 3, 3))
+            # an observed joint further down the chain: swing the shape's chain onto it
+            d_idx = np.full(len(X), -1)
+            for d in reversed(_CHAIN_DESC[j]):
+                d_idx = np.where(obs[:, d], d, d_idx)
+            has_d = d_idx >= 0
+            if np.any(has_d):
+                di = np.maximum(d_idx, 0)
+                rows = np.arange(len(X))
+                v = fitted[rows, di] - fitted[:, p]
+                tgt = X[rows, di] - out[:, p]
+                nv, nt = np.linalg.norm(v, axis=-1, keepdims=True), np.linalg.norm(tgt, axis=-1, keepdims=True)
+                good = has_d & (nv[:, 0] > 1e-6) & np.isfinite(nt[:, 0]) & (np.nan_to_num(nt[:, 0]) > 1e-6)
+                tgt = np.where(good[:, None], tgt, v)
+                nt = np.where(good[:, None], nt, nv)
+                Rd = _min_rotation(v / np.maximum(nv, 1e-9), tgt / np.maximum(nt, 1e-9))
+                Rs = np.where(good[:, None, None], Rd, Rs)
+            else:
+                good = np.zeros(len(X), bool)
+            gp = SMPL_PARENTS[p]
+            if not _IS_TORSO[p]:  # no such joint, template shape: follow the parent's (long) bone
+                cur = out[:, p] - out[:, gp]
+                base = fitted[:, p] - fitted[:, gp]
+                n_c, n_b = np.linalg.norm(cur, axis=-1, keepdims=True), np.linalg.norm(base, axis=-1, keepdims=True)
+                swing = ~good & ~from_prev & placed[:, gp] & (n_c[:, 0] > 1e-6) & (n_b[:, 0] > 1e-6)
+                Rp = _min_rotation(base / np.maximum(n_b, 1e-9), cur / np.maximum(n_c, 1e-9))
+                Rs = np.where(swing[:, None, None], Rp, Rs)
+            pos = out[:, p] + np.einsum("pij,pj->pi", Rs, off)
+            out[need, j] = pos[need]
+            placed[need, j] = True
+    return out, ok & np.all(placed, axis=-1)
+
+
+__all__ = ["posed_template", "rest_joints", "TORSO_JOINTS"]
