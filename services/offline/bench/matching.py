@@ -486,11 +486,12 @@ def wide_rows(n: int, *, seconds: float = WIDE_SECONDS, config: MatchingConfig |
 
 
 def split_summary(rows: list[dict]) -> list[dict]:
-    """Per split: pooled accuracy / false matches, frames reported ok with a > 5 deg rotation error, ambiguous
+    """Per split, the full method's rows only: pooled accuracy / false matches, frames reported ok with a > 5 deg rotation error, ambiguous
     frames, fps over every frame, the longest call, the reliability table, the median floor ratios."""
     out = []
     for split in ("train", "validation"):
-        rs = [r for r in rows if r.get("split") == split and r["scene"] != "all" and "conf_bins" in r]
+        rs = [r for r in rows if r.get("split") == split and r["scene"] != "all" and "conf_bins" in r
+              and r.get("method") == "P&T&K"]
         if not rs:
             continue
         acc, false, c, w, tot = _overall(rs)
@@ -537,7 +538,7 @@ def _print_split_summary(summary: list[dict]) -> None:
         cells = ""
         for s in summary:
             n, right = s["conf_bins"][b]
-            cells += f"{n:14d}{_fmt(100.0 * right / n if n else None, '9.2f')}"
+            cells += f"{n:14d}{_fmt(100.0 * right / n if n else None, '.2f'):>9s}"
         print(f"[{lo:.2f}, {hi:.2f}{']' if hi >= 1 else ')'}  " + cells)
 
 
