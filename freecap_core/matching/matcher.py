@@ -22,7 +22,6 @@ on the pose and motion held before the loss).
 from __future__ import annotations
 
 import logging
-import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -34,6 +33,7 @@ from ..timesync import LidarBuffer
 from ..tracking2d import Tracker2D
 from .ablations import per_frame
 from .acquisition import Acquisition
+from .ambiguity import FOCAL_REL_SIGMA, AmbiguityCheck, pose_widely_uncertain
 from .clock_offset_focal import Calibration, Refit
 from .config import MatchingConfig
 from .costs import MIN_JOINTS, person_sizes
@@ -45,6 +45,7 @@ from .types import FrameContext, HeldPose, LidarPeople, Pose, WindowRecord
 
 log = logging.getLogger(__name__)
 
+AMBIGUOUS_CONFIDENCE = 0.5  # match confidences of an ambiguous frame are scaled by this (a mirror swaps them)
 LIDAR_HORIZON_S = 4.0  # LiDAR history kept (s): the refits' window (90 frames at 30 fps) plus the offset range
 
 
@@ -80,28 +81,27 @@ class MatcherState:
 
 
 class CameraMatcher:
-    """Streaming PCM for one camera (module docstring). Never raises from :meth:`process`.
+    """Streaming PCM for one camera (module docstring). Never raises from :meth:`process`; deterministic (the
+    same stream gives bit-identical estimates whatever the machine's load: work is sliced by counted steps)."""
 
-    ``clock``: the refit budget's wall clock (s; tests pass a fake one).
-    """
-
-    def __init__(self, camera_id: str, config: MatchingConfig | None = None, *, clock=time.perf_counter):
+    def __init__(self, camera_id: str, config: MatchingConfig | None = None):
         self.camera_id = str(camera_id)
         self.config = config or MatchingConfig()
         # the buffer keeps the 15 PCM joints (reduced once per LiDAR frame, then interpolated)
         self._lidar = LidarBuffer(horizon_s=LIDAR_HORIZON_S, max_extrapolation_s=self.config.refit.max_offset_s + 0.2,
                                   reduce=lidar_pcm_joints)
-        self._start(clock)
+        self._start()
 
-    def _start(self, clock) -> None:
+    def _start(self) -> None:
         cfg = self.config
         self._tracker2d = Tracker2D(cfg.tracker)
         self.proposals = ProposalSearch(cfg)
-        self.calibration = Calibration(cfg, self._lidar, clock, self.camera_id)
+        self.calibration = Calibration(cfg, self._lidar, self.camera_id)
         self.pairs = PairBook()
         self.tracker = PoseTracker(cfg, self.calibration, self.pairs, self.proposals)
         self.guard = FewPeopleGuard(cfg, self.tracker)
         self.acquisition = Acquisition(cfg, self.tracker)
+        self.ambiguity = AmbiguityCheck(cfg.gate, cfg.inlier_frac)
         self._rng = np.random.default_rng(cfg.seed)
         self._window: deque[WindowRecord] = deque(maxlen=max(cfg.search.window, cfg.refit.window))
         self._status = "searching"
@@ -111,6 +111,7 @@ class CameraMatcher:
         self._frames = 0
         self._acquisitions = 0
         self._last_t: float | None = None
+        self._focal_search = None  # the step generator of a sliced first focal search (acquire_focal_steps)
 
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
@@ -178,7 +179,7 @@ class CameraMatcher:
 
     def reset(self) -> None:
         """Forget everything but the LiDAR buffer (e.g. the camera was restarted)."""
-        self._start(self.calibration.clock)
+        self._start()
 
     def process(self, frame: CameraKeypoints) -> CameraEstimate:
         """Match one camera frame and estimate the camera pose. Never raises.
@@ -221,6 +222,8 @@ class CameraMatcher:
         if cfg.method == "P&T&K":
             if self.tracker.filter.ready:
                 return self._track(ctx)
+            if self._focal_search is not None:
+                return self._advance_focal_search(ctx)
             acquired = self.acquisition.search(ctx, self._window)
             if acquired is None:
                 return self._estimate(frame, K, status="searching")
@@ -229,7 +232,30 @@ class CameraMatcher:
         return self._estimate(frame, K, status=a.status, rows=a.rows, cols=a.cols, lids=ctx.lids, tids=tids,
                               costs=a.costs, pose=a.pose, err=a.err, inliers=a.inliers)
 
-    def _commit(self, ctx: FrameContext, pose, relock: bool = False) -> CameraEstimate:
+    def _advance_focal_search(self, ctx: FrameContext) -> CameraEstimate:
+        """One step of the sliced first focal search of a camera without K (on the frame that started it) ->
+        "searching", or the commit on this frame ``ctx`` once the search has its answer."""
+        gen, t0 = self._focal_search
+        try:
+            next(gen)
+            return self._estimate(ctx.frame, ctx.K, status="searching")
+        except StopIteration as stop:
+            self._focal_search = None
+            K, pose = self.acquisition.take_focal(ctx, *stop.value)
+        # the pose is the search frame's: carry it over the frames seen since (a moving camera moved), one LM fit
+        # on the people it matches in each
+        for r in [r for r in self._window if r.t > t0]:
+            c = FrameContext(ctx.frame, K, r, self.lidar_people_at(r.t))
+            a = self.tracker.assign(c, pose, self.config.search_gate)
+            p = (self.proposals.fit_pairs(c.X3, c.w3, r.x2, r.w2, r.size, a.rows, a.cols, K, pose)
+                 if len(a.rows) else None)
+            if p is None:
+                break
+            pose = p
+        ctx = FrameContext(ctx.frame, K, ctx.rec, ctx.lidar)
+        return self._commit(ctx, pose, focal_done=True)
+
+    def _commit(self, ctx: FrameContext, pose, relock: bool = False, focal_done: bool = False) -> CameraEstimate:
         """searching -> tracking: calibrate offset / focal over the window, start the pose filter, emit this
         frame. ``relock``: the pose held before a loss explained the frame -- a static camera keeps the pool of
         its poses from before the loss (unless the calibration below moves the offset or focal length)."""
@@ -237,7 +263,11 @@ class CameraMatcher:
         calib, tracker, acq, pairs = self.calibration, self.tracker, self.acquisition, self.pairs
         frame, rec = ctx.frame, ctx.rec
         uncalibrated_focal = not relock and calib.estimate_focal(frame) and not calib.f_calibrated
-        if uncalibrated_focal:
+        if uncalibrated_focal and not focal_done:
+            if calib.early_steps():
+                # sliced: one OptMatch per frame on this frame's people, the commit follows when it is done
+                self._focal_search = (acq.acquire_focal_steps(ctx, pose), frame.t)
+                return self._estimate(frame, ctx.K, status="searching")
             K, pose = acq.acquire_focal(ctx, pose)
             ctx = FrameContext(frame, K, rec, ctx.lidar)
         off0, f0 = calib.offset, float(ctx.K[0, 0])
@@ -258,7 +288,11 @@ class CameraMatcher:
             opt = r.opt or {}
             r.match = {t: lid for t, lid in opt.items() if pairs.pairs.get(t) == lid}
         calib.running = None
-        if calib.calibrate(frame, ctx.K, True, self._window, tracker.pool, tracker.pool_pose):
+        if calib.early_steps():
+            # sliced like the tracked refits (no stall): tracking starts on the current offset / focal length and
+            # takes the refit's answer when it finishes (slot 0: an early refit)
+            calib.running = calib.start(frame, ctx.K, True, self._window, tracker.pool, tracker.pool_pose)
+        elif calib.calibrate(frame, ctx.K, True, self._window, tracker.pool, tracker.pool_pose):
             # run to completion: tracking starts from its answer
             ctx = FrameContext(frame, calib.intrinsics(frame), rec, self.lidar_people_at(frame.t))
         acq.clear_evidence()
@@ -272,6 +306,8 @@ class CameraMatcher:
             tracker.filter.reset()
             return self._estimate(frame, ctx.K, status="searching")
         tracker.last_good_t = frame.t
+        self.ambiguity.reset()
+        self.ambiguity.update(ctx, res.pose, len(res.rows))
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers)
 
@@ -322,6 +358,7 @@ class CameraMatcher:
                 ctx = FrameContext(frame, calib.intrinsics(frame), rec, self.lidar_people_at(frame.t))
                 keep = pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]))
                 res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
+        self.ambiguity.update(ctx, res.pose, len(res.rows))
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers)
 
@@ -333,9 +370,26 @@ class CameraMatcher:
             self.acquisition.remember_loss(HeldPose(Pose(*tracker.filter.pose()), tracker.last_good_t),
                                            tracker.fit_motion())
         tracker.lose()
+        self.ambiguity.reset()
         self.calibration.running = None  # a refit in progress is about the tracking just given up
         self.pairs.pairs.clear()
         self.acquisition.clear_evidence()
+
+    def _uncertainty(self, frame, K):
+        """(pose covariance (6, 6) of (rotation vector rad, centre m) or None, focal sigma px, doubt): the filter's
+        covariance (measurements weighted by the LM information inflated by the residuals); doubt: another
+        solution competes, the covariance is wider than a right pose, or the focal length is not pinned."""
+        P = self.tracker.filter.P
+        cov = None if P is None else np.array(P[:6, :6])
+        calib = self.calibration
+        f_sigma, focal_doubt = 0.0, False
+        if calib.estimate_focal(frame):
+            info = calib.focal_prior[1]
+            rel = 1.0 / np.sqrt(info) if info > 0 else float("nan")
+            f_sigma = float(K[0, 0] * rel)
+            focal_doubt = not rel <= FOCAL_REL_SIGMA
+        doubt = self.ambiguity.competing or pose_widely_uncertain(cov) or focal_doubt
+        return cov, f_sigma, doubt
 
     def _estimate(self, frame, K, *, status, rows=None, cols=None, lids=None, tids=None, costs=None, pose=None,
                   err=float("nan"), inliers=0) -> CameraEstimate:
@@ -348,15 +402,24 @@ class CameraMatcher:
         else:
             matches = np.stack([lids[rows], cols], axis=1).astype(np.int64)
             gate = cfg.gate if cfg.method == "P&T&K" else cfg.search_gate
-            conf = np.clip(1.0 - np.asarray(costs, float) / gate, 0.0, 1.0) if costs is not None else np.ones(len(rows))
+            # a probability-like score: (1 - (c / gate)^2) is ~0.9-0.96 at the costs of right matches (0.2-0.3 x the
+            # gate) and falls to 0 at the gate, where wrong ones sit; times the pair's evidence (hits) below
+            conf = (np.clip(1.0 - (np.asarray(costs, float) / gate) ** 2, 0.0, 1.0) if costs is not None
+                    else np.ones(len(rows)))
             if cfg.method == "P&T&K" and tids is not None:
                 hits = self.pairs.hits
                 h = np.array([hits.get(k, 0.0) for k in zip(lids[rows].tolist(), tids[cols].tolist())])
                 conf = conf * np.minimum(1.0, 0.5 + h / 10.0)
             ctids = tids[cols].astype(np.int64) if tids is not None else np.full(len(rows), -1, np.int64)
         R = t = None
+        cov, f_sigma = None, float("nan")
         if pose is not None:
             R, t = pose
+            if cfg.method == "P&T&K":
+                cov, f_sigma, doubt = self._uncertainty(frame, K)
+                if status == "ok" and doubt:
+                    status = "ambiguous"
+                    conf = conf * AMBIGUOUS_CONFIDENCE
         self._status = status
         self._last_fx = float(K[0, 0])
         self._last_err = float(err)
@@ -369,7 +432,7 @@ class CameraMatcher:
                 camera_id=frame.camera_id, t=frame.t, t_lidar=frame.t + offset, seq=frame.seq, matches=matches,
                 match_confidence=conf, cam_track_ids=ctids, R_cam_from_world=R, t_cam_from_world=t, K=K,
                 image_size=frame.image_size, clock_offset_s=float(offset), reproj_err_px=float(err),
-                inliers=int(inliers), status=status)
+                inliers=int(inliers), status=status, pose_cov=cov, focal_sigma_px=f_sigma)
         except Exception:  # a non-finite pose slipped through: report it as no solution
             return CameraEstimate(
                 camera_id=frame.camera_id, t=frame.t, t_lidar=frame.t + offset, seq=frame.seq,
