@@ -14,8 +14,8 @@ after every LiDAR frame it can belong with whatever its unknown offset, and each
 waits that much longer for the views (``PipelineConfig.camera_delay_s``). Merging by the
 cameras' own clocks instead matched 85 % of a +0.18 s camera's pairs against 96 %.
 
-Deterministic: the matcher's refits run to completion (``refit_budget_ms=0``), so the same
-recording gives the same results, byte for byte.
+Deterministic: the matcher counts work, never the clock, and here its refits run to completion
+(``refit_steps_per_frame=0``), so the same recording gives the same results, byte for byte.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def process_recording(recording_dir: str | os.PathLike, results_dir: str | os.Pa
     rec = Recording(recording_dir)
     lidar, cams = input_streams(rec, cameras, lidar_only)
     cfg = config or PipelineConfig()
-    matching = replace(cfg.matching or MatchingConfig(), refit_budget_ms=0.0)
+    matching = replace(cfg.matching or MatchingConfig(), refit_steps_per_frame=0)
     lookahead = float(matching.refit.max_offset_s)
     cfg = replace(cfg, matching=matching, cameras=tuple(cams), camera_delay_s=2.0 * lookahead)
     total = sum(int(rec.manifest.get("streams", {}).get(s, {}).get("frames", 0)) for s in lidar) or None

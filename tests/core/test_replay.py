@@ -58,7 +58,7 @@ def test_lookahead_replay_matches_like_capture_order_where_own_clock_order_does_
     own = [f for _, _, f in heapq.merge(*[[(f.t, i, f) for f in v] for i, v in enumerate(streams.values())],
                                         key=lambda x: (x[0], x[1]))]
     look = [f for _, f in lookahead_order(streams, 0.3)]
-    m = MatchingConfig(refit_budget_ms=0)
+    m = MatchingConfig(refit_steps_per_frame=0)
     acc_own = _match_accuracy(scene.ground_truth, run_offline(own, config=PipelineConfig(matching=m)).estimates["cam3"])
     out = run_offline(look, config=PipelineConfig(matching=m, camera_delay_s=0.6))
     acc_look = _match_accuracy(scene.ground_truth, out.estimates["cam3"])
