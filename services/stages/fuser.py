@@ -22,7 +22,7 @@ the transport: a view is a camera's estimate paired with its keypoint frame (sam
 At most ``--max-pending`` LiDAR frames wait for cameras; beyond that the oldest is fused immediately.
 When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
 dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing. Before that, under
-overload, :class:`services.stages.shedding.LoadShedder` sheds camera work (refinement, then cameras) by
+overload, :class:`freecap_core.shedding.LoadShedder` sheds camera work (refinement, then cameras) by
 counted backlog and the status says so (``degraded``); ``--no-shedding`` turns it off.
 
 ``--shard i/n`` (default: none, one fuser for everyone): this process fuses only the LiDAR tracks it owns
@@ -42,6 +42,7 @@ from collections.abc import Callable
 
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
 from freecap_core.fusion import USABLE_STATUSES
+from freecap_core.shedding import RECOVER_FRAMES, LoadShedder
 from freecap_core.view_timing import ViewSelector
 
 from ..bus import keys, schema
@@ -49,7 +50,6 @@ from ..bus.inbox import Item
 from ..bus.service import Service
 from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive, parse_alive
 from ..bus.shards import ShardSet, parse_shard
-from .shedding import RECOVER_FRAMES, LoadShedder
 
 #: Camera frames / estimates kept per camera (about 2 s at 30 fps).
 PER_CAMERA_BUFFER = 64

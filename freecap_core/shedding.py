@@ -1,7 +1,7 @@
 """Graceful degradation of the fuser: shed camera work, never LiDAR frames, decided by counted backlog.
 
 Under overload the matcher already sheds the camera frames it cannot take (its per-camera queue keeps the
-newest, :mod:`services.stages.matcher`, and says so in its status). What remains is the fuser's own cost per
+newest, and says so in its status). What remains is the fuser's own cost per
 LiDAR frame, which grows with the cameras fused and their refinement. :class:`LoadShedder` watches the
 LiDAR frames queued at the fuser each time it fuses one (``backlog``; not those waiting for late cameras)
 and steps through levels, one step per :data:`STEP_FRAMES` fused frames at most:
