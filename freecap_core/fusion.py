@@ -48,11 +48,11 @@ import numpy as np
 
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
-from .fusion_bones import TEMPLATE_BONE_FRACTION, nanmedian, update_track_bones
+from .fusion_bones import nanmedian, update_track_bones
 from .fusion_solve import NUM_LINKS, CamStack, FusionObjective, SolveStats, data_terms, solve_damped
 from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one
 from .posed_template import posed_template
-from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS
+from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS, TEMPLATE_BONE_FRACTION
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
 USABLE_STATUSES = ("ok", "tracking")
@@ -232,6 +232,12 @@ def _view_obs(view: CameraView, index_of: dict, P: int, min_score: float):
     return uv, w
 
 
+def _track_bones(tracks) -> np.ndarray:
+    """Each track's bone lengths (P, 23) m: its estimate, or a 1.70 m template's until it has one."""
+    return np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * TEMPLATE_BONE_FRACTION
+                     for tr in tracks])
+
+
 class Fuser:
     """Stateful multi-person fuser (one per site). See the module docstring for the objective.
 
@@ -343,8 +349,7 @@ class Fuser:
         tracks = [self._tracks.setdefault(int(i), _Track(bone_samples=deque(maxlen=cfg.bone_window))) for i in ids]
 
         # ---- the template posed by the observed joints: the prior of the joints the LiDAR did not give
-        bones = np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * TEMPLATE_BONE_FRACTION
-                          for tr in tracks])
+        bones = _track_bones(tracks)
         previous = np.array([tr.joints[-1] if len(tr.joints) else np.full((NUM_JOINTS, 3), np.nan) for tr in tracks])
         recent = np.array([t - tr.evidence_t <= cfg.prior_memory_s for tr in tracks])  # (P, 24)
         prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent)
@@ -421,8 +426,7 @@ class Fuser:
         wb = np.isfinite(ell) / cfg.bone_sigma_m**2  # (P, NL): links without an estimate yet are free
         ell = np.where(np.isfinite(ell), ell, 0.0)
         if np.any(~seen):  # refresh the prior with this frame's bone lengths
-            bones = np.array([tr.bone_lengths[:NUM_BONES] if tr.bone_lengths is not None else 1.7 * TEMPLATE_BONE_FRACTION
-                              for tr in tracks])
+            bones = _track_bones(tracks)
             prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent)
         wP = np.where(~seen & prior_ok, 1.0 / cfg.prior_sigma_m**2, 0.0)
         prior = np.where(wP[..., None] > 0, prior, 0.0)

@@ -11,11 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from .fusion_solve import LINKS
-from .skeleton import NUM_BONES, SMPL_MIRROR, SMPL_PARENTS, template_offsets
+from .skeleton import NUM_BONES, SMPL_MIRROR, SMPL_PARENTS, TEMPLATE_BONE_DIRECTIONS, TEMPLATE_BONE_FRACTION
 
-_TMPL_OFF = template_offsets(1.0)  # (24, 3) rest offsets per metre of height
-TEMPLATE_BONE_FRACTION = np.linalg.norm(_TMPL_OFF[1:], axis=-1)  # (23,) bone length / height
-_TMPL_DIR = _TMPL_OFF[1:] / TEMPLATE_BONE_FRACTION[:, None]  # (23, 3) rest bone directions
 _MIRROR_BONE = SMPL_MIRROR[1:] - 1
 #: Long bones (thighs, shins, upper arms, forearms) that set a person's height estimate.
 _HEIGHT_BONES = np.array([3, 4, 6, 7, 17, 18, 19, 20], dtype=np.int64)
@@ -24,8 +21,8 @@ _HEIGHT_BONES = np.array([3, 4, 6, 7, 17, 18, 19, 20], dtype=np.int64)
 def _sibling_lengths(bones: np.ndarray) -> np.ndarray:
     """Lengths of the sibling links (LINKS[23:]) implied by bone lengths (..., 23) and the template directions."""
     sib = LINKS[NUM_BONES:]
-    a = bones[..., sib[:, 0] - 1, None] * _TMPL_DIR[sib[:, 0] - 1]
-    b = bones[..., sib[:, 1] - 1, None] * _TMPL_DIR[sib[:, 1] - 1]
+    a = bones[..., sib[:, 0] - 1, None] * TEMPLATE_BONE_DIRECTIONS[sib[:, 0] - 1]
+    b = bones[..., sib[:, 1] - 1, None] * TEMPLATE_BONE_DIRECTIONS[sib[:, 1] - 1]
     return np.linalg.norm(a - b, axis=-1)
 
 
@@ -97,4 +94,4 @@ def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float) -
 
 
 
-__all__ = ["update_track_bones", "nanmedian", "TEMPLATE_BONE_FRACTION"]
+__all__ = ["update_track_bones", "nanmedian"]

@@ -80,6 +80,7 @@ from scipy.spatial.transform import Rotation
 
 from .errors import ShapeError, check_array
 from .geometry import rotvec_to_matrix
+from .kinematics import forward_kinematics_from_matrices
 from .skeleton import NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS
 
 #: (Unity HumanBodyBones name, Mixamo name) of each SMPL-24 joint, in SMPL order.
@@ -202,10 +203,7 @@ def humanoid_pose(*, theta: np.ndarray, joints_m: np.ndarray,
     if not (np.all(np.isfinite(th)) and np.all(np.isfinite(j))):
         raise ShapeError("theta, joints_m: contain NaN or inf")
     local = rotvec_to_matrix(th)  # (..., 24, 3, 3) SMPL basis
-    glob = np.empty_like(local)
-    glob[..., 0, :, :] = local[..., 0, :, :]
-    for level in SMPL_LEVELS[1:]:
-        glob[..., level, :, :] = glob[..., SMPL_PARENTS[level], :, :] @ local[..., level, :, :]
+    _, glob = forward_kinematics_from_matrices(local, np.zeros(3), np.zeros((NUM_JOINTS, 3)))  # global rotations
     q_glob = unity_from_world_rotation(glob)  # Unity global rotations of the bones
     q_local = unity_from_local_rotation(local)
     q_local[..., 0, :, :] = q_glob[..., 0, :, :]  # the Hips' local rotation is relative to the (identity) root

@@ -32,21 +32,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from .skeleton import NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, template_offsets
+from .skeleton import NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, TEMPLATE_BONE_DIRECTIONS
 
 #: Joints fitted rigidly as one torso block (pelvis, hips, spine1-3, neck, collars, head, shoulders).
 TORSO_JOINTS = np.array([0, 1, 2, 3, 6, 9, 12, 13, 14, 15, 16, 17], dtype=np.int64)
 _IS_TORSO = np.zeros(NUM_JOINTS, bool)
 _IS_TORSO[TORSO_JOINTS] = True
-_TMPL_OFF = template_offsets(1.0)  # (24, 3) rest offsets per metre of height
-_TMPL_DIR = _TMPL_OFF[1:] / np.linalg.norm(_TMPL_OFF[1:], axis=-1, keepdims=True)  # (23, 3) unit rest bones
 
 
 def rest_joints(bone_lengths: np.ndarray) -> np.ndarray:
     """Rest-pose joints (P, 24, 3) metres (pelvis at the origin, template frame: +y up, facing +z)
     of bone lengths (P, 23) metres along the template's rest directions."""
     b = np.asarray(bone_lengths, float)
-    off = b[..., :, None] * _TMPL_DIR  # (P, 23, 3)
+    off = b[..., :, None] * TEMPLATE_BONE_DIRECTIONS  # (P, 23, 3)
     out = np.zeros(b.shape[:-1] + (NUM_JOINTS, 3))
     for level in SMPL_LEVELS[1:]:
         out[..., level, :] = out[..., SMPL_PARENTS[level], :] + off[..., level - 1, :]

@@ -156,6 +156,12 @@ def template_offsets(height_m=1.70, bone_scale=None) -> np.ndarray:
     return out
 
 
+#: Template bone lengths per metre of body height (23,), bone b ending at joint b + 1.
+TEMPLATE_BONE_FRACTION = np.linalg.norm(template_offsets(1.0)[1:], axis=-1)
+#: Unit rest direction of each template bone (23, 3), SMPL's y-up rest frame.
+TEMPLATE_BONE_DIRECTIONS = template_offsets(1.0)[1:] / TEMPLATE_BONE_FRACTION[:, None]
+
+
 def bone_lengths(joints: np.ndarray) -> np.ndarray:
     """Lengths of the 23 bones from joint positions (..., 24, 3) -> (..., 23) metres."""
     j = np.asarray(joints, dtype=float)

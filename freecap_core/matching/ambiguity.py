@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from ..geometry import project_pinhole_uv
+from ..geometry import angle_between_deg, project_pinhole_uv
 from ..pnp import solve_sqpnp
 from .costs import MIN_JOINTS, assign, joint_distances, pair_weights
 from .optmatch import N_ITER, REFINE_TOP, fit_pairs
@@ -35,12 +35,6 @@ MAX_RIVALS = 3
 COV_ROT_DEG = 5.0  # 2 sigma of the rotation wider than this: the data do not single the pose out
 COV_CENTRE_M = 1.0  # 2 sigma of the centre wider than this (m)
 FOCAL_REL_SIGMA = 0.05  # a focal length known to worse than 5 % (1 sigma) is ambiguous
-
-
-def _angle_deg(Ra, Rb) -> np.ndarray:
-    """Rotation angle (deg) between Ra (N, 3, 3) and Rb (3, 3)."""
-    c = (np.einsum("nij,ij->n", Ra, Rb) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
 def _scorer(X3, w3, x2, w2, size, K):
@@ -103,7 +97,7 @@ def distinct(a, b) -> bool:
     """Are poses ``a`` and ``b`` (R, t) different solutions (> DISTINCT_DEG apart in rotation or DISTINCT_M in centre)?"""
     Ra, ta = np.asarray(a[0], float), np.asarray(a[1], float)
     Rb, tb = np.asarray(b[0], float), np.asarray(b[1], float)
-    return bool(_angle_deg(Ra[None], Rb)[0] > DISTINCT_DEG or np.linalg.norm(Ra.T @ ta - Rb.T @ tb) > DISTINCT_M)
+    return bool(angle_between_deg(Ra, Rb) > DISTINCT_DEG or np.linalg.norm(Ra.T @ ta - Rb.T @ tb) > DISTINCT_M)
 
 
 def runner_up_margin(X3, w3, x2, w2, size, K, pose, *, gate: float, inlier_frac: float) -> float:
@@ -125,7 +119,6 @@ class AmbiguityCheck:
         self.gate, self.inlier_frac = gate, inlier_frac
         self.rivals: list[list] = []  # [pose (R, t) at the last check, checks survived]
         self.since = CHECK_EVERY
-        self.checks = 0
         self._last_pose = None
         self.young = 0  # checks since the track (re)started
 
@@ -147,7 +140,6 @@ class AmbiguityCheck:
         if self.since < CHECK_EVERY:
             return
         self.since = 0
-        self.checks += 1
         self.young += 1
         rec = ctx.rec
         args = (ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K)

@@ -49,7 +49,7 @@ def secret_dir(site: str) -> Path:
     return config_root() / "sites" / keys._check("site", site)
 
 
-def _write_private(path: Path, data: bytes) -> None:
+def write_private(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` created with mode 0600 (never readable by others, even for an instant)."""
     tmp = path.with_name(path.name + ".tmp")
     with contextlib.suppress(FileNotFoundError):
@@ -176,20 +176,20 @@ def ensure_secret(site: str, path: str | Path | None = None, *, cameras: tuple[s
     os.chmod(d, 0o700)
     if not all((d / f).exists() for f in ("ca.pem", "ca.key", "router.pem", "router.key")):
         for name, data in _make_certificates(site, extra_names).items():
-            _write_private(d / name, data)
+            write_private(d / name, data)
     users_file = d / "users.txt"
     users = _parse_users(users_file.read_text()) if users_file.exists() else {}
     wanted = [*ROLES, *(f"camera-{keys._check('camera', c)}" for c in cameras)]
     if any(r not in users for r in wanted):
         for r in wanted:
             users.setdefault(r, secrets.token_urlsafe(24))
-        _write_private(users_file, "".join(f"{u}:{p}\n" for u, p in users.items()).encode())
+        write_private(users_file, "".join(f"{u}:{p}\n" for u, p in users.items()).encode())
     tokens_file = d / "tokens.json"
     tokens = json.loads(tokens_file.read_text()) if tokens_file.exists() else {}
     if not all(tokens.get(k) for k in ("gateway", "phone")):
         tokens = {"gateway": secrets.token_urlsafe(24), "phone": secrets.token_urlsafe(12), **{
             k: v for k, v in tokens.items() if v}}
-        _write_private(tokens_file, json.dumps(tokens, indent=1).encode())
+        write_private(tokens_file, json.dumps(tokens, indent=1).encode())
     for f in _FILES:
         if (d / f).exists():
             os.chmod(d / f, 0o600)
@@ -207,8 +207,8 @@ def export_secret(secret: Secret, out: str | Path, roles: tuple[str, ...]) -> Pa
     d = Path(out)
     d.mkdir(parents=True, exist_ok=True, mode=0o700)
     os.chmod(d, 0o700)
-    _write_private(d / "ca.pem", Path(secret.ca).read_bytes())
-    _write_private(d / "users.txt", "".join(f"{r}:{secret.password(r)}\n" for r in roles).encode())
+    write_private(d / "ca.pem", Path(secret.ca).read_bytes())
+    write_private(d / "users.txt", "".join(f"{r}:{secret.password(r)}\n" for r in roles).encode())
     tokens = {ROLE_TOKENS[r]: secret.tokens[ROLE_TOKENS[r]] for r in roles if r in ROLE_TOKENS}
-    _write_private(d / "tokens.json", json.dumps(tokens, indent=1).encode())
+    write_private(d / "tokens.json", json.dumps(tokens, indent=1).encode())
     return d

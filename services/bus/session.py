@@ -186,17 +186,21 @@ def open_session(cfg: BusConfig):
         cfg.zenoh_json(listen=["tcp/127.0.0.1:0", *cfg.listen], connect=[cfg.hub], mode=mode))))
 
 
-def is_loopback_endpoint(endpoint: str) -> bool:
-    """True for ``tcp/127.x.x.x:PORT``, ``tcp/localhost:PORT``, ``tcp/[::1]:PORT`` (never reachable off-host)."""
+def is_loopback_host(host: str) -> bool:
+    """True for an address reachable only from this machine (``127.x``, ``::1``, ``[::1]``, ``localhost``)."""
     import ipaddress
 
-    host = endpoint.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
     if host == "localhost":
         return True
     try:
-        return ipaddress.ip_address(host).is_loopback
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
         return False
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True for ``tcp/127.x.x.x:PORT``, ``tcp/localhost:PORT``, ``tcp/[::1]:PORT`` (never reachable off-host)."""
+    return is_loopback_host(endpoint.split("/", 1)[1].rsplit(":", 1)[0])
 
 
 def free_port() -> int:

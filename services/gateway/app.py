@@ -75,7 +75,8 @@ def create_app(config: GatewayConfig | None = None, *, extra_routers: Iterable =
             state.close()
             _remove_orphaned_results(config)
 
-    from .security import Guard, is_loopback_host
+    from ..bus.session import is_loopback_host
+    from .security import Guard
 
     if config.token is None and not is_loopback_host(config.host):
         raise ValueError(f"gateway on {config.host}: not loopback, a bearer token is required (GatewayConfig.token)")
@@ -117,7 +118,7 @@ def _mount_offline_docs(app) -> None:
 def gateway_token(args, bus) -> str | None:
     """The bearer token of ``freecap run gateway``: ``--token`` / ``$FREECAP_GATEWAY_TOKEN``; bound off
     loopback without one, the capture secret's ``gateway`` token (``freecap secrets token gateway``)."""
-    from .security import is_loopback_host
+    from ..bus.session import is_loopback_host
 
     token = getattr(args, "token", None) or os.environ.get("FREECAP_GATEWAY_TOKEN") or None
     if token is None and not is_loopback_host(args.host):

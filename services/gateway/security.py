@@ -35,14 +35,6 @@ _HEADERS = [(b"x-content-type-options", b"nosniff"), (b"x-frame-options", b"DENY
             (b"cross-origin-resource-policy", b"same-origin"), (b"cache-control", b"no-store")]
 
 
-def is_loopback_host(host: str) -> bool:
-    """True for a bind address reachable only from this machine (``127.x``, ``::1``, ``localhost``)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
 
 
 def _host_only(host_header: str) -> str:
