@@ -23,6 +23,7 @@ frames first, then streams in the given order; each stream's own order is kept.
 from __future__ import annotations
 
 import heapq
+import itertools
 from collections.abc import Iterable, Iterator, Mapping
 
 from .errors import FrameError
@@ -53,19 +54,11 @@ def lookahead_order(streams: Mapping[str, Iterable], lookahead_s: float) -> Iter
     """
     if not lookahead_s >= 0.0:
         raise FrameError(f"lookahead_s: must be >= 0 s, got {lookahead_s!r}")
-    iters = {name: iter(frames) for name, frames in streams.items()}
-    heap = []
-    for rank, name in enumerate(iters):
-        fr = next(iters[name], None)
-        if fr is not None:
-            heap.append((delivery_time(fr, lookahead_s), isinstance(fr, CameraKeypoints), rank, name, fr))
-    heapq.heapify(heap)
-    while heap:
-        _, _, rank, name, fr = heapq.heappop(heap)
-        yield name, fr
-        nxt = next(iters[name], None)
-        if nxt is not None:
-            heapq.heappush(heap, (delivery_time(nxt, lookahead_s), isinstance(nxt, CameraKeypoints), rank, name, nxt))
+    # ties (same delivery time, same kind) keep the streams' order: heapq.merge breaks them by input position
+    tagged = [zip(itertools.repeat(name), frames) for name, frames in streams.items()]
+    yield from heapq.merge(
+        *tagged, key=lambda item: (delivery_time(item[1], lookahead_s), isinstance(item[1], CameraKeypoints))
+    )
 
 
 __all__ = ["lookahead_order", "delivery_time"]

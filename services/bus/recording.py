@@ -15,6 +15,7 @@ streams one record at a time, never loading a whole stream.
 from __future__ import annotations
 
 import heapq
+import itertools
 import json
 import logging
 import os
@@ -202,19 +203,8 @@ class Recording:
     def iter_merged(self, streams: list[str] | None = None) -> Iterator[tuple[str, object]]:
         """(stream, frame) of several streams merged by capture time ``t`` (each stream sorted in t)."""
         names = self.streams if streams is None else list(streams)
-        iters = {s: self.iter_frames(s) for s in names}
-        heap = []
-        for i, s in enumerate(names):
-            fr = next(iters[s], None)
-            if fr is not None:
-                heap.append((fr.t, i, s, fr))
-        heapq.heapify(heap)
-        while heap:
-            _, i, s, fr = heapq.heappop(heap)
-            yield s, fr
-            nxt = next(iters[s], None)
-            if nxt is not None:
-                heapq.heappush(heap, (nxt.t, i, s, nxt))
+        tagged = [zip(itertools.repeat(s), self.iter_frames(s)) for s in names]
+        yield from heapq.merge(*tagged, key=lambda item: item[1].t)  # ties keep the streams' order
 
     def ground_truth_path(self) -> Path | None:
         p = self.dir / "ground_truth.npz"

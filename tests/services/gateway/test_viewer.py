@@ -315,7 +315,7 @@ def shade_mask(img: np.ndarray, rgb, levels, tol: int = 6) -> np.ndarray:
 @pytest.mark.timeout(120)
 def test_viewer_draws_shaded_meshes_when_the_gateway_has_an_smpl_model(tmp_path):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # livekit
-    from test_mesh import write_tiny_model
+    from tiny_smpl import write_tiny_model
 
     path = write_tiny_model(tmp_path / "tiny_smpl.npz", seed=43)
     with gateway_server(str(path)) as (session, port):

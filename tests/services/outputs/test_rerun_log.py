@@ -130,7 +130,7 @@ def test_bad_sink_is_an_error():
 
 def test_meshes_with_an_smpl_model(tmp_path: Path):
     """With a (tiny, SMPL-layout) model the mesh of each result is logged: the model's own forward pass."""
-    from test_mesh import write_tiny_model
+    from tiny_smpl import write_tiny_model
 
     from freecap_core.smpl_model import load_smpl_model
     from services.outputs.rerun_log import smpl_mesh_fn

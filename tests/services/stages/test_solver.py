@@ -87,7 +87,7 @@ def test_real_solver_fits_the_fused_joints_of_a_synthetic_person():
 
 
 def test_solver_with_an_smpl_model_publishes_betas_and_shape_model_smpl(tmp_path):
-    from test_mesh import write_tiny_model
+    from tiny_smpl import write_tiny_model
 
     from freecap_core.smpl_model import load_smpl_model
     from services.stages.solver import default_solver_factory
