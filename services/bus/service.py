@@ -24,6 +24,7 @@ import msgpack
 import numpy as np
 
 from . import keys, schema
+from .hoptrace import hop_trace_from_env
 from .inbox import Counters, Inbox, Item
 from .session import BusConfig, declare_alive, import_zenoh, new_instance_id, open_session
 
@@ -115,6 +116,8 @@ class Service:
         self._stop = threading.Event()
         self.started_wall = time.time()
         self._publishers: dict[tuple[str, bool], object] = {}
+        #: per-hop marks for ``freecap bench live --hops`` (None unless the benchmark asked: ``services.bus.hoptrace``)
+        self.hops = hop_trace_from_env(self.name, self.instance)
 
     # -- wiring helpers used in setup()
     def lane(self, name: str, *, policy: str = "fifo", maxlen: int = 64, priority: int = 10) -> None:
@@ -246,6 +249,11 @@ class Service:
             if own:
                 with contextlib.suppress(Exception):
                     self.session.close()
+            if self.hops is not None:
+                try:
+                    self.hops.dump()
+                except OSError as exc:
+                    self.log.warning("%s: hop marks not written: %s", self.name, exc)
         return 0
 
     def main_loop(self) -> None:

@@ -99,6 +99,8 @@ class CameraIngest(SourceMixin, Service):
                 self.tokens[cid] = declare_alive(self.session, self.site, "camera", cid, self.instance)
                 self.log.info("camera %s joined", cid)
             self.publish(keys.camera_keypoints(self.site, cid), schema.encode(fr))
+            if self.hops is not None:  # t: the frame's capture time on the LiDAR clock (the scene's true offset)
+                self.hops.mark("publish", cid, fr.seq, fr.t + self.offsets.get(cid, 0.0))
             self.published[cid] = self.published.get(cid, 0) + 1
             self.last_frame_wall[cid] = now
         self.log.info("camera-ingest: source finished (%s)", self.published)

@@ -160,8 +160,12 @@ class FuserService(Service):
                 and now - self.usable_since[c] >= self.settle_s]
 
     def handle(self, item: Item) -> None:
+        wall0 = time.time()
         if item.lane == "lidar":
             fr = self.decode(item, LidarPersons)
+            if fr is not None and self.hops is not None:
+                self.hops.mark("recv", fr.sensor_id, fr.seq, fr.t, item.t_recv)
+                self.hops.mark("start", fr.sensor_id, fr.seq, fr.t, wall0)
             if fr is not None and self.shards is not None:
                 mask = self.shards.mine(fr.track_ids)
                 fr = lidar_subset(fr, mask) if mask.any() else None  # none of ours: nothing to publish
@@ -185,6 +189,9 @@ class FuserService(Service):
                 else:
                     _bounded_put(self.unpaired.setdefault(est.camera_id, collections.OrderedDict()), est.seq, est)
                 self.est_wall[est.camera_id] = now = time.time()
+                if self.hops is not None:
+                    self.hops.mark("estimate_recv", est.camera_id, est.seq, est.t_lidar, item.t_recv)
+                    self.hops.mark("estimate_start", est.camera_id, est.seq, est.t_lidar, wall0)
                 if _usable(est):
                     self.usable_since.setdefault(est.camera_id, now)
                 else:
@@ -243,6 +250,8 @@ class FuserService(Service):
 
     def _fuse(self, fr: LidarPersons) -> None:
         t0 = time.perf_counter()
+        if self.hops is not None:
+            self.hops.mark("release", fr.sensor_id, fr.seq, fr.t)
         views = self.views_for(fr)
         if self.shedder is not None:
             views = self._shed(views)
@@ -254,6 +263,8 @@ class FuserService(Service):
             return
         self.publish(keys.fused_joints(self.site), schema.encode(fused))
         self.latency.add(time.perf_counter() - t0)
+        if self.hops is not None:
+            self.hops.mark("publish", fr.sensor_id, fr.seq, fr.t)
         self.fused += 1
         self.last_views = {"t": fr.t, "cameras": len(views)}
 

@@ -68,6 +68,8 @@ class LidarIngest(SourceMixin, Service):
                 self._tokens.append(self.sensors[fr.sensor_id])
             if isinstance(fr, LidarPersons):
                 self.publish(keys.lidar_persons(self.site, fr.sensor_id), schema.encode(fr))
+                if self.hops is not None:
+                    self.hops.mark("publish", fr.sensor_id, fr.seq, fr.t)
                 self.published += 1
                 self.last_t = fr.t
             else:
@@ -213,6 +215,8 @@ class LiveLidarIngest(Service):
             if getattr(self.args, "points", False) and isinstance(sweep, _Sweep):
                 self.publish(keys.lidar_points(self.site, sid), schema.encode(sweep))
             self.publish(keys.lidar_persons(self.site, sid), payload)
+            if self.hops is not None:
+                self.hops.mark("publish", sid, persons.seq, persons.t)
             self.published += 1
             self.last_t = sweep.t
 

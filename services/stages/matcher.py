@@ -199,10 +199,13 @@ class MatcherService(Service):
         fr = self.decode(item, CameraKeypoints)
         if fr is None:
             return
-        t0 = time.perf_counter()
+        t0, wall0 = time.perf_counter(), time.time()
         est = self._matcher(fr.camera_id).process(fr)
         self.latency.add(time.perf_counter() - t0)
         self.publish(keys.camera_estimate(self.site, fr.camera_id), schema.encode(est))
+        if self.hops is not None:
+            for event, wall in (("recv", item.t_recv), ("start", wall0), ("publish", None)):
+                self.hops.mark(event, fr.camera_id, fr.seq, est.t_lidar, wall)
         self.last_estimate[fr.camera_id] = {
             "t": est.t, "t_lidar": est.t_lidar, "status": est.status, "matches": int(len(est.matches)),
             "confidence": float(est.match_confidence.mean()) if len(est.match_confidence) else 0.0,

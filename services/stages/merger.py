@@ -105,6 +105,8 @@ class MergerService(Service):
                 self.publish(keys.smpl_results(self.site), schema.encode(
                     PoseResults(head.t, head.seq, persons, head.shape_model)))
                 self.latency.add(now - head.since)
+                if self.hops is not None:
+                    self.hops.mark("publish", "merged", head.seq, head.t)
                 self.merged += 1
             elif (len(order) > self.max_frames or now - head.since > self.timeout_s
                   or self._dead(head, order[1:])):

@@ -80,6 +80,7 @@ class SolverService(Service):
             self.subscribe_liveliness(ShardSet.watch_key(self.site), self.shards.on_alive)
 
     def handle(self, item: Item) -> None:
+        wall0 = time.time()
         fr = self.decode(item, FusedPersons)
         if fr is None:
             return
@@ -93,6 +94,9 @@ class SolverService(Service):
         self.latency.add(time.perf_counter() - t0)
         key = keys.smpl_shard_results(self.site) if self.to_merger else keys.smpl_results(self.site)
         self.publish(key, schema.encode(res))
+        if self.hops is not None:
+            for event, wall in (("recv", item.t_recv), ("start", wall0), ("publish", None)):
+                self.hops.mark(event, "fused", fr.seq, fr.t, wall)
         self.solved += 1
 
     def status_extra(self) -> dict:

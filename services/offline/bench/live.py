@@ -19,6 +19,19 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
   the fuser waits for), ``fused`` and ``result``; each ``[p50, p99]``, and ``tail`` the medians of
   the same four over the frames at or above the result's p99 (which stage the slowest frames lost
   their time in).
+- ``cpu_ms_per_lidar_frame``: per service, CPU time over the run / LiDAR frames published in it (ms; load
+  changes it far less than latency), and ``cpu_ms_per_lidar_frame_threads``: the same split into the
+  service's ``main`` thread (its worker: decode, work, encode) and the rest (``zenoh``: the transport's
+  threads; ``other``: status, lifeline and helper threads), from ``/proc/<pid>/task/*/stat``.
+- ``hops`` (with ``--hops``): where each LiDAR frame's latency goes, hop by hop, from the marks the
+  services write (``services.bus.hoptrace``): ``lidar``: [p50, p99] ms of each hop of the LiDAR frame
+  (``ingest``: capture -> lidar-ingest's put; ``to_fuser``, ``fuser_queue`` (in its inbox),
+  ``camera_wait`` (held for the cameras: structural), ``fuse``, ``to_solver``, ``solver_queue``,
+  ``solve``, ``to_merger``/``merge`` (shards), ``to_gateway``; ``total``); ``camera``: the same for the
+  camera frame each LiDAR frame waited for last (``phase``: its capture after the LiDAR capture, the
+  structural wait for a frame past the LiDAR time; ``ingest``, ``to_matcher``, ``matcher_queue``,
+  ``match``, ``to_fuser``, ``fuser_queue``); ``released``: how many frames the cameras released, how
+  many the wait's timeout, how many had no camera to wait for.
 - ``j_err_ps_mm``: of the live results (``services.offline.evaluation.evaluate`` on the recording), and
   ``offline_j_err_ps_mm`` of ``freecap_core.pipeline.run_offline`` on the same frames (``--offline``).
 
@@ -54,6 +67,32 @@ def proc_cpu_s(pid: int) -> float | None:
         return None
 
 
+def proc_thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds of a process's threads by kind: ``main`` (the thread whose id is the pid), ``zenoh``
+    (the transport's threads, named by tokio/zenoh: ``rx-*``, ``tx-*``, ``net-*``, ``acc-*``, ``app-*``,
+    ``tokio-*``), ``other``. Empty when the process is gone."""
+    out = {"main": 0.0, "zenoh": 0.0, "other": 0.0}
+    tick = os.sysconf("SC_CLK_TCK")
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return {}
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                head, _, rest = f.read().rpartition(")")
+            fields = rest.split()
+            cpu = (int(fields[11]) + int(fields[12])) / tick
+        except (OSError, IndexError, ValueError):
+            continue
+        comm = head.partition("(")[2]
+        kind = "main" if int(tid) == pid else (
+            "zenoh" if comm.startswith(("rx-", "tx-", "net-", "acc-", "app-", "tokio", "zenoh", "keepalive"))
+            else "other")
+        out[kind] += cpu
+    return out
+
+
 def scene_config(scene: str, seconds: float, *, lidar_hz=None, camera_fps=None, persons=None, cameras=None):
     """A preset's SceneConfig with the benchmark's overrides."""
     from freecap_core.synthetic import preset_config
@@ -72,12 +111,14 @@ def scene_config(scene: str, seconds: float, *, lidar_hz=None, camera_fps=None, 
 
 def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float, workdir: Path, seed: int = 0,
                offline: bool = False, matchers: int = 1, recording: Path | None = None, config=None,
-               fusers: int = 1, solvers: int = 1, score: bool = True) -> dict:
+               fusers: int = 1, solvers: int = 1, score: bool = True, hops: bool = False) -> dict:
     """One live run (see the module docstring); ``recording``: replay this recording (with its
     ground truth) instead of simulating ``scene``; ``config``: this SceneConfig instead of the preset's;
-    ``fusers``/``solvers``: shards of each (with a merger); ``score``: evaluate the accuracy."""
+    ``fusers``/``solvers``: shards of each (with a merger); ``score``: evaluate the accuracy; ``hops``: the
+    services write per-hop marks (``services.bus.hoptrace``) and the row gets ``hops``."""
     import httpx
 
+    from ...bus.hoptrace import HOP_TRACE_ENV
     from ...bus.recorder import Recorder
     from ...bus.recording import Recording
     from ...supervisor import Supervisor, SupervisorConfig, system_specs
@@ -93,6 +134,15 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
         simulate_recording(cfg, rec_dir, seed=seed, seconds=seconds, points=False, overwrite=True, progress=False)
     rec = Recording(rec_dir)
     n_lidar = sum(1 for s in rec.streams if s.startswith("lidar.") for _ in rec.iter_bytes(s))
+    t0_lidar = min((fr.t for s in rec.streams if s.startswith("lidar.") for fr in _first(rec.iter_frames(s))),
+                   default=0.0)
+    hops_dir = workdir / "hops"
+    env_before = os.environ.get(HOP_TRACE_ENV)
+    if hops:  # the children inherit it (the supervisor passes its environment on)
+        hops_dir.mkdir(exist_ok=True)
+        os.environ[HOP_TRACE_ENV] = str(hops_dir)
+    else:
+        os.environ.pop(HOP_TRACE_ENV, None)
     n_cams = len([s for s in rec.streams if s.startswith("camera.")])
     hub, port = f"tcp/127.0.0.1:{free_port()}", free_port()
     bus = BusConfig(hub=hub)
@@ -128,17 +178,23 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
         while time.time() < t_start:
             time.sleep(0.05)
         cpu0 = {n: proc_cpu_s(ch.proc.pid) for n, ch in sup.children.items()}
+        thr0 = {n: proc_thread_cpu_s(ch.proc.pid) for n, ch in sup.children.items()}
         w0 = time.time()
         while time.time() < t_start + seconds + 2.0:
             time.sleep(0.2)
         wall = time.time() - w0
         cpu1 = {n: proc_cpu_s(ch.proc.pid) for n, ch in sup.children.items()}
+        thr1 = {n: proc_thread_cpu_s(ch.proc.pid) for n, ch in sup.children.items()}
         status = httpx.get(url + "/status", timeout=10).json()
     finally:  # never leave children behind (Ctrl-C, an exception)
         if recorder is not None:
             recorder.close()
         sup.stop()
         th.join(60)
+        if env_before is None:
+            os.environ.pop(HOP_TRACE_ENV, None)
+        else:
+            os.environ[HOP_TRACE_ENV] = env_before
 
     lat = status["latency"]
     n_results = len({fr.seq for fr in Recording(live_dir).iter_frames("results.smpl")}) \
@@ -152,6 +208,10 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
         "lidar_frames": n_lidar, "results": n_results,
         "lidar_frames_dropped_pct": round(100.0 * max(0, n_lidar - n_results) / max(1, n_lidar), 2),
         "cpu_pct": cpu, "restarts": restarts,
+        "cpu_ms_per_lidar_frame": {n: round(1e3 * (cpu1[n] - cpu0[n]) / max(1, n_lidar), 2) for n in cpu},
+        "cpu_ms_per_lidar_frame_threads": {
+            n: {k: round(1e3 * (thr1[n][k] - thr0[n].get(k, 0.0)) / max(1, n_lidar), 2) for k in thr1[n]}
+            for n in thr0 if thr0[n] and thr1.get(n)},
         "stage_ms_p50_p99": {sv["name"]: [_r(sv["latency"].get("p50_ms")), _r(sv["latency"].get("p99_ms"))]
                              for sv in status["services"] if sv["alive"] and (sv.get("latency") or {}).get("n")
                              and sv["name"] != "gateway"},
@@ -162,6 +222,18 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
         row["stage_arrival_ms"] = stage_arrivals(Recording(live_dir), recorder.arrivals, epoch)
     except Exception as exc:  # a breakdown is a diagnostic: never lose the row for it
         _log(f"stage breakdown failed: {type(exc).__name__}: {exc}")
+    if hops:
+        try:
+            from ...bus.hoptrace import load_marks
+
+            arr = recorder.arrivals or {}
+            res_walls = {round(fr.t, 6): w for fr, w in zip(Recording(live_dir).iter_frames("results.smpl"),
+                                                             arr.get("results.smpl", []))} \
+                if "results.smpl" in Recording(live_dir).streams else {}
+            row["hops"] = hop_breakdown(load_marks(hops_dir), res_walls, epoch=epoch, t0=t0_lidar,
+                                        wait_s=0.06)
+        except Exception as exc:  # a diagnostic: never lose the row for it
+            _log(f"hop breakdown failed: {type(exc).__name__}: {exc}")
     cam_in = cam_drop = 0
     for sv in status["services"]:
         if sv["name"] == "matcher":
@@ -228,6 +300,109 @@ def stage_arrivals(rec, arrivals: dict[str, list[float]], epoch: float) -> dict 
     return out
 
 
+#: The hops of a LiDAR frame, in order: (name, (service, event) it ends at); the first starts at capture.
+LIDAR_HOPS = (("ingest", ("lidar-ingest", "publish")), ("to_fuser", ("fuser", "recv")),
+              ("fuser_queue", ("fuser", "start")), ("camera_wait", ("fuser", "release")),
+              ("fuse", ("fuser", "publish")), ("to_solver", ("solver", "recv")),
+              ("solver_queue", ("solver", "start")), ("solve", ("solver", "publish")),
+              ("merge", ("merger", "publish")))
+#: The hops of the camera frame a LiDAR frame waited for last: (name, (service, event)).
+CAMERA_HOPS = (("ingest", ("camera-ingest", "publish")), ("to_matcher", ("matcher", "recv")),
+               ("matcher_queue", ("matcher", "start")), ("match", ("matcher", "publish")),
+               ("to_fuser", ("fuser", "estimate_recv")), ("fuser_queue", ("fuser", "estimate_start")))
+
+
+def hop_breakdown(marks: dict, result_walls: dict[float, float], *, epoch: float, t0: float,
+                  wait_s: float) -> dict | None:
+    """Per-hop latency of the LiDAR frames that got a result, from the services' marks (see the module
+    docstring, ``hops``). ``marks``: ``services.bus.hoptrace.load_marks``; ``result_walls``: LiDAR time
+    (rounded to 1 µs) -> wall time the result reached the bench; capture wall time = ``epoch + t - t0``;
+    ``wait_s``: the fuser's longest wait for cameras (a release this late is the timeout's)."""
+    import numpy as np
+
+    def walls(service, event, key=lambda m: round(m[3], 6)):
+        """The latest wall time of each frame's mark (shards: the last shard's)."""
+        out: dict = {}
+        for ev, src, seq, t, w in marks.get(service, ()):
+            if ev == event:
+                k = key((ev, src, seq, t, w))
+                out[k] = max(w, out.get(k, -np.inf))
+        return out
+
+    lidar = {name: walls(*at) for name, at in LIDAR_HOPS}
+    if not lidar["camera_wait"]:
+        return None
+    cam = {name: walls(*at, key=lambda m: (m[1], m[2])) for name, at in CAMERA_HOPS}
+    # the fuser's estimates in arrival order, per camera: (t_lidar, dequeued wall, seq)
+    est: dict[str, list] = {}
+    for ev, src, seq, t, w in marks.get("fuser", ()):
+        if ev == "estimate_start":
+            est.setdefault(src, []).append((t, w, seq))
+    cam_true_t = {(src, seq): t for ev, src, seq, t, w in marks.get("camera-ingest", ()) if ev == "publish"}
+    rows, cam_rows, released = [], [], {"cameras": 0, "timeout": 0, "no_wait": 0}
+    for t, w_res in result_walls.items():
+        cap = epoch + t - t0
+        chain, prev = [], cap
+        for name, _ in LIDAR_HOPS:
+            w = lidar[name].get(t)
+            if w is None:
+                chain.append(np.nan)
+                continue
+            chain.append(w - prev)
+            prev = w
+        chain.append(w_res - prev)  # to the gateway (the bench's recorder beside it)
+        chain.append(w_res - cap)
+        rows.append(chain)
+        start, rel = lidar["fuser_queue"].get(t), lidar["camera_wait"].get(t)
+        if start is None or rel is None:
+            continue
+        if rel - start >= wait_s:
+            released["timeout"] += 1
+            continue
+        # per camera: the first estimate (in arrival order) at or past t, dequeued by the release
+        crit = None
+        for c, lst in est.items():
+            hit = next(((tt, w, seq) for tt, w, seq in lst if tt >= t - 1e-3), None)
+            if hit is not None and hit[1] <= rel + 1e-4 and hit[1] >= start - 1e-4 and (crit is None or hit[1] > crit[1][1]):
+                crit = (c, hit)
+        if crit is None:
+            released["no_wait"] += 1
+            continue
+        released["cameras"] += 1
+        c, (_, _, seq) = crit
+        t_true = cam_true_t.get((c, seq))
+        if t_true is None:
+            continue
+        prev = epoch + t_true - t0
+        cchain = [prev - cap]
+        for name, _ in CAMERA_HOPS:
+            w = cam[name].get((c, seq))
+            cchain.append(np.nan if w is None else w - prev)
+            prev = prev if w is None else w
+        cam_rows.append(cchain)
+
+    def table(a, names):
+        a = 1e3 * np.array(a, float)
+        out = {}
+        for k, name in enumerate(names):
+            col = a[:, k][np.isfinite(a[:, k])]
+            if len(col):
+                out[name] = [_r(np.percentile(col, 50)), _r(np.percentile(col, 99))]
+        return out
+
+    names = [n for n, _ in LIDAR_HOPS] + ["to_gateway", "total"]
+    out = {"frames": len(rows), "released": released, "lidar": table(rows, names) if rows else {}}
+    if cam_rows:
+        out["camera"] = table(cam_rows, ["phase"] + [n for n, _ in CAMERA_HOPS])
+    return out
+
+
+def _first(it):
+    for x in it:
+        return [x]
+    return []
+
+
 def _persons(cfg) -> int:
     return len(cfg.people) + int(cfg.num_people)
 
@@ -280,6 +455,8 @@ def register(sub) -> None:
     p.add_argument("--camera-fps", type=float, default=30.0, help="every camera's frame rate (default 30)")
     p.add_argument("--offline", action="store_true", help="also score the offline pipeline on the same frames")
     p.add_argument("--matchers", type=int, default=1, help="matcher processes (default 1)")
+    p.add_argument("--hops", action="store_true",
+                   help="the services mark every hop of every frame; rows get the per-hop latency (hops)")
     p.set_defaults(func=main)
 
 
@@ -295,7 +472,8 @@ def main(args) -> int:
             wd = Path(tmp) / f"hz{hz:g}"
             wd.mkdir()
             rows.append(run_config(scene=args.scene, seconds=seconds, lidar_hz=hz, camera_fps=args.camera_fps,
-                                   workdir=wd, offline=args.offline, matchers=args.matchers))
+                                   workdir=wd, offline=args.offline, matchers=args.matchers,
+                                   hops=args.hops))
             _log(json.dumps(rows[-1]))
     if args.json:
         print(json.dumps({"rows": rows}))
@@ -311,4 +489,12 @@ def main(args) -> int:
             if sa:
                 print(f"{r['lidar_hz']:g} Hz, ms after capture [p50, p99]: " + ", ".join(
                     f"{k} {sa[k]}" for k in ("lidar", "cameras", "fused", "result")) + f"; slowest 1% (medians): {sa['tail']}")
+            print(f"{r['lidar_hz']:g} Hz, CPU ms per LiDAR frame: "
+                  + ", ".join(f"{k} {v}" for k, v in r["cpu_ms_per_lidar_frame"].items()))
+            hp = r.get("hops")
+            if hp:
+                print(f"{r['lidar_hz']:g} Hz, hops of the LiDAR frame, ms [p50, p99]: "
+                      + ", ".join(f"{k} {v}" for k, v in hp["lidar"].items()))
+                print(f"{r['lidar_hz']:g} Hz, hops of the camera frame waited for last: "
+                      + ", ".join(f"{k} {v}" for k, v in hp.get("camera", {}).items()) + f"; released by {hp['released']}")
     return 0
