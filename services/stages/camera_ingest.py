@@ -98,9 +98,11 @@ class CameraIngest(SourceMixin, Service):
             if cid not in self.tokens:
                 self.tokens[cid] = declare_alive(self.session, self.site, "camera", cid, self.instance)
                 self.log.info("camera %s joined", cid)
-            self.publish(keys.camera_keypoints(self.site, cid), schema.encode(fr))
+            payload = schema.encode(fr)
+            wall = time.time()
+            self.publish(keys.camera_keypoints(self.site, cid), payload)
             if self.hops is not None:  # t: the frame's capture time on the LiDAR clock (the scene's true offset)
-                self.hops.mark("publish", cid, fr.seq, fr.t + self.offsets.get(cid, 0.0))
+                self.hops.mark("publish", cid, fr.seq, fr.t + self.offsets.get(cid, 0.0), wall)
             self.published[cid] = self.published.get(cid, 0) + 1
             self.last_frame_wall[cid] = now
         self.log.info("camera-ingest: source finished (%s)", self.published)

@@ -261,10 +261,12 @@ class FuserService(Service):
             self.counters.bad(f"lidar/{fr.sensor_id}", f"fusion failed: {type(exc).__name__}: {exc}")
             self.rlog.warning("fuse", "fuser: frame t=%.3f failed: %s: %s", fr.t, type(exc).__name__, exc)
             return
-        self.publish(keys.fused_joints(self.site), schema.encode(fused))
+        payload = schema.encode(fused)
+        wall = time.time()
+        self.publish(keys.fused_joints(self.site), payload)
         self.latency.add(time.perf_counter() - t0)
         if self.hops is not None:
-            self.hops.mark("publish", fr.sensor_id, fr.seq, fr.t)
+            self.hops.mark("publish", fr.sensor_id, fr.seq, fr.t, wall)
         self.fused += 1
         self.last_views = {"t": fr.t, "cameras": len(views)}
 

@@ -67,9 +67,11 @@ class LidarIngest(SourceMixin, Service):
                 self.sensors[fr.sensor_id] = declare_alive(self.session, self.site, "lidar", fr.sensor_id, self.instance)
                 self._tokens.append(self.sensors[fr.sensor_id])
             if isinstance(fr, LidarPersons):
-                self.publish(keys.lidar_persons(self.site, fr.sensor_id), schema.encode(fr))
+                payload = schema.encode(fr)
+                wall = time.time()  # the hand-off to the bus (a local subscriber may have it before put returns)
+                self.publish(keys.lidar_persons(self.site, fr.sensor_id), payload)
                 if self.hops is not None:
-                    self.hops.mark("publish", fr.sensor_id, fr.seq, fr.t)
+                    self.hops.mark("publish", fr.sensor_id, fr.seq, fr.t, wall)
                 self.published += 1
                 self.last_t = fr.t
             else:
@@ -214,9 +216,10 @@ class LiveLidarIngest(Service):
                 self.log.info("lidar %s: first sweep (%d points)", sid, len(sweep.points))
             if getattr(self.args, "points", False) and isinstance(sweep, _Sweep):
                 self.publish(keys.lidar_points(self.site, sid), schema.encode(sweep))
+            wall = time.time()
             self.publish(keys.lidar_persons(self.site, sid), payload)
             if self.hops is not None:
-                self.hops.mark("publish", sid, persons.seq, persons.t)
+                self.hops.mark("publish", sid, persons.seq, persons.t, wall)
             self.published += 1
             self.last_t = sweep.t
 

@@ -202,9 +202,11 @@ class MatcherService(Service):
         t0, wall0 = time.perf_counter(), time.time()
         est = self._matcher(fr.camera_id).process(fr)
         self.latency.add(time.perf_counter() - t0)
-        self.publish(keys.camera_estimate(self.site, fr.camera_id), schema.encode(est))
+        payload = schema.encode(est)
+        wall1 = time.time()
+        self.publish(keys.camera_estimate(self.site, fr.camera_id), payload)
         if self.hops is not None:
-            for event, wall in (("recv", item.t_recv), ("start", wall0), ("publish", None)):
+            for event, wall in (("recv", item.t_recv), ("start", wall0), ("publish", wall1)):
                 self.hops.mark(event, fr.camera_id, fr.seq, est.t_lidar, wall)
         self.last_estimate[fr.camera_id] = {
             "t": est.t, "t_lidar": est.t_lidar, "status": est.status, "matches": int(len(est.matches)),

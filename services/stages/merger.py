@@ -102,11 +102,12 @@ class MergerService(Service):
             head = order[0]
             if head.complete():
                 persons = tuple(head.persons[i] for i in head.expected)
-                self.publish(keys.smpl_results(self.site), schema.encode(
-                    PoseResults(head.t, head.seq, persons, head.shape_model)))
+                payload = schema.encode(PoseResults(head.t, head.seq, persons, head.shape_model))
+                wall = time.time()
+                self.publish(keys.smpl_results(self.site), payload)
                 self.latency.add(now - head.since)
                 if self.hops is not None:
-                    self.hops.mark("publish", "merged", head.seq, head.t)
+                    self.hops.mark("publish", "merged", head.seq, head.t, wall)
                 self.merged += 1
             elif (len(order) > self.max_frames or now - head.since > self.timeout_s
                   or self._dead(head, order[1:])):

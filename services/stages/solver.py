@@ -93,9 +93,11 @@ class SolverService(Service):
         res = self.solver.process(fr)
         self.latency.add(time.perf_counter() - t0)
         key = keys.smpl_shard_results(self.site) if self.to_merger else keys.smpl_results(self.site)
-        self.publish(key, schema.encode(res))
+        payload = schema.encode(res)
+        wall1 = time.time()
+        self.publish(key, payload)
         if self.hops is not None:
-            for event, wall in (("recv", item.t_recv), ("start", wall0), ("publish", None)):
+            for event, wall in (("recv", item.t_recv), ("start", wall0), ("publish", wall1)):
                 self.hops.mark(event, "fused", fr.seq, fr.t, wall)
         self.solved += 1
 

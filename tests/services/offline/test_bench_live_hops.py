@@ -1,0 +1,70 @@
+"""``freecap bench live --hops``: the per-hop breakdown (known marks), and the marks of the real live system."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.bus.hoptrace import load_marks
+from services.offline.bench.live import hop_breakdown, run_config
+
+
+def _marks(epoch: float):
+    """One LiDAR frame (t = 1.0) released by its camera, one (t = 2.0) by the fuser's 60-ms timeout."""
+    c = epoch + 1.0  # capture wall time of t = 1.0
+    m = {
+        "lidar-ingest": [("publish", "lidar0", 10, 1.0, c + 0.001), ("publish", "lidar0", 20, 2.0, c + 1.001)],
+        "camera-ingest": [("publish", "cam0", 7, 1.017, c + 0.018)],
+        "matcher": [("recv", "cam0", 7, 1.017, c + 0.019), ("start", "cam0", 7, 1.017, c + 0.020),
+                    ("publish", "cam0", 7, 1.017, c + 0.025)],
+        "fuser": [("recv", "lidar0", 10, 1.0, c + 0.002), ("start", "lidar0", 10, 1.0, c + 0.003),
+                  ("estimate_recv", "cam0", 7, 1.017, c + 0.026), ("estimate_start", "cam0", 7, 1.017, c + 0.028),
+                  ("release", "lidar0", 10, 1.0, c + 0.030), ("publish", "lidar0", 10, 1.0, c + 0.050),
+                  ("recv", "lidar0", 20, 2.0, c + 1.002), ("start", "lidar0", 20, 2.0, c + 1.003),
+                  ("release", "lidar0", 20, 2.0, c + 1.070), ("publish", "lidar0", 20, 2.0, c + 1.090)],
+        "solver": [("recv", "fused", 10, 1.0, c + 0.051), ("start", "fused", 10, 1.0, c + 0.052),
+                   ("publish", "fused", 10, 1.0, c + 0.062), ("recv", "fused", 20, 2.0, c + 1.091),
+                   ("start", "fused", 20, 2.0, c + 1.092), ("publish", "fused", 20, 2.0, c + 1.102)],
+    }
+    return m, {1.0: c + 0.064, 2.0: c + 1.104}
+
+
+def test_hops_of_known_marks_add_up_to_the_latency():
+    marks, results = _marks(epoch=1000.0)
+    out = hop_breakdown(marks, results, epoch=1000.0, t0=0.0, wait_s=0.06)
+    assert out["frames"] == 2 and out["released"] == {"cameras": 1, "timeout": 1, "no_wait": 0}
+    lid = out["lidar"]
+    # medians of the two frames (ms): they differ only in the camera wait (27 and 67 ms) and what follows it
+    assert lid["ingest"][0] == pytest.approx(1.0, abs=0.05)
+    assert lid["camera_wait"][0] == pytest.approx((27 + 67) / 2, abs=0.05)
+    assert lid["fuse"][0] == pytest.approx(20.0, abs=0.05) and lid["solve"][0] == pytest.approx(10.0, abs=0.05)
+    assert lid["to_gateway"][0] == pytest.approx(2.0, abs=0.05)
+    assert lid["total"][0] == pytest.approx((64 + 104) / 2, abs=0.05)
+    assert "merge" not in lid  # no shards, no merger
+    # the camera frame the first LiDAR frame waited for: 17 ms after it, then its own hops
+    cam = out["camera"]
+    expect = {"phase": 17, "ingest": 1, "to_matcher": 1, "matcher_queue": 1, "match": 5, "to_fuser": 1, "fuser_queue": 2}
+    assert {k: pytest.approx(v, abs=0.05) for k, v in expect.items()} == {k: v[0] for k, v in cam.items()}
+
+
+def test_no_marks_no_breakdown():
+    assert hop_breakdown({}, {1.0: 5.0}, epoch=0.0, t0=0.0, wait_s=0.06) is None
+
+
+@pytest.mark.slow
+def test_the_live_services_mark_every_hop(tmp_path):
+    """Real processes over real Zenoh (the bench's own run): every hop of the path is marked, and the
+    CPU per LiDAR frame of each service is split into its threads."""
+    row = run_config(scene="single_walker", seconds=6.0, lidar_hz=10.0, camera_fps=30.0, workdir=tmp_path,
+                     score=False, hops=True)
+    hops = row["hops"]
+    assert hops["frames"] == row["results"] > 0
+    assert {"ingest", "to_fuser", "fuser_queue", "camera_wait", "fuse", "to_solver", "solver_queue", "solve",
+            "to_gateway", "total"} <= set(hops["lidar"])
+    assert all(p50 >= 0.0 for p50, _ in hops["lidar"].values()), hops
+    assert sum(hops["released"].values()) <= hops["frames"]
+    for name in ("fuser", "solver", "matcher"):
+        threads = row["cpu_ms_per_lidar_frame_threads"][name]
+        assert row["cpu_ms_per_lidar_frame"][name] > 0.0 and threads["main"] > 0.0
+        # the threads' sum is the process's CPU (each read a moment apart: within a few ms per frame)
+        assert sum(threads.values()) == pytest.approx(row["cpu_ms_per_lidar_frame"][name], abs=3.0)
+    assert set(load_marks(tmp_path / "hops")) >= {"lidar-ingest", "camera-ingest", "matcher", "fuser", "solver"}
