@@ -107,6 +107,11 @@ class ViewSelector:
         """LiDAR frames waiting."""
         return len(self._pending)
 
+    def deadline(self) -> float | None:
+        """When the oldest waiting LiDAR frame's wait is over (``since + max_wait_s``, the caller's clock), or
+        None when none waits: a caller that polls can wake then instead of at its next poll."""
+        return self._pending[0][2] + self.max_wait_s if self._pending else None
+
     def pop_oldest(self):
         """Release the oldest waiting LiDAR frame now (a caller bounding its queue)."""
         return self._pending.popleft()[0]

@@ -30,6 +30,8 @@ from .session import BusConfig, declare_alive, import_zenoh, new_instance_id, op
 
 #: How often a service publishes its status, seconds.
 STATUS_PERIOD_S = 1.0
+#: The worker's housekeeping period (:meth:`Service.tick`), seconds; a :meth:`Service.next_deadline` wakes it sooner.
+TICK_S = 0.05
 #: Frames this large or larger are published with blocking congestion control (:meth:`Service.publish`).
 BIG_FRAME_BYTES = 1 << 20
 #: Status field declared by the service that owns the LiDAR clock (the LiDAR ingestor):
@@ -189,7 +191,13 @@ class Service:
         raise NotImplementedError
 
     def tick(self) -> None:
-        """Called about every 50 ms from the worker (timeouts, housekeeping)."""
+        """Called about every :data:`TICK_S` from the worker (timeouts, housekeeping), and at :meth:`next_deadline`."""
+
+    def next_deadline(self) -> float | None:
+        """Wall time (s, ``time.time()``) at which :meth:`tick` has work due — a wait that ends then — or None.
+        The worker wakes for it instead of at its next :data:`TICK_S` poll (a polling interval would add up to
+        ``TICK_S`` to every wait that ends while no frame arrives)."""
+        return None
 
     def status_extra(self) -> dict:
         return {}
@@ -260,7 +268,9 @@ class Service:
         """Drain the inbox; subclasses that are sources (ingestors) override this."""
         last_tick = 0.0
         while not self._stop.is_set():
-            item = self.inbox.get(timeout=0.05)
+            due = self.next_deadline()
+            timeout = TICK_S if due is None else min(TICK_S, max(1e-3, due - time.time()))
+            item = self.inbox.get(timeout=timeout)
             if item is not None:
                 try:
                     self.handle(item)
@@ -270,7 +280,7 @@ class Service:
                     self.rlog.warning(f"err:{src}", "%s: frame from %s failed: %s: %s", self.name, src,
                                       type(exc).__name__, exc)
             now = time.monotonic()
-            if now - last_tick >= 0.05:
+            if now - last_tick >= TICK_S or (due is not None and time.time() >= due):
                 last_tick = now
                 try:
                     self.tick()

@@ -218,6 +218,11 @@ class FuserService(Service):
             self.usable_since.pop(cam, None)
         self.flush()
 
+    def next_deadline(self) -> float | None:
+        """The oldest waiting LiDAR frame's wait ends then (plus 1 ms: ``pop_ready`` releases once it is past)."""
+        due = self.views.deadline()
+        return None if due is None else due + 1e-3
+
     def flush(self) -> None:
         """Fuse the waiting LiDAR frames the live cameras have passed, or that waited ``wait_s``."""
         now = time.time()

@@ -97,3 +97,18 @@ def test_the_tolerance_counts_a_camera_just_short_of_the_frame_as_passed():
     assert sel.has_passed("cam0", 1.0) and not sel.has_passed("cam0", 1.002)
     sel.drop_camera("cam0")
     assert not sel.has_passed("cam0", 0.0) and sel.cameras() == []
+
+
+def test_deadline_is_the_oldest_waiting_frames():
+    from types import SimpleNamespace as NS
+
+    from freecap_core.view_timing import ViewSelector
+
+    sel = ViewSelector(history=4, max_wait_s=0.06)
+    assert sel.deadline() is None
+    sel.wait("a", t=1.0, since=10.0)
+    sel.wait("b", t=1.1, since=10.1)
+    assert sel.deadline() == 10.0 + 0.06
+    sel.add("cam0", NS(estimate=NS(t_lidar=1.05)))
+    assert list(sel.pop_ready(now=10.01)) == ["a"]  # cam0 passed 1.0, not 1.1
+    assert sel.deadline() == 10.1 + 0.06

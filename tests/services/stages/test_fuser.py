@@ -155,3 +155,39 @@ def test_a_camera_is_waited_for_only_once_it_has_settled():
         svc.stop()
         th.join(10)
         s.close()
+
+
+def test_a_wait_that_ends_while_nothing_arrives_ends_on_time():
+    """A live camera that falls silent (its token stays): each LiDAR frame waits ``wait_s`` for it and is
+    fused then, not at the worker's next 50-ms poll (``Service.next_deadline``)."""
+    rng = np.random.default_rng(4)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    double = RecordingFuser()
+    wait_s = 0.02
+    svc = FuserService(BusConfig(hub=hub), wait_s=wait_s, max_dt_s=0.05, settle_s=0.0, factory=lambda: double,
+                       view_factory=lk._View)
+    th = _run(svc)
+    try:
+        out = lk.Collector(s, keys.fused_joints("default"))
+        tok = declare_alive(s, "default", "camera", "cam0", "1-a")
+        delays = []
+        for k in range(7):
+            t = 1.0 + k
+            _put_camera(s, rng, "cam0", t - 0.23, 10 * k, 0.2)  # LiDAR t - 0.03: before the frame, never past it
+            lk.wait_for(lambda k=k: _newest_seq(svc, "cam0") == 10 * k, 5, what="the camera's view")
+            time.sleep(0.15)  # nothing else arrives until the frame's wait is over
+            payload = schema.encode(_lidar(rng, t, k))
+            t_pub = time.time()
+            s.put(keys.lidar_persons("default", "lidar0"), payload)
+            lk.wait_for(lambda k=k: len(double.calls) == k + 1, 5, what="the frame fused after its wait")
+            delays.append(double.calls[k][2] - t_pub)
+        assert len(out) >= 1 and all(calls[1] == [("cam0", 10 * k)] for k, calls in enumerate(double.calls))
+        # fused once the 20-ms wait is over: the median well under the 50-ms poll it waited for before
+        # (a loaded machine's scheduling adds a few ms; the figure was 21-23 ms on an idle one)
+        assert float(np.median(delays)) < 0.040, delays
+        tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
