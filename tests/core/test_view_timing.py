@@ -100,10 +100,7 @@ def test_the_tolerance_counts_a_camera_just_short_of_the_frame_as_passed():
 
 
 def test_deadline_is_the_oldest_waiting_frames():
-    from types import SimpleNamespace as NS
-
-    from freecap_core.view_timing import ViewSelector
-
+    NS = SimpleNamespace
     sel = ViewSelector(history=4, max_wait_s=0.06)
     assert sel.deadline() is None
     sel.wait("a", t=1.0, since=10.0)
