@@ -191,3 +191,41 @@ def test_a_wait_that_ends_while_nothing_arrives_ends_on_time():
         svc.stop()
         th.join(10)
         s.close()
+
+
+def _bad_scores(kp: CameraKeypoints) -> bytes:
+    """``kp`` on the wire with scores of 2 (outside [0, 1]): a sound header, arrays the frame refuses."""
+    import msgpack
+
+    d = msgpack.unpackb(schema.encode(kp), raw=False)
+    d["scores"]["data"] = np.full(kp.scores.shape, 2.0, "<f8").tobytes()
+    d["scores"]["nd"] = "<f8"
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def test_keypoint_frames_are_decoded_when_fused_and_a_bad_one_is_counted_then():
+    rng = np.random.default_rng(5)
+    s, double, svc, th = _start_fuser(settle_s=0.0)
+    try:
+        out = lk.Collector(s, keys.fused_joints("default"))
+        tok = declare_alive(s, "default", "camera", "cam0", "1-a")
+        for seq, tc in enumerate((0.72, 0.75, 0.78, 0.81, 0.84, 1.30, 1.33)):  # LiDAR times 0.92 ... 1.53
+            kp, est = _camera(rng, "cam0", tc, seq, 0.2)
+            bad = seq in (3, 5)
+            s.put(keys.camera_keypoints("default", "cam0"), _bad_scores(kp) if bad else schema.encode(kp))
+            s.put(keys.camera_estimate("default", "cam0"), schema.encode(est))
+        lk.wait_for(lambda: _newest_seq(svc, "cam0") == 6, 5, what="the camera's views")
+        assert svc.counters.get("bad", "camera/cam0") == 0  # nothing decoded yet: the headers are sound
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0, 10)))
+        lk.wait_for(lambda: len(out) == 1, 5, what="the fused frame")
+        # LiDAR t 1.0 is bracketed by seq 2 (0.98) and seq 3 (1.01, bad): the bad one is counted and left out
+        assert double.calls[0][1] == [("cam0", 2)]
+        assert svc.counters.get("bad", "camera/cam0") == 1  # seq 5 (bad too) is fused by no frame: not decoded
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.52, 15)))
+        lk.wait_for(lambda: len(out) == 2, 5, what="the second fused frame")
+        assert double.calls[1][1] == [("cam0", 6)] and svc.counters.get("bad", "camera/cam0") == 2
+        tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
