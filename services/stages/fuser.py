@@ -7,9 +7,7 @@ at LiDAR time ``t`` it waits until every live camera's newest view is at or past
 then, per camera, takes the estimates bracketing ``t`` in LiDAR time (the last at or before, the first
 after; each ``|t_lidar - t| <= --max-dt-ms``) with the keypoint frames of the same camera id and ``seq`` as
 :class:`freecap_core.fusion.CameraView`, and publishes ``Fuser.process(lidar, views)`` on
-``keys.fused_joints``. A keypoint frame's arrays are decoded and validated only when a LiDAR frame fuses it
-(on arrival only its identity is read and checked: :class:`KeypointsWire`); the views fused are the same.
-With no live camera it fuses LiDAR only, at once. A camera whose newest
+``keys.fused_joints``. With no live camera it fuses LiDAR only, at once. A camera whose newest
 estimate has no usable pose (still searching, lost, no solution) is not waited for either: it could
 not contribute, and waiting for it would only add latency while it acquires. Nor is a camera in its
 first ``--settle-s`` (2 s) of usable estimates: right after an acquisition the matcher refines that
@@ -38,7 +36,6 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -50,7 +47,7 @@ from freecap_core.view_timing import ViewSelector
 
 from ..bus import keys, schema
 from ..bus.inbox import Item
-from ..bus.service import Service, source_of_key
+from ..bus.service import Service
 from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive, parse_alive
 from ..bus.shards import ShardSet, parse_shard
 
@@ -83,30 +80,6 @@ def lidar_subset(fr: LidarPersons, mask) -> LidarPersons:
 
     return LidarPersons(fr.sensor_id, fr.t, fr.seq, fr.track_ids[mask], fr.joints[mask], fr.confidence[mask],
                         pick(fr.centroids), pick(fr.body_pose))
-
-
-class KeypointsWire:
-    """A camera keypoint frame as it came off the wire, its arrays not yet decoded: ``camera_id``, ``seq``,
-    ``t`` (s, camera clock) and the wire map. The fuser keeps 64 frames per camera but fuses about two per
-    camera and LiDAR frame (none of a camera it sheds), so it decodes and validates a frame's arrays only
-    when a LiDAR frame fuses it (:class:`PendingView`)."""
-
-    __slots__ = ("camera_id", "seq", "t", "wire")
-
-    def __init__(self, camera_id: str, seq: int, t: float, wire: dict):
-        self.camera_id, self.seq, self.t, self.wire = camera_id, seq, t, wire
-
-
-class PendingView:
-    """A camera view kept by the fuser: the estimate (decoded: its LiDAR time picks the views) and its
-    keypoint frame still on the wire; :meth:`FuserService.materialise` makes it the fused view once."""
-
-    __slots__ = ("estimate", "keypoints", "view", "bad")
-
-    def __init__(self, estimate: CameraEstimate, keypoints: KeypointsWire):
-        self.estimate, self.keypoints = estimate, keypoints
-        self.view = None
-        self.bad = False
 
 
 def default_fuser_factory():
@@ -142,7 +115,7 @@ class FuserService(Service):
         #: camera views and the LiDAR frames waiting for them (the wait runs on the wall clock of arrival)
         self.views = ViewSelector(history=PER_CAMERA_BUFFER, max_wait_s=wait_s, max_dt_s=max_dt_s,
                                   tolerance_s=PASSED_TOLERANCE_S)
-        self.kp: dict[str, collections.OrderedDict] = {}  # camera -> seq -> KeypointsWire
+        self.kp: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraKeypoints
         self.unpaired: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraEstimate before its frame
         self.est_wall: dict[str, float] = {}
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
@@ -201,7 +174,7 @@ class FuserService(Service):
                 while self.views.pending > self.max_pending:
                     self._fuse(self.views.pop_oldest())
         elif item.lane == "keypoints":
-            fr = self.peek_keypoints(item)
+            fr = self.decode(item, CameraKeypoints)
             if fr is not None:
                 _bounded_put(self.kp.setdefault(fr.camera_id, collections.OrderedDict()), fr.seq, fr)
                 est = self.unpaired.get(fr.camera_id, {}).pop(fr.seq, None)
@@ -225,53 +198,10 @@ class FuserService(Service):
                     self.usable_since.pop(est.camera_id, None)
         self.flush()
 
-    def _pair(self, kp: KeypointsWire, est: CameraEstimate) -> None:
+    def _pair(self, kp: CameraKeypoints, est: CameraEstimate) -> None:
         """A camera view: the estimate with its own keypoint frame (same seq and capture time)."""
         if kp.t == est.t:
-            self.views.add(est.camera_id, PendingView(est, kp))
-
-    def peek_keypoints(self, item: Item) -> KeypointsWire | None:
-        """A keypoint frame's identity off the wire (msgpack map, schema and version, camera id of its key,
-        seq, finite time), its arrays left for :meth:`materialise`; None (counted as bad) when malformed."""
-        src = source_of_key(item.key)
-        try:
-            d = schema.unpack(item.payload)
-            name = schema.peek_schema(d)
-            if name != "freecap.camera_keypoints":
-                raise schema.WireError(f"expected CameraKeypoints, got {name}")
-            cam, seq, t = d.get("sensor"), d.get("seq"), d.get("t")
-            if cam != keys.parse(item.key)["sensor"]:
-                raise schema.WireError(f"frame sensor {cam!r} published on the key of {keys.parse(item.key)['sensor']!r}")
-            if not isinstance(seq, int) or isinstance(seq, bool):
-                raise schema.WireError(f"{name}: seq must be an integer")
-            if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
-                raise schema.WireError(f"{name}: t must be a finite number of seconds")
-        except Exception as exc:
-            self.counters.bad(src, str(exc))
-            self.rlog.warning(f"bad:{src}", "%s: bad frame from %s dropped: %s", self.name, src, exc)
-            return None
-        return KeypointsWire(cam, seq, float(t), d)
-
-    def materialise(self, views: list) -> list:
-        """The fused views of pending ones: each keypoint frame decoded and validated once (a bad one is
-        counted and its view left out), paired with its estimate by ``view_factory``."""
-        out = []
-        for pv in views:
-            if pv.view is None and not pv.bad:
-                src = f"camera/{pv.estimate.camera_id}"
-                try:
-                    frame = schema.dict_to_frame(pv.keypoints.wire)
-                    if not isinstance(frame, CameraKeypoints):
-                        raise schema.WireError(f"expected CameraKeypoints, got {type(frame).__name__}")
-                    pv.view = self.view_factory(frame, pv.estimate)
-                except Exception as exc:
-                    pv.bad = True
-                    self.counters.bad(src, str(exc))
-                    self.rlog.warning(f"bad:{src}", "%s: bad frame from %s dropped: %s", self.name, src, exc)
-                pv.keypoints.wire = None  # decoded (or refused): the map is not needed again
-            if pv.view is not None:
-                out.append(pv.view)
-        return out
+            self.views.add(est.camera_id, self.view_factory(kp, est))
 
     def tick(self) -> None:
         # forget cameras that left
@@ -330,7 +260,6 @@ class FuserService(Service):
         views = self.views_for(fr)
         if self.shedder is not None:
             views = self._shed(views)
-        views = self.materialise(views)  # only the views fused are decoded
         try:
             fused = self.fuser.process(fr, views)
         except Exception as exc:
