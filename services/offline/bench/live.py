@@ -7,7 +7,8 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
 
 - ``latency_p50_ms`` / ``latency_p99_ms``: LiDAR capture time -> result at the gateway (the
   gateway's own measurement, ``GET /status``; capture wall time = replay epoch + LiDAR time).
-- ``lidar_frames_dropped_pct``: LiDAR person frames published with no result recorded;
+- ``lidar_frames_dropped_pct``: LiDAR person frames published with no result recorded (after the replay the
+  bench waits for the results still in flight, up to :data:`DRAIN_MAX_S`: a backlog is latency, not a drop);
   ``camera_frames_dropped_pct``: camera frames the matchers shed (more than they could take), of those they
   received; ``degraded``: the work shed at the end (``/status``).
 - ``cpu_pct``: per service, CPU time / wall time over the run, from ``/proc/<pid>/stat`` (100 = one core).
@@ -65,6 +66,30 @@ def proc_cpu_s(pid: int) -> float | None:
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
         return None
+
+
+#: After the replay, the bench waits for results still in flight at most this long, s (``drain_results``).
+DRAIN_MAX_S = 10.0
+
+
+def drain_results(url: str, *, max_s: float, quiet_s: float = 1.5, every_s: float = 0.5) -> int:
+    """Wait until the gateway's ``results_received`` (``GET /status``) has not grown for ``quiet_s``, at most
+    ``max_s``: a loaded system's backlog comes out instead of being counted as dropped LiDAR frames.
+    Returns the count it settled at (-1 when the gateway did not answer)."""
+    import httpx
+
+    last, since, end = -1, time.time(), time.time() + max_s
+    while time.time() < end:
+        try:
+            n = int(httpx.get(url + "/status", timeout=2).json().get("results_received", -1))
+        except Exception:
+            n = -1
+        if n != last:
+            last, since = n, time.time()
+        elif time.time() - since >= quiet_s:
+            break
+        time.sleep(every_s)
+    return last
 
 
 def proc_thread_cpu_s(pid: int) -> dict[str, float]:
@@ -182,6 +207,7 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
         w0 = time.time()
         while time.time() < t_start + seconds + 2.0:
             time.sleep(0.2)
+        drain_results(url, max_s=DRAIN_MAX_S)  # frames still in flight are late, not dropped
         wall = time.time() - w0
         cpu1 = {n: proc_cpu_s(ch.proc.pid) for n, ch in sup.children.items()}
         thr1 = {n: proc_thread_cpu_s(ch.proc.pid) for n, ch in sup.children.items()}

@@ -68,3 +68,41 @@ def test_the_live_services_mark_every_hop(tmp_path):
         # the threads' sum is the process's CPU (each read a moment apart: within a few ms per frame)
         assert sum(threads.values()) == pytest.approx(row["cpu_ms_per_lidar_frame"][name], abs=3.0)
     assert set(load_marks(tmp_path / "hops")) >= {"lidar-ingest", "camera-ingest", "matcher", "fuser", "solver"}
+
+
+def test_the_bench_waits_for_results_in_flight_until_they_stop():
+    """``drain_results``: a gateway whose result count grows for a while, then stops."""
+    import http.server
+    import json
+    import threading
+    import time
+
+    from services.offline.bench.live import drain_results
+
+    t0 = time.time()
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 (the http.server API)
+            n = int(min(time.time() - t0, 1.0) * 20)  # 20 results a second for 1 s, then none
+            body = json.dumps({"results_received": n}).encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):
+            pass
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    th = threading.Thread(target=srv.serve_forever, daemon=True)
+    th.start()
+    try:
+        n = drain_results(f"http://127.0.0.1:{srv.server_address[1]}", max_s=10.0, quiet_s=0.5, every_s=0.1)
+        waited = time.time() - t0
+        assert n == 20 and 1.0 < waited < 5.0  # it saw the last results, then stopped half a second later
+        t1 = time.time()
+        assert drain_results("http://127.0.0.1:9", max_s=1.0, quiet_s=0.3, every_s=0.1) == -1  # no gateway
+        assert time.time() - t1 < 5.0
+    finally:
+        srv.shutdown()
