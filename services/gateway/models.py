@@ -93,6 +93,9 @@ class PersonPose(BaseModel):
     betas: list[float] | None = Field(None, description="SMPL shape when an SMPL model was used")
     sensors: list[str]
     fit_err_m: float | None = None
+    confidence: list[float] | None = Field(None, description=(
+        "(24,) the fused joints' confidence, [0, 1]; 0 = no sensor saw the joint (its position is the template "
+        "posed by the others); null when the result does not carry it"))
 
 
 class Poses(BaseModel):

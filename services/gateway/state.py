@@ -67,12 +67,17 @@ class GatewayConfig:
 
 
 def person_to_json(p, t: float) -> dict:
-    """A :class:`PersonResult` as plain JSON (lists of floats, metres/radians, LiDAR-clock time)."""
+    """A :class:`PersonResult` as plain JSON (lists of floats, metres/radians, LiDAR-clock time).
+
+    ``confidence``: the fused joints' confidence (24,) in [0, 1] (0: no sensor saw the joint), or
+    None when the result does not carry it (``pose_results`` 1.0).
+    """
     return {
         "id": int(p.person_id), "t": float(t), "theta": p.theta.tolist(), "trans": p.trans.tolist(),
         "joints": p.joints.tolist(), "height_m": float(p.height_m), "bone_scale": p.bone_scale.tolist(),
         "betas": None if p.betas is None else p.betas.tolist(), "sensors": list(p.sensors),
         "fit_err_m": float(p.fit_err_m) if np.isfinite(p.fit_err_m) else None,
+        "confidence": None if p.confidence is None else p.confidence.tolist(),
     }
 
 

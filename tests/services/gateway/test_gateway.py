@@ -168,3 +168,31 @@ def test_a_restarted_gateway_restores_the_results_it_had_accepted(tmp_path):
         assert [f.seq for f in Recording(tmp_path / "results").iter_frames("results.smpl")] == list(range(13))
     finally:
         s.close()
+
+
+def test_result_json_carries_the_joint_confidence():
+    """Each person's fused-joint confidence (24,) reaches /poses/latest, /persons/{id}/pose and /ws/poses
+    through the real bus (float32 on the wire); a result without one gives null."""
+    rng = np.random.default_rng(6)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    conf = np.linspace(0.0, 1.0, 24)  # joint 0 no sensor saw (0), the last one fully seen (1)
+    seen_by_no_one = PersonResult(4, rng.normal(size=(24, 3)), rng.normal(0, 0.3, size=(24, 3)), rng.normal(size=3),
+                                  1.7, np.ones(23), None, ("lidar0",), 0.01, confidence=conf)
+    without = PersonResult(9, rng.normal(size=(24, 3)), rng.normal(0, 0.3, size=(24, 3)), rng.normal(size=3),
+                           1.7, np.ones(23), None, ("lidar0",), 0.01)
+    try:
+        with TestClient(_gateway(hub), base_url="http://127.0.0.1") as client, \
+                client.websocket_connect("ws://127.0.0.1/ws/poses") as ws:
+            time.sleep(0.4)
+            s.put(keys.smpl_results("default"), schema.encode(PoseResults(1.0, 10, (seen_by_no_one, without))))
+            pushed = ws.receive_json()
+            latest = client.get("/poses/latest").json()
+            one = client.get("/persons/4/pose").json()
+            for person in (pushed["persons"][0], latest["persons"][0], one):
+                assert len(person["confidence"]) == 24 and person["confidence"][0] == 0.0
+                np.testing.assert_allclose(person["confidence"], conf, rtol=1e-6, atol=1e-7)
+            assert latest["persons"][1]["confidence"] is None and pushed["persons"][1]["confidence"] is None
+            assert "confidence" in client.get("/openapi.json").json()["components"]["schemas"]["PersonPose"]["properties"]
+    finally:
+        s.close()
