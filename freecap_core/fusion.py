@@ -48,7 +48,7 @@ import numpy as np
 
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
-from .fusion_bones import nanmedian, update_track_bones
+from .fusion_bones import BoneSampleWindow, nanmedian, update_track_bones
 from .fusion_solve import NUM_LINKS, CamStack, FusionObjective, SolveStats, data_terms, solve_damped
 from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one
 from .posed_template import posed_template
@@ -180,7 +180,7 @@ class _Track:
 
     times: deque = field(default_factory=lambda: deque(maxlen=2))
     joints: deque = field(default_factory=lambda: deque(maxlen=2))
-    bone_samples: deque = field(default_factory=lambda: deque(maxlen=120))
+    bone_samples: BoneSampleWindow = field(default_factory=lambda: BoneSampleWindow(120))
     bone_lengths: np.ndarray | None = None  # (NUM_LINKS,): the 23 bones, then the sibling links
     window: deque | None = None  # fused joints/conf for the refiner
     last_seen: float = -np.inf
@@ -346,7 +346,7 @@ class Fuser:
         cL = np.where(np.all(np.isfinite(lidar.joints), axis=-1), lidar.confidence, 0.0)  # NaN joint = not seen
         L = np.where(cL[..., None] > 0, lidar.joints, 0.0)
         seen = cL > 0
-        tracks = [self._tracks.setdefault(int(i), _Track(bone_samples=deque(maxlen=cfg.bone_window))) for i in ids]
+        tracks = [self._tracks.setdefault(int(i), _Track(bone_samples=BoneSampleWindow(cfg.bone_window))) for i in ids]
 
         # ---- the template posed by the observed joints: the prior of the joints the LiDAR did not give
         bones = _track_bones(tracks)

@@ -37,8 +37,36 @@ def nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
 
 
 
+class BoneSampleWindow:
+    """The last ``window`` bone-length samples of one track, kept in one running array.
+
+    ``samples`` (window, 23, 2): per bone, (de-biased squared length m^2, joint-pair variance m^2),
+    NaN where there is no sample (rows not yet filled, bones not observed). Rows fill in order and
+    then wrap around (the oldest is overwritten); the statistics over the window do not depend on
+    the order, so nothing is ever re-stacked.
+    """
+
+    def __init__(self, window: int):
+        if window < 1:
+            raise ValueError(f"window: must be >= 1, got {window}")
+        self.samples = np.full((int(window), NUM_BONES, 2), np.nan)
+        self._count = 0
+
+    def __len__(self) -> int:
+        return min(self._count, len(self.samples))
+
+    def append(self, sample: np.ndarray) -> None:
+        """Add one frame's samples (23, 2), replacing the oldest when the window is full."""
+        self.samples[self._count % len(self.samples)] = sample
+        self._count += 1
+
+
 def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float) -> None:
     """Add bone-length samples from the data-only estimate; update each track's link lengths.
+
+    tracks: objects with ``bone_samples`` (a :class:`BoneSampleWindow`) and ``bone_lengths``
+    (set here: (NL,) metres, the 23 bones then the sibling links); x (P, 24, 3) metres; cov
+    (P, 24, 3, 3) m^2, the joints' covariance.
 
     A sample is the squared length |d|^2 with the joints' covariance trace subtracted
     (E|d|^2 = l^2 + tr(cov_a + cov_b) for unbiased joints). Per bone: the square root of the
@@ -56,11 +84,9 @@ def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float) -
     sample = np.where(ok[..., None], np.stack([n2, vd], -1), np.nan)  # (P, 23, 2)
     for k, tr in enumerate(tracks):
         tr.bone_samples.append(sample[k])
-    # every track's history at once, padded with NaN: (P, W, 23, 2)
+    # every track's history at once, NaN where a track has fewer samples: (P, W, 23, 2)
     W = max(len(tr.bone_samples) for tr in tracks)
-    hist = np.full((len(tracks), W, NUM_BONES, 2), np.nan)
-    for k, tr in enumerate(tracks):
-        hist[k, : len(tr.bone_samples)] = np.asarray(tr.bone_samples)
+    hist = np.stack([tr.bone_samples.samples[:W] for tr in tracks])
     h2, hv = hist[..., 0], hist[..., 1]
     cnt = np.sum(np.isfinite(h2), axis=1)
     with np.errstate(all="ignore"):
@@ -94,4 +120,4 @@ def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float) -
 
 
 
-__all__ = ["update_track_bones", "nanmedian"]
+__all__ = ["update_track_bones", "nanmedian", "BoneSampleWindow"]

@@ -17,7 +17,9 @@ depend on the exact bits; then each flavour is one named function here, never a 
   people), :func:`opencv_matrix_to_rvec`;
 - rotation distance: :func:`rotation_angle` / :func:`geodesic_deg` (vectorised, atan2) and
   :func:`angle_between_deg` (one pair, acos);
-- projection: :func:`project_pinhole` (one pose) and :func:`project_pinhole_uv` (N poses, hot path).
+- projection: :func:`project_pinhole` (one pose) and :func:`project_pinhole_uv` (N poses, hot path);
+- fits: :func:`min_rotation` (smallest rotation between directions) and :func:`weighted_kabsch`
+  (weighted rigid fit; the IK solver's swing start and the fuser's posed template).
 
 Keep a function's operation order when editing it: the synthetic scenes and the matcher's hot paths
 are bit-for-bit reproducible through them.
@@ -308,6 +310,79 @@ def project_pinhole_uv(X, R, t, K) -> tuple[np.ndarray, np.ndarray]:
     return u.reshape((-1,) + shape), v.reshape((-1,) + shape)
 
 
+def min_rotation(a, b) -> np.ndarray:
+    """Smallest rotations (..., 3, 3) taking directions a onto b (..., 3) (any lengths > 0).
+
+    R = I + [v]x + [v]x^2 / (1 + c) with v = a x b, c = a . b (unit a, b): Rodrigues about v by
+    atan2(|v|, c) without trigonometry; antiparallel pairs (c near -1) turn by π about an axis
+    perpendicular to a (any such axis is a smallest rotation).
+
+    >>> R = min_rotation(np.array([1.0, 0, 0]), np.array([0, 0, -2.0]))
+    >>> (np.round(R @ [1.0, 0, 0], 12) + 0.0).tolist()
+    [0.0, 0.0, -1.0]
+    >>> (np.round(min_rotation(np.array([1.0, 0, 0]), np.array([-1.0, 0, 0])) @ [1.0, 0, 0], 12) + 0.0).tolist()
+    [-1.0, 0.0, 0.0]
+    """
+    a = a / np.maximum(np.sqrt(np.sum(a * a, axis=-1, keepdims=True)), 1e-12)
+    b = b / np.maximum(np.sqrt(np.sum(b * b, axis=-1, keepdims=True)), 1e-12)
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    x, y, z = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    c = ax * bx + ay * by + az * bz
+    s2 = x * x + y * y + z * z
+    anti = (s2 < 1e-18) & (c < 0)
+    k = 1.0 / np.maximum(1.0 + c, 1e-12)
+    xx, yy, zz, xy, xz, yz = k * x * x, k * y * y, k * z * z, k * x * y, k * x * z, k * y * z
+    R = np.empty(a.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1.0 - yy - zz
+    R[..., 1, 1] = 1.0 - xx - zz
+    R[..., 2, 2] = 1.0 - xx - yy
+    R[..., 0, 1] = xy - z
+    R[..., 1, 0] = xy + z
+    R[..., 0, 2] = xz + y
+    R[..., 2, 0] = xz - y
+    R[..., 1, 2] = yz - x
+    R[..., 2, 1] = yz + x
+    if np.any(anti):  # π about a unit axis n perpendicular to a: R = 2 n n^T - I
+        n = np.cross(a, np.where(np.abs(a[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
+        n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+        R = np.where(anti[..., None, None], 2.0 * n[..., :, None] * n[..., None, :] - np.eye(3), R)
+    return R
+
+
+def weighted_kabsch(src, dst, w, *, translate: bool = True):
+    """Weighted rigid fits dst ~ R src + t per batch row: src, dst (P, n, 3), weights w (P, n) >= 0.
+
+    Minimises sum_i w_i |R src_i + t - dst_i|^2 over rotations R (P, 3, 3) (proper: det +1) and,
+    with ``translate``, translations t (P, 3) (else t = 0: a rotation about the origin, e.g. of
+    bone vectors). Returns (R, t, singular values (P, 3) of the weighted cross-covariance,
+    descending): points on one line leave the second one at ~0, which is how a caller tells a fit
+    that does not fix the rotation.
+
+    >>> src = np.array([[[1.0, 0, 0], [0, 1, 0], [0, 0, 1]]])
+    >>> R, t, S = weighted_kabsch(src, src @ min_rotation(np.array([1.0, 0, 0]), np.array([0, 1.0, 0])).T + 2.0,
+    ...                           np.ones((1, 3)))
+    >>> (np.round(R[0] @ [1.0, 0, 0], 12) + 0.0).tolist(), np.round(t[0], 12).tolist()
+    ([0.0, 1.0, 0.0], [2.0, 2.0, 2.0])
+    """
+    src = np.asarray(src, float)
+    dst = np.asarray(dst, float)
+    w = np.asarray(w, float)
+    if translate:
+        ws = np.maximum(w.sum(-1), 1e-12)
+        cs = (src * w[..., None]).sum(-2) / ws[:, None]
+        cd = (dst * w[..., None]).sum(-2) / ws[:, None]
+        src, dst = src - cs[:, None], dst - cd[:, None]
+    M = np.einsum("pn,pni,pnj->pij", w, dst, src)  # sum_i w_i dst_i src_i^T
+    U, S, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.ones(U.shape[:-1])
+    D[..., -1] = np.where(d == 0, 1.0, d)
+    R = (U * D[..., None, :]) @ Vt
+    t = cd - np.einsum("pij,pj->pi", R, cs) if translate else np.zeros(R.shape[:-1])
+    return R, t, S
+
+
 # --------------------------------------------------------------------------- linear algebra
 
 
@@ -331,7 +406,7 @@ def spd_solve(H, g) -> np.ndarray:
 
 
 __all__ = [
-    "angle_between_deg", "geodesic_deg", "matrix_to_rotvec", "matrix_to_rotvec_shepperd", "opencv_matrix_to_rvec",
+    "angle_between_deg", "geodesic_deg", "matrix_to_rotvec", "min_rotation", "weighted_kabsch", "matrix_to_rotvec_shepperd", "opencv_matrix_to_rvec",
     "opencv_rvec_to_matrix", "project_pinhole", "project_pinhole_uv", "rotation_angle", "rotvec_to_matrix",
     "rotvec_to_matrix_one", "rotvec_to_matrix_scipy", "skew", "spd_solve",
 ]

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .geometry import min_rotation, weighted_kabsch
 from .skeleton import NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, TEMPLATE_BONE_DIRECTIONS
 
 #: Joints fitted rigidly as one torso block (pelvis, hips, spine1-3, neck, collars, head, shoulders).
@@ -49,42 +50,6 @@ def rest_joints(bone_lengths: np.ndarray) -> np.ndarray:
     for level in SMPL_LEVELS[1:]:
         out[..., level, :] = out[..., SMPL_PARENTS[level], :] + off[..., level - 1, :]
     return out
-
-
-def _kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray):
-    """Weighted rigid fit dst ~ R @ src + t per person: src, dst (P, K, 3), w (P, K) >= 0.
-
-    Returns R (P, 3, 3), t (P, 3) and ok (P,) (three or more weighted points not on one line).
-    """
-    ws = np.maximum(w.sum(-1), 1e-12)
-    cs = (src * w[..., None]).sum(-2) / ws[:, None]
-    cd = (dst * w[..., None]).sum(-2) / ws[:, None]
-    a = (src - cs[:, None]) * w[..., None]
-    M = np.swapaxes(a, -1, -2) @ (dst - cd[:, None])  # (P, 3, 3) = sum w s d^T
-    U, S, Vt = np.linalg.svd(M)
-    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
-    D = np.zeros_like(M)
-    D[:, 0, 0] = 1.0
-    D[:, 1, 1] = 1.0
-    D[:, 2, 2] = np.where(d == 0, 1.0, d)
-    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
-    t = cd - np.einsum("pij,pj->pi", R, cs)
-    n = (w > 0).sum(-1)
-    # a line of points has one non-zero singular value: require the second to be a real one
-    ok = (n >= 3) & (S[:, 1] > 1e-4 * np.maximum(S[:, 0], 1e-12)) & (S[:, 1] > 1e-6)
-    return R, t, ok
-
-
-def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Smallest rotations (..., 3, 3) taking unit vectors a onto unit vectors b (identity if opposite or degenerate)."""
-    v = np.cross(a, b)
-    c = np.sum(a * b, -1)
-    k = 1.0 / np.maximum(1.0 + c, 1e-6)
-    vx = np.zeros(a.shape[:-1] + (3, 3))
-    vx[..., 0, 1], vx[..., 0, 2], vx[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    vx[..., 1, 0], vx[..., 2, 0], vx[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    R = np.eye(3) + vx + (vx @ vx) * k[..., None, None]
-    return np.where((c > -0.999)[..., None, None], R, np.eye(3))
 
 
 def _chain_descendants() -> dict[int, tuple[int, ...]]:
@@ -135,8 +100,10 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
         prev = np.asarray(previous, float)
         from_prev = np.all(np.isfinite(prev), axis=(1, 2))
         src = np.where(from_prev[:, None, None], prev, src)
-    R, t, ok = _kabsch(src[:, TORSO_JOINTS], np.where(obs[:, TORSO_JOINTS, None], X[:, TORSO_JOINTS], 0.0),
-                       w[:, TORSO_JOINTS])
+    R, t, S = weighted_kabsch(src[:, TORSO_JOINTS], np.where(obs[:, TORSO_JOINTS, None], X[:, TORSO_JOINTS], 0.0),
+                              w[:, TORSO_JOINTS])
+    # three or more weighted points not on one line (a line leaves one non-zero singular value)
+    ok = ((w[:, TORSO_JOINTS] > 0).sum(-1) >= 3) & (S[:, 1] > 1e-4 * np.maximum(S[:, 0], 1e-12)) & (S[:, 1] > 1e-6)
     out = np.where(obs[..., None], X, np.nan)
     fitted = np.einsum("pij,pkj->pki", R, src) + t[:, None]  # (P, 24, 3) the whole shape, rigidly posed
     # a fit that does not explain the observed torso (wrong rotation from few, noisy joints) is no prior
@@ -171,7 +138,7 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
                 good = has_d & (nv[:, 0] > 1e-6) & np.isfinite(nt[:, 0]) & (np.nan_to_num(nt[:, 0]) > 1e-6)
                 tgt = np.where(good[:, None], tgt, v)
                 nt = np.where(good[:, None], nt, nv)
-                Rd = _min_rotation(v / np.maximum(nv, 1e-9), tgt / np.maximum(nt, 1e-9))
+                Rd = min_rotation(v / np.maximum(nv, 1e-9), tgt / np.maximum(nt, 1e-9))
                 Rs = np.where(good[:, None, None], Rd, Rs)
             else:
                 good = np.zeros(len(X), bool)
@@ -181,7 +148,7 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
                 base = fitted[:, p] - fitted[:, gp]
                 n_c, n_b = np.linalg.norm(cur, axis=-1, keepdims=True), np.linalg.norm(base, axis=-1, keepdims=True)
                 swing = ~good & ~from_prev & placed[:, gp] & (n_c[:, 0] > 1e-6) & (n_b[:, 0] > 1e-6)
-                Rp = _min_rotation(base / np.maximum(n_b, 1e-9), cur / np.maximum(n_c, 1e-9))
+                Rp = min_rotation(base / np.maximum(n_b, 1e-9), cur / np.maximum(n_c, 1e-9))
                 Rs = np.where(swing[:, None, None], Rp, Rs)
             pos = out[:, p] + np.einsum("pij,pj->pi", Rs, off)
             out[need, j] = pos[need]

@@ -34,7 +34,7 @@ import numpy as np
 
 from .errors import FrameError
 from .frames import FusedPersons, PersonResult, PoseResults
-from .geometry import matrix_to_rotvec, rotvec_to_matrix, spd_solve
+from .geometry import matrix_to_rotvec, min_rotation, rotvec_to_matrix, spd_solve, weighted_kabsch
 from .skeleton import NUM_BONES, NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, template_joints, template_offsets
 
 CHILDREN: tuple[tuple[int, ...], ...] = tuple(tuple(int(c) for c in np.flatnonzero(SMPL_PARENTS == j)) for j in range(NUM_JOINTS))
@@ -146,50 +146,6 @@ def shape_from_bone_lengths(bone_lengths_m) -> tuple[np.ndarray, np.ndarray]:
     return h, scale
 
 
-def _min_rotation(a, b):
-    """Smallest rotations (..., 3, 3) taking directions a onto b (..., 3).
-
-    R = I + [v]x + [v]x^2 / (1 + c) with v = a x b, c = a . b (unit a, b): Rodrigues about v by
-    atan2(|v|, c) without trigonometry; antiparallel pairs (c near -1) turn by π about an axis
-    perpendicular to a.
-    """
-    a = a / np.maximum(np.sqrt(np.sum(a * a, axis=-1, keepdims=True)), 1e-12)
-    b = b / np.maximum(np.sqrt(np.sum(b * b, axis=-1, keepdims=True)), 1e-12)
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    x, y, z = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
-    c = ax * bx + ay * by + az * bz
-    s2 = x * x + y * y + z * z
-    anti = (s2 < 1e-18) & (c < 0)
-    k = 1.0 / np.maximum(1.0 + c, 1e-12)
-    xx, yy, zz, xy, xz, yz = k * x * x, k * y * y, k * z * z, k * x * y, k * x * z, k * y * z
-    R = np.empty(a.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1.0 - yy - zz
-    R[..., 1, 1] = 1.0 - xx - zz
-    R[..., 2, 2] = 1.0 - xx - yy
-    R[..., 0, 1] = xy - z
-    R[..., 1, 0] = xy + z
-    R[..., 0, 2] = xz + y
-    R[..., 2, 0] = xz - y
-    R[..., 1, 2] = yz - x
-    R[..., 2, 1] = yz + x
-    if np.any(anti):  # π about a unit axis n perpendicular to a: R = 2 n n^T - I
-        n = np.cross(a, np.where(np.abs(a[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
-        n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-        R = np.where(anti[..., None, None], 2.0 * n[..., :, None] * n[..., None, :] - np.eye(3), R)
-    return R
-
-
-def _kabsch(src, dst, w):
-    """Rotations (P, 3, 3) minimising sum_i w_i |R src_i - dst_i|^2; src (3, n) rows... (P, n, 3)."""
-    M = np.einsum("pn,pni,pnj->pij", w, dst, src)
-    U, _, Vt = np.linalg.svd(M)
-    d = np.sign(np.linalg.det(U @ Vt))
-    D = np.ones(U.shape[:-1])
-    D[..., -1] = d
-    return (U * D[..., None, :]) @ Vt
-
-
 def swing_init(joints_m: np.ndarray, offsets_m: np.ndarray, confidence=None) -> np.ndarray:
     """Analytic θ (P, 24, 3) that points every bone of ``offsets_m`` (P, 24, 3) at ``joints_m`` (P, 24, 3).
 
@@ -205,12 +161,12 @@ def swing_init(joints_m: np.ndarray, offsets_m: np.ndarray, confidence=None) -> 
             par = SMPL_PARENTS[single]
             Gp = np.where((single > 0)[None, :, None, None], G[:, np.maximum(par, 0)], np.eye(3))
             a = (Gp @ O[:, child, :, None])[..., 0]
-            G[:, single] = _min_rotation(a, X[:, child] - X[:, single]) @ Gp
+            G[:, single] = min_rotation(a, X[:, child] - X[:, single]) @ Gp
         if len(leaves):
             G[:, leaves] = G[:, SMPL_PARENTS[leaves]]
         for j in multi:
             ch = list(CHILDREN[j])
-            G[:, j] = _kabsch(O[:, ch], X[:, ch] - X[:, j, None], w[:, ch])
+            G[:, j] = weighted_kabsch(O[:, ch], X[:, ch] - X[:, j, None], w[:, ch], translate=False)[0]
     local = G.copy()
     local[:, 1:] = np.swapaxes(G[:, SMPL_PARENTS[1:]], -1, -2) @ G[:, 1:]
     return matrix_to_rotvec(local)

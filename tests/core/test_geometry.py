@@ -16,6 +16,7 @@ from freecap_core.geometry import (
     geodesic_deg,
     matrix_to_rotvec,
     matrix_to_rotvec_shepperd,
+    min_rotation,
     opencv_matrix_to_rvec,
     opencv_rvec_to_matrix,
     project_pinhole,
@@ -25,6 +26,7 @@ from freecap_core.geometry import (
     rotvec_to_matrix_scipy,
     skew,
     spd_solve,
+    weighted_kabsch,
 )
 
 K = np.array([[900.0, 0.0, 640.0], [0.0, 900.0, 360.0], [0.0, 0.0, 1.0]])
@@ -158,3 +160,48 @@ def test_the_scalar_rotation_is_the_vectorised_one_up_to_rounding():
     rng = np.random.default_rng(11)
     for rv in np.concatenate([rng.normal(0, 1.0, (50, 3)), rng.normal(0, 1e-6, (10, 3)), np.zeros((1, 3))]):
         np.testing.assert_allclose(rotvec_to_matrix_one(rv), rotvec_to_matrix(rv), atol=1e-14)
+
+
+def test_min_rotation_maps_a_onto_b_by_the_angle_between_them():
+    """The minimal rotation mapping a onto b (also antiparallel and parallel pairs): orthonormal,
+    exact to float rounding, and turning by the angle between a and b."""
+    rng = np.random.default_rng(8)
+    a = rng.normal(size=(200, 3))
+    b = rng.normal(size=(200, 3))
+    b[0], b[1] = -3.0 * a[0], 2.0 * a[1]  # antiparallel, parallel
+    R = min_rotation(a, b)
+    an = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    bn = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", R, an), bn, atol=1e-12)
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    # minimal: the rotation angle is the angle between a and b
+    ang = np.linalg.norm(matrix_to_rotvec(R), axis=-1)
+    np.testing.assert_allclose(ang, np.arccos(np.clip(np.sum(an * bn, -1), -1, 1)), atol=1e-7)
+
+
+def test_min_rotation_turns_nearly_opposite_directions_all_the_way():
+    """Directions 179.9-180 degrees apart still map onto each other (no identity fallback)."""
+    a = np.array([[0.0, -1.0, 0.0]] * 3)
+    b = np.array([[0.0, 1.0, 0.0], [np.sin(1e-3), np.cos(1e-3), 0.0], [0.0, np.cos(2e-3), np.sin(2e-3)]])
+    R = min_rotation(a, b)
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", R, a), b, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
+
+
+def test_weighted_kabsch_recovers_a_rigid_motion_and_flags_a_line():
+    """A known rotation and translation come back exactly (weights do not matter for exact data);
+    points on one line leave the second singular value at zero; translate=False fits about the origin."""
+    rng = np.random.default_rng(3)
+    R0 = rotvec_to_matrix(rng.normal(size=(4, 3)))
+    t0 = rng.normal(size=(4, 3))
+    src = rng.normal(size=(4, 6, 3))
+    dst = np.einsum("pij,pnj->pni", R0, src) + t0[:, None]
+    R, t, S = weighted_kabsch(src, dst, rng.uniform(0.1, 1.0, (4, 6)))
+    np.testing.assert_allclose(R, R0, atol=1e-10)
+    np.testing.assert_allclose(t, t0, atol=1e-10)
+    R, t, _ = weighted_kabsch(src, dst - t0[:, None], np.ones((4, 6)), translate=False)
+    np.testing.assert_allclose(R, R0, atol=1e-10)
+    assert np.all(t == 0.0)
+    line = np.linspace(0, 1, 5)[None, :, None] * np.array([1.0, 2.0, 3.0])
+    _, _, S = weighted_kabsch(line, line + 1.0, np.ones((1, 5)))
+    assert S[0, 1] < 1e-12 * S[0, 0]

@@ -5,7 +5,7 @@ import pytest
 
 from freecap_core.errors import FrameError
 from freecap_core.frames import FusedPersons
-from freecap_core.geometry import matrix_to_rotvec, rotvec_to_matrix
+from freecap_core.geometry import rotvec_to_matrix
 from freecap_core.kinematics import forward_kinematics, heading_orientation
 from freecap_core.skeleton import bone_lengths, template_offsets
 from freecap_core.smpl_solver import (
@@ -187,22 +187,3 @@ def test_body_pose_prior_supplies_the_unobservable_twists():
     assert np.median(err) < 0.5 * np.median(err0)
     with pytest.raises(FrameError):
         SmplSolver().process(fused, body_pose=np.zeros((3, 24, 3)))
-
-
-def test_min_rotation_maps_a_onto_b_by_the_angle_between_them():
-    """The minimal rotation mapping a onto b (also antiparallel and parallel pairs): orthonormal,
-    exact to float rounding, and turning by the angle between a and b."""
-    from freecap_core.smpl_solver import _min_rotation
-
-    rng = np.random.default_rng(8)
-    a = rng.normal(size=(200, 3))
-    b = rng.normal(size=(200, 3))
-    b[0], b[1] = -3.0 * a[0], 2.0 * a[1]  # antiparallel, parallel
-    R = _min_rotation(a, b)
-    an = a / np.linalg.norm(a, axis=-1, keepdims=True)
-    bn = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    np.testing.assert_allclose(np.einsum("nij,nj->ni", R, an), bn, atol=1e-12)
-    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
-    # minimal: the rotation angle is the angle between a and b
-    ang = np.linalg.norm(matrix_to_rotvec(R), axis=-1)
-    np.testing.assert_allclose(ang, np.arccos(np.clip(np.sum(an * bn, -1), -1, 1)), atol=1e-7)

@@ -1,0 +1,34 @@
+"""The template posed by a person's observed joints (freecap_core.posed_template)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from freecap_core.posed_template import posed_template
+from freecap_core.skeleton import SMPL_JOINT_INDEX, bone_lengths, template_joints
+
+
+def test_a_limb_turned_against_the_template_is_swung_all_the_way():
+    """A leg raised straight up (hip and ankle observed, the knee not): the template's leg points
+    down, opposite to the observed hip -> ankle direction; the prior knee must still be the template's
+    hip-knee-ankle triangle turned onto the observed leg, above the hip (an identity fallback for
+    nearly opposite directions left it below the hip, a thigh and a shin from the observed ankle)."""
+    X = template_joints(1.7)[None].copy()
+    hip, knee, ankle = (SMPL_JOINT_INDEX[n] for n in ("left_hip", "left_knee", "left_ankle"))
+    lengths = bone_lengths(X)
+    thigh, shin = np.linalg.norm(X[0, knee] - X[0, hip]), np.linalg.norm(X[0, ankle] - X[0, knee])
+    down = (X[0, ankle] - X[0, hip]) / np.linalg.norm(X[0, ankle] - X[0, hip])  # the template's leg
+    side = np.cross(down, [0.0, 0.0, 1.0])
+    for tilt in (0.0, 1e-3):  # exactly and nearly opposite to the template's leg
+        leg = -down + tilt * side
+        leg /= np.linalg.norm(leg)
+        Y = X.copy()
+        Y[0, ankle] = Y[0, hip] + np.linalg.norm(X[0, ankle] - X[0, hip]) * leg
+        obs = np.ones((1, 24), bool)
+        obs[0, [knee, SMPL_JOINT_INDEX["left_foot"]]] = False
+        prior, ok = posed_template(Y, obs, lengths)
+        assert ok[0]
+        # the template's hip-knee-ankle triangle, turned onto the observed leg: the knee above the hip
+        np.testing.assert_allclose(np.linalg.norm(prior[0, knee] - Y[0, hip]), thigh, rtol=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(prior[0, knee] - Y[0, ankle]), shin, rtol=1e-6)
+        assert np.dot(prior[0, knee] - Y[0, hip], leg) > 0.95 * thigh
