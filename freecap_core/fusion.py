@@ -49,6 +49,7 @@ import numpy as np
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from .fusion_bones import BoneSampleWindow, nanmedian, update_track_bones
+from .fusion_lidar_noise import STAND_IN_NOISE_TABLE, lidar_sigma
 from .fusion_solve import NUM_LINKS, CamStack, FusionObjective, SolveStats, data_terms, solve_damped
 from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one
 from .posed_template import posed_template
@@ -75,11 +76,14 @@ def _EXTREMITY_SCALE(factor: float) -> np.ndarray:
 class FusionConfig:
     """Weights and gates of the fusion objective (units in each name).
 
-    lidar_sigma_m: std of a LiDAR joint at confidence 1; lidar_conf_power: a joint of confidence c
-    has std ``lidar_sigma_m / c ** (lidar_conf_power / 2)`` (1: information proportional to c;
-    1.5 because the stand-in's occluded, low-confidence joints err 2.5-3.5x more than its visible
-    ones: on bench accuracy --quick 1.5 lowered J Err (PS) on every row, 0.5-2 mm; 3 let bad
-    LiDAR-only joints run 0.8 m off). camera_sigma_m: std of a detected 2D
+    lidar_sigma_m: per-axis std of a LiDAR joint at the top confidence; lidar_noise_table: the
+    LiDAR model's measured confidence -> relative error relation ((c, s), ...; std
+    ``lidar_sigma_m * s(c)``; :mod:`freecap_core.fusion_lidar_noise`; the default is the synthetic
+    stand-in's, fitted on the wide train split; None: the power law ``lidar_sigma_m / c **
+    (lidar_conf_power / 2)``, a guess for a model never measured). weigh_by_match_confidence: multiply a
+    camera's 2D weights by the matcher's match confidence (off: the confidence falls with the
+    2D/3D cost, i.e. with the very LiDAR error the camera could correct; a match's identity is
+    checked by ``gate`` and the Cauchy loss instead). camera_sigma_m: std of a detected 2D
     keypoint at score 1, expressed in metres at the person (2D detectors err in proportion to
     the person's size in the image: ``sigma_px = f * camera_sigma_m / depth``, at least
     camera_floor_px); extremity_factor multiplies it at wrists and ankles. reproj_ref_px: a
@@ -100,7 +104,7 @@ class FusionConfig:
     or moving no joint more than step_tol_m). prior_sigma_m: std of the posed-template prior of the joints the LiDAR did not
     give (confidence 0 or NaN); prior_memory_s: a joint with evidence within this keeps the posture
     of the previous frame, an older one takes the template's. bound_sigmas / unobserved_bound_m: a fused joint stays within
-    ``bound_sigmas`` LiDAR stds (``lidar_sigma_m / sqrt(confidence)``) of its LiDAR joint, and a
+    ``bound_sigmas`` LiDAR stds (as weighted) of its LiDAR joint, and a
     joint the LiDAR did not give within ``unobserved_bound_m`` of its posed template.
     refine_cameras: refine each camera's pose on the fused joints every frame (a one-frame
     bundle adjustment with the people as the target) and re-solve; refine_sigma_rad /
@@ -111,11 +115,13 @@ class FusionConfig:
 
     lidar_sigma_m: float = 0.045
     lidar_conf_power: float = 1.5
+    lidar_noise_table: tuple[tuple[float, float], ...] | None = STAND_IN_NOISE_TABLE
     camera_sigma_m: float = 0.02
     extremity_factor: float = 1.6
     camera_floor_px: float = 1.0
     reproj_ref_px: float = 30.0
     cauchy_k: float = 3.0
+    weigh_by_match_confidence: bool = False
     gate: float = 4.0
     bone_sigma_m: float = 0.005
     bone_window: int = 120
@@ -196,11 +202,11 @@ class _CamObs:
     t: np.ndarray  # (3,)
     K: np.ndarray  # (3, 3)
     uv: np.ndarray  # (P, 24, 2) px, NaN where none
-    w: np.ndarray  # (P, 24) weights (score x match confidence x time weight)
+    w: np.ndarray  # (P, 24) weights (score x time weight [x match confidence])
     quality: float  # multiplies the pixel std (>= 1)
 
 
-def _view_obs(view: CameraView, index_of: dict, P: int, min_score: float):
+def _view_obs(view: CameraView, index_of: dict, P: int, min_score: float, by_match_confidence: bool):
     """Matched 2D keypoints of one view in SMPL slots: uv (P, 24, 2) px, w (P, 24) (all matches at once)."""
     uv = np.full((P, NUM_JOINTS, 2), np.nan)
     w = np.zeros((P, NUM_JOINTS))
@@ -215,6 +221,8 @@ def _view_obs(view: CameraView, index_of: dict, P: int, min_score: float):
     if not np.any(keep):
         return uv, w
     p, det, mc = p[keep], m[keep, 1], mc[keep]
+    if not by_match_confidence:  # a match is a match: its identity is checked by the fuser's own gate
+        mc = (mc > 0).astype(float)
     kp_all = np.asarray(fr.keypoints[det], dtype=float)  # (M, 17, 2)
     sc_all = np.asarray(fr.scores[det], dtype=float)  # (M, 17)
     kp = kp_all[:, COCO_TO_SMPL_DIRECT[:, 0]]
@@ -290,7 +298,7 @@ class Fuser:
                 if 1e-6 < period <= 0.25:
                     pair = (a, b) if a.estimate.t_lidar < b.estimate.t_lidar else (b, a)
             if pair is None:
-                uv, w = _view_obs(b, index_of, P, cfg.min_score)
+                uv, w = _view_obs(b, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
                 dt = b.estimate.t_lidar - t
                 w = w / (1.0 + (dt / cfg.time_tau_s) ** 2)
                 R, tc, est = b.estimate.R_cam_from_world, b.estimate.t_cam_from_world, b.estimate
@@ -298,8 +306,8 @@ class Fuser:
                 va, vb = pair
                 ta, tb = va.estimate.t_lidar, vb.estimate.t_lidar
                 alpha = float(np.clip((t - ta) / (tb - ta), -cfg.max_extrapolation, 1.0 + cfg.max_extrapolation))
-                uva, wa = _view_obs(va, index_of, P, cfg.min_score)
-                uvb, wb = _view_obs(vb, index_of, P, cfg.min_score)
+                uva, wa = _view_obs(va, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
+                uvb, wb = _view_obs(vb, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
                 both = (wa > 0) & (wb > 0)
                 uv = np.where(both[..., None], (1 - alpha) * uva + alpha * uvb, np.nan)
                 w = np.where(both, np.minimum(wa, wb), 0.0)
@@ -378,7 +386,8 @@ class Fuser:
             w_t[k] = 1.0 / s**2
 
         # ---- LiDAR term (per joint isotropic information)
-        wL = cL**cfg.lidar_conf_power / cfg.lidar_sigma_m**2  # (P, 24)
+        sL = lidar_sigma(cL, cfg.lidar_sigma_m, cfg.lidar_noise_table, cfg.lidar_conf_power)  # (P, 24), inf: not given
+        wL = np.where(cL > 0, 1.0 / np.where(cL > 0, sL, 1.0) ** 2, 0.0)  # (P, 24) information, 1/m^2
 
         # ---- gate cameras against the LiDAR joints, per person; track each camera's consistency
         used = np.zeros((P, len(cams)), bool)
@@ -390,7 +399,7 @@ class Fuser:
                 uvL = pc[..., :2] / z[..., None] * np.diag(cam.K)[:2] + cam.K[:2, 2]
                 f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
                 sig_c = self._pixel_sigma(cam, z)
-                sig = np.sqrt((cfg.lidar_sigma_m * f / np.maximum(z, 0.1)) ** 2 / np.maximum(cL, 0.05) + sig_c**2)
+                sig = np.sqrt((np.minimum(sL, 1.0) * f / np.maximum(z, 0.1)) ** 2 + sig_c**2)
                 r = np.linalg.norm(uvL - cam.uv, axis=-1) / sig
             r = np.where(valid, r, np.nan)
             cnt = valid.sum(1)
@@ -440,7 +449,7 @@ class Fuser:
                 objective = replace(objective, stack=self._stack(cams, used))
                 x, stats2 = self._solve(x, objective)
                 stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost)
-        x = self._bound(x, L, cL, np.where(wP[..., None] > 0, prior, pred), wP > 0)
+        x = self._bound(x, L, sL, np.where(wP[..., None] > 0, prior, pred), wP > 0)
         self.last_solve = stats
 
         # ---- outputs and state
@@ -485,17 +494,17 @@ class Fuser:
         return solve_damped(x, objective, max_iterations=cfg.max_iterations, max_step_m=cfg.max_step_m,
                             rel_tol=cfg.rel_tol, abs_tol=cfg.abs_tol, step_tol_m=cfg.step_tol_m)
 
-    def _bound(self, x, L, cL, prior, has_prior):
+    def _bound(self, x, L, sL, prior, has_prior):
         """Keep every joint within what its evidence allows (metres, (P, 24, 3) in and out).
 
-        A LiDAR joint of confidence c: within ``bound_sigmas * lidar_sigma_m / sqrt(c)`` of the
-        LiDAR joint; a joint the LiDAR did not give: within ``unobserved_bound_m`` of its posed
+        A LiDAR joint of per-axis std sL (P, 24) metres (inf: not given): within ``bound_sigmas * sL``
+        of the LiDAR joint; a joint the LiDAR did not give: within ``unobserved_bound_m`` of its posed
         template (or, without one, its temporal prediction).
         """
         cfg = self.config
-        seen = cL > 0
+        seen = np.isfinite(sL)
         anchor = np.where(seen[..., None], L, prior)
-        radius = np.where(seen, cfg.bound_sigmas * cfg.lidar_sigma_m / np.sqrt(np.maximum(cL, 1e-12)),
+        radius = np.where(seen, cfg.bound_sigmas * np.where(seen, sL, 0.0),
                           np.where(has_prior, cfg.unobserved_bound_m, 2.0 * cfg.unobserved_bound_m))
         d = x - anchor
         n = np.linalg.norm(d, axis=-1)

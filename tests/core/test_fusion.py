@@ -316,7 +316,7 @@ def test_nanmedian_and_view_slotting_match_numpy_reference():
     truth, _ = make_people(rng, 4, [0.0])
     ids = np.array([3, 8, 11, 20])
     v = camera_view(rng, make_cameras(1)[0], 0.0, 0, truth[0], ids)
-    uv, w = _view_obs(v, {3: 0, 8: 1, 20: 3}, 4, 0.2)  # track 11 is not in this frame
+    uv, w = _view_obs(v, {3: 0, 8: 1, 20: 3}, 4, 0.2, True)  # track 11 is not in this frame
     for (tid, det), mc in zip(v.estimate.matches, v.estimate.match_confidence):
         if tid not in (3, 8, 20):
             continue
@@ -329,3 +329,36 @@ def test_nanmedian_and_view_slotting_match_numpy_reference():
             else:
                 assert w[p, smpl] == 0.0 and np.all(np.isnan(uv[p, smpl]))
     assert np.all(w[2] == 0.0) and np.all(np.isnan(uv[2]))
+
+
+def test_cameras_correct_a_bad_low_confidence_lidar_joint_even_at_low_match_confidence():
+    """A LiDAR ankle 0.5 m off at confidence 0.2 for 0.4 s (an occluded joint), seen right by three cameras whose
+    matcher reports a low match confidence (0.05: its 2D/3D cost includes that very LiDAR error): the
+    fused ankle follows the cameras. (The old rule, weights x match confidence, passes on this clean
+    scene too; on bench accuracy's +drop20 scene it left one such ankle 0.55 m off.)"""
+    rng = np.random.default_rng(11)
+    times = np.arange(12) / 10.0
+    J, _ = make_people(rng, 1, times)
+    cams = make_cameras(3)
+    ids = np.array([1])
+    fuser = Fuser(FusionConfig())
+    r = np.random.default_rng(12)
+    for f, t in enumerate(times):
+        lid = lidar_frame(r, t, f, J[f], ids)
+        conf = np.ones((1, 24))
+        if f >= len(times) - 4:  # the last four frames: the left ankle (7) occluded and 0.5 m off
+            L = np.array(lid.joints)
+            L[0, 7] = J[f, 0, 7] + np.array([0.3, -0.3, 0.28])
+            conf[0, 7] = 0.2
+            lid = LidarPersons("lidar0", t, f, ids, L, conf, L.mean(1))
+        views = []
+        for cam in cams:
+            v = camera_view(r, cam, t, f, J[f], ids)
+            est = v.estimate
+            views.append(CameraView(v.frame, CameraEstimate(
+                est.camera_id, est.t, est.t_lidar, est.seq, est.matches, np.full(len(est.matches), 0.05),
+                est.cam_track_ids, est.R_cam_from_world, est.t_cam_from_world, est.K, est.image_size,
+                reproj_err_px=3.0, inliers=est.inliers)))
+        out = fuser.process(lid, views)
+    err = float(np.linalg.norm(out.joints[0, 7] - J[-1, 0, 7]))
+    assert err < 0.12, err  # the cameras' 2 cm-at-the-person detector noise, an ankle x1.6, 3 views

@@ -49,7 +49,26 @@ def register(sub) -> None:
     p.add_argument("--refit-budget-ms", type=float, default=None,
                    help="the calibration-free rows' refit budget, ms per frame mapped to refit steps at 0.3 ms "
                         "each (0 = blocking refits; every setting is deterministic; default: the config's)")
+    p.add_argument("--fit-lidar-noise", type=int, default=None, metavar="N",
+                   help="instead: fit the LiDAR stand-in's confidence -> error table on N scenes of the wide "
+                        "distribution's train split (--seconds each, default 10 s) and print it as JSON")
     p.set_defaults(func=run)
+
+
+def fit_stand_in_noise(n_scenes: int, seconds: float, seed0: int = 0):
+    """The LiDAR stand-in's noise table (:func:`freecap_core.fusion_lidar_noise.fit_lidar_noise_table`)
+    on ``n_scenes`` train-split scenes of the wide distribution (seeds seed0..), every emitted joint."""
+    from freecap_core.fusion_lidar_noise import fit_lidar_noise_table
+    from freecap_core.synthetic import build_scene
+    from freecap_core.synthetic.wide import wide_scene_config
+
+    conf, err = [], []
+    for seed in range(seed0, seed0 + n_scenes):
+        scene = build_scene(wide_scene_config(seed, "train"), seed=seed, seconds=seconds)
+        est = scene.lidar_estimates
+        conf.append(est.confidence[est.emitted].reshape(-1))
+        err.append((est.joints - scene.ground_truth.joints)[est.emitted].reshape(-1, 3))
+    return fit_lidar_noise_table(np.concatenate(conf), np.concatenate(err))
 
 
 def _novel_view(cfg):
@@ -169,6 +188,10 @@ def run(args) -> int:
     from freecap_core.synthetic import build_scene, preset_config
 
     seconds = args.seconds or (QUICK_SECONDS if args.quick else DEFAULT_SECONDS)
+    if args.fit_lidar_noise is not None:
+        table = fit_stand_in_noise(args.fit_lidar_noise, args.seconds or DEFAULT_SECONDS)
+        print(json.dumps({"split": "wide train", "scenes": args.fit_lidar_noise, "table": table}))
+        return 0
     scenes = args.scenes.split(",") if args.scenes else (["ten_people_4cams"] if args.quick else ["ten_people_4cams", "mixed5"])
     plan = _plan(args.quick, scenes)
     built: dict = {}
