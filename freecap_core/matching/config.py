@@ -154,6 +154,9 @@ class StaticPoolConfig:
     window, from a linear fit, that still counts as static (raise: slow hand-held phases pool too).
     drift_sigmas: the drift limits widen to this many standard errors of the fitted drift, >= 0 (0 = the
     fixed limits only; raise: a static camera seeing few people still pools).
+    leave_frames: a static camera counts as moving once this many more of its frames disagreed with the pooled
+    pose than agreed, >= 1 (frames, never seconds; raise: more bad frames needed to flip it, a camera that
+    really starts moving is followed later).
     """
 
     window_s: float = 8.0
@@ -162,12 +165,13 @@ class StaticPoolConfig:
     drift_m: float = 0.35
     drift_deg: float = 2.0
     drift_sigmas: float = 3.0
+    leave_frames: int = 10
 
     def __post_init__(self):
         if self.window_s < 0 or self.drift_m <= 0 or self.drift_deg <= 0 or self.min_frames < 2 \
-                or self.min_span_s < 0 or self.drift_sigmas < 0:
+                or self.min_span_s < 0 or self.drift_sigmas < 0 or self.leave_frames < 1:
             raise ConfigError("StaticPoolConfig: window_s >= 0 (0 = off), drift_m and drift_deg > 0, min_frames >= 2, "
-                              "min_span_s >= 0, drift_sigmas >= 0")
+                              "min_span_s >= 0, drift_sigmas >= 0, leave_frames >= 1")
 
 
 @dataclass(frozen=True)

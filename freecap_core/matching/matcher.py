@@ -338,6 +338,8 @@ class CameraMatcher:
         if not searched and cfg.guards.interval_s > 0 and usable.any():
             res = self.guard.check(ctx, res, n_usable, pred, usable)
         if res is None:
+            if usable.any() and len(lids):
+                tracker.pool.note_miss(frame.t)  # people in view and nobody fits: evidence that a static camera moved
             if tracker.last_good_t is None or frame.t - tracker.last_good_t > cfg.tracking.lost_after_s:
                 self._lose()
                 return self._estimate(frame, ctx.K, status="lost")

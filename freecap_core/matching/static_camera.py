@@ -1,8 +1,11 @@
-"""The static pool: a camera that does not move reports the pose pooled over its last seconds of frames.
+"""The static pool: a camera that does not move reports the pose of one robust fit over its pooled frames.
 
-Every tracked frame pushes its per-frame LM pose with its information; when a linear fit of the poses
-over the window shows no drift, the camera counts as static and its pose is the information-weighted
-mean of the window's (for a camera without K, also its focal length). See :class:`StaticPool`.
+Every tracked frame pushes its matched pairs (LiDAR joints X, keypoints x) and its per-frame LM pose. A
+camera counts as static once a robust linear fit of its per-frame poses over the window shows no drift,
+and stays static until a net count of frames that disagree with the pooled pose says it moved (hysteresis
+by evidence, never by time: a handful of bad frames cannot flip it). While static its pose -- and, for a
+camera without K, its focal length -- is ONE iteratively re-weighted least-squares fit (Cauchy loss on the
+re-projection residuals) over every pooled frame's pairs. See :class:`StaticPool`.
 """
 
 from __future__ import annotations
@@ -11,69 +14,95 @@ import math
 
 import numpy as np
 
+from ..geometry import opencv_rvec_to_matrix
+from ..pnp import pose_focal_jacobian
 from .config import StaticPoolConfig
 from .costs import same_branch
 
 CAPACITY = 256  # frames held (8.5 s at 30 fps): the longest window_s that pools every frame
-SOLVE_EVERY = 8  # the drift test and pooled solve run every 8 frames (~150 us each); in between the last answer
+SOLVE_EVERY = 8  # the drift test and pooled solve run every 8 frames; in between the last answer
 KEEP_OFFSET_S = 0.03  # a refit moving the clock offset by less keeps the pooled frames (joints move ~1.4 cm / 10 ms)
-KEEP_FOCAL = 5e-3  # ... and the focal length by less than this fraction (the refits' own scatter is 0.5-2 %)
 FOCAL_SIGMA = 0.02  # the pooled focal length is taken once known to this (relative, 1 sigma)
 FOCAL_GATE = 5.0  # a refit's focal length within this many of the pool's sigmas leaves the pool's standing
+MAX_FIT_POINTS = 2400  # the pooled fit uses at most this many pairs, evenly spread over the window's
+IRLS_ITERATIONS = 5  # Gauss-Newton steps of the pooled fit, each with its Cauchy weights re-computed
+CAUCHY_C = 2.385  # the Cauchy loss's scale in robust standard deviations (95 % efficiency on Gaussian noise)
+DISAGREE_D2 = 22.5  # chi^2(6) 99.9 %: a frame's own pose this far (Mahalanobis) from the pooled one disagrees
+LEAVE_DRIFT = 1.25  # a static camera leaves static mode when the robust drift exceeds this x the entry limits
+DISAGREE_RATIO = 2.5  # a frame whose median error under the pooled pose exceeds this x its own-pose error disagrees
 
 
 class StaticPool:
-    """Per-frame pose measurements of the last ``window_s`` seconds and the pooled pose of a static camera.
+    """The frames of the last ``window_s`` seconds and the pooled pose of a static camera.
 
-    Every tracked frame pushes its LM pose z = (rvec, tvec) (6,) with its information H (6, 6) =
-    J^T J / sigma^2 (the inverse of the LM covariance) and its geometry g = (R row 0, R row 2, camera
-    centre) (9,). When a linear fit of g over the window shows no drift (centre < ``drift_m``, axes <
-    ``drift_deg`` over the window), the camera is static and :meth:`push` returns the pooled pose: the
-    H-weighted mean of the window's z (to first order the Gauss-Newton solution over every matched
-    joint of every frame), with one Huber re-weighting of frames whose Mahalanobis distance to the
-    mean is implausible. Otherwise None (the caller keeps its filtered pose). Fixed-size ring
-    buffers; the test and the pooled solve run every ``every`` frames (~150 us each on the shared
-    2-core machine), in between the last answer is returned (a static camera's pooled pose moves by
-    far less than its noise in a few frames).
+    Every tracked frame pushes its LM pose z = (rvec, tvec) (6,) with its information H (6, 6) = J^T J /
+    sigma^2, its geometry g = (R row 0, R row 2, camera centre) (9,) and its matched pairs (X (n, 3) world m,
+    x (n, 2) px, a weight). **Static detection** (hysteresis by evidence, counted in frames):
+
+    * entering: a robust (Cauchy-weighted) linear fit of g over the window shows no drift (centre <
+      ``drift_m``, axes < ``drift_deg`` over the window, widened to ``drift_sigmas`` standard errors of the
+      fitted drift); the fit's weights make a few bad frames irrelevant to it;
+    * leaving, slowly: the same test, with the limits :data:`LEAVE_DRIFT` x wider (hysteresis);
+    * leaving, suddenly (the camera was bumped): every frame whose pairs the pooled pose explains clearly worse
+      than the frame's own pose does (median re-projection error over :data:`DISAGREE_RATIO` x its own-pose
+      one, :meth:`_agrees`), and every frame in which nobody fits (:meth:`note_miss`), adds one to a
+      disagreement count; every agreeing frame takes one off; the camera is moving once the count reaches
+      ``leave_frames`` (a camera that starts moving disagrees on every frame; one bad frame adds one).
+
+    **Pooled pose** while static: ONE robust fit over every pooled frame's pairs -- Gauss-Newton on the
+    re-projection residuals e_k with Cauchy weights w_k = 1 / (1 + (|e_k| / (c s))^2) (s the robust standard
+    deviation per coordinate from the residuals' median, c = :data:`CAUCHY_C`) re-computed at every step
+    (IRLS), over at most :data:`MAX_FIT_POINTS` pairs evenly spread; with ``fit_focal`` (a camera without K)
+    the focal length f (fx = fy, principal point held) is a seventh parameter of the same fit, and its
+    variance comes from the fit's information (:attr:`focal`). The pose covariance (:attr:`cov`, (6, 6) of
+    (rvec, tvec)) is ``inflation`` x s^2 (J^T W J)^-1 scaled to every pooled pair. Frames pushed without pairs
+    pool their per-frame poses instead (information-weighted, Cauchy IRLS on their chi^2 distances).
+
+    :meth:`push` returns the pooled z while static, else None (the caller keeps its filtered pose). The drift
+    test and the pooled fit run every ``every`` frames; in between the last answer is returned.
     """
 
-    def __init__(self, config: StaticPoolConfig | None = None, capacity: int = CAPACITY, every: int = SOLVE_EVERY):
+    def __init__(self, config: StaticPoolConfig | None = None, capacity: int = CAPACITY, every: int = SOLVE_EVERY,
+                 inflation: float = 1.0):
         cfg = config or StaticPoolConfig()
         self.window_s, self.min_frames, self.min_span_s = float(cfg.window_s), int(cfg.min_frames), float(cfg.min_span_s)
         self.drift_m, self.drift_rad = float(cfg.drift_m), float(math.radians(cfg.drift_deg))
         self.drift_sigmas = float(cfg.drift_sigmas)
+        self.leave_frames = int(cfg.leave_frames)
+        self.inflation = float(inflation)
         self.cap = int(capacity)
         self.t = np.full(self.cap, -np.inf)
         self.z = np.zeros((self.cap, 6))
         self.H = np.zeros((self.cap, 6, 6))
         self.g = np.zeros((self.cap, 9))
+        self.pairs: list = [None] * self.cap  # per frame (X (n, 3), x (n, 2), weight) or None
         self.k = 0
         self.static = False
         self.every = int(every)
+        self.disagree = 0  # net count of frames that disagree with the pooled pose (static -> moving at leave_frames)
+        self._voted_t = -np.inf
         self._last: np.ndarray | None = None
+        self.cov: np.ndarray | None = None  # (6, 6) covariance of the pooled (rvec, tvec) while static
+        self.median_error = 0.0  # px: the pooled fit's median re-projection error
         self.last_drift = (float("nan"), float("nan"))
-        # a camera without K: each frame's focal length f0 (px), the (rvec, tvec, f) information H7 (7, 7) and
-        # cost gradient g7 (7,) at (z, f0); with them the pooled solve also gives the focal length
-        self.f0 = np.zeros(self.cap)
-        self.H7 = np.zeros((self.cap, 7, 7))
-        self.g7 = np.zeros((self.cap, 7))
-        self.has_f = np.zeros(self.cap, bool)
+        self.K: np.ndarray | None = None  # intrinsics (3, 3) of the pooled pairs (principal point; focal start)
+        self.fit_focal = False
         self.focal: tuple[float, float] | None = None  # pooled (f px, information 1 / px^2) while static
+        self.counts = {"left_static": 0, "disagreed": 0}
 
     def clear(self):
         self.t[:] = -np.inf
+        self.pairs = [None] * self.cap
         self.k = 0
         self.static = False
+        self.disagree = 0
         self._last = None
+        self.cov = None
         self.focal = None
 
-    def consistent(self, z: np.ndarray, S: np.ndarray, max_d2: float = 40.0) -> bool:
-        """Whether a static camera's pooled pose explains the measurement z (6,) of covariance S (6, 6).
-
-        The pose filter resets on an implausible innovation (the camera jerked); its prediction is far
-        more confident than the per-frame fit, so a static camera's noisier frames (few people) reset it
-        too. Such a frame, within ``max_d2`` (the filter's reset threshold) of the pooled pose, keeps the
-        pool."""
+    def consistent(self, z: np.ndarray, S: np.ndarray, max_d2: float = DISAGREE_D2) -> bool:
+        """Whether a static camera's pooled pose explains the measurement z (6,) of covariance S (6, 6): its
+        Mahalanobis distance to the pooled pose is below ``max_d2``. False while not static."""
         if not self.static or self._last is None:
             return False
         r = z - self._last
@@ -83,14 +112,38 @@ class StaticPool:
         except np.linalg.LinAlgError:
             return False
 
+    def note_miss(self, t: float) -> None:
+        """A tracked frame at camera time ``t`` (s) with people in view in which nobody fits the pose: one frame of
+        evidence that a static camera moved."""
+        if self.static and t != self._voted_t:
+            self._voted_t = t
+            self._vote(False)
+
+    def _vote(self, agree: bool) -> None:
+        if agree:
+            self.disagree = max(0, self.disagree - 1)
+            return
+        self.counts["disagreed"] += 1
+        self.disagree += 1
+        if self.disagree >= self.leave_frames:
+            # moving: the frames before the disagreeing run describe where the camera was
+            self.counts["left_static"] += 1
+            self.static = False
+            self.disagree = 0
+            self._last = None
+            self.cov = None
+            self.focal = None
+            older = np.argsort(self.t)[:-self.leave_frames]  # the disagreeing run stays: it is where the camera is
+            self.t[older] = -np.inf
+
     def push(self, t: float, z: np.ndarray, H: np.ndarray, R: np.ndarray, tvec: np.ndarray,
-             focal: tuple[float, np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
+             pairs: tuple[np.ndarray, np.ndarray, float] | None = None, K: np.ndarray | None = None,
+             fit_focal: bool = False) -> np.ndarray | None:
         """Add one frame's measurement; -> pooled z (6,) when the camera is static, else None.
 
-        ``focal`` (f0 px, H7 (7, 7), g7 (7,)): the frame's focal length and the information and gradient of its
-        re-projection cost in (rvec, tvec, f) at (z, f0). When every frame of the window has them, the pooled
-        solve is one Gauss-Newton step on the sum of the frames' quadratic costs -- the camera's focal length
-        from every pooled joint of every frame (:attr:`focal`), and its pose at that focal length."""
+        ``pairs`` (X (n, 3) world m, x (n, 2) px, weight): the frame's matched inlier pairs and their weight in
+        the pooled fit (e.g. 1 / the frame's extrapolation variance factor); ``K`` (3, 3): the intrinsics they
+        were matched under; ``fit_focal``: the camera has no K -- the pooled fit also estimates f."""
         if self.k and self.t[(self.k - 1) % self.cap] == t:
             self.k -= 1  # the same frame again (refined after a refit): replace it
         i = self.k % self.cap
@@ -98,31 +151,88 @@ class StaticPool:
         self.t[i] = t
         self.z[i] = z
         self.H[i] = H
-        self.has_f[i] = focal is not None
-        if focal is not None:
-            self.f0[i], self.H7[i], self.g7[i] = focal
+        self.pairs[i] = pairs
+        if K is not None:
+            self.K = np.array(K, float)
+        self.fit_focal = bool(fit_focal)
         g = self.g[i]
         g[0:3] = R[0]
         g[3:6] = R[2]
         g[6:9] = -R.T @ tvec
+        if self.static and t != self._voted_t:
+            self._voted_t = t
+            self._vote(self._agrees(i))
         if self.k % self.every and self._last is not None:
             return self._last.copy() if self.static else None  # re-solved every ``every`` frames (speed)
         self._last = self._solve(t)
         return None if self._last is None else self._last.copy()
 
+    def _agrees(self, i: int) -> bool:
+        """Whether frame ``i`` agrees with the pooled pose: its pairs' median re-projection error under the pooled
+        pose (and focal length) is below :data:`DISAGREE_RATIO` x the larger of its error under its own pose and the
+        pool's median error (a few bad joints leave the median alone; a camera that moved shifts every joint).
+        Frames without pairs: the Mahalanobis distance of their pose to the pooled one (:meth:`consistent`)."""
+        pairs = self.pairs[i]
+        if pairs is None or self.K is None or self._last is None:
+            return self.consistent(self.z[i].copy(), _safe_inv(self.H[i]))
+        X, x, _ = pairs
+        K = self.K.copy()
+        if self.focal is not None:
+            K[0, 0] = K[1, 1] = self.focal[0]
+        e_pool = _median_error(X, x, opencv_rvec_to_matrix(self._last[:3]), self._last[3:6], K)
+        e_own = _median_error(X, x, opencv_rvec_to_matrix(self.z[i, :3]), self.z[i, 3:6], self.K)
+        return e_pool <= DISAGREE_RATIO * max(e_own, self.median_error, 1.0)
+
     def _solve(self, t: float) -> np.ndarray | None:
         sel = self.t >= t - self.window_s
         n = int(sel.sum())
-        self.static = False
         if n < self.min_frames:
+            self.static = False
             return None
         ts = self.t[sel]
         span = float(ts.max() - ts.min())
         if span < self.min_span_s:
+            self.static = False
             return None
+        if not self._no_drift(sel, ts, span, LEAVE_DRIFT if self.static else 1.0):
+            if self.static:
+                self.counts["left_static"] += 1
+            self.static = False
+            return None
+        start = self._last if self._last is not None else self.z[(self.k - 1) % self.cap].copy()
+        idx = np.flatnonzero(sel)
+        if self.K is not None and all(self.pairs[j] is not None for j in idx):
+            zbar = self._fit_pairs(idx, start)
+        else:
+            zbar = self._fit_poses(sel)
+        if zbar is None:
+            self.static = False
+            return None
+        if not self.static:
+            self.disagree = 0
+        self.static = True
+        return zbar
+
+    def _no_drift(self, sel, ts, span, factor: float = 1.0) -> bool:
+        """The drift test: a linear fit of the window's geometry g (Cauchy IRLS over frames, so that a few bad
+        frames do not decide it) shows no drift of the centre (m) and axes (rad) over the window beyond ``factor``
+        x the limits."""
+        n = len(ts)
         tau = ts - ts.mean()
         G = self.g[sel]
-        slope = tau @ (G - G.mean(0)) / float(tau @ tau)  # (9,) per second
+        w = np.ones(n)
+        for _ in range(3):
+            sw = w.sum()
+            tm = float(w @ tau) / sw
+            Gm = w @ G / sw
+            tc = tau - tm
+            slope = (w * tc) @ (G - Gm) / max(float((w * tc) @ tc), 1e-12)  # (9,) per second
+            res = G - Gm - tc[:, None] * slope
+            dc = np.linalg.norm(res[:, 6:9], axis=1)
+            da = np.maximum(np.linalg.norm(res[:, 0:3], axis=1), np.linalg.norm(res[:, 3:6], axis=1))
+            sc, sa = max(float(np.median(dc)), 1e-6), max(float(np.median(da)), 1e-9)
+            d2 = (dc / sc) ** 2 + (da / sa) ** 2
+            w = 1.0 / (1.0 + d2 / (2 * CAUCHY_C) ** 2)
         drift = slope * span
         dc2 = float(drift[6:9] @ drift[6:9])
         dr2 = max(float(drift[0:3] @ drift[0:3]), float(drift[3:6] @ drift[3:6]))
@@ -130,67 +240,101 @@ class StaticPool:
         lim_c2, lim_r2 = self.drift_m ** 2, self.drift_rad ** 2
         if self.drift_sigmas > 0 and (dc2 > lim_c2 or dr2 > lim_r2):
             # few people: per-frame poses are noisy and so is the fitted drift; the limits widen to
-            # drift_sigmas x the drift's standard error (from the scatter about the linear fit)
-            res = G - G.mean(0) - tau[:, None] * slope
-            se2 = (res * res).sum(0) / max(n - 2, 1) / float(tau @ tau) * span * span  # (9,)
+            # drift_sigmas x the drift's standard error (from the weighted scatter about the linear fit)
+            sw = w.sum()
+            tc = tau - float(w @ tau) / sw
+            se2 = (w[:, None] * res * res).sum(0) / max(sw - 2, 1) / max(float((w * tc) @ tc), 1e-12) * span * span
             k2 = self.drift_sigmas ** 2
             lim_c2 = max(lim_c2, k2 * float(se2[6:9].sum()))
             lim_r2 = max(lim_r2, k2 * max(float(se2[0:3].sum()), float(se2[3:6].sum())))
-        if dc2 > lim_c2 or dr2 > lim_r2:
+        return dc2 <= factor ** 2 * lim_c2 and dr2 <= factor ** 2 * lim_r2
+
+    def _fit_pairs(self, idx: np.ndarray, start: np.ndarray) -> np.ndarray | None:
+        """The pooled robust fit over the pairs of frames ``idx`` from ``start`` (rvec, tvec) -> z (6,); sets
+        :attr:`cov` and, with :attr:`fit_focal`, :attr:`focal`."""
+        X = np.concatenate([self.pairs[j][0] for j in idx])
+        x = np.concatenate([self.pairs[j][1] for j in idx])
+        wf = np.concatenate([np.full(len(self.pairs[j][0]), float(self.pairs[j][2])) for j in idx])
+        n_all = len(X)
+        if n_all < 6:
             return None
-        if self.has_f[sel].all():
-            return self._solve_focal(sel)
+        if n_all > MAX_FIT_POINTS:
+            sub = np.linspace(0, n_all - 1, MAX_FIT_POINTS).round().astype(np.int64)
+            X, x, wf = X[sub], x[sub], wf[sub]
+        K = self.K.copy()
+        f = float(K[0, 0])
+        free_f = self.fit_focal
+        npar = 7 if free_f else 6
+        theta = np.concatenate([start[:6], [f]])
+        s2 = float("nan")
+        A = None
+        for it in range(IRLS_ITERATIONS + 1):
+            K[0, 0] = K[1, 1] = theta[6]
+            R = opencv_rvec_to_matrix(theta[:3])
+            uv, J7 = pose_focal_jacobian(X, R, theta[3:6], K)
+            if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(J7))):
+                return None
+            r = uv - x
+            e = np.sqrt((r * r).sum(1))
+            s = max(float(np.median(e)) / 1.1774, 0.3)  # per-coordinate sigma (median |e| of a 2-D Gaussian)
+            w = wf / (1.0 + (e / (CAUCHY_C * s)) ** 2)
+            J = J7[:, :npar]
+            w2 = np.repeat(w, 2)
+            A = (J * w2[:, None]).T @ J
+            b = (J * w2[:, None]).T @ r.ravel()
+            s2 = float((w2 * r.ravel() ** 2).sum() / max(w2.sum() - npar, 1.0))
+            if it == IRLS_ITERATIONS:
+                break
+            try:
+                step = -np.linalg.solve(A + 1e-9 * np.diag(np.diag(A)) + 1e-12 * np.eye(npar), b)
+            except np.linalg.LinAlgError:
+                return None
+            rot = float(np.linalg.norm(step[:3]))
+            if rot > 0.2:  # a pooled pose moves little between solves; a huge step is a bad linearisation
+                step *= 0.2 / rot
+            theta[:npar] += step
+            if free_f and theta[6] <= 0:
+                return None
+        try:
+            cov = self.inflation * s2 * np.linalg.inv(A) * (len(X) / n_all)  # information of every pooled pair
+        except np.linalg.LinAlgError:
+            return None
+        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(cov))):
+            return None
+        self.cov = cov[:6, :6]
+        self.median_error = float(np.median(e))
+        self.focal = (float(theta[6]), 1.0 / float(cov[6, 6])) if free_f and cov[6, 6] > 0 else None
+        return theta[:6].copy()
+
+    def _fit_poses(self, sel: np.ndarray) -> np.ndarray | None:
+        """Frames pushed without pairs: the information-weighted mean of their poses, Cauchy IRLS on their chi^2
+        distances to it -> z (6,); sets :attr:`cov`."""
         self.focal = None
         Z = self.z[sel]
         Hs = self.H[sel]
         HZ = np.matmul(Hs, Z[:, :, None])[:, :, 0]
+        w = np.ones(len(Z))
         try:
-            zbar = np.linalg.solve(Hs.sum(0), HZ.sum(0))
-            r = Z - zbar
-            d2 = (r * np.matmul(Hs, r[:, :, None])[:, :, 0]).sum(1)
-            w = np.minimum(1.0, np.sqrt(12.6 / np.maximum(d2, 1e-12)))  # Huber on chi^2(6) 95%
-            if (w < 1.0).any():
-                zbar = np.linalg.solve(np.tensordot(w, Hs, axes=1), w @ HZ)
+            for _ in range(4):
+                Hw = np.tensordot(w, Hs, axes=1)
+                zbar = np.linalg.solve(Hw, w @ HZ)
+                r = Z - zbar
+                d2 = (r * np.matmul(Hs, r[:, :, None])[:, :, 0]).sum(1)
+                s2 = max(float(np.median(d2)) / 5.35, 1.0)  # chi^2(6) median 5.35: the scatter's scale
+                w = 1.0 / (1.0 + d2 / (CAUCHY_C ** 2 * 6.0 * s2))
+            self.cov = self.inflation * np.linalg.inv(np.tensordot(w, Hs, axes=1))
         except np.linalg.LinAlgError:
             return None
         if not np.all(np.isfinite(zbar)):
             return None
-        self.static = True
         return zbar
-
-    def _solve_focal(self, sel: np.ndarray) -> np.ndarray | None:
-        """The pooled (rvec, tvec, f) minimising the sum of the window frames' quadratic costs, with one Huber
-        re-weighting of frames whose own optimum is implausibly far from it -> pooled z (6,); sets :attr:`focal`."""
-        self.focal = None
-        th = np.concatenate([self.z[sel], self.f0[sel][:, None]], axis=1)  # (n, 7) expansion points
-        H7, g7 = self.H7[sel], self.g7[sel]
-        b = np.matmul(H7, th[:, :, None])[:, :, 0] - g7  # sum_i H_i (theta - th_i) + g_i = 0
-        try:
-            Hsum = H7.sum(0)
-            theta = np.linalg.solve(Hsum, b.sum(0))
-            opt = th - np.linalg.solve(H7, g7[:, :, None])[:, :, 0]  # each frame's own optimum
-            r = theta - opt
-            d2 = (r * np.matmul(H7, r[:, :, None])[:, :, 0]).sum(1)
-            w = np.minimum(1.0, np.sqrt(14.07 / np.maximum(d2, 1e-12)))  # Huber on chi^2(7) 95%
-            if (w < 1.0).any():
-                Hsum = np.tensordot(w, H7, axes=1)
-                theta = np.linalg.solve(Hsum, w @ b)
-            var_f = float(np.linalg.inv(Hsum)[6, 6])
-        except np.linalg.LinAlgError:
-            return None
-        if not (np.all(np.isfinite(theta)) and theta[6] > 0 and var_f > 0):
-            return None
-        self.static = True
-        self.focal = (float(theta[6]), 1.0 / var_f)
-        return theta[:6].copy()
 
     def holds_focal(self, f_refit: float) -> bool:
         """Whether a finished refit keeps the focal length this pool holds (it still takes the refit's offset):
-        the refit's frames are among the pool's, so it brings no new focal information, and its focal move
-        would clear the pool -- when the pool's focal length is certain (:data:`FOCAL_SIGMA`, as for taking
-        it) and the refit's ``f_refit`` (px) lies within :data:`FOCAL_GATE` of its sigmas. Else the pool may
-        be wrong (built under a wrong pair, or from frames fitted under a focal length far off: its expansion
-        is first order) and the refit wins."""
+        the refit's frames are among the pool's, so it brings no new focal information -- when the pool's focal
+        length is certain (:data:`FOCAL_SIGMA`, as for taking it) and the refit's ``f_refit`` (px) lies within
+        :data:`FOCAL_GATE` of its sigmas. Else the pool may be wrong (built under a wrong pair) and the refit
+        wins."""
         if not (self.static and self.focal is not None):
             return False
         f, info = self.focal
@@ -198,9 +342,27 @@ class StaticPool:
         return sigma < FOCAL_SIGMA and abs(math.log(f_refit / f)) < FOCAL_GATE * sigma
 
 
+def _median_error(X, x, R, t, K) -> float:
+    """Median re-projection error (px) of the pairs X (n, 3) world, x (n, 2) px under (R, t) and K; inf when a
+    point is behind the camera."""
+    c = X @ R.T + t
+    if not (c[:, 2] > 1e-6).all():
+        return float("inf")
+    uv = c[:, :2] / c[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+    return float(np.median(np.linalg.norm(uv - x, axis=1)))
+
+
+def _safe_inv(H: np.ndarray) -> np.ndarray:
+    try:
+        return np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return np.eye(len(H)) * 1e12
+
+
 def pool_survives(offset_before: float, offset_after: float, f_before: float, f_after: float) -> bool:
     """Whether the static pool's frames stay valid after the clock offset moved from ``offset_before`` to
     ``offset_after`` (s) and the focal length from ``f_before`` to ``f_after`` (px): an offset move under
-    :data:`KEEP_OFFSET_S` shifts the LiDAR joints by ~1-4 cm; a focal move under :data:`KEEP_FOCAL` moves
-    depths by as little."""
-    return abs(offset_after - offset_before) < KEEP_OFFSET_S and abs(f_after - f_before) < KEEP_FOCAL * f_before
+    :data:`KEEP_OFFSET_S` shifts the LiDAR joints by ~1-4 cm. The pool holds raw pairs (LiDAR joints, pixels),
+    which a focal length does not change: the pooled fit re-estimates it."""
+    del f_before, f_after
+    return abs(offset_after - offset_before) < KEEP_OFFSET_S

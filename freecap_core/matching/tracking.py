@@ -23,7 +23,7 @@ from ..geometry import (
     project_pinhole,
     project_pinhole_uv,
 )
-from ..pnp import MIN_POINTS, pose_focal_jacobian, pose_jacobian, refine_gn, refine_lm
+from ..pnp import MIN_POINTS, pose_jacobian, refine_gn, refine_lm
 from .camera_pose_filter import PoseFilter
 from .clock_offset_focal import Calibration
 from .config import MatchingConfig
@@ -80,8 +80,7 @@ class PoseTracker:
         self.pairs = pairs
         self.search = search
         self.filter = PoseFilter(config.filter)
-        self.pool = StaticPool(config.static_pool)
-        self.pool_resets = 0  # the filter's resets the pool has seen
+        self.pool = StaticPool(config.static_pool, inflation=config.filter.meas_inflation)
         self.pool_pose = None  # the last pooled pose while the camera counts as static
         self.prev_matched = 0
         self.prediction = None  # the filter's prediction for the first refinement of a frame
@@ -221,21 +220,14 @@ class PoseTracker:
         ei = e[inl]
         # residual variance per coordinate, inflated for errors correlated over joints and frames
         sigma2 = cfg.filter.meas_inflation * max(float(np.mean(ei ** 2)) / 2.0, 0.25)
+        extrap = 1.0
         if cfg.filter.extrapolation_tau_s > 0:
-            sigma2 *= self.calib.extrapolation_inflation(frame.t, cfg.filter.extrapolation_tau_s)
+            extrap = self.calib.extrapolation_inflation(frame.t, cfg.filter.extrapolation_tau_s)
+            sigma2 *= extrap
         if inl.sum() > MAX_LM_POINTS:  # the Jacobian below uses a subsample: scale to all points
             sigma2 *= MAX_LM_POINTS / float(inl.sum())
-        pool_on = cfg.static_pool.window_s > 0
-        pool_f = None
-        if pool_on and self.calib.estimate_focal(frame):
-            # a camera without K: the (rvec, tvec, f) information and gradient of this frame's cost, so a
-            # static camera's pool also estimates the focal length (StaticPool.push)
-            Xs, xs = subsample(X[inl], x[inl], MAX_LM_POINTS)
-            uv, J7 = pose_focal_jacobian(Xs, *new, K)
-            J = J7[:, :6]
-            pool_f = (float(K[0, 0]), (J7.T @ J7 + 1e-9 * np.eye(7)) / sigma2, J7.T @ (uv - xs).ravel() / sigma2)
-        else:
-            J = pose_jacobian(subsample(X[inl], X[inl], MAX_LM_POINTS)[0], *new, K)
+        Xs, xs = subsample(X[inl], x[inl], MAX_LM_POINTS)
+        J = pose_jacobian(Xs, *new, K)
         JtJ = J.T @ J + 1e-9 * np.eye(6)
         try:
             S = sigma2 * np.linalg.inv(JtJ)
@@ -251,16 +243,19 @@ class PoseTracker:
             prediction = self.prediction if self.prediction is not None else self.filter.predict(frame.t)
             z[:3] = same_branch(z[:3], prediction[0][:3])
             zf = self.filter.update(frame.t, z, S, prediction, new[0])
-        if pool_on:
-            if self.filter.resets != self.pool_resets:  # the camera jerked: earlier frames are stale --
-                self.pool_resets = self.filter.resets   # unless it still sits where the pool puts it
-                if not self.pool.consistent(z, S):
-                    self.pool.clear()
-            zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1], focal=pool_f)
+        if cfg.static_pool.window_s > 0:
+            # the frame's pairs join the static pool (weighted down when its LiDAR joints are extrapolated); a
+            # static camera reports the pool's robust fit over every pooled pair, and its filter is held there
+            # (a bad frame is never followed); a camera without K gets its focal length from the same fit
+            est_f = self.calib.estimate_focal(frame)
+            zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1], pairs=(Xs, xs, 1.0 / extrap), K=K,
+                                fit_focal=est_f)
             if zs is not None:
                 zs[:3] = same_branch(zs[:3], zf[:3])
-                zf = zs  # a static camera: the pose pooled over the window
-                if pool_f is not None and self.pool.focal is not None:
+                zf = zs
+                if self.pool.cov is not None:
+                    self.filter.hold(frame.t, zs, self.pool.cov)
+                if est_f and self.pool.focal is not None:
                     self.calib.take_pooled_focal(*self.pool.focal)
         pose_f = (opencv_rvec_to_matrix(zf[:3]), zf[3:].copy())
         self.pool_pose = pose_f if self.pool.static else None

@@ -71,7 +71,7 @@ def _focal_pool_run(seed, f_guesses, with_focal=True, n=90):
     each frame's pose is fitted by LM under a wrong focal length (cycling through ``f_guesses``) and pushed
     to a StaticPool with (or without) its (rvec, tvec, f) information -> (pool, pooled z, true centre)."""
     from freecap_core.geometry import opencv_matrix_to_rvec, project_pinhole
-    from freecap_core.pnp import pose_focal_jacobian, refine_lm
+    from freecap_core.pnp import pose_jacobian, refine_lm
 
     rng = np.random.default_rng(seed)
     f_true, c = 1000.0, np.array([639.5, 359.5])
@@ -87,10 +87,9 @@ def _focal_pool_run(seed, f_guesses, with_focal=True, n=90):
         f0 = f_true * f_guesses[k % len(f_guesses)]
         K0 = np.array([[f0, 0, c[0]], [0, f0, c[1]], [0, 0, 1.0]])
         Rk, tk = refine_lm(X, x, K0, R, t)
-        uv, J7 = pose_focal_jacobian(X, Rk, tk, K0)
-        H7, g7 = J7.T @ J7 / 9.0, J7.T @ (uv - x).ravel() / 9.0
+        J = pose_jacobian(X, Rk, tk, K0)
         z = np.concatenate([opencv_matrix_to_rvec(Rk), tk])
-        zs = pool.push(k / 30.0, z, H7[:6, :6], Rk, tk, focal=(f0, H7, g7) if with_focal else None)
+        zs = pool.push(k / 30.0, z, J.T @ J / 9.0, Rk, tk, pairs=(X, x, 1.0), K=K0, fit_focal=with_focal)
     return pool, zs, -R.T @ t
 
 
