@@ -14,8 +14,7 @@ import math
 
 import numpy as np
 
-from ..geometry import opencv_rvec_to_matrix
-from ..pnp import pose_focal_jacobian
+from ..geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix
 from .config import StaticPoolConfig
 from .costs import same_branch
 
@@ -24,8 +23,8 @@ SOLVE_EVERY = 8  # the drift test and pooled solve run every 8 frames; in betwee
 KEEP_OFFSET_S = 0.03  # a refit moving the clock offset by less keeps the pooled frames (joints move ~1.4 cm / 10 ms)
 FOCAL_SIGMA = 0.02  # the pooled focal length is taken once known to this (relative, 1 sigma)
 FOCAL_GATE = 5.0  # a refit's focal length within this many of the pool's sigmas leaves the pool's standing
-MAX_FIT_POINTS = 2400  # the pooled fit uses at most this many pairs, evenly spread over the window's
-IRLS_ITERATIONS = 5  # Gauss-Newton steps of the pooled fit, each with its Cauchy weights re-computed
+IRLS_ITERATIONS = 3  # Gauss-Newton steps per pooled solve (each from the last solve's answer), Cauchy weights re-computed
+ENTER_AGREE = 0.8  # a camera becomes static only when this share of its window's frames agree with the pooled fit
 CAUCHY_C = 2.385  # the Cauchy loss's scale in robust standard deviations (95 % efficiency on Gaussian noise)
 DISAGREE_D2 = 22.5  # chi^2(6) 99.9 %: a frame's own pose this far (Mahalanobis) from the pooled one disagrees
 LEAVE_DRIFT = 1.25  # a static camera leaves static mode when the robust drift exceeds this x the entry limits
@@ -41,7 +40,9 @@ class StaticPool:
 
     * entering: a robust (Cauchy-weighted) linear fit of g over the window shows no drift (centre <
       ``drift_m``, axes < ``drift_deg`` over the window, widened to ``drift_sigmas`` standard errors of the
-      fitted drift); the fit's weights make a few bad frames irrelevant to it;
+      fitted drift; the fit's weights make a few bad frames irrelevant to it), and at least
+      :data:`ENTER_AGREE` of the window's frames agree with the pooled fit (the test below: a hand-held
+      camera's shake has no drift, but its frames disagree with any one pose);
     * leaving, slowly: the same test, with the limits :data:`LEAVE_DRIFT` x wider (hysteresis);
     * leaving, suddenly (the camera was bumped): every frame whose pairs the pooled pose explains clearly worse
       than the frame's own pose does (median re-projection error over :data:`DISAGREE_RATIO` x its own-pose
@@ -52,7 +53,7 @@ class StaticPool:
     **Pooled pose** while static: ONE robust fit over every pooled frame's pairs -- Gauss-Newton on the
     re-projection residuals e_k with Cauchy weights w_k = 1 / (1 + (|e_k| / (c s))^2) (s the robust standard
     deviation per coordinate from the residuals' median, c = :data:`CAUCHY_C`) re-computed at every step
-    (IRLS), over at most :data:`MAX_FIT_POINTS` pairs evenly spread; with ``fit_focal`` (a camera without K)
+    (IRLS), over every pooled pair; with ``fit_focal`` (a camera without K)
     the focal length f (fx = fy, principal point held) is a seventh parameter of the same fit, and its
     variance comes from the fit's information (:attr:`focal`). The pose covariance (:attr:`cov`, (6, 6) of
     (rvec, tvec)) is ``inflation`` x s^2 (J^T W J)^-1 scaled to every pooled pair. Frames pushed without pairs
@@ -76,6 +77,7 @@ class StaticPool:
         self.H = np.zeros((self.cap, 6, 6))
         self.g = np.zeros((self.cap, 9))
         self.pairs: list = [None] * self.cap  # per frame (X (n, 3), x (n, 2), weight) or None
+        self.own_error = np.zeros(self.cap)  # per frame: median re-projection error (px) under its own pose
         self.k = 0
         self.static = False
         self.every = int(every)
@@ -154,6 +156,8 @@ class StaticPool:
         self.pairs[i] = pairs
         if K is not None:
             self.K = np.array(K, float)
+        if pairs is not None and self.K is not None:
+            self.own_error[i] = _median_error(pairs[0], pairs[1], R, tvec, self.K)
         self.fit_focal = bool(fit_focal)
         g = self.g[i]
         g[0:3] = R[0]
@@ -169,8 +173,8 @@ class StaticPool:
 
     def _agrees(self, i: int) -> bool:
         """Whether frame ``i`` agrees with the pooled pose: its pairs' median re-projection error under the pooled
-        pose (and focal length) is below :data:`DISAGREE_RATIO` x the larger of its error under its own pose and the
-        pool's median error (a few bad joints leave the median alone; a camera that moved shifts every joint).
+        pose (and focal length) is below :data:`DISAGREE_RATIO` x its error under its own pose (at least 1 px): a
+        few bad joints leave the median alone; a camera that moved, or shook, shifts every joint.
         Frames without pairs: the Mahalanobis distance of their pose to the pooled one (:meth:`consistent`)."""
         pairs = self.pairs[i]
         if pairs is None or self.K is None or self._last is None:
@@ -180,8 +184,7 @@ class StaticPool:
         if self.focal is not None:
             K[0, 0] = K[1, 1] = self.focal[0]
         e_pool = _median_error(X, x, opencv_rvec_to_matrix(self._last[:3]), self._last[3:6], K)
-        e_own = _median_error(X, x, opencv_rvec_to_matrix(self.z[i, :3]), self.z[i, 3:6], self.K)
-        return e_pool <= DISAGREE_RATIO * max(e_own, self.median_error, 1.0)
+        return e_pool <= DISAGREE_RATIO * max(self.own_error[i], 1.0)
 
     def _solve(self, t: float) -> np.ndarray | None:
         sel = self.t >= t - self.window_s
@@ -202,7 +205,7 @@ class StaticPool:
         start = self._last if self._last is not None else self.z[(self.k - 1) % self.cap].copy()
         idx = np.flatnonzero(sel)
         if self.K is not None and all(self.pairs[j] is not None for j in idx):
-            zbar = self._fit_pairs(idx, start)
+            zbar = self._fit_pairs(idx, start, check_agreement=not self.static)
         else:
             zbar = self._fit_poses(sel)
         if zbar is None:
@@ -249,41 +252,44 @@ class StaticPool:
             lim_r2 = max(lim_r2, k2 * max(float(se2[0:3].sum()), float(se2[3:6].sum())))
         return dc2 <= factor ** 2 * lim_c2 and dr2 <= factor ** 2 * lim_r2
 
-    def _fit_pairs(self, idx: np.ndarray, start: np.ndarray) -> np.ndarray | None:
-        """The pooled robust fit over the pairs of frames ``idx`` from ``start`` (rvec, tvec) -> z (6,); sets
-        :attr:`cov` and, with :attr:`fit_focal`, :attr:`focal`."""
+    def _fit_pairs(self, idx: np.ndarray, start: np.ndarray, check_agreement: bool) -> np.ndarray | None:
+        """The pooled robust fit over every pair of frames ``idx`` from ``start`` (rvec, tvec) -> z (6,); sets
+        :attr:`cov`, :attr:`median_error` and, with :attr:`fit_focal`, :attr:`focal`. ``check_agreement`` (a
+        camera not yet static): None unless at least :data:`ENTER_AGREE` of the frames agree with the fit
+        (:meth:`_agrees`'s test) -- a hand-held camera's shake passes the drift test, not this one."""
+        sizes = np.array([len(self.pairs[j][0]) for j in idx])
         X = np.concatenate([self.pairs[j][0] for j in idx])
         x = np.concatenate([self.pairs[j][1] for j in idx])
-        wf = np.concatenate([np.full(len(self.pairs[j][0]), float(self.pairs[j][2])) for j in idx])
-        n_all = len(X)
-        if n_all < 6:
+        wf = np.repeat(np.array([float(self.pairs[j][2]) for j in idx]), sizes)
+        n = len(X)
+        if n < 6:
             return None
-        if n_all > MAX_FIT_POINTS:
-            sub = np.linspace(0, n_all - 1, MAX_FIT_POINTS).round().astype(np.int64)
-            X, x, wf = X[sub], x[sub], wf[sub]
-        K = self.K.copy()
-        f = float(K[0, 0])
+        fx, cx, cy = float(self.K[0, 0]), float(self.K[0, 2]), float(self.K[1, 2])
         free_f = self.fit_focal
         npar = 7 if free_f else 6
-        theta = np.concatenate([start[:6], [f]])
-        s2 = float("nan")
-        A = None
-        for it in range(IRLS_ITERATIONS + 1):
-            K[0, 0] = K[1, 1] = theta[6]
-            R = opencv_rvec_to_matrix(theta[:3])
-            uv, J7 = pose_focal_jacobian(X, R, theta[3:6], K)
-            if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(J7))):
-                return None
-            r = uv - x
-            e = np.sqrt((r * r).sum(1))
-            s = max(float(np.median(e)) / 1.1774, 0.3)  # per-coordinate sigma (median |e| of a 2-D Gaussian)
-            w = wf / (1.0 + (e / (CAUCHY_C * s)) ** 2)
-            J = J7[:, :npar]
-            w2 = np.repeat(w, 2)
-            A = (J * w2[:, None]).T @ J
-            b = (J * w2[:, None]).T @ r.ravel()
-            s2 = float((w2 * r.ravel() ** 2).sum() / max(w2.sum() - npar, 1.0))
-            if it == IRLS_ITERATIONS:
+        R = opencv_rvec_to_matrix(start[:3])
+        t = np.array(start[3:6], float)
+        f = fx
+        iterations = IRLS_ITERATIONS * (2 if check_agreement else 1)  # a first solve starts from one frame's pose
+        for it in range(iterations + 1):
+            q = X @ R.T  # (n, 3) rotated points; camera frame = q + t
+            pc = q + t
+            front = pc[:, 2] > 1e-3
+            iz = 1.0 / np.where(front, pc[:, 2], 1.0)
+            u = f * pc[:, 0] * iz + cx
+            v = f * pc[:, 1] * iz + cy
+            ru, rv = u - x[:, 0], v - x[:, 1]
+            e = np.hypot(ru, rv)
+            s = max(float(np.median(e[front])) / 1.1774 if front.any() else 1.0, 0.3)  # per-coordinate sigma
+            w = np.where(front, wf / (1.0 + (e / (CAUCHY_C * s)) ** 2), 0.0)
+            # d(u, v) / d(pc); left rotation perturbation d: d pc = d x q, so du/dd = q x (du/dpc)
+            au = np.stack([f * iz, np.zeros(n), -f * pc[:, 0] * iz * iz], 1)
+            av = np.stack([np.zeros(n), f * iz, -f * pc[:, 1] * iz * iz], 1)
+            Ju = np.concatenate([np.cross(q, au), au, (pc[:, 0] * iz)[:, None]], 1)[:, :npar]
+            Jv = np.concatenate([np.cross(q, av), av, (pc[:, 1] * iz)[:, None]], 1)[:, :npar]
+            A = (Ju * w[:, None]).T @ Ju + (Jv * w[:, None]).T @ Jv
+            b = (Ju * w[:, None]).T @ ru + (Jv * w[:, None]).T @ rv
+            if it == iterations:
                 break
             try:
                 step = -np.linalg.solve(A + 1e-9 * np.diag(np.diag(A)) + 1e-12 * np.eye(npar), b)
@@ -292,19 +298,36 @@ class StaticPool:
             rot = float(np.linalg.norm(step[:3]))
             if rot > 0.2:  # a pooled pose moves little between solves; a huge step is a bad linearisation
                 step *= 0.2 / rot
-            theta[:npar] += step
-            if free_f and theta[6] <= 0:
-                return None
+            R = opencv_rvec_to_matrix(step[:3]) @ R
+            t = t + step[3:6]
+            if free_f:
+                f += float(step[6])
+                if f <= 0:
+                    return None
+        s2 = float((w * (ru * ru + rv * rv)).sum() / max(2.0 * w.sum() - npar, 1.0))
         try:
-            cov = self.inflation * s2 * np.linalg.inv(A) * (len(X) / n_all)  # information of every pooled pair
+            cov = self.inflation * s2 * np.linalg.inv(A)  # (left perturbation, tvec[, f])
         except np.linalg.LinAlgError:
             return None
-        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(cov))):
+        rvec = same_branch(opencv_matrix_to_rvec(R), start[:3])
+        if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(t)) and np.all(np.isfinite(cov))):
             return None
+        if check_agreement:
+            k = np.concatenate([[0], np.cumsum(sizes)])
+            agree = 0
+            for a, j in enumerate(idx):
+                e_pool = float(np.median(e[k[a]:k[a + 1]]))
+                agree += e_pool <= DISAGREE_RATIO * max(self.own_error[j], 1.0)
+            if agree < ENTER_AGREE * len(idx):
+                return None
+        M = _rvec_jacobian(R, rvec)  # d rvec / d (left perturbation)
+        T = np.eye(npar)
+        T[:3, :3] = M
+        cov = T @ cov @ T.T
         self.cov = cov[:6, :6]
-        self.median_error = float(np.median(e))
-        self.focal = (float(theta[6]), 1.0 / float(cov[6, 6])) if free_f and cov[6, 6] > 0 else None
-        return theta[:6].copy()
+        self.median_error = float(np.median(e[front])) if front.any() else float("inf")
+        self.focal = (f, 1.0 / float(cov[6, 6])) if free_f and cov[6, 6] > 0 else None
+        return np.concatenate([rvec, t])
 
     def _fit_poses(self, sel: np.ndarray) -> np.ndarray | None:
         """Frames pushed without pairs: the information-weighted mean of their poses, Cauchy IRLS on their chi^2
@@ -340,6 +363,18 @@ class StaticPool:
         f, info = self.focal
         sigma = 1.0 / (f * math.sqrt(info))  # relative
         return sigma < FOCAL_SIGMA and abs(math.log(f_refit / f)) < FOCAL_GATE * sigma
+
+
+def _rvec_jacobian(R: np.ndarray, rvec: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """d rvec / d delta (3, 3) at R = rotation of ``rvec``, for R' = exp([delta]x) R (central differences)."""
+    M = np.zeros((3, 3))
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = h
+        rp = same_branch(opencv_matrix_to_rvec(opencv_rvec_to_matrix(d) @ R), rvec)
+        rm = same_branch(opencv_matrix_to_rvec(opencv_rvec_to_matrix(-d) @ R), rvec)
+        M[:, k] = (rp - rm) / (2 * h)
+    return M
 
 
 def _median_error(X, x, R, t, K) -> float:

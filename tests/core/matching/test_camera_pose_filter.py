@@ -70,3 +70,68 @@ def test_pose_filter_centre_state():
         # couples into tvec, averaged it to 6-7 cm (seeds 0-2), the centre state to < 5 cm
         assert c_new < 0.05
         assert r_new < 0.6 * shake  # the rotation still follows the 1 deg shake
+
+
+def _moving_measurements(seed, n=150, fps=30.0, outliers=(), jerk_at=None):
+    """A camera moving at 0.8 m/s with a 6 deg/s pan, measured with 5 cm / 0.3 deg noise per axis at ``fps``:
+    -> list of (t, z (rvec, tvec), Sz (6, 6), true centre, true R). Frames in ``outliers`` are measured 1.5 m and
+    15 deg off (a frame of bad wrists, a wrong match); from frame ``jerk_at`` on the camera sits 1 m further
+    along x (a real jerk)."""
+    from freecap_core.geometry import opencv_rvec_to_matrix
+
+    g = np.random.default_rng(seed)
+    base = Rotation.from_euler("xyz", [95.0, 0.0, 10.0], degrees=True)
+    S = np.diag([np.radians(0.3) ** 2] * 3 + [0.05 ** 2] * 3)
+    out = []
+    for k in range(n):
+        tt = k / fps
+        R = (Rotation.from_euler("z", 6.0 * tt, degrees=True) * base).as_matrix()
+        c = np.array([2.0 + 0.8 * tt, -8.0, 1.5]) + (np.array([1.0, 0, 0]) if jerk_at is not None and k >= jerk_at
+                                                       else 0.0)
+        rv = Rotation.from_matrix(R).as_rotvec() + g.normal(0, np.radians(0.3), 3)
+        cm = c + g.normal(0, 0.05, 3)
+        if k in outliers:
+            rv = rv + np.radians(15.0) * np.array([0.0, 0.0, 1.0])
+            cm = cm + np.array([1.5, 0.0, 0.0])
+        Rm = opencv_rvec_to_matrix(rv)
+        Jt = np.zeros((6, 6))
+        Jt[:3, :3] = np.eye(3)
+        Jt[3:, 3:] = -Rm
+        out.append((tt, np.r_[rv, -Rm @ cm], Jt @ S @ Jt.T, c, R))
+    return out
+
+
+def _errors(filt, meas):
+    from freecap_core.geometry import opencv_rvec_to_matrix
+
+    c_err, r_err = [], []
+    for k, (tt, z, Sz, c, R) in enumerate(meas):
+        if k == 0:
+            filt.init(tt, z, Sz)
+            out = z
+        else:
+            out = filt.update(tt, z, Sz)
+        Rf = opencv_rvec_to_matrix(out[:3])
+        c_err.append(np.linalg.norm(-Rf.T @ out[3:] - c))
+        r_err.append(np.degrees(Rotation.from_matrix(Rf @ R.T).magnitude()))
+    return np.array(c_err), np.array(r_err)
+
+
+def test_pose_filter_smooths_a_moving_camera_and_never_follows_a_bad_frame():
+    # A moving camera (0.8 m/s, 6 deg/s pan) with a bad frame every 25 frames (1.5 m / 15 deg off): the constant-
+    # velocity filter recovers the truth below the per-frame noise (8.7 cm, 0.5 deg in norm) and no bad frame moves
+    # it. Measured, seeds 0-2: centre median 3.1-3.7 cm, worst frame after 1 s 7.4-9.2 cm, rotation median
+    # 0.36-0.39 deg, worst 0.9-1.1 deg (the same without bad frames: 2.9-3.7 cm, 0.34-0.37 deg). The filter before
+    # issue 18's step 5 jumped onto every bad frame: worst 1.55-1.65 m and 13.6-13.8 deg.
+    bad = set(range(30, 150, 25))
+    for seed in range(3):
+        c_err, r_err = _errors(PoseFilter(FilterConfig()), _moving_measurements(seed, outliers=bad))
+        assert np.median(c_err[30:]) < 0.05 and np.median(r_err[30:]) < 0.45
+        assert c_err[30:].max() < 0.15 and r_err[30:].max() < 1.5  # the bad frames included
+    # a real jerk (the camera sits 1 m further from frame 60 on) is followed once three frames agree on it (frames
+    # 62-63, measured), by one restart on their constant-velocity fit
+    for seed in range(3):
+        f = PoseFilter(FilterConfig())
+        c_err, _ = _errors(f, _moving_measurements(seed, jerk_at=60))
+        assert f.resets == 1 and c_err[64:].max() < 0.2
+        assert c_err[60] > 0.8  # the first frame of the jerk is not followed (it could be a bad frame)

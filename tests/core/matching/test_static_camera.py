@@ -188,3 +188,51 @@ def test_static_camera_relocks_on_the_first_frame_after_a_loss():
     k = int(np.flatnonzero(t_true >= 3.5)[0])
     assert ests[k].status == "searching" and len(ests[k].matches) == 0
     assert score(mv, ests)["false"] <= 0.005 and m.state.acquisitions >= 2
+
+
+def _pose_after_a_bad_frame(seed, P, kind, k_bad=100):
+    """A static camera (fixture scene, 5 s) whose frame ``k_bad`` (3.3 s, the camera pooled static) is bad: every
+    person's wrists 150 px off (``kind`` "wrists") or every keypoint 60 / 30 px off ("shift") -> (largest rotation
+    change deg, largest centre change m of the reported pose over that frame and the 11 after it, against the
+    frame before; whether the camera stayed static throughout)."""
+    from freecap_core.frames import CameraKeypoints
+    from freecap_core.geometry import angle_between_deg
+
+    sc = make_scene(seed, P=P, seconds=5.0)
+    m = CameraMatcher("cam0")
+    out, k = [], -1
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        k += 1
+        if k == k_bad:
+            kp = f.keypoints.copy()
+            if kind == "wrists":
+                kp[:, [9, 10]] += np.array([150.0, 0.0])
+            else:
+                kp += np.array([60.0, 30.0])
+            f = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, kp, f.scores, K=f.K, track_ids=f.track_ids)
+        out.append((m.process(f), m.is_static))
+    e0 = out[k_bad - 1][0]
+    c0 = -e0.R_cam_from_world.T @ e0.t_cam_from_world
+    dr, dc = [], []
+    for e, _ in out[k_bad:k_bad + 12]:
+        assert e.R_cam_from_world is not None
+        dr.append(angle_between_deg(e.R_cam_from_world, e0.R_cam_from_world))
+        dc.append(float(np.linalg.norm(-e.R_cam_from_world.T @ e.t_cam_from_world - c0)))
+    return max(dr), max(dc), all(s for _, s in out[k_bad - 1:k_bad + 12])
+
+
+def test_a_single_bad_frame_leaves_a_static_cameras_pose_unchanged():
+    # One bad frame on a static camera: its reported pose does not move beyond the pooled fit's own slow drift.
+    # Measured (seeds 0-2, 2 and 5 people, wrists 150 px off or every keypoint 60/30 px off): at most 0.18 deg and
+    # 4.5 cm over the 12 frames from the bad one (2 people), 0.05 deg / 1 cm (5 people), static throughout. Before
+    # the pooled fit and its hysteresis, the shifted frame reset the filter, cleared the pool and the camera left
+    # static mode: 2-48 deg and 0.09-6.5 m (seed 2, 2 people: 48 deg / 6.5 m, the real video's runaway).
+    for seed in range(3):
+        for P in (2, 5):
+            for kind in ("wrists", "shift"):
+                dr, dc, static = _pose_after_a_bad_frame(seed, P, kind)
+                assert static
+                assert dr < (0.3 if P == 2 else 0.1) and dc < (0.06 if P == 2 else 0.02)
