@@ -36,7 +36,9 @@ class PoseFilter:
     * NIS <= :data:`ADAPT_NIS`: the Kalman update;
     * ADAPT_NIS < NIS <= :data:`REJECT_NIS`: the update with the measurement covariance scaled by NIS /
       ADAPT_NIS (a Huber weight: the measurement's pull is bounded), and the full process noise restored;
-    * NIS > REJECT_NIS: rejected -- the state is the prediction (a bad frame is never followed). When
+    * NIS > REJECT_NIS and the frame's own data reject the prediction (``supported``: every joint moved, a
+      jerk): the filter restarts on the measurement, keeping its velocity;
+    * NIS > REJECT_NIS otherwise: rejected -- the state is the prediction (a bad frame is never followed). When
       :data:`JERK_RUN` consecutive measurements are rejected and a constant-velocity fit over them explains
       them (residual chi^2 below :data:`JERK_CHI2`), the camera really moved: the filter restarts on that
       fit's pose and velocity (``resets`` counts these).
@@ -136,9 +138,13 @@ class PoseFilter:
         _, F, Q = self._fq
         return F @ self.x, F @ self.P @ F.T + Q
 
-    def update(self, t, z, S, prediction=None, R=None) -> np.ndarray:
+    def update(self, t, z, S, prediction=None, R=None, supported: bool = False) -> np.ndarray:
         """Fuse the measurement z = (rvec, tvec) (6,) of covariance S (6, 6) at time t -> the filtered (rvec, tvec)
-        (6,). ``prediction``: :meth:`predict`'s answer for t when the caller has it."""
+        (6,). ``prediction``: :meth:`predict`'s answer for t when the caller has it. ``supported``: the frame's own
+        data reject the prediction (its pairs' median re-projection error under the predicted pose is several
+        times that under the measured one: every joint moved, not a few) -- an implausible innovation is then a
+        jerk of the camera, and the filter restarts on the measurement (keeping its velocity) instead of
+        rejecting it."""
         x, P = self.predict(t) if prediction is None else prediction
         z, S = self.to_state(z.copy(), S, R)
         z[:3] = same_branch(z[:3], x[:3])  # rvec is a chart: keep the measurement on the prediction's branch
@@ -154,6 +160,14 @@ class PoseFilter:
         else:
             self.scale = max(self.adaptive_min, self.scale * 0.85)
         self.t = float(t)
+        if supported and np.isfinite(nis) and nis > REJECT_NIS:
+            self.resets += 1
+            self.x = np.concatenate([z, x[6:]])
+            self.P = np.zeros((12, 12))
+            self.P[:6, :6] = S
+            self.P[6:, 6:] = np.diag(np.array([0.5] * 3 + [2.0] * 3) ** 2)
+            self._run.clear()
+            return self.pose_vector(self.x)
         if not np.isfinite(nis) or nis > REJECT_NIS:
             self.rejected += 1
             self._run.append((float(t), z, S))

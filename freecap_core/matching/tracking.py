@@ -46,6 +46,7 @@ TRACK_LM_ITERATIONS = 2  # Gauss-Newton iterations from the filter's prediction:
 TWO_PASS_FIT = 0.5  # a tracked frame whose every detection is matched below this x gate skips the loose pass
 MOTION_WINDOW_S = 1.5  # the motion carried through a loss is fitted over this many seconds of tracked frames
 MAX_HITS = 30.0  # evidence (frames) of a pair saturates here
+JERK_SUPPORT = 2.5  # a frame whose median error under the prediction is this x that under its fit has jerked
 
 
 class PairBook:
@@ -226,7 +227,7 @@ class PoseTracker:
             sigma2 *= extrap
         if inl.sum() > MAX_LM_POINTS:  # the Jacobian below uses a subsample: scale to all points
             sigma2 *= MAX_LM_POINTS / float(inl.sum())
-        Xs, xs = subsample(X[inl], x[inl], MAX_LM_POINTS)
+        Xs = subsample(X[inl], X[inl], MAX_LM_POINTS)[0]
         J = pose_jacobian(Xs, *new, K)
         JtJ = J.T @ J + 1e-9 * np.eye(6)
         try:
@@ -242,14 +243,29 @@ class PoseTracker:
         else:
             prediction = self.prediction if self.prediction is not None else self.filter.predict(frame.t)
             z[:3] = same_branch(z[:3], prediction[0][:3])
-            zf = self.filter.update(frame.t, z, S, prediction, new[0])
+            # the frame's own verdict on the prediction: its inlier pairs' median error under the predicted pose
+            # against that under the measured one (a jerk moves every joint; a few bad joints move the median little)
+            pr = self.filter.pose(prediction[0])
+            e_pred = fast_median(np.linalg.norm(project_pinhole(X[inl], *pr, K) - x[inl], axis=-1))
+            supported = bool(e_pred > JERK_SUPPORT * max(fast_median(ei), 1.0))
+            zf = self.filter.update(frame.t, z, S, prediction, new[0], supported=supported)
         if cfg.static_pool.window_s > 0:
             # the frame's pairs join the static pool (weighted down when its LiDAR joints are extrapolated); a
             # static camera reports the pool's robust fit over every pooled pair, and its filter is held there
             # (a bad frame is never followed); a camera without K gets its focal length from the same fit
             est_f = self.calib.estimate_focal(frame)
-            zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1], pairs=(Xs, xs, 1.0 / extrap), K=K,
-                                fit_focal=est_f)
+            lidar = self.calib.lidar
+            span = lidar.t_range
+            source = None
+            if span is not None:
+                self.pool.refresh(lidar.at, span[1])
+                t_lidar = frame.t + self.calib.offset
+                if t_lidar > span[1]:
+                    # extrapolated LiDAR joints: the pool re-interpolates them once the next sweep is in
+                    rr, jj = np.nonzero(m)
+                    source = (t_lidar, lids[rows][rr][inl], jj[inl])
+            zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1], pairs=(X[inl], x[inl], 1.0 / extrap),
+                                K=K, fit_focal=est_f, source=source)
             if zs is not None:
                 zs[:3] = same_branch(zs[:3], zf[:3])
                 zf = zs
