@@ -78,10 +78,6 @@ class StaticPool:
         self.g = np.zeros((self.cap, 9))
         self.pairs: list = [None] * self.cap  # per frame (X (n, 3), x (n, 2), weight) or None
         self.own_error = np.zeros(self.cap)  # per frame: median re-projection error (px) under its own pose
-        # per frame whose LiDAR joints were extrapolated past the newest sweep when pushed: (LiDAR t, LiDAR track id
-        # (n,), PCM joint index (n,)) of its pairs, re-interpolated once the next sweep is in (:meth:`refresh`)
-        self.source: list = [None] * self.cap
-        self.pending: list = []  # (slot, camera t) of such frames, oldest first
         self.k = 0
         self.static = False
         self.every = int(every)
@@ -99,8 +95,6 @@ class StaticPool:
     def clear(self):
         self.t[:] = -np.inf
         self.pairs = [None] * self.cap
-        self.source = [None] * self.cap
-        self.pending = []
         self.k = 0
         self.static = False
         self.disagree = 0
@@ -146,14 +140,12 @@ class StaticPool:
 
     def push(self, t: float, z: np.ndarray, H: np.ndarray, R: np.ndarray, tvec: np.ndarray,
              pairs: tuple[np.ndarray, np.ndarray, float] | None = None, K: np.ndarray | None = None,
-             fit_focal: bool = False, source: tuple[float, np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
+             fit_focal: bool = False) -> np.ndarray | None:
         """Add one frame's measurement; -> pooled z (6,) when the camera is static, else None.
 
         ``pairs`` (X (n, 3) world m, x (n, 2) px, weight): the frame's matched inlier pairs and their weight in
         the pooled fit (e.g. 1 / the frame's extrapolation variance factor); ``K`` (3, 3): the intrinsics they
-        were matched under; ``fit_focal``: the camera has no K -- the pooled fit also estimates f. ``source``
-        (LiDAR time s, LiDAR track id (n,), PCM joint index (n,) of every pair): the pairs' LiDAR joints were
-        extrapolated past the newest sweep -- :meth:`refresh` re-interpolates them once the next sweep is in."""
+        were matched under; ``fit_focal``: the camera has no K -- the pooled fit also estimates f."""
         if self.k and self.t[(self.k - 1) % self.cap] == t:
             self.k -= 1  # the same frame again (refined after a refit): replace it
         i = self.k % self.cap
@@ -162,10 +154,6 @@ class StaticPool:
         self.z[i] = z
         self.H[i] = H
         self.pairs[i] = pairs
-        ok_source = source is not None and pairs is not None and len(source[1]) == len(pairs[0])
-        self.source[i] = source if ok_source else None
-        if ok_source:
-            self.pending.append((i, float(t)))
         if K is not None:
             self.K = np.array(K, float)
         if pairs is not None and self.K is not None:
@@ -182,35 +170,6 @@ class StaticPool:
             return self._last.copy() if self.static else None  # re-solved every ``every`` frames (speed)
         self._last = self._solve(t)
         return None if self._last is None else self._last.copy()
-
-    def refresh(self, lidar_at, newest_t: float) -> int:
-        """Re-interpolate the pairs of pooled frames pushed with extrapolated LiDAR joints (``source``) whose LiDAR
-        time now lies at or before the newest sweep ``newest_t`` (s): their LiDAR joints come from
-        ``lidar_at(t_lidar)`` -> (track ids (P,), PCM joints (P, J, 3), confidences (P, J)), and they count in
-        full. Each frame is refreshed once (one buffer look-up per camera frame) -> frames refreshed."""
-        done = 0
-        keep = []
-        for i, t_cam in self.pending:
-            src = self.source[i]
-            if self.t[i] != t_cam or self.pairs[i] is None or src is None:
-                continue  # the slot was reused, replaced or cleared
-            t_lidar, lid, joint = src
-            if t_lidar > newest_t:
-                keep.append((i, t_cam))
-                continue
-            self.source[i] = None
-            ids, X3, w3 = lidar_at(t_lidar)
-            x = self.pairs[i][1]
-            if len(ids) == 0 or len(x) != len(lid):
-                continue
-            a = np.minimum(np.searchsorted(ids, lid), len(ids) - 1)
-            ok = ids[a] == lid
-            ok[ok] = w3[a[ok], joint[ok]] > 0
-            if ok.sum() >= 6:
-                self.pairs[i] = (np.ascontiguousarray(X3[a[ok], joint[ok]]), np.ascontiguousarray(x[ok]), 1.0)
-                done += 1
-        self.pending = keep
-        return done
 
     def _agrees(self, i: int) -> bool:
         """Whether frame ``i`` agrees with the pooled pose: its pairs' median re-projection error under the pooled

@@ -254,18 +254,8 @@ class PoseTracker:
             # static camera reports the pool's robust fit over every pooled pair, and its filter is held there
             # (a bad frame is never followed); a camera without K gets its focal length from the same fit
             est_f = self.calib.estimate_focal(frame)
-            lidar = self.calib.lidar
-            span = lidar.t_range
-            source = None
-            if span is not None:
-                self.pool.refresh(lidar.at, span[1])
-                t_lidar = frame.t + self.calib.offset
-                if t_lidar > span[1]:
-                    # extrapolated LiDAR joints: the pool re-interpolates them once the next sweep is in
-                    rr, jj = np.nonzero(m)
-                    source = (t_lidar, lids[rows][rr][inl], jj[inl])
             zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1], pairs=(X[inl], x[inl], 1.0 / extrap),
-                                K=K, fit_focal=est_f, source=source)
+                                K=K, fit_focal=est_f)
             if zs is not None:
                 zs[:3] = same_branch(zs[:3], zf[:3])
                 zf = zs

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from fixtures.matching_scenes import LidarPersons, make_scene, run, score
 from scipy.spatial.transform import Rotation
 
@@ -236,3 +237,61 @@ def test_a_single_bad_frame_leaves_a_static_cameras_pose_unchanged():
                 dr, dc, static = _pose_after_a_bad_frame(seed, P, kind)
                 assert static
                 assert dr < (0.3 if P == 2 else 0.1) and dc < (0.06 if P == 2 else 0.02)
+
+
+def _static_camera_errors(scene, camera_id, after_s=5.0, faults=None, fault_seed=0):
+    """Run one camera of a synthetic scene (freecap_core.synthetic) through a matcher -> (median rotation error deg,
+    median centre error cm over its frames from ``after_s`` s of LiDAR time, focal length error % at the end)."""
+    from freecap_core.frames import CameraKeypoints
+    from freecap_core.geometry import angle_between_deg
+
+    ct = scene.ground_truth.cameras[camera_id]
+    m = CameraMatcher(camera_id)
+    rot, cen = [], []
+    for f in scene.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        if not isinstance(f, CameraKeypoints) or f.camera_id != camera_id:
+            continue
+        if faults is not None:
+            from freecap_core.synthetic.wide import apply_faults
+
+            f, _ = apply_faults(f, ct.detection_persons(f.seq), faults, fault_seed)
+            if f is None:
+                continue
+        e = m.process(f)
+        if ct.t_lidar[f.seq] < ct.t_lidar[0] + after_s or e.R_cam_from_world is None:
+            continue
+        R, t = ct.R_cam_from_world[f.seq], ct.t_cam_from_world[f.seq]
+        rot.append(angle_between_deg(e.R_cam_from_world, R))
+        cen.append(100 * float(np.linalg.norm(-e.R_cam_from_world.T @ e.t_cam_from_world + R.T @ t)))
+    return float(np.median(rot)), float(np.median(cen)), abs(m.state.focal_px / ct.K[0, 0] - 1) * 100
+
+
+@pytest.mark.slow
+def test_static_camera_without_K_within_its_floor_after_5_s():
+    # The benchmark's no_K scene (train split, seed 0, 8 s): its static camera without K, scored from 5 s on. Its
+    # floor (services.offline.bench.matching.pose_floor: one Huber fit of pose and focal length to every frame
+    # with the true pairs and clock) is 0.101 deg / 6.59 cm / focal 0.81 %; the pooled robust fit gives 0.062 deg /
+    # 3.3 cm / 0.55 % (measured): within 1.1x the floor (the floor's Huber fit trims less than the matcher's
+    # inlier gate and Cauchy weights do). Most static cameras are not (docs/matching.md: 1.1-1.9x).
+    from services.offline.bench.matching import benchmark_scene
+
+    scene, _ = benchmark_scene("no_K", 0)
+    rot, cen, focal = _static_camera_errors(scene, "static_noK")
+    assert rot < 1.1 * 0.101 and cen < 1.1 * 6.59 and focal < 1.1 * 0.81
+
+
+@pytest.mark.slow
+def test_focal_length_without_K_recovered_on_a_validation_scene():
+    # Validation scene wide2 (the wide distribution's validation seed 2: 6 people, procedural motions, detector
+    # faults), its static camera without K. Its floor's focal length (pose_floor, fault-free keypoints) is 0.47 %
+    # off; the matcher's (the pooled fit's, with faults) 0.14 % (measured); the issue's bound is 3 % wherever the
+    # floor is within 1.5 %. Reported, never tuned on.
+    from freecap_core.synthetic import build_scene
+    from freecap_core.synthetic.wide import DetectorFaults, wide_scene_config
+
+    scene = build_scene(wide_scene_config(2, "validation"), seed=2, seconds=6.0)
+    _, _, focal = _static_camera_errors(scene, "static1", faults=DetectorFaults(), fault_seed=2)
+    assert focal < 3.0
