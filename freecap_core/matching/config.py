@@ -219,8 +219,7 @@ class GuardConfig:
     lower: recovers sooner, costs more searches).
     gate: the loose gate (normalised cost, (0, 1]) of the guard's and the re-lock's refits.
     near_deg: a candidate within this angle (deg, >= 0) of the last good pose needs one person more than
-    the tracked pose, a farther one more; also the largest move of a static camera a degraded search may
-    take without explaining most people.
+    the tracked pose, a farther one more.
     near_m: for a camera with K, "near" also needs the centre within this many metres (>= 0, plus 2 m/s x the
     good pose's age; 0 = angle only).
     """

@@ -17,7 +17,6 @@ import numpy as np
 
 from ..bodypose import NUM_PCM
 from ..geometry import (
-    angle_between_deg,
     opencv_matrix_to_rvec,
     opencv_rvec_to_matrix,
     project_pinhole,
@@ -91,7 +90,6 @@ class PoseTracker:
         self.bad_frames = 0
         self.tracked_frames = 0
         self.last_good_t: float | None = None
-        self.counts = {"static_kept": 0}  # degraded searches whose far pose a static camera refused
 
     @property
     def is_static(self) -> bool:
@@ -310,8 +308,9 @@ class PoseTracker:
     def degraded_search(self, ctx: FrameContext, pred, usable, n_usable: int, res: Refined | None) -> Refined | None:
         """The tracked fit degraded for a few frames: a full proposal search (the prediction as one proposal),
         refined; its fit replaces ``res`` when it matches at least as many people. A camera the pool holds
-        static refuses a pose over ``guards.near_deg`` from its pooled one that explains no more than half of
-        the people in view (two people crossing: the mirrored camera fits one of them)."""
+        static keeps its pool: the searched pose is one frame of evidence against the pooled pose, which it
+        keeps reporting until the pool's hysteresis says the camera moved (two people crossing: the mirrored
+        camera fits one of them for a frame or two)."""
         cfg = self.config
         K, rec, X3, w3, lids = ctx.K, ctx.rec, ctx.X3, ctx.w3, ctx.lids
         bp = self.search.body_pose_cost(X3, w3, rec.x2, rec.w2, K, ctx.frame.image_size, usable)
@@ -319,14 +318,11 @@ class PoseTracker:
         if om is not None and len(om.rows):
             rows, cols = om.rows, om.cols
             pose1, _, _ = self.search.pose_from_pairs(X3, w3, rec.x2, rec.w2, rows, cols, K, init=om.pose)
-            if pose1 is not None and self.pool.static and self.pool_pose is not None \
-                    and 2 * len(rows) <= n_usable and angle_between_deg(pose1[0], self.pool_pose[0]) > cfg.guards.near_deg:
-                self.counts["static_kept"] += 1
-                pose1 = None
             if pose1 is not None:
                 for a, b in zip(rows, cols):
                     self.pairs.pairs[int(rec.tids[b])] = int(lids[a])
-                res2 = self.refine(ctx, pose1, cfg.gate, init_filter=True)
+                # a static camera keeps its pool: the searched pose is one frame of evidence against the pooled one
+                res2 = self.refine(ctx, pose1, cfg.gate, init_filter=True, keep_pool=self.pool.static)
                 if res2 is not None and (res is None or len(res2.rows) >= len(res.rows)):
                     res = res2
         return res
