@@ -23,7 +23,8 @@ SOLVE_EVERY = 8  # the drift test and pooled solve run every 8 frames; in betwee
 KEEP_OFFSET_S = 0.03  # a refit moving the clock offset by less keeps the pooled frames (joints move ~1.4 cm / 10 ms)
 FOCAL_SIGMA = 0.02  # the pooled focal length is taken once known to this (relative, 1 sigma)
 FOCAL_GATE = 5.0  # a refit's focal length within this many of the pool's sigmas leaves the pool's standing
-IRLS_ITERATIONS = 3  # Gauss-Newton steps per pooled solve (each from the last solve's answer), Cauchy weights re-computed
+IRLS_ITERATIONS = 2  # Gauss-Newton steps per pooled solve (each from the last solve's answer), Cauchy weights re-computed
+FRAME_PAIRS = 48  # pairs a frame keeps for the pooled fit (spread over its inliers): <= 12288 pairs per solve
 ENTER_AGREE = 0.8  # a camera becomes static only when this share of its window's frames agree with the pooled fit
 CAUCHY_C = 2.385  # the Cauchy loss's scale in robust standard deviations (95 % efficiency on Gaussian noise)
 DISAGREE_D2 = 22.5  # chi^2(6) 99.9 %: a frame's own pose this far (Mahalanobis) from the pooled one disagrees
@@ -53,7 +54,8 @@ class StaticPool:
     **Pooled pose** while static: ONE robust fit over every pooled frame's pairs -- Gauss-Newton on the
     re-projection residuals e_k with Cauchy weights w_k = 1 / (1 + (|e_k| / (c s))^2) (s the robust standard
     deviation per coordinate from the residuals' median, c = :data:`CAUCHY_C`) re-computed at every step
-    (IRLS), over every pooled pair; with ``fit_focal`` (a camera without K)
+    (IRLS), over every pooled pair (at most :data:`FRAME_PAIRS` per frame, chosen once when it is pushed); with
+    ``fit_focal`` (a camera without K)
     the focal length f (fx = fy, principal point held) is a seventh parameter of the same fit, and its
     variance comes from the fit's information (:attr:`focal`). The pose covariance (:attr:`cov`, (6, 6) of
     (rvec, tvec)) is ``inflation`` x s^2 (J^T W J)^-1 scaled to every pooled pair. Frames pushed without pairs
@@ -153,6 +155,12 @@ class StaticPool:
         self.t[i] = t
         self.z[i] = z
         self.H[i] = H
+        if pairs is not None and len(pairs[0]) > FRAME_PAIRS:
+            # evenly spread, the start rotating from frame to frame: over frames every joint of every person is
+            # pooled (a fixed pick would pool the same joints of each person, and their systematic errors)
+            n = len(pairs[0])
+            k = (np.arange(FRAME_PAIRS) * n // FRAME_PAIRS + self.k * 7) % n
+            pairs = (pairs[0][k], pairs[1][k], pairs[2])
         self.pairs[i] = pairs
         if K is not None:
             self.K = np.array(K, float)
