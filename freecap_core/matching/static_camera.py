@@ -269,6 +269,7 @@ class StaticPool:
         X = np.concatenate([self.pairs[j][0] for j in idx])
         x = np.concatenate([self.pairs[j][1] for j in idx])
         wf = np.repeat(np.array([float(self.pairs[j][2]) for j in idx]), sizes)
+        wf = wf / max(float(wf.mean()), 1e-12)  # relative frame weights (the covariance takes the residuals' scale)
         n = len(X)
         if n < 6:
             return None

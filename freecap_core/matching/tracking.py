@@ -218,7 +218,8 @@ class PoseTracker:
             return None
         ei = e[inl]
         # residual variance per coordinate, inflated for errors correlated over joints and frames
-        sigma2 = cfg.filter.meas_inflation * max(float(np.mean(ei ** 2)) / 2.0, 0.25)
+        frame_var = max(float(np.mean(ei ** 2)) / 2.0, 0.25)  # px^2 per coordinate
+        sigma2 = cfg.filter.meas_inflation * frame_var
         extrap = 1.0
         if cfg.filter.extrapolation_tau_s > 0:
             extrap = self.calib.extrapolation_inflation(frame.t, cfg.filter.extrapolation_tau_s)
@@ -248,11 +249,12 @@ class PoseTracker:
             supported = bool(e_pred > JERK_SUPPORT * max(fast_median(ei), 1.0))
             zf = self.filter.update(frame.t, z, S, prediction, new[0], supported=supported)
         if cfg.static_pool.window_s > 0:
-            # the frame's pairs join the static pool (weighted down when its LiDAR joints are extrapolated); a
+            # the frame's pairs join the static pool (weighted by 1 / the frame's residual variance, extrapolated
+            # LiDAR joints inflating it, as the filter weights the frame's pose); a
             # static camera reports the pool's robust fit over every pooled pair, and its filter is held there
             # (a bad frame is never followed); a camera without K gets its focal length from the same fit
             est_f = self.calib.estimate_focal(frame)
-            zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1], pairs=(X[inl], x[inl], 1.0 / extrap),
+            zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1], pairs=(X[inl], x[inl], 1.0 / (extrap * frame_var)),
                                 K=K, fit_focal=est_f)
             if zs is not None:
                 zs[:3] = same_branch(zs[:3], zf[:3])
