@@ -44,7 +44,8 @@ class StaticPool:
       fitted drift; the fit's weights make a few bad frames irrelevant to it), and at least
       :data:`ENTER_AGREE` of the window's frames agree with the pooled fit (the test below: a hand-held
       camera's shake has no drift, but its frames disagree with any one pose);
-    * leaving, slowly: the same test, with the limits :data:`LEAVE_DRIFT` x wider (hysteresis);
+    * leaving, slowly: the same test, with the limits :data:`LEAVE_DRIFT` x wider (hysteresis); not for a
+      camera without K, whose per-frame poses move with every focal-length update;
     * leaving, suddenly (the camera was bumped): every frame whose pairs the pooled pose explains clearly worse
       than the frame's own pose does (median re-projection error over :data:`DISAGREE_RATIO` x its own-pose
       one, :meth:`_agrees`), and every frame in which nobody fits (:meth:`note_miss`), adds one to a
@@ -205,7 +206,11 @@ class StaticPool:
         if span < self.min_span_s:
             self.static = False
             return None
-        if not self._no_drift(sel, ts, span, LEAVE_DRIFT if self.static else 1.0):
+        # leaving slowly: the robust drift of the per-frame poses -- unless the focal length is being estimated,
+        # whose updates move per-frame centres along the optical axis (no evidence of motion: the disagreement
+        # count, which compares re-projections, still sees a camera that moves)
+        if (not self.static or not self.fit_focal) and \
+                not self._no_drift(sel, ts, span, LEAVE_DRIFT if self.static else 1.0):
             if self.static:
                 self.counts["left_static"] += 1
             self.static = False
