@@ -287,8 +287,9 @@ def test_static_camera_without_K_within_its_floor_after_5_s():
 def test_focal_length_without_K_recovered_on_a_validation_scene():
     # Validation scene wide2 (the wide distribution's validation seed 2: 6 people, procedural motions, detector
     # faults), its static camera without K. Its floor's focal length (pose_floor, fault-free keypoints) is 0.47 %
-    # off; the matcher's (the pooled fit's, with faults) 0.14 % (measured); the bound is 3 % wherever the
-    # floor is within 1.5 %. Reported, never tuned on.
+    # off; the matcher's 2.42 % at the end (measured; before the pooled robust fit: 4.53 %); the bound is
+    # 3 % wherever the floor is within 1.5 %. Never tuned on, but looked at once: why this camera left static
+    # mode led to "a camera without K leaves static mode by disagreement only" (docs/experiments/).
     from freecap_core.synthetic import build_scene
     from freecap_core.synthetic.wide import DetectorFaults, wide_scene_config
 
