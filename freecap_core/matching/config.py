@@ -154,6 +154,9 @@ class StaticPoolConfig:
     window, from a linear fit, that still counts as static (raise: slow hand-held phases pool too).
     drift_sigmas: the drift limits widen to this many standard errors of the fitted drift, >= 0 (0 = the
     fixed limits only; raise: a static camera seeing few people still pools).
+    leave_frames: a static camera counts as moving once this many more of its frames disagreed with the pooled
+    pose than agreed, >= 1 (frames, never seconds; raise: more bad frames needed to flip it, a camera that
+    really starts moving is followed later).
     """
 
     window_s: float = 8.0
@@ -162,12 +165,13 @@ class StaticPoolConfig:
     drift_m: float = 0.35
     drift_deg: float = 2.0
     drift_sigmas: float = 3.0
+    leave_frames: int = 10
 
     def __post_init__(self):
         if self.window_s < 0 or self.drift_m <= 0 or self.drift_deg <= 0 or self.min_frames < 2 \
-                or self.min_span_s < 0 or self.drift_sigmas < 0:
+                or self.min_span_s < 0 or self.drift_sigmas < 0 or self.leave_frames < 1:
             raise ConfigError("StaticPoolConfig: window_s >= 0 (0 = off), drift_m and drift_deg > 0, min_frames >= 2, "
-                              "min_span_s >= 0, drift_sigmas >= 0")
+                              "min_span_s >= 0, drift_sigmas >= 0, leave_frames >= 1")
 
 
 @dataclass(frozen=True)
@@ -215,8 +219,7 @@ class GuardConfig:
     lower: recovers sooner, costs more searches).
     gate: the loose gate (normalised cost, (0, 1]) of the guard's and the re-lock's refits.
     near_deg: a candidate within this angle (deg, >= 0) of the last good pose needs one person more than
-    the tracked pose, a farther one more; also the largest move of a static camera a degraded search may
-    take without explaining most people.
+    the tracked pose, a farther one more.
     near_m: for a camera with K, "near" also needs the centre within this many metres (>= 0, plus 2 m/s x the
     good pose's age; 0 = angle only).
     """

@@ -17,13 +17,12 @@ import numpy as np
 
 from ..bodypose import NUM_PCM
 from ..geometry import (
-    angle_between_deg,
     opencv_matrix_to_rvec,
     opencv_rvec_to_matrix,
     project_pinhole,
     project_pinhole_uv,
 )
-from ..pnp import MIN_POINTS, pose_focal_jacobian, pose_jacobian, refine_gn, refine_lm
+from ..pnp import MIN_POINTS, pose_jacobian, refine_gn, refine_lm
 from .camera_pose_filter import PoseFilter
 from .clock_offset_focal import Calibration
 from .config import MatchingConfig
@@ -46,6 +45,7 @@ TRACK_LM_ITERATIONS = 2  # Gauss-Newton iterations from the filter's prediction:
 TWO_PASS_FIT = 0.5  # a tracked frame whose every detection is matched below this x gate skips the loose pass
 MOTION_WINDOW_S = 1.5  # the motion carried through a loss is fitted over this many seconds of tracked frames
 MAX_HITS = 30.0  # evidence (frames) of a pair saturates here
+JERK_SUPPORT = 2.5  # a frame whose median error under the prediction is this x that under its fit has jerked
 
 
 class PairBook:
@@ -80,8 +80,7 @@ class PoseTracker:
         self.pairs = pairs
         self.search = search
         self.filter = PoseFilter(config.filter)
-        self.pool = StaticPool(config.static_pool)
-        self.pool_resets = 0  # the filter's resets the pool has seen
+        self.pool = StaticPool(config.static_pool, inflation=config.filter.meas_inflation)
         self.pool_pose = None  # the last pooled pose while the camera counts as static
         self.prev_matched = 0
         self.prediction = None  # the filter's prediction for the first refinement of a frame
@@ -91,7 +90,6 @@ class PoseTracker:
         self.bad_frames = 0
         self.tracked_frames = 0
         self.last_good_t: float | None = None
-        self.counts = {"static_kept": 0}  # degraded searches whose far pose a static camera refused
 
     @property
     def is_static(self) -> bool:
@@ -220,22 +218,16 @@ class PoseTracker:
             return None
         ei = e[inl]
         # residual variance per coordinate, inflated for errors correlated over joints and frames
-        sigma2 = cfg.filter.meas_inflation * max(float(np.mean(ei ** 2)) / 2.0, 0.25)
+        frame_var = max(float(np.mean(ei ** 2)) / 2.0, 0.25)  # px^2 per coordinate
+        sigma2 = cfg.filter.meas_inflation * frame_var
+        extrap = 1.0
         if cfg.filter.extrapolation_tau_s > 0:
-            sigma2 *= self.calib.extrapolation_inflation(frame.t, cfg.filter.extrapolation_tau_s)
+            extrap = self.calib.extrapolation_inflation(frame.t, cfg.filter.extrapolation_tau_s)
+            sigma2 *= extrap
         if inl.sum() > MAX_LM_POINTS:  # the Jacobian below uses a subsample: scale to all points
             sigma2 *= MAX_LM_POINTS / float(inl.sum())
-        pool_on = cfg.static_pool.window_s > 0
-        pool_f = None
-        if pool_on and self.calib.estimate_focal(frame):
-            # a camera without K: the (rvec, tvec, f) information and gradient of this frame's cost, so a
-            # static camera's pool also estimates the focal length (StaticPool.push)
-            Xs, xs = subsample(X[inl], x[inl], MAX_LM_POINTS)
-            uv, J7 = pose_focal_jacobian(Xs, *new, K)
-            J = J7[:, :6]
-            pool_f = (float(K[0, 0]), (J7.T @ J7 + 1e-9 * np.eye(7)) / sigma2, J7.T @ (uv - xs).ravel() / sigma2)
-        else:
-            J = pose_jacobian(subsample(X[inl], X[inl], MAX_LM_POINTS)[0], *new, K)
+        Xs = subsample(X[inl], X[inl], MAX_LM_POINTS)[0]
+        J = pose_jacobian(Xs, *new, K)
         JtJ = J.T @ J + 1e-9 * np.eye(6)
         try:
             S = sigma2 * np.linalg.inv(JtJ)
@@ -250,17 +242,26 @@ class PoseTracker:
         else:
             prediction = self.prediction if self.prediction is not None else self.filter.predict(frame.t)
             z[:3] = same_branch(z[:3], prediction[0][:3])
-            zf = self.filter.update(frame.t, z, S, prediction, new[0])
-        if pool_on:
-            if self.filter.resets != self.pool_resets:  # the camera jerked: earlier frames are stale --
-                self.pool_resets = self.filter.resets   # unless it still sits where the pool puts it
-                if not self.pool.consistent(z, S):
-                    self.pool.clear()
-            zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1], focal=pool_f)
+            # the frame's own verdict on the prediction: its inlier pairs' median error under the predicted pose
+            # against that under the measured one (a jerk moves every joint; a few bad joints move the median little)
+            pr = self.filter.pose(prediction[0])
+            e_pred = fast_median(np.linalg.norm(project_pinhole(X[inl], *pr, K) - x[inl], axis=-1))
+            supported = bool(e_pred > JERK_SUPPORT * max(fast_median(ei), 1.0))
+            zf = self.filter.update(frame.t, z, S, prediction, new[0], supported=supported)
+        if cfg.static_pool.window_s > 0:
+            # the frame's pairs join the static pool (weighted by 1 / the frame's residual variance, extrapolated
+            # LiDAR joints inflating it, as the filter weights the frame's pose); a
+            # static camera reports the pool's robust fit over every pooled pair, and its filter is held there
+            # (a bad frame is never followed); a camera without K gets its focal length from the same fit
+            est_f = self.calib.estimate_focal(frame)
+            zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1], pairs=(X[inl], x[inl], 1.0 / (extrap * frame_var)),
+                                K=K, fit_focal=est_f)
             if zs is not None:
                 zs[:3] = same_branch(zs[:3], zf[:3])
-                zf = zs  # a static camera: the pose pooled over the window
-                if pool_f is not None and self.pool.focal is not None:
+                zf = zs
+                if self.pool.cov is not None:
+                    self.filter.hold(frame.t, zs, self.pool.cov)
+                if est_f and self.pool.focal is not None:
                     self.calib.take_pooled_focal(*self.pool.focal)
         pose_f = (opencv_rvec_to_matrix(zf[:3]), zf[3:].copy())
         self.pool_pose = pose_f if self.pool.static else None
@@ -309,8 +310,9 @@ class PoseTracker:
     def degraded_search(self, ctx: FrameContext, pred, usable, n_usable: int, res: Refined | None) -> Refined | None:
         """The tracked fit degraded for a few frames: a full proposal search (the prediction as one proposal),
         refined; its fit replaces ``res`` when it matches at least as many people. A camera the pool holds
-        static refuses a pose over ``guards.near_deg`` from its pooled one that explains no more than half of
-        the people in view (two people crossing: the mirrored camera fits one of them)."""
+        static keeps its pool: the searched pose is one frame of evidence against the pooled pose, which it
+        keeps reporting until the pool's hysteresis says the camera moved (two people crossing: the mirrored
+        camera fits one of them for a frame or two)."""
         cfg = self.config
         K, rec, X3, w3, lids = ctx.K, ctx.rec, ctx.X3, ctx.w3, ctx.lids
         bp = self.search.body_pose_cost(X3, w3, rec.x2, rec.w2, K, ctx.frame.image_size, usable)
@@ -318,14 +320,11 @@ class PoseTracker:
         if om is not None and len(om.rows):
             rows, cols = om.rows, om.cols
             pose1, _, _ = self.search.pose_from_pairs(X3, w3, rec.x2, rec.w2, rows, cols, K, init=om.pose)
-            if pose1 is not None and self.pool.static and self.pool_pose is not None \
-                    and 2 * len(rows) <= n_usable and angle_between_deg(pose1[0], self.pool_pose[0]) > cfg.guards.near_deg:
-                self.counts["static_kept"] += 1
-                pose1 = None
             if pose1 is not None:
                 for a, b in zip(rows, cols):
                     self.pairs.pairs[int(rec.tids[b])] = int(lids[a])
-                res2 = self.refine(ctx, pose1, cfg.gate, init_filter=True)
+                # a static camera keeps its pool: the searched pose is one frame of evidence against the pooled one
+                res2 = self.refine(ctx, pose1, cfg.gate, init_filter=True, keep_pool=self.pool.static)
                 if res2 is not None and (res is None or len(res2.rows) >= len(res.rows)):
                     res = res2
         return res

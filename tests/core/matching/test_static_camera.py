@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from fixtures.matching_scenes import LidarPersons, make_scene, run, score
 from scipy.spatial.transform import Rotation
 
@@ -71,7 +72,7 @@ def _focal_pool_run(seed, f_guesses, with_focal=True, n=90):
     each frame's pose is fitted by LM under a wrong focal length (cycling through ``f_guesses``) and pushed
     to a StaticPool with (or without) its (rvec, tvec, f) information -> (pool, pooled z, true centre)."""
     from freecap_core.geometry import opencv_matrix_to_rvec, project_pinhole
-    from freecap_core.pnp import pose_focal_jacobian, refine_lm
+    from freecap_core.pnp import pose_jacobian, refine_lm
 
     rng = np.random.default_rng(seed)
     f_true, c = 1000.0, np.array([639.5, 359.5])
@@ -87,10 +88,9 @@ def _focal_pool_run(seed, f_guesses, with_focal=True, n=90):
         f0 = f_true * f_guesses[k % len(f_guesses)]
         K0 = np.array([[f0, 0, c[0]], [0, f0, c[1]], [0, 0, 1.0]])
         Rk, tk = refine_lm(X, x, K0, R, t)
-        uv, J7 = pose_focal_jacobian(X, Rk, tk, K0)
-        H7, g7 = J7.T @ J7 / 9.0, J7.T @ (uv - x).ravel() / 9.0
+        J = pose_jacobian(X, Rk, tk, K0)
         z = np.concatenate([opencv_matrix_to_rvec(Rk), tk])
-        zs = pool.push(k / 30.0, z, H7[:6, :6], Rk, tk, focal=(f0, H7, g7) if with_focal else None)
+        zs = pool.push(k / 30.0, z, J.T @ J / 9.0, Rk, tk, pairs=(X, x, 1.0), K=K0, fit_focal=with_focal)
     return pool, zs, -R.T @ t
 
 
@@ -189,3 +189,110 @@ def test_static_camera_relocks_on_the_first_frame_after_a_loss():
     k = int(np.flatnonzero(t_true >= 3.5)[0])
     assert ests[k].status == "searching" and len(ests[k].matches) == 0
     assert score(mv, ests)["false"] <= 0.005 and m.state.acquisitions >= 2
+
+
+def _pose_after_a_bad_frame(seed, P, kind, k_bad=100):
+    """A static camera (fixture scene, 5 s) whose frame ``k_bad`` (3.3 s, the camera pooled static) is bad: every
+    person's wrists 150 px off (``kind`` "wrists") or every keypoint 60 / 30 px off ("shift") -> (largest rotation
+    change deg, largest centre change m of the reported pose over that frame and the 11 after it, against the
+    frame before; whether the camera stayed static throughout)."""
+    from freecap_core.frames import CameraKeypoints
+    from freecap_core.geometry import angle_between_deg
+
+    sc = make_scene(seed, P=P, seconds=5.0)
+    m = CameraMatcher("cam0")
+    out, k = [], -1
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        k += 1
+        if k == k_bad:
+            kp = f.keypoints.copy()
+            if kind == "wrists":
+                kp[:, [9, 10]] += np.array([150.0, 0.0])
+            else:
+                kp += np.array([60.0, 30.0])
+            f = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, kp, f.scores, K=f.K, track_ids=f.track_ids)
+        out.append((m.process(f), m.is_static))
+    e0 = out[k_bad - 1][0]
+    c0 = -e0.R_cam_from_world.T @ e0.t_cam_from_world
+    dr, dc = [], []
+    for e, _ in out[k_bad:k_bad + 12]:
+        assert e.R_cam_from_world is not None
+        dr.append(angle_between_deg(e.R_cam_from_world, e0.R_cam_from_world))
+        dc.append(float(np.linalg.norm(-e.R_cam_from_world.T @ e.t_cam_from_world - c0)))
+    return max(dr), max(dc), all(s for _, s in out[k_bad - 1:k_bad + 12])
+
+
+def test_a_single_bad_frame_leaves_a_static_cameras_pose_unchanged():
+    # One bad frame on a static camera: its reported pose does not move beyond the pooled fit's own slow drift.
+    # Measured (seeds 0-2, 2 and 5 people, wrists 150 px off or every keypoint 60/30 px off): at most 0.18 deg and
+    # 4.5 cm over the 12 frames from the bad one (2 people), 0.05 deg / 1 cm (5 people), static throughout. Before
+    # the pooled fit and its hysteresis, the shifted frame reset the filter, cleared the pool and the camera left
+    # static mode: 2-48 deg and 0.09-6.5 m (seed 2, 2 people: 48 deg / 6.5 m, the real video's runaway).
+    for seed in range(3):
+        for P in (2, 5):
+            for kind in ("wrists", "shift"):
+                dr, dc, static = _pose_after_a_bad_frame(seed, P, kind)
+                assert static
+                assert dr < (0.3 if P == 2 else 0.1) and dc < (0.06 if P == 2 else 0.02)
+
+
+def _static_camera_errors(scene, camera_id, after_s=5.0, faults=None, fault_seed=0):
+    """Run one camera of a synthetic scene (freecap_core.synthetic) through a matcher -> (median rotation error deg,
+    median centre error cm over its frames from ``after_s`` s of LiDAR time, focal length error % at the end)."""
+    from freecap_core.frames import CameraKeypoints
+    from freecap_core.geometry import angle_between_deg
+
+    ct = scene.ground_truth.cameras[camera_id]
+    m = CameraMatcher(camera_id)
+    rot, cen = [], []
+    for f in scene.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        if not isinstance(f, CameraKeypoints) or f.camera_id != camera_id:
+            continue
+        if faults is not None:
+            from freecap_core.synthetic.wide import apply_faults
+
+            f, _ = apply_faults(f, ct.detection_persons(f.seq), faults, fault_seed)
+            if f is None:
+                continue
+        e = m.process(f)
+        if ct.t_lidar[f.seq] < ct.t_lidar[0] + after_s or e.R_cam_from_world is None:
+            continue
+        R, t = ct.R_cam_from_world[f.seq], ct.t_cam_from_world[f.seq]
+        rot.append(angle_between_deg(e.R_cam_from_world, R))
+        cen.append(100 * float(np.linalg.norm(-e.R_cam_from_world.T @ e.t_cam_from_world + R.T @ t)))
+    return float(np.median(rot)), float(np.median(cen)), abs(m.state.focal_px / ct.K[0, 0] - 1) * 100
+
+
+@pytest.mark.slow
+def test_static_camera_without_K_within_its_floor_after_5_s():
+    # The benchmark's no_K scene (train split, seed 0, 8 s): its static camera without K, scored from 5 s on. Its
+    # floor (services.offline.bench.matching.pose_floor: one Huber fit of pose and focal length to every frame
+    # with the true pairs and clock) is 0.101 deg / 6.59 cm / focal 0.81 %; the pooled robust fit gives 0.062 deg /
+    # 3.3 cm / 0.55 % (measured): within 1.1x the floor (the floor's Huber fit trims less than the matcher's
+    # inlier gate and Cauchy weights do). Most static cameras are not (docs/matching.md: 1.1-1.9x).
+    from services.offline.bench.matching import benchmark_scene
+
+    scene, _ = benchmark_scene("no_K", 0)
+    rot, cen, focal = _static_camera_errors(scene, "static_noK")
+    assert rot < 1.1 * 0.101 and cen < 1.1 * 6.59 and focal < 1.1 * 0.81
+
+
+@pytest.mark.slow
+def test_focal_length_without_K_recovered_on_a_validation_scene():
+    # Validation scene wide2 (the wide distribution's validation seed 2: 6 people, procedural motions, detector
+    # faults), its static camera without K. Its floor's focal length (pose_floor, fault-free keypoints) is 0.47 %
+    # off; the matcher's 2.42 % at the end (measured; before the pooled robust fit: 4.53 %); the issue's bound is
+    # 3 % wherever the floor is within 1.5 %. Never tuned on, but looked at once: why this camera left static
+    # mode led to "a camera without K leaves static mode by disagreement only" (docs/experiments/).
+    from freecap_core.synthetic import build_scene
+    from freecap_core.synthetic.wide import DetectorFaults, wide_scene_config
+
+    scene = build_scene(wide_scene_config(2, "validation"), seed=2, seconds=6.0)
+    _, _, focal = _static_camera_errors(scene, "static1", faults=DetectorFaults(), fault_seed=2)
+    assert focal < 3.0
