@@ -233,6 +233,9 @@ class CameraEstimate:
     ``lost`` | ``no_solution``. pose_cov (6, 6) or None: covariance of (rotation vector error rad, camera
     centre m, world frame) of the reported pose, from the fit's information inflated by its residuals;
     focal_sigma_px: the focal length's standard deviation, px (0 when K is given, NaN: unknown).
+    clock_residual_s / clock_residual_sigma_s: the camera's clock offset to the LiDAR as observed, and its
+    1-sigma spread, s (NaN: not known yet); clock_in_range: whether the matcher's offset search reaches it
+    (False with status ``clock_out_of_range`` while it has no pose: freecap_core/matching/clock_range.py).
     """
 
     camera_id: str
@@ -249,9 +252,12 @@ class CameraEstimate:
     clock_offset_s: float = 0.0
     reproj_err_px: float = float("nan")
     inliers: int = 0
-    status: str = "ok"  # ok | ambiguous | tracking | searching | lost | no_solution
+    status: str = "ok"  # ok | ambiguous | tracking | searching | lost | no_solution | clock_out_of_range
     pose_cov: np.ndarray | None = None
     focal_sigma_px: float = float("nan")
+    clock_residual_s: float = float("nan")
+    clock_residual_sigma_s: float = float("nan")
+    clock_in_range: bool = True
 
     def __post_init__(self):
         _check_id("camera_id", self.camera_id)

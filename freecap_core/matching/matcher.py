@@ -35,6 +35,7 @@ from .ablations import per_frame
 from .acquisition import Acquisition
 from .ambiguity import FOCAL_REL_SIGMA, AmbiguityCheck, pose_widely_uncertain
 from .clock_offset_focal import Calibration, Refit
+from .clock_range import ClockRangeCheck
 from .config import MatchingConfig
 from .costs import MIN_JOINTS, person_sizes
 from .guards import FewPeopleGuard
@@ -97,6 +98,7 @@ class CameraMatcher:
         self._tracker2d = Tracker2D(cfg.tracker)
         self.proposals = ProposalSearch(cfg)
         self.calibration = Calibration(cfg, self._lidar, self.camera_id)
+        self.clock_range = ClockRangeCheck(cfg.refit.max_offset_s)
         self.pairs = PairBook()
         self.tracker = PoseTracker(cfg, self.calibration, self.pairs, self.proposals)
         self.guard = FewPeopleGuard(cfg, self.tracker)
@@ -216,6 +218,7 @@ class CameraMatcher:
         size = person_sizes(x2, w2)
         if len(self._lidar) == 0:
             return self._estimate(frame, K, status="no_solution")
+        self.clock_range.observe(frame.t, self._lidar.t_range[1])
         rec = WindowRecord(frame.t, tids, x2, w2, size)
         ctx = FrameContext(frame, K, rec, self.lidar_people_at(frame.t))
         self._window.append(rec)
@@ -420,6 +423,13 @@ class CameraMatcher:
                 if status == "ok" and doubt:
                     status = "ambiguous"
                     conf = conf * AMBIGUOUS_CONFIDENCE
+        calib = self.calibration
+        clock = self.clock_range.verdict(offset_s=calib.offset, offset_calibrated=calib.o_calibrated,
+                                         offset_info=calib.offset_prior[1])
+        if not clock.in_range and R is None and status in ("searching", "lost", "no_solution"):
+            status = "clock_out_of_range"  # say why it never matches (freecap_core/matching/clock_range.py)
+        clock_fields = dict(clock_residual_s=clock.residual_s, clock_residual_sigma_s=clock.sigma_s,
+                            clock_in_range=clock.in_range)
         self._status = status
         self._last_fx = float(K[0, 0])
         self._last_err = float(err)
@@ -432,10 +442,10 @@ class CameraMatcher:
                 camera_id=frame.camera_id, t=frame.t, t_lidar=frame.t + offset, seq=frame.seq, matches=matches,
                 match_confidence=conf, cam_track_ids=ctids, R_cam_from_world=R, t_cam_from_world=t, K=K,
                 image_size=frame.image_size, clock_offset_s=float(offset), reproj_err_px=float(err),
-                inliers=int(inliers), status=status, pose_cov=cov, focal_sigma_px=f_sigma)
+                inliers=int(inliers), status=status, pose_cov=cov, focal_sigma_px=f_sigma, **clock_fields)
         except Exception:  # a non-finite pose slipped through: report it as no solution
             return CameraEstimate(
                 camera_id=frame.camera_id, t=frame.t, t_lidar=frame.t + offset, seq=frame.seq,
                 matches=np.zeros((0, 2), np.int64), match_confidence=np.zeros(0), cam_track_ids=np.zeros(0, np.int64),
                 R_cam_from_world=None, t_cam_from_world=None, K=np.eye(3) if not np.all(np.isfinite(K)) else K,
-                image_size=frame.image_size, clock_offset_s=float(offset), status="no_solution")
+                image_size=frame.image_size, clock_offset_s=float(offset), status="no_solution", **clock_fields)

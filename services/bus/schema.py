@@ -87,7 +87,8 @@ SCHEMA_VERSIONS: dict[str, tuple[int, int]] = {
     "freecap.lidar_sweep": (1, 0),
     "freecap.lidar_persons": (1, 1),
     "freecap.camera_keypoints": (1, 0),
-    "freecap.camera_estimate": (1, 1),  # 1.1: pose_cov, focal_sigma_px, status "ambiguous"
+    "freecap.camera_estimate": (1, 2),  # 1.1: pose_cov, focal_sigma_px, status "ambiguous"; 1.2: clock_residual_s,
+    # clock_residual_sigma_s, clock_in_range, status "clock_out_of_range"
     "freecap.fused_persons": (1, 0),
     "freecap.pose_results": (1, 1),
 }
@@ -130,6 +131,8 @@ def frame_to_dict(frame) -> dict:
             K=encode_array(frame.K), image_size=list(frame.image_size), clock_offset_s=float(frame.clock_offset_s),
             reproj_err_px=float(frame.reproj_err_px), inliers=int(frame.inliers), status=str(frame.status),
             pose_cov=_opt_enc(frame.pose_cov), focal_sigma_px=float(frame.focal_sigma_px),
+            clock_residual_s=float(frame.clock_residual_s), clock_residual_sigma_s=float(frame.clock_residual_sigma_s),
+            clock_in_range=bool(frame.clock_in_range),
         )
     elif isinstance(frame, FusedPersons):
         d = _header("freecap.fused_persons", frame.t, frame.seq)
@@ -225,6 +228,8 @@ def dict_to_frame(d: dict):
                 decode_array(d["K"], "K"), tuple(d["image_size"]), float(d["clock_offset_s"]),
                 float(d["reproj_err_px"]), int(d["inliers"]), str(d["status"]),
                 _opt_array(d.get("pose_cov"), "pose_cov"), float(d.get("focal_sigma_px", float("nan"))),
+                float(d.get("clock_residual_s", float("nan"))), float(d.get("clock_residual_sigma_s", float("nan"))),
+                bool(d.get("clock_in_range", True)),
             )
         if name == "freecap.fused_persons":
             return FusedPersons(

@@ -48,8 +48,9 @@ class CameraInfo(BaseModel):
     alive: bool
     fps: float
     status: str = Field(description="ok | ambiguous (a pose the data do not single out; not fused) | tracking | "
-                                    "searching | lost | no_solution | waiting | starved (frames arrive but the "
-                                    "matcher drops them all)")
+                                    "searching | lost | no_solution | clock_out_of_range (its clock is farther "
+                                    "from the LiDAR's than the matcher's offset search: clock_residual_s) | "
+                                    "waiting | starved (frames arrive but the matcher drops them all)")
     t: float | None = None
     t_lidar: float | None = None
     R_cam_from_world: list[list[float]] | None = None
@@ -66,6 +67,10 @@ class CameraInfo(BaseModel):
     centre_sigma_m: float | None = Field(None, description="1 sigma of the camera centre along its worst axis, m")
     focal_sigma_px: float | None = Field(None, description="1 sigma of the focal length, px (0: K given)")
     all_frames_dropped: bool = Field(False, description="a matcher reports every recent frame of it dropped")
+    clock_residual_s: float | None = Field(None, description="the camera's clock offset to the LiDAR as the matcher "
+                                           "observes it (LiDAR time - camera time), s; null: not known yet")
+    clock_residual_sigma_s: float | None = Field(None, description="1 sigma of clock_residual_s, s")
+    clock_in_range: bool = Field(True, description="the matcher's clock-offset search (+-max_offset_s) reaches it")
 
 
 class Status(BaseModel):

@@ -428,6 +428,10 @@ class GatewayState:
                 # issue 18: how sure the matcher is ("ambiguous" cameras are left out of fusion)
                 "rotation_sigma_deg": rot_sigma, "centre_sigma_m": centre_sigma,
                 "focal_sigma_px": f_sigma if np.isfinite(f_sigma) else None,
+                # issue 20: a clock the matcher's offset search cannot reach shows, instead of never matching
+                "clock_residual_s": _finite_or_none(getattr(est, "clock_residual_s", float("nan"))),
+                "clock_residual_sigma_s": _finite_or_none(getattr(est, "clock_residual_sigma_s", float("nan"))),
+                "clock_in_range": bool(getattr(est, "clock_in_range", True)),
             }
 
     def _status_loop(self) -> None:
@@ -530,3 +534,8 @@ class GatewayState:
             if c in starved:
                 v["status"] = "starved"
         return sorted(cams.values(), key=lambda v: v["camera_id"])
+
+
+def _finite_or_none(v: float) -> float | None:
+    v = float(v)
+    return v if np.isfinite(v) else None
