@@ -17,7 +17,11 @@ More than 6 people (the multipose output's limit): when the whole-frame pass ret
 people (or always with ``tiles="always"``), the frame is also run as ``tile_grid`` overlapping tiles
 (``tile_overlap`` of a tile's size shared with each neighbour) and all people are merged by
 suppressing a box that overlaps a stronger one by more than ``merge_overlap`` of the smaller box
-(a person cut by a tile edge is a part of its whole-frame box). Then each box is refined top-down
+(a person cut by a tile edge is a part of its whole-frame box). A full frame pass does not tell 6
+people from more, so a camera stream keeps a :class:`TileSchedule`: once a tile pass found no one the
+frame pass had not, full frames run the tiles again only every ``tile_recheck_frames`` frames (counted,
+never timed) until a tile pass finds more; 6 people then cost one frame pass per frame, and a 7th
+entering is found within ``tile_recheck_frames`` frames. Then each box is refined top-down
 with the single-person model when one is configured (``refine``), its keypoints replacing the
 multipose ones.
 
@@ -51,7 +55,9 @@ class MoveNetConfig:
     tile_grid (columns, rows) for the frame's orientation (a portrait frame swaps them);
     tile_overlap: fraction of a tile shared with a neighbour; merge_overlap: intersection over the
     smaller box above which the weaker box is a duplicate; padding: refine crop side / box side;
-    max_persons caps the people of one frame; threads / providers: onnxruntime's."""
+    max_persons caps the people of one frame; tile_recheck_frames: with a :class:`TileSchedule`, the frames
+    between tile passes while they find no one more (1: every full frame; raise: cheaper for crowds of exactly
+    6, slower to notice a 7th); threads / providers: onnxruntime's."""
 
     multipose: str | None = None
     refine: str | None = "movenet-lightning"
@@ -65,6 +71,7 @@ class MoveNetConfig:
     merge_overlap: float = 0.6
     padding: float = 1.25
     max_persons: int = 32
+    tile_recheck_frames: int = 30
     intra_op_threads: int = 1
     inter_op_threads: int = 1
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
@@ -76,6 +83,8 @@ class MoveNetConfig:
             raise ShapeError(f"movenet: tiles must be 'auto', 'always' or 'never', got {self.tiles!r}")
         if not (0 <= self.person_score < 1 and 0 <= self.min_score < 1 and 0 <= self.tile_overlap < 0.9):
             raise ShapeError("movenet: person_score, min_score in [0, 1), tile_overlap in [0, 0.9)")
+        if self.tile_recheck_frames < 1:
+            raise ShapeError(f"movenet: tile_recheck_frames must be >= 1, got {self.tile_recheck_frames}")
         if not 1.0 <= self.padding <= 3.0:
             raise ShapeError(f"movenet: padding must lie in [1, 3], got {self.padding}")
 
@@ -150,21 +159,54 @@ def decode_single(out: np.ndarray, *, center: np.ndarray, side: np.ndarray, min_
 
 def merge_people(boxes: np.ndarray, scores: np.ndarray, overlap: float) -> np.ndarray:
     """Indices kept (strongest first): a box whose intersection with a stronger kept box exceeds
-    ``overlap`` of the smaller of the two areas is a duplicate (or a tile-cut part) and is dropped."""
+    ``overlap`` of the smaller of the two areas is a duplicate (or a tile-cut part) and is dropped.
+
+    The pairwise intersections come as one (D, D) array; the greedy pass over it is the one of
+    :func:`~freecap_core.pose2d.nms` (a box is dropped only by a stronger box that is itself kept).
+
+    >>> merge_people(np.array([[0, 0, 10, 10], [1, 1, 9, 9], [20, 0, 30, 10.]]), np.array([0.5, 0.9, 0.4]), 0.6).tolist()
+    [1, 2]
+    """
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
     order = np.argsort(-np.asarray(scores), kind="stable")
-    keep: list[int] = []
-    area = np.clip(boxes[:, 2] - boxes[:, 0], 0, None) * np.clip(boxes[:, 3] - boxes[:, 1], 0, None)
-    for i in order:
-        dup = False
-        for j in keep:
-            iw = min(boxes[i, 2], boxes[j, 2]) - max(boxes[i, 0], boxes[j, 0])
-            ih = min(boxes[i, 3], boxes[j, 3]) - max(boxes[i, 1], boxes[j, 1])
-            if iw > 0 and ih > 0 and iw * ih > overlap * max(min(area[i], area[j]), 1e-9):
-                dup = True
-                break
-        if not dup:
-            keep.append(int(i))
-    return np.asarray(keep, dtype=np.int64)
+    b = b[order]
+    area = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+    iw = np.minimum(b[:, None, 2], b[None, :, 2]) - np.maximum(b[:, None, 0], b[None, :, 0])
+    ih = np.minimum(b[:, None, 3], b[None, :, 3]) - np.maximum(b[:, None, 1], b[None, :, 1])
+    inter = np.where((iw > 0) & (ih > 0), iw * ih, 0.0)
+    dup = inter > overlap * np.maximum(np.minimum(area[:, None], area[None, :]), 1e-9)
+    alive = np.ones(len(b), bool)
+    for i in range(len(b)):  # greedy: i (if still alive) removes the weaker boxes it covers
+        if alive[i]:
+            alive[i + 1:] &= ~dup[i, i + 1:]
+    return order[alive].astype(np.int64)
+
+
+class TileSchedule:
+    """One camera stream's tiling state for ``tiles="auto"``: whether a full frame pass runs the tiles.
+
+    Tiles run on a full frame when no tile pass has run yet, when the last one found people the frame pass
+    had not (``crowded``: more than 6 in view), or when ``recheck_frames`` frames have passed since it. Counts
+    frames, never time, so a stream's results are repeatable.
+    """
+
+    def __init__(self, recheck_frames: int = 30):
+        self.recheck_frames = int(recheck_frames)
+        self.frames_since: int | None = None  # frames since the last tile pass (None: none yet)
+        self.crowded = False
+
+    def wants_tiles(self, full: bool) -> bool:
+        """Called once per frame with whether its frame pass is full -> run the tiles on it?"""
+        if self.frames_since is not None:
+            self.frames_since += 1
+        if not full:
+            return False
+        return self.crowded or self.frames_since is None or self.frames_since >= self.recheck_frames
+
+    def tiled(self, found_more: bool) -> None:
+        """A tile pass ran; ``found_more``: it found people the frame pass had not."""
+        self.frames_since = 0
+        self.crowded = bool(found_more)
 
 
 def tile_windows(w: int, h: int, grid: tuple[int, int], overlap: float) -> list[tuple[int, int, int, int]]:
@@ -189,8 +231,9 @@ def tile_windows(w: int, h: int, grid: tuple[int, int], overlap: float) -> list[
 class MoveNetPose:
     """MoveNet multipose (+ optional single-person refinement) -> :class:`Pose2DResult` per image.
 
-    ``process(image_bgr)`` like :class:`~freecap_core.pose2d.TopDownPose` (so
-    :class:`~freecap_core.pose2d.CameraPose2D` takes either); holds no per-call state.
+    ``process(image_bgr, schedule=None)`` like :class:`~freecap_core.pose2d.TopDownPose` (so
+    :class:`~freecap_core.pose2d.CameraPose2D` takes either); holds no per-call state: a camera stream's
+    tiling state is its :class:`TileSchedule` (``tile_schedule()``; without one a full frame always tiles).
     """
 
     def __init__(self, config: MoveNetConfig | None = None):
@@ -229,9 +272,14 @@ class MoveNetPose:
                                 person_score=self.config.person_score if person_score is None else person_score,
                                 min_score=self.config.min_score)
 
-    def detect(self, image_bgr: np.ndarray, timings: dict | None = None):
+    def tile_schedule(self) -> TileSchedule:
+        """A new camera stream's tiling state (one per camera: the model itself is shared)."""
+        return TileSchedule(self.config.tile_recheck_frames)
+
+    def detect(self, image_bgr: np.ndarray, timings: dict | None = None, schedule: TileSchedule | None = None):
         """People (keypoints (D, 17, 2) px, scores (D, 17), boxes (D, 4) px, box scores (D,)) of the
-        multipose model on the frame and, when it is full (or ``tiles="always"``), on tiles."""
+        multipose model on the frame and, when it is full (or ``tiles="always"``), on tiles (with a
+        ``schedule``: when it says so)."""
         img = _check_image(image_bgr)
         cfg = self.config
         t0 = time.perf_counter()
@@ -240,7 +288,8 @@ class MoveNetPose:
         keep = first[3] >= cfg.person_score
         parts = [tuple(a[keep] for a in first)]
         n_tiles = 0
-        if cfg.tiles == "always" or (cfg.tiles == "auto" and full):
+        auto = full if schedule is None else schedule.wants_tiles(full)
+        if cfg.tiles == "always" or (cfg.tiles == "auto" and auto):
             h, w = img.shape[:2]
             for x0, y0, x1, y1 in tile_windows(w, h, cfg.tile_grid, cfg.tile_overlap):
                 parts.append(self._multipose(img[y0:y1, x0:x1], offset=(x0, y0)))
@@ -248,6 +297,8 @@ class MoveNetPose:
         kp, sc, bx, bs = (np.concatenate([p[i] for p in parts]) for i in range(4))
         if n_tiles:
             k = merge_people(bx, bs, cfg.merge_overlap)
+            if schedule is not None:
+                schedule.tiled(found_more=len(k) > int(keep.sum()))  # more people than the frame pass
             kp, sc, bx, bs = kp[k], sc[k], bx[k], bs[k]
         k = np.argsort(-bs, kind="stable")[: cfg.max_persons]
         if timings is not None:
@@ -277,10 +328,10 @@ class MoveNetPose:
             timings.update(pose_run=1e3 * (time.perf_counter() - t0))
         return kp, sc
 
-    def process(self, image_bgr: np.ndarray) -> Pose2DResult:
-        """People of one (h, w, 3) uint8 BGR image."""
+    def process(self, image_bgr: np.ndarray, schedule: TileSchedule | None = None) -> Pose2DResult:
+        """People of one (h, w, 3) uint8 BGR image (``schedule``: its camera stream's tiling state)."""
         timings: dict = {}
-        kp, sc, boxes, bs = self.detect(image_bgr, timings)
+        kp, sc, boxes, bs = self.detect(image_bgr, timings, schedule)
         if self._sp is not None and len(boxes):
             rk, rs = self.refine(image_bgr, _keypoint_boxes(kp, boxes), timings)
             better = rs.mean(axis=1) >= 0.5 * sc.mean(axis=1)  # a refinement that lost the person keeps multipose's
@@ -301,5 +352,5 @@ def _keypoint_boxes(kp: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return out
 
 
-__all__ = ["MULTIPOSE_SLOTS", "MoveNetConfig", "MoveNetPose", "decode_multipose", "decode_single", "letterbox_size",
+__all__ = ["MULTIPOSE_SLOTS", "MoveNetConfig", "MoveNetPose", "TileSchedule", "decode_multipose", "decode_single", "letterbox_size",
            "merge_people", "tile_windows"]

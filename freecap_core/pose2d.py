@@ -450,7 +450,9 @@ class CameraPose2D:
     returns a :class:`~freecap_core.frames.CameraKeypoints` with boxes and 2D track ids
     (``freecap_core.tracking2d.Tracker2D``; ``track_ids`` is None if ``tracker`` is False).
     ``K`` (3, 3) px when the camera knows its intrinsics (e.g. a phone's focal length), else None.
-    The :class:`Pose2DResult` of the last call (with its stage timings) is ``last_result``.
+    The :class:`Pose2DResult` of the last call (with its stage timings) is ``last_result``. A model
+    with per-stream state (MoveNet's :class:`~freecap_core.movenet.TileSchedule`, from its
+    ``tile_schedule()``) gets this camera's own.
     """
 
     def __init__(self, camera_id: str, pose: TopDownPose, *, tracker: bool = True, tracker_config=None, K=None):
@@ -466,11 +468,13 @@ class CameraPose2D:
 
             self._tracker = Tracker2D(tracker_config) if tracker_config is not None else Tracker2D()
         self.last_result: Pose2DResult | None = None
+        make_schedule = getattr(pose, "tile_schedule", None)
+        self._schedule = make_schedule() if callable(make_schedule) else None
 
     def process(self, image_bgr: np.ndarray, t: float):
         from .frames import CameraKeypoints
 
-        res = self.pose.process(image_bgr)
+        res = self.pose.process(image_bgr) if self._schedule is None else self.pose.process(image_bgr, self._schedule)
         ids = None
         if self._tracker is not None:
             t0 = time.perf_counter()

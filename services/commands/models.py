@@ -237,9 +237,11 @@ def crowd_frame(people: int, image_wh=(1920, 1080), person_h: int = 480) -> np.n
 def measure_speed(people_counts=(0, 1, 2, 4, 6, 10), *, frames: int = 20, refine: str | None = "movenet-lightning",
                   long_side: int = 256, threads: int = 1) -> list[dict]:
     """ms per 1920x1080 frame of the shipped MoveNet pipeline (one onnxruntime thread by default) against
-    the people in the frame: rows {people, found, tiles, ms_median, ms_p90 (wall), cpu_ms (this process's CPU
-    time: the cost on one core, what a machine shared with other jobs still measures well), multipose_ms,
-    refine_ms (wall)}."""
+    the people in the frame, as one camera stream (its :class:`~freecap_core.movenet.TileSchedule`: tiles run
+    on some frames only, so the per-frame cost is the mean over ``frames``): rows {people, found, tiles (tile
+    passes per frame, mean), ms_median, ms_p90 (wall), cpu_ms (mean CPU time of this process per frame: the
+    cost on one core, what a machine shared with other jobs still measures well), cpu_ms_max (the frame with
+    the most work), multipose_ms, refine_ms (wall, mean)}."""
     from freecap_core.movenet import MoveNetConfig, MoveNetPose
 
     pose = MoveNetPose(MoveNetConfig(refine=refine, long_side=long_side, intra_op_threads=threads))
@@ -247,20 +249,21 @@ def measure_speed(people_counts=(0, 1, 2, 4, 6, 10), *, frames: int = 20, refine
     for n in people_counts:
         img = crowd_frame(n)
         pose.process(img)  # warm-up
-        ms, cpu, det, ref, found, tiles = [], [], [], [], [], 0
+        schedule = pose.tile_schedule()  # a new camera stream: its first full frame tiles
+        ms, cpu, det, ref, found, tiles = [], [], [], [], [], []
         for _ in range(frames):
             t0, c0 = time.perf_counter(), time.process_time()
-            r = pose.process(img)
+            r = pose.process(img, schedule)
             ms.append(1e3 * (time.perf_counter() - t0))
             cpu.append(1e3 * (time.process_time() - c0))
             det.append(r.timings_ms.get("detector_run", 0.0))
             ref.append(r.timings_ms.get("pose_run", 0.0))
             found.append(r.num_detections)
-            tiles = r.timings_ms.get("tiles", 0)
-        rows.append({"people": n, "found": int(np.median(found)), "tiles": int(tiles),
+            tiles.append(r.timings_ms.get("tiles", 0))
+        rows.append({"people": n, "found": int(np.median(found)), "tiles": round(float(np.mean(tiles)), 2),
                      "ms_median": round(float(np.median(ms)), 1), "ms_p90": round(float(np.percentile(ms, 90)), 1),
-                     "cpu_ms": round(float(np.median(cpu)), 1),
-                     "multipose_ms": round(float(np.median(det)), 1), "refine_ms": round(float(np.median(ref)), 1)})
+                     "cpu_ms": round(float(np.mean(cpu)), 1), "cpu_ms_max": round(float(np.max(cpu)), 1),
+                     "multipose_ms": round(float(np.mean(det)), 1), "refine_ms": round(float(np.mean(ref)), 1)})
     return rows
 
 
@@ -272,11 +275,11 @@ def _cmd_speed(args) -> int:
         print(json.dumps({"rows": rows}))
         return 0
     print(f"shipped MoveNet multipose {args.long_side} px + {args.refine}, 1920x1080 frames, {args.threads} thread(s)")
-    print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'cpu ms':>7s} {'wall ms':>8s} {'p90':>6s} {'multipose':>9s} "
-          f"{'refine':>7s}")
+    print(f"{'people':>6s} {'found':>5s} {'tiles':>5s} {'cpu ms':>7s} {'cpu max':>7s} {'wall ms':>8s} {'p90':>6s} "
+          f"{'multipose':>9s} {'refine':>7s}")
     for r in rows:
-        print(f"{r['people']:6d} {r['found']:5d} {r['tiles']:5d} {r['cpu_ms']:7.1f} {r['ms_median']:8.1f} {r['ms_p90']:6.1f} "
-              f"{r['multipose_ms']:9.1f} {r['refine_ms']:7.1f}")
+        print(f"{r['people']:6d} {r['found']:5d} {r['tiles']:5.2f} {r['cpu_ms']:7.1f} {r['cpu_ms_max']:7.1f} "
+              f"{r['ms_median']:8.1f} {r['ms_p90']:6.1f} {r['multipose_ms']:9.1f} {r['refine_ms']:7.1f}")
     return 0
 
 
@@ -342,7 +345,7 @@ def register(sub) -> None:
     pd.set_defaults(func=_cmd_download)
     ps = msub.add_parser("speed", help="ms per 1080p frame of the shipped MoveNet against the people in it")
     ps.add_argument("--people", default="0,1,2,4,6,10", help="comma-separated people counts")
-    ps.add_argument("--frames", type=int, default=20)
+    ps.add_argument("--frames", type=int, default=30)
     ps.add_argument("--refine", default="lightning", choices=("lightning", "thunder", "none"))
     ps.add_argument("--long-side", type=int, default=256)
     ps.add_argument("--threads", type=int, default=1)

@@ -19,6 +19,7 @@ from freecap_core.errors import ModelError
 from freecap_core.model_contract import image_input, load_session, shipped_model, to_model_input
 from freecap_core.movenet import MULTIPOSE_SLOTS, MoveNetConfig, MoveNetPose, merge_people, tile_windows
 from freecap_core.pose2d import CameraPose2D
+from services.commands.models import crowd_frame
 
 CROP = Path(services.offline.__file__).resolve().parent / "data" / "person_crop.jpg"
 
@@ -71,6 +72,22 @@ def test_more_than_six_people_through_tiles():
     assert merge_people(tiled.boxes, tiled.box_scores, 0.6).size == tiled.num_detections  # no duplicates left
     forced = MoveNetPose(MoveNetConfig(long_side=256, tiles="always")).process(frame)
     assert forced.num_detections >= 10 and n == 12
+
+
+def test_a_stream_of_six_tiles_rarely_and_a_crowd_every_frame():
+    """The tile schedule: 6 people fill the frame pass (tiles would run on every frame without it), but the
+    first tile pass finds no one more, so tiles run again only every ``tile_recheck_frames`` frames; 12 people
+    keep them on every frame once the next recheck has found them."""
+    pose = MoveNetPose(MoveNetConfig(refine=None, tile_recheck_frames=5))
+    six, crowd = crowd_frame(6), crowd_frame(10)  # 1920 x 1080, people 480 px tall (freecap models speed)
+    sched = pose.tile_schedule()
+    tiles = [pose.process(six, sched).timings_ms["tiles"] for _ in range(11)]
+    assert tiles == [4, 0, 0, 0, 0, 4, 0, 0, 0, 0, 4]  # frames 0, 5, 10: counted, not timed
+    assert pose.process(six, sched).num_detections == 6
+    got = [pose.process(crowd, sched) for _ in range(4)]  # four more people walk in
+    assert [r.timings_ms["tiles"] for r in got] == [0, 0, 0, 4] and got[-1].num_detections == 10
+    assert [pose.process(crowd, sched).timings_ms["tiles"] for _ in range(3)] == [4, 4, 4]  # crowded: every frame
+    assert [pose.process(six).timings_ms["tiles"] for _ in range(2)] == [4, 4]  # no schedule: every full frame
 
 
 def test_camera_pose2d_takes_movenet(movenet):
