@@ -25,7 +25,6 @@ import ipaddress
 import json
 import os
 import secrets
-import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,52 +60,23 @@ def write_private(path: Path, data: bytes) -> None:
 
 
 def _host_names() -> tuple[list[str], list[ipaddress._BaseAddress]]:
-    names = {"localhost", socket.gethostname()}
-    ips = {ipaddress.ip_address("127.0.0.1"), ipaddress.ip_address("::1")}
-    try:
-        for info in socket.getaddrinfo(socket.gethostname(), None):
-            ips.add(ipaddress.ip_address(info[4][0].split("%")[0]))
-    except OSError:
-        pass
-    return sorted(names), sorted(ips, key=str)
+    from ..certificates import host_addresses, host_names
+
+    return host_names(), [ipaddress.ip_address(a) for a in host_addresses()]
 
 
 def _make_certificates(site: str, extra_names: tuple[str, ...] = ()) -> dict[str, bytes]:
-    """A fresh CA and a router certificate it signs (EC P-256, 10 years): PEM bytes by file name."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
+    """A fresh CA and a router certificate it signs (EC P-256, 10 years): PEM bytes by file name
+    (the one certificate builder: :mod:`services.certificates`)."""
+    from ..certificates import ca_certificate, new_key, pem_cert, pem_key, server_certificate
 
     now = datetime.datetime.now(datetime.UTC)
-    until = now + datetime.timedelta(days=3650)
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"FreeCap CA {site}")])
-    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
-          .serial_number(x509.random_serial_number()).not_valid_before(now).not_valid_after(until)
-          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
-                                       key_encipherment=False, data_encipherment=False, key_agreement=False,
-                                       encipher_only=False, decipher_only=False), critical=True)
-          .sign(ca_key, hashes.SHA256()))
-    key = ec.generate_private_key(ec.SECP256R1())
+    ca_key, key = new_key(), new_key()
+    ca = ca_certificate(f"FreeCap CA {site}", ca_key, days=3650, not_before=now)
     names, ips = _host_names()
-    sans = [x509.DNSName(n) for n in sorted({*names, *extra_names})] + [x509.IPAddress(ip) for ip in ips]
-    cert = (x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"freecap-router-{site}")]))
-            .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now).not_valid_after(until)
-            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([x509.oid.ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
-            .sign(ca_key, hashes.SHA256()))
-
-    def pem_key(k):
-        return k.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                               serialization.NoEncryption())
-
-    return {"ca.pem": ca.public_bytes(serialization.Encoding.PEM), "ca.key": pem_key(ca_key),
-            "router.pem": cert.public_bytes(serialization.Encoding.PEM), "router.key": pem_key(key)}
+    cert = server_certificate(f"freecap-router-{site}", key, names=sorted({*names, *extra_names}),
+                              addresses=[str(ip) for ip in ips], days=3650, issuer=(ca, ca_key), not_before=now)
+    return {"ca.pem": pem_cert(ca), "ca.key": pem_key(ca_key), "router.pem": pem_cert(cert), "router.key": pem_key(key)}
 
 
 @dataclass(frozen=True)

@@ -42,6 +42,8 @@ class ClockSync:
         self._last_t3 = -np.inf
         self.burst_gap_s = burst_gap_s
         self.samples = 0
+        self._version = 0  # bumped when the points of the fit change (a burst's best sample, a burst closed)
+        self._fit: tuple[int, dict | None] = (-1, None)  # (version, estimate): the fit is made once per change
 
     def add_sample(self, t0: float, t1: float, t2: float, t3: float) -> bool:
         """One exchange (phone send, host receive, host send, phone receive, s); False if implausible."""
@@ -56,8 +58,10 @@ class ClockSync:
             if self._cur is not None and t0 - self._last_t3 > self.burst_gap_s:
                 self._bursts.append(self._cur)
                 self._cur = None
+                self._version += 1
             if self._cur is None or rtt < self._cur[2]:
                 self._cur = (mid, theta, rtt)
+                self._version += 1
             self._last_t3 = t3
         return True
 
@@ -73,9 +77,21 @@ class ClockSync:
             return bool(self._points())
 
     def estimate(self) -> dict | None:
-        """{offset_s (at the last burst), drift_ppm, rtt_ms (best of the last burst), bursts} or None."""
+        """{offset_s (at the last burst), drift_ppm, rtt_ms (best of the last burst), bursts} or None.
+        Fitted once per change of its points (a new best sample, a closed burst), not per call: every
+        phone frame asks (:meth:`to_host`)."""
         with self._lock:
-            pts = self._points()
+            version, fit = self._fit
+            if version == self._version:
+                return None if fit is None else dict(fit)
+            version, pts = self._version, self._points()
+        fit = self._fit_points(pts)
+        with self._lock:
+            self._fit = (version, fit)
+        return None if fit is None else dict(fit)
+
+    @staticmethod
+    def _fit_points(pts) -> dict | None:
         if not pts:
             return None
         t, off, rtt = (np.array(v) for v in zip(*pts))

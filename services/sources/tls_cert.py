@@ -15,7 +15,6 @@ the host's addresses change). ``--ssl-certfile`` / ``--ssl-keyfile`` use a certi
 from __future__ import annotations
 
 import datetime as dt
-import ipaddress
 import os
 import socket
 from pathlib import Path
@@ -31,27 +30,12 @@ def config_dir() -> Path:
 
 
 def lan_addresses() -> list[str]:
-    """The host's IPv4 addresses (loopback included), read locally: no packet is sent."""
-    addrs = {"127.0.0.1"}
-    try:
-        import fcntl
-        import struct
+    """The host's IPv4 addresses (loopback included, last), read locally: no packet is sent
+    (:func:`services.certificates.host_addresses`, the one list the bus's router certificate names too)."""
+    from ..certificates import host_addresses
 
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            for _, name in socket.if_nameindex():
-                try:
-                    req = struct.pack("256s", name[:15].encode())
-                    addrs.add(socket.inet_ntoa(fcntl.ioctl(s.fileno(), 0x8915, req)[20:24]))  # SIOCGIFADDR
-                except OSError:
-                    continue
-    except (ImportError, OSError):
-        pass
-    try:
-        for info in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET):
-            addrs.add(info[4][0])
-    except OSError:
-        pass
-    return sorted(addrs, key=lambda a: (a.startswith("127."), a))
+    v4 = [a for a in host_addresses() if ":" not in a]
+    return sorted(v4, key=lambda a: (a.startswith("127."), a))
 
 
 def _covers(cert_path: Path, addresses: list[str]) -> bool:
@@ -68,34 +52,21 @@ def _covers(cert_path: Path, addresses: list[str]) -> bool:
 
 
 def make_certificate(cert_path: Path, key_path: Path, addresses: list[str], *, days: int = VALID_DAYS) -> None:
-    """Write a new self-signed certificate for ``addresses`` (IPv4/IPv6 strings) and its key."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
-    key = ec.generate_private_key(ec.SECP256R1())
-    host = socket.gethostname() or "freecap"
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"FreeCap on {host}"[:64]),
-                      x509.NameAttribute(NameOID.ORGANIZATION_NAME, "FreeCap (self-signed)")])
-    now = dt.datetime.now(dt.UTC)
-    sans = [x509.IPAddress(ipaddress.ip_address(a)) for a in addresses]
-    sans += [x509.DNSName("localhost")] + ([x509.DNSName(host)] if host and host != "localhost" else [])
-    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
-            .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(minutes=5))
-            .not_valid_after(now + dt.timedelta(days=days))
-            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
-            .sign(key, hashes.SHA256()))
-    key_path.parent.mkdir(parents=True, exist_ok=True)
+    """Write a new self-signed certificate for ``addresses`` (IPv4/IPv6 strings) and its key
+    (:func:`services.certificates.server_certificate`)."""
     from ..bus.secrets import write_private
+    from ..certificates import new_key, pem_cert, pem_key, server_certificate
 
+    key = new_key()
+    host = socket.gethostname() or "freecap"
+    cert = server_certificate(f"FreeCap on {host}", key, organization="FreeCap (self-signed)",
+                              names=["localhost"] + ([host] if host != "localhost" else []), addresses=addresses,
+                              days=days, not_before=dt.datetime.now(dt.UTC) - dt.timedelta(minutes=5))
+    key_path.parent.mkdir(parents=True, exist_ok=True)
     # the key through the one owner-only writer (a stale temporary file never keeps looser permissions)
-    write_private(key_path, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                              serialization.NoEncryption()))
+    write_private(key_path, pem_key(key))
     tmp_cert = cert_path.with_suffix(".tmp")
-    tmp_cert.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    tmp_cert.write_bytes(pem_cert(cert))
     os.replace(tmp_cert, cert_path)
 
 

@@ -36,6 +36,22 @@ def test_offset_within_half_the_best_round_trip(offset):
     assert s.status()["synced"] and s.status()["bursts"] == 1
 
 
+def test_the_fit_is_made_once_per_burst_not_per_frame(monkeypatch):
+    rng = np.random.default_rng(2)
+    s = ClockSync()
+    for b in range(4):  # 4 bursts over 9 s: the drift line is fitted (>= 3 bursts spanning >= 5 s)
+        for k in range(BURST):
+            _exchange(s, 1000.0 + 3.0 * b + 0.05 * k, 2.0, 0.0, rng)
+    fits = []
+    real = np.linalg.lstsq
+    monkeypatch.setattr(np.linalg, "lstsq", lambda *a, **kw: fits.append(1) or real(*a, **kw))
+    stamps = [s.to_host(1010.0 + i / 30)[0] for i in range(300)]  # 10 s of frames at 30 fps
+    assert len(fits) == 1 and np.ptp(np.diff(stamps)) < 1e-9  # one line for all of them
+    _exchange(s, 1013.0, 2.0, 0.0, rng)  # a new burst begins: the next stamp refits, once
+    s.to_host(1020.0), s.to_host(1020.1)
+    assert len(fits) == 2
+
+
 def test_drift_is_tracked_over_bursts():
     rng = np.random.default_rng(1)
     s = ClockSync()
