@@ -14,10 +14,16 @@ matches -- it looks up LiDAR people at the wrong instants -- and without this ch
    spread 1.4826 x MAD. The true offset then lies in
    ``[a - camera_delay_s - n_sigma * sigma, a + lidar_delay_s + n_sigma * sigma]``; when that interval
    misses ``[-max_offset_s, +max_offset_s]`` the clock is out of range.
-2. **The search's answer** (once matched, it replaces the arrival residual, which holds the pipelines'
-   delays): the calibrated offset, its sigma from the refits' fused information. A refit whose offset
-   sits within :data:`BOUND_TOL_S` of ``+-max_offset_s`` found its best value at the edge of what it may
-   search -- the true offset may lie beyond: out of range.
+2. **The search's answer** (once matched): the calibrated offset, its sigma from the refits' fused
+   information, reported while the arrival residual agrees it is in range. A refit whose offset sits
+   within :data:`BOUND_TOL_S` of ``+-max_offset_s`` found its best value at the edge of what it may
+   search -- the true offset may lie beyond: out of range. An arrival residual out of range stays so
+   under a refit's offset: a camera 3 s behind can lock onto the LiDAR people of 3 s before (the matcher
+   calls such poses ``ambiguous`` at best), which no offset within the range explains.
+
+Limitation: a camera whose stamps are right but whose pipeline is slower than the LiDAR's by more than
+``camera_delay_s`` reads as out of range (its arrival residual holds the delay); its matching is not
+affected (the status is only changed while there is no pose), only ``clock_in_range``.
 
 A pure policy (no clock of its own, no transport), fed by :class:`~freecap_core.matching.CameraMatcher`.
 """
@@ -75,12 +81,20 @@ class ClockRangeCheck:
     def verdict(self, *, offset_s: float, offset_calibrated: bool, offset_info: float) -> ClockVerdict:
         """The verdict now. offset_s: the matcher's clock offset (s); offset_calibrated: it comes from a refit;
         offset_info: the refits' fused information on it (1 / s^2; 0: none)."""
-        if offset_calibrated:  # a refit's answer outweighs the arrival times (they hold the pipelines' delays)
-            sigma = 1.0 / math.sqrt(offset_info) if offset_info > 0 else float("nan")
-            at_bound = self.max_offset_s > 0 and abs(offset_s) >= self.max_offset_s - BOUND_TOL_S
-            return ClockVerdict(float(offset_s), sigma, not at_bound, "offset_at_bound" if at_bound else "offset")
+        arrival = self._arrival_verdict()
+        sigma_o = 1.0 / math.sqrt(offset_info) if offset_info > 0 else float("nan")
+        if offset_calibrated and self.max_offset_s > 0 and abs(offset_s) >= self.max_offset_s - BOUND_TOL_S:
+            return ClockVerdict(float(offset_s), sigma_o, False, "offset_at_bound")
+        if arrival is not None and not arrival.in_range:
+            # even under a refit's offset: its match would be of LiDAR people at the wrong instant
+            return arrival
+        if offset_calibrated:
+            return ClockVerdict(float(offset_s), sigma_o, True, "offset")
+        return arrival or ClockVerdict(float("nan"), float("nan"), True, "none")
+
+    def _arrival_verdict(self) -> ClockVerdict | None:
         if len(self._arrival) < self.min_frames:
-            return ClockVerdict(float("nan"), float("nan"), True, "none")
+            return None
         a = np.asarray(self._arrival)
         r = float(np.median(a))
         sigma = float(1.4826 * np.median(np.abs(a - r)))

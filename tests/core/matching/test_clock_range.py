@@ -29,6 +29,12 @@ def test_arrival_residual_out_of_range_and_in_range():
     v = chk.verdict(offset_s=0.298, offset_calibrated=True, offset_info=1e4)
     assert not v.in_range and v.basis == "offset_at_bound" and v.residual_s == 0.298 and abs(v.sigma_s - 0.01) < 1e-9
     assert chk.verdict(offset_s=0.2, offset_calibrated=True, offset_info=1e4).in_range
+    # an arrival residual out of range outweighs a refit's offset inside it (a match at the wrong instant)
+    chk.reset()
+    for i in range(20):
+        chk.observe(100.0 + i / 30 - 3.0, np.floor((100.0 + i / 30) * 10) / 10)  # camera 3 s behind
+    v = chk.verdict(offset_s=0.0, offset_calibrated=True, offset_info=1e4)
+    assert not v.in_range and v.basis == "arrival" and abs(v.residual_s - 3.0) < 0.1
 
 
 def test_matcher_reports_a_clock_beyond_its_search_instead_of_searching_forever():

@@ -20,9 +20,7 @@ import contextlib
 import itertools
 import json
 import os
-import shutil
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -37,6 +35,8 @@ pytest.importorskip("zenoh")
 cv2 = pytest.importorskip("cv2")
 websockets_sync = pytest.importorskip("websockets.sync.client")
 
+from fixtures.chromium import CHROMIUM, headless_chromium, wait_for  # noqa: E402
+
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarSweep, PersonResult, PoseResults  # noqa: E402
 from freecap_core.kinematics import TEMPLATE_TO_ZUP, forward_kinematics  # noqa: E402
 from freecap_core.skeleton import template_offsets  # noqa: E402
@@ -44,7 +44,6 @@ from services.bus import keys, schema  # noqa: E402
 from services.bus.session import BusConfig, declare_alive  # noqa: E402
 from services.gateway.viewer import downsample_points  # noqa: E402
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 REPO = Path(__file__).resolve().parents[3]
 SITE = "viewertest"
 N_PEOPLE = 10
@@ -199,36 +198,13 @@ def gateway_server(smpl_model_path=None):
 
 @contextlib.contextmanager
 def chromium(url: str, profile: Path):
-    proc = subprocess.Popen(
-        [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync",
-         "--disable-dev-shm-usage", "--window-size=1200,700", "--hide-scrollbars",
-         f"--user-data-dir={profile}", "--remote-debugging-port=0", "--remote-debugging-address=127.0.0.1", url],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        port_file = profile / "DevToolsActivePort"
-        end = time.monotonic() + 30
-        while not (port_file.exists() and port_file.read_text().strip()):
-            if time.monotonic() > end or proc.poll() is not None:
-                raise RuntimeError("chromium did not open its DevTools port")
-            time.sleep(0.05)
-        port = int(port_file.read_text().split()[0])
-        pages = []
-        while not pages and time.monotonic() < end:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=5) as r:
-                pages = [p for p in json.load(r) if p.get("type") == "page"]
-            time.sleep(0.05)
-        cdp = Cdp(pages[0]["webSocketDebuggerUrl"])
+    """The shared headless Chromium (tests/fixtures/chromium.py) at ``url`` -> a client of that page."""
+    with headless_chromium(profile, url=url, extra_args=("--window-size=1200,700", "--hide-scrollbars")) as browser:
+        cdp = Cdp(wait_for(browser.page_ws_urls, 30, "chromium's first page")[0])
         try:
             yield cdp
         finally:
             cdp.close()
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
 
 
 def colour_mask(img: np.ndarray, rgb, tol: int = 6) -> np.ndarray:

@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import json
-import re
 import shutil
 import subprocess
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -14,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from fixtures.chromium import CHROMIUM, SKIP_REASON, headless_chromium, wait_for, write_y4m
 from starlette.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
@@ -177,20 +176,19 @@ def test_phone_server_over_https_with_self_signed_certificate(tmp_path):
 
 
 # --------------------------------------------------------------------------- real Chromium
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 VW, VH, N_PEOPLE = 320, 240, 3
 
 
 def _write_y4m(path: Path, frames: int = 10):
-    """A fake camera: N_PEOPLE white bars on black (4:2:0 YUV4MPEG2, what Chromium's fake capture reads)."""
-    with open(path, "wb") as f:
-        f.write(f"YUV4MPEG2 W{VW} H{VH} F10:1 Ip A1:1 C420jpeg\n".encode())
-        for i in range(frames):
-            y = np.full((VH, VW), 16, np.uint8)
-            for p in range(N_PEOPLE):
-                x0 = 30 + 100 * p + (i % 5)
-                y[40:200, x0:x0 + 40] = 235
-            f.write(b"FRAME\n" + y.tobytes() + np.full(VW * VH // 2, 128, np.uint8).tobytes())
+    """A fake camera: N_PEOPLE white bars on black."""
+    def frame(i):
+        y = np.full((VH, VW), 16, np.uint8)
+        for p in range(N_PEOPLE):
+            x0 = 30 + 100 * p + (i % 5)
+            y[40:200, x0:x0 + 40] = 235
+        return y
+
+    write_y4m(path, (frame(i) for i in range(frames)))
 
 
 def _count_people(img):
@@ -200,54 +198,15 @@ def _count_people(img):
     return int(np.sum(stats[1:, cv2.CC_STAT_AREA] > 200))
 
 
-class _Cdp:
-    """Minimal Chrome DevTools Protocol client (flattened sessions) over the websockets package."""
-
-    def __init__(self, ws_url):
-        from websockets.sync.client import connect
-
-        self.ws = connect(ws_url, max_size=None, open_timeout=20)
-        self._id = 0
-
-    def call(self, method, params=None, session=None, timeout=20.0):
-        self._id += 1
-        msg = {"id": self._id, "method": method, "params": params or {}}
-        if session:
-            msg["sessionId"] = session
-        self.ws.send(json.dumps(msg))
-        deadline = time.monotonic() + timeout
-        while True:
-            reply = json.loads(self.ws.recv(timeout=max(0.1, deadline - time.monotonic())))
-            if reply.get("id") == self._id:
-                if "error" in reply:
-                    raise RuntimeError(f"CDP {method}: {reply['error']}")
-                return reply.get("result", {})
-
-    def open_page(self, url):
-        tid = self.call("Target.createTarget", {"url": url})["targetId"]
-        sid = self.call("Target.attachToTarget", {"targetId": tid, "flatten": True})["sessionId"]
-        return tid, sid
-
-    def state(self, sid):
-        r = self.call("Runtime.evaluate", {"expression": "JSON.stringify({s: window.freecap || null, "
-                      "text: document.getElementById('status') && document.getElementById('status').textContent, "
-                      "people: document.getElementById('people') && document.getElementById('people').textContent})",
-                      "returnByValue": True}, session=sid)
-        return json.loads(r["result"]["value"])
+def _state(cdp, sid):
+    """The phone page's state (``window.freecap``) and its status / people lines."""
+    return json.loads(cdp.evaluate(
+        "JSON.stringify({s: window.freecap || null, "
+        "text: document.getElementById('status') && document.getElementById('status').textContent, "
+        "people: document.getElementById('people') && document.getElementById('people').textContent})", session=sid))
 
 
-def _wait(pred, timeout, what):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
-@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed (apt-get install -y chromium); "
-                    "the phone page end-to-end test needs a real browser")
+@pytest.mark.skipif(CHROMIUM is None, reason=SKIP_REASON)
 def test_phone_page_end_to_end_in_headless_chromium(tmp_path):
     hub = PhoneHub(queue_size=2)
     server = PhoneServer(hub, host="127.0.0.1", port=0).start()
@@ -275,78 +234,49 @@ def test_phone_page_end_to_end_in_headless_chromium(tmp_path):
 
     y4m = tmp_path / "fake.y4m"
     _write_y4m(y4m)
-    profile = tempfile.mkdtemp(prefix="freecap-chromium-")
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-           "--disable-dev-shm-usage", f"--user-data-dir={profile}", "--remote-debugging-port=0",
-           "--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream",
-           f"--use-file-for-fake-video-capture={y4m}", "about:blank"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    cdp = None
     try:
-        ws_url = None
-        deadline = time.monotonic() + 60
-        while ws_url is None and time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            if not line and proc.poll() is not None:
-                break
-            m = re.search(r"DevTools listening on (ws://\S+)", line)
-            ws_url = m.group(1) if m else None
-        assert ws_url, f"chromium did not start (exit {proc.poll()})"
-        threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep the pipe drained
-        cdp = _Cdp(ws_url)
-        base = f"http://127.0.0.1:{port}/phone?fps=8&token="
-        (t1, s1), (_t2, s2) = cdp.open_page(base + hub.token), cdp.open_page(base + hub.token)  # two at once
+        with headless_chromium(tmp_path / "profile", fake_video=y4m) as browser:
+            cdp = browser.cdp
+            base = f"http://127.0.0.1:{port}/phone?fps=8&token="
+            (t1, s1), (_t2, s2) = cdp.open_page(base + hub.token), cdp.open_page(base + hub.token)  # two at once
 
-        def both_see_people():
-            a, b = cdp.state(s1), cdp.state(s2)
-            ok = all(x["s"] and x["s"]["status"] == "connected" and x["s"]["people"] == N_PEOPLE for x in (a, b))
-            return (a, b) if ok else None
+            def both_see_people():
+                a, b = _state(cdp, s1), _state(cdp, s2)
+                ok = all(x["s"] and x["s"]["status"] == "connected" and x["s"]["people"] == N_PEOPLE for x in (a, b))
+                return (a, b) if ok else None
 
-        a, b = _wait(both_see_people, 60, "both pages connected and showing the people count")
-        assert {a["s"]["cameraId"], b["s"]["cameraId"]} == {"phone-1", "phone-2"}
-        assert a["text"].startswith("connected as phone-") and a["people"] == f"{N_PEOPLE} people seen"
-        assert sorted(hub.cameras()) == ["phone-1", "phone-2"]
-        for cid in ("phone-1", "phone-2"):
-            frames = seen[cid]
-            assert len(frames) >= 2
-            t = np.array([f[0] for f in frames])
-            assert np.all(np.diff(t) > 0)                     # capture times increase
-            # the phone's clock is this machine's here: capture precedes arrival by < 2 s
-            recv = np.array([f[1] for f in frames])
-            assert np.all((recv - t > -0.5) & (recv - t < 2.0))
-            assert all(f[2] == (VH, VW, 3) and (f[3], f[4]) == (VW, VH) for f in frames)  # 320 <= max width 640
+            a, b = wait_for(both_see_people, 60, "both pages connected and showing the people count")
+            assert {a["s"]["cameraId"], b["s"]["cameraId"]} == {"phone-1", "phone-2"}
+            assert a["text"].startswith("connected as phone-") and a["people"] == f"{N_PEOPLE} people seen"
+            assert sorted(hub.cameras()) == ["phone-1", "phone-2"]
+            for cid in ("phone-1", "phone-2"):
+                frames = seen[cid]
+                assert len(frames) >= 2
+                t = np.array([f[0] for f in frames])
+                assert np.all(np.diff(t) > 0)                     # capture times increase
+                # the phone's clock is this machine's here: capture precedes arrival by < 2 s
+                recv = np.array([f[1] for f in frames])
+                assert np.all((recv - t > -0.5) & (recv - t < 2.0))
+                assert all(f[2] == (VH, VW, 3) and (f[3], f[4]) == (VW, VH) for f in frames)  # 320 <= max width 640
 
-        # one page closes: its camera leaves, the other keeps streaming
-        cdp.call("Target.closeTarget", {"targetId": t1})
-        _wait(lambda: len(hub.cameras()) == 1, 20, "the closed page's camera to leave")
-        left = hub.cameras()[0]
-        n_before = len(seen[left])
-        _wait(lambda: len(seen[left]) > n_before + 2, 20, "the remaining page to keep streaming")
+            # one page closes: its camera leaves, the other keeps streaming
+            cdp.call("Target.closeTarget", {"targetId": t1})
+            wait_for(lambda: len(hub.cameras()) == 1, 20, "the closed page's camera to leave")
+            left = hub.cameras()[0]
+            n_before = len(seen[left])
+            wait_for(lambda: len(seen[left]) > n_before + 2, 20, "the remaining page to keep streaming")
 
-        # a page with a wrong token is refused, counted, and says so
-        _, s3 = cdp.open_page(f"http://127.0.0.1:{port}/phone?token=wrong")
-        bad = _wait(lambda: (x := cdp.state(s3))["s"] and x["s"]["status"] == "refused" and x, 30, "refusal")
-        assert "invalid join token" in bad["text"]
-        assert hub.stats()["refused"] == 1 and len(hub.cameras()) == 1
+            # a page with a wrong token is refused, counted, and says so
+            _, s3 = cdp.open_page(f"http://127.0.0.1:{port}/phone?token=wrong")
+            bad = wait_for(lambda: (x := _state(cdp, s3))["s"] and x["s"]["status"] == "refused" and x, 30, "refusal")
+            assert "invalid join token" in bad["text"]
+            assert hub.stats()["refused"] == 1 and len(hub.cameras()) == 1
     finally:
         stop.set()
-        if cdp is not None:
-            try:
-                cdp.call("Browser.close", timeout=5)
-            except Exception:
-                pass
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
         server.stop()
-        shutil.rmtree(profile, ignore_errors=True)
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed (apt-get install -y chromium); "
-                    "the phone page end-to-end test needs a real browser")
+@pytest.mark.skipif(CHROMIUM is None, reason=SKIP_REASON)
 def test_phone_page_rejoins_by_itself_after_a_server_restart(tmp_path):
     """camera-live restarts (here: its phone server and hub are replaced, same port, same token: the
     capture secret's): the open page re-joins by itself, nobody touches the phone."""
@@ -355,45 +285,20 @@ def test_phone_page_rejoins_by_itself_after_a_server_restart(tmp_path):
     port = server.port
     y4m = tmp_path / "fake.y4m"
     _write_y4m(y4m)
-    profile = tempfile.mkdtemp(prefix="freecap-chromium-")
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-sync",
-           "--disable-background-networking", "--disable-component-update", "--disable-dev-shm-usage",
-           f"--user-data-dir={profile}", "--remote-debugging-port=0", "--use-fake-device-for-media-stream",
-           "--use-fake-ui-for-media-stream", f"--use-file-for-fake-video-capture={y4m}", "about:blank"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    cdp, server2 = None, None
+    server2 = None
     try:
-        ws_url, deadline = None, time.monotonic() + 60
-        while ws_url is None and time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            if not line and proc.poll() is not None:
-                break
-            m = re.search(r"DevTools listening on (ws://\S+)", line)
-            ws_url = m.group(1) if m else None
-        assert ws_url, f"chromium did not start (exit {proc.poll()})"
-        threading.Thread(target=proc.stderr.read, daemon=True).start()
-        cdp = _Cdp(ws_url)
-        _, sid = cdp.open_page(f"http://127.0.0.1:{port}/phone?fps=5&token=capture-token")
-        _wait(lambda: hub.cameras() and cdp.state(sid)["s"]["status"] == "connected", 30, "the page connected")
-        server.stop()  # camera-live goes down ...
-        _wait(lambda: cdp.state(sid)["s"]["status"] == "disconnected", 20, "the page to notice")
-        hub2 = PhoneHub(token="capture-token")  # ... and a new one comes up with the same token
-        server2 = PhoneServer(hub2, host="127.0.0.1", port=port).start()
-        _wait(lambda: hub2.cameras() and cdp.state(sid)["s"]["status"] == "connected", 30, "the page re-joined")
-        cam = hub2.cameras()[0]
-        assert hub2.get(cam, timeout=5) is not None  # and streams again
+        with headless_chromium(tmp_path / "profile", fake_video=y4m) as browser:
+            cdp = browser.cdp
+            _, sid = cdp.open_page(f"http://127.0.0.1:{port}/phone?fps=5&token=capture-token")
+            wait_for(lambda: hub.cameras() and _state(cdp, sid)["s"]["status"] == "connected", 30, "the page connected")
+            server.stop()  # camera-live goes down ...
+            wait_for(lambda: _state(cdp, sid)["s"]["status"] == "disconnected", 20, "the page to notice")
+            hub2 = PhoneHub(token="capture-token")  # ... and a new one comes up with the same token
+            server2 = PhoneServer(hub2, host="127.0.0.1", port=port).start()
+            wait_for(lambda: hub2.cameras() and _state(cdp, sid)["s"]["status"] == "connected", 30, "the page re-joined")
+            cam = hub2.cameras()[0]
+            assert hub2.get(cam, timeout=5) is not None  # and streams again
     finally:
-        if cdp is not None:
-            try:
-                cdp.call("Browser.close", timeout=5)
-            except Exception:
-                pass
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
         for s in (server, server2):
             if s is not None:
                 s.stop()
-        shutil.rmtree(profile, ignore_errors=True)
