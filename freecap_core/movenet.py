@@ -55,7 +55,10 @@ class MoveNetConfig:
     tile_grid (columns, rows) for the frame's orientation (a portrait frame swaps them);
     tile_overlap: fraction of a tile shared with a neighbour; merge_overlap: intersection over the
     smaller box above which the weaker box is a duplicate; padding: refine crop side / box side;
-    max_persons caps the people of one frame; tile_recheck_frames: with a :class:`TileSchedule`, the frames
+    max_persons caps the people of one frame; refine_weight: a refined keypoint is
+    ``refine_weight * refined + (1 - refine_weight) * multipose`` where both models found it (1: the refined
+    one alone; the two models' frame-to-frame errors are partly independent, so their average jitters less
+    than either); tile_recheck_frames: with a :class:`TileSchedule`, the frames
     between tile passes while they find no one more (1: every full frame; raise: cheaper for crowds of exactly
     6, slower to notice a 7th); threads / providers: onnxruntime's."""
 
@@ -72,6 +75,7 @@ class MoveNetConfig:
     padding: float = 1.25
     max_persons: int = 32
     tile_recheck_frames: int = 30
+    refine_weight: float = 0.5
     intra_op_threads: int = 1
     inter_op_threads: int = 1
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
@@ -83,6 +87,8 @@ class MoveNetConfig:
             raise ShapeError(f"movenet: tiles must be 'auto', 'always' or 'never', got {self.tiles!r}")
         if not (0 <= self.person_score < 1 and 0 <= self.min_score < 1 and 0 <= self.tile_overlap < 0.9):
             raise ShapeError("movenet: person_score, min_score in [0, 1), tile_overlap in [0, 0.9)")
+        if not 0.0 <= self.refine_weight <= 1.0:
+            raise ShapeError(f"movenet: refine_weight must lie in [0, 1], got {self.refine_weight}")
         if self.tile_recheck_frames < 1:
             raise ShapeError(f"movenet: tile_recheck_frames must be >= 1, got {self.tile_recheck_frames}")
         if not 1.0 <= self.padding <= 3.0:
@@ -335,6 +341,10 @@ class MoveNetPose:
         if self._sp is not None and len(boxes):
             rk, rs = self.refine(image_bgr, _keypoint_boxes(kp, boxes), timings)
             better = rs.mean(axis=1) >= 0.5 * sc.mean(axis=1)  # a refinement that lost the person keeps multipose's
+            w = self.config.refine_weight
+            both = np.isfinite(rk).all(axis=2) & np.isfinite(kp).all(axis=2)
+            rk = np.where(both[..., None], w * rk + (1 - w) * kp, rk)
+            rs = np.where(both, w * rs + (1 - w) * sc, rs)
             kp[better], sc[better] = rk[better], rs[better]
         else:
             timings.update(pose_run=0.0)

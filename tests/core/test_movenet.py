@@ -90,6 +90,21 @@ def test_a_stream_of_six_tiles_rarely_and_a_crowd_every_frame():
     assert [pose.process(six).timings_ms["tiles"] for _ in range(2)] == [4, 4]  # no schedule: every full frame
 
 
+def test_refined_keypoints_average_with_the_multipose_ones():
+    person = cv2.imread(str(CROP))
+    frame = np.full((480, 640, 3), 128, np.uint8)
+    frame[100:403, 200:398] = person
+    got = {w: MoveNetPose(MoveNetConfig(refine_weight=w)).process(frame) for w in (0.0, 0.5, 1.0)}
+    only_multipose = MoveNetPose(MoveNetConfig(refine=None)).process(frame)
+    assert all(r.num_detections == 1 for r in (*got.values(), only_multipose))
+    both = np.isfinite(got[1.0].keypoints).all(-1) & np.isfinite(only_multipose.keypoints).all(-1)
+    assert both.sum() >= 12
+    np.testing.assert_allclose(got[0.0].keypoints[both], only_multipose.keypoints[both], atol=1e-9)
+    np.testing.assert_allclose(got[0.5].keypoints[both], 0.5 * (got[1.0].keypoints[both] + got[0.0].keypoints[both]),
+                               atol=1e-9)
+    assert np.abs(got[1.0].keypoints[both] - got[0.0].keypoints[both]).max() > 0.5  # the models do differ
+
+
 def test_camera_pose2d_takes_movenet(movenet):
     person = cv2.imread(str(CROP))
     frame = np.full((480, 640, 3), 128, np.uint8)

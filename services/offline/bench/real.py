@@ -38,6 +38,7 @@ and the stand-in allow at best; without K the focal length is fitted too), ``foc
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import sys
@@ -334,7 +335,10 @@ def run(args) -> int:
         return 2
     if args.trials:
         trials = [t for t in trials if t.name in args.trials.split(",")]
-    pose = MoveNetPose(MoveNetConfig(long_side=args.long_side, refine=f"movenet-{args.refine}"))
+    cfg = MoveNetConfig(long_side=args.long_side, refine=f"movenet-{args.refine}")
+    if args.refine_weight is not None:
+        cfg = dataclasses.replace(cfg, refine_weight=args.refine_weight)
+    pose = MoveNetPose(cfg)
     t_start = time.perf_counter()
     rows = []
     for trial in trials:
@@ -406,6 +410,9 @@ def register(sub) -> None:
     p.add_argument("--long-side", type=int, default=256, help="MoveNet multipose input long side, px")
     p.add_argument("--refine", default="lightning", choices=("lightning", "thunder"),
                    help="MoveNet single-person model run on each person (default lightning)")
+    p.add_argument("--refine-weight", type=float, default=None,
+                   help="weight of the refined keypoints against the multipose ones (MoveNetConfig.refine_weight; "
+                        "default: its default)")
     p.add_argument("--record", default=None, metavar="DIR",
                    help="also write the first trial's --record-camera case (stand-in LiDAR persons + real keypoints) "
                         "as a recording for `freecap up --replay DIR`")
