@@ -54,6 +54,11 @@ def test_rest_endpoints_serve_what_was_published():
                                  np.array([0.0, 1.0, 2.0]), np.eye(3) * 800 + np.diag([0, 0, -799]), (640, 480), 0.1,
                                  2.5, 30, "ok")
             s.put(keys.camera_estimate("default", "cam0"), schema.encode(est))
+            # a camera whose clock the matcher's offset search cannot reach (issue 20)
+            far = CameraEstimate("cam1", 4.9, 4.9, 3, np.zeros((0, 2), np.int64), np.zeros(0), np.zeros(0, np.int64),
+                                 None, None, np.eye(3), (640, 480), status="clock_out_of_range",
+                                 clock_residual_s=-5.02, clock_residual_sigma_s=0.03, clock_in_range=False)
+            s.put(keys.camera_estimate("default", "cam1"), schema.encode(far))
             time.sleep(0.2)
             res = _results(rng, 5.0, 50, [3, 8])
             s.put(keys.smpl_results("default"), schema.encode(res))
@@ -72,7 +77,12 @@ def test_rest_endpoints_serve_what_was_published():
             assert client.get("/persons/abc/pose").status_code == 422
             assert client.get("/persons/-1/pose").status_code == 422
             cams = client.get("/cameras").json()
-            assert cams[0]["camera_id"] == "cam0" and cams[0]["clock_offset_s"] == 0.1
+            assert cams[0]["camera_id"] == "cam0" and cams[0]["clock_offset_s"] == 0.1 and cams[0]["clock_in_range"]
+            assert cams[0]["clock_residual_s"] is None  # not known (the estimate's NaN)
+            assert {k: cams[1][k] for k in ("camera_id", "status", "clock_residual_s", "clock_residual_sigma_s",
+                                             "clock_in_range")} == {
+                "camera_id": "cam1", "status": "clock_out_of_range", "clock_residual_s": -5.02,
+                "clock_residual_sigma_s": 0.03, "clock_in_range": False}
             np.testing.assert_allclose(cams[0]["centre_world_m"], -R.T @ np.array([0.0, 1.0, 2.0]))
             assert client.get("/cameras/nope").status_code == 404
             st = client.get("/status").json()
