@@ -22,8 +22,9 @@ people from more, so a camera stream keeps a :class:`TileSchedule`: once a tile 
 frame pass had not, full frames run the tiles again only every ``tile_recheck_frames`` frames (counted,
 never timed) until a tile pass finds more; 6 people then cost one frame pass per frame, and a 7th
 entering is found within ``tile_recheck_frames`` frames. Then each box is refined top-down
-with the single-person model when one is configured (``refine``), its keypoints replacing the
-multipose ones.
+with the single-person model when one is configured (``refine``), its keypoints averaged with the
+multipose ones where both found them (``refine_weight``: the two models' frame-to-frame errors are
+partly independent, so the average jitters less than either; docs/real-video.md).
 
 Result: :class:`~freecap_core.pose2d.Pose2DResult`, COCO-17 keypoints in image px (pixel centres,
 NaN where the score is <= ``min_score``), boxes x0, y0, x1, y1 px.
