@@ -7,11 +7,11 @@ import argparse
 import logging
 import sys
 
-from .commands import bench, export, models, process, record, run, scenes, secrets, simulate, up
+from .commands import bench, export, models, process, record, router, run, scenes, secrets, simulate, up
 from .commands import eval as eval_command
 
 #: The subcommands, in the order ``freecap --help`` lists them.
-COMMANDS = (scenes, simulate, process, eval_command, bench, run, up, record, export, models, secrets)
+COMMANDS = (scenes, simulate, process, eval_command, bench, run, up, router, record, export, models, secrets)
 
 
 def build_parser() -> argparse.ArgumentParser:

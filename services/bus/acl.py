@@ -14,8 +14,13 @@ everything by default and allows, per role, only the keys below (``P`` = ``freec
 | ``solver`` | ``P/results/smpl`` (the only role that may), ``P/shards/smpl`` | ``P/fused/joints``, LiDAR persons and ``P/shards/smpl`` (the merger) | ``alive/shard/solver-*/*`` |
 | ``gateway`` | — | ``P/**`` | — |
 | ``observer`` | — | ``P/**`` (``freecap record``, a supervisor joining a router, the outputs ``vmc-out`` and ``rerun-out``, tools) | — |
+| ``router`` | ``P/**`` | ``P/**`` | ``P/alive/**`` (another router of the site relaying its clients: ``freecap router --connect``) |
 
-Every role except ``camera-<id>`` also puts its own status (``P/status/<its services>/*``),
+A router checks its own clients' roles as they enter; between the site's routers (role ``router``) every
+message of the site passes both ways, as a router forwards what its clients may send. A router that connects
+to another knows it by the site's router certificate (TLS common name :func:`~services.bus.secrets.router_common_name`:
+router links are ``tls/``), the one it connects to knows it by the ``router`` password. Every role except
+``camera-<id>`` also puts its own status (``P/status/<its services>/*``),
 declares ``alive/service/<its services>/*`` and may watch every liveliness token of the site. A connection
 without a valid user/password is refused by the router; a role's put outside its keys is dropped by the
 router and reaches no one.
@@ -24,10 +29,16 @@ router and reaches no one.
 from __future__ import annotations
 
 from . import keys
+from .secrets import router_common_name
 
 #: The services that run under each role (their status and ``alive/service`` keys).
 ROLE_SERVICES = {"lidar": ("lidar-ingest",), "camera": ("camera-ingest", "camera-live"), "matcher": ("matcher",),
-                 "fuser": ("fuser",), "solver": ("solver", "merger"), "gateway": ("gateway",), "observer": ("supervisor", "recorder", "vmc-out", "rerun-out")}
+                 "fuser": ("fuser",), "solver": ("solver", "merger"), "gateway": ("gateway",), "observer": ("supervisor", "recorder", "vmc-out", "rerun-out"),
+                 "router": ("router",)}
+
+#: Every message kind a router link carries (the ``router`` role's rules allow them all, both ways).
+ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
+                "liveliness_query", "declare_liveliness_subscriber")
 
 
 def role_access(site: str, role: str) -> dict[str, list[str]]:
@@ -46,6 +57,9 @@ def role_access(site: str, role: str) -> dict[str, list[str]]:
            "fuser": [keys.lidar_persons(site), keys.camera_keypoints(site), keys.camera_estimate(site)],
            "solver": [keys.fused_joints(site), keys.lidar_persons(site), keys.smpl_shard_results(site)], "gateway": [keys.all_site(site)],
            "observer": [keys.all_site(site)]}.get(role, [])
+    if role == "router":
+        return {"put": [keys.all_site(site)], "sub": [keys.all_site(site)], "token": [f"{p}/alive/**"],
+                "watch": [f"{p}/alive/**"]}
     token = {"lidar": [f"{p}/alive/lidar/**"], "camera": [f"{p}/alive/camera/**"],
              "fuser": [f"{p}/alive/shard/fuser-$*/*"], "solver": [f"{p}/alive/shard/solver-$*/*"]}.get(role, [])
     services = ROLE_SERVICES[role]
@@ -62,6 +76,14 @@ def router_acl(site: str, users: list[str]) -> dict:
         a = role_access(site, user)
         rid = user.replace(".", "_")
         mine = []
+        if user == "router":  # another router of the site: everything of the site, both ways
+            rules.append({"id": "router-all", "messages": list(ALL_MESSAGES), "flows": ["ingress", "egress"],
+                          "permission": "allow", "key_exprs": [keys.all_site(site)]})
+            # the listening side knows a router by its password, the connecting side by its TLS certificate
+            subjects += [{"id": "user-router", "usernames": ["router"]},
+                         {"id": "cert-router", "cert_common_names": [router_common_name(site)]}]
+            policies.append({"id": "policy-router", "rules": ["router-all"], "subjects": ["user-router", "cert-router"]})
+            continue
 
         def rule(suffix, messages, flows, exprs, _rid=rid, _mine=mine):
             if exprs:

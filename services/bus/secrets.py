@@ -32,7 +32,7 @@ from pathlib import Path
 from . import keys
 
 #: Every role a credential can be made for (the ACL of :mod:`services.bus.acl` knows each).
-ROLES = ("lidar", "camera", "matcher", "fuser", "solver", "gateway", "observer")
+ROLES = ("lidar", "camera", "matcher", "fuser", "solver", "gateway", "observer", "router")
 _FILES = ("ca.pem", "ca.key", "router.pem", "router.key", "users.txt", "tokens.json")
 
 
@@ -58,6 +58,12 @@ def write_private(path: Path, data: bytes) -> None:
     with os.fdopen(fd, "wb") as f:
         f.write(data)
     os.replace(tmp, path)
+
+
+def router_common_name(site: str) -> str:
+    """The common name of the site's router certificate: a TLS peer presenting it is one of the site's routers
+    (the router-to-router ACL subject, :mod:`services.bus.acl`)."""
+    return f"freecap-router-{keys._check('site', site)}"
 
 
 def _host_names() -> tuple[list[str], list[ipaddress._BaseAddress]]:
@@ -93,7 +99,7 @@ def _make_certificates(site: str, extra_names: tuple[str, ...] = ()) -> dict[str
     names, ips = _host_names()
     sans = [x509.DNSName(n) for n in sorted({*names, *extra_names})] + [x509.IPAddress(ip) for ip in ips]
     cert = (x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"freecap-router-{site}")]))
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, router_common_name(site))]))
             .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
             .not_valid_before(now).not_valid_after(until)
             .add_extension(x509.SubjectAlternativeName(sans), critical=False)
@@ -202,12 +208,17 @@ ROLE_TOKENS = {"gateway": "gateway", "camera": "phone"}
 
 def export_secret(secret: Secret, out: str | Path, roles: tuple[str, ...]) -> Path:
     """Copy the CA, the passwords of ``roles`` and their tokens (the gateway's bearer token with
-    ``gateway``, the phone join token with ``camera``) to ``out``; never the CA's or the router's key.
-    :func:`ensure_secret` on such a directory only loads it."""
+    ``gateway``, the phone join token with ``camera``) to ``out``; never the CA's key, and the router's
+    certificate and key only with role ``router`` (a host running one of the site's routers, ``freecap router``;
+    its router then accepts exactly the roles exported with it). :func:`ensure_secret` on such a directory only
+    loads it."""
     d = Path(out)
     d.mkdir(parents=True, exist_ok=True, mode=0o700)
     os.chmod(d, 0o700)
     write_private(d / "ca.pem", Path(secret.ca).read_bytes())
+    if "router" in roles:
+        write_private(d / "router.pem", Path(secret.router_cert).read_bytes())
+        write_private(d / "router.key", Path(secret.router_key).read_bytes())
     write_private(d / "users.txt", "".join(f"{r}:{secret.password(r)}\n" for r in roles).encode())
     tokens = {ROLE_TOKENS[r]: secret.tokens[ROLE_TOKENS[r]] for r in roles if r in ROLE_TOKENS}
     write_private(d / "tokens.json", json.dumps(tokens, indent=1).encode())

@@ -36,6 +36,8 @@ from . import keys
 
 #: Default hub endpoint of the loopback peer mesh.
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
+#: Zenoh's reconnection back-off for every ``connect`` endpoint (ms): 250 ms, doubling, at most 1 s.
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 def import_zenoh():
@@ -88,7 +90,8 @@ class BusConfig:
         conf = {
             "mode": mode,
             "listen": {"endpoints": list(listen)},
-            "connect": {"endpoints": list(connect)},
+            # a lost router (restart, link cut) is retried every second at most, not Zenoh's 4 s
+            "connect": {"endpoints": list(connect), "retry": dict(CONNECT_RETRY)},
             "scouting": {"multicast": {"enabled": False}},
             # a frame the schema refuses anyway is never reassembled (Zenoh's default is 1 GiB)
             "transport": {"link": {"rx": {"max_message_size": MAX_FRAME_BYTES + (1 << 20)}}},
@@ -104,6 +107,8 @@ class BusConfig:
             conf["transport"]["auth"] = sec_conf["transport"]["auth"]
             conf["transport"]["link"]["tls"] = sec_conf["transport"]["link"]["tls"]
             conf["access_control"] = sec_conf["access_control"]
+            if connect:  # linking to the site's other routers: authenticate to them as "router"
+                conf["transport"]["auth"]["usrpwd"].update(user="router", password=sec.password("router"))
         else:
             conf["transport"]["auth"] = {"usrpwd": {"user": self.user, "password": sec.password(self.user)}}
             # the CA is the capture's own and signs nothing but its router: trusting it is the check
@@ -169,9 +174,9 @@ def open_session(cfg: BusConfig):
                                           f"{cfg.open_timeout_s:.0f} s ({exc}); start one (deploy/README.md)") from None
                 time.sleep(0.5)
     mode = "peer" if cfg.mode in ("auto", "peer") else cfg.mode
-    if mode == "router" and not cfg.connect:  # a router owns its endpoints: "in use" is an error, never a join
+    if mode == "router":  # a router owns its endpoints ("in use" is an error, never a join); connect: other routers
         return zenoh.open(zenoh.Config.from_json5(json.dumps(
-            cfg.zenoh_json(listen=[cfg.hub, *cfg.listen], connect=[], mode=mode))))
+            cfg.zenoh_json(listen=[cfg.hub, *cfg.listen], connect=cfg.connect, mode=mode))))
     if cfg.connect:
         return zenoh.open(zenoh.Config.from_json5(json.dumps(
             cfg.zenoh_json(listen=cfg.listen or ["tcp/127.0.0.1:0"], connect=cfg.connect, mode=mode))))

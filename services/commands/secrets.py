@@ -39,6 +39,9 @@ def register(sub) -> None:
     r.add_argument("out", metavar="FILE.json5")
     r.add_argument("--listen", action="append", default=[], metavar="tls/HOST:PORT",
                    help="router endpoints (default tls/0.0.0.0:7447)")
+    r.add_argument("--connect", action="append", default=[], metavar="tls/HOST:PORT",
+                   help="other routers of the site to link to (repeatable; authenticates as role router, whose "
+                        "password is then written into the file: keep it owner-only)")
     r.add_argument("--secret-at", default=None, metavar="DIR",
                    help="where the router host keeps the secret (default: this host's secret dir, read for its roles)")
     r.add_argument("--camera", action="append", default=[], metavar="ID", help="with --secret-at: camera-ID roles too")
@@ -48,7 +51,7 @@ def register(sub) -> None:
 
 
 def router_config_text(site: str, listen: list[str], secret_at: str | None, cameras: tuple[str, ...] = (),
-                       secret: str | None = None) -> str:
+                       secret: str | None = None, connect: tuple[str, ...] = ()) -> str:
     """A ``zenohd`` config (JSON5 with a comment header) enforcing the secret kept at ``secret_at`` (the
     router host's path; the roles are :data:`ROLES` and ``camera-<id>``), or at this host's secret."""
     if secret_at is None:
@@ -63,6 +66,9 @@ def router_config_text(site: str, listen: list[str], secret_at: str | None, came
     conf["transport"]["auth"] = sec_conf["transport"]["auth"]
     conf["transport"]["link"]["tls"] = sec_conf["transport"]["link"]["tls"]
     conf["access_control"] = sec_conf["access_control"]
+    if connect:  # linked to the site's other routers (freecap router --connect): as role router
+        conf["connect"]["endpoints"] = list(connect)
+        conf["transport"]["auth"]["usrpwd"].update(user="router", password=load_secret(site, secret).password("router"))
     head = (f"// Zenoh router of FreeCap site {site!r}, secured: TLS, a password per role, access control.\n"
             f"// Written by: freecap secrets router-config --site {site}"
             + (f" --secret-at {secret_at}" if secret_at else "") + "\n"
@@ -82,8 +88,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"exported {', '.join(args.role)} to {d}")
         return 0
     if args.action == "router-config":
-        Path(args.out).write_text(router_config_text(args.site, args.listen or ["tls/0.0.0.0:7447"], args.secret_at,
-                                                     tuple(args.camera), args.secret))
+        from ..bus.secrets import write_private
+
+        write_private(Path(args.out), router_config_text(args.site, args.listen or ["tls/0.0.0.0:7447"], args.secret_at,
+                                                         tuple(args.camera), args.secret, tuple(args.connect)).encode())
         print(f"wrote {args.out}: zenohd -c {args.out}")
         return 0
     if args.action == "token":

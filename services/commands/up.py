@@ -41,11 +41,18 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--seconds", type=float, default=20.0, help="scene length before it loops, s (default 20: builds in seconds)")
     p.add_argument("--once", action="store_true", help="play the scene once instead of looping")
+    p.add_argument("--epoch", type=float, default=None, metavar="WALL_S",
+                   help="wall time (s) of LiDAR time 0 of synthetic/replayed sources (default: now + 4 s); hosts "
+                        "sharing one scene share it")
     p.add_argument("--replay", default=None, metavar="DIR", help="replay a recording instead of a scene")
     p.add_argument("--port", type=int, default=8000, help="gateway HTTP port (default 8000)")
     p.add_argument("--matchers", type=int, default=1, help="matcher processes sharing the cameras (default 1)")
     p.add_argument("--fusers", type=int, default=1, help="fuser shards sharing the persons (default 1)")
     p.add_argument("--solvers", type=int, default=1, help="solver shards sharing the persons (default 1)")
+    p.add_argument("--only", action="append", default=None, metavar="SERVICE[,SERVICE...]",
+                   help="start only these services of the system on this host (repeatable; e.g. "
+                        "matcher,fuser,solver on a compute host joining its router with --connect; the merger "
+                        "comes with sharded solvers). Names: " + ", ".join(UP_SERVICES))
     p.add_argument("--matching-config", default=None, metavar="FILE",
                    help="matcher tuning for every matcher, TOML or JSON (see docs/matching.md)")
     add_camera_arguments(p, with_id=False)
@@ -64,6 +71,29 @@ def register(sub) -> None:
     o.add_argument("--rerun", nargs="+", default=None, metavar="SINK",
                    help="log to Rerun: spawn | connect [URL] | save FILE.rrd (docs/rerun.md)")
     p.set_defaults(func=main)
+
+
+#: The services ``freecap up`` can start (``--only``), children named ``<service>`` or ``<service>-<i>``.
+UP_SERVICES = ("lidar-ingest", "camera-ingest", "camera-live", "matcher", "fuser", "solver", "merger", "gateway",
+               "vmc-out", "rerun-out")
+
+
+def only_services(values: list[str] | None) -> set[str] | None:
+    """The ``--only`` selection (None: everything); ValueError naming an unknown service."""
+    if not values:
+        return None
+    names = {n.strip() for v in values for n in v.split(",") if n.strip()}
+    bad = sorted(names - set(UP_SERVICES))
+    if bad:
+        raise ValueError(f"--only: unknown service {', '.join(bad)} (known: {', '.join(UP_SERVICES)})")
+    if "solver" in names:
+        names.add("merger")  # sharded solvers' partial results need it (absent when unsharded)
+    return names
+
+
+def _service_of(child: str) -> str:
+    base, _, idx = child.rpartition("-")
+    return base if idx.isdigit() and base in UP_SERVICES else child
 
 
 def camera_argv(args: argparse.Namespace) -> tuple[str, ...]:
@@ -154,8 +184,18 @@ def main(args: argparse.Namespace) -> int:
     if args.secure and args.insecure:
         print("freecap up: --secure and --insecure contradict each other", file=sys.stderr)
         return 2
+    try:
+        only = only_services(args.only)
+    except ValueError as exc:
+        print(f"freecap up: {exc}", file=sys.stderr)
+        return 2
+    if only is not None and not args.connect:
+        print("freecap up: --only starts part of a system: join the rest with --connect (the host's router)",
+              file=sys.stderr)
+        return 2
+    with_gateway = only is None or "gateway" in only
     sup_bus, bus = hub_plan(bus_config_from_args(args), secure=True if args.secure else False if args.insecure else None)
-    if _port_in_use("127.0.0.1", args.port) and not _wait_port_free("127.0.0.1", args.port):
+    if with_gateway and _port_in_use("127.0.0.1", args.port) and not _wait_port_free("127.0.0.1", args.port):
         print(f"freecap up: port {args.port} is in use (another gateway?); pick another with --port", file=sys.stderr)
         return 2
     hub_host, _, hub_port = bus.hub.split("/", 1)[1].rpartition(":")
@@ -191,6 +231,7 @@ def main(args: argparse.Namespace) -> int:
             return 2
         matcher_args = ("--matching-config", os.path.abspath(args.matching_config))
     specs, _ = system_specs(bus, scene=args.scene, seed=args.seed, seconds=args.seconds, replay=args.replay,
+                            epoch=args.epoch,
                             loop=not args.once, port=args.port, matchers=args.matchers,
                             fusers=args.fusers, solvers=args.solvers,
                             cameras=tuple(args.camera_specs or ()), camera_args=camera_argv(args),
@@ -198,6 +239,11 @@ def main(args: argparse.Namespace) -> int:
                             lidar_args=lidar_argv(args), matcher_args=matcher_args,
                             vmc=args.vmc, vmc_args=vmc_argv(args),
                             rerun=" ".join(args.rerun) if args.rerun else None)
+    if only is not None:
+        specs = [s for s in specs if _service_of(s.name) in only]
+        if not specs:
+            print(f"freecap up: --only {','.join(sorted(only))} selects no service of this system", file=sys.stderr)
+            return 2
     where = ("router " + ",".join(sup_bus.connect) if sup_bus.connect else
              f"router (this process) {bus.hub}" if sup_bus.mode == "router" else "hub " + bus.hub)
     print(f"FreeCap up on site {bus.site!r} ({where})", flush=True)
@@ -206,7 +252,8 @@ def main(args: argparse.Namespace) -> int:
               + (f"; secured (TLS off loopback, a user/password per role, access control): credentials in "
                  f"{sup_bus.secret} (other hosts: `freecap secrets export`)" if sup_bus.secret else
                  "; NOT secured: anyone who reaches it can read and publish"), flush=True)
-    print(f"  gateway: http://127.0.0.1:{args.port}/docs   (GET /status, /poses/latest; WS /ws/poses)", flush=True)
+    if with_gateway:
+        print(f"  gateway: http://127.0.0.1:{args.port}/docs   (GET /status, /poses/latest; WS /ws/poses)", flush=True)
     synth = f"recording {args.replay}" if args.replay else f"synthetic scene {args.scene!r}"
     print("  source:  " + (f"LiDAR {args.lidar}" if args.lidar else f"LiDAR of the {synth}") + "; cameras: "
           + ", ".join(([] if args.no_synthetic_cameras else [f"those of the {synth}"]) + list(args.camera_specs or [])),
