@@ -11,7 +11,10 @@ and steps through levels, one step per :data:`STEP_FRAMES` fused frames at most:
 
 It steps up while the backlog is at least :data:`HIGH_BACKLOG` frames, and down one level after
 :data:`RECOVER_FRAMES` fused frames in a row with no backlog: counted work, no wall-clock decisions, so
-the same frames give the same levels on a fast and a slow machine.
+the same frames give the same levels on a fast and a slow machine. When the LiDAR stream ends (its last
+liveliness token goes: a replay finished, the sensor left) there is no more work to shed for, so
+:meth:`LoadShedder.stream_ended` returns to level 0 at once; before, the level of the last frames stayed in
+``/status`` for ever, since only fused frames step it down.
 """
 
 from __future__ import annotations
@@ -53,6 +56,12 @@ class LoadShedder:
         if self.level:
             self.shed_frames += 1
         return self.level
+
+    def stream_ended(self) -> None:
+        """The LiDAR stream ended (no LiDAR is alive): nothing is queued or coming, level 0, counts kept."""
+        self.level = 0
+        self._calm = 0
+        self._since_step = self.step_frames
 
     @property
     def refine(self) -> bool:

@@ -23,7 +23,8 @@ At most ``--max-pending`` LiDAR frames wait for cameras; beyond that the oldest 
 When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
 dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing. Before that, under
 overload, :class:`freecap_core.shedding.LoadShedder` sheds camera work (refinement, then cameras) by
-counted backlog and the status says so (``degraded``); ``--no-shedding`` turns it off.
+counted backlog and the status says so (``degraded``); ``--no-shedding`` turns it off. When the last LiDAR
+token ends (a replay finished) the shedder returns to level 0 (``LoadShedder.stream_ended``).
 
 ``--shard i/n`` (default: none, one fuser for everyone): this process fuses only the LiDAR tracks it owns
 among the live fuser shards (:class:`services.bus.shards.ShardSet`, rendezvous hashing of the track id,
@@ -119,6 +120,9 @@ class FuserService(Service):
         self.unpaired: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraEstimate before its frame
         self.est_wall: dict[str, float] = {}
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
+        #: (sensor, instance) of the live LiDAR tokens; when the last goes the shedder returns to level 0
+        self.lidars: set[tuple[str, str]] = set()
+        self._lidar_ended = False
         self._alive_lock = threading.Lock()
         self.fused = 0
         self.last_views: dict[str, int] = {}
@@ -138,6 +142,7 @@ class FuserService(Service):
         self.subscribe(keys.camera_estimate(self.site), "estimate")
         self.subscribe(keys.camera_keypoints(self.site), "keypoints")
         self.subscribe_liveliness(keys.alive(self.site, "camera", "*", "*"), self._on_alive)
+        self.subscribe_liveliness(keys.alive(self.site, "lidar", "*", "*"), self._on_lidar_alive)
         if self.shards is not None:
             self._tokens.append(declare_alive(self.session, self.site, "shard", self.shards.ident, self.instance))
             self.subscribe_liveliness(ShardSet.watch_key(self.site), self.shards.on_alive)
@@ -147,6 +152,13 @@ class FuserService(Service):
         if p is not None:
             with self._alive_lock:
                 (self.alive[p[1]].add if alive else self.alive[p[1]].discard)(p[2])
+
+    def _on_lidar_alive(self, key: str, alive: bool) -> None:  # zenoh thread
+        p = parse_alive(key)
+        if p is not None:
+            with self._alive_lock:
+                (self.lidars.add if alive else self.lidars.discard)((p[1], p[2]))
+                self._lidar_ended = not self.lidars
 
     def alive_cameras(self) -> set[str]:
         with self._alive_lock:
@@ -202,6 +214,12 @@ class FuserService(Service):
             left = [c for c, insts in self.alive.items() if not insts]
             for cam in left:
                 self.alive.pop(cam, None)
+            lidar_ended = self._lidar_ended
+        if lidar_ended and (self.shedder is None or not self.inbox.sizes().get("lidar", 0)):
+            with self._alive_lock:
+                self._lidar_ended = False
+            if self.shedder is not None:
+                self.shedder.stream_ended()  # the LiDAR stream ended, its frames all fused: nothing to shed for
         for cam in left:
             self.counters.forget(f"camera/{cam}")
             self.kp.pop(cam, None)

@@ -23,6 +23,7 @@ error in the log and in ``/status`` (``errors``) while the process stays up.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import threading
 import time
@@ -74,6 +75,11 @@ class LidarIngest(SourceMixin, Service):
                 self.publish(keys.lidar_points(self.site, fr.sensor_id), schema.encode(fr))
         self.done = True
         self.log.info("lidar-ingest: source finished after %d frames", self.published)
+        for tok in self.sensors.values():  # the sensor streams no more (the fuser stops shedding for it)
+            with contextlib.suppress(Exception):
+                tok.undeclare()
+            self._tokens.remove(tok)
+        self.sensors.clear()
         while not self.stopping:  # stay alive (status, token) until told to stop
             time.sleep(0.1)
 

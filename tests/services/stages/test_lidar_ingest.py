@@ -36,8 +36,11 @@ def test_replay_publishes_every_frame_unchanged_at_its_time(tmp_path):
     try:
         p = lk.Proc(["lidar-ingest", "--hub", hub, "--replay", str(tmp_path / "rec"), "--epoch",
                      repr(time.time() + 4.0)], name="lidar-ingest", logdir=tmp_path)
+        lk.wait_for(lambda: toks.get(("lidar", "lidar0")) == "SampleKind.PUT", 30, what="the sensor's token")
         lk.wait_for(lambda: len(col) >= len(truth["t"]), 30, what="all LiDAR frames")
-        assert toks[("lidar", "lidar0")] == "SampleKind.PUT"
+        # the sensor's token lasts while it streams: withdrawn once the replay ended, the service's stays
+        lk.wait_for(lambda: toks.get(("lidar", "lidar0")) == "SampleKind.DELETE", 10, what="the token withdrawn")
+        assert toks[("service", "lidar-ingest")] == "SampleKind.PUT"
         items = list(col.items)
         st = lk.latest_status(s, "default", "lidar-ingest")
         epoch = st["lidar_time_base"]["epoch_wall"]

@@ -111,3 +111,62 @@ def test_status_says_degraded_and_recovers(overloaded):
     assert any(d and t <= HOG_TO + 0.5 for t, d in seen), seen
     assert any("fuser:" in x for t, d in seen for x in d)
     assert any(not d for t, d in seen if t > HOG_TO + 1.0), "never recovered after the load fell"
+
+
+def test_the_end_of_the_lidar_stream_ends_shedding():
+    s = LoadShedder(high=3, step_frames=1, recover_frames=1000)
+    for _ in range(6):
+        s.observe(5)
+    assert s.level == MAX_LEVEL
+    s.stream_ended()  # no fused frame will ever step it down: the stream's end does
+    assert s.level == 0 and s.describe() == [] and s.observe(0) == 0
+    assert s.shed_frames == 6  # the counts stay
+
+
+def test_status_is_not_degraded_once_the_replay_ended(tmp_path):
+    """A fuser that never recovers by itself (``--recover-frames 1000``) and sheds to the last frame: once the
+    replay ends (the LiDAR ingestor withdraws its sensor token) ``/status`` no longer says degraded."""
+    lk.make_recording(tmp_path / "rec", seconds=4.0, persons=2, cameras=("cam0", "cam1", "cam2", "cam3"), seed=5)
+    hub, port = lk.hub_endpoint(), free_port()
+    b = ["--hub", hub]
+    cost = {"LIVEKIT_FUSER_COST_MS": "40,40"}  # ~200 ms of CPU per LiDAR frame at 4 cameras, 100 ms apart
+    procs = {
+        "matcher": lk.Proc(["matcher", *b], name="matcher", double=True, logdir=tmp_path),
+        "fuser": lk.Proc(["fuser", *b, "--recover-frames", "1000", "--settle-s", "0"], name="fuser", double=True,
+                         logdir=tmp_path, env=cost),
+        "solver": lk.Proc(["solver", *b], name="solver", double=True, logdir=tmp_path),
+        "gateway": lk.Proc(["gateway", *b, "--port", str(port)], name="gateway", logdir=tmp_path),
+    }
+    s = lk.open_hub_session(hub)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        lk.wait_services(s, "default", ["matcher", "fuser", "solver", "gateway"], timeout=60)
+        src = ["--replay", str(tmp_path / "rec"), "--epoch", repr(time.time() + 6.0)]  # the sources start first
+        procs["lidar"] = lk.Proc(["lidar-ingest", *b, *src], name="lidar", logdir=tmp_path)
+        procs["cams"] = lk.Proc(["camera-ingest", *b, *src], name="cams", logdir=tmp_path)
+
+        def status():
+            try:
+                return httpx.get(url + "/status", timeout=2).json()
+            except httpx.HTTPError:
+                return None
+
+        seen = []  # (wall s mod 100, degraded, replay done, fuser's shed level, its last frame, frames fused)
+        end = time.time() + 40
+        while time.time() < end:
+            st = status()
+            if st:
+                lidar = [x for x in st["services"] if x["name"] == "lidar-ingest" and x["alive"]]
+                fuser = [x for x in st["services"] if x["name"] == "fuser" and x["alive"]]
+                done = bool(lidar and lidar[0]["extra"].get("done"))
+                seen.append((round(time.time() % 100, 1), st.get("degraded", []), done,
+                             fuser[0]["extra"].get("shed_level") if fuser else None, fuser[0]["extra"].get("last") if fuser else None, fuser[0]["extra"].get("fused") if fuser else None))
+                if done and seen[-1][1] == [] and any(d for _, d, *_ in seen):
+                    break
+            time.sleep(0.2)
+        assert any(any("fuser:" in x for x in d) for _, d, done, *_ in seen if not done), seen
+        assert seen[-1][2] and seen[-1][1] == [] and seen[-1][3] == 0, seen[-5:]
+    finally:
+        for p in procs.values():
+            p.stop()
+        s.close()
