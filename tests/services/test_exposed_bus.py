@@ -182,3 +182,28 @@ def test_camera_id_credential_is_limited_to_its_camera(tmp_path, host):
         sub.undeclare()
     finally:
         router.close()
+
+
+def test_shards_on_a_secured_bus(tmp_path):
+    """``--fusers 2 --solvers 2`` with credentials on: each shard and the merger authenticate as their roles
+    (fuser, solver) and the ACL lets their shard tokens and partial results through."""
+    p, hub, url = _up(tmp_path, f"tcp/127.0.0.1:{free_port()}", "--secure", "--fusers", "2", "--solvers", "2")
+    try:
+        _results_at_gateway(url, tmp_path)
+
+        def sharded():
+            st = httpx.get(url + "/status", timeout=5).json()
+            live = {x["name"]: x for x in st["services"] if x["alive"]}
+            shards = [x for x in st["services"] if x["name"] in ("fuser", "solver") and x["alive"]]
+            ok = (len(shards) == 4 and all(x["extra"].get("live_shards") == [0, 1] for x in shards)
+                  and "merger" in live and live["merger"]["extra"].get("merged", 0) > 5)
+            return st if ok else None
+        st = lk.wait_for(sharded, 60, every=0.5, what="2 fuser and 2 solver shards seeing each other, merged results")
+        assert set(_restarts(st).values()) == {0}, _restarts(st)
+        # the children authenticated as their roles (the supervisor passed --user per child)
+        sup = [x for x in st["services"] if x["name"] == "supervisor" and x["alive"]][0]
+        argv = {n: c["argv"] for n, c in sup["extra"]["children"].items()}
+        assert "fuser" in argv["fuser-1"] and argv["fuser-1"][argv["fuser-1"].index("--user") + 1] == "fuser"
+        assert argv["merger"][argv["merger"].index("--user") + 1] == "solver"
+    finally:
+        _stop(p)
