@@ -57,12 +57,15 @@ EXIT_CONFIG_ERROR = 2
 
 @dataclass(frozen=True)
 class ChildSpec:
-    """One supervised process: ``name`` (unique), ``argv`` after ``python -m <module...>``."""
+    """One supervised process: ``name`` (unique), ``argv`` after ``python -m <module...>``; ``prefix``: a command
+    that runs it elsewhere (``("ip", "netns", "exec", NS)``: on another namespaced host; it must exec, so the
+    supervisor's pid is the service's)."""
 
     name: str
     argv: tuple[str, ...]
     env: tuple[tuple[str, str], ...] = ()
     module: tuple[str, ...] = ("services.cli", "run")
+    prefix: tuple[str, ...] = ()
 
 
 # ------------------------------------------------------------ the bus of the live system
@@ -236,7 +239,7 @@ class Supervisor:
         env.update(dict(ch.spec.env))
         env.setdefault("PYTHONUNBUFFERED", "1")
         env["FREECAP_SUPERVISOR_PID"] = str(os.getpid())  # services.lifeline: the child dies with us
-        cmd = [self.config.python, "-m", *ch.spec.module, *ch.spec.argv]
+        cmd = [*ch.spec.prefix, self.config.python, "-m", *ch.spec.module, *ch.spec.argv]
         ch.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL)
         ch.started = time.monotonic()
         ch.state = "running"

@@ -72,10 +72,14 @@ def scene_config(scene: str, seconds: float, *, lidar_hz=None, camera_fps=None, 
 
 def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float, workdir: Path, seed: int = 0,
                offline: bool = False, matchers: int = 1, recording: Path | None = None, config=None,
-               fusers: int = 1, solvers: int = 1, score: bool = True) -> dict:
+               fusers: int = 1, solvers: int = 1, score: bool = True, bus: BusConfig | None = None,
+               placement=None) -> dict:
     """One live run (see the module docstring); ``recording``: replay this recording (with its
     ground truth) instead of simulating ``scene``; ``config``: this SceneConfig instead of the preset's;
-    ``fusers``/``solvers``: shards of each (with a merger); ``score``: evaluate the accuracy."""
+    ``fusers``/``solvers``: shards of each (with a merger); ``score``: evaluate the accuracy. ``bus``: the
+    children's bus (default: a fresh loopback hub; with a secret each child authenticates as its role, the
+    supervisor and the recorder as ``observer``); ``placement(ChildSpec) -> ChildSpec``: where each child runs
+    (``freecap bench scale --hosts``: a ``prefix`` putting it on a namespaced host)."""
     import httpx
 
     from ...bus.recorder import Recorder
@@ -94,13 +98,15 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
     rec = Recording(rec_dir)
     n_lidar = sum(1 for s in rec.streams if s.startswith("lidar.") for _ in rec.iter_bytes(s))
     n_cams = len([s for s in rec.streams if s.startswith("camera.")])
-    hub, port = f"tcp/127.0.0.1:{free_port()}", free_port()
-    bus = BusConfig(hub=hub)
+    port = free_port()
+    bus = bus if bus is not None else BusConfig(hub=f"tcp/127.0.0.1:{free_port()}")
+    place = placement or (lambda spec: spec)
+    own_bus = replace(bus, user="observer") if bus.secret and not bus.user else bus
     specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, matchers=matchers, fusers=fusers,
                             solvers=solvers, epoch=0.0)
     # the stages first; the sources once they listen, with an epoch a little ahead (no early frame lost)
-    stages = [s for s in specs if s.name not in ("lidar-ingest", "camera-ingest")]
-    sup = Supervisor(stages, bus, SupervisorConfig(progress_s=2.0), progress=lambda ln: _log(ln))
+    stages = [place(s) for s in specs if s.name not in ("lidar-ingest", "camera-ingest")]
+    sup = Supervisor(stages, own_bus, SupervisorConfig(progress_s=2.0), progress=lambda ln: _log(ln))
     th = threading.Thread(target=sup.run, kwargs={"install_signals": False}, daemon=True)
     recorder = None
     try:
@@ -118,11 +124,11 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
             time.sleep(0.5)
         epoch = time.time() + 3.0
         src_specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, epoch=epoch)
-        recorder = Recorder(bus, live_dir, overwrite=True, metadata={"bench": "live", "epoch": epoch},
+        recorder = Recorder(own_bus, live_dir, overwrite=True, metadata={"bench": "live", "epoch": epoch},
                             arrivals=True)
         recorder.start()
         for s in src_specs[:2]:
-            sup.add(s)
+            sup.add(place(s))
         t_start = epoch
         _log(f"replaying from {time.strftime('%H:%M:%S', time.localtime(epoch))} for {seconds:.0f} s ...")
         while time.time() < t_start:

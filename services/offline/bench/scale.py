@@ -4,7 +4,13 @@ Per configuration (people x cameras, every camera at 30 fps, LiDAR 10 Hz) a synt
 the ``ten_people_4cams`` preset's people and cameras, its four cameras repeated around the area for more —
 and replayed in real time through the whole live system (``freecap bench live``'s run: lidar-ingest,
 camera-ingest, ``--shards N`` matcher, fuser and solver shards each (with the merger when N > 1), the
-gateway). Reported per row: ``persons``, ``cameras``, ``hosts`` (1: one machine), ``shards``,
+gateway). ``--hosts N`` (N >= 4) runs it across hosts instead: network namespaces on one bridge
+(:mod:`services.offline.bench.namespaces`; needs root) for a LiDAR host, a camera host and N - 3 compute hosts
+(the matcher, fuser and solver shards and the merger dealt round-robin over them), this machine's own namespace
+being the gateway host; each host runs its own ``freecap router`` (linked over TLS to the first compute host's),
+every service is a client of its host's router, and the bus is secured (the site's secret, a role per service),
+as ``tests/services/test_multihost.py`` runs it. Reported per row: ``persons``, ``cameras``, ``hosts``
+(1: one machine), ``shards``,
 ``latency_p50_ms``, ``latency_p99_ms``, ``lidar_frames_dropped_pct``, ``camera_frames_dropped_pct``,
 ``cpu_pct`` per stage (100 = one core; shards summed) and ``degraded`` (work shed, ``/status``).
 
@@ -20,8 +26,10 @@ Default: 10/20/30 people x 4/8/16 cameras, 20-s runs (under 10 minutes); ``--qui
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import sys
 import tempfile
 from dataclasses import replace
@@ -104,12 +112,91 @@ def capacity(fit: dict) -> dict:
             "cameras_per_core_at_10p": solve(lambda c: predict_cores(fit, 10, c))}
 
 
+def _router_up(log: Path, timeout_s: float = 60.0) -> None:
+    import time
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if log.exists() and "freecap router" in log.read_text():
+            return
+        time.sleep(0.2)
+    raise RuntimeError(f"a router did not start: {log.read_text()[-2000:] if log.exists() else 'no log'}")
+
+
+@contextlib.contextmanager
+def namespaced_hosts(hosts: int, workdir: Path, site: str = "bench"):
+    """Yield ``(bus, placement)`` for :func:`services.offline.bench.live.run_config` across ``hosts`` hosts (see
+    the module docstring); the routers and namespaces are removed afterwards."""
+    import signal
+    import subprocess
+
+    from ...bus.secrets import ensure_secret
+    from ...bus.session import BusConfig, free_port
+    from .namespaces import lan, namespaces_unavailable
+
+    if hosts < 4:
+        raise ValueError(f"--hosts {hosts}: 1 (this machine) or at least 4 (LiDAR, camera, compute, gateway)")
+    why = namespaces_unavailable()
+    if why:
+        raise RuntimeError(f"--hosts needs network namespaces: {why}")
+    sec = ensure_secret(site, workdir / "secret")
+    hub = f"tcp/127.0.0.1:{free_port()}"  # the same port on every host: each namespace has its own loopback
+    names = ("lidar", "camera", *(f"compute{i}" for i in range(hosts - 3)))
+    routers: list[subprocess.Popen] = []
+    with lan(names) as lan_hosts:
+        centre = lan_hosts["compute0"]
+        here = centre.ip.rsplit(".", 1)[0] + ".1"
+
+        def router(name, ns, ip, connect):
+            argv = [sys.executable, "-m", "services.cli", "router", "--site", site, "--hub", hub, "--listen",
+                    f"tcp/{ip}:7447", "--secret", str(sec.path), *(["--connect", f"tcp/{connect}:7447"] if connect else [])]
+            log = workdir / f"router-{name}.log"
+            with open(log, "wb") as f:
+                routers.append(subprocess.Popen((["ip", "netns", "exec", ns] if ns else []) + argv, stdout=f,
+                                                stderr=subprocess.STDOUT, start_new_session=True))
+            return log
+
+        try:
+            logs = [router("compute0", centre.netns, centre.ip, None)]
+            logs += [router(n, h.netns, h.ip, centre.ip) for n, h in lan_hosts.items() if n != "compute0"]
+            logs.append(router("gateway", None, here, centre.ip))
+            for log in logs:
+                _router_up(log)
+            _log(f"{hosts} hosts: " + ", ".join(f"{n} {h.ip}" for n, h in lan_hosts.items()) + f", gateway {here} (here)")
+            compute = [lan_hosts[f"compute{i}"] for i in range(hosts - 3)]
+            dealt: dict[str, int] = {}
+
+            def placement(spec):
+                stage = stage_of(spec.name)
+                if stage == "gateway":
+                    return spec
+                if stage in ("lidar-ingest", "camera-ingest"):
+                    h = lan_hosts["lidar" if stage == "lidar-ingest" else "camera"]
+                else:
+                    k = dealt.setdefault(spec.name, len(dealt))
+                    h = compute[k % len(compute)]
+                return replace(spec, prefix=("ip", "netns", "exec", h.netns))
+
+            yield BusConfig(site=site, connect=(hub,), secret=str(sec.path)), placement
+        finally:
+            for p in routers:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGTERM)
+            for p in routers:
+                try:
+                    p.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    os.killpg(p.pid, signal.SIGKILL)
+
+
 def register(sub) -> None:
     p = sub.add_parser("scale", help="the live system at 10-30 people x 4-16 cameras: latency, drops, CPU, growth",
                        description=(__doc__ or "").strip().splitlines()[0])
     p.add_argument("--quick", action="store_true", help="three 8-s runs (about a minute)")
     p.add_argument("--json", action="store_true", help='print {"rows": [...], "fit": ..., "capacity": ...}')
     p.add_argument("--shards", type=int, default=1, help="matcher, fuser and solver shards each (default 1)")
+    p.add_argument("--hosts", type=int, default=1,
+                   help="1: one machine (default); N >= 4: across N namespaced hosts with a router each (needs root)")
     p.add_argument("--seconds", type=float, default=None, help="run length per configuration, s")
     p.add_argument("--persons", type=int, action="append", default=None, help="people (repeatable)")
     p.add_argument("--cameras", type=int, action="append", default=None, help="cameras (repeatable)")
@@ -127,17 +214,25 @@ def main(args) -> int:
         grid = [(10, 4), (20, 4), (10, 8)] if args.quick else [(p, c) for p in (10, 20, 30) for c in (4, 8, 16)]
     n = args.shards
     rows = []
-    with tempfile.TemporaryDirectory(prefix="freecap-bench-scale-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="freecap-bench-scale-") as tmp, contextlib.ExitStack() as stack:
+        where = {}
+        if args.hosts != 1:
+            try:
+                bus, placement = stack.enter_context(namespaced_hosts(args.hosts, Path(tmp)))
+            except (ValueError, RuntimeError) as exc:
+                print(f"freecap bench scale: {exc}", file=sys.stderr)
+                return 2
+            where = {"bus": bus, "placement": placement}
         for persons, cams in grid:
             wd = Path(tmp) / f"p{persons}c{cams}"
             wd.mkdir()
             cfg = scale_scene(persons, cams, seconds)
             r = run_config(scene=cfg.name, seconds=seconds, lidar_hz=10.0, camera_fps=30.0, workdir=wd, config=cfg,
-                           matchers=n, fusers=n, solvers=n, score=False)
+                           matchers=n, fusers=n, solvers=n, score=False, **where)
             per_stage: dict[str, float] = {}
             for child, v in r["cpu_pct"].items():
                 per_stage[stage_of(child)] = round(per_stage.get(stage_of(child), 0.0) + v, 1)
-            row = {"persons": r["persons"], "cameras": r["cameras"], "hosts": 1, "shards": n,
+            row = {"persons": r["persons"], "cameras": r["cameras"], "hosts": args.hosts, "shards": n,
                    "latency_p50_ms": r["latency_p50_ms"], "latency_p99_ms": r["latency_p99_ms"],
                    "lidar_frames_dropped_pct": r["lidar_frames_dropped_pct"],
                    "camera_frames_dropped_pct": r["camera_frames_dropped_pct"], "cpu_pct": per_stage,
