@@ -47,6 +47,9 @@ def register(sub) -> None:
     r.add_argument("--camera", action="append", default=[], metavar="ID", help="with --secret-at: camera-ID roles too")
     t = ss.add_parser("token", help="print the gateway bearer token or the phone join token")
     t.add_argument("which", choices=("gateway", "phone"))
+    for sp in (i, e, r, t):  # --site/--secret before or after the action (`freecap secrets init --site S`)
+        sp.add_argument("--site", default=argparse.SUPPRESS, help="capture namespace")
+        sp.add_argument("--secret", default=argparse.SUPPRESS, metavar="DIR", help="secret directory")
     p.set_defaults(func=main)
 
 

@@ -122,7 +122,13 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
             except Exception:
                 pass
             time.sleep(0.5)
-        epoch = time.time() + 3.0
+        # the sources load the whole recording before they publish: leave them that time (measured here on the
+        # same recording, doubled) on top of 3 s, or a big scene's sources start past their first frames
+        t_load = time.perf_counter()
+        for stream in rec.streams:
+            for _ in Recording(rec_dir).iter_frames(stream):
+                pass
+        epoch = time.time() + 3.0 + 2.0 * (time.perf_counter() - t_load)
         src_specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, epoch=epoch)
         recorder = Recorder(own_bus, live_dir, overwrite=True, metadata={"bench": "live", "epoch": epoch},
                             arrivals=True)
