@@ -193,7 +193,7 @@ def test_the_pipeline_runs_across_four_hosts(site):
     for svc in ("lidar-ingest", "camera-ingest", "matcher", "fuser", "solver", "merger", "gateway", "supervisor"):
         assert svc in alive, (svc, alive)
     fusers = [x for x in st["services"] if x["name"] == "fuser" and x["alive"]]
-    assert len(fusers) == 2 and len({x["host"] for x in st["services"] if x["alive"]}) >= 1
+    assert len(fusers) == 2 and all(x["extra"].get("live_shards") == [0, 1] for x in fusers), fusers
     assert st["results_received"] > 0
     got = _lines(site.seen["gateway"])
     assert all(r["n"] >= 1 for r in got[-10:]), got[-10:]  # the walker, solved by the shards, merged
