@@ -148,8 +148,10 @@ class Service:
         """Put ``payload`` on ``key`` (one declared publisher per key). Frames of :data:`BIG_FRAME_BYTES` or
         more, and LiDAR sweeps, go with *blocking* congestion control: under Zenoh's default (drop) a
         fragment that meets a full queue is dropped and the whole frame vanishes uncounted (16 MiB sweeps
-        arrived 2 times in 3, 48 MiB never); blocking waits for the link instead."""
-        big = len(payload) >= BIG_FRAME_BYTES or key.endswith("/points")
+        arrived 2 times in 3, 48 MiB never); blocking waits for the link instead. So do the accepted results
+        (``results/smpl``): never shed, they wait in the routers' queues while a link to the gateway is down
+        (a 5-s cut lost 44 of them with dropping congestion control; ``tests/services/test_multihost.py``)."""
+        big = len(payload) >= BIG_FRAME_BYTES or key.endswith("/points") or key.endswith("/results/smpl")
         pub = self._publishers.get((key, big))
         if pub is None:
             if big:

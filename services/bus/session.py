@@ -36,6 +36,9 @@ from . import keys
 
 #: Default hub endpoint of the loopback peer mesh.
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
+#: How long a put with blocking congestion control may wait for a full link before Zenoh closes it (µs): longer
+#: than the lease (10 s), so a link cut shorter than the lease keeps what it queued (Zenoh's default: 5 s).
+BLOCK_WAIT_BEFORE_CLOSE_US = 15_000_000
 #: Zenoh's reconnection back-off for every ``connect`` endpoint (ms): 250 ms, doubling, at most 1 s.
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
@@ -94,7 +97,11 @@ class BusConfig:
             "connect": {"endpoints": list(connect), "retry": dict(CONNECT_RETRY)},
             "scouting": {"multicast": {"enabled": False}},
             # a frame the schema refuses anyway is never reassembled (Zenoh's default is 1 GiB)
-            "transport": {"link": {"rx": {"max_message_size": MAX_FRAME_BYTES + (1 << 20)}}},
+            "transport": {"link": {"rx": {"max_message_size": MAX_FRAME_BYTES + (1 << 20)},
+                                   # a link blocked by a put that must not be dropped (accepted results, big
+                                   # frames) is closed by the lease (10 s of silence), not after Zenoh's 5 s
+                                   "tx": {"queue": {"congestion_control": {"block": {
+                                       "wait_before_close": BLOCK_WAIT_BEFORE_CLOSE_US}}}}}},
         }
         if not self.secured:
             return conf

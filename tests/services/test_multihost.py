@@ -223,18 +223,22 @@ def _outage(site: Site, cut, restore) -> dict:
     # without its router publishes into the void, so its observer cannot list them)
     seen = sorted(r["t"] for r in _lines(site.seen["lidar"], "lidar"))
     period = float(np.median(np.diff(seen)))
-    k0, k1 = round((t_cut - 10 - base) / period), round((horizon - 1 - base) / period)
+    start = max(t_cut - 10, getattr(site, "calm_since", 0.0))  # never into the previous test's outage
+    k0, k1 = round((start - base) / period), round((horizon - 1 - base) / period)
     lidar = {k for k in range(k0, k1 + 1) if k >= round(seen[0] / period)}
 
     def ks(rows):
         return {round(r["t"] / period) for r in rows}
     at_compute = ks(_lines(site.seen["compute"], "lidar"))
     at_gateway = ks(_lines(site.seen["gateway"]))
-    accepted = ks(r for r in _lines(site.seen["compute"]) if r["wall"] <= horizon)
+    accepted = ks(r for r in _lines(site.seen["compute"]) if start <= r["wall"] <= horizon)
     lost_frames = sorted(k * period for k in lidar - at_compute)
-    # how long the outage held back the frames captured during it (delivered late, or lost: above)
-    held_s = max([r["wall"] - (base + r["t"]) for r in _lines(site.seen["compute"], "lidar")
+    # how long the outage held back the results of frames captured during it (delivered late, or lost: above)
+    # (the LiDAR frames at the compute host, the results at the gateway host: whichever path was cut)
+    held_s = max([r["wall"] - (base + r["t"]) for r in [*_lines(site.seen["compute"], "lidar"),
+                                                          *_lines(site.seen["gateway"])]
                   if t_cut <= base + r["t"] <= t_back] or [0.0])
+    site.calm_since = horizon
     return {"t_cut": t_cut, "t_back": t_back, "base": base, "resume_s": first["wall"] - t_back,
             "lost_frames": lost_frames, "lidar_frames": len(lidar), "accepted": len(accepted),
             "unsolved": len(lidar & at_compute) - len(lidar & at_compute & at_gateway), "held_s": held_s,
@@ -261,8 +265,8 @@ def _check_outage(site: Site, r: dict, what: str) -> None:
     # every frame lost was captured during the outage (or in the 5 s it may take to resume)
     outside = [t for t in r["lost_frames"] if not (r["t_cut"] - 0.5 <= r["base"] + t <= r["t_back"] + RESUME_S)]
     assert not outside, f"frames lost outside the outage: {outside[:10]}"
-    # the outage held: every frame of it was lost or came late (a link cut shorter than Zenoh's lease keeps the
-    # session, and TCP delivers what it held back once the link returns)
+    # the outage held: every frame of it was lost or its result came late (a link cut shorter than Zenoh's lease
+    # keeps the session; TCP and the routers' queues deliver what they held once the link returns)
     assert r["lost_frames"] or r["held_s"] >= OUTAGE_S - 1.5, r["held_s"]
     # frames that reached the compute host without a result are the ones its services counted as dropped
     st = r["status"]
@@ -291,3 +295,23 @@ def test_a_router_restart_loses_only_the_outage(site):
     r = _outage(site, kill, lambda: site.start_router("lidar"))
     _check_outage(site, r, "LiDAR host router restarted (5 s down)")
     assert r["pids_after"]["router-lidar"] != r["pids_before"]["router-lidar"]  # a new router, the same clients
+
+
+def test_a_cut_gateway_cable_for_5_s(site):
+    """The results' own path: the gateway host cut off from the compute host for 5 s."""
+    h = site.hosts["gateway"]
+    r = _outage(site, h.unplug, h.plug)
+    _check_outage(site, r, "gateway host cable cut 5 s")
+    assert r["pids_after"] == r["pids_before"]
+
+
+def test_a_compute_router_restart(site):
+    """The busiest router: every stage is its client, every other router links to it."""
+    p = site.procs["router-compute"]
+
+    def kill():
+        os.killpg(p.pid, signal.SIGTERM)
+        p.wait(timeout=15)
+
+    r = _outage(site, kill, lambda: site.start_router("compute"))
+    _check_outage(site, r, "compute host router restarted (5 s down)")
