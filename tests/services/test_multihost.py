@@ -8,10 +8,11 @@ on a secured bus). Observers (role ``observer``) on the LiDAR, compute and gatew
 sees: the LiDAR frames published, the results the compute host publishes (*accepted*: the merger made them and
 the compute host's router took them) and the results arriving at the gateway host.
 
-Checks: results cross the hosts; the LiDAR host's cable cut for 5 s and a restart of the LiDAR host's router:
-fresh results (LiDAR frames captured after the link or router returned) reach the gateway within 5 s, no
-service restarts, the LiDAR frames lost meanwhile are counted (all inside the outage), and every accepted result
-reaches the gateway (0 lost).
+Checks: results cross the hosts; then, one after the other, the LiDAR host's cable cut for 5 s, the LiDAR
+host's router stopped for 5 s and restarted, the gateway host's cable cut for 5 s, the compute host's router
+stopped for 5 s and restarted: each time fresh results (of LiDAR frames captured after the link or router
+returned) reach the gateway within 5 s, no service restarts, the LiDAR frames lost meanwhile are counted (all
+inside the outage), and every accepted result reaches the gateway (0 lost). About 90 s in all.
 """
 
 from __future__ import annotations
