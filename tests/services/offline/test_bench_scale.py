@@ -27,3 +27,10 @@ def test_growth_fit_recovers_the_exponents_and_the_capacity():
     assert cap["cores_at_30p_16c"] == pytest.approx((0.5 * 30 * 4 + 0.2 * 30 * 16) / 100, rel=1e-2)
     assert 0 < cap["people_per_core_at_4c"] < 1000
     assert stage_of("fuser-1") == "fuser" and stage_of("lidar-ingest") == "lidar-ingest"
+
+
+def test_hosts_needs_at_least_the_four_roles(capsys):
+    from services.cli import main
+
+    assert main(["bench", "scale", "--hosts", "2", "--persons", "10", "--cameras", "4"]) == 2
+    assert "at least 4" in capsys.readouterr().err
