@@ -7,13 +7,17 @@ Frames are released in LiDAR-time order on ``keys.smpl_results``, each once ever
 arrived (a person sent twice while the shards re-balance is kept once). The decisions count work, not
 wall time: a frame whose missing persons were all solved in a later frame, or are absent from a later
 complete frame, is dead (its shard died or dropped it) and is dropped and counted (``incomplete``); only
-when nothing later arrives does ``--timeout-ms`` (1000) end the wait. At most ``--max-frames`` (64)
-frames wait; beyond that the oldest is dropped and counted.
+when no shard has delivered anything later does ``--timeout-ms`` (1000) end the wait (before, the timeout
+ran whatever came later: on a loaded machine whose shards took longer than 1 s, almost every frame was dropped
+as incomplete). At most ``--max-frames`` (64) frames wait; beyond that the oldest is dropped and counted. A
+part of a frame already released or dropped is counted (``late``) and ignored (before, it opened the frame
+again and was dropped a second time).
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import time
 
 from freecap_core.frames import LidarPersons, PoseResults
@@ -22,6 +26,9 @@ from ..bus import keys, schema
 from ..bus.inbox import Item
 from ..bus.service import Service
 from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args
+
+#: Released or dropped frames remembered, to recognise their late parts (about 100 s at 10 Hz).
+CLOSED_KEPT = 1024
 
 
 class _Frame:
@@ -52,6 +59,9 @@ class MergerService(Service):
         self.merged = 0
         self.incomplete = 0
         self.duplicates = 0
+        self.late = 0
+        #: (t, seq) of the frames released or dropped lately (a part of one arriving after is late)
+        self.closed: collections.OrderedDict = collections.OrderedDict()
 
     def setup(self) -> None:
         self.lane("lidar", policy="fifo", maxlen=256, priority=1)
@@ -68,11 +78,14 @@ class MergerService(Service):
     def handle(self, item: Item) -> None:
         if item.lane == "lidar":
             lp = self.decode(item, LidarPersons)
-            if lp is not None:
+            if lp is not None and (lp.t, lp.seq) not in self.closed:
                 self._frame(lp.t, lp.seq).expected = [int(i) for i in lp.track_ids]
         else:
             res = self.decode(item, PoseResults)
-            if res is not None:
+            if res is not None and (res.t, res.seq) in self.closed:
+                self.late += 1
+                self.counters.add("dropped", "late parts")
+            elif res is not None:
                 fr = self._frame(res.t, res.seq)
                 fr.shape_model = res.shape_model
                 for p in res.persons:
@@ -106,17 +119,20 @@ class MergerService(Service):
                     PoseResults(head.t, head.seq, persons, head.shape_model)))
                 self.latency.add(now - head.since)
                 self.merged += 1
-            elif (len(order) > self.max_frames or now - head.since > self.timeout_s
-                  or self._dead(head, order[1:])):
+            elif (len(order) > self.max_frames or self._dead(head, order[1:])
+                  or (now - head.since > self.timeout_s and not any(f.persons for f in order[1:]))):
                 self.incomplete += 1
                 self.counters.add("dropped", "shards")
             else:
                 return
             del self.frames[(head.t, head.seq)]
+            self.closed[(head.t, head.seq)] = None
+            while len(self.closed) > CLOSED_KEPT:
+                self.closed.popitem(last=False)
 
     def status_extra(self) -> dict:
         return {"merged": self.merged, "incomplete": self.incomplete, "duplicates": self.duplicates,
-                "waiting": len(self.frames)}
+                "late": self.late, "waiting": len(self.frames)}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -167,9 +167,16 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
         "stage_ms_p50_p99": {sv["name"]: [_r(sv["latency"].get("p50_ms")), _r(sv["latency"].get("p99_ms"))]
                              for sv in status["services"] if sv["alive"] and (sv.get("latency") or {}).get("n")
                              and sv["name"] != "gateway"},
-        "dropped": {sv["name"]: sv["counters"].get("dropped", {}) for sv in status["services"]
-                    if sv["alive"] and sv["counters"].get("dropped")},
+        "dropped": {},
     }
+    for sv in status["services"]:  # per service (its shards summed): frames dropped, by source
+        if sv["alive"] and sv["counters"].get("dropped"):
+            d = row["dropped"].setdefault(sv["name"], {})
+            for src, n in sv["counters"]["dropped"].items():
+                d[src] = d.get(src, 0) + n
+    merger = [sv["extra"] for sv in status["services"] if sv["name"] == "merger" and sv["alive"]]
+    if merger:  # sharded: frames merged, and those dropped incomplete (a shard lost its persons of them)
+        row["merger"] = {k: merger[0].get(k) for k in ("merged", "incomplete", "duplicates")}
     try:
         row["stage_arrival_ms"] = stage_arrivals(Recording(live_dir), recorder.arrivals, epoch)
     except Exception as exc:  # a breakdown is a diagnostic: never lose the row for it

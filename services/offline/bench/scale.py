@@ -236,7 +236,9 @@ def main(args) -> int:
                    "latency_p50_ms": r["latency_p50_ms"], "latency_p99_ms": r["latency_p99_ms"],
                    "lidar_frames_dropped_pct": r["lidar_frames_dropped_pct"],
                    "camera_frames_dropped_pct": r["camera_frames_dropped_pct"], "cpu_pct": per_stage,
-                   "degraded": r.get("degraded", []), "restarts": r["restarts"]}
+                   "degraded": r.get("degraded", []), "restarts": r["restarts"],
+                   "dropped": {k: sum(v.values()) for k, v in r.get("dropped", {}).items()},
+                   **({"merger": r["merger"]} if "merger" in r else {})}
             rows.append(row)
             _log(json.dumps(row))
     fit = fit_growth(rows)

@@ -136,3 +136,45 @@ def test_the_real_fuser_and_solver_split_by_person_give_the_whole_frames_persons
         for p in ref.persons:
             np.testing.assert_allclose(got[p.person_id].joints, p.joints, atol=1e-3)
             np.testing.assert_allclose(got[p.person_id].theta, p.theta, atol=1e-2)
+
+
+def test_the_merger_waits_for_a_slow_shard_past_its_timeout_and_ignores_late_parts():
+    """Shard B lags shard A by more than ``timeout_s`` (a loaded machine): while A keeps delivering later frames
+    the merger waits for B (counted work), releases every frame complete, once each; a part of a released frame
+    is counted late, never a second incomplete frame."""
+    from freecap_core.frames import LidarPersons, PersonResult, PoseResults
+    from services.bus import schema
+    from services.bus.inbox import Item
+    from services.bus.session import BusConfig
+    from services.stages.merger import MergerService
+
+    m = MergerService(BusConfig(site="default"), timeout_s=0.05)
+    out: list = []
+    m.publish = lambda key, payload, source=None: out.append(schema.decode(payload))
+    J = np.zeros((24, 3))
+
+    def lidar(k):
+        fr = LidarPersons("lidar0", 0.1 * k, k, np.array([1, 2]), np.zeros((2, 24, 3)), np.ones((2, 24)), None)
+        m.handle(Item("lidar", keys.lidar_persons("default", "lidar0"), schema.encode(fr), time.time()))
+
+    def part(k, pid):
+        res = PoseResults(0.1 * k, k, (PersonResult(pid, J, np.zeros((24, 3)), J[0], 1.75, np.ones(23), None,
+                                                    ("lidar0",), 0.0),))
+        m.handle(Item("parts", keys.smpl_shard_results("default"), schema.encode(res), time.time()))
+
+    for k in range(5):
+        lidar(k)
+        part(k, 1)  # shard A: on time
+    time.sleep(0.1)  # past the timeout: B is slow, but A's later frames show the work goes on
+    m.tick()
+    assert out == [] and m.incomplete == 0
+    lidar(5)
+    part(5, 1)  # the stream goes on
+    for k in range(5):
+        part(k, 2)  # shard B catches up
+    assert [fr.seq for fr in out] == [0, 1, 2, 3, 4] and all(len(fr.persons) == 2 for fr in out)
+    part(2, 2)  # a late duplicate of a released frame
+    time.sleep(0.1)
+    m.tick()
+    assert m.late == 1 and len(out) == 5
+    assert m.incomplete == 1  # frame 5: nothing later and past the timeout (the end of a stream)
