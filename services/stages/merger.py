@@ -6,12 +6,11 @@ subscribes ``keys.lidar_persons``: a LiDAR frame names the persons its result mu
 Frames are released in LiDAR-time order on ``keys.smpl_results``, each once every one of its persons has
 arrived (a person sent twice while the shards re-balance is kept once). The decisions count work, not
 wall time: a frame whose missing persons were all solved in a later frame, or are absent from a later
-complete frame, is dead (its shard died or dropped it) and is dropped and counted (``incomplete``); only
-when no shard has delivered anything later does ``--timeout-ms`` (1000) end the wait (before, the timeout
-ran whatever came later: on a loaded machine whose shards took longer than 1 s, almost every frame was dropped
-as incomplete). At most ``--max-frames`` (64) frames wait; beyond that the oldest is dropped and counted. A
-part of a frame already released or dropped is counted (``late``) and ignored (before, it opened the frame
-again and was dropped a second time).
+complete frame, is dead (its shard died or dropped it) and is dropped and counted (``incomplete``). A frame
+also ends after ``--timeout-ms`` (1000; wall time since its LiDAR frame arrived, whatever came later: a known
+limit, since shards slower than that on a loaded machine lose almost every frame). At most ``--max-frames`` (64)
+frames wait; beyond that the oldest is dropped and counted. A part of a frame already released or dropped is
+counted (``late``) and ignored (before, it opened the frame again and was dropped a second time).
 """
 
 from __future__ import annotations
@@ -119,8 +118,8 @@ class MergerService(Service):
                     PoseResults(head.t, head.seq, persons, head.shape_model)))
                 self.latency.add(now - head.since)
                 self.merged += 1
-            elif (len(order) > self.max_frames or self._dead(head, order[1:])
-                  or (now - head.since > self.timeout_s and not any(f.persons for f in order[1:]))):
+            elif (len(order) > self.max_frames or now - head.since > self.timeout_s
+                  or self._dead(head, order[1:])):
                 self.incomplete += 1
                 self.counters.add("dropped", "shards")
             else:

@@ -138,10 +138,9 @@ def test_the_real_fuser_and_solver_split_by_person_give_the_whole_frames_persons
             np.testing.assert_allclose(got[p.person_id].theta, p.theta, atol=1e-2)
 
 
-def test_the_merger_waits_for_a_slow_shard_past_its_timeout_and_ignores_late_parts():
-    """Shard B lags shard A by more than ``timeout_s`` (a loaded machine): while A keeps delivering later frames
-    the merger waits for B (counted work), releases every frame complete, once each; a part of a released frame
-    is counted late, never a second incomplete frame."""
+def test_the_merger_counts_a_late_part_once_and_never_reopens_its_frame():
+    """Parts of a frame already released, or already dropped incomplete, are counted ``late`` and ignored (they
+    reopened the frame, which was then dropped and counted a second time)."""
     from freecap_core.frames import LidarPersons, PersonResult, PoseResults
     from services.bus import schema
     from services.bus.inbox import Item
@@ -162,19 +161,17 @@ def test_the_merger_waits_for_a_slow_shard_past_its_timeout_and_ignores_late_par
                                                     ("lidar0",), 0.0),))
         m.handle(Item("parts", keys.smpl_shard_results("default"), schema.encode(res), time.time()))
 
-    for k in range(5):
+    for k in range(3):
         lidar(k)
-        part(k, 1)  # shard A: on time
-    time.sleep(0.1)  # past the timeout: B is slow, but A's later frames show the work goes on
-    m.tick()
-    assert out == [] and m.incomplete == 0
-    lidar(5)
-    part(5, 1)  # the stream goes on
-    for k in range(5):
-        part(k, 2)  # shard B catches up
-    assert [fr.seq for fr in out] == [0, 1, 2, 3, 4] and all(len(fr.persons) == 2 for fr in out)
-    part(2, 2)  # a late duplicate of a released frame
+        part(k, 1)
+        part(k, 2)
+    assert [fr.seq for fr in out] == [0, 1, 2] and all(len(fr.persons) == 2 for fr in out)
+    part(1, 2)  # a duplicate of a released frame
+    lidar(3)
+    part(3, 1)
+    time.sleep(0.1)
+    m.tick()  # frame 3 waited past the timeout: dropped incomplete
+    part(3, 2)  # its missing part, too late
     time.sleep(0.1)
     m.tick()
-    assert m.late == 1 and len(out) == 5
-    assert m.incomplete == 1  # frame 5: nothing later and past the timeout (the end of a stream)
+    assert (m.merged, m.incomplete, m.late, len(out)) == (3, 1, 2, 3)
