@@ -31,7 +31,7 @@ from pathlib import Path
 from . import keys
 
 #: Every role a credential can be made for (the ACL of :mod:`services.bus.acl` knows each).
-ROLES = ("lidar", "camera", "matcher", "fuser", "solver", "gateway", "observer")
+ROLES = ("lidar", "camera", "matcher", "fuser", "solver", "gateway", "observer", "router")
 _FILES = ("ca.pem", "ca.key", "router.pem", "router.key", "users.txt", "tokens.json")
 
 
@@ -59,6 +59,12 @@ def write_private(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+def router_common_name(site: str) -> str:
+    """The common name of the site's router certificate: a TLS peer presenting it is one of the site's routers
+    (the router-to-router ACL subject, :mod:`services.bus.acl`)."""
+    return f"freecap-router-{keys._check('site', site)}"
+
+
 def _host_names() -> tuple[list[str], list[ipaddress._BaseAddress]]:
     from ..certificates import host_addresses, host_names
 
@@ -74,7 +80,7 @@ def _make_certificates(site: str, extra_names: tuple[str, ...] = ()) -> dict[str
     ca_key, key = new_key(), new_key()
     ca = ca_certificate(f"FreeCap CA {site}", ca_key, days=3650, not_before=now)
     names, ips = _host_names()
-    cert = server_certificate(f"freecap-router-{site}", key, names=sorted({*names, *extra_names}),
+    cert = server_certificate(router_common_name(site), key, names=sorted({*names, *extra_names}),
                               addresses=[str(ip) for ip in ips], days=3650, issuer=(ca, ca_key), not_before=now)
     return {"ca.pem": pem_cert(ca), "ca.key": pem_key(ca_key), "router.pem": pem_cert(cert), "router.key": pem_key(key)}
 
@@ -172,12 +178,17 @@ ROLE_TOKENS = {"gateway": "gateway", "camera": "phone"}
 
 def export_secret(secret: Secret, out: str | Path, roles: tuple[str, ...]) -> Path:
     """Copy the CA, the passwords of ``roles`` and their tokens (the gateway's bearer token with
-    ``gateway``, the phone join token with ``camera``) to ``out``; never the CA's or the router's key.
-    :func:`ensure_secret` on such a directory only loads it."""
+    ``gateway``, the phone join token with ``camera``) to ``out``; never the CA's key, and the router's
+    certificate and key only with role ``router`` (a host running one of the site's routers, ``freecap router``;
+    its router then accepts exactly the roles exported with it). :func:`ensure_secret` on such a directory only
+    loads it."""
     d = Path(out)
     d.mkdir(parents=True, exist_ok=True, mode=0o700)
     os.chmod(d, 0o700)
     write_private(d / "ca.pem", Path(secret.ca).read_bytes())
+    if "router" in roles:
+        write_private(d / "router.pem", Path(secret.router_cert).read_bytes())
+        write_private(d / "router.key", Path(secret.router_key).read_bytes())
     write_private(d / "users.txt", "".join(f"{r}:{secret.password(r)}\n" for r in roles).encode())
     tokens = {ROLE_TOKENS[r]: secret.tokens[ROLE_TOKENS[r]] for r in roles if r in ROLE_TOKENS}
     write_private(d / "tokens.json", json.dumps(tokens, indent=1).encode())

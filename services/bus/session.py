@@ -36,6 +36,11 @@ from . import keys
 
 #: Default hub endpoint of the loopback peer mesh.
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
+#: How long a put with blocking congestion control may wait for a full link before Zenoh closes it (µs): longer
+#: than the lease (10 s), so a link cut shorter than the lease keeps what it queued (Zenoh's default: 5 s).
+BLOCK_WAIT_BEFORE_CLOSE_US = 15_000_000
+#: Zenoh's reconnection back-off for every ``connect`` endpoint (ms): 250 ms, doubling, at most 1 s.
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 def import_zenoh():
@@ -88,10 +93,15 @@ class BusConfig:
         conf = {
             "mode": mode,
             "listen": {"endpoints": list(listen)},
-            "connect": {"endpoints": list(connect)},
+            # a lost router (restart, link cut) is retried every second at most, not Zenoh's 4 s
+            "connect": {"endpoints": list(connect), "retry": dict(CONNECT_RETRY)},
             "scouting": {"multicast": {"enabled": False}},
             # a frame the schema refuses anyway is never reassembled (Zenoh's default is 1 GiB)
-            "transport": {"link": {"rx": {"max_message_size": MAX_FRAME_BYTES + (1 << 20)}}},
+            "transport": {"link": {"rx": {"max_message_size": MAX_FRAME_BYTES + (1 << 20)},
+                                   # a link blocked by a put that must not be dropped (accepted results, big
+                                   # frames) is closed by the lease (10 s of silence), not after Zenoh's 5 s
+                                   "tx": {"queue": {"congestion_control": {"block": {
+                                       "wait_before_close": BLOCK_WAIT_BEFORE_CLOSE_US}}}}}},
         }
         if not self.secured:
             return conf
@@ -104,6 +114,8 @@ class BusConfig:
             conf["transport"]["auth"] = sec_conf["transport"]["auth"]
             conf["transport"]["link"]["tls"] = sec_conf["transport"]["link"]["tls"]
             conf["access_control"] = sec_conf["access_control"]
+            if connect:  # linking to the site's other routers: authenticate to them as "router"
+                conf["transport"]["auth"]["usrpwd"].update(user="router", password=sec.password("router"))
         else:
             conf["transport"]["auth"] = {"usrpwd": {"user": self.user, "password": sec.password(self.user)}}
             # the CA is the capture's own and signs nothing but its router: trusting it is the check
@@ -169,9 +181,9 @@ def open_session(cfg: BusConfig):
                                           f"{cfg.open_timeout_s:.0f} s ({exc}); start one (deploy/README.md)") from None
                 time.sleep(0.5)
     mode = "peer" if cfg.mode in ("auto", "peer") else cfg.mode
-    if mode == "router" and not cfg.connect:  # a router owns its endpoints: "in use" is an error, never a join
+    if mode == "router":  # a router owns its endpoints ("in use" is an error, never a join); connect: other routers
         return zenoh.open(zenoh.Config.from_json5(json.dumps(
-            cfg.zenoh_json(listen=[cfg.hub, *cfg.listen], connect=[], mode=mode))))
+            cfg.zenoh_json(listen=[cfg.hub, *cfg.listen], connect=cfg.connect, mode=mode))))
     if cfg.connect:
         return zenoh.open(zenoh.Config.from_json5(json.dumps(
             cfg.zenoh_json(listen=cfg.listen or ["tcp/127.0.0.1:0"], connect=cfg.connect, mode=mode))))

@@ -17,6 +17,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+# a LAN of namespaced hosts (the multi-host tests; also `freecap bench scale --hosts N`)
+from services.offline.bench.namespaces import LanHost, lan, namespaces_unavailable  # noqa: F401
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -65,3 +68,4 @@ def foreign_host():
         if ok:
             _run("ip", "netns", "del", name)  # takes the veth pair with it
             _run("ip", "link", "del", f"{name}h")
+

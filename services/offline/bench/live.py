@@ -136,11 +136,15 @@ def scene_config(scene: str, seconds: float, *, lidar_hz=None, camera_fps=None, 
 
 def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float, workdir: Path, seed: int = 0,
                offline: bool = False, matchers: int = 1, recording: Path | None = None, config=None,
-               fusers: int = 1, solvers: int = 1, score: bool = True, hops: bool = False) -> dict:
+               fusers: int = 1, solvers: int = 1, score: bool = True, hops: bool = False, bus: BusConfig | None = None,
+               placement=None) -> dict:
     """One live run (see the module docstring); ``recording``: replay this recording (with its
     ground truth) instead of simulating ``scene``; ``config``: this SceneConfig instead of the preset's;
     ``fusers``/``solvers``: shards of each (with a merger); ``score``: evaluate the accuracy; ``hops``: the
-    services write per-hop marks (``services.bus.hoptrace``) and the row gets ``hops``."""
+    services write per-hop marks (``services.bus.hoptrace``) and the row gets ``hops``. ``bus``: the
+    children's bus (default: a fresh loopback hub; with a secret each child authenticates as its role, the
+    supervisor and the recorder as ``observer``); ``placement(ChildSpec) -> ChildSpec``: where each child runs
+    (``freecap bench scale --hosts``: a ``prefix`` putting it on a namespaced host)."""
     import httpx
 
     from ...bus.hoptrace import HOP_TRACE_ENV
@@ -169,13 +173,15 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
     else:
         os.environ.pop(HOP_TRACE_ENV, None)
     n_cams = len([s for s in rec.streams if s.startswith("camera.")])
-    hub, port = f"tcp/127.0.0.1:{free_port()}", free_port()
-    bus = BusConfig(hub=hub)
+    port = free_port()
+    bus = bus if bus is not None else BusConfig(hub=f"tcp/127.0.0.1:{free_port()}")
+    place = placement or (lambda spec: spec)
+    own_bus = replace(bus, user="observer") if bus.secret and not bus.user else bus
     specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, matchers=matchers, fusers=fusers,
                             solvers=solvers, epoch=0.0)
     # the stages first; the sources once they listen, with an epoch a little ahead (no early frame lost)
-    stages = [s for s in specs if s.name not in ("lidar-ingest", "camera-ingest")]
-    sup = Supervisor(stages, bus, SupervisorConfig(progress_s=2.0), progress=lambda ln: _log(ln))
+    stages = [place(s) for s in specs if s.name not in ("lidar-ingest", "camera-ingest")]
+    sup = Supervisor(stages, own_bus, SupervisorConfig(progress_s=2.0), progress=lambda ln: _log(ln))
     th = threading.Thread(target=sup.run, kwargs={"install_signals": False}, daemon=True)
     recorder = None
     try:
@@ -191,13 +197,19 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
             except Exception:
                 pass
             time.sleep(0.5)
-        epoch = time.time() + 3.0
+        # the sources load the whole recording before they publish: leave them that time (measured here on the
+        # same recording, doubled) on top of 3 s, or a big scene's sources start past their first frames
+        t_load = time.perf_counter()
+        for stream in rec.streams:
+            for _ in Recording(rec_dir).iter_frames(stream):
+                pass
+        epoch = time.time() + 3.0 + 2.0 * (time.perf_counter() - t_load)
         src_specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, epoch=epoch)
-        recorder = Recorder(bus, live_dir, overwrite=True, metadata={"bench": "live", "epoch": epoch},
+        recorder = Recorder(own_bus, live_dir, overwrite=True, metadata={"bench": "live", "epoch": epoch},
                             arrivals=True)
         recorder.start()
         for s in src_specs[:2]:
-            sup.add(s)
+            sup.add(place(s))
         t_start = epoch
         _log(f"replaying from {time.strftime('%H:%M:%S', time.localtime(epoch))} for {seconds:.0f} s ...")
         while time.time() < t_start:
@@ -241,9 +253,16 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
         "stage_ms_p50_p99": {sv["name"]: [_r(sv["latency"].get("p50_ms")), _r(sv["latency"].get("p99_ms"))]
                              for sv in status["services"] if sv["alive"] and (sv.get("latency") or {}).get("n")
                              and sv["name"] != "gateway"},
-        "dropped": {sv["name"]: sv["counters"].get("dropped", {}) for sv in status["services"]
-                    if sv["alive"] and sv["counters"].get("dropped")},
+        "dropped": {},
     }
+    for sv in status["services"]:  # per service (its shards summed): frames dropped, by source
+        if sv["alive"] and sv["counters"].get("dropped"):
+            d = row["dropped"].setdefault(sv["name"], {})
+            for src, n in sv["counters"]["dropped"].items():
+                d[src] = d.get(src, 0) + n
+    merger = [sv["extra"] for sv in status["services"] if sv["name"] == "merger" and sv["alive"]]
+    if merger:  # sharded: frames merged, and those dropped incomplete (a shard lost its persons of them)
+        row["merger"] = {k: merger[0].get(k) for k in ("merged", "incomplete", "duplicates")}
     try:
         row["stage_arrival_ms"] = stage_arrivals(Recording(live_dir), recorder.arrivals, epoch)
     except Exception as exc:  # a breakdown is a diagnostic: never lose the row for it

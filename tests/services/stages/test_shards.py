@@ -136,3 +136,42 @@ def test_the_real_fuser_and_solver_split_by_person_give_the_whole_frames_persons
         for p in ref.persons:
             np.testing.assert_allclose(got[p.person_id].joints, p.joints, atol=1e-3)
             np.testing.assert_allclose(got[p.person_id].theta, p.theta, atol=1e-2)
+
+
+def test_the_merger_counts_a_late_part_once_and_never_reopens_its_frame():
+    """Parts of a frame already released, or already dropped incomplete, are counted ``late`` and ignored (they
+    reopened the frame, which was then dropped and counted a second time)."""
+    from freecap_core.frames import LidarPersons, PersonResult, PoseResults
+    from services.bus import schema
+    from services.bus.inbox import Item
+    from services.bus.session import BusConfig
+    from services.stages.merger import MergerService
+
+    m = MergerService(BusConfig(site="default"), timeout_s=0.05)
+    out: list = []
+    m.publish = lambda key, payload, source=None: out.append(schema.decode(payload))
+    J = np.zeros((24, 3))
+
+    def lidar(k):
+        fr = LidarPersons("lidar0", 0.1 * k, k, np.array([1, 2]), np.zeros((2, 24, 3)), np.ones((2, 24)), None)
+        m.handle(Item("lidar", keys.lidar_persons("default", "lidar0"), schema.encode(fr), time.time()))
+
+    def part(k, pid):
+        res = PoseResults(0.1 * k, k, (PersonResult(pid, J, np.zeros((24, 3)), J[0], 1.75, np.ones(23), None,
+                                                    ("lidar0",), 0.0),))
+        m.handle(Item("parts", keys.smpl_shard_results("default"), schema.encode(res), time.time()))
+
+    for k in range(3):
+        lidar(k)
+        part(k, 1)
+        part(k, 2)
+    assert [fr.seq for fr in out] == [0, 1, 2] and all(len(fr.persons) == 2 for fr in out)
+    part(1, 2)  # a duplicate of a released frame
+    lidar(3)
+    part(3, 1)
+    time.sleep(0.1)
+    m.tick()  # frame 3 waited past the timeout: dropped incomplete
+    part(3, 2)  # its missing part, too late
+    time.sleep(0.1)
+    m.tick()
+    assert (m.merged, m.incomplete, m.late, len(out)) == (3, 1, 2, 3)
