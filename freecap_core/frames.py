@@ -94,7 +94,8 @@ class LidarPersons:
     0); confidence (P, 24) in [0, 1]; centroids (P, 3) metres (of the person's points), or
     None / a NaN row where the source has none: then derived as the mean of the person's
     given joints; body_pose optional (P, 24, 3) local axis-angle (radians) from a 3D pose
-    model. A source with fewer joints (COCO-17, a subset of SMPL-24) builds the frame with
+    model, body_pose_sigma_rad optional (P, 24) its expected angular error per joint (radians,
+    only with body_pose). A source with fewer joints (COCO-17, a subset of SMPL-24) builds the frame with
     :meth:`from_joint_set`.
     """
 
@@ -106,6 +107,7 @@ class LidarPersons:
     confidence: np.ndarray
     centroids: np.ndarray | None = None
     body_pose: np.ndarray | None = None
+    body_pose_sigma_rad: np.ndarray | None = None
 
     def __post_init__(self):
         _check_id("sensor_id", self.sensor_id)
@@ -143,8 +145,7 @@ class LidarPersons:
             cen[missing] = mean[missing]
         cen.setflags(write=False)
         object.__setattr__(self, "centroids", cen)
-        if self.body_pose is not None:
-            object.__setattr__(self, "body_pose", _arr("body_pose", self.body_pose, (n, NUM_JOINTS, 3)))
+        _check_body_pose(self, n)
 
     @classmethod
     def from_joint_set(cls, sensor_id: str, t: float, seq: int, track_ids, joints, confidence, joint_set,
@@ -323,7 +324,8 @@ class FusedPersons:
     confidence (P, 24) in [0, 1]; bone_lengths (P, 23) metres (the per-track estimate held
     steady by the fuser); sensors: per person, the ids of the sensors that contributed;
     body_pose optional (P, 24, 3) local axis-angle (radians) passed through from the LiDAR
-    pose model (the SMPL solver's prior for twists that joints cannot show).
+    pose model (the SMPL solver's prior for twists that joints cannot show), body_pose_sigma_rad
+    optional (P, 24) its expected angular error per joint (radians).
     """
 
     t: float
@@ -334,6 +336,7 @@ class FusedPersons:
     bone_lengths: np.ndarray
     sensors: tuple[tuple[str, ...], ...] = ()
     body_pose: np.ndarray | None = None
+    body_pose_sigma_rad: np.ndarray | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "t", _check_time("t", self.t))
@@ -352,8 +355,20 @@ class FusedPersons:
         if len(sensors) != n:
             raise FrameError(f"sensors: {len(sensors)} entries for {n} persons")
         object.__setattr__(self, "sensors", sensors)
-        if self.body_pose is not None:
-            object.__setattr__(self, "body_pose", _arr("body_pose", self.body_pose, (n, NUM_JOINTS, 3)))
+        _check_body_pose(self, n)
+
+
+def _check_body_pose(frame, n: int) -> None:
+    """Validate a frame's optional body_pose (n, 24, 3) and body_pose_sigma_rad (n, 24) (> 0, only with a pose)."""
+    if frame.body_pose is not None:
+        object.__setattr__(frame, "body_pose", _arr("body_pose", frame.body_pose, (n, NUM_JOINTS, 3)))
+    if frame.body_pose_sigma_rad is not None:
+        if frame.body_pose is None:
+            raise FrameError("body_pose_sigma_rad: given without a body_pose")
+        sig = _arr("body_pose_sigma_rad", frame.body_pose_sigma_rad, (n, NUM_JOINTS))
+        if np.any(sig <= 0):
+            raise FrameError("body_pose_sigma_rad: values must be > 0 (radians)")
+        object.__setattr__(frame, "body_pose_sigma_rad", sig)
 
 
 @dataclass(frozen=True)

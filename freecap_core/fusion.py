@@ -461,7 +461,7 @@ class Fuser:
                 held = tr.bone_lengths[:NUM_BONES]
                 bones_out[k] = np.where(np.isfinite(held), held, bones_out[k])
         sensors = tuple((lidar.sensor_id,) + tuple(cam.camera_id for c, cam in enumerate(cams) if used[k, c]) for k in range(P))
-        return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors, lidar.body_pose)
+        return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors, lidar.body_pose, lidar.body_pose_sigma_rad)
 
     # ------------------------------------------------------------------ pieces
     def _prior(self, L, seen, bones, cL, previous, recent):

@@ -33,6 +33,7 @@ import numpy as np
 from .errors import ModelError, ShapeError
 from .frames import LidarPersons, LidarSweep
 from .lidar_people import LidarPeople, PeopleConfig, PeopleFrame, denormalise_points
+from .model_contract import load_session
 from .skeleton import NUM_JOINTS, SMPL_MIRROR
 
 DEFAULT_MODEL_PATH = Path(__file__).with_name("models") / "lidar_pose.onnx"
@@ -48,12 +49,7 @@ class LidarPoseEstimator:
     """
 
     def __init__(self, model_path: str | Path | None = None, *, threads: int = 1, mirror_average: bool | None = None):
-        import onnxruntime as ort
-
         path = Path(model_path) if model_path is not None else DEFAULT_MODEL_PATH
-        if not path.is_file():
-            raise ModelError(f"lidar pose model {path} not found; pass model_path= or retrain with "
-                             "`python training/train_lidar_pose.py`")
         meta_path = path.with_suffix(".json")
         self.metadata: dict = {}
         if meta_path.is_file():
@@ -61,24 +57,13 @@ class LidarPoseEstimator:
                 self.metadata = json.loads(meta_path.read_text())
             except ValueError as exc:
                 raise ModelError(f"{meta_path}: not valid JSON ({exc})") from None
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(threads)
-        opts.inter_op_num_threads = 1
-        try:
-            self._sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise ModelError(f"{path}: onnxruntime cannot load it ({exc})") from None
-        inputs = self._sess.get_inputs()
-        outputs = {o.name: o for o in self._sess.get_outputs()}
-        self.input_name = self.metadata.get("input_name", inputs[0].name)
-        self.joints_output = self.metadata.get("joints_output", "joints" if "joints" in outputs else
-                                               self._sess.get_outputs()[0].name)
-        self.body_pose_output = self.metadata.get("body_pose_output", "body_pose" if "body_pose" in outputs else None)
-        shape = inputs[0].shape
-        if len(shape) != 3 or shape[2] not in (3, "3"):
-            raise ModelError(f"{path}: input {inputs[0].name} has shape {shape}, the contract is (B, N, 3)")
-        n = shape[1] if isinstance(shape[1], int) else None
-        self.num_points = int(self.metadata.get("num_points", n or 256))
+        self._sess = load_session("lidar pose model", path, intra_op_threads=int(threads))
+        self.contract = check_lidar_pose_contract(path, self._sess, self.metadata)
+        self.input_name = self.contract.input_name
+        self.joints_output = self.contract.joints_output
+        self.body_pose_output = self.contract.body_pose_output
+        self.body_pose_sigma_output = self.contract.body_pose_sigma_output
+        self.num_points = self.contract.num_points
         #: test-time mirror averaging (see :meth:`predict`); the sidecar's ``test_time_mirror`` by default
         self.mirror_average = bool(self.metadata.get("test_time_mirror", False) if mirror_average is None
                                    else mirror_average)
@@ -87,46 +72,69 @@ class LidarPoseEstimator:
     def predict(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Normalised points (B, N, 3) metres -> joints (B, 24, 3) metres, same frame; body_pose (B, 24, 3) or None.
 
+        body_pose: axis-angle radians, row 0 the template's orientation in the normalised frame,
+        rows 1-23 local (a 6-D model output is converted, :func:`rot6d_to_rotvec`).
         With ``mirror_average`` the model also sees the left/right mirror image of each person
         (``y -> -y``; the sensor stays at -x), its answer is mirrored back (``y -> -y``, left and
         right joints swapped) and the two are averaged; when the two disagree on which way the
         person faces (front/back), the mirrored answer is first turned to the direct one's
         facing (:func:`front_back_flip`). body_pose then comes from the direct pass only.
         """
+        joints, body, _ = self.predict_with_sigma(points)
+        return joints, body
+
+    def predict_with_sigma(self, points: np.ndarray):
+        """:meth:`predict` plus the body pose's expected angular error (B, 24) radians (None without it)."""
         p = np.ascontiguousarray(points, dtype=np.float32)
         if p.ndim != 3 or p.shape[2] != 3 or p.shape[1] != self.num_points:
             raise ShapeError(f"points: expected (B, {self.num_points}, 3), got {p.shape}")
         B = len(p)
         if B == 0:
-            return np.zeros((0, NUM_JOINTS, 3)), None
+            return np.zeros((0, NUM_JOINTS, 3)), None, None
         if self.mirror_average:
             p = np.concatenate([p, p * np.array([1.0, -1.0, 1.0], np.float32)])
-        names = [self.joints_output] + ([self.body_pose_output] if self.body_pose_output else [])
-        out = self._sess.run(names, {self.input_name: p})
-        joints = np.asarray(out[0], dtype=np.float64).reshape(len(p), NUM_JOINTS, 3)
-        body = np.asarray(out[1], dtype=np.float64).reshape(len(p), NUM_JOINTS, 3)[:B] if len(out) > 1 else None
+        names = [self.joints_output] + [n for n in (self.body_pose_output, self.body_pose_sigma_output) if n]
+        out = dict(zip(names, self._sess.run(names, {self.input_name: p})))
+        joints = np.asarray(out[self.joints_output], dtype=np.float64).reshape(len(p), NUM_JOINTS, 3)
+        body = sigma = None
+        if self.body_pose_output:
+            raw = np.asarray(out[self.body_pose_output], dtype=np.float64)[:B]
+            body = rot6d_to_rotvec(raw) if self.contract.body_pose_format == "rot6d" else raw.reshape(B, NUM_JOINTS, 3)
+        if self.body_pose_sigma_output:
+            sigma = np.asarray(out[self.body_pose_sigma_output], dtype=np.float64)[:B].reshape(B, NUM_JOINTS)
         if self.mirror_average:
             direct, mirrored = joints[:B], joints[B:][:, SMPL_MIRROR] * np.array([1.0, -1.0, 1.0])
             disagree = np.sum(body_facing_xy(direct) * body_facing_xy(mirrored), axis=-1) < 0.0
             mirrored[disagree] = front_back_flip(mirrored[disagree])
             joints = 0.5 * (direct + mirrored)
-        return joints, body
+        return joints, body, sigma
 
     def persons(self, frame: PeopleFrame) -> LidarPersons:
         """People found by :class:`LidarPeople` -> :class:`LidarPersons` (joints in the world frame).
 
         Confidence is a per-person figure from its point count, ``n / (n + 40)``, the same for all
-        joints (the model gives no per-joint uncertainty).
+        joints. A model with a body pose gives it in the world frame (:func:`body_pose_to_world`),
+        turned round (:func:`front_back_flip_body_pose`) where it faces against the joints, with its
+        per-joint ``body_pose_sigma_rad`` when the model has that output.
         """
         if frame.points.shape[1] != self.num_points:
             raise ShapeError(f"PeopleFrame has {frame.points.shape[1]} points per person, the model wants "
                              f"{self.num_points}; set PeopleConfig(num_points={self.num_points})")
-        local, body = self.predict(frame.points)
+        local, body, sigma = self.predict_with_sigma(frame.points)
         joints = denormalise_points(local, frame.centroids, frame.yaw_rad) if len(local) else local
+        if body is not None and len(body):
+            body = body_pose_to_world(body, frame.yaw_rad)
+            # the rotation head and the joint head may disagree on front/back: the joints decide
+            against = np.sum(body_pose_facing_xy(body) * body_facing_xy(joints), axis=-1) < 0.0
+            if against.any():
+                body[against] = front_back_flip_body_pose(body[against])
+                if sigma is not None:
+                    sigma = sigma.copy()
+                    sigma[against] = sigma[against][:, SMPL_MIRROR]
         n = frame.num_raw_points.astype(float)
         conf = np.repeat((n / (n + 40.0))[:, None], NUM_JOINTS, axis=1)
         return LidarPersons(frame.sensor_id, frame.t, frame.seq, frame.track_ids, joints, conf, frame.centroids,
-                            body)
+                            body, None if body is None else sigma)
 
 
 def body_facing_xy(joints: np.ndarray) -> np.ndarray:
@@ -169,6 +177,128 @@ def front_back_flip_body_pose(body_pose: np.ndarray) -> np.ndarray:
     root = Rotation.from_rotvec(bp[..., 0, :].reshape(-1, 3))
     out[..., 0, :] = (Rotation.from_rotvec([0.0, 0.0, np.pi]) * root).as_rotvec().reshape(bp[..., 0, :].shape)
     return out
+
+
+def rot6d_to_rotvec(rot6d: np.ndarray) -> np.ndarray:
+    """6-D rotations (..., 6) (the first two columns of the matrix, Zhou et al. 2019) -> axis-angle (..., 3).
+
+    Gram-Schmidt: ``b1 = a1 / |a1|``, ``b2`` = ``a2`` minus its ``b1`` part, normalised, ``b3 = b1 x b2``.
+
+    >>> np.round(rot6d_to_rotvec(np.array([0.0, 1.0, 0.0, -1.0, 0.0, 0.0])), 4)  # 90 deg about z
+    array([0.    , 0.    , 1.5708])
+    """
+    from scipy.spatial.transform import Rotation
+
+    r = np.asarray(rot6d, float)
+    if r.shape[-1] != 6:
+        raise ShapeError(f"rot6d: expected (..., 6), got {r.shape}")
+    a1, a2 = r[..., 0:3], r[..., 3:6]
+    b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), 1e-9)
+    a2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
+    b2 = a2 / np.maximum(np.linalg.norm(a2, axis=-1, keepdims=True), 1e-9)
+    R = np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(r.shape[:-1] + (3,))
+
+
+def body_pose_to_world(body_pose: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """Body pose (P, 24, 3) of the normalised frame -> the world frame: row 0 turned by ``yaw_rad`` (P,) about z
+    (the inverse of :func:`freecap_core.lidar_people.normalise_points`' rotation); local rows unchanged."""
+    from scipy.spatial.transform import Rotation
+
+    bp = np.array(body_pose, float)
+    turn = Rotation.from_rotvec(np.c_[np.zeros((len(bp), 2)), np.asarray(yaw_rad, float)])
+    bp[:, 0] = (turn * Rotation.from_rotvec(bp[:, 0])).as_rotvec()
+    return bp
+
+
+def body_pose_facing_xy(body_pose: np.ndarray) -> np.ndarray:
+    """Which way a body pose faces: (P, 24, 3) axis-angle -> unit forward (P, 2) in x/y (the template faces +z)."""
+    from scipy.spatial.transform import Rotation
+
+    f = Rotation.from_rotvec(np.asarray(body_pose, float)[:, 0]).apply([0.0, 0.0, 1.0])[:, :2]
+    n = np.linalg.norm(f, axis=-1, keepdims=True)
+    return np.where(n > 1e-9, f / np.maximum(n, 1e-9), 0.0)
+
+
+@dataclass(frozen=True)
+class LidarPoseContract:
+    """What a LiDAR pose model file gives, read and checked at load (:func:`check_lidar_pose_contract`)."""
+
+    input_name: str
+    num_points: int
+    joints_output: str
+    body_pose_output: str | None
+    body_pose_format: str | None  # "rotvec" (B, 24, 3) | "rot6d" (B, 24, 6)
+    body_pose_sigma_output: str | None
+
+
+def _static(d) -> int | None:
+    return d if isinstance(d, int) and d > 0 else None
+
+
+def check_lidar_pose_contract(path, session, metadata: dict | None = None) -> LidarPoseContract:
+    """The contract of a loaded LiDAR pose model (module docstring), or :class:`ModelError` saying what is wrong.
+
+    Checks: one float32 input ``(B, N, 3)``; a float32 joints output ``(B, 24, 3)`` (or
+    ``(B, 72)``); an optional body pose ``(B, 24, 3)`` axis-angle or ``(B, 24, 6)`` 6-D and an
+    optional ``(B, 24)`` sigma. Names come from the sidecar (``input_name``, ``joints_output``,
+    ``body_pose_output``, ``body_pose_sigma_output``) or the defaults ``points`` / ``joints`` /
+    ``body_pose`` (or ``body_pose_6d``) / ``body_pose_sigma``.
+    """
+    meta = metadata or {}
+    where = f"lidar pose model {Path(path)}"
+    ins = session.get_inputs()
+    outs = {o.name: o for o in session.get_outputs()}
+    if len(ins) != 1:
+        raise ModelError(f"{where}: has {len(ins)} inputs {[i.name for i in ins]}; the contract is one "
+                         "float32 input (B, N, 3) of normalised points")
+    inp = ins[0]
+    want_in = meta.get("input_name", inp.name)
+    if want_in != inp.name:
+        raise ModelError(f"{where}: the sidecar names input {want_in!r}, the file has {inp.name!r}")
+    shape = list(inp.shape)
+    if inp.type != "tensor(float)" or len(shape) != 3 or _static(shape[2]) != 3:
+        raise ModelError(f"{where}: input {inp.name!r} is {inp.type} {shape}; the contract is float32 (B, N, 3)")
+    n_file = _static(shape[1])
+    num_points = int(meta.get("num_points", n_file or 256))
+    if n_file is not None and n_file != num_points:
+        raise ModelError(f"{where}: input has {n_file} points, the sidecar says num_points {num_points}")
+
+    def output(key, default, dims_ok, what, required):
+        name = meta.get(key, default if default in outs else None)
+        if name is None:
+            if required:
+                raise ModelError(f"{where}: no {what} output (have {sorted(outs)}); name it {default!r} or give "
+                                 f"{key!r} in the sidecar")
+            return None, None
+        if name not in outs:
+            raise ModelError(f"{where}: the sidecar names output {name!r} ({what}); the file has {sorted(outs)}")
+        o = outs[name]
+        sh = [_static(d) for d in o.shape] if o.shape is not None else []
+        if o.type != "tensor(float)" or not dims_ok(sh):
+            raise ModelError(f"{where}: output {name!r} ({what}) is {o.type} {list(o.shape or [])}")
+        return name, sh
+
+    def fits(sh, *tails):
+        return any(len(sh) == 1 + len(t) and all(a in (None, b) for a, b in zip(sh[1:], t)) for t in tails)
+
+    first = session.get_outputs()[0].name
+    joints, _ = output("joints_output", "joints" if "joints" in outs else first,
+                       lambda sh: fits(sh, (NUM_JOINTS, 3), (NUM_JOINTS * 3,)), "joints (B, 24, 3)", True)
+    default_bp = "body_pose" if "body_pose" in outs else "body_pose_6d"
+    body, bsh = output("body_pose_output", default_bp, lambda sh: fits(sh, (NUM_JOINTS, 3), (NUM_JOINTS, 6)),
+                       "body pose (B, 24, 3) axis-angle or (B, 24, 6) 6-D", False)
+    fmt = None
+    if body is not None:
+        fmt = meta.get("body_pose_format") or ("rot6d" if bsh[-1] == 6 else "rotvec" if bsh[-1] == 3 else None)
+        if fmt not in ("rotvec", "rot6d") or (bsh[-1] is not None and bsh[-1] != {"rotvec": 3, "rot6d": 6}[fmt]):
+            raise ModelError(f"{where}: body pose output {body!r} {bsh}: format {fmt!r} does not fit (rotvec: "
+                             "last axis 3, rot6d: 6; set body_pose_format in the sidecar)")
+    sigma, _ = output("body_pose_sigma_output", "body_pose_sigma", lambda sh: fits(sh, (NUM_JOINTS,)),
+                      "body pose sigma (B, 24)", False)
+    if sigma is not None and body is None:
+        raise ModelError(f"{where}: a body pose sigma output {sigma!r} without a body pose output")
+    return LidarPoseContract(inp.name, num_points, joints, body, fmt, sigma)
 
 
 @dataclass(frozen=True)
@@ -260,11 +390,14 @@ class LidarPersonsStage:
         self._flips += int(flip.sum())
         joints = persons.joints.copy()
         joints[flip] = front_back_flip(joints[flip])
-        body = persons.body_pose
+        body, sigma = persons.body_pose, persons.body_pose_sigma_rad
         if body is not None:
             body = body.copy()
             body[flip] = front_back_flip_body_pose(body[flip])
-        return replace(persons, joints=joints, body_pose=body)
+        if sigma is not None:
+            sigma = sigma.copy()
+            sigma[flip] = sigma[flip][:, SMPL_MIRROR]
+        return replace(persons, joints=joints, body_pose=body, body_pose_sigma_rad=sigma)
 
     @property
     def stats(self) -> dict:
@@ -272,4 +405,5 @@ class LidarPersonsStage:
 
 
 __all__ = ["LidarPoseEstimator", "LidarPersonsStage", "FacingConfig", "body_facing_xy", "front_back_flip",
-           "front_back_flip_body_pose", "DEFAULT_MODEL_PATH"]
+           "front_back_flip_body_pose", "DEFAULT_MODEL_PATH", "LidarPoseContract", "check_lidar_pose_contract",
+           "rot6d_to_rotvec", "body_pose_to_world", "body_pose_facing_xy"]

@@ -152,7 +152,7 @@ def run_offline(
         fused = fuser.process(lid, chosen)
         t1 = time.process_time()
         if not cfg.use_body_pose and fused.body_pose is not None:
-            fused = dataclasses.replace(fused, body_pose=None)
+            fused = dataclasses.replace(fused, body_pose=None, body_pose_sigma_rad=None)
         res = solver.process(fused)  # the fused frame carries the LiDAR body_pose prior
         t2 = time.process_time()
         clock["fusion"] += t1 - t0

@@ -24,6 +24,7 @@ import os
 import numpy as np
 
 from .errors import ModelError, ShapeError
+from .model_contract import load_session
 from .skeleton import NUM_JOINTS
 
 
@@ -32,19 +33,7 @@ class OnnxRefiner:
 
     def __init__(self, path: str | os.PathLike, *, default_window: int = 8, threads: int = 1):
         p = os.fspath(path)
-        if not os.path.isfile(p):
-            raise ModelError(f"refiner model {p!r} not found")
-        try:
-            import onnxruntime as ort
-        except ImportError as exc:  # pragma: no cover - a declared dependency
-            raise ModelError(f"onnxruntime is needed for the refiner ({exc})") from None
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(threads)
-        opts.inter_op_num_threads = 1
-        try:
-            self._sess = ort.InferenceSession(p, sess_options=opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # noqa: BLE001 - any load failure is a bad model file
-            raise ModelError(f"refiner model {p!r}: onnxruntime cannot load it ({exc})") from None
+        self._sess = load_session("refiner model", p, intra_op_threads=int(threads))
         inputs = {i.name: i for i in self._sess.get_inputs()}
         if "joints" not in inputs:
             raise ModelError(f"refiner model {p!r}: needs an input named 'joints' (N, T, 24, 3); has {sorted(inputs)}")

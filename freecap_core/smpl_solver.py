@@ -99,7 +99,13 @@ class SolverConfig:
     rest_sigma_rad: std of the prior to the swing (zero-twist) solution; iterations: Gauss-Newton
     steps; max_gap_s: a person unseen longer restarts its temporal prior; num_betas: β size;
     beta_reg: Tikhonov weight of |β|² in the bone-length fit (m² per unit β²). ref_sigma_rad: std
-    of the prior to an external pose estimate passed as ``body_pose`` (the LiDAR pose model's).
+    of the prior to an external pose estimate passed as ``body_pose`` (the LiDAR pose model's), per
+    joint where the estimate gives its own (``body_pose_sigma_rad``). ref_ik_sigma_m: the joint
+    residual scale used instead of ``ik_sigma_m`` when such an estimate is given: the joints then
+    carry their real error (fused 40-60 mm, LiDAR alone 50-100 mm: ``freecap bench accuracy``,
+    ``freecap bench lidar``), not a 1 cm fit, so a 5 cm error on a 10 cm bone (collars, spine,
+    hands, feet) no longer turns that bone by 30 deg against the estimate. If the angles follow
+    joint noise: raise it; if the fitted skeleton drifts from good joints: lower it.
     """
 
     smpl_model_path: str | None = None
@@ -111,9 +117,11 @@ class SolverConfig:
     num_betas: int = 10
     beta_reg: float = 1e-5
     ref_sigma_rad: float = 0.25
+    ref_ik_sigma_m: float = 0.04
 
     def __post_init__(self):
-        for name in ("ik_sigma_m", "temporal_sigma_rad", "rest_sigma_rad", "max_gap_s", "ref_sigma_rad"):
+        for name in ("ik_sigma_m", "temporal_sigma_rad", "rest_sigma_rad", "max_gap_s", "ref_sigma_rad",
+                     "ref_ik_sigma_m"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"SolverConfig.{name}: must be a finite number > 0, got {v!r}")
@@ -233,13 +241,15 @@ def _clamp_angles(theta):
 
 
 def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_w=None, theta_ref=None,
-             config: SolverConfig | None = None):
+             theta_ref_sigma_rad=None, config: SolverConfig | None = None):
     """θ (P, 24, 3) and T (P, 3) whose FK with ``offsets_m`` (P, 24, 3) reproduces ``joints_m`` (P, 24, 3).
 
     confidence (P, 24) weights the joints; theta_prev (P, 24, 3) with temporal_w (P,) (0 = no prior)
     is the temporal prior. theta_ref (P, 24, 3): an external pose estimate (e.g. the LiDAR 3D
     pose model's ``body_pose``) used as the start and as the prior (std ``ref_sigma_rad``) in
-    place of the zero-twist swing solution; it supplies the twists joints cannot see.
+    place of the zero-twist swing solution; it supplies the twists joints cannot see. With it the
+    joints' residual scale is ``ref_ik_sigma_m``. theta_ref_sigma_rad (P, 24): that estimate's own
+    expected error per joint (the prior's std; ``ref_sigma_rad`` when None), clipped to 0.03-1.5 rad.
     Returns (theta, trans, fk_joints).
     """
     cfg = config or SolverConfig()
@@ -247,12 +257,15 @@ def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_
     O = np.asarray(offsets_m, float)
     P = X.shape[0]
     conf = np.ones((P, NUM_JOINTS)) if confidence is None else np.clip(np.asarray(confidence, float), 0.0, 1.0)
-    wj = np.maximum(conf, 0.02) / cfg.ik_sigma_m**2  # (P, 24)
+    ik_sigma = cfg.ik_sigma_m if theta_ref is None else cfg.ref_ik_sigma_m
+    wj = np.maximum(conf, 0.02) / ik_sigma**2  # (P, 24)
     theta0 = swing_init(X, O, conf)
-    w_rest = 1.0 / cfg.rest_sigma_rad**2
+    w_rest = np.full((P, len(FREE_JOINTS)), 1.0 / cfg.rest_sigma_rad**2)
     if theta_ref is not None:
         theta0 = _unflip(np.asarray(theta_ref, float).copy(), theta0)
-        w_rest = 1.0 / cfg.ref_sigma_rad**2
+        sig = (np.full((P, NUM_JOINTS), cfg.ref_sigma_rad) if theta_ref_sigma_rad is None
+               else np.clip(np.asarray(theta_ref_sigma_rad, float).reshape(P, NUM_JOINTS), 0.03, 1.5))
+        w_rest = 1.0 / sig[:, FREE_JOINTS] ** 2
     theta = theta0.copy()
     T = X[:, 0].copy()
     tw = np.zeros(P) if temporal_w is None or theta_prev is None else np.asarray(temporal_w, float)
@@ -281,9 +294,9 @@ def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_
         # priors on local rotations: d(theta_j)/d(delta_j) ~ G_parent^T, whose normal matrix is I
         Gp = np.where(_FREE_IS_ROOT[None, :, None, None], np.eye(3), G[:, _FREE_PARENTS])
         resid = (tw[:, None, None] * (theta[:, FREE_JOINTS] - tprev[:, FREE_JOINTS])
-                 + w_rest * (theta[:, FREE_JOINTS] - theta0[:, FREE_JOINTS]))
+                 + w_rest[..., None] * (theta[:, FREE_JOINTS] - theta0[:, FREE_JOINTS]))
         g[:, : 3 * F] += (Gp @ resid[..., None]).reshape(P, -1)
-        H[:, diag, diag] += (tw + w_rest + 1e-6)[:, None]
+        H[:, diag, diag] += tw[:, None] + np.repeat(w_rest, 3, axis=1) + 1e-6
         H[:, 3 * F + ax, 3 * F + ax] += 1e-6
         step = -spd_solve(H, g)
         delta = step[:, : 3 * F].reshape(P, F, 3)
@@ -329,8 +342,9 @@ class SmplSolver:
         """
         if not isinstance(fused, FusedPersons):
             raise FrameError(f"fused: expected FusedPersons, got {type(fused).__name__}")
+        sigma = None
         if body_pose is None:
-            body_pose = fused.body_pose
+            body_pose, sigma = fused.body_pose, fused.body_pose_sigma_rad
         if body_pose is not None:
             body_pose = np.asarray(body_pose, dtype=float)
             if body_pose.shape != (len(fused.person_ids), NUM_JOINTS, 3) or not np.all(np.isfinite(body_pose)):
@@ -362,7 +376,7 @@ class SmplSolver:
                 tw[k] = 1.0 / sig**2
         theta, T, fk = solve_ik(fused.joints, offsets, confidence=fused.confidence,
                                 theta_prev=theta_prev if np.any(tw > 0) else None, temporal_w=tw,
-                                theta_ref=body_pose, config=cfg)
+                                theta_ref=body_pose, theta_ref_sigma_rad=sigma, config=cfg)
         err = np.median(np.linalg.norm(fk - fused.joints, axis=-1), axis=1)
         persons = []
         for k, s in enumerate(states):

@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -59,7 +60,8 @@ GROUND_THRESHOLD_M = 0.08
 
 
 def make_scene_samples(args):
-    """One random scene -> list of (points (N, 3) normalised, joints (24, 3) normalised, beams, range)."""
+    """One random scene -> list of (points (N, 3) normalised, joints (24, 3) normalised, beams, range,
+    body pose (24, 3) local axis-angle radians with row 0 the orientation in the normalised frame)."""
     seed, num_points, min_pts, arm_mix = args
     rng = np.random.default_rng(seed)
     beams = int(rng.choice(BEAMS, p=BEAM_P))
@@ -73,7 +75,7 @@ def make_scene_samples(args):
     rr = np.where(rng.random(n) < 0.5, rng.uniform(2.0, 16.0, n), rr)
     bb = bearing + rng.normal(0, 0.12, n)
     pos = np.c_[rr * np.cos(bb), rr * np.sin(bb)]
-    joints, _, heights = posed_people(rng, n, ground_z_m=ground, positions_xy=pos, arm_mix=arm_mix,
+    joints, theta, heights = posed_people(rng, n, ground_z_m=ground, positions_xy=pos, arm_mix=arm_mix,
                                       bone_scale=random_bone_scale(rng, n))
     girth = rng.uniform(0.85, 1.2, n)
     c, r = body_spheres(joints, heights, girth, shape=random_build(rng, n))
@@ -92,7 +94,9 @@ def make_scene_samples(args):
     for i, p in enumerate(keep):
         j = joints[p] - cent[i]
         jl = np.c_[cy[i] * j[:, 0] - sy[i] * j[:, 1], sy[i] * j[:, 0] + cy[i] * j[:, 1], j[:, 2]]
-        out.append((norm[i], jl.astype(np.float32), beams, float(np.hypot(*cent[i, :2]))))
+        th = theta[p].copy()
+        th[0] = (Rotation.from_rotvec([0.0, 0.0, -yaw[i]]) * Rotation.from_rotvec(th[0])).as_rotvec()
+        out.append((norm[i], jl.astype(np.float32), beams, float(np.hypot(*cent[i, :2])), th.astype(np.float32)))
     return out
 
 
@@ -105,7 +109,8 @@ def build_dataset(first_seed, scenes, num_points, workers, arm_mix, min_pts=6):
     Y = np.stack([s[1] for s in flat]).astype(np.float32)
     beams = np.array([s[2] for s in flat])
     rng_m = np.array([s[3] for s in flat])
-    return X, Y, beams, rng_m
+    theta = np.stack([s[4] for s in flat]).astype(np.float32)
+    return X, Y, beams, rng_m, theta
 
 
 NET_WIDTHS = {"f1": (64, 128), "f2": (256, 256), "head": 512}
@@ -215,11 +220,11 @@ def main(argv=None):
         z = np.load(cache)
         Xtr, Ytr, btr, rtr, Xte, Yte, bte, rte = (z[k] for k in ("Xtr", "Ytr", "btr", "rtr", "Xte", "Yte", "bte", "rte"))
     else:
-        Xtr, Ytr, btr, rtr = build_dataset(args.seed * 10_000_000, args.train_scenes, args.store_points,
-                                           args.workers, args.arm_mix)
+        Xtr, Ytr, btr, rtr, _ = build_dataset(args.seed * 10_000_000, args.train_scenes, args.store_points,
+                                              args.workers, args.arm_mix)
         print(f"train data: {len(Xtr)} persons in {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
-        Xte, Yte, bte, rte = build_dataset(args.seed * 10_000_000 + 5_000_000, args.test_scenes, args.store_points,
-                                           args.workers, args.arm_mix)
+        Xte, Yte, bte, rte, _ = build_dataset(args.seed * 10_000_000 + 5_000_000, args.test_scenes,
+                                              args.store_points, args.workers, args.arm_mix)
         if cache is not None:
             np.savez(cache, Xtr=Xtr, Ytr=Ytr, btr=btr, rtr=rtr, Xte=Xte, Yte=Yte, bte=bte, rte=rte)
     t_data = time.time() - t0
