@@ -303,34 +303,46 @@ def check_lidar_pose_contract(path, session, metadata: dict | None = None) -> Li
 
 @dataclass(frozen=True)
 class FacingConfig:
-    """Per-track front/back consistency of :class:`LidarPersonsStage`.
+    """Per-track facing of :class:`LidarPersonsStage`: a tracked heading and a front/back test.
 
-    A one-sided scan often fits the body facing either way (the front/back ambiguity); people
-    walk forwards, and which way someone faces changes slowly once they stand. Each track
-    keeps a facing evidence vector F (world x/y, units: seconds of evidence):
+    A one-sided scan often fits the body facing either way (the front/back ambiguity), so each
+    track keeps a heading ``h`` (unit, world x/y) and a signed evidence ``E`` (seconds) that
+    ``h`` and not ``-h`` is the front. Per sweep, with the estimate's facing ``f``
+    (:func:`body_facing_xy`):
 
-    - walking (track speed >= ``walk_speed_mps``): a prediction facing against the velocity
-      (cosine below ``flip_below``) is turned round (:func:`front_back_flip`), and F is set to
-      ``walk_weight`` along the velocity;
-    - otherwise F decays with time constant ``memory_s``, a prediction whose facing has a
-      cosine below ``flip_below`` with F is turned round once ``|F| >= min_evidence``, and a
-      prediction that agrees (or no F yet) adds ``model_weight`` per second of its own facing.
-      So a person who walked and stopped keeps their walking facing until the model has
-      disagreed for long enough for F to decay (about ``memory_s * ln(walk_weight /
-      min_evidence)``, 18 s; someone who turns round on the spot is wrong that long), and a
-      person never seen walking keeps the model's majority facing (no flicker).
+    1. axis: of ``f`` and ``-f`` the one nearer ``h`` pulls ``h`` towards it with time constant
+       ``axis_tau_s`` -- so a person turning on the spot is followed through the turn whatever
+       the model answers about front and back (continuity keeps the sign);
+    2. test: ``E`` gains ``model_weight`` per second in the direction of ``sign(f . h)`` and,
+       while the track walks (speed >= ``walk_speed_mps``), ``walk_weight`` per second in the
+       direction of ``sign(v . h)`` (people walk forwards), clipped to ``+-max_evidence_s``;
+       once ``E < -flip_evidence_s`` the other hypothesis wins: ``h = -h``, ``E = -E``;
+    3. an estimate facing against ``h`` (``f . h < 0``) is turned round (:func:`front_back_flip`).
 
-    Tracks unseen for ``forget_after_s`` are forgotten.
+    So a walker's facing is set within a few sweeps of walking, kept when they stop and followed
+    when they turn on the spot (no flip is needed: the axis turns with them); a person never seen
+    walking gets the model's majority over about ``flip_evidence_s / model_weight`` seconds;
+    a model consistently wrong against a walked heading overturns it after about
+    ``(max_evidence_s + flip_evidence_s) / model_weight`` seconds. Raise ``axis_tau_s`` if the
+    heading jitters with the model's noise; lower it if a fast turn (more than ~90 deg per sweep)
+    loses the sign. Tracks unseen for ``forget_after_s`` are forgotten.
     """
 
     enabled: bool = True
     walk_speed_mps: float = 0.6
-    walk_weight: float = 3.0
-    model_weight: float = 0.5
-    memory_s: float = 10.0
-    min_evidence: float = 0.5
-    flip_below: float = -0.3
+    walk_weight: float = 4.0
+    model_weight: float = 1.0
+    max_evidence_s: float = 3.0
+    flip_evidence_s: float = 0.4
+    axis_tau_s: float = 0.15
     forget_after_s: float = 5.0
+
+
+@dataclass
+class _FacingTrack:
+    heading: np.ndarray  # (2,) unit, world x/y
+    evidence_s: float
+    t: float
 
 
 class LidarPersonsStage:
@@ -351,7 +363,7 @@ class LidarPersonsStage:
         self.last_frame: PeopleFrame | None = None
         self._persons = 0
         self._flips = 0
-        self._facing_state: dict[int, tuple[np.ndarray, float]] = {}
+        self._facing_state: dict[int, _FacingTrack] = {}
 
     def process(self, sweep: LidarSweep) -> LidarPersons:
         frame = self.people.process(sweep)
@@ -360,10 +372,10 @@ class LidarPersonsStage:
         return self.resolve_facing(frame, self.estimator.persons(frame))
 
     def resolve_facing(self, frame: PeopleFrame, persons: LidarPersons) -> LidarPersons:
-        """Apply the per-track facing consistency to one sweep's estimates (updates the tracks' state)."""
+        """Apply the per-track facing (:class:`FacingConfig`) to one sweep's estimates (updates the tracks)."""
         cfg = self.facing
         t = float(frame.t)
-        self._facing_state = {k: v for k, v in self._facing_state.items() if t - v[1] <= cfg.forget_after_s}
+        self._facing_state = {k: v for k, v in self._facing_state.items() if t - v.t <= cfg.forget_after_s}
         if not cfg.enabled or persons.num_persons == 0:
             return persons
         fwd = body_facing_xy(persons.joints)
@@ -371,20 +383,30 @@ class LidarPersonsStage:
         speed = np.linalg.norm(vel, axis=1)
         flip = np.zeros(persons.num_persons, bool)
         for i, tid in enumerate(persons.track_ids.tolist()):  # a handful of people; state is per track
-            F, t_last = self._facing_state.get(tid, (np.zeros(2), t - 0.1))
-            dt = float(np.clip(t - t_last, 0.02, 0.5))
-            if speed[i] >= cfg.walk_speed_mps:
-                ref = vel[i] / speed[i]
-                flip[i] = float(fwd[i] @ ref) < cfg.flip_below
-                self._facing_state[tid] = (cfg.walk_weight * ref, t)
-                continue
-            F = F * np.exp(-max(t - t_last, 0.0) / cfg.memory_s)
-            nF = float(np.linalg.norm(F))
-            if nF >= cfg.min_evidence and float(fwd[i] @ F) / nF < cfg.flip_below:
-                flip[i] = True
+            f = fwd[i]
+            walking = speed[i] >= cfg.walk_speed_mps
+            tr = self._facing_state.get(tid)
+            if tr is None:
+                start = vel[i] / speed[i] if walking else f
+                if not np.any(start):
+                    continue
+                tr = _FacingTrack(np.asarray(start, float).copy(), 0.0, t - 0.1)
+            dt = float(np.clip(t - tr.t, 0.02, 0.5))
+            h = tr.heading
+            if np.any(f):
+                near = f if float(f @ h) >= 0.0 else -f
+                h = h + (1.0 - np.exp(-dt / cfg.axis_tau_s)) * (near - h)
+                h = h / max(float(np.linalg.norm(h)), 1e-9)
+                e = tr.evidence_s + cfg.model_weight * dt * np.sign(float(f @ h))
             else:
-                F = F + cfg.model_weight * dt * fwd[i]
-            self._facing_state[tid] = (F, t)
+                e = tr.evidence_s
+            if walking:
+                e += cfg.walk_weight * dt * np.sign(float(vel[i] @ h))
+            e = float(np.clip(e, -cfg.max_evidence_s, cfg.max_evidence_s))
+            if e < -cfg.flip_evidence_s:
+                h, e = -h, -e
+            self._facing_state[tid] = _FacingTrack(h, e, t)
+            flip[i] = float(f @ h) < 0.0
         if not flip.any():
             return persons
         self._flips += int(flip.sum())

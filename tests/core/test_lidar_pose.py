@@ -347,3 +347,38 @@ def test_pose_sampler_options():
     assert shape.shape == r0.shape and np.all((shape > 0.5) & (shape < 2.0))
     np.testing.assert_allclose(r1, r0 * shape)
     np.testing.assert_allclose(c1, c0)
+
+
+def _walk_stop_turn_sweeps(seed, hz=10.0):
+    """A person walks +y at 1.2 m/s for 4 s, stops, turns round on the spot over 1 s (t 4.5-5.5 s) and
+    stands until 8 s; yields (sweep, true facing (2,)). Scans of the scan simulator, 32 beams, 8 m out."""
+    from freecap_core.frames import LidarSweep
+
+    rng = np.random.default_rng(seed)
+    for k in range(int(8.0 * hz)):
+        t = k / hz
+        y = -3.0 + 1.2 * min(t, 4.0)
+        yaw = np.pi + np.pi * np.clip((t - 4.5) / 1.0, 0.0, 1.0)  # yaw pi faces +y; 2 pi faces -y
+        j, _, h = posed_people(rng, 1, ground_z_m=-1.6, positions_xy=np.array([[8.0, y]]), heights_m=[1.75],
+                               yaw_rad=[yaw], kinds=("walk",) if t < 4.0 else ("stand",))
+        c, r = body_spheres(j, h)
+        pts, _ = scan_spheres(c, r, ground_z_m=-1.6, config=ScanConfig(beams=32), rng=rng, full_ground=True)
+        yield LidarSweep("l0", t, k, pts), body_facing_xy(j[0])
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_a_turn_on_the_spot_is_refaced_within_a_second(seed):
+    # the walked heading (+y) is kept when the person stops; the tracked heading follows the
+    # turn, so from 1 s after the turn ends (t >= 6.5 s) every estimate faces the true way (-y).
+    # The old walking memory kept +y for up to 18 s here. Seeds 11-13: all sweeps right from
+    # t = 5.6-5.9 s on.
+    stage = LidarPersonsStage(LidarPoseEstimator())
+    right = {}
+    for sweep, facing in _walk_stop_turn_sweeps(seed):
+        out = stage.process(sweep)
+        if out.num_persons == 1:
+            right[round(sweep.t, 1)] = float(body_facing_xy(out.joints[0]) @ facing) > 0.0
+    after = [ok for t, ok in right.items() if t >= 6.5]
+    assert len(after) >= 12 and all(after), right
+    walking = [ok for t, ok in right.items() if 2.5 <= t < 4.5]  # walked heading, then standing still
+    assert all(walking), right

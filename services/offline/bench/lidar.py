@@ -20,10 +20,22 @@ rows compare against the ground truth:
   round (:func:`freecap_core.lidar_pose.front_back_flip` of the truth) than to the truth: the
   front/back ambiguity of one-sided scans; ``facing_flips``: estimates the stage's per-track
   facing consistency turned round;
+- ``ang_err_deg``: LiveHPS Ang Err (:func:`freecap_core.metrics.ang_err_livehps_deg`) of the SMPL
+  solver's joint angles on the stage's output alone (LiDAR only: the solver gets the estimated
+  joints, per-track median bone lengths and the model's ``body_pose`` prior when it has one);
+  ``model_ang_err_deg`` the same metric of the model's ``body_pose`` itself (None without one);
+- ``split``: ``presets`` (the named scenes, their scripted motions) or ``heldout`` (the
+  procedural ``freestyle`` / ``wander`` motions, another generator than every preset's and than
+  the training simulator's: ``heldout_near`` 6 people at 3-15 m, ``heldout_far`` 6 at 8-22 m);
+  ``pattern``: ``spinning`` (the beams of ``beams``) or ``rosette`` (a Livox-like non-repetitive
+  solid-state scan, :class:`freecap_core.synthetic.solid_state.RosetteLidar`; ``beams`` is then
+  only the scene's nominal value);
 - ``mpjpe_by_motion_mm`` (JSON only): ``mpjpe_mm`` per motion of the scene's people;
 - ``persons_per_s``: pose-model throughput, people per second on one core (onnxruntime, one
   intra-op thread), timing only the model on each sweep's batch (with the model's test-time
-  mirror averaging when its sidecar asks for it); ``sweeps_per_s`` the whole stage.
+  mirror averaging when its sidecar asks for it); ``sweeps_per_s`` the whole stage
+  (segmentation, tracking, model, facing; not the benchmark's solver), ``stage_persons_per_s``
+  the people it handles per second.
 """
 
 from __future__ import annotations
@@ -47,6 +59,10 @@ def register(sub) -> None:
     p.add_argument("--seconds", type=float, default=6.0, help="scene length, s (default 6)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--model", default=None, help="ONNX pose model (default: the committed one)")
+    p.add_argument("--split", choices=("presets", "heldout"), default="presets",
+                   help="presets: --scenes; heldout: the procedural-motion scenes (heldout_near, heldout_far)")
+    p.add_argument("--pattern", choices=("spinning", "rosette", "both"), default="spinning",
+                   help="scan pattern: spinning beams, a Livox-like rosette, or both")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
     p.set_defaults(func=run)
 
@@ -69,16 +85,50 @@ def _match(labels_pred: np.ndarray, labels_gt: np.ndarray, track_ids: np.ndarray
     return {g: t for g, (t, _) in best.items()}
 
 
-def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimator, progress=None) -> dict:
+HELDOUT_SCENES = ("heldout_near", "heldout_far")
+HELDOUT_MOTIONS = (("wander", 0.5), ("freestyle", 0.5))
+
+
+def scene_config(scene_name: str, seconds: float):
+    """A preset's :class:`SceneConfig`, or one of the held-out scenes (procedural motions only)."""
+    from freecap_core.synthetic import SceneConfig, preset_config
+
+    if scene_name == "heldout_near":
+        return SceneConfig(name=scene_name, num_people=6, motion_mix=HELDOUT_MOTIONS, area_center_m=(9.0, 0.0),
+                           area_size_m=(10.0, 10.0), cameras=[])
+    if scene_name == "heldout_far":
+        return SceneConfig(name=scene_name, num_people=6, motion_mix=HELDOUT_MOTIONS, area_center_m=(15.0, 0.0),
+                           area_size_m=(12.0, 12.0), cameras=[])
+    return preset_config(scene_name, seconds)
+
+
+def _bone_lengths(joints):
+    from freecap_core.skeleton import SMPL_PARENTS
+
+    return np.linalg.norm(joints[:, 1:] - joints[:, SMPL_PARENTS[1:]], axis=-1)
+
+
+def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimator, progress=None,
+             pattern: str = "spinning", split: str = "presets") -> dict:
     """One row of the benchmark (see the module docstring)."""
+    from freecap_core import metrics as M
+    from freecap_core.frames import FusedPersons
     from freecap_core.lidar_people import normalise_points
     from freecap_core.lidar_pose import LidarPersonsStage, front_back_flip
-    from freecap_core.synthetic import build_scene, preset_config
+    from freecap_core.smpl_solver import SmplSolver
+    from freecap_core.synthetic import build_scene
 
-    cfg = replace(preset_config(scene_name, seconds), lidar_beams=beams)
+    cfg = replace(scene_config(scene_name, seconds), lidar_beams=beams)
     scene = build_scene(cfg, seed=seed, seconds=seconds)
+    if pattern == "rosette":
+        from freecap_core.synthetic.solid_state import RosetteLidar
+
+        scene._lidar = RosetteLidar(cfg)  # the scene casts its sweeps with this scanner
     gt = scene.ground_truth
     stage = LidarPersonsStage(estimator)
+    solver = SmplSolver()
+    bones: dict[int, list[np.ndarray]] = {}
+    th_pred, th_gt, bp_pred = [], [], []
     bg_s = stage.people.config.background_seconds
     pid_index = {int(p): i for i, p in enumerate(gt.person_ids)}
     tp = fp = fn = 0
@@ -103,6 +153,14 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
         te = time.perf_counter()
         persons = stage.resolve_facing(frame, persons)
         stage_s += te - ts
+        for k, tid in enumerate(persons.track_ids.tolist()):
+            bones.setdefault(tid, []).append(_bone_lengths(persons.joints[k:k + 1])[0])
+            del bones[tid][:-30]
+        med = np.array([np.median(bones[t], axis=0) for t in persons.track_ids.tolist()]).reshape(-1, 23)
+        solved = solver.process(FusedPersons(persons.t, persons.seq, persons.track_ids, persons.joints,
+                                             persons.confidence, med, (), persons.body_pose,
+                                             persons.body_pose_sigma_rad))
+        theta_by_track = {p.person_id: p.theta for p in solved.persons}
         model_s += te - tm
         model_persons += frame.num_persons
         joints_gt = gt.joints[seq]
@@ -130,6 +188,11 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
                 continue
             e = 1000 * np.linalg.norm((pj - pj[0]) - (gj - gj[0]), axis=1).mean()
             errs.append(e)
+            k_est = int(np.flatnonzero(persons.track_ids == tid)[0])
+            th_pred.append(theta_by_track[tid])
+            th_gt.append(gt.theta[seq, pid_index[gid]])
+            if persons.body_pose is not None:
+                bp_pred.append(persons.body_pose[k_est])
             gf = front_back_flip(gj)
             wrong_facing.append(1000 * np.linalg.norm((pj - pj[0]) - (gf - gf[0]), axis=1).mean() < e)
             motion = motions[pid_index[gid]] if pid_index[gid] < len(motions) else "?"
@@ -157,8 +220,11 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
     def mean(v):
         return float(np.mean(v)) if v else float("nan")
 
+    ang = M.ang_err_livehps_deg(np.array(th_pred), np.array(th_gt)) if th_pred else float("nan")
+    model_ang = M.ang_err_livehps_deg(np.array(bp_pred), np.array(th_gt)) if bp_pred else None
     return {
-        "scene": scene_name, "beams": beams, "persons": int(gt.num_people), "sweeps": n_sweeps,
+        "scene": scene_name, "split": split, "pattern": pattern, "beams": beams, "persons": int(gt.num_people),
+        "sweeps": n_sweeps, "ang_err_deg": ang, "model_ang_err_deg": model_ang,
         "seg_precision": tp / (tp + fp) if tp + fp else float("nan"),
         "seg_recall": tp / (tp + fn) if tp + fn else float("nan"),
         "det_recall": det / det_total if det_total else float("nan"),
@@ -169,6 +235,7 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
         "mpjpe_by_motion_mm": {k: round(float(np.mean(v)), 1) for k, v in sorted(by_motion.items())},
         "persons_per_s": model_persons / model_s if model_s > 0 else float("nan"),
         "sweeps_per_s": n_sweeps / stage_s if stage_s > 0 else float("nan"),
+        "stage_persons_per_s": model_persons / stage_s if stage_s > 0 else float("nan"),
     }
 
 
@@ -180,9 +247,9 @@ def _root_relative_err_mm(local_joints: np.ndarray, gt_world: np.ndarray, yaw: f
     return 1000 * float(np.linalg.norm((wj - wj[0]) - (gt_world - gt_world[0]), axis=1).mean())
 
 
-COLUMNS = ("scene", "beams", "persons", "seg_precision", "seg_recall", "det_recall", "id_switches", "mpjpe_mm",
-           "mpjpe_15m_mm", "abs_mpjpe_mm", "gtseg_mpjpe_mm", "facing_wrong", "facing_flips", "persons_per_s",
-           "sweeps_per_s")
+COLUMNS = ("scene", "pattern", "beams", "persons", "seg_precision", "seg_recall", "det_recall", "id_switches",
+           "mpjpe_mm", "mpjpe_15m_mm", "abs_mpjpe_mm", "gtseg_mpjpe_mm", "ang_err_deg", "facing_wrong",
+           "facing_flips", "persons_per_s", "stage_persons_per_s")
 
 
 def format_table(rows) -> str:
@@ -203,18 +270,22 @@ def run(args) -> int:
     est = LidarPoseEstimator(args.model)
     rows = []
     t_start = time.time()
-    for name in [s for s in args.scenes.split(",") if s]:
-        for b in [int(x) for x in args.beams.split(",") if x]:
-            label = f"{name} {b} beams"
-            t0 = time.time()
+    names = HELDOUT_SCENES if args.split == "heldout" else [s for s in args.scenes.split(",") if s]
+    patterns = ("spinning", "rosette") if args.pattern == "both" else (args.pattern,)
+    runs = [(n, b, pat) for n in names for pat in patterns
+            for b in ([int(x) for x in args.beams.split(",") if x] if pat == "spinning" else [32])]
+    for name, b, pat in runs:
+        label = f"{name} {pat} {b} beams"
+        t0 = time.time()
 
-            def progress(k, n, label=label):
-                print(f"\r{label}: sweep {k}/{n}", end="", file=sys.stderr, flush=True)
+        def progress(k, n, label=label):
+            print(f"\r{label}: sweep {k}/{n}", end="", file=sys.stderr, flush=True)
 
-            row = evaluate(name, b, seconds=args.seconds, seed=args.seed, estimator=est, progress=progress)
-            print(f"\r{label}: done in {time.time() - t0:.0f} s, MPJPE {row['mpjpe_mm']:.0f} mm", file=sys.stderr,
-                  flush=True)
-            rows.append(row)
+        row = evaluate(name, b, seconds=args.seconds, seed=args.seed, estimator=est, progress=progress,
+                       pattern=pat, split=args.split)
+        print(f"\r{label}: done in {time.time() - t0:.0f} s, MPJPE {row['mpjpe_mm']:.0f} mm", file=sys.stderr,
+              flush=True)
+        rows.append(row)
     print(f"total {time.time() - t_start:.0f} s", file=sys.stderr)
     if args.json:
         clean = [{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in r.items()} for r in rows]
