@@ -382,3 +382,55 @@ def test_a_turn_on_the_spot_is_refaced_within_a_second(seed):
     assert len(after) >= 12 and all(after), right
     walking = [ok for t, ok in right.items() if 2.5 <= t < 4.5]  # walked heading, then standing still
     assert all(walking), right
+
+
+def _contract_model(path, *, in_shape=("B", 16, 3), outputs=(("joints", ("B", 24, 3)),), sidecar=None):
+    """An ONNX file with one float input and float outputs of the given declared shapes (values: zeros)."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    nodes, outs = [], []
+    for name, shape in outputs:
+        nodes.append(helper.make_node("ConstantOfShape", ["shape_" + name], [name]))
+        outs.append(helper.make_tensor_value_info(name, TensorProto.FLOAT, list(shape)))
+    inits = [helper.make_tensor("shape_" + name, TensorProto.INT64, [len(shape)],
+                                [1 if isinstance(d, str) else d for d in shape]) for name, shape in outputs]
+    # the input must be used for onnxruntime to keep it: points -> ReduceSum -> a dummy output
+    nodes.append(helper.make_node("ReduceSum", ["points"], ["unused"], keepdims=0))
+    outs.append(helper.make_tensor_value_info("unused", TensorProto.FLOAT, []))
+    graph = helper.make_graph(nodes, "contract", [helper.make_tensor_value_info("points", TensorProto.FLOAT,
+                                                                                list(in_shape))], outs, inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, str(path))
+    if sidecar is not None:
+        path.with_suffix(".json").write_text(json.dumps(sidecar))
+    return path
+
+
+@pytest.mark.parametrize("kind, kwargs, message", [
+    ("4 channels", dict(in_shape=("B", 16, 4)), "the contract is float32 \\(B, N, 3\\)"),
+    ("17 joints", dict(outputs=(("joints", ("B", 17, 3)),)), "joints"),
+    ("body pose of 5", dict(outputs=(("joints", ("B", 24, 3)), ("body_pose", ("B", 24, 5)))), "body pose"),
+    ("sigma alone", dict(outputs=(("joints", ("B", 24, 3)), ("body_pose_sigma", ("B", 24)))), "without a body pose"),
+    ("sidecar names a missing output", dict(sidecar={"body_pose_output": "theta"}), "'theta'"),
+    ("sidecar disagrees on points", dict(sidecar={"num_points": 32}), "num_points 32"),
+])
+def test_a_wrong_model_file_gives_a_clear_model_error(tmp_path, kind, kwargs, message):
+    path = _contract_model(tmp_path / "m.onnx", **kwargs)
+    with pytest.raises(ModelError, match=message):
+        LidarPoseEstimator(path)
+
+
+def test_the_contract_reads_body_pose_outputs(tmp_path):
+    est = LidarPoseEstimator(_contract_model(tmp_path / "a.onnx", outputs=(
+        ("joints", ("B", 24, 3)), ("body_pose_6d", ("B", 24, 6)), ("body_pose_sigma", ("B", 24)))))
+    c = est.contract
+    assert (c.body_pose_output, c.body_pose_format, c.body_pose_sigma_output) == ("body_pose_6d", "rot6d",
+                                                                                 "body_pose_sigma")
+    est = LidarPoseEstimator(_contract_model(tmp_path / "b.onnx", outputs=(
+        ("joints", ("B", 24, 3)), ("body_pose", ("B", 24, 3)))))
+    assert (est.contract.body_pose_format, est.contract.body_pose_sigma_output) == ("rotvec", None)
+    # the committed default keeps the contract
+    default = LidarPoseEstimator()
+    assert default.contract.joints_output == "joints" and default.num_points == 96
