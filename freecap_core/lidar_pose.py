@@ -310,14 +310,17 @@ class FacingConfig:
     ``h`` and not ``-h`` is the front. Per sweep, with the estimate's facing ``f``
     (:func:`body_facing_xy`):
 
-    1. axis: of ``f`` and ``-f`` the one nearer ``h`` pulls ``h`` towards it with time constant
-       ``axis_tau_s`` -- so a person turning on the spot is followed through the turn whatever
-       the model answers about front and back (continuity keeps the sign);
+    1. axis: of ``f`` and ``-f`` (of ``v`` and ``-v``, the track's velocity, while it walks) the
+       one nearer ``h`` pulls ``h`` towards it with time constant ``axis_tau_s`` -- so a person
+       turning on the spot is followed through the turn whatever the model answers about front
+       and back (continuity keeps the sign);
     2. test: ``E`` gains ``model_weight`` per second in the direction of ``sign(f . h)`` and,
        while the track walks (speed >= ``walk_speed_mps``), ``walk_weight`` per second in the
        direction of ``sign(v . h)`` (people walk forwards), clipped to ``+-max_evidence_s``;
        once ``E < -flip_evidence_s`` the other hypothesis wins: ``h = -h``, ``E = -E``;
-    3. an estimate facing against ``h`` (``f . h < 0``) is turned round (:func:`front_back_flip`).
+    3. an estimate facing against ``h`` (``f . h < flip_below``) is turned round
+       (:func:`front_back_flip`); one seen side-on (``|f . h|`` small) is left as it is: turning
+       it round would not make it right.
 
     So a walker's facing is set within a few sweeps of walking, kept when they stop and followed
     when they turn on the spot (no flip is needed: the axis turns with them); a person never seen
@@ -335,6 +338,7 @@ class FacingConfig:
     max_evidence_s: float = 3.0
     flip_evidence_s: float = 0.4
     axis_tau_s: float = 0.15
+    flip_below: float = -0.3
     forget_after_s: float = 5.0
 
 
@@ -393,7 +397,13 @@ class LidarPersonsStage:
                 tr = _FacingTrack(np.asarray(start, float).copy(), 0.0, t - 0.1)
             dt = float(np.clip(t - tr.t, 0.02, 0.5))
             h = tr.heading
-            if np.any(f):
+            if walking:  # people walk forwards: the axis is the walking direction (its sign still tested)
+                v = vel[i] / speed[i]
+                near = v if float(v @ h) >= 0.0 else -v
+                h = h + (1.0 - np.exp(-dt / cfg.axis_tau_s)) * (near - h)
+                h = h / max(float(np.linalg.norm(h)), 1e-9)
+                e = tr.evidence_s + cfg.model_weight * dt * np.sign(float(f @ h))
+            elif np.any(f):
                 near = f if float(f @ h) >= 0.0 else -f
                 h = h + (1.0 - np.exp(-dt / cfg.axis_tau_s)) * (near - h)
                 h = h / max(float(np.linalg.norm(h)), 1e-9)
@@ -406,7 +416,7 @@ class LidarPersonsStage:
             if e < -cfg.flip_evidence_s:
                 h, e = -h, -e
             self._facing_state[tid] = _FacingTrack(h, e, t)
-            flip[i] = float(f @ h) < 0.0
+            flip[i] = float(f @ h) < cfg.flip_below
         if not flip.any():
             return persons
         self._flips += int(flip.sum())

@@ -206,3 +206,26 @@ def test_min_rotation_maps_a_onto_b_by_the_angle_between_them():
     # minimal: the rotation angle is the angle between a and b
     ang = np.linalg.norm(matrix_to_rotvec(R), axis=-1)
     np.testing.assert_allclose(ang, np.arccos(np.clip(np.sum(an * bn, -1), -1, 1)), atol=1e-7)
+
+
+def test_body_pose_sigma_weighs_the_prior_per_joint():
+    # noisy joints (3 cm per axis) and a prior that is the truth: the joints whose prior the
+    # estimate says it knows (sigma 0.05 rad) stay near the truth, those it says it does not
+    # (sigma 1.5 rad) follow the noisy joints
+    rng = np.random.default_rng(3)
+    th, T, O, _, _ = random_people(rng, 6, 0.3)
+    th = within_limits(th)
+    X = forward_kinematics(th, T, O) + rng.normal(0, 0.03, (6, 24, 3))
+    sure = np.zeros(24, bool)
+    sure[[1, 2, 4, 5, 16, 17, 18, 19]] = True  # hips, knees, shoulders, elbows
+    sigma = np.where(sure, 0.05, 1.5)[None].repeat(6, 0)
+    fused = FusedPersons(0.0, 0, np.arange(6), X, np.ones((6, 24)), bone_lengths(X), (), th, sigma)
+    theta = np.stack([p.theta for p in SmplSolver().process(fused).persons])
+    err = np.degrees(geodesic(theta, th))
+    loose = ~sure & np.isin(np.arange(24), FREE_JOINTS)
+    loose[0] = False
+    assert np.median(err[:, sure]) < 4.0 < np.median(err[:, loose])
+    with pytest.raises(FrameError, match="without a body_pose"):
+        FusedPersons(0.0, 0, np.arange(6), X, np.ones((6, 24)), bone_lengths(X), (), None, sigma)
+    with pytest.raises(FrameError, match="> 0"):
+        FusedPersons(0.0, 0, np.arange(6), X, np.ones((6, 24)), bone_lengths(X), (), th, -sigma)

@@ -30,7 +30,7 @@ rows compare against the ground truth:
   ``pattern``: ``spinning`` (the beams of ``beams``) or ``rosette`` (a Livox-like non-repetitive
   solid-state scan, :class:`freecap_core.synthetic.solid_state.RosetteLidar`; ``beams`` is then
   only the scene's nominal value);
-- ``mpjpe_by_motion_mm`` (JSON only): ``mpjpe_mm`` per motion of the scene's people;
+- ``mpjpe_by_motion_mm``, ``facing_wrong_by_motion`` (JSON only): per motion of the scene's people;
 - ``persons_per_s``: pose-model throughput, people per second on one core (onnxruntime, one
   intra-op thread), timing only the model on each sweep's batch (with the model's test-time
   mirror averaging when its sidecar asks for it); ``sweeps_per_s`` the whole stage
@@ -136,6 +136,7 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
     errs, errs15, errs_abs, errs_gt = [], [], [], []
     wrong_facing = []
     by_motion: dict[str, list[float]] = {}
+    facing_by_motion: dict[str, list[bool]] = {}
     motions = tuple(gt.motions)
     last_track: dict[int, int] = {}
     switches = 0
@@ -197,6 +198,7 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
             wrong_facing.append(1000 * np.linalg.norm((pj - pj[0]) - (gf - gf[0]), axis=1).mean() < e)
             motion = motions[pid_index[gid]] if pid_index[gid] < len(motions) else "?"
             by_motion.setdefault(motion, []).append(e)
+            facing_by_motion.setdefault(motion, []).append(wrong_facing[-1])
             if np.hypot(*gj[0, :2]) <= 15.0:
                 errs15.append(e)
             errs_abs.append(1000 * np.linalg.norm(pj - gj, axis=1).mean())
@@ -233,6 +235,7 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
         "gtseg_mpjpe_mm": mean(errs_gt),
         "facing_wrong": mean(wrong_facing), "facing_flips": int(stage.stats["facing_flips"]),
         "mpjpe_by_motion_mm": {k: round(float(np.mean(v)), 1) for k, v in sorted(by_motion.items())},
+        "facing_wrong_by_motion": {k: round(float(np.mean(v)), 3) for k, v in sorted(facing_by_motion.items())},
         "persons_per_s": model_persons / model_s if model_s > 0 else float("nan"),
         "sweeps_per_s": n_sweeps / stage_s if stage_s > 0 else float("nan"),
         "stage_persons_per_s": model_persons / stage_s if stage_s > 0 else float("nan"),
