@@ -102,7 +102,7 @@ def train_and_export(args, d, t0, argv):
 
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
-    net = build_model(torch, nn, args.base)
+    net = build_model(torch, nn, args.base, hidden=args.hidden)
     net.eval()
     Xtr, Xte = d["Xtr"][:, :96].astype(np.float32), d["Xte"][:, :96].astype(np.float32)
     Rtr = rotvec_to_matrix_np(d["Ttr"].astype(np.float64)).astype(np.float32)
@@ -114,10 +114,17 @@ def train_and_export(args, d, t0, argv):
             return torch.cat([net.features(torch.as_tensor(x[i:i + 2048]))[0] for i in range(0, len(x), 2048)])
 
     tf = time.time()
-    Ftr = torch.cat([feats(Xtr), feats(Xtr * flip)])
+    fcache = Path(args.features_cache) if args.features_cache else None
+    if fcache is not None and fcache.is_file():
+        z = np.load(fcache)
+        Ftr, Fte, t_feat = torch.as_tensor(z["Ftr"]), torch.as_tensor(z["Fte"]), float(z["t_feat"])
+    else:
+        Ftr = torch.cat([feats(Xtr), feats(Xtr * flip)])
+        Fte = feats(Xte)
+        t_feat = time.time() - tf
+        if fcache is not None:
+            np.savez(fcache, Ftr=Ftr.numpy(), Fte=Fte.numpy(), t_feat=np.array(t_feat))
     Gtr = torch.as_tensor(np.concatenate([Rtr, mirror_rotations(Rtr.astype(np.float64)).astype(np.float32)]))
-    Fte = feats(Xte)
-    t_feat = time.time() - tf
     print(f"features: {len(Ftr)} train rows in {t_feat:.0f} s", file=sys.stderr, flush=True)
     opt = torch.optim.AdamW(net.pose.parameters(), lr=args.lr, weight_decay=1e-4)
     rng = np.random.default_rng(args.seed)
@@ -208,13 +215,14 @@ def train_and_export(args, d, t0, argv):
         "joints_output": "joints", "body_pose_output": "body_pose_6d", "body_pose_format": "rot6d",
         "body_pose_sigma_output": "body_pose_sigma",
         "network": (base_meta.get("network", "v4") + " (frozen, v4) + body-pose head: pooled features and the "
-                    "joint head's hidden layer (896) | 896-512 LayerNorm-512-168 (24 x 6-D rotation + sigma)"),
+                    f"joint head's hidden layer (896) | 896-{args.hidden} LayerNorm-{args.hidden}-168 "
+                    "(24 x 6-D rotation + sigma)"),
         "parameters": int(sum(p.numel() for p in net.parameters())),
-        "base_model": {"file": "v4 lidar_pose.onnx", "training": base_meta.get("training"),
+        "base_model": {"file": "lidar_pose_v4.onnx", "training": base_meta.get("training"),
                        "test_figures": base_meta.get("test_figures")},
         "training": {"seed": args.seed, "train_scenes": args.train_scenes, "train_persons": int(len(Xtr)),
                      "test_scenes": args.test_scenes, "test_persons": int(len(Xte)), "epochs": args.epochs,
-                     "batch": args.batch, "lr": args.lr, "arm_mix": args.arm_mix, "threads": args.threads,
+                     "batch": args.batch, "lr": args.lr, "hidden": args.hidden, "arm_mix": args.arm_mix, "threads": args.threads,
                      "data_s": float(d.get("data_s", np.nan)), "features_s": round(t_feat, 1),
                      "fit_s": round(t_fit, 1), "train_deg_per_joint_by_epoch": [round(h, 2) for h in history],
                      "val_deg_per_joint_by_epoch": [round(h, 2) for h in val_history],

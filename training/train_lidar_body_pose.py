@@ -1,13 +1,13 @@
 """Train the v5 LiDAR pose model: v4's joint network plus a body-pose head (dev-only: needs PyTorch).
 
     pip install torch==2.13.0 onnx     # the CPU build; never imported at run time
-    python training/train_lidar_body_pose.py --train-scenes 24000 --test-scenes 1500 --cache DATA5.npz \\
-        --epochs 30 --out lidar_pose.onnx
+    python training/train_lidar_body_pose.py --train-scenes 12000 --test-scenes 800 --cache DATA5.npz \\
+        --features-cache FEATS5.npz --epochs 6 --out lidar_pose.onnx
 
-v5 keeps the committed v4 network (``--base``, default ``freecap_core/models/lidar_pose.onnx``) as it
+v5 keeps the committed v4 network (``--base``, default ``freecap_core/models/lidar_pose_v4.onnx``) as it
 is -- its weights are read from the ONNX file and frozen, so v5's joints are v4's to the bit -- and
 adds a head that predicts the SMPL body pose from v4's pooled features and its joint head's hidden
-layer (384 + 512 -> 512 -> 24 x (6 + 1)): per joint a rotation in the 6-D form of Zhou et al. (the
+layer (384 + 512 -> 256 -> 256 -> 24 x (6 + 1)): per joint a rotation in the 6-D form of Zhou et al. (the
 first two columns of the rotation matrix, Gram-Schmidt at run time) and an expected angular error
 ``body_pose_sigma`` (radians). Row 0 is the orientation of the template (y up, facing +z) in the
 normalised frame of :func:`freecap_core.lidar_people.normalise_points`; rows 1-23 are the local
@@ -81,17 +81,21 @@ def load_data(args):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--train-scenes", type=int, default=24000)
-    ap.add_argument("--test-scenes", type=int, default=1500)
+    ap.add_argument("--train-scenes", type=int, default=12000)
+    ap.add_argument("--test-scenes", type=int, default=800)
     ap.add_argument("--store-points", type=int, default=96)
     ap.add_argument("--arm-mix", type=float, default=0.4)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", default=None)
     ap.add_argument("--data-only", action="store_true")
-    ap.add_argument("--base", default=str(ROOT / "freecap_core/models/lidar_pose.onnx"))
-    ap.add_argument("--epochs", type=int, default=30)
-    ap.add_argument("--batch", type=int, default=512)
-    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--base", default=str(ROOT / "freecap_core/models/lidar_pose_v4.onnx"),
+                    help="the v4 model whose network v5 keeps (committed as lidar_pose_v4.onnx)")
+    ap.add_argument("--epochs", type=int, default=6)
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--hidden", type=int, default=256, help="width of the body-pose head's hidden layers")
+    ap.add_argument("--features-cache", default=None,
+                    help="npz to keep the frozen network's features in (reused when it exists)")
+    ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "freecap_core/models/lidar_pose.onnx"))
     args = ap.parse_args(argv)

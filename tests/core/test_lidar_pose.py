@@ -370,8 +370,8 @@ def _walk_stop_turn_sweeps(seed, hz=10.0):
 def test_a_turn_on_the_spot_is_refaced_within_a_second(seed):
     # the walked heading (+y) is kept when the person stops; the tracked heading follows the
     # turn, so from 1 s after the turn ends (t >= 6.5 s) every estimate faces the true way (-y).
-    # The old walking memory kept +y for up to 18 s here. Seeds 11-13: all sweeps right from
-    # t = 5.6-5.9 s on.
+    # The old walking memory kept +y for up to 18 s here (it fails this test). Seeds 11-13: every
+    # sweep faces the right way through the turn and after it (measured); 1 s is the requirement.
     stage = LidarPersonsStage(LidarPoseEstimator())
     right = {}
     for sweep, facing in _walk_stop_turn_sweeps(seed):
@@ -434,3 +434,66 @@ def test_the_contract_reads_body_pose_outputs(tmp_path):
     # the committed default keeps the contract
     default = LidarPoseEstimator()
     assert default.contract.joints_output == "joints" and default.num_points == 96
+
+
+def _twist_deg(theta, joint, child):
+    """Twist (..., ) degrees of local rotations theta (..., 24, 3) about the template bone joint -> child."""
+    from scipy.spatial.transform import Rotation
+
+    from freecap_core.skeleton import template_offsets
+
+    axis = template_offsets(1.7)[child] / np.linalg.norm(template_offsets(1.7)[child])
+    q = Rotation.from_rotvec(theta[:, joint]).as_quat()  # x, y, z, w
+    return np.degrees(2 * np.arctan2(q[:, :3] @ axis, q[:, 3]))
+
+
+def test_the_body_pose_prior_recovers_joint_angles_on_a_seeded_scene():
+    # 40 scenes of 2 people (gesture / walk / step poses) at 4-12 m, 32 beams, seed 5 (a stream
+    # the model never saw): the solver on the model's joints (true bone lengths), with and
+    # without the model's body pose as its prior. Measured (seeds 5, 6): LiveHPS Ang Err 13.1 /
+    # 13.5 deg with the prior, 15.8 / 15.7 without; median twist error about the bone: hips 0.8-1.2
+    # deg (0.8-1.9 without), elbows 1.1-1.5 (0.5-0.6 without), shoulders 7.6-9.1 (2.2-2.8 without:
+    # with the elbow bent the joints show the upper arm's twist better than v5's head does).
+    from freecap_core import metrics as M
+    from freecap_core.frames import FusedPersons
+    from freecap_core.skeleton import bone_lengths
+    from freecap_core.smpl_solver import SmplSolver
+
+    rng = np.random.default_rng(5)
+    est = LidarPoseEstimator()
+    assert est.contract.body_pose_output is not None, "the default model gives a body pose"
+    truth, with_prior, without = [], [], []
+    for s in range(40):
+        r, b = rng.uniform(4, 12, 2), rng.uniform(-np.pi, np.pi, 2)
+        ground = -rng.uniform(1.0, 2.5)
+        joints, theta, h = posed_people(rng, 2, ground_z_m=ground, positions_xy=np.c_[r * np.cos(b), r * np.sin(b)],
+                                        kinds=("gesture", "walk", "step"))
+        c, rad = body_spheres(joints, h, rng.uniform(0.9, 1.15, 2))
+        pts, lab = scan_spheres(c, rad, ground_z_m=ground, config=ScanConfig(beams=32), rng=rng)
+        sets = [person_points(pts, lab, p, ground) for p in range(2)]
+        keep = [p for p in range(2) if len(sets[p]) >= 8]
+        if not keep:
+            continue
+        norm, cent, yaw = normalise_points([sets[p] for p in keep], est.num_points)
+        frame = PeopleFrame("l0", 0.0, s, np.arange(len(keep)), cent, norm, yaw,
+                            np.array([len(sets[p]) for p in keep]), np.full(1, -1), np.array([0, 0, 1, -ground]))
+        out = est.persons(frame)
+        ell = bone_lengths(joints[keep])
+        ids = np.arange(len(keep))
+        fused = FusedPersons(0.0, s, ids, out.joints, out.confidence, ell, (), out.body_pose, out.body_pose_sigma_rad)
+        with_prior.append(np.stack([p.theta for p in SmplSolver().process(fused).persons]))
+        fused0 = FusedPersons(0.0, s, ids, out.joints, out.confidence, ell)
+        without.append(np.stack([p.theta for p in SmplSolver().process(fused0).persons]))
+        truth.append(theta[keep])
+    T, W, W0 = (np.concatenate(a) for a in (truth, with_prior, without))
+    assert len(T) >= 70
+    ang, ang0 = M.ang_err_livehps_deg(W, T), M.ang_err_livehps_deg(W0, T)
+    assert ang < 14.5 and ang < ang0 - 1.5, (ang, ang0)
+
+    def twist_err(th, j, child):
+        return float(np.median(np.abs((_twist_deg(th, j, child) - _twist_deg(T, j, child) + 180) % 360 - 180)))
+
+    for j, child in ((1, 4), (2, 5), (18, 20), (19, 21)):  # hips, elbows
+        assert twist_err(W, j, child) < 2.5
+    for j, child in ((16, 18), (17, 19)):  # shoulders
+        assert twist_err(W, j, child) < 12.0
