@@ -311,7 +311,9 @@ class FacingConfig:
     (:func:`body_facing_xy`):
 
     1. axis: of ``f`` and ``-f`` (of ``v`` and ``-v``, the track's velocity, while it walks) the
-       one nearer ``h`` pulls ``h`` towards it with time constant ``axis_tau_s`` -- so a person
+       one nearer ``h`` pulls ``h`` towards it with time constant ``axis_tau_s`` (walking: the
+       speed has stayed >= ``walk_speed_mps`` for ``walk_min_s``, so a jump of the track's centroid
+       when two people's points merge or split is not taken for a walk) -- so a person
        turning on the spot is followed through the turn whatever the model answers about front
        and back (continuity keeps the sign);
     2. test: ``E`` gains ``model_weight`` per second in the direction of ``sign(f . h)`` and,
@@ -333,6 +335,7 @@ class FacingConfig:
 
     enabled: bool = True
     walk_speed_mps: float = 0.6
+    walk_min_s: float = 0.3
     walk_weight: float = 4.0
     model_weight: float = 1.0
     max_evidence_s: float = 3.0
@@ -347,6 +350,7 @@ class _FacingTrack:
     heading: np.ndarray  # (2,) unit, world x/y
     evidence_s: float
     t: float
+    fast_since: float | None  # since when the track's speed has been >= walk_speed_mps
 
 
 class LidarPersonsStage:
@@ -388,13 +392,14 @@ class LidarPersonsStage:
         flip = np.zeros(persons.num_persons, bool)
         for i, tid in enumerate(persons.track_ids.tolist()):  # a handful of people; state is per track
             f = fwd[i]
-            walking = speed[i] >= cfg.walk_speed_mps
             tr = self._facing_state.get(tid)
             if tr is None:
-                start = vel[i] / speed[i] if walking else f
-                if not np.any(start):
+                if not np.any(f):
                     continue
-                tr = _FacingTrack(np.asarray(start, float).copy(), 0.0, t - 0.1)
+                tr = _FacingTrack(np.asarray(f, float).copy(), 0.0, t - 0.1, None)
+            fast = speed[i] >= cfg.walk_speed_mps
+            since = (tr.fast_since if tr.fast_since is not None else t) if fast else None
+            walking = fast and t - since >= cfg.walk_min_s - 1e-9
             dt = float(np.clip(t - tr.t, 0.02, 0.5))
             h = tr.heading
             if walking:  # people walk forwards: the axis is the walking direction (its sign still tested)
@@ -415,7 +420,7 @@ class LidarPersonsStage:
             e = float(np.clip(e, -cfg.max_evidence_s, cfg.max_evidence_s))
             if e < -cfg.flip_evidence_s:
                 h, e = -h, -e
-            self._facing_state[tid] = _FacingTrack(h, e, t)
+            self._facing_state[tid] = _FacingTrack(h, e, t, since)
             flip[i] = float(f @ h) < cfg.flip_below
         if not flip.any():
             return persons
