@@ -45,13 +45,16 @@ def test_lidar_only_pipeline_recovers_joints_and_theta(scene, lidar_only):
                 raw[fr.seq, col[int(i)]] = fr.joints[k]
     # bones + temporal prior beat the raw LiDAR stand-in (3.6 cm/axis correlated noise) by > 15%
     assert ps < 0.85 * M.j_err_ps_mm(raw, gt.joints)
-    # θ: global joint rotations within 25 deg mean with the LiDAR model's body pose as the IK
-    # prior (measured 19.8 deg; 28.8 without it: twists are unobservable from joints)
-    assert M.ang_err_global_deg(TH, gt.theta) < 25.0
-    # IK: FK(θ) with the reported height and bone scales reproduces the fused joints (late frames)
+    # θ: global joint rotations within 18 deg mean with the LiDAR model's body pose as the IK
+    # prior (measured 12.6 / 14.5 / 14.6 deg on seeds 1-3; 19.7-21.8 when the joints are fitted
+    # at 1 cm, ref_ik_sigma_m=0.01; 28.8 without the prior: twists are unobservable from joints)
+    assert M.ang_err_global_deg(TH, gt.theta) < 18.0
+    # IK: FK(θ) stays within the joints' own error of the fused joints (late frames): with a body
+    # pose the joints are weighed at their real error scale (4 cm), so the fit is 21.5-23.8 mm on
+    # seeds 1-3 (6.5-7.1 mm at 1 cm) -- the skeleton no longer follows the joint noise
     late = res.results[len(res.results) // 2:]
     fit = [p.fit_err_m for r in late for p in r.persons]
-    assert np.median(fit) < 0.015
+    assert np.median(fit) < 0.032
     p = late[-1].persons[0]
     fk = forward_kinematics(np.array(p.theta), np.array(p.trans), template_offsets(p.height_m, np.array(p.bone_scale)))
     assert np.median(np.linalg.norm(fk - p.joints, axis=-1)) == pytest.approx(p.fit_err_m, abs=1e-9)
