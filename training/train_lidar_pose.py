@@ -1,7 +1,10 @@
-"""Train FreeCap's default LiDAR pose model and export it to ONNX (dev-only: needs PyTorch).
+"""Train the LiDAR pose model's joint network (v4) and export it to ONNX (dev-only: needs PyTorch).
+
+v4 is committed as ``freecap_core/models/lidar_pose_v4.onnx``; the default model v5 keeps this network and
+adds a body-pose head (``training/train_lidar_body_pose.py``).
 
     pip install torch==2.13.0          # the CPU build; never imported at run time
-    # the committed model (docs/lidar.md): one run, data included, 35.9 min on the 2-core dev machine
+    # the committed v4 (docs/lidar.md): one run, data included, 35.9 min on the 2-core dev machine
     python training/train_lidar_pose.py --train-scenes 40000 --test-scenes 2000 --cache DATA.npz \
         --num-points 96 --max-epochs 32 --minutes 55 --lr 3e-3 --checkpoint ckpt.pt --out lidar_pose.onnx
 
@@ -194,7 +197,7 @@ def main(argv=None):
                          "AVX512-BF16; weights, loss and the output layer stay float32) or fp32; auto picks "
                          "bf16 where the CPU supports it. Evaluation and the exported model are float32.")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", default=str(ROOT / "freecap_core/models/lidar_pose.onnx"))
+    ap.add_argument("--out", default=str(ROOT / "freecap_core/models/lidar_pose_v4.onnx"))
     ap.add_argument("--cache", default=None, help="npz to keep the generated data in (reused when it exists)")
     ap.add_argument("--auto-epochs", action="store_true",
                     help="after 60 steps, cut --max-epochs to what fits in --minutes (the cosine schedule follows)")
