@@ -149,7 +149,7 @@ class LidarPersons:
 
     @classmethod
     def from_joint_set(cls, sensor_id: str, t: float, seq: int, track_ids, joints, confidence, joint_set,
-                       centroids=None, body_pose=None) -> LidarPersons:
+                       centroids=None, body_pose=None, body_pose_sigma_rad=None) -> LidarPersons:
         """A frame from a source with another joint set: joints (P, K, 3) metres world and confidence
         (P, K) of ``joint_set`` (``"coco17"``, ``"smpl24"`` or a list of SMPL-24 joint names; the
         mapping is :func:`freecap_core.joint_sets.to_smpl24`), missing joints NaN / confidence 0."""
@@ -163,7 +163,7 @@ class LidarPersons:
         if np.any(np.isinf(J)):
             raise FrameError("joints: contains inf")
         J24, c24 = to_smpl24(J, c, joint_set)
-        return cls(sensor_id, t, seq, track_ids, J24, c24, centroids, body_pose)
+        return cls(sensor_id, t, seq, track_ids, J24, c24, centroids, body_pose, body_pose_sigma_rad)
 
     @property
     def num_persons(self) -> int:

@@ -61,6 +61,7 @@ def sample_frames(rng: np.random.Generator, *, optional: bool = True) -> list:
     persons = LidarPersons(
         "lidar0", 10.05, 101, np.array([3, 7, 11]), rng.normal(size=(P, 24, 3)), rng.uniform(size=(P, 24)),
         rng.normal(size=(P, 3)), rng.normal(scale=0.2, size=(P, 24, 3)) if optional else None,
+        rng.uniform(0.05, 0.8, size=(P, 24)) if optional else None,
     )
     kp = rng.uniform(0, 640, size=(D, 17, 2))
     kp[1, 3] = np.nan  # a missing keypoint
@@ -77,7 +78,9 @@ def sample_frames(rng: np.random.Generator, *, optional: bool = True) -> list:
         R if optional else None, rng.normal(size=3) if optional else None, K, (640, 480), 6.8, 2.5, 17, "ok",
     )
     fused = FusedPersons(10.05, 101, np.array([3, 7, 11]), rng.normal(size=(P, 24, 3)), rng.uniform(size=(P, 24)),
-                         rng.uniform(0.05, 0.5, size=(P, 23)), (("lidar0",), ("lidar0", "cam-0"), ()))
+                         rng.uniform(0.05, 0.5, size=(P, 23)), (("lidar0",), ("lidar0", "cam-0"), ()),
+                         rng.normal(scale=0.2, size=(P, 24, 3)) if optional else None,
+                         rng.uniform(0.05, 0.8, size=(P, 24)) if optional else None)
     res = PoseResults(10.05, 101, tuple(
         PersonResult(int(i), rng.normal(size=(24, 3)), rng.normal(scale=0.3, size=(24, 3)), rng.normal(size=3),
                      1.6 + 0.1 * k, rng.uniform(0.9, 1.1, size=23), rng.normal(size=10) if optional else None,

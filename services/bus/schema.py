@@ -85,17 +85,22 @@ def _opt_enc(a):
 # ------------------------------------------------------------------ schemas
 SCHEMA_VERSIONS: dict[str, tuple[int, int]] = {
     "freecap.lidar_sweep": (1, 0),
-    "freecap.lidar_persons": (1, 1),
+    "freecap.lidar_persons": (1, 2),  # 1.1: NaN joints, nil centroids, joint_set; 1.2: body_pose_sigma_rad
     "freecap.camera_keypoints": (1, 0),
     "freecap.camera_estimate": (1, 2),  # 1.1: pose_cov, focal_sigma_px, status "ambiguous"; 1.2: clock_residual_s,
     # clock_residual_sigma_s, clock_in_range, status "clock_out_of_range"
-    "freecap.fused_persons": (1, 0),
+    "freecap.fused_persons": (1, 1),  # 1.1: body_pose_sigma_rad
     "freecap.pose_results": (1, 1),
 }
 
 
 def _header(schema: str, t: float, seq: int) -> dict:
     return {"schema": schema, "v": list(SCHEMA_VERSIONS[schema]), "t": float(t), "seq": int(seq)}
+
+
+def _f32(a):
+    """``a`` as float32 (the wire's dtype for measured values), or None."""
+    return None if a is None else np.asarray(a, np.float32)
 
 
 def frame_to_dict(frame) -> dict:
@@ -111,6 +116,7 @@ def frame_to_dict(frame) -> dict:
             confidence=encode_array(frame.confidence.astype(np.float32)),
             centroids=encode_array(frame.centroids.astype(np.float32)),
             body_pose=_opt_enc(None if frame.body_pose is None else frame.body_pose.astype(np.float32)),
+            body_pose_sigma_rad=_opt_enc(_f32(frame.body_pose_sigma_rad)),
         )
     elif isinstance(frame, CameraKeypoints):
         d = _header("freecap.camera_keypoints", frame.t, frame.seq)
@@ -142,6 +148,7 @@ def frame_to_dict(frame) -> dict:
             bone_lengths=encode_array(frame.bone_lengths.astype(np.float32)),
             sensors=[list(s) for s in frame.sensors],
             body_pose=_opt_enc(None if frame.body_pose is None else frame.body_pose.astype(np.float32)),
+            body_pose_sigma_rad=_opt_enc(_f32(frame.body_pose_sigma_rad)),
         )
     elif isinstance(frame, PoseResults):
         d = _header("freecap.pose_results", frame.t, frame.seq)
@@ -205,7 +212,8 @@ def dict_to_frame(d: dict):
         if name == "freecap.lidar_persons":
             args = (d["sensor"], t, seq, decode_array(d["track_ids"], "track_ids"),
                     decode_array(d["joints"], "joints"), decode_array(d["confidence"], "confidence"))
-            rest = (_opt_array(d.get("centroids"), "centroids"), _opt_array(d.get("body_pose"), "body_pose"))
+            rest = (_opt_array(d.get("centroids"), "centroids"), _opt_array(d.get("body_pose"), "body_pose"),
+                    _opt_array(d.get("body_pose_sigma_rad"), "body_pose_sigma_rad"))
             joint_set = d.get("joint_set")
             if joint_set is None:
                 return LidarPersons(*args, *rest)
@@ -237,6 +245,7 @@ def dict_to_frame(d: dict):
                 decode_array(d["confidence"], "confidence"), decode_array(d["bone_lengths"], "bone_lengths"),
                 tuple(tuple(str(x) for x in s) for s in d.get("sensors", ())),
                 _opt_array(d.get("body_pose"), "body_pose"),
+                _opt_array(d.get("body_pose_sigma_rad"), "body_pose_sigma_rad"),
             )
         if name == "freecap.pose_results":
             persons = tuple(
