@@ -20,10 +20,10 @@ import math
 
 import numpy as np
 
-from ..geometry import angle_between_deg, project_pinhole_uv
-from ..pnp import solve_sqpnp
-from .costs import MIN_JOINTS, assign, joint_distances, pair_weights
-from .optmatch import N_ITER, REFINE_TOP, fit_pairs
+from ..geometry import angle_between_deg
+from ..timesync import run_steps
+from .costs import assign
+from .optmatch import REFINE_TOP, PairScorer, proposal_pairs, proposal_poses_steps, refine_steps
 
 DISTINCT_DEG = 5.0  # a competing pose this far in rotation (deg) ...
 DISTINCT_M = 1.0  # ... or centre (m) from the tracked one is a different solution
@@ -37,57 +37,37 @@ COV_CENTRE_M = 1.0  # 2 sigma of the centre wider than this (m)
 FOCAL_REL_SIGMA = 0.05  # a focal length known to worse than 5 % (1 sigma) is ambiguous
 
 
-def _scorer(X3, w3, x2, w2, size, K):
-    W, sw, okp = pair_weights(w3, w2, MIN_JOINTS)
-
-    def score(R, t):
-        u, v = project_pinhole_uv(X3, R, t, K)
-        return np.where(okp[None], (joint_distances(u, v, x2, size) * W).sum(-1) / sw, 1.0)
-
-    return score
-
-
 def pose_total(X3, w3, x2, w2, size, K, pose, *, gate: float) -> float:
     """The gated assignment total of one pose on one frame (OptMatch's comparison of poses)."""
-    score = _scorer(X3, w3, x2, w2, size, K)
-    return float(assign(score(np.asarray(pose[0], float)[None], np.asarray(pose[1], float)[None])[0], gate)[2])
+    return PairScorer(X3, w3, x2, w2, size, K).total(pose, gate)
 
 
-def rival_solutions(X3, w3, x2, w2, size, K, pose, *, gate: float, inlier_frac: float) -> list[tuple[float, tuple]]:
+def rival_solutions(X3, w3, x2, w2, size, K, pose, *, gate: float, inlier_frac: float,
+                    scorer: PairScorer | None = None) -> list[tuple[float, tuple]]:
     """The solutions distinct from ``pose`` (more than :data:`DISTINCT_DEG` or :data:`DISTINCT_M` away) that the
-    frame's proposals lead to (one SQPnP proposal per pair, the :data:`REFINE_TOP` cheapest refined on their
-    matched pairs) -> [(margin, (R, t))], margin = (their total - the total of ``pose``) / gate, cheapest first."""
+    frame's proposals lead to (OptMatch's parts: one SQPnP proposal per pair, the :data:`REFINE_TOP` cheapest
+    refined on their matched pairs) -> [(margin, (R, t))], margin = (their total - the total of ``pose``) / gate,
+    cheapest first. ``scorer``: the frame's :class:`~freecap_core.matching.optmatch.PairScorer` when the caller has
+    one (no body-pose term)."""
     P, D = len(X3), len(x2)
     if P == 0 or D == 0:
         return []
     R0, t0 = np.asarray(pose[0], float), np.asarray(pose[1], float)
-    common = (w3[:, None, :] > 0) & (w2[None] > 0)
-    Kc = np.ascontiguousarray(K, np.float64)
-    Rs, ts = [R0], [t0]
-    for i, j in np.argwhere(common.sum(-1) >= MIN_JOINTS).tolist():
-        mk = common[i, j]
-        p = solve_sqpnp(X3[i][mk], x2[j][mk], Kc, clean=True)
-        if p is not None:
-            Rs.append(p[0])
-            ts.append(p[1])
-    if len(Rs) == 1:
+    pairs, common = proposal_pairs(w3, w2)
+    poses = run_steps(proposal_poses_steps(X3, x2, K, pairs, common, extra=[(R0, t0)]))
+    if poses is None or len(poses[0]) == 1:
         return []
-    score = _scorer(X3, w3, x2, w2, size, K)
-    Rs, ts = np.stack(Rs), np.stack(ts)
-    res = [assign(c, gate) for c in score(Rs, ts)]
+    # the tracked pose first, then the proposals (the order of the totals below)
+    Rs, ts = np.roll(poses[0], 1, axis=0), np.roll(poses[1], 1, axis=0)
+    scorer = scorer or PairScorer(X3, w3, x2, w2, size, K)
+    res = [assign(c, gate) for c in scorer.costs(Rs, ts)]
     totals = np.array([r[2] for r in res])
     out = []
     for n in np.argsort(totals[1:], kind="stable")[:REFINE_TOP] + 1:
         rows, cols, total = res[n]
-        R, t = Rs[n], ts[n]
-        for _ in range(N_ITER):
-            if len(rows) == 0:
-                break
-            p = fit_pairs(X3, w3, x2, w2, size, rows, cols, K, (R, t), inlier_frac=inlier_frac)
-            if p is None:
-                break
-            R, t = p
-            rows, cols, total = assign(score(R[None], t[None])[0], gate)
+        its = run_steps(refine_steps(scorer, w3, w2, rows, cols, (Rs[n], ts[n]), total, gate=gate,
+                                     inlier_frac=inlier_frac))
+        R, t, total = (its[-1][2][0], its[-1][2][1], its[-1][3]) if its else (Rs[n], ts[n], total)
         if distinct((R, t), (R0, t0)) and all(distinct((R, t), q) for _, q in out):
             out.append(((float(total) - float(totals[0])) / gate, (R, t)))
     return sorted(out, key=lambda v: v[0])
@@ -143,8 +123,9 @@ class AmbiguityCheck:
         self.young += 1
         rec = ctx.rec
         args = (ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K)
+        scorer = PairScorer(*args)  # the frame's pair weights, once for the tracked pose and every rival
         R1, t1 = np.asarray(pose[0], float), np.asarray(pose[1], float)
-        base = pose_total(*args, (R1, t1), gate=self.gate)
+        base = scorer.total((R1, t1), self.gate)
         kept = []
         if self._last_pose is not None:
             R0, t0 = self._last_pose
@@ -152,10 +133,11 @@ class AmbiguityCheck:
             dt = t1 - dR @ t0
             for (Rr, tr), age in self.rivals:
                 Rn, tn = dR @ Rr, dR @ tr + dt
-                if distinct((Rn, tn), (R1, t1)) and (pose_total(*args, (Rn, tn), gate=self.gate) - base) / self.gate \
+                if distinct((Rn, tn), (R1, t1)) and (scorer.total((Rn, tn), self.gate) - base) / self.gate \
                         < MARGIN_GATES:
                     kept.append([(Rn, tn), age + 1])
-        for margin, q in rival_solutions(*args, (R1, t1), gate=self.gate, inlier_frac=self.inlier_frac):
+        for margin, q in rival_solutions(*args, (R1, t1), gate=self.gate, inlier_frac=self.inlier_frac,
+                                           scorer=scorer):
             if margin < MARGIN_GATES and all(distinct(q, k[0]) for k in kept) and len(kept) < MAX_RIVALS:
                 kept.append([q, 0])
         self.rivals = kept

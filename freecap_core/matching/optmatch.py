@@ -13,6 +13,7 @@ import numpy as np
 from ..bodypose import OrthoViewSimilarity, body_pose_similarity
 from ..geometry import project_pinhole, project_pinhole_uv
 from ..pnp import MIN_POINTS, refine_lm, solve_pnp_robust, solve_sqpnp
+from ..timesync import run_steps
 from .config import MatchingConfig
 from .costs import (
     MAX_LM_POINTS,
@@ -31,20 +32,38 @@ REFINE_TOP = 4  # proposals refined: the right one is among the 4 cheapest in ev
 BODY_POSE_VIEWS = 64  # virtual views of the orthographic body-pose similarity
 
 
-def opt_match(X3, w3, x2, w2, size, K, *, gate: float, lambda0: float, inlier_frac: float, bp_cost=None, extra=(),
-              only_lidar=None, per_person: int = 0) -> Proposal | None:
-    """One frame's OptMatch -> :class:`~freecap_core.matching.types.Proposal` or None.
+class PairScorer:
+    """The normalised re-projection costs of one frame's (LiDAR person, camera person) pairs under any pose: the
+    pair weights are built once per frame and shared by every pose scored on it (OptMatch's proposals, the
+    ambiguity check's rivals).
 
-    bp_cost (P, D): body-pose cost (1 - similarity) or None. A proposal pose comes from SQPnP on every
-    (LiDAR person, camera person) pair (only LiDAR people ``only_lidar`` when given: the KP ablation) plus
-    the poses in ``extra``; ``per_person`` > 0 (with ``bp_cost``): only the pairs of each camera person with its
-    ``per_person`` lowest body-pose costs make proposals (bounded work); all LiDAR people are projected under every proposal at once, each proposal is
-    scored by a gated Hungarian assignment on re-projection + lambda0 x body-pose cost, and the
-    :data:`REFINE_TOP` best are refined :data:`N_ITER` times (pose from all their matched pairs, re-assign).
-    """
-    P, D = len(X3), len(x2)
-    if P == 0 or D == 0:
-        return None
+    X3 (P, 15, 3) m, w3 (P, 15); x2 (D, 15, 2) px, w2 (D, 15), size (D,) px; K (3, 3); ``bp``: a (P, D) term
+    added to every cost (OptMatch's lambda0 x body-pose cost) or 0."""
+
+    def __init__(self, X3, w3, x2, w2, size, K, bp=0.0):
+        self.X3, self.x2, self.size, self.K, self.bp = X3, x2, size, K, bp
+        self.W, self.sw, self.okp = pair_weights(w3, w2, MIN_JOINTS)
+
+    def costs(self, Rs, ts) -> np.ndarray:
+        """Costs (N, P, D) under N poses Rs (N, 3, 3), ts (N, 3)."""
+        u, v = project_pinhole_uv(self.X3, Rs, ts, self.K)
+        d = joint_distances(u, v, self.x2, self.size)                    # (N, P, D, J)
+        return np.where(self.okp[None], (d * self.W).sum(-1) / self.sw, 1.0) + self.bp
+
+    def cost(self, pose) -> np.ndarray:
+        """Costs (P, D) under one pose (R, t)."""
+        return self.costs(np.asarray(pose[0], float)[None], np.asarray(pose[1], float)[None])[0]
+
+    def total(self, pose, gate: float) -> float:
+        """The gated assignment total of one pose (:func:`~freecap_core.matching.costs.assign`)."""
+        return float(assign(self.cost(pose), gate)[2])
+
+
+def proposal_pairs(w3, w2, *, bp_cost=None, per_person: int = 0, only_lidar=None):
+    """The (LiDAR person, camera person) pairs that make an SQPnP proposal -> (pairs (M, 2) int, common (P, D, J)
+    bool): pairs with >= MIN_JOINTS joints seen by both; only LiDAR people ``only_lidar`` when given; with
+    ``per_person`` > 0 and ``bp_cost`` (P, D), only each camera person's ``per_person`` lowest body-pose costs."""
+    P = len(w3)
     common = (w3[:, None, :] > 0) & (w2[None] > 0)                # (P, D, J)
     ok_pairs = np.argwhere(common.sum(-1) >= MIN_JOINTS)
     if only_lidar is not None:
@@ -52,51 +71,94 @@ def opt_match(X3, w3, x2, w2, size, K, *, gate: float, lambda0: float, inlier_fr
     if per_person > 0 and bp_cost is not None and P > per_person:
         rank = np.argsort(np.argsort(bp_cost, axis=0, kind="stable"), axis=0, kind="stable")  # (P, D) per column
         ok_pairs = ok_pairs[rank[ok_pairs[:, 0], ok_pairs[:, 1]] < per_person]
+    return ok_pairs, common
+
+
+def proposal_poses_steps(X3, x2, K, pairs, common, extra=()):
+    """SQPnP proposal poses of ``pairs`` (:func:`proposal_pairs`) as a step generator (a step per solve) ->
+    (Rs (N, 3, 3), ts (N, 3)) with the poses of ``extra`` appended, or None when there is none."""
     Rs, ts = [], []
     Kc = np.ascontiguousarray(K, np.float64)
-    for i, j in ok_pairs.tolist():
+    for i, j in pairs.tolist():
         mk = common[i, j]
         pose = solve_sqpnp(X3[i][mk], x2[j][mk], Kc, clean=True)
         if pose is not None:
             Rs.append(pose[0])
             ts.append(pose[1])
+        yield
     for R, t in extra:
         Rs.append(np.asarray(R, float))
         ts.append(np.asarray(t, float))
     if not Rs:
         return None
-    Rs, ts = np.stack(Rs), np.stack(ts)
-    bp = 0.0 if bp_cost is None else lambda0 * bp_cost
-    W, sw, okp = pair_weights(w3, w2, MIN_JOINTS)
+    return np.stack(Rs), np.stack(ts)
 
-    def score(R, t):
-        u, v = project_pinhole_uv(X3, R, t, K)
-        d = joint_distances(u, v, x2, size)                              # (N, P, D, J)
-        return np.where(okp[None], (d * W).sum(-1) / sw, 1.0) + bp
 
-    costs = score(Rs, ts)
+def refine_steps(scorer: PairScorer, w3, w2, rows, cols, pose, total: float, *, gate: float, inlier_frac: float):
+    """:data:`N_ITER` refinements of a proposal (LM on all its matched pairs, re-assign) as a step generator (a step
+    per LM fit) -> the iterates [(rows, cols, (R, t), total, costs (M,))], the proposal itself first."""
+    X3, x2, size, K = scorer.X3, scorer.x2, scorer.size, scorer.K
+    R, t = pose
+    out = []
+    for _ in range(N_ITER):
+        if len(rows) == 0:
+            break
+        p = fit_pairs(X3, w3, x2, w2, size, rows, cols, K, (R, t), inlier_frac=inlier_frac)
+        yield
+        if p is None:
+            break
+        R, t = p
+        c = scorer.cost((R, t))
+        rows, cols, total = assign(c, gate)
+        out.append((rows, cols, (R, t), total, c[rows, cols]))
+    return out
+
+
+def opt_match_steps(X3, w3, x2, w2, size, K, *, gate: float, lambda0: float, inlier_frac: float, bp_cost=None,
+                    extra=(), only_lidar=None, per_person: int = 0):
+    """:func:`opt_match` as a step generator: a step per SQPnP proposal, one for scoring them all, one per
+    refinement fit (counted work: a caller slices a search over frames without reading a clock)."""
+    P, D = len(X3), len(x2)
+    if P == 0 or D == 0:
+        return None
+    pairs, common = proposal_pairs(w3, w2, bp_cost=bp_cost, per_person=per_person, only_lidar=only_lidar)
+    poses = yield from proposal_poses_steps(X3, x2, K, pairs, common, extra)
+    if poses is None:
+        return None
+    Rs, ts = poses
+    scorer = PairScorer(X3, w3, x2, w2, size, K, 0.0 if bp_cost is None else lambda0 * bp_cost)
+    costs = scorer.costs(Rs, ts)
     results = [assign(c, gate) for c in costs]
+    yield
     totals = np.array([r[2] for r in results])
-    order = np.argsort(totals, kind="stable")[:REFINE_TOP]
     best = None
-    for n in order:
+    for n in np.argsort(totals, kind="stable")[:REFINE_TOP]:
         rows, cols, total = results[n]
-        R, t = Rs[n], ts[n]
-        cand = (rows, cols, (R, t), total, costs[n][rows, cols])
+        pose = (Rs[n], ts[n])
         if best is None or total < best[3]:
-            best = cand
-        for _ in range(N_ITER):
-            if len(rows) == 0:
-                break
-            pose = fit_pairs(X3, w3, x2, w2, size, rows, cols, K, (R, t), inlier_frac=inlier_frac)
-            if pose is None:
-                break
-            R, t = pose
-            c = score(R[None], t[None])[0]
-            rows, cols, total = assign(c, gate)
-            if total < best[3] - 1e-12:
-                best = (rows, cols, (R, t), total, c[rows, cols])
+            best = (rows, cols, pose, total, costs[n][rows, cols])
+        its = yield from refine_steps(scorer, w3, w2, rows, cols, pose, total, gate=gate, inlier_frac=inlier_frac)
+        for it in its:
+            if it[3] < best[3] - 1e-12:
+                best = it
     return Proposal(best[0], best[1], Pose(*best[2]), best[3], best[4])
+
+
+def opt_match(X3, w3, x2, w2, size, K, *, gate: float, lambda0: float, inlier_frac: float, bp_cost=None, extra=(),
+              only_lidar=None, per_person: int = 0) -> Proposal | None:
+    """One frame's OptMatch -> :class:`~freecap_core.matching.types.Proposal` or None.
+
+    bp_cost (P, D): body-pose cost (1 - similarity) or None. A proposal pose comes from SQPnP on every
+    (LiDAR person, camera person) pair (only LiDAR people ``only_lidar`` when given: the KP ablation) plus
+    the poses in ``extra``; ``per_person`` > 0 (with ``bp_cost``): only the pairs of each camera person with its
+    ``per_person`` lowest body-pose costs make proposals (bounded work); all LiDAR people are projected under
+    every proposal at once (:class:`PairScorer`), each proposal is scored by a gated Hungarian assignment on
+    re-projection + lambda0 x body-pose cost, and the :data:`REFINE_TOP` best are refined :data:`N_ITER` times
+    (pose from all their matched pairs, re-assign). The same search sliced into counted steps:
+    :func:`opt_match_steps`.
+    """
+    return run_steps(opt_match_steps(X3, w3, x2, w2, size, K, gate=gate, lambda0=lambda0, inlier_frac=inlier_frac,
+                                     bp_cost=bp_cost, extra=extra, only_lidar=only_lidar, per_person=per_person))
 
 
 def fit_pairs(X3, w3, x2, w2, size, rows, cols, K, init, *, inlier_frac: float):
@@ -173,13 +235,21 @@ class ProposalSearch:
     def opt_match(self, X3, w3, x2, w2, size, K, *, bp_cost=None, gate=None, extra=(), only_lidar=None,
                   per_person: int = 0):
         """:func:`opt_match` with this matcher's settings (``gate`` default: the search gate), counted."""
+        if len(X3) == 0 or len(x2) == 0:
+            return None
+        return run_steps(self.opt_match_steps(X3, w3, x2, w2, size, K, bp_cost=bp_cost, gate=gate, extra=extra,
+                                              only_lidar=only_lidar, per_person=per_person))
+
+    def opt_match_steps(self, X3, w3, x2, w2, size, K, *, bp_cost=None, gate=None, extra=(), only_lidar=None,
+                        per_person: int = 0):
+        """:meth:`opt_match` as a step generator (:func:`opt_match_steps`), counted when it starts."""
         cfg = self.config
         if len(X3) == 0 or len(x2) == 0:
             return None
         self.searches += 1
-        return opt_match(X3, w3, x2, w2, size, K, gate=cfg.search_gate if gate is None else gate,
-                         lambda0=cfg.search.lambda0, inlier_frac=cfg.inlier_frac, bp_cost=bp_cost, extra=extra,
-                         only_lidar=only_lidar, per_person=per_person)
+        return (yield from opt_match_steps(X3, w3, x2, w2, size, K, gate=cfg.search_gate if gate is None else gate,
+                                           lambda0=cfg.search.lambda0, inlier_frac=cfg.inlier_frac, bp_cost=bp_cost,
+                                           extra=extra, only_lidar=only_lidar, per_person=per_person))
 
     def fit_pairs(self, X3, w3, x2, w2, size, rows, cols, K, init):
         return fit_pairs(X3, w3, x2, w2, size, rows, cols, K, init, inlier_frac=self.config.inlier_frac)
