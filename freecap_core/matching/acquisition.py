@@ -33,10 +33,25 @@ ACQUIRE_FOCAL_RATIO = 0.8  # one is taken when its best assignment costs less th
 
 
 class Acquired(NamedTuple):
-    """A search's answer: the pose to commit, and whether it is the pose held before a loss (a re-lock)."""
+    """A search's answer: the pose to commit, whether it is the pose held before a loss (a re-lock), and the time
+    (s, camera clock) of the frame it was found on when that is an earlier frame than the one it is committed on
+    (a sliced search: the commit carries the pose to the current frame), else None."""
 
     pose: tuple
     relock: bool = False
+    t: float | None = None
+
+
+def advance_steps(gen, steps: int):
+    """Advance a step generator by at most ``steps`` steps (0: to completion) -> (done, its return value or None)."""
+    n = 0
+    while steps <= 0 or n < steps:
+        try:
+            next(gen)
+        except StopIteration as stop:
+            return True, stop.value
+        n += 1
+    return False, None
 
 
 class Acquisition:
@@ -52,8 +67,10 @@ class Acquisition:
         self.lost_pose: HeldPose | None = None  # the pose before the last loss, with its last good time
         self.lost_state: MotionState | None = None  # the motion at the last loss
         self.retries = 0  # acquisitions dropped under a guessed focal length
+        self.pending = None  # a sliced OptMatch in progress: (its step generator, the searched frame's context)
 
     def clear_evidence(self) -> None:
+        self.pending = None
         self.search_Q.clear()
         self.search_frames = 0
         self.init_centres.clear()
@@ -66,6 +83,8 @@ class Acquisition:
     def search(self, ctx: FrameContext, window) -> Acquired | None:
         """One searched frame -> the pose to commit, or None (still searching). ``window``: the matcher's
         window records (this frame's last)."""
+        if self.pending is not None:  # a sliced search of an earlier frame: its next steps, not a new search
+            return self._advance(window)
         cfg = self.config
         scfg = cfg.search
         tracker = self.tracker
@@ -106,9 +125,35 @@ class Acquisition:
                     and not (len(r0) == 1 and self.far_from_lost(pose0)):
                 # C_init is consistent over the window and its pose explains the frame: accept it
                 return Acquired(pose0)
-        # --- OptMatch on this frame, accumulated into Q per (LiDAR track, 2D track)
-        res = ps.opt_match(X3, w3, x2, w2, size, K, bp_cost=bp_cost, gate=cfg.search_gate, extra=extra,
-                           per_person=scfg.proposals_per_person)
+        # --- OptMatch on this frame (sliced: search.steps_per_frame steps per call), accumulated into Q per
+        # (LiDAR track, 2D track)
+        self.pending = (ps.opt_match_steps(X3, w3, x2, w2, size, K, bp_cost=bp_cost, gate=cfg.search_gate, extra=extra,
+                                           per_person=scfg.proposals_per_person), ctx)
+        # sliced: this call's work was the body pose and M_init (about as much as a slice), OptMatch starts next call
+        return None if scfg.steps_per_frame > 0 else self._advance(window)
+
+    def _advance(self, window) -> Acquired | None:
+        """The pending OptMatch's next ``search.steps_per_frame`` steps; when it is done, its evidence (on the frame
+        it searched) and, once enough frames were searched, the match -> the pose to commit or None."""
+        gen, ctx = self.pending
+        done, res = advance_steps(gen, self.config.search.steps_per_frame)
+        if not done:
+            return None
+        self.pending = None
+        out = self._evidence(ctx, window, res)
+        if out is None or ctx.rec is window[-1]:
+            return out
+        return Acquired(out.pose, out.relock, t=ctx.frame.t)
+
+    def _evidence(self, ctx: FrameContext, window, res) -> Acquired | None:
+        """A searched frame's OptMatch answer ``res`` into Q; Hungarian on Q once ``search.min_acquire_frames``
+        frames were searched -> the pose to commit (on ``ctx``'s frame) or None."""
+        cfg = self.config
+        scfg = cfg.search
+        tracker = self.tracker
+        ps = tracker.search
+        K, rec, X3, w3, lids = ctx.K, ctx.rec, ctx.X3, ctx.w3, ctx.lids
+        x2, w2, tids = rec.x2, rec.w2, rec.tids
         if res is None:
             return None
         rows, cols, pose, total, costs = res
@@ -204,11 +249,9 @@ class Acquisition:
         return pose if self.relocks(ctx, pose, usable) else None
 
     def _frames_seen(self, window, tid: int) -> int:
-        n = 0
-        for r in list(window)[-self.search_frames:] if self.search_frames else []:
-            if r.opt is not None and np.any(r.tids == tid):
-                n += 1
-        return n
+        """Searched frames (of the last ``search_frames``) in which 2D track ``tid`` was present."""
+        searched = [r for r in window if r.opt is not None][-self.search_frames:] if self.search_frames else []
+        return sum(bool(np.any(r.tids == tid)) for r in searched)
 
     def _trim_search(self):
         """Keep Q to the evidence of the last ``search.window`` search frames (decay)."""
@@ -237,16 +280,21 @@ class Acquisition:
         return calib.intrinsics(ctx.frame), pose
 
     def acquire_focal_steps(self, ctx: FrameContext, pose):
-        """:meth:`acquire_focal` as a step generator (one OptMatch per step, on ``ctx``'s frame): returns (the
-        focal length to take (px) or None, its pose)."""
+        """:meth:`acquire_focal` as a step generator (OptMatch's steps, :func:`~freecap_core.matching.optmatch.
+        opt_match_steps`, on ``ctx``'s frame): returns (the focal length to take (px) or None, its pose)."""
         cfg = self.config
         ps = self.tracker.search
         frame, K, rec, X3, w3 = ctx.frame, ctx.K, ctx.rec, ctx.X3, ctx.w3
         f_cur = float(K[0, 0])
-        base = ps.opt_match(X3, w3, rec.x2, rec.w2, rec.size, K, extra=[pose])
+        # body pose (weak perspective: the same under every focal length) bounds every OptMatch below to each camera
+        # person's search.proposals_per_person most similar LiDAR people, as in the search itself
+        usable = (rec.w2 > 0).sum(1) >= MIN_JOINTS
+        bp = ps.body_pose_cost(X3, w3, rec.x2, rec.w2, K, frame.image_size, usable)
+        yield
+        kw = dict(bp_cost=bp, per_person=cfg.search.proposals_per_person)
+        base = yield from ps.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, K, extra=[pose], **kw)
         if base is None:
             return None, pose
-        yield
         best_total, best_f, best_pose = base.total, f_cur, pose
         f_ref = float(math.hypot(*frame.image_size))
         lo, hi = cfg.refit.focal_range
@@ -256,10 +304,9 @@ class Acquisition:
                 continue
             Kf = K.copy()
             Kf[0, 0] = Kf[1, 1] = f
-            r = ps.opt_match(X3, w3, rec.x2, rec.w2, rec.size, Kf)
+            r = yield from ps.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, Kf, **kw)
             if r is not None and r.total < best_total:
                 best_total, best_f, best_pose = r.total, f, r.pose
-            yield
         if best_f != f_cur and best_total < ACQUIRE_FOCAL_RATIO * base.total:
             return best_f, best_pose
         return None, pose

@@ -64,6 +64,10 @@ class SearchConfig:
     proposals_per_person: the searching state's OptMatch makes proposals only from the pairs of each camera
     person with its this many most similar LiDAR people (window body pose), >= 0 (0 = every pair): bounds the
     work of a searched frame (P x D SQPnP solves otherwise; lower: faster, more often the right pair is left out).
+    steps_per_frame: a searched frame's OptMatch (and the first focal search of a camera without K) is sliced into
+    counted steps (one SQPnP proposal, the scoring of all proposals, one refinement fit) and advanced by at most
+    this many per ``process()`` call, the frames in between wait for its answer, >= 0 (0 = a searched frame's
+    search runs to completion in its call; lower: shorter calls, slower acquisition).
     """
 
     lambda0: float = 0.1
@@ -74,10 +78,13 @@ class SearchConfig:
     relock_s: float = 10.0
     acquire_retries: int = 2
     proposals_per_person: int = 3
+    steps_per_frame: int = 32
 
     def __post_init__(self):
         if self.proposals_per_person < 0:
             raise ConfigError("SearchConfig: proposals_per_person >= 0 (0 = every pair)")
+        if self.steps_per_frame < 0:
+            raise ConfigError("SearchConfig: steps_per_frame >= 0 (0 = unsliced)")
         if self.window < 1 or self.min_acquire_frames < 1:
             raise ConfigError("SearchConfig: window and min_acquire_frames >= 1")
         if not (self.lambda0 >= 0 and 0 < self.min_hit_ratio <= 1 and self.delta_m2 > 0 and self.relock_s >= 0):

@@ -32,7 +32,7 @@ from ..frames import CameraEstimate, CameraKeypoints, LidarPersons
 from ..timesync import LidarBuffer
 from ..tracking2d import Tracker2D
 from .ablations import per_frame
-from .acquisition import Acquisition
+from .acquisition import Acquisition, advance_steps
 from .ambiguity import FOCAL_REL_SIGMA, AmbiguityCheck, pose_widely_uncertain
 from .clock_offset_focal import Calibration, Refit
 from .config import MatchingConfig
@@ -227,7 +227,8 @@ class CameraMatcher:
             acquired = self.acquisition.search(ctx, self._window)
             if acquired is None:
                 return self._estimate(frame, K, status="searching")
-            return self._commit(ctx, acquired.pose, relock=acquired.relock)
+            pose = acquired.pose if acquired.t is None else self._carry_pose(ctx, K, acquired.pose, acquired.t)
+            return self._commit(ctx, pose, relock=acquired.relock)
         a = per_frame(cfg.method, ctx, self.proposals, self._window, self._rng)
         return self._estimate(frame, K, status=a.status, rows=a.rows, cols=a.cols, lids=ctx.lids, tids=tids,
                               costs=a.costs, pose=a.pose, err=a.err, inliers=a.inliers)
@@ -236,14 +237,17 @@ class CameraMatcher:
         """One step of the sliced first focal search of a camera without K (on the frame that started it) ->
         "searching", or the commit on this frame ``ctx`` once the search has its answer."""
         gen, t0 = self._focal_search
-        try:
-            next(gen)
+        done, value = advance_steps(gen, self.config.search.steps_per_frame)
+        if not done:
             return self._estimate(ctx.frame, ctx.K, status="searching")
-        except StopIteration as stop:
-            self._focal_search = None
-            K, pose = self.acquisition.take_focal(ctx, *stop.value)
-        # the pose is the search frame's: carry it over the frames seen since (a moving camera moved), one LM fit
-        # on the people it matches in each
+        self._focal_search = None
+        K, pose = self.acquisition.take_focal(ctx, *value)
+        ctx = FrameContext(ctx.frame, K, ctx.rec, ctx.lidar)
+        return self._commit(ctx, self._carry_pose(ctx, K, pose, t0), focal_done=True)
+
+    def _carry_pose(self, ctx: FrameContext, K, pose, t0: float):
+        """A pose found on the frame at ``t0`` (s, camera clock; a sliced search) carried over the window's frames
+        seen since (a moving camera moved), one LM fit on the people it matches in each, up to ``ctx``'s frame."""
         for r in [r for r in self._window if r.t > t0]:
             c = FrameContext(ctx.frame, K, r, self.lidar_people_at(r.t))
             a = self.tracker.assign(c, pose, self.config.search_gate)
@@ -252,8 +256,7 @@ class CameraMatcher:
             if p is None:
                 break
             pose = p
-        ctx = FrameContext(ctx.frame, K, ctx.rec, ctx.lidar)
-        return self._commit(ctx, pose, focal_done=True)
+        return pose
 
     def _commit(self, ctx: FrameContext, pose, relock: bool = False, focal_done: bool = False) -> CameraEstimate:
         """searching -> tracking: calibrate offset / focal over the window, start the pose filter, emit this
@@ -264,8 +267,9 @@ class CameraMatcher:
         frame, rec = ctx.frame, ctx.rec
         uncalibrated_focal = not relock and calib.estimate_focal(frame) and not calib.f_calibrated
         if uncalibrated_focal and not focal_done:
-            if calib.early_steps():
-                # sliced: one OptMatch per frame on this frame's people, the commit follows when it is done
+            if cfg.search.steps_per_frame > 0:
+                # sliced (search.steps_per_frame): OptMatch's steps on this frame's people, the commit follows when
+                # it is done
                 self._focal_search = (acq.acquire_focal_steps(ctx, pose), frame.t)
                 return self._estimate(frame, ctx.K, status="searching")
             K, pose = acq.acquire_focal(ctx, pose)

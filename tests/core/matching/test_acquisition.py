@@ -87,7 +87,8 @@ def test_an_acquisition_under_a_guessed_focal_length_that_explains_under_half_th
                 seen.append((f.t, len(est.matches)))
 
         m = stream_camera(sc, "cam1", MatchingConfig(refit_steps_per_frame=0, search=SearchConfig(
-            acquire_retries=retries, proposals_per_person=0)), 0.5, check)  # every pair proposes: the case as found
+            acquire_retries=retries, proposals_per_person=0, steps_per_frame=0)), 0.5, check)  # the case as found:
+        # every pair proposes, blocking searches
         retried[retries] = m.acquisition.retries
     (t0, n0), (t2, n2) = first[0][0], first[2][0]
     assert retried[0] == 0 and n0 == 1  # the commit without retries: one matched person of three
