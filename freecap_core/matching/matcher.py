@@ -45,6 +45,7 @@ from .types import FrameContext, HeldPose, LidarPeople, Pose, WindowRecord
 
 log = logging.getLogger(__name__)
 
+MARGIN_GATES_FULL = 0.5  # a match whose margin to the second-best assignment is under this x gate loses confidence
 AMBIGUOUS_CONFIDENCE = 0.5  # match confidences of an ambiguous frame are scaled by this (a mirror swaps them)
 LIDAR_HORIZON_S = 4.0  # LiDAR history kept (s): the refits' window (90 frames at 30 fps) plus the offset range
 
@@ -313,7 +314,8 @@ class CameraMatcher:
         self.ambiguity.reset()
         self.ambiguity.update(ctx, res.pose, len(res.rows))
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
-                              costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers)
+                              costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
+                              margins=res.margins)
 
     def _track(self, ctx: FrameContext) -> CameraEstimate:
         """One tracked frame: refine from the prediction, search when degraded, guard, refits; or lose."""
@@ -364,7 +366,8 @@ class CameraMatcher:
                 res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
         self.ambiguity.update(ctx, res.pose, len(res.rows))
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
-                              costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers)
+                              costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
+                              margins=res.margins)
 
     def _lose(self) -> None:
         """tracking -> lost: remember the pose and motion for a re-lock, drop pose, pairs, refit and evidence."""
@@ -396,7 +399,7 @@ class CameraMatcher:
         return cov, f_sigma, doubt
 
     def _estimate(self, frame, K, *, status, rows=None, cols=None, lids=None, tids=None, costs=None, pose=None,
-                  err=float("nan"), inliers=0) -> CameraEstimate:
+                  err=float("nan"), inliers=0, margins=None) -> CameraEstimate:
         cfg = self.config
         offset = self.calibration.offset
         if rows is None or len(rows) == 0:
@@ -414,6 +417,10 @@ class CameraMatcher:
                 hits = self.pairs.hits
                 h = np.array([hits.get(k, 0.0) for k in zip(lids[rows].tolist(), tids[cols].tolist())])
                 conf = conf * np.minimum(1.0, 0.5 + h / 10.0)
+            if margins is not None and len(margins) == len(conf):
+                # and the margin to the second-best assignment: a match another pairing explains about as well (a
+                # split person's other half, a neighbour behind) is doubtful
+                conf = conf * np.clip(np.asarray(margins, float) / (MARGIN_GATES_FULL * gate), 0.0, 1.0)
             ctids = tids[cols].astype(np.int64) if tids is not None else np.full(len(rows), -1, np.int64)
         R = t = None
         cov, f_sigma = None, float("nan")

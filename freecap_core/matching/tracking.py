@@ -15,7 +15,7 @@ from collections import deque
 
 import numpy as np
 
-from ..bodypose import NUM_PCM
+from ..bodypose import NUM_PCM, PCM_MIRROR
 from ..geometry import (
     angle_between_deg,
     opencv_matrix_to_rvec,
@@ -46,6 +46,22 @@ TRACK_LM_ITERATIONS = 2  # Gauss-Newton iterations from the filter's prediction:
 TWO_PASS_FIT = 0.5  # a tracked frame whose every detection is matched below this x gate skips the loose pass
 MOTION_WINDOW_S = 1.5  # the motion carried through a loss is fitted over this many seconds of tracked frames
 MAX_HITS = 30.0  # evidence (frames) of a pair saturates here
+SWAP_RATIO = 0.5  # a detection is mirrored (left <-> right) when its mirror fits a LiDAR person at under this x the cost
+
+
+def match_margins(cost: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Each match's margin (M,) in a (P, D) cost: the cheaper of the detection's next-best LiDAR person and the
+    LiDAR person's next-best detection, minus the match's own cost (1 - cost when there is no other choice:
+    costs are at most 1). Small or negative: the second-best assignment explains the pair about as well."""
+    if len(rows) == 0:
+        return np.zeros(0)
+    own = cost[rows, cols]
+    col = cost[:, cols].copy()
+    col[rows, np.arange(len(rows))] = np.inf
+    row = cost[rows].copy()
+    row[np.arange(len(rows)), cols] = np.inf
+    alt = np.minimum(col.min(0) if len(cost) > 1 else np.inf, row.min(1) if cost.shape[1] > 1 else np.inf)
+    return np.where(np.isfinite(alt), alt, 1.0) - own
 
 
 class PairBook:
@@ -167,6 +183,7 @@ class PoseTracker:
         frame, K, rec, X3, w3, lids = ctx.frame, ctx.K, ctx.rec, ctx.X3, ctx.w3, ctx.lids
         inlier_frac = cfg.inlier_frac
         new = pose
+        self.mirror_swapped(ctx, new, gate)
         rows, cols, costs, dist = self.assign(ctx, new, gate, hysteresis=True)
         n_dets = int(((rec.w2 > 0).sum(1) >= TRACK_MIN_JOINTS).sum())
         if len(rows) == 0 or (len(rows) < self.prev_matched and (
@@ -269,7 +286,31 @@ class PoseTracker:
             rows, cols, costs = self._keep_committed(ctx, rows, cols, costs, gate * cfg.tracking.keep_gate)
         rec.pose = pose_f
         rec.match = dict(zip(rec.tids[cols].tolist(), lids[rows].tolist()))
-        return Refined(rows, cols, costs, pose_f, err, int(inl.sum()))
+        c = self.last_gate_cost
+        margins = match_margins(c, rows, cols) if c is not None and c.shape == (len(lids), len(rec.x2)) else None
+        return Refined(rows, cols, costs, pose_f, err, int(inl.sum()), margins)
+
+    def mirror_swapped(self, ctx: FrameContext, pose, gate: float) -> int:
+        """The left-right swap as an explicit hypothesis: a detection whose mirror image (left and right joints
+        exchanged, a detector fault) fits some LiDAR person under ``pose`` below ``gate`` and at under
+        :data:`SWAP_RATIO` x the cost of the best fit as detected is mirrored in the frame's record (so the fit, the
+        refits and the evidence use it) -> the number mirrored."""
+        rec, X3, w3 = ctx.rec, ctx.X3, ctx.w3
+        if len(X3) == 0 or len(rec.x2) == 0:
+            return 0
+        u, v = project_pinhole_uv(X3, np.asarray(pose[0], float)[None], np.asarray(pose[1], float)[None], ctx.K)
+        x2m, w2m = rec.x2[:, PCM_MIRROR], rec.w2[:, PCM_MIRROR]
+        W, sw, okp = pair_weights(w3, rec.w2, TRACK_MIN_JOINTS)
+        Wm, swm, _ = pair_weights(w3, w2m, TRACK_MIN_JOINTS)
+        cost = np.where(okp, (joint_distances(u[0], v[0], rec.x2, rec.size) * W).sum(-1) / sw, 1.0).min(0)
+        cost_m = np.where(okp, (joint_distances(u[0], v[0], x2m, rec.size) * Wm).sum(-1) / swm, 1.0).min(0)
+        flip = (cost_m < gate) & (cost_m < SWAP_RATIO * cost)
+        if flip.any():
+            rec.x2 = np.where(flip[:, None, None], x2m, rec.x2)
+            rec.w2 = np.where(flip[:, None], w2m, rec.w2)
+            self._pw_cache = None
+            self.counts["mirrored"] = self.counts.get("mirrored", 0) + int(flip.sum())
+        return int(flip.sum())
 
     def _keep_committed(self, ctx: FrameContext, rows, cols, costs, wide):
         """Add the committed (LiDAR track, 2D track) pairs left unmatched by the tight gate whose cost in the

@@ -130,7 +130,9 @@ class TrackedAssignment(NamedTuple):
 
 
 class Refined(NamedTuple):
-    """A tracked frame's fit: rows, cols (M,), costs (M,), the pose reported, the median error (px), inliers."""
+    """A tracked frame's fit: rows, cols (M,), costs (M,), the pose reported, the median error (px), inliers, and each
+    match's margin (M,): the cost of the second-best choice for either of its two people minus its own (None: not
+    known)."""
 
     rows: np.ndarray
     cols: np.ndarray
@@ -138,6 +140,7 @@ class Refined(NamedTuple):
     pose: Pose
     err: float
     inliers: int
+    margins: np.ndarray | None = None
 
 
 class RefitResult(NamedTuple):

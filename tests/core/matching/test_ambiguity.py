@@ -6,12 +6,14 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
-from fixtures.matching_scenes import LidarPersons, make_scene, run
+from fixtures.matching_scenes import LidarPersons, make_scene, people_joints, run
 
+from freecap_core.camera import CameraPose
 from freecap_core.frames import CameraKeypoints
 from freecap_core.geometry import angle_between_deg, project_pinhole
 from freecap_core.matching import CameraMatcher, MatchingConfig, person_sizes
 from freecap_core.matching.ambiguity import AmbiguityCheck, rival_solutions, runner_up_margin
+from freecap_core.skeleton import smpl_to_coco
 
 K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
 
@@ -100,3 +102,38 @@ def test_a_single_bad_frame_leaves_a_static_camera_where_it_was():
         ca = -a.R_cam_from_world.T @ a.t_cam_from_world
         cb = -b.R_cam_from_world.T @ b.t_cam_from_world
         assert np.linalg.norm(ca - cb) < 0.10
+
+
+def test_a_static_camera_whose_two_people_admit_a_mirrored_pose_reports_ambiguous_never_ok():
+    # two people standing still, the second the first turned 180 deg about an axis through the camera centre (20 deg
+    # off the optical axis): the true camera and the camera turned by that half-turn (~150 deg away) see the same
+    # picture with the two people swapped, in every frame. The matcher cannot know which camera it is: once it holds
+    # a pose, every frame carries status "ambiguous" (never "ok"), whichever of the two poses it holds, and the
+    # match confidences stay below 0.5.
+    rng = np.random.default_rng(3)
+    c = np.array([0.0, -9.0, 0.2])
+    J, h = people_joints(rng, 1, np.zeros(1), area=(0.0, 0.0), spread=0.5, symmetric=True)
+    A = J[0, 0] + np.array([-1.2, 0.0, 0.0])  # (24, 3) world, standing 9 m in front of the camera
+    pose = CameraPose.look_at(c, A.mean(0) + np.array([1.2, 0.0, 0.0]))
+    R, t = pose.R_cam_from_world, pose.t_cam_from_world
+    Qw = R.T @ _q180(20.0) @ R  # the half-turn in the world, about an axis through the camera centre
+    B = c + (A - c) @ Qw.T
+    people = np.stack([A, B])
+    W, H = 1280, 720
+    Kc = np.array([[1100.0, 0, W / 2], [0, 1100.0, H / 2], [0, 0, 1]])
+    m = CameraMatcher("cam0", MatchingConfig())
+    statuses, conf = [], []
+    for k in range(90):  # 3 s at 30 fps, the LiDAR at 10 Hz
+        tk = k / 30.0
+        if k % 3 == 0:
+            jn = people + rng.normal(0, 0.01, people.shape)
+            m.add_lidar(LidarPersons("lidar0", tk, k // 3, np.array([0, 1]), jn, np.ones((2, 24)), jn.mean(1)))
+        pc = smpl_to_coco(people, height_m=np.repeat(h, 2)) @ R.T + t
+        uv = pc[..., :2] / pc[..., 2:3] * 1100.0 + Kc[:2, 2] + rng.normal(0, 1.0, pc.shape[:2] + (2,))
+        est = m.process(CameraKeypoints("cam0", tk + 0.01, k, (W, H), uv, np.full((2, 17), 0.9), K=Kc))
+        if est.R_cam_from_world is not None and tk > 0.5:
+            statuses.append(est.status)
+            conf.extend(est.match_confidence.tolist())
+    assert len(statuses) > 30  # it holds a pose
+    assert "ok" not in statuses and statuses.count("ambiguous") >= 0.9 * len(statuses)
+    assert max(conf, default=0.0) < 0.5

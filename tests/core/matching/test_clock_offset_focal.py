@@ -156,14 +156,15 @@ def test_focal_prior_holds_a_poorly_observed_focal_length():
     # truth and +20 %), and at 2.8 s the walking refit followed it from +13.5 % to +106 %. Fusing the refits'
     # focal lengths (each weighted by its window's curvature) keeps it within the earlier windows' evidence.
     # (Acquisition retries off: with them this seed acquires later, on a path where the prior is not tested;
-    # the extrapolation weighting too: with it the walk without the prior stops at +40 %.)
+    # the extrapolation weighting too: with it the walk without the prior stops at +40 %; and the sliced search:
+    # acquiring a few frames later puts this seed on another path too.)
     from freecap_core.synthetic import build_scene, preset_config
 
     sc = build_scene(preset_config("ten_people_4cams", 8.0), seed=9, seconds=8.0)
     ct = sc.ground_truth.cameras["cam1"]
     assert not ct.reports_K
     # (Without the prior this camera reached +106 %: see docs/experiments/matching-2026-12.md.)
-    m = stream_camera(sc, "cam1", MatchingConfig(refit_steps_per_frame=0, search=SearchConfig(acquire_retries=0),
+    m = stream_camera(sc, "cam1", MatchingConfig(refit_steps_per_frame=0, search=SearchConfig(acquire_retries=0, steps_per_frame=0),
                                                  filter=FilterConfig(extrapolation_tau_s=0.0)), 3.2)
     g, info = m.calibration.focal_prior
     assert abs(math.exp(g) - m.state.focal_px) < 1e-6 * m.state.focal_px and 20.0 < info < 1e4

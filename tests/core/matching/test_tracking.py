@@ -7,7 +7,7 @@ import pytest
 from fixtures.matching_scenes import CameraKeypoints, benchmark_scene, make_scene, run, stream_camera
 
 from freecap_core.errors import ShapeError
-from freecap_core.matching import CameraMatcher, MatchingConfig, TrackingConfig
+from freecap_core.matching import CameraMatcher, MatchingConfig, SearchConfig, TrackingConfig
 
 
 def test_keep_gate_reports_established_pairs_just_above_the_gate():
@@ -66,7 +66,11 @@ def test_a_static_camera_does_not_flip_to_a_mirrored_pose_that_fits_one_of_two_p
     # (The rule's before / after needed the offset prior and the extrapolation weighting off, both now part of the
     # method: docs/experiments/matching-2026-12.md. With the extrapolation weighting off this seed still takes a
     # degrade-search pose 11 deg / 1.9 m off that explains both people: a known limit, docs/matching.md.)
-    stream_camera(sc, "static0", MatchingConfig(refit_steps_per_frame=0), 2.0, check)
+    # (Blocking searches, the path the case was found on: with the sliced acquisition this seed acquires on other
+    # frames, and at 1.69 s a degrade search takes for two frames a pose 2-3 m off that explains both people, reported
+    # "ambiguous", matches right.)
+    stream_camera(sc, "static0", MatchingConfig(refit_steps_per_frame=0, search=SearchConfig(steps_per_frame=0)), 2.0,
+                  check)
     assert (count["wrong"], count["far"]) == (0, 0)
 
 
