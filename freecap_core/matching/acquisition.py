@@ -30,6 +30,10 @@ REACQUIRE_SINGLE_DEG = 45.0  # within relock_s of a loss, an acquisition from on
 REACQUIRE_SINGLE_M = 4.0  # ... and this near (m, camera centre) the pose held before the loss
 ACQUIRE_FOCAL_STEPS = 9  # focal lengths tried (log-spread over refit.focal_range) at a first acquisition without K
 ACQUIRE_FOCAL_RATIO = 0.8  # one is taken when its best assignment costs less than this x the guess's
+# the work of a searched frame's start in OptMatch steps (one SQPnP proposal each; ratios of CPU times measured on this
+# machine at 14 x 11 people): the body-pose similarity ~0.2 step per (LiDAR, camera) pair, M_init's robust PnP ~12
+SIMILARITY_STEPS_PER_PAIR = 0.2
+INIT_POSE_STEPS = 12
 
 
 class Acquired(NamedTuple):
@@ -129,14 +133,18 @@ class Acquisition:
         # (LiDAR track, 2D track)
         self.pending = (ps.opt_match_steps(X3, w3, x2, w2, size, K, bp_cost=bp_cost, gate=cfg.search_gate, extra=extra,
                                            per_person=scfg.proposals_per_person), ctx)
-        # sliced: this call's work was the body pose and M_init (about as much as a slice), OptMatch starts next call
-        return None if scfg.steps_per_frame > 0 else self._advance(window)
+        # sliced: the body pose and M_init count against this call's steps, OptMatch takes what is left of them
+        spent = math.ceil(SIMILARITY_STEPS_PER_PAIR * len(lids) * len(tids)) + INIT_POSE_STEPS
+        if scfg.steps_per_frame > 0 and spent >= scfg.steps_per_frame:
+            return None
+        return self._advance(window, scfg.steps_per_frame - spent if scfg.steps_per_frame > 0 else 0)
 
-    def _advance(self, window) -> Acquired | None:
-        """The pending OptMatch's next ``search.steps_per_frame`` steps; when it is done, its evidence (on the frame
-        it searched) and, once enough frames were searched, the match -> the pose to commit or None."""
+    def _advance(self, window, steps: int | None = None) -> Acquired | None:
+        """The pending OptMatch's next ``steps`` steps (default ``search.steps_per_frame``; 0: all); when it is done,
+        its evidence (on the frame it searched) and, once enough frames were searched, the match -> the pose to
+        commit or None."""
         gen, ctx = self.pending
-        done, res = advance_steps(gen, self.config.search.steps_per_frame)
+        done, res = advance_steps(gen, self.config.search.steps_per_frame if steps is None else steps)
         if not done:
             return None
         self.pending = None
@@ -290,7 +298,8 @@ class Acquisition:
         # person's search.proposals_per_person most similar LiDAR people, as in the search itself
         usable = (rec.w2 > 0).sum(1) >= MIN_JOINTS
         bp = ps.body_pose_cost(X3, w3, rec.x2, rec.w2, K, frame.image_size, usable)
-        yield
+        for _ in range(math.ceil(SIMILARITY_STEPS_PER_PAIR * bp.size)):
+            yield
         kw = dict(bp_cost=bp, per_person=cfg.search.proposals_per_person)
         base = yield from ps.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, K, extra=[pose], **kw)
         if base is None:

@@ -355,7 +355,9 @@ class PoseTracker:
         cfg = self.config
         K, rec, X3, w3, lids = ctx.K, ctx.rec, ctx.X3, ctx.w3, ctx.lids
         bp = self.search.body_pose_cost(X3, w3, rec.x2, rec.w2, K, ctx.frame.image_size, usable)
-        om = self.search.opt_match(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=cfg.gate, extra=[pred])
+        # proposals from each camera person's search.proposals_per_person most similar LiDAR people, as in the search
+        om = self.search.opt_match(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=cfg.gate, extra=[pred],
+                                   per_person=cfg.search.proposals_per_person)
         if om is not None and len(om.rows):
             rows, cols = om.rows, om.cols
             pose1, _, _ = self.search.pose_from_pairs(X3, w3, rec.x2, rec.w2, rows, cols, K, init=om.pose)
