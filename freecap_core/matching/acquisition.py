@@ -294,14 +294,9 @@ class Acquisition:
         ps = self.tracker.search
         frame, K, rec, X3, w3 = ctx.frame, ctx.K, ctx.rec, ctx.X3, ctx.w3
         f_cur = float(K[0, 0])
-        # body pose (weak perspective: the same under every focal length) bounds every OptMatch below to each camera
-        # person's search.proposals_per_person most similar LiDAR people, as in the search itself
-        usable = (rec.w2 > 0).sum(1) >= MIN_JOINTS
-        bp = ps.body_pose_cost(X3, w3, rec.x2, rec.w2, K, frame.image_size, usable)
-        for _ in range(math.ceil(SIMILARITY_STEPS_PER_PAIR * bp.size)):
-            yield
-        kw = dict(bp_cost=bp, per_person=cfg.search.proposals_per_person)
-        base = yield from ps.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, K, extra=[pose], **kw)
+        # every pair proposes (bounding the proposals by body pose, as the search does, picked worse focal lengths for
+        # moving cameras: centre errors 2x in tests/core/matching/test_matcher.py)
+        base = yield from ps.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, K, extra=[pose])
         if base is None:
             return None, pose
         best_total, best_f, best_pose = base.total, f_cur, pose
@@ -313,7 +308,7 @@ class Acquisition:
                 continue
             Kf = K.copy()
             Kf[0, 0] = Kf[1, 1] = f
-            r = yield from ps.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, Kf, **kw)
+            r = yield from ps.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, Kf)
             if r is not None and r.total < best_total:
                 best_total, best_f, best_pose = r.total, f, r.pose
         if best_f != f_cur and best_total < ACQUIRE_FOCAL_RATIO * base.total:

@@ -78,7 +78,7 @@ class SearchConfig:
     relock_s: float = 10.0
     acquire_retries: int = 2
     proposals_per_person: int = 3
-    steps_per_frame: int = 32
+    steps_per_frame: int = 96
 
     def __post_init__(self):
         if self.proposals_per_person < 0:
