@@ -46,6 +46,7 @@ from .types import FrameContext, HeldPose, LidarPeople, Pose, WindowRecord
 log = logging.getLogger(__name__)
 
 MARGIN_GATES_FULL = 0.5  # a match whose margin to the second-best assignment is under this x gate loses confidence
+CARRY_MAX_FITS = 6  # a pose found on an earlier frame is carried over at most this many frames to the current one
 AMBIGUOUS_CONFIDENCE = 0.5  # match confidences of an ambiguous frame are scaled by this (a mirror swaps them)
 LIDAR_HORIZON_S = 4.0  # LiDAR history kept (s): the refits' window (90 frames at 30 fps) plus the offset range
 
@@ -248,8 +249,12 @@ class CameraMatcher:
 
     def _carry_pose(self, ctx: FrameContext, K, pose, t0: float):
         """A pose found on the frame at ``t0`` (s, camera clock; a sliced search) carried over the window's frames
-        seen since (a moving camera moved), one LM fit on the people it matches in each, up to ``ctx``'s frame."""
-        for r in [r for r in self._window if r.t > t0]:
+        seen since (a moving camera moved; at most :data:`CARRY_MAX_FITS` of them, evenly spread), one LM fit on the
+        people it matches in each, up to ``ctx``'s frame."""
+        recs = [r for r in self._window if r.t > t0]
+        if len(recs) > CARRY_MAX_FITS:  # evenly spread, the last (this frame's) included: bounded work
+            recs = [recs[int(i)] for i in np.linspace(0, len(recs) - 1, CARRY_MAX_FITS).round()]
+        for r in recs:
             c = FrameContext(ctx.frame, K, r, self.lidar_people_at(r.t))
             a = self.tracker.assign(c, pose, self.config.search_gate)
             p = (self.proposals.fit_pairs(c.X3, c.w3, r.x2, r.w2, r.size, a.rows, a.cols, K, pose)

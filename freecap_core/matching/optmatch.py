@@ -30,6 +30,7 @@ from .types import Pose, Proposal, WindowRecord
 N_ITER = 2  # refinements of each of the best proposals (pose from all matched pairs, re-assign): 2 converge
 REFINE_TOP = 4  # proposals refined: the right one is among the 4 cheapest in every benchmark scene
 BODY_POSE_VIEWS = 64  # virtual views of the orthographic body-pose similarity
+SCORE_CHUNK = 16  # proposals scored per step (a step's work stays near one SQPnP solve's at 10-20 people)
 
 
 class PairScorer:
@@ -116,8 +117,8 @@ def refine_steps(scorer: PairScorer, w3, w2, rows, cols, pose, total: float, *, 
 
 def opt_match_steps(X3, w3, x2, w2, size, K, *, gate: float, lambda0: float, inlier_frac: float, bp_cost=None,
                     extra=(), only_lidar=None, per_person: int = 0):
-    """:func:`opt_match` as a step generator: a step per SQPnP proposal, one for scoring them all, one per
-    refinement fit (counted work: a caller slices a search over frames without reading a clock)."""
+    """:func:`opt_match` as a step generator: a step per SQPnP proposal, one per :data:`SCORE_CHUNK` proposals scored,
+    one per refinement fit (counted work: a caller slices a search over frames without reading a clock)."""
     P, D = len(X3), len(x2)
     if P == 0 or D == 0:
         return None
@@ -127,9 +128,12 @@ def opt_match_steps(X3, w3, x2, w2, size, K, *, gate: float, lambda0: float, inl
         return None
     Rs, ts = poses
     scorer = PairScorer(X3, w3, x2, w2, size, K, 0.0 if bp_cost is None else lambda0 * bp_cost)
-    costs = scorer.costs(Rs, ts)
+    chunks = []
+    for k in range(0, len(Rs), SCORE_CHUNK):  # a step per chunk of proposals (costs per proposal: the same numbers)
+        chunks.append(scorer.costs(Rs[k:k + SCORE_CHUNK], ts[k:k + SCORE_CHUNK]))
+        yield
+    costs = np.concatenate(chunks)
     results = [assign(c, gate) for c in costs]
-    yield
     totals = np.array([r[2] for r in results])
     best = None
     for n in np.argsort(totals, kind="stable")[:REFINE_TOP]:

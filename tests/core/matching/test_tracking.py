@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fixtures.matching_scenes import CameraKeypoints, benchmark_scene, make_scene, run, stream_camera
+from fixtures.matching_scenes import CameraKeypoints, benchmark_scene, make_scene, run, score, stream_camera
 
 from freecap_core.errors import ShapeError
 from freecap_core.matching import CameraMatcher, MatchingConfig, SearchConfig, TrackingConfig
@@ -94,3 +94,30 @@ def test_fit_motion_recovers_a_constant_velocity_and_ignores_a_short_history():
     for k in range(8):
         m.tracker.state_hist.append((k / 30.0, np.zeros(6)))
     assert m.tracker.fit_motion() is None
+
+
+def test_a_detection_with_left_and_right_swapped_is_mirrored_and_matched():
+    # 15 % of the detections come with left and right exchanged (a detector fault). The swap is a hypothesis of the
+    # tracked assignment: such a detection's mirror fits its LiDAR person far better than it fits anyone as detected,
+    # so it is mirrored in the frame's record and matched. Seeds 0-2: accuracy 100 % (97.9-99.6 % with the
+    # hypothesis off), 49-62 detections mirrored in 3 s.
+    for seed in (0, 1, 2):
+        sc = make_scene(seed, P=5, seconds=3.0, flip_rate=0.15)
+        m = CameraMatcher("cam0")
+        s = score(sc, run(m, sc))
+        assert s["acc"] >= 0.995 and s["false"] == 0.0
+        assert m.tracker.counts["mirrored"] >= 30
+
+
+def test_match_margins_are_the_gap_to_the_second_best_choice_of_either_person():
+    from freecap_core.matching.tracking import match_margins
+
+    cost = np.array([[0.05, 0.30, 1.0],
+                     [0.08, 0.10, 1.0],   # LiDAR person 1 fits camera person 0 nearly as well as person 0 does
+                     [1.00, 1.00, 0.02]])
+    m = match_margins(cost, np.array([0, 1, 2]), np.array([0, 1, 2]))
+    # match (0, 0): next best for camera 0 is LiDAR 1 at 0.08 -> 0.03; (1, 1): LiDAR 1's next best is camera 0 at
+    # 0.08 -> -0.02 (the second-best assignment is cheaper); (2, 2): nothing else below 1 -> 0.98
+    assert np.allclose(m, [0.03, -0.02, 0.98])
+    assert match_margins(np.array([[0.1]]), np.array([0]), np.array([0])).tolist() == [0.9]
+    assert len(match_margins(cost, np.zeros(0, np.int64), np.zeros(0, np.int64))) == 0
