@@ -32,7 +32,7 @@ from ..frames import CameraEstimate, CameraKeypoints, LidarPersons
 from ..timesync import LidarBuffer
 from ..tracking2d import Tracker2D
 from .ablations import per_frame
-from .acquisition import Acquisition
+from .acquisition import Acquisition, advance_steps
 from .ambiguity import FOCAL_REL_SIGMA, AmbiguityCheck, pose_widely_uncertain
 from .clock_offset_focal import Calibration, Refit
 from .clock_range import ClockRangeCheck
@@ -46,6 +46,8 @@ from .types import FrameContext, HeldPose, LidarPeople, Pose, WindowRecord
 
 log = logging.getLogger(__name__)
 
+MARGIN_GATES_FULL = 0.5  # a match whose margin to the second-best assignment is under this x gate loses confidence
+CARRY_MAX_FITS = 6  # a pose found on an earlier frame is carried over at most this many frames to the current one
 AMBIGUOUS_CONFIDENCE = 0.5  # match confidences of an ambiguous frame are scaled by this (a mirror swaps them)
 LIDAR_HORIZON_S = 4.0  # LiDAR history kept (s): the refits' window (90 frames at 30 fps) plus the offset range
 
@@ -230,7 +232,8 @@ class CameraMatcher:
             acquired = self.acquisition.search(ctx, self._window)
             if acquired is None:
                 return self._estimate(frame, K, status="searching")
-            return self._commit(ctx, acquired.pose, relock=acquired.relock)
+            pose = acquired.pose if acquired.t is None else self._carry_pose(ctx, K, acquired.pose, acquired.t)
+            return self._commit(ctx, pose, relock=acquired.relock)
         a = per_frame(cfg.method, ctx, self.proposals, self._window, self._rng)
         return self._estimate(frame, K, status=a.status, rows=a.rows, cols=a.cols, lids=ctx.lids, tids=tids,
                               costs=a.costs, pose=a.pose, err=a.err, inliers=a.inliers)
@@ -239,15 +242,22 @@ class CameraMatcher:
         """One step of the sliced first focal search of a camera without K (on the frame that started it) ->
         "searching", or the commit on this frame ``ctx`` once the search has its answer."""
         gen, t0 = self._focal_search
-        try:
-            next(gen)
+        done, value = advance_steps(gen, self.config.search.steps_per_frame)
+        if not done:
             return self._estimate(ctx.frame, ctx.K, status="searching")
-        except StopIteration as stop:
-            self._focal_search = None
-            K, pose = self.acquisition.take_focal(ctx, *stop.value)
-        # the pose is the search frame's: carry it over the frames seen since (a moving camera moved), one LM fit
-        # on the people it matches in each
-        for r in [r for r in self._window if r.t > t0]:
+        self._focal_search = None
+        K, pose = self.acquisition.take_focal(ctx, *value)
+        ctx = FrameContext(ctx.frame, K, ctx.rec, ctx.lidar)
+        return self._commit(ctx, self._carry_pose(ctx, K, pose, t0), focal_done=True)
+
+    def _carry_pose(self, ctx: FrameContext, K, pose, t0: float):
+        """A pose found on the frame at ``t0`` (s, camera clock; a sliced search) carried over the window's frames
+        seen since (a moving camera moved; at most :data:`CARRY_MAX_FITS` of them, evenly spread), one LM fit on the
+        people it matches in each, up to ``ctx``'s frame."""
+        recs = [r for r in self._window if r.t > t0]
+        if len(recs) > CARRY_MAX_FITS:  # evenly spread, the last (this frame's) included: bounded work
+            recs = [recs[int(i)] for i in np.linspace(0, len(recs) - 1, CARRY_MAX_FITS).round()]
+        for r in recs:
             c = FrameContext(ctx.frame, K, r, self.lidar_people_at(r.t))
             a = self.tracker.assign(c, pose, self.config.search_gate)
             p = (self.proposals.fit_pairs(c.X3, c.w3, r.x2, r.w2, r.size, a.rows, a.cols, K, pose)
@@ -255,8 +265,7 @@ class CameraMatcher:
             if p is None:
                 break
             pose = p
-        ctx = FrameContext(ctx.frame, K, ctx.rec, ctx.lidar)
-        return self._commit(ctx, pose, focal_done=True)
+        return pose
 
     def _commit(self, ctx: FrameContext, pose, relock: bool = False, focal_done: bool = False) -> CameraEstimate:
         """searching -> tracking: calibrate offset / focal over the window, start the pose filter, emit this
@@ -267,8 +276,9 @@ class CameraMatcher:
         frame, rec = ctx.frame, ctx.rec
         uncalibrated_focal = not relock and calib.estimate_focal(frame) and not calib.f_calibrated
         if uncalibrated_focal and not focal_done:
-            if calib.early_steps():
-                # sliced: one OptMatch per frame on this frame's people, the commit follows when it is done
+            if cfg.search.steps_per_frame > 0:
+                # sliced (search.steps_per_frame): OptMatch's steps on this frame's people, the commit follows when
+                # it is done
                 self._focal_search = (acq.acquire_focal_steps(ctx, pose), frame.t)
                 return self._estimate(frame, ctx.K, status="searching")
             K, pose = acq.acquire_focal(ctx, pose)
@@ -312,7 +322,8 @@ class CameraMatcher:
         self.ambiguity.reset()
         self.ambiguity.update(ctx, res.pose, len(res.rows))
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
-                              costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers)
+                              costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
+                              margins=res.margins)
 
     def _track(self, ctx: FrameContext) -> CameraEstimate:
         """One tracked frame: refine from the prediction, search when degraded, guard, refits; or lose."""
@@ -365,7 +376,8 @@ class CameraMatcher:
                 res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
         self.ambiguity.update(ctx, res.pose, len(res.rows))
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
-                              costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers)
+                              costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
+                              margins=res.margins)
 
     def _lose(self) -> None:
         """tracking -> lost: remember the pose and motion for a re-lock, drop pose, pairs, refit and evidence."""
@@ -397,7 +409,7 @@ class CameraMatcher:
         return cov, f_sigma, doubt
 
     def _estimate(self, frame, K, *, status, rows=None, cols=None, lids=None, tids=None, costs=None, pose=None,
-                  err=float("nan"), inliers=0) -> CameraEstimate:
+                  err=float("nan"), inliers=0, margins=None) -> CameraEstimate:
         cfg = self.config
         offset = self.calibration.offset
         if rows is None or len(rows) == 0:
@@ -415,6 +427,10 @@ class CameraMatcher:
                 hits = self.pairs.hits
                 h = np.array([hits.get(k, 0.0) for k in zip(lids[rows].tolist(), tids[cols].tolist())])
                 conf = conf * np.minimum(1.0, 0.5 + h / 10.0)
+            if margins is not None and len(margins) == len(conf):
+                # and the margin to the second-best assignment: a match another pairing explains about as well (a
+                # split person's other half, a neighbour behind) is doubtful
+                conf = conf * np.clip(np.asarray(margins, float) / (MARGIN_GATES_FULL * gate), 0.0, 1.0)
             ctids = tids[cols].astype(np.int64) if tids is not None else np.full(len(rows), -1, np.int64)
         R = t = None
         cov, f_sigma = None, float("nan")
