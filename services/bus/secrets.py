@@ -66,15 +66,15 @@ def router_common_name(site: str) -> str:
 
 
 def _host_names() -> tuple[list[str], list[ipaddress._BaseAddress]]:
-    from ..certificates import host_addresses, host_names
+    from .certificates import host_addresses, host_names
 
     return host_names(), [ipaddress.ip_address(a) for a in host_addresses()]
 
 
 def _make_certificates(site: str, extra_names: tuple[str, ...] = ()) -> dict[str, bytes]:
     """A fresh CA and a router certificate it signs (EC P-256, 10 years): PEM bytes by file name
-    (the one certificate builder: :mod:`services.certificates`)."""
-    from ..certificates import ca_certificate, new_key, pem_cert, pem_key, server_certificate
+    (the one certificate builder: :mod:`services.bus.certificates`)."""
+    from .certificates import ca_certificate, new_key, pem_cert, pem_key, server_certificate
 
     now = datetime.datetime.now(datetime.UTC)
     ca_key, key = new_key(), new_key()

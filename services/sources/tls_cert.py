@@ -31,8 +31,8 @@ def config_dir() -> Path:
 
 def lan_addresses() -> list[str]:
     """The host's IPv4 addresses (loopback included, last), read locally: no packet is sent
-    (:func:`services.certificates.host_addresses`, the one list the bus's router certificate names too)."""
-    from ..certificates import host_addresses
+    (:func:`services.bus.certificates.host_addresses`, the one list the bus's router certificate names too)."""
+    from ..bus.certificates import host_addresses
 
     v4 = [a for a in host_addresses() if ":" not in a]
     return sorted(v4, key=lambda a: (a.startswith("127."), a))
@@ -53,9 +53,9 @@ def _covers(cert_path: Path, addresses: list[str]) -> bool:
 
 def make_certificate(cert_path: Path, key_path: Path, addresses: list[str], *, days: int = VALID_DAYS) -> None:
     """Write a new self-signed certificate for ``addresses`` (IPv4/IPv6 strings) and its key
-    (:func:`services.certificates.server_certificate`)."""
+    (:func:`services.bus.certificates.server_certificate`)."""
+    from ..bus.certificates import new_key, pem_cert, pem_key, server_certificate
     from ..bus.secrets import write_private
-    from ..certificates import new_key, pem_cert, pem_key, server_certificate
 
     key = new_key()
     host = socket.gethostname() or "freecap"

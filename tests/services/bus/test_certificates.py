@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from cryptography import x509
 
+from services.bus.certificates import ca_certificate, host_addresses, host_names, new_key, server_certificate
 from services.bus.secrets import _make_certificates
-from services.certificates import ca_certificate, host_addresses, host_names, new_key, server_certificate
 from services.sources.tls_cert import lan_addresses
 
 
