@@ -49,8 +49,19 @@ import numpy as np
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from .fusion_bones import BoneSampleWindow, nanmedian, update_track_bones
+from .fusion_hinges import STAND_IN_HINGE_LIMITS_DEG
 from .fusion_lidar_noise import STAND_IN_NOISE_TABLE, lidar_sigma
-from .fusion_solve import NUM_LINKS, CamStack, FusionObjective, SolveStats, data_terms, solve_damped
+from .fusion_solve import (
+    HINGE_KINDS,
+    HINGES,
+    NUM_LINKS,
+    CamStack,
+    FusionObjective,
+    SolveStats,
+    data_terms,
+    hinge_distance,
+    solve_damped,
+)
 from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one
 from .posed_template import posed_template
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS, TEMPLATE_BONE_FRACTION
@@ -143,6 +154,8 @@ class FusionConfig:
     prior_sigma_m: float = 0.08
     prior_memory_s: float = 0.5
     bound_sigmas: float = 5.0
+    hinge_limits_deg: tuple[tuple[str, float, float], ...] | None = STAND_IN_HINGE_LIMITS_DEG
+    hinge_sigma_m: float = 0.01
     unobserved_bound_m: float = 0.3
     consistency_alpha: float = 0.1
     refine_cameras: bool = True
@@ -158,6 +171,7 @@ class FusionConfig:
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"FusionConfig.{name}: must be a finite number > 0, got {v!r}")
         for name in ("max_step_m", "rel_tol", "step_tol_m", "prior_sigma_m", "bound_sigmas", "unobserved_bound_m",
+                     "hinge_sigma_m",
                      "prior_memory_s"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
@@ -439,7 +453,8 @@ class Fuser:
             prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent)
         wP = np.where(~seen & prior_ok, 1.0 / cfg.prior_sigma_m**2, 0.0)
         prior = np.where(wP[..., None] > 0, prior, 0.0)
-        objective = FusionObjective(L, wL, stack, cfg.cauchy_k, w_t + eps, pred, ell, wb, prior, wP)
+        dmin, dmax, wF = self._hinge_limits(ell, wb)
+        objective = FusionObjective(L, wL, stack, cfg.cauchy_k, w_t + eps, pred, ell, wb, prior, wP, dmin, dmax, wF)
         x = np.where(wP[..., None] > 0, prior, x)  # start the joints the LiDAR did not give at their prior
         x, stats = self._solve(x, objective)
         if cfg.refine_cameras and cams:
@@ -488,6 +503,20 @@ class Fuser:
         prev, ok_p = posed_template(L, seen, bones, weights=cL, previous=previous)
         use_prev &= ok_p[:, None]
         return np.where(use_prev[..., None], prev, tmpl), ok | use_prev
+
+    def _hinge_limits(self, ell, wb):
+        """Range (dmin, dmax) (P, 8) metres of each hinge's root-to-end distance (:data:`HINGES`) and its
+        weight (P, 8) 1/m^2, from the held bone lengths ``ell`` (P, NL) and ``hinge_limits_deg``;
+        weight 0 where either bone has no estimate yet (``wb`` 0) or the hinge kind has no range."""
+        cfg = self.config
+        lim = {k: (a, b) for k, a, b in (cfg.hinge_limits_deg or ())}
+        rng = np.array([lim.get(k, (np.nan, np.nan)) for k in HINGE_KINDS], dtype=float)  # (8, 2) deg
+        b1, b2 = HINGES[:, 1] - 1, HINGES[:, 2] - 1  # bone index of a joint = joint - 1
+        l1, l2 = ell[:, b1], ell[:, b2]
+        dmin = hinge_distance(l1, l2, np.deg2rad(np.nan_to_num(rng[:, 1], nan=180.0)))  # most bent
+        dmax = hinge_distance(l1, l2, np.deg2rad(np.nan_to_num(rng[:, 0], nan=0.0)))  # straightest
+        on = np.isfinite(rng[:, 0])[None, :] & (wb[:, b1] > 0) & (wb[:, b2] > 0)
+        return dmin, dmax, np.where(on, 1.0 / cfg.hinge_sigma_m**2, 0.0)
 
     def _solve(self, x, objective):
         cfg = self.config

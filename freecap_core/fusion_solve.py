@@ -8,6 +8,8 @@ Per person, the unknown is X (24, 3) metres (world frame). The objective (see
 - links:     wb_l (|X_a - X_b| - ell_l)^2                       the 23 bones + the sibling links
 - temporal:  w_t |X_j - pred_j|^2                              w_t (P,) one weight per person
 - prior:     wP_j |X_j - prior_j|^2                            the posed template, for unobserved joints
+- hinges:    wF_h (|X_end - X_root| - clip(., dmin_h, dmax_h))^2  hinge h (knees, elbows, ankles, wrists)
+                                                               bent within its range (:data:`HINGES`)
 
 :func:`solve_damped` minimises it for every person at once with Levenberg-Marquardt: the
 Gauss-Newton system (IRLS weights for the Cauchy terms, ``u u^T`` for the links) plus
@@ -41,6 +43,35 @@ _INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 0]] = 1.0
 _INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 1]] = -1.0
 _ABS_INCIDENCE_T = np.abs(_INCIDENCE).T  # (24, NL): a link's block adds to both joints' diagonal blocks
 _N = 3 * NUM_JOINTS
+#: The hinges whose bend is limited, as (root, hinge, end) joints, left then right: knees (hip, knee,
+#: ankle), elbows (shoulder, elbow, wrist), ankles (knee, ankle, foot), wrists (elbow, wrist, hand).
+#: With the two bone lengths l1, l2 held by the links, a bend theta (0 = straight) gives
+#: |X_end - X_root|^2 = l1^2 + l2^2 + 2 l1 l2 cos(theta), so "bent between theta_min and theta_max"
+#: is a two-sided soft link: dmin <= |X_end - X_root| <= dmax.
+HINGES = np.array([[1, 4, 7], [2, 5, 8], [16, 18, 20], [17, 19, 21],
+                   [4, 7, 10], [5, 8, 11], [18, 20, 22], [19, 21, 23]], dtype=np.int64)
+#: The hinge kinds in :data:`HINGES` order (each appears left, right).
+HINGE_KINDS = ("knee", "knee", "elbow", "elbow", "ankle", "ankle", "wrist", "wrist")
+NUM_HINGES = len(HINGES)
+
+
+def hinge_distance(l1, l2, bend_rad) -> np.ndarray:
+    """Root-to-end distance (metres, broadcast shape) of a hinge with bone lengths l1, l2 metres bent by
+    ``bend_rad`` (0 = straight): ``sqrt(l1^2 + l2^2 + 2 l1 l2 cos(bend))``.
+
+    >>> round(float(hinge_distance(0.4, 0.4, np.pi / 2)), 4)
+    0.5657
+    """
+    l1, l2 = np.asarray(l1, float), np.asarray(l2, float)
+    return np.sqrt(np.maximum(l1 * l1 + l2 * l2 + 2.0 * l1 * l2 * np.cos(bend_rad), 0.0))
+
+
+def hinge_bend(x: np.ndarray) -> np.ndarray:
+    """Bend angle (..., 8) radians (0 = straight) of each of the :data:`HINGES` of joints x (..., 24, 3)."""
+    a = x[..., HINGES[:, 1], :] - x[..., HINGES[:, 0], :]
+    b = x[..., HINGES[:, 2], :] - x[..., HINGES[:, 1], :]
+    c = np.sum(a * b, -1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-12)
+    return np.arccos(np.clip(c, -1.0, 1.0))
 
 
 @dataclass(frozen=True)
@@ -116,7 +147,8 @@ class FusionObjective:
     L (P, 24, 3) LiDAR joints metres (any value where wL is 0); wL (P, 24) 1/m^2; stack the
     cameras or None; cauchy_k; w_t (P,) temporal weight 1/m^2 towards pred (P, 24, 3); ell
     (P, NL) link lengths metres with weights wb (P, NL) 1/m^2 (0: link free); prior (P, 24, 3)
-    metres with weights wP (P, 24) 1/m^2.
+    metres with weights wP (P, 24) 1/m^2; dmin, dmax (P, 8) metres the range of the root-to-end
+    distance of each of the :data:`HINGES` with weights wF (P, 8) 1/m^2 (0: no limit; None: none).
     """
 
     L: np.ndarray
@@ -129,12 +161,15 @@ class FusionObjective:
     wb: np.ndarray
     prior: np.ndarray
     wP: np.ndarray
+    dmin: np.ndarray | None = None
+    dmax: np.ndarray | None = None
+    wF: np.ndarray | None = None
 
     def rows(self, idx: np.ndarray) -> FusionObjective:
         """The objective of the people ``idx`` only."""
         return FusionObjective(self.L[idx], self.wL[idx], None if self.stack is None else self.stack.rows(idx),
                                self.cauchy_k, self.w_t[idx], self.pred[idx], self.ell[idx], self.wb[idx],
-                               self.prior[idx], self.wP[idx])
+                               self.prior[idx], self.wP[idx], *(None if a is None else a[idx] for a in (self.dmin, self.dmax, self.wF)))
 
     def system(self, x: np.ndarray):
         """Cost (P,), Gauss-Newton matrix H (P, 72, 72) and gradient g (P, 72) at x (P, 24, 3)."""
@@ -157,13 +192,35 @@ class FusionObjective:
         Wb = (self.wb - c)[..., None, None] * uu + c[..., None, None] * np.eye(3)  # (P, NL, 3, 3)
         diag = Hd + (_ABS_INCIDENCE_T @ Wb.reshape(P, NUM_LINKS, 9)).reshape(P, NUM_JOINTS, 3, 3)
         diag[..., [0, 1, 2], [0, 1, 2]] += wd[..., None]
+        g = g + _INCIDENCE.T @ ((self.wb * rb)[..., None] * u)
+        flex = None
+        if self.wF is not None and np.any(self.wF > 0):
+            # hinge ranges: soft links root-end, active only outside [dmin, dmax] (bent beyond its range);
+            # Gauss-Newton block wF u u^T
+            ra, rc = HINGES[:, 0], HINGES[:, 2]
+            dF = x[:, rc] - x[:, ra]  # (P, 4, 3)
+            nF = np.linalg.norm(dF, axis=-1)
+            uF = dF / np.maximum(nF, 1e-9)[..., None]
+            rF = nF - np.clip(nF, self.dmin, self.dmax)
+            wF = np.where(rF != 0, self.wF, 0.0)
+            cost = cost + 0.5 * np.sum(wF * rF * rF, -1)
+            gF = (wF * rF)[..., None] * uF
+            np.add.at(g, (slice(None), rc), gF)
+            np.add.at(g, (slice(None), ra), -gF)
+            WF = wF[..., None, None] * (uF[..., :, None] * uF[..., None, :])  # (P, 4, 3, 3)
+            np.add.at(diag, (slice(None), rc), WF)
+            np.add.at(diag, (slice(None), ra), WF)
+            flex = (ra, rc, np.moveaxis(-WF, 1, 0))
         H = np.zeros((P, NUM_JOINTS, 3, NUM_JOINTS, 3))
         jd = np.arange(NUM_JOINTS)
         H[:, jd, :, jd, :] = np.moveaxis(diag, 1, 0)
         nW = np.moveaxis(-Wb, 1, 0)  # (NL, P, 3, 3), symmetric blocks
         H[:, la, :, lb, :] = nW
         H[:, lb, :, la, :] = nW
-        g = g + _INCIDENCE.T @ ((self.wb * rb)[..., None] * u)
+        if flex is not None:  # root-end pairs are no links: their off-diagonal blocks are empty before
+            ra, rc, nF = flex
+            H[:, ra, :, rc, :] += nF
+            H[:, rc, :, ra, :] += nF
         return cost, H.reshape(P, _N, _N), g.reshape(P, _N)
 
 
@@ -234,4 +291,5 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
     return x, SolveStats(iters, conv, E)
 
 
-__all__ = ["FusionObjective", "CamStack", "SolveStats", "solve_damped", "data_terms", "LINKS", "NUM_LINKS"]
+__all__ = ["FusionObjective", "CamStack", "SolveStats", "solve_damped", "data_terms", "LINKS", "NUM_LINKS", "HINGES",
+           "HINGE_KINDS", "NUM_HINGES", "hinge_distance", "hinge_bend"]

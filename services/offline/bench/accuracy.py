@@ -52,7 +52,22 @@ def register(sub) -> None:
     p.add_argument("--fit-lidar-noise", type=int, default=None, metavar="N",
                    help="instead: fit the LiDAR stand-in's confidence -> error table on N scenes of the wide "
                         "distribution's train split (--seconds each, default 10 s) and print it as JSON")
+    p.add_argument("--fit-hinge-limits", type=int, default=None, metavar="N",
+                   help="instead: fit the synthetic motions' hinge bend ranges (knee, elbow, ankle, wrist) on N "
+                        "scenes of the wide distribution's train split and print them as JSON")
     p.set_defaults(func=run)
+
+
+def fit_stand_in_hinges(n_scenes: int, seconds: float, seed0: int = 0):
+    """The synthetic motions' hinge ranges (:func:`freecap_core.fusion_hinges.fit_hinge_limits`) on
+    ``n_scenes`` train-split scenes of the wide distribution (seeds seed0..), every true skeleton."""
+    from freecap_core.fusion_hinges import fit_hinge_limits
+    from freecap_core.synthetic import build_scene
+    from freecap_core.synthetic.wide import wide_scene_config
+
+    joints = [build_scene(wide_scene_config(seed, "train"), seed=seed, seconds=seconds).ground_truth.joints
+              for seed in range(seed0, seed0 + n_scenes)]
+    return fit_hinge_limits(np.concatenate([j.reshape(-1, 24, 3) for j in joints]))
 
 
 def fit_stand_in_noise(n_scenes: int, seconds: float, seed0: int = 0):
@@ -188,6 +203,10 @@ def run(args) -> int:
     from freecap_core.synthetic import build_scene, preset_config
 
     seconds = args.seconds or (QUICK_SECONDS if args.quick else DEFAULT_SECONDS)
+    if args.fit_hinge_limits is not None:
+        limits = fit_stand_in_hinges(args.fit_hinge_limits, args.seconds or DEFAULT_SECONDS)
+        print(json.dumps({"split": "wide train", "scenes": args.fit_hinge_limits, "hinge_limits_deg": limits}))
+        return 0
     if args.fit_lidar_noise is not None:
         table = fit_stand_in_noise(args.fit_lidar_noise, args.seconds or DEFAULT_SECONDS)
         print(json.dumps({"split": "wide train", "scenes": args.fit_lidar_noise, "table": table}))
