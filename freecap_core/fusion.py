@@ -117,6 +117,12 @@ class FusionConfig:
     of the previous frame, an older one takes the template's. bound_sigmas / unobserved_bound_m: a fused joint stays within
     ``bound_sigmas`` LiDAR stds (as weighted) of its LiDAR joint, and a
     joint the LiDAR did not give within ``unobserved_bound_m`` of its posed template.
+    hinge_limits_deg: bend ranges ((kind, least, largest), ...) degrees (0 = straight) of the
+    hinges in :data:`freecap_core.fusion_solve.HINGES` (kinds knee, elbow, ankle, wrist; a kind
+    left out has no range; None: no joint-angle prior); the default is the synthetic motions'
+    knees and elbows, fitted on the wide train split (:mod:`freecap_core.fusion_hinges`; use
+    ``ANATOMICAL_HINGE_LIMITS_DEG`` for real people). hinge_sigma_m: std of the soft root-to-end
+    distance bound that holds a hinge inside its range.
     refine_cameras: refine each camera's pose on the fused joints every frame (a one-frame
     bundle adjustment with the people as the target) and re-solve; refine_sigma_rad /
     refine_sigma_m: prior std of that correction around the matcher's pose; refine_min_points:
@@ -176,6 +182,11 @@ class FusionConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"FusionConfig.{name}: must be a finite number > 0, got {v!r}")
+        for entry in self.hinge_limits_deg or ():
+            if (len(entry) != 3 or entry[0] not in HINGE_KINDS or not np.isfinite(entry[1:]).all()
+                    or not 0.0 <= entry[1] <= entry[2] <= 180.0):
+                raise FrameError(f"FusionConfig.hinge_limits_deg: expected (kind in {sorted(set(HINGE_KINDS))}, "
+                                 f"least, largest) with 0 <= least <= largest <= 180 degrees, got {entry!r}")
         if self.max_iterations < 1 or self.bone_window < 1 or self.bone_min_samples < 1:
             raise FrameError("FusionConfig: max_iterations, bone_window and bone_min_samples must be >= 1")
 

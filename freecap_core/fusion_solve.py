@@ -203,14 +203,15 @@ class FusionObjective:
             uF = dF / np.maximum(nF, 1e-9)[..., None]
             rF = nF - np.clip(nF, self.dmin, self.dmax)
             wF = np.where(rF != 0, self.wF, 0.0)
-            cost = cost + 0.5 * np.sum(wF * rF * rF, -1)
-            gF = (wF * rF)[..., None] * uF
-            np.add.at(g, (slice(None), rc), gF)
-            np.add.at(g, (slice(None), ra), -gF)
-            WF = wF[..., None, None] * (uF[..., :, None] * uF[..., None, :])  # (P, 4, 3, 3)
-            np.add.at(diag, (slice(None), rc), WF)
-            np.add.at(diag, (slice(None), ra), WF)
-            flex = (ra, rc, np.moveaxis(-WF, 1, 0))
+            if np.any(wF > 0):  # the roots and the ends are distinct joints: plain indexed adds
+                cost = cost + 0.5 * np.sum(wF * rF * rF, -1)
+                gF = (wF * rF)[..., None] * uF
+                g[:, rc] += gF
+                g[:, ra] -= gF
+                WF = wF[..., None, None] * (uF[..., :, None] * uF[..., None, :])  # (P, 8, 3, 3)
+                diag[:, rc] += WF
+                diag[:, ra] += WF
+                flex = (ra, rc, np.moveaxis(-WF, 1, 0))
         H = np.zeros((P, NUM_JOINTS, 3, NUM_JOINTS, 3))
         jd = np.arange(NUM_JOINTS)
         H[:, jd, :, jd, :] = np.moveaxis(diag, 1, 0)

@@ -5,7 +5,9 @@ back into the fitted range; a pose inside the range is left as it was; the fit r
 """
 
 import numpy as np
+import pytest
 
+from freecap_core.errors import FrameError
 from freecap_core.frames import LidarPersons
 from freecap_core.fusion import Fuser, FusionConfig
 from freecap_core.fusion_hinges import STAND_IN_HINGE_LIMITS_DEG, fit_hinge_limits
@@ -90,3 +92,10 @@ def test_fit_recovers_a_known_range():
     lo, hi = limits["knee"]
     assert abs(lo - (bends.min() - 5.0)) < 0.06 and abs(hi - (bends.max() + 5.0)) < 0.06
     assert limits["elbow"] == (0.0, 5.0)  # straight elbows: widened by the margin, clipped at 0
+
+
+@pytest.mark.parametrize("bad", [("shoulder", 0.0, 90.0), ("knee", 90.0, 10.0), ("elbow", -5.0, 90.0),
+                                 ("elbow", 0.0, float("nan"))])
+def test_bad_hinge_range_is_refused(bad):
+    with pytest.raises(FrameError, match="hinge_limits_deg"):
+        FusionConfig(hinge_limits_deg=(bad,))
