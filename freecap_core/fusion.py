@@ -49,8 +49,19 @@ import numpy as np
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from .fusion_bones import BoneSampleWindow, nanmedian, update_track_bones
+from .fusion_hinges import STAND_IN_HINGE_LIMITS_DEG
 from .fusion_lidar_noise import STAND_IN_NOISE_TABLE, lidar_sigma
-from .fusion_solve import NUM_LINKS, CamStack, FusionObjective, SolveStats, data_terms, solve_damped
+from .fusion_solve import (
+    HINGE_KINDS,
+    HINGES,
+    NUM_LINKS,
+    CamStack,
+    FusionObjective,
+    SolveStats,
+    data_terms,
+    hinge_distance,
+    solve_damped,
+)
 from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one
 from .posed_template import posed_template
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS, TEMPLATE_BONE_FRACTION
@@ -106,6 +117,12 @@ class FusionConfig:
     of the previous frame, an older one takes the template's. bound_sigmas / unobserved_bound_m: a fused joint stays within
     ``bound_sigmas`` LiDAR stds (as weighted) of its LiDAR joint, and a
     joint the LiDAR did not give within ``unobserved_bound_m`` of its posed template.
+    hinge_limits_deg: bend ranges ((kind, least, largest), ...) degrees (0 = straight) of the
+    hinges in :data:`freecap_core.fusion_solve.HINGES` (kinds knee, elbow, ankle, wrist; a kind
+    left out has no range; None: no joint-angle prior); the default is the synthetic motions'
+    knees and elbows, fitted on the wide train split (:mod:`freecap_core.fusion_hinges`; use
+    ``ANATOMICAL_HINGE_LIMITS_DEG`` for real people). hinge_sigma_m: std of the soft root-to-end
+    distance bound that holds a hinge inside its range.
     refine_cameras: refine each camera's pose on the fused joints every frame (a one-frame
     bundle adjustment with the people as the target) and re-solve; refine_sigma_rad /
     refine_sigma_m: prior std of that correction around the matcher's pose; refine_min_points:
@@ -143,6 +160,8 @@ class FusionConfig:
     prior_sigma_m: float = 0.08
     prior_memory_s: float = 0.5
     bound_sigmas: float = 5.0
+    hinge_limits_deg: tuple[tuple[str, float, float], ...] | None = STAND_IN_HINGE_LIMITS_DEG
+    hinge_sigma_m: float = 0.01
     unobserved_bound_m: float = 0.3
     consistency_alpha: float = 0.1
     refine_cameras: bool = True
@@ -158,10 +177,16 @@ class FusionConfig:
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"FusionConfig.{name}: must be a finite number > 0, got {v!r}")
         for name in ("max_step_m", "rel_tol", "step_tol_m", "prior_sigma_m", "bound_sigmas", "unobserved_bound_m",
+                     "hinge_sigma_m",
                      "prior_memory_s"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"FusionConfig.{name}: must be a finite number > 0, got {v!r}")
+        for entry in self.hinge_limits_deg or ():
+            if (len(entry) != 3 or entry[0] not in HINGE_KINDS or not np.isfinite(entry[1:]).all()
+                    or not 0.0 <= entry[1] <= entry[2] <= 180.0):
+                raise FrameError(f"FusionConfig.hinge_limits_deg: expected (kind in {sorted(set(HINGE_KINDS))}, "
+                                 f"least, largest) with 0 <= least <= largest <= 180 degrees, got {entry!r}")
         if self.max_iterations < 1 or self.bone_window < 1 or self.bone_min_samples < 1:
             raise FrameError("FusionConfig: max_iterations, bone_window and bone_min_samples must be >= 1")
 
@@ -439,7 +464,8 @@ class Fuser:
             prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent)
         wP = np.where(~seen & prior_ok, 1.0 / cfg.prior_sigma_m**2, 0.0)
         prior = np.where(wP[..., None] > 0, prior, 0.0)
-        objective = FusionObjective(L, wL, stack, cfg.cauchy_k, w_t + eps, pred, ell, wb, prior, wP)
+        dmin, dmax, wF = self._hinge_limits(ell, wb)
+        objective = FusionObjective(L, wL, stack, cfg.cauchy_k, w_t + eps, pred, ell, wb, prior, wP, dmin, dmax, wF)
         x = np.where(wP[..., None] > 0, prior, x)  # start the joints the LiDAR did not give at their prior
         x, stats = self._solve(x, objective)
         if cfg.refine_cameras and cams:
@@ -488,6 +514,20 @@ class Fuser:
         prev, ok_p = posed_template(L, seen, bones, weights=cL, previous=previous)
         use_prev &= ok_p[:, None]
         return np.where(use_prev[..., None], prev, tmpl), ok | use_prev
+
+    def _hinge_limits(self, ell, wb):
+        """Range (dmin, dmax) (P, 8) metres of each hinge's root-to-end distance (:data:`HINGES`) and its
+        weight (P, 8) 1/m^2, from the held bone lengths ``ell`` (P, NL) and ``hinge_limits_deg``;
+        weight 0 where either bone has no estimate yet (``wb`` 0) or the hinge kind has no range."""
+        cfg = self.config
+        lim = {k: (a, b) for k, a, b in (cfg.hinge_limits_deg or ())}
+        rng = np.array([lim.get(k, (np.nan, np.nan)) for k in HINGE_KINDS], dtype=float)  # (8, 2) deg
+        b1, b2 = HINGES[:, 1] - 1, HINGES[:, 2] - 1  # bone index of a joint = joint - 1
+        l1, l2 = ell[:, b1], ell[:, b2]
+        dmin = hinge_distance(l1, l2, np.deg2rad(np.nan_to_num(rng[:, 1], nan=180.0)))  # most bent
+        dmax = hinge_distance(l1, l2, np.deg2rad(np.nan_to_num(rng[:, 0], nan=0.0)))  # straightest
+        on = np.isfinite(rng[:, 0])[None, :] & (wb[:, b1] > 0) & (wb[:, b2] > 0)
+        return dmin, dmax, np.where(on, 1.0 / cfg.hinge_sigma_m**2, 0.0)
 
     def _solve(self, x, objective):
         cfg = self.config
