@@ -20,7 +20,7 @@ docs/conventions.md):
    standing still in a T-pose at start-up stays visible. The price: a static person-sized
    object present then (a pillar, a coat stand) stays a "person" with a steady track id.
 3. **Clusters**: connected components of the foreground points' x/y projection with
-   neighbourhood ``cluster_radius_m`` (``scipy.spatial.cKDTree``). Clustering in the ground
+   neighbourhood ``cluster_radius_m`` (:func:`radius_components`, on a grid of cells). Clustering in the ground
    plane is insensitive to the vertical gaps between beams at long range.
 4. **Merges**: a cluster that holds the predicted positions of two or more live tracks is
    split among them by a few k-means steps seeded at the predictions (people walking past
@@ -138,12 +138,23 @@ def fit_ground_plane(xyz: np.ndarray, *, threshold_m: float = 0.08, max_tilt_deg
     >>> (np.round(fit_ground_plane(g, rng=rng), 3) + 0.0).tolist()
     [0.0, 0.0, 1.0, 1.8]
     """
-    rng = rng if rng is not None else np.random.default_rng(0)
-    cand = xyz[xyz[:, 2] < -0.2]
-    if len(cand) < 3:
+    xyz = np.asarray(xyz, dtype=float)
+    return _fit_ground_plane_rows(xyz, np.flatnonzero(xyz[:, 2] < -0.2), threshold_m=threshold_m,
+                                  max_tilt_deg=max_tilt_deg, iterations=iterations, sample=sample,
+                                  rng=rng if rng is not None else np.random.default_rng(0), prior=prior)
+
+
+def _fit_ground_plane_rows(xyz: np.ndarray, rows: np.ndarray, *, threshold_m: float, max_tilt_deg: float,
+                           iterations: int, sample: int, rng: np.random.Generator, prior: np.ndarray | None):
+    """:func:`fit_ground_plane` on the candidate points ``xyz[rows]`` (rows: indices of points below -0.2 m).
+
+    Only the ``sample`` rows drawn are gathered, so a sweep of 100 000 points is not copied.
+    """
+    if len(rows) < 3:
         return None
-    if len(cand) > sample:
-        cand = cand[rng.choice(len(cand), sample, replace=False)]
+    if len(rows) > sample:
+        rows = rows[rng.choice(len(rows), sample, replace=False)]
+    cand = xyz[rows]
     # favour the lowest points as seeds: the ground is the lowest large surface
     low = cand[cand[:, 2] <= np.quantile(cand[:, 2], 0.5)] if len(cand) > 30 else cand
     idx = rng.integers(0, len(low), (iterations, 3))
@@ -178,27 +189,59 @@ def farthest_point_sample(points: np.ndarray, counts: np.ndarray, num: int) -> n
     """Batched farthest-point sampling: points (P, M, 3) padded, counts (P,) valid rows -> (P, num) indices.
 
     Starts at each set's point farthest from its mean; sets with fewer than ``num`` points
-    repeat points once all have been picked (their indices cycle). Vectorised over people.
+    repeat points once all have been picked (their indices cycle). Vectorised over people; people
+    of similar point counts run together (:func:`_size_buckets`) so that a few large clusters do
+    not make every small one pay for their padding. Each set's answer depends on that set alone.
     """
     P, M, _ = points.shape
     out = np.zeros((P, num), dtype=np.int64)
     if P == 0:
         return out
+    counts = np.asarray(counts)
+    for rows in _size_buckets(counts):
+        m = max(int(counts[rows].max()), 1)
+        out[rows] = _fps_padded(points[rows, :m], counts[rows], num)
+    return out
+
+
+def _size_buckets(counts: np.ndarray) -> list[np.ndarray]:
+    """Indices of the sets grouped by ``ceil(log2(count))``: padding within a group is at most 2x."""
+    key = np.ceil(np.log2(np.maximum(counts, 1))).astype(np.int64)
+    return [np.flatnonzero(key == k) for k in np.unique(key)]
+
+
+def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
+    """:func:`farthest_point_sample` on one group of sets: points (P, M, 3), counts (P,) -> (P, num)."""
+    P, M, _ = points.shape
+    out = np.zeros((P, num), dtype=np.int64)
     valid = np.arange(M)[None, :] < counts[:, None]
     mean = np.where(valid[..., None], points, 0).sum(1) / np.maximum(counts, 1)[:, None]
     d0 = np.where(valid, np.linalg.norm(points - mean[:, None], axis=-1), -np.inf)
     cur = np.argmax(d0, axis=1)
     mind = np.where(valid, np.inf, -np.inf)
     rows = np.arange(P)
+    x, y, z = (np.ascontiguousarray(points[..., i]) for i in range(3))
+    d = np.empty((P, M))
+    tmp = np.empty((P, M))
     for k in range(num):
         out[:, k] = cur
-        d = np.sum((points - points[rows, cur][:, None]) ** 2, axis=-1)
-        mind = np.minimum(mind, d)
+        # squared distances to the current picks, summed x, y, z in that order (as np.sum over xyz)
+        np.subtract(x, x[rows, cur][:, None], out=d)
+        np.multiply(d, d, out=d)
+        np.subtract(y, y[rows, cur][:, None], out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        np.add(d, tmp, out=d)
+        np.subtract(z, z[rows, cur][:, None], out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        np.add(d, tmp, out=d)
+        np.minimum(mind, d, out=mind)
         mind[rows, cur] = np.where(valid[rows, cur], -1.0, -np.inf)
-        # once every point is picked (all -1), restart the cycle so small sets repeat evenly
-        exhausted = np.max(mind, axis=1) <= 0
-        mind[exhausted] = np.where(valid[exhausted], np.inf, -np.inf)
         cur = np.argmax(mind, axis=1)
+        # once every point is picked (all -1), restart the cycle so small sets repeat evenly
+        exhausted = mind[rows, cur] <= 0
+        if exhausted.any():
+            mind[exhausted] = np.where(valid[exhausted], np.inf, -np.inf)
+            cur[exhausted] = np.argmax(mind[exhausted], axis=1)
     return out
 
 
@@ -239,6 +282,88 @@ def denormalise_points(local: np.ndarray, centroids: np.ndarray, yaw_rad: np.nda
     x = c * local[..., 0] - s * local[..., 1]
     y = s * local[..., 0] + c * local[..., 1]
     return np.stack([x, y, local[..., 2]], axis=-1) + np.asarray(centroids, float)[:, None, :]
+
+
+_DIRS = np.array([(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)], dtype=float).T
+_HALF_STENCIL = [(dx, dy) for dx in range(-2, 3) for dy in range(-2, 3) if (dx, dy) > (0, 0)]
+
+
+def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
+    """Connected components of the graph joining points ``xy`` (N, 2) metres no more than ``radius_m`` apart.
+
+    Returns (N,) int64 labels numbered by each component's first point (the numbering of
+    ``scipy.sparse.csgraph.connected_components`` on the point graph, the same partition as
+    ``cKDTree(xy).query_pairs(radius_m)`` gives). Works on a grid of cells of side just under
+    ``radius_m / sqrt(2)``: the points of one cell are all within ``radius_m`` of each other, so
+    only cell pairs up to two cells apart need a test, and each is decided without looking at
+    its points when it can be: linked when two of the cells' extreme points (in 8 directions) are
+    within the radius, apart when their bounding boxes are farther than that; only the rest
+    compare all their point pairs. The cost grows with the occupied cells, not with the point
+    pairs (a person scanned by 64 beams has some 50 000 pairs within 0.25 m).
+
+    >>> radius_components(np.array([[0.0, 0.0], [3.0, 0.0], [0.2, 0.0], [3.1, 0.1]]), 0.25).tolist()
+    [0, 1, 0, 1]
+    """
+    xy = np.asarray(xy, dtype=float)
+    n = len(xy)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    r2 = radius_m * radius_m
+    side = radius_m / np.sqrt(2.0) * (1.0 - 1e-6)
+    cxy = np.floor(xy / side).astype(np.int64)
+    cxy -= cxy.min(axis=0)
+    width = int(cxy[:, 1].max()) + 5
+    key = (cxy[:, 0] + 2) * width + (cxy[:, 1] + 2)
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    starts = np.flatnonzero(np.r_[True, skey[1:] != skey[:-1]])
+    ukeys = skey[starts]
+    nc = len(ukeys)
+    cell_of_sorted = np.repeat(np.arange(nc), np.diff(np.r_[starts, n]))
+    cell = np.empty(n, dtype=np.int64)
+    cell[order] = cell_of_sorted
+    sxy = xy[order]
+    lo = np.c_[np.minimum.reduceat(sxy[:, 0], starts), np.minimum.reduceat(sxy[:, 1], starts)]
+    hi = np.c_[np.maximum.reduceat(sxy[:, 0], starts), np.maximum.reduceat(sxy[:, 1], starts)]
+    # the extreme points of each cell in 8 directions (indices into sxy)
+    proj = sxy @ _DIRS  # (n, 8)
+    ends = np.r_[starts[1:], n] - 1
+    ext = np.empty((nc, 8), dtype=np.int64)
+    for k in range(8):
+        o = np.lexsort((proj[:, k], cell_of_sorted))
+        ext[:, k] = o[ends]
+    # occupied cell pairs up to two cells apart (each pair once)
+    a_list, b_list = [], []
+    for dx, dy in _HALF_STENCIL:
+        nb = ukeys + dx * width + dy
+        j = np.searchsorted(ukeys, nb)
+        j = np.minimum(j, nc - 1)
+        hit = ukeys[j] == nb
+        a_list.append(np.flatnonzero(hit))
+        b_list.append(j[hit])
+    a = np.concatenate(a_list)
+    b = np.concatenate(b_list)
+    gap = np.maximum(0.0, np.maximum(lo[b] - hi[a], lo[a] - hi[b]))
+    maybe = (gap * gap).sum(1) <= r2
+    a, b = a[maybe], b[maybe]
+    pa, pb = sxy[ext[a]], sxy[ext[b]]  # (C, 8, 2)
+    linked = ((pa[:, :, None, :] - pb[:, None, :, :]) ** 2).sum(-1).reshape(len(a), 64).min(1) <= r2
+    for i in np.flatnonzero(~linked).tolist():  # undecided by the bounds: all point pairs (a few per sweep)
+        ca, cb = a[i], b[i]
+        qa = sxy[starts[ca]:ends[ca] + 1]
+        qb = sxy[starts[cb]:ends[cb] + 1]
+        if (((qa[:, None] - qb[None]) ** 2).sum(-1) <= r2).any():
+            linked[i] = True
+    a, b = a[linked], b[linked]
+    g = coo_matrix((np.ones(len(a)), (a, b)), shape=(nc, nc))
+    ncomp, clab = connected_components(g, directed=False)
+    plab = clab[cell]
+    # number the components by their first point, as a point-level connected_components does
+    first = np.full(ncomp, n, dtype=np.int64)
+    np.minimum.at(first, plab, np.arange(n))
+    rank = np.empty(ncomp, dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(ncomp)
+    return rank[plab]
 
 
 def _voxel_keys(xyz: np.ndarray, size: float) -> np.ndarray:
@@ -327,12 +452,15 @@ class LidarPeople:
         pts = sweep.points
         labels = np.full(len(pts), -1, dtype=np.int64)
         xyz = pts[:, :3].astype(np.float64)
-        rng_xy = np.hypot(xyz[:, 0], xyz[:, 1])
+        in_range = xyz[:, 0] * xyz[:, 0] + xyz[:, 1] * xyz[:, 1] < cfg.max_range_m * cfg.max_range_m
         if len(xyz) == 0:
             self.stats["empty"] += 1
-        plane = fit_ground_plane(xyz[rng_xy < cfg.max_range_m], threshold_m=cfg.ground_threshold_m,
-                                 max_tilt_deg=cfg.ground_max_tilt_deg, iterations=cfg.ransac_iterations,
-                                 sample=cfg.ransac_sample, rng=self._rng, prior=self._ground) if len(xyz) else None
+        # only the points below the sensor are ground candidates (as in fit_ground_plane)
+        below = np.flatnonzero(in_range & (xyz[:, 2] < -0.2))
+        plane = _fit_ground_plane_rows(xyz, below, threshold_m=cfg.ground_threshold_m,
+                                       max_tilt_deg=cfg.ground_max_tilt_deg, iterations=cfg.ransac_iterations,
+                                       sample=cfg.ransac_sample, rng=self._rng, prior=self._ground) \
+            if len(xyz) else None
         if plane is None:
             if len(xyz):
                 self.stats["no_ground"] += 1
@@ -341,7 +469,7 @@ class LidarPeople:
             return self._output(sweep, [], [], labels, np.array([0.0, 0.0, 1.0, 0.0]))
         self._ground = plane
         h = xyz @ plane[:3] + plane[3]
-        keep = (h > cfg.ground_threshold_m) & (h < cfg.max_height_m) & (rng_xy < cfg.max_range_m)
+        keep = (h > cfg.ground_threshold_m) & (h < cfg.max_height_m) & in_range
         fg_idx = np.flatnonzero(keep)
         learning = self._bg_keys is None
         is_bg = np.zeros(len(xyz), bool)
@@ -367,19 +495,15 @@ class LidarPeople:
             else:
                 self.stats["rejected"] += 1
         if learning:
-            self._learn_background(_voxel_keys(xyz[keep], cfg.background_voxel_m), sweep.t,
+            self._learn_background(_voxel_keys(xyz[np.flatnonzero(keep)], cfg.background_voxel_m), sweep.t,
                                    [_voxel_keys(xyz[idx], cfg.background_voxel_m) for idx in people])
         fresh = np.array([not learning and float(is_bg[idx].mean()) < 0.5 for idx in people], dtype=bool)
         return self._output(sweep, people, person_pts, labels, plane, fresh)
 
     def _cluster(self, xy: np.ndarray) -> list[np.ndarray]:
-        n = len(xy)
-        if n == 0:
+        if len(xy) == 0:
             return []
-        pairs = cKDTree(xy).query_pairs(self.config.cluster_radius_m, output_type="ndarray")
-        g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else \
-            coo_matrix((n, n))
-        ncomp, lab = connected_components(g, directed=False)
+        lab = radius_components(xy, self.config.cluster_radius_m)
         order = np.argsort(lab, kind="stable")
         splits = np.flatnonzero(np.diff(lab[order])) + 1
         groups = np.split(order, splits)
@@ -480,4 +604,4 @@ class LidarPeople:
 
 
 __all__ = ["PeopleConfig", "PeopleFrame", "LidarPeople", "fit_ground_plane", "farthest_point_sample",
-           "normalise_points", "denormalise_points"]
+           "normalise_points", "denormalise_points", "radius_components"]
