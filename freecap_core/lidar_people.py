@@ -204,8 +204,15 @@ def farthest_point_sample(points: np.ndarray, counts: np.ndarray, num: int) -> n
     return out
 
 
-def _size_buckets(counts: np.ndarray) -> list[np.ndarray]:
-    """Indices of the sets grouped by ``ceil(log2(count))``: padding within a group is at most 2x."""
+def _size_buckets(counts: np.ndarray, *, min_elements: int = 16384) -> list[np.ndarray]:
+    """Indices of the sets grouped by ``ceil(log2(count))`` (padding within a group at most 2x).
+
+    Each group costs a fixed ~20 numpy calls per sampled point, so the sets stay in one group
+    while their padded array is small (``min_elements``) or at most twice their points.
+    """
+    padded = len(counts) * int(counts.max())
+    if padded <= max(min_elements, 2 * int(counts.sum())):
+        return [np.arange(len(counts))]
     key = np.ceil(np.log2(np.maximum(counts, 1))).astype(np.int64)
     return [np.flatnonzero(key == k) for k in np.unique(key)]
 
@@ -220,23 +227,20 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     cur = np.argmax(d0, axis=1)
     mind = np.where(valid, np.inf, -np.inf)
     rows = np.arange(P)
-    x, y, z = (np.ascontiguousarray(points[..., i]) for i in range(3))
+    xyz = np.ascontiguousarray(np.moveaxis(points, 2, 0))  # (3, P, M)
+    diff = np.empty_like(xyz)
     d = np.empty((P, M))
-    tmp = np.empty((P, M))
+    picked = np.where(counts > 0, -1.0, -np.inf)  # every pick is a valid point unless the set is empty
     for k in range(num):
         out[:, k] = cur
-        # squared distances to the current picks, summed x, y, z in that order (as np.sum over xyz)
-        np.subtract(x, x[rows, cur][:, None], out=d)
-        np.multiply(d, d, out=d)
-        np.subtract(y, y[rows, cur][:, None], out=tmp)
-        np.multiply(tmp, tmp, out=tmp)
-        np.add(d, tmp, out=d)
-        np.subtract(z, z[rows, cur][:, None], out=tmp)
-        np.multiply(tmp, tmp, out=tmp)
-        np.add(d, tmp, out=d)
+        # squared distances to the current picks, summed x + y + z in that order (as np.sum over xyz)
+        np.subtract(xyz, xyz[:, rows, cur][:, :, None], out=diff)
+        np.multiply(diff, diff, out=diff)
+        np.add(diff[0], diff[1], out=d)
+        np.add(d, diff[2], out=d)
         np.minimum(mind, d, out=mind)
-        mind[rows, cur] = np.where(valid[rows, cur], -1.0, -np.inf)
-        cur = np.argmax(mind, axis=1)
+        mind[rows, cur] = picked
+        cur = mind.argmax(axis=1)
         # once every point is picked (all -1), restart the cycle so small sets repeat evenly
         exhausted = mind[rows, cur] <= 0
         if exhausted.any():
