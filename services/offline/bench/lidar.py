@@ -31,11 +31,16 @@ rows compare against the ground truth:
   solid-state scan, :class:`freecap_core.synthetic.solid_state.RosetteLidar`; ``beams`` is then
   only the scene's nominal value);
 - ``mpjpe_by_motion_mm``, ``facing_wrong_by_motion`` (JSON only): per motion of the scene's people;
-- ``persons_per_s``: pose-model throughput, people per second on one core (onnxruntime, one
-  intra-op thread), timing only the model on each sweep's batch (with the model's test-time
-  mirror averaging when its sidecar asks for it); ``sweeps_per_s`` the whole stage
-  (segmentation, tracking, model, facing; not the benchmark's solver), ``stage_persons_per_s``
-  the people it handles per second.
+- throughput, in people per CPU-second of this process (``time.process_time``: not wall clock,
+  so other load on the machine slows it less; onnxruntime runs one intra-op thread, numpy's
+  BLAS as it is set up), over every sweep of the scene (the background-learning ones included):
+  ``seg_persons_per_s`` segmentation and tracking (:meth:`LidarPeople.process
+  <freecap_core.lidar_people.LidarPeople.process>`: ground, background, clusters, shape filter,
+  tracks, the normalised point sets), ``persons_per_s`` the pose model on each sweep's batch
+  (one onnxruntime call per sweep, with the model's test-time mirror averaging when its sidecar
+  asks for it), ``facing_persons_per_s`` the per-track facing, ``stage_persons_per_s`` the whole
+  stage (the three; not the benchmark's solver); ``sweeps_per_s`` sweeps per CPU-second of the
+  stage. Each row's figures also go to stderr.
 """
 
 from __future__ import annotations
@@ -140,20 +145,21 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
     motions = tuple(gt.motions)
     last_track: dict[int, int] = {}
     switches = 0
-    model_s = 0.0
+    seg_s = model_s = facing_s = 0.0
     model_persons = 0
-    stage_s = 0.0
     n_sweeps = len(gt.lidar_t)
     t0 = float(gt.lidar_t[0])
     for seq in range(n_sweeps):
         sweep, lab = scene.lidar_sweep(seq)
-        ts = time.perf_counter()
+        ts = time.process_time()
         frame = stage.people.process(sweep)
-        tm = time.perf_counter()
+        tm = time.process_time()
         persons = stage.estimator.persons(frame)
-        te = time.perf_counter()
+        te = time.process_time()
         persons = stage.resolve_facing(frame, persons)
-        stage_s += te - ts
+        tf = time.process_time()
+        seg_s += tm - ts
+        facing_s += tf - te
         for k, tid in enumerate(persons.track_ids.tolist()):
             bones.setdefault(tid, []).append(_bone_lengths(persons.joints[k:k + 1])[0])
             del bones[tid][:-30]
@@ -222,6 +228,11 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
     def mean(v):
         return float(np.mean(v)) if v else float("nan")
 
+    stage_s = seg_s + model_s + facing_s
+
+    def rate(n, s):
+        return n / s if s > 0 else float("nan")
+
     ang = M.ang_err_livehps_deg(np.array(th_pred), np.array(th_gt)) if th_pred else float("nan")
     model_ang = M.ang_err_livehps_deg(np.array(bp_pred), np.array(th_gt)) if bp_pred else None
     return {
@@ -236,9 +247,9 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
         "facing_wrong": mean(wrong_facing), "facing_flips": int(stage.stats["facing_flips"]),
         "mpjpe_by_motion_mm": {k: round(float(np.mean(v)), 1) for k, v in sorted(by_motion.items())},
         "facing_wrong_by_motion": {k: round(float(np.mean(v)), 3) for k, v in sorted(facing_by_motion.items())},
-        "persons_per_s": model_persons / model_s if model_s > 0 else float("nan"),
-        "sweeps_per_s": n_sweeps / stage_s if stage_s > 0 else float("nan"),
-        "stage_persons_per_s": model_persons / stage_s if stage_s > 0 else float("nan"),
+        "seg_persons_per_s": rate(model_persons, seg_s), "persons_per_s": rate(model_persons, model_s),
+        "facing_persons_per_s": rate(model_persons, facing_s), "stage_persons_per_s": rate(model_persons, stage_s),
+        "sweeps_per_s": rate(n_sweeps, stage_s),
     }
 
 
@@ -252,7 +263,7 @@ def _root_relative_err_mm(local_joints: np.ndarray, gt_world: np.ndarray, yaw: f
 
 COLUMNS = ("scene", "pattern", "beams", "persons", "seg_precision", "seg_recall", "det_recall", "id_switches",
            "mpjpe_mm", "mpjpe_15m_mm", "abs_mpjpe_mm", "gtseg_mpjpe_mm", "ang_err_deg", "facing_wrong",
-           "facing_flips", "persons_per_s", "stage_persons_per_s")
+           "facing_flips", "seg_persons_per_s", "persons_per_s", "stage_persons_per_s")
 
 
 def format_table(rows) -> str:
@@ -288,6 +299,9 @@ def run(args) -> int:
                        pattern=pat, split=args.split)
         print(f"\r{label}: done in {time.time() - t0:.0f} s, MPJPE {row['mpjpe_mm']:.0f} mm", file=sys.stderr,
               flush=True)
+        print(f"  people per CPU-second: segmentation+tracking {row['seg_persons_per_s']:.0f}, model "
+              f"{row['persons_per_s']:.0f}, facing {row['facing_persons_per_s']:.0f}, whole stage "
+              f"{row['stage_persons_per_s']:.0f} ({row['persons']} people in the scene)", file=sys.stderr, flush=True)
         rows.append(row)
     print(f"total {time.time() - t_start:.0f} s", file=sys.stderr)
     if args.json:
