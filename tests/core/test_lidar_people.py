@@ -2,6 +2,9 @@
 
 import numpy as np
 import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from freecap_core.errors import FrameError
 from freecap_core.frames import LidarSweep
@@ -12,6 +15,7 @@ from freecap_core.lidar_people import (
     farthest_point_sample,
     fit_ground_plane,
     normalise_points,
+    radius_components,
 )
 from freecap_core.lidar_scan_sim import ScanConfig, body_spheres, posed_people, scan_spheres
 
@@ -167,6 +171,53 @@ def test_farthest_point_sampling_and_normalisation_round_trip():
     rel = -cent
     c, s = np.cos(-yaw), np.sin(-yaw)
     assert np.all(c * rel[:, 0] - s * rel[:, 1] < 0) and origin.shape == (2, 1, 3)
+
+
+def _point_graph_components(xy, radius_m):
+    """Reference: components of the graph of all point pairs within radius_m (cKDTree.query_pairs)."""
+    n = len(xy)
+    pairs = cKDTree(xy).query_pairs(radius_m, output_type="ndarray")
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else \
+        coo_matrix((n, n))
+    return connected_components(g, directed=False)[1]
+
+
+def test_radius_components_equal_the_point_pair_graph():
+    rng = np.random.default_rng(3)
+    for trial in range(120):
+        n = int(rng.integers(1, 600))
+        xy = rng.uniform(0.0, rng.uniform(0.3, 8.0), (n, 2)) + rng.uniform(-40.0, 40.0, 2)
+        radius = float(rng.uniform(0.05, 0.6))
+        if trial % 3 == 1:  # duplicates and points on a grid exactly one radius apart
+            radius = 0.25
+            xy = np.round(xy / radius) * radius
+        elif trial % 3 == 2:  # dense people-like blobs, some nearly touching
+            centres = rng.uniform(-3.0, 3.0, (int(rng.integers(1, 8)), 2))
+            xy = centres[rng.integers(0, len(centres), n)] + rng.normal(0.0, 0.12, (n, 2))
+        np.testing.assert_array_equal(radius_components(xy, radius), _point_graph_components(xy, radius),
+                                      err_msg=f"trial {trial}")
+    assert radius_components(np.zeros((0, 2)), 0.25).shape == (0,)
+
+
+def test_farthest_point_sampling_of_a_set_does_not_depend_on_its_batch():
+    rng = np.random.default_rng(8)
+    sizes = [5, 40, 300, 6000]  # padded together these would be 4 x 6000: sampled in groups of similar size
+    pad = np.zeros((len(sizes), max(sizes), 3))
+    for i, n in enumerate(sizes):
+        pad[i, :n] = rng.normal(size=(n, 3)) * [0.3, 0.2, 0.8]
+    together = farthest_point_sample(pad, np.array(sizes), 64)
+    for i, n in enumerate(sizes):
+        alone = farthest_point_sample(pad[i:i + 1, :n], np.array([n]), 64)
+        np.testing.assert_array_equal(together[i], alone[0])
+    # a set's own greedy rule, written out one pick at a time for the 300-point set
+    pts = pad[2, :300]
+    pick = [int(np.argmax(np.linalg.norm(pts - pts.mean(0), axis=1)))]
+    mind = np.full(300, np.inf)
+    for _ in range(63):
+        mind = np.minimum(mind, ((pts - pts[pick[-1]]) ** 2).sum(1))
+        mind[pick] = -1.0
+        pick.append(int(np.argmax(mind)))
+    assert together[2].tolist() == pick
 
 
 def test_person_gesturing_in_place_through_startup_is_kept_pillar_is_not():
