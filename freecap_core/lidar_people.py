@@ -490,14 +490,13 @@ class LidarPeople:
         clusters = self._cluster(xyz[fg_idx, :2])
         clusters = self._split_merged(xyz[fg_idx, :2], clusters, sweep.t)
         people, person_pts = [], []
-        for members in clusters:
-            self.stats["clusters"] += 1
+        self.stats["clusters"] += len(clusters)
+        shaped = self._human_shaped(xyz, h, [fg_idx[m] for m in clusters])
+        self.stats["rejected"] += int((~shaped).sum())
+        for members in (m for m, ok in zip(clusters, shaped) if ok):
             idx = fg_idx[members]
-            if self._human_shaped(xyz[idx], h[idx]):
-                people.append(idx)
-                person_pts.append(xyz[idx])
-            else:
-                self.stats["rejected"] += 1
+            people.append(idx)
+            person_pts.append(xyz[idx])
         if learning:
             self._learn_background(_voxel_keys(xyz[np.flatnonzero(keep)], cfg.background_voxel_m), sweep.t,
                                    [_voxel_keys(xyz[idx], cfg.background_voxel_m) for idx in people])
@@ -544,19 +543,29 @@ class LidarPeople:
             out.extend(m[a == k] for k in range(len(cent)) if np.sum(a == k) >= 3)
         return out
 
-    def _human_shaped(self, xyz: np.ndarray, h: np.ndarray) -> bool:
+    def _human_shaped(self, xyz: np.ndarray, h: np.ndarray, clusters: list[np.ndarray]) -> np.ndarray:
+        """The shape filter for all clusters at once (point indices into xyz / h) -> (C,) bool.
+
+        Top height within ``min_height_m``..``max_height_m``, at least ``min_points`` points and the
+        footprint's extent along its principal axes (arms spread included) within
+        ``min_extent_m``..``max_extent_m``; per-cluster sums by ``np.add.reduceat``.
+        """
         cfg = self.config
-        if len(xyz) < cfg.min_points:
-            return False
-        top = float(h.max())
-        if not cfg.min_height_m <= top <= cfg.max_height_m:
-            return False
-        xy = xyz[:, :2] - xyz[:, :2].mean(0)
-        # footprint extent along its principal axes
-        ev, evec = np.linalg.eigh(xy.T @ xy)
-        proj = xy @ evec
-        extent = proj.max(0) - proj.min(0)
-        return bool(cfg.min_extent_m <= extent.max() <= cfg.max_extent_m)
+        if not clusters:
+            return np.zeros(0, bool)
+        sizes = np.array([len(c) for c in clusters])
+        starts = np.r_[0, np.cumsum(sizes)[:-1]]
+        idx = np.concatenate(clusters)
+        top = np.maximum.reduceat(h[idx], starts)
+        seg = np.repeat(np.arange(len(clusters)), sizes)
+        xy = xyz[idx, :2]
+        xy = xy - (np.add.reduceat(xy, starts) / sizes[:, None])[seg]
+        cov = np.add.reduceat(xy[:, :, None] * xy[:, None, :], starts)  # (C, 2, 2)
+        _, evec = np.linalg.eigh(cov)
+        proj = np.einsum("ni,nij->nj", xy, evec[seg])
+        extent = (np.maximum.reduceat(proj, starts) - np.minimum.reduceat(proj, starts)).max(axis=1)
+        return ((sizes >= cfg.min_points) & (cfg.min_height_m <= top) & (top <= cfg.max_height_m)
+                & (cfg.min_extent_m <= extent) & (extent <= cfg.max_extent_m))
 
     def _track(self, centroids: np.ndarray, t: float, fresh: np.ndarray) -> np.ndarray:
         cfg = self.config
