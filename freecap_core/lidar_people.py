@@ -207,7 +207,7 @@ def farthest_point_sample(points: np.ndarray, counts: np.ndarray, num: int) -> n
 def _size_buckets(counts: np.ndarray, *, min_elements: int = 16384) -> list[np.ndarray]:
     """Indices of the sets grouped by ``ceil(log2(count))`` (padding within a group at most 2x).
 
-    Each group costs a fixed ~20 numpy calls per sampled point, so the sets stay in one group
+    Each group costs a fixed ~10 numpy calls per sampled point, so the sets stay in one group
     while their padded array is small (``min_elements``) or at most twice their points.
     """
     padded = len(counts) * int(counts.max())
