@@ -122,6 +122,13 @@ class Calibration:
         h = t_cam + self.offset - rng[1]
         return 1.0 + (h / tau_s) ** 2 if h > 0 else 1.0
 
+    @property
+    def offset_fused(self) -> bool:
+        """Whether the clock offset is a fused estimate (the last refit kept offset information); False before the
+        first refit and after one that started the offset estimate over (a jump, or a focal length still
+        converging)."""
+        return self.offset_prior[1] > 0
+
     def take_pooled_focal(self, f: float, info: float) -> None:
         """A static camera without K: the focal length (px) pooled over the window, of information ``info``
         (1 / px^2), becomes the estimate when it is at least as certain as the refits' fused prior (which it

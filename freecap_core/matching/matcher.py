@@ -311,7 +311,7 @@ class CameraMatcher:
         acq.clear_evidence()
         tracker.start()
         calib.restart_schedule()
-        keep_pool = relock and pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]))
+        keep_pool = relock and pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]), calib.offset_fused)
         if not keep_pool:
             tracker.pool.clear()
         res = tracker.refine(ctx, pose, cfg.gate, init_filter=True, keep_pool=keep_pool)
@@ -372,7 +372,7 @@ class CameraMatcher:
             off0, f0 = calib.offset, float(ctx.K[0, 0])
             if calib.apply(out, ctx.K, tracker.pool):
                 ctx = FrameContext(frame, calib.intrinsics(frame), rec, self.lidar_people_at(frame.t))
-                keep = pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]))
+                keep = pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]), calib.offset_fused)
                 res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
         self.ambiguity.update(ctx, res.pose, len(res.rows))
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,

@@ -408,10 +408,16 @@ def _safe_inv(H: np.ndarray) -> np.ndarray:
         return np.eye(len(H)) * 1e12
 
 
-def pool_survives(offset_before: float, offset_after: float, f_before: float, f_after: float) -> bool:
+def pool_survives(offset_before: float, offset_after: float, f_before: float, f_after: float,
+                  offset_fused: bool = True) -> bool:
     """Whether the static pool's frames stay valid after the clock offset moved from ``offset_before`` to
     ``offset_after`` (s) and the focal length from ``f_before`` to ``f_after`` (px): an offset move under
-    :data:`KEEP_OFFSET_S` shifts the LiDAR joints by ~1-4 cm. The pool holds raw pairs (LiDAR joints, pixels),
-    which a focal length does not change: the pooled fit re-estimates it."""
+    :data:`KEEP_OFFSET_S` shifts the LiDAR joints by ~1-4 cm -- but only when the new offset is a fused estimate
+    (``offset_fused``: the refit kept offset information). A refit that starts its offset estimate over (a jump,
+    or a focal length still converging) says the offset the pooled joints were interpolated at was not known yet:
+    pairs at that stale offset mixed with pairs at the new one bias the pooled pose and focal length (a camera
+    without K: 22 ms kept, 7 cm / 0.9 % off at the end), so any move then starts the pool over. The pool holds
+    raw pairs (LiDAR joints, pixels), which a focal length does not change: the pooled fit re-estimates it."""
     del f_before, f_after
-    return abs(offset_after - offset_before) < KEEP_OFFSET_S
+    moved = abs(offset_after - offset_before)
+    return moved < KEEP_OFFSET_S and (offset_fused or moved <= 1e-9)
