@@ -21,6 +21,7 @@ from .costs import same_branch
 CAPACITY = 256  # frames held (8.5 s at 30 fps): the longest window_s that pools every frame
 SOLVE_EVERY = 8  # the drift test and pooled solve run every 8 frames; in between the last answer
 KEEP_OFFSET_S = 0.03  # a refit moving the clock offset by less keeps the pooled frames (joints move ~1.4 cm / 10 ms)
+KEEP_UNFUSED_OFFSET_S = 0.01  # ... by less, when the refit's offset is not a fused estimate (~1.4 cm of joint motion)
 FOCAL_SIGMA = 0.02  # the pooled focal length is taken once known to this (relative, 1 sigma)
 FOCAL_GATE = 5.0  # a refit's focal length within this many of the pool's sigmas leaves the pool's standing
 IRLS_ITERATIONS = 2  # Gauss-Newton steps per pooled solve (each from the last solve's answer), Cauchy weights re-computed
@@ -412,12 +413,12 @@ def pool_survives(offset_before: float, offset_after: float, f_before: float, f_
                   offset_fused: bool = True) -> bool:
     """Whether the static pool's frames stay valid after the clock offset moved from ``offset_before`` to
     ``offset_after`` (s) and the focal length from ``f_before`` to ``f_after`` (px): an offset move under
-    :data:`KEEP_OFFSET_S` shifts the LiDAR joints by ~1-4 cm -- but only when the new offset is a fused estimate
+    :data:`KEEP_OFFSET_S` shifts the LiDAR joints by ~1-4 cm -- when the new offset is a fused estimate
     (``offset_fused``: the refit kept offset information). A refit that starts its offset estimate over (a jump,
-    or a focal length still converging) says the offset the pooled joints were interpolated at was not known yet:
+    or a focal length still converging) says the offset the pooled joints were interpolated at was not known yet;
     pairs at that stale offset mixed with pairs at the new one bias the pooled pose and focal length (a camera
-    without K: 22 ms kept, 7 cm / 0.9 % off at the end), so any move then starts the pool over. The pool holds
-    raw pairs (LiDAR joints, pixels), which a focal length does not change: the pooled fit re-estimates it."""
+    without K kept pairs over moves of 24 and 22 ms: 11 cm / 1.3 % off), so then only a move under
+    :data:`KEEP_UNFUSED_OFFSET_S` (~1.4 cm of joint motion) keeps them. The pool holds raw pairs (LiDAR joints,
+    pixels), which a focal length does not change: the pooled fit re-estimates it."""
     del f_before, f_after
-    moved = abs(offset_after - offset_before)
-    return moved < KEEP_OFFSET_S and (offset_fused or moved <= 1e-9)
+    return abs(offset_after - offset_before) < (KEEP_OFFSET_S if offset_fused else KEEP_UNFUSED_OFFSET_S)

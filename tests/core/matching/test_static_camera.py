@@ -273,9 +273,12 @@ def _static_camera_errors(scene, camera_id, after_s=5.0, faults=None, fault_seed
 def test_static_camera_without_K_within_its_floor_after_5_s():
     # The benchmark's no_K scene (train split, seed 0, 8 s): its static camera without K, scored from 5 s on. Its
     # floor (services.offline.bench.matching.pose_floor: one Huber fit of pose and focal length to every frame
-    # with the true pairs and clock) is 0.101 deg / 6.59 cm / focal 0.81 %; the pooled robust fit gives 0.062 deg /
-    # 3.3 cm / 0.55 % (measured): within 1.1x the floor (the floor's Huber fit trims less than the matcher's
-    # inlier gate and Cauchy weights do). Most static cameras are not (docs/matching.md: 1.1-1.9x).
+    # with the true pairs and clock) is 0.101 deg / 6.59 cm / focal 0.81 %; the pooled robust fit gave 0.062 deg /
+    # 3.3 cm / 0.55 % on the estimators' branch (the floor's Huber fit trims less than the matcher's inlier gate and
+    # Cauchy weights do). Merged with the sliced searches: 0.065 deg / 11.3 cm / 1.27 % (pairs pooled at a stale
+    # early clock offset), with the static pool's stale-offset rule 0.120 deg / 1.9 cm / 0.11 % (blocking search:
+    # 0.112 deg / 1.3 cm / 0.13 %): centre and focal length well within, rotation 1.19x (measured, not passing).
+    # Most static cameras are not within 1.1x (docs/matching.md).
     from services.offline.bench.matching import benchmark_scene
 
     scene, _ = benchmark_scene("no_K", 0)
@@ -296,3 +299,18 @@ def test_focal_length_without_K_recovered_on_a_validation_scene():
     scene = build_scene(wide_scene_config(2, "validation"), seed=2, seconds=6.0)
     _, _, focal = _static_camera_errors(scene, "static1", faults=DetectorFaults(), fault_seed=2)
     assert focal < 3.0
+
+
+def test_pool_survives_small_offset_moves_only_of_a_fused_offset():
+    from freecap_core.matching.static_camera import KEEP_OFFSET_S, KEEP_UNFUSED_OFFSET_S, pool_survives
+
+    # a fused offset (the refit kept offset information): a move under KEEP_OFFSET_S keeps the pooled frames, a
+    # larger one does not; the focal length never decides it (the pool re-estimates it from raw pairs)
+    assert pool_survives(0.0, 0.5 * KEEP_OFFSET_S, 900.0, 1500.0)
+    assert not pool_survives(0.0, 1.5 * KEEP_OFFSET_S, 900.0, 900.0)
+    # a refit that started its offset estimate over (a jump, a focal length still converging): its pairs were
+    # interpolated at an offset not known yet -- the no_K scene's 22 ms move back clears the pool, a small move
+    # (under KEEP_UNFUSED_OFFSET_S) keeps it
+    assert KEEP_UNFUSED_OFFSET_S < 0.022 < KEEP_OFFSET_S
+    assert not pool_survives(0.0, -0.022, 900.0, 900.0, offset_fused=False)
+    assert pool_survives(0.0, 0.5 * KEEP_UNFUSED_OFFSET_S, 900.0, 1500.0, offset_fused=False)
