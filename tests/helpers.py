@@ -149,3 +149,16 @@ def coco17_recording(src, dst, *, drop: float = 0.1, seed: int = 0):
                 w.append_bytes(s, payload)
     if (rec.dir / "ground_truth.npz").exists():
         shutil.copy(rec.dir / "ground_truth.npz", dst / "ground_truth.npz")
+
+
+def wait_for(pred, timeout: float, every: float = 0.05, what: str = "condition"):
+    """``pred()``'s first truthy value within ``timeout`` s (polled every ``every`` s), else TimeoutError naming ``what``."""
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(every)
+    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")

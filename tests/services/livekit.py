@@ -22,6 +22,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT / "tests") not in sys.path:  # also run as ``python -m tests.services.livekit`` (a supervised child)
+    sys.path.insert(0, str(ROOT / "tests"))
+from helpers import wait_for  # noqa: E402,F401  (re-exported: lk.wait_for)
 
 
 # --------------------------------------------------------------------------- test doubles
@@ -192,14 +195,6 @@ def open_hub_session(hub: str, site: str = "default"):
     return open_session(BusConfig(site=site, hub=hub))
 
 
-def wait_for(pred, timeout: float, every: float = 0.05, what: str = "condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(every)
-    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 class Collector:
