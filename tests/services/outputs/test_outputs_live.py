@@ -209,6 +209,17 @@ def test_rerun_live_recording_holds_the_gateways_values(live):
     assert max(shown) < LEAVE_T + 0.05  # person 3 cleared once gone
 
 
+def _rrd_has_persons(rrd, read_rrd) -> bool:
+    """Whether the recording being written already holds a person's joints (False while it cannot be read)."""
+    if not rrd.exists() or rrd.stat().st_size == 0:
+        return False
+    try:
+        got = read_rrd(rrd)
+    except Exception:  # noqa: BLE001 - a file still being written may not parse yet
+        return False
+    return any(k.startswith("/world/persons/") for k in got)
+
+
 @pytest.mark.slow
 def test_freecap_up_with_vmc_and_rerun(tmp_path):
     """``freecap up --vmc HOST:PORT --rerun save FILE`` on a synthetic scene: avatars arrive over VMC, the
@@ -236,7 +247,8 @@ def test_freecap_up_with_vmc_and_rerun(tmp_path):
 
         lk.wait_for(poses, 120, every=0.5, what="VMC pose frames from freecap up")
         # rerun-out imports the Rerun SDK (seconds on a loaded machine) before its sink exists: wait for it too
-        lk.wait_for(lambda: rrd.exists() and rrd.stat().st_size > 0, 60, every=0.5, what="the rerun-out recording")
+        # ... and for poses in it: a file with only its header (the SDK's first chunk) has no capture timeline yet
+        lk.wait_for(lambda: _rrd_has_persons(rrd, read_rrd), 60, every=0.5, what="persons in the rerun-out recording")
         p.send_signal(signal.SIGINT)
         assert p.wait(timeout=40) == 0
         time.sleep(0.5)
