@@ -28,7 +28,6 @@ from .types import CalibRecord, RefitResult, WindowRecord
 log = logging.getLogger(__name__)
 
 CALIB_LM_ITERATIONS = 10  # LM iterations of each record's pose at a candidate offset / focal length
-SQPNP_LM_ITERATIONS = 20  # ... of a record without a tracked pose, from its SQPnP pose
 FIRST_REFIT_AT = 10  # tracked frames after an acquisition of the first refit; later ones at 20, 40, ... 240
 COARSE_REFIT_AT = 40  # this refit re-searches the whole offset range (acquisition had a few frames; gait is periodic)
 FOCAL_WALK_STEPS = 3  # a local focal search whose minimum sits on a bound walks on by up to 3 (log) steps of 0.3
@@ -297,22 +296,21 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
         if Xx:
             pairs.append(Xx)
             inits.append(rec.pose)
-    # the records with a tracked pose refined from it at once (one batched LM of CALIB_LM_ITERATIONS), the
-    # others from SQPnP (one batched LM of SQPNP_LM_ITERATIONS, as refine_lm's default)
+    # every record with a tracked pose refined at once (one batched LM); the rest by SQPnP + LM
+    tracked = [k for k, init in enumerate(inits) if init is not None]
     poses = [None] * len(pairs)
-    starts = [solve_sqpnp(X, x, K) if init is None else None for (X, x), init in zip(pairs, inits)]
-    for group, iterations in (([k for k, init in enumerate(inits) if init is not None], CALIB_LM_ITERATIONS),
-                              ([k for k, st in enumerate(starts) if st is not None], SQPNP_LM_ITERATIONS)):
-        if not group:
-            continue
-        start = [inits[k] if inits[k] is not None else starts[k] for k in group]
-        Rs, ts = refine_poses_lm([pairs[k][0] for k in group], [pairs[k][1] for k in group], K,
-                                 np.stack([np.asarray(R, float) for R, _ in start]),
-                                 np.stack([np.asarray(t, float).ravel() for _, t in start]), iterations=iterations)
-        for j, k in enumerate(group):
+    if tracked:
+        Rs, ts = refine_poses_lm([pairs[k][0] for k in tracked], [pairs[k][1] for k in tracked], K,
+                                 np.stack([np.asarray(inits[k][0], float) for k in tracked]),
+                                 np.stack([np.asarray(inits[k][1], float).ravel() for k in tracked]),
+                                 iterations=CALIB_LM_ITERATIONS)
+        for j, k in enumerate(tracked):
             poses[k] = (Rs[j], ts[j])
     for k, (X, x) in enumerate(pairs):
         pose = poses[k]
+        if pose is None:
+            pose = solve_sqpnp(X, x, K)
+            pose = refine_lm(X, x, K, *pose) if pose is not None else None
         yield  # one step per record's pose, as the time-slicing budget counts them
         if pose is None:
             continue
@@ -443,21 +441,18 @@ def calib_pairs(lidar, t_lidar, tids, x2, w2, match):
     ids, X3, w3 = lidar.at(t_lidar)  # PCM joints
     if len(ids) == 0:
         return ()
-    lids, cols = [], []
+    rows, cols = [], []
     for c_i, tid in enumerate(tids):
         lid = match.get(int(tid))
-        if lid is not None:
-            lids.append(lid)
+        if lid is None:
+            continue
+        a = np.searchsorted(ids, lid)
+        if a < len(ids) and ids[a] == lid:
+            rows.append(a)
             cols.append(c_i)
-    if not lids:
+    if not rows:
         return ()
-    lids = np.asarray(lids)
-    rows = np.searchsorted(ids, lids)  # the matched LiDAR tracks' rows, where present (ids sorted)
-    keep = rows < len(ids)
-    keep[keep] = ids[rows[keep]] == lids[keep]
-    if not keep.any():
-        return ()
-    X, x = gather_pairs(X3, w3, x2, w2, rows[keep], np.asarray(cols)[keep])
+    X, x = gather_pairs(X3, w3, x2, w2, np.array(rows), np.array(cols))
     return (X, x) if len(X) >= MIN_POINTS else ()
 
 
