@@ -290,28 +290,17 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
         if cache is not None:
             cache["n"] = len(e2)
         return float(e2.mean())
-    pairs, inits = [], []
     for i, rec in enumerate(recs):
+        init = rec.pose
         Xx = _calib_pairs_cached(cache, i, rec, offset, lidar)
-        if Xx:
-            pairs.append(Xx)
-            inits.append(rec.pose)
-    # every record with a tracked pose refined at once (one batched LM); the rest by SQPnP + LM
-    tracked = [k for k, init in enumerate(inits) if init is not None]
-    poses = [None] * len(pairs)
-    if tracked:
-        Rs, ts = refine_poses_lm([pairs[k][0] for k in tracked], [pairs[k][1] for k in tracked], K,
-                                 np.stack([np.asarray(inits[k][0], float) for k in tracked]),
-                                 np.stack([np.asarray(inits[k][1], float).ravel() for k in tracked]),
-                                 iterations=CALIB_LM_ITERATIONS)
-        for j, k in enumerate(tracked):
-            poses[k] = (Rs[j], ts[j])
-    for k, (X, x) in enumerate(pairs):
-        pose = poses[k]
+        if not Xx:
+            continue
+        X, x = Xx
+        pose = refine_lm(X, x, K, *init, iterations=CALIB_LM_ITERATIONS) if init is not None else None
         if pose is None:
             pose = solve_sqpnp(X, x, K)
             pose = refine_lm(X, x, K, *pose) if pose is not None else None
-        yield  # one step per record's pose, as the time-slicing budget counts them
+        yield
         if pose is None:
             continue
         e2 = ((project_pinhole(X, *pose, K) - x) ** 2).sum(-1)
@@ -321,107 +310,6 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
     if cache is not None:
         cache["n"] = n
     return tot / n if n else float("inf")
-
-
-LM_STEP_TOL = 1e-9  # a batched-LM record has converged once a step moves no parameter (rad, m) by more
-LM_MAX_DAMPING = 1e10  # ... or once its damping has grown past this without an accepted step
-
-
-def _rodrigues_batch(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices (B, 3, 3) of rotation vectors w (B, 3) rad (exp of the skew matrix)."""
-    th = np.linalg.norm(w, axis=1)
-    small = th < 1e-12
-    ths = np.where(small, 1.0, th)
-    k = w / ths[:, None]
-    Kx = np.zeros((len(w), 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s, c = np.sin(th)[:, None, None], (1.0 - np.cos(th))[:, None, None]
-    Rw = np.eye(3) + s * Kx + c * (Kx @ Kx)
-    Rw[small] = np.eye(3)
-    return Rw
-
-
-def refine_poses_lm(Xs, xs, K, R0, t0, iterations: int = CALIB_LM_ITERATIONS):
-    """Levenberg-Marquardt refinement of B poses at once, each on its own correspondences -> (R (B, 3, 3),
-    t (B, 3)).
-
-    Xs: B arrays (N_i, 3) world metres; xs: B arrays (N_i, 2) px; K (3, 3) pinhole (no distortion), shared;
-    R0 (B, 3, 3), t0 (B, 3) world->camera starts. Minimises each record's sum of squared re-projection errors
-    (the objective of :func:`~freecap_core.pnp.refine_lm`), the rotation updated on the left by the exp of a
-    3-vector, the translation additively; Marquardt damping (lambda x diag of J^T J) per record, a step kept
-    only when it lowers that record's (finite) error. At most ``iterations`` steps; a record stops once an
-    step (kept or not; damping at most 1) moves no parameter by more than :data:`LM_STEP_TOL` (or its damping exceeds
-    :data:`LM_MAX_DAMPING`), and the loop once every record has stopped. The records are padded to the
-    largest N_i (padding rows masked out), so one batched 6x6 solve per step serves all of them."""
-    B = len(Xs)
-    n = np.array([len(X) for X in Xs])
-    N = int(n.max())
-    X = np.empty((B, N, 3))
-    x = np.empty((B, N, 2))
-    m = np.zeros((B, N))
-    for i, (Xi, xi) in enumerate(zip(Xs, xs)):
-        X[i, :n[i]], x[i, :n[i]] = Xi, xi
-        X[i, n[i]:], x[i, n[i]:] = Xi[0], xi[0]  # a real point's copy: finite, masked out below
-        m[i, :n[i]] = 1.0
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-
-    def residuals(R, t):
-        RX = np.matmul(X, R.transpose(0, 2, 1))
-        Pc = RX + t[:, None, :]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            iz = 1.0 / Pc[..., 2]
-            r = np.stack([(fx * Pc[..., 0] * iz + cx - x[..., 0]) * m,
-                          (fy * Pc[..., 1] * iz + cy - x[..., 1]) * m], axis=-1)
-            cost = (r * r).sum(axis=(1, 2))
-        return RX, Pc, iz, r, np.where(np.isfinite(cost), cost, np.inf)
-
-    R, t = R0.copy(), t0.copy()
-    RX, Pc, iz, r, cost = residuals(R, t)
-    lam = np.full(B, 1e-3)
-    active = np.isfinite(cost)
-    eye = np.eye(6)
-    for _ in range(iterations):
-        if not active.any():
-            break
-        # d(u, v)/d(w, t): d(u, v)/d(camera point) times d(camera point)/d(w) = -[RX]x, d/dt = I, written out
-        xn, yn = Pc[..., 0] * iz, Pc[..., 1] * iz
-        su, sv = fx * iz * m, fy * iz * m
-        RXx, RXy, RXz = RX[..., 0], RX[..., 1], RX[..., 2]
-        J = np.empty((B, N, 2, 6))
-        J[..., 0, 0] = -su * xn * RXy
-        J[..., 0, 1] = su * (RXz + xn * RXx)
-        J[..., 0, 2] = -su * RXy
-        J[..., 0, 3] = su
-        J[..., 0, 4] = 0.0
-        J[..., 0, 5] = -su * xn
-        J[..., 1, 0] = -sv * (yn * RXy + RXz)
-        J[..., 1, 1] = sv * yn * RXx
-        J[..., 1, 2] = sv * RXx
-        J[..., 1, 3] = 0.0
-        J[..., 1, 4] = sv
-        J[..., 1, 5] = -sv * yn
-        J = J.reshape(B, 2 * N, 6)
-        H = np.matmul(J.transpose(0, 2, 1), J)
-        g = np.matmul(J.transpose(0, 2, 1), r.reshape(B, 2 * N, 1))[..., 0]
-        dH = np.diagonal(H, axis1=1, axis2=2)
-        A = H + (lam[:, None] * dH + 1e-12 * (dH.max(axis=1, keepdims=True) + 1.0))[:, :, None] * eye
-        A[~active] = eye
-        g[~active] = 0.0
-        with np.errstate(all="ignore"):
-            d = -np.linalg.solve(A, g[..., None])[..., 0]
-        d[~np.isfinite(d).all(axis=1)] = 0.0
-        Rn = np.matmul(_rodrigues_batch(d[:, :3]), R)
-        tn = t + d[:, 3:]
-        RXn, Pcn, izn, rn, cn = residuals(Rn, tn)
-        ok = active & (cn < cost)
-        R[ok], t[ok] = Rn[ok], tn[ok]
-        RX[ok], Pc[ok], iz[ok], r[ok], cost[ok] = RXn[ok], Pcn[ok], izn[ok], rn[ok], cn[ok]
-        # converged: a step (kept or not, damped by lambda <= 1) that moves no parameter by more than the tolerance
-        active &= ~((np.abs(d).max(axis=1) <= LM_STEP_TOL) & (lam <= 1.0))
-        lam = np.where(ok, lam * 0.1, lam * 10.0)
-        active &= lam <= LM_MAX_DAMPING
-    return R, t
 
 
 def _calib_pairs_cached(cache: dict | None, i: int, rec, offset: float, lidar: LidarBuffer):
