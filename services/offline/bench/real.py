@@ -33,7 +33,9 @@ matches that are not reference pairs), ``rot_err_deg`` / ``center_err_cm`` (medi
 of the matcher's camera pose against the reference), ``floor_rot_deg`` / ``floor_center_cm`` (one
 least-squares fit, Huber loss 5 px, with the true association over every frame: what the 2D keypoints
 and the stand-in allow at best; without K the focal length is fitted too), ``focal_err_pct``
-(without K: the matcher's last focal length against the reference), ``pose_ms``.
+(without K: the matcher's last focal length against the reference), ``status_ok_wrong_pct`` / ``ambiguous_pct``
+(% of scored frames with a pose that were reported ``ok`` while more than ``OK_WRONG_DEG`` off in rotation, or
+reported ``ambiguous``), ``pose_ms``.
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ DEFAULT_DATA = Path.home() / ".cache" / "freecap" / "pose2sim"
 WARMUP_S = 1.0
 FPS = 60.0
 LIDAR_EVERY = 3
+OK_WRONG_DEG = 5.0  # a frame reported ok this far off in rotation is "confidently wrong" (as in bench matching)
 ASSOC_GATE = 0.25
 
 
@@ -212,6 +215,7 @@ def run_camera(cam_name, cam, kp, sc, image_size, people, *, k_given: bool, loop
     order = _play_order(len(kp), loops)
     correct = wrong = truth = 0
     rot, cen, est = [], [], None
+    posed = ok_wrong = ambiguous = 0  # scored frames with a pose; of them reported ok > 5 deg off; ambiguous
     for i, f in enumerate(order):
         t = i / FPS
         if i % LIDAR_EVERY == 0:
@@ -237,6 +241,9 @@ def run_camera(cam_name, cam, kp, sc, image_size, people, *, k_given: bool, loop
             r_e, c_e = _pose_err(est.R_cam_from_world, est.t_cam_from_world, cam)
             rot.append(r_e)
             cen.append(c_e)
+            posed += 1
+            ok_wrong += int(est.status == "ok" and r_e > OK_WRONG_DEG)
+            ambiguous += int(est.status == "ambiguous")
     focal = None
     if not k_given and est is not None:
         focal = round(abs(float(est.K[0, 0]) / cam.K[0, 0] - 1) * 100, 2)
@@ -244,6 +251,8 @@ def run_camera(cam_name, cam, kp, sc, image_size, people, *, k_given: bool, loop
     return {"accuracy": round(100.0 * correct / max(truth, 1), 2),
             "false_matches": round(100.0 * wrong / max(correct + wrong, 1), 2),
             "rot_err_deg": med(rot), "center_err_cm": med(cen), "focal_err_pct": focal,
+            "status_ok_wrong_pct": round(100.0 * ok_wrong / max(posed, 1), 2),
+            "ambiguous_pct": round(100.0 * ambiguous / max(posed, 1), 2),
             "scored_frames": len(order) - int(WARMUP_S * FPS), "pairs": truth}
 
 
@@ -371,6 +380,7 @@ def run(args) -> int:
                     "video": trial.name, "camera": n, "persons": int(max((len(p[0]) for p in people), default=0)),
                     "k_given": k_given, "accuracy": r["accuracy"], "false_matches": r["false_matches"],
                     "rot_err_deg": r["rot_err_deg"], "center_err_cm": r["center_err_cm"],
+                    "status_ok_wrong_pct": r["status_ok_wrong_pct"], "ambiguous_pct": r["ambiguous_pct"],
                     "floor_rot_deg": fr, "floor_center_cm": fc, "focal_err_pct": r["focal_err_pct"],
                     "floor_focal_err_pct": ff, "pose_ms": round(float(np.median(det[n]["pose_ms"])), 1),
                     "lidar_err_px": round(float(np.median(own_err)), 1) if own_err else None,
@@ -391,12 +401,14 @@ def _fmt(v, spec):
 
 def _print_table(rows) -> None:
     print(f"{'video':18s} {'cam':6s} {'K':>3s} {'pers':>4s} {'acc%':>6s} {'false%':>6s} {'rot°':>6s} {'ctr cm':>7s} "
-          f"{'flr°':>6s} {'flr cm':>7s} {'f err%':>6s} {'pose ms':>7s} {'3D px':>6s} {'ref px':>6s}")
+          f"{'flr°':>6s} {'flr cm':>7s} {'f err%':>6s} {'okwr%':>6s} {'amb%':>6s} {'pose ms':>7s} {'3D px':>6s} "
+          f"{'ref px':>6s}")
     for r in rows:
         print(f"{r['video']:18s} {r['camera']:6s} {'yes' if r['k_given'] else 'no':>3s} {r['persons']:4d} "
               f"{r['accuracy']:6.1f} {r['false_matches']:6.1f} {_fmt(r['rot_err_deg'], '6.2f')} "
               f"{_fmt(r['center_err_cm'], '7.1f')} {_fmt(r['floor_rot_deg'], '6.2f')} {_fmt(r['floor_center_cm'], '7.1f')} "
-              f"{_fmt(r['focal_err_pct'], '6.1f')} {r['pose_ms']:7.1f} {_fmt(r['lidar_err_px'], '6.1f')} "
+              f"{_fmt(r['focal_err_pct'], '6.1f')} {r['status_ok_wrong_pct']:6.1f} {r['ambiguous_pct']:6.1f} "
+              f"{r['pose_ms']:7.1f} {_fmt(r['lidar_err_px'], '6.1f')} "
               f"{_fmt(r['ref_err_px'], '6.1f')}")
 
 
