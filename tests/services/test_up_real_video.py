@@ -57,8 +57,11 @@ def test_up_with_a_real_video_and_the_shipped_model_shows_its_people(tmp_path):
         f = two[-1]
         assert f.image_size == (1088, 1920) and f.track_ids is not None
         assert np.mean(f.scores) > 0.4 and np.all(np.isfinite(f.keypoints[f.scores > 0]))
-        st = httpx.get(f"http://127.0.0.1:{port}/status", timeout=5).json()
-        cl = [x for x in st["services"] if x["name"] == "camera-live" and x["alive"]][0]
+        def camera_live_status():  # the gateway learns of a service from its periodic status: wait for one
+            st = httpx.get(f"http://127.0.0.1:{port}/status", timeout=5).json()
+            return next((x for x in st["services"] if x["name"] == "camera-live" and x["alive"]), None)
+
+        cl = lk.wait_for(camera_live_status, 30, every=0.5, what="camera-live alive in /status")
         assert cl["extra"]["model_error"] is None and cl["extra"]["cameras"]["demo"]["published"] >= 1
         cams = httpx.get(f"http://127.0.0.1:{port}/cameras", timeout=5).json()
         assert "demo" in str(cams)
