@@ -115,7 +115,7 @@ def frame_to_dict(frame) -> dict:
             joints=encode_array(frame.joints.astype(np.float32)),
             confidence=encode_array(frame.confidence.astype(np.float32)),
             centroids=encode_array(frame.centroids.astype(np.float32)),
-            body_pose=_opt_enc(None if frame.body_pose is None else frame.body_pose.astype(np.float32)),
+            body_pose=_opt_enc(_f32(frame.body_pose)),
             body_pose_sigma_rad=_opt_enc(_f32(frame.body_pose_sigma_rad)),
         )
     elif isinstance(frame, CameraKeypoints):
@@ -124,7 +124,7 @@ def frame_to_dict(frame) -> dict:
             sensor=frame.camera_id, image_size=list(frame.image_size),
             keypoints=encode_array(frame.keypoints.astype(np.float32)),
             scores=encode_array(frame.scores.astype(np.float32)),
-            K=_opt_enc(frame.K), boxes=_opt_enc(None if frame.boxes is None else frame.boxes.astype(np.float32)),
+            K=_opt_enc(frame.K), boxes=_opt_enc(_f32(frame.boxes)),
             track_ids=_opt_enc(frame.track_ids),
         )
     elif isinstance(frame, CameraEstimate):
@@ -147,7 +147,7 @@ def frame_to_dict(frame) -> dict:
             confidence=encode_array(frame.confidence.astype(np.float32)),
             bone_lengths=encode_array(frame.bone_lengths.astype(np.float32)),
             sensors=[list(s) for s in frame.sensors],
-            body_pose=_opt_enc(None if frame.body_pose is None else frame.body_pose.astype(np.float32)),
+            body_pose=_opt_enc(_f32(frame.body_pose)),
             body_pose_sigma_rad=_opt_enc(_f32(frame.body_pose_sigma_rad)),
         )
     elif isinstance(frame, PoseResults):
