@@ -118,9 +118,10 @@ def hub_plan(bus: BusConfig, *, secure: bool | None = None) -> tuple[BusConfig, 
 
 # ------------------------------------------------------------ the live system's children
 def source_argv(*, scene: str, seed: int, seconds: float, replay: str | None, epoch: float, loop: bool,
-                overrides: dict | None = None) -> list[str]:
-    """The source options of the replaying ingestors: a scene (or recording) paced on ``epoch``."""
-    out = ["--epoch", repr(epoch)]
+                overrides: dict | None = None, epoch_file: str | None = None) -> list[str]:
+    """The source options of the replaying ingestors: a scene (or recording) paced on ``epoch``, or on the
+    start gate ``epoch_file`` (``--epoch-file``: they wait, once up, for whoever starts them together)."""
+    out = ["--epoch-file", str(epoch_file)] if epoch_file else ["--epoch", repr(epoch)]
     out += ["--replay", replay] if replay else ["--scene", scene, "--seed", str(seed), "--seconds", repr(seconds)]
     if loop:
         out.append("--loop")
@@ -136,7 +137,8 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
                  fuser_args: tuple[str, ...] = (), cameras: tuple[str, ...] = (), camera_args: tuple[str, ...] = (),
                  synthetic_cameras: bool = True, lidar: str | None = None,
                  lidar_args: tuple[str, ...] = (), matcher_args: tuple[str, ...] = (), vmc: str | None = None,
-                 vmc_args: tuple[str, ...] = (), rerun: str | None = None) -> tuple[list[ChildSpec], float]:
+                 vmc_args: tuple[str, ...] = (), rerun: str | None = None,
+                 epoch_file: str | None = None) -> tuple[list[ChildSpec], float]:
     """The children of a full system and the shared LiDAR-time epoch (wall s of LiDAR time 0).
 
     cameras: real camera specs for one ``camera-live`` child (with ``camera_args``: model options);
@@ -144,12 +146,13 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
     the synthetic ``lidar-ingest`` source (``lidar_args``: ``--lidar-model`` etc.); matcher_args: extra options of
     every matcher child (``--matching-config FILE``); vmc: ``HOST:PORT`` of a VMC receiver for a ``vmc-out``
     child (``vmc_args``: its options); rerun: a Rerun sink (``spawn``, ``connect [URL]``, ``save FILE.rrd``) for a
-    ``rerun-out`` child. fusers, solvers: shards of each (``--shard i/n``); with more than one of either,
+    ``rerun-out`` child. epoch_file: the replaying ingestors wait at this start gate instead of a fixed
+``epoch`` (:func:`services.sources.replay.open_start_gate`). fusers, solvers: shards of each (``--shard i/n``); with more than one of either,
     the solvers publish partial results and a ``merger`` child makes one result per LiDAR frame.
     """
     epoch = time.time() + 4.0 if epoch is None else epoch  # leave the children time to import and subscribe
     src = source_argv(scene=scene, seed=seed, seconds=seconds, replay=replay, epoch=epoch, loop=loop,
-                      overrides=overrides)
+                      overrides=overrides, epoch_file=epoch_file)
 
     def b(name: str) -> list[str]:  # a secured bus: each child authenticates as its own role
         return bus_argv(replace(bus, user=child_role(name)) if bus.secret and not bus.user else bus)

@@ -6,14 +6,25 @@ recording's streams merged in LiDAR time; ``--loop`` starts over with times shif
 and :func:`paced` yields each frame at wall time ``epoch + (t_lidar - t0)``: camera frames carry
 their own clock, so they are paced by ``t + clock offset`` (:func:`recording_clock_offsets`).
 Used by ``lidar-ingest`` and ``camera-ingest`` (``services.stages``).
+
+Start gate: ``--epoch`` fixes the epoch before a process starts, so an ingestor that takes longer than
+that to import and connect (seconds on a slow machine) misses the recording's first frames. With
+``--epoch-file PATH`` each ingestor instead comes up (status published, ``waiting_for_start``: PATH), then
+waits for PATH to appear and reads the epoch from it; whoever starts the replays (a test, ``freecap bench
+live``) writes it with :func:`open_start_gate` once every ingestor says it is waiting, so they all start
+together from the first frame. A process restarted later reads the same file and joins the stream now
+(:func:`paced` skips what is past).
 """
 
 from __future__ import annotations
 
 import argparse
 import heapq
+import math
+import os
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 from freecap_core.frames import CameraKeypoints
 
@@ -29,6 +40,9 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--replay", default=None, metavar="DIR", help="replay this recording instead of a scene")
     g.add_argument("--epoch", type=float, default=None,
                    help="wall-clock time (s since 1970) of LiDAR time 0; default now + 0.5 s")
+    g.add_argument("--epoch-file", default=None, metavar="PATH",
+                   help="start gate: once up, wait for PATH and read the epoch from it (written by whoever starts "
+                        "the replays of several processes together; overrides --epoch)")
     g.add_argument("--loop", action="store_true", help="start over at the end (times keep increasing)")
     g.add_argument("--lidar-hz", type=float, default=None, help="override the scene's LiDAR rate (Hz)")
     g.add_argument("--camera-fps", type=float, default=None, help="override every scene camera's frame rate")
@@ -104,8 +118,93 @@ def shift_time(frame, dt: float):
     return dataclasses.replace(frame, t=frame.t + dt)
 
 
+def open_start_gate(path, epoch: float) -> float:
+    """Open the start gate of ingestors waiting on ``path`` (``--epoch-file``): write ``epoch`` (wall s of
+    LiDAR time 0) atomically (a reader never sees half a number). Returns ``epoch``."""
+    if not math.isfinite(epoch):
+        raise ValueError(f"epoch {epoch!r}: a finite wall-clock time (s) is needed")
+    path = Path(path)
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    tmp.write_text(repr(float(epoch)) + "\n")
+    os.replace(tmp, path)
+    return float(epoch)
+
+
+def wait_for_gate_waiters(session, site: str, path, instances: dict[str, int], *, timeout_s: float = 120.0,
+                          stop=None) -> None:
+    """Block until the ingestors waiting on the start gate ``path`` say so in their status: ``instances``
+    maps a service name to how many of its processes must wait (``{"lidar-ingest": 1, "camera-ingest": 2}``).
+    Raises TimeoutError naming the missing ones after ``timeout_s`` (s), or if ``stop()`` turns true."""
+    from ..bus import keys
+    from ..bus.service import decode_status
+
+    waiting: set[tuple[str, str]] = set()
+
+    def on_status(sample):
+        st = decode_status(sample.payload.to_bytes())
+        if st and st.get("waiting_for_start") == str(path):
+            waiting.add((str(st.get("service")), str(st.get("instance"))))
+
+    def missing() -> dict[str, int]:
+        have = [svc for svc, _ in list(waiting)]
+        return {name: n - have.count(name) for name, n in instances.items() if have.count(name) < n}
+
+    sub = session.declare_subscriber(keys.status(site), on_status)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while missing():
+            if time.monotonic() > deadline or (stop is not None and stop()):
+                raise TimeoutError(f"start gate {path}: still waiting for {missing()} after {timeout_s:.0f} s")
+            time.sleep(0.05)
+    finally:
+        sub.undeclare()
+
+
+def read_start_gate(path, *, stop, poll_s: float = 0.05, log=None, log_every_s: float = 10.0) -> float | None:
+    """Wait until the start gate file ``path`` exists and holds an epoch (wall s); None if ``stop()`` first.
+
+    A file that does not hold a finite number is reported through ``log`` and waited on (it may be rewritten).
+    """
+    path = Path(path)
+    next_log = time.monotonic() + log_every_s
+    while not stop():
+        try:
+            epoch = float(path.read_text().strip())
+            if math.isfinite(epoch):
+                return epoch
+            raise ValueError("not finite")
+        except FileNotFoundError:
+            pass
+        except (OSError, ValueError) as exc:
+            if log is not None and time.monotonic() >= next_log:
+                log.warning("start gate %s: unreadable epoch (%s); waiting", path, exc)
+        if log is not None and time.monotonic() >= next_log:
+            log.info("waiting for the start gate %s", path)
+            next_log = time.monotonic() + log_every_s
+        time.sleep(poll_s)
+    return None
+
+
 class SourceMixin:
-    """Frame iteration for the ingestors: scene or recording, optionally looped."""
+    """Frame iteration for the ingestors: scene or recording, optionally looped; the start gate."""
+
+    #: the ``--epoch-file`` this ingestor waits on (in its status while it waits), else None
+    waiting_for_start: str | None = None
+
+    def await_start(self) -> bool:
+        """With ``--epoch-file``: wait for the gate and take its epoch (``self.epoch``). False if told to
+        stop while waiting (nothing to replay), True otherwise."""
+        path = getattr(self.args, "epoch_file", None)
+        if not path:
+            return True
+        self.waiting_for_start = str(path)
+        epoch = read_start_gate(path, stop=lambda: self.stopping, log=self.log)
+        if epoch is None:
+            return False
+        self.epoch = epoch
+        self.waiting_for_start = None
+        self.log.info("start gate open: epoch %.3f (%+.2f s from now)", epoch, epoch - time.time())
+        return True
 
     def open_source(self, args, *, want) -> tuple[Iterator, dict[str, float], float]:
         """(frames, camera clock offsets, t0); ``want(frame)`` filters the frames to publish."""

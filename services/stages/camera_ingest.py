@@ -64,7 +64,7 @@ class CameraIngest(SourceMixin, Service):
 
     def status_extra(self) -> dict:
         return {"time_base": {"epoch_wall": self.epoch, "t0": self.t0}, "cameras": sorted(self.tokens),
-                "published": dict(self.published)}
+                "published": dict(self.published), "waiting_for_start": self.waiting_for_start}
 
     def _retire(self, now_wall: float, *, grace_s: float = 0.3, silent_s: float = 1.0) -> None:
         """Undeclare the token of a camera whose stream ended: past its stop time, or silent for
@@ -78,6 +78,8 @@ class CameraIngest(SourceMixin, Service):
                 self.log.info("camera %s left (stream ended)", cid)
 
     def main_loop(self) -> None:
+        if not self.await_start():
+            return
         try:
             self._stream()
         finally:  # undeclare while the session is still open

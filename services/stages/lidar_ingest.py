@@ -59,9 +59,11 @@ class LidarIngest(SourceMixin, Service):
     def status_extra(self) -> dict:
         return {LIDAR_TIME_BASE: {"epoch_wall": self.epoch, "t0": self.t0}, "published": self.published,
                 "last_t": self.last_t, "sensors": sorted(self.sensors), "done": self.done,
-                "source": self.args.replay or f"scene:{self.args.scene}"}
+                "source": self.args.replay or f"scene:{self.args.scene}", "waiting_for_start": self.waiting_for_start}
 
     def main_loop(self) -> None:
+        if not self.await_start():
+            return
         for fr in paced(self.frames, epoch=self.epoch, t0=self.t0, stop=lambda: self.stopping,
                         camera_offsets=self.offsets):
             if fr.sensor_id not in self.sensors:

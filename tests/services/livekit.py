@@ -258,6 +258,31 @@ def wait_services(session, site: str, names, timeout: float = 60.0) -> dict:
         sub.undeclare()
 
 
+class StartGate:
+    """The replay start gate of a test (``--epoch-file``, :func:`services.sources.replay.open_start_gate`):
+    ingestors started with :attr:`argv` come up and wait; :meth:`open` waits until the expected instances
+    say so in their status, then writes the epoch ``lead_s`` ahead, so no process that is slow to start
+    misses the first frames."""
+
+    def __init__(self, directory):
+        self.path = Path(directory) / "start-epoch"
+        self.epoch: float | None = None
+
+    @property
+    def argv(self) -> list[str]:
+        return ["--epoch-file", str(self.path)]
+
+    def open(self, session, site: str = "default", *, instances: dict, lead_s: float = 1.0,
+             timeout: float = 120.0) -> float:
+        """instances: service name -> how many of its processes wait (e.g. ``{"lidar-ingest": 1}``).
+        Returns the epoch (wall s of LiDAR time 0)."""
+        from services.sources.replay import open_start_gate, wait_for_gate_waiters
+
+        wait_for_gate_waiters(session, site, self.path, instances, timeout_s=timeout)
+        self.epoch = open_start_gate(self.path, time.time() + lead_s)
+        return self.epoch
+
+
 # --------------------------------------------------------------------------- recordings with known answers
 def person_joints(t: np.ndarray, persons: int, seed: int) -> np.ndarray:
     """Deterministic joints (T, P, 24, 3) m: people walking slowly on circles, z up."""

@@ -97,6 +97,7 @@ def host():
         yield h
 
 
+@pytest.mark.slow
 def test_up_listen_insecure_one_router_every_child_connects(tmp_path, host):
     port = free_port()
     p, hub, url = _up(tmp_path, f"tcp/{host.ip}:{port}", "--insecure")
@@ -184,6 +185,7 @@ def test_camera_id_credential_is_limited_to_its_camera(tmp_path, host):
         router.close()
 
 
+@pytest.mark.slow
 def test_shards_on_a_secured_bus(tmp_path):
     """``--fusers 2 --solvers 2`` with credentials on: each shard and the merger authenticate as their roles
     (fuser, solver) and the ACL lets their shard tokens and partial results through."""

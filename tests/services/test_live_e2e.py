@@ -58,12 +58,13 @@ def scenario(tmp_path_factory):
     url = f"http://127.0.0.1:{port}"
     try:
         lk.wait_services(s, "default", ["matcher", "fuser", "solver", "gateway"], timeout=60)
-        # the sources start once every stage listens; LiDAR time 0 is 2.5 s from now (imports on loaded cores)
-        epoch = time.time() + 2.5
-        src = ["--replay", str(d / "rec"), "--epoch", repr(epoch)]
+        # the sources start once every stage listens, and replay from LiDAR time 0 together once all are up
+        gate = lk.StartGate(d)
+        src = ["--replay", str(d / "rec"), *gate.argv]
         procs["lidar"] = lk.Proc(["lidar-ingest", *b, *src], name="lidar", logdir=d)
         procs["cams"] = lk.Proc(["camera-ingest", *b, *src, "--only", "cam0,cam1"], name="cams", logdir=d)
         procs["cam2"] = lk.Proc(["camera-ingest", *b, *src, "--only", "cam2"], name="cam2", logdir=d)
+        epoch = gate.open(s, instances={"lidar-ingest": 1, "camera-ingest": 2})
         obs = {"truth": truth, "results": results, "port": port, "epoch": epoch, "procs": procs, "session": s}
         recorder = Recorder(BusConfig(hub=hub), d / "live", session=s)  # what `freecap record` runs
         recorder.start()

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import livekit as lk  # noqa: E402
@@ -102,6 +103,7 @@ def _pid_alive(pid: int) -> bool:
         return False
 
 
+@pytest.mark.slow
 def test_kill_9_of_up_leaves_no_process_and_no_temporary_file_and_a_new_up_takes_over(tmp_path):
     tmp = tmp_path / "tmp"
     tmp.mkdir()

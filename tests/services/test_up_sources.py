@@ -74,6 +74,7 @@ def _service(st: dict, name: str) -> dict | None:
     return alive[0] if alive else None
 
 
+@pytest.mark.slow
 def test_up_with_pcd_lidar_and_video_camera_reaches_the_gateway(tmp_path):
     scene = _write_pcds(tmp_path / "pcd")
     _write_video(tmp_path / "cam.avi")

@@ -150,6 +150,8 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
     from ...bus.hoptrace import HOP_TRACE_ENV
     from ...bus.recorder import Recorder
     from ...bus.recording import Recording
+    from ...bus.session import open_session
+    from ...sources.replay import open_start_gate, wait_for_gate_waiters
     from ...supervisor import Supervisor, SupervisorConfig, system_specs
     from ..evaluation import evaluate
     from ..simulate import simulate_recording
@@ -197,19 +199,24 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
             except Exception:
                 pass
             time.sleep(0.5)
-        # the sources load the whole recording before they publish: leave them that time (measured here on the
-        # same recording, doubled) on top of 3 s, or a big scene's sources start past their first frames
-        t_load = time.perf_counter()
-        for stream in rec.streams:
-            for _ in Recording(rec_dir).iter_frames(stream):
-                pass
-        epoch = time.time() + 3.0 + 2.0 * (time.perf_counter() - t_load)
-        src_specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, epoch=epoch)
+        # the sources start at a start gate: each comes up (imports, connects, loads the recording) and waits;
+        # once both wait, LiDAR time 0 is set 2 s ahead, so no early frame is lost however slow the start-up
+        gate = Path(workdir) / "start-epoch"
+        gate.unlink(missing_ok=True)
+        src_specs, _ = system_specs(bus, replay=str(rec_dir), loop=False, port=port, epoch=0.0, epoch_file=str(gate))
+        for s in src_specs[:2]:
+            sup.add(place(s))
+        gate_session = open_session(own_bus)
+        try:
+            wait_for_gate_waiters(gate_session, own_bus.site, gate, {"lidar-ingest": 1, "camera-ingest": 1},
+                                  timeout_s=180.0)
+        finally:
+            gate_session.close()
+        epoch = time.time() + 2.0
         recorder = Recorder(own_bus, live_dir, overwrite=True, metadata={"bench": "live", "epoch": epoch},
                             arrivals=True)
         recorder.start()
-        for s in src_specs[:2]:
-            sup.add(place(s))
+        open_start_gate(gate, epoch)
         t_start = epoch
         _log(f"replaying from {time.strftime('%H:%M:%S', time.localtime(epoch))} for {seconds:.0f} s ...")
         while time.time() < t_start:

@@ -115,10 +115,11 @@ def live(tmp_path_factory):
         th = threading.Thread(target=ws_thread, daemon=True)
         th.start()
         time.sleep(1.0)  # the WebSocket is connected
-        epoch = time.time() + 2.5
-        src = ["--replay", str(d / "rec"), "--epoch", repr(epoch)]
+        gate = lk.StartGate(d)
+        src = ["--replay", str(d / "rec"), *gate.argv]
         procs["lidar"] = lk.Proc(["lidar-ingest", *b, *src], name="lidar", logdir=d)
         procs["cams"] = lk.Proc(["camera-ingest", *b, *src], name="cams", logdir=d)
+        epoch = gate.open(s, instances={"lidar-ingest": 1, "camera-ingest": 1})
         _wait_until(epoch + LEAVE_T - 1.0)
         status_before = lk.latest_status(s, "default", "vmc-out", timeout=5)
         _wait_until(epoch + SECONDS - 0.5)

@@ -185,9 +185,19 @@ def test_pages_with_wrong_clocks_are_matched_and_fused_within_2_s(tmp_path):
                 # still out of range
                 assert not any(r["raw_status"] in ("ok", "tracking") for r in early)
                 late = rows[12:]
-                assert late and all(r["raw_status"] in ("clock_out_of_range", "ambiguous") for r in late)
-                assert all(r["raw_status"] == "clock_out_of_range" for r in late if r["since"] <= JOIN_TO_FUSED_S)
-                assert all(not r["raw_in_range"] and abs(r["raw_residual_s"] + skew) < 0.3 for r in late)
+                assert late, f"{name}: only {len(rows)} frames"
+                odd = [(round(r["since"], 2), r["raw_status"]) for r in late
+                       if r["raw_status"] not in ("clock_out_of_range", "ambiguous")]
+                assert not odd, f"{name}: raw clock frames neither out of range nor ambiguous: {odd}"
+                odd = [(round(r["since"], 2), r["raw_status"]) for r in late
+                       if r["since"] <= JOIN_TO_FUSED_S and r["raw_status"] != "clock_out_of_range"]
+                assert not odd, f"{name}: raw clock frames in the first 2 s not clock_out_of_range: {odd}"
+                # the residual is LiDAR minus phone time: -skew plus the frames' way from capture to the consumer
+                # (the LiDAR stand-in is stamped on arrival), which grows on a slow machine: measure it
+                way_s = float(np.median([r["t_recv"] - r["t_host"] for r in late]))
+                odd = [(round(r["since"], 2), r["raw_in_range"], round(r["raw_residual_s"] + skew - way_s, 3))
+                       for r in late if r["raw_in_range"] or abs(r["raw_residual_s"] + skew - way_s) >= 0.3]
+                assert not odd, f"{name}: raw residual off -skew + {way_s:.3f} s of transport: {odd}"
                 assert abs(clock["offset_ms"] / 1000 + skew) < 0.05, clock
     finally:
         consumer.stop()

@@ -28,9 +28,10 @@ def test_cameras_join_and_leave_with_their_streams(tmp_path):
         lambda x: events.append((parse_alive(str(x.key_expr))[1], str(x.kind), time.time())), history=True)
     p = None
     try:
-        epoch = time.time() + 4.0
-        p = lk.Proc(["camera-ingest", "--hub", hub, "--replay", str(tmp_path / "rec"), "--epoch", repr(epoch),
+        gate = lk.StartGate(tmp_path)
+        p = lk.Proc(["camera-ingest", "--hub", hub, "--replay", str(tmp_path / "rec"), *gate.argv,
                      "--only", "cam0,cam1"], name="camera-ingest", logdir=tmp_path)
+        epoch = gate.open(s, instances={"camera-ingest": 1})
         lk.wait_for(lambda: sum(1 for e in events if e[1] == "SampleKind.DELETE") >= 2, 40, what="both cameras left")
         put = {c: w for c, k, w in events if k == "SampleKind.PUT"}
         assert set(put) == {"cam0", "cam1"}  # cam9 filtered out by --only

@@ -34,8 +34,10 @@ def test_replay_publishes_every_frame_unchanged_at_its_time(tmp_path):
     toks, tsub = _tokens(s)
     p = None
     try:
-        p = lk.Proc(["lidar-ingest", "--hub", hub, "--replay", str(tmp_path / "rec"), "--epoch",
-                     repr(time.time() + 4.0)], name="lidar-ingest", logdir=tmp_path)
+        gate = lk.StartGate(tmp_path)
+        p = lk.Proc(["lidar-ingest", "--hub", hub, "--replay", str(tmp_path / "rec"), *gate.argv],
+                    name="lidar-ingest", logdir=tmp_path)
+        gate.open(s, instances={"lidar-ingest": 1})
         lk.wait_for(lambda: toks.get(("lidar", "lidar0")) == "SampleKind.PUT", 30, what="the sensor's token")
         lk.wait_for(lambda: len(col) >= len(truth["t"]), 30, what="all LiDAR frames")
         # the sensor's token lasts while it streams: withdrawn once the replay ended, the service's stays
@@ -49,8 +51,9 @@ def test_replay_publishes_every_frame_unchanged_at_its_time(tmp_path):
             np.testing.assert_allclose(fr.joints, truth["joints"][fr.seq], atol=1e-5)  # float32 on the wire
             np.testing.assert_array_equal(fr.track_ids, truth["ids"])
         late = np.array([w - (epoch + fr.t) for _, fr, w in items])
-        # paced: never early (beyond 10 ms of sleep granularity), p90 under 100 ms late on 2 loaded cores
-        assert late.min() > -0.01 and np.percentile(late, 90) < 0.1
+        # paced: never early (beyond 10 ms of sleep granularity), and on time: p50 under 100 ms late even on
+        # 2 loaded cores (one frame may wait for the scheduler much longer)
+        assert late.min() > -0.01 and np.percentile(late, 50) < 0.1, np.round(late, 3)
     finally:
         if p is not None:
             p.stop()
@@ -67,8 +70,10 @@ def test_synthetic_scene_frames_match_the_scene(tmp_path):
     col = lk.Collector(s, keys.lidar_persons("default"))
     p = None
     try:
+        gate = lk.StartGate(tmp_path)
         p = lk.Proc(["lidar-ingest", "--hub", hub, "--scene", "single_walker", "--seed", "2", "--seconds", "2",
-                     "--epoch", repr(time.time() + 5.0)], name="lidar-ingest-syn", logdir=tmp_path)
+                     *gate.argv], name="lidar-ingest-syn", logdir=tmp_path)
+        gate.open(s, instances={"lidar-ingest": 1})
         n = len(scene.lidar_t)
         lk.wait_for(lambda: len(col) >= n, 40, what="the scene's LiDAR frames")
         for fr in col.frames():

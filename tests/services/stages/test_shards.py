@@ -69,9 +69,9 @@ def sharded(tmp_path_factory):
         lk.wait_services(s, "default", ["fuser", "solver", "merger"], timeout=60)
         lk.wait_for(lambda: sum(st.get("service") in ("fuser", "solver") for st in statuses) >= 6, 20,
                     what="all four shards")
-        epoch = time.time() + 1.5
-        procs["lidar"] = lk.Proc(["lidar-ingest", *b, "--replay", str(d / "rec"), "--epoch", repr(epoch)],
-                                 name="lidar", logdir=d)
+        gate = lk.StartGate(d)
+        procs["lidar"] = lk.Proc(["lidar-ingest", *b, "--replay", str(d / "rec"), *gate.argv], name="lidar", logdir=d)
+        epoch = gate.open(s, instances={"lidar-ingest": 1})
         while time.time() < epoch + FUSER_KILL_T:
             time.sleep(0.02)
         both = [st for st in statuses if st.get("service") == "fuser" and st.get("live_shards") == [0, 1]]

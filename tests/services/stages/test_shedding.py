@@ -62,10 +62,11 @@ def overloaded(tmp_path_factory):
     url = f"http://127.0.0.1:{port}"
     try:
         lk.wait_services(s, "default", ["matcher", "fuser", "solver", "gateway"], timeout=60)
-        epoch = time.time() + 1.5
-        src = ["--replay", str(d / "rec"), "--epoch", repr(epoch)]
+        gate = lk.StartGate(d)
+        src = ["--replay", str(d / "rec"), *gate.argv]
         procs["lidar"] = lk.Proc(["lidar-ingest", *b, *src], name="lidar", logdir=d)
         procs["cams"] = lk.Proc(["camera-ingest", *b, *src], name="cams", logdir=d)
+        epoch = gate.open(s, instances={"lidar-ingest": 1, "camera-ingest": 1})
         seen: list = []  # (LiDAR time, degraded)
         hogging = False
         while time.time() < epoch + SECONDS + 1.5:
@@ -95,6 +96,7 @@ def overloaded(tmp_path_factory):
         s.close()
 
 
+@pytest.mark.slow
 def test_under_a_cpu_hog_results_keep_the_lidar_rate_with_fewer_cameras(overloaded):
     frames = overloaded["frames"]
     n_lidar = sum(1 for t in overloaded["truth"]["t"] if t >= 1.0)  # after start-up
@@ -106,6 +108,7 @@ def test_under_a_cpu_hog_results_keep_the_lidar_rate_with_fewer_cameras(overload
     assert during and min(during) < 4, "no camera shed under the hog"
 
 
+@pytest.mark.slow
 def test_status_says_degraded_and_recovers(overloaded):
     seen = overloaded["seen"]
     assert any(d and t <= HOG_TO + 0.5 for t, d in seen), seen
@@ -123,6 +126,7 @@ def test_the_end_of_the_lidar_stream_ends_shedding():
     assert s.shed_frames == 6  # the counts stay
 
 
+@pytest.mark.slow
 def test_status_is_not_degraded_once_the_replay_ended(tmp_path):
     """A fuser that never recovers by itself (``--recover-frames 1000``) and sheds to the last frame: once the
     replay ends (the LiDAR ingestor withdraws its sensor token) ``/status`` no longer says degraded."""
@@ -141,9 +145,11 @@ def test_status_is_not_degraded_once_the_replay_ended(tmp_path):
     url = f"http://127.0.0.1:{port}"
     try:
         lk.wait_services(s, "default", ["matcher", "fuser", "solver", "gateway"], timeout=60)
-        src = ["--replay", str(tmp_path / "rec"), "--epoch", repr(time.time() + 6.0)]  # the sources start first
+        gate = lk.StartGate(tmp_path)
+        src = ["--replay", str(tmp_path / "rec"), *gate.argv]
         procs["lidar"] = lk.Proc(["lidar-ingest", *b, *src], name="lidar", logdir=tmp_path)
         procs["cams"] = lk.Proc(["camera-ingest", *b, *src], name="cams", logdir=tmp_path)
+        gate.open(s, instances={"lidar-ingest": 1, "camera-ingest": 1})
 
         def status():
             try:
