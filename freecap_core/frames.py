@@ -178,6 +178,9 @@ class CameraKeypoints:
     K (3, 3) px when the camera knows it, else None. keypoints (D, 17, 2) px COCO-17
     (NaN where not detected); scores (D, 17) in [0, 1] (0 where not detected); boxes
     optional (D, 4) x0, y0, x1, y1 px; track_ids optional (D,) when the producer tracks.
+    t_sigma_s: the 1-sigma uncertainty (s) of ``t`` when the producer knows it (a phone stamped on the
+    host clock through its clock sync: half the best round trip plus the drift since), else None
+    (unknown: e.g. stamped on arrival, or a file's nominal frame times).
     Detections come in no particular order and carry no identity otherwise.
     """
 
@@ -190,10 +193,16 @@ class CameraKeypoints:
     K: np.ndarray | None = None
     boxes: np.ndarray | None = None
     track_ids: np.ndarray | None = None
+    t_sigma_s: float | None = None
 
     def __post_init__(self):
         _check_id("camera_id", self.camera_id)
         object.__setattr__(self, "t", _check_time("t", self.t))
+        if self.t_sigma_s is not None:
+            sig = _check_time("t_sigma_s", self.t_sigma_s)
+            if not 0.0 <= sig <= 3600.0:
+                raise FrameError(f"t_sigma_s: {sig!r} s is not a plausible time uncertainty (0 to 3600 s)")
+            object.__setattr__(self, "t_sigma_s", sig)
         object.__setattr__(self, "image_size", _check_image_size(self.image_size))
         kp = _arr("keypoints", self.keypoints, (None, NUM_COCO, 2), allow_nan=True)
         d = len(kp)

@@ -71,6 +71,7 @@ def sample_frames(rng: np.random.Generator, *, optional: bool = True) -> list:
     cam = CameraKeypoints(
         "cam-0", 3.25, 42, (640, 480), kp, sc, K if optional else None,
         rng.uniform(0, 400, size=(D, 4)) if optional else None, np.arange(D) + 100 if optional else None,
+        0.0042 if optional else None,
     )
     R = random_rotations(rng, 1)[0]
     est = CameraEstimate(

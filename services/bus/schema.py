@@ -82,11 +82,20 @@ def _opt_enc(a):
     return None if a is None else encode_array(a)
 
 
+def _opt_float(obj, name) -> float | None:
+    """An optional number of the wire (nil -> None); anything else is a WireError."""
+    if obj is None:
+        return None
+    if isinstance(obj, bool) or not isinstance(obj, (int, float)):
+        raise WireError(f"{name}: expected a number or nil, got {type(obj).__name__}")
+    return float(obj)
+
+
 # ------------------------------------------------------------------ schemas
 SCHEMA_VERSIONS: dict[str, tuple[int, int]] = {
     "freecap.lidar_sweep": (1, 0),
     "freecap.lidar_persons": (1, 2),  # 1.1: NaN joints, nil centroids, joint_set; 1.2: body_pose_sigma_rad
-    "freecap.camera_keypoints": (1, 0),
+    "freecap.camera_keypoints": (1, 1),  # 1.1: t_sigma_s
     "freecap.camera_estimate": (1, 2),  # 1.1: pose_cov, focal_sigma_px, status "ambiguous"; 1.2: clock_residual_s,
     # clock_residual_sigma_s, clock_in_range, status "clock_out_of_range"
     "freecap.fused_persons": (1, 1),  # 1.1: body_pose_sigma_rad
@@ -125,7 +134,7 @@ def frame_to_dict(frame) -> dict:
             keypoints=encode_array(frame.keypoints.astype(np.float32)),
             scores=encode_array(frame.scores.astype(np.float32)),
             K=_opt_enc(frame.K), boxes=_opt_enc(_f32(frame.boxes)),
-            track_ids=_opt_enc(frame.track_ids),
+            track_ids=_opt_enc(frame.track_ids), t_sigma_s=frame.t_sigma_s,
         )
     elif isinstance(frame, CameraEstimate):
         d = _header("freecap.camera_estimate", frame.t, frame.seq)
@@ -225,6 +234,7 @@ def dict_to_frame(d: dict):
                 d["sensor"], t, seq, tuple(d["image_size"]), decode_array(d["keypoints"], "keypoints"),
                 decode_array(d["scores"], "scores"), _opt_array(d.get("K"), "K"),
                 _opt_array(d.get("boxes"), "boxes"), _opt_array(d.get("track_ids"), "track_ids"),
+                _opt_float(d.get("t_sigma_s"), "t_sigma_s"),
             )
         if name == "freecap.camera_estimate":
             return CameraEstimate(

@@ -2,7 +2,9 @@
 
 Every source yields ``(t, image)``: the capture time ``t`` in seconds on the **camera's own clock**
 (see docs/conventions.md, "Clocks"; the matcher estimates the offset to the LiDAR clock) and a
-``(height, width, 3)`` uint8 BGR image, at the source's own frame rate::
+``(height, width, 3)`` uint8 BGR image, at the source's own frame rate (a source that knows the
+uncertainty of its stamps yields ``(t, image, t_sigma_s)``: the phone, stamped through its clock sync;
+:class:`LiveCamera` puts it on the frame as ``CameraKeypoints.t_sigma_s``)::
 
     spec = parse_camera_spec("video:/data/hall.mp4", camera_id="cam0")
     with CameraSource.open(spec) as src:
@@ -494,12 +496,13 @@ class LiveCamera:
                 if g.done.is_set():
                     break
                 continue
-            t, img = item
+            t, img, t_sigma_s = item if len(item) == 3 else (*item, None)
             last = getattr(self.source, "last_frame", None)
             if last is not None and getattr(last, "K", None) is not None:
                 self.producer.K = last.K
             try:
-                frame = self.producer.process(img, t)
+                frame = self.producer.process(img, t, t_sigma_s) if t_sigma_s is not None else \
+                    self.producer.process(img, t)
                 self.publish(frame)
                 self.published += 1
             except Exception as exc:  # a bad frame or a bus hiccup must not kill the camera

@@ -421,7 +421,8 @@ answered (``clock_source`` "arrival"). Undecodable JPEGs are skipped and counted
                 continue
             self.frames_read += 1
             self.last_frame = fr
-            yield self.host_time(fr), img
+            t = self.host_time(fr)
+            yield t, img, self.uncertainty_s
 
     def host_time(self, fr: PhoneFrame) -> float:
         """The frame's capture time on the host clock (arrival time before the clock is synced)."""

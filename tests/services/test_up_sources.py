@@ -243,8 +243,19 @@ def test_phone_joins_camera_live_streams_keypoints_and_leaves(tmp_path):
         with connect(f"ws://127.0.0.1:{pport}/phone/ws?token={m.group(2)}") as ws:
             ws.send(json.dumps({"type": "hello", "client_id": "t1", "width": 640, "height": 480}))
             assert json.loads(ws.recv(timeout=10))["camera_id"] == "phone-1"
+            skew = 1000.0 - time.time()  # the phone's clock: 1000 s at the start of the test, this machine's rate
+
+            def phone_now():
+                return time.time() + skew
+
+            for _ in range(4):  # the clock exchange the page runs when it joins (services/sources/clock_sync.py)
+                ws.send(json.dumps({"type": "sync", "t0": phone_now()}))
+                r = json.loads(ws.recv(timeout=10))
+                ws.send(json.dumps({"type": "sync_result", "t0": r["t0"], "t1": r["t1"], "t2": r["t2"],
+                                    "t3": phone_now()}))
+            t_sent = time.time()
             for i in range(40):
-                ws.send(encode_frame_message(seq=i, t=1000.0 + 0.1 * i, jpeg=jpeg, width=640, height=480,
+                ws.send(encode_frame_message(seq=i, t=phone_now(), jpeg=jpeg, width=640, height=480,
                                              focal_px=500.0))
                 acks.append(json.loads(ws.recv(timeout=10)))
                 time.sleep(0.05)
@@ -258,6 +269,10 @@ def test_phone_joins_camera_live_streams_keypoints_and_leaves(tmp_path):
         for f in frames:
             assert f.num_detections == 1 and f.K[0, 0] == 500.0  # the phone's focal length becomes K
             np.testing.assert_allclose(f.boxes[0], BOX, atol=3.0)  # JPEG-compressed, letter-boxed and back
+            # stamped on this host's clock through the exchange, with its uncertainty (half the best round
+            # trip over loopback, plus drift): the capture instant within it, not 1000 s off
+            assert f.t_sigma_s is not None and 0.0 <= f.t_sigma_s < 0.1, f.t_sigma_s
+            assert t_sent - 0.1 <= f.t <= time.time(), (f.t, t_sent)
         lk.wait_for(lambda: ("phone-1", "SampleKind.DELETE") in events, 10, what="phone-1 leaving the bus")
         assert ("phone-1", "SampleKind.PUT") in events and proc.alive()
     finally:

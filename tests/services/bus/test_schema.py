@@ -102,6 +102,19 @@ def test_malformed_msgpack(payload):
         schema.decode(payload)
 
 
+def test_camera_keypoints_time_uncertainty_travels_and_is_checked():
+    kp, sc = np.zeros((1, 17, 2)), np.full((1, 17), 0.5)
+    fr = CameraKeypoints("phone-1", 12.5, 3, (640, 360), kp, sc, t_sigma_s=0.0031)
+    assert schema.decode(schema.encode(fr)).t_sigma_s == pytest.approx(0.0031)
+    d = schema.unpack(schema.encode(fr))
+    for bad, match in ((-0.1, "plausible"), (float("nan"), "finite"), ("soon", "number")):
+        d["t_sigma_s"] = bad
+        with pytest.raises(WireError, match=match):
+            schema.decode(_pack(d))
+    d.pop("t_sigma_s")  # a 1.0 producer (no field): unknown
+    assert schema.decode(_pack(d)).t_sigma_s is None
+
+
 def test_bad_fields():
     d = _wire()
     del d["points"]

@@ -114,7 +114,7 @@ def test_phone_source_yields_until_phone_leaves():
     threading.Timer(0.3, lambda: hub.leave(cid)).start()
     got = list(src.frames())
     assert len(got) == 1 and abs(got[0][0] - time.time()) < 1.0  # no clock exchange yet: stamped on arrival
-    assert src.clock_source == "arrival"
+    assert src.clock_source == "arrival" and got[0][2] is None  # its time uncertainty: unknown
     # JPEG q90 of a smooth grey ramp: within a few levels (measured < 2)
     assert np.abs(got[0][1].astype(int) - imgs[0]).mean() < 4
 
