@@ -151,6 +151,8 @@ def system_specs(bus: BusConfig, *, scene: str = "mixed5", seed: int = 0, second
     the solvers publish partial results and a ``merger`` child makes one result per LiDAR frame.
     """
     epoch = time.time() + 4.0 if epoch is None else epoch  # leave the children time to import and subscribe
+    if lidar:  # a real LiDAR's file sweeps are paced on ``epoch``: the synthetic cameras must share it
+        epoch_file = None
     src = source_argv(scene=scene, seed=seed, seconds=seconds, replay=replay, epoch=epoch, loop=loop,
                       overrides=overrides, epoch_file=epoch_file)
 
@@ -212,6 +214,9 @@ class SupervisorConfig:
     progress_s: float = 1.0
     python: str = sys.executable
     stop_on_config_error: bool = True
+    #: lead of the start gate (s, 0.2-10): once every replaying child waits at its ``--epoch-file``, LiDAR time 0
+    #: is this far ahead (the waiting children are up: they need only see the file)
+    start_gate_lead_s: float = 1.0
 
 
 class Supervisor:
@@ -235,6 +240,14 @@ class Supervisor:
         self._source_errors: dict[str, list] = {}
         self._subs: list = []
         self.exit_code = 0
+        # the start gate of the replaying children (``--epoch-file``): who must wait at it, who does
+        gates = {s.argv[s.argv.index("--epoch-file") + 1] for s in specs if "--epoch-file" in s.argv[:-1]}
+        if len(gates) > 1:
+            raise ValueError(f"children wait at different start gates: {sorted(gates)}")
+        self.start_gate: str | None = gates.pop() if gates else None
+        self._gate_expected = sum("--epoch-file" in s.argv for s in specs)
+        self._gate_waiting: set[tuple[str, str]] = set()
+        self.start_epoch: float | None = None
 
     # ------------------------------------------------------------ children
     def _spawn(self, ch: _Child) -> None:
@@ -322,6 +335,9 @@ class Supervisor:
         def on_status(sample):  # sources that failed to open (a missing model, an unreadable video)
             with contextlib.suppress(Exception):
                 st = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+                if isinstance(st, dict) and self.start_gate and st.get("waiting_for_start") == self.start_gate:
+                    with self._lock:
+                        self._gate_waiting.add((str(st.get("service")), str(st.get("instance"))))
                 if isinstance(st, dict) and "errors" in st and st.get("service") != "supervisor":
                     with self._lock:
                         self._source_errors[str(st.get("service"))] = [str(e) for e in (st.get("errors") or [])][-5:]
@@ -353,6 +369,19 @@ class Supervisor:
                 + (" | source errors: " + ", ".join(f"{k} {n}" for k, n in sorted(errs.items())) + " (see /status)"
                    if errs else ""))
 
+    def _open_start_gate_when_ready(self) -> None:
+        """Open the replaying children's start gate once all of them wait at it (each is up and has its
+        source open): they then start together from the first frame, however long each took to start."""
+        if self.start_gate is None or self.start_epoch is not None:
+            return
+        with self._lock:
+            ready = len(self._gate_waiting) >= self._gate_expected
+        if ready:
+            from .sources.replay import open_start_gate
+
+            self.start_epoch = open_start_gate(self.start_gate, time.time() + self.config.start_gate_lead_s)
+            self.progress(f"sources up: replay starts at LiDAR time 0 = {time.strftime('%H:%M:%S', time.localtime(self.start_epoch))}")
+
     # ------------------------------------------------------------ lifecycle
     def stop(self, *_a) -> None:
         self._stop.set()
@@ -371,6 +400,7 @@ class Supervisor:
                 now = time.monotonic()
                 for ch in list(self.children.values()):
                     self._check(ch, now)
+                self._open_start_gate_when_ready()
                 if now - last_prog >= self.config.progress_s:
                     with self._lock:
                         n = self._results

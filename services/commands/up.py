@@ -230,8 +230,15 @@ def main(args: argparse.Namespace) -> int:
             print(f"freecap up: {exc}", file=sys.stderr)
             return 2
         matcher_args = ("--matching-config", os.path.abspath(args.matching_config))
+    # no --epoch given (one host): the replaying sources start together once up, at a start gate the
+    # supervisor opens (services/sources/replay.py); hosts sharing a capture share an explicit --epoch
+    gate_file = None
+    if args.epoch is None:
+        gate_dir = tempfile.mkdtemp(prefix="freecap-start-")
+        atexit.register(shutil.rmtree, gate_dir, True)
+        gate_file = os.path.join(gate_dir, "epoch")
     specs, _ = system_specs(bus, scene=args.scene, seed=args.seed, seconds=args.seconds, replay=args.replay,
-                            epoch=args.epoch,
+                            epoch=args.epoch, epoch_file=gate_file,
                             loop=not args.once, port=args.port, matchers=args.matchers,
                             fusers=args.fusers, solvers=args.solvers,
                             cameras=tuple(args.camera_specs or ()), camera_args=camera_argv(args),
