@@ -200,12 +200,13 @@ def test_concurrent_exports_neither_drop_results_nor_block_health(monkeypatch):
             assert not st.get("dropped"), st
             assert codes.count(200) >= 1 and set(codes) <= {200, 429}, codes
             assert max(health_ms) < 2000, health_ms  # was: 20 exports never finished in 120 s
-            # asked again with no new result: served from the cache, at once
-            t0 = time.perf_counter()
+            # asked again with no new result: served from the cache (built at most once more, for the last
+            # result, then a hit: counted, not timed)
+            cache = app.state.export_cache
+            builds, hits = cache.builds, cache.hits
             a = client.get("/export/1.json")
             b = client.get("/export/1.json")
             assert a.status_code == b.status_code == 200 and a.content == b.content
-            assert time.perf_counter() - t0 < 1.5
-            assert app.state.export_cache.hits >= 1
+            assert cache.builds - builds <= 1 and cache.hits - hits >= 1, (cache.builds - builds, cache.hits - hits)
     finally:
         s.close()
