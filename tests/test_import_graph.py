@@ -9,6 +9,7 @@ and nothing below the CLI importing ``commands`` or ``cli``.
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,7 +52,9 @@ def _imports(name: str, path: Path, known: set[str]) -> set[str]:
     return out
 
 
+@functools.lru_cache(maxsize=1)
 def _graph() -> dict[str, set[str]]:
+    """Module -> the project modules it imports (parsed once per test session; the tests only read it)."""
     mods = _modules()
     return {m: _imports(m, p, set(mods)) for m, p in mods.items()}
 
