@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..frames import CameraKeypoints
-from ..geometry import project_pinhole
 from ..pnp import MIN_POINTS, refine_lm, solve_sqpnp
 from ..timesync import LidarBuffer, minimize_bounded_steps, search_offset_steps
 from .config import MatchingConfig, RefitConfig
@@ -285,7 +284,7 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
         pose = refine_lm(*subsample(X, x, 4 * MAX_LM_POINTS), K, *joint, iterations=CALIB_LM_ITERATIONS)
         if pose is None:
             return float("inf")
-        e2 = ((project_pinhole(X, *pose, K) - x) ** 2).sum(-1)
+        e2 = squared_errors(X, x, *pose, K)
         e2 = np.minimum(e2, quantile80(e2) * 4.0 + 1e-9)
         if cache is not None:
             cache["n"] = len(e2)
@@ -303,13 +302,27 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
         yield
         if pose is None:
             continue
-        e2 = ((project_pinhole(X, *pose, K) - x) ** 2).sum(-1)
+        e2 = squared_errors(X, x, *pose, K)
         e2 = np.minimum(e2, quantile80(e2) * 4.0 + 1e-9)  # trim outlier joints
         tot += float(e2.sum())
         n += len(e2)
     if cache is not None:
         cache["n"] = n
     return tot / n if n else float("inf")
+
+
+def squared_errors(X, x, R, t, K) -> np.ndarray:
+    """Squared re-projection errors (N,) px^2 of world points X (N, 3) m against pixels x (N, 2) under (R, t) and K:
+    the values of ``((project_pinhole(X, R, t, K) - x) ** 2).sum(-1)`` (the same operations in the same order, NaN
+    within 1 mm of the camera plane or behind it) without the stacked (N, 2) intermediates (the refits' objective
+    evaluates it per record and candidate)."""
+    pc = X @ R.T + t
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(z > 1e-3, z, np.nan)
+        du = K[0, 0] * pc[:, 0] / z + K[0, 2] - x[:, 0]
+        dv = K[1, 1] * pc[:, 1] / z + K[1, 2] - x[:, 1]
+    return du * du + dv * dv
 
 
 def _calib_pairs_cached(cache: dict | None, i: int, rec, offset: float, lidar: LidarBuffer):
@@ -329,18 +342,17 @@ def calib_pairs(lidar, t_lidar, tids, x2, w2, match):
     ids, X3, w3 = lidar.at(t_lidar)  # PCM joints
     if len(ids) == 0:
         return ()
-    rows, cols = [], []
-    for c_i, tid in enumerate(tids):
-        lid = match.get(int(tid))
-        if lid is None:
-            continue
-        a = np.searchsorted(ids, lid)
-        if a < len(ids) and ids[a] == lid:
-            rows.append(a)
-            cols.append(c_i)
-    if not rows:
+    want = [(c_i, match.get(tid)) for c_i, tid in enumerate(tids.tolist())]
+    want = [(c_i, lid) for c_i, lid in want if lid is not None]
+    if not want:
         return ()
-    X, x = gather_pairs(X3, w3, x2, w2, np.array(rows), np.array(cols))
+    cols, lids = np.array(want, np.int64).T
+    rows = np.searchsorted(ids, lids)
+    found = rows < len(ids)
+    found[found] = ids[rows[found]] == lids[found]
+    if not found.any():
+        return ()
+    X, x = gather_pairs(X3, w3, x2, w2, rows[found], cols[found])
     return (X, x) if len(X) >= MIN_POINTS else ()
 
 

@@ -36,6 +36,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .costs import fast_median
+
 ARRIVAL_FRAMES = 30  # arrival residuals kept (s of frames at the camera's rate)
 MIN_ARRIVAL_FRAMES = 10  # before this many the verdict is "in range" (nothing known yet)
 CAMERA_DELAY_S = 0.5  # a camera's capture->matcher delay beyond the LiDAR's that the residual may hold, s
@@ -96,8 +98,8 @@ class ClockRangeCheck:
         if len(self._arrival) < self.min_frames:
             return None
         a = np.asarray(self._arrival)
-        r = float(np.median(a))
-        sigma = float(1.4826 * np.median(np.abs(a - r)))
+        r = fast_median(a)
+        sigma = float(1.4826 * fast_median(np.abs(a - r)))
         lo = r - self.camera_delay_s - self.n_sigma * sigma
         hi = r + self.lidar_delay_s + self.n_sigma * sigma
         in_range = hi >= -self.max_offset_s and lo <= self.max_offset_s

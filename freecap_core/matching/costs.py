@@ -17,6 +17,7 @@ from ..bodypose import NUM_PCM
 from ..pnp import MIN_POINTS
 
 MIN_JOINTS = MIN_POINTS  # joints a (LiDAR person, camera person) pair must share to be scored: what PnP needs
+MEDIAN_PARTITION_AT = 256  # fast_median partitions arrays of at least this many values (a sort is cheaper below)
 MAX_LM_POINTS = 80  # LM refinements use at most this many joints, evenly spread: 60-odd joints pin a pose as well as 300
 
 
@@ -129,9 +130,14 @@ def quantile80(v: np.ndarray) -> float:
 
 
 def fast_median(v: np.ndarray) -> float:
-    """np.median of a 1-D array without its overhead (a sort; the steady-state path calls it per frame)."""
-    s = np.sort(v)
-    k = len(s)
+    """np.median of a non-empty 1-D array of finite values without its overhead (the same value: the middle order
+    statistic, or the mean of the two middle ones). A sort for short arrays (the steady-state path calls it per
+    frame), a partial sort from :data:`MEDIAN_PARTITION_AT` values on (the static pool's pooled residuals)."""
+    k = len(v)
+    if k < MEDIAN_PARTITION_AT:
+        s = np.sort(v)
+    else:
+        s = np.partition(v, (k // 2 - 1, k // 2) if k % 2 == 0 else k // 2)
     return float(s[k // 2]) if k % 2 else float(0.5 * (s[k // 2 - 1] + s[k // 2]))
 
 

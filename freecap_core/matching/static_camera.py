@@ -16,7 +16,7 @@ import numpy as np
 
 from ..geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix
 from .config import StaticPoolConfig
-from .costs import same_branch
+from .costs import fast_median, same_branch
 
 CAPACITY = 256  # frames held (8.5 s at 30 fps): the longest window_s that pools every frame
 SOLVE_EVERY = 8  # the drift test and pooled solve run every 8 frames; in between the last answer
@@ -247,7 +247,7 @@ class StaticPool:
             res = G - Gm - tc[:, None] * slope
             dc = np.linalg.norm(res[:, 6:9], axis=1)
             da = np.maximum(np.linalg.norm(res[:, 0:3], axis=1), np.linalg.norm(res[:, 3:6], axis=1))
-            sc, sa = max(float(np.median(dc)), 1e-6), max(float(np.median(da)), 1e-9)
+            sc, sa = max(fast_median(dc), 1e-6), max(fast_median(da), 1e-9)
             d2 = (dc / sc) ** 2 + (da / sa) ** 2
             w = 1.0 / (1.0 + d2 / (2 * CAUCHY_C) ** 2)
         drift = slope * span
@@ -295,7 +295,7 @@ class StaticPool:
             v = f * pc[:, 1] * iz + cy
             ru, rv = u - x[:, 0], v - x[:, 1]
             e = np.hypot(ru, rv)
-            s = max(float(np.median(e[front])) / 1.1774 if front.any() else 1.0, 0.3)  # per-coordinate sigma
+            s = max(fast_median(e[front]) / 1.1774 if front.any() else 1.0, 0.3)  # per-coordinate sigma
             w = np.where(front, wf / (1.0 + (e / (CAUCHY_C * s)) ** 2), 0.0)
             # d(u, v) / d(pc); left rotation perturbation d: d pc = d x q, so du/dd = q x (du/dpc)
             au = np.stack([f * iz, np.zeros(n), -f * pc[:, 0] * iz * iz], 1)
@@ -331,7 +331,7 @@ class StaticPool:
             k = np.concatenate([[0], np.cumsum(sizes)])
             agree = 0
             for a, j in enumerate(idx):
-                e_pool = float(np.median(e[k[a]:k[a + 1]]))
+                e_pool = fast_median(e[k[a]:k[a + 1]])
                 agree += e_pool <= DISAGREE_RATIO * max(self.own_error[j], 1.0)
             if agree < ENTER_AGREE * len(idx):
                 return None
@@ -340,7 +340,7 @@ class StaticPool:
         T[:3, :3] = M
         cov = T @ cov @ T.T
         self.cov = cov[:6, :6]
-        self.median_error = float(np.median(e[front])) if front.any() else float("inf")
+        self.median_error = fast_median(e[front]) if front.any() else float("inf")
         self.focal = (f, 1.0 / float(cov[6, 6])) if free_f and cov[6, 6] > 0 else None
         return np.concatenate([rvec, t])
 
@@ -358,7 +358,7 @@ class StaticPool:
                 zbar = np.linalg.solve(Hw, w @ HZ)
                 r = Z - zbar
                 d2 = (r * np.matmul(Hs, r[:, :, None])[:, :, 0]).sum(1)
-                s2 = max(float(np.median(d2)) / 5.35, 1.0)  # chi^2(6) median 5.35: the scatter's scale
+                s2 = max(fast_median(d2) / 5.35, 1.0)  # chi^2(6) median 5.35: the scatter's scale
                 w = 1.0 / (1.0 + d2 / (CAUCHY_C ** 2 * 6.0 * s2))
             self.cov = self.inflation * np.linalg.inv(np.tensordot(w, Hs, axes=1))
         except np.linalg.LinAlgError:
@@ -399,7 +399,7 @@ def _median_error(X, x, R, t, K) -> float:
     if not (c[:, 2] > 1e-6).all():
         return float("inf")
     uv = c[:, :2] / c[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
-    return float(np.median(np.linalg.norm(uv - x, axis=1)))
+    return fast_median(np.linalg.norm(uv - x, axis=1))
 
 
 def _safe_inv(H: np.ndarray) -> np.ndarray:
