@@ -9,9 +9,12 @@ tracked pose only when it clearly explains more people.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..geometry import angle_between_deg
+from .acquisition import SIMILARITY_STEPS_PER_PAIR, advance_steps
 from .config import MatchingConfig
 from .costs import centre_distance
 from .tracking import PoseTracker
@@ -36,11 +39,17 @@ class FewPeopleGuard:
         self.good_pose: HeldPose | None = None  # the last tracked pose that explained most usable detections
         self.counts = {"fired": 0, "switched": 0}
         self.armed = True  # the guard may fire at once (the last frame was good)
+        # a sliced search in progress: (its step generator, the searched frame's context, tracked frames then)
+        self.pending = None
 
     def _near_centre(self, pose, good: HeldPose, t: float) -> bool:
         """Is the camera centre of ``pose`` within ``guards.near_m`` + :data:`NEAR_SPEED` x the good pose's age
         (m) of the good pose's centre?"""
         return centre_distance(pose, good.pose) <= self.config.guards.near_m + NEAR_SPEED * max(0.0, t - good.t)
+
+    def reset(self) -> None:
+        """Tracking was given up: a search in progress is about a pose that no longer exists."""
+        self.pending = None
 
     def check(self, ctx: FrameContext, res: Refined | None, n_usable: int, pred, usable) -> Refined | None:
         """The guard on a tracked frame -> ``res``, or the fit of a pose that explains clearly more people.
@@ -55,74 +64,129 @@ class FewPeopleGuard:
         over ``guards.near_deg`` from the good pose -- with a mean cost below :data:`MAX_COST` x gate. It runs
         on the first bad frame after a good one, then at most once per ``guards.interval_s`` while the frames
         stay bad.
+
+        The search (2) is sliced like the acquisition's: ``search.steps_per_frame`` counted OptMatch steps per
+        call (the body-pose similarity counted against the first), the tracked fit standing on the frames in
+        between. A search that ends on a later frame gives the pose of the frame it searched: it is refitted
+        twice on the current frame's people under the loose gate (as the good pose is) before it is judged there.
+        A good frame drops a search in progress (the tracked pose explains the people again).
         """
         cfg = self.config
         gcfg = cfg.guards
-        tracker, search = self.tracker, self.tracker.search
-        frame, K, rec, X3, w3, lids = ctx.frame, ctx.K, ctx.rec, ctx.X3, ctx.w3, ctx.lids
+        frame = ctx.frame
         m = 0 if res is None else len(res.rows)
         if res is not None and 2 * m > n_usable:
             if 4 * m >= 3 * n_usable and m >= 2:
                 self.good_pose = HeldPose(res.pose, frame.t)
             self.armed = True
+            self.pending = None
             return res
-        if n_usable < MIN_USABLE or not len(lids) or \
+        if self.pending is not None:
+            return self._advance(ctx, res, n_usable)
+        if n_usable < MIN_USABLE or not len(ctx.lids) or \
                 (not self.armed and frame.t - self.t_fired < gcfg.interval_s):
             return res
         self.armed = False
         self.t_fired = frame.t
         counts = self.counts
         counts["fired"] += 1
-        # a camera without K: the depth of its centre follows its focal length estimate, so "near" is by angle only
-        centre_near = gcfg.near_m > 0 and not tracker.calib.estimate_focal(frame)
-        good = self.good_pose if self.good_pose is not None and frame.t - self.good_pose.t <= GOOD_S else None
-        base = max(m + 1, n_usable // 2 + 1)
-        gate = cfg.gate
-
-        def judge(pose):
-            """-> (rows, cols, costs) under the tight gate when ``pose`` passes, else None."""
-            r1, c1, k1, _ = tracker.assign(ctx, pose, gate)  # no hysteresis: a fair count
-            need = base if good is not None and angle_between_deg(pose[0], good.pose[0]) <= gcfg.near_deg \
-                and (not centre_near or self._near_centre(pose, good, frame.t)) \
-                else max(base, m + MIN_GAIN)
-            if len(r1) < need or float(np.mean(k1)) >= MAX_COST * gate:
-                return None
-            return r1, c1, k1
-
-        cand = None
+        tracker, search = self.tracker, self.tracker.search
+        K, rec, X3, w3 = ctx.K, ctx.rec, ctx.X3, ctx.w3
+        good = self._good(frame.t)
         if good is not None:
-            pose = good.pose
-            for _ in range(2):
-                r0, c0, _, _ = tracker.assign(ctx, pose, gcfg.gate)
-                pose = search.fit_pairs(X3, w3, rec.x2, rec.w2, rec.size, r0, c0, K, pose) if len(r0) else None
-                if pose is None:
-                    break
-            if pose is not None and judge(pose) is not None:
-                cand = pose
+            pose = self._refit_loose(ctx, good.pose)
+            if pose is not None and self._judge(ctx, pose, res, n_usable, good) is not None:
                 counts["good"] = counts.get("good", 0) + 1
-        if cand is None:
-            counts["search"] = counts.get("search", 0) + 1
-            extra = [pred] + ([res.pose] if res is not None else []) + ([good.pose] if good is not None else [])
-            bp = search.body_pose_cost(X3, w3, rec.x2, rec.w2, K, frame.image_size, usable)
-            om = search.opt_match(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=gcfg.gate, extra=extra)
-            if om is None or len(om.rows) < base - 1:
-                return res
-            pose1, _, _ = search.pose_from_pairs(X3, w3, rec.x2, rec.w2, om.rows, om.cols, K, init=om.pose)
-            if pose1 is None or judge(pose1) is None:
-                return res
-            cand = pose1
-        r1, c1, _ = judge(cand)
+                return self._take(ctx, res, pose, n_usable, good)
+        counts["search"] = counts.get("search", 0) + 1
+        extra = [pred] + ([res.pose] if res is not None else []) + ([good.pose] if good is not None else [])
+        bp = search.body_pose_cost(X3, w3, rec.x2, rec.w2, K, frame.image_size, usable)
+        self.pending = (search.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=gcfg.gate,
+                                               extra=extra), ctx, tracker.tracked_frames)
+        steps = cfg.search.steps_per_frame
+        if steps <= 0:
+            return self._advance(ctx, res, n_usable, 0)
+        spent = math.ceil(SIMILARITY_STEPS_PER_PAIR * len(ctx.lids) * len(rec.tids))
+        return self._advance(ctx, res, n_usable, steps - spent) if spent < steps else res
+
+    def searching(self) -> bool:
+        """Whether a sliced guard search is in progress."""
+        return self.pending is not None
+
+    # ------------------------------------------------------------------ parts
+    def _good(self, t: float) -> HeldPose | None:
+        """The last good pose when at most :data:`GOOD_S` old at camera time ``t``."""
+        return self.good_pose if self.good_pose is not None and t - self.good_pose.t <= GOOD_S else None
+
+    def _refit_loose(self, ctx: FrameContext, pose):
+        """``pose`` refitted twice on the people it matches in ``ctx`` under the loose gate -> (R, t) or None."""
+        rec = ctx.rec
+        for _ in range(2):
+            r0, c0, _, _ = self.tracker.assign(ctx, pose, self.config.guards.gate)
+            pose = self.tracker.search.fit_pairs(ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, r0, c0, ctx.K, pose) \
+                if len(r0) else None
+            if pose is None:
+                return None
+        return pose
+
+    def _judge(self, ctx: FrameContext, pose, res: Refined | None, n_usable: int, good: HeldPose | None):
+        """-> (rows, cols, costs) of ``pose`` on ``ctx`` under the tight gate (no hysteresis: a fair count) when it
+        passes (``check``'s rule), else None."""
+        gcfg = self.config.guards
+        gate = self.config.gate
+        m = 0 if res is None else len(res.rows)
+        base = max(m + 1, n_usable // 2 + 1)
+        # a camera without K: the depth of its centre follows its focal length estimate, so "near" is by angle only
+        centre_near = gcfg.near_m > 0 and not self.tracker.calib.estimate_focal(ctx.frame)
+        r1, c1, k1, _ = self.tracker.assign(ctx, pose, gate)
+        need = base if good is not None and angle_between_deg(pose[0], good.pose[0]) <= gcfg.near_deg \
+            and (not centre_near or self._near_centre(pose, good, ctx.frame.t)) \
+            else max(base, m + MIN_GAIN)
+        if len(r1) < need or float(np.mean(k1)) >= MAX_COST * gate:
+            return None
+        return r1, c1, k1
+
+    def _advance(self, ctx: FrameContext, res: Refined | None, n_usable: int, steps: int | None = None):
+        """The pending search's next ``steps`` steps (default ``search.steps_per_frame``; 0: all); once it is done, its
+        pose judged on ``ctx``'s frame -> ``res`` or the candidate's fit."""
+        gen, ctx0, tracked0 = self.pending
+        if self.tracker.tracked_frames < tracked0:  # the tracking it was searched for has been restarted
+            self.pending = None
+            return res
+        done, om = advance_steps(gen, self.config.search.steps_per_frame if steps is None else steps)
+        if not done:
+            return res
+        self.pending = None
+        m = 0 if res is None else len(res.rows)
+        if om is None or len(om.rows) < max(m + 1, n_usable // 2 + 1) - 1:
+            return res
+        rec0 = ctx0.rec
+        pose1, _, _ = self.tracker.search.pose_from_pairs(ctx0.X3, ctx0.w3, rec0.x2, rec0.w2, om.rows, om.cols,
+                                                          ctx0.K, init=om.pose)
+        if pose1 is not None and ctx0.rec is not ctx.rec:
+            pose1 = self._refit_loose(ctx, pose1)  # searched on an earlier frame: carried to this one
+        good = self._good(ctx.frame.t)
+        if pose1 is None or self._judge(ctx, pose1, res, n_usable, good) is None:
+            return res
+        return self._take(ctx, res, pose1, n_usable, good)
+
+    def _take(self, ctx: FrameContext, res: Refined | None, cand, n_usable: int, good: HeldPose | None):
+        """A candidate that passed :meth:`_judge` -> ``res`` when it is the tracked solution itself, else its fit
+        (the filter restarted on it)."""
+        tracker, rec, lids = self.tracker, ctx.rec, ctx.lids
+        m = 0 if res is None else len(res.rows)
+        r1, c1, _ = self._judge(ctx, cand, res, n_usable, good)
         if res is not None and (angle_between_deg(cand[0], res.pose[0]) < SAME_DEG or (
                 len(r1) < m + MIN_GAIN and m >= 3 and
                 set(zip(res.rows.tolist(), res.cols.tolist())) <= set(zip(r1.tolist(), c1.tolist())))):
             # the tracked solution itself, a person missing, not a wrong pose (the candidate keeps the >= 3
             # tracked matches and adds one): keep its filter and static pool; one extra match is no better evidence
-            counts["same"] = counts.get("same", 0) + 1
+            self.counts["same"] = self.counts.get("same", 0) + 1
             return res
         for a, b in zip(r1, c1):
             tracker.pairs.pairs[int(rec.tids[b])] = int(lids[a])
-        res2 = tracker.refine(ctx, cand, gate, init_filter=True)
+        res2 = tracker.refine(ctx, cand, self.config.gate, init_filter=True)
         if res2 is None:
             return res
-        counts["switched"] += 1
+        self.counts["switched"] += 1
         return res2

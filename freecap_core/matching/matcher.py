@@ -387,6 +387,7 @@ class CameraMatcher:
             self.acquisition.remember_loss(HeldPose(Pose(*tracker.filter.pose()), tracker.last_good_t),
                                            tracker.fit_motion())
         tracker.lose()
+        self.guard.reset()  # a sliced guard search is about the tracking given up
         self.ambiguity.reset()
         self.calibration.running = None  # a refit in progress is about the tracking just given up
         self.pairs.pairs.clear()
