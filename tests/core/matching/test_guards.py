@@ -76,3 +76,41 @@ def test_the_guard_does_not_take_a_pose_metres_from_the_good_one_as_near_it():
 
     stream_camera(sc, "phone0", MatchingConfig(refit_steps_per_frame=0), 3.1, check)
     assert count["wrong"] <= 3 and count["right"] > 100
+
+
+def test_a_guard_search_sliced_over_calls_still_replaces_the_wrong_pose():
+    # the turned-filter case above with the last good pose forgotten, so that the guard must search, the degraded
+    # search held off (tracking.degrade_frames = 50: it would replace the pose after 3 bad frames), and
+    # search.steps_per_frame = 8: the search (5 x 5 SQPnP proposals, their scoring and refinements, ~35 steps) spans
+    # several calls, the tracked fit standing in between; the pose it finds on the frame it searched is refitted on
+    # the current frame and replaces the wrong one there. Checked on scene seeds 0 and 1: the search is in progress after 5
+    # calls, the guard switches once, 6 frames after the turn, and from then on all 5 people are matched right in
+    # every frame (>= 4 asserted; unsliced, the switch is on the turned frame itself).
+    from freecap_core.geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix
+    from freecap_core.matching import SearchConfig, TrackingConfig
+
+    sc = make_scene(0, P=5, seconds=3.0, moving=True)
+    m = CameraMatcher("cam0", MatchingConfig(search=SearchConfig(steps_per_frame=8),
+                                             tracking=TrackingConfig(degrade_frames=50)))
+    ests, k_turn, calls_searching = [], None, 0
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        if k_turn is None and f.t >= 2.0:
+            x = m.tracker.filter.x
+            R = opencv_rvec_to_matrix(x[:3])
+            R2 = Rotation.from_euler("y", 30, degrees=True).as_matrix() @ R
+            m.tracker.filter.x = np.concatenate([opencv_matrix_to_rvec(R2), R2 @ (R.T @ x[3:6]), np.zeros(6)])
+            m.guard.good_pose = None
+            k_turn = len(ests)
+        switched = m.guard.counts["switched"]
+        ests.append(m.process(f))
+        calls_searching += m.guard.searching()
+        if k_turn is not None and m.guard.counts["switched"] > switched:
+            k_switch = len(ests)
+    assert m.guard.counts["search"] >= 1 and m.guard.counts["switched"] == 1
+    right = [sum(int(pid[d] == lid) for lid, d in e.matches)
+             for e, pid in zip(ests[k_switch:k_switch + 8], sc.det_person[k_switch:k_switch + 8])]
+    assert calls_searching >= 2  # sliced: the search was in progress after more than one call
+    assert all(c >= 4 for c in right), right
