@@ -105,15 +105,17 @@ def solve_sqpnp(X: np.ndarray, x: np.ndarray, K: np.ndarray, *, clean: bool = Fa
     return R, t
 
 
-def refine_lm(X, x, K, R, t, *, iterations: int = 20, clean: bool = False):
+def refine_lm(X, x, K, R, t, *, iterations: int = 20, clean: bool = False, rvec=None):
     """Levenberg-Marquardt refinement of (R, t) on the given correspondences -> (R, t) or None.
 
     ``clean=True`` skips the finiteness check: the caller guarantees finite, C-contiguous float64
-    X (N, 3), x (N, 2), K (3, 3) and R (the matcher's per-frame path)."""
+    X (N, 3), x (N, 2), K (3, 3) and R (the matcher's per-frame path). ``rvec`` (3,): R's rotation vector
+    (``opencv_matrix_to_rvec(R)``) when the caller has it, saving the conversion (the refits start every
+    candidate's fit of a frame from the same pose)."""
     X, x = _usable(X, x, clean)
     if X is None:
         return None
-    rvec = opencv_matrix_to_rvec(R).reshape(3, 1)
+    rvec = (opencv_matrix_to_rvec(R) if rvec is None else np.array(rvec, np.float64)).reshape(3, 1)
     tvec = np.array(t, np.float64).reshape(3, 1)
     try:
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, iterations, 1e-10)

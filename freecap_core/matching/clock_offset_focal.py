@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..frames import CameraKeypoints
+from ..geometry import opencv_matrix_to_rvec
 from ..pnp import MIN_POINTS, refine_lm, solve_sqpnp
 from ..timesync import LidarBuffer, minimize_bounded_steps, search_offset_steps
 from .config import MatchingConfig, RefitConfig
@@ -295,7 +296,20 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
         if not Xx:
             continue
         X, x = Xx
-        pose = refine_lm(X, x, K, *init, iterations=CALIB_LM_ITERATIONS) if init is not None else None
+        pose = None
+        if init is not None:
+            # the same start at every candidate: its rotation vector, and the pairs' finiteness, once per refit
+            rv = cache.get(("rvec", i)) if cache is not None else None
+            if rv is None:
+                rv = opencv_matrix_to_rvec(init[0])
+                if cache is not None:
+                    cache[("rvec", i)] = rv
+            clean = cache.get(("finite", i, offset)) if cache is not None else None
+            if clean is None:
+                clean = bool(np.isfinite(X).all() and np.isfinite(x).all())
+                if cache is not None:
+                    cache[("finite", i, offset)] = clean
+            pose = refine_lm(X, x, K, *init, iterations=CALIB_LM_ITERATIONS, clean=clean, rvec=rv)
         if pose is None:
             pose = solve_sqpnp(X, x, K)
             pose = refine_lm(X, x, K, *pose) if pose is not None else None
