@@ -88,6 +88,7 @@ class StaticPool:
         self.disagree = 0  # net count of frames that disagree with the pooled pose (static -> moving at leave_frames)
         self._voted_t = -np.inf
         self._last: np.ndarray | None = None
+        self._tried = False  # a solve has had enough frames since the last clear (later ones run every ``every``)
         self.cov: np.ndarray | None = None  # (6, 6) covariance of the pooled (rvec, tvec) while static
         self.median_error = 0.0  # px: the pooled fit's median re-projection error
         self.last_drift = (float("nan"), float("nan"))
@@ -103,6 +104,7 @@ class StaticPool:
         self.static = False
         self.disagree = 0
         self._last = None
+        self._tried = False
         self.cov = None
         self.focal = None
 
@@ -176,8 +178,10 @@ class StaticPool:
         if self.static and t != self._voted_t:
             self._voted_t = t
             self._vote(self._agrees(i))
-        if self.k % self.every and self._last is not None:
-            return self._last.copy() if self.static else None  # re-solved every ``every`` frames (speed)
+        if self.k % self.every and (self._last is not None or self._tried):
+            # re-solved every ``every`` frames (speed), also while the last solve found the camera moving (a moving
+            # camera's drift test, and a shaking one's pooled fit, ran on every frame before)
+            return self._last.copy() if self.static and self._last is not None else None
         self._last = self._solve(t)
         return None if self._last is None else self._last.copy()
 
@@ -207,6 +211,7 @@ class StaticPool:
         if span < self.min_span_s:
             self.static = False
             return None
+        self._tried = True  # enough frames: the next solve waits for its turn (``every``)
         # leaving slowly: the robust drift of the per-frame poses -- unless the focal length is being estimated,
         # whose updates move per-frame centres along the optical axis (no evidence of motion: the disagreement
         # count, which compares re-projections, still sees a camera that moves)
