@@ -101,6 +101,7 @@ class PoseTracker:
         self.prev_matched = 0
         self.prediction = None  # the filter's prediction for the first refinement of a frame
         self._pw_cache = None
+        self._dist_cache = None  # (pose, record, w3, x2, joint distances (P, D, J)) of the last mirror check
         self.last_gate_cost = np.ones((0, 0))  # gate-test costs (P, D) of the last assign()
         self.state_hist: deque = deque(maxlen=64)  # (t, filter state (6,)) of the last tracked frames
         self.bad_frames = 0
@@ -137,13 +138,13 @@ class PoseTracker:
         if len(X3) == 0 or len(rec.x2) == 0:
             e = np.zeros(0, np.int64)
             return TrackedAssignment(e, e, np.zeros(0), np.zeros((0, NUM_PCM)))
-        pw = self._pw_cache
-        if pw is None or pw[0] is not w3 or pw[1] is not rec:
-            # the pair weights depend on the frame only: computed once for the (up to 4) assignments of a frame
-            pw = self._pw_cache = (w3, rec, *pair_weights(w3, rec.w2, TRACK_MIN_JOINTS))
-        W, sw, okp = pw[2:]
-        u, v = project_pinhole_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], K)
-        dist = joint_distances(u[0], v[0], rec.x2, rec.size)                     # (P, D, J)
+        W, sw, okp = self._pair_weights(w3, rec)
+        dc = self._dist_cache
+        if dc is not None and dc[0] is pose and dc[1] is rec and dc[2] is w3 and dc[3] is rec.x2:
+            dist = dc[4]  # this pose's joint distances on this frame, from the mirror check just before
+        else:
+            u, v = project_pinhole_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], K)
+            dist = joint_distances(u[0], v[0], rec.x2, rec.size)                 # (P, D, J)
         cost = np.where(okp, (dist * W).sum(-1) / sw, 1.0)
         c = cost
         pairs = self.pairs.pairs
@@ -157,6 +158,14 @@ class PoseTracker:
         rows, cols = rows[keep], cols[keep]
         self.last_gate_cost = cost
         return TrackedAssignment(rows, cols, cost[rows, cols], dist[rows, cols])
+
+    def _pair_weights(self, w3, rec):
+        """The pair weights (W, sw, ok) of LiDAR weights ``w3`` and ``rec``'s camera people: they depend on the frame
+        only, so they are computed once for the mirror check and the (up to 4) assignments of a frame."""
+        pw = self._pw_cache
+        if pw is None or pw[0] is not w3 or pw[1] is not rec:
+            pw = self._pw_cache = (w3, rec, *pair_weights(w3, rec.w2, TRACK_MIN_JOINTS))
+        return pw[2:]
 
     def expected(self, ctx: FrameContext, pose) -> int:
         """How many usable camera people could be matched: min(usable detections, LiDAR people in view)."""
@@ -302,9 +311,12 @@ class PoseTracker:
             return 0
         u, v = project_pinhole_uv(X3, np.asarray(pose[0], float)[None], np.asarray(pose[1], float)[None], ctx.K)
         x2m, w2m = rec.x2[:, PCM_MIRROR], rec.w2[:, PCM_MIRROR]
-        W, sw, okp = pair_weights(w3, rec.w2, TRACK_MIN_JOINTS)
+        W, sw, okp = self._pair_weights(w3, rec)
         Wm, swm, _ = pair_weights(w3, w2m, TRACK_MIN_JOINTS)
-        cost = np.where(okp, (joint_distances(u[0], v[0], rec.x2, rec.size) * W).sum(-1) / sw, 1.0).min(0)
+        dist = joint_distances(u[0], v[0], rec.x2, rec.size)
+        # kept for the assignment under the same pose that follows (unless a detection is mirrored below)
+        self._dist_cache = (pose, rec, w3, rec.x2, dist)
+        cost = np.where(okp, (dist * W).sum(-1) / sw, 1.0).min(0)
         cost_m = np.where(okp, (joint_distances(u[0], v[0], x2m, rec.size) * Wm).sum(-1) / swm, 1.0).min(0)
         flip = (cost_m < gate) & (cost_m < SWAP_RATIO * cost)
         if flip.any():
