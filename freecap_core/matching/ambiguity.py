@@ -8,8 +8,19 @@ one (more than :data:`DISTINCT_DEG` or :data:`DISTINCT_M` from the tracked pose)
 the gated assignment totals that compare poses in OptMatch: margin = (rival - tracked) / gate.
 :class:`AmbiguityCheck` keeps the rivals within :data:`MARGIN_GATES` (half a person: the rival explains the
 frame nearly as well), carries them with the camera's motion, re-scores them on later frames and says
-``ambiguous`` while one keeps up; also while the pose covariance is wider than the benchmark's notion of a right pose (2 sigma > 5 deg or 1 m), or while the
-focal length of a camera without K is known to worse than :data:`FOCAL_REL_SIGMA`.
+``ambiguous`` while one keeps up; also while the pose covariance is wider than the benchmark's notion of a right pose
+(2 sigma > 5 deg or 1 m), or while the focal length of a camera without K is known to worse than
+:data:`FOCAL_REL_SIGMA`.
+
+The flip hypotheses (:func:`flip_hypotheses`, :class:`FlipEvidence`) are tested at every check whatever the number
+of people: the camera turned 180 deg about the people's vertical through their centroid (it sees them from the
+other side: with two people their image positions swap and every body looks left-right mirrored, an exact
+ambiguity under orthographic projection) and the depth flip of the tracked pose through the people's best-fit plane
+(the planar PnP ambiguity), each re-assigned with every detection taken as detected or left-right swapped, and
+refitted. Each is scored against the tracked pose by a robust (Cauchy) re-projection cost in the fit's own noise
+units; the log-likelihood ratios add up over the last :data:`EVIDENCE_CHECKS` checks, and the data tell the two
+apart once one pose is :data:`FLIP_ODDS` times better explained: until then the camera is ``ambiguous``; when it
+is the flip, the matcher takes it.
 
 Shapes as in :mod:`~freecap_core.matching.optmatch`.
 """
@@ -17,13 +28,17 @@ Shapes as in :mod:`~freecap_core.matching.optmatch`.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
-from ..geometry import angle_between_deg
+from ..bodypose import PCM_MIRROR
+from ..geometry import angle_between_deg, project_pinhole_uv
 from ..timesync import run_steps
-from .costs import assign
-from .optmatch import REFINE_TOP, PairScorer, proposal_pairs, proposal_poses_steps, refine_steps
+from .costs import MIN_JOINTS, assign
+from .optmatch import REFINE_TOP, PairScorer, fit_pairs, proposal_pairs, proposal_poses_steps, refine_steps
+from .types import Pose
 
 DISTINCT_DEG = 5.0  # a competing pose this far in rotation (deg) ...
 DISTINCT_M = 1.0  # ... or centre (m) from the tracked one is a different solution
@@ -35,6 +50,12 @@ MAX_RIVALS = 3
 COV_ROT_DEG = 5.0  # 2 sigma of the rotation wider than this: the data do not single the pose out
 COV_CENTRE_M = 1.0  # 2 sigma of the centre wider than this (m)
 FOCAL_REL_SIGMA = 0.05  # a focal length known to worse than 5 % (1 sigma) is ambiguous
+FLIP_ODDS = 99.0  # two poses are told apart once one explains the checked frames 99 times better (likelihood ratio)
+EVIDENCE_CHECKS = 6  # the flip evidence of the last 6 checks (30 tracked frames) adds up; older checks are forgotten
+CAUCHY_C = 2.385  # the robust cost's scale, in sigmas (Cauchy, 95 % efficient under Gaussian noise; the static pool's)
+MAD_TO_SIGMA = 1.1774  # median |e| of a 2D Gaussian error = 1.1774 sigma (per coordinate)
+FOLLOW_DEG = 45.0  # a tracked pose this far (deg) from the last checked one and its flips: the evidence starts over
+FLIP_REFITS = 3  # assign -> LM fit rounds of a flip hypothesis (a flip starts a few degrees off: 2-3 converge)
 
 
 def pose_total(X3, w3, x2, w2, size, K, pose, *, gate: float) -> float:
@@ -95,34 +116,47 @@ class AmbiguityCheck:
     0.5 s). A mirror that fits one frame only (the common case with two people) dies at the next check; a
     second solution that the people in view keep allowing does not."""
 
-    def __init__(self, gate: float, inlier_frac: float):
+    def __init__(self, gate: float, inlier_frac: float, inflation: float = 2.0):
         self.gate, self.inlier_frac = gate, inlier_frac
         self.rivals: list[list] = []  # [pose (R, t) at the last check, checks survived]
         self.since = CHECK_EVERY
         self._last_pose = None
         self.young = 0  # checks since the track (re)started
+        self.flips = FlipEvidence(inflation, inlier_frac)
 
     def reset(self) -> None:
         self.rivals.clear()
         self.since = CHECK_EVERY
         self._last_pose = None
         self.young = 0  # checks since the track (re)started
+        self.flips.reset()
+
+    def flip_taken(self, name: str) -> None:
+        """The matcher took the flip ``name`` (:attr:`FlipEvidence.take`): the rivals were about the old pose."""
+        self.flips.taken(name)
+        self.rivals.clear()
+        self._last_pose = None
 
     def update(self, ctx, pose, n_matched: int) -> None:
-        """A tracked frame with ``n_matched`` people matched under ``pose``: every :data:`CHECK_EVERY` frames while
-        at most :data:`CHECK_MAX_PEOPLE` are matched (more: rivals are dropped; a distinct pose explaining them
-        all was never seen in the training scenes, and the search would cost a full OptMatch)."""
-        if n_matched > CHECK_MAX_PEOPLE:
+        """A tracked frame with ``n_matched`` people matched under ``pose``: every :data:`CHECK_EVERY` frames the flip
+        hypotheses (whatever the number of people; :attr:`flips`, whose ``take`` the matcher reads after this
+        call), and the proposals' rivals while at most :data:`CHECK_MAX_PEOPLE` are matched (more: rivals are
+        dropped; the search would cost a full OptMatch)."""
+        self.flips.take = None
+        many = n_matched > CHECK_MAX_PEOPLE
+        if many:
             self.rivals.clear()
             self._last_pose = None
-            return
         self.since += 1
         if self.since < CHECK_EVERY:
             return
         self.since = 0
-        self.young += 1
         rec = ctx.rec
         args = (ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K)
+        self.flips.check(*args, pose)
+        if many:
+            return
+        self.young += 1
         scorer = PairScorer(*args)  # the frame's pair weights, once for the tracked pose and every rival
         R1, t1 = np.asarray(pose[0], float), np.asarray(pose[1], float)
         base = scorer.total((R1, t1), self.gate)
@@ -146,8 +180,9 @@ class AmbiguityCheck:
     @property
     def competing(self) -> bool:
         """A rival solution has kept explaining the checked frames about as well as the tracked pose (or, while the
-        track is younger than :data:`RIVAL_CHECKS` checks, any rival: nothing has told them apart yet)."""
-        return any(age >= RIVAL_CHECKS or self.young <= RIVAL_CHECKS for _, age in self.rivals)
+        track is younger than :data:`RIVAL_CHECKS` checks, any rival: nothing has told them apart yet), or a flip
+        hypothesis is not told apart from the tracked pose (:attr:`FlipEvidence.undecided`)."""
+        return self.flips.undecided or any(age >= RIVAL_CHECKS or self.young <= RIVAL_CHECKS for _, age in self.rivals)
 
 
 def pose_widely_uncertain(cov) -> bool:
@@ -157,3 +192,231 @@ def pose_widely_uncertain(cov) -> bool:
     sr = math.sqrt(max(float(np.linalg.eigvalsh(cov[:3, :3])[-1]), 0.0))
     sc = math.sqrt(max(float(np.linalg.eigvalsh(cov[3:, 3:])[-1]), 0.0))
     return 2 * math.degrees(sr) > COV_ROT_DEG or 2 * sc > COV_CENTRE_M
+
+
+# --------------------------------------------------------------------------- the flip hypotheses
+def flip_hypotheses(pose, X3, w3) -> list[tuple[str, Pose]]:
+    """The tracked pose's structural rivals for the people ``X3`` (P, 15, 3) m, ``w3`` (P, 15) (those it matched)
+    -> [(name, Pose)]:
+
+    * ``turned``: the camera turned 180 deg about the people's vertical (the mean mid-hip -> mid-shoulder direction)
+      through their centroid Xc: R' = R Q, t' = t + R (Xc - Q Xc), Q = 2 u u^T - I. It sees the people from the
+      other side; under orthographic projection it sees their image mirrored about their centroid (two people swap
+      places, every body looks left-right swapped);
+    * ``depth_flip``: the tracked pose reflected in depth through the people's best-fit plane (normal n, the scatter's
+      smallest axis): R' = diag(1, 1, -1) R S, S = I - 2 n n^T, the centroid kept where it is in the camera (the
+      planar PnP ambiguity: the same orthographic image of points on the plane).
+
+    Empty when the people give no vertical or fewer than 3 joints."""
+    R, t = np.asarray(pose[0], float), np.asarray(pose[1], float)
+    seen = w3 > 0
+    if seen.sum() < 3:
+        return []
+    pts = X3[seen]
+    Xc = pts.mean(0)
+    both = (w3[:, 12] > 0) & (w3[:, 13] > 0)
+    up = (X3[both, 13] - X3[both, 12]).sum(0)
+    out = []
+    if np.linalg.norm(up) > 1e-6:
+        u = up / np.linalg.norm(up)
+        Q = 2.0 * np.outer(u, u) - np.eye(3)
+        out.append(("turned", Pose(R @ Q, t + R @ (Xc - Q @ Xc))))
+    n = np.linalg.eigh(np.cov((pts - Xc).T))[1][:, 0]
+    Rd = np.diag([1.0, 1.0, -1.0]) @ R @ (np.eye(3) - 2.0 * np.outer(n, n))
+    out.append(("depth_flip", Pose(Rd, R @ Xc + t - Rd @ Xc)))
+    return out
+
+
+class RobustFit:
+    """One pose's robust explanation of a frame: every camera person assigned to a LiDAR person (taken as detected or
+    left-right swapped, whichever fits) or left unmatched, under the Cauchy cost in units of sigma px:
+
+        E = sum over matched joints of w3 w2 rho(min(|e|, s_d) / sigma),  rho(r) = c^2 log(1 + (r / c)^2)
+
+    (c = :data:`CAUCHY_C`; s_d the person's size px: a joint is never charged more than a person's size); a camera
+    person left unmatched costs rho(s_d / sigma) for each of its joints (weight w2 x the LiDAR people's best w3).
+    For small errors rho(r) ~ r^2: E / 2 is a negative log-likelihood, and E differences between poses scored with
+    the same sigma compare them in the fit's own noise units.
+
+    Attributes: ``E``; ``rows``, ``cols`` (M,) the matched (LiDAR, camera) people; ``swapped`` (M,) bool;
+    ``median_px``: the median joint error of the matched people (inf when none)."""
+
+    def __init__(self, X3, w3, x2, w2, size, K, pose, sigma: float):
+        R, t = np.asarray(pose[0], float), np.asarray(pose[1], float)
+        P, D = len(X3), len(x2)
+        u, v = project_pinhole_uv(X3, R[None], t[None], K)
+        costs, errs, ws = [], [], []
+        for xx, ww in ((x2, w2), (x2[:, PCM_MIRROR], w2[:, PCM_MIRROR])):
+            du = u[0][:, None, :] - xx[None, :, :, 0]
+            dv = v[0][:, None, :] - xx[None, :, :, 1]
+            e = np.sqrt(du * du + dv * dv)
+            e = np.fmin(np.where(np.isfinite(e), e, np.inf), size[None, :, None])  # behind the camera: a size
+            W = w3[:, None, :] * ww[None]
+            enough = ((w3[:, None, :] > 0) & (ww[None] > 0)).sum(-1) >= MIN_JOINTS
+            c = (W * rho(e / sigma)).sum(-1)
+            costs.append(np.where(enough, c, np.inf))
+            errs.append(e)
+            ws.append(W)
+        self.swapped_all = costs[1] < costs[0]
+        cost = np.where(self.swapped_all, costs[1], costs[0])
+        wbest = w3.max(0) if P else np.zeros(w2.shape[1])
+        U = (w2 * wbest[None]).sum(-1) * rho(size / sigma)  # (D,) a camera person left unmatched
+        big = 1e18
+        M = np.full((P + D, D), big)
+        M[:P] = np.where(np.isfinite(cost), cost, big)
+        M[P + np.arange(D), np.arange(D)] = U
+        r, k = linear_sum_assignment(M)
+        keep = r < P
+        self.E = float(M[r, k].sum())
+        self.rows, self.cols = r[keep].astype(np.int64), k[keep].astype(np.int64)
+        self.swapped = self.swapped_all[self.rows, self.cols]
+        if len(self.rows):
+            e = np.where(self.swapped[:, None], errs[1][self.rows, self.cols], errs[0][self.rows, self.cols])
+            w = np.where(self.swapped[:, None], ws[1][self.rows, self.cols], ws[0][self.rows, self.cols])
+            self.median_px = float(np.median(e[w > 0])) if (w > 0).any() else math.inf
+        else:
+            self.median_px = math.inf
+
+
+def rho(r):
+    """The Cauchy cost c^2 log(1 + (r / c)^2) of normalised errors r (any shape); ~ r^2 for small r."""
+    return CAUCHY_C ** 2 * np.log1p((r / CAUCHY_C) ** 2)
+
+
+def noise_sigma(fit: RobustFit) -> float:
+    """The per-coordinate noise sigma px of a fit from its median joint error (at least 1 px)."""
+    return max(fit.median_px / MAD_TO_SIGMA, 1.0) if math.isfinite(fit.median_px) else math.inf
+
+
+def refit_flip(X3, w3, x2, w2, size, K, pose, sigma: float, *, inlier_frac: float) -> tuple[Pose, RobustFit]:
+    """A flip hypothesis refitted: :data:`FLIP_REFITS` rounds of robust assignment (detections as detected or
+    swapped) and an LM fit on the matched pairs, kept while the robust cost falls -> (pose, its fit)."""
+    fit = RobustFit(X3, w3, x2, w2, size, K, pose, sigma)
+    for _ in range(FLIP_REFITS):
+        if len(fit.rows) == 0:
+            break
+        xs = np.array(x2)
+        ws = np.array(w2)
+        sw = fit.cols[fit.swapped]
+        xs[sw] = x2[sw][:, PCM_MIRROR]
+        ws[sw] = w2[sw][:, PCM_MIRROR]
+        p = fit_pairs(X3, w3, xs, ws, size, fit.rows, fit.cols, K, pose, inlier_frac=inlier_frac)
+        if p is None:
+            break
+        f2 = RobustFit(X3, w3, x2, w2, size, K, p, sigma)
+        if not f2.E < fit.E:
+            break
+        pose, fit = Pose(*p), f2
+    return Pose(*pose), fit
+
+
+class FlipEvidence:
+    """The evidence of one camera's track for its flip hypotheses (:func:`flip_hypotheses`) against the tracked pose.
+
+    At every check each flip is refitted (:func:`refit_flip`) and scored with the tracked pose by :class:`RobustFit`
+    with one sigma, the better-explaining pose's (the fit's own noise), and the check's log-likelihood ratio is
+
+        l = (E_flip - E_tracked) / (2 k)
+
+    (k = ``meas_inflation``, the pose filter's allowance for joint errors correlated within a person; l > 0: the
+    tracked pose is better explained). The evidence is the sum of l over the last :data:`EVIDENCE_CHECKS` checks, per
+    hypothesis; with threshold L = ln :data:`FLIP_ODDS`:
+
+    * every hypothesis's evidence > L: the data single the tracked pose out;
+    * some evidence within [-L, L]: the two are not told apart yet -- ``ambiguous``;
+    * some evidence < -L: the flip is the better explanation -- :attr:`take` holds it, the matcher takes it, and that
+      hypothesis's evidence is negated (the old pose is now its flip).
+
+    ``counts``: checks run, flips taken (``taken``), checks that ended ambiguous."""
+
+    def __init__(self, inflation: float, inlier_frac: float):
+        self.inflation, self.inlier_frac = float(inflation), float(inlier_frac)
+        self.evidence: dict[str, deque] = {}
+        self.take: tuple[str, Pose, RobustFit] | None = None
+        self.last: dict[str, float] = {}  # the latest check's log-likelihood ratio per hypothesis
+        self.counts = {"checks": 0, "taken": 0, "followed": 0, "ambiguous": 0}
+        self._checked = None  # (the pose at the last check, its flip hypotheses {name: Pose})
+
+    def reset(self) -> None:
+        self.evidence.clear()
+        self.take = None
+        self.last = {}
+        self._checked = None
+
+    def total(self, name: str) -> float:
+        return float(sum(self.evidence.get(name, ())))
+
+    @property
+    def undecided(self) -> bool:
+        """A flip hypothesis whose evidence lies within +-ln(FLIP_ODDS): the data do not tell it from the tracked pose."""
+        L = math.log(FLIP_ODDS)
+        return any(abs(sum(q)) <= L for q in self.evidence.values())
+
+    def check(self, X3, w3, x2, w2, size, K, pose) -> None:
+        """One check on a frame (shapes as in :mod:`~freecap_core.matching.optmatch`) under the tracked ``pose``: add
+        each hypothesis's log-likelihood ratio; :attr:`take` is set when a flip's evidence falls below -ln(FLIP_ODDS)."""
+        self.take = None
+        if len(X3) == 0 or len(x2) == 0:
+            return
+        self._follow(pose)
+        self.counts["checks"] += 1
+        s0 = noise_sigma(RobustFit(X3, w3, x2, w2, size, K, pose, 1.0))
+        if not math.isfinite(s0):
+            return
+        # the tracked pose gets the same robust refit on this frame as its flips (it is the filter's smoothed pose:
+        # compared as it stands, a flip fitted to the frame alone would win on one person's noise)
+        tp, tracked = refit_flip(X3, w3, x2, w2, size, K, pose, s0, inlier_frac=self.inlier_frac)
+        if len(tracked.rows) == 0:
+            return
+        L = math.log(FLIP_ODDS)
+        best = None
+        self.last = {}
+        hyps = {}
+        for name, hyp in flip_hypotheses(pose, X3[tracked.rows], w3[tracked.rows]):
+            hyps[name] = hyp
+            hp, hf = refit_flip(X3, w3, x2, w2, size, K, hyp, s0, inlier_frac=self.inlier_frac)
+            if not distinct(hp, tp):
+                continue  # the flip refitted back onto the tracked pose: no rival
+            sigma = min(noise_sigma(tracked), noise_sigma(hf))  # in the better-explaining pose's noise units
+            e0 = RobustFit(X3, w3, x2, w2, size, K, tp, sigma).E
+            hf = RobustFit(X3, w3, x2, w2, size, K, hp, sigma)
+            ll = (hf.E - e0) / (2.0 * self.inflation)
+            self.last[name] = ll
+            q = self.evidence.setdefault(name, deque(maxlen=EVIDENCE_CHECKS))
+            q.append(ll)
+            if sum(q) < -L and (best is None or sum(q) < best[0]):
+                best = (sum(q), name, hp, hf)
+        self._checked = (Pose(np.asarray(pose[0], float), np.asarray(pose[1], float)), hyps)
+        if best is not None:
+            _, name, hp, hf = best
+            self.take = (name, hp, hf)
+        elif self.undecided:
+            self.counts["ambiguous"] += 1
+
+    def _follow(self, pose) -> None:
+        """Keep the evidence about the pose now tracked: a pose that moved onto one of the last check's flips (a
+        search, the guard, a restart elsewhere in the matcher) negates that flip's evidence; one that is near neither
+        the last checked pose nor a flip of it (> :data:`FOLLOW_DEG`) starts the evidence over."""
+        if self._checked is None:
+            return
+        last, hyps = self._checked
+        R = np.asarray(pose[0], float)
+        near = {name: angle_between_deg(R, h.R) for name, h in hyps.items()}
+        d_last = angle_between_deg(R, last.R)
+        name = min(near, key=near.get) if near else None
+        if name is not None and near[name] < d_last and near[name] <= FOLLOW_DEG:
+            self.taken(name, count=False)
+        elif d_last > FOLLOW_DEG:
+            self.evidence.clear()
+
+    def taken(self, name: str, count: bool = True) -> None:
+        """The matcher took the flip ``name``: the old pose is the new pose's flip, with the evidence negated."""
+        q = self.evidence.get(name)
+        if q is not None:
+            self.evidence[name] = deque((-v for v in q), maxlen=EVIDENCE_CHECKS)
+        for other in list(self.evidence):
+            if other != name:
+                self.evidence.pop(other)  # about a pose no longer tracked
+        self.take = None
+        self._checked = None
+        self.counts["taken" if count else "followed"] += 1

@@ -105,7 +105,7 @@ class CameraMatcher:
         self.tracker = PoseTracker(cfg, self.calibration, self.pairs, self.proposals)
         self.guard = FewPeopleGuard(cfg, self.tracker)
         self.acquisition = Acquisition(cfg, self.tracker)
-        self.ambiguity = AmbiguityCheck(cfg.gate, cfg.inlier_frac)
+        self.ambiguity = AmbiguityCheck(cfg.gate, cfg.inlier_frac, cfg.filter.meas_inflation)
         self._rng = np.random.default_rng(cfg.seed)
         self._window: deque[WindowRecord] = deque(maxlen=max(cfg.search.window, cfg.refit.window))
         self._status = "searching"
@@ -321,6 +321,7 @@ class CameraMatcher:
         tracker.last_good_t = frame.t
         self.ambiguity.reset()
         self.ambiguity.update(ctx, res.pose, len(res.rows))
+        res = self._take_flip(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
@@ -375,9 +376,35 @@ class CameraMatcher:
                 keep = pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]), calib.offset_fused)
                 res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
         self.ambiguity.update(ctx, res.pose, len(res.rows))
+        res = self._take_flip(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
+
+    def _take_flip(self, ctx: FrameContext, res):
+        """The ambiguity check found the tracked pose's flip better explained (``ambiguity.flips.take``: its evidence
+        over the last checks is below -ln(FLIP_ODDS)): commit the flip's pairs, restart the filter (and static pool) on
+        its pose, and forget what was learnt under the old pose (the guard's good pose, the motion history) ->
+        the refined result of the flip, or ``res`` when the flip does not refine."""
+        take = self.ambiguity.flips.take
+        if take is None:
+            return res
+        name, pose, fit = take
+        tracker, rec, lids = self.tracker, ctx.rec, ctx.lids
+        old_pairs = dict(self.pairs.pairs)
+        for a, b in zip(fit.rows, fit.cols):
+            self.pairs.pairs[int(rec.tids[b])] = int(lids[a])
+        res2 = tracker.refine(ctx, pose, self.config.gate, init_filter=True)
+        if res2 is None:
+            self.pairs.pairs = old_pairs
+            self.ambiguity.flips.take = None
+            return res
+        log.info("camera %s: took the %s flip of its pose (better explained over the last checks)", self.camera_id, name)
+        self.ambiguity.flip_taken(name)
+        self.guard.good_pose = None
+        tracker.state_hist.clear()
+        tracker.last_good_t = ctx.frame.t
+        return res2
 
     def _lose(self) -> None:
         """tracking -> lost: remember the pose and motion for a re-lock, drop pose, pairs, refit and evidence."""

@@ -12,7 +12,15 @@ from freecap_core.camera import CameraPose
 from freecap_core.frames import CameraKeypoints
 from freecap_core.geometry import angle_between_deg, project_pinhole
 from freecap_core.matching import CameraMatcher, MatchingConfig, person_sizes
-from freecap_core.matching.ambiguity import AmbiguityCheck, rival_solutions, runner_up_margin
+from freecap_core.matching.ambiguity import (
+    EVIDENCE_CHECKS,
+    FLIP_ODDS,
+    AmbiguityCheck,
+    FlipEvidence,
+    flip_hypotheses,
+    rival_solutions,
+    runner_up_margin,
+)
 from freecap_core.skeleton import smpl_to_coco
 
 K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
@@ -137,3 +145,75 @@ def test_a_static_camera_whose_two_people_admit_a_mirrored_pose_reports_ambiguou
     assert len(statuses) > 30  # it holds a pose
     assert "ok" not in statuses and statuses.count("ambiguous") >= 0.9 * len(statuses)
     assert max(conf, default=0.0) < 0.5
+
+
+# --------------------------------------------------------------------------- the flip hypotheses
+def _pcm_person(x, y, *, flat=True):
+    """15 PCM joints (m, world, z up) of a person standing at (x, y) facing -y (their left at +x): left-right
+    symmetric; ``flat``: every joint in the plane y = const (arms down), else one leg forward and the arms out."""
+    lat = np.array([0.1, -0.1, 0.1, -0.1, 0.1, -0.1, 0.2, -0.2, 0.25, -0.25, 0.27, -0.27, 0.0, 0.0, 0.0])
+    up = np.array([0.9, 0.9, 0.5, 0.5, 0.08, 0.08, 1.45, 1.45, 1.15, 1.15, 0.9, 0.9, 0.9, 1.45, 1.65])
+    dep = np.zeros(15) if flat else np.array([0, 0, -0.3, 0.2, -0.45, 0.35, 0, 0, -0.3, 0.25, -0.45, 0.35, 0, 0, 0])
+    return np.stack([x + lat, y + dep, up], axis=1)
+
+
+def _camera_frames(people, pose, rng, n, noise_px=1.0):
+    """``n`` frames of the people seen by ``pose`` with K: (X3, w3, x2, w2, size) each, keypoints with Gaussian noise."""
+    X3 = np.stack(people)
+    w = np.ones(X3.shape[:2])
+    out = []
+    for _ in range(n):
+        x2 = np.stack([project_pinhole(X, *pose, K) for X in X3]) + rng.normal(0, noise_px, X3.shape[:2] + (2,))
+        out.append((X3 + rng.normal(0, 0.005, X3.shape), w, x2, w.copy(), person_sizes(x2, w)))
+    return out
+
+
+def _look_at(centre, target):
+    p = CameraPose.look_at(np.asarray(centre, float), np.asarray(target, float))
+    return p.R_cam_from_world, p.t_cam_from_world
+
+
+def test_two_people_in_a_plane_leave_the_turned_camera_undecided_until_a_third_tells_them_apart():
+    # two flat, left-right symmetric people side by side, the camera 8 m in front on their axis of symmetry: the
+    # camera turned 180 deg about their vertical (behind them, every body seen left-right swapped, the two swapped)
+    # sees exactly the same picture. The flip evidence stays within +-ln(99): undecided (the matcher says
+    # "ambiguous"), and the reason is the "turned" hypothesis. A third person 2 m nearer and off to one side breaks
+    # the symmetry: the evidence for the tracked (true) pose passes ln(99) and nothing is taken.
+    rng = np.random.default_rng(7)
+    truth = _look_at([0.0, -8.0, 1.2], [0.0, 0.0, 1.0])
+    two = [_pcm_person(-0.8, 0.0), _pcm_person(0.8, 0.0)]
+    ev = FlipEvidence(inflation=2.0, inlier_frac=0.25)
+    for X3, w3, x2, w2, size in _camera_frames(two, truth, rng, EVIDENCE_CHECKS):
+        ev.check(X3, w3, x2, w2, size, K, truth)
+        assert ev.take is None
+    assert ev.undecided
+    assert abs(ev.total("turned")) <= np.log(FLIP_ODDS)
+    three = [*two, _pcm_person(2.0, -2.0, flat=False)]
+    for X3, w3, x2, w2, size in _camera_frames(three, truth, rng, EVIDENCE_CHECKS):
+        ev.check(X3, w3, x2, w2, size, K, truth)
+        assert ev.take is None
+    assert not ev.undecided
+    assert ev.total("turned") > np.log(FLIP_ODDS)
+
+
+def test_a_camera_locked_on_the_turned_pose_takes_the_better_explained_flip():
+    # the tracked pose is the true camera turned 180 deg about the people's vertical (what a real two-person video
+    # locked onto): three people at different depths explain the true pose clearly better, so within a few checks the
+    # evidence passes -ln(99) and ``take`` holds the flip, refitted to within 1 deg / 10 cm of the truth.
+    rng = np.random.default_rng(8)
+    truth = _look_at([1.0, -8.0, 1.2], [0.0, 0.0, 1.0])
+    people = [_pcm_person(-0.8, 0.0, flat=False), _pcm_person(0.8, 1.0, flat=False), _pcm_person(2.0, -2.0)]
+    X3 = np.stack(people)
+    turned = dict(flip_hypotheses(truth, X3, np.ones(X3.shape[:2])))["turned"]
+    assert angle_between_deg(turned.R, truth[0]) > 170.0
+    ev = FlipEvidence(inflation=2.0, inlier_frac=0.25)
+    taken = None
+    for X3, w3, x2, w2, size in _camera_frames(people, truth, rng, EVIDENCE_CHECKS):
+        ev.check(X3, w3, x2, w2, size, K, turned)
+        if ev.take is not None:
+            taken = ev.take
+            break
+    assert taken is not None and taken[0] == "turned"
+    R, t = taken[1]
+    assert angle_between_deg(R, truth[0]) < 1.0
+    assert np.linalg.norm(-R.T @ t + truth[0].T @ truth[1]) < 0.10
