@@ -18,9 +18,9 @@ other side: with two people their image positions swap and every body looks left
 ambiguity under orthographic projection) and the depth flip of the tracked pose through the people's best-fit plane
 (the planar PnP ambiguity), each re-assigned with every detection taken as detected or left-right swapped, and
 refitted. Each is scored against the tracked pose by a robust (Cauchy) re-projection cost in the fit's own noise
-units; the log-likelihood ratios add up over the last :data:`EVIDENCE_CHECKS` checks, and the data tell the two
-apart once one pose is :data:`FLIP_ODDS` times better explained: until then the camera is ``ambiguous``; when it
-is the flip, the matcher takes it.
+units, person by person; a paired test over the people of the last :data:`EVIDENCE_CHECKS` checks says when the data
+tell the two apart at 99 %: until then the camera is ``ambiguous``; when the flip is the better explanation, the
+matcher takes it.
 
 Shapes as in :mod:`~freecap_core.matching.optmatch`.
 """
@@ -50,7 +50,7 @@ MAX_RIVALS = 3
 COV_ROT_DEG = 5.0  # 2 sigma of the rotation wider than this: the data do not single the pose out
 COV_CENTRE_M = 1.0  # 2 sigma of the centre wider than this (m)
 FOCAL_REL_SIGMA = 0.05  # a focal length known to worse than 5 % (1 sigma) is ambiguous
-FLIP_ODDS = 99.0  # two poses are told apart once one explains the checked frames 99 times better (likelihood ratio)
+FLIP_Z = 2.576  # two poses are told apart when the paired log-likelihood test says so at 99 % (two-sided normal)
 EVIDENCE_CHECKS = 6  # the flip evidence of the last 6 checks (30 tracked frames) adds up; older checks are forgotten
 CAUCHY_C = 2.385  # the robust cost's scale, in sigmas (Cauchy, 95 % efficient under Gaussian noise; the static pool's)
 MAD_TO_SIGMA = 1.1774  # median |e| of a 2D Gaussian error = 1.1774 sigma (per coordinate)
@@ -116,13 +116,13 @@ class AmbiguityCheck:
     0.5 s). A mirror that fits one frame only (the common case with two people) dies at the next check; a
     second solution that the people in view keep allowing does not."""
 
-    def __init__(self, gate: float, inlier_frac: float, inflation: float = 2.0):
+    def __init__(self, gate: float, inlier_frac: float):
         self.gate, self.inlier_frac = gate, inlier_frac
         self.rivals: list[list] = []  # [pose (R, t) at the last check, checks survived]
         self.since = CHECK_EVERY
         self._last_pose = None
         self.young = 0  # checks since the track (re)started
-        self.flips = FlipEvidence(inflation, inlier_frac)
+        self.flips = FlipEvidence(inlier_frac)
 
     def reset(self) -> None:
         self.rivals.clear()
@@ -238,7 +238,7 @@ class RobustFit:
     For small errors rho(r) ~ r^2: E / 2 is a negative log-likelihood, and E differences between poses scored with
     the same sigma compare them in the fit's own noise units.
 
-    Attributes: ``E``; ``rows``, ``cols`` (M,) the matched (LiDAR, camera) people; ``swapped`` (M,) bool;
+    Attributes: ``E``; ``det_cost`` (D,) each camera person's share of E; ``rows``, ``cols`` (M,) the matched (LiDAR, camera) people; ``swapped`` (M,) bool;
     ``median_px``: the median joint error of the matched people (inf when none)."""
 
     def __init__(self, X3, w3, x2, w2, size, K, pose, sigma: float):
@@ -268,6 +268,8 @@ class RobustFit:
         r, k = linear_sum_assignment(M)
         keep = r < P
         self.E = float(M[r, k].sum())
+        self.det_cost = np.zeros(D)  # (D,) each camera person's share of E
+        self.det_cost[k] = M[r, k]
         self.rows, self.cols = r[keep].astype(np.int64), k[keep].astype(np.int64)
         self.swapped = self.swapped_all[self.rows, self.cols]
         if len(self.rows):
@@ -313,27 +315,33 @@ def refit_flip(X3, w3, x2, w2, size, K, pose, sigma: float, *, inlier_frac: floa
 class FlipEvidence:
     """The evidence of one camera's track for its flip hypotheses (:func:`flip_hypotheses`) against the tracked pose.
 
-    At every check each flip is refitted (:func:`refit_flip`) and scored with the tracked pose by :class:`RobustFit`
-    with one sigma, the better-explaining pose's (the fit's own noise), and the check's log-likelihood ratio is
+    At every check each flip and the tracked pose are refitted (:func:`refit_flip`) and scored by :class:`RobustFit`
+    with one sigma, the better-explaining pose's (the fit's own noise). Both explain the same camera people, so the
+    comparison is paired: each camera person u gives a log-likelihood difference
 
-        l = (E_flip - E_tracked) / (2 k)
+        d_u = (E_flip,u - E_tracked,u) / 2          (> 0: the tracked pose explains u better)
 
-    (k = ``meas_inflation``, the pose filter's allowance for joint errors correlated within a person; l > 0: the
-    tracked pose is better explained). The evidence is the sum of l over the last :data:`EVIDENCE_CHECKS` checks, per
-    hypothesis; with threshold L = ln :data:`FLIP_ODDS`:
+    and the evidence is the paired (Vuong) test statistic over the last :data:`EVIDENCE_CHECKS` checks' people
 
-    * every hypothesis's evidence > L: the data single the tracked pose out;
-    * some evidence within [-L, L]: the two are not told apart yet -- ``ambiguous``;
-    * some evidence < -L: the flip is the better explanation -- :attr:`take` holds it, the matcher takes it, and that
+        Z = sum_u d_u / sqrt(sum_u d_u^2)
+
+    A person is the unit, not a joint: a person's joint errors are correlated (its skeleton's offset), and the sum's
+    own spread is measured, not assumed. |Z| <= sqrt(n) for n units: one person in one frame never decides; it takes
+    at least 7 person-frames agreeing (:data:`FLIP_Z` = 2.576, 99 % two-sided). Per hypothesis:
+
+    * every Z > FLIP_Z: the data single the tracked pose out;
+    * some |Z| <= FLIP_Z: the two are not told apart yet -- ``ambiguous``;
+    * some Z < -FLIP_Z: the flip is the better explanation -- :attr:`take` holds it, the matcher takes it, and that
       hypothesis's evidence is negated (the old pose is now its flip).
 
-    ``counts``: checks run, flips taken (``taken``), checks that ended ambiguous."""
+    ``counts``: checks run, flips taken (``taken``) or followed (another part moved the pose onto a flip), checks that
+    ended undecided (``ambiguous``)."""
 
-    def __init__(self, inflation: float, inlier_frac: float):
-        self.inflation, self.inlier_frac = float(inflation), float(inlier_frac)
-        self.evidence: dict[str, deque] = {}
+    def __init__(self, inlier_frac: float):
+        self.inlier_frac = float(inlier_frac)
+        self.evidence: dict[str, deque] = {}  # per hypothesis: the last checks' d_u arrays
         self.take: tuple[str, Pose, RobustFit] | None = None
-        self.last: dict[str, float] = {}  # the latest check's log-likelihood ratio per hypothesis
+        self.last: dict[str, float] = {}  # the latest check's sum of d_u per hypothesis
         self.counts = {"checks": 0, "taken": 0, "followed": 0, "ambiguous": 0}
         self._checked = None  # (the pose at the last check, its flip hypotheses {name: Pose})
 
@@ -343,18 +351,23 @@ class FlipEvidence:
         self.last = {}
         self._checked = None
 
-    def total(self, name: str) -> float:
-        return float(sum(self.evidence.get(name, ())))
+    def z(self, name: str) -> float:
+        """The paired test statistic Z of hypothesis ``name`` (0 without evidence)."""
+        q = self.evidence.get(name)
+        if not q:
+            return 0.0
+        d = np.concatenate(list(q))
+        den = math.sqrt(float(d @ d))
+        return float(d.sum()) / den if den > 0 else 0.0
 
     @property
     def undecided(self) -> bool:
-        """A flip hypothesis whose evidence lies within +-ln(FLIP_ODDS): the data do not tell it from the tracked pose."""
-        L = math.log(FLIP_ODDS)
-        return any(abs(sum(q)) <= L for q in self.evidence.values())
+        """A flip hypothesis whose |Z| <= FLIP_Z: the data do not tell it from the tracked pose."""
+        return any(abs(self.z(name)) <= FLIP_Z for name in self.evidence)
 
     def check(self, X3, w3, x2, w2, size, K, pose) -> None:
         """One check on a frame (shapes as in :mod:`~freecap_core.matching.optmatch`) under the tracked ``pose``: add
-        each hypothesis's log-likelihood ratio; :attr:`take` is set when a flip's evidence falls below -ln(FLIP_ODDS)."""
+        each hypothesis's per-person log-likelihood differences; :attr:`take` is set when a flip's Z < -FLIP_Z."""
         self.take = None
         if len(X3) == 0 or len(x2) == 0:
             return
@@ -364,11 +377,10 @@ class FlipEvidence:
         if not math.isfinite(s0):
             return
         # the tracked pose gets the same robust refit on this frame as its flips (it is the filter's smoothed pose:
-        # compared as it stands, a flip fitted to the frame alone would win on one person's noise)
+        # compared as it stands, a flip fitted to the frame alone would win on noise)
         tp, tracked = refit_flip(X3, w3, x2, w2, size, K, pose, s0, inlier_frac=self.inlier_frac)
         if len(tracked.rows) == 0:
             return
-        L = math.log(FLIP_ODDS)
         best = None
         self.last = {}
         hyps = {}
@@ -378,14 +390,14 @@ class FlipEvidence:
             if not distinct(hp, tp):
                 continue  # the flip refitted back onto the tracked pose: no rival
             sigma = min(noise_sigma(tracked), noise_sigma(hf))  # in the better-explaining pose's noise units
-            e0 = RobustFit(X3, w3, x2, w2, size, K, tp, sigma).E
+            c0 = RobustFit(X3, w3, x2, w2, size, K, tp, sigma).det_cost
             hf = RobustFit(X3, w3, x2, w2, size, K, hp, sigma)
-            ll = (hf.E - e0) / (2.0 * self.inflation)
-            self.last[name] = ll
-            q = self.evidence.setdefault(name, deque(maxlen=EVIDENCE_CHECKS))
-            q.append(ll)
-            if sum(q) < -L and (best is None or sum(q) < best[0]):
-                best = (sum(q), name, hp, hf)
+            d = (hf.det_cost - c0) / 2.0
+            self.last[name] = float(d.sum())
+            self.evidence.setdefault(name, deque(maxlen=EVIDENCE_CHECKS)).append(d)
+            z = self.z(name)
+            if z < -FLIP_Z and (best is None or z < best[0]):
+                best = (z, name, hp, hf)
         self._checked = (Pose(np.asarray(pose[0], float), np.asarray(pose[1], float)), hyps)
         if best is not None:
             _, name, hp, hf = best

@@ -105,7 +105,7 @@ class CameraMatcher:
         self.tracker = PoseTracker(cfg, self.calibration, self.pairs, self.proposals)
         self.guard = FewPeopleGuard(cfg, self.tracker)
         self.acquisition = Acquisition(cfg, self.tracker)
-        self.ambiguity = AmbiguityCheck(cfg.gate, cfg.inlier_frac, cfg.filter.meas_inflation)
+        self.ambiguity = AmbiguityCheck(cfg.gate, cfg.inlier_frac)
         self._rng = np.random.default_rng(cfg.seed)
         self._window: deque[WindowRecord] = deque(maxlen=max(cfg.search.window, cfg.refit.window))
         self._status = "searching"
@@ -383,7 +383,7 @@ class CameraMatcher:
 
     def _take_flip(self, ctx: FrameContext, res):
         """The ambiguity check found the tracked pose's flip better explained (``ambiguity.flips.take``: its evidence
-        over the last checks is below -ln(FLIP_ODDS)): commit the flip's pairs, restart the filter (and static pool) on
+        over the last checks passes the paired test, Z < -FLIP_Z): commit the flip's pairs, restart the filter (and static pool) on
         its pose, and forget what was learnt under the old pose (the guard's good pose, the motion history) ->
         the refined result of the flip, or ``res`` when the flip does not refine."""
         take = self.ambiguity.flips.take

@@ -14,14 +14,14 @@ from freecap_core.geometry import angle_between_deg, project_pinhole
 from freecap_core.matching import CameraMatcher, MatchingConfig, person_sizes
 from freecap_core.matching.ambiguity import (
     EVIDENCE_CHECKS,
-    FLIP_ODDS,
+    FLIP_Z,
     AmbiguityCheck,
     FlipEvidence,
     flip_hypotheses,
     rival_solutions,
     runner_up_margin,
 )
-from freecap_core.skeleton import smpl_to_coco
+from freecap_core.skeleton import SMPL_JOINT_INDEX, smpl_to_coco
 
 K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
 
@@ -176,37 +176,37 @@ def _look_at(centre, target):
 def test_two_people_in_a_plane_leave_the_turned_camera_undecided_until_a_third_tells_them_apart():
     # two flat, left-right symmetric people side by side, the camera 8 m in front on their axis of symmetry: the
     # camera turned 180 deg about their vertical (behind them, every body seen left-right swapped, the two swapped)
-    # sees exactly the same picture. The flip evidence stays within +-ln(99): undecided (the matcher says
+    # sees exactly the same picture. The paired test stays within +-FLIP_Z (99 %): undecided (the matcher says
     # "ambiguous"), and the reason is the "turned" hypothesis. A third person 2 m nearer and off to one side breaks
-    # the symmetry: the evidence for the tracked (true) pose passes ln(99) and nothing is taken.
+    # the symmetry: the test passes FLIP_Z for the tracked (true) pose and nothing is taken.
     rng = np.random.default_rng(7)
     truth = _look_at([0.0, -8.0, 1.2], [0.0, 0.0, 1.0])
     two = [_pcm_person(-0.8, 0.0), _pcm_person(0.8, 0.0)]
-    ev = FlipEvidence(inflation=2.0, inlier_frac=0.25)
+    ev = FlipEvidence(inlier_frac=0.25)
     for X3, w3, x2, w2, size in _camera_frames(two, truth, rng, EVIDENCE_CHECKS):
         ev.check(X3, w3, x2, w2, size, K, truth)
         assert ev.take is None
     assert ev.undecided
-    assert abs(ev.total("turned")) <= np.log(FLIP_ODDS)
+    assert abs(ev.z("turned")) <= FLIP_Z
     three = [*two, _pcm_person(2.0, -2.0, flat=False)]
     for X3, w3, x2, w2, size in _camera_frames(three, truth, rng, EVIDENCE_CHECKS):
         ev.check(X3, w3, x2, w2, size, K, truth)
         assert ev.take is None
     assert not ev.undecided
-    assert ev.total("turned") > np.log(FLIP_ODDS)
+    assert ev.z("turned") > FLIP_Z
 
 
 def test_a_camera_locked_on_the_turned_pose_takes_the_better_explained_flip():
     # the tracked pose is the true camera turned 180 deg about the people's vertical (what a real two-person video
     # locked onto): three people at different depths explain the true pose clearly better, so within a few checks the
-    # evidence passes -ln(99) and ``take`` holds the flip, refitted to within 1 deg / 10 cm of the truth.
+    # paired test passes -FLIP_Z and ``take`` holds the flip, refitted to within 1 deg / 10 cm of the truth.
     rng = np.random.default_rng(8)
     truth = _look_at([1.0, -8.0, 1.2], [0.0, 0.0, 1.0])
     people = [_pcm_person(-0.8, 0.0, flat=False), _pcm_person(0.8, 1.0, flat=False), _pcm_person(2.0, -2.0)]
     X3 = np.stack(people)
     turned = dict(flip_hypotheses(truth, X3, np.ones(X3.shape[:2])))["turned"]
     assert angle_between_deg(turned.R, truth[0]) > 170.0
-    ev = FlipEvidence(inflation=2.0, inlier_frac=0.25)
+    ev = FlipEvidence(inlier_frac=0.25)
     taken = None
     for X3, w3, x2, w2, size in _camera_frames(people, truth, rng, EVIDENCE_CHECKS):
         ev.check(X3, w3, x2, w2, size, K, turned)
@@ -217,3 +217,54 @@ def test_a_camera_locked_on_the_turned_pose_takes_the_better_explained_flip():
     R, t = taken[1]
     assert angle_between_deg(R, truth[0]) < 1.0
     assert np.linalg.norm(-R.T @ t + truth[0].T @ truth[1]) < 0.10
+
+
+def _facing_minus_y(J):
+    """A rest-pose person J (24, 3) turned about the vertical through its pelvis so that its left hip is at +x (facing
+    -y), its pelvis moved to x = y = 0."""
+    lat = J[SMPL_JOINT_INDEX["left_hip"]] - J[SMPL_JOINT_INDEX["right_hip"]]
+    a = -np.arctan2(lat[1], lat[0])
+    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    return (J - J[0]) @ Rz.T + J[0] * np.array([0.0, 0.0, 1.0])
+
+
+def test_a_mirror_symmetric_pair_is_ambiguous_until_a_third_person_tells_the_poses_apart():
+    # two copies of one flat (cardboard), left-right symmetric person side by side, the camera 8 m in front on their
+    # axis of symmetry, K given: the camera turned 180 deg about their vertical sees the same picture (both people
+    # swapped and seen from behind). For the first 3 s every posed frame says "ambiguous" -- never "ok" -- and the
+    # reason is the flip: the "turned" hypothesis is undecided. At 3 s a third person steps in 2.5 m nearer and to
+    # the side: within about a second the paired test tells the poses apart, the camera says "ok" on the true pose
+    # (< 1 deg) and stays so. Measured: undecided |Z| <= 1.1 in phase one, "ok" from 0.7 s after the third person.
+    rng = np.random.default_rng(5)
+    J, h = people_joints(rng, 2, np.zeros(1), area=(0.0, 0.0), spread=0.0, symmetric=True)
+    flat = _facing_minus_y(J[0, 0])
+    flat[:, 1] = 0.0
+    third = _facing_minus_y(J[0, 1]) + np.array([2.2, -2.5, 0.0])
+    pair = [flat + np.array([-0.8, 0.0, 0.0]), flat + np.array([0.8, 0.0, 0.0])]
+    heights = np.array([h[0], h[0], h[1]])
+    cam = CameraPose.look_at(np.array([0.0, -8.0, flat[0, 2] + 0.3]), (pair[0].mean(0) + pair[1].mean(0)) / 2)
+    R, t = cam.R_cam_from_world, cam.t_cam_from_world
+    W, H = 1280, 720
+    Kc = np.array([[1100.0, 0, W / 2], [0, 1100.0, H / 2], [0, 0, 1]])
+    m = CameraMatcher("cam0", MatchingConfig())
+    phase1, phase2 = [], []
+    for k in range(165):  # 5.5 s at 30 fps, the LiDAR at 10 Hz
+        tk = k / 30.0
+        people = np.stack(pair + ([third] if tk >= 3.0 else []))
+        if k % 3 == 0:
+            jn = people + rng.normal(0, 0.005, people.shape)
+            m.add_lidar(LidarPersons("lidar0", tk, k // 3, np.arange(len(people)), jn, np.ones(people.shape[:2]),
+                                     jn.mean(1)))
+        pc = smpl_to_coco(people, height_m=heights[:len(people)]) @ R.T + t
+        uv = pc[..., :2] / pc[..., 2:3] * 1100.0 + Kc[:2, 2] + rng.normal(0, 1.0, pc.shape[:2] + (2,))
+        est = m.process(CameraKeypoints("cam0", tk + 0.01, k, (W, H), uv, np.full((len(people), 17), 0.9), K=Kc))
+        if est.R_cam_from_world is None:
+            continue
+        (phase1 if tk < 3.0 else phase2).append((tk, est.status, angle_between_deg(est.R_cam_from_world, R)))
+        if 2.5 < tk < 3.0:  # the reason, just before the third person comes
+            assert m.ambiguity.flips.undecided and "turned" in m.ambiguity.flips.evidence
+    assert len(phase1) > 60
+    assert all(status == "ambiguous" for _, status, _ in phase1)
+    late = [(status, err) for tk, status, err in phase2 if tk >= 4.5]
+    assert late and all(status == "ok" and err < 1.0 for status, err in late)
+    assert m.ambiguity.flips.z("turned") > FLIP_Z
