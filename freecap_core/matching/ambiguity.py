@@ -36,7 +36,7 @@ from scipy.optimize import linear_sum_assignment
 from ..bodypose import PCM_MIRROR
 from ..geometry import angle_between_deg, project_pinhole_uv
 from ..timesync import run_steps
-from .costs import MIN_JOINTS, assign
+from .costs import MIN_JOINTS, assign, fast_median
 from .optmatch import REFINE_TOP, PairScorer, fit_pairs, proposal_pairs, proposal_poses_steps, refine_steps
 from .types import Pose
 
@@ -44,6 +44,7 @@ DISTINCT_DEG = 5.0  # a competing pose this far in rotation (deg) ...
 DISTINCT_M = 1.0  # ... or centre (m) from the tracked one is a different solution
 MARGIN_GATES = 0.3  # ambiguous while the best distinct solution costs less than this many gates more
 CHECK_EVERY = 5  # tracked frames between checks
+FLIP_PHASE = 2  # the flips are checked on the 2nd frame after each rival check (the same rate, another frame)
 CHECK_MAX_PEOPLE = 3  # checks run while at most this many people are matched (more: see docs/matching.md)
 RIVAL_CHECKS = 3  # checks a rival must survive (15 tracked frames) before the camera counts as ambiguous
 MAX_RIVALS = 3
@@ -55,7 +56,7 @@ EVIDENCE_CHECKS = 6  # the flip evidence of the last 6 checks (30 tracked frames
 CAUCHY_C = 2.385  # the robust cost's scale, in sigmas (Cauchy, 95 % efficient under Gaussian noise; the static pool's)
 MAD_TO_SIGMA = 1.1774  # median |e| of a 2D Gaussian error = 1.1774 sigma (per coordinate)
 FOLLOW_DEG = 45.0  # a tracked pose this far (deg) from the last checked one and its flips: the evidence starts over
-FLIP_REFITS = 3  # assign -> LM fit rounds of a flip hypothesis (a flip starts a few degrees off: 2-3 converge)
+FLIP_REFITS = 2  # assign -> LM fit rounds of a flip hypothesis (a flip starts a few degrees off: 2 converge)
 
 
 def pose_total(X3, w3, x2, w2, size, K, pose, *, gate: float) -> float:
@@ -148,12 +149,14 @@ class AmbiguityCheck:
             self.rivals.clear()
             self._last_pose = None
         self.since += 1
+        rec = ctx.rec
+        args = (ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K)
+        if self.since == FLIP_PHASE or not self.flips.scored:
+            # on its own frame (the two checks' work is not added in one call), or at once on a new track
+            self.flips.check(*args, pose)
         if self.since < CHECK_EVERY:
             return
         self.since = 0
-        rec = ctx.rec
-        args = (ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K)
-        self.flips.check(*args, pose)
         if many:
             return
         self.young += 1
@@ -227,9 +230,26 @@ def flip_hypotheses(pose, X3, w3) -> list[tuple[str, Pose]]:
     return out
 
 
+class FlipFrame:
+    """One frame's camera people as the flip scoring needs them, built once per check: X3 (P, 15, 3) m, w3 (P, 15);
+    x2 (D, 15, 2) px, w2 (D, 15), size (D,) px; K (3, 3). ``xx`` (2, D, 15, 2) the keypoints as detected and left-right
+    swapped, ``W`` (2, P, D, 15) the pair weights of both, ``enough`` (2, P, D) pairs with >= MIN_JOINTS joints,
+    ``unmatched_w`` (D,) the weight of a camera person's joints (w2 x the LiDAR people's best w3)."""
+
+    def __init__(self, X3, w3, x2, w2, size, K):
+        self.X3, self.w3, self.x2, self.w2, self.size, self.K = X3, w3, x2, w2, size, K
+        self.xx = np.stack([x2, x2[:, PCM_MIRROR]])
+        ww = np.stack([w2, w2[:, PCM_MIRROR]])
+        self.W = w3[None, :, None, :] * ww[:, None]
+        self.enough = ((w3[None, :, None, :] > 0) & (ww[:, None] > 0)).sum(-1) >= MIN_JOINTS
+        wbest = w3.max(0) if len(w3) else np.zeros(w2.shape[1])
+        self.unmatched_w = (w2 * wbest[None]).sum(-1)
+
+
 class RobustFit:
-    """One pose's robust explanation of a frame: every camera person assigned to a LiDAR person (taken as detected or
-    left-right swapped, whichever fits) or left unmatched, under the Cauchy cost in units of sigma px:
+    """One pose's robust explanation of a frame (:class:`FlipFrame`): every camera person assigned to a LiDAR person
+    (taken as detected or left-right swapped, whichever fits) or left unmatched, under the Cauchy cost in units of
+    sigma px:
 
         E = sum over matched joints of w3 w2 rho(min(|e|, s_d) / sigma),  rho(r) = c^2 log(1 + (r / c)^2)
 
@@ -238,44 +258,36 @@ class RobustFit:
     For small errors rho(r) ~ r^2: E / 2 is a negative log-likelihood, and E differences between poses scored with
     the same sigma compare them in the fit's own noise units.
 
-    Attributes: ``E``; ``det_cost`` (D,) each camera person's share of E; ``rows``, ``cols`` (M,) the matched (LiDAR, camera) people; ``swapped`` (M,) bool;
-    ``median_px``: the median joint error of the matched people (inf when none)."""
+    Attributes: ``E``; ``det_cost`` (D,) each camera person's share of E; ``rows``, ``cols`` (M,) the matched
+    (LiDAR, camera) people; ``swapped`` (M,) bool; ``median_px``: the median joint error of the matched people (inf
+    when none)."""
 
-    def __init__(self, X3, w3, x2, w2, size, K, pose, sigma: float):
+    def __init__(self, fr: FlipFrame, pose, sigma: float):
         R, t = np.asarray(pose[0], float), np.asarray(pose[1], float)
-        P, D = len(X3), len(x2)
-        u, v = project_pinhole_uv(X3, R[None], t[None], K)
-        costs, errs, ws = [], [], []
-        for xx, ww in ((x2, w2), (x2[:, PCM_MIRROR], w2[:, PCM_MIRROR])):
-            du = u[0][:, None, :] - xx[None, :, :, 0]
-            dv = v[0][:, None, :] - xx[None, :, :, 1]
-            e = np.sqrt(du * du + dv * dv)
-            e = np.fmin(np.where(np.isfinite(e), e, np.inf), size[None, :, None])  # behind the camera: a size
-            W = w3[:, None, :] * ww[None]
-            enough = ((w3[:, None, :] > 0) & (ww[None] > 0)).sum(-1) >= MIN_JOINTS
-            c = (W * rho(e / sigma)).sum(-1)
-            costs.append(np.where(enough, c, np.inf))
-            errs.append(e)
-            ws.append(W)
-        self.swapped_all = costs[1] < costs[0]
-        cost = np.where(self.swapped_all, costs[1], costs[0])
-        wbest = w3.max(0) if P else np.zeros(w2.shape[1])
-        U = (w2 * wbest[None]).sum(-1) * rho(size / sigma)  # (D,) a camera person left unmatched
+        P, D = len(fr.X3), len(fr.x2)
+        u, v = project_pinhole_uv(fr.X3, R[None], t[None], fr.K)
+        du = u[0][None, :, None, :] - fr.xx[:, None, :, :, 0]  # (2, P, D, J)
+        dv = v[0][None, :, None, :] - fr.xx[:, None, :, :, 1]
+        e = np.sqrt(du * du + dv * dv)
+        e = np.fmin(np.where(np.isfinite(e), e, np.inf), fr.size[None, None, :, None])  # behind the camera: a size
+        c = np.where(fr.enough, (fr.W * rho(e / sigma)).sum(-1), np.inf)  # (2, P, D)
+        swapped_all = c[1] < c[0]
+        cost = np.where(swapped_all, c[1], c[0])
         big = 1e18
         M = np.full((P + D, D), big)
         M[:P] = np.where(np.isfinite(cost), cost, big)
-        M[P + np.arange(D), np.arange(D)] = U
+        M[P + np.arange(D), np.arange(D)] = fr.unmatched_w * rho(fr.size / sigma)
         r, k = linear_sum_assignment(M)
         keep = r < P
         self.E = float(M[r, k].sum())
-        self.det_cost = np.zeros(D)  # (D,) each camera person's share of E
+        self.det_cost = np.zeros(D)
         self.det_cost[k] = M[r, k]
         self.rows, self.cols = r[keep].astype(np.int64), k[keep].astype(np.int64)
-        self.swapped = self.swapped_all[self.rows, self.cols]
+        self.swapped = swapped_all[self.rows, self.cols]
         if len(self.rows):
-            e = np.where(self.swapped[:, None], errs[1][self.rows, self.cols], errs[0][self.rows, self.cols])
-            w = np.where(self.swapped[:, None], ws[1][self.rows, self.cols], ws[0][self.rows, self.cols])
-            self.median_px = float(np.median(e[w > 0])) if (w > 0).any() else math.inf
+            o = self.swapped.astype(np.int64)
+            em, wm = e[o, self.rows, self.cols], fr.W[o, self.rows, self.cols]
+            self.median_px = fast_median(em[wm > 0]) if (wm > 0).any() else math.inf
         else:
             self.median_px = math.inf
 
@@ -290,22 +302,23 @@ def noise_sigma(fit: RobustFit) -> float:
     return max(fit.median_px / MAD_TO_SIGMA, 1.0) if math.isfinite(fit.median_px) else math.inf
 
 
-def refit_flip(X3, w3, x2, w2, size, K, pose, sigma: float, *, inlier_frac: float) -> tuple[Pose, RobustFit]:
-    """A flip hypothesis refitted: :data:`FLIP_REFITS` rounds of robust assignment (detections as detected or
-    swapped) and an LM fit on the matched pairs, kept while the robust cost falls -> (pose, its fit)."""
-    fit = RobustFit(X3, w3, x2, w2, size, K, pose, sigma)
+def refit_flip(fr: FlipFrame, pose, sigma: float, *, inlier_frac: float) -> tuple[Pose, RobustFit]:
+    """A pose (a flip hypothesis, or the tracked pose) refitted on the frame ``fr``: :data:`FLIP_REFITS` rounds of
+    robust assignment (detections as detected or swapped) and an LM fit on the matched pairs, kept while the robust
+    cost falls -> (pose, its fit)."""
+    fit = RobustFit(fr, pose, sigma)
     for _ in range(FLIP_REFITS):
         if len(fit.rows) == 0:
             break
-        xs = np.array(x2)
-        ws = np.array(w2)
+        xs = np.array(fr.x2)
+        ws = np.array(fr.w2)
         sw = fit.cols[fit.swapped]
-        xs[sw] = x2[sw][:, PCM_MIRROR]
-        ws[sw] = w2[sw][:, PCM_MIRROR]
-        p = fit_pairs(X3, w3, xs, ws, size, fit.rows, fit.cols, K, pose, inlier_frac=inlier_frac)
+        xs[sw] = fr.x2[sw][:, PCM_MIRROR]
+        ws[sw] = fr.w2[sw][:, PCM_MIRROR]
+        p = fit_pairs(fr.X3, fr.w3, xs, ws, fr.size, fit.rows, fit.cols, fr.K, pose, inlier_frac=inlier_frac)
         if p is None:
             break
-        f2 = RobustFit(X3, w3, x2, w2, size, K, p, sigma)
+        f2 = RobustFit(fr, p, sigma)
         if not f2.E < fit.E:
             break
         pose, fit = Pose(*p), f2
@@ -344,12 +357,14 @@ class FlipEvidence:
         self.last: dict[str, float] = {}  # the latest check's sum of d_u per hypothesis
         self.counts = {"checks": 0, "taken": 0, "followed": 0, "ambiguous": 0}
         self._checked = None  # (the pose at the last check, its flip hypotheses {name: Pose})
+        self.scored = False  # the flips of the pose tracked now were scored at least once
 
     def reset(self) -> None:
         self.evidence.clear()
         self.take = None
         self.last = {}
         self._checked = None
+        self.scored = False
 
     def z(self, name: str) -> float:
         """The paired test statistic Z of hypothesis ``name`` (0 without evidence)."""
@@ -362,8 +377,9 @@ class FlipEvidence:
 
     @property
     def undecided(self) -> bool:
-        """A flip hypothesis whose |Z| <= FLIP_Z: the data do not tell it from the tracked pose."""
-        return any(abs(self.z(name)) <= FLIP_Z for name in self.evidence)
+        """No check has scored the flips of this track yet, or a flip hypothesis's |Z| <= FLIP_Z: the data do not tell
+        it from the tracked pose."""
+        return not self.scored or any(abs(self.z(name)) <= FLIP_Z for name in self.evidence)
 
     def check(self, X3, w3, x2, w2, size, K, pose) -> None:
         """One check on a frame (shapes as in :mod:`~freecap_core.matching.optmatch`) under the tracked ``pose``: add
@@ -373,12 +389,13 @@ class FlipEvidence:
             return
         self._follow(pose)
         self.counts["checks"] += 1
-        s0 = noise_sigma(RobustFit(X3, w3, x2, w2, size, K, pose, 1.0))
+        fr = FlipFrame(X3, w3, x2, w2, size, K)
+        s0 = noise_sigma(RobustFit(fr, pose, 1.0))
         if not math.isfinite(s0):
             return
         # the tracked pose gets the same robust refit on this frame as its flips (it is the filter's smoothed pose:
         # compared as it stands, a flip fitted to the frame alone would win on noise)
-        tp, tracked = refit_flip(X3, w3, x2, w2, size, K, pose, s0, inlier_frac=self.inlier_frac)
+        tp, tracked = refit_flip(fr, pose, s0, inlier_frac=self.inlier_frac)
         if len(tracked.rows) == 0:
             return
         best = None
@@ -386,12 +403,16 @@ class FlipEvidence:
         hyps = {}
         for name, hyp in flip_hypotheses(pose, X3[tracked.rows], w3[tracked.rows]):
             hyps[name] = hyp
-            hp, hf = refit_flip(X3, w3, x2, w2, size, K, hyp, s0, inlier_frac=self.inlier_frac)
+            hp, hf = refit_flip(fr, hyp, s0, inlier_frac=self.inlier_frac)
             if not distinct(hp, tp):
                 continue  # the flip refitted back onto the tracked pose: no rival
-            sigma = min(noise_sigma(tracked), noise_sigma(hf))  # in the better-explaining pose's noise units
-            c0 = RobustFit(X3, w3, x2, w2, size, K, tp, sigma).det_cost
-            hf = RobustFit(X3, w3, x2, w2, size, K, hp, sigma)
+            # in the better-explaining pose's noise units (both were scored in the tracked pose's: re-scored only when
+            # the flip explains the frame with less noise)
+            sigma = min(s0, noise_sigma(hf))
+            c0 = tracked.det_cost
+            if sigma < s0:
+                c0 = RobustFit(fr, tp, sigma).det_cost
+                hf = RobustFit(fr, hp, sigma)
             d = (hf.det_cost - c0) / 2.0
             self.last[name] = float(d.sum())
             self.evidence.setdefault(name, deque(maxlen=EVIDENCE_CHECKS)).append(d)
@@ -399,6 +420,7 @@ class FlipEvidence:
             if z < -FLIP_Z and (best is None or z < best[0]):
                 best = (z, name, hp, hf)
         self._checked = (Pose(np.asarray(pose[0], float), np.asarray(pose[1], float)), hyps)
+        self.scored = True
         if best is not None:
             _, name, hp, hf = best
             self.take = (name, hp, hf)
@@ -420,6 +442,7 @@ class FlipEvidence:
             self.taken(name, count=False)
         elif d_last > FOLLOW_DEG:
             self.evidence.clear()
+            self.scored = False
 
     def taken(self, name: str, count: bool = True) -> None:
         """The matcher took the flip ``name``: the old pose is the new pose's flip, with the evidence negated."""
