@@ -125,12 +125,15 @@ class AmbiguityCheck:
         self.young = 0  # checks since the track (re)started
         self.flips = FlipEvidence(inlier_frac)
 
-    def reset(self) -> None:
+    def reset(self, keep_flips: bool = False) -> None:
+        """A new track. ``keep_flips``: the flip evidence is about the pose, and a re-lock resumes the pose held before
+        the loss -- the evidence is kept (the next check starts it over when the pose is elsewhere after all)."""
         self.rivals.clear()
         self.since = CHECK_EVERY
         self._last_pose = None
         self.young = 0  # checks since the track (re)started
-        self.flips.reset()
+        if not keep_flips:
+            self.flips.reset()
 
     def flip_taken(self, name: str) -> None:
         """The matcher took the flip ``name`` (:attr:`FlipEvidence.take`): the rivals were about the old pose."""

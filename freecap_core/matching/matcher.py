@@ -319,7 +319,7 @@ class CameraMatcher:
             tracker.filter.reset()
             return self._estimate(frame, ctx.K, status="searching")
         tracker.last_good_t = frame.t
-        self.ambiguity.reset()
+        self.ambiguity.reset(keep_flips=relock)  # a re-lock resumes the held pose: its flip evidence still holds
         self.ambiguity.update(ctx, res.pose, len(res.rows))
         res = self._take_flip(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
@@ -414,7 +414,7 @@ class CameraMatcher:
             self.acquisition.remember_loss(HeldPose(Pose(*tracker.filter.pose()), tracker.last_good_t),
                                            tracker.fit_motion())
         tracker.lose()
-        self.ambiguity.reset()
+        self.ambiguity.reset(keep_flips=True)  # kept for a re-lock on the held pose; a new acquisition resets it
         self.calibration.running = None  # a refit in progress is about the tracking just given up
         self.pairs.pairs.clear()
         self.acquisition.clear_evidence()
