@@ -45,7 +45,7 @@ DISTINCT_M = 1.0  # ... or centre (m) from the tracked one is a different soluti
 MARGIN_GATES = 0.3  # ambiguous while the best distinct solution costs less than this many gates more
 CHECK_EVERY = 5  # tracked frames between checks
 FLIP_PHASE = 2  # the flips are checked on the 2nd frame after each rival check (the same rate, another frame)
-CHECK_MAX_PEOPLE = 3  # checks run while at most this many people are matched (more: see docs/matching.md)
+CHECK_MAX_PEOPLE = 3  # proposal-rival checks run while at most this many are matched (the flips: always)
 RIVAL_CHECKS = 3  # checks a rival must survive (15 tracked frames) before the camera counts as ambiguous
 MAX_RIVALS = 3
 COV_ROT_DEG = 5.0  # 2 sigma of the rotation wider than this: the data do not single the pose out
@@ -115,7 +115,8 @@ class AmbiguityCheck:
     motion since it was found) and re-scored on every later check; it survives while it keeps explaining the
     frames as well, and the camera is ambiguous while a rival has survived :data:`RIVAL_CHECKS` checks (about
     0.5 s). A mirror that fits one frame only (the common case with two people) dies at the next check; a
-    second solution that the people in view keep allowing does not."""
+    second solution that the people in view keep allowing does not. :attr:`flips` (:class:`FlipEvidence`) holds the
+    flip hypotheses' evidence, checked at the same rate on another frame."""
 
     def __init__(self, gate: float, inlier_frac: float):
         self.gate, self.inlier_frac = gate, inlier_frac
