@@ -319,8 +319,9 @@ class CameraMatcher:
             tracker.filter.reset()
             return self._estimate(frame, ctx.K, status="searching")
         tracker.last_good_t = frame.t
-        self.ambiguity.reset()
+        self.ambiguity.reset(keep_flips=relock)  # a re-lock resumes the held pose: its flip evidence still holds
         self.ambiguity.update(ctx, res.pose, len(res.rows))
+        res = self._take_flip(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
@@ -375,9 +376,36 @@ class CameraMatcher:
                 keep = pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]), calib.offset_fused)
                 res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
         self.ambiguity.update(ctx, res.pose, len(res.rows))
+        res = self._take_flip(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
+
+    def _take_flip(self, ctx: FrameContext, res):
+        """The ambiguity check found the tracked pose's flip better explained (``ambiguity.flips.take``: its evidence
+        over the last checks passes the paired test, Z < -FLIP_Z): commit the flip's pairs, restart the filter (and static pool) on
+        its pose, and forget what was learnt under the old pose (the guard's good pose, the motion history) ->
+        the refined result of the flip, or ``res`` when the flip does not refine."""
+        take = self.ambiguity.flips.take
+        if take is None:
+            return res
+        name, pose, fit = take
+        tracker, rec, lids = self.tracker, ctx.rec, ctx.lids
+        old_pairs = dict(self.pairs.pairs)
+        for a, b in zip(fit.rows, fit.cols):
+            self.pairs.pairs[int(rec.tids[b])] = int(lids[a])
+        res2 = tracker.refine(ctx, pose, self.config.gate, init_filter=True)
+        if res2 is None:
+            self.pairs.pairs = old_pairs
+            self.ambiguity.flips.take = None
+            return res
+        log.info("camera %s: took the %s flip of its pose (better explained over the last checks)", self.camera_id, name)
+        self.ambiguity.flip_taken(name)
+        self.guard.good_pose = None  # the held good pose and a sliced search are about the old pose
+        self.guard.reset()
+        tracker.state_hist.clear()
+        tracker.last_good_t = ctx.frame.t
+        return res2
 
     def _lose(self) -> None:
         """tracking -> lost: remember the pose and motion for a re-lock, drop pose, pairs, refit and evidence."""
@@ -388,7 +416,7 @@ class CameraMatcher:
                                            tracker.fit_motion())
         tracker.lose()
         self.guard.reset()  # a sliced guard search is about the tracking given up
-        self.ambiguity.reset()
+        self.ambiguity.reset(keep_flips=True)  # kept for a re-lock on the held pose; a new acquisition resets it
         self.calibration.running = None  # a refit in progress is about the tracking just given up
         self.pairs.pairs.clear()
         self.acquisition.clear_evidence()
