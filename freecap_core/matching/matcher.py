@@ -475,6 +475,11 @@ class CameraMatcher:
                                          offset_info=calib.offset_prior[1])
         if not clock.in_range and R is None and status in ("searching", "lost", "no_solution"):
             status = "clock_out_of_range"  # say why it never matches (freecap_core/matching/clock_range.py)
+        elif not clock.in_range and status in ("ok", "tracking"):
+            # a pose under a clock beyond the offset search matches LiDAR people of another instant (a phone 3 s
+            # behind locks onto the people of 3 s before): never usable, whatever its fit says
+            status = "clock_out_of_range"
+            conf = conf * AMBIGUOUS_CONFIDENCE
         clock_fields = dict(clock_residual_s=clock.residual_s, clock_residual_sigma_s=clock.sigma_s,
                             clock_in_range=clock.in_range)
         self._status = status
