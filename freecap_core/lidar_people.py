@@ -22,14 +22,20 @@ docs/conventions.md):
 3. **Clusters**: connected components of the foreground points' x/y projection with
    neighbourhood ``cluster_radius_m`` (:func:`radius_components`, on a grid of cells). Clustering in the ground
    plane is insensitive to the vertical gaps between beams at long range.
-4. **Merges**: a cluster that holds the predicted positions of two or more live tracks is
-   split among them by a few k-means steps seeded at the predictions (people walking past
-   each other keep their ids).
+4. **Merges**: a cluster that holds the predicted positions of two or more *established*
+   tracks (matched in ``established_hits`` sweeps) is split among them by a few k-means steps
+   seeded at the predictions (people walking past each other keep their ids). A young track
+   seeds no split: a fragment of a person (an arm or a held object a beam gap off the body)
+   that made a track of its own would otherwise cut its person in two every sweep from then on,
+   and keep both halves' ids alive. Split parts whose centres come out closer than
+   ``min_person_separation_m`` are one person: the younger track is absorbed (ended).
 5. **Human-shape filter**: top of the cluster ``min_height_m``..``max_height_m`` above the
    ground, footprint extent ``min_extent_m``..``max_extent_m`` (arms spread included), at least
    ``min_points`` points.
 6. **Tracking**: constant-velocity alpha-beta tracks in x/y, Hungarian assignment
-   (``scipy.optimize.linear_sum_assignment``) gated at ``gate_m``; unmatched detections start
+   (``scipy.optimize.linear_sum_assignment``) gated at ``gate_m``, established tracks first and
+   then the young ones on the detections left (a matching cascade: a fragment's track does not
+   take its person's detection from the person's own track); unmatched detections start
    new ids; tracks coast ``max_missed`` sweeps before they end. When a cluster splits in two,
    the nearer part keeps the id and the other gets a new one.
 
@@ -79,6 +85,12 @@ class PeopleConfig:
     num_points: int = 64
     gate_m: float = 1.2
     max_missed: int = 5
+    #: sweeps a track must have been matched in before it seeds a split and is matched before
+    #: younger tracks (raise it if fragments of people still split them; a new person merged
+    #: with another within that many sweeps of appearing is not split off)
+    established_hits: int = 3
+    #: two people's ground centres are at least this far apart (a torso's depth, face to face)
+    min_person_separation_m: float = 0.35
     alpha: float = 0.7
     beta: float = 0.3
     seed: int = 0
@@ -391,7 +403,8 @@ class LidarPeople:
     """Stateful per-sensor segmentation + tracking. ``process(sweep) -> PeopleFrame``.
 
     ``stats``: sweeps, empty (sweeps with no points), no_ground, clusters, rejected (clusters
-    failing the shape filter), merges_split (clusters split among tracks), tracks_started.
+    failing the shape filter), merges_split (clusters split among tracks), tracks_started,
+    tracks_absorbed (tracks ended as part of an older track's person, step 4).
     """
 
     def __init__(self, config: PeopleConfig | None = None):
@@ -405,7 +418,7 @@ class LidarPeople:
         self._tracks: list[_Track] = []
         self._next_id = 0
         self.stats = {"sweeps": 0, "empty": 0, "no_ground": 0, "clusters": 0, "rejected": 0, "merges_split": 0,
-                      "tracks_started": 0}
+                      "tracks_started": 0, "tracks_absorbed": 0}
 
     @property
     def background_ready(self) -> bool:
@@ -518,29 +531,49 @@ class LidarPeople:
         return np.array([tr.pos + tr.vel * (t - tr.t) for tr in self._tracks])
 
     def _split_merged(self, xy: np.ndarray, clusters: list[np.ndarray], t: float) -> list[np.ndarray]:
-        pred = self._predict(t)
-        if len(pred) < 2 or not clusters:
+        """Split clusters holding the predictions of >= 2 established tracks among them (k-means seeded there).
+
+        Only tracks matched in ``established_hits`` sweeps seed a split: a track born from a fragment
+        (an arm a beam gap off its body) would otherwise cut its person in two every sweep and keep
+        both ids alive. Parts whose centres end up closer than ``min_person_separation_m`` are one
+        person: the younger track (fewer hits) is absorbed, i.e. ended, and the split redone without it.
+        """
+        cfg = self.config
+        tracks = [tr for tr in self._tracks if tr.hits >= cfg.established_hits]
+        if len(tracks) < 2 or not clusters:
             return clusters
+        pred = np.array([tr.pos + tr.vel * (t - tr.t) for tr in tracks])
         lab = np.full(len(xy), -1)
         for ci, m in enumerate(clusters):
             lab[m] = ci
         dist, near = cKDTree(xy).query(pred)
         owner = np.where(dist < 0.4, lab[near], -1)
-        out = []
+        out, absorbed = [], set()
         for ci, m in enumerate(clusters):
-            seeds = pred[owner == ci]
-            if len(seeds) < 2:
+            held = [k for k in np.flatnonzero(owner == ci).tolist()]
+            p = xy[m]
+            while len(held) >= 2:
+                cent = pred[held].copy()
+                for _ in range(5):  # k-means seeded at the predicted positions
+                    a = np.argmin(((p[:, None] - cent[None]) ** 2).sum(-1), axis=1)
+                    for k in range(len(cent)):
+                        if np.any(a == k):
+                            cent[k] = p[a == k].mean(0)
+                gap = np.linalg.norm(cent[:, None] - cent[None], axis=-1) + np.diag(np.full(len(cent), np.inf))
+                i, j = np.unravel_index(np.argmin(gap), gap.shape)
+                if gap[i, j] >= cfg.min_person_separation_m:
+                    break
+                young = held[i] if tracks[held[i]].hits < tracks[held[j]].hits else held[j]
+                absorbed.add(tracks[young].tid)
+                held.remove(young)
+            if len(held) < 2:
                 out.append(m)
                 continue
-            p = xy[m]
-            cent = seeds.copy()
-            for _ in range(5):  # k-means seeded at the predicted positions
-                a = np.argmin(((p[:, None] - cent[None]) ** 2).sum(-1), axis=1)
-                for k in range(len(cent)):
-                    if np.any(a == k):
-                        cent[k] = p[a == k].mean(0)
             self.stats["merges_split"] += 1
-            out.extend(m[a == k] for k in range(len(cent)) if np.sum(a == k) >= 3)
+            out.extend(m[a == k] for k in range(len(held)) if np.sum(a == k) >= 3)
+        if absorbed:
+            self.stats["tracks_absorbed"] += len(absorbed)
+            self._tracks = [tr for tr in self._tracks if tr.tid not in absorbed]
         return out
 
     def _human_shaped(self, xyz: np.ndarray, h: np.ndarray, clusters: list[np.ndarray]) -> np.ndarray:
@@ -577,10 +610,20 @@ class LidarPeople:
             cost = np.linalg.norm(centroids[:, None, :2] - pred[None], axis=-1)
             big = 1e6
             c = np.where(cost <= cfg.gate_m, cost, big)
-            r, col = linear_sum_assignment(c)
-            for i, j in zip(r, col):
-                if c[i, j] >= big:
+            # established tracks choose first (a matching cascade): a young track, perhaps born from a
+            # fragment of someone, does not take that person's detection from their own track
+            est = np.array([tr.hits >= cfg.established_hits for tr in self._tracks])
+            pairs = []
+            for group in (np.flatnonzero(est), np.flatnonzero(~est)):
+                free = np.flatnonzero(ids == -1)
+                if len(group) == 0 or len(free) == 0:
                     continue
+                r, col = linear_sum_assignment(c[np.ix_(free, group)])
+                for i, j in zip(free[r], group[col]):
+                    if c[i, j] < big:
+                        ids[i] = -2  # taken
+                        pairs.append((i, j))
+            for i, j in pairs:
                 tr = self._tracks[j]
                 dt = max(t - tr.t, 1e-3)
                 innov = centroids[i, :2] - pred[j]

@@ -243,3 +243,41 @@ def test_person_gesturing_in_place_through_startup_is_kept_pillar_is_not():
             assert found == {0, 1, 2}, found  # both people, and the pillar (label 2) kept by design
             seen_still.append(int(fr.track_ids[np.argmin(np.linalg.norm(fr.centroids[:, :2] - [5, 2], axis=1))]))
     assert len(set(seen_still)) == 1  # the gesturing person keeps one id
+
+
+def _standing_person_with_fragment(seed, detached, beams=64):
+    """One person standing 7 m out, plus a held object (a 0.1 m ball at 1.2 m height) that is
+    0.45 m beyond the body's side in the sweeps where ``detached[k]`` (a separate cluster: the
+    gap is over the 0.25 m cluster radius) and touches it in the others. Yields (sweep, labels)
+    with labels 0 the person, 1 the object, -1 ground."""
+    rng = np.random.default_rng(seed)
+    xy = np.array([[7.0, 0.0]])
+    joints, _, _ = posed_people(rng, 1, ground_z_m=GROUND, positions_xy=xy, heights_m=np.array([1.75]),
+                                yaw_rad=np.array([0.0]), kinds=("stand",))
+    c, r = body_spheres(joints, np.array([1.75]))
+    side = np.abs(joints[0, :, 1]).max() + 0.1  # the body's extent along y, plus the ball's radius
+    for k, far in enumerate(detached):
+        ball = np.array([7.0, side + (0.45 if far else 0.02), GROUND + 1.2])
+        cs = np.concatenate([c, np.resize(ball, c.shape)])
+        rs = np.concatenate([r, np.full(r.shape, 0.1)])
+        pts, lab = scan_spheres(cs, rs, ground_z_m=GROUND, config=ScanConfig(beams=beams), rng=rng, full_ground=True)
+        yield LidarSweep("lidar0", k / 10.0, k, pts), lab
+
+
+@pytest.mark.parametrize("detached_in", ["every 4th sweep", "sweeps 3-9"])
+def test_a_fragment_that_comes_and_goes_does_not_split_its_person(detached_in):
+    # a detached fragment starts a track of its own (it passes the shape filter); once it touches
+    # the body again, that track must not cut the person in two every sweep nor keep a second id:
+    # a young track (every 4th sweep) seeds no split and does not take the person's detection; an
+    # established one (7 sweeps apart) is absorbed: its split parts would be under a body apart
+    detached = [k % 4 == 1 if detached_in == "every 4th sweep" else 3 <= k <= 9 for k in range(24)]
+    seg = LidarPeople(PeopleConfig())
+    person_ids, split = set(), 0
+    for sweep, lab in _standing_person_with_fragment(3, detached):
+        fr = seg.process(sweep)
+        body = fr.labels[lab == 0]
+        ids, cnt = np.unique(body[body >= 0], return_counts=True)
+        split += int(np.sum(cnt >= 0.1 * len(body)) >= 2)
+        person_ids.add(int(ids[np.argmax(cnt)]))
+    assert seg.stats["tracks_started"] >= 2, "the scene must make the fragment a track of its own at least once"
+    assert split == 0 and len(person_ids) == 1, (split, person_ids)
