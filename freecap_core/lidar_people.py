@@ -31,7 +31,10 @@ docs/conventions.md):
    ``min_person_separation_m`` are one person: the younger track is absorbed (ended).
 5. **Human-shape filter**: top of the cluster ``min_height_m``..``max_height_m`` above the
    ground, footprint extent ``min_extent_m``..``max_extent_m`` (arms spread included), at least
-   ``min_points`` points.
+   ``min_points`` points. Fragments: a cluster that fails it (or has under ``min_points // 2``
+   points) and is no larger than ``fragment_max_m`` joins the person whose points come within
+   ``fragment_attach_m`` of it -- an arm or a hand a beam gap off the body (held out, or cut off by
+   an occluder) is that person's, not dropped (the pose model needs the hands).
 6. **Tracking**: constant-velocity alpha-beta tracks in x/y, Hungarian assignment
    (``scipy.optimize.linear_sum_assignment``) gated at ``gate_m``, established tracks first and
    then the young ones on the detections left (a matching cascade: a fragment's track does not
@@ -91,6 +94,10 @@ class PeopleConfig:
     established_hits: int = 3
     #: two people's ground centres are at least this far apart (a torso's depth, face to face)
     min_person_separation_m: float = 0.35
+    #: a non-person cluster at most this big (x/y bounding-box diagonal, an arm) within
+    #: ``fragment_attach_m`` of a person's points is part of that person
+    fragment_max_m: float = 0.6
+    fragment_attach_m: float = 0.5
     alpha: float = 0.7
     beta: float = 0.3
     seed: int = 0
@@ -418,7 +425,7 @@ class LidarPeople:
         self._tracks: list[_Track] = []
         self._next_id = 0
         self.stats = {"sweeps": 0, "empty": 0, "no_ground": 0, "clusters": 0, "rejected": 0, "merges_split": 0,
-                      "tracks_started": 0, "tracks_absorbed": 0}
+                      "tracks_started": 0, "tracks_absorbed": 0, "fragments_attached": 0}
 
     @property
     def background_ready(self) -> bool:
@@ -500,30 +507,56 @@ class LidarPeople:
                 keep_bg = np.isfinite(near)
                 bg[np.flatnonzero(bg)[keep_bg]] = False
             fg_idx = fg_idx[~bg]
-        clusters = self._cluster(xyz[fg_idx, :2])
+        clusters, tiny = self._cluster(xyz[fg_idx, :2])
         clusters = self._split_merged(xyz[fg_idx, :2], clusters, sweep.t)
-        people, person_pts = [], []
         self.stats["clusters"] += len(clusters)
         shaped = self._human_shaped(xyz, h, [fg_idx[m] for m in clusters])
         self.stats["rejected"] += int((~shaped).sum())
-        for members in (m for m, ok in zip(clusters, shaped) if ok):
-            idx = fg_idx[members]
-            people.append(idx)
-            person_pts.append(xyz[idx])
+        people = [fg_idx[m] for m, ok in zip(clusters, shaped) if ok]
+        people = self._attach_fragments(xyz, people, [fg_idx[m] for m, ok in zip(clusters, shaped) if not ok]
+                                        + [fg_idx[m] for m in tiny])
+        person_pts = [xyz[idx] for idx in people]
         if learning:
             self._learn_background(_voxel_keys(xyz[np.flatnonzero(keep)], cfg.background_voxel_m), sweep.t,
                                    [_voxel_keys(xyz[idx], cfg.background_voxel_m) for idx in people])
         fresh = np.array([not learning and float(is_bg[idx].mean()) < 0.5 for idx in people], dtype=bool)
         return self._output(sweep, people, person_pts, labels, plane, fresh)
 
-    def _cluster(self, xy: np.ndarray) -> list[np.ndarray]:
+    def _cluster(self, xy: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Clusters of ``xy`` (rows), and the tiny ones (under ``max(3, min_points // 2)`` points) apart."""
         if len(xy) == 0:
-            return []
+            return [], []
         lab = radius_components(xy, self.config.cluster_radius_m)
         order = np.argsort(lab, kind="stable")
         splits = np.flatnonzero(np.diff(lab[order])) + 1
         groups = np.split(order, splits)
-        return [g_ for g_ in groups if len(g_) >= max(3, self.config.min_points // 2)]
+        least = max(3, self.config.min_points // 2)
+        return [g_ for g_ in groups if len(g_) >= least], [g_ for g_ in groups if len(g_) < least]
+
+    def _attach_fragments(self, xyz: np.ndarray, people: list[np.ndarray], others: list[np.ndarray]):
+        """People's point indices with their fragments added (step 5): an arm or hand a beam gap off its body.
+
+        A cluster that is not a person (``others``: rejected by the shape filter, or tiny) and no
+        larger than ``fragment_max_m`` (the diagonal of its x/y bounding box) joins the person
+        owning the nearest point to it in x/y, when that point is within ``fragment_attach_m``.
+        """
+        cfg = self.config
+        if not people or not others:
+            return people
+        frags = [o for o in others
+                 if np.linalg.norm(np.ptp(xyz[o, :2], axis=0)) <= cfg.fragment_max_m]
+        if not frags:
+            return people
+        owner = np.repeat(np.arange(len(people)), [len(p) for p in people])
+        tree = cKDTree(xyz[np.concatenate(people), :2])
+        add: dict[int, list[np.ndarray]] = {}
+        for f in frags:
+            d, k = tree.query(xyz[f, :2])
+            j = int(np.argmin(d))
+            if d[j] <= cfg.fragment_attach_m:
+                add.setdefault(int(owner[k[j]]), []).append(f)
+        self.stats["fragments_attached"] += sum(len(v) for v in add.values())
+        return [np.concatenate([p, *add[i]]) if i in add else p for i, p in enumerate(people)]
 
     def _predict(self, t: float) -> np.ndarray:
         if not self._tracks:

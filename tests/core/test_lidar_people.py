@@ -245,11 +245,13 @@ def test_person_gesturing_in_place_through_startup_is_kept_pillar_is_not():
     assert len(set(seen_still)) == 1  # the gesturing person keeps one id
 
 
-def _standing_person_with_fragment(seed, detached, beams=64):
-    """One person standing 7 m out, plus a held object (a 0.1 m ball at 1.2 m height) that is
-    0.45 m beyond the body's side in the sweeps where ``detached[k]`` (a separate cluster: the
-    gap is over the 0.25 m cluster radius) and touches it in the others. Yields (sweep, labels)
-    with labels 0 the person, 1 the object, -1 ground."""
+def _standing_person_with_fragment(seed, detached, beams=64, radius_m=0.1, offset_m=0.45):
+    """One person standing 7 m out, plus a held object (a ball of ``radius_m`` at 1.2 m height)
+    that is ``offset_m`` beyond the body's side in the sweeps where ``detached[k]`` (a separate
+    cluster: the gap between its points and the body's, about offset + 0.12 m, is over the 0.25 m
+    cluster radius) and
+    touches it in the others. Yields
+    (sweep, labels) with labels 0 the person, 1 the object, -1 ground."""
     rng = np.random.default_rng(seed)
     xy = np.array([[7.0, 0.0]])
     joints, _, _ = posed_people(rng, 1, ground_z_m=GROUND, positions_xy=xy, heights_m=np.array([1.75]),
@@ -257,9 +259,9 @@ def _standing_person_with_fragment(seed, detached, beams=64):
     c, r = body_spheres(joints, np.array([1.75]))
     side = np.abs(joints[0, :, 1]).max() + 0.1  # the body's extent along y, plus the ball's radius
     for k, far in enumerate(detached):
-        ball = np.array([7.0, side + (0.45 if far else 0.02), GROUND + 1.2])
+        ball = np.array([7.0, side + (offset_m if far else 0.02), GROUND + 1.2])
         cs = np.concatenate([c, np.resize(ball, c.shape)])
-        rs = np.concatenate([r, np.full(r.shape, 0.1)])
+        rs = np.concatenate([r, np.full(r.shape, radius_m)])
         pts, lab = scan_spheres(cs, rs, ground_z_m=GROUND, config=ScanConfig(beams=beams), rng=rng, full_ground=True)
         yield LidarSweep("lidar0", k / 10.0, k, pts), lab
 
@@ -281,3 +283,17 @@ def test_a_fragment_that_comes_and_goes_does_not_split_its_person(detached_in):
         person_ids.add(int(ids[np.argmax(cnt)]))
     assert seg.stats["tracks_started"] >= 2, "the scene must make the fragment a track of its own at least once"
     assert split == 0 and len(person_ids) == 1, (split, person_ids)
+
+
+def test_a_hand_a_beam_gap_off_its_body_is_part_of_the_person():
+    # a 5 cm ball (a hand) 0.4 m off the body's points: too small to be a person (the shape
+    # filter rejects it), near enough to be that person's (PeopleConfig.fragment_attach_m 0.5 m);
+    # it used to be dropped
+    seg = LidarPeople(PeopleConfig())
+    hand_points = 0
+    for sweep, lab in _standing_person_with_fragment(4, [True] * 5, radius_m=0.05, offset_m=0.27):
+        fr = seg.process(sweep)
+        body = fr.labels[lab == 0]
+        assert fr.num_persons == 1 and np.all(fr.labels[lab == 1] == np.median(body)), fr.labels[lab == 1]
+        hand_points += int((lab == 1).sum())
+    assert hand_points >= 5 and seg.stats["fragments_attached"] >= 5
