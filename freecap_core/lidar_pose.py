@@ -85,6 +85,11 @@ class LidarPoseEstimator:
 
     def predict_with_sigma(self, points: np.ndarray):
         """:meth:`predict` plus the body pose's expected angular error (B, 24) radians (None without it)."""
+        joints, rot, sigma = self._estimate(points)
+        return joints, None if rot is None else _matrix_to_rotvec(rot), sigma
+
+    def _estimate(self, points: np.ndarray):
+        """:meth:`predict_with_sigma` with the body pose as rotation matrices (B, 24, 3, 3)."""
         p = np.ascontiguousarray(points, dtype=np.float32)
         if p.ndim != 3 or p.shape[2] != 3 or p.shape[1] != self.num_points:
             raise ShapeError(f"points: expected (B, {self.num_points}, 3), got {p.shape}")
@@ -96,10 +101,11 @@ class LidarPoseEstimator:
         names = [self.joints_output] + [n for n in (self.body_pose_output, self.body_pose_sigma_output) if n]
         out = dict(zip(names, self._sess.run(names, {self.input_name: p})))
         joints = np.asarray(out[self.joints_output], dtype=np.float64).reshape(len(p), NUM_JOINTS, 3)
-        body = sigma = None
+        rot = sigma = None
         if self.body_pose_output:
             raw = np.asarray(out[self.body_pose_output], dtype=np.float64)[:B]
-            body = rot6d_to_rotvec(raw) if self.contract.body_pose_format == "rot6d" else raw.reshape(B, NUM_JOINTS, 3)
+            rot = (_rot6d_to_matrix(raw) if self.contract.body_pose_format == "rot6d"
+                   else _rotvec_to_matrix(raw.reshape(B, NUM_JOINTS, 3)))
         if self.body_pose_sigma_output:
             sigma = np.asarray(out[self.body_pose_sigma_output], dtype=np.float64)[:B].reshape(B, NUM_JOINTS)
         if self.mirror_average:
@@ -107,7 +113,7 @@ class LidarPoseEstimator:
             disagree = np.sum(body_facing_xy(direct) * body_facing_xy(mirrored), axis=-1) < 0.0
             mirrored[disagree] = front_back_flip(mirrored[disagree])
             joints = 0.5 * (direct + mirrored)
-        return joints, body, sigma
+        return joints, rot, sigma
 
     def persons(self, frame: PeopleFrame) -> LidarPersons:
         """People found by :class:`LidarPeople` -> :class:`LidarPersons` (joints in the world frame).
@@ -115,22 +121,24 @@ class LidarPoseEstimator:
         Confidence is a per-person figure from its point count, ``n / (n + 40)``, the same for all
         joints. A model with a body pose gives it in the world frame (:func:`body_pose_to_world`),
         turned round (:func:`front_back_flip_body_pose`) where it faces against the joints, with its
-        per-joint ``body_pose_sigma_rad`` when the model has that output.
+        per-joint ``body_pose_sigma_rad`` when the model has that output. (The rotations stay
+        matrices until the end: one conversion to axis-angle for all people and joints.)
         """
         if frame.points.shape[1] != self.num_points:
             raise ShapeError(f"PeopleFrame has {frame.points.shape[1]} points per person, the model wants "
                              f"{self.num_points}; set PeopleConfig(num_points={self.num_points})")
-        local, body, sigma = self.predict_with_sigma(frame.points)
+        local, rot, sigma = self._estimate(frame.points)
         joints = denormalise_points(local, frame.centroids, frame.yaw_rad) if len(local) else local
-        if body is not None and len(body):
-            body = body_pose_to_world(body, frame.yaw_rad)
+        body = None
+        if rot is not None and len(rot):
+            rot[:, 0] = _turn_z(frame.yaw_rad) @ rot[:, 0]
             # the rotation head and the joint head may disagree on front/back: the joints decide
-            against = np.sum(body_pose_facing_xy(body) * body_facing_xy(joints), axis=-1) < 0.0
+            against = np.sum(_facing_of_root(rot[:, 0]) * body_facing_xy(joints), axis=-1) < 0.0
             if against.any():
-                body[against] = front_back_flip_body_pose(body[against])
+                rot[against] = _front_back_flip_matrices(rot[against])
                 if sigma is not None:
-                    sigma = sigma.copy()
                     sigma[against] = sigma[against][:, SMPL_MIRROR]
+            body = _matrix_to_rotvec(rot)
         n = frame.num_raw_points.astype(float)
         conf = np.repeat((n / (n + 40.0))[:, None], NUM_JOINTS, axis=1)
         return LidarPersons(frame.sensor_id, frame.t, frame.seq, frame.track_ids, joints, conf, frame.centroids,
@@ -170,12 +178,9 @@ def front_back_flip_body_pose(body_pose: np.ndarray) -> np.ndarray:
     left/right (template x = 0 plane), the global orientation (row 0) turned by pi about the
     vertical (world z). Its joints are :func:`front_back_flip`'s exactly when the hips and
     shoulders face the pelvis's way (an upright pelvis, no spine or collar turn), else nearly."""
-    from scipy.spatial.transform import Rotation
-
     bp = np.asarray(body_pose, float)
     out = bp[..., SMPL_MIRROR, :] * np.array([1.0, -1.0, -1.0])
-    root = Rotation.from_rotvec(bp[..., 0, :].reshape(-1, 3))
-    out[..., 0, :] = (Rotation.from_rotvec([0.0, 0.0, np.pi]) * root).as_rotvec().reshape(bp[..., 0, :].shape)
+    out[..., 0, :] = _matrix_to_rotvec(_TURN_Z_PI @ _rotvec_to_matrix(bp[..., 0, :]))
     return out
 
 
@@ -184,11 +189,14 @@ def rot6d_to_rotvec(rot6d: np.ndarray) -> np.ndarray:
 
     Gram-Schmidt: ``b1 = a1 / |a1|``, ``b2`` = ``a2`` minus its ``b1`` part, normalised, ``b3 = b1 x b2``.
 
-    >>> np.round(rot6d_to_rotvec(np.array([0.0, 1.0, 0.0, -1.0, 0.0, 0.0])), 4)  # 90 deg about z
+    >>> np.round(rot6d_to_rotvec(np.array([0.0, 1.0, 0.0, -1.0, 0.0, 0.0])), 4) + 0.0  # 90 deg about z
     array([0.    , 0.    , 1.5708])
     """
-    from scipy.spatial.transform import Rotation
+    return _matrix_to_rotvec(_rot6d_to_matrix(rot6d))
 
+
+def _rot6d_to_matrix(rot6d: np.ndarray) -> np.ndarray:
+    """6-D rotations (..., 6) -> rotation matrices (..., 3, 3) (Gram-Schmidt, :func:`rot6d_to_rotvec`)."""
     r = np.asarray(rot6d, float)
     if r.shape[-1] != 6:
         raise ShapeError(f"rot6d: expected (..., 6), got {r.shape}")
@@ -196,28 +204,95 @@ def rot6d_to_rotvec(rot6d: np.ndarray) -> np.ndarray:
     b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), 1e-9)
     a2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
     b2 = a2 / np.maximum(np.linalg.norm(a2, axis=-1, keepdims=True), 1e-9)
-    R = np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
-    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(r.shape[:-1] + (3,))
+    return np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
 
 
 def body_pose_to_world(body_pose: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
     """Body pose (P, 24, 3) of the normalised frame -> the world frame: row 0 turned by ``yaw_rad`` (P,) about z
     (the inverse of :func:`freecap_core.lidar_people.normalise_points`' rotation); local rows unchanged."""
-    from scipy.spatial.transform import Rotation
-
     bp = np.array(body_pose, float)
-    turn = Rotation.from_rotvec(np.c_[np.zeros((len(bp), 2)), np.asarray(yaw_rad, float)])
-    bp[:, 0] = (turn * Rotation.from_rotvec(bp[:, 0])).as_rotvec()
+    bp[:, 0] = _matrix_to_rotvec(_turn_z(yaw_rad) @ _rotvec_to_matrix(bp[:, 0]))
     return bp
 
 
 def body_pose_facing_xy(body_pose: np.ndarray) -> np.ndarray:
     """Which way a body pose faces: (P, 24, 3) axis-angle -> unit forward (P, 2) in x/y (the template faces +z)."""
-    from scipy.spatial.transform import Rotation
+    return _facing_of_root(_rotvec_to_matrix(np.asarray(body_pose, float)[:, 0]))
 
-    f = Rotation.from_rotvec(np.asarray(body_pose, float)[:, 0]).apply([0.0, 0.0, 1.0])[:, :2]
+
+def _facing_of_root(root: np.ndarray) -> np.ndarray:
+    """Orientation matrices (P, 3, 3) of the template (facing +z) -> unit forward (P, 2) in x/y."""
+    f = root[:, :2, 2]
     n = np.linalg.norm(f, axis=-1, keepdims=True)
     return np.where(n > 1e-9, f / np.maximum(n, 1e-9), 0.0)
+
+
+def _turn_z(yaw_rad: np.ndarray) -> np.ndarray:
+    """Rotations about z by ``yaw_rad`` (P,) -> (P, 3, 3)."""
+    c, s = np.cos(np.asarray(yaw_rad, float)), np.sin(np.asarray(yaw_rad, float))
+    out = np.zeros(c.shape + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1], out[..., 2, 2] = c, -s, s, c, 1.0
+    return out
+
+
+def _front_back_flip_matrices(rot: np.ndarray) -> np.ndarray:
+    """:func:`front_back_flip_body_pose` on rotation matrices (P, 24, 3, 3)."""
+    out = rot[:, SMPL_MIRROR] * _MIRROR_CONJ
+    out[:, 0] = _TURN_Z_PI @ rot[:, 0]
+    return out
+
+
+_TURN_Z_PI = np.diag([-1.0, -1.0, 1.0])
+#: conjugation by the template mirror diag(-1, 1, 1), elementwise: M R M
+_MIRROR_CONJ = np.outer([-1.0, 1.0, 1.0], [-1.0, 1.0, 1.0])
+
+
+
+def _rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """Axis-angle (..., 3) radians -> rotation matrices (..., 3, 3) (Rodrigues, series near 0)."""
+    rv = np.asarray(rotvec, float)
+    th2 = np.sum(rv * rv, axis=-1)[..., None, None]
+    small = th2 < 1e-8
+    th = np.sqrt(np.where(small, 1.0, th2))
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)  # sin(t) / t
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / (th * th))  # (1 - cos t) / t^2
+    x, y, z = rv[..., 0], rv[..., 1], rv[..., 2]
+    zero = np.zeros_like(x)
+    K = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(rv.shape[:-1] + (3, 3))
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def _matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) -> axis-angle (..., 3) radians, angle in [0, pi].
+
+    Through the quaternion by Shepperd's method (the largest of w, x, y, z taken from the
+    diagonal, so no cancellation near 180 deg), then ``2 atan2(|v|, w)``.
+    """
+    R = np.asarray(R, float)
+    r00, r11, r22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = r00 + r11 + r22
+    # the four candidate quaternions (x, y, z, w), each exact but well conditioned only where its
+    # component is the largest
+    cands = np.stack([
+        np.stack([1 + 2 * r00 - tr, R[..., 1, 0] + R[..., 0, 1], R[..., 2, 0] + R[..., 0, 2],
+                  R[..., 2, 1] - R[..., 1, 2]], axis=-1),
+        np.stack([R[..., 1, 0] + R[..., 0, 1], 1 + 2 * r11 - tr, R[..., 2, 1] + R[..., 1, 2],
+                  R[..., 0, 2] - R[..., 2, 0]], axis=-1),
+        np.stack([R[..., 2, 0] + R[..., 0, 2], R[..., 2, 1] + R[..., 1, 2], 1 + 2 * r22 - tr,
+                  R[..., 1, 0] - R[..., 0, 1]], axis=-1),
+        np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1],
+                  1 + tr], axis=-1),
+    ], axis=-2)  # (..., 4, 4)
+    choice = np.argmax(np.stack([r00, r11, r22, tr], axis=-1), axis=-1)
+    q = np.take_along_axis(cands, choice[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(q[..., 3:] < 0, -q, q)
+    v = np.linalg.norm(q[..., :3], axis=-1)
+    angle = 2.0 * np.arctan2(v, q[..., 3])
+    small = angle < 1e-3
+    a = np.where(small, 1.0, angle)
+    scale = np.where(small, 2.0 + angle ** 2 / 12.0 + 7.0 * angle ** 4 / 2880.0, a / np.sin(a / 2.0))
+    return scale[..., None] * q[..., :3]
 
 
 @dataclass(frozen=True)
