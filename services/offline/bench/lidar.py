@@ -68,6 +68,8 @@ def register(sub) -> None:
                    help="presets: --scenes; heldout: the procedural-motion scenes (heldout_near, heldout_far)")
     p.add_argument("--pattern", choices=("spinning", "rosette", "both"), default="spinning",
                    help="scan pattern: spinning beams, a Livox-like rosette, or both")
+    p.add_argument("--mirror", choices=("model", "on", "off"), default="model",
+                   help="test-time mirror averaging: as the model's sidecar says (default), always, never")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
     p.set_defaults(func=run)
 
@@ -281,7 +283,7 @@ def format_table(rows) -> str:
 def run(args) -> int:
     from freecap_core.lidar_pose import LidarPoseEstimator
 
-    est = LidarPoseEstimator(args.model)
+    est = LidarPoseEstimator(args.model, mirror_average={"model": None, "on": True, "off": False}[args.mirror])
     rows = []
     t_start = time.time()
     names = HELDOUT_SCENES if args.split == "heldout" else [s for s in args.scenes.split(",") if s]
