@@ -247,11 +247,10 @@ def test_person_gesturing_in_place_through_startup_is_kept_pillar_is_not():
 
 def _standing_person_with_fragment(seed, detached, beams=64, radius_m=0.1, offset_m=0.45):
     """One person standing 7 m out, plus a held object (a ball of ``radius_m`` at 1.2 m height)
-    that is ``offset_m`` beyond the body's side in the sweeps where ``detached[k]`` (a separate
-    cluster: the gap between its points and the body's, about offset + 0.12 m, is over the 0.25 m
-    cluster radius) and
-    touches it in the others. Yields
-    (sweep, labels) with labels 0 the person, 1 the object, -1 ground."""
+    ``offset_m`` beyond the body's side in the sweeps where ``detached[k]`` (the gap between its
+    points and the body's, about ``offset_m`` + 0.12 m, is over the 0.25 m cluster radius: a
+    separate cluster) and touching it in the others. Yields (sweep, labels): 0 the person, 1 the
+    object, -1 the ground."""
     rng = np.random.default_rng(seed)
     xy = np.array([[7.0, 0.0]])
     joints, _, _ = posed_people(rng, 1, ground_z_m=GROUND, positions_xy=xy, heights_m=np.array([1.75]),

@@ -11,8 +11,11 @@ from freecap_core.lidar_pose import (
     LidarPersonsStage,
     LidarPoseEstimator,
     body_facing_xy,
+    body_pose_facing_xy,
+    body_pose_to_world,
     front_back_flip,
     front_back_flip_body_pose,
+    rot6d_to_rotvec,
 )
 from freecap_core.lidar_scan_sim import ScanConfig, body_spheres, person_points, posed_people, scan_spheres
 from freecap_core.skeleton import template_joints
@@ -497,3 +500,32 @@ def test_the_body_pose_prior_recovers_joint_angles_on_a_seeded_scene():
         assert twist_err(W, j, child) < 2.5
     for j, child in ((16, 18), (17, 19)):  # shoulders
         assert twist_err(W, j, child) < 12.0
+
+
+def test_rotation_conversions_agree_with_scipy_to_the_last_bits():
+    # the numpy conversions of the pose post-processing against scipy.spatial.transform, on random
+    # rotations and the edge cases: near 0 (series), near and at 180 deg (axis from the diagonal)
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(7)
+    rv = rng.normal(size=(600, 3))
+    rv *= (rng.uniform(0.0, np.pi, 600) / np.linalg.norm(rv, axis=1))[:, None]
+    rv[:50] *= 1e-7
+    rv[50:100] *= (np.pi - 1e-9) / np.linalg.norm(rv[50:100], axis=1)[:, None]
+    rv[100:103] = [[np.pi, 0, 0], [0, np.pi, 0], [0, 0, np.pi]]
+    R = Rotation.from_rotvec(rv).as_matrix()
+    a6 = np.concatenate([R[..., 0], R[..., 1]], axis=-1) * rng.uniform(0.5, 2.0, (600, 1))  # unnormalised 6-D
+    back = Rotation.from_rotvec(rot6d_to_rotvec(a6)).as_matrix()
+    np.testing.assert_allclose(back, R, atol=1e-12)
+    bp = rv[:576].reshape(24, 24, 3)
+    yaw = rng.uniform(-np.pi, np.pi, 24)
+    world = body_pose_to_world(bp, yaw)
+    want = (Rotation.from_rotvec(np.c_[np.zeros((24, 2)), yaw]) * Rotation.from_rotvec(bp[:, 0])).as_matrix()
+    np.testing.assert_allclose(Rotation.from_rotvec(world[:, 0]).as_matrix(), want, atol=1e-12)
+    np.testing.assert_array_equal(world[:, 1:], bp[:, 1:])
+    f = body_pose_facing_xy(bp)
+    g = Rotation.from_rotvec(bp[:, 0]).apply([0.0, 0.0, 1.0])[:, :2]
+    np.testing.assert_allclose(f, g / np.linalg.norm(g, axis=1, keepdims=True), atol=1e-12)
+    twice = front_back_flip_body_pose(front_back_flip_body_pose(bp))
+    np.testing.assert_allclose(Rotation.from_rotvec(twice.reshape(-1, 3)).as_matrix(),
+                               Rotation.from_rotvec(bp.reshape(-1, 3)).as_matrix(), atol=1e-12)
