@@ -38,7 +38,7 @@ rows compare against the ground truth:
   <freecap_core.lidar_people.LidarPeople.process>`: ground, background, clusters, shape filter,
   tracks, the normalised point sets), ``persons_per_s`` the pose model on each sweep's batch
   (one onnxruntime call per sweep, with the model's test-time mirror averaging when its sidecar
-  asks for it), ``facing_persons_per_s`` the per-track facing, ``stage_persons_per_s`` the whole
+  asks for it; ``--mirror on|off`` overrides that), ``facing_persons_per_s`` the per-track facing, ``stage_persons_per_s`` the whole
   stage (the three; not the benchmark's solver); ``sweeps_per_s`` sweeps per CPU-second of the
   stage. Each row's figures also go to stderr.
 """
@@ -283,7 +283,8 @@ def format_table(rows) -> str:
 def run(args) -> int:
     from freecap_core.lidar_pose import LidarPoseEstimator
 
-    est = LidarPoseEstimator(args.model, mirror_average={"model": None, "on": True, "off": False}[args.mirror])
+    mirror = {"model": None, "on": True, "off": False}[getattr(args, "mirror", "model")]
+    est = LidarPoseEstimator(args.model, mirror_average=mirror)
     rows = []
     t_start = time.time()
     names = HELDOUT_SCENES if args.split == "heldout" else [s for s in args.scenes.split(",") if s]
