@@ -543,18 +543,21 @@ class LidarPeople:
         cfg = self.config
         if not people or not others:
             return people
-        frags = [o for o in others
-                 if np.linalg.norm(np.ptp(xyz[o, :2], axis=0)) <= cfg.fragment_max_m]
+        sizes = np.array([len(o) for o in others])
+        starts = np.r_[0, np.cumsum(sizes)[:-1]]
+        oxy = xyz[np.concatenate(others), :2]
+        ext = np.maximum.reduceat(oxy, starts) - np.minimum.reduceat(oxy, starts)
+        frags = [o for o, e in zip(others, np.hypot(ext[:, 0], ext[:, 1])) if e <= cfg.fragment_max_m]
         if not frags:
             return people
+        sizes = np.array([len(f) for f in frags])
+        starts = np.r_[0, np.cumsum(sizes)[:-1]]
         owner = np.repeat(np.arange(len(people)), [len(p) for p in people])
-        tree = cKDTree(xyz[np.concatenate(people), :2])
+        d, k = cKDTree(xyz[np.concatenate(people), :2]).query(xyz[np.concatenate(frags), :2])
+        nearest = starts + np.array([int(np.argmin(d[a:a + n])) for a, n in zip(starts, sizes)])
         add: dict[int, list[np.ndarray]] = {}
-        for f in frags:
-            d, k = tree.query(xyz[f, :2])
-            j = int(np.argmin(d))
-            if d[j] <= cfg.fragment_attach_m:
-                add.setdefault(int(owner[k[j]]), []).append(f)
+        for f in np.flatnonzero(d[nearest] <= cfg.fragment_attach_m).tolist():
+            add.setdefault(int(owner[k[nearest[f]]]), []).append(frags[f])
         self.stats["fragments_attached"] += sum(len(v) for v in add.values())
         return [np.concatenate([p, *add[i]]) if i in add else p for i, p in enumerate(people)]
 

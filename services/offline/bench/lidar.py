@@ -38,8 +38,8 @@ rows compare against the ground truth:
   <freecap_core.lidar_people.LidarPeople.process>`: ground, background, clusters, shape filter,
   tracks, the normalised point sets), ``persons_per_s`` the pose model on each sweep's batch
   (one onnxruntime call per sweep, with the model's test-time mirror averaging when its sidecar
-  asks for it; ``--mirror on|off`` overrides that), ``facing_persons_per_s`` the per-track facing, ``stage_persons_per_s`` the whole
-  stage (the three; not the benchmark's solver); ``sweeps_per_s`` sweeps per CPU-second of the
+  asks for it; ``--mirror on|off`` overrides that), ``facing_persons_per_s`` the per-track
+  facing, ``stage_persons_per_s`` the whole stage (the three; not the benchmark's solver); ``sweeps_per_s`` sweeps per CPU-second of the
   stage. Each row's figures also go to stderr.
 """
 
