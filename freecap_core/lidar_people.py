@@ -108,6 +108,12 @@ class PeopleConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ShapeError(f"{name}: must be a positive number of metres, got {v!r}")
+        for name in ("min_person_separation_m", "fragment_max_m", "fragment_attach_m"):  # 0 turns it off
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ShapeError(f"{name}: must be a number of metres >= 0, got {v!r}")
+        if int(self.established_hits) < 1:
+            raise ShapeError(f"established_hits: {self.established_hits}; a track is matched in at least 1 sweep")
         if not 0 < self.background_occupancy <= 1:
             raise ShapeError(f"background_occupancy: {self.background_occupancy} outside (0, 1]")
         if self.num_points < 8:
@@ -411,7 +417,8 @@ class LidarPeople:
 
     ``stats``: sweeps, empty (sweeps with no points), no_ground, clusters, rejected (clusters
     failing the shape filter), merges_split (clusters split among tracks), tracks_started,
-    tracks_absorbed (tracks ended as part of an older track's person, step 4).
+    tracks_absorbed (tracks ended as part of an older track's person, step 4), fragments_attached
+    (non-person clusters added to a person, step 5).
     """
 
     def __init__(self, config: PeopleConfig | None = None):
@@ -586,7 +593,7 @@ class LidarPeople:
         owner = np.where(dist < 0.4, lab[near], -1)
         out, absorbed = [], set()
         for ci, m in enumerate(clusters):
-            held = [k for k in np.flatnonzero(owner == ci).tolist()]
+            held = np.flatnonzero(owner == ci).tolist()  # indices into tracks / pred
             p = xy[m]
             while len(held) >= 2:
                 cent = pred[held].copy()

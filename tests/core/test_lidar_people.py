@@ -296,3 +296,13 @@ def test_a_hand_a_beam_gap_off_its_body_is_part_of_the_person():
         assert fr.num_persons == 1 and np.all(fr.labels[lab == 1] == np.median(body)), fr.labels[lab == 1]
         hand_points += int((lab == 1).sum())
     assert hand_points >= 5 and seg.stats["fragments_attached"] >= 5
+
+
+@pytest.mark.parametrize("kwargs, message", [({"fragment_attach_m": -0.1}, "fragment_attach_m"),
+                                             ({"min_person_separation_m": float("nan")}, "min_person_separation_m"),
+                                             ({"established_hits": 0}, "established_hits")])
+def test_people_config_rejects_bad_fragment_and_track_settings(kwargs, message):
+    from freecap_core.errors import ShapeError
+
+    with pytest.raises(ShapeError, match=message):
+        PeopleConfig(**kwargs)
