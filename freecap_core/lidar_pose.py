@@ -388,11 +388,13 @@ class FacingConfig:
     1. axis: of ``f`` and ``-f`` (of ``v`` and ``-v``, the track's velocity, while it walks) the
        one nearer ``h`` pulls ``h`` towards it with time constant ``axis_tau_s`` (walking: the
        speed has stayed >= ``walk_speed_mps`` for ``walk_min_s``, so a jump of the track's centroid
-       when two people's points merge or split is not taken for a walk) -- so a person
+       when two people's points merge or split is not taken for a walk; for ``after_gap_s`` after
+       the track was unseen for ``gap_s`` or more, a walk goes on down to ``walk_stop_mps``, as its
+       speed lags then: a walker back from an occlusion is not left to the model's answers) -- so a person
        turning on the spot is followed through the turn whatever the model answers about front
        and back (continuity keeps the sign);
     2. test: ``E`` gains ``model_weight`` per second in the direction of ``sign(f . h)`` and,
-       while the track walks (speed >= ``walk_speed_mps``), ``walk_weight`` per second in the
+       while the track walks (as in step 1), ``walk_weight`` per second in the
        direction of ``sign(v . h)`` (people walk forwards), clipped to ``+-max_evidence_s``;
        once ``E < -flip_evidence_s`` the other hypothesis wins: ``h = -h``, ``E = -E``;
     3. an estimate facing against ``h`` (``f . h < flip_below``) is turned round
@@ -410,6 +412,9 @@ class FacingConfig:
 
     enabled: bool = True
     walk_speed_mps: float = 0.6
+    walk_stop_mps: float = 0.3
+    gap_s: float = 0.25
+    after_gap_s: float = 1.0
     walk_min_s: float = 0.3
     walk_weight: float = 4.0
     model_weight: float = 1.0
@@ -426,6 +431,7 @@ class _FacingTrack:
     evidence_s: float
     t: float
     fast_since: float | None  # since when the track's speed has been >= walk_speed_mps
+    back_at: float = -np.inf  # when the track was last seen again after a gap of >= gap_s
 
 
 class LidarPersonsStage:
@@ -472,7 +478,10 @@ class LidarPersonsStage:
                 if not np.any(f):
                     continue
                 tr = _FacingTrack(np.asarray(f, float).copy(), 0.0, t - 0.1, None)
-            fast = speed[i] >= cfg.walk_speed_mps
+            back_at = t if t - tr.t >= cfg.gap_s else tr.back_at
+            # just after a gap (an occlusion) the track's speed lags: a walk then goes on down to walk_stop_mps
+            after_gap = t - back_at <= cfg.after_gap_s and tr.fast_since is not None
+            fast = speed[i] >= (cfg.walk_stop_mps if after_gap else cfg.walk_speed_mps)
             since = (tr.fast_since if tr.fast_since is not None else t) if fast else None
             walking = fast and t - since >= cfg.walk_min_s - 1e-9
             dt = float(np.clip(t - tr.t, 0.02, 0.5))
@@ -495,7 +504,7 @@ class LidarPersonsStage:
             e = float(np.clip(e, -cfg.max_evidence_s, cfg.max_evidence_s))
             if e < -cfg.flip_evidence_s:
                 h, e = -h, -e
-            self._facing_state[tid] = _FacingTrack(h, e, t, since)
+            self._facing_state[tid] = _FacingTrack(h, e, t, since, back_at)
             flip[i] = float(f @ h) < cfg.flip_below
         if not flip.any():
             return persons

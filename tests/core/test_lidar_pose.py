@@ -529,3 +529,34 @@ def test_rotation_conversions_agree_with_scipy_to_the_last_bits():
     twice = front_back_flip_body_pose(front_back_flip_body_pose(bp))
     np.testing.assert_allclose(Rotation.from_rotvec(twice.reshape(-1, 3)).as_matrix(),
                                Rotation.from_rotvec(bp.reshape(-1, 3)).as_matrix(), atol=1e-12)
+
+
+def test_a_walker_back_from_an_occlusion_is_not_turned_round_by_drifting_estimates():
+    # a walker heads +y at 1.2 m/s, is unseen for 0.5 s (an occlusion), and comes back with the
+    # track's speed lagging at 0.45 m/s (under the 0.6 m/s that starts a walk) while the model's
+    # answers drift 60 -> 100 -> 140 deg off and come back. For FacingConfig.after_gap_s after a
+    # gap a walk goes on down to walk_stop_mps (0.3 m/s), so the axis stays the walking direction
+    # and no answer comes out facing backwards; before, the heading followed the drift like a turn
+    # on the spot and then faced -y (crowd20 at 64 beams, a walker out of a crowd)
+    from freecap_core.frames import LidarPersons
+
+    base = _asymmetric_body_facing_sensor()  # faces -x (angle pi)
+
+    def facing(angle):
+        a = angle - np.pi
+        rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        return base @ rz.T
+
+    drift = {25: 60, 26: 100, 27: 140}
+    stage = LidarPersonsStage(_FixedBodyEstimator(base))
+    out_facing = []
+    for k in [*range(20), *range(25, 45)]:  # sweeps 20-24 unseen
+        speed = 1.2 if k < 20 else 0.45
+        c = np.array([[7.0, -3.0 + 0.12 * k, 0.0]])
+        frame = PeopleFrame("l0", 0.1 * k, k, np.array([1]), c, np.zeros((1, 64, 3), np.float32), np.zeros(1),
+                            np.array([100]), np.zeros(0, np.int64), np.array([0.0, 0.0, 1.0, 1.6]),
+                            np.array([[0.0, speed]]))
+        joints = c[:, None] + facing(np.pi / 2 + np.deg2rad(drift.get(k, 0)))[None]
+        persons = LidarPersons("l0", 0.1 * k, k, np.array([1]), joints, np.full((1, 24), 0.5), c)
+        out_facing.append(body_facing_xy(stage.resolve_facing(frame, persons).joints[0]) @ [0.0, 1.0])
+    assert min(out_facing) > -0.2 and all(f > 0.99 for f in out_facing[23:]), np.round(out_facing, 2)
