@@ -22,14 +22,23 @@ docs/conventions.md):
 3. **Clusters**: connected components of the foreground points' x/y projection with
    neighbourhood ``cluster_radius_m`` (:func:`radius_components`, on a grid of cells). Clustering in the ground
    plane is insensitive to the vertical gaps between beams at long range.
-4. **Merges**: a cluster that holds the predicted positions of two or more live tracks is
-   split among them by a few k-means steps seeded at the predictions (people walking past
-   each other keep their ids).
+4. **Merges**: a cluster that holds the predicted positions of two or more *established*
+   tracks (matched in ``established_hits`` sweeps) is split among them by a few k-means steps
+   seeded at the predictions (people walking past each other keep their ids). A young track
+   seeds no split: a fragment of a person (an arm or a held object a beam gap off the body)
+   that made a track of its own would otherwise cut its person in two every sweep from then on,
+   and keep both halves' ids alive. Split parts whose centres come out closer than
+   ``min_person_separation_m`` are one person: the younger track is absorbed (ended).
 5. **Human-shape filter**: top of the cluster ``min_height_m``..``max_height_m`` above the
    ground, footprint extent ``min_extent_m``..``max_extent_m`` (arms spread included), at least
-   ``min_points`` points.
+   ``min_points`` points. Fragments: a cluster that fails it (or has under ``min_points // 2``
+   points) and is no larger than ``fragment_max_m`` joins the person whose points come within
+   ``fragment_attach_m`` of it -- an arm or a hand a beam gap off the body (held out, or cut off by
+   an occluder) is that person's, not dropped (the pose model needs the hands).
 6. **Tracking**: constant-velocity alpha-beta tracks in x/y, Hungarian assignment
-   (``scipy.optimize.linear_sum_assignment``) gated at ``gate_m``; unmatched detections start
+   (``scipy.optimize.linear_sum_assignment``) gated at ``gate_m``, established tracks first and
+   then the young ones on the detections left (a matching cascade: a fragment's track does not
+   take its person's detection from the person's own track); unmatched detections start
    new ids; tracks coast ``max_missed`` sweeps before they end. When a cluster splits in two,
    the nearer part keeps the id and the other gets a new one.
 
@@ -79,6 +88,16 @@ class PeopleConfig:
     num_points: int = 64
     gate_m: float = 1.2
     max_missed: int = 5
+    #: sweeps a track must have been matched in before it seeds a split and is matched before
+    #: younger tracks (raise it if fragments of people still split them; a new person merged
+    #: with another within that many sweeps of appearing is not split off)
+    established_hits: int = 3
+    #: two people's ground centres are at least this far apart (a torso's depth, face to face)
+    min_person_separation_m: float = 0.35
+    #: a non-person cluster at most this big (x/y bounding-box diagonal, an arm) within
+    #: ``fragment_attach_m`` of a person's points is part of that person
+    fragment_max_m: float = 0.6
+    fragment_attach_m: float = 0.5
     alpha: float = 0.7
     beta: float = 0.3
     seed: int = 0
@@ -89,6 +108,12 @@ class PeopleConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ShapeError(f"{name}: must be a positive number of metres, got {v!r}")
+        for name in ("min_person_separation_m", "fragment_max_m", "fragment_attach_m"):  # 0 turns it off
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ShapeError(f"{name}: must be a number of metres >= 0, got {v!r}")
+        if int(self.established_hits) < 1:
+            raise ShapeError(f"established_hits: {self.established_hits}; a track is matched in at least 1 sweep")
         if not 0 < self.background_occupancy <= 1:
             raise ShapeError(f"background_occupancy: {self.background_occupancy} outside (0, 1]")
         if self.num_points < 8:
@@ -391,7 +416,9 @@ class LidarPeople:
     """Stateful per-sensor segmentation + tracking. ``process(sweep) -> PeopleFrame``.
 
     ``stats``: sweeps, empty (sweeps with no points), no_ground, clusters, rejected (clusters
-    failing the shape filter), merges_split (clusters split among tracks), tracks_started.
+    failing the shape filter), merges_split (clusters split among tracks), tracks_started,
+    tracks_absorbed (tracks ended as part of an older track's person, step 4), fragments_attached
+    (non-person clusters added to a person, step 5).
     """
 
     def __init__(self, config: PeopleConfig | None = None):
@@ -405,7 +432,7 @@ class LidarPeople:
         self._tracks: list[_Track] = []
         self._next_id = 0
         self.stats = {"sweeps": 0, "empty": 0, "no_ground": 0, "clusters": 0, "rejected": 0, "merges_split": 0,
-                      "tracks_started": 0}
+                      "tracks_started": 0, "tracks_absorbed": 0, "fragments_attached": 0}
 
     @property
     def background_ready(self) -> bool:
@@ -487,30 +514,59 @@ class LidarPeople:
                 keep_bg = np.isfinite(near)
                 bg[np.flatnonzero(bg)[keep_bg]] = False
             fg_idx = fg_idx[~bg]
-        clusters = self._cluster(xyz[fg_idx, :2])
+        clusters, tiny = self._cluster(xyz[fg_idx, :2])
         clusters = self._split_merged(xyz[fg_idx, :2], clusters, sweep.t)
-        people, person_pts = [], []
         self.stats["clusters"] += len(clusters)
         shaped = self._human_shaped(xyz, h, [fg_idx[m] for m in clusters])
         self.stats["rejected"] += int((~shaped).sum())
-        for members in (m for m, ok in zip(clusters, shaped) if ok):
-            idx = fg_idx[members]
-            people.append(idx)
-            person_pts.append(xyz[idx])
+        people = [fg_idx[m] for m, ok in zip(clusters, shaped) if ok]
+        people = self._attach_fragments(xyz, people, [fg_idx[m] for m, ok in zip(clusters, shaped) if not ok]
+                                        + [fg_idx[m] for m in tiny])
+        person_pts = [xyz[idx] for idx in people]
         if learning:
             self._learn_background(_voxel_keys(xyz[np.flatnonzero(keep)], cfg.background_voxel_m), sweep.t,
                                    [_voxel_keys(xyz[idx], cfg.background_voxel_m) for idx in people])
         fresh = np.array([not learning and float(is_bg[idx].mean()) < 0.5 for idx in people], dtype=bool)
         return self._output(sweep, people, person_pts, labels, plane, fresh)
 
-    def _cluster(self, xy: np.ndarray) -> list[np.ndarray]:
+    def _cluster(self, xy: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Clusters of ``xy`` (rows), and the tiny ones (under ``max(3, min_points // 2)`` points) apart."""
         if len(xy) == 0:
-            return []
+            return [], []
         lab = radius_components(xy, self.config.cluster_radius_m)
         order = np.argsort(lab, kind="stable")
         splits = np.flatnonzero(np.diff(lab[order])) + 1
         groups = np.split(order, splits)
-        return [g_ for g_ in groups if len(g_) >= max(3, self.config.min_points // 2)]
+        least = max(3, self.config.min_points // 2)
+        return [g_ for g_ in groups if len(g_) >= least], [g_ for g_ in groups if len(g_) < least]
+
+    def _attach_fragments(self, xyz: np.ndarray, people: list[np.ndarray], others: list[np.ndarray]):
+        """People's point indices with their fragments added (step 5): an arm or hand a beam gap off its body.
+
+        A cluster that is not a person (``others``: rejected by the shape filter, or tiny) and no
+        larger than ``fragment_max_m`` (the diagonal of its x/y bounding box) joins the person
+        owning the nearest point to it in x/y, when that point is within ``fragment_attach_m``.
+        """
+        cfg = self.config
+        if not people or not others:
+            return people
+        sizes = np.array([len(o) for o in others])
+        starts = np.r_[0, np.cumsum(sizes)[:-1]]
+        oxy = xyz[np.concatenate(others), :2]
+        ext = np.maximum.reduceat(oxy, starts) - np.minimum.reduceat(oxy, starts)
+        frags = [o for o, e in zip(others, np.hypot(ext[:, 0], ext[:, 1])) if e <= cfg.fragment_max_m]
+        if not frags:
+            return people
+        sizes = np.array([len(f) for f in frags])
+        starts = np.r_[0, np.cumsum(sizes)[:-1]]
+        owner = np.repeat(np.arange(len(people)), [len(p) for p in people])
+        d, k = cKDTree(xyz[np.concatenate(people), :2]).query(xyz[np.concatenate(frags), :2])
+        nearest = starts + np.array([int(np.argmin(d[a:a + n])) for a, n in zip(starts, sizes)])
+        add: dict[int, list[np.ndarray]] = {}
+        for f in np.flatnonzero(d[nearest] <= cfg.fragment_attach_m).tolist():
+            add.setdefault(int(owner[k[nearest[f]]]), []).append(frags[f])
+        self.stats["fragments_attached"] += sum(len(v) for v in add.values())
+        return [np.concatenate([p, *add[i]]) if i in add else p for i, p in enumerate(people)]
 
     def _predict(self, t: float) -> np.ndarray:
         if not self._tracks:
@@ -518,29 +574,49 @@ class LidarPeople:
         return np.array([tr.pos + tr.vel * (t - tr.t) for tr in self._tracks])
 
     def _split_merged(self, xy: np.ndarray, clusters: list[np.ndarray], t: float) -> list[np.ndarray]:
-        pred = self._predict(t)
-        if len(pred) < 2 or not clusters:
+        """Split clusters holding the predictions of >= 2 established tracks among them (k-means seeded there).
+
+        Only tracks matched in ``established_hits`` sweeps seed a split: a track born from a fragment
+        (an arm a beam gap off its body) would otherwise cut its person in two every sweep and keep
+        both ids alive. Parts whose centres end up closer than ``min_person_separation_m`` are one
+        person: the younger track (fewer hits) is absorbed, i.e. ended, and the split redone without it.
+        """
+        cfg = self.config
+        tracks = [tr for tr in self._tracks if tr.hits >= cfg.established_hits]
+        if len(tracks) < 2 or not clusters:
             return clusters
+        pred = np.array([tr.pos + tr.vel * (t - tr.t) for tr in tracks])
         lab = np.full(len(xy), -1)
         for ci, m in enumerate(clusters):
             lab[m] = ci
         dist, near = cKDTree(xy).query(pred)
         owner = np.where(dist < 0.4, lab[near], -1)
-        out = []
+        out, absorbed = [], set()
         for ci, m in enumerate(clusters):
-            seeds = pred[owner == ci]
-            if len(seeds) < 2:
+            held = np.flatnonzero(owner == ci).tolist()  # indices into tracks / pred
+            p = xy[m]
+            while len(held) >= 2:
+                cent = pred[held].copy()
+                for _ in range(5):  # k-means seeded at the predicted positions
+                    a = np.argmin(((p[:, None] - cent[None]) ** 2).sum(-1), axis=1)
+                    for k in range(len(cent)):
+                        if np.any(a == k):
+                            cent[k] = p[a == k].mean(0)
+                gap = np.linalg.norm(cent[:, None] - cent[None], axis=-1) + np.diag(np.full(len(cent), np.inf))
+                i, j = np.unravel_index(np.argmin(gap), gap.shape)
+                if gap[i, j] >= cfg.min_person_separation_m:
+                    break
+                young = held[i] if tracks[held[i]].hits < tracks[held[j]].hits else held[j]
+                absorbed.add(tracks[young].tid)
+                held.remove(young)
+            if len(held) < 2:
                 out.append(m)
                 continue
-            p = xy[m]
-            cent = seeds.copy()
-            for _ in range(5):  # k-means seeded at the predicted positions
-                a = np.argmin(((p[:, None] - cent[None]) ** 2).sum(-1), axis=1)
-                for k in range(len(cent)):
-                    if np.any(a == k):
-                        cent[k] = p[a == k].mean(0)
             self.stats["merges_split"] += 1
-            out.extend(m[a == k] for k in range(len(cent)) if np.sum(a == k) >= 3)
+            out.extend(m[a == k] for k in range(len(held)) if np.sum(a == k) >= 3)
+        if absorbed:
+            self.stats["tracks_absorbed"] += len(absorbed)
+            self._tracks = [tr for tr in self._tracks if tr.tid not in absorbed]
         return out
 
     def _human_shaped(self, xyz: np.ndarray, h: np.ndarray, clusters: list[np.ndarray]) -> np.ndarray:
@@ -577,10 +653,20 @@ class LidarPeople:
             cost = np.linalg.norm(centroids[:, None, :2] - pred[None], axis=-1)
             big = 1e6
             c = np.where(cost <= cfg.gate_m, cost, big)
-            r, col = linear_sum_assignment(c)
-            for i, j in zip(r, col):
-                if c[i, j] >= big:
+            # established tracks choose first (a matching cascade): a young track, perhaps born from a
+            # fragment of someone, does not take that person's detection from their own track
+            est = np.array([tr.hits >= cfg.established_hits for tr in self._tracks])
+            pairs = []
+            for group in (np.flatnonzero(est), np.flatnonzero(~est)):
+                free = np.flatnonzero(ids == -1)
+                if len(group) == 0 or len(free) == 0:
                     continue
+                r, col = linear_sum_assignment(c[np.ix_(free, group)])
+                for i, j in zip(free[r], group[col]):
+                    if c[i, j] < big:
+                        ids[i] = -2  # taken
+                        pairs.append((i, j))
+            for i, j in pairs:
                 tr = self._tracks[j]
                 dt = max(t - tr.t, 1e-3)
                 innov = centroids[i, :2] - pred[j]

@@ -11,8 +11,11 @@ from freecap_core.lidar_pose import (
     LidarPersonsStage,
     LidarPoseEstimator,
     body_facing_xy,
+    body_pose_facing_xy,
+    body_pose_to_world,
     front_back_flip,
     front_back_flip_body_pose,
+    rot6d_to_rotvec,
 )
 from freecap_core.lidar_scan_sim import ScanConfig, body_spheres, person_points, posed_people, scan_spheres
 from freecap_core.skeleton import template_joints
@@ -497,3 +500,63 @@ def test_the_body_pose_prior_recovers_joint_angles_on_a_seeded_scene():
         assert twist_err(W, j, child) < 2.5
     for j, child in ((16, 18), (17, 19)):  # shoulders
         assert twist_err(W, j, child) < 12.0
+
+
+def test_rotation_conversions_agree_with_scipy_to_the_last_bits():
+    # the numpy conversions of the pose post-processing against scipy.spatial.transform, on random
+    # rotations and the edge cases: near 0 (series), near and at 180 deg (axis from the diagonal)
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(7)
+    rv = rng.normal(size=(600, 3))
+    rv *= (rng.uniform(0.0, np.pi, 600) / np.linalg.norm(rv, axis=1))[:, None]
+    rv[:50] *= 1e-7
+    rv[50:100] *= (np.pi - 1e-9) / np.linalg.norm(rv[50:100], axis=1)[:, None]
+    rv[100:103] = [[np.pi, 0, 0], [0, np.pi, 0], [0, 0, np.pi]]
+    R = Rotation.from_rotvec(rv).as_matrix()
+    a6 = np.concatenate([R[..., 0], R[..., 1]], axis=-1) * rng.uniform(0.5, 2.0, (600, 1))  # unnormalised 6-D
+    back = Rotation.from_rotvec(rot6d_to_rotvec(a6)).as_matrix()
+    np.testing.assert_allclose(back, R, atol=1e-12)
+    bp = rv[:576].reshape(24, 24, 3)
+    yaw = rng.uniform(-np.pi, np.pi, 24)
+    world = body_pose_to_world(bp, yaw)
+    want = (Rotation.from_rotvec(np.c_[np.zeros((24, 2)), yaw]) * Rotation.from_rotvec(bp[:, 0])).as_matrix()
+    np.testing.assert_allclose(Rotation.from_rotvec(world[:, 0]).as_matrix(), want, atol=1e-12)
+    np.testing.assert_array_equal(world[:, 1:], bp[:, 1:])
+    f = body_pose_facing_xy(bp)
+    g = Rotation.from_rotvec(bp[:, 0]).apply([0.0, 0.0, 1.0])[:, :2]
+    np.testing.assert_allclose(f, g / np.linalg.norm(g, axis=1, keepdims=True), atol=1e-12)
+    twice = front_back_flip_body_pose(front_back_flip_body_pose(bp))
+    np.testing.assert_allclose(Rotation.from_rotvec(twice.reshape(-1, 3)).as_matrix(),
+                               Rotation.from_rotvec(bp.reshape(-1, 3)).as_matrix(), atol=1e-12)
+
+
+def test_a_walker_back_from_an_occlusion_is_not_turned_round_by_drifting_estimates():
+    # a walker heads +y at 1.2 m/s, is unseen for 0.5 s (an occlusion), and comes back with the
+    # track's speed lagging at 0.45 m/s (under the 0.6 m/s that starts a walk) while the model's
+    # answers drift 60 -> 100 -> 140 deg off and come back. For FacingConfig.after_gap_s after a
+    # gap a walk goes on down to walk_stop_mps (0.3 m/s), so the axis stays the walking direction
+    # and no answer comes out facing backwards; before, the heading followed the drift like a turn
+    # on the spot and then faced -y (crowd20 at 64 beams, a walker out of a crowd)
+    from freecap_core.frames import LidarPersons
+
+    base = _asymmetric_body_facing_sensor()  # faces -x (angle pi)
+
+    def facing(angle):
+        a = angle - np.pi
+        rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        return base @ rz.T
+
+    drift = {25: 60, 26: 100, 27: 140}
+    stage = LidarPersonsStage(_FixedBodyEstimator(base))
+    out_facing = []
+    for k in [*range(20), *range(25, 45)]:  # sweeps 20-24 unseen
+        speed = 1.2 if k < 20 else 0.45
+        c = np.array([[7.0, -3.0 + 0.12 * k, 0.0]])
+        frame = PeopleFrame("l0", 0.1 * k, k, np.array([1]), c, np.zeros((1, 64, 3), np.float32), np.zeros(1),
+                            np.array([100]), np.zeros(0, np.int64), np.array([0.0, 0.0, 1.0, 1.6]),
+                            np.array([[0.0, speed]]))
+        joints = c[:, None] + facing(np.pi / 2 + np.deg2rad(drift.get(k, 0)))[None]
+        persons = LidarPersons("l0", 0.1 * k, k, np.array([1]), joints, np.full((1, 24), 0.5), c)
+        out_facing.append(body_facing_xy(stage.resolve_facing(frame, persons).joints[0]) @ [0.0, 1.0])
+    assert min(out_facing) > -0.2 and all(f > 0.99 for f in out_facing[23:]), np.round(out_facing, 2)

@@ -38,8 +38,8 @@ rows compare against the ground truth:
   <freecap_core.lidar_people.LidarPeople.process>`: ground, background, clusters, shape filter,
   tracks, the normalised point sets), ``persons_per_s`` the pose model on each sweep's batch
   (one onnxruntime call per sweep, with the model's test-time mirror averaging when its sidecar
-  asks for it), ``facing_persons_per_s`` the per-track facing, ``stage_persons_per_s`` the whole
-  stage (the three; not the benchmark's solver); ``sweeps_per_s`` sweeps per CPU-second of the
+  asks for it; ``--mirror on|off`` overrides that), ``facing_persons_per_s`` the per-track
+  facing, ``stage_persons_per_s`` the whole stage (the three; not the benchmark's solver); ``sweeps_per_s`` sweeps per CPU-second of the
   stage. Each row's figures also go to stderr.
 """
 
@@ -68,6 +68,8 @@ def register(sub) -> None:
                    help="presets: --scenes; heldout: the procedural-motion scenes (heldout_near, heldout_far)")
     p.add_argument("--pattern", choices=("spinning", "rosette", "both"), default="spinning",
                    help="scan pattern: spinning beams, a Livox-like rosette, or both")
+    p.add_argument("--mirror", choices=("model", "on", "off"), default="model",
+                   help="test-time mirror averaging: as the model's sidecar says (default), always, never")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
     p.set_defaults(func=run)
 
@@ -281,7 +283,8 @@ def format_table(rows) -> str:
 def run(args) -> int:
     from freecap_core.lidar_pose import LidarPoseEstimator
 
-    est = LidarPoseEstimator(args.model)
+    mirror = {"model": None, "on": True, "off": False}[getattr(args, "mirror", "model")]
+    est = LidarPoseEstimator(args.model, mirror_average=mirror)
     rows = []
     t_start = time.time()
     names = HELDOUT_SCENES if args.split == "heldout" else [s for s in args.scenes.split(",") if s]
