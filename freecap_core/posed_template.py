@@ -156,4 +156,43 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
     return out, ok & np.all(placed, axis=-1)
 
 
-__all__ = ["posed_template", "rest_joints", "TORSO_JOINTS"]
+def posed_template_sigma(sigma_observed: np.ndarray, observed: np.ndarray) -> np.ndarray:
+    """How far (per-axis std, metres) the posed template's joints inherit the error of the observed
+    joints they were placed from: (P, 24) from the observed joints' stds ``sigma_observed`` (P, 24)
+    metres (any value where ``observed`` (P, 24) bool is False).
+
+    The placement of :func:`posed_template` moves a joint with what it was placed from: an observed
+    joint is itself; the torso's unobserved joints move with the rigid fit, whose error is about a
+    typical observed torso joint's (the harmonic RMS of their stds: the fit's rotation error at the
+    lever arm of one joint is that joint's error); a limb joint moves with its parent and, when
+    swung onto an observed joint further down the chain, with that one too (the larger of the two).
+    A prior placed from an occluded joint (16 cm) is no better than that joint, so its weight must
+    say so: a foot placed below an occluded ankle, weighted as if exact, counts the ankle's reading
+    twice (it did, 0.6 m off: docs/fusion.md).
+
+    >>> obs = np.zeros((1, 24), bool); obs[0, [1, 2, 4, 5, 7, 8, 16, 17]] = True
+    >>> sig = np.where(obs, 0.05, np.nan); sig[0, 7] = 0.16             # an occluded left ankle
+    >>> s = posed_template_sigma(sig, obs)[0]
+    >>> float(s[10]), float(s[11]), float(s[4])                          # left foot, right foot, left knee
+    (0.16, 0.05, 0.05)
+    """
+    obs = np.asarray(observed, bool)
+    sig = np.where(obs, np.asarray(sigma_observed, float), np.nan)
+    info = np.where(obs[:, TORSO_JOINTS], 1.0 / np.maximum(np.nan_to_num(sig[:, TORSO_JOINTS], nan=1.0), 1e-9) ** 2, 0.0)
+    n = obs[:, TORSO_JOINTS].sum(-1)
+    torso = np.sqrt(np.maximum(n, 1) / np.maximum(info.sum(-1), 1e-12))  # (P,)
+    out = np.where(obs, sig, np.where(_IS_TORSO[None], torso[:, None], np.nan))
+    for level in SMPL_LEVELS[1:]:
+        for j in level:
+            if _IS_TORSO[j]:
+                continue
+            s_j = out[:, SMPL_PARENTS[j]]
+            d_idx = np.full(len(obs), -1)
+            for d in reversed(_CHAIN_DESC[j]):
+                d_idx = np.where(obs[:, d], d, d_idx)
+            below = np.where(d_idx >= 0, sig[np.arange(len(obs)), np.maximum(d_idx, 0)], 0.0)
+            out[:, j] = np.where(obs[:, j], out[:, j], np.fmax(s_j, below))
+    return out
+
+
+__all__ = ["posed_template", "posed_template_sigma", "rest_joints", "TORSO_JOINTS"]
