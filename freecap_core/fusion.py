@@ -51,6 +51,7 @@ from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from .fusion_bones import BoneSampleWindow, nanmedian, update_track_bones
 from .fusion_hinges import STAND_IN_HINGE_LIMITS_DEG
 from .fusion_lidar_noise import STAND_IN_NOISE_TABLE, lidar_sigma
+from .fusion_smoother import FrameEvidence
 from .fusion_solve import (
     HINGE_KINDS,
     HINGES,
@@ -63,7 +64,7 @@ from .fusion_solve import (
     solve_damped,
 )
 from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one
-from .posed_template import posed_template
+from .posed_template import posed_template, posed_template_sigma
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS, TEMPLATE_BONE_FRACTION
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
@@ -128,6 +129,9 @@ class FusionConfig:
     refine_sigma_m: prior std of that correction around the matcher's pose; refine_min_points:
     joints a camera must see to be refined.
     refiner_path: optional ONNX refiner run after the optimisation.
+    report_evidence: also give each frame's own evidence (the fused joints with the causal
+    temporal prior taken out, and their covariance) in ``Fuser.last_evidence``, for the fixed-lag
+    smoother (:mod:`freecap_core.fusion_smoother`); it costs one 72x72 inverse per person.
     """
 
     lidar_sigma_m: float = 0.045
@@ -169,6 +173,7 @@ class FusionConfig:
     refine_sigma_m: float = 0.1
     refine_min_points: int = 20
     refiner_path: str | None = None
+    report_evidence: bool = False
 
     def __post_init__(self):
         for name in ("lidar_sigma_m", "lidar_conf_power", "bone_noise_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
@@ -289,6 +294,7 @@ class Fuser:
         self._consistency: dict[str, float] = {}
         self._refiner = None
         self.last_solve: SolveStats | None = None  # what the damped solve did on the last frame
+        self.last_evidence: FrameEvidence | None = None  # with ``report_evidence``: the last frame's own evidence
         if self.config.refiner_path is not None:
             from .refiner import OnnxRefiner
 
@@ -374,6 +380,8 @@ class Fuser:
         self._prune(t)
         cams = self._camera_obs(views, t, ids) if P else []
         if P == 0:
+            if cfg.report_evidence:
+                self.last_evidence = self._evidence(np.zeros((0, NUM_JOINTS, 3)), None, None, None)
             return FusedPersons(t, lidar.seq, ids, np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS)),
                                 np.zeros((0, NUM_BONES)), ())
         cL = np.where(np.all(np.isfinite(lidar.joints), axis=-1), lidar.confidence, 0.0)  # NaN joint = not seen
@@ -462,7 +470,12 @@ class Fuser:
         if np.any(~seen):  # refresh the prior with this frame's bone lengths
             bones = _track_bones(tracks)
             prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent)
-        wP = np.where(~seen & prior_ok, 1.0 / cfg.prior_sigma_m**2, 0.0)
+        # a prior is as good as the joints it was placed from: its std adds theirs (an occluded ankle's 16 cm
+        # under a foot placed below it), so that the reading is not counted twice
+        wP = np.zeros((P, NUM_JOINTS))
+        if np.any(~seen & prior_ok):
+            s_from = np.nan_to_num(posed_template_sigma(np.where(seen, sL, np.nan), seen), nan=0.0)
+            wP = np.where(~seen & prior_ok, 1.0 / (cfg.prior_sigma_m**2 + s_from**2), 0.0)
         prior = np.where(wP[..., None] > 0, prior, 0.0)
         dmin, dmax, wF = self._hinge_limits(ell, wb)
         objective = FusionObjective(L, wL, stack, cfg.cauchy_k, w_t + eps, pred, ell, wb, prior, wP, dmin, dmax, wF)
@@ -475,6 +488,8 @@ class Fuser:
                 objective = replace(objective, stack=self._stack(cams, used))
                 x, stats2 = self._solve(x, objective)
                 stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost)
+        if cfg.report_evidence:
+            self.last_evidence = self._evidence(x, objective, w_t, pred)
         x = self._bound(x, L, sL, np.where(wP[..., None] > 0, prior, pred), wP > 0)
         self.last_solve = stats
 
@@ -499,6 +514,21 @@ class Fuser:
         return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors, lidar.body_pose, lidar.body_pose_sigma_rad)
 
     # ------------------------------------------------------------------ pieces
+    def _evidence(self, x, objective, w_t, pred) -> FrameEvidence:
+        """This frame's own evidence (:class:`~freecap_core.fusion_smoother.FrameEvidence`) at the solution x
+        (P, 24, 3) m: the objective without its temporal term (w_t (P,) 1/m^2 towards pred (P, 24, 3)) is
+        minimised by one Newton step from x (at x the full gradient is zero, so the evidence's gradient is
+        ``-w_t (x - pred)``), and its Gauss-Newton matrix's inverse gives the covariance."""
+        P = len(x)
+        if P == 0:
+            return FrameEvidence(np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS, 3, 3)))
+        eps = objective.w_t - w_t  # the small weight that keeps unobserved directions finite stays
+        _, H, _ = replace(objective, w_t=eps).system(x)
+        cov = np.linalg.inv(H)  # (P, 72, 72) m^2
+        z = x + (cov @ (w_t[:, None, None] * (x - pred)).reshape(P, -1, 1)).reshape(P, NUM_JOINTS, 3)
+        blocks = cov.reshape(P, NUM_JOINTS, 3, NUM_JOINTS, 3)[:, np.arange(NUM_JOINTS), :, np.arange(NUM_JOINTS), :]
+        return FrameEvidence(z, np.moveaxis(blocks, 0, 1))
+
     def _prior(self, L, seen, bones, cL, previous, recent):
         """The prior (P, 24, 3) metres of the joints the LiDAR did not give, and where it holds (P, 24) bool.
 

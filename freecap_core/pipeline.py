@@ -36,6 +36,7 @@ import numpy as np
 
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons, PoseResults
 from .fusion import CameraView, Fuser, FusionConfig
+from .fusion_smoother import FixedLagSmoother
 from .smpl_solver import SmplSolver, SolverConfig
 from .view_timing import ViewSelector
 
@@ -47,7 +48,9 @@ class PipelineConfig:
     use_body_pose: pass the LiDAR frames' ``body_pose`` (when present) to the solver as its prior;
     camera_delay_s: how much later (LiDAR clock, s) than its capture instant a camera frame may
     come in the input: a LiDAR frame waits ``max_wait_s + camera_delay_s`` for the views (a
-    :func:`freecap_core.replay.lookahead_order` replay with lookahead L: ``2 L``)."""
+    :func:`freecap_core.replay.lookahead_order` replay with lookahead L: ``2 L``); smoother_lag_frames:
+    fused frames go through a :class:`~freecap_core.fusion_smoother.FixedLagSmoother` that waits this many
+    LiDAR frames for the evidence after each (0: the causal fuser's joints, as live)."""
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
@@ -57,6 +60,7 @@ class PipelineConfig:
     history: int = 6
     use_body_pose: bool = True
     camera_delay_s: float = 0.0
+    smoother_lag_frames: int = 2
 
 
 @dataclass(frozen=True)
@@ -136,7 +140,8 @@ def run_offline(
     """
     cfg = config or PipelineConfig()
     factory = matcher_factory or _default_factory(cfg.matching)
-    fuser = Fuser(cfg.fusion)
+    smoother = FixedLagSmoother(cfg.smoother_lag_frames) if cfg.smoother_lag_frames > 0 else None
+    fuser = Fuser(dataclasses.replace(cfg.fusion, report_evidence=True) if smoother else cfg.fusion)
     solver = SmplSolver(cfg.solver)
     matchers: dict[str, object] = {}
     views = ViewSelector(history=cfg.history, max_wait_s=cfg.max_wait_s + cfg.camera_delay_s)  # stream's LiDAR clock
@@ -150,18 +155,22 @@ def run_offline(
         chosen = views.views_at(t)
         t0 = time.process_time()
         fused = fuser.process(lid, chosen)
-        t1 = time.process_time()
+        released = [fused] if smoother is None else smoother.push(fused, fuser.last_evidence)
+        clock["fusion"] += time.process_time() - t0
+        for fr in released:
+            solve(fr)
+        if progress is not None:
+            progress(t)
+
+    def solve(fused: FusedPersons) -> None:
         if not cfg.use_body_pose and fused.body_pose is not None:
             fused = dataclasses.replace(fused, body_pose=None, body_pose_sigma_rad=None)
+        t1 = time.process_time()
         res = solver.process(fused)  # the fused frame carries the LiDAR body_pose prior
-        t2 = time.process_time()
-        clock["fusion"] += t1 - t0
-        clock["solver"] += t2 - t1
+        clock["solver"] += time.process_time() - t1
         clock["pf"] += len(fused.person_ids)
         fused_all.append(fused)
         results.append(res)
-        if progress is not None:
-            progress(t)
 
     def flush(final: bool = False) -> None:
         for lid in views.pop_ready(clock["now"], final=final):
@@ -192,6 +201,8 @@ def run_offline(
             continue
         flush()
     flush(final=True)
+    for fr in smoother.flush() if smoother is not None else ():
+        solve(fr)
     return OfflineResult(tuple(results), tuple(fused_all), {k: tuple(v) for k, v in estimates.items()},
                          clock["fusion"], clock["solver"], int(clock["pf"]))
 

@@ -1,0 +1,168 @@
+"""A fixed-lag smoother over the fused joints: the evidence of the frames after a frame, too.
+
+The fuser is causal: frame t's joints come from frame t's sensors and a constant-velocity
+prediction from frames t-1, t-2. When a person is occluded for a frame or two (every LiDAR joint
+at low confidence, 16 cm per axis and more), the causal estimate is that frame's weak evidence
+plus an extrapolation of the (equally weak) frames before it, and a limb in a fast swing ends
+up 0.5-0.6 m off, even though the next frame sees it well again. Offline, and live wherever a
+latency of ``lag_frames`` LiDAR periods is acceptable, that next frame is evidence too.
+
+Per track and joint, over a window of frames k = 0..n-1 (times tau_k, up to ``history_frames``
+before the released frame, the released frame, and up to ``lag_frames`` after it, with no gap
+longer than ``max_gap_s``) the smoothed joints y minimise::
+
+    sum_k (y_k - z_k)^T Sigma_k^-1 (y_k - z_k)  +  sum_k |a_k(y)|^2 / sigma_a^2
+
+z_k, Sigma_k: frame k's own evidence (:class:`FrameEvidence`: the fused joint with the causal
+temporal prior taken out, and its covariance from the fusion objective's Gauss-Newton matrix;
+LiDAR, cameras, links, posed-template prior, hinges); a_k the finite-difference acceleration
+(m/s^2) at the inner frames, ``sigma_a = accel_sigma_mps2`` (the fuser's own motion prior).
+It is a (3n x 3n) linear system per joint. A well-observed joint (4-5 cm) is left nearly where
+it is (at 10 Hz, sigma_a dt^2 = 0.3 m); a joint with weak evidence in its frame is carried
+by its neighbours in time on both sides. The window's past frames enter with their evidence,
+not their smoothed values (a sliding-window approximation of a fixed-lag Kalman smoother).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .errors import FrameError
+from .frames import FusedPersons
+from .skeleton import NUM_JOINTS
+
+
+@dataclass(frozen=True)
+class FrameEvidence:
+    """What one fused frame's own evidence says about each joint, the causal temporal prior taken out.
+
+    joints (P, 24, 3) metres world: the minimiser of the fusion objective without its temporal
+    term (one Newton step from the fused joints); cov (P, 24, 3, 3) m^2: its per-joint covariance
+    (the diagonal blocks of the inverse Gauss-Newton matrix). Rows follow the fused frame's people.
+    """
+
+    joints: np.ndarray
+    cov: np.ndarray
+
+
+def second_difference_matrix(times: np.ndarray) -> np.ndarray:
+    """Acceleration operator D (n-2, n) for samples at ``times`` (n,) seconds: (D y)_k is the
+    finite-difference acceleration at the inner sample k+1, in units of y per s^2."""
+    t = np.asarray(times, float)
+    n = len(t)
+    D = np.zeros((max(n - 2, 0), n))
+    for k in range(1, n - 1):
+        h1, h2 = t[k] - t[k - 1], t[k + 1] - t[k]
+        s = 2.0 / (h1 + h2)
+        D[k - 1, k - 1], D[k - 1, k], D[k - 1, k + 1] = s / h1, -s * (1.0 / h1 + 1.0 / h2), s / h2
+    return D
+
+
+def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma: float) -> np.ndarray:
+    """The smoothed joints (n, J, 3) of a window: samples at ``times`` (n,) s, measurements z (n, J, 3)
+    with covariances cov (n, J, 3, 3), acceleration std ``accel_sigma`` (m/s^2); see the module doc.
+
+    >>> t = np.arange(5) * 0.1
+    >>> z = np.zeros((5, 1, 3)); z[2, 0, 0] = 1.0            # one frame 1 m off, weak evidence there
+    >>> cov = np.tile(np.eye(3) * 1e-4, (5, 1, 1, 1)); cov[2] = np.eye(3)
+    >>> float(smooth_window(t, z, cov, 30.0)[2, 0, 0]) < 0.1
+    True
+    """
+    n, J = z.shape[:2]
+    if n < 3:
+        return np.array(z, float)
+    D = second_difference_matrix(times)
+    M = (D.T @ D) / accel_sigma**2  # (n, n), the same for each axis
+    info = np.linalg.inv(cov)  # (n, J, 3, 3)
+    A = np.zeros((J, n, 3, n, 3))
+    A += (M[:, None, :, None] * np.eye(3)[None, :, None, :])[None]
+    ks = np.arange(n)
+    A[:, ks, :, ks, :] += info  # the advanced indices come first: (n, J, 3, 3) diagonal blocks
+    b = np.einsum("njab,njb->jna", info, z)  # (J, n, 3)
+    y = np.linalg.solve(A.reshape(J, 3 * n, 3 * n), b.reshape(J, 3 * n, 1))[..., 0]
+    return y.reshape(J, n, 3).transpose(1, 0, 2)
+
+
+class FixedLagSmoother:
+    """Delays fused frames by ``lag_frames`` and smooths each joint over a window around it.
+
+    lag_frames: frames after the released one that are waited for (latency = lag_frames LiDAR
+    periods); history_frames: frames before it in the window; accel_sigma_mps2: acceleration
+    std of the motion prior (m/s^2); max_gap_s: a track unseen longer than this starts a new window.
+    :meth:`push` returns the frames released (in order), :meth:`flush` the rest at the end.
+    """
+
+    def __init__(self, lag_frames: int = 2, history_frames: int = 2, accel_sigma_mps2: float = 30.0,
+                 max_gap_s: float = 0.5):
+        if lag_frames < 1 or history_frames < 0:
+            raise FrameError(f"FixedLagSmoother: lag_frames >= 1 and history_frames >= 0, got {lag_frames}, "
+                             f"{history_frames}")
+        if not np.isfinite(accel_sigma_mps2) or accel_sigma_mps2 <= 0 or not max_gap_s > 0:
+            raise FrameError("FixedLagSmoother: accel_sigma_mps2 and max_gap_s must be > 0")
+        self.lag_frames = int(lag_frames)
+        self.history_frames = int(history_frames)
+        self.accel_sigma_mps2 = float(accel_sigma_mps2)
+        self.max_gap_s = float(max_gap_s)
+        self._pending: deque = deque()  # (FusedPersons, FrameEvidence) not yet released
+        self._history: deque = deque(maxlen=max(self.history_frames, 1))  # released (FusedPersons, FrameEvidence)
+        self.frames_smoothed = 0  # person-frames that had a window of >= 3 frames
+
+    def push(self, fused: FusedPersons, evidence: FrameEvidence) -> list[FusedPersons]:
+        """Add one fused frame with its evidence; returns the frames now released (0 or 1)."""
+        P = len(fused.person_ids)
+        if evidence.joints.shape != (P, NUM_JOINTS, 3) or evidence.cov.shape != (P, NUM_JOINTS, 3, 3):
+            raise FrameError(f"FixedLagSmoother.push: evidence of shape {evidence.joints.shape} / "
+                             f"{evidence.cov.shape} for {P} people")
+        self._pending.append((fused, evidence))
+        return [self._release()] if len(self._pending) > self.lag_frames else []
+
+    def flush(self) -> list[FusedPersons]:
+        """Release every frame still waiting (end of a recording)."""
+        out = []
+        while self._pending:
+            out.append(self._release())
+        return out
+
+    def _release(self) -> FusedPersons:
+        fused, ev = self._pending[0]
+        past = list(self._history)[-self.history_frames:] if self.history_frames else []
+        future = list(self._pending)[1:]
+        joints = np.array(fused.joints, float)
+        for k, pid in enumerate(fused.person_ids):
+            times, z, cov, m = self._window(int(pid), fused.t, ev.joints[k], ev.cov[k], past, future)
+            if len(times) < 3:
+                continue
+            y = smooth_window(np.array(times), np.stack(z), np.stack(cov), self.accel_sigma_mps2)[m]
+            if np.all(np.isfinite(y)):
+                joints[k] = y
+                self.frames_smoothed += 1
+        self._pending.popleft()
+        if self.history_frames:
+            self._history.append((fused, ev))
+        return replace(fused, joints=joints)
+
+    def _window(self, pid, t0, z0, c0, past, future):
+        """The track's contiguous samples around t0: times, evidence joints, covariances, index of t0."""
+        times, z, cov = [t0], [z0], [c0]
+        for fr, ev in reversed(past):
+            row = np.nonzero(fr.person_ids == pid)[0]
+            if len(row) == 0 or times[0] - fr.t > self.max_gap_s or not np.all(np.isfinite(ev.joints[row[0]])):
+                break
+            times.insert(0, fr.t)
+            z.insert(0, ev.joints[row[0]])
+            cov.insert(0, ev.cov[row[0]])
+        m = len(times) - 1
+        for fr, ev in future:
+            row = np.nonzero(fr.person_ids == pid)[0]
+            if len(row) == 0 or fr.t - times[-1] > self.max_gap_s or not np.all(np.isfinite(ev.joints[row[0]])):
+                break
+            times.append(fr.t)
+            z.append(ev.joints[row[0]])
+            cov.append(ev.cov[row[0]])
+        return times, z, cov, m
+
+
+__all__ = ["FixedLagSmoother", "FrameEvidence", "smooth_window", "second_difference_matrix"]

@@ -1,0 +1,137 @@
+"""The fixed-lag smoother over fused joints (freecap_core.fusion_smoother) and the fuser's per-frame evidence.
+
+Ground truth is recovered, not just changed: a joint whose evidence is 0.5 m off for two frames
+(an occluded limb in a swing) comes back near its true path from the frames on both sides, a
+well-observed joint is left where its evidence puts it, and a knee that the LiDAR drops for
+20 frames of a walk stays near the truth through the whole offline pipeline.
+"""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from freecap_core.errors import FrameError
+from freecap_core.frames import FusedPersons, LidarPersons
+from freecap_core.fusion import Fuser, FusionConfig
+from freecap_core.fusion_smoother import FixedLagSmoother, FrameEvidence, smooth_window
+from freecap_core.pipeline import PipelineConfig, run_offline
+from freecap_core.skeleton import SMPL_JOINT_INDEX
+from freecap_core.synthetic import PersonSpec, SceneConfig, build_scene
+
+HZ = 10.0
+
+
+def swing(t):
+    """A foot-like path (m): 0.4 m amplitude swing at 1.5 Hz on top of a 1.2 m/s walk."""
+    t = np.asarray(t, float)
+    return np.stack([1.2 * t, 0.4 * np.sin(2 * np.pi * 1.5 * t), 0.1 + 0.05 * np.cos(2 * np.pi * 1.5 * t)], -1)
+
+
+def fused_frame(f, x, conf=1.0):
+    X = np.tile(np.asarray(x, float), (1, 24, 1))
+    return FusedPersons(f / HZ, f, np.array([3]), X, np.full((1, 24), conf), np.full((1, 23), 0.3))
+
+
+def test_two_occluded_frames_are_recovered_from_both_sides():
+    rng = np.random.default_rng(0)
+    F = 20
+    truth = swing(np.arange(F) / HZ)
+    sig = np.full(F, 0.03)
+    sig[[8, 9]] = 0.25  # occluded: weak evidence, and it is off
+    z = truth + rng.normal(0, 0.03, truth.shape)
+    z[8] += [0.0, 0.45, 0.2]
+    z[9] += [0.0, 0.35, -0.2]
+    sm = FixedLagSmoother(lag_frames=2, history_frames=2)
+    out = []
+    for f in range(F):
+        cov = np.tile(np.eye(3) * sig[f] ** 2, (1, 24, 1, 1))
+        ev = FrameEvidence(np.tile(z[f], (1, 24, 1)), cov)
+        released = sm.push(fused_frame(f, z[f]), ev)
+        assert len(released) == (1 if f >= 2 else 0)  # lag 2: frame f - 2 comes out
+        out += released
+    out += sm.flush()
+    assert [fr.seq for fr in out] == list(range(F))
+    y = np.array([fr.joints[0, 0] for fr in out])
+    err = np.linalg.norm(y - truth, axis=-1)
+    raw = np.linalg.norm(z - truth, axis=-1)
+    assert raw[8] > 0.45 and raw[9] > 0.35
+    print(f"recovered {err[8]:.3f} {err[9]:.3f} m")
+    assert err[8] < 0.2 and err[9] < 0.2, err[[8, 9]]  # measured 0.10, 0.10
+    well = np.setdiff1d(np.arange(F), [7, 8, 9, 10])
+    assert np.max(np.linalg.norm(y[well] - z[well], axis=-1)) < 0.02  # well observed: left nearly where it was
+
+
+def test_smooth_window_bridges_a_frame_with_no_evidence_on_uneven_times():
+    t = np.array([0.0, 0.1, 0.25, 0.3, 0.4])  # uneven spacing (a late frame)
+    x = np.array([0.3, -1.0, 0.2]) + t[:, None] * np.array([1.5, -0.5, 0.2])  # constant velocity: no acceleration
+    cov = np.tile(np.eye(3) * 1e-4, (5, 1, 1, 1))
+    cov[2] = np.eye(3) * 1e6  # no evidence at all in the middle: the motion prior alone places it
+    z = x[:, None, :].copy()
+    z[2] += 3.0
+    y = smooth_window(t, z, cov, 30.0)
+    assert np.abs(y[2, 0] - x[2]).max() < 1e-3
+    assert np.abs(y[[0, 1, 3, 4], 0] - x[[0, 1, 3, 4]]).max() < 1e-3
+
+
+def test_tracks_are_windowed_separately_and_bad_input_is_refused():
+    sm = FixedLagSmoother(lag_frames=1, history_frames=1)
+    with pytest.raises(FrameError):
+        sm.push(fused_frame(0, [0, 0, 0]), FrameEvidence(np.zeros((2, 24, 3)), np.zeros((2, 24, 3, 3))))
+    with pytest.raises(FrameError):
+        FixedLagSmoother(lag_frames=0)
+    # person 3 then person 4 alone: nobody has a window of 3, so nothing moves
+    a = fused_frame(0, [0, 0, 0])
+    b = replace(fused_frame(1, [5, 0, 0]), person_ids=np.array([4]))
+    cov = np.tile(np.eye(3) * 1e-2, (1, 24, 1, 1))
+    out = sm.push(a, FrameEvidence(a.joints, cov)) + sm.push(b, FrameEvidence(b.joints, cov)) + sm.flush()
+    assert [fr.seq for fr in out] == [0, 1]
+    assert np.array_equal(out[1].joints, b.joints) and sm.frames_smoothed == 0
+
+
+def test_fuser_evidence_without_temporal_prior_is_the_fused_frame():
+    """First frame of a track (no temporal term): the evidence is the fused skeleton, and a well-observed
+    joint's covariance is about the LiDAR's own variance at its confidence (links only tighten it)."""
+    rng = np.random.default_rng(1)
+    from freecap_core.skeleton import template_joints
+    X = template_joints(1.7)[None] + [4.0, 0.0, 0.0]
+    L = X + rng.normal(0, 0.02, X.shape)
+    fuser = Fuser(FusionConfig(report_evidence=True))
+    fused = fuser.process(LidarPersons("lidar0", 0.0, 0, [1], L, np.full((1, 24), 0.96), L.mean(1)), [])
+    ev = fuser.last_evidence
+    assert ev.joints.shape == (1, 24, 3) and ev.cov.shape == (1, 24, 3, 3)
+    assert np.abs(ev.joints - fused.joints).max() < 0.02
+    var = np.trace(ev.cov[0], axis1=-2, axis2=-1) / 3
+    assert np.all(var > 0) and np.all(var <= 0.045**2 * 1.05)
+
+
+def test_a_knee_dropped_for_20_frames_stays_near_the_truth():
+    """A walk, LiDAR only, the left knee NaN for 2 s (20 frames) and the left ankle occluded (confidence
+    0.15) in two of them: through the offline pipeline (fuser + smoother + solver) the knee stays within
+    0.15 m of the truth (measured 0.13 m) and the ankle within 0.25 m (measured 0.10 m)."""
+    cfg = SceneConfig(name="walk1", people=[PersonSpec("walk", height_m=1.75, start_xy_m=(5.0, 0.0))],
+                      area_center_m=(6.0, 0.0), area_size_m=(4.0, 4.0), cameras=[])
+    scene = build_scene(cfg, seed=3, seconds=4.0)
+    gt = scene.ground_truth
+    knee, ankle = SMPL_JOINT_INDEX["left_knee"], SMPL_JOINT_INDEX["left_ankle"]
+    dropped = range(10, 30)
+    frames = []
+    for fr in scene.iter_frames():
+        if isinstance(fr, LidarPersons) and fr.seq in dropped and fr.num_persons:
+            J, c = fr.joints.copy(), fr.confidence.copy()
+            J[:, knee] = np.nan
+            if fr.seq in (18, 19):
+                c[:, ankle] = 0.15
+            fr = replace(fr, joints=J, confidence=c)
+        frames.append(fr)
+    res = run_offline(frames, config=PipelineConfig(cameras=()))
+    assert len(res.fused) == len(gt.lidar_t)
+    err_knee, err_ankle = [], []
+    for fr in res.fused:
+        if fr.seq in dropped and len(fr.person_ids):
+            err_knee.append(np.linalg.norm(fr.joints[0, knee] - gt.joints[fr.seq, 0, knee]))
+            err_ankle.append(np.linalg.norm(fr.joints[0, ankle] - gt.joints[fr.seq, 0, ankle]))
+    assert len(err_knee) == len(dropped)
+    print(f"knee max {max(err_knee):.3f} m, ankle max {max(err_ankle):.3f} m")
+    assert max(err_knee) < 0.15, max(err_knee)
+    assert max(err_ankle) < 0.25, max(err_ankle)
