@@ -23,7 +23,9 @@ each method and scene, and scores it against the scene's ground truth with
 Columns: j_err_ps_mm / j_err_pst_mm (MPJPE pelvis-aligned / world), pa_mpjpe_mm,
 max_joint_err_mm (the largest |joint - truth| over every scored joint, person and frame, world),
 ang_err_deg (LiveHPS form), accel_err (m/s^2), ik_fit_mm (median |FK(θ) - fused joints|),
-person_frames_per_s (fusion + solver, process time of this one thread).
+person_frames_per_s (fusion + solver, process time of this one thread); max_joint_err_at (JSON; also
+printed under the table): the frame, person, joint of the largest error and what the LiDAR gave there
+(its error and confidence, and the person's share of low-confidence joints: an occluded person).
 """
 
 from __future__ import annotations
@@ -140,7 +142,43 @@ def _max_err_mm(J, G):
     return 1000.0 * float(np.nanmax(d)) if np.isfinite(d).any() else float("nan")
 
 
-def _score(method, scene_name, n_cams, gt, res, frames_lidar=None):
+def _lidar_input(frames, gt):
+    """The LiDAR joints (F, P, 24, 3) metres and confidences (F, P, 24) as the fuser got them, in the
+    ground truth's person order (NaN / 0 where a joint or person was not given)."""
+    from freecap_core.frames import LidarPersons
+
+    J = np.full(gt.joints.shape, np.nan)
+    C = np.zeros(gt.joints.shape[:3])
+    col = {int(p): k for k, p in enumerate(gt.person_ids)}
+    for fr in frames:
+        if isinstance(fr, LidarPersons):
+            for k, i in enumerate(fr.track_ids):
+                if int(i) in col:
+                    J[fr.seq, col[int(i)]] = fr.joints[k]
+                    C[fr.seq, col[int(i)]] = np.where(np.all(np.isfinite(fr.joints[k]), -1), fr.confidence[k], 0.0)
+    return J, C
+
+
+def worst_joint(J, G, L, C) -> dict:
+    """Where the largest joint error of a run is, and what the LiDAR gave there: the frame, person
+    (ground-truth column), joint name, the fused error (mm), the LiDAR joint's error (mm, None when
+    it was not given) and confidence, and the person's share of given joints with confidence below
+    0.3 in that frame (an occluded person). J, G, L (F, P, 24, 3) metres; C (F, P, 24)."""
+    from freecap_core.skeleton import SMPL_JOINT_NAMES
+
+    d = np.linalg.norm(np.asarray(J, float) - G, axis=-1)
+    if not np.isfinite(d).any():
+        return {}
+    f, p, j = np.unravel_index(int(np.nanargmax(d)), d.shape)
+    lid = float(np.linalg.norm(L[f, p, j] - G[f, p, j]))
+    given = C[f, p] > 0
+    return dict(frame=int(f), person=int(p), joint=SMPL_JOINT_NAMES[j], err_mm=round(1000.0 * float(d[f, p, j]), 1),
+                lidar_err_mm=round(1000.0 * lid, 1) if np.isfinite(lid) else None,
+                lidar_conf=round(float(C[f, p, j]), 3),
+                person_low_conf_share=round(float(np.mean(C[f, p, given] < 0.3)), 3) if given.any() else None)
+
+
+def _score(method, scene_name, n_cams, gt, res, frames_lidar=None, lidar_input=None):
     from freecap_core import metrics as M
     from freecap_core.pipeline import results_to_arrays
 
@@ -154,13 +192,14 @@ def _score(method, scene_name, n_cams, gt, res, frames_lidar=None):
                     max_joint_err_mm=_max_err_mm(J, G))
     J, TH, _ = results_to_arrays(res.results, gt.lidar_t, gt.person_ids)
     fit = [p.fit_err_m for r in res.results for p in r.persons]
-    return dict(
+    worst = worst_joint(J, G, *lidar_input) if lidar_input is not None else {}
+    return dict(max_joint_err_at=worst, **dict(
         method=method, scene=scene_name, cameras=n_cams,
         j_err_ps_mm=M.j_err_ps_mm(J, G), j_err_pst_mm=M.j_err_pst_mm(J, G), pa_mpjpe_mm=M.pa_mpjpe_mm(J, G),
         ang_err_deg=M.ang_err_livehps_deg(TH, gt.theta), accel_err=M.accel_err_mps2(J, G, dt),
         ik_fit_mm=1000.0 * float(np.median(fit)) if fit else float("nan"),
         person_frames_per_s=res.person_frames_per_s, max_joint_err_mm=_max_err_mm(J, G),
-    )
+    ))
 
 
 def _raw_lidar(frames, gt):
@@ -264,7 +303,7 @@ def run(args) -> int:
 
             res = run_offline(frames, config=PipelineConfig(cameras=cams, matching=matching),
                               matcher_factory=oracle_factory(gt) if oracle else None, progress=progress)
-            row = _score(method, sname + suffix, n_cams, gt, res)
+            row = _score(method, sname + suffix, n_cams, gt, res, lidar_input=_lidar_input(frames, gt))
             print("", file=sys.stderr)
         row["seconds"] = seconds
         rows.append(row)
@@ -275,6 +314,14 @@ def run(args) -> int:
                                    for r in rows]}))
     else:
         print(format_table(rows))
+        print("\nlargest joint error of each row: where, and what the LiDAR gave there")
+        for r in rows:
+            w = r.get("max_joint_err_at") or {}
+            if w:
+                print(f"  {r['method']:<20s} {r['scene']:<28s} frame {w['frame']:3d} person {w['person']:2d} "
+                      f"{w['joint']:<14s} {w['err_mm']:6.0f} mm; LiDAR {w['lidar_err_mm'] or float('nan'):5.0f} mm "
+                      f"at confidence {w['lidar_conf']:.2f}, person's low-confidence share "
+                      f"{w['person_low_conf_share'] if w['person_low_conf_share'] is not None else float('nan'):.2f}")
     return 0
 
 

@@ -1,0 +1,35 @@
+"""``freecap bench accuracy``'s account of the largest joint error (where, and what the LiDAR gave there)."""
+
+import numpy as np
+
+from services.offline.bench.accuracy import worst_joint
+
+
+def test_worst_joint_names_the_frame_joint_and_the_lidar_input():
+    rng = np.random.default_rng(0)
+    G = rng.normal(size=(5, 2, 24, 3))
+    J = G + 0.01
+    J[3, 1, 7] += [0.0, 0.6, 0.0]  # person 1's left ankle, frame 3: 0.6 m off
+    L = G + 0.02
+    L[3, 1, 7] += [0.0, 0.5, 0.0]
+    C = np.full((5, 2, 24), 0.9)
+    C[3, 1, :6] = 0.1  # six of the person's joints occluded in that frame...
+    C[3, 1, 7] = 0.2
+    C[3, 1, 22:] = 0.0  # ...and two not given at all
+    w = worst_joint(J, G, L, C)
+    assert (w["frame"], w["person"], w["joint"]) == (3, 1, "left_ankle")
+    assert abs(w["err_mm"] - 1000 * np.linalg.norm(J[3, 1, 7] - G[3, 1, 7])) < 0.1
+    assert abs(w["lidar_err_mm"] - 1000 * np.linalg.norm(L[3, 1, 7] - G[3, 1, 7])) < 0.1
+    assert w["lidar_conf"] == 0.2
+    assert w["person_low_conf_share"] == round(7 / 22, 3)
+
+
+def test_a_joint_the_lidar_did_not_give_has_no_lidar_error():
+    G = np.zeros((2, 1, 24, 3))
+    J = G.copy()
+    J[1, 0, 10] = [0.3, 0.0, 0.0]
+    L = np.full_like(G, np.nan)
+    C = np.zeros((2, 1, 24))
+    w = worst_joint(J, G, L, C)
+    assert w["joint"] == "left_foot" and w["lidar_err_mm"] is None and w["person_low_conf_share"] is None
+    assert worst_joint(np.full_like(G, np.nan), G, L, C) == {}
