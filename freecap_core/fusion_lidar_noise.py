@@ -97,4 +97,33 @@ STAND_IN_NOISE_TABLE: tuple[tuple[float, float], ...] = (
     (0.04, 3.586), (0.0754, 3.586), (0.1251, 3.586), (0.1755, 3.586), (0.2251, 3.586), (0.2753, 3.586),
     (0.7876, 1.424), (0.8314, 1.339), (0.8748, 1.206), (0.9177, 1.088), (0.9627, 1.0))
 
-__all__ = ["fit_lidar_noise_table", "lidar_sigma", "STAND_IN_NOISE_TABLE"]
+def fit_noise_correlation_time(error_m, period_s: float) -> float:
+    """How long (s) a LiDAR pose model's joint errors stay correlated from frame to frame: the e-folding
+    time ``tau`` of an exponential correlation ``exp(-dt / tau)``, from the lag-one correlation rho of the
+    errors ``error_m`` (F, ..., 3) metres (frames first, at ``period_s`` seconds; NaN where not given):
+    ``tau = period_s / ln(1 / rho)`` (0 when rho <= 0). The fixed-lag smoother needs it: two frames
+    that err the same way are less evidence than two that err independently.
+
+    >>> rng = np.random.default_rng(0)
+    >>> e = np.empty((400, 50, 3)); e[0] = rng.normal(size=(50, 3))
+    >>> for f in range(1, 400): e[f] = 0.6 * e[f - 1] + 0.8 * rng.normal(size=(50, 3))
+    >>> round(fit_noise_correlation_time(e, 0.1), 2)
+    0.2
+    """
+    e = np.asarray(error_m, float)
+    a, b = e[1:].reshape(-1, 3), e[:-1].reshape(-1, 3)
+    ok = np.all(np.isfinite(a), -1) & np.all(np.isfinite(b), -1)
+    if ok.sum() < 10:
+        raise FrameError(f"fit_noise_correlation_time: {int(ok.sum())} consecutive pairs, need at least 10")
+    a, b = a[ok] - a[ok].mean(0), b[ok] - b[ok].mean(0)
+    rho = float(np.sum(a * b) / np.sqrt(np.sum(a * a) * np.sum(b * b)))
+    return float(period_s / np.log(1.0 / rho)) if 0.0 < rho < 1.0 else 0.0
+
+
+#: The synthetic LiDAR stand-in's error correlation time (s), fitted on the wide distribution's train split
+#: (``freecap bench accuracy --fit-lidar-noise 12``: lag-one correlation 0.60 at 10 Hz, visible and
+#: occluded joints alike, 0.36 and 0.22 at lags two and three, i.e. exponential).
+STAND_IN_NOISE_CORRELATION_TIME_S = 0.196
+
+__all__ = ["fit_lidar_noise_table", "fit_noise_correlation_time", "lidar_sigma", "STAND_IN_NOISE_TABLE",
+           "STAND_IN_NOISE_CORRELATION_TIME_S"]

@@ -32,6 +32,7 @@ import numpy as np
 
 from .errors import FrameError
 from .frames import FusedPersons
+from .fusion_lidar_noise import STAND_IN_NOISE_CORRELATION_TIME_S
 from .skeleton import NUM_JOINTS
 
 
@@ -61,9 +62,12 @@ def second_difference_matrix(times: np.ndarray) -> np.ndarray:
     return D
 
 
-def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma: float) -> np.ndarray:
+def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma: float,
+                  noise_correlation_time_s: float = 0.0) -> np.ndarray:
     """The smoothed joints (n, J, 3) of a window: samples at ``times`` (n,) s, measurements z (n, J, 3)
-    with covariances cov (n, J, 3, 3), acceleration std ``accel_sigma`` (m/s^2); see the module doc.
+    with covariances cov (n, J, 3, 3), acceleration std ``accel_sigma`` (m/s^2), the measurements' errors
+    correlated between samples by ``exp(-|t_k - t_l| / noise_correlation_time_s)`` (0: independent);
+    see the module doc.
 
     >>> t = np.arange(5) * 0.1
     >>> z = np.zeros((5, 1, 3)); z[2, 0, 0] = 1.0            # one frame 1 m off, weak evidence there
@@ -76,13 +80,22 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
         return np.array(z, float)
     D = second_difference_matrix(times)
     M = (D.T @ D) / accel_sigma**2  # (n, n), the same for each axis
-    info = np.linalg.inv(cov)  # (n, J, 3, 3)
-    A = np.zeros((J, n, 3, n, 3))
-    A += (M[:, None, :, None] * np.eye(3)[None, :, None, :])[None]
-    ks = np.arange(n)
-    A[:, ks, :, ks, :] += info  # the advanced indices come first: (n, J, 3, 3) diagonal blocks
-    b = np.einsum("njab,njb->jna", info, z)  # (J, n, 3)
-    y = np.linalg.solve(A.reshape(J, 3 * n, 3 * n), b.reshape(J, 3 * n, 1))[..., 0]
+    if noise_correlation_time_s > 0:
+        # the window's measurement covariance S_kl = corr_kl cov_k^1/2 cov_l^1/2 per joint, inverted
+        t = np.asarray(times, float)
+        corr = np.exp(-np.abs(t[:, None] - t[None, :]) / noise_correlation_time_s)  # (n, n)
+        w, V = np.linalg.eigh(cov)  # (n, J, 3), (n, J, 3, 3)
+        half = np.einsum("njab,njb,njcb->njac", V, np.sqrt(np.maximum(w, 0.0)), V)  # cov^1/2
+        S = np.einsum("kl,kjab,ljcb->jkalc", corr, half, half)  # (J, n, 3, n, 3)
+        info = np.linalg.inv(S.reshape(J, 3 * n, 3 * n))
+    else:
+        info = np.zeros((J, 3 * n, 3 * n))
+        blocks = np.linalg.inv(cov)  # (n, J, 3, 3)
+        ks = np.arange(n)
+        info.reshape(J, n, 3, n, 3)[:, ks, :, ks, :] = blocks  # the advanced indices come first: (n, J, 3, 3)
+    A = info + np.kron(M, np.eye(3))[None]
+    b = info @ np.transpose(z, (1, 0, 2)).reshape(J, 3 * n, 1)
+    y = np.linalg.solve(A, b)[..., 0]
     return y.reshape(J, n, 3).transpose(1, 0, 2)
 
 
@@ -91,12 +104,15 @@ class FixedLagSmoother:
 
     lag_frames: frames after the released one that are waited for (latency = lag_frames LiDAR
     periods); history_frames: frames before it in the window; accel_sigma_mps2: acceleration
-    std of the motion prior (m/s^2); max_gap_s: a track unseen longer than this starts a new window.
+    std of the motion prior (m/s^2); max_gap_s: a track unseen longer than this starts a new window;
+    noise_correlation_time_s: the evidence's errors correlate between frames as ``exp(-dt / this)``
+    (the LiDAR pose model's, measured: :func:`freecap_core.fusion_lidar_noise.fit_noise_correlation_time`;
+    the default is the synthetic stand-in's; 0: independent).
     :meth:`push` returns the frames released (in order), :meth:`flush` the rest at the end.
     """
 
     def __init__(self, lag_frames: int = 2, history_frames: int = 2, accel_sigma_mps2: float = 30.0,
-                 max_gap_s: float = 0.5):
+                 max_gap_s: float = 0.5, noise_correlation_time_s: float = STAND_IN_NOISE_CORRELATION_TIME_S):
         if lag_frames < 1 or history_frames < 0:
             raise FrameError(f"FixedLagSmoother: lag_frames >= 1 and history_frames >= 0, got {lag_frames}, "
                              f"{history_frames}")
@@ -106,6 +122,7 @@ class FixedLagSmoother:
         self.history_frames = int(history_frames)
         self.accel_sigma_mps2 = float(accel_sigma_mps2)
         self.max_gap_s = float(max_gap_s)
+        self.noise_correlation_time_s = float(noise_correlation_time_s)
         self._pending: deque = deque()  # (FusedPersons, FrameEvidence) not yet released
         self._history: deque = deque(maxlen=max(self.history_frames, 1))  # released (FusedPersons, FrameEvidence)
         self.frames_smoothed = 0  # person-frames that had a window of >= 3 frames
@@ -135,7 +152,8 @@ class FixedLagSmoother:
             times, z, cov, m = self._window(int(pid), fused.t, ev.joints[k], ev.cov[k], past, future)
             if len(times) < 3:
                 continue
-            y = smooth_window(np.array(times), np.stack(z), np.stack(cov), self.accel_sigma_mps2)[m]
+            y = smooth_window(np.array(times), np.stack(z), np.stack(cov), self.accel_sigma_mps2,
+                              self.noise_correlation_time_s)[m]
             if np.all(np.isfinite(y)):
                 joints[k] = y
                 self.frames_smoothed += 1

@@ -52,7 +52,7 @@ def register(sub) -> None:
                    help="the calibration-free rows' refit budget, ms per frame mapped to refit steps at 0.3 ms "
                         "each (0 = blocking refits; every setting is deterministic; default: the config's)")
     p.add_argument("--fit-lidar-noise", type=int, default=None, metavar="N",
-                   help="instead: fit the LiDAR stand-in's confidence -> error table on N scenes of the wide "
+                   help="instead: fit the LiDAR stand-in's confidence -> error table (and its error correlation time) on N scenes of the wide "
                         "distribution's train split (--seconds each, default 10 s) and print it as JSON")
     p.add_argument("--fit-hinge-limits", type=int, default=None, metavar="N",
                    help="instead: fit the synthetic motions' hinge bend ranges (knee, elbow, ankle, wrist) on N "
@@ -74,18 +74,23 @@ def fit_stand_in_hinges(n_scenes: int, seconds: float, seed0: int = 0):
 
 def fit_stand_in_noise(n_scenes: int, seconds: float, seed0: int = 0):
     """The LiDAR stand-in's noise table (:func:`freecap_core.fusion_lidar_noise.fit_lidar_noise_table`)
-    on ``n_scenes`` train-split scenes of the wide distribution (seeds seed0..), every emitted joint."""
-    from freecap_core.fusion_lidar_noise import fit_lidar_noise_table
+    on ``n_scenes`` train-split scenes of the wide distribution (seeds seed0..), every emitted joint, and
+    its error correlation time (s, :func:`~freecap_core.fusion_lidar_noise.fit_noise_correlation_time`,
+    the mean over the scenes)."""
+    from freecap_core.fusion_lidar_noise import fit_lidar_noise_table, fit_noise_correlation_time
     from freecap_core.synthetic import build_scene
     from freecap_core.synthetic.wide import wide_scene_config
 
-    conf, err = [], []
+    conf, err, series = [], [], []
     for seed in range(seed0, seed0 + n_scenes):
         scene = build_scene(wide_scene_config(seed, "train"), seed=seed, seconds=seconds)
         est = scene.lidar_estimates
         conf.append(est.confidence[est.emitted].reshape(-1))
-        err.append((est.joints - scene.ground_truth.joints)[est.emitted].reshape(-1, 3))
-    return fit_lidar_noise_table(np.concatenate(conf), np.concatenate(err))
+        e = est.joints - scene.ground_truth.joints
+        err.append(e[est.emitted].reshape(-1, 3))
+        series.append((np.where(est.emitted[..., None, None], e, np.nan), 1.0 / scene.ground_truth.lidar_hz))
+    tau = float(np.mean([fit_noise_correlation_time(e, dt) for e, dt in series]))
+    return fit_lidar_noise_table(np.concatenate(conf), np.concatenate(err)), round(tau, 3)
 
 
 def _novel_view(cfg):
@@ -247,8 +252,9 @@ def run(args) -> int:
         print(json.dumps({"split": "wide train", "scenes": args.fit_hinge_limits, "hinge_limits_deg": limits}))
         return 0
     if args.fit_lidar_noise is not None:
-        table = fit_stand_in_noise(args.fit_lidar_noise, args.seconds or DEFAULT_SECONDS)
-        print(json.dumps({"split": "wide train", "scenes": args.fit_lidar_noise, "table": table}))
+        table, tau = fit_stand_in_noise(args.fit_lidar_noise, args.seconds or DEFAULT_SECONDS)
+        print(json.dumps({"split": "wide train", "scenes": args.fit_lidar_noise, "table": table,
+                          "noise_correlation_time_s": tau}))
         return 0
     scenes = args.scenes.split(",") if args.scenes else (["ten_people_4cams"] if args.quick else ["ten_people_4cams", "mixed5"])
     plan = _plan(args.quick, scenes)
