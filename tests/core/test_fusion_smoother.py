@@ -57,7 +57,7 @@ def test_two_occluded_frames_are_recovered_from_both_sides():
     raw = np.linalg.norm(z - truth, axis=-1)
     assert raw[8] > 0.45 and raw[9] > 0.35
     print(f"recovered {err[8]:.3f} {err[9]:.3f} m")
-    assert err[8] < 0.2 and err[9] < 0.2, err[[8, 9]]  # measured 0.10, 0.10
+    assert err[8] < 0.2 and err[9] < 0.2, err[[8, 9]]  # measured 0.07, 0.06
     well = np.setdiff1d(np.arange(F), [7, 8, 9, 10])
     assert np.max(np.linalg.norm(y[well] - z[well], axis=-1)) < 0.02  # well observed: left nearly where it was
 
@@ -108,7 +108,7 @@ def test_fuser_evidence_without_temporal_prior_is_the_fused_frame():
 def test_a_knee_dropped_for_20_frames_stays_near_the_truth():
     """A walk, LiDAR only, the left knee NaN for 2 s (20 frames) and the left ankle occluded (confidence
     0.15) in two of them: through the offline pipeline (fuser + smoother + solver) the knee stays within
-    0.15 m of the truth (measured 0.13 m) and the ankle within 0.25 m (measured 0.10 m)."""
+    0.15 m of the truth (measured 0.14 m) and the ankle within 0.25 m (measured 0.11 m)."""
     cfg = SceneConfig(name="walk1", people=[PersonSpec("walk", height_m=1.75, start_xy_m=(5.0, 0.0))],
                       area_center_m=(6.0, 0.0), area_size_m=(4.0, 4.0), cameras=[])
     scene = build_scene(cfg, seed=3, seconds=4.0)
