@@ -34,7 +34,8 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
   ``match``, ``to_fuser``, ``fuser_queue``); ``released``: how many frames the cameras released, how
   many the wait's timeout, how many had no camera to wait for.
 - ``j_err_ps_mm``: of the live results (``services.offline.evaluation.evaluate`` on the recording), and
-  ``offline_j_err_ps_mm`` of ``freecap_core.pipeline.run_offline`` on the same frames (``--offline``).
+  ``offline_j_err_ps_mm`` of ``freecap_core.pipeline.run_offline`` on the same frames (``--offline``), causal
+  like the live fuser (no fixed-lag smoother: ``smoother_lag_frames=0``).
 
 Default: two 60-s runs (10 people, 4 cameras at 30 fps, LiDAR 10 and 20 Hz), under 10 minutes;
 ``--quick``: 15-s runs, about a minute or two. Progress goes to stderr; ``--json`` prints ``{"rows": [...]}``.
@@ -457,7 +458,7 @@ def _r(v, nd=1):
 
 
 def _offline_j_err(rec_dir: Path, workdir: Path):
-    from freecap_core.pipeline import run_offline
+    from freecap_core.pipeline import PipelineConfig, run_offline
 
     from ...bus.recording import Recording, RecordingWriter
     from ..evaluation import evaluate
@@ -466,7 +467,7 @@ def _offline_j_err(rec_dir: Path, workdir: Path):
     streams = [s for s in rec.streams if s.startswith(("lidar.", "camera.")) and s.endswith(("persons", "keypoints"))]
     frames = (fr for _, fr in _lidar_time_merge(rec, streams))
     _log("offline pipeline on the same frames ...")
-    res = run_offline(frames)
+    res = run_offline(frames, config=PipelineConfig(smoother_lag_frames=0))  # causal, like the live fuser
     out = workdir / "offline"
     with RecordingWriter(out, overwrite=True) as w:
         for r in res.results:
