@@ -56,7 +56,6 @@ def test_two_occluded_frames_are_recovered_from_both_sides():
     err = np.linalg.norm(y - truth, axis=-1)
     raw = np.linalg.norm(z - truth, axis=-1)
     assert raw[8] > 0.45 and raw[9] > 0.35
-    print(f"recovered {err[8]:.3f} {err[9]:.3f} m")
     assert err[8] < 0.2 and err[9] < 0.2, err[[8, 9]]  # measured 0.07, 0.06
     well = np.setdiff1d(np.arange(F), [7, 8, 9, 10])
     assert np.max(np.linalg.norm(y[well] - z[well], axis=-1)) < 0.02  # well observed: left nearly where it was
@@ -132,6 +131,5 @@ def test_a_knee_dropped_for_20_frames_stays_near_the_truth():
             err_knee.append(np.linalg.norm(fr.joints[0, knee] - gt.joints[fr.seq, 0, knee]))
             err_ankle.append(np.linalg.norm(fr.joints[0, ankle] - gt.joints[fr.seq, 0, ankle]))
     assert len(err_knee) == len(dropped)
-    print(f"knee max {max(err_knee):.3f} m, ankle max {max(err_ankle):.3f} m")
     assert max(err_knee) < 0.15, max(err_knee)
     assert max(err_ankle) < 0.25, max(err_ankle)
