@@ -123,7 +123,7 @@ def fit_noise_correlation_time(error_m, period_s: float) -> float:
 #: The synthetic LiDAR stand-in's error correlation time (s), fitted on the wide distribution's train split
 #: (``freecap bench accuracy --fit-lidar-noise 12``: lag-one correlation 0.60 at 10 Hz, visible and
 #: occluded joints alike, 0.36 and 0.22 at lags two and three, i.e. exponential).
-STAND_IN_NOISE_CORRELATION_TIME_S = 0.196
+STAND_IN_NOISE_CORRELATION_TIME_S = 0.194
 
 __all__ = ["fit_lidar_noise_table", "fit_noise_correlation_time", "lidar_sigma", "STAND_IN_NOISE_TABLE",
            "STAND_IN_NOISE_CORRELATION_TIME_S"]

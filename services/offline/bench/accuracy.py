@@ -75,9 +75,9 @@ def fit_stand_in_hinges(n_scenes: int, seconds: float, seed0: int = 0):
 def fit_stand_in_noise(n_scenes: int, seconds: float, seed0: int = 0):
     """The LiDAR stand-in's noise table (:func:`freecap_core.fusion_lidar_noise.fit_lidar_noise_table`)
     on ``n_scenes`` train-split scenes of the wide distribution (seeds seed0..), every emitted joint, and
-    its error correlation time (s, :func:`~freecap_core.fusion_lidar_noise.fit_noise_correlation_time`,
-    the mean over the scenes)."""
-    from freecap_core.fusion_lidar_noise import fit_lidar_noise_table, fit_noise_correlation_time
+    its error correlation time (s, :func:`~freecap_core.fusion_lidar_noise.fit_noise_correlation_time` on
+    the errors in units of the table's std, every scene's people pooled; the scenes must be equally long)."""
+    from freecap_core.fusion_lidar_noise import fit_lidar_noise_table, fit_noise_correlation_time, lidar_sigma
     from freecap_core.synthetic import build_scene
     from freecap_core.synthetic.wide import wide_scene_config
 
@@ -88,9 +88,11 @@ def fit_stand_in_noise(n_scenes: int, seconds: float, seed0: int = 0):
         conf.append(est.confidence[est.emitted].reshape(-1))
         e = est.joints - scene.ground_truth.joints
         err.append(e[est.emitted].reshape(-1, 3))
-        series.append((np.where(est.emitted[..., None, None], e, np.nan), 1.0 / scene.ground_truth.lidar_hz))
-    tau = float(np.mean([fit_noise_correlation_time(e, dt) for e, dt in series]))
-    return fit_lidar_noise_table(np.concatenate(conf), np.concatenate(err)), round(tau, 3)
+        series.append((np.where(est.emitted, est.confidence, 0.0), np.where(est.emitted[..., None, None], e, np.nan)))
+    table = fit_lidar_noise_table(np.concatenate(conf), np.concatenate(err))
+    # the correlation of the errors in units of their table std (scale-free), all scenes' people pooled
+    norm = np.concatenate([e / lidar_sigma(c, 1.0, table)[..., None] for c, e in series], axis=1)
+    return table, round(fit_noise_correlation_time(norm, 1.0 / scene.ground_truth.lidar_hz), 3)
 
 
 def _novel_view(cfg):
