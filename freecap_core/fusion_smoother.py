@@ -62,12 +62,18 @@ def second_difference_matrix(times: np.ndarray) -> np.ndarray:
     return D
 
 
+def sqrt_cov(cov: np.ndarray) -> np.ndarray:
+    """The symmetric square root (..., 3, 3) of covariances ``cov`` (..., 3, 3)."""
+    w, V = np.linalg.eigh(cov)
+    return (V * np.sqrt(np.maximum(w, 0.0))[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
 def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma: float,
-                  noise_correlation_time_s: float = 0.0) -> np.ndarray:
+                  noise_correlation_time_s: float = 0.0, cov_sqrt: np.ndarray | None = None) -> np.ndarray:
     """The smoothed joints (n, J, 3) of a window: samples at ``times`` (n,) s, measurements z (n, J, 3)
     with covariances cov (n, J, 3, 3), acceleration std ``accel_sigma`` (m/s^2), the measurements' errors
     correlated between samples by ``exp(-|t_k - t_l| / noise_correlation_time_s)`` (0: independent);
-    see the module doc.
+    cov_sqrt: :func:`sqrt_cov` of cov, when already known; see the module doc.
 
     >>> t = np.arange(5) * 0.1
     >>> z = np.zeros((5, 1, 3)); z[2, 0, 0] = 1.0            # one frame 1 m off, weak evidence there
@@ -81,21 +87,20 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
     D = second_difference_matrix(times)
     M = (D.T @ D) / accel_sigma**2  # (n, n), the same for each axis
     if noise_correlation_time_s > 0:
-        # the window's measurement covariance S_kl = corr_kl cov_k^1/2 cov_l^1/2 per joint, inverted
+        # the window's measurement covariance S_kl = corr_kl cov_k^1/2 cov_l^1/2 per joint
         t = np.asarray(times, float)
         corr = np.exp(-np.abs(t[:, None] - t[None, :]) / noise_correlation_time_s)  # (n, n)
-        w, V = np.linalg.eigh(cov)  # (n, J, 3), (n, J, 3, 3)
-        half = np.einsum("njab,njb,njcb->njac", V, np.sqrt(np.maximum(w, 0.0)), V)  # cov^1/2
-        S = np.einsum("kl,kjab,ljcb->jkalc", corr, half, half)  # (J, n, 3, n, 3)
-        info = np.linalg.inv(S.reshape(J, 3 * n, 3 * n))
+        half = np.swapaxes(sqrt_cov(cov) if cov_sqrt is None else cov_sqrt, 0, 1)  # (J, n, 3, 3)
+        S = (half[:, :, None] @ half[:, None, :]) * corr[None, :, :, None, None]  # (J, n, n, 3, 3), cov^1/2 symmetric
+        S = S.transpose(0, 1, 3, 2, 4).reshape(J, 3 * n, 3 * n)
     else:
-        info = np.zeros((J, 3 * n, 3 * n))
-        blocks = np.linalg.inv(cov)  # (n, J, 3, 3)
+        S = np.zeros((J, n, 3, n, 3))
         ks = np.arange(n)
-        info.reshape(J, n, 3, n, 3)[:, ks, :, ks, :] = blocks  # the advanced indices come first: (n, J, 3, 3)
-    A = info + np.kron(M, np.eye(3))[None]
-    b = info @ np.transpose(z, (1, 0, 2)).reshape(J, 3 * n, 1)
-    y = np.linalg.solve(A, b)[..., 0]
+        S[:, ks, :, ks, :] = cov  # the advanced indices come first: (n, J, 3, 3) diagonal blocks
+        S = S.reshape(J, 3 * n, 3 * n)
+    # minimise (y - z)^T S^-1 (y - z) + y^T M y: (S^-1 + M) y = S^-1 z, i.e. (I + S M) y = z (no inverse)
+    A = np.eye(3 * n)[None] + S @ np.kron(M, np.eye(3))[None]
+    y = np.linalg.solve(A, np.transpose(z, (1, 0, 2)).reshape(J, 3 * n, 1))[..., 0]
     return y.reshape(J, n, 3).transpose(1, 0, 2)
 
 
@@ -133,7 +138,8 @@ class FixedLagSmoother:
         if evidence.joints.shape != (P, NUM_JOINTS, 3) or evidence.cov.shape != (P, NUM_JOINTS, 3, 3):
             raise FrameError(f"FixedLagSmoother.push: evidence of shape {evidence.joints.shape} / "
                              f"{evidence.cov.shape} for {P} people")
-        self._pending.append((fused, evidence))
+        self._pending.append((fused, evidence, sqrt_cov(evidence.cov) if self.noise_correlation_time_s > 0 else
+                              evidence.cov))
         return [self._release()] if len(self._pending) > self.lag_frames else []
 
     def flush(self) -> list[FusedPersons]:
@@ -144,43 +150,47 @@ class FixedLagSmoother:
         return out
 
     def _release(self) -> FusedPersons:
-        fused, ev = self._pending[0]
+        fused, ev, half = self._pending[0]
         past = list(self._history)[-self.history_frames:] if self.history_frames else []
         future = list(self._pending)[1:]
         joints = np.array(fused.joints, float)
+        groups: dict = {}  # people with the same window times are smoothed in one batch
         for k, pid in enumerate(fused.person_ids):
-            times, z, cov, m = self._window(int(pid), fused.t, ev.joints[k], ev.cov[k], past, future)
-            if len(times) < 3:
-                continue
-            y = smooth_window(np.array(times), np.stack(z), np.stack(cov), self.accel_sigma_mps2,
-                              self.noise_correlation_time_s)[m]
-            if np.all(np.isfinite(y)):
-                joints[k] = y
-                self.frames_smoothed += 1
+            times, z, cov, sq, m = self._window(int(pid), fused.t, (ev.joints[k], ev.cov[k], half[k]), past, future)
+            if len(times) >= 3:
+                groups.setdefault((tuple(times), m), []).append((k, np.stack(z), np.stack(cov), np.stack(sq)))
+        for (times, m), members in groups.items():
+            z, cov, sq = (np.concatenate([g[i] for g in members], axis=1) for i in (1, 2, 3))  # (n, G * 24, ...)
+            y = smooth_window(np.array(times), z, cov, self.accel_sigma_mps2, self.noise_correlation_time_s,
+                              cov_sqrt=sq)[m].reshape(len(members), NUM_JOINTS, 3)
+            for (k, *_), yk in zip(members, y):
+                if np.all(np.isfinite(yk)):
+                    joints[k] = yk
+                    self.frames_smoothed += 1
         self._pending.popleft()
         if self.history_frames:
-            self._history.append((fused, ev))
+            self._history.append((fused, ev, half))
         return replace(fused, joints=joints)
 
-    def _window(self, pid, t0, z0, c0, past, future):
-        """The track's contiguous samples around t0: times, evidence joints, covariances, index of t0."""
-        times, z, cov = [t0], [z0], [c0]
-        for fr, ev in reversed(past):
+    def _window(self, pid, t0, sample0, past, future):
+        """The track's contiguous samples around t0: times, evidence joints, covariances, their square roots,
+        and the index of t0 (``sample0``: its (joints, cov, cov_sqrt); ``past``/``future``: pending tuples)."""
+        times, samples = [t0], [sample0]
+        for fr, ev, half in reversed(past):
             row = np.nonzero(fr.person_ids == pid)[0]
             if len(row) == 0 or times[0] - fr.t > self.max_gap_s or not np.all(np.isfinite(ev.joints[row[0]])):
                 break
             times.insert(0, fr.t)
-            z.insert(0, ev.joints[row[0]])
-            cov.insert(0, ev.cov[row[0]])
+            samples.insert(0, (ev.joints[row[0]], ev.cov[row[0]], half[row[0]]))
         m = len(times) - 1
-        for fr, ev in future:
+        for fr, ev, half in future:
             row = np.nonzero(fr.person_ids == pid)[0]
             if len(row) == 0 or fr.t - times[-1] > self.max_gap_s or not np.all(np.isfinite(ev.joints[row[0]])):
                 break
             times.append(fr.t)
-            z.append(ev.joints[row[0]])
-            cov.append(ev.cov[row[0]])
-        return times, z, cov, m
+            samples.append((ev.joints[row[0]], ev.cov[row[0]], half[row[0]]))
+        z, cov, sq = zip(*samples)
+        return times, z, cov, sq, m
 
 
-__all__ = ["FixedLagSmoother", "FrameEvidence", "smooth_window", "second_difference_matrix"]
+__all__ = ["FixedLagSmoother", "FrameEvidence", "smooth_window", "second_difference_matrix", "sqrt_cov"]
