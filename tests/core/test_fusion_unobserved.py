@@ -6,7 +6,8 @@ neck within 4 s (LiDAR only). The scene: one person jumping for 12 s at 4.7 m fr
 the synthetic LiDAR stand-in's joints with those ten joints at confidence 0 (their values zeroed
 or 1 km away, i.e. garbage, or NaN), LiDAR only and with two cameras at their true poses (the calibration-based
 matcher). Bounds: every fused joint within 0.5 m of the truth (issue 19's target; measured
-max 0.19 m LiDAR only, 0.20 m with the cameras), no bone longer than twice its true length, the unobserved joints
+max 0.21 m LiDAR only (the causal fuser), 0.27 m with the cameras (the offline pipeline, with its fixed-lag
+smoother; 0.21 m without)), no bone longer than twice its true length, the unobserved joints
 reported at confidence 0 when no camera sees them.
 """
 
