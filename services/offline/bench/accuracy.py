@@ -88,7 +88,7 @@ def fit_stand_in_noise(n_scenes: int, seconds: float, seed0: int = 0):
         conf.append(est.confidence[est.emitted].reshape(-1))
         e = est.joints - scene.ground_truth.joints
         err.append(e[est.emitted].reshape(-1, 3))
-        series.append((np.where(est.emitted, est.confidence, 0.0), np.where(est.emitted[..., None, None], e, np.nan)))
+        series.append((np.where(est.emitted[..., None], est.confidence, 0.0), np.where(est.emitted[..., None, None], e, np.nan)))
     table = fit_lidar_noise_table(np.concatenate(conf), np.concatenate(err))
     # the correlation of the errors in units of their table std (scale-free), all scenes' people pooled
     norm = np.concatenate([e / lidar_sigma(c, 1.0, table)[..., None] for c, e in series], axis=1)

@@ -33,3 +33,12 @@ def test_a_joint_the_lidar_did_not_give_has_no_lidar_error():
     w = worst_joint(J, G, L, C)
     assert w["joint"] == "left_foot" and w["lidar_err_mm"] is None and w["person_low_conf_share"] is None
     assert worst_joint(np.full_like(G, np.nan), G, L, C) == {}
+
+
+def test_the_noise_fit_gives_the_table_and_the_correlation_time():
+    """Two short train-split scenes: the stand-in's errors are AR(1) with 0.6 per 0.1 s (tau = 0.196 s)."""
+    from services.offline.bench.accuracy import fit_stand_in_noise
+
+    table, tau = fit_stand_in_noise(2, 3.0)
+    assert table[-1][1] == 1.0 and table[0][1] > 2.0  # occluded joints err several times a visible one's
+    assert 0.15 < tau < 0.25, tau
