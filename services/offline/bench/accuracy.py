@@ -23,7 +23,9 @@ each method and scene, and scores it against the scene's ground truth with
 Columns: j_err_ps_mm / j_err_pst_mm (MPJPE pelvis-aligned / world), pa_mpjpe_mm,
 max_joint_err_mm (the largest |joint - truth| over every scored joint, person and frame, world),
 ang_err_deg (LiveHPS form), accel_err (m/s^2), ik_fit_mm (median |FK(θ) - fused joints|),
-person_frames_per_s (fusion + solver, process time of this one thread).
+person_frames_per_s (fusion + solver, process time of this one thread); max_joint_err_at (JSON; also
+printed under the table): the frame, person, joint of the largest error and what the LiDAR gave there
+(its error and confidence, and the person's share of low-confidence joints: an occluded person).
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ def register(sub) -> None:
                    help="the calibration-free rows' refit budget, ms per frame mapped to refit steps at 0.3 ms "
                         "each (0 = blocking refits; every setting is deterministic; default: the config's)")
     p.add_argument("--fit-lidar-noise", type=int, default=None, metavar="N",
-                   help="instead: fit the LiDAR stand-in's confidence -> error table on N scenes of the wide "
+                   help="instead: fit the LiDAR stand-in's confidence -> error table (and its error correlation time) on N scenes of the wide "
                         "distribution's train split (--seconds each, default 10 s) and print it as JSON")
     p.add_argument("--fit-hinge-limits", type=int, default=None, metavar="N",
                    help="instead: fit the synthetic motions' hinge bend ranges (knee, elbow, ankle, wrist) on N "
@@ -72,18 +74,25 @@ def fit_stand_in_hinges(n_scenes: int, seconds: float, seed0: int = 0):
 
 def fit_stand_in_noise(n_scenes: int, seconds: float, seed0: int = 0):
     """The LiDAR stand-in's noise table (:func:`freecap_core.fusion_lidar_noise.fit_lidar_noise_table`)
-    on ``n_scenes`` train-split scenes of the wide distribution (seeds seed0..), every emitted joint."""
-    from freecap_core.fusion_lidar_noise import fit_lidar_noise_table
+    on ``n_scenes`` train-split scenes of the wide distribution (seeds seed0..), every emitted joint, and
+    its error correlation time (s, :func:`~freecap_core.fusion_lidar_noise.fit_noise_correlation_time` on
+    the errors in units of the table's std, every scene's people pooled; the scenes must be equally long)."""
+    from freecap_core.fusion_lidar_noise import fit_lidar_noise_table, fit_noise_correlation_time, lidar_sigma
     from freecap_core.synthetic import build_scene
     from freecap_core.synthetic.wide import wide_scene_config
 
-    conf, err = [], []
+    conf, err, series = [], [], []
     for seed in range(seed0, seed0 + n_scenes):
         scene = build_scene(wide_scene_config(seed, "train"), seed=seed, seconds=seconds)
         est = scene.lidar_estimates
         conf.append(est.confidence[est.emitted].reshape(-1))
-        err.append((est.joints - scene.ground_truth.joints)[est.emitted].reshape(-1, 3))
-    return fit_lidar_noise_table(np.concatenate(conf), np.concatenate(err))
+        e = est.joints - scene.ground_truth.joints
+        err.append(e[est.emitted].reshape(-1, 3))
+        series.append((np.where(est.emitted[..., None], est.confidence, 0.0), np.where(est.emitted[..., None, None], e, np.nan)))
+    table = fit_lidar_noise_table(np.concatenate(conf), np.concatenate(err))
+    # the correlation of the errors in units of their table std (scale-free), all scenes' people pooled
+    norm = np.concatenate([e / lidar_sigma(c, 1.0, table)[..., None] for c, e in series], axis=1)
+    return table, round(fit_noise_correlation_time(norm, 1.0 / scene.ground_truth.lidar_hz), 3)
 
 
 def _novel_view(cfg):
@@ -140,7 +149,43 @@ def _max_err_mm(J, G):
     return 1000.0 * float(np.nanmax(d)) if np.isfinite(d).any() else float("nan")
 
 
-def _score(method, scene_name, n_cams, gt, res, frames_lidar=None):
+def _lidar_input(frames, gt):
+    """The LiDAR joints (F, P, 24, 3) metres and confidences (F, P, 24) as the fuser got them, in the
+    ground truth's person order (NaN / 0 where a joint or person was not given)."""
+    from freecap_core.frames import LidarPersons
+
+    J = np.full(gt.joints.shape, np.nan)
+    C = np.zeros(gt.joints.shape[:3])
+    col = {int(p): k for k, p in enumerate(gt.person_ids)}
+    for fr in frames:
+        if isinstance(fr, LidarPersons):
+            for k, i in enumerate(fr.track_ids):
+                if int(i) in col:
+                    J[fr.seq, col[int(i)]] = fr.joints[k]
+                    C[fr.seq, col[int(i)]] = np.where(np.all(np.isfinite(fr.joints[k]), -1), fr.confidence[k], 0.0)
+    return J, C
+
+
+def worst_joint(J, G, L, C) -> dict:
+    """Where the largest joint error of a run is, and what the LiDAR gave there: the frame, person
+    (ground-truth column), joint name, the fused error (mm), the LiDAR joint's error (mm, None when
+    it was not given) and confidence, and the person's share of given joints with confidence below
+    0.3 in that frame (an occluded person). J, G, L (F, P, 24, 3) metres; C (F, P, 24)."""
+    from freecap_core.skeleton import SMPL_JOINT_NAMES
+
+    d = np.linalg.norm(np.asarray(J, float) - G, axis=-1)
+    if not np.isfinite(d).any():
+        return {}
+    f, p, j = np.unravel_index(int(np.nanargmax(d)), d.shape)
+    lid = float(np.linalg.norm(L[f, p, j] - G[f, p, j]))
+    given = C[f, p] > 0
+    return dict(frame=int(f), person=int(p), joint=SMPL_JOINT_NAMES[j], err_mm=round(1000.0 * float(d[f, p, j]), 1),
+                lidar_err_mm=round(1000.0 * lid, 1) if np.isfinite(lid) else None,
+                lidar_conf=round(float(C[f, p, j]), 3),
+                person_low_conf_share=round(float(np.mean(C[f, p, given] < 0.3)), 3) if given.any() else None)
+
+
+def _score(method, scene_name, n_cams, gt, res, frames_lidar=None, lidar_input=None):
     from freecap_core import metrics as M
     from freecap_core.pipeline import results_to_arrays
 
@@ -154,13 +199,14 @@ def _score(method, scene_name, n_cams, gt, res, frames_lidar=None):
                     max_joint_err_mm=_max_err_mm(J, G))
     J, TH, _ = results_to_arrays(res.results, gt.lidar_t, gt.person_ids)
     fit = [p.fit_err_m for r in res.results for p in r.persons]
-    return dict(
+    worst = worst_joint(J, G, *lidar_input) if lidar_input is not None else {}
+    return dict(max_joint_err_at=worst, **dict(
         method=method, scene=scene_name, cameras=n_cams,
         j_err_ps_mm=M.j_err_ps_mm(J, G), j_err_pst_mm=M.j_err_pst_mm(J, G), pa_mpjpe_mm=M.pa_mpjpe_mm(J, G),
         ang_err_deg=M.ang_err_livehps_deg(TH, gt.theta), accel_err=M.accel_err_mps2(J, G, dt),
         ik_fit_mm=1000.0 * float(np.median(fit)) if fit else float("nan"),
         person_frames_per_s=res.person_frames_per_s, max_joint_err_mm=_max_err_mm(J, G),
-    )
+    ))
 
 
 def _raw_lidar(frames, gt):
@@ -208,8 +254,9 @@ def run(args) -> int:
         print(json.dumps({"split": "wide train", "scenes": args.fit_hinge_limits, "hinge_limits_deg": limits}))
         return 0
     if args.fit_lidar_noise is not None:
-        table = fit_stand_in_noise(args.fit_lidar_noise, args.seconds or DEFAULT_SECONDS)
-        print(json.dumps({"split": "wide train", "scenes": args.fit_lidar_noise, "table": table}))
+        table, tau = fit_stand_in_noise(args.fit_lidar_noise, args.seconds or DEFAULT_SECONDS)
+        print(json.dumps({"split": "wide train", "scenes": args.fit_lidar_noise, "table": table,
+                          "noise_correlation_time_s": tau}))
         return 0
     scenes = args.scenes.split(",") if args.scenes else (["ten_people_4cams"] if args.quick else ["ten_people_4cams", "mixed5"])
     plan = _plan(args.quick, scenes)
@@ -264,7 +311,7 @@ def run(args) -> int:
 
             res = run_offline(frames, config=PipelineConfig(cameras=cams, matching=matching),
                               matcher_factory=oracle_factory(gt) if oracle else None, progress=progress)
-            row = _score(method, sname + suffix, n_cams, gt, res)
+            row = _score(method, sname + suffix, n_cams, gt, res, lidar_input=_lidar_input(frames, gt))
             print("", file=sys.stderr)
         row["seconds"] = seconds
         rows.append(row)
@@ -275,6 +322,14 @@ def run(args) -> int:
                                    for r in rows]}))
     else:
         print(format_table(rows))
+        print("\nlargest joint error of each row: where, and what the LiDAR gave there")
+        for r in rows:
+            w = r.get("max_joint_err_at") or {}
+            if w:
+                print(f"  {r['method']:<20s} {r['scene']:<28s} frame {w['frame']:3d} person {w['person']:2d} "
+                      f"{w['joint']:<14s} {w['err_mm']:6.0f} mm; LiDAR {w['lidar_err_mm'] or float('nan'):5.0f} mm "
+                      f"at confidence {w['lidar_conf']:.2f}, person's low-confidence share "
+                      f"{w['person_low_conf_share'] if w['person_low_conf_share'] is not None else float('nan'):.2f}")
     return 0
 
 
