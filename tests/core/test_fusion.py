@@ -225,23 +225,34 @@ def test_bad_input_one_frame_person_missing_joints_and_empty():
 
 
 def test_speed_is_linear_in_people_and_cameras():
-    """Fusion cost per person-frame (10 people x 4 cameras): reported, loosely bounded (shared machine)."""
+    """Fusion CPU per person-frame at 10 people x 4 cameras against 5 x 4 and 10 x 2: linear means the same per
+    person and per camera-person; ratios of CPU time (best of 3) hold on a slow or loaded machine, an absolute
+    bound does not (reported; measured ~1 ms per person-frame at 10 x 4 on this machine)."""
     rng = np.random.default_rng(13)
-    P, F = 10, 12
+    F = 12
     times = np.arange(F) * 0.05
-    truth, _ = make_people(rng, P, times)
-    ids = np.arange(P)
-    cams = make_cameras(4)
-    frames = [(lidar_frame(rng, t, f, truth[f], ids), [camera_view(rng, c, t, f, truth[f], ids) for c in cams])
-              for f, t in enumerate(times)]
-    fuser = Fuser()
-    t0 = time.process_time()
-    for lid, views in frames:
-        fuser.process(lid, views)
-    per = (time.process_time() - t0) / (P * F)
-    # target 200 person-frames/s for fusion + solver on one core; fusion alone must stay well
-    # inside that even on this loaded machine (measured ~1 ms per person-frame)
-    assert per < 0.005
+
+    def per_person_frame(P, n_cams):
+        truth, _ = make_people(rng, P, times)
+        ids = np.arange(P)
+        cams = make_cameras(n_cams)
+        frames = [(lidar_frame(rng, t, f, truth[f], ids), [camera_view(rng, c, t, f, truth[f], ids) for c in cams])
+                  for f, t in enumerate(times)]
+        best = np.inf
+        for _ in range(3):
+            fuser = Fuser()
+            t0 = time.process_time()
+            for lid, views in frames:
+                fuser.process(lid, views)
+            best = min(best, (time.process_time() - t0) / (P * F))
+        return best
+
+    full, half_people, half_cams = per_person_frame(10, 4), per_person_frame(5, 4), per_person_frame(10, 2)
+    print(f"fusion CPU per person-frame: 10x4 {full * 1e3:.2f} ms, 5x4 {half_people * 1e3:.2f} ms, "
+          f"10x2 {half_cams * 1e3:.2f} ms")
+    assert full < 1.6 * half_people, (full, half_people)  # twice the people: not more per person
+    assert full < 2.4 * half_cams, (full, half_cams)  # twice the cameras: at most about twice per person
+    assert full < 0.05  # a tenfold regression, whatever the machine
 
 
 def test_vectorised_camera_terms_match_finite_differences_and_a_per_camera_reference():
