@@ -357,10 +357,11 @@ def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
     # the extreme points of each cell in 8 directions (indices into sxy)
     proj = sxy @ _DIRS  # (n, 8)
     ends = np.r_[starts[1:], n] - 1
-    ext = np.empty((nc, 8), dtype=np.int64)
-    for k in range(8):
-        o = np.lexsort((proj[:, k], cell_of_sorted))
-        ext[:, k] = o[ends]
+    # per cell and direction the point of largest projection, the last such row on ties: one reduction
+    # over the cell-sorted rows instead of a sort per direction
+    top = np.maximum.reduceat(proj, starts, axis=0)  # (nc, 8)
+    at_top = proj == top[cell_of_sorted]
+    ext = np.maximum.reduceat(np.where(at_top, np.arange(n)[:, None], -1), starts, axis=0)
     # occupied cell pairs up to two cells apart (each pair once)
     a_list, b_list = [], []
     for dx, dy in _HALF_STENCIL:
