@@ -74,6 +74,11 @@ class PeopleConfig:
     ground_max_tilt_deg: float = 12.0
     ransac_iterations: int = 48
     ransac_sample: int = 3000
+    #: the previous sweep's ground is kept (least-squares refined, no RANSAC) while the fraction of
+    #: the sampled candidates within ``ground_threshold_m`` of it is at least this share of that
+    #: fraction at the last RANSAC fit; below it (a new floor, a moved sensor) RANSAC runs again.
+    #: 0 keeps the previous plane whenever it has 3 inliers; above 1 runs RANSAC on every sweep
+    ground_hold_ratio: float = 0.9
     max_height_m: float = 2.4
     max_range_m: float = 40.0
     background_seconds: float = 2.0
@@ -114,6 +119,8 @@ class PeopleConfig:
                 raise ShapeError(f"{name}: must be a number of metres >= 0, got {v!r}")
         if int(self.established_hits) < 1:
             raise ShapeError(f"established_hits: {self.established_hits}; a track is matched in at least 1 sweep")
+        if not (np.isfinite(self.ground_hold_ratio) and self.ground_hold_ratio >= 0):
+            raise ShapeError(f"ground_hold_ratio: must be a number >= 0, got {self.ground_hold_ratio!r}")
         if not 0 < self.background_occupancy <= 1:
             raise ShapeError(f"background_occupancy: {self.background_occupancy} outside (0, 1]")
         if self.num_points < 8:
@@ -175,11 +182,25 @@ def _fit_ground_plane_rows(xyz: np.ndarray, rows: np.ndarray, *, threshold_m: fl
 
     Only the ``sample`` rows drawn are gathered, so a sweep of 100 000 points is not copied.
     """
+    cand = _ground_candidates(xyz, rows, sample, rng)
+    if cand is None:
+        return None
+    return _ransac_ground(cand, threshold_m=threshold_m, max_tilt_deg=max_tilt_deg, iterations=iterations,
+                          rng=rng, prior=prior)[0]
+
+
+def _ground_candidates(xyz: np.ndarray, rows: np.ndarray, sample: int, rng: np.random.Generator):
+    """At most ``sample`` of the points ``xyz[rows]`` (M, 3) drawn without replacement, or None under 3."""
     if len(rows) < 3:
         return None
     if len(rows) > sample:
         rows = rows[rng.choice(len(rows), sample, replace=False)]
-    cand = xyz[rows]
+    return xyz[rows]
+
+
+def _ransac_ground(cand: np.ndarray, *, threshold_m: float, max_tilt_deg: float, iterations: int,
+                   rng: np.random.Generator, prior: np.ndarray | None):
+    """RANSAC + least squares on the candidates ``cand`` (M, 3) -> (plane (4,) or None, winner's inliers)."""
     # favour the lowest points as seeds: the ground is the lowest large surface
     low = cand[cand[:, 2] <= np.quantile(cand[:, 2], 0.5)] if len(cand) > 30 else cand
     idx = rng.integers(0, len(low), (iterations, 3))
@@ -196,18 +217,29 @@ def _fit_ground_plane_rows(xyz: np.ndarray, rows: np.ndarray, *, threshold_m: fl
     if prior is not None:
         planes = np.vstack([planes, np.asarray(prior, float)[None]])
     if len(planes) == 0:
-        return None
+        return None, 0
     dist = np.abs(cand @ planes[:, :3].T + planes[:, 3])
     score = (dist < threshold_m).sum(axis=0)
     best = planes[int(np.argmax(score))]
-    inl = cand[np.abs(cand @ best[:3] + best[3]) < threshold_m]
+    return _refine_ground(cand, best, threshold_m, cos_tilt)
+
+
+def _refine_ground(cand: np.ndarray, plane: np.ndarray, threshold_m: float, cos_tilt: float):
+    """Least-squares (SVD) refit of ``plane`` (4,) on its inliers among ``cand`` -> (plane (4,), inliers).
+
+    The refit is kept only when its normal stays within the tilt limit (``n_z >= cos_tilt``);
+    inliers counts the candidates within ``threshold_m`` of the plane given.
+    """
+    inl = cand[np.abs(cand @ plane[:3] + plane[3]) < threshold_m]
     if len(inl) >= 3:
         mu = inl.mean(axis=0)
-        _, _, vt = np.linalg.svd(inl - mu, full_matrices=False)
-        nn = vt[-1] * np.sign(vt[-1][2] + 1e-12)
+        q = inl - mu
+        # the normal: the least principal axis, from the 3 x 3 scatter (the SVD's last right vector)
+        _, evec = np.linalg.eigh(q.T @ q)
+        nn = evec[:, 0] * np.sign(evec[2, 0] + 1e-12)
         if nn[2] >= cos_tilt:
-            best = np.r_[nn, -nn @ mu]
-    return best
+            plane = np.r_[nn, -nn @ mu]
+    return plane, len(inl)
 
 
 def farthest_point_sample(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
@@ -416,7 +448,8 @@ class _Track:
 class LidarPeople:
     """Stateful per-sensor segmentation + tracking. ``process(sweep) -> PeopleFrame``.
 
-    ``stats``: sweeps, empty (sweeps with no points), no_ground, clusters, rejected (clusters
+    ``stats``: sweeps, empty (sweeps with no points), no_ground, ground_refits (sweeps whose ground
+    RANSAC ran: the previous plane did not hold, step 1), clusters, rejected (clusters
     failing the shape filter), merges_split (clusters split among tracks), tracks_started,
     tracks_absorbed (tracks ended as part of an older track's person, step 4), fragments_attached
     (non-person clusters added to a person, step 5).
@@ -426,13 +459,15 @@ class LidarPeople:
         self.config = config or PeopleConfig()
         self._rng = np.random.default_rng(self.config.seed)
         self._ground: np.ndarray | None = None
+        self._ground_fraction = 0.0  # inlier fraction of the sampled candidates at the last RANSAC fit
         self._t0: float | None = None
         self._bg_counts: dict[int, int] = {}
         self._bg_sweeps = 0
         self._bg_keys: np.ndarray | None = None  # sorted keys once learnt
         self._tracks: list[_Track] = []
         self._next_id = 0
-        self.stats = {"sweeps": 0, "empty": 0, "no_ground": 0, "clusters": 0, "rejected": 0, "merges_split": 0,
+        self.stats = {"sweeps": 0, "empty": 0, "no_ground": 0, "ground_refits": 0, "clusters": 0, "rejected": 0,
+                      "merges_split": 0,
                       "tracks_started": 0, "tracks_absorbed": 0, "fragments_attached": 0}
 
     @property
@@ -472,6 +507,33 @@ class LidarPeople:
         i = np.clip(np.searchsorted(self._bg_keys, k), 0, len(self._bg_keys) - 1)
         return self._bg_keys[i] == k
 
+    # ------------------------------------------------------------------ ground
+    def _fit_ground(self, cand: np.ndarray | None) -> np.ndarray | None:
+        """This sweep's ground plane (4,) from its sampled candidates ``cand`` (M, 3), or None (step 1).
+
+        The previous plane is tested first: when the fraction of ``cand`` within
+        ``ground_threshold_m`` of it is at least ``ground_hold_ratio`` times that fraction at the
+        last RANSAC fit, it holds and is only refined by least squares on its inliers (the answer
+        RANSAC gives when the previous plane wins, as it does on a steady floor). Otherwise
+        RANSAC runs, the previous plane competing, and ``stats["ground_refits"]`` counts it.
+        A counted inlier test, so the choice is the same on every machine.
+        """
+        cfg = self.config
+        if cand is None:
+            return None
+        cos_tilt = np.cos(np.deg2rad(cfg.ground_max_tilt_deg))
+        if self._ground is not None:
+            plane, inliers = _refine_ground(cand, self._ground, cfg.ground_threshold_m, cos_tilt)
+            if inliers >= 3 and inliers >= cfg.ground_hold_ratio * self._ground_fraction * len(cand):
+                return plane
+        plane, inliers = _ransac_ground(cand, threshold_m=cfg.ground_threshold_m,
+                                        max_tilt_deg=cfg.ground_max_tilt_deg, iterations=cfg.ransac_iterations,
+                                        rng=self._rng, prior=self._ground)
+        if plane is not None:
+            self.stats["ground_refits"] += 1
+            self._ground_fraction = inliers / len(cand)
+        return plane
+
     # ------------------------------------------------------------------ main
     def process(self, sweep: LidarSweep) -> PeopleFrame:
         """Segment and track the people in one sweep (see the module docstring)."""
@@ -489,10 +551,7 @@ class LidarPeople:
             self.stats["empty"] += 1
         # only the points below the sensor are ground candidates (as in fit_ground_plane)
         below = np.flatnonzero(in_range & (xyz[:, 2] < -0.2))
-        plane = _fit_ground_plane_rows(xyz, below, threshold_m=cfg.ground_threshold_m,
-                                       max_tilt_deg=cfg.ground_max_tilt_deg, iterations=cfg.ransac_iterations,
-                                       sample=cfg.ransac_sample, rng=self._rng, prior=self._ground) \
-            if len(xyz) else None
+        plane = self._fit_ground(_ground_candidates(xyz, below, cfg.ransac_sample, self._rng))
         if plane is None:
             if len(xyz):
                 self.stats["no_ground"] += 1
