@@ -288,6 +288,8 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     diff = np.empty_like(xyz)
     d = np.empty((P, M))
     picked = np.where(counts > 0, -1.0, -np.inf)  # every pick is a valid point unless the set is empty
+    # a set is exhausted once it has had as many picks as points: not before the smallest set's count
+    first_exhaustion = max(int(counts.min()), 1) - 1
     for k in range(num):
         out[:, k] = cur
         # squared distances to the current picks, summed x + y + z in that order (as np.sum over xyz)
@@ -299,6 +301,8 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
         mind[rows, cur] = picked
         cur = mind.argmax(axis=1)
         # once every point is picked (all -1), restart the cycle so small sets repeat evenly
+        if k < first_exhaustion:
+            continue
         exhausted = mind[rows, cur] <= 0
         if exhausted.any():
             mind[exhausted] = np.where(valid[exhausted], np.inf, -np.inf)
@@ -421,8 +425,9 @@ def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
     ncomp, clab = connected_components(g, directed=False)
     plab = clab[cell]
     # number the components by their first point, as a point-level connected_components does
+    # (a cell's first point is order[starts]: the argsort is stable, so per cell instead of per point)
     first = np.full(ncomp, n, dtype=np.int64)
-    np.minimum.at(first, plab, np.arange(n))
+    np.minimum.at(first, clab, order[starts])
     rank = np.empty(ncomp, dtype=np.int64)
     rank[np.argsort(first)] = np.arange(ncomp)
     return rank[plab]
