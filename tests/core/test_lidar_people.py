@@ -6,7 +6,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from freecap_core.errors import FrameError
+from freecap_core.errors import FrameError, ShapeError
 from freecap_core.frames import LidarSweep
 from freecap_core.lidar_people import (
     LidarPeople,
@@ -300,9 +300,58 @@ def test_a_hand_a_beam_gap_off_its_body_is_part_of_the_person():
 
 @pytest.mark.parametrize("kwargs, message", [({"fragment_attach_m": -0.1}, "fragment_attach_m"),
                                              ({"min_person_separation_m": float("nan")}, "min_person_separation_m"),
-                                             ({"established_hits": 0}, "established_hits")])
+                                             ({"established_hits": 0}, "established_hits"),
+                                             ({"ground_hold_ratio": -0.1}, "ground_hold_ratio")])
 def test_people_config_rejects_bad_fragment_and_track_settings(kwargs, message):
-    from freecap_core.errors import ShapeError
-
     with pytest.raises(ShapeError, match=message):
         PeopleConfig(**kwargs)
+
+
+def _plane_gap_m(p, q, radius_m=15.0):
+    """Largest height difference (m) of two ground planes (4,) over a disc of ``radius_m`` about the sensor."""
+    a = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    xy = np.r_[np.zeros((1, 2)), radius_m * np.c_[np.cos(a), np.sin(a)]]
+    z = [-(xy @ pl[:2] + pl[3]) / pl[2] for pl in (p, q)]
+    return float(np.abs(z[0] - z[1]).max())
+
+
+def _moved(sweep, *, lift_m=0.0, tilt_deg=0.0):
+    """The sweep as seen by a sensor raised by lift_m and pitched by tilt_deg (about x)."""
+    xyz = sweep.points[:, :3].astype(float)
+    c, s = np.cos(np.radians(tilt_deg)), np.sin(np.radians(tilt_deg))
+    xyz = xyz @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]]).T - [0.0, 0.0, lift_m]
+    return LidarSweep(sweep.sensor_id, sweep.t, sweep.seq, np.c_[xyz, sweep.points[:, 3]].astype(np.float32))
+
+
+def test_a_held_ground_plane_is_the_plane_ransac_finds():
+    scene = list(walking_scene(11, [[-4.0, 3.0], [5.0, -4.0]], [[1.0, 0.0], [-0.5, 1.0]], seconds=1.5))
+    seg = LidarPeople()
+    for sweep, *_ in scene:
+        seg.process(sweep)
+        xyz = sweep.points[:, :3].astype(float)
+        fresh = fit_ground_plane(xyz[np.hypot(xyz[:, 0], xyz[:, 1]) < seg.config.max_range_m],
+                                 rng=np.random.default_rng(sweep.seq))
+        # both are least-squares fits to some 3 000 floor returns with 1-2 cm noise
+        assert _plane_gap_m(seg.ground, fresh) < 0.01
+    assert seg.stats["ground_refits"] == 1  # the floor stays: RANSAC ran on the first sweep only
+    every = LidarPeople(PeopleConfig(ground_hold_ratio=1.01))  # above 1: the previous plane never holds
+    for sweep, *_ in scene[:4]:
+        every.process(sweep)
+    assert every.stats["ground_refits"] == 4
+
+
+@pytest.mark.parametrize("move", [dict(lift_m=0.4), dict(tilt_deg=5.0)], ids=["sensor raised 0.4 m", "tilted 5 deg"])
+def test_a_sweep_with_a_new_ground_refits_it(move):
+    scene = list(walking_scene(12, [[-4.0, 3.0]], [[1.0, 0.0]], seconds=1.0))
+    seg = LidarPeople()
+    for sweep, *_ in scene[:5]:
+        seg.process(sweep)
+    old = seg.ground
+    for sweep, *_ in scene[5:]:
+        seg.process(_moved(sweep, **move))
+    assert seg.stats["ground_refits"] == 2  # the first sweep and the first moved one
+    tilt = np.radians(move.get("tilt_deg", 0.0))
+    # the floor z = -1.8 seen from the moved sensor: normal R e_z, offset 1.8 + lift
+    truth = np.r_[0.0, -np.sin(tilt), np.cos(tilt), 1.8 + move.get("lift_m", 0.0)]
+    assert _plane_gap_m(old, truth) > 0.3 and _plane_gap_m(seg.ground, truth) < 0.03
+
