@@ -284,26 +284,31 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     cur = np.argmax(d0, axis=1)
     mind = np.where(valid, np.inf, -np.inf)
     rows = np.arange(P)
+    base = rows * M  # flat index of each set's first row in a (P, M) array
     xyz = np.ascontiguousarray(np.moveaxis(points, 2, 0))  # (3, P, M)
+    xyz_flat = xyz.reshape(3, P * M)
     diff = np.empty_like(xyz)
+    dx, dy, dz = diff
     d = np.empty((P, M))
+    mind_flat = mind.reshape(P * M)  # a view: writes go to mind
     picked = np.where(counts > 0, -1.0, -np.inf)  # every pick is a valid point unless the set is empty
     # a set is exhausted once it has had as many picks as points: not before the smallest set's count
     first_exhaustion = max(int(counts.min()), 1) - 1
     for k in range(num):
         out[:, k] = cur
+        at = base + cur
         # squared distances to the current picks, summed x + y + z in that order (as np.sum over xyz)
-        np.subtract(xyz, xyz[:, rows, cur][:, :, None], out=diff)
+        np.subtract(xyz, xyz_flat[:, at].reshape(3, P, 1), out=diff)
         np.multiply(diff, diff, out=diff)
-        np.add(diff[0], diff[1], out=d)
-        np.add(d, diff[2], out=d)
+        np.add(dx, dy, out=d)
+        np.add(d, dz, out=d)
         np.minimum(mind, d, out=mind)
-        mind[rows, cur] = picked
+        mind_flat[at] = picked
         cur = mind.argmax(axis=1)
         # once every point is picked (all -1), restart the cycle so small sets repeat evenly
         if k < first_exhaustion:
             continue
-        exhausted = mind[rows, cur] <= 0
+        exhausted = mind_flat[base + cur] <= 0
         if exhausted.any():
             mind[exhausted] = np.where(valid[exhausted], np.inf, -np.inf)
             cur[exhausted] = np.argmax(mind[exhausted], axis=1)
