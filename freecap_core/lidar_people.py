@@ -662,7 +662,11 @@ class LidarPeople:
         dist, near = cKDTree(xy).query(pred)
         owner = np.where(dist < 0.4, lab[near], -1)
         out, absorbed = [], set()
+        n_held = np.bincount(owner[owner >= 0], minlength=len(clusters))
         for ci, m in enumerate(clusters):
+            if n_held[ci] < 2:  # most clusters: nothing to split
+                out.append(m)
+                continue
             held = np.flatnonzero(owner == ci).tolist()  # indices into tracks / pred
             p = xy[m]
             while len(held) >= 2:
