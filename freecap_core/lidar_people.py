@@ -356,6 +356,9 @@ def denormalise_points(local: np.ndarray, centroids: np.ndarray, yaw_rad: np.nda
 
 _DIRS = np.array([(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)], dtype=float).T
 _HALF_STENCIL = [(dx, dy) for dx in range(-2, 3) for dy in range(-2, 3) if (dx, dy) > (0, 0)]
+# per stencil offset, the direction (a column of _DIRS) nearest to it and the one nearest to its opposite
+_TOWARDS = np.array([[int(np.argmax(np.array(o) @ _DIRS / np.linalg.norm(_DIRS, axis=0))),
+                      int(np.argmax(-np.array(o) @ _DIRS / np.linalg.norm(_DIRS, axis=0)))] for o in _HALF_STENCIL])
 
 
 def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
@@ -403,22 +406,21 @@ def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
     top = np.maximum.reduceat(proj, starts, axis=0)  # (nc, 8)
     at_top = proj == top[cell_of_sorted]
     ext = np.maximum.reduceat(np.where(at_top, np.arange(n)[:, None], -1), starts, axis=0)
-    # occupied cell pairs up to two cells apart (each pair once)
-    a_list, b_list = [], []
-    for dx, dy in _HALF_STENCIL:
-        nb = ukeys + dx * width + dy
-        j = np.searchsorted(ukeys, nb)
-        j = np.minimum(j, nc - 1)
-        hit = ukeys[j] == nb
-        a_list.append(np.flatnonzero(hit))
-        b_list.append(j[hit])
-    a = np.concatenate(a_list)
-    b = np.concatenate(b_list)
+    # occupied cell pairs up to two cells apart (each pair once), all stencil offsets in one search
+    offsets = np.array([dx * width + dy for dx, dy in _HALF_STENCIL], dtype=np.int64)
+    nb = (ukeys[:, None] + offsets[None, :]).reshape(-1)
+    j = np.minimum(np.searchsorted(ukeys, nb), nc - 1)
+    hit = np.flatnonzero(ukeys[j] == nb)
+    a, b, s_of = hit // len(offsets), j[hit], hit % len(offsets)
     gap = np.maximum(0.0, np.maximum(lo[b] - hi[a], lo[a] - hi[b]))
     maybe = (gap * gap).sum(1) <= r2
-    a, b = a[maybe], b[maybe]
-    pa, pb = sxy[ext[a]], sxy[ext[b]]  # (C, 8, 2)
-    linked = ((pa[:, :, None, :] - pb[:, None, :, :]) ** 2).sum(-1).reshape(len(a), 64).min(1) <= r2
+    a, b, s_of = a[maybe], b[maybe], s_of[maybe]
+    # first the two points the cells push farthest towards each other (one distance per pair: most
+    # pairs inside a person are linked by it), then all 8 x 8 extreme points on the pairs left
+    linked = ((sxy[ext[a, _TOWARDS[s_of, 0]]] - sxy[ext[b, _TOWARDS[s_of, 1]]]) ** 2).sum(1) <= r2
+    rest = np.flatnonzero(~linked)
+    pa, pb = sxy[ext[a[rest]]], sxy[ext[b[rest]]]  # (R, 8, 2)
+    linked[rest] = ((pa[:, :, None, :] - pb[:, None, :, :]) ** 2).sum(-1).reshape(len(rest), 64).min(1) <= r2
     for i in np.flatnonzero(~linked).tolist():  # undecided by the bounds: all point pairs (a few per sweep)
         ca, cb = a[i], b[i]
         qa = sxy[starts[ca]:ends[ca] + 1]
