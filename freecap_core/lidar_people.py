@@ -3,9 +3,12 @@
 Per sweep (:class:`LidarPeople.process`), all in the LiDAR/world frame (metres, z up, see
 docs/conventions.md):
 
-1. **Ground**: RANSAC over near-horizontal planes below the sensor (normals within
-   ``ground_max_tilt_deg`` of +z), refined by least squares on its inliers; the previous
-   sweep's plane competes with the new hypotheses, so a steady floor stays put. Points within
+1. **Ground**: the previous sweep's plane is tested first: while the share of the sampled
+   candidates within ``ground_threshold_m`` of it stays at least ``ground_hold_ratio`` of that
+   share at the last RANSAC fit, it holds and is only refined by least squares on its inliers
+   (a counted test, never a clock). Otherwise RANSAC runs over near-horizontal planes below the
+   sensor (normals within ``ground_max_tilt_deg`` of +z), refined by least squares on its
+   inliers, the previous plane competing with the new hypotheses. Points within
    ``ground_threshold_m`` of the plane, below it, or higher than ``max_height_m`` above it are
    dropped.
 2. **Background**: a voxel occupancy model (``background_voxel_m``) learned over the first
