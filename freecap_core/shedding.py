@@ -75,3 +75,108 @@ class LoadShedder:
         """The work being shed, for ``/status`` (``degraded``); empty at level 0."""
         return [[], ["camera refinement off"], ["camera refinement off", "half the cameras fused"],
                 ["camera refinement off", "one camera fused"], ["LiDAR only: no camera fused"]][self.level]
+
+
+#: LiDAR frames queued at a stage that mean "shedding camera work was not enough": thin the LiDAR frames.
+THIN_BACKLOG = 8
+#: The highest thinning level: 1 LiDAR frame in ``2 ** THIN_MAX_LEVEL`` kept (8: 1.25 Hz out of 10 Hz).
+THIN_MAX_LEVEL = 3
+
+
+def keeps_seq(seq: int, level: int) -> bool:
+    """Is the LiDAR frame ``seq`` processed at thinning ``level`` (``seq % 2**level == 0``)?
+
+    The rule is nested: a frame kept at a level is kept at every lower one, so when shards of a stage sit at
+    different levels (each decides from its own backlog) every frame the most thinned shard keeps is kept by
+    all, and comes out complete; the others' extra frames are answered but cannot complete.
+
+    >>> [s for s in range(9) if keeps_seq(s, 2)]
+    [0, 4, 8]
+    """
+    return int(seq) % (1 << int(level)) == 0
+
+
+class FrameThinner:
+    """Which LiDAR frames a stage processes when it cannot keep up with all of them (counted backlog, by seq).
+
+    :meth:`observe` is called for every LiDAR frame the stage takes from its queue, kept or not, with the
+    frames still queued behind it (``backlog``). The level steps up one (at most once per ``step_frames``
+    frames) while ``backlog >= high``, and down one after ``recover_frames`` frames in a row with no backlog;
+    a frame is processed when :func:`keeps_seq` holds at the level. Counted work and the frame's own seq,
+    never the wall clock: shards seeing the same backlog shed the same frames, on any machine. A shed frame
+    is still answered by the stage (``services.bus.shards``), so nothing downstream waits for it.
+    """
+
+    def __init__(self, *, high: int = THIN_BACKLOG, step_frames: int = STEP_FRAMES,
+                 recover_frames: int = RECOVER_FRAMES, max_level: int = THIN_MAX_LEVEL):
+        if high < 1 or step_frames < 1 or recover_frames < 1 or max_level < 0:
+            raise ValueError("FrameThinner: high, step_frames and recover_frames must be >= 1, max_level >= 0")
+        self.high, self.step_frames, self.recover_frames, self.max_level = high, step_frames, recover_frames, max_level
+        self.level = 0
+        self._since_step = step_frames
+        self._calm = 0
+        self.kept = 0
+        self.shed = 0
+
+    def observe(self, seq: int, backlog: int) -> bool:
+        """One LiDAR frame ``seq`` taken with ``backlog`` frames queued behind it; True: process it."""
+        self._since_step += 1
+        if backlog >= self.high:
+            self._calm = 0
+            if self.level < self.max_level and self._since_step >= self.step_frames:
+                self.level += 1
+                self._since_step = 0
+        elif backlog == 0:
+            self._calm += 1
+            if self.level > 0 and self._calm >= self.recover_frames:
+                self.level -= 1
+                self._calm = 0
+        keep = keeps_seq(seq, self.level)
+        if keep:
+            self.kept += 1
+        else:
+            self.shed += 1
+        return keep
+
+    def describe(self) -> list[str]:
+        """The LiDAR frames being shed, for ``/status`` (``degraded``); empty at level 0."""
+        return [f"1 LiDAR frame in {1 << self.level} processed"] if self.level else []
+
+    def status(self) -> dict:
+        return {"thin_level": self.level, "lidar_frames_kept": self.kept, "lidar_frames_shed": self.shed}
+
+
+class SeqGaps:
+    """LiDAR sequence numbers missing from a stream, per source: a frame lost upstream becomes visible.
+
+    :meth:`see` takes each frame's seq in arrival order; a jump from ``last`` to ``seq > last + 1`` counts
+    ``seq - last - 1`` missing frames; a repeated or older seq (a duplicate, or a replay that started over
+    when it is far back) counts nothing and, when older, restarts the count from it.
+
+    >>> g = SeqGaps(); [g.see("lidar0", s) for s in (0, 1, 4, 5, 5, 0, 2)]
+    [0, 0, 2, 0, 0, 0, 1]
+    >>> g.missing
+    {'lidar0': 3}
+    """
+
+    def __init__(self):
+        self.missing: dict[str, int] = {}
+        self._last: dict[str, int] = {}
+
+    def see(self, source: str, seq: int) -> int:
+        """Record ``seq`` of ``source``; returns the frames found missing just before it."""
+        seq = int(seq)
+        last = self._last.get(source)
+        self.missing.setdefault(source, 0)
+        if last is not None and seq == last:
+            return 0
+        self._last[source] = seq
+        if last is None or seq < last:
+            return 0
+        gap = seq - last - 1
+        self.missing[source] += gap
+        return gap
+
+    def forget(self, source: str) -> None:
+        self.missing.pop(source, None)
+        self._last.pop(source, None)

@@ -41,16 +41,18 @@ import threading
 import time
 from collections.abc import Callable
 
-from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
+import numpy as np
+
+from freecap_core.frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from freecap_core.fusion import USABLE_STATUSES
-from freecap_core.shedding import RECOVER_FRAMES, LoadShedder
+from freecap_core.shedding import RECOVER_FRAMES, FrameThinner, LoadShedder, SeqGaps
 from freecap_core.view_timing import ViewSelector
 
 from ..bus import keys, schema
 from ..bus.inbox import Item
 from ..bus.service import Service
 from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive, parse_alive
-from ..bus.shards import ShardSet, parse_shard
+from ..bus.shards import ShardAnswer, ShardSet, encode_answer, parse_shard
 
 #: Camera frames / estimates kept per camera (about 2 s at 30 fps).
 PER_CAMERA_BUFFER = 64
@@ -81,6 +83,11 @@ def lidar_subset(fr: LidarPersons, mask) -> LidarPersons:
 
     return LidarPersons(fr.sensor_id, fr.t, fr.seq, fr.track_ids[mask], fr.joints[mask], fr.confidence[mask],
                         pick(fr.centroids), pick(fr.body_pose), pick(fr.body_pose_sigma_rad))
+
+
+def empty_fused(t: float, seq: int) -> FusedPersons:
+    """A fused frame with no person (a shard's answer for a LiDAR frame it owns no one of, or shed)."""
+    return FusedPersons(t, seq, np.zeros(0, np.int64), np.zeros((0, 24, 3)), np.zeros((0, 24)), np.zeros((0, 23)))
 
 
 def default_fuser_factory():
@@ -129,6 +136,10 @@ class FuserService(Service):
         #: the fuser shards (None: this process fuses every person)
         self.shards = ShardSet("fuser", *shard) if shard is not None else None
         self.shedder = LoadShedder(recover_frames=recover_frames) if shedding else None
+        #: shards thin LiDAR frames by seq when camera shedding is not enough (see the module docstring)
+        self.thinner = FrameThinner(recover_frames=recover_frames) if shedding and shard is not None else None
+        #: LiDAR seq numbers missing from what this fuser received, per sensor
+        self.seq_gaps = SeqGaps()
         self._config = getattr(self.fuser, "config", None)  # the full-work configuration
         #: the same without camera refinement (None: a core without that switch)
         self._lean_config = (dataclasses.replace(self._config, refine_cameras=False)
@@ -178,13 +189,18 @@ class FuserService(Service):
             if fr is not None and self.hops is not None:
                 self.hops.mark("recv", fr.sensor_id, fr.seq, fr.t, item.t_recv)
                 self.hops.mark("start", fr.sensor_id, fr.seq, fr.t, wall0)
-            if fr is not None and self.shards is not None:
-                mask = self.shards.mine(fr.track_ids)
-                fr = lidar_subset(fr, mask) if mask.any() else None  # none of ours: nothing to publish
+            keep = True
             if fr is not None:
-                self.views.wait(fr, t=fr.t, since=item.t_recv)
+                self.seq_gaps.see(fr.sensor_id, fr.seq)
+                if self.thinner is not None:
+                    keep = self.thinner.observe(fr.seq, self.inbox.sizes().get("lidar", 0))
+                if self.shards is not None:  # answered even with none of ours, or shed: nothing waits for it
+                    fr = lidar_subset(fr, self.shards.mine(fr.track_ids))
+            if fr is not None:
+                # in LiDAR order behind the frames waiting for cameras: one shard's answers come in order
+                self.views.wait((fr, keep), t=fr.t, since=item.t_recv)
                 while self.views.pending > self.max_pending:
-                    self._fuse(self.views.pop_oldest())
+                    self._fuse(*self.views.pop_oldest())
         elif item.lane == "keypoints":
             fr = self.decode(item, CameraKeypoints)
             if fr is not None:
@@ -244,8 +260,8 @@ class FuserService(Service):
     def flush(self) -> None:
         """Fuse the waiting LiDAR frames the live cameras have passed, or that waited ``wait_s``."""
         now = time.time()
-        for fr in self.views.pop_ready(now, cameras=self.live_cameras(now)):
-            self._fuse(fr)
+        for fr, keep in self.views.pop_ready(now, cameras=self.live_cameras(now)):
+            self._fuse(fr, keep)
 
     def views_for(self, fr: LidarPersons) -> list:
         """Per alive camera, the views bracketing the frame's LiDAR time (``ViewSelector.views_at``)."""
@@ -271,20 +287,30 @@ class FuserService(Service):
         keep = sorted(by_cam, key=lambda c: (err(c), c))[: self.shedder.camera_cap(len(by_cam))]
         return [v for v in views if v.estimate.camera_id in keep]
 
-    def _fuse(self, fr: LidarPersons) -> None:
+    def _fuse(self, fr: LidarPersons, keep: bool = True) -> None:
+        """Fuse one LiDAR frame (``keep`` False: shed by the thinner, answered with no person)."""
         t0 = time.perf_counter()
         if self.hops is not None:
             self.hops.mark("release", fr.sensor_id, fr.seq, fr.t)
-        views = self.views_for(fr)
-        if self.shedder is not None:
-            views = self._shed(views)
-        try:
-            fused = self.fuser.process(fr, views)
-        except Exception as exc:
-            self.counters.bad(f"lidar/{fr.sensor_id}", f"fusion failed: {type(exc).__name__}: {exc}")
-            self.rlog.warning("fuse", "fuser: frame t=%.3f failed: %s: %s", fr.t, type(exc).__name__, exc)
-            return
-        payload = schema.encode(fused)
+        views = []
+        if not keep or not len(fr.track_ids):
+            fused = empty_fused(fr.t, fr.seq)
+        else:
+            views = self.views_for(fr)
+            if self.shedder is not None:
+                views = self._shed(views)
+            try:
+                fused = self.fuser.process(fr, views)
+            except Exception as exc:
+                self.counters.bad(f"lidar/{fr.sensor_id}", f"fusion failed: {type(exc).__name__}: {exc}")
+                self.rlog.warning("fuse", "fuser: frame t=%.3f failed: %s: %s", fr.t, type(exc).__name__, exc)
+                if self.shards is None:
+                    return
+                fused = empty_fused(fr.t, fr.seq)  # still answered: the merger counts the frame incomplete
+        if self.shards is None:
+            payload = schema.encode(fused)
+        else:
+            payload = encode_answer(fused, ShardAnswer(self.shards.ident, None, shed=not keep))
         wall = time.time()
         self.publish(keys.fused_joints(self.site), payload)
         self.latency.add(time.perf_counter() - t0)
@@ -296,8 +322,11 @@ class FuserService(Service):
     def status_extra(self) -> dict:
         return {"pending": self.views.pending, "fused": self.fused, "cameras": sorted(self.alive_cameras()),
                 "last": self.last_views, **(self.shards.status() if self.shards is not None else {}),
-                "degraded": self.shedder.describe() if self.shedder is not None else [],
-                "shed_level": self.shedder.level if self.shedder is not None else 0}
+                "degraded": ((self.shedder.describe() if self.shedder is not None else [])
+                             + (self.thinner.describe() if self.thinner is not None else [])),
+                "shed_level": self.shedder.level if self.shedder is not None else 0,
+                **(self.thinner.status() if self.thinner is not None else {}),
+                "lidar_seq_gaps": dict(self.seq_gaps.missing)}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

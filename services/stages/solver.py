@@ -13,6 +13,11 @@ code 2, so a supervisor shows the crash); it never silently falls back to the te
 (:class:`services.bus.shards.ShardSet`). With ``--shard`` (n > 1) or ``--to-merger`` — whenever more than
 one fuser or solver runs — the partial results go to ``keys.smpl_shard_results`` and
 :mod:`services.stages.merger` publishes one complete ``PoseResults`` per LiDAR frame on ``keys.smpl_results``.
+Then every fused part taken is answered (``services.bus.shards``: with this shard's persons, or none, or
+"shed"), and when more than ``--queue`` parts wait the solver thins LiDAR frames by seq
+(:class:`freecap_core.shedding.FrameThinner`, answering the ones it sheds); its queue holds 4 x ``--queue``
+parts before the oldest is dropped. ``/status`` counts the LiDAR seq numbers missing from the fused frames
+received, per fuser (``lidar_seq_gaps``).
 """
 
 from __future__ import annotations
@@ -24,13 +29,14 @@ import os
 import time
 from collections.abc import Callable
 
-from freecap_core.frames import FusedPersons
+from freecap_core.frames import FusedPersons, PoseResults
+from freecap_core.shedding import FrameThinner, SeqGaps
 
 from ..bus import keys, schema
 from ..bus.inbox import Item
-from ..bus.service import Service
+from ..bus.service import Service, source_of_key
 from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive
-from ..bus.shards import ShardSet, parse_shard
+from ..bus.shards import ShardAnswer, ShardSet, decode_answer, encode_answer, parse_shard
 
 log = logging.getLogger("freecap.solver")
 
@@ -71,39 +77,82 @@ class SolverService(Service):
         #: the solver shards (None: this process solves every person)
         self.shards = ShardSet("solver", *shard) if shard is not None else None
         self.to_merger = to_merger or (shard is not None and shard[1] > 1)
+        #: for the merger: every fused part taken is answered; LiDAR frames thinned by seq beyond ``queue`` waiting
+        self.thinner = FrameThinner(high=queue) if self.to_merger else None
+        #: LiDAR seq numbers missing from the fused frames received, per fuser (``fused`` when unsharded)
+        self.seq_gaps = SeqGaps()
+
+    @property
+    def ident(self) -> str:
+        """This solver's name in the merger's answers (``solver`` or ``solver-<i>``)."""
+        return self.shards.ident if self.shards is not None else "solver"
 
     def setup(self) -> None:
-        self.lane("fused", policy="fifo", maxlen=self.queue, priority=0)
+        # for the merger the queue holds 4x: the thinner answers the frames it sheds, overflow is the last resort
+        self.lane("fused", policy="fifo", maxlen=self.queue * (4 if self.to_merger else 1), priority=0)
         self.subscribe(keys.fused_joints(self.site), "fused")
         if self.shards is not None:
             self._tokens.append(declare_alive(self.session, self.site, "shard", self.shards.ident, self.instance))
             self.subscribe_liveliness(ShardSet.watch_key(self.site), self.shards.on_alive)
 
+    def _decode_part(self, item: Item):
+        """A fused frame and its shard answer (None: an unsharded fuser's), or (None, None), counted as bad."""
+        try:
+            fr, answer = decode_answer(item.payload)
+            if not isinstance(fr, FusedPersons):
+                raise schema.WireError(f"expected FusedPersons, got {type(fr).__name__}")
+            return fr, answer
+        except Exception as exc:
+            src = source_of_key(item.key)
+            self.counters.bad(src, str(exc))
+            self.rlog.warning(f"bad:{src}", "%s: bad frame from %s dropped: %s", self.name, src, exc)
+            return None, None
+
     def handle(self, item: Item) -> None:
         wall0 = time.time()
-        fr = self.decode(item, FusedPersons)
+        if not self.to_merger:
+            fr = self.decode(item, FusedPersons)
+            if fr is None:
+                return
+            self.seq_gaps.see("fused", fr.seq)
+            t0 = time.perf_counter()
+            res = self.solver.process(fr)
+            self.latency.add(time.perf_counter() - t0)
+            self.solved += 1
+            self._publish(keys.smpl_results(self.site), schema.encode(res), item, wall0, fr)
+            return
+        fr, answer = self._decode_part(item)
         if fr is None:
             return
+        fuser = answer.fuser if answer is not None else "fuser"
+        self.seq_gaps.see(fuser, fr.seq)
+        keep = self.thinner.observe(fr.seq, self.inbox.sizes().get("fused", 0))
+        shed = (answer is not None and answer.shed) or not keep
         if self.shards is not None:
-            mask = self.shards.mine(fr.person_ids)
-            if not mask.any():
-                return  # none of ours (the merger knows the frame's persons from the LiDAR)
-            fr = fused_subset(fr, mask)
+            fr = fused_subset(fr, self.shards.mine(fr.person_ids))
         t0 = time.perf_counter()
-        res = self.solver.process(fr)
-        self.latency.add(time.perf_counter() - t0)
-        key = keys.smpl_shard_results(self.site) if self.to_merger else keys.smpl_results(self.site)
-        payload = schema.encode(res)
+        if shed or not len(fr.person_ids):  # answered with no person: nothing waits for it
+            res = PoseResults(fr.t, fr.seq, (), getattr(self.solver, "shape_model", "template"))
+        else:
+            res = self.solver.process(fr)
+            self.latency.add(time.perf_counter() - t0)
+            self.solved += 1
+        payload = encode_answer(res, ShardAnswer(fuser, self.ident, shed))
+        self._publish(keys.smpl_shard_results(self.site), payload, item, wall0, fr)
+
+    def _publish(self, key: str, payload: bytes, item: Item, wall0: float, fr: FusedPersons) -> None:
         wall1 = time.time()
         self.publish(key, payload)
         if self.hops is not None:
             for event, wall in (("recv", item.t_recv), ("start", wall0), ("publish", wall1)):
                 self.hops.mark(event, "fused", fr.seq, fr.t, wall)
-        self.solved += 1
 
     def status_extra(self) -> dict:
         return {"solved": self.solved, "shape_model": getattr(self.solver, "shape_model", None),
-                **(self.shards.status() if self.shards is not None else {})}
+                **(self.shards.status() if self.shards is not None else {}),
+                **(self.thinner.status() if self.thinner is not None else {}),
+                "degraded": self.thinner.describe() if self.thinner is not None else [],
+                "lidar_seq_gaps": dict(self.seq_gaps.missing)}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

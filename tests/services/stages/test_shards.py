@@ -1,9 +1,14 @@
 """Fuser and solver shards by person over real processes: 2 fuser + 2 solver shards and the merger give
 every LiDAR frame's persons exactly once, as one fuser and one solver do (the pass-through doubles carry the
-recorded joints unchanged: exact answers); a shard killed mid-run loses only the frames in flight."""
+LiDAR joints unchanged: exact answers); every stage counts the LiDAR seq numbers it never received; a burst
+the shards cannot keep up with is shed by seq, each shard answering what it shed, so the merger finishes
+every frame by counted answers (no timeout); a shard killed mid-run loses only the frames in flight.
+
+The test publishes the LiDAR frames itself and waits for conditions (results, statuses), never for a time."""
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -18,11 +23,7 @@ import livekit as lk  # noqa: E402
 from services.bus import keys  # noqa: E402
 from services.bus.shards import ShardSet, owner_of  # noqa: E402
 
-SECONDS = 12.0
 PERSONS = 8
-FUSER_KILL_T = 4.0
-SOLVER_KILL_T = 8.0
-IN_FLIGHT_S = 0.5  # LiDAR time after a kill within which frames may be lost
 
 
 def test_rendezvous_owner_is_stable_and_moves_only_the_leavers_tracks():
@@ -47,70 +48,6 @@ def test_shard_set_follows_liveliness():
     assert not (m0 & m1).any() and (m0 | m1).all() and m0.any() and m1.any()
     s0.on_alive(keys.alive("default", "shard", "fuser-1", "b"), False)
     assert s0.mine(ids).all()
-
-
-@pytest.fixture(scope="module")
-def sharded(tmp_path_factory):
-    d = tmp_path_factory.mktemp("shards")
-    truth = lk.make_recording(d / "rec", seconds=SECONDS, persons=PERSONS, cameras=(), seed=3)
-    hub = lk.hub_endpoint()
-    s = lk.open_hub_session(hub)
-    results = lk.Collector(s, keys.smpl_results("default"))
-    statuses: list = []
-    sub = s.declare_subscriber(keys.status("default"), lambda x: statuses.append(
-        msgpack.unpackb(x.payload.to_bytes(), raw=False)))
-    b = ["--hub", hub]
-    procs = {f"fuser-{i}": lk.Proc(["fuser", *b, "--shard", f"{i}/2"], name=f"fuser-{i}", double=True, logdir=d)
-             for i in range(2)}
-    procs.update({f"solver-{i}": lk.Proc(["solver", *b, "--shard", f"{i}/2"], name=f"solver-{i}", double=True,
-                                         logdir=d) for i in range(2)})
-    procs["merger"] = lk.Proc(["merger", *b], name="merger", logdir=d)
-    try:
-        lk.wait_services(s, "default", ["fuser", "solver", "merger"], timeout=60)
-        lk.wait_for(lambda: sum(st.get("service") in ("fuser", "solver") for st in statuses) >= 6, 20,
-                    what="all four shards")
-        epoch = time.time() + 1.5
-        procs["lidar"] = lk.Proc(["lidar-ingest", *b, "--replay", str(d / "rec"), "--epoch", repr(epoch)],
-                                 name="lidar", logdir=d)
-        while time.time() < epoch + FUSER_KILL_T:
-            time.sleep(0.02)
-        both = [st for st in statuses if st.get("service") == "fuser" and st.get("live_shards") == [0, 1]]
-        procs["fuser-1"].kill9()
-        while time.time() < epoch + SOLVER_KILL_T:
-            time.sleep(0.02)
-        procs["solver-1"].kill9()
-        while time.time() < epoch + SECONDS + 1.0:
-            time.sleep(0.05)
-        yield {"truth": truth, "frames": results.frames(), "both": both, "statuses": list(statuses),
-               "logs": {n: p.output() for n, p in procs.items()}}
-    finally:
-        sub.undeclare()
-        for p in procs.values():
-            p.stop()
-        s.close()
-
-
-def test_every_frame_once_with_every_person_unchanged(sharded):
-    truth, frames = sharded["truth"], sharded["frames"]
-    assert sharded["both"], "the fuser shards never saw each other"
-    ts = [fr.t for fr in frames]
-    assert len(ts) == len(set(ts)), "a LiDAR frame published twice"
-    assert ts == sorted(ts), "frames out of LiDAR-time order"
-    for fr in frames:
-        k = int(np.argmin(np.abs(truth["t"] - fr.t)))
-        assert abs(truth["t"][k] - fr.t) < 1e-9
-        assert [p.person_id for p in fr.persons] == list(truth["ids"])  # complete, once each, LiDAR order
-        got = np.stack([p.joints for p in fr.persons])
-        np.testing.assert_allclose(got, truth["joints"][k], atol=2e-6 * max(1.0, np.abs(truth["joints"][k]).max()))
-
-
-def test_a_killed_shard_loses_only_frames_in_flight(sharded):
-    got = {round(fr.t, 6) for fr in sharded["frames"]}
-    missing = [t for t in sharded["truth"]["t"] if round(t, 6) not in got]
-    assert len(got) >= len(sharded["truth"]["t"]) - 12, sharded["logs"]["merger"]
-    for t in missing:
-        near_kill = any(kill - 0.05 <= t <= kill + IN_FLIGHT_S for kill in (FUSER_KILL_T, SOLVER_KILL_T))
-        assert near_kill or t < 0.3, f"frame t={t:.1f} lost away from any kill (missing {missing})"
 
 
 def test_the_real_fuser_and_solver_split_by_person_give_the_whole_frames_persons():
@@ -138,40 +75,201 @@ def test_the_real_fuser_and_solver_split_by_person_give_the_whole_frames_persons
             np.testing.assert_allclose(got[p.person_id].theta, p.theta, atol=1e-2)
 
 
-def test_the_merger_counts_a_late_part_once_and_never_reopens_its_frame():
-    """Parts of a frame already released, or already dropped incomplete, are counted ``late`` and ignored (they
-    reopened the frame, which was then dropped and counted a second time)."""
+def test_the_merger_finishes_frames_by_counted_answers_never_by_a_clock():
+    """A frame is published once complete, dropped (``shed``/``incomplete``) once every live (fuser, solver)
+    pair has answered it or a later frame; a frame some pair has not answered waits, however long; a part of a
+    frame already finished is counted ``late`` and ignored."""
     from freecap_core.frames import LidarPersons, PersonResult, PoseResults
     from services.bus import schema
     from services.bus.inbox import Item
     from services.bus.session import BusConfig
+    from services.bus.shards import ShardAnswer, encode_answer
     from services.stages.merger import MergerService
 
-    m = MergerService(BusConfig(site="default"), timeout_s=0.05)
+    m = MergerService(BusConfig(site="default"))
     out: list = []
     m.publish = lambda key, payload, source=None: out.append(schema.decode(payload))
+    for ident in ("fuser-0", "fuser-1", "solver-0"):
+        m.stages.on_alive(keys.alive("default", "shard", ident, "x"), True)
     J = np.zeros((24, 3))
 
     def lidar(k):
         fr = LidarPersons("lidar0", 0.1 * k, k, np.array([1, 2]), np.zeros((2, 24, 3)), np.ones((2, 24)), None)
         m.handle(Item("lidar", keys.lidar_persons("default", "lidar0"), schema.encode(fr), time.time()))
 
-    def part(k, pid):
-        res = PoseResults(0.1 * k, k, (PersonResult(pid, J, np.zeros((24, 3)), J[0], 1.75, np.ones(23), None,
-                                                    ("lidar0",), 0.0),))
-        m.handle(Item("parts", keys.smpl_shard_results("default"), schema.encode(res), time.time()))
+    def answer(k, fuser, pids, shed=False):
+        res = PoseResults(0.1 * k, k, tuple(PersonResult(pid, J, np.zeros((24, 3)), J[0], 1.75, np.ones(23))
+                                            for pid in pids))
+        payload = encode_answer(res, ShardAnswer(fuser, "solver-0", shed))
+        m.handle(Item("parts", keys.smpl_shard_results("default"), payload, time.time()))
 
     for k in range(3):
         lidar(k)
-        part(k, 1)
-        part(k, 2)
-    assert [fr.seq for fr in out] == [0, 1, 2] and all(len(fr.persons) == 2 for fr in out)
-    part(1, 2)  # a duplicate of a released frame
+        answer(k, "fuser-0", [1])
+        answer(k, "fuser-1", [2])
     lidar(3)
-    part(3, 1)
-    time.sleep(0.1)
-    m.tick()  # frame 3 waited past the timeout: dropped incomplete
-    part(3, 2)  # its missing part, too late
-    time.sleep(0.1)
+    answer(3, "fuser-0", [], shed=True)
+    answer(3, "fuser-1", [2])  # every pair answered, person 1 shed: dropped at once, counted shed
+    lidar(4)
+    answer(4, "fuser-0", [1])
+    time.sleep(0.05)
     m.tick()
-    assert (m.merged, m.incomplete, m.late, len(out)) == (3, 1, 2, 3)
+    assert [fr.seq for fr in out] == [0, 1, 2] and m.frames  # frame 4 waits for fuser-1's answer: no clock
+    lidar(5)
+    answer(5, "fuser-0", [1])
+    answer(5, "fuser-1", [2])  # fuser-1 answered a later frame: frame 4 is finished, incomplete
+    answer(4, "fuser-1", [2])  # too late
+    m.stages.on_alive(keys.alive("default", "shard", "fuser-1", "x"), False)
+    lidar(6)
+    answer(6, "fuser-0", [1])  # the only live pair answered, person 2 (of the shard that left) missing
+    assert [fr.seq for fr in out] == [0, 1, 2, 5] and all(len(fr.persons) == 2 for fr in out)
+    assert (m.merged, m.shed, m.incomplete, m.late, len(m.frames)) == (4, 1, 2, 1, 0)
+    assert m.status_extra()["results_seq_gaps"] == 2
+
+
+BURST = 14  # LiDAR frames published at once: more than the thinner's backlog (8), fewer than the queue (16)
+GAP = (6, 9)  # seqs 6, 7, 8 never published
+AFTER_KILL = 6  # frames published one at a time after each kill
+LOST_PER_KILL = 2  # frames in flight when a shard is killed (one at a time: the one put, and the next at most)
+
+
+@pytest.fixture(scope="module")
+def answered(tmp_path_factory):
+    """2 fuser + 2 solver shards (doubles) and the merger; the test publishes the LiDAR frames itself:
+    seqs 0-11 one at a time without 6-8; a burst of :data:`BURST` while the fusers are stopped (SIGSTOP), so
+    both find it queued when they resume; then :data:`AFTER_KILL` frames one at a time after fuser-1 is
+    killed (-9), and as many after solver-1 is."""
+    import os
+    import signal
+
+    from freecap_core.frames import LidarPersons
+    from services.bus import schema
+
+    d = tmp_path_factory.mktemp("answers")
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    results = lk.Collector(s, keys.smpl_results("default"))
+    status: dict = {}
+    sub = s.declare_subscriber(keys.status("default"), lambda x: status.__setitem__(
+        str(x.key_expr), msgpack.unpackb(x.payload.to_bytes(), raw=False)))
+    b = ["--hub", hub]
+    procs = {f"fuser-{i}": lk.Proc(["fuser", *b, "--shard", f"{i}/2", "--recover-frames", "2"], name=f"fuser-{i}",
+                                   double=True, logdir=d) for i in range(2)}
+    procs.update({f"solver-{i}": lk.Proc(["solver", *b, "--shard", f"{i}/2"], name=f"solver-{i}", double=True,
+                                         logdir=d) for i in range(2)})
+    procs["merger"] = lk.Proc(["merger", *b], name="merger", logdir=d)
+    ids = np.arange(1, PERSONS + 1)
+    n_frames = 12 + BURST + 2 * AFTER_KILL
+    J = lk.person_joints(0.1 * np.arange(n_frames), PERSONS, seed=5)
+    sent: list[int] = []
+
+    def of(service):
+        return [st for st in list(status.values()) if st.get("service") == service and st["pid"] in alive_pids()]
+
+    def alive_pids():
+        return {p.pid for p in procs.values() if p.alive()}
+
+    def put(seq):
+        fr = LidarPersons("lidar0", 0.1 * seq, seq, ids, J[seq], np.ones((PERSONS, 24)), J[seq].mean(axis=1))
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(fr))
+        sent.append(seq)
+
+    def finished():
+        m = of("merger")
+        return m[0]["merged"] + m[0]["shed"] + m[0]["incomplete"] + m[0]["overflow"] if m else -1
+
+    def published(seq):
+        return any(fr.seq == seq for fr in results.frames())
+
+    def fresh_statuses():
+        since = time.time()  # every stage's next status counts all the frames so far
+        lk.wait_for(lambda: all(st["t_wall"] > since for st in of("fuser") + of("solver") + of("merger")), 60,
+                    what="fresh statuses")
+
+    def one_at_a_time(seqs):
+        for k in seqs:
+            put(k)  # published, or (in flight at a kill) finished at the merger, counted
+            lk.wait_for(lambda k=k: published(k) or finished() >= len(sent), 60, what=f"frame {k} finished")
+
+    try:
+        lk.wait_services(s, "default", ["fuser", "solver", "merger"], timeout=60)
+        lk.wait_for(lambda: len(of("fuser")) == 2 and all(st.get("live_shards") == [0, 1] for st in of("fuser"))
+                    and len(of("solver")) == 2 and all(st.get("live_shards") == [0, 1] for st in of("solver")),
+                    60, what="the shards seeing each other")
+        paced = [k for k in range(12) if not GAP[0] <= k < GAP[1]]
+        one_at_a_time(paced)
+        lk.wait_for(lambda: finished() == len(sent), 60, what="the merger's status after the paced frames")
+        fresh_statuses()
+        after_paced = {"merger": of("merger")[0], "fuser": of("fuser"), "solver": of("solver")}
+        for name in ("fuser-0", "fuser-1"):
+            os.kill(procs[name].pid, signal.SIGSTOP)
+        burst = range(12, 12 + BURST)
+        try:
+            for k in burst:
+                put(k)
+        finally:
+            for name in ("fuser-0", "fuser-1"):
+                os.kill(procs[name].pid, signal.SIGCONT)
+        lk.wait_for(lambda: finished() == len(sent) and of("merger")[0]["waiting"] == 0, 60,
+                    what="every frame of the burst finished at the merger")
+        fresh_statuses()
+        after_burst = {"merger": of("merger")[0], "fuser": of("fuser")}
+        kills = {}
+        for name, first in (("fuser-1", 12 + BURST), ("solver-1", 12 + BURST + AFTER_KILL)):
+            procs[name].kill9()
+            one_at_a_time(range(first, first + AFTER_KILL))
+            kills[name] = list(range(first, first + AFTER_KILL))
+        lk.wait_for(lambda: finished() == len(sent) and of("merger")[0]["waiting"] == 0, 60,
+                    what="every frame finished at the merger")
+        fresh_statuses()
+        yield {"results": results.frames(), "paced": paced, "burst": list(burst), "kills": kills, "sent": sent,
+               "after_paced": after_paced, "after_burst": after_burst, "merger": of("merger")[0], "J": J, "ids": ids,
+               "logs": {n: p.output() for n, p in procs.items()}}
+    finally:
+        sub.undeclare()
+        for p in procs.values():
+            if p.alive():
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(p.pid, signal.SIGCONT)
+            p.stop()
+        s.close()
+
+
+def test_every_published_frame_once_with_every_person_unchanged(answered):
+    seqs = [fr.seq for fr in answered["results"]]
+    assert len(seqs) == len(set(seqs)), "a LiDAR frame published twice"
+    assert seqs == sorted(seqs), "frames out of LiDAR order"
+    for fr in answered["results"]:
+        assert [p.person_id for p in fr.persons] == list(answered["ids"])  # complete, once each, LiDAR order
+        np.testing.assert_allclose(np.stack([p.joints for p in fr.persons]), answered["J"][fr.seq], atol=1e-5)
+
+
+def test_every_stage_counts_the_lidar_seq_gap(answered):
+    a = answered["after_paced"]
+    assert [st["lidar_seq_gaps"] for st in a["fuser"]] == [{"lidar0": 3}] * 2
+    assert [st["lidar_seq_gaps"] for st in a["solver"]] == [{"fuser-0": 3, "fuser-1": 3}] * 2
+    assert a["merger"]["lidar_seq_gaps"] == {"lidar0": 3} and a["merger"]["results_seq_gaps"] == 3
+    assert sorted(fr.seq for fr in answered["results"] if fr.seq < 12) == answered["paced"]
+
+
+def test_a_burst_is_shed_by_seq_and_every_frame_finishes_without_a_timeout(answered):
+    """The shards thin the burst by seq (each answers what it sheds), so the merger finishes every frame by
+    counted answers: each is published complete or dropped as shed, none incomplete (nothing accepted lost)."""
+    m, fusers = answered["after_burst"]["merger"], answered["after_burst"]["fuser"]
+    assert m["incomplete"] == 0 and m["overflow"] == 0 and m["late"] == 0, answered["logs"]["merger"]
+    shed = [st["lidar_frames_shed"] for st in fusers]
+    assert min(shed) > 0, fusers
+    out = [fr.seq for fr in answered["results"] if fr.seq in answered["burst"]]
+    assert m["shed"] > 0 and len(out) + m["shed"] == BURST
+    # the shards shed the same seqs (freecap_core.shedding.keeps_seq): the frames lost are not their sum
+    assert m["shed"] < sum(shed), (m, shed)
+    assert all(st["lidar_seq_gaps"] == {"lidar0": 3} for st in fusers)  # shed frames are no gap downstream
+
+
+def test_a_killed_shard_loses_only_the_frames_in_flight_and_nothing_waits(answered):
+    m, got = answered["merger"], {fr.seq for fr in answered["results"]}
+    assert len(answered["sent"]) == m["merged"] + m["shed"] + m["incomplete"] and m["waiting"] == 0
+    assert m["overflow"] == 0
+    for name, seqs in answered["kills"].items():
+        lost = [k for k in seqs if k not in got]
+        assert len(lost) <= LOST_PER_KILL and set(seqs[LOST_PER_KILL:]) <= got, (name, lost)
