@@ -77,8 +77,11 @@ class LoadShedder:
                 ["camera refinement off", "one camera fused"], ["LiDAR only: no camera fused"]][self.level]
 
 
-#: LiDAR frames queued at a stage that mean "shedding camera work was not enough": thin the LiDAR frames.
-THIN_BACKLOG = 8
+#: LiDAR frames queued at a stage that mean "shedding camera work was not enough": thin the LiDAR frames
+#: (the fuser's queue holds 16: thinning starts where dropping the oldest would soon start).
+THIN_BACKLOG = 12
+#: Frames in a row with a short backlog (at most a quarter of ``high``) before thinning one level less.
+THIN_RECOVER_FRAMES = 10
 #: The highest thinning level: 1 LiDAR frame in ``2 ** THIN_MAX_LEVEL`` kept (8: 1.25 Hz out of 10 Hz).
 THIN_MAX_LEVEL = 3
 
@@ -101,14 +104,16 @@ class FrameThinner:
 
     :meth:`observe` is called for every LiDAR frame the stage takes from its queue, kept or not, with the
     frames still queued behind it (``backlog``). The level steps up one (at most once per ``step_frames``
-    frames) while ``backlog >= high``, and down one after ``recover_frames`` frames in a row with no backlog;
+    frames) while ``backlog >= high``, and down one after ``recover_frames`` frames in a row with a backlog of
+    at most ``high // 4`` (not 0: a loaded stage that keeps up rarely empties its queue, and thinning is the
+    costliest shedding, so it ends sooner than the camera shedding does);
     a frame is processed when :func:`keeps_seq` holds at the level. Counted work and the frame's own seq,
     never the wall clock: shards seeing the same backlog shed the same frames, on any machine. A shed frame
     is still answered by the stage (``services.bus.shards``), so nothing downstream waits for it.
     """
 
     def __init__(self, *, high: int = THIN_BACKLOG, step_frames: int = STEP_FRAMES,
-                 recover_frames: int = RECOVER_FRAMES, max_level: int = THIN_MAX_LEVEL):
+                 recover_frames: int = THIN_RECOVER_FRAMES, max_level: int = THIN_MAX_LEVEL):
         if high < 1 or step_frames < 1 or recover_frames < 1 or max_level < 0:
             raise ValueError("FrameThinner: high, step_frames and recover_frames must be >= 1, max_level >= 0")
         self.high, self.step_frames, self.recover_frames, self.max_level = high, step_frames, recover_frames, max_level
@@ -126,7 +131,7 @@ class FrameThinner:
             if self.level < self.max_level and self._since_step >= self.step_frames:
                 self.level += 1
                 self._since_step = 0
-        elif backlog == 0:
+        elif backlog <= self.high // 4:
             self._calm += 1
             if self.level > 0 and self._calm >= self.recover_frames:
                 self.level -= 1

@@ -45,7 +45,7 @@ import numpy as np
 
 from freecap_core.frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from freecap_core.fusion import USABLE_STATUSES
-from freecap_core.shedding import RECOVER_FRAMES, FrameThinner, LoadShedder, SeqGaps
+from freecap_core.shedding import RECOVER_FRAMES, THIN_RECOVER_FRAMES, FrameThinner, LoadShedder, SeqGaps
 from freecap_core.view_timing import ViewSelector
 
 from ..bus import keys, schema
@@ -137,7 +137,8 @@ class FuserService(Service):
         self.shards = ShardSet("fuser", *shard) if shard is not None else None
         self.shedder = LoadShedder(recover_frames=recover_frames) if shedding else None
         #: shards thin LiDAR frames by seq when camera shedding is not enough (see the module docstring)
-        self.thinner = FrameThinner(recover_frames=recover_frames) if shedding and shard is not None else None
+        self.thinner = (FrameThinner(recover_frames=min(recover_frames, THIN_RECOVER_FRAMES))
+                        if shedding and shard is not None else None)
         #: LiDAR seq numbers missing from what this fuser received, per sensor
         self.seq_gaps = SeqGaps()
         self._config = getattr(self.fuser, "config", None)  # the full-work configuration
@@ -316,7 +317,8 @@ class FuserService(Service):
         self.latency.add(time.perf_counter() - t0)
         if self.hops is not None:
             self.hops.mark("publish", fr.sensor_id, fr.seq, fr.t, wall)
-        self.fused += 1
+        if keep and len(fr.track_ids):
+            self.fused += 1
         self.last_views = {"t": fr.t, "cameras": len(views)}
 
     def status_extra(self) -> dict:

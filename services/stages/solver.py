@@ -14,7 +14,7 @@ code 2, so a supervisor shows the crash); it never silently falls back to the te
 one fuser or solver runs — the partial results go to ``keys.smpl_shard_results`` and
 :mod:`services.stages.merger` publishes one complete ``PoseResults`` per LiDAR frame on ``keys.smpl_results``.
 Then every fused part taken is answered (``services.bus.shards``: with this shard's persons, or none, or
-"shed"), and when more than ``--queue`` parts wait the solver thins LiDAR frames by seq
+"shed"), and when 2 x ``--queue`` parts wait the solver thins LiDAR frames by seq
 (:class:`freecap_core.shedding.FrameThinner`, answering the ones it sheds); its queue holds 4 x ``--queue``
 parts before the oldest is dropped. ``/status`` counts the LiDAR seq numbers missing from the fused frames
 received, per fuser (``lidar_seq_gaps``).
@@ -77,8 +77,8 @@ class SolverService(Service):
         #: the solver shards (None: this process solves every person)
         self.shards = ShardSet("solver", *shard) if shard is not None else None
         self.to_merger = to_merger or (shard is not None and shard[1] > 1)
-        #: for the merger: every fused part taken is answered; LiDAR frames thinned by seq beyond ``queue`` waiting
-        self.thinner = FrameThinner(high=queue) if self.to_merger else None
+        #: for the merger: every fused part taken is answered; LiDAR frames thinned by seq from 2 x ``queue`` waiting
+        self.thinner = FrameThinner(high=2 * queue) if self.to_merger else None
         #: LiDAR seq numbers missing from the fused frames received, per fuser (``fused`` when unsharded)
         self.seq_gaps = SeqGaps()
 

@@ -10,7 +10,7 @@ from freecap_core.shedding import THIN_MAX_LEVEL, FrameThinner, SeqGaps, keeps_s
 
 def test_two_thinners_fed_the_same_backlog_shed_the_same_seqs():
     rng = np.random.default_rng(0)
-    backlog = rng.integers(0, 14, size=300)
+    backlog = rng.integers(0, 16, size=300)
     a, b = FrameThinner(recover_frames=5), FrameThinner(recover_frames=5)
     kept_a = [s for s, q in enumerate(backlog) if a.observe(s, int(q))]
     kept_b = [s for s, q in enumerate(backlog) if b.observe(s, int(q))]

@@ -127,7 +127,7 @@ def test_the_merger_finishes_frames_by_counted_answers_never_by_a_clock():
     assert m.status_extra()["results_seq_gaps"] == 2
 
 
-BURST = 14  # LiDAR frames published at once: more than the thinner's backlog (8), fewer than the queue (16)
+BURST = 14  # LiDAR frames published at once: more than the thinner's backlog (12), fewer than the queue (16)
 GAP = (6, 9)  # seqs 6, 7, 8 never published
 AFTER_KILL = 6  # frames published one at a time after each kill
 LOST_PER_KILL = 2  # frames in flight when a shard is killed (one at a time: the one put, and the next at most)
