@@ -91,7 +91,7 @@ def lan(names: tuple[str, ...]):
         must("ip", "addr", "add", f"10.{a}.{b}.1/24", "dev", bridge)
         must("ip", "link", "set", bridge, "up")
         for k, name in enumerate(names):
-            ns, veth = f"fc{tag}{name[:4]}", f"fc{tag}v{k}"
+            ns, veth = f"fc{tag}{k}{name[:4]}", f"fc{tag}v{k}"  # k: compute0 and compute1 share "comp"
             must("ip", "netns", "add", ns)
             made.append(ns)
             must("ip", "link", "add", veth, "type", "veth", "peer", "name", f"{veth}p")
