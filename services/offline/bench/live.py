@@ -261,8 +261,9 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
             for src, n in sv["counters"]["dropped"].items():
                 d[src] = d.get(src, 0) + n
     merger = [sv["extra"] for sv in status["services"] if sv["name"] == "merger" and sv["alive"]]
-    if merger:  # sharded: frames merged, and those dropped incomplete (a shard lost its persons of them)
-        row["merger"] = {k: merger[0].get(k) for k in ("merged", "incomplete", "duplicates")}
+    if merger:  # sharded: frames merged, shed by the shards, dropped incomplete (a shard lost its persons of them)
+        row["merger"] = {k: merger[0].get(k) for k in ("merged", "shed", "incomplete", "overflow", "duplicates",
+                                                       "lidar_seq_gaps", "results_seq_gaps")}
     try:
         row["stage_arrival_ms"] = stage_arrivals(Recording(live_dir), recorder.arrivals, epoch)
     except Exception as exc:  # a breakdown is a diagnostic: never lose the row for it
