@@ -1,4 +1,4 @@
-"""Graceful degradation of the fuser: shed camera work, never LiDAR frames, decided by counted backlog.
+"""Graceful degradation: shed camera work first, LiDAR frames (the same on every shard) last, by counted backlog.
 
 Under overload the matcher already sheds the camera frames it cannot take (its per-camera queue keeps the
 newest, and says so in its status). What remains is the fuser's own cost per
@@ -15,6 +15,13 @@ the same frames give the same levels on a fast and a slow machine. When the LiDA
 liveliness token goes: a replay finished, the sensor left) there is no more work to shed for, so
 :meth:`LoadShedder.stream_ended` returns to level 0 at once; before, the level of the last frames stayed in
 ``/status`` for ever, since only fused frames step it down.
+
+Beyond camera work, a sharded stage that still falls behind thins the LiDAR frames themselves:
+:class:`FrameThinner` keeps a frame when ``seq % 2**level == 0``, the level stepped by counted backlog, so
+every shard of a stage keeps the same frames (a nested rule: what a higher level keeps, every lower one
+keeps) and the frames that come out are complete; each shard answers the frames it sheds
+(``services/bus/shards.py``). :class:`SeqGaps` counts the LiDAR seq numbers missing from a stream, so a frame
+lost anywhere upstream is visible in ``/status``.
 """
 
 from __future__ import annotations
