@@ -150,6 +150,12 @@ class FrameThinner:
             self.shed += 1
         return keep
 
+    def stream_ended(self) -> None:
+        """The LiDAR stream ended (no LiDAR is alive): nothing more to thin for, level 0, counts kept."""
+        self.level = 0
+        self._calm = 0
+        self._since_step = self.step_frames
+
     def describe(self) -> list[str]:
         """The LiDAR frames being shed, for ``/status`` (``degraded``); empty at level 0."""
         return [f"1 LiDAR frame in {1 << self.level} processed"] if self.level else []

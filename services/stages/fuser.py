@@ -266,6 +266,8 @@ class FuserService(Service):
                 self._lidar_ended = False
             if self.shedder is not None:
                 self.shedder.stream_ended()  # the LiDAR stream ended, its frames all fused: nothing to shed for
+            if self.thinner is not None:
+                self.thinner.stream_ended()
         for cam in left:
             self.counters.forget(f"camera/{cam}")
             self.kp.pop(cam, None)

@@ -16,7 +16,8 @@ one fuser or solver runs — the partial results go to ``keys.smpl_shard_results
 Then every fused part taken is answered (``services.bus.shards``: with this shard's persons, or none, or
 "shed"), and when 2 x ``--queue`` parts wait the solver thins LiDAR frames by seq
 (:class:`freecap_core.shedding.FrameThinner`, answering the ones it sheds); its queue holds 4 x ``--queue``
-parts before the oldest is dropped. ``/status`` counts the LiDAR seq numbers missing from the fused frames
+parts before the oldest is dropped; when the last LiDAR token ends (a replay finished) and its parts are
+taken, thinning stops (``FrameThinner.stream_ended``). ``/status`` counts the LiDAR seq numbers missing from the fused frames
 received, per fuser (``lidar_seq_gaps``).
 """
 
@@ -26,6 +27,7 @@ import argparse
 import functools
 import logging
 import os
+import threading
 import time
 from collections.abc import Callable
 
@@ -35,7 +37,7 @@ from freecap_core.shedding import FrameThinner, SeqGaps
 from ..bus import keys, schema
 from ..bus.inbox import Item
 from ..bus.service import Service, source_of_key
-from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive
+from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive, parse_alive
 from ..bus.shards import ShardAnswer, ShardSet, decode_answer, encode_answer, parse_shard
 
 log = logging.getLogger("freecap.solver")
@@ -81,6 +83,10 @@ class SolverService(Service):
         self.thinner = FrameThinner(high=2 * queue) if self.to_merger else None
         #: LiDAR seq numbers missing from the fused frames received, per fuser (``fused`` when unsharded)
         self.seq_gaps = SeqGaps()
+        #: (sensor, instance) of the live LiDAR tokens; when the last goes the thinner returns to level 0
+        self.lidars: set[tuple[str, str]] = set()
+        self._lidar_ended = False
+        self._lidar_lock = threading.Lock()
 
     @property
     def ident(self) -> str:
@@ -91,9 +97,27 @@ class SolverService(Service):
         # for the merger the queue holds 4x: the thinner answers the frames it sheds, overflow is the last resort
         self.lane("fused", policy="fifo", maxlen=self.queue * (4 if self.to_merger else 1), priority=0)
         self.subscribe(keys.fused_joints(self.site), "fused")
+        if self.thinner is not None:
+            self.subscribe_liveliness(keys.alive(self.site, "lidar", "*", "*"), self._on_lidar_alive)
         if self.shards is not None:
             self._tokens.append(declare_alive(self.session, self.site, "shard", self.shards.ident, self.instance))
             self.subscribe_liveliness(ShardSet.watch_key(self.site), self.shards.on_alive)
+
+    def _on_lidar_alive(self, key: str, alive: bool) -> None:  # zenoh thread
+        p = parse_alive(key)
+        if p is not None:
+            with self._lidar_lock:
+                (self.lidars.add if alive else self.lidars.discard)((p[1], p[2]))
+                self._lidar_ended = not self.lidars
+
+    def tick(self) -> None:
+        """The LiDAR stream ended and its parts are all taken: nothing more to thin for (level 0)."""
+        with self._lidar_lock:
+            ended = self._lidar_ended and not self.inbox.sizes().get("fused", 0)
+            if ended:
+                self._lidar_ended = False
+        if ended and self.thinner is not None:
+            self.thinner.stream_ended()
 
     def _decode_part(self, item: Item):
         """A fused frame and its shard answer (None: an unsharded fuser's), or (None, None), counted as bad."""

@@ -34,6 +34,10 @@ def test_levels_step_up_under_backlog_and_recover_after_calm_frames():
     for s in range(20, 20 + 3 * THIN_MAX_LEVEL):
         t.observe(s, 0)
     assert t.level == 0 and t.status()["lidar_frames_shed"] == t.shed > 0
+    for s in range(40, 60):
+        t.observe(s, 10)
+    t.stream_ended()  # no frame will step it down: the end of the LiDAR stream does
+    assert t.level == 0 and t.describe() == [] and t.observe(60, 0)
 
 
 def test_bad_thinner_settings_are_refused():
