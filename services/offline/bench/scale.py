@@ -12,7 +12,8 @@ every service is a client of its host's router, and the bus is secured (the site
 as ``tests/services/test_multihost.py`` runs it. Reported per row: ``persons``, ``cameras``, ``hosts``
 (1: one machine), ``shards``,
 ``latency_p50_ms``, ``latency_p99_ms``, ``lidar_frames_dropped_pct``, ``camera_frames_dropped_pct``,
-``cpu_pct`` per stage (100 = one core; shards summed) and ``degraded`` (work shed, ``/status``).
+``cpu_pct`` per stage (100 = one core; shards summed), ``degraded`` (work shed, ``/status``) and, with
+shards, ``merger`` (frames merged, shed by the shards' LiDAR thinning, incomplete, overflow, seq gaps).
 
 Then per stage a least-squares fit of ``log cpu = log k + a log people + b log cameras`` over the rows (the
 cost per second at a fixed LiDAR rate), printed as ``cost ∝ people^a × cameras^b``, and the capacity it
