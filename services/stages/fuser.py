@@ -23,9 +23,7 @@ At most ``--max-pending`` LiDAR frames wait for cameras; beyond that the oldest 
 When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
 dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing. Before that, under
 overload, :class:`freecap_core.shedding.LoadShedder` sheds camera work (refinement, then cameras) by
-counted backlog and the status says so (``degraded``); ``--no-shedding`` turns it off. At its last level
-(LiDAR only) the camera items are dropped undecoded (counted: ``camera_items_shed``). All items are taken in
-arrival order (LiDAR frames no longer wait behind camera items that came after them). When the last LiDAR
+counted backlog and the status says so (``degraded``); ``--no-shedding`` turns it off. When the last LiDAR
 token ends (a replay finished) the shedder returns to level 0 (``LoadShedder.stream_ended``).
 
 ``--shard i/n`` (default: none, one fuser for everyone): this process fuses only the LiDAR tracks it owns
@@ -52,7 +50,6 @@ import numpy as np
 from freecap_core.frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from freecap_core.fusion import USABLE_STATUSES
 from freecap_core.shedding import (
-    MAX_LEVEL,
     RECOVER_FRAMES,
     THIN_RECOVER_FRAMES,
     FrameThinner,
@@ -63,7 +60,7 @@ from freecap_core.view_timing import ViewSelector
 
 from ..bus import keys, schema
 from ..bus.inbox import Item
-from ..bus.service import Service, source_of_key
+from ..bus.service import Service
 from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive, parse_alive
 from ..bus.shards import ShardAnswer, ShardSet, encode_answer, parse_shard
 
@@ -154,18 +151,13 @@ class FuserService(Service):
                         if shedding and shard is not None else None)
         #: LiDAR seq numbers missing from what this fuser received, per sensor
         self.seq_gaps = SeqGaps()
-        #: camera items (keypoints, estimates) dropped undecoded while shedding to LiDAR only
-        self.camera_items_shed = 0
         self._config = getattr(self.fuser, "config", None)  # the full-work configuration
         #: the same without camera refinement (None: a core without that switch)
         self._lean_config = (dataclasses.replace(self._config, refine_cameras=False)
                              if getattr(self._config, "refine_cameras", False) else None)
 
     def setup(self) -> None:
-        # one priority: items in arrival order. Camera items used to go first, so under overload (16 cameras:
-        # 960 items/s) a LiDAR frame waited behind every camera item that came after it, and the LiDAR queue
-        # overflowed before any camera item was shed
-        self.lane("lidar", policy="fifo", maxlen=self.lidar_queue, priority=0)
+        self.lane("lidar", policy="fifo", maxlen=self.lidar_queue, priority=1)
         self.lane("estimate", policy="fifo", maxlen=1024, priority=0)
         self.lane("keypoints", policy="fifo", maxlen=1024, priority=0)
         self.subscribe(keys.lidar_persons(self.site), "lidar")
@@ -220,10 +212,6 @@ class FuserService(Service):
                 self.views.wait((fr, keep), t=fr.t, since=item.t_recv)
                 while self.views.pending > self.max_pending:
                     self._fuse(*self.views.pop_oldest())
-        elif self.shedder is not None and self.shedder.level >= MAX_LEVEL:
-            # LiDAR only: no camera item can be fused, so none is decoded (the costliest camera work left here)
-            self.camera_items_shed += 1
-            self.counters.add("dropped", source_of_key(item.key))
         elif item.lane == "keypoints":
             fr = self.decode(item, CameraKeypoints)
             if fr is not None:
@@ -352,7 +340,7 @@ class FuserService(Service):
                              + (self.thinner.describe() if self.thinner is not None else [])),
                 "shed_level": self.shedder.level if self.shedder is not None else 0,
                 **(self.thinner.status() if self.thinner is not None else {}),
-                "lidar_seq_gaps": dict(self.seq_gaps.missing), "camera_items_shed": self.camera_items_shed}
+                "lidar_seq_gaps": dict(self.seq_gaps.missing)}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
