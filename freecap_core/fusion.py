@@ -50,7 +50,7 @@ from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from .fusion_bones import BoneSampleWindow, nanmedian, update_track_bones
 from .fusion_hinges import STAND_IN_HINGE_LIMITS_DEG
-from .fusion_lidar_noise import STAND_IN_NOISE_TABLE, lidar_sigma
+from .fusion_lidar_noise import LOW_CONFIDENCE, STAND_IN_NOISE_TABLE, STAND_IN_OCCLUSION_FACTOR, lidar_sigma
 from .fusion_smoother import FrameEvidence
 from .fusion_solve import (
     HINGE_KINDS,
@@ -92,7 +92,11 @@ class FusionConfig:
     LiDAR model's measured confidence -> relative error relation ((c, s), ...; std
     ``lidar_sigma_m * s(c)``; :mod:`freecap_core.fusion_lidar_noise`; the default is the synthetic
     stand-in's, fitted on the wide train split; None: the power law ``lidar_sigma_m / c **
-    (lidar_conf_power / 2)``, a guess for a model never measured). weigh_by_match_confidence: multiply a
+    (lidar_conf_power / 2)``, a guess for a model never measured). lidar_occlusion_factor: the model's
+    measured person-level multiplier of that std ((o, g_visible, g_occluded), ...) by the share o of the
+    person's given joints below ``lidar_low_confidence`` in that frame (a more occluded person errs more on
+    every joint; fitted together with the table, :func:`freecap_core.fusion_lidar_noise.fit_lidar_noise`;
+    None: no factor). weigh_by_match_confidence: multiply a
     camera's 2D weights by the matcher's match confidence (off: the confidence falls with the
     2D/3D cost, i.e. with the very LiDAR error the camera could correct; a match's identity is
     checked by ``gate`` and the Cauchy loss instead). camera_sigma_m: std of a detected 2D
@@ -137,6 +141,8 @@ class FusionConfig:
     lidar_sigma_m: float = 0.045
     lidar_conf_power: float = 1.5
     lidar_noise_table: tuple[tuple[float, float], ...] | None = STAND_IN_NOISE_TABLE
+    lidar_occlusion_factor: tuple[tuple[float, float, float], ...] | None = STAND_IN_OCCLUSION_FACTOR
+    lidar_low_confidence: float = LOW_CONFIDENCE
     camera_sigma_m: float = 0.02
     extremity_factor: float = 1.6
     camera_floor_px: float = 1.0
@@ -176,7 +182,7 @@ class FusionConfig:
     report_evidence: bool = False
 
     def __post_init__(self):
-        for name in ("lidar_sigma_m", "lidar_conf_power", "bone_noise_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
+        for name in ("lidar_sigma_m", "lidar_conf_power", "lidar_low_confidence", "bone_noise_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
                      "smooth_accel_mps2", "smooth_floor_m", "max_gap_s", "time_tau_s"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
@@ -419,7 +425,8 @@ class Fuser:
             w_t[k] = 1.0 / s**2
 
         # ---- LiDAR term (per joint isotropic information)
-        sL = lidar_sigma(cL, cfg.lidar_sigma_m, cfg.lidar_noise_table, cfg.lidar_conf_power)  # (P, 24), inf: not given
+        sL = lidar_sigma(cL, cfg.lidar_sigma_m, cfg.lidar_noise_table, cfg.lidar_conf_power,
+                         cfg.lidar_occlusion_factor, cfg.lidar_low_confidence)  # (P, 24), inf: not given
         wL = np.where(cL > 0, 1.0 / np.where(cL > 0, sL, 1.0) ** 2, 0.0)  # (P, 24) information, 1/m^2
 
         # ---- gate cameras against the LiDAR joints, per person; track each camera's consistency

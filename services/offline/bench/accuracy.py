@@ -47,12 +47,18 @@ def register(sub) -> None:
     p.add_argument("--seconds", type=float, default=None, help="scene length (default 10 s, 3 s with --quick)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--scenes", default=None, help="comma-separated presets (default ten_people_4cams,mixed5)")
+    p.add_argument("--split", choices=("development", "validation"), default="development",
+                   help="development: the presets (default); validation: the held-out scenes of the wide "
+                        "distribution's validation split (never tuned on), LiDAR only and calibration-free with "
+                        "all their cameras, full / COCO-17 / 20 %%-dropped LiDAR skeletons")
+    p.add_argument("--validation-scenes", type=int, default=2, metavar="N",
+                   help="with --split validation: its first N scenes (seeds 0..N-1; default 2)")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
     p.add_argument("--refit-budget-ms", type=float, default=None,
                    help="the calibration-free rows' refit budget, ms per frame mapped to refit steps at 0.3 ms "
                         "each (0 = blocking refits; every setting is deterministic; default: the config's)")
     p.add_argument("--fit-lidar-noise", type=int, default=None, metavar="N",
-                   help="instead: fit the LiDAR stand-in's confidence -> error table (and its error correlation time) on N scenes of the wide "
+                   help="instead: fit the LiDAR stand-in's confidence -> error table, person-level occlusion factor (and its error correlation time) on N scenes of the wide "
                         "distribution's train split (--seconds each, default 10 s) and print it as JSON")
     p.add_argument("--fit-hinge-limits", type=int, default=None, metavar="N",
                    help="instead: fit the synthetic motions' hinge bend ranges (knee, elbow, ankle, wrist) on N "
@@ -73,11 +79,12 @@ def fit_stand_in_hinges(n_scenes: int, seconds: float, seed0: int = 0):
 
 
 def fit_stand_in_noise(n_scenes: int, seconds: float, seed0: int = 0):
-    """The LiDAR stand-in's noise table (:func:`freecap_core.fusion_lidar_noise.fit_lidar_noise_table`)
-    on ``n_scenes`` train-split scenes of the wide distribution (seeds seed0..), every emitted joint, and
-    its error correlation time (s, :func:`~freecap_core.fusion_lidar_noise.fit_noise_correlation_time` on
-    the errors in units of the table's std, every scene's people pooled; the scenes must be equally long)."""
-    from freecap_core.fusion_lidar_noise import fit_lidar_noise_table, fit_noise_correlation_time, lidar_sigma
+    """The LiDAR stand-in's noise model on ``n_scenes`` train-split scenes of the wide distribution (seeds
+    seed0..), every emitted person-frame: the confidence table and person-level occlusion factor
+    (:func:`freecap_core.fusion_lidar_noise.fit_lidar_noise`, fitted together) and the error correlation
+    time (s, :func:`~freecap_core.fusion_lidar_noise.fit_noise_correlation_time` on the errors in units of
+    the table's std, every scene's people pooled; the scenes must be equally long)."""
+    from freecap_core.fusion_lidar_noise import fit_lidar_noise, fit_noise_correlation_time, lidar_sigma
     from freecap_core.synthetic import build_scene
     from freecap_core.synthetic.wide import wide_scene_config
 
@@ -85,14 +92,14 @@ def fit_stand_in_noise(n_scenes: int, seconds: float, seed0: int = 0):
     for seed in range(seed0, seed0 + n_scenes):
         scene = build_scene(wide_scene_config(seed, "train"), seed=seed, seconds=seconds)
         est = scene.lidar_estimates
-        conf.append(est.confidence[est.emitted].reshape(-1))
+        conf.append(est.confidence[est.emitted])  # (N, 24): emitted person-frames
         e = est.joints - scene.ground_truth.joints
-        err.append(e[est.emitted].reshape(-1, 3))
+        err.append(e[est.emitted])
         series.append((np.where(est.emitted[..., None], est.confidence, 0.0), np.where(est.emitted[..., None, None], e, np.nan)))
-    table = fit_lidar_noise_table(np.concatenate(conf), np.concatenate(err))
+    table, factor = fit_lidar_noise(np.concatenate(conf), np.concatenate(err))
     # the correlation of the errors in units of their table std (scale-free), all scenes' people pooled
     norm = np.concatenate([e / lidar_sigma(c, 1.0, table)[..., None] for c, e in series], axis=1)
-    return table, round(fit_noise_correlation_time(norm, 1.0 / scene.ground_truth.lidar_hz), 3)
+    return table, factor, round(fit_noise_correlation_time(norm, 1.0 / scene.ground_truth.lidar_hz), 3)
 
 
 def _novel_view(cfg):
@@ -222,6 +229,38 @@ def _raw_lidar(frames, gt):
     return J
 
 
+WIDE_VALIDATION_PREFIX = "wide_validation_"
+
+
+def _scene_config(name: str, seconds: float):
+    """The scene config of a preset, or of ``wide_validation_K``: the wide distribution's validation scene
+    of seed K (:func:`freecap_core.synthetic.wide.wide_scene_config`)."""
+    from freecap_core.synthetic import preset_config
+    from freecap_core.synthetic.wide import wide_scene_config
+
+    if name.startswith(WIDE_VALIDATION_PREFIX):
+        return wide_scene_config(int(name[len(WIDE_VALIDATION_PREFIX):]), "validation")
+    return preset_config(name, seconds)
+
+
+def _scene_seed(name: str, seed: int) -> int:
+    """The build seed: a wide scene's own seed (as the noise fit's train scenes), else ``--seed``."""
+    return int(name[len(WIDE_VALIDATION_PREFIX):]) if name.startswith(WIDE_VALIDATION_PREFIX) else seed
+
+
+def _validation_plan(n_scenes: int):
+    """The held-out rows: per wide validation scene and LiDAR skeleton (full, COCO-17, 20 % dropped), the
+    raw LiDAR, LiDAR only and calibration-free with all the scene's cameras."""
+    plan = []
+    for k in range(n_scenes):
+        s = f"{WIDE_VALIDATION_PREFIX}{k}"
+        for part in ("base", "coco17", "drop20"):
+            plan.append(("lidar_raw", s, "raw" if part == "base" else part + ":raw", (), False))
+            plan.append(("lidar_only", s, part, (), False))
+            plan.append(("freecap_all_cams", s, part, None, False))
+    return plan
+
+
 def _plan(quick: bool, scenes):
     """(method, scene variant, camera subset or None, use oracle) runs."""
     plan = []
@@ -246,7 +285,7 @@ def _plan(quick: bool, scenes):
 
 def run(args) -> int:
     from freecap_core.pipeline import PipelineConfig, oracle_factory, run_offline
-    from freecap_core.synthetic import build_scene, preset_config
+    from freecap_core.synthetic import build_scene
 
     seconds = args.seconds or (QUICK_SECONDS if args.quick else DEFAULT_SECONDS)
     if args.fit_hinge_limits is not None:
@@ -254,12 +293,12 @@ def run(args) -> int:
         print(json.dumps({"split": "wide train", "scenes": args.fit_hinge_limits, "hinge_limits_deg": limits}))
         return 0
     if args.fit_lidar_noise is not None:
-        table, tau = fit_stand_in_noise(args.fit_lidar_noise, args.seconds or DEFAULT_SECONDS)
+        table, factor, tau = fit_stand_in_noise(args.fit_lidar_noise, args.seconds or DEFAULT_SECONDS)
         print(json.dumps({"split": "wide train", "scenes": args.fit_lidar_noise, "table": table,
-                          "noise_correlation_time_s": tau}))
+                          "occlusion_factor": factor, "noise_correlation_time_s": tau}))
         return 0
     scenes = args.scenes.split(",") if args.scenes else (["ten_people_4cams"] if args.quick else ["ten_people_4cams", "mixed5"])
-    plan = _plan(args.quick, scenes)
+    plan = _validation_plan(args.validation_scenes) if args.split == "validation" else _plan(args.quick, scenes)
     built: dict = {}
     rows = []
     matching = None
@@ -276,16 +315,17 @@ def run(args) -> int:
             if variant in ("coco17", "drop20"):
                 scene, frames = built[(sname, "base")] if (sname, "base") in built else (None, None)
                 if scene is None:
-                    scene = build_scene(preset_config(sname, seconds), seed=args.seed, seconds=seconds)
+                    scene = build_scene(_scene_config(sname, seconds), seed=_scene_seed(sname, args.seed),
+                                        seconds=seconds)
                     frames = list(scene.iter_frames())
                 built[key] = (scene, _partial_lidar(frames, variant, args.seed))
             else:
-                cfg = preset_config(sname, seconds)
+                cfg = _scene_config(sname, seconds)
                 if variant == "nv":
                     cfg = _novel_view(cfg)
                 elif variant == "bad":
                     cfg = _bad_cam(cfg)
-                scene = build_scene(cfg, seed=args.seed, seconds=seconds)
+                scene = build_scene(cfg, seed=_scene_seed(sname, args.seed), seconds=seconds)
                 built[key] = (scene, list(scene.iter_frames()))
         scene, frames = built[key]
         gt = scene.ground_truth
