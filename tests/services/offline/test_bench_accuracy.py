@@ -35,10 +35,14 @@ def test_a_joint_the_lidar_did_not_give_has_no_lidar_error():
     assert worst_joint(np.full_like(G, np.nan), G, L, C) == {}
 
 
-def test_the_noise_fit_gives_the_table_and_the_correlation_time():
-    """Two short train-split scenes: the stand-in's errors are AR(1) with 0.6 per 0.1 s (tau = 0.196 s)."""
+def test_the_noise_fit_gives_the_table_the_occlusion_factor_and_the_correlation_time():
+    """Two short train-split scenes: the stand-in's errors are AR(1) with 0.6 per 0.1 s (tau = 0.196 s), and
+    scaled by 1 + 0.8 x the person's occluded share, which the occlusion factor finds (rising in o)."""
     from services.offline.bench.accuracy import fit_stand_in_noise
 
-    table, tau = fit_stand_in_noise(2, 3.0)
+    table, factor, tau = fit_stand_in_noise(2, 3.0)
     assert table[-1][1] == 1.0 and table[0][1] > 2.0  # occluded joints err several times a visible one's
+    o, g_visible, g_occluded = np.array(factor).T
+    assert np.all(np.diff(o) > 0) and np.all(np.diff(g_visible) >= 0) and np.all(np.diff(g_occluded) >= 0)
+    assert g_visible[-1] / g_visible[0] > 1.3, factor
     assert 0.15 < tau < 0.25, tau
