@@ -1,6 +1,9 @@
 """``freecap bench accuracy``'s account of the largest joint error (where, and what the LiDAR gave there)."""
 
+import json
+
 import numpy as np
+import pytest
 
 from services.offline.bench.accuracy import worst_joint
 
@@ -46,3 +49,18 @@ def test_the_noise_fit_gives_the_table_the_occlusion_factor_and_the_correlation_
     assert np.all(np.diff(o) > 0) and np.all(np.diff(g_visible) >= 0) and np.all(np.diff(g_occluded) >= 0)
     assert g_visible[-1] / g_visible[0] > 1.3, factor
     assert 0.15 < tau < 0.25, tau
+
+
+@pytest.mark.slow
+def test_the_validation_split_prints_the_held_out_rows(capsys):
+    """``--split validation``: per wide validation scene and LiDAR skeleton, raw LiDAR, LiDAR only and
+    calibration-free rows; fusion beats its raw input (0.5 s of one scene: ~5 s of CPU, hence slow)."""
+    from services.cli import main
+
+    assert main(["bench", "accuracy", "--split", "validation", "--validation-scenes", "1", "--seconds", "0.5",
+                 "--refit-budget-ms", "0", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert [(r["method"], r["scene"]) for r in rows[:3]] == [
+        ("lidar_raw", "wide_validation_0"), ("lidar_only", "wide_validation_0"), ("freecap_all_cams", "wide_validation_0")]
+    assert {r["scene"] for r in rows} == {"wide_validation_0", "wide_validation_0+coco17", "wide_validation_0+drop20"}
+    assert rows[1]["j_err_ps_mm"] < rows[0]["j_err_ps_mm"] and rows[1]["max_joint_err_at"]["frame"] >= 0
