@@ -15,6 +15,11 @@ each method and scene, and scores it against the scene's ground truth with
 - ``freecap_novel_view``: the same people with the 4 cameras placed differently from every
   preset used while developing (other azimuths, distances, heights, trajectories).
 
+- ``--split validation``: instead of the presets, the held-out scenes of the wide distribution's
+  validation split (``wide_validation_K``: ``freecap_core.synthetic.wide``, seed K, never tuned on),
+  each with its full, ``+coco17`` and ``+drop20`` LiDAR skeletons: ``lidar_raw``, ``lidar_only`` and
+  ``freecap_all_cams`` (calibration-free with all the scene's cameras).
+
 - ``+coco17`` scenes: the same scene whose LiDAR pose model gives only COCO-17 joints (the 12
   body joints that are SMPL joints; no pelvis, spine, neck, collars, head, feet or hands).
 - ``+drop20`` scenes: the same scene with each LiDAR joint dropped (NaN) at random, 20 % per
