@@ -12,6 +12,11 @@ uses ``sigma(c) = lidar_sigma_m * table(c)`` (linear interpolation between the b
 confidences; ``FusionConfig.lidar_noise_table``): the scale stays the fuser's (it also absorbs the
 temporally correlated part of the noise), the shape comes from the data. A new LiDAR model needs
 its own table (``freecap bench accuracy --fit-lidar-noise N`` prints one).
+
+A person the model sees little of is guessed worse on every joint, the visible ones included: the
+person-level occlusion factor g (:func:`fit_lidar_noise`, fitted together with the table;
+``FusionConfig.lidar_occlusion_factor``) multiplies each joint's std by a measured function of the
+person's :func:`occluded_share` in that frame, one column for occluded and one for other joints.
 """
 
 from __future__ import annotations
@@ -172,38 +177,36 @@ def fit_lidar_noise(confidence, error_m, *, bins: int = 20, share_bins: int = 8,
     if len(c) < min_count:
         raise FrameError(f"fit_lidar_noise: {len(c)} usable joints, need at least {min_count}")
     e2 = np.sum(e**2, -1) / 3.0
-    low = c < low_confidence
+    low = c < low_confidence  # the occluded class
     edges = np.linspace(0.0, 1.0, share_bins + 1)
     k_of = np.clip(np.searchsorted(edges, o, side="right") - 1, 0, share_bins - 1)
-    g = np.ones(len(c))
-    factor = None
+    g = np.ones(len(c))  # each joint's current factor
     for _ in range(iterations):
         table = fit_lidar_noise_table(c, e / g[:, None], bins=bins, min_count=min_count)
         r2 = e2 / lidar_sigma(c, 1.0, table) ** 2
-        cols, centres = [], []
+        cols = []
         for cls in (~low, low):
             ks = [k for k in range(share_bins) if np.sum(cls & (k_of == k)) >= min_count]
             ms = [float(r2[cls & (k_of == k)].mean()) for k in ks]
             ns = [int(np.sum(cls & (k_of == k))) for k in ks]
             cols.append(dict(zip(ks, np.sqrt(_pav(ms, ns, increasing=True)))) if ks else {})
-            centres.append({k: float(o[cls & (k_of == k)].mean()) for k in ks})
         used = sorted(set(cols[0]) | set(cols[1]))
         if not used:
             raise FrameError("fit_lidar_noise: no occlusion-share bin has enough joints")
         # o_k: the bin's mean share over both classes; a column missing a bin interpolates its neighbours
-        ok_ = [float(o[k_of == k].mean()) for k in used]
+        share_k = [float(o[k_of == k].mean()) for k in used]
         gcols = []
         for col in cols:
             if col:
-                xs = [ok_[used.index(k)] for k in sorted(col)]
-                gcols.append(np.interp(ok_, xs, [col[k] for k in sorted(col)]))
+                xs = [share_k[used.index(k)] for k in sorted(col)]
+                gcols.append(np.interp(share_k, xs, [col[k] for k in sorted(col)]))
             else:
                 gcols.append(np.ones(len(used)))
-        factor = tuple(zip(ok_, gcols[0], gcols[1]))
-        g = np.where(low, np.interp(o, ok_, gcols[1]), np.interp(o, ok_, gcols[0]))
+        g = np.where(low, np.interp(o, share_k, gcols[1]), np.interp(o, share_k, gcols[0]))
         scale = np.sqrt(np.mean(g**2))
         g = g / scale
-        factor = tuple((round(a, 4), round(float(b / scale), 3), round(float(d / scale), 3)) for a, b, d in factor)
+        factor = tuple((round(a, 4), round(float(b / scale), 3), round(float(d / scale), 3))
+                       for a, b, d in zip(share_k, gcols[0], gcols[1]))
     table = fit_lidar_noise_table(c, e / g[:, None], bins=bins, min_count=min_count)
     return table, factor
 
