@@ -131,6 +131,7 @@ BURST = 14  # LiDAR frames published at once: more than the thinner's backlog (1
 GAP = (6, 9)  # seqs 6, 7, 8 never published
 AFTER_KILL = 6  # frames published one at a time after each kill
 LOST_PER_KILL = 2  # frames in flight when a shard is killed (one at a time: the one put, and the next at most)
+CALM_MAX = 20  # frames one at a time after the burst, at most, until no fuser thins (so the kills lose only in flight)
 
 
 @pytest.fixture(scope="module")
@@ -159,7 +160,7 @@ def answered(tmp_path_factory):
                                          logdir=d) for i in range(2)})
     procs["merger"] = lk.Proc(["merger", *b], name="merger", logdir=d)
     ids = np.arange(1, PERSONS + 1)
-    n_frames = 12 + BURST + 2 * AFTER_KILL
+    n_frames = 12 + BURST + CALM_MAX + 2 * AFTER_KILL
     J = lk.person_joints(0.1 * np.arange(n_frames), PERSONS, seed=5)
     sent: list[int] = []
 
@@ -213,9 +214,17 @@ def answered(tmp_path_factory):
         lk.wait_for(lambda: finished() == len(sent) and of("merger")[0]["waiting"] == 0, 60,
                     what="every frame of the burst finished at the merger")
         fresh_statuses()
-        after_burst = {"merger": of("merger")[0], "fuser": of("fuser")}
+        after_burst = {"merger": of("merger")[0], "fuser": of("fuser"), "solver": of("solver")}
+        # calm frames until no fuser or solver shard thins (its level comes down after calm frames, a count): a frame
+        # lost after a kill is then one in flight, not one thinned
+        nxt = 12 + BURST
+        while any(st.get("thin_level") for st in of("fuser") + of("solver")):
+            assert nxt < 12 + BURST + CALM_MAX, f"still thinning after {CALM_MAX} calm frames: {of('fuser')}"
+            one_at_a_time([nxt])
+            nxt += 1
+            fresh_statuses()
         kills = {}
-        for name, first in (("fuser-1", 12 + BURST), ("solver-1", 12 + BURST + AFTER_KILL)):
+        for name, first in (("fuser-1", nxt), ("solver-1", nxt + AFTER_KILL)):
             procs[name].kill9()
             one_at_a_time(range(first, first + AFTER_KILL))
             kills[name] = list(range(first, first + AFTER_KILL))
@@ -263,8 +272,10 @@ def test_a_burst_is_shed_by_seq_and_every_frame_finishes_without_a_timeout(answe
     assert max(shed) > 0, fusers
     out = [fr.seq for fr in answered["results"] if fr.seq in answered["burst"]]
     assert m["shed"] > 0 and len(out) + m["shed"] == BURST
-    # the shards shed the same seqs (freecap_core.shedding.keeps_seq): the frames lost are not their sum
-    assert m["shed"] <= sum(shed) and (min(shed) == 0 or m["shed"] < sum(shed)), (m, shed)
+    # the shards shed the same seqs (freecap_core.shedding.keeps_seq): the frames lost are not their sum (the
+    # solver shards thin by the same rule when their own backlog climbs)
+    every = shed + [st.get("lidar_frames_shed", 0) for st in answered["after_burst"]["solver"]]
+    assert m["shed"] <= sum(every) and (min(shed) == 0 or m["shed"] < sum(every)), (m, every)
     assert all(st["lidar_seq_gaps"] == {"lidar0": 3} for st in fusers)  # shed frames are no gap downstream
 
 
