@@ -15,7 +15,7 @@ from collections import deque
 
 import numpy as np
 
-from ..geometry import opencv_rvec_to_matrix, skew
+from ..geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix, skew
 from .config import FilterConfig
 from .costs import same_branch
 
@@ -24,6 +24,9 @@ REJECT_NIS = 40.0  # normalised innovation (chi^2, 6 dof) beyond which a measure
 ADAPT_NIS = 12.6  # chi^2(6) 95 %: innovations above it restore the full process noise and are down-weighted
 JERK_RUN = 3  # this many consecutive rejected measurements that agree with each other: the camera jerked
 JERK_CHI2 = 22.5  # chi^2(6) 99.9 %: the run's constant-velocity fit residual (6 dof for 3 frames) below it agrees
+HONEST_WINDOW = 128  # measurements whose scatter and autocorrelation say how many of them were independent
+HONEST_MIN = 8  # fewer measurements than this: their error is taken as common to all (one frame's information)
+CHI2_3_95 = 7.815  # chi^2(3) 95 %: a rotation (or centre) error inside its covariance's 95 % ellipsoid
 
 
 class PoseFilter:
@@ -45,6 +48,9 @@ class PoseFilter:
 
     While innovations stay consistent the process noise shrinks to ``adaptive_min`` of ``accel_*`` and a
     steady camera's poses average over time. :meth:`hold` pins the state to a static camera's pooled pose.
+
+    ``P`` is the filter's own covariance, which treats every frame's measurement as independent;
+    :meth:`honest_cov` is the pose covariance to report, corrected for errors correlated over frames.
     """
 
     def __init__(self, config: FilterConfig | None = None):
@@ -59,11 +65,14 @@ class PoseFilter:
         self.resets = 0  # times the filter restarted on a run of rejected measurements (the camera jerked)
         self.rejected = 0  # measurements rejected in all
         self._run: deque = deque(maxlen=JERK_RUN)  # the current run of rejected measurements (t, z (6,), S (6, 6))
+        # the last measurements in the state's coordinates (t, z (6,), S (6, 6)), for :meth:`honest_cov`
+        self._hist: deque = deque(maxlen=HONEST_WINDOW)
 
     def reset(self):
         self.x = self.P = self.t = None
         self.scale = 1.0
         self._run.clear()
+        self._hist.clear()
 
     def hold(self, t, z, S, R=None) -> None:
         """Pin the state to a static camera's pose z = (rvec, tvec) (6,) of covariance S (6, 6) at time t, with
@@ -120,6 +129,8 @@ class PoseFilter:
         self.P[:6, :6] = S
         self.P[6:, 6:] = np.diag(np.array([0.5] * 3 + [2.0] * 3) ** 2)
         self.t = float(t)
+        self._hist.clear()
+        self._hist.append((self.t, z.copy(), S))
 
     def predict(self, t) -> tuple[np.ndarray, np.ndarray]:
         """Predicted pose at t -> (x (12,), P (12, 12)), without committing."""
@@ -167,6 +178,8 @@ class PoseFilter:
             self.P[:6, :6] = S
             self.P[6:, 6:] = np.diag(np.array([0.5] * 3 + [2.0] * 3) ** 2)
             self._run.clear()
+            self._hist.clear()  # the frames before the jerk measured another pose
+            self._hist.append((float(t), z.copy(), S))
             return self.pose_vector(self.x)
         if not np.isfinite(nis) or nis > REJECT_NIS:
             self.rejected += 1
@@ -177,11 +190,14 @@ class PoseFilter:
             else:
                 self.resets += 1
                 self.x, self.P = fit
+                self._hist.clear()
+                self._hist.extend(self._run)
                 self._run.clear()
             return self.pose_vector(self.x)
         self._run.clear()
         if nis > ADAPT_NIS:
             S = S * (nis / ADAPT_NIS)  # Huber: the pull of a surprising measurement is bounded
+        self._hist.append((float(t), z.copy(), S))  # a measurement the state takes in (rejected ones are not)
         H_P = P[:6]
         try:
             K = np.linalg.solve(P[:6, :6] + S, H_P).T
@@ -224,3 +240,83 @@ class PoseFilter:
             return None
         return x, P
 
+
+    def honest_cov(self) -> np.ndarray | None:
+        """The covariance (6, 6) of the current (rvec, camera centre m) to report, or None before the first
+        measurement: :attr:`P` corrected for measurement errors that are correlated over frames (a person's
+        pose error, a keypoint detector's bias on a body held still), which the filter's update counts as
+        independent information every frame.
+
+        Per state component i over the last :data:`HONEST_WINDOW` measurements z_k of claimed variance s_k (the
+        LM information inflated by the residuals), whitened u_k = (z_k - trend_k) / sqrt(s_k) about a quadratic
+        trend in time (the camera's own motion): kappa = mean u^2 (> 1: the measurements scatter more than they
+        claim) and the variance inflation of their average by correlation, by blocking (Flyvbjerg-Petersen):
+        VIF = max over block lengths b (at least 8 blocks) of b var(means of b consecutive u) / var(u) -- 1 for
+        independent frames, b for frames that all agree within blocks of b. The claimed variance s splits into
+        the part the scatter shows (kappa s), which averages like VIF says, and the rest ((1 - kappa)+ s),
+        common to every frame of the window (a person's pose error, a bias no scatter shows), which does not
+        average. The filter's P_ii ~ s / n treats n = s / P_ii frames as independent; their average's variance
+        is s (kappa min(n, VIF) / n + (1 - kappa)+). So the reported covariance is D P D with D_ii =
+        sqrt(max(1, kappa min(n, VIF) + (1 - kappa)+ n)), n / D_ii^2 the effective number of independent
+        frames. With fewer than :data:`HONEST_MIN` measurements D_ii = sqrt(n): one frame's information."""
+        if self.P is None:
+            return None
+        P = np.array(self.P[:6, :6])
+        if not self._hist:
+            return P
+        s_last = np.maximum(np.diag(self._hist[-1][2]), 1e-18)
+        n = np.maximum(1.0, s_last / np.maximum(np.diag(P), 1e-18))  # frames the filter averages, per component
+        m = len(self._hist)
+        S_last = self._hist[-1][2]
+        if m < HONEST_MIN:
+            return _blend(P, np.ones(6), S_last, np.ones(6))  # too few to tell: one frame's information
+        ts = np.array([h[0] for h in self._hist])
+        Z = np.array([h[1] for h in self._hist])
+        Z[:, :3] = np.array([same_branch(z[:3], Z[-1, :3]) for z in Z[:, :3]])
+        sd = np.sqrt(np.maximum(np.array([np.diag(h[2]) for h in self._hist]), 1e-18))
+        dt = ts - ts[-1]
+        A = np.stack([np.ones_like(dt), dt, dt ** 2], axis=1)
+        coef, *_ = np.linalg.lstsq(A, Z, rcond=None)
+        U = (Z - A @ coef) / sd  # whitened scatter about the camera's motion (m, 6)
+        kappa = np.maximum((U ** 2).sum(0) / max(m - 3, 1), 1e-12)
+        vif = np.ones(6)
+        b = 2
+        while m // b >= 8:
+            k = m // b
+            means = U[m - k * b:].reshape(k, b, 6).mean(1)
+            vif = np.maximum(vif, b * means.var(0, ddof=1) / kappa)
+            b *= 2
+        # the part of the claimed variance the scatter shows averages as vif says; the rest (1 - kappa)+ is
+        # common to every frame of the window (a bias no scatter shows) and does not average at all
+        return _blend(P, kappa * np.minimum(n, vif), S_last, np.maximum(0.0, 1.0 - kappa))
+
+
+def _blend(P, seen, S, common) -> np.ndarray:
+    """D P D + E S E with D = diag(sqrt(seen)), E = diag(sqrt(common)): the averaged part of the error (P's
+    structure, inflated by ``seen`` (6,)) plus the part common to every frame (one frame's S, its share ``common``
+    (6,), at least 1)."""
+    d = np.sqrt(np.maximum(seen, 1.0))
+    e = np.sqrt(np.maximum(common, 0.0))
+    return P * d[:, None] * d[None, :] + S * e[:, None] * e[None, :]
+
+
+def rotation_sigma_deg(cov) -> float:
+    """The rotation's standard deviation along its least certain axis, deg, of ``cov`` ((6, 6) of (rvec, centre)
+    or (3, 3)): 2 x this is the bound the matcher's ``ok`` / ``ambiguous`` decision holds against 5 deg."""
+    lam = float(np.linalg.eigvalsh(np.asarray(cov, float)[:3, :3])[-1])
+    return math.degrees(math.sqrt(max(lam, 0.0)))
+
+
+def rotation_error_mahalanobis(R_est, R_true, cov) -> float:
+    """Squared Mahalanobis distance of an estimated rotation (world -> camera, (3, 3)) from the true one under the
+    rotation block of ``cov`` ((6, 6) of (rvec, centre) or (3, 3)), in the rotation-vector chart the covariance
+    is expressed in: d^2 = (r_est - r_true)^T cov_rr^-1 (r_est - r_true), r_true on r_est's branch. d^2 <=
+    :data:`CHI2_3_95` for 95 % of frames when the covariance is calibrated."""
+    r_e = opencv_matrix_to_rvec(np.asarray(R_est, float))
+    r_t = same_branch(opencv_matrix_to_rvec(np.asarray(R_true, float)), r_e)
+    d = r_e - r_t
+    C = np.asarray(cov, float)[:3, :3]
+    try:
+        return float(d @ np.linalg.solve(C, d))
+    except np.linalg.LinAlgError:
+        return float("inf")

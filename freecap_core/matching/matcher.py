@@ -423,10 +423,11 @@ class CameraMatcher:
 
     def _uncertainty(self, frame, K):
         """(pose covariance (6, 6) of (rotation vector rad, centre m) or None, focal sigma px, doubt): the filter's
-        covariance (measurements weighted by the LM information inflated by the residuals); doubt: another
-        solution competes, the covariance is wider than a right pose, or the focal length is not pinned."""
-        P = self.tracker.filter.P
-        cov = None if P is None else np.array(P[:6, :6])
+        covariance (measurements weighted by the LM information inflated by the residuals) corrected for errors
+        correlated over frames (:meth:`PoseFilter.honest_cov`: the effective number of independent frames from
+        the measurements' scatter and autocorrelation, not the frame count); doubt: another solution competes, the
+        covariance is wider than a right pose, or the focal length is not pinned."""
+        cov = self.tracker.filter.honest_cov()
         calib = self.calibration
         f_sigma, focal_doubt = 0.0, False
         if calib.estimate_focal(frame):

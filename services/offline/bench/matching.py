@@ -24,7 +24,10 @@ and scores every camera frame after a 1 s warm-up against the scene's ground tru
   ``refit_steps_call_max``: the most refit steps (one window frame's LM pose each) done in one call;
 - ``status_ok_wrong_pct``: frames reported ``ok`` whose rotation error exceeds 5 deg, % of ``ok`` frames (a
   confident wrong pose); ``ambiguous_pct``: frames reported ``ambiguous``, % of scored frames;
-  ``conf_bins``: [matches, right] per match-confidence bin (:data:`CONF_BINS`), the reliability table.
+  ``conf_bins``: [matches, right] per match-confidence bin (:data:`CONF_BINS`), the reliability table;
+  ``cov_cover_pct``: frames with a pose covariance whose rotation error is within 2 sigma of its least certain
+  axis (the bound ``ok`` holds against 5 deg), % (~95 or more when the reported uncertainty is honest);
+  ``cov_ellipsoid_pct``: those whose true rotation lies inside the covariance's 95 % ellipsoid, % (its shape).
 
 The "blackout" scene blanks every camera frame (no detections) for 2 s from t = 3 s: the
 camera pointed away. Ablations (P, P&T, KP, KPs, P&K) are per-frame methods without clock or focal
@@ -44,6 +47,7 @@ import numpy as np
 from freecap_core.frames import CameraKeypoints, LidarPersons
 from freecap_core.geometry import angle_between_deg
 from freecap_core.matching import METHODS, CameraMatcher, MatchingConfig, refit_steps_for_ms
+from freecap_core.matching.camera_pose_filter import CHI2_3_95, rotation_error_mahalanobis, rotation_sigma_deg
 
 WARMUP_S = 1.0
 BLACKOUT = (3.0, 5.0)
@@ -130,6 +134,9 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
     refit_steps = 0
     all_t, all_n, all_max = 0.0, 0, 0.0  # every frame, warm-up (acquisition) included
     n_scored = n_ok = n_ok_wrong = n_amb = 0
+    # frames with a pose covariance; of them, the rotation error within 2 sigma (least certain axis), and the true
+    # rotation inside the covariance's 95 % ellipsoid
+    n_cov = n_covered = n_ellipsoid = 0
     conf_n = np.zeros(len(CONF_BINS) - 1, np.int64)
     conf_right = np.zeros(len(CONF_BINS) - 1, np.int64)
     for f in scene.iter_frames():
@@ -199,6 +206,10 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
             R, t = ct.R_cam_from_world[f.seq], ct.t_cam_from_world[f.seq]
             r_err, c_err = _pose_errors(est.R_cam_from_world, est.t_cam_from_world, R, t)
             rot.append(r_err)
+            if est.pose_cov is not None:
+                n_cov += 1
+                n_covered += r_err <= 2 * rotation_sigma_deg(est.pose_cov)
+                n_ellipsoid += rotation_error_mahalanobis(est.R_cam_from_world, R, est.pose_cov) <= CHI2_3_95
             if est.status == "ok":
                 n_ok += 1
                 n_ok_wrong += r_err > WRONG_DEG
@@ -232,6 +243,9 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         "refit_steps_call_max": refit_steps,
         "status_ok_wrong_pct": round(100.0 * n_ok_wrong / max(n_ok, 1), 3),
         "ambiguous_pct": round(100.0 * n_amb / max(n_scored, 1), 2),
+        "cov_cover_pct": round(100.0 * n_covered / n_cov, 2) if n_cov else None,
+        "cov_ellipsoid_pct": round(100.0 * n_ellipsoid / n_cov, 2) if n_cov else None,
+        "cov_frames": n_cov, "cov_covered_frames": n_covered, "cov_ellipsoid_frames": n_ellipsoid,
         "conf_bins": [[int(a), int(b)] for a, b in zip(conf_n, conf_right)],
         "frames": proc_n, "correct": correct, "wrong": wrong, "truth": total,
         "ok_frames": n_ok, "ok_wrong_frames": n_ok_wrong, "scored_frames": n_scored, "ambiguous_frames": n_amb,
@@ -505,6 +519,10 @@ def split_summary(rows: list[dict]) -> list[dict]:
                     "scenes_ok_wrong": sum(r["ok_wrong_frames"] > 0 for r in rs),
                     "ambiguous_pct": round(100.0 * sum(r["ambiguous_frames"] for r in rs)
                                            / max(sum(r["scored_frames"] for r in rs), 1), 2),
+                    "cov_cover_pct": round(100.0 * sum(r.get("cov_covered_frames", 0) for r in rs)
+                                           / max(sum(r.get("cov_frames", 0) for r in rs), 1), 2),
+                    "cov_ellipsoid_pct": round(100.0 * sum(r.get("cov_ellipsoid_frames", 0) for r in rs)
+                                               / max(sum(r.get("cov_frames", 0) for r in rs), 1), 2),
                     "fps_all_frames": round(sum(r["frames_all"] for r in rs) / cpu, 1) if cpu else None,
                     "max_call_ms": max(r["max_call_ms"] for r in rs),
                     "conf_bins": bins.tolist(),
@@ -523,7 +541,9 @@ def _print_split_summary(summary: list[dict]) -> None:
           "motions, never tuned on)")
     keys = [("scenes", "scenes", "d"), ("accuracy", "acc %", ".2f"), ("false_matches", "false %", ".3f"),
             ("status_ok_wrong_pct", "ok but >5° wrong %", ".3f"), ("scenes_ok_wrong", "scenes with ok-wrong", "d"),
-            ("ambiguous_pct", "ambiguous %", ".2f"), ("fps_all_frames", "fps_all_frames", ".1f"),
+            ("ambiguous_pct", "ambiguous %", ".2f"), ("cov_cover_pct", "rot err <= 2 sigma %", ".2f"),
+            ("cov_ellipsoid_pct", "rot in 95 % ellipsoid %", ".2f"),
+            ("fps_all_frames", "fps_all_frames", ".1f"),
             ("max_call_ms", "max_call_ms", ".1f"), ("rot_ratio_median", "rot / floor (median)", ".2f"),
             ("rot_ratio_max", "rot / floor (max)", ".2f"), ("center_ratio_median", "ctr / floor (median)", ".2f"),
             ("center_ratio_max", "ctr / floor (max)", ".2f")]
@@ -657,7 +677,7 @@ def _fmt(v, spec):
 def _print_table(rows) -> None:
     head = (f"{'split':5s} {'method':7s} {'scene':11s} {'pers':>4s} {'cams':>4s} {'acc%':>7s} {'false%':>7s} {'fps':>7s} "
             f"{'rot°':>6s} {'ctr cm':>7s} {'static':>7s} {'moving':>7s} {'f err%':>6s} {'off ms':>6s} {'reacq s':>7s} "
-            f"{'max ms':>7s} {'fps_all':>7s} {'okwrong%':>8s} {'ambig%':>6s} {'rot/fl':>6s} {'ctr/fl':>6s}")
+            f"{'max ms':>7s} {'fps_all':>7s} {'okwrong%':>8s} {'ambig%':>6s} {'cov95%':>6s} {'rot/fl':>6s} {'ctr/fl':>6s}")
     print(head)
     print("-" * len(head))
     for r in rows:
@@ -670,7 +690,7 @@ def _print_table(rows) -> None:
               f"{_fmt(r['focal_err_pct'], '6.2f')} {_fmt(r['offset_err_ms'], '6.1f')} {_fmt(r['reacquire_s'], '7.2f')} "
               f"{_fmt(r.get('max_call_ms'), '7.1f')} {_fmt(r.get('fps_all_frames'), '7.1f')} "
               f"{_fmt(r.get('status_ok_wrong_pct'), '8.3f')} {_fmt(r.get('ambiguous_pct'), '6.2f')} "
-              f"{_fmt(r.get('rot_ratio'), '6.2f')} {_fmt(r.get('center_ratio'), '6.2f')}")
+              f"{_fmt(r.get('cov_cover_pct'), '6.2f')} {_fmt(r.get('rot_ratio'), '6.2f')} {_fmt(r.get('center_ratio'), '6.2f')}")
     sweep = [r for r in rows if "ms_per_frame" in r]
     if sweep:
         print()

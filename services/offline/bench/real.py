@@ -35,7 +35,10 @@ least-squares fit, Huber loss 5 px, with the true association over every frame: 
 and the stand-in allow at best; without K the focal length is fitted too), ``focal_err_pct``
 (without K: the matcher's last focal length against the reference), ``status_ok_wrong_pct`` / ``ambiguous_pct``
 (% of scored frames with a pose that were reported ``ok`` while more than ``OK_WRONG_DEG`` off in rotation, or
-reported ``ambiguous``), ``pose_ms``.
+reported ``ambiguous``), ``cov_cover_pct`` (% of scored frames with a pose covariance whose rotation error is within
+2 sigma of its least certain axis, the bound ``ok`` holds against 5 deg: ~95 or more when the reported uncertainty
+is honest) and ``cov_ellipsoid_pct`` (% whose true rotation lies inside the covariance's 95 % ellipsoid, a stricter
+test of its shape), ``pose_ms``.
 """
 
 from __future__ import annotations
@@ -210,12 +213,16 @@ def run_camera(cam_name, cam, kp, sc, image_size, people, *, k_given: bool, loop
     """The matcher on one camera; returns the row's matching and pose figures."""
     from freecap_core.frames import CameraKeypoints, LidarPersons
     from freecap_core.matching import CameraMatcher, MatchingConfig
+    from freecap_core.matching.camera_pose_filter import CHI2_3_95, rotation_error_mahalanobis, rotation_sigma_deg
 
     m = CameraMatcher(cam_name, MatchingConfig())
     order = _play_order(len(kp), loops)
     correct = wrong = truth = 0
     rot, cen, est = [], [], None
     posed = ok_wrong = ambiguous = 0  # scored frames with a pose; of them reported ok > 5 deg off; ambiguous
+    # posed frames with a pose covariance; of them, the rotation error within 2 sigma (least certain axis), and the
+    # true rotation inside the covariance's 95 % ellipsoid
+    with_cov = covered = in_ellipsoid = 0
     for i, f in enumerate(order):
         t = i / FPS
         if i % LIDAR_EVERY == 0:
@@ -244,6 +251,10 @@ def run_camera(cam_name, cam, kp, sc, image_size, people, *, k_given: bool, loop
             posed += 1
             ok_wrong += int(est.status == "ok" and r_e > OK_WRONG_DEG)
             ambiguous += int(est.status == "ambiguous")
+            if est.pose_cov is not None:
+                with_cov += 1
+                covered += int(r_e <= 2 * rotation_sigma_deg(est.pose_cov))
+                in_ellipsoid += int(rotation_error_mahalanobis(est.R_cam_from_world, cam.R, est.pose_cov) <= CHI2_3_95)
     focal = None
     if not k_given and est is not None:
         focal = round(abs(float(est.K[0, 0]) / cam.K[0, 0] - 1) * 100, 2)
@@ -253,6 +264,8 @@ def run_camera(cam_name, cam, kp, sc, image_size, people, *, k_given: bool, loop
             "rot_err_deg": med(rot), "center_err_cm": med(cen), "focal_err_pct": focal,
             "status_ok_wrong_pct": round(100.0 * ok_wrong / max(posed, 1), 2),
             "ambiguous_pct": round(100.0 * ambiguous / max(posed, 1), 2),
+            "cov_cover_pct": round(100.0 * covered / with_cov, 2) if with_cov else None,
+            "cov_ellipsoid_pct": round(100.0 * in_ellipsoid / with_cov, 2) if with_cov else None,
             "scored_frames": len(order) - int(WARMUP_S * FPS), "pairs": truth}
 
 
@@ -381,6 +394,7 @@ def run(args) -> int:
                     "k_given": k_given, "accuracy": r["accuracy"], "false_matches": r["false_matches"],
                     "rot_err_deg": r["rot_err_deg"], "center_err_cm": r["center_err_cm"],
                     "status_ok_wrong_pct": r["status_ok_wrong_pct"], "ambiguous_pct": r["ambiguous_pct"],
+                    "cov_cover_pct": r["cov_cover_pct"], "cov_ellipsoid_pct": r["cov_ellipsoid_pct"],
                     "floor_rot_deg": fr, "floor_center_cm": fc, "focal_err_pct": r["focal_err_pct"],
                     "floor_focal_err_pct": ff, "pose_ms": round(float(np.median(det[n]["pose_ms"])), 1),
                     "lidar_err_px": round(float(np.median(own_err)), 1) if own_err else None,
@@ -401,14 +415,14 @@ def _fmt(v, spec):
 
 def _print_table(rows) -> None:
     print(f"{'video':18s} {'cam':6s} {'K':>3s} {'pers':>4s} {'acc%':>6s} {'false%':>6s} {'rot°':>6s} {'ctr cm':>7s} "
-          f"{'flr°':>6s} {'flr cm':>7s} {'f err%':>6s} {'okwr%':>6s} {'amb%':>6s} {'pose ms':>7s} {'3D px':>6s} "
+          f"{'flr°':>6s} {'flr cm':>7s} {'f err%':>6s} {'okwr%':>6s} {'amb%':>6s} {'cov95%':>6s} {'pose ms':>7s} {'3D px':>6s} "
           f"{'ref px':>6s}")
     for r in rows:
         print(f"{r['video']:18s} {r['camera']:6s} {'yes' if r['k_given'] else 'no':>3s} {r['persons']:4d} "
               f"{r['accuracy']:6.1f} {r['false_matches']:6.1f} {_fmt(r['rot_err_deg'], '6.2f')} "
               f"{_fmt(r['center_err_cm'], '7.1f')} {_fmt(r['floor_rot_deg'], '6.2f')} {_fmt(r['floor_center_cm'], '7.1f')} "
               f"{_fmt(r['focal_err_pct'], '6.1f')} {r['status_ok_wrong_pct']:6.1f} {r['ambiguous_pct']:6.1f} "
-              f"{r['pose_ms']:7.1f} {_fmt(r['lidar_err_px'], '6.1f')} "
+              f"{_fmt(r['cov_cover_pct'], '6.1f')} {r['pose_ms']:7.1f} {_fmt(r['lidar_err_px'], '6.1f')} "
               f"{_fmt(r['ref_err_px'], '6.1f')}")
 
 
