@@ -7,7 +7,7 @@ none. Cameras are independent: run one matcher per camera. See ``docs/matching.m
 its states, its knobs and the module table; units and frames as in ``docs/conventions.md``.
 """
 
-from .camera_pose_filter import PoseFilter
+from .camera_pose_filter import CHI2_3_95, PoseFilter, rotation_error_mahalanobis, rotation_sigma_deg
 from .config import (
     METHODS,
     ConfigError,
@@ -30,4 +30,5 @@ from .static_camera import StaticPool
 __all__ = ["CameraMatcher", "MatchingConfig", "MatcherState", "METHODS", "PoseFilter", "StaticPool", "assign",
            "reprojection_costs", "person_sizes", "SearchConfig", "TrackingConfig", "FilterConfig", "StaticPoolConfig",
            "RefitConfig", "GuardConfig", "ConfigError", "load_matching_config", "matching_config_from_dict",
-           "matching_config_to_dict", "refit_steps_for_ms"]
+           "matching_config_to_dict", "refit_steps_for_ms", "CHI2_3_95", "rotation_error_mahalanobis",
+           "rotation_sigma_deg"]

@@ -46,8 +46,15 @@ import numpy as np
 
 from freecap_core.frames import CameraKeypoints, LidarPersons
 from freecap_core.geometry import angle_between_deg
-from freecap_core.matching import METHODS, CameraMatcher, MatchingConfig, refit_steps_for_ms
-from freecap_core.matching.camera_pose_filter import CHI2_3_95, rotation_error_mahalanobis, rotation_sigma_deg
+from freecap_core.matching import (
+    CHI2_3_95,
+    METHODS,
+    CameraMatcher,
+    MatchingConfig,
+    refit_steps_for_ms,
+    rotation_error_mahalanobis,
+    rotation_sigma_deg,
+)
 
 WARMUP_S = 1.0
 BLACKOUT = (3.0, 5.0)

@@ -212,8 +212,13 @@ def _pose_err(R, t, cam):
 def run_camera(cam_name, cam, kp, sc, image_size, people, *, k_given: bool, loops: int):
     """The matcher on one camera; returns the row's matching and pose figures."""
     from freecap_core.frames import CameraKeypoints, LidarPersons
-    from freecap_core.matching import CameraMatcher, MatchingConfig
-    from freecap_core.matching.camera_pose_filter import CHI2_3_95, rotation_error_mahalanobis, rotation_sigma_deg
+    from freecap_core.matching import (
+        CHI2_3_95,
+        CameraMatcher,
+        MatchingConfig,
+        rotation_error_mahalanobis,
+        rotation_sigma_deg,
+    )
 
     m = CameraMatcher(cam_name, MatchingConfig())
     order = _play_order(len(kp), loops)

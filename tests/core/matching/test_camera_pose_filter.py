@@ -135,3 +135,57 @@ def test_pose_filter_smooths_a_moving_camera_and_never_follows_a_bad_frame():
         c_err, _ = _errors(f, _moving_measurements(seed, jerk_at=60))
         assert f.resets == 1 and c_err[64:].max() < 0.2
         assert c_err[60] > 0.8  # the first frame of the jerk is not followed (it could be a bad frame)
+
+
+def _two_people_trial(seed: int, frames: int = 60):
+    """A static camera 7 m from two people (15 joints each), fitted every frame (LM from the truth, covariance
+    2 x residual variance x (J^T J)^-1 as the tracker's) to keypoints whose error is mostly each person's own,
+    drifting slowly over frames (AR(1), rho 0.98, 3 px) plus 1 px white noise; the fits feed a PoseFilter ->
+    (the filter, the true R world->camera)."""
+    from freecap_core.camera import CameraPose
+    from freecap_core.geometry import opencv_matrix_to_rvec, project_pinhole
+    from freecap_core.pnp import pose_jacobian, refine_lm
+
+    rng = np.random.default_rng(seed)
+    K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
+    cam = CameraPose.look_at([0.0, 0.0, 1.5], [7.0, 0.0, 1.0])
+    R, t = cam.R_cam_from_world, cam.t_cam_from_world
+    body = np.stack([rng.uniform(-0.25, 0.25, 15), rng.uniform(-0.25, 0.25, 15), np.linspace(0.1, 1.7, 15)], 1)
+    X = np.concatenate([body + [7.0, -1.0, 0.0], body + [7.5, 1.2, 0.0]])
+    person_err = rng.normal(0, 3.0, (2, 15, 2))
+    f = PoseFilter(FilterConfig())
+    for k in range(frames):
+        person_err = 0.98 * person_err + np.sqrt(1 - 0.98 ** 2) * rng.normal(0, 3.0, (2, 15, 2))
+        x = project_pinhole(X, R, t, K) + person_err.reshape(30, 2) + rng.normal(0, 1.0, (30, 2))
+        Rf, tf = refine_lm(X, x, K, R, t, iterations=10)
+        var = float(np.mean((project_pinhole(X, Rf, tf, K) - x) ** 2))
+        J = pose_jacobian(X, Rf, tf, K)
+        S = 2.0 * var * np.linalg.inv(J.T @ J)
+        z = np.concatenate([opencv_matrix_to_rvec(Rf), tf])
+        if k == 0:
+            f.init(k / 30, z, S, Rf)
+        else:
+            f.update(k / 30, z, S, R=Rf)
+    return f, R
+
+
+def test_pose_covariance_honest_under_correlated_keypoint_errors():
+    # two people whose keypoint errors persist over frames: the filter's own P counts every frame as independent
+    # information and its 2 sigma covers the true rotation error in few trials; honest_cov (effective independent
+    # frames from the measurements' scatter and autocorrelation, the unseen part common to all) covers it in ~95 %
+    # of trials without being vacuous (its 2 sigma a few times the typical error, not tens of degrees)
+    from freecap_core.geometry import angle_between_deg
+    from freecap_core.matching import rotation_sigma_deg
+
+    trials = 20
+    err, two_sigma_raw, two_sigma = np.zeros(trials), np.zeros(trials), np.zeros(trials)
+    for seed in range(trials):
+        f, R_true = _two_people_trial(seed)
+        err[seed] = angle_between_deg(f.pose()[0], R_true)
+        two_sigma_raw[seed] = 2 * rotation_sigma_deg(f.P)
+        two_sigma[seed] = 2 * rotation_sigma_deg(f.honest_cov())
+    print(f"rotation error within 2 sigma: filter P {(err <= two_sigma_raw).sum()}/{trials}, "
+          f"honest_cov {(err <= two_sigma).sum()}/{trials}")
+    assert (err <= two_sigma).sum() >= 0.9 * trials
+    assert (err <= two_sigma_raw).sum() <= 0.5 * trials
+    assert np.median(two_sigma) < 4 * np.median(err)
