@@ -25,6 +25,7 @@ ADAPT_NIS = 12.6  # chi^2(6) 95 %: innovations above it restore the full process
 JERK_RUN = 3  # this many consecutive rejected measurements that agree with each other: the camera jerked
 JERK_CHI2 = 22.5  # chi^2(6) 99.9 %: the run's constant-velocity fit residual (6 dof for 3 frames) below it agrees
 HONEST_WINDOW = 128  # measurements whose scatter and autocorrelation say how many of them were independent
+HONEST_REFIT = 8  # kappa and the VIF are re-estimated every this many new measurements (they change slowly)
 HONEST_MIN = 8  # fewer measurements than this: their error is taken as common to all (one frame's information)
 CHI2_3_95 = 7.815  # chi^2(3) 95 %: a rotation (or centre) error inside its covariance's 95 % ellipsoid
 
@@ -67,12 +68,14 @@ class PoseFilter:
         self._run: deque = deque(maxlen=JERK_RUN)  # the current run of rejected measurements (t, z (6,), S (6, 6))
         # the last measurements in the state's coordinates (t, z (6,), S (6, 6)), for :meth:`honest_cov`
         self._hist: deque = deque(maxlen=HONEST_WINDOW)
+        self._hist_added = 0  # measurements added to _hist since it was last cleared
+        self._shown = None  # (_hist_added when fitted, kappa (6,), VIF (6,)): refitted every HONEST_REFIT measurements
 
     def reset(self):
         self.x = self.P = self.t = None
         self.scale = 1.0
         self._run.clear()
-        self._hist.clear()
+        self._forget()
 
     def hold(self, t, z, S, R=None) -> None:
         """Pin the state to a static camera's pose z = (rvec, tvec) (6,) of covariance S (6, 6) at time t, with
@@ -129,8 +132,8 @@ class PoseFilter:
         self.P[:6, :6] = S
         self.P[6:, 6:] = np.diag(np.array([0.5] * 3 + [2.0] * 3) ** 2)
         self.t = float(t)
-        self._hist.clear()
-        self._hist.append((self.t, z.copy(), S))
+        self._forget()
+        self._remember(self.t, z, S)
 
     def predict(self, t) -> tuple[np.ndarray, np.ndarray]:
         """Predicted pose at t -> (x (12,), P (12, 12)), without committing."""
@@ -178,8 +181,8 @@ class PoseFilter:
             self.P[:6, :6] = S
             self.P[6:, 6:] = np.diag(np.array([0.5] * 3 + [2.0] * 3) ** 2)
             self._run.clear()
-            self._hist.clear()  # the frames before the jerk measured another pose
-            self._hist.append((float(t), z.copy(), S))
+            self._forget()  # the frames before the jerk measured another pose
+            self._remember(t, z, S)
             return self.pose_vector(self.x)
         if not np.isfinite(nis) or nis > REJECT_NIS:
             self.rejected += 1
@@ -190,14 +193,15 @@ class PoseFilter:
             else:
                 self.resets += 1
                 self.x, self.P = fit
-                self._hist.clear()
-                self._hist.extend(self._run)
+                self._forget()
+                for tk, zk, Sk in self._run:
+                    self._remember(tk, zk, Sk)
                 self._run.clear()
             return self.pose_vector(self.x)
         self._run.clear()
         if nis > ADAPT_NIS:
             S = S * (nis / ADAPT_NIS)  # Huber: the pull of a surprising measurement is bounded
-        self._hist.append((float(t), z.copy(), S))  # a measurement the state takes in (rejected ones are not)
+        self._remember(t, z, S)  # a measurement the state takes in (rejected ones are not)
         H_P = P[:6]
         try:
             K = np.linalg.solve(P[:6, :6] + S, H_P).T
@@ -241,6 +245,15 @@ class PoseFilter:
         return x, P
 
 
+    def _remember(self, t, z, S) -> None:
+        self._hist.append((float(t), np.array(z, float), S))
+        self._hist_added += 1
+
+    def _forget(self) -> None:
+        self._hist.clear()
+        self._hist_added = 0
+        self._shown = None
+
     def honest_cov(self) -> np.ndarray | None:
         """The covariance (6, 6) of the current (rvec, camera centre m) to report, or None before the first
         measurement: :attr:`P` corrected for measurement errors that are correlated over frames (a person's
@@ -255,10 +268,11 @@ class PoseFilter:
         independent frames, b for frames that all agree within blocks of b. The claimed variance s splits into
         the part the scatter shows (kappa s), which averages like VIF says, and the rest ((1 - kappa)+ s),
         common to every frame of the window (a person's pose error, a bias no scatter shows), which does not
-        average. The filter's P_ii ~ s / n treats n = s / P_ii frames as independent; their average's variance
-        is s (kappa min(n, VIF) / n + (1 - kappa)+). So the reported covariance is D P D with D_ii =
-        sqrt(max(1, kappa min(n, VIF) + (1 - kappa)+ n)), n / D_ii^2 the effective number of independent
-        frames. With fewer than :data:`HONEST_MIN` measurements D_ii = sqrt(n): one frame's information."""
+        average. The filter's P_ii ~ s / n treats n = s / P_ii frames as independent; n / VIF are. So the
+        reported covariance is D P D + E S_last E (:func:`_blend`) with D_ii^2 = max(1, kappa min(n, VIF)) and
+        E_ii^2 = (1 - kappa)+: the averaged part in P's shape, the common part with one frame's covariance S_last
+        and its shape. With fewer than :data:`HONEST_MIN` measurements: P + S_last (one frame's information).
+        kappa and VIF are re-estimated every :data:`HONEST_REFIT` measurements (a count, never a clock)."""
         if self.P is None:
             return None
         P = np.array(self.P[:6, :6])
@@ -270,9 +284,21 @@ class PoseFilter:
         S_last = self._hist[-1][2]
         if m < HONEST_MIN:
             return _blend(P, np.ones(6), S_last, np.ones(6))  # too few to tell: one frame's information
+        if self._shown is None or self._hist_added - self._shown[0] >= HONEST_REFIT:
+            self._shown = (self._hist_added, *self._scatter())
+        _, kappa, vif = self._shown
+        # the part of the claimed variance the scatter shows averages as vif says; the rest (1 - kappa)+ is
+        # common to every frame of the window (a bias no scatter shows) and does not average at all
+        return _blend(P, kappa * np.minimum(n, vif), S_last, np.maximum(0.0, 1.0 - kappa))
+
+
+    def _scatter(self) -> tuple[np.ndarray, np.ndarray]:
+        """(kappa (6,), VIF (6,)) of the remembered measurements (:meth:`honest_cov`)."""
+        m = len(self._hist)
         ts = np.array([h[0] for h in self._hist])
         Z = np.array([h[1] for h in self._hist])
-        Z[:, :3] = np.array([same_branch(z[:3], Z[-1, :3]) for z in Z[:, :3]])
+        if np.ptp(Z[:, :3], axis=0).max() > np.pi:  # the filter keeps measurements on its branch: rarely needed
+            Z[:, :3] = np.array([same_branch(z[:3], Z[-1, :3]) for z in Z[:, :3]])
         sd = np.sqrt(np.maximum(np.array([np.diag(h[2]) for h in self._hist]), 1e-18))
         dt = ts - ts[-1]
         A = np.stack([np.ones_like(dt), dt, dt ** 2], axis=1)
@@ -286,9 +312,7 @@ class PoseFilter:
             means = U[m - k * b:].reshape(k, b, 6).mean(1)
             vif = np.maximum(vif, b * means.var(0, ddof=1) / kappa)
             b *= 2
-        # the part of the claimed variance the scatter shows averages as vif says; the rest (1 - kappa)+ is
-        # common to every frame of the window (a bias no scatter shows) and does not average at all
-        return _blend(P, kappa * np.minimum(n, vif), S_last, np.maximum(0.0, 1.0 - kappa))
+        return kappa, vif
 
 
 def _blend(P, seen, S, common) -> np.ndarray:
