@@ -215,9 +215,44 @@ def is_loopback_endpoint(endpoint: str) -> bool:
     return is_loopback_host(endpoint.split("/", 1)[1].rsplit(":", 1)[0])
 
 
+#: the first port :func:`free_port` tries below the kernel's ephemeral range
+LISTEN_PORT_FLOOR = 10000
+_next_port = [0]
+
+
+def _ephemeral_range() -> tuple[int, int]:
+    """The kernel's range for outgoing connections' local ports (Linux; the common default elsewhere)."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            lo, hi = (int(v) for v in f.read().split())
+            return lo, hi
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
 def free_port() -> int:
-    """A free TCP port on loopback (tests pick hubs with it so parallel runs never meet)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    """A free TCP port on loopback to listen on (tests and benchmarks pick hubs and gateways with it).
+
+    Picked *below* the kernel's ephemeral range: a port from that range (what binding port 0 gives) can be
+    taken, between this call and the listener's bind, by any process's outgoing connection (a freshly started
+    system's Zenoh clients make dozens), which once left ``freecap up`` unable to bind its gateway. Ports
+    are tried from a per-process start (spread by pid, so parallel runs rarely meet) and checked by binding.
+    """
+    lo, _ = _ephemeral_range()
+    top = max(LISTEN_PORT_FLOOR + 1000, lo)
+    span = top - LISTEN_PORT_FLOOR
+    if _next_port[0] == 0:
+        _next_port[0] = (os.getpid() * 7919) % span
+    for _ in range(span):
+        port = LISTEN_PORT_FLOOR + _next_port[0] % span
+        _next_port[0] += 1
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:  # every port below the range taken
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
