@@ -181,9 +181,27 @@ class Service:
                 raise schema.WireError(f"frame sensor {fid!r} published on the key of {sensor!r}")
             return frame
         except Exception as exc:
-            self.counters.bad(src, str(exc))
-            self.rlog.warning(f"bad:{src}", "%s: bad frame from %s dropped: %s", self.name, src, exc)
+            self._drop_bad(src, exc)
             return None
+
+    def decode_answered(self, item: Item, expect: type):
+        """A shard stage's payload -> ``(frame of type expect, ShardAnswer | None)``
+        (:func:`services.bus.shards.decode_answer`; None: an unsharded stage's frame), or ``(None, None)``
+        counted as bad, logged rate-limited."""
+        from .shards import decode_answer
+
+        try:
+            frame, answer = decode_answer(item.payload)
+            if not isinstance(frame, expect):
+                raise schema.WireError(f"expected {expect.__name__}, got {type(frame).__name__}")
+            return frame, answer
+        except Exception as exc:
+            self._drop_bad(source_of_key(item.key), exc)
+            return None, None
+
+    def _drop_bad(self, src: str, exc: Exception) -> None:
+        self.counters.bad(src, str(exc))
+        self.rlog.warning(f"bad:{src}", "%s: bad frame from %s dropped: %s", self.name, src, exc)
 
     # -- to override
     def setup(self) -> None:  # pragma: no cover - abstract

@@ -27,6 +27,7 @@ import json
 import os
 import secrets
 import socket
+import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -294,3 +295,30 @@ def parse_alive(key: str) -> tuple[str, str, str] | None:
     if len(parts) != 6 or parts[0] != keys.PREFIX or parts[2] != "alive":
         return None
     return parts[3], parts[4], parts[5]
+
+
+class LidarStreamEnd:
+    """The live LiDAR sensor tokens of a site (``alive/lidar/<id>/<instance>``, subscribed with
+    :meth:`on_alive`, called on Zenoh's thread) and a latch set when the last one goes: the LiDAR stream ended
+    (a replay finished), so a stage shedding for it can return to level 0 once what is queued is done."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._live: set[tuple[str, str]] = set()
+        self._ended = False
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        p = parse_alive(key)
+        if p is not None:
+            with self._lock:
+                (self._live.add if alive else self._live.discard)((p[1], p[2]))
+                self._ended = not self._live
+
+    def take_ended(self, ready=lambda: True) -> bool:
+        """True once after the last LiDAR token went, when ``ready()`` (e.g. its queued frames are all
+        taken); the latch is then cleared."""
+        with self._lock:
+            if self._ended and ready():
+                self._ended = False
+                return True
+            return False

@@ -61,7 +61,7 @@ from freecap_core.view_timing import ViewSelector
 from ..bus import keys, schema
 from ..bus.inbox import Item
 from ..bus.service import Service
-from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive, parse_alive
+from ..bus.session import BusConfig, LidarStreamEnd, add_bus_arguments, bus_config_from_args, declare_alive, parse_alive
 from ..bus.shards import ShardAnswer, ShardSet, encode_answer, parse_shard
 
 #: Camera frames / estimates kept per camera (about 2 s at 30 fps).
@@ -137,9 +137,8 @@ class FuserService(Service):
         self.unpaired: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraEstimate before its frame
         self.est_wall: dict[str, float] = {}
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
-        #: (sensor, instance) of the live LiDAR tokens; when the last goes the shedder returns to level 0
-        self.lidars: set[tuple[str, str]] = set()
-        self._lidar_ended = False
+        #: the live LiDAR tokens; when the last goes the shedder returns to level 0
+        self.lidar_end = LidarStreamEnd()
         self._alive_lock = threading.Lock()
         self.fused = 0
         self.last_views: dict[str, int] = {}
@@ -164,7 +163,7 @@ class FuserService(Service):
         self.subscribe(keys.camera_estimate(self.site), "estimate")
         self.subscribe(keys.camera_keypoints(self.site), "keypoints")
         self.subscribe_liveliness(keys.alive(self.site, "camera", "*", "*"), self._on_alive)
-        self.subscribe_liveliness(keys.alive(self.site, "lidar", "*", "*"), self._on_lidar_alive)
+        self.subscribe_liveliness(keys.alive(self.site, "lidar", "*", "*"), self.lidar_end.on_alive)
         if self.shards is not None:
             self._tokens.append(declare_alive(self.session, self.site, "shard", self.shards.ident, self.instance))
             self.subscribe_liveliness(ShardSet.watch_key(self.site), self.shards.on_alive)
@@ -174,13 +173,6 @@ class FuserService(Service):
         if p is not None:
             with self._alive_lock:
                 (self.alive[p[1]].add if alive else self.alive[p[1]].discard)(p[2])
-
-    def _on_lidar_alive(self, key: str, alive: bool) -> None:  # zenoh thread
-        p = parse_alive(key)
-        if p is not None:
-            with self._alive_lock:
-                (self.lidars.add if alive else self.lidars.discard)((p[1], p[2]))
-                self._lidar_ended = not self.lidars
 
     def alive_cameras(self) -> set[str]:
         with self._alive_lock:
@@ -248,10 +240,7 @@ class FuserService(Service):
             left = [c for c, insts in self.alive.items() if not insts]
             for cam in left:
                 self.alive.pop(cam, None)
-            lidar_ended = self._lidar_ended
-        if lidar_ended and (self.shedder is None or not self.inbox.sizes().get("lidar", 0)):
-            with self._alive_lock:
-                self._lidar_ended = False
+        if self.lidar_end.take_ended(lambda: self.shedder is None or not self.inbox.sizes().get("lidar", 0)):
             if self.shedder is not None:
                 self.shedder.stream_ended()  # the LiDAR stream ended, its frames all fused: nothing to shed for
             if self.thinner is not None:

@@ -34,9 +34,9 @@ from freecap_core.shedding import SeqGaps
 
 from ..bus import keys, schema
 from ..bus.inbox import Item
-from ..bus.service import Service, source_of_key
+from ..bus.service import Service
 from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args
-from ..bus.shards import ShardSet, StageLiveness, decode_answer
+from ..bus.shards import ShardSet, StageLiveness
 
 #: Released or dropped frames remembered, to recognise their late parts (about 100 s at 10 Hz).
 CLOSED_KEPT = 1024
@@ -103,18 +103,6 @@ class MergerService(Service):
             fr = self.frames[(t, seq)] = _Frame(t, seq)
         return fr
 
-    def _decode_part(self, item: Item):
-        try:
-            res, answer = decode_answer(item.payload)
-            if not isinstance(res, PoseResults):
-                raise schema.WireError(f"expected PoseResults, got {type(res).__name__}")
-            return res, answer
-        except Exception as exc:
-            src = source_of_key(item.key)
-            self.counters.bad(src, str(exc))
-            self.rlog.warning(f"bad:{src}", "%s: bad frame from %s dropped: %s", self.name, src, exc)
-            return None, None
-
     def handle(self, item: Item) -> None:
         if item.lane == "lidar":
             lp = self.decode(item, LidarPersons)
@@ -123,7 +111,7 @@ class MergerService(Service):
                 if (lp.t, lp.seq) not in self.closed:
                     self._frame(lp.t, lp.seq).expected = [int(i) for i in lp.track_ids]
         else:
-            res, answer = self._decode_part(item)
+            res, answer = self.decode_answered(item, PoseResults)
             if res is None:
                 pass
             elif (res.t, res.seq) in self.closed:

@@ -27,7 +27,6 @@ import argparse
 import functools
 import logging
 import os
-import threading
 import time
 from collections.abc import Callable
 
@@ -36,9 +35,9 @@ from freecap_core.shedding import FrameThinner, SeqGaps
 
 from ..bus import keys, schema
 from ..bus.inbox import Item
-from ..bus.service import Service, source_of_key
-from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive, parse_alive
-from ..bus.shards import ShardAnswer, ShardSet, decode_answer, encode_answer, parse_shard
+from ..bus.service import Service
+from ..bus.session import BusConfig, LidarStreamEnd, add_bus_arguments, bus_config_from_args, declare_alive
+from ..bus.shards import ShardAnswer, ShardSet, encode_answer, parse_shard
 
 log = logging.getLogger("freecap.solver")
 
@@ -83,10 +82,8 @@ class SolverService(Service):
         self.thinner = FrameThinner(high=2 * queue) if self.to_merger else None
         #: LiDAR seq numbers missing from the fused frames received, per fuser (``fused`` when unsharded)
         self.seq_gaps = SeqGaps()
-        #: (sensor, instance) of the live LiDAR tokens; when the last goes the thinner returns to level 0
-        self.lidars: set[tuple[str, str]] = set()
-        self._lidar_ended = False
-        self._lidar_lock = threading.Lock()
+        #: the live LiDAR tokens; when the last goes the thinner returns to level 0
+        self.lidar_end = LidarStreamEnd()
 
     @property
     def ident(self) -> str:
@@ -98,39 +95,16 @@ class SolverService(Service):
         self.lane("fused", policy="fifo", maxlen=self.queue * (4 if self.to_merger else 1), priority=0)
         self.subscribe(keys.fused_joints(self.site), "fused")
         if self.thinner is not None:
-            self.subscribe_liveliness(keys.alive(self.site, "lidar", "*", "*"), self._on_lidar_alive)
+            self.subscribe_liveliness(keys.alive(self.site, "lidar", "*", "*"), self.lidar_end.on_alive)
         if self.shards is not None:
             self._tokens.append(declare_alive(self.session, self.site, "shard", self.shards.ident, self.instance))
             self.subscribe_liveliness(ShardSet.watch_key(self.site), self.shards.on_alive)
 
-    def _on_lidar_alive(self, key: str, alive: bool) -> None:  # zenoh thread
-        p = parse_alive(key)
-        if p is not None:
-            with self._lidar_lock:
-                (self.lidars.add if alive else self.lidars.discard)((p[1], p[2]))
-                self._lidar_ended = not self.lidars
-
     def tick(self) -> None:
         """The LiDAR stream ended and its parts are all taken: nothing more to thin for (level 0)."""
-        with self._lidar_lock:
-            ended = self._lidar_ended and not self.inbox.sizes().get("fused", 0)
-            if ended:
-                self._lidar_ended = False
+        ended = self.lidar_end.take_ended(lambda: not self.inbox.sizes().get("fused", 0))
         if ended and self.thinner is not None:
             self.thinner.stream_ended()
-
-    def _decode_part(self, item: Item):
-        """A fused frame and its shard answer (None: an unsharded fuser's), or (None, None), counted as bad."""
-        try:
-            fr, answer = decode_answer(item.payload)
-            if not isinstance(fr, FusedPersons):
-                raise schema.WireError(f"expected FusedPersons, got {type(fr).__name__}")
-            return fr, answer
-        except Exception as exc:
-            src = source_of_key(item.key)
-            self.counters.bad(src, str(exc))
-            self.rlog.warning(f"bad:{src}", "%s: bad frame from %s dropped: %s", self.name, src, exc)
-            return None, None
 
     def handle(self, item: Item) -> None:
         wall0 = time.time()
@@ -145,7 +119,7 @@ class SolverService(Service):
             self.solved += 1
             self._publish(keys.smpl_results(self.site), schema.encode(res), item, wall0, fr)
             return
-        fr, answer = self._decode_part(item)
+        fr, answer = self.decode_answered(item, FusedPersons)
         if fr is None:
             return
         fuser = answer.fuser if answer is not None else "fuser"

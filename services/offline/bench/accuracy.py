@@ -221,19 +221,6 @@ def _score(method, scene_name, n_cams, gt, res, frames_lidar=None, lidar_input=N
     ))
 
 
-def _raw_lidar(frames, gt):
-    from freecap_core.frames import LidarPersons
-
-    J = np.full(gt.joints.shape, np.nan)
-    col = {int(p): k for k, p in enumerate(gt.person_ids)}
-    for fr in frames:
-        if isinstance(fr, LidarPersons):
-            for k, i in enumerate(fr.track_ids):
-                if int(i) in col:
-                    J[fr.seq, col[int(i)]] = fr.joints[k]
-    return J
-
-
 WIDE_VALIDATION_PREFIX = "wide_validation_"
 
 
@@ -343,7 +330,7 @@ def run(args) -> int:
         t0 = time.time()
         suffix = {"nv": "+novel_view", "bad": "+bad_cam", "coco17": "+coco17", "drop20": "+drop20"}.get(variant, "")
         if raw:
-            row = _score(method, sname + suffix, 0, gt, None, frames_lidar=_raw_lidar(frames, gt))
+            row = _score(method, sname + suffix, 0, gt, None, frames_lidar=_lidar_input(frames, gt)[0])
         else:
             last = [0.0]
 
