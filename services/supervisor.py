@@ -47,6 +47,7 @@ from .bus.session import (
     open_session,
     parse_alive,
 )
+from .sources.replay import GateWaiters, open_start_gate
 
 log = logging.getLogger("freecap.supervisor")
 
@@ -246,7 +247,7 @@ class Supervisor:
             raise ValueError(f"children wait at different start gates: {sorted(gates)}")
         self.start_gate: str | None = gates.pop() if gates else None
         self._gate_expected = sum("--epoch-file" in s.argv for s in specs)
-        self._gate_waiting: set[tuple[str, str]] = set()
+        self._gate_waiting = GateWaiters(self.start_gate or "")
         self.start_epoch: float | None = None
 
     # ------------------------------------------------------------ children
@@ -335,9 +336,9 @@ class Supervisor:
         def on_status(sample):  # sources that failed to open (a missing model, an unreadable video)
             with contextlib.suppress(Exception):
                 st = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
-                if isinstance(st, dict) and self.start_gate and st.get("waiting_for_start") == self.start_gate:
+                if self.start_gate:
                     with self._lock:
-                        self._gate_waiting.add((str(st.get("service")), str(st.get("instance"))))
+                        self._gate_waiting.see(st)
                 if isinstance(st, dict) and "errors" in st and st.get("service") != "supervisor":
                     with self._lock:
                         self._source_errors[str(st.get("service"))] = [str(e) for e in (st.get("errors") or [])][-5:]
@@ -377,8 +378,6 @@ class Supervisor:
         with self._lock:
             ready = len(self._gate_waiting) >= self._gate_expected
         if ready:
-            from .sources.replay import open_start_gate
-
             self.start_epoch = open_start_gate(self.start_gate, time.time() + self.config.start_gate_lead_s)
             self.progress(f"sources up: replay starts at LiDAR time 0 = {time.strftime('%H:%M:%S', time.localtime(self.start_epoch))}")
 

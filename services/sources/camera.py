@@ -463,7 +463,7 @@ class LiveCamera:
 
     ``source``: a :class:`CameraSource` or :class:`services.sources.phone.PhoneSource` (anything with
     ``camera_id``, ``frames()``, ``stop()``, ``close()``); ``producer``: a
-    ``freecap_core.pose2d.CameraPose2D`` (``process(image, t) -> CameraKeypoints``); ``publish``:
+    ``freecap_core.pose2d.CameraPose2D`` (``process(image, t, t_sigma_s) -> CameraKeypoints``); ``publish``:
     called with each CameraKeypoints (e.g. ``lambda f: bus.put(keys.camera_keypoints(site,
     f.camera_id), schema.encode(f))``). Frames the pose model is too slow for are dropped and
     counted (:class:`FrameGrabber`). A phone's focal length (``source.last_frame.K``) is passed on
@@ -501,8 +501,7 @@ class LiveCamera:
             if last is not None and getattr(last, "K", None) is not None:
                 self.producer.K = last.K
             try:
-                frame = self.producer.process(img, t, t_sigma_s) if t_sigma_s is not None else \
-                    self.producer.process(img, t)
+                frame = self.producer.process(img, t, t_sigma_s)
                 self.publish(frame)
                 self.published += 1
             except Exception as exc:  # a bad frame or a bus hiccup must not kill the camera

@@ -130,6 +130,27 @@ def open_start_gate(path, epoch: float) -> float:
     return float(epoch)
 
 
+class GateWaiters:
+    """The ingestor processes whose status says they wait at the start gate ``path`` (``waiting_for_start``),
+    as (service, instance); :meth:`see` takes status maps (from Zenoh's thread)."""
+
+    def __init__(self, path):
+        self.path = str(path)
+        self._seen: set[tuple[str, str]] = set()
+
+    def see(self, status: dict | None) -> None:
+        if isinstance(status, dict) and status.get("waiting_for_start") == self.path:
+            self._seen.add((str(status.get("service")), str(status.get("instance"))))
+
+    def __len__(self) -> int:
+        return len(self._seen)
+
+    def missing(self, instances: dict[str, int]) -> dict[str, int]:
+        """Service name -> how many more of its processes must wait, of ``instances`` (name -> count)."""
+        have = [svc for svc, _ in list(self._seen)]
+        return {name: n - have.count(name) for name, n in instances.items() if have.count(name) < n}
+
+
 def wait_for_gate_waiters(session, site: str, path, instances: dict[str, int], *, timeout_s: float = 120.0,
                           stop=None) -> None:
     """Block until the ingestors waiting on the start gate ``path`` say so in their status: ``instances``
@@ -138,23 +159,14 @@ def wait_for_gate_waiters(session, site: str, path, instances: dict[str, int], *
     from ..bus import keys
     from ..bus.service import decode_status
 
-    waiting: set[tuple[str, str]] = set()
-
-    def on_status(sample):
-        st = decode_status(sample.payload.to_bytes())
-        if st and st.get("waiting_for_start") == str(path):
-            waiting.add((str(st.get("service")), str(st.get("instance"))))
-
-    def missing() -> dict[str, int]:
-        have = [svc for svc, _ in list(waiting)]
-        return {name: n - have.count(name) for name, n in instances.items() if have.count(name) < n}
-
-    sub = session.declare_subscriber(keys.status(site), on_status)
+    waiters = GateWaiters(path)
+    sub = session.declare_subscriber(keys.status(site), lambda s: waiters.see(decode_status(s.payload.to_bytes())))
     try:
         deadline = time.monotonic() + timeout_s
-        while missing():
+        while waiters.missing(instances):
             if time.monotonic() > deadline or (stop is not None and stop()):
-                raise TimeoutError(f"start gate {path}: still waiting for {missing()} after {timeout_s:.0f} s")
+                raise TimeoutError(f"start gate {path}: still waiting for {waiters.missing(instances)} after "
+                                   f"{timeout_s:.0f} s")
             time.sleep(0.05)
     finally:
         sub.undeclare()
