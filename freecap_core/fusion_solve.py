@@ -23,6 +23,7 @@ never the wall clock), and :class:`SolveStats` says who converged.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -43,6 +44,23 @@ _INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 0]] = 1.0
 _INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 1]] = -1.0
 _ABS_INCIDENCE_T = np.abs(_INCIDENCE).T  # (24, NL): a link's block adds to both joints' diagonal blocks
 _N = 3 * NUM_JOINTS
+
+
+def _block_index(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Flat positions (len(rows) * 9,) in a row-major (72, 72) matrix of the 3x3 blocks (rows[k], cols[k]),
+    block by block, each row-major: ``H.reshape(-1)[_block_index(r, c)] = blocks.reshape(-1)`` writes blocks
+    (K, 3, 3) where ``H.reshape(24, 3, 24, 3)[r[k], :, c[k], :] = blocks[k]`` would."""
+    a = np.arange(3)
+    return ((3 * rows[:, None, None] + a[None, :, None]) * _N + 3 * cols[:, None, None] + a[None, None, :]).reshape(-1)
+
+
+_JOINTS = np.arange(NUM_JOINTS)
+#: flat positions of the diagonal blocks, of the links' (a, b) and (b, a) blocks (:func:`_block_index`)
+_DIAG_AT = _block_index(_JOINTS, _JOINTS)
+_LINK_AB_AT = _block_index(LINKS[:, 0], LINKS[:, 1])
+_LINK_BA_AT = _block_index(LINKS[:, 1], LINKS[:, 0])
+#: the main diagonal of a flattened (72, 72) matrix
+_DIAG_ELEMENTS = np.arange(_N) * (_N + 1)
 #: The hinges whose bend is limited, as (root, hinge, end) joints, left then right: knees (hip, knee,
 #: ankle), elbows (shoulder, elbow, wrist), ankles (knee, ankle, foot), wrists (elbow, wrist, hand).
 #: With the two bone lengths l1, l2 held by the links, a bend theta (0 = straight) gives
@@ -53,6 +71,10 @@ HINGES = np.array([[1, 4, 7], [2, 5, 8], [16, 18, 20], [17, 19, 21],
 #: The hinge kinds in :data:`HINGES` order (each appears left, right).
 HINGE_KINDS = ("knee", "knee", "elbow", "elbow", "ankle", "ankle", "wrist", "wrist")
 NUM_HINGES = len(HINGES)
+#: flat positions of the hinges' (root, end) and (end, root) blocks: no link joins a root and its end, so these
+#: blocks are empty before the hinges are added
+_HINGE_RC_AT = _block_index(HINGES[:, 0], HINGES[:, 2])
+_HINGE_CR_AT = _block_index(HINGES[:, 2], HINGES[:, 0])
 
 
 def hinge_distance(l1, l2, bend_rad) -> np.ndarray:
@@ -75,13 +97,47 @@ def hinge_bend(x: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class CameraObservations:
+    """The observed (person, joint, camera) entries of a :class:`CamStack`, M of them, in (person, joint,
+    camera) order, with the camera and pixel values each needs gathered once (they do not change while
+    the solve iterates): person p (M,) and joint j (M,) indices; R (M, 3, 3), t (M, 3), f2 (M, 2), c2 (M, 2)
+    of the observing camera; uv0 (M, 2) px, w (M,), sig0 (M,), floor (M,) px of the observation. ``slot``
+    (U,) the distinct ``p * 24 + j`` and ``starts`` (U,) where each one's run of entries begins.
+    """
+
+    p: np.ndarray
+    j: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    f2: np.ndarray
+    c2: np.ndarray
+    uv0: np.ndarray
+    w: np.ndarray
+    sig0: np.ndarray
+    floor: np.ndarray
+    slot: np.ndarray
+    starts: np.ndarray
+
+    @classmethod
+    def of(cls, st: CamStack) -> CameraObservations:
+        """Gather the entries where ``st.has`` is true."""
+        p, j, c = np.nonzero(np.moveaxis(st.has, 0, -1))  # row-major order: by person, joint, then camera
+        flat = p * NUM_JOINTS + j
+        starts = np.flatnonzero(np.r_[True, flat[1:] != flat[:-1]]) if len(flat) else np.zeros(0, np.int64)
+        return cls(p, j, st.R[c], st.t[c], st.f2[c], st.c2[c], st.uv0[c, p, j], st.w[c, p, j], st.sig0[c, j],
+                   st.floor[c, j], flat[starts], starts)
+
+
+@dataclass(frozen=True)
 class CamStack:
     """The cameras of one frame stacked for vectorised terms (C cameras, P people).
 
     R (C, 3, 3) R_cam_from_world, t (C, 3), f2 (C, 2) focal lengths (fx, fy) px, c2 (C, 2)
     principal point px, uv0 (C, P, 24, 2) px (0 where unobserved), w (C, P, 24), has
     (C, P, 24) observed and used, sig0 (C, 24) the pixel-std factor per joint
-    (f * camera_sigma_m * extremity * quality), floor (C, 24) its floor in px.
+    (f * camera_sigma_m * extremity * quality), floor (C, 24) its floor in px. ``observations``: the
+    entries where ``has`` is true (:class:`CameraObservations`), gathered on first use; the camera terms
+    are computed on those only, so their cost grows with the observations, not with C x P x 24.
     """
 
     R: np.ndarray
@@ -93,6 +149,11 @@ class CamStack:
     has: np.ndarray
     sig0: np.ndarray
     floor: np.ndarray
+
+    @cached_property
+    def observations(self) -> CameraObservations:
+        """The entries where ``has`` is true, gathered once (the camera terms are computed on those only)."""
+        return CameraObservations.of(self)
 
     def rows(self, idx: np.ndarray) -> CamStack:
         """The same cameras for the people ``idx`` only."""
@@ -114,29 +175,31 @@ def data_terms(x, L, wL, st: CamStack | None, cauchy_k: float, with_cost: bool =
     cost = 0.5 * np.sum(wL * np.sum(dL * dL, -1), -1) if with_cost else None
     if st is None:
         return H, g, cost
-    pc = x[None] @ np.swapaxes(st.R, -1, -2)[:, None] + st.t[:, None, None, :]  # (C, P, 24, 3)
-    z = pc[..., 2]
-    ok = st.has & (z > 0.1)
+    ob = st.observations
+    if len(ob.p) == 0:
+        return H, g, cost
+    pc = (ob.R @ x[ob.p, ob.j][:, :, None])[..., 0] + ob.t  # (M, 3) camera frame
+    z = pc[:, 2]
+    ok = z > 0.1
     zs = np.where(ok, z, 1.0)
-    ab = pc[..., :2] / zs[..., None]  # (C, P, 24, 2) normalised image coordinates
-    f2 = st.f2[:, None, None, :]  # (C, 1, 1, 2)
-    sig = np.maximum(st.sig0[:, None] / np.maximum(zs, 0.1), st.floor[:, None])  # (C, P, 24) px
-    r = (f2 * ab + st.c2[:, None, None, :] - st.uv0) * (ok / sig)[..., None]  # normalised residuals
-    # rows of d(u, v)/dx / sig: (f / z) (R_row - (x_c / z) R_2) / sig, (C, P, 24, 2, 3)
-    B = (f2 / (zs * sig)[..., None])[..., None] * (st.R[:, None, None, :2] - ab[..., None] * st.R[:, None, None, None, 2])
+    ab = pc[:, :2] / zs[:, None]  # (M, 2) normalised image coordinates
+    sig = np.maximum(ob.sig0 / np.maximum(zs, 0.1), ob.floor)  # (M,) px
+    r = (ob.f2 * ab + ob.c2 - ob.uv0) * (ok / sig)[:, None]  # (M, 2) normalised residuals
+    # rows of d(u, v)/dx / sig: (f / z) (R_row - (x_c / z) R_2) / sig, (M, 2, 3)
+    B = (ob.f2 / (zs * sig)[:, None])[..., None] * (ob.R[:, :2] - ab[..., None] * ob.R[:, None, 2])
     r2 = np.sum(r * r, -1)
     k2 = cauchy_k**2
     irls = 1.0 / (1.0 + r2 / k2)  # Cauchy weights
-    w = np.where(ok, st.w * irls, 0.0)
+    w = np.where(ok, ob.w * irls, 0.0)
     if with_cost:
-        cost = cost + 0.5 * np.sum(np.where(ok, st.w * k2 * np.log1p(r2 / k2), 0.0), axis=(0, 2))
-    # sum over cameras and (u, v) rows as one (P, 24, 3, 2C) @ (P, 24, 2C, 3) product
-    C, P = B.shape[:2]
-    Bs = np.moveaxis(B, 0, 2).reshape(P, NUM_JOINTS, 2 * C, 3)
-    wB = np.moveaxis(B * w[..., None, None], 0, 2).reshape(P, NUM_JOINTS, 2 * C, 3)
-    wr = np.moveaxis(r * w[..., None], 0, 2).reshape(P, NUM_JOINTS, 2 * C, 1)
-    H = H + np.swapaxes(wB, -1, -2) @ Bs
-    g = g + (np.swapaxes(Bs, -1, -2) @ wr)[..., 0]
+        cost = cost + 0.5 * np.bincount(ob.p, weights=np.where(ok, ob.w * k2 * np.log1p(r2 / k2), 0.0),
+                                        minlength=len(x))
+    # each observation's block w B^T B and gradient B^T w r, summed over the cameras of each (person, joint)
+    wB = B * w[:, None, None]
+    Hc = np.add.reduceat((np.swapaxes(wB, -1, -2) @ B).reshape(-1, 9), ob.starts)
+    gc = np.add.reduceat((np.swapaxes(wB, -1, -2) @ r[..., None])[..., 0], ob.starts)
+    H.reshape(-1, 9)[ob.slot] += Hc
+    g.reshape(-1, 3)[ob.slot] += gc
     return H, g, cost
 
 
@@ -211,17 +274,16 @@ class FusionObjective:
                 WF = wF[..., None, None] * (uF[..., :, None] * uF[..., None, :])  # (P, 8, 3, 3)
                 diag[:, rc] += WF
                 diag[:, ra] += WF
-                flex = (ra, rc, np.moveaxis(-WF, 1, 0))
-        H = np.zeros((P, NUM_JOINTS, 3, NUM_JOINTS, 3))
-        jd = np.arange(NUM_JOINTS)
-        H[:, jd, :, jd, :] = np.moveaxis(diag, 1, 0)
-        nW = np.moveaxis(-Wb, 1, 0)  # (NL, P, 3, 3), symmetric blocks
-        H[:, la, :, lb, :] = nW
-        H[:, lb, :, la, :] = nW
+                flex = -WF.reshape(P, NUM_HINGES * 9)
+        # the dense (P, 72, 72) matrix, its blocks written at precomputed flat positions (one write per kind)
+        H = np.zeros((P, _N * _N))
+        H[:, _DIAG_AT] = diag.reshape(P, NUM_JOINTS * 9)
+        nW = -Wb.reshape(P, NUM_LINKS * 9)  # symmetric blocks
+        H[:, _LINK_AB_AT] = nW
+        H[:, _LINK_BA_AT] = nW
         if flex is not None:  # root-end pairs are no links: their off-diagonal blocks are empty before
-            ra, rc, nF = flex
-            H[:, ra, :, rc, :] += nF
-            H[:, rc, :, ra, :] += nF
+            H[:, _HINGE_RC_AT] = flex
+            H[:, _HINGE_CR_AT] = flex
         return cost, H.reshape(P, _N, _N), g.reshape(P, _N)
 
 
@@ -253,15 +315,18 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
         return x, SolveStats(iters, conv, np.zeros(0))
     E, H, g = objective.system(x)
     active = np.arange(P)
+    sub = objective  # the objective of the active people, cut again only when some of them stop
+    still = np.ones(P, bool)  # which of the previous iteration's active people are still active
     for _ in range(max_iterations):
         if len(active) == 0:
             break
         every = len(active) == P
-        sub = objective if every else objective.rows(active)
-        Ha, ga, Ea, xa, la = (H, g, E, x, lam) if every else (H[active], g[active], E[active], x[active], lam[active])
-        dg = np.maximum(np.diagonal(Ha, axis1=1, axis2=2), 1e-9)  # (A, 72)
-        A = Ha.copy()
-        A[:, np.arange(_N), np.arange(_N)] += la[:, None] * dg
+        if len(sub.L) != len(active):
+            sub = sub.rows(np.flatnonzero(still))
+        A, ga, Ea, xa, la = (H.copy(), g, E, x, lam) if every else (H[active], g[active], E[active], x[active], lam[active])
+        Af = A.reshape(len(active), _N * _N)
+        dg = np.maximum(Af[:, _DIAG_ELEMENTS], 1e-9)  # (A, 72) the diagonal of H
+        Af[:, _DIAG_ELEMENTS] += la[:, None] * dg
         step = spd_solve(A, ga)  # x_new = x - step, (H + lam D) step = g
         jn = np.linalg.norm(step.reshape(-1, NUM_JOINTS, 3), axis=-1).max(-1)  # largest joint move (A,)
         s = np.minimum(1.0, max_step_m / np.maximum(jn, 1e-12))
@@ -279,7 +344,10 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
         rho = dec / np.maximum(pred_dec, 1e-300)
         ia, ir = active[acc], active[~acc]
         la_acc, la_rej = la[acc], la[~acc]
-        x[ia], E[ia], H[ia], g[ia] = xt[acc], Et[acc], Ht[acc], gt[acc]
+        if every and len(ia) == P:  # every step taken: the trial's system is the new one
+            x, E, H, g = xt, Et, Ht, gt
+        else:
+            x[ia], E[ia], H[ia], g[ia] = xt[acc], Et[acc], Ht[acc], gt[acc]
         lam[ia] = la_acc * np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.clip(rho[acc], 0.0, 1.0) - 1.0) ** 3)
         nu[ia] = 2.0
         lam[ir] = la_rej * nu[ir]
@@ -288,9 +356,10 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
         small = jn < step_tol_m
         done = (acc & ((dec <= np.maximum(rel_tol * Ea, abs_tol)) | small)) | (~acc & small)
         conv[active[done]] = True
-        active = active[~done]
+        still = ~done
+        active = active[still]
     return x, SolveStats(iters, conv, E)
 
 
-__all__ = ["FusionObjective", "CamStack", "SolveStats", "solve_damped", "data_terms", "LINKS", "NUM_LINKS", "HINGES",
+__all__ = ["FusionObjective", "CamStack", "CameraObservations", "SolveStats", "solve_damped", "data_terms", "LINKS", "NUM_LINKS", "HINGES",
            "HINGE_KINDS", "NUM_HINGES", "hinge_distance", "hinge_bend"]
