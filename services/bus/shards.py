@@ -28,6 +28,8 @@ import threading
 import msgpack
 import numpy as np
 
+from freecap_core.frames import LidarPersons
+
 from . import keys, schema
 from .session import parse_alive
 
@@ -91,6 +93,15 @@ def rendezvous_weight(shard: int, track_id: int) -> int:
 def owner_of(track_id: int, shards) -> int:
     """The shard index (of the non-empty iterable ``shards``) owning ``track_id``."""
     return max(shards, key=lambda s: (rendezvous_weight(s, track_id), s))
+
+
+def lidar_subset(fr: LidarPersons, mask) -> LidarPersons:
+    """The persons ``mask`` (P,) bool of a LiDAR frame (same sensor, time and seq): a shard's part of it."""
+    def pick(a):
+        return None if a is None else a[mask]
+
+    return LidarPersons(fr.sensor_id, fr.t, fr.seq, fr.track_ids[mask], fr.joints[mask], fr.confidence[mask],
+                        pick(fr.centroids), pick(fr.body_pose), pick(fr.body_pose_sigma_rad))
 
 
 class ShardSet:

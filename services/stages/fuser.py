@@ -62,7 +62,7 @@ from ..bus import keys, schema
 from ..bus.inbox import Item
 from ..bus.service import Service
 from ..bus.session import BusConfig, LidarStreamEnd, add_bus_arguments, bus_config_from_args, declare_alive, parse_alive
-from ..bus.shards import ShardAnswer, ShardSet, encode_answer, parse_shard
+from ..bus.shards import ShardAnswer, ShardSet, encode_answer, lidar_subset, parse_shard
 
 #: Camera frames / estimates kept per camera (about 2 s at 30 fps).
 PER_CAMERA_BUFFER = 64
@@ -84,15 +84,6 @@ def _bounded_put(buf: collections.OrderedDict, key, value) -> None:
     buf[key] = value
     while len(buf) > PER_CAMERA_BUFFER:
         buf.popitem(last=False)
-
-
-def lidar_subset(fr: LidarPersons, mask) -> LidarPersons:
-    """The persons ``mask`` (P,) bool of a LiDAR frame (same sensor, time and seq)."""
-    def pick(a):
-        return None if a is None else a[mask]
-
-    return LidarPersons(fr.sensor_id, fr.t, fr.seq, fr.track_ids[mask], fr.joints[mask], fr.confidence[mask],
-                        pick(fr.centroids), pick(fr.body_pose), pick(fr.body_pose_sigma_rad))
 
 
 def empty_fused(t: float, seq: int) -> FusedPersons:
