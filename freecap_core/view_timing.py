@@ -13,7 +13,9 @@ the live fuser service; it knows no transport and no clock of its own.
 - **Max wait.** A queued LiDAR frame is released once every camera it waits for has passed it, or
   once ``now > since + max_wait_s``; ``since`` and ``now`` are on the caller's clock (offline: the
   stream's LiDAR time, ``since`` = the frame's own time; live: wall time of arrival). Frames are
-  released in queue order.
+  released in queue order. A caller that is behind (camera views received but not yet added) says when
+  the oldest of those arrived (``queued_since``): a frame's wait is then over only once that is past its
+  deadline too, so the views that came within the wait are fused however late the caller adds them.
 
 Example (one camera at 30 fps, a LiDAR frame at t = 1.0 s):
 
@@ -116,9 +118,14 @@ class ViewSelector:
         """Release the oldest waiting LiDAR frame now (a caller bounding its queue)."""
         return self._pending.popleft()[0]
 
-    def pop_ready(self, now: float, *, cameras: Collection[str] | None = None, final: bool = False) -> Iterator:
+    def pop_ready(self, now: float, *, cameras: Collection[str] | None = None, final: bool = False,
+                  queued_since: float | None = None) -> Iterator:
         """Release, in queue order, the waiting LiDAR frames that every camera of ``cameras`` (default:
-        all with views) has passed or whose wait is over at ``now``; ``final`` releases them all."""
+        all with views) has passed or whose wait is over at ``now``; ``final`` releases them all.
+        ``queued_since``: when (the caller's clock) the oldest camera view received but not yet added
+        arrived (None: none waits); a wait is over only once both ``now`` and that are past its deadline."""
+        if queued_since is not None:
+            now = min(now, queued_since)
         while self._pending:
             _, t, since = self._pending[0]
             cams = self._views if cameras is None else cameras

@@ -200,6 +200,21 @@ class Inbox:
         with self._cv:
             return list(self._lanes[lane].latest)
 
+    def oldest_arrival(self, lanes) -> float | None:
+        """The receive time (wall s) of the oldest item waiting in any of ``lanes``, or None when they are empty."""
+        with self._cv:
+            heads = []
+            for name in lanes:
+                ln = self._lanes[name]
+                if ln.policy == "fifo":
+                    if ln.fifo:
+                        heads.append(ln.fifo[0].t_recv)
+                elif ln.policy == "keyed":
+                    heads += [d[0].t_recv for d in ln.latest.values() if d]
+                else:
+                    heads += [i.t_recv for i in ln.latest.values()]
+            return min(heads) if heads else None
+
     def sizes(self) -> dict[str, int]:
         with self._cv:
             return {n: len(ln) for n, ln in self._lanes.items()}

@@ -72,6 +72,8 @@ STALE_CAMERA_S = 1.0
 SETTLE_S = 2.0
 #: A camera whose newest view is this close before a LiDAR frame (s, LiDAR clock) has passed it.
 PASSED_TOLERANCE_S = 1e-3
+#: The inbox lanes of the camera items (keypoint frames, estimates).
+CAMERA_LANES = ("estimate", "keypoints")
 
 
 def _usable(est: CameraEstimate) -> bool:
@@ -251,9 +253,12 @@ class FuserService(Service):
         return None if due is None else due + 1e-3
 
     def flush(self) -> None:
-        """Fuse the waiting LiDAR frames the live cameras have passed, or that waited ``wait_s``."""
+        """Fuse the waiting LiDAR frames the live cameras have passed, or that waited ``wait_s`` (counting only
+        once the camera items that arrived within the wait have been taken: a fuser that is behind still fuses
+        the cameras that came in time)."""
         now = time.time()
-        for fr, keep in self.views.pop_ready(now, cameras=self.live_cameras(now)):
+        queued = self.inbox.oldest_arrival(CAMERA_LANES)
+        for fr, keep in self.views.pop_ready(now, cameras=self.live_cameras(now), queued_since=queued):
             self._fuse(fr, keep)
 
     def views_for(self, fr: LidarPersons) -> list:

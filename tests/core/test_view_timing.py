@@ -109,3 +109,20 @@ def test_deadline_is_the_oldest_waiting_frames():
     sel.add("cam0", NS(estimate=NS(t_lidar=1.05)))
     assert list(sel.pop_ready(now=10.01)) == ["a"]  # cam0 passed 1.0, not 1.1
     assert sel.deadline() == 10.1 + 0.06
+
+
+def test_a_wait_runs_out_only_once_the_views_that_came_within_it_are_added():
+    # a caller behind its inbox: at now = 1.30 the frame's wait (since 1.0 + 0.12) is long over, but a view
+    # that arrived at 1.05 is still queued: the frame waits for it, and is released once the oldest queued
+    # view arrived after the deadline
+    sel = ViewSelector(history=6, max_wait_s=0.12)
+    sel.add("cam0", view("cam0", 0.98))
+    sel.add("cam1", view("cam1", 0.97))
+    sel.wait("F", t=1.0, since=1.0)
+    assert list(sel.pop_ready(1.30, queued_since=1.05)) == []
+    sel.add("cam0", view("cam0", 1.01))  # the queued view, taken
+    assert list(sel.pop_ready(1.31, queued_since=1.11)) == []  # the next queued one came in time too
+    assert list(sel.pop_ready(1.32, queued_since=1.13)) == ["F"]  # only later ones queued: the wait is over
+    assert times(sel.views_at(1.0)) == [("cam0", 0.98), ("cam0", 1.01), ("cam1", 0.97)]
+    sel.wait("G", t=1.1, since=1.1)
+    assert list(sel.pop_ready(1.30)) == ["G"]  # nothing queued: the wait runs on the clock alone

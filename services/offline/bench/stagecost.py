@@ -20,7 +20,7 @@ own Fuser and SmplSolver and decodes every camera message (today's fuser shards 
 Printed after the rows: per stage the least-squares fit of ``log ms = log k + a log people + b log cameras``
 (``cost ∝ people^a × cameras^b``: linear or better means a, b <= 1), and per shard count how a shard's cost
 compares with an n-th of one process's (``shard / (one / n)``: 1 when a shard's cost is independent of how
-many shards there are, above 1 by the work each shard repeats).
+many shards there are, above 1 by the work each shard repeats) and the shards' summed cost over one process's.
 
 Default: 10/20/30 people x 4/8/16 cameras, 3-s scenes (30 LiDAR frames; 3-6 minutes on a 2-core machine);
 ``--quick``: 10 x 4, 20 x 4, 10 x 8, 2-s scenes. ``--json`` prints ``{"rows": [...], "fit": {...},
@@ -181,14 +181,17 @@ def fit_growth(rows: list[dict]) -> dict:
 
 
 def shard_ratios(rows: list[dict]) -> dict:
-    """Per shard count n: per row, the largest shard's cost over an n-th of the one-process cost (fuser +
-    solver + decode): 1 when a shard's cost does not depend on n."""
+    """Per shard count n, per row: ``total``, the shards' cost summed over the one-process cost (fuser + solver +
+    decode; 1 when splitting repeats no work), ``largest``, the largest shard's over an n-th of the one-process
+    cost (also above 1 where the persons split unevenly), and ``decode_share``, the largest shard's decoding over
+    its cost (work every shard repeats)."""
     out: dict = {}
     for r in rows:
         one = r["fuser_ms"] + r["solver_ms"] + r["decode_ms"]
         for count, s in r["shards"].items():
             out.setdefault(count, []).append({"persons": r["persons"], "cameras": r["cameras"],
-                                              "ratio": round(s["largest_shard_ms"] / (one / int(count)), 2),
+                                              "total": round(s["stage_ms"] / one, 2),
+                                              "largest": round(s["largest_shard_ms"] / (one / int(count)), 2),
                                               "decode_share": round(max(p["decode_ms"] for p in s["shard"])
                                                                     / s["largest_shard_ms"], 2)})
     return out
@@ -237,6 +240,7 @@ def main(args) -> int:
     for name, f in fit.items():
         print(f"{name}: cost ∝ people^{f['a']} × cameras^{f['b']} (k {f['k']} ms)")
     for count, per in ratios.items():
-        print(f"{count} shards: largest shard / (one process / {count}) = "
-              + ", ".join(f"{p['persons']}x{p['cameras']} {p['ratio']} (decode {p['decode_share']:.0%})" for p in per))
+        print(f"{count} shards: shards summed / one process, largest shard / (one process / {count}), its decoding: "
+              + ", ".join(f"{p['persons']}x{p['cameras']} {p['total']}, {p['largest']}, {p['decode_share']:.0%}"
+                          for p in per))
     return 0

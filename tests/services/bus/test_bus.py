@@ -39,6 +39,25 @@ def test_fifo_lane_keeps_newest_and_counts_drops():
     assert c.get("dropped", "lidar/lidar0") == 2 and c.get("in", "lidar/lidar0") == 5
 
 
+def test_oldest_arrival_is_the_head_of_the_named_lanes():
+    box = Inbox(Counters(), source_of_key)
+    box.add_lane("estimate", policy="fifo", maxlen=8)
+    box.add_lane("keypoints", policy="keyed", maxlen=8)
+    box.add_lane("lidar", policy="fifo", maxlen=8, priority=-1)
+    assert box.oldest_arrival(("estimate", "keypoints")) is None
+    box.put("lidar", keys.lidar_persons("default", "lidar0"), b"L")
+    assert box.oldest_arrival(("estimate", "keypoints")) is None  # other lanes do not count
+    box.put("keypoints", keys.camera_keypoints("default", "cam0"), b"k0")
+    box.put("estimate", keys.camera_estimate("default", "cam0"), b"e0")
+    first = box.oldest_arrival(("estimate", "keypoints"))
+    assert first is not None and first <= box.oldest_arrival(("estimate",))
+    assert box.get(timeout=0).payload == b"L"
+    assert box.get(timeout=0).payload == b"k0"  # the oldest camera item gone: the next one's arrival
+    assert box.oldest_arrival(("estimate", "keypoints")) == box.oldest_arrival(("estimate",)) >= first
+    box.get(timeout=0)
+    assert box.oldest_arrival(("estimate", "keypoints")) is None
+
+
 def test_latest_lane_is_latest_wins_per_source_and_priorities_order_lanes():
     c = Counters()
     box = Inbox(c, source_of_key)

@@ -28,7 +28,7 @@ def test_every_lidar_frame_is_fused_with_views_and_the_shards_split_its_persons(
         assert len(shards) == int(count)
         assert sum(s["persons_per_frame"] for s in shards) == pytest.approx(row["persons_per_frame"], abs=0.02)
     ratios = shard_ratios([{"persons": 4, "cameras": 2, **row}])
-    assert set(ratios) == {"2", "3"} and all(r["ratio"] > 0 for r in ratios["2"])
+    assert set(ratios) == {"2", "3"} and all(r["total"] > 0 and r["largest"] > 0 for r in ratios["2"])
 
 
 def test_growth_fit_recovers_linear_costs():
