@@ -122,10 +122,28 @@ class CameraObservations:
     def of(cls, st: CamStack) -> CameraObservations:
         """Gather the entries where ``st.has`` is true."""
         p, j, c = np.nonzero(np.moveaxis(st.has, 0, -1))  # row-major order: by person, joint, then camera
-        flat = p * NUM_JOINTS + j
-        starts = np.flatnonzero(np.r_[True, flat[1:] != flat[:-1]]) if len(flat) else np.zeros(0, np.int64)
+        slot, starts = _runs(p, j)
         return cls(p, j, st.R[c], st.t[c], st.f2[c], st.c2[c], st.uv0[c, p, j], st.w[c, p, j], st.sig0[c, j],
-                   st.floor[c, j], flat[starts], starts)
+                   st.floor[c, j], slot, starts)
+
+    def rows(self, idx: np.ndarray, num_persons: int) -> CameraObservations:
+        """The entries of the people ``idx`` (of ``num_persons``), renumbered 0..len(idx)-1 in that order."""
+        new = np.full(num_persons, -1)
+        new[idx] = np.arange(len(idx))
+        q = new[self.p]
+        keep = np.flatnonzero(q >= 0)
+        keep = keep[np.argsort(q[keep], kind="stable")]  # by the new person order, then joint and camera
+        p, j = q[keep], self.j[keep]
+        slot, starts = _runs(p, j)
+        return CameraObservations(p, j, self.R[keep], self.t[keep], self.f2[keep], self.c2[keep], self.uv0[keep],
+                                  self.w[keep], self.sig0[keep], self.floor[keep], slot, starts)
+
+
+def _runs(p: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct ``p * 24 + j`` (U,) of entries sorted by them, and where each one's run starts (U,)."""
+    flat = p * NUM_JOINTS + j
+    starts = np.flatnonzero(np.r_[True, flat[1:] != flat[:-1]]) if len(flat) else np.zeros(0, np.int64)
+    return flat[starts], starts
 
 
 @dataclass(frozen=True)
@@ -156,9 +174,12 @@ class CamStack:
         return CameraObservations.of(self)
 
     def rows(self, idx: np.ndarray) -> CamStack:
-        """The same cameras for the people ``idx`` only."""
-        return CamStack(self.R, self.t, self.f2, self.c2, self.uv0[:, idx], self.w[:, idx], self.has[:, idx],
-                        self.sig0, self.floor)
+        """The same cameras for the people ``idx`` only (their observations cut from this stack's, when gathered)."""
+        out = CamStack(self.R, self.t, self.f2, self.c2, self.uv0[:, idx], self.w[:, idx], self.has[:, idx],
+                       self.sig0, self.floor)
+        if "observations" in self.__dict__:
+            out.__dict__["observations"] = self.observations.rows(np.asarray(idx), self.has.shape[1])
+        return out
 
 
 def data_terms(x, L, wL, st: CamStack | None, cauchy_k: float, with_cost: bool = False):
