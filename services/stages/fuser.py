@@ -248,9 +248,13 @@ class FuserService(Service):
         self.flush()
 
     def next_deadline(self) -> float | None:
-        """The oldest waiting LiDAR frame's wait ends then (plus 1 ms: ``pop_ready`` releases once it is past)."""
+        """The oldest waiting LiDAR frame's wait ends then (plus 1 ms: ``pop_ready`` releases once it is past);
+        None while camera items that arrived before then are queued (taking them flushes, see :meth:`flush`)."""
         due = self.views.deadline()
-        return None if due is None else due + 1e-3
+        if due is None:
+            return None
+        queued = self.inbox.oldest_arrival(CAMERA_LANES)
+        return None if queued is not None and queued <= due else due + 1e-3
 
     def flush(self) -> None:
         """Fuse the waiting LiDAR frames the live cameras have passed, or that waited ``wait_s`` (counting only
