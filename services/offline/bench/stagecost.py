@@ -22,8 +22,8 @@ Printed after the rows: per stage the least-squares fit of ``log ms = log k + a 
 compares with an n-th of one process's (``shard / (one / n)``: 1 when a shard's cost is independent of how
 many shards there are, above 1 by the work each shard repeats) and the shards' summed cost over one process's.
 
-Default: 10/20/30 people x 4/8/16 cameras, 3-s scenes (30 LiDAR frames; 3-6 minutes on a 2-core machine);
-``--quick``: 10 x 4, 20 x 4, 10 x 8, 2-s scenes. ``--json`` prints ``{"rows": [...], "fit": {...},
+Default: 10/20/30 people x 4/8/16 cameras, 3-s scenes (30 LiDAR frames; under 3 minutes on the shared 2-core
+machine at load 12); ``--quick``: 10 x 4, 20 x 4, 10 x 8 on 2-s scenes (under a minute). ``--json`` prints ``{"rows": [...], "fit": {...},
 "shards": {...}}``. The figures are CPU time: on a loaded machine they still grow (caches, frequency), so say
 the load with them.
 """
