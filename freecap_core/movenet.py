@@ -24,7 +24,9 @@ never timed) until a tile pass finds more; 6 people then cost one frame pass per
 entering is found within ``tile_recheck_frames`` frames. Then each box is refined top-down
 with the single-person model when one is configured (``refine``), its keypoints averaged with the
 multipose ones where both found them (``refine_weight``: the two models' frame-to-frame errors are
-partly independent, so the average jitters less than either; docs/real-video.md).
+partly independent, so the average jitters less than either; docs/real-video.md). Where the two disagree by
+more than ``refine_agreement`` of the person's size, the crop model has found another body part or a
+neighbour in its crop (two people overlapping): the multipose keypoint is kept (:func:`combine_refined`).
 
 Result: :class:`~freecap_core.pose2d.Pose2DResult`, COCO-17 keypoints in image px (pixel centres,
 NaN where the score is <= ``min_score``), boxes x0, y0, x1, y1 px.
@@ -59,7 +61,12 @@ class MoveNetConfig:
     max_persons caps the people of one frame; refine_weight: a refined keypoint is
     ``refine_weight * refined + (1 - refine_weight) * multipose`` where both models found it (1: the refined
     one alone; the two models' frame-to-frame errors are partly independent, so their average jitters less
-    than either); tile_recheck_frames: with a :class:`TileSchedule`, the frames
+    than either); refine_agreement: a refined keypoint farther than this fraction of the person's size (the
+    diagonal of its multipose keypoints' box) from the multipose one is taken for another body part or person
+    and the multipose keypoint is kept (0.1: on one person alone 99 % of the two models' keypoints agree within
+    0.08-0.09, median 0.02; two overlapping people push 2-7 % of them past it, where the crop model is the
+    worse of the two 65-82 % of the time; lower: more keypoints fall back to multipose; 0 or below: no check);
+    tile_recheck_frames: with a :class:`TileSchedule`, the frames
     between tile passes while they find no one more (1: every full frame; raise: cheaper for crowds of exactly
     6, slower to notice a 7th); threads / providers: onnxruntime's."""
 
@@ -77,6 +84,7 @@ class MoveNetConfig:
     max_persons: int = 32
     tile_recheck_frames: int = 30
     refine_weight: float = 0.5
+    refine_agreement: float = 0.1
     intra_op_threads: int = 1
     inter_op_threads: int = 1
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
@@ -162,6 +170,43 @@ def decode_single(out: np.ndarray, *, center: np.ndarray, side: np.ndarray, min_
     miss = ~(sc > min_score)
     kp[miss] = np.nan
     return kp, np.where(miss, 0.0, sc)
+
+
+def combine_refined(kp: np.ndarray, sc: np.ndarray, rk: np.ndarray, rs: np.ndarray, *, weight: float,
+                    agreement: float) -> tuple[np.ndarray, np.ndarray]:
+    """The multipose keypoints ``kp`` (D, 17, 2) px, scores ``sc`` (D, 17) and the single-person refinement of each
+    person ``rk``, ``rs`` (same shapes) -> the keypoints and scores kept (new arrays).
+
+    A refinement whose mean score is below half the multipose one lost the person: its multipose keypoints are
+    kept. Otherwise each keypoint is ``weight * refined + (1 - weight) * multipose`` where both models found it
+    (the refined one where only it did), except where the two are farther apart than ``agreement`` x the
+    person's size (the diagonal of the box of its multipose keypoints): there the crop model found another body
+    part or a neighbour caught in its crop, and the multipose keypoint (and score) is kept.
+
+    >>> kp = np.zeros((1, 17, 2)); kp[0, :, 0] = np.arange(17) * 10.0   # a person 160 px wide
+    >>> rk = kp + 4.0; rk[0, 3] = (300.0, 0.0)                           # joint 3 jumps 270 px away
+    >>> out, _ = combine_refined(kp, np.ones((1, 17)), rk, np.ones((1, 17)), weight=0.5, agreement=0.1)
+    >>> out[0, 2].tolist(), out[0, 3].tolist()
+    ([22.0, 2.0], [30.0, 0.0])
+    """
+    kp, sc = np.array(kp, np.float64), np.array(sc, np.float64)
+    rk, rs = np.array(rk, np.float64), np.array(rs, np.float64)
+    if len(kp) == 0:
+        return kp, sc
+    better = rs.mean(axis=1) >= 0.5 * sc.mean(axis=1)  # a refinement that lost the person keeps multipose's
+    found = np.isfinite(kp).all(axis=2)
+    both = np.isfinite(rk).all(axis=2) & found
+    if agreement > 0:
+        lo = np.where(found[..., None], kp, np.inf).min(axis=1)
+        hi = np.where(found[..., None], kp, -np.inf).max(axis=1)
+        size = np.where(found.sum(axis=1) >= 2, np.linalg.norm(hi - lo, axis=1), np.inf)  # (D,) px
+        gap = np.linalg.norm(np.where(both[..., None], rk - kp, 0.0), axis=2)
+        far = both & (gap > agreement * size[:, None])
+        rk[far], rs[far] = kp[far], sc[far]
+    rk = np.where(both[..., None], weight * rk + (1 - weight) * kp, rk)
+    rs = np.where(both, weight * rs + (1 - weight) * sc, rs)
+    kp[better], sc[better] = rk[better], rs[better]
+    return kp, sc
 
 
 def merge_people(boxes: np.ndarray, scores: np.ndarray, overlap: float) -> np.ndarray:
@@ -341,12 +386,8 @@ class MoveNetPose:
         kp, sc, boxes, bs = self.detect(image_bgr, timings, schedule)
         if self._sp is not None and len(boxes):
             rk, rs = self.refine(image_bgr, _keypoint_boxes(kp, boxes), timings)
-            better = rs.mean(axis=1) >= 0.5 * sc.mean(axis=1)  # a refinement that lost the person keeps multipose's
-            w = self.config.refine_weight
-            both = np.isfinite(rk).all(axis=2) & np.isfinite(kp).all(axis=2)
-            rk = np.where(both[..., None], w * rk + (1 - w) * kp, rk)
-            rs = np.where(both, w * rs + (1 - w) * sc, rs)
-            kp[better], sc[better] = rk[better], rs[better]
+            kp, sc = combine_refined(kp, sc, rk, rs, weight=self.config.refine_weight,
+                                     agreement=self.config.refine_agreement)
         else:
             timings.update(pose_run=0.0)
         return Pose2DResult(keypoints=kp, scores=sc, boxes=boxes, box_scores=bs, timings_ms=timings)
@@ -363,5 +404,5 @@ def _keypoint_boxes(kp: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return out
 
 
-__all__ = ["MULTIPOSE_SLOTS", "MoveNetConfig", "MoveNetPose", "TileSchedule", "decode_multipose", "decode_single", "letterbox_size",
+__all__ = ["MULTIPOSE_SLOTS", "MoveNetConfig", "MoveNetPose", "TileSchedule", "combine_refined", "decode_multipose", "decode_single", "letterbox_size",
            "merge_people", "tile_windows"]

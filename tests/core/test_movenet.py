@@ -17,7 +17,14 @@ from onnx import TensorProto, helper
 import services.offline
 from freecap_core.errors import ModelError
 from freecap_core.model_contract import image_input, load_session, shipped_model, to_model_input
-from freecap_core.movenet import MULTIPOSE_SLOTS, MoveNetConfig, MoveNetPose, merge_people, tile_windows
+from freecap_core.movenet import (
+    MULTIPOSE_SLOTS,
+    MoveNetConfig,
+    MoveNetPose,
+    combine_refined,
+    merge_people,
+    tile_windows,
+)
 from freecap_core.pose2d import CameraPose2D
 from services.commands.models import crowd_frame
 
@@ -103,6 +110,42 @@ def test_refined_keypoints_average_with_the_multipose_ones():
     np.testing.assert_allclose(got[0.5].keypoints[both], 0.5 * (got[1.0].keypoints[both] + got[0.0].keypoints[both]),
                                atol=1e-9)
     assert np.abs(got[1.0].keypoints[both] - got[0.0].keypoints[both]).max() > 0.5  # the models do differ
+
+
+def test_a_refined_keypoint_on_a_neighbour_keeps_the_multipose_one():
+    """Two overlapping people: the crop model of person 0 puts its head and left arm on person 1, standing 0.5 of
+    a body to the right (what MoveNet lightning does on pose2sim's Demo_MultiPerson, docs/real-video.md). Those
+    keypoints keep the multipose ones; the others are averaged; a lost refinement keeps multipose's."""
+    rng = np.random.default_rng(3)
+    body = np.stack([rng.uniform(0, 200, 17), rng.uniform(0, 400, 17)], axis=1)  # a person ~450 px in size
+    kp = np.stack([body, body + (220.0, 0.0)])                                    # (2, 17, 2), person 1 to the right
+    sc = np.full((2, 17), 0.6)
+    rk = kp + rng.normal(0, 3.0, kp.shape)                                        # the two models agree within px
+    jumped = [0, 1, 2, 5, 7, 9]
+    rk[0, jumped] = kp[1, jumped]                                                 # ... but these went to person 1
+    rs = np.full((2, 17), 0.7)
+    out, out_sc = combine_refined(kp, sc, rk, rs, weight=0.5, agreement=0.1)
+    rest = np.setdiff1d(np.arange(17), jumped)
+    np.testing.assert_allclose(out[0, jumped], kp[0, jumped])
+    np.testing.assert_allclose(out_sc[0, jumped], sc[0, jumped])
+    np.testing.assert_allclose(out[0, rest], 0.5 * (kp[0, rest] + rk[0, rest]))
+    np.testing.assert_allclose(out[1], 0.5 * (kp[1] + rk[1]))
+    np.testing.assert_allclose(out_sc[1], 0.65)
+    no_check, _ = combine_refined(kp, sc, rk, rs, weight=0.5, agreement=0.0)     # the plain average
+    np.testing.assert_allclose(no_check, 0.5 * (kp + rk))
+    lost, _ = combine_refined(kp, sc, rk, np.full((2, 17), 0.2), weight=0.5, agreement=0.1)
+    np.testing.assert_allclose(lost, kp)                                          # mean score < half multipose's
+    assert combine_refined(kp[:0], sc[:0], rk[:0], rs[:0], weight=0.5, agreement=0.1)[0].shape == (0, 17, 2)
+
+
+def test_a_keypoint_only_the_refinement_found_is_taken():
+    kp = np.tile(np.stack([np.arange(17) * 10.0, np.zeros(17)], axis=1), (1, 1, 1))
+    sc = np.full((1, 17), 0.5)
+    kp[0, 4], sc[0, 4] = np.nan, 0.0
+    rk, rs = kp + 1.0, np.full((1, 17), 0.5)
+    rk[0, 4] = (500.0, 0.0)  # far from everything, but multipose has no keypoint 4 to compare with
+    out, _ = combine_refined(kp, sc, rk, rs, weight=0.5, agreement=0.1)
+    assert out[0, 4].tolist() == [500.0, 0.0]
 
 
 def test_camera_pose2d_takes_movenet(movenet):
