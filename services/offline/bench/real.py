@@ -21,15 +21,18 @@ trial and per camera C:
   was built from, and ``ref_err_px``, the median distance in camera C between the stand-in projected
   with C's reference calibration (its lens distortion included) and C's own 2D keypoints.
 - **Reference association**: in each frame of C, the stand-in people projected into C and assigned to
-  C's detections (Hungarian; cost = median keypoint distance / person size, accepted below 0.25).
+  C's detections (Hungarian; cost = median keypoint distance / person size, accepted below 0.25). A pair
+  whose detection a stand-in person without a detection of its own explains within ``REF_TIE`` (1.5) x its
+  cost is *unsure* (C sees two people one behind the other as one detection): it is not scored.
 - **Matcher** (``freecap_core.matching.CameraMatcher``, default ``MatchingConfig``) fed C's keypoints
   at 60 fps without its pose, once with its reference K (``k_given``) and once without. The clip is
   played ``--loops`` times forwards, backwards, forwards... (default 3: 5 s; the matcher needs
   about a second to commit) with time increasing; the first ``WARMUP_S`` are not scored.
 
 Rows (one per video, camera, K given / not): ``persons`` (most stand-in people in a frame),
-``accuracy`` (% of reference pairs the matcher reported, after the warm-up; ``false_matches`` % of its
-matches that are not reference pairs), ``rot_err_deg`` / ``center_err_cm`` (median over scored frames
+``accuracy`` (% of reference pairs the matcher reported, after the warm-up, the unsure ones left out;
+``false_matches`` % of its matches that are not reference pairs; ``accuracy_all`` the same over every reference
+pair, the unsure ones too; ``ref_unsure_pct`` % of reference pairs that are unsure), ``rot_err_deg`` / ``center_err_cm`` (median over scored frames
 of the matcher's camera pose against the reference), ``floor_rot_deg`` / ``floor_center_cm`` (one
 least-squares fit, Huber loss 5 px, with the true association over every frame: what the 2D keypoints
 and the stand-in allow at best; without K the focal length is fitted too), ``focal_err_pct``
@@ -58,6 +61,7 @@ FPS = 60.0
 LIDAR_EVERY = 3
 OK_WRONG_DEG = 5.0  # a frame reported ok this far off in rotation is "confidently wrong" (as in bench matching)
 ASSOC_GATE = 0.25
+REF_TIE = 1.5  # a free stand-in person this close to a detection's assigned cost makes the pair unsure
 
 
 def _progress(msg: str) -> None:
@@ -167,13 +171,19 @@ def stand_in(cams, kps, scs, frames):
 
 
 def reference_pairs(cam, people, kp2d, sc2d):
-    """(track id, detection) pairs of one frame of camera ``cam`` and their keypoint errors, px."""
+    """The reference association of one frame of camera ``cam``: (pairs, their keypoint errors px, unsure).
+
+    ``pairs``: (track id, detection) assigned by the Hungarian algorithm on the cost median keypoint distance /
+    person size (below ``ASSOC_GATE``). ``unsure``: the pairs whose detection a stand-in person left without a
+    detection of its own explains within ``REF_TIE`` x of the assigned person's cost -- one detection where the
+    camera sees two people one behind the other (MoveNet finds one of them, or one body made of both): the
+    reference cannot tell whose it is, so the benchmark scores neither answer (``ref_unsure_pct``)."""
     import cv2
     from scipy.optimize import linear_sum_assignment
 
     ids, X, _, _ = people
     if len(ids) == 0 or len(kp2d) == 0:
-        return [], []
+        return [], [], []
     cost = np.full((len(ids), len(kp2d)), 9.0)
     dist_px = np.full_like(cost, np.nan)
     rvec = cv2.Rodrigues(cam.R)[0]
@@ -192,7 +202,11 @@ def reference_pairs(cam, people, kp2d, sc2d):
             cost[p, d], dist_px[p, d] = np.median(e) / max(size, 1.0), np.median(e)
     r, c = linear_sum_assignment(cost)
     good = cost[r, c] < ASSOC_GATE
-    return [(int(ids[a]), int(b)) for a, b in zip(r[good], c[good])], list(dist_px[r[good], c[good]])
+    r, c = r[good], c[good]
+    pairs = [(int(ids[a]), int(b)) for a, b in zip(r, c)]
+    free = np.setdiff1d(np.arange(len(ids)), r)  # stand-in people with no detection of their own
+    unsure = [pair for pair, a, b in zip(pairs, r, c) if len(free) and cost[free, b].min() < REF_TIE * cost[a, b]]
+    return pairs, list(dist_px[r, c]), unsure
 
 
 # --------------------------------------------------------------------------- one camera
@@ -223,6 +237,7 @@ def run_camera(cam_name, cam, kp, sc, image_size, people, *, k_given: bool, loop
     m = CameraMatcher(cam_name, MatchingConfig())
     order = _play_order(len(kp), loops)
     correct = wrong = truth = 0
+    correct_all = truth_all = unsure_pairs = 0  # every reference pair scored, the unsure ones too (the rule before)
     rot, cen, est = [], [], None
     posed = ok_wrong = ambiguous = 0  # scored frames with a pose; of them reported ok > 5 deg off; ambiguous
     # posed frames with a pose covariance; of them, the rotation error within 2 sigma (least certain axis), and the
@@ -243,9 +258,14 @@ def run_camera(cam_name, cam, kp, sc, image_size, people, *, k_given: bool, loop
         est = m.process(frame)
         if t < WARMUP_S:
             continue
-        pairs, _ = reference_pairs(cam, people[f], kp[f], sc[f])
-        ref = set(pairs)
-        got = {(int(a), int(b)) for a, b in est.matches}
+        pairs, _, unsure = reference_pairs(cam, people[f], kp[f], sc[f])
+        got_all = {(int(a), int(b)) for a, b in est.matches}
+        correct_all += len(set(pairs) & got_all)
+        truth_all += len(pairs)
+        unsure_pairs += len(unsure)
+        unsure_dets = {d for _, d in unsure}  # neither a match to them nor a miss of them is scored
+        ref = {pr for pr in pairs if pr[1] not in unsure_dets}
+        got = {pr for pr in got_all if pr[1] not in unsure_dets}
         correct += len(ref & got)
         wrong += len(got - ref)
         truth += len(ref)
@@ -265,6 +285,8 @@ def run_camera(cam_name, cam, kp, sc, image_size, people, *, k_given: bool, loop
         focal = round(abs(float(est.K[0, 0]) / cam.K[0, 0] - 1) * 100, 2)
     med = lambda v: round(float(np.median(v)), 2) if v else None  # noqa: E731
     return {"accuracy": round(100.0 * correct / max(truth, 1), 2),
+            "accuracy_all": round(100.0 * correct_all / max(truth_all, 1), 2),
+            "ref_unsure_pct": round(100.0 * unsure_pairs / max(truth_all, 1), 2),
             "false_matches": round(100.0 * wrong / max(correct + wrong, 1), 2),
             "rot_err_deg": med(rot), "center_err_cm": med(cen), "focal_err_pct": focal,
             "status_ok_wrong_pct": round(100.0 * ok_wrong / max(posed, 1), 2),
@@ -284,9 +306,9 @@ def pose_floor(cam, kp, sc, people, *, k_given: bool):
 
     Xs, xs = [], []
     for f in range(len(kp)):
-        pairs, _ = reference_pairs(cam, people[f], kp[f], sc[f])
+        pairs, _, unsure = reference_pairs(cam, people[f], kp[f], sc[f])
         ids, X, S, _ = people[f]
-        for tid, d in pairs:
+        for tid, d in [pr for pr in pairs if pr not in unsure]:
             p = int(np.flatnonzero(ids == tid)[0])
             J, C = _smpl_from_coco(X[p], S[p])
             X3, w3 = lidar_pcm_joints(J, C)
@@ -365,7 +387,22 @@ def run(args) -> int:
     cfg = MoveNetConfig(long_side=args.long_side, refine=f"movenet-{args.refine}")
     if args.refine_weight is not None:
         cfg = dataclasses.replace(cfg, refine_weight=args.refine_weight)
+    if args.refine_agreement is not None:
+        cfg = dataclasses.replace(cfg, refine_agreement=args.refine_agreement)
     pose = MoveNetPose(cfg)
+    if args.draw_frame:
+        from .real_frame import draw_frame
+
+        trial_name, camera, index = args.draw_at.split(":")
+        trial = next((t for t in trials if t.name == trial_name), None)
+        if trial is None:
+            print(f"freecap bench real: no trial {trial_name!r} (trials: {', '.join(t.name for t in trials)})",
+                  file=sys.stderr)
+            return 2
+        info = draw_frame(trial, camera, int(index), Path(args.draw_frame), pose=pose, cache_dir=data / "cache")
+        _progress(f"drew {trial.name}/{camera} frame {index} into {info['png']} ({info['bytes'] / 1e3:.0f} kB, "
+                  f"{info['people']} people found, {info['stand_in_people']} in the stand-in)")
+        return 0
     t_start = time.perf_counter()
     rows = []
     for trial in trials:
@@ -396,7 +433,8 @@ def run(args) -> int:
                 fr, fc, ff = pose_floor(cams[ci], kp, sc, people, k_given=k_given)
                 rows.append({
                     "video": trial.name, "camera": n, "persons": int(max((len(p[0]) for p in people), default=0)),
-                    "k_given": k_given, "accuracy": r["accuracy"], "false_matches": r["false_matches"],
+                    "k_given": k_given, "accuracy": r["accuracy"], "accuracy_all": r["accuracy_all"],
+                    "ref_unsure_pct": r["ref_unsure_pct"], "false_matches": r["false_matches"],
                     "rot_err_deg": r["rot_err_deg"], "center_err_cm": r["center_err_cm"],
                     "status_ok_wrong_pct": r["status_ok_wrong_pct"], "ambiguous_pct": r["ambiguous_pct"],
                     "cov_cover_pct": r["cov_cover_pct"], "cov_ellipsoid_pct": r["cov_ellipsoid_pct"],
@@ -419,12 +457,14 @@ def _fmt(v, spec):
 
 
 def _print_table(rows) -> None:
-    print(f"{'video':18s} {'cam':6s} {'K':>3s} {'pers':>4s} {'acc%':>6s} {'false%':>6s} {'rot°':>6s} {'ctr cm':>7s} "
+    print(f"{'video':18s} {'cam':6s} {'K':>3s} {'pers':>4s} {'acc%':>6s} {'all%':>6s} {'unsr%':>6s} {'false%':>6s} "
+          f"{'rot°':>6s} {'ctr cm':>7s} "
           f"{'flr°':>6s} {'flr cm':>7s} {'f err%':>6s} {'okwr%':>6s} {'amb%':>6s} {'cov95%':>6s} {'pose ms':>7s} {'3D px':>6s} "
           f"{'ref px':>6s}")
     for r in rows:
         print(f"{r['video']:18s} {r['camera']:6s} {'yes' if r['k_given'] else 'no':>3s} {r['persons']:4d} "
-              f"{r['accuracy']:6.1f} {r['false_matches']:6.1f} {_fmt(r['rot_err_deg'], '6.2f')} "
+              f"{r['accuracy']:6.1f} {r['accuracy_all']:6.1f} {r['ref_unsure_pct']:6.1f} {r['false_matches']:6.1f} "
+              f"{_fmt(r['rot_err_deg'], '6.2f')} "
               f"{_fmt(r['center_err_cm'], '7.1f')} {_fmt(r['floor_rot_deg'], '6.2f')} {_fmt(r['floor_center_cm'], '7.1f')} "
               f"{_fmt(r['focal_err_pct'], '6.1f')} {r['status_ok_wrong_pct']:6.1f} {r['ambiguous_pct']:6.1f} "
               f"{_fmt(r['cov_cover_pct'], '6.1f')} {r['pose_ms']:7.1f} {_fmt(r['lidar_err_px'], '6.1f')} "
@@ -444,6 +484,14 @@ def register(sub) -> None:
     p.add_argument("--refine-weight", type=float, default=None,
                    help="weight of the refined keypoints against the multipose ones (MoveNetConfig.refine_weight; "
                         "default: its default)")
+    p.add_argument("--refine-agreement", type=float, default=None,
+                   help="largest refined-to-multipose keypoint distance, fraction of the person's size, still averaged "
+                        "(MoveNetConfig.refine_agreement; default: its default; 0: no check)")
+    p.add_argument("--draw-frame", default=None, metavar="PNG",
+                   help="only draw one frame (--draw-at) annotated with the model's people and the stand-in into PNG "
+                        "(docs/real-video-frame.png)")
+    p.add_argument("--draw-at", default="Demo_MultiPerson:cam01:50", metavar="TRIAL:CAMERA:FRAME",
+                   help="the frame of --draw-frame (default Demo_MultiPerson:cam01:50)")
     p.add_argument("--record", default=None, metavar="DIR",
                    help="also write the first trial's --record-camera case (stand-in LiDAR persons + real keypoints) "
                         "as a recording for `freecap up --replay DIR`")
