@@ -170,6 +170,18 @@ def stand_in(cams, kps, scs, frames):
     return out
 
 
+def _project_ref(cam, X17):
+    """Joints (17, 3) m -> pixels (17, 2) of ``cam`` with its reference calibration, lens distortion included
+    (NaN where a joint is missing)."""
+    import cv2
+
+    ok = np.isfinite(X17).all(axis=1)
+    uv = np.full((len(X17), 2), np.nan)
+    if ok.any():
+        uv[ok] = cv2.projectPoints(X17[ok], cv2.Rodrigues(cam.R)[0], cam.t, cam.K, cam.dist)[0].reshape(-1, 2)
+    return uv
+
+
 def reference_pairs(cam, people, kp2d, sc2d):
     """The reference association of one frame of camera ``cam``: (pairs, their keypoint errors px, unsure).
 
@@ -395,11 +407,17 @@ def run(args) -> int:
 
         trial_name, camera, index = args.draw_at.split(":")
         trial = next((t for t in trials if t.name == trial_name), None)
-        if trial is None:
-            print(f"freecap bench real: no trial {trial_name!r} (trials: {', '.join(t.name for t in trials)})",
-                  file=sys.stderr)
+        if trial is None or camera not in trial.videos:
+            print(f"freecap bench real: no trial:camera {trial_name}:{camera} (trials: "
+                  f"{', '.join(t.name + ':' + ','.join(t.videos) for t in trials)})", file=sys.stderr)
             return 2
-        info = draw_frame(trial, camera, int(index), Path(args.draw_frame), pose=pose, cache_dir=data / "cache")
+        calib = read_qca(trial.calibration)
+        others = [n for n in trial.videos if n != camera]
+        kps = [video_keypoints(trial.videos[n], pose, data / "cache") for n in others]
+        ids, X, _, _ = stand_in([calib[n] for n in others], [k["keypoints"] for k in kps],
+                                [k["scores"] for k in kps], [int(index)])[0]
+        uv = [_project_ref(calib[camera], X[p]) for p in range(len(ids))]
+        info = draw_frame(trial.videos[camera], camera, int(index), Path(args.draw_frame), pose=pose, stand_in_uv=uv)
         _progress(f"drew {trial.name}/{camera} frame {index} into {info['png']} ({info['bytes'] / 1e3:.0f} kB, "
                   f"{info['people']} people found, {info['stand_in_people']} in the stand-in)")
         return 0

@@ -3,8 +3,8 @@
 Draws what ``freecap up --camera video:...`` finds on one frame of a pose2sim demo video (the default
 :class:`~freecap_core.movenet.MoveNetPose` through :class:`~freecap_core.pose2d.CameraPose2D`, so the tracker's
 ids too): each person's COCO-17 skeleton (keypoints scoring > ``MIN_SCORE``), box, track id and person score,
-and, thin and white, the benchmark's LiDAR stand-in of that frame (triangulated from the other cameras,
-:func:`services.offline.bench.real.stand_in`) projected with the camera's reference calibration. The image is
+and, thin and white, the benchmark's LiDAR stand-in of that frame (triangulated from the other cameras and
+projected with the camera's reference calibration by ``freecap bench real``, which calls :func:`draw_frame`). The image is
 scaled to ``width`` px and its colours reduced to 5 bits per channel, which keeps the PNG small for the docs.
 """
 
@@ -71,47 +71,28 @@ def small_png(img: np.ndarray, path: Path, width: int) -> int:
     return path.stat().st_size
 
 
-def draw_frame(trial, camera: str, index: int, out_png: Path, *, pose, cache_dir: Path, width: int = 435) -> dict:
-    """Annotate frame ``index`` of ``trial``'s ``camera`` video (module docstring; the other cameras' keypoints for
-    the stand-in from the benchmark's cache ``cache_dir``) -> a summary dict."""
+def draw_frame(video: Path, camera: str, index: int, out_png: Path, *, pose, stand_in_uv, width: int = 435) -> dict:
+    """Annotate frame ``index`` of ``camera``'s ``video`` (module docstring) with the people ``pose`` finds there
+    and the stand-in people ``stand_in_uv`` (each (17, 2) px in this camera) -> a summary dict."""
     import cv2
 
     from freecap_core.pose2d import CameraPose2D
 
-    from ..real_data import read_qca
-    from .real import stand_in, video_keypoints
-
-    names = list(trial.videos)
-    if camera not in names:
-        raise ValueError(f"{trial.name}: no camera {camera!r} (cameras: {', '.join(names)})")
     cam2d = CameraPose2D(camera, pose)
-    cap = cv2.VideoCapture(str(trial.videos[camera]))
+    cap = cv2.VideoCapture(str(video))
     try:
         for i in range(index + 1):  # the tracker sees the frames before, as in freecap up
             ok, img = cap.read()
             if not ok:
-                raise ValueError(f"{trial.videos[camera]}: no frame {index}")
+                raise ValueError(f"{video}: no frame {index}")
             frame = cam2d.process(img, t=i / 60.0)
     finally:
         cap.release()
     res = cam2d.last_result
-    calib = read_qca(trial.calibration)
-    others = [n for n in names if n != camera]
-    kps = [video_keypoints(trial.videos[n], pose, cache_dir) for n in others]
-    ids, X, _, _ = stand_in([calib[n] for n in others], [k["keypoints"] for k in kps], [k["scores"] for k in kps],
-                            [index])[0]
-    cam = calib[camera]
-    uv = []
-    for p in range(len(ids)):
-        ok = np.isfinite(X[p]).all(axis=1)
-        u = np.full((17, 2), np.nan)
-        if ok.any():
-            u[ok] = cv2.projectPoints(X[p][ok], cv2.Rodrigues(cam.R)[0], cam.t, cam.K, cam.dist)[0].reshape(-1, 2)
-        uv.append(u)
     labels = [f"track {int(t)} ({s:.2f})" for t, s in zip(frame.track_ids, res.box_scores)]
-    out = draw_stand_in(draw_people(img, res.keypoints, res.scores, res.boxes, labels), uv)
+    out = draw_stand_in(draw_people(img, res.keypoints, res.scores, res.boxes, labels), stand_in_uv)
     size = small_png(out, out_png, width)
-    return {"png": str(out_png), "bytes": size, "people": int(res.num_detections), "stand_in_people": len(ids)}
+    return {"png": str(out_png), "bytes": size, "people": int(res.num_detections), "stand_in_people": len(stand_in_uv)}
 
 
 __all__ = ["draw_frame", "draw_people", "draw_stand_in", "small_png"]
