@@ -173,6 +173,26 @@ def front_back_flip(joints: np.ndarray) -> np.ndarray:
     return out[..., SMPL_MIRROR, :]
 
 
+def turn_persons_round(persons: LidarPersons, which: np.ndarray) -> LidarPersons:
+    """The persons of ``which`` (P,) bool turned round: joints by :func:`front_back_flip`, the body pose by
+    :func:`front_back_flip_body_pose`, its sigma with left and right swapped; the others as they are."""
+    which = np.asarray(which, bool)
+    if which.shape != (persons.num_persons,):
+        raise ShapeError(f"which: expected ({persons.num_persons},) bool, got {which.shape}")
+    if not which.any():
+        return persons
+    joints = persons.joints.copy()
+    joints[which] = front_back_flip(joints[which])
+    body, sigma = persons.body_pose, persons.body_pose_sigma_rad
+    if body is not None:
+        body = body.copy()
+        body[which] = front_back_flip_body_pose(body[which])
+    if sigma is not None:
+        sigma = sigma.copy()
+        sigma[which] = sigma[which][:, SMPL_MIRROR]
+    return replace(persons, joints=joints, body_pose=body, body_pose_sigma_rad=sigma)
+
+
 def front_back_flip_body_pose(body_pose: np.ndarray) -> np.ndarray:
     """Local axis-angle pose (..., 24, 3) of the body turned round: the local rotations mirrored
     left/right (template x = 0 plane), the global orientation (row 0) turned by pi about the
@@ -509,16 +529,7 @@ class LidarPersonsStage:
         if not flip.any():
             return persons
         self._flips += int(flip.sum())
-        joints = persons.joints.copy()
-        joints[flip] = front_back_flip(joints[flip])
-        body, sigma = persons.body_pose, persons.body_pose_sigma_rad
-        if body is not None:
-            body = body.copy()
-            body[flip] = front_back_flip_body_pose(body[flip])
-        if sigma is not None:
-            sigma = sigma.copy()
-            sigma[flip] = sigma[flip][:, SMPL_MIRROR]
-        return replace(persons, joints=joints, body_pose=body, body_pose_sigma_rad=sigma)
+        return turn_persons_round(persons, flip)
 
     @property
     def stats(self) -> dict:
@@ -526,5 +537,5 @@ class LidarPersonsStage:
 
 
 __all__ = ["LidarPoseEstimator", "LidarPersonsStage", "FacingConfig", "body_facing_xy", "front_back_flip",
-           "front_back_flip_body_pose", "DEFAULT_MODEL_PATH", "LidarPoseContract", "check_lidar_pose_contract",
+           "front_back_flip_body_pose", "turn_persons_round", "DEFAULT_MODEL_PATH", "LidarPoseContract", "check_lidar_pose_contract",
            "rot6d_to_rotvec", "body_pose_to_world", "body_pose_facing_xy"]

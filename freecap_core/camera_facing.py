@@ -1,0 +1,386 @@
+"""Which way a LiDAR person faces, decided from the cameras that see them: a front/back hypothesis test.
+
+A one-sided LiDAR scan often fits the body facing either way; the LiDAR stage keeps a tracked
+heading (:class:`freecap_core.lidar_pose.FacingConfig`) but a person who never walks keeps what
+the model says most of the time. A matched camera with a pose tells the two apart: it sees the
+left/right order of the shoulders, hips and limbs, and whether the face (nose, eyes) is towards it.
+
+Two hypotheses per person, tested against each camera's 2D keypoints of that person:
+
+- ``H0``: the LiDAR joints as given, ``J`` (24, 3) metres, world (= LiDAR) frame, z up;
+- ``H1``: the same body turned round, ``front_back_flip(J)``
+  (:func:`freecap_core.lidar_pose.front_back_flip`: reflected in the vertical plane through the
+  pelvis across the facing, left and right swapped -- the body turned 180 deg about the vertical
+  with the same bone lengths, the other answer of the scan).
+
+Evidence, a log-likelihood ratio ``LLR = log p(views | H0) - log p(views | H1)`` in nats, summed
+over the cameras (independent views):
+
+1. body: the 12 COCO body keypoints (shoulders, elbows, wrists, hips, knees, ankles) against the
+   pinhole projection (the camera's ``K``, ``R_cam_from_world``, ``t_cam_from_world``) of the
+   hypothesis' joints. Each hypothesis' projection is first shifted by the median residual of
+   the person's keypoints (an error of the LiDAR person's position or of the camera pose moves
+   all of them alike, and says nothing about front and back). Per keypoint the residual ``r`` px
+   scores ``-0.5 min(|r|^2 / s^2, clip_sigmas^2)`` with ``s = f / z * sqrt(joint_sigma_m^2 +
+   keypoint_sigma_m^2)`` (at least ``keypoint_floor_px``): a Gaussian with an outlier floor, so one
+   wrong limb or one wrong detection cannot decide; the sum is divided by ``keypoint_correlation`` (2:
+   a LiDAR pose errs alike over many joints -- a lean, a scale -- so its keypoints are not independent). The detector's own left/right labels may be
+   swapped (a back view fools some detectors): ``p(body | H) = (1 - q) p(keypoints | H) + q
+   p(mirrored keypoints | H)`` with ``q = label_swap_prob``, which bounds one camera's body
+   evidence by about ``log((1 - q) / q)``. The estimate's facing is itself uncertain, and the
+   turned-round body is reflected across it (a facing error ``d`` turns that body by ``2 d`` about the
+   pelvis: two reflections make a rotation), so each hypothesis' likelihood is integrated over a turn
+   ``y`` of the body about the vertical through its pelvis, prior ``N(0, facing_sigma_rad^2)`` (13
+   turns over +-3 std);
+2. face: when the camera sees the person's head (any of nose, eyes, ears at ``min_score``), whether
+   it sees the face (the nose or an eye). With ``c`` the cosine between the hypothesis' facing
+   (:func:`freecap_core.lidar_pose.body_facing_xy`) and the ground direction from the pelvis to the
+   camera centre, ``p(face seen | c) = lo + (hi - lo) / (1 + exp(-c / face_width))`` (``lo`` =
+   ``face_seen_away``, ``hi`` = ``face_seen_toward``; the head turns on the body, hence the soft
+   step). Under ``H1`` the cosine is ``-c``.
+
+What a view cannot tell: a camera that sees the person from the side (``c`` near 0) projects both
+hypotheses of a front/back-symmetric pose (standing, arms down) onto nearly the same pixels, with
+the left and right joints one behind the other, and its face cosine is 0 under both: its LLR is
+near 0. The decision is ``kept`` (``LLR >= decide_llr``), ``turned`` (``LLR <= -decide_llr``) or
+``undecided``; it carries its evidence (:class:`FacingDecision`).
+
+:func:`decide_facing` is the pure test of one LiDAR frame against its camera views;
+:class:`CameraFacing` applies it per frame and remembers each track's decided heading for
+``memory_s`` (followed through turns like the LiDAR stage's heading), so a person stays re-faced
+between the frames a camera decides. The fuser runs it before fusion (``Fuser.process``).
+
+>>> round(float(face_visibility_llr(True, 1.0, CameraFacingConfig())), 2)  # face seen, facing the camera
+2.19
+>>> float(face_visibility_llr(True, 0.0, CameraFacingConfig()))  # seen from the side: no evidence
+0.0
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .errors import FrameError
+from .frames import LidarPersons
+from .lidar_pose import body_facing_xy, front_back_flip, turn_persons_round
+from .skeleton import COCO17_MIRROR, COCO_TO_SMPL_DIRECT, NUM_JOINTS
+
+if TYPE_CHECKING:  # the fuser's view type (fusion imports this module)
+    from .fusion import CameraView
+
+#: Camera statuses whose pose is trusted here (the fuser's, ``freecap_core.fusion.USABLE_STATUSES``).
+USABLE_STATUSES = ("ok", "tracking")
+#: COCO-17 face keypoints: nose, eyes (the face) and ears (the head, from any side).
+FACE_COCO = np.array([0, 1, 2])
+HEAD_COCO = np.array([0, 1, 2, 3, 4])
+
+VERDICTS = ("kept", "turned", "undecided")
+#: the turns of a hypothesis' body about its pelvis integrated over: 2 * _HALF_GRID + 1 over +-3 std
+_HALF_GRID = 12
+
+
+@dataclass(frozen=True)
+class CameraFacingConfig:
+    """The front/back test of :mod:`freecap_core.camera_facing` (units in the names).
+
+    joint_sigma_m: per-axis error of a LiDAR joint, metres (the pose model's, some 5-7 cm; raise it
+    if well-faced people come out ``turned``). keypoint_sigma_m: a 2D keypoint's error in metres at
+    the person (as ``FusionConfig.camera_sigma_m``); keypoint_floor_px its least value in pixels.
+    facing_sigma_rad: the error of the LiDAR estimate's facing, radians (both hypotheses are integrated
+    over a turn about the pelvis with this prior std).
+    keypoint_correlation: the keypoints' log-likelihood is divided by this (a LiDAR pose's errors are
+    correlated over the body -- a lean, a scale -- so its 12 keypoints are worth fewer independent ones;
+    raise it if weak views decide wrongly). clip_sigmas: a keypoint's residual counts at most this many sigmas (lower: one limb decides
+    less). label_swap_prob: how often the detector gives a person's left and right swapped (raise it
+    for a detector that does so on back views: one camera's body evidence then weighs less).
+    min_score: keypoints below this score are not used. min_keypoints: body keypoints a camera must
+    give for a person before its body term counts. face_seen_toward / face_seen_away: the chance a
+    camera that sees the head sees the face (nose or an eye) when the body faces it / faces away;
+    face_width: the softness of that step in the cosine (the head turns on the body).
+    decide_llr: the evidence needed to decide, nats (4.6 = 100 : 1; raise it for fewer wrong
+    decisions, lower it for fewer undecided). max_view_dt_s: a view farther than this from the
+    LiDAR time is not used. memory_s: how long :class:`CameraFacing` keeps a track's decided heading
+    without a new decision; axis_tau_s: the time constant with which that heading follows the
+    LiDAR's facing axis (turns); flip_below: an estimate with ``facing . heading`` below this is
+    turned round (side-on ones are left as they are).
+    """
+
+    joint_sigma_m: float = 0.06
+    keypoint_sigma_m: float = 0.02
+    keypoint_floor_px: float = 1.5
+    clip_sigmas: float = 3.0
+    facing_sigma_rad: float = 0.3
+    keypoint_correlation: float = 2.0
+    label_swap_prob: float = 0.002
+    min_score: float = 0.3
+    min_keypoints: int = 4
+    face_seen_toward: float = 0.9
+    face_seen_away: float = 0.1
+    face_width: float = 0.15
+    decide_llr: float = 4.6
+    max_view_dt_s: float = 0.1
+    memory_s: float = 2.0
+    axis_tau_s: float = 0.15
+    flip_below: float = -0.3
+
+    def __post_init__(self):
+        for name in ("joint_sigma_m", "keypoint_sigma_m", "keypoint_floor_px", "facing_sigma_rad", "clip_sigmas",
+                     "keypoint_correlation",
+                     "face_width",
+                     "decide_llr", "max_view_dt_s", "axis_tau_s"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise FrameError(f"CameraFacingConfig.{name}: must be a finite number > 0, got {v!r}")
+        if not 0.0 < self.label_swap_prob < 0.5:
+            raise FrameError(f"CameraFacingConfig.label_swap_prob: must lie in (0, 0.5), got {self.label_swap_prob!r}")
+        if not 0.0 < self.face_seen_away < self.face_seen_toward < 1.0:
+            raise FrameError("CameraFacingConfig: need 0 < face_seen_away < face_seen_toward < 1, got "
+                             f"{self.face_seen_away!r}, {self.face_seen_toward!r}")
+        if self.min_keypoints < 1 or self.memory_s < 0:
+            raise FrameError("CameraFacingConfig: min_keypoints must be >= 1 and memory_s >= 0")
+
+
+@dataclass(frozen=True)
+class FacingDecision:
+    """The front/back test of one LiDAR person against the views of one frame.
+
+    track_id: the LiDAR track; llr: ``log p(views | as given) - log p(views | turned round)``, nats
+    (body_llr + face_llr, summed over cameras); cameras: the ids of the cameras that gave evidence;
+    verdict: ``kept`` | ``turned`` | ``undecided`` (:data:`VERDICTS`).
+    """
+
+    track_id: int
+    llr: float
+    body_llr: float
+    face_llr: float
+    cameras: tuple[str, ...]
+    verdict: str
+
+
+def face_visibility_llr(face_seen, cos_to_camera, config: CameraFacingConfig):
+    """Face evidence: ``log p(seen | c) - log p(seen | -c)`` nats, for a camera that sees the head.
+
+    face_seen (...,) bool: the nose or an eye detected; cos_to_camera (...,): cosine between the body's
+    facing as given and the ground direction from the person to the camera (under the turned-round
+    hypothesis it is ``-c``). Zero at ``c = 0`` (a side view), bounded by
+    ``log(face_seen_toward / face_seen_away)``.
+    """
+    lo, hi = config.face_seen_away, config.face_seen_toward
+    c = np.asarray(cos_to_camera, float)
+    p0 = lo + (hi - lo) / (1.0 + np.exp(-c / config.face_width))
+    p1 = lo + (hi - lo) / (1.0 + np.exp(c / config.face_width))
+    seen = np.asarray(face_seen, bool)
+    return np.where(seen, np.log(p0) - np.log(p1), np.log1p(-p0) - np.log1p(-p1))
+
+
+def _project(X, R, t, K):
+    """World points (..., 3) m -> pixels (..., 2) and depth (...,) m (pinhole, no distortion)."""
+    pc = X @ R.T + t
+    z = pc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zz = np.where(z > 0.1, z, np.nan)
+        uv = np.stack([K[0, 0] * pc[..., 0] / zz + K[0, 2], K[1, 1] * pc[..., 1] / zz + K[1, 2]], axis=-1)
+    return uv, z
+
+
+def _keypoint_loglik(uv_obs, valid, proj, sigma, clip2):
+    """Clipped Gaussian score summed over keypoints, (..., P): the observed keypoints uv_obs (P, K, 2) px
+    (valid (P, K)) against projections proj (..., P, K, 2), each shifted by its median residual."""
+    res = np.where(valid[..., None], uv_obs - proj, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a person with no valid keypoint: all-NaN median
+        shift = np.nanmedian(res, axis=-2, keepdims=True)
+    d2 = np.sum((res - np.nan_to_num(shift)) ** 2, axis=-1) / sigma**2
+    return np.sum(np.where(valid, -0.5 * np.minimum(np.nan_to_num(d2, nan=clip2), clip2), 0.0), axis=-1)
+
+
+def _turned_about_pelvis(X, pelvis, yaw_rad):
+    """Points X (P, K, 3) turned by each yaw (G,) radians about the vertical through pelvis (P, 3) -> (G, P, K, 3)."""
+    c, s = np.cos(yaw_rad)[:, None, None], np.sin(yaw_rad)[:, None, None]
+    d = X - pelvis[:, None, :]
+    out = np.broadcast_to(X, (len(yaw_rad),) + X.shape).copy()
+    out[..., 0] = pelvis[None, :, None, 0] + c * d[None, ..., 0] - s * d[None, ..., 1]
+    out[..., 1] = pelvis[None, :, None, 1] + s * d[None, ..., 0] + c * d[None, ..., 1]
+    return out
+
+
+def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_world, K,
+                      config: CameraFacingConfig | None = None):
+    """One camera's front/back evidence for P people: (body_llr (P,), face_llr (P,), n_keypoints (P,)).
+
+    joints (P, 24, 3) metres, world frame, z up (the LiDAR persons, SMPL-24); keypoints (P, 17, 2) px
+    (COCO-17, this camera's detection matched to each person; NaN where none) with scores (P, 17);
+    R_cam_from_world (3, 3), t_cam_from_world (3,) metres, K (3, 3) px: the camera's estimated pose
+    and intrinsics. Positive evidence: the joints face the way they are given; negative: turned
+    round (see the module docstring for the likelihoods). People with hips or shoulders not given
+    get 0.
+    """
+    cfg = config or CameraFacingConfig()
+    J0 = np.asarray(joints, float)
+    kp = np.asarray(keypoints, float)
+    sc = np.asarray(scores, float)
+    R, t, K = (np.asarray(a, float) for a in (R_cam_from_world, t_cam_from_world, K))
+    P = len(J0)
+    if J0.shape != (P, NUM_JOINTS, 3) or kp.shape != (P, 17, 2) or sc.shape != (P, 17):
+        raise FrameError(f"camera_facing_llr: joints (P, 24, 3), keypoints (P, 17, 2), scores (P, 17); got "
+                         f"{J0.shape}, {kp.shape}, {sc.shape}")
+    zero = np.zeros(P)
+    if P == 0:
+        return zero, zero, np.zeros(0, np.int64)
+    core = np.all(np.isfinite(J0[:, [0, 1, 2, 16, 17]]), axis=(1, 2))
+    J0 = np.where(core[:, None, None], J0, 0.0)
+    J1 = front_back_flip(J0)
+    J1 = np.where(np.isfinite(J1), J1, np.nan)
+    coco, smpl = COCO_TO_SMPL_DIRECT[:, 0], COCO_TO_SMPL_DIRECT[:, 1]
+    ok_kp = np.all(np.isfinite(kp), axis=-1) & (sc >= cfg.min_score)  # (P, 17)
+    # the facing of either hypothesis is known to about facing_sigma_rad (and the turned-round body is
+    # reflected across the estimate's own facing: an error d of it turns that body by 2 d about the pelvis):
+    # both are integrated over a turn about the pelvis, on a grid with a normal prior
+    yaw = np.linspace(-3.0, 3.0, 2 * _HALF_GRID + 1) * cfg.facing_sigma_rad
+    log_prior = -0.5 * (yaw / cfg.facing_sigma_rad) ** 2
+    log_prior -= np.logaddexp.reduce(log_prior)
+    p0, z0 = _project(_turned_about_pelvis(J0[:, smpl], J0[:, 0], yaw), R, t, K)  # (G, P, 12, 2)
+    p1, _ = _project(_turned_about_pelvis(J1[:, smpl], J1[:, 0], yaw), R, t, K)
+    base = np.isfinite(p0[_HALF_GRID]).all(-1) & np.isfinite(p1[_HALF_GRID]).all(-1) & core[:, None]  # (P, 12); p0[_HALF_GRID]: no turn
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    sigma = np.maximum(f / np.where(base, z0[_HALF_GRID], 1.0) * np.hypot(cfg.joint_sigma_m, cfg.keypoint_sigma_m),
+                       cfg.keypoint_floor_px)
+    clip2 = cfg.clip_sigmas**2
+    # the detector's labels as given, and swapped left/right (its own mistake, probability q)
+    q = cfg.label_swap_prob
+    lp = []
+    for proj in (p0, p1):
+        terms = []
+        for perm, log_w in ((np.arange(17), np.log1p(-q)), (COCO17_MIRROR, np.log(q))):
+            valid = ok_kp[:, perm][:, coco] & base
+            ll = _keypoint_loglik(kp[:, perm][:, coco], valid, proj, sigma, clip2) / cfg.keypoint_correlation
+            terms.append(log_w + np.logaddexp.reduce(ll + log_prior[:, None], axis=0))
+        lp.append(np.logaddexp(*terms))
+    n_used = (ok_kp[:, coco] & base).sum(axis=1)
+    body = np.where(n_used >= cfg.min_keypoints, lp[0] - lp[1], 0.0)
+    # face: does the camera see the face of a head it sees?
+    head_seen = ok_kp[:, HEAD_COCO].any(axis=1)
+    face_seen = ok_kp[:, FACE_COCO].any(axis=1)
+    centre = -R.T @ t
+    to_cam = centre[:2] - J0[:, 0, :2]
+    to_cam /= np.maximum(np.linalg.norm(to_cam, axis=1, keepdims=True), 1e-9)
+    c = np.sum(body_facing_xy(J0) * to_cam, axis=1)
+    face = np.where(head_seen & core & (n_used >= 1), face_visibility_llr(face_seen, c, cfg), 0.0)
+    return body, face, n_used
+
+
+def _nearest_views(views, t: float, max_dt_s: float):
+    """Per camera, its usable view (a pose, a trusted status) nearest to LiDAR time t within max_dt_s."""
+    best: dict[str, tuple[float, object]] = {}
+    for v in views:
+        e = v.estimate
+        if not e.has_pose or e.status not in USABLE_STATUSES:
+            continue
+        dt = abs(float(e.t_lidar) - t)
+        if dt <= max_dt_s and (e.camera_id not in best or dt < best[e.camera_id][0]):
+            best[e.camera_id] = (dt, v)
+    return [v for _, v in sorted(best.values(), key=lambda x: x[1].estimate.camera_id)]
+
+
+def decide_facing(lidar: LidarPersons, views: Sequence[CameraView],
+                  config: CameraFacingConfig | None = None) -> list[FacingDecision]:
+    """The front/back test of every person of one LiDAR frame against the camera views (pure).
+
+    lidar: the LiDAR persons (joints (P, 24, 3) metres, world frame); views: camera frames with the
+    matcher's estimate (``freecap_core.fusion.CameraView``: ``.frame`` CameraKeypoints, ``.estimate``
+    CameraEstimate with ``matches`` (track id, detection index), pose and K). Per camera the usable
+    view nearest to ``lidar.t`` is used. Returns one :class:`FacingDecision` per person, in order.
+    """
+    cfg = config or CameraFacingConfig()
+    P = lidar.num_persons
+    body, face = np.zeros(P), np.zeros(P)
+    cams: list[list[str]] = [[] for _ in range(P)]
+    index_of = {int(tid): k for k, tid in enumerate(lidar.track_ids.tolist())}
+    for v in _nearest_views(views, float(lidar.t), cfg.max_view_dt_s) if P else ():
+        est, fr = v.estimate, v.frame
+        kp = np.full((P, 17, 2), np.nan)
+        sc = np.zeros((P, 17))
+        for tid, det in np.asarray(est.matches, np.int64).reshape(-1, 2).tolist():
+            k = index_of.get(tid)
+            if k is not None and 0 <= det < fr.num_detections:
+                kp[k], sc[k] = fr.keypoints[det], fr.scores[det]
+        b, f, n = camera_facing_llr(lidar.joints, kp, sc, est.R_cam_from_world, est.t_cam_from_world, est.K, cfg)
+        body += b
+        face += f
+        for k in np.flatnonzero((b != 0) | (f != 0)):
+            cams[k].append(est.camera_id)
+    out = []
+    for k, tid in enumerate(lidar.track_ids.tolist()):
+        llr = float(body[k] + face[k])
+        verdict = "kept" if llr >= cfg.decide_llr else "turned" if llr <= -cfg.decide_llr else "undecided"
+        out.append(FacingDecision(int(tid), llr, float(body[k]), float(face[k]), tuple(cams[k]), verdict))
+    return out
+
+
+@dataclass
+class _DecidedHeading:
+    heading: np.ndarray  # (2,) unit, world x/y: the front the cameras decided, followed through turns
+    t_decided: float
+    t: float
+
+
+class CameraFacing:
+    """Re-faces LiDAR persons by the cameras that see them (:func:`decide_facing`), per track over time.
+
+    ``process(lidar, views) -> LidarPersons``: a person decided ``turned`` is turned round
+    (:func:`freecap_core.lidar_pose.turn_persons_round`: joints, body pose and its sigma); a decided
+    track keeps its front (world x/y) for ``memory_s`` after its last decision, following the LiDAR's
+    facing axis through turns (time constant ``axis_tau_s``), and an undecided estimate facing
+    against it (below ``flip_below``) is turned round too. ``last_decisions`` holds the frame's
+    :class:`FacingDecision` list; ``stats`` counts ``decided``, ``turned`` (by a decision),
+    ``turned_by_memory`` and ``undecided`` person-frames.
+    """
+
+    def __init__(self, config: CameraFacingConfig | None = None):
+        self.config = config or CameraFacingConfig()
+        self.last_decisions: list[FacingDecision] = []
+        self._tracks: dict[int, _DecidedHeading] = {}
+        self.stats = {"decided": 0, "turned": 0, "turned_by_memory": 0, "undecided": 0}
+
+    def process(self, lidar: LidarPersons, views: Sequence[CameraView] = ()) -> LidarPersons:
+        cfg = self.config
+        t = float(lidar.t)
+        self._tracks = {k: v for k, v in self._tracks.items() if t - v.t_decided <= cfg.memory_s}
+        decisions = decide_facing(lidar, views, cfg) if lidar.num_persons else []
+        self.last_decisions = decisions
+        if not decisions:
+            return lidar
+        fwd = body_facing_xy(np.nan_to_num(lidar.joints))
+        turn = np.zeros(lidar.num_persons, bool)
+        for i, d in enumerate(decisions):
+            f = fwd[i]
+            if not np.any(f):
+                continue
+            mem = self._tracks.get(d.track_id)
+            if d.verdict != "undecided":
+                self.stats["decided"] += 1
+                turn[i] = d.verdict == "turned"
+                self.stats["turned"] += int(turn[i])
+                self._tracks[d.track_id] = _DecidedHeading(-f if turn[i] else f.copy(), t, t)
+                continue
+            self.stats["undecided"] += 1
+            if mem is None:
+                continue
+            h = mem.heading
+            near = f if float(f @ h) >= 0.0 else -f
+            dt = float(np.clip(t - mem.t, 0.02, 0.5))
+            h = h + (1.0 - np.exp(-dt / cfg.axis_tau_s)) * (near - h)
+            h = h / max(float(np.linalg.norm(h)), 1e-9)
+            self._tracks[d.track_id] = replace(mem, heading=h, t=t)
+            turn[i] = float(f @ h) < cfg.flip_below
+            self.stats["turned_by_memory"] += int(turn[i])
+        return turn_persons_round(lidar, turn) if turn.any() else lidar
+
+
+__all__ = ["CameraFacing", "CameraFacingConfig", "FacingDecision", "VERDICTS", "camera_facing_llr",
+           "decide_facing", "face_visibility_llr"]

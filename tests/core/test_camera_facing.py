@@ -1,0 +1,152 @@
+"""The cameras' front/back test of a LiDAR person's facing (freecap_core/camera_facing.py)."""
+
+import numpy as np
+import pytest
+
+from freecap_core.camera_facing import CameraFacing, CameraFacingConfig, camera_facing_llr, decide_facing
+from freecap_core.errors import FrameError
+from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
+from freecap_core.fusion import CameraView
+from freecap_core.kinematics import forward_kinematics, heading_orientation
+from freecap_core.lidar_pose import body_facing_xy, front_back_flip
+from freecap_core.lidar_scan_sim import posed_people
+from freecap_core.skeleton import smpl_to_coco, template_offsets
+from freecap_core.synthetic.cameras import look_at_batch
+
+K = np.array([[1000.0, 0.0, 960.0], [0.0, 1000.0, 540.0], [0.0, 0.0, 1.0]])
+
+
+def _person(seed, kind="stand"):
+    """One person 8 m out (seeded pose, yaw, height): joints (24, 3) world, its facing (2,), height m."""
+    rng = np.random.default_rng(seed)
+    j, _, h = posed_people(rng, 1, ground_z_m=-1.6, positions_xy=np.array([[8.0, 1.0]]), kinds=(kind,))
+    return j[0], body_facing_xy(j[0]), float(h[0])
+
+
+def _view(joints, facing, height_m, azimuth_deg, seed, *, seq=0, distance_m=6.0, camera_id="cam0"):
+    """A camera ``distance_m`` from the person, ``azimuth_deg`` off their facing (0: in front, 90: at their
+    left side), 1.5 m up, looking at the pelvis; its detection of the person: COCO-17 projected with
+    1 % of the person's pixel height as noise, the face (nose, eyes) hidden when it faces away (as the
+    synthetic detector does). The matcher's estimate: the true pose, one match (track 7, detection 0)."""
+    rng = np.random.default_rng(seed)
+    a = np.deg2rad(azimuth_deg)
+    f3 = np.r_[facing, 0.0]
+    left = np.r_[-facing[1], facing[0], 0.0]
+    centre = joints[0] + distance_m * (np.cos(a) * f3 + np.sin(a) * left)
+    centre[2] = joints[0, 2] + 0.5
+    R = look_at_batch(centre[None], joints[0][None])[0]
+    t = -R @ centre
+    head_rot = np.stack([left, [0.0, 0.0, 1.0], f3], axis=1)  # head frame (left, up, forward) -> world
+    coco = smpl_to_coco(joints, head_rot, height_m)
+    pc = coco @ R.T + t
+    uv = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+    h_px = K[0, 0] * height_m / np.linalg.norm(centre - joints[0])
+    uv = uv + rng.normal(0.0, 0.01 * h_px, uv.shape)
+    scores = np.full(17, 0.9)
+    to_cam = (centre - joints[15]) / np.linalg.norm(centre - joints[15])
+    if float(f3 @ to_cam) < -0.25:  # the face turned away from the camera
+        uv[0:3], scores[0:3] = np.nan, 0.0
+    frame = CameraKeypoints(camera_id, 0.0, seq, (1920, 1080), uv[None], scores[None])
+    est = CameraEstimate(camera_id, 0.0, 0.0, seq, np.array([[7, 0]]), np.ones(1), np.zeros(1, np.int64), R, t, K,
+                         (1920, 1080))
+    return CameraView(frame, est)
+
+
+def _lidar(joints, seed, *, turned):
+    """The LiDAR person (track 7): the truth, turned round when ``turned`` (the model's wrong answer),
+    with 4 cm of noise per joint and axis (the model's joint error)."""
+    rng = np.random.default_rng(1000 + seed)
+    j = front_back_flip(joints) if turned else joints
+    j = j + rng.normal(0.0, 0.04, j.shape)
+    return LidarPersons("lidar0", 0.0, 0, [7], j[None], np.full((1, 24), 0.8), j[None].mean(1))
+
+
+def _root_rel_mm(a, b):
+    return 1000.0 * float(np.linalg.norm((a - a[0]) - (b - b[0]), axis=-1).mean())
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("azimuth_deg", [30.0, 150.0])  # a camera in front (face seen) or behind (not)
+def test_a_lidar_person_facing_backwards_is_refaced_by_a_camera(seed, azimuth_deg):
+    joints, facing, h = _person(seed, kind=("stand", "gesture", "crouch")[seed % 3])
+    view = _view(joints, facing, h, azimuth_deg, seed)
+    wrong = _lidar(joints, seed, turned=True)
+    assert float(body_facing_xy(wrong.joints[0]) @ facing) < 0  # the LiDAR faces backwards
+    out = CameraFacing().process(wrong, [view])
+    (d,) = decide_facing(wrong, [view])
+    assert d.verdict == "turned" and d.llr <= -CameraFacingConfig().decide_llr and d.cameras == ("cam0",), d
+    assert float(body_facing_xy(out.joints[0]) @ facing) > 0.8
+    assert _root_rel_mm(out.joints[0], joints) < 0.5 * _root_rel_mm(wrong.joints[0], joints)
+    # the same person faced the right way is kept as it is
+    right = _lidar(joints, seed, turned=False)
+    (d,) = decide_facing(right, [view])
+    assert d.verdict == "kept" and d.llr >= CameraFacingConfig().decide_llr, d
+    np.testing.assert_array_equal(CameraFacing().process(right, [view]).joints, right.joints)
+
+
+def _symmetric_person(seed):
+    """Standing straight, arms down in the frontal plane (front/back symmetric), seeded height and yaw."""
+    rng = np.random.default_rng(seed)
+    theta = np.zeros((1, 24, 3))
+    theta[0, 0] = heading_orientation(rng.uniform(-np.pi, np.pi))
+    theta[0, 16, 2], theta[0, 17, 2] = -1.3, 1.3  # shoulders: the arms down at the sides
+    h = rng.uniform(1.55, 1.9)
+    j = forward_kinematics(theta, np.array([[8.0, 1.0, -0.6]]), template_offsets(np.array([h])))[0]
+    return j, body_facing_xy(j), h
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("azimuth_deg", [90.0, -90.0])
+def test_a_camera_that_sees_only_the_persons_side_says_undecided(seed, azimuth_deg):
+    # standing straight, arms down: front and back are alike; from the side both hypotheses project onto
+    # nearly the same pixels (the left and right joints one behind the other), the face cosine is 0
+    joints, facing, h = _symmetric_person(seed)
+    view = _view(joints, facing, h, azimuth_deg, seed)
+    for turned in (False, True):
+        lidar = _lidar(joints, seed, turned=turned)
+        (d,) = decide_facing(lidar, [view])
+        assert d.verdict == "undecided", d
+        out = CameraFacing().process(lidar, [view])
+        np.testing.assert_array_equal(out.joints, lidar.joints)  # left as it is
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_side_view_of_bent_knees_does_tell(seed):
+    # knees bend forwards: seen from the side, the turned-round body's knees bend the wrong way
+    joints, facing, h = _person(seed, kind="crouch")
+    view = _view(joints, facing, h, 90.0, seed)
+    (d,) = decide_facing(_lidar(joints, seed, turned=True), [view])
+    assert d.verdict == "turned" and d.body_llr <= -CameraFacingConfig().decide_llr, d  # the body alone decides
+
+
+def test_two_cameras_add_their_evidence_and_a_far_view_is_not_used():
+    joints, facing, h = _person(3)
+    wrong = _lidar(joints, 3, turned=True)
+    a = _view(joints, facing, h, 30.0, 3, camera_id="cam0")
+    b = _view(joints, facing, h, -140.0, 4, camera_id="cam1")
+    (da,), (db,), (both,) = decide_facing(wrong, [a]), decide_facing(wrong, [b]), decide_facing(wrong, [a, b])
+    assert both.llr == pytest.approx(da.llr + db.llr) and both.cameras == ("cam0", "cam1")
+    late = CameraView(a.frame, CameraEstimate.from_own_arrays(**{**a.estimate.__dict__, "t_lidar": 0.5}))
+    (d,) = decide_facing(wrong, [late])
+    assert d.verdict == "undecided" and d.llr == 0.0 and d.cameras == ()
+
+
+def test_a_decided_heading_is_remembered_through_undecided_frames():
+    # a camera decides at t = 0; the next frames have no view: the LiDAR's backward answer is still
+    # turned round (memory_s), and no longer once the memory has run out
+    joints, facing, h = _person(2)
+    cf = CameraFacing(CameraFacingConfig(memory_s=1.0))
+    wrong = _lidar(joints, 2, turned=True)
+    cf.process(wrong, [_view(joints, facing, h, 20.0, 2)])
+    later = [LidarPersons("lidar0", t, k + 1, [7], wrong.joints, wrong.confidence, wrong.centroids)
+             for k, t in enumerate((0.1, 0.5, 0.9, 1.5))]
+    faced = [float(body_facing_xy(cf.process(fr, []).joints[0]) @ facing) > 0 for fr in later]
+    assert faced == [True, True, True, False]
+    assert cf.stats["turned"] == 1 and cf.stats["turned_by_memory"] == 3
+
+
+def test_bad_input_gives_a_clear_error():
+    with pytest.raises(FrameError, match="keypoints"):
+        camera_facing_llr(np.zeros((1, 24, 3)), np.zeros((2, 17, 2)), np.zeros((1, 17)), np.eye(3), np.zeros(3), K)
+    with pytest.raises(FrameError, match="label_swap_prob"):
+        CameraFacingConfig(label_swap_prob=0.7)
