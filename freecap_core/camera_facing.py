@@ -61,7 +61,6 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -69,9 +68,6 @@ from .errors import FrameError
 from .frames import LidarPersons
 from .lidar_pose import body_facing_xy, front_back_flip, turn_persons_round
 from .skeleton import COCO17_MIRROR, COCO_TO_SMPL_DIRECT, NUM_JOINTS
-
-if TYPE_CHECKING:  # the fuser's view type (fusion imports this module)
-    from .fusion import CameraView
 
 #: Camera statuses whose pose is trusted here (the fuser's, ``freecap_core.fusion.USABLE_STATUSES``).
 USABLE_STATUSES = ("ok", "tracking")
@@ -98,7 +94,9 @@ class CameraFacingConfig:
     raise it if weak views decide wrongly). clip_sigmas: a keypoint's residual counts at most this many sigmas (lower: one limb decides
     less). label_swap_prob: how often the detector gives a person's left and right swapped (raise it
     for a detector that does so on back views: one camera's body evidence then weighs less).
-    min_score: keypoints below this score are not used. min_keypoints: body keypoints a camera must
+    min_score: keypoints below this score are not used. max_offset_m: a detection whose keypoints lie
+    farther than this (median, metres at the person) from the LiDAR person's projection is taken for a
+    wrong match and not used. min_keypoints: body keypoints a camera must
     give for a person before its body term counts. face_seen_toward / face_seen_away: the chance a
     camera that sees the head sees the face (nose or an eye) when the body faces it / faces away;
     face_width: the softness of that step in the cosine (the head turns on the body).
@@ -118,6 +116,7 @@ class CameraFacingConfig:
     keypoint_correlation: float = 2.0
     label_swap_prob: float = 0.002
     min_score: float = 0.3
+    max_offset_m: float = 0.5
     min_keypoints: int = 4
     face_seen_toward: float = 0.9
     face_seen_away: float = 0.1
@@ -132,7 +131,7 @@ class CameraFacingConfig:
         for name in ("joint_sigma_m", "keypoint_sigma_m", "keypoint_floor_px", "facing_sigma_rad", "clip_sigmas",
                      "keypoint_correlation",
                      "face_width",
-                     "decide_llr", "max_view_dt_s", "axis_tau_s"):
+                     "decide_llr", "max_view_dt_s", "axis_tau_s", "max_offset_m"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"CameraFacingConfig.{name}: must be a finite number > 0, got {v!r}")
@@ -262,6 +261,14 @@ def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_wo
             terms.append(log_w + np.logaddexp.reduce(ll + log_prior[:, None], axis=0))
         lp.append(np.logaddexp(*terms))
     n_used = (ok_kp[:, coco] & base).sum(axis=1)
+    # a detection far from where the LiDAR person projects is not of this person (a wrong match)
+    valid = ok_kp[:, coco] & base
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        off_px = np.linalg.norm(np.nanmedian(np.where(valid[..., None], kp[:, coco] - p0[_HALF_GRID], np.nan), axis=1),
+                                axis=-1)
+        off_m = off_px * np.nanmedian(np.where(valid, z0[_HALF_GRID], np.nan), axis=1) / f
+    n_used = np.where(np.nan_to_num(off_m, nan=np.inf) <= cfg.max_offset_m, n_used, 0)
     body = np.where(n_used >= cfg.min_keypoints, lp[0] - lp[1], 0.0)
     # face: does the camera see the face of a head it sees?
     head_seen = ok_kp[:, HEAD_COCO].any(axis=1)
@@ -287,7 +294,7 @@ def _nearest_views(views, t: float, max_dt_s: float):
     return [v for _, v in sorted(best.values(), key=lambda x: x[1].estimate.camera_id)]
 
 
-def decide_facing(lidar: LidarPersons, views: Sequence[CameraView],
+def decide_facing(lidar: LidarPersons, views: Sequence,
                   config: CameraFacingConfig | None = None) -> list[FacingDecision]:
     """The front/back test of every person of one LiDAR frame against the camera views (pure).
 
@@ -347,7 +354,7 @@ class CameraFacing:
         self._tracks: dict[int, _DecidedHeading] = {}
         self.stats = {"decided": 0, "turned": 0, "turned_by_memory": 0, "undecided": 0}
 
-    def process(self, lidar: LidarPersons, views: Sequence[CameraView] = ()) -> LidarPersons:
+    def process(self, lidar: LidarPersons, views: Sequence = ()) -> LidarPersons:
         cfg = self.config
         t = float(lidar.t)
         self._tracks = {k: v for k, v in self._tracks.items() if t - v.t_decided <= cfg.memory_s}

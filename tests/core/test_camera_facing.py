@@ -150,3 +150,12 @@ def test_bad_input_gives_a_clear_error():
         camera_facing_llr(np.zeros((1, 24, 3)), np.zeros((2, 17, 2)), np.zeros((1, 17)), np.eye(3), np.zeros(3), K)
     with pytest.raises(FrameError, match="label_swap_prob"):
         CameraFacingConfig(label_swap_prob=0.7)
+
+
+def test_a_detection_of_someone_else_gives_no_evidence():
+    # a wrong match: the matched detection is another person's, 1.5 m to the side
+    joints, facing, h = _person(4)
+    other = joints + np.array([0.0, 1.5, 0.0])
+    view = _view(other, facing, h, 30.0, 4)
+    (d,) = decide_facing(_lidar(joints, 4, turned=True), [view])
+    assert d.body_llr == 0.0 and d.face_llr == 0.0 and d.verdict == "undecided", d
