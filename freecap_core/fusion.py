@@ -46,6 +46,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .camera_facing import CameraFacing
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from .fusion_bones import BoneSampleWindow, nanmedian, update_track_bones
@@ -301,6 +302,7 @@ class Fuser:
         self._refiner = None
         self.last_solve: SolveStats | None = None  # what the damped solve did on the last frame
         self.last_evidence: FrameEvidence | None = None  # with ``report_evidence``: the last frame's own evidence
+        self.camera_facing = CameraFacing()  # the cameras' front/back test of the LiDAR persons, before fusion
         if self.config.refiner_path is not None:
             from .refiner import OnnxRefiner
 
@@ -379,6 +381,7 @@ class Fuser:
         for v in views:
             if not isinstance(v, CameraView):
                 raise FrameError(f"views: expected CameraView items, got {type(v).__name__}")
+        lidar = self.camera_facing.process(lidar, views)  # a person the cameras see facing the other way is turned
         cfg = self.config
         t = lidar.t
         ids = lidar.track_ids
