@@ -47,8 +47,7 @@ near 0. The decision is ``kept`` (``LLR >= decide_llr``), ``turned`` (``LLR <= -
 
 :func:`decide_facing` is the pure test of one LiDAR frame against its camera views;
 :class:`CameraFacing` applies it per frame and remembers each track's decided heading for
-``memory_s`` (followed through turns like the LiDAR stage's heading), so a person stays re-faced
-between the frames a camera decides. The fuser runs it before fusion (``Fuser.process``).
+``memory_s``, so a person stays re-faced between the frames a camera decides. The fuser runs it before fusion (``Fuser.process``).
 
 >>> round(float(face_visibility_llr(True, 1.0, CameraFacingConfig())), 2)  # face seen, facing the camera
 2.19
@@ -60,7 +59,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -103,9 +102,11 @@ class CameraFacingConfig:
     decide_llr: the evidence needed to decide, nats (4.6 = 100 : 1; raise it for fewer wrong
     decisions, lower it for fewer undecided). max_view_dt_s: a view farther than this from the
     LiDAR time is not used. memory_s: how long :class:`CameraFacing` keeps a track's decided heading
-    without a new decision; axis_tau_s: the time constant with which that heading follows the
-    LiDAR's facing axis (turns); flip_below: an estimate with ``facing . heading`` below this is
-    turned round (side-on ones are left as they are).
+    (world x/y, as decided: a sparse person's estimates swing too much to be followed) without a new
+    decision (lower it if people who turn round are turned back; a fast turn is the LiDAR stage's to
+    follow); memory_flip_below: an undecided estimate with ``facing . heading`` below this is turned
+    round (the heading is one estimate's, itself some 30-60 deg off for a sparse person: only one
+    clearly the other way is turned; side-on ones are left as they are).
     """
 
     joint_sigma_m: float = 0.06
@@ -123,15 +124,14 @@ class CameraFacingConfig:
     face_width: float = 0.15
     decide_llr: float = 4.6
     max_view_dt_s: float = 0.1
-    memory_s: float = 2.0
-    axis_tau_s: float = 0.15
-    flip_below: float = -0.3
+    memory_s: float = 1.0
+    memory_flip_below: float = -0.7
 
     def __post_init__(self):
         for name in ("joint_sigma_m", "keypoint_sigma_m", "keypoint_floor_px", "facing_sigma_rad", "clip_sigmas",
                      "keypoint_correlation",
                      "face_width",
-                     "decide_llr", "max_view_dt_s", "axis_tau_s", "max_offset_m"):
+                     "decide_llr", "max_view_dt_s", "max_offset_m"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"CameraFacingConfig.{name}: must be a finite number > 0, got {v!r}")
@@ -331,9 +331,8 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
 
 @dataclass
 class _DecidedHeading:
-    heading: np.ndarray  # (2,) unit, world x/y: the front the cameras decided, followed through turns
+    heading: np.ndarray  # (2,) unit, world x/y: the front the cameras decided
     t_decided: float
-    t: float
 
 
 class CameraFacing:
@@ -341,9 +340,8 @@ class CameraFacing:
 
     ``process(lidar, views) -> LidarPersons``: a person decided ``turned`` is turned round
     (:func:`freecap_core.lidar_pose.turn_persons_round`: joints, body pose and its sigma); a decided
-    track keeps its front (world x/y) for ``memory_s`` after its last decision, following the LiDAR's
-    facing axis through turns (time constant ``axis_tau_s``), and an undecided estimate facing
-    against it (below ``flip_below``) is turned round too. ``last_decisions`` holds the frame's
+    track keeps its front (world x/y, as decided) for ``memory_s`` after its last decision, and an
+    undecided estimate facing against it (below ``memory_flip_below``) is turned round too. ``last_decisions`` holds the frame's
     :class:`FacingDecision` list; ``stats`` counts ``decided``, ``turned`` (by a decision),
     ``turned_by_memory`` and ``undecided`` person-frames.
     """
@@ -373,18 +371,12 @@ class CameraFacing:
                 self.stats["decided"] += 1
                 turn[i] = d.verdict == "turned"
                 self.stats["turned"] += int(turn[i])
-                self._tracks[d.track_id] = _DecidedHeading(-f if turn[i] else f.copy(), t, t)
+                self._tracks[d.track_id] = _DecidedHeading(-f if turn[i] else f.copy(), t)
                 continue
             self.stats["undecided"] += 1
             if mem is None:
                 continue
-            h = mem.heading
-            near = f if float(f @ h) >= 0.0 else -f
-            dt = float(np.clip(t - mem.t, 0.02, 0.5))
-            h = h + (1.0 - np.exp(-dt / cfg.axis_tau_s)) * (near - h)
-            h = h / max(float(np.linalg.norm(h)), 1e-9)
-            self._tracks[d.track_id] = replace(mem, heading=h, t=t)
-            turn[i] = float(f @ h) < cfg.flip_below
+            turn[i] = float(f @ mem.heading) < cfg.memory_flip_below
             self.stats["turned_by_memory"] += int(turn[i])
         return turn_persons_round(lidar, turn) if turn.any() else lidar
 

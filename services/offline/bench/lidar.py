@@ -31,6 +31,12 @@ rows compare against the ground truth:
   solid-state scan, :class:`freecap_core.synthetic.solid_state.RosetteLidar`; ``beams`` is then
   only the scene's nominal value);
 - ``mpjpe_by_motion_mm``, ``facing_wrong_by_motion`` (JSON only): per motion of the scene's people;
+- with ``--cameras truth``: ``facing_wrong_cameras`` and ``mpjpe_cameras_mm``, the same two figures after the
+  cameras' facing test (:class:`freecap_core.camera_facing.CameraFacing`) on the stage's output, with the
+  scene's cameras at their true poses and their detections matched to the tracks by the truth (a perfect
+  matcher; a scene without cameras, the held-out ones, gets two static cameras, :func:`facing_cameras`:
+  its people and sweeps stay the same); ``camera_facing`` its counters (decided, turned,
+  turned_by_memory, undecided person-sweeps); None without ``--cameras``;
 - throughput, in people per CPU-second of this process (``time.process_time``: not wall clock,
   so other load on the machine slows it less; onnxruntime runs one intra-op thread, numpy's
   BLAS as it is set up), over every sweep of the scene (the background-learning ones included):
@@ -70,6 +76,10 @@ def register(sub) -> None:
                    help="scan pattern: spinning beams, a Livox-like rosette, or both")
     p.add_argument("--mirror", choices=("model", "on", "off"), default="model",
                    help="test-time mirror averaging: as the model's sidecar says (default), always, never")
+    p.add_argument("--cameras", choices=("none", "truth"), default="none",
+                   help="truth: also the cameras' facing test (freecap_core.camera_facing) with the scene's cameras at "
+                        "their true poses, detections matched by the truth (scenes without cameras get two static "
+                        "ones); its figures in the *_cameras columns")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
     p.set_defaults(func=run)
 
@@ -96,6 +106,39 @@ HELDOUT_SCENES = ("heldout_near", "heldout_far")
 HELDOUT_MOTIONS = (("wander", 0.5), ("freestyle", 0.5))
 
 
+def facing_cameras(distance_m: float):
+    """Two static cameras for a scene without any (``--cameras truth``): the geometry of ``mixed5``'s pair
+    (a 1080p camera 25 deg round from the LiDAR's side, a 720p one at -70 deg), ``distance_m`` from the area
+    centre. They only feed the cameras' facing test: the people and the LiDAR sweeps do not change."""
+    from freecap_core.synthetic.config import CameraSpec, make_intrinsics
+
+    return [CameraSpec("cam0", make_intrinsics(1920, 1080, 0.8), fps=30.0, azimuth_deg=25.0, distance_m=distance_m),
+            CameraSpec("cam1", make_intrinsics(1280, 720, 0.7), fps=25.0, azimuth_deg=-70.0, distance_m=distance_m)]
+
+
+def _views_at(scene, t: float, track_of: dict[int, int]):
+    """The scene's camera frames nearest to LiDAR time t, each with a perfect matcher's estimate: the true
+    pose and K, the detections of the people the stage tracks matched to their tracks (``track_of``:
+    person id -> track id)."""
+    from freecap_core.frames import CameraEstimate
+    from freecap_core.fusion import CameraView
+
+    views = []
+    for cid, tr in scene.camera_tracks.items():
+        if len(tr.t_lidar) == 0:
+            continue
+        k = int(np.argmin(np.abs(tr.t_lidar - t)))
+        if abs(tr.t_lidar[k] - t) > 0.5 / tr.spec.fps + 1e-9:
+            continue
+        frame = scene.camera_frame(cid, k)
+        m = np.array([[track_of[int(g)], d] for d, g in enumerate(tr.persons[k].tolist()) if int(g) in track_of],
+                     np.int64).reshape(-1, 2)
+        est = CameraEstimate(cid, frame.t, float(tr.t_lidar[k]), k, m, np.ones(len(m)), np.arange(len(m)),
+                             tr.R[k], tr.t[k], tr.spec.intrinsics.K, frame.image_size)
+        views.append(CameraView(frame, est))
+    return views
+
+
 def scene_config(scene_name: str, seconds: float):
     """A preset's :class:`SceneConfig`, or one of the held-out scenes (procedural motions only)."""
     from freecap_core.synthetic import SceneConfig, preset_config
@@ -116,9 +159,10 @@ def _bone_lengths(joints):
 
 
 def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimator, progress=None,
-             pattern: str = "spinning", split: str = "presets") -> dict:
+             pattern: str = "spinning", split: str = "presets", cameras: str = "none") -> dict:
     """One row of the benchmark (see the module docstring)."""
     from freecap_core import metrics as M
+    from freecap_core.camera_facing import CameraFacing
     from freecap_core.frames import FusedPersons
     from freecap_core.lidar_people import normalise_points
     from freecap_core.lidar_pose import LidarPersonsStage, front_back_flip
@@ -126,6 +170,8 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
     from freecap_core.synthetic import build_scene
 
     cfg = replace(scene_config(scene_name, seconds), lidar_beams=beams)
+    if cameras == "truth" and not cfg.cameras:
+        cfg = replace(cfg, cameras=facing_cameras(float(max(cfg.area_size_m)) * 0.8))
     scene = build_scene(cfg, seed=seed, seconds=seconds)
     if pattern == "rosette":
         from freecap_core.synthetic.solid_state import RosetteLidar
@@ -133,6 +179,8 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
         scene._lidar = RosetteLidar(cfg)  # the scene casts its sweeps with this scanner
     gt = scene.ground_truth
     stage = LidarPersonsStage(estimator)
+    camera_facing = CameraFacing() if cameras == "truth" else None
+    errs_cam, wrong_cam = [], []
     solver = SmplSolver()
     bones: dict[int, list[np.ndarray]] = {}
     th_pred, th_gt, bp_pred = [], [], []
@@ -180,6 +228,7 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
         fp += int((~is_p & found).sum())
         fn += int((is_p & ~found).sum())
         m = _match(frame.labels, lab, frame.track_ids)
+        faced = camera_facing.process(persons, _views_at(scene, float(sweep.t), m)) if camera_facing else None
         counts = np.bincount(lab[lab >= 0], minlength=int(gt.person_ids.max()) + 1) if is_p.any() else np.zeros(1)
         for gid in gt.person_ids.tolist():
             visible = gid < len(counts) and counts[gid] >= 8
@@ -204,6 +253,10 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
                 bp_pred.append(persons.body_pose[k_est])
             gf = front_back_flip(gj)
             wrong_facing.append(1000 * np.linalg.norm((pj - pj[0]) - (gf - gf[0]), axis=1).mean() < e)
+            if faced is not None:
+                cj = faced.joints[k_est]
+                errs_cam.append(1000 * np.linalg.norm((cj - cj[0]) - (gj - gj[0]), axis=1).mean())
+                wrong_cam.append(1000 * np.linalg.norm((cj - cj[0]) - (gf - gf[0]), axis=1).mean() < errs_cam[-1])
             motion = motions[pid_index[gid]] if pid_index[gid] < len(motions) else "?"
             by_motion.setdefault(motion, []).append(e)
             facing_by_motion.setdefault(motion, []).append(wrong_facing[-1])
@@ -247,6 +300,9 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
         "mpjpe_mm": mean(errs), "mpjpe_15m_mm": mean(errs15), "abs_mpjpe_mm": mean(errs_abs),
         "gtseg_mpjpe_mm": mean(errs_gt),
         "facing_wrong": mean(wrong_facing), "facing_flips": int(stage.stats["facing_flips"]),
+        "cameras": cameras, "facing_wrong_cameras": mean(wrong_cam) if camera_facing else None,
+        "mpjpe_cameras_mm": mean(errs_cam) if camera_facing else None,
+        "camera_facing": dict(camera_facing.stats) if camera_facing else None,
         "mpjpe_by_motion_mm": {k: round(float(np.mean(v)), 1) for k, v in sorted(by_motion.items())},
         "facing_wrong_by_motion": {k: round(float(np.mean(v)), 3) for k, v in sorted(facing_by_motion.items())},
         "seg_persons_per_s": rate(model_persons, seg_s), "persons_per_s": rate(model_persons, model_s),
@@ -299,9 +355,12 @@ def run(args) -> int:
             print(f"\r{label}: sweep {k}/{n}", end="", file=sys.stderr, flush=True)
 
         row = evaluate(name, b, seconds=args.seconds, seed=args.seed, estimator=est, progress=progress,
-                       pattern=pat, split=args.split)
-        print(f"\r{label}: done in {time.time() - t0:.0f} s, MPJPE {row['mpjpe_mm']:.0f} mm", file=sys.stderr,
-              flush=True)
+                       pattern=pat, split=args.split, cameras=getattr(args, "cameras", "none"))
+        print(f"\r{label}: done in {time.time() - t0:.0f} s, MPJPE {row['mpjpe_mm']:.0f} mm, facing wrong "
+              f"{row['facing_wrong']:.3f}", file=sys.stderr, flush=True)
+        if row["facing_wrong_cameras"] is not None:
+            print(f"  with the cameras' facing test: facing wrong {row['facing_wrong_cameras']:.3f}, MPJPE "
+                  f"{row['mpjpe_cameras_mm']:.1f} mm, {row['camera_facing']}", file=sys.stderr, flush=True)
         print(f"  people per CPU-second: segmentation+tracking {row['seg_persons_per_s']:.0f}, model "
               f"{row['persons_per_s']:.0f}, facing {row['facing_persons_per_s']:.0f}, whole stage "
               f"{row['stage_persons_per_s']:.0f} ({row['persons']} people in the scene)", file=sys.stderr, flush=True)
