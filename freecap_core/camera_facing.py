@@ -360,11 +360,13 @@ class CameraFacing:
         self.last_decisions = decisions
         if not decisions:
             return lidar
-        fwd = body_facing_xy(np.nan_to_num(lidar.joints))
+        # a person without pelvis, hips or shoulders has no facing to test or turn
+        core = np.all(np.isfinite(lidar.joints[:, [0, 1, 2, 16, 17]]), axis=(1, 2))
+        fwd = body_facing_xy(np.where(core[:, None, None], lidar.joints, 0.0))
         turn = np.zeros(lidar.num_persons, bool)
         for i, d in enumerate(decisions):
             f = fwd[i]
-            if not np.any(f):
+            if not core[i] or not np.any(f):
                 continue
             mem = self._tracks.get(d.track_id)
             if d.verdict != "undecided":

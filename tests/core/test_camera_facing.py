@@ -159,3 +159,18 @@ def test_a_detection_of_someone_else_gives_no_evidence():
     view = _view(other, facing, h, 30.0, 4)
     (d,) = decide_facing(_lidar(joints, 4, turned=True), [view])
     assert d.body_llr == 0.0 and d.face_llr == 0.0 and d.verdict == "undecided", d
+
+
+def test_a_person_without_hips_or_shoulders_is_never_turned():
+    # a LiDAR source that does not give a hip (NaN) cannot be turned round: no evidence, no memory
+    joints, facing, h = _person(5)
+    view = _view(joints, facing, h, 30.0, 5)
+    cf = CameraFacing()
+    cf.process(_lidar(joints, 5, turned=True), [view])  # decided: turned
+    j = _lidar(joints, 5, turned=True).joints.copy()
+    j[0, 1] = np.nan
+    lidar = LidarPersons("lidar0", 0.1, 1, [7], j, np.where(np.isfinite(j[..., 0]), 0.8, 0.0), None)
+    out = cf.process(lidar, [view])
+    (d,) = cf.last_decisions
+    assert d.verdict == "undecided" and d.llr == 0.0
+    np.testing.assert_array_equal(out.joints, lidar.joints)
