@@ -174,3 +174,13 @@ def test_a_person_without_hips_or_shoulders_is_never_turned():
     (d,) = cf.last_decisions
     assert d.verdict == "undecided" and d.llr == 0.0
     np.testing.assert_array_equal(out.joints, lidar.joints)
+
+
+def test_the_fuser_fuses_the_refaced_person():
+    from freecap_core.fusion import Fuser
+
+    joints, facing, h = _person(1)
+    wrong = _lidar(joints, 1, turned=True)
+    fused = Fuser().process(wrong, [_view(joints, facing, h, 30.0, 1)])
+    assert float(body_facing_xy(fused.joints[0]) @ facing) > 0.8
+    assert _root_rel_mm(fused.joints[0], joints) < 0.5 * _root_rel_mm(wrong.joints[0], joints)
