@@ -24,7 +24,9 @@ over the cameras (independent views):
    scores ``-0.5 min(|r|^2 / s^2, clip_sigmas^2)`` with ``s = f / z * sqrt(joint_sigma_m^2 +
    keypoint_sigma_m^2)`` (at least ``keypoint_floor_px``): a Gaussian with an outlier floor, so one
    wrong limb or one wrong detection cannot decide; the sum is divided by ``keypoint_correlation`` (2:
-   a LiDAR pose errs alike over many joints -- a lean, a scale -- so its keypoints are not independent). The detector's own left/right labels may be
+   a LiDAR pose errs alike over many joints -- a lean, a scale -- so its keypoints are not independent),
+   and integrated over a scale ``s`` of the joints' std (``error_scales``, prior ``error_scale_weights``,
+   each term with its normaliser ``-2 log s`` per keypoint): how far off this estimate is, is unknown. The detector's own left/right labels may be
    swapped (a back view fools some detectors): ``p(body | H) = (1 - q) p(keypoints | H) + q
    p(mirrored keypoints | H)`` with ``q = label_swap_prob``, which bounds one camera's body
    evidence by about ``log((1 - q) / q)``. The estimate's facing is itself uncertain, and the
@@ -90,7 +92,10 @@ class CameraFacingConfig:
     over a turn about the pelvis with this prior std).
     keypoint_correlation: the keypoints' log-likelihood is divided by this (a LiDAR pose's errors are
     correlated over the body -- a lean, a scale -- so its 12 keypoints are worth fewer independent ones;
-    raise it if weak views decide wrongly). clip_sigmas: a keypoint's residual counts at most this many sigmas (lower: one limb decides
+    raise it if weak views decide wrongly). error_scales / error_scale_weights: how much worse than
+    joint_sigma_m this estimate may be, and how likely (a pose the model reads badly, a scan pattern it
+    never saw, errs 2-4x more): both hypotheses are integrated over these scales of the joints' std, so a
+    poor estimate, fitting neither hypothesis well, tells less. clip_sigmas: a keypoint's residual counts at most this many sigmas (lower: one limb decides
     less). label_swap_prob: how often the detector gives a person's left and right swapped (raise it
     for a detector that does so on back views: one camera's body evidence then weighs less).
     min_score: keypoints below this score are not used. max_offset_m: a detection whose keypoints lie
@@ -115,6 +120,8 @@ class CameraFacingConfig:
     clip_sigmas: float = 3.0
     facing_sigma_rad: float = 0.3
     keypoint_correlation: float = 2.0
+    error_scales: tuple[float, ...] = (1.0, 1.6, 2.5, 4.0)
+    error_scale_weights: tuple[float, ...] = (0.55, 0.25, 0.13, 0.07)
     label_swap_prob: float = 0.002
     min_score: float = 0.3
     max_offset_m: float = 0.5
@@ -135,6 +142,10 @@ class CameraFacingConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"CameraFacingConfig.{name}: must be a finite number > 0, got {v!r}")
+        if (len(self.error_scales) == 0 or len(self.error_scales) != len(self.error_scale_weights)
+                or min(self.error_scales) <= 0 or min(self.error_scale_weights) <= 0):
+            raise FrameError("CameraFacingConfig: error_scales and error_scale_weights: as many, all > 0; got "
+                             f"{self.error_scales!r}, {self.error_scale_weights!r}")
         if not 0.0 < self.label_swap_prob < 0.5:
             raise FrameError(f"CameraFacingConfig.label_swap_prob: must lie in (0, 0.5), got {self.label_swap_prob!r}")
         if not 0.0 < self.face_seen_away < self.face_seen_toward < 1.0:
@@ -252,12 +263,20 @@ def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_wo
     clip2 = cfg.clip_sigmas**2
     # the detector's labels as given, and swapped left/right (its own mistake, probability q)
     q = cfg.label_swap_prob
+    # how far off this LiDAR estimate is, is not known either (a pose the model reads badly errs 2-3x more):
+    # the joints' std is integrated over error_scales, with the Gaussian's normaliser (2 log s per keypoint)
+    scales = np.asarray(cfg.error_scales, float)
+    log_scale_w = np.log(np.asarray(cfg.error_scale_weights, float) / np.sum(cfg.error_scale_weights))
     lp = []
     for proj in (p0, p1):
         terms = []
         for perm, log_w in ((np.arange(17), np.log1p(-q)), (COCO17_MIRROR, np.log(q))):
             valid = ok_kp[:, perm][:, coco] & base
-            ll = _keypoint_loglik(kp[:, perm][:, coco], valid, proj, sigma, clip2) / cfg.keypoint_correlation
+            n = valid.sum(axis=1)
+            per_scale = [(_keypoint_loglik(kp[:, perm][:, coco], valid, proj, sigma * sc, clip2)
+                          - 2.0 * n * np.log(sc)) / cfg.keypoint_correlation + lw
+                         for sc, lw in zip(scales, log_scale_w)]  # each (G, P)
+            ll = np.logaddexp.reduce(np.stack(per_scale), axis=0)
             terms.append(log_w + np.logaddexp.reduce(ll + log_prior[:, None], axis=0))
         lp.append(np.logaddexp(*terms))
     n_used = (ok_kp[:, coco] & base).sum(axis=1)
