@@ -78,7 +78,7 @@ HEAD_COCO = np.array([0, 1, 2, 3, 4])
 
 VERDICTS = ("kept", "turned", "undecided")
 #: the turns of a hypothesis' body about its pelvis integrated over: 2 * _HALF_GRID + 1 over +-3 std
-_HALF_GRID = 12
+_HALF_GRID = 6
 
 
 @dataclass(frozen=True)
@@ -198,15 +198,25 @@ def _project(X, R, t, K):
     return uv, z
 
 
-def _keypoint_loglik(uv_obs, valid, proj, sigma, clip2):
-    """Clipped Gaussian score summed over keypoints, (..., P): the observed keypoints uv_obs (P, K, 2) px
-    (valid (P, K)) against projections proj (..., P, K, 2), each shifted by its median residual."""
+def _nanmedian_keypoints(res, n):
+    """Median over the keypoint axis (-2) of res (..., K, 2), NaN rows left out; n (P,) valid rows per person
+    (the same for every leading index). np.nanmedian's result, by one sort (NaN sorts last)."""
+    srt = np.sort(res, axis=-2)
+    lo = np.maximum((n - 1) // 2, 0)
+    hi = np.maximum(n // 2, 0)
+    shape = (1,) * (res.ndim - 3) + (len(n), 1, 1)
+    a = np.take_along_axis(srt, np.broadcast_to(lo.reshape(shape), srt.shape[:-2] + (1, 2)), axis=-2)
+    b = np.take_along_axis(srt, np.broadcast_to(hi.reshape(shape), srt.shape[:-2] + (1, 2)), axis=-2)
+    return np.where((n > 0).reshape(shape), 0.5 * (a + b), 0.0)
+
+
+def _keypoint_d2(uv_obs, valid, proj, sigma):
+    """Squared normalised residuals (..., P, K) of the observed keypoints uv_obs (P, K, 2) px (valid (P, K))
+    against projections proj (..., P, K, 2), each projection shifted by its median residual; NaN where not
+    valid."""
     res = np.where(valid[..., None], uv_obs - proj, np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a person with no valid keypoint: all-NaN median
-        shift = np.nanmedian(res, axis=-2, keepdims=True)
-    d2 = np.sum((res - np.nan_to_num(shift)) ** 2, axis=-1) / sigma**2
-    return np.sum(np.where(valid, -0.5 * np.minimum(np.nan_to_num(d2, nan=clip2), clip2), 0.0), axis=-1)
+    shift = _nanmedian_keypoints(res, valid.sum(axis=1))
+    return np.sum((res - shift) ** 2, axis=-1) / sigma**2
 
 
 def _turned_about_pelvis(X, pelvis, yaw_rad):
@@ -273,9 +283,9 @@ def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_wo
         for perm, log_w in ((np.arange(17), np.log1p(-q)), (COCO17_MIRROR, np.log(q))):
             valid = ok_kp[:, perm][:, coco] & base
             n = valid.sum(axis=1)
-            per_scale = [(_keypoint_loglik(kp[:, perm][:, coco], valid, proj, sigma * sc, clip2)
-                          - 2.0 * n * np.log(sc)) / cfg.keypoint_correlation + lw
-                         for sc, lw in zip(scales, log_scale_w)]  # each (G, P)
+            d2 = np.where(valid, _keypoint_d2(kp[:, perm][:, coco], valid, proj, sigma), 0.0)  # (G, P, 12)
+            per_scale = [(-0.5 * np.minimum(d2 * (1.0 / sc**2), clip2).sum(axis=-1) - 2.0 * n * np.log(sc))
+                         / cfg.keypoint_correlation + lw for sc, lw in zip(scales, log_scale_w)]  # each (G, P)
             ll = np.logaddexp.reduce(np.stack(per_scale), axis=0)
             terms.append(log_w + np.logaddexp.reduce(ll + log_prior[:, None], axis=0))
         lp.append(np.logaddexp(*terms))
