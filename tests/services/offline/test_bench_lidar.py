@@ -21,3 +21,20 @@ def test_throughput_per_stage_part_adds_up_to_the_stage(capsys):
     assert np.isclose(1.0 / row["stage_persons_per_s"], sum(1.0 / p for p in parts), rtol=1e-6)
     assert row["stage_persons_per_s"] < min(parts)
     assert "people per CPU-second: segmentation+tracking" in out.err
+
+
+def test_the_cameras_facing_test_gives_its_own_columns(capsys):
+    # the same short scene with --cameras truth: mixed5's two cameras decide most people; the LiDAR
+    # stage's own columns do not change (the test runs on its output)
+    base = dict(scenes="mixed5", beams="16", seconds=3.0, seed=0, model=None, split="presets", pattern="spinning",
+                json=True)
+    rows = {}
+    for cameras in ("none", "truth"):
+        assert lidar.run(argparse.Namespace(**base, cameras=cameras)) == 0
+        (rows[cameras],) = json.loads(capsys.readouterr().out)["rows"]
+    assert rows["none"]["facing_wrong_cameras"] is None and rows["none"]["camera_facing"] is None
+    with_cams = rows["truth"]
+    assert with_cams["camera_facing"]["decided"] > with_cams["camera_facing"]["undecided"]
+    assert 0.0 <= with_cams["facing_wrong_cameras"] <= with_cams["facing_wrong"]
+    for key in ("mpjpe_mm", "facing_wrong", "id_switches", "det_recall"):
+        assert rows["none"][key] == with_cams[key]
