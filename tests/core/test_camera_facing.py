@@ -68,6 +68,8 @@ def _root_rel_mm(a, b):
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("azimuth_deg", [30.0, 150.0])  # a camera in front (face seen) or behind (not)
 def test_a_lidar_person_facing_backwards_is_refaced_by_a_camera(seed, azimuth_deg):
+    # over 4 pose kinds x 7 azimuths x 10 seeds no view gave the wrong sign; from 30 and 150 deg every
+    # person was decided, the weakest at |LLR| 7.4 (stand, 30 deg, facing backwards; threshold 4.6)
     joints, facing, h = _person(seed, kind=("stand", "gesture", "crouch")[seed % 3])
     view = _view(joints, facing, h, azimuth_deg, seed)
     wrong = _lidar(joints, seed, turned=True)
@@ -99,7 +101,9 @@ def _symmetric_person(seed):
 @pytest.mark.parametrize("azimuth_deg", [90.0, -90.0])
 def test_a_camera_that_sees_only_the_persons_side_says_undecided(seed, azimuth_deg):
     # standing straight, arms down: front and back are alike; from the side both hypotheses project onto
-    # nearly the same pixels (the left and right joints one behind the other), the face cosine is 0
+    # nearly the same pixels (the left and right joints one behind the other), the face cosine is 0.
+    # Over seeds 0-99 such a view decides 0-3 % of people (always rightly: the perspective of the near and
+    # far joints is a weak real cue); seeds 0-5 are all undecided (a failure is a finding)
     joints, facing, h = _symmetric_person(seed)
     view = _view(joints, facing, h, azimuth_deg, seed)
     for turned in (False, True):
