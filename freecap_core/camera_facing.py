@@ -26,14 +26,14 @@ over the cameras (independent views):
    wrong limb or one wrong detection cannot decide; the sum is divided by ``keypoint_correlation`` (2:
    a LiDAR pose errs alike over many joints -- a lean, a scale -- so its keypoints are not independent),
    and integrated over a scale ``s`` of the joints' std (``error_scales``, prior ``error_scale_weights``,
-   each term with its normaliser ``-2 log s`` per keypoint): how far off this estimate is, is unknown. The detector's own left/right labels may be
-   swapped (a back view fools some detectors): ``p(body | H) = (1 - q) p(keypoints | H) + q
-   p(mirrored keypoints | H)`` with ``q = label_swap_prob``, which bounds one camera's body
-   evidence by about ``log((1 - q) / q)``. The estimate's facing is itself uncertain, and the
-   turned-round body is reflected across it (a facing error ``d`` turns that body by ``2 d`` about the
-   pelvis: two reflections make a rotation), so each hypothesis' likelihood is integrated over a turn
-   ``y`` of the body about the vertical through its pelvis, prior ``N(0, facing_sigma_rad^2)`` (13
-   turns over +-3 std);
+   each term with its normaliser ``-2 log s`` per keypoint): how far off this estimate is, is
+   unknown. The detector's own left/right labels may be swapped (a back view fools some
+   detectors): ``p(body | H) = (1 - q) p(keypoints | H) + q p(mirrored keypoints | H)`` with
+   ``q = label_swap_prob``, which bounds one camera's body evidence by about ``log((1 - q) / q)``.
+   The estimate's facing is itself uncertain, and the turned-round body is reflected across it (a
+   facing error ``d`` turns that body by ``2 d`` about the pelvis: two reflections make a rotation),
+   so each hypothesis' likelihood is integrated over a turn ``y`` of the body about the vertical
+   through its pelvis, prior ``N(0, facing_sigma_rad^2)`` (13 turns over +-3 std);
 2. face: when the camera sees the person's head (any of nose, eyes, ears at ``min_score``), whether
    it sees the face (the nose or an eye). With ``c`` the cosine between the hypothesis' facing
    (:func:`freecap_core.lidar_pose.body_facing_xy`) and the ground direction from the pelvis to the
@@ -44,12 +44,14 @@ over the cameras (independent views):
 What a view cannot tell: a camera that sees the person from the side (``c`` near 0) projects both
 hypotheses of a front/back-symmetric pose (standing, arms down) onto nearly the same pixels, with
 the left and right joints one behind the other, and its face cosine is 0 under both: its LLR is
-near 0. The decision is ``kept`` (``LLR >= decide_llr``), ``turned`` (``LLR <= -decide_llr``) or
-``undecided``; it carries its evidence (:class:`FacingDecision`).
+near 0 (only the perspective of the near and far joints differs, a weak cue). The decision is
+``kept`` (``LLR >= decide_llr``), ``turned`` (``LLR <= -decide_llr``) or ``undecided``; it carries
+its evidence (:class:`FacingDecision`).
 
 :func:`decide_facing` is the pure test of one LiDAR frame against its camera views;
 :class:`CameraFacing` applies it per frame and remembers each track's decided heading for
-``memory_s``, so a person stays re-faced between the frames a camera decides. The fuser runs it before fusion (``Fuser.process``).
+``memory_s``, so a person stays re-faced between the frames a camera decides. The fuser runs it
+before fusion (``Fuser.process``).
 
 >>> round(float(face_visibility_llr(True, 1.0, CameraFacingConfig())), 2)  # face seen, facing the camera
 2.19
@@ -95,9 +97,10 @@ class CameraFacingConfig:
     raise it if weak views decide wrongly). error_scales / error_scale_weights: how much worse than
     joint_sigma_m this estimate may be, and how likely (a pose the model reads badly, a scan pattern it
     never saw, errs 2-4x more): both hypotheses are integrated over these scales of the joints' std, so a
-    poor estimate, fitting neither hypothesis well, tells less. clip_sigmas: a keypoint's residual counts at most this many sigmas (lower: one limb decides
-    less). label_swap_prob: how often the detector gives a person's left and right swapped (raise it
-    for a detector that does so on back views: one camera's body evidence then weighs less).
+    poor estimate, fitting neither hypothesis well, tells less. clip_sigmas: a keypoint's residual
+    counts at most this many sigmas (lower: one limb decides less). label_swap_prob: how often the
+    detector gives a person's left and right swapped (raise it for a detector that does so on back
+    views: one camera's body evidence then weighs less).
     min_score: keypoints below this score are not used. max_offset_m: a detection whose keypoints lie
     farther than this (median, metres at the person) from the LiDAR person's projection is taken for a
     wrong match and not used. min_keypoints: body keypoints a camera must
@@ -266,7 +269,8 @@ def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_wo
     log_prior -= np.logaddexp.reduce(log_prior)
     p0, z0 = _project(_turned_about_pelvis(J0[:, smpl], J0[:, 0], yaw), R, t, K)  # (G, P, 12, 2)
     p1, _ = _project(_turned_about_pelvis(J1[:, smpl], J1[:, 0], yaw), R, t, K)
-    base = np.isfinite(p0[_HALF_GRID]).all(-1) & np.isfinite(p1[_HALF_GRID]).all(-1) & core[:, None]  # (P, 12); p0[_HALF_GRID]: no turn
+    # (P, 12): the keypoints both hypotheses project (p0[_HALF_GRID]: the unturned body)
+    base = np.isfinite(p0[_HALF_GRID]).all(-1) & np.isfinite(p1[_HALF_GRID]).all(-1) & core[:, None]
     f = 0.5 * (K[0, 0] + K[1, 1])
     sigma = np.maximum(f / np.where(base, z0[_HALF_GRID], 1.0) * np.hypot(cfg.joint_sigma_m, cfg.keypoint_sigma_m),
                        cfg.keypoint_floor_px)
@@ -370,7 +374,8 @@ class CameraFacing:
     ``process(lidar, views) -> LidarPersons``: a person decided ``turned`` is turned round
     (:func:`freecap_core.lidar_pose.turn_persons_round`: joints, body pose and its sigma); a decided
     track keeps its front (world x/y, as decided) for ``memory_s`` after its last decision, and an
-    undecided estimate facing against it (below ``memory_flip_below``) is turned round too. ``last_decisions`` holds the frame's
+    undecided estimate facing against it (below ``memory_flip_below``) is turned round too.
+    ``last_decisions`` holds the frame's
     :class:`FacingDecision` list; ``stats`` counts ``decided``, ``turned`` (by a decision),
     ``turned_by_memory`` and ``undecided`` person-frames.
     """
