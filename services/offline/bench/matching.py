@@ -60,6 +60,8 @@ WARMUP_S = 1.0
 BLACKOUT = (3.0, 5.0)
 CONF_BINS = (0.0, 0.5, 0.9, 0.99, 1.0001)  # the reliability table's confidence bins [lo, hi)
 WRONG_DEG = 5.0  # a pose reported ok with a larger rotation error is a confident wrong pose
+FOCAL_FLOOR_PCT = 1.5  # issue 18: the focal length without K within FOCAL_TARGET_PCT wherever the floor is within this
+FOCAL_TARGET_PCT = 3.0
 
 
 def scene_specs(quick: bool):
@@ -224,10 +226,12 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
     if blackout is not None:
         reacq = [v if v is not None else float("inf") for v in seen_after_blackout.values()]
     focal, offset = [], []
+    focal_by_camera: dict[str, float] = {}
     for cid, m in matchers.items():
         ct = gt.cameras[cid]
         if not ct.reports_K and method == "P&T&K":
             focal.append(abs(m.state.focal_px / ct.K[0, 0] - 1) * 100)
+            focal_by_camera[cid] = round(focal[-1], 2)
         if method == "P&T&K":
             offset.append(abs(m.clock_offset_s - ct.clock_offset_s) * 1000)
 
@@ -241,7 +245,7 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         "fps": round(proc_n / proc_t, 1) if proc_t > 0 else None,
         "rot_err_deg": med(rot), "center_err_cm": med(cen_static + cen_moving),
         "center_err_static_cm": med(cen_static), "center_err_moving_cm": med(cen_moving),
-        "focal_err_pct": round(max(focal), 2) if focal else None,
+        "focal_err_pct": round(max(focal), 2) if focal else None, "focal_err_by_camera": focal_by_camera,
         "offset_err_ms": round(max(offset), 1) if offset else None,
         "reacquire_s": round(max(reacq), 3) if reacq else None,
         "fps_all_frames": round(all_n / all_t, 1) if all_t > 0 else None, "frames_all": all_n,
@@ -361,11 +365,17 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
     pairs and the true clock (the matcher knows neither), on the matcher's 15 PCM points (LiDAR joints
     interpolated to each camera frame's true LiDAR time; points of score >= ``min_score`` on both sides).
 
+    Two floors per camera. The main one has the matcher's unknowns: a camera that reports no K has its focal
+    length (fx = fy, principal point held) estimated in the same fit -- the matcher must estimate it too, and a
+    focal error moves the centre along the optical axis, which a fit with the true K never pays for. The
+    ``*_known_K`` floor is fitted with the true K (the same as the main one for a camera that reports K).
+
     A static camera: one pose -- and, without K, one focal length -- fitted offline to every frame of the
-    scene (a causal estimator has less); a moving camera: one pose per frame, median over the frames after
-    the warm-up. ``loss``: the scipy ``least_squares`` loss (scale 5 px); every fit starts from the truth.
+    scene (a causal estimator has less); a moving camera: one pose per frame (without K: one focal length
+    shared by all its frames, in one joint fit), median over the frames after the warm-up. ``loss``: the
+    scipy ``least_squares`` loss (scale 5 px); every fit starts from the truth.
     -> one row per camera: camera, trajectory, reports_K, frames, points, rot_err_deg, center_err_cm,
-    focal_err_pct (None with K)."""
+    focal_err_pct (the floor's own focal error %, None with K), rot_err_known_K_deg, center_err_known_K_cm."""
     from scipy.optimize import least_squares
 
     from freecap_core.bodypose import camera_pcm_keypoints, lidar_pcm_joints
@@ -398,12 +408,15 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
                 xs.append(x2[d][ok])
         return (np.concatenate(Xs), np.concatenate(xs)) if Xs else None
 
-    def fit(X, x, K, R, t, free_f):
-        c = K[:2, 2]
+    def with_focal(K, fk):
+        return np.array([[fk, 0, K[0, 2]], [0, fk, K[1, 2]], [0, 0, 1]])
+
+    def fit_pose(X, x, K, R, t, free_f):
+        """One pose (and, with ``free_f``, the focal length) fitted to the pairs X (n, 3) world, x (n, 2) px
+        -> (R, t, f or None)."""
 
         def res(q):
-            fk = q[6] if free_f else K[0, 0]
-            r = (project_pinhole(X, opencv_rvec_to_matrix(q[:3]), q[3:6], np.array([[fk, 0, c[0]], [0, fk, c[1]], [0, 0, 1]]))
+            r = (project_pinhole(X, opencv_rvec_to_matrix(q[:3]), q[3:6], with_focal(K, q[6] if free_f else K[0, 0]))
                  - x).ravel()
             return np.nan_to_num(r, nan=1e3)  # a point behind the camera (NaN projection): a large residual
 
@@ -421,20 +434,103 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
             continue
         row = {"camera": cid, "trajectory": ct.trajectory, "reports_K": bool(ct.reports_K), "frames": len(data),
                "points": int(sum(len(d[0]) for _, d in data)), "focal_err_pct": None}
-        if ct.trajectory == "static":
-            X = np.concatenate([d[0] for _, d in data])
-            x = np.concatenate([d[1] for _, d in data])
-            R, t, f = fit(X, x, ct.K, ct.R_cam_from_world[0], ct.t_cam_from_world[0], not ct.reports_K)
-            row["rot_err_deg"], row["center_err_cm"] = (round(v, 3) for v in _pose_errors(
-                R, t, ct.R_cam_from_world[0], ct.t_cam_from_world[0]))
-            if f is not None:
-                row["focal_err_pct"] = round(abs(f / ct.K[0, 0] - 1) * 100, 2)
+        if ct.trajectory == "static":  # one pose for every frame
+            fit_data = [(np.concatenate([d[0] for _, d in data]), np.concatenate([d[1] for _, d in data]))]
+            R_true, t_true = [ct.R_cam_from_world[0]], [ct.t_cam_from_world[0]]
+        else:  # one pose per frame
+            fit_data = [d for _, d in data]
+            R_true = [ct.R_cam_from_world[seq] for seq, _ in data]
+            t_true = [ct.t_cam_from_world[seq] for seq, _ in data]
+        # with the true K the frames are independent problems: one fit each
+        fits = [fit_pose(X, x, ct.K, R0, t0, False) for (X, x), R0, t0 in zip(fit_data, R_true, t_true)]
+        known = _median_pose_errors([p[0] for p in fits], [p[1] for p in fits], R_true, t_true)
+        row["rot_err_known_K_deg"], row["center_err_known_K_cm"] = known
+        if ct.reports_K:
+            row["rot_err_deg"], row["center_err_cm"] = known
         else:
-            errs = [_pose_errors(*fit(X, x, ct.K, ct.R_cam_from_world[seq], ct.t_cam_from_world[seq], False)[:2],
-                           ct.R_cam_from_world[seq], ct.t_cam_from_world[seq]) for seq, (X, x) in data]
-            row["rot_err_deg"], row["center_err_cm"] = (round(float(v), 3) for v in np.median(errs, axis=0))
+            if len(fit_data) == 1:
+                R, t, f = fit_pose(*fit_data[0], ct.K, R_true[0], t_true[0], True)
+                Rs, ts = [R], [t]
+            else:
+                Rs, ts, f = fit_poses_shared_focal(fit_data, ct.K, R_true, t_true)
+            row["rot_err_deg"], row["center_err_cm"] = _median_pose_errors(Rs, ts, R_true, t_true)
+            row["focal_err_pct"] = round(abs(f / ct.K[0, 0] - 1) * 100, 2)
         rows.append(row)
     return rows
+
+
+def _median_pose_errors(Rs, ts, R_true, t_true) -> list[float]:
+    """[median rotation error deg, median centre error cm] of the poses (R, t world->camera) against the truth."""
+    e = np.median([_pose_errors(R, t, Rt, tt) for R, t, Rt, tt in zip(Rs, ts, R_true, t_true)], axis=0)
+    return [round(float(v), 3) for v in e]
+
+
+HUBER_PX = 5.0  # the floor fits' Huber scale (px per coordinate)
+
+
+def fit_poses_shared_focal(data, K, R0s, t0s, *, iterations: int = 50):
+    """One pose per frame and ONE focal length shared by all frames (fx = fy px, the principal point of ``K`` held),
+    fitted jointly to the frames' pairs ``data`` [(X (n, 3) world m, x (n, 2) px)] from the start poses ``R0s``,
+    ``t0s`` (world->camera) and ``K[0, 0]``: Levenberg-Marquardt on the Huber-weighted (scale :data:`HUBER_PX`)
+    re-projection residuals, the per-frame pose blocks eliminated by their Schur complement (each frame's residuals
+    depend on its own pose and f only) -> ([R], [t], f px)."""
+    from freecap_core.geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix
+    from freecap_core.pnp import pose_focal_jacobian
+
+    n = len(data)
+    P = np.array([np.concatenate([opencv_matrix_to_rvec(R), t]) for R, t in zip(R0s, t0s)])  # (n, 6)
+    f = float(K[0, 0])
+
+    def K_of(fk):
+        return np.array([[fk, 0, K[0, 2]], [0, fk, K[1, 2]], [0, 0, 1]])
+
+    def frame_terms(i, Pi, fk):
+        X, x = data[i]
+        uv, J = pose_focal_jacobian(X, opencv_rvec_to_matrix(Pi[:3]), Pi[3:], K_of(fk))
+        r = (uv - x).ravel()
+        z = (X @ opencv_rvec_to_matrix(Pi[:3]).T + Pi[3:])[:, 2]
+        front = np.repeat(z > 1e-3, 2)
+        r = np.where(front, r, 0.0)
+        a = np.abs(r)
+        w = np.where(a <= HUBER_PX, 1.0, HUBER_PX / np.maximum(a, 1e-12)) * front
+        cost = float(np.sum(np.where(a <= HUBER_PX, a * a, 2 * HUBER_PX * a - HUBER_PX ** 2)) + 1e6 * np.sum(~front))
+        return r, J, w, cost
+
+    def total_cost(Pn, fk):
+        return sum(frame_terms(i, Pn[i], fk)[3] for i in range(n))
+
+    lam = 1e-3
+    cost = total_cost(P, f)
+    for _ in range(iterations):
+        A, b, c = [], [], []
+        V = E = 0.0
+        for i in range(n):
+            r, J, w, _ = frame_terms(i, P[i], f)
+            Jp, g = J[:, :6], J[:, 6]
+            A.append(Jp.T @ (w[:, None] * Jp))
+            b.append(Jp.T @ (w * r))
+            c.append(Jp.T @ (w * g))
+            V += float(g @ (w * g))
+            E += float(g @ (w * r))
+        improved = False
+        for _ in range(10):
+            Ad = [Ai + lam * np.diag(np.diag(Ai)) + 1e-12 * np.eye(6) for Ai in A]
+            Ainv_b = [np.linalg.solve(Ai, bi) for Ai, bi in zip(Ad, b)]
+            Ainv_c = [np.linalg.solve(Ai, ci) for Ai, ci in zip(Ad, c)]
+            S = V * (1 + lam) - sum(float(ci @ ac) for ci, ac in zip(c, Ainv_c))
+            rhs = E - sum(float(ci @ ab) for ci, ab in zip(c, Ainv_b))
+            df = -rhs / S if S > 0 else 0.0
+            dP = np.array([-(ab + ac * df) for ab, ac in zip(Ainv_b, Ainv_c)])
+            new_cost = total_cost(P + dP, f + df)
+            if new_cost < cost:
+                P, f, step = P + dP, f + df, np.abs(dP).max()
+                converged = cost - new_cost < 1e-10 * cost or (abs(df) < 1e-6 * f and step < 1e-9)
+                cost, lam, improved = new_cost, lam / 3, True
+                break
+            lam *= 4
+        if not improved or converged:
+            break
+    return [opencv_rvec_to_matrix(p[:3]) for p in P], [p[3:].copy() for p in P], f
 
 
 def run_floor(args) -> int:
@@ -496,6 +592,18 @@ def wide_rows(n: int, *, seconds: float = WIDE_SECONDS, config: MatchingConfig |
                 fc = [r["center_err_cm"] for r in fl]
                 row["floor_rot_deg"] = round(float(np.median(fr)), 3) if fr else None
                 row["floor_center_cm"] = round(float(np.median(fc)), 2) if fc else None
+                # the floor fitted with the true K (a camera without K then pays nothing for its focal length)
+                fck = [r["center_err_known_K_cm"] for r in fl]
+                row["floor_rot_known_K_deg"] = round(float(np.median([r["rot_err_known_K_deg"] for r in fl])), 3) \
+                    if fl else None
+                row["floor_center_known_K_cm"] = round(float(np.median(fck)), 2) if fck else None
+                # per camera without K: [camera, the floor's focal error %, the matcher's (at the end) %]
+                row["focal_vs_floor"] = [[r["camera"], r["focal_err_pct"], row["focal_err_by_camera"].get(r["camera"])]
+                                         for r in fl if r["focal_err_pct"] is not None]
+                row["floor_focal_err_pct"] = max((r["focal_err_pct"] for r in fl if r["focal_err_pct"] is not None),
+                                                 default=None)
+                row["center_ratio_known_K"] = (round(row["center_err_cm"] / max(row["floor_center_known_K_cm"], 1e-2), 2)
+                                               if row["center_err_cm"] is not None and fck else None)
                 row["rot_ratio"] = (round(row["rot_err_deg"] / max(row["floor_rot_deg"], 1e-3), 2)
                                     if row["rot_err_deg"] is not None and fr else None)
                 row["center_ratio"] = (round(row["center_err_cm"] / max(row["floor_center_cm"], 1e-2), 2)
@@ -520,6 +628,10 @@ def split_summary(rows: list[dict]) -> list[dict]:
         cpu = sum(r["frames_all"] / r["fps_all_frames"] for r in rs if r.get("fps_all_frames"))
         ratios_r = [r["rot_ratio"] for r in rs if r.get("rot_ratio") is not None]
         ratios_c = [r["center_ratio"] for r in rs if r.get("center_ratio") is not None]
+        ratios_ck = [r["center_ratio_known_K"] for r in rs if r.get("center_ratio_known_K") is not None]
+        # issue 18's focal target: a camera without K within FOCAL_TARGET_PCT wherever its floor is within
+        # FOCAL_FLOOR_PCT
+        held = [fv for r in rs for fv in r.get("focal_vs_floor", []) if fv[1] <= FOCAL_FLOOR_PCT and fv[2] is not None]
         out.append({"split": split, "scenes": len(rs), "accuracy": acc, "false_matches": false,
                     "status_ok_wrong_pct": round(100.0 * sum(r["ok_wrong_frames"] for r in rs)
                                                  / max(sum(r["ok_frames"] for r in rs), 1), 3),
@@ -536,7 +648,10 @@ def split_summary(rows: list[dict]) -> list[dict]:
                     "rot_ratio_median": round(float(np.median(ratios_r)), 2) if ratios_r else None,
                     "center_ratio_median": round(float(np.median(ratios_c)), 2) if ratios_c else None,
                     "rot_ratio_max": max(ratios_r) if ratios_r else None,
-                    "center_ratio_max": max(ratios_c) if ratios_c else None})
+                    "center_ratio_max": max(ratios_c) if ratios_c else None,
+                    "center_ratio_known_K_median": round(float(np.median(ratios_ck)), 2) if ratios_ck else None,
+                    "focal_floor_cameras": len(held),
+                    "focal_within_target": sum(fv[2] <= FOCAL_TARGET_PCT for fv in held)})
     return out
 
 
@@ -553,10 +668,13 @@ def _print_split_summary(summary: list[dict]) -> None:
             ("fps_all_frames", "fps_all_frames", ".1f"),
             ("max_call_ms", "max_call_ms", ".1f"), ("rot_ratio_median", "rot / floor (median)", ".2f"),
             ("rot_ratio_max", "rot / floor (max)", ".2f"), ("center_ratio_median", "ctr / floor (median)", ".2f"),
-            ("center_ratio_max", "ctr / floor (max)", ".2f")]
-    print(f"{'':24s}" + "".join(f"{s['split']:>14s}" for s in summary))
+            ("center_ratio_max", "ctr / floor (max)", ".2f"),
+            ("center_ratio_known_K_median", "ctr / known-K floor (med)", ".2f"),
+            ("focal_floor_cameras", "no-K cams, floor f <= 1.5%", "d"),
+            ("focal_within_target", "  of them f within 3 %", "d")]
+    print(f"{'':27s}" + "".join(f"{s['split']:>14s}" for s in summary))
     for k, label, spec in keys:
-        print(f"{label:24s}" + "".join(f"{_fmt(s.get(k), spec):>14s}" for s in summary))
+        print(f"{label:27s}" + "".join(f"{_fmt(s.get(k), spec):>14s}" for s in summary))
     print()
     print("reliability: matches per reported confidence bin, and the share that is right")
     print(f"{'confidence':14s}" + "".join(f"{s['split'] + ' n':>14s}{'right %':>9s}" for s in summary))
@@ -684,7 +802,7 @@ def _fmt(v, spec):
 def _print_table(rows) -> None:
     head = (f"{'split':5s} {'method':7s} {'scene':11s} {'pers':>4s} {'cams':>4s} {'acc%':>7s} {'false%':>7s} {'fps':>7s} "
             f"{'rot°':>6s} {'ctr cm':>7s} {'static':>7s} {'moving':>7s} {'f err%':>6s} {'off ms':>6s} {'reacq s':>7s} "
-            f"{'max ms':>7s} {'fps_all':>7s} {'okwrong%':>8s} {'ambig%':>6s} {'cov95%':>6s} {'rot/fl':>6s} {'ctr/fl':>6s}")
+            f"{'max ms':>7s} {'fps_all':>7s} {'okwrong%':>8s} {'ambig%':>6s} {'cov95%':>6s} {'rot/fl':>6s} {'ctr/fl':>6s} {'fl f%':>6s}")
     print(head)
     print("-" * len(head))
     for r in rows:
@@ -697,7 +815,8 @@ def _print_table(rows) -> None:
               f"{_fmt(r['focal_err_pct'], '6.2f')} {_fmt(r['offset_err_ms'], '6.1f')} {_fmt(r['reacquire_s'], '7.2f')} "
               f"{_fmt(r.get('max_call_ms'), '7.1f')} {_fmt(r.get('fps_all_frames'), '7.1f')} "
               f"{_fmt(r.get('status_ok_wrong_pct'), '8.3f')} {_fmt(r.get('ambiguous_pct'), '6.2f')} "
-              f"{_fmt(r.get('cov_cover_pct'), '6.2f')} {_fmt(r.get('rot_ratio'), '6.2f')} {_fmt(r.get('center_ratio'), '6.2f')}")
+              f"{_fmt(r.get('cov_cover_pct'), '6.2f')} {_fmt(r.get('rot_ratio'), '6.2f')} {_fmt(r.get('center_ratio'), '6.2f')} "
+              f"{_fmt(r.get('floor_focal_err_pct'), '6.2f')}")
     sweep = [r for r in rows if "ms_per_frame" in r]
     if sweep:
         print()

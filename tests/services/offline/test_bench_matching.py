@@ -73,3 +73,36 @@ def test_a_validation_scene_recovers_the_ground_truth():
     assert row["accuracy"] >= 97.0 and row["false_matches"] <= 2.0
     assert row["rot_err_deg"] < 2.0 and row["center_err_cm"] < 40.0
     assert row["status_ok_wrong_pct"] == 0.0
+
+
+def test_the_floor_of_a_moving_camera_without_K_fits_one_focal_length_shared_by_its_frames():
+    # the floor has the matcher's unknowns: a moving camera that reports no K gets one focal length for all its
+    # frames, fitted jointly with a pose per frame. 20 frames of a camera walking past 40 points 6-10 m away;
+    # started 8 % off in f and a few cm / tenths of a degree off in each pose, noise-free pixels recover f to
+    # < 1e-4 and every centre to < 1 mm; with 1 px noise f stays within 1 % (measured 0.004-0.18 % over seeds 0-4)
+    from freecap_core.geometry import opencv_rvec_to_matrix, project_pinhole
+
+    rng = np.random.default_rng(0)
+    f_true = 1400.0
+    K = np.array([[f_true, 0, 960], [0, f_true, 540], [0, 0, 1]])
+    Rs, ts, data = [], [], []
+    for i in range(20):
+        R = opencv_rvec_to_matrix(np.array([0.05, 0.02 * i, 0.01]))
+        c = np.array([0.3 * i - 3.0, -1.5, -8.0])  # camera centre (world)
+        t = -R @ c
+        X = (R.T @ (np.column_stack([rng.uniform(-3, 3, 40), rng.uniform(-1.5, 1.5, 40), rng.uniform(6, 10, 40)]).T
+                    )).T + c
+        Rs.append(R)
+        ts.append(t)
+        data.append((X, project_pinhole(X, R, t, K)))
+    R0s = [opencv_rvec_to_matrix(np.array([0.05, 0.02 * i + 0.004, 0.01])) for i in range(20)]
+    t0s = [t + rng.normal(0, 0.05, 3) for t in ts]
+    K0 = K.copy()
+    K0[0, 0] = K0[1, 1] = 1.08 * f_true
+    R_fit, t_fit, f = matching.fit_poses_shared_focal(data, K0, R0s, t0s)
+    assert abs(f / f_true - 1) < 1e-4
+    for R, t, Rt, tt in zip(R_fit, t_fit, Rs, ts):
+        assert np.linalg.norm(-R.T @ t + Rt.T @ tt) < 1e-3
+    noisy = [(X, x + rng.normal(0, 1.0, x.shape)) for X, x in data]
+    _, _, f = matching.fit_poses_shared_focal(noisy, K0, R0s, t0s)
+    assert abs(f / f_true - 1) < 0.01
