@@ -89,12 +89,25 @@ class Calibration:
         self.offset_prior: tuple[float, float] = (0.0, 0.0)
         self.running: Refit | None = None
         self.refits = 0
+        self.rejected = 0  # refits whose focal length explained the frame worse than the one in use (not taken)
         self.steps = 0
         self.steps_last = 0
         self.next_at = 0
 
     def begin_frame(self) -> None:
         self.steps_last = 0
+
+    _ESTIMATES = ("offset", "o_calibrated", "offset_prior", "f_est", "f_calibrated", "focal_prior", "rejected")
+
+    def estimates(self) -> dict:
+        """The clock offset and focal length estimates and their priors, for :meth:`restore` (a refit's answer that
+        the frame rejects)."""
+        return {k: getattr(self, k) for k in self._ESTIMATES}
+
+    def restore(self, estimates: dict) -> None:
+        """Put back the estimates of :meth:`estimates` (the refit taken since is undone; its steps stay counted)."""
+        for k, v in estimates.items():
+            setattr(self, k, v)
 
     # ------------------------------------------------------------------ intrinsics and time
     def estimate_focal(self, frame: CameraKeypoints) -> bool:

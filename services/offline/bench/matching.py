@@ -231,7 +231,7 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         ct = gt.cameras[cid]
         if not ct.reports_K and method == "P&T&K":
             focal.append(abs(m.state.focal_px / ct.K[0, 0] - 1) * 100)
-            focal_by_camera[cid] = round(focal[-1], 2)
+            focal_by_camera[cid] = round(float(focal[-1]), 2)
         if method == "P&T&K":
             offset.append(abs(m.clock_offset_s - ct.clock_offset_s) * 1000)
 
@@ -454,7 +454,7 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
             else:
                 Rs, ts, f = fit_poses_shared_focal(fit_data, ct.K, R_true, t_true)
             row["rot_err_deg"], row["center_err_cm"] = _median_pose_errors(Rs, ts, R_true, t_true)
-            row["focal_err_pct"] = round(abs(f / ct.K[0, 0] - 1) * 100, 2)
+            row["focal_err_pct"] = round(float(abs(f / ct.K[0, 0] - 1)) * 100, 2)
         rows.append(row)
     return rows
 
@@ -651,7 +651,7 @@ def split_summary(rows: list[dict]) -> list[dict]:
                     "center_ratio_max": max(ratios_c) if ratios_c else None,
                     "center_ratio_known_K_median": round(float(np.median(ratios_ck)), 2) if ratios_ck else None,
                     "focal_floor_cameras": len(held),
-                    "focal_within_target": sum(fv[2] <= FOCAL_TARGET_PCT for fv in held)})
+                    "focal_within_target": int(sum(fv[2] <= FOCAL_TARGET_PCT for fv in held))})
     return out
 
 

@@ -166,3 +166,51 @@ def test_bad_input_never_raises():
     for _ in range(3):
         e = m.process(junk)
     assert e.status in ("no_solution", "searching")
+
+
+def _finished_refit(result):
+    """A refit's step generator that is already done: it returns ``result`` at its first step."""
+    return result
+    yield  # noqa: B901 -- a generator that returns at once
+
+
+def test_a_refit_whose_focal_length_explains_the_frame_worse_is_not_taken():
+    # 8 people, no K (seed 2 of test_focal_length_estimated_without_K: the estimate ends 0.2-0.5 % off). Once
+    # tracked, a refit answering a focal length 40 % short (a wrong focal length fitted the window's pooled pairs:
+    # per-frame poses absorb much of a focal error; seen on a wide train scene's hand-held camera, which then lost
+    # half of the 14 people in view and ran 7 m off) is not taken: on the next frame it explains the people in
+    # view worse than the focal length in use. A refit answering the true focal length is taken.
+    from freecap_core.matching.clock_offset_focal import Refit
+    from freecap_core.matching.types import RefitResult
+
+    sc = make_scene(2, P=8, seconds=3.0, report_K=False)
+    f_true = sc.K[0, 0]
+    m = CameraMatcher("cam0")
+    frames = iter(sc.iter_frames())
+
+    def next_estimate():
+        for f in frames:
+            if isinstance(f, LidarPersons):
+                m.add_lidar(f)
+                continue
+            return m.process(f)
+
+    e = next_estimate()
+    while not (e.t > 2.0 and e.status in ("ok", "ambiguous") and m.calibration.running is None):
+        e = next_estimate()
+    f_before = m.state.focal_px
+    assert abs(f_before / f_true - 1) < 0.03
+    calib = m.calibration
+    for focal, taken in ((0.6 * f_before, False), (f_true, True)):
+        calib.running = Refit(_finished_refit(RefitResult(calib.offset, focal, True, None, None)), coarse=False,
+                              slot=100)
+        rejected = calib.rejected
+        e = next_estimate()
+        assert calib.running is None
+        if taken:
+            # taken (the static pool's focal length stands where it agrees: the refit then moves the offset only)
+            assert calib.rejected == rejected and abs(m.state.focal_px / f_true - 1) < 0.03
+        else:
+            # the focal length in use stands (the static pool's fit of this frame may move it a little)
+            assert calib.rejected == rejected + 1 and abs(m.state.focal_px / f_before - 1) < 0.01
+            assert len(e.matches) >= 6 and e.R_cam_from_world is not None
