@@ -375,12 +375,12 @@ class CameraMatcher:
             if calib.apply(out, ctx.K, tracker.pool):
                 new_ctx = FrameContext(frame, calib.intrinsics(frame), rec, self.lidar_people_at(frame.t))
                 if abs(float(new_ctx.K[0, 0]) - f0) > 1e-6 and not self._explains_as_well(ctx, new_ctx, res):
-                    # the refit's focal length (and offset) explain the people in view worse than the ones in use:
+                    # the refit's focal length (and offset) explain fewer of the people in view than the ones in use:
                     # not taken (a wrong focal length fitted the window's pooled pairs -- a per-frame pose absorbs
                     # much of a focal error -- and then lost half the people of a crowd)
                     calib.restore(before)
                     calib.rejected += 1
-                    log.info("camera %s: refit focal %.0f px not taken (explains the frame worse than %.0f px)",
+                    log.info("camera %s: refit focal %.0f px not taken (explains fewer people than %.0f px)",
                              self.camera_id, float(new_ctx.K[0, 0]), f0)
                 else:
                     ctx = new_ctx
@@ -394,36 +394,33 @@ class CameraMatcher:
 
     def _explains_as_well(self, ctx: FrameContext, new_ctx: FrameContext, res) -> bool:
         """Does the calibration of ``new_ctx`` (a refit's focal length and clock offset: its K and LiDAR people)
-        explain this frame's people at least as well as that of ``ctx`` under which ``res`` was fitted? Both are
-        scored the same way: the frame's matched pairs refitted by LM under each calibration, every LiDAR person
-        assigned under the tracking gate, the gated total (each matched pair's cost, the gate for each usable camera
-        person left unmatched: the comparison of poses on one frame that OptMatch uses). Reads the tracker's state,
-        changes none of it."""
+        explain as many of this frame's people as that of ``ctx`` under which ``res`` was fitted? Both are scored the
+        same way: the frame's matched pairs refitted by LM under each calibration, every LiDAR person assigned under
+        the tracking gate, the people matched counted. A gross failure test only: the refit's own objective over
+        its window decides between calibrations that explain the same people (a cost comparison on one frame
+        would override it on noise: small focal moves were then rejected half the time). Reads the tracker's
+        state, changes none of it."""
         tracker, gate, rec = self.tracker, self.config.gate, ctx.rec
         saved_cost = tracker.last_gate_cost
-        usable = int(((rec.w2 > 0).sum(1) >= MIN_JOINTS).sum())
 
-        def total(c: FrameContext, rows, cols, init):
+        def matched(c: FrameContext, rows, cols, init) -> int:
             if len(rows) == 0:
-                return float("inf")
+                return 0
             pose = self.proposals.fit_pairs(c.X3, c.w3, rec.x2, rec.w2, rec.size, rows, cols, c.K, init)
-            if pose is None:
-                return float("inf")
-            a = tracker.assign(c, pose, gate)
-            return float(np.sum(a.costs)) + gate * max(usable - len(a.rows), 0)
+            return 0 if pose is None else len(tracker.assign(c, pose, gate).rows)
 
         try:
-            old = total(ctx, res.rows, res.cols, res.pose)
+            old = matched(ctx, res.rows, res.cols, res.pose)
             # the same pairs among the LiDAR people at the new offset (people may come or go between the two instants)
             lids_new = new_ctx.lids.tolist()
             pairs = [(lids_new.index(int(ctx.lids[a])), int(b)) for a, b in zip(res.rows, res.cols)
                      if int(ctx.lids[a]) in lids_new]
             rows = np.array([a for a, _ in pairs], np.int64)
             cols = np.array([b for _, b in pairs], np.int64)
-            new = total(new_ctx, rows, cols, res.pose)
+            new = matched(new_ctx, rows, cols, res.pose)
         finally:
             tracker.last_gate_cost = saved_cost
-        return new <= old
+        return new >= old
 
     def _take_flip(self, ctx: FrameContext, res):
         """The ambiguity check found the tracked pose's flip better explained (``ambiguity.flips.take``: its evidence

@@ -174,12 +174,12 @@ def _finished_refit(result):
     yield  # noqa: B901 -- a generator that returns at once
 
 
-def test_a_refit_whose_focal_length_explains_the_frame_worse_is_not_taken():
+def test_a_refit_whose_focal_length_explains_fewer_people_is_not_taken():
     # 8 people, no K (seed 2 of test_focal_length_estimated_without_K: the estimate ends 0.2-0.5 % off). Once
     # tracked, a refit answering a focal length 40 % short (a wrong focal length fitted the window's pooled pairs:
     # per-frame poses absorb much of a focal error; seen on a wide train scene's hand-held camera, which then lost
-    # half of the 14 people in view and ran 7 m off) is not taken: on the next frame it explains the people in
-    # view worse than the focal length in use. A refit answering the true focal length is taken.
+    # half of the 14 people in view and ran 7 m off) is not taken: on the next frame it explains fewer of the people
+    # in view than the focal length in use. A refit answering the true focal length is taken.
     from freecap_core.matching.clock_offset_focal import Refit
     from freecap_core.matching.types import RefitResult
 
