@@ -268,7 +268,10 @@ def timing_sweep(counts, *, seconds: float, seed: int = 0, repeats: int = 2,
 
     Each scene is streamed ``repeats`` times and the smallest median is reported (CPU time still grows
     with other load on a shared machine: caches, memory bandwidth, hyper-threads); ``ms_per_frame_runs``
-    holds every run's median."""
+    holds every run's median. Over EVERY frame of the stream (acquisition and refits included): ``max_call_ms``,
+    the longest call, and ``fps_all_frames``, frames per CPU-second (the run with the lower total CPU time; every
+    run does the same work: the matcher counts work, never time), each run's in ``max_call_ms_runs`` /
+    ``fps_all_frames_runs``."""
     from freecap_core.synthetic import CameraSpec, SceneConfig, build_scene, make_intrinsics
 
     rows = []
@@ -285,9 +288,16 @@ def timing_sweep(counts, *, seconds: float, seed: int = 0, repeats: int = 2,
         refit = [float(np.median(r[2])) for r in runs if r[2]]
         refit_call = [float(np.median(r[3])) for r in runs if r[3]]
         best = min(ok) if ok else None
+        fps_all = [len(r[4]) / sum(r[4]) if sum(r[4]) > 0 else None for r in runs]
+        max_call = [1e3 * max(r[4]) if r[4] else None for r in runs]
+        k_best = int(np.argmax([v or 0.0 for v in fps_all]))
         rows.append({"persons": n, "ms_per_frame": round(1e3 * best, 3) if best else None,
                      "fps": round(1.0 / best, 1) if best else None,
                      "ms_per_frame_runs": [round(1e3 * v, 3) if v else None for v in med],
+                     "fps_all_frames": round(fps_all[k_best], 1) if fps_all[k_best] else None,
+                     "max_call_ms": round(max_call[k_best], 2) if max_call[k_best] else None,
+                     "fps_all_frames_runs": [round(v, 1) if v else None for v in fps_all],
+                     "max_call_ms_runs": [round(v, 2) if v else None for v in max_call],
                      "full_search_ms": round(1e3 * min(search), 2) if search else None,
                      "refit_ms": round(1e3 * min(refit), 1) if refit else None,
                      "refit_call_ms": round(1e3 * min(refit_call), 2) if refit_call else None,
@@ -298,13 +308,14 @@ def timing_sweep(counts, *, seconds: float, seed: int = 0, repeats: int = 2,
 
 def _time_stream(scene, config=None):
     """Stream one timing scene through a fresh matcher -> CPU seconds of (tracked frames, full searches, refits
-    run to completion, calls carrying refit slices)."""
+    run to completion, calls carrying refit slices, every call). A tracked frame is one with a fitted pose (status
+    ok or ambiguous)."""
     from freecap_core.bodypose import camera_pcm_keypoints
     from freecap_core.matching import person_sizes
     from freecap_core.timesync import run_steps
 
     m = CameraMatcher("cam0", config)
-    times, search, refit, refit_call = [], [], [], []
+    times, search, refit, refit_call, calls = [], [], [], [], []
     last = None
     for f in scene.iter_frames():
         if isinstance(f, LidarPersons):
@@ -314,8 +325,9 @@ def _time_stream(scene, config=None):
             t0 = time.process_time()
             est = m.process(f)
             dt = time.process_time() - t0
+            calls.append(dt)
             st = m.state
-            if f.t > WARMUP_S and est.status == "ok":
+            if f.t > WARMUP_S and est.status in ("ok", "ambiguous"):
                 last = (f, est.K)
                 if st.searches == n_search and st.refits == n_refit and not st.refit_steps_last:
                     times.append(dt)
@@ -334,7 +346,7 @@ def _time_stream(scene, config=None):
         if r is not None:
             run_steps(r.steps)
             refit.append(time.process_time() - t0)
-    return times, search, refit, refit_call
+    return times, search, refit, refit_call, calls
 
 
 def _selected_scenes(args) -> list:
@@ -704,12 +716,14 @@ def _print_table(rows) -> None:
         print("full method, static 1080p camera, CPU ms: per tracked frame (median, frames without a search or a "
               "clock/focal refit work), one full proposal search, one refit's work (after 10-320 tracked frames, then every 900; "
               "time-sliced: median call carrying refit slices in the last column)")
+        print("; over every frame (acquisition and refits included): the longest call and frames per CPU-second")
         print(f"{'people':>6s} {'dets':>5s} {'ms/frame':>9s} {'fps':>8s} {'search ms':>10s} {'refit ms':>9s} "
-              f"{'refit call':>10s}")
+              f"{'refit call':>10s} {'max ms':>7s} {'fps_all':>7s}")
         for r in sweep:
             print(f"{r['persons']:6d} {r['detections']:5d} {_fmt(r['ms_per_frame'], '9.3f')} {_fmt(r['fps'], '8.1f')} "
                   f"{_fmt(r['full_search_ms'], '10.2f')} {_fmt(r['refit_ms'], '9.1f')} "
-                  f"{_fmt(r.get('refit_call_ms'), '10.2f')}")
+                  f"{_fmt(r.get('refit_call_ms'), '10.2f')} {_fmt(r.get('max_call_ms'), '7.1f')} "
+                  f"{_fmt(r.get('fps_all_frames'), '7.1f')}")
 
 
 def register(bench_subparsers) -> None:
