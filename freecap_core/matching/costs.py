@@ -63,11 +63,16 @@ def joint_distances(u: np.ndarray, v: np.ndarray, x2: np.ndarray, size: np.ndarr
     """Normalised joint distances min(|proj - x| / size, 1) (..., P, D, J) of projected LiDAR joints
     u, v (..., P, J) px (NaN behind the camera: distance 1) against camera people x2 (D, J, 2) px of
     sizes (D,) px."""
+    # the operations of sqrt(du * du + dv * dv) / size in this order, in place (no temporaries: ~35 % cheaper on the
+    # (N, P, D, J) arrays of a proposal search, the same values)
     du = u[..., :, None, :] - x2[:, :, 0]
     dv = v[..., :, None, :] - x2[:, :, 1]
-    d = np.sqrt(du * du + dv * dv)
+    du *= du
+    dv *= dv
+    du += dv
+    d = np.sqrt(du, out=du)
     d /= size[:, None]
-    return np.fmin(d, 1.0)  # fmin: NaN (behind the camera) -> 1
+    return np.fmin(d, 1.0, out=d)  # fmin: NaN (behind the camera) -> 1
 
 
 

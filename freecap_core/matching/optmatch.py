@@ -48,8 +48,9 @@ class PairScorer:
     def costs(self, Rs, ts) -> np.ndarray:
         """Costs (N, P, D) under N poses Rs (N, 3, 3), ts (N, 3)."""
         u, v = project_pinhole_uv(self.X3, Rs, ts, self.K)
-        d = joint_distances(u, v, self.x2, self.size)                    # (N, P, D, J)
-        return np.where(self.okp[None], (d * self.W).sum(-1) / self.sw, 1.0) + self.bp
+        d = joint_distances(u, v, self.x2, self.size)                    # (N, P, D, J), a new array
+        d *= self.W
+        return np.where(self.okp[None], d.sum(-1) / self.sw, 1.0) + self.bp
 
     def cost(self, pose) -> np.ndarray:
         """Costs (P, D) under one pose (R, t)."""
