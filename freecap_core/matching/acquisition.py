@@ -33,10 +33,27 @@ REACQUIRE_SINGLE_DEG = 45.0  # within relock_s of a loss, an acquisition from on
 REACQUIRE_SINGLE_M = 4.0  # ... and this near (m, camera centre) the pose held before the loss
 ACQUIRE_FOCAL_STEPS = 9  # focal lengths tried (log-spread over refit.focal_range) at a first acquisition without K
 ACQUIRE_FOCAL_RATIO = 0.8  # one is taken when its best assignment costs less than this x the guess's
-# the work of a searched frame's start in OptMatch steps (one SQPnP proposal each; ratios of CPU times measured on this
-# machine at 14 x 11 people): the body-pose similarity ~0.2 step per (LiDAR, camera) pair, M_init's robust PnP ~12
-SIMILARITY_STEPS_PER_PAIR = 0.2
-INIT_POSE_STEPS = 12
+# the counted work of a searched frame's start and of a commit in OptMatch's units (one SQPnP proposal solve each,
+# optmatch.FIT_STEP_UNITS; ratios of CPU times measured on the benchmark scenes at 3-20 people): the body-pose
+# similarity ~10 + 0.15 per (LiDAR, camera) pair, M_init's robust PnP (RANSAC) ~30, the commit (assignment, pose
+# filter start, the flip check of a new track) ~44 + 0.07 per pair, each of the carried pose's fits (assignment and
+# LM) ~5
+SIMILARITY_STEPS_FIXED = 10
+SIMILARITY_STEPS_PER_PAIR = 0.15
+INIT_POSE_STEPS = 30
+COMMIT_STEPS_FIXED = 44
+COMMIT_STEPS_PER_PAIR = 0.07
+CARRY_FIT_STEPS = 5
+
+
+def commit_steps(P: int, D: int) -> int:
+    """Counted work (SQPnP-solve units) of a commit (searching -> tracking) with P LiDAR people and D camera people."""
+    return COMMIT_STEPS_FIXED + math.ceil(COMMIT_STEPS_PER_PAIR * P * D)
+
+
+def similarity_steps(P: int, D: int) -> int:
+    """Counted work (SQPnP-solve units) of the body-pose similarity of P LiDAR people with D camera people."""
+    return SIMILARITY_STEPS_FIXED + math.ceil(SIMILARITY_STEPS_PER_PAIR * P * D)
 
 
 class Acquired(NamedTuple):
@@ -49,16 +66,24 @@ class Acquired(NamedTuple):
     t: float | None = None
 
 
-def advance_steps(gen, steps: int):
-    """Advance a step generator by at most ``steps`` steps (0: to completion) -> (done, its return value or None)."""
+def advance_units(gen, units: int):
+    """Advance a step generator while less than ``units`` of work are done (0: to completion; each step yields its
+    work in units, None counting 1: the last step may pass the budget by its own units) -> (done, its return value or
+    None, the units done)."""
     n = 0
-    while steps <= 0 or n < steps:
+    while units <= 0 or n < units:
         try:
-            next(gen)
+            w = next(gen)
         except StopIteration as stop:
-            return True, stop.value
-        n += 1
-    return False, None
+            return True, stop.value, n
+        n += 1 if w is None else w
+    return False, None, n
+
+
+def advance_steps(gen, steps: int):
+    """:func:`advance_units` without the count -> (done, its return value or None)."""
+    done, value, _ = advance_units(gen, steps)
+    return done, value
 
 
 class Acquisition:
@@ -75,6 +100,7 @@ class Acquisition:
         self.lost_state: MotionState | None = None  # the motion at the last loss
         self.retries = 0  # acquisitions dropped under a guessed focal length
         self.pending = None  # a sliced OptMatch in progress: (its step generator, the searched frame's context)
+        self.spent = 0  # units of counted work (optmatch.FIT_STEP_UNITS) done by the last call of search()
 
     def clear_evidence(self) -> None:
         self.pending = None
@@ -89,7 +115,8 @@ class Acquisition:
     # ------------------------------------------------------------------ the search
     def search(self, ctx: FrameContext, window) -> Acquired | None:
         """One searched frame -> the pose to commit, or None (still searching). ``window``: the matcher's
-        window records (this frame's last)."""
+        window records (this frame's last). :attr:`spent`: the counted work this call did."""
+        self.spent = 0
         if self.pending is not None:  # a sliced search of an earlier frame: its next steps, not a new search
             return self._advance(window)
         cfg = self.config
@@ -122,6 +149,7 @@ class Acquisition:
         bp_cost = np.where(usable[None], 1.0 - avg, 1.0)
         r0, c0, _ = assign(bp_cost, 0.5)
         pose0, _, _ = ps.pose_from_pairs(X3, w3, x2, w2, r0, c0, K)
+        self.spent = similarity_steps(len(lids), len(tids)) + INIT_POSE_STEPS
         if pose0 is not None:
             self.init_centres.append(-pose0[0].T @ pose0[1])
         extra = [pose0] if pose0 is not None else []
@@ -137,7 +165,7 @@ class Acquisition:
         self.pending = (ps.opt_match_steps(X3, w3, x2, w2, size, K, bp_cost=bp_cost, gate=cfg.search_gate, extra=extra,
                                            per_person=scfg.proposals_per_person), ctx)
         # sliced: the body pose and M_init count against this call's steps, OptMatch takes what is left of them
-        spent = math.ceil(SIMILARITY_STEPS_PER_PAIR * len(lids) * len(tids)) + INIT_POSE_STEPS
+        spent = self.spent
         if scfg.steps_per_frame > 0 and spent >= scfg.steps_per_frame:
             return None
         return self._advance(window, scfg.steps_per_frame - spent if scfg.steps_per_frame > 0 else 0)
@@ -147,7 +175,8 @@ class Acquisition:
         its evidence (on the frame it searched) and, once enough frames were searched, the match -> the pose to
         commit or None."""
         gen, ctx = self.pending
-        done, res = advance_steps(gen, self.config.search.steps_per_frame if steps is None else steps)
+        done, res, n = advance_units(gen, self.config.search.steps_per_frame if steps is None else steps)
+        self.spent += n
         if not done:
             return None
         self.pending = None

@@ -64,10 +64,13 @@ class SearchConfig:
     proposals_per_person: the searching state's OptMatch makes proposals only from the pairs of each camera
     person with its this many most similar LiDAR people (window body pose), >= 0 (0 = every pair): bounds the
     work of a searched frame (P x D SQPnP solves otherwise; lower: faster, more often the right pair is left out).
-    steps_per_frame: a searched frame's OptMatch (and the first focal search of a camera without K) is sliced into
-    counted steps (one SQPnP proposal, the scoring of all proposals, one refinement fit) and advanced by at most
-    this many per ``process()`` call, the frames in between wait for its answer, >= 0 (0 = a searched frame's
-    search runs to completion in its call; lower: shorter calls, slower acquisition).
+    steps_per_frame: a searched frame's OptMatch (and the first focal search of a camera without K, and the guard's
+    search) is sliced into counted steps (one SQPnP proposal, a chunk of scored proposals, one refinement fit) and
+    advanced by at most this much counted work per ``process()`` call, in units of one SQPnP solve (a fit counts 3,
+    a scoring chunk by its proposals x people; a searched frame's body pose and M_init, a commit and its carried
+    pose's fits count against the same budget: a commit that would pass it waits for the next call); the frames in
+    between wait for the answer, >= 0 (0 = a searched frame's search and its commit run to completion in its call;
+    lower: shorter calls, slower acquisition; ~0.1-0.2 ms of CPU per unit).
     """
 
     lambda0: float = 0.1
@@ -78,7 +81,7 @@ class SearchConfig:
     relock_s: float = 10.0
     acquire_retries: int = 2
     proposals_per_person: int = 3
-    steps_per_frame: int = 96
+    steps_per_frame: int = 128
 
     def __post_init__(self):
         if self.proposals_per_person < 0:

@@ -9,12 +9,10 @@ tracked pose only when it clearly explains more people.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from ..geometry import angle_between_deg
-from .acquisition import SIMILARITY_STEPS_PER_PAIR, advance_steps
+from .acquisition import advance_units, similarity_steps
 from .config import MatchingConfig
 from .costs import centre_distance
 from .tracking import PoseTracker
@@ -41,6 +39,7 @@ class FewPeopleGuard:
         self.armed = True  # the guard may fire at once (the last frame was good)
         # a sliced search in progress: (its step generator, the searched frame's context, tracked frames then)
         self.pending = None
+        self.spent = 0  # units of counted search work done by the last call of check() (optmatch.FIT_STEP_UNITS)
 
     def _near_centre(self, pose, good: HeldPose, t: float) -> bool:
         """Is the camera centre of ``pose`` within ``guards.near_m`` + :data:`NEAR_SPEED` x the good pose's age
@@ -74,6 +73,7 @@ class FewPeopleGuard:
         cfg = self.config
         gcfg = cfg.guards
         frame = ctx.frame
+        self.spent = 0
         m = 0 if res is None else len(res.rows)
         if res is not None and 2 * m > n_usable:
             if 4 * m >= 3 * n_usable and m >= 2:
@@ -106,7 +106,7 @@ class FewPeopleGuard:
         steps = cfg.search.steps_per_frame
         if steps <= 0:
             return self._advance(ctx, res, n_usable, 0)
-        spent = math.ceil(SIMILARITY_STEPS_PER_PAIR * len(ctx.lids) * len(rec.tids))
+        spent = self.spent = similarity_steps(len(ctx.lids), len(rec.tids))
         return self._advance(ctx, res, n_usable, steps - spent) if spent < steps else res
 
     def searching(self) -> bool:
@@ -153,7 +153,8 @@ class FewPeopleGuard:
         if self.tracker.tracked_frames < tracked0:  # the tracking it was searched for has been restarted
             self.pending = None
             return res
-        done, om = advance_steps(gen, self.config.search.steps_per_frame if steps is None else steps)
+        done, om, n = advance_units(gen, self.config.search.steps_per_frame if steps is None else steps)
+        self.spent += n
         if not done:
             return res
         self.pending = None

@@ -32,7 +32,7 @@ from ..frames import CameraEstimate, CameraKeypoints, LidarPersons
 from ..timesync import LidarBuffer
 from ..tracking2d import Tracker2D
 from .ablations import per_frame
-from .acquisition import Acquisition, advance_steps
+from .acquisition import CARRY_FIT_STEPS, Acquisition, advance_units, commit_steps
 from .ambiguity import FOCAL_REL_SIGMA, AmbiguityCheck, pose_widely_uncertain
 from .clock_offset_focal import Calibration, Refit
 from .clock_range import ClockRangeCheck
@@ -61,7 +61,10 @@ class MatcherState:
     camera frames processed; searches: full proposal searches run; acquisitions: times a pose was
     (re-)acquired; refits: clock/focal refits started; refit_running: one is in progress (time-sliced);
     refit_steps: refit steps done in all (one step = one window frame's LM pose at one candidate value);
-    refit_steps_last: steps done during the last :meth:`CameraMatcher.process` call.
+    refit_steps_last: steps done during the last :meth:`CameraMatcher.process` call; search_units_last: the counted
+    search work of the last call, in units of one SQPnP proposal solve (the acquisition's, the first focal search's
+    and the guard's sliced OptMatch steps, a searched frame's body pose and M_init, a commit and its carried pose's
+    fits; bounded by ``search.steps_per_frame`` plus one step, or the work of a searched frame's start).
     """
 
     camera_id: str
@@ -78,6 +81,7 @@ class MatcherState:
     refit_running: bool = False
     refit_steps: int = 0
     refit_steps_last: int = 0
+    search_units_last: int = 0
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -115,7 +119,11 @@ class CameraMatcher:
         self._frames = 0
         self._acquisitions = 0
         self._last_t: float | None = None
-        self._focal_search = None  # the step generator of a sliced first focal search (acquire_focal_steps)
+        self._search_units = 0  # counted search work of this call (MatcherState.search_units_last)
+        self._focal_search = None  # a sliced first focal search: (its step generator, the searched frame's time)
+        # a search's answer whose commit waits for the next call (its counted work): (pose, the time it was found
+        # at, relock, focal_done)
+        self._held = None
 
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
@@ -134,7 +142,7 @@ class CameraMatcher:
             reproj_err_px=float(self._last_err), matched=int(self._last_matched), frames=self._frames,
             searches=self.proposals.searches, acquisitions=self._acquisitions, focal_estimated=calib.f_calibrated,
             refits=calib.refits, refit_running=calib.running is not None, refit_steps=calib.steps,
-            refit_steps_last=calib.steps_last,
+            refit_steps_last=calib.steps_last, search_units_last=self._search_units,
         )
 
     @property
@@ -195,6 +203,7 @@ class CameraMatcher:
         gives status "no_solution" / "searching" / "lost" and no pose.
         """
         self._frames += 1
+        self._search_units = 0
         self.calibration.begin_frame()
         try:
             return self._process(frame)
@@ -229,35 +238,67 @@ class CameraMatcher:
                 return self._track(ctx)
             if self._focal_search is not None:
                 return self._advance_focal_search(ctx)
+            if self._held is not None:  # found on an earlier call whose counted work left no room for the commit
+                pose, t0, relock, focal_done = self._held
+                self._held = None
+                return self._commit_or_hold(ctx, pose, t0, 0, relock=relock, focal_done=focal_done)
             acquired = self.acquisition.search(ctx, self._window)
+            self._search_units += self.acquisition.spent
             if acquired is None:
                 return self._estimate(frame, K, status="searching")
-            pose = acquired.pose if acquired.t is None else self._carry_pose(ctx, K, acquired.pose, acquired.t)
-            return self._commit(ctx, pose, relock=acquired.relock)
+            return self._commit_or_hold(ctx, acquired.pose, acquired.t, self.acquisition.spent, relock=acquired.relock)
         a = per_frame(cfg.method, ctx, self.proposals, self._window, self._rng)
         return self._estimate(frame, K, status=a.status, rows=a.rows, cols=a.cols, lids=ctx.lids, tids=tids,
                               costs=a.costs, pose=a.pose, err=a.err, inliers=a.inliers)
 
     def _advance_focal_search(self, ctx: FrameContext) -> CameraEstimate:
         """One step of the sliced first focal search of a camera without K (on the frame that started it) ->
-        "searching", or the commit on this frame ``ctx`` once the search has its answer."""
+        "searching", or, once the search has its answer, the commit on this frame ``ctx`` (on the next call when the
+        commit's counted work would pass this call's budget: :meth:`_commit_or_hold`)."""
         gen, t0 = self._focal_search
-        done, value = advance_steps(gen, self.config.search.steps_per_frame)
+        done, value, spent = advance_units(gen, self.config.search.steps_per_frame)
+        self._search_units += spent
         if not done:
             return self._estimate(ctx.frame, ctx.K, status="searching")
         self._focal_search = None
         K, pose = self.acquisition.take_focal(ctx, *value)
         ctx = FrameContext(ctx.frame, K, ctx.rec, ctx.lidar)
-        return self._commit(ctx, self._carry_pose(ctx, K, pose, t0), focal_done=True)
+        return self._commit_or_hold(ctx, pose, t0, spent, focal_done=True)
+
+    def _commit_or_hold(self, ctx: FrameContext, pose, t0: float | None, spent: int, *, relock: bool = False,
+                        focal_done: bool = False) -> CameraEstimate:
+        """A search's answer ``pose`` (found on the frame at ``t0`` s, camera clock; None: this frame) -> the commit
+        on this frame, the pose carried here first (:meth:`_carry_pose`), when the call's counted work (``spent``
+        units done, the carry's fits and the commit's) stays within ``search.steps_per_frame``; else "searching",
+        the answer held for the next call (counted work, never the clock: the same calls commit on any machine)."""
+        budget = self.config.search.steps_per_frame
+        fits = self._carry_count(t0) if t0 is not None else 0
+        work = fits * CARRY_FIT_STEPS + commit_steps(len(ctx.lids), len(ctx.rec.tids))
+        if budget > 0 and spent > 0 and spent + work > budget:
+            self._held = (pose, ctx.frame.t if t0 is None else t0, relock, focal_done)
+            return self._estimate(ctx.frame, ctx.K, status="searching")
+        if t0 is not None:
+            pose = self._carry_pose(ctx, ctx.K, pose, t0)
+        self._search_units += work
+        return self._commit(ctx, pose, relock=relock, focal_done=focal_done)
+
+    def _carry_frames(self, t0: float) -> list[WindowRecord]:
+        """The window's frames after ``t0`` (s, camera clock) a carried pose is fitted on: at most
+        :data:`CARRY_MAX_FITS`, evenly spread, the last (this frame's) included (bounded work)."""
+        recs = [r for r in self._window if r.t > t0]
+        if len(recs) > CARRY_MAX_FITS:
+            recs = [recs[int(i)] for i in np.linspace(0, len(recs) - 1, CARRY_MAX_FITS).round()]
+        return recs
+
+    def _carry_count(self, t0: float) -> int:
+        """The LM fits :meth:`_carry_pose` does for a pose found at ``t0``."""
+        return min(sum(r.t > t0 for r in self._window), CARRY_MAX_FITS)
 
     def _carry_pose(self, ctx: FrameContext, K, pose, t0: float):
         """A pose found on the frame at ``t0`` (s, camera clock; a sliced search) carried over the window's frames
         seen since (a moving camera moved; at most :data:`CARRY_MAX_FITS` of them, evenly spread), one LM fit on the
         people it matches in each, up to ``ctx``'s frame."""
-        recs = [r for r in self._window if r.t > t0]
-        if len(recs) > CARRY_MAX_FITS:  # evenly spread, the last (this frame's) included: bounded work
-            recs = [recs[int(i)] for i in np.linspace(0, len(recs) - 1, CARRY_MAX_FITS).round()]
-        for r in recs:
+        for r in self._carry_frames(t0):
             c = FrameContext(ctx.frame, K, r, self.lidar_people_at(r.t))
             a = self.tracker.assign(c, pose, self.config.search_gate)
             p = (self.proposals.fit_pairs(c.X3, c.w3, r.x2, r.w2, r.size, a.rows, a.cols, K, pose)
@@ -352,6 +393,7 @@ class CameraMatcher:
             res = tracker.degraded_search(ctx, pred, usable, n_usable, res)
         if not searched and cfg.guards.interval_s > 0 and usable.any():
             res = self.guard.check(ctx, res, n_usable, pred, usable)
+            self._search_units += self.guard.spent
         if res is None:
             if usable.any() and len(lids):
                 tracker.pool.note_miss(frame.t)  # people in view and nobody fits: evidence that a static camera moved

@@ -30,7 +30,18 @@ from .types import Pose, Proposal, WindowRecord
 N_ITER = 2  # refinements of each of the best proposals (pose from all matched pairs, re-assign): 2 converge
 REFINE_TOP = 4  # proposals refined: the right one is among the 4 cheapest in every benchmark scene
 BODY_POSE_VIEWS = 64  # virtual views of the orthographic body-pose similarity
-SCORE_CHUNK = 16  # proposals scored per step (a step's work stays near one SQPnP solve's at 10-20 people)
+SCORE_CHUNK = 16  # proposals scored per step
+# The counted work of OptMatch's steps, in units of one SQPnP proposal solve (what a step generator yields; ratios
+# of CPU times measured on the benchmark scenes at 3-20 people: an LM refinement fit ~3 solves, a scoring chunk
+# ~0.5 + 0.001 x proposals x P x D solves), so that a slice of N units costs about N solves whatever the step mix.
+FIT_STEP_UNITS = 3
+SCORE_PAIRS_PER_UNIT = 1000
+
+
+def score_step_units(n: int, P: int, D: int) -> int:
+    """Counted work (SQPnP-solve units) of scoring ``n`` proposals of P LiDAR people against D camera people."""
+    return 1 + -(-n * P * D // SCORE_PAIRS_PER_UNIT)
+
 
 
 class PairScorer:
@@ -77,7 +88,7 @@ def proposal_pairs(w3, w2, *, bp_cost=None, per_person: int = 0, only_lidar=None
 
 
 def proposal_poses_steps(X3, x2, K, pairs, common, extra=()):
-    """SQPnP proposal poses of ``pairs`` (:func:`proposal_pairs`) as a step generator (a step per solve) ->
+    """SQPnP proposal poses of ``pairs`` (:func:`proposal_pairs`) as a step generator (a step per solve, 1 unit) ->
     (Rs (N, 3, 3), ts (N, 3)) with the poses of ``extra`` appended, or None when there is none."""
     Rs, ts = [], []
     Kc = np.ascontiguousarray(K, np.float64)
@@ -87,7 +98,7 @@ def proposal_poses_steps(X3, x2, K, pairs, common, extra=()):
         if pose is not None:
             Rs.append(pose[0])
             ts.append(pose[1])
-        yield
+        yield 1
     for R, t in extra:
         Rs.append(np.asarray(R, float))
         ts.append(np.asarray(t, float))
@@ -98,7 +109,7 @@ def proposal_poses_steps(X3, x2, K, pairs, common, extra=()):
 
 def refine_steps(scorer: PairScorer, w3, w2, rows, cols, pose, total: float, *, gate: float, inlier_frac: float):
     """:data:`N_ITER` refinements of a proposal (LM on all its matched pairs, re-assign) as a step generator (a step
-    per LM fit) -> the iterates [(rows, cols, (R, t), total, costs (M,))], the proposal itself first."""
+    per LM fit, :data:`FIT_STEP_UNITS` units) -> the iterates [(rows, cols, (R, t), total, costs (M,))]."""
     X3, x2, size, K = scorer.X3, scorer.x2, scorer.size, scorer.K
     R, t = pose
     out = []
@@ -106,7 +117,7 @@ def refine_steps(scorer: PairScorer, w3, w2, rows, cols, pose, total: float, *, 
         if len(rows) == 0:
             break
         p = fit_pairs(X3, w3, x2, w2, size, rows, cols, K, (R, t), inlier_frac=inlier_frac)
-        yield
+        yield FIT_STEP_UNITS
         if p is None:
             break
         R, t = p
@@ -119,7 +130,8 @@ def refine_steps(scorer: PairScorer, w3, w2, rows, cols, pose, total: float, *, 
 def opt_match_steps(X3, w3, x2, w2, size, K, *, gate: float, lambda0: float, inlier_frac: float, bp_cost=None,
                     extra=(), only_lidar=None, per_person: int = 0):
     """:func:`opt_match` as a step generator: a step per SQPnP proposal, one per :data:`SCORE_CHUNK` proposals scored,
-    one per refinement fit (counted work: a caller slices a search over frames without reading a clock)."""
+    one per refinement fit (counted work: a caller slices a search over frames without reading a clock). Each step
+    yields its work in units of one SQPnP solve (1, :func:`score_step_units`, :data:`FIT_STEP_UNITS`)."""
     P, D = len(X3), len(x2)
     if P == 0 or D == 0:
         return None
@@ -132,7 +144,7 @@ def opt_match_steps(X3, w3, x2, w2, size, K, *, gate: float, lambda0: float, inl
     chunks = []
     for k in range(0, len(Rs), SCORE_CHUNK):  # a step per chunk of proposals (costs per proposal: the same numbers)
         chunks.append(scorer.costs(Rs[k:k + SCORE_CHUNK], ts[k:k + SCORE_CHUNK]))
-        yield
+        yield score_step_units(len(chunks[-1]), P, D)
     costs = np.concatenate(chunks)
     results = [assign(c, gate) for c in costs]
     totals = np.array([r[2] for r in results])

@@ -7,6 +7,7 @@ from fixtures.matching_scenes import (
     LidarPersons,
     after_blackout,
     benchmark_scene,
+    make_scene,
     no_k_scene_seed1,
     stream_camera,
 )
@@ -108,3 +109,30 @@ def test_a_moving_camera_re_locks_on_its_motion_carried_through_a_blackout():
     count, check = after_blackout(ct, t1)
     stream_camera(sc, "orbit0", MatchingConfig(refit_steps_per_frame=0), 5.6, check, blank=(t0, t1))
     assert count["first_ok"] < 0.04 and count["err"] < 0.3 and count["wrong"] == 0
+
+
+def test_a_call_s_counted_search_work_is_bounded_by_the_budget():
+    # search.steps_per_frame bounds the counted work of one process() call (units of one SQPnP solve: OptMatch's
+    # steps weighted by their work, a searched frame's body pose and M_init, the commit and its carried pose's
+    # fits), never its time: at 12 people a camera without K (the first focal search: 9 OptMatches over every pair,
+    # ~1,500 units) and one with K spread their searches over calls, each call within the budget plus its last
+    # step (a scoring chunk at most), and the searches end in a commit.
+    from freecap_core.matching.optmatch import SCORE_CHUNK, score_step_units
+
+    cfg = MatchingConfig()
+    budget = cfg.search.steps_per_frame
+    for report_K in (False, True):
+        sc = make_scene(3, P=12, seconds=1.5, moving=True, report_K=report_K)
+        m = CameraMatcher("cam0", cfg)
+        units, searching_calls = [], 0
+        for f in sc.iter_frames():
+            if isinstance(f, LidarPersons):
+                m.add_lidar(f)
+                continue
+            est = m.process(f)
+            units.append(m.state.search_units_last)
+            searching_calls += est.status == "searching" and units[-1] > 0
+        D = 12
+        assert max(units) <= budget + score_step_units(SCORE_CHUNK, 12, D)
+        assert searching_calls >= 3  # sliced: the search spanned calls
+        assert m.state.acquisitions >= 1
