@@ -5,8 +5,9 @@ first; then body-pose similarity averaged over the window gives C_init by Hungar
 M_init by robust PnP -- if M_init's camera centre varies less than ``search.delta_m2`` over the window
 and the pose explains the frame, C_init is accepted; otherwise OptMatch runs on the frame and its
 per-pair costs are accumulated into Q per (LiDAR track, 2D track); Hungarian on Q gives the match. The
-OptMatch is sliced into counted steps (``search.steps_per_frame`` per call, the body pose and M_init counted
-against the first call): the frames in between wait for its answer (:attr:`Acquisition.pending`), and an answer
+OptMatch is sliced by counted work (``search.steps_per_frame`` units of one SQPnP solve per call, its steps weighted
+by their work, the body pose and M_init counted against the first call; the matcher counts the commit against the
+same budget): the frames in between wait for its answer (:attr:`Acquisition.pending`), and an answer
 found on an earlier frame says so (:attr:`Acquired.t`) for the matcher to carry the pose to the current frame.
 :class:`Acquisition` owns that evidence and the memory of the last loss; the commit itself (refits,
 filter start) is the matcher's transition to tracking.

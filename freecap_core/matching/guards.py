@@ -64,8 +64,8 @@ class FewPeopleGuard:
         on the first bad frame after a good one, then at most once per ``guards.interval_s`` while the frames
         stay bad.
 
-        The search (2) is sliced like the acquisition's: ``search.steps_per_frame`` counted OptMatch steps per
-        call (the body-pose similarity counted against the first), the tracked fit standing on the frames in
+        The search (2) is sliced like the acquisition's: ``search.steps_per_frame`` units of counted OptMatch work
+        per call (the body-pose similarity counted against the first), the tracked fit standing on the frames in
         between. A search that ends on a later frame gives the pose of the frame it searched: it is refitted
         twice on the current frame's people under the loose gate (as the good pose is) before it is judged there.
         A good frame drops a search in progress (the tracked pose explains the people again).
