@@ -18,6 +18,9 @@ from .costs import centre_distance
 from .tracking import PoseTracker
 from .types import FrameContext, HeldPose, Refined
 
+# the tracked frame's own work in the call that advances a guard search, in OptMatch's units (one SQPnP solve): its
+# refinement (~15) and a refit slice of refit_steps_per_frame = 10 LM steps (~40); the search gets the rest of the budget
+TRACKED_FRAME_STEPS = 60
 MIN_USABLE = 3  # the guard needs at least this many usable detections (with 2, one wrong match is half)
 MIN_GAIN = 2  # a candidate far from the good pose must match this many more people than the tracked pose
 MAX_COST = 0.8  # ... with a mean cost below this x gate
@@ -103,11 +106,17 @@ class FewPeopleGuard:
         bp = search.body_pose_cost(X3, w3, rec.x2, rec.w2, K, frame.image_size, usable)
         self.pending = (search.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=gcfg.gate,
                                                extra=extra), ctx, tracker.tracked_frames)
-        steps = cfg.search.steps_per_frame
+        steps = self._budget()
         if steps <= 0:
             return self._advance(ctx, res, n_usable, 0)
         spent = self.spent = similarity_steps(len(ctx.lids), len(rec.tids))
         return self._advance(ctx, res, n_usable, steps - spent) if spent < steps else res
+
+    def _budget(self) -> int:
+        """Units of counted search work per call (0: unsliced): ``search.steps_per_frame`` less the tracked frame's own
+        work in the same call (:data:`TRACKED_FRAME_STEPS`, at most half the budget)."""
+        steps = self.config.search.steps_per_frame
+        return steps - min(TRACKED_FRAME_STEPS, steps // 2) if steps > 0 else 0
 
     def searching(self) -> bool:
         """Whether a sliced guard search is in progress."""
@@ -153,7 +162,7 @@ class FewPeopleGuard:
         if self.tracker.tracked_frames < tracked0:  # the tracking it was searched for has been restarted
             self.pending = None
             return res
-        done, om, n = advance_units(gen, self.config.search.steps_per_frame if steps is None else steps)
+        done, om, n = advance_units(gen, self._budget() if steps is None else steps)
         self.spent += n
         if not done:
             return res
