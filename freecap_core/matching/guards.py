@@ -9,17 +9,18 @@ tracked pose only when it clearly explains more people.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from ..geometry import angle_between_deg
-from .acquisition import SIMILARITY_STEPS_PER_PAIR, advance_steps
+from .acquisition import advance_units, similarity_steps
 from .config import MatchingConfig
 from .costs import centre_distance
 from .tracking import PoseTracker
 from .types import FrameContext, HeldPose, Refined
 
+# the tracked frame's own work in the call that advances a guard search, in OptMatch's units (one SQPnP solve): its
+# refinement (~15) and a refit slice of refit_steps_per_frame = 10 LM steps (~40); the search gets the rest of the budget
+TRACKED_FRAME_STEPS = 60
 MIN_USABLE = 3  # the guard needs at least this many usable detections (with 2, one wrong match is half)
 MIN_GAIN = 2  # a candidate far from the good pose must match this many more people than the tracked pose
 MAX_COST = 0.8  # ... with a mean cost below this x gate
@@ -41,6 +42,7 @@ class FewPeopleGuard:
         self.armed = True  # the guard may fire at once (the last frame was good)
         # a sliced search in progress: (its step generator, the searched frame's context, tracked frames then)
         self.pending = None
+        self.spent = 0  # units of counted search work done by the last call of check() (optmatch.FIT_STEP_UNITS)
 
     def _near_centre(self, pose, good: HeldPose, t: float) -> bool:
         """Is the camera centre of ``pose`` within ``guards.near_m`` + :data:`NEAR_SPEED` x the good pose's age
@@ -65,8 +67,8 @@ class FewPeopleGuard:
         on the first bad frame after a good one, then at most once per ``guards.interval_s`` while the frames
         stay bad.
 
-        The search (2) is sliced like the acquisition's: ``search.steps_per_frame`` counted OptMatch steps per
-        call (the body-pose similarity counted against the first), the tracked fit standing on the frames in
+        The search (2) is sliced like the acquisition's: ``search.steps_per_frame`` units of counted OptMatch work
+        per call (the body-pose similarity counted against the first), the tracked fit standing on the frames in
         between. A search that ends on a later frame gives the pose of the frame it searched: it is refitted
         twice on the current frame's people under the loose gate (as the good pose is) before it is judged there.
         A good frame drops a search in progress (the tracked pose explains the people again).
@@ -74,6 +76,7 @@ class FewPeopleGuard:
         cfg = self.config
         gcfg = cfg.guards
         frame = ctx.frame
+        self.spent = 0
         m = 0 if res is None else len(res.rows)
         if res is not None and 2 * m > n_usable:
             if 4 * m >= 3 * n_usable and m >= 2:
@@ -103,11 +106,17 @@ class FewPeopleGuard:
         bp = search.body_pose_cost(X3, w3, rec.x2, rec.w2, K, frame.image_size, usable)
         self.pending = (search.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=gcfg.gate,
                                                extra=extra), ctx, tracker.tracked_frames)
-        steps = cfg.search.steps_per_frame
+        steps = self._budget()
         if steps <= 0:
             return self._advance(ctx, res, n_usable, 0)
-        spent = math.ceil(SIMILARITY_STEPS_PER_PAIR * len(ctx.lids) * len(rec.tids))
+        spent = self.spent = similarity_steps(len(ctx.lids), len(rec.tids))
         return self._advance(ctx, res, n_usable, steps - spent) if spent < steps else res
+
+    def _budget(self) -> int:
+        """Units of counted search work per call (0: unsliced): ``search.steps_per_frame`` less the tracked frame's own
+        work in the same call (:data:`TRACKED_FRAME_STEPS`, at most half the budget)."""
+        steps = self.config.search.steps_per_frame
+        return steps - min(TRACKED_FRAME_STEPS, steps // 2) if steps > 0 else 0
 
     def searching(self) -> bool:
         """Whether a sliced guard search is in progress."""
@@ -153,7 +162,8 @@ class FewPeopleGuard:
         if self.tracker.tracked_frames < tracked0:  # the tracking it was searched for has been restarted
             self.pending = None
             return res
-        done, om = advance_steps(gen, self.config.search.steps_per_frame if steps is None else steps)
+        done, om, n = advance_units(gen, self._budget() if steps is None else steps)
+        self.spent += n
         if not done:
             return res
         self.pending = None
