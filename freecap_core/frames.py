@@ -13,6 +13,7 @@ Frames and units:
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,27 +27,56 @@ MAX_POINTS = 2_000_000
 MAX_DETECTIONS = 256
 
 
+def _immutable(a: np.ndarray) -> bool:
+    """Whether ``a`` can never change: read-only all the way down to an immutable ``bytes`` object (a wire
+    array decoded without a copy, ``services/bus/schema.py``), so a frame may keep it instead of a copy."""
+    base = a
+    while type(base) is np.ndarray:
+        if base.flags.writeable:
+            return False
+        base = base.base
+    return type(base) is bytes
+
+
 def _arr(name, value, shape, dtype=np.float64, finite=True, allow_nan=False):
-    """Check one field; ``allow_nan`` lets missing keypoints be NaN (but never inf)."""
+    """Check one field and return it read-only: ``shape`` a tuple of sizes (None: any), converted to ``dtype``
+    (C order). Never aliases the caller's array (a copy), except an immutable one (:func:`_immutable`).
+    ``finite``: floats must be finite; ``allow_nan`` lets missing keypoints be NaN (but never inf)."""
     try:
         arr = np.ascontiguousarray(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
         raise FrameError(f"{name}: cannot convert to {np.dtype(dtype).name} ({exc})") from None
-    if isinstance(value, np.ndarray) and np.may_share_memory(arr, value):
-        arr = arr.copy()  # never alias (and freeze) the caller's array
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-        raise FrameError(f"{name}: expected shape {want}, got {arr.shape}")
-    if finite and arr.dtype.kind == "f":
+    if arr is value or (type(value) is np.ndarray and np.may_share_memory(arr, value)):
+        if not _immutable(arr):
+            arr = arr.copy()  # never alias (and freeze) the caller's array
+    got = arr.shape
+    if len(got) != len(shape):
+        _bad_shape(name, shape, got)
+    for s, a in zip(shape, got):
+        if s is not None and s != a:
+            _bad_shape(name, shape, got)
+    if finite and arr.dtype.kind == "f" and arr.size and not math.isfinite(np.vdot(arr, arr)):
+        # one BLAS call for the usual all-finite case (a NaN or inf makes the sum of squares NaN or inf); a
+        # non-finite one (or a finite array whose squares overflow) is checked element by element
         bad = np.isinf(arr) if allow_nan else ~np.isfinite(arr)
-        if np.any(bad):
+        if bad.any():
             raise FrameError(f"{name}: contains {'inf' if allow_nan else 'NaN or inf'}")
-    arr.setflags(write=False)
+    if arr.flags.writeable:
+        arr.setflags(write=False)
     return arr
 
 
+def _bad_shape(name, shape, got):
+    want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+    raise FrameError(f"{name}: expected shape {want}, got {got}")
+
+
 def _check_time(name, t):
-    if not isinstance(t, (int, float, np.floating, np.integer)) or not np.isfinite(t):
+    try:
+        ok = isinstance(t, (int, float, np.floating, np.integer)) and math.isfinite(t)
+    except OverflowError:  # an int beyond float's range
+        ok = False
+    if not ok:
         raise FrameError(f"{name}: timestamp must be a finite number of seconds, got {t!r}")
     return float(t)
 

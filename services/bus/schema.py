@@ -36,6 +36,7 @@ MAX_FRAME_BYTES = 64 * 1024 * 1024
 #: Largest array (elements) inside a frame.
 MAX_ARRAY_ELEMENTS = 16 * 1024 * 1024
 _ALLOWED_DTYPES = {"<f4", "<f8", "<i4", "<i8", "<u1", "<u2", "<u4", "|u1", "|b1", "<i2"}
+_DTYPES = {d: np.dtype(d) for d in _ALLOWED_DTYPES}
 
 
 class WireError(FrameError):
@@ -53,25 +54,35 @@ def encode_array(a: np.ndarray) -> dict:
 
 
 def decode_array(obj: Any, name: str = "array") -> np.ndarray:
-    """``{"nd", "shape", "data"}`` -> numpy array (a copy: writable, owns its memory)."""
-    if not isinstance(obj, dict) or not {"nd", "shape", "data"} <= set(obj):
+    """``{"nd", "shape", "data"}`` -> numpy array: a read-only view of the frame's own ``data`` bytes (no copy;
+    the bytes are immutable, so the frames built from it may keep the view: ``freecap_core.frames`` copies only
+    where it converts the dtype). Every check (dtype allowed, shape, element limit, byte count) raises
+    :class:`WireError`."""
+    if type(obj) is not dict:
         raise WireError(f"{name}: expected an array map with nd, shape, data")
-    dt, shape, data = obj["nd"], obj["shape"], obj["data"]
-    if dt not in _ALLOWED_DTYPES:
+    try:
+        dt, shape, data = obj["nd"], obj["shape"], obj["data"]
+    except KeyError:
+        raise WireError(f"{name}: expected an array map with nd, shape, data") from None
+    dtype = _DTYPES.get(dt) if type(dt) is str else None
+    if dtype is None:
         raise WireError(f"{name}: dtype {dt!r} not allowed (use one of {sorted(_ALLOWED_DTYPES)})")
-    if not isinstance(shape, (list, tuple)) or len(shape) > 6 or not all(isinstance(s, int) and s >= 0 for s in shape):
+    if type(shape) not in (list, tuple) or len(shape) > 6:
         raise WireError(f"{name}: bad shape {shape!r}")
     n = 1
     for s in shape:  # Python ints: no overflow on absurd shapes
+        if type(s) is not int or s < 0:
+            raise WireError(f"{name}: bad shape {shape!r}")
         n *= s
     if n > MAX_ARRAY_ELEMENTS:
         raise WireError(f"{name}: {n} elements exceeds the limit of {MAX_ARRAY_ELEMENTS}")
-    if not isinstance(data, (bytes, bytearray)):
-        raise WireError(f"{name}: data must be bytes")
-    dtype = np.dtype(dt)
+    if type(data) is not bytes:
+        if not isinstance(data, (bytes, bytearray)):
+            raise WireError(f"{name}: data must be bytes")
+        data = bytes(data)  # a bytearray could change under the view
     if len(data) != n * dtype.itemsize:
         raise WireError(f"{name}: {len(data)} bytes do not match shape {list(shape)} of {dt}")
-    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
 def _opt_array(obj, name):

@@ -49,6 +49,34 @@ def test_frames_do_not_alias_or_freeze_the_callers_arrays():
     assert s.points[0, 0] == 0.0
 
 
+def test_frames_keep_an_immutable_array_without_a_copy_and_copy_a_read_only_view_of_a_writable_one():
+    wire = np.frombuffer(np.arange(16, dtype="<f4").tobytes(), np.float32).reshape(4, 4)  # as a decoder gives it
+    assert np.shares_memory(LidarSweep("l", 0.0, 0, wire).points, wire)
+    pts = np.zeros((2, 4), np.float32)
+    view = pts.view()
+    view.setflags(write=False)  # read-only, but its owner can still change it
+    s = LidarSweep("l", 0.0, 0, view)
+    pts[0, 0] = 9.0
+    assert s.points[0, 0] == 0.0 and not s.points.flags.writeable
+
+
+def test_finite_values_whose_squares_overflow_are_accepted_and_nan_or_inf_rejected():
+    big = np.full((2, 4), 3e38, np.float32)  # finite; its sum of squares overflows float32
+    assert np.array_equal(LidarSweep("l", 0.0, 0, big).points, big)
+    K = np.array([[1e200, 0, 1.0], [0, 1e200, 1.0], [0, 0, 1.0]])  # the same in float64
+    assert CameraKeypoints("c", 0.0, 0, (8, 8), np.zeros((0, 17, 2)), np.zeros((0, 17)), K).K[0, 0] == 1e200
+    for bad in (np.inf, -np.inf, np.nan):
+        pts = big.copy()
+        pts[1, 2] = bad
+        with pytest.raises(FrameError, match="points: contains NaN or inf"):
+            LidarSweep("l", 0.0, 0, pts)
+    kp = np.full((1, 17, 2), np.nan)  # NaN: a keypoint not detected (allowed), inf never
+    assert CameraKeypoints("c", 0.0, 0, (8, 8), kp, np.zeros((1, 17))).num_detections == 1
+    kp[0, 3, 1] = -np.inf
+    with pytest.raises(FrameError, match="keypoints: contains inf"):
+        CameraKeypoints("c", 0.0, 0, (8, 8), kp, np.zeros((1, 17)))
+
+
 @pytest.mark.parametrize("bad", ["", "a/b", "x" * 65, "cam 0", None, 3])
 def test_bad_ids(bad, frames):
     with pytest.raises(FrameError, match="id"):

@@ -227,7 +227,9 @@ def test_encode_array_is_little_endian_c_order():
     enc = schema.encode_array(a)
     assert enc["nd"] == "<i4" and enc["shape"] == [3, 2]
     np.testing.assert_array_equal(schema.decode_array(enc), a)
-    assert schema.decode_array(enc).flags.writeable
+    dec = schema.decode_array(enc)
+    assert not dec.flags.writeable  # a read-only view of the frame's bytes, not a copy
+    assert np.shares_memory(dec, np.frombuffer(enc["data"], np.uint8))
     assert schema.encode_array(np.zeros(2, np.float16))["nd"] == "<f8"
     with pytest.raises(TypeError, match="not a FreeCap frame"):
         schema.encode(object())
