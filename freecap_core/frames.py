@@ -454,6 +454,46 @@ class PersonResult:
             object.__setattr__(self, "betas", _arr("betas", self.betas, (None,)))
 
 
+    @classmethod
+    def many(cls, *, person_ids, joints, theta, trans, height_m, bone_scale, sensors, fit_err_m, betas=None,
+             confidence=None) -> tuple[PersonResult, ...]:
+        """The P results of one frame from stacked arrays, checked once for all of them.
+
+        person_ids (P,) int; joints (P, 24, 3) metres world; theta (P, 24, 3) radians; trans (P, 3) metres;
+        height_m (P,) metres; bone_scale (P, 23); sensors: P tuples of sensor ids; fit_err_m (P,) metres;
+        betas (P, B) or None; confidence (P, 24) in [0, 1] or None. The same checks as the constructor's
+        (shapes, finite values, confidence range; :class:`FrameError` names the field), one per field instead
+        of one per person; each result's arrays are read-only rows of one copy per field. Equal, field for
+        field, to ``PersonResult(...)`` per person.
+        """
+        ids = _arr("person_id", person_ids, (None,), np.int64)
+        n = len(ids)
+        J = _arr("joints", joints, (n, NUM_JOINTS, 3))
+        th = _arr("theta", theta, (n, NUM_JOINTS, 3))
+        T = _arr("trans", trans, (n, 3))
+        h = _arr("height_m", height_m, (n,), finite=False)
+        bs = _arr("bone_scale", bone_scale, (n, NUM_JOINTS - 1))
+        err = _arr("fit_err_m", fit_err_m, (n,), finite=False)
+        B = None if betas is None else _arr("betas", betas, (n, None))
+        conf = None
+        if confidence is not None:
+            conf = _arr("confidence", confidence, (n, NUM_JOINTS))
+            if np.any((conf < 0) | (conf > 1)):
+                raise FrameError("confidence: values must lie in [0, 1]")
+        if len(sensors) != n:
+            raise FrameError(f"sensors: {len(sensors)} entries for {n} persons")
+        out = []
+        for k in range(n):
+            r = object.__new__(cls)
+            for name, value in (("person_id", int(ids[k])), ("joints", J[k]), ("theta", th[k]), ("trans", T[k]),
+                                ("height_m", float(h[k])), ("bone_scale", bs[k]),
+                                ("betas", None if B is None else B[k]), ("sensors", tuple(sensors[k])),
+                                ("fit_err_m", float(err[k])), ("confidence", None if conf is None else conf[k])):
+                object.__setattr__(r, name, value)
+            out.append(r)
+        return tuple(out)
+
+
 @dataclass(frozen=True)
 class PoseResults:
     """All people's results at one LiDAR time ``t`` (LiDAR clock, s)."""

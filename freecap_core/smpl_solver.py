@@ -334,16 +334,13 @@ class SmplSolver:
                                 theta_prev=theta_prev if np.any(tw > 0) else None, temporal_w=tw,
                                 theta_ref=body_pose, theta_ref_sigma_rad=sigma, config=cfg)
         err = np.median(np.linalg.norm(fk - fused.joints, axis=-1), axis=1)
-        persons = []
         for k, s in enumerate(states):
             s.t = t
             s.theta = theta[k].copy()
-            persons.append(PersonResult(
-                person_id=int(fused.person_ids[k]), joints=fused.joints[k], theta=theta[k], trans=T[k],
-                height_m=float(height[k]), bone_scale=scale[k], betas=None if betas is None else betas[k],
-                sensors=fused.sensors[k], fit_err_m=float(err[k]), confidence=fused.confidence[k],
-            ))
-        return PoseResults(t, fused.seq, tuple(persons), self.shape_model)
+        persons = PersonResult.many(person_ids=fused.person_ids, joints=fused.joints, theta=theta, trans=T,
+                                    height_m=height, bone_scale=scale, betas=betas, sensors=fused.sensors,
+                                    fit_err_m=err, confidence=fused.confidence)  # checked once for the frame
+        return PoseResults(t, fused.seq, persons, self.shape_model)
 
     def vertices(self, result: PersonResult) -> np.ndarray:
         """Mesh vertices (V, 3) metres, world frame, of one result; needs a user SMPL model."""

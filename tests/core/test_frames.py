@@ -247,3 +247,46 @@ def test_camera_estimate_from_own_arrays_still_rejects_bad_fields(frames):
         CameraEstimate.from_own_arrays(**kw, colour="red")
     with pytest.raises(TypeError, match="missing"):
         CameraEstimate.from_own_arrays(**{k: v for k, v in kw.items() if k != "seq"})
+
+
+def _stacked_results(rng, n=3):
+    return dict(person_ids=np.arange(n) + 7, joints=rng.normal(size=(n, 24, 3)), theta=rng.normal(size=(n, 24, 3)),
+                trans=rng.normal(size=(n, 3)), height_m=rng.uniform(1.5, 1.9, n), bone_scale=rng.uniform(0.9, 1.1, (n, 23)),
+                sensors=[("lidar0", f"cam{k}") for k in range(n)], fit_err_m=rng.uniform(0, 0.02, n),
+                betas=rng.normal(size=(n, 10)), confidence=rng.uniform(0, 1, (n, 24)))
+
+
+def test_person_results_checked_once_per_frame_equal_the_constructor_field_for_field():
+    kw = _stacked_results(np.random.default_rng(3))
+    many = PersonResult.many(**kw)
+    assert len(many) == 3
+    for k, r in enumerate(many):
+        one = PersonResult(int(kw["person_ids"][k]), kw["joints"][k], kw["theta"][k], kw["trans"][k],
+                           float(kw["height_m"][k]), kw["bone_scale"][k], kw["betas"][k], kw["sensors"][k],
+                           float(kw["fit_err_m"][k]), kw["confidence"][k])
+        for f in dataclasses.fields(PersonResult):
+            a, b = getattr(r, f.name), getattr(one, f.name)
+            if isinstance(b, np.ndarray):
+                assert a.dtype == b.dtype and np.array_equal(a, b) and not a.flags.writeable
+            else:
+                assert type(a) is type(b) and a == b
+    kw["joints"][0, 0, 0] = 5.0  # the results do not alias the caller's arrays
+    assert many[0].joints[0, 0] != 5.0
+    assert PersonResult.many(**dict(kw, betas=None, confidence=None))[1].betas is None
+    assert PersonResult.many(**{**kw, **{k: v[:0] for k, v in kw.items() if k != "sensors"}, "sensors": []}) == ()
+
+
+@pytest.mark.parametrize("field, bad, match", [
+    ("theta", lambda a: a.__setitem__((1, 2, 0), np.nan) or a, "theta: contains NaN or inf"),
+    ("trans", lambda a: a.__setitem__((2, 1), np.inf) or a, "trans: contains NaN or inf"),
+    ("joints", lambda a: a[:, :17], r"joints: expected shape \(3, 24, 3\)"),
+    ("bone_scale", lambda a: a[:2], r"bone_scale: expected shape \(3, 23\)"),
+    ("confidence", lambda a: a + 1.0, r"confidence: values must lie in \[0, 1\]"),
+    ("betas", lambda a: a.__setitem__((0, 0), -np.inf) or a, "betas: contains NaN or inf"),
+    ("sensors", lambda a: a[:2], "sensors: 2 entries for 3 persons"),
+])
+def test_person_results_checked_once_per_frame_still_reject_bad_fields(field, bad, match):
+    kw = _stacked_results(np.random.default_rng(4))
+    kw[field] = bad(kw[field])
+    with pytest.raises(FrameError, match=match):
+        PersonResult.many(**kw)
