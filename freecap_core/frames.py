@@ -66,6 +66,11 @@ def _arr(name, value, shape, dtype=np.float64, finite=True, allow_nan=False):
     return arr
 
 
+def _outside_unit_interval(a: np.ndarray) -> bool:
+    """Whether any value of ``a`` (finite: checked by :func:`_arr` first) lies outside [0, 1] (two reductions)."""
+    return bool(a.size) and bool(a.min() < 0 or a.max() > 1)
+
+
 def _bad_shape(name, shape, got):
     want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
     raise FrameError(f"{name}: expected shape {want}, got {got}")
@@ -152,7 +157,7 @@ class LidarPersons:
         joints = _arr("joints", self.joints, (n, NUM_JOINTS, 3), allow_nan=True)
         object.__setattr__(self, "joints", joints)
         conf = _arr("confidence", self.confidence, (n, NUM_JOINTS))
-        if np.any((conf < 0) | (conf > 1)):
+        if _outside_unit_interval(conf):
             raise FrameError("confidence: values must lie in [0, 1]")
         given = np.all(np.isfinite(joints), axis=-1)
         if not np.all(given):  # a joint not given: all three coordinates NaN, confidence 0
@@ -240,7 +245,7 @@ class CameraKeypoints:
             raise FrameError(f"keypoints: {d} detections exceeds the limit of {MAX_DETECTIONS}")
         object.__setattr__(self, "keypoints", kp)
         sc = _arr("scores", self.scores, (d, NUM_COCO))
-        if np.any((sc < 0) | (sc > 1)):
+        if _outside_unit_interval(sc):
             raise FrameError("scores: values must lie in [0, 1]")
         object.__setattr__(self, "scores", sc)
         if self.K is not None:
@@ -393,7 +398,7 @@ class FusedPersons:
         object.__setattr__(self, "person_ids", ids)
         object.__setattr__(self, "joints", _arr("joints", self.joints, (n, NUM_JOINTS, 3)))
         conf = _arr("confidence", self.confidence, (n, NUM_JOINTS))
-        if np.any((conf < 0) | (conf > 1)):
+        if _outside_unit_interval(conf):
             raise FrameError("confidence: values must lie in [0, 1]")
         object.__setattr__(self, "confidence", conf)
         object.__setattr__(self, "bone_lengths", _arr("bone_lengths", self.bone_lengths, (n, NUM_JOINTS - 1)))
@@ -444,7 +449,7 @@ class PersonResult:
         object.__setattr__(self, "joints", _arr("joints", self.joints, (NUM_JOINTS, 3)))
         if self.confidence is not None:
             conf = _arr("confidence", self.confidence, (NUM_JOINTS,))
-            if np.any((conf < 0) | (conf > 1)):
+            if _outside_unit_interval(conf):
                 raise FrameError("confidence: values must lie in [0, 1]")
             object.__setattr__(self, "confidence", conf)
         object.__setattr__(self, "theta", _arr("theta", self.theta, (NUM_JOINTS, 3)))
@@ -478,7 +483,7 @@ class PersonResult:
         conf = None
         if confidence is not None:
             conf = _arr("confidence", confidence, (n, NUM_JOINTS))
-            if np.any((conf < 0) | (conf > 1)):
+            if _outside_unit_interval(conf):
                 raise FrameError("confidence: values must lie in [0, 1]")
         if len(sensors) != n:
             raise FrameError(f"sensors: {len(sensors)} entries for {n} persons")
