@@ -22,6 +22,10 @@ Printed after the rows: per stage the least-squares fit of ``log ms = log k + a 
 compares with an n-th of one process's (``shard / (one / n)``: 1 when a shard's cost is independent of how
 many shards there are, above 1 by the work each shard repeats) and the shards' summed cost over one process's.
 
+``--repeat N`` (default 1) measures every part (one process, its decoding, each shard) N times in turn and keeps
+each part's least CPU time: on a loaded machine the parts of one row, measured one after another, otherwise
+move by up to 30 % against each other, which is the size of what the shard ratios are to show.
+
 Default: 10/20/30 people x 4/8/16 cameras, 3-s scenes (30 LiDAR frames; under 3 minutes on the shared 2-core
 machine at load 12); ``--quick``: 10 x 4, 20 x 4, 10 x 8 on 2-s scenes (under a minute). ``--json`` prints ``{"rows": [...], "fit": {...},
 "shards": {...}}``. The figures are CPU time: on a loaded machine they still grow (caches, frequency), so say
@@ -100,9 +104,10 @@ def _observations(lid, views) -> int:
     return len(seen)
 
 
-def measure(frames: list, shard_counts=(2,)) -> dict:
+def measure(frames: list, shard_counts=(2,), repeat: int = 1) -> dict:
     """Time the fuser, the solver and the decoding over ``frames`` (``fusion_inputs``' tuples) as one process
-    and split into each of ``shard_counts`` shards; see the module docstring for the row's fields."""
+    and split into each of ``shard_counts`` shards, each part the least of ``repeat`` runs taken in turn; see the
+    module docstring for the row's fields."""
     from freecap_core.fusion import Fuser, FusionConfig
     from freecap_core.smpl_solver import SmplSolver, SolverConfig
 
@@ -134,26 +139,37 @@ def measure(frames: list, shard_counts=(2,)) -> dict:
             tf, ts = tf + t1 - t0, ts + time.thread_time() - t1
         return tf, ts, persons
 
+    def shard_part(i: int, count: int):
+        def part(lid):
+            return lidar_subset(lid, np.array([owner_of(int(t), range(count)) == i for t in lid.track_ids], bool))
+        return part
+
+    # every part measured ``repeat`` times in turn (one process, its decoding, each shard), each keeping its least
+    # CPU time: the run least inflated by the machine's other work, with the parts compared measured side by side
+    tf = ts = td = math.inf
+    best: dict = {}
+    for _ in range(repeat):
+        f, s, _ = fuse_and_solve(lambda lid: lid)
+        tf, ts, td = min(tf, f), min(ts, s), min(td, decode_all())
+        for count in shard_counts:
+            for i in range(count):
+                sf, ss, sp = fuse_and_solve(shard_part(i, count))
+                old = best.get((count, i), (math.inf, math.inf, sp, math.inf))
+                best[count, i] = (min(old[0], sf), min(old[1], ss), sp, min(old[3], decode_all()))
     n = len(frames)
-    tf, ts, _ = fuse_and_solve(lambda lid: lid)
-    td = decode_all()
     persons = sum(len(lid.track_ids) for lid, _, _ in frames) / n
     obs = sum(_observations(lid, views) for lid, views, _ in frames) / n
-    row = {"lidar_frames": n, "persons_per_frame": round(persons, 2), "observations_per_frame": round(obs, 1),
+    row = {"lidar_frames": n, "repeat": repeat, "persons_per_frame": round(persons, 2),
+           "observations_per_frame": round(obs, 1),
            "camera_messages_per_frame": round(sum(len(m) for _, _, m in frames) / n, 1),
            "fuser_ms": round(1e3 * tf / n, 2), "solver_ms": round(1e3 * ts / n, 2), "decode_ms": round(1e3 * td / n, 2),
            "fuser_ms_per_person": round(1e3 * tf / n / max(persons, 1e-9), 3),
            "fuser_ms_per_observation": round(1e3 * tf / n / max(obs, 1e-9), 3)}
     shards = {}
     for count in shard_counts:
-        per = []
-        for i in range(count):
-            def part(lid, i=i, count=count):
-                return lidar_subset(lid, np.array([owner_of(int(t), range(count)) == i for t in lid.track_ids], bool))
-
-            sf, ss, sp = fuse_and_solve(part)
-            per.append({"persons_per_frame": round(sp / n, 2), "fuser_ms": round(1e3 * sf / n, 2),
-                        "solver_ms": round(1e3 * ss / n, 2), "decode_ms": round(1e3 * decode_all() / n, 2)})
+        per = [{"persons_per_frame": round(sp / n, 2), "fuser_ms": round(1e3 * sf / n, 2),
+                "solver_ms": round(1e3 * ss / n, 2), "decode_ms": round(1e3 * sd / n, 2)}
+               for sf, ss, sp, sd in (best[count, i] for i in range(count))]
         total = [p["fuser_ms"] + p["solver_ms"] + p["decode_ms"] for p in per]
         shards[str(count)] = {"shard": per, "stage_ms": round(sum(total), 2), "largest_shard_ms": round(max(total), 2)}
     row["shards"] = shards
@@ -205,6 +221,8 @@ def register(sub) -> None:
     p.add_argument("--seconds", type=float, default=None, help="scene length per configuration, s (default 3)")
     p.add_argument("--persons", type=int, action="append", default=None, help="people (repeatable)")
     p.add_argument("--cameras", type=int, action="append", default=None, help="cameras (repeatable)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="runs of every part, taken in turn, each part's least CPU time kept (default 1; 2-3 under load)")
     p.add_argument("--shards", type=int, action="append", default=None,
                    help="shard counts to split each configuration into (repeatable; default 2; 1: none)")
     p.set_defaults(func=main)
@@ -224,7 +242,7 @@ def main(args) -> int:
     rows = []
     for persons, cams in grid:
         scene = build_scene(scale_scene(persons, cams, seconds), seed=0, seconds=seconds)
-        row = {"persons": persons, "cameras": cams, **measure(list(fusion_inputs(scene)), counts)}
+        row = {"persons": persons, "cameras": cams, **measure(list(fusion_inputs(scene)), counts, max(1, args.repeat))}
         rows.append(row)
         _log(json.dumps(row))
     fit, ratios = fit_growth(rows), shard_ratios(rows)

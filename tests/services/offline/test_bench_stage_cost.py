@@ -27,6 +27,10 @@ def test_every_lidar_frame_is_fused_with_views_and_the_shards_split_its_persons(
         shards = row["shards"][count]["shard"]
         assert len(shards) == int(count)
         assert sum(s["persons_per_frame"] for s in shards) == pytest.approx(row["persons_per_frame"], abs=0.02)
+    again = measure(frames[:4], (2,), repeat=2)  # each part run twice in turn: the same work, counted once
+    assert again["repeat"] == 2 and again["lidar_frames"] == 4
+    assert sum(s["persons_per_frame"] for s in again["shards"]["2"]["shard"]) == pytest.approx(
+        again["persons_per_frame"], abs=0.02)
     ratios = shard_ratios([{"persons": 4, "cameras": 2, **row}])
     assert set(ratios) == {"2", "3"} and all(r["total"] > 0 and r["largest"] > 0 for r in ratios["2"])
 
