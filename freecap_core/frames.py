@@ -13,6 +13,7 @@ Frames and units:
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,27 +27,61 @@ MAX_POINTS = 2_000_000
 MAX_DETECTIONS = 256
 
 
+def _immutable(a: np.ndarray) -> bool:
+    """Whether ``a`` can never change: read-only all the way down to an immutable ``bytes`` object (a wire
+    array decoded without a copy, ``services/bus/schema.py``), so a frame may keep it instead of a copy."""
+    base = a
+    while type(base) is np.ndarray:
+        if base.flags.writeable:
+            return False
+        base = base.base
+    return type(base) is bytes
+
+
 def _arr(name, value, shape, dtype=np.float64, finite=True, allow_nan=False):
-    """Check one field; ``allow_nan`` lets missing keypoints be NaN (but never inf)."""
+    """Check one field and return it read-only: ``shape`` a tuple of sizes (None: any), converted to ``dtype``
+    (C order). Never aliases the caller's array (a copy), except an immutable one (:func:`_immutable`).
+    ``finite``: floats must be finite; ``allow_nan`` lets missing keypoints be NaN (but never inf)."""
     try:
         arr = np.ascontiguousarray(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
         raise FrameError(f"{name}: cannot convert to {np.dtype(dtype).name} ({exc})") from None
-    if isinstance(value, np.ndarray) and np.may_share_memory(arr, value):
-        arr = arr.copy()  # never alias (and freeze) the caller's array
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-        raise FrameError(f"{name}: expected shape {want}, got {arr.shape}")
-    if finite and arr.dtype.kind == "f":
+    if arr is value or (type(value) is np.ndarray and np.may_share_memory(arr, value)):
+        if not _immutable(arr):
+            arr = arr.copy()  # never alias (and freeze) the caller's array
+    got = arr.shape
+    if len(got) != len(shape):
+        _bad_shape(name, shape, got)
+    for s, a in zip(shape, got):
+        if s is not None and s != a:
+            _bad_shape(name, shape, got)
+    if finite and arr.dtype.kind == "f" and arr.size and not math.isfinite(np.vdot(arr, arr)):
+        # one BLAS call for the usual all-finite case (a NaN or inf makes the sum of squares NaN or inf); a
+        # non-finite one (or a finite array whose squares overflow) is checked element by element
         bad = np.isinf(arr) if allow_nan else ~np.isfinite(arr)
-        if np.any(bad):
+        if bad.any():
             raise FrameError(f"{name}: contains {'inf' if allow_nan else 'NaN or inf'}")
-    arr.setflags(write=False)
+    if arr.flags.writeable:
+        arr.setflags(write=False)
     return arr
 
 
+def _outside_unit_interval(a: np.ndarray) -> bool:
+    """Whether any value of ``a`` (finite: checked by :func:`_arr` first) lies outside [0, 1] (two reductions)."""
+    return bool(a.size) and bool(a.min() < 0 or a.max() > 1)
+
+
+def _bad_shape(name, shape, got):
+    want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+    raise FrameError(f"{name}: expected shape {want}, got {got}")
+
+
 def _check_time(name, t):
-    if not isinstance(t, (int, float, np.floating, np.integer)) or not np.isfinite(t):
+    try:
+        ok = isinstance(t, (int, float, np.floating, np.integer)) and math.isfinite(t)
+    except OverflowError:  # an int beyond float's range
+        ok = False
+    if not ok:
         raise FrameError(f"{name}: timestamp must be a finite number of seconds, got {t!r}")
     return float(t)
 
@@ -122,7 +157,7 @@ class LidarPersons:
         joints = _arr("joints", self.joints, (n, NUM_JOINTS, 3), allow_nan=True)
         object.__setattr__(self, "joints", joints)
         conf = _arr("confidence", self.confidence, (n, NUM_JOINTS))
-        if np.any((conf < 0) | (conf > 1)):
+        if _outside_unit_interval(conf):
             raise FrameError("confidence: values must lie in [0, 1]")
         given = np.all(np.isfinite(joints), axis=-1)
         if not np.all(given):  # a joint not given: all three coordinates NaN, confidence 0
@@ -210,7 +245,7 @@ class CameraKeypoints:
             raise FrameError(f"keypoints: {d} detections exceeds the limit of {MAX_DETECTIONS}")
         object.__setattr__(self, "keypoints", kp)
         sc = _arr("scores", self.scores, (d, NUM_COCO))
-        if np.any((sc < 0) | (sc > 1)):
+        if _outside_unit_interval(sc):
             raise FrameError("scores: values must lie in [0, 1]")
         object.__setattr__(self, "scores", sc)
         if self.K is not None:
@@ -363,7 +398,7 @@ class FusedPersons:
         object.__setattr__(self, "person_ids", ids)
         object.__setattr__(self, "joints", _arr("joints", self.joints, (n, NUM_JOINTS, 3)))
         conf = _arr("confidence", self.confidence, (n, NUM_JOINTS))
-        if np.any((conf < 0) | (conf > 1)):
+        if _outside_unit_interval(conf):
             raise FrameError("confidence: values must lie in [0, 1]")
         object.__setattr__(self, "confidence", conf)
         object.__setattr__(self, "bone_lengths", _arr("bone_lengths", self.bone_lengths, (n, NUM_JOINTS - 1)))
@@ -414,7 +449,7 @@ class PersonResult:
         object.__setattr__(self, "joints", _arr("joints", self.joints, (NUM_JOINTS, 3)))
         if self.confidence is not None:
             conf = _arr("confidence", self.confidence, (NUM_JOINTS,))
-            if np.any((conf < 0) | (conf > 1)):
+            if _outside_unit_interval(conf):
                 raise FrameError("confidence: values must lie in [0, 1]")
             object.__setattr__(self, "confidence", conf)
         object.__setattr__(self, "theta", _arr("theta", self.theta, (NUM_JOINTS, 3)))
@@ -422,6 +457,46 @@ class PersonResult:
         object.__setattr__(self, "bone_scale", _arr("bone_scale", self.bone_scale, (NUM_JOINTS - 1,)))
         if self.betas is not None:
             object.__setattr__(self, "betas", _arr("betas", self.betas, (None,)))
+
+
+    @classmethod
+    def many(cls, *, person_ids, joints, theta, trans, height_m, bone_scale, sensors, fit_err_m, betas=None,
+             confidence=None) -> tuple[PersonResult, ...]:
+        """The P results of one frame from stacked arrays, checked once for all of them.
+
+        person_ids (P,) int; joints (P, 24, 3) metres world; theta (P, 24, 3) radians; trans (P, 3) metres;
+        height_m (P,) metres; bone_scale (P, 23); sensors: P tuples of sensor ids; fit_err_m (P,) metres;
+        betas (P, B) or None; confidence (P, 24) in [0, 1] or None. The same checks as the constructor's
+        (shapes, finite values, confidence range; :class:`FrameError` names the field), one per field instead
+        of one per person; each result's arrays are read-only rows of one copy per field. Equal, field for
+        field, to ``PersonResult(...)`` per person.
+        """
+        ids = _arr("person_id", person_ids, (None,), np.int64)
+        n = len(ids)
+        J = _arr("joints", joints, (n, NUM_JOINTS, 3))
+        th = _arr("theta", theta, (n, NUM_JOINTS, 3))
+        T = _arr("trans", trans, (n, 3))
+        h = _arr("height_m", height_m, (n,), finite=False)
+        bs = _arr("bone_scale", bone_scale, (n, NUM_JOINTS - 1))
+        err = _arr("fit_err_m", fit_err_m, (n,), finite=False)
+        B = None if betas is None else _arr("betas", betas, (n, None))
+        conf = None
+        if confidence is not None:
+            conf = _arr("confidence", confidence, (n, NUM_JOINTS))
+            if _outside_unit_interval(conf):
+                raise FrameError("confidence: values must lie in [0, 1]")
+        if len(sensors) != n:
+            raise FrameError(f"sensors: {len(sensors)} entries for {n} persons")
+        out = []
+        for k in range(n):
+            r = object.__new__(cls)
+            for name, value in (("person_id", int(ids[k])), ("joints", J[k]), ("theta", th[k]), ("trans", T[k]),
+                                ("height_m", float(h[k])), ("bone_scale", bs[k]),
+                                ("betas", None if B is None else B[k]), ("sensors", tuple(sensors[k])),
+                                ("fit_err_m", float(err[k])), ("confidence", None if conf is None else conf[k])):
+                object.__setattr__(r, name, value)
+            out.append(r)
+        return tuple(out)
 
 
 @dataclass(frozen=True)
