@@ -32,7 +32,7 @@ def test_folded_v4_gives_the_unfolded_answers():
     assert ops_folded.count("Conv") == ops.count("Conv") + 1  # the split convolution's two halves
     p = _points(7)
     (direct,), (fast,) = (_session(m.SerializeToString()).run(["joints"], {"points": p}) for m in (model, folded))
-    # float32 rounding of a sum taken in another order: ~1e-6 m on joints of ~1 m (3 seeds: <= 2e-6)
+    # float32 rounding of a sum taken in another order: ~1e-6 m on joints of ~1 m (seeds 0-2: <= 6e-7 m)
     np.testing.assert_allclose(fast, direct, rtol=0, atol=1e-5)
 
 
