@@ -46,7 +46,10 @@ rows compare against the ground truth:
   (one onnxruntime call per sweep, with the model's test-time mirror averaging when its sidecar
   asks for it; ``--mirror on|off`` overrides that), ``facing_persons_per_s`` the per-track
   facing, ``stage_persons_per_s`` the whole stage (the three; not the benchmark's solver); ``sweeps_per_s`` sweeps per CPU-second of the
-  stage. Each row's figures also go to stderr.
+  stage. Each row's figures also go to stderr. ``--timing-rounds K`` (default 1) runs the stage K times over the
+  same sweeps, each time from a fresh stage, and keeps each part's fastest round (its total over the scene):
+  under other load a single round's rates move by 10-20 %; the accuracy figures come from the first round and
+  do not depend on K (the stage is deterministic); ``timing_rounds`` in the row.
 """
 
 from __future__ import annotations
@@ -80,6 +83,8 @@ def register(sub) -> None:
                    help="truth: also the cameras' facing test (freecap_core.camera_facing) with the scene's cameras at "
                         "their true poses, detections matched by the truth (scenes without cameras get two static "
                         "ones); its figures in the *_cameras columns")
+    p.add_argument("--timing-rounds", type=int, default=1,
+                   help="run the stage K times over the same sweeps and keep each part's fastest round (default 1)")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} on stdout')
     p.set_defaults(func=run)
 
@@ -159,8 +164,8 @@ def _bone_lengths(joints):
 
 
 def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimator, progress=None,
-             pattern: str = "spinning", split: str = "presets", cameras: str = "none") -> dict:
-    """One row of the benchmark (see the module docstring)."""
+             pattern: str = "spinning", split: str = "presets", cameras: str = "none", timing_rounds: int = 1) -> dict:
+    """One row of the benchmark (see the module docstring); ``timing_rounds`` >= 1."""
     from freecap_core import metrics as M
     from freecap_core.camera_facing import CameraFacing
     from freecap_core.frames import FusedPersons
@@ -169,6 +174,8 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
     from freecap_core.smpl_solver import SmplSolver
     from freecap_core.synthetic import build_scene
 
+    if int(timing_rounds) < 1:
+        raise ValueError(f"timing_rounds: expected >= 1, got {timing_rounds}")
     cfg = replace(scene_config(scene_name, seconds), lidar_beams=beams)
     if cameras == "truth" and not cfg.cameras:
         cfg = replace(cfg, cameras=facing_cameras(float(max(cfg.area_size_m)) * 0.8))
@@ -199,8 +206,11 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
     model_persons = 0
     n_sweeps = len(gt.lidar_t)
     t0 = float(gt.lidar_t[0])
+    kept_sweeps = []  # for the timing rounds after the first
     for seq in range(n_sweeps):
         sweep, lab = scene.lidar_sweep(seq)
+        if timing_rounds > 1:
+            kept_sweeps.append(sweep)
         ts = time.process_time()
         frame = stage.people.process(sweep)
         tm = time.process_time()
@@ -283,6 +293,9 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
     def mean(v):
         return float(np.mean(v)) if v else float("nan")
 
+    for _ in range(int(timing_rounds) - 1):
+        seg_s, model_s, facing_s = (min(a, b) for a, b in zip((seg_s, model_s, facing_s),
+                                                              _time_stage_parts(estimator, kept_sweeps)))
     stage_s = seg_s + model_s + facing_s
 
     def rate(n, s):
@@ -307,8 +320,26 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
         "facing_wrong_by_motion": {k: round(float(np.mean(v)), 3) for k, v in sorted(facing_by_motion.items())},
         "seg_persons_per_s": rate(model_persons, seg_s), "persons_per_s": rate(model_persons, model_s),
         "facing_persons_per_s": rate(model_persons, facing_s), "stage_persons_per_s": rate(model_persons, stage_s),
-        "sweeps_per_s": rate(n_sweeps, stage_s),
+        "sweeps_per_s": rate(n_sweeps, stage_s), "timing_rounds": int(timing_rounds),
     }
+
+
+def _time_stage_parts(estimator, sweeps) -> tuple[float, float, float]:
+    """CPU seconds of segmentation + tracking, the model and the facing over ``sweeps``, from a fresh stage."""
+    from freecap_core.lidar_pose import LidarPersonsStage
+
+    stage = LidarPersonsStage(estimator)
+    seg_s = model_s = facing_s = 0.0
+    for sweep in sweeps:
+        ts = time.process_time()
+        frame = stage.people.process(sweep)
+        tm = time.process_time()
+        persons = stage.estimator.persons(frame)
+        te = time.process_time()
+        stage.resolve_facing(frame, persons)
+        tf = time.process_time()
+        seg_s, model_s, facing_s = seg_s + tm - ts, model_s + te - tm, facing_s + tf - te
+    return seg_s, model_s, facing_s
 
 
 def _root_relative_err_mm(local_joints: np.ndarray, gt_world: np.ndarray, yaw: float) -> float:
@@ -355,7 +386,8 @@ def run(args) -> int:
             print(f"\r{label}: sweep {k}/{n}", end="", file=sys.stderr, flush=True)
 
         row = evaluate(name, b, seconds=args.seconds, seed=args.seed, estimator=est, progress=progress,
-                       pattern=pat, split=args.split, cameras=getattr(args, "cameras", "none"))
+                       pattern=pat, split=args.split, cameras=getattr(args, "cameras", "none"),
+                       timing_rounds=getattr(args, "timing_rounds", 1))
         print(f"\r{label}: done in {time.time() - t0:.0f} s, MPJPE {row['mpjpe_mm']:.0f} mm, facing wrong "
               f"{row['facing_wrong']:.3f}", file=sys.stderr, flush=True)
         if row["facing_wrong_cameras"] is not None:

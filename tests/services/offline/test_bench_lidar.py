@@ -4,17 +4,20 @@ import argparse
 import json
 
 import numpy as np
+import pytest
 
 from services.offline.bench import lidar
 
 
 def test_throughput_per_stage_part_adds_up_to_the_stage(capsys):
-    # a short mixed5 scene at 16 beams (5 people, 3 s: 2 s of background learning then 1 s tracked)
+    # a short mixed5 scene at 16 beams (5 people, 3 s: 2 s of background learning then 1 s tracked);
+    # two timing rounds: each part's fastest round, so the identity below holds for the kept parts
     args = argparse.Namespace(scenes="mixed5", beams="16", seconds=3.0, seed=0, model=None, split="presets",
-                              pattern="spinning", json=True)
+                              pattern="spinning", json=True, timing_rounds=2)
     assert lidar.run(args) == 0
     out = capsys.readouterr()
     (row,) = json.loads(out.out)["rows"]
+    assert row["timing_rounds"] == 2
     parts = [row[k] for k in ("seg_persons_per_s", "persons_per_s", "facing_persons_per_s")]
     assert all(p > 0 for p in parts)
     # the stage's CPU time is the sum of its parts' (segmentation + tracking, model, facing)
@@ -38,3 +41,8 @@ def test_the_cameras_facing_test_gives_its_own_columns(capsys):
     assert 0.0 <= with_cams["facing_wrong_cameras"] <= with_cams["facing_wrong"]
     for key in ("mpjpe_mm", "facing_wrong", "id_switches", "det_recall"):
         assert rows["none"][key] == with_cams[key]
+
+
+def test_timing_rounds_below_one_are_refused():
+    with pytest.raises(ValueError, match="timing_rounds"):
+        lidar.evaluate("mixed5", 16, seconds=3.0, seed=0, estimator=None, timing_rounds=0)
