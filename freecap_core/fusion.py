@@ -64,7 +64,7 @@ from .fusion_solve import (
     solve_damped,
 )
 from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one
-from .posed_template import posed_template, posed_template_sigma
+from .posed_template import TORSO_JOINTS, posed_template, posed_template_sigma
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS, TEMPLATE_BONE_FRACTION
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
@@ -119,9 +119,14 @@ class FusionConfig:
     cost by less than ``max(rel_tol * cost, abs_tol)``, cost in normalised squared residuals / 2,
     or moving no joint more than step_tol_m). prior_sigma_m: std of the posed-template prior of the joints the LiDAR did not
     give (confidence 0 or NaN); prior_memory_s: a joint with evidence within this keeps the posture
-    of the previous frame, an older one takes the template's. bound_sigmas / unobserved_bound_m: a fused joint stays within
+    of the previous frame, an older one takes the template's. torso_fit_rms_m / torso_fit_sigmas: the posed
+    template's rigid torso fit is rejected (no prior for that person) when it leaves the observed torso joints
+    further (RMS, metres) than the larger of torso_fit_rms_m and torso_fit_sigmas times what their own LiDAR
+    noise explains (occluded readings leave ~28 cm and still give the best placement there is; the prior's std
+    carries their noise). bound_sigmas / unobserved_bound_m: a fused joint stays within
     ``bound_sigmas`` LiDAR stds (as weighted) of its LiDAR joint, and a
-    joint the LiDAR did not give within ``unobserved_bound_m`` of its posed template.
+    joint the LiDAR did not give within ``unobserved_bound_m`` of its posed template (with no template: within
+    ``bound_sigmas`` stds of its temporal prediction, at least ``2 * unobserved_bound_m``).
     hinge_limits_deg: bend ranges ((kind, least, largest), ...) degrees (0 = straight) of the
     hinges in :data:`freecap_core.fusion_solve.HINGES` (kinds knee, elbow, ankle, wrist; a kind
     left out has no range; None: no joint-angle prior); the default is the synthetic motions'
@@ -169,6 +174,8 @@ class FusionConfig:
     step_tol_m: float = 2e-5
     prior_sigma_m: float = 0.08
     prior_memory_s: float = 0.5
+    torso_fit_rms_m: float = 0.15
+    torso_fit_sigmas: float = 2.0
     bound_sigmas: float = 5.0
     hinge_limits_deg: tuple[tuple[str, float, float], ...] | None = STAND_IN_HINGE_LIMITS_DEG
     hinge_sigma_m: float = 0.01
@@ -188,7 +195,7 @@ class FusionConfig:
             if not np.isfinite(v) or v <= 0:
                 raise FrameError(f"FusionConfig.{name}: must be a finite number > 0, got {v!r}")
         for name in ("max_step_m", "rel_tol", "step_tol_m", "prior_sigma_m", "bound_sigmas", "unobserved_bound_m",
-                     "hinge_sigma_m",
+                     "hinge_sigma_m", "torso_fit_rms_m", "torso_fit_sigmas",
                      "prior_memory_s"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
@@ -395,11 +402,15 @@ class Fuser:
         seen = cL > 0
         tracks = [self._tracks.setdefault(int(i), _Track(bone_samples=BoneSampleWindow(cfg.bone_window))) for i in ids]
 
+        sL = lidar_sigma(cL, cfg.lidar_sigma_m, cfg.lidar_noise_table, cfg.lidar_conf_power,
+                         cfg.lidar_occlusion_factor, cfg.lidar_low_confidence)  # (P, 24), inf: not given
+        torso_gate = self._torso_fit_gate(sL, seen)
+
         # ---- the template posed by the observed joints: the prior of the joints the LiDAR did not give
         bones = _track_bones(tracks)
         previous = np.array([tr.joints[-1] if len(tr.joints) else np.full((NUM_JOINTS, 3), np.nan) for tr in tracks])
         recent = np.array([t - tr.evidence_t <= cfg.prior_memory_s for tr in tracks])  # (P, 24)
-        prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent)
+        prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent, torso_gate)
         centroid = (L * cL[..., None]).sum(1) / np.maximum(cL.sum(1), 1e-9)[:, None]
         fallback = np.where(prior_ok[..., None], prior, centroid[:, None, :])
         fallback = np.where(np.isfinite(fallback), fallback, centroid[:, None, :])
@@ -425,8 +436,6 @@ class Fuser:
             w_t[k] = 1.0 / s**2
 
         # ---- LiDAR term (per joint isotropic information)
-        sL = lidar_sigma(cL, cfg.lidar_sigma_m, cfg.lidar_noise_table, cfg.lidar_conf_power,
-                         cfg.lidar_occlusion_factor, cfg.lidar_low_confidence)  # (P, 24), inf: not given
         wL = np.where(cL > 0, 1.0 / np.where(cL > 0, sL, 1.0) ** 2, 0.0)  # (P, 24) information, 1/m^2
 
         # ---- gate cameras against the LiDAR joints, per person; track each camera's consistency
@@ -476,7 +485,7 @@ class Fuser:
         ell = np.where(np.isfinite(ell), ell, 0.0)
         if np.any(~seen):  # refresh the prior with this frame's bone lengths
             bones = _track_bones(tracks)
-            prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent)
+            prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent, torso_gate)
         # a prior is as good as the joints it was placed from: its std adds theirs (an occluded ankle's 16 cm
         # under a foot placed below it), so that the reading is not counted twice
         wP = np.zeros((P, NUM_JOINTS))
@@ -497,7 +506,7 @@ class Fuser:
                 stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost)
         if cfg.report_evidence:
             self.last_evidence = self._evidence(x, objective, w_t, pred)
-        x = self._bound(x, L, sL, np.where(wP[..., None] > 0, prior, pred), wP > 0)
+        x = self._bound(x, L, sL, np.where(wP[..., None] > 0, prior, pred), wP > 0, w_t)
         self.last_solve = stats
 
         # ---- outputs and state
@@ -536,19 +545,32 @@ class Fuser:
         blocks = cov.reshape(P, NUM_JOINTS, 3, NUM_JOINTS, 3)[:, np.arange(NUM_JOINTS), :, np.arange(NUM_JOINTS), :]
         return FrameEvidence(z, np.moveaxis(blocks, 0, 1))
 
-    def _prior(self, L, seen, bones, cL, previous, recent):
+    def _torso_fit_gate(self, sL, seen):
+        """The largest RMS residual (P,) metres that the posed template's torso fit may leave on the observed
+        torso joints: ``torso_fit_rms_m``, or ``torso_fit_sigmas`` times the RMS residual that their own noise
+        gives (sqrt(3) x the harmonic RMS of their per-axis stds sL (P, 24) metres, as in
+        :func:`~freecap_core.posed_template.posed_template_sigma`), whichever is larger. A fit to occluded
+        readings (16 cm per axis) leaves about 28 cm: it is the best placement there is, and the prior's
+        std carries that noise; rejecting it left the person's unobserved joints with no prior at all."""
+        cfg = self.config
+        obs = seen[:, TORSO_JOINTS]
+        info = np.where(obs, 1.0 / np.where(obs, sL[:, TORSO_JOINTS], 1.0) ** 2, 0.0).sum(-1)
+        sigma = np.sqrt(np.maximum(obs.sum(-1), 1) / np.maximum(info, 1e-12))  # (P,) m per axis
+        return np.maximum(cfg.torso_fit_rms_m, cfg.torso_fit_sigmas * np.sqrt(3.0) * sigma)
+
+    def _prior(self, L, seen, bones, cL, previous, recent, torso_gate):
         """The prior (P, 24, 3) metres of the joints the LiDAR did not give, and where it holds (P, 24) bool.
 
         The previous skeleton posed by this frame's joints for a joint that had evidence within
         ``prior_memory_s`` (it keeps its posture), else the template posed by them (a joint never
         seen follows the template, and does not drift with its own past estimates).
         """
-        tmpl, ok_t = posed_template(L, seen, bones, weights=cL)
+        tmpl, ok_t = posed_template(L, seen, bones, weights=cL, max_torso_rms_m=torso_gate)
         ok = np.broadcast_to(ok_t[:, None], seen.shape)
         use_prev = recent & ~seen & np.all(np.isfinite(previous), axis=(1, 2))[:, None]
         if not np.any(use_prev):
             return tmpl, ok
-        prev, ok_p = posed_template(L, seen, bones, weights=cL, previous=previous)
+        prev, ok_p = posed_template(L, seen, bones, weights=cL, previous=previous, max_torso_rms_m=torso_gate)
         use_prev &= ok_p[:, None]
         return np.where(use_prev[..., None], prev, tmpl), ok | use_prev
 
@@ -571,18 +593,24 @@ class Fuser:
         return solve_damped(x, objective, max_iterations=cfg.max_iterations, max_step_m=cfg.max_step_m,
                             rel_tol=cfg.rel_tol, abs_tol=cfg.abs_tol, step_tol_m=cfg.step_tol_m)
 
-    def _bound(self, x, L, sL, prior, has_prior):
+    def _bound(self, x, L, sL, prior, has_prior, w_t):
         """Keep every joint within what its evidence allows (metres, (P, 24, 3) in and out).
 
         A LiDAR joint of per-axis std sL (P, 24) metres (inf: not given): within ``bound_sigmas * sL``
         of the LiDAR joint; a joint the LiDAR did not give: within ``unobserved_bound_m`` of its posed
-        template (or, without one, its temporal prediction).
+        template, or, without one, within ``bound_sigmas`` stds of its temporal prediction (the std
+        ``1 / sqrt(w_t)``, w_t (P,) 1/m^2; at least ``2 * unobserved_bound_m``; a new track, w_t 0, has no
+        prediction to bound it to): after a gap of 0.5 s a velocity extrapolation is no anchor (a foot
+        clamped 0.6 m from it ended 1.2 m from its ankle, across the held bone).
         """
         cfg = self.config
         seen = np.isfinite(sL)
         anchor = np.where(seen[..., None], L, prior)
+        with np.errstate(divide="ignore"):
+            s_pred = np.where(w_t > 0, 1.0 / np.sqrt(np.maximum(w_t, 1e-300)), np.inf)  # (P,) m
+        free = np.maximum(2.0 * cfg.unobserved_bound_m, cfg.bound_sigmas * s_pred)[:, None]
         radius = np.where(seen, cfg.bound_sigmas * np.where(seen, sL, 0.0),
-                          np.where(has_prior, cfg.unobserved_bound_m, 2.0 * cfg.unobserved_bound_m))
+                          np.where(has_prior, cfg.unobserved_bound_m, free))
         d = x - anchor
         n = np.linalg.norm(d, axis=-1)
         over = n > radius

@@ -70,7 +70,7 @@ _CHAIN_DESC = _chain_descendants()
 
 def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.ndarray,
                    weights: np.ndarray | None = None, previous: np.ndarray | None = None,
-                   max_torso_rms_m: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+                   max_torso_rms_m: float | np.ndarray = 0.15) -> tuple[np.ndarray, np.ndarray]:
     """The template (or the previous frame) posed by the observed joints; see the module docstring.
 
     joints (P, 24, 3) metres world (values where ``observed`` is False are ignored, NaN
@@ -79,7 +79,9 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
     person's previous skeleton (metres world, NaN rows where there is none): it replaces the
     template as the shape that is posed, so a joint keeps the posture it had; max_torso_rms_m:
     a torso fit whose weighted RMS residual on the observed torso joints is larger is rejected
-    (metres). Returns (prior
+    (metres; a scalar or one per person (P,), e.g. scaled with the observed joints' own noise:
+    a fit to occluded readings 16 cm off per axis leaves more than 15 cm and is still the best
+    placement there is). Returns (prior
     (P, 24, 3) metres: the observed joints themselves, every other joint placed; valid (P,)
     bool: False where the torso could not be fitted, and then prior holds the observed joints
     and NaN elsewhere).
@@ -110,7 +112,7 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
     wt = w[:, TORSO_JOINTS]
     res2 = np.sum(np.where(obs[:, TORSO_JOINTS], np.sum((fitted[:, TORSO_JOINTS] - np.nan_to_num(X[:, TORSO_JOINTS])) ** 2,
                                                          -1), 0.0) * wt, -1) / np.maximum(wt.sum(-1), 1e-12)
-    ok = ok & (res2 <= max_torso_rms_m**2)
+    ok = ok & (res2 <= np.asarray(max_torso_rms_m, float) ** 2)
     fill = ~obs & _IS_TORSO[None] & ok[:, None]
     out[fill] = fitted[fill]
     placed = obs | fill

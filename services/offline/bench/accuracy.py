@@ -27,6 +27,9 @@ each method and scene, and scores it against the scene's ground truth with
 
 Columns: j_err_ps_mm / j_err_pst_mm (MPJPE pelvis-aligned / world), pa_mpjpe_mm,
 max_joint_err_mm (the largest |joint - truth| over every scored joint, person and frame, world),
+max_joint_err_seen_mm (the same over the joints the results report as seen by a sensor, confidence > 0; printed
+beside the plain maximum, never instead of it) and unseen_share (the share of scored joints reported unseen,
+confidence 0; raw LiDAR: not given),
 ang_err_deg (LiveHPS form), accel_err (m/s^2), ik_fit_mm (median |FK(θ) - fused joints|),
 person_frames_per_s (fusion + solver, process time of this one thread); max_joint_err_at (JSON; also
 printed under the table): the frame, person, joint of the largest error and what the LiDAR gave there
@@ -161,6 +164,31 @@ def _max_err_mm(J, G):
     return 1000.0 * float(np.nanmax(d)) if np.isfinite(d).any() else float("nan")
 
 
+def _result_confidence(results, lidar_t, person_ids):
+    """The fused joints' reported confidence (F, P, 24) on the ground truth's grid (0 where a joint was
+    reported unseen or a person absent; results without confidence count as seen, 1)."""
+    lidar_t = np.asarray(lidar_t, float)
+    col = {int(p): k for k, p in enumerate(person_ids)}
+    C = np.zeros((len(lidar_t), len(person_ids), 24))
+    for res in results:
+        f = int(np.argmin(np.abs(lidar_t - res.t)))
+        if abs(lidar_t[f] - res.t) > 1e-3:
+            continue
+        for pr in res.persons:
+            k = col.get(pr.person_id)
+            if k is not None:
+                C[f, k] = 1.0 if pr.confidence is None else pr.confidence
+    return C
+
+
+def _max_err_seen_mm(J, G, C):
+    """The largest |joint - truth| (mm) over the joints the results report as seen by a sensor (confidence
+    > 0); the joints reported unseen (confidence 0: placed by the posed template and the links alone) left out."""
+    d = np.linalg.norm(np.asarray(J, float) - np.asarray(G, float), axis=-1)
+    d = np.where(np.asarray(C) > 0, d, np.nan)
+    return 1000.0 * float(np.nanmax(d)) if np.isfinite(d).any() else float("nan")
+
+
 def _lidar_input(frames, gt):
     """The LiDAR joints (F, P, 24, 3) metres and confidences (F, P, 24) as the fuser got them, in the
     ground truth's person order (NaN / 0 where a joint or person was not given)."""
@@ -200,6 +228,7 @@ def worst_joint(J, G, L, C) -> dict:
 def _score(method, scene_name, n_cams, gt, res, frames_lidar=None, lidar_input=None):
     from freecap_core import metrics as M
     from freecap_core.pipeline import results_to_arrays
+    from freecap_core.skeleton import SMPL_JOINT_NAMES
 
     G = gt.joints
     dt = 1.0 / gt.lidar_hz
@@ -208,16 +237,21 @@ def _score(method, scene_name, n_cams, gt, res, frames_lidar=None, lidar_input=N
         return dict(method=method, scene=scene_name, cameras=0, j_err_ps_mm=M.j_err_ps_mm(J, G),
                     j_err_pst_mm=M.j_err_pst_mm(J, G), pa_mpjpe_mm=M.pa_mpjpe_mm(J, G), ang_err_deg=float("nan"),
                     accel_err=M.accel_err_mps2(J, G, dt), ik_fit_mm=float("nan"), person_frames_per_s=float("nan"),
-                    max_joint_err_mm=_max_err_mm(J, G))
+                    max_joint_err_mm=_max_err_mm(J, G), max_joint_err_seen_mm=_max_err_mm(J, G),
+                    unseen_share=float(np.mean(~np.isfinite(J[..., 0])[np.isfinite(G[..., 0])])))
     J, TH, _ = results_to_arrays(res.results, gt.lidar_t, gt.person_ids)
+    C = _result_confidence(res.results, gt.lidar_t, gt.person_ids)
     fit = [p.fit_err_m for r in res.results for p in r.persons]
     worst = worst_joint(J, G, *lidar_input) if lidar_input is not None else {}
+    if worst:
+        worst["fused_conf"] = round(float(C[worst["frame"], worst["person"], SMPL_JOINT_NAMES.index(worst["joint"])]), 3)
     return dict(max_joint_err_at=worst, **dict(
         method=method, scene=scene_name, cameras=n_cams,
         j_err_ps_mm=M.j_err_ps_mm(J, G), j_err_pst_mm=M.j_err_pst_mm(J, G), pa_mpjpe_mm=M.pa_mpjpe_mm(J, G),
         ang_err_deg=M.ang_err_livehps_deg(TH, gt.theta), accel_err=M.accel_err_mps2(J, G, dt),
         ik_fit_mm=1000.0 * float(np.median(fit)) if fit else float("nan"),
         person_frames_per_s=res.person_frames_per_s, max_joint_err_mm=_max_err_mm(J, G),
+        max_joint_err_seen_mm=_max_err_seen_mm(J, G, C), unseen_share=float(np.mean(C[np.isfinite(J[..., 0])] == 0)),
     ))
 
 
@@ -361,15 +395,17 @@ def run(args) -> int:
                 print(f"  {r['method']:<20s} {r['scene']:<28s} frame {w['frame']:3d} person {w['person']:2d} "
                       f"{w['joint']:<14s} {w['err_mm']:6.0f} mm; LiDAR {w['lidar_err_mm'] or float('nan'):5.0f} mm "
                       f"at confidence {w['lidar_conf']:.2f}, person's low-confidence share "
-                      f"{w['person_low_conf_share'] if w['person_low_conf_share'] is not None else float('nan'):.2f}")
+                      f"{w['person_low_conf_share'] if w['person_low_conf_share'] is not None else float('nan'):.2f}; "
+                      f"reported at confidence {w.get('fused_conf', float('nan')):.2f}")
     return 0
 
 
 def format_table(rows) -> str:
     head = ("method", "scene", "cams", "J Err PS", "J Err PST", "PA-MPJPE", "Ang Err", "Accel Err", "IK fit", "max err",
-            "pf/s")
-    row_fmt = "{:<20s} {:<28s} {:>4s} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>8s} {:>6s}"
-    lines = [row_fmt.format(*head), row_fmt.format("", "", "", "mm", "mm", "mm", "deg", "m/s^2", "mm", "mm", "")]
+            "max seen", "unseen", "pf/s")
+    row_fmt = "{:<20s} {:<28s} {:>4s} {:>9s} {:>9s} {:>9s} {:>8s} {:>9s} {:>7s} {:>8s} {:>8s} {:>6s} {:>6s}"
+    lines = [row_fmt.format(*head), row_fmt.format("", "", "", "mm", "mm", "mm", "deg", "m/s^2", "mm", "mm", "mm", "%",
+                                                   "")]
 
     def f(v, d=1):
         return "-" if v is None or not np.isfinite(v) else f"{v:.{d}f}"
@@ -378,5 +414,6 @@ def format_table(rows) -> str:
         lines.append(row_fmt.format(
             r["method"], r["scene"], str(r["cameras"]), f(r["j_err_ps_mm"]), f(r["j_err_pst_mm"]), f(r["pa_mpjpe_mm"]),
             f(r["ang_err_deg"], 2), f(r["accel_err"], 2), f(r["ik_fit_mm"]), f(r.get("max_joint_err_mm"), 0),
-            f(r["person_frames_per_s"], 0)))
+            f(r.get("max_joint_err_seen_mm"), 0), f(100.0 * r["unseen_share"] if r.get("unseen_share") is not None
+                                                     else None, 1), f(r["person_frames_per_s"], 0)))
     return "\n".join(lines)
