@@ -84,3 +84,58 @@ def test_unobserved_joints_stay_bounded_with_cameras():
     check_bounded(out.fused, scene.ground_truth, unobserved_conf_zero=False)
     # the cameras see the head (ears), the LiDAR does not: it gets confidence from them
     assert np.mean([fr.confidence[0, SMPL_JOINT_INDEX["head"]] > 0 for fr in out.fused]) > 0.5
+
+
+def _standing(rng, torso_sigma_m, limb_sigma_m=0.03):
+    """A standing template person 5 m from the LiDAR: the truth (24, 3), and LiDAR joints with the torso
+    occluded (confidence 0.1, ``torso_sigma_m`` per axis) and the limbs seen (0.9, ``limb_sigma_m``)."""
+    from freecap_core.posed_template import TORSO_JOINTS
+    from freecap_core.skeleton import template_joints
+
+    truth = template_joints(1.75) + np.array([5.0, 0.0, 1.0])
+    conf = np.full(24, 0.9)
+    conf[TORSO_JOINTS] = 0.1
+    noise = rng.normal(0.0, 1.0, (24, 3)) * np.where(conf < 0.3, torso_sigma_m, limb_sigma_m)[:, None]
+    return truth, truth + noise, conf
+
+
+def test_a_person_with_an_occluded_torso_still_gets_a_prior_for_a_dropped_joint():
+    """A track's first frame, its torso occluded (readings 16 cm off per axis, the stand-in's), its left
+    ankle dropped (NaN). The posed template's torso fit to such readings leaves ~28 cm RMS; a fixed 15 cm
+    gate rejected it, the person got no prior, and the ankle stayed at the person's centroid (0.9 m
+    off, as on the train split). The gate now allows the readings' own noise: the ankle is placed between
+    its knee and foot readings. Over seeds 0-7 the ankle ends 0.02-0.12 m from the truth (0.86 m before)."""
+    ankle = SMPL_JOINT_INDEX["left_ankle"]
+    rng = np.random.default_rng(0)
+    truth, L, conf = _standing(rng, 0.16)
+    L[ankle] = np.nan
+    fused = Fuser(FusionConfig()).process(LidarPersons("lidar0", 0.0, 0, [7], L[None], conf[None], truth.mean(0)[None]), [])
+    assert np.linalg.norm(fused.joints[0, ankle] - truth[ankle]) < 0.15
+    assert fused.confidence[0, ankle] == 0.0  # no sensor saw it: reported as such
+
+
+def test_a_joint_with_no_prior_is_not_clamped_to_a_stale_prediction():
+    """A person walking at 3 m/s stops and is missed for 0.4 s (a gap the track survives), then comes back
+    with only two torso joints (no torso fit, so no posed-template prior) and no left foot. Its constant-
+    velocity prediction is then 1 m ahead; bounding the foot within 0.6 m of it pulled the foot off its ankle
+    across the 5 mm bone link (1.2 m from its ankle on the train split). The bound of a joint with no prior
+    is now ``bound_sigmas`` stds of that prediction (7.5 m after 0.5 s): the foot stays on its bone."""
+    from freecap_core.posed_template import TORSO_JOINTS
+
+    foot, ankle = SMPL_JOINT_INDEX["left_foot"], SMPL_JOINT_INDEX["left_ankle"]
+    rng = np.random.default_rng(1)
+    fuser = Fuser(FusionConfig())
+    truth = None
+    for seq in range(5):  # walking along +x at 3 m/s
+        truth, L, _ = _standing(rng, 0.0, 0.01)
+        L = L + np.array([0.3 * seq, 0.0, 0.0])
+        fuser.process(LidarPersons("lidar0", 0.1 * seq, seq, [7], L[None], np.full((1, 24), 0.9), L.mean(0)[None]), [])
+    stop = truth + np.array([0.3 * 4, 0.0, 0.0])  # it stopped where it was last seen
+    conf = np.full(24, 0.9)
+    conf[TORSO_JOINTS[2:]] = 0.0  # only the pelvis and left hip of the torso: no fit
+    conf[foot] = 0.0
+    L = stop + rng.normal(0.0, 0.01, (24, 3))
+    fused = fuser.process(LidarPersons("lidar0", 0.9, 9, [7], L[None], conf[None], L.mean(0)[None]), [])
+    held = np.linalg.norm(stop[foot] - stop[ankle])
+    assert abs(np.linalg.norm(fused.joints[0, foot] - fused.joints[0, ankle]) - held) < 0.02
+    assert np.linalg.norm(fused.joints[0, foot] - stop[foot]) < 0.3

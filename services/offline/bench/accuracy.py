@@ -181,7 +181,7 @@ def _result_confidence(results, lidar_t, person_ids):
     return C
 
 
-def _max_err_seen_mm(J, G, C):
+def max_joint_err_seen_mm(J, G, C):
     """The largest |joint - truth| (mm) over the joints the results report as seen by a sensor (confidence
     > 0); the joints reported unseen (confidence 0: placed by the posed template and the links alone) left out."""
     d = np.linalg.norm(np.asarray(J, float) - np.asarray(G, float), axis=-1)
@@ -251,7 +251,7 @@ def _score(method, scene_name, n_cams, gt, res, frames_lidar=None, lidar_input=N
         ang_err_deg=M.ang_err_livehps_deg(TH, gt.theta), accel_err=M.accel_err_mps2(J, G, dt),
         ik_fit_mm=1000.0 * float(np.median(fit)) if fit else float("nan"),
         person_frames_per_s=res.person_frames_per_s, max_joint_err_mm=_max_err_mm(J, G),
-        max_joint_err_seen_mm=_max_err_seen_mm(J, G, C), unseen_share=float(np.mean(C[np.isfinite(J[..., 0])] == 0)),
+        max_joint_err_seen_mm=max_joint_err_seen_mm(J, G, C), unseen_share=float(np.mean(C[np.isfinite(J[..., 0])] == 0)),
     ))
 
 

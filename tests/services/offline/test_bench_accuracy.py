@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from services.offline.bench.accuracy import worst_joint
+from services.offline.bench.accuracy import max_joint_err_seen_mm, worst_joint
 
 
 def test_worst_joint_names_the_frame_joint_and_the_lidar_input():
@@ -51,6 +51,20 @@ def test_the_noise_fit_gives_the_table_the_occlusion_factor_and_the_correlation_
     assert 0.15 < tau < 0.25, tau
 
 
+def test_the_seen_maximum_leaves_out_only_the_joints_reported_unseen():
+    """Printed beside the plain maximum: the largest error over the joints reported at confidence > 0."""
+    G = np.zeros((3, 2, 24, 3))
+    J = G + 0.01
+    J[1, 0, 22] = [0.9, 0.0, 0.0]  # a hand no sensor saw, reported at confidence 0: 0.9 m off
+    J[2, 1, 7] = [0.0, 0.4, 0.0]  # an ankle seen at confidence 0.1: 0.4 m off
+    C = np.full((3, 2, 24), 0.9)
+    C[1, 0, 22] = 0.0
+    C[2, 1, 7] = 0.1
+    assert abs(max_joint_err_seen_mm(J, G, C) - 400.0) < 1e-6
+    J[1, 0, 22] = np.nan  # an absent person's NaN joints count neither way
+    assert abs(max_joint_err_seen_mm(J, G, C) - 400.0) < 1e-6
+
+
 @pytest.mark.slow
 def test_the_validation_split_prints_the_held_out_rows(capsys):
     """``--split validation``: per wide validation scene and LiDAR skeleton, raw LiDAR, LiDAR only and
@@ -64,3 +78,4 @@ def test_the_validation_split_prints_the_held_out_rows(capsys):
         ("lidar_raw", "wide_validation_0"), ("lidar_only", "wide_validation_0"), ("freecap_all_cams", "wide_validation_0")]
     assert {r["scene"] for r in rows} == {"wide_validation_0", "wide_validation_0+coco17", "wide_validation_0+drop20"}
     assert rows[1]["j_err_ps_mm"] < rows[0]["j_err_ps_mm"] and rows[1]["max_joint_err_at"]["frame"] >= 0
+    assert all(r["max_joint_err_seen_mm"] <= r["max_joint_err_mm"] and 0.0 <= r["unseen_share"] <= 1.0 for r in rows)
