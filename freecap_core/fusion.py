@@ -48,7 +48,7 @@ import numpy as np
 
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
-from .fusion_bones import BoneSampleWindow, nanmedian, update_track_bones
+from .fusion_bones import BoneSampleWindow, nanmedian, template_link_lengths, update_track_bones
 from .fusion_hinges import STAND_IN_HINGE_LIMITS_DEG
 from .fusion_lidar_noise import LOW_CONFIDENCE, STAND_IN_NOISE_TABLE, STAND_IN_OCCLUSION_FACTOR, lidar_sigma
 from .fusion_smoother import FrameEvidence
@@ -106,7 +106,11 @@ class FusionConfig:
     camera's pixel std is scaled by ``max(1, reproj_err_px / reproj_ref_px)``. cauchy_k: Cauchy loss scale in normalised units.
     gate: a camera whose median normalised residual against the LiDAR joints exceeds this is
     left out for that person. bone_sigma_m: std of the bone-length term. bone_window /
-    bone_min_samples: history length and samples needed before the bone term is used.
+    bone_min_samples: history length and samples needed before the track's own bone estimate is used.
+    bone_population_frac: until then, the links hold the template's lengths (1.7 m) at this relative std (how
+    much a bone's length varies across people: heights ~6 %, builds ~3 %); None: those links are free (a
+    track's first frames, and an occluded person's, whose readings give no bone samples, were then its LiDAR
+    readings as they came).
     smooth_accel_mps2: acceleration std of the constant-velocity prior (its std is
     ``smooth_accel_mps2 * dt^2``, floored by smooth_floor_m). velocity_damping: fraction of the
     last velocity kept in the prediction. max_gap_s: a track unseen longer than this restarts.
@@ -160,6 +164,7 @@ class FusionConfig:
     bone_min_samples: int = 3
     bone_prior_frac: float = 0.04
     bone_noise_sigma_m: float = 0.03
+    bone_population_frac: float | None = 0.07
     smooth_accel_mps2: float = 30.0
     smooth_floor_m: float = 0.004
     velocity_damping: float = 0.8
@@ -480,8 +485,16 @@ class Fuser:
         self._update_bones(tracks, x, cov)
 
         # ---- stage 2: the full objective (data, links, temporal, prior), damped and converged
+        # a track without its own bone estimate yet (its first frames; an occluded person's, whose joints give no
+        # samples, for longer) is held by the template's links at a population std, not left free
+        own = np.array([tr.bone_lengths is not None for tr in tracks])
         ell = np.array([tr.bone_lengths if tr.bone_lengths is not None else np.full(NUM_LINKS, np.nan) for tr in tracks])
-        wb = np.isfinite(ell) / cfg.bone_sigma_m**2  # (P, NL): links without an estimate yet are free
+        wb = np.isfinite(ell) / cfg.bone_sigma_m**2  # (P, NL)
+        wb_hinge = wb
+        if cfg.bone_population_frac is not None and not np.all(own):
+            tmpl = template_link_lengths()
+            ell = np.where(own[:, None], ell, tmpl)
+            wb = np.where(own[:, None], wb, 1.0 / (cfg.bone_population_frac * tmpl) ** 2)
         ell = np.where(np.isfinite(ell), ell, 0.0)
         if np.any(~seen):  # refresh the prior with this frame's bone lengths
             bones = _track_bones(tracks)
@@ -493,7 +506,7 @@ class Fuser:
             s_from = np.nan_to_num(posed_template_sigma(np.where(seen, sL, np.nan), seen), nan=0.0)
             wP = np.where(~seen & prior_ok, 1.0 / (cfg.prior_sigma_m**2 + s_from**2), 0.0)
         prior = np.where(wP[..., None] > 0, prior, 0.0)
-        dmin, dmax, wF = self._hinge_limits(ell, wb)
+        dmin, dmax, wF = self._hinge_limits(ell, wb_hinge)  # hinges need the track's own lengths
         objective = FusionObjective(L, wL, stack, cfg.cauchy_k, w_t + eps, pred, ell, wb, prior, wP, dmin, dmax, wF)
         x = np.where(wP[..., None] > 0, prior, x)  # start the joints the LiDAR did not give at their prior
         x, stats = self._solve(x, objective)

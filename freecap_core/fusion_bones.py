@@ -26,6 +26,13 @@ def _sibling_lengths(bones: np.ndarray) -> np.ndarray:
     return np.linalg.norm(a - b, axis=-1)
 
 
+def template_link_lengths(height_m: float = 1.7) -> np.ndarray:
+    """The link lengths (NL,) metres (the 23 bones, then the sibling links) of the template at ``height_m``:
+    a new track's links until it has its own estimate (held loosely: people's builds differ)."""
+    bones = float(height_m) * TEMPLATE_BONE_FRACTION
+    return np.concatenate([bones, _sibling_lengths(bones)])
+
+
 def nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
     """np.nanmedian along ``axis`` by one sort (NaN sorts last), without its masked-array path; NaN where all NaN."""
     a = np.moveaxis(np.asarray(a, dtype=float), axis, -1)
@@ -120,4 +127,4 @@ def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float) -
 
 
 
-__all__ = ["update_track_bones", "nanmedian", "BoneSampleWindow"]
+__all__ = ["update_track_bones", "nanmedian", "BoneSampleWindow", "template_link_lengths"]

@@ -139,3 +139,25 @@ def test_a_joint_with_no_prior_is_not_clamped_to_a_stale_prediction():
     held = np.linalg.norm(stop[foot] - stop[ankle])
     assert abs(np.linalg.norm(fused.joints[0, foot] - fused.joints[0, ankle]) - held) < 0.02
     assert np.linalg.norm(fused.joints[0, foot] - stop[foot]) < 0.3
+
+
+def test_a_new_tracks_links_hold_the_population_lengths_until_it_has_its_own():
+    """A track's first frame, every joint an occluded reading (confidence 0.1: such readings give no bone
+    samples, so an occluded person's own estimate can take many frames), its right wrist read 0.5 m beyond
+    its elbow along the forearm (a 0.75 m forearm). With the links free until the track's own estimate,
+    the fused wrist was that reading; held by the template's lengths at 7 % (the population's spread), the
+    forearm comes back to its length (within 6 mm over seeds 0-5; the template is this person's height here)."""
+    from freecap_core.skeleton import template_joints
+
+    elbow, wrist = SMPL_JOINT_INDEX["right_elbow"], SMPL_JOINT_INDEX["right_wrist"]
+    truth = template_joints(1.7) + np.array([5.0, 0.0, 1.0])
+    L = truth + np.random.default_rng(2).normal(0.0, 0.01, truth.shape)
+    forearm = truth[wrist] - truth[elbow]
+    L[wrist] = truth[wrist] + 0.5 * forearm / np.linalg.norm(forearm)
+    fused = Fuser(FusionConfig()).process(
+        LidarPersons("lidar0", 0.0, 0, [3], L[None], np.full((1, 24), 0.1), L.mean(0)[None]), [])
+    length = np.linalg.norm(fused.joints[0, wrist] - fused.joints[0, elbow])
+    assert abs(length - np.linalg.norm(forearm)) < 0.08, length
+    free = Fuser(FusionConfig(bone_population_frac=None)).process(
+        LidarPersons("lidar0", 0.0, 0, [3], L[None], np.full((1, 24), 0.1), L.mean(0)[None]), [])
+    assert np.linalg.norm(free.joints[0, wrist] - free.joints[0, elbow]) > 0.6  # the reading, as it came
