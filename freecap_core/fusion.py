@@ -409,13 +409,18 @@ class Fuser:
 
         sL = lidar_sigma(cL, cfg.lidar_sigma_m, cfg.lidar_noise_table, cfg.lidar_conf_power,
                          cfg.lidar_occlusion_factor, cfg.lidar_low_confidence)  # (P, 24), inf: not given
-        torso_gate = self._torso_fit_gate(sL, seen)
+        any_unseen = bool(np.any(~seen))
+        torso_gate = self._torso_fit_gate(sL, seen) if any_unseen else None
 
         # ---- the template posed by the observed joints: the prior of the joints the LiDAR did not give
         bones = _track_bones(tracks)
         previous = np.array([tr.joints[-1] if len(tr.joints) else np.full((NUM_JOINTS, 3), np.nan) for tr in tracks])
         recent = np.array([t - tr.evidence_t <= cfg.prior_memory_s for tr in tracks])  # (P, 24)
-        prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent, torso_gate)
+        # placed here only to start a new track's unseen joints (its prediction below); stage 2 places them again
+        if np.any(np.array([len(tr.times) == 0 for tr in tracks]) & np.any(~seen, axis=1)):
+            prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent, torso_gate)
+        else:
+            prior, prior_ok = np.full((P, NUM_JOINTS, 3), np.nan), np.zeros((P, NUM_JOINTS), bool)
         centroid = (L * cL[..., None]).sum(1) / np.maximum(cL.sum(1), 1e-9)[:, None]
         fallback = np.where(prior_ok[..., None], prior, centroid[:, None, :])
         fallback = np.where(np.isfinite(fallback), fallback, centroid[:, None, :])
@@ -496,7 +501,7 @@ class Fuser:
             ell = np.where(own[:, None], ell, tmpl)
             wb = np.where(own[:, None], wb, 1.0 / (cfg.bone_population_frac * tmpl) ** 2)
         ell = np.where(np.isfinite(ell), ell, 0.0)
-        if np.any(~seen):  # refresh the prior with this frame's bone lengths
+        if any_unseen:  # place the prior with this frame's bone lengths
             bones = _track_bones(tracks)
             prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent, torso_gate)
         # a prior is as good as the joints it was placed from: its std adds theirs (an occluded ankle's 16 cm
