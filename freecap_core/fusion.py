@@ -210,6 +210,10 @@ class FusionConfig:
                     or not 0.0 <= entry[1] <= entry[2] <= 180.0):
                 raise FrameError(f"FusionConfig.hinge_limits_deg: expected (kind in {sorted(set(HINGE_KINDS))}, "
                                  f"least, largest) with 0 <= least <= largest <= 180 degrees, got {entry!r}")
+        if self.bone_population_frac is not None and not (np.isfinite(self.bone_population_frac)
+                                                          and self.bone_population_frac > 0):
+            raise FrameError(f"FusionConfig.bone_population_frac: must be None or a finite number > 0, "
+                             f"got {self.bone_population_frac!r}")
         if self.max_iterations < 1 or self.bone_window < 1 or self.bone_min_samples < 1:
             raise FrameError("FusionConfig: max_iterations, bone_window and bone_min_samples must be >= 1")
 

@@ -222,6 +222,9 @@ def test_bad_input_one_frame_person_missing_joints_and_empty():
                                       np.eye(3), (1280, 720)))
     with pytest.raises(FrameError):
         FusionConfig(lidar_sigma_m=-1.0)
+    for bad in ({"bone_population_frac": 0.0}, {"torso_fit_sigmas": -1.0}, {"torso_fit_rms_m": float("nan")}):
+        with pytest.raises(FrameError):
+            FusionConfig(**bad)
 
 
 def test_speed_is_linear_in_people_and_cameras():
