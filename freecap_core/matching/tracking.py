@@ -46,7 +46,25 @@ TWO_PASS_FIT = 0.5  # a tracked frame whose every detection is matched below thi
 MOTION_WINDOW_S = 1.5  # the motion carried through a loss is fitted over this many seconds of tracked frames
 MAX_HITS = 30.0  # evidence (frames) of a pair saturates here
 JERK_SUPPORT = 2.5  # a frame whose median error under the prediction is this x that under its fit has jerked
+JERK_MIN_PEOPLE = 2  # people whose own pairs must each show a jerk before one frame restarts the filter
+JERK_MIN_JOINTS = 3  # inlier pairs a person needs to count in that test
 SWAP_RATIO = 0.5  # a detection is mirrored (left <-> right) when its mirror fits a LiDAR person at under this x the cost
+
+
+def jerk_shown_by_people(person: np.ndarray, e_pred: np.ndarray, e_fit: np.ndarray) -> bool:
+    """Whether a frame's inlier pairs show a camera jerk person by person: ``person`` (N,) the matched person of each
+    pair, ``e_pred`` / ``e_fit`` (N,) its re-projection error (px) under the filter's prediction and under the frame's
+    fit. True when at least :data:`JERK_MIN_PEOPLE` people have :data:`JERK_MIN_JOINTS` pairs or more and every
+    one of them has its median error under the prediction above :data:`JERK_SUPPORT` x that under the fit (>= 1 px):
+    a camera that moved moves every person's joints; a single wrong detection moves only its own."""
+    ids, counts = np.unique(person, return_counts=True)
+    shown = 0
+    for p in ids[counts >= JERK_MIN_JOINTS].tolist():
+        sel = person == p
+        if fast_median(e_pred[sel]) <= JERK_SUPPORT * max(fast_median(e_fit[sel]), 1.0):
+            return False
+        shown += 1
+    return shown >= JERK_MIN_PEOPLE
 
 
 def match_margins(cost: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -272,8 +290,14 @@ class PoseTracker:
             # the frame's own verdict on the prediction: its inlier pairs' median error under the predicted pose
             # against that under the measured one (a jerk moves every joint; a few bad joints move the median little)
             pr = self.filter.pose(prediction[0])
-            e_pred = fast_median(np.linalg.norm(project_pinhole(X[inl], *pr, K) - x[inl], axis=-1))
-            supported = bool(e_pred > JERK_SUPPORT * max(fast_median(ei), 1.0))
+            ep = np.linalg.norm(project_pinhole(X[inl], *pr, K) - x[inl], axis=-1)
+            supported = bool(fast_median(ep) > JERK_SUPPORT * max(fast_median(ei), 1.0))
+            if supported:
+                # a jerk is the camera's motion: every person must show it. One body's detection can be wrong as a
+                # whole (two people merged into one, a mixed skeleton) and its own fit then explains it far better
+                # than the prediction too; with fewer than two people showing it, only a run of rejected frames
+                # that agree (the filter's window restart) moves the pose
+                supported = jerk_shown_by_people(np.nonzero(m)[0][inl], ep, ei)
             zf = self.filter.update(frame.t, z, S, prediction, new[0], supported=supported)
         if cfg.static_pool.window_s > 0:
             # the frame's pairs join the static pool (weighted by 1 / the frame's residual variance, extrapolated
@@ -379,8 +403,17 @@ class PoseTracker:
             if pose1 is not None:
                 for a, b in zip(rows, cols):
                     self.pairs.pairs[int(rec.tids[b])] = int(lids[a])
-                # a static camera keeps its pool: the searched pose is one frame of evidence against the pooled one
-                res2 = self.refine(ctx, pose1, cfg.gate, init_filter=True, keep_pool=self.pool.static)
+                if self.filter.ready and len(rows) < JERK_MIN_PEOPLE:
+                    # fewer people than a jerk needs (one detection can be wrong as a whole: two people merged):
+                    # the searched pose is one measurement for the filter, which gates it against its prediction
+                    # like any other; rejected, it is an outlier frame (counted) and the pose coasts
+                    rejected = self.filter.rejected
+                    res2 = self.refine(ctx, pose1, cfg.gate, keep_pool=True)
+                    if self.filter.rejected > rejected:
+                        res2 = None
+                else:
+                    # a static camera keeps its pool: the searched pose is one frame of evidence against the pooled one
+                    res2 = self.refine(ctx, pose1, cfg.gate, init_filter=True, keep_pool=self.pool.static)
                 if res2 is not None and (res is None or len(res2.rows) >= len(res.rows)):
                     res = res2
         return res

@@ -121,3 +121,39 @@ def test_match_margins_are_the_gap_to_the_second_best_choice_of_either_person():
     assert np.allclose(m, [0.03, -0.02, 0.98])
     assert match_margins(np.array([[0.1]]), np.array([0]), np.array([0])).tolist() == [0.9]
     assert len(match_margins(cost, np.zeros(0, np.int64), np.zeros(0, np.int64))) == 0
+
+
+def _smear_two_into_one(sc, k0, frames, towards=0.3):
+    """Camera frames k0 .. k0 + frames - 1 of a two-person scene ``sc`` get ONE detection for the two people: the
+    first person's keypoints moved ``towards`` of the way to the other's (a detector that merges overlapping people
+    into one body); the detection belongs to nobody."""
+    for k in range(k0, k0 + frames):
+        f = sc.camera[k]
+        assert len(f.keypoints) == 2
+        kp = np.asarray(f.keypoints)
+        a = int(np.argmin(sc.det_person[k]))
+        one = kp[a] + towards * (kp[1 - a] - kp[a])
+        sc.camera[k] = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, one[None], f.scores[:1], K=f.K)
+        sc.det_person[k] = np.array([-1])
+
+
+def _rot_err_deg(est, R_true):
+    dR = est.R_cam_from_world @ R_true.T
+    return float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+
+
+@pytest.mark.parametrize("seed,frames", [(2, 1), (1, 5)])
+def test_a_static_camera_does_not_follow_one_merged_body_of_two_people(seed, frames):
+    # A static camera (not yet held static by the pool, 0.9 s in) sees two people; for ``frames`` frames the
+    # detector returns one body for both (the real MultiPerson cam03 case). Before: seed 2's one merged frame
+    # restarted the filter on its own fit, 28 deg off (the frame's fit explains its one body far better than the
+    # prediction: a "jerk" shown by one person), and seed 1's five frames led to a degraded search whose pose on the
+    # one body (16 deg off) restarted the filter. Now a jerk must show on two people's own pairs, and a search
+    # matching fewer than two people is one measurement the filter gates: the pose stays within 2 deg.
+    sc = make_scene(seed, P=2, seconds=2.0)
+    k0 = int(np.argmin([abs(f.t - 0.9) for f in sc.camera]))
+    _smear_two_into_one(sc, k0, frames)
+    ests = run(CameraMatcher("cam0", MatchingConfig(refit_steps_per_frame=0)), sc)
+    errs = [_rot_err_deg(e, sc.R[k]) for k, e in enumerate(ests) if k >= k0 and e.R_cam_from_world is not None]
+    assert len(errs) > 20
+    assert max(errs) < 2.0
