@@ -42,6 +42,7 @@ class PoseFilter:
       ADAPT_NIS (a Huber weight: the measurement's pull is bounded), and the full process noise restored;
     * NIS > REJECT_NIS and the frame's own data reject the prediction (``supported``: every joint moved, a
       jerk): the filter restarts on the measurement, keeping its velocity;
+    * a measurement from one body (``one_body``): rejected above ADAPT_NIS already, and never part of a run;
     * NIS > REJECT_NIS otherwise: rejected -- the state is the prediction (a bad frame is never followed). When
       :data:`JERK_RUN` consecutive measurements are rejected and a constant-velocity fit over them explains
       them (residual chi^2 below :data:`JERK_CHI2`), the camera really moved: the filter restarts on that
@@ -152,13 +153,17 @@ class PoseFilter:
         _, F, Q = self._fq
         return F @ self.x, F @ self.P @ F.T + Q
 
-    def update(self, t, z, S, prediction=None, R=None, supported: bool = False) -> np.ndarray:
+    def update(self, t, z, S, prediction=None, R=None, supported: bool = False, one_body: bool = False) -> np.ndarray:
         """Fuse the measurement z = (rvec, tvec) (6,) of covariance S (6, 6) at time t -> the filtered (rvec, tvec)
         (6,). ``prediction``: :meth:`predict`'s answer for t when the caller has it. ``supported``: the frame's own
         data reject the prediction (its pairs' median re-projection error under the predicted pose is several
         times that under the measured one: every joint moved, not a few) -- an implausible innovation is then a
         jerk of the camera, and the filter restarts on the measurement (keeping its velocity) instead of
-        rejecting it."""
+        rejecting it. ``one_body``: the measurement rests on one matched person, whose detection can be wrong as a
+        whole (two people merged into one body, a mixed skeleton) and is then fitted well by a wrong pose: it is
+        rejected already beyond :data:`ADAPT_NIS` (no Huber band) and never joins a run of rejected measurements,
+        so one body moves the pose only through ordinary Kalman updates (while coasting, the prediction's covariance
+        grows until it covers the measurement)."""
         x, P = self.predict(t) if prediction is None else prediction
         z, S = self.to_state(z.copy(), S, R)
         z[:3] = same_branch(z[:3], x[:3])  # rvec is a chart: keep the measurement on the prediction's branch
@@ -184,8 +189,12 @@ class PoseFilter:
             self._forget()  # the frames before the jerk measured another pose
             self._remember(t, z, S)
             return self.pose_vector(self.x)
-        if not np.isfinite(nis) or nis > REJECT_NIS:
+        if not np.isfinite(nis) or nis > (ADAPT_NIS if one_body else REJECT_NIS):
             self.rejected += 1
+            if one_body:  # one body cannot show that the camera moved, alone or over a run of frames
+                self._run.clear()
+                self.x, self.P = x, P
+                return self.pose_vector(self.x)
             self._run.append((float(t), z, S))
             fit = self._jerk_fit() if len(self._run) == JERK_RUN else None
             if fit is None:

@@ -298,7 +298,8 @@ class PoseTracker:
                 # than the prediction too; with fewer than two people showing it, only a run of rejected frames
                 # that agree (the filter's window restart) moves the pose
                 supported = jerk_shown_by_people(np.nonzero(m)[0][inl], ep, ei)
-            zf = self.filter.update(frame.t, z, S, prediction, new[0], supported=supported)
+            zf = self.filter.update(frame.t, z, S, prediction, new[0], supported=supported,
+                                    one_body=len(np.unique(np.nonzero(m)[0][inl])) < JERK_MIN_PEOPLE)
         if cfg.static_pool.window_s > 0:
             # the frame's pairs join the static pool (weighted by 1 / the frame's residual variance, extrapolated
             # LiDAR joints inflating it, as the filter weights the frame's pose); a

@@ -189,3 +189,27 @@ def test_pose_covariance_honest_under_correlated_keypoint_errors():
     assert (err <= two_sigma).sum() >= 0.9 * trials
     assert (err <= two_sigma_raw).sum() <= 0.5 * trials
     assert np.median(two_sigma) < 4 * np.median(err)
+
+
+def test_one_body_measurements_never_move_the_pose_far_alone_or_in_a_run():
+    # The same real 1 m jerk at frame 60 measured twice: from many people's pairs the filter follows it from its
+    # third frame (a run of consistent rejected measurements); measured from ONE body (``one_body``: a detection can
+    # be wrong as a whole, e.g. two people merged into one), every surprising measurement is rejected and counted, no
+    # run builds up, and the pose coasts on the prediction until its own covariance, grown while coasting, takes the
+    # measurements in as ordinary Kalman updates (~20 frames here, 0.7 s): never on one frame's say.
+    meas = _moving_measurements(0, n=90, jerk_at=60)
+    for one_body in (False, True):
+        filt = PoseFilter(FilterConfig())
+        c_err = []
+        for k, (tt, z, Sz, c, _) in enumerate(meas):
+            if k == 0:
+                filt.init(tt, z, Sz)
+                continue
+            out = filt.update(tt, z, Sz, one_body=one_body and k >= 60)
+            c_err.append(np.linalg.norm(-Rotation.from_rotvec(out[:3]).as_matrix().T @ out[3:] - c))
+        after = np.array(c_err[62:])  # from the jerk's third frame on (c_err[k - 1] is frame k)
+        if one_body:
+            assert filt.resets == 0 and filt.rejected >= 20  # 23 of the 30
+            assert after[:12].min() > 0.8  # coasting: still at the old place, ~1 m from the truth
+        else:
+            assert filt.resets >= 1 and np.median(after) < 0.1
