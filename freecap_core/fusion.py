@@ -259,38 +259,74 @@ class _CamObs:
     quality: float  # multiplies the pixel std (>= 1)
 
 
-def _view_obs(view: CameraView, index_of: dict, P: int, min_score: float, by_match_confidence: bool):
+class _IndexOf:
+    """A frame's track ids to their rows, for whole arrays of ids at once (built once per frame).
+
+    ids: (P,) the frame's track ids; where an id repeats, its last row (as a dict built in order would give).
+    """
+
+    def __init__(self, ids: np.ndarray):
+        ids = np.asarray(ids).astype(np.int64, copy=False).reshape(-1)
+        self.order = np.argsort(ids, kind="stable")
+        self.sorted = ids[self.order]
+
+    def rows(self, tids: np.ndarray) -> np.ndarray:
+        """Rows (M,) int64 of the ids ``tids`` (M,) int64, -1 where not in the frame."""
+        if not len(self.sorted):
+            return np.full(len(tids), -1, np.int64)
+        k = np.searchsorted(self.sorted, tids, side="right") - 1
+        kc = np.maximum(k, 0)
+        return np.where((k >= 0) & (self.sorted[kc] == tids), self.order[kc], -1)
+
+
+_DERIVED_J = np.array([j for j, _, _ in DERIVED_2D])
+_DERIVED_A = np.array([ia for _, (ia, _), _ in DERIVED_2D])
+_DERIVED_B = np.array([ib for _, (_, ib), _ in DERIVED_2D])
+_DERIVED_F2 = np.array([factor**2 for _, _, factor in DERIVED_2D])
+
+
+def _view_obs(view: CameraView, index_of: _IndexOf, P: int, min_score: float, by_match_confidence: bool):
     """Matched 2D keypoints of one view in SMPL slots: uv (P, 24, 2) px, w (P, 24) (all matches at once)."""
-    uv = np.full((P, NUM_JOINTS, 2), np.nan)
-    w = np.zeros((P, NUM_JOINTS))
     est, fr = view.estimate, view.frame
     if len(est.matches) == 0:
-        return uv, w
+        return None
     m = np.asarray(est.matches, dtype=np.int64).reshape(-1, 2)
     mc = np.asarray(est.match_confidence, dtype=float)[: len(m)]
     m = m[: len(mc)]
-    p = np.array([index_of.get(int(tid), -1) for tid in m[:, 0]], dtype=np.int64)
+    p = index_of.rows(m[:, 0])
     keep = (p >= 0) & (m[:, 1] >= 0) & (m[:, 1] < fr.num_detections)
-    if not np.any(keep):
-        return uv, w
+    if not keep.any():
+        return None
     p, det, mc = p[keep], m[keep, 1], mc[keep]
     if not by_match_confidence:  # a match is a match: its identity is checked by the fuser's own gate
         mc = (mc > 0).astype(float)
+    uv = np.full((P, NUM_JOINTS, 2), np.nan)
+    w = np.zeros((P, NUM_JOINTS))
     kp_all = np.asarray(fr.keypoints[det], dtype=float)  # (M, 17, 2)
     sc_all = np.asarray(fr.scores[det], dtype=float)  # (M, 17)
     kp = kp_all[:, COCO_TO_SMPL_DIRECT[:, 0]]
     sc = sc_all[:, COCO_TO_SMPL_DIRECT[:, 0]]
-    ok = np.all(np.isfinite(kp), axis=-1) & (sc >= min_score)
+    ok = np.isfinite(kp).all(axis=-1) & (sc >= min_score)
     slots = COCO_TO_SMPL_DIRECT[:, 1]
     uv[p[:, None], slots] = np.where(ok[..., None], kp, np.nan)
     w[p[:, None], slots] = np.where(ok, sc * mc[:, None], 0.0)
-    fin = np.all(np.isfinite(kp_all), axis=-1)  # (M, 17)
-    for j, (ia, ib), factor in DERIVED_2D:
-        s2 = np.minimum(sc_all[:, ia], sc_all[:, ib])
-        good = (s2 >= min_score) & fin[:, ia] & fin[:, ib]
-        uv[p[good], j] = 0.5 * (kp_all[good, ia] + kp_all[good, ib])
-        w[p[good], j] = s2[good] * mc[good] / factor**2
+    # the derived joints (DERIVED_2D), all at once: the mean of two keypoints at the lower score, down-weighted
+    fin = np.isfinite(kp_all).all(axis=-1)  # (M, 17)
+    s2 = np.minimum(sc_all[:, _DERIVED_A], sc_all[:, _DERIVED_B])  # (M, D)
+    good = (s2 >= min_score) & fin[:, _DERIVED_A] & fin[:, _DERIVED_B]
+    gi, gd = np.nonzero(good)
+    if len(gi):
+        # row by row, as the joints one at a time did: a later derived joint's slot overwrites an earlier one's
+        order = np.argsort(gd, kind="stable")
+        gi, gd = gi[order], gd[order]
+        uv[p[gi], _DERIVED_J[gd]] = 0.5 * (kp_all[gi, _DERIVED_A[gd]] + kp_all[gi, _DERIVED_B[gd]])
+        w[p[gi], _DERIVED_J[gd]] = s2[gi, gd] * mc[gi] / _DERIVED_F2[gd]
     return uv, w
+
+
+def _sign(x: float) -> float:
+    """np.sign of one float: -1, 0 or 1 (0 for -0.0), NaN for NaN."""
+    return float("nan") if x != x else float((x > 0) - (x < 0))
 
 
 def _track_bones(tracks) -> np.ndarray:
@@ -327,12 +363,12 @@ class Fuser:
     # ------------------------------------------------------------------ camera alignment
     def _camera_obs(self, views: Sequence[CameraView], t: float, ids: np.ndarray) -> list[_CamObs]:
         cfg = self.config
-        index_of = {int(i): k for k, i in enumerate(ids)}
+        index_of = _IndexOf(ids)  # once per frame, for every view's matches
         P = len(ids)
         by_cam: dict[str, list[CameraView]] = {}
         for v in views:
             by_cam.setdefault(v.estimate.camera_id, []).append(v)
-        out = []
+        pending = []  # (camera id, uv, w, estimate, R or None, the bracketing pair's slerp inputs)
         for cid, vs in by_cam.items():
             prev = self._last_view.get(cid)
             cand = sorted({v.estimate.seq: v for v in ([prev] if prev is not None else []) + vs}.values(),
@@ -343,42 +379,62 @@ class Fuser:
                 continue
             # the two usable views nearest to t, preferring a pair that brackets it
             dts = np.array([v.estimate.t_lidar - t for v in usable])
-            order = np.argsort(np.abs(dts))
+            order = np.argsort(np.abs(dts)).tolist()
             b = usable[order[0]]
             pair = None
             if len(usable) >= 2:
-                other = [k for k in order[1:] if np.sign(dts[k]) != np.sign(dts[order[0]])]
+                sign0 = _sign(float(dts[order[0]]))
+                other = [k for k in order[1:] if _sign(float(dts[k])) != sign0]
                 a = usable[other[0]] if other else usable[order[1]]
                 period = abs(a.estimate.t_lidar - b.estimate.t_lidar)
                 if 1e-6 < period <= 0.25:
                     pair = (a, b) if a.estimate.t_lidar < b.estimate.t_lidar else (b, a)
             if pair is None:
-                uv, w = _view_obs(b, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
+                obs = _view_obs(b, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
+                if obs is None:  # no person of this frame matched in it
+                    continue
+                uv, w = obs
                 dt = b.estimate.t_lidar - t
                 w = w / (1.0 + (dt / cfg.time_tau_s) ** 2)
-                R, tc, est = b.estimate.R_cam_from_world, b.estimate.t_cam_from_world, b.estimate
-            else:
-                va, vb = pair
-                ta, tb = va.estimate.t_lidar, vb.estimate.t_lidar
-                alpha = float(np.clip((t - ta) / (tb - ta), -cfg.max_extrapolation, 1.0 + cfg.max_extrapolation))
-                uva, wa = _view_obs(va, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
-                uvb, wb = _view_obs(vb, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
-                both = (wa > 0) & (wb > 0)
-                uv = np.where(both[..., None], (1 - alpha) * uva + alpha * uvb, np.nan)
-                w = np.where(both, np.minimum(wa, wb), 0.0)
-                # tracks only in the nearer view: use it with its time weight
-                near_uv, near_w, dt_near = (uvb, wb, tb - t) if abs(tb - t) <= abs(ta - t) else (uva, wa, ta - t)
-                only = ~both & (near_w > 0)
-                uv[only] = near_uv[only]
-                w[only] = near_w[only] / (1.0 + (dt_near / cfg.time_tau_s) ** 2)
-                tq = np.clip(ta + alpha * (tb - ta), ta, tb)
-                Ra = np.asarray(va.estimate.R_cam_from_world, float)
-                Rb = np.asarray(vb.estimate.R_cam_from_world, float)
-                R = Ra @ rotvec_to_matrix(matrix_to_rotvec(Ra.T @ Rb) * ((tq - ta) / (tb - ta)))  # slerp
-                tc = (1 - alpha) * va.estimate.t_cam_from_world + alpha * vb.estimate.t_cam_from_world
-                est = vb.estimate
-            if not np.any(w > 0):
+                if not w.any():
+                    continue
+                pending.append((cid, uv, w, b.estimate, b.estimate.R_cam_from_world, b.estimate.t_cam_from_world))
                 continue
+            va, vb = pair
+            ta, tb = va.estimate.t_lidar, vb.estimate.t_lidar
+            alpha = float(np.clip((t - ta) / (tb - ta), -cfg.max_extrapolation, 1.0 + cfg.max_extrapolation))
+            obs_a = _view_obs(va, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
+            obs_b = _view_obs(vb, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
+            if obs_a is None and obs_b is None:  # neither view matched a person of this frame
+                continue
+            uva, wa = obs_a if obs_a is not None else (np.full((P, NUM_JOINTS, 2), np.nan), np.zeros((P, NUM_JOINTS)))
+            uvb, wb = obs_b if obs_b is not None else (np.full((P, NUM_JOINTS, 2), np.nan), np.zeros((P, NUM_JOINTS)))
+            both = (wa > 0) & (wb > 0)
+            uv = np.where(both[..., None], (1 - alpha) * uva + alpha * uvb, np.nan)
+            w = np.where(both, np.minimum(wa, wb), 0.0)
+            # tracks only in the nearer view: use it with its time weight
+            near_uv, near_w, dt_near = (uvb, wb, tb - t) if abs(tb - t) <= abs(ta - t) else (uva, wa, ta - t)
+            only = ~both & (near_w > 0)
+            uv[only] = near_uv[only]
+            w[only] = near_w[only] / (1.0 + (dt_near / cfg.time_tau_s) ** 2)
+            if not w.any():
+                continue
+            tc = (1 - alpha) * va.estimate.t_cam_from_world + alpha * vb.estimate.t_cam_from_world
+            tq = np.clip(ta + alpha * (tb - ta), ta, tb)
+            pending.append((cid, uv, w, vb.estimate, (va.estimate.R_cam_from_world, vb.estimate.R_cam_from_world,
+                                                      (tq - ta) / (tb - ta)), tc))
+        # the bracketing pairs' rotations, slerped for all cameras of the frame at once
+        slerp = [k for k, item in enumerate(pending) if isinstance(item[4], tuple)]
+        if slerp:
+            Ra = [np.asarray(pending[k][4][0], float) for k in slerp]
+            rel = np.stack([ra.T @ np.asarray(pending[k][4][1], float) for k, ra in zip(slerp, Ra)])
+            frac = np.array([pending[k][4][2] for k in slerp])
+            steps = rotvec_to_matrix(matrix_to_rotvec(rel) * frac[:, None])
+            for n, k in enumerate(slerp):
+                cid, uv, w, est, _, tc = pending[k]
+                pending[k] = (cid, uv, w, est, Ra[n] @ steps[n], tc)
+        out = []
+        for cid, uv, w, est, R, tc in pending:
             q = est.reproj_err_px / cfg.reproj_ref_px if np.isfinite(est.reproj_err_px) else 1.0
             out.append(_CamObs(cid, np.asarray(R, float), np.asarray(tc, float), np.asarray(est.K, float), uv, w, max(1.0, q)))
         return out
