@@ -69,6 +69,7 @@ import numpy as np
 
 from .errors import FrameError
 from .frames import LidarPersons
+from .fusion_bones import nanmedian
 from .lidar_pose import body_facing_xy, front_back_flip, turn_persons_round
 from .skeleton import COCO17_MIRROR, COCO_TO_SMPL_DIRECT, NUM_JOINTS
 
@@ -298,9 +299,9 @@ def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_wo
     valid = ok_kp[:, coco] & base
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        off_px = np.linalg.norm(np.nanmedian(np.where(valid[..., None], kp[:, coco] - p0[_HALF_GRID], np.nan), axis=1),
+        off_px = np.linalg.norm(nanmedian(np.where(valid[..., None], kp[:, coco] - p0[_HALF_GRID], np.nan), 1),
                                 axis=-1)
-        off_m = off_px * np.nanmedian(np.where(valid, z0[_HALF_GRID], np.nan), axis=1) / f
+        off_m = off_px * nanmedian(np.where(valid, z0[_HALF_GRID], np.nan), 1) / f
     n_used = np.where(np.nan_to_num(off_m, nan=np.inf) <= cfg.max_offset_m, n_used, 0)
     body = np.where(n_used >= cfg.min_keypoints, lp[0] - lp[1], 0.0)
     # face: does the camera see the face of a head it sees?
@@ -349,10 +350,15 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
             k = index_of.get(tid)
             if k is not None and 0 <= det < fr.num_detections:
                 kp[k], sc[k] = fr.keypoints[det], fr.scores[det]
-        b, f, n = camera_facing_llr(lidar.joints, kp, sc, est.R_cam_from_world, est.t_cam_from_world, est.K, cfg)
-        body += b
-        face += f
-        for k in np.flatnonzero((b != 0) | (f != 0)):
+        # only the persons matched in this view: the others' keypoints are all missing, their evidence 0
+        rows = np.flatnonzero(sc.any(axis=1) | np.isfinite(kp).any(axis=(1, 2)))
+        if not len(rows):
+            continue
+        b, f, n = camera_facing_llr(lidar.joints[rows], kp[rows], sc[rows], est.R_cam_from_world,
+                                    est.t_cam_from_world, est.K, cfg)
+        body[rows] += b
+        face[rows] += f
+        for k in rows[(b != 0) | (f != 0)]:
             cams[k].append(est.camera_id)
     out = []
     for k, tid in enumerate(lidar.track_ids.tolist()):
