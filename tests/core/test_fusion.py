@@ -315,7 +315,7 @@ def test_vectorised_camera_terms_match_finite_differences_and_a_per_camera_refer
 def test_nanmedian_and_view_slotting_match_numpy_reference():
     """The sort-based median equals np.nanmedian (all-NaN rows give NaN); the vectorised 2D slotting
     puts every matched detection's COCO points in the right person's SMPL slots (exact copies)."""
-    from freecap_core.fusion import _view_obs
+    from freecap_core.fusion import _IndexOf, _view_obs
     from freecap_core.fusion_bones import nanmedian as _nanmedian
     from freecap_core.skeleton import COCO_TO_SMPL_DIRECT
 
@@ -330,7 +330,7 @@ def test_nanmedian_and_view_slotting_match_numpy_reference():
     truth, _ = make_people(rng, 4, [0.0])
     ids = np.array([3, 8, 11, 20])
     v = camera_view(rng, make_cameras(1)[0], 0.0, 0, truth[0], ids)
-    uv, w = _view_obs(v, {3: 0, 8: 1, 20: 3}, 4, 0.2, True)  # track 11 is not in this frame
+    uv, w = _view_obs(v, _IndexOf(np.array([3, 8, 99, 20])), 4, 0.2, True)  # track 11 is not in this frame
     for (tid, det), mc in zip(v.estimate.matches, v.estimate.match_confidence):
         if tid not in (3, 8, 20):
             continue
