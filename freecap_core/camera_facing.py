@@ -209,8 +209,9 @@ def _nanmedian_keypoints(res, n):
     lo = np.maximum((n - 1) // 2, 0)
     hi = np.maximum(n // 2, 0)
     shape = (1,) * (res.ndim - 3) + (len(n), 1, 1)
-    a = np.take_along_axis(srt, np.broadcast_to(lo.reshape(shape), srt.shape[:-2] + (1, 2)), axis=-2)
-    b = np.take_along_axis(srt, np.broadcast_to(hi.reshape(shape), srt.shape[:-2] + (1, 2)), axis=-2)
+    rows = np.arange(len(n))
+    a = srt[..., rows, lo, :][..., None, :]  # (..., P, 1, 2): each person's lower middle row
+    b = srt[..., rows, hi, :][..., None, :]
     return np.where((n > 0).reshape(shape), 0.5 * (a + b), 0.0)
 
 
