@@ -513,7 +513,8 @@ class Fuser:
 
         # ---- gate cameras against the LiDAR joints, per person; track each camera's consistency
         used = np.zeros((P, len(cams)), bool)
-        for c, cam in enumerate(list(cams)):
+        gate_r = []  # per camera: its normalised residuals r (P, 24), NaN where not valid, valid and cnt (P,)
+        for cam in cams:
             pc = L @ cam.R.T + cam.t
             z = pc[..., 2]
             valid = (cam.w > 0) & (z > 0.1) & (cL > 0.05)
@@ -525,7 +526,11 @@ class Fuser:
                 r = np.linalg.norm(uvL - cam.uv, axis=-1) / sig
             r = np.where(valid, r, np.nan)
             cnt = valid.sum(1)
-            med = nanmedian(np.where(cnt[:, None] > 0, r, 0.0), axis=1)
+            gate_r.append((r, valid, cnt))
+        # each person's median residual in each camera (C, P), all cameras in one sort
+        meds = nanmedian(np.stack([np.where(cnt[:, None] > 0, r, 0.0) for r, _, cnt in gate_r]), axis=2) if cams else None
+        for c, (cam, (r, valid, cnt)) in enumerate(zip(list(cams), gate_r)):
+            med = meds[c]
             used[:, c] = (cnt >= 3) & (med <= cfg.gate)
             # camera-level consistency: running median normalised residual over all its people;
             # a consistent camera sits at the Rayleigh median 1.18, a wrong K/pose/noisy one above
