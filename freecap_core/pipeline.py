@@ -216,29 +216,47 @@ def oracle_factory(ground_truth) -> Callable[[str], OracleMatcher]:
     return make
 
 
-def results_to_arrays(results: Iterable[PoseResults], lidar_t: np.ndarray, person_ids: np.ndarray):
-    """Stack results onto a ground truth's grid: joints (F, P, 24, 3), theta (F, P, 24, 3), trans (F, P, 3).
-
-    Frames are matched by time (nearest ``lidar_t`` within 1 ms), people by id; absent = NaN.
-    """
+def _on_grid(results: Iterable[PoseResults], lidar_t: np.ndarray, person_ids: np.ndarray):
+    """(frame index, person column, person result) of each result person on a ground truth's grid: frames
+    matched by time (nearest ``lidar_t`` within 1 ms), people by id; the others are skipped."""
     lidar_t = np.asarray(lidar_t, float)
-    pid = {int(p): k for k, p in enumerate(person_ids)}
-    F, P = len(lidar_t), len(person_ids)
-    J = np.full((F, P, 24, 3), np.nan)
-    TH = np.full((F, P, 24, 3), np.nan)
-    TR = np.full((F, P, 3), np.nan)
+    col = {int(p): k for k, p in enumerate(person_ids)}
     for res in results:
         f = int(np.argmin(np.abs(lidar_t - res.t)))
         if abs(lidar_t[f] - res.t) > 1e-3:
             continue
         for pr in res.persons:
-            k = pid.get(pr.person_id)
-            if k is None:
-                continue
-            J[f, k] = pr.joints
-            TH[f, k] = pr.theta
-            TR[f, k] = pr.trans
+            k = col.get(pr.person_id)
+            if k is not None:
+                yield f, k, pr
+
+
+def results_to_arrays(results: Iterable[PoseResults], lidar_t: np.ndarray, person_ids: np.ndarray):
+    """Stack results onto a ground truth's grid: joints (F, P, 24, 3), theta (F, P, 24, 3), trans (F, P, 3).
+
+    Frames are matched by time (nearest ``lidar_t`` within 1 ms), people by id; absent = NaN.
+    """
+    F, P = len(lidar_t), len(person_ids)
+    J = np.full((F, P, 24, 3), np.nan)
+    TH = np.full((F, P, 24, 3), np.nan)
+    TR = np.full((F, P, 3), np.nan)
+    for f, k, pr in _on_grid(results, lidar_t, person_ids):
+        J[f, k] = pr.joints
+        TH[f, k] = pr.theta
+        TR[f, k] = pr.trans
     return J, TH, TR
 
 
-__all__ = ["run_offline", "PipelineConfig", "OfflineResult", "OracleMatcher", "oracle_factory", "results_to_arrays"]
+def results_confidence_to_array(results: Iterable[PoseResults], lidar_t: np.ndarray,
+                                person_ids: np.ndarray) -> np.ndarray:
+    """The results' reported joint confidence (F, P, 24) on a ground truth's grid, matched as
+    :func:`results_to_arrays`: 0 where a joint was reported unseen or a person absent; a result without
+    confidence counts as seen (1)."""
+    C = np.zeros((len(lidar_t), len(person_ids), 24))
+    for f, k, pr in _on_grid(results, lidar_t, person_ids):
+        C[f, k] = 1.0 if pr.confidence is None else pr.confidence
+    return C
+
+
+__all__ = ["run_offline", "PipelineConfig", "OfflineResult", "OracleMatcher", "oracle_factory", "results_to_arrays",
+           "results_confidence_to_array"]

@@ -164,23 +164,6 @@ def _max_err_mm(J, G):
     return 1000.0 * float(np.nanmax(d)) if np.isfinite(d).any() else float("nan")
 
 
-def _result_confidence(results, lidar_t, person_ids):
-    """The fused joints' reported confidence (F, P, 24) on the ground truth's grid (0 where a joint was
-    reported unseen or a person absent; results without confidence count as seen, 1)."""
-    lidar_t = np.asarray(lidar_t, float)
-    col = {int(p): k for k, p in enumerate(person_ids)}
-    C = np.zeros((len(lidar_t), len(person_ids), 24))
-    for res in results:
-        f = int(np.argmin(np.abs(lidar_t - res.t)))
-        if abs(lidar_t[f] - res.t) > 1e-3:
-            continue
-        for pr in res.persons:
-            k = col.get(pr.person_id)
-            if k is not None:
-                C[f, k] = 1.0 if pr.confidence is None else pr.confidence
-    return C
-
-
 def max_joint_err_seen_mm(J, G, C):
     """The largest |joint - truth| (mm) over the joints the results report as seen by a sensor (confidence
     > 0); the joints reported unseen (confidence 0: placed by the posed template and the links alone) left out."""
@@ -227,7 +210,7 @@ def worst_joint(J, G, L, C) -> dict:
 
 def _score(method, scene_name, n_cams, gt, res, frames_lidar=None, lidar_input=None):
     from freecap_core import metrics as M
-    from freecap_core.pipeline import results_to_arrays
+    from freecap_core.pipeline import results_confidence_to_array, results_to_arrays
     from freecap_core.skeleton import SMPL_JOINT_NAMES
 
     G = gt.joints
@@ -240,7 +223,7 @@ def _score(method, scene_name, n_cams, gt, res, frames_lidar=None, lidar_input=N
                     max_joint_err_mm=_max_err_mm(J, G), max_joint_err_seen_mm=_max_err_mm(J, G),
                     unseen_share=float(np.mean(~np.isfinite(J[..., 0])[np.isfinite(G[..., 0])])))
     J, TH, _ = results_to_arrays(res.results, gt.lidar_t, gt.person_ids)
-    C = _result_confidence(res.results, gt.lidar_t, gt.person_ids)
+    C = results_confidence_to_array(res.results, gt.lidar_t, gt.person_ids)
     fit = [p.fit_err_m for r in res.results for p in r.persons]
     worst = worst_joint(J, G, *lidar_input) if lidar_input is not None else {}
     if worst:
