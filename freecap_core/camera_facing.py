@@ -192,13 +192,17 @@ def face_visibility_llr(face_seen, cos_to_camera, config: CameraFacingConfig):
     return np.where(seen, np.log(p0) - np.log(p1), np.log1p(-p0) - np.log1p(-p1))
 
 
-def _project(X, R, t, K):
-    """World points (..., 3) m -> pixels (..., 2) and depth (...,) m (pinhole, no distortion)."""
-    pc = X @ R.T + t
+def _project_pairs(X, camera, R, t, K):
+    """Points X (G, N, K, 3) m of N (camera, person) pairs, pair i in camera camera[i] of R (C, 3, 3), t (C, 3),
+    K (C, 3, 3) -> pixels (G, N, K, 2), depth (G, N, K) m (pinhole, no distortion; NaN pixels within 0.1 m of
+    the camera or behind it). Every pair's product ``X @ R.T + t`` is its own (12, 3) @ (3, 3) matrix product."""
+    pc = X @ R[camera].transpose(0, 2, 1) + t[camera][:, None]
     z = pc[..., 2]
+    Kn = K[camera]
     with np.errstate(divide="ignore", invalid="ignore"):
         zz = np.where(z > 0.1, z, np.nan)
-        uv = np.stack([K[0, 0] * pc[..., 0] / zz + K[0, 2], K[1, 1] * pc[..., 1] / zz + K[1, 2]], axis=-1)
+        uv = np.stack([Kn[:, 0, 0, None] * pc[..., 0] / zz + Kn[:, 0, 2, None],
+                       Kn[:, 1, 1, None] * pc[..., 1] / zz + Kn[:, 1, 2, None]], axis=-1)
     return uv, z
 
 
@@ -254,28 +258,41 @@ def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_wo
     if J0.shape != (P, NUM_JOINTS, 3) or kp.shape != (P, 17, 2) or sc.shape != (P, 17):
         raise FrameError(f"camera_facing_llr: joints (P, 24, 3), keypoints (P, 17, 2), scores (P, 17); got "
                          f"{J0.shape}, {kp.shape}, {sc.shape}")
-    zero = np.zeros(P)
     if P == 0:
-        return zero, zero, np.zeros(0, np.int64)
-    core = np.all(np.isfinite(J0[:, [0, 1, 2, 16, 17]]), axis=(1, 2))
-    J0 = np.where(core[:, None, None], J0, 0.0)
-    J1 = front_back_flip(J0)
-    J1 = np.where(np.isfinite(J1), J1, np.nan)
+        return np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
+    rows = np.arange(P)
+    return _facing_evidence(J0, kp, sc, rows, np.zeros(P, np.int64), R[None], t[None], K[None], cfg)
+
+
+def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingConfig):
+    """The front/back evidence of N (camera, person) pairs at once: (body_llr (N,), face_llr (N,), n_keypoints (N,)).
+
+    joints (P, 24, 3) metres, world frame (all persons of the frame); kp (N, 17, 2) px and sc (N, 17): each
+    pair's keypoints; person (N,) its row of joints, camera (N,) its row of R (C, 3, 3), t (C, 3) metres and
+    K (C, 3, 3) px. Each pair's figures are :func:`camera_facing_llr`'s for that camera and person, bit for
+    bit: every operation is per pair, and each camera's projection the same matrix product.
+    """
+    core_p = np.all(np.isfinite(joints[:, [0, 1, 2, 16, 17]]), axis=(1, 2))
+    J0_p = np.where(core_p[:, None, None], joints, 0.0)
+    J1_p = front_back_flip(J0_p)
+    J1_p = np.where(np.isfinite(J1_p), J1_p, np.nan)
     coco, smpl = COCO_TO_SMPL_DIRECT[:, 0], COCO_TO_SMPL_DIRECT[:, 1]
-    ok_kp = np.all(np.isfinite(kp), axis=-1) & (sc >= cfg.min_score)  # (P, 17)
+    core, J0 = core_p[person], J0_p[person]
+    ok_kp = np.all(np.isfinite(kp), axis=-1) & (sc >= cfg.min_score)  # (N, 17)
     # the facing of either hypothesis is known to about facing_sigma_rad (and the turned-round body is
     # reflected across the estimate's own facing: an error d of it turns that body by 2 d about the pelvis):
     # both are integrated over a turn about the pelvis, on a grid with a normal prior
     yaw = np.linspace(-3.0, 3.0, 2 * _HALF_GRID + 1) * cfg.facing_sigma_rad
     log_prior = -0.5 * (yaw / cfg.facing_sigma_rad) ** 2
     log_prior -= np.logaddexp.reduce(log_prior)
-    p0, z0 = _project(_turned_about_pelvis(J0[:, smpl], J0[:, 0], yaw), R, t, K)  # (G, P, 12, 2)
-    p1, _ = _project(_turned_about_pelvis(J1[:, smpl], J1[:, 0], yaw), R, t, K)
-    # (P, 12): the keypoints both hypotheses project (p0[_HALF_GRID]: the unturned body)
+    # (G, N, 12, 2) px and (G, N, 12) m: each pair's person turned, projected into its camera
+    p0, z0 = _project_pairs(_turned_about_pelvis(J0_p[:, smpl], J0_p[:, 0], yaw)[:, person], camera, R, t, K)
+    p1, _ = _project_pairs(_turned_about_pelvis(J1_p[:, smpl], J1_p[:, 0], yaw)[:, person], camera, R, t, K)
+    # (N, 12): the keypoints both hypotheses project (p0[_HALF_GRID]: the unturned body)
     base = np.isfinite(p0[_HALF_GRID]).all(-1) & np.isfinite(p1[_HALF_GRID]).all(-1) & core[:, None]
-    f = 0.5 * (K[0, 0] + K[1, 1])
-    sigma = np.maximum(f / np.where(base, z0[_HALF_GRID], 1.0) * np.hypot(cfg.joint_sigma_m, cfg.keypoint_sigma_m),
-                       cfg.keypoint_floor_px)
+    f = (0.5 * (K[:, 0, 0] + K[:, 1, 1]))[camera]  # (N,)
+    sigma = np.maximum(f[:, None] / np.where(base, z0[_HALF_GRID], 1.0)
+                       * np.hypot(cfg.joint_sigma_m, cfg.keypoint_sigma_m), cfg.keypoint_floor_px)
     clip2 = cfg.clip_sigmas**2
     # the detector's labels as given, and swapped left/right (its own mistake, probability q)
     q = cfg.label_swap_prob
@@ -289,9 +306,9 @@ def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_wo
         for perm, log_w in ((np.arange(17), np.log1p(-q)), (COCO17_MIRROR, np.log(q))):
             valid = ok_kp[:, perm][:, coco] & base
             n = valid.sum(axis=1)
-            d2 = np.where(valid, _keypoint_d2(kp[:, perm][:, coco], valid, proj, sigma), 0.0)  # (G, P, 12)
-            per_scale = [(-0.5 * np.minimum(d2 * (1.0 / sc**2), clip2).sum(axis=-1) - 2.0 * n * np.log(sc))
-                         / cfg.keypoint_correlation + lw for sc, lw in zip(scales, log_scale_w)]  # each (G, P)
+            d2 = np.where(valid, _keypoint_d2(kp[:, perm][:, coco], valid, proj, sigma), 0.0)  # (G, N, 12)
+            per_scale = [(-0.5 * np.minimum(d2 * (1.0 / s**2), clip2).sum(axis=-1) - 2.0 * n * np.log(s))
+                         / cfg.keypoint_correlation + lw for s, lw in zip(scales, log_scale_w)]  # each (G, N)
             ll = np.logaddexp.reduce(np.stack(per_scale), axis=0)
             terms.append(log_w + np.logaddexp.reduce(ll + log_prior[:, None], axis=0))
         lp.append(np.logaddexp(*terms))
@@ -308,10 +325,10 @@ def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_wo
     # face: does the camera see the face of a head it sees?
     head_seen = ok_kp[:, HEAD_COCO].any(axis=1)
     face_seen = ok_kp[:, FACE_COCO].any(axis=1)
-    centre = -R.T @ t
-    to_cam = centre[:2] - J0[:, 0, :2]
+    centre = np.stack([-Rc.T @ tc for Rc, tc in zip(R, t)])  # (C, 3): each camera's centre, world
+    to_cam = centre[camera, :2] - J0[:, 0, :2]
     to_cam /= np.maximum(np.linalg.norm(to_cam, axis=1, keepdims=True), 1e-9)
-    c = np.sum(body_facing_xy(J0) * to_cam, axis=1)
+    c = np.sum(body_facing_xy(J0_p)[person] * to_cam, axis=1)
     face = np.where(head_seen & core & (n_used >= 1), face_visibility_llr(face_seen, c, cfg), 0.0)
     return body, face, n_used
 
@@ -343,6 +360,8 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
     body, face = np.zeros(P), np.zeros(P)
     cams: list[list[str]] = [[] for _ in range(P)]
     index_of = {int(tid): k for k, tid in enumerate(lidar.track_ids.tolist())}
+    # every usable camera's matched persons, as (camera, person) pairs in camera order: one test for all
+    pair_kp, pair_sc, pair_person, pair_camera, used = [], [], [], [], []
     for v in _nearest_views(views, float(lidar.t), cfg.max_view_dt_s) if P else ():
         est, fr = v.estimate, v.frame
         kp = np.full((P, 17, 2), np.nan)
@@ -355,12 +374,22 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
         rows = np.flatnonzero(sc.any(axis=1) | np.isfinite(kp).any(axis=(1, 2)))
         if not len(rows):
             continue
-        b, f, n = camera_facing_llr(lidar.joints[rows], kp[rows], sc[rows], est.R_cam_from_world,
-                                    est.t_cam_from_world, est.K, cfg)
-        body[rows] += b
-        face[rows] += f
-        for k in rows[(b != 0) | (f != 0)]:
-            cams[k].append(est.camera_id)
+        pair_kp.append(kp[rows])
+        pair_sc.append(sc[rows])
+        pair_person.append(rows)
+        pair_camera.append(np.full(len(rows), len(used)))
+        used.append(est)
+    if used:
+        person = np.concatenate(pair_person)
+        b, f, _ = _facing_evidence(
+            np.asarray(lidar.joints, float), np.concatenate(pair_kp), np.concatenate(pair_sc), person,
+            np.concatenate(pair_camera), *(np.stack([np.asarray(getattr(e, name), float) for e in used])
+                                           for name in ("R_cam_from_world", "t_cam_from_world", "K")), cfg)
+        np.add.at(body, person, b)  # in pair order: each person's cameras summed in camera order
+        np.add.at(face, person, f)
+        for k, cam in zip(person[(b != 0) | (f != 0)].tolist(),
+                          np.concatenate(pair_camera)[(b != 0) | (f != 0)].tolist()):
+            cams[k].append(used[cam].camera_id)
     out = []
     for k, tid in enumerate(lidar.track_ids.tolist()):
         llr = float(body[k] + face[k])
