@@ -192,11 +192,16 @@ def face_visibility_llr(face_seen, cos_to_camera, config: CameraFacingConfig):
     return np.where(seen, np.log(p0) - np.log(p1), np.log1p(-p0) - np.log1p(-p1))
 
 
-def _project_pairs(X, camera, R, t, K):
-    """Points X (G, N, K, 3) m of N (camera, person) pairs, pair i in camera camera[i] of R (C, 3, 3), t (C, 3),
-    K (C, 3, 3) -> pixels (G, N, K, 2), depth (G, N, K) m (pinhole, no distortion; NaN pixels within 0.1 m of
-    the camera or behind it). Every pair's product ``X @ R.T + t`` is its own (12, 3) @ (3, 3) matrix product."""
-    pc = X @ R[camera].transpose(0, 2, 1) + t[camera][:, None]
+def _project_pairs(X, person, camera, R, t, K):
+    """Points X (G, P, K, 3) m of P persons, seen by N (camera, person) pairs in camera order (pair i: person
+    person[i] in camera camera[i] of R (C, 3, 3), t (C, 3), K (C, 3, 3)) -> pixels (G, N, K, 2), depth (G, N, K)
+    m (pinhole, no distortion; NaN pixels within 0.1 m of the camera or behind it). One matrix product
+    ``X @ R.T + t`` per camera, on that camera's persons."""
+    pc = np.empty((len(X), len(person)) + X.shape[2:])
+    bounds = np.flatnonzero(np.diff(camera, prepend=-1, append=-1))
+    for lo, hi in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+        c = camera[lo]
+        pc[:, lo:hi] = X[:, person[lo:hi]] @ R[c].T + t[c]
     z = pc[..., 2]
     Kn = K[camera]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -269,7 +274,7 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
 
     joints (P, 24, 3) metres, world frame (all persons of the frame); kp (N, 17, 2) px and sc (N, 17): each
     pair's keypoints; person (N,) its row of joints, camera (N,) its row of R (C, 3, 3), t (C, 3) metres and
-    K (C, 3, 3) px. Each pair's figures are :func:`camera_facing_llr`'s for that camera and person, bit for
+    K (C, 3, 3) px; the pairs in camera order. Each pair's figures are :func:`camera_facing_llr`'s for that camera and person, bit for
     bit: every operation is per pair, and each camera's projection the same matrix product.
     """
     core_p = np.all(np.isfinite(joints[:, [0, 1, 2, 16, 17]]), axis=(1, 2))
@@ -286,8 +291,8 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
     log_prior = -0.5 * (yaw / cfg.facing_sigma_rad) ** 2
     log_prior -= np.logaddexp.reduce(log_prior)
     # (G, N, 12, 2) px and (G, N, 12) m: each pair's person turned, projected into its camera
-    p0, z0 = _project_pairs(_turned_about_pelvis(J0_p[:, smpl], J0_p[:, 0], yaw)[:, person], camera, R, t, K)
-    p1, _ = _project_pairs(_turned_about_pelvis(J1_p[:, smpl], J1_p[:, 0], yaw)[:, person], camera, R, t, K)
+    p0, z0 = _project_pairs(_turned_about_pelvis(J0_p[:, smpl], J0_p[:, 0], yaw), person, camera, R, t, K)
+    p1, _ = _project_pairs(_turned_about_pelvis(J1_p[:, smpl], J1_p[:, 0], yaw), person, camera, R, t, K)
     # (N, 12): the keypoints both hypotheses project (p0[_HALF_GRID]: the unturned body)
     base = np.isfinite(p0[_HALF_GRID]).all(-1) & np.isfinite(p1[_HALF_GRID]).all(-1) & core[:, None]
     f = (0.5 * (K[:, 0, 0] + K[:, 1, 1]))[camera]  # (N,)
