@@ -135,6 +135,48 @@ def test_two_cameras_add_their_evidence_and_a_far_view_is_not_used():
     assert d.verdict == "undecided" and d.llr == 0.0 and d.cameras == ()
 
 
+def _seen_by(joints, facing, height_m, R, t):
+    """The COCO-17 keypoints (17, 2) px of a person (joints (24, 3) world) in the camera R, t (K), without noise."""
+    f3 = np.r_[facing, 0.0]
+    head_rot = np.stack([np.r_[-facing[1], facing[0], 0.0], [0.0, 0.0, 1.0], f3], axis=1)
+    pc = smpl_to_coco(joints, head_rot, height_m) @ R.T + t
+    return pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+
+
+def test_one_frames_test_of_many_cameras_and_persons_is_each_cameras_own_summed():
+    # three persons (tracks 7, 8, 9), three cameras each matching some of them (one detection unmatched, one
+    # person seen by none): each person's evidence is exactly the sum, in camera order, of camera_facing_llr's
+    people = [_person(s) for s in (3, 4, 5)]
+    joints = np.stack([j + [0.0, 1.8 * k, 0.0] for k, (j, _, _) in enumerate(people)])
+    lidar = _lidar(joints[0], 3, turned=True)
+    lidar = LidarPersons("lidar0", 0.0, 0, [7, 8, 9, 10], np.concatenate([lidar.joints, joints[1:], joints[1:2] + 5.0]),
+                         np.full((4, 24), 0.8), np.zeros((4, 3)))
+    views, per_camera = [], []
+    for cam, (az, seen) in enumerate(((30.0, (0, 1)), (-140.0, (0, 1, 2)), (170.0, (2,)))):
+        base = _view(*people[0], az, cam, camera_id=f"cam{cam}")
+        e = base.estimate
+        det = np.stack([_seen_by(joints[k], people[k][1], people[k][2], e.R_cam_from_world, e.t_cam_from_world)
+                        for k in seen])
+        sc = np.full((len(seen), 17), 0.9)
+        matches = np.array([[7 + k, i] for i, k in enumerate(seen)][:len(seen) - (cam == 1)])  # cam1: one unmatched
+        frame = CameraKeypoints(f"cam{cam}", 0.0, 0, (1920, 1080), det, sc)
+        est = CameraEstimate(f"cam{cam}", 0.0, 0.0, 0, matches, np.ones(len(matches)),
+                             np.zeros(len(matches), np.int64), e.R_cam_from_world, e.t_cam_from_world, K, (1920, 1080))
+        views.append(CameraView(frame, est))
+        kp, s = np.full((4, 17, 2), np.nan), np.zeros((4, 17))
+        for tid, d in matches:
+            kp[tid - 7], s[tid - 7] = det[d], sc[d]
+        per_camera.append(camera_facing_llr(lidar.joints, kp, s, e.R_cam_from_world, e.t_cam_from_world, K))
+    decisions = decide_facing(lidar, views[::-1])
+    for k, d in enumerate(decisions):
+        body, face = 0.0, 0.0
+        for b, f, _ in per_camera:
+            body, face = body + b[k], face + f[k]
+        assert (d.body_llr, d.face_llr, d.llr) == (body, face, body + face), (k, d)
+    assert decisions[0].verdict == "turned" and decisions[1].cameras == ("cam0", "cam1")
+    assert decisions[3].cameras == () and decisions[3].llr == 0.0
+
+
 def test_a_decided_heading_is_remembered_through_undecided_frames():
     # a camera decides at t = 0; the next frames have no view: the LiDAR's backward answer is still
     # turned round (memory_s), and no longer once the memory has run out
