@@ -737,30 +737,42 @@ class Fuser:
         ``refine_sigma_m``). Returns the camera unchanged when it sees too few joints.
         """
         cfg = self.config
-        m = used_c[:, None] & (cam.w > 0)
-        if int(m.sum()) < cfg.refine_min_points:
+        pi, ji = np.nonzero(used_c[:, None] & (cam.w > 0))  # the used joints, in row-major order (as a mask takes)
+        n = len(pi)
+        if n < cfg.refine_min_points:
             return cam
-        Xw, uv, w = x[m], cam.uv[m], cam.w[m]
+        Xw, uv, w = x[pi, ji], cam.uv[pi, ji], cam.w[pi, ji]
         R, t = cam.R, cam.t
-        fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
+        K = cam.K
+        fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+        f2, c2 = np.array([fx, fy]), np.array([cx, cy])
         prior = np.array([1.0 / cfg.refine_sigma_rad**2] * 3 + [1.0 / cfg.refine_sigma_m**2] * 3)
+        prior_h = np.diag(prior)
+        sig_m = 0.5 * (fx + fy) * cfg.camera_sigma_m  # px x m: the pixel std at 1 m depth
+        k2 = cfg.cauchy_k**2
         total = np.zeros(6)
-        ext = _EXTREMITY_SCALE(cfg.extremity_factor)[np.nonzero(m)[1]]
-        Jm = np.zeros((len(Xw), 2, 6))
+        ext = _EXTREMITY_SCALE(cfg.extremity_factor)[ji]
+        Jm = np.zeros((n, 2, 6))
+        J2 = Jm.reshape(-1, 6)
         for _ in range(3):
             Xc = Xw @ R.T + t
-            z = np.maximum(Xc[:, 2], 0.1)
-            sig = np.maximum(0.5 * (fx + fy) * cfg.camera_sigma_m / z, cfg.camera_floor_px) * ext * cam.quality
-            r = (np.stack([fx * Xc[:, 0] / z + cx, fy * Xc[:, 1] / z + cy], -1) - uv) / sig[:, None]
-            X, Y, Z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
-            a0, a2 = fx / z / sig, -fx * X / z**2 / sig  # d(u, v)/d(Xc) / sig, rows (a0, 0, a2), (0, b1, b2)
-            b1, b2 = fy / z / sig, -fy * Y / z**2 / sig
+            Zc = Xc[:, 2]
+            z = np.maximum(Zc, 0.1)
+            sig = np.maximum(sig_m / z, cfg.camera_floor_px) * ext * cam.quality
+            zc, sc = z[:, None], sig[:, None]
+            XY = Xc[:, :2]
+            r = (f2 * XY / zc + c2 - uv) / sc  # (n, 2): (u, v) each as fx * X / z + cx, then less uv, over sig
+            # d(u, v)/d(Xc) / sig, rows (a0, 0, a2), (0, b1, b2): A = (a0, b1), B = (a2, b2)
+            A = f2 / zc / sc
+            B = -f2 * XY / (z**2)[:, None] / sc
+            X, Y = Xc[:, 0], Xc[:, 1]
+            a0, b1, a2, b2 = A[:, 0], A[:, 1], B[:, 0], B[:, 1]
             # [d(u,v)/d(rotation) = A (-[Xc]x), d(u,v)/d(translation) = A] (n, 2, 6)
-            Jm[:, 0, 0], Jm[:, 0, 1], Jm[:, 0, 2], Jm[:, 0, 3], Jm[:, 0, 5] = a2 * Y, a0 * Z - a2 * X, -a0 * Y, a0, a2
-            Jm[:, 1, 0], Jm[:, 1, 1], Jm[:, 1, 2], Jm[:, 1, 4], Jm[:, 1, 5] = b2 * Y - b1 * Z, -b2 * X, b1 * X, b1, b2
-            irls = w / (1.0 + np.sum(r * r, -1) / cfg.cauchy_k**2)
+            Jm[:, 0, 0], Jm[:, 0, 1], Jm[:, 0, 2], Jm[:, 0, 3], Jm[:, 0, 5] = a2 * Y, a0 * Zc - a2 * X, -a0 * Y, a0, a2
+            Jm[:, 1, 0], Jm[:, 1, 1], Jm[:, 1, 2], Jm[:, 1, 4], Jm[:, 1, 5] = b2 * Y - b1 * Zc, -b2 * X, b1 * X, b1, b2
+            irls = w / (1.0 + np.sum(r * r, -1) / k2)
             Jw = (Jm * irls[:, None, None]).reshape(-1, 6)
-            H = Jw.T @ Jm.reshape(-1, 6) + np.diag(prior)
+            H = Jw.T @ J2 + prior_h
             g = Jw.T @ r.reshape(-1) + prior * total
             step = -np.linalg.solve(H, g)
             total += step
