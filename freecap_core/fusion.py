@@ -514,15 +514,20 @@ class Fuser:
         # ---- gate cameras against the LiDAR joints, per person; track each camera's consistency
         used = np.zeros((P, len(cams)), bool)
         gate_r = []  # per camera: its normalised residuals r (P, 24), NaN where not valid, valid and cnt (P,)
+        ext = _EXTREMITY_SCALE(cfg.extremity_factor)
+        sL1 = np.minimum(sL, 1.0)  # (P, 24) m, the same for every camera
+        seen_c = cL > 0.05
         for cam in cams:
             pc = L @ cam.R.T + cam.t
             z = pc[..., 2]
-            valid = (cam.w > 0) & (z > 0.1) & (cL > 0.05)
+            valid = (cam.w > 0) & (z > 0.1) & seen_c
             with np.errstate(invalid="ignore", divide="ignore"):
                 uvL = pc[..., :2] / z[..., None] * np.diag(cam.K)[:2] + cam.K[:2, 2]
                 f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
-                sig_c = self._pixel_sigma(cam, z)
-                sig = np.sqrt((np.minimum(sL, 1.0) * f / np.maximum(z, 0.1)) ** 2 + sig_c**2)
+                z1 = np.maximum(z, 0.1)
+                # the keypoints' pixel std at depth z (P, 24) px, and the LiDAR joint's std in pixels added
+                sig_c = np.maximum(f * cfg.camera_sigma_m / z1, cfg.camera_floor_px) * ext * cam.quality
+                sig = np.sqrt((sL1 * f / z1) ** 2 + sig_c**2)
                 r = np.linalg.norm(uvL - cam.uv, axis=-1) / sig
             r = np.where(valid, r, np.nan)
             cnt = valid.sum(1)
@@ -782,13 +787,6 @@ class Fuser:
             if np.max(np.abs(step)) < 1e-6:
                 break
         return replace(cam, R=R, t=t)
-
-    def _pixel_sigma(self, cam: _CamObs, z: np.ndarray) -> np.ndarray:
-        """Pixel std (P, 24) of the 2D keypoints at depth z (P, 24) metres."""
-        cfg = self.config
-        f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
-        s = np.maximum(f * cfg.camera_sigma_m / np.maximum(z, 0.1), cfg.camera_floor_px)
-        return s * _EXTREMITY_SCALE(cfg.extremity_factor) * cam.quality
 
     def _update_bones(self, tracks, x, cov):
         cfg = self.config
