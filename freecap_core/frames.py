@@ -458,7 +458,6 @@ class PersonResult:
         if self.betas is not None:
             object.__setattr__(self, "betas", _arr("betas", self.betas, (None,)))
 
-
     @classmethod
     def many(cls, *, person_ids, joints, theta, trans, height_m, bone_scale, sensors, fit_err_m, betas=None,
              confidence=None) -> tuple[PersonResult, ...]:

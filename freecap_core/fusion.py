@@ -285,6 +285,11 @@ _DERIVED_B = np.array([ib for _, (_, ib), _ in DERIVED_2D])
 _DERIVED_F2 = np.array([factor**2 for _, _, factor in DERIVED_2D])
 
 
+def _no_obs(P: int) -> tuple[np.ndarray, np.ndarray]:
+    """A view's keypoints where it observed no one: uv (P, 24, 2) px all NaN, w (P, 24) all 0."""
+    return np.full((P, NUM_JOINTS, 2), np.nan), np.zeros((P, NUM_JOINTS))
+
+
 def _view_obs(view: CameraView, index_of: _IndexOf, P: int, min_score: float, by_match_confidence: bool):
     """Matched 2D keypoints of one view in SMPL slots: uv (P, 24, 2) px, w (P, 24) (all matches at once)."""
     est, fr = view.estimate, view.frame
@@ -300,8 +305,7 @@ def _view_obs(view: CameraView, index_of: _IndexOf, P: int, min_score: float, by
     p, det, mc = p[keep], m[keep, 1], mc[keep]
     if not by_match_confidence:  # a match is a match: its identity is checked by the fuser's own gate
         mc = (mc > 0).astype(float)
-    uv = np.full((P, NUM_JOINTS, 2), np.nan)
-    w = np.zeros((P, NUM_JOINTS))
+    uv, w = _no_obs(P)
     kp_all = np.asarray(fr.keypoints[det], dtype=float)  # (M, 17, 2)
     sc_all = np.asarray(fr.scores[det], dtype=float)  # (M, 17)
     kp = kp_all[:, COCO_TO_SMPL_DIRECT[:, 0]]
@@ -407,8 +411,8 @@ class Fuser:
             obs_b = _view_obs(vb, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
             if obs_a is None and obs_b is None:  # neither view matched a person of this frame
                 continue
-            uva, wa = obs_a if obs_a is not None else (np.full((P, NUM_JOINTS, 2), np.nan), np.zeros((P, NUM_JOINTS)))
-            uvb, wb = obs_b if obs_b is not None else (np.full((P, NUM_JOINTS, 2), np.nan), np.zeros((P, NUM_JOINTS)))
+            uva, wa = obs_a if obs_a is not None else _no_obs(P)
+            uvb, wb = obs_b if obs_b is not None else _no_obs(P)
             both = (wa > 0) & (wb > 0)
             uv = np.where(both[..., None], (1 - alpha) * uva + alpha * uvb, np.nan)
             w = np.where(both, np.minimum(wa, wb), 0.0)

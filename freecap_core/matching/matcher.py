@@ -292,7 +292,7 @@ class CameraMatcher:
 
     def _carry_count(self, t0: float) -> int:
         """The LM fits :meth:`_carry_pose` does for a pose found at ``t0``."""
-        return min(sum(r.t > t0 for r in self._window), CARRY_MAX_FITS)
+        return len(self._carry_frames(t0))
 
     def _carry_pose(self, ctx: FrameContext, K, pose, t0: float):
         """A pose found on the frame at ``t0`` (s, camera clock; a sliced search) carried over the window's frames

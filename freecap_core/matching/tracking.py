@@ -292,14 +292,15 @@ class PoseTracker:
             pr = self.filter.pose(prediction[0])
             ep = np.linalg.norm(project_pinhole(X[inl], *pr, K) - x[inl], axis=-1)
             supported = bool(fast_median(ep) > JERK_SUPPORT * max(fast_median(ei), 1.0))
+            person = np.nonzero(m)[0][inl]  # the matched person of each inlier pair
             if supported:
                 # a jerk is the camera's motion: every person must show it. One body's detection can be wrong as a
                 # whole (two people merged into one, a mixed skeleton) and its own fit then explains it far better
                 # than the prediction too; with fewer than two people showing it, only a run of rejected frames
                 # that agree (the filter's window restart) moves the pose
-                supported = jerk_shown_by_people(np.nonzero(m)[0][inl], ep, ei)
+                supported = jerk_shown_by_people(person, ep, ei)
             zf = self.filter.update(frame.t, z, S, prediction, new[0], supported=supported,
-                                    one_body=len(np.unique(np.nonzero(m)[0][inl])) < JERK_MIN_PEOPLE)
+                                    one_body=len(np.unique(person)) < JERK_MIN_PEOPLE)
         if cfg.static_pool.window_s > 0:
             # the frame's pairs join the static pool (weighted by 1 / the frame's residual variance, extrapolated
             # LiDAR joints inflating it, as the filter weights the frame's pose); a
