@@ -4,7 +4,8 @@ Sources: a synthetic scene (``--scene NAME``, default) or a recording (``--repla
 LiDAR person frame goes to ``keys.lidar_persons(site, sensor)`` (and sweeps to
 ``keys.lidar_points`` with ``--points``) at wall time ``epoch + t`` where ``t`` is the frame's
 LiDAR time (s) relative to the first LiDAR frame. ``epoch`` (wall-clock seconds, ``--epoch``;
-default: now + 0.5 s) is declared in the status (field ``lidar_time_base``: ``epoch_wall``, ``t0``) so
+default: now + 0.5 s; at a start gate, ``--epoch-file``, the gate's, and nothing until it opens) is declared in
+the status (field ``lidar_time_base``: ``epoch_wall``, ``t0``) so
 the gateway and the benchmark can turn a result's LiDAR time back into wall time and measure latency end
 to end.
 The sensor declares ``alive/lidar/<sensor>/<instance>`` while it streams.
@@ -46,7 +47,9 @@ class LidarIngest(SourceMixin, Service):
     def __init__(self, bus: BusConfig, args):
         super().__init__(bus)
         self.args = args
-        self.epoch = args.epoch if args.epoch is not None else time.time() + 0.5
+        # at a start gate (--epoch-file) the epoch is unknown until the gate opens: no time base declared till then
+        self.epoch = None if getattr(args, "epoch_file", None) else args.epoch if args.epoch is not None else \
+            time.time() + 0.5
         self.published = 0
         self.last_t: float | None = None
         self.sensors: dict[str, object] = {}
@@ -57,7 +60,8 @@ class LidarIngest(SourceMixin, Service):
             self.args, want=lambda fr: isinstance(fr, (LidarPersons, LidarSweep)))
 
     def status_extra(self) -> dict:
-        return {LIDAR_TIME_BASE: {"epoch_wall": self.epoch, "t0": self.t0}, "published": self.published,
+        tb = None if self.epoch is None else {"epoch_wall": self.epoch, "t0": self.t0}
+        return {LIDAR_TIME_BASE: tb, "published": self.published,
                 "last_t": self.last_t, "sensors": sorted(self.sensors), "done": self.done,
                 "source": self.args.replay or f"scene:{self.args.scene}", "waiting_for_start": self.waiting_for_start}
 
