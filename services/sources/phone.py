@@ -393,19 +393,26 @@ class PhoneSource:
     :class:`services.sources.camera.CameraSource` until the phone leaves (or :meth:`stop`).
 
     t is the capture time on the **host's clock** (s): the phone's capture time moved by its clock offset
-and drift from the WebSocket sync exchange (:mod:`services.sources.clock_sync`; uncertainty in
-``status()["clock"]``), or the frame's arrival time on the host until the first exchange has
-answered (``clock_source`` "arrival"). Undecodable JPEGs are skipped and counted.
+    and drift from the WebSocket sync exchange (:mod:`services.sources.clock_sync`; uncertainty in
+    ``status()["clock"]``), or the frame's arrival time on the host until the first exchange has
+    answered (``clock_source`` "arrival"). With ``lidar_time_base`` (a callable returning the LiDAR
+    ingestor's declared ``(epoch_wall, t0)``, :func:`services.bus.service.lidar_time_base`, or None while
+    unknown) t is moved onto the **LiDAR's time base** instead: ``t_lidar = t_host - epoch_wall + t0``, so a
+    phone joins a LiDAR whose clock is not the host's (a replayed scene or recording, a folder of sweeps);
+    a LiDAR stamped on the host clock declares ``(0, 0)`` and t stays host time. Undecodable JPEGs are
+    skipped and counted.
     ``last_frame`` is the :class:`PhoneFrame` of the latest yielded image (for its K, size).
     """
 
-    def __init__(self, hub: PhoneHub, camera_id: str, poll_s: float = 0.2):
+    def __init__(self, hub: PhoneHub, camera_id: str, poll_s: float = 0.2, lidar_time_base=None):
         self.hub, self.camera_id, self.poll_s = hub, camera_id, poll_s
+        self.lidar_time_base = lidar_time_base
         self._stop = threading.Event()
         self.frames_read = 0
         self.skipped = 0
         self.last_frame: PhoneFrame | None = None
         self.clock_source, self.uncertainty_s = "arrival", None
+        self.time_base: tuple[float, float] | None = None  # (epoch_wall, t0) applied to the latest frame
 
     def frames(self) -> Iterator[tuple[float, np.ndarray]]:
         while not self._stop.is_set():
@@ -421,8 +428,7 @@ answered (``clock_source`` "arrival"). Undecodable JPEGs are skipped and counted
                 continue
             self.frames_read += 1
             self.last_frame = fr
-            t = self.host_time(fr)
-            yield t, img, self.uncertainty_s
+            yield self.lidar_time(self.host_time(fr)), img, self.uncertainty_s
 
     def host_time(self, fr: PhoneFrame) -> float:
         """The frame's capture time on the host clock (arrival time before the clock is synced)."""
@@ -433,11 +439,19 @@ answered (``clock_source`` "arrival"). Undecodable JPEGs are skipped and counted
         self.clock_source, self.uncertainty_s = "sync", stamped[1]
         return stamped[0]
 
+    def lidar_time(self, t_host: float) -> float:
+        """A host-clock time on the LiDAR's time base (``t_host`` itself while none is declared)."""
+        tb = self.lidar_time_base() if self.lidar_time_base is not None else None
+        self.time_base = tb
+        return t_host if tb is None else t_host - tb[0] + tb[1]
+
     def status(self) -> dict:
         st = self.hub.stats()["phones"].get(self.camera_id)
         return {"camera_id": self.camera_id, "kind": "phone", "state": "ok" if st else "ended",
                 "frames": self.frames_read, "skipped": self.skipped, "dropped": (st or {}).get("dropped", 0),
-                "clock": {**self.hub.clock(self.camera_id).status(), "source": self.clock_source}}
+                "clock": {**self.hub.clock(self.camera_id).status(), "source": self.clock_source,
+                          "lidar_time_base": None if self.time_base is None else
+                          {"epoch_wall": self.time_base[0], "t0": self.time_base[1]}}}
 
     def stop(self) -> None:
         self._stop.set()
