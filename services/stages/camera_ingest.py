@@ -142,6 +142,7 @@ class LiveCameraIngest(Service):
         self.server = None
         self.phone_ids: set[str] = set()
         self._lock = threading.Lock()
+        self._lidar_tb: tuple[float, float] | None = None  # (epoch_wall, t0) the LiDAR ingestor declares
 
     # -- helpers
     def _error(self, msg: str) -> None:
@@ -236,6 +237,7 @@ class LiveCameraIngest(Service):
         if self.pose is None:
             self._fail("phone", "phone", f"phones not served: {self.model_error}")
             return
+        self._watch_lidar_time_base()
         a = self.args
         try:
             self.hub = PhoneHub(phone_token(self.bus), max_phones=getattr(a, "max_phones", None))
@@ -248,6 +250,19 @@ class LiveCameraIngest(Service):
         except Exception as exc:  # a port in use, a bad certificate: phones are off, the rest carries on
             self.hub, self.server = None, None
             self._fail("phone", "phone", f"phone server on port {a.phone_port}: {type(exc).__name__}: {exc}")
+
+    def _watch_lidar_time_base(self) -> None:
+        """Keep the LiDAR ingestor's declared time base (its status' ``lidar_time_base``): phones, stamped on
+        the host clock, are moved onto it (:class:`services.sources.phone.PhoneSource`)."""
+        from ..bus.service import decode_status, lidar_time_base
+
+        def cb(sample):
+            with contextlib.suppress(Exception):
+                tb = lidar_time_base(decode_status(sample.payload.to_bytes()) or {})
+                if tb is not None:
+                    self._lidar_tb = tb
+
+        self._subs.append(self.session.declare_subscriber(keys.status(self.site, "lidar-ingest"), cb))
 
     def _sync_phones(self, version: int) -> int:
         from ..sources.phone import PhoneSource
@@ -263,8 +278,8 @@ class LiveCameraIngest(Service):
 
             if cid in self.live:  # a video camera already has this id
                 continue
-            self.live[cid] = self._LiveCamera(PhoneSource(hub, cid), self._CameraPose2D(cid, self.pose),
-                                              publish_and_report).start()
+            src = PhoneSource(hub, cid, lidar_time_base=lambda: self._lidar_tb)
+            self.live[cid] = self._LiveCamera(src, self._CameraPose2D(cid, self.pose), publish_and_report).start()
             self.phone_ids.add(cid)
             self.log.info("phone %s joined", cid)
         for cid in [c for c in self.phone_ids if c not in now]:
