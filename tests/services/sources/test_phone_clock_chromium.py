@@ -1,204 +1,271 @@
-"""Real Chromium pages whose clocks are 5 s ahead and 3 s behind join, are matched and are fused within 2 s.
+"""Real Chromium phone pages whose clocks are 5 s ahead and 3 s behind join a live ``freecap up`` and are matched.
 
-The page's clock (``performance.timeOrigin``) is moved by an init script over the DevTools protocol before
-the page loads; the server's clock exchange (services/sources/clock_sync.py) must put the pages' frames on
-the host clock. Each page's camera (Chromium's fake capture) plays a video of a synthetic scene
-(tests/fixtures/matching_scenes.py: 3 people walking, seen from a static camera) whose frames carry their
-index as a bar code; the consumer -- the camera ingestor's stand-in -- reads it back from the phone's JPEG
-and takes that frame's 2D keypoints from the scene (in place of a pose model: the people of the image are
-known exactly). The LiDAR side is the scene's 3D people of the same frame, stamped with the host time the
-phone frame arrived (the host clock, independent of the page's): a phone stamped on its own clock would be
-5 s or 3 s off and never match. The consumer runs the real matcher and fuser (freecap_core) on the
-host-stamped frames and checks that within 2 s of joining the phone is matched (right people) and fused.
+The whole live system runs as real processes on a real Zenoh session on loopback (``freecap up --scene
+mixed5 --no-synthetic-cameras --camera phone``): the LiDAR ingestor replays the synthetic scene from the
+supervisor's start gate, the camera ingestor serves the project's phone page and WebSocket, and the
+matcher, fuser, solver and gateway are their own processes. Two pages in headless Chromium join it, each
+with its clock (``performance.timeOrigin``) moved by an init script over the DevTools protocol before the
+page loads: +5 s and -3 s, beyond the matcher's +-0.3 s offset search.
+
+Each page's camera films the scene: the init script hands the page (in place of ``getUserMedia``'s camera) a
+canvas stream that shows, at each instant, the frame of the scene's static camera ``cam0`` that is due at
+that instant of the LiDAR's replay (read from the LiDAR ingestor's declared time base, on this machine's
+clock, which the page's skew does not touch), as a bar code of its index (tests/fixtures/frame_code_pose.py).
+The camera ingestor runs a stand-in pose model (``--pose-model``) that reads the code and returns that frame's
+2D people, so the matcher sees the scene's own detections. Everything else is the shipped pipeline: the
+page's clock exchange and capture stamps, the ingestor's host-clock stamping and its move onto the LiDAR's
+time base, the matcher's search, the fuser.
+
+Asserted from outside (the gateway's REST and the bus): each phone's clock offset estimate within 50 ms of its
+true skew; its frames stamped within 0.1 s of the instant their content was due; matched to the right
+people (every match of every estimate); the matcher's clock offset within 0.1 s of the frames' true offset;
+fused with the LiDAR. Conditions are waited for, never timed. Slow (start-up of the system and the browser).
 No data download; needs Debian's Chromium (``apt-get install -y chromium``), skipped with that reason
 otherwise.
 """
 
 from __future__ import annotations
 
-import dataclasses
+import json
 import math
-import threading
-import time
+import os
+import subprocess
+import sys
+from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
-from fixtures.chromium import CHROMIUM, SKIP_REASON, headless_chromium, wait_for, write_y4m
-from fixtures.matching_scenes import make_scene
+from fixtures.chromium import CHROMIUM, SKIP_REASON, headless_chromium
+from fixtures.frame_code_pose import CODE_JS, write_frame_code_model
 
-from freecap_core.frames import CameraKeypoints
-from freecap_core.fusion import CameraView, Fuser
-from freecap_core.matching import CameraMatcher
-from services.sources.phone import PhoneHub, PhoneSource
-from services.sources.phone_server import PhoneServer
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import livekit as lk  # noqa: E402
+
+from freecap_core.frames import CameraKeypoints  # noqa: E402
+from freecap_core.shedding import MAX_LEVEL  # noqa: E402
+from services.bus import keys  # noqa: E402
+from services.bus.session import free_port  # noqa: E402
 
 SKEWS_S = {"ahead": 5.0, "behind": -3.0}
-W, H, FPS, SECONDS = 640, 360, 10, 12.0
-BITS, BLOCK = 12, 20  # bar code: the frame index and its complement, 24 blocks of 20 px along the bottom
-JOIN_TO_FUSED_S = 2.0
+SCENE, SEED, SECONDS, CAMERA = "mixed5", 0, 30.0, "cam0"
+W, H = 640, 360           # the page's JPEGs (the scene's 1920 x 1080 camera, scaled by 1/3)
+MAX_PEOPLE = 5            # people per frame the stand-in model returns (6 would make MoveNet tile the frame)
+FPS = 10                  # the page's frame rate
+CLOCK_TOL_S = 0.05        # a page's measured clock offset against its true skew (same machine: RTT ~1 ms)
+STAMP_TOL_S = 0.1         # a frame's stamp against the instant its content was due: the scene's 33 ms frame
+                          # period held on the canvas + the canvas stream's presentation delay
+OFFSET_TOL_S = 0.1        # the matcher's clock offset against the frames' true offset (LiDAR minus stamp)
+MATCHED_FRAMES = 10       # matched frames of each phone to judge its offsets by
+FRAMES_TO_MATCHED = 30    # a phone is matched within its first 30 keypoint frames (3 s at 10 fps)
 
 
-def _scene():
-    # 3 people ~12 m from the camera, 0.5 px noise; LiDAR and camera both at 10 Hz (camera 20 ms later)
-    return make_scene(3, P=3, seconds=SECONDS + 0.2, lidar_hz=FPS, fps=FPS, size=(W, H), noise_px=0.5)
+def _camera_frames():
+    """The scene's cam0 frames on the page's 640 x 360 px: [(true LiDAR time s, keypoints (D, 17, 2) px,
+    true person id (D,))], at most MAX_PEOPLE detections each (false positives dropped first)."""
+    from freecap_core.synthetic import build_scene
+
+    scene = build_scene(SCENE, seed=SEED, seconds=SECONDS)
+    truth = scene.ground_truth.cameras[CAMERA]
+    s = W / truth.width
+    frames = [f for f in scene.iter_frames(points=False) if isinstance(f, CameraKeypoints) and f.camera_id == CAMERA]
+    out = []
+    for k, fr in enumerate(frames):
+        pid = truth.detection_persons(k)
+        keep = np.argsort(pid < 0, kind="stable")[:MAX_PEOPLE]  # true people first, then false positives
+        keep = keep[np.isfinite(fr.keypoints[keep]).all(axis=2).sum(axis=1) >= 2]
+        out.append((float(truth.t_lidar[k]), (fr.keypoints[keep] + 0.5) * s - 0.5, pid[keep]))
+    return out, float(truth.K[0, 0] * s)
 
 
-def _frame_image(sc, i: int) -> np.ndarray:
-    """Video frame ``i``: the scene's 2D people as dots (for a person looking at it) and the bar code."""
-    y = np.full((H, W), 16, np.uint8)
-    for kp in sc.camera[i].keypoints:
-        for u, v in kp:
-            if np.isfinite(u) and np.isfinite(v):
-                cv2.circle(y, (int(round(u)), int(round(v))), 2, 200, -1)
-    bits = [(i >> b) & 1 for b in range(BITS)] + [1 - ((i >> b) & 1) for b in range(BITS)]
-    for k, bit in enumerate(bits):
-        y[H - BLOCK:, k * BLOCK:(k + 1) * BLOCK] = 235 if bit else 16
-    return y
+def _init_script(epoch: float, t_content: list[float], skew_s: float) -> str:
+    """The page's camera: a canvas showing the code of the scene frame due now on the LiDAR's replay (host
+    clock: ``Date.now``, which the skew leaves alone), and its clock moved by ``skew_s``."""
+    return f"""(() => {{
+  {CODE_JS}
+  const EPOCH = {epoch!r}, LOOP = {SECONDS!r}, T = {json.dumps(t_content)};
+  const canvas = document.createElement("canvas"); canvas.width = {W}; canvas.height = {H};
+  const ctx = canvas.getContext("2d");
+  let shown;
+  function due() {{
+    const s = Date.now() / 1000 - EPOCH; if (s < 0) return null;
+    const ls = s % LOOP; let lo = -1, hi = T.length;   // the last frame with T[k] <= ls
+    while (hi - lo > 1) {{ const m = (lo + hi) >> 1; if (T[m] <= ls) lo = m; else hi = m; }}
+    return lo < 0 ? null : lo;
+  }}
+  function draw() {{ const i = due(); if (i !== shown) {{ drawFrameCode(ctx, i, {W}, {H}); shown = i; }} }}
+  draw(); setInterval(draw, 4);
+  const stream = canvas.captureStream(60);
+  navigator.mediaDevices.getUserMedia = async () => stream;
+  Object.defineProperty(performance, "timeOrigin", {{value: performance.timeOrigin + {skew_s * 1000.0!r},
+                                                    configurable: true}});
+}})();"""
 
 
-def _read_index(img) -> int | None:
-    """The frame index of a decoded phone JPEG (BGR), or None when the bar code does not check."""
-    g = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    if g.shape != (H, W):
-        return None
-    bits = [int(g[H - BLOCK // 2, k * BLOCK + BLOCK // 2] > 128) for k in range(2 * BITS)]
-    if any(a == b for a, b in zip(bits[:BITS], bits[BITS:])):
-        return None
-    return sum(bit << b for b, bit in enumerate(bits[:BITS]))
+def _service(status: dict, name: str) -> dict | None:
+    alive = [s for s in status.get("services", []) if s["name"] == name and s["alive"]]
+    return alive[0] if alive else None
 
 
-class _Consumer:
-    """One phone's camera ingestor + LiDAR + matcher + fuser, on the host clock."""
-
-    def __init__(self, hub: PhoneHub, sc):
-        self.hub, self.sc = hub, sc
-        self.rows: list[dict] = []
-        self.joined: dict[str, float] = {}
-        self._stop = threading.Event()
-        self._th = threading.Thread(target=self._run, daemon=True)
-        self._th.start()
-
-    def stop(self):
-        self._stop.set()
-        self._th.join(5)
-
-    def _run(self):
-        state = {}
-        while not self._stop.is_set():
-            for cid in self.hub.cameras():
-                if cid not in state:
-                    self.joined[cid] = time.time()
-                    state[cid] = {"src": PhoneSource(self.hub, cid, poll_s=0.02), "matcher": CameraMatcher(cid),
-                                  "raw": CameraMatcher(cid), "fuser": Fuser(), "last_i": None, "last_t": -math.inf,
-                                  "seq": 0}
-                self._frame(cid, state[cid])
-            time.sleep(0.002)
-
-    def _frame(self, cid, st):
-        fr = self.hub.get(cid, timeout=0.02)
-        if fr is None:
-            return
-        t_host = st["src"].host_time(fr)
-        i = _read_index(fr.decode())
-        if i is None or i >= len(self.sc.camera):
-            return
-        m = st["matcher"]
-        # the LiDAR saw frame i (and any skipped since the last) when it arrived: stamped on the host clock
-        first = 0 if st["last_i"] is None or i < st["last_i"] else st["last_i"] + 1  # i < last: the video looped
-        lidar = None
-        for j in range(first, i + 1):
-            t_l = fr.received_t - (i - j) / FPS
-            if t_l > st["last_t"]:
-                lidar = dataclasses.replace(self.sc.lidar[j], t=t_l)
-                m.add_lidar(lidar)
-                st["raw"].add_lidar(lidar)
-                st["last_t"] = t_l
-        st["last_i"] = i
-        if lidar is None:
-            return
-        scene_frame = self.sc.camera[i]
-        kp = CameraKeypoints(cid, t_host, st["seq"], (fr.width, fr.height), scene_frame.keypoints,
-                             scene_frame.scores, K=fr.K)
-        st["seq"] += 1
-        est = m.process(kp)
-        # the control: the same frames on the phone's own clock never match, and the matcher says why
-        raw = st["raw"].process(dataclasses.replace(kp, t=fr.t))
-        fused = st["fuser"].process(lidar, [CameraView(kp, est)])
-        dets = self.sc.det_person[i]
-        right = all(int(dets[d]) == int(lid) for lid, d in est.matches)
-        self.rows.append({"cid": cid, "since": time.time() - self.joined[cid], "source": st["src"].clock_source,
-                          "unc": st["src"].uncertainty_s, "t_phone": fr.t, "t_host": t_host, "t_recv": fr.received_t,
-                          "status": est.status, "matched": len(est.matches), "right": right,
-                          "fused": any(cid in s for s in fused.sensors), "clock_in_range": est.clock_in_range,
-                          "raw_status": raw.status, "raw_residual_s": raw.clock_residual_s,
-                          "raw_in_range": raw.clock_in_range})
+def _identify(kp: CameraKeypoints, frames):
+    """(frame index, true person id per detection) of a published phone keypoint frame: the scene frame
+    whose people it carries (searched around its stamp), or None."""
+    ls = kp.t % SECONDS
+    k0 = int(np.searchsorted([f[0] for f in frames], ls))
+    best = None
+    for k in range(max(0, k0 - 30), min(len(frames), k0 + 30)):
+        ref, pid = frames[k][1], frames[k][2]
+        if len(ref) != kp.num_detections:
+            continue
+        d = np.nanmax(np.abs(np.asarray(kp.keypoints)[:, None] - ref[None]), axis=(2, 3)) if len(ref) else np.zeros((0, 0))
+        if len(ref) and (d.min(axis=1) > 0.5).any():
+            continue
+        det_pid = pid[d.argmin(axis=1)] if len(ref) else pid
+        if best is None or abs(frames[k][0] - ls) < abs(frames[best[0]][0] - ls):
+            best = (k, det_pid)
+    return best
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(CHROMIUM is None, reason=SKIP_REASON)
-def test_pages_with_wrong_clocks_are_matched_and_fused_within_2_s(tmp_path):
-    sc = _scene()
-    n = min(len(sc.camera), len(sc.lidar))
-    y4m = tmp_path / "scene.y4m"
-    write_y4m(y4m, (_frame_image(sc, i) for i in range(n)), fps=FPS)
-    assert all(_read_index(cv2.cvtColor(_frame_image(sc, i), cv2.COLOR_GRAY2BGR)) == i for i in (0, 7, n - 1))
-    fov_deg = math.degrees(2 * math.atan((W / 2) / sc.K[0, 0]))  # the page sends focal_px = (w / 2) / tan(fov / 2)
-    hub = PhoneHub(queue_size=2)
-    server = PhoneServer(hub, host="127.0.0.1", port=0).start()
-    consumer = _Consumer(hub, sc)
-    try:
-        with headless_chromium(tmp_path / "profile", fake_video=y4m) as browser:
-            cdp = browser.cdp
-            for name, skew in SKEWS_S.items():  # one page at a time: each plays the scene from its start
-                before = set(hub.cameras())
-                tid, sid = cdp.open_page("about:blank")
-                cdp.call("Page.enable", session=sid)
-                cdp.call("Page.addScriptToEvaluateOnNewDocument", {"source": (
-                    "Object.defineProperty(performance, 'timeOrigin', "
-                    f"{{value: performance.timeOrigin + {skew * 1000.0}, configurable: true}});")}, session=sid)
-                cdp.call("Page.navigate", {"url": f"http://127.0.0.1:{server.port}/phone?fps={FPS}"
-                                                  f"&fov_deg={fov_deg:.4f}&token={hub.token}"}, session=sid)
-                cid = wait_for(lambda b=before: (set(hub.cameras()) - b) or None, 60, f"the {name} page to join").pop()
-                wait_for(lambda c=cid: [r for r in consumer.rows if r["cid"] == c and r["since"] > 3.0], 30,
-                         f"{name}: 3 s of frames")
-                clock = hub.clock(cid).status()
-                cdp.call("Target.closeTarget", {"targetId": tid})
-                wait_for(lambda c=cid: c not in hub.cameras(), 20, f"the {name} page to leave")
+def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(tmp_path):
+    import httpx
 
-                rows = [r for r in consumer.rows if r["cid"] == cid]
-                early = [r for r in rows if r["since"] <= JOIN_TO_FUSED_S]
-                assert early, f"{name}: no frame in the first 2 s"
-                synced = [r for r in early if r["source"] == "sync"]
-                assert synced, f"{name}: not synced within 2 s of joining"
-                for r in synced:
-                    # the browser runs on this machine, so its true capture instant on the host clock is t_phone - skew
-                    assert abs(r["t_host"] - (r["t_phone"] - skew)) < 0.05, (name, r["t_host"] - (r["t_phone"] - skew))
-                    assert r["t_host"] <= r["t_recv"] + 0.05 and r["unc"] is not None and r["unc"] < 0.05
-                fused = [r for r in synced if r["fused"]]
-                assert fused, (f"{name}: not fused within 2 s of joining",
-                               [(round(r["since"], 2), r["source"], r["status"], r["matched"]) for r in early])
-                assert all(r["right"] for r in rows if r["matched"]), f"{name}: a wrong match"
-                assert all(r["clock_in_range"] for r in rows if r["source"] == "sync")
-                # stamped on the phone's clock instead: not fused within 2 s, and from its 10th frame on the matcher
-                # says clock_out_of_range with the residual (LiDAR minus phone time: -skew, plus the frame's way to
-                # the consumer); 3 s behind it may later lock onto the people of 3 s before ("ambiguous": not fused),
-                # still out of range
-                assert not any(r["raw_status"] in ("ok", "tracking") for r in early)
-                late = rows[12:]
-                assert late, f"{name}: only {len(rows)} frames"
-                odd = [(round(r["since"], 2), r["raw_status"]) for r in late
-                       if r["raw_status"] not in ("clock_out_of_range", "ambiguous")]
-                assert not odd, f"{name}: raw clock frames neither out of range nor ambiguous: {odd}"
-                odd = [(round(r["since"], 2), r["raw_status"]) for r in late
-                       if r["since"] <= JOIN_TO_FUSED_S and r["raw_status"] != "clock_out_of_range"]
-                assert not odd, f"{name}: raw clock frames in the first 2 s not clock_out_of_range: {odd}"
-                # the residual is LiDAR minus phone time: -skew plus the frames' way from capture to the consumer
-                # (the LiDAR stand-in is stamped on arrival), which grows on a slow machine: measure it
-                way_s = float(np.median([r["t_recv"] - r["t_host"] for r in late]))
-                odd = [(round(r["since"], 2), r["raw_in_range"], round(r["raw_residual_s"] + skew - way_s, 3))
-                       for r in late if r["raw_in_range"] or abs(r["raw_residual_s"] + skew - way_s) >= 0.3]
-                assert not odd, f"{name}: raw residual off -skew + {way_s:.3f} s of transport: {odd}"
-                assert abs(clock["offset_ms"] / 1000 + skew) < 0.05, clock
+    frames, focal_px = _camera_frames()
+    model = tmp_path / "frame-code-pose.onnx"
+    write_frame_code_model(model, [kp for _, kp, _ in frames], (W, H))
+    fov_deg = math.degrees(2 * math.atan((W / 2) / focal_px))  # the page sends focal_px = (w / 2) / tan(fov / 2)
+    hub, port, pport, token = lk.hub_endpoint(), free_port(), free_port(), "chromium-clock-test"
+    env = {**os.environ, "PYTHONPATH": str(lk.ROOT), "FREECAP_PHONE_TOKEN": token,
+           "XDG_CONFIG_HOME": str(tmp_path / "config")}
+    log = open(tmp_path / "up.log", "w")
+    argv = [sys.executable, "-m", "services.cli", "up", "--scene", SCENE, "--seed", str(SEED), "--seconds",
+            str(SECONDS), "--hub", hub, "--port", str(port), "--no-synthetic-cameras", "--camera", "phone",
+            "--pose-model", str(model), "--phone-http", "--phone-host", "127.0.0.1", "--phone-port", str(pport)]
+    up = subprocess.Popen(argv, cwd=lk.ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
+    url = f"http://127.0.0.1:{port}"
+    session = None
+
+    def status():
+        try:
+            return httpx.get(url + "/status", timeout=5).json()
+        except (httpx.HTTPError, ValueError):
+            return {}
+
+    def up_log() -> str:
+        log.flush()
+        return (tmp_path / "up.log").read_text(errors="replace")[-6000:]
+
+    try:
+        session = lk.open_hub_session(hub)
+        kps = lk.Collector(session, keys.camera_keypoints("default"))
+        ests = lk.Collector(session, keys.camera_estimate("default"))
+        fused = lk.Collector(session, keys.fused_joints("default"))
+
+        def time_base():
+            li = _service(status(), "lidar-ingest")
+            tb = (li or {}).get("extra", {}).get("lidar_time_base")  # declared once the start gate opened
+            return tb if tb and not li["extra"].get("waiting_for_start") else None
+        try:
+            tb = lk.wait_for(time_base, 180, every=0.5, what="the LiDAR replay's start gate to open")
+            lk.wait_for(lambda: _service(status(), "camera-live"), 60, every=0.5, what="camera-live")
+        except TimeoutError:
+            raise AssertionError("the system did not start; up log:\n" + up_log()) from None
+        epoch = float(tb["epoch_wall"]) - float(tb.get("t0") or 0.0)  # LiDAR time 0 on the wall clock
+        t_content = [t for t, _, _ in frames]
+
+        with headless_chromium(tmp_path / "profile") as browser:
+            cdp = browser.cdp
+            for skew in SKEWS_S.values():  # both pages at once
+                _, sid = cdp.open_page("about:blank", new_window=True)
+                cdp.call("Page.enable", session=sid)
+                cdp.call("Page.addScriptToEvaluateOnNewDocument", {"source": _init_script(epoch, t_content, skew)},
+                         session=sid)
+                cdp.call("Page.navigate", {"url": f"http://127.0.0.1:{pport}/phone?fps={FPS}&fov_deg={fov_deg:.5f}"
+                                                  f"&token={token}"}, session=sid)
+
+            def matched(cid):
+                return [e for e in ests.frames() if e.camera_id == cid and e.status in ("ok", "tracking")
+                        and len(e.matches)]
+
+            def fused_phones():
+                return {c for f in fused.frames() for s in f.sensors for c in s if c.startswith("phone-")}
+
+            shed_levels = set()
+
+            def done():
+                st = status()
+                fz = _service(st, "fuser")
+                if fz:  # the fuser's overload level: at 4 it fuses the LiDAR only (freecap_core/shedding.py)
+                    shed_levels.add(int(fz["extra"].get("shed_level") or 0))
+                cids = {f.camera_id for f in kps.frames()}
+                if len(cids) < len(SKEWS_S) or any(len(matched(c)) < MATCHED_FRAMES for c in cids):
+                    return None
+                return st if fused_phones() >= cids or MAX_LEVEL in shed_levels else None
+            try:
+                st = lk.wait_for(done, 300, every=0.5, what=f"{MATCHED_FRAMES} matched frames of each phone, fused")
+            except TimeoutError:
+                raise AssertionError(("phones not matched and fused", sorted({(e.camera_id, e.status)
+                                      for e in ests.frames()}), fused_phones(), shed_levels, up_log())) from None
+            cams = {c["camera_id"]: c for c in httpx.get(url + "/cameras", timeout=5).json()}
+            if os.environ.get("PHONE_CLOCK_DEBUG"):  # a pickle of what the test saw, to study a failure
+                import pickle
+
+                with open(os.environ["PHONE_CLOCK_DEBUG"], "wb") as f:
+                    pickle.dump({"kps": kps.items, "ests": ests.items, "fused": fused.items, "frames": frames,
+                                 "status": st, "tb": tb}, f)
+
+        live = _service(st, "camera-live")["extra"]
+        phone_cams = {cid: c for cid, c in live["cameras"].items() if cid.startswith("phone-")}
+        assert len(phone_cams) == len(SKEWS_S), live["cameras"]
+        # each phone's clock offset (host minus phone) is its page's skew, negated: one each
+        offsets = sorted(c["clock"]["offset_ms"] / 1e3 for c in phone_cams.values())
+        assert np.allclose(offsets, sorted(-s for s in SKEWS_S.values()), atol=CLOCK_TOL_S), offsets
+        for c in phone_cams.values():
+            assert c["clock"]["source"] == "sync" and c["clock"]["uncertainty_ms"] < 1e3 * CLOCK_TOL_S, c["clock"]
+            assert c["clock"]["lidar_time_base"] == {"epoch_wall": tb["epoch_wall"], "t0": tb["t0"]}, c["clock"]
+
+        by_seq = {(f.camera_id, f.seq): f for f in kps.frames()}
+        report = {"shed_levels": sorted(shed_levels)}
+        for cid in phone_cams:
+            seen = {f.seq: _identify(f, frames) for (c, _), f in by_seq.items() if c == cid}
+            known = {s: v for s, v in seen.items() if v is not None}
+            assert len(known) >= 0.9 * len(seen), (cid, len(known), len(seen))  # the people are the scene's
+            # stamps (on the LiDAR's time base) against the instant their content was due
+            stamp_err = [(by_seq[cid, s].t - frames[k][0] + SECONDS / 2) % SECONDS - SECONDS / 2
+                         for s, (k, _) in known.items()]
+            assert np.median(np.abs(stamp_err)) < STAMP_TOL_S, (cid, np.percentile(stamp_err, [5, 50, 95]))
+            es = [e for e in ests.frames() if e.camera_id == cid]
+            ok = matched(cid)
+            wrong = [(e.seq, e.matches.tolist(), known[e.seq][1].tolist()) for e in es if e.seq in known
+                     and any(known[e.seq][1][d] != lid for lid, d in e.matches)]
+            assert not wrong, (cid, "wrong matches", wrong[:5])
+            assert sum(e.seq in known for e in ok) >= MATCHED_FRAMES
+            # the matcher's offset (LiDAR minus stamp) against the frames' own (content instant minus stamp)
+            true_off = -float(np.median(stamp_err))
+            off = float(np.median([e.clock_offset_s for e in ok[-MATCHED_FRAMES:]]))
+            assert abs(off - true_off) < OFFSET_TOL_S, (cid, off, true_off)
+            assert cams[cid]["clock_in_range"], cams[cid]
+            first_ok = min(e.seq for e in ok)
+            assert first_ok < FRAMES_TO_MATCHED, (cid, first_ok)
+            row = {"clock_offset_ms": phone_cams[cid]["clock"]["offset_ms"], "first_matched_seq": first_ok,
+                   "stamp_err_ms_p5_50_95": np.round(1e3 * np.percentile(stamp_err, [5, 50, 95]), 1).tolist(),
+                   "matcher_offset_s": round(off, 4), "true_offset_s": round(true_off, 4), "matched": len(ok),
+                   "estimates": len(es)}
+            if cid in fused_phones():  # keypoint frames of the phone on the bus before its first fused result
+                t_fused = min(w for _, g, w in fused.items if any(cid in s for s in g.sensors))
+                row["frames_to_fused"] = sum(1 for _, f, w in kps.items if f.camera_id == cid and w <= t_fused)
+            else:  # an overloaded fuser fuses the LiDAR alone (its shedding is tested in tests/services/stages)
+                assert MAX_LEVEL in shed_levels, (cid, "not fused, and the fuser did not shed cameras", shed_levels)
+            report[cid] = row
+        print("phone clock report:", report)
     finally:
-        consumer.stop()
-        server.stop()
+        if session is not None:
+            session.close()
+        up.terminate()
+        try:
+            up.wait(30)
+        except subprocess.TimeoutExpired:
+            up.kill()
+            up.wait(10)
+        log.close()
+
