@@ -129,7 +129,7 @@ class ClockSync:
 def sync_reply(msg: dict, t1: float, t2: float) -> dict | None:
     """The server's answer to a ``sync`` message (None if it is not one with a numeric t0)."""
     t0 = msg.get("t0")
-    if msg.get("type") != "sync" or not isinstance(t0, int | float):
+    if msg.get("type") != "sync" or not isinstance(t0, int | float) or isinstance(t0, bool) or not np.isfinite(t0):
         return None
     return {"type": "sync", "t0": t0, "t1": t1, "t2": t2}
 

@@ -62,6 +62,9 @@ MAX_PIXELS = 3840 * 2160
 REFUSED_CODE = 4403
 #: Close code for a phone beyond ``max_phones`` / a client throttled after wrong tokens.
 FULL_CODE, THROTTLED_CODE = 4409, 4429
+#: Oldest plausible capture time of a frame on arrival, s: the page keeps at most two frames in flight, so a
+#: synced stamp this much before its arrival means the phone's clock jumped (or a bogus ``t``).
+MAX_FRAME_AGE_S = 5.0
 #: ``hello`` fields kept (longer strings are cut).
 MAX_HELLO_STR = 256
 
@@ -192,7 +195,7 @@ class PhoneHub:
         self._clocks: dict[str, ClockSync] = {}
         self._next = 1
         self._version = 0
-        self._counts = {"refused": 0, "bad_frames": 0, "joined": 0, "left": 0, "full": 0}
+        self._counts = {"refused": 0, "bad_frames": 0, "bad_clock": 0, "joined": 0, "left": 0, "full": 0}
 
     # ------------------------------------------------------------------ access control
     def check_token(self, token: str | None) -> bool:
@@ -206,6 +209,12 @@ class PhoneHub:
     def count_bad_frame(self) -> None:
         with self._cond:
             self._counts["bad_frames"] += 1
+
+    def count_bad_clock(self) -> None:
+        """A clock message dropped: not JSON, a ``sync`` without a finite ``t0``, a ``sync_result`` without four
+        finite times, or a sample :meth:`ClockSync.add_sample` refused (NaN, negative or > 1 s round trip)."""
+        with self._cond:
+            self._counts["bad_clock"] += 1
 
     # ------------------------------------------------------------------ membership
     def join(self, client_id: str | None = None, info: dict | None = None) -> str | None:
@@ -307,7 +316,7 @@ class PhoneHub:
             return int(self._info.get(camera_id, {}).get("dropped", 0))
 
     def stats(self) -> dict:
-        """For ``/status``: counts (refused, bad_frames, joined, left) and each connected phone's
+        """For ``/status``: counts (refused, bad_frames, bad_clock, joined, left, full) and each connected phone's
         frames, drops, last capture time, resolution, focal length and people count. No token."""
         with self._cond:
             phones = {cid: {**self._info[cid], "people": self._people.get(cid), "queued": len(q)}
@@ -413,6 +422,7 @@ class PhoneSource:
         self.last_frame: PhoneFrame | None = None
         self.clock_source, self.uncertainty_s = "arrival", None
         self.time_base: tuple[float, float] | None = None  # (epoch_wall, t0) applied to the latest frame
+        self.implausible_stamps = 0  # synced stamps after the arrival or > MAX_FRAME_AGE_S before it: on arrival
 
     def frames(self) -> Iterator[tuple[float, np.ndarray]]:
         while not self._stop.is_set():
@@ -431,9 +441,15 @@ class PhoneSource:
             yield self.lidar_time(self.host_time(fr)), img, self.uncertainty_s
 
     def host_time(self, fr: PhoneFrame) -> float:
-        """The frame's capture time on the host clock (arrival time before the clock is synced)."""
+        """The frame's capture time on the host clock: its synced stamp, else its arrival time -- before the
+        clock is synced, and for a stamp that cannot be its capture time (after its arrival + 50 ms, or more
+        than :data:`MAX_FRAME_AGE_S` before it: the phone's clock jumped since the last exchange, or the frame
+        says an absurd ``t``), counted in ``implausible_stamps``."""
         stamped = self.hub.clock(self.camera_id).to_host(fr.t)
-        if stamped is None or stamped[0] > fr.received_t + 0.05:  # never after its arrival (+ 50 ms slack)
+        if stamped is not None and not fr.received_t - MAX_FRAME_AGE_S <= stamped[0] <= fr.received_t + 0.05:
+            self.implausible_stamps += 1
+            stamped = None
+        if stamped is None:
             self.clock_source, self.uncertainty_s = "arrival", None
             return fr.received_t
         self.clock_source, self.uncertainty_s = "sync", stamped[1]
@@ -449,6 +465,7 @@ class PhoneSource:
         st = self.hub.stats()["phones"].get(self.camera_id)
         return {"camera_id": self.camera_id, "kind": "phone", "state": "ok" if st else "ended",
                 "frames": self.frames_read, "skipped": self.skipped, "dropped": (st or {}).get("dropped", 0),
+                "implausible_stamps": self.implausible_stamps,
                 "clock": {**self.hub.clock(self.camera_id).status(), "source": self.clock_source,
                           "lidar_time_base": None if self.time_base is None else
                           {"epoch_wall": self.time_base[0], "t0": self.time_base[1]}}}
@@ -495,6 +512,6 @@ def lan_base_url(port: int, scheme: str = "https") -> str:
     return f"{scheme}://{ip}:{port}"
 
 
-__all__ = ["PhoneHub", "PhoneFrame", "PhoneSource", "TokenThrottle", "parse_frame_message", "encode_frame_message",
+__all__ = ["MAX_FRAME_AGE_S", "PhoneHub", "PhoneFrame", "PhoneSource", "TokenThrottle", "parse_frame_message", "encode_frame_message",
            "jpeg_dimensions", "clean_hello", "qr_matrix", "qr_terminal", "lan_base_url", "MAX_FRAME_BYTES",
            "MAX_SIDE_PX", "MAX_PIXELS", "REFUSED_CODE", "FULL_CODE", "THROTTLED_CODE"]

@@ -141,17 +141,19 @@ async def _clock_message(websocket: WebSocket, hub: PhoneHub, cam: str, text: st
     try:
         m = json.loads(text or "")
     except ValueError:
+        hub.count_bad_clock()
         return
-    if not isinstance(m, dict):
-        return
+    kind = m.get("type") if isinstance(m, dict) else None
+    if kind not in ("sync", "sync_result"):
+        return  # a keep-alive or a message of a newer page: ignored
     reply = sync_reply(m, t1, time.time())
     if reply is not None:
         reply["t2"] = time.time()
         await websocket.send_json(reply)
         return
     sample = sync_result(m)
-    if sample is not None:
-        hub.clock(cam).add_sample(*sample)
+    if sample is None or not hub.clock(cam).add_sample(*sample):
+        hub.count_bad_clock()  # a sync without a finite t0, a result without 4 finite times, an implausible sample
 
 
 class _suppress:

@@ -302,3 +302,78 @@ def test_phone_page_rejoins_by_itself_after_a_server_restart(tmp_path):
         for s in (server, server2):
             if s is not None:
                 s.stop()
+
+
+def test_malformed_frames_and_clock_messages_are_counted_drops_and_the_phone_stays():
+    """Bad input on the phone path is dropped and counted, never fatal: frame headers with NaN, infinite or
+    absurd fields, and clock messages that are not JSON, lack finite times or give an implausible sample."""
+    hub = PhoneHub(token="tok")
+    client = TestClient(make_phone_app(hub))
+    jpg = _jpeg(np.full((48, 64, 3), 128, np.uint8))
+
+    def frame(**hdr):
+        h = json.dumps({"seq": 0, "t": 10.0, "width": 64, "height": 48, **hdr}).encode()
+        return len(h).to_bytes(4, "little") + h + jpg
+
+    bad_frames = [frame(t=float("nan")), frame(t=float("inf")), frame(t="soon"), frame(width=0), frame(height=-48),
+                  frame(width=65), frame(seq=None), b"\x01\x00", (5000).to_bytes(4, "little") + b"{}"]
+    bad_clock = ["not json", '{"type": "sync", "t0": NaN}', '{"type": "sync", "t0": "now"}',
+                 '{"type": "sync", "t0": true}', '{"type": "sync_result", "t0": 1.0}',
+                 '{"type": "sync_result", "t0": NaN, "t1": 1, "t2": 1, "t3": 1}',
+                 '{"type": "sync_result", "t0": 0, "t1": 1, "t2": 1, "t3": 9}',      # a 9 s round trip
+                 '{"type": "sync_result", "t0": 0, "t1": 2, "t2": 1, "t3": 3}']      # replied before it received
+    with client.websocket_connect("/phone/ws?token=tok") as ws:
+        ws.send_text(json.dumps({"type": "hello", "client_id": "c1", "width": 64, "height": 48}))
+        assert ws.receive_json()["camera_id"] == "phone-1"
+        for msg in bad_frames:
+            ws.send_bytes(msg)
+        for text in bad_clock:
+            ws.send_text(text)
+        ws.send_text('{"type": "keepalive"}')                  # neither a frame nor a clock message: ignored
+        ws.send_text('{"type": "sync", "t0": 5.0}')            # still answered
+        assert ws.receive_json()["type"] == "sync"
+        ws.send_bytes(frame(seq=3, t=10.5, focal_px=float("nan")))  # a NaN focal length: unknown, the frame kept
+        assert ws.receive_json()["seq"] == 3
+        assert hub.get("phone-1", 1.0).focal_px is None
+        st = hub.stats()
+    assert st["bad_frames"] == len(bad_frames) and st["bad_clock"] == len(bad_clock), st
+    assert hub.clock("phone-1").samples == 0 and not hub.clock("phone-1").synced
+
+
+def test_a_stamp_that_cannot_be_the_capture_time_is_stamped_on_arrival_and_counted():
+    hub = PhoneHub(token="t", queue_size=8)
+    cid = hub.join()
+    now = time.time()
+    for k in range(4):  # a synced clock: the phone is 100 s behind the host, 2 ms round trips
+        hub.clock(cid).add_sample(now - 100 + 0.01 * k, now + 0.01 * k + 0.001, now + 0.01 * k + 0.001,
+                                  now - 100 + 0.01 * k + 0.002)
+    jpg = _jpeg(np.zeros((8, 8, 3), np.uint8))
+    src = PhoneSource(hub, cid)
+    stamps = {"good": now - 100, "future": now - 100 + 60.0, "past": now - 100 - 3600.0, "absurd": 1e300}
+    got = {}
+    for name, t in stamps.items():
+        fr = parse_frame_message(cid, encode_frame_message(seq=0, t=t, jpeg=jpg, width=8, height=8), received_t=now + 0.03)
+        got[name] = (src.host_time(fr), src.clock_source)
+    assert abs(got["good"][0] - now) < 0.01 and got["good"][1] == "sync"
+    for name in ("future", "past", "absurd"):  # after arrival, an hour before it, 1e300 s: on arrival
+        assert got[name] == (now + 0.03, "arrival"), (name, got[name])
+    assert src.implausible_stamps == 3 and src.status()["implausible_stamps"] == 3
+
+
+def test_phone_stamps_go_onto_the_lidar_time_base_once_it_is_declared():
+    """A LiDAR replayed from LiDAR time 0 at wall time epoch_wall: a phone frame at host time h is at LiDAR
+    time h - epoch_wall + t0 (services/bus/service.py LIDAR_TIME_BASE); before any is declared, host time."""
+    hub = PhoneHub(token="t", queue_size=8)
+    cid = hub.join()
+    base = {"tb": None}
+    src = PhoneSource(hub, cid, poll_s=0.05, lidar_time_base=lambda: base["tb"])
+    jpg = _jpeg(np.zeros((8, 8, 3), np.uint8))
+    for seq in range(2):
+        hub.put(parse_frame_message(cid, encode_frame_message(seq=seq, t=0.0, jpeg=jpg, width=8, height=8),
+                                    received_t=1000.0 + seq))
+    frames = src.frames()
+    assert next(frames)[0] == 1000.0 and src.status()["clock"]["lidar_time_base"] is None  # not declared yet
+    base["tb"] = (990.0, 2.0)
+    assert next(frames)[0] == 1001.0 - 990.0 + 2.0
+    assert src.status()["clock"]["lidar_time_base"] == {"epoch_wall": 990.0, "t0": 2.0}
+    hub.leave(cid)
