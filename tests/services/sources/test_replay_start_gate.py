@@ -56,6 +56,8 @@ def test_ingestors_started_apart_start_together_from_the_first_frame(tmp_path):
     try:
         # the camera ingestor starts after the LiDAR one is already up and waiting: nothing is published yet
         wait_for_gate_waiters(s, "default", gate.path, {"lidar-ingest": 1}, timeout_s=120)
+        st = lk.latest_status(s, "default", "lidar-ingest")  # waiting: its epoch is not known, so no time base
+        assert st["waiting_for_start"] and st["lidar_time_base"] is None, st
         procs.append(lk.Proc(["camera-ingest", *src], name="cams", logdir=tmp_path))
         epoch = gate.open(s, instances={"lidar-ingest": 1, "camera-ingest": 1})
         assert len(lidar) == 0 and len(cams) == 0
