@@ -207,12 +207,6 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
                 raise AssertionError(("phones not matched and fused", sorted({(e.camera_id, e.status)
                                       for e in ests.frames()}), fused_phones(), shed_levels, up_log())) from None
             cams = {c["camera_id"]: c for c in httpx.get(url + "/cameras", timeout=5).json()}
-            if os.environ.get("PHONE_CLOCK_DEBUG"):  # a pickle of what the test saw, to study a failure
-                import pickle
-
-                with open(os.environ["PHONE_CLOCK_DEBUG"], "wb") as f:
-                    pickle.dump({"kps": kps.items, "ests": ests.items, "fused": fused.items, "frames": frames,
-                                 "status": st, "tb": tb}, f)
 
         live = _service(st, "camera-live")["extra"]
         phone_cams = {cid: c for cid, c in live["cameras"].items() if cid.startswith("phone-")}
