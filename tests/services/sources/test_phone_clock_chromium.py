@@ -1,26 +1,27 @@
-"""Real Chromium phone pages whose clocks are 5 s ahead and 3 s behind join a live ``freecap up`` and are matched.
+"""Real Chromium phone pages whose clocks are 5 s ahead and 3 s behind join the live system and are matched.
 
-The whole live system runs as real processes on a real Zenoh session on loopback (``freecap up --scene
-mixed5 --no-synthetic-cameras --camera phone``): the LiDAR ingestor replays the synthetic scene from the
-supervisor's start gate, the camera ingestor serves the project's phone page and WebSocket, and the
-matcher, fuser, solver and gateway are their own processes. Two pages in headless Chromium join it, each
-with its clock (``performance.timeOrigin``) moved by an init script over the DevTools protocol before the
-page loads: +5 s and -3 s, beyond the matcher's +-0.3 s offset search.
+The live system runs as real processes on a real Zenoh session on loopback: the LiDAR ingestor replays the
+synthetic scene ``mixed5`` from a start gate (tests/services/livekit.py ``StartGate``), the camera ingestor
+(``camera-ingest --camera phone``, service ``camera-live``) serves the project's phone page and WebSocket,
+and the matcher, fuser and solver are their own processes. Two pages in headless Chromium join it, each with
+its clock (``performance.timeOrigin``) moved by an init script over the DevTools protocol before the page
+loads: +5 s and -3 s, far beyond the matcher's +-0.3 s offset search.
 
 Each page's camera films the scene: the init script hands the page (in place of ``getUserMedia``'s camera) a
 canvas stream that shows, at each instant, the frame of the scene's static camera ``cam0`` that is due at
-that instant of the LiDAR's replay (read from the LiDAR ingestor's declared time base, on this machine's
-clock, which the page's skew does not touch), as a bar code of its index (tests/fixtures/frame_code_pose.py).
-The camera ingestor runs a stand-in pose model (``--pose-model``) that reads the code and returns that frame's
-2D people, so the matcher sees the scene's own detections. Everything else is the shipped pipeline: the
-page's clock exchange and capture stamps, the ingestor's host-clock stamping and its move onto the LiDAR's
-time base, the matcher's search, the fuser.
+that instant of the LiDAR's replay (from the gate's epoch, on this machine's clock, which the page's skew does
+not touch), as a bar code of its index (tests/fixtures/frame_code_pose.py). The camera ingestor runs a
+stand-in pose model (``--pose-model``) that reads the code and returns that frame's 2D people, so the matcher
+sees the scene's own detections. Everything else is the shipped pipeline: the page's clock exchange and
+capture stamps, the ingestor's host-clock stamping and its move onto the LiDAR's declared time base, the
+matcher's search, the fuser, the solver.
 
-Asserted from outside (the gateway's REST and the bus): each phone's clock offset estimate within 50 ms of its
-true skew; its frames stamped within 0.1 s of the instant their content was due; matched to the right
-people (every match of every estimate); the matcher's clock offset within 0.1 s of the frames' true offset;
-fused with the LiDAR. Conditions are waited for, never timed. Slow (start-up of the system and the browser).
-No data download; needs Debian's Chromium (``apt-get install -y chromium``), skipped with that reason
+Asserted from outside (the bus: keypoint frames, estimates, fused joints, SMPL results, the camera ingestor's
+status): each phone's clock offset estimate within 50 ms of its true skew; its frames stamped within 0.1 s of
+the instant their content was due; matched to the right people (every match of every estimate) within its
+first 30 frames; the matcher's clock offset within 0.1 s of the frames' true offset; fused with the LiDAR and
+solved. Conditions are waited for, never timed. Slow (start-up of five services and the browser: about a
+minute). No data download; needs Debian's Chromium (``apt-get install -y chromium``), skipped with that reason
 otherwise.
 """
 
@@ -28,8 +29,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -42,7 +41,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import livekit as lk  # noqa: E402
 
 from freecap_core.frames import CameraKeypoints  # noqa: E402
-from freecap_core.shedding import MAX_LEVEL  # noqa: E402
 from services.bus import keys  # noqa: E402
 from services.bus.session import free_port  # noqa: E402
 
@@ -101,76 +99,62 @@ def _init_script(epoch: float, t_content: list[float], skew_s: float) -> str:
 }})();"""
 
 
-def _service(status: dict, name: str) -> dict | None:
-    alive = [s for s in status.get("services", []) if s["name"] == name and s["alive"]]
-    return alive[0] if alive else None
-
-
 def _identify(kp: CameraKeypoints, frames):
-    """(frame index, true person id per detection) of a published phone keypoint frame: the scene frame
-    whose people it carries (searched around its stamp), or None."""
+    """(frame index, true person id of each detection) of a published phone keypoint frame: the scene frame
+    within 1 s of its stamp whose people it carries (each detection within 0.5 px of one of them), or None."""
     ls = kp.t % SECONDS
     k0 = int(np.searchsorted([f[0] for f in frames], ls))
-    best = None
-    for k in range(max(0, k0 - 30), min(len(frames), k0 + 30)):
+    a = np.asarray(kp.keypoints)[:, None]                                   # (D, 1, 17, 2) px
+    for k in sorted(range(max(0, k0 - 30), min(len(frames), k0 + 30)), key=lambda k: abs(frames[k][0] - ls)):
         ref, pid = frames[k][1], frames[k][2]
-        if len(ref) != kp.num_detections:
+        if len(ref) != kp.num_detections or not len(ref):
             continue
-        d = np.nanmax(np.abs(np.asarray(kp.keypoints)[:, None] - ref[None]), axis=(2, 3)) if len(ref) else np.zeros((0, 0))
-        if len(ref) and (d.min(axis=1) > 0.5).any():
-            continue
-        det_pid = pid[d.argmin(axis=1)] if len(ref) else pid
-        if best is None or abs(frames[k][0] - ls) < abs(frames[best[0]][0] - ls):
-            best = (k, det_pid)
-    return best
+        diff = np.abs(a - ref[None])                                        # (D, D, 17, 2); NaN: unseen
+        both_unseen = np.isnan(a) & np.isnan(ref[None])
+        gap = np.where(both_unseen, 0.0, np.where(np.isnan(diff), np.inf, diff)).max(axis=(2, 3))
+        if (gap.min(axis=1) <= 0.5).all():
+            return k, pid[gap.argmin(axis=1)]
+    return None
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(CHROMIUM is None, reason=SKIP_REASON)
 def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(tmp_path):
-    import httpx
 
     frames, focal_px = _camera_frames()
     model = tmp_path / "frame-code-pose.onnx"
     write_frame_code_model(model, [kp for _, kp, _ in frames], (W, H))
     fov_deg = math.degrees(2 * math.atan((W / 2) / focal_px))  # the page sends focal_px = (w / 2) / tan(fov / 2)
-    hub, port, pport, token = lk.hub_endpoint(), free_port(), free_port(), "chromium-clock-test"
-    env = {**os.environ, "PYTHONPATH": str(lk.ROOT), "FREECAP_PHONE_TOKEN": token,
-           "XDG_CONFIG_HOME": str(tmp_path / "config")}
-    log = open(tmp_path / "up.log", "w")
-    argv = [sys.executable, "-m", "services.cli", "up", "--scene", SCENE, "--seed", str(SEED), "--seconds",
-            str(SECONDS), "--hub", hub, "--port", str(port), "--no-synthetic-cameras", "--camera", "phone",
-            "--pose-model", str(model), "--phone-http", "--phone-host", "127.0.0.1", "--phone-port", str(pport)]
-    up = subprocess.Popen(argv, cwd=lk.ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
-    url = f"http://127.0.0.1:{port}"
-    session = None
+    hub, pport, token = lk.hub_endpoint(), free_port(), "chromium-clock-test"
+    env = {"FREECAP_PHONE_TOKEN": token, "XDG_CONFIG_HOME": str(tmp_path / "config")}
+    session = lk.open_hub_session(hub)  # the test's session is the hub the services join
+    gate = lk.StartGate(tmp_path)
+    kps = lk.Collector(session, keys.camera_keypoints("default"))
+    ests = lk.Collector(session, keys.camera_estimate("default"))
+    fused = lk.Collector(session, keys.fused_joints("default"))
+    results = lk.Collector(session, keys.smpl_results("default"))
+    bus = ["--hub", hub]
+    procs = [
+        lk.Proc(["lidar-ingest", *bus, "--scene", SCENE, "--seed", str(SEED), "--seconds", str(SECONDS), "--loop",
+                 *gate.argv], name="lidar-ingest", logdir=tmp_path),
+        lk.Proc(["camera-ingest", *bus, "--camera", "phone", "--pose-model", str(model), "--phone-http",
+                 "--phone-host", "127.0.0.1", "--phone-port", str(pport)], name="camera-live", logdir=tmp_path, env=env),
+        lk.Proc(["matcher", *bus], name="matcher", logdir=tmp_path),
+        # no load shedding, so that whether the phones reach fusion does not depend on this machine's load
+        # (the shedding itself: tests/services/stages/test_fuser.py)
+        lk.Proc(["fuser", *bus, "--no-shedding"], name="fuser", logdir=tmp_path),
+        lk.Proc(["solver", *bus], name="solver", logdir=tmp_path),
+    ]
 
-    def status():
-        try:
-            return httpx.get(url + "/status", timeout=5).json()
-        except (httpx.HTTPError, ValueError):
-            return {}
-
-    def up_log() -> str:
-        log.flush()
-        return (tmp_path / "up.log").read_text(errors="replace")[-6000:]
+    def logs() -> str:
+        return "\n".join(f"--- {p.name}\n{p.output()[-2000:]}" for p in procs)
 
     try:
-        session = lk.open_hub_session(hub)
-        kps = lk.Collector(session, keys.camera_keypoints("default"))
-        ests = lk.Collector(session, keys.camera_estimate("default"))
-        fused = lk.Collector(session, keys.fused_joints("default"))
-
-        def time_base():
-            li = _service(status(), "lidar-ingest")
-            tb = (li or {}).get("extra", {}).get("lidar_time_base")  # declared once the start gate opened
-            return tb if tb and not li["extra"].get("waiting_for_start") else None
         try:
-            tb = lk.wait_for(time_base, 180, every=0.5, what="the LiDAR replay's start gate to open")
-            lk.wait_for(lambda: _service(status(), "camera-live"), 60, every=0.5, what="camera-live")
+            lk.wait_services(session, "default", ["camera-live", "matcher", "fuser", "solver"], timeout=180)
+            epoch = gate.open(session, instances={"lidar-ingest": 1})  # wall s of LiDAR time 0 (t0 = 0: a scene)
         except TimeoutError:
-            raise AssertionError("the system did not start; up log:\n" + up_log()) from None
-        epoch = float(tb["epoch_wall"]) - float(tb.get("t0") or 0.0)  # LiDAR time 0 on the wall clock
+            raise AssertionError("the services did not start:\n" + logs()) from None
         t_content = [t for t, _, _ in frames]
 
         with headless_chromium(tmp_path / "profile") as browser:
@@ -190,25 +174,22 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
             def fused_phones():
                 return {c for f in fused.frames() for s in f.sensors for c in s if c.startswith("phone-")}
 
-            shed_levels = set()
+            def solved_phones():
+                return {c for r in results.frames() for p in r.persons for c in p.sensors if c.startswith("phone-")}
 
             def done():
-                st = status()
-                fz = _service(st, "fuser")
-                if fz:  # the fuser's overload level: at 4 it fuses the LiDAR only (freecap_core/shedding.py)
-                    shed_levels.add(int(fz["extra"].get("shed_level") or 0))
                 cids = {f.camera_id for f in kps.frames()}
                 if len(cids) < len(SKEWS_S) or any(len(matched(c)) < MATCHED_FRAMES for c in cids):
                     return None
-                return st if fused_phones() >= cids or MAX_LEVEL in shed_levels else None
+                return fused_phones() >= cids and solved_phones() >= cids
             try:
-                st = lk.wait_for(done, 300, every=0.5, what=f"{MATCHED_FRAMES} matched frames of each phone, fused")
+                lk.wait_for(done, 300, every=0.5, what=f"{MATCHED_FRAMES} matched frames of each phone, fused, solved")
             except TimeoutError:
-                raise AssertionError(("phones not matched and fused", sorted({(e.camera_id, e.status)
-                                      for e in ests.frames()}), fused_phones(), shed_levels, up_log())) from None
-            cams = {c["camera_id"]: c for c in httpx.get(url + "/cameras", timeout=5).json()}
+                raise AssertionError(("phones not matched, fused and solved", sorted({(e.camera_id, e.status)
+                                      for e in ests.frames()}), fused_phones(), solved_phones(), logs())) from None
+            st = lk.latest_status(session, "default", "camera-live")
 
-        live = _service(st, "camera-live")["extra"]
+        live = st  # its status map: service counters and status_extra (cameras, phone)
         phone_cams = {cid: c for cid, c in live["cameras"].items() if cid.startswith("phone-")}
         assert len(phone_cams) == len(SKEWS_S), live["cameras"]
         # each phone's clock offset (host minus phone) is its page's skew, negated: one each
@@ -216,10 +197,10 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
         assert np.allclose(offsets, sorted(-s for s in SKEWS_S.values()), atol=CLOCK_TOL_S), offsets
         for c in phone_cams.values():
             assert c["clock"]["source"] == "sync" and c["clock"]["uncertainty_ms"] < 1e3 * CLOCK_TOL_S, c["clock"]
-            assert c["clock"]["lidar_time_base"] == {"epoch_wall": tb["epoch_wall"], "t0": tb["t0"]}, c["clock"]
+            assert c["clock"]["lidar_time_base"] == {"epoch_wall": epoch, "t0": 0.0}, c["clock"]
 
         by_seq = {(f.camera_id, f.seq): f for f in kps.frames()}
-        report = {"shed_levels": sorted(shed_levels)}
+        report = {}
         for cid in phone_cams:
             seen = {f.seq: _identify(f, frames) for (c, _), f in by_seq.items() if c == cid}
             known = {s: v for s, v in seen.items() if v is not None}
@@ -238,28 +219,19 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
             true_off = -float(np.median(stamp_err))
             off = float(np.median([e.clock_offset_s for e in ok[-MATCHED_FRAMES:]]))
             assert abs(off - true_off) < OFFSET_TOL_S, (cid, off, true_off)
-            assert cams[cid]["clock_in_range"], cams[cid]
+            assert all(e.clock_in_range for e in ok), cid
             first_ok = min(e.seq for e in ok)
             assert first_ok < FRAMES_TO_MATCHED, (cid, first_ok)
             row = {"clock_offset_ms": phone_cams[cid]["clock"]["offset_ms"], "first_matched_seq": first_ok,
                    "stamp_err_ms_p5_50_95": np.round(1e3 * np.percentile(stamp_err, [5, 50, 95]), 1).tolist(),
                    "matcher_offset_s": round(off, 4), "true_offset_s": round(true_off, 4), "matched": len(ok),
                    "estimates": len(es)}
-            if cid in fused_phones():  # keypoint frames of the phone on the bus before its first fused result
-                t_fused = min(w for _, g, w in fused.items if any(cid in s for s in g.sensors))
-                row["frames_to_fused"] = sum(1 for _, f, w in kps.items if f.camera_id == cid and w <= t_fused)
-            else:  # an overloaded fuser fuses the LiDAR alone (its shedding is tested in tests/services/stages)
-                assert MAX_LEVEL in shed_levels, (cid, "not fused, and the fuser did not shed cameras", shed_levels)
+            # keypoint frames of the phone on the bus before its first fused result
+            t_fused = min(w for _, g, w in fused.items if any(cid in s for s in g.sensors))
+            row["frames_to_fused"] = sum(1 for _, f, w in kps.items if f.camera_id == cid and w <= t_fused)
             report[cid] = row
         print("phone clock report:", report)
     finally:
-        if session is not None:
-            session.close()
-        up.terminate()
-        try:
-            up.wait(30)
-        except subprocess.TimeoutExpired:
-            up.kill()
-            up.wait(10)
-        log.close()
-
+        for p in procs:
+            p.stop()
+        session.close()
