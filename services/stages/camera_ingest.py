@@ -15,7 +15,9 @@ and the 2D tracker (:class:`freecap_core.pose2d.CameraPose2D`) on every image, k
 the capture time on the camera's own clock. ``phone`` serves the phone page over HTTPS (a self-signed certificate made once in the user's config
 directory, :mod:`services.sources.tls_cert`; ``--ssl-certfile``/``--ssl-keyfile`` override, ``--phone-http``
 serves plain HTTP; ``--phone-port``) and
-every phone that joins becomes a camera (docs/cameras.md).
+every phone that joins becomes a camera (docs/cameras.md), its frames stamped on the host clock through the
+page's clock exchange and moved onto the time base the LiDAR ingestor declares (``lidar_time_base``), so that
+phones join a replayed LiDAR as well as a live one.
 
 Anything else that publishes the same frames and token is a camera too (a phone: ``docs/bus.md``).
 """
