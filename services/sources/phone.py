@@ -512,6 +512,6 @@ def lan_base_url(port: int, scheme: str = "https") -> str:
     return f"{scheme}://{ip}:{port}"
 
 
-__all__ = ["MAX_FRAME_AGE_S", "PhoneHub", "PhoneFrame", "PhoneSource", "TokenThrottle", "parse_frame_message", "encode_frame_message",
-           "jpeg_dimensions", "clean_hello", "qr_matrix", "qr_terminal", "lan_base_url", "MAX_FRAME_BYTES",
+__all__ = ["MAX_FRAME_AGE_S", "PhoneHub", "PhoneFrame", "PhoneSource", "TokenThrottle", "parse_frame_message",
+           "encode_frame_message", "jpeg_dimensions", "clean_hello", "qr_matrix", "qr_terminal", "lan_base_url", "MAX_FRAME_BYTES",
            "MAX_SIDE_PX", "MAX_PIXELS", "REFUSED_CODE", "FULL_CODE", "THROTTLED_CODE"]
