@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fixtures.chromium import CHROMIUM, SKIP_REASON, headless_chromium
-from fixtures.frame_code_pose import CODE_JS, write_frame_code_model
+from fixtures.frame_code_pose import CODE_JS, draw_frame_code, write_frame_code_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import livekit as lk  # noqa: E402
@@ -120,6 +120,32 @@ def _identify(kp: CameraKeypoints, frames):
         if (gap.min(axis=1) <= 0.5).all():
             return k, pid[gap.argmin(axis=1)]
     return None
+
+
+def test_the_frame_code_stand_in_gives_the_scene_people_through_the_shipped_pipeline(tmp_path):
+    """The stand-in model behind ``--pose-model`` (MoveNet multipose + the default lightning refinement, as
+    ``camera-live`` runs it) returns the coded frame's people from a JPEG of the code, and no one without one."""
+    import cv2
+
+    from freecap_core.movenet import MoveNetConfig, MoveNetPose
+
+    frames, _ = _camera_frames()
+    model = tmp_path / "frame-code-pose.onnx"
+    write_frame_code_model(model, [kp for _, kp, _ in frames], (W, H))
+    pose = MoveNetPose(MoveNetConfig(multipose=str(model)))
+
+    def people(img):
+        jpg = cv2.imdecode(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 75])[1], cv2.IMREAD_COLOR)
+        return pose.process(jpg).keypoints
+
+    for k in (0, 1, 417, len(frames) - 1):
+        got, ref = people(draw_frame_code(k, (W, H))), frames[k][1]
+        assert got.shape == ref.shape
+        np.testing.assert_allclose(got, ref, atol=1e-3)  # float32 table; the refinement kept none of its own
+    assert len(people(draw_frame_code(None, (W, H)))) == 0
+    broken = draw_frame_code(5, (W, H))
+    broken[-20:, :20] = 235 - broken[-20:, :20] + 16  # bit 0 flipped: it no longer complements bit 12
+    assert len(people(broken)) == 0
 
 
 @pytest.mark.slow
