@@ -55,9 +55,9 @@ STAMP_TOL_S = 0.1         # a frame's stamp against the instant its content was 
 OFFSET_TOL_S = 0.3        # the matcher's refined clock offset against the frames' true offset (LiDAR minus
                           # stamp): inside its +-0.3 s search (a phone the exchange had not synced is 3-5 s off).
                           # Its refit over a phone's first 10-20 matched frames wandered up to 0.18 s from the
-                          # truth in 8 runs: the matcher's precision, not the phone path's (the stamps: 50 ms)
+                          # truth in 9 runs: the matcher's precision, not the phone path's (the stamps: 50 ms)
 RIGHT_SHARE = 0.95        # of a phone's used matches right (a phone's 10-25 matched frames: 50-130 matches of
-                          # 5 people); in 8 runs one estimate had 2 of its 3 matches wrong, the others none
+                          # 5 people); in 9 runs one estimate had 2 of its 3 matches wrong, the others none
 MATCHED_FRAMES = 10       # matched frames of each phone to judge its offsets by
 FRAMES_TO_MATCHED = 30    # a phone is matched within its first 30 keypoint frames (3 s at 10 fps)
 
