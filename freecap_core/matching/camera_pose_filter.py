@@ -1,11 +1,13 @@
-"""The pose filter of a tracked camera: constant velocity on (rotation vector, camera centre), robust.
+"""The pose filter of a tracked camera: a decaying velocity on (rotation vector, camera centre), robust.
 
 A hand-held camera shakes in rotation while its centre drifts slowly, and tvec = -R c couples the two
 (0.8 deg of shake moves tvec by ~14 cm at 10 m), so the state is (rvec, camera centre in world metres)
 rather than (rvec, tvec): only a centre state can be smoothed without lagging the rotation. Single-frame
 outliers (a frame of bad wrists, a wrong match) are down-weighted or rejected, never followed; a real
 jerk of the camera is recognised by a run of mutually consistent rejected frames, from which a
-constant-velocity fit over that short window restarts the filter.
+constant-velocity fit over that short window restarts the filter. The velocity is a zero-mean prior that decays
+between frames (``FilterConfig.velocity_tau_s``), and one body's measurement never updates it: a camera that is
+coasting stops instead of running on at a velocity it learnt from a wrong detection.
 """
 
 from __future__ import annotations
@@ -31,8 +33,9 @@ CHI2_3_95 = 7.815  # chi^2(3) 95 %: a rotation (or centre) error inside its cova
 
 
 class PoseFilter:
-    """Robust constant-velocity Kalman filter on the camera pose: state x (12,) = (rvec, camera centre m, their
-    velocities per s), covariance P (12, 12).
+    """Robust Kalman filter on the camera pose: state x (12,) = (rvec, camera centre m, their velocities per s),
+    covariance P (12, 12). Process model: an integrated Ornstein-Uhlenbeck velocity of correlation time tau =
+    ``velocity_tau_s`` (:meth:`predict`; constant velocity with tau = 0).
 
     Measurements are (rvec, tvec) (6,) with their covariance (6, 6) from the LM fit, converted to the
     state's coordinates (:meth:`to_state`). With NIS the normalised innovation (chi^2, 6 dof):
@@ -43,6 +46,9 @@ class PoseFilter:
     * NIS > REJECT_NIS and the frame's own data reject the prediction (``supported``: every joint moved, a
       jerk): the filter restarts on the measurement, keeping its velocity;
     * a measurement from one body (``one_body``): rejected above ADAPT_NIS already, and never part of a run;
+      taken in, it updates the pose only -- the velocity is a consider state (Schmidt-Kalman: its gain is 0, its
+      covariance and cross-covariance propagate exactly), since one body's fit cannot tell the camera's motion
+      from the body's own;
     * NIS > REJECT_NIS otherwise: rejected -- the state is the prediction (a bad frame is never followed). When
       :data:`JERK_RUN` consecutive measurements are rejected and a constant-velocity fit over them explains
       them (residual chi^2 below :data:`JERK_CHI2`), the camera really moved: the filter restarts on that
@@ -59,6 +65,7 @@ class PoseFilter:
         cfg = config or FilterConfig()
         self.q = np.array([cfg.accel_rot] * 3 + [cfg.accel_trans] * 3)
         self.adaptive_min = float(cfg.adaptive_min)
+        self.velocity_tau_s = float(cfg.velocity_tau_s)
         self.scale = 1.0
         self.x: np.ndarray | None = None
         self.P: np.ndarray | None = None
@@ -71,6 +78,9 @@ class PoseFilter:
         self._hist: deque = deque(maxlen=HONEST_WINDOW)
         self._hist_added = 0  # measurements added to _hist since it was last cleared
         self._shown = None  # (_hist_added when fitted, kappa (6,), VIF (6,)): refitted every HONEST_REFIT measurements
+        # residuals z - x (6,) of the state just after each of the last HONEST_REFIT measurements it took in: their
+        # mean is how far the state lags its own measurements (:meth:`honest_cov`)
+        self._lag: deque = deque(maxlen=HONEST_REFIT)
 
     def reset(self):
         self.x = self.P = self.t = None
@@ -137,18 +147,35 @@ class PoseFilter:
         self._remember(self.t, z, S)
 
     def predict(self, t) -> tuple[np.ndarray, np.ndarray]:
-        """Predicted pose at t -> (x (12,), P (12, 12)), without committing."""
+        """Predicted pose at t -> (x (12,), P (12, 12)), without committing.
+
+        Per component, pose p and velocity v driven by white acceleration of spectral density q (``accel_*`` x the
+        adaptive scale) with the velocity decaying at rate 1 / tau: dv = -v / tau dt + dW. Over dt, with
+        a = exp(-dt / tau): p' = p + tau (1 - a) v, v' = a v, and the process noise
+        Q_vv = q tau (1 - a^2) / 2, Q_pv = q tau^2 (1 - a)^2 / 2, Q_pp = q tau^2 (dt - 2 tau (1 - a) + tau (1 - a^2) / 2)
+        (-> q dt, q dt^2 / 2, q dt^3 / 3 of the constant-velocity model when dt << tau). A velocity v carries the
+        pose at most tau v however long the camera coasts, and the pose variance grows as q tau^2 dt, not q dt^3 / 3:
+        coasting for 0.5 s at the full process noise, 10.7 deg of 1 sigma against 16.5 with constant velocity."""
         dt = max(0.0, float(t) - self.t)
         key = (dt, self.scale)
         if self._fq is None or self._fq[0] != key:  # camera frames come at a steady rate: dt repeats
             F = np.eye(12)
-            F[:6, 6:] = dt * np.eye(6)
             q = self.q * self.scale
             Q = np.zeros((12, 12))
             i6 = np.arange(6)
-            Q[i6, i6] = q * dt ** 3 / 3
-            Q[i6, i6 + 6] = Q[i6 + 6, i6] = q * dt ** 2 / 2
-            Q[i6 + 6, i6 + 6] = q * dt
+            tau = self.velocity_tau_s
+            if tau > 0:
+                a = math.exp(-dt / tau)
+                F[:6, 6:] = tau * (1 - a) * np.eye(6)
+                F[6:, 6:] = a * np.eye(6)
+                Q[i6, i6] = q * tau ** 2 * max(0.0, dt - 2 * tau * (1 - a) + 0.5 * tau * (1 - a * a))
+                Q[i6, i6 + 6] = Q[i6 + 6, i6] = q * tau ** 2 * (1 - a) ** 2 / 2
+                Q[i6 + 6, i6 + 6] = q * tau * (1 - a * a) / 2
+            else:
+                F[:6, 6:] = dt * np.eye(6)
+                Q[i6, i6] = q * dt ** 3 / 3
+                Q[i6, i6 + 6] = Q[i6 + 6, i6] = q * dt ** 2 / 2
+                Q[i6 + 6, i6 + 6] = q * dt
             self._fq = (key, F, Q)
         _, F, Q = self._fq
         return F @ self.x, F @ self.P @ F.T + Q
@@ -163,7 +190,9 @@ class PoseFilter:
         whole (two people merged into one body, a mixed skeleton) and is then fitted well by a wrong pose: it is
         rejected already beyond :data:`ADAPT_NIS` (no Huber band) and never joins a run of rejected measurements,
         so one body moves the pose only through ordinary Kalman updates (while coasting, the prediction's covariance
-        grows until it covers the measurement)."""
+        grows until it covers the measurement), and never the velocity: its update is a Schmidt-Kalman one with the
+        velocity as a consider state (gain rows 0; P+ = (I - K H) P (I - K H)^T + K S K^T, the Joseph form, exact
+        for this gain)."""
         x, P = self.predict(t) if prediction is None else prediction
         z, S = self.to_state(z.copy(), S, R)
         z[:3] = same_branch(z[:3], x[:3])  # rvec is a chart: keep the measurement on the prediction's branch
@@ -217,8 +246,18 @@ class PoseFilter:
         except np.linalg.LinAlgError:
             self.x, self.P = x, P
             return self.pose_vector(self.x)
-        self.x = x + K @ y
-        self.P = P - K @ H_P
+        if one_body:
+            # one body's fit cannot tell the camera's motion from the body's own (a merged detection moves with its
+            # people): its information on the velocity is taken as none
+            K[6:] = 0.0
+            IKH = np.eye(12)
+            IKH[:, :6] -= K
+            self.x = x + K @ y
+            self.P = IKH @ P @ IKH.T + K @ S @ K.T
+        else:
+            self.x = x + K @ y
+            self.P = P - K @ H_P
+        self._lag.append(z - self.x[:6])
         return self.pose_vector(self.x)
 
     def _jerk_fit(self):
@@ -259,6 +298,7 @@ class PoseFilter:
         self._hist_added += 1
 
     def _forget(self) -> None:
+        self._lag.clear()
         self._hist.clear()
         self._hist_added = 0
         self._shown = None
@@ -281,7 +321,13 @@ class PoseFilter:
         reported covariance is D P D + E S_last E (:func:`_blend`) with D_ii^2 = max(1, kappa min(n, VIF)) and
         E_ii^2 = (1 - kappa)+: the averaged part in P's shape, the common part with one frame's covariance S_last
         and its shape. With fewer than :data:`HONEST_MIN` measurements: P + S_last (one frame's information).
-        kappa and VIF are re-estimated every :data:`HONEST_REFIT` measurements (a count, never a clock)."""
+        kappa and VIF are re-estimated every :data:`HONEST_REFIT` measurements (a count, never a clock).
+
+        Plus the state's lag behind its own measurements, b b^T with b (6,) the mean residual z_k - x_k (the state
+        just after taking z_k in) over the last :data:`HONEST_REFIT` measurements it took in: a state still
+        travelling back from a run of biased frames (or one that smooths a real turn) sits off the frames it is fed,
+        which no per-frame covariance shows; for a state that follows its measurements b is noise, ~ 1 / 8 of a
+        residual's variance."""
         if self.P is None:
             return None
         P = np.array(self.P[:6, :6])
@@ -298,7 +344,15 @@ class PoseFilter:
         _, kappa, vif = self._shown
         # the part of the claimed variance the scatter shows averages as vif says; the rest (1 - kappa)+ is
         # common to every frame of the window (a bias no scatter shows) and does not average at all
-        return _blend(P, kappa * np.minimum(n, vif), S_last, np.maximum(0.0, 1.0 - kappa))
+        return _blend(P, kappa * np.minimum(n, vif), S_last, np.maximum(0.0, 1.0 - kappa)) + self._lag_cov()
+
+    def _lag_cov(self) -> np.ndarray:
+        """b b^T (6, 6), b the mean residual of the state's last :data:`HONEST_REFIT` measurements (:meth:`honest_cov`);
+        zero before it has that many."""
+        if len(self._lag) < HONEST_REFIT:
+            return np.zeros((6, 6))
+        b = np.mean(np.array(self._lag), axis=0)
+        return np.outer(b, b)
 
 
     def _scatter(self) -> tuple[np.ndarray, np.ndarray]:

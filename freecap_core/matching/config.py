@@ -138,6 +138,10 @@ class FilterConfig:
     and frames; raise: trusts the prediction more).
     extrapolation_tau_s: a frame past the newest LiDAR sweep by h seconds counts (1 + (h / tau)^2) times
     less, s, >= 0 (0 = off; lower: extrapolated frames count less).
+    velocity_tau_s: the correlation time of the camera's velocity, s, >= 0: the velocity decays towards 0 as
+    exp(-dt / tau) between frames (an integrated Ornstein-Uhlenbeck model), so a coasting pose extrapolates at most
+    tau x its velocity and its covariance grows linearly, not as dt^3 (0 = constant velocity; lower: a coasting
+    camera stops sooner, a steadily turning one lags more).
     """
 
     accel_rot: float = 2.0
@@ -145,12 +149,13 @@ class FilterConfig:
     adaptive_min: float = 0.1
     meas_inflation: float = 2.0
     extrapolation_tau_s: float = 0.05
+    velocity_tau_s: float = 1.0
 
     def __post_init__(self):
         if not (self.accel_rot > 0 and self.accel_trans > 0 and 0 < self.adaptive_min <= 1
-                and self.meas_inflation > 0 and self.extrapolation_tau_s >= 0):
+                and self.meas_inflation > 0 and self.extrapolation_tau_s >= 0 and self.velocity_tau_s >= 0):
             raise ConfigError("FilterConfig: accel_rot, accel_trans > 0, 0 < adaptive_min <= 1, meas_inflation > 0, "
-                              "extrapolation_tau_s >= 0")
+                              "extrapolation_tau_s >= 0, velocity_tau_s >= 0")
 
 
 @dataclass(frozen=True)
