@@ -427,7 +427,11 @@ class CameraMatcher:
                 else:
                     ctx = new_ctx
                     keep = pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]), calib.offset_fused)
-                    res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
+                    if not keep or abs(float(ctx.K[0, 0]) - f0) > 1e-6:
+                        # the filter restarts on this frame's fit only when the refit made its poses stale (a new focal
+                        # length, an offset move the static pool does not survive); a small offset move keeps them (a
+                        # restart on a frame of one merged body re-seated the pose on that body: real cam03, 32 deg)
+                        res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
         self.ambiguity.update(ctx, res.pose, len(res.rows))
         res = self._take_flip(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
