@@ -213,3 +213,37 @@ def test_one_body_measurements_never_move_the_pose_far_alone_or_in_a_run():
             assert after[:12].min() > 0.8  # coasting: still at the old place, ~1 m from the truth
         else:
             assert filt.resets >= 1 and np.median(after) < 0.1
+
+
+def test_a_coasting_velocity_decays_and_one_body_never_teaches_it():
+    # The process model is an integrated Ornstein-Uhlenbeck velocity (FilterConfig.velocity_tau_s): over a frame
+    # (dt << tau) it is the constant-velocity model; coasting, a velocity v carries the pose at most tau v and the
+    # pose variance grows linearly. A one-body measurement updates the pose only: the velocity stays the prediction's.
+    z0 = np.array([0.1, -0.2, 0.3, 0.5, 1.0, 8.0])
+    S0 = np.diag([1e-4] * 3 + [1e-2] * 3)
+    cv, ou = PoseFilter(FilterConfig(velocity_tau_s=0.0)), PoseFilter(FilterConfig(velocity_tau_s=1.0))
+    for f in (cv, ou):
+        f.init(0.0, z0, S0)
+        f.x[6] = 0.5  # 0.5 rad/s about x, as if learnt
+    # one 60 fps frame: the two models agree (the decay over 1/60 s is 1.7 %)
+    (x_cv, P_cv), (x_ou, P_ou) = cv.predict(1 / 60), ou.predict(1 / 60)
+    assert np.allclose(x_cv[:6], x_ou[:6], atol=1e-4) and abs(x_ou[6] / x_cv[6] - 1) < 0.02
+    assert np.allclose(P_cv, P_ou, rtol=0.05)
+    # coasting 3 s: constant velocity runs on 1.5 rad; the decaying one stops short of tau v = 0.5 rad
+    (x_cv, P_cv), (x_ou, P_ou) = cv.predict(3.0), ou.predict(3.0)
+    assert abs(x_cv[0] - z0[0] - 1.5) < 1e-9
+    assert abs(x_ou[0] - z0[0] - 0.5 * (1 - np.exp(-3.0))) < 1e-9 and abs(x_ou[6] - 0.5 * np.exp(-3.0)) < 1e-9
+    assert P_ou[0, 0] < 0.2 * P_cv[0, 0]
+    # a one-body measurement 2 deg off in rotation, taken in: the pose moves towards it, the velocity does not
+    for one_body in (False, True):
+        f = PoseFilter(FilterConfig())
+        f.init(0.0, z0, S0)
+        v_pred = f.predict(1 / 30)[0][6:].copy()
+        z = z0.copy()
+        z[0] += np.radians(2.0)
+        f.update(1 / 30, z, S0, one_body=one_body)
+        assert f.x[0] - z0[0] > np.radians(0.5)
+        if one_body:
+            assert np.array_equal(f.x[6:], v_pred) and np.all(np.linalg.eigvalsh(f.P) > -1e-12)
+        else:
+            assert abs(f.x[6] - v_pred[0]) > 0.1  # a many-people measurement teaches the velocity (~0.7 rad/s)

@@ -157,3 +157,24 @@ def test_a_static_camera_does_not_follow_one_merged_body_of_two_people(seed, fra
     errs = [_rot_err_deg(e, sc.R[k]) for k, e in enumerate(ests) if k >= k0 and e.R_cam_from_world is not None]
     assert len(errs) > 20
     assert max(errs) < 2.0
+
+
+@pytest.mark.parametrize("seed", [1, 4])
+def test_a_moving_camera_coasts_through_a_merged_body_without_running_off(seed):
+    # An orbiting camera (0.25 rad/s with a 7 Hz wobble, not static) sees two people; from 1.2 s, for 0.6 s (18
+    # frames), the detector returns one body for both (the real MultiPerson cam03 case, here on a moving camera).
+    # Before: the one body's measurements, taken in as the coasting covariance grew, taught the constant-velocity state
+    # a wrong angular velocity and the pose ran off at it (seeds 0-5: 8.6-18.8 deg, seeds 1 and 4: 15.1 and 16.1).
+    # Now one body never updates the velocity and the velocity decays while coasting: seeds 0-5 5.2-10.6 deg (1: 8.1,
+    # 4: 10.6), so 12 deg holds with ~1.4 deg of margin; 0.5 s after both people are seen again the pose is back
+    # within 3 deg (this scene's tracking error without any merge reaches 2.6 deg near its end, before and after);
+    # and no frame says ``ok`` while > 5 deg off.
+    sc = make_scene(seed, P=2, seconds=3.0, moving=True)
+    k0 = int(np.argmin([abs(f.t - 1.2) for f in sc.camera]))
+    _smear_two_into_one(sc, k0, 18)
+    ests = run(CameraMatcher("cam0", MatchingConfig(refit_steps_per_frame=0)), sc)
+    errs = {k: _rot_err_deg(e, sc.R[k]) for k, e in enumerate(ests) if k >= k0 and e.R_cam_from_world is not None}
+    assert len(errs) > 45
+    assert max(errs.values()) < 12.0
+    assert max(v for k, v in errs.items() if k >= k0 + 18 + 15) < 3.0
+    assert not [k for k, v in errs.items() if ests[k].status == "ok" and v > 5.0]
