@@ -127,7 +127,7 @@ class TrackingConfig:
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """The pose filter (:class:`~freecap_core.matching.PoseFilter`): constant velocity on (rvec, camera centre).
+    """The pose filter (:class:`~freecap_core.matching.PoseFilter`): a decaying velocity on (rvec, camera centre).
 
     accel_rot: process noise of the rotation vector, rad^2/s^3, > 0 (raise: follows a shaking hand-held
     camera without lag; lower: smoother poses of a steady camera).
