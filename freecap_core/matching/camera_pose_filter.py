@@ -155,7 +155,8 @@ class PoseFilter:
         Q_vv = q tau (1 - a^2) / 2, Q_pv = q tau^2 (1 - a)^2 / 2, Q_pp = q tau^2 (dt - 2 tau (1 - a) + tau (1 - a^2) / 2)
         (-> q dt, q dt^2 / 2, q dt^3 / 3 of the constant-velocity model when dt << tau). A velocity v carries the
         pose at most tau v however long the camera coasts, and the pose variance grows as q tau^2 dt, not q dt^3 / 3:
-        coasting for 0.5 s at the full process noise, 10.7 deg of 1 sigma against 16.5 with constant velocity."""
+        the process noise of 0.5 s of coasting at its full scale is 13.8 deg of 1 sigma against 16.5 with constant
+        velocity (1 s: 33 against 47), and a velocity's own uncertainty adds tau (1 - a) of it, not dt of it."""
         dt = max(0.0, float(t) - self.t)
         key = (dt, self.scale)
         if self._fq is None or self._fq[0] != key:  # camera frames come at a steady rate: dt repeats
