@@ -36,8 +36,20 @@ from scipy.optimize import linear_sum_assignment
 from ..bodypose import PCM_MIRROR
 from ..geometry import angle_between_deg, project_pinhole_uv
 from ..timesync import run_steps
+from .acquisition import advance_units
 from .costs import MIN_JOINTS, assign, fast_median
-from .optmatch import REFINE_TOP, PairScorer, fit_pairs, proposal_pairs, proposal_poses_steps, refine_steps
+from .optmatch import (
+    FIT_STEP_UNITS,
+    N_ITER,
+    REFINE_TOP,
+    SCORE_CHUNK,
+    PairScorer,
+    fit_pairs,
+    proposal_pairs,
+    proposal_poses_steps,
+    refine_steps,
+    score_step_units,
+)
 from .types import Pose
 
 DISTINCT_DEG = 5.0  # a competing pose this far in rotation (deg) ...
@@ -46,6 +58,9 @@ MARGIN_GATES = 0.3  # ambiguous while the best distinct solution costs less than
 CHECK_EVERY = 5  # tracked frames between checks
 FLIP_PHASE = 2  # the flips are checked on the 2nd frame after each rival check (the same rate, another frame)
 CHECK_MAX_PEOPLE = 3  # proposal-rival checks run while at most this many are matched (the flips: always)
+# a rival search is spread over this many calls: those from its check to the next, less the flip check's and one
+# to spare (a check's call whose budget its commit took), so that it ends before the next check
+RIVAL_CALLS = CHECK_EVERY - 2
 RIVAL_CHECKS = 3  # checks a rival must survive (15 tracked frames) before the camera counts as ambiguous
 MAX_RIVALS = 3
 COV_ROT_DEG = 5.0  # 2 sigma of the rotation wider than this: the data do not single the pose out
@@ -70,29 +85,55 @@ def rival_solutions(X3, w3, x2, w2, size, K, pose, *, gate: float, inlier_frac: 
     frame's proposals lead to (OptMatch's parts: one SQPnP proposal per pair, the :data:`REFINE_TOP` cheapest
     refined on their matched pairs) -> [(margin, (R, t))], margin = (their total - the total of ``pose``) / gate,
     cheapest first. ``scorer``: the frame's :class:`~freecap_core.matching.optmatch.PairScorer` when the caller has
-    one (no body-pose term)."""
+    one (no body-pose term). The same search as counted steps: :func:`rival_solutions_steps`."""
+    return run_steps(rival_solutions_steps(X3, w3, x2, w2, size, K, pose, gate=gate, inlier_frac=inlier_frac,
+                                           scorer=scorer))
+
+
+def rival_solutions_steps(X3, w3, x2, w2, size, K, pose, *, gate: float, inlier_frac: float,
+                          scorer: PairScorer | None = None):
+    """:func:`rival_solutions` as a step generator: a step per SQPnP proposal (1 unit), one per :data:`SCORE_CHUNK`
+    poses scored (:func:`~freecap_core.matching.optmatch.score_step_units`), one per refinement fit
+    (:data:`~freecap_core.matching.optmatch.FIT_STEP_UNITS`), each yielding its work in units of one SQPnP solve
+    (OptMatch's), so that a caller slices it over calls by counted work; at most :func:`rival_search_units` in all.
+    Returns the same list as :func:`rival_solutions` (the same numbers: the costs are computed per pose)."""
     P, D = len(X3), len(x2)
     if P == 0 or D == 0:
         return []
     R0, t0 = np.asarray(pose[0], float), np.asarray(pose[1], float)
     pairs, common = proposal_pairs(w3, w2)
-    poses = run_steps(proposal_poses_steps(X3, x2, K, pairs, common, extra=[(R0, t0)]))
+    poses = yield from proposal_poses_steps(X3, x2, K, pairs, common, extra=[(R0, t0)])
     if poses is None or len(poses[0]) == 1:
         return []
     # the tracked pose first, then the proposals (the order of the totals below)
     Rs, ts = np.roll(poses[0], 1, axis=0), np.roll(poses[1], 1, axis=0)
     scorer = scorer or PairScorer(X3, w3, x2, w2, size, K)
-    res = [assign(c, gate) for c in scorer.costs(Rs, ts)]
+    res = []
+    for k in range(0, len(Rs), SCORE_CHUNK):
+        res.extend(assign(c, gate) for c in scorer.costs(Rs[k:k + SCORE_CHUNK], ts[k:k + SCORE_CHUNK]))
+        yield score_step_units(min(SCORE_CHUNK, len(Rs) - k), P, D)
     totals = np.array([r[2] for r in res])
     out = []
     for n in np.argsort(totals[1:], kind="stable")[:REFINE_TOP] + 1:
         rows, cols, total = res[n]
-        its = run_steps(refine_steps(scorer, w3, w2, rows, cols, (Rs[n], ts[n]), total, gate=gate,
-                                     inlier_frac=inlier_frac))
+        its = yield from refine_steps(scorer, w3, w2, rows, cols, (Rs[n], ts[n]), total, gate=gate,
+                                      inlier_frac=inlier_frac)
         R, t, total = (its[-1][2][0], its[-1][2][1], its[-1][3]) if its else (Rs[n], ts[n], total)
         if distinct((R, t), (R0, t0)) and all(distinct((R, t), q) for _, q in out):
             out.append(((float(total) - float(totals[0])) / gate, (R, t)))
     return sorted(out, key=lambda v: v[0])
+
+
+def rival_search_units(w3, w2) -> int:
+    """An upper bound of the counted work (SQPnP-solve units) of :func:`rival_solutions_steps` on a frame with LiDAR
+    weights ``w3`` (P, 15) and camera weights ``w2`` (D, 15): every pair's proposal, every pose scored (the proposals
+    and the tracked pose) and every refinement fit."""
+    P, D = len(w3), len(w2)
+    if P == 0 or D == 0:
+        return 0
+    n = int((((w3[:, None, :] > 0) & (w2[None] > 0)).sum(-1) >= MIN_JOINTS).sum())
+    scored = sum(score_step_units(min(SCORE_CHUNK, n + 1 - k), P, D) for k in range(0, n + 1, SCORE_CHUNK))
+    return n + scored + REFINE_TOP * N_ITER * FIT_STEP_UNITS
 
 
 def distinct(a, b) -> bool:
@@ -116,7 +157,15 @@ class AmbiguityCheck:
     frames as well, and the camera is ambiguous while a rival has survived :data:`RIVAL_CHECKS` checks (about
     0.5 s). A mirror that fits one frame only (the common case with two people) dies at the next check; a
     second solution that the people in view keep allowing does not. :attr:`flips` (:class:`FlipEvidence`) holds the
-    flip hypotheses' evidence, checked at the same rate on another frame."""
+    flip hypotheses' evidence, checked at the same rate on another frame.
+
+    The search for new rivals (:func:`rival_solutions_steps`) is a resumable job on the checked frame's people,
+    sliced by counted work (never the clock): :meth:`update` advances it by at most the units it is given and at
+    most its share, ceil(:func:`rival_search_units` / :data:`RIVAL_CALLS`) units a call (plus its last step), on
+    the calls from its check to the next one but the flip check's, so that it ends before the next check unless the
+    calls' budgets are smaller (a guard search beside it); then the next check waits for it, in the same call.
+    Its rivals join those carried when it ends (both are poses of the checked frame). ``spent``: the units it did
+    in the last call."""
 
     def __init__(self, gate: float, inlier_frac: float):
         self.gate, self.inlier_frac = gate, inlier_frac
@@ -125,6 +174,13 @@ class AmbiguityCheck:
         self._last_pose = None
         self.young = 0  # checks since the track (re)started
         self.flips = FlipEvidence(inlier_frac)
+        self.pending = None  # the rival search in progress: [its step generator, units per call]
+        self.spent = 0  # units of counted rival-search work done by the last call of update()
+
+    @property
+    def searching(self) -> bool:
+        """Whether a rival search is in progress (its answer joins :attr:`rivals` when it ends)."""
+        return self.pending is not None
 
     def reset(self, keep_flips: bool = False) -> None:
         """A new track. ``keep_flips``: the flip evidence is about the pose, and a re-lock resumes the pose held before
@@ -133,6 +189,7 @@ class AmbiguityCheck:
         self.since = CHECK_EVERY
         self._last_pose = None
         self.young = 0  # checks since the track (re)started
+        self.pending = None
         if not keep_flips:
             self.flips.reset()
 
@@ -141,25 +198,32 @@ class AmbiguityCheck:
         self.flips.taken(name)
         self.rivals.clear()
         self._last_pose = None
+        self.pending = None
 
-    def update(self, ctx, pose, n_matched: int) -> None:
+    def update(self, ctx, pose, n_matched: int, units: int | None = None) -> None:
         """A tracked frame with ``n_matched`` people matched under ``pose``: every :data:`CHECK_EVERY` frames the flip
         hypotheses (whatever the number of people; :attr:`flips`, whose ``take`` the matcher reads after this
         call), and the proposals' rivals while at most :data:`CHECK_MAX_PEOPLE` are matched (more: rivals are
-        dropped; the search would cost a full OptMatch)."""
+        dropped; the search would cost a full OptMatch). ``units``: the counted work the rival search may do in this
+        call (None: unsliced, a check's search ends in its own call; 0: none this call)."""
         self.flips.take = None
+        self.spent = 0
         many = n_matched > CHECK_MAX_PEOPLE
         if many:
             self.rivals.clear()
             self._last_pose = None
+            self.pending = None
         self.since += 1
         rec = ctx.rec
         args = (ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K)
-        if self.since == FLIP_PHASE or not self.flips.scored:
+        flip_frame = self.since == FLIP_PHASE  # the flip check's own frame: no rival search work beside it
+        if flip_frame or not self.flips.scored:
             # on its own frame (the two checks' work is not added in one call), or at once on a new track
             self.flips.check(*args, pose)
-        if self.since < CHECK_EVERY:
-            return
+        if self.pending is not None and (units is None or not flip_frame):
+            self._advance(units)
+        if self.since < CHECK_EVERY or self.pending is not None:
+            return  # a check waits for the search of the last one
         self.since = 0
         if many:
             return
@@ -177,12 +241,31 @@ class AmbiguityCheck:
                 if distinct((Rn, tn), (R1, t1)) and (scorer.total((Rn, tn), self.gate) - base) / self.gate \
                         < MARGIN_GATES:
                     kept.append([(Rn, tn), age + 1])
-        for margin, q in rival_solutions(*args, (R1, t1), gate=self.gate, inlier_frac=self.inlier_frac,
-                                           scorer=scorer):
-            if margin < MARGIN_GATES and all(distinct(q, k[0]) for k in kept) and len(kept) < MAX_RIVALS:
-                kept.append([q, 0])
         self.rivals = kept
         self._last_pose = (R1, t1)
+        gen = rival_solutions_steps(*args, (R1, t1), gate=self.gate, inlier_frac=self.inlier_frac, scorer=scorer)
+        self.pending = [gen, -(-rival_search_units(ctx.w3, rec.w2) // RIVAL_CALLS)]
+        self._advance(units)
+
+    def _advance(self, units: int | None) -> None:
+        """The rival search's next slice in this call: at most its share per call less what the call already did
+        (the end of the last search), and at most ``units`` less that (None: to its end); when it ends, its rivals
+        within :data:`MARGIN_GATES` join those carried (at most :data:`MAX_RIVALS`)."""
+        gen, share = self.pending
+        budget = 0
+        if units is not None:
+            budget = min(share, units) - self.spent
+            if budget <= 0:
+                return
+        done, found, n = advance_units(gen, budget)
+        self.spent += n
+        if not done:
+            return
+        self.pending = None
+        kept = self.rivals
+        for margin, q in found:
+            if margin < MARGIN_GATES and all(distinct(q, k[0]) for k in kept) and len(kept) < MAX_RIVALS:
+                kept.append([q, 0])
 
     @property
     def competing(self) -> bool:

@@ -38,7 +38,7 @@ from .clock_offset_focal import Calibration, Refit
 from .clock_range import ClockRangeCheck
 from .config import MatchingConfig
 from .costs import MIN_JOINTS, person_sizes
-from .guards import FewPeopleGuard
+from .guards import TRACKED_FRAME_STEPS, FewPeopleGuard
 from .optmatch import ProposalSearch
 from .static_camera import pool_survives
 from .tracking import PairBook, PoseTracker
@@ -361,7 +361,7 @@ class CameraMatcher:
             return self._estimate(frame, ctx.K, status="searching")
         tracker.last_good_t = frame.t
         self.ambiguity.reset(keep_flips=relock)  # a re-lock resumes the held pose: its flip evidence still holds
-        self.ambiguity.update(ctx, res.pose, len(res.rows))
+        self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
@@ -428,11 +428,21 @@ class CameraMatcher:
                     ctx = new_ctx
                     keep = pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]), calib.offset_fused)
                     res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
-        self.ambiguity.update(ctx, res.pose, len(res.rows))
+        self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
+
+    def _update_ambiguity(self, ctx: FrameContext, res) -> None:
+        """The ambiguity check on a tracked frame (:meth:`AmbiguityCheck.update`), its rival search given what this
+        call's counted work leaves of ``search.steps_per_frame`` after the tracked frame's own work
+        (:data:`~freecap_core.matching.guards.TRACKED_FRAME_STEPS`, at most half the budget; 0 = unsliced: the search
+        ends in its check's call)."""
+        budget = self.config.search.steps_per_frame
+        units = None if budget <= 0 else max(0, budget - min(TRACKED_FRAME_STEPS, budget // 2) - self._search_units)
+        self.ambiguity.update(ctx, res.pose, len(res.rows), units)
+        self._search_units += self.ambiguity.spent
 
     def _explains_as_well(self, ctx: FrameContext, new_ctx: FrameContext, res) -> bool:
         """Does the calibration of ``new_ctx`` (a refit's focal length and clock offset: its K and LiDAR people)

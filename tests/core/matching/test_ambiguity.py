@@ -15,12 +15,15 @@ from freecap_core.matching import CameraMatcher, MatchingConfig, person_sizes
 from freecap_core.matching.ambiguity import (
     EVIDENCE_CHECKS,
     FLIP_Z,
+    RIVAL_CALLS,
     AmbiguityCheck,
     FlipEvidence,
     flip_hypotheses,
+    rival_search_units,
     rival_solutions,
     runner_up_margin,
 )
+from freecap_core.matching.optmatch import FIT_STEP_UNITS
 from freecap_core.skeleton import SMPL_JOINT_INDEX, smpl_to_coco
 
 K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
@@ -68,6 +71,68 @@ def test_two_people_related_by_a_half_turn_admit_two_poses():
     more = [_body(rng, np.array([x, 0.0, z])) for x, z in ((2.5, 11.0), (0.8, 7.0), (-3.0, 12.0), (3.5, 8.5))]
     X3, w3, x2, w2, size = _frame([Y0, Y0 @ Q.T, *more])
     assert runner_up_margin(X3, w3, x2, w2, size, K, pose, gate=0.15, inlier_frac=0.25) >= 1.0
+
+
+def test_a_rival_search_sliced_by_counted_work_finds_the_rivals_of_the_unsliced_one():
+    # the half-turn pair of the test above among 6 more LiDAR people the camera does not see (8 x 2 pairs propose):
+    # the rival search spread over the calls to the next check spans them (the flip check's call left out), never
+    # does more than its share (its bound over RIVAL_CALLS calls) plus its last step (an LM fit, FIT_STEP_UNITS),
+    # ends before the next check, and with the rivals of the search run in one call (the same poses, bit for bit)
+    rng = np.random.default_rng(0)
+    Q = _q180(20.0)
+    Y0 = _body(rng, np.array([-1.0, 0.0, 9.0]))
+    X3, w3, x2, w2, size = _frame([Y0, Y0 @ Q.T])
+    unseen = np.stack([_body(rng, np.array([x, 0.0, z])) for x, z in ((4.0, 12.0), (-5.0, 10.0), (6.0, 14.0),
+                                                                     (-6.5, 13.0), (5.0, 8.0), (-4.5, 15.0))])
+    X3, w3 = np.concatenate([X3, unseen]), np.ones((8, 15))
+    ctx = SimpleNamespace(X3=X3, w3=w3, K=K, rec=SimpleNamespace(x2=x2, w2=w2, size=size))
+    pose = (np.eye(3), np.zeros(3))
+    whole = AmbiguityCheck(0.15, 0.25)
+    whole.update(ctx, pose, 2)  # unsliced: the check's search ends in its call
+    assert not whole.searching and whole.rivals
+    sliced = AmbiguityCheck(0.15, 0.25)
+    share = -(-rival_search_units(w3, w2) // RIVAL_CALLS)
+    spent = []
+    for _ in range(RIVAL_CALLS + 1):  # the check's call, the calls to the next check
+        sliced.update(ctx, pose, 2, units=100)
+        spent.append(sliced.spent)
+        if not sliced.searching:
+            break
+    assert not sliced.searching and len(spent) > 3  # it spanned calls and ended before the next check
+    assert 0 in spent  # the flip check's call
+    assert max(spent) <= share + FIT_STEP_UNITS - 1
+    assert sum(spent) <= rival_search_units(w3, w2)
+    assert len(sliced.rivals) == len(whole.rivals)
+    for (a, age_a), (b, age_b) in zip(sliced.rivals, whole.rivals):
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and age_a == age_b
+    assert sliced.competing
+
+
+def test_no_call_s_counted_search_work_passes_the_budget_while_a_rival_search_runs():
+    # a moving camera sees 3 of 12 LiDAR people: every check searches rivals over 12 x 3 pairs (~60 units). The
+    # search is spread over the calls between checks: each call's counted search work (search_units_last: the
+    # rival search's with any other search's) stays within search.steps_per_frame plus one step, and the rival
+    # search takes its share of a call (~25 units here), not a whole search; counts only, no clock
+    from freecap_core.matching.optmatch import SCORE_CHUNK, score_step_units
+
+    cfg = MatchingConfig()
+    budget = cfg.search.steps_per_frame
+    sc = make_scene(3, P=12, seconds=1.5, moving=True, visible=[0, 1, 2])
+    m = CameraMatcher("cam0", cfg)
+    rival_calls = spanning = 0
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        m.process(f)
+        units = m.state.search_units_last
+        assert units <= budget + score_step_units(SCORE_CHUNK, 12, 3)
+        if m.ambiguity.spent:
+            rival_calls += 1
+            spanning += m.ambiguity.searching
+            assert m.ambiguity.spent <= units  # counted with the call's search work
+            assert m.ambiguity.spent <= budget // 2  # its share, less than a tracked frame's budget
+    assert rival_calls >= 10 and spanning >= 5  # searches ran, and spanned calls
 
 
 def test_two_person_camera_is_never_confidently_wrong_and_carries_its_covariance():
