@@ -64,8 +64,8 @@ class SearchConfig:
     proposals_per_person: the searching state's OptMatch makes proposals only from the pairs of each camera
     person with its this many most similar LiDAR people (window body pose), >= 0 (0 = every pair): bounds the
     work of a searched frame (P x D SQPnP solves otherwise; lower: faster, more often the right pair is left out).
-    steps_per_frame: a searched frame's OptMatch (and the first focal search of a camera without K, and the guard's
-    search) is sliced into counted steps (one SQPnP proposal, a chunk of scored proposals, one refinement fit) and
+    steps_per_frame: a searched frame's OptMatch (and the first focal search of a camera without K, the guard's
+    search, and the ambiguity check's rival search, which also spreads itself over the calls between checks) is sliced into counted steps (one SQPnP proposal, a chunk of scored proposals, one refinement fit) and
     advanced by at most this much counted work per ``process()`` call, in units of one SQPnP solve (a fit counts 3,
     a scoring chunk by its proposals x people; a searched frame's body pose and M_init, a commit and its carried
     pose's fits count against the same budget: a commit that would pass it waits for the next call); the frames in

@@ -64,7 +64,8 @@ class MatcherState:
     refit_steps_last: steps done during the last :meth:`CameraMatcher.process` call; search_units_last: the counted
     search work of the last call, in units of one SQPnP proposal solve (the acquisition's, the first focal search's
     and the guard's sliced OptMatch steps, a searched frame's body pose and M_init, a commit and its carried pose's
-    fits; bounded by ``search.steps_per_frame`` plus one step, or the work of a searched frame's start).
+    fits, the ambiguity check's rival search; bounded by ``search.steps_per_frame`` plus one step, or the work of a
+    searched frame's start).
     """
 
     camera_id: str
