@@ -112,12 +112,14 @@ def test_no_call_s_counted_search_work_passes_the_budget_while_a_rival_search_ru
     # a moving camera sees 3 of 12 LiDAR people: every check searches rivals over 12 x 3 pairs (~60 units). The
     # search is spread over the calls between checks: each call's counted search work (search_units_last: the
     # rival search's with any other search's) stays within search.steps_per_frame plus one step, and the rival
-    # search takes its share of a call (~25 units here), not a whole search; counts only, no clock
+    # search takes its share of a call (~22 units here), not a whole search; counts only, no clock
     from freecap_core.matching.optmatch import SCORE_CHUNK, score_step_units
 
     cfg = MatchingConfig()
     budget = cfg.search.steps_per_frame
     sc = make_scene(3, P=12, seconds=1.5, moving=True, visible=[0, 1, 2])
+    # the search's bound with every joint seen (~66 units: 36 proposals, 37 poses scored, 8 fits), a third a call
+    share = -(-rival_search_units(np.ones((12, 15)), np.ones((3, 15))) // RIVAL_CALLS)
     m = CameraMatcher("cam0", cfg)
     rival_calls = spanning = 0
     for f in sc.iter_frames():
@@ -131,7 +133,7 @@ def test_no_call_s_counted_search_work_passes_the_budget_while_a_rival_search_ru
             rival_calls += 1
             spanning += m.ambiguity.searching
             assert m.ambiguity.spent <= units  # counted with the call's search work
-            assert m.ambiguity.spent <= budget // 2  # its share, less than a tracked frame's budget
+            assert m.ambiguity.spent <= share + FIT_STEP_UNITS - 1  # its share of the calls to the next check
     assert rival_calls >= 10 and spanning >= 5  # searches ran, and spanned calls
 
 
