@@ -38,7 +38,7 @@ from .clock_offset_focal import Calibration, Refit
 from .clock_range import ClockRangeCheck
 from .config import MatchingConfig
 from .costs import MIN_JOINTS, person_sizes
-from .guards import FewPeopleGuard
+from .guards import TRACKED_FRAME_STEPS, FewPeopleGuard
 from .optmatch import ProposalSearch
 from .static_camera import pool_survives
 from .tracking import PairBook, PoseTracker
@@ -64,7 +64,8 @@ class MatcherState:
     refit_steps_last: steps done during the last :meth:`CameraMatcher.process` call; search_units_last: the counted
     search work of the last call, in units of one SQPnP proposal solve (the acquisition's, the first focal search's
     and the guard's sliced OptMatch steps, a searched frame's body pose and M_init, a commit and its carried pose's
-    fits; bounded by ``search.steps_per_frame`` plus one step, or the work of a searched frame's start).
+    fits, the ambiguity check's rival search; bounded by ``search.steps_per_frame`` plus one step, or the work of a
+    searched frame's start).
     """
 
     camera_id: str
@@ -361,7 +362,7 @@ class CameraMatcher:
             return self._estimate(frame, ctx.K, status="searching")
         tracker.last_good_t = frame.t
         self.ambiguity.reset(keep_flips=relock)  # a re-lock resumes the held pose: its flip evidence still holds
-        self.ambiguity.update(ctx, res.pose, len(res.rows))
+        self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
@@ -432,11 +433,21 @@ class CameraMatcher:
                         # length, an offset move the static pool does not survive); a small offset move keeps them (a
                         # restart on a frame of one merged body re-seated the pose on that body: real cam03, 32 deg)
                         res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
-        self.ambiguity.update(ctx, res.pose, len(res.rows))
+        self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
+
+    def _update_ambiguity(self, ctx: FrameContext, res) -> None:
+        """The ambiguity check on a tracked frame (:meth:`AmbiguityCheck.update`), its rival search given what this
+        call's counted work leaves of ``search.steps_per_frame`` after the tracked frame's own work
+        (:data:`~freecap_core.matching.guards.TRACKED_FRAME_STEPS`, at most half the budget; 0 = unsliced: the search
+        ends in its check's call)."""
+        budget = self.config.search.steps_per_frame
+        units = None if budget <= 0 else max(0, budget - min(TRACKED_FRAME_STEPS, budget // 2) - self._search_units)
+        self.ambiguity.update(ctx, res.pose, len(res.rows), units)
+        self._search_units += self.ambiguity.spent
 
     def _explains_as_well(self, ctx: FrameContext, new_ctx: FrameContext, res) -> bool:
         """Does the calibration of ``new_ctx`` (a refit's focal length and clock offset: its K and LiDAR people)
