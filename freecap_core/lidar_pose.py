@@ -110,8 +110,12 @@ class LidarPoseEstimator:
             sigma = np.asarray(out[self.body_pose_sigma_output], dtype=np.float64)[:B].reshape(B, NUM_JOINTS)
         if self.mirror_average:
             direct, mirrored = joints[:B], joints[B:][:, SMPL_MIRROR] * np.array([1.0, -1.0, 1.0])
-            disagree = np.sum(body_facing_xy(direct) * body_facing_xy(mirrored), axis=-1) < 0.0
-            mirrored[disagree] = front_back_flip(mirrored[disagree])
+            # the facing of both passes in one call: the mirrored answer's facing is its raw pass's with y
+            # negated (exactly: the left/right swap and y -> -y only permute and negate the same sums)
+            facing = body_facing_xy(joints)
+            disagree = np.sum(facing[:B] * (facing[B:] * np.array([1.0, -1.0])), axis=-1) < 0.0
+            if disagree.any():
+                mirrored[disagree] = front_back_flip(mirrored[disagree])
             joints = 0.5 * (direct + mirrored)
         return joints, rot, sigma
 
@@ -286,25 +290,23 @@ def _matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) -> axis-angle (..., 3) radians, angle in [0, pi].
 
     Through the quaternion by Shepperd's method (the largest of w, x, y, z taken from the
-    diagonal, so no cancellation near 180 deg), then ``2 atan2(|v|, w)``.
+    diagonal, so no cancellation near 180 deg), then ``2 atan2(|v|, w)``. The four candidate
+    quaternions share ten sums of the matrix entries (``1 + 2 r_ii - tr``, ``r_ij + r_ji``,
+    ``r_ij - r_ji``, ``1 + tr``), computed once for all rotations; each rotation's chosen
+    candidate is gathered from them (:data:`_QUAT_TERMS`).
     """
     R = np.asarray(R, float)
-    r00, r11, r22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    tr = r00 + r11 + r22
-    # the four candidate quaternions (x, y, z, w), each exact but well conditioned only where its
-    # component is the largest
-    cands = np.stack([
-        np.stack([1 + 2 * r00 - tr, R[..., 1, 0] + R[..., 0, 1], R[..., 2, 0] + R[..., 0, 2],
-                  R[..., 2, 1] - R[..., 1, 2]], axis=-1),
-        np.stack([R[..., 1, 0] + R[..., 0, 1], 1 + 2 * r11 - tr, R[..., 2, 1] + R[..., 1, 2],
-                  R[..., 0, 2] - R[..., 2, 0]], axis=-1),
-        np.stack([R[..., 2, 0] + R[..., 0, 2], R[..., 2, 1] + R[..., 1, 2], 1 + 2 * r22 - tr,
-                  R[..., 1, 0] - R[..., 0, 1]], axis=-1),
-        np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1],
-                  1 + tr], axis=-1),
-    ], axis=-2)  # (..., 4, 4)
-    choice = np.argmax(np.stack([r00, r11, r22, tr], axis=-1), axis=-1)
-    q = np.take_along_axis(cands, choice[..., None, None], axis=-2)[..., 0, :]
+    lead = R.shape[:-2]
+    Rf = R.reshape(-1, 3, 3)
+    diag = np.diagonal(Rf, axis1=1, axis2=2)  # (N, 3)
+    tr = diag[:, 0] + diag[:, 1] + diag[:, 2]
+    Rt = Rf.transpose(0, 2, 1)
+    plus, minus = (Rf + Rt).reshape(-1, 9), (Rf - Rt).reshape(-1, 9)
+    # the ten terms: 1 + 2 r_ii - tr (3), r10 + r01, r20 + r02, r21 + r12, r21 - r12, r02 - r20, r10 - r01, 1 + tr
+    terms = np.concatenate([1 + 2 * diag - tr[:, None], plus[:, [3, 6, 7]], minus[:, [7, 2, 3]], (1 + tr)[:, None]],
+                           axis=1)
+    choice = np.argmax(np.concatenate([diag, tr[:, None]], axis=1), axis=1)
+    q = np.take_along_axis(terms, _QUAT_TERMS[choice], axis=1)  # (N, 4) as (x, y, z, w)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     q = np.where(q[..., 3:] < 0, -q, q)
     v = np.linalg.norm(q[..., :3], axis=-1)
@@ -312,7 +314,12 @@ def _matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
     small = angle < 1e-3
     a = np.where(small, 1.0, angle)
     scale = np.where(small, 2.0 + angle ** 2 / 12.0 + 7.0 * angle ** 4 / 2880.0, a / np.sin(a / 2.0))
-    return scale[..., None] * q[..., :3]
+    return (scale[..., None] * q[..., :3]).reshape(lead + (3,))
+
+
+#: per largest of (r00, r11, r22, tr): the columns of the ten terms of :func:`_matrix_to_rotvec` that make that
+#: candidate quaternion (x, y, z, w), each exact but well conditioned only where its component is the largest
+_QUAT_TERMS = np.array([[0, 3, 4, 6], [3, 1, 5, 7], [4, 5, 2, 8], [6, 7, 8, 9]])
 
 
 @dataclass(frozen=True)
@@ -445,6 +452,11 @@ class FacingConfig:
     forget_after_s: float = 5.0
 
 
+def _sign(x: float) -> int:
+    """np.sign of a finite Python float, as an int (the same product with a float)."""
+    return (x > 0.0) - (x < 0.0)
+
+
 @dataclass
 class _FacingTrack:
     heading: np.ndarray  # (2,) unit, world x/y
@@ -491,41 +503,44 @@ class LidarPersonsStage:
         vel = frame.velocities_xy if frame.velocities_xy is not None else np.zeros((persons.num_persons, 2))
         speed = np.linalg.norm(vel, axis=1)
         flip = np.zeros(persons.num_persons, bool)
-        for i, tid in enumerate(persons.track_ids.tolist()):  # a handful of people; state is per track
+        # a handful of people, state per track: Python scalars where they give numpy's answers exactly (clip,
+        # sign, comparisons); the dot products, norms and exp stay numpy's (BLAS's FMA and numpy's exp differ
+        # from Python's in the last bit)
+        seen = np.any(fwd, axis=1).tolist()
+        tau, lo, hi = cfg.axis_tau_s, -cfg.max_evidence_s, cfg.max_evidence_s
+        for i, (tid, f_seen, sp) in enumerate(zip(persons.track_ids.tolist(), seen, speed.tolist())):
             f = fwd[i]
             tr = self._facing_state.get(tid)
             if tr is None:
-                if not np.any(f):
+                if not f_seen:
                     continue
-                tr = _FacingTrack(np.asarray(f, float).copy(), 0.0, t - 0.1, None)
+                tr = _FacingTrack(f.copy(), 0.0, t - 0.1, None)
             back_at = t if t - tr.t >= cfg.gap_s else tr.back_at
             # just after a gap (an occlusion) the track's speed lags: a walk then goes on down to walk_stop_mps
             after_gap = t - back_at <= cfg.after_gap_s and tr.fast_since is not None
-            fast = speed[i] >= (cfg.walk_stop_mps if after_gap else cfg.walk_speed_mps)
+            fast = sp >= (cfg.walk_stop_mps if after_gap else cfg.walk_speed_mps)
             since = (tr.fast_since if tr.fast_since is not None else t) if fast else None
             walking = fast and t - since >= cfg.walk_min_s - 1e-9
-            dt = float(np.clip(t - tr.t, 0.02, 0.5))
+            dt = min(max(t - tr.t, 0.02), 0.5)
             h = tr.heading
-            if walking:  # people walk forwards: the axis is the walking direction (its sign still tested)
-                v = vel[i] / speed[i]
-                near = v if float(v @ h) >= 0.0 else -v
-                h = h + (1.0 - np.exp(-dt / cfg.axis_tau_s)) * (near - h)
+            fh = 0.0  # f . h (f is zero when it is not computed)
+            if walking or f_seen:
+                # people walk forwards: while walking the axis is the walking direction (its sign still tested)
+                a = vel[i] / sp if walking else f
+                near = a if float(a @ h) >= 0.0 else -a
+                h = h + (1.0 - np.exp(-dt / tau)) * (near - h)
                 h = h / max(float(np.linalg.norm(h)), 1e-9)
-                e = tr.evidence_s + cfg.model_weight * dt * np.sign(float(f @ h))
-            elif np.any(f):
-                near = f if float(f @ h) >= 0.0 else -f
-                h = h + (1.0 - np.exp(-dt / cfg.axis_tau_s)) * (near - h)
-                h = h / max(float(np.linalg.norm(h)), 1e-9)
-                e = tr.evidence_s + cfg.model_weight * dt * np.sign(float(f @ h))
+                fh = float(f @ h)
+                e = tr.evidence_s + cfg.model_weight * dt * _sign(fh)
             else:
                 e = tr.evidence_s
             if walking:
-                e += cfg.walk_weight * dt * np.sign(float(vel[i] @ h))
-            e = float(np.clip(e, -cfg.max_evidence_s, cfg.max_evidence_s))
+                e += cfg.walk_weight * dt * _sign(float(vel[i] @ h))
+            e = min(max(e, lo), hi)
             if e < -cfg.flip_evidence_s:
-                h, e = -h, -e
+                h, e, fh = -h, -e, -fh
             self._facing_state[tid] = _FacingTrack(h, e, t, since, back_at)
-            flip[i] = float(f @ h) < cfg.flip_below
+            flip[i] = fh < cfg.flip_below
         if not flip.any():
             return persons
         self._flips += int(flip.sum())
