@@ -280,7 +280,6 @@ def _size_buckets(counts: np.ndarray, *, min_elements: int = 16384) -> list[np.n
 def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     """:func:`farthest_point_sample` on one group of sets: points (P, M, 3), counts (P,) -> (P, num)."""
     P, M, _ = points.shape
-    out = np.zeros((P, num), dtype=np.int64)
     valid = np.arange(M)[None, :] < counts[:, None]
     mean = np.where(valid[..., None], points, 0).sum(1) / np.maximum(counts, 1)[:, None]
     d0 = np.where(valid, np.linalg.norm(points - mean[:, None], axis=-1), -np.inf)
@@ -297,9 +296,10 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     picked = np.where(counts > 0, -1.0, -np.inf)  # every pick is a valid point unless the set is empty
     # a set is exhausted once it has had as many picks as points: not before the smallest set's count
     first_exhaustion = max(int(counts.min()), 1) - 1
+    at = base + cur  # the picks as flat indices into (P, M)
+    picks = []
     for k in range(num):
-        out[:, k] = cur
-        at = base + cur
+        picks.append(at)
         # squared distances to the current picks, summed x + y + z in that order (as np.sum over xyz)
         np.subtract(xyz, xyz_flat[:, at].reshape(3, P, 1), out=diff)
         np.multiply(diff, diff, out=diff)
@@ -307,14 +307,17 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
         np.add(d, dz, out=d)
         np.minimum(mind, d, out=mind)
         mind_flat[at] = picked
-        cur = mind.argmax(axis=1)
+        at = base + mind.argmax(axis=1)
         # once every point is picked (all -1), restart the cycle so small sets repeat evenly
         if k < first_exhaustion:
             continue
-        exhausted = mind_flat[base + cur] <= 0
-        if exhausted.any():
+        top = mind_flat[at]
+        if top.min() <= 0:
+            exhausted = top <= 0
             mind[exhausted] = np.where(valid[exhausted], np.inf, -np.inf)
-            cur[exhausted] = np.argmax(mind[exhausted], axis=1)
+            at[exhausted] = base[exhausted] + np.argmax(mind[exhausted], axis=1)
+    out = np.stack(picks, axis=1)
+    out -= base[:, None]
     return out
 
 

@@ -158,7 +158,7 @@ def body_facing_xy(joints: np.ndarray) -> np.ndarray:
     j = np.asarray(joints, float)
     left = (j[..., 1, :2] - j[..., 2, :2]) + (j[..., 16, :2] - j[..., 17, :2])
     fwd = np.stack([left[..., 1], -left[..., 0]], axis=-1)
-    n = np.linalg.norm(fwd, axis=-1, keepdims=True)
+    n = _norm_last(fwd)
     return np.where(n > 1e-9, fwd / np.maximum(n, 1e-9), 0.0)
 
 
@@ -225,10 +225,21 @@ def _rot6d_to_matrix(rot6d: np.ndarray) -> np.ndarray:
     if r.shape[-1] != 6:
         raise ShapeError(f"rot6d: expected (..., 6), got {r.shape}")
     a1, a2 = r[..., 0:3], r[..., 3:6]
-    b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), 1e-9)
+    b1 = a1 / np.maximum(_norm_last(a1), 1e-9)
     a2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
-    b2 = a2 / np.maximum(np.linalg.norm(a2, axis=-1, keepdims=True), 1e-9)
-    return np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
+    b2 = a2 / np.maximum(_norm_last(a2), 1e-9)
+    # b1 x b2 with np.cross's products and differences (cp0 = a1 b2 - a2 b1, ...), all components at once
+    b3 = b1[..., _CYC1] * b2[..., _CYC2] - b1[..., _CYC2] * b2[..., _CYC1]
+    return np.stack([b1, b2, b3], axis=-1)
+
+
+_CYC1, _CYC2 = [1, 2, 0], [2, 0, 1]
+
+
+def _norm_last(x: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis, kept: ``np.linalg.norm(x, axis=-1, keepdims=True)`` of a real array
+    (its own arithmetic, ``sqrt(add.reduce(x * x))``) without its argument handling."""
+    return np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=True))
 
 
 def body_pose_to_world(body_pose: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
@@ -247,7 +258,7 @@ def body_pose_facing_xy(body_pose: np.ndarray) -> np.ndarray:
 def _facing_of_root(root: np.ndarray) -> np.ndarray:
     """Orientation matrices (P, 3, 3) of the template (facing +z) -> unit forward (P, 2) in x/y."""
     f = root[:, :2, 2]
-    n = np.linalg.norm(f, axis=-1, keepdims=True)
+    n = _norm_last(f)
     return np.where(n > 1e-9, f / np.maximum(n, 1e-9), 0.0)
 
 
@@ -307,9 +318,9 @@ def _matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
                            axis=1)
     choice = np.argmax(np.concatenate([diag, tr[:, None]], axis=1), axis=1)
     q = np.take_along_axis(terms, _QUAT_TERMS[choice], axis=1)  # (N, 4) as (x, y, z, w)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = q / _norm_last(q)
     q = np.where(q[..., 3:] < 0, -q, q)
-    v = np.linalg.norm(q[..., :3], axis=-1)
+    v = _norm_last(q[..., :3])[..., 0]
     angle = 2.0 * np.arctan2(v, q[..., 3])
     small = angle < 1e-3
     a = np.where(small, 1.0, angle)
