@@ -61,8 +61,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .errors import FrameError, ShapeError
@@ -395,18 +393,18 @@ def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
     key = (cxy[:, 0] + 2) * width + (cxy[:, 1] + 2)
     order = np.argsort(key, kind="stable")
     skey = key[order]
-    starts = np.flatnonzero(np.r_[True, skey[1:] != skey[:-1]])
+    starts = np.flatnonzero(np.concatenate(([True], skey[1:] != skey[:-1])))
     ukeys = skey[starts]
     nc = len(ukeys)
-    cell_of_sorted = np.repeat(np.arange(nc), np.diff(np.r_[starts, n]))
+    ends = np.append(starts[1:], n)  # one past each cell's last sorted row
+    cell_of_sorted = np.repeat(np.arange(nc), ends - starts)
     cell = np.empty(n, dtype=np.int64)
     cell[order] = cell_of_sorted
     sxy = xy[order]
-    lo = np.c_[np.minimum.reduceat(sxy[:, 0], starts), np.minimum.reduceat(sxy[:, 1], starts)]
-    hi = np.c_[np.maximum.reduceat(sxy[:, 0], starts), np.maximum.reduceat(sxy[:, 1], starts)]
+    lo = np.minimum.reduceat(sxy, starts, axis=0)  # (nc, 2) bounding boxes
+    hi = np.maximum.reduceat(sxy, starts, axis=0)
     # the extreme points of each cell in 8 directions (indices into sxy)
     proj = sxy @ _DIRS  # (n, 8)
-    ends = np.r_[starts[1:], n] - 1
     # per cell and direction the point of largest projection, the last such row on ties: one reduction
     # over the cell-sorted rows instead of a sort per direction
     top = np.maximum.reduceat(proj, starts, axis=0)  # (nc, 8)
@@ -429,21 +427,49 @@ def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
     linked[rest] = ((pa[:, :, None, :] - pb[:, None, :, :]) ** 2).sum(-1).reshape(len(rest), 64).min(1) <= r2
     for i in np.flatnonzero(~linked).tolist():  # undecided by the bounds: all point pairs (a few per sweep)
         ca, cb = a[i], b[i]
-        qa = sxy[starts[ca]:ends[ca] + 1]
-        qb = sxy[starts[cb]:ends[cb] + 1]
+        qa = sxy[starts[ca]:ends[ca]]
+        qb = sxy[starts[cb]:ends[cb]]
         if (((qa[:, None] - qb[None]) ** 2).sum(-1) <= r2).any():
             linked[i] = True
-    a, b = a[linked], b[linked]
-    g = coo_matrix((np.ones(len(a)), (a, b)), shape=(nc, nc))
-    ncomp, clab = connected_components(g, directed=False)
-    plab = clab[cell]
+    root = _cell_components(nc, a[linked], b[linked])
     # number the components by their first point, as a point-level connected_components does
     # (a cell's first point is order[starts]: the argsort is stable, so per cell instead of per point)
-    first = np.full(ncomp, n, dtype=np.int64)
-    np.minimum.at(first, clab, order[starts])
-    rank = np.empty(ncomp, dtype=np.int64)
-    rank[np.argsort(first)] = np.arange(ncomp)
-    return rank[plab]
+    first = np.full(nc, n, dtype=np.int64)
+    np.minimum.at(first, root, order[starts])
+    roots = np.flatnonzero(root == np.arange(nc))
+    rank = np.empty(nc, dtype=np.int64)
+    rank[roots[np.argsort(first[roots])]] = np.arange(len(roots))
+    return rank[root[cell]]
+
+
+def _cell_components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Connected components of the undirected graph on nodes ``0..n-1`` with edges ``(a[i], b[i])`` -> (n,) int64:
+    each node's root, the smallest node of its component.
+
+    Hooking and pointer jumping (Shiloach-Vishkin), vectorised: every node points to a node no larger than
+    itself; each round hooks the larger root of every edge whose ends have different roots onto the smaller,
+    then jumps the pointers to the roots. The same partition as ``scipy.sparse.csgraph.connected_components``
+    without its sparse-matrix set-up (the cell graph of a sweep has a few hundred nodes, so that set-up
+    cost more than the search). A handful of rounds on a sweep's cells (sorted by position: a person's cells
+    are near each other in the numbering).
+    """
+    root = np.arange(n, dtype=np.int64)
+    while len(a):
+        ra, rb = root[a], root[b]
+        apart = ra != rb
+        if not apart.any():
+            return root
+        ra, rb = ra[apart], rb[apart]
+        a, b = a[apart], b[apart]
+        low = np.minimum(ra, rb)
+        np.minimum.at(root, ra, low)
+        np.minimum.at(root, rb, low)
+        while True:  # pointer jumping: every node to its root
+            up = root[root]
+            if np.array_equal(up, root):
+                break
+            root = up
+    return root
 
 
 def _voxel_keys(xyz: np.ndarray, size: float) -> np.ndarray:
