@@ -292,8 +292,12 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     d = np.empty((P, M))
     mind_flat = mind.reshape(P * M)  # a view: writes go to mind
     picked = np.where(counts > 0, -1.0, -np.inf)  # every pick is a valid point unless the set is empty
-    # a set is exhausted once it has had as many picks as points: not before the smallest set's count
-    first_exhaustion = max(int(counts.min()), 1) - 1
+    # a set is exhausted once every one of its points has been picked: after every count-th pick, when its
+    # cycle restarts at its first point (so small sets repeat evenly); known in advance, no test per pick
+    step = np.arange(1, num + 1)[:, None]
+    restart = (counts[None, :] > 0) & (step % np.maximum(counts, 1)[None, :] == 0)  # (num, P)
+    restart_at = restart.any(axis=1).tolist()
+    fresh = mind.copy()
     at = base + cur  # the picks as flat indices into (P, M)
     picks = []
     for k in range(num):
@@ -306,14 +310,10 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
         np.minimum(mind, d, out=mind)
         mind_flat[at] = picked
         at = base + mind.argmax(axis=1)
-        # once every point is picked (all -1), restart the cycle so small sets repeat evenly
-        if k < first_exhaustion:
-            continue
-        top = mind_flat[at]
-        if top.min() <= 0:
-            exhausted = top <= 0
-            mind[exhausted] = np.where(valid[exhausted], np.inf, -np.inf)
-            at[exhausted] = base[exhausted] + np.argmax(mind[exhausted], axis=1)
+        if restart_at[k]:
+            done = restart[k]
+            mind[done] = fresh[done]
+            at[done] = base[done]
     out = np.stack(picks, axis=1)
     out -= base[:, None]
     return out
