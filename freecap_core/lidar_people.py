@@ -630,7 +630,12 @@ class LidarPeople:
         if learning:
             self._learn_background(_voxel_keys(xyz[np.flatnonzero(keep)], cfg.background_voxel_m), sweep.t,
                                    [_voxel_keys(xyz[idx], cfg.background_voxel_m) for idx in people])
-        fresh = np.array([not learning and float(is_bg[idx].mean()) < 0.5 for idx in people], dtype=bool)
+        if learning or not people:
+            fresh = np.zeros(len(people), bool)
+        else:  # mostly non-background points: the share of each person's points, all people at once
+            sizes = np.array([len(idx) for idx in people])
+            bg_count = np.add.reduceat(is_bg[np.concatenate(people)].astype(np.int64), np.r_[0, np.cumsum(sizes)[:-1]])
+            fresh = bg_count / sizes < 0.5
         return self._output(sweep, people, person_pts, labels, plane, fresh)
 
     def _cluster(self, xy: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -665,7 +670,11 @@ class LidarPeople:
         starts = np.r_[0, np.cumsum(sizes)[:-1]]
         owner = np.repeat(np.arange(len(people)), [len(p) for p in people])
         d, k = cKDTree(xyz[np.concatenate(people), :2]).query(xyz[np.concatenate(frags), :2])
-        nearest = starts + np.array([int(np.argmin(d[a:a + n])) for a, n in zip(starts, sizes)])
+        # per fragment its point nearest to a person (the first of equals, as argmin): one pass for all fragments
+        closest = np.minimum.reduceat(d, starts)
+        seg = np.repeat(np.arange(len(frags)), sizes)
+        at_min = np.flatnonzero(d == closest[seg])
+        nearest = at_min[np.r_[0, np.flatnonzero(np.diff(seg[at_min])) + 1]]
         add: dict[int, list[np.ndarray]] = {}
         for f in np.flatnonzero(d[nearest] <= cfg.fragment_attach_m).tolist():
             add.setdefault(int(owner[k[nearest[f]]]), []).append(frags[f])
