@@ -220,6 +220,42 @@ def test_farthest_point_sampling_of_a_set_does_not_depend_on_its_batch():
     assert together[2].tolist() == pick
 
 
+def _fps_one_set(pts, num):
+    """Reference: farthest-point sampling of one set, one pick at a time, as documented: start at the point
+    farthest from the mean, pick the largest squared distance (x + y + z) to the picks so far, and once every
+    point has been picked (after every len(pts)-th pick) start again at the first point."""
+    n = len(pts)
+    picks = [int(np.argmax(np.linalg.norm(pts - pts.mean(0), axis=1)))]
+    mind = np.full(n, np.inf)
+    while len(picks) < num:
+        if len(picks) % n == 0:
+            mind = np.full(n, np.inf)
+            picks.append(0)
+            continue
+        q = pts[picks[-1]]
+        mind = np.minimum(mind, (pts[:, 0] - q[0]) ** 2 + (pts[:, 1] - q[1]) ** 2 + (pts[:, 2] - q[2]) ** 2)
+        mind[picks[len(picks) - len(picks) % n:]] = -1.0  # this cycle's picks
+        picks.append(int(np.argmax(mind)))
+    return picks
+
+
+def test_farthest_point_sampling_equals_the_one_set_rule_for_sets_that_cycle():
+    # the batched sampler (scheduled restarts, flat picks) against the rule written out per set: sets smaller
+    # than the sample cycle through their points, a set with duplicate points among them, all in one batch
+    rng = np.random.default_rng(11)
+    sizes = [3, 8, 17, 40, 96, 150]
+    sets = [rng.normal(size=(n, 3)) * [0.3, 0.2, 0.8] + rng.uniform(-10, 10, 3) for n in sizes]
+    sets[3][[5, 9, 30]] = sets[3][2]  # three copies of one point
+    pad = np.zeros((len(sizes), max(sizes), 3))
+    for i, p in enumerate(sets):
+        pad[i, :len(p)] = p
+    together = farthest_point_sample(pad, np.array(sizes), 96)
+    for i, p in enumerate(sets):
+        assert together[i].tolist() == _fps_one_set(p, 96), f"set of {sizes[i]} points"
+        alone = farthest_point_sample(pad[i:i + 1, :len(p)], np.array([len(p)]), 96)
+        np.testing.assert_array_equal(together[i], alone[0])
+
+
 def test_person_gesturing_in_place_through_startup_is_kept_pillar_is_not():
     # one person stands at (5, 2) the whole time, changing arm gestures every sweep (random
     # "gesture" poses); a walker passes; the pillar at (5, 5) stays with one steady id

@@ -16,6 +16,7 @@ from freecap_core.lidar_pose import (
     front_back_flip,
     front_back_flip_body_pose,
     rot6d_to_rotvec,
+    turn_persons_round,
 )
 from freecap_core.lidar_scan_sim import ScanConfig, body_spheres, person_points, posed_people, scan_spheres
 from freecap_core.skeleton import template_joints
@@ -502,6 +503,55 @@ def test_the_body_pose_prior_recovers_joint_angles_on_a_seeded_scene():
         assert twist_err(W, j, child) < 12.0
 
 
+def _rot6d_to_rotvec_reference(a6):
+    """Reference: 6-D -> axis-angle the direct way (np.cross, np.linalg.norm, the four Shepperd candidates
+    stacked and the chosen one taken): the post-processing as it was before it was written with fewer calls."""
+    a1, a2 = a6[..., 0:3], a6[..., 3:6]
+    b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), 1e-9)
+    a2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
+    b2 = a2 / np.maximum(np.linalg.norm(a2, axis=-1, keepdims=True), 1e-9)
+    R = np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
+    r00, r11, r22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = r00 + r11 + r22
+    cands = np.stack([
+        np.stack([1 + 2 * r00 - tr, R[..., 1, 0] + R[..., 0, 1], R[..., 2, 0] + R[..., 0, 2],
+                  R[..., 2, 1] - R[..., 1, 2]], axis=-1),
+        np.stack([R[..., 1, 0] + R[..., 0, 1], 1 + 2 * r11 - tr, R[..., 2, 1] + R[..., 1, 2],
+                  R[..., 0, 2] - R[..., 2, 0]], axis=-1),
+        np.stack([R[..., 2, 0] + R[..., 0, 2], R[..., 2, 1] + R[..., 1, 2], 1 + 2 * r22 - tr,
+                  R[..., 1, 0] - R[..., 0, 1]], axis=-1),
+        np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1],
+                  1 + tr], axis=-1),
+    ], axis=-2)
+    choice = np.argmax(np.stack([r00, r11, r22, tr], axis=-1), axis=-1)
+    q = np.take_along_axis(cands, choice[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(q[..., 3:] < 0, -q, q)
+    angle = 2.0 * np.arctan2(np.linalg.norm(q[..., :3], axis=-1), q[..., 3])
+    small = angle < 1e-3
+    a = np.where(small, 1.0, angle)
+    scale = np.where(small, 2.0 + angle ** 2 / 12.0 + 7.0 * angle ** 4 / 2880.0, a / np.sin(a / 2.0))
+    return scale[..., None] * q[..., :3]
+
+
+def test_rot6d_to_rotvec_is_the_direct_computation_to_the_bit():
+    # the post-processing's fewer-call rewrite (shared quaternion terms, the cross product and norms written
+    # out) does the same float operations as the direct way: equal to the bit, on random and edge rotations,
+    # unnormalised 6-D input and a (B, 24, 6) batch as the model gives it
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(12)
+    rv = rng.normal(size=(480, 3))
+    rv *= (rng.uniform(0.0, np.pi, 480) / np.linalg.norm(rv, axis=1))[:, None]
+    rv[:40] *= 1e-6
+    rv[40:80] *= (np.pi - 1e-9) / np.linalg.norm(rv[40:80], axis=1)[:, None]
+    R = Rotation.from_rotvec(rv).as_matrix()
+    a6 = np.concatenate([R[..., 0], R[..., 1]], axis=-1) * rng.uniform(0.5, 2.0, (480, 1))
+    a6[80:] += rng.normal(0.0, 0.05, (400, 6))  # not orthonormal, as a network's output is not
+    a6 = a6.reshape(20, 24, 6)
+    np.testing.assert_array_equal(rot6d_to_rotvec(a6), _rot6d_to_rotvec_reference(a6))
+
+
 def test_rotation_conversions_agree_with_scipy_to_the_last_bits():
     # the numpy conversions of the pose post-processing against scipy.spatial.transform, on random
     # rotations and the edge cases: near 0 (series), near and at 180 deg (axis from the diagonal)
@@ -560,3 +610,75 @@ def test_a_walker_back_from_an_occlusion_is_not_turned_round_by_drifting_estimat
         persons = LidarPersons("l0", 0.1 * k, k, np.array([1]), joints, np.full((1, 24), 0.5), c)
         out_facing.append(body_facing_xy(stage.resolve_facing(frame, persons).joints[0]) @ [0.0, 1.0])
     assert min(out_facing) > -0.2 and all(f > 0.99 for f in out_facing[23:]), np.round(out_facing, 2)
+
+
+def _facing_flips_reference(cfg, state, t, track_ids, fwd, vel):
+    """Reference: the per-track facing rule of FacingConfig, numpy throughout (as the stage was written before its
+    loop moved to Python scalars). ``state`` maps track id -> [heading, evidence, t, fast_since, back_at]."""
+    speed = np.linalg.norm(vel, axis=1)
+    flip = np.zeros(len(track_ids), bool)
+    for k in [k for k, v in state.items() if t - v[2] > cfg.forget_after_s]:
+        del state[k]
+    for i, tid in enumerate(track_ids):
+        f = fwd[i]
+        if tid not in state:
+            if not np.any(f):
+                continue
+            state[tid] = [f.copy(), 0.0, t - 0.1, None, -np.inf]
+        h, ev, t_last, fast_since, back_at = state[tid]
+        back_at = t if t - t_last >= cfg.gap_s else back_at
+        after_gap = t - back_at <= cfg.after_gap_s and fast_since is not None
+        fast = speed[i] >= (cfg.walk_stop_mps if after_gap else cfg.walk_speed_mps)
+        since = (fast_since if fast_since is not None else t) if fast else None
+        walking = fast and t - since >= cfg.walk_min_s - 1e-9
+        dt = float(np.clip(t - t_last, 0.02, 0.5))
+        e = ev
+        if walking or np.any(f):
+            a = vel[i] / speed[i] if walking else f
+            near = a if float(a @ h) >= 0.0 else -a
+            h = h + (1.0 - np.exp(-dt / cfg.axis_tau_s)) * (near - h)
+            h = h / max(float(np.linalg.norm(h)), 1e-9)
+            e = ev + cfg.model_weight * dt * np.sign(float(f @ h))
+        if walking:
+            e += cfg.walk_weight * dt * np.sign(float(vel[i] @ h))
+        e = float(np.clip(e, -cfg.max_evidence_s, cfg.max_evidence_s))
+        if e < -cfg.flip_evidence_s:
+            h, e = -h, -e
+        state[tid] = [h, e, t, since, back_at]
+        flip[i] = float(f @ h) < cfg.flip_below
+    return flip
+
+
+def test_the_facing_loop_gives_the_reference_rules_answers():
+    # six tracks over 12 s: walkers, standers, turners, a track unseen for a while and one that comes and goes,
+    # the model's facing noisy and now and then turned round or side-on; the stage's per-track facing (Python
+    # scalars where they are numpy's exactly) turns round exactly the estimates the rule written with numpy does
+    from freecap_core.frames import LidarPersons
+
+    rng = np.random.default_rng(21)
+    base = _asymmetric_body_facing_sensor()
+    stage = LidarPersonsStage(_FixedBodyEstimator(base))
+    cfg, state, flips = stage.facing, {}, 0
+    heading = rng.uniform(-np.pi, np.pi, 6)
+    for k in range(120):
+        t = 0.1 * k
+        seen = [i for i in range(6) if not (i == 4 and 30 <= k < 45) and not (i == 5 and k % 7 == 3)]
+        speed = np.array([1.2, 0.0, 0.45, 0.8 * (k > 40), 0.7, 0.2])[seen]
+        heading[3] += 0.15  # turning on the spot
+        ang = heading[seen] + rng.normal(0.0, 0.3, len(seen))
+        ang[rng.uniform(size=len(seen)) < 0.15] += np.pi  # the model turned round
+        ang[rng.uniform(size=len(seen)) < 0.1] += np.pi / 2  # side-on
+        c = np.c_[rng.uniform(3, 12, (len(seen), 2)), np.zeros(len(seen))]
+        vel = speed[:, None] * np.c_[np.cos(heading[seen]), np.sin(heading[seen])]
+        joints = np.stack([ci + base @ np.array([[np.cos(a - np.pi), -np.sin(a - np.pi), 0.0],
+                                                 [np.sin(a - np.pi), np.cos(a - np.pi), 0.0], [0.0, 0.0, 1.0]]).T
+                           for ci, a in zip(c, ang)])
+        ids = np.array(seen)
+        frame = PeopleFrame("l0", t, k, ids, c, np.zeros((len(seen), 64, 3), np.float32), np.zeros(len(seen)),
+                            np.full(len(seen), 100), np.zeros(0, np.int64), np.array([0.0, 0.0, 1.0, 1.6]), vel)
+        persons = LidarPersons("l0", t, k, ids, joints, np.full((len(seen), 24), 0.5), c)
+        want = _facing_flips_reference(cfg, state, t, seen, body_facing_xy(persons.joints), vel)
+        got = stage.resolve_facing(frame, persons)
+        np.testing.assert_array_equal(got.joints, turn_persons_round(persons, want).joints, err_msg=f"sweep {k}")
+        flips += int(want.sum())
+    assert flips > 20  # the rule had something to decide
