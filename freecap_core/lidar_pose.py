@@ -25,6 +25,7 @@ The training and test scans of our model come from :mod:`freecap_core.lidar_scan
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -540,7 +541,7 @@ class LidarPersonsStage:
                 a = vel[i] / sp if walking else f
                 near = a if float(a @ h) >= 0.0 else -a
                 h = h + (1.0 - np.exp(-dt / tau)) * (near - h)
-                h = h / max(float(np.linalg.norm(h)), 1e-9)
+                h = h / max(math.sqrt(float(h.dot(h))), 1e-9)  # np.linalg.norm of a vector, without its checks
                 fh = float(f @ h)
                 e = tr.evidence_s + cfg.model_weight * dt * _sign(fh)
             else:
