@@ -298,25 +298,30 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     restart = (counts[None, :] > 0) & (step % np.maximum(counts, 1)[None, :] == 0)  # (num, P)
     restart_at = restart.any(axis=1).tolist()
     fresh = mind.copy()
-    at = base + cur  # the picks as flat indices into (P, M)
-    picks = []
+    picks = np.empty((num + 1, P), dtype=np.int64)  # row k: pick k as flat indices into (P, M)
+    np.add(base, cur, out=picks[0])
+    centre = np.empty((3, P))
+    centre_b = centre.reshape(3, P, 1)
+    best = np.empty(P, dtype=np.int64)
     for k in range(num):
-        picks.append(at)
+        at = picks[k]
         # squared distances to the current picks, summed x + y + z in that order (as np.sum over xyz)
-        np.subtract(xyz, xyz_flat[:, at].reshape(3, P, 1), out=diff)
+        np.take(xyz_flat, at, axis=1, out=centre)
+        np.subtract(xyz, centre_b, out=diff)
         np.multiply(diff, diff, out=diff)
         np.add(dx, dy, out=d)
         np.add(d, dz, out=d)
         np.minimum(mind, d, out=mind)
         mind_flat[at] = picked
-        at = base + mind.argmax(axis=1)
+        np.argmax(mind, axis=1, out=best)
+        nxt = picks[k + 1]
+        np.add(base, best, out=nxt)
         if restart_at[k]:
             done = restart[k]
             mind[done] = fresh[done]
-            at[done] = base[done]
-    out = np.stack(picks, axis=1)
-    out -= base[:, None]
-    return out
+            nxt[done] = base[done]
+    out = picks[:num].T - base[:, None]
+    return np.ascontiguousarray(out)
 
 
 def normalise_points(person_points: list[np.ndarray], num_points: int = 256):
