@@ -61,8 +61,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .errors import FrameError, ShapeError
@@ -280,7 +278,6 @@ def _size_buckets(counts: np.ndarray, *, min_elements: int = 16384) -> list[np.n
 def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     """:func:`farthest_point_sample` on one group of sets: points (P, M, 3), counts (P,) -> (P, num)."""
     P, M, _ = points.shape
-    out = np.zeros((P, num), dtype=np.int64)
     valid = np.arange(M)[None, :] < counts[:, None]
     mean = np.where(valid[..., None], points, 0).sum(1) / np.maximum(counts, 1)[:, None]
     d0 = np.where(valid, np.linalg.norm(points - mean[:, None], axis=-1), -np.inf)
@@ -295,27 +292,36 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     d = np.empty((P, M))
     mind_flat = mind.reshape(P * M)  # a view: writes go to mind
     picked = np.where(counts > 0, -1.0, -np.inf)  # every pick is a valid point unless the set is empty
-    # a set is exhausted once it has had as many picks as points: not before the smallest set's count
-    first_exhaustion = max(int(counts.min()), 1) - 1
+    # a set is exhausted once every one of its points has been picked: after every count-th pick, when its
+    # cycle restarts at its first point (so small sets repeat evenly); known in advance, no test per pick
+    step = np.arange(1, num + 1)[:, None]
+    restart = (counts[None, :] > 0) & (step % np.maximum(counts, 1)[None, :] == 0)  # (num, P)
+    restart_at = restart.any(axis=1).tolist()
+    fresh = mind.copy()
+    picks = np.empty((num + 1, P), dtype=np.int64)  # row k: pick k as flat indices into (P, M)
+    np.add(base, cur, out=picks[0])
+    centre = np.empty((3, P))
+    centre_b = centre.reshape(3, P, 1)
+    best = np.empty(P, dtype=np.int64)
     for k in range(num):
-        out[:, k] = cur
-        at = base + cur
+        at = picks[k]
         # squared distances to the current picks, summed x + y + z in that order (as np.sum over xyz)
-        np.subtract(xyz, xyz_flat[:, at].reshape(3, P, 1), out=diff)
+        np.take(xyz_flat, at, axis=1, out=centre)
+        np.subtract(xyz, centre_b, out=diff)
         np.multiply(diff, diff, out=diff)
         np.add(dx, dy, out=d)
         np.add(d, dz, out=d)
         np.minimum(mind, d, out=mind)
         mind_flat[at] = picked
-        cur = mind.argmax(axis=1)
-        # once every point is picked (all -1), restart the cycle so small sets repeat evenly
-        if k < first_exhaustion:
-            continue
-        exhausted = mind_flat[base + cur] <= 0
-        if exhausted.any():
-            mind[exhausted] = np.where(valid[exhausted], np.inf, -np.inf)
-            cur[exhausted] = np.argmax(mind[exhausted], axis=1)
-    return out
+        np.argmax(mind, axis=1, out=best)
+        nxt = picks[k + 1]
+        np.add(base, best, out=nxt)
+        if restart_at[k]:
+            done = restart[k]
+            mind[done] = fresh[done]
+            nxt[done] = base[done]
+    out = picks[:num].T - base[:, None]
+    return np.ascontiguousarray(out)
 
 
 def normalise_points(person_points: list[np.ndarray], num_points: int = 256):
@@ -392,18 +398,18 @@ def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
     key = (cxy[:, 0] + 2) * width + (cxy[:, 1] + 2)
     order = np.argsort(key, kind="stable")
     skey = key[order]
-    starts = np.flatnonzero(np.r_[True, skey[1:] != skey[:-1]])
+    starts = np.flatnonzero(np.concatenate(([True], skey[1:] != skey[:-1])))
     ukeys = skey[starts]
     nc = len(ukeys)
-    cell_of_sorted = np.repeat(np.arange(nc), np.diff(np.r_[starts, n]))
+    ends = np.append(starts[1:], n)  # one past each cell's last sorted row
+    cell_of_sorted = np.repeat(np.arange(nc), ends - starts)
     cell = np.empty(n, dtype=np.int64)
     cell[order] = cell_of_sorted
     sxy = xy[order]
-    lo = np.c_[np.minimum.reduceat(sxy[:, 0], starts), np.minimum.reduceat(sxy[:, 1], starts)]
-    hi = np.c_[np.maximum.reduceat(sxy[:, 0], starts), np.maximum.reduceat(sxy[:, 1], starts)]
+    lo = np.minimum.reduceat(sxy, starts, axis=0)  # (nc, 2) bounding boxes
+    hi = np.maximum.reduceat(sxy, starts, axis=0)
     # the extreme points of each cell in 8 directions (indices into sxy)
     proj = sxy @ _DIRS  # (n, 8)
-    ends = np.r_[starts[1:], n] - 1
     # per cell and direction the point of largest projection, the last such row on ties: one reduction
     # over the cell-sorted rows instead of a sort per direction
     top = np.maximum.reduceat(proj, starts, axis=0)  # (nc, 8)
@@ -426,21 +432,49 @@ def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
     linked[rest] = ((pa[:, :, None, :] - pb[:, None, :, :]) ** 2).sum(-1).reshape(len(rest), 64).min(1) <= r2
     for i in np.flatnonzero(~linked).tolist():  # undecided by the bounds: all point pairs (a few per sweep)
         ca, cb = a[i], b[i]
-        qa = sxy[starts[ca]:ends[ca] + 1]
-        qb = sxy[starts[cb]:ends[cb] + 1]
+        qa = sxy[starts[ca]:ends[ca]]
+        qb = sxy[starts[cb]:ends[cb]]
         if (((qa[:, None] - qb[None]) ** 2).sum(-1) <= r2).any():
             linked[i] = True
-    a, b = a[linked], b[linked]
-    g = coo_matrix((np.ones(len(a)), (a, b)), shape=(nc, nc))
-    ncomp, clab = connected_components(g, directed=False)
-    plab = clab[cell]
+    root = _cell_components(nc, a[linked], b[linked])
     # number the components by their first point, as a point-level connected_components does
     # (a cell's first point is order[starts]: the argsort is stable, so per cell instead of per point)
-    first = np.full(ncomp, n, dtype=np.int64)
-    np.minimum.at(first, clab, order[starts])
-    rank = np.empty(ncomp, dtype=np.int64)
-    rank[np.argsort(first)] = np.arange(ncomp)
-    return rank[plab]
+    first = np.full(nc, n, dtype=np.int64)
+    np.minimum.at(first, root, order[starts])
+    roots = np.flatnonzero(root == np.arange(nc))
+    rank = np.empty(nc, dtype=np.int64)
+    rank[roots[np.argsort(first[roots])]] = np.arange(len(roots))
+    return rank[root[cell]]
+
+
+def _cell_components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Connected components of the undirected graph on nodes ``0..n-1`` with edges ``(a[i], b[i])`` -> (n,) int64:
+    each node's root, the smallest node of its component.
+
+    Hooking and pointer jumping (Shiloach-Vishkin), vectorised: every node points to a node no larger than
+    itself; each round hooks the larger root of every edge whose ends have different roots onto the smaller,
+    then jumps the pointers to the roots. The same partition as ``scipy.sparse.csgraph.connected_components``
+    without its sparse-matrix set-up (the cell graph of a sweep has a few hundred nodes, so that set-up
+    cost more than the search). A handful of rounds on a sweep's cells (sorted by position: a person's cells
+    are near each other in the numbering).
+    """
+    root = np.arange(n, dtype=np.int64)
+    while len(a):
+        ra, rb = root[a], root[b]
+        apart = ra != rb
+        if not apart.any():
+            return root
+        ra, rb = ra[apart], rb[apart]
+        a, b = a[apart], b[apart]
+        low = np.minimum(ra, rb)
+        np.minimum.at(root, ra, low)
+        np.minimum.at(root, rb, low)
+        while True:  # pointer jumping: every node to its root
+            up = root[root]
+            if np.array_equal(up, root):
+                break
+            root = up
+    return root
 
 
 def _voxel_keys(xyz: np.ndarray, size: float) -> np.ndarray:
@@ -601,7 +635,12 @@ class LidarPeople:
         if learning:
             self._learn_background(_voxel_keys(xyz[np.flatnonzero(keep)], cfg.background_voxel_m), sweep.t,
                                    [_voxel_keys(xyz[idx], cfg.background_voxel_m) for idx in people])
-        fresh = np.array([not learning and float(is_bg[idx].mean()) < 0.5 for idx in people], dtype=bool)
+        if learning or not people:
+            fresh = np.zeros(len(people), bool)
+        else:  # mostly non-background points: the share of each person's points, all people at once
+            sizes = np.array([len(idx) for idx in people])
+            bg_count = np.add.reduceat(is_bg[np.concatenate(people)].astype(np.int64), np.r_[0, np.cumsum(sizes)[:-1]])
+            fresh = bg_count / sizes < 0.5
         return self._output(sweep, people, person_pts, labels, plane, fresh)
 
     def _cluster(self, xy: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -636,7 +675,11 @@ class LidarPeople:
         starts = np.r_[0, np.cumsum(sizes)[:-1]]
         owner = np.repeat(np.arange(len(people)), [len(p) for p in people])
         d, k = cKDTree(xyz[np.concatenate(people), :2]).query(xyz[np.concatenate(frags), :2])
-        nearest = starts + np.array([int(np.argmin(d[a:a + n])) for a, n in zip(starts, sizes)])
+        # per fragment its point nearest to a person (the first of equals, as argmin): one pass for all fragments
+        closest = np.minimum.reduceat(d, starts)
+        seg = np.repeat(np.arange(len(frags)), sizes)
+        at_min = np.flatnonzero(d == closest[seg])
+        nearest = at_min[np.r_[0, np.flatnonzero(np.diff(seg[at_min])) + 1]]
         add: dict[int, list[np.ndarray]] = {}
         for f in np.flatnonzero(d[nearest] <= cfg.fragment_attach_m).tolist():
             add.setdefault(int(owner[k[nearest[f]]]), []).append(frags[f])
