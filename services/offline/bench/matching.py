@@ -22,6 +22,10 @@ and scores every camera frame after a 1 s warm-up against the scene's ground tru
   ``max_call_ms``: the longest ``process()`` call (CPU ms) over every frame; ``max_call_ms_steady`` /
   ``refit_call_ms_max``: the same after the warm-up, of all calls and of calls that did clock/focal refit work (the refits are sliced, ``refit_steps_per_frame``);
   ``refit_steps_call_max``: the most refit steps (one window frame's LM pose each) done in one call;
+  ``search_units_call_max``: the most counted search work in one call over every frame
+  (``MatcherState.search_units_last``, in units of one SQPnP solve): deterministic, unlike ``max_call_ms``,
+  to compare with the per-call budget ``SearchConfig.steps_per_frame`` (refit slices, the flip check and the
+  static pool's fit are not counted in it);
 - ``status_ok_wrong_pct``: frames reported ``ok`` whose rotation error exceeds 5 deg, % of ``ok`` frames (a
   confident wrong pose); ``ambiguous_pct``: frames reported ``ambiguous``, % of scored frames;
   ``conf_bins``: [matches, right] per match-confidence bin (:data:`CONF_BINS`), the reliability table;
@@ -142,6 +146,7 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
     max_call = refit_call = 0.0
     refit_steps = 0
     all_t, all_n, all_max = 0.0, 0, 0.0  # every frame, warm-up (acquisition) included
+    units_max = 0  # the most counted search work in one call (MatcherState.search_units_last), every frame
     n_scored = n_ok = n_ok_wrong = n_amb = 0
     # frames with a pose covariance; of them, the rotation error within 2 sigma (least certain axis), and the true
     # rotation inside the covariance's 95 % ellipsoid
@@ -178,6 +183,7 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         all_t += dt
         all_n += 1
         all_max = max(all_max, dt)
+        units_max = max(units_max, int(matchers[cid].state.search_units_last))
         if t_l < ct.t_lidar[0] + WARMUP_S:
             continue
         proc_t += dt
@@ -251,7 +257,7 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         "fps_all_frames": round(all_n / all_t, 1) if all_t > 0 else None, "frames_all": all_n,
         "max_call_ms": round(1e3 * all_max, 2), "max_call_ms_steady": round(1e3 * max_call, 2),
         "refit_call_ms_max": round(1e3 * refit_call, 2),
-        "refit_steps_call_max": refit_steps,
+        "refit_steps_call_max": refit_steps, "search_units_call_max": units_max,
         "status_ok_wrong_pct": round(100.0 * n_ok_wrong / max(n_ok, 1), 3),
         "ambiguous_pct": round(100.0 * n_amb / max(n_scored, 1), 2),
         "cov_cover_pct": round(100.0 * n_covered / n_cov, 2) if n_cov else None,

@@ -73,6 +73,10 @@ def test_a_validation_scene_recovers_the_ground_truth():
     assert row["accuracy"] >= 97.0 and row["false_matches"] <= 2.0
     assert row["rot_err_deg"] < 2.0 and row["center_err_cm"] < 40.0
     assert row["status_ok_wrong_pct"] == 0.0
+    # the most counted search work in one call (116 units measured): within the per-call budget's scale
+    from freecap_core.matching import MatchingConfig
+
+    assert 0 < row["search_units_call_max"] <= 2 * MatchingConfig().search.steps_per_frame
 
 
 def test_the_floor_of_a_moving_camera_without_K_fits_one_focal_length_shared_by_its_frames():
