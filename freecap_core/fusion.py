@@ -65,7 +65,7 @@ from .fusion_solve import (
     solve_damped,
 )
 from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one
-from .posed_template import TORSO_JOINTS, posed_template, posed_template_sigma
+from .posed_template import STAND_IN_LIMB_DIRECTION_SPREAD_DEG, TORSO_JOINTS, posed_template, posed_template_sigma
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS, TEMPLATE_BONE_FRACTION
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
@@ -180,8 +180,10 @@ class FusionConfig:
     step_tol_m: float = 2e-5
     prior_sigma_m: float = 0.08
     prior_memory_s: float = 0.5
+    prior_posture_motion: bool = True
     torso_fit_rms_m: float = 0.15
     torso_fit_sigmas: float = 2.0
+    limb_direction_spread_deg: tuple[tuple[int, float, float], ...] | None = STAND_IN_LIMB_DIRECTION_SPREAD_DEG
     bound_sigmas: float = 5.0
     hinge_limits_deg: tuple[tuple[str, float, float], ...] | None = STAND_IN_HINGE_LIMITS_DEG
     hinge_sigma_m: float = 0.01
@@ -478,6 +480,8 @@ class Fuser:
                          cfg.lidar_occlusion_factor, cfg.lidar_low_confidence)  # (P, 24), inf: not given
         any_unseen = bool(np.any(~seen))
         torso_gate = self._torso_fit_gate(sL, seen) if any_unseen else None
+        # (P, 24) m: how far each joint's posture may have moved since the track's last fused frame
+        moved = self._posture_motion(tracks, t) if any_unseen and cfg.prior_posture_motion else None
 
         # ---- the template posed by the observed joints: the prior of the joints the LiDAR did not give
         bones = _track_bones(tracks)
@@ -485,7 +489,7 @@ class Fuser:
         recent = np.array([t - tr.evidence_t <= cfg.prior_memory_s for tr in tracks])  # (P, 24)
         # placed here only to start a new track's unseen joints (its prediction below); stage 2 places them again
         if np.any(np.array([len(tr.times) == 0 for tr in tracks]) & np.any(~seen, axis=1)):
-            prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent, torso_gate)
+            prior, prior_ok, _ = self._prior(L, seen, bones, cL, previous, recent, torso_gate, sL, moved)
         else:
             prior, prior_ok = np.full((P, NUM_JOINTS, 3), np.nan), np.zeros((P, NUM_JOINTS), bool)
         centroid = (L * cL[..., None]).sum(1) / np.maximum(cL.sum(1), 1e-9)[:, None]
@@ -578,15 +582,20 @@ class Fuser:
             ell = np.where(own[:, None], ell, tmpl)
             wb = np.where(own[:, None], wb, 1.0 / (cfg.bone_population_frac * tmpl) ** 2)
         ell = np.where(np.isfinite(ell), ell, 0.0)
+        use_prev = np.zeros((P, NUM_JOINTS), bool)
         if any_unseen:  # place the prior with this frame's bone lengths
             bones = _track_bones(tracks)
-            prior, prior_ok = self._prior(L, seen, bones, cL, previous, recent, torso_gate)
+            prior, prior_ok, use_prev = self._prior(L, seen, bones, cL, previous, recent, torso_gate, sL, moved)
         # a prior is as good as the joints it was placed from: its std adds theirs (an occluded ankle's 16 cm
-        # under a foot placed below it), so that the reading is not counted twice
+        # under a foot placed below it), so that the reading is not counted twice; the previous frame's
+        # posture adds how far the posture moved since (a swinging leg's ankle moves 0.5 m in 0.1 s)
         wP = np.zeros((P, NUM_JOINTS))
+        s_evid = np.zeros((P, NUM_JOINTS))
         if np.any(~seen & prior_ok):
             s_from = np.nan_to_num(posed_template_sigma(np.where(seen, sL, np.nan), seen), nan=0.0)
-            wP = np.where(~seen & prior_ok, 1.0 / (cfg.prior_sigma_m**2 + s_from**2), 0.0)
+            s_move = np.nan_to_num(moved) if moved is not None else 0.0
+            s_evid = np.sqrt(s_from**2 + np.where(use_prev, s_move, 0.0) ** 2)
+            wP = np.where(~seen & prior_ok, 1.0 / (cfg.prior_sigma_m**2 + s_evid**2), 0.0)
         prior = np.where(wP[..., None] > 0, prior, 0.0)
         dmin, dmax, wF = self._hinge_limits(ell, wb_hinge)  # hinges need the track's own lengths
         objective = FusionObjective(L, wL, stack, cfg.cauchy_k, w_t + eps, pred, ell, wb, prior, wP, dmin, dmax, wF)
@@ -601,7 +610,7 @@ class Fuser:
                 stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost)
         if cfg.report_evidence:
             self.last_evidence = self._evidence(x, objective, w_t, pred)
-        x = self._bound(x, L, sL, np.where(wP[..., None] > 0, prior, pred), wP > 0, w_t)
+        x = self._bound(x, L, sL, np.where(wP[..., None] > 0, prior, pred), wP > 0, w_t, s_evid)
         self.last_solve = stats
 
         # ---- outputs and state
@@ -653,21 +662,30 @@ class Fuser:
         sigma = np.sqrt(np.maximum(obs.sum(-1), 1) / np.maximum(info, 1e-12))  # (P,) m per axis
         return np.maximum(cfg.torso_fit_rms_m, cfg.torso_fit_sigmas * np.sqrt(3.0) * sigma)
 
-    def _prior(self, L, seen, bones, cL, previous, recent, torso_gate):
-        """The prior (P, 24, 3) metres of the joints the LiDAR did not give, and where it holds (P, 24) bool.
+    def _prior(self, L, seen, bones, cL, previous, recent, torso_gate, sL, moved=None):
+        """The prior (P, 24, 3) metres of the joints the LiDAR did not give, where it holds (P, 24) bool, and
+        where it is the previous skeleton's posture (P, 24) bool.
 
         The previous skeleton posed by this frame's joints for a joint that had evidence within
         ``prior_memory_s`` (it keeps its posture), else the template posed by them (a joint never
         seen follows the template, and does not drift with its own past estimates).
         """
-        tmpl, ok_t = posed_template(L, seen, bones, weights=cL, max_torso_rms_m=torso_gate)
+        sig = np.where(seen, sL, np.nan)
+        tmpl, ok_t = posed_template(L, seen, bones, weights=cL, max_torso_rms_m=torso_gate, sigma=sig,
+                                    direction_spread_deg=self.config.limb_direction_spread_deg)
         ok = np.broadcast_to(ok_t[:, None], seen.shape)
         use_prev = recent & ~seen & np.all(np.isfinite(previous), axis=(1, 2))[:, None]
         if not np.any(use_prev):
-            return tmpl, ok
-        prev, ok_p = posed_template(L, seen, bones, weights=cL, previous=previous, max_torso_rms_m=torso_gate)
+            return tmpl, ok, use_prev
+        spread = None  # (P, 24) rad: how far each bone of the previous posture may have turned since
+        if moved is not None:
+            spread = np.concatenate([np.full((len(L), 1), np.nan),
+                                     np.maximum(moved[:, 1:] / np.maximum(bones, 1e-3), 0.05)], axis=1)
+        prev, ok_p = posed_template(L, seen, bones, weights=cL, previous=previous, max_torso_rms_m=torso_gate,
+                                    sigma=sig, direction_spread_deg=self.config.limb_direction_spread_deg,
+                                    previous_spread_rad=spread)
         use_prev &= ok_p[:, None]
-        return np.where(use_prev[..., None], prev, tmpl), ok | use_prev
+        return np.where(use_prev[..., None], prev, tmpl), ok | use_prev, use_prev
 
     def _hinge_limits(self, ell, wb):
         """Range (dmin, dmax) (P, 8) metres of each hinge's root-to-end distance (:data:`HINGES`) and its
@@ -688,7 +706,19 @@ class Fuser:
         return solve_damped(x, objective, max_iterations=cfg.max_iterations, max_step_m=cfg.max_step_m,
                             rel_tol=cfg.rel_tol, abs_tol=cfg.abs_tol, step_tol_m=cfg.step_tol_m)
 
-    def _bound(self, x, L, sL, prior, has_prior, w_t):
+    def _posture_motion(self, tracks, t) -> np.ndarray:
+        """How far (P, 24) metres each joint's posture may have moved since the track's last fused frame: its
+        speed relative to the pelvis over the last two fused frames times the time since (NaN for a track
+        with fewer than two frames: unknown). A previous posture is a prior only as good as the posture is still."""
+        out = np.full((len(tracks), NUM_JOINTS), np.nan)
+        for k, tr in enumerate(tracks):
+            if len(tr.times) == 2 and tr.times[-1] > tr.times[0] and t > tr.times[-1]:
+                a, b = tr.joints[0], tr.joints[-1]
+                rate = np.linalg.norm((b - b[0]) - (a - a[0]), axis=-1) / (tr.times[-1] - tr.times[0])  # (24,) m/s
+                out[k] = rate * (t - tr.times[-1])
+        return out
+
+    def _bound(self, x, L, sL, prior, has_prior, w_t, s_prior=None):
         """Keep every joint within what its evidence allows (metres, (P, 24, 3) in and out).
 
         A LiDAR joint of per-axis std sL (P, 24) metres (inf: not given): within ``bound_sigmas * sL``
@@ -704,8 +734,9 @@ class Fuser:
         with np.errstate(divide="ignore"):
             s_pred = np.where(w_t > 0, 1.0 / np.sqrt(np.maximum(w_t, 1e-300)), np.inf)  # (P,) m
         free = np.maximum(2.0 * cfg.unobserved_bound_m, cfg.bound_sigmas * s_pred)[:, None]
-        radius = np.where(seen, cfg.bound_sigmas * np.where(seen, sL, 0.0),
-                          np.where(has_prior, cfg.unobserved_bound_m, free))
+        r_prior = cfg.unobserved_bound_m if s_prior is None else np.maximum(cfg.unobserved_bound_m,
+                                                                           cfg.bound_sigmas * s_prior)
+        radius = np.where(seen, cfg.bound_sigmas * np.where(seen, sL, 0.0), np.where(has_prior, r_prior, free))
         d = x - anchor
         n = np.linalg.norm(d, axis=-1)
         over = n > radius

@@ -32,20 +32,51 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import min_rotation, weighted_kabsch
+from .geometry import matrix_to_rotvec, min_rotation, rotvec_to_matrix, weighted_kabsch
 from .skeleton import NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, TEMPLATE_BONE_DIRECTIONS
 
 #: Joints fitted rigidly as one torso block (pelvis, hips, spine1-3, neck, collars, head, shoulders).
 TORSO_JOINTS = np.array([0, 1, 2, 3, 6, 9, 12, 13, 14, 15, 16, 17], dtype=np.int64)
 _IS_TORSO = np.zeros(NUM_JOINTS, bool)
 _IS_TORSO[TORSO_JOINTS] = True
+#: Arm joints below the shoulders (elbows, wrists, hands), whose bones hang straight down in the neutral shape.
+ARM_JOINTS = np.array([18, 19, 20, 21, 22, 23], dtype=np.int64)
+#: Unit rest direction of each bone (23, 3) of the neutral standing shape: the template's, with each arm
+#: (upper arm, forearm, hand) turned as one so that the upper arm hangs straight down (-y) instead of the
+#: T-pose's horizontal arms (the bends between the arm's bones kept).
+NEUTRAL_BONE_DIRECTIONS = TEMPLATE_BONE_DIRECTIONS.copy()
+for _arm in ((18, 20, 22), (19, 21, 23)):
+    _down = min_rotation(TEMPLATE_BONE_DIRECTIONS[_arm[0] - 1], np.array([0.0, -1.0, 0.0]))
+    NEUTRAL_BONE_DIRECTIONS[np.array(_arm) - 1] = TEMPLATE_BONE_DIRECTIONS[np.array(_arm) - 1] @ _down.T
 
 
-def rest_joints(bone_lengths: np.ndarray) -> np.ndarray:
+#: How far (RMS angle, degrees) a limb bone's true direction is from (neutral) the neutral shape's, posed
+#: with the torso, and from (continued) its parent's bone continued as in the template, for the bones a
+#: template-shaped prior places below a placed parent (ankle: the shin; foot; wrist: the forearm; hand).
+#: The synthetic motions', measured on true skeletons of the wide distribution's train split (seeds
+#: 0-3, every third frame, left and right pooled: ``fit_limb_direction_spread``): the shin is nearer the
+#: neutral shape's (straight down) than the thigh continued, the foot and hand continue their parents.
+STAND_IN_LIMB_DIRECTION_SPREAD_DEG = ((4, 37.1, np.nan), (5, 37.1, np.nan), (7, 22.6, 40.0), (8, 22.6, 40.0),
+                                      (10, 24.6, 7.4), (11, 24.6, 7.4), (18, 50.0, np.nan), (19, 50.0, np.nan),
+                                      (20, 72.1, 44.2), (21, 72.1, 44.2), (22, 67.5, 7.6), (23, 67.5, 7.6))
+
+
+def blend_fraction(spread_deg, parent_direction_sigma_rad) -> np.ndarray:
+    """The fraction (P,) of the parent bone's swing a placed limb bone follows: the two direction guesses
+    (the neutral shape's, spread ``s_n``; the parent continued, spread ``s_c`` widened by the parent bone's
+    own direction error ``parent_direction_sigma_rad`` (P,) rad) weighted by their inverse variances,
+    ``s_n^2 / (s_n^2 + s_c^2 + sd^2)``."""
+    s_n, s_c = np.deg2rad(spread_deg[0]), np.deg2rad(spread_deg[1])
+    sd = np.asarray(parent_direction_sigma_rad, float)
+    return s_n**2 / (s_n**2 + s_c**2 + sd**2)
+
+
+def rest_joints(bone_lengths: np.ndarray, neutral: bool = False) -> np.ndarray:
     """Rest-pose joints (P, 24, 3) metres (pelvis at the origin, template frame: +y up, facing +z)
-    of bone lengths (P, 23) metres along the template's rest directions."""
+    of bone lengths (P, 23) metres along the template's rest directions (the T-pose), or with
+    ``neutral`` along :data:`NEUTRAL_BONE_DIRECTIONS` (arms hanging down)."""
     b = np.asarray(bone_lengths, float)
-    off = b[..., :, None] * TEMPLATE_BONE_DIRECTIONS  # (P, 23, 3)
+    off = b[..., :, None] * (NEUTRAL_BONE_DIRECTIONS if neutral else TEMPLATE_BONE_DIRECTIONS)  # (P, 23, 3)
     out = np.zeros(b.shape[:-1] + (NUM_JOINTS, 3))
     for level in SMPL_LEVELS[1:]:
         out[..., level, :] = out[..., SMPL_PARENTS[level], :] + off[..., level - 1, :]
@@ -70,7 +101,9 @@ _CHAIN_DESC = _chain_descendants()
 
 def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.ndarray,
                    weights: np.ndarray | None = None, previous: np.ndarray | None = None,
-                   max_torso_rms_m: float | np.ndarray = 0.15) -> tuple[np.ndarray, np.ndarray]:
+                   max_torso_rms_m: float | np.ndarray = 0.15, sigma: np.ndarray | None = None,
+                   direction_spread_deg=None, previous_spread_rad: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """The template (or the previous frame) posed by the observed joints; see the module docstring.
 
     joints (P, 24, 3) metres world (values where ``observed`` is False are ignored, NaN
@@ -81,7 +114,16 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
     a torso fit whose weighted RMS residual on the observed torso joints is larger is rejected
     (metres; a scalar or one per person (P,), e.g. scaled with the observed joints' own noise:
     a fit to occluded readings 16 cm off per axis leaves more than 15 cm and is still the best
-    placement there is). Returns (prior
+    placement there is); sigma (P, 24) optional per-axis stds (metres) of the observed joints and
+    direction_spread_deg optional ((joint, neutral, continued), ...) degrees (e.g.
+    :data:`STAND_IN_LIMB_DIRECTION_SPREAD_DEG`): with both, a template-shaped limb joint with no observed
+    joint below it takes the direction between the neutral shape's (posed with the torso) and its
+    parent's bone continued, weighted by their spreads (the continued one's widened by the parent
+    bone's own direction error from sigma; :func:`blend_fraction`), and a limb joint swung onto an observed
+    joint further down swings by the fraction that weighs the shape's direction (its neutral spread, or
+    for the previous skeleton ``previous_spread_rad`` (P, 24) rad, how far its posture may have turned
+    since) against the observed joint's direction error; without them it continues the parent's bone
+    and swings fully. Returns (prior
     (P, 24, 3) metres: the observed joints themselves, every other joint placed; valid (P,)
     bool: False where the torso could not be fitted, and then prior holds the observed joints
     and NaN elsewhere).
@@ -90,13 +132,15 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
     >>> X = template_joints(1.7)[None] + [1.0, 2.0, 0.0]
     >>> obs = np.ones((1, 24), bool); obs[0, [3, 6, 9, 15, 22, 23]] = False
     >>> prior, ok = posed_template(X, obs, bl(X))
-    >>> bool(ok[0]), float(np.abs(prior - X).max()) < 1e-9
+    >>> bool(ok[0]), float(np.abs(prior - X).max()) < 2e-3    # the hands continue the forearms (to 1.4 mm)
     (True, True)
     """
     X = np.asarray(joints, float)
     obs = np.asarray(observed, bool) & np.all(np.isfinite(X), axis=-1)
+    spread = {int(j): (a, b) for j, a, b in (direction_spread_deg or ())}
+    sig_all = posed_template_sigma(sigma, obs) if sigma is not None and spread else None
     w = obs.astype(float) if weights is None else np.where(obs, np.asarray(weights, float), 0.0)
-    src = rest_joints(bone_lengths)  # the shape that is posed: the template, or the previous skeleton
+    src = rest_joints(bone_lengths, neutral=True)  # the shape that is posed: the neutral template, or the previous skeleton
     from_prev = np.zeros(len(X), bool)
     if previous is not None:
         prev = np.asarray(previous, float)
@@ -141,6 +185,17 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
                 tgt = np.where(good[:, None], tgt, v)
                 nt = np.where(good[:, None], nt, nv)
                 Rd = min_rotation(v / np.maximum(nv, 1e-9), tgt / np.maximum(nt, 1e-9))
+                if sig_all is not None and j in spread:
+                    # the shape's own direction against the observed joint's, weighted by their spreads: an
+                    # occluded reading below (16 cm) does not swing a well-placed knee 0.4 m off
+                    sd = np.sqrt(np.nan_to_num(sig_all[rows, di], nan=1.0) ** 2
+                                 + np.nan_to_num(sig_all[:, p], nan=1.0) ** 2) / np.maximum(nt[:, 0], 1e-9)
+                    s_shape = np.full(len(X), np.deg2rad(spread[j][0]))
+                    if previous_spread_rad is not None:
+                        ps = np.asarray(previous_spread_rad, float)[:, j]
+                        s_shape = np.where(from_prev & np.isfinite(ps), ps, s_shape)
+                    frac = s_shape**2 / (s_shape**2 + sd**2)
+                    Rd = rotvec_to_matrix(matrix_to_rotvec(Rd) * frac[:, None])
                 Rs = np.where(good[:, None, None], Rd, Rs)
             else:
                 good = np.zeros(len(X), bool)
@@ -151,6 +206,11 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
                 n_c, n_b = np.linalg.norm(cur, axis=-1, keepdims=True), np.linalg.norm(base, axis=-1, keepdims=True)
                 swing = ~good & ~from_prev & placed[:, gp] & (n_c[:, 0] > 1e-6) & (n_b[:, 0] > 1e-6)
                 Rp = min_rotation(base / np.maximum(n_b, 1e-9), cur / np.maximum(n_c, 1e-9))
+                if sig_all is not None and j in spread and np.isfinite(spread[j][1]):
+                    # the parent bone's own direction error (rad) from its two ends' stds
+                    sd = np.sqrt(np.nan_to_num(sig_all[:, p], nan=1.0) ** 2 + np.nan_to_num(sig_all[:, gp], nan=1.0) ** 2)
+                    frac = blend_fraction(spread[j], sd / np.maximum(n_c[:, 0], 1e-9))
+                    Rp = rotvec_to_matrix(matrix_to_rotvec(Rp) * frac[:, None])
                 Rs = np.where(swing[:, None, None], Rp, Rs)
             pos = out[:, p] + np.einsum("pij,pj->pi", Rs, off)
             out[need, j] = pos[need]
@@ -197,4 +257,5 @@ def posed_template_sigma(sigma_observed: np.ndarray, observed: np.ndarray) -> np
     return out
 
 
-__all__ = ["posed_template", "posed_template_sigma", "rest_joints", "TORSO_JOINTS"]
+__all__ = ["posed_template", "posed_template_sigma", "rest_joints", "TORSO_JOINTS", "NEUTRAL_BONE_DIRECTIONS",
+           "STAND_IN_LIMB_DIRECTION_SPREAD_DEG", "blend_fraction"]
