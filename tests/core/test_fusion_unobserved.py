@@ -161,3 +161,30 @@ def test_a_new_tracks_links_hold_the_population_lengths_until_it_has_its_own():
     free = Fuser(FusionConfig(bone_population_frac=None)).process(
         LidarPersons("lidar0", 0.0, 0, [3], L[None], np.full((1, 24), 0.1), L.mean(0)[None]), [])
     assert np.linalg.norm(free.joints[0, wrist] - free.joints[0, elbow]) > 0.6  # the reading, as it came
+
+
+@pytest.mark.parametrize("motion, bound_m", [("walk", 0.4), ("idle", 0.2)])
+def test_an_arm_never_seen_is_placed_hanging_down_not_in_t_pose(motion, bound_m):
+    """A person walking (or standing) 5 m from the LiDAR whose right elbow, wrist and hand the LiDAR never
+    gives (NaN from the track's first frame): no previous posture exists, so the posed template places
+    the arm. The T-pose's horizontal arm put the wrist 0.9 m from the truth in every frame (0.96 / 0.94 m
+    at worst); the neutral shape (arms down) keeps the arm within ``bound_m`` of the truth (measured
+    0.33 m walking, 0.14 m standing), and the arm is reported unseen (confidence 0)."""
+    arm = np.array([SMPL_JOINT_INDEX[n] for n in ("right_elbow", "right_wrist", "right_hand")])
+    cfg = SceneConfig(name="arm1", people=[PersonSpec(motion, height_m=1.75, start_xy_m=(5.0, 0.0))],
+                      area_center_m=(6.0, 0.0), area_size_m=(4.0, 4.0), cameras=[])
+    scene = build_scene(cfg, seed=3, seconds=4.0)
+    fuser = Fuser(FusionConfig())
+    worst, frames = 0.0, 0
+    for seq in range(len(scene.lidar_t)):
+        fr = scene.lidar_persons(seq)
+        if not fr.num_persons:
+            continue
+        J = fr.joints.copy()
+        J[:, arm] = np.nan
+        out = fuser.process(replace(fr, joints=J), [])
+        worst = max(worst, float(np.linalg.norm(out.joints[0, arm] - scene.ground_truth.joints[seq, 0, arm], axis=-1).max()))
+        assert np.all(out.confidence[0, arm] == 0.0)
+        frames += 1
+    assert frames > 30
+    assert worst < bound_m, f"the unseen arm {worst:.2f} m from the truth"

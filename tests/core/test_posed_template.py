@@ -55,3 +55,34 @@ def test_a_torso_fit_to_noisy_readings_is_kept_when_the_gate_allows_their_noise(
     # swung from the (noisy) hip reading onto the observed ankle: a thigh from that hip, and near the true knee
     np.testing.assert_allclose(np.linalg.norm(prior[0, knee] - Y[0, SMPL_JOINT_INDEX["left_hip"]]), thigh, rtol=1e-6)
     assert np.linalg.norm(prior[0, knee] - X[0, knee]) < 0.5  # 0.08-0.44 m over seeds 0-7 (this one 0.08)
+
+
+def test_a_shin_below_an_occluded_knee_hangs_down_rather_than_continuing_the_thigh():
+    """A standing person (seeded): the knee an occluded reading (16 cm per axis off), the ankle and foot not
+    given. Continuing the hip -> knee direction turns the reading's error into the shin's direction (ankle
+    0.46 m off on average over these 40 draws, 0.86 m at worst); weighed against the neutral shape's shin
+    (straight down, with the measured spreads: STAND_IN_LIMB_DIRECTION_SPREAD_DEG) it is 0.29 m, 0.50 m at
+    worst, no further than the knee reading itself plus a fraction of the shin."""
+    from freecap_core.posed_template import STAND_IN_LIMB_DIRECTION_SPREAD_DEG
+
+    X = template_joints(1.7)[None] + np.array([5.0, 0.0, 2.0])
+    lengths = bone_lengths(X)
+    knee, ankle, foot = SMPL_JOINT_INDEX["left_knee"], SMPL_JOINT_INDEX["left_ankle"], SMPL_JOINT_INDEX["left_foot"]
+    rng = np.random.default_rng(0)
+    continued, blended = [], []
+    for _ in range(40):
+        Y = X.copy()
+        Y[0, knee] += rng.normal(0.0, 0.16, 3)
+        obs = np.ones((1, 24), bool)
+        obs[0, [ankle, foot]] = False
+        sigma = np.where(obs, 0.05, np.nan)
+        sigma[0, knee] = 0.16
+        p0, _ = posed_template(Y, obs, lengths)
+        p1, ok = posed_template(Y, obs, lengths, sigma=sigma, direction_spread_deg=STAND_IN_LIMB_DIRECTION_SPREAD_DEG)
+        assert ok[0]
+        continued.append(np.linalg.norm(p0[0, ankle] - X[0, ankle]))
+        blended.append(np.linalg.norm(p1[0, ankle] - X[0, ankle]))
+        shin = np.linalg.norm(X[0, ankle] - X[0, knee])
+        np.testing.assert_allclose(np.linalg.norm(p1[0, ankle] - Y[0, knee]), shin, rtol=1e-6)  # still a shin
+    assert np.mean(blended) < 0.32 and np.max(blended) < 0.55  # measured 0.29 / 0.50 m
+    assert np.mean(continued) > 0.4  # measured 0.46 m: the blend is what helps
