@@ -51,14 +51,49 @@ for _arm in ((18, 20, 22), (19, 21, 23)):
 
 
 #: How far (RMS angle, degrees) a limb bone's true direction is from (neutral) the neutral shape's, posed
-#: with the torso, and from (continued) its parent's bone continued as in the template, for the bones a
-#: template-shaped prior places below a placed parent (ankle: the shin; foot; wrist: the forearm; hand).
-#: The synthetic motions', measured on true skeletons of the wide distribution's train split (seeds
-#: 0-3, every third frame, left and right pooled: ``fit_limb_direction_spread``): the shin is nearer the
-#: neutral shape's (straight down) than the thigh continued, the foot and hand continue their parents.
-STAND_IN_LIMB_DIRECTION_SPREAD_DEG = ((4, 37.1, np.nan), (5, 37.1, np.nan), (7, 22.6, 40.0), (8, 22.6, 40.0),
-                                      (10, 24.6, 7.4), (11, 24.6, 7.4), (18, 50.0, np.nan), (19, 50.0, np.nan),
-                                      (20, 72.1, 44.2), (21, 72.1, 44.2), (22, 67.5, 7.6), (23, 67.5, 7.6))
+#: with the torso, and from (continued) its parent's bone continued by the template's bend, for the bones a
+#: template-shaped prior places (knee: the thigh; ankle: the shin; foot; elbow: the upper arm; wrist: the
+#: forearm; hand; a thigh or upper arm has no continued parent, NaN). The synthetic motions', measured on
+#: the true skeletons of the wide distribution's train split (seeds 0-3, 10 s, every third frame:
+#: :func:`fit_limb_direction_spread`): the shin is nearer the neutral shape's (straight down) than the
+#: thigh continued; the foot and hand follow their parents.
+STAND_IN_LIMB_DIRECTION_SPREAD_DEG = ((4, 32.7, np.nan), (5, 32.7, np.nan), (7, 22.1, 36.2), (8, 22.1, 36.2),
+                                      (10, 23.9, 7.2), (11, 23.9, 7.2), (18, 49.2, np.nan), (19, 49.2, np.nan),
+                                      (20, 67.7, 39.8), (21, 67.7, 39.8), (22, 65.7, 2.9), (23, 65.7, 2.9))
+
+
+def fit_limb_direction_spread(joints: np.ndarray) -> tuple[tuple[int, float, float], ...]:
+    """The limb direction spreads (:data:`STAND_IN_LIMB_DIRECTION_SPREAD_DEG`'s form) of true skeletons
+    ``joints`` (N, 24, 3) metres (any frame; rows with NaN skipped): per limb joint j, the RMS angle
+    (degrees) between its true bone (parent -> j) and (neutral) the neutral shape's, posed by a rigid fit
+    to the true torso joints, and (continued) its parent's true bone continued by the template's bend
+    (NaN where the parent is a torso joint); left and right pooled (RMS of the two)."""
+    X = np.asarray(joints, float).reshape(-1, NUM_JOINTS, 3)
+    X = X[np.all(np.isfinite(X), axis=(1, 2))]
+    src = rest_joints(np.linalg.norm(X[:, 1:] - X[:, SMPL_PARENTS[1:]], axis=-1), neutral=True)
+    R, t, _ = weighted_kabsch(src[:, TORSO_JOINTS], X[:, TORSO_JOINTS], np.ones((len(X), len(TORSO_JOINTS))))
+    fitted = np.einsum("pij,pkj->pki", R, src) + t[:, None]
+
+    def angle_deg(a, b):
+        a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+        b = b / np.linalg.norm(b, axis=-1, keepdims=True)
+        return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1.0, 1.0)))
+
+    out = []
+    for left, right in ((4, 5), (7, 8), (10, 11), (18, 19), (20, 21), (22, 23)):
+        neutral, cont = [], []
+        for j in (left, right):
+            p = SMPL_PARENTS[j]
+            true, shape = X[:, j] - X[:, p], fitted[:, j] - fitted[:, p]
+            neutral.append(np.mean(angle_deg(true, shape) ** 2))
+            if not _IS_TORSO[p]:
+                gp = SMPL_PARENTS[p]
+                swing = min_rotation(fitted[:, p] - fitted[:, gp], X[:, p] - X[:, gp])
+                cont.append(np.mean(angle_deg(true, np.einsum("pij,pj->pi", swing, shape)) ** 2))
+        n = round(float(np.sqrt(np.mean(neutral))), 1)
+        c = round(float(np.sqrt(np.mean(cont))), 1) if cont else float("nan")
+        out += [(left, n, c), (right, n, c)]
+    return tuple(out)
 
 
 def blend_fraction(spread_deg, parent_direction_sigma_rad) -> np.ndarray:
@@ -258,4 +293,4 @@ def posed_template_sigma(sigma_observed: np.ndarray, observed: np.ndarray) -> np
 
 
 __all__ = ["posed_template", "posed_template_sigma", "rest_joints", "TORSO_JOINTS", "NEUTRAL_BONE_DIRECTIONS",
-           "STAND_IN_LIMB_DIRECTION_SPREAD_DEG", "blend_fraction"]
+           "STAND_IN_LIMB_DIRECTION_SPREAD_DEG", "blend_fraction", "fit_limb_direction_spread"]
