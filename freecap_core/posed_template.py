@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import matrix_to_rotvec, min_rotation, rotvec_to_matrix, weighted_kabsch
+from .geometry import min_rotation, weighted_kabsch
 from .skeleton import NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, TEMPLATE_BONE_DIRECTIONS
 
 #: Joints fitted rigidly as one torso block (pelvis, hips, spine1-3, neck, collars, head, shoulders).
@@ -94,6 +94,26 @@ def fit_limb_direction_spread(joints: np.ndarray) -> tuple[tuple[int, float, flo
         c = round(float(np.sqrt(np.mean(cont))), 1) if cont else float("nan")
         out += [(left, n, c), (right, n, c)]
     return tuple(out)
+
+
+def _toward(a, b, frac) -> np.ndarray:
+    """The unit directions (P, 3) turned from a towards b (P, 3, any lengths > 0) by the fraction frac (P,)
+    of the angle between them, in their common plane (slerp): the smallest rotation from a onto it is the
+    one onto b with its angle scaled by frac. Nearly opposite a and b (no common plane) give b for frac
+    above 0.5, else a."""
+    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+    c = np.clip(np.sum(a * b, -1), -1.0, 1.0)
+    th = np.arccos(c)
+    s = np.sin(th)
+    f = np.asarray(frac, float)
+    ok = s > 1e-6
+    wa = np.where(ok, np.sin((1.0 - f) * th) / np.where(ok, s, 1.0), 1.0 - f)
+    wb = np.where(ok, np.sin(f * th) / np.where(ok, s, 1.0), f)
+    out = wa[:, None] * a + wb[:, None] * b
+    flat = ~ok & (c < 0)
+    out = np.where(flat[:, None], np.where((f > 0.5)[:, None], b, a), out)
+    return out / np.maximum(np.linalg.norm(out, axis=-1, keepdims=True), 1e-12)
 
 
 def blend_fraction(spread_deg, parent_direction_sigma_rad) -> np.ndarray:
@@ -203,53 +223,53 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
             need = ~placed[:, j] & placed[:, p] & ok
             if not np.any(need):
                 continue
-            off = fitted[:, j] - fitted[:, p]  # the posed shape's bone
-            Rs = np.broadcast_to(np.eye(3), (len(X), 3, 3))
+            r = np.flatnonzero(need)  # the rows placed here: every step below is row by row
+            off = fitted[r, j] - fitted[r, p]  # the posed shape's bone
+            Rs = np.broadcast_to(np.eye(3), (len(r), 3, 3))
             # an observed joint further down the chain: swing the shape's chain onto it
-            d_idx = np.full(len(X), -1)
+            d_idx = np.full(len(r), -1)
             for d in reversed(_CHAIN_DESC[j]):
-                d_idx = np.where(obs[:, d], d, d_idx)
+                d_idx = np.where(obs[r, d], d, d_idx)
             has_d = d_idx >= 0
+            good = np.zeros(len(r), bool)
             if np.any(has_d):
                 di = np.maximum(d_idx, 0)
-                rows = np.arange(len(X))
-                v = fitted[rows, di] - fitted[:, p]
-                tgt = X[rows, di] - out[:, p]
+                v = fitted[r, di] - fitted[r, p]
+                tgt = X[r, di] - out[r, p]
                 nv, nt = np.linalg.norm(v, axis=-1, keepdims=True), np.linalg.norm(tgt, axis=-1, keepdims=True)
                 good = has_d & (nv[:, 0] > 1e-6) & np.isfinite(nt[:, 0]) & (np.nan_to_num(nt[:, 0]) > 1e-6)
                 tgt = np.where(good[:, None], tgt, v)
                 nt = np.where(good[:, None], nt, nv)
-                Rd = min_rotation(v / np.maximum(nv, 1e-9), tgt / np.maximum(nt, 1e-9))
                 if sig_all is not None and j in spread:
                     # the shape's own direction against the observed joint's, weighted by their spreads: an
                     # occluded reading below (16 cm) does not swing a well-placed knee 0.4 m off
-                    sd = np.sqrt(np.nan_to_num(sig_all[rows, di], nan=1.0) ** 2
-                                 + np.nan_to_num(sig_all[:, p], nan=1.0) ** 2) / np.maximum(nt[:, 0], 1e-9)
-                    s_shape = np.full(len(X), np.deg2rad(spread[j][0]))
+                    sd = np.sqrt(np.nan_to_num(sig_all[r, di], nan=1.0) ** 2
+                                 + np.nan_to_num(sig_all[r, p], nan=1.0) ** 2) / np.maximum(nt[:, 0], 1e-9)
+                    s_shape = np.full(len(r), np.deg2rad(spread[j][0]))
                     if previous_spread_rad is not None:
-                        ps = np.asarray(previous_spread_rad, float)[:, j]
-                        s_shape = np.where(from_prev & np.isfinite(ps), ps, s_shape)
-                    frac = s_shape**2 / (s_shape**2 + sd**2)
-                    Rd = rotvec_to_matrix(matrix_to_rotvec(Rd) * frac[:, None])
+                        ps = np.asarray(previous_spread_rad, float)[r, j]
+                        s_shape = np.where(from_prev[r] & np.isfinite(ps), ps, s_shape)
+                    tgt = _toward(v, tgt, s_shape**2 / (s_shape**2 + sd**2))
+                    nt = np.ones_like(nt)
+                Rd = min_rotation(v / np.maximum(nv, 1e-9), tgt / np.maximum(nt, 1e-9))
                 Rs = np.where(good[:, None, None], Rd, Rs)
-            else:
-                good = np.zeros(len(X), bool)
             gp = SMPL_PARENTS[p]
             if not _IS_TORSO[p]:  # no such joint, template shape: follow the parent's (long) bone
-                cur = out[:, p] - out[:, gp]
-                base = fitted[:, p] - fitted[:, gp]
+                cur = out[r, p] - out[r, gp]
+                base = fitted[r, p] - fitted[r, gp]
                 n_c, n_b = np.linalg.norm(cur, axis=-1, keepdims=True), np.linalg.norm(base, axis=-1, keepdims=True)
-                swing = ~good & ~from_prev & placed[:, gp] & (n_c[:, 0] > 1e-6) & (n_b[:, 0] > 1e-6)
-                Rp = min_rotation(base / np.maximum(n_b, 1e-9), cur / np.maximum(n_c, 1e-9))
-                if sig_all is not None and j in spread and np.isfinite(spread[j][1]):
-                    # the parent bone's own direction error (rad) from its two ends' stds
-                    sd = np.sqrt(np.nan_to_num(sig_all[:, p], nan=1.0) ** 2 + np.nan_to_num(sig_all[:, gp], nan=1.0) ** 2)
-                    frac = blend_fraction(spread[j], sd / np.maximum(n_c[:, 0], 1e-9))
-                    Rp = rotvec_to_matrix(matrix_to_rotvec(Rp) * frac[:, None])
-                Rs = np.where(swing[:, None, None], Rp, Rs)
-            pos = out[:, p] + np.einsum("pij,pj->pi", Rs, off)
-            out[need, j] = pos[need]
-            placed[need, j] = True
+                swing = ~good & ~from_prev[r] & placed[r, gp] & (n_c[:, 0] > 1e-6) & (n_b[:, 0] > 1e-6)
+                if np.any(swing):
+                    if sig_all is not None and j in spread and np.isfinite(spread[j][1]):
+                        # the parent bone's own direction error (rad) from its two ends' stds
+                        sd = np.sqrt(np.nan_to_num(sig_all[r, p], nan=1.0) ** 2
+                                     + np.nan_to_num(sig_all[r, gp], nan=1.0) ** 2)
+                        cur = _toward(base, cur, blend_fraction(spread[j], sd / np.maximum(n_c[:, 0], 1e-9)))
+                        n_c = np.ones_like(n_c)
+                    Rp = min_rotation(base / np.maximum(n_b, 1e-9), cur / np.maximum(n_c, 1e-9))
+                    Rs = np.where(swing[:, None, None], Rp, Rs)
+            out[r, j] = out[r, p] + np.einsum("pij,pj->pi", Rs, off)
+            placed[r, j] = True
     return out, ok & np.all(placed, axis=-1)
 
 
