@@ -708,13 +708,17 @@ class Fuser:
 
     def _posture_motion(self, tracks, t) -> np.ndarray:
         """How far (P, 24) metres each joint's posture may have moved since the track's last fused frame: its
-        speed relative to the pelvis over the last two fused frames times the time since (NaN for a track
-        with fewer than two frames: unknown). A previous posture is a prior only as good as the posture is still."""
+        speed relative to the pelvis over the last two fused frames times the time since, when that is at most
+        1.5 of their step (NaN otherwise: a track with fewer than two frames, or back after a gap). A previous posture is a prior only as good as the posture is still."""
         out = np.full((len(tracks), NUM_JOINTS), np.nan)
         for k, tr in enumerate(tracks):
-            if len(tr.times) == 2 and tr.times[-1] > tr.times[0] and t > tr.times[-1]:
+            step = tr.times[-1] - tr.times[0] if len(tr.times) == 2 else 0.0
+            # one frame on only (the rate is measured over one step): after a gap a swinging limb has not kept
+            # going one way, and the prior stays the posture's own (tried: the rate over the gap, linear or as
+            # a random walk; docs/experiments/fusion-limb-priors-2026-12-21.md)
+            if step > 0 and tr.times[-1] < t <= tr.times[-1] + 1.5 * step:
                 a, b = tr.joints[0], tr.joints[-1]
-                rate = np.linalg.norm((b - b[0]) - (a - a[0]), axis=-1) / (tr.times[-1] - tr.times[0])  # (24,) m/s
+                rate = np.linalg.norm((b - b[0]) - (a - a[0]), axis=-1) / step  # (24,) m/s
                 out[k] = rate * (t - tr.times[-1])
         return out
 
