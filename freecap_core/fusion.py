@@ -124,13 +124,19 @@ class FusionConfig:
     cost by less than ``max(rel_tol * cost, abs_tol)``, cost in normalised squared residuals / 2,
     or moving no joint more than step_tol_m). prior_sigma_m: std of the posed-template prior of the joints the LiDAR did not
     give (confidence 0 or NaN); prior_memory_s: a joint with evidence within this keeps the posture
-    of the previous frame, an older one takes the template's. torso_fit_rms_m / torso_fit_sigmas: the posed
+    of the previous frame, an older one takes the neutral shape's; prior_posture_motion: that previous
+    posture's prior std adds how far the posture moved in the last step (one frame on only).
+    limb_direction_spread_deg: the measured direction spreads ((joint, neutral, continued), ...) degrees
+    by which a placed limb bone is weighed between the neutral shape and its parent continued
+    (:data:`freecap_core.posed_template.STAND_IN_LIMB_DIRECTION_SPREAD_DEG`, the synthetic motions'; None:
+    the parent continued, swings in full). torso_fit_rms_m / torso_fit_sigmas: the posed
     template's rigid torso fit is rejected (no prior for that person) when it leaves the observed torso joints
     further (RMS, metres) than the larger of torso_fit_rms_m and torso_fit_sigmas times what their own LiDAR
     noise explains (occluded readings leave ~28 cm and still give the best placement there is; the prior's std
     carries their noise). bound_sigmas / unobserved_bound_m: a fused joint stays within
     ``bound_sigmas`` LiDAR stds (as weighted) of its LiDAR joint, and a
-    joint the LiDAR did not give within ``unobserved_bound_m`` of its posed template (with no template: within
+    joint the LiDAR did not give within ``bound_sigmas`` stds of its prior's own evidence error (what it
+    was placed from, how far the posture moved), at least ``unobserved_bound_m``, of its prior (none: within
     ``bound_sigmas`` stds of its temporal prediction, at least ``2 * unobserved_bound_m``).
     hinge_limits_deg: bend ranges ((kind, least, largest), ...) degrees (0 = straight) of the
     hinges in :data:`freecap_core.fusion_solve.HINGES` (kinds knee, elbow, ankle, wrist; a kind
@@ -709,7 +715,8 @@ class Fuser:
     def _posture_motion(self, tracks, t) -> np.ndarray:
         """How far (P, 24) metres each joint's posture may have moved since the track's last fused frame: its
         speed relative to the pelvis over the last two fused frames times the time since, when that is at most
-        1.5 of their step (NaN otherwise: a track with fewer than two frames, or back after a gap). A previous posture is a prior only as good as the posture is still."""
+        1.5 of their step (NaN otherwise: a track with fewer than two frames, or back after a gap). A previous
+        posture is a prior only as good as the posture is still."""
         out = np.full((len(tracks), NUM_JOINTS), np.nan)
         for k, tr in enumerate(tracks):
             step = tr.times[-1] - tr.times[0] if len(tr.times) == 2 else 0.0
@@ -726,9 +733,9 @@ class Fuser:
         """Keep every joint within what its evidence allows (metres, (P, 24, 3) in and out).
 
         A LiDAR joint of per-axis std sL (P, 24) metres (inf: not given): within ``bound_sigmas * sL``
-        of the LiDAR joint; a joint the LiDAR did not give: within ``unobserved_bound_m`` of its posed
-        template, or, without one, within ``bound_sigmas`` stds of its temporal prediction (the std
-        ``1 / sqrt(w_t)``, w_t (P,) 1/m^2; at least ``2 * unobserved_bound_m``; a new track, w_t 0, has no
+        of the LiDAR joint; a joint the LiDAR did not give: within ``bound_sigmas * s_prior`` (P, 24) metres
+        of its prior (the std of the evidence it was placed from; None: 0), at least ``unobserved_bound_m``, or,
+        without one, within ``bound_sigmas`` stds of its temporal prediction (the std ``1 / sqrt(w_t)``, w_t (P,) 1/m^2; at least ``2 * unobserved_bound_m``; a new track, w_t 0, has no
         prediction to bound it to): after a gap of 0.5 s a velocity extrapolation is no anchor (a foot
         clamped 0.6 m from it ended 1.2 m from its ankle, across the held bone).
         """

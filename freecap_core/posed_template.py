@@ -8,7 +8,9 @@ module builds it, per person, from three things: the observed joints ``X`` (P, 2
 of the FreeCap template (:func:`freecap_core.skeleton.template_offsets`).
 
 The shape that is posed is the person's previous skeleton when there is one (so a joint that
-drops out keeps the posture it had), else the rest-pose template built from the bone lengths.
+drops out keeps the posture it had), else the neutral standing shape built from the bone lengths
+(the template with its arms hanging down, :data:`NEUTRAL_BONE_DIRECTIONS`: a limb never seen is
+nearer that than the T-pose).
 
 1. **Torso**: the shape's torso (pelvis, hips, spine1-3, neck, collars, head, shoulders) is
    fitted rigidly (weighted Kabsch) to the observed torso joints; its unobserved joints take
@@ -19,7 +21,9 @@ drops out keeps the posture it had), else the rest-pose template built from the 
    to the next observed joint down the limb onto the observed one (a knee between an observed
    hip and ankle). With no observed joint below it, the template's bone follows the parent's
    placed bone (a foot continues the shin, a hand the forearm); the previous skeleton's bone
-   is kept as posed.
+   is kept as posed. Given the observed joints' stds and the limbs' measured direction spreads,
+   both turns are weighed (:func:`blend_fraction`): a bone follows its parent, or swings onto an
+   observed joint below, only as far as that direction is better than the shape's own.
 
 Degenerate cases: fewer than three usable torso joints (or all on one line), or a fit that
 leaves the observed torso joints more than ``max_torso_rms_m`` (RMS) away -> the person
