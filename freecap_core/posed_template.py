@@ -8,7 +8,9 @@ module builds it, per person, from three things: the observed joints ``X`` (P, 2
 of the FreeCap template (:func:`freecap_core.skeleton.template_offsets`).
 
 The shape that is posed is the person's previous skeleton when there is one (so a joint that
-drops out keeps the posture it had), else the rest-pose template built from the bone lengths.
+drops out keeps the posture it had), else the neutral standing shape built from the bone lengths
+(the template with its arms hanging down, :data:`NEUTRAL_BONE_DIRECTIONS`: a limb never seen is
+nearer that than the T-pose).
 
 1. **Torso**: the shape's torso (pelvis, hips, spine1-3, neck, collars, head, shoulders) is
    fitted rigidly (weighted Kabsch) to the observed torso joints; its unobserved joints take
@@ -19,7 +21,9 @@ drops out keeps the posture it had), else the rest-pose template built from the 
    to the next observed joint down the limb onto the observed one (a knee between an observed
    hip and ankle). With no observed joint below it, the template's bone follows the parent's
    placed bone (a foot continues the shin, a hand the forearm); the previous skeleton's bone
-   is kept as posed.
+   is kept as posed. Given the observed joints' stds and the limbs' measured direction spreads,
+   both turns are weighed (:func:`blend_fraction`): a bone follows its parent, or swings onto an
+   observed joint below, only as far as that direction is better than the shape's own.
 
 Degenerate cases: fewer than three usable torso joints (or all on one line), or a fit that
 leaves the observed torso joints more than ``max_torso_rms_m`` (RMS) away -> the person
@@ -39,13 +43,99 @@ from .skeleton import NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, TEMPLATE_BONE_DIREC
 TORSO_JOINTS = np.array([0, 1, 2, 3, 6, 9, 12, 13, 14, 15, 16, 17], dtype=np.int64)
 _IS_TORSO = np.zeros(NUM_JOINTS, bool)
 _IS_TORSO[TORSO_JOINTS] = True
+#: Arm joints below the shoulders (elbows, wrists, hands), whose bones hang straight down in the neutral shape.
+ARM_JOINTS = np.array([18, 19, 20, 21, 22, 23], dtype=np.int64)
+#: Unit rest direction of each bone (23, 3) of the neutral standing shape: the template's, with each arm
+#: (upper arm, forearm, hand) turned as one so that the upper arm hangs straight down (-y) instead of the
+#: T-pose's horizontal arms (the bends between the arm's bones kept).
+NEUTRAL_BONE_DIRECTIONS = TEMPLATE_BONE_DIRECTIONS.copy()
+for _arm in ((18, 20, 22), (19, 21, 23)):
+    _down = min_rotation(TEMPLATE_BONE_DIRECTIONS[_arm[0] - 1], np.array([0.0, -1.0, 0.0]))
+    NEUTRAL_BONE_DIRECTIONS[np.array(_arm) - 1] = TEMPLATE_BONE_DIRECTIONS[np.array(_arm) - 1] @ _down.T
 
 
-def rest_joints(bone_lengths: np.ndarray) -> np.ndarray:
+#: How far (RMS angle, degrees) a limb bone's true direction is from (neutral) the neutral shape's, posed
+#: with the torso, and from (continued) its parent's bone continued by the template's bend, for the bones a
+#: template-shaped prior places (knee: the thigh; ankle: the shin; foot; elbow: the upper arm; wrist: the
+#: forearm; hand; a thigh or upper arm has no continued parent, NaN). The synthetic motions', measured on
+#: the true skeletons of the wide distribution's train split (seeds 0-3, 10 s, every third frame:
+#: :func:`fit_limb_direction_spread`): the shin is nearer the neutral shape's (straight down) than the
+#: thigh continued; the foot and hand follow their parents.
+STAND_IN_LIMB_DIRECTION_SPREAD_DEG = ((4, 32.7, np.nan), (5, 32.7, np.nan), (7, 22.1, 36.2), (8, 22.1, 36.2),
+                                      (10, 23.9, 7.2), (11, 23.9, 7.2), (18, 49.2, np.nan), (19, 49.2, np.nan),
+                                      (20, 67.7, 39.8), (21, 67.7, 39.8), (22, 65.7, 2.9), (23, 65.7, 2.9))
+
+
+def fit_limb_direction_spread(joints: np.ndarray) -> tuple[tuple[int, float, float], ...]:
+    """The limb direction spreads (:data:`STAND_IN_LIMB_DIRECTION_SPREAD_DEG`'s form) of true skeletons
+    ``joints`` (N, 24, 3) metres (any frame; rows with NaN skipped): per limb joint j, the RMS angle
+    (degrees) between its true bone (parent -> j) and (neutral) the neutral shape's, posed by a rigid fit
+    to the true torso joints, and (continued) its parent's true bone continued by the template's bend
+    (NaN where the parent is a torso joint); left and right pooled (RMS of the two)."""
+    X = np.asarray(joints, float).reshape(-1, NUM_JOINTS, 3)
+    X = X[np.all(np.isfinite(X), axis=(1, 2))]
+    src = rest_joints(np.linalg.norm(X[:, 1:] - X[:, SMPL_PARENTS[1:]], axis=-1), neutral=True)
+    R, t, _ = weighted_kabsch(src[:, TORSO_JOINTS], X[:, TORSO_JOINTS], np.ones((len(X), len(TORSO_JOINTS))))
+    fitted = np.einsum("pij,pkj->pki", R, src) + t[:, None]
+
+    def angle_deg(a, b):
+        a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+        b = b / np.linalg.norm(b, axis=-1, keepdims=True)
+        return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1.0, 1.0)))
+
+    out = []
+    for left, right in ((4, 5), (7, 8), (10, 11), (18, 19), (20, 21), (22, 23)):
+        neutral, cont = [], []
+        for j in (left, right):
+            p = SMPL_PARENTS[j]
+            true, shape = X[:, j] - X[:, p], fitted[:, j] - fitted[:, p]
+            neutral.append(np.mean(angle_deg(true, shape) ** 2))
+            if not _IS_TORSO[p]:
+                gp = SMPL_PARENTS[p]
+                swing = min_rotation(fitted[:, p] - fitted[:, gp], X[:, p] - X[:, gp])
+                cont.append(np.mean(angle_deg(true, np.einsum("pij,pj->pi", swing, shape)) ** 2))
+        n = round(float(np.sqrt(np.mean(neutral))), 1)
+        c = round(float(np.sqrt(np.mean(cont))), 1) if cont else float("nan")
+        out += [(left, n, c), (right, n, c)]
+    return tuple(out)
+
+
+def _toward(a, b, frac) -> np.ndarray:
+    """The unit directions (P, 3) turned from a towards b (P, 3, any lengths > 0) by the fraction frac (P,)
+    of the angle between them, in their common plane (slerp): the smallest rotation from a onto it is the
+    one onto b with its angle scaled by frac. Nearly opposite a and b (no common plane) give b for frac
+    above 0.5, else a."""
+    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+    c = np.clip(np.sum(a * b, -1), -1.0, 1.0)
+    th = np.arccos(c)
+    s = np.sin(th)
+    f = np.asarray(frac, float)
+    ok = s > 1e-6
+    wa = np.where(ok, np.sin((1.0 - f) * th) / np.where(ok, s, 1.0), 1.0 - f)
+    wb = np.where(ok, np.sin(f * th) / np.where(ok, s, 1.0), f)
+    out = wa[:, None] * a + wb[:, None] * b
+    flat = ~ok & (c < 0)
+    out = np.where(flat[:, None], np.where((f > 0.5)[:, None], b, a), out)
+    return out / np.maximum(np.linalg.norm(out, axis=-1, keepdims=True), 1e-12)
+
+
+def blend_fraction(spread_deg, parent_direction_sigma_rad) -> np.ndarray:
+    """The fraction (P,) of the parent bone's swing a placed limb bone follows: the two direction guesses
+    (the neutral shape's, spread ``s_n``; the parent continued, spread ``s_c`` widened by the parent bone's
+    own direction error ``parent_direction_sigma_rad`` (P,) rad) weighted by their inverse variances,
+    ``s_n^2 / (s_n^2 + s_c^2 + sd^2)``."""
+    s_n, s_c = np.deg2rad(spread_deg[0]), np.deg2rad(spread_deg[1])
+    sd = np.asarray(parent_direction_sigma_rad, float)
+    return s_n**2 / (s_n**2 + s_c**2 + sd**2)
+
+
+def rest_joints(bone_lengths: np.ndarray, neutral: bool = False) -> np.ndarray:
     """Rest-pose joints (P, 24, 3) metres (pelvis at the origin, template frame: +y up, facing +z)
-    of bone lengths (P, 23) metres along the template's rest directions."""
+    of bone lengths (P, 23) metres along the template's rest directions (the T-pose), or with
+    ``neutral`` along :data:`NEUTRAL_BONE_DIRECTIONS` (arms hanging down)."""
     b = np.asarray(bone_lengths, float)
-    off = b[..., :, None] * TEMPLATE_BONE_DIRECTIONS  # (P, 23, 3)
+    off = b[..., :, None] * (NEUTRAL_BONE_DIRECTIONS if neutral else TEMPLATE_BONE_DIRECTIONS)  # (P, 23, 3)
     out = np.zeros(b.shape[:-1] + (NUM_JOINTS, 3))
     for level in SMPL_LEVELS[1:]:
         out[..., level, :] = out[..., SMPL_PARENTS[level], :] + off[..., level - 1, :]
@@ -70,7 +160,9 @@ _CHAIN_DESC = _chain_descendants()
 
 def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.ndarray,
                    weights: np.ndarray | None = None, previous: np.ndarray | None = None,
-                   max_torso_rms_m: float | np.ndarray = 0.15) -> tuple[np.ndarray, np.ndarray]:
+                   max_torso_rms_m: float | np.ndarray = 0.15, sigma: np.ndarray | None = None,
+                   direction_spread_deg=None, previous_spread_rad: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """The template (or the previous frame) posed by the observed joints; see the module docstring.
 
     joints (P, 24, 3) metres world (values where ``observed`` is False are ignored, NaN
@@ -81,7 +173,16 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
     a torso fit whose weighted RMS residual on the observed torso joints is larger is rejected
     (metres; a scalar or one per person (P,), e.g. scaled with the observed joints' own noise:
     a fit to occluded readings 16 cm off per axis leaves more than 15 cm and is still the best
-    placement there is). Returns (prior
+    placement there is); sigma (P, 24) optional per-axis stds (metres) of the observed joints and
+    direction_spread_deg optional ((joint, neutral, continued), ...) degrees (e.g.
+    :data:`STAND_IN_LIMB_DIRECTION_SPREAD_DEG`): with both, a template-shaped limb joint with no observed
+    joint below it takes the direction between the neutral shape's (posed with the torso) and its
+    parent's bone continued, weighted by their spreads (the continued one's widened by the parent
+    bone's own direction error from sigma; :func:`blend_fraction`), and a limb joint swung onto an observed
+    joint further down swings by the fraction that weighs the shape's direction (its neutral spread, or
+    for the previous skeleton ``previous_spread_rad`` (P, 24) rad, how far its posture may have turned
+    since) against the observed joint's direction error; without them it continues the parent's bone
+    and swings fully. Returns (prior
     (P, 24, 3) metres: the observed joints themselves, every other joint placed; valid (P,)
     bool: False where the torso could not be fitted, and then prior holds the observed joints
     and NaN elsewhere).
@@ -90,13 +191,15 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
     >>> X = template_joints(1.7)[None] + [1.0, 2.0, 0.0]
     >>> obs = np.ones((1, 24), bool); obs[0, [3, 6, 9, 15, 22, 23]] = False
     >>> prior, ok = posed_template(X, obs, bl(X))
-    >>> bool(ok[0]), float(np.abs(prior - X).max()) < 1e-9
+    >>> bool(ok[0]), float(np.abs(prior - X).max()) < 2e-3    # the hands continue the forearms (to 1.4 mm)
     (True, True)
     """
     X = np.asarray(joints, float)
     obs = np.asarray(observed, bool) & np.all(np.isfinite(X), axis=-1)
+    spread = {int(j): (a, b) for j, a, b in (direction_spread_deg or ())}
+    sig_all = posed_template_sigma(sigma, obs) if sigma is not None and spread else None
     w = obs.astype(float) if weights is None else np.where(obs, np.asarray(weights, float), 0.0)
-    src = rest_joints(bone_lengths)  # the shape that is posed: the template, or the previous skeleton
+    src = rest_joints(bone_lengths, neutral=True)  # the shape that is posed: the neutral template, or the previous skeleton
     from_prev = np.zeros(len(X), bool)
     if previous is not None:
         prev = np.asarray(previous, float)
@@ -124,37 +227,53 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
             need = ~placed[:, j] & placed[:, p] & ok
             if not np.any(need):
                 continue
-            off = fitted[:, j] - fitted[:, p]  # the posed shape's bone
-            Rs = np.broadcast_to(np.eye(3), (len(X), 3, 3))
+            r = np.flatnonzero(need)  # the rows placed here: every step below is row by row
+            off = fitted[r, j] - fitted[r, p]  # the posed shape's bone
+            Rs = np.broadcast_to(np.eye(3), (len(r), 3, 3))
             # an observed joint further down the chain: swing the shape's chain onto it
-            d_idx = np.full(len(X), -1)
+            d_idx = np.full(len(r), -1)
             for d in reversed(_CHAIN_DESC[j]):
-                d_idx = np.where(obs[:, d], d, d_idx)
+                d_idx = np.where(obs[r, d], d, d_idx)
             has_d = d_idx >= 0
+            good = np.zeros(len(r), bool)
             if np.any(has_d):
                 di = np.maximum(d_idx, 0)
-                rows = np.arange(len(X))
-                v = fitted[rows, di] - fitted[:, p]
-                tgt = X[rows, di] - out[:, p]
+                v = fitted[r, di] - fitted[r, p]
+                tgt = X[r, di] - out[r, p]
                 nv, nt = np.linalg.norm(v, axis=-1, keepdims=True), np.linalg.norm(tgt, axis=-1, keepdims=True)
                 good = has_d & (nv[:, 0] > 1e-6) & np.isfinite(nt[:, 0]) & (np.nan_to_num(nt[:, 0]) > 1e-6)
                 tgt = np.where(good[:, None], tgt, v)
                 nt = np.where(good[:, None], nt, nv)
+                if sig_all is not None and j in spread:
+                    # the shape's own direction against the observed joint's, weighted by their spreads: an
+                    # occluded reading below (16 cm) does not swing a well-placed knee 0.4 m off
+                    sd = np.sqrt(np.nan_to_num(sig_all[r, di], nan=1.0) ** 2
+                                 + np.nan_to_num(sig_all[r, p], nan=1.0) ** 2) / np.maximum(nt[:, 0], 1e-9)
+                    s_shape = np.full(len(r), np.deg2rad(spread[j][0]))
+                    if previous_spread_rad is not None:
+                        ps = np.asarray(previous_spread_rad, float)[r, j]
+                        s_shape = np.where(from_prev[r] & np.isfinite(ps), ps, s_shape)
+                    tgt = _toward(v, tgt, s_shape**2 / (s_shape**2 + sd**2))
+                    nt = np.ones_like(nt)
                 Rd = min_rotation(v / np.maximum(nv, 1e-9), tgt / np.maximum(nt, 1e-9))
                 Rs = np.where(good[:, None, None], Rd, Rs)
-            else:
-                good = np.zeros(len(X), bool)
             gp = SMPL_PARENTS[p]
             if not _IS_TORSO[p]:  # no such joint, template shape: follow the parent's (long) bone
-                cur = out[:, p] - out[:, gp]
-                base = fitted[:, p] - fitted[:, gp]
+                cur = out[r, p] - out[r, gp]
+                base = fitted[r, p] - fitted[r, gp]
                 n_c, n_b = np.linalg.norm(cur, axis=-1, keepdims=True), np.linalg.norm(base, axis=-1, keepdims=True)
-                swing = ~good & ~from_prev & placed[:, gp] & (n_c[:, 0] > 1e-6) & (n_b[:, 0] > 1e-6)
-                Rp = min_rotation(base / np.maximum(n_b, 1e-9), cur / np.maximum(n_c, 1e-9))
-                Rs = np.where(swing[:, None, None], Rp, Rs)
-            pos = out[:, p] + np.einsum("pij,pj->pi", Rs, off)
-            out[need, j] = pos[need]
-            placed[need, j] = True
+                swing = ~good & ~from_prev[r] & placed[r, gp] & (n_c[:, 0] > 1e-6) & (n_b[:, 0] > 1e-6)
+                if np.any(swing):
+                    if sig_all is not None and j in spread and np.isfinite(spread[j][1]):
+                        # the parent bone's own direction error (rad) from its two ends' stds
+                        sd = np.sqrt(np.nan_to_num(sig_all[r, p], nan=1.0) ** 2
+                                     + np.nan_to_num(sig_all[r, gp], nan=1.0) ** 2)
+                        cur = _toward(base, cur, blend_fraction(spread[j], sd / np.maximum(n_c[:, 0], 1e-9)))
+                        n_c = np.ones_like(n_c)
+                    Rp = min_rotation(base / np.maximum(n_b, 1e-9), cur / np.maximum(n_c, 1e-9))
+                    Rs = np.where(swing[:, None, None], Rp, Rs)
+            out[r, j] = out[r, p] + np.einsum("pij,pj->pi", Rs, off)
+            placed[r, j] = True
     return out, ok & np.all(placed, axis=-1)
 
 
@@ -197,4 +316,5 @@ def posed_template_sigma(sigma_observed: np.ndarray, observed: np.ndarray) -> np
     return out
 
 
-__all__ = ["posed_template", "posed_template_sigma", "rest_joints", "TORSO_JOINTS"]
+__all__ = ["posed_template", "posed_template_sigma", "rest_joints", "TORSO_JOINTS", "NEUTRAL_BONE_DIRECTIONS",
+           "STAND_IN_LIMB_DIRECTION_SPREAD_DEG", "blend_fraction", "fit_limb_direction_spread"]
