@@ -110,6 +110,9 @@ class TrackingConfig:
     below keep_gate x gate and its LiDAR person is the detection's best fit, >= 1 (1 = off; raise: more
     matches kept, more false ones).
     keep_min_hits: frames of evidence such a pair needs, >= 0.
+    scale_evidence: each (LiDAR track, 2D track) pair's image-scale evidence over frames vetoes a pair whose
+    detection is decisively larger than its LiDAR person looks at its depth (a nearer person the LiDAR does not
+    report) and scales match confidences (:mod:`~freecap_core.matching.image_scale`); False: off.
     """
 
     lost_after_s: float = 0.5
@@ -117,6 +120,7 @@ class TrackingConfig:
     hysteresis: float = 0.7
     keep_gate: float = 2.0
     keep_min_hits: float = 10.0
+    scale_evidence: bool = True
 
     def __post_init__(self):
         if not (self.lost_after_s > 0 and self.degrade_frames >= 1 and 0 < self.hysteresis <= 1):

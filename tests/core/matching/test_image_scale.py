@@ -1,0 +1,144 @@
+"""image_scale: a pair's image-scale evidence, its likelihood ratio, and the matcher that uses it against a LiDAR
+person hidden behind a person the LiDAR does not report."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from freecap_core.camera import CameraPose
+from freecap_core.frames import CameraKeypoints, LidarPersons
+from freecap_core.matching import CameraMatcher, MatchingConfig, TrackingConfig
+from freecap_core.matching.image_scale import (
+    TAU_LOG,
+    VETO_LR,
+    ScaleEvidence,
+    likelihood_ratio,
+    scale_log_ratios,
+)
+from freecap_core.skeleton import smpl_to_coco
+from tests.fixtures.matching_scenes import people_joints
+
+
+def _pcm_pair(rng, scale: float, noise_px: float = 0.0):
+    """One person's PCM joints projected (u, v (1, 15)) and a detection (1, 15, 2) that is the projection scaled by
+    ``scale`` about its centroid, plus Gaussian noise."""
+    p = rng.uniform([400, 200], [600, 600], (15, 2))
+    x = p.mean(0) + scale * (p - p.mean(0)) + rng.normal(0, noise_px, p.shape) if noise_px else \
+        p.mean(0) + scale * (p - p.mean(0))
+    return p[None, :, 0], p[None, :, 1], x[None]
+
+
+def test_scale_log_ratio_is_the_log_of_the_detections_scale_and_ignores_one_wild_joint():
+    rng = np.random.default_rng(0)
+    ones = np.ones((1, 15))
+    for scale in (0.8, 1.0, 1.25):
+        u, v, x = _pcm_pair(rng, scale)
+        r, s = scale_log_ratios(u, v, x, ones, ones, np.array([0]), np.array([0]))
+        assert abs(r[0] - np.log(scale)) < 1e-9  # every distance scales alike: the median is exact
+    u, v, x = _pcm_pair(rng, 1.25, noise_px=2.0)
+    x[0, 3] += 300.0  # one keypoint far off (a heavy-tailed detector error): 12 of the 78 distances change
+    r, s = scale_log_ratios(u, v, x, ones, ones, np.array([0]), np.array([0]))
+    assert abs(r[0] - np.log(1.25)) < 0.03 and 0 < s[0] < 0.1
+    w2 = ones.copy()
+    w2[0, 4:] = 0.0  # 4 joints in common: too few for a scale
+    r, s = scale_log_ratios(u, v, x, ones, w2, np.array([0]), np.array([0]))
+    assert np.isnan(r[0]) and np.isnan(s[0])
+
+
+def test_likelihood_ratio_favours_a_nearer_person_only_for_a_larger_detection_and_pools_over_frames():
+    sys2 = 0.03 ** 2
+    # the detection is larger than the candidate looks (r > 0: a nearer person) -> evidence for H1; smaller -> none
+    assert likelihood_ratio(0.25, 0.05 ** 2, sys2) > 10 and likelihood_ratio(-0.25, 0.05 ** 2, sys2) < 0.1
+    assert likelihood_ratio(0.0, 0.05 ** 2, sys2) < 1  # agreeing scales favour the same person
+    ev = ScaleEvidence()
+    lr = []
+    for k in range(5):  # a pair whose detection is 22 % larger than the candidate, frame after frame
+        ev.observe(k / 30, [7], [3], np.array([0.2]), np.array([0.06]))
+        lr.append(float(ev.judge([7], [3], [sys2])[0][0]))
+    assert lr[0] < VETO_LR <= lr[-1] and all(b > a for a, b in zip(lr, lr[1:]))  # one frame does not decide; five do
+    # a sample far below the pair's history restarts it (the 2D track now follows another person)
+    ev.observe(5 / 30, [7], [3], np.array([0.0]), np.array([0.04]))
+    assert float(ev.judge([7], [3], [sys2])[0][0]) < 1.0
+    assert TAU_LOG > 0
+
+
+def _hidden_behind_scene(seed: int, seconds: float = 3.0, behind_m: float = 2.5):
+    """A static camera with K sees 5 people; the LiDAR reports 4 of them (person 0 is lost behind someone, seen from
+    where the LiDAR stands) and person 5: person 0's double walking ``behind_m`` behind them on the camera's ray,
+    hidden from the camera by them. -> (LiDAR frames, camera frames, true person per detection (list of (D,)))."""
+    rng = np.random.default_rng(seed)
+    W, H = 1280, 720
+    f = 0.9 * np.hypot(W, H)
+    K = np.array([[f, 0, W / 2 - 0.5], [0, f, H / 2 - 0.5], [0, 0, 1.0]])
+    t_l = np.arange(0.0, seconds, 0.1)
+    t_c = np.arange(0.02, seconds - 0.05, 1 / 30)
+    J, h = people_joints(rng, 5, np.concatenate([t_l, t_c]))
+    centre = np.array([0.0, -2.0, 0.0])
+    pose = CameraPose.look_at(centre, J[0, :, 0].mean(0))
+    R, tv = pose.R_cam_from_world, pose.t_cam_from_world
+    ray = J[:, 0, 0] - centre                                         # (T, 3) to person 0's pelvis
+    J = np.concatenate([J, (J[:, 0] + behind_m * (ray / np.linalg.norm(ray, axis=-1, keepdims=True))[:, None])[:, None]],
+                       axis=1)                                        # person 5: person 0 moved along the ray
+    h = np.append(h, h[0])
+    JL, JC = J[: len(t_l)], J[len(t_l):]
+    lidar_ids = np.array([1, 2, 3, 4, 5])
+    lidar = []
+    for k, t in enumerate(t_l):
+        jn = JL[k][lidar_ids] + rng.normal(0, 0.02, (5, 24, 3))
+        lidar.append(LidarPersons("lidar0", float(t), k, lidar_ids, jn, np.ones((5, 24)), jn.mean(1)))
+    cams, truth = [], []
+    for k, t in enumerate(t_c):
+        ids = np.arange(5)  # person 5 is hidden behind person 0
+        pc = smpl_to_coco(JC[k][ids], height_m=h[ids]) @ R.T + tv
+        uv = pc[..., :2] / pc[..., 2:3] * f + K[:2, 2]
+        kp = uv + rng.normal(0, 1.5, uv.shape)
+        perm = rng.permutation(len(kp))
+        cams.append(CameraKeypoints("cam0", float(t), k, (W, H), kp[perm], np.full((len(kp), 17), 0.9), K=K))
+        truth.append(ids[perm])
+    return lidar, cams, truth
+
+
+def _run(lidar, cams, config):
+    m = CameraMatcher("cam0", config)
+    events = sorted([(f.t, 0, i) for i, f in enumerate(lidar)] + [(c.t, 1, i) for i, c in enumerate(cams)])
+    ests = []
+    for _, kind, i in events:
+        if kind == 0:
+            m.add_lidar(lidar[i])
+        else:
+            ests.append(m.process(cams[i]))
+    return ests
+
+
+def test_a_person_the_lidar_misses_is_not_given_to_the_lidar_person_hidden_behind_them():
+    # person 0 is seen by the camera and not by the LiDAR; the LiDAR's person 5 walks 2.5 m behind them on the camera
+    # ray (~10-13 m away: 20 % smaller in the image), with their pose: its projection lands on person 0's detection
+    # at a re-projection cost under the gate. Without the scale evidence the matcher gives person 0's detection to
+    # person 5 on most frames (measured, seeds 0-2: 72-99 % of the frames after 1 s); with it, at most a few frames,
+    # each at low confidence, while the other four people stay matched (>= 95 %; measured 99-100 %).
+    for seed in SEEDS:
+        lidar, cams, truth = _hidden_behind_scene(seed)
+        out = {}
+        for on in (False, True):
+            ests = _run(lidar, cams, MatchingConfig(tracking=TrackingConfig(scale_evidence=on)))
+            taken = frames = others = others_right = 0
+            low = True
+            for e, pid in zip(ests, truth):
+                if e.t < 1.0:
+                    continue
+                frames += 1
+                got = {int(d): (int(lid), float(c)) for (lid, d), c in zip(e.matches, e.match_confidence)}
+                d0 = int(np.flatnonzero(pid == 0)[0])
+                if got.get(d0, (-1,))[0] == 5:
+                    taken += 1
+                    low &= got[d0][1] < 0.5
+                for d in np.flatnonzero(pid != 0):
+                    others += 1
+                    others_right += got.get(int(d), (-1,))[0] == pid[d]
+            out[on] = (taken / frames, low, others_right / others)
+        assert out[False][0] > 0.5, out  # the false match this is about happens without the evidence
+        assert out[True][0] <= 0.05 and out[True][1], out
+        assert out[True][2] >= 0.95, out
+
+
+SEEDS = (0,)
