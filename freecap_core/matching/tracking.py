@@ -36,6 +36,7 @@ from .costs import (
     same_branch,
     subsample,
 )
+from .image_scale import ScaleCheck, systematic_variance
 from .optmatch import ProposalSearch
 from .static_camera import StaticPool
 from .types import FrameContext, MotionState, Refined, TrackedAssignment
@@ -126,6 +127,8 @@ class PoseTracker:
         self.tracked_frames = 0
         self.last_good_t: float | None = None
         self.counts = {"mirrored": 0}  # detections mirrored (left <-> right) before assignment
+        self.scale = ScaleCheck()  # the image-scale evidence of every pair (image_scale.py)
+        self._scale_sys = None  # (frame record, systematic variance (P,)) of the scale evidence
 
     @property
     def is_static(self) -> bool:
@@ -140,11 +143,13 @@ class PoseTracker:
             self.pool.clear()
         self.bad_frames = 0
         self.last_good_t = None
+        self.scale.clear()
 
     def start(self) -> None:
-        """A new acquisition: the filter restarts and the tracked-frame count with it."""
+        """A new acquisition: the filter restarts and the tracked-frame count with it (and the scale evidence)."""
         self.filter.reset()
         self.tracked_frames = 0
+        self.scale.clear()
 
     # ------------------------------------------------------------------ assignment
     def assign(self, ctx: FrameContext, pose, gate: float, hysteresis: bool = False) -> TrackedAssignment:
@@ -164,6 +169,10 @@ class PoseTracker:
             u, v = project_pinhole_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], K)
             dist = joint_distances(u[0], v[0], rec.x2, rec.size)                 # (P, D, J)
         cost = np.where(okp, (dist * W).sum(-1) / sw, 1.0)
+        tcfg = self.config.tracking
+        if tcfg.scale_evidence:  # a pair whose image scale says "another person" is not matched, nor kept (keep_gate)
+            cost = self.scale.veto(lids, rec.tids, X3, w3, rec.x2, rec.w2, rec.size, pose, K, cost,
+                                   gate * max(1.0, tcfg.keep_gate), self.scale_sys(ctx, pose))
         c = cost
         pairs = self.pairs.pairs
         if hysteresis and pairs and len(lids):
@@ -176,6 +185,24 @@ class PoseTracker:
         rows, cols = rows[keep], cols[keep]
         self.last_gate_cost = cost
         return TrackedAssignment(rows, cols, cost[rows, cols], dist[rows, cols])
+
+    def scale_sys(self, ctx: FrameContext, pose) -> np.ndarray:
+        """The scale evidence's systematic variance (P,) per LiDAR person of ``ctx`` (image_scale.systematic_variance),
+        once per frame: a focal length that is estimated adds its relative uncertainty (inf before it is fitted:
+        the evidence is off), the filter's camera-centre covariance its part along each person's ray."""
+        sc = self._scale_sys
+        if sc is not None and sc[0] is ctx.rec and len(sc[1]) == len(ctx.X3):
+            return sc[1]
+        rel = 0.0
+        if self.calib.estimate_focal(ctx.frame):
+            info = self.calib.focal_prior[1]
+            rel = 1.0 / np.sqrt(info) if info > 0 else np.inf
+        cov = self.filter.honest_cov() if self.filter.ready else None
+        cov = None if cov is None else cov[3:6, 3:6]
+        v = systematic_variance(ctx.X3, np.asarray(pose[0], float), np.asarray(pose[1], float), focal_rel_sigma=rel,
+                                centre_cov=cov)
+        self._scale_sys = (ctx.rec, v)
+        return v
 
     def _pair_weights(self, w3, rec):
         """The pair weights (W, sw, ok) of LiDAR weights ``w3`` and ``rec``'s camera people: they depend on the frame
@@ -324,6 +351,10 @@ class PoseTracker:
         rec.pose = pose_f
         rec.match = dict(zip(rec.tids[cols].tolist(), lids[rows].tolist()))
         c = self.last_gate_cost
+        if cfg.tracking.scale_evidence and c is not None and c.shape == (len(lids), len(rec.x2)):
+            # the frame's scale samples of every pair near enough to be matched join the pairs' evidence
+            self.scale.observe(frame.t, lids, rec.tids, X3, w3, rec.x2, rec.w2, rec.size, pose_f, K, c,
+                               max(gate, cfg.search_gate), self.scale_sys(ctx, pose_f))
         margins = match_margins(c, rows, cols) if c is not None and c.shape == (len(lids), len(rec.x2)) else None
         return Refined(rows, cols, costs, pose_f, err, int(inl.sum()), margins)
 
