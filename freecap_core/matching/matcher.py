@@ -540,6 +540,8 @@ class CameraMatcher:
                 hits = self.pairs.hits
                 h = np.array([hits.get(k, 0.0) for k in zip(lids[rows].tolist(), tids[cols].tolist())])
                 conf = conf * np.minimum(1.0, 0.5 + h / 10.0)
+                if cfg.tracking.scale_evidence:  # and the pair's image-scale evidence (image_scale.py)
+                    conf = conf * self.tracker.scale.confidence(lids[rows], tids[cols])
             if margins is not None and len(margins) == len(conf):
                 # and the margin to the second-best assignment: a match another pairing explains about as well (a
                 # split person's other half, a neighbour behind) is doubtful
