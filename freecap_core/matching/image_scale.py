@@ -66,9 +66,7 @@ def scale_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarra
     projection: a limb detected on another body is no scale) of log(|x_a - x_b| / |p_a - p_b|), detected distances over projected ones, weights w_a w_b |p_a -
     p_b| (a long baseline is less affected by keypoint noise); distances under :data:`MIN_BASE_FRAC` x the pair's
     longest projected one are left out. s: its standard error, :data:`MEDIAN_SE` x :data:`MAD_SIGMA` x MAD /
-    sqrt(n_eff - 1), n_eff = (sum w)^2 / sum w^2 over the common joints' weights w3 w2 (Kish's effective number: a
-    joint occluded from either sensor, at a tenth of the others' weight, counts for little), at least
-    :data:`MIN_FRAME_SE`. NaN for both where fewer than
+    sqrt(common joints - 1), at least :data:`MIN_FRAME_SE`. NaN for both where fewer than
     :data:`MIN_SCALE_JOINTS` joints are in common. u, v (P, J) px; x2 (D, J, 2) px; w3 (P, J); w2 (D, J);
     rows, cols (M,) int.
     """
@@ -90,18 +88,14 @@ def scale_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarra
     with np.errstate(invalid="ignore"):
         longest = np.where(ok, dp, 0.0).max(1, initial=0.0)
         ok &= (dp >= MIN_BASE_FRAC * longest[:, None]) & (dd > 0) & (dp > 0)
-    ws = wj[:, SCALE_JOINTS]
     n_common = seen[:, SCALE_JOINTS].sum(1)
-    # the joints' effective number (Kish: (sum w)^2 / sum w^2): a joint seen at a tenth of the others' weight (occluded
-    # from the LiDAR or the camera) counts for little
-    n_eff = ws.sum(1) ** 2 / np.maximum((ws * ws).sum(1), 1e-12)
     with np.errstate(divide="ignore", invalid="ignore"):
         lr = np.where(ok, np.log(np.where(ok, dd, 1.0) / np.where(ok, dp, 1.0)), np.inf)
     wq = np.where(ok, wj[:, _JA] * wj[:, _JB] * np.where(ok, dp, 0.0), 0.0)
     r = _weighted_median(lr, wq)
     dev = np.where(ok, np.abs(lr - r[:, None]), np.inf)
     mad = _weighted_median(dev, wq)
-    s = np.maximum(MEDIAN_SE * MAD_SIGMA * mad / np.sqrt(np.maximum(n_eff - 1.0, 1.0)), MIN_FRAME_SE)
+    s = np.maximum(MEDIAN_SE * MAD_SIGMA * mad / np.sqrt(np.maximum(n_common - 1, 1)), MIN_FRAME_SE)
     bad = (n_common < MIN_SCALE_JOINTS) | (wq.sum(1) <= 0) | ~np.isfinite(r)
     return np.where(bad, np.nan, r), np.where(bad, np.nan, s)
 
