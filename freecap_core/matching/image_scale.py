@@ -141,8 +141,7 @@ class ScaleEvidence:
     the pose absorbs only partly). ``counts``: frames observed, pairs vetoed by :meth:`judge` callers."""
 
     def __init__(self):
-        # (lid, tid) -> [last frame time, sum of r / s^2 (frames), sum of 1 / s^2 (frames)] as lists of per-frame terms
-        self._pairs: dict[tuple[int, int], list] = {}
+        self._pairs: dict[tuple[int, int], _PairSamples] = {}  # (LiDAR track id, 2D track id) -> its samples
         self.counts = {"observed": 0, "vetoed": 0}
 
     def clear(self) -> None:
@@ -156,18 +155,20 @@ class ScaleEvidence:
                 continue
             e = pairs.get((lid, tid))
             if e is None:
-                e = pairs[(lid, tid)] = []
-            if e and e[-1][0] == t:
-                e.pop()
-            if e and _changed(e, rk, sk):
-                e.clear()
+                e = pairs[(lid, tid)] = _PairSamples()
+            if e.frames and e.frames[-1][0] == t:
+                e.frames.pop()
+                e.total()
+            if e.frames and _changed(e, rk, sk):
+                e.frames.clear()
             ivar = 1.0 / (sk * sk)
-            e.append((t, min(max(rk, -MAX_SAMPLE), MAX_SAMPLE) * ivar, ivar))
-            if len(e) > MAX_FRAMES:
-                del e[0]
+            e.frames.append((t, min(max(rk, -MAX_SAMPLE), MAX_SAMPLE) * ivar, ivar))
+            if len(e.frames) > MAX_FRAMES:
+                del e.frames[0]
+            e.total()
         self.counts["observed"] += 1
         if len(pairs) > 4096:  # forget the pairs not seen for longest
-            keep = sorted(pairs.items(), key=lambda kv: -kv[1][-1][0])[:1024]
+            keep = sorted(pairs.items(), key=lambda kv: -kv[1].frames[-1][0] if kv[1].frames else np.inf)[:1024]
             self._pairs = dict(keep)
 
     def pooled(self, lids, tids, r_now=None, s_now=None) -> tuple[np.ndarray, np.ndarray]:
@@ -178,9 +179,9 @@ class ScaleEvidence:
         now = r_now is not None
         for k, key in enumerate(zip(np.asarray(lids).tolist(), np.asarray(tids).tolist())):
             e = self._pairs.get(key)
-            if e and not (now and math.isfinite(r_now[k]) and math.isfinite(s_now[k]) and _changed(e, r_now[k], s_now[k])):
-                num[k] = sum(x[1] for x in e)
-                den[k] = sum(x[2] for x in e)
+            if e is not None and e.frames and not (now and math.isfinite(r_now[k]) and math.isfinite(s_now[k])
+                                                   and _changed(e, r_now[k], s_now[k])):
+                num[k], den[k] = e.num, e.den
         if r_now is not None:
             have = np.isfinite(r_now) & np.isfinite(s_now)
             iv = np.where(have, 1.0 / np.where(have, s_now, 1.0) ** 2, 0.0)
@@ -204,14 +205,28 @@ class ScaleEvidence:
         return lr, np.where(have, confidence_factor(lr, se2f, sys2f), 1.0)
 
 
-def _changed(e: list, r: float, s: float) -> bool:
+class _PairSamples:
+    """One pair's samples: ``frames`` [(t s, r / s^2, 1 / s^2)] oldest first, and their sums ``num``, ``den`` (summed
+    afresh in order after every change: :meth:`total`)."""
+
+    __slots__ = ("frames", "num", "den")
+
+    def __init__(self):
+        self.frames: list[tuple[float, float, float]] = []
+        self.num = self.den = 0.0
+
+    def total(self) -> None:
+        self.num = sum(x[1] for x in self.frames)
+        self.den = sum(x[2] for x in self.frames)
+
+
+def _changed(e: _PairSamples, r: float, s: float) -> bool:
     """Does the sample (r, s) lie :data:`CHANGE_Z` sigma or more below the pooled history ``e`` of its pair (a 2D track
     that now follows another person: two people crossed)? Only this direction: a sample can restart the evidence
     towards "the same person", never away from it (a wrong pair that one low frame restarts is judged again on the
     next frames)."""
-    den = sum(x[2] for x in e)
-    r_hist = sum(x[1] for x in e) / den
-    return (min(max(r, -MAX_SAMPLE), MAX_SAMPLE) - r_hist) < -CHANGE_Z * math.sqrt(s * s + 1.0 / den)
+    r_hist = e.num / e.den
+    return (min(max(r, -MAX_SAMPLE), MAX_SAMPLE) - r_hist) < -CHANGE_Z * math.sqrt(s * s + 1.0 / e.den)
 
 
 def systematic_variance(X3: np.ndarray, R: np.ndarray, t: np.ndarray, *, focal_rel_sigma: float = 0.0,
