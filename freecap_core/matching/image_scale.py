@@ -258,6 +258,7 @@ class ScaleCheck:
         self.counts = self.evidence.counts
         self._factor: dict[tuple[int, int], float] = {}
         self._vetoed = (np.zeros(0, np.int64), np.zeros(0, np.int64))  # (rows, cols) the last veto set to 1
+        self._frame_key, self._frame_cache = None, {}  # the frame sampled, and its samples {(row, col): (r, s)}
 
     def clear(self) -> None:
         """Forget every pair (a new acquisition: the evidence was gathered under another pose)."""
@@ -276,14 +277,35 @@ class ScaleCheck:
         r, s = scale_log_ratios(u[0], v[0], x2, w3, w2, rows, cols, size)
         return r, np.sqrt(s * s + FRAME_SIGMA ** 2)
 
-    def veto(self, lids, tids, X3, w3, x2, w2, size, pose, K, cost: np.ndarray, gate: float, sys2) -> np.ndarray:
+    def frame_samples(self, key, X3, w3, x2, w2, size, pose, K, rows, cols) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`samples` of pairs (rows, cols), once per frame: ``key`` names the frame (its record); a pair already
+        sampled on it keeps the sample of the first pose it was sampled under (the frame's later poses move its
+        projection by pixels, its scale by far less than the sample's error)."""
+        if self._frame_key is not key:
+            self._frame_key, self._frame_cache = key, {}
+        cache = self._frame_cache
+        want = [k for k, pr in enumerate(zip(rows.tolist(), cols.tolist())) if pr not in cache]
+        if want:
+            idx = np.array(want, np.int64)
+            r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rows[idx], cols[idx])
+            for k, rk, sk in zip(want, r.tolist(), s.tolist()):
+                cache[(int(rows[k]), int(cols[k]))] = (rk, sk)
+        got = [cache[pr] for pr in zip(rows.tolist(), cols.tolist())]
+        return np.array([g[0] for g in got], float), np.array([g[1] for g in got], float)
+
+    def veto(self, lids, tids, X3, w3, x2, w2, size, pose, K, cost: np.ndarray, gate: float, sys2,
+             key=None) -> np.ndarray:
         """``cost`` (P, D) with every pair below ``gate`` whose pooled evidence, this frame's sample included (not
-        stored), reaches LR >= :data:`VETO_LR` set to 1 (never matched). lids (P,), tids (D,) track ids; sys2 (P,)."""
+        stored), reaches LR >= :data:`VETO_LR` set to 1 (never matched). lids (P,), tids (D,) track ids; sys2 (P,);
+        ``key``: the frame (:meth:`frame_samples`; None: sampled under ``pose`` afresh)."""
         rows, cols = np.nonzero(cost < gate)
         self._vetoed = (rows[:0], cols[:0])
         if len(rows) == 0:
             return cost
-        r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rows, cols)
+        if key is None:
+            r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rows, cols)
+        else:
+            r, s = self.frame_samples(key, X3, w3, x2, w2, size, pose, K, rows, cols)
         lr, _ = self.evidence.judge(lids[rows], tids[cols], np.asarray(sys2)[rows], r, s)
         out = lr >= VETO_LR
         if not out.any():
@@ -294,17 +316,21 @@ class ScaleCheck:
         cost[rows[out], cols[out]] = 1.0
         return cost
 
-    def observe(self, t: float, lids, tids, X3, w3, x2, w2, size, pose, K, cost: np.ndarray, limit: float, sys2) -> None:
+    def observe(self, t: float, lids, tids, X3, w3, x2, w2, size, pose, K, cost: np.ndarray, limit: float, sys2,
+                key=None) -> None:
         """Pool the frame's samples of every pair below ``limit`` in ``cost`` (P, D) under ``pose`` (and of the pairs
         the last :meth:`veto` took out of it), and keep their confidence factors for :meth:`confidence`. t: the
-        frame's time s; lids (P,), tids (D,); sys2 (P,)."""
+        frame's time s; lids (P,), tids (D,); sys2 (P,); ``key`` as for :meth:`veto`."""
         near = cost < limit
         vr, vc = self._vetoed
         if len(vr) and vr.max() < near.shape[0] and vc.max() < near.shape[1]:
             near = near.copy()
             near[vr, vc] = True
         rows, cols = np.nonzero(near)
-        r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rows, cols)
+        if key is None:
+            r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rows, cols)
+        else:
+            r, s = self.frame_samples(key, X3, w3, x2, w2, size, pose, K, rows, cols)
         la, ta = np.asarray(lids)[rows], np.asarray(tids)[cols]
         self.evidence.observe(t, la, ta, r, s)
         _, f = self.evidence.judge(la, ta, np.asarray(sys2)[rows])

@@ -172,7 +172,7 @@ class PoseTracker:
         tcfg = self.config.tracking
         if tcfg.scale_evidence:  # a pair whose image scale says "another person" is not matched, nor kept (keep_gate)
             cost = self.scale.veto(lids, rec.tids, X3, w3, rec.x2, rec.w2, rec.size, pose, K, cost,
-                                   gate * max(1.0, tcfg.keep_gate), self.scale_sys(ctx, pose))
+                                   gate * max(1.0, tcfg.keep_gate), self.scale_sys(ctx, pose), key=rec.x2)
         c = cost
         pairs = self.pairs.pairs
         if hysteresis and pairs and len(lids):
@@ -354,7 +354,7 @@ class PoseTracker:
         if cfg.tracking.scale_evidence and c is not None and c.shape == (len(lids), len(rec.x2)):
             # the frame's scale samples of every pair near enough to be matched join the pairs' evidence
             self.scale.observe(frame.t, lids, rec.tids, X3, w3, rec.x2, rec.w2, rec.size, pose_f, K, c,
-                               max(gate, cfg.search_gate), self.scale_sys(ctx, pose_f))
+                               max(gate, cfg.search_gate), self.scale_sys(ctx, pose_f), key=rec.x2)
         margins = match_margins(c, rows, cols) if c is not None and c.shape == (len(lids), len(rec.x2)) else None
         return Refined(rows, cols, costs, pose_f, err, int(inl.sum()), margins)
 
