@@ -112,10 +112,10 @@ def _run(lidar, cams, config):
 
 def test_a_person_the_lidar_misses_is_not_given_to_the_lidar_person_hidden_behind_them():
     # person 0 is seen by the camera and not by the LiDAR; the LiDAR's person 5 walks 2.5 m behind them on the camera
-    # ray (~10-13 m away: 20 % smaller in the image), with their pose: its projection lands on person 0's detection
-    # at a re-projection cost under the gate. Without the scale evidence the matcher gives person 0's detection to
-    # person 5 on most frames (measured, seeds 0-2: 72-99 % of the frames after 1 s); with it, at most a few frames,
-    # each at low confidence, while the other four people stay matched (>= 95 %; measured 99-100 %).
+    # ray (~12 m away: 20 % smaller in the image), with their pose: its projection lands on person 0's detection at
+    # a re-projection cost under the gate. Measured on seeds 0-2: without the scale evidence person 5 takes the
+    # detection on 100 % of the frames after 1 s, at confidence 0.85-0.90 (median); with it on none (vetoed; 1.5 m
+    # behind: vetoed or at confidence 0.05, 1 m: kept at 0.1-0.5), and the other four stay matched on 100 %.
     for seed in SEEDS:
         lidar, cams, truth = _hidden_behind_scene(seed)
         out = {}
