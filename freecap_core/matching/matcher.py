@@ -32,7 +32,14 @@ from ..frames import CameraEstimate, CameraKeypoints, LidarPersons
 from ..timesync import LidarBuffer
 from ..tracking2d import Tracker2D
 from .ablations import per_frame
-from .acquisition import CARRY_FIT_STEPS, Acquisition, advance_units, commit_steps
+from .acquisition import (
+    CARRY_FIT_STEPS,
+    INIT_POSE_STEPS,
+    Acquisition,
+    advance_units,
+    commit_steps,
+    similarity_steps,
+)
 from .ambiguity import FOCAL_REL_SIGMA, AmbiguityCheck, pose_widely_uncertain
 from .clock_offset_focal import Calibration, Refit
 from .clock_range import ClockRangeCheck
@@ -49,6 +56,9 @@ log = logging.getLogger(__name__)
 MARGIN_GATES_FULL = 0.5  # a match whose margin to the second-best assignment is under this x gate loses confidence
 CARRY_MAX_FITS = 6  # a pose found on an earlier frame is carried over at most this many frames to the current one
 AMBIGUOUS_CONFIDENCE = 0.5  # match confidences of an ambiguous frame are scaled by this (a mirror swaps them)
+# the counted work (SQPnP-solve units) of taking a degraded search's answer: its robust pose from all its pairs (as
+# M_init's) and the LM fit that carries it to the current frame; the refinement that follows is the tracked frame's own
+DEGRADED_TAKE_STEPS = INIT_POSE_STEPS + CARRY_FIT_STEPS
 LIDAR_HORIZON_S = 4.0  # LiDAR history kept (s): the refits' window (90 frames at 30 fps) plus the offset range
 
 
@@ -125,6 +135,9 @@ class CameraMatcher:
         # a search's answer whose commit waits for the next call (its counted work): (pose, the time it was found
         # at, relock, focal_done)
         self._held = None
+        # a sliced degraded search (PoseTracker.degraded_search_steps): [its step generator, the searched frame's
+        # context, the tracked-frame count then, its answer once done (None while running), done]
+        self._degraded = None
 
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
@@ -387,11 +400,13 @@ class CameraMatcher:
             tracker.bad_frames = 0
         elif usable.any() and len(lids):
             tracker.bad_frames += 1
-        searched = False
-        if tracker.bad_frames >= cfg.tracking.degrade_frames and len(lids) and usable.any():
+        searched = self._degraded is not None  # a sliced degraded search runs: the guard waits for it
+        if searched:
+            res = self._advance_degraded(ctx, res)
+        elif tracker.bad_frames >= cfg.tracking.degrade_frames and len(lids) and usable.any():
             tracker.bad_frames = 0
             searched = True
-            res = tracker.degraded_search(ctx, pred, usable, n_usable, res)
+            res = self._start_degraded(ctx, pred, usable, n_usable, res)
         if not searched and cfg.guards.interval_s > 0 and usable.any():
             res = self.guard.check(ctx, res, n_usable, pred, usable)
             self._search_units += self.guard.spent
@@ -438,6 +453,49 @@ class CameraMatcher:
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
+
+    def _degraded_units(self) -> int | None:
+        """Units of counted work the degraded search may do in this call (None: unsliced): ``search.steps_per_frame``
+        less the tracked frame's own work (:data:`~freecap_core.matching.guards.TRACKED_FRAME_STEPS`, at most half the
+        budget) and what the call already did."""
+        budget = self.config.search.steps_per_frame
+        if budget <= 0:
+            return None
+        return max(0, budget - min(TRACKED_FRAME_STEPS, budget // 2) - self._search_units)
+
+    def _start_degraded(self, ctx: FrameContext, pred, usable, n_usable: int, res):
+        """The tracked fit degraded for ``tracking.degrade_frames`` frames: a full proposal search on this frame
+        (:meth:`PoseTracker.degraded_search_steps`), unsliced when ``search.steps_per_frame`` is 0, else a step job
+        over this and the next calls (:meth:`_advance_degraded`; its body-pose cost counted in this call) -> ``res``
+        or the searched fit."""
+        if self._degraded_units() is None:
+            return self.tracker.degraded_search(ctx, pred, usable, n_usable, res)
+        gen = self.tracker.degraded_search_steps(ctx, pred, usable)
+        self._search_units += similarity_steps(len(ctx.lids), len(ctx.rec.tids))
+        self._degraded = [gen, ctx, self.tracker.tracked_frames, None, False]
+        return self._advance_degraded(ctx, res)
+
+    def _advance_degraded(self, ctx: FrameContext, res):
+        """The sliced degraded search's next steps in this call (:meth:`_degraded_units`; the tracked fit ``res``
+        stands, or the pose coasts, on the frames in between); once done, its answer is taken on this frame
+        (:meth:`PoseTracker.take_degraded`: found on an earlier frame, it is carried here) when the call's counted
+        work leaves room for :data:`DEGRADED_TAKE_STEPS`, else on the next call -> ``res`` or the searched fit."""
+        job = self._degraded
+        gen, ctx0, tracked0, om, done = job
+        if self.tracker.tracked_frames < tracked0:  # the tracking it was searched for has been restarted
+            self._degraded = None
+            return res
+        units = self._degraded_units()
+        if not done:
+            done, om, n = advance_units(gen, units) if units > 0 else (False, None, 0)
+            self._search_units += n
+            job[3], job[4] = om, done
+            if not done or (n > 0 and n + DEGRADED_TAKE_STEPS > units):
+                return res
+        self._degraded = None
+        self.tracker.bad_frames = 0  # the next search after as many bad frames as an unsliced one
+        self._search_units += DEGRADED_TAKE_STEPS
+        return self.tracker.take_degraded(ctx, ctx0, om, res)
 
     def _update_ambiguity(self, ctx: FrameContext, res) -> None:
         """The ambiguity check on a tracked frame (:meth:`AmbiguityCheck.update`), its rival search given what this
@@ -501,6 +559,7 @@ class CameraMatcher:
         self.ambiguity.flip_taken(name)
         self.guard.good_pose = None  # the held good pose and a sliced search are about the old pose
         self.guard.reset()
+        self._degraded = None
         tracker.state_hist.clear()
         tracker.last_good_t = ctx.frame.t
         return res2
@@ -513,6 +572,7 @@ class CameraMatcher:
             self.acquisition.remember_loss(HeldPose(Pose(*tracker.filter.pose()), tracker.last_good_t),
                                            tracker.fit_motion())
         tracker.lose()
+        self._degraded = None  # a sliced degraded search is about the tracking given up
         self.guard.reset()  # a sliced guard search is about the tracking given up
         self.ambiguity.reset(keep_flips=True)  # kept for a re-lock on the held pose; a new acquisition resets it
         self.calibration.running = None  # a refit in progress is about the tracking just given up

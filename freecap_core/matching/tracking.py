@@ -23,6 +23,7 @@ from ..geometry import (
     project_pinhole_uv,
 )
 from ..pnp import MIN_POINTS, pose_jacobian, refine_gn, refine_lm
+from ..timesync import run_steps
 from .camera_pose_filter import PoseFilter
 from .clock_offset_focal import Calibration
 from .config import MatchingConfig
@@ -388,36 +389,60 @@ class PoseTracker:
 
     # ------------------------------------------------------------------ a degraded frame
     def degraded_search(self, ctx: FrameContext, pred, usable, n_usable: int, res: Refined | None) -> Refined | None:
-        """The tracked fit degraded for a few frames: a full proposal search (the prediction as one proposal),
-        refined; its fit replaces ``res`` when it matches at least as many people. A camera the pool holds
-        static keeps its pool: the searched pose is one frame of evidence against the pooled pose, which it
-        keeps reporting until the pool's hysteresis says the camera moved (two people crossing: the mirrored
-        camera fits one of them for a frame or two)."""
+        """The tracked fit degraded for a few frames, searched and taken in one call (unsliced:
+        :meth:`degraded_search_steps` run to its end, then :meth:`take_degraded` on the same frame)."""
+        om = run_steps(self.degraded_search_steps(ctx, pred, usable))
+        return self.take_degraded(ctx, ctx, om, res)
+
+    def degraded_search_steps(self, ctx: FrameContext, pred, usable):
+        """The degraded frame's full proposal search (the prediction ``pred`` as one proposal; proposals from each
+        camera person's ``search.proposals_per_person`` most similar LiDAR people) as a step generator of counted
+        OptMatch work (:meth:`ProposalSearch.opt_match_steps`) -> its Proposal on ``ctx``'s frame, or None. The
+        body-pose cost is computed here, at once (its work is the caller's to count: a body-pose similarity of the
+        frame's people)."""
         cfg = self.config
-        K, rec, X3, w3, lids = ctx.K, ctx.rec, ctx.X3, ctx.w3, ctx.lids
+        K, rec, X3, w3 = ctx.K, ctx.rec, ctx.X3, ctx.w3
         bp = self.search.body_pose_cost(X3, w3, rec.x2, rec.w2, K, ctx.frame.image_size, usable)
-        # proposals from each camera person's search.proposals_per_person most similar LiDAR people, as in the search
-        om = self.search.opt_match(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=cfg.gate, extra=[pred],
-                                   per_person=cfg.search.proposals_per_person)
-        if om is not None and len(om.rows):
-            rows, cols = om.rows, om.cols
-            pose1, _, _ = self.search.pose_from_pairs(X3, w3, rec.x2, rec.w2, rows, cols, K, init=om.pose)
-            if pose1 is not None:
-                for a, b in zip(rows, cols):
-                    self.pairs.pairs[int(rec.tids[b])] = int(lids[a])
-                if self.filter.ready and len(rows) < JERK_MIN_PEOPLE:
-                    # fewer people than a jerk needs (one detection can be wrong as a whole: two people merged):
-                    # the searched pose is one measurement for the filter, which gates it against its prediction
-                    # like any other; rejected, it is an outlier frame (counted) and the pose coasts
-                    rejected = self.filter.rejected
-                    res2 = self.refine(ctx, pose1, cfg.gate, keep_pool=True)
-                    if self.filter.rejected > rejected:
-                        res2 = None
-                else:
-                    # a static camera keeps its pool: the searched pose is one frame of evidence against the pooled one
-                    res2 = self.refine(ctx, pose1, cfg.gate, init_filter=True, keep_pool=self.pool.static)
-                if res2 is not None and (res is None or len(res2.rows) >= len(res.rows)):
-                    res = res2
+        return self.search.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=cfg.gate,
+                                           extra=[pred], per_person=cfg.search.proposals_per_person)
+
+    def take_degraded(self, ctx: FrameContext, ctx0: FrameContext, om, res: Refined | None) -> Refined | None:
+        """A degraded search's answer ``om`` (found on ``ctx0``'s frame) taken on ``ctx``'s frame: its pose from all
+        its pairs on the searched frame, carried to this one when that is a later frame (one LM fit on the people
+        it matches here under the search gate), refined; its fit replaces ``res`` when it matches at least as many
+        people. A camera the pool holds static keeps its pool: the searched pose is one frame of evidence against
+        the pooled pose, which it keeps reporting until the pool's hysteresis says the camera moved (two people
+        crossing: the mirrored camera fits one of them for a frame or two)."""
+        cfg = self.config
+        if om is None or not len(om.rows):
+            return res
+        rec0, rows, cols = ctx0.rec, om.rows, om.cols
+        pose1, _, _ = self.search.pose_from_pairs(ctx0.X3, ctx0.w3, rec0.x2, rec0.w2, rows, cols, ctx0.K,
+                                                  init=om.pose)
+        if pose1 is None:
+            return res
+        if ctx0.rec is not ctx.rec:  # searched on an earlier frame (sliced): carried to this one
+            a = self.assign(ctx, pose1, cfg.search_gate)
+            p = (self.search.fit_pairs(ctx.X3, ctx.w3, ctx.rec.x2, ctx.rec.w2, ctx.rec.size, a.rows, a.cols, ctx.K,
+                                       pose1) if len(a.rows) else None)
+            if p is None:
+                return res
+            pose1 = p
+        for a, b in zip(rows, cols):
+            self.pairs.pairs[int(rec0.tids[b])] = int(ctx0.lids[a])
+        if self.filter.ready and len(rows) < JERK_MIN_PEOPLE:
+            # fewer people than a jerk needs (one detection can be wrong as a whole: two people merged):
+            # the searched pose is one measurement for the filter, which gates it against its prediction
+            # like any other; rejected, it is an outlier frame (counted) and the pose coasts
+            rejected = self.filter.rejected
+            res2 = self.refine(ctx, pose1, cfg.gate, keep_pool=True)
+            if self.filter.rejected > rejected:
+                res2 = None
+        else:
+            # a static camera keeps its pool: the searched pose is one frame of evidence against the pooled one
+            res2 = self.refine(ctx, pose1, cfg.gate, init_filter=True, keep_pool=self.pool.static)
+        if res2 is not None and (res is None or len(res2.rows) >= len(res.rows)):
+            res = res2
         return res
 
     # ------------------------------------------------------------------ motion through a loss

@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fixtures.matching_scenes import CameraKeypoints, benchmark_scene, make_scene, run, score, stream_camera
+from fixtures.matching_scenes import (
+    CameraKeypoints,
+    LidarPersons,
+    benchmark_scene,
+    make_scene,
+    run,
+    score,
+    stream_camera,
+)
 
 from freecap_core.errors import ShapeError
 from freecap_core.matching import CameraMatcher, MatchingConfig, SearchConfig, TrackingConfig
@@ -178,3 +186,41 @@ def test_a_moving_camera_coasts_through_a_merged_body_without_running_off(seed):
     assert max(errs.values()) < 12.0
     assert max(v for k, v in errs.items() if k >= k0 + 18 + 15) < 3.0
     assert not [k for k, v in errs.items() if ests[k].status == "ok" and v > 5.0]
+
+
+def test_no_call_s_counted_search_work_passes_the_budget_while_a_degraded_search_runs():
+    # a moving camera, 10 people; at t = 1.5 s the pose filter is turned 30 deg about the camera's vertical axis
+    # (centre kept, velocity zeroed) with the guard off, so that after tracking.degrade_frames bad frames the
+    # degraded search runs: a full OptMatch (30 proposals, their scoring, 8 refinement fits and the body-pose
+    # similarity, ~90 units at 10 x 10 people) sliced over the next calls. Each call's counted search work stays
+    # within search.steps_per_frame plus one step, the search spans calls, and it recovers the people; counts only,
+    # no clock
+    from scipy.spatial.transform import Rotation
+
+    from freecap_core.geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix
+    from freecap_core.matching import GuardConfig
+    from freecap_core.matching.optmatch import FIT_STEP_UNITS, SCORE_CHUNK, score_step_units
+
+    cfg = MatchingConfig(guards=GuardConfig(interval_s=0.0))
+    budget = cfg.search.steps_per_frame
+    sc = make_scene(0, P=10, seconds=2.5, moving=True)
+    m = CameraMatcher("cam0", cfg)
+    ests, k_turn, searches0, busy = [], None, None, 0
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        if k_turn is None and f.t >= 1.5:
+            x = m.tracker.filter.x
+            R = opencv_rvec_to_matrix(x[:3])
+            R2 = Rotation.from_euler("y", 30, degrees=True).as_matrix() @ R
+            m.tracker.filter.x = np.concatenate([opencv_matrix_to_rvec(R2), R2 @ (R.T @ x[3:6]), np.zeros(6)])
+            k_turn, searches0 = len(ests), m.state.searches
+        ests.append(m.process(f))
+        units = m.state.search_units_last
+        assert units <= budget + max(FIT_STEP_UNITS, score_step_units(SCORE_CHUNK, 10, 10))
+        busy += k_turn is not None and units > 0
+    assert m.state.searches > searches0  # the degraded search ran ...
+    assert busy >= 2  # ... over more than one call
+    right = [sum(int(pid[d] == lid) for lid, d in e.matches) for e, pid in zip(ests, sc.det_person)]
+    assert min(right[k_turn + 15:]) >= 8, right[k_turn:]  # and found the people again (within 0.5 s)
