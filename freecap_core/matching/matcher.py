@@ -479,7 +479,9 @@ class CameraMatcher:
         """The sliced degraded search's next steps in this call (:meth:`_degraded_units`; the tracked fit ``res``
         stands, or the pose coasts, on the frames in between); once done, its answer is taken on this frame
         (:meth:`PoseTracker.take_degraded`: found on an earlier frame, it is carried here) when the call's counted
-        work leaves room for :data:`DEGRADED_TAKE_STEPS`, else on the next call -> ``res`` or the searched fit."""
+        work leaves room for :data:`DEGRADED_TAKE_STEPS` in ``search.steps_per_frame`` (the whole budget, as for a
+        commit: the refinement that follows is the tracked frame's own work), else on the next call -> ``res`` or the
+        searched fit."""
         job = self._degraded
         gen, ctx0, tracked0, om, done = job
         if self.tracker.tracked_frames < tracked0:  # the tracking it was searched for has been restarted
@@ -490,8 +492,9 @@ class CameraMatcher:
             done, om, n = advance_units(gen, units) if units > 0 else (False, None, 0)
             self._search_units += n
             job[3], job[4] = om, done
-            if not done or (n > 0 and n + DEGRADED_TAKE_STEPS > units):
-                return res
+            budget = self.config.search.steps_per_frame
+            if not done or (n > 0 and self._search_units + DEGRADED_TAKE_STEPS > budget):
+                return res  # still searching, or its answer taken on the next call (as a commit is held)
         self._degraded = None
         self.tracker.bad_frames = 0  # the next search after as many bad frames as an unsliced one
         self._search_units += DEGRADED_TAKE_STEPS
