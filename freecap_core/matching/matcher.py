@@ -72,9 +72,9 @@ class MatcherState:
     (re-)acquired; refits: clock/focal refits started; refit_running: one is in progress (time-sliced);
     refit_steps: refit steps done in all (one step = one window frame's LM pose at one candidate value);
     refit_steps_last: steps done during the last :meth:`CameraMatcher.process` call; search_units_last: the counted
-    search work of the last call, in units of one SQPnP proposal solve (the acquisition's, the first focal search's
-    and the guard's sliced OptMatch steps, a searched frame's body pose and M_init, a commit and its carried pose's
-    fits, the ambiguity check's rival search; bounded by ``search.steps_per_frame`` plus one step, or the work of a
+    search work of the last call, in units of one SQPnP proposal solve (the acquisition's, the first focal search's,
+    the guard's and the degraded search's sliced OptMatch steps, a searched frame's body pose and M_init, a commit and
+    its carried pose's fits, the taking of a degraded search's answer, the ambiguity check's rival search; bounded by ``search.steps_per_frame`` plus one step, or the work of a
     searched frame's start).
     """
 
