@@ -191,8 +191,9 @@ def test_a_moving_camera_coasts_through_a_merged_body_without_running_off(seed):
 def test_no_call_s_counted_search_work_passes_the_budget_while_a_degraded_search_runs():
     # a moving camera, 10 people; at t = 1.5 s the pose filter is turned 30 deg about the camera's vertical axis
     # (centre kept, velocity zeroed) with the guard off, so that after tracking.degrade_frames bad frames the
-    # degraded search runs: a full OptMatch (30 proposals, their scoring, 8 refinement fits and the body-pose
-    # similarity, ~90 units at 10 x 10 people) sliced over the next calls. Each call's counted search work stays
+    # degraded search runs: a full OptMatch (its body-pose similarity, 25 units at 10 x 10 people, 30 proposals,
+    # their scoring and 8 refinement fits, then the 35 units of taking its answer: ~115 units) sliced over the next
+    # calls (2 here, 69 and 47 units, with the default budget). Each call's counted search work stays
     # within search.steps_per_frame plus one step, the search spans calls, and it recovers the people; counts only,
     # no clock
     from scipy.spatial.transform import Rotation
