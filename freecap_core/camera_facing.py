@@ -244,13 +244,15 @@ def _turned_about_pelvis(X, pelvis, yaw_rad):
 
 
 def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_world, K,
-                      config: CameraFacingConfig | None = None):
+                      config: CameraFacingConfig | None = None, reproj_err_px: float = float("nan")):
     """One camera's front/back evidence for P people: (body_llr (P,), face_llr (P,), n_keypoints (P,)).
 
     joints (P, 24, 3) metres, world frame, z up (the LiDAR persons, SMPL-24); keypoints (P, 17, 2) px
     (COCO-17, this camera's detection matched to each person; NaN where none) with scores (P, 17);
     R_cam_from_world (3, 3), t_cam_from_world (3,) metres, K (3, 3) px: the camera's estimated pose
-    and intrinsics. Positive evidence: the joints face the way they are given; negative: turned
+    and intrinsics; reproj_err_px: the camera's measured median re-projection error (the matcher's
+    ``CameraEstimate.reproj_err_px``, NaN: not known): where larger than the model predicts, the keypoints'
+    sigmas are scaled up to it. Positive evidence: the joints face the way they are given; negative: turned
     round (see the module docstring for the likelihoods). People with hips or shoulders not given
     get 0.
     """
@@ -266,15 +268,38 @@ def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_wo
     if P == 0:
         return np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
     rows = np.arange(P)
-    return _facing_evidence(J0, kp, sc, rows, np.zeros(P, np.int64), R[None], t[None], K[None], cfg)
+    return _facing_evidence(J0, kp, sc, rows, np.zeros(P, np.int64), R[None], t[None], K[None], cfg,
+                            np.array([float(reproj_err_px)]))
 
 
-def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingConfig):
+#: the median of the norm of a 2-D isotropic normal residual, in units of its per-axis std (sqrt(2 ln 2))
+_MEDIAN_NORM_2D = float(np.sqrt(2.0 * np.log(2.0)))
+
+
+def _residual_scale(sigma, valid, camera, residual_px):
+    """Per pair (N,): ``max(1, residual / predicted)`` of its camera, with ``residual_px`` (C,) the camera's measured
+    median re-projection error (px; NaN: not known, scale 1) and ``predicted`` the median that this model's sigmas
+    (N, 12) px predict for that camera's valid (N, 12) keypoints (``sqrt(2 ln 2)`` x their median sigma)."""
+    scale = np.ones(len(camera))
+    if residual_px is None:
+        return scale
+    bounds = np.flatnonzero(np.diff(camera, prepend=-1, append=-1))
+    for lo, hi in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+        r = float(residual_px[camera[lo]])
+        s = sigma[lo:hi][valid[lo:hi]]
+        if np.isfinite(r) and len(s):
+            scale[lo:hi] = max(1.0, r / (_MEDIAN_NORM_2D * float(np.median(s))))
+    return scale
+
+
+def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingConfig, residual_px=None):
     """The front/back evidence of N (camera, person) pairs at once: (body_llr (N,), face_llr (N,), n_keypoints (N,)).
 
     joints (P, 24, 3) metres, world frame (all persons of the frame); kp (N, 17, 2) px and sc (N, 17): each
     pair's keypoints; person (N,) its row of joints, camera (N,) its row of R (C, 3, 3), t (C, 3) metres and
-    K (C, 3, 3) px; the pairs in camera order. Each pair's figures are :func:`camera_facing_llr`'s for that camera and person, bit for
+    K (C, 3, 3) px; residual_px (C,) or None: each camera's measured median re-projection error (px, NaN: not
+    known; it scales up the sigmas of a camera whose residuals are larger than predicted); the pairs in camera
+    order. Each pair's figures are :func:`camera_facing_llr`'s for that camera and person, bit for
     bit: every operation is per pair, and each camera's projection the same matrix product.
     """
     core_p = np.all(np.isfinite(joints[:, [0, 1, 2, 16, 17]]), axis=(1, 2))
@@ -298,6 +323,11 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
     f = (0.5 * (K[:, 0, 0] + K[:, 1, 1]))[camera]  # (N,)
     sigma = np.maximum(f[:, None] / np.where(base, z0[_HALF_GRID], 1.0)
                        * np.hypot(cfg.joint_sigma_m, cfg.keypoint_sigma_m), cfg.keypoint_floor_px)
+    # the camera's own measured residual (the matcher's median re-projection error of its matched joints, px)
+    # says how far its keypoints really lie from the LiDAR joints: where it is larger than this model's
+    # sigma predicts (a noisier detector, a blurred or distant view), every sigma of that camera is scaled up
+    # to it, so a camera cannot be more sure than its own residuals allow
+    sigma = sigma * _residual_scale(sigma, ok_kp[:, coco] & base, camera, residual_px)[:, None]
     clip2 = cfg.clip_sigmas**2
     # the detector's labels as given, and swapped left/right (its own mistake, probability q)
     q = cfg.label_swap_prob
@@ -366,15 +396,19 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
     cams: list[list[str]] = [[] for _ in range(P)]
     index_of = {int(tid): k for k, tid in enumerate(lidar.track_ids.tolist())}
     # every usable camera's matched persons, as (camera, person) pairs in camera order: one test for all
-    pair_kp, pair_sc, pair_person, pair_camera, used = [], [], [], [], []
+    pair_kp, pair_sc, pair_person, pair_camera, pair_weight, used = [], [], [], [], [], []
     for v in _nearest_views(views, float(lidar.t), cfg.max_view_dt_s) if P else ():
         est, fr = v.estimate, v.frame
         kp = np.full((P, 17, 2), np.nan)
         sc = np.zeros((P, 17))
-        for tid, det in np.asarray(est.matches, np.int64).reshape(-1, 2).tolist():
+        weight = np.zeros(P)
+        conf = np.asarray(est.match_confidence, float).reshape(-1)
+        for m, (tid, det) in enumerate(np.asarray(est.matches, np.int64).reshape(-1, 2).tolist()):
             k = index_of.get(tid)
             if k is not None and 0 <= det < fr.num_detections:
                 kp[k], sc[k] = fr.keypoints[det], fr.scores[det]
+                c = float(conf[m]) if m < len(conf) else 1.0
+                weight[k] = min(max(c, 0.0), 1.0) if np.isfinite(c) else 0.0
         # only the persons matched in this view: the others' keypoints are all missing, their evidence 0
         rows = np.flatnonzero(sc.any(axis=1) | np.isfinite(kp).any(axis=(1, 2)))
         if not len(rows):
@@ -382,6 +416,7 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
         pair_kp.append(kp[rows])
         pair_sc.append(sc[rows])
         pair_person.append(rows)
+        pair_weight.append(weight[rows])
         pair_camera.append(np.full(len(rows), len(used)))
         used.append(est)
     if used:
@@ -389,7 +424,13 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
         b, f, _ = _facing_evidence(
             np.asarray(lidar.joints, float), np.concatenate(pair_kp), np.concatenate(pair_sc), person,
             np.concatenate(pair_camera), *(np.stack([np.asarray(getattr(e, name), float) for e in used])
-                                           for name in ("R_cam_from_world", "t_cam_from_world", "K")), cfg)
+                                           for name in ("R_cam_from_world", "t_cam_from_world", "K")), cfg,
+            np.array([float(e.reproj_err_px) for e in used]))
+        # a match the matcher doubts (near its gate, or another pairing about as good: a neighbour, a split
+        # person) may be of someone else, whose keypoints say nothing of this person's facing: each pair's
+        # evidence is weighed by its match confidence (a tempered likelihood: 0 gives none, 1 all)
+        w = np.concatenate(pair_weight)
+        b, f = b * w, f * w
         np.add.at(body, person, b)  # in pair order: each person's cameras summed in camera order
         np.add.at(face, person, f)
         for k, cam in zip(person[(b != 0) | (f != 0)].tolist(),
@@ -407,6 +448,7 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
 class _DecidedHeading:
     heading: np.ndarray  # (2,) unit, world x/y: the front the cameras decided
     t_decided: float
+    log_odds: float  # nats for "faces along heading": the decision's |LLR|, plus the undecided frames' evidence since
 
 
 class CameraFacing:
@@ -448,12 +490,21 @@ class CameraFacing:
                 self.stats["decided"] += 1
                 turn[i] = d.verdict == "turned"
                 self.stats["turned"] += int(turn[i])
-                self._tracks[d.track_id] = _DecidedHeading(-f if turn[i] else f.copy(), t)
+                self._tracks[d.track_id] = _DecidedHeading(-f if turn[i] else f.copy(), t, abs(d.llr))
                 continue
             self.stats["undecided"] += 1
             if mem is None:
                 continue
-            turn[i] = float(f @ mem.heading) < cfg.memory_flip_below
+            along = float(f @ mem.heading)
+            if abs(along) >= -cfg.memory_flip_below:
+                # this frame's own evidence, too weak to decide, still counts for or against the remembered
+                # front (an estimate along it: the LLR as given; against it: its opposite); a verdict the views
+                # since no longer support is forgotten, not carried
+                mem.log_odds += d.llr if along > 0 else -d.llr
+                if mem.log_odds <= 0.0:
+                    del self._tracks[d.track_id]
+                    continue
+            turn[i] = along < cfg.memory_flip_below
             self.stats["turned_by_memory"] += int(turn[i])
         return turn_persons_round(lidar, turn) if turn.any() else lidar
 
