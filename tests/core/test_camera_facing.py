@@ -230,3 +230,63 @@ def test_the_fuser_fuses_the_refaced_person():
     fused = Fuser().process(wrong, [_view(joints, facing, h, 30.0, 1)])
     assert float(body_facing_xy(fused.joints[0]) @ facing) > 0.8
     assert _root_rel_mm(fused.joints[0], joints) < 0.5 * _root_rel_mm(wrong.joints[0], joints)
+
+
+def _matched_at(view, t, match_confidence):
+    """The view as seen at LiDAR time t, its one match at ``match_confidence``."""
+    e = view.estimate
+    est = CameraEstimate.from_own_arrays(**{**e.__dict__, "t_lidar": t, "match_confidence": np.array([match_confidence])})
+    return CameraView(view.frame, est)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_doubtful_view_cannot_turn_a_person_round_nor_a_verdict_later_views_contradict_be_carried(seed):
+    # the wrong turn of a fresh development scene (wide train seed 22, track 11, frames 53-62): one far,
+    # crowded view of a rightly facing walker, its match at confidence 0.24, gave -4.8 nats; the 1 s memory then
+    # turned the next nine frames round although the views since mostly said "as given". Here a view that reads
+    # the person turned round (a detection of the body the other way: a wrong match, a wrong left/right read)
+    joints, facing, h = _person(seed, kind="gesture")
+    lidar = _lidar(joints, seed, turned=False)  # the LiDAR faces the right way
+    turned_j = front_back_flip(joints)
+    misread = _view(turned_j, body_facing_xy(turned_j), h, 30.0, seed)
+    sure = decide_facing(lidar, [_matched_at(misread, 0.0, 1.0)])[0]
+    assert sure.verdict == "turned", sure  # believed outright, it would turn the person round
+    # a match the matcher doubts weighs by its confidence (a tempered likelihood): it cannot decide alone
+    doubtful = decide_facing(lidar, [_matched_at(misread, 0.0, 0.24)])[0]
+    assert doubtful.verdict == "undecided" and doubtful.llr == pytest.approx(0.24 * sure.llr), doubtful
+    cf = CameraFacing()
+    out = cf.process(lidar, [_matched_at(misread, 0.0, 0.24)])
+    np.testing.assert_array_equal(out.joints, lidar.joints)
+    # a confident wrong verdict is remembered, but the views after it (each too weak to decide: a good camera,
+    # matched at 0.2) wear it down: once they outweigh it, the estimate is left as the LiDAR gives it
+    good = _view(joints, facing, h, -60.0, seed + 10, camera_id="cam1")
+    cf = CameraFacing()
+    assert float(body_facing_xy(cf.process(lidar, [_matched_at(misread, 0.0, 1.0)]).joints[0]) @ facing) < 0
+    times = np.arange(1, 10) * 0.1  # all within memory_s (1 s) of the verdict
+    evidence, faced = [], []
+    for k, t in enumerate(times):
+        fr = LidarPersons("lidar0", float(t), k + 1, [7], lidar.joints, lidar.confidence, lidar.centroids)
+        out = cf.process(fr, [_matched_at(good, float(t), 0.2)])
+        (d,) = cf.last_decisions
+        assert d.verdict == "undecided" and d.llr > 0, d
+        evidence.append(d.llr)
+        faced.append(float(body_facing_xy(out.joints[0]) @ facing) > 0)
+    carried = int(np.sum(-sure.llr - np.cumsum(evidence) > 0))  # frames before the views outweigh the verdict
+    assert 0 < carried < len(times)
+    assert faced == [False] * carried + [True] * (len(times) - carried)
+    assert cf.stats["turned_by_memory"] == carried
+
+
+def test_a_camera_whose_residuals_exceed_the_models_weighs_less():
+    # the matcher's measured re-projection error of a camera says how far its keypoints really lie from the LiDAR
+    # joints: no larger than this model predicts, nothing changes; three times larger, its evidence shrinks
+    joints, facing, h = _person(1)
+    view = _view(joints, facing, h, 30.0, 1)
+    wrong = _lidar(joints, 1, turned=True)
+    e, fr = view.estimate, view.frame
+    args = (wrong.joints, fr.keypoints, fr.scores, e.R_cam_from_world, e.t_cam_from_world, K)
+    unknown = camera_facing_llr(*args)[0][0]
+    small = camera_facing_llr(*args, reproj_err_px=1.0)[0][0]
+    large = camera_facing_llr(*args, reproj_err_px=60.0)[0][0]
+    assert unknown == small < -CameraFacingConfig().decide_llr
+    assert unknown < large < 0.0
