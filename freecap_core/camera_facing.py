@@ -41,6 +41,13 @@ over the cameras (independent views):
    ``face_seen_away``, ``hi`` = ``face_seen_toward``; the head turns on the body, hence the soft
    step). Under ``H1`` the cosine is ``-c``.
 
+Two things the matcher knows and a camera's figures cannot show for themselves: its measured residual
+(``CameraEstimate.reproj_err_px``, the median re-projection error of its matched joints, px): where larger
+than the sigmas above predict (``sqrt(2 ln 2)`` x their median over the camera's keypoints), that camera's
+sigmas are scaled up by the ratio, never down; and each match's confidence ``c`` (``match_confidence``):
+a doubtful match may be of someone else, so each (camera, person) pair's evidence is multiplied by ``c``
+(a tempered likelihood; :func:`camera_facing_llr` is the figure at ``c = 1``).
+
 What a view cannot tell: a camera that sees the person from the side (``c`` near 0) projects both
 hypotheses of a front/back-symmetric pose (standing, arms down) onto nearly the same pixels, with
 the left and right joints one behind the other, and its face cosine is 0 under both: its LLR is
@@ -388,7 +395,8 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
     lidar: the LiDAR persons (joints (P, 24, 3) metres, world frame); views: camera frames with the
     matcher's estimate (``freecap_core.fusion.CameraView``: ``.frame`` CameraKeypoints, ``.estimate``
     CameraEstimate with ``matches`` (track id, detection index), pose and K). Per camera the usable
-    view nearest to ``lidar.t`` is used. Returns one :class:`FacingDecision` per person, in order.
+    view nearest to ``lidar.t`` is used; each (camera, person) pair's evidence is that of
+    :func:`camera_facing_llr` (with the camera's ``reproj_err_px``) times the match's confidence. Returns one :class:`FacingDecision` per person, in order.
     """
     cfg = config or CameraFacingConfig()
     P = lidar.num_persons
@@ -457,7 +465,10 @@ class CameraFacing:
     ``process(lidar, views) -> LidarPersons``: a person decided ``turned`` is turned round
     (:func:`freecap_core.lidar_pose.turn_persons_round`: joints, body pose and its sigma); a decided
     track keeps its front (world x/y, as decided) for ``memory_s`` after its last decision, and an
-    undecided estimate facing against it (below ``memory_flip_below``) is turned round too.
+    undecided estimate facing against it (below ``memory_flip_below``) is turned round too. The memory
+    holds the decision's ``|LLR|`` as log-odds for that front; each undecided frame with an estimate along it
+    or against it (``|facing . heading| >= -memory_flip_below``) adds its own LLR, signed for the front, and
+    at log-odds <= 0 the memory is forgotten (a verdict later views contradict is not carried).
     ``last_decisions`` holds the frame's
     :class:`FacingDecision` list; ``stats`` counts ``decided``, ``turned`` (by a decision),
     ``turned_by_memory`` and ``undecided`` person-frames.
