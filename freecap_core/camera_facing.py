@@ -80,8 +80,9 @@ from .fusion_bones import nanmedian
 from .lidar_pose import body_facing_xy, front_back_flip, turn_persons_round
 from .skeleton import COCO17_MIRROR, COCO_TO_SMPL_DIRECT, NUM_JOINTS
 
-#: Camera statuses whose pose is trusted here (the fuser's, ``freecap_core.fusion.USABLE_STATUSES``).
-USABLE_STATUSES = ("ok", "tracking")
+#: Camera statuses whose view is tested here: a pose fitted to this frame's matches (``tracking``, a pose coasted
+#: on its prediction, comes without matches; ``ambiguous``, a pose the data admit another of, is not used).
+USABLE_STATUSES = ("ok",)
 #: COCO-17 face keypoints: nose, eyes (the face) and ears (the head, from any side).
 FACE_COCO = np.array([0, 1, 2])
 HEAD_COCO = np.array([0, 1, 2, 3, 4])
