@@ -469,7 +469,8 @@ class CameraFacing:
     undecided estimate facing against it (below ``memory_flip_below``) is turned round too. The memory
     holds the decision's ``|LLR|`` as log-odds for that front; each undecided frame with an estimate along it
     or against it (``|facing . heading| >= -memory_flip_below``) adds its own LLR, signed for the front, and
-    at log-odds <= 0 the memory is forgotten (a verdict later views contradict is not carried).
+    at log-odds <= 0 the memory is forgotten (a verdict later views contradict is not carried); an estimate
+    whose own frame's LLR is positive (its views favour it as given) is never turned by the memory.
     ``last_decisions`` holds the frame's
     :class:`FacingDecision` list; ``stats`` counts ``decided``, ``turned`` (by a decision),
     ``turned_by_memory`` and ``undecided`` person-frames.
@@ -516,7 +517,9 @@ class CameraFacing:
                 if mem.log_odds <= 0.0:
                     del self._tracks[d.track_id]
                     continue
-            turn[i] = along < cfg.memory_flip_below
+            # the memory bridges frames whose views do not speak against it (none, or weakly for turning): an
+            # estimate the frame's own views favour as given is left as it is (a person may have turned since)
+            turn[i] = along < cfg.memory_flip_below and d.llr <= 0.0
             self.stats["turned_by_memory"] += int(turn[i])
         return turn_persons_round(lidar, turn) if turn.any() else lidar
 

@@ -257,24 +257,26 @@ def test_a_doubtful_view_cannot_turn_a_person_round_nor_a_verdict_later_views_co
     cf = CameraFacing()
     out = cf.process(lidar, [_matched_at(misread, 0.0, 0.24)])
     np.testing.assert_array_equal(out.joints, lidar.joints)
-    # a confident wrong verdict is remembered, but the views after it (each too weak to decide: a good camera,
-    # matched at 0.2) wear it down: once they outweigh it, the estimate is left as the LiDAR gives it
+    # a confident wrong verdict is remembered and bridges frames without a view; the views after it (each too
+    # weak to decide: a good camera, matched at 0.2) favour the estimate as given, so those frames are left as
+    # given, and once their evidence outweighs the verdict the memory is forgotten: the next frame without a
+    # view is no longer turned round
     good = _view(joints, facing, h, -60.0, seed + 10, camera_id="cam1")
     cf = CameraFacing()
     assert float(body_facing_xy(cf.process(lidar, [_matched_at(misread, 0.0, 1.0)]).joints[0]) @ facing) < 0
-    times = np.arange(1, 10) * 0.1  # all within memory_s (1 s) of the verdict
+    seen = [False, False] + [True] * 6 + [False]  # a view at LiDAR times 0.2 ... 0.8 s; all within memory_s (1 s)
     evidence, faced = [], []
-    for k, t in enumerate(times):
-        fr = LidarPersons("lidar0", float(t), k + 1, [7], lidar.joints, lidar.confidence, lidar.centroids)
-        out = cf.process(fr, [_matched_at(good, float(t), 0.2)])
+    for k, with_view in enumerate(seen):
+        t = 0.1 * (k + 1)
+        fr = LidarPersons("lidar0", t, k + 1, [7], lidar.joints, lidar.confidence, lidar.centroids)
+        out = cf.process(fr, [_matched_at(good, t, 0.2)] if with_view else [])
         (d,) = cf.last_decisions
-        assert d.verdict == "undecided" and d.llr > 0, d
+        assert d.verdict == "undecided" and (d.llr > 0) == with_view, d
         evidence.append(d.llr)
         faced.append(float(body_facing_xy(out.joints[0]) @ facing) > 0)
-    carried = int(np.sum(-sure.llr - np.cumsum(evidence) > 0))  # frames before the views outweigh the verdict
-    assert 0 < carried < len(times)
-    assert faced == [False] * carried + [True] * (len(times) - carried)
-    assert cf.stats["turned_by_memory"] == carried
+    assert -sure.llr < sum(evidence)  # the views since outweigh the verdict
+    assert faced == [False, False] + [True] * 6 + [True]
+    assert cf.stats["turned_by_memory"] == 2
 
 
 def test_a_camera_whose_residuals_exceed_the_models_weighs_less():
