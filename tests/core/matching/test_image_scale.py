@@ -12,6 +12,7 @@ from freecap_core.matching.image_scale import (
     TAU_LOG,
     VETO_LR,
     ScaleEvidence,
+    body_log_ratios,
     likelihood_ratio,
     scale_log_ratios,
 )
@@ -43,6 +44,33 @@ def test_scale_log_ratio_is_the_log_of_the_detections_scale_and_ignores_one_wild
     w2[0, 4:] = 0.0  # 4 joints in common: too few for a scale
     r, s = scale_log_ratios(u, v, x, ones, w2, np.array([0]), np.array([0]))
     assert np.isnan(r[0]) and np.isnan(s[0])
+
+
+# a standing person's PCM joints in the image (x, y) px: hips, knees, ankles, shoulders, elbows, wrists, mid-hip,
+# mid-shoulder, head
+_STANDING = np.array([[480, 500], [520, 500], [475, 600], [525, 600], [470, 700], [530, 700], [465, 320], [535, 320],
+                      [450, 400], [550, 400], [445, 470], [555, 470], [500, 500], [500, 320], [500, 260]], float)
+
+
+def test_a_merged_body_of_two_people_is_not_larger_than_the_person_whose_upper_body_it_has():
+    # MoveNet merges two overlapping people into one body: the head, shoulders and arms of the farther person A,
+    # the hips and legs of a nearer person B (35 % larger, standing in front of A). The detection is A's (most of its
+    # joints lie on A's projection); the head-to-ankle distances join the two bodies and read 35 % too long, so the
+    # whole-body sample says "a nearer person" and the veto would give A's detection away.
+    ones, row = np.ones((1, 15)), np.array([0])
+    a = _STANDING
+    b = a[14] + 1.35 * (a - a[14])  # B: the same figure, nearer (larger), head at the same image point
+    merged = a.copy()
+    merged[:6] = b[:6]  # hips, knees, ankles of B
+    u, v = a[None, :, 0], a[None, :, 1]
+    r_whole, _ = body_log_ratios(u, v, merged[None], ones, ones, row, row)
+    assert r_whole[0] > 0.15  # the cause: the whole-body median is B's scale, not A's
+    r, s = scale_log_ratios(u, v, merged[None], ones, ones, row, row)
+    assert abs(r[0]) < 0.02 and np.isfinite(s[0])  # the upper body's scale: A's detection agrees with A
+    # a nearer person the LiDAR misses is larger in every part: the sample still says so
+    nearer = a[14] + 1.3 * (a - a[14])
+    r, _ = scale_log_ratios(u, v, nearer[None], ones, ones, row, row)
+    assert abs(r[0] - np.log(1.3)) < 1e-9
 
 
 def test_likelihood_ratio_favours_a_nearer_person_only_for_a_larger_detection_and_pools_over_frames():
