@@ -8,10 +8,9 @@ the right shape but 20-40 % smaller (its depth ratio). Re-projection costs norma
 that only weakly (0.05-0.1 of a 0.15 gate); the scale says it directly.
 
 Per frame (:func:`scale_log_ratios`): over the joints the pair has in common, the log ratio of every detected
-joint-to-joint distance to the same distance of the projected LiDAR joints; a body part's sample is their
-weighted median (a heavy-tailed keypoint moves a few of the distances, not the median) and its standard error
-comes from their spread (MAD); the frame's sample ``r``, ``s`` is that of the upper body or the lower body,
-whichever is smaller (a nearer person is larger in both; a body MoveNet merged from two people only in one). Over frames (:class:`ScaleEvidence`) the samples of a pair (LiDAR track, 2D
+joint-to-joint distance to the same distance of the projected LiDAR joints; the frame's sample ``r`` is their
+weighted median (a heavy-tailed keypoint moves 12 of the 78 distances, not the median) and its standard error
+``s`` comes from their spread (MAD). Over frames (:class:`ScaleEvidence`) the samples of a pair (LiDAR track, 2D
 track) are pooled with inverse-variance weights, and a likelihood ratio compares
 
     H0 (the same person):                  r_bar ~ N(0, v0),  v0 = se^2 + sigma_sys^2
@@ -31,6 +30,7 @@ Shapes: projected LiDAR joints u, v (P, J) px; camera people x2 (D, J, 2) px; we
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 from scipy.special import erf
@@ -45,6 +45,8 @@ _IA, _IB = np.triu_indices(len(SCALE_JOINTS), k=1)
 _JA, _JB = SCALE_JOINTS[_IA], SCALE_JOINTS[_IB]
 MIN_SCALE_JOINTS = 5  # common scale joints a pair needs for a frame's sample
 OUTLIER_FRAC = 0.5  # a joint this x the detection's size off its projection is left out (a 40 % scale error moves one ~0.2)
+OUTLIER_REL = 3.0  # a joint this x the pair's median joint offset off its projection is left out (a merged body)
+OUTLIER_FLOOR_FRAC = 0.05  # ... where the median offset is at least this x the detection's size
 MIN_BASE_FRAC = 0.15  # distances shorter than this x the pair's longest projected distance are left out (foreshortened)
 MEDIAN_SE = 1.2533  # the standard error of a median is this x sigma / sqrt(n) (normal samples)
 MAD_SIGMA = 1.4826  # sigma = this x the median absolute deviation (normal samples)
@@ -55,56 +57,31 @@ TAU_LOG = 0.3  # H1: the spread (half-normal) of the log depth ratio of a nearer
 SIGMA_SYS = 0.03  # H0: the pooled log ratio's floor that does not average out over frames (measured on train scenes)
 VETO_LR = 100.0  # a pair whose likelihood ratio H1 : H0 reaches this is not matched (a decisive Bayes factor)
 MAX_FRAMES = 30  # a pair's evidence keeps its last this many frames
-UPPER_JOINTS = np.array([6, 7, 8, 9, 10, 11, 14], np.int64)  # shoulders, elbows, wrists, head
-LOWER_JOINTS = np.array([0, 1, 2, 3, 4, 5], np.int64)  # hips, knees, ankles
-MIN_PART_JOINTS = 3  # common joints a part needs for its own sample (3 distances)
 CHANGE_Z = 3.0  # a sample this many sigma below its pair's history starts the history anew (the 2D track changed person)
-_UPPER_MASK = np.isin(np.arange(NUM_PCM), UPPER_JOINTS)[None]  # (1, J)
-_LOWER_MASK = np.isin(np.arange(NUM_PCM), LOWER_JOINTS)[None]
 
 
 def scale_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarray, w2: np.ndarray,
                      rows: np.ndarray, cols: np.ndarray, size: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The frame's scale samples (r (M,), s (M,)) log units of the pairs (rows[k], cols[k]): the upper body's
-    (:data:`UPPER_JOINTS`) or the lower body's (:data:`LOWER_JOINTS`) :func:`body_log_ratios`, each measured on its
-    own distances, whichever has the smaller r; the whole body's where a part has fewer than
-    :data:`MIN_PART_JOINTS` joints in common.
-
-    H1 (a nearer person on the ray) says the whole detection is larger, so both parts must be: a nearer person the
-    LiDAR misses is larger in either part, and the smaller part still shows it (a little below the whole body's
-    sample, with a larger s). A detection made of two bodies -- MoveNet merges two overlapping people into one: the
-    head, shoulders and arms of one, the hips and legs of a nearer one -- is larger only in the part that came from
-    the nearer body, and only its head-to-ankle distances, which join the two bodies, read long as a whole; on the
-    whole body they are the longest baselines and carry the weighted median (on the real MultiPerson video, cam03
-    with K: +0.3 for the person whose upper body it was, vetoing the right pair and giving the detection to the
-    nearer person; the parts read +0.06 and +0.2). Arguments as for :func:`body_log_ratios`."""
-    r, s = body_log_ratios(u, v, x2, w3, w2, rows, cols, size)
-    if len(rows) == 0:
-        return r, s
-    w2u = np.where(_UPPER_MASK, w2, 0.0)
-    w2l = np.where(_LOWER_MASK, w2, 0.0)
-    ru, su = body_log_ratios(u, v, x2, w3, w2u, rows, cols, size, min_joints=MIN_PART_JOINTS)
-    rl, sl = body_log_ratios(u, v, x2, w3, w2l, rows, cols, size, min_joints=MIN_PART_JOINTS)
-    both = np.isfinite(ru) & np.isfinite(rl)
-    lower_smaller = rl < ru
-    r = np.where(both, np.where(lower_smaller, rl, ru), r)
-    s = np.where(both, np.where(lower_smaller, sl, su), s)
-    return r, s
-
-
-def body_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarray, w2: np.ndarray,
-                    rows: np.ndarray, cols: np.ndarray, size: np.ndarray | None = None, *,
-                    min_joints: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The frame's scale samples of the pairs (rows[k], cols[k]) -> (r (M,), s (M,)) log units.
 
     r: the weighted median over the pair's common :data:`SCALE_JOINTS` (both weights > 0, the projection in front of
     the camera, and with ``size`` (D,) px given, the joint within :data:`OUTLIER_FRAC` x the detection's size of its
-    projection: a limb detected on another body is no scale) of log(|x_a - x_b| / |p_a - p_b|), detected distances over projected ones, weights w_a w_b |p_a -
-    p_b| (a long baseline is less affected by keypoint noise); distances under :data:`MIN_BASE_FRAC` x the pair's
+    projection and within :data:`OUTLIER_REL` x the pair's median joint offset, that at least
+    :data:`OUTLIER_FLOOR_FRAC` x the size: a limb detected on another body is no scale) of
+    log(|x_a - x_b| / |p_a - p_b|), detected distances over projected ones, weights w_a w_b |p_a - p_b| (a long
+    baseline is less affected by keypoint noise); distances under :data:`MIN_BASE_FRAC` x the pair's
     longest projected one are left out. s: its standard error, :data:`MEDIAN_SE` x :data:`MAD_SIGMA` x MAD /
-    sqrt(common joints - 1), at least :data:`MIN_FRAME_SE`. NaN for both where fewer than
-    :data:`MIN_SCALE_JOINTS` joints (``min_joints`` when given) are in common. u, v (P, J) px; x2 (D, J, 2) px;
-    w3 (P, J); w2 (D, J); rows, cols (M,) int.
+    sqrt(common joints - 1), at least :data:`MIN_FRAME_SE`.
+
+    The offset rule is for a body MoveNet merged from two overlapping people (the head, shoulders and an arm of
+    one, the legs and the other arm of a nearer one): the joints of the other body lie 2-4 x the median offset off
+    the projection, and with them the head-to-ankle distances that join the two bodies -- the longest baselines,
+    which carry the weighted median -- read the nearer body's scale (on the real MultiPerson video, cam03 with K:
+    +0.3 for the person whose upper body it was; the veto gave the detection to the nearer person). A person
+    nearer than the projection and scaled alike keeps every joint: its offsets grow with the joint's distance from
+    the body's centre, at most about twice their median. NaN for both where fewer than
+    :data:`MIN_SCALE_JOINTS` joints are in common. u, v (P, J) px; x2 (D, J, 2) px; w3 (P, J); w2 (D, J);
+    rows, cols (M,) int.
     """
     M = len(rows)
     if M == 0:
@@ -116,7 +93,13 @@ def body_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarray
     seen = (w3[rows] > 0) & (w2[cols] > 0) & np.isfinite(pu) & np.isfinite(pv)
     if size is not None:
         with np.errstate(invalid="ignore"):
-            seen &= np.hypot(pu - xd[..., 0], pv - xd[..., 1]) < OUTLIER_FRAC * size[cols][:, None]
+            res = np.hypot(pu - xd[..., 0], pv - xd[..., 1])                # (M, J) px
+            seen &= res < OUTLIER_FRAC * size[cols][:, None]
+            with warnings.catch_warnings():  # a pair with no joint seen: NaN, its sample is NaN below
+                warnings.simplefilter("ignore", RuntimeWarning)
+                med = np.nanmedian(np.where(seen, res, np.nan), axis=1)
+            floor = OUTLIER_FLOOR_FRAC * size[cols]
+            seen &= res <= OUTLIER_REL * np.maximum(np.nan_to_num(med), floor)[:, None]
     wj = np.where(seen, w3[rows] * w2[cols], 0.0)
     dp = np.hypot(pu[:, _JA] - pu[:, _JB], pv[:, _JA] - pv[:, _JB])       # (M, Q) projected distances px
     dd = np.linalg.norm(xd[:, _JA] - xd[:, _JB], axis=-1)                 # (M, Q) detected distances px
@@ -132,7 +115,7 @@ def body_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarray
     dev = np.where(ok, np.abs(lr - r[:, None]), np.inf)
     mad = _weighted_median(dev, wq)
     s = np.maximum(MEDIAN_SE * MAD_SIGMA * mad / np.sqrt(np.maximum(n_common - 1, 1)), MIN_FRAME_SE)
-    bad = (n_common < (min_joints or MIN_SCALE_JOINTS)) | (wq.sum(1) <= 0) | ~np.isfinite(r)
+    bad = (n_common < MIN_SCALE_JOINTS) | (wq.sum(1) <= 0) | ~np.isfinite(r)
     return np.where(bad, np.nan, r), np.where(bad, np.nan, s)
 
 

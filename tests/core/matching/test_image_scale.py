@@ -12,7 +12,6 @@ from freecap_core.matching.image_scale import (
     TAU_LOG,
     VETO_LR,
     ScaleEvidence,
-    body_log_ratios,
     likelihood_ratio,
     scale_log_ratios,
 )
@@ -63,14 +62,16 @@ def test_a_merged_body_of_two_people_is_not_larger_than_the_person_whose_upper_b
     merged = a.copy()
     merged[:6] = b[:6]  # hips, knees, ankles of B
     u, v = a[None, :, 0], a[None, :, 1]
-    r_whole, _ = body_log_ratios(u, v, merged[None], ones, ones, row, row)
-    assert r_whole[0] > 0.15  # the cause: the whole-body median is B's scale, not A's
-    r, s = scale_log_ratios(u, v, merged[None], ones, ones, row, row)
-    assert abs(r[0]) < 0.02 and np.isfinite(s[0])  # the upper body's scale: A's detection agrees with A
+    size = np.array([np.hypot(*np.ptp(merged, axis=0))])  # the detection's size px (its box's diagonal)
+    r_all, _ = scale_log_ratios(u, v, merged[None], ones, ones, row, row)
+    assert r_all[0] > 0.15  # the cause: with every joint, the median is B's scale, not A's
+    r, s = scale_log_ratios(u, v, merged[None], ones, ones, row, row, size)
+    assert abs(r[0]) < 0.02 and np.isfinite(s[0])  # B's joints lie far off A's projection: left out
     # a nearer person the LiDAR misses is larger in every part: the sample still says so
     nearer = a[14] + 1.3 * (a - a[14])
-    r, _ = scale_log_ratios(u, v, nearer[None], ones, ones, row, row)
-    assert abs(r[0] - np.log(1.3)) < 1e-9
+    size = np.array([np.hypot(*np.ptp(nearer, axis=0))])
+    r, _ = scale_log_ratios(u, v, nearer[None], ones, ones, row, row, size)
+    assert abs(r[0] - np.log(1.3)) < 1e-9  # its joints' offsets grow with their distance from the head: all kept
 
 
 def test_likelihood_ratio_favours_a_nearer_person_only_for_a_larger_detection_and_pools_over_frames():
