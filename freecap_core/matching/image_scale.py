@@ -74,8 +74,8 @@ def scale_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarra
     sqrt(common joints - 1), at least :data:`MIN_FRAME_SE`.
 
     The offset rule is for a body MoveNet merged from two overlapping people (the head, shoulders and an arm of
-    one, the legs and the other arm of a nearer one): the joints of the other body lie 2-4 x the median offset off
-    the projection, and with them the head-to-ankle distances that join the two bodies -- the longest baselines,
+    one, the legs and the other arm of a nearer one): the other body's farthest joints (its arm, its ankles) lie
+    3.5-4 x the median offset off the projection, and with them the head-to-ankle distances that join the two bodies -- the longest baselines,
     which carry the weighted median -- read the nearer body's scale (on the real MultiPerson video, cam03 with K:
     +0.3 for the person whose upper body it was; the veto gave the detection to the nearer person). A person
     nearer than the projection and scaled alike keeps every joint: its offsets grow with the joint's distance from
