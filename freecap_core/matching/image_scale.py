@@ -30,6 +30,7 @@ Shapes: projected LiDAR joints u, v (P, J) px; camera people x2 (D, J, 2) px; we
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 from scipy.special import erf
@@ -44,6 +45,8 @@ _IA, _IB = np.triu_indices(len(SCALE_JOINTS), k=1)
 _JA, _JB = SCALE_JOINTS[_IA], SCALE_JOINTS[_IB]
 MIN_SCALE_JOINTS = 5  # common scale joints a pair needs for a frame's sample
 OUTLIER_FRAC = 0.5  # a joint this x the detection's size off its projection is left out (a 40 % scale error moves one ~0.2)
+OUTLIER_REL = 3.0  # a joint this x the pair's median joint offset off its projection is left out (a merged body)
+OUTLIER_FLOOR_FRAC = 0.05  # ... where the median offset is at least this x the detection's size
 MIN_BASE_FRAC = 0.15  # distances shorter than this x the pair's longest projected distance are left out (foreshortened)
 MEDIAN_SE = 1.2533  # the standard error of a median is this x sigma / sqrt(n) (normal samples)
 MAD_SIGMA = 1.4826  # sigma = this x the median absolute deviation (normal samples)
@@ -63,10 +66,20 @@ def scale_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarra
 
     r: the weighted median over the pair's common :data:`SCALE_JOINTS` (both weights > 0, the projection in front of
     the camera, and with ``size`` (D,) px given, the joint within :data:`OUTLIER_FRAC` x the detection's size of its
-    projection: a limb detected on another body is no scale) of log(|x_a - x_b| / |p_a - p_b|), detected distances over projected ones, weights w_a w_b |p_a -
-    p_b| (a long baseline is less affected by keypoint noise); distances under :data:`MIN_BASE_FRAC` x the pair's
+    projection and within :data:`OUTLIER_REL` x the pair's median joint offset, that at least
+    :data:`OUTLIER_FLOOR_FRAC` x the size: a limb detected on another body is no scale) of
+    log(|x_a - x_b| / |p_a - p_b|), detected distances over projected ones, weights w_a w_b |p_a - p_b| (a long
+    baseline is less affected by keypoint noise); distances under :data:`MIN_BASE_FRAC` x the pair's
     longest projected one are left out. s: its standard error, :data:`MEDIAN_SE` x :data:`MAD_SIGMA` x MAD /
-    sqrt(common joints - 1), at least :data:`MIN_FRAME_SE`. NaN for both where fewer than
+    sqrt(common joints - 1), at least :data:`MIN_FRAME_SE`.
+
+    The offset rule is for a body MoveNet merged from two overlapping people (the head, shoulders and an arm of
+    one, the legs and the other arm of a nearer one): the other body's farthest joints (its arm, its ankles) lie
+    3.5-4 x the median offset off the projection, and with them the head-to-ankle distances that join the two bodies -- the longest baselines,
+    which carry the weighted median -- read the nearer body's scale (on the real MultiPerson video, cam03 with K:
+    +0.3 for the person whose upper body it was; the veto gave the detection to the nearer person). A person
+    nearer than the projection and scaled alike keeps every joint: its offsets grow with the joint's distance from
+    the body's centre, at most about twice their median. NaN for both where fewer than
     :data:`MIN_SCALE_JOINTS` joints are in common. u, v (P, J) px; x2 (D, J, 2) px; w3 (P, J); w2 (D, J);
     rows, cols (M,) int.
     """
@@ -80,7 +93,13 @@ def scale_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarra
     seen = (w3[rows] > 0) & (w2[cols] > 0) & np.isfinite(pu) & np.isfinite(pv)
     if size is not None:
         with np.errstate(invalid="ignore"):
-            seen &= np.hypot(pu - xd[..., 0], pv - xd[..., 1]) < OUTLIER_FRAC * size[cols][:, None]
+            res = np.hypot(pu - xd[..., 0], pv - xd[..., 1])                # (M, J) px
+            seen &= res < OUTLIER_FRAC * size[cols][:, None]
+            with warnings.catch_warnings():  # a pair with no joint seen: NaN, its sample is NaN below
+                warnings.simplefilter("ignore", RuntimeWarning)
+                med = np.nanmedian(np.where(seen, res, np.nan), axis=1)
+            floor = OUTLIER_FLOOR_FRAC * size[cols]
+            seen &= res <= OUTLIER_REL * np.maximum(np.nan_to_num(med), floor)[:, None]
     wj = np.where(seen, w3[rows] * w2[cols], 0.0)
     dp = np.hypot(pu[:, _JA] - pu[:, _JB], pv[:, _JA] - pv[:, _JB])       # (M, Q) projected distances px
     dd = np.linalg.norm(xd[:, _JA] - xd[:, _JB], axis=-1)                 # (M, Q) detected distances px
