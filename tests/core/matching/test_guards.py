@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
-from fixtures.matching_scenes import LidarPersons, benchmark_scene, make_scene, score, stream_camera
-from scipy.spatial.transform import Rotation
+from fixtures.matching_scenes import LidarPersons, benchmark_scene, make_scene, score, stream_camera, turn_tracked_pose
 
 from freecap_core.errors import ShapeError
 from freecap_core.matching import CameraMatcher, GuardConfig, MatchingConfig
@@ -19,7 +17,6 @@ def test_guard_recovers_a_pose_locked_onto_a_wrong_solution():
     # after the turn has all 5 people right and the guard fired exactly once (never on the normal frames
     # before); without it (guard_interval_s = 0) the first two frames after the turn match nobody correctly
     # (the degraded-tracking search needs degrade_frames bad frames).
-    from freecap_core.geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix
 
     for seed in (0, 1):
         sc = make_scene(seed, P=5, seconds=3.0, moving=True)
@@ -33,10 +30,7 @@ def test_guard_recovers_a_pose_locked_onto_a_wrong_solution():
                     continue
                 if k_turn is None and f.t >= 2.0:
                     assert m.guard.counts["fired"] == 0  # steady state: the guard costs no search
-                    x = m.tracker.filter.x
-                    R = opencv_rvec_to_matrix(x[:3])
-                    R2 = Rotation.from_euler("y", 30, degrees=True).as_matrix() @ R
-                    m.tracker.filter.x = np.concatenate([opencv_matrix_to_rvec(R2), R2 @ (R.T @ x[3:6]), np.zeros(6)])
+                    turn_tracked_pose(m, 30.0)
                     k_turn = len(ests)
                 ests.append(m.process(f))
             after[interval] = [sum(int(pid[d] == lid) for lid, d in e.matches)
@@ -86,7 +80,6 @@ def test_a_guard_search_sliced_over_calls_still_replaces_the_wrong_pose():
     # the current frame and replaces the wrong one there. Checked on scene seeds 0 and 1: the search is in progress after 5
     # calls, the guard switches once, 6 frames after the turn, and from then on all 5 people are matched right in
     # every frame (>= 4 asserted; unsliced, the switch is on the turned frame itself).
-    from freecap_core.geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix
     from freecap_core.matching import SearchConfig, TrackingConfig
 
     sc = make_scene(0, P=5, seconds=3.0, moving=True)
@@ -98,10 +91,7 @@ def test_a_guard_search_sliced_over_calls_still_replaces_the_wrong_pose():
             m.add_lidar(f)
             continue
         if k_turn is None and f.t >= 2.0:
-            x = m.tracker.filter.x
-            R = opencv_rvec_to_matrix(x[:3])
-            R2 = Rotation.from_euler("y", 30, degrees=True).as_matrix() @ R
-            m.tracker.filter.x = np.concatenate([opencv_matrix_to_rvec(R2), R2 @ (R.T @ x[3:6]), np.zeros(6)])
+            turn_tracked_pose(m, 30.0)
             m.guard.good_pose = None
             k_turn = len(ests)
         switched = m.guard.counts["switched"]

@@ -12,6 +12,7 @@ from fixtures.matching_scenes import (
     run,
     score,
     stream_camera,
+    turn_tracked_pose,
 )
 
 from freecap_core.errors import ShapeError
@@ -196,9 +197,6 @@ def test_no_call_s_counted_search_work_passes_the_budget_while_a_degraded_search
     # calls (2 here, 69 and 47 units, with the default budget). Each call's counted search work stays
     # within search.steps_per_frame plus one step, the search spans calls, and it recovers the people; counts only,
     # no clock
-    from scipy.spatial.transform import Rotation
-
-    from freecap_core.geometry import opencv_matrix_to_rvec, opencv_rvec_to_matrix
     from freecap_core.matching import GuardConfig
     from freecap_core.matching.optmatch import FIT_STEP_UNITS, SCORE_CHUNK, score_step_units
 
@@ -212,10 +210,7 @@ def test_no_call_s_counted_search_work_passes_the_budget_while_a_degraded_search
             m.add_lidar(f)
             continue
         if k_turn is None and f.t >= 1.5:
-            x = m.tracker.filter.x
-            R = opencv_rvec_to_matrix(x[:3])
-            R2 = Rotation.from_euler("y", 30, degrees=True).as_matrix() @ R
-            m.tracker.filter.x = np.concatenate([opencv_matrix_to_rvec(R2), R2 @ (R.T @ x[3:6]), np.zeros(6)])
+            turn_tracked_pose(m, 30.0)
             k_turn, searches0 = len(ests), m.state.searches
         ests.append(m.process(f))
         units = m.state.search_units_last
