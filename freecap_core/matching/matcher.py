@@ -454,8 +454,9 @@ class CameraMatcher:
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
 
-    def _degraded_units(self) -> int | None:
-        """Units of counted work the degraded search may do in this call (None: unsliced): ``search.steps_per_frame``
+    def _units_left(self) -> int | None:
+        """Units of counted work a sliced search (the degraded search, the rival search) may do in this call (None:
+        unsliced): ``search.steps_per_frame``
         less the tracked frame's own work (:data:`~freecap_core.matching.guards.TRACKED_FRAME_STEPS`, at most half the
         budget) and what the call already did."""
         budget = self.config.search.steps_per_frame
@@ -468,7 +469,7 @@ class CameraMatcher:
         (:meth:`PoseTracker.degraded_search_steps`), unsliced when ``search.steps_per_frame`` is 0, else a step job
         over this and the next calls (:meth:`_advance_degraded`; its body-pose cost counted in this call) -> ``res``
         or the searched fit."""
-        if self._degraded_units() is None:
+        if self._units_left() is None:
             return self.tracker.degraded_search(ctx, pred, usable, n_usable, res)
         gen = self.tracker.degraded_search_steps(ctx, pred, usable)
         self._search_units += similarity_steps(len(ctx.lids), len(ctx.rec.tids))
@@ -476,7 +477,7 @@ class CameraMatcher:
         return self._advance_degraded(ctx, res)
 
     def _advance_degraded(self, ctx: FrameContext, res):
-        """The sliced degraded search's next steps in this call (:meth:`_degraded_units`; the tracked fit ``res``
+        """The sliced degraded search's next steps in this call (:meth:`_units_left`; the tracked fit ``res``
         stands, or the pose coasts, on the frames in between); once done, its answer is taken on this frame
         (:meth:`PoseTracker.take_degraded`: found on an earlier frame, it is carried here) when the call's counted
         work leaves room for :data:`DEGRADED_TAKE_STEPS` in ``search.steps_per_frame`` (the whole budget, as for a
@@ -487,7 +488,7 @@ class CameraMatcher:
         if self.tracker.tracked_frames < tracked0:  # the tracking it was searched for has been restarted
             self._degraded = None
             return res
-        units = self._degraded_units()
+        units = self._units_left()
         if not done:
             done, om, n = advance_units(gen, units) if units > 0 else (False, None, 0)
             self._search_units += n
@@ -505,9 +506,7 @@ class CameraMatcher:
         call's counted work leaves of ``search.steps_per_frame`` after the tracked frame's own work
         (:data:`~freecap_core.matching.guards.TRACKED_FRAME_STEPS`, at most half the budget; 0 = unsliced: the search
         ends in its check's call)."""
-        budget = self.config.search.steps_per_frame
-        units = None if budget <= 0 else max(0, budget - min(TRACKED_FRAME_STEPS, budget // 2) - self._search_units)
-        self.ambiguity.update(ctx, res.pose, len(res.rows), units)
+        self.ambiguity.update(ctx, res.pose, len(res.rows), self._units_left())
         self._search_units += self.ambiguity.spent
 
     def _explains_as_well(self, ctx: FrameContext, new_ctx: FrameContext, res) -> bool:
