@@ -431,14 +431,22 @@ class FacingConfig:
        the track was unseen for ``gap_s`` or more, a walk goes on down to ``walk_stop_mps``, as its
        speed lags then: a walker back from an occlusion is not left to the model's answers) -- so a person
        turning on the spot is followed through the turn whatever the model answers about front
-       and back (continuity keeps the sign);
+       and back (continuity keeps the sign). An estimate whose axis is more than ``axis_gate_deg``
+       off the heading's pulls with only ``gated_gain`` of that gain once the track is
+       ``settle_s`` old; a walk's direction is never gated. Off by default (``gated_gain`` 1): a
+       sparse standing person's estimates scatter by 90 deg and more between sweeps, and a few of
+       them on one side walk the heading round to the back (0.25 keeps it on ``crowd20``'s waver), but
+       a gate also loses a turn on the spot when the estimates are noisy (about 20 deg): the axis lags
+       past the gate and stops following (``docs/lidar.md``);
     2. test: ``E`` gains ``model_weight`` per second in the direction of ``sign(f . h)`` and,
        while the track walks (as in step 1), ``walk_weight`` per second in the
        direction of ``sign(v . h)`` (people walk forwards), clipped to ``+-max_evidence_s``;
        once ``E < -flip_evidence_s`` the other hypothesis wins: ``h = -h``, ``E = -E``;
     3. an estimate facing against ``h`` (``f . h < flip_below``) is turned round
-       (:func:`front_back_flip`); one seen side-on (``|f . h|`` small) is left as it is: turning
-       it round would not make it right.
+       (:func:`front_back_flip`) when the evidence is for ``h`` (``E >= turn_min_evidence_s``);
+       while it leans against ``h`` (not yet enough to turn ``h``) the estimate is left as the
+       model gave it, and so is one seen side-on (``|f . h|`` small): turning it round would not
+       make it right. :attr:`LidarPersonsStage.facing_evidence_s` reports each output's evidence.
 
     So a walker's facing is set within a few sweeps of walking, kept when they stop and followed
     when they turn on the spot (no flip is needed: the axis turns with them); a person never seen
@@ -446,7 +454,8 @@ class FacingConfig:
     a model consistently wrong against a walked heading overturns it after about
     ``(max_evidence_s + flip_evidence_s) / model_weight`` seconds. Raise ``axis_tau_s`` if the
     heading jitters with the model's noise; lower it if a fast turn (more than ~90 deg per sweep)
-    loses the sign. Tracks unseen for ``forget_after_s`` are forgotten.
+    loses the sign. Tracks unseen for
+    ``forget_after_s`` are forgotten.
     """
 
     enabled: bool = True
@@ -460,7 +469,11 @@ class FacingConfig:
     max_evidence_s: float = 3.0
     flip_evidence_s: float = 0.4
     axis_tau_s: float = 0.15
+    axis_gate_deg: float = 45.0
+    gated_gain: float = 1.0
+    settle_s: float = 1.0
     flip_below: float = -0.3
+    turn_min_evidence_s: float = 0.0
     forget_after_s: float = 5.0
 
 
@@ -476,6 +489,7 @@ class _FacingTrack:
     t: float
     fast_since: float | None  # since when the track's speed has been >= walk_speed_mps
     back_at: float = -np.inf  # when the track was last seen again after a gap of >= gap_s
+    born: float = -np.inf  # when the track's facing was first set
 
 
 class LidarPersonsStage:
@@ -484,7 +498,11 @@ class LidarPersonsStage:
 
     ``last_frame`` keeps the latest :class:`PeopleFrame` (per-point labels for benchmarks);
     ``stats`` merges the segmenter's counters with ``persons`` (estimates made) and
-    ``facing_flips`` (predictions turned round by the track's facing).
+    ``facing_flips`` (predictions turned round by the track's facing). ``facing_evidence_s``
+    (P,) seconds, for the last sweep's output in its order: the track's evidence (:class:`FacingConfig`,
+    step 2) for the facing each estimate comes out with -- positive: the evidence is for it; negative: it
+    leans against it, not enough to decide (the model's answer was left as it is); 0: none; at least
+    ``flip_evidence_s`` in magnitude is a decided facing, up to ``max_evidence_s``.
     """
 
     def __init__(self, estimator: LidarPoseEstimator | None = None, people_config: PeopleConfig | None = None,
@@ -497,6 +515,7 @@ class LidarPersonsStage:
         self._persons = 0
         self._flips = 0
         self._facing_state: dict[int, _FacingTrack] = {}
+        self.facing_evidence_s = np.zeros(0)
 
     def process(self, sweep: LidarSweep) -> LidarPersons:
         frame = self.people.process(sweep)
@@ -509,6 +528,7 @@ class LidarPersonsStage:
         cfg = self.facing
         t = float(frame.t)
         self._facing_state = {k: v for k, v in self._facing_state.items() if t - v.t <= cfg.forget_after_s}
+        self.facing_evidence_s = np.zeros(persons.num_persons)
         if not cfg.enabled or persons.num_persons == 0:
             return persons
         fwd = body_facing_xy(persons.joints)
@@ -520,13 +540,15 @@ class LidarPersonsStage:
         # from Python's in the last bit)
         seen = np.any(fwd, axis=1).tolist()
         tau, lo, hi = cfg.axis_tau_s, -cfg.max_evidence_s, cfg.max_evidence_s
+        gate_cos2 = math.cos(2.0 * math.radians(cfg.axis_gate_deg))  # cos of twice the gate angle
+        evidence = self.facing_evidence_s
         for i, (tid, f_seen, sp) in enumerate(zip(persons.track_ids.tolist(), seen, speed.tolist())):
             f = fwd[i]
             tr = self._facing_state.get(tid)
             if tr is None:
                 if not f_seen:
                     continue
-                tr = _FacingTrack(f.copy(), 0.0, t - 0.1, None)
+                tr = _FacingTrack(f.copy(), 0.0, t - 0.1, None, born=t)
             back_at = t if t - tr.t >= cfg.gap_s else tr.back_at
             # just after a gap (an occlusion) the track's speed lags: a walk then goes on down to walk_stop_mps
             after_gap = t - back_at <= cfg.after_gap_s and tr.fast_since is not None
@@ -539,8 +561,13 @@ class LidarPersonsStage:
             if walking or f_seen:
                 # people walk forwards: while walking the axis is the walking direction (its sign still tested)
                 a = vel[i] / sp if walking else f
-                near = a if float(a @ h) >= 0.0 else -a
-                h = h + (1.0 - np.exp(-dt / tau)) * (near - h)
+                ah = float(a @ h)
+                near = a if ah >= 0.0 else -a
+                gain = 1.0 - np.exp(-dt / tau)
+                # an estimate's axis more than axis_gate_deg off the heading's (cos 2d < cos 2 gate) pulls less
+                if not walking and 2.0 * ah * ah - 1.0 < gate_cos2 and t - tr.born >= cfg.settle_s - 1e-9:
+                    gain = gain * cfg.gated_gain
+                h = h + gain * (near - h)
                 h = h / max(math.sqrt(float(h.dot(h))), 1e-9)  # np.linalg.norm of a vector, without its checks
                 fh = float(f @ h)
                 e = tr.evidence_s + cfg.model_weight * dt * _sign(fh)
@@ -551,8 +578,10 @@ class LidarPersonsStage:
             e = min(max(e, lo), hi)
             if e < -cfg.flip_evidence_s:
                 h, e, fh = -h, -e, -fh
-            self._facing_state[tid] = _FacingTrack(h, e, t, since, back_at)
-            flip[i] = fh < cfg.flip_below
+            self._facing_state[tid] = _FacingTrack(h, e, t, since, back_at, tr.born)
+            flip[i] = fh < cfg.flip_below and e >= cfg.turn_min_evidence_s
+            # the evidence for the facing the estimate comes out with (turned: -f, which faces along h)
+            evidence[i] = e if flip[i] else _sign(fh) * e
         if not flip.any():
             return persons
         self._flips += int(flip.sum())

@@ -614,7 +614,7 @@ def test_a_walker_back_from_an_occlusion_is_not_turned_round_by_drifting_estimat
 
 def _facing_flips_reference(cfg, state, t, track_ids, fwd, vel):
     """Reference: the per-track facing rule of FacingConfig, numpy throughout (as the stage was written before its
-    loop moved to Python scalars). ``state`` maps track id -> [heading, evidence, t, fast_since, back_at]."""
+    loop moved to Python scalars). ``state`` maps track id -> [heading, evidence, t, fast_since, back_at, born]."""
     speed = np.linalg.norm(vel, axis=1)
     flip = np.zeros(len(track_ids), bool)
     for k in [k for k, v in state.items() if t - v[2] > cfg.forget_after_s]:
@@ -624,8 +624,8 @@ def _facing_flips_reference(cfg, state, t, track_ids, fwd, vel):
         if tid not in state:
             if not np.any(f):
                 continue
-            state[tid] = [f.copy(), 0.0, t - 0.1, None, -np.inf]
-        h, ev, t_last, fast_since, back_at = state[tid]
+            state[tid] = [f.copy(), 0.0, t - 0.1, None, -np.inf, t]
+        h, ev, t_last, fast_since, back_at, born = state[tid]
         back_at = t if t - t_last >= cfg.gap_s else back_at
         after_gap = t - back_at <= cfg.after_gap_s and fast_since is not None
         fast = speed[i] >= (cfg.walk_stop_mps if after_gap else cfg.walk_speed_mps)
@@ -636,7 +636,9 @@ def _facing_flips_reference(cfg, state, t, track_ids, fwd, vel):
         if walking or np.any(f):
             a = vel[i] / speed[i] if walking else f
             near = a if float(a @ h) >= 0.0 else -a
-            h = h + (1.0 - np.exp(-dt / cfg.axis_tau_s)) * (near - h)
+            off_deg = np.degrees(np.arccos(np.clip(abs(float(a @ h)), 0.0, 1.0)))  # axis to axis
+            gated = not walking and off_deg > cfg.axis_gate_deg and t - born >= cfg.settle_s - 1e-9
+            h = h + (1.0 - np.exp(-dt / cfg.axis_tau_s)) * (cfg.gated_gain if gated else 1.0) * (near - h)
             h = h / max(float(np.linalg.norm(h)), 1e-9)
             e = ev + cfg.model_weight * dt * np.sign(float(f @ h))
         if walking:
@@ -644,8 +646,8 @@ def _facing_flips_reference(cfg, state, t, track_ids, fwd, vel):
         e = float(np.clip(e, -cfg.max_evidence_s, cfg.max_evidence_s))
         if e < -cfg.flip_evidence_s:
             h, e = -h, -e
-        state[tid] = [h, e, t, since, back_at]
-        flip[i] = float(f @ h) < cfg.flip_below
+        state[tid] = [h, e, t, since, back_at, born]
+        flip[i] = float(f @ h) < cfg.flip_below and e >= cfg.turn_min_evidence_s
     return flip
 
 
@@ -682,3 +684,56 @@ def test_the_facing_loop_gives_the_reference_rules_answers():
         np.testing.assert_array_equal(got.joints, turn_persons_round(persons, want).joints, err_msg=f"sweep {k}")
         flips += int(want.sum())
     assert flips > 20  # the rule had something to decide
+
+
+def _waver_and_turner_facings(seed):
+    """Two people who never walk, seen through a stand-in model (resolve_facing) for 8 s at 10 Hz: track 1 waves
+    facing a fixed way, track 2 turns round on the spot over 1 s (t 4-5 s). The model's facing is the true one
+    plus 20 deg of noise, or in runs (a turned answer stays turned with probability 0.6, starts with 0.1) the
+    other way round plus 29 deg: the way a sparse standing person's answers come on ``crowd20``. Returns
+    {track: [(t, output facing . true facing, evidence_s)]}."""
+    from freecap_core.frames import LidarPersons
+
+    rng = np.random.default_rng(seed)
+    base = _asymmetric_body_facing_sensor()  # faces -x (angle pi)
+
+    def body(angle):
+        a = angle - np.pi
+        return base @ np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]).T
+
+    stage = LidarPersonsStage(_FixedBodyEstimator(base))
+    c = np.array([[8.0, -2.0, 0.0], [8.0, 2.0, 0.0]])
+    turned = [False, False]
+    out = {1: [], 2: []}
+    for k in range(80):
+        t = 0.1 * k
+        true = np.array([0.3, 1.0 + np.pi * np.clip(t - 4.0, 0.0, 1.0)])
+        ang = []
+        for i in range(2):
+            turned[i] = rng.random() < (0.6 if turned[i] else 0.1)
+            ang.append(true[i] + (np.pi + rng.normal(0.0, 0.5) if turned[i] else rng.normal(0.0, 0.35)))
+        frame = PeopleFrame("l0", t, k, np.array([1, 2]), c, np.zeros((2, 64, 3), np.float32), np.zeros(2),
+                            np.array([20, 20]), np.zeros(0, np.int64), np.array([0.0, 0.0, 1.0, 1.6]),
+                            rng.normal(0.0, 0.05, (2, 2)))  # centroid jitter, no walk
+        persons = LidarPersons("l0", t, k, np.array([1, 2]), np.stack([c[i] + body(ang[i]) for i in range(2)]),
+                               np.full((2, 24), 0.5), c)
+        facing = body_facing_xy(stage.resolve_facing(frame, persons).joints)
+        for i, tid in enumerate((1, 2)):
+            out[tid].append((t, float(facing[i] @ [np.cos(true[i]), np.sin(true[i])]), stage.facing_evidence_s[i]))
+    return out
+
+
+def test_a_waver_keeps_the_right_facing_and_a_turn_on_the_spot_is_refaced_within_a_second():
+    # 30 seeds (a few seconds in all): the waver faces the right way in every sweep from 2 s on, and the turner in every
+    # sweep from 1 s after the turn ends, in at least 28 seeds each (measured: 29 and 29; a seed fails on a run of
+    # turned answers as long as the evidence the track has gathered). The per-sweep model alone is wrong in ~20 %.
+    waver_ok = turner_ok = 0
+    raw_runs = []
+    for seed in range(30):
+        out = _waver_and_turner_facings(seed)
+        waver_ok += all(d > 0.0 for t, d, _ in out[1] if t >= 2.0)
+        turner_ok += all(d > 0.0 for t, d, _ in out[2] if t >= 6.0)
+        raw_runs.append(out)
+    assert waver_ok >= 28 and turner_ok >= 28, (waver_ok, turner_ok)
+    # the facing comes out with its evidence: decided (>= flip_evidence_s, 0.4 s) for the waver by the end
+    assert all(out[1][-1][2] >= 0.4 for out in raw_runs if all(d > 0.0 for t, d, _ in out[1] if t >= 2.0))
