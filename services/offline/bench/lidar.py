@@ -19,7 +19,10 @@ rows compare against the ground truth:
 - ``facing_wrong``: fraction of matched estimates nearer (root-relative) to the person turned
   round (:func:`freecap_core.lidar_pose.front_back_flip` of the truth) than to the truth: the
   front/back ambiguity of one-sided scans; ``facing_flips``: estimates the stage's per-track
-  facing consistency turned round;
+  facing consistency turned round; ``facing_decided``: the fraction of those estimates that come out with a
+  decided facing (:attr:`LidarPersonsStage.facing_evidence_s <freecap_core.lidar_pose.LidarPersonsStage>` at
+  least ``FacingConfig.flip_evidence_s``), ``facing_wrong_decided`` / ``facing_wrong_undecided``
+  ``facing_wrong`` among the decided / the others (None when there are none);
 - ``ang_err_deg``: LiveHPS Ang Err (:func:`freecap_core.metrics.ang_err_livehps_deg`) of the SMPL
   solver's joint angles on the stage's output alone (LiDAR only: the solver gets the estimated
   joints, per-track median bone lengths and the model's ``body_pose`` prior when it has one);
@@ -196,7 +199,7 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
     tp = fp = fn = 0
     det = det_total = 0
     errs, errs15, errs_abs, errs_gt = [], [], [], []
-    wrong_facing = []
+    wrong_facing, decided_facing = [], []
     by_motion: dict[str, list[float]] = {}
     facing_by_motion: dict[str, list[bool]] = {}
     motions = tuple(gt.motions)
@@ -263,6 +266,7 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
                 bp_pred.append(persons.body_pose[k_est])
             gf = front_back_flip(gj)
             wrong_facing.append(1000 * np.linalg.norm((pj - pj[0]) - (gf - gf[0]), axis=1).mean() < e)
+            decided_facing.append(bool(stage.facing_evidence_s[k_est] >= stage.facing.flip_evidence_s))
             if faced is not None:
                 cj = faced.joints[k_est]
                 errs_cam.append(1000 * np.linalg.norm((cj - cj[0]) - (gj - gj[0]), axis=1).mean())
@@ -313,6 +317,9 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
         "mpjpe_mm": mean(errs), "mpjpe_15m_mm": mean(errs15), "abs_mpjpe_mm": mean(errs_abs),
         "gtseg_mpjpe_mm": mean(errs_gt),
         "facing_wrong": mean(wrong_facing), "facing_flips": int(stage.stats["facing_flips"]),
+        "facing_decided": mean(decided_facing),
+        "facing_wrong_decided": _mean_where(wrong_facing, decided_facing, True),
+        "facing_wrong_undecided": _mean_where(wrong_facing, decided_facing, False),
         "cameras": cameras, "facing_wrong_cameras": mean(wrong_cam) if camera_facing else None,
         "mpjpe_cameras_mm": mean(errs_cam) if camera_facing else None,
         "camera_facing": dict(camera_facing.stats) if camera_facing else None,
@@ -322,6 +329,12 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
         "facing_persons_per_s": rate(model_persons, facing_s), "stage_persons_per_s": rate(model_persons, stage_s),
         "sweeps_per_s": rate(n_sweeps, stage_s), "timing_rounds": int(timing_rounds),
     }
+
+
+def _mean_where(values, flags, flag: bool) -> float | None:
+    """Mean of ``values`` where ``flags == flag``; None when there is none."""
+    kept = [v for v, f in zip(values, flags) if f == flag]
+    return float(np.mean(kept)) if kept else None
 
 
 def _time_stage_parts(estimator, sweeps) -> tuple[float, float, float]:
@@ -367,6 +380,10 @@ def format_table(rows) -> str:
     return "\n".join(out)
 
 
+def _fmt(v) -> str:
+    return "-" if v is None or not np.isfinite(v) else f"{v:.3f}"
+
+
 def run(args) -> int:
     from freecap_core.lidar_pose import LidarPoseEstimator
 
@@ -389,7 +406,9 @@ def run(args) -> int:
                        pattern=pat, split=args.split, cameras=getattr(args, "cameras", "none"),
                        timing_rounds=getattr(args, "timing_rounds", 1))
         print(f"\r{label}: done in {time.time() - t0:.0f} s, MPJPE {row['mpjpe_mm']:.0f} mm, facing wrong "
-              f"{row['facing_wrong']:.3f}", file=sys.stderr, flush=True)
+              f"{row['facing_wrong']:.3f} (decided {row['facing_decided']:.2f} of the estimates, wrong among them "
+              f"{_fmt(row['facing_wrong_decided'])}, among the others {_fmt(row['facing_wrong_undecided'])})",
+              file=sys.stderr, flush=True)
         if row["facing_wrong_cameras"] is not None:
             print(f"  with the cameras' facing test: facing wrong {row['facing_wrong_cameras']:.3f}, MPJPE "
                   f"{row['mpjpe_cameras_mm']:.1f} mm, {row['camera_facing']}", file=sys.stderr, flush=True)

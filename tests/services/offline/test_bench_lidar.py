@@ -24,6 +24,11 @@ def test_throughput_per_stage_part_adds_up_to_the_stage(capsys):
     assert np.isclose(1.0 / row["stage_persons_per_s"], sum(1.0 / p for p in parts), rtol=1e-6)
     assert row["stage_persons_per_s"] < min(parts)
     assert "people per CPU-second: segmentation+tracking" in out.err
+    # facing_wrong splits into the decided estimates' and the others' (a part with none counts 0)
+    d = row["facing_decided"]
+    assert 0.5 < d <= 1.0  # after 2 s of background learning the tracks have had time to decide
+    parts = d * (row["facing_wrong_decided"] or 0.0) + (1.0 - d) * (row["facing_wrong_undecided"] or 0.0)
+    assert np.isclose(row["facing_wrong"], parts)
 
 
 def test_the_cameras_facing_test_gives_its_own_columns(capsys):
