@@ -454,8 +454,7 @@ class FacingConfig:
     a model consistently wrong against a walked heading overturns it after about
     ``(max_evidence_s + flip_evidence_s) / model_weight`` seconds. Raise ``axis_tau_s`` if the
     heading jitters with the model's noise; lower it if a fast turn (more than ~90 deg per sweep)
-    loses the sign. Tracks unseen for
-    ``forget_after_s`` are forgotten.
+    loses the sign. Tracks unseen for ``forget_after_s`` are forgotten.
     """
 
     enabled: bool = True
@@ -500,9 +499,10 @@ class LidarPersonsStage:
     ``stats`` merges the segmenter's counters with ``persons`` (estimates made) and
     ``facing_flips`` (predictions turned round by the track's facing). ``facing_evidence_s``
     (P,) seconds, for the last sweep's output in its order: the track's evidence (:class:`FacingConfig`,
-    step 2) for the facing each estimate comes out with -- positive: the evidence is for it; negative: it
-    leans against it, not enough to decide (the model's answer was left as it is); 0: none; at least
-    ``flip_evidence_s`` in magnitude is a decided facing, up to ``max_evidence_s``.
+    step 2) for the facing each estimate comes out with -- positive: the evidence is for it (from
+    ``flip_evidence_s`` up a decided facing, at most ``max_evidence_s``); negative: against it, the estimate
+    left as the model gave it (the evidence not yet enough to turn the track's heading, or the estimate side-on
+    to it, step 3); 0: none (no facing, or a track's first answer without any vote yet).
     """
 
     def __init__(self, estimator: LidarPoseEstimator | None = None, people_config: PeopleConfig | None = None,
