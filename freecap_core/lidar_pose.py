@@ -502,7 +502,7 @@ class LidarPersonsStage:
     step 2) for the facing each estimate comes out with -- positive: the evidence is for it (from
     ``flip_evidence_s`` up a decided facing, at most ``max_evidence_s``); negative: against it, the estimate
     left as the model gave it (the evidence not yet enough to turn the track's heading, or the estimate side-on
-    to it, step 3); 0: none (no facing, or a track's first answer without any vote yet).
+    to it, step 3); 0: none (no facing given, or the votes so far cancel).
     """
 
     def __init__(self, estimator: LidarPoseEstimator | None = None, people_config: PeopleConfig | None = None,
