@@ -497,7 +497,8 @@ class LidarPersonsStage:
 
     ``last_frame`` keeps the latest :class:`PeopleFrame` (per-point labels for benchmarks);
     ``stats`` merges the segmenter's counters with ``persons`` (estimates made) and
-    ``facing_flips`` (predictions turned round by the track's facing). ``facing_evidence_s``
+    ``facing_flips`` (predictions turned round by the track's facing) and ``facing_undecided`` (estimates that
+    came out without a decided facing: ``facing_evidence_s`` under ``flip_evidence_s``). ``facing_evidence_s``
     (P,) seconds, for the last sweep's output in its order: the track's evidence (:class:`FacingConfig`,
     step 2) for the facing each estimate comes out with -- positive: the evidence is for it (from
     ``flip_evidence_s`` up a decided facing, at most ``max_evidence_s``); negative: against it, the estimate
@@ -514,6 +515,7 @@ class LidarPersonsStage:
         self.last_frame: PeopleFrame | None = None
         self._persons = 0
         self._flips = 0
+        self._undecided = 0
         self._facing_state: dict[int, _FacingTrack] = {}
         self.facing_evidence_s = np.zeros(0)
 
@@ -582,6 +584,7 @@ class LidarPersonsStage:
             flip[i] = fh < cfg.flip_below and e >= cfg.turn_min_evidence_s
             # the evidence for the facing the estimate comes out with (turned: -f, which faces along h)
             evidence[i] = e if flip[i] else _sign(fh) * e
+        self._undecided += int(np.count_nonzero(evidence < cfg.flip_evidence_s))
         if not flip.any():
             return persons
         self._flips += int(flip.sum())
@@ -589,7 +592,8 @@ class LidarPersonsStage:
 
     @property
     def stats(self) -> dict:
-        return {**self.people.stats, "persons": self._persons, "facing_flips": self._flips}
+        return {**self.people.stats, "persons": self._persons, "facing_flips": self._flips,
+                "facing_undecided": self._undecided}
 
 
 __all__ = ["LidarPoseEstimator", "LidarPersonsStage", "FacingConfig", "body_facing_xy", "front_back_flip",

@@ -691,7 +691,7 @@ def _waver_and_turner_facings(seed):
     facing a fixed way, track 2 turns round on the spot over 1 s (t 4-5 s). The model's facing is the true one
     plus 20 deg of noise, or in runs (a turned answer stays turned with probability 0.6, starts with 0.1) the
     other way round plus 29 deg: the way a sparse standing person's answers come on ``crowd20``. Returns
-    {track: [(t, output facing . true facing, evidence_s)]}."""
+    ({track: [(t, output facing . true facing, evidence_s)]}, the stage's stats)."""
     from freecap_core.frames import LidarPersons
 
     rng = np.random.default_rng(seed)
@@ -720,7 +720,7 @@ def _waver_and_turner_facings(seed):
         facing = body_facing_xy(stage.resolve_facing(frame, persons).joints)
         for i, tid in enumerate((1, 2)):
             out[tid].append((t, float(facing[i] @ [np.cos(true[i]), np.sin(true[i])]), stage.facing_evidence_s[i]))
-    return out
+    return out, stage.stats
 
 
 def test_a_waver_keeps_the_right_facing_and_a_turn_on_the_spot_is_refaced_within_a_second():
@@ -730,7 +730,9 @@ def test_a_waver_keeps_the_right_facing_and_a_turn_on_the_spot_is_refaced_within
     waver_ok = turner_ok = 0
     raw_runs = []
     for seed in range(30):
-        out = _waver_and_turner_facings(seed)
+        out, stats = _waver_and_turner_facings(seed)
+        # the stage counts the estimates it gave out undecided (their evidence under flip_evidence_s, 0.4 s)
+        assert stats["facing_undecided"] == sum(e < 0.4 for track in out.values() for _, _, e in track)
         waver_ok += all(d > 0.0 for t, d, _ in out[1] if t >= 2.0)
         turner_ok += all(d > 0.0 for t, d, _ in out[2] if t >= 6.0)
         raw_runs.append(out)
