@@ -431,13 +431,7 @@ class FacingConfig:
        the track was unseen for ``gap_s`` or more, a walk goes on down to ``walk_stop_mps``, as its
        speed lags then: a walker back from an occlusion is not left to the model's answers) -- so a person
        turning on the spot is followed through the turn whatever the model answers about front
-       and back (continuity keeps the sign). An estimate whose axis is more than ``axis_gate_deg``
-       off the heading's pulls with only ``gated_gain`` of that gain once the track is
-       ``settle_s`` old; a walk's direction is never gated. Off by default (``gated_gain`` 1): a
-       sparse standing person's estimates scatter by 90 deg and more between sweeps, and a few of
-       them on one side walk the heading round to the back (0.25 keeps it on ``crowd20``'s waver), but
-       a gate also loses a turn on the spot when the estimates are noisy (about 20 deg): the axis lags
-       past the gate and stops following (``docs/lidar.md``);
+       and back (continuity keeps the sign);
     2. test: ``E`` gains ``model_weight`` per second in the direction of ``sign(f . h)`` and,
        while the track walks (as in step 1), ``walk_weight`` per second in the
        direction of ``sign(v . h)`` (people walk forwards), clipped to ``+-max_evidence_s``;
@@ -468,9 +462,6 @@ class FacingConfig:
     max_evidence_s: float = 3.0
     flip_evidence_s: float = 0.4
     axis_tau_s: float = 0.15
-    axis_gate_deg: float = 45.0
-    gated_gain: float = 1.0
-    settle_s: float = 1.0
     flip_below: float = -0.3
     turn_min_evidence_s: float = 0.0
     forget_after_s: float = 5.0
@@ -488,7 +479,6 @@ class _FacingTrack:
     t: float
     fast_since: float | None  # since when the track's speed has been >= walk_speed_mps
     back_at: float = -np.inf  # when the track was last seen again after a gap of >= gap_s
-    born: float = -np.inf  # when the track's facing was first set
 
 
 class LidarPersonsStage:
@@ -542,7 +532,6 @@ class LidarPersonsStage:
         # from Python's in the last bit)
         seen = np.any(fwd, axis=1).tolist()
         tau, lo, hi = cfg.axis_tau_s, -cfg.max_evidence_s, cfg.max_evidence_s
-        gate_cos2 = math.cos(2.0 * math.radians(cfg.axis_gate_deg))  # cos of twice the gate angle
         evidence = self.facing_evidence_s
         for i, (tid, f_seen, sp) in enumerate(zip(persons.track_ids.tolist(), seen, speed.tolist())):
             f = fwd[i]
@@ -550,7 +539,7 @@ class LidarPersonsStage:
             if tr is None:
                 if not f_seen:
                     continue
-                tr = _FacingTrack(f.copy(), 0.0, t - 0.1, None, born=t)
+                tr = _FacingTrack(f.copy(), 0.0, t - 0.1, None)
             back_at = t if t - tr.t >= cfg.gap_s else tr.back_at
             # just after a gap (an occlusion) the track's speed lags: a walk then goes on down to walk_stop_mps
             after_gap = t - back_at <= cfg.after_gap_s and tr.fast_since is not None
@@ -563,13 +552,8 @@ class LidarPersonsStage:
             if walking or f_seen:
                 # people walk forwards: while walking the axis is the walking direction (its sign still tested)
                 a = vel[i] / sp if walking else f
-                ah = float(a @ h)
-                near = a if ah >= 0.0 else -a
-                gain = 1.0 - np.exp(-dt / tau)
-                # an estimate's axis more than axis_gate_deg off the heading's (cos 2d < cos 2 gate) pulls less
-                if not walking and 2.0 * ah * ah - 1.0 < gate_cos2 and t - tr.born >= cfg.settle_s - 1e-9:
-                    gain = gain * cfg.gated_gain
-                h = h + gain * (near - h)
+                near = a if float(a @ h) >= 0.0 else -a
+                h = h + (1.0 - np.exp(-dt / tau)) * (near - h)
                 h = h / max(math.sqrt(float(h.dot(h))), 1e-9)  # np.linalg.norm of a vector, without its checks
                 fh = float(f @ h)
                 e = tr.evidence_s + cfg.model_weight * dt * _sign(fh)
@@ -580,7 +564,7 @@ class LidarPersonsStage:
             e = min(max(e, lo), hi)
             if e < -cfg.flip_evidence_s:
                 h, e, fh = -h, -e, -fh
-            self._facing_state[tid] = _FacingTrack(h, e, t, since, back_at, tr.born)
+            self._facing_state[tid] = _FacingTrack(h, e, t, since, back_at)
             flip[i] = fh < cfg.flip_below and e >= cfg.turn_min_evidence_s
             # the evidence for the facing the estimate comes out with (turned: -f, which faces along h)
             evidence[i] = e if flip[i] else _sign(fh) * e

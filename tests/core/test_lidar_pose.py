@@ -614,7 +614,7 @@ def test_a_walker_back_from_an_occlusion_is_not_turned_round_by_drifting_estimat
 
 def _facing_flips_reference(cfg, state, t, track_ids, fwd, vel):
     """Reference: the per-track facing rule of FacingConfig, numpy throughout (as the stage was written before its
-    loop moved to Python scalars). ``state`` maps track id -> [heading, evidence, t, fast_since, back_at, born]."""
+    loop moved to Python scalars). ``state`` maps track id -> [heading, evidence, t, fast_since, back_at]."""
     speed = np.linalg.norm(vel, axis=1)
     flip = np.zeros(len(track_ids), bool)
     for k in [k for k, v in state.items() if t - v[2] > cfg.forget_after_s]:
@@ -624,8 +624,8 @@ def _facing_flips_reference(cfg, state, t, track_ids, fwd, vel):
         if tid not in state:
             if not np.any(f):
                 continue
-            state[tid] = [f.copy(), 0.0, t - 0.1, None, -np.inf, t]
-        h, ev, t_last, fast_since, back_at, born = state[tid]
+            state[tid] = [f.copy(), 0.0, t - 0.1, None, -np.inf]
+        h, ev, t_last, fast_since, back_at = state[tid]
         back_at = t if t - t_last >= cfg.gap_s else back_at
         after_gap = t - back_at <= cfg.after_gap_s and fast_since is not None
         fast = speed[i] >= (cfg.walk_stop_mps if after_gap else cfg.walk_speed_mps)
@@ -636,9 +636,7 @@ def _facing_flips_reference(cfg, state, t, track_ids, fwd, vel):
         if walking or np.any(f):
             a = vel[i] / speed[i] if walking else f
             near = a if float(a @ h) >= 0.0 else -a
-            off_deg = np.degrees(np.arccos(np.clip(abs(float(a @ h)), 0.0, 1.0)))  # axis to axis
-            gated = not walking and off_deg > cfg.axis_gate_deg and t - born >= cfg.settle_s - 1e-9
-            h = h + (1.0 - np.exp(-dt / cfg.axis_tau_s)) * (cfg.gated_gain if gated else 1.0) * (near - h)
+            h = h + (1.0 - np.exp(-dt / cfg.axis_tau_s)) * (near - h)
             h = h / max(float(np.linalg.norm(h)), 1e-9)
             e = ev + cfg.model_weight * dt * np.sign(float(f @ h))
         if walking:
@@ -646,7 +644,7 @@ def _facing_flips_reference(cfg, state, t, track_ids, fwd, vel):
         e = float(np.clip(e, -cfg.max_evidence_s, cfg.max_evidence_s))
         if e < -cfg.flip_evidence_s:
             h, e = -h, -e
-        state[tid] = [h, e, t, since, back_at, born]
+        state[tid] = [h, e, t, since, back_at]
         flip[i] = float(f @ h) < cfg.flip_below and e >= cfg.turn_min_evidence_s
     return flip
 
