@@ -16,6 +16,19 @@ the live fuser service; it knows no transport and no clock of its own.
   released in queue order. A caller that is behind (camera views received but not yet added) says when
   the oldest of those arrived (``queued_since``): a frame's wait is then over only once that is past its
   deadline too, so the views that came within the wait are fused however late the caller adds them.
+- **Source lag.** A camera whose frames reach the caller later than the LiDAR frames of the same instant
+  (a phone: capture, JPEG, network, 2D pose on the host before its keypoints are on the bus; 0.3-1.3 s)
+  would never be there within ``max_wait_s`` of its LiDAR frame. With ``max_lag_s > 0`` the caller gives,
+  with each view, when its camera frame arrived (``source_arrived``, its clock), and each LiDAR frame
+  ``since`` as its arrival: the LiDAR's arrival baseline is ``b = min(since - t)`` over its last
+  ``LIDAR_BASELINE_FRAMES`` frames (the earliest a LiDAR frame arrives after its instant), a view's
+  lag ``source_arrived - t_lidar - b`` (how much later than its instant's LiDAR frame the camera frame came,
+  before any matching), and a camera's lag the ``lag_quantile`` of its last ``lag_history`` lags, clipped to
+  ``[0, max_lag_s]``. A LiDAR frame then waits for camera ``c`` until ``since + lag(c) + max_wait_s``;
+  for a camera in ``lag_only`` (the live fuser's settling cameras, whose matching is known to be slow)
+  until ``since + lag(c)``. A camera whose frames come on time has lag 0: its wait is ``max_wait_s`` as
+  before. The lag counts the source's delay, not the matcher's (which ``max_wait_s`` is for), so a busy
+  matcher does not lengthen every wait.
 
 Example (one camera at 30 fps, a LiDAR frame at t = 1.0 s):
 
@@ -32,6 +45,23 @@ Example (one camera at 30 fps, a LiDAR frame at t = 1.0 s):
 ['lidar frame at 1.0']
 >>> [v.estimate.t_lidar for v in sel.views_at(1.0)]
 [0.99, 1.02]
+
+A phone whose keypoint frames reach the fuser 0.4 s after the LiDAR frame of their instant (LiDAR frames
+arrive 5 ms after theirs; all times on one clock):
+
+>>> sel = ViewSelector(history=6, max_wait_s=0.06, max_lag_s=1.5)
+>>> for t in (0.9, 1.0, 1.1):
+...     sel.wait(f"lidar {t}", t=t, since=t + 0.005)
+...     sel.add("phone-1", view(t + 0.01), source_arrived=t + 0.415)
+>>> list(sel.pop_ready(now=1.515))  # each released by the phone's view past it, 0.41 s after it came
+['lidar 0.9', 'lidar 1.0', 'lidar 1.1']
+>>> round(sel.lag("phone-1"), 3)
+0.4
+>>> sel.wait("lidar 1.2", t=1.2, since=1.205)
+>>> round(sel.deadline(), 3)  # since + lag + max_wait_s: 1.205 + 0.4 + 0.06
+1.665
+>>> list(sel.pop_ready(now=1.6)), list(sel.pop_ready(now=1.7))  # the phone's view never came: released then
+([], ['lidar 1.2'])
 """
 
 from __future__ import annotations
@@ -40,6 +70,11 @@ import math
 from collections import deque
 from collections.abc import Collection, Iterator
 
+import numpy as np
+
+#: LiDAR frames whose arrival sets the baseline of the cameras' lags (6.4 s at 10 Hz).
+LIDAR_BASELINE_FRAMES = 64
+
 
 class ViewSelector:
     """Per-camera view history, the before/after choice of views and the max-wait rule (module docstring).
@@ -47,29 +82,57 @@ class ViewSelector:
     history: views kept per camera. max_wait_s: longest wait of a LiDAR frame for the cameras, s on the
     caller's clock. max_dt_s: largest ``|t_lidar - t|`` of a chosen view, s (inf: no limit).
     tolerance_s: a camera whose newest view is this much before ``t`` counts as having passed it, s.
+    max_lag_s: longest source lag waited for, s (0: lags are not measured, every camera waits ``max_wait_s``).
+    lag_history: lags kept per camera. lag_quantile: the quantile of them that is the camera's lag.
     """
 
-    def __init__(self, *, history: int, max_wait_s: float, max_dt_s: float = math.inf, tolerance_s: float = 0.0):
+    def __init__(self, *, history: int, max_wait_s: float, max_dt_s: float = math.inf, tolerance_s: float = 0.0,
+                 max_lag_s: float = 0.0, lag_history: int = 32, lag_quantile: float = 0.9):
         if history < 1:
             raise ValueError(f"ViewSelector: history must be >= 1, got {history}")
+        if not max_lag_s >= 0.0:
+            raise ValueError(f"ViewSelector: max_lag_s must be >= 0, got {max_lag_s}")
+        if lag_history < 1 or not 0.0 <= lag_quantile <= 1.0:
+            raise ValueError(f"ViewSelector: need lag_history >= 1 and 0 <= lag_quantile <= 1, got {lag_history}, "
+                             f"{lag_quantile}")
         self.history = int(history)
         self.max_wait_s = float(max_wait_s)
         self.max_dt_s = float(max_dt_s)
         self.tolerance_s = float(tolerance_s)
+        self.max_lag_s = float(max_lag_s)
+        self.lag_history = int(lag_history)
+        self.lag_quantile = float(lag_quantile)
         self._views: dict[str, deque] = {}
         self._pending: deque = deque()  # (frame, t, since)
+        self._lidar_delay: deque = deque(maxlen=LIDAR_BASELINE_FRAMES)  # since - t of the latest LiDAR frames
+        self._lags: dict[str, deque] = {}  # camera -> its latest source lags, s
 
     # ------------------------------------------------------------------ camera views
-    def add(self, camera_id: str, view) -> None:
-        """Keep ``view`` as camera ``camera_id``'s newest (the oldest beyond ``history`` is forgotten)."""
+    def add(self, camera_id: str, view, *, source_arrived: float | None = None) -> None:
+        """Keep ``view`` as camera ``camera_id``'s newest (the oldest beyond ``history`` is forgotten).
+        ``source_arrived``: when its camera frame arrived (the caller's clock, as ``since``): one lag sample
+        (module docstring), once a LiDAR frame has set the baseline; None: no sample."""
         views = self._views.get(camera_id)
         if views is None:
             views = self._views[camera_id] = deque(maxlen=self.history)
         views.append(view)
+        if source_arrived is not None and self.max_lag_s > 0 and self._lidar_delay:
+            lag = float(source_arrived) - float(view.estimate.t_lidar) - min(self._lidar_delay)
+            if math.isfinite(lag):
+                self._lags.setdefault(camera_id, deque(maxlen=self.lag_history)).append(lag)
+
+    def lag(self, camera_id: str) -> float:
+        """The camera's source lag, s: the ``lag_quantile`` of its latest lags clipped to ``[0, max_lag_s]``;
+        0 without samples."""
+        lags = self._lags.get(camera_id)
+        if not lags:
+            return 0.0
+        return float(min(max(np.quantile(np.asarray(lags), self.lag_quantile), 0.0), self.max_lag_s))
 
     def drop_camera(self, camera_id: str) -> None:
         """Forget a camera (it left): it is no longer waited for and contributes no views."""
         self._views.pop(camera_id, None)
+        self._lags.pop(camera_id, None)
 
     def cameras(self) -> list[str]:
         """Cameras with views, in the order they were first seen."""
@@ -101,38 +164,55 @@ class ViewSelector:
 
     # ------------------------------------------------------------------ LiDAR frames waiting
     def wait(self, frame, *, t: float, since: float) -> None:
-        """Queue a LiDAR ``frame`` at LiDAR time ``t``; it waits until ``since + max_wait_s`` at most."""
+        """Queue a LiDAR ``frame`` at LiDAR time ``t``, arrived at ``since``; it waits until ``since`` plus the
+        longest of its cameras' waits at most (module docstring)."""
         self._pending.append((frame, float(t), since))
+        if math.isfinite(since - t):
+            self._lidar_delay.append(float(since) - float(t))
 
     @property
     def pending(self) -> int:
         """LiDAR frames waiting."""
         return len(self._pending)
 
-    def deadline(self) -> float | None:
-        """When the oldest waiting LiDAR frame's wait is over (``since + max_wait_s``, the caller's clock), or
-        None when none waits: a caller that polls can wake then instead of at its next poll."""
-        return self._pending[0][2] + self.max_wait_s if self._pending else None
+    def _wait_s(self, cameras: Collection[str] | None, lag_only: Collection[str]) -> float | None:
+        """How long after its arrival a LiDAR frame waits for these cameras, s (None: for none)."""
+        cams = self._views if cameras is None else cameras
+        waits = [self.lag(c) + self.max_wait_s for c in cams]
+        waits += [lag for lag in (self.lag(c) for c in lag_only if c not in cams) if lag > 0]
+        return max(waits) if waits else None
+
+    def deadline(self, cameras: Collection[str] | None = None, lag_only: Collection[str] = ()) -> float | None:
+        """When the oldest waiting LiDAR frame's wait for ``cameras`` and ``lag_only`` (as in :meth:`pop_ready`)
+        is over (the caller's clock), or None when none waits: a caller that polls can wake then instead of at
+        its next poll. Without lags: ``since + max_wait_s``."""
+        if not self._pending:
+            return None
+        wait = self._wait_s(cameras, lag_only)
+        return self._pending[0][2] + (self.max_wait_s if wait is None else wait)
 
     def pop_oldest(self):
         """Release the oldest waiting LiDAR frame now (a caller bounding its queue)."""
         return self._pending.popleft()[0]
 
-    def pop_ready(self, now: float, *, cameras: Collection[str] | None = None, final: bool = False,
-                  queued_since: float | None = None) -> Iterator:
-        """Release, in queue order, the waiting LiDAR frames that every camera of ``cameras`` (default:
-        all with views) has passed or whose wait is over at ``now``; ``final`` releases them all.
+    def pop_ready(self, now: float, *, cameras: Collection[str] | None = None, lag_only: Collection[str] = (),
+                  final: bool = False, queued_since: float | None = None) -> Iterator:
+        """Release, in queue order, the waiting LiDAR frames that every camera waited for has passed or whose
+        wait is over at ``now``; ``final`` releases them all. ``cameras`` (default: all with views) are waited
+        for their lag plus ``max_wait_s``, ``lag_only`` for their lag alone (not at all while it is 0).
         ``queued_since``: when (the caller's clock) the oldest camera view received but not yet added
         arrived (None: none waits); a wait is over only once both ``now`` and that are past its deadline."""
         if queued_since is not None:
             now = min(now, queued_since)
+        cams = list(self._views if cameras is None else cameras)
+        wait = self._wait_s(cams, lag_only)
+        waited = cams + [c for c in lag_only if c not in cams and self.lag(c) > 0]
         while self._pending:
             _, t, since = self._pending[0]
-            cams = self._views if cameras is None else cameras
-            ready = final or now > since + self.max_wait_s or all(self.has_passed(c, t) for c in cams)
+            ready = (final or wait is None or now > since + wait or all(self.has_passed(c, t) for c in waited))
             if not ready:
                 return
             yield self._pending.popleft()[0]
 
 
-__all__ = ["ViewSelector"]
+__all__ = ["LIDAR_BASELINE_FRAMES", "ViewSelector"]

@@ -9,17 +9,26 @@ after; each ``|t_lidar - t| <= --max-dt-ms``) with the keypoint frames of the sa
 :class:`freecap_core.fusion.CameraView`, and publishes ``Fuser.process(lidar, views)`` on
 ``keys.fused_joints``. With no live camera it fuses LiDAR only, at once. A camera whose newest
 estimate has no usable pose (still searching, lost, no solution) is not waited for either: it could
-not contribute, and waiting for it would only add latency while it acquires. Nor is a camera in its
-first ``--settle-s`` (2 s) of usable estimates: right after an acquisition the matcher refines that
-camera's clock offset and focal length in a few blocking searches, so its estimates come late; they
-are fused whenever they are there in time, and the camera is waited for once it has settled.
+not contribute, and waiting for it would only add latency while it acquires.
+
+A camera whose frames come late (a phone: capture, JPEG, Wi-Fi, the host's 2D pose model; 0.3-1.3 s after
+the LiDAR frame of the same instant) is waited for that much longer: its **source lag**, measured per camera
+from the arrival of its keypoint frames against the LiDAR frames' (:class:`freecap_core.view_timing.ViewSelector`,
+"Source lag"; ``/status`` ``camera_lag_ms``), is added to its wait, at most ``--max-camera-lag-ms`` (1500 ms).
+Without it such a camera's views came after their LiDAR frames had been fused and it was never fused on an
+idle machine (only when the fuser fell behind). A camera in its first ``--settle-s`` (2 s) of usable
+estimates is waited for its source lag only, without the ``--wait-ms`` for matching: right after an
+acquisition the matcher refines that camera's clock offset and focal length in a few blocking searches,
+so its estimates come late; they are fused whenever they are there in time, and the camera gets the
+matching allowance once it has settled.
 
 The timing policy (views kept per camera, the bracketing views, the bounded wait) is
 :class:`freecap_core.view_timing.ViewSelector`, the same as the offline pipeline's; this service adds
 the transport: a view is a camera's estimate paired with its keypoint frame (same camera, ``seq`` and
 ``t``), whichever arrives last, and which cameras are worth waiting for (above).
 
-At most ``--max-pending`` LiDAR frames wait for cameras; beyond that the oldest is fused immediately.
+At most ``--max-pending`` (32: 3.2 s at 10 Hz, above the longest lag plus wait) LiDAR frames wait for
+cameras; beyond that the oldest is fused immediately.
 When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
 dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing. Before that, under
 overload, :class:`freecap_core.shedding.LoadShedder` sheds camera work (refinement, then cameras) by
@@ -68,8 +77,10 @@ from ..bus.shards import ShardAnswer, ShardSet, encode_answer, lidar_subset, par
 PER_CAMERA_BUFFER = 64
 #: A camera with no estimate for this long (wall s) is not waited for.
 STALE_CAMERA_S = 1.0
-#: A camera is waited for only after this long (wall s) of usable estimates (see the module docstring).
+#: A camera is waited for the matching allowance only after this long (wall s) of usable estimates (module docstring).
 SETTLE_S = 2.0
+#: The longest source lag (s) a LiDAR frame waits for, beyond the matching allowance (module docstring).
+MAX_CAMERA_LAG_S = 1.5
 #: A camera whose newest view is this close before a LiDAR frame (s, LiDAR clock) has passed it.
 PASSED_TOLERANCE_S = 1e-3
 #: The inbox lanes of the camera items (keypoint frames, estimates).
@@ -110,8 +121,9 @@ class FuserService(Service):
 
     name = "fuser"
 
-    def __init__(self, bus: BusConfig, *, wait_s: float = 0.06, max_dt_s: float = 0.05, max_pending: int = 8,
-                 lidar_queue: int = 16, settle_s: float = SETTLE_S, shard: tuple[int, int] | None = None,
+    def __init__(self, bus: BusConfig, *, wait_s: float = 0.06, max_dt_s: float = 0.05, max_pending: int = 32,
+                 lidar_queue: int = 16, settle_s: float = SETTLE_S, max_camera_lag_s: float = MAX_CAMERA_LAG_S,
+                 shard: tuple[int, int] | None = None,
                  shedding: bool = True, recover_frames: int = RECOVER_FRAMES,
                  factory: Callable[[], object] = default_fuser_factory,
                  view_factory: Callable[[object, object], object] = default_view_factory):
@@ -125,8 +137,9 @@ class FuserService(Service):
         self.view_factory = view_factory
         #: camera views and the LiDAR frames waiting for them (the wait runs on the wall clock of arrival)
         self.views = ViewSelector(history=PER_CAMERA_BUFFER, max_wait_s=wait_s, max_dt_s=max_dt_s,
-                                  tolerance_s=PASSED_TOLERANCE_S)
-        self.kp: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraKeypoints
+                                  tolerance_s=PASSED_TOLERANCE_S, max_lag_s=max_camera_lag_s)
+        #: camera -> seq -> (CameraKeypoints, wall time it arrived: the view's source lag is measured from it)
+        self.kp: dict[str, collections.OrderedDict] = {}
         self.unpaired: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraEstimate before its frame
         self.est_wall: dict[str, float] = {}
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
@@ -171,12 +184,13 @@ class FuserService(Service):
         with self._alive_lock:
             return {c for c, insts in self.alive.items() if insts}
 
-    def live_cameras(self, now: float) -> list[str]:
-        """Cameras with a token and a recent estimate that has a usable pose, settled for ``settle_s``
-        (the ones worth waiting for)."""
+    def live_cameras(self, now: float) -> tuple[list[str], list[str]]:
+        """The cameras worth waiting for: those with a token and a recent estimate that has a usable pose, as
+        (settled for ``settle_s``: waited for their lag and ``wait_s``; settling: their lag only)."""
         alive = self.alive_cameras()
-        return [c for c in alive if c in self.usable_since and now - self.est_wall[c] < STALE_CAMERA_S
-                and now - self.usable_since[c] >= self.settle_s]
+        usable = [c for c in alive if c in self.usable_since and now - self.est_wall[c] < STALE_CAMERA_S]
+        settled = [c for c in usable if now - self.usable_since[c] >= self.settle_s]
+        return settled, [c for c in usable if now - self.usable_since[c] < self.settle_s]
 
     def handle(self, item: Item) -> None:
         wall0 = time.time()
@@ -200,16 +214,16 @@ class FuserService(Service):
         elif item.lane == "keypoints":
             fr = self.decode(item, CameraKeypoints)
             if fr is not None:
-                _bounded_put(self.kp.setdefault(fr.camera_id, collections.OrderedDict()), fr.seq, fr)
+                _bounded_put(self.kp.setdefault(fr.camera_id, collections.OrderedDict()), fr.seq, (fr, item.t_recv))
                 est = self.unpaired.get(fr.camera_id, {}).pop(fr.seq, None)
                 if est is not None:
-                    self._pair(fr, est)
+                    self._pair(fr, item.t_recv, est)
         else:
             est = self.decode(item, CameraEstimate)
             if est is not None:
                 kp = self.kp.get(est.camera_id, {}).get(est.seq)
                 if kp is not None:
-                    self._pair(kp, est)
+                    self._pair(*kp, est)
                 else:
                     _bounded_put(self.unpaired.setdefault(est.camera_id, collections.OrderedDict()), est.seq, est)
                 self.est_wall[est.camera_id] = now = time.time()
@@ -222,10 +236,11 @@ class FuserService(Service):
                     self.usable_since.pop(est.camera_id, None)
         self.flush()
 
-    def _pair(self, kp: CameraKeypoints, est: CameraEstimate) -> None:
-        """A camera view: the estimate with its own keypoint frame (same seq and capture time)."""
+    def _pair(self, kp: CameraKeypoints, kp_arrived: float, est: CameraEstimate) -> None:
+        """A camera view: the estimate with its own keypoint frame (same seq and capture time); the frame's
+        arrival (wall s) is a sample of the camera's source lag."""
         if kp.t == est.t:
-            self.views.add(est.camera_id, self.view_factory(kp, est))
+            self.views.add(est.camera_id, self.view_factory(kp, est), source_arrived=kp_arrived)
 
     def tick(self) -> None:
         # forget cameras that left
@@ -250,7 +265,8 @@ class FuserService(Service):
     def next_deadline(self) -> float | None:
         """The oldest waiting LiDAR frame's wait ends then (plus 1 ms: ``pop_ready`` releases once it is past);
         None while camera items that arrived before then are queued (taking them flushes, see :meth:`flush`)."""
-        due = self.views.deadline()
+        settled, settling = self.live_cameras(time.time())
+        due = self.views.deadline(settled, lag_only=settling)
         if due is None:
             return None
         queued = self.inbox.oldest_arrival(CAMERA_LANES)
@@ -262,7 +278,8 @@ class FuserService(Service):
         the cameras that came in time)."""
         now = time.time()
         queued = self.inbox.oldest_arrival(CAMERA_LANES)
-        for fr, keep in self.views.pop_ready(now, cameras=self.live_cameras(now), queued_since=queued):
+        settled, settling = self.live_cameras(now)
+        for fr, keep in self.views.pop_ready(now, cameras=settled, lag_only=settling, queued_since=queued):
             self._fuse(fr, keep)
 
     def views_for(self, fr: LidarPersons) -> list:
@@ -323,7 +340,9 @@ class FuserService(Service):
         self.last_views = {"t": fr.t, "cameras": len(views)}
 
     def status_extra(self) -> dict:
-        return {"pending": self.views.pending, "fused": self.fused, "cameras": sorted(self.alive_cameras()),
+        cams = sorted(self.alive_cameras())
+        return {"pending": self.views.pending, "fused": self.fused, "cameras": cams,
+                "camera_lag_ms": {c: round(1e3 * self.views.lag(c), 1) for c in cams},
                 "last": self.last_views, **(self.shards.status() if self.shards is not None else {}),
                 "degraded": ((self.shedder.describe() if self.shedder is not None else [])
                              + (self.thinner.describe() if self.thinner is not None else [])),
@@ -336,9 +355,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
     p.add_argument("--wait-ms", type=float, default=60.0, help="longest wait for cameras per LiDAR frame (ms)")
     p.add_argument("--max-dt-ms", type=float, default=50.0, help="largest LiDAR-time gap of a usable camera view (ms)")
-    p.add_argument("--max-pending", type=int, default=8, help="LiDAR frames allowed to wait for cameras")
+    p.add_argument("--max-pending", type=int, default=32, help="LiDAR frames allowed to wait for cameras")
     p.add_argument("--settle-s", type=float, default=SETTLE_S,
-                   help="a camera is waited for after this long of usable estimates (s; its early refits block)")
+                   help="a camera gets the --wait-ms matching allowance after this long of usable estimates (s; "
+                        "its early refits block)")
+    p.add_argument("--max-camera-lag-ms", type=float, default=1e3 * MAX_CAMERA_LAG_S,
+                   help="longest source lag of a late camera (a phone) a LiDAR frame waits for, beyond --wait-ms "
+                        "(ms; 0: none)")
     p.add_argument("--lidar-queue", type=int, default=16,
                    help="LiDAR frames queued when fusion falls behind (oldest dropped beyond: bounds latency)")
     p.add_argument("--no-shedding", action="store_true",
@@ -352,5 +375,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(args) -> int:
     return FuserService(bus_config_from_args(args), wait_s=args.wait_ms / 1e3, max_dt_s=args.max_dt_ms / 1e3,
                         max_pending=args.max_pending, lidar_queue=args.lidar_queue,
-                        settle_s=args.settle_s, shard=args.shard,
+                        settle_s=args.settle_s, max_camera_lag_s=args.max_camera_lag_ms / 1e3, shard=args.shard,
                         shedding=not args.no_shedding, recover_frames=args.recover_frames).run()

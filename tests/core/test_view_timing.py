@@ -126,3 +126,81 @@ def test_a_wait_runs_out_only_once_the_views_that_came_within_it_are_added():
     assert times(sel.views_at(1.0)) == [("cam0", 0.98), ("cam0", 1.01), ("cam1", 0.97)]
     sel.wait("G", t=1.1, since=1.1)
     assert list(sel.pop_ready(1.30)) == ["G"]  # nothing queued: the wait runs on the clock alone
+
+
+def _late_camera(sel, lag_s, *, n=5, since_after_t=0.005):
+    """LiDAR frames at 1.0, 1.1, ... arriving ``since_after_t`` after their instant, and a camera whose view of
+    each instant (10 ms after it) arrives ``lag_s`` after that instant's LiDAR frame; all released."""
+    for k in range(n):
+        t = 1.0 + 0.1 * k
+        sel.wait(("lidar", k), t=t, since=t + since_after_t)
+        sel.add("phone-1", view("phone-1", t + 0.01, seq=k), source_arrived=t + 0.01 + since_after_t + lag_s)
+    return list(sel.pop_ready(now=math.inf))
+
+
+def test_a_late_camera_is_waited_for_its_measured_lag_on_top_of_the_wait():
+    """A phone's keypoint frames reach the fuser 0.4 s after the LiDAR frame of their instant: without the lag
+    every LiDAR frame is released 60 ms after it came, before its phone views could be there; with it the
+    frame waits 0.4 + 0.06 s for the phone, and is released as soon as the phone's view past it is there."""
+    sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=1.5)
+    assert len(_late_camera(sel, 0.4)) == 5
+    assert sel.lag("phone-1") == pytest.approx(0.4)
+    sel.wait("A", t=2.0, since=2.005)
+    assert sel.deadline() == pytest.approx(2.005 + 0.4 + 0.06)
+    assert list(sel.pop_ready(now=2.005 + 0.3)) == []  # before the fix: released at 2.065, phone-less
+    sel.add("phone-1", view("phone-1", 2.01), source_arrived=2.415)
+    assert list(sel.pop_ready(now=2.415)) == ["A"]
+    # the same camera, lags not measured (max_lag_s 0): the frame's wait is max_wait_s alone
+    old = ViewSelector(history=8, max_wait_s=0.06)
+    _late_camera(old, 0.4)
+    old.wait("A", t=2.0, since=2.005)
+    assert old.lag("phone-1") == 0.0 and old.deadline() == pytest.approx(2.065)
+    assert list(old.pop_ready(now=2.07)) == ["A"]
+
+
+def test_the_lag_is_a_high_quantile_of_the_latest_lags_clipped_to_its_bounds():
+    sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=0.5, lag_history=4, lag_quantile=0.9)
+    _late_camera(sel, 0.2, n=10)
+    assert sel.lag("phone-1") == pytest.approx(0.2)
+    _late_camera(sel, 0.9, n=1)  # one frame held up: the quantile of 4 moves, clipped at max_lag_s
+    assert sel.lag("phone-1") == pytest.approx(0.5)
+    _late_camera(sel, 0.2, n=4)  # forgotten after lag_history views
+    assert sel.lag("phone-1") == pytest.approx(0.2)
+    _late_camera(sel, -0.3, n=4)  # views that come before their LiDAR frame: no lag
+    assert sel.lag("phone-1") == 0.0
+    sel.drop_camera("phone-1")
+    assert sel.lag("phone-1") == 0.0
+    with pytest.raises(ValueError):
+        ViewSelector(history=4, max_wait_s=0.06, max_lag_s=-1.0)
+    with pytest.raises(ValueError):
+        ViewSelector(history=4, max_wait_s=0.06, max_lag_s=1.0, lag_quantile=1.5)
+
+
+def test_the_lidar_baseline_is_its_earliest_arrival_so_a_late_lidar_frame_does_not_hide_a_lag():
+    """A LiDAR frame that itself comes late (a hiccup on its path) leaves the baseline at the earliest arrival:
+    the camera's lag is measured against LiDAR frames on time."""
+    sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=1.5)
+    sel.wait("on time", t=1.0, since=1.005)
+    sel.wait("late", t=1.1, since=1.4)
+    sel.add("cam0", view("cam0", 1.1), source_arrived=1.405)
+    assert sel.lag("cam0") == pytest.approx(0.3)
+    sel.add("cam1", view("cam1", 1.1), source_arrived=1.0)  # before any LiDAR frame of its instant: no lag
+    assert sel.lag("cam1") == 0.0
+    fresh = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=1.5)
+    fresh.add("cam0", view("cam0", 1.1), source_arrived=9.0)  # no LiDAR frame yet: no baseline, no sample
+    assert fresh.lag("cam0") == 0.0
+
+
+def test_a_settling_camera_is_waited_for_its_lag_alone_and_one_on_time_not_at_all():
+    sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=1.5)
+    _late_camera(sel, 0.4)
+    sel.add("cam0", view("cam0", 1.45), source_arrived=1.44)  # on time (before its LiDAR frame): lag 0
+    sel.wait("A", t=2.0, since=2.005)
+    assert sel.deadline([], lag_only=["phone-1"]) == pytest.approx(2.405)  # lag, no matching allowance
+    assert sel.deadline([], lag_only=["cam0"]) == pytest.approx(2.005 + 0.06)  # waits for no one: as without
+    assert list(sel.pop_ready(now=2.006, cameras=[], lag_only=["cam0"])) == ["A"]  # released at once
+    sel.wait("B", t=2.1, since=2.105)
+    assert list(sel.pop_ready(now=2.4, cameras=[], lag_only=["phone-1", "cam0"])) == []
+    assert list(sel.pop_ready(now=2.51, cameras=[], lag_only=["phone-1", "cam0"])) == ["B"]
+    sel.wait("C", t=2.2, since=2.205)
+    assert sel.deadline(["cam0"], lag_only=["phone-1"]) == pytest.approx(2.205 + 0.4)  # the longer of the two

@@ -126,7 +126,7 @@ def run_double(argv: list[str]) -> int:
         factory = DoubleFuser if not cost else (lambda: CostlyDoubleFuser(*map(float, cost.split(","))))
         svc = fuser.FuserService(bus, wait_s=args.wait_ms / 1e3, max_dt_s=args.max_dt_ms / 1e3,
                                  max_pending=args.max_pending, lidar_queue=args.lidar_queue, settle_s=args.settle_s,
-                                 shard=args.shard, shedding=not args.no_shedding, recover_frames=args.recover_frames, factory=factory,
+                                 max_camera_lag_s=args.max_camera_lag_ms / 1e3, shard=args.shard, shedding=not args.no_shedding, recover_frames=args.recover_frames, factory=factory,
                                  view_factory=_View)
     else:
         svc = solver.SolverService(bus, queue=args.queue, shard=args.shard, to_merger=args.to_merger,

@@ -246,3 +246,46 @@ def test_a_wait_that_runs_out_behind_a_busy_worker_still_takes_the_views_that_ca
         svc.stop()
         th.join(10)
         s.close()
+
+
+def test_a_camera_whose_frames_come_late_is_waited_for_its_lag_and_fused():
+    """A phone's keypoint frames reach the fuser long after the LiDAR frame of their instant (capture, JPEG,
+    Wi-Fi and the host's 2D pose model: here 4 LiDAR periods, 0.4 s, and more on a slow machine). Before, each
+    LiDAR frame waited ``wait_s`` (0.1 s) and was fused without the phone, every time: a matched phone was
+    fused only when the fuser fell behind. The fuser measures the camera's lag from its frames' arrival against
+    the LiDAR frames' and waits that much longer: once it has a sample, the LiDAR frames are fused with the
+    phone's views bracketing them. The phone has just joined (in its first ``settle_s``, 2 s, of usable
+    estimates): it is waited for its lag, without the matching allowance."""
+    rng = np.random.default_rng(6)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    double = RecordingFuser()
+    wait_s = 0.1
+    svc = FuserService(BusConfig(hub=hub), wait_s=wait_s, max_dt_s=0.05, factory=lambda: double,
+                       view_factory=lk._View)
+    th = _run(svc)
+    try:
+        tok = declare_alive(s, "default", "camera", "phone-1", "1-a")
+        lag_frames, n = 4, 20
+        for k in range(n):  # the input's own pace: a 10-Hz LiDAR, the phone's view of frame k comes with k + 4
+            t = 1.0 + 0.1 * k
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, k)))
+            if k >= lag_frames:  # camera clock 0.2 s behind: LiDAR t 10 ms after frame k - 4's
+                _put_camera(s, rng, "phone-1", t - 0.1 * lag_frames + 0.01 - 0.2, k - lag_frames, 0.2)
+            time.sleep(0.1)
+        for k in range(n - lag_frames, n):  # the phone's last views
+            _put_camera(s, rng, "phone-1", 1.0 + 0.1 * k + 0.01 - 0.2, k, 0.2)
+        lk.wait_for(lambda: len(double.calls) == n, 10, what="every LiDAR frame fused")
+        with_phone = [seq for seq, views, _ in double.calls if any(c == "phone-1" for c, _ in views)]
+        # from its first view on (which brings the first lag sample), the frames wait for it; the first
+        # lag_frames + 1 frames were fused before any sample (a loaded machine may delay a view past its
+        # frame's extended wait now and then: most, not all)
+        later = range(lag_frames + 1, n)
+        assert len([k for k in with_phone if k in later]) >= 0.75 * len(later), (with_phone, double.calls)
+        assert svc.views.lag("phone-1") > wait_s  # its measured lag is beyond the old wait
+        assert svc.status_extra()["camera_lag_ms"]["phone-1"] == round(1e3 * svc.views.lag("phone-1"), 1)
+        tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
