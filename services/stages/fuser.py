@@ -20,7 +20,10 @@ idle machine (only when the fuser fell behind). A camera in its first ``--settle
 estimates is waited for its source lag only, without the ``--wait-ms`` for matching: right after an
 acquisition the matcher refines that camera's clock offset and focal length in a few blocking searches,
 so its estimates come late; they are fused whenever they are there in time, and the camera gets the
-matching allowance once it has settled.
+matching allowance once it has settled. A settling camera whose lag is beyond ``--wait-ms`` (a phone) gets
+it at once: every frame waits its lag anyway, the allowance adds little to that, and without it the views of
+a camera that late would miss their frames until it settled (a phone would join the fused results 2 s
+after it was matched instead of at once).
 
 The timing policy (views kept per camera, the bracketing views, the bounded wait) is
 :class:`freecap_core.view_timing.ViewSelector`, the same as the offline pipeline's; this service adds
@@ -186,11 +189,12 @@ class FuserService(Service):
 
     def live_cameras(self, now: float) -> tuple[list[str], list[str]]:
         """The cameras worth waiting for: those with a token and a recent estimate that has a usable pose, as
-        (settled for ``settle_s``: waited for their lag and ``wait_s``; settling: their lag only)."""
+        (settled for ``settle_s`` or later than ``wait_s``: waited for their lag and ``wait_s``; settling: their
+        lag only)."""
         alive = self.alive_cameras()
         usable = [c for c in alive if c in self.usable_since and now - self.est_wall[c] < STALE_CAMERA_S]
-        settled = [c for c in usable if now - self.usable_since[c] >= self.settle_s]
-        return settled, [c for c in usable if now - self.usable_since[c] < self.settle_s]
+        settled = [c for c in usable if now - self.usable_since[c] >= self.settle_s or self.views.lag(c) > self.wait_s]
+        return settled, [c for c in usable if c not in settled]
 
     def handle(self, item: Item) -> None:
         wall0 = time.time()
@@ -238,9 +242,11 @@ class FuserService(Service):
 
     def _pair(self, kp: CameraKeypoints, kp_arrived: float, est: CameraEstimate) -> None:
         """A camera view: the estimate with its own keypoint frame (same seq and capture time); the frame's
-        arrival (wall s) is a sample of the camera's source lag."""
+        arrival (wall s) is a sample of the camera's source lag when the estimate is usable (a searching
+        camera's ``t_lidar`` has no clock offset yet, so its lag would say nothing)."""
         if kp.t == est.t:
-            self.views.add(est.camera_id, self.view_factory(kp, est), source_arrived=kp_arrived)
+            self.views.add(est.camera_id, self.view_factory(kp, est),
+                           source_arrived=kp_arrived if _usable(est) else None)
 
     def tick(self) -> None:
         # forget cameras that left

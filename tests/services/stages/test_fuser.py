@@ -255,7 +255,7 @@ def test_a_camera_whose_frames_come_late_is_waited_for_its_lag_and_fused():
     fused only when the fuser fell behind. The fuser measures the camera's lag from its frames' arrival against
     the LiDAR frames' and waits that much longer: once it has a sample, the LiDAR frames are fused with the
     phone's views bracketing them. The phone has just joined (in its first ``settle_s``, 2 s, of usable
-    estimates): it is waited for its lag, without the matching allowance."""
+    estimates), but its lag is beyond ``wait_s``: it is waited for at once."""
     rng = np.random.default_rng(6)
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
