@@ -13,7 +13,11 @@ uncertainty of its stamps yields ``(t, image, t_sigma_s)``: the phone, stamped t
 
 Clocks: a video file's frames carry its presentation timestamps (0 at the first frame; variable
 frame rates kept); an image folder's frame i is at ``i / fps``; webcams and network streams are
-stamped with the host's wall clock (``time.time()``) when the frame is read.
+stamped with the host's wall clock (``time.time()``) when the frame is read (``host_clock``), and the
+live camera ingestor moves those stamps onto the time base the LiDAR ingestor declares
+(:class:`OnLidarTimeBase`, as it does a phone's): ``t_lidar = t_host - epoch_wall + t0``, so that a webcam
+or an IP camera joins a replayed LiDAR (a scene, a recording, a folder of sweeps), whose clock starts near 0,
+as well as a live one stamped on the host clock (which declares ``(0, 0)``: t stays host time).
 
 Failures: an unreadable video, an empty folder or an unknown spec raises :class:`SourceError` at
 ``open`` with the path and what to check. A webcam or stream that drops (read fails, stream ends)
@@ -133,8 +137,18 @@ def _safe_id(name: str) -> str:
     return out or "cam"
 
 
+def lidar_time(t_host: float, time_base: tuple[float, float] | None) -> float:
+    """A host-clock time (s, ``time.time()``) on the LiDAR's declared time base ``(epoch_wall, t0)``
+    (:func:`services.bus.service.lidar_time_base`): ``t_host - epoch_wall + t0``; ``t_host`` itself while
+    none is declared (None)."""
+    return t_host if time_base is None else t_host - time_base[0] + time_base[1]
+
+
 class CameraSource:
-    """Base class: ``frames()`` iterator of ``(t, image)``, ``status()``, ``stop()``, ``close()``."""
+    """Base class: ``frames()`` iterator of ``(t, image)``, ``status()``, ``stop()``, ``close()``.
+    ``host_clock``: whether its stamps are the host's wall clock (webcams, streams)."""
+
+    host_clock = False
 
     def __init__(self, spec: SourceSpec):
         self.spec = spec
@@ -331,6 +345,8 @@ class StreamSource(CameraSource):
     Timestamps: host wall clock (``time.time()``) when each frame is read, s.
     """
 
+    host_clock = True
+
     def __init__(self, spec: SourceSpec, capture_factory=None):
         super().__init__(spec)
         self._factory = capture_factory or self._default_factory
@@ -407,6 +423,38 @@ class StreamSource(CameraSource):
     def close(self) -> None:
         super().close()
         self._release()
+
+
+class OnLidarTimeBase:
+    """A host-clock source (``host_clock``: a webcam, a stream) with its stamps moved onto the LiDAR's declared
+    time base (:func:`lidar_time`). ``time_base``: a callable returning the LiDAR ingestor's ``(epoch_wall,
+    t0)`` or None while unknown, asked at each frame (a LiDAR that restarts declares a new one).
+    ``status()`` is the source's plus ``clock`` {``source`` "host", ``lidar_time_base`` applied to the latest
+    frame or None}; everything else is the source's."""
+
+    def __init__(self, source: CameraSource, time_base):
+        if not getattr(source, "host_clock", False):
+            raise SourceError(f"camera {source.camera_id}: its stamps are not the host's clock (a {source.spec.kind} "
+                              "source): they cannot be moved onto the LiDAR's time base")
+        self.source, self.time_base = source, time_base
+        self.camera_id = source.camera_id
+        self.applied: tuple[float, float] | None = None  # the time base of the latest frame
+
+    def frames(self) -> Iterator[tuple[float, np.ndarray]]:
+        for t, *rest in self.source.frames():
+            self.applied = self.time_base()
+            yield (lidar_time(t, self.applied), *rest)
+
+    def status(self) -> dict:
+        tb = self.applied
+        return {**self.source.status(), "clock": {"source": "host", "lidar_time_base": None if tb is None else
+                                                  {"epoch_wall": tb[0], "t0": tb[1]}}}
+
+    def stop(self) -> None:
+        self.source.stop()
+
+    def close(self) -> None:
+        self.source.close()
 
 
 class FrameGrabber:
@@ -533,5 +581,5 @@ class LiveCamera:
 
 __all__ = [
     "SourceError", "SourceSpec", "parse_camera_spec", "CameraSource", "VideoFileSource", "ImageFolderSource",
-    "StreamSource", "FrameGrabber", "LiveCamera", "KINDS",
+    "StreamSource", "OnLidarTimeBase", "lidar_time", "FrameGrabber", "LiveCamera", "KINDS",
 ]

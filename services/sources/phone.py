@@ -50,6 +50,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .camera import lidar_time
 from .clock_sync import ClockSync
 
 log = logging.getLogger("freecap.phone")
@@ -456,10 +457,11 @@ class PhoneSource:
         return stamped[0]
 
     def lidar_time(self, t_host: float) -> float:
-        """A host-clock time on the LiDAR's time base (``t_host`` itself while none is declared)."""
+        """A host-clock time on the LiDAR's time base (``t_host`` itself while none is declared;
+        :func:`services.sources.camera.lidar_time`)."""
         tb = self.lidar_time_base() if self.lidar_time_base is not None else None
         self.time_base = tb
-        return t_host if tb is None else t_host - tb[0] + tb[1]
+        return lidar_time(t_host, tb)
 
     def status(self) -> dict:
         st = self.hub.stats()["phones"].get(self.camera_id)

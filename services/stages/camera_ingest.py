@@ -12,12 +12,14 @@ Real cameras: ``--camera SPEC`` (repeatable; ``video:PATH``, ``images:DIR``, ``w
 :class:`LiveCameraIngest` (service ``camera-live``): the 2D pose pipeline (:func:`build_pose_pipeline`: the
 shipped MoveNet by default, no flag and no download; RTMPose with ``--det-model`` and ``--pose-model``)
 and the 2D tracker (:class:`freecap_core.pose2d.CameraPose2D`) on every image, keypoints published with
-the capture time on the camera's own clock. ``phone`` serves the phone page over HTTPS (a self-signed certificate made once in the user's config
+the capture time on the camera's own clock (a webcam's or a stream's: the host's, moved onto the LiDAR's, below). ``phone`` serves the phone page over HTTPS (a self-signed certificate made once in the user's config
 directory, :mod:`services.sources.tls_cert`; ``--ssl-certfile``/``--ssl-keyfile`` override, ``--phone-http``
 serves plain HTTP; ``--phone-port``) and
 every phone that joins becomes a camera (docs/cameras.md), its frames stamped on the host clock through the
 page's clock exchange and moved onto the time base the LiDAR ingestor declares (``lidar_time_base``), so that
-phones join a replayed LiDAR as well as a live one.
+phones join a replayed LiDAR as well as a live one. Webcams and streams, stamped on the host clock when a
+frame is read, are moved onto it the same way (:class:`services.sources.camera.OnLidarTimeBase`); video
+files and image folders keep their own clocks (the matcher's offset search).
 
 Anything else that publishes the same frames and token is a camera too (a phone: ``docs/bus.md``).
 """
@@ -145,6 +147,7 @@ class LiveCameraIngest(Service):
         self.phone_ids: set[str] = set()
         self._lock = threading.Lock()
         self._lidar_tb: tuple[float, float] | None = None  # (epoch_wall, t0) the LiDAR ingestor declares
+        self._watching_lidar_tb = False
 
     # -- helpers
     def _error(self, msg: str) -> None:
@@ -187,7 +190,7 @@ class LiveCameraIngest(Service):
         from freecap_core.errors import FreeCapError
         from freecap_core.pose2d import CameraPose2D
 
-        from ..sources.camera import CameraSource, LiveCamera, SourceError, parse_camera_spec
+        from ..sources.camera import CameraSource, LiveCamera, OnLidarTimeBase, SourceError, parse_camera_spec
 
         a = self.args
         try:
@@ -223,6 +226,9 @@ class LiveCameraIngest(Service):
             except (FreeCapError, OSError) as exc:
                 self._fail(spec.camera_id, spec_text, str(exc))
                 continue
+            if src.host_clock:  # a webcam, a stream: stamped on the host clock, moved onto the LiDAR's time base
+                self._watch_lidar_time_base()
+                src = OnLidarTimeBase(src, lambda: self._lidar_tb)
             self.live[spec.camera_id] = LiveCamera(src, CameraPose2D(spec.camera_id, self.pose), self._publish).start()
             self.log.info("camera %s: %s opened", spec.camera_id, src.status().get("target"))
 
@@ -254,9 +260,14 @@ class LiveCameraIngest(Service):
             self._fail("phone", "phone", f"phone server on port {a.phone_port}: {type(exc).__name__}: {exc}")
 
     def _watch_lidar_time_base(self) -> None:
-        """Keep the LiDAR ingestor's declared time base (its status' ``lidar_time_base``): phones, stamped on
-        the host clock, are moved onto it (:class:`services.sources.phone.PhoneSource`)."""
+        """Keep the LiDAR ingestor's declared time base (its status' ``lidar_time_base``): phones, webcams and
+        streams, stamped on the host clock, are moved onto it (:class:`services.sources.phone.PhoneSource`,
+        :class:`services.sources.camera.OnLidarTimeBase`). Subscribes once."""
         from ..bus.service import decode_status, lidar_time_base
+
+        if self._watching_lidar_tb:
+            return
+        self._watching_lidar_tb = True
 
         def cb(sample):
             with contextlib.suppress(Exception):

@@ -243,3 +243,33 @@ def test_live_camera_video_to_tracked_keypoints(tmp_path):
         assert f.camera_id == "hall" and f.num_detections == 2 and f.image_size == (128, 96)
     ids = [dict(zip((f.boxes[:, 0] > 60).tolist(), f.track_ids.tolist())) for f in published]
     assert all(d == ids[0] for d in ids)  # each person keeps its track over the clip
+
+
+def test_a_host_clock_stream_is_moved_onto_the_lidar_time_base(video):
+    """A webcam or stream is stamped on the host clock; OnLidarTimeBase moves each stamp onto the LiDAR's
+    declared time base (a replay 50 s in, its LiDAR time starting at 3 s): host time while none is declared."""
+    from services.sources.camera import OnLidarTimeBase, lidar_time
+
+    epoch_wall, t0 = time.time() - 50.0, 3.0
+    asked = []
+
+    def time_base():  # declared from the third frame on
+        asked.append(1)
+        return None if len(asked) <= 2 else (epoch_wall, t0)
+
+    captures = [_FlakyCapture(4)]  # 4 frames, then the camera is gone
+    spec = parse_camera_spec("rtsp://cam/x", camera_id="door", max_reconnects=0)
+    src = OnLidarTimeBase(StreamSource(spec, capture_factory=lambda: captures.pop() if captures else None), time_base)
+    assert src.camera_id == "door" and src.status()["clock"] == {"source": "host", "lidar_time_base": None}
+    got = []
+    with pytest.raises(SourceError, match="gave up"):
+        for t, _img in src.frames():
+            got.append((time.time(), t))
+    assert len(got) == 4
+    for k, (after, t) in enumerate(got):
+        host_after = after if k < 2 else lidar_time(after, (epoch_wall, t0))  # the frame was read before
+        assert host_after - 1.0 < t <= host_after, (k, t, host_after)
+    assert src.status()["clock"]["lidar_time_base"] == {"epoch_wall": epoch_wall, "t0": t0}
+    assert src.status()["state"] == "failed"  # the source's own status, the clock added
+    with pytest.raises(SourceError, match="not the host's clock"):  # a video file keeps its own timestamps
+        OnLidarTimeBase(CameraSource.open(f"video:{video}"), lambda: (epoch_wall, t0))

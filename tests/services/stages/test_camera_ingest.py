@@ -120,3 +120,61 @@ def test_replay_merges_cameras_in_lidar_time_so_an_offset_camera_delays_no_other
     frames, offs, _ = ing.open_source(args, want=ing.want)
     lidar_t = [round(f.t + offs.get(f.camera_id, 0.0), 6) for f in frames]
     assert lidar_t == sorted(lidar_t) and len(lidar_t) == 20  # LiDAR-time order across both cameras
+
+
+def test_a_stream_camera_is_stamped_on_the_lidar_time_base(tmp_path):
+    """--camera http://... (an IP camera's stream: here a small video served over HTTP by the test, looped by
+    the source's reconnect): its frames are read on the host clock and published on the time base the LiDAR
+    ingestor declares in its status (a replay 50 s in, LiDAR time from 3 s), as a phone's are; before, they
+    carried host time (1.8e9 s), which the matcher's offset search can never reach from a replayed LiDAR."""
+    import functools
+    import http.server
+    import threading
+
+    import cv2
+    import msgpack
+
+    from services.offline.stand_in_models import make_blob_pose_onnx, make_box_detector_onnx
+
+    det, pose = tmp_path / "det.onnx", tmp_path / "pose.onnx"
+    make_box_detector_onnx(det, input_wh=(640, 640))
+    make_blob_pose_onnx(pose, input_wh=(192, 256))
+    wr = cv2.VideoWriter(str(tmp_path / "cam.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (640, 480))
+    for _ in range(10):
+        img = np.zeros((480, 640, 3), np.uint8)
+        img[120:360, 200:320, 1] = 230
+        wr.write(img)
+    wr.release()
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(tmp_path))
+    handler.log_message = lambda *a: None
+    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    epoch_wall, t0 = time.time() - 50.0, 3.0
+    declared = msgpack.packb({"service": "lidar-ingest", "lidar_time_base": {"epoch_wall": epoch_wall, "t0": t0}})
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    col = lk.Collector(s, keys.camera_keypoints("default", "ipcam"))
+    p = None
+    try:
+        p = lk.Proc(["camera-ingest", "--hub", hub, "--camera", f"ipcam=http://127.0.0.1:{httpd.server_address[1]}/"
+                     "cam.avi", "--detector", str(det), "--pose-model", str(pose)], name="cam-stream", logdir=tmp_path)
+
+        def on_base():  # the LiDAR ingestor's status, every half second as the real one publishes it
+            s.put(keys.status("default", "lidar-ingest", "1-test"), declared)
+            return sum(1 for f in col.frames() if f.t < 1e6) >= 3
+        lk.wait_for(on_base, 60, every=0.5, what="three stream frames on the LiDAR's time base")
+        items = list(col.items)
+        first = next(k for k, (_, f, _) in enumerate(items) if f.t < 1e6)
+        assert all(f.t < 1e6 for _, f, _ in items[first:])  # once declared, every frame is on it
+        assert all(f.t > 1e9 for _, f, _ in items[:first])  # before: host time
+        for _, f, wall in items[first:]:  # read before it was published: up to the pose model's time earlier
+            assert wall - epoch_wall + t0 - 5.0 < f.t <= wall - epoch_wall + t0, (f.t, wall - epoch_wall + t0)
+        st = lk.latest_status(s, "default", "camera-live")
+        assert st["cameras"]["ipcam"]["clock"] == {"source": "host",
+                                                   "lidar_time_base": {"epoch_wall": epoch_wall, "t0": t0}}
+    finally:
+        if p is not None:
+            p.stop()
+        httpd.shutdown()
+        httpd.server_close()
+        s.close()
