@@ -150,12 +150,6 @@ def test_the_frame_code_stand_in_gives_the_scene_people_through_the_shipped_pipe
 
 @pytest.mark.slow
 @pytest.mark.skipif(CHROMIUM is None, reason=SKIP_REASON)
-# Known failure, not hidden: both phones are matched within their first 5-17 frames with the right clock offsets,
-# but the fuser can leave a matched phone unfused for minutes (a clean-clone run at idle, 2026-12-21: phone-1
-# matched from frame 5, first fused after 251 s; phone-2 after 38 s; a CI run timed out waiting). Until the cause
-# is found the test runs and reports, but does not fail the slow set.
-@pytest.mark.xfail(reason="a matched phone can wait minutes to be fused by the live fuser (cause under investigation)",
-                   strict=False)
 def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(tmp_path):
 
     frames, focal_px = _camera_frames()
