@@ -23,8 +23,11 @@ the live fuser service; it knows no transport and no clock of its own.
   ``since`` as its arrival: the LiDAR's arrival baseline is ``b = min(since - t)`` over its last
   ``LIDAR_BASELINE_FRAMES`` frames (the earliest a LiDAR frame arrives after its instant), a view's
   lag ``source_arrived - t_lidar - b`` (how much later than its instant's LiDAR frame the camera frame came,
-  before any matching), and a camera's lag the ``lag_quantile`` of its last ``lag_history`` lags, clipped to
-  ``[0, max_lag_s]``. A LiDAR frame then waits for camera ``c`` until ``since + lag(c) + max_wait_s``;
+  before any matching), and a camera's lag the ``lag_quantile`` (0.1) of its last ``lag_history`` lags, clipped
+  to ``[0, max_lag_s]``: the floor of its delay, what its path always takes, not its jitter (which
+  ``max_wait_s`` budgets, as for any camera: a camera that is on time by design but late now and then under
+  load keeps lag ~0 and its latency budget, instead of holding every frame for its worst frames). A LiDAR
+  frame then waits for camera ``c`` until ``since + lag(c) + max_wait_s``;
   for a camera in ``lag_only`` (the live fuser's settling cameras, whose matching is known to be slow)
   until ``since + lag(c)``. A camera whose frames come on time has lag 0: its wait is ``max_wait_s`` as
   before. The lag counts the source's delay, not the matcher's (which ``max_wait_s`` is for), so a busy
@@ -87,7 +90,7 @@ class ViewSelector:
     """
 
     def __init__(self, *, history: int, max_wait_s: float, max_dt_s: float = math.inf, tolerance_s: float = 0.0,
-                 max_lag_s: float = 0.0, lag_history: int = 32, lag_quantile: float = 0.9):
+                 max_lag_s: float = 0.0, lag_history: int = 32, lag_quantile: float = 0.1):
         if history < 1:
             raise ValueError(f"ViewSelector: history must be >= 1, got {history}")
         if not max_lag_s >= 0.0:

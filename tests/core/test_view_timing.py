@@ -158,14 +158,20 @@ def test_a_late_camera_is_waited_for_its_measured_lag_on_top_of_the_wait():
     assert list(old.pop_ready(now=2.07)) == ["A"]
 
 
-def test_the_lag_is_a_high_quantile_of_the_latest_lags_clipped_to_its_bounds():
-    sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=0.5, lag_history=4, lag_quantile=0.9)
+def test_the_lag_is_the_floor_of_the_latest_lags_clipped_to_its_bounds():
+    """The lag is a low quantile (the floor: what the camera's path always takes), so a camera on time by design
+    that is held up now and then keeps lag 0 and its ``max_wait_s`` budget."""
+    sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=0.5, lag_history=4, lag_quantile=0.1)
     _late_camera(sel, 0.2, n=10)
     assert sel.lag("phone-1") == pytest.approx(0.2)
-    _late_camera(sel, 0.9, n=1)  # one frame held up: the quantile of 4 moves, clipped at max_lag_s
-    assert sel.lag("phone-1") == pytest.approx(0.5)
-    _late_camera(sel, 0.2, n=4)  # forgotten after lag_history views
+    _late_camera(sel, 0.9, n=2)  # two frames held up: the floor stays
     assert sel.lag("phone-1") == pytest.approx(0.2)
+    _late_camera(sel, 0.9, n=2)  # every frame of the last 4 that late: clipped at max_lag_s
+    assert sel.lag("phone-1") == pytest.approx(0.5)
+    on_time = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=1.5)
+    for k in range(32):  # a synthetic camera on a loaded machine: on time, every fourth frame 0.2 s late
+        _late_camera(on_time, 0.2 if k % 4 == 3 else -0.01, n=1)
+    assert on_time.lag("phone-1") == 0.0
     _late_camera(sel, -0.3, n=4)  # views that come before their LiDAR frame: no lag
     assert sel.lag("phone-1") == 0.0
     sel.drop_camera("phone-1")
