@@ -109,6 +109,7 @@ class ViewSelector:
         self._pending: deque = deque()  # (frame, t, since)
         self._lidar_delay: deque = deque(maxlen=LIDAR_BASELINE_FRAMES)  # since - t of the latest LiDAR frames
         self._lags: dict[str, deque] = {}  # camera -> its latest source lags, s
+        self._lag: dict[str, float] = {}  # camera -> its lag (``lag``), updated with each sample
 
     # ------------------------------------------------------------------ camera views
     def add(self, camera_id: str, view, *, source_arrived: float | None = None) -> None:
@@ -122,20 +123,21 @@ class ViewSelector:
         if source_arrived is not None and self.max_lag_s > 0 and self._lidar_delay:
             lag = float(source_arrived) - float(view.estimate.t_lidar) - min(self._lidar_delay)
             if math.isfinite(lag):
-                self._lags.setdefault(camera_id, deque(maxlen=self.lag_history)).append(lag)
+                lags = self._lags.setdefault(camera_id, deque(maxlen=self.lag_history))
+                lags.append(lag)
+                q = float(np.quantile(np.asarray(lags), self.lag_quantile))
+                self._lag[camera_id] = min(max(q, 0.0), self.max_lag_s)
 
     def lag(self, camera_id: str) -> float:
         """The camera's source lag, s: the ``lag_quantile`` of its latest lags clipped to ``[0, max_lag_s]``;
         0 without samples."""
-        lags = self._lags.get(camera_id)
-        if not lags:
-            return 0.0
-        return float(min(max(np.quantile(np.asarray(lags), self.lag_quantile), 0.0), self.max_lag_s))
+        return self._lag.get(camera_id, 0.0)
 
     def drop_camera(self, camera_id: str) -> None:
         """Forget a camera (it left): it is no longer waited for and contributes no views."""
         self._views.pop(camera_id, None)
         self._lags.pop(camera_id, None)
+        self._lag.pop(camera_id, None)
 
     def cameras(self) -> list[str]:
         """Cameras with views, in the order they were first seen."""
