@@ -21,6 +21,21 @@ It is a (3n x 3n) linear system per joint. A well-observed joint (4-5 cm) is lef
 it is (at 10 Hz, sigma_a dt^2 = 0.3 m); a joint with weak evidence in its frame is carried
 by its neighbours in time on both sides. The window's past frames enter with their evidence,
 not their smoothed values (a sliding-window approximation of a fixed-lag Kalman smoother).
+
+**A robust acceleration prior per joint** (``joint_accel_scale_mps2``). People's joints accelerate little
+most of the time and a lot now and then: on the synthetic train motions a wrist's acceleration is 4.8 m/s^2
+RMS per axis, its 99.9th percentile 70 m/s^2. The single Gaussian sigma_a = 30 m/s^2 fits neither: it is
+far too loose for the usual frame (an occluded wrist read 0.5 m off, 0.3 m of acceleration-room away,
+goes through) and too tight for the rare kick. So each inner frame's acceleration also pays a Cauchy
+(Lorentzian) cost with the joint's own scale s_j (m/s^2 per axis, :func:`fit_joint_accel_scale`)::
+
+    3 log(1 + |a_k|^2 / (3 s_j^2))
+
+about the Gaussian |a_k|^2 / s_j^2 for small accelerations, a log cost for large ones, so a fast swing that
+the evidence sees well is followed while a weakly seen joint is held to the smooth path. The sigma_a
+Gaussian stays (the prior is never looser than before). It is minimised by iteratively reweighted least
+squares from the Gaussian-only solution (``robust_iterations`` reweightings, counted, never timed): per
+inner frame the quadratic weight 1 / sigma_a^2 + w_k / s_j^2, w_k = 1 / (1 + |a_k|^2 / (3 s_j^2)).
 """
 
 from __future__ import annotations
@@ -34,6 +49,14 @@ from .errors import FrameError
 from .frames import FusedPersons
 from .fusion_lidar_noise import STAND_IN_NOISE_CORRELATION_TIME_S
 from .skeleton import NUM_JOINTS
+
+#: Each SMPL joint's acceleration scale (m/s^2 per axis, RMS) on the synthetic motion library, at the LiDAR's
+#: 10 Hz: :func:`fit_joint_accel_scale` on 12 scenes of the wide distribution's **train** split (``freecap bench
+#: accuracy --fit-joint-accel 12``; never on the scored presets or the validation split). Real motion needs its
+#: own fit (it is a property of the motions, like the hinge ranges).
+SYNTHETIC_JOINT_ACCEL_SCALE_MPS2: tuple[float, ...] = (
+    2.28, 2.28, 2.28, 2.28, 2.87, 2.87, 2.36, 4.8, 4.8, 2.42, 5.22, 5.22,  # pelvis .. feet
+    2.64, 2.57, 2.57, 2.77, 2.63, 2.63, 4.92, 4.92, 8.4, 8.4, 9.94, 9.94)  # neck .. hands
 
 
 @dataclass(frozen=True)
@@ -68,12 +91,41 @@ def sqrt_cov(cov: np.ndarray) -> np.ndarray:
     return (V * np.sqrt(np.maximum(w, 0.0))[..., None, :]) @ np.swapaxes(V, -1, -2)
 
 
+def fit_joint_accel_scale(joints: np.ndarray, dt: float) -> tuple[float, ...]:
+    """Each joint's acceleration scale (24,) m/s^2: the RMS per axis of the finite-difference accelerations
+    of true skeletons ``joints`` (F, P, 24, 3) metres sampled every ``dt`` s (the LiDAR period the smoother
+    runs at), left and right pooled; person-frames with a NaN anywhere in the three samples are left out.
+    A property of the motions, as the hinge ranges are: fit it on a training split, never on scored scenes.
+
+    >>> t = np.arange(50)[:, None, None, None] * 0.1
+    >>> J = np.zeros((50, 1, 24, 3)); J[..., 0] = 0.5 * 2.0 * t[..., 0] ** 2   # 2 m/s^2 along x everywhere
+    >>> fit_joint_accel_scale(J, 0.1)[0]                                      # RMS over the 3 axes, 2 / sqrt(3)
+    1.15
+    """
+    from .skeleton import SMPL_MIRROR
+
+    G = np.asarray(joints, float)
+    if G.ndim != 4 or G.shape[2:] != (NUM_JOINTS, 3) or len(G) < 3 or not dt > 0:
+        raise FrameError(f"fit_joint_accel_scale: joints (F >= 3, P, 24, 3) and dt > 0, got {G.shape}, {dt}")
+    a = (G[2:] - 2.0 * G[1:-1] + G[:-2]) / dt**2  # (F-2, P, 24, 3)
+    a = a.reshape(-1, NUM_JOINTS, 3)
+    a = a[np.all(np.isfinite(a), axis=(1, 2))]
+    if len(a) == 0:
+        raise FrameError("fit_joint_accel_scale: no person-frame with three finite samples")
+    ms = np.mean(a * a, axis=(0, 2))  # (24,) mean square per axis
+    ms = 0.5 * (ms + ms[SMPL_MIRROR])
+    return tuple(round(float(v), 2) for v in np.sqrt(ms))
+
+
 def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma: float,
-                  noise_correlation_time_s: float = 0.0, cov_sqrt: np.ndarray | None = None) -> np.ndarray:
+                  noise_correlation_time_s: float = 0.0, cov_sqrt: np.ndarray | None = None,
+                  accel_scale: np.ndarray | None = None, robust_iterations: int = 3) -> np.ndarray:
     """The smoothed joints (n, J, 3) of a window: samples at ``times`` (n,) s, measurements z (n, J, 3)
     with covariances cov (n, J, 3, 3), acceleration std ``accel_sigma`` (m/s^2), the measurements' errors
     correlated between samples by ``exp(-|t_k - t_l| / noise_correlation_time_s)`` (0: independent);
-    cov_sqrt: :func:`sqrt_cov` of cov, when already known; see the module doc.
+    cov_sqrt: :func:`sqrt_cov` of cov, when already known; accel_scale (J,) m/s^2: each joint's robust
+    (Cauchy) acceleration scale, minimised by ``robust_iterations`` reweightings (None: the Gaussian
+    alone); see the module doc.
 
     >>> t = np.arange(5) * 0.1
     >>> z = np.zeros((5, 1, 3)); z[2, 0, 0] = 1.0            # one frame 1 m off, weak evidence there
@@ -85,7 +137,6 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
     if n < 3:
         return np.array(z, float)
     D = second_difference_matrix(times)
-    M = (D.T @ D) / accel_sigma**2  # (n, n), the same for each axis
     if noise_correlation_time_s > 0:
         # the window's measurement covariance S_kl = corr_kl cov_k^1/2 cov_l^1/2 per joint
         t = np.asarray(times, float)
@@ -98,10 +149,25 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
         ks = np.arange(n)
         S[:, ks, :, ks, :] = cov  # the advanced indices come first: (n, J, 3, 3) diagonal blocks
         S = S.reshape(J, 3 * n, 3 * n)
-    # minimise (y - z)^T S^-1 (y - z) + y^T M y: (S^-1 + M) y = S^-1 z, i.e. (I + S M) y = z (no inverse)
-    A = np.eye(3 * n)[None] + S @ np.kron(M, np.eye(3))[None]
-    y = np.linalg.solve(A, np.transpose(z, (1, 0, 2)).reshape(J, 3 * n, 1))[..., 0]
-    return y.reshape(J, n, 3).transpose(1, 0, 2)
+    zz = np.transpose(z, (1, 0, 2)).reshape(J, 3 * n, 1)
+    eye = np.eye(3 * n)[None]
+
+    def solve(weight):
+        """minimise (y - z)^T S^-1 (y - z) + sum_k weight_k |a_k(y)|^2 (weight (J, n-2) s^4/m^2):
+        (S^-1 + M) y = S^-1 z, i.e. (I + S M) y = z (no inverse); M (J, n, n) the same for each axis."""
+        M = np.einsum("kn,jk,km->jnm", D, weight, D)
+        Mk = (M[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]).reshape(J, 3 * n, 3 * n)
+        return np.linalg.solve(eye + S @ Mk, zz)[..., 0].reshape(J, n, 3)
+
+    gauss = np.full((J, n - 2), 1.0 / accel_sigma**2)
+    y = solve(gauss)
+    if accel_scale is not None:
+        s2 = 3.0 * np.broadcast_to(np.asarray(accel_scale, float), (J,))[:, None] ** 2  # (J, 1): 3 s_j^2
+        for _ in range(int(robust_iterations)):
+            a = np.einsum("kn,jna->jka", D, y)  # (J, n-2, 3) m/s^2
+            w = 1.0 / (1.0 + np.sum(a * a, -1) / s2)
+            y = solve(gauss + 3.0 * w / s2)
+    return y.transpose(1, 0, 2)
 
 
 class FixedLagSmoother:
@@ -112,12 +178,17 @@ class FixedLagSmoother:
     std of the motion prior (m/s^2); max_gap_s: a track unseen longer than this starts a new window;
     noise_correlation_time_s: the evidence's errors correlate between frames as ``exp(-dt / this)``
     (the LiDAR pose model's, measured: :func:`freecap_core.fusion_lidar_noise.fit_noise_correlation_time`;
-    the default is the synthetic stand-in's; 0: independent).
+    the default is the synthetic stand-in's; 0: independent); joint_accel_scale_mps2 (24,): each joint's
+    robust acceleration scale (m/s^2 per axis, :func:`fit_joint_accel_scale`; the default is the synthetic
+    train motions'; None: the Gaussian sigma_a alone, as before), minimised by ``robust_iterations``
+    reweightings (module doc).
     :meth:`push` returns the frames released (in order), :meth:`flush` the rest at the end.
     """
 
     def __init__(self, lag_frames: int = 2, history_frames: int = 2, accel_sigma_mps2: float = 30.0,
-                 max_gap_s: float = 0.5, noise_correlation_time_s: float = STAND_IN_NOISE_CORRELATION_TIME_S):
+                 max_gap_s: float = 0.5, noise_correlation_time_s: float = STAND_IN_NOISE_CORRELATION_TIME_S,
+                 joint_accel_scale_mps2: tuple[float, ...] | None = SYNTHETIC_JOINT_ACCEL_SCALE_MPS2,
+                 robust_iterations: int = 3):
         if lag_frames < 1 or history_frames < 0:
             raise FrameError(f"FixedLagSmoother: lag_frames >= 1 and history_frames >= 0, got {lag_frames}, "
                              f"{history_frames}")
@@ -128,6 +199,16 @@ class FixedLagSmoother:
         self.accel_sigma_mps2 = float(accel_sigma_mps2)
         self.max_gap_s = float(max_gap_s)
         self.noise_correlation_time_s = float(noise_correlation_time_s)
+        if joint_accel_scale_mps2 is not None:
+            scale = np.asarray(joint_accel_scale_mps2, float)
+            if scale.shape != (NUM_JOINTS,) or not np.all(np.isfinite(scale) & (scale > 0)):
+                raise FrameError(f"FixedLagSmoother: joint_accel_scale_mps2 must be {NUM_JOINTS} values > 0 m/s^2")
+            self.joint_accel_scale_mps2 = scale
+        else:
+            self.joint_accel_scale_mps2 = None
+        if robust_iterations < 0:
+            raise FrameError(f"FixedLagSmoother: robust_iterations >= 0, got {robust_iterations}")
+        self.robust_iterations = int(robust_iterations)
         self._pending: deque = deque()  # (FusedPersons, FrameEvidence) not yet released
         self._history: deque = deque(maxlen=max(self.history_frames, 1))  # released (FusedPersons, FrameEvidence)
         self.frames_smoothed = 0  # person-frames that had a window of >= 3 frames
@@ -161,8 +242,10 @@ class FixedLagSmoother:
                 groups.setdefault((tuple(times), m), []).append((k, np.stack(z), np.stack(cov), np.stack(sq)))
         for (times, m), members in groups.items():
             z, cov, sq = (np.concatenate([g[i] for g in members], axis=1) for i in (1, 2, 3))  # (n, G * 24, ...)
+            scale = None if self.joint_accel_scale_mps2 is None else np.tile(self.joint_accel_scale_mps2, len(members))
             y = smooth_window(np.array(times), z, cov, self.accel_sigma_mps2, self.noise_correlation_time_s,
-                              cov_sqrt=sq)[m].reshape(len(members), NUM_JOINTS, 3)
+                              cov_sqrt=sq, accel_scale=scale, robust_iterations=self.robust_iterations
+                              )[m].reshape(len(members), NUM_JOINTS, 3)
             for (k, *_), yk in zip(members, y):
                 if np.all(np.isfinite(yk)):
                     joints[k] = yk
@@ -193,4 +276,5 @@ class FixedLagSmoother:
         return times, z, cov, sq, m
 
 
-__all__ = ["FixedLagSmoother", "FrameEvidence", "smooth_window", "second_difference_matrix", "sqrt_cov"]
+__all__ = ["FixedLagSmoother", "FrameEvidence", "smooth_window", "second_difference_matrix", "sqrt_cov",
+           "fit_joint_accel_scale", "SYNTHETIC_JOINT_ACCEL_SCALE_MPS2"]

@@ -71,6 +71,10 @@ def register(sub) -> None:
     p.add_argument("--fit-hinge-limits", type=int, default=None, metavar="N",
                    help="instead: fit the synthetic motions' hinge bend ranges (knee, elbow, ankle, wrist) on N "
                         "scenes of the wide distribution's train split and print them as JSON")
+    p.add_argument("--fit-joint-accel", type=int, default=None, metavar="N",
+                   help="instead: fit the synthetic motions' per-joint acceleration scale (the smoother's robust "
+                        "motion prior, m/s^2 per axis at the LiDAR rate) on N scenes of the wide distribution's train "
+                        "split and print it as JSON")
     p.set_defaults(func=run)
 
 
@@ -84,6 +88,26 @@ def fit_stand_in_hinges(n_scenes: int, seconds: float, seed0: int = 0):
     joints = [build_scene(wide_scene_config(seed, "train"), seed=seed, seconds=seconds).ground_truth.joints
               for seed in range(seed0, seed0 + n_scenes)]
     return fit_hinge_limits(np.concatenate([j.reshape(-1, 24, 3) for j in joints]))
+
+
+def fit_stand_in_joint_accel(n_scenes: int, seconds: float, seed0: int = 0):
+    """The synthetic motions' per-joint acceleration scale (:func:`freecap_core.fusion_smoother.fit_joint_accel_scale`)
+    on ``n_scenes`` train-split scenes of the wide distribution (seeds seed0..), every true skeleton at the LiDAR rate."""
+    from freecap_core.fusion_smoother import fit_joint_accel_scale
+    from freecap_core.synthetic import build_scene
+    from freecap_core.synthetic.wide import wide_scene_config
+
+    gts = [build_scene(wide_scene_config(seed, "train"), seed=seed, seconds=seconds).ground_truth
+           for seed in range(seed0, seed0 + n_scenes)]
+    if len({g.lidar_hz for g in gts}) != 1:
+        raise ValueError("fit_stand_in_joint_accel: the scenes' LiDAR rates differ")
+    P = max(g.joints.shape[1] for g in gts)
+    pad = [np.concatenate([g.joints, np.full(g.joints.shape[:1] + (P - g.joints.shape[1], 24, 3), np.nan)], axis=1)
+           for g in gts]
+    # one (F, P, 24, 3) stack with a NaN frame between scenes, so that no acceleration spans two scenes
+    sep = np.full((1, P, 24, 3), np.nan)
+    joints = np.concatenate([x for j in pad for x in (j, sep)])
+    return fit_joint_accel_scale(joints, 1.0 / gts[0].lidar_hz)
 
 
 def fit_stand_in_noise(n_scenes: int, seconds: float, seed0: int = 0):
@@ -300,6 +324,10 @@ def run(args) -> int:
     if args.fit_hinge_limits is not None:
         limits = fit_stand_in_hinges(args.fit_hinge_limits, args.seconds or DEFAULT_SECONDS)
         print(json.dumps({"split": "wide train", "scenes": args.fit_hinge_limits, "hinge_limits_deg": limits}))
+        return 0
+    if args.fit_joint_accel is not None:
+        scale = fit_stand_in_joint_accel(args.fit_joint_accel, args.seconds or DEFAULT_SECONDS)
+        print(json.dumps({"split": "wide train", "scenes": args.fit_joint_accel, "joint_accel_scale_mps2": scale}))
         return 0
     if args.fit_lidar_noise is not None:
         table, factor, tau = fit_stand_in_noise(args.fit_lidar_noise, args.seconds or DEFAULT_SECONDS)
