@@ -133,3 +133,72 @@ def test_a_knee_dropped_for_20_frames_stays_near_the_truth():
     assert len(err_knee) == len(dropped)
     assert max(err_knee) < 0.15, max(err_knee)
     assert max(err_ankle) < 0.25, max(err_ankle)
+
+
+def _smooth_track(z, sig, **smoother_kw):
+    """Push one person's joint-0 track z (F, 3) m with per-frame evidence std sig (F,) m through a
+    FixedLagSmoother (lag 2) and return the released joint-0 positions (F, 3)."""
+    sm = FixedLagSmoother(lag_frames=2, history_frames=2, **smoother_kw)
+    out = []
+    for f in range(len(z)):
+        cov = np.tile(np.eye(3) * sig[f] ** 2, (1, 24, 1, 1))
+        out += sm.push(fused_frame(f, z[f]), FrameEvidence(np.tile(z[f], (1, 24, 1)), cov))
+    out += sm.flush()
+    return np.array([fr.joints[0, SMPL_JOINT_INDEX["left_wrist"]] for fr in out])
+
+
+def test_robust_accel_prior_holds_an_occluded_drift_and_follows_a_seen_fast_swing():
+    """An idle wrist read 0.5 m off for three occluded frames (the stand-in's correlated error: a drift
+    and back) is held near its slow true path; a wrist that the evidence sees moving 1 m in a frame
+    (a punch: 100 m/s^2) is followed. Over 10 seeded draws of the seen frames' noise."""
+    F = 24
+    t = np.arange(F) / HZ
+    slow = np.stack([0.3 + 0.05 * np.sin(np.pi * t), 0.2 + 0.0 * t, 1.0 + 0.03 * np.cos(np.pi * t)], -1)
+    punch = slow.copy()
+    punch[12:, 0] += 1.0  # a 1 m step between frames 11 and 12, seen
+    sig = np.full(F, 0.045)
+    sig[[10, 11, 12]] = 0.2  # occluded frames of the drifting track
+    drift = np.zeros((F, 3))
+    drift[[10, 11, 12]] = [[0.25, 0.25, 0.0], [0.4, 0.3, 0.0], [0.3, 0.2, -0.1]]  # 0.35-0.5 m off, together
+    held, held_old, fast, fast_old = [], [], [], []
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        z = slow + drift + rng.normal(0, 0.045, (F, 3))
+        for kw, acc in (({}, held), ({"joint_accel_scale_mps2": None}, held_old)):
+            acc.append(np.linalg.norm(_smooth_track(z, sig, **kw) - slow, axis=-1)[[10, 11, 12]].max())
+        zp = punch + rng.normal(0, 0.045, (F, 3))
+        for kw, acc in (({}, fast), ({"joint_accel_scale_mps2": None}, fast_old)):
+            acc.append(np.linalg.norm(_smooth_track(zp, np.full(F, 0.045), **kw) - punch, axis=-1)[[11, 12]].max())
+    raw = np.linalg.norm(drift, axis=-1).max()
+    assert raw > 0.49
+    # the robust per-joint prior (the wrist's 8.4 m/s^2 scale): measured 0.12-0.20 m at worst over the
+    # draws, against 0.35-0.46 with the 30 m/s^2 Gaussian alone (the old smoother)
+    assert max(held) < 0.25, held
+    assert np.mean(held) < np.mean(held_old) - 0.15, (held, held_old)
+    # the seen 1 m step passes (its acceleration is 20 of the wrist's scales): at the step's two frames as
+    # close as the old smoother (measured within +6 mm of it; the seen noise, 4.5 cm per axis, sets both:
+    # 0.05-0.15 m)
+    assert np.mean(fast) < 0.15 and max(np.subtract(fast, fast_old)) < 0.02, (fast, fast_old)
+
+
+def test_fit_joint_accel_scale_recovers_known_accelerations_and_refuses_bad_input():
+    """Joints moving at a constant 3 m/s^2 along one axis, the left side twice as fast as the right:
+    each side's RMS per axis is pooled with its mirror; NaN person-frames are left out."""
+    from freecap_core.fusion_smoother import fit_joint_accel_scale
+    from freecap_core.skeleton import SMPL_MIRROR
+
+    t = np.arange(30) * 0.1
+    J = np.zeros((30, 2, 24, 3))
+    acc = np.where(np.arange(24) == SMPL_JOINT_INDEX["left_wrist"], 6.0, 3.0)
+    J[..., 1] = 0.5 * acc[None, None, :] * t[:, None, None] ** 2
+    J[5, 1] = np.nan  # a missing person-frame
+    scale = np.array(fit_joint_accel_scale(J, 0.1))
+    lw, rw = SMPL_JOINT_INDEX["left_wrist"], SMPL_JOINT_INDEX["right_wrist"]
+    assert SMPL_MIRROR[lw] == rw
+    expect = np.sqrt((36.0 + 9.0) / 2 / 3)  # pooled mean square of 6 and 3 m/s^2 on one of 3 axes
+    assert abs(scale[lw] - expect) < 0.01 and abs(scale[rw] - expect) < 0.01
+    assert abs(scale[0] - 3.0 / np.sqrt(3)) < 0.01
+    with pytest.raises(FrameError):
+        fit_joint_accel_scale(J[:2], 0.1)
+    with pytest.raises(FrameError):
+        FixedLagSmoother(joint_accel_scale_mps2=(1.0,) * 23)
