@@ -151,13 +151,15 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
         S = S.reshape(J, 3 * n, 3 * n)
     zz = np.transpose(z, (1, 0, 2)).reshape(J, 3 * n, 1)
     eye = np.eye(3 * n)[None]
+    DK = np.kron(D, np.eye(3))  # (3(n-2), 3n): the acceleration operator on the stacked (frame, axis) vector
+    SD = (S.reshape(J * 3 * n, 3 * n) @ DK.T).reshape(J, 3 * n, 3 * (n - 2))  # S D^T, once: one matrix product
 
     def solve(weight):
         """minimise (y - z)^T S^-1 (y - z) + sum_k weight_k |a_k(y)|^2 (weight (J, n-2) s^4/m^2):
-        (S^-1 + M) y = S^-1 z, i.e. (I + S M) y = z (no inverse); M (J, n, n) the same for each axis."""
-        M = np.einsum("kn,jk,km->jnm", D, weight, D)
-        Mk = (M[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]).reshape(J, 3 * n, 3 * n)
-        return np.linalg.solve(eye + S @ Mk, zz)[..., 0].reshape(J, n, 3)
+        (S^-1 + M) y = S^-1 z, i.e. (I + S M) y = z (no inverse), M = D^T diag(weight) D per axis, so
+        S M = (S D^T) diag(weight) D."""
+        SM = ((SD * np.repeat(weight, 3, axis=1)[:, None, :]).reshape(J * 3 * n, 3 * (n - 2)) @ DK)
+        return np.linalg.solve(eye + SM.reshape(J, 3 * n, 3 * n), zz)[..., 0].reshape(J, n, 3)
 
     gauss = np.full((J, n - 2), 1.0 / accel_sigma**2)
     y = solve(gauss)
