@@ -150,16 +150,17 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
         S[:, ks, :, ks, :] = cov  # the advanced indices come first: (n, J, 3, 3) diagonal blocks
         S = S.reshape(J, 3 * n, 3 * n)
     zz = np.transpose(z, (1, 0, 2)).reshape(J, 3 * n, 1)
-    eye = np.eye(3 * n)[None]
     DK = np.kron(D, np.eye(3))  # (3(n-2), 3n): the acceleration operator on the stacked (frame, axis) vector
-    SD = (S.reshape(J * 3 * n, 3 * n) @ DK.T).reshape(J, 3 * n, 3 * (n - 2))  # S D^T, once: one matrix product
+    SD = (S.reshape(J * 3 * n, 3 * n) @ DK.T).reshape(J, 3 * n, 3 * (n - 2))  # S D^T, once per window
+    DSD = DK[None] @ SD  # (J, 3(n-2), 3(n-2)): D S D^T
+    Dz = DK[None] @ zz  # the evidence's accelerations
 
     def solve(weight):
-        """minimise (y - z)^T S^-1 (y - z) + sum_k weight_k |a_k(y)|^2 (weight (J, n-2) s^4/m^2):
-        (S^-1 + M) y = S^-1 z, i.e. (I + S M) y = z (no inverse), M = D^T diag(weight) D per axis, so
-        S M = (S D^T) diag(weight) D."""
-        SM = ((SD * np.repeat(weight, 3, axis=1)[:, None, :]).reshape(J * 3 * n, 3 * (n - 2)) @ DK)
-        return np.linalg.solve(eye + SM.reshape(J, 3 * n, 3 * n), zz)[..., 0].reshape(J, n, 3)
+        """minimise (y - z)^T S^-1 (y - z) + sum_k weight_k |a_k(y)|^2 (weight (J, n-2) s^4/m^2, > 0):
+        (S^-1 + D^T W D) y = S^-1 z, solved in the accelerations' space (Woodbury, no inverse of S):
+        y = z - S D^T (W^-1 + D S D^T)^-1 D z, a 3(n-2) system instead of 3n."""
+        A = DSD + np.einsum("ja,ab->jab", 1.0 / np.repeat(weight, 3, axis=1), np.eye(3 * (n - 2)))
+        return (zz - SD @ np.linalg.solve(A, Dz))[..., 0].reshape(J, n, 3)
 
     gauss = np.full((J, n - 2), 1.0 / accel_sigma**2)
     y = solve(gauss)
