@@ -17,14 +17,14 @@ z_k, Sigma_k: frame k's own evidence (:class:`FrameEvidence`: the fused joint wi
 temporal prior taken out, and its covariance from the fusion objective's Gauss-Newton matrix;
 LiDAR, cameras, links, posed-template prior, hinges); a_k the finite-difference acceleration
 (m/s^2) at the inner frames, ``sigma_a = accel_sigma_mps2`` (the fuser's own motion prior).
-It is a (3n x 3n) linear system per joint. A well-observed joint (4-5 cm) is left nearly where
-it is (at 10 Hz, sigma_a dt^2 = 0.3 m); a joint with weak evidence in its frame is carried
+It is a linear system per joint, solved in the accelerations' space (3(n-2) unknowns, Woodbury). A
+well-observed joint (4-5 cm) is left nearly where it is (at 10 Hz, sigma_a dt^2 = 0.3 m); a joint with weak evidence in its frame is carried
 by its neighbours in time on both sides. The window's past frames enter with their evidence,
 not their smoothed values (a sliding-window approximation of a fixed-lag Kalman smoother).
 
 **A robust acceleration prior per joint** (``joint_accel_scale_mps2``). People's joints accelerate little
-most of the time and a lot now and then: on the synthetic train motions a wrist's acceleration is 4.8 m/s^2
-RMS per axis, its 99.9th percentile 70 m/s^2. The single Gaussian sigma_a = 30 m/s^2 fits neither: it is
+most of the time and a lot now and then: on the synthetic train motions a wrist's acceleration is 8.4 m/s^2
+RMS per axis, its 99.9th percentile about 70 m/s^2. The single Gaussian sigma_a = 30 m/s^2 fits neither: it is
 far too loose for the usual frame (an occluded wrist read 0.5 m off, 0.3 m of acceleration-room away,
 goes through) and too tight for the rare kick. So each inner frame's acceleration also pays a Cauchy
 (Lorentzian) cost with the joint's own scale s_j (m/s^2 per axis, :func:`fit_joint_accel_scale`)::
