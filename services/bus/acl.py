@@ -11,8 +11,8 @@ everything by default and allows, per role, only the keys below (``P`` = ``freec
 | ``matcher`` | ``P/camera/*/estimate`` | LiDAR persons, camera keypoints | — |
 | ``fuser`` | ``P/fused/joints`` | LiDAR persons, camera keypoints and estimates | — |
 | ``fuser`` (shards) | | | ``alive/shard/fuser-*/*`` |
-| ``solver`` | ``P/results/smpl`` (the only role that may), ``P/shards/smpl`` | ``P/fused/joints``, LiDAR persons and ``P/shards/smpl`` (the merger) | ``alive/shard/solver-*/*`` |
-| ``gateway`` | — | ``P/**`` | — |
+| ``solver`` | ``P/results/smpl`` (the only role that may), ``P/shards/smpl``; serves ``P/outbox/results/*`` | ``P/fused/joints``, LiDAR persons and ``P/shards/smpl`` (the merger) | ``alive/shard/solver-*/*`` |
+| ``gateway`` | — (queries ``P/outbox/results/*``: accepted results it missed) | ``P/**`` | — |
 | ``observer`` | — | ``P/**`` (``freecap record``, a supervisor joining a router, the outputs ``vmc-out`` and ``rerun-out``, tools) | — |
 | ``router`` | ``P/**`` | ``P/**`` | ``P/alive/**`` (another router of the site relaying its clients: ``freecap router --connect``) |
 
@@ -47,7 +47,7 @@ def role_access(site: str, role: str) -> dict[str, list[str]]:
     if role.startswith("camera-"):
         cam = keys._check("camera", role[len("camera-"):])
         return {"put": [keys.camera_keypoints(site, cam)], "sub": [], "token": [f"{p}/alive/camera/{cam}/*"],
-                "watch": []}
+                "watch": [], "serve": [], "fetch": []}
     if role not in ROLE_SERVICES:
         raise ValueError(f"unknown role {role!r}")
     put = {"lidar": [keys.lidar_points(site), keys.lidar_persons(site)], "camera": [keys.camera_keypoints(site)],
@@ -59,14 +59,16 @@ def role_access(site: str, role: str) -> dict[str, list[str]]:
            "observer": [keys.all_site(site)]}.get(role, [])
     if role == "router":
         return {"put": [keys.all_site(site)], "sub": [keys.all_site(site)], "token": [f"{p}/alive/**"],
-                "watch": [f"{p}/alive/**"]}
+                "watch": [f"{p}/alive/**"], "serve": [], "fetch": []}
     token = {"lidar": [f"{p}/alive/lidar/**"], "camera": [f"{p}/alive/camera/**"],
              "fuser": [f"{p}/alive/shard/fuser-$*/*"], "solver": [f"{p}/alive/shard/solver-$*/*"]}.get(role, [])
+    serve = [keys.results_outbox(site)] if role == "solver" else []
+    fetch = [keys.results_outbox(site)] if role == "gateway" else []
     services = ROLE_SERVICES[role]
     put += [keys.status(site, s) for s in services]
     token += [keys.alive(site, "service", s) for s in services]
     watch = [f"{p}/alive/**"]
-    return {"put": put, "sub": sub, "token": token, "watch": watch}
+    return {"put": put, "sub": sub, "token": token, "watch": watch, "serve": serve, "fetch": fetch}
 
 
 def router_acl(site: str, users: list[str]) -> dict:
@@ -96,6 +98,11 @@ def router_acl(site: str, users: list[str]) -> dict:
         rule("subscribers", ["declare_subscriber"], ["egress"], a["put"])
         rule("sub", ["declare_subscriber"], ["ingress"], a["sub"])
         rule("recv", ["put"], ["egress"], a["sub"])
+        # accepted results' outboxes (services.bus.outbox): the producer serves them, the gateway fetches
+        rule("serve", ["declare_queryable", "reply"], ["ingress"], a["serve"])
+        rule("asked", ["query"], ["egress"], a["serve"])
+        rule("fetch", ["query"], ["ingress"], a["fetch"])
+        rule("served", ["declare_queryable", "reply"], ["egress"], a["fetch"])
         rule("token", ["liveliness_token"], ["ingress"], a["token"])
         rule("watch", ["declare_liveliness_subscriber", "liveliness_query"], ["ingress"], a["watch"])
         rule("seen", ["liveliness_token", "reply"], ["egress"], a["watch"])

@@ -76,13 +76,15 @@ class Counters:
 
 @dataclass
 class Item:
-    """One received sample: ``lane`` name, concrete ``key``, raw ``payload`` bytes, wall receive time."""
+    """One received sample: ``lane`` name, concrete ``key``, raw ``payload`` bytes, wall receive time, and what
+    the receiver noted beside it (``meta``: e.g. an accepted result's outbox number, ``services.bus.outbox``)."""
 
     lane: str
     key: str
     payload: bytes
     t_recv: float
     order: int = 0
+    meta: object = None
 
 
 @dataclass
@@ -129,14 +131,14 @@ class Inbox:
             raise ValueError(f"lane {name}: maxlen must be >= 1")
         self._lanes[name] = _Lane(name, policy, int(maxlen), int(priority))
 
-    def put(self, lane: str, key: str, payload: bytes) -> None:
-        """Called from Zenoh callbacks: O(1), never blocks on work."""
+    def put(self, lane: str, key: str, payload: bytes, meta: object = None) -> None:
+        """Called from Zenoh callbacks: O(1), never blocks on work. ``meta`` travels with the item."""
         src = self.source_of(key)
         self.counters.add("in", src)
         with self._cv:
             ln = self._lanes[lane]
             self._order += 1
-            item = Item(lane, key, payload, time.time(), self._order)
+            item = Item(lane, key, payload, time.time(), self._order, meta)
             if ln.policy == "fifo":
                 if len(ln.fifo) >= ln.maxlen:
                     old = ln.fifo.popleft()

@@ -11,6 +11,7 @@ one Zenoh network (default ``default``); sensor ids are ``[A-Za-z0-9._-]{1,64}``
 | ``freecap/<site>/camera/<id>/estimate`` | ``freecap.camera_estimate`` |
 | ``freecap/<site>/fused/joints`` | ``freecap.fused_persons`` |
 | ``freecap/<site>/results/smpl`` | ``freecap.pose_results`` |
+| ``freecap/<site>/outbox/results/<producer>`` | queryable: a producer's kept results (``services.bus.outbox``) |
 | ``freecap/<site>/alive/<kind>/<id>/<instance>`` | liveliness tokens (no payload) |
 | ``freecap/<site>/status/<service>/<instance>`` | JSON status of a service (msgpack map) |
 """
@@ -56,6 +57,12 @@ def smpl_results(site: str) -> str:
 def smpl_shard_results(site: str) -> str:
     """Partial results of one solver shard (some persons of a LiDAR frame), for the merger."""
     return f"{PREFIX}/{_check('site', site)}/shards/smpl"
+
+
+def results_outbox(site: str, producer: str = "*") -> str:
+    """The queryable of a results producer's kept results (``services.bus.outbox``), by its instance id."""
+    p = producer if producer == "*" else _check("producer", producer)
+    return f"{PREFIX}/{_check('site', site)}/outbox/results/{p}"
 
 
 def alive(site: str, kind: str = "*", ident: str = "*", instance: str = "*") -> str:

@@ -26,6 +26,8 @@ import numpy as np
 from . import keys, schema
 from .hoptrace import hop_trace_from_env
 from .inbox import Counters, Inbox, Item
+from .outbox import STATUS_FIELD as OUTBOX_STATUS
+from .outbox import ResultsOutbox
 from .session import BusConfig, declare_alive, import_zenoh, new_instance_id, open_session
 
 #: How often a service publishes its status, seconds.
@@ -118,6 +120,8 @@ class Service:
         self._stop = threading.Event()
         self.started_wall = time.time()
         self._publishers: dict[tuple[str, bool], object] = {}
+        #: the numbered ring of the accepted results this service published (``services.bus.outbox``), or None
+        self.outbox: ResultsOutbox | None = None
         #: per-hop marks for ``freecap bench live --hops`` (None unless the benchmark asked: ``services.bus.hoptrace``)
         self.hops = hop_trace_from_env(self.name, self.instance)
 
@@ -155,7 +159,15 @@ class Service:
         fragment that meets a full queue is dropped and the whole frame vanishes uncounted (16 MiB sweeps
         arrived 2 times in 3, 48 MiB never); blocking waits for the link instead. So do the accepted results
         (``results/smpl``): never shed, they wait in the routers' queues while a link to the gateway is down
-        (a 5-s cut lost 44 of them with dropping congestion control; ``tests/services/test_multihost.py``)."""
+        (a 5-s cut lost 44 of them with dropping congestion control; ``tests/services/test_multihost.py``).
+        Accepted results are also numbered and kept in this service's :class:`~services.bus.outbox.ResultsOutbox`
+        (their attachment carries the number), so a consumer that missed one fetches it."""
+        attachment = None
+        if key == keys.smpl_results(self.site):
+            if self.outbox is None:
+                self.outbox = ResultsOutbox(self.instance)
+                self._subs.append(self.outbox.serve(self.session, self.site))
+            attachment = self.outbox.add(payload)
         big = len(payload) >= BIG_FRAME_BYTES or key.endswith("/points") or key.endswith("/results/smpl")
         pub = self._publishers.get((key, big))
         if pub is None:
@@ -165,7 +177,7 @@ class Service:
             else:
                 pub = self.session.declare_publisher(key)
             self._publishers[(key, big)] = pub
-        pub.put(payload)
+        pub.put(payload, attachment=attachment)
         self.counters.add("out", source or source_of_key(key))
 
     def decode(self, item: Item, expect: type | tuple[type, ...]):
@@ -228,6 +240,7 @@ class Service:
             "service": self.name, "instance": self.instance, "pid": os.getpid(), "host": socket.gethostname(),
             "started_wall": self.started_wall, "t_wall": time.time(), "counters": c,
             "queues": self.inbox.sizes(), "latency": self.latency.summary(), **self.status_extra(),
+            **({OUTBOX_STATUS: self.outbox.heartbeat()} if self.outbox is not None else {}),
         }
 
     # -- lifecycle

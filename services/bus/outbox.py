@@ -1,0 +1,238 @@
+"""Accepted results are never lost silently: a numbered outbox at their producer, gap recovery at the gateway.
+
+Zenoh delivers a put only to the subscribers its routers know of at that moment. Across a router restart
+there are windows where a result is accepted (the merger published it, clients of its router received it)
+but never reaches the gateway: published while the producer's router was down, taken by a router that was
+stopped before it forwarded it, or published after the producer's clients reconnected to a restarted router
+but before the gateway's router had (its link retries every second: ``services.bus.session.CONNECT_RETRY``).
+Blocking congestion control cannot help there: no link is full, there is simply no route yet.
+
+**Producer** (whoever publishes ``results/smpl``: the merger, or the unsharded solver; :class:`ResultsOutbox`,
+wired in :meth:`services.bus.service.Service.publish`): every result gets the next number ``n`` (1, 2, ...) of
+its producer (the service instance id), travels with the Zenoh *attachment* ``b"<producer> <n>"`` (the payload
+stays the plain ``freecap.pose_results`` frame: recordings and other readers are unchanged) and is kept in a
+ring of the last :data:`RESULTS_KEPT` results (about 100 s at 10 Hz). The ring answers queries on
+``keys.results_outbox(site, producer)`` with parameters ``from=A;to=B`` (one reply per kept result, same
+attachment). The producer's status map (1 Hz) carries ``results_outbox = {"producer", "last", "kept_from"}``:
+the heartbeat that reveals results missing at the tail (no later result to show the gap).
+
+**Consumer** (the gateway; :class:`OutboxTracker`, pure bookkeeping, no Zenoh): per producer it records the
+numbers received. A number is *missing* when a later one arrived (a gap) or the producer's heartbeat says it
+was published. Missing numbers are fetched from the producer's ring at the producer's following heartbeats
+(a number first seen missing by a heartbeat waits one more, so a result still in flight is not fetched);
+after :data:`FETCH_TRIES` fetches without it, or once the ring no longer holds it (``kept_from``), it is
+counted ``lost``. A fetched result is ``recovered``; one that arrives twice (live and fetched) is a counted
+``duplicate`` and kept once. Everything counts heartbeats and numbers, never wall time. A consumer's first
+contact with a producer (a result or a heartbeat) is its baseline: what came before is not claimed.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+
+from . import keys
+
+#: Results a producer keeps for consumers to fetch (about 100 s at 10 Hz; a result is a few kB per person).
+RESULTS_KEPT = 1024
+#: Fetches of one missing number (one per producer heartbeat, 1 Hz) before it is counted lost.
+FETCH_TRIES = 3
+#: Numbers fetched in one query at most (the gateway's results lane holds 256).
+FETCH_MAX = 128
+#: Producers a consumer tracks at most (the oldest forgotten beyond; its missing numbers counted lost).
+MAX_PRODUCERS = 64
+#: Numbers received remembered per producer (to recognise duplicates).
+SEEN_KEPT = 4096
+#: The status map field of a producer's heartbeat.
+STATUS_FIELD = "results_outbox"
+
+
+def mark(producer: str, n: int) -> bytes:
+    """The attachment of result ``n`` of ``producer``: ``b"<producer> <n>"``."""
+    return f"{producer} {int(n)}".encode()
+
+
+def parse_mark(attachment: bytes | None) -> tuple[str, int] | None:
+    """``(producer, n)`` of an attachment made by :func:`mark`, or None (none, or not one of ours)."""
+    if not attachment:
+        return None
+    try:
+        producer, n = attachment.decode("ascii").split(" ")
+        keys._check("producer", producer)
+        n = int(n)
+    except (UnicodeDecodeError, ValueError):
+        return None
+    return (producer, n) if n >= 1 else None
+
+
+def parse_range(parameters: str) -> tuple[int, int] | None:
+    """``from=A;to=B`` (a query's parameters) -> ``(A, B)``, or None when malformed."""
+    try:
+        d = dict(p.split("=", 1) for p in str(parameters).split(";") if p)
+        a, b = int(d["from"]), int(d["to"])
+    except (KeyError, ValueError):
+        return None
+    return (a, b) if 1 <= a <= b else None
+
+
+class ResultsOutbox:
+    """The producer's numbered ring of accepted results (see the module docstring). Thread-safe: ``add`` runs
+    on the service's worker, queries on Zenoh's threads."""
+
+    def __init__(self, producer: str, capacity: int = RESULTS_KEPT):
+        self.producer = keys._check("producer", producer)
+        self._ring: collections.deque = collections.deque(maxlen=int(capacity))  # (n, payload)
+        self._last = 0
+        self._lock = threading.Lock()
+        self.served = 0  # results sent to fetches
+
+    def add(self, payload: bytes) -> bytes:
+        """Number ``payload`` and keep it; returns the attachment to put it with (:func:`mark`)."""
+        with self._lock:
+            self._last += 1
+            self._ring.append((self._last, payload))
+            return mark(self.producer, self._last)
+
+    def kept(self, first: int, last: int) -> list[tuple[int, bytes]]:
+        """The kept results numbered ``first`` .. ``last`` (inclusive), oldest first."""
+        with self._lock:
+            if not self._ring:
+                return []
+            lo = self._ring[0][0]
+            return [self._ring[n - lo] for n in range(max(first, lo), min(last, self._last) + 1)]
+
+    def heartbeat(self) -> dict:
+        """``{"producer", "last", "kept_from"}`` for the status map (:data:`STATUS_FIELD`)."""
+        with self._lock:
+            return {"producer": self.producer, "last": self._last,
+                    "kept_from": self._ring[0][0] if self._ring else self._last + 1}
+
+    def serve(self, session, site: str):
+        """Declare the queryable answering fetches (``keys.results_outbox``); returns it (keep it)."""
+        key = keys.results_outbox(site, self.producer)
+
+        def on_query(query):
+            rng = parse_range(query.parameters)
+            if rng is None:
+                return
+            try:
+                for n, payload in self.kept(*rng):
+                    query.reply(key, payload, attachment=mark(self.producer, n))
+                    self.served += 1
+            except Exception:  # never raise into Zenoh's thread (a consumer gone mid-reply)
+                pass
+
+        return session.declare_queryable(key, on_query)
+
+
+class _Producer:
+    __slots__ = ("high", "seen", "order", "missing", "given_up")
+
+    def __init__(self):
+        self.high = 0  # the highest number claimed (received, or announced by a heartbeat)
+        self.seen: set[int] = set()
+        self.order: collections.deque = collections.deque()  # the numbers of `seen`, oldest first
+        self.missing: dict[int, int] = {}  # number -> 1 + heartbeats since it was found missing
+        self.given_up: collections.OrderedDict[int, None] = collections.OrderedDict()  # counted lost lately
+
+
+class OutboxTracker:
+    """The consumer's bookkeeping of numbered results (see the module docstring). Not thread-safe: one worker.
+
+    Counters: ``recovered`` (fetched results that were missing), ``lost`` (given up), ``duplicates``.
+    """
+
+    def __init__(self, *, fetch_tries: int = FETCH_TRIES, max_producers: int = MAX_PRODUCERS):
+        self.fetch_tries, self.max_producers = int(fetch_tries), int(max_producers)
+        self.producers: collections.OrderedDict[str, _Producer] = collections.OrderedDict()
+        self.recovered = 0
+        self.lost = 0
+        self.duplicates = 0
+
+    def _get(self, producer: str, *, base: int) -> _Producer:
+        p = self.producers.get(producer)
+        if p is None:
+            p = self.producers[producer] = _Producer()
+            p.high = base
+            while len(self.producers) > self.max_producers:
+                _, old = self.producers.popitem(last=False)
+                self.lost += len(old.missing)
+        return p
+
+    def see(self, producer: str, n: int, *, fetched: bool = False) -> str:
+        """Result ``n`` of ``producer`` arrived, live or ``fetched`` from its outbox: ``"new"`` (take it: live),
+        ``"recovered"`` (take it: fetched) or ``"duplicate"`` (drop it: taken already)."""
+        p = self._get(producer, base=n - 1)
+        if n in p.seen:
+            self.duplicates += 1
+            return "duplicate"
+        p.seen.add(n)
+        p.order.append(n)
+        while len(p.order) > SEEN_KEPT:
+            p.seen.discard(p.order.popleft())
+        if n > p.high:
+            self._note(p, n - 1)  # a gap: the live stream of one producer comes in order
+            p.high = n
+        elif p.missing.pop(n, None) is None and p.given_up.pop(n, "no") is None:
+            self.lost -= 1  # counted lost, then came after all (a slow fetch)
+        if fetched:
+            self.recovered += 1
+            return "recovered"
+        return "new"  # live (a number a heartbeat announced while it was in flight, too)
+
+    def heartbeat(self, producer: str, last: int, kept_from: int) -> None:
+        """A producer's status says it published up to ``last`` and keeps ``kept_from`` .. ``last``."""
+        p = self._get(producer, base=last)
+        for k in list(p.missing):
+            p.missing[k] += 1
+            if k < kept_from or p.missing[k] > 1 + self.fetch_tries:
+                del p.missing[k]
+                self.lost += 1
+                p.given_up[k] = None
+                while len(p.given_up) > FETCH_MAX:
+                    p.given_up.popitem(last=False)
+        if last > p.high:
+            self._note(p, last)  # announced: fetched at the next heartbeat if still missing
+            p.high = last
+
+    def _note(self, p: _Producer, upto: int) -> None:
+        """Note ``p.high + 1`` .. ``upto`` missing; beyond :data:`SEEN_KEPT` missing numbers the oldest are lost
+        at once (a gap longer than anyone keeps)."""
+        first = max(p.high + 1, upto - SEEN_KEPT + 1)
+        self.lost += first - (p.high + 1)
+        for k in range(first, upto + 1):
+            p.missing[k] = 1
+        over = len(p.missing) - SEEN_KEPT
+        if over > 0:
+            for k in sorted(p.missing)[:over]:
+                del p.missing[k]
+            self.lost += over
+
+    def due(self, producer: str) -> list[tuple[int, int]]:
+        """Ranges ``(first, last)`` of ``producer``'s missing numbers to fetch now (after its heartbeat):
+        those still missing at a heartbeat after the one (or the gap) that revealed them, at most
+        :data:`FETCH_MAX` numbers in all."""
+        p = self.producers.get(producer)
+        if p is None:
+            return []
+        ns = sorted(k for k, beats in p.missing.items() if beats >= 2)[:FETCH_MAX]
+        out: list[tuple[int, int]] = []
+        for k in ns:
+            if out and out[-1][1] == k - 1:
+                out[-1] = (out[-1][0], k)
+            else:
+                out.append((k, k))
+        return out
+
+    def missing(self) -> int:
+        return sum(len(p.missing) for p in self.producers.values())
+
+    def forget(self, producer: str) -> None:
+        """``producer`` is gone (its token ended) and nothing of it is missing: drop its entry."""
+        p = self.producers.get(producer)
+        if p is not None and not p.missing:
+            del self.producers[producer]
+
+    def summary(self) -> dict:
+        return {"producers": len(self.producers), "recovered": self.recovered, "lost": self.lost,
+                "duplicates": self.duplicates, "missing": self.missing()}
