@@ -26,6 +26,8 @@ import numpy as np
 
 from ..bus import keys, schema
 from ..bus.inbox import Counters, Inbox
+from ..bus.outbox import STATUS_FIELD as OUTBOX_STATUS
+from ..bus.outbox import OutboxTracker, parse_mark
 from ..bus.service import LatencyWindow, RateLimitedLog, decode_status, lidar_time_base, source_of_key
 from ..bus.session import BusConfig, declare_alive, new_instance_id, open_session, parse_alive
 
@@ -40,6 +42,9 @@ MAX_REMEMBERED = 1024
 #: Results a restarted gateway restores from ``results_dir`` (the newest; 20 min at 10 Hz), also kept
 #: for late listeners (export history).
 RESTORED_MAX_FRAMES = 12000
+#: How long a fetch of missed results from a producer's outbox may take (s; Zenoh's query timeout). Whether a
+#: result is given up is decided by counting its producer's heartbeats (``services.bus.outbox``), not by this.
+FETCH_TIMEOUT_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -187,6 +192,8 @@ class GatewayState:
         self.latest = None  # PoseResults
         self.latest_wall: float | None = None
         self.results_received = 0
+        #: the numbered results of every producer (``services.bus.outbox``): gaps fetched, losses counted
+        self.outbox = OutboxTracker()
         self.persons: dict[int, dict] = collections.OrderedDict()
         self.cameras: dict[str, dict] = {}
         self.status_by_key: dict[str, dict] = {}
@@ -262,6 +269,13 @@ class GatewayState:
                     self.inbox.put(lane, str(sample.key_expr), sample.payload.to_bytes())
             return cb
 
+        def results(sample):  # with the producer's number (its attachment) when it has one
+            with contextlib.suppress(Exception):
+                att = sample.attachment
+                mk = parse_mark(att.to_bytes() if att is not None else None)
+                self.inbox.put("results", str(sample.key_expr), sample.payload.to_bytes(),
+                               None if mk is None else (*mk, False))
+
         def count(sample):  # sensor rates: count only, never decode here
             with contextlib.suppress(Exception):
                 self.rates.tick(source_of_key(str(sample.key_expr)), time.time())
@@ -289,7 +303,7 @@ class GatewayState:
                         self.counters.forget(f"{p[0]}/{p[1]}")
 
         self._subs = [
-            s.declare_subscriber(keys.smpl_results(site), into("results")),
+            s.declare_subscriber(keys.smpl_results(site), results),
             s.declare_subscriber(keys.camera_estimate(site), into("estimate")),
             s.declare_subscriber(keys.status(site), into("status")),
             s.declare_subscriber(keys.lidar_persons(site), count),
@@ -351,16 +365,77 @@ class GatewayState:
                         continue
                     with self.lock:
                         self.status_by_key[item.key] = {"received_wall": item.t_recv, **st}
+                    self._on_heartbeat(st.get(OUTBOX_STATUS))
                     continue
                 frame = schema.decode(item.payload)
                 if item.lane == "results":
-                    self._on_results(frame, item.t_recv, src)
+                    verdict = "new"
+                    if item.meta is not None:
+                        with self.lock:
+                            producer, n, fetched = item.meta
+                            verdict = self.outbox.see(producer, n, fetched=fetched)
+                    if verdict == "duplicate":
+                        continue
+                    if verdict == "recovered":
+                        self._on_recovered(frame)
+                    else:
+                        self._on_results(frame, item.t_recv, src)
                     self._persist(item.payload)
                 else:
                     self._on_estimate(frame, src, item.key)
             except Exception as exc:
                 self.counters.bad(src, str(exc))
                 self.rlog.warning(f"bad:{src}", "gateway: bad frame from %s dropped: %s", src, exc)
+
+    def _on_heartbeat(self, hb) -> None:
+        """A producer's outbox heartbeat (its status map's ``results_outbox``): note what it published, and
+        fetch from its outbox what is due (``services.bus.outbox``)."""
+        if not isinstance(hb, dict):
+            return
+        try:
+            producer, last, kept_from = keys._check("producer", hb["producer"]), int(hb["last"]), int(hb["kept_from"])
+        except (KeyError, TypeError, ValueError):
+            return
+        with self.lock:
+            self.outbox.heartbeat(producer, last, kept_from)
+            due = self.outbox.due(producer)
+        for first, last in due:
+            self._fetch(producer, first, last)
+
+    def _fetch(self, producer: str, first: int, last: int) -> None:
+        """Ask ``producer``'s outbox for its results ``first`` .. ``last``; the replies join the results lane."""
+        import zenoh
+
+        def on_reply(reply):
+            with contextlib.suppress(Exception):
+                if reply.ok is not None:
+                    att = reply.ok.attachment
+                    mk = parse_mark(att.to_bytes() if att is not None else None)
+                    if mk is not None and mk[0] == producer:
+                        self.inbox.put("results", keys.smpl_results(self.site), reply.ok.payload.to_bytes(),
+                                       (*mk, True))
+
+        try:
+            self.session.get(f"{keys.results_outbox(self.site, producer)}?from={first};to={last}", on_reply,
+                             consolidation=zenoh.ConsolidationMode.NONE, timeout=FETCH_TIMEOUT_S)
+        except Exception as exc:  # the session closing; the next heartbeat asks again
+            self.rlog.warning("fetch", "gateway: fetching results %d-%d of %s failed: %s", first, last, producer, exc)
+
+    def _on_recovered(self, res) -> None:
+        """An accepted result that had been missed, fetched from its producer's outbox: it joins what the
+        gateway holds (recording, export history, the count) but is not the live pose (it is old)."""
+        from freecap_core.frames import PoseResults
+
+        if not isinstance(res, PoseResults):
+            raise schema.WireError(f"expected PoseResults, got {type(res).__name__}")
+        with self.lock:
+            self.results_received += 1
+            listeners = self._listeners
+        for fn in listeners:
+            try:
+                fn(res, None)
+            except Exception as exc:
+                self.rlog.warning("listener", "gateway: results listener %r failed: %s", fn, exc)
 
     def time_base(self) -> tuple[float, float] | None:
         """(epoch_wall, t0) of the LiDAR clock, from the status that declares it (``lidar_time_base``, the
@@ -478,7 +553,12 @@ class GatewayState:
                 "host": socket.gethostname(),
                 "started_wall": self.started_wall, "counters": self.counters.snapshot(),
                 "latency": self.latency.summary(), "results_received": self.results_received,
+                "results_recovery": self._outbox_summary(),
                 "ws_clients": len(self.feeds), "mesh": self.mesh_info()}
+
+    def _outbox_summary(self) -> dict:
+        with self.lock:
+            return self.outbox.summary()
 
     def mesh_info(self) -> dict:
         """Whether meshes are served: ``{"loaded", "vertices", "faces"}`` (counts; 0 without a model)."""

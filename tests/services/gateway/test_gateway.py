@@ -16,6 +16,7 @@ import livekit as lk  # noqa: E402
 
 from freecap_core.frames import CameraEstimate, PersonResult, PoseResults  # noqa: E402
 from services.bus import keys, schema  # noqa: E402
+from services.bus.outbox import ResultsOutbox, mark  # noqa: E402
 from services.bus.session import BusConfig  # noqa: E402
 from services.gateway.app import GatewayConfig, create_app  # noqa: E402
 
@@ -205,4 +206,52 @@ def test_result_json_carries_the_joint_confidence():
             assert latest["persons"][1]["confidence"] is None and pushed["persons"][1]["confidence"] is None
             assert "confidence" in client.get("/openapi.json").json()["components"]["schemas"]["PersonPose"]["properties"]
     finally:
+        s.close()
+
+
+def test_accepted_results_the_gateway_missed_are_fetched_from_their_producer(tmp_path):
+    """A producer numbers its results and keeps them (services.bus.outbox); results it accepted but the
+    gateway never received (here: kept, never put, as a put while no route to the gateway exists) are fetched
+    at the producer's heartbeats: a gap, a missing tail, and what the ring no longer keeps (counted lost)."""
+    rng = np.random.default_rng(12)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    producer = "4242-abcdef"
+    ob = ResultsOutbox(producer, capacity=6)
+    queryable = ob.serve(s, "default")
+    pub = s.declare_publisher(keys.smpl_results("default"))
+    cfg = GatewayConfig(bus=BusConfig(hub=hub), results_dir=str(tmp_path / "results"))
+
+    def accept(seq: int, put: bool = True) -> None:
+        payload = schema.encode(_results(rng, 0.1 * seq, seq, [1]))
+        att = ob.add(payload)  # result number == seq here
+        if put:
+            pub.put(payload, attachment=att)
+
+    def recovery(client):  # the producer's status heartbeat (1 Hz in a service), then the gateway's count
+        s.put(keys.status("default", "merger", producer),
+              msgpack.packb({"service": "merger", "results_outbox": ob.heartbeat()}))
+        return client.get("/status").json()["gateway"]["results_recovery"]
+
+    try:
+        with TestClient(create_app(cfg), base_url="http://127.0.0.1") as client:
+            time.sleep(0.3)
+            for seq in range(1, 9):
+                accept(seq, put=seq not in (4, 5))  # a gap: 4 and 5
+            lk.wait_for(lambda: recovery(client)["recovered"] == 2, 10, every=0.2, what="the gap fetched")
+            accept(9, put=False)  # a missing tail: nothing after it shows the gap, the heartbeat does
+            lk.wait_for(lambda: recovery(client)["recovered"] == 3, 10, every=0.2, what="the tail fetched")
+            pub.put(ob.kept(8, 8)[0][1], attachment=mark(producer, 8))  # a duplicate is taken once
+            for seq in range(10, 19):
+                accept(seq, put=seq == 18)  # 10..17 missing, the ring (6) keeps 13..18: 10, 11, 12 lost
+            got = lk.wait_for(lambda: (r := recovery(client))["recovered"] == 8 and r["lost"] == 3 and r, 10,
+                              every=0.2, what="what the ring keeps fetched, the rest counted lost")
+            assert got["duplicates"] == 1 and got["missing"] == 0
+            assert client.get("/poses/latest").json()["seq"] == 18  # the live pose never goes back to a fetched one
+            assert client.get("/status").json()["results_received"] == 15
+        from services.bus.recording import Recording
+        recorded = sorted(f.seq for f in Recording(tmp_path / "results").iter_frames("results.smpl"))
+        assert recorded == [k for k in range(1, 19) if k not in (10, 11, 12)]
+    finally:
+        queryable.undeclare()
         s.close()
