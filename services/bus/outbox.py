@@ -18,11 +18,11 @@ the heartbeat that reveals results missing at the tail (no later result to show 
 
 **Consumer** (the gateway; :class:`OutboxTracker`, pure bookkeeping, no Zenoh): per producer it records the
 numbers received. A number is *missing* when a later one arrived (a gap) or the producer's heartbeat says it
-was published. Missing numbers are fetched from the producer's ring at the producer's following heartbeats
-(a number first seen missing by a heartbeat waits one more, so a result still in flight is not fetched);
-after :data:`FETCH_TRIES` fetches without it, or once the ring no longer holds it (``kept_from``), it is
-counted ``lost``. A fetched result is ``recovered``; one that arrives twice (live and fetched) is a counted
-``duplicate`` and kept once. Everything counts heartbeats and numbers, never wall time. A consumer's first
+was published. Missing numbers are fetched from the producer's ring at the producer's following heartbeats,
+at most :data:`FETCH_MAX` a heartbeat, oldest first (a number is fetched from the heartbeat after the one, or
+the gap, that revealed it: a result still in flight is not fetched); at a heartbeat after :data:`FETCH_TRIES`
+fetches without it, or once the ring no longer holds it (``kept_from``), it is counted ``lost``. A fetched
+result is ``recovered``; one that arrives twice (live and fetched) is a counted ``duplicate`` and kept once. Everything counts heartbeats and numbers, never wall time. A consumer's first
 contact with a producer (a result or a heartbeat) is its baseline: what came before is not claimed.
 """
 
@@ -35,7 +35,7 @@ from . import keys
 
 #: Results a producer keeps for consumers to fetch (about 100 s at 10 Hz; a result is a few kB per person).
 RESULTS_KEPT = 1024
-#: Fetches of one missing number (one per producer heartbeat, 1 Hz) before it is counted lost.
+#: Fetches of one missing number (at most one per producer heartbeat, 1 Hz) before it is counted lost.
 FETCH_TRIES = 3
 #: Numbers fetched in one query at most (the gateway's results lane holds 256).
 FETCH_MAX = 128
@@ -132,7 +132,7 @@ class _Producer:
         self.high = 0  # the highest number claimed (received, or announced by a heartbeat)
         self.seen: set[int] = set()
         self.order: collections.deque = collections.deque()  # the numbers of `seen`, oldest first
-        self.missing: dict[int, int] = {}  # number -> 1 + heartbeats since it was found missing
+        self.missing: dict[int, int] = {}  # number -> fetches of it so far (-1: found since the last heartbeat)
         self.given_up: collections.OrderedDict[int, None] = collections.OrderedDict()  # counted lost lately
 
 
@@ -183,14 +183,15 @@ class OutboxTracker:
     def heartbeat(self, producer: str, last: int, kept_from: int) -> None:
         """A producer's status says it published up to ``last`` and keeps ``kept_from`` .. ``last``."""
         p = self._get(producer, base=last)
-        for k in list(p.missing):
-            p.missing[k] += 1
-            if k < kept_from or p.missing[k] > 1 + self.fetch_tries:
+        for k, fetches in list(p.missing.items()):
+            if k < kept_from or fetches >= self.fetch_tries:
                 del p.missing[k]
                 self.lost += 1
                 p.given_up[k] = None
                 while len(p.given_up) > FETCH_MAX:
                     p.given_up.popitem(last=False)
+            elif fetches < 0:
+                p.missing[k] = 0  # due now
         if last > p.high:
             self._note(p, last)  # announced: fetched at the next heartbeat if still missing
             p.high = last
@@ -201,7 +202,7 @@ class OutboxTracker:
         first = max(p.high + 1, upto - SEEN_KEPT + 1)
         self.lost += first - (p.high + 1)
         for k in range(first, upto + 1):
-            p.missing[k] = 1
+            p.missing[k] = -1
         over = len(p.missing) - SEEN_KEPT
         if over > 0:
             for k in sorted(p.missing)[:over]:
@@ -209,15 +210,16 @@ class OutboxTracker:
             self.lost += over
 
     def due(self, producer: str) -> list[tuple[int, int]]:
-        """Ranges ``(first, last)`` of ``producer``'s missing numbers to fetch now (after its heartbeat):
-        those still missing at a heartbeat after the one (or the gap) that revealed them, at most
-        :data:`FETCH_MAX` numbers in all."""
+        """Ranges ``(first, last)`` of ``producer``'s missing numbers to fetch now (after its heartbeat), the
+        oldest first, at most :data:`FETCH_MAX` numbers in all: those still missing at a heartbeat after the one
+        (or the gap) that revealed them. The fetches are counted: call it once per heartbeat and fetch them."""
         p = self.producers.get(producer)
         if p is None:
             return []
-        ns = sorted(k for k, beats in p.missing.items() if beats >= 2)[:FETCH_MAX]
+        ns = sorted(k for k, fetches in p.missing.items() if fetches >= 0)[:FETCH_MAX]
         out: list[tuple[int, int]] = []
         for k in ns:
+            p.missing[k] += 1
             if out and out[-1][1] == k - 1:
                 out[-1] = (out[-1][0], k)
             else:

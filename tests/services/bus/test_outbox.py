@@ -71,3 +71,21 @@ def test_a_gap_longer_than_anyone_keeps_is_bounded_and_counted():
         tr2.see(name, 1)
         tr2.see(name, 4)
     assert tr2.summary() == {"producers": 2, "recovered": 0, "lost": 2, "duplicates": 0, "missing": 4}
+
+
+def test_a_long_gap_is_fetched_in_parts_oldest_first():
+    tr = OutboxTracker()
+    tr.see("p", 1)
+    tr.see("p", 302)  # 300 missing: more than one fetch takes
+    tr.heartbeat("p", 302, 1)
+    assert tr.due("p") == [(2, 129)]
+    for n in range(2, 130):
+        tr.see("p", n, fetched=True)
+    tr.heartbeat("p", 302, 1)
+    assert tr.due("p") == [(130, 257)]
+    tr.heartbeat("p", 302, 1)  # nothing came: the same part again (its second fetch), the rest waits
+    assert tr.due("p") == [(130, 257)]
+    for n in range(130, 258):
+        tr.see("p", n, fetched=True)
+    tr.heartbeat("p", 302, 1)
+    assert tr.due("p") == [(258, 301)] and tr.summary()["lost"] == 0 and tr.summary()["recovered"] == 256
