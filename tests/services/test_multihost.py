@@ -10,9 +10,11 @@ the compute host's router took them) and the results arriving at the gateway hos
 
 Checks: results cross the hosts; then, one after the other, the LiDAR host's cable cut for 5 s, the LiDAR
 host's router stopped for 5 s and restarted, the gateway host's cable cut for 5 s, the compute host's router
-stopped for 5 s and restarted: each time fresh results (of LiDAR frames captured after the link or router
-returned) reach the gateway within 5 s, no service restarts, the LiDAR frames lost meanwhile are counted (all
-inside the outage), and every accepted result reaches the gateway (0 lost). About 90 s in all.
+stopped for 5 s and restarted, the gateway host's router stopped for 5 s and restarted: each time fresh results
+(of LiDAR frames captured after the link or router returned) reach the gateway within 5 s, no service restarts, the LiDAR frames lost meanwhile are counted (all
+inside the outage), and every accepted result reaches the gateway service (its results recording: live, or
+fetched from the producer's outbox when Zenoh had no route to the gateway at the moment it was published;
+services.bus.outbox) and the gateway gave none up (0 lost). About 110 s in all.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import livekit as lk  # noqa: E402
 import netkit  # noqa: E402
 
+from services.bus.recording import Recording  # noqa: E402
 from services.bus.secrets import ensure_secret, export_secret  # noqa: E402
 
 WHY_NOT = netkit.namespaces_unavailable()
@@ -218,6 +221,10 @@ def _outage(site: Site, cut, restore) -> dict:
     except TimeoutError:
         raise AssertionError("results did not resume:\n" + site.logs()) from None
     time.sleep(3.0)  # let what is in flight arrive
+    # and what the gateway found missing (a gap before the fresh results, a tail the producer announced) be
+    # fetched from the producer's outbox or given up: it decides by counting the producer's heartbeats
+    lk.wait_for(lambda: site.status()["gateway"]["results_recovery"]["missing"] == 0, 60, every=0.5,
+                what="the gateway's missing results fetched or counted lost")
     horizon = time.time() - 2.0
     # LiDAR frames published on the LiDAR host, and those that reached the compute host (its fuser's input)
     # the replay publishes one LiDAR frame every PERIOD of LiDAR time: the frames that should exist (a LiDAR host
@@ -231,7 +238,8 @@ def _outage(site: Site, cut, restore) -> dict:
     def ks(rows):
         return {round(r["t"] / period) for r in rows}
     at_compute = ks(_lines(site.seen["compute"], "lidar"))
-    at_gateway = ks(_lines(site.seen["gateway"]))
+    delivered = ks(_lines(site.seen["gateway"]))  # live, to the gateway host's observer
+    at_gateway = {round(t / period) for t in _accepted_by_gateway(site)}  # the gateway's own: live and fetched
     accepted = ks(r for r in _lines(site.seen["compute"]) if start <= r["wall"] <= horizon)
     lost_frames = sorted(k * period for k in lidar - at_compute)
     # how long the outage held back the results of frames captured during it (delivered late, or lost: above)
@@ -243,8 +251,19 @@ def _outage(site: Site, cut, restore) -> dict:
     return {"t_cut": t_cut, "t_back": t_back, "base": base, "resume_s": first["wall"] - t_back,
             "lost_frames": lost_frames, "lidar_frames": len(lidar), "accepted": len(accepted),
             "unsolved": len(lidar & at_compute) - len(lidar & at_compute & at_gateway), "held_s": held_s,
-            "accepted_lost": sorted(k * period for k in accepted - at_gateway), "pids_before": pids, "pids_after": _pids(site),
+            "accepted_lost": sorted(k * period for k in accepted - at_gateway),
+            "not_delivered_live": len(accepted - delivered), "pids_before": pids, "pids_after": _pids(site),
             "status": site.status()}
+
+
+def _accepted_by_gateway(site: Site) -> list[float]:
+    """LiDAR times of every result the gateway service holds: its results recording (``--results-dir``), where
+    it appends what arrives live and what it fetched from the producer's outbox (services.bus.outbox)."""
+    d = site.tmp / "results"
+    if not (d / "manifest.json").exists():
+        return []
+    rec = Recording(d)
+    return [f.t for f in rec.iter_frames("results.smpl")] if "results.smpl" in rec.streams else []
 
 
 def _lidar_time_base(site: Site) -> float:
@@ -257,18 +276,22 @@ def _lidar_time_base(site: Site) -> float:
     raise AssertionError("no lidar_time_base in /status")
 
 
-def _check_outage(site: Site, r: dict, what: str) -> None:
+def _check_outage(site: Site, r: dict, what: str, *, held: bool = True) -> None:
     print(f"{what}: results resumed {r['resume_s']:.2f} s after the link returned; LiDAR frames lost on the way "
           f"{len(r['lost_frames'])} of {r['lidar_frames']} (and {r['unsolved']} that reached the compute host without "
-          f"a result: shed under load); accepted results {r['accepted']}, lost at the gateway {len(r['accepted_lost'])}")
+          f"a result: shed under load); accepted results {r['accepted']}, lost at the gateway {len(r['accepted_lost'])} "
+          f"({r['not_delivered_live']} not delivered live, fetched from the outbox)")
     assert r["resume_s"] <= RESUME_S, r["resume_s"]
     assert r["accepted_lost"] == [], f"accepted results lost at the gateway: {r['accepted_lost'][:10]}"
+    recovery = r["status"]["gateway"]["results_recovery"]
+    print(f"  gateway outbox recovery so far: {recovery}")
+    assert recovery["lost"] == 0, recovery  # none the producer published (seen by an observer or not) given up
     # every frame lost was captured during the outage (or in the 5 s it may take to resume)
     outside = [t for t in r["lost_frames"] if not (r["t_cut"] - 0.5 <= r["base"] + t <= r["t_back"] + RESUME_S)]
     assert not outside, f"frames lost outside the outage: {outside[:10]}"
     # the outage held: every frame of it was lost or its result came late (a link cut shorter than Zenoh's lease
     # keeps the session; TCP and the routers' queues deliver what they held once the link returns)
-    assert r["lost_frames"] or r["held_s"] >= OUTAGE_S - 1.5, r["held_s"]
+    assert not held or r["lost_frames"] or r["held_s"] >= OUTAGE_S - 1.5, r["held_s"]
     # frames that reached the compute host without a result are the ones its services counted as dropped
     st = r["status"]
     counted = sum(sum((x["counters"].get("dropped") or {}).values()) + int(x["extra"].get("incomplete") or 0)
@@ -316,3 +339,21 @@ def test_a_compute_router_restart(site):
 
     r = _outage(site, kill, lambda: site.start_router("compute"))
     _check_outage(site, r, "compute host router restarted (5 s down)")
+
+
+def test_a_gateway_router_restart_fetches_what_the_gateway_missed(site):
+    """The results' last router: while it is down no result the compute host accepts has a route to the gateway
+    (Zenoh drops them, the compute host's observer still sees them): the gateway fetches them from the
+    producer's outbox once it is back, and gives none up."""
+    p = site.procs["router-gateway"]
+    recovered = site.status()["gateway"]["results_recovery"]["recovered"]
+
+    def kill():
+        os.killpg(p.pid, signal.SIGTERM)
+        p.wait(timeout=15)
+
+    r = _outage(site, kill, lambda: site.start_router("gateway"))
+    # nothing reached the gateway host during the outage: its results are fetched, not held back
+    _check_outage(site, r, "gateway host router restarted (5 s down)", held=False)
+    # the outage cut the results' path: the gateway itself missed some, and fetched them
+    assert r["status"]["gateway"]["results_recovery"]["recovered"] > recovered, r["status"]["gateway"]
