@@ -235,7 +235,8 @@ def test_accepted_results_the_gateway_missed_are_fetched_from_their_producer(tmp
 
     try:
         with TestClient(create_app(cfg), base_url="http://127.0.0.1") as client:
-            time.sleep(0.3)
+            # the first result must reach the gateway (its baseline): wait for its subscriber, not for a time
+            lk.wait_for(lambda: pub.matching_status.matching, 10, what="the gateway's subscriber")
             for seq in range(1, 9):
                 accept(seq, put=seq not in (4, 5))  # a gap: 4 and 5
             lk.wait_for(lambda: recovery(client)["recovered"] == 2, 10, every=0.2, what="the gap fetched")
