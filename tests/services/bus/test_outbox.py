@@ -1,10 +1,23 @@
-"""services.bus.outbox: the producer's numbered ring and the consumer's gap bookkeeping (no Zenoh here; the
-gateway fetching over real Zenoh: tests/services/gateway/test_gateway.py, across routers:
-tests/services/test_multihost.py)."""
+"""services.bus.outbox: the producer's numbered ring and the consumer's gap bookkeeping, and a service's accepted
+results numbered, kept and served over real Zenoh (the gateway fetching: tests/services/gateway/test_gateway.py;
+across routers: tests/services/test_multihost.py)."""
 
 from __future__ import annotations
 
-from services.bus.outbox import FETCH_TRIES, OutboxTracker, ResultsOutbox, mark, parse_mark, parse_range
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # livekit
+import livekit as lk  # noqa: E402
+
+from freecap_core.frames import LidarPersons, PoseResults  # noqa: E402
+from services.bus import keys, schema  # noqa: E402
+from services.bus.outbox import FETCH_TRIES, OutboxTracker, ResultsOutbox, mark, parse_mark, parse_range  # noqa: E402
+from services.bus.service import Service  # noqa: E402
+from services.bus.session import BusConfig  # noqa: E402
 
 
 def test_the_ring_numbers_keeps_and_forgets_the_oldest():
@@ -89,3 +102,55 @@ def test_a_long_gap_is_fetched_in_parts_oldest_first():
         tr.see("p", n, fetched=True)
     tr.heartbeat("p", 302, 1)
     assert tr.due("p") == [(258, 301)] and tr.summary()["lost"] == 0 and tr.summary()["recovered"] == 256
+
+
+class ResultsService(Service):
+    """A minimal producer of accepted results: each LiDAR frame in -> an empty ``PoseResults`` on results/smpl."""
+
+    name = "merger"
+
+    def setup(self):
+        self.lane("in", policy="fifo", maxlen=64)
+        self.subscribe(keys.lidar_persons(self.site), "in")
+
+    def handle(self, item):
+        fr = self.decode(item, LidarPersons)
+        if fr is not None:
+            self.publish(keys.smpl_results(self.site), schema.encode(PoseResults(fr.t, fr.seq, ())))
+
+
+def test_a_services_results_are_numbered_kept_and_served():
+    import zenoh
+
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    svc = ResultsService(BusConfig(hub=hub))
+    th = threading.Thread(target=svc.run, kwargs={"install_signals": False}, daemon=True)
+    got: list = []
+    sub = s.declare_subscriber(keys.smpl_results("default"), lambda smp: got.append(
+        (smp.payload.to_bytes(), parse_mark(smp.attachment.to_bytes() if smp.attachment is not None else None))))
+    th.start()
+    try:
+        lk.wait_for(lambda: svc.session is not None and svc._subs, 10, what="service up")
+        pub = s.declare_publisher(keys.lidar_persons("default", "lidar0"))
+        lk.wait_for(lambda: pub.matching_status.matching, 10, what="the service's subscriber")
+        for seq in range(3):
+            pub.put(schema.encode(LidarPersons("lidar0", 0.1 * seq, seq, np.zeros(0, np.int64),
+                                               np.zeros((0, 24, 3)), np.zeros((0, 24)), np.zeros((0, 3)))))
+        lk.wait_for(lambda: len(got) == 3, 10, what="three results")
+        assert [m for _, m in got] == [(svc.instance, n) for n in (1, 2, 3)]
+        replies: list = []
+        done = threading.Event()
+        s.get(f"{keys.results_outbox('default', svc.instance)}?from=2;to=9", zenoh.handlers.Callback(
+            lambda r: replies.append((r.ok.payload.to_bytes(), parse_mark(r.ok.attachment.to_bytes())))
+            if r.ok is not None else None, done.set), consolidation=zenoh.ConsolidationMode.NONE, timeout=10.0)
+        assert done.wait(15)
+        assert replies == got[1:]  # the kept results, byte for byte, with their numbers
+        st = lk.wait_for(lambda: (x := lk.latest_status(s, "default", "merger"))["results_outbox"]["last"] == 3 and x,
+                         10, what="the heartbeat")
+        assert st["results_outbox"] == {"producer": svc.instance, "last": 3, "kept_from": 1}
+    finally:
+        sub.undeclare()
+        svc.stop()
+        th.join(10)
+        s.close()
