@@ -23,7 +23,9 @@ at most :data:`FETCH_MAX` a heartbeat, oldest first (a number is fetched from th
 the gap, that revealed it: a result still in flight is not fetched); at a heartbeat after :data:`FETCH_TRIES`
 fetches without it, or once the ring no longer holds it (``kept_from``), it is counted ``lost``. A fetched
 result is ``recovered``; one that arrives twice (live and fetched) is a counted ``duplicate`` and kept once. Everything counts heartbeats and numbers, never wall time. A consumer's first
-contact with a producer (a result or a heartbeat) is its baseline: what came before is not claimed.
+contact with a producer (a result or a heartbeat) is its baseline: what came before is not claimed, unless
+the consumer resumes from the marks it kept (:meth:`OutboxTracker.marks`, :meth:`OutboxTracker.resume`: the
+gateway keeps them beside its results recording, so a restarted gateway fetches what it missed while down).
 """
 
 from __future__ import annotations
@@ -159,13 +161,24 @@ class OutboxTracker:
                 self.lost += len(old.missing)
         return p
 
-    def see(self, producer: str, n: int, *, fetched: bool = False) -> str:
+    def see(self, producer: str, n: int, *, fetched: bool = False, held: bool = False) -> str:
         """Result ``n`` of ``producer`` arrived, live or ``fetched`` from its outbox: ``"new"`` (take it: live),
-        ``"recovered"`` (take it: fetched) or ``"duplicate"`` (drop it: taken already)."""
+        ``"recovered"`` (take it: fetched) or ``"duplicate"`` (drop it: taken already, or ``held``: the consumer
+        holds it by other means, e.g. restored from its recording after a restart)."""
         p = self._get(producer, base=n - 1)
-        if n in p.seen:
+        if n in p.seen or held:
+            if n not in p.seen:
+                self._got(p, n)
             self.duplicates += 1
             return "duplicate"
+        self._got(p, n)
+        if fetched:
+            self.recovered += 1
+            return "recovered"
+        return "new"  # live (a number a heartbeat announced while it was in flight, too)
+
+    def _got(self, p: _Producer, n: int) -> None:
+        """Number ``n`` of ``p`` is received: remembered, no longer missing; a later one shows a gap before it."""
         p.seen.add(n)
         p.order.append(n)
         while len(p.order) > SEEN_KEPT:
@@ -175,10 +188,6 @@ class OutboxTracker:
             p.high = n
         elif p.missing.pop(n, None) is None and p.given_up.pop(n, "no") is None:
             self.lost -= 1  # counted lost, then came after all (a slow fetch)
-        if fetched:
-            self.recovered += 1
-            return "recovered"
-        return "new"  # live (a number a heartbeat announced while it was in flight, too)
 
     def heartbeat(self, producer: str, last: int, kept_from: int) -> None:
         """A producer's status says it published up to ``last`` and keeps ``kept_from`` .. ``last``."""
@@ -225,6 +234,17 @@ class OutboxTracker:
             else:
                 out.append((k, k))
         return out
+
+    def marks(self) -> dict[str, int]:
+        """``{producer: n}`` with every number up to ``n`` received or given up (the highest claimed, less what is
+        still missing): what a consumer that restarts resumes from (:meth:`resume`)."""
+        return {name: (min(p.missing) - 1 if p.missing else p.high) for name, p in self.producers.items()}
+
+    def resume(self, producer: str, high: int) -> None:
+        """Take ``producer`` up again from ``high`` (a restarted consumer's :meth:`marks`): what the producer
+        announces beyond it is missing, so what was published while the consumer was down is fetched too."""
+        p = self._get(keys._check("producer", producer), base=int(high))
+        p.high = max(p.high, int(high))
 
     def missing(self) -> int:
         return sum(len(p.missing) for p in self.producers.values())

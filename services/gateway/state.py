@@ -45,6 +45,9 @@ RESTORED_MAX_FRAMES = 12000
 #: How long a fetch of missed results from a producer's outbox may take (s; Zenoh's query timeout). Whether a
 #: result is given up is decided by counting its producer's heartbeats (``services.bus.outbox``), not by this.
 FETCH_TIMEOUT_S = 5.0
+#: The file beside the results recording (in ``results_dir``) keeping the outbox marks a restarted gateway
+#: resumes from (``services.bus.outbox.OutboxTracker.marks``): ``{producer: highest number claimed}``.
+OUTBOX_MARKS_FILE = "outbox-marks.json"
 
 
 @dataclass(frozen=True)
@@ -213,6 +216,9 @@ class GatewayState:
         self._writer = None  # RecordingWriter of accepted results (config.results_dir)
         #: raw results restored from results_dir, replayed to listeners that attach later (export history)
         self._restored: collections.deque = collections.deque(maxlen=RESTORED_MAX_FRAMES)
+        #: (t, seq) of the restored results: one fetched again after a restart is a duplicate
+        self._restored_keys: set[tuple[float, int]] = set()
+        self._marks_written: dict[str, int] = {}
 
     # ---------------------------------------------------------------- lifecycle
     def restore(self, directory: str) -> int:
@@ -239,13 +245,48 @@ class GatewayState:
                     if isinstance(res, PoseResults):
                         self._on_results(res, None, "restored")
                         self._restored.append(payload)
+                        self._restored_keys.add((res.t, res.seq))
                         n += 1
             self._writer = RecordingWriter(d, append=True)
+            self._resume_marks(d / OUTBOX_MARKS_FILE)
         else:
             self._writer = RecordingWriter(d, metadata={"written_by": "freecap gateway", "site": self.site})
         if n:
             log.info("gateway: restored %d results from %s", n, d)
         return n
+
+    def _resume_marks(self, path) -> None:
+        """Resume each producer's numbering from the marks a previous gateway kept (``OUTBOX_MARKS_FILE``)."""
+        import json
+
+        try:
+            marks = json.loads(path.read_text()) if path.exists() else {}
+            for producer, high in dict(marks).items():
+                self.outbox.resume(str(producer), int(high))
+        except (OSError, ValueError, TypeError) as exc:  # a torn or foreign file: start from first contact
+            log.warning("gateway: outbox marks %s not resumed: %s", path, exc)
+        with self.lock:
+            self._marks_written = self.outbox.marks()
+
+    def _persist_marks(self) -> None:
+        """Write the outbox marks beside the results recording when they moved (at a producer's heartbeat)."""
+        import json
+        from pathlib import Path
+
+        if self._writer is None:
+            return
+        with self.lock:
+            marks = self.outbox.marks()
+        if marks == self._marks_written:
+            return
+        path = Path(self._writer.dir) / OUTBOX_MARKS_FILE
+        try:
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(marks))
+            tmp.replace(path)  # whole or not at all
+            self._marks_written = marks
+        except OSError as exc:
+            self.rlog.warning("marks", "gateway: cannot write the outbox marks to %s: %s", path, exc)
 
     def _persist(self, payload: bytes) -> None:
         if self._writer is not None:
@@ -371,9 +412,12 @@ class GatewayState:
                 if item.lane == "results":
                     verdict = "new"
                     if item.meta is not None:
+                        producer, n, fetched = item.meta
+                        # a fetched result the restore brought back already: recorded before a restart, after
+                        # the marks were last written
+                        held = fetched and (getattr(frame, "t", None), getattr(frame, "seq", None)) in self._restored_keys
                         with self.lock:
-                            producer, n, fetched = item.meta
-                            verdict = self.outbox.see(producer, n, fetched=fetched)
+                            verdict = self.outbox.see(producer, n, fetched=fetched, held=held)
                     if verdict == "duplicate":
                         continue
                     if verdict == "recovered":
@@ -401,6 +445,7 @@ class GatewayState:
             due = self.outbox.due(producer)
         for first, last in due:
             self._fetch(producer, first, last)
+        self._persist_marks()
 
     def _fetch(self, producer: str, first: int, last: int) -> None:
         """Ask ``producer``'s outbox for its results ``first`` .. ``last``; the replies join the results lane."""

@@ -154,3 +154,15 @@ def test_a_services_results_are_numbered_kept_and_served():
         svc.stop()
         th.join(10)
         s.close()
+
+
+def test_marks_resume_a_restarted_consumer_without_forgetting_what_was_missing():
+    tr = OutboxTracker()
+    for n in (1, 2, 5):
+        tr.see("p", n)
+    assert tr.marks() == {"p": 2}  # 3 and 4 still missing: a restart must claim them again
+    again = OutboxTracker()
+    again.resume("p", 2)
+    again.heartbeat("p", 7, 1)  # published 3..7 meanwhile
+    again.heartbeat("p", 7, 1)
+    assert again.due("p") == [(3, 7)]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -253,6 +254,54 @@ def test_accepted_results_the_gateway_missed_are_fetched_from_their_producer(tmp
         from services.bus.recording import Recording
         recorded = sorted(f.seq for f in Recording(tmp_path / "results").iter_frames("results.smpl"))
         assert recorded == [k for k in range(1, 19) if k not in (10, 11, 12)]
+    finally:
+        queryable.undeclare()
+        s.close()
+
+
+def test_a_restarted_gateway_fetches_what_was_accepted_while_it_was_down(tmp_path):
+    """The gateway keeps its outbox marks beside its results recording: a new gateway on the same directory
+    fetches what the producer accepted while none ran, and a result it had recorded after the marks were last
+    written, fetched again, is kept once."""
+    rng = np.random.default_rng(13)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    producer = "4343-abcdef"
+    ob = ResultsOutbox(producer)
+    queryable = ob.serve(s, "default")
+    pub = s.declare_publisher(keys.smpl_results("default"))
+    results = tmp_path / "results"
+    cfg = GatewayConfig(bus=BusConfig(hub=hub), results_dir=str(results))
+
+    def accept(seq: int) -> None:
+        payload = schema.encode(_results(rng, 0.1 * seq, seq, [1]))
+        pub.put(payload, attachment=ob.add(payload))  # with no gateway running: into the void
+
+    def beat() -> None:
+        s.put(keys.status("default", "merger", producer),
+              msgpack.packb({"service": "merger", "results_outbox": ob.heartbeat()}))
+
+    def received(client) -> int:
+        return client.get("/status").json()["results_received"]
+
+    try:
+        with TestClient(create_app(cfg), base_url="http://127.0.0.1") as client:
+            lk.wait_for(lambda: pub.matching_status.matching, 10, what="the gateway's subscriber")
+            accept(1)
+            accept(2)
+            marks = results / "outbox-marks.json"
+            lk.wait_for(lambda: (beat(), marks.exists() and json.loads(marks.read_text()) == {producer: 2})[1], 10,
+                        every=0.2, what="the marks of two results")
+            accept(3)  # recorded; the marks still say 2
+            lk.wait_for(lambda: received(client) == 3, 10, what="the third result")
+        for seq in (4, 5, 6):
+            accept(seq)
+        with TestClient(create_app(cfg), base_url="http://127.0.0.1") as client:
+            got = lk.wait_for(lambda: (beat(), (r := client.get("/status").json()["gateway"]["results_recovery"])
+                                       ["recovered"] == 3 and r)[1], 10, every=0.2, what="4, 5 and 6 fetched")
+            assert got["duplicates"] == 1 and got["lost"] == 0 and got["missing"] == 0  # 3, fetched again
+        from services.bus.recording import Recording
+        assert [f.seq for f in Recording(results).iter_frames("results.smpl")] == [1, 2, 3, 4, 5, 6]
     finally:
         queryable.undeclare()
         s.close()
