@@ -46,7 +46,8 @@ RESTORED_MAX_FRAMES = 12000
 #: result is given up is decided by counting its producer's heartbeats (``services.bus.outbox``), not by this.
 FETCH_TIMEOUT_S = 5.0
 #: The file beside the results recording (in ``results_dir``) keeping the outbox marks a restarted gateway
-#: resumes from (``services.bus.outbox.OutboxTracker.marks``): ``{producer: highest number claimed}``.
+#: resumes from (``services.bus.outbox.OutboxTracker.marks``): ``{producer: n}``, every number up to ``n``
+#: received or given up.
 OUTBOX_MARKS_FILE = "outbox-marks.json"
 
 
