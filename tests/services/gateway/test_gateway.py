@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -16,6 +17,7 @@ import livekit as lk  # noqa: E402
 
 from freecap_core.frames import CameraEstimate, PersonResult, PoseResults  # noqa: E402
 from services.bus import keys, schema  # noqa: E402
+from services.bus.outbox import ResultsOutbox, mark  # noqa: E402
 from services.bus.session import BusConfig  # noqa: E402
 from services.gateway.app import GatewayConfig, create_app  # noqa: E402
 
@@ -205,4 +207,101 @@ def test_result_json_carries_the_joint_confidence():
             assert latest["persons"][1]["confidence"] is None and pushed["persons"][1]["confidence"] is None
             assert "confidence" in client.get("/openapi.json").json()["components"]["schemas"]["PersonPose"]["properties"]
     finally:
+        s.close()
+
+
+def test_accepted_results_the_gateway_missed_are_fetched_from_their_producer(tmp_path):
+    """A producer numbers its results and keeps them (services.bus.outbox); results it accepted but the
+    gateway never received (here: kept, never put, as a put while no route to the gateway exists) are fetched
+    at the producer's heartbeats: a gap, a missing tail, and what the ring no longer keeps (counted lost)."""
+    rng = np.random.default_rng(12)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    producer = "4242-abcdef"
+    ob = ResultsOutbox(producer, capacity=6)
+    queryable = ob.serve(s, "default")
+    pub = s.declare_publisher(keys.smpl_results("default"))
+    cfg = GatewayConfig(bus=BusConfig(hub=hub), results_dir=str(tmp_path / "results"))
+
+    def accept(seq: int, put: bool = True) -> None:
+        payload = schema.encode(_results(rng, 0.1 * seq, seq, [1]))
+        att = ob.add(payload)  # result number == seq here
+        if put:
+            pub.put(payload, attachment=att)
+
+    def recovery(client):  # the producer's status heartbeat (1 Hz in a service), then the gateway's count
+        s.put(keys.status("default", "merger", producer),
+              msgpack.packb({"service": "merger", "results_outbox": ob.heartbeat()}))
+        return client.get("/status").json()["gateway"]["results_recovery"]
+
+    try:
+        with TestClient(create_app(cfg), base_url="http://127.0.0.1") as client:
+            # the first result must reach the gateway (its baseline): wait for its subscriber, not for a time
+            lk.wait_for(lambda: pub.matching_status.matching, 10, what="the gateway's subscriber")
+            for seq in range(1, 9):
+                accept(seq, put=seq not in (4, 5))  # a gap: 4 and 5
+            lk.wait_for(lambda: recovery(client)["recovered"] == 2, 10, every=0.2, what="the gap fetched")
+            accept(9, put=False)  # a missing tail: nothing after it shows the gap, the heartbeat does
+            lk.wait_for(lambda: recovery(client)["recovered"] == 3, 10, every=0.2, what="the tail fetched")
+            pub.put(ob.kept(8, 8)[0][1], attachment=mark(producer, 8))  # a duplicate is taken once
+            for seq in range(10, 19):
+                accept(seq, put=seq == 18)  # 10..17 missing, the ring (6) keeps 13..18: 10, 11, 12 lost
+            got = lk.wait_for(lambda: (r := recovery(client))["recovered"] == 8 and r["lost"] == 3 and r, 10,
+                              every=0.2, what="what the ring keeps fetched, the rest counted lost")
+            assert got["duplicates"] == 1 and got["missing"] == 0
+            assert client.get("/poses/latest").json()["seq"] == 18  # the live pose never goes back to a fetched one
+            assert client.get("/status").json()["results_received"] == 15
+        from services.bus.recording import Recording
+        recorded = sorted(f.seq for f in Recording(tmp_path / "results").iter_frames("results.smpl"))
+        assert recorded == [k for k in range(1, 19) if k not in (10, 11, 12)]
+    finally:
+        queryable.undeclare()
+        s.close()
+
+
+def test_a_restarted_gateway_fetches_what_was_accepted_while_it_was_down(tmp_path):
+    """The gateway keeps its outbox marks beside its results recording: a new gateway on the same directory
+    fetches what the producer accepted while none ran, and a result it had recorded after the marks were last
+    written, fetched again, is kept once."""
+    rng = np.random.default_rng(13)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    producer = "4343-abcdef"
+    ob = ResultsOutbox(producer)
+    queryable = ob.serve(s, "default")
+    pub = s.declare_publisher(keys.smpl_results("default"))
+    results = tmp_path / "results"
+    cfg = GatewayConfig(bus=BusConfig(hub=hub), results_dir=str(results))
+
+    def accept(seq: int) -> None:
+        payload = schema.encode(_results(rng, 0.1 * seq, seq, [1]))
+        pub.put(payload, attachment=ob.add(payload))  # with no gateway running: into the void
+
+    def beat() -> None:
+        s.put(keys.status("default", "merger", producer),
+              msgpack.packb({"service": "merger", "results_outbox": ob.heartbeat()}))
+
+    def received(client) -> int:
+        return client.get("/status").json()["results_received"]
+
+    try:
+        with TestClient(create_app(cfg), base_url="http://127.0.0.1") as client:
+            lk.wait_for(lambda: pub.matching_status.matching, 10, what="the gateway's subscriber")
+            accept(1)
+            accept(2)
+            marks = results / "outbox-marks.json"
+            lk.wait_for(lambda: (beat(), marks.exists() and json.loads(marks.read_text()) == {producer: 2})[1], 10,
+                        every=0.2, what="the marks of two results")
+            accept(3)  # recorded; the marks still say 2
+            lk.wait_for(lambda: received(client) == 3, 10, what="the third result")
+        for seq in (4, 5, 6):
+            accept(seq)
+        with TestClient(create_app(cfg), base_url="http://127.0.0.1") as client:
+            got = lk.wait_for(lambda: (beat(), (r := client.get("/status").json()["gateway"]["results_recovery"])
+                                       ["recovered"] == 3 and r)[1], 10, every=0.2, what="4, 5 and 6 fetched")
+            assert got["duplicates"] == 1 and got["lost"] == 0 and got["missing"] == 0  # 3, fetched again
+        from services.bus.recording import Recording
+        assert [f.seq for f in Recording(results).iter_frames("results.smpl")] == [1, 2, 3, 4, 5, 6]
+    finally:
+        queryable.undeclare()
         s.close()
