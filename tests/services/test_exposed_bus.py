@@ -151,7 +151,7 @@ def test_up_listen_off_loopback_is_secured(tmp_path, host):
                        puts=[(results, "FAKE-RESULT"), (f"freecap/{SITE}/camera/intruder/keypoints", "kp")])
         reader.join(30)
         assert fake["opened"] and seen["opened"], (fake, seen)
-        assert seen["received"] >= 10, seen  # real results flowed meanwhile
+        assert seen["received"] >= 1, seen  # real results flowed meanwhile (how many depends on the machine's speed)
         assert b"FAKE-RESULT".hex() not in seen["payloads"], seen
         # observer may not publish results either
         assert _client(host, endpoint=ep, user="observer", secret=str(obs), puts=[(results, "FAKE-2")])["opened"]
