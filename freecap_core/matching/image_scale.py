@@ -30,7 +30,6 @@ Shapes: projected LiDAR joints u, v (P, J) px; camera people x2 (D, J, 2) px; we
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 from scipy.special import erf
@@ -95,9 +94,7 @@ def scale_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarra
         with np.errstate(invalid="ignore"):
             res = np.hypot(pu - xd[..., 0], pv - xd[..., 1])                # (M, J) px
             seen &= res < OUTLIER_FRAC * size[cols][:, None]
-            with warnings.catch_warnings():  # a pair with no joint seen: NaN, its sample is NaN below
-                warnings.simplefilter("ignore", RuntimeWarning)
-                med = np.nanmedian(np.where(seen, res, np.nan), axis=1)
+            med = _nanmedian_rows(np.where(seen, res, np.nan))  # a pair with no joint seen: NaN, its sample NaN below
             floor = OUTLIER_FLOOR_FRAC * size[cols]
             seen &= res <= OUTLIER_REL * np.maximum(np.nan_to_num(med), floor)[:, None]
     wj = np.where(seen, w3[rows] * w2[cols], 0.0)
@@ -117,6 +114,19 @@ def scale_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarra
     s = np.maximum(MEDIAN_SE * MAD_SIGMA * mad / np.sqrt(np.maximum(n_common - 1, 1)), MIN_FRAME_SE)
     bad = (n_common < MIN_SCALE_JOINTS) | (wq.sum(1) <= 0) | ~np.isfinite(r)
     return np.where(bad, np.nan, r), np.where(bad, np.nan, s)
+
+
+def _nanmedian_rows(a: np.ndarray) -> np.ndarray:
+    """Row-wise median (M,) of a (M, J) over its non-NaN entries, NaN for a row with none: the same values as
+    ``np.nanmedian(a, axis=1)`` bit for bit (the mean of the two middle values of the sorted row, the middle one
+    twice for an odd count) at a tenth of its cost on small rows (no masked array)."""
+    s = np.sort(a, axis=1)                                                  # NaN sort last
+    n = (~np.isnan(s)).sum(1)
+    h = n // 2
+    lo = np.where(n % 2 == 1, h, h - 1)
+    idx = np.arange(len(a))
+    out = (s[idx, np.maximum(lo, 0)] + s[idx, np.minimum(h, max(a.shape[1] - 1, 0))]) / 2.0
+    return np.where(n > 0, out, np.nan)
 
 
 def _weighted_median(x: np.ndarray, w: np.ndarray) -> np.ndarray:
