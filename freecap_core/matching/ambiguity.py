@@ -176,6 +176,8 @@ class AmbiguityCheck:
         self.flips = FlipEvidence(inlier_frac)
         self.pending = None  # the rival search in progress: [its step generator, units per call]
         self.spent = 0  # units of counted rival-search work done by the last call of update()
+        self.flip_job = None  # the flip check in progress (FlipEvidence.check_steps) and the checked frame's ids
+        self.flip_steps = 0  # flip-check steps done in all (a caller counts its work per call)
 
     @property
     def searching(self) -> bool:
@@ -190,6 +192,7 @@ class AmbiguityCheck:
         self._last_pose = None
         self.young = 0  # checks since the track (re)started
         self.pending = None
+        self.flip_job = None
         if not keep_flips:
             self.flips.reset()
 
@@ -199,15 +202,31 @@ class AmbiguityCheck:
         self.rivals.clear()
         self._last_pose = None
         self.pending = None
+        self.flip_job = None
 
-    def update(self, ctx, pose, n_matched: int, units: int | None = None) -> None:
+    def flip_due(self) -> bool:
+        """Does the next :meth:`update` start a flip check? On the :data:`FLIP_PHASE`-th call after a rival check, and
+        on a new track at once (it is ``ambiguous`` until its flips were scored), unless one is still in progress."""
+        return self.flip_job is None and (not self.flips.scored or self.since + 1 == FLIP_PHASE)
+
+    def update(self, ctx, pose, n_matched: int, units: int | None = None, busy: bool = False) -> None:
         """A tracked frame with ``n_matched`` people matched under ``pose``: every :data:`CHECK_EVERY` frames the flip
         hypotheses (whatever the number of people; :attr:`flips`, whose ``take`` the matcher reads after this
         call), and the proposals' rivals while at most :data:`CHECK_MAX_PEOPLE` are matched (more: rivals are
         dropped; the search would cost a full OptMatch). ``units``: the counted work the rival search may do in this
-        call (None: unsliced, a check's search ends in its own call; 0: none this call)."""
+        call (None: unsliced, a check's search -- and a flip check -- ends in its own call; 0: none this call). A flip
+        check (:meth:`FlipEvidence.check_steps` on the frame that starts it) takes one step a call (a pose refitted)
+        from its start on, but none in a ``busy`` call (another costly job ran in it: a static pool's pooled fit, a
+        commit); its answer (``flips.take``, :meth:`take_pairs`) comes in the call where it ends."""
         self.flips.take = None
         self.spent = 0
+        flip_frame = self.flip_due() and self.flips.scored  # a scheduled check's call: no rival search work beside it
+        if self.flip_due():
+            rec = ctx.rec
+            job = self.flips.check_steps(ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K, pose)
+            self.flip_job = (job, np.asarray(ctx.lids), np.asarray(rec.tids))
+        if self.flip_job is not None and (units is None or not busy):
+            self._advance_flips(units is None)
         many = n_matched > CHECK_MAX_PEOPLE
         if many:
             self.rivals.clear()
@@ -216,10 +235,6 @@ class AmbiguityCheck:
         self.since += 1
         rec = ctx.rec
         args = (ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K)
-        flip_frame = self.since == FLIP_PHASE  # the flip check's own frame: no rival search work beside it
-        if flip_frame or not self.flips.scored:
-            # on its own frame (the two checks' work is not added in one call), or at once on a new track
-            self.flips.check(*args, pose)
         if self.pending is not None and (units is None or not flip_frame):
             self._advance(units)
         if self.since < CHECK_EVERY or self.pending is not None:
@@ -246,6 +261,26 @@ class AmbiguityCheck:
         gen = rival_solutions_steps(*args, (R1, t1), gate=self.gate, inlier_frac=self.inlier_frac, scorer=scorer)
         self.pending = [gen, -(-rival_search_units(ctx.w3, rec.w2) // RIVAL_CALLS)]
         self._advance(units)
+
+    def _advance_flips(self, whole: bool) -> None:
+        """The flip check's next step (``whole``: all of it) in this call; the job is closed when it ends."""
+        job = self.flip_job[0]
+        for _ in job:
+            self.flip_steps += 1
+            if not whole:
+                return
+        self.flip_steps += 1
+        self._flip_ids = self.flip_job[1:]
+        self.flip_job = None
+
+    def take_pairs(self) -> list[tuple[int, int]]:
+        """The (2D track id, LiDAR track id) pairs of the flip to take (``flips.take``), from the frame its check ran
+        on (its fit's rows and columns index that frame's people)."""
+        if self.flips.take is None:
+            return []
+        lids, tids = self._flip_ids
+        fit = self.flips.take[2]
+        return [(int(tids[b]), int(lids[a])) for a, b in zip(fit.rows, fit.cols)]
 
     def _advance(self, units: int | None) -> None:
         """The rival search's next slice in this call: at most its share per call less what the call already did
@@ -470,8 +505,17 @@ class FlipEvidence:
 
     def check(self, X3, w3, x2, w2, size, K, pose) -> None:
         """One check on a frame (shapes as in :mod:`~freecap_core.matching.optmatch`) under the tracked ``pose``: add
-        each hypothesis's per-person log-likelihood differences; :attr:`take` is set when a flip's Z < -FLIP_Z."""
+        each hypothesis's per-person log-likelihood differences; :attr:`take` is set when a flip's Z < -FLIP_Z. The
+        whole of :meth:`check_steps` in one call."""
         self.take = None
+        for _ in self.check_steps(X3, w3, x2, w2, size, K, pose):
+            pass
+
+    def check_steps(self, X3, w3, x2, w2, size, K, pose):
+        """:meth:`check` as a step generator: a step after the tracked pose's robust refit and after each
+        hypothesis's (a pose refitted by :func:`refit_flip` a step, at most 3 steps); the evidence is added, and
+        :attr:`take` set, at its end only (the same values as one call: each hypothesis's evidence is its own), so
+        that a caller can spread it over calls (the frame's arrays are its own, the pose is the checked frame's)."""
         if len(X3) == 0 or len(x2) == 0:
             return
         self._follow(pose)
@@ -485,10 +529,10 @@ class FlipEvidence:
         tp, tracked = refit_flip(fr, pose, s0, inlier_frac=self.inlier_frac)
         if len(tracked.rows) == 0:
             return
-        best = None
-        self.last = {}
+        found = []
         hyps = {}
         for name, hyp in flip_hypotheses(pose, X3[tracked.rows], w3[tracked.rows]):
+            yield
             hyps[name] = hyp
             hp, hf = refit_flip(fr, hyp, s0, inlier_frac=self.inlier_frac)
             if not distinct(hp, tp):
@@ -500,7 +544,10 @@ class FlipEvidence:
             if sigma < s0:
                 c0 = RobustFit(fr, tp, sigma).det_cost
                 hf = RobustFit(fr, hp, sigma)
-            d = (hf.det_cost - c0) / 2.0
+            found.append((name, hp, hf, (hf.det_cost - c0) / 2.0))
+        best = None
+        self.last = {}
+        for name, hp, hf, d in found:
             self.last[name] = float(d.sum())
             self.evidence.setdefault(name, deque(maxlen=EVIDENCE_CHECKS)).append(d)
             z = self.z(name)
