@@ -389,7 +389,7 @@ class CameraMatcher:
             return self._estimate(frame, ctx.K, status="searching")
         tracker.last_good_t = frame.t
         self.ambiguity.reset(keep_flips=relock)  # a re-lock resumes the held pose: its flip evidence still holds
-        self._update_ambiguity(ctx, res, busy=True)  # the commit's call: the new track's flip check on the next one
+        self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
@@ -522,8 +522,7 @@ class CameraMatcher:
         """The ambiguity check on a tracked frame (:meth:`AmbiguityCheck.update`), its rival search given what this
         call's counted work leaves of ``search.steps_per_frame`` after the tracked frame's own work
         (:data:`~freecap_core.matching.guards.TRACKED_FRAME_STEPS`, at most half the budget; 0 = unsliced: the search
-        ends in its check's call); ``busy``: a costly job ran in this call (a pooled static fit, a commit: the flip
-        check due moves on one call)."""
+        ends in its check's call); ``busy``: a pooled static fit ran in this call (no flip-check step in it)."""
         self.ambiguity.update(ctx, res.pose, len(res.rows), self._units_left(), busy=busy)
         self._search_units += self.ambiguity.spent
 

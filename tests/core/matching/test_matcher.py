@@ -221,11 +221,11 @@ def test_a_refit_whose_focal_length_explains_fewer_people_is_not_taken():
 
 
 def test_a_tracked_call_carries_one_costly_job():
-    # a static camera with 10 people: the refit slices, the flip checks (a pose refitted a call) and the static pool's
-    # pooled fits all run in the stream, and the counted work of each call says that no call with a pooled fit
-    # carries a refit slice or a flip-check step, and that a flip check never does all its steps in one call (the
-    # commit's call starts the new track's check and leaves its steps to the next calls); the refit slices and the
-    # searches stay within their budgets. Counts only, no clock
+    # a static camera with 10 people: the refit slices, the flip checks (two steps over two calls) and the static
+    # pool's pooled fits all run in the stream, and the counted work of each call says that no call with a pooled fit
+    # carries a refit slice or a flip-check step, and that a scheduled flip check never does both its steps in one
+    # call (a new track's, in its commit's call, does); the refit slices and the searches stay within their budgets.
+    # Counts only, no clock
     cfg = MatchingConfig()
     sc = make_scene(4, P=10, seconds=3.0)
     m = CameraMatcher("cam0", cfg)
@@ -240,12 +240,12 @@ def test_a_tracked_call_carries_one_costly_job():
         st = m.state
         assert st.refit_steps_last <= cfg.refit_steps_per_frame
         assert st.search_units_last <= cfg.search.steps_per_frame + 60  # the budget plus one step (a commit's work)
+        if st.acquisitions > before:
+            committed = True
+            continue
         assert st.flip_steps_last <= 1, (f.seq, st)
         if st.pool_fits_last:
             assert st.refit_steps_last == 0 and st.flip_steps_last == 0, (f.seq, st)
-        if st.acquisitions > before:
-            committed = True
-            assert st.flip_steps_last == 0
         for name, ran in zip(jobs, (st.refit_steps_last, st.flip_steps_last, st.pool_fits_last)):
             jobs[name] += ran > 0
     assert committed and all(n > 0 for n in jobs.values()), jobs
