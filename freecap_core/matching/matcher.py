@@ -62,7 +62,7 @@ DEGRADED_TAKE_STEPS = INIT_POSE_STEPS + CARRY_FIT_STEPS
 # the refit steps (one window record's LM each) a static pool's pooled fit stands for: it costs about as much as a
 # refit slice of refit_steps_per_frame = 10 steps at 10-20 people (sweep scene, CPU ms under load: a 10-step slice
 # 2.5-8.6, the pooled fit 3-7), so the slice waits in a call that fits the pool (docs/matching.md, "One costly job a
-# call"); the flip check (6-9 ms whole) is sliced itself, a pose refitted a call
+# call"); the flip check (6-9 ms whole) is itself a job of two steps over two calls (AmbiguityCheck.update)
 POOL_FIT_REFIT_STEPS = 10
 LIDAR_HORIZON_S = 4.0  # LiDAR history kept (s): the refits' window (90 frames at 30 fps) plus the offset range
 
@@ -80,7 +80,7 @@ class MatcherState:
     search work of the last call, in units of one SQPnP proposal solve (the acquisition's, the first focal search's,
     the guard's and the degraded search's sliced OptMatch steps, a searched frame's body pose and M_init, a commit and
     its carried pose's fits, the taking of a degraded search's answer, the ambiguity check's rival search; bounded by ``search.steps_per_frame`` plus one step, or the work of a
-    searched frame's start); flip_steps_last: flip-check steps (a pose refitted, :meth:`~.ambiguity.FlipEvidence.
+    searched frame's start); flip_steps_last: flip-check steps (two a check, :meth:`~.ambiguity.FlipEvidence.
     check_steps`) done in the last call; pool_fits_last: the static pool's pooled fits in it (a call with one carries
     no refit slice and no flip-check step, see :data:`POOL_FIT_REFIT_STEPS`).
     """
