@@ -364,23 +364,39 @@ def _calib_pairs_cached(cache: dict | None, i: int, rec, offset: float, lidar: L
     Xx = cache.get((i, offset)) if cache is not None else None
     if Xx is None:
         t, tids, x2, w2, _, match = rec
-        Xx = calib_pairs(lidar, t + offset, tids, x2, w2, match)
+        wanted = cache.get(("wanted", i)) if cache is not None else None
+        if wanted is None:
+            wanted = matched_columns(tids, match)  # the record's own: the same at every candidate offset
+            if cache is not None:
+                cache[("wanted", i)] = wanted
+        Xx = calib_pairs(lidar, t + offset, tids, x2, w2, match, wanted=wanted)
         if cache is not None:
             cache[(i, offset)] = Xx
     return Xx
 
 
-def calib_pairs(lidar, t_lidar, tids, x2, w2, match):
-    """Pooled correspondences (X (N, 3), x (N, 2)) of a record's matched pairs at LiDAR time t_lidar,
-    or () when there are fewer than PnP needs."""
-    ids, X3, w3 = lidar.at(t_lidar)  # PCM joints
-    if len(ids) == 0:
-        return ()
+def matched_columns(tids, match):
+    """(cols (M,), LiDAR track ids (M,)) of a record's camera people with a match (2D track id -> LiDAR id in
+    ``match``), or None when none has one."""
     want = [(c_i, match.get(tid)) for c_i, tid in enumerate(tids.tolist())]
     want = [(c_i, lid) for c_i, lid in want if lid is not None]
     if not want:
-        return ()
+        return None
     cols, lids = np.array(want, np.int64).T
+    return cols, lids
+
+
+def calib_pairs(lidar, t_lidar, tids, x2, w2, match, wanted=None):
+    """Pooled correspondences (X (N, 3), x (N, 2)) of a record's matched pairs at LiDAR time t_lidar,
+    or () when there are fewer than PnP needs. ``wanted``: :func:`matched_columns` of (tids, match) when known."""
+    ids, X3, w3 = lidar.at(t_lidar)  # PCM joints
+    if len(ids) == 0:
+        return ()
+    if wanted is None:
+        wanted = matched_columns(tids, match)
+    if wanted is None:
+        return ()
+    cols, lids = wanted
     rows = np.searchsorted(ids, lids)
     found = rows < len(ids)
     found[found] = ids[rows[found]] == lids[found]
