@@ -596,10 +596,13 @@ class FlipEvidence:
             self.scored = False
 
     def taken(self, name: str, count: bool = True) -> None:
-        """The matcher took the flip ``name``: the old pose is the new pose's flip, with the evidence negated."""
+        """The matcher took the flip ``name``: the old pose is the new pose's flip, with the evidence negated. A flip
+        without evidence leaves the new pose with none: it is unscored (``undecided``) until a check scores it."""
         q = self.evidence.get(name)
         if q is not None:
             self.evidence[name] = deque((-v for v in q), maxlen=EVIDENCE_CHECKS)
+        else:
+            self.scored = False
         for other in list(self.evidence):
             if other != name:
                 self.evidence.pop(other)  # about a pose no longer tracked

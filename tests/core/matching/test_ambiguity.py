@@ -335,3 +335,21 @@ def test_a_mirror_symmetric_pair_is_ambiguous_until_a_third_person_tells_the_pos
     late = [(status, err) for tk, status, err in phase2 if tk >= 4.5]
     assert late and all(status == "ok" and err < 1.0 for status, err in late)
     assert m.ambiguity.flips.z("turned") > FLIP_Z
+
+
+def test_a_pose_moved_onto_a_flip_without_evidence_is_undecided_not_ok():
+    # a track decided by three people at different depths; the matcher then moves its pose onto a flip that no check
+    # has evidence for (e.g. one the last check dismissed): nothing is known about the new pose's own flips, so it is
+    # undecided (the matcher says "ambiguous") until a check scores it, never "ok" on no evidence
+    rng = np.random.default_rng(9)
+    truth = _look_at([0.0, -8.0, 1.2], [0.0, 0.0, 1.0])
+    three = [_pcm_person(-0.8, 0.0), _pcm_person(0.8, 0.0), _pcm_person(2.0, -2.0, flat=False)]
+    ev = FlipEvidence(inlier_frac=0.25)
+    for X3, w3, x2, w2, size in _camera_frames(three, truth, rng, EVIDENCE_CHECKS):
+        ev.check(X3, w3, x2, w2, size, K, truth)
+    assert not ev.undecided
+    ev.taken("a flip without evidence", count=False)
+    assert ev.undecided and not ev.evidence
+    for X3, w3, x2, w2, size in _camera_frames(three, truth, rng, EVIDENCE_CHECKS):
+        ev.check(X3, w3, x2, w2, size, K, truth)
+    assert not ev.undecided
