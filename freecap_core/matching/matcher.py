@@ -33,6 +33,7 @@ from ..timesync import LidarBuffer
 from ..tracking2d import Tracker2D
 from .ablations import per_frame
 from .acquisition import (
+    ACQUIRE_FOCAL_STEPS,
     CARRY_FIT_STEPS,
     INIT_POSE_STEPS,
     Acquisition,
@@ -45,10 +46,11 @@ from .clock_offset_focal import Calibration, Refit
 from .clock_range import ClockRangeCheck
 from .config import MatchingConfig
 from .costs import MIN_JOINTS, person_sizes
+from .focal_doubt import focal_robust_keep, focal_span
 from .guards import TRACKED_FRAME_STEPS, FewPeopleGuard
 from .optmatch import ProposalSearch
 from .static_camera import pool_survives
-from .tracking import PairBook, PoseTracker
+from .tracking import TRACK_MIN_JOINTS, PairBook, PoseTracker
 from .types import FrameContext, HeldPose, LidarPeople, Pose, WindowRecord
 
 log = logging.getLogger(__name__)
@@ -75,7 +77,8 @@ class MatcherState:
     search work of the last call, in units of one SQPnP proposal solve (the acquisition's, the first focal search's,
     the guard's and the degraded search's sliced OptMatch steps, a searched frame's body pose and M_init, a commit and
     its carried pose's fits, the taking of a degraded search's answer, the ambiguity check's rival search; bounded by ``search.steps_per_frame`` plus one step, or the work of a
-    searched frame's start).
+    searched frame's start); focal_withheld: matches left out of the reports because they did not hold over the
+    unpinned focal length's interval (``focal_doubt.py``), in all.
     """
 
     camera_id: str
@@ -93,6 +96,7 @@ class MatcherState:
     refit_steps: int = 0
     refit_steps_last: int = 0
     search_units_last: int = 0
+    focal_withheld: int = 0
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -131,6 +135,7 @@ class CameraMatcher:
         self._acquisitions = 0
         self._last_t: float | None = None
         self._search_units = 0  # counted search work of this call (MatcherState.search_units_last)
+        self.focal_withheld = 0  # matches not reported: they did not hold over the unpinned focal interval
         self._focal_search = None  # a sliced first focal search: (its step generator, the searched frame's time)
         # a search's answer whose commit waits for the next call (its counted work): (pose, the time it was found
         # at, relock, focal_done)
@@ -157,6 +162,7 @@ class CameraMatcher:
             searches=self.proposals.searches, acquisitions=self._acquisitions, focal_estimated=calib.f_calibrated,
             refits=calib.refits, refit_running=calib.running is not None, refit_steps=calib.steps,
             refit_steps_last=calib.steps_last, search_units_last=self._search_units,
+            focal_withheld=self.focal_withheld,
         )
 
     @property
@@ -377,6 +383,7 @@ class CameraMatcher:
         self.ambiguity.reset(keep_flips=relock)  # a re-lock resumes the held pose: its flip evidence still holds
         self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
+        res = self._focal_robust(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
@@ -450,6 +457,7 @@ class CameraMatcher:
                         res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
         self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
+        res = self._focal_robust(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
@@ -538,6 +546,26 @@ class CameraMatcher:
         finally:
             tracker.last_gate_cost = saved_cost
         return new >= old
+
+    def _focal_robust(self, ctx: FrameContext, res):
+        """The matches of ``res`` to report: a camera without K whose focal length is not pinned reports only those
+        that hold at both ends of the interval its focal length is known in (``focal_doubt.py``); the tracker's
+        state (pairs, evidence, filter) is the frame's as fitted, only the report leaves the others out."""
+        cfg, calib = self.config, self.calibration
+        if cfg.method != "P&T&K" or not calib.estimate_focal(ctx.frame) or len(res.rows) == 0:
+            return res
+        span = focal_span(calib.focal_prior[1], rel_sigma_pinned=FOCAL_REL_SIGMA, focal_range=cfg.refit.focal_range,
+                          grid_steps=ACQUIRE_FOCAL_STEPS)
+        if span <= 0:
+            return res
+        rec = ctx.rec
+        keep = focal_robust_keep(ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K, res.pose, res.rows, res.cols,
+                                 span=span, gate=cfg.gate, inlier_frac=cfg.inlier_frac, min_joints=TRACK_MIN_JOINTS)
+        self.focal_withheld += int((~keep).sum())
+        if keep.all():
+            return res
+        return res._replace(rows=res.rows[keep], cols=res.cols[keep], costs=np.asarray(res.costs)[keep],
+                            margins=None if res.margins is None else np.asarray(res.margins)[keep])
 
     def _take_flip(self, ctx: FrameContext, res):
         """The ambiguity check found the tracked pose's flip better explained (``ambiguity.flips.take``: its evidence
