@@ -86,6 +86,7 @@ class Calibration:
         self.f_calibrated = False
         self.o_calibrated = False  # the clock offset comes from a refit
         self.focal_prior: tuple[float, float] = (0.0, 0.0)
+        self.focal_joints_per_unit = 1.0  # the last refit's joints per (record, person): focal_information's divisor
         self.offset_prior: tuple[float, float] = (0.0, 0.0)
         self.running: Refit | None = None
         self.refits = 0
@@ -97,7 +98,8 @@ class Calibration:
     def begin_frame(self) -> None:
         self.steps_last = 0
 
-    _ESTIMATES = ("offset", "o_calibrated", "offset_prior", "f_est", "f_calibrated", "focal_prior", "rejected")
+    _ESTIMATES = ("offset", "o_calibrated", "offset_prior", "f_est", "f_calibrated", "focal_prior",
+                  "focal_joints_per_unit", "rejected")
 
     def estimates(self) -> dict:
         """The clock offset and focal length estimates and their priors, for :meth:`restore` (a refit's answer that
@@ -113,6 +115,18 @@ class Calibration:
     def estimate_focal(self, frame: CameraKeypoints) -> bool:
         ef = self.config.refit.estimate_focal
         return (frame.K is None) if ef is None else bool(ef)
+
+    def focal_information(self) -> float:
+        """What the data say about log f (1 / relative sigma^2; 0: nothing): the fused information of the refits (or the
+        static pool) divided by the joints per (record, person) unit of the last refit. The refits fuse the
+        information as if every joint were an independent measurement (their objective and its curvature, and the
+        prior's weight in it, are in those units: the estimate is theirs); a person's joints in a frame share one
+        error -- the offset between the LiDAR's and the detector's skeleton, a detector's bias -- so the reported
+        uncertainty counts a (record, person) as one unit. On 12 cameras without K of the train scenes (wide seeds
+        0-30 and the hand-made ones) the refits' own 2 sigma held the focal error on 57 % of the frames
+        (docs/experiments/matching-focal-doubt-2026-12-21.md)."""
+        info = self.focal_prior[1]
+        return info / self.focal_joints_per_unit if info > 0 else 0.0
 
     def intrinsics(self, frame: CameraKeypoints) -> np.ndarray:
         """K (3, 3) in use for ``frame``: the camera's own, or the estimated focal length at the image centre."""
@@ -238,7 +252,7 @@ class Calibration:
     def apply(self, out: RefitResult, K, pool: StaticPool) -> bool:
         """Take a finished refit; K (3, 3) the intrinsics in use -> changed? While the static ``pool`` holds a
         certain focal length that the refit agrees with, the refit takes the clock offset only."""
-        off, f, est_f, info, o_info = out
+        off, f, est_f, info, o_info, per_unit = out
         if o_info is not None:
             self.offset_prior = (o_info[0], o_info[1] * OFFSET_PRIOR_DECAY)
         moved = abs(off - self.offset) > 1e-9
@@ -252,6 +266,7 @@ class Calibration:
             self.f_calibrated = True
             if info is not None:
                 self.focal_prior = (info[0], info[1] * FOCAL_PRIOR_DECAY)
+                self.focal_joints_per_unit = float(per_unit)
         return changed
 
     def calibrate(self, frame: CameraKeypoints, K, coarse: bool, window, pool: StaticPool, pool_pose) -> bool:
@@ -506,10 +521,14 @@ def calibrate_steps(recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: b
                     o, val = o2, val2
             if o is not None:
                 off = o
+    per_unit = 1.0
     if est_f and focal_prior is not None:
         # this window's information about log f (chi^2 curvature / 2 = n c'' / (2 c)), added to the prior's
         g, h = math.log(f), 0.05
         gain = yield from window_information(lambda k: cost(off, f if k == 0 else math.exp(g + k * h)), h)
+        # the joints the objective counted per (record, person) unit: the information's over-count
+        units = sum(len(r.match) for i, r in enumerate(recs) if cache.get((i, off)))
+        per_unit = max(1.0, cache.get("n", 0) / units) if units else 1.0
         # a refit that moved the focal length by more than the prior's 2 sigma (or, without a prior, by more
         # than focal_prior_settle) is still converging from a poor start -- its per-record poses began at the
         # old focal length: no information is kept, the next refit searches freely
@@ -526,4 +545,4 @@ def calibrate_steps(recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: b
             o_info = (off, 0.0)  # a jump (an alias fixed), or a focal length still converging: start over
         else:
             o_info = (off, i0 + gain)  # the penalised minimum is the fused estimate
-    return RefitResult(float(off), float(f), bool(est_f), info, o_info)
+    return RefitResult(float(off), float(f), bool(est_f), info, o_info, per_unit)

@@ -554,7 +554,7 @@ class CameraMatcher:
         cfg, calib = self.config, self.calibration
         if cfg.method != "P&T&K" or not calib.estimate_focal(ctx.frame) or len(res.rows) == 0:
             return res
-        span = focal_span(calib.focal_prior[1], rel_sigma_pinned=FOCAL_REL_SIGMA, focal_range=cfg.refit.focal_range,
+        span = focal_span(calib.focal_information(), rel_sigma_pinned=FOCAL_REL_SIGMA, focal_range=cfg.refit.focal_range,
                           grid_steps=ACQUIRE_FOCAL_STEPS)
         if span <= 0:
             return res
@@ -619,7 +619,7 @@ class CameraMatcher:
         calib = self.calibration
         f_sigma, focal_doubt = 0.0, False
         if calib.estimate_focal(frame):
-            info = calib.focal_prior[1]
+            info = calib.focal_information()
             rel = 1.0 / np.sqrt(info) if info > 0 else float("nan")
             f_sigma = float(K[0, 0] * rel)
             focal_doubt = not rel <= FOCAL_REL_SIGMA

@@ -196,7 +196,7 @@ class PoseTracker:
             return sc[1]
         rel = 0.0
         if self.calib.estimate_focal(ctx.frame):
-            info = self.calib.focal_prior[1]
+            info = self.calib.focal_information()
             rel = 1.0 / np.sqrt(info) if info > 0 else np.inf
         cov = self.filter.honest_cov() if self.filter.ready else None
         cov = None if cov is None else cov[3:6, 3:6]

@@ -145,10 +145,13 @@ class Refined(NamedTuple):
 
 class RefitResult(NamedTuple):
     """A finished refit: clock offset (s), focal length (px), whether the focal length was estimated, the
-    fused (log focal, information) or None, the fused (offset s, information 1 / s^2) or None."""
+    fused (log focal, information) or None, the fused (offset s, information 1 / s^2) or None, and the joints of the
+    objective per (record, person) unit at the focal minimum (the information counts joints as independent; a
+    person's joints in a frame share its skeleton offset between the sensors: see ``Calibration.focal_information``)."""
 
     offset_s: float
     focal_px: float
     est_f: bool
     focal_info: tuple[float, float] | None
     offset_info: tuple[float, float] | None
+    focal_joints_per_unit: float = 1.0
