@@ -190,11 +190,14 @@ def test_focal_prior_penalty_and_information():
         steps = calibrate_steps(recs, lidar, K, m.clock_offset_s, f0, True, False, False, RefitConfig(), focal_prior=prior)
         return run_steps(steps)
 
-    _, f_free, _, info_free, _ = refit((math.log(f_true * 1.08), 0.0))
+    _, f_free, _, info_free, _, per_unit = refit((math.log(f_true * 1.08), 0.0))
     assert abs(f_free / f_true - 1) < 0.05
     # no prior information: the 8 % move is beyond focal_prior_settle, so nothing is kept
     assert info_free[1] == 0.0
-    _, f_held, _, info_held, _ = refit((math.log(f_true * 1.08), 1e6))
+    # the information counts joints; the reported uncertainty one unit per (record, person): up to the 15 PCM joints
+    # of a person per unit, at least the 6 that PnP needs of a pair
+    assert 6.0 <= per_unit <= 15.0
+    _, f_held, _, info_held, *_ = refit((math.log(f_true * 1.08), 1e6))
     assert abs(f_held / (f_true * 1.08) - 1) < 0.01
     assert info_held[1] > 1e6
 
@@ -220,14 +223,14 @@ def test_offset_prior_penalty_and_information():
                                 offset_prior=prior)
         return run_steps(steps)
 
-    off_free, _, _, _, info_free = refit((0.25, 1e-9), 0.25)
+    off_free, _, _, _, info_free, _ = refit((0.25, 1e-9), 0.25)
     assert abs(off_free - 0.25) < 0.015  # 10 ms here: the window's noise is correlated over frames
     assert info_free[1] > 1e3  # the window's information: a standard deviation of a few ms (1 / sqrt(info))
-    off_held, _, _, _, info_held = refit((0.275, 1e9), 0.275)
+    off_held, _, _, _, info_held, _ = refit((0.275, 1e9), 0.275)
     assert abs(off_held - 0.275) < 0.002 and info_held[1] > 1e9
     # a prior whose reach (2 sigma, at least 20 ms) the window's minimum falls outside of (the local search spans
     # +-40 ms around the current offset): no information is kept
-    off_far, _, _, _, info_far = refit((0.35, 1e4), 0.25)
+    off_far, _, _, _, info_far, _ = refit((0.35, 1e4), 0.25)
     assert abs(off_far - 0.35) > 0.05 and info_far == (off_far, 0.0)
 
 
