@@ -13,7 +13,10 @@ lengths they allow. :func:`focal_robust_keep` refits the frame's pose at both en
 is known in, f exp(+-s), on the frame's matched pairs (LM from the tracked pose), re-assigns every LiDAR person there
 (the gated assignment of ``costs.assign``), and keeps a match only when neither end gives its detection to another
 LiDAR person nor its LiDAR person to another detection: a match that depends on the focal length being what it
-happens to be is withheld (not contradicted: a detection unmatched at an end keeps its match). :func:`focal_span`
+happens to be is withheld (not contradicted: a detection unmatched at an end keeps its match). An end counts only
+when the frame's gated assignment total there is at most the total at f (the frame itself allows that focal length:
+an end that explains the frame worse is a focal length its own data disfavour, and its contradictions would withhold
+right matches -- on 4 train scenes 5 more right matches kept, the same wrong ones withheld). :func:`focal_span`
 gives s: 2 sigma of the fused focal information, at most half the step of the first focal search's log grid (the
 resolution the acquisition fixed f to; also the span when the refits hold no information); 0 -- nothing withheld --
 when the focal length is pinned (1 sigma <= ``FOCAL_REL_SIGMA``).
@@ -67,7 +70,8 @@ def focal_robust_keep(X3, w3, x2, w2, size, K, pose, rows, cols, *, span: float,
     focal units, :func:`focal_span`); gate: the assignment gate (normalised cost); inlier_frac: the LM fit's inlier
     threshold (x person size); min_joints: joints a pair must share to be scored. At f exp(+-s) the pose is refitted
     on the matched pairs and every LiDAR person re-assigned; a match is dropped when an end assigns its detection to
-    another LiDAR person or its LiDAR person to another detection. An end whose fit fails says nothing (keeps all).
+    another LiDAR person or its LiDAR person to another detection. An end whose fit fails, or whose gated assignment
+    total (``costs.assign``: the gate charged per unmatched detection) exceeds the total under (K, pose), says nothing.
     With s = 0 or no matches everything is kept.
     """
     rows = np.asarray(rows, np.int64)
@@ -76,6 +80,13 @@ def focal_robust_keep(X3, w3, x2, w2, size, K, pose, rows, cols, *, span: float,
     if span <= 0 or len(rows) == 0:
         return keep
     W, sw, ok = pair_weights(w3, w2, min_joints)
+
+    def assigned(Kx, R, t):
+        u, v = project_pinhole_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], Kx)
+        dist = joint_distances(u[0], v[0], x2, size)                     # (P, D, J)
+        return assign(np.where(ok, (dist * W).sum(-1) / sw, 1.0), gate)
+
+    _, _, total = assigned(np.asarray(K, float), *pose)
     for sign in (1.0, -1.0):
         Ks = np.array(K, float)
         Ks[0, 0] *= math.exp(sign * span)
@@ -83,11 +94,9 @@ def focal_robust_keep(X3, w3, x2, w2, size, K, pose, rows, cols, *, span: float,
         fit = fit_pairs(X3, w3, x2, w2, size, rows, cols, Ks, pose, inlier_frac=inlier_frac)
         if fit is None:
             continue
-        R, t = fit
-        u, v = project_pinhole_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], Ks)
-        dist = joint_distances(u[0], v[0], x2, size)                     # (P, D, J)
-        cost = np.where(ok, (dist * W).sum(-1) / sw, 1.0)
-        r2, c2, _ = assign(cost, gate)
+        r2, c2, total_end = assigned(Ks, *fit)
+        if total_end > total:
+            continue  # the frame explains worse at this end: a focal length its own data disfavour says nothing
         det_of = dict(zip(r2.tolist(), c2.tolist()))                      # LiDAR person -> detection at this end
         lid_of = dict(zip(c2.tolist(), r2.tolist()))                      # detection -> LiDAR person at this end
         for k, (a, b) in enumerate(zip(rows.tolist(), cols.tolist())):
