@@ -62,14 +62,18 @@ def test_a_match_that_only_a_wrong_focal_length_makes_is_withheld_and_the_right_
 
 
 def test_a_right_frame_keeps_every_match_over_the_interval():
-    # the same people under the true focal length: an interval of +-11 % (no focal information) withholds nothing
-    for seed in range(3):
-        X3, w3, x2, w2, size, K, pose, rows, cols = _frame_under_wrong_focal(seed, 6, 0.0)
-        assert (rows == cols).all() and len(rows) >= 5
-        span = focal_span(0.0, rel_sigma_pinned=FOCAL_REL_SIGMA, focal_range=(0.4, 2.5), grid_steps=9)
-        keep = focal_robust_keep(X3, w3, x2, w2, size, K, pose, rows, cols, span=span, gate=GATE,
-                                 inlier_frac=INLIER_FRAC, min_joints=MIN_JOINTS)
-        assert keep.all()
+    # the same scenes under the true focal length: neither the interval of no focal information (+-11 %) nor a wide
+    # one (+-30 %: its far ends explain the frame worse, so they say nothing) withholds a right match, over seeds
+    # 0-19 at 6 and 8 people (counting every end, +-30 % withheld 2 right matches on seed 2 at 8 people and on seed 17
+    # at 6)
+    kw = dict(gate=GATE, inlier_frac=INLIER_FRAC, min_joints=MIN_JOINTS)
+    no_info = focal_span(0.0, rel_sigma_pinned=FOCAL_REL_SIGMA, focal_range=(0.4, 2.5), grid_steps=9)
+    for seed in range(20):
+        for people in (6, 8):
+            X3, w3, x2, w2, size, K, pose, rows, cols = _frame_under_wrong_focal(seed, people, 0.0)
+            assert (rows == cols).all() and len(rows) >= people - 2
+            for span in (no_info, math.log(1 / 0.7)):
+                assert focal_robust_keep(X3, w3, x2, w2, size, K, pose, rows, cols, span=span, **kw).all()
 
 
 def test_focal_span_is_zero_once_pinned_and_bounded_by_the_first_search_resolution():
