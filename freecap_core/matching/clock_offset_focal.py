@@ -122,8 +122,9 @@ class Calibration:
         information as if every joint were an independent measurement (their objective and its curvature, and the
         prior's weight in it, are in those units: the estimate is theirs); a person's joints in a frame share one
         error -- the offset between the LiDAR's and the detector's skeleton, a detector's bias -- so the reported
-        uncertainty counts a (record, person) as one unit. On 12 cameras without K of the train scenes (wide seeds
-        0-30 and the hand-made ones) the refits' own 2 sigma held the focal error on 57 % of the frames
+        uncertainty counts a (record, person) as one unit. On 19 cameras without K of the train scenes (wide seeds
+        0-30 and the hand-made ones) the refits' own 2 sigma held the focal error on 61 % of the frames, this one on
+        90 % of those of the 13 scenes with such cameras
         (docs/experiments/matching-focal-doubt-2026-12-21.md)."""
         info = self.focal_prior[1]
         return info / self.focal_joints_per_unit if info > 0 else 0.0

@@ -5,8 +5,9 @@ uncertainty is wider than :data:`~freecap_core.matching.ambiguity.FOCAL_REL_SIGM
 that is still converging keeps no information), f can be 10-35 % off for seconds (train scenes of the wide
 distribution, `docs/experiments/matching-focal-doubt-2026-12-21.md`). A per-frame pose absorbs most of a focal
 error -- it moves the camera along its axis so that the people's mean depth projects at the right size -- but not
-for people at other depths: under a focal length 9 % short a LiDAR person 2-3 m behind a detected one, or a
-neighbour, can fit a detection better than its own person does, and the frame's assignment takes it.
+for people at other depths, whose projections shift and scale against their detections: a neighbour, or a LiDAR
+person behind a detected one, can then fit a detection better than its own person does, and the frame's assignment
+takes it (`tests/core/matching/test_focal_doubt.py`: 8 people, the focal length 30 % short).
 
 The frame's assignment is one sample of what the data allow; the focal length's uncertainty says which other focal
 lengths they allow. :func:`focal_robust_keep` refits the frame's pose at both ends of the interval the focal length
