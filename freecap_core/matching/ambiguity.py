@@ -176,9 +176,6 @@ class AmbiguityCheck:
         self.flips = FlipEvidence(inlier_frac)
         self.pending = None  # the rival search in progress: [its step generator, units per call]
         self.spent = 0  # units of counted rival-search work done by the last call of update()
-        self.flip_job = None  # the flip check in progress: (FlipEvidence.check_steps, the checked frame's context)
-        self._flip_ctx = None  # the frame context of the last flip check that ended
-        self.flip_steps = 0  # flip-check steps done in all (a caller counts its work per call)
 
     @property
     def searching(self) -> bool:
@@ -193,7 +190,6 @@ class AmbiguityCheck:
         self._last_pose = None
         self.young = 0  # checks since the track (re)started
         self.pending = None
-        self.flip_job = None
         if not keep_flips:
             self.flips.reset()
 
@@ -203,33 +199,15 @@ class AmbiguityCheck:
         self.rivals.clear()
         self._last_pose = None
         self.pending = None
-        self.flip_job = None
 
-    def update(self, ctx, pose, n_matched: int, units: int | None = None, busy: bool = False) -> None:
+    def update(self, ctx, pose, n_matched: int, units: int | None = None) -> None:
         """A tracked frame with ``n_matched`` people matched under ``pose``: every :data:`CHECK_EVERY` frames the flip
         hypotheses (whatever the number of people; :attr:`flips`, whose ``take`` the matcher reads after this
         call), and the proposals' rivals while at most :data:`CHECK_MAX_PEOPLE` are matched (more: rivals are
         dropped; the search would cost a full OptMatch). ``units``: the counted work the rival search may do in this
-        call (None: unsliced, a check's search -- and a flip check -- ends in its own call; 0: none this call).
-
-        A scheduled flip check is a step job (:meth:`FlipEvidence.check_steps` on the frame that starts it, the tracked
-        pose's and the first hypothesis's refits, then the other's): it starts one call before its own
-        (:data:`FLIP_PHASE`; unsliced, ``units`` None: whole in its own) and ends there, its answer (``flips.take``, :meth:`take_pairs`) in that call; a ``busy``
-        call (another costly job ran in it: a static pool's pooled fit) takes no step of it, and the check ends a call
-        later. A new track's flips are checked at once, in one call (it is ``ambiguous`` until they were scored)."""
+        call (None: unsliced, a check's search ends in its own call; 0: none this call)."""
         self.flips.take = None
         self.spent = 0
-        since = self.since + 1
-        flip_frame = since == FLIP_PHASE  # the flip check's own call: no rival search work beside it
-        if not self.flips.scored and self.flip_job is None:
-            self.flip_job = (self.flips.check_steps(ctx.X3, ctx.w3, ctx.rec.x2, ctx.rec.w2, ctx.rec.size, ctx.K, pose),
-                             ctx)
-            self._advance_flips(True)
-        elif since == (FLIP_PHASE if units is None else FLIP_PHASE - 1) and self.flip_job is None:  # unsliced: whole
-            self.flip_job = (self.flips.check_steps(ctx.X3, ctx.w3, ctx.rec.x2, ctx.rec.w2, ctx.rec.size, ctx.K, pose),
-                             ctx)
-        if self.flip_job is not None and (units is None or not busy):
-            self._advance_flips(units is None)
         many = n_matched > CHECK_MAX_PEOPLE
         if many:
             self.rivals.clear()
@@ -238,6 +216,10 @@ class AmbiguityCheck:
         self.since += 1
         rec = ctx.rec
         args = (ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K)
+        flip_frame = self.since == FLIP_PHASE  # the flip check's own frame: no rival search work beside it
+        if flip_frame or not self.flips.scored:
+            # on its own frame (the two checks' work is not added in one call), or at once on a new track
+            self.flips.check(*args, pose)
         if self.pending is not None and (units is None or not flip_frame):
             self._advance(units)
         if self.since < CHECK_EVERY or self.pending is not None:
@@ -264,27 +246,6 @@ class AmbiguityCheck:
         gen = rival_solutions_steps(*args, (R1, t1), gate=self.gate, inlier_frac=self.inlier_frac, scorer=scorer)
         self.pending = [gen, -(-rival_search_units(ctx.w3, rec.w2) // RIVAL_CALLS)]
         self._advance(units)
-
-    def _advance_flips(self, whole: bool) -> None:
-        """The flip check's next step (``whole``: all of it) in this call; the job is closed when it ends."""
-        job = self.flip_job[0]
-        for _ in job:
-            self.flip_steps += 1
-            if not whole:
-                return
-        self.flip_steps += 1
-        self._flip_ctx = self.flip_job[1]
-        self.flip_job = None
-
-    def take_pairs(self) -> list[tuple[int, int]]:
-        """The (2D track id, LiDAR track id) pairs of the flip to take (``flips.take``), from the frame its check ran
-        on (its fit's rows and columns index that frame's people)."""
-        if self.flips.take is None:
-            return []
-        ctx = self._flip_ctx
-        lids, tids = ctx.lids, ctx.rec.tids
-        fit = self.flips.take[2]
-        return [(int(tids[b]), int(lids[a])) for a, b in zip(fit.rows, fit.cols)]
 
     def _advance(self, units: int | None) -> None:
         """The rival search's next slice in this call: at most its share per call less what the call already did
@@ -509,30 +470,37 @@ class FlipEvidence:
 
     def check(self, X3, w3, x2, w2, size, K, pose) -> None:
         """One check on a frame (shapes as in :mod:`~freecap_core.matching.optmatch`) under the tracked ``pose``: add
-        each hypothesis's per-person log-likelihood differences; :attr:`take` is set when a flip's Z < -FLIP_Z. The
-        whole of :meth:`check_steps` in one call."""
+        each hypothesis's per-person log-likelihood differences; :attr:`take` is set when a flip's Z < -FLIP_Z."""
         self.take = None
-        for _ in self.check_steps(X3, w3, x2, w2, size, K, pose):
-            pass
-
-    def check_steps(self, X3, w3, x2, w2, size, K, pose):
-        """:meth:`check` as a step generator: the tracked pose's robust refit and the first hypothesis's, then a step
-        for each other hypothesis (:func:`refit_flip`; 2 steps with the two flips); the evidence is added, and
-        :attr:`take` set, at its end only (the same values as one call: each hypothesis's evidence is its own), so
-        that a caller can spread it over calls (the frame's arrays are its own, the pose is the checked frame's)."""
         if len(X3) == 0 or len(x2) == 0:
             return
-        scored = yield from self._refit_flips(X3, w3, x2, w2, size, K, pose)
-        # the evidence follows the pose now tracked, then takes this check's: both here, at the end, so that the calls
-        # between the job's steps see the evidence of the last check as it was, never a half-updated one
         self._follow(pose)
         self.counts["checks"] += 1
-        if scored is None:
+        fr = FlipFrame(X3, w3, x2, w2, size, K)
+        s0 = noise_sigma(RobustFit(fr, pose, 1.0))
+        if not math.isfinite(s0):
             return
-        found, hyps = scored
+        # the tracked pose gets the same robust refit on this frame as its flips (it is the filter's smoothed pose:
+        # compared as it stands, a flip fitted to the frame alone would win on noise)
+        tp, tracked = refit_flip(fr, pose, s0, inlier_frac=self.inlier_frac)
+        if len(tracked.rows) == 0:
+            return
         best = None
         self.last = {}
-        for name, hp, hf, d in found:
+        hyps = {}
+        for name, hyp in flip_hypotheses(pose, X3[tracked.rows], w3[tracked.rows]):
+            hyps[name] = hyp
+            hp, hf = refit_flip(fr, hyp, s0, inlier_frac=self.inlier_frac)
+            if not distinct(hp, tp):
+                continue  # the flip refitted back onto the tracked pose: no rival
+            # in the better-explaining pose's noise units (both were scored in the tracked pose's: re-scored only when
+            # the flip explains the frame with less noise)
+            sigma = min(s0, noise_sigma(hf))
+            c0 = tracked.det_cost
+            if sigma < s0:
+                c0 = RobustFit(fr, tp, sigma).det_cost
+                hf = RobustFit(fr, hp, sigma)
+            d = (hf.det_cost - c0) / 2.0
             self.last[name] = float(d.sum())
             self.evidence.setdefault(name, deque(maxlen=EVIDENCE_CHECKS)).append(d)
             z = self.z(name)
@@ -545,38 +513,6 @@ class FlipEvidence:
             self.take = (name, hp, hf)
         elif self.undecided:
             self.counts["ambiguous"] += 1
-
-    def _refit_flips(self, X3, w3, x2, w2, size, K, pose):
-        """The refits of :meth:`check_steps` (a step generator) -> ([(name, pose, fit, d_u)] of the flips distinct from
-        the tracked pose, {name: hypothesis pose}), or None when the frame gives no noise scale or the tracked pose
-        matches nobody. Changes no state."""
-        fr = FlipFrame(X3, w3, x2, w2, size, K)
-        s0 = noise_sigma(RobustFit(fr, pose, 1.0))
-        if not math.isfinite(s0):
-            return None
-        # the tracked pose gets the same robust refit on this frame as its flips (it is the filter's smoothed pose:
-        # compared as it stands, a flip fitted to the frame alone would win on noise)
-        tp, tracked = refit_flip(fr, pose, s0, inlier_frac=self.inlier_frac)
-        if len(tracked.rows) == 0:
-            return None
-        found = []
-        hyps = {}
-        for k, (name, hyp) in enumerate(flip_hypotheses(pose, X3[tracked.rows], w3[tracked.rows])):
-            if k:
-                yield  # a step: the tracked pose's refit with the first hypothesis's, then each other hypothesis's
-            hyps[name] = hyp
-            hp, hf = refit_flip(fr, hyp, s0, inlier_frac=self.inlier_frac)
-            if not distinct(hp, tp):
-                continue  # the flip refitted back onto the tracked pose: no rival
-            # in the better-explaining pose's noise units (both were scored in the tracked pose's: re-scored only when
-            # the flip explains the frame with less noise)
-            sigma = min(s0, noise_sigma(hf))
-            c0 = tracked.det_cost
-            if sigma < s0:
-                c0 = RobustFit(fr, tp, sigma).det_cost
-                hf = RobustFit(fr, hp, sigma)
-            found.append((name, hp, hf, (hf.det_cost - c0) / 2.0))
-        return found, hyps
 
     def _follow(self, pose) -> None:
         """Keep the evidence about the pose now tracked: a pose that moved onto one of the last check's flips (a

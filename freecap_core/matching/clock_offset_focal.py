@@ -225,20 +225,13 @@ class Calibration:
             self.running = None
             return None
 
-    def advance_scheduled(self, reserved: int = 0) -> RefitResult | None:
+    def advance_scheduled(self) -> RefitResult | None:
         """Advance the running refit with its budget: the early refits (within ``refit.early_frames`` tracked
-        frames of an acquisition) get ``refit.early_steps_per_frame``, the later ones ``refit_steps_per_frame``, less
-        ``reserved`` steps (the call's other counted jobs, in refit steps: none this call when they take it all). A
-        budget of 0 / None (blocking refits) is not reduced: the refit runs to completion."""
+        frames of an acquisition) get ``refit.early_steps_per_frame``, the later ones ``refit_steps_per_frame``."""
         if self.running is None:
             return None
         early = self.running.slot <= self.config.refit.early_frames
-        budget = self.early_steps() if early else self.config.refit_steps_per_frame
-        if budget and reserved > 0:
-            if budget <= reserved:
-                return None
-            budget -= reserved
-        return self.advance(budget)
+        return self.advance(self.early_steps() if early else self.config.refit_steps_per_frame)
 
     def early_steps(self) -> int | None:
         """Steps per frame of the acquisition's and the early refits (``refit.early_steps_per_frame``, None: the

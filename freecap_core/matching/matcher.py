@@ -61,11 +61,6 @@ AMBIGUOUS_CONFIDENCE = 0.5  # match confidences of an ambiguous frame are scaled
 # the counted work (SQPnP-solve units) of taking a degraded search's answer: its robust pose from all its pairs (as
 # M_init's) and the LM fit that carries it to the current frame; the refinement that follows is the tracked frame's own
 DEGRADED_TAKE_STEPS = INIT_POSE_STEPS + CARRY_FIT_STEPS
-# the refit steps (one window record's LM each) a static pool's pooled fit stands for: it costs about as much as a
-# refit slice of refit_steps_per_frame = 10 steps at 10-20 people (sweep scene, CPU ms under load: a 10-step slice
-# 2.5-8.6, the pooled fit 3-7), so the slice waits in a call that fits the pool (docs/matching.md, "One costly job a
-# call"); the flip check (6-9 ms whole) is itself a job of two steps over two calls (AmbiguityCheck.update)
-POOL_FIT_REFIT_STEPS = 10
 LIDAR_HORIZON_S = 4.0  # LiDAR history kept (s): the refits' window (90 frames at 30 fps) plus the offset range
 
 
@@ -82,10 +77,8 @@ class MatcherState:
     search work of the last call, in units of one SQPnP proposal solve (the acquisition's, the first focal search's,
     the guard's and the degraded search's sliced OptMatch steps, a searched frame's body pose and M_init, a commit and
     its carried pose's fits, the taking of a degraded search's answer, the ambiguity check's rival search; bounded by ``search.steps_per_frame`` plus one step, or the work of a
-    searched frame's start); flip_steps_last: flip-check steps (two a check, :meth:`~.ambiguity.FlipEvidence.
-    check_steps`) done in the last call; pool_fits_last: the static pool's pooled fits in it (a call with one carries
-    no refit slice and no flip-check step, see :data:`POOL_FIT_REFIT_STEPS`); focal_withheld: matches left out of
-    the reports because they did not hold over the unpinned focal length's interval (``focal_doubt.py``), in all.
+    searched frame's start); focal_withheld: matches left out of the reports because they did not hold over the
+    unpinned focal length's interval (``focal_doubt.py``), in all.
     """
 
     camera_id: str
@@ -103,8 +96,6 @@ class MatcherState:
     refit_steps: int = 0
     refit_steps_last: int = 0
     search_units_last: int = 0
-    flip_steps_last: int = 0
-    pool_fits_last: int = 0
     focal_withheld: int = 0
 
     def as_dict(self) -> dict:
@@ -144,7 +135,6 @@ class CameraMatcher:
         self._acquisitions = 0
         self._last_t: float | None = None
         self._search_units = 0  # counted search work of this call (MatcherState.search_units_last)
-        self._flip_steps0 = self._pool_fits0 = 0  # the flip-check steps and pooled fits done before this call
         self.focal_withheld = 0  # matches not reported: they did not hold over the unpinned focal interval
         self._focal_search = None  # a sliced first focal search: (its step generator, the searched frame's time)
         # a search's answer whose commit waits for the next call (its counted work): (pose, the time it was found
@@ -172,8 +162,6 @@ class CameraMatcher:
             searches=self.proposals.searches, acquisitions=self._acquisitions, focal_estimated=calib.f_calibrated,
             refits=calib.refits, refit_running=calib.running is not None, refit_steps=calib.steps,
             refit_steps_last=calib.steps_last, search_units_last=self._search_units,
-            flip_steps_last=self.ambiguity.flip_steps - self._flip_steps0,
-            pool_fits_last=self.tracker.pool.fits - self._pool_fits0,
             focal_withheld=self.focal_withheld,
         )
 
@@ -236,8 +224,6 @@ class CameraMatcher:
         """
         self._frames += 1
         self._search_units = 0
-        self._flip_steps0 = self.ambiguity.flip_steps
-        self._pool_fits0 = self.tracker.pool.fits
         self.calibration.begin_frame()
         try:
             return self._process(frame)
@@ -447,10 +433,7 @@ class CameraMatcher:
             tracker.state_hist.append((frame.t, tracker.filter.x[:6].copy()))
         self.pairs.count(lids[res.rows].tolist(), rec.tids[res.cols].tolist())
         calib.schedule(frame, ctx.K, tracker.tracked_frames, self._window, tracker.pool, tracker.pool_pose)
-        # one costly job a call: the refit slice and the flip check's step wait in a call with a pooled static fit
-        # (counted work, never the clock)
-        pooled = tracker.pool.fits != self._pool_fits0
-        out = calib.advance_scheduled(POOL_FIT_REFIT_STEPS if pooled else 0)
+        out = calib.advance_scheduled()
         if out is not None:
             off0, f0 = calib.offset, float(ctx.K[0, 0])
             before = calib.estimates()
@@ -472,7 +455,7 @@ class CameraMatcher:
                         # length, an offset move the static pool does not survive); a small offset move keeps them (a
                         # restart on a frame of one merged body re-seated the pose on that body: real cam03, 32 deg)
                         res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
-        self._update_ambiguity(ctx, res, busy=pooled)
+        self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
         res = self._focal_robust(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
@@ -526,12 +509,12 @@ class CameraMatcher:
         self._search_units += DEGRADED_TAKE_STEPS
         return self.tracker.take_degraded(ctx, ctx0, om, res)
 
-    def _update_ambiguity(self, ctx: FrameContext, res, busy: bool = False) -> None:
+    def _update_ambiguity(self, ctx: FrameContext, res) -> None:
         """The ambiguity check on a tracked frame (:meth:`AmbiguityCheck.update`), its rival search given what this
         call's counted work leaves of ``search.steps_per_frame`` after the tracked frame's own work
         (:data:`~freecap_core.matching.guards.TRACKED_FRAME_STEPS`, at most half the budget; 0 = unsliced: the search
-        ends in its check's call); ``busy``: a pooled static fit ran in this call (no flip-check step in it)."""
-        self.ambiguity.update(ctx, res.pose, len(res.rows), self._units_left(), busy=busy)
+        ends in its check's call)."""
+        self.ambiguity.update(ctx, res.pose, len(res.rows), self._units_left())
         self._search_units += self.ambiguity.spent
 
     def _explains_as_well(self, ctx: FrameContext, new_ctx: FrameContext, res) -> bool:
@@ -592,11 +575,11 @@ class CameraMatcher:
         take = self.ambiguity.flips.take
         if take is None:
             return res
-        name, pose, _ = take
-        tracker = self.tracker
+        name, pose, fit = take
+        tracker, rec, lids = self.tracker, ctx.rec, ctx.lids
         old_pairs = dict(self.pairs.pairs)
-        for tid, lid in self.ambiguity.take_pairs():  # the pairs of the frame the check ran on
-            self.pairs.pairs[tid] = lid
+        for a, b in zip(fit.rows, fit.cols):
+            self.pairs.pairs[int(rec.tids[b])] = int(lids[a])
         res2 = tracker.refine(ctx, pose, self.config.gate, init_filter=True)
         if res2 is None:
             self.pairs.pairs = old_pairs

@@ -96,7 +96,6 @@ class StaticPool:
         self.fit_focal = False
         self.focal: tuple[float, float] | None = None  # pooled (f px, information 1 / px^2) while static
         self.counts = {"left_static": 0, "disagreed": 0}
-        self.fits = 0  # pooled fits over the pairs done in all (the costly part of a solve: a caller counts its work)
 
     def clear(self):
         self.t[:] = -np.inf
@@ -225,7 +224,6 @@ class StaticPool:
         start = self._last if self._last is not None else self.z[(self.k - 1) % self.cap].copy()
         idx = np.flatnonzero(sel)
         if self.K is not None and all(self.pairs[j] is not None for j in idx):
-            self.fits += 1
             zbar = self._fit_pairs(idx, start, check_agreement=not self.static)
         else:
             zbar = self._fit_poses(sel)

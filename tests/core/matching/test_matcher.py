@@ -9,7 +9,7 @@ import numpy as np
 from fixtures.matching_scenes import make_scene, run, score
 
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
-from freecap_core.matching import CameraMatcher, MatchingConfig
+from freecap_core.matching import CameraMatcher
 
 
 def test_static_camera_recovers_matches_and_pose():
@@ -196,7 +196,7 @@ def test_a_refit_whose_focal_length_explains_fewer_people_is_not_taken():
             return m.process(f)
 
     e = next_estimate()
-    while not (e.t > 2.0 and e.status in ("ok", "ambiguous")):  # a refit running then is replaced below
+    while not (e.t > 2.0 and e.status in ("ok", "ambiguous") and m.calibration.running is None):
         e = next_estimate()
     f_before = m.state.focal_px
     assert abs(f_before / f_true - 1) < 0.03
@@ -206,10 +206,6 @@ def test_a_refit_whose_focal_length_explains_fewer_people_is_not_taken():
                               slot=100)
         rejected = calib.rejected
         e = next_estimate()
-        for _ in range(2):  # a refit slice waits on a call that carries the flip check or a pooled static fit
-            if calib.running is None:
-                break
-            e = next_estimate()
         assert calib.running is None
         if taken:
             # taken (the static pool's focal length stands where it agrees: the refit then moves the offset only)
@@ -218,34 +214,3 @@ def test_a_refit_whose_focal_length_explains_fewer_people_is_not_taken():
             # the focal length in use stands (the static pool's fit of this frame may move it a little)
             assert calib.rejected == rejected + 1 and abs(m.state.focal_px / f_before - 1) < 0.01
             assert len(e.matches) >= 6 and e.R_cam_from_world is not None
-
-
-def test_a_tracked_call_carries_one_costly_job():
-    # a static camera with 10 people: the refit slices, the flip checks (two steps over two calls) and the static
-    # pool's pooled fits all run in the stream, and the counted work of each call says that no call with a pooled fit
-    # carries a refit slice or a flip-check step, and that a scheduled flip check never does both its steps in one
-    # call (a new track's, in its commit's call, does); the refit slices and the searches stay within their budgets.
-    # Counts only, no clock
-    cfg = MatchingConfig()
-    sc = make_scene(4, P=10, seconds=3.0)
-    m = CameraMatcher("cam0", cfg)
-    jobs = {"refit": 0, "flip": 0, "pool": 0}
-    committed = False
-    for f in sc.iter_frames():
-        if isinstance(f, LidarPersons):
-            m.add_lidar(f)
-            continue
-        before = m.state.acquisitions
-        m.process(f)
-        st = m.state
-        assert st.refit_steps_last <= cfg.refit_steps_per_frame
-        assert st.search_units_last <= cfg.search.steps_per_frame + 60  # the budget plus one step (a commit's work)
-        if st.acquisitions > before:
-            committed = True
-            continue
-        assert st.flip_steps_last <= 1, (f.seq, st)
-        if st.pool_fits_last:
-            assert st.refit_steps_last == 0 and st.flip_steps_last == 0, (f.seq, st)
-        for name, ran in zip(jobs, (st.refit_steps_last, st.flip_steps_last, st.pool_fits_last)):
-            jobs[name] += ran > 0
-    assert committed and all(n > 0 for n in jobs.values()), jobs
