@@ -64,7 +64,7 @@ from .fusion_solve import (
     hinge_distance,
     solve_damped,
 )
-from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one
+from .geometry import matrix_to_rotvec, rotvec_to_matrix
 from .posed_template import STAND_IN_LIMB_DIRECTION_SPREAD_DEG, TORSO_JOINTS, posed_template, posed_template_sigma
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS, TEMPLATE_BONE_FRACTION
 
@@ -608,7 +608,7 @@ class Fuser:
         x = np.where(wP[..., None] > 0, prior, x)  # start the joints the LiDAR did not give at their prior
         x, stats = self._solve(x, objective)
         if cfg.refine_cameras and cams:
-            refined = [self._refine_camera(cam, x, used[:, c]) for c, cam in enumerate(cams)]
+            refined = self._refine_cameras(cams, x, used)
             if any(r is not cam for r, cam in zip(refined, cams)):
                 cams = refined
                 objective = replace(objective, stack=self._stack(cams, used))
@@ -779,60 +779,87 @@ class Fuser:
         H, g, _ = data_terms(x, L, wL, st, self.config.cauchy_k)
         return H, g
 
-    def _refine_camera(self, cam: _CamObs, x: np.ndarray, used_c: np.ndarray) -> _CamObs:
-        """Refine one camera's pose on the fused joints of this frame (the people as calibration target).
+    def _refine_cameras(self, cams: list[_CamObs], x: np.ndarray, used: np.ndarray) -> list[_CamObs]:
+        """Refine every camera's pose on the fused joints of this frame (the people as calibration target), all
+        cameras at once.
 
-        Gauss-Newton on the 6-DOF correction (world-frame rotation of the camera frame, then a
-        translation) of the Cauchy-robust re-projection error of every used person's fused
-        joints, with a prior keeping it near the matcher's pose (``refine_sigma_rad``,
-        ``refine_sigma_m``). Returns the camera unchanged when it sees too few joints.
+        Per camera, Gauss-Newton on the 6-DOF correction (world-frame rotation of the camera frame, then a
+        translation) of the Cauchy-robust re-projection error of every used person's fused joints x (P, 24, 3)
+        metres (``used`` (P, C): the per-person camera gate), with a prior keeping it near the matcher's pose
+        (``refine_sigma_rad``, ``refine_sigma_m``); 3 steps at most, a camera stopping once its step is below
+        1e-6. The cameras' joints are laid out padded, (C', n_max) for the C' cameras refined (padding rows
+        weigh 0), so that each step is one batched call per operation whatever the number of cameras. Returns
+        the cameras, each unchanged (the same object) when it sees fewer than ``refine_min_points`` joints.
         """
         cfg = self.config
-        pi, ji = np.nonzero(used_c[:, None] & (cam.w > 0))  # the used joints, in row-major order (as a mask takes)
-        n = len(pi)
-        if n < cfg.refine_min_points:
-            return cam
-        Xw, uv, w = x[pi, ji], cam.uv[pi, ji], cam.w[pi, ji]
-        R, t = cam.R, cam.t
-        K = cam.K
-        fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
-        f2, c2 = np.array([fx, fy]), np.array([cx, cy])
+        picks = []  # (camera index, person rows, joint rows) of the cameras refined
+        for c, cam in enumerate(cams):
+            pi, ji = np.nonzero(used[:, c, None] & (cam.w > 0))  # row-major order (as a mask takes)
+            if len(pi) >= cfg.refine_min_points:
+                picks.append((c, pi, ji))
+        if not picks:
+            return list(cams)
+        nc = len(picks)
+        n_max = max(len(pi) for _, pi, _ in picks)
+        Xw = np.zeros((nc, n_max, 3))
+        uv = np.zeros((nc, n_max, 2))
+        w = np.zeros((nc, n_max))
+        ext = np.ones((nc, n_max))
+        ext_j = _EXTREMITY_SCALE(cfg.extremity_factor)
+        for k, (c, pi, ji) in enumerate(picks):
+            n, cam = len(pi), cams[c]
+            Xw[k, :n], uv[k, :n], w[k, :n], ext[k, :n] = x[pi, ji], cam.uv[pi, ji], cam.w[pi, ji], ext_j[ji]
+        R = np.stack([cams[c].R for c, _, _ in picks])  # (C', 3, 3)
+        t = np.stack([cams[c].t for c, _, _ in picks])  # (C', 3)
+        K = np.stack([cams[c].K for c, _, _ in picks])
+        f2, c2 = np.stack([K[:, 0, 0], K[:, 1, 1]], -1)[:, None, :], K[:, :2, 2][:, None, :]  # (C', 1, 2) px
+        quality = np.array([cams[c].quality for c, _, _ in picks])
         prior = np.array([1.0 / cfg.refine_sigma_rad**2] * 3 + [1.0 / cfg.refine_sigma_m**2] * 3)
         prior_h = np.diag(prior)
-        sig_m = 0.5 * (fx + fy) * cfg.camera_sigma_m  # px x m: the pixel std at 1 m depth
+        sig_m = (0.5 * (K[:, 0, 0] + K[:, 1, 1]) * cfg.camera_sigma_m)[:, None]  # (C', 1) px x m: pixel std at 1 m
+        sig_scale = ext * quality[:, None]  # (C', n_max)
         k2 = cfg.cauchy_k**2
-        total = np.zeros(6)
-        ext = _EXTREMITY_SCALE(cfg.extremity_factor)[ji]
-        Jm = np.zeros((n, 2, 6))
-        J2 = Jm.reshape(-1, 6)
+        total = np.zeros((nc, 6))
+        active = np.arange(nc)  # the cameras still stepping
         for _ in range(3):
-            Xc = Xw @ R.T + t
-            Zc = Xc[:, 2]
+            Ra, ta, Xa = R[active], t[active], Xw[active]
+            Ja = np.zeros((len(active), n_max, 2, 6))
+            Xc = Xa @ np.swapaxes(Ra, -1, -2) + ta[:, None, :]  # (A, n_max, 3) camera frame
+            Zc = Xc[..., 2]
             z = np.maximum(Zc, 0.1)
-            sig = np.maximum(sig_m / z, cfg.camera_floor_px) * ext * cam.quality
-            zc, sc = z[:, None], sig[:, None]
-            XY = Xc[:, :2]
-            r = (f2 * XY / zc + c2 - uv) / sc  # (n, 2): (u, v) each as fx * X / z + cx, then less uv, over sig
+            sig = np.maximum(sig_m[active] / z, cfg.camera_floor_px) * sig_scale[active]
+            zc, sc = z[..., None], sig[..., None]
+            XY = Xc[..., :2]
+            fa = f2[active]
+            r = (fa * XY / zc + c2[active] - uv[active]) / sc  # (A, n_max, 2): fx * X / z + cx less uv, over sig
             # d(u, v)/d(Xc) / sig, rows (a0, 0, a2), (0, b1, b2): A = (a0, b1), B = (a2, b2)
-            A = f2 / zc / sc
-            B = -f2 * XY / (z**2)[:, None] / sc
-            X, Y = Xc[:, 0], Xc[:, 1]
-            a0, b1, a2, b2 = A[:, 0], A[:, 1], B[:, 0], B[:, 1]
-            # [d(u,v)/d(rotation) = A (-[Xc]x), d(u,v)/d(translation) = A] (n, 2, 6)
-            Jm[:, 0, 0], Jm[:, 0, 1], Jm[:, 0, 2], Jm[:, 0, 3], Jm[:, 0, 5] = a2 * Y, a0 * Zc - a2 * X, -a0 * Y, a0, a2
-            Jm[:, 1, 0], Jm[:, 1, 1], Jm[:, 1, 2], Jm[:, 1, 4], Jm[:, 1, 5] = b2 * Y - b1 * Zc, -b2 * X, b1 * X, b1, b2
-            irls = w / (1.0 + np.sum(r * r, -1) / k2)
-            Jw = (Jm * irls[:, None, None]).reshape(-1, 6)
-            H = Jw.T @ J2 + prior_h
-            g = Jw.T @ r.reshape(-1) + prior * total
-            step = -np.linalg.solve(H, g)
-            total += step
-            dR = rotvec_to_matrix_one(step[:3])
-            R = dR @ R
-            t = dR @ t + step[3:]
-            if np.max(np.abs(step)) < 1e-6:
+            Aq = fa / zc / sc
+            Bq = -fa * XY / (z**2)[..., None] / sc
+            X, Y = Xc[..., 0], Xc[..., 1]
+            a0, b1, a2, b2 = Aq[..., 0], Aq[..., 1], Bq[..., 0], Bq[..., 1]
+            # [d(u,v)/d(rotation) = A (-[Xc]x), d(u,v)/d(translation) = A] (A, n_max, 2, 6)
+            Ja[..., 0, 0], Ja[..., 0, 1], Ja[..., 0, 2], Ja[..., 0, 3], Ja[..., 0, 5] = (a2 * Y, a0 * Zc - a2 * X,
+                                                                                     -a0 * Y, a0, a2)
+            Ja[..., 1, 0], Ja[..., 1, 1], Ja[..., 1, 2], Ja[..., 1, 4], Ja[..., 1, 5] = (b2 * Y - b1 * Zc, -b2 * X,
+                                                                                     b1 * X, b1, b2)
+            irls = w[active] / (1.0 + np.sum(r * r, -1) / k2)  # padding rows: w 0
+            J2a = Ja.reshape(len(active), -1, 6)
+            Jw = (Ja * irls[..., None, None]).reshape(len(active), -1, 6)
+            JwT = np.swapaxes(Jw, -1, -2)
+            H = JwT @ J2a + prior_h
+            g = (JwT @ r.reshape(len(active), -1, 1))[..., 0] + prior * total[active]
+            step = -np.linalg.solve(H, g[..., None])[..., 0]  # (A, 6)
+            total[active] += step
+            dR = rotvec_to_matrix(step[:, :3])
+            R[active] = dR @ Ra
+            t[active] = (dR @ ta[..., None])[..., 0] + step[:, 3:]
+            active = active[np.max(np.abs(step), -1) >= 1e-6]
+            if not len(active):
                 break
-        return replace(cam, R=R, t=t)
+        out = list(cams)
+        for k, (c, _, _) in enumerate(picks):
+            out[c] = replace(cams[c], R=R[k], t=t[k])
+        return out
 
     def _update_bones(self, tracks, x, cov):
         cfg = self.config
