@@ -527,30 +527,32 @@ class Fuser:
 
         # ---- gate cameras against the LiDAR joints, per person; track each camera's consistency
         used = np.zeros((P, len(cams)), bool)
-        gate_r = []  # per camera: its normalised residuals r (P, 24), NaN where not valid, valid and cnt (P,)
         ext = _EXTREMITY_SCALE(cfg.extremity_factor)
         sL1 = np.minimum(sL, 1.0)  # (P, 24) m, the same for every camera
         seen_c = cL > 0.05
-        for cam in cams:
-            pc = L @ cam.R.T + cam.t
+        if cams:  # every camera at once: (C, P, 24) arrays
+            Rc = np.stack([cam.R for cam in cams])  # (C, 3, 3)
+            Kc = np.stack([cam.K for cam in cams])
+            pc = L[None] @ np.swapaxes(Rc, -1, -2)[:, None] + np.stack([cam.t for cam in cams])[:, None, None, :]
             z = pc[..., 2]
-            valid = (cam.w > 0) & (z > 0.1) & seen_c
+            valid_all = (np.stack([cam.w for cam in cams]) > 0) & (z > 0.1) & seen_c
+            fc = (0.5 * (Kc[:, 0, 0] + Kc[:, 1, 1]))[:, None, None]  # (C, 1, 1) px
+            qc = np.array([cam.quality for cam in cams])[:, None, None]
             with np.errstate(invalid="ignore", divide="ignore"):
-                uvL = pc[..., :2] / z[..., None] * np.diag(cam.K)[:2] + cam.K[:2, 2]
-                f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+                uvL = (pc[..., :2] / z[..., None] * np.stack([Kc[:, 0, 0], Kc[:, 1, 1]], -1)[:, None, None, :]
+                       + Kc[:, None, None, :2, 2])
                 z1 = np.maximum(z, 0.1)
-                # the keypoints' pixel std at depth z (P, 24) px, and the LiDAR joint's std in pixels added
-                sig_c = np.maximum(f * cfg.camera_sigma_m / z1, cfg.camera_floor_px) * ext * cam.quality
-                sig = np.sqrt((sL1 * f / z1) ** 2 + sig_c**2)
-                r = np.linalg.norm(uvL - cam.uv, axis=-1) / sig
-            r = np.where(valid, r, np.nan)
-            cnt = valid.sum(1)
-            gate_r.append((r, valid, cnt))
-        # each person's median residual in each camera (C, P), all cameras in one sort
-        meds = nanmedian(np.stack([np.where(cnt[:, None] > 0, r, 0.0) for r, _, cnt in gate_r]), axis=2) if cams else None
-        for c, (cam, (r, valid, cnt)) in enumerate(zip(list(cams), gate_r)):
-            med = meds[c]
-            used[:, c] = (cnt >= 3) & (med <= cfg.gate)
+                # the keypoints' pixel std at depth z (C, P, 24) px, and the LiDAR joint's std in pixels added
+                sig_c = np.maximum(fc * cfg.camera_sigma_m / z1, cfg.camera_floor_px) * ext * qc
+                sig = np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2)
+                r_all = np.linalg.norm(uvL - np.stack([cam.uv for cam in cams]), axis=-1) / sig
+            r_all = np.where(valid_all, r_all, np.nan)  # (C, P, 24) normalised residuals, NaN where not valid
+            cnt_all = valid_all.sum(2)  # (C, P)
+            # each person's median residual in each camera (C, P), all cameras in one sort
+            meds = nanmedian(np.where(cnt_all[..., None] > 0, r_all, 0.0), axis=2)
+        for c, cam in enumerate(list(cams)):
+            r, valid, med = r_all[c], valid_all[c], meds[c]
+            used[:, c] = (cnt_all[c] >= 3) & (med <= cfg.gate)
             # camera-level consistency: running median normalised residual over all its people;
             # a consistent camera sits at the Rayleigh median 1.18, a wrong K/pose/noisy one above
             if np.any(valid):
