@@ -44,6 +44,7 @@ _INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 0]] = 1.0
 _INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 1]] = -1.0
 _ABS_INCIDENCE_T = np.abs(_INCIDENCE).T  # (24, NL): a link's block adds to both joints' diagonal blocks
 _N = 3 * NUM_JOINTS
+_EYE3 = np.eye(3)
 
 
 def _block_index(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -190,10 +191,10 @@ def data_terms(x, L, wL, st: CamStack | None, cauchy_k: float, with_cost: bool =
     cost (P,) (else None). The pixel std is ``max(sig0 / z, floor)``; residuals are
     Cauchy-reweighted (IRLS, scale ``cauchy_k``).
     """
-    H = wL[..., None, None] * np.eye(3)
+    H = wL[..., None, None] * _EYE3
     dL = x - L
     g = wL[..., None] * dL
-    cost = 0.5 * np.sum(wL * np.sum(dL * dL, -1), -1) if with_cost else None
+    cost = 0.5 * (wL * (dL * dL).sum(-1)).sum(-1) if with_cost else None
     if st is None:
         return H, g, cost
     ob = st.observations
@@ -208,19 +209,20 @@ def data_terms(x, L, wL, st: CamStack | None, cauchy_k: float, with_cost: bool =
     r = (ob.f2 * ab + ob.c2 - ob.uv0) * (ok / sig)[:, None]  # (M, 2) normalised residuals
     # rows of d(u, v)/dx / sig: (f / z) (R_row - (x_c / z) R_2) / sig, (M, 2, 3)
     B = (ob.f2 / (zs * sig)[:, None])[..., None] * (ob.R[:, :2] - ab[..., None] * ob.R[:, None, 2])
-    r2 = np.sum(r * r, -1)
+    r2 = (r * r).sum(-1)
     k2 = cauchy_k**2
     irls = 1.0 / (1.0 + r2 / k2)  # Cauchy weights
     w = np.where(ok, ob.w * irls, 0.0)
     if with_cost:
         cost = cost + 0.5 * np.bincount(ob.p, weights=np.where(ok, ob.w * k2 * np.log1p(r2 / k2), 0.0),
                                         minlength=len(x))
-    # each observation's block w B^T B and gradient B^T w r, summed over the cameras of each (person, joint)
+    # each observation's block w B^T B and gradient B^T w r, summed over the cameras of each (person, joint): one
+    # product w B^T [B | r] (M, 3, 4) and one sum over each run of entries
     wB = B * w[:, None, None]
-    Hc = np.add.reduceat((np.swapaxes(wB, -1, -2) @ B).reshape(-1, 9), ob.starts)
-    gc = np.add.reduceat((np.swapaxes(wB, -1, -2) @ r[..., None])[..., 0], ob.starts)
-    H.reshape(-1, 9)[ob.slot] += Hc
-    g.reshape(-1, 3)[ob.slot] += gc
+    Br = np.concatenate([B, r[..., None]], -1)  # (M, 2, 4)
+    Hg = np.add.reduceat((np.swapaxes(wB, -1, -2) @ Br).reshape(-1, 12), ob.starts).reshape(-1, 3, 4)
+    H.reshape(-1, 3, 3)[ob.slot] += Hg[..., :3]
+    g.reshape(-1, 3)[ob.slot] += Hg[..., 3]
     return H, g, cost
 
 
@@ -255,6 +257,11 @@ class FusionObjective:
                                self.cauchy_k, self.w_t[idx], self.pred[idx], self.ell[idx], self.wb[idx],
                                self.prior[idx], self.wP[idx], *(None if a is None else a[idx] for a in (self.dmin, self.dmax, self.wF)))
 
+    @cached_property
+    def _has_hinges(self) -> bool:
+        """Whether any hinge range has a weight (the hinge terms are computed only then)."""
+        return self.wF is not None and bool(np.any(self.wF > 0))
+
     def system(self, x: np.ndarray):
         """Cost (P,), Gauss-Newton matrix H (P, 72, 72) and gradient g (P, 72) at x (P, 24, 3)."""
         P = len(x)
@@ -262,33 +269,33 @@ class FusionObjective:
         wd = self.w_t[:, None] + self.wP  # (P, 24) isotropic diagonal weights
         dt, dp = x - self.pred, x - self.prior
         g = g + self.w_t[:, None, None] * dt + self.wP[..., None] * dp
-        cost = cost + 0.5 * (self.w_t * np.sum(dt * dt, axis=(1, 2)) + np.sum(self.wP * np.sum(dp * dp, -1), -1))
+        cost = cost + 0.5 * (self.w_t * (dt * dt).sum(axis=(1, 2)) + (self.wP * (dp * dp).sum(-1)).sum(-1))
         la, lb = LINKS[:, 0], LINKS[:, 1]
         d = x[:, la] - x[:, lb]  # (P, NL, 3)
-        n = np.linalg.norm(d, axis=-1)
+        n = np.sqrt((d * d).sum(-1))  # as np.linalg.norm(d, axis=-1) computes it
         u = d / np.maximum(n, 1e-9)[..., None]
         rb = n - self.ell  # (P, NL)
-        cost = cost + 0.5 * np.sum(self.wb * rb * rb, -1)
+        cost = cost + 0.5 * (self.wb * rb * rb).sum(-1)
         # Gauss-Newton block wb u u^T, plus the exact curvature wb (rb / n) (I - u u^T) of a stretched
         # link (positive; a compressed link's is negative and left out, so H stays positive definite)
         uu = u[..., :, None] * u[..., None, :]
         c = self.wb * np.maximum(rb, 0.0) / np.maximum(n, 1e-9)
-        Wb = (self.wb - c)[..., None, None] * uu + c[..., None, None] * np.eye(3)  # (P, NL, 3, 3)
+        Wb = (self.wb - c)[..., None, None] * uu + c[..., None, None] * _EYE3  # (P, NL, 3, 3)
         diag = Hd + (_ABS_INCIDENCE_T @ Wb.reshape(P, NUM_LINKS, 9)).reshape(P, NUM_JOINTS, 3, 3)
-        diag[..., [0, 1, 2], [0, 1, 2]] += wd[..., None]
+        diag.reshape(P, NUM_JOINTS, 9)[..., ::4] += wd[..., None]  # the 3x3 blocks' diagonals
         g = g + _INCIDENCE.T @ ((self.wb * rb)[..., None] * u)
         flex = None
-        if self.wF is not None and np.any(self.wF > 0):
+        if self._has_hinges:
             # hinge ranges: soft links root-end, active only outside [dmin, dmax] (bent beyond its range);
             # Gauss-Newton block wF u u^T
             ra, rc = HINGES[:, 0], HINGES[:, 2]
             dF = x[:, rc] - x[:, ra]  # (P, 4, 3)
-            nF = np.linalg.norm(dF, axis=-1)
+            nF = np.sqrt((dF * dF).sum(-1))
             uF = dF / np.maximum(nF, 1e-9)[..., None]
             rF = nF - np.clip(nF, self.dmin, self.dmax)
             wF = np.where(rF != 0, self.wF, 0.0)
-            if np.any(wF > 0):  # the roots and the ends are distinct joints: plain indexed adds
-                cost = cost + 0.5 * np.sum(wF * rF * rF, -1)
+            if (wF > 0).any():  # the roots and the ends are distinct joints: plain indexed adds
+                cost = cost + 0.5 * (wF * rF * rF).sum(-1)
                 gF = (wF * rF)[..., None] * uF
                 g[:, rc] += gF
                 g[:, ra] -= gF
