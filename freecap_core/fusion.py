@@ -298,30 +298,46 @@ def _no_obs(P: int) -> tuple[np.ndarray, np.ndarray]:
     return np.full((P, NUM_JOINTS, 2), np.nan), np.zeros((P, NUM_JOINTS))
 
 
-def _view_obs(view: CameraView, index_of: _IndexOf, P: int, min_score: float, by_match_confidence: bool):
-    """Matched 2D keypoints of one view in SMPL slots: uv (P, 24, 2) px, w (P, 24) (all matches at once)."""
-    est, fr = view.estimate, view.frame
-    if len(est.matches) == 0:
-        return None
-    m = np.asarray(est.matches, dtype=np.int64).reshape(-1, 2)
-    mc = np.asarray(est.match_confidence, dtype=float)[: len(m)]
-    m = m[: len(mc)]
+def _views_obs(views: Sequence[CameraView], index_of: _IndexOf, P: int, min_score: float,
+               by_match_confidence: bool) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """Matched 2D keypoints of each view in SMPL slots, all views' matches at once: per view uv (P, 24, 2) px
+    (NaN where none) and w (P, 24), or None where the view matched no person of the frame."""
+    out: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(views)
+    live, m_list, mc_list = [], [], []
+    for k, view in enumerate(views):
+        est = view.estimate
+        if len(est.matches) == 0:
+            continue
+        m = np.asarray(est.matches, dtype=np.int64).reshape(-1, 2)
+        mc = np.asarray(est.match_confidence, dtype=float)[: len(m)]
+        live.append(k)
+        m_list.append(m[: len(mc)])
+        mc_list.append(mc)
+    if not live:
+        return out
+    V = len(live)
+    m, mc = np.concatenate(m_list), np.concatenate(mc_list)
+    vk = np.repeat(np.arange(V), [len(a) for a in m_list])  # (M,) the live view of each match
+    ndet = np.array([views[k].frame.num_detections for k in live])
+    first = np.concatenate([[0], np.cumsum(ndet)[:-1]])  # each live view's first detection in the stacked ones
     p = index_of.rows(m[:, 0])
-    keep = (p >= 0) & (m[:, 1] >= 0) & (m[:, 1] < fr.num_detections)
+    keep = (p >= 0) & (m[:, 1] >= 0) & (m[:, 1] < ndet[vk])
     if not keep.any():
-        return None
-    p, det, mc = p[keep], m[keep, 1], mc[keep]
+        return out
+    p, det, mc, vk = p[keep], m[keep, 1], mc[keep], vk[keep]
     if not by_match_confidence:  # a match is a match: its identity is checked by the fuser's own gate
         mc = (mc > 0).astype(float)
-    uv, w = _no_obs(P)
-    kp_all = np.asarray(fr.keypoints[det], dtype=float)  # (M, 17, 2)
-    sc_all = np.asarray(fr.scores[det], dtype=float)  # (M, 17)
+    rows = first[vk] + det
+    kp_all = np.concatenate([np.asarray(views[k].frame.keypoints, dtype=float).reshape(-1, 17, 2) for k in live])[rows]
+    sc_all = np.concatenate([np.asarray(views[k].frame.scores, dtype=float).reshape(-1, 17) for k in live])[rows]
+    uv = np.full((V, P, NUM_JOINTS, 2), np.nan)
+    w = np.zeros((V, P, NUM_JOINTS))
     kp = kp_all[:, COCO_TO_SMPL_DIRECT[:, 0]]
     sc = sc_all[:, COCO_TO_SMPL_DIRECT[:, 0]]
     ok = np.isfinite(kp).all(axis=-1) & (sc >= min_score)
     slots = COCO_TO_SMPL_DIRECT[:, 1]
-    uv[p[:, None], slots] = np.where(ok[..., None], kp, np.nan)
-    w[p[:, None], slots] = np.where(ok, sc * mc[:, None], 0.0)
+    uv[vk[:, None], p[:, None], slots] = np.where(ok[..., None], kp, np.nan)
+    w[vk[:, None], p[:, None], slots] = np.where(ok, sc * mc[:, None], 0.0)
     # the derived joints (DERIVED_2D), all at once: the mean of two keypoints at the lower score, down-weighted
     fin = np.isfinite(kp_all).all(axis=-1)  # (M, 17)
     s2 = np.minimum(sc_all[:, _DERIVED_A], sc_all[:, _DERIVED_B])  # (M, D)
@@ -331,9 +347,11 @@ def _view_obs(view: CameraView, index_of: _IndexOf, P: int, min_score: float, by
         # row by row, as the joints one at a time did: a later derived joint's slot overwrites an earlier one's
         order = np.argsort(gd, kind="stable")
         gi, gd = gi[order], gd[order]
-        uv[p[gi], _DERIVED_J[gd]] = 0.5 * (kp_all[gi, _DERIVED_A[gd]] + kp_all[gi, _DERIVED_B[gd]])
-        w[p[gi], _DERIVED_J[gd]] = s2[gi, gd] * mc[gi] / _DERIVED_F2[gd]
-    return uv, w
+        uv[vk[gi], p[gi], _DERIVED_J[gd]] = 0.5 * (kp_all[gi, _DERIVED_A[gd]] + kp_all[gi, _DERIVED_B[gd]])
+        w[vk[gi], p[gi], _DERIVED_J[gd]] = s2[gi, gd] * mc[gi] / _DERIVED_F2[gd]
+    for n in np.unique(vk).tolist():
+        out[live[n]] = (uv[n], w[n])
+    return out
 
 
 def _sign(x: float) -> float:
@@ -380,7 +398,7 @@ class Fuser:
         by_cam: dict[str, list[CameraView]] = {}
         for v in views:
             by_cam.setdefault(v.estimate.camera_id, []).append(v)
-        pending = []  # (camera id, uv, w, estimate, R or None, the bracketing pair's slerp inputs)
+        chosen = []  # (camera id, the nearest usable view, the bracketing pair or None)
         for cid, vs in by_cam.items():
             prev = self._last_view.get(cid)
             cand = sorted({v.estimate.seq: v for v in ([prev] if prev is not None else []) + vs}.values(),
@@ -401,8 +419,14 @@ class Fuser:
                 period = abs(a.estimate.t_lidar - b.estimate.t_lidar)
                 if 1e-6 < period <= 0.25:
                     pair = (a, b) if a.estimate.t_lidar < b.estimate.t_lidar else (b, a)
+            chosen.append((cid, b, pair))
+        # every chosen view's matched keypoints, all views at once
+        needed = [v for _, b, pair in chosen for v in ((b,) if pair is None else pair)]
+        obs_of = dict(zip(map(id, needed), _views_obs(needed, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)))
+        pending = []  # (camera id, uv, w, estimate, R or None, the bracketing pair's slerp inputs)
+        for cid, b, pair in chosen:
             if pair is None:
-                obs = _view_obs(b, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
+                obs = obs_of[id(b)]
                 if obs is None:  # no person of this frame matched in it
                     continue
                 uv, w = obs
@@ -415,8 +439,7 @@ class Fuser:
             va, vb = pair
             ta, tb = va.estimate.t_lidar, vb.estimate.t_lidar
             alpha = float(np.clip((t - ta) / (tb - ta), -cfg.max_extrapolation, 1.0 + cfg.max_extrapolation))
-            obs_a = _view_obs(va, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
-            obs_b = _view_obs(vb, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
+            obs_a, obs_b = obs_of[id(va)], obs_of[id(vb)]
             if obs_a is None and obs_b is None:  # neither view matched a person of this frame
                 continue
             uva, wa = obs_a if obs_a is not None else _no_obs(P)
