@@ -315,7 +315,7 @@ def test_vectorised_camera_terms_match_finite_differences_and_a_per_camera_refer
 def test_nanmedian_and_view_slotting_match_numpy_reference():
     """The sort-based median equals np.nanmedian (all-NaN rows give NaN); the vectorised 2D slotting
     puts every matched detection's COCO points in the right person's SMPL slots (exact copies)."""
-    from freecap_core.fusion import _IndexOf, _view_obs
+    from freecap_core.fusion import _IndexOf, _views_obs
     from freecap_core.fusion_bones import nanmedian as _nanmedian
     from freecap_core.skeleton import COCO_TO_SMPL_DIRECT
 
@@ -329,8 +329,18 @@ def test_nanmedian_and_view_slotting_match_numpy_reference():
 
     truth, _ = make_people(rng, 4, [0.0])
     ids = np.array([3, 8, 11, 20])
-    v = camera_view(rng, make_cameras(1)[0], 0.0, 0, truth[0], ids)
-    uv, w = _view_obs(v, _IndexOf(np.array([3, 8, 99, 20])), 4, 0.2, True)  # track 11 is not in this frame
+    cams = make_cameras(2)
+    v = camera_view(rng, cams[0], 0.0, 0, truth[0], ids)
+    index_of = _IndexOf(np.array([3, 8, 99, 20]))  # track 11 is not in this frame
+    uv, w = _views_obs([v], index_of, 4, 0.2, True)[0]
+    # several views in one pass give each view's own slotting, and None for a view that matched no one here
+    other = camera_view(rng, cams[1], 0.0, 0, truth[0], ids)
+    none = camera_view(rng, cams[1], 0.0, 1, truth[0][:1], np.array([11]))
+    both = _views_obs([other, none, v], index_of, 4, 0.2, True)
+    assert both[1] is None
+    for got, alone in ((both[0], _views_obs([other], index_of, 4, 0.2, True)[0]), (both[2], (uv, w))):
+        np.testing.assert_array_equal(got[0], alone[0])
+        np.testing.assert_array_equal(got[1], alone[1])
     for (tid, det), mc in zip(v.estimate.matches, v.estimate.match_confidence):
         if tid not in (3, 8, 20):
             continue
