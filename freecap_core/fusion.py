@@ -423,8 +423,36 @@ class Fuser:
         # every chosen view's matched keypoints, all views at once
         needed = [v for _, b, pair in chosen for v in ((b,) if pair is None else pair)]
         obs_of = dict(zip(map(id, needed), _views_obs(needed, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)))
+        # the bracketing pairs' keypoints interpolated to t, all pairs at once (Q, P, 24) where either view matched
+        pairs = [k for k, (_, _, pair) in enumerate(chosen)
+                 if pair is not None and (obs_of[id(pair[0])] is not None or obs_of[id(pair[1])] is not None)]
+        interpolated = {}
+        if pairs:
+            ta = np.array([chosen[k][2][0].estimate.t_lidar for k in pairs])
+            tb = np.array([chosen[k][2][1].estimate.t_lidar for k in pairs])
+            alpha = np.clip((t - ta) / (tb - ta), -cfg.max_extrapolation, 1.0 + cfg.max_extrapolation)
+            sides = [[obs_of[id(chosen[k][2][s])] or _no_obs(P) for k in pairs] for s in (0, 1)]
+            uva, uvb = (np.stack([o[0] for o in side]) for side in sides)
+            wa, wb = (np.stack([o[1] for o in side]) for side in sides)
+            al = alpha[:, None, None, None]
+            both = (wa > 0) & (wb > 0)
+            uv = np.where(both[..., None], (1 - al) * uva + al * uvb, np.nan)
+            w = np.where(both, np.minimum(wa, wb), 0.0)
+            # tracks only in the nearer view: use it with its time weight
+            near_b = np.abs(tb - t) <= np.abs(ta - t)
+            near_uv = np.where(near_b[:, None, None, None], uvb, uva)
+            near_w = np.where(near_b[:, None, None], wb, wa)
+            dt_near = np.where(near_b, tb - t, ta - t)
+            only = ~both & (near_w > 0)
+            uv = np.where(only[..., None], near_uv, uv)
+            w = np.where(only, near_w / (1.0 + (dt_near / cfg.time_tau_s) ** 2)[:, None, None], w)
+            tq = np.clip(ta + alpha * (tb - ta), ta, tb)
+            any_w = w.reshape(len(pairs), -1).any(1)
+            for n, k in enumerate(pairs):
+                if any_w[n]:
+                    interpolated[k] = (uv[n], w[n], float(alpha[n]), float((tq[n] - ta[n]) / (tb[n] - ta[n])))
         pending = []  # (camera id, uv, w, estimate, R or None, the bracketing pair's slerp inputs)
-        for cid, b, pair in chosen:
+        for k, (cid, b, pair) in enumerate(chosen):
             if pair is None:
                 obs = obs_of[id(b)]
                 if obs is None:  # no person of this frame matched in it
@@ -436,28 +464,13 @@ class Fuser:
                     continue
                 pending.append((cid, uv, w, b.estimate, b.estimate.R_cam_from_world, b.estimate.t_cam_from_world))
                 continue
+            if k not in interpolated:  # neither view matched a person of this frame, or no weight is left
+                continue
             va, vb = pair
-            ta, tb = va.estimate.t_lidar, vb.estimate.t_lidar
-            alpha = float(np.clip((t - ta) / (tb - ta), -cfg.max_extrapolation, 1.0 + cfg.max_extrapolation))
-            obs_a, obs_b = obs_of[id(va)], obs_of[id(vb)]
-            if obs_a is None and obs_b is None:  # neither view matched a person of this frame
-                continue
-            uva, wa = obs_a if obs_a is not None else _no_obs(P)
-            uvb, wb = obs_b if obs_b is not None else _no_obs(P)
-            both = (wa > 0) & (wb > 0)
-            uv = np.where(both[..., None], (1 - alpha) * uva + alpha * uvb, np.nan)
-            w = np.where(both, np.minimum(wa, wb), 0.0)
-            # tracks only in the nearer view: use it with its time weight
-            near_uv, near_w, dt_near = (uvb, wb, tb - t) if abs(tb - t) <= abs(ta - t) else (uva, wa, ta - t)
-            only = ~both & (near_w > 0)
-            uv[only] = near_uv[only]
-            w[only] = near_w[only] / (1.0 + (dt_near / cfg.time_tau_s) ** 2)
-            if not w.any():
-                continue
-            tc = (1 - alpha) * va.estimate.t_cam_from_world + alpha * vb.estimate.t_cam_from_world
-            tq = np.clip(ta + alpha * (tb - ta), ta, tb)
+            uv, w, a_k, frac = interpolated[k]
+            tc = (1 - a_k) * va.estimate.t_cam_from_world + a_k * vb.estimate.t_cam_from_world
             pending.append((cid, uv, w, vb.estimate, (va.estimate.R_cam_from_world, vb.estimate.R_cam_from_world,
-                                                      (tq - ta) / (tb - ta)), tc))
+                                                      frac), tc))
         # the bracketing pairs' rotations, slerped for all cameras of the frame at once
         slerp = [k for k, item in enumerate(pending) if isinstance(item[4], tuple)]
         if slerp:
