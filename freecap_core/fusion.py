@@ -64,7 +64,7 @@ from .fusion_solve import (
     hinge_distance,
     solve_damped,
 )
-from .geometry import matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_one
+from .geometry import matrix_to_rotvec, rotvec_to_matrix
 from .posed_template import STAND_IN_LIMB_DIRECTION_SPREAD_DEG, TORSO_JOINTS, posed_template, posed_template_sigma
 from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS, TEMPLATE_BONE_FRACTION
 
@@ -298,30 +298,46 @@ def _no_obs(P: int) -> tuple[np.ndarray, np.ndarray]:
     return np.full((P, NUM_JOINTS, 2), np.nan), np.zeros((P, NUM_JOINTS))
 
 
-def _view_obs(view: CameraView, index_of: _IndexOf, P: int, min_score: float, by_match_confidence: bool):
-    """Matched 2D keypoints of one view in SMPL slots: uv (P, 24, 2) px, w (P, 24) (all matches at once)."""
-    est, fr = view.estimate, view.frame
-    if len(est.matches) == 0:
-        return None
-    m = np.asarray(est.matches, dtype=np.int64).reshape(-1, 2)
-    mc = np.asarray(est.match_confidence, dtype=float)[: len(m)]
-    m = m[: len(mc)]
+def _views_obs(views: Sequence[CameraView], index_of: _IndexOf, P: int, min_score: float,
+               by_match_confidence: bool) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """Matched 2D keypoints of each view in SMPL slots, all views' matches at once: per view uv (P, 24, 2) px
+    (NaN where none) and w (P, 24), or None where the view matched no person of the frame."""
+    out: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(views)
+    live, m_list, mc_list = [], [], []
+    for k, view in enumerate(views):
+        est = view.estimate
+        if len(est.matches) == 0:
+            continue
+        m = np.asarray(est.matches, dtype=np.int64).reshape(-1, 2)
+        mc = np.asarray(est.match_confidence, dtype=float)[: len(m)]
+        live.append(k)
+        m_list.append(m[: len(mc)])
+        mc_list.append(mc)
+    if not live:
+        return out
+    V = len(live)
+    m, mc = np.concatenate(m_list), np.concatenate(mc_list)
+    vk = np.repeat(np.arange(V), [len(a) for a in m_list])  # (M,) the live view of each match
+    ndet = np.array([views[k].frame.num_detections for k in live])
+    first = np.concatenate([[0], np.cumsum(ndet)[:-1]])  # each live view's first detection in the stacked ones
     p = index_of.rows(m[:, 0])
-    keep = (p >= 0) & (m[:, 1] >= 0) & (m[:, 1] < fr.num_detections)
+    keep = (p >= 0) & (m[:, 1] >= 0) & (m[:, 1] < ndet[vk])
     if not keep.any():
-        return None
-    p, det, mc = p[keep], m[keep, 1], mc[keep]
+        return out
+    p, det, mc, vk = p[keep], m[keep, 1], mc[keep], vk[keep]
     if not by_match_confidence:  # a match is a match: its identity is checked by the fuser's own gate
         mc = (mc > 0).astype(float)
-    uv, w = _no_obs(P)
-    kp_all = np.asarray(fr.keypoints[det], dtype=float)  # (M, 17, 2)
-    sc_all = np.asarray(fr.scores[det], dtype=float)  # (M, 17)
+    rows = first[vk] + det
+    kp_all = np.concatenate([np.asarray(views[k].frame.keypoints, dtype=float).reshape(-1, 17, 2) for k in live])[rows]
+    sc_all = np.concatenate([np.asarray(views[k].frame.scores, dtype=float).reshape(-1, 17) for k in live])[rows]
+    uv = np.full((V, P, NUM_JOINTS, 2), np.nan)
+    w = np.zeros((V, P, NUM_JOINTS))
     kp = kp_all[:, COCO_TO_SMPL_DIRECT[:, 0]]
     sc = sc_all[:, COCO_TO_SMPL_DIRECT[:, 0]]
     ok = np.isfinite(kp).all(axis=-1) & (sc >= min_score)
     slots = COCO_TO_SMPL_DIRECT[:, 1]
-    uv[p[:, None], slots] = np.where(ok[..., None], kp, np.nan)
-    w[p[:, None], slots] = np.where(ok, sc * mc[:, None], 0.0)
+    uv[vk[:, None], p[:, None], slots] = np.where(ok[..., None], kp, np.nan)
+    w[vk[:, None], p[:, None], slots] = np.where(ok, sc * mc[:, None], 0.0)
     # the derived joints (DERIVED_2D), all at once: the mean of two keypoints at the lower score, down-weighted
     fin = np.isfinite(kp_all).all(axis=-1)  # (M, 17)
     s2 = np.minimum(sc_all[:, _DERIVED_A], sc_all[:, _DERIVED_B])  # (M, D)
@@ -331,9 +347,11 @@ def _view_obs(view: CameraView, index_of: _IndexOf, P: int, min_score: float, by
         # row by row, as the joints one at a time did: a later derived joint's slot overwrites an earlier one's
         order = np.argsort(gd, kind="stable")
         gi, gd = gi[order], gd[order]
-        uv[p[gi], _DERIVED_J[gd]] = 0.5 * (kp_all[gi, _DERIVED_A[gd]] + kp_all[gi, _DERIVED_B[gd]])
-        w[p[gi], _DERIVED_J[gd]] = s2[gi, gd] * mc[gi] / _DERIVED_F2[gd]
-    return uv, w
+        uv[vk[gi], p[gi], _DERIVED_J[gd]] = 0.5 * (kp_all[gi, _DERIVED_A[gd]] + kp_all[gi, _DERIVED_B[gd]])
+        w[vk[gi], p[gi], _DERIVED_J[gd]] = s2[gi, gd] * mc[gi] / _DERIVED_F2[gd]
+    for n in np.unique(vk).tolist():
+        out[live[n]] = (uv[n], w[n])
+    return out
 
 
 def _sign(x: float) -> float:
@@ -380,7 +398,7 @@ class Fuser:
         by_cam: dict[str, list[CameraView]] = {}
         for v in views:
             by_cam.setdefault(v.estimate.camera_id, []).append(v)
-        pending = []  # (camera id, uv, w, estimate, R or None, the bracketing pair's slerp inputs)
+        chosen = []  # (camera id, the nearest usable view, the bracketing pair or None)
         for cid, vs in by_cam.items():
             prev = self._last_view.get(cid)
             cand = sorted({v.estimate.seq: v for v in ([prev] if prev is not None else []) + vs}.values(),
@@ -401,8 +419,42 @@ class Fuser:
                 period = abs(a.estimate.t_lidar - b.estimate.t_lidar)
                 if 1e-6 < period <= 0.25:
                     pair = (a, b) if a.estimate.t_lidar < b.estimate.t_lidar else (b, a)
+            chosen.append((cid, b, pair))
+        # every chosen view's matched keypoints, all views at once
+        needed = [v for _, b, pair in chosen for v in ((b,) if pair is None else pair)]
+        obs_of = dict(zip(map(id, needed), _views_obs(needed, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)))
+        # the bracketing pairs' keypoints interpolated to t, all pairs at once (Q, P, 24) where either view matched
+        pairs = [k for k, (_, _, pair) in enumerate(chosen)
+                 if pair is not None and (obs_of[id(pair[0])] is not None or obs_of[id(pair[1])] is not None)]
+        interpolated = {}
+        if pairs:
+            ta = np.array([chosen[k][2][0].estimate.t_lidar for k in pairs])
+            tb = np.array([chosen[k][2][1].estimate.t_lidar for k in pairs])
+            alpha = np.clip((t - ta) / (tb - ta), -cfg.max_extrapolation, 1.0 + cfg.max_extrapolation)
+            sides = [[obs_of[id(chosen[k][2][s])] or _no_obs(P) for k in pairs] for s in (0, 1)]
+            uva, uvb = (np.stack([o[0] for o in side]) for side in sides)
+            wa, wb = (np.stack([o[1] for o in side]) for side in sides)
+            al = alpha[:, None, None, None]
+            both = (wa > 0) & (wb > 0)
+            uv = np.where(both[..., None], (1 - al) * uva + al * uvb, np.nan)
+            w = np.where(both, np.minimum(wa, wb), 0.0)
+            # tracks only in the nearer view: use it with its time weight
+            near_b = np.abs(tb - t) <= np.abs(ta - t)
+            near_uv = np.where(near_b[:, None, None, None], uvb, uva)
+            near_w = np.where(near_b[:, None, None], wb, wa)
+            dt_near = np.where(near_b, tb - t, ta - t)
+            only = ~both & (near_w > 0)
+            uv = np.where(only[..., None], near_uv, uv)
+            w = np.where(only, near_w / (1.0 + (dt_near / cfg.time_tau_s) ** 2)[:, None, None], w)
+            tq = np.clip(ta + alpha * (tb - ta), ta, tb)
+            any_w = w.reshape(len(pairs), -1).any(1)
+            for n, k in enumerate(pairs):
+                if any_w[n]:
+                    interpolated[k] = (uv[n], w[n], float(alpha[n]), float((tq[n] - ta[n]) / (tb[n] - ta[n])))
+        pending = []  # (camera id, uv, w, estimate, R or None, the bracketing pair's slerp inputs)
+        for k, (cid, b, pair) in enumerate(chosen):
             if pair is None:
-                obs = _view_obs(b, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
+                obs = obs_of[id(b)]
                 if obs is None:  # no person of this frame matched in it
                     continue
                 uv, w = obs
@@ -412,29 +464,13 @@ class Fuser:
                     continue
                 pending.append((cid, uv, w, b.estimate, b.estimate.R_cam_from_world, b.estimate.t_cam_from_world))
                 continue
+            if k not in interpolated:  # neither view matched a person of this frame, or no weight is left
+                continue
             va, vb = pair
-            ta, tb = va.estimate.t_lidar, vb.estimate.t_lidar
-            alpha = float(np.clip((t - ta) / (tb - ta), -cfg.max_extrapolation, 1.0 + cfg.max_extrapolation))
-            obs_a = _view_obs(va, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
-            obs_b = _view_obs(vb, index_of, P, cfg.min_score, cfg.weigh_by_match_confidence)
-            if obs_a is None and obs_b is None:  # neither view matched a person of this frame
-                continue
-            uva, wa = obs_a if obs_a is not None else _no_obs(P)
-            uvb, wb = obs_b if obs_b is not None else _no_obs(P)
-            both = (wa > 0) & (wb > 0)
-            uv = np.where(both[..., None], (1 - alpha) * uva + alpha * uvb, np.nan)
-            w = np.where(both, np.minimum(wa, wb), 0.0)
-            # tracks only in the nearer view: use it with its time weight
-            near_uv, near_w, dt_near = (uvb, wb, tb - t) if abs(tb - t) <= abs(ta - t) else (uva, wa, ta - t)
-            only = ~both & (near_w > 0)
-            uv[only] = near_uv[only]
-            w[only] = near_w[only] / (1.0 + (dt_near / cfg.time_tau_s) ** 2)
-            if not w.any():
-                continue
-            tc = (1 - alpha) * va.estimate.t_cam_from_world + alpha * vb.estimate.t_cam_from_world
-            tq = np.clip(ta + alpha * (tb - ta), ta, tb)
+            uv, w, a_k, frac = interpolated[k]
+            tc = (1 - a_k) * va.estimate.t_cam_from_world + a_k * vb.estimate.t_cam_from_world
             pending.append((cid, uv, w, vb.estimate, (va.estimate.R_cam_from_world, vb.estimate.R_cam_from_world,
-                                                      (tq - ta) / (tb - ta)), tc))
+                                                      frac), tc))
         # the bracketing pairs' rotations, slerped for all cameras of the frame at once
         slerp = [k for k, item in enumerate(pending) if isinstance(item[4], tuple)]
         if slerp:
@@ -527,30 +563,32 @@ class Fuser:
 
         # ---- gate cameras against the LiDAR joints, per person; track each camera's consistency
         used = np.zeros((P, len(cams)), bool)
-        gate_r = []  # per camera: its normalised residuals r (P, 24), NaN where not valid, valid and cnt (P,)
         ext = _EXTREMITY_SCALE(cfg.extremity_factor)
         sL1 = np.minimum(sL, 1.0)  # (P, 24) m, the same for every camera
         seen_c = cL > 0.05
-        for cam in cams:
-            pc = L @ cam.R.T + cam.t
+        if cams:  # every camera at once: (C, P, 24) arrays
+            Rc = np.stack([cam.R for cam in cams])  # (C, 3, 3)
+            Kc = np.stack([cam.K for cam in cams])
+            pc = L[None] @ np.swapaxes(Rc, -1, -2)[:, None] + np.stack([cam.t for cam in cams])[:, None, None, :]
             z = pc[..., 2]
-            valid = (cam.w > 0) & (z > 0.1) & seen_c
+            valid_all = (np.stack([cam.w for cam in cams]) > 0) & (z > 0.1) & seen_c
+            fc = (0.5 * (Kc[:, 0, 0] + Kc[:, 1, 1]))[:, None, None]  # (C, 1, 1) px
+            qc = np.array([cam.quality for cam in cams])[:, None, None]
             with np.errstate(invalid="ignore", divide="ignore"):
-                uvL = pc[..., :2] / z[..., None] * np.diag(cam.K)[:2] + cam.K[:2, 2]
-                f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+                uvL = (pc[..., :2] / z[..., None] * np.stack([Kc[:, 0, 0], Kc[:, 1, 1]], -1)[:, None, None, :]
+                       + Kc[:, None, None, :2, 2])
                 z1 = np.maximum(z, 0.1)
-                # the keypoints' pixel std at depth z (P, 24) px, and the LiDAR joint's std in pixels added
-                sig_c = np.maximum(f * cfg.camera_sigma_m / z1, cfg.camera_floor_px) * ext * cam.quality
-                sig = np.sqrt((sL1 * f / z1) ** 2 + sig_c**2)
-                r = np.linalg.norm(uvL - cam.uv, axis=-1) / sig
-            r = np.where(valid, r, np.nan)
-            cnt = valid.sum(1)
-            gate_r.append((r, valid, cnt))
-        # each person's median residual in each camera (C, P), all cameras in one sort
-        meds = nanmedian(np.stack([np.where(cnt[:, None] > 0, r, 0.0) for r, _, cnt in gate_r]), axis=2) if cams else None
-        for c, (cam, (r, valid, cnt)) in enumerate(zip(list(cams), gate_r)):
-            med = meds[c]
-            used[:, c] = (cnt >= 3) & (med <= cfg.gate)
+                # the keypoints' pixel std at depth z (C, P, 24) px, and the LiDAR joint's std in pixels added
+                sig_c = np.maximum(fc * cfg.camera_sigma_m / z1, cfg.camera_floor_px) * ext * qc
+                sig = np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2)
+                r_all = np.linalg.norm(uvL - np.stack([cam.uv for cam in cams]), axis=-1) / sig
+            r_all = np.where(valid_all, r_all, np.nan)  # (C, P, 24) normalised residuals, NaN where not valid
+            cnt_all = valid_all.sum(2)  # (C, P)
+            # each person's median residual in each camera (C, P), all cameras in one sort
+            meds = nanmedian(np.where(cnt_all[..., None] > 0, r_all, 0.0), axis=2)
+        for c, cam in enumerate(list(cams)):
+            r, valid, med = r_all[c], valid_all[c], meds[c]
+            used[:, c] = (cnt_all[c] >= 3) & (med <= cfg.gate)
             # camera-level consistency: running median normalised residual over all its people;
             # a consistent camera sits at the Rayleigh median 1.18, a wrong K/pose/noisy one above
             if np.any(valid):
@@ -608,7 +646,7 @@ class Fuser:
         x = np.where(wP[..., None] > 0, prior, x)  # start the joints the LiDAR did not give at their prior
         x, stats = self._solve(x, objective)
         if cfg.refine_cameras and cams:
-            refined = [self._refine_camera(cam, x, used[:, c]) for c, cam in enumerate(cams)]
+            refined = self._refine_cameras(cams, x, used)
             if any(r is not cam for r, cam in zip(refined, cams)):
                 cams = refined
                 objective = replace(objective, stack=self._stack(cams, used))
@@ -779,60 +817,87 @@ class Fuser:
         H, g, _ = data_terms(x, L, wL, st, self.config.cauchy_k)
         return H, g
 
-    def _refine_camera(self, cam: _CamObs, x: np.ndarray, used_c: np.ndarray) -> _CamObs:
-        """Refine one camera's pose on the fused joints of this frame (the people as calibration target).
+    def _refine_cameras(self, cams: list[_CamObs], x: np.ndarray, used: np.ndarray) -> list[_CamObs]:
+        """Refine every camera's pose on the fused joints of this frame (the people as calibration target), all
+        cameras at once.
 
-        Gauss-Newton on the 6-DOF correction (world-frame rotation of the camera frame, then a
-        translation) of the Cauchy-robust re-projection error of every used person's fused
-        joints, with a prior keeping it near the matcher's pose (``refine_sigma_rad``,
-        ``refine_sigma_m``). Returns the camera unchanged when it sees too few joints.
+        Per camera, Gauss-Newton on the 6-DOF correction (world-frame rotation of the camera frame, then a
+        translation) of the Cauchy-robust re-projection error of every used person's fused joints x (P, 24, 3)
+        metres (``used`` (P, C): the per-person camera gate), with a prior keeping it near the matcher's pose
+        (``refine_sigma_rad``, ``refine_sigma_m``); 3 steps at most, a camera stopping once its step is below
+        1e-6. The cameras' joints are laid out padded, (C', n_max) for the C' cameras refined (padding rows
+        weigh 0), so that each step is one batched call per operation whatever the number of cameras. Returns
+        the cameras, each unchanged (the same object) when it sees fewer than ``refine_min_points`` joints.
         """
         cfg = self.config
-        pi, ji = np.nonzero(used_c[:, None] & (cam.w > 0))  # the used joints, in row-major order (as a mask takes)
-        n = len(pi)
-        if n < cfg.refine_min_points:
-            return cam
-        Xw, uv, w = x[pi, ji], cam.uv[pi, ji], cam.w[pi, ji]
-        R, t = cam.R, cam.t
-        K = cam.K
-        fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
-        f2, c2 = np.array([fx, fy]), np.array([cx, cy])
+        picks = []  # (camera index, person rows, joint rows) of the cameras refined
+        for c, cam in enumerate(cams):
+            pi, ji = np.nonzero(used[:, c, None] & (cam.w > 0))  # row-major order (as a mask takes)
+            if len(pi) >= cfg.refine_min_points:
+                picks.append((c, pi, ji))
+        if not picks:
+            return list(cams)
+        nc = len(picks)
+        n_max = max(len(pi) for _, pi, _ in picks)
+        Xw = np.zeros((nc, n_max, 3))
+        uv = np.zeros((nc, n_max, 2))
+        w = np.zeros((nc, n_max))
+        ext = np.ones((nc, n_max))
+        ext_j = _EXTREMITY_SCALE(cfg.extremity_factor)
+        for k, (c, pi, ji) in enumerate(picks):
+            n, cam = len(pi), cams[c]
+            Xw[k, :n], uv[k, :n], w[k, :n], ext[k, :n] = x[pi, ji], cam.uv[pi, ji], cam.w[pi, ji], ext_j[ji]
+        R = np.stack([cams[c].R for c, _, _ in picks])  # (C', 3, 3)
+        t = np.stack([cams[c].t for c, _, _ in picks])  # (C', 3)
+        K = np.stack([cams[c].K for c, _, _ in picks])
+        f2, c2 = np.stack([K[:, 0, 0], K[:, 1, 1]], -1)[:, None, :], K[:, :2, 2][:, None, :]  # (C', 1, 2) px
+        quality = np.array([cams[c].quality for c, _, _ in picks])
         prior = np.array([1.0 / cfg.refine_sigma_rad**2] * 3 + [1.0 / cfg.refine_sigma_m**2] * 3)
         prior_h = np.diag(prior)
-        sig_m = 0.5 * (fx + fy) * cfg.camera_sigma_m  # px x m: the pixel std at 1 m depth
+        sig_m = (0.5 * (K[:, 0, 0] + K[:, 1, 1]) * cfg.camera_sigma_m)[:, None]  # (C', 1) px x m: pixel std at 1 m
+        sig_scale = ext * quality[:, None]  # (C', n_max)
         k2 = cfg.cauchy_k**2
-        total = np.zeros(6)
-        ext = _EXTREMITY_SCALE(cfg.extremity_factor)[ji]
-        Jm = np.zeros((n, 2, 6))
-        J2 = Jm.reshape(-1, 6)
+        total = np.zeros((nc, 6))
+        active = np.arange(nc)  # the cameras still stepping
         for _ in range(3):
-            Xc = Xw @ R.T + t
-            Zc = Xc[:, 2]
+            Ra, ta, Xa = R[active], t[active], Xw[active]
+            Ja = np.zeros((len(active), n_max, 2, 6))
+            Xc = Xa @ np.swapaxes(Ra, -1, -2) + ta[:, None, :]  # (A, n_max, 3) camera frame
+            Zc = Xc[..., 2]
             z = np.maximum(Zc, 0.1)
-            sig = np.maximum(sig_m / z, cfg.camera_floor_px) * ext * cam.quality
-            zc, sc = z[:, None], sig[:, None]
-            XY = Xc[:, :2]
-            r = (f2 * XY / zc + c2 - uv) / sc  # (n, 2): (u, v) each as fx * X / z + cx, then less uv, over sig
+            sig = np.maximum(sig_m[active] / z, cfg.camera_floor_px) * sig_scale[active]
+            zc, sc = z[..., None], sig[..., None]
+            XY = Xc[..., :2]
+            fa = f2[active]
+            r = (fa * XY / zc + c2[active] - uv[active]) / sc  # (A, n_max, 2): fx * X / z + cx less uv, over sig
             # d(u, v)/d(Xc) / sig, rows (a0, 0, a2), (0, b1, b2): A = (a0, b1), B = (a2, b2)
-            A = f2 / zc / sc
-            B = -f2 * XY / (z**2)[:, None] / sc
-            X, Y = Xc[:, 0], Xc[:, 1]
-            a0, b1, a2, b2 = A[:, 0], A[:, 1], B[:, 0], B[:, 1]
-            # [d(u,v)/d(rotation) = A (-[Xc]x), d(u,v)/d(translation) = A] (n, 2, 6)
-            Jm[:, 0, 0], Jm[:, 0, 1], Jm[:, 0, 2], Jm[:, 0, 3], Jm[:, 0, 5] = a2 * Y, a0 * Zc - a2 * X, -a0 * Y, a0, a2
-            Jm[:, 1, 0], Jm[:, 1, 1], Jm[:, 1, 2], Jm[:, 1, 4], Jm[:, 1, 5] = b2 * Y - b1 * Zc, -b2 * X, b1 * X, b1, b2
-            irls = w / (1.0 + np.sum(r * r, -1) / k2)
-            Jw = (Jm * irls[:, None, None]).reshape(-1, 6)
-            H = Jw.T @ J2 + prior_h
-            g = Jw.T @ r.reshape(-1) + prior * total
-            step = -np.linalg.solve(H, g)
-            total += step
-            dR = rotvec_to_matrix_one(step[:3])
-            R = dR @ R
-            t = dR @ t + step[3:]
-            if np.max(np.abs(step)) < 1e-6:
+            Aq = fa / zc / sc
+            Bq = -fa * XY / (z**2)[..., None] / sc
+            X, Y = Xc[..., 0], Xc[..., 1]
+            a0, b1, a2, b2 = Aq[..., 0], Aq[..., 1], Bq[..., 0], Bq[..., 1]
+            # [d(u,v)/d(rotation) = A (-[Xc]x), d(u,v)/d(translation) = A] (A, n_max, 2, 6)
+            Ja[..., 0, 0], Ja[..., 0, 1], Ja[..., 0, 2], Ja[..., 0, 3], Ja[..., 0, 5] = (a2 * Y, a0 * Zc - a2 * X,
+                                                                                     -a0 * Y, a0, a2)
+            Ja[..., 1, 0], Ja[..., 1, 1], Ja[..., 1, 2], Ja[..., 1, 4], Ja[..., 1, 5] = (b2 * Y - b1 * Zc, -b2 * X,
+                                                                                     b1 * X, b1, b2)
+            irls = w[active] / (1.0 + np.sum(r * r, -1) / k2)  # padding rows: w 0
+            J2a = Ja.reshape(len(active), -1, 6)
+            Jw = (Ja * irls[..., None, None]).reshape(len(active), -1, 6)
+            JwT = np.swapaxes(Jw, -1, -2)
+            H = JwT @ J2a + prior_h
+            g = (JwT @ r.reshape(len(active), -1, 1))[..., 0] + prior * total[active]
+            step = -np.linalg.solve(H, g[..., None])[..., 0]  # (A, 6)
+            total[active] += step
+            dR = rotvec_to_matrix(step[:, :3])
+            R[active] = dR @ Ra
+            t[active] = (dR @ ta[..., None])[..., 0] + step[:, 3:]
+            active = active[np.max(np.abs(step), -1) >= 1e-6]
+            if not len(active):
                 break
-        return replace(cam, R=R, t=t)
+        out = list(cams)
+        for k, (c, _, _) in enumerate(picks):
+            out[c] = replace(cams[c], R=R[k], t=t[k])
+        return out
 
     def _update_bones(self, tracks, x, cov):
         cfg = self.config
