@@ -119,13 +119,15 @@ def fit_joint_accel_scale(joints: np.ndarray, dt: float) -> tuple[float, ...]:
 
 def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma: float,
                   noise_correlation_time_s: float = 0.0, cov_sqrt: np.ndarray | None = None,
-                  accel_scale: np.ndarray | None = None, robust_iterations: int = 3) -> np.ndarray:
+                  accel_scale: np.ndarray | None = None, robust_iterations: int = 3,
+                  posterior_at: int | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """The smoothed joints (n, J, 3) of a window: samples at ``times`` (n,) s, measurements z (n, J, 3)
     with covariances cov (n, J, 3, 3), acceleration std ``accel_sigma`` (m/s^2), the measurements' errors
     correlated between samples by ``exp(-|t_k - t_l| / noise_correlation_time_s)`` (0: independent);
     cov_sqrt: :func:`sqrt_cov` of cov, when already known; accel_scale (J,) m/s^2: each joint's robust
     (Cauchy) acceleration scale, minimised by ``robust_iterations`` reweightings (None: the Gaussian
-    alone); see the module doc.
+    alone); see the module doc. posterior_at: a sample index k; then ``(y, cov_k)`` is returned, cov_k
+    (J, 3, 3) m^2 the smoothed joints' covariance at sample k (of the last reweighted quadratic problem).
 
     >>> t = np.arange(5) * 0.1
     >>> z = np.zeros((5, 1, 3)); z[2, 0, 0] = 1.0            # one frame 1 m off, weak evidence there
@@ -135,7 +137,8 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
     """
     n, J = z.shape[:2]
     if n < 3:
-        return np.array(z, float)
+        y = np.array(z, float)
+        return y if posterior_at is None else (y, np.array(cov[posterior_at], float))
     D = second_difference_matrix(times)
     if noise_correlation_time_s > 0:
         # the window's measurement covariance S_kl = corr_kl cov_k^1/2 cov_l^1/2 per joint
@@ -155,11 +158,14 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
     DSD = DK[None] @ SD  # (J, 3(n-2), 3(n-2)): D S D^T
     Dz = DK[None] @ zz  # the evidence's accelerations
 
+    last = {}
+
     def solve(weight):
         """minimise (y - z)^T S^-1 (y - z) + sum_k weight_k |a_k(y)|^2 (weight (J, n-2) s^4/m^2, > 0):
         (S^-1 + D^T W D) y = S^-1 z, solved in the accelerations' space (Woodbury, no inverse of S):
         y = z - S D^T (W^-1 + D S D^T)^-1 D z, a 3(n-2) system instead of 3n."""
         A = DSD + np.einsum("ja,ab->jab", 1.0 / np.repeat(weight, 3, axis=1), np.eye(3 * (n - 2)))
+        last["A"] = A
         return (zz - SD @ np.linalg.solve(A, Dz))[..., 0].reshape(J, n, 3)
 
     gauss = np.full((J, n - 2), 1.0 / accel_sigma**2)
@@ -170,7 +176,68 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
             a = np.einsum("kn,jna->jka", D, y)  # (J, n-2, 3) m/s^2
             w = 1.0 / (1.0 + np.sum(a * a, -1) / s2)
             y = solve(gauss + 3.0 * w / s2)
-    return y.transpose(1, 0, 2)
+    y = y.transpose(1, 0, 2)
+    if posterior_at is None:
+        return y
+    # (S^-1 + D^T W D)^-1 = S - S D^T A^-1 D S (Woodbury), its (k, k) block
+    rows = SD[:, 3 * posterior_at:3 * posterior_at + 3, :]  # (J, 3, 3(n-2)): [S D^T]_k
+    Skk = S[:, 3 * posterior_at:3 * posterior_at + 3, 3 * posterior_at:3 * posterior_at + 3]
+    post = Skk - rows @ np.linalg.solve(last["A"], np.swapaxes(rows, -1, -2))
+    return y, 0.5 * (post + np.swapaxes(post, -1, -2))
+
+
+def limit_bone_stretch(joints: np.ndarray, cov: np.ndarray, bone_lengths: np.ndarray, bone_sigma_m: float,
+                       sweeps: int = 3) -> np.ndarray:
+    """Joints (P, 24, 3) metres with no bone stretched past its length, each correction shared by the bone's
+    two ends in proportion to their variances along it.
+
+    joints (P, 24, 3) m; cov (P, 24, 3, 3) m^2 their covariances; bone_lengths (P, 23) m (the fuser's per-track
+    estimate, bone b from ``SMPL_PARENTS[b + 1]`` to joint b + 1; NaN: that bone is left alone); bone_sigma_m
+    the bone length's own std (m). For a bone stretched by r = |x_c - x_p| - l > 0 along its unit direction u,
+    with variances v_c = u^T C_c u and v_p = u^T C_p u of child and parent, the linearised constraint's
+    Kalman update shortens it by r (v_c + v_p) / (v_c + v_p + sigma_l^2): the child moves v_c / (v_c + v_p)
+    of that towards the parent, the parent the rest towards the child. A well-seen joint under a weakly seen
+    one hardly moves; a bone shorter than its length (a bend seen end-on) is not touched. ``sweeps``
+    Gauss-Seidel passes over the 23 bones, root to leaves (counted, never timed).
+
+    >>> from freecap_core.skeleton import bone_lengths, template_joints
+    >>> X = template_joints(1.7)[None]; ell = bone_lengths(X)
+    >>> X[0, 10, 0] += 1.0                                   # the left foot 1 m off, seen weakly ...
+    >>> C = np.tile(np.eye(3) * 1e-3, (1, 24, 1, 1)); C[0, 10] = np.eye(3) * 0.1   # ... the ankle well
+    >>> Y = limit_bone_stretch(X, C, ell, 0.0)
+    >>> round(float(np.linalg.norm(Y[0, 10] - Y[0, 7]) - ell[0, 9]), 4), float(np.abs(Y[0, 7] - X[0, 7]).max()) < 0.01
+    (0.0, True)
+    """
+    from .skeleton import SMPL_PARENTS
+
+    x = np.array(joints, float)
+    C = np.asarray(cov, float)
+    ell = np.asarray(bone_lengths, float)
+    P = len(x)
+    if x.shape != (P, NUM_JOINTS, 3) or C.shape != (P, NUM_JOINTS, 3, 3) or ell.shape != (P, NUM_JOINTS - 1):
+        raise FrameError(f"limit_bone_stretch: joints (P, 24, 3), cov (P, 24, 3, 3), bone_lengths (P, 23), got "
+                         f"{x.shape}, {C.shape}, {ell.shape}")
+    s2 = float(bone_sigma_m) ** 2
+    for _ in range(int(sweeps)):
+        for c in range(1, NUM_JOINTS):
+            p = SMPL_PARENTS[c]
+            d = x[:, c] - x[:, p]  # (P, 3)
+            dist = np.linalg.norm(d, axis=-1)
+            r = dist - ell[:, c - 1]
+            act = np.isfinite(r) & (r > 0) & np.all(np.isfinite(d), axis=-1)
+            if not np.any(act):
+                continue
+            u = d[act] / dist[act, None]
+            vc = np.einsum("pa,pab,pb->p", u, C[act, c], u)
+            vp = np.einsum("pa,pab,pb->p", u, C[act, p], u)
+            vc = np.where(np.isfinite(vc), np.maximum(vc, 0.0), 1e12)
+            vp = np.where(np.isfinite(vp), np.maximum(vp, 0.0), 1e12)
+            v = vc + vp
+            short = r[act] * v / np.maximum(v + s2, 1e-300)  # m the bone is shortened by
+            share = np.where(v > 0, vc / np.maximum(v, 1e-300), 0.5)
+            x[act, c] -= (short * share)[:, None] * u
+            x[act, p] += (short * (1.0 - share))[:, None] * u
+    return x
 
 
 class FixedLagSmoother:
@@ -184,14 +251,16 @@ class FixedLagSmoother:
     the default is the synthetic stand-in's; 0: independent); joint_accel_scale_mps2 (24,): each joint's
     robust acceleration scale (m/s^2 per axis, :func:`fit_joint_accel_scale`; the default is the synthetic
     train motions'; None: the Gaussian sigma_a alone, as before), minimised by ``robust_iterations``
-    reweightings (module doc).
+    reweightings (module doc); bone_sigma_m: after the per-joint solve no bone is left stretched past the
+    fused skeleton's length (:func:`limit_bone_stretch`, ``bone_sweeps`` passes), the length's std this (m; the
+    default is the fuser's own bone term, ``FusionConfig.bone_sigma_m``; None: joints left as solved).
     :meth:`push` returns the frames released (in order), :meth:`flush` the rest at the end.
     """
 
     def __init__(self, lag_frames: int = 2, history_frames: int = 2, accel_sigma_mps2: float = 30.0,
                  max_gap_s: float = 0.5, noise_correlation_time_s: float = STAND_IN_NOISE_CORRELATION_TIME_S,
                  joint_accel_scale_mps2: tuple[float, ...] | None = SYNTHETIC_JOINT_ACCEL_SCALE_MPS2,
-                 robust_iterations: int = 3):
+                 robust_iterations: int = 3, bone_sigma_m: float | None = 0.005, bone_sweeps: int = 3):
         if lag_frames < 1 or history_frames < 0:
             raise FrameError(f"FixedLagSmoother: lag_frames >= 1 and history_frames >= 0, got {lag_frames}, "
                              f"{history_frames}")
@@ -212,6 +281,11 @@ class FixedLagSmoother:
         if robust_iterations < 0:
             raise FrameError(f"FixedLagSmoother: robust_iterations >= 0, got {robust_iterations}")
         self.robust_iterations = int(robust_iterations)
+        if bone_sigma_m is not None and not (np.isfinite(bone_sigma_m) and bone_sigma_m >= 0) or bone_sweeps < 0:
+            raise FrameError(f"FixedLagSmoother: bone_sigma_m >= 0 (or None) and bone_sweeps >= 0, got {bone_sigma_m}, "
+                             f"{bone_sweeps}")
+        self.bone_sigma_m = None if bone_sigma_m is None else float(bone_sigma_m)
+        self.bone_sweeps = int(bone_sweeps)
         self._pending: deque = deque()  # (FusedPersons, FrameEvidence) not yet released
         self._history: deque = deque(maxlen=max(self.history_frames, 1))  # released (FusedPersons, FrameEvidence)
         self.frames_smoothed = 0  # person-frames that had a window of >= 3 frames
@@ -238,6 +312,7 @@ class FixedLagSmoother:
         past = list(self._history)[-self.history_frames:] if self.history_frames else []
         future = list(self._pending)[1:]
         joints = np.array(fused.joints, float)
+        post = np.array(ev.cov, float)  # the released joints' covariances: the smoothed ones where smoothed
         groups: dict = {}  # people with the same window times are smoothed in one batch
         for k, pid in enumerate(fused.person_ids):
             times, z, cov, sq, m = self._window(int(pid), fused.t, (ev.joints[k], ev.cov[k], half[k]), past, future)
@@ -246,13 +321,18 @@ class FixedLagSmoother:
         for (times, m), members in groups.items():
             z, cov, sq = (np.concatenate([g[i] for g in members], axis=1) for i in (1, 2, 3))  # (n, G * 24, ...)
             scale = None if self.joint_accel_scale_mps2 is None else np.tile(self.joint_accel_scale_mps2, len(members))
-            y = smooth_window(np.array(times), z, cov, self.accel_sigma_mps2, self.noise_correlation_time_s,
-                              cov_sqrt=sq, accel_scale=scale, robust_iterations=self.robust_iterations
-                              )[m].reshape(len(members), NUM_JOINTS, 3)
-            for (k, *_), yk in zip(members, y):
+            y, cy = smooth_window(np.array(times), z, cov, self.accel_sigma_mps2, self.noise_correlation_time_s,
+                                  cov_sqrt=sq, accel_scale=scale, robust_iterations=self.robust_iterations,
+                                  posterior_at=m)
+            y = y[m].reshape(len(members), NUM_JOINTS, 3)
+            cy = cy.reshape(len(members), NUM_JOINTS, 3, 3)
+            for (k, *_), yk, ck in zip(members, y, cy):
                 if np.all(np.isfinite(yk)):
                     joints[k] = yk
+                    post[k] = ck
                     self.frames_smoothed += 1
+        if self.bone_sigma_m is not None and len(joints):
+            joints = limit_bone_stretch(joints, post, fused.bone_lengths, self.bone_sigma_m, self.bone_sweeps)
         self._pending.popleft()
         if self.history_frames:
             self._history.append((fused, ev, half))
@@ -280,4 +360,4 @@ class FixedLagSmoother:
 
 
 __all__ = ["FixedLagSmoother", "FrameEvidence", "smooth_window", "second_difference_matrix", "sqrt_cov",
-           "fit_joint_accel_scale", "SYNTHETIC_JOINT_ACCEL_SCALE_MPS2"]
+           "fit_joint_accel_scale", "limit_bone_stretch", "SYNTHETIC_JOINT_ACCEL_SCALE_MPS2"]

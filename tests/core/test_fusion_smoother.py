@@ -202,3 +202,59 @@ def test_fit_joint_accel_scale_recovers_known_accelerations_and_refuses_bad_inpu
         fit_joint_accel_scale(J[:2], 0.1)
     with pytest.raises(FrameError):
         FixedLagSmoother(joint_accel_scale_mps2=(1.0,) * 23)
+
+
+def _rotate(v, axis, angle):
+    """v (3,) turned by ``angle`` rad about the unit vector along ``axis`` (Rodrigues)."""
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    return v * np.cos(angle) + np.cross(axis, v) * np.sin(angle) + axis * (axis @ v) * (1.0 - np.cos(angle))
+
+
+def test_a_weakly_seen_foot_in_a_kick_stays_on_its_bone_from_the_well_seen_ankle():
+    """A walking skeleton (template, 1.2 m/s) whose left foot whips 2.2 rad about the ankle in frames 7-11
+    (up to 1.5 m/s^2 ... 60 m/s^2 at the foot); in frames 8-10 the foot is seen weakly (0.2 m std) and its
+    readings drift 0.3-0.5 m off, every other joint seen at 3 cm. The per-joint smoother holds the foot near
+    its smooth path, away from the ankle it hangs on; with the bone-length limit (the fused skeleton's lengths)
+    the foot is pulled onto its bone's sphere about the well-seen ankle and comes back nearer the truth, and no
+    other joint gets worse."""
+    from freecap_core.skeleton import bone_lengths, template_joints
+
+    ankle, foot = SMPL_JOINT_INDEX["left_ankle"], SMPL_JOINT_INDEX["left_foot"]
+    F = 20
+    t = np.arange(F) / HZ
+    base = template_joints(1.7)
+    ell = bone_lengths(base)
+    truth = np.tile(base, (F, 1, 1)) + np.array([1.2, 0.0, 0.0]) * t[:, None, None]
+    turn = np.zeros(F)
+    turn[7:12] = [0.6, 1.6, 2.2, 1.2, 0.4]
+    off = base[foot] - base[ankle]
+    truth[:, foot] = truth[:, ankle] + np.array([_rotate(off, np.cross(off, [1.0, 0, 0]), a) for a in turn])
+    sig = np.full((F, 24), 0.03)
+    sig[8:11, foot] = 0.2
+    foot_err, foot_err_old, other, other_old, stretch = [], [], [], [], []
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        z = truth + rng.normal(0, 0.03, truth.shape)
+        way = rng.normal(size=3)
+        z[8:11, foot] += np.array([0.3, 0.5, 0.3])[:, None] * way / np.linalg.norm(way)
+        z[8:11, foot] += rng.normal(0, 0.15, (3, 3))
+        for kw, fe, oe in (({}, foot_err, other), ({"bone_sigma_m": None}, foot_err_old, other_old)):
+            sm = FixedLagSmoother(lag_frames=2, history_frames=2, **kw)
+            out = []
+            for f in range(F):
+                fr = FusedPersons(t[f], f, np.array([1]), z[f][None], np.ones((1, 24)), ell[None])
+                out += sm.push(fr, FrameEvidence(z[f][None], (np.eye(3) * sig[f][:, None, None] ** 2)[None]))
+            y = np.array([fr.joints[0] for fr in out + sm.flush()])
+            err = np.linalg.norm(y - truth, axis=-1)
+            fe.append(err[:, foot].max())
+            oe.append(np.median(np.delete(err, foot, axis=1)))
+            if not kw:
+                stretch.append(np.max(np.linalg.norm(y[:, foot] - y[:, ankle], axis=-1) - ell[foot - 1]))
+        assert np.linalg.norm(z[8:11, foot] - truth[8:11, foot], axis=-1).max() > 0.35
+    # measured: the foot's worst error 0.07-0.29 m with the limit (mean 0.20), 0.17-0.45 m without (mean 0.27),
+    # never worse in a draw; the foot ends within its bone length from the ankle (the length's own 5 mm std
+    # leaves under 1 mm here); the other joints' median error 27 mm against 35 mm without the limit
+    assert max(foot_err) < 0.32 and np.mean(foot_err) < np.mean(foot_err_old) - 0.05, (foot_err, foot_err_old)
+    assert np.all(np.subtract(foot_err, foot_err_old) < 1e-6), (foot_err, foot_err_old)
+    assert max(stretch) < 0.01, stretch
+    assert np.mean(other) <= np.mean(other_old) + 1e-3, (other, other_old)
