@@ -48,7 +48,7 @@ import numpy as np
 from .errors import FrameError
 from .frames import FusedPersons
 from .fusion_lidar_noise import STAND_IN_NOISE_CORRELATION_TIME_S
-from .skeleton import NUM_JOINTS
+from .skeleton import NUM_JOINTS, SMPL_DEPTH, SMPL_PARENTS
 
 #: Each SMPL joint's acceleration scale (m/s^2 per axis, RMS) on the synthetic motion library, at the LiDAR's
 #: 10 Hz: :func:`fit_joint_accel_scale` on 12 scenes of the wide distribution's **train** split (``freecap bench
@@ -186,6 +186,20 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
     return y, 0.5 * (post + np.swapaxes(post, -1, -2))
 
 
+def _bone_batches() -> tuple[np.ndarray, ...]:
+    """The 23 bones (named by their child joint) in batches that share no joint: a greedy edge colouring of
+    the skeleton tree, root to leaves (4 batches for SMPL-24, its largest joint degree)."""
+    colour: dict[int, int] = {}
+    for c in sorted(range(1, NUM_JOINTS), key=lambda j: (SMPL_DEPTH[j], j)):
+        p = SMPL_PARENTS[c]
+        used = {colour[b] for b in colour if b in (p, c) or SMPL_PARENTS[b] in (p, c)}
+        colour[c] = min(k for k in range(NUM_JOINTS) if k not in used)
+    return tuple(np.array(sorted(b for b in colour if colour[b] == k)) for k in range(max(colour.values()) + 1))
+
+
+_BONE_BATCHES = _bone_batches()
+
+
 def limit_bone_stretch(joints: np.ndarray, cov: np.ndarray, bone_lengths: np.ndarray, bone_sigma_m: float,
                        sweeps: int = 3) -> np.ndarray:
     """Joints (P, 24, 3) metres with no bone stretched past its length, each correction shared by the bone's
@@ -198,7 +212,7 @@ def limit_bone_stretch(joints: np.ndarray, cov: np.ndarray, bone_lengths: np.nda
     Kalman update shortens it by r (v_c + v_p) / (v_c + v_p + sigma_l^2): the child moves v_c / (v_c + v_p)
     of that towards the parent, the parent the rest towards the child. A well-seen joint under a weakly seen
     one hardly moves; a bone shorter than its length (a bend seen end-on) is not touched. ``sweeps``
-    Gauss-Seidel passes over the 23 bones, root to leaves (counted, never timed).
+    Gauss-Seidel passes over the 23 bones (counted, never timed), in batches of bones that share no joint.
 
     >>> from freecap_core.skeleton import bone_lengths, template_joints
     >>> X = template_joints(1.7)[None]; ell = bone_lengths(X)
@@ -208,8 +222,6 @@ def limit_bone_stretch(joints: np.ndarray, cov: np.ndarray, bone_lengths: np.nda
     >>> round(float(np.linalg.norm(Y[0, 10] - Y[0, 7]) - ell[0, 9]), 4), float(np.abs(Y[0, 7] - X[0, 7]).max()) < 0.01
     (0.0, True)
     """
-    from .skeleton import SMPL_PARENTS
-
     x = np.array(joints, float)
     C = np.asarray(cov, float)
     ell = np.asarray(bone_lengths, float)
@@ -219,24 +231,24 @@ def limit_bone_stretch(joints: np.ndarray, cov: np.ndarray, bone_lengths: np.nda
                          f"{x.shape}, {C.shape}, {ell.shape}")
     s2 = float(bone_sigma_m) ** 2
     for _ in range(int(sweeps)):
-        for c in range(1, NUM_JOINTS):
-            p = SMPL_PARENTS[c]
-            d = x[:, c] - x[:, p]  # (P, 3)
+        for child in _BONE_BATCHES:  # bones that share no joint, solved together
+            parent = SMPL_PARENTS[child]
+            d = x[:, child] - x[:, parent]  # (P, B, 3)
             dist = np.linalg.norm(d, axis=-1)
-            r = dist - ell[:, c - 1]
-            act = np.isfinite(r) & (r > 0) & np.all(np.isfinite(d), axis=-1)
+            r = dist - ell[:, child - 1]
+            act = np.isfinite(r) & (r > 0) & np.all(np.isfinite(d), axis=-1)  # (P, B)
             if not np.any(act):
                 continue
-            u = d[act] / dist[act, None]
-            vc = np.einsum("pa,pab,pb->p", u, C[act, c], u)
-            vp = np.einsum("pa,pab,pb->p", u, C[act, p], u)
+            u = d / np.where(act, dist, 1.0)[..., None]
+            vc = np.einsum("pba,pbac,pbc->pb", u, C[:, child], u)
+            vp = np.einsum("pba,pbac,pbc->pb", u, C[:, parent], u)
             vc = np.where(np.isfinite(vc), np.maximum(vc, 0.0), 1e12)
             vp = np.where(np.isfinite(vp), np.maximum(vp, 0.0), 1e12)
             v = vc + vp
-            short = r[act] * v / np.maximum(v + s2, 1e-300)  # m the bone is shortened by
+            short = np.where(act, r * v / np.maximum(v + s2, 1e-300), 0.0)  # m the bone is shortened by
             share = np.where(v > 0, vc / np.maximum(v, 1e-300), 0.5)
-            x[act, c] -= (short * share)[:, None] * u
-            x[act, p] += (short * (1.0 - share))[:, None] * u
+            x[:, child] -= (short * share)[..., None] * u
+            x[:, parent] += (short * (1.0 - share))[..., None] * u
     return x
 
 

@@ -258,3 +258,8 @@ def test_a_weakly_seen_foot_in_a_kick_stays_on_its_bone_from_the_well_seen_ankle
     assert np.all(np.subtract(foot_err, foot_err_old) < 1e-6), (foot_err, foot_err_old)
     assert max(stretch) < 0.01, stretch
     assert np.mean(other) <= np.mean(other_old) + 1e-3, (other, other_old)
+    with pytest.raises(FrameError):
+        FixedLagSmoother(bone_sigma_m=-0.01)
+    from freecap_core.fusion_smoother import limit_bone_stretch
+    with pytest.raises(FrameError):
+        limit_bone_stretch(truth[:1], np.zeros((1, 24, 3, 3)), ell[None, :22], 0.005)
