@@ -36,6 +36,12 @@ the evidence sees well is followed while a weakly seen joint is held to the smoo
 Gaussian stays (the prior is never looser than before). It is minimised by iteratively reweighted least
 squares from the Gaussian-only solution (``robust_iterations`` reweightings, counted, never timed): per
 inner frame the quadratic weight 1 / sigma_a^2 + w_k / s_j^2, w_k = 1 / (1 + |a_k|^2 / (3 s_j^2)).
+
+**A bone-length limit after the solve** (``bone_sigma_m``, :func:`limit_bone_stretch`). Each joint is solved on
+its own, so a weakly seen foot held to its smooth path can end further from a well-seen ankle than its bone
+allows. The released frame's joints are then pulled in so that no bone is longer than the fused skeleton's
+length, each stretch shared by the bone's two ends in proportion to their smoothed variances along it (the
+window solve's posterior covariance at the released frame).
 """
 
 from __future__ import annotations
