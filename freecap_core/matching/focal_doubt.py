@@ -31,7 +31,7 @@ import numpy as np
 
 from ..geometry import project_pinhole_uv
 from .costs import assign, joint_distances, pair_weights
-from .optmatch import fit_pairs
+from .optmatch import FIT_STEP_UNITS, fit_pairs, score_step_units
 
 FOCAL_SPAN_SIGMAS = 2.0  # the interval tested is +-2 sigma of the focal length's fused information (log units)
 
@@ -59,6 +59,19 @@ def focal_span(focal_info: float, *, rel_sigma_pinned: float, focal_range: tuple
             return 0.0
         return min(FOCAL_SPAN_SIGMAS * sigma, half_step)
     return half_step
+
+
+def focal_robust_units(P: int, D: int) -> int:
+    """Counted work (OptMatch's units of one SQPnP proposal solve) of one :func:`focal_robust_keep` call that tests
+    an interval (span > 0, at least one match) with P LiDAR people and D camera people: its two LM fits, one per end
+    (:data:`~freecap_core.matching.optmatch.FIT_STEP_UNITS` each, counted whether or not a fit converges), and its
+    three gated assignments, at f and at both ends (one pose scored each, :func:`~freecap_core.matching.optmatch.
+    score_step_units`).
+
+    >>> focal_robust_units(10, 12)
+    12
+    """
+    return 2 * FIT_STEP_UNITS + 3 * score_step_units(1, P, D)
 
 
 def focal_robust_keep(X3, w3, x2, w2, size, K, pose, rows, cols, *, span: float, gate: float, inlier_frac: float,

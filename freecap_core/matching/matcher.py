@@ -46,7 +46,7 @@ from .clock_offset_focal import Calibration, Refit
 from .clock_range import ClockRangeCheck
 from .config import MatchingConfig
 from .costs import MIN_JOINTS, person_sizes
-from .focal_doubt import focal_robust_keep, focal_span
+from .focal_doubt import focal_robust_keep, focal_robust_units, focal_span
 from .guards import TRACKED_FRAME_STEPS, FewPeopleGuard
 from .optmatch import ProposalSearch
 from .static_camera import pool_survives
@@ -81,8 +81,10 @@ class MatcherState:
     refit_steps_last: steps done during the last :meth:`CameraMatcher.process` call; search_units_last: the counted
     search work of the last call, in units of one SQPnP proposal solve (the acquisition's, the first focal search's,
     the guard's and the degraded search's sliced OptMatch steps, a searched frame's body pose and M_init, a commit and
-    its carried pose's fits, the taking of a degraded search's answer, the ambiguity check's rival search; bounded by ``search.steps_per_frame`` plus one step, or the work of a
-    searched frame's start); flip_steps_last: flip-check steps (two a check, :meth:`~.ambiguity.FlipEvidence.
+    its carried pose's fits, the taking of a degraded search's answer, the ambiguity check's rival search, the
+    focal-doubt test of the reported matches (:func:`~.focal_doubt.focal_robust_units`: two LM fits, three
+    assignments, after every search of the call); bounded by ``search.steps_per_frame`` plus one step and the
+    focal-doubt test, or the work of a searched frame's start); flip_steps_last: flip-check steps (two a check, :meth:`~.ambiguity.FlipEvidence.
     check_steps`) done in the last call; pool_fits_last: the static pool's pooled fits in it (a call with one carries
     no refit slice and no flip-check step, see :data:`POOL_FIT_REFIT_STEPS`); focal_withheld: matches left out of
     the reports because they did not hold over the unpinned focal length's interval (``focal_doubt.py``), in all.
@@ -578,6 +580,7 @@ class CameraMatcher:
         rec = ctx.rec
         keep = focal_robust_keep(ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K, res.pose, res.rows, res.cols,
                                  span=span, gate=cfg.gate, inlier_frac=cfg.inlier_frac, min_joints=TRACK_MIN_JOINTS)
+        self._search_units += focal_robust_units(len(ctx.X3), len(rec.x2))  # counted work, whatever it keeps
         self.focal_withheld += int((~keep).sum())
         if keep.all():
             return res

@@ -10,6 +10,8 @@ from fixtures.matching_scenes import make_scene, run, score
 
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
 from freecap_core.matching import CameraMatcher, MatchingConfig
+from freecap_core.matching.ambiguity import FOCAL_REL_SIGMA
+from freecap_core.matching.focal_doubt import focal_robust_units
 
 
 def test_static_camera_recovers_matches_and_pose():
@@ -249,3 +251,29 @@ def test_a_tracked_call_carries_one_costly_job():
         for name, ran in zip(jobs, (st.refit_steps_last, st.flip_steps_last, st.pool_fits_last)):
             jobs[name] += ran > 0
     assert committed and all(n > 0 for n in jobs.values()), jobs
+
+
+def test_the_focal_doubt_test_is_counted_in_the_calls_search_work():
+    # a camera without K: until its focal length is pinned, every tracked frame with matches refits its pose at both
+    # ends of the focal interval and re-assigns three times (focal_doubt.py); that work is counted in the call's
+    # search units (a tracked call without a search otherwise counts none), the same on a second run of the stream
+    sc = make_scene(2, P=8, seconds=2.0, report_K=False)
+    per_test = focal_robust_units(1, 1)
+    runs = []
+    for _ in range(2):
+        m = CameraMatcher("cam0")
+        units, doubted = [], 0
+        for f in sc.iter_frames():
+            if isinstance(f, LidarPersons):
+                m.add_lidar(f)
+                continue
+            before = m.state.acquisitions
+            e = m.process(f)
+            units.append(m.state.search_units_last)
+            unpinned = not np.isfinite(e.focal_sigma_px) or e.focal_sigma_px > FOCAL_REL_SIGMA * e.K[0, 0]
+            if m.state.acquisitions == before and e.status in ("ok", "ambiguous") and len(e.matches) and unpinned:
+                doubted += 1
+                assert m.state.search_units_last >= per_test, (f.seq, m.state)
+        runs.append(units)
+        assert doubted > 0
+    assert runs[0] == runs[1]
