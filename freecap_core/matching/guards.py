@@ -29,6 +29,18 @@ NEAR_SPEED = 2.0  # "near the good pose" allows this speed (m/s) x its age on to
 SAME_DEG = 2.0  # a candidate within this angle (deg) of the tracked pose is the tracked solution itself
 
 
+def explains_few(matched: int, usable: int) -> bool:
+    """Whether a tracked pose that matches ``matched`` of a frame's ``usable`` detections (at least
+    :data:`MIN_USABLE` usable) explains at most half of them: the frame on which :class:`FewPeopleGuard` looks for
+    another pose, and on which the matcher does not report ``ok`` (a pose slid onto neighbours in a crowd matches few
+    of the people in view, at a normal re-projection error, while the filter's covariance still says it is sure).
+
+    >>> explains_few(5, 11), explains_few(6, 11), explains_few(1, 2)
+    (True, False, False)
+    """
+    return usable >= MIN_USABLE and 2 * matched <= usable
+
+
 class FewPeopleGuard:
     """The guard's state: when it last fired, the last good pose, and its counts (``fired``, ``switched``,
     ``good``, ``search``, ``same``)."""

@@ -47,7 +47,7 @@ from .clock_range import ClockRangeCheck
 from .config import MatchingConfig
 from .costs import MIN_JOINTS, person_sizes
 from .focal_doubt import focal_robust_keep, focal_robust_units, focal_span
-from .guards import TRACKED_FRAME_STEPS, FewPeopleGuard
+from .guards import TRACKED_FRAME_STEPS, FewPeopleGuard, explains_few
 from .optmatch import ProposalSearch
 from .static_camera import pool_survives
 from .tracking import TRACK_MIN_JOINTS, PairBook, PoseTracker
@@ -146,6 +146,7 @@ class CameraMatcher:
         self._acquisitions = 0
         self._last_t: float | None = None
         self._search_units = 0  # counted search work of this call (MatcherState.search_units_last)
+        self._explains_few = False  # this call's tracked pose explains at most half its usable detections
         self._flip_steps0 = self._pool_fits0 = 0  # the flip-check steps and pooled fits done before this call
         self.focal_withheld = 0  # matches not reported: they did not hold over the unpinned focal interval
         self._focal_search = None  # a sliced first focal search: (its step generator, the searched frame's time)
@@ -238,6 +239,7 @@ class CameraMatcher:
         """
         self._frames += 1
         self._search_units = 0
+        self._explains_few = False
         self._flip_steps0 = self.ambiguity.flip_steps
         self._pool_fits0 = self.tracker.pool.fits
         self.calibration.begin_frame()
@@ -476,6 +478,8 @@ class CameraMatcher:
                         res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
         self._update_ambiguity(ctx, res, busy=pooled)
         res = self._take_flip(ctx, res)
+        # the guard's rule (guards.explains_few): the pose in hand explains at most half the people in view -> not `ok`
+        self._explains_few = explains_few(len(res.rows), n_usable)
         res = self._focal_robust(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
@@ -634,7 +638,9 @@ class CameraMatcher:
         covariance (measurements weighted by the LM information inflated by the residuals) corrected for errors
         correlated over frames (:meth:`PoseFilter.honest_cov`: the effective number of independent frames from
         the measurements' scatter and autocorrelation, not the frame count); doubt: another solution competes, the
-        covariance is wider than a right pose, or the focal length is not pinned."""
+        covariance is wider than a right pose, the focal length is not pinned, or the tracked frame's pose explains at
+        most half of its usable detections (:func:`~.guards.explains_few`: the filter's covariance, smoothed over
+        frames, does not see one frame's pose slide onto the neighbours in a crowd)."""
         cov = self.tracker.filter.honest_cov()
         calib = self.calibration
         f_sigma, focal_doubt = 0.0, False
@@ -643,7 +649,7 @@ class CameraMatcher:
             rel = 1.0 / np.sqrt(info) if info > 0 else float("nan")
             f_sigma = float(K[0, 0] * rel)
             focal_doubt = not rel <= FOCAL_REL_SIGMA
-        doubt = self.ambiguity.competing or pose_widely_uncertain(cov) or focal_doubt
+        doubt = self.ambiguity.competing or pose_widely_uncertain(cov) or focal_doubt or self._explains_few
         return cov, f_sigma, doubt
 
     def _estimate(self, frame, K, *, status, rows=None, cols=None, lids=None, tids=None, costs=None, pose=None,

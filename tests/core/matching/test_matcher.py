@@ -253,6 +253,42 @@ def test_a_tracked_call_carries_one_costly_job():
     assert committed and all(n > 0 for n in jobs.values()), jobs
 
 
+
+def test_a_pose_that_explains_at_most_half_the_people_in_view_is_not_reported_ok():
+    # a static camera with K tracks 6 people; one frame arrives with 7 more people-shaped detections that no LiDAR
+    # person explains (its own 6 shifted 400 px sideways, plus one copy): the tracked pose matches at most 6 of its 13
+    # usable detections, the frame on which the guard looks for another pose (wide train seed 22's hand-held camera:
+    # a pose slid onto the neighbours in a crowd matched 4-7 of 10-16 detections, all wrong, at 21-32 px, with the
+    # filter's covariance still narrow, and said `ok`). It says `ambiguous`, its pose stands, and the next plain frame
+    # is `ok` again
+    sc = make_scene(0, P=6, seconds=2.0)
+    m = CameraMatcher("cam0")
+    n_cam, doctored, after = 0, None, None
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        n_cam += 1
+        if n_cam == 45:  # 1.5 s: tracked, the focal length given
+            W = f.image_size[0]
+            shifted = f.keypoints.copy()
+            shifted[..., 0] = (shifted[..., 0] + 400.0) % W
+            kp = np.concatenate([f.keypoints, shifted, shifted[:1] + [0.0, 40.0]])
+            sc_ = np.concatenate([f.scores, f.scores, f.scores[:1]])
+            doctored = m.process(CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, kp, sc_, K=f.K))
+            continue
+        e = m.process(f)
+        if n_cam == 44:
+            last = e
+        if n_cam == 46:
+            after = e
+            break
+    assert last.status == "ok" and len(last.matches) == 6
+    assert doctored.status == "ambiguous" and doctored.R_cam_from_world is not None
+    assert len(doctored.matches) <= 6 and all(d < 6 for _, d in doctored.matches)  # only its own people
+    dR = doctored.R_cam_from_world @ last.R_cam_from_world.T
+    assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.5  # the pose stands
+    assert after.status == "ok"
 def test_the_focal_doubt_test_is_counted_in_the_calls_search_work():
     # a camera without K: until its focal length is pinned, every tracked frame with matches refits its pose at both
     # ends of the focal interval and re-assigns three times (focal_doubt.py); that work is counted in the call's
