@@ -116,7 +116,9 @@ def test_a_call_s_counted_search_work_is_bounded_by_the_budget():
     # steps weighted by their work, a searched frame's body pose and M_init, the commit and its carried pose's
     # fits), never its time: at 12 people a camera without K (the first focal search: 9 OptMatches over every pair,
     # ~1,500 units) and one with K spread their searches over calls, each call within the budget plus its last
-    # step (a scoring chunk at most), and the searches end in a commit.
+    # step (a scoring chunk at most), and the searches end in a commit. Without K the call's count also holds the
+    # focal-doubt test of its reported matches (two LM fits, three assignments), done after its searches.
+    from freecap_core.matching.focal_doubt import focal_robust_units
     from freecap_core.matching.optmatch import SCORE_CHUNK, score_step_units
 
     cfg = MatchingConfig()
@@ -133,6 +135,7 @@ def test_a_call_s_counted_search_work_is_bounded_by_the_budget():
             units.append(m.state.search_units_last)
             searching_calls += est.status == "searching" and units[-1] > 0
         D = 12
-        assert max(units) <= budget + score_step_units(SCORE_CHUNK, 12, D)
+        focal_test = 0 if report_K else focal_robust_units(12, D)
+        assert max(units) <= budget + score_step_units(SCORE_CHUNK, 12, D) + focal_test
         assert searching_calls >= 3  # sliced: the search spanned calls
         assert m.state.acquisitions >= 1
