@@ -46,8 +46,8 @@ from .clock_offset_focal import Calibration, Refit
 from .clock_range import ClockRangeCheck
 from .config import MatchingConfig
 from .costs import MIN_JOINTS, person_sizes
-from .focal_doubt import focal_robust_keep, focal_span
-from .guards import TRACKED_FRAME_STEPS, FewPeopleGuard
+from .focal_doubt import focal_robust_keep, focal_robust_units, focal_span
+from .guards import TRACKED_FRAME_STEPS, FewPeopleGuard, explains_few
 from .optmatch import ProposalSearch
 from .static_camera import pool_survives
 from .tracking import TRACK_MIN_JOINTS, PairBook, PoseTracker
@@ -76,9 +76,11 @@ class MatcherState:
     refit_steps_last: steps done during the last :meth:`CameraMatcher.process` call; search_units_last: the counted
     search work of the last call, in units of one SQPnP proposal solve (the acquisition's, the first focal search's,
     the guard's and the degraded search's sliced OptMatch steps, a searched frame's body pose and M_init, a commit and
-    its carried pose's fits, the taking of a degraded search's answer, the ambiguity check's rival search; bounded by ``search.steps_per_frame`` plus one step, or the work of a
-    searched frame's start); focal_withheld: matches left out of the reports because they did not hold over the
-    unpinned focal length's interval (``focal_doubt.py``), in all.
+    its carried pose's fits, the taking of a degraded search's answer, the ambiguity check's rival search, the
+    focal-doubt test of the reported matches (:func:`~.focal_doubt.focal_robust_units`: two LM fits, three
+    assignments, after every search of the call); bounded by ``search.steps_per_frame`` plus one step and the
+    focal-doubt test, or the work of a searched frame's start); focal_withheld: matches left out of the reports
+    because they did not hold over the unpinned focal length's interval (``focal_doubt.py``), in all.
     """
 
     camera_id: str
@@ -135,6 +137,7 @@ class CameraMatcher:
         self._acquisitions = 0
         self._last_t: float | None = None
         self._search_units = 0  # counted search work of this call (MatcherState.search_units_last)
+        self._explains_few = False  # this call's tracked pose explains at most half its usable detections
         self.focal_withheld = 0  # matches not reported: they did not hold over the unpinned focal interval
         self._focal_search = None  # a sliced first focal search: (its step generator, the searched frame's time)
         # a search's answer whose commit waits for the next call (its counted work): (pose, the time it was found
@@ -224,6 +227,7 @@ class CameraMatcher:
         """
         self._frames += 1
         self._search_units = 0
+        self._explains_few = False
         self.calibration.begin_frame()
         try:
             return self._process(frame)
@@ -457,6 +461,8 @@ class CameraMatcher:
                         res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
         self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
+        # the guard's rule (guards.explains_few): the pose in hand explains at most half the people in view -> not `ok`
+        self._explains_few = explains_few(len(res.rows), n_usable)
         res = self._focal_robust(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
@@ -561,6 +567,7 @@ class CameraMatcher:
         rec = ctx.rec
         keep = focal_robust_keep(ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K, res.pose, res.rows, res.cols,
                                  span=span, gate=cfg.gate, inlier_frac=cfg.inlier_frac, min_joints=TRACK_MIN_JOINTS)
+        self._search_units += focal_robust_units(len(ctx.X3), len(rec.x2))  # counted work, whatever it keeps
         self.focal_withheld += int((~keep).sum())
         if keep.all():
             return res
@@ -614,7 +621,9 @@ class CameraMatcher:
         covariance (measurements weighted by the LM information inflated by the residuals) corrected for errors
         correlated over frames (:meth:`PoseFilter.honest_cov`: the effective number of independent frames from
         the measurements' scatter and autocorrelation, not the frame count); doubt: another solution competes, the
-        covariance is wider than a right pose, or the focal length is not pinned."""
+        covariance is wider than a right pose, the focal length is not pinned, or the tracked frame's pose explains at
+        most half of its usable detections (:func:`~.guards.explains_few`: the filter's covariance, smoothed over
+        frames, does not see one frame's pose slide onto the neighbours in a crowd)."""
         cov = self.tracker.filter.honest_cov()
         calib = self.calibration
         f_sigma, focal_doubt = 0.0, False
@@ -623,7 +632,7 @@ class CameraMatcher:
             rel = 1.0 / np.sqrt(info) if info > 0 else float("nan")
             f_sigma = float(K[0, 0] * rel)
             focal_doubt = not rel <= FOCAL_REL_SIGMA
-        doubt = self.ambiguity.competing or pose_widely_uncertain(cov) or focal_doubt
+        doubt = self.ambiguity.competing or pose_widely_uncertain(cov) or focal_doubt or self._explains_few
         return cov, f_sigma, doubt
 
     def _estimate(self, frame, K, *, status, rows=None, cols=None, lids=None, tids=None, costs=None, pose=None,

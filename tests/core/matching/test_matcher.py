@@ -10,6 +10,8 @@ from fixtures.matching_scenes import make_scene, run, score
 
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
 from freecap_core.matching import CameraMatcher
+from freecap_core.matching.ambiguity import FOCAL_REL_SIGMA
+from freecap_core.matching.focal_doubt import focal_robust_units
 
 
 def test_static_camera_recovers_matches_and_pose():
@@ -214,3 +216,66 @@ def test_a_refit_whose_focal_length_explains_fewer_people_is_not_taken():
             # the focal length in use stands (the static pool's fit of this frame may move it a little)
             assert calib.rejected == rejected + 1 and abs(m.state.focal_px / f_before - 1) < 0.01
             assert len(e.matches) >= 6 and e.R_cam_from_world is not None
+
+
+def test_a_pose_that_explains_at_most_half_the_people_in_view_is_not_reported_ok():
+    # a static camera with K tracks 6 people; one frame arrives with 7 more people-shaped detections that no LiDAR
+    # person explains (its own 6 shifted 400 px sideways, plus one copy): the tracked pose matches at most 6 of its 13
+    # usable detections, the frame on which the guard looks for another pose (wide train seed 22's hand-held camera:
+    # a pose slid onto the neighbours in a crowd matched 4-7 of 10-16 detections, all wrong, at 21-32 px, with the
+    # filter's covariance still narrow, and said `ok`). It says `ambiguous`, its pose stands, and the next plain frame
+    # is `ok` again
+    sc = make_scene(0, P=6, seconds=2.0)
+    m = CameraMatcher("cam0")
+    n_cam, doctored, after = 0, None, None
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        n_cam += 1
+        if n_cam == 45:  # 1.5 s: tracked, the focal length given
+            W = f.image_size[0]
+            shifted = f.keypoints.copy()
+            shifted[..., 0] = (shifted[..., 0] + 400.0) % W
+            kp = np.concatenate([f.keypoints, shifted, shifted[:1] + [0.0, 40.0]])
+            sc_ = np.concatenate([f.scores, f.scores, f.scores[:1]])
+            doctored = m.process(CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, kp, sc_, K=f.K))
+            continue
+        e = m.process(f)
+        if n_cam == 44:
+            last = e
+        if n_cam == 46:
+            after = e
+            break
+    assert last.status == "ok" and len(last.matches) == 6
+    assert doctored.status == "ambiguous" and doctored.R_cam_from_world is not None
+    assert len(doctored.matches) <= 6 and all(d < 6 for _, d in doctored.matches)  # only its own people
+    dR = doctored.R_cam_from_world @ last.R_cam_from_world.T
+    assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.5  # the pose stands
+    assert after.status == "ok"
+
+
+def test_the_focal_doubt_test_is_counted_in_the_calls_search_work():
+    # a camera without K: until its focal length is pinned, every tracked frame with matches refits its pose at both
+    # ends of the focal interval and re-assigns three times (focal_doubt.py); that work is counted in the call's
+    # search units (a tracked call without a search otherwise counts none), the same on a second run of the stream
+    sc = make_scene(2, P=8, seconds=2.0, report_K=False)
+    per_test = focal_robust_units(1, 1)
+    runs = []
+    for _ in range(2):
+        m = CameraMatcher("cam0")
+        units, doubted = [], 0
+        for f in sc.iter_frames():
+            if isinstance(f, LidarPersons):
+                m.add_lidar(f)
+                continue
+            before = m.state.acquisitions
+            e = m.process(f)
+            units.append(m.state.search_units_last)
+            unpinned = not np.isfinite(e.focal_sigma_px) or e.focal_sigma_px > FOCAL_REL_SIGMA * e.K[0, 0]
+            if m.state.acquisitions == before and e.status in ("ok", "ambiguous") and len(e.matches) and unpinned:
+                doubted += 1
+                assert m.state.search_units_last >= per_test, (f.seq, m.state)
+        runs.append(units)
+        assert doubted > 0
+    assert runs[0] == runs[1]
