@@ -294,11 +294,16 @@ def test_a_restarted_gateway_fetches_what_was_accepted_while_it_was_down(tmp_pat
                         every=0.2, what="the marks of two results")
             accept(3)  # recorded; the marks still say 2
             lk.wait_for(lambda: received(client) == 3, 10, what="the third result")
+        # the gateway died before a heartbeat moved its marks past 2 (a heartbeat it took in late could have moved
+        # them to 3 as it closed): a restart then fetches 3 again, as a duplicate
+        marks.write_text(json.dumps({producer: 2}))
         for seq in (4, 5, 6):
             accept(seq)
         with TestClient(create_app(cfg), base_url="http://127.0.0.1") as client:
+            # the fetch's replies are handled one by one: wait until 3 (again) and 4-6 have all come back
             got = lk.wait_for(lambda: (beat(), (r := client.get("/status").json()["gateway"]["results_recovery"])
-                                       ["recovered"] == 3 and r)[1], 10, every=0.2, what="4, 5 and 6 fetched")
+                                       ["recovered"] == 3 and r["duplicates"] >= 1 and r)[1], 10, every=0.2,
+                              what="4, 5 and 6 fetched, and 3 again")
             assert got["duplicates"] == 1 and got["lost"] == 0 and got["missing"] == 0  # 3, fetched again
         from services.bus.recording import Recording
         assert [f.seq for f in Recording(results).iter_frames("results.smpl")] == [1, 2, 3, 4, 5, 6]
