@@ -249,12 +249,6 @@ class OutboxTracker:
     def missing(self) -> int:
         return sum(len(p.missing) for p in self.producers.values())
 
-    def forget(self, producer: str) -> None:
-        """``producer`` is gone (its token ended) and nothing of it is missing: drop its entry."""
-        p = self.producers.get(producer)
-        if p is not None and not p.missing:
-            del self.producers[producer]
-
     def summary(self) -> dict:
         return {"producers": len(self.producers), "recovered": self.recovered, "lost": self.lost,
                 "duplicates": self.duplicates, "missing": self.missing()}

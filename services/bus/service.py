@@ -109,6 +109,7 @@ class Service:
         self.bus = bus
         self.site = bus.site
         self.instance = new_instance_id()
+        self._results_key = keys.smpl_results(self.site)  # accepted results: numbered, kept, sent blocking
         self.counters = Counters()
         self.inbox = Inbox(self.counters, source_of_key)
         self.latency = LatencyWindow()
@@ -163,12 +164,13 @@ class Service:
         Accepted results are also numbered and kept in this service's :class:`~services.bus.outbox.ResultsOutbox`
         (their attachment carries the number), so a consumer that missed one fetches it."""
         attachment = None
-        if key == keys.smpl_results(self.site):
+        is_results = key == self._results_key
+        if is_results:
             if self.outbox is None:
                 self.outbox = ResultsOutbox(self.instance)
                 self._subs.append(self.outbox.serve(self.session, self.site))
             attachment = self.outbox.add(payload)
-        big = len(payload) >= BIG_FRAME_BYTES or key.endswith("/points") or key.endswith("/results/smpl")
+        big = len(payload) >= BIG_FRAME_BYTES or key.endswith("/points") or is_results
         pub = self._publishers.get((key, big))
         if pub is None:
             if big:

@@ -470,16 +470,17 @@ class GatewayState:
     def _on_recovered(self, res) -> None:
         """An accepted result that had been missed, fetched from its producer's outbox: it joins what the
         gateway holds (recording, export history, the count) but is not the live pose (it is old)."""
-        from freecap_core.frames import PoseResults
-
-        if not isinstance(res, PoseResults):
-            raise schema.WireError(f"expected PoseResults, got {type(res).__name__}")
+        _check_results(res)
         with self.lock:
             self.results_received += 1
             listeners = self._listeners
+        self._notify(listeners, res, None)
+
+    def _notify(self, listeners, res, t_recv: float | None) -> None:
+        """Hand an accepted result to the results listeners (recording, export history); one that fails is logged."""
         for fn in listeners:
             try:
-                fn(res, None)
+                fn(res, t_recv)
             except Exception as exc:
                 self.rlog.warning("listener", "gateway: results listener %r failed: %s", fn, exc)
 
@@ -494,10 +495,7 @@ class GatewayState:
         return (0.0, 0.0) if time.time() - self.started_wall > 3.0 else None
 
     def _on_results(self, res, t_recv: float, src: str) -> None:
-        from freecap_core.frames import PoseResults
-
-        if not isinstance(res, PoseResults):
-            raise schema.WireError(f"expected PoseResults, got {type(res).__name__}")
+        _check_results(res)
         tb = self.time_base() if t_recv is not None else None
         if tb is not None:
             lat = t_recv - (tb[0] + res.t - tb[1])
@@ -517,11 +515,7 @@ class GatewayState:
                 self.persons.popitem(last=False)
             feeds = list(self.feeds)
             listeners = self._listeners
-        for fn in listeners:
-            try:
-                fn(res, t_recv)
-            except Exception as exc:
-                self.rlog.warning("listener", "gateway: results listener %r failed: %s", fn, exc)
+        self._notify(listeners, res, t_recv)
         for f in feeds:
             with contextlib.suppress(RuntimeError):  # loop closed
                 f.loop.call_soon_threadsafe(f.offer, msg)
@@ -670,3 +664,11 @@ class GatewayState:
 def _finite_or_none(v: float) -> float | None:
     v = float(v)
     return v if np.isfinite(v) else None
+
+
+def _check_results(res) -> None:
+    """A results payload must decode to :class:`~freecap_core.frames.PoseResults` (else a counted bad frame)."""
+    from freecap_core.frames import PoseResults
+
+    if not isinstance(res, PoseResults):
+        raise schema.WireError(f"expected PoseResults, got {type(res).__name__}")

@@ -271,6 +271,8 @@ class FuserService(Service):
     def next_deadline(self) -> float | None:
         """The oldest waiting LiDAR frame's wait ends then (plus 1 ms: ``pop_ready`` releases once it is past);
         None while camera items that arrived before then are queued (taking them flushes, see :meth:`flush`)."""
+        if not self.views.pending:
+            return None
         settled, settling = self.live_cameras(time.time())
         due = self.views.deadline(settled, lag_only=settling)
         if due is None:
