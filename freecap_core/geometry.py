@@ -10,7 +10,6 @@ One function per concept, except where two call sites' arithmetic differs and th
 depend on the exact bits; then each flavour is one named function here, never a private copy:
 
 - rotation vector -> matrix: :func:`rotvec_to_matrix` (closed form; the IK solver, fusion's slerp),
-  :func:`rotvec_to_matrix_one` (one small rotation in scalar arithmetic: fusion's per-iteration update),
   :func:`rotvec_to_matrix_scipy` (forward kinematics, metrics, synthetic cameras),
   :func:`opencv_rvec_to_matrix` (rvecs to and from OpenCV calls);
 - matrix -> rotation vector: :func:`matrix_to_rotvec`, :func:`matrix_to_rotvec_shepperd` (the synthetic
@@ -83,32 +82,6 @@ def rotvec_to_matrix(rotvec) -> np.ndarray:
     R[..., 1, 2] = b * yz - a * x
     R[..., 2, 1] = b * yz + a * x
     return R
-
-
-def rotvec_to_matrix_one(rotvec) -> np.ndarray:
-    """One axis-angle (3,) radians -> rotation matrix (3, 3), in scalar (``math``) arithmetic.
-
-    The same Rodrigues form as :func:`rotvec_to_matrix` without array overhead, for one small
-    rotation per call (fusion's per-iteration orientation update). It rounds differently from the
-    vectorised form (``math.sin`` and ``theta^2`` rather than ``np.sin`` and ``theta * theta``).
-
-    >>> np.round(rotvec_to_matrix_one([0.0, 0.0, np.pi / 2]), 12) + 0.0
-    array([[ 0., -1.,  0.],
-           [ 1.,  0.,  0.],
-           [ 0.,  0.,  1.]])
-    """
-    x, y, z = float(rotvec[0]), float(rotvec[1]), float(rotvec[2])
-    th2 = x * x + y * y + z * z
-    th = math.sqrt(th2)
-    if th < 1e-4:
-        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
-    else:
-        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-    return np.array([
-        [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
-        [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
-        [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
-    ])
 
 
 def matrix_to_rotvec(R) -> np.ndarray:
@@ -408,5 +381,5 @@ def spd_solve(H, g) -> np.ndarray:
 __all__ = [
     "angle_between_deg", "geodesic_deg", "matrix_to_rotvec", "min_rotation", "weighted_kabsch", "matrix_to_rotvec_shepperd", "opencv_matrix_to_rvec",
     "opencv_rvec_to_matrix", "project_pinhole", "project_pinhole_uv", "rotation_angle", "rotvec_to_matrix",
-    "rotvec_to_matrix_one", "rotvec_to_matrix_scipy", "skew", "spd_solve",
+    "rotvec_to_matrix_scipy", "skew", "spd_solve",
 ]

@@ -140,7 +140,9 @@ def run_offline(
     """
     cfg = config or PipelineConfig()
     factory = matcher_factory or _default_factory(cfg.matching)
-    smoother = FixedLagSmoother(cfg.smoother_lag_frames) if cfg.smoother_lag_frames > 0 else None
+    # the smoother's bone limit is the fuser's bone term (one value: FusionConfig.bone_sigma_m)
+    smoother = (FixedLagSmoother(cfg.smoother_lag_frames, bone_sigma_m=cfg.fusion.bone_sigma_m)
+                if cfg.smoother_lag_frames > 0 else None)
     fuser = Fuser(dataclasses.replace(cfg.fusion, report_evidence=True) if smoother else cfg.fusion)
     solver = SmplSolver(cfg.solver)
     matchers: dict[str, object] = {}

@@ -43,8 +43,6 @@ from .skeleton import NUM_JOINTS, SMPL_LEVELS, SMPL_PARENTS, TEMPLATE_BONE_DIREC
 TORSO_JOINTS = np.array([0, 1, 2, 3, 6, 9, 12, 13, 14, 15, 16, 17], dtype=np.int64)
 _IS_TORSO = np.zeros(NUM_JOINTS, bool)
 _IS_TORSO[TORSO_JOINTS] = True
-#: Arm joints below the shoulders (elbows, wrists, hands), whose bones hang straight down in the neutral shape.
-ARM_JOINTS = np.array([18, 19, 20, 21, 22, 23], dtype=np.int64)
 #: Unit rest direction of each bone (23, 3) of the neutral standing shape: the template's, with each arm
 #: (upper arm, forearm, hand) turned as one so that the upper arm hangs straight down (-y) instead of the
 #: T-pose's horizontal arms (the bends between the arm's bones kept).

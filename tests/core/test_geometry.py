@@ -154,14 +154,6 @@ def test_spd_solve_matches_lu_and_falls_back_on_indefinite_systems():
     np.testing.assert_allclose(spd_solve(H, g), np.linalg.solve(H, g[..., None])[..., 0], rtol=1e-8, atol=1e-8)
 
 
-def test_the_scalar_rotation_is_the_vectorised_one_up_to_rounding():
-    from freecap_core.geometry import rotvec_to_matrix_one
-
-    rng = np.random.default_rng(11)
-    for rv in np.concatenate([rng.normal(0, 1.0, (50, 3)), rng.normal(0, 1e-6, (10, 3)), np.zeros((1, 3))]):
-        np.testing.assert_allclose(rotvec_to_matrix_one(rv), rotvec_to_matrix(rv), atol=1e-14)
-
-
 def test_min_rotation_maps_a_onto_b_by_the_angle_between_them():
     """The minimal rotation mapping a onto b (also antiparallel and parallel pairs): orthonormal,
     exact to float rounding, and turning by the angle between a and b."""
