@@ -131,7 +131,7 @@ def rival_search_units(w3, w2) -> int:
     P, D = len(w3), len(w2)
     if P == 0 or D == 0:
         return 0
-    n = int((((w3[:, None, :] > 0) & (w2[None] > 0)).sum(-1) >= MIN_JOINTS).sum())
+    n = len(proposal_pairs(w3, w2)[0])  # the pairs that make a proposal
     scored = sum(score_step_units(min(SCORE_CHUNK, n + 1 - k), P, D) for k in range(0, n + 1, SCORE_CHUNK))
     return n + scored + REFINE_TOP * N_ITER * FIT_STEP_UNITS
 

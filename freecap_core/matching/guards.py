@@ -29,6 +29,17 @@ NEAR_SPEED = 2.0  # "near the good pose" allows this speed (m/s) x its age on to
 SAME_DEG = 2.0  # a candidate within this angle (deg) of the tracked pose is the tracked solution itself
 
 
+def sliced_search_budget(steps_per_frame: int) -> int:
+    """Units of counted search work a sliced search may do per call (0: unsliced): ``search.steps_per_frame`` less the
+    tracked frame's own work in the same call (:data:`TRACKED_FRAME_STEPS`, at most half the budget).
+
+    >>> sliced_search_budget(128), sliced_search_budget(8), sliced_search_budget(0)
+    (68, 4, 0)
+    """
+    steps = int(steps_per_frame)
+    return steps - min(TRACKED_FRAME_STEPS, steps // 2) if steps > 0 else 0
+
+
 def explains_few(matched: int, usable: int) -> bool:
     """Whether a tracked pose that matches ``matched`` of a frame's ``usable`` detections (at least
     :data:`MIN_USABLE` usable) explains at most half of them: the frame on which :class:`FewPeopleGuard` looks for
@@ -98,7 +109,7 @@ class FewPeopleGuard:
             return res
         if self.pending is not None:
             return self._advance(ctx, res, n_usable)
-        if n_usable < MIN_USABLE or not len(ctx.lids) or \
+        if not explains_few(m, n_usable) or not len(ctx.lids) or \
                 (not self.armed and frame.t - self.t_fired < gcfg.interval_s):
             return res
         self.armed = False
@@ -125,10 +136,8 @@ class FewPeopleGuard:
         return self._advance(ctx, res, n_usable, steps - spent) if spent < steps else res
 
     def _budget(self) -> int:
-        """Units of counted search work per call (0: unsliced): ``search.steps_per_frame`` less the tracked frame's own
-        work in the same call (:data:`TRACKED_FRAME_STEPS`, at most half the budget)."""
-        steps = self.config.search.steps_per_frame
-        return steps - min(TRACKED_FRAME_STEPS, steps // 2) if steps > 0 else 0
+        """Units of counted search work per call (0: unsliced): :func:`sliced_search_budget`."""
+        return sliced_search_budget(self.config.search.steps_per_frame)
 
     def searching(self) -> bool:
         """Whether a sliced guard search is in progress."""

@@ -47,7 +47,7 @@ from .clock_range import ClockRangeCheck
 from .config import MatchingConfig
 from .costs import MIN_JOINTS, person_sizes
 from .focal_doubt import focal_robust_keep, focal_robust_units, focal_span
-from .guards import TRACKED_FRAME_STEPS, FewPeopleGuard, explains_few
+from .guards import FewPeopleGuard, explains_few, sliced_search_budget
 from .optmatch import ProposalSearch
 from .static_camera import pool_survives
 from .tracking import TRACK_MIN_JOINTS, PairBook, PoseTracker
@@ -417,7 +417,7 @@ class CameraMatcher:
         elif tracker.bad_frames >= cfg.tracking.degrade_frames and len(lids) and usable.any():
             tracker.bad_frames = 0
             searched = True
-            res = self._start_degraded(ctx, pred, usable, n_usable, res)
+            res = self._start_degraded(ctx, pred, usable, res)
         if not searched and cfg.guards.interval_s > 0 and usable.any():
             res = self.guard.check(ctx, res, n_usable, pred, usable)
             self._search_units += self.guard.spent
@@ -470,21 +470,18 @@ class CameraMatcher:
 
     def _units_left(self) -> int | None:
         """Units of counted work a sliced search (the degraded search, the rival search) may do in this call (None:
-        unsliced): ``search.steps_per_frame``
-        less the tracked frame's own work (:data:`~freecap_core.matching.guards.TRACKED_FRAME_STEPS`, at most half the
-        budget) and what the call already did."""
-        budget = self.config.search.steps_per_frame
-        if budget <= 0:
+        unsliced): :func:`~freecap_core.matching.guards.sliced_search_budget` less what the call already did."""
+        if self.config.search.steps_per_frame <= 0:
             return None
-        return max(0, budget - min(TRACKED_FRAME_STEPS, budget // 2) - self._search_units)
+        return max(0, sliced_search_budget(self.config.search.steps_per_frame) - self._search_units)
 
-    def _start_degraded(self, ctx: FrameContext, pred, usable, n_usable: int, res):
+    def _start_degraded(self, ctx: FrameContext, pred, usable, res):
         """The tracked fit degraded for ``tracking.degrade_frames`` frames: a full proposal search on this frame
         (:meth:`PoseTracker.degraded_search_steps`), unsliced when ``search.steps_per_frame`` is 0, else a step job
         over this and the next calls (:meth:`_advance_degraded`; its body-pose cost counted in this call) -> ``res``
         or the searched fit."""
         if self._units_left() is None:
-            return self.tracker.degraded_search(ctx, pred, usable, n_usable, res)
+            return self.tracker.degraded_search(ctx, pred, usable, res)
         gen = self.tracker.degraded_search_steps(ctx, pred, usable)
         self._search_units += similarity_steps(len(ctx.lids), len(ctx.rec.tids))
         self._degraded = [gen, ctx, self.tracker.tracked_frames, None, False]

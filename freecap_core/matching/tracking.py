@@ -419,7 +419,7 @@ class PoseTracker:
         return np.concatenate([rows, ar]), np.concatenate([cols, ac]), np.concatenate([costs, c[ar, ac]])
 
     # ------------------------------------------------------------------ a degraded frame
-    def degraded_search(self, ctx: FrameContext, pred, usable, n_usable: int, res: Refined | None) -> Refined | None:
+    def degraded_search(self, ctx: FrameContext, pred, usable, res: Refined | None) -> Refined | None:
         """The tracked fit degraded for a few frames, searched and taken in one call (unsliced:
         :meth:`degraded_search_steps` run to its end, then :meth:`take_degraded` on the same frame)."""
         om = run_steps(self.degraded_search_steps(ctx, pred, usable))
