@@ -348,6 +348,12 @@ def decode_status(payload: bytes) -> dict | None:
     return d if isinstance(d, dict) else None
 
 
+def time_base_map(time_base: tuple[float, float] | None) -> dict | None:
+    """The status map of a time base ``(epoch_wall, t0)`` (s): ``{"epoch_wall", "t0"}``, None for None;
+    :func:`lidar_time_base` reads it back."""
+    return None if time_base is None else {"epoch_wall": float(time_base[0]), "t0": float(time_base[1])}
+
+
 def lidar_time_base(status: dict) -> tuple[float, float] | None:
     """``(epoch_wall, t0)`` a status map declares in :data:`LIDAR_TIME_BASE`, or None when it declares
     none or its service has stopped."""

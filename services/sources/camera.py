@@ -44,6 +44,8 @@ import numpy as np
 
 from freecap_core.errors import FreeCapError
 
+from ..bus.service import time_base_map
+
 log = logging.getLogger("freecap.camera")
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -446,9 +448,7 @@ class OnLidarTimeBase:
             yield (lidar_time(t, self.applied), *rest)
 
     def status(self) -> dict:
-        tb = self.applied
-        return {**self.source.status(), "clock": {"source": "host", "lidar_time_base": None if tb is None else
-                                                  {"epoch_wall": tb[0], "t0": tb[1]}}}
+        return {**self.source.status(), "clock": {"source": "host", "lidar_time_base": time_base_map(self.applied)}}
 
     def stop(self) -> None:
         self.source.stop()

@@ -50,6 +50,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..bus.service import time_base_map
 from .camera import lidar_time
 from .clock_sync import ClockSync
 
@@ -469,8 +470,7 @@ class PhoneSource:
                 "frames": self.frames_read, "skipped": self.skipped, "dropped": (st or {}).get("dropped", 0),
                 "implausible_stamps": self.implausible_stamps,
                 "clock": {**self.hub.clock(self.camera_id).status(), "source": self.clock_source,
-                          "lidar_time_base": None if self.time_base is None else
-                          {"epoch_wall": self.time_base[0], "t0": self.time_base[1]}}}
+                          "lidar_time_base": time_base_map(self.time_base)}}
 
     def stop(self) -> None:
         self._stop.set()

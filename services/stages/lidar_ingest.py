@@ -32,7 +32,7 @@ import time
 from freecap_core.frames import LidarPersons, LidarSweep
 
 from ..bus import keys, schema
-from ..bus.service import LIDAR_TIME_BASE, Service
+from ..bus.service import LIDAR_TIME_BASE, Service, time_base_map
 from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, declare_alive
 from ..sources.replay import SourceMixin, add_source_arguments, paced
 
@@ -60,7 +60,7 @@ class LidarIngest(SourceMixin, Service):
             self.args, want=lambda fr: isinstance(fr, (LidarPersons, LidarSweep)))
 
     def status_extra(self) -> dict:
-        tb = None if self.epoch is None else {"epoch_wall": self.epoch, "t0": self.t0}
+        tb = None if self.epoch is None else time_base_map((self.epoch, self.t0))
         return {LIDAR_TIME_BASE: tb, "published": self.published,
                 "last_t": self.last_t, "sensors": sorted(self.sensors), "done": self.done,
                 "source": self.args.replay or f"scene:{self.args.scene}", "waiting_for_start": self.waiting_for_start}
@@ -152,7 +152,7 @@ class LiveLidarIngest(Service):
 
     def status_extra(self) -> dict:
         src = self.source.stats if self.source is not None else None
-        return {LIDAR_TIME_BASE: {"epoch_wall": self.epoch or 0.0, "t0": self.t0 or 0.0}, "published": self.published,
+        return {LIDAR_TIME_BASE: time_base_map((self.epoch or 0.0, self.t0 or 0.0)), "published": self.published,
                 "last_t": self.last_t, "sensors": sorted(self.sensors), "done": self.done, "source": self.spec,
                 "source_stats": dict(src) if src else None,
                 "model": str(self.estimator.path) if self.estimator is not None else None,
