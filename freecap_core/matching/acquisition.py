@@ -25,7 +25,7 @@ from scipy.optimize import linear_sum_assignment
 from ..geometry import angle_between_deg
 from .config import MatchingConfig
 from .costs import MIN_JOINTS, assign, centre_distance
-from .optmatch import window_similarity
+from .optmatch import advance_units, window_similarity
 from .tracking import PoseTracker
 from .types import FrameContext, HeldPose, MotionState
 
@@ -65,20 +65,6 @@ class Acquired(NamedTuple):
     pose: tuple
     relock: bool = False
     t: float | None = None
-
-
-def advance_units(gen, units: int):
-    """Advance a step generator while less than ``units`` of work are done (0: to completion; each step yields its
-    work in units, None counting 1: the last step may pass the budget by its own units) -> (done, its return value or
-    None, the units done)."""
-    n = 0
-    while units <= 0 or n < units:
-        try:
-            w = next(gen)
-        except StopIteration as stop:
-            return True, stop.value, n
-        n += 1 if w is None else w
-    return False, None, n
 
 
 def advance_steps(gen, steps: int):
@@ -270,7 +256,6 @@ class Acquisition:
         if self.lost_state is None:
             return None
         tracker = self.tracker
-        rec, K, X3, w3 = ctx.rec, ctx.K, ctx.X3, ctx.w3
         x, t0 = self.lost_state
         dt = ctx.frame.t - t0
         if not (0.0 < dt <= RELOCK_MOTION_MAX_S):
@@ -279,15 +264,8 @@ class Acquisition:
             return None  # it was not moving (< 5 cm/s, < 0.3 deg/s): the held pose was tried
         xp = x.copy()
         xp[:6] += dt * x[6:12]
-        pose = tracker.filter.pose(xp)
-        for _ in range(3):
-            r0, c0, _, _ = tracker.assign(ctx, pose, self.config.guards.gate)
-            if len(r0) < 2:
-                return None
-            pose = tracker.search.fit_pairs(X3, w3, rec.x2, rec.w2, rec.size, r0, c0, K, pose)
-            if pose is None:
-                return None
-        return pose if self.relocks(ctx, pose, usable) else None
+        pose = tracker.carry_fit(ctx, tracker.filter.pose(xp), self.config.guards.gate, fits=3, min_people=2)
+        return pose if pose is not None and self.relocks(ctx, pose, usable) else None
 
     def _frames_seen(self, window, tid: int) -> int:
         """Searched frames (of the last ``search_frames``) in which 2D track ``tid`` was present."""

@@ -12,10 +12,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry import angle_between_deg
-from .acquisition import advance_units, similarity_steps
+from .acquisition import similarity_steps
 from .config import MatchingConfig
 from .costs import centre_distance
-from .tracking import PoseTracker
+from .tracking import PoseTracker, SearchJob
 from .types import FrameContext, HeldPose, Refined
 
 # the tracked frame's own work in the call that advances a guard search, in OptMatch's units (one SQPnP solve): its
@@ -63,8 +63,7 @@ class FewPeopleGuard:
         self.good_pose: HeldPose | None = None  # the last tracked pose that explained most usable detections
         self.counts = {"fired": 0, "switched": 0}
         self.armed = True  # the guard may fire at once (the last frame was good)
-        # a sliced search in progress: (its step generator, the searched frame's context, tracked frames then)
-        self.pending = None
+        self.pending: SearchJob | None = None  # a sliced search in progress
         self.spent = 0  # units of counted search work done by the last call of check() (optmatch.FIT_STEP_UNITS)
 
     def _near_centre(self, pose, good: HeldPose, t: float) -> bool:
@@ -127,8 +126,8 @@ class FewPeopleGuard:
         counts["search"] = counts.get("search", 0) + 1
         extra = [pred] + ([res.pose] if res is not None else []) + ([good.pose] if good is not None else [])
         bp = search.body_pose_cost(X3, w3, rec.x2, rec.w2, K, frame.image_size, usable)
-        self.pending = (search.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=gcfg.gate,
-                                               extra=extra), ctx, tracker.tracked_frames)
+        self.pending = SearchJob(search.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp,
+                                                        gate=gcfg.gate, extra=extra), ctx, tracker.tracked_frames)
         steps = self._budget()
         if steps <= 0:
             return self._advance(ctx, res, n_usable, 0)
@@ -150,14 +149,7 @@ class FewPeopleGuard:
 
     def _refit_loose(self, ctx: FrameContext, pose):
         """``pose`` refitted twice on the people it matches in ``ctx`` under the loose gate -> (R, t) or None."""
-        rec = ctx.rec
-        for _ in range(2):
-            r0, c0, _, _ = self.tracker.assign(ctx, pose, self.config.guards.gate)
-            pose = self.tracker.search.fit_pairs(ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, r0, c0, ctx.K, pose) \
-                if len(r0) else None
-            if pose is None:
-                return None
-        return pose
+        return self.tracker.carry_fit(ctx, pose, self.config.guards.gate, fits=2)
 
     def _judge(self, ctx: FrameContext, pose, res: Refined | None, n_usable: int, good: HeldPose | None):
         """-> (rows, cols, costs) of ``pose`` on ``ctx`` under the tight gate (no hysteresis: a fair count) when it
@@ -179,23 +171,20 @@ class FewPeopleGuard:
     def _advance(self, ctx: FrameContext, res: Refined | None, n_usable: int, steps: int | None = None):
         """The pending search's next ``steps`` steps (default ``search.steps_per_frame``; 0: all); once it is done, its
         pose judged on ``ctx``'s frame -> ``res`` or the candidate's fit."""
-        gen, ctx0, tracked0 = self.pending
-        if self.tracker.tracked_frames < tracked0:  # the tracking it was searched for has been restarted
+        job = self.pending
+        if job.stale(self.tracker):  # the tracking it was searched for has been restarted
             self.pending = None
             return res
-        done, om, n = advance_units(gen, self._budget() if steps is None else steps)
-        self.spent += n
-        if not done:
+        self.spent += job.advance(self._budget() if steps is None else steps)
+        if not job.done:
             return res
         self.pending = None
         m = 0 if res is None else len(res.rows)
+        om = job.answer
         if om is None or len(om.rows) < max(m + 1, n_usable // 2 + 1) - 1:
             return res
-        rec0 = ctx0.rec
-        pose1, _, _ = self.tracker.search.pose_from_pairs(ctx0.X3, ctx0.w3, rec0.x2, rec0.w2, om.rows, om.cols,
-                                                          ctx0.K, init=om.pose)
-        if pose1 is not None and ctx0.rec is not ctx.rec:
-            pose1 = self._refit_loose(ctx, pose1)  # searched on an earlier frame: carried to this one
+        # its pose on the searched frame, carried to this one (refitted twice under the loose gate, as the good pose)
+        pose1 = job.pose_on(self.tracker, ctx, gate=self.config.guards.gate, fits=2)
         good = self._good(ctx.frame.t)
         if pose1 is None or self._judge(ctx, pose1, res, n_usable, good) is None:
             return res

@@ -50,7 +50,7 @@ from .focal_doubt import focal_robust_keep, focal_robust_units, focal_span
 from .guards import FewPeopleGuard, explains_few, sliced_search_budget
 from .optmatch import ProposalSearch
 from .static_camera import pool_survives
-from .tracking import TRACK_MIN_JOINTS, PairBook, PoseTracker
+from .tracking import TRACK_MIN_JOINTS, PairBook, PoseTracker, SearchJob
 from .types import FrameContext, HeldPose, LidarPeople, Pose, WindowRecord
 
 log = logging.getLogger(__name__)
@@ -143,8 +143,7 @@ class CameraMatcher:
         # a search's answer whose commit waits for the next call (its counted work): (pose, the time it was found
         # at, relock, focal_done)
         self._held = None
-        # a sliced degraded search (PoseTracker.degraded_search_steps): [its step generator, the searched frame's
-        # context, the tracked-frame count then, its answer once done (None while running), done]
+        # a sliced degraded search (PoseTracker.degraded_search_steps) in progress: a tracking.SearchJob
         self._degraded = None
 
     # ------------------------------------------------------------------ public API
@@ -323,10 +322,8 @@ class CameraMatcher:
         seen since (a moving camera moved; at most :data:`CARRY_MAX_FITS` of them, evenly spread), one LM fit on the
         people it matches in each, up to ``ctx``'s frame."""
         for r in self._carry_frames(t0):
-            c = FrameContext(ctx.frame, K, r, self.lidar_people_at(r.t))
-            a = self.tracker.assign(c, pose, self.config.search_gate)
-            p = (self.proposals.fit_pairs(c.X3, c.w3, r.x2, r.w2, r.size, a.rows, a.cols, K, pose)
-                 if len(a.rows) else None)
+            p = self.tracker.carry_fit(FrameContext(ctx.frame, K, r, self.lidar_people_at(r.t)), pose,
+                                       self.config.search_gate)
             if p is None:
                 break
             pose = p
@@ -482,9 +479,9 @@ class CameraMatcher:
         or the searched fit."""
         if self._units_left() is None:
             return self.tracker.degraded_search(ctx, pred, usable, res)
-        gen = self.tracker.degraded_search_steps(ctx, pred, usable)
+        job = SearchJob(self.tracker.degraded_search_steps(ctx, pred, usable), ctx, self.tracker.tracked_frames)
         self._search_units += similarity_steps(len(ctx.lids), len(ctx.rec.tids))
-        self._degraded = [gen, ctx, self.tracker.tracked_frames, None, False]
+        self._degraded = job
         return self._advance_degraded(ctx, res)
 
     def _advance_degraded(self, ctx: FrameContext, res):
@@ -495,22 +492,20 @@ class CameraMatcher:
         commit: the refinement that follows is the tracked frame's own work), else on the next call -> ``res`` or the
         searched fit."""
         job = self._degraded
-        gen, ctx0, tracked0, om, done = job
-        if self.tracker.tracked_frames < tracked0:  # the tracking it was searched for has been restarted
+        if job.stale(self.tracker):  # the tracking it was searched for has been restarted
             self._degraded = None
             return res
         units = self._units_left()
-        if not done:
-            done, om, n = advance_units(gen, units) if units > 0 else (False, None, 0)
+        if not job.done:
+            n = job.advance(units) if units > 0 else 0
             self._search_units += n
-            job[3], job[4] = om, done
             budget = self.config.search.steps_per_frame
-            if not done or (n > 0 and self._search_units + DEGRADED_TAKE_STEPS > budget):
+            if not job.done or (n > 0 and self._search_units + DEGRADED_TAKE_STEPS > budget):
                 return res  # still searching, or its answer taken on the next call (as a commit is held)
         self._degraded = None
         self.tracker.bad_frames = 0  # the next search after as many bad frames as an unsliced one
         self._search_units += DEGRADED_TAKE_STEPS
-        return self.tracker.take_degraded(ctx, ctx0, om, res)
+        return self.tracker.take_degraded(ctx, job, res)
 
     def _update_ambiguity(self, ctx: FrameContext, res) -> None:
         """The ambiguity check on a tracked frame (:meth:`AmbiguityCheck.update`), its rival search given what this

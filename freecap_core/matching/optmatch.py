@@ -43,6 +43,19 @@ def score_step_units(n: int, P: int, D: int) -> int:
     return 1 + -(-n * P * D // SCORE_PAIRS_PER_UNIT)
 
 
+def advance_units(gen, units: int):
+    """Advance a step generator while less than ``units`` of work are done (0: to completion; each step yields its
+    work in units, None counting 1: the last step may pass the budget by its own units) -> (done, its return value or
+    None, the units done)."""
+    n = 0
+    while units <= 0 or n < units:
+        try:
+            w = next(gen)
+        except StopIteration as stop:
+            return True, stop.value, n
+        n += 1 if w is None else w
+    return False, None, n
+
 
 class PairScorer:
     """The normalised re-projection costs of one frame's (LiDAR person, camera person) pairs under any pose: the

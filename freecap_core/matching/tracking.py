@@ -23,7 +23,6 @@ from ..geometry import (
     project_pinhole_uv,
 )
 from ..pnp import MIN_POINTS, pose_jacobian, refine_gn, refine_lm
-from ..timesync import run_steps
 from .camera_pose_filter import PoseFilter
 from .clock_offset_focal import Calibration
 from .config import MatchingConfig
@@ -38,7 +37,7 @@ from .costs import (
     subsample,
 )
 from .image_scale import ScaleCheck, systematic_variance
-from .optmatch import ProposalSearch
+from .optmatch import ProposalSearch, advance_units
 from .static_camera import StaticPool
 from .types import FrameContext, MotionState, Refined, TrackedAssignment
 
@@ -51,6 +50,45 @@ JERK_SUPPORT = 2.5  # a frame whose median error under the prediction is this x 
 JERK_MIN_PEOPLE = 2  # people whose own pairs must each show a jerk before one frame restarts the filter
 JERK_MIN_JOINTS = 3  # inlier pairs a person needs to count in that test
 SWAP_RATIO = 0.5  # a detection is mirrored (left <-> right) when its mirror fits a LiDAR person at under this x the cost
+
+
+class SearchJob:
+    """A tracked camera's sliced proposal search in progress (the few-people guard's, a degraded frame's): ``steps``,
+    its step generator of counted OptMatch work (:meth:`ProposalSearch.opt_match_steps`); ``ctx``, the context of
+    the frame it searches; ``tracked_frames``, the tracker's tracked-frame count when it started (a tracking
+    restarted since makes it stale); ``done`` and ``answer`` (its Proposal on ``ctx``'s frame, or None) once it
+    ended."""
+
+    __slots__ = ("steps", "ctx", "tracked_frames", "done", "answer")
+
+    def __init__(self, steps, ctx: FrameContext, tracked_frames: int):
+        self.steps, self.ctx, self.tracked_frames = steps, ctx, tracked_frames
+        self.done, self.answer = False, None
+
+    def stale(self, tracker: PoseTracker) -> bool:
+        """Has the tracking it was searched for been restarted since (a new acquisition, a taken flip)?"""
+        return tracker.tracked_frames < self.tracked_frames
+
+    def advance(self, units: int) -> int:
+        """Its next steps while less than ``units`` of work are done (0: to its end; :func:`~.optmatch.advance_units`)
+        -> the units done; sets ``done`` and ``answer``."""
+        self.done, self.answer, n = advance_units(self.steps, units)
+        return n
+
+    def pose_on(self, tracker: PoseTracker, ctx: FrameContext, *, gate: float, fits: int):
+        """The answer's pose on ``ctx``'s frame: fitted robustly on all its pairs on the searched frame
+        (:meth:`ProposalSearch.pose_from_pairs`, from the answer's pose), then, when ``ctx`` is a later frame,
+        carried there (:meth:`PoseTracker.carry_fit` under ``gate``, ``fits`` LM fits) -> (R, t), or None (no
+        answer, or a fit failed)."""
+        om, ctx0 = self.answer, self.ctx
+        if om is None or not len(om.rows):
+            return None
+        rec0 = ctx0.rec
+        pose, _, _ = tracker.search.pose_from_pairs(ctx0.X3, ctx0.w3, rec0.x2, rec0.w2, om.rows, om.cols, ctx0.K,
+                                                    init=om.pose)
+        if pose is not None and ctx0.rec is not ctx.rec:  # searched on an earlier frame (sliced): carried here
+            pose = tracker.carry_fit(ctx, pose, gate, fits=fits)
+        return pose
 
 
 def jerk_shown_by_people(person: np.ndarray, e_pred: np.ndarray, e_fit: np.ndarray) -> bool:
@@ -186,6 +224,22 @@ class PoseTracker:
         rows, cols = rows[keep], cols[keep]
         self.last_gate_cost = cost
         return TrackedAssignment(rows, cols, cost[rows, cols], dist[rows, cols])
+
+    def carry_fit(self, ctx: FrameContext, pose, gate: float, *, fits: int = 1, min_people: int = 1):
+        """``pose`` refitted ``fits`` times on the people it matches in ``ctx``: each time every LiDAR person is
+        assigned under ``gate`` (no hysteresis) and the pose fitted by LM on all the matched pairs' joints
+        (:meth:`ProposalSearch.fit_pairs`) -> (R, t), or None when fewer than ``min_people`` match or a fit fails. It
+        carries a pose found on another frame (a sliced search's answer, a held pose, a pose moved by a motion
+        model) to this one."""
+        rec = ctx.rec
+        for _ in range(fits):
+            a = self.assign(ctx, pose, gate)
+            if len(a.rows) < max(1, min_people):
+                return None
+            pose = self.search.fit_pairs(ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, a.rows, a.cols, ctx.K, pose)
+            if pose is None:
+                return None
+        return pose
 
     def scale_sys(self, ctx: FrameContext, pose) -> np.ndarray:
         """The scale evidence's systematic variance (P,) per LiDAR person of ``ctx`` (image_scale.systematic_variance),
@@ -422,8 +476,9 @@ class PoseTracker:
     def degraded_search(self, ctx: FrameContext, pred, usable, res: Refined | None) -> Refined | None:
         """The tracked fit degraded for a few frames, searched and taken in one call (unsliced:
         :meth:`degraded_search_steps` run to its end, then :meth:`take_degraded` on the same frame)."""
-        om = run_steps(self.degraded_search_steps(ctx, pred, usable))
-        return self.take_degraded(ctx, ctx, om, res)
+        job = SearchJob(self.degraded_search_steps(ctx, pred, usable), ctx, self.tracked_frames)
+        job.advance(0)
+        return self.take_degraded(ctx, job, res)
 
     def degraded_search_steps(self, ctx: FrameContext, pred, usable):
         """The degraded frame's full proposal search (the prediction ``pred`` as one proposal; proposals from each
@@ -437,28 +492,19 @@ class PoseTracker:
         return self.search.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=cfg.gate,
                                            extra=[pred], per_person=cfg.search.proposals_per_person)
 
-    def take_degraded(self, ctx: FrameContext, ctx0: FrameContext, om, res: Refined | None) -> Refined | None:
-        """A degraded search's answer ``om`` (found on ``ctx0``'s frame) taken on ``ctx``'s frame: its pose from all
-        its pairs on the searched frame, carried to this one when that is a later frame (one LM fit on the people
-        it matches here under the search gate), refined; its fit replaces ``res`` when it matches at least as many
-        people. A camera the pool holds static keeps its pool: the searched pose is one frame of evidence against
-        the pooled pose, which it keeps reporting until the pool's hysteresis says the camera moved (two people
-        crossing: the mirrored camera fits one of them for a frame or two)."""
+    def take_degraded(self, ctx: FrameContext, job: SearchJob, res: Refined | None) -> Refined | None:
+        """A degraded search's answer (``job``, ended, found on ``job.ctx``'s frame) taken on ``ctx``'s frame: its pose
+        from all its pairs on the searched frame, carried to this one when that is a later frame (one LM fit on the
+        people it matches here under the search gate: :meth:`SearchJob.pose_on`), refined; its fit replaces ``res``
+        when it matches at least as many people. A camera the pool holds static keeps its pool: the searched pose is
+        one frame of evidence against the pooled pose, which it keeps reporting until the pool's hysteresis says the
+        camera moved (two people crossing: the mirrored camera fits one of them for a frame or two)."""
         cfg = self.config
-        if om is None or not len(om.rows):
-            return res
-        rec0, rows, cols = ctx0.rec, om.rows, om.cols
-        pose1, _, _ = self.search.pose_from_pairs(ctx0.X3, ctx0.w3, rec0.x2, rec0.w2, rows, cols, ctx0.K,
-                                                  init=om.pose)
+        pose1 = job.pose_on(self, ctx, gate=cfg.search_gate, fits=1)
         if pose1 is None:
             return res
-        if ctx0.rec is not ctx.rec:  # searched on an earlier frame (sliced): carried to this one
-            a = self.assign(ctx, pose1, cfg.search_gate)
-            p = (self.search.fit_pairs(ctx.X3, ctx.w3, ctx.rec.x2, ctx.rec.w2, ctx.rec.size, a.rows, a.cols, ctx.K,
-                                       pose1) if len(a.rows) else None)
-            if p is None:
-                return res
-            pose1 = p
+        ctx0, rows, cols = job.ctx, job.answer.rows, job.answer.cols
+        rec0 = ctx0.rec
         for a, b in zip(rows, cols):
             self.pairs.pairs[int(rec0.tids[b])] = int(ctx0.lids[a])
         if self.filter.ready and len(rows) < JERK_MIN_PEOPLE:
