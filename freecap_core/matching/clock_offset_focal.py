@@ -129,6 +129,12 @@ class Calibration:
         info = self.focal_prior[1]
         return info / self.focal_joints_per_unit if info > 0 else 0.0
 
+    def focal_rel_sigma(self) -> float:
+        """The focal length's relative 1 sigma, 1 / sqrt(:meth:`focal_information`) (sigma_f / f, log units); inf when
+        the data say nothing yet (the scale evidence is then off, the estimate's ``focal_sigma_px`` NaN)."""
+        info = self.focal_information()
+        return 1.0 / math.sqrt(info) if info > 0 else math.inf
+
     def intrinsics(self, frame: CameraKeypoints) -> np.ndarray:
         """K (3, 3) in use for ``frame``: the camera's own, or the estimated focal length at the image centre."""
         if frame.K is not None and not self.estimate_focal(frame):

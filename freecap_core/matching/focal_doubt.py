@@ -75,7 +75,7 @@ def focal_robust_units(P: int, D: int) -> int:
 
 
 def focal_robust_keep(X3, w3, x2, w2, size, K, pose, rows, cols, *, span: float, gate: float, inlier_frac: float,
-                      min_joints: int) -> np.ndarray:
+                      min_joints: int, weights=None) -> np.ndarray:
     """Which of a frame's matches hold at both ends of the focal interval -> keep (M,) bool.
 
     X3 (P, J, 3) LiDAR joints, world metres; w3 (P, J) their weights; x2 (D, J, 2) camera keypoints px; w2 (D, J)
@@ -86,14 +86,15 @@ def focal_robust_keep(X3, w3, x2, w2, size, K, pose, rows, cols, *, span: float,
     on the matched pairs and every LiDAR person re-assigned; a match is dropped when an end assigns its detection to
     another LiDAR person or its LiDAR person to another detection. An end whose fit fails, or whose gated assignment
     total (``costs.assign``: the gate charged per unmatched detection) exceeds the total under (K, pose), says nothing.
-    With s = 0 or no matches everything is kept.
+    With s = 0 or no matches everything is kept. ``weights``: the frame's ``costs.pair_weights(w3, w2, min_joints)``
+    (W, sw, ok) when the caller holds them (the tracker builds them once per frame), else computed here.
     """
     rows = np.asarray(rows, np.int64)
     cols = np.asarray(cols, np.int64)
     keep = np.ones(len(rows), bool)
     if span <= 0 or len(rows) == 0:
         return keep
-    W, sw, ok = pair_weights(w3, w2, min_joints)
+    W, sw, ok = pair_weights(w3, w2, min_joints) if weights is None else weights
 
     def assigned(Kx, R, t):
         u, v = project_pinhole_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], Kx)

@@ -22,6 +22,7 @@ on the pose and motion held before the loss).
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -558,7 +559,8 @@ class CameraMatcher:
             return res
         rec = ctx.rec
         keep = focal_robust_keep(ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K, res.pose, res.rows, res.cols,
-                                 span=span, gate=cfg.gate, inlier_frac=cfg.inlier_frac, min_joints=TRACK_MIN_JOINTS)
+                                 span=span, gate=cfg.gate, inlier_frac=cfg.inlier_frac, min_joints=TRACK_MIN_JOINTS,
+                                 weights=self.tracker.frame_pair_weights(ctx.w3, rec))
         self._search_units += focal_robust_units(len(ctx.X3), len(rec.x2))  # counted work, whatever it keeps
         self.focal_withheld += int((~keep).sum())
         if keep.all():
@@ -620,9 +622,8 @@ class CameraMatcher:
         calib = self.calibration
         f_sigma, focal_doubt = 0.0, False
         if calib.estimate_focal(frame):
-            info = calib.focal_information()
-            rel = 1.0 / np.sqrt(info) if info > 0 else float("nan")
-            f_sigma = float(K[0, 0] * rel)
+            rel = calib.focal_rel_sigma()
+            f_sigma = float(K[0, 0] * rel) if math.isfinite(rel) else float("nan")
             focal_doubt = not rel <= FOCAL_REL_SIGMA
         doubt = self.ambiguity.competing or pose_widely_uncertain(cov) or focal_doubt or self._explains_few
         return cov, f_sigma, doubt

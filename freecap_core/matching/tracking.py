@@ -200,7 +200,7 @@ class PoseTracker:
         if len(X3) == 0 or len(rec.x2) == 0:
             e = np.zeros(0, np.int64)
             return TrackedAssignment(e, e, np.zeros(0), np.zeros((0, NUM_PCM)))
-        W, sw, okp = self._pair_weights(w3, rec)
+        W, sw, okp = self.frame_pair_weights(w3, rec)
         dc = self._dist_cache
         if dc is not None and dc[0] is pose and dc[1] is rec and dc[2] is w3 and dc[3] is rec.x2:
             dist = dc[4]  # this pose's joint distances on this frame, from the mirror check just before
@@ -248,10 +248,7 @@ class PoseTracker:
         sc = self._scale_sys
         if sc is not None and sc[0] is ctx.rec and len(sc[1]) == len(ctx.X3):
             return sc[1]
-        rel = 0.0
-        if self.calib.estimate_focal(ctx.frame):
-            info = self.calib.focal_information()
-            rel = 1.0 / np.sqrt(info) if info > 0 else np.inf
+        rel = self.calib.focal_rel_sigma() if self.calib.estimate_focal(ctx.frame) else 0.0
         cov = self.filter.honest_cov() if self.filter.ready else None
         cov = None if cov is None else cov[3:6, 3:6]
         v = systematic_variance(ctx.X3, np.asarray(pose[0], float), np.asarray(pose[1], float), focal_rel_sigma=rel,
@@ -259,9 +256,11 @@ class PoseTracker:
         self._scale_sys = (ctx.rec, v)
         return v
 
-    def _pair_weights(self, w3, rec):
-        """The pair weights (W, sw, ok) of LiDAR weights ``w3`` and ``rec``'s camera people: they depend on the frame
-        only, so they are computed once for the mirror check and the (up to 4) assignments of a frame."""
+    def frame_pair_weights(self, w3, rec):
+        """The pair weights (W (P, D, J), sw (P, D), ok (P, D)) of LiDAR weights ``w3`` and ``rec``'s camera people
+        (``costs.pair_weights`` with :data:`TRACK_MIN_JOINTS`): they depend on the frame only, so they are computed
+        once for the mirror check, the (up to 4) assignments and the focal-doubt test of a frame (a mirrored detection
+        changes ``rec.w2``: :meth:`mirror_swapped` drops them)."""
         pw = self._pw_cache
         if pw is None or pw[0] is not w3 or pw[1] is not rec:
             pw = self._pw_cache = (w3, rec, *pair_weights(w3, rec.w2, TRACK_MIN_JOINTS))
@@ -423,7 +422,7 @@ class PoseTracker:
             return 0
         u, v = project_pinhole_uv(X3, np.asarray(pose[0], float)[None], np.asarray(pose[1], float)[None], ctx.K)
         x2m, w2m = rec.x2[:, PCM_MIRROR], rec.w2[:, PCM_MIRROR]
-        W, sw, okp = self._pair_weights(w3, rec)
+        W, sw, okp = self.frame_pair_weights(w3, rec)
         Wm, swm, _ = pair_weights(w3, w2m, TRACK_MIN_JOINTS)
         dist = joint_distances(u[0], v[0], rec.x2, rec.size)
         # kept for the assignment under the same pose that follows (unless a detection is mirrored below)
