@@ -22,6 +22,7 @@ points); with outlier joints use :func:`solve_pnp_robust` (RANSAC on SQPnP propo
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -96,7 +97,9 @@ def solve_sqpnp(X: np.ndarray, x: np.ndarray, K: np.ndarray, *, clean: bool = Fa
         ok, rvec, tvec = cv2.solvePnP(X, x, K, None, flags=cv2.SOLVEPNP_SQPNP)
     except cv2.error:
         return None
-    if not ok or not np.all(np.isfinite(rvec)) or not np.all(np.isfinite(tvec)):
+    # the six values checked as Python floats: the same test as np.isfinite(...).all(), ~4 us less per proposal (a
+    # tenth of the wrapper's cost around OpenCV's ~20-90 us solve, ~100 solves per search)
+    if not ok or not all(map(math.isfinite, rvec.ravel().tolist() + tvec.ravel().tolist())):
         return None
     R = opencv_rvec_to_matrix(rvec)
     t = tvec.ravel()
