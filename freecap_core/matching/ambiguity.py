@@ -36,7 +36,6 @@ from scipy.optimize import linear_sum_assignment
 from ..bodypose import PCM_MIRROR
 from ..geometry import angle_between_deg, project_pinhole_uv
 from ..timesync import run_steps
-from .acquisition import advance_units
 from .costs import MIN_JOINTS, assign, fast_median
 from .optmatch import (
     FIT_STEP_UNITS,
@@ -44,6 +43,7 @@ from .optmatch import (
     REFINE_TOP,
     SCORE_CHUNK,
     PairScorer,
+    advance_units,
     fit_pairs,
     proposal_pairs,
     proposal_poses_steps,
