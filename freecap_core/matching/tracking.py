@@ -23,7 +23,6 @@ from ..geometry import (
     project_pinhole_uv,
 )
 from ..pnp import MIN_POINTS, pose_jacobian, refine_gn, refine_lm
-from ..timesync import run_steps
 from .camera_pose_filter import PoseFilter
 from .clock_offset_focal import Calibration
 from .config import MatchingConfig
@@ -38,7 +37,7 @@ from .costs import (
     subsample,
 )
 from .image_scale import ScaleCheck, systematic_variance
-from .optmatch import ProposalSearch
+from .optmatch import ProposalSearch, advance_units
 from .static_camera import StaticPool
 from .types import FrameContext, MotionState, Refined, TrackedAssignment
 
@@ -51,6 +50,45 @@ JERK_SUPPORT = 2.5  # a frame whose median error under the prediction is this x 
 JERK_MIN_PEOPLE = 2  # people whose own pairs must each show a jerk before one frame restarts the filter
 JERK_MIN_JOINTS = 3  # inlier pairs a person needs to count in that test
 SWAP_RATIO = 0.5  # a detection is mirrored (left <-> right) when its mirror fits a LiDAR person at under this x the cost
+
+
+class SearchJob:
+    """A tracked camera's sliced proposal search in progress (the few-people guard's, a degraded frame's): ``steps``,
+    its step generator of counted OptMatch work (:meth:`ProposalSearch.opt_match_steps`); ``ctx``, the context of
+    the frame it searches; ``tracked_frames``, the tracker's tracked-frame count when it started (a tracking
+    restarted since makes it stale); ``done`` and ``answer`` (its Proposal on ``ctx``'s frame, or None) once it
+    ended."""
+
+    __slots__ = ("steps", "ctx", "tracked_frames", "done", "answer")
+
+    def __init__(self, steps, ctx: FrameContext, tracked_frames: int):
+        self.steps, self.ctx, self.tracked_frames = steps, ctx, tracked_frames
+        self.done, self.answer = False, None
+
+    def stale(self, tracker: PoseTracker) -> bool:
+        """Has the tracking it was searched for been restarted since (a new acquisition, a taken flip)?"""
+        return tracker.tracked_frames < self.tracked_frames
+
+    def advance(self, units: int) -> int:
+        """Its next steps while less than ``units`` of work are done (0: to its end; :func:`~.optmatch.advance_units`)
+        -> the units done; sets ``done`` and ``answer``."""
+        self.done, self.answer, n = advance_units(self.steps, units)
+        return n
+
+    def pose_on(self, tracker: PoseTracker, ctx: FrameContext, *, gate: float, fits: int):
+        """The answer's pose on ``ctx``'s frame: fitted robustly on all its pairs on the searched frame
+        (:meth:`ProposalSearch.pose_from_pairs`, from the answer's pose), then, when ``ctx`` is a later frame,
+        carried there (:meth:`PoseTracker.carry_fit` under ``gate``, ``fits`` LM fits) -> (R, t), or None (no
+        answer, or a fit failed)."""
+        om, ctx0 = self.answer, self.ctx
+        if om is None or not len(om.rows):
+            return None
+        rec0 = ctx0.rec
+        pose, _, _ = tracker.search.pose_from_pairs(ctx0.X3, ctx0.w3, rec0.x2, rec0.w2, om.rows, om.cols, ctx0.K,
+                                                    init=om.pose)
+        if pose is not None and ctx0.rec is not ctx.rec:  # searched on an earlier frame (sliced): carried here
+            pose = tracker.carry_fit(ctx, pose, gate, fits=fits)
+        return pose
 
 
 def jerk_shown_by_people(person: np.ndarray, e_pred: np.ndarray, e_fit: np.ndarray) -> bool:
@@ -162,7 +200,7 @@ class PoseTracker:
         if len(X3) == 0 or len(rec.x2) == 0:
             e = np.zeros(0, np.int64)
             return TrackedAssignment(e, e, np.zeros(0), np.zeros((0, NUM_PCM)))
-        W, sw, okp = self._pair_weights(w3, rec)
+        W, sw, okp = self.frame_pair_weights(w3, rec)
         dc = self._dist_cache
         if dc is not None and dc[0] is pose and dc[1] is rec and dc[2] is w3 and dc[3] is rec.x2:
             dist = dc[4]  # this pose's joint distances on this frame, from the mirror check just before
@@ -187,6 +225,22 @@ class PoseTracker:
         self.last_gate_cost = cost
         return TrackedAssignment(rows, cols, cost[rows, cols], dist[rows, cols])
 
+    def carry_fit(self, ctx: FrameContext, pose, gate: float, *, fits: int = 1, min_people: int = 1):
+        """``pose`` refitted ``fits`` times on the people it matches in ``ctx``: each time every LiDAR person is
+        assigned under ``gate`` (no hysteresis) and the pose fitted by LM on all the matched pairs' joints
+        (:meth:`ProposalSearch.fit_pairs`) -> (R, t), or None when fewer than ``min_people`` match or a fit fails. It
+        carries a pose found on another frame (a sliced search's answer, a held pose, a pose moved by a motion
+        model) to this one."""
+        rec = ctx.rec
+        for _ in range(fits):
+            a = self.assign(ctx, pose, gate)
+            if len(a.rows) < max(1, min_people):
+                return None
+            pose = self.search.fit_pairs(ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, a.rows, a.cols, ctx.K, pose)
+            if pose is None:
+                return None
+        return pose
+
     def scale_sys(self, ctx: FrameContext, pose) -> np.ndarray:
         """The scale evidence's systematic variance (P,) per LiDAR person of ``ctx`` (image_scale.systematic_variance),
         once per frame: a focal length that is estimated adds its relative uncertainty (inf before it is fitted:
@@ -194,10 +248,7 @@ class PoseTracker:
         sc = self._scale_sys
         if sc is not None and sc[0] is ctx.rec and len(sc[1]) == len(ctx.X3):
             return sc[1]
-        rel = 0.0
-        if self.calib.estimate_focal(ctx.frame):
-            info = self.calib.focal_information()
-            rel = 1.0 / np.sqrt(info) if info > 0 else np.inf
+        rel = self.calib.focal_rel_sigma() if self.calib.estimate_focal(ctx.frame) else 0.0
         cov = self.filter.honest_cov() if self.filter.ready else None
         cov = None if cov is None else cov[3:6, 3:6]
         v = systematic_variance(ctx.X3, np.asarray(pose[0], float), np.asarray(pose[1], float), focal_rel_sigma=rel,
@@ -205,9 +256,11 @@ class PoseTracker:
         self._scale_sys = (ctx.rec, v)
         return v
 
-    def _pair_weights(self, w3, rec):
-        """The pair weights (W, sw, ok) of LiDAR weights ``w3`` and ``rec``'s camera people: they depend on the frame
-        only, so they are computed once for the mirror check and the (up to 4) assignments of a frame."""
+    def frame_pair_weights(self, w3, rec):
+        """The pair weights (W (P, D, J), sw (P, D), ok (P, D)) of LiDAR weights ``w3`` and ``rec``'s camera people
+        (``costs.pair_weights`` with :data:`TRACK_MIN_JOINTS`): they depend on the frame only, so they are computed
+        once for the mirror check, the (up to 4) assignments and the focal-doubt test of a frame (a mirrored detection
+        changes ``rec.w2``: :meth:`mirror_swapped` drops them)."""
         pw = self._pw_cache
         if pw is None or pw[0] is not w3 or pw[1] is not rec:
             pw = self._pw_cache = (w3, rec, *pair_weights(w3, rec.w2, TRACK_MIN_JOINTS))
@@ -369,7 +422,7 @@ class PoseTracker:
             return 0
         u, v = project_pinhole_uv(X3, np.asarray(pose[0], float)[None], np.asarray(pose[1], float)[None], ctx.K)
         x2m, w2m = rec.x2[:, PCM_MIRROR], rec.w2[:, PCM_MIRROR]
-        W, sw, okp = self._pair_weights(w3, rec)
+        W, sw, okp = self.frame_pair_weights(w3, rec)
         Wm, swm, _ = pair_weights(w3, w2m, TRACK_MIN_JOINTS)
         dist = joint_distances(u[0], v[0], rec.x2, rec.size)
         # kept for the assignment under the same pose that follows (unless a detection is mirrored below)
@@ -422,8 +475,9 @@ class PoseTracker:
     def degraded_search(self, ctx: FrameContext, pred, usable, res: Refined | None) -> Refined | None:
         """The tracked fit degraded for a few frames, searched and taken in one call (unsliced:
         :meth:`degraded_search_steps` run to its end, then :meth:`take_degraded` on the same frame)."""
-        om = run_steps(self.degraded_search_steps(ctx, pred, usable))
-        return self.take_degraded(ctx, ctx, om, res)
+        job = SearchJob(self.degraded_search_steps(ctx, pred, usable), ctx, self.tracked_frames)
+        job.advance(0)
+        return self.take_degraded(ctx, job, res)
 
     def degraded_search_steps(self, ctx: FrameContext, pred, usable):
         """The degraded frame's full proposal search (the prediction ``pred`` as one proposal; proposals from each
@@ -437,28 +491,19 @@ class PoseTracker:
         return self.search.opt_match_steps(X3, w3, rec.x2, rec.w2, rec.size, K, bp_cost=bp, gate=cfg.gate,
                                            extra=[pred], per_person=cfg.search.proposals_per_person)
 
-    def take_degraded(self, ctx: FrameContext, ctx0: FrameContext, om, res: Refined | None) -> Refined | None:
-        """A degraded search's answer ``om`` (found on ``ctx0``'s frame) taken on ``ctx``'s frame: its pose from all
-        its pairs on the searched frame, carried to this one when that is a later frame (one LM fit on the people
-        it matches here under the search gate), refined; its fit replaces ``res`` when it matches at least as many
-        people. A camera the pool holds static keeps its pool: the searched pose is one frame of evidence against
-        the pooled pose, which it keeps reporting until the pool's hysteresis says the camera moved (two people
-        crossing: the mirrored camera fits one of them for a frame or two)."""
+    def take_degraded(self, ctx: FrameContext, job: SearchJob, res: Refined | None) -> Refined | None:
+        """A degraded search's answer (``job``, ended, found on ``job.ctx``'s frame) taken on ``ctx``'s frame: its pose
+        from all its pairs on the searched frame, carried to this one when that is a later frame (one LM fit on the
+        people it matches here under the search gate: :meth:`SearchJob.pose_on`), refined; its fit replaces ``res``
+        when it matches at least as many people. A camera the pool holds static keeps its pool: the searched pose is
+        one frame of evidence against the pooled pose, which it keeps reporting until the pool's hysteresis says the
+        camera moved (two people crossing: the mirrored camera fits one of them for a frame or two)."""
         cfg = self.config
-        if om is None or not len(om.rows):
-            return res
-        rec0, rows, cols = ctx0.rec, om.rows, om.cols
-        pose1, _, _ = self.search.pose_from_pairs(ctx0.X3, ctx0.w3, rec0.x2, rec0.w2, rows, cols, ctx0.K,
-                                                  init=om.pose)
+        pose1 = job.pose_on(self, ctx, gate=cfg.search_gate, fits=1)
         if pose1 is None:
             return res
-        if ctx0.rec is not ctx.rec:  # searched on an earlier frame (sliced): carried to this one
-            a = self.assign(ctx, pose1, cfg.search_gate)
-            p = (self.search.fit_pairs(ctx.X3, ctx.w3, ctx.rec.x2, ctx.rec.w2, ctx.rec.size, a.rows, a.cols, ctx.K,
-                                       pose1) if len(a.rows) else None)
-            if p is None:
-                return res
-            pose1 = p
+        ctx0, rows, cols = job.ctx, job.answer.rows, job.answer.cols
+        rec0 = ctx0.rec
         for a, b in zip(rows, cols):
             self.pairs.pairs[int(rec0.tids[b])] = int(ctx0.lids[a])
         if self.filter.ready and len(rows) < JERK_MIN_PEOPLE:
