@@ -10,8 +10,10 @@ Model contract (any ONNX file that follows it drops in, e.g. an exported LiveHPS
 - output ``joints``: float32 ``(B, 24, 3)``, metres, SMPL-24 order, in that same normalised frame;
   optional output ``body_pose``: float32 ``(B, 24, 3)`` local axis-angle (radians).
 - a sidecar ``<model>.json`` (optional) may give ``num_points`` (default 256) and
-  ``input_name``/``joints_output``/``body_pose_output``; ours also records its training
-  configuration and test figures.
+  ``input_name``/``joints_output``/``body_pose_output``; ``set_input: {"multiple_of": k}`` says the
+  answer is a function of the set of the points (per-point layers and maxima over them) and the
+  point axis is dynamic, so a person of fewer distinct points runs on those alone (padded to a
+  multiple of ``k``); ours also records its training configuration and test figures.
 
 :class:`LidarPoseEstimator` runs such a model with onnxruntime on the CPU (one intra-op thread
 by default, as the live services run one estimator per core); :class:`LidarPersonsStage`
@@ -65,12 +67,14 @@ class LidarPoseEstimator:
         self.body_pose_output = self.contract.body_pose_output
         self.body_pose_sigma_output = self.contract.body_pose_sigma_output
         self.num_points = self.contract.num_points
+        #: rows of at most this many distinct points run on those alone (a set model, :meth:`predict`); else None
+        self.set_input_multiple = self.contract.set_input_multiple
         #: test-time mirror averaging (see :meth:`predict`); the sidecar's ``test_time_mirror`` by default
         self.mirror_average = bool(self.metadata.get("test_time_mirror", False) if mirror_average is None
                                    else mirror_average)
         self.path = path
 
-    def predict(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    def predict(self, points: np.ndarray, *, distinct: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """Normalised points (B, N, 3) metres -> joints (B, 24, 3) metres, same frame; body_pose (B, 24, 3) or None.
 
         body_pose: axis-angle radians, row 0 the template's orientation in the normalised frame,
@@ -80,16 +84,39 @@ class LidarPoseEstimator:
         right joints swapped) and the two are averaged; when the two disagree on which way the
         person faces (front/back), the mirrored answer is first turned to the direct one's
         facing (:func:`front_back_flip`). body_pose then comes from the direct pass only.
+
+        ``distinct`` (B,) (optional): how many of each row's first points are its distinct ones, the rest
+        repeating them (what :func:`~freecap_core.lidar_people.normalise_points` gives a person of fewer
+        points than ``num_points``: the points' count, ``PeopleFrame.num_raw_points``). A model whose answer
+        is a function of the set of its points (``set_input_multiple``: per-point layers and maxima over the
+        points, the sidecar's ``set_input``) then runs such rows on fewer points, grouped by size
+        (:func:`point_count_groups`): the same answers, to the bit, as on all N points.
         """
-        joints, body, _ = self.predict_with_sigma(points)
+        joints, body, _ = self.predict_with_sigma(points, distinct=distinct)
         return joints, body
 
-    def predict_with_sigma(self, points: np.ndarray):
+    def predict_with_sigma(self, points: np.ndarray, *, distinct: np.ndarray | None = None):
         """:meth:`predict` plus the body pose's expected angular error (B, 24) radians (None without it)."""
-        joints, rot, sigma = self._estimate(points)
+        joints, rot, sigma = self._estimate(points, distinct)
         return joints, None if rot is None else _matrix_to_rotvec(rot), sigma
 
-    def _estimate(self, points: np.ndarray):
+    def _run(self, p: np.ndarray, names: list[str], distinct: np.ndarray | None) -> list[np.ndarray]:
+        """The model's outputs ``names`` for the rows ``p`` (R, N, 3) float32, in groups of point counts if it can."""
+        groups = ([(p.shape[1], None)] if distinct is None or self.set_input_multiple is None else
+                  point_count_groups(distinct, p.shape[1], granule=_POINT_GRANULE * self.set_input_multiple))
+        if len(groups) == 1:
+            n = groups[0][0]
+            return self._sess.run(names, {self.input_name: p if n == p.shape[1] else np.ascontiguousarray(p[:, :n])})
+        outs = None
+        for n, rows in groups:
+            part = self._sess.run(names, {self.input_name: p[rows, :n]})
+            if outs is None:
+                outs = [np.empty((len(p),) + a.shape[1:], a.dtype) for a in part]
+            for o, a in zip(outs, part):
+                o[rows] = a
+        return outs
+
+    def _estimate(self, points: np.ndarray, distinct: np.ndarray | None = None):
         """:meth:`predict_with_sigma` with the body pose as rotation matrices (B, 24, 3, 3)."""
         p = np.ascontiguousarray(points, dtype=np.float32)
         if p.ndim != 3 or p.shape[2] != 3 or p.shape[1] != self.num_points:
@@ -97,10 +124,15 @@ class LidarPoseEstimator:
         B = len(p)
         if B == 0:
             return np.zeros((0, NUM_JOINTS, 3)), None, None
+        if distinct is not None:
+            distinct = np.asarray(distinct)
+            if distinct.shape != (B,):
+                raise ShapeError(f"distinct: expected ({B},), got {distinct.shape}")
         if self.mirror_average:
             p = np.concatenate([p, p * np.array([1.0, -1.0, 1.0], np.float32)])
+            distinct = None if distinct is None else np.concatenate([distinct, distinct])
         names = [self.joints_output] + [n for n in (self.body_pose_output, self.body_pose_sigma_output) if n]
-        out = dict(zip(names, self._sess.run(names, {self.input_name: p})))
+        out = dict(zip(names, self._run(p, names, distinct)))
         joints = np.asarray(out[self.joints_output], dtype=np.float64).reshape(len(p), NUM_JOINTS, 3)
         rot = sigma = None
         if self.body_pose_output:
@@ -127,12 +159,14 @@ class LidarPoseEstimator:
         joints. A model with a body pose gives it in the world frame (:func:`body_pose_to_world`),
         turned round (:func:`front_back_flip_body_pose`) where it faces against the joints, with its
         per-joint ``body_pose_sigma_rad`` when the model has that output. (The rotations stay
-        matrices until the end: one conversion to axis-angle for all people and joints.)
+        matrices until the end: one conversion to axis-angle for all people and joints.) A person of fewer
+        points than ``num_points`` runs on its distinct points (``frame.num_raw_points``) where the model allows
+        (:meth:`predict`'s ``distinct``): the same answers.
         """
         if frame.points.shape[1] != self.num_points:
             raise ShapeError(f"PeopleFrame has {frame.points.shape[1]} points per person, the model wants "
                              f"{self.num_points}; set PeopleConfig(num_points={self.num_points})")
-        local, rot, sigma = self._estimate(frame.points)
+        local, rot, sigma = self._estimate(frame.points, frame.num_raw_points)
         joints = denormalise_points(local, frame.centroids, frame.yaw_rad) if len(local) else local
         body = None
         if rot is not None and len(rot):
@@ -148,6 +182,61 @@ class LidarPoseEstimator:
         conf = np.repeat((n / (n + 40.0))[:, None], NUM_JOINTS, axis=1)
         return LidarPersons(frame.sensor_id, frame.t, frame.seq, frame.track_ids, joints, conf, frame.centroids,
                             body, None if body is None else sigma)
+
+
+#: the point counts a set model runs at are multiples of this times its ``set_input_multiple`` (its chunks): the
+#: matrix products of onnxruntime's CPU kernels (MLAS) work on 16 columns (points of a chunk) at a time, so 17 cost 32
+_POINT_GRANULE = 16
+#: the fixed cost of one more onnxruntime call, in rows x points of the network's work (~0.25 ms here, ~4 us a
+#: row-point): :func:`point_count_groups` splits a batch only where the points it saves cost more
+CALL_COST_POINT_ROWS = 64
+
+
+def point_count_groups(distinct: np.ndarray, num_points: int, *, granule: int = 32,
+                       call_cost: int = CALL_COST_POINT_ROWS) -> list[tuple[int, np.ndarray | None]]:
+    """Rows of a set model's batch grouped by how many points each needs: [(n, rows (R_k,) or None for all), ...].
+
+    ``distinct`` (R,) each row's distinct points; a row runs on its first ``n`` points with ``n`` the least of
+    the sizes ``granule, 2 granule, ..., num_points`` that holds them (``n = num_points`` for the others).
+    Neighbouring sizes share a call where that costs less work, counted as ``call_cost`` per call plus rows x
+    points (a dynamic programme over the few sizes): every row in one call at ``num_points`` when the rows are
+    few or most need all their points. Depends on the counts alone (no clock), so the same on every machine.
+
+    >>> point_count_groups(np.array([96, 20, 40, 20, 20, 20]), 96, call_cost=64)  # 64 + 2 x 96, 64 + 4 x 32
+    [(96, array([0, 2])), (32, array([1, 3, 4, 5]))]
+    >>> point_count_groups(np.array([96, 40, 90]), 96, call_cost=64)  # one call: 64 + 3 x 96 < 2 x 64 + 2 x 96 + 64
+    [(96, None)]
+    """
+    need = np.minimum(np.maximum(np.asarray(distinct, np.int64), 1), num_points)
+    sizes = sorted({min(num_points, granule * k) for k in range(1, -(-num_points // granule) + 1)})
+    bucket = np.searchsorted(sizes, need)
+    count = np.bincount(bucket, minlength=len(sizes)).tolist()
+    J = len(sizes)
+    upto = [0]
+    for c in count:
+        upto.append(upto[-1] + c)
+    # best[j]: the least work covering the rows of the sizes below j; a group covers sizes i..j-1 at sizes[j-1]
+    best, cut = [0] + [None] * J, [0] * (J + 1)
+    for j in range(1, J + 1):
+        if count[j - 1] == 0:
+            best[j], cut[j] = best[j - 1], -1
+            continue
+        for i in range(j):
+            if best[i] is not None:
+                work = best[i] + call_cost + (upto[j] - upto[i]) * sizes[j - 1]
+                if best[j] is None or work < best[j]:
+                    best[j], cut[j] = work, i
+    groups, j = [], J
+    while j > 0:
+        if cut[j] < 0:
+            j -= 1
+            continue
+        i = cut[j]
+        groups.append((sizes[j - 1], (bucket >= i) & (bucket < j)))
+        j = i
+    if len(groups) == 1:
+        return [(groups[0][0], None)]
+    return [(n, np.flatnonzero(rows)) for n, rows in groups]
 
 
 def body_facing_xy(joints: np.ndarray) -> np.ndarray:
@@ -344,6 +433,9 @@ class LidarPoseContract:
     body_pose_output: str | None
     body_pose_format: str | None  # "rotvec" (B, 24, 3) | "rot6d" (B, 24, 6)
     body_pose_sigma_output: str | None
+    #: the sidecar's ``set_input.multiple_of`` where the answer is a function of the set of the points (per-point
+    #: layers, maxima over the points) and the point axis is dynamic: any multiple of it up to ``num_points`` runs
+    set_input_multiple: int | None = None
 
 
 def _static(d) -> int | None:
@@ -412,7 +504,17 @@ def check_lidar_pose_contract(path, session, metadata: dict | None = None) -> Li
                       "body pose sigma (B, 24)", False)
     if sigma is not None and body is None:
         raise ModelError(f"{where}: a body pose sigma output {sigma!r} without a body pose output")
-    return LidarPoseContract(inp.name, num_points, joints, body, fmt, sigma)
+    set_input = meta.get("set_input")
+    multiple = None
+    if set_input is not None:
+        multiple = set_input.get("multiple_of") if isinstance(set_input, dict) else None
+        if not isinstance(multiple, int) or multiple < 1 or num_points % multiple:
+            raise ModelError(f"{where}: the sidecar's set_input {set_input!r}: expected {{\"multiple_of\": k}} with k >= 1 "
+                             f"dividing num_points {num_points}")
+        if n_file is not None:
+            raise ModelError(f"{where}: the sidecar says set_input, but the file's point axis is fixed at {n_file}; a set "
+                             "model takes any multiple of set_input.multiple_of points (a dynamic axis)")
+    return LidarPoseContract(inp.name, num_points, joints, body, fmt, sigma, multiple)
 
 
 @dataclass(frozen=True)

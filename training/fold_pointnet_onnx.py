@@ -1,4 +1,5 @@
-"""Fold a PointNet's broadcast global feature out of its per-point convolution (an exact rewrite, dev-only: needs onnx).
+"""PointNet graph rewrites for onnxruntime (dev-only: needs onnx): the broadcast global feature folded out of the
+per-point convolution, and the point axis in chunks (:func:`chunk_point_axis`, ``--chunks K``).
 
 A two-stage PointNet concatenates each point's local feature ``a`` (B, Ca, N) with the global feature
 ``g`` (B, Cg, 1) copied to every point (``Expand``) and runs a 1 x 1 convolution over the (B, Ca + Cg, N)
@@ -12,7 +13,7 @@ multiply-adds of the whole network and the (B, 256, N) concatenated copy: onnxru
 faster on one thread. The answers are the same up to float32 rounding (the sum runs in another order:
 about 1e-6 m on the joints, docs/lidar.md "Throughput").
 
-    python training/fold_pointnet_onnx.py IN.onnx OUT.onnx     # OUT may be IN
+    python training/fold_pointnet_onnx.py IN.onnx OUT.onnx [--chunks K]    # OUT may be IN
 
 :func:`fold_global_features` works on any graph with that pattern (found by its structure, not by node
 names) and raises ``ValueError`` when there is none; the training export
@@ -105,14 +106,144 @@ def fold_global_features(model):
     return m
 
 
+# ---------------------------------------------------------------------------- the point axis in chunks
+#: ops that act on each point (or each channel) alone: run on a chunk of the points, they give its points' answers
+_PER_POINT_OPS = {"Conv", "Relu", "Add", "Sub", "Mul", "Div", "BatchNormalization", "LeakyRelu", "Sigmoid", "Tanh",
+                  "Clip", "Identity"}
+
+
+def chunk_point_axis(model, chunks: int):
+    """A copy of the ``onnx.ModelProto`` ``model`` whose per-point layers run on each person's points in ``chunks`` parts.
+
+    The input (B, N, 3) is reshaped to (B * chunks, N / chunks, 3) before the first node; every per-point layer
+    runs on that; each max over the points (``ReduceMax`` over axis 2 of a (B, C, N) tensor) is followed by a max
+    over the chunks, which is the person's max exactly; a per-person tensor that feeds a per-point layer again
+    (the global feature of :func:`fold_global_features`) is repeated over the chunks. The same network: each
+    point's features come from the same layers, only the matrix products see N / chunks columns instead of N.
+    The input's point axis becomes dynamic (``points``) and must be a multiple of ``chunks``.
+
+    Why: onnxruntime's matrix product (MLAS) sums a 1 x 1 convolution's inputs in slices of 128 channels when
+    the output has more than 64 columns (points), in one pass when it has 64 or fewer (its ``StrideK`` rule).
+    At 96 points the 256 -> 256 layer took two passes; in chunks of 48 it takes one, which is faster, and a
+    person's answer is then the same at every point count up to 64 per chunk, so a person with fewer points
+    than the model's ``num_points`` can run on its distinct points alone
+    (:class:`freecap_core.lidar_pose.LidarPoseEstimator`). The answers move from the unchunked graph's by
+    float32 rounding only (the one-pass sum). Raises ``ValueError`` for a graph whose points reach anything
+    but per-point layers and maxima over the points.
+    """
+    import onnx
+    from onnx import helper, numpy_helper
+
+    S = int(chunks)
+    if S < 1:
+        raise ValueError(f"chunks: expected >= 1, got {chunks}")
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    g = m.graph
+    dims = g.input[0].type.tensor_type.shape.dim if len(g.input) == 1 else []
+    if len(dims) != 3 or dims[2].dim_value != 3:
+        raise ValueError("expected one input (B, N, 3)")
+    inferred = onnx.shape_inference.infer_shapes(m)
+    shapes = {v.name: v.type.tensor_type.shape.dim
+              for v in list(inferred.graph.value_info) + list(inferred.graph.input) + list(inferred.graph.output)}
+    consts = {i.name for i in g.initializer} | {o for n in g.node if n.op_type == "Constant" for o in n.output}
+    src = g.input[0].name
+    nodes = []
+
+    def shape_const(name, values):
+        g.initializer.append(numpy_helper.from_array(np.asarray(values, np.int64), name))
+        return name
+
+    def channels(name):
+        d = shapes.get(name)
+        if d is None or len(d) < 2 or not d[1].HasField("dim_value"):
+            raise ValueError(f"{name!r}: no static channel count")
+        return int(d[1].dim_value), len(d)
+
+    # (B, N, 3) -> (B, S, N / S, 3) -> (B * S, N / S * 3) -> (B * S, N / S, 3)
+    chunked = f"{src}/chunks"
+    nodes.append(helper.make_node("Reshape", [src, shape_const(f"{chunked}/shape4", [0, S, -1, 3])], [f"{chunked}/4"]))
+    nodes.append(helper.make_node("Flatten", [f"{chunked}/4"], [f"{chunked}/2"], axis=2))
+    nodes.append(helper.make_node("Reshape", [f"{chunked}/2", shape_const(f"{chunked}/shape3", [0, -1, 3])], [chunked]))
+    per_point = {src}  # tensors of shape (B * S, ...): one row per chunk
+    repeated = {}  # a per-person tensor -> its copy repeated over the chunks
+
+    def over_chunks(name):
+        if name not in repeated:
+            c, rank = channels(name)
+            tail = [1] * (rank - 2)
+            r = repeated[name] = f"{name}/per_chunk"
+            nodes.append(helper.make_node("Reshape", [name, shape_const(f"{r}/s1", [-1, 1, c] + tail)], [f"{r}/1"]))
+            nodes.append(helper.make_node("Expand", [f"{r}/1", shape_const(f"{r}/s2", [1, S, 1] + tail)], [f"{r}/2"]))
+            nodes.append(helper.make_node("Reshape", [f"{r}/2", shape_const(f"{r}/s3", [-1, c] + tail)], [r]))
+        return repeated[name]
+
+    for n in g.node:
+        if not any(i in per_point for i in n.input):
+            nodes.append(n)
+            continue
+        attrs = {a.name: helper.get_attribute_value(a) for a in n.attribute}
+        node = onnx.NodeProto()
+        node.CopyFrom(n)
+        for k, i in enumerate(node.input):
+            if i == src:
+                node.input[k] = chunked
+            elif i and i not in per_point and i not in consts:
+                node.input[k] = over_chunks(i)
+        name = n.name or n.output[0]
+        if n.op_type == "ReduceMax" and list(attrs.get("axes", [])) == [2] and len(shapes.get(n.input[0], [])) == 3:
+            c, _ = channels(n.input[0])
+            out = n.output[0]
+            node.output[0] = f"{out}/chunk_max"
+            nodes.append(node)
+            tail = [1] if int(attrs.get("keepdims", 1)) else []
+            nodes.append(helper.make_node("Reshape", [node.output[0], shape_const(f"{out}/s", [-1, S, c] + tail)],
+                                          [f"{out}/chunks"]))
+            nodes.append(helper.make_node("ReduceMax", [f"{out}/chunks"], [out], axes=[1], keepdims=0))
+            continue
+        if n.op_type == "Transpose":
+            if list(attrs.get("perm", [])) != [0, 2, 1]:
+                raise ValueError(f"Transpose {name!r}: perm {attrs.get('perm')} moves the batch axis")
+        elif n.op_type not in _PER_POINT_OPS:
+            raise ValueError(f"node {name!r} ({n.op_type}) takes the points but is neither a per-point layer nor a "
+                             "max over the points")
+        elif n.op_type == "Conv" and (list(attrs.get("kernel_shape", [1])) != [1] or attrs.get("group", 1) != 1):
+            raise ValueError(f"Conv {name!r}: not a 1 x 1 ungrouped convolution, it mixes points")
+        nodes.append(node)
+        per_point.update(node.output)
+    if any(o.name in per_point for o in g.output):
+        raise ValueError("an output is per point; only maxima over the points may reach the outputs")
+    del g.node[:]
+    g.node.extend(nodes)
+    d = g.input[0].type.tensor_type.shape.dim[1]
+    d.ClearField("dim_value")
+    d.dim_param = "points"
+    onnx.checker.check_model(m)
+    return m
+
+
 def main(argv=None) -> int:
     import onnx
 
-    args = sys.argv[1:] if argv is None else argv
+    args = list(sys.argv[1:] if argv is None else argv)
+    chunks = None
+    if "--chunks" in args:
+        k = args.index("--chunks")
+        chunks = int(args[k + 1])
+        del args[k:k + 2]
     if len(args) != 2:
         print(__doc__.split("\n\n")[-2].strip(), file=sys.stderr)
         return 2
-    onnx.save(fold_global_features(onnx.load(args[0])), args[1])
+    model = onnx.load(args[0])
+    try:
+        model = fold_global_features(model)
+    except ValueError:
+        if chunks is None:
+            raise
+        print("nothing to fold (already folded?)", file=sys.stderr)
+    if chunks is not None:
+        model = chunk_point_axis(model, chunks)
+    onnx.save(model, args[1])
     print(f"wrote {args[1]}", file=sys.stderr)
     return 0
 

@@ -204,9 +204,10 @@ def train_and_export(args, d, t0, argv):
                       dynamic_axes={"points": {0: "batch"}, "joints": {0: "batch"}, "body_pose_6d": {0: "batch"},
                                     "body_pose_sigma": {0: "batch"}}, opset_version=17, dynamo=False)
     import onnx
-    from fold_pointnet_onnx import fold_global_features
+    from fold_pointnet_onnx import chunk_point_axis, fold_global_features
 
-    onnx.save(fold_global_features(onnx.load(str(out))), str(out))  # the same network, cheaper to run
+    # the same network, cheaper to run: the global feature folded, the points in 2 chunks (a dynamic point axis)
+    onnx.save(chunk_point_axis(fold_global_features(onnx.load(str(out))), 2), str(out))
     meta = {k: v for k, v in base_meta.items() if k not in ("training", "test_figures", "contract", "network",
                                                             "parameters")}
     meta.update({
@@ -236,9 +237,10 @@ def train_and_export(args, d, t0, argv):
                      "command": "python training/train_lidar_body_pose.py " + " ".join(
                          argv if argv is not None else sys.argv[1:])},
         "body_pose_test_figures": figs,
-        "onnx_graph": ("the exported graph with its broadcast global feature folded out of the per-point "
-                       "convolution (training/fold_pointnet_onnx.py): the same network, some 20-30 % less "
-                       "onnxruntime time, the answers within float32 rounding (about 1e-6 m) of the unfolded export"),
+        "onnx_graph": ("the exported graph with its broadcast global feature folded out of the per-point convolution and its "
+                       "point axis in 2 chunks (training/fold_pointnet_onnx.py): the same network, the answers within float32 "
+                       "rounding (about 1e-6 m) of the unfolded export; any even number of points up to 96 runs (set_input)"),
+        "set_input": {"multiple_of": 2},
     })
     meta["training"]["total_s"] = round(time.time() - t0 + float(d.get("data_s", 0.0)), 1)
     out.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")

@@ -15,6 +15,7 @@ from freecap_core.lidar_pose import (
     body_pose_to_world,
     front_back_flip,
     front_back_flip_body_pose,
+    point_count_groups,
     rot6d_to_rotvec,
     turn_persons_round,
 )
@@ -419,6 +420,10 @@ def _contract_model(path, *, in_shape=("B", 16, 3), outputs=(("joints", ("B", 24
     ("sigma alone", dict(outputs=(("joints", ("B", 24, 3)), ("body_pose_sigma", ("B", 24)))), "without a body pose"),
     ("sidecar names a missing output", dict(sidecar={"body_pose_output": "theta"}), "'theta'"),
     ("sidecar disagrees on points", dict(sidecar={"num_points": 32}), "num_points 32"),
+    ("set input on a fixed point axis", dict(sidecar={"set_input": {"multiple_of": 2}}), "fixed at 16"),
+    ("set input not dividing num_points", dict(in_shape=("B", "N", 3), sidecar={"num_points": 16,
+                                                                              "set_input": {"multiple_of": 5}}),
+     "dividing num_points 16"),
 ])
 def test_a_wrong_model_file_gives_a_clear_model_error(tmp_path, kind, kwargs, message):
     path = _contract_model(tmp_path / "m.onnx", **kwargs)
@@ -438,6 +443,35 @@ def test_the_contract_reads_body_pose_outputs(tmp_path):
     # the committed default keeps the contract
     default = LidarPoseEstimator()
     assert default.contract.joints_output == "joints" and default.num_points == 96
+
+
+def test_people_of_few_points_run_on_their_distinct_points_with_the_same_answers():
+    # the committed model is a set model (per-point layers, maxima over the points): a person with fewer points
+    # than its 96 runs on those alone, in groups of sizes 32 / 64 / 96 -- and gets the bits it gets on all 96
+    est = LidarPoseEstimator()
+    assert est.set_input_multiple == 2
+    rng = np.random.default_rng(3)
+    sizes = [9, 20, 31, 33, 60, 64, 65, 95, 96, 150, 12, 25, 18, 14]  # every size group, and its edges
+    people = [rng.uniform(-1, 1, (n, 3)) * [0.25, 0.25, 0.85] + [5.0 + i, 2.0, -0.9] for i, n in enumerate(sizes)]
+    pts, _, _ = normalise_points(people, est.num_points)
+    distinct = np.array(sizes)
+    assert len(point_count_groups(np.r_[distinct, distinct], est.num_points)) > 1  # it does split this batch
+    fast = est.predict_with_sigma(pts, distinct=distinct)
+    full = est.predict_with_sigma(pts)
+    for a, b in zip(fast, full):
+        np.testing.assert_array_equal(a, b)
+    one_by_one = [est.predict_with_sigma(pts[i:i + 1], distinct=distinct[i:i + 1])[0][0] for i in range(len(sizes))]
+    np.testing.assert_array_equal(np.array(one_by_one), full[0])  # each person's answer is its own alone
+    with pytest.raises(ShapeError):
+        est.predict(pts, distinct=distinct[:3])
+
+
+def test_point_count_groups_split_only_where_the_saved_points_pay_for_the_call():
+    assert point_count_groups(np.array([96, 96, 10]), 96, call_cost=64) == [(96, None)]  # 64 < 64 + 64 saved
+    groups = point_count_groups(np.array([10, 96, 10, 10, 70]), 96, call_cost=64)
+    assert [(n, r.tolist()) for n, r in groups] == [(96, [1, 4]), (32, [0, 2, 3])]
+    assert point_count_groups(np.array([10, 20]), 96, call_cost=64) == [(32, None)]  # one call, fewer points
+    assert point_count_groups(np.array([0, 500]), 96)[0][0] == 96  # no points / more than the model's: all 96
 
 
 def _twist_deg(theta, joint, child):
