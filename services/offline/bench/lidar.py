@@ -46,8 +46,9 @@ rows compare against the ground truth:
   ``seg_persons_per_s`` segmentation and tracking (:meth:`LidarPeople.process
   <freecap_core.lidar_people.LidarPeople.process>`: ground, background, clusters, shape filter,
   tracks, the normalised point sets), ``persons_per_s`` the pose model on each sweep's batch
-  (one onnxruntime call per sweep, with the model's test-time mirror averaging when its sidecar
-  asks for it; ``--mirror on|off`` overrides that), ``facing_persons_per_s`` the per-track
+  (one to three onnxruntime calls per sweep, people grouped by their distinct points where the model
+  allows, :func:`freecap_core.lidar_pose.point_count_groups`; with the model's test-time mirror averaging when its
+  sidecar asks for it; ``--mirror on|off`` overrides that), ``facing_persons_per_s`` the per-track
   facing, ``stage_persons_per_s`` the whole stage (the three; not the benchmark's solver); ``sweeps_per_s`` sweeps per CPU-second of the
   stage. Each row's figures also go to stderr. ``--timing-rounds K`` (default 1) runs the stage K times over the
   same sweeps, each time from a fresh stage, and keeps each part's fastest round (its total over the scene):
