@@ -22,10 +22,23 @@ was published. Missing numbers are fetched from the producer's ring at the produ
 at most :data:`FETCH_MAX` a heartbeat, oldest first (a number is fetched from the heartbeat after the one, or
 the gap, that revealed it: a result still in flight is not fetched); at a heartbeat after :data:`FETCH_TRIES`
 fetches without it, or once the ring no longer holds it (``kept_from``), it is counted ``lost``. A fetched
-result is ``recovered``; one that arrives twice (live and fetched) is a counted ``duplicate`` and kept once. Everything counts heartbeats and numbers, never wall time. A consumer's first
-contact with a producer (a result or a heartbeat) is its baseline: what came before is not claimed, unless
-the consumer resumes from the marks it kept (:meth:`OutboxTracker.marks`, :meth:`OutboxTracker.resume`: the
-gateway keeps them beside its results recording, so a restarted gateway fetches what it missed while down).
+result is ``recovered``; one that arrives twice (live and fetched) is a counted ``duplicate`` and kept once.
+Everything counts heartbeats and numbers, never wall time. A consumer's first contact with a producer (a result
+or a heartbeat) is its baseline: what came before is not claimed, unless the consumer resumes from the marks it
+kept (:meth:`OutboxTracker.marks`, :meth:`OutboxTracker.resume`: the gateway keeps them beside its results
+recording, so a restarted gateway fetches what it missed while down).
+
+**A producer that ends.** A producer's heartbeats stop with it, and a restarted one is a new producer (a new
+instance id): without more, the numbers missing when it stopped would stay missing for ever. When its liveliness
+token ends (:meth:`OutboxTracker.token_ended`; the gateway watches ``alive/service/*/<instance>``) they are
+counted ``lost_ended`` (apart from ``lost``: given up after fetches) and no longer missing; numbers its late
+results or heartbeats reveal after that go the same way. Its token can also end for a while only (a link cut, a
+router restarting between it and the consumer): when the token returns (:meth:`OutboxTracker.token_back`) those
+numbers are missing again, ``lost_ended`` less by as many, and fetched at its next heartbeats as before. A result
+counted ``lost_ended`` that arrives after all is taken and uncounted.
+
+**Bounded.** At most :data:`MAX_PRODUCERS` producers are tracked; beyond, the least recently used (a result or a
+heartbeat of it, its token ending or returning) is forgotten and its missing numbers counted ``lost``.
 """
 
 from __future__ import annotations
@@ -41,7 +54,7 @@ RESULTS_KEPT = 1024
 FETCH_TRIES = 3
 #: Numbers fetched in one query at most (the gateway's results lane holds 256).
 FETCH_MAX = 128
-#: Producers a consumer tracks at most (the oldest forgotten beyond; its missing numbers counted lost).
+#: Producers a consumer tracks at most (the least recently used forgotten beyond; its missing numbers counted lost).
 MAX_PRODUCERS = 64
 #: Numbers received remembered per producer (to recognise duplicates).
 SEEN_KEPT = 4096
@@ -128,7 +141,7 @@ class ResultsOutbox:
 
 
 class _Producer:
-    __slots__ = ("high", "seen", "order", "missing", "given_up")
+    __slots__ = ("high", "seen", "order", "missing", "given_up", "ended", "parked")
 
     def __init__(self):
         self.high = 0  # the highest number claimed (received, or announced by a heartbeat)
@@ -136,12 +149,16 @@ class _Producer:
         self.order: collections.deque = collections.deque()  # the numbers of `seen`, oldest first
         self.missing: dict[int, int] = {}  # number -> fetches of it so far (-1: found since the last heartbeat)
         self.given_up: collections.OrderedDict[int, None] = collections.OrderedDict()  # counted lost lately
+        self.ended = False  # its liveliness token ended (and has not returned)
+        #: numbers missing since its token ended, counted ``lost_ended`` (missing again if the token returns)
+        self.parked: collections.OrderedDict[int, None] = collections.OrderedDict()
 
 
 class OutboxTracker:
     """The consumer's bookkeeping of numbered results (see the module docstring). Not thread-safe: one worker.
 
-    Counters: ``recovered`` (fetched results that were missing), ``lost`` (given up), ``duplicates``.
+    Counters: ``recovered`` (fetched results that were missing), ``lost`` (given up, or forgotten with their
+    producer), ``lost_ended`` (missing when their producer's token ended), ``duplicates``.
     """
 
     def __init__(self, *, fetch_tries: int = FETCH_TRIES, max_producers: int = MAX_PRODUCERS):
@@ -149,17 +166,54 @@ class OutboxTracker:
         self.producers: collections.OrderedDict[str, _Producer] = collections.OrderedDict()
         self.recovered = 0
         self.lost = 0
+        self.lost_ended = 0
         self.duplicates = 0
 
     def _get(self, producer: str, *, base: int) -> _Producer:
+        """The producer's record, the most recently used from now (a new one claims from ``base + 1``); beyond
+        ``max_producers`` the least recently used is forgotten, its missing numbers counted lost."""
         p = self.producers.get(producer)
-        if p is None:
-            p = self.producers[producer] = _Producer()
-            p.high = base
-            while len(self.producers) > self.max_producers:
-                _, old = self.producers.popitem(last=False)
-                self.lost += len(old.missing)
+        if p is not None:
+            self.producers.move_to_end(producer)
+            return p
+        p = self.producers[producer] = _Producer()
+        p.high = base
+        while len(self.producers) > self.max_producers:
+            _, old = self.producers.popitem(last=False)
+            self.lost += len(old.missing)
         return p
+
+    def token_ended(self, producer: str) -> None:
+        """``producer``'s liveliness token ended: its missing numbers are counted ``lost_ended`` and no longer
+        missing (module docstring, "A producer that ends"). A producer never seen is ignored."""
+        p = self.producers.get(producer)
+        if p is None or p.ended:
+            return
+        self.producers.move_to_end(producer)
+        p.ended = True
+        for k in sorted(p.missing):
+            self._park(p, k)
+        p.missing.clear()
+
+    def token_back(self, producer: str) -> None:
+        """``producer``'s token returned (it was cut off for a while, not stopped): what was counted
+        ``lost_ended`` is missing again, fetched from its next heartbeats. No-op unless its token had ended."""
+        p = self.producers.get(producer)
+        if p is None or not p.ended:
+            return
+        self.producers.move_to_end(producer)
+        p.ended = False
+        for k in p.parked:
+            p.missing[k] = -1  # due from its next heartbeat but one, as a newly noted gap
+        self.lost_ended -= len(p.parked)
+        p.parked.clear()
+
+    def _park(self, p: _Producer, k: int) -> None:
+        """Number ``k`` of an ended producer: counted ``lost_ended``, remembered (at most :data:`SEEN_KEPT`)."""
+        p.parked[k] = None
+        self.lost_ended += 1
+        while len(p.parked) > SEEN_KEPT:
+            p.parked.popitem(last=False)
 
     def see(self, producer: str, n: int, *, fetched: bool = False, held: bool = False) -> str:
         """Result ``n`` of ``producer`` arrived, live or ``fetched`` from its outbox: ``"new"`` (take it: live),
@@ -186,6 +240,8 @@ class OutboxTracker:
         if n > p.high:
             self._note(p, n - 1)  # a gap: the live stream of one producer comes in order
             p.high = n
+        elif p.parked.pop(n, "no") is None:
+            self.lost_ended -= 1  # counted lost with its ended producer, then came after all
         elif p.missing.pop(n, None) is None and p.given_up.pop(n, "no") is None:
             self.lost -= 1  # counted lost, then came after all (a slow fetch)
 
@@ -206,12 +262,15 @@ class OutboxTracker:
             p.high = last
 
     def _note(self, p: _Producer, upto: int) -> None:
-        """Note ``p.high + 1`` .. ``upto`` missing; beyond :data:`SEEN_KEPT` missing numbers the oldest are lost
-        at once (a gap longer than anyone keeps)."""
+        """Note ``p.high + 1`` .. ``upto`` missing (an ended producer's: counted ``lost_ended`` at once); beyond
+        :data:`SEEN_KEPT` missing numbers the oldest are lost at once (a gap longer than anyone keeps)."""
         first = max(p.high + 1, upto - SEEN_KEPT + 1)
         self.lost += first - (p.high + 1)
         for k in range(first, upto + 1):
-            p.missing[k] = -1
+            if p.ended:
+                self._park(p, k)
+            else:
+                p.missing[k] = -1
         over = len(p.missing) - SEEN_KEPT
         if over > 0:
             for k in sorted(p.missing)[:over]:
@@ -237,8 +296,9 @@ class OutboxTracker:
 
     def marks(self) -> dict[str, int]:
         """``{producer: n}`` with every number up to ``n`` received or given up (the highest claimed, less what is
-        still missing): what a consumer that restarts resumes from (:meth:`resume`)."""
-        return {name: (min(p.missing) - 1 if p.missing else p.high) for name, p in self.producers.items()}
+        still missing or missing since its token ended): what a consumer that restarts resumes from (:meth:`resume`)."""
+        return {name: min(min(p.missing, default=p.high + 1), min(p.parked, default=p.high + 1)) - 1
+                for name, p in self.producers.items()}
 
     def resume(self, producer: str, high: int) -> None:
         """Take ``producer`` up again from ``high`` (a restarted consumer's :meth:`marks`): what the producer
@@ -251,4 +311,4 @@ class OutboxTracker:
 
     def summary(self) -> dict:
         return {"producers": len(self.producers), "recovered": self.recovered, "lost": self.lost,
-                "duplicates": self.duplicates, "missing": self.missing()}
+                "lost_ended": self.lost_ended, "duplicates": self.duplicates, "missing": self.missing()}

@@ -333,6 +333,8 @@ class GatewayState:
                         (insts.add if sample.kind == zenoh.SampleKind.PUT else insts.discard)(p[2])
                         if sample.kind == zenoh.SampleKind.PUT:
                             self._left.pop(p[1], None)
+                        if p[0] == "service":  # a results producer is a service instance (services.bus.outbox)
+                            (self.outbox.token_back if p[2] in insts else self.outbox.token_ended)(p[2])
                         if not insts:  # its last token ended: nothing of it stays (camera table, rates, counters)
                             del self.alive[(p[0], p[1])]
                             if p[0] == "camera":

@@ -45,7 +45,8 @@ def test_a_gap_is_fetched_at_the_next_heartbeat_and_counted_recovered():
     assert tr.due("p") == [(3, 4)]
     assert tr.see("p", 4, fetched=True) == "recovered" and tr.see("p", 4) == "duplicate"
     assert tr.see("p", 3, fetched=True) == "recovered"
-    assert tr.summary() == {"producers": 1, "recovered": 2, "lost": 0, "duplicates": 1, "missing": 0}
+    assert tr.summary() == {"producers": 1, "recovered": 2, "lost": 0, "lost_ended": 0, "duplicates": 1,
+                            "missing": 0}
 
 
 def test_a_missing_tail_waits_one_heartbeat_more_then_is_fetched_then_given_up():
@@ -83,7 +84,8 @@ def test_a_gap_longer_than_anyone_keeps_is_bounded_and_counted():
     for name in ("a", "b", "c"):
         tr2.see(name, 1)
         tr2.see(name, 4)
-    assert tr2.summary() == {"producers": 2, "recovered": 0, "lost": 2, "duplicates": 0, "missing": 4}
+    assert tr2.summary() == {"producers": 2, "recovered": 0, "lost": 2, "lost_ended": 0, "duplicates": 0,
+                             "missing": 4}
 
 
 def test_a_long_gap_is_fetched_in_parts_oldest_first():
@@ -166,3 +168,47 @@ def test_marks_resume_a_restarted_consumer_without_forgetting_what_was_missing()
     again.heartbeat("p", 7, 1)  # published 3..7 meanwhile
     again.heartbeat("p", 7, 1)
     assert again.due("p") == [(3, 7)]
+
+
+def test_a_producer_whose_token_ends_has_its_missing_numbers_counted_lost_ended_and_cleared():
+    tr = OutboxTracker()
+    for n in (1, 2, 5):
+        tr.see("old", n)  # 3 and 4 missing, then the producer stops before any heartbeat fetched them
+    assert tr.missing() == 2
+    tr.token_ended("old")
+    assert tr.summary()["missing"] == 0 and tr.summary()["lost_ended"] == 2 and tr.summary()["lost"] == 0
+    tr.see("old", 7)  # one in flight when it stopped: taken, and the number it skipped is lost with it
+    assert tr.missing() == 0 and tr.lost_ended == 3
+    tr.see("old", 4)  # late after all: taken and uncounted
+    assert tr.lost_ended == 2
+    tr.see("new", 1)  # the restarted producer: a new instance id, its own numbering
+    tr.heartbeat("new", 1, 1)
+    assert tr.summary() == {"producers": 2, "recovered": 0, "lost": 0, "lost_ended": 2, "duplicates": 0,
+                            "missing": 0}
+    tr.token_ended("never-seen")  # ignored
+    assert tr.summary()["producers"] == 2
+
+
+def test_a_token_that_returns_makes_its_numbers_missing_again_and_they_are_fetched():
+    tr = OutboxTracker()
+    for n in (1, 4):
+        tr.see("p", n)
+    tr.token_ended("p")  # a link cut: the token ends for a while
+    tr.heartbeat("p", 6, 1)  # a heartbeat that was in flight: 5, 6 announced while it is away
+    assert tr.missing() == 0 and tr.lost_ended == 4 and tr.marks() == {"p": 1}
+    tr.token_back("p")
+    assert tr.lost_ended == 0 and tr.missing() == 4
+    tr.heartbeat("p", 6, 1)
+    assert tr.due("p") == [(2, 3), (5, 6)]
+
+
+def test_a_full_table_forgets_the_least_recently_used_producer():
+    tr = OutboxTracker(max_producers=2)
+    tr.see("a", 1)
+    tr.see("a", 3)  # 2 missing
+    tr.see("b", 1)
+    tr.heartbeat("a", 3, 1)  # a is used again: b is now the least recently used
+    tr.see("c", 1)
+    assert list(tr.producers) == ["a", "c"] and tr.missing() == 1 and tr.lost == 0
+    tr.see("d", 1)  # now a is the least recently used: forgotten, its missing number lost
+    assert list(tr.producers) == ["c", "d"] and tr.missing() == 0 and tr.lost == 1

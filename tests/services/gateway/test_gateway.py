@@ -18,7 +18,7 @@ import livekit as lk  # noqa: E402
 from freecap_core.frames import CameraEstimate, PersonResult, PoseResults  # noqa: E402
 from services.bus import keys, schema  # noqa: E402
 from services.bus.outbox import ResultsOutbox, mark  # noqa: E402
-from services.bus.session import BusConfig  # noqa: E402
+from services.bus.session import BusConfig, declare_alive  # noqa: E402
 from services.gateway.app import GatewayConfig, create_app  # noqa: E402
 
 
@@ -255,6 +255,51 @@ def test_accepted_results_the_gateway_missed_are_fetched_from_their_producer(tmp
         recorded = sorted(f.seq for f in Recording(tmp_path / "results").iter_frames("results.smpl"))
         assert recorded == [k for k in range(1, 19) if k not in (10, 11, 12)]
     finally:
+        queryable.undeclare()
+        s.close()
+
+
+def test_a_producer_whose_token_ends_leaves_nothing_missing_and_one_whose_token_returns_is_fetched_again():
+    """The gateway clears what a results producer left missing when its liveliness token ends (stopped, or
+    restarted under a new instance id: its heartbeats never come again), counted lost_ended; a token that comes
+    back (a link cut) makes those numbers missing again, fetched at its heartbeats (services.bus.outbox)."""
+    rng = np.random.default_rng(14)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    producer = "4444-abcdef"
+    ob = ResultsOutbox(producer)
+    queryable = ob.serve(s, "default")
+    pub = s.declare_publisher(keys.smpl_results("default"))
+    token = declare_alive(s, "default", "service", "merger", producer)
+
+    def accept(seq: int, put: bool = True) -> None:
+        payload = schema.encode(_results(rng, 0.1 * seq, seq, [1]))
+        att = ob.add(payload)
+        if put:
+            pub.put(payload, attachment=att)
+
+    def recovery(client, beat: bool = False):
+        if beat:
+            s.put(keys.status("default", "merger", producer),
+                  msgpack.packb({"service": "merger", "results_outbox": ob.heartbeat()}))
+        return client.get("/status").json()["gateway"]["results_recovery"]
+
+    try:
+        with TestClient(create_app(GatewayConfig(bus=BusConfig(hub=hub))), base_url="http://127.0.0.1") as client:
+            lk.wait_for(lambda: pub.matching_status.matching, 10, what="the gateway's subscriber")
+            for seq in range(1, 6):
+                accept(seq, put=seq not in (3, 4))  # 3 and 4 never reach the gateway
+            lk.wait_for(lambda: recovery(client)["missing"] == 2, 10, every=0.2, what="the gap noted")
+            token.undeclare()  # the producer stops before any heartbeat of it fetched them
+            got = lk.wait_for(lambda: (r := recovery(client))["missing"] == 0 and r, 10, every=0.2,
+                              what="the ended producer's gap cleared")
+            assert got["lost_ended"] == 2 and got["lost"] == 0 and got["recovered"] == 0
+            token = declare_alive(s, "default", "service", "merger", producer)  # it was cut off, not stopped
+            got = lk.wait_for(lambda: (r := recovery(client, beat=True))["recovered"] == 2 and r, 10, every=0.2,
+                              what="the gap fetched once the token returned")
+            assert got["lost_ended"] == 0 and got["missing"] == 0 and got["lost"] == 0
+    finally:
+        token.undeclare()
         queryable.undeclare()
         s.close()
 
