@@ -314,11 +314,23 @@ class FuserService(Service):
         keep = sorted(by_cam, key=lambda c: (err(c), c))[: self.shedder.camera_cap(len(by_cam))]
         return [v for v in views if v.estimate.camera_id in keep]
 
+    def _mark_release(self, fr: LidarPersons) -> None:
+        """The hop marks of a LiDAR frame's release: ``release``, and per live camera what the frame waited for it
+        as (``wait_settled``: its lag plus ``wait_s``, ``wait_settling``: its lag only, ``wait_unusable``: not at
+        all) and whether it had passed the frame (``_passed``) or not (``_open``) (``freecap bench live --hops``)."""
+        now = time.time()
+        self.hops.mark("release", fr.sensor_id, fr.seq, fr.t, now)
+        settled, settling = self.live_cameras(now)
+        for cam in sorted(self.alive_cameras()):
+            kind = "settled" if cam in settled else "settling" if cam in settling else "unusable"
+            state = "passed" if self.views.has_passed(cam, fr.t) else "open"
+            self.hops.mark(f"wait_{kind}_{state}", cam, fr.seq, fr.t, now)
+
     def _fuse(self, fr: LidarPersons, keep: bool = True) -> None:
         """Fuse one LiDAR frame (``keep`` False: shed by the thinner, answered with no person)."""
         t0 = time.perf_counter()
         if self.hops is not None:
-            self.hops.mark("release", fr.sensor_id, fr.seq, fr.t)
+            self._mark_release(fr)
         views = []
         if not keep or not len(fr.track_ids):
             fused = empty_fused(fr.t, fr.seq)

@@ -32,7 +32,11 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
   camera frame each LiDAR frame waited for last (``phase``: its capture after the LiDAR capture, the
   structural wait for a frame past the LiDAR time; ``ingest``, ``to_matcher``, ``matcher_queue``,
   ``match``, ``to_fuser``, ``fuser_queue``); ``released``: how many frames the cameras released, how
-  many the wait's timeout, how many had no camera to wait for.
+  many the wait's timeout, how many had no camera to wait for; ``held``: the frames held for cameras at
+  least :data:`HELD_MS` (``camera_wait``), counted by what they were still waiting for when they went (the
+  fuser's ``wait_*`` marks: ``settled`` cameras, waited for their lag and the matching allowance,
+  ``settling`` ones, waited for their lag alone, joined by ``+``; ``none``: every camera had passed them),
+  each ``[frames, median camera_wait ms]``.
 - ``j_err_ps_mm``: of the live results (``services.offline.evaluation.evaluate`` on the recording), and
   ``offline_j_err_ps_mm`` of ``freecap_core.pipeline.run_offline`` on the same frames (``--offline``), causal
   like the live fuser (no fixed-lag smoother: ``smoother_lag_frames=0``).
@@ -366,6 +370,10 @@ CAMERA_HOPS = (("ingest", ("camera-ingest", "publish")), ("to_matcher", ("matche
                ("to_fuser", ("fuser", "estimate_recv")), ("fuser_queue", ("fuser", "estimate_start")))
 
 
+#: A frame held this long for the cameras (ms, ``camera_wait``) is counted in ``hops.held``.
+HELD_MS = 10.0
+
+
 def hop_breakdown(marks: dict, result_walls: dict[float, float], *, epoch: float, t0: float,
                   wait_s: float) -> dict | None:
     """Per-hop latency of the LiDAR frames that got a result, from the services' marks (see the module
@@ -445,10 +453,29 @@ def hop_breakdown(marks: dict, result_walls: dict[float, float], *, epoch: float
         return out
 
     names = [n for n, _ in LIDAR_HOPS] + ["to_gateway", "total"]
-    out = {"frames": len(rows), "released": released, "lidar": table(rows, names) if rows else {}}
+    out = {"frames": len(rows), "released": released, "lidar": table(rows, names) if rows else {},
+           "held": _held(marks.get("fuser", ()), lidar["fuser_queue"], lidar["camera_wait"])}
     if cam_rows:
         out["camera"] = table(cam_rows, ["phase"] + [n for n, _ in CAMERA_HOPS])
     return out
+
+
+def _held(fuser_marks, starts: dict, releases: dict) -> dict:
+    """``hops.held`` (module docstring): ``{what was still open: [frames, median camera_wait ms]}``."""
+    import numpy as np
+
+    open_at: dict = {}
+    for ev, _src, _seq, t, _w in fuser_marks:
+        if ev.startswith("wait_") and ev.endswith("_open"):
+            open_at.setdefault(round(t, 6), set()).add(ev[len("wait_"):-len("_open")])
+    held: dict[str, list[float]] = {}
+    for t, rel in releases.items():
+        start = starts.get(t)
+        if start is None or 1e3 * (rel - start) < HELD_MS:
+            continue
+        kinds = sorted(open_at.get(t, set()) - {"unusable"})
+        held.setdefault("+".join(kinds) or "none", []).append(1e3 * (rel - start))
+    return {k: [len(v), _r(float(np.median(v)))] for k, v in sorted(held.items())}
 
 
 def _first(it):
@@ -550,5 +577,6 @@ def main(args) -> int:
                 print(f"{r['lidar_hz']:g} Hz, hops of the LiDAR frame, ms [p50, p99]: "
                       + ", ".join(f"{k} {v}" for k, v in hp["lidar"].items()))
                 print(f"{r['lidar_hz']:g} Hz, hops of the camera frame waited for last: "
-                      + ", ".join(f"{k} {v}" for k, v in hp.get("camera", {}).items()) + f"; released by {hp['released']}")
+                      + ", ".join(f"{k} {v}" for k, v in hp.get("camera", {}).items()) + f"; released by {hp['released']}"
+                      + f"; held for cameras by {hp.get('held')}")
     return 0

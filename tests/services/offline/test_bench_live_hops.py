@@ -20,7 +20,9 @@ def _marks(epoch: float):
                   ("estimate_recv", "cam0", 7, 1.017, c + 0.026), ("estimate_start", "cam0", 7, 1.017, c + 0.028),
                   ("release", "lidar0", 10, 1.0, c + 0.030), ("publish", "lidar0", 10, 1.0, c + 0.050),
                   ("recv", "lidar0", 20, 2.0, c + 1.002), ("start", "lidar0", 20, 2.0, c + 1.003),
-                  ("release", "lidar0", 20, 2.0, c + 1.070), ("publish", "lidar0", 20, 2.0, c + 1.090)],
+                  ("release", "lidar0", 20, 2.0, c + 1.070), ("wait_settled_passed", "cam0", 20, 2.0, c + 1.070),
+                  ("wait_settling_open", "cam1", 20, 2.0, c + 1.070), ("wait_unusable_open", "cam2", 20, 2.0, c + 1.07),
+                  ("publish", "lidar0", 20, 2.0, c + 1.090)],
         "solver": [("recv", "fused", 10, 1.0, c + 0.051), ("start", "fused", 10, 1.0, c + 0.052),
                    ("publish", "fused", 10, 1.0, c + 0.062), ("recv", "fused", 20, 2.0, c + 1.091),
                    ("start", "fused", 20, 2.0, c + 1.092), ("publish", "fused", 20, 2.0, c + 1.102)],
@@ -40,6 +42,8 @@ def test_hops_of_known_marks_add_up_to_the_latency():
     assert lid["to_gateway"][0] == pytest.approx(2.0, abs=0.05)
     assert lid["total"][0] == pytest.approx((64 + 104) / 2, abs=0.05)
     assert "merge" not in lid  # no shards, no merger
+    # held for cameras 10 ms or more: the first by cam0 until it passed (none open), the second by settling cam1
+    assert out["held"] == {"none": [1, 27.0], "settling": [1, 67.0]}
     # the camera frame the first LiDAR frame waited for: 17 ms after it, then its own hops
     cam = out["camera"]
     expect = {"phase": 17, "ingest": 1, "to_matcher": 1, "matcher_queue": 1, "match": 5, "to_fuser": 1, "fuser_queue": 2}
