@@ -10,10 +10,12 @@ the live fuser service; it knows no transport and no clock of its own.
   with ``t_lidar <= t`` and the first with ``t_lidar > t`` (in arrival order), each only when
   ``|t_lidar - t| <= max_dt_s``: the two views that bracket ``t``, so the fuser can interpolate.
 - **Passed.** A camera has passed ``t`` once its newest view has ``t_lidar >= t - tolerance_s``.
-- **Max wait.** A queued LiDAR frame is released once every camera it waits for has passed it, or
-  once ``now > since + max_wait_s``; ``since`` and ``now`` are on the caller's clock (offline: the
-  stream's LiDAR time, ``since`` = the frame's own time; live: wall time of arrival). Frames are
-  released in queue order. A caller that is behind (camera views received but not yet added) says when
+- **Max wait.** A queued LiDAR frame is released once every camera it waits for has passed it or is
+  past its own wait, ``now > since + wait(c)`` (``max_wait_s``, or more for a late camera: "Source lag"
+  below); ``since`` and ``now`` are on the caller's clock (offline: the stream's LiDAR time, ``since`` = the
+  frame's own time; live: wall time of arrival). Each camera is waited for its own allowance only: a camera
+  that is allowed a short wait (its lag alone) never holds a frame for the longer allowance of another.
+  Frames are released in queue order. A caller that is behind (camera views received but not yet added) says when
   the oldest of those arrived (``queued_since``): a frame's wait is then over only once that is past its
   deadline too, so the views that came within the wait are fused however late the caller adds them.
 - **Source lag.** A camera whose frames reach the caller later than the LiDAR frames of the same instant
@@ -180,21 +182,29 @@ class ViewSelector:
         """LiDAR frames waiting."""
         return len(self._pending)
 
-    def _wait_s(self, cameras: Collection[str] | None, lag_only: Collection[str]) -> float | None:
-        """How long after its arrival a LiDAR frame waits for these cameras, s (None: for none)."""
+    def _waits(self, cameras: Collection[str] | None, lag_only: Collection[str]) -> dict[str, float]:
+        """camera -> how long after its arrival a LiDAR frame waits for it, s: ``cameras`` (default: all with
+        views) their lag plus ``max_wait_s``, ``lag_only`` their lag alone (not at all while it is 0)."""
         cams = self._views if cameras is None else cameras
-        waits = [self.lag(c) + self.max_wait_s for c in cams]
-        waits += [lag for lag in (self.lag(c) for c in lag_only if c not in cams) if lag > 0]
-        return max(waits) if waits else None
+        waits = {c: self.lag(c) + self.max_wait_s for c in cams}
+        for c in lag_only:
+            if c not in waits and self.lag(c) > 0:
+                waits[c] = self.lag(c)
+        return waits
 
     def deadline(self, cameras: Collection[str] | None = None, lag_only: Collection[str] = ()) -> float | None:
         """When the oldest waiting LiDAR frame's wait for ``cameras`` and ``lag_only`` (as in :meth:`pop_ready`)
-        is over (the caller's clock), or None when none waits: a caller that polls can wake then instead of at
-        its next poll. Without lags: ``since + max_wait_s``."""
+        ends by time alone (the caller's clock): the latest end of the waits of the cameras that have not passed
+        it (a camera passing it ends the wait earlier, and the caller hands its view in then); None when no frame
+        waits. A caller that polls can wake then instead of at its next poll. Without lags: ``since +
+        max_wait_s``."""
         if not self._pending:
             return None
-        wait = self._wait_s(cameras, lag_only)
-        return self._pending[0][2] + (self.max_wait_s if wait is None else wait)
+        _, t, since = self._pending[0]
+        waits = self._waits(cameras, lag_only)
+        if not waits:
+            return since + self.max_wait_s
+        return since + max((w for c, w in waits.items() if not self.has_passed(c, t)), default=0.0)
 
     def pop_oldest(self):
         """Release the oldest waiting LiDAR frame now (a caller bounding its queue)."""
@@ -202,20 +212,18 @@ class ViewSelector:
 
     def pop_ready(self, now: float, *, cameras: Collection[str] | None = None, lag_only: Collection[str] = (),
                   final: bool = False, queued_since: float | None = None) -> Iterator:
-        """Release, in queue order, the waiting LiDAR frames that every camera waited for has passed or whose
-        wait is over at ``now``; ``final`` releases them all. ``cameras`` (default: all with views) are waited
+        """Release, in queue order, the waiting LiDAR frames that every camera waited for has passed or waited
+        for as long as it is allowed at ``now`` (its own wait: module docstring, "Max wait"); ``final`` releases
+        them all. ``cameras`` (default: all with views) are waited
         for their lag plus ``max_wait_s``, ``lag_only`` for their lag alone (not at all while it is 0).
         ``queued_since``: when (the caller's clock) the oldest camera view received but not yet added
         arrived (None: none waits); a wait is over only once both ``now`` and that are past its deadline."""
         if queued_since is not None:
             now = min(now, queued_since)
-        cams = list(self._views if cameras is None else cameras)
-        wait = self._wait_s(cams, lag_only)
-        waited = cams + [c for c in lag_only if c not in cams and self.lag(c) > 0]
+        waits = self._waits(cameras, lag_only)
         while self._pending:
             _, t, since = self._pending[0]
-            ready = (final or wait is None or now > since + wait or all(self.has_passed(c, t) for c in waited))
-            if not ready:
+            if not (final or all(now > since + w or self.has_passed(c, t) for c, w in waits.items())):
                 return
             yield self._pending.popleft()[0]
 

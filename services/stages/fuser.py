@@ -23,7 +23,15 @@ so its estimates come late; they are fused whenever they are there in time, and 
 matching allowance once it has settled. A settling camera whose lag is beyond ``--wait-ms`` (a phone) gets
 it at once: every frame waits its lag anyway, the allowance adds little to that, and without it the views of
 a camera that late would miss their frames until it settled (a phone would join the fused results 2 s
-after it was matched instead of at once).
+after it was matched instead of at once). Each camera holds a LiDAR frame for its own wait only (a settling
+camera's lag alone, not a settled camera's allowance beside it: ``ViewSelector``, "Max wait").
+
+A lag is measured only from views whose clock offset is the camera's: the estimate's ``clock_residual_s``
+(the offset the matcher observes) agrees with the offset in use (``clock_offset_s``) within 3 of its sigma.
+Right after an acquisition the offset in use is provisional (0 until the first refit): a camera whose clock is
+0.18 s off then reads a lag of 0.18 s, which is the offset's error, not its path's delay; taken as a lag it made
+the camera a "phone", waited for its lag plus ``--wait-ms`` at once, and the LiDAR frames of that second waited
+up to 0.24 s for views that the provisional offset dated 0.18 s early (``docs/latency.md``).
 
 The timing policy (views kept per camera, the bracketing views, the bounded wait) is
 :class:`freecap_core.view_timing.ViewSelector`, the same as the offline pipeline's; this service adds
@@ -53,6 +61,7 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -86,6 +95,8 @@ SETTLE_S = 2.0
 MAX_CAMERA_LAG_S = 1.5
 #: A camera whose newest view is this close before a LiDAR frame (s, LiDAR clock) has passed it.
 PASSED_TOLERANCE_S = 1e-3
+#: A camera's clock offset in use is its own when the matcher's observed offset is within this many sigma of it.
+CLOCK_AGREE_SIGMA = 3.0
 #: The inbox lanes of the camera items (keypoint frames, estimates).
 CAMERA_LANES = ("estimate", "keypoints")
 
@@ -93,6 +104,16 @@ CAMERA_LANES = ("estimate", "keypoints")
 def _usable(est: CameraEstimate) -> bool:
     """Can this estimate contribute to fusion (a pose, a matched or coasting status)?"""
     return est.has_pose and est.status in USABLE_STATUSES
+
+
+def _clock_settled(est: CameraEstimate) -> bool:
+    """Is the estimate's clock offset (``t_lidar - t``) the camera's? The offset the matcher observes
+    (``clock_residual_s``, s; NaN before anything is observed) is within ``CLOCK_AGREE_SIGMA`` of its sigma (plus
+    ``PASSED_TOLERANCE_S``) of the one in use (``clock_offset_s``): a refit's offset always is, a provisional one
+    (0 before the first refit) only when the camera's clock happens to be there."""
+    r, sigma = est.clock_residual_s, est.clock_residual_sigma_s
+    return (math.isfinite(r) and math.isfinite(sigma)
+            and abs(r - est.clock_offset_s) <= CLOCK_AGREE_SIGMA * sigma + PASSED_TOLERANCE_S)
 
 
 def _bounded_put(buf: collections.OrderedDict, key, value) -> None:
@@ -242,11 +263,12 @@ class FuserService(Service):
 
     def _pair(self, kp: CameraKeypoints, kp_arrived: float, est: CameraEstimate) -> None:
         """A camera view: the estimate with its own keypoint frame (same seq and capture time); the frame's
-        arrival (wall s) is a sample of the camera's source lag when the estimate is usable (a searching
-        camera's ``t_lidar`` has no clock offset yet, so its lag would say nothing)."""
+        arrival (wall s) is a sample of the camera's source lag when the estimate is usable and its clock offset
+        the camera's (a searching camera's ``t_lidar`` has no clock offset yet, a just-acquired one's a
+        provisional one: its lag would measure the offset's error; module docstring)."""
         if kp.t == est.t:
             self.views.add(est.camera_id, self.view_factory(kp, est),
-                           source_arrived=kp_arrived if _usable(est) else None)
+                           source_arrived=kp_arrived if _usable(est) and _clock_settled(est) else None)
 
     def tick(self) -> None:
         # forget cameras that left

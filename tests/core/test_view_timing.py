@@ -210,3 +210,22 @@ def test_a_settling_camera_is_waited_for_its_lag_alone_and_one_on_time_not_at_al
     assert list(sel.pop_ready(now=2.51, cameras=[], lag_only=["phone-1", "cam0"])) == ["B"]
     sel.wait("C", t=2.2, since=2.205)
     assert sel.deadline(["cam0"], lag_only=["phone-1"]) == pytest.approx(2.205 + 0.4)  # the longer of the two
+    assert list(sel.pop_ready(now=2.3, cameras=["cam0"], lag_only=["phone-1"])) == []  # cam0's over, the phone's not
+
+
+def test_each_camera_holds_a_frame_for_its_own_wait_only():
+    """A settling camera with a small lag (its clock offset still refined: a few ms) is waited for that lag, not
+    for the matching allowance of a settled camera beside it; the frame goes once the settled camera passed."""
+    sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=1.5)
+    sel.wait("baseline", t=1.0, since=1.005)
+    sel.add("cam1", view("cam1", 1.0), source_arrived=1.01)  # 5 ms later than the LiDAR frame of its instant
+    assert sel.lag("cam1") == pytest.approx(0.005)
+    list(sel.pop_ready(now=2.0, final=True))
+    sel.wait("A", t=2.0, since=2.005)
+    sel.add("cam0", view("cam0", 2.01))  # the settled camera passes A at once
+    assert sel.deadline(["cam0"], lag_only=["cam1"]) == pytest.approx(2.005 + 0.005)  # cam1's own wait
+    assert list(sel.pop_ready(now=2.008, cameras=["cam0"], lag_only=["cam1"])) == []  # cam1 still within it
+    assert list(sel.pop_ready(now=2.011, cameras=["cam0"], lag_only=["cam1"])) == ["A"]  # not held to 2.065
+    sel.wait("B", t=2.1, since=2.105)  # neither has passed B: released when both waits are over, the longer
+    assert list(sel.pop_ready(now=2.15, cameras=["cam0"], lag_only=["cam1"])) == []
+    assert list(sel.pop_ready(now=2.166, cameras=["cam0"], lag_only=["cam1"])) == ["B"]

@@ -36,16 +36,20 @@ def _lidar(rng, t, seq):
     return LidarPersons("lidar0", t, seq, np.array([1, 2]), j, np.ones((2, 24)), j.mean(1))
 
 
-def _camera(rng, cam, t_cam, seq, offset):
+def _camera(rng, cam, t_cam, seq, offset, clock_residual_s=None):
+    """A keypoint frame and its estimate, the clock offset in use ``offset``; the matcher observes
+    ``clock_residual_s`` (default: ``offset``, as after a refit; NaN: nothing observed yet), sigma 2 ms."""
     kp = CameraKeypoints(cam, t_cam, seq, (640, 480), rng.uniform(0, 600, (2, 17, 2)), np.full((2, 17), 0.9), K)
     est = CameraEstimate(cam, t_cam, t_cam + offset, seq, np.array([[1, 0]]), np.array([0.9]), np.array([0]),
-                         np.eye(3), np.zeros(3), K, (640, 480), offset)
+                         np.eye(3), np.zeros(3), K, (640, 480), offset,
+                         clock_residual_s=offset if clock_residual_s is None else clock_residual_s,
+                         clock_residual_sigma_s=0.002)
     return kp, est
 
 
-def _put_camera(s, rng, cam, tc, seq, offset):
+def _put_camera(s, rng, cam, tc, seq, offset, clock_residual_s=None):
     """Publish one camera frame and its estimate (LiDAR time ``tc + offset``)."""
-    for fr in _camera(rng, cam, tc, seq, offset):
+    for fr in _camera(rng, cam, tc, seq, offset, clock_residual_s):
         s.put(keys.camera_keypoints("default", cam) if isinstance(fr, CameraKeypoints)
               else keys.camera_estimate("default", cam), schema.encode(fr))
 
@@ -285,6 +289,40 @@ def test_a_camera_whose_frames_come_late_is_waited_for_its_lag_and_fused():
         assert svc.views.lag("phone-1") > wait_s  # its measured lag is beyond the old wait
         assert svc.status_extra()["camera_lag_ms"]["phone-1"] == round(1e3 * svc.views.lag("phone-1"), 1)
         tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
+
+
+def test_a_provisional_clock_offset_gives_no_lag():
+    """Right after an acquisition the matcher's clock offset is provisional (0 before its first refit): a camera
+    whose clock is 1 s behind has its views dated 1 s early, and their arrival against that date would read a
+    lag of 1 s (the offset's error: taken as a lag, the camera was waited for as a phone). Only views whose
+    offset in use agrees with the one the matcher observes give lag samples; a camera really late, its offset
+    settled, reads its lag."""
+    rng = np.random.default_rng(7)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    svc = FuserService(BusConfig(hub=hub), wait_s=0.1, max_dt_s=0.05, factory=RecordingFuser,
+                       view_factory=lk._View)
+    th = _run(svc)
+    try:
+        toks = [declare_alive(s, "default", "camera", cam, "1-a") for cam in ("cam0", "phone-1")]
+        for k in range(8):  # each camera frame on the bus at its LiDAR instant, or 0.3 s after (the phone)
+            t = 1.0 + 0.1 * k
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, k)))
+            # the offset in use is 0; the matcher observes nothing at first, then the true offset (1 s)
+            _put_camera(s, rng, "cam0", t - 1.0, k, 0.0, float("nan") if k < 4 else 1.0)
+            if k >= 3:
+                _put_camera(s, rng, "phone-1", t - 0.3 - 0.2, k - 3, 0.2)
+            time.sleep(0.1)
+        lk.wait_for(lambda: _newest_seq(svc, "cam0") == 7 and _newest_seq(svc, "phone-1") == 4, 10,
+                    what="every view at the fuser")
+        assert svc.views.lag("cam0") == 0.0  # no sample: its views were dated 1 s early (they would read 1 s)
+        assert svc.views.lag("phone-1") > 0.1
+        for tok in toks:
+            tok.undeclare()
     finally:
         svc.stop()
         th.join(10)
