@@ -524,6 +524,9 @@ class Fuser:
         torso_gate = self._torso_fit_gate(sL, seen) if any_unseen else None
         # (P, 24) m: how far each joint's posture may have moved since the track's last fused frame
         moved = self._posture_motion(tracks, t) if any_unseen and cfg.prior_posture_motion else None
+        # (P, 24) m: how far each joint placed from the observed ones inherits their error; the same for every
+        # shape posed on this frame's joints (below), so computed once
+        s_placed = posed_template_sigma(np.where(seen, sL, np.nan), seen) if any_unseen else None
 
         # ---- the template posed by the observed joints: the prior of the joints the LiDAR did not give
         bones = _track_bones(tracks)
@@ -531,7 +534,7 @@ class Fuser:
         recent = np.array([t - tr.evidence_t <= cfg.prior_memory_s for tr in tracks])  # (P, 24)
         # placed here only to start a new track's unseen joints (its prediction below); stage 2 places them again
         if np.any(np.array([len(tr.times) == 0 for tr in tracks]) & np.any(~seen, axis=1)):
-            prior, prior_ok, _ = self._prior(L, seen, bones, cL, previous, recent, torso_gate, sL, moved)
+            prior, prior_ok, _ = self._prior(L, seen, bones, cL, previous, recent, torso_gate, sL, moved, s_placed)
         else:
             prior, prior_ok = np.full((P, NUM_JOINTS, 3), np.nan), np.zeros((P, NUM_JOINTS), bool)
         centroid = (L * cL[..., None]).sum(1) / np.maximum(cL.sum(1), 1e-9)[:, None]
@@ -629,14 +632,15 @@ class Fuser:
         use_prev = np.zeros((P, NUM_JOINTS), bool)
         if any_unseen:  # place the prior with this frame's bone lengths
             bones = _track_bones(tracks)
-            prior, prior_ok, use_prev = self._prior(L, seen, bones, cL, previous, recent, torso_gate, sL, moved)
+            prior, prior_ok, use_prev = self._prior(L, seen, bones, cL, previous, recent, torso_gate, sL, moved,
+                                                    s_placed)
         # a prior is as good as the joints it was placed from: its std adds theirs (an occluded ankle's 16 cm
         # under a foot placed below it), so that the reading is not counted twice; the previous frame's
         # posture adds how far the posture moved since (a swinging leg's ankle moves 0.5 m in 0.1 s)
         wP = np.zeros((P, NUM_JOINTS))
         s_evid = np.zeros((P, NUM_JOINTS))
         if np.any(~seen & prior_ok):
-            s_from = np.nan_to_num(posed_template_sigma(np.where(seen, sL, np.nan), seen), nan=0.0)
+            s_from = np.nan_to_num(s_placed, nan=0.0)
             s_move = np.nan_to_num(moved) if moved is not None else 0.0
             s_evid = np.sqrt(s_from**2 + np.where(use_prev, s_move, 0.0) ** 2)
             wP = np.where(~seen & prior_ok, 1.0 / (cfg.prior_sigma_m**2 + s_evid**2), 0.0)
@@ -706,17 +710,20 @@ class Fuser:
         sigma = np.sqrt(np.maximum(obs.sum(-1), 1) / np.maximum(info, 1e-12))  # (P,) m per axis
         return np.maximum(cfg.torso_fit_rms_m, cfg.torso_fit_sigmas * np.sqrt(3.0) * sigma)
 
-    def _prior(self, L, seen, bones, cL, previous, recent, torso_gate, sL, moved=None):
+    def _prior(self, L, seen, bones, cL, previous, recent, torso_gate, sL, moved=None, s_placed=None):
         """The prior (P, 24, 3) metres of the joints the LiDAR did not give, where it holds (P, 24) bool, and
         where it is the previous skeleton's posture (P, 24) bool.
 
         The previous skeleton posed by this frame's joints for a joint that had evidence within
         ``prior_memory_s`` (it keeps its posture), else the template posed by them (a joint never
-        seen follows the template, and does not drift with its own past estimates).
+        seen follows the template, and does not drift with its own past estimates). ``s_placed`` (P, 24) m:
+        ``posed_template_sigma`` of this frame's observed joints, when the caller has it (else computed here).
         """
         sig = np.where(seen, sL, np.nan)
+        if s_placed is None:
+            s_placed = posed_template_sigma(sig, seen)
         tmpl, ok_t = posed_template(L, seen, bones, weights=cL, max_torso_rms_m=torso_gate, sigma=sig,
-                                    direction_spread_deg=self.config.limb_direction_spread_deg)
+                                    direction_spread_deg=self.config.limb_direction_spread_deg, sigma_placed=s_placed)
         ok = np.broadcast_to(ok_t[:, None], seen.shape)
         use_prev = recent & ~seen & np.all(np.isfinite(previous), axis=(1, 2))[:, None]
         if not np.any(use_prev):
@@ -727,7 +734,7 @@ class Fuser:
                                      np.maximum(moved[:, 1:] / np.maximum(bones, 1e-3), 0.05)], axis=1)
         prev, ok_p = posed_template(L, seen, bones, weights=cL, previous=previous, max_torso_rms_m=torso_gate,
                                     sigma=sig, direction_spread_deg=self.config.limb_direction_spread_deg,
-                                    previous_spread_rad=spread)
+                                    previous_spread_rad=spread, sigma_placed=s_placed)
         use_prev &= ok_p[:, None]
         return np.where(use_prev[..., None], prev, tmpl), ok | use_prev, use_prev
 

@@ -159,8 +159,8 @@ _CHAIN_DESC = _chain_descendants()
 def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.ndarray,
                    weights: np.ndarray | None = None, previous: np.ndarray | None = None,
                    max_torso_rms_m: float | np.ndarray = 0.15, sigma: np.ndarray | None = None,
-                   direction_spread_deg=None, previous_spread_rad: np.ndarray | None = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+                   direction_spread_deg=None, previous_spread_rad: np.ndarray | None = None,
+                   sigma_placed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The template (or the previous frame) posed by the observed joints; see the module docstring.
 
     joints (P, 24, 3) metres world (values where ``observed`` is False are ignored, NaN
@@ -180,7 +180,8 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
     joint further down swings by the fraction that weighs the shape's direction (its neutral spread, or
     for the previous skeleton ``previous_spread_rad`` (P, 24) rad, how far its posture may have turned
     since) against the observed joint's direction error; without them it continues the parent's bone
-    and swings fully. Returns (prior
+    and swings fully. sigma_placed (P, 24) optional: ``posed_template_sigma(sigma, observed)`` when the caller
+    has it already (it poses several shapes on the same joints): the same values, computed once. Returns (prior
     (P, 24, 3) metres: the observed joints themselves, every other joint placed; valid (P,)
     bool: False where the torso could not be fitted, and then prior holds the observed joints
     and NaN elsewhere).
@@ -195,7 +196,9 @@ def posed_template(joints: np.ndarray, observed: np.ndarray, bone_lengths: np.nd
     X = np.asarray(joints, float)
     obs = np.asarray(observed, bool) & np.all(np.isfinite(X), axis=-1)
     spread = {int(j): (a, b) for j, a, b in (direction_spread_deg or ())}
-    sig_all = posed_template_sigma(sigma, obs) if sigma is not None and spread else None
+    sig_all = None
+    if sigma is not None and spread:
+        sig_all = posed_template_sigma(sigma, obs) if sigma_placed is None else np.asarray(sigma_placed, float)
     w = obs.astype(float) if weights is None else np.where(obs, np.asarray(weights, float), 0.0)
     src = rest_joints(bone_lengths, neutral=True)  # the shape that is posed: the neutral template, or the previous skeleton
     from_prev = np.zeros(len(X), bool)
