@@ -108,12 +108,13 @@ def _usable(est: CameraEstimate) -> bool:
 
 def _clock_settled(est: CameraEstimate) -> bool:
     """Is the estimate's clock offset (``t_lidar - t``) the camera's? The offset the matcher observes
-    (``clock_residual_s``, s; NaN before anything is observed) is within ``CLOCK_AGREE_SIGMA`` of its sigma (plus
-    ``PASSED_TOLERANCE_S``) of the one in use (``clock_offset_s``): a refit's offset always is, a provisional one
-    (0 before the first refit) only when the camera's clock happens to be there."""
+    (``clock_residual_s``, s; NaN before anything is observed) is within ``CLOCK_AGREE_SIGMA`` of its sigma (an
+    unknown sigma counts as 0) plus ``PASSED_TOLERANCE_S`` of the one in use (``clock_offset_s``): a refit's offset
+    always is (the matcher reports it as the observed one), a provisional one (0 before the first refit) only when
+    the camera's clock happens to be there."""
     r, sigma = est.clock_residual_s, est.clock_residual_sigma_s
-    return (math.isfinite(r) and math.isfinite(sigma)
-            and abs(r - est.clock_offset_s) <= CLOCK_AGREE_SIGMA * sigma + PASSED_TOLERANCE_S)
+    sigma = sigma if math.isfinite(sigma) else 0.0
+    return math.isfinite(r) and abs(r - est.clock_offset_s) <= CLOCK_AGREE_SIGMA * sigma + PASSED_TOLERANCE_S
 
 
 def _bounded_put(buf: collections.OrderedDict, key, value) -> None:
