@@ -161,9 +161,13 @@ def test_a_camera_is_waited_for_only_once_it_has_settled():
         s.close()
 
 
-def test_a_wait_that_ends_while_nothing_arrives_ends_on_time():
+def test_a_wait_that_ends_while_nothing_arrives_ends_on_time(monkeypatch):
     """A live camera that falls silent (its token stays): each LiDAR frame waits ``wait_s`` for it and is
-    fused then, not at the worker's next 50-ms poll (``Service.next_deadline``)."""
+    fused then, woken by its deadline (``Service.next_deadline``), not at the worker's next poll. The poll is
+    made 60 s here: a frame fused within the test's 10-s wait was woken by its deadline (no timing asserted)."""
+    import services.bus.service as service_mod
+
+    monkeypatch.setattr(service_mod, "TICK_S", 60.0)
     rng = np.random.default_rng(4)
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
@@ -175,21 +179,15 @@ def test_a_wait_that_ends_while_nothing_arrives_ends_on_time():
     try:
         out = lk.Collector(s, keys.fused_joints("default"))
         tok = declare_alive(s, "default", "camera", "cam0", "1-a")
-        delays = []
-        for k in range(7):
+        for k in range(4):
             t = 1.0 + k
             _put_camera(s, rng, "cam0", t - 0.23, 10 * k, 0.2)  # LiDAR t - 0.03: before the frame, never past it
-            lk.wait_for(lambda k=k: _newest_seq(svc, "cam0") == 10 * k, 5, what="the camera's view")
-            time.sleep(0.15)  # nothing else arrives until the frame's wait is over
-            payload = schema.encode(_lidar(rng, t, k))
-            t_pub = time.time()
-            s.put(keys.lidar_persons("default", "lidar0"), payload)
-            lk.wait_for(lambda k=k: len(double.calls) == k + 1, 5, what="the frame fused after its wait")
-            delays.append(double.calls[k][2] - t_pub)
-        assert len(out) >= 1 and all(calls[1] == [("cam0", 10 * k)] for k, calls in enumerate(double.calls))
-        # fused once the 20-ms wait is over: the median well under the 50-ms poll it waited for before
-        # (a loaded machine's scheduling adds a few ms; the figure was 21-23 ms on an idle one)
-        assert float(np.median(delays)) < 0.040, delays
+            lk.wait_for(lambda k=k: _newest_seq(svc, "cam0") == 10 * k, 10, what="the camera's view")
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, k)))
+            # nothing else arrives: only the frame's deadline can wake the worker before its 60-s poll
+            lk.wait_for(lambda k=k: len(double.calls) == k + 1, 10, what="the frame fused at its deadline")
+        lk.wait_for(lambda: len(out) == 4, 10, what="every fused frame published")
+        assert [calls[1] for calls in double.calls] == [[("cam0", 10 * k)] for k in range(4)]
         tok.undeclare()
     finally:
         svc.stop()
