@@ -36,16 +36,20 @@ def _lidar(rng, t, seq):
     return LidarPersons("lidar0", t, seq, np.array([1, 2]), j, np.ones((2, 24)), j.mean(1))
 
 
-def _camera(rng, cam, t_cam, seq, offset):
+def _camera(rng, cam, t_cam, seq, offset, clock_residual_s=None):
+    """A keypoint frame and its estimate, the clock offset in use ``offset``; the matcher observes
+    ``clock_residual_s`` (default: ``offset``, as after a refit; NaN: nothing observed yet), sigma 2 ms."""
     kp = CameraKeypoints(cam, t_cam, seq, (640, 480), rng.uniform(0, 600, (2, 17, 2)), np.full((2, 17), 0.9), K)
     est = CameraEstimate(cam, t_cam, t_cam + offset, seq, np.array([[1, 0]]), np.array([0.9]), np.array([0]),
-                         np.eye(3), np.zeros(3), K, (640, 480), offset)
+                         np.eye(3), np.zeros(3), K, (640, 480), offset,
+                         clock_residual_s=offset if clock_residual_s is None else clock_residual_s,
+                         clock_residual_sigma_s=0.002)
     return kp, est
 
 
-def _put_camera(s, rng, cam, tc, seq, offset):
+def _put_camera(s, rng, cam, tc, seq, offset, clock_residual_s=None):
     """Publish one camera frame and its estimate (LiDAR time ``tc + offset``)."""
-    for fr in _camera(rng, cam, tc, seq, offset):
+    for fr in _camera(rng, cam, tc, seq, offset, clock_residual_s):
         s.put(keys.camera_keypoints("default", cam) if isinstance(fr, CameraKeypoints)
               else keys.camera_estimate("default", cam), schema.encode(fr))
 
@@ -157,9 +161,13 @@ def test_a_camera_is_waited_for_only_once_it_has_settled():
         s.close()
 
 
-def test_a_wait_that_ends_while_nothing_arrives_ends_on_time():
+def test_a_wait_that_ends_while_nothing_arrives_ends_on_time(monkeypatch):
     """A live camera that falls silent (its token stays): each LiDAR frame waits ``wait_s`` for it and is
-    fused then, not at the worker's next 50-ms poll (``Service.next_deadline``)."""
+    fused then, woken by its deadline (``Service.next_deadline``), not at the worker's next poll. The poll is
+    made 60 s here: a frame fused within the test's 10-s wait was woken by its deadline (no timing asserted)."""
+    import services.bus.service as service_mod
+
+    monkeypatch.setattr(service_mod, "TICK_S", 60.0)
     rng = np.random.default_rng(4)
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
@@ -171,21 +179,15 @@ def test_a_wait_that_ends_while_nothing_arrives_ends_on_time():
     try:
         out = lk.Collector(s, keys.fused_joints("default"))
         tok = declare_alive(s, "default", "camera", "cam0", "1-a")
-        delays = []
-        for k in range(7):
+        for k in range(4):
             t = 1.0 + k
             _put_camera(s, rng, "cam0", t - 0.23, 10 * k, 0.2)  # LiDAR t - 0.03: before the frame, never past it
-            lk.wait_for(lambda k=k: _newest_seq(svc, "cam0") == 10 * k, 5, what="the camera's view")
-            time.sleep(0.15)  # nothing else arrives until the frame's wait is over
-            payload = schema.encode(_lidar(rng, t, k))
-            t_pub = time.time()
-            s.put(keys.lidar_persons("default", "lidar0"), payload)
-            lk.wait_for(lambda k=k: len(double.calls) == k + 1, 5, what="the frame fused after its wait")
-            delays.append(double.calls[k][2] - t_pub)
-        assert len(out) >= 1 and all(calls[1] == [("cam0", 10 * k)] for k, calls in enumerate(double.calls))
-        # fused once the 20-ms wait is over: the median well under the 50-ms poll it waited for before
-        # (a loaded machine's scheduling adds a few ms; the figure was 21-23 ms on an idle one)
-        assert float(np.median(delays)) < 0.040, delays
+            lk.wait_for(lambda k=k: _newest_seq(svc, "cam0") == 10 * k, 10, what="the camera's view")
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, k)))
+            # nothing else arrives: only the frame's deadline can wake the worker before its 60-s poll
+            lk.wait_for(lambda k=k: len(double.calls) == k + 1, 10, what="the frame fused at its deadline")
+        lk.wait_for(lambda: len(out) == 4, 10, what="every fused frame published")
+        assert [calls[1] for calls in double.calls] == [[("cam0", 10 * k)] for k in range(4)]
         tok.undeclare()
     finally:
         svc.stop()
@@ -285,6 +287,40 @@ def test_a_camera_whose_frames_come_late_is_waited_for_its_lag_and_fused():
         assert svc.views.lag("phone-1") > wait_s  # its measured lag is beyond the old wait
         assert svc.status_extra()["camera_lag_ms"]["phone-1"] == round(1e3 * svc.views.lag("phone-1"), 1)
         tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
+
+
+def test_a_provisional_clock_offset_gives_no_lag():
+    """Right after an acquisition the matcher's clock offset is provisional (0 before its first refit): a camera
+    whose clock is 1 s behind has its views dated 1 s early, and their arrival against that date would read a
+    lag of 1 s (the offset's error: taken as a lag, the camera was waited for as a phone). Only views whose
+    offset in use agrees with the one the matcher observes give lag samples; a camera really late, its offset
+    settled, reads its lag."""
+    rng = np.random.default_rng(7)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    svc = FuserService(BusConfig(hub=hub), wait_s=0.1, max_dt_s=0.05, factory=RecordingFuser,
+                       view_factory=lk._View)
+    th = _run(svc)
+    try:
+        toks = [declare_alive(s, "default", "camera", cam, "1-a") for cam in ("cam0", "phone-1")]
+        for k in range(8):  # each camera frame on the bus at its LiDAR instant, or 0.3 s after (the phone)
+            t = 1.0 + 0.1 * k
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, k)))
+            # the offset in use is 0; the matcher observes nothing at first, then the true offset (1 s)
+            _put_camera(s, rng, "cam0", t - 1.0, k, 0.0, float("nan") if k < 4 else 1.0)
+            if k >= 3:
+                _put_camera(s, rng, "phone-1", t - 0.3 - 0.2, k - 3, 0.2)
+            time.sleep(0.1)
+        lk.wait_for(lambda: _newest_seq(svc, "cam0") == 7 and _newest_seq(svc, "phone-1") == 4, 10,
+                    what="every view at the fuser")
+        assert svc.views.lag("cam0") == 0.0  # no sample: its views were dated 1 s early (they would read 1 s)
+        assert svc.views.lag("phone-1") > 0.1
+        for tok in toks:
+            tok.undeclare()
     finally:
         svc.stop()
         th.join(10)
