@@ -188,7 +188,7 @@ class ScaleEvidence:
             if e.frames and e.frames[-1][0] == t:
                 e.frames.pop()
                 e.total()
-            if e.frames and _changed(e, rk, sk):
+            if e.frames and _changed(e.num, e.den, rk, sk):
                 e.frames.clear()
             ivar = 1.0 / (sk * sk)
             e.frames.append((t, min(max(rk, -MAX_SAMPLE), MAX_SAMPLE) * ivar, ivar))
@@ -200,17 +200,27 @@ class ScaleEvidence:
             keep = sorted(pairs.items(), key=lambda kv: -kv[1].frames[-1][0] if kv[1].frames else np.inf)[:1024]
             self._pairs = dict(keep)
 
-    def pooled(self, lids, tids, r_now=None, s_now=None) -> tuple[np.ndarray, np.ndarray]:
+    def pooled(self, lids, tids, r_now=None, s_now=None, t: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(r_bar (M,), se2 (M,)) of pairs (lids[k], tids[k]), with this frame's samples r_now, s_now (M,) added when
-        given (not stored; NaN: none); r_bar 0 and se2 inf for a pair with no sample."""
+        given (not stored; NaN: none); r_bar 0 and se2 inf for a pair with no sample. ``t``: the frame's time s; a
+        pair whose stored samples already hold this frame's (a second refine of the frame, after :meth:`observe`)
+        has that one replaced by r_now, as :meth:`observe` would, so that no frame counts twice."""
         M = len(lids)
         num, den = np.zeros(M), np.zeros(M)
         now = r_now is not None
         for k, key in enumerate(zip(np.asarray(lids).tolist(), np.asarray(tids).tolist())):
             e = self._pairs.get(key)
-            if e is not None and e.frames and not (now and math.isfinite(r_now[k]) and math.isfinite(s_now[k])
-                                                   and _changed(e, r_now[k], s_now[k])):
-                num[k], den[k] = e.num, e.den
+            if e is None or not e.frames:
+                continue
+            have_now = now and math.isfinite(r_now[k]) and math.isfinite(s_now[k])
+            hn, hd = e.num, e.den
+            if have_now and t is not None and e.frames[-1][0] == t:
+                hist = e.frames[:-1]
+                hn, hd = sum(x[1] for x in hist), sum(x[2] for x in hist)
+                if not hist:
+                    continue
+            if not (have_now and _changed(hn, hd, r_now[k], s_now[k])):
+                num[k], den[k] = hn, hd
         if r_now is not None:
             have = np.isfinite(r_now) & np.isfinite(s_now)
             iv = np.where(have, 1.0 / np.where(have, s_now, 1.0) ** 2, 0.0)
@@ -219,12 +229,13 @@ class ScaleEvidence:
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0), np.where(den > 0, 1.0 / den, np.inf)
 
-    def judge(self, lids, tids, sys2, r_now=None, s_now=None) -> tuple[np.ndarray, np.ndarray]:
+    def judge(self, lids, tids, sys2, r_now=None, s_now=None, t: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(LR (M,), confidence factor (M,)) of pairs (lids[k], tids[k]) with systematic variances sys2 (M,) (log
         units^2, :func:`systematic_variance`): :func:`likelihood_ratio` and :func:`confidence_factor` of their pooled
-        samples (:meth:`pooled`, with this frame's r_now, s_now when given); 1 and 1 for a pair with no sample or a
+        samples (:meth:`pooled`, with this frame's r_now, s_now when given, in place of a stored sample of the frame at
+        ``t``); 1 and 1 for a pair with no sample or a
         systematic variance that is not finite (the scale says nothing)."""
-        r_bar, se2 = self.pooled(lids, tids, r_now, s_now)
+        r_bar, se2 = self.pooled(lids, tids, r_now, s_now, t)
         sys2 = np.broadcast_to(np.asarray(sys2, float), r_bar.shape)
         have = np.isfinite(se2) & np.isfinite(sys2)
         if not have.any():
@@ -249,13 +260,14 @@ class _PairSamples:
         self.den = sum(x[2] for x in self.frames)
 
 
-def _changed(e: _PairSamples, r: float, s: float) -> bool:
-    """Does the sample (r, s) lie :data:`CHANGE_Z` sigma or more below the pooled history ``e`` of its pair (a 2D track
+def _changed(num: float, den: float, r: float, s: float) -> bool:
+    """Does the sample (r, s) lie :data:`CHANGE_Z` sigma or more below the pooled history (sums ``num`` = sum r / s^2,
+    ``den`` = sum 1 / s^2, den > 0) of its pair (a 2D track
     that now follows another person: two people crossed)? Only this direction: a sample can restart the evidence
     towards "the same person", never away from it (a wrong pair that one low frame restarts is judged again on the
     next frames)."""
-    r_hist = e.num / e.den
-    return (min(max(r, -MAX_SAMPLE), MAX_SAMPLE) - r_hist) < -CHANGE_Z * math.sqrt(s * s + 1.0 / e.den)
+    r_hist = num / den
+    return (min(max(r, -MAX_SAMPLE), MAX_SAMPLE) - r_hist) < -CHANGE_Z * math.sqrt(s * s + 1.0 / den)
 
 
 def systematic_variance(X3: np.ndarray, R: np.ndarray, t: np.ndarray, *, focal_rel_sigma: float = 0.0,
@@ -323,10 +335,12 @@ class ScaleCheck:
         return np.array([g[0] for g in got], float), np.array([g[1] for g in got], float)
 
     def veto(self, lids, tids, X3, w3, x2, w2, size, pose, K, cost: np.ndarray, gate: float, sys2,
-             key=None) -> np.ndarray:
+             key=None, t: float | None = None) -> np.ndarray:
         """``cost`` (P, D) with every pair below ``gate`` whose pooled evidence, this frame's sample included (not
-        stored), reaches LR >= :data:`VETO_LR` set to 1 (never matched). lids (P,), tids (D,) track ids; sys2 (P,);
-        ``key``: the frame (:meth:`frame_samples`; None: sampled under ``pose`` afresh)."""
+        stored; in place of the frame's own stored sample when ``t``, the frame's time s, is given and the frame was
+        already observed: a second refine of it), reaches LR >= :data:`VETO_LR` set to 1 (never matched). lids (P,),
+        tids (D,) track ids; sys2 (P,); ``key``: the frame (:meth:`frame_samples`; None: sampled under ``pose``
+        afresh)."""
         rows, cols = np.nonzero(cost < gate)
         self._vetoed = (rows[:0], cols[:0])
         if len(rows) == 0:
@@ -335,7 +349,7 @@ class ScaleCheck:
             r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rows, cols)
         else:
             r, s = self.frame_samples(key, X3, w3, x2, w2, size, pose, K, rows, cols)
-        lr, _ = self.evidence.judge(lids[rows], tids[cols], np.asarray(sys2)[rows], r, s)
+        lr, _ = self.evidence.judge(lids[rows], tids[cols], np.asarray(sys2)[rows], r, s, t)
         out = lr >= VETO_LR
         if not out.any():
             return cost

@@ -173,7 +173,7 @@ class PoseTracker:
         tcfg = self.config.tracking
         if tcfg.scale_evidence:  # a pair whose image scale says "another person" is not matched, nor kept (keep_gate)
             cost = self.scale.veto(lids, rec.tids, X3, w3, rec.x2, rec.w2, rec.size, pose, K, cost,
-                                   gate * max(1.0, tcfg.keep_gate), self.scale_sys(ctx, pose), key=rec.x2)
+                                   gate * max(1.0, tcfg.keep_gate), self.scale_sys(ctx, pose), key=rec.x2, t=ctx.t)
         c = cost
         pairs = self.pairs.pairs
         if hysteresis and pairs and len(lids):

@@ -91,6 +91,23 @@ def test_likelihood_ratio_favours_a_nearer_person_only_for_a_larger_detection_an
     assert TAU_LOG > 0
 
 
+def test_a_frame_judged_again_after_it_was_observed_counts_once():
+    # a second refine of a frame (a refit's, a guard's, a flip's) judges its pairs again after the first refine
+    # pooled the frame's samples: the frame's sample must replace the stored one, not join it a second time
+    sys2 = 0.03 ** 2
+    ev = ScaleEvidence()
+    for k in range(3):
+        ev.observe(k / 30, [7], [3], np.array([0.1]), np.array([0.06]))
+    r_now, s_now = np.array([0.1]), np.array([0.06])
+    once = ev.pooled([7], [3])
+    again = ev.pooled([7], [3], r_now, s_now, t=2 / 30)
+    assert np.allclose(again, once, rtol=1e-12, atol=0)
+    assert np.allclose(ev.judge([7], [3], [sys2], r_now, s_now, t=2 / 30), ev.judge([7], [3], [sys2]), rtol=1e-12)
+    # a new frame's sample does join the history (four frames' information)
+    r_bar, se2 = ev.pooled([7], [3], r_now, s_now, t=3 / 30)
+    assert abs(1.0 / se2[0] - 4.0 / 0.06 ** 2) < 1e-6 and abs(r_bar[0] - 0.1) < 1e-12
+
+
 def _hidden_behind_scene(seed: int, seconds: float = 3.0, behind_m: float = 2.5):
     """A static camera with K sees 5 people; the LiDAR reports 4 of them (person 0 is lost behind someone, seen from
     where the LiDAR stands) and person 5: person 0's double walking ``behind_m`` behind them on the camera's ray,
