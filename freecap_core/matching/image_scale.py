@@ -319,10 +319,14 @@ class ScaleCheck:
         return r, np.sqrt(s * s + FRAME_SIGMA ** 2)
 
     def frame_samples(self, key, X3, w3, x2, w2, size, pose, K, rows, cols) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`samples` of pairs (rows, cols), once per frame: ``key`` names the frame (its record); a pair already
-        sampled on it keeps the sample of the first pose it was sampled under (the frame's later poses move its
-        projection by pixels, its scale by far less than the sample's error)."""
-        if self._frame_key is not key:
+        """:meth:`samples` of pairs (rows, cols), once per frame: ``key`` names the frame as sampled, a tuple of the
+        objects a sample depends on besides the pose (compared by identity: the frame's context -- its K and LiDAR
+        people, whose rows ``rows`` index -- and its keypoints); a pair already sampled under the same key keeps the
+        sample of the first pose it was sampled under (the frame's later poses move its projection by pixels, its
+        scale by far less than the sample's error). A refit gives the frame a new context (a new K, the LiDAR people
+        at a new offset, whose rows may be other people): its samples are taken afresh."""
+        old = self._frame_key
+        if old is None or len(old) != len(key) or any(a is not b for a, b in zip(old, key)):
             self._frame_key, self._frame_cache = key, {}
         cache = self._frame_cache
         want = [k for k, pr in enumerate(zip(rows.tolist(), cols.tolist())) if pr not in cache]

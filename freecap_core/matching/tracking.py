@@ -129,7 +129,7 @@ class PoseTracker:
         self.last_good_t: float | None = None
         self.counts = {"mirrored": 0}  # detections mirrored (left <-> right) before assignment
         self.scale = ScaleCheck()  # the image-scale evidence of every pair (image_scale.py)
-        self._scale_sys = None  # (frame record, systematic variance (P,)) of the scale evidence
+        self._scale_sys = None  # (frame context, systematic variance (P,)) of the scale evidence
 
     @property
     def is_static(self) -> bool:
@@ -173,7 +173,8 @@ class PoseTracker:
         tcfg = self.config.tracking
         if tcfg.scale_evidence:  # a pair whose image scale says "another person" is not matched, nor kept (keep_gate)
             cost = self.scale.veto(lids, rec.tids, X3, w3, rec.x2, rec.w2, rec.size, pose, K, cost,
-                                   gate * max(1.0, tcfg.keep_gate), self.scale_sys(ctx, pose), key=rec.x2, t=ctx.t)
+                                   gate * max(1.0, tcfg.keep_gate), self.scale_sys(ctx, pose), key=(ctx, rec.x2),
+                                   t=ctx.t)
         c = cost
         pairs = self.pairs.pairs
         if hysteresis and pairs and len(lids):
@@ -189,10 +190,11 @@ class PoseTracker:
 
     def scale_sys(self, ctx: FrameContext, pose) -> np.ndarray:
         """The scale evidence's systematic variance (P,) per LiDAR person of ``ctx`` (image_scale.systematic_variance),
-        once per frame: a focal length that is estimated adds its relative uncertainty (inf before it is fitted:
-        the evidence is off), the filter's camera-centre covariance its part along each person's ray."""
+        once per frame context (a refit's new K or offset gives the frame a new one): a focal length that is estimated
+        adds its relative uncertainty (inf before it is fitted: the evidence is off), the filter's camera-centre
+        covariance its part along each person's ray."""
         sc = self._scale_sys
-        if sc is not None and sc[0] is ctx.rec and len(sc[1]) == len(ctx.X3):
+        if sc is not None and sc[0] is ctx:
             return sc[1]
         rel = 0.0
         if self.calib.estimate_focal(ctx.frame):
@@ -202,7 +204,7 @@ class PoseTracker:
         cov = None if cov is None else cov[3:6, 3:6]
         v = systematic_variance(ctx.X3, np.asarray(pose[0], float), np.asarray(pose[1], float), focal_rel_sigma=rel,
                                 centre_cov=cov)
-        self._scale_sys = (ctx.rec, v)
+        self._scale_sys = (ctx, v)
         return v
 
     def _pair_weights(self, w3, rec):
@@ -355,7 +357,7 @@ class PoseTracker:
         if cfg.tracking.scale_evidence and c is not None and c.shape == (len(lids), len(rec.x2)):
             # the frame's scale samples of every pair near enough to be matched join the pairs' evidence
             self.scale.observe(frame.t, lids, rec.tids, X3, w3, rec.x2, rec.w2, rec.size, pose_f, K, c,
-                               max(gate, cfg.search_gate), self.scale_sys(ctx, pose_f), key=rec.x2)
+                               max(gate, cfg.search_gate), self.scale_sys(ctx, pose_f), key=(ctx, rec.x2))
         margins = match_margins(c, rows, cols) if c is not None and c.shape == (len(lids), len(rec.x2)) else None
         return Refined(rows, cols, costs, pose_f, err, int(inl.sum()), margins)
 

@@ -11,6 +11,7 @@ from freecap_core.matching import CameraMatcher, MatchingConfig, TrackingConfig
 from freecap_core.matching.image_scale import (
     TAU_LOG,
     VETO_LR,
+    ScaleCheck,
     ScaleEvidence,
     likelihood_ratio,
     scale_log_ratios,
@@ -106,6 +107,31 @@ def test_a_frame_judged_again_after_it_was_observed_counts_once():
     # a new frame's sample does join the history (four frames' information)
     r_bar, se2 = ev.pooled([7], [3], r_now, s_now, t=3 / 30)
     assert abs(1.0 / se2[0] - 4.0 / 0.06 ** 2) < 1e-6 and abs(r_bar[0] - 0.1) < 1e-12
+
+
+def test_a_frames_scale_samples_are_taken_afresh_under_a_refits_new_intrinsics():
+    # a refit gives the frame a new K (and the LiDAR people at a new offset) on the same record: the samples cached
+    # under the old K must not stand for the new one (they were keyed on the record's keypoints alone)
+    rng = np.random.default_rng(1)
+    X3 = np.zeros((1, 15, 3))
+    X3[0, :, :2] = (_STANDING - 500.0) / 250.0          # a 1.8 m figure in the plane z = 10 m, camera at the origin
+    X3[0, :, 2] = 10.0
+    f = 1250.0
+    K1 = np.array([[f, 0, 500.0], [0, f, 400.0], [0, 0, 1.0]])
+    K2 = K1.copy()
+    K2[0, 0] = K2[1, 1] = 1.2 * f                        # the refit's focal length, 20 % longer
+    pose = (np.eye(3), np.zeros(3))
+    x2 = (X3[0, :, :2] / 10.0 * f + K1[:2, 2] + rng.normal(0, 0.5, (15, 2)))[None]   # detected under K1
+    w, row = np.ones((1, 15)), np.array([0])
+    size = np.array([np.hypot(*np.ptp(x2[0], axis=0))])
+    check = ScaleCheck()
+    r1, _ = check.frame_samples((object(), x2), X3, w, x2, w, size, pose, K1, row, row)
+    r2, _ = check.frame_samples((object(), x2), X3, w, x2, w, size, pose, K2, row, row)   # a new context, same keypoints
+    assert abs(r1[0]) < 0.02 and abs(r2[0] + np.log(1.2)) < 0.02, (r1, r2)
+    ctx = object()
+    a, _ = check.frame_samples((ctx, x2), X3, w, x2, w, size, pose, K1, row, row)
+    b, _ = check.frame_samples((ctx, x2), X3, w, x2, w, size, pose, K2, row, row)      # the same context: cached
+    assert a[0] == b[0]
 
 
 def _hidden_behind_scene(seed: int, seconds: float = 3.0, behind_m: float = 2.5):
