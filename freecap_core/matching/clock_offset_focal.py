@@ -87,6 +87,7 @@ class Calibration:
         self.o_calibrated = False  # the clock offset comes from a refit
         self.focal_prior: tuple[float, float] = (0.0, 0.0)
         self.focal_joints_per_unit = 1.0  # the last refit's joints per (record, person): focal_information's divisor
+        self.focal_info_pool: float | None = None  # log-focal information the static pool's scatter shows, while its f is used
         self.offset_prior: tuple[float, float] = (0.0, 0.0)
         self.running: Refit | None = None
         self.refits = 0
@@ -99,7 +100,7 @@ class Calibration:
         self.steps_last = 0
 
     _ESTIMATES = ("offset", "o_calibrated", "offset_prior", "f_est", "f_calibrated", "focal_prior",
-                  "focal_joints_per_unit", "rejected")
+                  "focal_joints_per_unit", "focal_info_pool", "rejected")
 
     def estimates(self) -> dict:
         """The clock offset and focal length estimates and their priors, for :meth:`restore` (a refit's answer that
@@ -125,7 +126,12 @@ class Calibration:
         uncertainty counts a (record, person) as one unit. On 19 cameras without K of the train scenes (wide seeds
         0-30 and the hand-made ones) the refits' own 2 sigma held the focal error on 61 % of the frames, this one on
         90 % of those of the 13 scenes with such cameras
-        (docs/experiments/matching-focal-doubt-2026-12-21.md)."""
+        (docs/experiments/matching-focal-doubt-2026-12-21.md). A static camera whose focal length is the static
+        pool's reports the pool's own (``StaticPool.focal_info_honest``: its pairs' scatter clustered by frame,
+        blocks of frames and person), not the pool's joint count over this divisor (every pooled frame counted as
+        independent: 2 sigma of 0.25 % on a camera 0.5 % off)."""
+        if self.focal_info_pool is not None:
+            return self.focal_info_pool
         info = self.focal_prior[1]
         return info / self.focal_joints_per_unit if info > 0 else 0.0
 
@@ -157,16 +163,20 @@ class Calibration:
         converging)."""
         return self.offset_prior[1] > 0
 
-    def take_pooled_focal(self, f: float, info: float) -> None:
+    def take_pooled_focal(self, f: float, info: float, honest_info: float | None = None) -> None:
         """A static camera without K: the focal length (px) pooled over the window, of information ``info``
-        (1 / px^2), becomes the estimate when it is at least as certain as the refits' fused prior (which it
-        then replaces: the pool holds more frames than a refit's window)."""
+        (1 / px^2, every pooled pair counted as independent, as the refits count their joints), becomes the
+        estimate when it is at least as certain as the refits' fused prior (which it then replaces: the pool holds
+        more frames than a refit's window). ``honest_info`` (1 / px^2): what the pooled pairs' own scatter shows
+        (``StaticPool.focal_info_honest``), which :meth:`focal_information` then reports until a refit's focal
+        length replaces the pool's."""
         lf, li = math.log(f), info * f * f  # in log focal: 1 / (relative error)^2
         if li < self.focal_prior[1] or li < 1.0 / FOCAL_SIGMA ** 2:
             return
         self.f_est = f
         self.f_calibrated = True
         self.focal_prior = (lf, li)
+        self.focal_info_pool = None if honest_info is None else float(honest_info) * f * f
 
     # ------------------------------------------------------------------ refits
     def start(self, frame: CameraKeypoints, K, coarse: bool, window, pool: StaticPool, pool_pose,
@@ -265,6 +275,7 @@ class Calibration:
         if est_f:
             self.f_est = float(f)
             self.f_calibrated = True
+            self.focal_info_pool = None  # the refit's focal length replaces the pool's
             if info is not None:
                 self.focal_prior = (info[0], info[1] * FOCAL_PRIOR_DECAY)
                 self.focal_joints_per_unit = float(per_unit)

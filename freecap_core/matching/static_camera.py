@@ -31,6 +31,7 @@ CAUCHY_C = 2.385  # the Cauchy loss's scale in robust standard deviations (95 % 
 DISAGREE_D2 = 22.5  # chi^2(6) 99.9 %: a frame's own pose this far (Mahalanobis) from the pooled one disagrees
 LEAVE_DRIFT = 1.25  # a static camera leaves static mode when the robust drift exceeds this x the entry limits
 DISAGREE_RATIO = 2.5  # a frame whose median error under the pooled pose exceeds this x its own-pose error disagrees
+MIN_BLOCKS = 8  # the focal variance's blocking uses block lengths that leave at least this many blocks of frames
 
 
 class StaticPool:
@@ -95,6 +96,9 @@ class StaticPool:
         self.K: np.ndarray | None = None  # intrinsics (3, 3) of the pooled pairs (principal point; focal start)
         self.fit_focal = False
         self.focal: tuple[float, float] | None = None  # pooled (f px, information 1 / px^2) while static
+        # ... and the information about f that the pooled pairs' own scatter shows (1 / px^2): errors shared by a
+        # frame's pairs, by consecutive frames and by each person's pairs over the window (what is reported)
+        self.focal_info_honest: float | None = None
         self.counts = {"left_static": 0, "disagreed": 0}
 
     def clear(self):
@@ -107,6 +111,7 @@ class StaticPool:
         self._tried = False
         self.cov = None
         self.focal = None
+        self.focal_info_honest = None
 
     def consistent(self, z: np.ndarray, S: np.ndarray, max_d2: float = DISAGREE_D2) -> bool:
         """Whether a static camera's pooled pose explains the measurement z (6,) of covariance S (6, 6): its
@@ -141,6 +146,7 @@ class StaticPool:
             self._last = None
             self.cov = None
             self.focal = None
+            self.focal_info_honest = None
             older = np.argsort(self.t)[:-self.leave_frames]  # the disagreeing run stays: it is where the camera is
             self.t[older] = -np.inf
 
@@ -149,8 +155,9 @@ class StaticPool:
              fit_focal: bool = False) -> np.ndarray | None:
         """Add one frame's measurement; -> pooled z (6,) when the camera is static, else None.
 
-        ``pairs`` (X (n, 3) world m, x (n, 2) px, weight): the frame's matched inlier pairs and their weight in
-        the pooled fit (e.g. 1 / the frame's extrapolation variance factor); ``K`` (3, 3): the intrinsics they
+        ``pairs`` (X (n, 3) world m, x (n, 2) px, weight[, person (n,)]): the frame's matched inlier pairs and their
+        weight in the pooled fit (e.g. 1 / the frame's extrapolation variance factor), optionally each pair's person
+        (its LiDAR track id: the honest focal information clusters by it, :attr:`focal_info_honest`); ``K`` (3, 3): the intrinsics they
         were matched under; ``fit_focal``: the camera has no K -- the pooled fit also estimates f."""
         if self.k and self.t[(self.k - 1) % self.cap] == t:
             self.k -= 1  # the same frame again (refined after a refit): replace it
@@ -164,7 +171,7 @@ class StaticPool:
             # pooled (a fixed pick would pool the same joints of each person, and their systematic errors)
             n = len(pairs[0])
             k = (np.arange(FRAME_PAIRS) * n // FRAME_PAIRS + self.k * 7) % n
-            pairs = (pairs[0][k], pairs[1][k], pairs[2])
+            pairs = (pairs[0][k], pairs[1][k], *pairs[2:3], *(p[k] for p in pairs[3:]))
         self.pairs[i] = pairs
         if K is not None:
             self.K = np.array(K, float)
@@ -193,7 +200,7 @@ class StaticPool:
         pairs = self.pairs[i]
         if pairs is None or self.K is None or self._last is None:
             return self.consistent(self.z[i].copy(), _safe_inv(self.H[i]))
-        X, x, _ = pairs
+        X, x = pairs[0], pairs[1]
         K = self.K.copy()
         if self.focal is not None:
             K[0, 0] = K[1, 1] = self.focal[0]
@@ -347,12 +354,24 @@ class StaticPool:
         self.cov = cov[:6, :6]
         self.median_error = fast_median(e[front]) if front.any() else float("inf")
         self.focal = (f, 1.0 / float(cov[6, 6])) if free_f and cov[6, 6] > 0 else None
+        self.focal_info_honest = None
+        if self.focal is not None:
+            # what the pooled pairs' own scatter says of the focal length (pairs of a frame share a person's error,
+            # consecutive frames a body held still, every frame a person's persistent one): at least the model's
+            # variance, which counts every pair as independent
+            g = pair_scores(Ju, Jv, w * ru, w * rv)
+            order = np.argsort(self.t[idx], kind="stable")
+            var_f = max(float(cov[6, 6]), blocked_variance(A, frame_sums(g, sizes)[order], 6))
+            if all(len(self.pairs[j]) > 3 for j in idx):
+                var_f = max(var_f, clustered_variance(A, g, np.concatenate([self.pairs[j][3] for j in idx]), 6))
+            self.focal_info_honest = 1.0 / var_f
         return np.concatenate([rvec, t])
 
     def _fit_poses(self, sel: np.ndarray) -> np.ndarray | None:
         """Frames pushed without pairs: the information-weighted mean of their poses, Cauchy IRLS on their chi^2
         distances to it -> z (6,); sets :attr:`cov`."""
         self.focal = None
+        self.focal_info_honest = None
         Z = self.z[sel]
         Hs = self.H[sel]
         HZ = np.matmul(Hs, Z[:, :, None])[:, :, 0]
@@ -383,6 +402,70 @@ class StaticPool:
         f, info = self.focal
         sigma = 1.0 / (f * math.sqrt(info))  # relative
         return sigma < FOCAL_SIGMA and abs(math.log(f_refit / f)) < FOCAL_GATE * sigma
+
+
+def pair_scores(Ju: np.ndarray, Jv: np.ndarray, wru: np.ndarray, wrv: np.ndarray) -> np.ndarray:
+    """Each pair's score in a pooled weighted least-squares fit, J_k^T w_k r_k -> (n, p). Ju, Jv (n, p): the
+    residuals' Jacobians (u and v rows); wru, wrv (n,): the weighted residuals px."""
+    return Ju * wru[:, None] + Jv * wrv[:, None]
+
+
+def frame_sums(g: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """The pair scores g (n, p) summed per frame -> (F, p); sizes (F,): the pairs of each frame, consecutive in
+    that order (sum(sizes) = n)."""
+    cs = np.concatenate([np.zeros((1, g.shape[1])), np.cumsum(g, axis=0)])
+    k = np.concatenate([[0], np.cumsum(sizes)])
+    return cs[k[1:]] - cs[k[:-1]]
+
+
+def clustered_variance(A: np.ndarray, g: np.ndarray, labels: np.ndarray, i: int) -> float:
+    """The variance of parameter ``i`` of a least-squares fit with information A (p, p), allowing every pair of a
+    cluster (``labels`` (n,): a person's LiDAR track id) to share one error over the whole window -- the
+    sandwich with persons as clusters: parameter i moves by sum_c S_c, S_c = (A^-1)_i . (sum of the cluster's pair
+    scores g (n, p)), var = sum_c (S_c - mean S)^2 C / (C - 1); 0 with fewer than 2 clusters (one person's
+    persistent error is not told from the truth by any scatter). A person's skeleton offset between the LiDAR and
+    the detector and a detector's bias on one body persist for seconds, which no blocking over frames shows when
+    the same people stay in view."""
+    ids, inv = np.unique(np.asarray(labels), return_inverse=True)
+    C = len(ids)
+    if C < 2:
+        return 0.0
+    try:
+        a = np.linalg.solve(A, np.eye(len(A))[i])
+    except np.linalg.LinAlgError:
+        return 0.0
+    S = np.bincount(inv, weights=g @ a, minlength=C)
+    return float(((S - S.mean()) ** 2).sum()) * C / (C - 1)
+
+
+def blocked_variance(A: np.ndarray, G: np.ndarray, i: int, min_blocks: int = MIN_BLOCKS) -> float:
+    """The variance of parameter ``i`` of a least-squares fit with information A (p, p) = sum J^T W J, from its
+    frames' scores G (F, p) in time order (:func:`frame_sums`), allowing errors correlated within a frame and
+    over consecutive frames; 0 with fewer than ``min_blocks`` frames.
+
+    The estimate moves by -A^-1 sum_k g_k, so parameter i by sum_f s_f, s_f = (A^-1)_i . G_f, one frame's share.
+    Independent frames: var = sum (s_f - mean s)^2 F / (F - 1) (the sandwich, frames as clusters: a person's joints
+    in one frame share one error). Frames correlated over time: the same over the sums S_b of blocks of b
+    consecutive frames (Flyvbjerg-Petersen blocking), var_b = sum_blocks (S_b - mean S)^2 n_b / (n_b - 1); the largest
+    over b = 1, 2, 4, ... with at least ``min_blocks`` blocks. A body that stands still for the whole window shares
+    its error over every frame, which no blocking sees: that part stays uncounted (as in the pose filter's
+    :meth:`~freecap_core.matching.camera_pose_filter.PoseFilter.honest_cov`, whose common part is one frame's
+    information; here :func:`clustered_variance` over persons)."""
+    F = len(G)
+    if F < min_blocks:
+        return 0.0
+    try:
+        a = np.linalg.solve(A, np.eye(len(A))[i])                                # (A^-1)_i (A symmetric)
+    except np.linalg.LinAlgError:
+        return 0.0
+    share = G @ a                                                                 # (F,)
+    best, b = 0.0, 1
+    while F // b >= min_blocks:
+        nb = F // b
+        S = share[F - nb * b:].reshape(nb, b).sum(1)  # the newest nb * b frames
+        best = max(best, float(((S - S.mean()) ** 2).sum()) * nb / (nb - 1) * F / (nb * b))
+        b *= 2
+    return best
 
 
 def _rvec_jacobian(R: np.ndarray, rvec: np.ndarray, h: float = 1e-6) -> np.ndarray:

@@ -337,15 +337,16 @@ class PoseTracker:
             # static camera reports the pool's robust fit over every pooled pair, and its filter is held there
             # (a bad frame is never followed); a camera without K gets its focal length from the same fit
             est_f = self.calib.estimate_focal(frame)
-            zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1], pairs=(X[inl], x[inl], 1.0 / (extrap * frame_var)),
-                                K=K, fit_focal=est_f)
+            pair_lids = lids[rows][np.nonzero(m)[0][inl]]  # each inlier pair's person (the pool's honest focal sigma)
+            zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1],
+                                pairs=(X[inl], x[inl], 1.0 / (extrap * frame_var), pair_lids), K=K, fit_focal=est_f)
             if zs is not None:
                 zs[:3] = same_branch(zs[:3], zf[:3])
                 zf = zs
                 if self.pool.cov is not None:
                     self.filter.hold(frame.t, zs, self.pool.cov)
                 if est_f and self.pool.focal is not None:
-                    self.calib.take_pooled_focal(*self.pool.focal)
+                    self.calib.take_pooled_focal(*self.pool.focal, honest_info=self.pool.focal_info_honest)
         pose_f = (opencv_rvec_to_matrix(zf[:3]), zf[3:].copy())
         self.pool_pose = pose_f if self.pool.static else None
         err = fast_median(ei)

@@ -116,6 +116,49 @@ def test_static_pool_estimates_the_focal_length_of_a_camera_without_K():
         assert np.linalg.norm(-opencv_rvec_to_matrix(zs[:3]).T @ zs[3:] - centre) > 0.15
 
 
+def _biased_people_pool(seed, people=4, n=90, bias_px=6.0, noise_px=2.0):
+    """A static camera with K known to the test (f = 1000 px) sees ``people`` bodies of 15 joints standing 6-14 m away;
+    each joint of each person carries a persistent offset (N(0, ``bias_px``) px per axis, the LiDAR's and the
+    detector's skeletons differ) plus fresh noise every frame. The frames are pushed with their pairs' person ids and
+    the focal length free -> (focal error, model sigma, honest sigma), relative."""
+    from freecap_core.geometry import opencv_matrix_to_rvec, project_pinhole
+    from freecap_core.pnp import pose_jacobian, refine_lm
+
+    rng = np.random.default_rng(seed)
+    f_true, c = 1000.0, np.array([639.5, 359.5])
+    pose = CameraPose.look_at(np.array([0.0, -10.0, 1.5]), np.array([0.0, 0.0, 1.0]))
+    R, t = pose.R_cam_from_world, pose.t_cam_from_world
+    K = np.array([[f_true, 0, c[0]], [0, f_true, c[1]], [0, 0, 1.0]])
+    centres = rng.uniform([-4.0, -0.5, 6.0], [4.0, 0.5, 14.0], (people, 3))  # camera frame
+    pc = np.concatenate([centres[p] + rng.uniform([-0.3, -0.9, -0.2], [0.3, 0.9, 0.2], (15, 3)) for p in range(people)])
+    X = (pc - t) @ R  # world
+    bias = rng.normal(0.0, bias_px, (len(pc), 2))
+    person = np.repeat(np.arange(people), 15)
+    pool = StaticPool(StaticPoolConfig(window_s=5.0, drift_sigmas=0.0))
+    for k in range(n):
+        x = project_pinhole(X, R, t, K) + bias + rng.normal(0.0, noise_px, (len(pc), 2))
+        Rk, tk = refine_lm(X, x, K, R, t)
+        J = pose_jacobian(X, Rk, tk, K)
+        pool.push(k / 30.0, np.concatenate([opencv_matrix_to_rvec(Rk), tk]), J.T @ J / noise_px ** 2, Rk, tk,
+                  pairs=(X, x, 1.0, person), K=K, fit_focal=True)
+    f, info = pool.focal
+    return f / f_true - 1, 1.0 / (f * math.sqrt(info)), 1.0 / (f * math.sqrt(pool.focal_info_honest))
+
+
+def test_static_pools_honest_focal_sigma_counts_each_persons_persistent_error_once():
+    # 4 people whose joints keep their offsets for the whole window: the pooled fit's information counts 60 pairs x
+    # 90 frames as independent, and its sigma is too narrow (seeds 0-11: median |error| / sigma 4.2, 2 sigma held
+    # the error on 4 of 12); the honest one (the pairs' scores clustered by frame, blocks of frames and person) is
+    # never narrower and fits the errors (median |error| / sigma 1.04, 2 sigma held 8 of 12: a 4-cluster
+    # sandwich is itself noisy), measured
+    res = np.array([_biased_people_pool(seed) for seed in range(12)])
+    err, model, honest = np.abs(res[:, 0]), res[:, 1], res[:, 2]
+    assert np.all(honest >= model)
+    assert np.median(err / model) > 3.0
+    assert 0.5 < np.median(err / honest) < 1.6
+    assert np.mean(err <= 2 * honest) >= 0.6
+
+
 def test_static_pool_limits_widen_with_per_frame_noise():
     # A camera seeing two people: per-frame poses scatter by ~3 deg / 40 cm per axis. Over a 5 s window
     # (150 frames) the fitted drift of a static camera is then mostly noise (0.1-0.6 m), above the fixed
