@@ -60,7 +60,9 @@ class StaticPool:
     (IRLS), over every pooled pair (at most :data:`FRAME_PAIRS` per frame, chosen once when it is pushed); with
     ``fit_focal`` (a camera without K)
     the focal length f (fx = fy, principal point held) is a seventh parameter of the same fit, and its
-    variance comes from the fit's information (:attr:`focal`). The pose covariance (:attr:`cov`, (6, 6) of
+    variance comes from the fit's information (:attr:`focal`, every pair counted as independent: the weight the
+    refits' prior gets) and, as reported, from the pairs' own scatter clustered by frame, by blocks of consecutive
+    frames and by person (:attr:`focal_info_honest`: :func:`blocked_variance`, :func:`clustered_variance`). The pose covariance (:attr:`cov`, (6, 6) of
     (rvec, tvec)) is ``inflation`` x s^2 (J^T W J)^-1 scaled to every pooled pair. Frames pushed without pairs
     pool their per-frame poses instead (information-weighted, Cauchy IRLS on their chi^2 distances).
 
