@@ -87,7 +87,8 @@ class Calibration:
         self.o_calibrated = False  # the clock offset comes from a refit
         self.focal_prior: tuple[float, float] = (0.0, 0.0)
         self.focal_joints_per_unit = 1.0  # the last refit's joints per (record, person): focal_information's divisor
-        self.focal_info_pool: float | None = None  # log-focal information the static pool's scatter shows, while its f is used
+        # the log-focal information the static pool's scatter shows, while its focal length is in use
+        self.focal_info_pool: float | None = None
         self.offset_prior: tuple[float, float] = (0.0, 0.0)
         self.running: Refit | None = None
         self.refits = 0

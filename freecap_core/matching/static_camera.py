@@ -62,7 +62,8 @@ class StaticPool:
     the focal length f (fx = fy, principal point held) is a seventh parameter of the same fit, and its
     variance comes from the fit's information (:attr:`focal`, every pair counted as independent: the weight the
     refits' prior gets) and, as reported, from the pairs' own scatter clustered by frame, by blocks of consecutive
-    frames and by person (:attr:`focal_info_honest`: :func:`blocked_variance`, :func:`clustered_variance`). The pose covariance (:attr:`cov`, (6, 6) of
+    frames and by person (:attr:`focal_info_honest`: :func:`blocked_variance`, :func:`clustered_variance`). The
+    pose covariance (:attr:`cov`, (6, 6) of
     (rvec, tvec)) is ``inflation`` x s^2 (J^T W J)^-1 scaled to every pooled pair. Frames pushed without pairs
     pool their per-frame poses instead (information-weighted, Cauchy IRLS on their chi^2 distances).
 
@@ -159,8 +160,9 @@ class StaticPool:
 
         ``pairs`` (X (n, 3) world m, x (n, 2) px, weight[, person (n,)]): the frame's matched inlier pairs and their
         weight in the pooled fit (e.g. 1 / the frame's extrapolation variance factor), optionally each pair's person
-        (its LiDAR track id: the honest focal information clusters by it, :attr:`focal_info_honest`); ``K`` (3, 3): the intrinsics they
-        were matched under; ``fit_focal``: the camera has no K -- the pooled fit also estimates f."""
+        (its LiDAR track id: the honest focal information clusters by it, :attr:`focal_info_honest`); ``K`` (3, 3):
+        the intrinsics they were matched under; ``fit_focal``: the camera has no K -- the pooled fit also estimates
+        f."""
         if self.k and self.t[(self.k - 1) % self.cap] == t:
             self.k -= 1  # the same frame again (refined after a refit): replace it
         i = self.k % self.cap
@@ -361,11 +363,13 @@ class StaticPool:
             # what the pooled pairs' own scatter says of the focal length (pairs of a frame share a person's error,
             # consecutive frames a body held still, every frame a person's persistent one): at least the model's
             # variance, which counts every pair as independent
-            g = pair_scores(Ju, Jv, w * ru, w * rv)
-            order = np.argsort(self.t[idx], kind="stable")
-            var_f = max(float(cov[6, 6]), blocked_variance(A, frame_sums(g, sizes)[order], 6))
-            if all(len(self.pairs[j]) > 3 for j in idx):
-                var_f = max(var_f, clustered_variance(A, g, np.concatenate([self.pairs[j][3] for j in idx]), 6))
+            var_f = float(cov[6, 6])
+            share = parameter_shares(A, Ju, Jv, w * ru, w * rv, 6)
+            if share is not None:
+                order = np.argsort(self.t[idx], kind="stable")
+                var_f = max(var_f, blocked_variance(frame_sums(share, sizes)[order]))
+                if all(len(self.pairs[j]) > 3 for j in idx):
+                    var_f = max(var_f, clustered_variance(share, np.concatenate([self.pairs[j][3] for j in idx])))
             self.focal_info_honest = 1.0 / var_f
         return np.concatenate([rvec, t])
 
@@ -406,68 +410,62 @@ class StaticPool:
         return sigma < FOCAL_SIGMA and abs(math.log(f_refit / f)) < FOCAL_GATE * sigma
 
 
-def pair_scores(Ju: np.ndarray, Jv: np.ndarray, wru: np.ndarray, wrv: np.ndarray) -> np.ndarray:
-    """Each pair's score in a pooled weighted least-squares fit, J_k^T w_k r_k -> (n, p). Ju, Jv (n, p): the
-    residuals' Jacobians (u and v rows); wru, wrv (n,): the weighted residuals px."""
-    return Ju * wru[:, None] + Jv * wrv[:, None]
+def parameter_shares(A: np.ndarray, Ju: np.ndarray, Jv: np.ndarray, wru: np.ndarray, wrv: np.ndarray,
+                     i: int) -> np.ndarray | None:
+    """Each pair's share (n,) in the move of parameter ``i`` of a pooled weighted least-squares fit of information
+    A (p, p) = sum J^T W J: the estimate moves by -A^-1 sum_k g_k with g_k = J_k^T w_k r_k, so parameter i by the sum
+    of (A^-1)_i . g_k. Ju, Jv (n, p): the residuals' Jacobians (u and v rows); wru, wrv (n,): the weighted residuals
+    px. None when A is singular."""
+    try:
+        a = np.linalg.solve(A, np.eye(len(A))[i])                                # (A^-1)_i (A symmetric)
+    except np.linalg.LinAlgError:
+        return None
+    return (Ju @ a) * wru + (Jv @ a) * wrv
 
 
-def frame_sums(g: np.ndarray, sizes: np.ndarray) -> np.ndarray:
-    """The pair scores g (n, p) summed per frame -> (F, p); sizes (F,): the pairs of each frame, consecutive in
-    that order (sum(sizes) = n)."""
-    cs = np.concatenate([np.zeros((1, g.shape[1])), np.cumsum(g, axis=0)])
+def frame_sums(shares: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """Pair shares (n,) summed per frame -> (F,); sizes (F,): the pairs of each frame, consecutive in that order
+    (sum(sizes) = n)."""
+    cs = np.concatenate([[0.0], np.cumsum(shares)])
     k = np.concatenate([[0], np.cumsum(sizes)])
     return cs[k[1:]] - cs[k[:-1]]
 
 
-def clustered_variance(A: np.ndarray, g: np.ndarray, labels: np.ndarray, i: int) -> float:
-    """The variance of parameter ``i`` of a least-squares fit with information A (p, p), allowing every pair of a
-    cluster (``labels`` (n,): a person's LiDAR track id) to share one error over the whole window -- the
-    sandwich with persons as clusters: parameter i moves by sum_c S_c, S_c = (A^-1)_i . (sum of the cluster's pair
-    scores g (n, p)), var = sum_c (S_c - mean S)^2 C / (C - 1); 0 with fewer than 2 clusters (one person's
-    persistent error is not told from the truth by any scatter). A person's skeleton offset between the LiDAR and
-    the detector and a detector's bias on one body persist for seconds, which no blocking over frames shows when
-    the same people stay in view."""
-    ids, inv = np.unique(np.asarray(labels), return_inverse=True)
-    C = len(ids)
-    if C < 2:
-        return 0.0
-    try:
-        a = np.linalg.solve(A, np.eye(len(A))[i])
-    except np.linalg.LinAlgError:
-        return 0.0
-    S = np.bincount(inv, weights=g @ a, minlength=C)
-    return float(((S - S.mean()) ** 2).sum()) * C / (C - 1)
+def blocked_variance(frame_shares: np.ndarray, min_blocks: int = MIN_BLOCKS) -> float:
+    """The variance of a fitted parameter from its frames' shares (F,) in time order (:func:`parameter_shares`
+    summed by :func:`frame_sums`), allowing errors correlated within a frame and over consecutive frames; 0 with
+    fewer than ``min_blocks`` frames.
 
-
-def blocked_variance(A: np.ndarray, G: np.ndarray, i: int, min_blocks: int = MIN_BLOCKS) -> float:
-    """The variance of parameter ``i`` of a least-squares fit with information A (p, p) = sum J^T W J, from its
-    frames' scores G (F, p) in time order (:func:`frame_sums`), allowing errors correlated within a frame and
-    over consecutive frames; 0 with fewer than ``min_blocks`` frames.
-
-    The estimate moves by -A^-1 sum_k g_k, so parameter i by sum_f s_f, s_f = (A^-1)_i . G_f, one frame's share.
     Independent frames: var = sum (s_f - mean s)^2 F / (F - 1) (the sandwich, frames as clusters: a person's joints
     in one frame share one error). Frames correlated over time: the same over the sums S_b of blocks of b
     consecutive frames (Flyvbjerg-Petersen blocking), var_b = sum_blocks (S_b - mean S)^2 n_b / (n_b - 1); the largest
     over b = 1, 2, 4, ... with at least ``min_blocks`` blocks. A body that stands still for the whole window shares
-    its error over every frame, which no blocking sees: that part stays uncounted (as in the pose filter's
+    its error over every frame, which no blocking sees (as in the pose filter's
     :meth:`~freecap_core.matching.camera_pose_filter.PoseFilter.honest_cov`, whose common part is one frame's
     information; here :func:`clustered_variance` over persons)."""
-    F = len(G)
-    if F < min_blocks:
-        return 0.0
-    try:
-        a = np.linalg.solve(A, np.eye(len(A))[i])                                # (A^-1)_i (A symmetric)
-    except np.linalg.LinAlgError:
-        return 0.0
-    share = G @ a                                                                 # (F,)
+    F = len(frame_shares)
     best, b = 0.0, 1
-    while F // b >= min_blocks:
+    while F >= min_blocks and F // b >= min_blocks:
         nb = F // b
-        S = share[F - nb * b:].reshape(nb, b).sum(1)  # the newest nb * b frames
+        S = frame_shares[F - nb * b:].reshape(nb, b).sum(1)  # the newest nb * b frames
         best = max(best, float(((S - S.mean()) ** 2).sum()) * nb / (nb - 1) * F / (nb * b))
         b *= 2
     return best
+
+
+def clustered_variance(shares: np.ndarray, labels: np.ndarray) -> float:
+    """The variance of a fitted parameter from its pairs' shares (n,) (:func:`parameter_shares`), allowing every pair
+    of a cluster (``labels`` (n,): a person's LiDAR track id) to share one error over the whole window -- the
+    sandwich with persons as clusters: var = sum_c (S_c - mean S)^2 C / (C - 1), S_c the sum of cluster c's shares;
+    0 with fewer than 2 clusters (one person's persistent error is not told from the truth by any scatter). A
+    person's skeleton offset between the LiDAR and the detector and a detector's bias on one body persist for
+    seconds, which no blocking over frames shows when the same people stay in view."""
+    ids, inv = np.unique(np.asarray(labels), return_inverse=True)
+    C = len(ids)
+    if C < 2:
+        return 0.0
+    S = np.bincount(inv, weights=shares, minlength=C)
+    return float(((S - S.mean()) ** 2).sum()) * C / (C - 1)
 
 
 def _rvec_jacobian(R: np.ndarray, rvec: np.ndarray, h: float = 1e-6) -> np.ndarray:

@@ -126,7 +126,8 @@ def test_a_frames_scale_samples_are_taken_afresh_under_a_refits_new_intrinsics()
     size = np.array([np.hypot(*np.ptp(x2[0], axis=0))])
     check = ScaleCheck()
     r1, _ = check.frame_samples((object(), x2), X3, w, x2, w, size, pose, K1, row, row)
-    r2, _ = check.frame_samples((object(), x2), X3, w, x2, w, size, pose, K2, row, row)   # a new context, same keypoints
+    # a new context, the same keypoints
+    r2, _ = check.frame_samples((object(), x2), X3, w, x2, w, size, pose, K2, row, row)
     assert abs(r1[0]) < 0.02 and abs(r2[0] + np.log(1.2)) < 0.02, (r1, r2)
     ctx = object()
     a, _ = check.frame_samples((ctx, x2), X3, w, x2, w, size, pose, K1, row, row)
