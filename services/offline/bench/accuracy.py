@@ -33,7 +33,9 @@ confidence 0; raw LiDAR: not given),
 ang_err_deg (LiveHPS form), accel_err (m/s^2), ik_fit_mm (median |FK(θ) - fused joints|),
 person_frames_per_s (fusion + solver, process time of this one thread); max_joint_err_at (JSON; also
 printed under the table): the frame, person, joint of the largest error and what the LiDAR gave there
-(its error and confidence, and the person's share of low-confidence joints: an occluded person).
+(its error and confidence, and the person's share of low-confidence joints: an occluded person), the
+confidence the results report it at, the track's age in frames (0: its first frame) and the sensors the
+fuser used for that person there (the LiDAR and the cameras it kept).
 """
 
 from __future__ import annotations
@@ -213,11 +215,29 @@ def _lidar_input(frames, gt):
     return J, C
 
 
-def worst_joint(J, G, L, C) -> dict:
+def track_age_frames(L, frame: int, person: int, max_gap_frames: int = 5) -> int | None:
+    """How many LiDAR frames the person's track had been going at ``frame``: frames since the first one of
+    its run of frames in which the LiDAR gave the person (any finite joint in L (F, P, 24, 3)), a run ending where
+    two such frames are more than ``max_gap_frames`` apart (the fuser's ``max_gap_s`` at the LiDAR rate); 0 = the
+    track's first frame, None where the LiDAR did not give the person in that frame."""
+    present = np.isfinite(np.asarray(L, float)[:, person]).all(-1).any(-1)  # (F,)
+    if not present[frame]:
+        return None
+    start = frame
+    for f in range(frame - 1, -1, -1):
+        if start - f > max_gap_frames:
+            break
+        if present[f]:
+            start = f
+    return int(frame - start)
+
+
+def worst_joint(J, G, L, C, max_gap_frames: int = 5) -> dict:
     """Where the largest joint error of a run is, and what the LiDAR gave there: the frame, person
     (ground-truth column), joint name, the fused error (mm), the LiDAR joint's error (mm, None when
-    it was not given) and confidence, and the person's share of given joints with confidence below
-    0.3 in that frame (an occluded person). J, G, L (F, P, 24, 3) metres; C (F, P, 24)."""
+    it was not given) and confidence, the person's share of given joints with confidence below
+    0.3 in that frame (an occluded person) and the track's age in frames (:func:`track_age_frames`).
+    J, G, L (F, P, 24, 3) metres; C (F, P, 24)."""
     from freecap_core.skeleton import SMPL_JOINT_NAMES
 
     d = np.linalg.norm(np.asarray(J, float) - G, axis=-1)
@@ -229,11 +249,13 @@ def worst_joint(J, G, L, C) -> dict:
     return dict(frame=int(f), person=int(p), joint=SMPL_JOINT_NAMES[j], err_mm=round(1000.0 * float(d[f, p, j]), 1),
                 lidar_err_mm=round(1000.0 * lid, 1) if np.isfinite(lid) else None,
                 lidar_conf=round(float(C[f, p, j]), 3),
-                person_low_conf_share=round(float(np.mean(C[f, p, given] < 0.3)), 3) if given.any() else None)
+                person_low_conf_share=round(float(np.mean(C[f, p, given] < 0.3)), 3) if given.any() else None,
+                track_age_frames=track_age_frames(L, int(f), int(p), max_gap_frames))
 
 
 def _score(method, scene_name, n_cams, gt, res, frames_lidar=None, lidar_input=None):
     from freecap_core import metrics as M
+    from freecap_core.fusion import FusionConfig
     from freecap_core.pipeline import results_confidence_to_array, results_to_arrays
     from freecap_core.skeleton import SMPL_JOINT_NAMES
 
@@ -249,9 +271,14 @@ def _score(method, scene_name, n_cams, gt, res, frames_lidar=None, lidar_input=N
     J, TH, _ = results_to_arrays(res.results, gt.lidar_t, gt.person_ids)
     C = results_confidence_to_array(res.results, gt.lidar_t, gt.person_ids)
     fit = [p.fit_err_m for r in res.results for p in r.persons]
-    worst = worst_joint(J, G, *lidar_input) if lidar_input is not None else {}
+    gap_frames = int(round(FusionConfig().max_gap_s * gt.lidar_hz))
+    worst = worst_joint(J, G, *lidar_input, max_gap_frames=gap_frames) if lidar_input is not None else {}
     if worst:
         worst["fused_conf"] = round(float(C[worst["frame"], worst["person"], SMPL_JOINT_NAMES.index(worst["joint"])]), 3)
+        # the sensors the fuser used for that person in that frame (the LiDAR and the cameras it kept)
+        t_w, pid = float(gt.lidar_t[worst["frame"]]), int(gt.person_ids[worst["person"]])
+        worst["sensors"] = next((list(fr.sensors[k]) for fr in res.fused if abs(fr.t - t_w) <= 1e-3
+                                 for k in np.flatnonzero(np.asarray(fr.person_ids) == pid)), [])
     return dict(max_joint_err_at=worst, **dict(
         method=method, scene=scene_name, cameras=n_cams,
         j_err_ps_mm=M.j_err_ps_mm(J, G), j_err_pst_mm=M.j_err_pst_mm(J, G), pa_mpjpe_mm=M.pa_mpjpe_mm(J, G),
@@ -407,7 +434,8 @@ def run(args) -> int:
                       f"{w['joint']:<14s} {w['err_mm']:6.0f} mm; LiDAR {w['lidar_err_mm'] or float('nan'):5.0f} mm "
                       f"at confidence {w['lidar_conf']:.2f}, person's low-confidence share "
                       f"{w['person_low_conf_share'] if w['person_low_conf_share'] is not None else float('nan'):.2f}; "
-                      f"reported at confidence {w.get('fused_conf', float('nan')):.2f}")
+                      f"reported at confidence {w.get('fused_conf', float('nan')):.2f}; track age "
+                      f"{w.get('track_age_frames')} frames; sensors {'+'.join(w.get('sensors') or []) or '-'}")
     return 0
 
 

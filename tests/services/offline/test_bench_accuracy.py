@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from services.offline.bench.accuracy import max_joint_err_seen_mm, worst_joint
+from services.offline.bench.accuracy import max_joint_err_seen_mm, track_age_frames, worst_joint
 
 
 def test_worst_joint_names_the_frame_joint_and_the_lidar_input():
@@ -36,6 +36,20 @@ def test_a_joint_the_lidar_did_not_give_has_no_lidar_error():
     w = worst_joint(J, G, L, C)
     assert w["joint"] == "left_foot" and w["lidar_err_mm"] is None and w["person_low_conf_share"] is None
     assert worst_joint(np.full_like(G, np.nan), G, L, C) == {}
+
+
+def test_the_track_age_counts_frames_since_the_track_began_across_short_gaps():
+    """Age 0 in a track's first frame; a person missing for a frame or two (within the fuser's gap) keeps its
+    track, a longer gap starts a new one; None where the LiDAR did not give the person."""
+    L = np.full((12, 1, 24, 3), np.nan)
+    for f in (2, 3, 5, 6, 10, 11):  # given in frames 2-3, 5-6 (2 apart: the same track), 10-11 (4 apart: a new one)
+        L[f, 0, :12] = 0.0
+    ages = [track_age_frames(L, f, 0, max_gap_frames=2) for f in range(12)]
+    assert ages == [None, None, 0, 1, None, 3, 4, None, None, None, 0, 1]
+    G = np.zeros((12, 1, 24, 3))
+    J = np.where(np.isfinite(L), 0.01, np.nan)
+    J[6, 0, 3] = [0.5, 0.0, 0.0]
+    assert worst_joint(J, G, L, np.where(np.isfinite(L[..., 0]), 0.9, 0.0), max_gap_frames=2)["track_age_frames"] == 4
 
 
 def test_the_noise_fit_gives_the_table_the_occlusion_factor_and_the_correlation_time():
