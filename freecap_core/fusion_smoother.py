@@ -357,19 +357,29 @@ class FixedLagSmoother:
         return replace(fused, joints=joints)
 
     def _window(self, pid, t0, sample0, past, future):
-        """The track's contiguous samples around t0: times, evidence joints, covariances, their square roots,
-        and the index of t0 (``sample0``: its (joints, cov, cov_sqrt); ``past``/``future``: pending tuples)."""
+        """The track's samples around t0: times, evidence joints, covariances, their square roots, and the index
+        of t0 (``sample0``: its (joints, cov, cov_sqrt); ``past``/``future``: pending tuples). A frame the track is
+        missing from is stepped over (a LiDAR model that loses an occluded person every other frame still gets
+        a window); the window ends at a gap longer than ``max_gap_s`` between its samples."""
         times, samples = [t0], [sample0]
         for fr, ev, half in reversed(past):
             row = np.nonzero(fr.person_ids == pid)[0]
-            if len(row) == 0 or times[0] - fr.t > self.max_gap_s or not np.all(np.isfinite(ev.joints[row[0]])):
+            if times[0] - fr.t > self.max_gap_s:
+                break
+            if len(row) == 0:  # missing in that frame only: the window goes on past it (uneven times)
+                continue
+            if not np.all(np.isfinite(ev.joints[row[0]])):
                 break
             times.insert(0, fr.t)
             samples.insert(0, (ev.joints[row[0]], ev.cov[row[0]], half[row[0]]))
         m = len(times) - 1
         for fr, ev, half in future:
             row = np.nonzero(fr.person_ids == pid)[0]
-            if len(row) == 0 or fr.t - times[-1] > self.max_gap_s or not np.all(np.isfinite(ev.joints[row[0]])):
+            if fr.t - times[-1] > self.max_gap_s:
+                break
+            if len(row) == 0:
+                continue
+            if not np.all(np.isfinite(ev.joints[row[0]])):
                 break
             times.append(fr.t)
             samples.append((ev.joints[row[0]], ev.cov[row[0]], half[row[0]]))

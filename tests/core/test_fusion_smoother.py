@@ -61,6 +61,39 @@ def test_two_occluded_frames_are_recovered_from_both_sides():
     assert np.max(np.linalg.norm(y[well] - z[well], axis=-1)) < 0.02  # well observed: left nearly where it was
 
 
+def test_a_track_missing_every_other_frame_still_gets_a_window():
+    """A LiDAR model that loses an occluded person every other frame: the person's frames are 0.2 s apart, well
+    within the gap a track survives (0.5 s), so the window steps over the frames it is missing from. An occluded
+    frame read 0.5 m off comes back from the frames on both sides (with the window stopping at the first missing
+    frame it had no window at all and stayed 0.5 m off)."""
+    rng = np.random.default_rng(2)
+    F = 21
+    truth = swing(np.arange(F) / HZ)
+    present = np.arange(F) % 2 == 0
+    sig = np.full(F, 0.03)
+    sig[10] = 0.25
+    z = truth + rng.normal(0, 0.03, truth.shape)
+    z[10] += [0.0, 0.4, 0.25]
+    sm = FixedLagSmoother(lag_frames=2, history_frames=2)
+    out = []
+    for f in range(F):
+        if present[f]:
+            fr = fused_frame(f, z[f])
+            ev = FrameEvidence(fr.joints, np.tile(np.eye(3) * sig[f] ** 2, (1, 24, 1, 1)))
+        else:  # nobody in this frame
+            fr = FusedPersons(f / HZ, f, np.zeros(0, np.int64), np.zeros((0, 24, 3)), np.zeros((0, 24)),
+                              np.zeros((0, 23)), ())
+            ev = FrameEvidence(np.zeros((0, 24, 3)), np.zeros((0, 24, 3, 3)))
+        out += sm.push(fr, ev)
+    out += sm.flush()
+    y = {fr.seq: fr.joints[0, 0] for fr in out if len(fr.person_ids)}
+    assert sorted(y) == list(range(0, F, 2))
+    assert np.linalg.norm(z[10] - truth[10]) > 0.45
+    # 0.03-0.10 m over seeds 0-9 (raw 0.42-0.49 m); 0.49 m here when the window stopped at a missing frame
+    assert np.linalg.norm(y[10] - truth[10]) < 0.2, y[10] - truth[10]
+    assert sm.frames_smoothed == F // 2 - 1  # every frame of the person but its first and last (windows of 2)
+
+
 def test_smooth_window_bridges_a_frame_with_no_evidence_on_uneven_times():
     t = np.array([0.0, 0.1, 0.25, 0.3, 0.4])  # uneven spacing (a late frame)
     x = np.array([0.3, -1.0, 0.2]) + t[:, None] * np.array([1.5, -0.5, 0.2])  # constant velocity: no acceleration
