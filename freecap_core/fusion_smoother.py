@@ -7,9 +7,10 @@ plus an extrapolation of the (equally weak) frames before it, and a limb in a fa
 up 0.5-0.6 m off, even though the next frame sees it well again. Offline, and live wherever a
 latency of ``lag_frames`` LiDAR periods is acceptable, that next frame is evidence too.
 
-Per track and joint, over a window of frames k = 0..n-1 (times tau_k, up to ``history_frames``
-before the released frame, the released frame, and up to ``lag_frames`` after it, with no gap
-longer than ``max_gap_s``) the smoothed joints y minimise::
+Per track and joint, over a window of frames k = 0..n-1 (times tau_k: the track's own last
+``history_frames`` frames before the released frame, the released frame, and its frames among the
+``lag_frames`` after it; frames the track is missing from are stepped over, and the window ends at a
+gap longer than ``max_gap_s``) the smoothed joints y minimise::
 
     sum_k (y_k - z_k)^T Sigma_k^-1 (y_k - z_k)  +  sum_k |a_k(y)|^2 / sigma_a^2
 
@@ -262,7 +263,8 @@ class FixedLagSmoother:
     """Delays fused frames by ``lag_frames`` and smooths each joint over a window around it.
 
     lag_frames: frames after the released one that are waited for (latency = lag_frames LiDAR
-    periods); history_frames: frames before it in the window; accel_sigma_mps2: acceleration
+    periods); history_frames: the track's own frames before it in the window (its last ones, however many
+    frames it was missing from in between, each step at most ``max_gap_s``); accel_sigma_mps2: acceleration
     std of the motion prior (m/s^2); max_gap_s: a track unseen longer than this starts a new window;
     noise_correlation_time_s: the evidence's errors correlate between frames as ``exp(-dt / this)``
     (the LiDAR pose model's, measured: :func:`freecap_core.fusion_lidar_noise.fit_noise_correlation_time`;
@@ -305,7 +307,7 @@ class FixedLagSmoother:
         self.bone_sigma_m = None if bone_sigma_m is None else float(bone_sigma_m)
         self.bone_sweeps = int(bone_sweeps)
         self._pending: deque = deque()  # (FusedPersons, FrameEvidence) not yet released
-        self._history: deque = deque(maxlen=max(self.history_frames, 1))  # released (FusedPersons, FrameEvidence)
+        self._history: deque = deque()  # released (FusedPersons, FrameEvidence, cov sqrt) within max_gap_s
         self.frames_smoothed = 0  # person-frames that had a window of >= 3 frames
 
     def push(self, fused: FusedPersons, evidence: FrameEvidence) -> list[FusedPersons]:
@@ -327,7 +329,9 @@ class FixedLagSmoother:
 
     def _release(self) -> FusedPersons:
         fused, ev, half = self._pending[0]
-        past = list(self._history)[-self.history_frames:] if self.history_frames else []
+        while self._history and fused.t - self._history[0][0].t > self.max_gap_s * (self.history_frames + 1):
+            self._history.popleft()
+        past = list(self._history) if self.history_frames else []
         future = list(self._pending)[1:]
         joints = np.array(fused.joints, float)
         post = np.array(ev.cov, float)  # the released joints' covariances: the smoothed ones where smoothed
@@ -363,6 +367,8 @@ class FixedLagSmoother:
         a window); the window ends at a gap longer than ``max_gap_s`` between its samples."""
         times, samples = [t0], [sample0]
         for fr, ev, half in reversed(past):
+            if len(times) > self.history_frames:  # the track's own history_frames samples before t0
+                break
             row = np.nonzero(fr.person_ids == pid)[0]
             if times[0] - fr.t > self.max_gap_s:
                 break

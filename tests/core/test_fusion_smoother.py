@@ -61,6 +61,12 @@ def test_two_occluded_frames_are_recovered_from_both_sides():
     assert np.max(np.linalg.norm(y[well] - z[well], axis=-1)) < 0.02  # well observed: left nearly where it was
 
 
+def walk(t):
+    """A hand-like path (m): a 1.2 m/s walk with a 0.15 m sway at 0.8 Hz (about 4 m/s^2 at most)."""
+    t = np.asarray(t, float)
+    return np.stack([1.2 * t, 0.15 * np.sin(2 * np.pi * 0.8 * t), 1.0 + 0.05 * np.cos(2 * np.pi * 0.8 * t)], -1)
+
+
 def test_a_track_missing_every_other_frame_still_gets_a_window():
     """A LiDAR model that loses an occluded person every other frame: the person's frames are 0.2 s apart, well
     within the gap a track survives (0.5 s), so the window steps over the frames it is missing from. An occluded
@@ -68,7 +74,7 @@ def test_a_track_missing_every_other_frame_still_gets_a_window():
     frame it had no window at all and stayed 0.5 m off)."""
     rng = np.random.default_rng(2)
     F = 21
-    truth = swing(np.arange(F) / HZ)
+    truth = walk(np.arange(F) / HZ)
     present = np.arange(F) % 2 == 0
     sig = np.full(F, 0.03)
     sig[10] = 0.25
@@ -88,10 +94,42 @@ def test_a_track_missing_every_other_frame_still_gets_a_window():
     out += sm.flush()
     y = {fr.seq: fr.joints[0, 0] for fr in out if len(fr.person_ids)}
     assert sorted(y) == list(range(0, F, 2))
-    assert np.linalg.norm(z[10] - truth[10]) > 0.45
-    # 0.03-0.10 m over seeds 0-9 (raw 0.42-0.49 m); 0.49 m here when the window stopped at a missing frame
+    assert np.linalg.norm(z[10] - truth[10]) > 0.4
+    # 0.04-0.09 m over seeds 0-9 (raw 0.42-0.49 m); 0.49 m here when the window stopped at a missing frame
     assert np.linalg.norm(y[10] - truth[10]) < 0.2, y[10] - truth[10]
-    assert sm.frames_smoothed == F // 2 - 1  # every frame of the person but its first and last (windows of 2)
+    assert sm.frames_smoothed == F // 2  # every frame of the person but its first (a window of 2)
+
+
+def test_a_track_back_after_a_short_gap_keeps_its_history():
+    """A walking person missing for 0.3 s (a gap the track survives) whose first two frames back are occluded
+    and read 0.4 m off the same way (the LiDAR model's errors are correlated): the window reaches back to the
+    person's own frames before the gap (the last released frames, in which it is missing, are not its
+    history), so those frames are carried from both sides, not extrapolated back from the one after them."""
+    rng = np.random.default_rng(4)
+    F = 24
+    truth = walk(np.arange(F) / HZ)
+    present = np.ones(F, bool)
+    present[[9, 10, 11]] = False
+    sig = np.full(F, 0.03)
+    sig[[12, 13]] = 0.25
+    z = truth + rng.normal(0, 0.03, truth.shape)
+    z[[12, 13]] += [0.0, 0.3, 0.25]
+    sm = FixedLagSmoother(lag_frames=2, history_frames=2)
+    out = []
+    for f in range(F):
+        if present[f]:
+            fr = fused_frame(f, z[f])
+            ev = FrameEvidence(fr.joints, np.tile(np.eye(3) * sig[f] ** 2, (1, 24, 1, 1)))
+        else:
+            fr = FusedPersons(f / HZ, f, np.zeros(0, np.int64), np.zeros((0, 24, 3)), np.zeros((0, 24)),
+                              np.zeros((0, 23)), ())
+            ev = FrameEvidence(np.zeros((0, 24, 3)), np.zeros((0, 24, 3, 3)))
+        out += sm.push(fr, ev)
+    out += sm.flush()
+    y = {fr.seq: fr.joints[0, 0] for fr in out if len(fr.person_ids)}
+    for f in (12, 13):  # 0.04-0.10 m over seeds 0-9 (raw 0.33-0.43 m); 0.32 m at frame 12 with no history
+        assert np.linalg.norm(z[f] - truth[f]) > 0.3
+        assert np.linalg.norm(y[f] - truth[f]) < 0.2, (f, y[f] - truth[f])
 
 
 def test_smooth_window_bridges_a_frame_with_no_evidence_on_uneven_times():
