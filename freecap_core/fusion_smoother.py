@@ -307,7 +307,7 @@ class FixedLagSmoother:
         self.bone_sigma_m = None if bone_sigma_m is None else float(bone_sigma_m)
         self.bone_sweeps = int(bone_sweeps)
         self._pending: deque = deque()  # (FusedPersons, FrameEvidence) not yet released
-        self._history: deque = deque()  # released (FusedPersons, FrameEvidence, cov sqrt) within max_gap_s
+        self._history: deque = deque()  # released (FusedPersons, FrameEvidence, cov sqrt), the last (history + 1) gaps
         self.frames_smoothed = 0  # person-frames that had a window of >= 3 frames
 
     def push(self, fused: FusedPersons, evidence: FrameEvidence) -> list[FusedPersons]:
