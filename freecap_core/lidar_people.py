@@ -288,7 +288,6 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     xyz = np.ascontiguousarray(np.moveaxis(points, 2, 0))  # (3, P, M)
     xyz_flat = xyz.reshape(3, P * M)
     diff = np.empty_like(xyz)
-    dx, dy, dz = diff
     d = np.empty((P, M))
     mind_flat = mind.reshape(P * M)  # a view: writes go to mind
     picked = np.where(counts > 0, -1.0, -np.inf)  # every pick is a valid point unless the set is empty
@@ -303,17 +302,19 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     centre = np.empty((3, P))
     centre_b = centre.reshape(3, P, 1)
     best = np.empty(P, dtype=np.int64)
+    # the ndarray methods and ufuncs below, not the np.* wrappers: ~1 us less Python a call, 96 picks a sweep
+    take, argmax, put = xyz_flat.take, mind.argmax, mind_flat.put
     for k in range(num):
         at = picks[k]
-        # squared distances to the current picks, summed x + y + z in that order (as np.sum over xyz)
-        np.take(xyz_flat, at, axis=1, out=centre)
+        # squared distances to the current picks, summed x + y + z in that order (a reduction over the
+        # outer axis adds row by row into ``d``: the bits of (dx + dy) + dz, as np.sum over xyz)
+        take(at, axis=1, out=centre)
         np.subtract(xyz, centre_b, out=diff)
         np.multiply(diff, diff, out=diff)
-        np.add(dx, dy, out=d)
-        np.add(d, dz, out=d)
+        np.add.reduce(diff, axis=0, out=d)
         np.minimum(mind, d, out=mind)
-        mind_flat[at] = picked
-        np.argmax(mind, axis=1, out=best)
+        put(at, picked)
+        argmax(axis=1, out=best)
         nxt = picks[k + 1]
         np.add(base, best, out=nxt)
         if restart_at[k]:
