@@ -288,6 +288,7 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     xyz = np.ascontiguousarray(np.moveaxis(points, 2, 0))  # (3, P, M)
     xyz_flat = xyz.reshape(3, P * M)
     diff = np.empty_like(xyz)
+    dx, dy, dz = diff
     d = np.empty((P, M))
     mind_flat = mind.reshape(P * M)  # a view: writes go to mind
     picked = np.where(counts > 0, -1.0, -np.inf)  # every pick is a valid point unless the set is empty
@@ -302,16 +303,17 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     centre = np.empty((3, P))
     centre_b = centre.reshape(3, P, 1)
     best = np.empty(P, dtype=np.int64)
-    # the ndarray methods and ufuncs below, not the np.* wrappers: ~1 us less Python a call, 96 picks a sweep
+    # ndarray methods, not the np.take / np.argmax wrappers nor fancy-index assignment: less Python a pick
     take, argmax, put = xyz_flat.take, mind.argmax, mind_flat.put
     for k in range(num):
         at = picks[k]
-        # squared distances to the current picks, summed x + y + z in that order (a reduction over the
-        # outer axis adds row by row into ``d``: the bits of (dx + dy) + dz, as np.sum over xyz)
+        # squared distances to the current picks, summed x + y + z in that order (as np.sum over xyz); two
+        # adds, not np.add.reduce over the outer axis (the same bits, but its set-up cost 4-11 % of the loop)
         take(at, axis=1, out=centre)
         np.subtract(xyz, centre_b, out=diff)
         np.multiply(diff, diff, out=diff)
-        np.add.reduce(diff, axis=0, out=d)
+        np.add(dx, dy, out=d)
+        np.add(d, dz, out=d)
         np.minimum(mind, d, out=mind)
         put(at, picked)
         argmax(axis=1, out=best)
