@@ -303,17 +303,20 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     centre = np.empty((3, P))
     centre_b = centre.reshape(3, P, 1)
     best = np.empty(P, dtype=np.int64)
+    # ndarray methods, not the np.take / np.argmax wrappers nor fancy-index assignment: less Python a pick
+    take, argmax, put = xyz_flat.take, mind.argmax, mind_flat.put
     for k in range(num):
         at = picks[k]
-        # squared distances to the current picks, summed x + y + z in that order (as np.sum over xyz)
-        np.take(xyz_flat, at, axis=1, out=centre)
+        # squared distances to the current picks, summed x + y + z in that order (as np.sum over xyz); two
+        # adds, not np.add.reduce over the outer axis (the same bits, but its set-up cost 4-11 % of the loop)
+        take(at, axis=1, out=centre)
         np.subtract(xyz, centre_b, out=diff)
         np.multiply(diff, diff, out=diff)
         np.add(dx, dy, out=d)
         np.add(d, dz, out=d)
         np.minimum(mind, d, out=mind)
-        mind_flat[at] = picked
-        np.argmax(mind, axis=1, out=best)
+        put(at, picked)
+        argmax(axis=1, out=best)
         nxt = picks[k + 1]
         np.add(base, best, out=nxt)
         if restart_at[k]:
