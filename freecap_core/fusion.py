@@ -70,6 +70,27 @@ from .skeleton import COCO_TO_SMPL_DIRECT, NUM_BONES, NUM_JOINTS, SMPL_PARENTS, 
 
 #: Camera estimate statuses whose pose the fuser trusts (others are ignored).
 USABLE_STATUSES = ("ok", "tracking")
+#: A view's clock offset in use is provisional when the matcher's observed offset is farther from it than this many
+#: sigma (plus ``CLOCK_AGREE_TOL_S``): see :func:`clock_provisional`.
+CLOCK_AGREE_SIGMA = 3.0
+CLOCK_AGREE_TOL_S = 1e-3
+
+
+def clock_provisional(est: CameraEstimate) -> bool:
+    """Does the estimate carry a provisional clock offset, one the matcher's own observation contradicts? True when
+    its observed offset (``clock_residual_s``, s) is known and farther than ``CLOCK_AGREE_SIGMA`` of its sigma
+    (``clock_residual_sigma_s``; unknown: 0) plus ``CLOCK_AGREE_TOL_S`` from the one in use (``clock_offset_s``).
+    A refit's (or a declared) offset never is: the matcher reports it as the observed one. Right after an acquisition
+    the offset in use is 0 until the first refit, while the observed one is the arrival residual (offset plus the
+    difference of the two pipelines' delays): the view's ``t_lidar`` is then wrong by up to the offset search's range
+    (0.3 s), which for a walking person (1-1.5 m/s) is 0.3-0.45 m of motion against 2D joint noise of a few cm, so
+    such a view is not fused (``docs/fusion.md``, "Provisional clock offsets"). Unknown (NaN, nothing observed yet,
+    or a source that reports no observation): not provisional, the offset in use stands."""
+    r, sigma = est.clock_residual_s, est.clock_residual_sigma_s
+    if not np.isfinite(r):
+        return False
+    sigma = sigma if np.isfinite(sigma) else 0.0
+    return abs(r - est.clock_offset_s) > CLOCK_AGREE_SIGMA * sigma + CLOCK_AGREE_TOL_S
 
 #: 2D joints derived from COCO points (SMPL index, COCO indices averaged, pixel-std factor for
 #: the anatomical offset between them: the neck sits ~1.5 cm above the shoulders' midpoint, the
@@ -404,7 +425,8 @@ class Fuser:
             cand = sorted({v.estimate.seq: v for v in ([prev] if prev is not None else []) + vs}.values(),
                           key=lambda v: v.estimate.t_lidar)
             self._last_view[cid] = max(vs, key=lambda v: v.estimate.t_lidar)
-            usable = [v for v in cand if v.estimate.has_pose and v.estimate.status in USABLE_STATUSES]
+            usable = [v for v in cand if v.estimate.has_pose and v.estimate.status in USABLE_STATUSES
+                      and not clock_provisional(v.estimate)]
             if not usable:
                 continue
             # the two usable views nearest to t, preferring a pair that brackets it
@@ -946,4 +968,4 @@ def _lengths(j: np.ndarray) -> np.ndarray:
     return np.linalg.norm(j[..., 1:, :] - j[..., SMPL_PARENTS[1:], :], axis=-1)
 
 
-__all__ = ["Fuser", "FusionConfig", "CameraView", "USABLE_STATUSES"]
+__all__ = ["Fuser", "FusionConfig", "CameraView", "USABLE_STATUSES", "clock_provisional"]

@@ -664,7 +664,9 @@ class CameraMatcher:
                     status = "ambiguous"
                     conf = conf * AMBIGUOUS_CONFIDENCE
         calib = self.calibration
-        clock = self.clock_range.verdict(offset_s=calib.offset, offset_calibrated=calib.o_calibrated,
+        # an offset that is not searched (``refit.estimate_offset`` off, or a range of 0) is declared: the camera's
+        searched = cfg.refit.estimate_offset and cfg.refit.max_offset_s > 0
+        clock = self.clock_range.verdict(offset_s=calib.offset, offset_calibrated=calib.o_calibrated or not searched,
                                          offset_info=calib.offset_prior[1])
         if not clock.in_range and R is None and status in ("searching", "lost", "no_solution"):
             status = "clock_out_of_range"  # say why it never matches (freecap_core/matching/clock_range.py)

@@ -16,8 +16,9 @@ the LiDAR frame of the same instant) is waited for that much longer: its **sourc
 from the arrival of its keypoint frames against the LiDAR frames' (:class:`freecap_core.view_timing.ViewSelector`,
 "Source lag"; ``/status`` ``camera_lag_ms``), is added to its wait, at most ``--max-camera-lag-ms`` (1500 ms).
 Without it such a camera's views came after their LiDAR frames had been fused and it was never fused on an
-idle machine (only when the fuser fell behind). A camera in its first ``--settle-s`` (2 s) of usable
-estimates is waited for its source lag only, without the ``--wait-ms`` for matching: right after an
+idle machine (only when the fuser fell behind). A camera in its first ``--settle-s`` (2 s) of estimates that
+hold its pose (usable or ``ambiguous``: a flip to ``ambiguous`` and back is the same pose fit with a doubt flag, no
+new acquisition, so it does not restart the timer) is waited for its source lag only, without the ``--wait-ms`` for matching: right after an
 acquisition the matcher refines that camera's clock offset and focal length in a few blocking searches,
 so its estimates come late; they are fused whenever they are there in time, and the camera gets the
 matching allowance once it has settled. A settling camera whose lag is beyond ``--wait-ms`` (a phone) gets
@@ -31,7 +32,9 @@ A lag is measured only from views whose clock offset is the camera's: the estima
 Right after an acquisition the offset in use is provisional (0 until the first refit): a camera whose clock is
 0.18 s off then reads a lag of 0.18 s, which is the offset's error, not its path's delay; taken as a lag it made
 the camera a "phone", waited for its lag plus ``--wait-ms`` at once, and the LiDAR frames of that second waited
-up to 0.24 s for views that the provisional offset dated 0.18 s early (``docs/latency.md``).
+up to 0.24 s for views that the provisional offset dated 0.18 s early (``docs/latency.md``). Such a view is not
+fused either, nor is its camera waited for (``freecap_core.fusion.clock_provisional``: its ``t_lidar`` is off by up to
+the offset search's range, tens of cm of a walking person's motion; ``docs/fusion.md``).
 
 The timing policy (views kept per camera, the bracketing views, the bounded wait) is
 :class:`freecap_core.view_timing.ViewSelector`, the same as the offline pipeline's; this service adds
@@ -69,7 +72,7 @@ from collections.abc import Callable
 import numpy as np
 
 from freecap_core.frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
-from freecap_core.fusion import USABLE_STATUSES
+from freecap_core.fusion import USABLE_STATUSES, clock_provisional
 from freecap_core.shedding import (
     RECOVER_FRAMES,
     THIN_RECOVER_FRAMES,
@@ -95,26 +98,31 @@ SETTLE_S = 2.0
 MAX_CAMERA_LAG_S = 1.5
 #: A camera whose newest view is this close before a LiDAR frame (s, LiDAR clock) has passed it.
 PASSED_TOLERANCE_S = 1e-3
-#: A camera's clock offset in use is its own when the matcher's observed offset is within this many sigma of it.
-CLOCK_AGREE_SIGMA = 3.0
+#: Estimate statuses that hold the camera's matched pose: the settle timer runs through them (``ambiguous`` is the
+#: same pose fit with a doubt: a flip to it and back is no new acquisition, no new blocking refits).
+POSED_STATUSES = (*USABLE_STATUSES, "ambiguous")
 #: The inbox lanes of the camera items (keypoint frames, estimates).
 CAMERA_LANES = ("estimate", "keypoints")
 
 
 def _usable(est: CameraEstimate) -> bool:
-    """Can this estimate contribute to fusion (a pose, a matched or coasting status)?"""
-    return est.has_pose and est.status in USABLE_STATUSES
+    """Can this estimate contribute to fusion (a pose, a matched or coasting status, a clock offset that is not
+    provisional: :func:`freecap_core.fusion.clock_provisional`)?"""
+    return est.has_pose and est.status in USABLE_STATUSES and not clock_provisional(est)
+
+
+def _posed(est: CameraEstimate) -> bool:
+    """Does the estimate hold the camera's matched pose (usable or ``ambiguous``: the same fit with a doubt flag)?
+    The settle timer runs while it does (module docstring)."""
+    return est.has_pose and est.status in POSED_STATUSES
 
 
 def _clock_settled(est: CameraEstimate) -> bool:
-    """Is the estimate's clock offset (``t_lidar - t``) the camera's? The offset the matcher observes
-    (``clock_residual_s``, s; NaN before anything is observed) is within ``CLOCK_AGREE_SIGMA`` of its sigma (an
-    unknown sigma counts as 0) plus ``PASSED_TOLERANCE_S`` of the one in use (``clock_offset_s``): a refit's offset
-    always is (the matcher reports it as the observed one), a provisional one (0 before the first refit) only when
-    the camera's clock happens to be there."""
-    r, sigma = est.clock_residual_s, est.clock_residual_sigma_s
-    sigma = sigma if math.isfinite(sigma) else 0.0
-    return math.isfinite(r) and abs(r - est.clock_offset_s) <= CLOCK_AGREE_SIGMA * sigma + PASSED_TOLERANCE_S
+    """Is the estimate's clock offset (``t_lidar - t``) observed to be the camera's? Its observed offset
+    (``clock_residual_s``) is known and :func:`freecap_core.fusion.clock_provisional` says it agrees: a refit's (or
+    a declared) offset always does, a provisional one (0 before the first refit) only when the camera's clock
+    happens to be there."""
+    return math.isfinite(est.clock_residual_s) and not clock_provisional(est)
 
 
 def _bounded_put(buf: collections.OrderedDict, key, value) -> None:
@@ -156,8 +164,10 @@ class FuserService(Service):
         self.wait_s, self.max_dt_s, self.max_pending = wait_s, max_dt_s, max_pending
         self.lidar_queue = lidar_queue
         self.settle_s = settle_s
-        #: camera -> wall time of its first usable estimate in a row (absent: its newest is not usable)
-        self.usable_since: dict[str, float] = {}
+        #: camera -> wall time of its first estimate with its pose in a row (``_posed``; absent: its newest has none)
+        self.posed_since: dict[str, float] = {}
+        #: cameras whose newest estimate can be fused (``_usable``): the ones waited for
+        self.fusable: set[str] = set()
         self.fuser = factory()
         self.view_factory = view_factory
         #: camera views and the LiDAR frames waiting for them (the wait runs on the wall clock of arrival)
@@ -214,8 +224,9 @@ class FuserService(Service):
         (settled for ``settle_s`` or later than ``wait_s``: waited for their lag and ``wait_s``; settling: their
         lag only)."""
         alive = self.alive_cameras()
-        usable = [c for c in alive if c in self.usable_since and now - self.est_wall[c] < STALE_CAMERA_S]
-        settled = [c for c in usable if now - self.usable_since[c] >= self.settle_s or self.views.lag(c) > self.wait_s]
+        usable = [c for c in alive if c in self.fusable and c in self.posed_since
+                  and now - self.est_wall[c] < STALE_CAMERA_S]
+        settled = [c for c in usable if now - self.posed_since[c] >= self.settle_s or self.views.lag(c) > self.wait_s]
         return settled, [c for c in usable if c not in settled]
 
     def handle(self, item: Item) -> None:
@@ -256,10 +267,11 @@ class FuserService(Service):
                 if self.hops is not None:
                     self.hops.mark("estimate_recv", est.camera_id, est.seq, est.t_lidar, item.t_recv)
                     self.hops.mark("estimate_start", est.camera_id, est.seq, est.t_lidar, wall0)
-                if _usable(est):
-                    self.usable_since.setdefault(est.camera_id, now)
+                if _posed(est):
+                    self.posed_since.setdefault(est.camera_id, now)
                 else:
-                    self.usable_since.pop(est.camera_id, None)
+                    self.posed_since.pop(est.camera_id, None)
+                (self.fusable.add if _usable(est) else self.fusable.discard)(est.camera_id)
         self.flush()
 
     def _pair(self, kp: CameraKeypoints, kp_arrived: float, est: CameraEstimate) -> None:
@@ -288,7 +300,8 @@ class FuserService(Service):
             self.unpaired.pop(cam, None)
             self.views.drop_camera(cam)
             self.est_wall.pop(cam, None)
-            self.usable_since.pop(cam, None)
+            self.posed_since.pop(cam, None)
+            self.fusable.discard(cam)
         self.flush()
 
     def next_deadline(self) -> float | None:

@@ -7,6 +7,7 @@ height (wrists/ankles x1.6), each frame's CameraEstimate built from the TRUE cam
 (the calibration-based setting) unless a test perturbs it.
 """
 
+import dataclasses
 import time
 
 import numpy as np
@@ -78,12 +79,16 @@ def camera_view(rng, cam, t, seq, joints, ids, *, noise_frac=0.02, est_pose=None
     return CameraView(fr, est)
 
 
-def run(seed=0, P=4, F=40, n_cams=4, *, bad=None, config=None, dt=0.05, cam_offset_s=0.0, drop_pose=False):
-    """Fuse a sequence; returns (per-frame mean error of fused, of raw LiDAR) in metres, and the last fused frame."""
+def run(seed=0, P=4, F=40, n_cams=4, *, bad=None, config=None, dt=0.05, cam_offset_s=0.0, drop_pose=False,
+        clock_error_s=0.0, observed_offset_s=None):
+    """Fuse a sequence; returns (per-frame mean error of fused, of raw LiDAR) in metres, and the last fused frame.
+    clock_error_s: the cameras see the people of ``t + clock_error_s`` but their views are dated ``t`` (a clock
+    offset in use that is wrong by that much); observed_offset_s: the matcher's observed offset reported with
+    them (``clock_residual_s``, sigma 5 ms; None: not reported)."""
     rng = np.random.default_rng(seed)
     times = np.arange(F) * dt
     truth, _ = make_people(rng, P, times)
-    truth_cam, _ = make_people(np.random.default_rng(seed), P, times + cam_offset_s)
+    truth_cam, _ = make_people(np.random.default_rng(seed), P, times + cam_offset_s + clock_error_s)
     cams = make_cameras(n_cams)
     ids = np.arange(P, dtype=np.int64) * 3 + 1
     fuser = Fuser(config or FusionConfig())
@@ -95,6 +100,9 @@ def run(seed=0, P=4, F=40, n_cams=4, *, bad=None, config=None, dt=0.05, cam_offs
         views = [camera_view(rng_cam, c, t + cam_offset_s, f, truth_cam[f], ids) for c in cams]
         if bad is not None:
             views.append(bad(rng_bad, t, f, truth[f], ids))
+        if observed_offset_s is not None:
+            views = [CameraView(v.frame, dataclasses.replace(v.estimate, clock_residual_s=observed_offset_s,
+                                                             clock_residual_sigma_s=0.005)) for v in views]
         if drop_pose:
             views = [CameraView(v.frame, CameraEstimate(
                 v.estimate.camera_id, v.estimate.t, v.estimate.t_lidar, v.estimate.seq, v.estimate.matches,
@@ -165,6 +173,23 @@ def test_views_without_pose_are_ignored():
     e0, _, _, _ = run(n_cams=0)
     assert all(s == ("lidar0",) for s in sensors[-1])
     np.testing.assert_allclose(ef, e0, rtol=1e-9)
+
+
+def test_views_under_a_provisional_clock_offset_are_not_fused():
+    """Right after an acquisition the matcher's clock offset in use is provisional (0 until its first refit): a
+    camera whose clock is 0.18 s off has its views dated 0.18 s wrong, so they show the people of another instant
+    (0.1 m of walking here, more of the limbs). Fused, they make the result worse than the cameras dated right;
+    with the matcher's observed offset (0.18 s +- 5 ms) contradicting the one in use, they are not fused: the
+    result is exactly LiDAR-only's. Once the offset is adopted (in use = observed) they are fused again."""
+    e_right, _, _, _ = run(seed=7, n_cams=4)
+    e0, _, _, _ = run(seed=7, n_cams=0)
+    e_wrong, _, _, _ = run(seed=7, n_cams=4, clock_error_s=0.18)
+    assert e_wrong > e_right * 1.1  # the wrong-instant views do harm when fused
+    ef, _, _, sensors = run(seed=7, n_cams=4, clock_error_s=0.18, observed_offset_s=0.18)
+    np.testing.assert_allclose(ef, e0, rtol=1e-9)
+    assert all(s == ("lidar0",) for s in sensors[-1])
+    e_adopted, _, _, _ = run(seed=7, n_cams=4, observed_offset_s=0.0)  # offset in use 0 = observed: settled
+    np.testing.assert_allclose(e_adopted, e_right, rtol=1e-9)
 
 
 def test_half_period_time_offset_is_interpolated():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import threading
 import time
@@ -321,6 +322,45 @@ def test_a_provisional_clock_offset_gives_no_lag():
         assert svc.views.lag("phone-1") > 0.1
         for tok in toks:
             tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
+
+
+def test_an_ambiguous_flicker_keeps_the_settle_timer_and_a_provisional_offset_is_not_waited_for():
+    """``ok`` -> ``ambiguous`` -> ``ok`` is the same pose fit with a doubt flag, no new acquisition: the camera's
+    settle timer runs on (its start stays that of the first estimate with a pose); an ``ambiguous`` camera is not
+    waited for (it cannot be fused). A camera whose offset in use the matcher's observation contradicts (provisional,
+    0 s against 0.18 s observed) is not waited for either; once the offset is adopted it is. A lost pose restarts."""
+    rng = np.random.default_rng(11)
+    s, double, svc, th = _start_fuser(settle_s=2.0)
+    try:
+        tok = declare_alive(s, "default", "camera", "cam0", "1-a")
+        statuses = ["ok", "ok", "ambiguous", "ok"]
+        starts, waited = [], []
+        for seq, status in enumerate(statuses):
+            kp, est = _camera(rng, "cam0", 1.0 + 0.033 * seq, seq, 0.0)
+            est = dataclasses.replace(est, status=status)
+            s.put(keys.camera_keypoints("default", "cam0"), schema.encode(kp))
+            s.put(keys.camera_estimate("default", "cam0"), schema.encode(est))
+            lk.wait_for(lambda seq=seq: _newest_seq(svc, "cam0") == seq, 10, what=f"estimate {seq}")
+            starts.append(svc.posed_since.get("cam0"))
+            waited.append("cam0" in sum(svc.live_cameras(time.time()), []))
+        assert None not in starts and len(set(starts)) == 1  # one timer through the flicker
+        assert waited == [True, True, False, True]
+        # the clock offset in use (0) contradicted by the observed one (0.18 s +- 2 ms): provisional, not waited for
+        for seq, (offset, observed) in enumerate(((0.0, 0.18), (0.18, 0.18)), start=len(statuses)):
+            _put_camera(s, rng, "cam0", 1.0 + 0.033 * seq, seq, offset, observed)
+            lk.wait_for(lambda seq=seq: _newest_seq(svc, "cam0") == seq, 10, what=f"estimate {seq}")
+            waited.append("cam0" in sum(svc.live_cameras(time.time()), []))
+        assert waited[-2:] == [False, True]
+        assert svc.posed_since.get("cam0") == starts[0]  # a provisional offset is the same pose fit too
+        kp, est = _camera(rng, "cam0", 1.3, 9, 0.18)
+        lost = dataclasses.replace(est, status="lost", R_cam_from_world=None, t_cam_from_world=None)
+        s.put(keys.camera_estimate("default", "cam0"), schema.encode(lost))
+        lk.wait_for(lambda: "cam0" not in svc.posed_since, 10, what="the lost pose")
+        tok.undeclare()
     finally:
         svc.stop()
         th.join(10)
