@@ -182,6 +182,9 @@ class FuserService(Service):
         self.lidar_end = LidarStreamEnd()
         self._alive_lock = threading.Lock()
         self.fused = 0
+        #: camera -> views handed to fusion with a LiDAR frame, and of them those under a provisional clock offset
+        #: (not fused: ``clock_provisional``); ``/status`` ``views``
+        self.view_counts: dict[str, dict[str, int]] = {}
         self.last_views: dict[str, int] = {}
         #: the fuser shards (None: this process fuses every person)
         self.shards = ShardSet("fuser", *shard) if shard is not None else None
@@ -374,6 +377,10 @@ class FuserService(Service):
             views = self.views_for(fr)
             if self.shedder is not None:
                 views = self._shed(views)
+            for v in views:
+                c = self.view_counts.setdefault(v.estimate.camera_id, {"given": 0, "provisional": 0})
+                c["given"] += 1
+                c["provisional"] += clock_provisional(v.estimate)
             try:
                 fused = self.fuser.process(fr, views)
             except Exception as exc:
@@ -399,7 +406,8 @@ class FuserService(Service):
         cams = sorted(self.alive_cameras())
         return {"pending": self.views.pending, "fused": self.fused, "cameras": cams,
                 "camera_lag_ms": {c: round(1e3 * self.views.lag(c), 1) for c in cams},
-                "last": self.last_views, **(self.shards.status() if self.shards is not None else {}),
+                "last": self.last_views, "views": {c: dict(n) for c, n in sorted(self.view_counts.items())},
+                **(self.shards.status() if self.shards is not None else {}),
                 "degraded": ((self.shedder.describe() if self.shedder is not None else [])
                              + (self.thinner.describe() if self.thinner is not None else [])),
                 "shed_level": self.shedder.level if self.shedder is not None else 0,

@@ -178,13 +178,13 @@ def test_views_without_pose_are_ignored():
 def test_views_under_a_provisional_clock_offset_are_not_fused():
     """Right after an acquisition the matcher's clock offset in use is provisional (0 until its first refit): a
     camera whose clock is 0.18 s off has its views dated 0.18 s wrong, so they show the people of another instant
-    (0.1 m of walking here, more of the limbs). Fused, they make the result worse than the cameras dated right;
+    (0.1 m of walking here, more of the limbs). Fused, they make the result worse than LiDAR-only;
     with the matcher's observed offset (0.18 s +- 5 ms) contradicting the one in use, they are not fused: the
     result is exactly LiDAR-only's. Once the offset is adopted (in use = observed) they are fused again."""
     e_right, _, _, _ = run(seed=7, n_cams=4)
     e0, _, _, _ = run(seed=7, n_cams=0)
     e_wrong, _, _, _ = run(seed=7, n_cams=4, clock_error_s=0.18)
-    assert e_wrong > e_right * 1.1  # the wrong-instant views do harm when fused
+    assert e_wrong > e0 > e_right  # fused, the wrong-instant views do harm (42.1 > 35.4 > 29.1 mm)
     ef, _, _, sensors = run(seed=7, n_cams=4, clock_error_s=0.18, observed_offset_s=0.18)
     np.testing.assert_allclose(ef, e0, rtol=1e-9)
     assert all(s == ("lidar0",) for s in sensors[-1])

@@ -10,7 +10,9 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
 - ``lidar_frames_dropped_pct``: LiDAR person frames published with no result recorded (after the replay the
   bench waits for the results still in flight, up to :data:`DRAIN_MAX_S`: a backlog is latency, not a drop);
   ``camera_frames_dropped_pct``: camera frames the matchers shed (more than they could take), of those they
-  received; ``degraded``: the work shed at the end (``/status``).
+  received; ``degraded``: the work shed at the end (``/status``). ``fuser_views``: the camera views the fusers
+  handed to fusion with their LiDAR frames (``given``) and of them those under a provisional clock offset, not
+  fused (``provisional``; ``docs/fusion.md``).
 - ``cpu_pct``: per service, CPU time / wall time over the run, from ``/proc/<pid>/stat`` (100 = one core).
 - ``stage_ms_p50_p99``: per-frame processing time of each stage (matcher per camera frame, fuser per
   LiDAR frame, solver per fused frame), from the services' status; ``dropped``: their drop counters.
@@ -298,6 +300,13 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
             cam_in += sum(n for k, n in sv["counters"].get("in", {}).items() if k.startswith("camera/"))
             cam_drop += sum(n for k, n in sv["counters"].get("dropped", {}).items() if k.startswith("camera/"))
     row["camera_frames_dropped_pct"] = round(100.0 * cam_drop / max(1, cam_in), 2)
+    views: dict[str, int] = {}  # the fusers' views handed in with LiDAR frames, and those under a provisional offset
+    for sv in status["services"]:
+        if sv["name"] == "fuser" and sv["alive"]:
+            for n in (sv.get("extra") or {}).get("views", {}).values():
+                for k, v in n.items():
+                    views[k] = views.get(k, 0) + v
+    row["fuser_views"] = views
     row["degraded"] = status.get("degraded", [])
     if not score:
         return row
