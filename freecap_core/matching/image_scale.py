@@ -365,14 +365,18 @@ class ScaleCheck:
             self._lr_key, self._lr_memo = (memo_key, stamp), {}
         memo = self._lr_memo
         pairs = list(zip(rows.tolist(), cols.tolist()))
-        want = [k for k, pr in enumerate(pairs) if pr not in memo]
+        want = [k for k, pr in enumerate(pairs) if pr not in memo] if memo else None
+        if want is None or len(want) == len(pairs):  # none judged yet (most frames are assigned once): all at once
+            r, s = self.frame_samples(key, X3, w3, x2, w2, size, pose, K, rows, cols)
+            lr, _ = self.evidence.judge(np.asarray(lids)[rows], np.asarray(tids)[cols], np.asarray(sys2)[rows], r, s, t)
+            memo.update(zip(pairs, lr.tolist()))
+            return lr
         if want:
             idx = np.array(want, np.int64)
             wr, wc = rows[idx], cols[idx]
             r, s = self.frame_samples(key, X3, w3, x2, w2, size, pose, K, wr, wc)
             lr, _ = self.evidence.judge(np.asarray(lids)[wr], np.asarray(tids)[wc], np.asarray(sys2)[wr], r, s, t)
-            for k, v in zip(want, lr.tolist()):
-                memo[pairs[k]] = v
+            memo.update(zip([pairs[k] for k in want], lr.tolist()))
         return np.array([memo[pr] for pr in pairs], float)
 
     def veto(self, lids, tids, X3, w3, x2, w2, size, pose, K, cost: np.ndarray, gate: float, sys2,
