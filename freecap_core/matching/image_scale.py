@@ -167,21 +167,17 @@ class ScaleEvidence:
     samples: a frame refined twice counts once); :meth:`judge` gives the likelihood ratio and the confidence factor
     of any pairs. ``sys_extra`` (log units) adds to :data:`SIGMA_SYS` in quadrature: a camera whose focal length is
     estimated passes its relative focal uncertainty (a wrong focal length scales every projection alike, which
-    the pose absorbs only partly). ``counts``: frames observed, pairs vetoed by :meth:`judge` callers.
-    ``version``: bumped by every :meth:`observe` and :meth:`clear` (a judgement memo keyed on it is then stale)."""
+    the pose absorbs only partly). ``counts``: frames observed, pairs vetoed by :meth:`judge` callers."""
 
     def __init__(self):
         self._pairs: dict[tuple[int, int], _PairSamples] = {}  # (LiDAR track id, 2D track id) -> its samples
         self.counts = {"observed": 0, "vetoed": 0}
-        self.version = 0
 
     def clear(self) -> None:
         self._pairs.clear()
-        self.version += 1
 
     def observe(self, t: float, lids, tids, r: np.ndarray, s: np.ndarray) -> None:
         """Add the samples r, s (M,) of pairs (lids[k], tids[k]) at frame time ``t`` s; NaN samples are skipped."""
-        self.version += 1
         pairs = self._pairs
         for lid, tid, rk, sk in zip(np.asarray(lids).tolist(), np.asarray(tids).tolist(), r.tolist(), s.tolist()):
             if not (math.isfinite(rk) and math.isfinite(sk)) or tid < 0:
@@ -296,11 +292,7 @@ class ScaleCheck:
     """A tracked camera's image-scale evidence (module docstring): the frame's samples under its pose, the veto of
     the assignment (:meth:`veto`), the pooled evidence after the frame (:meth:`observe`) and the confidence factor of
     the reported matches (:meth:`confidence`). ``counts``: ``vetoed`` pairs (one per assignment that left a
-    candidate out), ``observed`` frames.
-
-    A frame is assigned up to four times (under the prediction, the refined pose, a second pass), mostly on the same
-    pairs: :meth:`veto` keeps each pair's likelihood ratio for the frame (:meth:`frame_ratios`) and judges only the
-    pairs it has not judged under the same frame, track ids, systematic variances and pooled evidence."""
+    candidate out), ``observed`` frames."""
 
     def __init__(self):
         self.evidence = ScaleEvidence()
@@ -308,13 +300,11 @@ class ScaleCheck:
         self._factor: dict[tuple[int, int], float] = {}
         self._vetoed = (np.zeros(0, np.int64), np.zeros(0, np.int64))  # (rows, cols) the last veto set to 1
         self._frame_key, self._frame_cache = None, {}  # the frame sampled, and its samples {(row, col): (r, s)}
-        self._lr_key, self._lr_memo = None, {}  # the frame judged (frame_ratios), and its ratios {(row, col): LR}
 
     def clear(self) -> None:
         """Forget every pair (a new acquisition: the evidence was gathered under another pose)."""
         self.evidence.clear()
         self._factor = {}
-        self._lr_key, self._lr_memo = None, {}
 
     @staticmethod
     def samples(X3, w3, x2, w2, size, R, t, K, rows, cols) -> tuple[np.ndarray, np.ndarray]:
@@ -348,53 +338,22 @@ class ScaleCheck:
         got = [cache[pr] for pr in zip(rows.tolist(), cols.tolist())]
         return np.array([g[0] for g in got], float), np.array([g[1] for g in got], float)
 
-    def frame_ratios(self, key, lids, tids, X3, w3, x2, w2, size, pose, K, rows, cols, sys2,
-                     t: float | None) -> np.ndarray:
-        """The likelihood ratios (M,) of pairs (rows, cols) that :meth:`veto` judges (:meth:`ScaleEvidence.judge` of
-        the pooled evidence with the frame's :meth:`frame_samples`), once per frame: a pair's ratio depends on its
-        frame sample (``key``), its track ids (``lids`` (P,), ``tids`` (D,)), its systematic variance (``sys2`` (P,)),
-        the frame time ``t`` s and the pooled evidence; a pair already judged under the same ``key``, ``lids``,
-        ``tids`` and ``sys2`` (compared by identity), ``t`` and evidence (:attr:`ScaleEvidence.version`: an
-        :meth:`observe` or :meth:`clear` since makes it stale) keeps its ratio. Each pair's ratio is computed alone
-        (element-wise), so the memo gives the ratios a fresh judgement would."""
-        memo_key = (*key, lids, tids, sys2)
-        stamp = (t, self.evidence.version)
-        old = self._lr_key
-        if (old is None or old[1] != stamp or len(old[0]) != len(memo_key)
-                or any(a is not b for a, b in zip(old[0], memo_key))):
-            self._lr_key, self._lr_memo = (memo_key, stamp), {}
-        memo = self._lr_memo
-        pairs = list(zip(rows.tolist(), cols.tolist()))
-        want = [k for k, pr in enumerate(pairs) if pr not in memo] if memo else None
-        if want is None or len(want) == len(pairs):  # none judged yet (most frames are assigned once): all at once
-            r, s = self.frame_samples(key, X3, w3, x2, w2, size, pose, K, rows, cols)
-            lr, _ = self.evidence.judge(np.asarray(lids)[rows], np.asarray(tids)[cols], np.asarray(sys2)[rows], r, s, t)
-            memo.update(zip(pairs, lr.tolist()))
-            return lr
-        if want:
-            idx = np.array(want, np.int64)
-            wr, wc = rows[idx], cols[idx]
-            r, s = self.frame_samples(key, X3, w3, x2, w2, size, pose, K, wr, wc)
-            lr, _ = self.evidence.judge(np.asarray(lids)[wr], np.asarray(tids)[wc], np.asarray(sys2)[wr], r, s, t)
-            memo.update(zip([pairs[k] for k in want], lr.tolist()))
-        return np.array([memo[pr] for pr in pairs], float)
-
     def veto(self, lids, tids, X3, w3, x2, w2, size, pose, K, cost: np.ndarray, gate: float, sys2,
              key=None, t: float | None = None) -> np.ndarray:
         """``cost`` (P, D) with every pair below ``gate`` whose pooled evidence, this frame's sample included (not
         stored; in place of the frame's own stored sample when ``t``, the frame's time s, is given and the frame was
         already observed: a second refine of it), reaches LR >= :data:`VETO_LR` set to 1 (never matched). lids (P,),
-        tids (D,) track ids; sys2 (P,); ``key``: the frame (:meth:`frame_samples`, a pair's ratio judged once per
-        frame: :meth:`frame_ratios`; None: sampled under ``pose`` and judged afresh)."""
+        tids (D,) track ids; sys2 (P,); ``key``: the frame (:meth:`frame_samples`; None: sampled under ``pose``
+        afresh)."""
         rows, cols = np.nonzero(cost < gate)
         self._vetoed = (rows[:0], cols[:0])
         if len(rows) == 0:
             return cost
         if key is None:
             r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rows, cols)
-            lr, _ = self.evidence.judge(lids[rows], tids[cols], np.asarray(sys2)[rows], r, s, t)
         else:
-            lr = self.frame_ratios(key, lids, tids, X3, w3, x2, w2, size, pose, K, rows, cols, sys2, t)
+            r, s = self.frame_samples(key, X3, w3, x2, w2, size, pose, K, rows, cols)
+        lr, _ = self.evidence.judge(lids[rows], tids[cols], np.asarray(sys2)[rows], r, s, t)
         out = lr >= VETO_LR
         if not out.any():
             return cost
@@ -421,7 +380,6 @@ class ScaleCheck:
             r, s = self.frame_samples(key, X3, w3, x2, w2, size, pose, K, rows, cols)
         la, ta = np.asarray(lids)[rows], np.asarray(tids)[cols]
         self.evidence.observe(t, la, ta, r, s)
-        self._lr_key, self._lr_memo = None, {}  # the frame joined the evidence: its ratios are judged afresh
         _, f = self.evidence.judge(la, ta, np.asarray(sys2)[rows])
         self._factor = dict(zip(zip(la.tolist(), ta.tolist()), f.tolist()))
 

@@ -135,44 +135,6 @@ def test_a_frames_scale_samples_are_taken_afresh_under_a_refits_new_intrinsics()
     assert a[0] == b[0]
 
 
-def test_a_frames_vetoes_judged_once_per_pair_are_those_judged_afresh_at_every_assignment():
-    # a frame is assigned up to four times, mostly on the same pairs: the check that keeps each pair's ratio for the
-    # frame must veto what a check judging every pair afresh vetoes, at every assignment, before and after the frame
-    # joins the evidence (a second refine of it), and frame after frame as the evidence grows
-    rng = np.random.default_rng(2)
-    f = 1250.0
-    K = np.array([[f, 0, 500.0], [0, f, 400.0], [0, 0, 1.0]])
-    pose = (np.eye(3), np.zeros(3))
-    X3 = np.zeros((2, 15, 3))
-    for p, dx in enumerate((-0.8, 0.8)):               # two 1.8 m figures side by side in the plane z = 10 m
-        X3[p, :, :2] = (_STANDING - 500.0) / 250.0 + [dx, 0.0]
-    X3[:, :, 2] = 10.0
-    proj = X3[:, :, :2] / 10.0 * f + K[:2, 2]
-    lids, tids, w = np.array([10, 11]), np.array([0, 1]), np.ones((2, 15))
-    sys2 = np.full(2, 0.03 ** 2)
-    cost = np.array([[0.05, 0.12], [0.12, 0.05]])
-    memo, fresh = ScaleCheck(), ScaleCheck()
-    vetoed = []
-    for k in range(8):
-        t = k / 30
-        x2 = proj.copy()
-        x2[1] = proj[1].mean(0) + 1.15 * (proj[1] - proj[1].mean(0))   # detection 1 is 15 % larger: a nearer person
-        x2 += rng.normal(0, 1.0, x2.shape)
-        size = np.hypot(*np.ptp(x2, axis=1).T)
-        key = (object(), x2)
-        for observed in (False, True):
-            for gate in (0.08, 0.2, 0.08, 0.2):       # the assignments: other gates, other pairs below them
-                a = memo.veto(lids, tids, X3, w, x2, w, size, pose, K, cost, gate, sys2, key=key, t=t)
-                b = fresh.veto(lids, tids, X3, w, x2, w, size, pose, K, cost, gate, sys2, t=t)
-                assert np.array_equal(a, b), (k, observed, gate, a, b)
-            if not observed:
-                vetoed.append(bool(a[1, 1] == 1.0))
-                memo.observe(t, lids, tids, X3, w, x2, w, size, pose, K, cost, 0.2, sys2, key=key)
-                fresh.observe(t, lids, tids, X3, w, x2, w, size, pose, K, cost, 0.2, sys2)
-    assert not vetoed[0] and vetoed[-1], vetoed     # the evidence grew to a veto over the frames
-    assert memo.counts == fresh.counts
-
-
 def _hidden_behind_scene(seed: int, seconds: float = 3.0, behind_m: float = 2.5):
     """A static camera with K sees 5 people; the LiDAR reports 4 of them (person 0 is lost behind someone, seen from
     where the LiDAR stands) and person 5: person 0's double walking ``behind_m`` behind them on the camera's ray,
