@@ -67,6 +67,24 @@ def walk(t):
     return np.stack([1.2 * t, 0.15 * np.sin(2 * np.pi * 0.8 * t), 1.0 + 0.05 * np.cos(2 * np.pi * 0.8 * t)], -1)
 
 
+def smooth_one_person(sm, z, sig, present):
+    """Push one person's readings ``z`` (F, 3) m with isotropic sigma ``sig`` (F,) m through ``sm``, frames
+    where ``present`` is False holding nobody; returns {seq: the smoothed first joint} of the frames with the
+    person."""
+    out = []
+    for f in range(len(z)):
+        if present[f]:
+            fr = fused_frame(f, z[f])
+            ev = FrameEvidence(fr.joints, np.tile(np.eye(3) * sig[f] ** 2, (1, 24, 1, 1)))
+        else:  # nobody in this frame
+            fr = FusedPersons(f / HZ, f, np.zeros(0, np.int64), np.zeros((0, 24, 3)), np.zeros((0, 24)),
+                              np.zeros((0, 23)), ())
+            ev = FrameEvidence(np.zeros((0, 24, 3)), np.zeros((0, 24, 3, 3)))
+        out += sm.push(fr, ev)
+    out += sm.flush()
+    return {fr.seq: fr.joints[0, 0] for fr in out if len(fr.person_ids)}
+
+
 def test_a_track_missing_every_other_frame_still_gets_a_window():
     """A LiDAR model that loses an occluded person every other frame: the person's frames are 0.2 s apart, well
     within the gap a track survives (0.5 s), so the window steps over the frames it is missing from. An occluded
@@ -81,18 +99,7 @@ def test_a_track_missing_every_other_frame_still_gets_a_window():
     z = truth + rng.normal(0, 0.03, truth.shape)
     z[10] += [0.0, 0.4, 0.25]
     sm = FixedLagSmoother(lag_frames=2, history_frames=2)
-    out = []
-    for f in range(F):
-        if present[f]:
-            fr = fused_frame(f, z[f])
-            ev = FrameEvidence(fr.joints, np.tile(np.eye(3) * sig[f] ** 2, (1, 24, 1, 1)))
-        else:  # nobody in this frame
-            fr = FusedPersons(f / HZ, f, np.zeros(0, np.int64), np.zeros((0, 24, 3)), np.zeros((0, 24)),
-                              np.zeros((0, 23)), ())
-            ev = FrameEvidence(np.zeros((0, 24, 3)), np.zeros((0, 24, 3, 3)))
-        out += sm.push(fr, ev)
-    out += sm.flush()
-    y = {fr.seq: fr.joints[0, 0] for fr in out if len(fr.person_ids)}
+    y = smooth_one_person(sm, z, sig, present)
     assert sorted(y) == list(range(0, F, 2))
     assert np.linalg.norm(z[10] - truth[10]) > 0.4
     # 0.04-0.09 m over seeds 0-9 (raw 0.42-0.49 m); 0.49 m here when the window stopped at a missing frame
@@ -115,18 +122,7 @@ def test_a_track_back_after_a_short_gap_keeps_its_history():
     z = truth + rng.normal(0, 0.03, truth.shape)
     z[[12, 13]] += [0.0, 0.3, 0.25]
     sm = FixedLagSmoother(lag_frames=2, history_frames=2)
-    out = []
-    for f in range(F):
-        if present[f]:
-            fr = fused_frame(f, z[f])
-            ev = FrameEvidence(fr.joints, np.tile(np.eye(3) * sig[f] ** 2, (1, 24, 1, 1)))
-        else:
-            fr = FusedPersons(f / HZ, f, np.zeros(0, np.int64), np.zeros((0, 24, 3)), np.zeros((0, 24)),
-                              np.zeros((0, 23)), ())
-            ev = FrameEvidence(np.zeros((0, 24, 3)), np.zeros((0, 24, 3, 3)))
-        out += sm.push(fr, ev)
-    out += sm.flush()
-    y = {fr.seq: fr.joints[0, 0] for fr in out if len(fr.person_ids)}
+    y = smooth_one_person(sm, z, sig, present)
     for f in (12, 13):  # 0.04-0.10 m over seeds 0-9 (raw 0.33-0.43 m); 0.32 m at frame 12 with no history
         assert np.linalg.norm(z[f] - truth[f]) > 0.3
         assert np.linalg.norm(y[f] - truth[f]) < 0.2, (f, y[f] - truth[f])
