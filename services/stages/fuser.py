@@ -90,6 +90,9 @@ from ..bus.shards import ShardAnswer, ShardSet, encode_answer, lidar_subset, par
 
 #: Camera frames / estimates kept per camera (about 2 s at 30 fps).
 PER_CAMERA_BUFFER = 64
+#: Cameras whose view counts ``/status`` keeps (the least recently counted forgotten beyond it: camera ids come
+#: from outside, phones join under new ones; the counts outlive a camera that left, ``bench live`` reads them after).
+VIEW_COUNTS_KEPT = 256
 #: A camera with no estimate for this long (wall s) is not waited for.
 STALE_CAMERA_S = 1.0
 #: A camera is waited for the matching allowance only after this long (wall s) of usable estimates (module docstring).
@@ -184,7 +187,7 @@ class FuserService(Service):
         self.fused = 0
         #: camera -> views handed to fusion with a LiDAR frame, and of them those under a provisional clock offset
         #: (not fused: ``clock_provisional``); ``/status`` ``views``
-        self.view_counts: dict[str, dict[str, int]] = {}
+        self.view_counts: collections.OrderedDict[str, dict[str, int]] = collections.OrderedDict()
         self.last_views: dict[str, int] = {}
         #: the fuser shards (None: this process fuses every person)
         self.shards = ShardSet("fuser", *shard) if shard is not None else None
@@ -261,11 +264,7 @@ class FuserService(Service):
         else:
             est = self.decode(item, CameraEstimate)
             if est is not None:
-                kp = self.kp.get(est.camera_id, {}).get(est.seq)
-                if kp is not None:
-                    self._pair(*kp, est)
-                else:
-                    _bounded_put(self.unpaired.setdefault(est.camera_id, collections.OrderedDict()), est.seq, est)
+                # the camera's state first: a view is the camera's newest once paired (tests wait on that)
                 self.est_wall[est.camera_id] = now = time.time()
                 if self.hops is not None:
                     self.hops.mark("estimate_recv", est.camera_id, est.seq, est.t_lidar, item.t_recv)
@@ -275,6 +274,11 @@ class FuserService(Service):
                 else:
                     self.posed_since.pop(est.camera_id, None)
                 (self.fusable.add if _usable(est) else self.fusable.discard)(est.camera_id)
+                kp = self.kp.get(est.camera_id, {}).get(est.seq)
+                if kp is not None:
+                    self._pair(*kp, est)
+                else:
+                    _bounded_put(self.unpaired.setdefault(est.camera_id, collections.OrderedDict()), est.seq, est)
         self.flush()
 
     def _pair(self, kp: CameraKeypoints, kp_arrived: float, est: CameraEstimate) -> None:
@@ -378,9 +382,13 @@ class FuserService(Service):
             if self.shedder is not None:
                 views = self._shed(views)
             for v in views:
-                c = self.view_counts.setdefault(v.estimate.camera_id, {"given": 0, "provisional": 0})
+                cam = v.estimate.camera_id
+                c = self.view_counts.setdefault(cam, {"given": 0, "provisional": 0})
+                self.view_counts.move_to_end(cam)
                 c["given"] += 1
                 c["provisional"] += clock_provisional(v.estimate)
+            while len(self.view_counts) > VIEW_COUNTS_KEPT:
+                self.view_counts.popitem(last=False)
             try:
                 fused = self.fuser.process(fr, views)
             except Exception as exc:

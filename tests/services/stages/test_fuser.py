@@ -180,15 +180,20 @@ def test_a_wait_that_ends_while_nothing_arrives_ends_on_time(monkeypatch):
     try:
         out = lk.Collector(s, keys.fused_joints("default"))
         tok = declare_alive(s, "default", "camera", "cam0", "1-a")
+        lk.wait_for(lambda: "cam0" in svc.alive_cameras(), 10, what="the camera's token at the fuser")
+        published = []
         for k in range(4):
             t = 1.0 + k
             _put_camera(s, rng, "cam0", t - 0.23, 10 * k, 0.2)  # LiDAR t - 0.03: before the frame, never past it
             lk.wait_for(lambda k=k: _newest_seq(svc, "cam0") == 10 * k, 10, what="the camera's view")
+            published.append(time.time())
             s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, k)))
             # nothing else arrives: only the frame's deadline can wake the worker before its 60-s poll
             lk.wait_for(lambda k=k: len(double.calls) == k + 1, 10, what="the frame fused at its deadline")
         lk.wait_for(lambda: len(out) == 4, 10, what="every fused frame published")
         assert [calls[1] for calls in double.calls] == [[("cam0", 10 * k)] for k in range(4)]
+        # each frame was held for the camera (a lower bound only: no upper timing asserted)
+        assert all(call[2] - p >= wait_s for call, p in zip(double.calls, published, strict=True))
         tok.undeclare()
     finally:
         svc.stop()
@@ -337,6 +342,7 @@ def test_an_ambiguous_flicker_keeps_the_settle_timer_and_a_provisional_offset_is
     s, double, svc, th = _start_fuser(settle_s=2.0)
     try:
         tok = declare_alive(s, "default", "camera", "cam0", "1-a")
+        lk.wait_for(lambda: "cam0" in svc.alive_cameras(), 10, what="the camera's token at the fuser")
         statuses = ["ok", "ok", "ambiguous", "ok"]
         starts, waited = [], []
         for seq, status in enumerate(statuses):
