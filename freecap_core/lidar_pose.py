@@ -184,6 +184,10 @@ class LidarPoseEstimator:
                             body, None if body is None else sigma)
 
 
+#: the most points one chunk of a set model may hold (the sidecar's ``num_points / set_input.multiple_of``): up to
+#: 64 points onnxruntime's CPU matrix product (MLAS) sums a per-point layer of <= 256 input channels in one pass, above
+#: it in two, so only chunks this small give every point count the same bits (docs/lidar.md "Distinct points")
+MAX_CHUNK_POINTS = 64
 #: the point counts a set model runs at are multiples of this times its ``set_input_multiple`` (its chunks): the
 #: matrix products of onnxruntime's CPU kernels (MLAS) work on 16 columns (points of a chunk) at a time, so 17 cost 32
 _POINT_GRANULE = 16
@@ -514,6 +518,11 @@ def check_lidar_pose_contract(path, session, metadata: dict | None = None) -> Li
         if n_file is not None:
             raise ModelError(f"{where}: the sidecar says set_input, but the file's point axis is fixed at {n_file}; a set "
                              "model takes any multiple of set_input.multiple_of points (a dynamic axis)")
+        if num_points // multiple > MAX_CHUNK_POINTS:
+            raise ModelError(f"{where}: set_input's chunks of {num_points // multiple} points (num_points {num_points} / "
+                             f"multiple_of {multiple}) exceed {MAX_CHUNK_POINTS}: onnxruntime sums such a chunk's matrix "
+                             "products in another order than a smaller one, so a person's answer would depend on who "
+                             "shares its batch (chunk the graph more: training/fold_pointnet_onnx.py --chunks)")
     return LidarPoseContract(inp.name, num_points, joints, body, fmt, sigma, multiple)
 
 

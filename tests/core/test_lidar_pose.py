@@ -424,6 +424,9 @@ def _contract_model(path, *, in_shape=("B", 16, 3), outputs=(("joints", ("B", 24
     ("set input not dividing num_points", dict(in_shape=("B", "N", 3), sidecar={"num_points": 16,
                                                                               "set_input": {"multiple_of": 5}}),
      "dividing num_points 16"),
+    ("set input chunks too large", dict(in_shape=("B", "N", 3), sidecar={"num_points": 256,
+                                                                       "set_input": {"multiple_of": 2}}),
+     "chunks of 128 points"),
 ])
 def test_a_wrong_model_file_gives_a_clear_model_error(tmp_path, kind, kwargs, message):
     path = _contract_model(tmp_path / "m.onnx", **kwargs)
