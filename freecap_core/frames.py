@@ -278,8 +278,8 @@ class CameraEstimate:
     ``lost`` | ``no_solution``. pose_cov (6, 6) or None: covariance of (rotation vector error rad, camera
     centre m, world frame) of the reported pose, from the fit's information inflated by its residuals;
     focal_sigma_px: the focal length's standard deviation, px (0 when K is given, NaN: unknown).
-    clock_residual_s / clock_residual_sigma_s: the camera's clock offset to the LiDAR as observed, and its
-    1-sigma spread, s (NaN: not known yet); clock_in_range: whether the matcher's offset search reaches it
+    clock_residual_s / clock_residual_sigma_s: the camera's clock offset to the LiDAR as observed (the declared
+    offset where the matcher does not search it), and its 1-sigma spread, s (NaN: not known yet); clock_in_range: whether the matcher's offset search reaches it
     (False with status ``clock_out_of_range``: freecap_core/matching/clock_range.py; a pose found under such a
     clock, which matches LiDAR people of another instant, says ``clock_out_of_range`` too and is not fused).
     """

@@ -67,12 +67,6 @@ class Acquired(NamedTuple):
     t: float | None = None
 
 
-def advance_steps(gen, steps: int):
-    """:func:`advance_units` without the count -> (done, its return value or None)."""
-    done, value, _ = advance_units(gen, steps)
-    return done, value
-
-
 class Acquisition:
     """The searching camera's evidence: Q per (LiDAR track, 2D track), the frames searched, M_init's camera
     centres; and the memory of the last loss (the pose held, the motion it had) for a quick re-lock."""

@@ -38,7 +38,6 @@ from .acquisition import (
     CARRY_FIT_STEPS,
     INIT_POSE_STEPS,
     Acquisition,
-    advance_units,
     commit_steps,
     similarity_steps,
 )
@@ -49,7 +48,7 @@ from .config import MatchingConfig
 from .costs import MIN_JOINTS, person_sizes
 from .focal_doubt import focal_robust_keep, focal_robust_units, focal_span
 from .guards import FewPeopleGuard, explains_few, sliced_search_budget
-from .optmatch import ProposalSearch
+from .optmatch import ProposalSearch, advance_units
 from .static_camera import pool_survives
 from .tracking import TRACK_MIN_JOINTS, PairBook, PoseTracker, SearchJob
 from .types import FrameContext, HeldPose, LidarPeople, Pose, WindowRecord
@@ -664,7 +663,8 @@ class CameraMatcher:
                     status = "ambiguous"
                     conf = conf * AMBIGUOUS_CONFIDENCE
         calib = self.calibration
-        # an offset that is not searched (``refit.estimate_offset`` off, or a range of 0) is declared: the camera's
+        # an offset that is not searched (``refit.estimate_offset`` off, or a range of 0) is declared: it is the
+        # camera's own, reported as observed (the fuser never takes it for a provisional one)
         searched = cfg.refit.estimate_offset and cfg.refit.max_offset_s > 0
         clock = self.clock_range.verdict(offset_s=calib.offset, offset_calibrated=calib.o_calibrated or not searched,
                                          offset_info=calib.offset_prior[1])
