@@ -209,11 +209,14 @@ class OutboxTracker:
         p.parked.clear()
 
     def _park(self, p: _Producer, k: int) -> None:
-        """Number ``k`` of an ended producer: counted ``lost_ended``, remembered (at most :data:`SEEN_KEPT`)."""
+        """Number ``k`` of an ended producer: counted ``lost_ended``, remembered (at most :data:`SEEN_KEPT`; one
+        forgotten beyond it moves to ``lost``: a returning token cannot make it missing again)."""
         p.parked[k] = None
         self.lost_ended += 1
         while len(p.parked) > SEEN_KEPT:
             p.parked.popitem(last=False)
+            self.lost_ended -= 1
+            self.lost += 1
 
     def see(self, producer: str, n: int, *, fetched: bool = False, held: bool = False) -> str:
         """Result ``n`` of ``producer`` arrived, live or ``fetched`` from its outbox: ``"new"`` (take it: live),

@@ -262,8 +262,9 @@ class GatewayState:
 
         try:
             marks = json.loads(path.read_text()) if path.exists() else {}
-            for producer, high in dict(marks).items():
-                self.outbox.resume(str(producer), int(high))
+            with self.lock:  # the liveliness callbacks (Zenoh's threads) touch the same producer table
+                for producer, high in dict(marks).items():
+                    self.outbox.resume(str(producer), int(high))
         except (OSError, ValueError, TypeError) as exc:  # a torn or foreign file: start from first contact
             log.warning("gateway: outbox marks %s not resumed: %s", path, exc)
         with self.lock:
