@@ -51,12 +51,17 @@ class Counters:
             self._c["bad"][b] += 1
             self.last_error[b] = reason[:200]
 
-    def forget(self, source: str) -> None:
-        """Drop every count of ``source`` (it left: a camera's last liveliness token ended)."""
+    def forget(self, source: str, into: str | None = None) -> None:
+        """Drop every count of ``source`` (it left: a camera's last liveliness token ended); with ``into``, its
+        counts are added to that source's first (one bounded total of everything that left, so that what a
+        source dropped before it left stays counted)."""
         with self._lock:
             self._sources.discard(source)
+            total = None if into is None else self._bucket(into)
             for c in self._c.values():
-                c.pop(source, None)
+                n = c.pop(source, 0)
+                if total is not None and n:
+                    c[total] += n
             self.last_error.pop(source, None)
 
     def sources(self) -> set[str]:

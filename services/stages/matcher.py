@@ -37,6 +37,8 @@ LIDAR_HISTORY_S = 2.0
 IDLE_DROP_S = 30.0
 #: Matchers kept at most (the least recently fed is dropped beyond).
 MAX_MATCHERS = 256
+#: the counters' source that keeps the counts of cameras that left (what they sent and had dropped stays counted)
+LEFT_CAMERAS = "camera/(left)"
 #: A camera whose frames arrived but none was matched for this long is ``starved`` in the status, seconds.
 STARVED_S = 3.0
 
@@ -135,7 +137,7 @@ class MatcherService(Service):
         had = self.matchers.pop(cam, None) is not None
         self.last_estimate.pop(cam, None)
         self.fed_wall.pop(cam, None)
-        self.counters.forget(f"camera/{cam}")
+        self.counters.forget(f"camera/{cam}", into=LEFT_CAMERAS)
         if had:
             self.log.info("camera %s: matcher dropped (%s)", cam, why)
 
@@ -155,7 +157,7 @@ class MatcherService(Service):
             left = set(self._left)
         for src in self.counters.sources():  # frames that were still in flight when it left
             if src.startswith("camera/") and src[len("camera/"):] in left:
-                self.counters.forget(src)
+                self.counters.forget(src, into=LEFT_CAMERAS)
         for cam in [c for c, t in self.fed_wall.items() if now - t > IDLE_DROP_S and c not in live]:
             self._forget(cam, f"silent for {IDLE_DROP_S:.0f} s without a token")
 

@@ -39,6 +39,20 @@ def test_fifo_lane_keeps_newest_and_counts_drops():
     assert c.get("dropped", "lidar/lidar0") == 2 and c.get("in", "lidar/lidar0") == 5
 
 
+def test_a_source_forgotten_into_a_total_keeps_its_counts():
+    # a camera that left: its own counts go (its id came from outside), what it sent and had dropped stays counted
+    c = Counters()
+    c.add("in", "camera/cam0", 5)
+    c.add("dropped", "camera/cam0", 2)
+    c.add("in", "camera/cam1", 3)
+    c.forget("camera/cam0", into="camera/(left)")
+    c.forget("camera/cam1")
+    snap = c.snapshot()
+    assert "camera/cam0" not in snap["in"] and "camera/cam1" not in snap["in"]
+    assert c.get("in", "camera/(left)") == 5 and c.get("dropped", "camera/(left)") == 2
+    assert c.sources() == {"camera/(left)"}
+
+
 def test_oldest_arrival_is_the_head_of_the_named_lanes():
     box = Inbox(Counters(), source_of_key)
     box.add_lane("estimate", policy="fifo", maxlen=8)
