@@ -92,6 +92,12 @@ def clock_provisional(est: CameraEstimate) -> bool:
     sigma = sigma if np.isfinite(sigma) else 0.0
     return abs(r - est.clock_offset_s) > CLOCK_AGREE_SIGMA * sigma + CLOCK_AGREE_TOL_S
 
+
+def fusable(est: CameraEstimate) -> bool:
+    """Can this estimate's view be fused: a pose, a matched or coasting status (``USABLE_STATUSES``) and a clock
+    offset that is not provisional (:func:`clock_provisional`)? The live fuser waits for the cameras it holds for."""
+    return est.has_pose and est.status in USABLE_STATUSES and not clock_provisional(est)
+
 #: 2D joints derived from COCO points (SMPL index, COCO indices averaged, pixel-std factor for
 #: the anatomical offset between them: the neck sits ~1.5 cm above the shoulders' midpoint, the
 #: head joint ~1.7 cm below the ears' midpoint on a 1.7 m person).
@@ -425,8 +431,7 @@ class Fuser:
             cand = sorted({v.estimate.seq: v for v in ([prev] if prev is not None else []) + vs}.values(),
                           key=lambda v: v.estimate.t_lidar)
             self._last_view[cid] = max(vs, key=lambda v: v.estimate.t_lidar)
-            usable = [v for v in cand if v.estimate.has_pose and v.estimate.status in USABLE_STATUSES
-                      and not clock_provisional(v.estimate)]
+            usable = [v for v in cand if fusable(v.estimate)]
             if not usable:
                 continue
             # the two usable views nearest to t, preferring a pair that brackets it
@@ -968,4 +973,4 @@ def _lengths(j: np.ndarray) -> np.ndarray:
     return np.linalg.norm(j[..., 1:, :] - j[..., SMPL_PARENTS[1:], :], axis=-1)
 
 
-__all__ = ["Fuser", "FusionConfig", "CameraView", "USABLE_STATUSES", "clock_provisional"]
+__all__ = ["Fuser", "FusionConfig", "CameraView", "USABLE_STATUSES", "clock_provisional", "fusable"]

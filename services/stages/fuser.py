@@ -72,7 +72,7 @@ from collections.abc import Callable
 import numpy as np
 
 from freecap_core.frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
-from freecap_core.fusion import USABLE_STATUSES, clock_provisional
+from freecap_core.fusion import USABLE_STATUSES, clock_provisional, fusable
 from freecap_core.shedding import (
     RECOVER_FRAMES,
     THIN_RECOVER_FRAMES,
@@ -106,12 +106,6 @@ PASSED_TOLERANCE_S = 1e-3
 POSED_STATUSES = (*USABLE_STATUSES, "ambiguous")
 #: The inbox lanes of the camera items (keypoint frames, estimates).
 CAMERA_LANES = ("estimate", "keypoints")
-
-
-def _usable(est: CameraEstimate) -> bool:
-    """Can this estimate contribute to fusion (a pose, a matched or coasting status, a clock offset that is not
-    provisional: :func:`freecap_core.fusion.clock_provisional`)?"""
-    return est.has_pose and est.status in USABLE_STATUSES and not clock_provisional(est)
 
 
 def _posed(est: CameraEstimate) -> bool:
@@ -169,8 +163,8 @@ class FuserService(Service):
         self.settle_s = settle_s
         #: camera -> wall time of its first estimate with its pose in a row (``_posed``; absent: its newest has none)
         self.posed_since: dict[str, float] = {}
-        #: cameras whose newest estimate can be fused (``_usable``): the ones waited for
-        self.fusable: set[str] = set()
+        #: cameras whose newest estimate can be fused (:func:`freecap_core.fusion.fusable`): the ones waited for
+        self.fusable_cameras: set[str] = set()
         self.fuser = factory()
         self.view_factory = view_factory
         #: camera views and the LiDAR frames waiting for them (the wait runs on the wall clock of arrival)
@@ -230,7 +224,7 @@ class FuserService(Service):
         (settled for ``settle_s`` or later than ``wait_s``: waited for their lag and ``wait_s``; settling: their
         lag only)."""
         alive = self.alive_cameras()
-        usable = [c for c in alive if c in self.fusable and c in self.posed_since
+        usable = [c for c in alive if c in self.fusable_cameras and c in self.posed_since
                   and now - self.est_wall[c] < STALE_CAMERA_S]
         settled = [c for c in usable if now - self.posed_since[c] >= self.settle_s or self.views.lag(c) > self.wait_s]
         return settled, [c for c in usable if c not in settled]
@@ -273,7 +267,7 @@ class FuserService(Service):
                     self.posed_since.setdefault(est.camera_id, now)
                 else:
                     self.posed_since.pop(est.camera_id, None)
-                (self.fusable.add if _usable(est) else self.fusable.discard)(est.camera_id)
+                (self.fusable_cameras.add if fusable(est) else self.fusable_cameras.discard)(est.camera_id)
                 kp = self.kp.get(est.camera_id, {}).get(est.seq)
                 if kp is not None:
                     self._pair(*kp, est)
@@ -288,7 +282,7 @@ class FuserService(Service):
         provisional one: its lag would measure the offset's error; module docstring)."""
         if kp.t == est.t:
             self.views.add(est.camera_id, self.view_factory(kp, est),
-                           source_arrived=kp_arrived if _usable(est) and _clock_settled(est) else None)
+                           source_arrived=kp_arrived if fusable(est) and _clock_settled(est) else None)
 
     def tick(self) -> None:
         # forget cameras that left
@@ -308,7 +302,7 @@ class FuserService(Service):
             self.views.drop_camera(cam)
             self.est_wall.pop(cam, None)
             self.posed_since.pop(cam, None)
-            self.fusable.discard(cam)
+            self.fusable_cameras.discard(cam)
         self.flush()
 
     def next_deadline(self) -> float | None:
