@@ -13,7 +13,7 @@ Model contract (any ONNX file that follows it drops in, e.g. an exported LiveHPS
   ``input_name``/``joints_output``/``body_pose_output``; ``set_input: {"multiple_of": k}`` says the
   answer is a function of the set of the points (per-point layers and maxima over them) and the
   point axis is dynamic, so a person of fewer distinct points runs on those alone (padded to a
-  multiple of ``k``); ours also records its training configuration and test figures.
+  multiple of 16 ``k``, :data:`_POINT_GRANULE`); ours also records its training configuration and test figures.
 
 :class:`LidarPoseEstimator` runs such a model with onnxruntime on the CPU (one intra-op thread
 by default, as the live services run one estimator per core); :class:`LidarPersonsStage`
