@@ -42,6 +42,7 @@ from ..geometry import project_pinhole_uv
 SCALE_JOINTS = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 14], np.int64)
 _IA, _IB = np.triu_indices(len(SCALE_JOINTS), k=1)
 _JA, _JB = SCALE_JOINTS[_IA], SCALE_JOINTS[_IB]
+_JAB = np.concatenate([_JA, _JB])  # both ends of every distance, gathered at once
 MIN_SCALE_JOINTS = 5  # common scale joints a pair needs for a frame's sample
 OUTLIER_FRAC = 0.5  # a joint this x the detection's size off its projection is left out (a 40 % scale error moves one ~0.2)
 OUTLIER_REL = 3.0  # a joint this x the pair's median joint offset off its projection is left out (a merged body)
@@ -87,32 +88,39 @@ def scale_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarra
         return np.zeros(0), np.zeros(0)
     if x2.shape[1] != NUM_PCM or u.shape[1] != NUM_PCM:
         raise ValueError(f"scale_log_ratios: PCM joints expected ({NUM_PCM}), got {x2.shape[1]} / {u.shape[1]}")
+    Q = len(_JA)
     pu, pv = u[rows], v[rows]                                              # (M, J)
     xd = x2[cols]                                                          # (M, J, 2)
-    seen = (w3[rows] > 0) & (w2[cols] > 0) & np.isfinite(pu) & np.isfinite(pv)
-    if size is not None:
-        with np.errstate(invalid="ignore"):
+    w3r, w2c = w3[rows], w2[cols]
+    # one error state for the whole function and one gather of both ends of every distance (_JAB): the same values as
+    # an operation per end, in fewer numpy calls (a tracked frame samples 10-20 pairs: the per-call cost dominates)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        seen = (w3r > 0) & (w2c > 0) & np.isfinite(pu) & np.isfinite(pv)
+        if size is not None:
+            sz = size[cols]
             res = np.hypot(pu - xd[..., 0], pv - xd[..., 1])                # (M, J) px
-            seen &= res < OUTLIER_FRAC * size[cols][:, None]
+            seen &= res < OUTLIER_FRAC * sz[:, None]
             med = _nanmedian_rows(np.where(seen, res, np.nan))  # a pair with no joint seen: NaN, its sample NaN below
-            floor = OUTLIER_FLOOR_FRAC * size[cols]
-            seen &= res <= OUTLIER_REL * np.maximum(np.nan_to_num(med), floor)[:, None]
-    wj = np.where(seen, w3[rows] * w2[cols], 0.0)
-    dp = np.hypot(pu[:, _JA] - pu[:, _JB], pv[:, _JA] - pv[:, _JB])       # (M, Q) projected distances px
-    dd = np.linalg.norm(xd[:, _JA] - xd[:, _JB], axis=-1)                 # (M, Q) detected distances px
-    ok = seen[:, _JA] & seen[:, _JB]
-    with np.errstate(invalid="ignore"):
+            seen &= res <= OUTLIER_REL * np.maximum(np.nan_to_num(med), OUTLIER_FLOOR_FRAC * sz)[:, None]
+        wj = np.where(seen, w3r * w2c, 0.0)
+        gu, gv = pu[:, _JAB], pv[:, _JAB]                                  # (M, 2Q): the joints a, then the joints b
+        dp = np.hypot(gu[:, :Q] - gu[:, Q:], gv[:, :Q] - gv[:, Q:])       # (M, Q) projected distances px
+        gx = xd[:, _JAB]
+        dx = gx[:, :Q] - gx[:, Q:]
+        dd = np.sqrt((dx * dx).sum(-1))                                   # (M, Q) detected distances px
+        sj = seen[:, _JAB]
+        ok = sj[:, :Q] & sj[:, Q:]
         longest = np.where(ok, dp, 0.0).max(1, initial=0.0)
         ok &= (dp >= MIN_BASE_FRAC * longest[:, None]) & (dd > 0) & (dp > 0)
-    n_common = seen[:, SCALE_JOINTS].sum(1)
-    with np.errstate(divide="ignore", invalid="ignore"):
+        n_common = seen[:, SCALE_JOINTS].sum(1)
         lr = np.where(ok, np.log(np.where(ok, dd, 1.0) / np.where(ok, dp, 1.0)), np.inf)
-    wq = np.where(ok, wj[:, _JA] * wj[:, _JB] * np.where(ok, dp, 0.0), 0.0)
-    r = _weighted_median(lr, wq)
-    dev = np.where(ok, np.abs(lr - r[:, None]), np.inf)
-    mad = _weighted_median(dev, wq)
-    s = np.maximum(MEDIAN_SE * MAD_SIGMA * mad / np.sqrt(np.maximum(n_common - 1, 1)), MIN_FRAME_SE)
-    bad = (n_common < MIN_SCALE_JOINTS) | (wq.sum(1) <= 0) | ~np.isfinite(r)
+        wjj = wj[:, _JAB]
+        wq = np.where(ok, wjj[:, :Q] * wjj[:, Q:] * np.where(ok, dp, 0.0), 0.0)
+        r = _weighted_median(lr, wq)
+        dev = np.where(ok, np.abs(lr - r[:, None]), np.inf)
+        mad = _weighted_median(dev, wq)
+        s = np.maximum(MEDIAN_SE * MAD_SIGMA * mad / np.sqrt(np.maximum(n_common - 1, 1)), MIN_FRAME_SE)
+        bad = (n_common < MIN_SCALE_JOINTS) | (wq.sum(1) <= 0) | ~np.isfinite(r)
     return np.where(bad, np.nan, r), np.where(bad, np.nan, s)
 
 
@@ -132,13 +140,15 @@ def _nanmedian_rows(a: np.ndarray) -> np.ndarray:
 def _weighted_median(x: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Row-wise weighted median (M,) of x (M, Q) with weights w (M, Q) >= 0 (entries of weight 0 ignored; NaN for
     a row with no weight): the smallest value where the cumulative weight reaches half the row's total."""
+    M, Q = x.shape
+    if Q == 0:
+        return np.full(M, np.nan)
     order = np.argsort(x, axis=1, kind="stable")
-    xs = np.take_along_axis(x, order, 1)
-    cw = np.cumsum(np.take_along_axis(w, order, 1), axis=1)
-    tot = cw[:, -1:] if cw.shape[1] else np.zeros((len(x), 1))
-    k = np.minimum((cw < 0.5 * tot).sum(1), max(x.shape[1] - 1, 0))
-    out = xs[np.arange(len(x)), k] if x.shape[1] else np.full(len(x), np.nan)
-    return np.where(tot[:, 0] > 0, out, np.nan)
+    ar = np.arange(M)
+    cw = np.cumsum(w[ar[:, None], order], axis=1)
+    tot = cw[:, -1]
+    k = np.minimum((cw < 0.5 * tot[:, None]).sum(1), Q - 1)
+    return np.where(tot > 0, x[ar, order[ar, k]], np.nan)
 
 
 def likelihood_ratio(r_bar: np.ndarray, se2: np.ndarray, sys2: float | np.ndarray) -> np.ndarray:
@@ -185,19 +195,16 @@ class ScaleEvidence:
             e = pairs.get((lid, tid))
             if e is None:
                 e = pairs[(lid, tid)] = _PairSamples()
-            if e.frames and e.frames[-1][0] == t:
-                e.frames.pop()
-                e.total()
-            if e.frames and _changed(e.num, e.den, rk, sk):
-                e.frames.clear()
+            ts = e.ts
+            if ts and ts[-1] == t:
+                e.pop()
+            if ts and _changed(e.num, e.den, rk, sk):
+                e.clear()
             ivar = 1.0 / (sk * sk)
-            e.frames.append((t, min(max(rk, -MAX_SAMPLE), MAX_SAMPLE) * ivar, ivar))
-            if len(e.frames) > MAX_FRAMES:
-                del e.frames[0]
-            e.total()
+            e.append(t, min(max(rk, -MAX_SAMPLE), MAX_SAMPLE) * ivar, ivar)
         self.counts["observed"] += 1
         if len(pairs) > 4096:  # forget the pairs not seen for longest
-            keep = sorted(pairs.items(), key=lambda kv: -kv[1].frames[-1][0] if kv[1].frames else np.inf)[:1024]
+            keep = sorted(pairs.items(), key=lambda kv: -kv[1].ts[-1] if kv[1].ts else np.inf)[:1024]
             self._pairs = dict(keep)
 
     def pooled(self, lids, tids, r_now=None, s_now=None, t: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -210,15 +217,14 @@ class ScaleEvidence:
         now = r_now is not None
         for k, key in enumerate(zip(np.asarray(lids).tolist(), np.asarray(tids).tolist())):
             e = self._pairs.get(key)
-            if e is None or not e.frames:
+            if e is None or not e.ts:
                 continue
             have_now = now and math.isfinite(r_now[k]) and math.isfinite(s_now[k])
             hn, hd = e.num, e.den
-            if have_now and t is not None and e.frames[-1][0] == t:
-                hist = e.frames[:-1]
-                hn, hd = sum(x[1] for x in hist), sum(x[2] for x in hist)
-                if not hist:
+            if have_now and t is not None and e.ts[-1] == t:
+                if len(e.ts) == 1:
                     continue
+                hn, hd = sum(e.nums[:-1]), sum(e.dens[:-1])
             if not (have_now and _changed(hn, hd, r_now[k], s_now[k])):
                 num[k], den[k] = hn, hd
         if r_now is not None:
@@ -229,35 +235,58 @@ class ScaleEvidence:
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0), np.where(den > 0, 1.0 / den, np.inf)
 
-    def judge(self, lids, tids, sys2, r_now=None, s_now=None, t: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def judge(self, lids, tids, sys2, r_now=None, s_now=None, t: float | None = None,
+              factor: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """(LR (M,), confidence factor (M,)) of pairs (lids[k], tids[k]) with systematic variances sys2 (M,) (log
         units^2, :func:`systematic_variance`): :func:`likelihood_ratio` and :func:`confidence_factor` of their pooled
         samples (:meth:`pooled`, with this frame's r_now, s_now when given, in place of a stored sample of the frame at
         ``t``); 1 and 1 for a pair with no sample or a
-        systematic variance that is not finite (the scale says nothing)."""
+        systematic variance that is not finite (the scale says nothing). ``factor`` False: the confidence factor is not
+        computed (None; the veto needs the ratio only)."""
         r_bar, se2 = self.pooled(lids, tids, r_now, s_now, t)
         sys2 = np.broadcast_to(np.asarray(sys2, float), r_bar.shape)
         have = np.isfinite(se2) & np.isfinite(sys2)
         if not have.any():
-            return np.ones(len(r_bar)), np.ones(len(r_bar))
+            return np.ones(len(r_bar)), (np.ones(len(r_bar)) if factor else None)
         se2f, sys2f = np.where(have, se2, 1.0), np.where(have, sys2, 1.0)
         lr = np.where(have, likelihood_ratio(r_bar, se2f, sys2f), 1.0)
-        return lr, np.where(have, confidence_factor(lr, se2f, sys2f), 1.0)
+        return lr, (np.where(have, confidence_factor(lr, se2f, sys2f), 1.0) if factor else None)
 
 
 class _PairSamples:
-    """One pair's samples: ``frames`` [(t s, r / s^2, 1 / s^2)] oldest first, and their sums ``num``, ``den`` (summed
-    afresh in order after every change: :meth:`total`)."""
+    """One pair's samples, oldest first: frame times ``ts`` (s), ``nums`` (r / s^2) and ``dens`` (1 / s^2), at most
+    :data:`MAX_FRAMES`, and their sums ``num``, ``den`` (summed afresh in order after every change, so that they do
+    not depend on the history of changes)."""
 
-    __slots__ = ("frames", "num", "den")
+    __slots__ = ("ts", "nums", "dens", "num", "den")
 
     def __init__(self):
-        self.frames: list[tuple[float, float, float]] = []
+        self.ts: list[float] = []
+        self.nums: list[float] = []
+        self.dens: list[float] = []
         self.num = self.den = 0.0
 
-    def total(self) -> None:
-        self.num = sum(x[1] for x in self.frames)
-        self.den = sum(x[2] for x in self.frames)
+    def pop(self) -> None:
+        """Drop the newest sample."""
+        self.ts.pop()
+        self.nums.pop()
+        self.dens.pop()
+        self.num, self.den = sum(self.nums), sum(self.dens)
+
+    def clear(self) -> None:
+        """Drop every sample (the sums stay until the next :meth:`append`)."""
+        self.ts.clear()
+        self.nums.clear()
+        self.dens.clear()
+
+    def append(self, t: float, num: float, den: float) -> None:
+        """Add the newest sample (the oldest goes beyond :data:`MAX_FRAMES`)."""
+        self.ts.append(t)
+        self.nums.append(num)
+        self.dens.append(den)
+        if len(self.ts) > MAX_FRAMES:
+            del self.ts[0], self.nums[0], self.dens[0]
+        self.num, self.den = sum(self.nums), sum(self.dens)
 
 
 def _changed(num: float, den: float, r: float, s: float) -> bool:
@@ -307,24 +336,27 @@ class ScaleCheck:
         self._factor = {}
 
     @staticmethod
-    def samples(X3, w3, x2, w2, size, R, t, K, rows, cols) -> tuple[np.ndarray, np.ndarray]:
+    def samples(X3, w3, x2, w2, size, R, t, K, rows, cols, uv=None) -> tuple[np.ndarray, np.ndarray]:
         """The frame's samples (r, s) (M,) of pairs (rows, cols) under the pose (R, t) and K (detection sizes ``size``
         (D,) px): :func:`scale_log_ratios`
         with s widened to sqrt(s^2 + :data:`FRAME_SIGMA`^2) (on 56 train scenes the right pairs' r / s scatter with a
-        standard deviation of 1.46, r / s_eff with 1.08)."""
+        standard deviation of 1.46, r / s_eff with 1.08). ``uv``: the LiDAR joints projected under (R, t) and K,
+        (u (P, J), v (P, J)) px, when the caller has them (:func:`~freecap_core.geometry.project_pinhole_uv`'s)."""
         if len(rows) == 0:
             return np.zeros(0), np.zeros(0)
-        u, v = project_pinhole_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], K)
-        r, s = scale_log_ratios(u[0], v[0], x2, w3, w2, rows, cols, size)
+        if uv is None:
+            u, v = project_pinhole_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], K)
+            uv = (u[0], v[0])
+        r, s = scale_log_ratios(uv[0], uv[1], x2, w3, w2, rows, cols, size)
         return r, np.sqrt(s * s + FRAME_SIGMA ** 2)
 
-    def frame_samples(self, key, X3, w3, x2, w2, size, pose, K, rows, cols) -> tuple[np.ndarray, np.ndarray]:
+    def frame_samples(self, key, X3, w3, x2, w2, size, pose, K, rows, cols, uv=None) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`samples` of pairs (rows, cols), once per frame: ``key`` names the frame as sampled, a tuple of the
         objects a sample depends on besides the pose (compared by identity: the frame's context -- its K and LiDAR
         people, whose rows ``rows`` index -- and its keypoints); a pair already sampled under the same key keeps the
         sample of the first pose it was sampled under (the frame's later poses move its projection by pixels, its
         scale by far less than the sample's error). A refit gives the frame a new context (a new K, the LiDAR people
-        at a new offset, whose rows may be other people): its samples are taken afresh."""
+        at a new offset, whose rows may be other people): its samples are taken afresh. ``uv`` as for :meth:`samples`."""
         old = self._frame_key
         if old is None or len(old) != len(key) or any(a is not b for a, b in zip(old, key)):
             self._frame_key, self._frame_cache = key, {}
@@ -332,28 +364,28 @@ class ScaleCheck:
         want = [k for k, pr in enumerate(zip(rows.tolist(), cols.tolist())) if pr not in cache]
         if want:
             idx = np.array(want, np.int64)
-            r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rows[idx], cols[idx])
+            r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rows[idx], cols[idx], uv)
             for k, rk, sk in zip(want, r.tolist(), s.tolist()):
                 cache[(int(rows[k]), int(cols[k]))] = (rk, sk)
         got = [cache[pr] for pr in zip(rows.tolist(), cols.tolist())]
         return np.array([g[0] for g in got], float), np.array([g[1] for g in got], float)
 
     def veto(self, lids, tids, X3, w3, x2, w2, size, pose, K, cost: np.ndarray, gate: float, sys2,
-             key=None, t: float | None = None) -> np.ndarray:
+             key=None, t: float | None = None, uv=None) -> np.ndarray:
         """``cost`` (P, D) with every pair below ``gate`` whose pooled evidence, this frame's sample included (not
         stored; in place of the frame's own stored sample when ``t``, the frame's time s, is given and the frame was
         already observed: a second refine of it), reaches LR >= :data:`VETO_LR` set to 1 (never matched). lids (P,),
         tids (D,) track ids; sys2 (P,); ``key``: the frame (:meth:`frame_samples`; None: sampled under ``pose``
-        afresh)."""
+        afresh); ``uv`` the LiDAR joints projected under ``pose`` when the caller has them (:meth:`samples`)."""
         rows, cols = np.nonzero(cost < gate)
         self._vetoed = (rows[:0], cols[:0])
         if len(rows) == 0:
             return cost
         if key is None:
-            r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rows, cols)
+            r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rows, cols, uv)
         else:
-            r, s = self.frame_samples(key, X3, w3, x2, w2, size, pose, K, rows, cols)
-        lr, _ = self.evidence.judge(lids[rows], tids[cols], np.asarray(sys2)[rows], r, s, t)
+            r, s = self.frame_samples(key, X3, w3, x2, w2, size, pose, K, rows, cols, uv)
+        lr, _ = self.evidence.judge(lids[rows], tids[cols], np.asarray(sys2)[rows], r, s, t, factor=False)
         out = lr >= VETO_LR
         if not out.any():
             return cost

@@ -159,7 +159,9 @@ class PoseTracker:
         self.prev_matched = 0
         self.prediction = None  # the filter's prediction for the first refinement of a frame
         self._pw_cache = None
-        self._dist_cache = None  # (pose, record, w3, x2, joint distances (P, D, J)) of the last mirror check
+        # (pose, record, w3, x2, joint distances (P, D, J), projected LiDAR joints (u, v) (P, J) px) of the last mirror
+        # check
+        self._dist_cache = None
         self.last_gate_cost = np.ones((0, 0))  # gate-test costs (P, D) of the last assign()
         self.state_hist: deque = deque(maxlen=64)  # (t, filter state (6,)) of the last tracked frames
         self.bad_frames = 0
@@ -203,16 +205,17 @@ class PoseTracker:
         W, sw, okp = self.frame_pair_weights(w3, rec)
         dc = self._dist_cache
         if dc is not None and dc[0] is pose and dc[1] is rec and dc[2] is w3 and dc[3] is rec.x2:
-            dist = dc[4]  # this pose's joint distances on this frame, from the mirror check just before
+            dist, uv = dc[4], dc[5]  # this pose's joint distances on this frame, from the mirror check just before
         else:
             u, v = project_pinhole_uv(X3, np.asarray(R, float)[None], np.asarray(t, float)[None], K)
-            dist = joint_distances(u[0], v[0], rec.x2, rec.size)                 # (P, D, J)
+            uv = (u[0], v[0])                                                    # (P, J) px each
+            dist = joint_distances(uv[0], uv[1], rec.x2, rec.size)               # (P, D, J)
         cost = np.where(okp, (dist * W).sum(-1) / sw, 1.0)
         tcfg = self.config.tracking
         if tcfg.scale_evidence:  # a pair whose image scale says "another person" is not matched, nor kept (keep_gate)
             cost = self.scale.veto(lids, rec.tids, X3, w3, rec.x2, rec.w2, rec.size, pose, K, cost,
                                    gate * max(1.0, tcfg.keep_gate), self.scale_sys(ctx, pose), key=(ctx, rec.x2),
-                                   t=ctx.t)
+                                   t=ctx.t, uv=uv)
         c = cost
         pairs = self.pairs.pairs
         if hysteresis and pairs and len(lids):
@@ -429,7 +432,7 @@ class PoseTracker:
         Wm, swm, _ = pair_weights(w3, w2m, TRACK_MIN_JOINTS)
         dist = joint_distances(u[0], v[0], rec.x2, rec.size)
         # kept for the assignment under the same pose that follows (unless a detection is mirrored below)
-        self._dist_cache = (pose, rec, w3, rec.x2, dist)
+        self._dist_cache = (pose, rec, w3, rec.x2, dist, (u[0], v[0]))
         cost = np.where(okp, (dist * W).sum(-1) / sw, 1.0).min(0)
         cost_m = np.where(okp, (joint_distances(u[0], v[0], x2m, rec.size) * Wm).sum(-1) / swm, 1.0).min(0)
         flip = (cost_m < gate) & (cost_m < SWAP_RATIO * cost)
