@@ -326,6 +326,7 @@ class FlipFrame:
     def __init__(self, X3, w3, x2, w2, size, K):
         self.X3, self.w3, self.x2, self.w2, self.size, self.K = X3, w3, x2, w2, size, K
         self.xx = np.stack([x2, x2[:, PCM_MIRROR]])
+        self.xu, self.xv = self.xx[..., 0].copy(), self.xx[..., 1].copy()  # (2, D, 15) px each, contiguous
         ww = np.stack([w2, w2[:, PCM_MIRROR]])
         self.W = w3[None, :, None, :] * ww[:, None]
         self.enough = ((w3[None, :, None, :] > 0) & (ww[:, None] > 0)).sum(-1) >= MIN_JOINTS
@@ -353,11 +354,16 @@ class RobustFit:
         R, t = np.asarray(pose[0], float), np.asarray(pose[1], float)
         P, D = len(fr.X3), len(fr.x2)
         u, v = project_pinhole_uv(fr.X3, R[None], t[None], fr.K)
-        du = u[0][None, :, None, :] - fr.xx[:, None, :, :, 0]  # (2, P, D, J)
-        dv = v[0][None, :, None, :] - fr.xx[:, None, :, :, 1]
-        e = np.sqrt(du * du + dv * dv)
-        e = np.fmin(np.where(np.isfinite(e), e, np.inf), fr.size[None, None, :, None])  # behind the camera: a size
-        c = np.where(fr.enough, (fr.W * rho(e / sigma)).sum(-1), np.inf)  # (2, P, D)
+        # sqrt(du^2 + dv^2) and the Cauchy cost in place (the same operations in the same order, fewer temporaries)
+        du = u[0][None, :, None, :] - fr.xu[:, None]  # (2, P, D, J)
+        dv = v[0][None, :, None, :] - fr.xv[:, None]
+        du *= du
+        dv *= dv
+        du += dv
+        e = np.sqrt(du, out=du)
+        e = np.fmin(e, fr.size[None, None, :, None], out=e)  # behind the camera (NaN) or beyond a size: a size
+        r = e / sigma
+        c = np.where(fr.enough, (fr.W * _rho_inplace(r)).sum(-1), np.inf)  # (2, P, D)
         swapped_all = c[1] < c[0]
         cost = np.where(swapped_all, c[1], c[0])
         big = 1e18
@@ -382,6 +388,15 @@ class RobustFit:
 def rho(r):
     """The Cauchy cost c^2 log(1 + (r / c)^2) of normalised errors r (any shape); ~ r^2 for small r."""
     return CAUCHY_C ** 2 * np.log1p((r / CAUCHY_C) ** 2)
+
+
+def _rho_inplace(r: np.ndarray) -> np.ndarray:
+    """:func:`rho` of a float array ``r`` computed in its own memory (the same operations in the same order) -> r."""
+    r /= CAUCHY_C
+    r *= r
+    np.log1p(r, out=r)
+    r *= CAUCHY_C ** 2
+    return r
 
 
 def noise_sigma(fit: RobustFit) -> float:

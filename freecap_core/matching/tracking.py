@@ -52,6 +52,17 @@ JERK_MIN_JOINTS = 3  # inlier pairs a person needs to count in that test
 SWAP_RATIO = 0.5  # a detection is mirrored (left <-> right) when its mirror fits a LiDAR person at under this x the cost
 
 
+_JTJ_FLOOR = 1e-9 * np.eye(6)  # added to the frame's J^T J before its inverse (a degenerate fit stays invertible)
+
+
+def _point_errors(p: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """|p - x| (N,) of points p, x (N, 2) px: ``np.linalg.norm(p - x, axis=-1)``'s operations (sqrt of the summed
+    squares) without its per-call overhead."""
+    d = p - x
+    d *= d
+    return np.sqrt(d.sum(-1))
+
+
 class SearchJob:
     """A tracked camera's sliced proposal search in progress (the few-people guard's, a degraded frame's): ``steps``,
     its step generator of counted OptMatch work (:meth:`ProposalSearch.opt_match_steps`); ``ctx``, the context of
@@ -342,12 +353,15 @@ class PoseTracker:
                 x = np.ascontiguousarray(rec.x2[cols][m])
                 new = refine_gn(X, x, K, *new, iterations=2, clean=True) or new
         self.prev_matched = len(rows)
-        e = np.linalg.norm(project_pinhole(X, *new, K) - x, axis=-1)
-        sz = np.broadcast_to(rec.size[cols][:, None], m.shape)[m]
+        e = _point_errors(project_pinhole(X, *new, K), x)
+        pair_row = np.nonzero(m)[0]  # the matched person (row of rows / cols) of each pair, in the order of X
+        sz = rec.size[cols][pair_row]
         inl = e / sz < inlier_frac
-        if inl.sum() < MIN_POINTS:
+        n_inl = int(inl.sum())
+        if n_inl < MIN_POINTS:
             return None
         ei = e[inl]
+        Xi, xi = X[inl], x[inl]
         # residual variance per coordinate, inflated for errors correlated over joints and frames
         frame_var = max(float(np.mean(ei ** 2)) / 2.0, 0.25)  # px^2 per coordinate
         sigma2 = cfg.filter.meas_inflation * frame_var
@@ -355,11 +369,11 @@ class PoseTracker:
         if cfg.filter.extrapolation_tau_s > 0:
             extrap = self.calib.extrapolation_inflation(frame.t, cfg.filter.extrapolation_tau_s)
             sigma2 *= extrap
-        if inl.sum() > MAX_LM_POINTS:  # the Jacobian below uses a subsample: scale to all points
-            sigma2 *= MAX_LM_POINTS / float(inl.sum())
-        Xs = subsample(X[inl], X[inl], MAX_LM_POINTS)[0]
+        if n_inl > MAX_LM_POINTS:  # the Jacobian below uses a subsample: scale to all points
+            sigma2 *= MAX_LM_POINTS / float(n_inl)
+        Xs = subsample(Xi, Xi, MAX_LM_POINTS)[0]
         J = pose_jacobian(Xs, *new, K)
-        JtJ = J.T @ J + 1e-9 * np.eye(6)
+        JtJ = J.T @ J + _JTJ_FLOOR
         try:
             S = sigma2 * np.linalg.inv(JtJ)
         except np.linalg.LinAlgError:
@@ -376,9 +390,9 @@ class PoseTracker:
             # the frame's own verdict on the prediction: its inlier pairs' median error under the predicted pose
             # against that under the measured one (a jerk moves every joint; a few bad joints move the median little)
             pr = self.filter.pose(prediction[0])
-            ep = np.linalg.norm(project_pinhole(X[inl], *pr, K) - x[inl], axis=-1)
+            ep = _point_errors(project_pinhole(Xi, *pr, K), xi)
             supported = bool(fast_median(ep) > JERK_SUPPORT * max(fast_median(ei), 1.0))
-            person = np.nonzero(m)[0][inl]  # the matched person of each inlier pair
+            person = pair_row[inl]  # the matched person of each inlier pair
             if supported:
                 # a jerk is the camera's motion: every person must show it. One body's detection can be wrong as a
                 # whole (two people merged into one, a mixed skeleton) and its own fit then explains it far better
@@ -393,9 +407,9 @@ class PoseTracker:
             # static camera reports the pool's robust fit over every pooled pair, and its filter is held there
             # (a bad frame is never followed); a camera without K gets its focal length from the same fit
             est_f = self.calib.estimate_focal(frame)
-            pair_lids = lids[rows][np.nonzero(m)[0][inl]]  # each inlier pair's person (the pool's honest focal sigma)
+            pair_lids = lids[rows][pair_row[inl]]  # each inlier pair's person (the pool's honest focal sigma)
             zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1],
-                                pairs=(X[inl], x[inl], 1.0 / (extrap * frame_var), pair_lids), K=K, fit_focal=est_f)
+                                pairs=(Xi, xi, 1.0 / (extrap * frame_var), pair_lids), K=K, fit_focal=est_f)
             if zs is not None:
                 zs[:3] = same_branch(zs[:3], zf[:3])
                 zf = zs
@@ -416,7 +430,7 @@ class PoseTracker:
             self.scale.observe(frame.t, lids, rec.tids, X3, w3, rec.x2, rec.w2, rec.size, pose_f, K, c,
                                max(gate, cfg.search_gate), self.scale_sys(ctx, pose_f), key=(ctx, rec.x2))
         margins = match_margins(c, rows, cols) if c is not None and c.shape == (len(lids), len(rec.x2)) else None
-        return Refined(rows, cols, costs, pose_f, err, int(inl.sum()), margins)
+        return Refined(rows, cols, costs, pose_f, err, n_inl, margins)
 
     def mirror_swapped(self, ctx: FrameContext, pose, gate: float) -> int:
         """The left-right swap as an explicit hypothesis: a detection whose mirror image (left and right joints
