@@ -81,6 +81,7 @@ class PoseFilter:
         # residuals z - x (6,) of the state just after each of the last HONEST_REFIT measurements it took in: their
         # mean is how far the state lags its own measurements (:meth:`honest_cov`)
         self._lag: deque = deque(maxlen=HONEST_REFIT)
+        self._honest_memo = None  # (the objects, the counts, the covariance) of the last honest_cov (its state's key)
 
     def reset(self):
         self.x = self.P = self.t = None
@@ -133,8 +134,9 @@ class PoseFilter:
 
     def pose(self, x=None) -> tuple[np.ndarray, np.ndarray]:
         """(R world->camera (3, 3), tvec (3,) m) of the state x (12,) (default: the current state)."""
-        v = self.pose_vector(self.x if x is None else x)
-        return opencv_rvec_to_matrix(v[:3]), v[3:6]
+        x = self.x if x is None else x
+        R = opencv_rvec_to_matrix(x[:3])  # one Rodrigues: pose_vector's R, the same rvec
+        return R, -R @ x[3:6]
 
     def init(self, t, z, S, R=None):
         z, S = self.to_state(z, S, R)
@@ -331,6 +333,20 @@ class PoseFilter:
         residual's variance."""
         if self.P is None:
             return None
+        # the same state gives the same covariance: a tracked frame asks before its update (the scale evidence's
+        # systematic variance) what the last frame's estimate asked after it. The key holds the objects it compares
+        # (P and the newest remembered measurement and residual are replaced, never changed, by every update)
+        objs = (self.P, self._hist[-1] if self._hist else None, self._lag[-1] if self._lag else None)
+        counts = (self._hist_added, len(self._hist), len(self._lag))
+        memo = self._honest_memo
+        if memo is not None and memo[1] == counts and all(a is b for a, b in zip(memo[0], objs)):
+            return memo[2].copy()
+        cov = self._honest_cov()
+        self._honest_memo = (objs, counts, cov)
+        return cov.copy()
+
+    def _honest_cov(self) -> np.ndarray:
+        """:meth:`honest_cov` computed afresh (P set)."""
         P = np.array(self.P[:6, :6])
         if not self._hist:
             return P

@@ -212,28 +212,35 @@ class ScaleEvidence:
         given (not stored; NaN: none); r_bar 0 and se2 inf for a pair with no sample. ``t``: the frame's time s; a
         pair whose stored samples already hold this frame's (a second refine of the frame, after :meth:`observe`)
         has that one replaced by r_now, as :meth:`observe` would, so that no frame counts twice."""
-        M = len(lids)
-        num, den = np.zeros(M), np.zeros(M)
+        # one Python pass over the pairs (a frame judges 10-20): the history's sums and this frame's sample added in
+        # floats, the same operations in the same order as elementwise numpy, without a dozen small-array calls
         now = r_now is not None
+        rl = np.asarray(r_now, float).tolist() if now else None
+        sl = np.asarray(s_now, float).tolist() if now else None
+        pairs = self._pairs
+        r_bar, se2 = [], []
         for k, key in enumerate(zip(np.asarray(lids).tolist(), np.asarray(tids).tolist())):
-            e = self._pairs.get(key)
-            if e is None or not e.ts:
-                continue
-            have_now = now and math.isfinite(r_now[k]) and math.isfinite(s_now[k])
-            hn, hd = e.num, e.den
-            if have_now and t is not None and e.ts[-1] == t:
-                if len(e.ts) == 1:
-                    continue
-                hn, hd = sum(e.nums[:-1]), sum(e.dens[:-1])
-            if not (have_now and _changed(hn, hd, r_now[k], s_now[k])):
-                num[k], den[k] = hn, hd
-        if r_now is not None:
-            have = np.isfinite(r_now) & np.isfinite(s_now)
-            iv = np.where(have, 1.0 / np.where(have, s_now, 1.0) ** 2, 0.0)
-            num += np.where(have, np.clip(np.where(have, r_now, 0.0), -MAX_SAMPLE, MAX_SAMPLE), 0.0) * iv
-            den += iv
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0), np.where(den > 0, 1.0 / den, np.inf)
+            hn = hd = 0.0
+            have_now = now and math.isfinite(rl[k]) and math.isfinite(sl[k])
+            e = pairs.get(key)
+            if e is not None and e.ts:
+                hn, hd = e.num, e.den
+                if have_now and t is not None and e.ts[-1] == t:  # the frame's own stored sample gives way to r_now
+                    hn, hd = (sum(e.nums[:-1]), sum(e.dens[:-1])) if len(e.ts) > 1 else (0.0, 0.0)
+                if have_now and hd != 0.0 and _changed(hn, hd, rl[k], sl[k]):
+                    hn = hd = 0.0
+            if have_now:
+                sk = sl[k]
+                iv = 1.0 / (sk * sk)
+                hn = hn + min(max(rl[k], -MAX_SAMPLE), MAX_SAMPLE) * iv
+                hd = hd + iv
+            if hd > 0:
+                r_bar.append(hn / hd)
+                se2.append(1.0 / hd)
+            else:
+                r_bar.append(0.0)
+                se2.append(math.inf)
+        return np.array(r_bar, float), np.array(se2, float)
 
     def judge(self, lids, tids, sys2, r_now=None, s_now=None, t: float | None = None,
               factor: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
