@@ -332,6 +332,28 @@ class FlipFrame:
         self.enough = ((w3[None, :, None, :] > 0) & (ww[:, None] > 0)).sum(-1) >= MIN_JOINTS
         wbest = w3.max(0) if len(w3) else np.zeros(w2.shape[1])
         self.unmatched_w = (w2 * wbest[None]).sum(-1)
+        self._errors: list = []  # [(R, t, joint errors)] of the poses scored on this frame (compared by identity)
+
+    def joint_errors(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """min(|projection - keypoint|, size) px (2, P, D, 15) of every LiDAR joint under (R, t) against every camera
+        person as detected and swapped (NaN behind the camera: a size). Once per pose: a check scores the same pose
+        at two noise sigmas (the tracked pose before and in its refit, a fit re-scored in the better pose's units),
+        and the errors do not depend on the sigma."""
+        for Rk, tk, ek in self._errors:
+            if Rk is R and tk is t:
+                return ek
+        u, v = project_pinhole_uv(self.X3, R[None], t[None], self.K)
+        # sqrt(du^2 + dv^2) in place (the same operations in the same order, fewer temporaries)
+        du = u[0][None, :, None, :] - self.xu[:, None]  # (2, P, D, J)
+        dv = v[0][None, :, None, :] - self.xv[:, None]
+        du *= du
+        dv *= dv
+        du += dv
+        e = np.sqrt(du, out=du)
+        e = np.fmin(e, self.size[None, None, :, None], out=e)  # behind the camera (NaN) or beyond a size: a size
+        e.flags.writeable = False  # shared by the fits of this pose
+        self._errors.append((R, t, e))
+        return e
 
 
 class RobustFit:
@@ -353,15 +375,7 @@ class RobustFit:
     def __init__(self, fr: FlipFrame, pose, sigma: float):
         R, t = np.asarray(pose[0], float), np.asarray(pose[1], float)
         P, D = len(fr.X3), len(fr.x2)
-        u, v = project_pinhole_uv(fr.X3, R[None], t[None], fr.K)
-        # sqrt(du^2 + dv^2) and the Cauchy cost in place (the same operations in the same order, fewer temporaries)
-        du = u[0][None, :, None, :] - fr.xu[:, None]  # (2, P, D, J)
-        dv = v[0][None, :, None, :] - fr.xv[:, None]
-        du *= du
-        dv *= dv
-        du += dv
-        e = np.sqrt(du, out=du)
-        e = np.fmin(e, fr.size[None, None, :, None], out=e)  # behind the camera (NaN) or beyond a size: a size
+        e = fr.joint_errors(R, t)
         r = e / sigma
         c = np.where(fr.enough, (fr.W * _rho_inplace(r)).sum(-1), np.inf)  # (2, P, D)
         swapped_all = c[1] < c[0]
