@@ -335,7 +335,8 @@ class ScaleCheck:
         self.counts = self.evidence.counts
         self._factor: dict[tuple[int, int], float] = {}
         self._vetoed = (np.zeros(0, np.int64), np.zeros(0, np.int64))  # (rows, cols) the last veto set to 1
-        self._frame_key, self._frame_cache = None, {}  # the frame sampled, and its samples {(row, col): (r, s)}
+        # the frame sampled, and its samples: r, s (P, D) and whether each pair was sampled (P, D) bool
+        self._frame_key, self._frame_cache = None, None
 
     def clear(self) -> None:
         """Forget every pair (a new acquisition: the evidence was gathered under another pose)."""
@@ -365,17 +366,21 @@ class ScaleCheck:
         scale by far less than the sample's error). A refit gives the frame a new context (a new K, the LiDAR people
         at a new offset, whose rows may be other people): its samples are taken afresh. ``uv`` as for :meth:`samples`."""
         old = self._frame_key
-        if old is None or len(old) != len(key) or any(a is not b for a, b in zip(old, key)):
-            self._frame_key, self._frame_cache = key, {}
+        shape = (len(X3), len(x2))
         cache = self._frame_cache
-        want = [k for k, pr in enumerate(zip(rows.tolist(), cols.tolist())) if pr not in cache]
-        if want:
-            idx = np.array(want, np.int64)
-            r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rows[idx], cols[idx], uv)
-            for k, rk, sk in zip(want, r.tolist(), s.tolist()):
-                cache[(int(rows[k]), int(cols[k]))] = (rk, sk)
-        got = [cache[pr] for pr in zip(rows.tolist(), cols.tolist())]
-        return np.array([g[0] for g in got], float), np.array([g[1] for g in got], float)
+        if old is None or len(old) != len(key) or any(a is not b for a, b in zip(old, key)) or \
+                cache[0].shape != shape:
+            # the frame's samples as (P, D) arrays (r, s, sampled?): looked up and filled by fancy indexing
+            cache = self._frame_cache = (np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, bool))
+            self._frame_key = key
+        r_all, s_all, done = cache
+        want = ~done[rows, cols]
+        if want.any():
+            rw, cw = rows[want], cols[want]
+            r, s = self.samples(X3, w3, x2, w2, size, pose[0], pose[1], K, rw, cw, uv)
+            r_all[rw, cw], s_all[rw, cw] = r, s
+            done[rw, cw] = True
+        return r_all[rows, cols], s_all[rows, cols]
 
     def veto(self, lids, tids, X3, w3, x2, w2, size, pose, K, cost: np.ndarray, gate: float, sys2,
              key=None, t: float | None = None, uv=None) -> np.ndarray:
