@@ -469,6 +469,7 @@ class FlipEvidence:
     def __init__(self, inlier_frac: float):
         self.inlier_frac = float(inlier_frac)
         self.evidence: dict[str, deque] = {}  # per hypothesis: the last checks' d_u arrays
+        self._z: dict[str, float] = {}  # z(name) since the evidence last changed (every frame asks: ``undecided``)
         self.take: tuple[str, Pose, RobustFit] | None = None
         self.last: dict[str, float] = {}  # the latest check's sum of d_u per hypothesis
         self.counts = {"checks": 0, "taken": 0, "followed": 0, "ambiguous": 0}
@@ -477,6 +478,7 @@ class FlipEvidence:
 
     def reset(self) -> None:
         self.evidence.clear()
+        self._z.clear()
         self.take = None
         self.last = {}
         self._checked = None
@@ -484,12 +486,16 @@ class FlipEvidence:
 
     def z(self, name: str) -> float:
         """The paired test statistic Z of hypothesis ``name`` (0 without evidence)."""
+        z = self._z.get(name)
+        if z is not None:
+            return z
         q = self.evidence.get(name)
         if not q:
             return 0.0
         d = np.concatenate(list(q))
         den = math.sqrt(float(d @ d))
-        return float(d.sum()) / den if den > 0 else 0.0
+        z = self._z[name] = float(d.sum()) / den if den > 0 else 0.0
+        return z
 
     @property
     def undecided(self) -> bool:
@@ -532,6 +538,7 @@ class FlipEvidence:
             d = (hf.det_cost - c0) / 2.0
             self.last[name] = float(d.sum())
             self.evidence.setdefault(name, deque(maxlen=EVIDENCE_CHECKS)).append(d)
+            self._z.pop(name, None)
             z = self.z(name)
             if z < -FLIP_Z and (best is None or z < best[0]):
                 best = (z, name, hp, hf)
@@ -558,11 +565,13 @@ class FlipEvidence:
             self.taken(name, count=False)
         elif d_last > FOLLOW_DEG:
             self.evidence.clear()
+            self._z.clear()
             self.scored = False
 
     def taken(self, name: str, count: bool = True) -> None:
         """The matcher took the flip ``name``: the old pose is the new pose's flip, with the evidence negated. A flip
         without evidence leaves the new pose with none: it is unscored (``undecided``) until a check scores it."""
+        self._z.clear()
         q = self.evidence.get(name)
         if q is not None:
             self.evidence[name] = deque((-v for v in q), maxlen=EVIDENCE_CHECKS)
