@@ -94,13 +94,14 @@ def assign(cost: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray, float
 
 
 def gather_pairs(X3, w3, x2, w2, rows, cols, mask=None):
-    """Pooled correspondences of matched pairs: (X (N, 3), x (N, 2))."""
+    """Pooled correspondences of matched pairs: (X (N, 3), x (N, 2)), pair by pair, joints in order (C-contiguous)."""
     if len(rows) == 0:
         return np.zeros((0, 3)), np.zeros((0, 2))
     m = (w3[rows] > 0) & (w2[cols] > 0)
     if mask is not None:
         m &= mask
-    return np.ascontiguousarray(X3[rows][m]), np.ascontiguousarray(x2[cols][m])
+    r, j = np.nonzero(m)  # one gather per side (the masked rows of X3[rows] without the (M, J, 3) copy)
+    return X3[rows[r], j], x2[cols[r], j]
 
 
 
