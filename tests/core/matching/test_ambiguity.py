@@ -353,3 +353,24 @@ def test_a_pose_moved_onto_a_flip_without_evidence_is_undecided_not_ok():
     for X3, w3, x2, w2, size in _camera_frames(three, truth, rng, EVIDENCE_CHECKS):
         ev.check(X3, w3, x2, w2, size, K, truth)
     assert not ev.undecided
+
+
+def test_a_flip_frame_scores_a_pose_at_any_sigma_from_its_errors_computed_once():
+    # a check scores the same pose at two noise sigmas (its own noise, then the refit's): the joint errors are the
+    # pose's and the frame's only -- kept per pose, read-only, and a fit at any sigma equals that of a fresh frame
+    from freecap_core.matching.ambiguity import FlipFrame, RobustFit
+
+    rng = np.random.default_rng(5)
+    pose = _look_at([0.0, 8.0, 1.5], [0.0, 0.0, 1.0])
+    people = [_pcm_person(-0.8, 0.0, flat=False), _pcm_person(0.9, 0.3, flat=False)]
+    X3, w3, x2, w2, size = _camera_frames(people, pose, rng, 1)[0]
+    fr = FlipFrame(X3, w3, x2, w2, size, K)
+    e = fr.joint_errors(*pose)
+    assert e is fr.joint_errors(*pose) and not e.flags.writeable and e.shape == (2, 2, 2, 15)
+    assert np.all(e[0][np.arange(2), np.arange(2)] < 5.0)  # each person as detected within a few px of its own
+    for sigma in (1.0, 2.5):
+        a, b = RobustFit(fr, pose, sigma), RobustFit(FlipFrame(X3, w3, x2, w2, size, K), pose, sigma)
+        assert a.E == b.E and np.array_equal(a.det_cost, b.det_cost) and a.median_px == b.median_px
+        assert np.array_equal(a.rows, [0, 1]) and np.array_equal(a.cols, [0, 1]) and not a.swapped.any()
+    moved = (pose[0].copy(), pose[1] + np.array([0.3, 0.0, 0.0]))  # another pose: its own errors
+    assert not np.array_equal(fr.joint_errors(*moved), e)

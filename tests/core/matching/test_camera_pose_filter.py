@@ -247,3 +247,39 @@ def test_a_coasting_velocity_decays_and_one_body_never_teaches_it():
             assert np.array_equal(f.x[6:], v_pred) and np.all(np.linalg.eigvalsh(f.P) > -1e-12)
         else:
             assert abs(f.x[6] - v_pred[0]) > 0.1  # a many-people measurement teaches the velocity (~0.7 rad/s)
+
+
+def test_honest_cov_is_the_same_for_the_same_state_and_follows_every_update():
+    # the reported covariance is asked twice per tracked frame (before its update, by the scale evidence, and after
+    # it, by the estimate): for an unchanged state it must equal a fresh computation, be the caller's own copy, and
+    # change with every measurement taken in, rejected, or a restart
+    from freecap_core.geometry import opencv_rvec_to_matrix
+
+    rng = np.random.default_rng(3)
+    S = np.diag([np.radians(0.3) ** 2] * 3 + [0.05 ** 2] * 3)
+    R0 = Rotation.from_euler("xyz", [95.0, 0.0, 10.0], degrees=True).as_matrix()
+    z0 = np.r_[Rotation.from_matrix(R0).as_rotvec(), -R0 @ np.array([2.0, -8.0, 1.5])]
+
+    def fresh(f):  # the same state, its covariance computed without any memo
+        g = PoseFilter(FilterConfig())
+        g.__dict__.update({k: v for k, v in f.__dict__.items() if k != "_honest_memo"})
+        g._honest_memo = None
+        return g._honest_cov()
+
+    f = PoseFilter(FilterConfig())
+    f.init(0.0, z0, S)
+    last = None
+    for k in range(1, 40):
+        t = k / 30.0
+        z = z0 + np.r_[rng.normal(0, np.radians(0.3), 3), rng.normal(0, 0.05, 3)]
+        if k == 25:
+            z = z + np.r_[0.0, 0.0, 0.0, 3.0, 0.0, 0.0]  # an implausible jump: rejected, the prediction stands
+        f.update(t, z, S, R=opencv_rvec_to_matrix(z[:3]))
+        a = f.honest_cov()
+        a[0, 0] = -1.0  # the caller's copy: the next answer must not see it
+        b = f.honest_cov()
+        assert b[0, 0] > 0 and np.array_equal(b, fresh(f))
+        assert last is None or not np.array_equal(b, last)  # every update (taken or rejected) moves P
+        last = b
+    f.reset()
+    assert f.honest_cov() is None
