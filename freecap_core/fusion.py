@@ -682,9 +682,9 @@ class Fuser:
                 cams = refined
                 objective = replace(objective, stack=self._stack(cams, used))
                 x, stats2 = self._solve(x, objective)
-                stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost)
+                stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost, stats2.matrix)
         if cfg.report_evidence:
-            self.last_evidence = self._evidence(x, objective, w_t, pred)
+            self.last_evidence = self._evidence(x, objective, w_t, pred, stats.matrix)
         x = self._bound(x, L, sL, np.where(wP[..., None] > 0, prior, pred), wP > 0, w_t, s_evid)
         self.last_solve = stats
 
@@ -709,16 +709,23 @@ class Fuser:
         return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors, lidar.body_pose, lidar.body_pose_sigma_rad)
 
     # ------------------------------------------------------------------ pieces
-    def _evidence(self, x, objective, w_t, pred) -> FrameEvidence:
+    def _evidence(self, x, objective, w_t, pred, matrix=None) -> FrameEvidence:
         """This frame's own evidence (:class:`~freecap_core.fusion_smoother.FrameEvidence`) at the solution x
         (P, 24, 3) m: the objective without its temporal term (w_t (P,) 1/m^2 towards pred (P, 24, 3)) is
         minimised by one Newton step from x (at x the full gradient is zero, so the evidence's gradient is
-        ``-w_t (x - pred)``), and its Gauss-Newton matrix's inverse gives the covariance."""
+        ``-w_t (x - pred)``), and its Gauss-Newton matrix's inverse gives the covariance. ``matrix`` (P, 72, 72):
+        the full objective's Gauss-Newton matrix at x (the solve's, :attr:`SolveStats.matrix`); the temporal
+        term's weight is taken off its diagonal (the same matrix as built without the term, to rounding);
+        None: built again."""
         P = len(x)
         if P == 0:
             return FrameEvidence(np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS, 3, 3)))
-        eps = objective.w_t - w_t  # the small weight that keeps unobserved directions finite stays
-        _, H, _ = replace(objective, w_t=eps).system(x)
+        if matrix is None:
+            eps = objective.w_t - w_t  # the small weight that keeps unobserved directions finite stays
+            _, H, _ = replace(objective, w_t=eps).system(x)
+        else:  # the temporal term's block is w_t I on every joint
+            H = matrix.copy()
+            H.reshape(P, -1)[:, ::3 * NUM_JOINTS + 1] -= w_t[:, None]
         cov = np.linalg.inv(H)  # (P, 72, 72) m^2
         z = x + (cov @ (w_t[:, None, None] * (x - pred)).reshape(P, -1, 1)).reshape(P, NUM_JOINTS, 3)
         blocks = cov.reshape(P, NUM_JOINTS, 3, NUM_JOINTS, 3)[:, np.arange(NUM_JOINTS), :, np.arange(NUM_JOINTS), :]

@@ -152,8 +152,10 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
         t = np.asarray(times, float)
         corr = np.exp(-np.abs(t[:, None] - t[None, :]) / noise_correlation_time_s)  # (n, n)
         half = np.swapaxes(sqrt_cov(cov) if cov_sqrt is None else cov_sqrt, 0, 1)  # (J, n, 3, 3)
-        S = (half[:, :, None] @ half[:, None, :]) * corr[None, :, :, None, None]  # (J, n, n, 3, 3), cov^1/2 symmetric
-        S = S.transpose(0, 1, 3, 2, 4).reshape(J, 3 * n, 3 * n)
+        # the blocks cov_k^1/2 cov_l^1/2 = V V^T with V the square roots stacked (J, 3n, 3) (they are symmetric):
+        # one product per joint, already in the (frame, axis) x (frame, axis) layout
+        V = half.reshape(J, 3 * n, 3)
+        S = (V @ np.swapaxes(V, -1, -2)) * np.kron(corr, np.ones((3, 3)))  # (J, 3n, 3n)
     else:
         S = np.zeros((J, n, 3, n, 3))
         ks = np.arange(n)
@@ -171,7 +173,8 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
         """minimise (y - z)^T S^-1 (y - z) + sum_k weight_k |a_k(y)|^2 (weight (J, n-2) s^4/m^2, > 0):
         (S^-1 + D^T W D) y = S^-1 z, solved in the accelerations' space (Woodbury, no inverse of S):
         y = z - S D^T (W^-1 + D S D^T)^-1 D z, a 3(n-2) system instead of 3n."""
-        A = DSD + np.einsum("ja,ab->jab", 1.0 / np.repeat(weight, 3, axis=1), np.eye(3 * (n - 2)))
+        A = DSD.copy()
+        A.reshape(J, -1)[:, ::3 * (n - 2) + 1] += 1.0 / np.repeat(weight, 3, axis=1)  # + W^-1 on the diagonal
         last["A"] = A
         return (zz - SD @ np.linalg.solve(A, Dz))[..., 0].reshape(J, n, 3)
 

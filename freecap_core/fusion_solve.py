@@ -76,6 +76,18 @@ NUM_HINGES = len(HINGES)
 #: blocks are empty before the hinges are added
 _HINGE_RC_AT = _block_index(HINGES[:, 0], HINGES[:, 2])
 _HINGE_CR_AT = _block_index(HINGES[:, 2], HINGES[:, 0])
+#: the hinges' ends then roots (16 distinct joints)
+_HINGE_END_ROOT = np.concatenate([HINGES[:, 2], HINGES[:, 0]])
+#: The flat positions in a (72, 72) matrix of the nonzero blocks of the fusion objective's Gauss-Newton matrix, in
+#: the order of :meth:`FusionObjective.system_blocks`' values: the diagonal blocks, the links' (a, b) then (b, a)
+#: blocks, the hinges' (root, end) then (end, root) blocks (disjoint: no link joins a hinge's root and end)
+SYSTEM_AT = np.concatenate([_DIAG_AT, _LINK_AB_AT, _LINK_BA_AT, _HINGE_RC_AT, _HINGE_CR_AT])
+SYSTEM_BLOCK_VALUES = len(SYSTEM_AT)
+_value_ranges = np.cumsum([0, len(_DIAG_AT), len(_LINK_AB_AT), len(_LINK_BA_AT), len(_HINGE_RC_AT), len(_HINGE_CR_AT)])
+_DIAG_VALUES, _LINK_AB_VALUES, _LINK_BA_VALUES, _HINGE_RC_VALUES, _HINGE_CR_VALUES = (
+    slice(int(a), int(b)) for a, b in zip(_value_ranges[:-1], _value_ranges[1:]))
+#: where the main diagonal of H (72,) is among the values: each diagonal block's entries (0, 0), (1, 1), (2, 2)
+_DIAG_OF_VALUES = (9 * np.arange(NUM_JOINTS)[:, None] + 4 * np.arange(3)[None, :]).reshape(-1)
 
 
 def hinge_distance(l1, l2, bend_rad) -> np.ndarray:
@@ -200,7 +212,7 @@ def data_terms(x, L, wL, st: CamStack | None, cauchy_k: float, with_cost: bool =
     ob = st.observations
     if len(ob.p) == 0:
         return H, g, cost
-    pc = (ob.R @ x[ob.p, ob.j][:, :, None])[..., 0] + ob.t  # (M, 3) camera frame
+    pc = np.einsum("mij,mj->mi", ob.R, x[ob.p, ob.j]) + ob.t  # (M, 3) camera frame
     z = pc[:, 2]
     ok = z > 0.1
     zs = np.where(ok, z, 1.0)
@@ -262,66 +274,90 @@ class FusionObjective:
         """Whether any hinge range has a weight (the hinge terms are computed only then)."""
         return self.wF is not None and bool(np.any(self.wF > 0))
 
-    def system(self, x: np.ndarray):
-        """Cost (P,), Gauss-Newton matrix H (P, 72, 72) and gradient g (P, 72) at x (P, 24, 3)."""
+    @cached_property
+    def _diagonal_weight(self) -> np.ndarray:
+        """(P, 24) 1/m^2: the isotropic diagonal weight of each joint (temporal + prior), fixed for the objective."""
+        return self.w_t[:, None] + self.wP
+
+    def system_blocks(self, x: np.ndarray):
+        """Cost (P,), the Gauss-Newton matrix's nonzero 3x3 blocks (P, SYSTEM_BLOCK_VALUES) and gradient g (P, 72)
+        at x (P, 24, 3). The blocks are the values of H (P, 72, 72) at the flat positions :data:`SYSTEM_AT` (every
+        other entry is 0): the 24 diagonal blocks, the links' (a, b) and (b, a) blocks, the hinges' (root, end)
+        and (end, root) blocks (0 where a hinge is inside its range); :func:`dense_system` writes them out."""
         P = len(x)
         Hd, g, cost = data_terms(x, self.L, self.wL, self.stack, self.cauchy_k, with_cost=True)
-        wd = self.w_t[:, None] + self.wP  # (P, 24) isotropic diagonal weights
         dt, dp = x - self.pred, x - self.prior
-        g = g + self.w_t[:, None, None] * dt + self.wP[..., None] * dp
+        g += self.w_t[:, None, None] * dt  # g is data_terms' own array
+        g += self.wP[..., None] * dp
         cost = cost + 0.5 * (self.w_t * (dt * dt).sum(axis=(1, 2)) + (self.wP * (dp * dp).sum(-1)).sum(-1))
-        la, lb = LINKS[:, 0], LINKS[:, 1]
-        d = x[:, la] - x[:, lb]  # (P, NL, 3)
+        d = x[:, LINKS[:, 0]] - x[:, LINKS[:, 1]]  # (P, NL, 3)
         n = np.sqrt((d * d).sum(-1))  # as np.linalg.norm(d, axis=-1) computes it
-        u = d / np.maximum(n, 1e-9)[..., None]
+        n9 = np.maximum(n, 1e-9)
+        u = d / n9[..., None]
         rb = n - self.ell  # (P, NL)
         cost = cost + 0.5 * (self.wb * rb * rb).sum(-1)
         # Gauss-Newton block wb u u^T, plus the exact curvature wb (rb / n) (I - u u^T) of a stretched
-        # link (positive; a compressed link's is negative and left out, so H stays positive definite)
-        uu = u[..., :, None] * u[..., None, :]
-        c = self.wb * np.maximum(rb, 0.0) / np.maximum(n, 1e-9)
-        Wb = (self.wb - c)[..., None, None] * uu + c[..., None, None] * _EYE3  # (P, NL, 3, 3)
-        diag = Hd + (_ABS_INCIDENCE_T @ Wb.reshape(P, NUM_LINKS, 9)).reshape(P, NUM_JOINTS, 3, 3)
-        diag.reshape(P, NUM_JOINTS, 9)[..., ::4] += wd[..., None]  # the 3x3 blocks' diagonals
-        g = g + _INCIDENCE.T @ ((self.wb * rb)[..., None] * u)
-        flex = None
+        # link (positive; a compressed link's is negative and left out, so H stays positive definite):
+        # (wb - c) u u^T + c I, built in place
+        c = self.wb * np.maximum(rb, 0.0) / n9
+        Wb = u[..., :, None] * u[..., None, :]  # (P, NL, 3, 3)
+        Wb *= (self.wb - c)[..., None, None]
+        Wb9 = Wb.reshape(P, NUM_LINKS, 9)
+        Wb9[..., ::4] += c[..., None]
+        diag = Hd.reshape(P, NUM_JOINTS, 9)
+        diag += _ABS_INCIDENCE_T @ Wb9  # Hd is data_terms' own array
+        diag[..., ::4] += self._diagonal_weight[..., None]  # the 3x3 blocks' diagonals
+        g += _INCIDENCE.T @ ((self.wb * rb)[..., None] * u)
+        blocks = np.empty((P, SYSTEM_BLOCK_VALUES))
+        blocks[:, _LINK_AB_VALUES] = -Wb9.reshape(P, NUM_LINKS * 9)  # symmetric blocks
+        blocks[:, _LINK_BA_VALUES] = blocks[:, _LINK_AB_VALUES]
+        flex = blocks[:, _HINGE_RC_VALUES]  # a view
+        flex[:] = 0.0
         if self._has_hinges:
             # hinge ranges: soft links root-end, active only outside [dmin, dmax] (bent beyond its range);
-            # Gauss-Newton block wF u u^T
-            ra, rc = HINGES[:, 0], HINGES[:, 2]
-            dF = x[:, rc] - x[:, ra]  # (P, 4, 3)
+            # Gauss-Newton block wF u u^T. The 8 roots and 8 ends are 16 distinct joints, none of them two
+            # hinges': one indexed add for both ends
+            dF = x[:, HINGES[:, 2]] - x[:, HINGES[:, 0]]  # (P, 8, 3)
             nF = np.sqrt((dF * dF).sum(-1))
-            uF = dF / np.maximum(nF, 1e-9)[..., None]
             rF = nF - np.clip(nF, self.dmin, self.dmax)
             wF = np.where(rF != 0, self.wF, 0.0)
-            if (wF > 0).any():  # the roots and the ends are distinct joints: plain indexed adds
+            if (wF > 0).any():
+                uF = dF / np.maximum(nF, 1e-9)[..., None]
                 cost = cost + 0.5 * (wF * rF * rF).sum(-1)
                 gF = (wF * rF)[..., None] * uF
-                g[:, rc] += gF
-                g[:, ra] -= gF
+                g[:, _HINGE_END_ROOT] += np.concatenate([gF, -gF], axis=1)
                 WF = wF[..., None, None] * (uF[..., :, None] * uF[..., None, :])  # (P, 8, 3, 3)
-                diag[:, rc] += WF
-                diag[:, ra] += WF
-                flex = -WF.reshape(P, NUM_HINGES * 9)
-        # the dense (P, 72, 72) matrix, its blocks written at precomputed flat positions (one write per kind)
-        H = np.zeros((P, _N * _N))
-        H[:, _DIAG_AT] = diag.reshape(P, NUM_JOINTS * 9)
-        nW = -Wb.reshape(P, NUM_LINKS * 9)  # symmetric blocks
-        H[:, _LINK_AB_AT] = nW
-        H[:, _LINK_BA_AT] = nW
-        if flex is not None:  # root-end pairs are no links: their off-diagonal blocks are empty before
-            H[:, _HINGE_RC_AT] = flex
-            H[:, _HINGE_CR_AT] = flex
-        return cost, H.reshape(P, _N, _N), g.reshape(P, _N)
+                diag.reshape(P, NUM_JOINTS, 3, 3)[:, _HINGE_END_ROOT] += np.concatenate([WF, WF], axis=1)
+                flex -= WF.reshape(P, NUM_HINGES * 9)  # root-end pairs are no links: their blocks are 0 before
+        blocks[:, _HINGE_CR_VALUES] = flex
+        blocks[:, _DIAG_VALUES] = diag.reshape(P, NUM_JOINTS * 9)
+        return cost, blocks, g.reshape(P, _N)
+
+    def system(self, x: np.ndarray):
+        """Cost (P,), Gauss-Newton matrix H (P, 72, 72) and gradient g (P, 72) at x (P, 24, 3)."""
+        cost, blocks, g = self.system_blocks(x)
+        return cost, dense_system(blocks), g
+
+
+def dense_system(blocks: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """The Gauss-Newton matrices H (P, 72, 72) of :meth:`FusionObjective.system_blocks`' blocks (P,
+    SYSTEM_BLOCK_VALUES); ``out`` (at least P, 72 * 72): a buffer whose entries off the blocks are 0, written."""
+    P = len(blocks)
+    H = np.zeros((P, _N * _N)) if out is None else out[:P]
+    H[:, SYSTEM_AT] = blocks
+    return H.reshape(P, _N, _N)
 
 
 @dataclass(frozen=True)
 class SolveStats:
-    """What :func:`solve_damped` did per person: iterations (P,) int, converged (P,) bool, cost (P,) final."""
+    """What :func:`solve_damped` did per person: iterations (P,) int, converged (P,) bool, cost (P,) final;
+    matrix (P, 72, 72) the undamped Gauss-Newton matrix at the solution (1/m^2; None where not kept), so that
+    a caller that needs it there (the fuser's frame evidence) does not build it again."""
 
     iterations: np.ndarray
     converged: np.ndarray
     cost: np.ndarray
+    matrix: np.ndarray | None = None
 
 
 def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: int = 30, max_step_m: float = 0.25,
@@ -340,8 +376,11 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
     iters = np.zeros(P, np.int64)
     conv = np.zeros(P, bool)
     if P == 0:
-        return x, SolveStats(iters, conv, np.zeros(0))
-    E, H, g = objective.system(x)
+        return x, SolveStats(iters, conv, np.zeros(0), np.zeros((0, _N, _N)))
+    # the matrices are kept as their nonzero blocks (P, SYSTEM_BLOCK_VALUES), a sixth of the dense (72, 72): each
+    # iteration writes the active people's damped ones into one buffer whose other entries stay 0
+    E, Hb, g = objective.system_blocks(x)
+    buf = np.zeros((P, _N * _N))
     active = np.arange(P)
     sub = objective  # the objective of the active people, cut again only when some of them stop
     still = np.ones(P, bool)  # which of the previous iteration's active people are still active
@@ -351,31 +390,31 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
         every = len(active) == P
         if len(sub.L) != len(active):
             sub = sub.rows(np.flatnonzero(still))
-        A, ga, Ea, xa, la = (H.copy(), g, E, x, lam) if every else (H[active], g[active], E[active], x[active], lam[active])
-        Af = A.reshape(len(active), _N * _N)
-        dg = np.maximum(Af[:, _DIAG_ELEMENTS], 1e-9)  # (A, 72) the diagonal of H
-        Af[:, _DIAG_ELEMENTS] += la[:, None] * dg
+        Hba, ga, Ea, xa, la = (Hb, g, E, x, lam) if every else (Hb[active], g[active], E[active], x[active], lam[active])
+        dg = np.maximum(Hba[:, _DIAG_OF_VALUES], 1e-9)  # (A, 72) the diagonal of H
+        A = dense_system(Hba, buf)
+        A.reshape(len(active), _N * _N)[:, _DIAG_ELEMENTS] += la[:, None] * dg
         step = spd_solve(A, ga)  # x_new = x - step, (H + lam D) step = g
-        jn = np.linalg.norm(step.reshape(-1, NUM_JOINTS, 3), axis=-1).max(-1)  # largest joint move (A,)
+        s3 = step.reshape(-1, NUM_JOINTS, 3)
+        jn = np.sqrt((s3 * s3).sum(-1)).max(-1)  # largest joint move (A,) (np.linalg.norm's sum, without its call)
         s = np.minimum(1.0, max_step_m / np.maximum(jn, 1e-12))
         # predicted decrease of the quadratic model for the step scaled by s, with step^T H step
         # = step^T g - lam step^T D step from the damped system
-        sg = np.sum(step * ga, -1)
-        sds = la * np.sum(dg * step * step, -1)
+        sg = (step * ga).sum(-1)
+        sds = la * (dg * step * step).sum(-1)
         pred_dec = s * sg - 0.5 * s * s * (sg - sds)
-        step = step * s[:, None]
         jn = np.minimum(jn, max_step_m)
-        xt = xa - step.reshape(-1, NUM_JOINTS, 3)
-        Et, Ht, gt = sub.system(xt)
+        xt = xa - s3 * s[:, None, None]
+        Et, Hbt, gt = sub.system_blocks(xt)
         dec = Ea - Et
         acc = np.isfinite(Et) & (dec > 0)
         rho = dec / np.maximum(pred_dec, 1e-300)
         ia, ir = active[acc], active[~acc]
         la_acc, la_rej = la[acc], la[~acc]
         if every and len(ia) == P:  # every step taken: the trial's system is the new one
-            x, E, H, g = xt, Et, Ht, gt
+            x, E, Hb, g = xt, Et, Hbt, gt
         else:
-            x[ia], E[ia], H[ia], g[ia] = xt[acc], Et[acc], Ht[acc], gt[acc]
+            x[ia], E[ia], Hb[ia], g[ia] = xt[acc], Et[acc], Hbt[acc], gt[acc]
         lam[ia] = la_acc * np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.clip(rho[acc], 0.0, 1.0) - 1.0) ** 3)
         nu[ia] = 2.0
         lam[ir] = la_rej * nu[ir]
@@ -386,8 +425,8 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
         conv[active[done]] = True
         still = ~done
         active = active[still]
-    return x, SolveStats(iters, conv, E)
+    return x, SolveStats(iters, conv, E, dense_system(Hb))
 
 
-__all__ = ["FusionObjective", "CamStack", "CameraObservations", "SolveStats", "solve_damped", "data_terms", "LINKS", "NUM_LINKS", "HINGES",
+__all__ = ["FusionObjective", "CamStack", "dense_system", "SYSTEM_AT", "SYSTEM_BLOCK_VALUES", "CameraObservations", "SolveStats", "solve_damped", "data_terms", "LINKS", "NUM_LINKS", "HINGES",
            "HINGE_KINDS", "NUM_HINGES", "hinge_distance", "hinge_bend"]

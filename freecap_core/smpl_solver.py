@@ -233,7 +233,8 @@ def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_
     ax = np.arange(3)
     Jfull[:, :, ax, F, ax] = sw[..., None]
     mask_sw = _DESC_FREE[None] * sw[:, :, None]  # (P, 24, F)
-    diag = np.arange(3 * F)
+    # the diagonal the priors add to H: temporal + rest per free joint's 3 entries, 1e-6 everywhere (T included)
+    prior_diag = np.concatenate([tw[:, None] + np.repeat(w_rest, 3, axis=1) + 1e-6, np.full((P, 3), 1e-6)], axis=1)
     local = rotvec_to_matrix(theta)  # (P, 24, 3, 3), kept equal to theta's rotations
     for _ in range(cfg.iterations):
         p, G = _fk(theta, T, O, local)
@@ -252,8 +253,7 @@ def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_
         resid = (tw[:, None, None] * (theta[:, FREE_JOINTS] - tprev[:, FREE_JOINTS])
                  + w_rest[..., None] * (theta[:, FREE_JOINTS] - theta0[:, FREE_JOINTS]))
         g[:, : 3 * F] += (Gp @ resid[..., None]).reshape(P, -1)
-        H[:, diag, diag] += tw[:, None] + np.repeat(w_rest, 3, axis=1) + 1e-6
-        H[:, 3 * F + ax, 3 * F + ax] += 1e-6
+        H.reshape(P, n * n)[:, :: n + 1] += prior_diag  # the 3x3 priors' and T's diagonals
         step = -spd_solve(H, g)
         delta = step[:, : 3 * F].reshape(P, F, 3)
         dlocal = (np.swapaxes(Gp, -1, -2) @ delta[..., None])[..., 0]  # G_parent^T delta
