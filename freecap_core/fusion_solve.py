@@ -60,8 +60,6 @@ _JOINTS = np.arange(NUM_JOINTS)
 _DIAG_AT = _block_index(_JOINTS, _JOINTS)
 _LINK_AB_AT = _block_index(LINKS[:, 0], LINKS[:, 1])
 _LINK_BA_AT = _block_index(LINKS[:, 1], LINKS[:, 0])
-#: the main diagonal of a flattened (72, 72) matrix
-_DIAG_ELEMENTS = np.arange(_N) * (_N + 1)
 #: The hinges whose bend is limited, as (root, hinge, end) joints, left then right: knees (hip, knee,
 #: ankle), elbows (shoulder, elbow, wrist), ankles (knee, ankle, foot), wrists (elbow, wrist, hand).
 #: With the two bone lengths l1, l2 held by the links, a bend theta (0 = straight) gives
@@ -393,7 +391,7 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
         Hba, ga, Ea, xa, la = (Hb, g, E, x, lam) if every else (Hb[active], g[active], E[active], x[active], lam[active])
         dg = np.maximum(Hba[:, _DIAG_OF_VALUES], 1e-9)  # (A, 72) the diagonal of H
         A = dense_system(Hba, buf)
-        A.reshape(len(active), _N * _N)[:, _DIAG_ELEMENTS] += la[:, None] * dg
+        A.reshape(len(active), _N * _N)[:, :: _N + 1] += la[:, None] * dg  # the main diagonal, a strided view
         step = spd_solve(A, ga)  # x_new = x - step, (H + lam D) step = g
         s3 = step.reshape(-1, NUM_JOINTS, 3)
         jn = np.sqrt((s3 * s3).sum(-1)).max(-1)  # largest joint move (A,) (np.linalg.norm's sum, without its call)
@@ -415,7 +413,7 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
             x, E, Hb, g = xt, Et, Hbt, gt
         else:
             x[ia], E[ia], Hb[ia], g[ia] = xt[acc], Et[acc], Hbt[acc], gt[acc]
-        lam[ia] = la_acc * np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.clip(rho[acc], 0.0, 1.0) - 1.0) ** 3)
+        lam[ia] = la_acc * np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.minimum(np.maximum(rho[acc], 0.0), 1.0) - 1.0) ** 3)
         nu[ia] = 2.0
         lam[ir] = la_rej * nu[ir]
         nu[ir] = nu[ir] * 2.0

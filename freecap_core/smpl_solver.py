@@ -235,7 +235,7 @@ def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_
     mask_sw = _DESC_FREE[None] * sw[:, :, None]  # (P, 24, F)
     # the diagonal the priors add to H: temporal + rest per free joint's 3 entries, 1e-6 everywhere (T included)
     prior_diag = np.concatenate([tw[:, None] + np.repeat(w_rest, 3, axis=1) + 1e-6, np.full((P, 3), 1e-6)], axis=1)
-    local = rotvec_to_matrix(theta)  # (P, 24, 3, 3), kept equal to theta's rotations
+    local = rotvec_to_matrix(theta)  # (P, 24, 3, 3), kept equal to theta's rotations (to rounding)
     for _ in range(cfg.iterations):
         p, G = _fk(theta, T, O, local)
         r = sw[..., None] * (p - X)  # (P, 24, 3)
@@ -257,10 +257,15 @@ def solve_ik(joints_m, offsets_m, *, confidence=None, theta_prev=None, temporal_
         step = -spd_solve(H, g)
         delta = step[:, : 3 * F].reshape(P, F, 3)
         dlocal = (np.swapaxes(Gp, -1, -2) @ delta[..., None])[..., 0]  # G_parent^T delta
-        theta[:, FREE_JOINTS] = matrix_to_rotvec(rotvec_to_matrix(dlocal) @ local[:, FREE_JOINTS])
+        turned = rotvec_to_matrix(dlocal) @ local[:, FREE_JOINTS]  # (P, F, 3, 3) the new local rotations
+        theta[:, FREE_JOINTS] = matrix_to_rotvec(turned)
         T = T + step[:, 3 * F:]
-        theta = _clamp_angles(theta)
-        local = rotvec_to_matrix(theta)
+        clamped = _clamp_angles(theta)
+        local[:, FREE_JOINTS] = turned  # theta's rotations (to rounding), but where a limit clamped the angle
+        cut = np.any(clamped != theta, axis=-1)  # (P, 24)
+        theta = clamped
+        if cut.any():
+            local[cut] = rotvec_to_matrix(theta[cut])
         if np.max(np.abs(step)) < 1e-6:
             break
     theta = _unflip(theta, tprev)  # equivalent axis-angles: the same rotations as ``local``
