@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import livekit as lk  # noqa: E402
 
 from freecap_core.frames import CameraKeypoints  # noqa: E402
+from freecap_core.fusion import clock_provisional, fusable  # noqa: E402
 from services.bus import keys  # noqa: E402
 from services.bus.session import free_port  # noqa: E402
 
@@ -267,6 +268,21 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
             t_first = min(w for _, f, w in kps.items if f.camera_id == cid)
             t_ok = min(w for _, e, w in ests.items if e.camera_id == cid and e.seq == first_ok)
             row["s_to_matched"], row["s_to_fused"] = round(t_ok - t_first, 2), round(t_fused - t_first, 2)
+            # what held the phone between its first match and its first fused result: the seq of its first estimate
+            # the fuser may take (freecap_core.fusion.fusable: a pose, ok / tracking, an offset not provisional) and,
+            # before it, its estimates' statuses and how many were under a provisional offset
+            fus = [e for e in es if fusable(e)]
+            first_fusable = min((e.seq for e in fus), default=None)
+            before = [e for e in es if first_fusable is None or e.seq < first_fusable]
+            row["first_fusable_seq"] = first_fusable
+            row["statuses_before_fusable"] = {s: sum(e.status == s for e in before) for s in {e.status for e in before}}
+            row["provisional_before_fusable"] = sum(e.has_pose and e.status in ("ok", "tracking")
+                                                    and clock_provisional(e) for e in before)
+            if first_fusable is not None:
+                t_fus = min(w for _, e, w in ests.items if e.camera_id == cid and e.seq == first_fusable)
+                row["s_to_fusable"] = round(t_fus - t_first, 2)
+            walls = sorted(w for _, f, w in kps.items if f.camera_id == cid)
+            row["keypoint_fps"] = round((len(walls) - 1) / max(walls[-1] - walls[0], 1e-9), 2)  # the phone's rate here
             report[cid] = row
         print("phone clock report:", report)
     finally:
