@@ -404,6 +404,13 @@ class PoseTracker:
         self.pool_pose = pose_f if self.pool.static else None
         err = fast_median(ei)
         if cfg.tracking.keep_gate > 1.0 and self.pairs.pairs and len(rows) < min(len(X3), len(rec.x2)):
+            if len(np.unique(np.nonzero(m)[0][inl])) < JERK_MIN_PEOPLE:
+                # a fit on one body is no evidence of the pose (the filter never lets it move the pose alone), nor of
+                # the other people's pairs: they are kept by their cost under the pose reported (the filter's or the
+                # static pool's). On real MultiPerson cam01 the woman near the lens, fitted alone, put the pose 7-74
+                # deg off while the filter reported it within 2.2 deg; the man's committed pair cost 0.3-0.7 under
+                # that fit, 0.16-0.29 under the reported pose, and was dropped on 11 frames
+                self.assign(ctx, pose_f, gate)
             rows, cols, costs = self._keep_committed(ctx, rows, cols, costs, gate * cfg.tracking.keep_gate)
         rec.pose = pose_f
         rec.match = dict(zip(rec.tids[cols].tolist(), lids[rows].tolist()))

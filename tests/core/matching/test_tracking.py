@@ -54,6 +54,43 @@ def test_keep_gate_reports_established_pairs_just_above_the_gate():
         TrackingConfig(keep_gate=0.5)
 
 
+def test_committed_pairs_are_kept_by_their_cost_under_the_reported_pose_not_the_frames_own_fit():
+    # Two people, static camera (held by the static pool from ~1 s). On every 4th frame after 1.5 s the detector
+    # shows person 0 40 % too large about its centre (cost ~0.1: still matched by the tight gate) and pushes person
+    # 1's four leg keypoints sideways by 0.8 x its box (cost ~0.17-0.2 under the true pose: only the keep gate, 0.3,
+    # reports it). The frame's fit on person 0 alone moves the camera towards them; the filter and the pool refuse
+    # that one-body measurement and report the right pose (< 1 deg). Person 1's pair under the refused fit cost 0.3
+    # or more, under the reported pose 0.2: the keep step judged it under the refused fit and dropped it on 28 of 57
+    # such frames (seeds 0-5: 9, 0, 8, 7, 0, 5 of 10, 10, 10, 10, 7, 10 kept); judged under the reported pose 57 of 57
+    # (real MultiPerson cam01: the woman near the lens fitted alone 7-74 deg off, the man dropped on 11 frames)
+    kept = total = wrong = 0
+    worst = 0.0
+    for seed in range(6):
+        sc = make_scene(seed, P=2, seconds=3.0)
+        hit = []
+        for i, f in enumerate(sc.camera):
+            pid = sc.det_person[i]
+            on = f.t > 1.5 and i % 4 == 0 and set(pid.tolist()) == {0, 1}
+            if on:
+                kp = np.array(f.keypoints)
+                a, b = int(np.flatnonzero(pid == 0)[0]), int(np.flatnonzero(pid == 1)[0])
+                kp[a] = kp[a].mean(0) + 1.4 * (kp[a] - kp[a].mean(0))
+                kp[b, 13:17, 0] += 0.8 * np.linalg.norm(kp[b].max(0) - kp[b].min(0))
+                sc.camera[i] = CameraKeypoints(f.camera_id, f.t, f.seq, f.image_size, kp, f.scores, K=f.K)
+            hit.append(on)
+        for e, pid, on, R in zip(run(CameraMatcher("cam0", MatchingConfig()), sc), sc.det_person, hit, sc.R):
+            if not on:
+                continue
+            got = {d: lid for lid, d in e.matches}
+            wrong += sum(pid[d] != lid for d, lid in got.items())
+            total += 1
+            kept += got.get(int(np.flatnonzero(pid == 1)[0])) == 1
+            worst = max(worst, _rot_err_deg(e, R))
+    assert total >= 50
+    assert kept >= 0.95 * total and wrong == 0
+    assert worst < 1.0
+
+
 def test_a_static_camera_does_not_flip_to_a_mirrored_pose_that_fits_one_of_two_people():
     # people2 seed 5, the static camera: at 1.1 s the two people cross and neither matches for two frames; the
     # degrade search then found the mirrored camera (176 deg off, 14.6 m away) fitting one person with the other's
