@@ -19,12 +19,14 @@ OTHER_SOURCES = "(others)"
 
 
 class Counters:
-    """Per-source counters (thread-safe): frames in/out, drops (queue full / superseded), bad frames.
+    """Per-source counters (thread-safe): frames in/out, drops (queue full / superseded), frames shed (taken out
+unprocessed because a newer one of the same source made them stale: work declined under load, not lost in
+transport; ``Inbox.add_lane``'s ``stale_s``), bad frames.
 
     Bounded: :meth:`forget` drops a source that left (a camera whose liveliness ended); at most
     ``max_sources`` sources are tracked, newcomers beyond are summed under :data:`OTHER_SOURCES`."""
 
-    KINDS = ("in", "out", "dropped", "bad")
+    KINDS = ("in", "out", "dropped", "shed", "bad")
 
     def __init__(self, max_sources: int = MAX_SOURCES):
         self._lock = threading.Lock()
@@ -98,6 +100,7 @@ class _Lane:
     policy: str  # "fifo" | "latest" | "keyed"
     maxlen: int
     priority: int
+    stale_s: float | None = None
     fifo: collections.deque = field(default_factory=collections.deque)
     latest: dict = field(default_factory=dict)
 
@@ -119,6 +122,14 @@ class Inbox:
     whose items are all taken leaves no entry. Every drop is
     counted in ``counters`` as ``dropped`` for the sample's source. ``get`` returns the oldest item of
     the highest-priority non-empty lanes (lower number = first; equal priorities in arrival order).
+
+    A ``keyed`` lane with ``stale_s`` sheds, when ``get`` looks at it, every item that has a newer item of its key
+    queued behind it and arrived more than ``stale_s`` ago (wall s): a consumer with a deadline (the matcher,
+    whose estimates the fuser waits for a bounded time) takes the newest frame of a source instead of a backlog
+    whose results would come too late to be used. Shed items are counted ``shed`` for their source (not
+    ``dropped``: declined work, not a full queue), and ``get`` passes ``on_shed(item)`` each one (its
+    receiver can count or trace it). An item with nothing newer behind it is never shed: a source's newest
+    frame is always taken.
     """
 
     def __init__(self, counters: Counters, source_of: Callable[[str], str]):
@@ -128,13 +139,21 @@ class Inbox:
         self.counters = counters
         self.source_of = source_of
         self.closed = False
+        #: called (under the inbox's lock: keep it cheap) with each item a ``stale_s`` lane sheds
+        self.on_shed: Callable[[Item], None] | None = None
 
-    def add_lane(self, name: str, *, policy: str = "fifo", maxlen: int = 64, priority: int = 10) -> None:
+    def add_lane(self, name: str, *, policy: str = "fifo", maxlen: int = 64, priority: int = 10,
+                 stale_s: float | None = None) -> None:
+        """``stale_s`` (``keyed`` lanes only; s >= 0, None: never): an item with a newer one of its key behind it is
+        shed once it has waited this long (class docstring)."""
         if policy not in ("fifo", "latest", "keyed"):
             raise ValueError(f"lane {name}: policy must be fifo, latest or keyed")
         if maxlen < 1:
             raise ValueError(f"lane {name}: maxlen must be >= 1")
-        self._lanes[name] = _Lane(name, policy, int(maxlen), int(priority))
+        if stale_s is not None and (policy != "keyed" or not stale_s >= 0):
+            raise ValueError(f"lane {name}: stale_s needs a keyed lane and a value >= 0, got {policy}, {stale_s}")
+        self._lanes[name] = _Lane(name, policy, int(maxlen), int(priority),
+                                  None if stale_s is None else float(stale_s))
 
     def put(self, lane: str, key: str, payload: bytes, meta: object = None) -> None:
         """Called from Zenoh callbacks: O(1), never blocks on work. ``meta`` travels with the item."""
@@ -169,10 +188,26 @@ class Inbox:
                 ln.latest[key] = item
             self._cv.notify()
 
+    def _shed_stale(self, ln: _Lane, now: float) -> None:  # under the lock
+        """Shed the items of a ``stale_s`` lane that have a newer one of their key behind them and waited longer."""
+        for d in ln.latest.values():
+            while len(d) > 1 and now - d[0].t_recv > ln.stale_s:
+                old = d.popleft()
+                self.counters.add("shed", self.source_of(old.key))
+                if self.on_shed is not None:
+                    try:
+                        self.on_shed(old)
+                    except Exception:  # a tracing hook never breaks the worker's get
+                        pass
+
     def get(self, timeout: float | None = None) -> Item | None:
         with self._cv:
             end = None if timeout is None else time.monotonic() + timeout
             while not self.closed:
+                now = time.time()
+                for ln in self._lanes.values():
+                    if ln.stale_s is not None and ln.latest:
+                        self._shed_stale(ln, now)
                 full = [ln for ln in self._lanes.values() if len(ln)]
                 if full:
                     top = min(ln.priority for ln in full)

@@ -127,8 +127,9 @@ class Service:
         self.hops = hop_trace_from_env(self.name, self.instance)
 
     # -- wiring helpers used in setup()
-    def lane(self, name: str, *, policy: str = "fifo", maxlen: int = 64, priority: int = 10) -> None:
-        self.inbox.add_lane(name, policy=policy, maxlen=maxlen, priority=priority)
+    def lane(self, name: str, *, policy: str = "fifo", maxlen: int = 64, priority: int = 10,
+             stale_s: float | None = None) -> None:
+        self.inbox.add_lane(name, policy=policy, maxlen=maxlen, priority=priority, stale_s=stale_s)
 
     def subscribe(self, key_expr: str, lane: str) -> None:
         """Subscribe ``key_expr`` into inbox lane ``lane`` (the callback only copies bytes)."""

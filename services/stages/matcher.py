@@ -5,6 +5,25 @@ Subscribes ``keys.lidar_persons`` (FIFO, every frame reaches every matcher: ``ad
 falls behind by more skips that camera's oldest frames and counts them as dropped), publishes each :class:`CameraEstimate` on
 ``keys.camera_estimate(site, camera)``.
 
+**Deadlines.** The fuser waits for a camera a bounded time after each LiDAR frame (``--wait-ms``, 60 ms), so an
+estimate is worth something to it only while the LiDAR frames its camera frame brackets are still waiting. A
+matcher that has fallen behind (a blocking refit, four cameras acquiring at once, a CPU shared with other work)
+and works through a camera's FIFO in order publishes estimates that all come after their LiDAR frames went: a full
+queue of 4 frames is 133 ms at 30 fps, beyond the wait, and then no view is fused at all. So a camera frame that has
+a newer frame of its camera queued behind it and has waited more than ``--camera-stale-ms`` is **shed**: taken out
+unmatched, counted ``shed`` for its camera (``/status`` counters; not ``dropped``: the queue had room, the
+matcher declined work it could not do in time), and the newer one is matched instead
+(:class:`services.bus.inbox.Inbox`, a keyed lane's ``stale_s``). A camera's newest frame is always matched: the
+tracker keeps following it, at a lower rate. ``/status`` ``degraded`` says how many were shed since the last status.
+
+**CPU priority.** Matching is the work the live system sheds first (docs/bus.md "Under overload"): the LiDAR path
+(fuser, solver, gateway) must keep the LiDAR rate whatever the cameras cost. Shedding stale frames makes the matcher
+work-conserving (it always has a newest frame to match), so on a CPU too small for everything it would take an equal
+share from the LiDAR path and every result would queue behind it. So the matcher process lowers its own CPU
+priority (``--nice``, default :data:`MATCHER_NICE`, before its transport's threads start, which inherit it): the
+scheduler gives the LiDAR path the CPU it needs and the matcher what is left, and the matcher turns what it is
+left into fewer matched frames, not later ones. On a machine with CPU to spare the priority changes nothing.
+
 Cameras come and go at runtime: a matcher is created on a camera's first valid frame (a token alone
 creates nothing), and dropped with the camera's counters when its last token vanishes, or when it has
 sent nothing for :data:`IDLE_DROP_S` without a token; at most :data:`MAX_MATCHERS` (the least recently
@@ -41,6 +60,11 @@ MAX_MATCHERS = 256
 LEFT_CAMERAS = "camera/(left)"
 #: A camera whose frames arrived but none was matched for this long is ``starved`` in the status, seconds.
 STARVED_S = 3.0
+#: A camera frame with a newer one of its camera queued is shed once it has waited this long, s (module docstring).
+CAMERA_STALE_S = 0.0
+#: The matcher's niceness (``os.nice`` increment, 0-19; module docstring "CPU priority"): 5 is a CFS weight of 335
+#: against the 1024 of a nice-0 process, so a busy fuser or solver gets three quarters of a core it shares with it.
+MATCHER_NICE = 5
 
 
 def shard_of(camera_id: str, n: int) -> int:
@@ -77,15 +101,18 @@ class MatcherService(Service):
     name = "matcher"
 
     def __init__(self, bus: BusConfig, *, shard: tuple[int, int] = (0, 1),
-                 factory: Callable[[str], object] = default_matcher_factory, camera_queue: int = 4):
+                 factory: Callable[[str], object] = default_matcher_factory, camera_queue: int = 4,
+                 camera_stale_s: float | None = CAMERA_STALE_S):
         super().__init__(bus)
         self.shard = shard
         self.camera_queue = camera_queue
+        #: a queued camera frame with a newer one behind it is shed after waiting this long (s; None: never)
+        self.camera_stale_s = camera_stale_s
         self.factory = factory
         self.matchers: dict[str, object] = collections.OrderedDict()  # least recently fed first
         self.fed_wall: dict[str, float] = {}
         self._starve_prev: dict[str, tuple[int, int]] = {}
-        self._shed_prev = 0
+        self._shed_prev = (0, 0)
         #: cameras whose last token ended (their frames still in flight are ignored until a new token)
         self._left: collections.OrderedDict[str, float] = collections.OrderedDict()
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
@@ -99,7 +126,7 @@ class MatcherService(Service):
 
     def setup(self) -> None:
         self.lane("lidar", policy="fifo", maxlen=256, priority=0)
-        self.lane("camera", policy="keyed", maxlen=self.camera_queue, priority=1)
+        self.lane("camera", policy="keyed", maxlen=self.camera_queue, priority=1, stale_s=self.camera_stale_s)
         self.subscribe(keys.lidar_persons(self.site), "lidar")
         self.subscribe(keys.camera_keypoints(self.site), "camera")
         self.subscribe_liveliness(keys.alive(self.site, "camera", "*", "*"), self._on_alive)
@@ -174,7 +201,7 @@ class MatcherService(Service):
             cam = src[len("camera/"):]
             if not self.mine(cam):
                 continue
-            d = snap["dropped"].get(src, 0)
+            d = snap["dropped"].get(src, 0) + snap["shed"].get(src, 0)
             self._starve_prev[src] = (n, d)
             n0, d0 = prev.get(src, (0, 0))
             if n > n0 and d > d0 and now - self.fed_wall.get(cam, 0.0) > STARVED_S:
@@ -216,16 +243,21 @@ class MatcherService(Service):
             "clock_offset_s": est.clock_offset_s, "reproj_err_px": est.reproj_err_px, "inliers": est.inliers,
         }
 
-    def shed(self) -> int:
-        """Camera frames of this shard dropped (shed: more than matching can take) since the previous call."""
-        d = sum(n for src, n in self.counters.snapshot()["dropped"].items() if src.startswith("camera/"))
-        prev, self._shed_prev = self._shed_prev, d
-        return max(0, d - prev)
+    def shed(self) -> tuple[int, int]:
+        """Camera frames of this shard not matched since the previous call (more than matching can take):
+        ``(shed, dropped)``, shed as stale (a newer frame of the camera was queued: module docstring) and dropped
+        from a full queue."""
+        snap = self.counters.snapshot()
+        now = tuple(sum(n for src, n in snap[kind].items() if src.startswith("camera/")) for kind in ("shed", "dropped"))
+        prev, self._shed_prev = self._shed_prev, now
+        return max(0, now[0] - prev[0]), max(0, now[1] - prev[1])
 
     def status_extra(self) -> dict:
-        shed = self.shed()
+        shed, dropped = self.shed()
+        degraded = ([f"camera frames shed: {shed} (stale: a newer frame of the camera was queued)"] if shed else []) \
+            + ([f"camera frames dropped: {dropped} (camera queue full)"] if dropped else [])
         return {"shard": list(self.shard), "cameras": sorted(self.matchers), "estimates": dict(self.last_estimate),
-                "starved": self.starved(), "degraded": [f"camera frames shed: {shed}"] if shed else []}
+                "starved": self.starved(), "degraded": degraded}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -234,11 +266,49 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="handle only the cameras of shard i out of n (default 0/1: all)")
     p.add_argument("--camera-queue", type=int, default=4,
                    help="frames queued per camera when matching falls behind (oldest dropped beyond)")
+    p.add_argument("--camera-stale-ms", type=float, default=1e3 * CAMERA_STALE_S,
+                   help="a queued camera frame with a newer frame of its camera behind it is shed (not matched, "
+                        "counted) once it has waited this long (ms, >= 0; negative: never): its estimate would come "
+                        "after the fuser's wait for it (default %(default)g)")
+    p.add_argument("--nice", type=int, default=MATCHER_NICE,
+                   help="lower this process's CPU priority by this much (0-19; 0: as started): the LiDAR path goes "
+                        "first, the matcher matches with what CPU is left (default %(default)d)")
     p.add_argument("--matching-config", default=None, metavar="FILE",
                    help="matcher tuning, TOML or JSON (tables as in docs/matching.md; default: the built-in config)")
 
 
+def lower_priority(increment: int) -> int:
+    """Lower this process's CPU priority by ``increment`` (0-19; ``os.nice``) and return the niceness it now has.
+    On Linux a thread's niceness is its own, inherited from the thread that starts it: the threads already running
+    (a BLAS pool started at import) are set one by one (``/proc/self/task``), and the ones started later (Zenoh's,
+    once the session opens) inherit it. A platform without ``os.nice`` or a refused change keeps it as it is."""
+    import os
+
+    if not 0 <= increment <= 19:
+        raise ValueError(f"--nice {increment}: need 0 to 19")
+    try:
+        nice = os.nice(increment)
+    except (AttributeError, OSError):
+        return 0
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = []
+    for tid in tids:
+        if tid != threading.get_native_id():
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+            except OSError:  # a thread that ended meanwhile, or a refused change: it keeps its priority
+                pass
+    return nice
+
+
 def main(args) -> int:
+    try:
+        lower_priority(int(getattr(args, "nice", MATCHER_NICE)))
+    except ValueError as exc:
+        print(f"freecap run matcher: {exc}", file=sys.stderr)
+        return 2
     factory = default_matcher_factory
     if getattr(args, "matching_config", None):
         from freecap_core.matching import ConfigError, load_matching_config
@@ -248,5 +318,6 @@ def main(args) -> int:
         except ConfigError as exc:
             print(f"freecap run matcher: {exc}", file=sys.stderr)
             return 2
+    stale = getattr(args, "camera_stale_ms", 1e3 * CAMERA_STALE_S)
     return MatcherService(bus_config_from_args(args), shard=args.shard, camera_queue=args.camera_queue,
-                          factory=factory).run()
+                          camera_stale_s=None if stale < 0 else stale / 1e3, factory=factory).run()

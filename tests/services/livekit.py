@@ -49,6 +49,24 @@ class DoubleMatcher:
                               np.eye(3), np.array([0.0, 0.0, 5.0]), K, kp.image_size, 0.0, 1.0, 12, "ok")
 
 
+class GatedDoubleMatcher(DoubleMatcher):
+    """DoubleMatcher whose first frame (of any camera, per process) is held until the file ``gate`` exists: a
+    matcher stuck in a blocking refit while frames queue behind it."""
+
+    held = False
+
+    def __init__(self, camera_id, gate: Path):
+        super().__init__(camera_id)
+        self.gate = gate
+
+    def process(self, kp):
+        if not GatedDoubleMatcher.held:
+            GatedDoubleMatcher.held = True
+            while not self.gate.exists():
+                time.sleep(0.02)
+        return super().process(kp)
+
+
 class DoubleFuser:
     """Test double of Fuser: the LiDAR joints unchanged; sensors = the LiDAR plus every camera view."""
 
@@ -120,7 +138,11 @@ def run_double(argv: list[str]) -> int:
     args = p.parse_args(rest)
     bus = bus_config_from_args(args)
     if name == "matcher":
-        svc = matcher.MatcherService(bus, shard=args.shard, factory=DoubleMatcher, camera_queue=args.camera_queue)
+        gate = os.environ.get("LIVEKIT_MATCHER_GATE")  # a file: the double's first frame waits until it exists
+        factory = DoubleMatcher if not gate else (lambda cam: GatedDoubleMatcher(cam, Path(gate)))
+        matcher.lower_priority(args.nice)
+        svc = matcher.MatcherService(bus, shard=args.shard, factory=factory, camera_queue=args.camera_queue,
+                                     camera_stale_s=None if args.camera_stale_ms < 0 else args.camera_stale_ms / 1e3)
     elif name == "fuser":
         cost = os.environ.get("LIVEKIT_FUSER_COST_MS")  # "per_camera,refine": a CPU-burning double
         factory = DoubleFuser if not cost else (lambda: CostlyDoubleFuser(*map(float, cost.split(","))))

@@ -87,6 +87,32 @@ def test_latest_lane_is_latest_wins_per_source_and_priorities_order_lanes():
     assert c.get("dropped", "camera/cam0") == 2 and c.get("dropped", "camera/cam1") == 0
 
 
+def test_keyed_lane_with_stale_s_sheds_a_backlog_for_the_newest_frame_of_each_key():
+    # a matcher that fell behind: a camera's older frames with a newer one queued are shed (counted `shed`, not
+    # `dropped`), its newest is taken; a camera with one frame queued keeps it however long it waited
+    c = Counters()
+    box = Inbox(c, source_of_key)
+    box.add_lane("camera", policy="keyed", maxlen=4, stale_s=0.0)
+    shed = []
+    box.on_shed = shed.append
+    k0, k1 = keys.camera_keypoints("default", "cam0"), keys.camera_keypoints("default", "cam1")
+    for i in range(3):
+        box.put("camera", k0, b"c0-%d" % i)
+    box.put("camera", k1, b"c1-0")
+    time.sleep(0.01)
+    assert [box.get(timeout=0).payload for _ in range(2)] == [b"c0-2", b"c1-0"]
+    assert box.get(timeout=0) is None
+    assert c.get("shed", "camera/cam0") == 2 and c.get("dropped", "camera/cam0") == 0
+    assert c.get("shed", "camera/cam1") == 0 and [it.payload for it in shed] == [b"c0-0", b"c0-1"]
+    # a longer stale_s keeps a backlog younger than it, in order
+    box.add_lane("slow", policy="keyed", maxlen=4, stale_s=60.0)
+    for i in range(3):
+        box.put("slow", k0, b"s-%d" % i)
+    assert [box.get(timeout=0).payload for _ in range(3)] == [b"s-0", b"s-1", b"s-2"]
+    with pytest.raises(ValueError, match="stale_s"):
+        box.add_lane("bad", policy="fifo", stale_s=0.0)
+
+
 def test_rate_limited_log_suppresses_floods(caplog):
     rl = RateLimitedLog(logging.getLogger("t.rl"), period_s=10.0)
     with caplog.at_level(logging.WARNING, logger="t.rl"):

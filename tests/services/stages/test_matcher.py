@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -228,4 +229,65 @@ def test_a_camera_whose_frames_are_all_dropped_is_flagged():
         release.set()
         svc.stop()
         th.join(10)
+        s.close()
+
+
+def _nice_of_threads(pid: int) -> set[int]:
+    """The niceness of every thread of a process (``/proc/<pid>/task/*/stat`` field 19)."""
+    out = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{tid}/stat") as f:
+            out.add(int(f.read().rpartition(")")[2].split()[16]))
+    return out
+
+
+def test_a_matcher_behind_sheds_stale_frames_for_each_cameras_newest_at_a_lower_cpu_priority(tmp_path):
+    """A matcher process stuck on a frame (a blocking refit) while a camera's frames queue: when it resumes it
+    matches the camera's newest frame, sheds the older ones (counted `shed`, not `dropped`, and said in its
+    status), and keeps another camera's single frame; it and its transport's threads run at the lower priority."""
+    from services.bus.service import decode_status
+
+    rng = np.random.default_rng(9)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    gate = tmp_path / "go"
+    statuses: list = []
+    sub = s.declare_subscriber(keys.status("default", "matcher"),
+                               lambda smp: statuses.append(decode_status(smp.payload.to_bytes())))
+    est = lk.Collector(s, keys.camera_estimate("default"))
+    p = lk.Proc(["matcher", "--hub", hub, "--nice", "3"], name="matcher", double=True, logdir=str(tmp_path),
+                env={"LIVEKIT_MATCHER_GATE": str(gate)})
+    try:
+        lk.wait_services(s, "default", ["matcher"])
+        assert _nice_of_threads(p.pid) == {os.nice(0) + 3}, p.output()  # Zenoh's threads inherit it
+        toks = [declare_alive(s, "default", "camera", c, "1-aa") for c in ("cam0", "cam1")]
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0, 1, [4, 9])))
+
+        def counted(cam, n):
+            def ok():
+                st = statuses[-1] if statuses else {}
+                return st and st["counters"]["in"].get(f"camera/{cam}", 0) >= n and not st["queues"].get("camera")
+            return ok
+        s.put(keys.camera_keypoints("default", "cam0"), schema.encode(_kp(rng, "cam0", 1.0, 0, 2)))
+        lk.wait_for(counted("cam0", 1), 20, what="the first frame taken (and held)")
+        for seq in (1, 2, 3):
+            s.put(keys.camera_keypoints("default", "cam0"), schema.encode(_kp(rng, "cam0", 1.0 + seq / 30, seq, 2)))
+        s.put(keys.camera_keypoints("default", "cam1"), schema.encode(_kp(rng, "cam1", 1.05, 0, 2)))
+        lk.wait_for(lambda: statuses and statuses[-1]["queues"].get("camera") == 4, 20, what="4 frames queued")
+        gate.touch()
+        lk.wait_for(lambda: {(f.camera_id, f.seq) for f in est.frames()} >= {("cam0", 3), ("cam1", 0)}, 20,
+                    what="the newest frames matched")
+        got = [(f.camera_id, f.seq) for f in est.frames()]
+        assert got == [("cam0", 0), ("cam0", 3), ("cam1", 0)]  # cam0's 1 and 2 shed: never matched
+        lk.wait_for(lambda: statuses[-1]["counters"]["out"].get("camera/cam0") == 2, 10,
+                    what="the status after the frames")
+        c = statuses[-1]["counters"]
+        assert c["shed"].get("camera/cam0") == 2 and not c["dropped"].get("camera/cam0")
+        assert not c["shed"].get("camera/cam1")
+        assert any("camera frames shed: 2" in " ".join(st.get("extra", st).get("degraded", [])) for st in statuses)
+        for t in toks:
+            t.undeclare()
+    finally:
+        p.stop()
+        sub.undeclare()
         s.close()
