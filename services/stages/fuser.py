@@ -186,6 +186,9 @@ class FuserService(Service):
         #: the fuser shards (None: this process fuses every person)
         self.shards = ShardSet("fuser", *shard) if shard is not None else None
         self.shedder = LoadShedder(recover_frames=recover_frames) if shedding else None
+        #: shedding level -> LiDAR frames fused at it (``/status`` ``frames_by_shed_level``: what a run shed, after
+        #: its end has reset the level)
+        self.frames_by_level: collections.Counter = collections.Counter()
         #: shards thin LiDAR frames by seq when camera shedding is not enough (see the module docstring)
         self.thinner = (FrameThinner(recover_frames=min(recover_frames, THIN_RECOVER_FRAMES))
                         if shedding and shard is not None else None)
@@ -336,6 +339,7 @@ class FuserService(Service):
         # backlog: LiDAR frames queued behind this one (not those waiting for late cameras: fusing fewer
         # cameras would not make the matchers any faster)
         level = self.shedder.observe(self.inbox.sizes().get("lidar", 0))
+        self.frames_by_level[level] += 1
         if self._lean_config is not None:
             self.fuser.config = self._config if self.shedder.refine else self._lean_config
         if level < 2:
@@ -413,6 +417,7 @@ class FuserService(Service):
                 "degraded": ((self.shedder.describe() if self.shedder is not None else [])
                              + (self.thinner.describe() if self.thinner is not None else [])),
                 "shed_level": self.shedder.level if self.shedder is not None else 0,
+                "frames_by_shed_level": {str(k): n for k, n in sorted(self.frames_by_level.items())},
                 **(self.thinner.status() if self.thinner is not None else {}),
                 "lidar_seq_gaps": dict(self.seq_gaps.missing)}
 

@@ -10,9 +10,12 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
 - ``lidar_frames_dropped_pct``: LiDAR person frames published with no result recorded (after the replay the
   bench waits for the results still in flight, up to :data:`DRAIN_MAX_S`: a backlog is latency, not a drop);
   ``camera_frames_dropped_pct``: camera frames the matchers shed (more than they could take), of those they
-  received; ``degraded``: the work shed at the end (``/status``). ``fuser_views``: the camera views the fusers
+  received (their queue was full); ``camera_frames_shed_pct``: those they shed as stale (a newer frame of the
+  camera was queued: ``services.stages.matcher``, "Deadlines"); ``degraded``: the work shed at the end (``/status``). ``fuser_views``: the camera views the fusers
   handed to fusion with their LiDAR frames (``given``) and of them those under a provisional clock offset, not
-  fused (``provisional``; ``docs/fusion.md``).
+  fused (``provisional``; ``docs/fusion.md``); ``fuser_shed_levels``: the LiDAR frames fused at each level of the
+  fusers' load shedding (``freecap_core.shedding.LoadShedder``: 0 everything, 1 no camera refinement, 2 half the
+  cameras, 3 one, 4 LiDAR only).
 - ``cpu_pct``: per service, CPU time / wall time over the run, from ``/proc/<pid>/stat`` (100 = one core).
 - ``stage_ms_p50_p99``: per-frame processing time of each stage (matcher per camera frame, fuser per
   LiDAR frame, solver per fused frame), from the services' status; ``dropped``: their drop counters.
@@ -34,7 +37,9 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
   camera frame each LiDAR frame waited for last (``phase``: its capture after the LiDAR capture, the
   structural wait for a frame past the LiDAR time; ``ingest``, ``to_matcher``, ``matcher_queue``,
   ``match``, ``to_fuser``, ``fuser_queue``); ``released``: how many frames the cameras released, how
-  many the wait's timeout, how many had no camera to wait for; ``held``: the frames held for cameras at
+  many went ``wait_s`` or more after they reached the fuser's inbox (``timeout``: the wait's timeout, or a fuser
+  so far behind that the frame's wait was over when it took it; counted from the arrival, as the fuser's wait
+  runs), how many had no camera to wait for; ``held``: the frames held for cameras at
   least :data:`HELD_MS` (``camera_wait``), counted by what they were still waiting for when they went (the
   fuser's ``wait_*`` marks: ``settled`` cameras, waited for their lag and the matching allowance,
   ``settling`` ones, waited for their lag alone, joined by ``+``; ``none``: every camera had passed them),
@@ -294,12 +299,14 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
                                         wait_s=0.06)
         except Exception as exc:  # a diagnostic: never lose the row for it
             _log(f"hop breakdown failed: {type(exc).__name__}: {exc}")
-    cam_in = cam_drop = 0
+    cam_in = cam_drop = cam_shed = 0
     for sv in status["services"]:
         if sv["name"] == "matcher":
             cam_in += sum(n for k, n in sv["counters"].get("in", {}).items() if k.startswith("camera/"))
             cam_drop += sum(n for k, n in sv["counters"].get("dropped", {}).items() if k.startswith("camera/"))
+            cam_shed += sum(n for k, n in (sv["counters"].get("shed") or {}).items() if k.startswith("camera/"))
     row["camera_frames_dropped_pct"] = round(100.0 * cam_drop / max(1, cam_in), 2)
+    row["camera_frames_shed_pct"] = round(100.0 * cam_shed / max(1, cam_in), 2)
     views: dict[str, int] = {}  # the fusers' views handed in with LiDAR frames, and those under a provisional offset
     for sv in status["services"]:
         if sv["name"] == "fuser" and sv["alive"]:
@@ -307,6 +314,12 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
                 for k, v in n.items():
                     views[k] = views.get(k, 0) + v
     row["fuser_views"] = views
+    levels: dict[str, int] = {}  # LiDAR frames fused per shedding level (freecap_core.shedding.LoadShedder)
+    for sv in status["services"]:
+        if sv["name"] == "fuser" and sv["alive"]:
+            for k, v in ((sv.get("extra") or {}).get("frames_by_shed_level") or {}).items():
+                levels[k] = levels.get(k, 0) + v
+    row["fuser_shed_levels"] = dict(sorted(levels.items()))
     row["degraded"] = status.get("degraded", [])
     if not score:
         return row
@@ -424,7 +437,9 @@ def hop_breakdown(marks: dict, result_walls: dict[float, float], *, epoch: float
         chain.append(w_res - prev)  # to the gateway (the bench's recorder beside it)
         chain.append(w_res - cap)
         rows.append(chain)
-        start, rel = lidar["fuser_queue"].get(t), lidar["camera_wait"].get(t)
+        # from the frame's arrival in the fuser's inbox, as the fuser's wait runs (not from its dequeue: a frame
+        # dequeued late and released at once waited its whole wait in the queue)
+        start, rel = lidar["to_fuser"].get(t), lidar["camera_wait"].get(t)
         if start is None or rel is None:
             continue
         if rel - start >= wait_s:

@@ -50,6 +50,20 @@ def test_hops_of_known_marks_add_up_to_the_latency():
     assert {k: pytest.approx(v, abs=0.05) for k, v in expect.items()} == {k: v[0] for k, v in cam.items()}
 
 
+def test_a_frame_dequeued_after_its_wait_counts_as_released_by_the_timeout():
+    # the fuser was behind: the frame reached its inbox at +2 ms, was taken at +75 ms and released at once (its wait,
+    # which runs from the arrival, was over): a timeout, not "no wait" (before, the release was counted from the dequeue)
+    marks, results = _marks(epoch=1000.0)
+    c = 1001.0
+    marks["lidar-ingest"].append(("publish", "lidar0", 30, 3.0, c + 2.001))
+    marks["fuser"] += [("recv", "lidar0", 30, 3.0, c + 2.002), ("start", "lidar0", 30, 3.0, c + 2.075),
+                       ("release", "lidar0", 30, 3.0, c + 2.076), ("publish", "lidar0", 30, 3.0, c + 2.090)]
+    marks["solver"] += [("recv", "fused", 30, 3.0, c + 2.091), ("start", "fused", 30, 3.0, c + 2.092),
+                        ("publish", "fused", 30, 3.0, c + 2.102)]
+    out = hop_breakdown(marks, {**results, 3.0: c + 2.104}, epoch=1000.0, t0=0.0, wait_s=0.06)
+    assert out["frames"] == 3 and out["released"] == {"cameras": 1, "timeout": 2, "no_wait": 0}
+
+
 def test_no_marks_no_breakdown():
     assert hop_breakdown({}, {1.0: 5.0}, epoch=0.0, t0=0.0, wait_s=0.06) is None
 
