@@ -27,6 +27,13 @@ a camera that late would miss their frames until it settled (a phone would join 
 after it was matched instead of at once). Each camera holds a LiDAR frame for its own wait only (a settling
 camera's lag alone, not a settled camera's allowance beside it: ``ViewSelector``, "Max wait").
 
+A camera whose **matching delay** (the median, over its last :data:`MATCH_DELAY_SAMPLES` estimates, of an estimate's
+arrival after its own keypoint frame's: the matcher's queue and work, not the source's path) is beyond ``--wait-ms``
+is not waited for (``/status`` ``cameras_late``, ``degraded``): its views would come after the wait of most frames, so
+waiting for it held every frame the whole wait for views it could not bring (a matcher behind on a CPU shared with
+other work: 106-128 of 150 frames released by the timeout). Its views are still fused whenever they are there when a
+frame goes; once its estimates come within the wait again it is waited for again (``docs/latency.md``).
+
 A lag is measured only from views whose clock offset is the camera's: the estimate's ``clock_residual_s``
 (the offset the matcher observes) agrees with the offset in use (``clock_offset_s``) within 3 of its sigma.
 Right after an acquisition the offset in use is provisional (0 until the first refit): a camera whose clock is
@@ -106,6 +113,10 @@ PASSED_TOLERANCE_S = 1e-3
 POSED_STATUSES = (*USABLE_STATUSES, "ambiguous")
 #: The inbox lanes of the camera items (keypoint frames, estimates).
 CAMERA_LANES = ("estimate", "keypoints")
+#: Matching delays (s: an estimate's arrival after its keypoint frame's) kept per camera; its delay is their median.
+MATCH_DELAY_SAMPLES = 16
+#: Samples a camera needs before its matching delay can take it off the wait (fewer: it is waited for as before).
+MATCH_DELAY_MIN_SAMPLES = 4
 
 
 def _posed(est: CameraEstimate) -> bool:
@@ -174,6 +185,10 @@ class FuserService(Service):
         self.kp: dict[str, collections.OrderedDict] = {}
         self.unpaired: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraEstimate before its frame
         self.est_wall: dict[str, float] = {}
+        #: camera -> its latest matching delays, s (module docstring: an estimate's arrival after its keypoint frame's)
+        self.match_delays: dict[str, collections.deque] = {}
+        #: camera -> its matching delay (their median), s, updated with each sample: read on every item, computed once
+        self._match_delay: dict[str, float] = {}
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
         #: the live LiDAR tokens; when the last goes the shedder returns to level 0
         self.lidar_end = LidarStreamEnd()
@@ -222,13 +237,23 @@ class FuserService(Service):
         with self._alive_lock:
             return {c for c, insts in self.alive.items() if insts}
 
+    def matching_delay(self, camera_id: str) -> float:
+        """The camera's matching delay, s: the median of its latest samples (module docstring); 0 with fewer than
+        :data:`MATCH_DELAY_MIN_SAMPLES`."""
+        return self._match_delay.get(camera_id, 0.0)
+
+    def late_cameras(self) -> list[str]:
+        """Cameras with views whose matching delay is beyond ``wait_s``: not waited for (module docstring)."""
+        return sorted(c for c, d in self._match_delay.items() if d > self.wait_s)
+
     def live_cameras(self, now: float) -> tuple[list[str], list[str]]:
-        """The cameras worth waiting for: those with a token and a recent estimate that has a usable pose, as
-        (settled for ``settle_s`` or later than ``wait_s``: waited for their lag and ``wait_s``; settling: their
-        lag only)."""
+        """The cameras worth waiting for: those with a token and a recent estimate that has a usable pose, and a
+        matching delay within ``wait_s``, as (settled for ``settle_s`` or later than ``wait_s``: waited for their lag
+        and ``wait_s``; settling: their lag only)."""
         alive = self.alive_cameras()
+        late = set(self.late_cameras())
         usable = [c for c in alive if c in self.fusable_cameras and c in self.posed_since
-                  and now - self.est_wall[c] < STALE_CAMERA_S]
+                  and now - self.est_wall[c] < STALE_CAMERA_S and c not in late]
         settled = [c for c in usable if now - self.posed_since[c] >= self.settle_s or self.views.lag(c) > self.wait_s]
         return settled, [c for c in usable if c not in settled]
 
@@ -256,8 +281,8 @@ class FuserService(Service):
             if fr is not None:
                 _bounded_put(self.kp.setdefault(fr.camera_id, collections.OrderedDict()), fr.seq, (fr, item.t_recv))
                 est = self.unpaired.get(fr.camera_id, {}).pop(fr.seq, None)
-                if est is not None:
-                    self._pair(fr, item.t_recv, est)
+                if est is not None:  # the estimate came first: no matching delay to speak of
+                    self._pair(fr, item.t_recv, est, item.t_recv)
         else:
             est = self.decode(item, CameraEstimate)
             if est is not None:
@@ -273,17 +298,24 @@ class FuserService(Service):
                 (self.fusable_cameras.add if fusable(est) else self.fusable_cameras.discard)(est.camera_id)
                 kp = self.kp.get(est.camera_id, {}).get(est.seq)
                 if kp is not None:
-                    self._pair(*kp, est)
+                    self._pair(*kp, est, item.t_recv)
                 else:
                     _bounded_put(self.unpaired.setdefault(est.camera_id, collections.OrderedDict()), est.seq, est)
         self.flush()
 
-    def _pair(self, kp: CameraKeypoints, kp_arrived: float, est: CameraEstimate) -> None:
+    def _pair(self, kp: CameraKeypoints, kp_arrived: float, est: CameraEstimate, est_arrived: float) -> None:
         """A camera view: the estimate with its own keypoint frame (same seq and capture time); the frame's
         arrival (wall s) is a sample of the camera's source lag when the estimate is usable and its clock offset
         the camera's (a searching camera's ``t_lidar`` has no clock offset yet, a just-acquired one's a
-        provisional one: its lag would measure the offset's error; module docstring)."""
+        provisional one: its lag would measure the offset's error; module docstring), and the estimate's arrival
+        after it (``est_arrived``, wall s) one of its matching delay."""
         if kp.t == est.t:
+            d = self.match_delays.get(est.camera_id)
+            if d is None:
+                d = self.match_delays[est.camera_id] = collections.deque(maxlen=MATCH_DELAY_SAMPLES)
+            d.append(max(0.0, est_arrived - kp_arrived))
+            if len(d) >= MATCH_DELAY_MIN_SAMPLES:
+                self._match_delay[est.camera_id] = float(np.median(d))
             self.views.add(est.camera_id, self.view_factory(kp, est),
                            source_arrived=kp_arrived if fusable(est) and _clock_settled(est) else None)
 
@@ -304,6 +336,8 @@ class FuserService(Service):
             self.unpaired.pop(cam, None)
             self.views.drop_camera(cam)
             self.est_wall.pop(cam, None)
+            self.match_delays.pop(cam, None)
+            self._match_delay.pop(cam, None)
             self.posed_since.pop(cam, None)
             self.fusable_cameras.discard(cam)
         self.flush()
@@ -362,8 +396,10 @@ class FuserService(Service):
         now = time.time()
         self.hops.mark("release", fr.sensor_id, fr.seq, fr.t, now)
         settled, settling = self.live_cameras(now)
+        late = set(self.late_cameras())
         for cam in sorted(self.alive_cameras()):
-            kind = "settled" if cam in settled else "settling" if cam in settling else "unusable"
+            kind = ("settled" if cam in settled else "settling" if cam in settling else "late" if cam in late
+                    else "unusable")
             state = "passed" if self.views.has_passed(cam, fr.t) else "open"
             self.hops.mark(f"wait_{kind}_{state}", cam, fr.seq, fr.t, now)
 
@@ -410,11 +446,15 @@ class FuserService(Service):
 
     def status_extra(self) -> dict:
         cams = sorted(self.alive_cameras())
+        late = [c for c in self.late_cameras() if c in cams]
         return {"pending": self.views.pending, "fused": self.fused, "cameras": cams,
                 "camera_lag_ms": {c: round(1e3 * self.views.lag(c), 1) for c in cams},
+                "camera_matching_delay_ms": {c: round(1e3 * self.matching_delay(c), 1) for c in cams},
+                "cameras_late": late,
                 "last": self.last_views, "views": {c: dict(n) for c, n in sorted(self.view_counts.items())},
                 **(self.shards.status() if self.shards is not None else {}),
-                "degraded": ((self.shedder.describe() if self.shedder is not None else [])
+                "degraded": (([f"cameras not waited for (matched later than the wait): {', '.join(late)}"] if late else [])
+                             + (self.shedder.describe() if self.shedder is not None else [])
                              + (self.thinner.describe() if self.thinner is not None else [])),
                 "shed_level": self.shedder.level if self.shedder is not None else 0,
                 "frames_by_shed_level": {str(k): n for k, n in sorted(self.frames_by_level.items())},

@@ -497,7 +497,7 @@ def _held(fuser_marks, starts: dict, releases: dict) -> dict:
         start = starts.get(t)
         if start is None or 1e3 * (rel - start) < HELD_MS:
             continue
-        kinds = sorted(open_at.get(t, set()) - {"unusable"})
+        kinds = sorted(open_at.get(t, set()) - {"unusable", "late"})  # neither is waited for
         held.setdefault("+".join(kinds) or "none", []).append(1e3 * (rel - start))
     return {k: [len(v), _r(float(np.median(v)))] for k, v in sorted(held.items())}
 

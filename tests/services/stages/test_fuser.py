@@ -371,3 +371,55 @@ def test_an_ambiguous_flicker_keeps_the_settle_timer_and_a_provisional_offset_is
         svc.stop()
         th.join(10)
         s.close()
+
+
+def test_a_camera_matched_later_than_the_wait_is_not_waited_for_until_its_estimates_come_in_time(tmp_path):
+    """A fuser process (wait 100 ms): cam0's estimates come 250 ms after their keypoint frames (a matcher behind), so
+    cam0 is listed late and said in `degraded`, and a LiDAR frame it has not passed goes without waiting for it (the
+    release's mark says `late`); once its estimates come with their frames again it is waited for again."""
+    from services.bus.hoptrace import HOP_TRACE_ENV, load_marks
+    from services.bus.service import decode_status
+
+    rng = np.random.default_rng(4)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    statuses: list = []
+    sub = s.declare_subscriber(keys.status("default", "fuser"),
+                               lambda smp: statuses.append(decode_status(smp.payload.to_bytes())))
+    fused = lk.Collector(s, keys.fused_joints("default"))
+    hops = tmp_path / "hops"
+    hops.mkdir()
+    p = lk.Proc(["fuser", "--hub", hub, "--settle-s", "0", "--wait-ms", "100"], name="fuser", double=True,
+                logdir=str(tmp_path), env={HOP_TRACE_ENV: str(hops)})
+    try:
+        lk.wait_services(s, "default", ["fuser"])
+        tok = declare_alive(s, "default", "camera", "cam0", "1-aa")
+
+        def put(seq, delay_s):
+            kp, est = _camera(rng, "cam0", 1.0 + seq / 30, seq, 0.0)
+            s.put(keys.camera_keypoints("default", "cam0"), schema.encode(kp))
+            time.sleep(delay_s)
+            s.put(keys.camera_estimate("default", "cam0"), schema.encode(est))
+
+        for seq in range(8):
+            put(seq, 0.25)
+        lk.wait_for(lambda: statuses and statuses[-1].get("cameras_late") == ["cam0"], 20, what="cam0 late")
+        assert any("cameras not waited for" in d and "cam0" in d for d in statuses[-1]["degraded"])
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 5.0, 100)))  # cam0 never passes it
+        lk.wait_for(lambda: any(f.seq == 100 for f in fused.frames()), 20, what="the frame fused")
+        for seq in range(8, 8 + 24):
+            put(seq, 0.0)
+            time.sleep(0.03)
+        lk.wait_for(lambda: statuses[-1].get("cameras_late") == [] and "cam0" in statuses[-1]["cameras"], 20,
+                    what="cam0 waited for again")
+        assert not any("cameras not waited for" in d for d in statuses[-1]["degraded"])
+        s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0 + 30 / 30, 101)))  # cam0 past it
+        lk.wait_for(lambda: any(f.seq == 101 for f in fused.frames()), 20, what="the second frame fused")
+        tok.undeclare()
+    finally:
+        p.stop()
+        sub.undeclare()
+        s.close()
+    marks = {(ev, src, seq) for ev, src, seq, _t, _w in load_marks(hops)["fuser"] if ev.startswith("wait_")}
+    assert ("wait_late_open", "cam0", 100) in marks
+    assert ("wait_settled_passed", "cam0", 101) in marks
