@@ -42,7 +42,8 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
   runs), how many had no camera to wait for; ``held``: the frames held for cameras at
   least :data:`HELD_MS` (``camera_wait``), counted by what they were still waiting for when they went (the
   fuser's ``wait_*`` marks: ``settled`` cameras, waited for their lag and the matching allowance,
-  ``settling`` ones, waited for their lag alone, joined by ``+``; ``none``: every camera had passed them),
+  ``settling`` ones, waited for their lag alone, joined by ``+``; ``none``: every camera had passed them; cameras
+  not waited for, ``late`` or ``unusable``, are left out),
   each ``[frames, median camera_wait ms]``.
 - ``j_err_ps_mm``: of the live results (``services.offline.evaluation.evaluate`` on the recording), and
   ``offline_j_err_ps_mm`` of ``freecap_core.pipeline.run_offline`` on the same frames (``--offline``), causal
