@@ -11,6 +11,7 @@ Metrics (documented in ``docs/viewer.md``):
 ``freecap_frames_in_total``                     counter    frames received, per service/instance/source
 ``freecap_frames_out_total``                    counter    frames published, same labels
 ``freecap_frames_dropped_total``                counter    frames dropped (queue full / superseded)
+``freecap_frames_shed_total``                   counter    frames shed under overload (a newer frame of the same source was queued)
 ``freecap_frames_bad_total``                    counter    malformed frames dropped
 ``freecap_service_up``                          gauge      1 if the service is alive, per service/instance
 ``freecap_sensor_fps``                          gauge      frames per second seen at the gateway, per kind/sensor
@@ -39,7 +40,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
 #: Latency histogram buckets, seconds (targets: p99 <= 100 ms at 10 Hz, 150 ms at 20 Hz).
 LATENCY_BUCKETS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0)
-_KINDS = ("in", "out", "dropped", "bad")
+_KINDS = ("in", "out", "dropped", "shed", "bad")
 
 
 def _num(v) -> float | None:

@@ -83,7 +83,8 @@ def test_metrics_and_export_from_the_bus(session):
         svc_tok = declare_alive(session, SITE, "service", "matcher", "m1")
         status = {"service": "matcher", "instance": "m1", "counters": {
             "in": {"camera/cam0": 120, "lidar/lidar0": 40}, "out": {"camera/cam0": 118},
-            "dropped": {"camera/cam0": 2}, "bad": {"camera/cam0": 3}, "last_error": {}}}
+            "dropped": {"camera/cam0": 2}, "shed": {"camera/cam0": 7}, "bad": {"camera/cam0": 3},
+            "last_error": {}}}
         session.put(keys.status(SITE, "matcher", "m1"), msgpack.packb(status, use_bin_type=True))
         # the LiDAR clock is wall time here (time base epoch 0, t0 0), as for a real LiDAR
         session.put(keys.status(SITE, "lidar-ingest", "l1"), msgpack.packb(
@@ -112,6 +113,7 @@ def test_metrics_and_export_from_the_bus(session):
         assert m[("freecap_frames_in_total", lab)] == 120
         assert m[("freecap_frames_out_total", lab)] == 118
         assert m[("freecap_frames_dropped_total", lab)] == 2
+        assert m[("freecap_frames_shed_total", lab)] == 7
         assert m[("freecap_frames_bad_total", lab)] == 3
         assert m[("freecap_frames_in_total", (("instance", "m1"), ("service", "matcher"),
                                               ("source", "lidar/lidar0")))] == 40
