@@ -202,9 +202,9 @@ def face_visibility_llr(face_seen, cos_to_camera, config: CameraFacingConfig):
 
 def _project_pairs(X, person, camera, R, t, K):
     """Points X (G, P, K, 3) m of P persons, seen by N (camera, person) pairs in camera order (pair i: person
-    person[i] in camera camera[i] of R (C, 3, 3), t (C, 3), K (C, 3, 3)) -> pixels (G, N, K, 2), depth (G, N, K)
-    m (pinhole, no distortion; NaN pixels within 0.1 m of the camera or behind it). One matrix product
-    ``X @ R.T + t`` per camera, on that camera's persons."""
+    person[i] in camera camera[i] of R (C, 3, 3), t (C, 3), K (C, 3, 3)) -> pixels (G, N, 2, K) (u row, v row),
+    depth (G, N, K) m (pinhole, no distortion; NaN pixels within 0.1 m of the camera or behind it). One matrix
+    product ``X @ R.T + t`` per camera, on that camera's persons."""
     pc = np.empty((len(X), len(person)) + X.shape[2:])
     bounds = np.flatnonzero(np.diff(camera, prepend=-1, append=-1))
     for lo, hi in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
@@ -214,40 +214,41 @@ def _project_pairs(X, person, camera, R, t, K):
     Kn = K[camera]
     with np.errstate(divide="ignore", invalid="ignore"):
         zz = np.where(z > 0.1, z, np.nan)
-        uv = np.stack([Kn[:, 0, 0, None] * pc[..., 0] / zz + Kn[:, 0, 2, None],
-                       Kn[:, 1, 1, None] * pc[..., 1] / zz + Kn[:, 1, 2, None]], axis=-1)
+        uv = np.empty(z.shape[:-1] + (2,) + z.shape[-1:])
+        uv[..., 0, :] = Kn[:, 0, 0, None] * pc[..., 0] / zz + Kn[:, 0, 2, None]
+        uv[..., 1, :] = Kn[:, 1, 1, None] * pc[..., 1] / zz + Kn[:, 1, 2, None]
     return uv, z
 
 
-def _nanmedian_keypoints(res, n):
-    """Median over the keypoint axis (-2) of res (..., K, 2), NaN rows left out; n (P,) valid rows per person
-    (the same for every leading index). np.nanmedian's result, by one sort (NaN sorts last)."""
-    srt = np.sort(res, axis=-2)
-    lo = np.maximum((n - 1) // 2, 0)
-    hi = np.maximum(n // 2, 0)
-    shape = (1,) * (res.ndim - 3) + (len(n), 1, 1)
-    rows = np.arange(len(n))
-    a = srt[..., rows, lo, :][..., None, :]  # (..., P, 1, 2): each person's lower middle row
-    b = srt[..., rows, hi, :][..., None, :]
-    return np.where((n > 0).reshape(shape), 0.5 * (a + b), 0.0)
+def _shifted_d2(uv_obs, valid, proj, sigma):
+    """Squared normalised residuals (H, L, G, N, K) of L labellings' observed keypoints uv_obs (L, N, 2, K) px
+    (valid (L, N, K)) against H hypotheses' projections proj (H, G, N, 2, K) px at G turns, sigma (N, K) px; each
+    residual set shifted by its median over the valid keypoints (axis K; 0 where none is valid); 0 where not valid.
 
-
-def _keypoint_d2(uv_obs, valid, proj, sigma):
-    """Squared normalised residuals (..., P, K) of the observed keypoints uv_obs (P, K, 2) px (valid (P, K))
-    against projections proj (..., P, K, 2), each projection shifted by its median residual; NaN where not
-    valid."""
-    res = np.where(valid[..., None], uv_obs - proj, np.nan)
-    shift = _nanmedian_keypoints(res, valid.sum(axis=1))
-    return np.sum((res - shift) ** 2, axis=-1) / sigma**2
+    The median is np.nanmedian's: one sort of all H x L x G residual sets at once (the keypoints last, so each
+    set is contiguous; NaN, the invalid ones, sorts last), each set's middle entries taken at its own count of
+    valid keypoints (the same for every hypothesis and turn)."""
+    obs = np.where(valid[:, :, None, :], uv_obs, np.nan)  # NaN - anything is NaN: the residuals' mask, once
+    res = obs[None, :, None] - proj[:, None]  # (H, L, G, N, 2, K)
+    srt = np.sort(res, axis=-1)
+    n = valid.sum(axis=-1)  # (L, N)
+    mid = np.stack([np.maximum((n - 1) // 2, 0), np.maximum(n // 2, 0)], axis=-1)  # (L, N, 2): lower, upper middle
+    m = np.take_along_axis(srt, mid[None, :, None, :, None, :], axis=-1)  # (H, L, G, N, 2, 2)
+    shift = np.where((n > 0)[None, :, None, :, None, None], 0.5 * (m[..., :1] + m[..., 1:]), 0.0)
+    r = res - shift
+    d2 = (r[..., 0, :] ** 2 + r[..., 1, :] ** 2) / sigma**2  # the sum over u, v (as np.sum's: u^2 + v^2)
+    return np.where(valid[None, :, None], d2, 0.0)
 
 
 def _turned_about_pelvis(X, pelvis, yaw_rad):
-    """Points X (P, K, 3) turned by each yaw (G,) radians about the vertical through pelvis (P, 3) -> (G, P, K, 3)."""
+    """Points X (H, P, K, 3) turned by each yaw (G,) radians about the vertical through pelvis (H, P, 3)
+    -> (H, G, P, K, 3)."""
     c, s = np.cos(yaw_rad)[:, None, None], np.sin(yaw_rad)[:, None, None]
-    d = X - pelvis[:, None, :]
-    out = np.broadcast_to(X, (len(yaw_rad),) + X.shape).copy()
-    out[..., 0] = pelvis[None, :, None, 0] + c * d[None, ..., 0] - s * d[None, ..., 1]
-    out[..., 1] = pelvis[None, :, None, 1] + s * d[None, ..., 0] + c * d[None, ..., 1]
+    d = (X - pelvis[:, :, None, :])[:, None]
+    out = np.broadcast_to(X[:, None], (len(X), len(yaw_rad)) + X.shape[1:]).copy()
+    px, py = pelvis[:, None, :, None, 0], pelvis[:, None, :, None, 1]
+    out[..., 0] = px + c * d[..., 0] - s * d[..., 1]
+    out[..., 1] = py + s * d[..., 0] + c * d[..., 1]
     return out
 
 
@@ -323,11 +324,15 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
     yaw = np.linspace(-3.0, 3.0, 2 * _HALF_GRID + 1) * cfg.facing_sigma_rad
     log_prior = -0.5 * (yaw / cfg.facing_sigma_rad) ** 2
     log_prior -= np.logaddexp.reduce(log_prior)
-    # (G, N, 12, 2) px and (G, N, 12) m: each pair's person turned, projected into its camera
-    p0, z0 = _project_pairs(_turned_about_pelvis(J0_p[:, smpl], J0_p[:, 0], yaw), person, camera, R, t, K)
-    p1, _ = _project_pairs(_turned_about_pelvis(J1_p[:, smpl], J1_p[:, 0], yaw), person, camera, R, t, K)
+    # (G, N, 2, 12) px and (G, N, 12) m: each pair's person turned, projected into its camera
+    # (both hypotheses' turns stacked on the first axis: one projection, H0's 13 turns then H1's)
+    G = len(yaw)
+    turned = _turned_about_pelvis(np.stack([J0_p[:, smpl], J1_p[:, smpl]]), np.stack([J0_p[:, 0], J1_p[:, 0]]), yaw)
+    proj, z = _project_pairs(turned.reshape((2 * G,) + turned.shape[2:]), person, camera, R, t, K)
+    proj = proj.reshape((2, G) + proj.shape[1:])  # (H, G, N, 2, 12): H0, H1
+    p0, p1, z0 = proj[0], proj[1], z[:G]
     # (N, 12): the keypoints both hypotheses project (p0[_HALF_GRID]: the unturned body)
-    base = np.isfinite(p0[_HALF_GRID]).all(-1) & np.isfinite(p1[_HALF_GRID]).all(-1) & core[:, None]
+    base = np.isfinite(p0[_HALF_GRID]).all(-2) & np.isfinite(p1[_HALF_GRID]).all(-2) & core[:, None]
     f = (0.5 * (K[:, 0, 0] + K[:, 1, 1]))[camera]  # (N,)
     sigma = np.maximum(f[:, None] / np.where(base, z0[_HALF_GRID], 1.0)
                        * np.hypot(cfg.joint_sigma_m, cfg.keypoint_sigma_m), cfg.keypoint_floor_px)
@@ -343,24 +348,26 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
     # the joints' std is integrated over error_scales, with the Gaussian's normaliser (2 log s per keypoint)
     scales = np.asarray(cfg.error_scales, float)
     log_scale_w = np.log(np.asarray(cfg.error_scale_weights, float) / np.sum(cfg.error_scale_weights))
-    lp = []
-    for proj in (p0, p1):
-        terms = []
-        for perm, log_w in ((np.arange(17), np.log1p(-q)), (COCO17_MIRROR, np.log(q))):
-            valid = ok_kp[:, perm][:, coco] & base
-            n = valid.sum(axis=1)
-            d2 = np.where(valid, _keypoint_d2(kp[:, perm][:, coco], valid, proj, sigma), 0.0)  # (G, N, 12)
-            per_scale = [(-0.5 * np.minimum(d2 * (1.0 / s**2), clip2).sum(axis=-1) - 2.0 * n * np.log(s))
-                         / cfg.keypoint_correlation + lw for s, lw in zip(scales, log_scale_w)]  # each (G, N)
-            ll = np.logaddexp.reduce(np.stack(per_scale), axis=0)
-            terms.append(log_w + np.logaddexp.reduce(ll + log_prior[:, None], axis=0))
-        lp.append(np.logaddexp(*terms))
+    # the two labellings' keypoints and valid masks (L = 2: as given, mirrored), each against both hypotheses
+    perms = (np.arange(17), COCO17_MIRROR)
+    log_w = np.array([np.log1p(-q), np.log(q)])[None, :, None]  # (1, L, 1)
+    valid_l = np.stack([ok_kp[:, perm][:, coco] & base for perm in perms])  # (L, N, 12)
+    n_l = valid_l.sum(axis=-1)  # (L, N)
+    kp_t = np.swapaxes(kp, 1, 2)  # (N, 2, 17): u row, v row
+    d2 = _shifted_d2(np.stack([kp_t[..., perm][..., coco] for perm in perms]), valid_l, proj, sigma)  # (H, L, G, N, 12)
+    inv_s2 = np.array([1.0 / s**2 for s in scales])[:, None, None, None, None, None]
+    log_s = np.array([np.log(s) for s in scales])[:, None, None, None, None]
+    per_scale = ((-0.5 * np.minimum(d2[None] * inv_s2, clip2).sum(axis=-1) - 2.0 * n_l[:, None] * log_s)
+                 / cfg.keypoint_correlation + log_scale_w[:, None, None, None, None])  # (S, H, L, G, N)
+    ll = np.logaddexp.reduce(per_scale, axis=0)  # (H, L, G, N)
+    terms = log_w + np.logaddexp.reduce(ll + log_prior[:, None], axis=2)  # (H, L, N)
+    lp = np.logaddexp(terms[:, 0], terms[:, 1])  # (H, N)
     n_used = (ok_kp[:, coco] & base).sum(axis=1)
     # a detection far from where the LiDAR person projects is not of this person (a wrong match)
     valid = ok_kp[:, coco] & base
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        off_px = np.linalg.norm(nanmedian(np.where(valid[..., None], kp[:, coco] - p0[_HALF_GRID], np.nan), 1),
+        off_px = np.linalg.norm(nanmedian(np.where(valid[..., None], kp[:, coco] - np.swapaxes(p0[_HALF_GRID], -1, -2), np.nan), 1),
                                 axis=-1)
         off_m = off_px * nanmedian(np.where(valid, z0[_HALF_GRID], np.nan), 1) / f
     n_used = np.where(np.nan_to_num(off_m, nan=np.inf) <= cfg.max_offset_m, n_used, 0)
