@@ -209,7 +209,8 @@ def _project_pairs(X, person, camera, R, t, K):
     bounds = np.flatnonzero(np.diff(camera, prepend=-1, append=-1))
     for lo, hi in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
         c = camera[lo]
-        pc[:, lo:hi] = X[:, person[lo:hi]] @ R[c].T + t[c]
+        Xc = X[:, person[lo:hi]]
+        pc[:, lo:hi] = (Xc.reshape(-1, 3) @ R[c].T).reshape(Xc.shape) + t[c]  # one (G n K, 3) x (3, 3) product
     z = pc[..., 2]
     Kn = K[camera]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -297,7 +298,9 @@ def _residual_scale(sigma, valid, camera, residual_px):
         r = float(residual_px[camera[lo]])
         s = sigma[lo:hi][valid[lo:hi]]
         if np.isfinite(r) and len(s):
-            scale[lo:hi] = max(1.0, r / (_MEDIAN_NORM_2D * float(np.median(s))))
+            srt, m = np.sort(s), len(s) // 2  # np.median's value: the middle entry, or the mean of the middle two
+            med = float(srt[m]) if len(s) % 2 else float((srt[m - 1] + srt[m]) / 2.0)
+            scale[lo:hi] = max(1.0, r / (_MEDIAN_NORM_2D * med))
     return scale
 
 
