@@ -34,14 +34,20 @@ def template_link_lengths(height_m: float = 1.7) -> np.ndarray:
 
 
 def nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
-    """np.nanmedian along ``axis`` by one sort (NaN sorts last), without its masked-array path; NaN where all NaN."""
-    a = np.moveaxis(np.asarray(a, dtype=float), axis, -1)
-    srt = np.sort(a, axis=-1)
-    n = np.sum(~np.isnan(a), axis=-1)
-    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
-    hi = np.take_along_axis(srt, np.maximum(n // 2, 0)[..., None].clip(max=max(a.shape[-1] - 1, 0)), -1)[..., 0]
-    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
+    """np.nanmedian along ``axis`` by one sort (NaN sorts last), without its masked-array path; NaN where all NaN.
 
+    The array is sorted as contiguous rows (the axis last) and each row's middle entries are read by one flat
+    index: the value is np.nanmedian's (the middle entry of the finite ones, or the mean of the middle two)."""
+    a = np.moveaxis(np.asarray(a, dtype=float), axis, -1)
+    shape, width = a.shape[:-1], a.shape[-1]
+    if width == 0 or a.size == 0:
+        return np.full(shape, np.nan)
+    srt = np.sort(a.reshape(-1, width), axis=-1)  # (rows, width), C order: each row's sort is contiguous
+    n = width - np.count_nonzero(np.isnan(srt), axis=-1)
+    rows = np.arange(len(srt))
+    lo = srt[rows, np.maximum((n - 1) // 2, 0)]
+    hi = srt[rows, np.minimum(np.maximum(n // 2, 0), width - 1)]
+    return np.where(n > 0, 0.5 * (lo + hi), np.nan).reshape(shape)
 
 
 class BoneSampleWindow:
@@ -95,11 +101,11 @@ def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float) -
     W = max(len(tr.bone_samples) for tr in tracks)
     hist = np.stack([tr.bone_samples.samples[:W] for tr in tracks])
     h2, hv = hist[..., 0], hist[..., 1]
-    cnt = np.sum(np.isfinite(h2), axis=1)
+    cnt = np.count_nonzero(np.isfinite(h2), axis=1)
     with np.errstate(all="ignore"):
         med = nanmedian(np.where(cnt[:, None] > 0, h2, 1.0), axis=1)  # (P, 23)
         keep = np.isfinite(h2) & (h2 <= 4.0 * med[:, None])
-    n = keep.sum(1).astype(float)
+    n = np.count_nonzero(keep, axis=1).astype(float)
     sq = np.sum(np.where(keep, h2 - hv, 0.0), 1)
     sv = np.sum(np.where(keep, hv, 0.0), 1)
     # symmetric builds: pool each bone's samples with its mirror's
