@@ -222,23 +222,27 @@ def _project_pairs(X, person, camera, R, t, K):
 
 
 def _shifted_d2(uv_obs, valid, proj, sigma):
-    """Squared normalised residuals (H, L, G, N, K) of L labellings' observed keypoints uv_obs (L, N, 2, K) px
-    (valid (L, N, K)) against H hypotheses' projections proj (H, G, N, 2, K) px at G turns, sigma (N, K) px; each
-    residual set shifted by its median over the valid keypoints (axis K; 0 where none is valid); 0 where not valid.
+    """Squared normalised residuals of L labellings' observed keypoints uv_obs (L, N, 2, K) px (valid (L, N, K))
+    against H hypotheses' projections proj (H, G, N, 2, K) px at G turns, sigma (N, K) px, each residual set shifted
+    by its median over the valid keypoints (axis K): (d2 (H, L, G, N, K), 0 where not valid; median (H, L, G, N, 2)
+    px of ``uv_obs - proj``, NaN where no keypoint is valid; the shift is 0 there).
 
     The median is np.nanmedian's: one sort of all H x L x G residual sets at once (the keypoints last, so each
-    set is contiguous; NaN, the invalid ones, sorts last), each set's middle entries taken at its own count of
+    set is contiguous; NaN, the invalid ones, sorts last), each set's middle entries read at its own count of
     valid keypoints (the same for every hypothesis and turn)."""
     obs = np.where(valid[:, :, None, :], uv_obs, np.nan)  # NaN - anything is NaN: the residuals' mask, once
     res = obs[None, :, None] - proj[:, None]  # (H, L, G, N, 2, K)
-    srt = np.sort(res, axis=-1)
+    K = res.shape[-1]
+    srt = np.sort(res, axis=-1).reshape(-1)
     n = valid.sum(axis=-1)  # (L, N)
-    mid = np.stack([np.maximum((n - 1) // 2, 0), np.maximum(n // 2, 0)], axis=-1)  # (L, N, 2): lower, upper middle
-    m = np.take_along_axis(srt, mid[None, :, None, :, None, :], axis=-1)  # (H, L, G, N, 2, 2)
-    shift = np.where((n > 0)[None, :, None, :, None, None], 0.5 * (m[..., :1] + m[..., 1:]), 0.0)
-    r = res - shift
+    # flat positions of each set's lower and upper middle entry: set (h, l, g, i, u/v) starts at its row * K
+    row = np.arange(res.size // K).reshape(res.shape[:-1] + (1,)) * K
+    mid = np.stack([np.maximum((n - 1) // 2, 0), np.maximum(n // 2, 0)], axis=-1)[None, :, None, :, None, :]
+    m = srt[row + mid]  # (H, L, G, N, 2, 2): lower, upper middle
+    med = 0.5 * (m[..., 0] + m[..., 1])  # NaN where no keypoint is valid (all entries NaN)
+    r = res - np.where((n > 0)[None, :, None, :, None], med, 0.0)[..., None]
     d2 = (r[..., 0, :] ** 2 + r[..., 1, :] ** 2) / sigma**2  # the sum over u, v (as np.sum's: u^2 + v^2)
-    return np.where(valid[None, :, None], d2, 0.0)
+    return np.where(valid[None, :, None], d2, 0.0), med
 
 
 def _turned_about_pelvis(X, pelvis, yaw_rad):
@@ -357,7 +361,7 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
     valid_l = np.stack([ok_kp[:, perm][:, coco] & base for perm in perms])  # (L, N, 12)
     n_l = valid_l.sum(axis=-1)  # (L, N)
     kp_t = np.swapaxes(kp, 1, 2)  # (N, 2, 17): u row, v row
-    d2 = _shifted_d2(np.stack([kp_t[..., perm][..., coco] for perm in perms]), valid_l, proj, sigma)  # (H, L, G, N, 12)
+    d2, med = _shifted_d2(np.stack([kp_t[..., perm][..., coco] for perm in perms]), valid_l, proj, sigma)
     inv_s2 = np.array([1.0 / s**2 for s in scales])[:, None, None, None, None, None]
     log_s = np.array([np.log(s) for s in scales])[:, None, None, None, None]
     per_scale = ((-0.5 * np.minimum(d2[None] * inv_s2, clip2).sum(axis=-1) - 2.0 * n_l[:, None] * log_s)
@@ -370,8 +374,8 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
     valid = ok_kp[:, coco] & base
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        off_px = np.linalg.norm(nanmedian(np.where(valid[..., None], kp[:, coco] - np.swapaxes(p0[_HALF_GRID], -1, -2), np.nan), 1),
-                                axis=-1)
+        # (the median residual of the labels as given against the unturned body: that of the test above)
+        off_px = np.linalg.norm(med[0, 0, _HALF_GRID], axis=-1)
         off_m = off_px * nanmedian(np.where(valid, z0[_HALF_GRID], np.nan), 1) / f
     n_used = np.where(np.nan_to_num(off_m, nan=np.inf) <= cfg.max_offset_m, n_used, 0)
     body = np.where(n_used >= cfg.min_keypoints, lp[0] - lp[1], 0.0)
