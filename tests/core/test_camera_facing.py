@@ -292,3 +292,80 @@ def test_a_camera_whose_residuals_exceed_the_models_weighs_less():
     large = camera_facing_llr(*args, reproj_err_px=60.0)[0][0]
     assert unknown == small < -CameraFacingConfig().decide_llr
     assert unknown < large < 0.0
+
+
+def _reference_body_llr(J, kp, sc, R, t, Kc, cfg):
+    """The body evidence of one (camera, person) pair as the module docstring states it, one hypothesis, label
+    order, turn and scale at a time (np.nanmedian, a per-point pinhole projection): the vectorised test's ground
+    truth."""
+    from freecap_core.skeleton import COCO17_MIRROR, COCO_TO_SMPL_DIRECT
+
+    coco, smpl = COCO_TO_SMPL_DIRECT[:, 0], COCO_TO_SMPL_DIRECT[:, 1]
+    yaws = np.linspace(-3.0, 3.0, 13) * cfg.facing_sigma_rad
+    log_prior = -0.5 * (yaws / cfg.facing_sigma_rad) ** 2
+    log_prior -= np.logaddexp.reduce(log_prior)
+
+    def project(X):
+        pc = np.array([R @ x + t for x in X])
+        return np.array([[Kc[0, 0] * p[0] / p[2] + Kc[0, 2], Kc[1, 1] * p[1] / p[2] + Kc[1, 2]] for p in pc]), pc[:, 2]
+
+    def turned(X, pelvis, y):
+        c, s = np.cos(y), np.sin(y)
+        d = X - pelvis
+        return np.stack([pelvis[0] + c * d[:, 0] - s * d[:, 1], pelvis[1] + s * d[:, 0] + c * d[:, 1], X[:, 2]], 1)
+
+    hyps = [J, front_back_flip(J)]
+    uv0, z0 = project(hyps[0][smpl])
+    uv1, _ = project(hyps[1][smpl])
+    base = np.isfinite(uv0).all(1) & np.isfinite(uv1).all(1)
+    f = 0.5 * (Kc[0, 0] + Kc[1, 1])
+    sigma = np.maximum(f / z0 * np.hypot(cfg.joint_sigma_m, cfg.keypoint_sigma_m), cfg.keypoint_floor_px)
+    ok = np.isfinite(kp).all(1) & (sc >= cfg.min_score)
+    valid0 = ok[coco] & base
+    off_m = np.linalg.norm(np.nanmedian(np.where(valid0[:, None], kp[coco] - uv0, np.nan), 0)) * np.median(z0[valid0]) / f
+    if valid0.sum() < cfg.min_keypoints or off_m > cfg.max_offset_m:
+        return 0.0
+    w = np.asarray(cfg.error_scale_weights) / np.sum(cfg.error_scale_weights)
+    q = cfg.label_swap_prob
+    lp = []
+    for X in hyps:
+        per_label = []
+        for perm, lw in ((np.arange(17), np.log1p(-q)), (COCO17_MIRROR, np.log(q))):
+            valid = ok[perm][coco] & base
+            obs = kp[perm][coco]
+            per_yaw = []
+            for y in yaws:
+                uv, _ = project(turned(X[smpl], X[0], y))
+                res = np.where(valid[:, None], obs - uv, np.nan)
+                res = res - np.nanmedian(res, 0)
+                d2 = np.where(valid, np.sum(res**2, 1) / sigma**2, 0.0)
+                per_yaw.append(np.logaddexp.reduce([
+                    (-0.5 * np.minimum(d2 / s**2, cfg.clip_sigmas**2).sum() - 2.0 * valid.sum() * np.log(s))
+                    / cfg.keypoint_correlation + np.log(ws) for s, ws in zip(cfg.error_scales, w)]))
+            per_label.append(lw + np.logaddexp.reduce(np.array(per_yaw) + log_prior))
+        lp.append(np.logaddexp(*per_label))
+    return float(lp[0] - lp[1])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_body_evidence_is_the_documented_likelihood_ratio(seed):
+    # the vectorised test (both hypotheses' 13 turns projected at once, all residual sets' medians in one sort)
+    # recovers the per-hypothesis, per-turn likelihood of the docstring for people with different sets of
+    # keypoints missing (a different median count per person and per label order)
+    rng = np.random.default_rng(seed)
+    people = [_person(10 * seed + k) for k in range(3)]
+    truth = np.stack([j + [0.0, 1.8 * k, 0.0] for k, (j, _, _) in enumerate(people)])
+    joints = truth + rng.normal(0.0, 0.04, truth.shape)
+    e = _view(*people[0], [30.0, 150.0, -80.0, 100.0][seed], seed).estimate
+    kp = np.stack([_seen_by(j, fc, h, e.R_cam_from_world, e.t_cam_from_world)
+                   for j, (_, fc, h) in zip(truth, people)])
+    kp = kp + rng.normal(0.0, 3.0, kp.shape)
+    sc = np.full((3, 17), 0.9)
+    sc[1, rng.choice(17, 5, replace=False)] = 0.1  # person 1: five keypoints too weak to use
+    kp[2, [5, 11]] = np.nan  # person 2: a shoulder and a hip not detected
+    cfg = CameraFacingConfig()
+    body, _, _ = camera_facing_llr(joints, kp, sc, e.R_cam_from_world, e.t_cam_from_world, K, cfg)
+    ref = [_reference_body_llr(joints[k], kp[k], sc[k], e.R_cam_from_world, e.t_cam_from_world, K, cfg)
+           for k in range(3)]
+    assert np.any(np.abs(ref) > 0.1)
+    np.testing.assert_allclose(body, ref, rtol=1e-9, atol=1e-9)
