@@ -101,11 +101,11 @@ def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float) -
     W = max(len(tr.bone_samples) for tr in tracks)
     hist = np.stack([tr.bone_samples.samples[:W] for tr in tracks])
     h2, hv = hist[..., 0], hist[..., 1]
-    cnt = np.count_nonzero(np.isfinite(h2), axis=1)
+    cnt = np.sum(np.isfinite(h2), axis=1)
     with np.errstate(all="ignore"):
         med = nanmedian(np.where(cnt[:, None] > 0, h2, 1.0), axis=1)  # (P, 23)
         keep = np.isfinite(h2) & (h2 <= 4.0 * med[:, None])
-    n = np.count_nonzero(keep, axis=1).astype(float)
+    n = keep.sum(1).astype(float)
     sq = np.sum(np.where(keep, h2 - hv, 0.0), 1)
     sv = np.sum(np.where(keep, hv, 0.0), 1)
     # symmetric builds: pool each bone's samples with its mirror's
