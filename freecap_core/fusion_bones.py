@@ -34,14 +34,20 @@ def template_link_lengths(height_m: float = 1.7) -> np.ndarray:
 
 
 def nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
-    """np.nanmedian along ``axis`` by one sort (NaN sorts last), without its masked-array path; NaN where all NaN."""
-    a = np.moveaxis(np.asarray(a, dtype=float), axis, -1)
-    srt = np.sort(a, axis=-1)
-    n = np.sum(~np.isnan(a), axis=-1)
-    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
-    hi = np.take_along_axis(srt, np.maximum(n // 2, 0)[..., None].clip(max=max(a.shape[-1] - 1, 0)), -1)[..., 0]
-    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
+    """np.nanmedian along ``axis`` by one sort (NaN sorts last), without its masked-array path; NaN where all NaN.
 
+    The array is sorted as contiguous rows (the axis last) and each row's middle entries are read by one flat
+    index: the value is np.nanmedian's (the middle entry of the finite ones, or the mean of the middle two)."""
+    a = np.moveaxis(np.asarray(a, dtype=float), axis, -1)
+    shape, width = a.shape[:-1], a.shape[-1]
+    if width == 0 or a.size == 0:
+        return np.full(shape, np.nan)
+    srt = np.sort(a.reshape(-1, width), axis=-1)  # (rows, width), C order: each row's sort is contiguous
+    n = width - np.count_nonzero(np.isnan(srt), axis=-1)
+    rows = np.arange(len(srt))
+    lo = srt[rows, np.maximum((n - 1) // 2, 0)]
+    hi = srt[rows, np.minimum(np.maximum(n // 2, 0), width - 1)]
+    return np.where(n > 0, 0.5 * (lo + hi), np.nan).reshape(shape)
 
 
 class BoneSampleWindow:
