@@ -682,7 +682,7 @@ class Fuser:
                 cams = refined
                 objective = replace(objective, stack=self._stack(cams, used))
                 x, stats2 = self._solve(x, objective)
-                stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost, stats2.matrix)
+                stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost, stats2.blocks)
         if cfg.report_evidence:
             self.last_evidence = self._evidence(x, objective, w_t, pred, stats.matrix)
         x = self._bound(x, L, sL, np.where(wP[..., None] > 0, prior, pred), wP > 0, w_t, s_evid)

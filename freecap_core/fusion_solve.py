@@ -349,13 +349,19 @@ def dense_system(blocks: np.ndarray, out: np.ndarray | None = None) -> np.ndarra
 @dataclass(frozen=True)
 class SolveStats:
     """What :func:`solve_damped` did per person: iterations (P,) int, converged (P,) bool, cost (P,) final;
-    matrix (P, 72, 72) the undamped Gauss-Newton matrix at the solution (1/m^2; None where not kept), so that
-    a caller that needs it there (the fuser's frame evidence) does not build it again."""
+    blocks (P, SYSTEM_BLOCK_VALUES) the undamped Gauss-Newton matrix's nonzero 3x3 blocks at the solution (1/m^2;
+    None where not kept), so that a caller that needs the matrix there (the fuser's frame evidence) does not build
+    the system again; :attr:`matrix` writes them out as (P, 72, 72) only when asked (41 KB a person)."""
 
     iterations: np.ndarray
     converged: np.ndarray
     cost: np.ndarray
-    matrix: np.ndarray | None = None
+    blocks: np.ndarray | None = None
+
+    @property
+    def matrix(self) -> np.ndarray | None:
+        """The undamped Gauss-Newton matrices (P, 72, 72) at the solution, 1/m^2 (None where not kept)."""
+        return None if self.blocks is None else dense_system(self.blocks)
 
 
 def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: int = 30, max_step_m: float = 0.25,
@@ -374,7 +380,7 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
     iters = np.zeros(P, np.int64)
     conv = np.zeros(P, bool)
     if P == 0:
-        return x, SolveStats(iters, conv, np.zeros(0), np.zeros((0, _N, _N)))
+        return x, SolveStats(iters, conv, np.zeros(0), np.zeros((0, SYSTEM_BLOCK_VALUES)))
     # the matrices are kept as their nonzero blocks (P, SYSTEM_BLOCK_VALUES), a sixth of the dense (72, 72): each
     # iteration writes the active people's damped ones into one buffer whose other entries stay 0
     E, Hb, g = objective.system_blocks(x)
@@ -423,7 +429,7 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
         conv[active[done]] = True
         still = ~done
         active = active[still]
-    return x, SolveStats(iters, conv, E, dense_system(Hb))
+    return x, SolveStats(iters, conv, E, Hb)
 
 
 __all__ = ["FusionObjective", "CamStack", "dense_system", "SYSTEM_AT", "SYSTEM_BLOCK_VALUES", "CameraObservations", "SolveStats", "solve_damped", "data_terms", "LINKS", "NUM_LINKS", "HINGES",

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import math
 import sys
 import threading
 import time
@@ -265,7 +266,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shard", type=parse_shard, default=(0, 1), metavar="i/n",
                    help="handle only the cameras of shard i out of n (default 0/1: all)")
     p.add_argument("--camera-queue", type=int, default=4,
-                   help="frames queued per camera when matching falls behind (oldest dropped beyond)")
+                   help="frames queued per camera when matching falls behind (oldest dropped beyond; with the "
+                        "default --camera-stale-ms 0 every queued frame but the newest is shed first)")
     p.add_argument("--camera-stale-ms", type=float, default=1e3 * CAMERA_STALE_S,
                    help="a queued camera frame with a newer frame of its camera behind it is shed (not matched, "
                         "counted) once it has waited this long (ms, >= 0; negative: never): its estimate would come "
@@ -318,6 +320,10 @@ def main(args) -> int:
         except ConfigError as exc:
             print(f"freecap run matcher: {exc}", file=sys.stderr)
             return 2
-    stale = getattr(args, "camera_stale_ms", 1e3 * CAMERA_STALE_S)
+    stale = float(getattr(args, "camera_stale_ms", 1e3 * CAMERA_STALE_S))
+    if not math.isfinite(stale):
+        print(f"freecap run matcher: --camera-stale-ms must be a number of ms (>= 0, or negative: never), got {stale}",
+              file=sys.stderr)
+        return 2
     return MatcherService(bus_config_from_args(args), shard=args.shard, camera_queue=args.camera_queue,
                           camera_stale_s=None if stale < 0 else stale / 1e3, factory=factory).run()

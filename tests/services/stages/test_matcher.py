@@ -259,7 +259,7 @@ def test_a_matcher_behind_sheds_stale_frames_for_each_cameras_newest_at_a_lower_
                 env={"LIVEKIT_MATCHER_GATE": str(gate)})
     try:
         lk.wait_services(s, "default", ["matcher"])
-        assert _nice_of_threads(p.pid) == {os.nice(0) + 3}, p.output()  # Zenoh's threads inherit it
+        assert _nice_of_threads(p.pid) == {min(19, os.nice(0) + 3)}, p.output()  # Zenoh's threads inherit it
         toks = [declare_alive(s, "default", "camera", c, "1-aa") for c in ("cam0", "cam1")]
         s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0, 1, [4, 9])))
 
