@@ -6,12 +6,20 @@ camera without K, their priors fused over refits, and the refit in progress. A r
 pooled over up to ``refit.frames`` window frames with matches (:func:`calibrate_steps`, a pure
 generator of steps: one step = one window frame's LM pose at one candidate value), so that the live
 matcher can time-slice it (:meth:`Calibration.advance`).
+
+The slices are budgeted per second of camera time, not per frame: ``refit_steps_per_frame`` is the budget of a
+frame at ``refit_reference_fps`` (30), and a camera of another rate gets it scaled by its frame interval (the median
+of its last :data:`FRAME_INTERVALS` frame-to-frame intervals on its own clock) against the reference's,
+:meth:`Calibration.slice_steps`. So a 10 fps phone finishes its acquisition's refit (~100-140 steps) in the same
+0.3-0.5 s of camera time as a 30 fps camera, at the same refit CPU per second, instead of 3x later. Counted work and
+the frames' own timestamps, never the clock: deterministic.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +46,10 @@ OFFSET_PRIOR_DECAY = 0.8  # the fused offset information per refit (a clock may 
 OFFSET_PRIOR_STEP_S = 0.01  # the offset information is the objective's curvature at +-10 ms
 OFFSET_JUMP_S = 0.06  # a coarse re-search landing farther than this from a calibrated offset ...
 OFFSET_JUMP_RATIO = 0.9  # ... must cost less than this x the best offset within 40 ms (gait aliases)
+FRAME_INTERVALS = 9  # frame-to-frame intervals (camera clock) whose median is the camera's frame interval
+# a camera slower than reference / 4 (7.5 fps at 30) gets at most 4x a frame's refit budget per call, so that one
+# call stays within ~4 x 10 steps x 0.3 ms = 12 ms of refit CPU (a 1 fps camera would otherwise take 300 steps a call)
+MAX_SLICE_SCALE = 4.0
 
 
 @dataclass
@@ -96,9 +108,39 @@ class Calibration:
         self.steps = 0
         self.steps_last = 0
         self.next_at = 0
+        self._last_t: float | None = None
+        self._intervals: deque[float] = deque(maxlen=FRAME_INTERVALS)
 
-    def begin_frame(self) -> None:
+    def begin_frame(self, t: float | None = None) -> None:
+        """A new camera frame at ``t`` s (camera clock; None: not known): the per-call step count starts over, and
+        the interval since the last frame (positive ones only: a clock jump back is no interval) joins the frame
+        interval's estimate (:meth:`frame_interval`)."""
         self.steps_last = 0
+        if t is None or not math.isfinite(t):
+            return
+        if self._last_t is not None and t > self._last_t:
+            self._intervals.append(float(t) - self._last_t)
+        self._last_t = float(t)
+
+    def frame_interval(self) -> float | None:
+        """The camera's frame interval, s: the median of its last :data:`FRAME_INTERVALS` frame-to-frame intervals
+        (camera clock); None before its second frame."""
+        if not self._intervals:
+            return None
+        return float(np.median(np.fromiter(self._intervals, float)))
+
+    def slice_steps(self, steps_per_frame: int | None) -> int | None:
+        """Refit steps this call may take for a budget of ``steps_per_frame`` at ``refit_reference_fps``: scaled by
+        the camera's frame interval against the reference's, ``round(steps x interval x reference_fps)``, the scale
+        clipped to at most :data:`MAX_SLICE_SCALE`, at least 1 step (None / 0 -> unchanged: blocking refits; no
+        reference rate, or no interval known yet -> unchanged). The budget per second of camera time is then the
+        same at every frame rate: a 10 fps camera gets 30 steps a frame where a 30 fps one gets 10."""
+        ref = self.config.refit_reference_fps
+        dt = self.frame_interval()
+        if not steps_per_frame or not ref or dt is None:
+            return steps_per_frame
+        scale = min(dt * ref, MAX_SLICE_SCALE)
+        return max(1, int(round(steps_per_frame * scale)))
 
     _ESTIMATES = ("offset", "o_calibrated", "offset_prior", "f_est", "f_calibrated", "focal_prior",
                   "focal_joints_per_unit", "focal_info_pool", "rejected")
@@ -244,11 +286,13 @@ class Calibration:
 
     def advance_scheduled(self) -> RefitResult | None:
         """Advance the running refit with its budget: the early refits (within ``refit.early_frames`` tracked
-        frames of an acquisition) get ``refit.early_steps_per_frame``, the later ones ``refit_steps_per_frame``."""
+        frames of an acquisition) get ``refit.early_steps_per_frame``, the later ones ``refit_steps_per_frame``, each
+        per frame at ``refit_reference_fps`` (:meth:`slice_steps`: the same steps per second of camera time at any
+        frame rate)."""
         if self.running is None:
             return None
         early = self.running.slot <= self.config.refit.early_frames
-        return self.advance(self.early_steps() if early else self.config.refit_steps_per_frame)
+        return self.advance(self.slice_steps(self.early_steps() if early else self.config.refit_steps_per_frame))
 
     def early_steps(self) -> int | None:
         """Steps per frame of the acquisition's and the early refits (``refit.early_steps_per_frame``, None: the

@@ -271,6 +271,12 @@ class MatchingConfig:
     :meth:`~freecap_core.matching.CameraMatcher.process` call, >= 0; 0 or None: every refit runs to
     completion in the frame that starts it. Work is counted, never the clock: the output is the same on
     an idle and on a loaded machine.
+    refit_reference_fps: the camera rate (frames per second of camera time, > 0) at which a frame gets
+    ``refit_steps_per_frame`` (and ``refit.early_steps_per_frame``) steps; a camera of another rate gets them
+    scaled by its frame interval (the median of its last frame intervals, camera clock), so the refits advance by
+    the same steps per second of camera time whatever the rate -- a 10 fps phone settles its clock offset in the
+    same seconds as a 30 fps camera (``docs/matching.md``, "Refits per second of camera time"); at most 4x a
+    frame's budget a call (cameras under reference / 4). 0 or None: per frame, whatever the rate (the old rule).
     body_pose: optional learned camera-side estimator (:class:`~freecap_core.bodypose.CameraBodyPose`).
     use_frame_track_ids: use ``CameraKeypoints.track_ids`` when the producer tracks.
     tracker: the 2D tracker's config when it does not. seed: the RANSAC and ablation seed.
@@ -281,6 +287,7 @@ class MatchingConfig:
     search_gate: float = 0.3
     inlier_frac: float = 0.25
     refit_steps_per_frame: int | None = 10
+    refit_reference_fps: float | None = 30.0
     search: SearchConfig = field(default_factory=SearchConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -300,6 +307,10 @@ class MatchingConfig:
         if not 0 < self.inlier_frac < 1:
             raise ConfigError("MatchingConfig.inlier_frac: in (0, 1)")
         _check_budget("MatchingConfig.refit_steps_per_frame", self.refit_steps_per_frame)
+        r = self.refit_reference_fps
+        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float)) or not 0 <= r <= 1000):
+            raise ConfigError("MatchingConfig.refit_reference_fps: frames per second in [0, 1000] (0 / None: refit "
+                              "budgets per frame)")
 
 
 def _check_budget(name: str, v) -> None:

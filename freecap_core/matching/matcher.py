@@ -227,7 +227,7 @@ class CameraMatcher:
         self._frames += 1
         self._search_units = 0
         self._explains_few = False
-        self.calibration.begin_frame()
+        self.calibration.begin_frame(getattr(frame, "t", None))
         try:
             return self._process(frame)
         except Exception as exc:  # the contract: a clear "no solution", never an exception escaping

@@ -260,3 +260,66 @@ def test_frames_past_the_newest_lidar_sweep_count_less():
     assert m.calibration.extrapolation_inflation(0.12, 0.05) == pytest.approx(2.0)
     with pytest.raises(ShapeError):
         FilterConfig(extrapolation_tau_s=-0.01)
+
+
+def _acquisition_to_calibrated_offset(sc, stride: int, config: MatchingConfig):
+    """Every ``stride``-th camera frame of ``sc`` through one matcher -> (camera s from the acquisition to the frame
+    whose clock offset is a refit's, that offset s, refit steps done), None if it never is."""
+    m = CameraMatcher("cam0", config)
+    t_acq = None
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        if f.seq % stride:
+            continue
+        m.process(f)
+        if t_acq is None and m.state.acquisitions:
+            t_acq = f.t
+        if m.calibration.o_calibrated:
+            return f.t - t_acq, m.clock_offset_s, m.state.refit_steps
+    return None
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_10_fps_camera_settles_its_clock_offset_in_the_same_camera_seconds_as_a_30_fps_one(seed):
+    # the refits are budgeted per second of camera time (refit_reference_fps = 30): the same scene's camera at 30 fps
+    # and at 10 fps (every 3rd frame), clock 0.15 s behind; from the acquisition to the first frame under the
+    # acquisition refit's offset. Seeds 0-3: 30 fps 0.30-0.47 s, 10 fps 0.3-0.5 s (30 steps a frame); per frame
+    # (refit_reference_fps = 0, the old rule: 10 steps a frame at any rate) the 10 fps camera took 0.9-1.3 s.
+    sc = make_scene(seed, P=5, seconds=4.0, offset=0.15)
+    dt30, off30, _ = _acquisition_to_calibrated_offset(sc, 1, MatchingConfig())
+    dt10, off10, steps10 = _acquisition_to_calibrated_offset(sc, 3, MatchingConfig())
+    assert abs(off30 - 0.15) < 1 / 30 and abs(off10 - 0.15) < 1 / 30
+    assert dt10 <= dt30 + 0.1 + 1e-9  # within one 10 fps frame
+    old10, old_off10, old_steps10 = _acquisition_to_calibrated_offset(sc, 3, MatchingConfig(refit_reference_fps=0))
+    assert old10 >= dt30 + 0.4  # the mechanism: per frame, a 10 fps camera needs 3x the camera time
+    assert old_off10 == off10 and old_steps10 == steps10  # the same refit, only sliced differently
+    # deterministic: counted work and the frames' own timestamps
+    assert _acquisition_to_calibrated_offset(sc, 3, MatchingConfig()) == (dt10, off10, steps10)
+
+
+def test_refit_slices_scale_with_the_camera_frame_interval():
+    from freecap_core.matching.clock_offset_focal import MAX_SLICE_SCALE, Calibration
+    from freecap_core.timesync import LidarBuffer
+
+    def slices(fps, config=None, n=12, steps=10):
+        c = Calibration(config or MatchingConfig(), LidarBuffer())
+        out = [c.slice_steps(steps)]  # no interval known yet: the per-frame budget
+        for k in range(n):
+            c.begin_frame(100.0 + k / fps)
+        return out + [c.slice_steps(steps)]
+
+    assert slices(30.0) == [10, 10]
+    assert slices(10.0) == [10, 30]
+    assert slices(25.0) == [10, 12] and slices(60.0) == [10, 5]
+    assert slices(1.0) == [10, int(10 * MAX_SLICE_SCALE)]  # one call stays bounded
+    assert slices(10.0, MatchingConfig(refit_reference_fps=0)) == [10, 10]  # per frame, the old rule
+    assert slices(10.0, steps=0) == [0, 0] and slices(10.0, steps=None) == [None, None]  # blocking stays blocking
+    # one long gap (a dropped frame, a pause) does not move the median interval; a clock jump back is no interval
+    c = Calibration(MatchingConfig(), LidarBuffer())
+    for t in (0.0, 0.1, 0.2, 0.3, 2.3, 2.4, 2.5, 1.0, 1.1, 1.2):
+        c.begin_frame(t)
+    assert c.frame_interval() == pytest.approx(0.1) and c.slice_steps(10) == 30
+    with pytest.raises(ShapeError):
+        MatchingConfig(refit_reference_fps=-1.0)
