@@ -9,9 +9,26 @@ and steps through levels, one step per :data:`STEP_FRAMES` fused frames at most:
 0. everything; 1. no camera refinement (nor the learned refiner); 2. and at most half the cameras
 (the ones with the lowest reprojection error); 3. at most one camera; 4. LiDAR only.
 
-It steps up while the backlog is at least :data:`HIGH_BACKLOG` frames, and down one level after
-:data:`RECOVER_FRAMES` fused frames in a row with no backlog: counted work, no wall-clock decisions, so
-the same frames give the same levels on a fast and a slow machine. When the LiDAR stream ends (its last
+It steps up while the backlog is at least :data:`HIGH_BACKLOG` frames. It steps down by evidence: after
+:data:`MIN_CALM_FRAMES` fused frames in a row with no backlog, one level when the lower level's predicted
+wall time per frame fits the LiDAR frame interval with a margin,
+
+    predicted_wall(L - 1) = cpu(L - 1) / share,    share = cpu(L) / wall(L) (now, at the current level L)
+    step down when predicted_wall(L - 1) <= FIT_MARGIN * interval,
+
+where ``cpu(L)`` is the stage's measured CPU time per frame fused at level ``L`` (its own thread's: the work,
+which the machine's load hardly changes, so a figure measured a while ago still holds) and ``share`` the CPU
+share the stage gets now (its CPU over its wall time per frame at the current level, the contention measured
+fresh); the interval is the median gap of the LiDAR frames' own timestamps. Stepping up needs a queue of
+:data:`HIGH_BACKLOG`, stepping down a prediction of at most :data:`FIT_MARGIN` of the interval: between the
+two a steady load holds its level. A level below that was never measured (or a core that reports no cost)
+falls back to the counted rule: down one level after :data:`RECOVER_FRAMES` calm frames. A step down taken
+back (the next level change after it is a step up: the prediction was wrong, e.g. work outside the measured
+frame, or the load rose) hands that level to the counted rule, its wait doubled each time
+(``RECOVER_FRAMES``, then 2x, 4x ...), so not even a wrong prediction can make it oscillate: the level
+changes of a steady load grow with the log of its length. The costs are wall-clock measurements: the shedder is a
+live-path control only (offline and deterministic paths never run it), and without costs it is the counted
+rule alone, the same frames giving the same levels on any machine. When the LiDAR stream ends (its last
 liveliness token goes: a replay finished, the sensor left) there is no more work to shed for, so
 :meth:`LoadShedder.stream_ended` returns to level 0 at once; before, the level of the last frames stayed in
 ``/status`` for ever, since only fused frames step it down.
@@ -34,32 +51,112 @@ STEP_FRAMES = 4
 RECOVER_FRAMES = 30
 #: The highest level (LiDAR only).
 MAX_LEVEL = 4
+#: Fused frames in a row without backlog before an evidence step down (a start-up queue has drained).
+MIN_CALM_FRAMES = 3
+#: Fraction of the LiDAR frame interval the lower level's predicted wall time per frame may take (the rest:
+#: the stage's other work -- camera estimates, decoding, publishing -- and jitter); 0.7 leaves 30 %.
+FIT_MARGIN = 0.7
+#: Weight of a new sample in the per-level cost averages (about the last 5 frames).
+COST_ALPHA = 0.2
+#: LiDAR timestamp gaps kept for the frame interval (their median).
+INTERVAL_SAMPLES = 16
 
 
 class LoadShedder:
-    """Degradation level of the fuser from its counted backlog (see the module docstring)."""
+    """Degradation level of the fuser from its counted backlog and measured per-frame cost (module docstring).
+
+    Per fused frame: :meth:`observe` (the backlog behind it, its LiDAR time) gives the level to fuse it at;
+    after the frame, :meth:`record_cost` (its wall and CPU seconds) feeds the prediction. ``transitions``
+    counts level changes (``/status``).
+    """
 
     def __init__(self, *, high: int = HIGH_BACKLOG, step_frames: int = STEP_FRAMES,
-                 recover_frames: int = RECOVER_FRAMES):
+                 recover_frames: int = RECOVER_FRAMES, min_calm: int = MIN_CALM_FRAMES,
+                 fit_margin: float = FIT_MARGIN):
+        if high < 1 or step_frames < 1 or recover_frames < 1 or min_calm < 1 or not 0.0 < fit_margin <= 1.0:
+            raise ValueError("LoadShedder: high, step_frames, recover_frames, min_calm >= 1; 0 < fit_margin <= 1")
         self.high, self.step_frames, self.recover_frames = high, step_frames, recover_frames
+        self.min_calm, self.fit_margin = min_calm, fit_margin
         self.level = 0
         self._since_step = step_frames
         self._calm = 0
         self.shed_frames = 0  # fused frames with less than everything
+        self.transitions = 0  # level changes
+        #: level -> CPU seconds per frame fused at it (running average); the work, kept across load changes
+        self.cpu_s: dict[int, float] = {}
+        #: CPU over wall time per frame at the current level (running average; reset on each level change)
+        self._share: float | None = None
+        self._last_t: float | None = None
+        self._gaps: list[float] = []
+        #: level -> counted calm frames needed to step down to it after failed evidence steps (absent: evidence)
+        self._backoff: dict[int, int] = {}
+        self._last_move: str | None = None  # "up", "down": the last level change
 
-    def observe(self, backlog: int) -> int:
-        """Record one fused LiDAR frame with ``backlog`` frames waiting behind it; returns the level to use."""
+    @property
+    def interval_s(self) -> float | None:
+        """Median gap of the LiDAR timestamps seen, s (None: fewer than two frames)."""
+        if not self._gaps:
+            return None
+        g = sorted(self._gaps)
+        return g[len(g) // 2]
+
+    def predicted_wall_s(self, level: int) -> float | None:
+        """Wall seconds per frame at ``level`` with the CPU share measured now (None: not measured)."""
+        if level not in self.cpu_s or not self._share:
+            return None
+        return self.cpu_s[level] / self._share
+
+    def record_cost(self, level: int, wall_s: float, cpu_s: float) -> None:
+        """The frame just fused at ``level`` took ``wall_s`` of wall and ``cpu_s`` of its thread's CPU time."""
+        if not (wall_s > 0.0 and cpu_s >= 0.0):
+            return
+        prev = self.cpu_s.get(level)
+        self.cpu_s[level] = cpu_s if prev is None else prev + COST_ALPHA * (cpu_s - prev)
+        if level == self.level:
+            share = min(1.0, cpu_s / wall_s)
+            self._share = share if self._share is None else self._share + COST_ALPHA * (share - self._share)
+
+    def _set(self, level: int) -> None:
+        self.level = level
+        self._since_step = 0
+        self._calm = 0
+        self._share = None  # the share is re-measured at the new level
+        self.transitions += 1
+
+    def _step_down_wait(self) -> int | None:
+        """Calm frames needed to step down one level now (None: the evidence says the level below does not fit)."""
+        below = self.level - 1
+        if below in self._backoff:  # its evidence was wrong before: the counted rule, waiting longer each time
+            return self._backoff[below]
+        wall, interval = self.predicted_wall_s(below), self.interval_s
+        if wall is None or interval is None:  # no evidence: the counted rule
+            return self.recover_frames
+        if wall <= self.fit_margin * interval:
+            return max(self.min_calm, 1) if self._since_step >= self.step_frames else None
+        return None
+
+    def observe(self, backlog: int, t: float | None = None) -> int:
+        """Record one fused LiDAR frame (LiDAR time ``t``, s) with ``backlog`` frames waiting behind it; returns
+        the level to use."""
+        if t is not None:
+            if self._last_t is not None and t > self._last_t:
+                self._gaps = (self._gaps + [t - self._last_t])[-INTERVAL_SAMPLES:]
+            self._last_t = t
         self._since_step += 1
         if backlog >= self.high:
             self._calm = 0
             if self.level < MAX_LEVEL and self._since_step >= self.step_frames:
-                self.level += 1
-                self._since_step = 0
+                if self._last_move == "down":  # the step down was taken back: its evidence (or count) was wrong
+                    self._backoff[self.level] = 2 * self._backoff.get(self.level, max(1, self.recover_frames // 2))
+                self._set(self.level + 1)
+                self._last_move = "up"
         elif backlog == 0:
             self._calm += 1
-            if self.level > 0 and self._calm >= self.recover_frames:
-                self.level -= 1
-                self._calm = 0
+            if self.level > 0:
+                wait = self._step_down_wait()
+                if wait is not None and self._calm >= wait:
+                    self._set(self.level - 1)
+                    self._last_move = "down"
         if self.level:
             self.shed_frames += 1
         return self.level
@@ -69,6 +166,10 @@ class LoadShedder:
         self.level = 0
         self._calm = 0
         self._since_step = self.step_frames
+        self._share = None
+        self._last_t = None
+        self._last_move = None
+        self._backoff.clear()  # a new stream may load the machine differently
 
     @property
     def refine(self) -> bool:

@@ -368,11 +368,11 @@ class FuserService(Service):
         """Per alive camera, the views bracketing the frame's LiDAR time (``ViewSelector.views_at``)."""
         return self.views.views_at(fr.t, cameras=self.alive_cameras())
 
-    def _shed(self, views: list) -> list:
+    def _shed(self, fr: LidarPersons, views: list) -> list:
         """Apply the shedder's level for this frame: the views kept, refinement on or off."""
         # backlog: LiDAR frames queued behind this one (not those waiting for late cameras: fusing fewer
-        # cameras would not make the matchers any faster)
-        level = self.shedder.observe(self.inbox.sizes().get("lidar", 0))
+        # cameras would not make the matchers any faster); the frame's LiDAR time gives the frame interval
+        level = self.shedder.observe(self.inbox.sizes().get("lidar", 0), t=float(fr.t))
         self.frames_by_level[level] += 1
         if self._lean_config is not None:
             self.fuser.config = self._config if self.shedder.refine else self._lean_config
@@ -405,16 +405,18 @@ class FuserService(Service):
 
     def _fuse(self, fr: LidarPersons, keep: bool = True) -> None:
         """Fuse one LiDAR frame (``keep`` False: shed by the thinner, answered with no person)."""
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.thread_time()
         if self.hops is not None:
             self._mark_release(fr)
         views = []
+        shed_level = None  # the shedder's level this frame was fused at (None: not fused through it)
         if not keep or not len(fr.track_ids):
             fused = empty_fused(fr.t, fr.seq)
         else:
             views = self.views_for(fr)
             if self.shedder is not None:
-                views = self._shed(views)
+                views = self._shed(fr, views)
+                shed_level = self.shedder.level
             for v in views:
                 cam = v.estimate.camera_id
                 c = self.view_counts.setdefault(cam, {"given": 0, "provisional": 0})
@@ -438,6 +440,8 @@ class FuserService(Service):
         wall = time.time()
         self.publish(keys.fused_joints(self.site), payload)
         self.latency.add(time.perf_counter() - t0)
+        if shed_level is not None:  # the stage's own cost per frame at its level: the shedder's step-down evidence
+            self.shedder.record_cost(shed_level, time.perf_counter() - t0, time.thread_time() - cpu0)
         if self.hops is not None:
             self.hops.mark("publish", fr.sensor_id, fr.seq, fr.t, wall)
         if keep and len(fr.track_ids):
@@ -458,6 +462,10 @@ class FuserService(Service):
                              + (self.thinner.describe() if self.thinner is not None else [])),
                 "shed_level": self.shedder.level if self.shedder is not None else 0,
                 "frames_by_shed_level": {str(k): n for k, n in sorted(self.frames_by_level.items())},
+                # the shedder's step-down evidence: CPU ms per frame by level, level changes
+                "shed_cpu_ms_by_level": ({str(k): round(1e3 * v, 1) for k, v in sorted(self.shedder.cpu_s.items())}
+                                         if self.shedder is not None else {}),
+                "shed_transitions": self.shedder.transitions if self.shedder is not None else 0,
                 **(self.thinner.status() if self.thinner is not None else {}),
                 "lidar_seq_gaps": dict(self.seq_gaps.missing)}
 
