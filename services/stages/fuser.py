@@ -53,7 +53,10 @@ cameras; beyond that the oldest is fused immediately.
 When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
 dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing. Before that, under
 overload, :class:`freecap_core.shedding.LoadShedder` sheds camera work (refinement, then cameras) by
-counted backlog and the status says so (``degraded``); ``--no-shedding`` turns it off. When the last LiDAR
+counted backlog and the status says so (``degraded``); it steps back down when the lower level's measured
+cost per frame (this stage's own wall and thread CPU time, recorded per fused frame) fits the LiDAR frame
+interval with a margin (a live-path control: offline paths never run this service); ``--no-shedding`` turns
+it off. When the last LiDAR
 token ends (a replay finished) the shedder returns to level 0 (``LoadShedder.stream_ended``).
 
 ``--shard i/n`` (default: none, one fuser for everyone): this process fuses only the LiDAR tracks it owns
@@ -486,7 +489,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-shedding", action="store_true",
                    help="never shed camera work under overload (LiDAR frames are dropped instead)")
     p.add_argument("--recover-frames", type=int, default=RECOVER_FRAMES,
-                   help="LiDAR frames fused without backlog before shedding one level less")
+                   help="LiDAR frames fused without backlog before shedding one level less when the measured cost "
+                        "gives no evidence (a level never run; a step down taken back doubles it)")
     p.add_argument("--shard", type=parse_shard, default=None, metavar="i/n",
                    help="fuse only the persons this shard owns among the live fuser shards (default: all)")
 
