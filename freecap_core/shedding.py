@@ -117,8 +117,9 @@ class LoadShedder:
             self._share = share if self._share is None else self._share + COST_ALPHA * (share - self._share)
 
     def _set(self, level: int) -> None:
+        if level > self.level:  # only a step up waits STEP_FRAMES for the next: after a step down, up at once
+            self._since_step = 0
         self.level = level
-        self._since_step = 0
         self._calm = 0
         self._share = None  # the share is re-measured at the new level
         self.transitions += 1
@@ -132,7 +133,7 @@ class LoadShedder:
         if wall is None or interval is None:  # no evidence: the counted rule
             return self.recover_frames
         if wall <= self.fit_margin * interval:
-            return max(self.min_calm, 1) if self._since_step >= self.step_frames else None
+            return self.min_calm if self._since_step >= self.step_frames else None
         return None
 
     def observe(self, backlog: int, t: float | None = None) -> int:
