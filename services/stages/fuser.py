@@ -247,7 +247,8 @@ class FuserService(Service):
 
     def late_cameras(self) -> list[str]:
         """Cameras with views whose matching delay is beyond ``wait_s``: not waited for (module docstring)."""
-        return sorted(c for c, d in self._match_delay.items() if d > self.wait_s)
+        # a copy first (one C-level call under the GIL): the status thread asks while the worker adds and removes
+        return sorted(c for c, d in dict(self._match_delay).items() if d > self.wait_s)
 
     def live_cameras(self, now: float) -> tuple[list[str], list[str]]:
         """The cameras worth waiting for: those with a token and a recent estimate that has a usable pose, and a
