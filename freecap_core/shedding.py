@@ -43,6 +43,8 @@ lost anywhere upstream is visible in ``/status``.
 
 from __future__ import annotations
 
+from .timesync import FrameInterval
+
 #: LiDAR frames waiting at the fuser that mean "falling behind".
 HIGH_BACKLOG = 3
 #: Fused frames between two steps up (each step gets the time to show its effect).
@@ -86,8 +88,7 @@ class LoadShedder:
         self.cpu_s: dict[int, float] = {}
         #: CPU over wall time per frame at the current level (running average; reset on each level change)
         self._share: float | None = None
-        self._last_t: float | None = None
-        self._gaps: list[float] = []
+        self._interval = FrameInterval(INTERVAL_SAMPLES)  # of the LiDAR frames' own timestamps
         #: level -> counted calm frames needed to step down to it after failed evidence steps (absent: evidence)
         self._backoff: dict[int, int] = {}
         self._last_move: str | None = None  # "up", "down": the last level change
@@ -95,10 +96,7 @@ class LoadShedder:
     @property
     def interval_s(self) -> float | None:
         """Median gap of the LiDAR timestamps seen, s (None: fewer than two frames)."""
-        if not self._gaps:
-            return None
-        g = sorted(self._gaps)
-        return g[len(g) // 2]
+        return self._interval.median_s
 
     def predicted_wall_s(self, level: int) -> float | None:
         """Wall seconds per frame at ``level`` with the CPU share measured now (None: not measured)."""
@@ -139,10 +137,7 @@ class LoadShedder:
     def observe(self, backlog: int, t: float | None = None) -> int:
         """Record one fused LiDAR frame (LiDAR time ``t``, s) with ``backlog`` frames waiting behind it; returns
         the level to use."""
-        if t is not None:
-            if self._last_t is not None and t > self._last_t:
-                self._gaps = (self._gaps + [t - self._last_t])[-INTERVAL_SAMPLES:]
-            self._last_t = t
+        self._interval.push(t)
         self._since_step += 1
         if backlog >= self.high:
             self._calm = 0
@@ -168,7 +163,7 @@ class LoadShedder:
         self._calm = 0
         self._since_step = self.step_frames
         self._share = None
-        self._last_t = None
+        self._interval.restart()
         self._last_move = None
         self._backoff.clear()  # a new stream may load the machine differently
 

@@ -5,7 +5,9 @@ a bounded history of LiDAR persons frames (LiDAR clock, seconds) and returns eve
 joints at an arbitrary time: linear interpolation between the two bracketing frames, or
 constant-velocity extrapolation past the newest frame (bounded by ``max_extrapolation_s``),
 per track id. :func:`search_offset` is the 1-D coarse-to-fine search used to estimate a
-camera's clock offset (``t_lidar = t_camera + offset``) from any objective.
+camera's clock offset (``t_lidar = t_camera + offset``) from any objective. :class:`FrameInterval`
+is a stream's frame interval from its own timestamps (the matcher's refit slices, the fuser's
+load shedder).
 
 Resumable searches: :func:`search_offset_steps` and :func:`minimize_bounded_steps` are the same
 searches written as generators over an objective that is itself a generator (it may ``yield``
@@ -33,6 +35,43 @@ from dataclasses import dataclass
 import numpy as np
 
 from .skeleton import NUM_JOINTS
+
+
+class FrameInterval:
+    """A stream's frame interval, s: the median of its last ``samples`` positive frame-to-frame gaps on its own
+    clock. A gap that is not positive (a repeated frame, a clock jump back) is no interval and is not kept.
+
+    >>> iv = FrameInterval(samples=4)
+    >>> for t in (0.0, 0.1, 0.2, 0.15, 0.35):
+    ...     iv.push(t)
+    >>> round(iv.median_s, 3)
+    0.1
+    """
+
+    def __init__(self, samples: int):
+        if samples < 1:
+            raise ValueError(f"samples must be >= 1, got {samples}")
+        self._gaps: deque[float] = deque(maxlen=int(samples))
+        self._last_t: float | None = None
+
+    def push(self, t: float | None) -> None:
+        """A frame at ``t`` s (the stream's clock; None or non-finite: not known, ignored)."""
+        if t is None or not math.isfinite(t):
+            return
+        if self._last_t is not None and t > self._last_t:
+            self._gaps.append(float(t) - self._last_t)
+        self._last_t = float(t)
+
+    def restart(self) -> None:
+        """A new stream: the next frame has no previous one (the gaps kept stay)."""
+        self._last_t = None
+
+    @property
+    def median_s(self) -> float | None:
+        """The median of the kept gaps, s (None before the second frame)."""
+        if not self._gaps:
+            return None
+        return float(np.median(np.fromiter(self._gaps, float, len(self._gaps))))
 
 
 @dataclass(frozen=True)

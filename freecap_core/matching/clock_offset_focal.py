@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +26,7 @@ import numpy as np
 from ..frames import CameraKeypoints
 from ..geometry import opencv_matrix_to_rvec
 from ..pnp import MIN_POINTS, refine_lm, solve_sqpnp
-from ..timesync import LidarBuffer, minimize_bounded_steps, search_offset_steps
+from ..timesync import FrameInterval, LidarBuffer, minimize_bounded_steps, search_offset_steps
 from .config import MatchingConfig, RefitConfig
 from .costs import MAX_LM_POINTS, gather_pairs, quantile80, subsample
 from .static_camera import FOCAL_SIGMA, StaticPool
@@ -108,26 +107,19 @@ class Calibration:
         self.steps = 0
         self.steps_last = 0
         self.next_at = 0
-        self._last_t: float | None = None
-        self._intervals: deque[float] = deque(maxlen=FRAME_INTERVALS)
+        self._interval = FrameInterval(FRAME_INTERVALS)
 
     def begin_frame(self, t: float | None = None) -> None:
         """A new camera frame at ``t`` s (camera clock; None: not known): the per-call step count starts over, and
         the interval since the last frame (positive ones only: a clock jump back is no interval) joins the frame
         interval's estimate (:meth:`frame_interval`)."""
         self.steps_last = 0
-        if t is None or not math.isfinite(t):
-            return
-        if self._last_t is not None and t > self._last_t:
-            self._intervals.append(float(t) - self._last_t)
-        self._last_t = float(t)
+        self._interval.push(t)
 
     def frame_interval(self) -> float | None:
         """The camera's frame interval, s: the median of its last :data:`FRAME_INTERVALS` frame-to-frame intervals
         (camera clock); None before its second frame."""
-        if not self._intervals:
-            return None
-        return float(np.median(np.fromiter(self._intervals, float)))
+        return self._interval.median_s
 
     def slice_steps(self, steps_per_frame: int | None) -> int | None:
         """Refit steps this call may take for a budget of ``steps_per_frame`` at ``refit_reference_fps``: scaled by

@@ -127,9 +127,8 @@ class Inbox:
     queued behind it and arrived more than ``stale_s`` ago (wall s): a consumer with a deadline (the matcher,
     whose estimates the fuser waits for a bounded time) takes the newest frame of a source instead of a backlog
     whose results would come too late to be used. Shed items are counted ``shed`` for their source (not
-    ``dropped``: declined work, not a full queue), and ``get`` passes ``on_shed(item)`` each one (its
-    receiver can count or trace it). An item with nothing newer behind it is never shed: a source's newest
-    frame is always taken.
+    ``dropped``: declined work, not a full queue). An item with nothing newer behind it is never shed: a
+    source's newest frame is always taken.
     """
 
     def __init__(self, counters: Counters, source_of: Callable[[str], str]):
@@ -139,8 +138,6 @@ class Inbox:
         self.counters = counters
         self.source_of = source_of
         self.closed = False
-        #: called (under the inbox's lock: keep it cheap) with each item a ``stale_s`` lane sheds
-        self.on_shed: Callable[[Item], None] | None = None
 
     def add_lane(self, name: str, *, policy: str = "fifo", maxlen: int = 64, priority: int = 10,
                  stale_s: float | None = None) -> None:
@@ -194,11 +191,6 @@ class Inbox:
             while len(d) > 1 and now - d[0].t_recv > ln.stale_s:
                 old = d.popleft()
                 self.counters.add("shed", self.source_of(old.key))
-                if self.on_shed is not None:
-                    try:
-                        self.on_shed(old)
-                    except Exception:  # a tracing hook never breaks the worker's get
-                        pass
 
     def get(self, timeout: float | None = None) -> Item | None:
         with self._cv:

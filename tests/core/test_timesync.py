@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from freecap_core.timesync import LidarBuffer, search_offset
+from freecap_core.timesync import FrameInterval, LidarBuffer, search_offset
 
 VEL = np.array([1.0, -0.5, 0.2])  # m/s
 
@@ -150,3 +151,17 @@ def test_offset_search_steps_and_snapshot():
     ids, J, _ = snap.at(0.25)
     assert ids.tolist() == [1, 2] and np.allclose(J, _frame(0.25, [1, 2])[1], atol=1e-9)
     assert len(buf.at(0.25)[0]) == 0  # the live buffer no longer holds t = 0.25
+
+
+def test_frame_interval_is_the_median_of_the_last_positive_gaps():
+    iv = FrameInterval(samples=3)
+    assert iv.median_s is None
+    for t in (0.0, 0.1, 0.1, 0.05, 0.25, 0.30, 0.40):  # a repeated frame and a jump back are no interval
+        iv.push(t)
+    assert iv.median_s == pytest.approx(0.1)  # gaps kept: 0.2 (0.05 -> 0.25), 0.05, 0.1
+    iv.push(float("nan"))
+    iv.restart()
+    iv.push(10.0)  # after a restart the first frame makes no gap
+    assert iv.median_s == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="samples"):
+        FrameInterval(samples=0)

@@ -93,8 +93,6 @@ def test_keyed_lane_with_stale_s_sheds_a_backlog_for_the_newest_frame_of_each_ke
     c = Counters()
     box = Inbox(c, source_of_key)
     box.add_lane("camera", policy="keyed", maxlen=4, stale_s=0.0)
-    shed = []
-    box.on_shed = shed.append
     k0, k1 = keys.camera_keypoints("default", "cam0"), keys.camera_keypoints("default", "cam1")
     for i in range(3):
         box.put("camera", k0, b"c0-%d" % i)
@@ -103,7 +101,7 @@ def test_keyed_lane_with_stale_s_sheds_a_backlog_for_the_newest_frame_of_each_ke
     assert [box.get(timeout=0).payload for _ in range(2)] == [b"c0-2", b"c1-0"]
     assert box.get(timeout=0) is None
     assert c.get("shed", "camera/cam0") == 2 and c.get("dropped", "camera/cam0") == 0
-    assert c.get("shed", "camera/cam1") == 0 and [it.payload for it in shed] == [b"c0-0", b"c0-1"]
+    assert c.get("shed", "camera/cam1") == 0
     # a longer stale_s keeps a backlog younger than it, in order
     box.add_lane("slow", policy="keyed", maxlen=4, stale_s=60.0)
     for i in range(3):
