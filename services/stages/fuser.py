@@ -27,12 +27,18 @@ a camera that late would miss their frames until it settled (a phone would join 
 after it was matched instead of at once). Each camera holds a LiDAR frame for its own wait only (a settling
 camera's lag alone, not a settled camera's allowance beside it: ``ViewSelector``, "Max wait").
 
-A camera whose **matching delay** (the median, over its last :data:`MATCH_DELAY_SAMPLES` estimates, of an estimate's
-arrival after its own keypoint frame's: the matcher's queue and work, not the source's path) is beyond ``--wait-ms``
-is not waited for (``/status`` ``cameras_late``, ``degraded``): its views would come after the wait of most frames, so
+A camera whose **matching delay** (the median, over its last :data:`MATCH_DELAY_SAMPLES` fusable estimates, of an
+estimate's arrival after its own keypoint frame's: the matcher's queue and work, not the source's path) is beyond
+``--wait-ms`` is not waited for (``/status`` ``cameras_late``, ``degraded``): its views would come after the wait of most frames, so
 waiting for it held every frame the whole wait for views it could not bring (a matcher behind on a CPU shared with
 other work: 106-128 of 150 frames released by the timeout). Its views are still fused whenever they are there when a
-frame goes; once its estimates come within the wait again it is waited for again (``docs/latency.md``).
+frame goes; once its estimates come within the wait again it is waited for again (``docs/latency.md``). Only fusable
+estimates (:func:`freecap_core.fusion.fusable`) are samples: they are the views a camera is waited for. A searching or
+``ambiguous`` estimate costs the matcher's acquisition (its searches and ambiguity checks: 140-880 ms each in a Chromium
+phone's first 10 frames at load 6-11) and is not waited for; counted, a phone's first fusable estimate met a median of
+290-470 ms over its acquisition's and was not waited for until 8 fast samples outvoted them (12-15 of its fusable
+estimates missed at load 6-7, ``docs/experiments/phone-join-2026-12-21d.md``). With fewer than
+:data:`MATCH_DELAY_MIN_SAMPLES` fusable estimates a camera is waited for as any other.
 
 A lag is measured only from views whose clock offset is the camera's: the estimate's ``clock_residual_s``
 (the offset the matcher observes) agrees with the offset in use (``clock_offset_s``) within 3 of its sigma.
@@ -314,12 +320,13 @@ class FuserService(Service):
         provisional one: its lag would measure the offset's error; module docstring), and the estimate's arrival
         after it (``est_arrived``, wall s) one of its matching delay."""
         if kp.t == est.t:
-            d = self.match_delays.get(est.camera_id)
-            if d is None:
-                d = self.match_delays[est.camera_id] = collections.deque(maxlen=MATCH_DELAY_SAMPLES)
-            d.append(max(0.0, est_arrived - kp_arrived))
-            if len(d) >= MATCH_DELAY_MIN_SAMPLES:
-                self._match_delay[est.camera_id] = float(np.median(d))
+            if fusable(est):  # only the views it would be waited for (module docstring, "matching delay")
+                d = self.match_delays.get(est.camera_id)
+                if d is None:
+                    d = self.match_delays[est.camera_id] = collections.deque(maxlen=MATCH_DELAY_SAMPLES)
+                d.append(max(0.0, est_arrived - kp_arrived))
+                if len(d) >= MATCH_DELAY_MIN_SAMPLES:
+                    self._match_delay[est.camera_id] = float(np.median(d))
             self.views.add(est.camera_id, self.view_factory(kp, est),
                            source_arrived=kp_arrived if fusable(est) and _clock_settled(est) else None)
 

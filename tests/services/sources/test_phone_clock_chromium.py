@@ -27,9 +27,11 @@ otherwise.
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +45,7 @@ import livekit as lk  # noqa: E402
 from freecap_core.frames import CameraKeypoints  # noqa: E402
 from freecap_core.fusion import clock_provisional, fusable  # noqa: E402
 from services.bus import keys  # noqa: E402
+from services.bus.hoptrace import HOP_TRACE_ENV, load_marks  # noqa: E402
 from services.bus.session import free_port  # noqa: E402
 
 SKEWS_S = {"ahead": 5.0, "behind": -3.0}
@@ -123,6 +126,64 @@ def _identify(kp: CameraKeypoints, frames):
     return None
 
 
+def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), max_dt_s: float = 0.05) -> dict:
+    """Where a phone's fusable estimates went before its first fused result (report only, never asserted).
+
+    Per fusable estimate of ``cid`` that reached the fuser (its ``estimate_recv`` mark) up to the first fused
+    frame with the phone: ``no_lidar``: no LiDAR frame within ``max_dt_s`` of its ``t_lidar``; ``given``: a LiDAR
+    frame within it was released after the estimate came (and ``used`` if that frame's fused persons name the
+    phone); else ``missed:<kind>_<state>``: every such frame was released before, the kind and state the fuser's
+    ``wait_*`` mark gave the phone at the last of those releases (``settled`` / ``settling`` / ``late`` /
+    ``unusable``; ``open``: not passed). Also the kinds of all LiDAR releases in that span, and the fuser status
+    (matching delay, lag, late) at the first fusable estimate and at the first fused frame."""
+    recv = {s: w for e, src, s, _, w in marks if e == "estimate_recv" and src == cid}
+    release = {s: (t, w) for e, src, s, t, w in marks if e == "release" and not src.startswith(("phone", "cam"))}
+    kind = {s: e[5:] for e, src, s, _, _ in marks if e.startswith("wait_") and src == cid}
+    used = {f.seq for _, f, _ in fused_items if any(cid in s for s in f.sensors)}
+    w_fused = min((w for _, f, w in fused_items if any(cid in s for s in f.sensors)), default=math.inf)
+    es = sorted({e.seq: e for _, e, _ in est_items if e.camera_id == cid}.values(), key=lambda e: e.seq)
+    fus = [e for e in es if fusable(e) and e.seq in recv and recv[e.seq] <= w_fused + 1.0]
+    lid_t = np.array([t for t, _ in release.values()])
+    lid_s = np.array(list(release))
+    kp_wall = {f.seq: w for _, f, w in kp_items if f.camera_id == cid}
+    est_wall = {}
+    for _, e, w in est_items:
+        if e.camera_id == cid:
+            est_wall.setdefault(e.seq, w)
+    out = collections.Counter()
+    per = []  # (seq, status, fusable, matching delay ms as the test saw it, verdict, est arrival - last release ms)
+    for e in es:
+        if e.seq not in recv or recv[e.seq] > w_fused + 1.0:
+            continue
+        delay = round(1e3 * (est_wall[e.seq] - kp_wall[e.seq])) if e.seq in kp_wall and e.seq in est_wall else None
+        near = lid_s[np.abs(lid_t - e.t_lidar) <= max_dt_s] if len(lid_t) else []
+        margin = round(1e3 * (recv[e.seq] - max(release[s][1] for s in near))) if len(near) else None
+        if not fusable(e):
+            per.append((e.seq, e.status, delay))
+            continue
+        if not len(near):  # with the LiDAR-time gap to the nearest LiDAR frame the fuser took, ms
+            v = f"no_lidar:{round(1e3 * float(np.min(np.abs(lid_t - e.t_lidar)))) if len(lid_t) else None}"
+        elif any(release[s][1] >= recv[e.seq] for s in near):
+            v = "given_used" if any(s in used for s in near) else "given_not_used"
+        else:
+            v = f"missed:{kind.get(max(near, key=lambda s: release[s][1]), 'not_alive')}"
+        out[v.split(":")[0] if v.startswith("no_lidar") else v] += 1
+        per.append((e.seq, e.status, delay, v, margin))
+    w0 = recv[fus[0].seq] if fus else math.inf
+    span = collections.Counter(kind.get(s, "not_alive") for s, (_, w) in release.items() if w0 <= w <= w_fused)
+
+    def st(w):
+        got = [s for ws, s in statuses if ws <= w]
+        if not got:
+            return None
+        s = got[-1]
+        return {k: s.get(k, {}).get(cid) if isinstance(s.get(k), dict) else (cid in s.get(k, ())) for k in
+                ("camera_lag_ms", "camera_matching_delay_ms", "cameras_late")}
+    return {"fusable_estimates": dict(sorted(out.items())), "releases_by_phone_kind": dict(sorted(span.items())),
+            "status_at_first_fusable": st(w0), "status_at_first_fused": st(w_fused),
+            "s_fusable_to_fused": round(w_fused - w0, 2) if fus else None, "per_estimate": per}
+
+
 def test_the_frame_code_stand_in_gives_the_scene_people_through_the_shipped_pipeline(tmp_path):
     """The stand-in model behind ``--pose-model`` (MoveNet multipose + the default lightning refinement, as
     ``camera-live`` runs it) returns the coded frame's people from a JPEG of the code, and no one without one."""
@@ -165,6 +226,9 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
     ests = lk.Collector(session, keys.camera_estimate("default"))
     fused = lk.Collector(session, keys.fused_joints("default"))
     results = lk.Collector(session, keys.smpl_results("default"))
+    fuser_status: list = []  # (wall s, the fuser's status payload): its late / lag / delay figures as the phones join
+    session.declare_subscriber(keys.status("default", "fuser"),
+                               lambda s: fuser_status.append((time.time(), s.payload.to_bytes())))
     bus = ["--hub", hub]
     procs = [
         lk.Proc(["lidar-ingest", *bus, "--scene", SCENE, "--seed", str(SEED), "--seconds", str(SECONDS), "--loop",
@@ -174,7 +238,8 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
         lk.Proc(["matcher", *bus], name="matcher", logdir=tmp_path),
         # no load shedding, so that whether the phones reach fusion does not depend on this machine's load
         # (the shedding itself: tests/services/stages/test_fuser.py)
-        lk.Proc(["fuser", *bus, "--no-shedding"], name="fuser", logdir=tmp_path),
+        lk.Proc(["fuser", *bus, "--no-shedding"], name="fuser", logdir=tmp_path,
+                env={HOP_TRACE_ENV: str(tmp_path / "hops")}),  # its release marks: why a phone view missed
         lk.Proc(["solver", *bus], name="solver", logdir=tmp_path),
     ]
 
@@ -284,8 +349,13 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
             walls = sorted(w for _, f, w in kps.items if f.camera_id == cid)
             row["keypoint_fps"] = round((len(walls) - 1) / max(walls[-1] - walls[0], 1e-9), 2)  # the phone's rate here
             report[cid] = row
-        print("phone clock report:", report)
     finally:
         for p in procs:
             p.stop()
         session.close()
+    marks = load_marks(tmp_path / "hops").get("fuser", [])
+    from services.bus.service import decode_status
+    statuses = [(w, decode_status(b)) for w, b in fuser_status]
+    for cid, row in report.items():
+        row["join_trace"] = join_trace(cid, ests.items, fused.items, marks, statuses, kps.items)
+    print("phone clock report:", json.dumps(report, default=str))
