@@ -204,7 +204,7 @@ class FuserService(Service):
         self._alive_lock = threading.Lock()
         self.fused = 0
         #: camera -> views handed to fusion with a LiDAR frame, and of them those under a provisional clock offset
-        #: (not fused: ``clock_provisional``); ``/status`` ``views``
+        #: (not fused: ``clock_provisional``), and the views the shedder left out (``shed``); ``/status`` ``views``
         self.view_counts: collections.OrderedDict[str, dict[str, int]] = collections.OrderedDict()
         self.last_views: dict[str, int] = {}
         #: the fuser shards (None: this process fuses every person)
@@ -213,6 +213,8 @@ class FuserService(Service):
         #: shedding level -> LiDAR frames fused at it (``/status`` ``frames_by_shed_level``: what a run shed, after
         #: its end has reset the level)
         self.frames_by_level: collections.Counter = collections.Counter()
+        #: the cameras whose views the shedder left out of the last frame it fused (``/status`` ``cameras_shed``)
+        self.cameras_shed: list[str] = []
         #: shards thin LiDAR frames by seq when camera shedding is not enough (see the module docstring)
         self.thinner = (FrameThinner(recover_frames=min(recover_frames, THIN_RECOVER_FRAMES))
                         if shedding and shard is not None else None)
@@ -385,6 +387,7 @@ class FuserService(Service):
         # cameras would not make the matchers any faster); the frame's LiDAR time gives the frame interval
         level = self.shedder.observe(self.inbox.sizes().get("lidar", 0), t=float(fr.t))
         self.frames_by_level[level] += 1
+        self.cameras_shed = []
         if self._lean_config is not None:
             self.fuser.config = self._config if self.shedder.refine else self._lean_config
         if level < 2:
@@ -398,6 +401,11 @@ class FuserService(Service):
             return min(x if x == x else float("inf") for x in e)
 
         keep = sorted(by_cam, key=lambda c: (err(c), c))[: self.shedder.camera_cap(len(by_cam))]
+        shed = sorted(set(by_cam) - set(keep))
+        self.cameras_shed = shed
+        if self.hops is not None:  # which cameras a level held out (a phone that just joined fits worst: its error)
+            for cam in shed:
+                self.hops.mark("shed_camera", cam, fr.seq, fr.t)
         return [v for v in views if v.estimate.camera_id in keep]
 
     def _mark_release(self, fr: LidarPersons) -> None:
@@ -424,16 +432,20 @@ class FuserService(Service):
         if not keep or not len(fr.track_ids):
             fused = empty_fused(fr.t, fr.seq)
         else:
-            views = self.views_for(fr)
+            offered = views = self.views_for(fr)
             if self.shedder is not None:
                 views = self._shed(fr, views)
                 shed_level = self.shedder.level
-            for v in views:
+            kept = set(map(id, views))
+            for v in offered:
                 cam = v.estimate.camera_id
-                c = self.view_counts.setdefault(cam, {"given": 0, "provisional": 0})
+                c = self.view_counts.setdefault(cam, {"given": 0, "provisional": 0, "shed": 0})
                 self.view_counts.move_to_end(cam)
-                c["given"] += 1
-                c["provisional"] += clock_provisional(v.estimate)
+                if id(v) in kept:
+                    c["given"] += 1
+                    c["provisional"] += clock_provisional(v.estimate)
+                else:
+                    c["shed"] += 1
             while len(self.view_counts) > VIEW_COUNTS_KEPT:
                 self.view_counts.popitem(last=False)
             try:
@@ -468,8 +480,11 @@ class FuserService(Service):
                 "cameras_late": late,
                 "last": self.last_views, "views": {c: dict(n) for c, n in sorted(self.view_counts.items())},
                 **(self.shards.status() if self.shards is not None else {}),
+                "cameras_shed": list(self.cameras_shed),
                 "degraded": (([f"cameras not waited for (matched later than the wait): {', '.join(late)}"] if late else [])
                              + (self.shedder.describe() if self.shedder is not None else [])
+                             + ([f"cameras not fused (shed): {', '.join(self.cameras_shed)}"]
+                                if self.cameras_shed and self.shedder is not None and self.shedder.level else [])
                              + (self.thinner.describe() if self.thinner is not None else [])),
                 "shed_level": self.shedder.level if self.shedder is not None else 0,
                 "frames_by_shed_level": {str(k): n for k, n in sorted(self.frames_by_level.items())},

@@ -1,11 +1,11 @@
-"""Real Chromium phone pages whose clocks are 5 s ahead and 3 s behind join the live system and are matched.
+"""Real Chromium phone pages whose clocks are 5 s ahead and 5 s behind join the live system and are matched.
 
 The live system runs as real processes on a real Zenoh session on loopback: the LiDAR ingestor replays the
 synthetic scene ``mixed5`` from a start gate (tests/services/livekit.py ``StartGate``), the camera ingestor
 (``camera-ingest --camera phone``, service ``camera-live``) serves the project's phone page and WebSocket,
 and the matcher, fuser and solver are their own processes. Two pages in headless Chromium join it, each with
 its clock (``performance.timeOrigin``) moved by an init script over the DevTools protocol before the page
-loads: +5 s and -3 s, far beyond the matcher's +-0.3 s offset search.
+loads: +5 s and -5 s, far beyond the matcher's +-0.3 s offset search.
 
 Each page's camera films the scene: the init script hands the page (in place of ``getUserMedia``'s camera) a
 canvas stream that shows, at each instant, the frame of the scene's static camera ``cam0`` that is due at
@@ -48,7 +48,7 @@ from services.bus import keys  # noqa: E402
 from services.bus.hoptrace import HOP_TRACE_ENV, load_marks  # noqa: E402
 from services.bus.session import free_port  # noqa: E402
 
-SKEWS_S = {"ahead": 5.0, "behind": -3.0}
+SKEWS_S = {"ahead": 5.0, "behind": -5.0}
 SCENE, SEED, SECONDS, CAMERA = "mixed5", 0, 30.0, "cam0"
 W, H = 640, 360           # the page's JPEGs (the scene's 1920 x 1080 camera, scaled by 1/3)
 MAX_PEOPLE = 5            # people per frame the stand-in model returns (6 would make MoveNet tile the frame)
@@ -64,6 +64,12 @@ RIGHT_SHARE = 0.95        # of a phone's used matches right (a phone's 10-25 mat
                           # 5 people); in 9 runs one estimate had 2 of its 3 matches wrong, the others none
 MATCHED_FRAMES = 10       # matched frames of each phone to judge its offsets by
 FRAMES_TO_MATCHED = 30    # a phone is matched within its first 30 keypoint frames (3 s at 10 fps)
+FUSABLE_TO_FUSED = 10     # a phone's views are fused by its 10th fusable estimate waited for (not `late`): the ones
+                          # whose LiDAR frames went before it was waited for (lag x rate: 1-4) and its lag's jitter;
+                          # 2-8 in 7 runs at load 7-14. Its estimates missed while `late` (its matcher's delay beyond
+                          # the fuser's wait: this machine's load, said in /status) are not counted; a phone is
+                          # never late for its acquisition's delays (before: 290-470 ms at its first fusable one,
+                          # and 20-81 fusable estimates missed; tests/services/stages/test_fuser.py)
 
 
 def _camera_frames():
@@ -359,3 +365,10 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
     for cid, row in report.items():
         row["join_trace"] = join_trace(cid, ests.items, fused.items, marks, statuses, kps.items)
     print("phone clock report:", json.dumps(report, default=str))
+    for cid, row in report.items():
+        # counted, not timed: the phone's fusable estimates up to the first whose LiDAR frame fused it, but for those
+        # missed while it was late; and at its first fusable estimate it was not late (no acquisition delays)
+        verdicts = [e[3] for e in row["join_trace"]["per_estimate"] if len(e) > 3 and e[3] != "missed:late_open"]
+        assert "given_used" in verdicts, (cid, row["join_trace"])
+        assert verdicts.index("given_used") < FUSABLE_TO_FUSED, (cid, row["join_trace"])
+        assert not (row["join_trace"]["status_at_first_fusable"] or {}).get("cameras_late"), (cid, row["join_trace"])

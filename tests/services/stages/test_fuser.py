@@ -423,3 +423,68 @@ def test_a_camera_matched_later_than_the_wait_is_not_waited_for_until_its_estima
     marks = {(ev, src, seq) for ev, src, seq, _t, _w in load_marks(hops)["fuser"] if ev.startswith("wait_")}
     assert ("wait_late_open", "cam0", 100) in marks
     assert ("wait_settled_passed", "cam0", 101) in marks
+
+
+def test_a_phone_whose_acquisition_was_slow_is_waited_for_from_its_first_fusable_estimate():
+    """A phone joins: its frames come 3 LiDAR periods (0.3 s) after their LiDAR frames (its source lag); its
+    matcher's acquisition (3 ``searching``, 7 ``ambiguous`` estimates: searches, ambiguity checks) takes 3 periods an
+    estimate, beyond the 0.1 s wait, and, as the matcher does (``--camera-stale-ms`` 0), takes the newest queued
+    frame each time, shedding the others; its ``ok`` estimates then come with their frames. Before, the acquisition's
+    delays were matching-delay samples: at its first fusable estimate the phone's median was 0.3 s, it was ``late``
+    (not waited for) until 9 fast samples outvoted them, and its views missed their LiDAR frames (released at once)
+    until then: first fused 12 frames after its first ``ok`` one. Only fusable estimates are samples now: it is never
+    late, and fused within FUSED_WITHIN of its frames from its first ``ok`` one (counted: the LiDAR frames of the
+    views in flight when it became fusable, LAG, go without it, the next one waits for it). Counted in frames of the
+    test's own pace, never timed."""
+    rng = np.random.default_rng(8)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    double = RecordingFuser()
+    svc = FuserService(BusConfig(hub=hub), wait_s=0.1, max_dt_s=0.05, factory=lambda: double, view_factory=lk._View)
+    th = _run(svc)
+    LAG, SLOW, ACQUIRE, N = 3, 3, 10, 60
+    FUSED_WITHIN = LAG + 3
+    # the matcher's schedule, in LiDAR periods: frame j's keypoints come at step j + LAG; when free, it takes the
+    # newest frame queued (the rest shed), the first ACQUIRE of them SLOW steps each, then at once
+    due, status, free, last = {}, {}, 0, -1
+    for k in range(N + LAG):
+        queued = [j for j in range(last + 1, N) if j + LAG <= k]
+        if k >= free and queued:
+            last = j = max(queued)
+            n = len(due)
+            status[j] = "searching" if n < 3 else "ambiguous" if n < ACQUIRE else "ok"
+            free = due[j] = k + (SLOW if n < ACQUIRE else 0)
+    first_ok = min(j for j, st in status.items() if st == "ok")
+    try:
+        tok = declare_alive(s, "default", "camera", "phone-1", "1-a")
+        frames = {}
+        for j in range(N):  # the phone's frame j: LiDAR time 10 ms after LiDAR frame j's
+            kp, est = _camera(rng, "phone-1", 1.0 + 0.1 * j + 0.01, j, 0.0)
+            if status.get(j) == "searching":
+                est = dataclasses.replace(est, status="searching", R_cam_from_world=None, t_cam_from_world=None)
+            elif status.get(j) == "ambiguous":
+                est = dataclasses.replace(est, status="ambiguous")
+            frames[j] = (kp, est)
+        late_seen = []
+        for k in range(N + LAG):  # one LiDAR period a step
+            if k < N:
+                s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0 + 0.1 * k, k)))
+            if 0 <= k - LAG < N:
+                s.put(keys.camera_keypoints("default", "phone-1"), schema.encode(frames[k - LAG][0]))
+            for j in sorted(j for j, d in due.items() if d == k):
+                s.put(keys.camera_estimate("default", "phone-1"), schema.encode(frames[j][1]))
+            time.sleep(0.1)
+            late_seen.append("phone-1" in svc.late_cameras())
+        lk.wait_for(lambda: len(double.calls) == N, 10, what="every LiDAR frame fused")
+        with_phone = [seq for seq, views, _ in double.calls if any(c == "phone-1" for c, _ in views)]
+        assert with_phone and min(with_phone) <= first_ok + FUSED_WITHIN, (first_ok, with_phone, late_seen)
+        assert not any(late_seen), late_seen
+        # from then on most LiDAR frames get its views (a loaded machine may delay one past its wait now and then)
+        later = range(first_ok + FUSED_WITHIN, N)
+        assert len([k for k in with_phone if k in later]) >= 0.75 * len(later), with_phone
+        assert svc.matching_delay("phone-1") < 0.1  # the ok estimates' delay, not the acquisition's
+        tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
