@@ -488,3 +488,27 @@ def test_a_phone_whose_acquisition_was_slow_is_waited_for_from_its_first_fusable
         svc.stop()
         th.join(10)
         s.close()
+
+
+def test_a_shed_level_names_the_cameras_it_leaves_out():
+    """At shedding level 2 (half the cameras) the camera with the larger reprojection error goes: the fuser's
+    ``/status`` names it (``cameras_shed``, ``degraded``) and counts its views ``shed``, not ``given``; a phone that
+    just joined is the worst fit and is held out so, said, not silently."""
+    rng = np.random.default_rng(9)
+    double = RecordingFuser()
+    svc = FuserService(BusConfig(hub=lk.hub_endpoint()), factory=lambda: double, view_factory=lk._View)
+    views = []
+    for cam, err in (("cam0", 2.0), ("phone-1", 9.0)):
+        kp, est = _camera(rng, cam, 1.0, 0, 0.0)
+        views.append(lk._View(kp, dataclasses.replace(est, reproj_err_px=err)))
+    svc.views_for = lambda fr: views  # the cameras' views of this frame (no bus: the shedding alone)
+    svc.publish = lambda key, payload: None
+    svc.shedder.level = 2  # one calm frame does not step it down (MIN_CALM_FRAMES)
+    svc._fuse(_lidar(rng, 1.0, 0))
+    assert double.calls[-1][1] == [("cam0", 0)]
+    st = svc.status_extra()
+    assert st["cameras_shed"] == ["phone-1"] and "cameras not fused (shed): phone-1" in st["degraded"]
+    assert st["views"]["phone-1"] == {"given": 0, "provisional": 0, "shed": 1} and st["views"]["cam0"]["given"] == 1
+    svc.shedder.level = 0
+    svc._fuse(_lidar(rng, 1.1, 1))
+    assert svc.status_extra()["cameras_shed"] == [] and sorted(c for c, _ in double.calls[-1][1]) == ["cam0", "phone-1"]
