@@ -137,14 +137,15 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
 
     Per fusable estimate of ``cid`` that reached the fuser (its ``estimate_recv`` mark) up to the first fused
     frame with the phone: ``no_lidar``: no LiDAR frame within ``max_dt_s`` of its ``t_lidar``; ``given``: a LiDAR
-    frame within it was released after the estimate came (and ``used`` if that frame's fused persons name the
-    phone); else ``missed:<kind>_<state>``: every such frame was released before, the kind and state the fuser's
+    frame within it was released after the estimate came (``used`` if that frame's fused persons name the phone,
+    ``shed`` if the fuser's shedding level left it out); else ``missed:<kind>_<state>``: every such frame was released before, the kind and state the fuser's
     ``wait_*`` mark gave the phone at the last of those releases (``settled`` / ``settling`` / ``late`` /
     ``unusable``; ``open``: not passed). Also the kinds of all LiDAR releases in that span, and the fuser status
     (matching delay, lag, late) at the first fusable estimate and at the first fused frame."""
     recv = {s: w for e, src, s, _, w in marks if e == "estimate_recv" and src == cid}
     release = {s: (t, w) for e, src, s, t, w in marks if e == "release" and not src.startswith(("phone", "cam"))}
     kind = {s: e[5:] for e, src, s, _, _ in marks if e.startswith("wait_") and src == cid}
+    shed = {s for e, src, s, _, _ in marks if e == "shed_camera" and src == cid}  # LiDAR frames a level left it out of
     used = {f.seq for _, f, _ in fused_items if any(cid in s for s in f.sensors)}
     w_fused = min((w for _, f, w in fused_items if any(cid in s for s in f.sensors)), default=math.inf)
     es = sorted({e.seq: e for _, e, _ in est_items if e.camera_id == cid}.values(), key=lambda e: e.seq)
@@ -170,7 +171,8 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
         if not len(near):  # with the LiDAR-time gap to the nearest LiDAR frame the fuser took, ms
             v = f"no_lidar:{round(1e3 * float(np.min(np.abs(lid_t - e.t_lidar)))) if len(lid_t) else None}"
         elif any(release[s][1] >= recv[e.seq] for s in near):
-            v = "given_used" if any(s in used for s in near) else "given_not_used"
+            v = ("given_used" if any(s in used for s in near) else
+                 "given_shed" if any(s in shed for s in near) else "given_not_used")
         else:
             v = f"missed:{kind.get(max(near, key=lambda s: release[s][1]), 'not_alive')}"
         out[v.split(":")[0] if v.startswith("no_lidar") else v] += 1
@@ -183,8 +185,9 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
         if not got:
             return None
         s = got[-1]
-        return {k: s.get(k, {}).get(cid) if isinstance(s.get(k), dict) else (cid in s.get(k, ())) for k in
-                ("camera_lag_ms", "camera_matching_delay_ms", "cameras_late")}
+        return {**{k: s.get(k, {}).get(cid) if isinstance(s.get(k), dict) else (cid in s.get(k, ())) for k in
+                   ("camera_lag_ms", "camera_matching_delay_ms", "cameras_late", "cameras_shed")},
+                "shed_level": s.get("shed_level"), "frames_by_shed_level": s.get("frames_by_shed_level")}
     return {"fusable_estimates": dict(sorted(out.items())), "releases_by_phone_kind": dict(sorted(span.items())),
             "status_at_first_fusable": st(w0), "status_at_first_fused": st(w_fused),
             "s_fusable_to_fused": round(w_fused - w0, 2) if fus else None, "per_estimate": per}
