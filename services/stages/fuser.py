@@ -32,13 +32,15 @@ estimate's arrival after its own keypoint frame's: the matcher's queue and work,
 ``--wait-ms`` is not waited for (``/status`` ``cameras_late``, ``degraded``): its views would come after the wait of most frames, so
 waiting for it held every frame the whole wait for views it could not bring (a matcher behind on a CPU shared with
 other work: 106-128 of 150 frames released by the timeout). Its views are still fused whenever they are there when a
-frame goes; once its estimates come within the wait again it is waited for again (``docs/latency.md``). Only fusable
-estimates (:func:`freecap_core.fusion.fusable`) are samples: they are the views a camera is waited for. A searching or
-``ambiguous`` estimate costs the matcher's acquisition (its searches and ambiguity checks: 140-880 ms each in a Chromium
-phone's first 10 frames at load 6-11) and is not waited for; counted, a phone's first fusable estimate met a median of
-290-470 ms over its acquisition's and was not waited for until 8 fast samples outvoted them (12-15 of its fusable
-estimates missed at load 6-7, ``docs/experiments/phone-join-2026-12-21d.md``). With fewer than
-:data:`MATCH_DELAY_MIN_SAMPLES` fusable estimates a camera is waited for as any other.
+frame goes; once its estimates come within the wait again it is waited for again (``docs/latency.md``). Only the
+fusable estimates (:func:`freecap_core.fusion.fusable`: the views a camera is waited for) of a camera posed for
+``--settle-s`` are samples: its steady matching, not its acquisition. A ``searching`` or ``ambiguous`` estimate costs the
+matcher's searches and ambiguity checks (140-880 ms each in a Chromium phone's first 10 frames at load 6-13), and its
+first ``ok`` ones the refits that follow (31-245 ms); counted with them, every joining phone was ``late`` at its first
+fusable estimate (median 243-493 ms) and missed its LiDAR frames for 13-100 more fusable estimates; counting the first
+``ok`` ones, a phone went late for 4-10 of them right after joining
+(``docs/experiments/phone-join-2026-12-21d.md``). With fewer than :data:`MATCH_DELAY_MIN_SAMPLES` samples a camera is
+waited for as any other.
 
 A lag is measured only from views whose clock offset is the camera's: the estimate's ``clock_residual_s``
 (the offset the matcher observes) agrees with the offset in use (``clock_offset_s``) within 3 of its sigma.
@@ -59,7 +61,9 @@ cameras; beyond that the oldest is fused immediately.
 When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
 dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing. Before that, under
 overload, :class:`freecap_core.shedding.LoadShedder` sheds camera work (refinement, then cameras) by
-counted backlog and the status says so (``degraded``); it steps back down when the lower level's measured
+counted backlog and the status says so (``degraded``, naming the cameras a level leaves out: ``cameras_shed``, and
+their views counted ``shed`` in ``views``: the cameras kept are those with the lowest reprojection error, so a phone
+that just joined is the first left out); it steps back down when the lower level's measured
 cost per frame (this stage's own wall and thread CPU time, recorded per fused frame) fits the LiDAR frame
 interval with a margin (a live-path control: offline paths never run this service); ``--no-shedding`` turns
 it off. When the last LiDAR
@@ -322,7 +326,9 @@ class FuserService(Service):
         provisional one: its lag would measure the offset's error; module docstring), and the estimate's arrival
         after it (``est_arrived``, wall s) one of its matching delay."""
         if kp.t == est.t:
-            if fusable(est):  # only the views it would be waited for (module docstring, "matching delay")
+            since = self.posed_since.get(est.camera_id)
+            # only the views it is waited for, once settled (module docstring, "matching delay")
+            if fusable(est) and since is not None and time.time() - since >= self.settle_s:
                 d = self.match_delays.get(est.camera_id)
                 if d is None:
                     d = self.match_delays[est.camera_id] = collections.deque(maxlen=MATCH_DELAY_SAMPLES)

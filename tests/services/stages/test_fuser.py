@@ -512,3 +512,30 @@ def test_a_shed_level_names_the_cameras_it_leaves_out():
     svc.shedder.level = 0
     svc._fuse(_lidar(rng, 1.1, 1))
     assert svc.status_extra()["cameras_shed"] == [] and sorted(c for c, _ in double.calls[-1][1]) == ["cam0", "phone-1"]
+
+
+def test_matching_delay_samples_come_from_fusable_estimates_of_a_settled_camera():
+    """The late-camera rule judges a camera's steady matching: an estimate that is not fusable (``ambiguous``), or
+    fusable in the camera's first ``settle_s`` of posed estimates (the refits after an acquisition), is no sample;
+    4 slow fusable estimates of a settled camera make it late."""
+    rng = np.random.default_rng(10)
+    svc = FuserService(BusConfig(hub=lk.hub_endpoint()), wait_s=0.1, settle_s=2.0, factory=lk.DoubleFuser,
+                       view_factory=lk._View)
+    seq = iter(range(100))
+
+    def pair(status="ok", delay_s=0.3):
+        kp, est = _camera(rng, "phone-1", 1.0, next(seq), 0.0)
+        svc._pair(kp, 10.0, dataclasses.replace(est, status=status), 10.0 + delay_s)
+
+    svc.posed_since["phone-1"] = time.time()  # posed just now: settling
+    for _ in range(6):
+        pair("ambiguous")
+        pair("ok")
+    assert svc.late_cameras() == [] and svc.matching_delay("phone-1") == 0.0
+    svc.posed_since["phone-1"] = time.time() - 2.5  # settled
+    for _ in range(3):
+        pair("ambiguous")
+        pair("ok")
+    assert svc.late_cameras() == []  # 3 samples: fewer than MATCH_DELAY_MIN_SAMPLES
+    pair("ok")
+    assert svc.late_cameras() == ["phone-1"] and abs(svc.matching_delay("phone-1") - 0.3) < 1e-9
