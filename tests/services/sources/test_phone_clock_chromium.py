@@ -64,12 +64,13 @@ RIGHT_SHARE = 0.95        # of a phone's used matches right (a phone's 10-25 mat
                           # 5 people); in 9 runs one estimate had 2 of its 3 matches wrong, the others none
 MATCHED_FRAMES = 10       # matched frames of each phone to judge its offsets by
 FRAMES_TO_MATCHED = 30    # a phone is matched within its first 30 keypoint frames (3 s at 10 fps)
-FUSABLE_TO_FUSED = 10     # a phone's views are fused by its 10th fusable estimate waited for (not `late`): the ones
-                          # whose LiDAR frames went before it was waited for (lag x rate: 1-4) and its lag's jitter;
-                          # 2-8 in 7 runs at load 7-14. Its estimates missed while `late` (its matcher's delay beyond
-                          # the fuser's wait: this machine's load, said in /status) are not counted; a phone is
-                          # never late for its acquisition's delays (before: 290-470 ms at its first fusable one,
-                          # and 20-81 fusable estimates missed; tests/services/stages/test_fuser.py)
+JOIN_MISSES = 8           # a phone's fusable estimates missed for the join itself before its first fused one: those on
+                          # their way when the first made it worth waiting for (`unusable` at their LiDAR frames'
+                          # release: its lag plus matching delay times its rate) or waited for its lag alone while it
+                          # settled (`settling`): 0-5 in 16 phones at load 7-17. Not counted: views the fuser waited
+                          # for that came later than the wait, or while the phone was `late` (its matcher's delay beyond
+                          # the wait, after it settled): this machine's load, said in /status. Before, the acquisition's
+                          # delays made it `late` at its first fusable estimate (10 of 10 phones; 13-100 missed)
 
 
 def _camera_frames():
@@ -368,10 +369,10 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
     for cid, row in report.items():
         row["join_trace"] = join_trace(cid, ests.items, fused.items, marks, statuses, kps.items)
     print("phone clock report:", json.dumps(report, default=str))
-    for cid, row in report.items():
-        # counted, not timed: the phone's fusable estimates up to the first whose LiDAR frame fused it, but for those
-        # missed while it was late; and at its first fusable estimate it was not late (no acquisition delays)
-        verdicts = [e[3] for e in row["join_trace"]["per_estimate"] if len(e) > 3 and e[3] != "missed:late_open"]
+    for cid, row in report.items():  # the join, and no acquisition delay making the phone late at its first fusable one
+        # counted, not timed: of its fusable estimates before the first fused one, those missed for the join itself
+        verdicts = [e[3] for e in row["join_trace"]["per_estimate"] if len(e) > 3]
         assert "given_used" in verdicts, (cid, row["join_trace"])
-        assert verdicts.index("given_used") < FUSABLE_TO_FUSED, (cid, row["join_trace"])
+        before = verdicts[:verdicts.index("given_used")]
+        assert sum(v in ("missed:unusable_open", "missed:settling_open") for v in before) <= JOIN_MISSES, (cid, row)
         assert not (row["join_trace"]["status_at_first_fusable"] or {}).get("cameras_late"), (cid, row["join_trace"])
