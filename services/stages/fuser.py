@@ -37,8 +37,8 @@ fusable estimates (:func:`freecap_core.fusion.fusable`: the views a camera is wa
 ``--settle-s`` are samples: its steady matching, not its acquisition. A ``searching`` or ``ambiguous`` estimate costs the
 matcher's searches and ambiguity checks (140-880 ms each in a Chromium phone's first 10 frames at load 6-13), and its
 first ``ok`` ones the refits that follow (31-245 ms); counted with them, every joining phone was ``late`` at its first
-fusable estimate (median 243-493 ms) and missed its LiDAR frames for 13-100 more fusable estimates; counting the first
-``ok`` ones, a phone went late for 4-10 of them right after joining
+fusable estimate (median 91-493 ms, 16 of 16 phones) and missed its LiDAR frames for 4-100 fusable estimates; counting
+the first ``ok`` ones, a phone went late for 4-10 of them right after joining
 (``docs/experiments/phone-join-2026-12-21d.md``). With fewer than :data:`MATCH_DELAY_MIN_SAMPLES` samples a camera is
 waited for as any other.
 
