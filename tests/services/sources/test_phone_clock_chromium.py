@@ -67,10 +67,10 @@ FRAMES_TO_MATCHED = 30    # a phone is matched within its first 30 keypoint fram
 JOIN_MISSES = 8           # a phone's fusable estimates missed for the join itself before its first fused one: those on
                           # their way when the first made it worth waiting for (`unusable` at their LiDAR frames'
                           # release: its lag plus matching delay times its rate) or waited for its lag alone while it
-                          # settled (`settling`): 0-5 in 16 phones at load 7-17. Not counted: views the fuser waited
+                          # settled (`settling`): 0-5 in 20 phones at load 7-17. Not counted: views the fuser waited
                           # for that came later than the wait, or while the phone was `late` (its matcher's delay beyond
                           # the wait, after it settled): this machine's load, said in /status. Before, the acquisition's
-                          # delays made it `late` at its first fusable estimate (10 of 10 phones; 13-100 missed)
+                          # delays made it `late` at its first fusable estimate (20 of 20 phones; 4-100 missed)
 
 
 def _camera_frames():
