@@ -27,12 +27,20 @@ a camera that late would miss their frames until it settled (a phone would join 
 after it was matched instead of at once). Each camera holds a LiDAR frame for its own wait only (a settling
 camera's lag alone, not a settled camera's allowance beside it: ``ViewSelector``, "Max wait").
 
-A camera whose **matching delay** (the median, over its last :data:`MATCH_DELAY_SAMPLES` estimates, of an estimate's
-arrival after its own keypoint frame's: the matcher's queue and work, not the source's path) is beyond ``--wait-ms``
-is not waited for (``/status`` ``cameras_late``, ``degraded``): its views would come after the wait of most frames, so
+A camera whose **matching delay** (the median, over its last :data:`MATCH_DELAY_SAMPLES` fusable estimates, of an
+estimate's arrival after its own keypoint frame's: the matcher's queue and work, not the source's path) is beyond
+``--wait-ms`` is not waited for (``/status`` ``cameras_late``, ``degraded``): its views would come after the wait of most frames, so
 waiting for it held every frame the whole wait for views it could not bring (a matcher behind on a CPU shared with
 other work: 106-128 of 150 frames released by the timeout). Its views are still fused whenever they are there when a
-frame goes; once its estimates come within the wait again it is waited for again (``docs/latency.md``).
+frame goes; once its estimates come within the wait again it is waited for again (``docs/latency.md``). Only the
+fusable estimates (:func:`freecap_core.fusion.fusable`: the views a camera is waited for) of a camera posed for
+``--settle-s`` are samples: its steady matching, not its acquisition. A ``searching`` or ``ambiguous`` estimate costs the
+matcher's searches and ambiguity checks (140-880 ms each in a Chromium phone's first 10 frames at load 6-13), and its
+first ``ok`` ones the refits that follow (31-245 ms); counted with them, every joining phone was ``late`` at its first
+fusable estimate (median 91-493 ms, 16 of 16 phones) and missed its LiDAR frames for 4-100 fusable estimates; counting
+the first ``ok`` ones, a phone went late for 4-10 of them right after joining
+(``docs/experiments/phone-join-2026-12-21d.md``). With fewer than :data:`MATCH_DELAY_MIN_SAMPLES` samples a camera is
+waited for as any other.
 
 A lag is measured only from views whose clock offset is the camera's: the estimate's ``clock_residual_s``
 (the offset the matcher observes) agrees with the offset in use (``clock_offset_s``) within 3 of its sigma.
@@ -53,7 +61,9 @@ cameras; beyond that the oldest is fused immediately.
 When fusion itself falls behind, at most ``--lidar-queue`` (16) LiDAR frames queue and the oldest is
 dropped and counted: latency stays bounded (1.6 s at 10 Hz) instead of growing. Before that, under
 overload, :class:`freecap_core.shedding.LoadShedder` sheds camera work (refinement, then cameras) by
-counted backlog and the status says so (``degraded``); it steps back down when the lower level's measured
+counted backlog and the status says so (``degraded``, naming the cameras a level leaves out: ``cameras_shed``, and
+their views counted ``shed`` in ``views``: the cameras kept are those with the lowest reprojection error, so a phone
+that just joined is the first left out); it steps back down when the lower level's measured
 cost per frame (this stage's own wall and thread CPU time, recorded per fused frame) fits the LiDAR frame
 interval with a margin (a live-path control: offline paths never run this service); ``--no-shedding`` turns
 it off. When the last LiDAR
@@ -198,7 +208,7 @@ class FuserService(Service):
         self._alive_lock = threading.Lock()
         self.fused = 0
         #: camera -> views handed to fusion with a LiDAR frame, and of them those under a provisional clock offset
-        #: (not fused: ``clock_provisional``); ``/status`` ``views``
+        #: (not fused: ``clock_provisional``), and the views the shedder left out (``shed``); ``/status`` ``views``
         self.view_counts: collections.OrderedDict[str, dict[str, int]] = collections.OrderedDict()
         self.last_views: dict[str, int] = {}
         #: the fuser shards (None: this process fuses every person)
@@ -207,6 +217,8 @@ class FuserService(Service):
         #: shedding level -> LiDAR frames fused at it (``/status`` ``frames_by_shed_level``: what a run shed, after
         #: its end has reset the level)
         self.frames_by_level: collections.Counter = collections.Counter()
+        #: the cameras whose views the shedder left out of the last frame it fused (``/status`` ``cameras_shed``)
+        self.cameras_shed: list[str] = []
         #: shards thin LiDAR frames by seq when camera shedding is not enough (see the module docstring)
         self.thinner = (FrameThinner(recover_frames=min(recover_frames, THIN_RECOVER_FRAMES))
                         if shedding and shard is not None else None)
@@ -314,12 +326,15 @@ class FuserService(Service):
         provisional one: its lag would measure the offset's error; module docstring), and the estimate's arrival
         after it (``est_arrived``, wall s) one of its matching delay."""
         if kp.t == est.t:
-            d = self.match_delays.get(est.camera_id)
-            if d is None:
-                d = self.match_delays[est.camera_id] = collections.deque(maxlen=MATCH_DELAY_SAMPLES)
-            d.append(max(0.0, est_arrived - kp_arrived))
-            if len(d) >= MATCH_DELAY_MIN_SAMPLES:
-                self._match_delay[est.camera_id] = float(np.median(d))
+            since = self.posed_since.get(est.camera_id)
+            # only the views it is waited for, once settled (module docstring, "matching delay")
+            if fusable(est) and since is not None and time.time() - since >= self.settle_s:
+                d = self.match_delays.get(est.camera_id)
+                if d is None:
+                    d = self.match_delays[est.camera_id] = collections.deque(maxlen=MATCH_DELAY_SAMPLES)
+                d.append(max(0.0, est_arrived - kp_arrived))
+                if len(d) >= MATCH_DELAY_MIN_SAMPLES:
+                    self._match_delay[est.camera_id] = float(np.median(d))
             self.views.add(est.camera_id, self.view_factory(kp, est),
                            source_arrived=kp_arrived if fusable(est) and _clock_settled(est) else None)
 
@@ -378,6 +393,7 @@ class FuserService(Service):
         # cameras would not make the matchers any faster); the frame's LiDAR time gives the frame interval
         level = self.shedder.observe(self.inbox.sizes().get("lidar", 0), t=float(fr.t))
         self.frames_by_level[level] += 1
+        self.cameras_shed = []
         if self._lean_config is not None:
             self.fuser.config = self._config if self.shedder.refine else self._lean_config
         if level < 2:
@@ -391,6 +407,11 @@ class FuserService(Service):
             return min(x if x == x else float("inf") for x in e)
 
         keep = sorted(by_cam, key=lambda c: (err(c), c))[: self.shedder.camera_cap(len(by_cam))]
+        shed = sorted(set(by_cam) - set(keep))
+        self.cameras_shed = shed
+        if self.hops is not None:  # which cameras a level held out (a phone that just joined fits worst: its error)
+            for cam in shed:
+                self.hops.mark("shed_camera", cam, fr.seq, fr.t)
         return [v for v in views if v.estimate.camera_id in keep]
 
     def _mark_release(self, fr: LidarPersons) -> None:
@@ -417,16 +438,20 @@ class FuserService(Service):
         if not keep or not len(fr.track_ids):
             fused = empty_fused(fr.t, fr.seq)
         else:
-            views = self.views_for(fr)
+            offered = views = self.views_for(fr)
             if self.shedder is not None:
                 views = self._shed(fr, views)
                 shed_level = self.shedder.level
-            for v in views:
+            kept = set(map(id, views))
+            for v in offered:
                 cam = v.estimate.camera_id
-                c = self.view_counts.setdefault(cam, {"given": 0, "provisional": 0})
+                c = self.view_counts.setdefault(cam, {"given": 0, "provisional": 0, "shed": 0})
                 self.view_counts.move_to_end(cam)
-                c["given"] += 1
-                c["provisional"] += clock_provisional(v.estimate)
+                if id(v) in kept:
+                    c["given"] += 1
+                    c["provisional"] += clock_provisional(v.estimate)
+                else:
+                    c["shed"] += 1
             while len(self.view_counts) > VIEW_COUNTS_KEPT:
                 self.view_counts.popitem(last=False)
             try:
@@ -461,8 +486,11 @@ class FuserService(Service):
                 "cameras_late": late,
                 "last": self.last_views, "views": {c: dict(n) for c, n in sorted(self.view_counts.items())},
                 **(self.shards.status() if self.shards is not None else {}),
+                "cameras_shed": list(self.cameras_shed),
                 "degraded": (([f"cameras not waited for (matched later than the wait): {', '.join(late)}"] if late else [])
                              + (self.shedder.describe() if self.shedder is not None else [])
+                             + ([f"cameras not fused (shed): {', '.join(self.cameras_shed)}"]
+                                if self.cameras_shed and self.shedder is not None and self.shedder.level else [])
                              + (self.thinner.describe() if self.thinner is not None else [])),
                 "shed_level": self.shedder.level if self.shedder is not None else 0,
                 "frames_by_shed_level": {str(k): n for k, n in sorted(self.frames_by_level.items())},
