@@ -84,7 +84,10 @@ class StaticPool:
         self.z = np.zeros((self.cap, 6))
         self.H = np.zeros((self.cap, 6, 6))
         self.g = np.zeros((self.cap, 9))
-        self.pairs: list = [None] * self.cap  # per frame (X (n, 3), x (n, 2), weight) or None
+        self.pairs: list = [None] * self.cap  # per frame (X (n, 3), x (n, 2), weight[, person (n,), joint (n,)]) or None
+        # frames whose LiDAR joints were extrapolated past the newest sweep when pushed: slot -> (LiDAR time s, the
+        # weight the frame gets once its joints are interpolated); :meth:`reinterpolate` replaces their joints
+        self.extrapolated: dict[int, tuple[float, float]] = {}
         self.own_error = np.zeros(self.cap)  # per frame: median re-projection error (px) under its own pose
         self.k = 0
         self.static = False
@@ -107,6 +110,7 @@ class StaticPool:
     def clear(self):
         self.t[:] = -np.inf
         self.pairs = [None] * self.cap
+        self.extrapolated.clear()
         self.k = 0
         self.static = False
         self.disagree = 0
@@ -155,18 +159,24 @@ class StaticPool:
 
     def push(self, t: float, z: np.ndarray, H: np.ndarray, R: np.ndarray, tvec: np.ndarray,
              pairs: tuple[np.ndarray, np.ndarray, float] | None = None, K: np.ndarray | None = None,
-             fit_focal: bool = False) -> np.ndarray | None:
+             fit_focal: bool = False, extrapolated: tuple[float, float] | None = None) -> np.ndarray | None:
         """Add one frame's measurement; -> pooled z (6,) when the camera is static, else None.
 
-        ``pairs`` (X (n, 3) world m, x (n, 2) px, weight[, person (n,)]): the frame's matched inlier pairs and their
-        weight in the pooled fit (e.g. 1 / the frame's extrapolation variance factor), optionally each pair's person
-        (its LiDAR track id: the honest focal information clusters by it, :attr:`focal_info_honest`); ``K`` (3, 3):
-        the intrinsics they were matched under; ``fit_focal``: the camera has no K -- the pooled fit also estimates
-        f."""
+        ``pairs`` (X (n, 3) world m, x (n, 2) px, weight[, person (n,)[, joint (n,)]]): the frame's matched inlier
+        pairs and their weight in the pooled fit (e.g. 1 / the frame's extrapolation variance factor), optionally
+        each pair's person (its LiDAR track id: the honest focal information clusters by it,
+        :attr:`focal_info_honest`) and PCM joint index; ``K`` (3, 3): the intrinsics they were matched under;
+        ``fit_focal``: the camera has no K -- the pooled fit also estimates f. ``extrapolated`` (LiDAR time s,
+        weight): the pairs' LiDAR joints were extrapolated past the newest sweep (they need person and joint):
+        :meth:`reinterpolate` replaces them by the interpolated joints, with this weight, once a later sweep
+        brackets that time."""
         if self.k and self.t[(self.k - 1) % self.cap] == t:
             self.k -= 1  # the same frame again (refined after a refit): replace it
         i = self.k % self.cap
         self.k += 1
+        self.extrapolated.pop(i, None)
+        if extrapolated is not None and pairs is not None and len(pairs) >= 5:
+            self.extrapolated[i] = (float(extrapolated[0]), float(extrapolated[1]))
         self.t[i] = t
         self.z[i] = z
         self.H[i] = H
@@ -195,6 +205,41 @@ class StaticPool:
             return self._last.copy() if self.static and self._last is not None else None
         self._last = self._solve(t)
         return None if self._last is None else self._last.copy()
+
+    def reinterpolate(self, newest_t: float, joints_at) -> int:
+        """Frames pushed with extrapolated LiDAR joints whose LiDAR time a sweep at or before ``newest_t`` (s) now
+        brackets: their pairs' X replaced by the joints interpolated there, ``joints_at(t)`` -> (track ids (P,),
+        PCM joints (P, J, 3) m, weights (P, J)) (the LiDAR buffer's answer), and their weight restored -> frames
+        replaced. A pair whose person or joint the answer lacks keeps its extrapolated X.
+
+        Why: the LiDAR joints of a live camera frame are extrapolated from the last two sweeps (up to a sweep
+        interval ahead), and constant-velocity extrapolation of swinging limbs overshoots them outwards, so the
+        bodies look larger than they are and the fitted camera sits farther back: a bias along the optical axis
+        that averaging frames does not remove (train wide seed 5, a static camera 12.9 m from 12 people: -12 cm
+        with extrapolated joints, -2 cm interpolated). The pooled pose uses only what has arrived: each pooled
+        frame's joints as well as they are known now."""
+        done = 0
+        for i, (t_l, w) in list(self.extrapolated.items()):
+            if t_l > newest_t:
+                continue
+            del self.extrapolated[i]
+            pairs = self.pairs[i]
+            if pairs is None or len(pairs) < 5:
+                continue
+            ids, J, C = joints_at(t_l)
+            if len(ids) == 0:
+                continue
+            lid, jt = np.asarray(pairs[3]), np.asarray(pairs[4])
+            order = np.argsort(ids, kind="stable")
+            pos = np.minimum(np.searchsorted(ids[order], lid), len(ids) - 1)
+            row = order[pos]
+            ok = ids[row] == lid
+            Xn = J[row, jt]
+            ok &= (C[row, jt] > 0) & np.isfinite(Xn).all(-1)
+            X = np.where(ok[:, None], Xn, pairs[0])
+            self.pairs[i] = (X, pairs[1], w, *pairs[3:])
+            done += 1
+        return done
 
     def _agrees(self, i: int) -> bool:
         """Whether frame ``i`` agrees with the pooled pose: its pairs' median re-projection error under the pooled

@@ -408,8 +408,17 @@ class PoseTracker:
             # (a bad frame is never followed); a camera without K gets its focal length from the same fit
             est_f = self.calib.estimate_focal(frame)
             pair_lids = lids[rows][pair_row[inl]]  # each inlier pair's person (the pool's honest focal sigma)
+            pair_joint = np.nonzero(m)[1][inl]  # ... and its PCM joint (the pool re-interpolates extrapolated joints)
+            lidar_range = self.calib.lidar.t_range
+            t_l = frame.t + self.calib.offset
+            if lidar_range is not None:
+                # pooled frames whose joints were extrapolated when pushed get them interpolated once a later sweep
+                # has arrived (extrapolated limbs overshoot: the camera sat farther back, StaticPool.reinterpolate)
+                self.pool.reinterpolate(lidar_range[1], self.calib.lidar.at)
+            extrapolated = (t_l, 1.0 / frame_var) if lidar_range is not None and t_l > lidar_range[1] else None
             zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1],
-                                pairs=(Xi, xi, 1.0 / (extrap * frame_var), pair_lids), K=K, fit_focal=est_f)
+                                pairs=(Xi, xi, 1.0 / (extrap * frame_var), pair_lids, pair_joint), K=K,
+                                fit_focal=est_f, extrapolated=extrapolated)
             if zs is not None:
                 zs[:3] = same_branch(zs[:3], zf[:3])
                 zf = zs

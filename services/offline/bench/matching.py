@@ -378,7 +378,11 @@ def _budget(args) -> dict:
     return {"refit_steps_per_frame": refit_steps_for_ms(args.refit_budget_ms)}
 
 
-def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "huber") -> list[dict]:
+CAUSAL_CHECKPOINT_S = 0.5  # the causal floor refits its all-frames-so-far fits every this many seconds of LiDAR time
+
+
+def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "huber",
+               causal: bool = False) -> list[dict]:
     """What camera pose the scene's keypoints allow at best: each camera's pose fitted with the true person
     pairs and the true clock (the matcher knows neither), on the matcher's 15 PCM points (LiDAR joints
     interpolated to each camera frame's true LiDAR time; points of score >= ``min_score`` on both sides).
@@ -393,7 +397,17 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
     shared by all its frames, in one joint fit), median over the frames after the warm-up. ``loss``: the
     scipy ``least_squares`` loss (scale 5 px); every fit starts from the truth.
     -> one row per camera: camera, trajectory, reports_K, frames, points, rot_err_deg, center_err_cm,
-    focal_err_pct (the floor's own focal error %, None with K), rot_err_known_K_deg, center_err_known_K_cm."""
+    focal_err_pct (the floor's own focal error %, None with K), rot_err_known_K_deg, center_err_known_K_cm.
+
+    ``causal``: the floor of a live estimator, which at a camera frame has only what has arrived by then (the
+    offline floor above uses every frame of the scene and LiDAR sweeps after each frame). Each frame's LiDAR
+    joints are the live buffer's answer when the frame arrives -- extrapolated from the last two sweeps, as the
+    matcher's are -- and the fits that pool frames (a static camera's pose, a focal length without K) use the
+    frames up to the time they are scored: refitted every :data:`CAUSAL_CHECKPOINT_S` of LiDAR time from the
+    camera's first frame on, each fit scored at its checkpoint (static) or on the frames up to the next
+    checkpoint (a moving camera's per-frame poses under that focal length); medians over the frames (checkpoints)
+    after the warm-up. It is a floor for a causal estimator that does not revisit a frame's joints; the matcher's
+    static pool does (``StaticPool.reinterpolate``), so its static cameras can beat it. Same row keys."""
     from scipy.optimize import least_squares
 
     from freecap_core.bodypose import camera_pcm_keypoints, lidar_pcm_joints
@@ -403,18 +417,21 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
     gt = scene.ground_truth
     buf = LidarBuffer(horizon_s=1e6, reduce=lidar_pcm_joints)
     frames: dict[str, list] = {}
+    live: dict[tuple[str, int], tuple] = {}  # causal: (camera, seq) -> the buffer's answer when the frame arrived
     for f in scene.iter_frames():
         if isinstance(f, LidarPersons):
             buf.push(f.t, f.track_ids, f.joints, f.confidence)
         elif isinstance(f, CameraKeypoints):
             frames.setdefault(f.camera_id, []).append(f)
+            if causal:
+                live[(f.camera_id, f.seq)] = buf.at(float(gt.cameras[f.camera_id].t_lidar[f.seq]))
 
     def pairs(cid, f):
         ct = gt.cameras[cid]
         t_l = float(ct.t_lidar[f.seq])
         if blackout is not None and blackout[0] <= t_l < blackout[1]:
             return None
-        ids, X3, w3 = buf.at(t_l)
+        ids, X3, w3 = live[(cid, f.seq)] if causal else buf.at(t_l)
         x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
         pid = ct.detection_persons(f.seq)
         Xs, xs = [], []
@@ -442,6 +459,8 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
         q = least_squares(res, q0, loss=loss, f_scale=5.0, x_scale="jac").x
         return opencv_rvec_to_matrix(q[:3]), q[3:6], (q[6] if free_f else None)
 
+    if causal:
+        return _causal_floor_rows(gt, frames, pairs, fit_pose)
     rows = []
     for cid, fr in frames.items():
         ct = gt.cameras[cid]
@@ -473,6 +492,59 @@ def pose_floor(scene, *, blackout=None, min_score: float = 0.3, loss: str = "hub
                 Rs, ts, f = fit_poses_shared_focal(fit_data, ct.K, R_true, t_true)
             row["rot_err_deg"], row["center_err_cm"] = _median_pose_errors(Rs, ts, R_true, t_true)
             row["focal_err_pct"] = round(float(abs(f / ct.K[0, 0] - 1)) * 100, 2)
+        rows.append(row)
+    return rows
+
+
+def _causal_floor_rows(gt, frames, pairs, fit_pose) -> list[dict]:
+    """:func:`pose_floor`'s ``causal`` rows: ``frames`` {camera: [CameraKeypoints]}, ``pairs(cid, f)`` -> (X, x) or
+    None (the live LiDAR joints), ``fit_pose(X, x, K, R0, t0, free_f)`` -> (R, t, f or None)."""
+    rows = []
+    for cid, fr in frames.items():
+        ct = gt.cameras[cid]
+        t0 = float(ct.t_lidar[0])
+        data = [(f.seq, float(ct.t_lidar[f.seq]), pairs(cid, f)) for f in fr]
+        data = [(seq, t, d) for seq, t, d in data if d is not None and len(d[0]) >= 6]
+        scored = [(seq, t, d) for seq, t, d in data if t >= t0 + WARMUP_S]
+        if not scored:
+            continue
+        row = {"camera": cid, "trajectory": ct.trajectory, "reports_K": bool(ct.reports_K), "frames": len(scored),
+               "points": int(sum(len(d[0]) for _, _, d in scored)), "focal_err_pct": None}
+        checkpoints = np.arange(t0 + WARMUP_S, scored[-1][1] + CAUSAL_CHECKPOINT_S, CAUSAL_CHECKPOINT_S)
+        for free_f, key in ((False, "_known_K"), (not ct.reports_K, "")):
+            if key == "" and not free_f:
+                row["rot_err_deg"], row["center_err_cm"] = row["rot_err_known_K_deg"], row["center_err_known_K_cm"]
+                continue
+            errs, focal = [], None
+            if ct.trajectory == "static":  # one pose (and f) fitted to every frame so far, scored at each checkpoint
+                R0, tv0 = ct.R_cam_from_world[0], ct.t_cam_from_world[0]
+                for tc in checkpoints:
+                    sel = [d for _, t, d in data if t <= tc]
+                    R, t, f = fit_pose(np.concatenate([d[0] for d in sel]), np.concatenate([d[1] for d in sel]), ct.K,
+                                       R0, tv0, free_f)
+                    errs.append(_pose_errors(R, t, R0, tv0))
+                    focal = f
+            elif not free_f:  # with K: every frame on its own
+                for seq, _, (X, x) in scored:
+                    R, t, _ = fit_pose(X, x, ct.K, ct.R_cam_from_world[seq], ct.t_cam_from_world[seq], False)
+                    errs.append(_pose_errors(R, t, ct.R_cam_from_world[seq], ct.t_cam_from_world[seq]))
+            else:  # one f shared by every frame so far, refitted at each checkpoint; the next frames posed under it
+                for a, tc in enumerate(checkpoints):
+                    sel = [(seq, d) for seq, t, d in data if t <= tc]
+                    _, _, focal = fit_poses_shared_focal([d for _, d in sel], ct.K,
+                                                         [ct.R_cam_from_world[q] for q, _ in sel],
+                                                         [ct.t_cam_from_world[q] for q, _ in sel])
+                    Kc = ct.K.copy()
+                    Kc[0, 0] = Kc[1, 1] = focal
+                    t_next = checkpoints[a + 1] if a + 1 < len(checkpoints) else np.inf
+                    for seq, t, (X, x) in scored:
+                        if tc <= t < t_next:
+                            R, tv, _ = fit_pose(X, x, Kc, ct.R_cam_from_world[seq], ct.t_cam_from_world[seq], False)
+                            errs.append(_pose_errors(R, tv, ct.R_cam_from_world[seq], ct.t_cam_from_world[seq]))
+            med = [round(float(v), 3) for v in np.median(errs, axis=0)]
+            row["rot_err" + key + "_deg"], row["center_err" + key + "_cm"] = med
+            if free_f and focal is not None:
+                row["focal_err_pct"] = round(float(abs(focal / ct.K[0, 0] - 1)) * 100, 2)
         rows.append(row)
     return rows
 
@@ -559,7 +631,8 @@ def run_floor(args) -> int:
     t_start = time.perf_counter()
     scenes = _selected_scenes(args)
     for k, (name, cfg, secs, opts) in enumerate(scenes, 1):
-        for r in pose_floor(build_scene(cfg, seed=args.seed, seconds=secs), blackout=opts.get("blackout")):
+        for r in pose_floor(build_scene(cfg, seed=args.seed, seconds=secs), blackout=opts.get("blackout"),
+                            causal=getattr(args, "causal_floor", False)):
             rows.append({"scene": name, "seed": args.seed, **r})
         _progress(f"[{'#' * int(30 * k / len(scenes)):<30}] {k}/{len(scenes)} {name} "
                   f"(total {time.perf_counter() - t_start:.0f}s)")
@@ -588,11 +661,13 @@ WIDE_SECONDS = 6.0
 
 
 def wide_rows(n: int, *, seconds: float = WIDE_SECONDS, config: MatchingConfig | None = None,
-              floor: bool = True) -> list[dict]:
+              floor: bool = True, causal_floor: bool = False) -> list[dict]:
     """The full method on ``n`` scenes of each split of the wide distribution
     (:func:`~freecap_core.synthetic.wide.wide_scene_config`, seeds 0..n-1 of each split's own stream) with detector
     faults; with ``floor`` each row also holds the scene's pose floor (:func:`pose_floor`, median over its
-    cameras, fault-free keypoints) and the matcher's errors as ratios to it."""
+    cameras, fault-free keypoints) and the matcher's errors as ratios to it; with ``causal_floor`` also the floor
+    of a live estimator (:func:`pose_floor` ``causal``: ``floor_*_causal``, ``*_ratio_causal``; slow: its pooled
+    fits are redone every 0.5 s of the scene)."""
     from freecap_core.synthetic import build_scene
     from freecap_core.synthetic.wide import SPLITS, DetectorFaults, wide_scene_config
 
@@ -626,6 +701,16 @@ def wide_rows(n: int, *, seconds: float = WIDE_SECONDS, config: MatchingConfig |
                                     if row["rot_err_deg"] is not None and fr else None)
                 row["center_ratio"] = (round(row["center_err_cm"] / max(row["floor_center_cm"], 1e-2), 2)
                                        if row["center_err_cm"] is not None and fc else None)
+            if floor and causal_floor:
+                cl = pose_floor(scene, causal=True)
+                if cl:
+                    row["floor_rot_causal_deg"] = round(float(np.median([r["rot_err_deg"] for r in cl])), 3)
+                    row["floor_center_causal_cm"] = round(float(np.median([r["center_err_cm"] for r in cl])), 2)
+                    row["rot_ratio_causal"] = (round(row["rot_err_deg"] / max(row["floor_rot_causal_deg"], 1e-3), 2)
+                                               if row["rot_err_deg"] is not None else None)
+                    row["center_ratio_causal"] = (
+                        round(row["center_err_cm"] / max(row["floor_center_causal_cm"], 1e-2), 2)
+                        if row["center_err_cm"] is not None else None)
             rows.append(row)
             _progress(f"  {split:10s} wide{i} ({row['persons']:2d} people) acc {row['accuracy']:6.2f}% false "
                       f"{row['false_matches']:.3f}% (total {time.perf_counter() - t_start:.0f}s)")
@@ -647,6 +732,8 @@ def split_summary(rows: list[dict]) -> list[dict]:
         ratios_r = [r["rot_ratio"] for r in rs if r.get("rot_ratio") is not None]
         ratios_c = [r["center_ratio"] for r in rs if r.get("center_ratio") is not None]
         ratios_ck = [r["center_ratio_known_K"] for r in rs if r.get("center_ratio_known_K") is not None]
+        ratios_cc = [r["center_ratio_causal"] for r in rs if r.get("center_ratio_causal") is not None]
+        ratios_rc = [r["rot_ratio_causal"] for r in rs if r.get("rot_ratio_causal") is not None]
         # issue 18's focal target: a camera without K within FOCAL_TARGET_PCT wherever its floor is within
         # FOCAL_FLOOR_PCT
         held = [fv for r in rs for fv in r.get("focal_vs_floor", []) if fv[1] <= FOCAL_FLOOR_PCT and fv[2] is not None]
@@ -668,6 +755,9 @@ def split_summary(rows: list[dict]) -> list[dict]:
                     "rot_ratio_max": max(ratios_r) if ratios_r else None,
                     "center_ratio_max": max(ratios_c) if ratios_c else None,
                     "center_ratio_known_K_median": round(float(np.median(ratios_ck)), 2) if ratios_ck else None,
+                    "rot_ratio_causal_median": round(float(np.median(ratios_rc)), 2) if ratios_rc else None,
+                    "center_ratio_causal_median": round(float(np.median(ratios_cc)), 2) if ratios_cc else None,
+                    "center_ratio_causal_max": max(ratios_cc) if ratios_cc else None,
                     "focal_floor_cameras": len(held),
                     "focal_within_target": int(sum(fv[2] <= FOCAL_TARGET_PCT for fv in held))})
     return out
@@ -688,6 +778,9 @@ def _print_split_summary(summary: list[dict]) -> None:
             ("rot_ratio_max", "rot / floor (max)", ".2f"), ("center_ratio_median", "ctr / floor (median)", ".2f"),
             ("center_ratio_max", "ctr / floor (max)", ".2f"),
             ("center_ratio_known_K_median", "ctr / known-K floor (med)", ".2f"),
+            ("rot_ratio_causal_median", "rot / causal floor (med)", ".2f"),
+            ("center_ratio_causal_median", "ctr / causal floor (med)", ".2f"),
+            ("center_ratio_causal_max", "ctr / causal floor (max)", ".2f"),
             ("focal_floor_cameras", "no-K cams, floor f <= 1.5%", "d"),
             ("focal_within_target", "  of them f within 3 %", "d")]
     print(f"{'':27s}" + "".join(f"{s['split']:>14s}" for s in summary))
@@ -797,7 +890,7 @@ def run(args) -> int:
     n_wide = (2 if quick else 4) if args.wide is None else args.wide
     if n_wide and "P&T&K" in methods:
         rows.extend(wide_rows(n_wide, seconds=4.0 if quick else WIDE_SECONDS, config=MatchingConfig(**budget),
-                              floor=not quick))
+                              floor=not quick, causal_floor=getattr(args, "causal_floor", False)))
     summary = split_summary(rows)
     sweep = [] if args.no_timing else timing_sweep((1, 5, 10, 20) if quick else (1, 2, 5, 10, 15, 20),
                                                    seconds=3.0 if quick else 4.0, seed=args.seed,
@@ -869,6 +962,9 @@ def register(bench_subparsers) -> None:
     p.add_argument("--floor", action="store_true",
                    help="instead: each camera's pose fitted with the true pairs and clock (what the keypoints "
                         "allow at best; static cameras: one fit to every frame)")
+    p.add_argument("--causal-floor", action="store_true",
+                   help="the wide rows also get the floor of a live estimator (LiDAR joints as they are when each "
+                        "frame arrives, pooled fits over the frames so far; slow) and the ratios to it")
     p.add_argument("--refit-steps", type=int, default=None,
                    help="MatchingConfig.refit_steps_per_frame (refit steps per camera frame; 0 = blocking refits; "
                         "default: the config's)")

@@ -359,3 +359,80 @@ def test_pool_survives_small_offset_moves_only_of_a_fused_offset():
     assert KEEP_UNFUSED_OFFSET_S < 0.022 < KEEP_OFFSET_S
     assert not pool_survives(0.0, -0.022, 900.0, 900.0, offset_fused=False)
     assert pool_survives(0.0, 0.5 * KEEP_UNFUSED_OFFSET_S, 900.0, 1500.0, offset_fused=False)
+
+
+def _extrapolated_pool(seed, n=60, people=3, swell=0.02):
+    """A static camera with K (f = 1000 px) sees ``people`` bodies of 15 joints 8-12 m away (3 x 15 pairs: the pool
+    keeps every one of them); every frame's LiDAR
+    joints are pushed ``swell`` larger about each body's centre (constant-velocity extrapolation of swinging limbs
+    overshoots outwards) and tagged as extrapolated at LiDAR time k / 30 s -> (pool, true joints (n, P, 15, 3),
+    ids (P,), true pose (R, t), K)."""
+    from freecap_core.geometry import opencv_matrix_to_rvec, project_pinhole
+    from freecap_core.pnp import pose_jacobian, refine_lm
+
+    rng = np.random.default_rng(seed)
+    K = np.array([[1000.0, 0, 639.5], [0, 1000.0, 359.5], [0, 0, 1.0]])
+    pose = CameraPose.look_at(np.array([0.0, -10.0, 1.5]), np.array([0.0, 0.0, 1.0]))
+    R, t = pose.R_cam_from_world, pose.t_cam_from_world
+    ids = np.arange(10, 10 + people)
+    base = np.stack([np.concatenate([rng.uniform([-3, -2, 0.9], [3, 2, 1.1]), [0.0]])[:3] for _ in range(people)])
+    shape = rng.normal(0.0, 0.35, (people, 15, 3)) * np.array([0.6, 0.6, 1.5])
+    pool = StaticPool(StaticPoolConfig(window_s=5.0, drift_sigmas=0.0))
+    truth = []
+    for k in range(n):
+        J = base[:, None] + shape + rng.normal(0.0, 0.05, shape.shape)  # the bodies move a little
+        truth.append(J)
+        Jx = base[:, None] + (1 + swell) * (J - base[:, None])  # extrapolated: every body a little larger
+        X, Xt = Jx.reshape(-1, 3), J.reshape(-1, 3)
+        x = project_pinhole(Xt, R, t, K) + rng.normal(0.0, 1.0, (len(Xt), 2))
+        person = np.repeat(ids, 15)
+        joint = np.tile(np.arange(15), people)
+        Rk, tk = refine_lm(X, x, K, R, t)
+        Jac = pose_jacobian(X, Rk, tk, K)
+        z = np.concatenate([opencv_matrix_to_rvec(Rk), tk])
+        pool.push(k / 30.0, z, Jac.T @ Jac, Rk, tk, pairs=(X, x, 0.5, person, joint), K=K,
+                  extrapolated=(k / 30.0, 1.0))
+    return pool, np.array(truth), ids, (R, t), K
+
+
+def _pooled_centre_error(pool, idx, z, centre, solves=4):
+    """The pooled fit over frames ``idx`` from ``z``, re-solved ``solves`` times (the pool solves from its last answer,
+    2 IRLS steps at a time) -> (z, centre error m)."""
+    from freecap_core.geometry import opencv_rvec_to_matrix
+
+    for _ in range(solves):
+        z = pool._fit_pairs(idx, z, check_agreement=False)
+    return z, float(np.linalg.norm(-opencv_rvec_to_matrix(z[:3]).T @ z[3:] - centre))
+
+
+def test_static_pool_reinterpolates_extrapolated_lidar_joints():
+    # Extrapolated bodies look 2 % larger, so the pooled fit puts the camera farther back: 6-18 cm (seeds 0-2).
+    # Once a later sweep brackets a frame's LiDAR time, StaticPool.reinterpolate replaces its joints by the
+    # interpolated (here: true) ones and restores its weight; frames not yet bracketed keep theirs, and so does a
+    # person the buffer's answer lacks. All frames re-interpolated: the centre within 1.5 cm (measured 0.3-0.6 cm).
+    from freecap_core.geometry import opencv_matrix_to_rvec
+
+    for seed in range(3):
+        pool, truth, ids, (R, t), K = _extrapolated_pool(seed)
+        idx = np.flatnonzero(np.isfinite(pool.t))
+        z0, before = _pooled_centre_error(pool, idx, np.concatenate([opencv_matrix_to_rvec(R), t]), -R.T @ t)
+        order = np.argsort(ids)[::-1]  # the buffer's answer in any order; at 0 s one person missing from it
+
+        def joints_at(t_l, truth=truth, ids=ids, order=order):
+            k = int(round(t_l * 30))
+            keep = order[1:] if k == 0 else order
+            return ids[keep], truth[k][keep], np.ones((len(keep), 15))
+
+        n_half = len(idx) // 2
+        assert pool.reinterpolate((n_half - 1) / 30.0, joints_at) == n_half
+        k_done = int(np.flatnonzero(pool.t == 0.0)[0])
+        X = pool.pairs[k_done][0].reshape(len(ids), 15, 3)
+        missing = order[0]
+        assert np.allclose(np.delete(X, missing, axis=0), np.delete(truth[0], missing, axis=0))
+        assert not np.allclose(X[missing], truth[0][missing])  # the person the answer lacks keeps its joints
+        assert pool.pairs[k_done][2] == 1.0
+        k_left = int(np.flatnonzero(pool.t == (len(idx) - 1) / 30.0)[0])
+        assert pool.pairs[k_left][2] == 0.5 and len(pool.extrapolated) == len(idx) - n_half
+        assert pool.reinterpolate(10.0, joints_at) == len(idx) - n_half and not pool.extrapolated
+        _, after = _pooled_centre_error(pool, idx, z0, -R.T @ t)
+        assert before > 0.05 and after < 0.015, (before, after)

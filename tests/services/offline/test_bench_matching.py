@@ -61,6 +61,30 @@ def test_pose_floor_recovers_the_true_pose_of_noise_free_keypoints_and_is_printe
     assert "true pairs and clock" in out and "people5" in out and "static" in out
 
 
+def test_causal_pose_floor_pays_for_extrapolated_lidar_joints_and_for_fewer_frames():
+    # `pose_floor(causal=True)`: the floor of a live estimator -- each frame's LiDAR joints as the buffer has them
+    # when the frame arrives (extrapolated from the last two sweeps), a static camera's pose fitted to the frames so
+    # far. Quick people5 without noise: the offline floor is exact up to interpolation (0.26 cm static, 0.99 cm
+    # orbit); the causal one pays for the extrapolation (measured 0.66 cm, 1.95 cm); with the scene's noise 3.6 ->
+    # 4.9 cm (static) and 8.8 -> 10.9 cm (orbit). It scores the frames after the warm-up only (120 of 150 static).
+    from dataclasses import replace
+
+    from freecap_core.synthetic import build_scene
+
+    cfg, secs = next((c, s) for n, c, s, _ in matching.scene_specs(True) if n == "people5")
+    clean = replace(cfg, lidar_joint_sigma_m=0.0,
+                    cameras=[replace(c, kp_noise_frac=0.0, miss_rate=0.0, fp_rate=0.0) for c in cfg.cameras])
+    for sc, lo in ((clean, 1.5), (cfg, 1.1)):
+        scene = build_scene(sc, seed=0, seconds=secs)
+        off = {r["trajectory"]: r for r in matching.pose_floor(scene)}
+        cau = {r["trajectory"]: r for r in matching.pose_floor(scene, causal=True)}
+        assert set(cau) == {"static", "orbit"} and cau["static"]["frames"] < off["static"]["frames"]
+        for k in ("static", "orbit"):
+            assert cau[k]["center_err_cm"] > lo * off[k]["center_err_cm"]
+            assert cau[k]["center_err_known_K_cm"] == cau[k]["center_err_cm"]  # both cameras report K
+    assert cau["static"]["center_err_cm"] < 8.0 and cau["orbit"]["center_err_cm"] < 20.0
+
+
 def test_a_validation_scene_recovers_the_ground_truth():
     # wide-distribution validation seed 4 (3 people doing procedural motions, two static cameras at 0.7 m and
     # 2.0 m, detector faults), 4 s: measured 99.1 % accuracy, 0.9 % false matches (split detections and swaps),
