@@ -67,6 +67,10 @@ class StaticPool:
     (rvec, tvec)) is ``inflation`` x s^2 (J^T W J)^-1 scaled to every pooled pair. Frames pushed without pairs
     pool their per-frame poses instead (information-weighted, Cauchy IRLS on their chi^2 distances).
 
+    Pairs pushed with LiDAR joints extrapolated past the newest sweep (``extrapolated``) get the interpolated joints
+    once a later sweep brackets their time (:meth:`reinterpolate`): extrapolated limbs overshoot, and the camera
+    fitted to them sits farther back.
+
     :meth:`push` returns the pooled z while static, else None (the caller keeps its filtered pose). The drift
     test and the pooled fit run every ``every`` frames; in between the last answer is returned.
     """

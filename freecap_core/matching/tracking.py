@@ -415,7 +415,11 @@ class PoseTracker:
                 # pooled frames whose joints were extrapolated when pushed get them interpolated once a later sweep
                 # has arrived (extrapolated limbs overshoot: the camera sat farther back, StaticPool.reinterpolate)
                 self.pool.reinterpolate(lidar_range[1], self.calib.lidar.at)
-            extrapolated = (t_l, 1.0 / frame_var) if lidar_range is not None and t_l > lidar_range[1] else None
+            # not for a camera without K: its pooled pose comes with the pool's own focal length, which trades with
+            # depth and which the calibration may not have taken, so new pairs move that pose by tens of cm the focal
+            # length in use does not follow (train wide seed 18, a hand-held camera held static: 85 cm; Known limits)
+            extrapolated = ((t_l, 1.0 / frame_var) if not est_f and lidar_range is not None and t_l > lidar_range[1]
+                            else None)
             zs = self.pool.push(frame.t, z, JtJ / sigma2, new[0], new[1],
                                 pairs=(Xi, xi, 1.0 / (extrap * frame_var), pair_lids, pair_joint), K=K,
                                 fit_focal=est_f, extrapolated=extrapolated)
