@@ -139,6 +139,7 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
     lidar_present: list[tuple[float, set]] = []
     correct = wrong = total = 0
     rot, cen_static, cen_moving = [], [], []
+    cen_by_camera: dict[str, list] = {cid: [] for cid in matchers}  # centre errors (cm) per camera
     proc_t, proc_n = 0.0, 0
     reacq = []
     seen_after_blackout: dict[str, float | None] = {cid: None for cid in matchers}
@@ -229,6 +230,7 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
                 n_ok += 1
                 n_ok_wrong += r_err > WRONG_DEG
             (cen_static if ct.trajectory == "static" else cen_moving).append(c_err)
+            cen_by_camera[cid].append(c_err)
     if blackout is not None:
         reacq = [v if v is not None else float("inf") for v in seen_after_blackout.values()]
     focal, offset = [], []
@@ -251,6 +253,7 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         "fps": round(proc_n / proc_t, 1) if proc_t > 0 else None,
         "rot_err_deg": med(rot), "center_err_cm": med(cen_static + cen_moving),
         "center_err_static_cm": med(cen_static), "center_err_moving_cm": med(cen_moving),
+        "center_err_by_camera": {cid: med(v) for cid, v in cen_by_camera.items()},
         "focal_err_pct": round(max(focal), 2) if focal else None, "focal_err_by_camera": focal_by_camera,
         "offset_err_ms": round(max(offset), 1) if offset else None,
         "reacquire_s": round(max(reacq), 3) if reacq else None,
@@ -701,6 +704,12 @@ def wide_rows(n: int, *, seconds: float = WIDE_SECONDS, config: MatchingConfig |
                                     if row["rot_err_deg"] is not None and fr else None)
                 row["center_ratio"] = (round(row["center_err_cm"] / max(row["floor_center_cm"], 1e-2), 2)
                                        if row["center_err_cm"] is not None and fc else None)
+                # per camera: [camera, trajectory, reports K, matcher's median centre error / the camera's floor] --
+                # the scene ratio pools both cameras' frames, which a static camera's few cm hardly move
+                row["center_ratio_by_camera"] = [
+                    [r["camera"], r["trajectory"], r["reports_K"],
+                     round(row["center_err_by_camera"][r["camera"]] / max(r["center_err_cm"], 1e-2), 2)]
+                    for r in fl if row["center_err_by_camera"].get(r["camera"]) is not None]
             if floor and causal_floor:
                 cl = pose_floor(scene, causal=True)
                 if cl:
@@ -733,6 +742,7 @@ def split_summary(rows: list[dict]) -> list[dict]:
         ratios_c = [r["center_ratio"] for r in rs if r.get("center_ratio") is not None]
         ratios_ck = [r["center_ratio_known_K"] for r in rs if r.get("center_ratio_known_K") is not None]
         ratios_cc = [r["center_ratio_causal"] for r in rs if r.get("center_ratio_causal") is not None]
+        ratios_cam = [c[3] for r in rs for c in r.get("center_ratio_by_camera", [])]
         ratios_rc = [r["rot_ratio_causal"] for r in rs if r.get("rot_ratio_causal") is not None]
         # issue 18's focal target: a camera without K within FOCAL_TARGET_PCT wherever its floor is within
         # FOCAL_FLOOR_PCT
@@ -755,6 +765,8 @@ def split_summary(rows: list[dict]) -> list[dict]:
                     "rot_ratio_max": max(ratios_r) if ratios_r else None,
                     "center_ratio_max": max(ratios_c) if ratios_c else None,
                     "center_ratio_known_K_median": round(float(np.median(ratios_ck)), 2) if ratios_ck else None,
+                    "center_ratio_camera_median": round(float(np.median(ratios_cam)), 2) if ratios_cam else None,
+                    "center_ratio_camera_max": max(ratios_cam) if ratios_cam else None,
                     "rot_ratio_causal_median": round(float(np.median(ratios_rc)), 2) if ratios_rc else None,
                     "center_ratio_causal_median": round(float(np.median(ratios_cc)), 2) if ratios_cc else None,
                     "center_ratio_causal_max": max(ratios_cc) if ratios_cc else None,
@@ -778,6 +790,8 @@ def _print_split_summary(summary: list[dict]) -> None:
             ("rot_ratio_max", "rot / floor (max)", ".2f"), ("center_ratio_median", "ctr / floor (median)", ".2f"),
             ("center_ratio_max", "ctr / floor (max)", ".2f"),
             ("center_ratio_known_K_median", "ctr / known-K floor (med)", ".2f"),
+            ("center_ratio_camera_median", "ctr / floor per cam (med)", ".2f"),
+            ("center_ratio_camera_max", "ctr / floor per cam (max)", ".2f"),
             ("rot_ratio_causal_median", "rot / causal floor (med)", ".2f"),
             ("center_ratio_causal_median", "ctr / causal floor (med)", ".2f"),
             ("center_ratio_causal_max", "ctr / causal floor (max)", ".2f"),

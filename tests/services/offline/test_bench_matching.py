@@ -134,3 +134,21 @@ def test_the_floor_of_a_moving_camera_without_K_fits_one_focal_length_shared_by_
     noisy = [(X, x + rng.normal(0, 1.0, x.shape)) for X, x in data]
     _, _, f = matching.fit_poses_shared_focal(noisy, K0, R0s, t0s)
     assert abs(f / f_true - 1) < 0.01
+
+
+def test_split_summary_reports_the_centre_ratio_per_camera_beside_the_scene_ratio():
+    # The scene ratio pools both cameras' frames against the median of their floors; a static camera's few cm then
+    # hardly move it. The summary also gives the median and max over cameras of each camera's own ratio.
+    def row(scene, split, per_camera):
+        return {"method": "P&T&K", "scene": scene, "split": split, "conf_bins": [[0, 0]] * (len(matching.CONF_BINS) - 1),
+                "correct": 90, "wrong": 1, "truth": 100, "ok_frames": 10, "ok_wrong_frames": 0, "scored_frames": 10,
+                "ambiguous_frames": 2, "frames_all": 10, "fps_all_frames": 100.0, "max_call_ms": 5.0,
+                "center_ratio": 1.0, "center_ratio_by_camera": per_camera}
+
+    rows = [row("wide0", "train", [["static0", "static", True, 0.6], ["follow1", "follow", False, 2.0]]),
+            row("wide1", "train", [["orbit0", "orbit", True, 1.1]]),
+            row("wide0", "validation", [["static0", "static", True, 3.0]])]
+    out = {s["split"]: s for s in matching.split_summary(rows)}
+    assert out["train"]["center_ratio_camera_median"] == 1.1 and out["train"]["center_ratio_camera_max"] == 2.0
+    assert out["validation"]["center_ratio_camera_median"] == 3.0
+    assert out["train"]["center_ratio_median"] == 1.0
