@@ -61,6 +61,30 @@ def test_pose_floor_recovers_the_true_pose_of_noise_free_keypoints_and_is_printe
     assert "true pairs and clock" in out and "people5" in out and "static" in out
 
 
+def test_causal_pose_floor_pays_for_extrapolated_lidar_joints_and_for_fewer_frames():
+    # `pose_floor(causal=True)`: the floor of a live estimator -- each frame's LiDAR joints as the buffer has them
+    # when the frame arrives (extrapolated from the last two sweeps), a static camera's pose fitted to the frames so
+    # far. Quick people5 without noise: the offline floor is exact up to interpolation (0.26 cm static, 0.99 cm
+    # orbit); the causal one pays for the extrapolation (measured 0.66 cm, 1.95 cm); with the scene's noise 3.6 ->
+    # 4.9 cm (static) and 8.8 -> 10.9 cm (orbit). It scores the frames after the warm-up only (120 of 150 static).
+    from dataclasses import replace
+
+    from freecap_core.synthetic import build_scene
+
+    cfg, secs = next((c, s) for n, c, s, _ in matching.scene_specs(True) if n == "people5")
+    clean = replace(cfg, lidar_joint_sigma_m=0.0,
+                    cameras=[replace(c, kp_noise_frac=0.0, miss_rate=0.0, fp_rate=0.0) for c in cfg.cameras])
+    for sc, lo in ((clean, 1.5), (cfg, 1.1)):
+        scene = build_scene(sc, seed=0, seconds=secs)
+        off = {r["trajectory"]: r for r in matching.pose_floor(scene)}
+        cau = {r["trajectory"]: r for r in matching.pose_floor(scene, causal=True)}
+        assert set(cau) == {"static", "orbit"} and cau["static"]["frames"] < off["static"]["frames"]
+        for k in ("static", "orbit"):
+            assert cau[k]["center_err_cm"] > lo * off[k]["center_err_cm"]
+            assert cau[k]["center_err_known_K_cm"] == cau[k]["center_err_cm"]  # both cameras report K
+    assert cau["static"]["center_err_cm"] < 8.0 and cau["orbit"]["center_err_cm"] < 20.0
+
+
 def test_a_validation_scene_recovers_the_ground_truth():
     # wide-distribution validation seed 4 (3 people doing procedural motions, two static cameras at 0.7 m and
     # 2.0 m, detector faults), 4 s: measured 99.1 % accuracy, 0.9 % false matches (split detections and swaps),
@@ -110,3 +134,21 @@ def test_the_floor_of_a_moving_camera_without_K_fits_one_focal_length_shared_by_
     noisy = [(X, x + rng.normal(0, 1.0, x.shape)) for X, x in data]
     _, _, f = matching.fit_poses_shared_focal(noisy, K0, R0s, t0s)
     assert abs(f / f_true - 1) < 0.01
+
+
+def test_split_summary_reports_the_centre_ratio_per_camera_beside_the_scene_ratio():
+    # The scene ratio pools both cameras' frames against the median of their floors; a static camera's few cm then
+    # hardly move it. The summary also gives the median and max over cameras of each camera's own ratio.
+    def row(scene, split, per_camera):
+        return {"method": "P&T&K", "scene": scene, "split": split, "conf_bins": [[0, 0]] * (len(matching.CONF_BINS) - 1),
+                "correct": 90, "wrong": 1, "truth": 100, "ok_frames": 10, "ok_wrong_frames": 0, "scored_frames": 10,
+                "ambiguous_frames": 2, "frames_all": 10, "fps_all_frames": 100.0, "max_call_ms": 5.0,
+                "center_ratio": 1.0, "center_ratio_by_camera": per_camera}
+
+    rows = [row("wide0", "train", [["static0", "static", True, 0.6], ["follow1", "follow", False, 2.0]]),
+            row("wide1", "train", [["orbit0", "orbit", True, 1.1]]),
+            row("wide0", "validation", [["static0", "static", True, 3.0]])]
+    out = {s["split"]: s for s in matching.split_summary(rows)}
+    assert out["train"]["center_ratio_camera_median"] == 1.1 and out["train"]["center_ratio_camera_max"] == 2.0
+    assert out["validation"]["center_ratio_camera_median"] == 3.0
+    assert out["train"]["center_ratio_median"] == 1.0
