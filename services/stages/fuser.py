@@ -347,6 +347,7 @@ class FuserService(Service):
         if self.lidar_end.take_ended(lambda: self.shedder is None or not self.inbox.sizes().get("lidar", 0)):
             if self.shedder is not None:
                 self.shedder.stream_ended()  # the LiDAR stream ended, its frames all fused: nothing to shed for
+                self.cameras_shed = []  # level 0: no camera is left out
             if self.thinner is not None:
                 self.thinner.stream_ended()
         for cam in left:
