@@ -50,7 +50,13 @@ class PipelineConfig:
     come in the input: a LiDAR frame waits ``max_wait_s + camera_delay_s`` for the views (a
     :func:`freecap_core.replay.lookahead_order` replay with lookahead L: ``2 L``); smoother_lag_frames:
     fused frames go through a :class:`~freecap_core.fusion_smoother.FixedLagSmoother` that waits this many
-    LiDAR frames for the evidence after each (0: the causal fuser's joints, as live)."""
+    LiDAR frames for the evidence after each (0: the causal fuser's joints, as live). two_way_matching: the
+    matchers also run over the recording backwards in time, and a camera frame whose forward estimate the fuser
+    cannot use (:func:`~freecap_core.fusion.fusable` false: before the camera's acquisition, an ambiguous or lost
+    stretch) takes the backward matcher's estimate where that one is fusable (offline only: it needs the frames
+    after it; "Two-way matching" in ``docs/fusion.md``); backward_lead_s (LiDAR clock s, > 0): the backward pass
+    starts this long after the last frame it is needed for, so that its matchers have acquired by then (the
+    forward ones take 0.1-0.8 s on the presets)."""
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
@@ -61,6 +67,8 @@ class PipelineConfig:
     use_body_pose: bool = True
     camera_delay_s: float = 0.0
     smoother_lag_frames: int = 2
+    two_way_matching: bool = True
+    backward_lead_s: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -178,7 +186,10 @@ def run_offline(
         for lid in views.pop_ready(clock["now"], final=final):
             fuse(lid)
 
-    for fr in frames:
+    if cfg.two_way_matching:
+        frames = [fr for fr in frames if isinstance(fr, (LidarPersons, CameraKeypoints))]
+        matched = _match_two_way(frames, factory, cfg.cameras, cfg.backward_lead_s)
+    for pos, fr in enumerate(frames):
         if isinstance(fr, LidarPersons):
             for m in matchers.values():
                 m.add_lidar(fr)
@@ -189,13 +200,17 @@ def run_offline(
             cid = fr.camera_id
             if cfg.cameras is not None and cid not in cfg.cameras:
                 continue
-            if cid not in matchers:
-                m = factory(cid)
-                for lf in recent_lidar:
-                    m.add_lidar(lf)
-                matchers[cid] = m
+            if cid not in estimates:
                 estimates[cid] = []
-            est = matchers[cid].process(fr)
+            if cfg.two_way_matching:
+                est = matched[pos]
+            else:
+                if cid not in matchers:
+                    m = factory(cid)
+                    for lf in recent_lidar:
+                        m.add_lidar(lf)
+                    matchers[cid] = m
+                est = matchers[cid].process(fr)
             estimates[cid].append(est)
             views.add(cid, CameraView(fr, est))
             clock["now"] = max(clock["now"], est.t_lidar)
@@ -207,6 +222,71 @@ def run_offline(
         solve(fr)
     return OfflineResult(tuple(results), tuple(fused_all), {k: tuple(v) for k, v in estimates.items()},
                          clock["fusion"], clock["solver"], int(clock["pf"]))
+
+
+def _match_one_way(frames, factory, cameras, positions) -> dict[int, CameraEstimate]:
+    """Every camera frame at ``positions`` (the frames' indices, in the order to feed them) matched by one matcher
+    per camera, created on first sight and primed with the 40 LiDAR frames before it (as the live matcher
+    service): {position: estimate}."""
+    matchers: dict[str, object] = {}
+    recent: deque = deque(maxlen=40)
+    out: dict[int, CameraEstimate] = {}
+    for pos in positions:
+        fr = frames[pos]
+        if isinstance(fr, LidarPersons):
+            for m in matchers.values():
+                m.add_lidar(fr)
+            recent.append(fr)
+            continue
+        cid = fr.camera_id
+        if cameras is not None and cid not in cameras:
+            continue
+        if cid not in matchers:
+            m = factory(cid)
+            for lf in recent:
+                m.add_lidar(lf)
+            matchers[cid] = m
+        out[pos] = matchers[cid].process(fr)
+    return out
+
+
+def _reversed_frame(fr):
+    """The frame on a reversed time axis (t -> -t, on its own clock): played backwards, a camera clock that is
+    ``o`` s behind the LiDAR's is ``-o`` s behind it."""
+    return dataclasses.replace(fr, t=-fr.t)
+
+
+def _forward_time(est: CameraEstimate, fr: CameraKeypoints) -> CameraEstimate:
+    """A backward matcher's estimate of frame ``fr`` on the forward time axis (clock offset and its observation
+    negated; poses, matches and their uncertainty are the same geometry)."""
+    neg = -est.clock_residual_s if np.isfinite(est.clock_residual_s) else est.clock_residual_s
+    return dataclasses.replace(est, t=fr.t, t_lidar=-est.t_lidar, clock_offset_s=-est.clock_offset_s,
+                               clock_residual_s=neg)
+
+
+def _match_two_way(frames, factory, cameras, lead_s: float) -> dict[int, CameraEstimate]:
+    """The estimate of every camera frame (``frames``: LidarPersons and CameraKeypoints in stream order, as
+    :func:`run_offline` plays them): the forward matcher's, or, where that one is not fusable, the backward
+    matcher's when that one is (:func:`freecap_core.fusion.fusable`). The backward pass (new matchers from the
+    same factory, fed the frames in reverse on a reversed time axis) starts at the first LiDAR frame
+    ``lead_s`` after the last unfusable forward estimate's LiDAR time, and only runs where it is needed."""
+    from .fusion import fusable
+
+    fwd = _match_one_way(frames, factory, cameras, range(len(frames)))
+    unfit = [pos for pos, est in fwd.items() if not fusable(est)]
+    if not unfit:
+        return fwd
+    t_need = max(fwd[pos].t_lidar for pos in unfit) + lead_s
+    end = next((pos for pos, fr in enumerate(frames) if isinstance(fr, LidarPersons) and fr.t >= t_need), len(frames) - 1)
+    end = max(end, max(unfit))
+    rev = [_reversed_frame(fr) for fr in frames[: end + 1]]
+    bwd = _match_one_way(rev, factory, cameras, range(end, -1, -1))
+    out = dict(fwd)
+    for pos in unfit:
+        b = bwd.get(pos)
+        if b is not None and fusable(b):
+            out[pos] = _forward_time(b, frames[pos])
+    return out
 
 
 def oracle_factory(ground_truth) -> Callable[[str], OracleMatcher]:

@@ -88,3 +88,33 @@ def test_pipeline_skips_other_frames_and_handles_empty_input():
     assert res.results == () and res.person_frames == 0
     res = run_offline(["not a frame", 3])
     assert res.results == ()
+
+
+def test_two_way_matching_fills_the_cameras_warm_up_with_true_geometry(scene):
+    """Offline, a camera frame the forward matcher cannot make fusable (before its acquisition) takes the backward
+    matcher's estimate: its clock (t_lidar, on the forward axis) and pose recover the truth."""
+    from freecap_core.fusion import fusable
+    from freecap_core.geometry import matrix_to_rotvec
+
+    sc, frames = scene
+    gt = sc.ground_truth
+    one = run_offline(frames, config=PipelineConfig(two_way_matching=False))
+    two = run_offline(frames)  # the default: two-way
+    for cid, tr in gt.cameras.items():
+        f1 = np.array([fusable(e) for e in one.estimates[cid]])
+        f2 = np.array([fusable(e) for e in two.estimates[cid]])
+        assert not f1[0] and f1.any()  # a warm-up, then an acquisition
+        first = int(np.argmax(f1))
+        assert f2[:first].mean() >= 0.8  # the warm-up filled
+        assert np.array_equal(f2[first:] | ~f1[first:], np.ones(len(f1) - first, bool))  # fusable stays fusable
+        for e in two.estimates[cid][:first]:
+            if not fusable(e):
+                continue
+            k = e.seq
+            assert abs(e.t_lidar - tr.t_lidar[k]) < 0.02  # s: the backward clock, on the forward axis
+            assert e.t == pytest.approx(tr.t_lidar[k] - tr.clock_offset_s, abs=1e-6)
+            rot = np.degrees(np.linalg.norm(matrix_to_rotvec(e.R_cam_from_world @ tr.R_cam_from_world[k].T)))
+            centre = -e.R_cam_from_world.T @ e.t_cam_from_world + tr.R_cam_from_world[k].T @ tr.t_cam_from_world[k]
+            assert rot < 3.0 and np.linalg.norm(centre) < 0.4
+    # the filled frames carry the cameras into fusion: closer to the truth than one-way
+    assert _ps(two, gt)[0] < _ps(one, gt)[0]

@@ -59,8 +59,11 @@ def test_lookahead_replay_matches_like_capture_order_where_own_clock_order_does_
                                         key=lambda x: (x[0], x[1]))]
     look = [f for _, f in lookahead_order(streams, 0.3)]
     m = MatchingConfig(refit_steps_per_frame=0)
-    acc_own = _match_accuracy(scene.ground_truth, run_offline(own, config=PipelineConfig(matching=m)).estimates["cam3"])
-    out = run_offline(look, config=PipelineConfig(matching=m, camera_delay_s=0.6))
+    # the forward matcher alone (two-way matching's backward pass sees the own-clock order reversed, a camera
+    # frame after its LiDAR frames, and would hide what the order does to the live matcher)
+    acc_own = _match_accuracy(scene.ground_truth, run_offline(own, config=PipelineConfig(
+        matching=m, two_way_matching=False)).estimates["cam3"])
+    out = run_offline(look, config=PipelineConfig(matching=m, camera_delay_s=0.6, two_way_matching=False))
     acc_look = _match_accuracy(scene.ground_truth, out.estimates["cam3"])
     print(f"own clock {acc_own:.3f}, lookahead {acc_look:.3f}")
     assert acc_look > acc_own + 0.05 and acc_look > 0.9
