@@ -228,6 +228,7 @@ class FusionConfig:
     refine_min_points: int = 20
     refiner_path: str | None = None
     report_evidence: bool = False
+    pose_cov_weighting: bool = True
 
     def __post_init__(self):
         for name in ("lidar_sigma_m", "lidar_conf_power", "lidar_low_confidence", "bone_noise_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
@@ -292,6 +293,7 @@ class _CamObs:
     uv: np.ndarray  # (P, 24, 2) px, NaN where none
     w: np.ndarray  # (P, 24) weights (score x time weight [x match confidence])
     quality: float  # multiplies the pixel std (>= 1)
+    pose_cov: np.ndarray | None = None  # (6, 6) the matcher's pose covariance (rvec rad, centre m), None: unknown
 
 
 class _IndexOf:
@@ -511,7 +513,8 @@ class Fuser:
         out = []
         for cid, uv, w, est, R, tc in pending:
             q = est.reproj_err_px / cfg.reproj_ref_px if np.isfinite(est.reproj_err_px) else 1.0
-            out.append(_CamObs(cid, np.asarray(R, float), np.asarray(tc, float), np.asarray(est.K, float), uv, w, max(1.0, q)))
+            out.append(_CamObs(cid, np.asarray(R, float), np.asarray(tc, float), np.asarray(est.K, float), uv, w, max(1.0, q),
+                               None if est.pose_cov is None else np.asarray(est.pose_cov, float)))
         return out
 
     # ------------------------------------------------------------------ main entry point
@@ -590,6 +593,9 @@ class Fuser:
 
         # ---- LiDAR term (per joint isotropic information)
         wL = np.where(cL > 0, 1.0 / np.where(cL > 0, sL, 1.0) ** 2, 0.0)  # (P, 24) information, 1/m^2
+
+        if cfg.pose_cov_weighting and cams:
+            cams = self._pose_weighted(cams, np.where(seen[..., None], L, pred))
 
         # ---- gate cameras against the LiDAR joints, per person; track each camera's consistency
         used = np.zeros((P, len(cams)), bool)
@@ -709,6 +715,41 @@ class Fuser:
         return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors, lidar.body_pose, lidar.body_pose_sigma_rad)
 
     # ------------------------------------------------------------------ pieces
+    def _pose_weighted(self, cams: list[_CamObs], X: np.ndarray) -> list[_CamObs]:
+        """The cameras with each 2D weight scaled by ``s_det^2 / (s_det^2 + s_pose^2)``: s_det the keypoint's pixel
+        std (``f camera_sigma_m / depth``, floored, x extremity x quality), s_pose the pixel std (per axis, the
+        trace's half) that the camera's pose covariance (``pose_cov`` (6, 6) of (rvec of R_cam_from_world rad,
+        centre m)) gives at the joint X (P, 24, 3) m: J Sigma J^T with J = d(u, v)/d(rvec, centre) =
+        A [-[Xc]x J_l(rvec), -R], A the projection's Jacobian at Xc = R (X - centre), J_l SO(3)'s left Jacobian.
+        A camera without a covariance (a calibrated one) is unchanged."""
+        from .geometry import matrix_to_rotvec, skew
+
+        cfg = self.config
+        ext = _EXTREMITY_SCALE(cfg.extremity_factor)
+        out = list(cams)
+        for c, cam in enumerate(cams):
+            S = cam.pose_cov
+            if S is None or not np.all(np.isfinite(S)):
+                continue
+            R, K = cam.R, cam.K
+            r = matrix_to_rotvec(R)
+            th = float(np.linalg.norm(r))
+            Kx = skew(r)
+            Jl = np.eye(3) if th < 1e-8 else (np.eye(3) + (1 - np.cos(th)) / th**2 * Kx
+                                              + (th - np.sin(th)) / th**3 * Kx @ Kx)
+            Xc = X @ R.T + cam.t  # (P, 24, 3)
+            z = np.maximum(Xc[..., 2], 0.1)
+            fx, fy = K[0, 0], K[1, 1]
+            A = np.zeros(Xc.shape[:2] + (2, 3))
+            A[..., 0, 0], A[..., 0, 2] = fx / z, -fx * Xc[..., 0] / z**2
+            A[..., 1, 1], A[..., 1, 2] = fy / z, -fy * Xc[..., 1] / z**2
+            Jr = -skew(Xc) @ Jl  # (P, 24, 3, 3) d Xc / d rvec
+            J = np.concatenate([A @ Jr, np.broadcast_to(A @ -R, A.shape)], -1)  # (P, 24, 2, 6)
+            s_pose2 = 0.5 * np.einsum("pjak,kl,pjal->pj", J, S, J)
+            s_det = np.maximum(0.5 * (fx + fy) * cfg.camera_sigma_m / z, cfg.camera_floor_px) * ext * cam.quality
+            out[c] = replace(cam, w=cam.w * s_det**2 / (s_det**2 + np.maximum(s_pose2, 0.0)))
+        return out
+
     def _evidence(self, x, objective, w_t, pred, matrix=None) -> FrameEvidence:
         """This frame's own evidence (:class:`~freecap_core.fusion_smoother.FrameEvidence`) at the solution x
         (P, 24, 3) m: the objective without its temporal term (w_t (P,) 1/m^2 towards pred (P, 24, 3)) is
