@@ -176,6 +176,10 @@ class FusionConfig:
     refine_sigma_m: prior std of that correction around the matcher's pose; refine_min_points:
     joints a camera must see to be refined.
     refiner_path: optional ONNX refiner run after the optimisation.
+    pose_cov_weighting: weigh a camera's 2D keypoints by their detector noise plus what the camera's pose
+    covariance (``CameraEstimate.pose_cov``, the matcher's) does at the joint, projected (``docs/fusion.md``,
+    "Pose covariance in the 2D weights"); a camera the fuser refines is weighed by its detector noise alone after
+    the refinement (its pose is then the unknown fitted, not noise); a camera without a covariance is unchanged.
     report_evidence: also give each frame's own evidence (the fused joints with the causal
     temporal prior taken out, and their covariance) in ``Fuser.last_evidence``, for the fixed-lag
     smoother (:mod:`freecap_core.fusion_smoother`); it costs one 72x72 inverse per person.
@@ -294,6 +298,7 @@ class _CamObs:
     w: np.ndarray  # (P, 24) weights (score x time weight [x match confidence])
     quality: float  # multiplies the pixel std (>= 1)
     pose_cov: np.ndarray | None = None  # (6, 6) the matcher's pose covariance (rvec rad, centre m), None: unknown
+    w_det: np.ndarray | None = None  # (P, 24) the weights before the pose covariance's share (None: not weighed)
 
 
 class _IndexOf:
@@ -683,9 +688,12 @@ class Fuser:
         x = np.where(wP[..., None] > 0, prior, x)  # start the joints the LiDAR did not give at their prior
         x, stats = self._solve(x, objective)
         if cfg.refine_cameras and cams:
-            refined = self._refine_cameras(cams, x, used)
-            if any(r is not cam for r, cam in zip(refined, cams)):
-                cams = refined
+            # the pose is the unknown of the refinement, not noise: it weighs the views by their detector noise alone,
+            # and a refined camera's views are weighed so in the re-solve (its pose error is what was corrected)
+            base = [cam if cam.w_det is None else replace(cam, w=cam.w_det) for cam in cams]
+            refined = self._refine_cameras(base, x, used)
+            if any(r is not b for r, b in zip(refined, base)):
+                cams = [cam if r is b else r for r, b, cam in zip(refined, base, cams)]
                 objective = replace(objective, stack=self._stack(cams, used))
                 x, stats2 = self._solve(x, objective)
                 stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost, stats2.blocks)
@@ -747,7 +755,7 @@ class Fuser:
             J = np.concatenate([A @ Jr, np.broadcast_to(A @ -R, A.shape)], -1)  # (P, 24, 2, 6)
             s_pose2 = 0.5 * np.einsum("pjak,kl,pjal->pj", J, S, J)
             s_det = np.maximum(0.5 * (fx + fy) * cfg.camera_sigma_m / z, cfg.camera_floor_px) * ext * cam.quality
-            out[c] = replace(cam, w=cam.w * s_det**2 / (s_det**2 + np.maximum(s_pose2, 0.0)))
+            out[c] = replace(cam, w=cam.w * s_det**2 / (s_det**2 + np.maximum(s_pose2, 0.0)), w_det=cam.w)
         return out
 
     def _evidence(self, x, objective, w_t, pred, matrix=None) -> FrameEvidence:

@@ -411,3 +411,53 @@ def test_cameras_correct_a_bad_low_confidence_lidar_joint_even_at_low_match_conf
         out = fuser.process(lid, views)
     err = float(np.linalg.norm(out.joints[0, 7] - J[-1, 0, 7]))
     assert err < 0.12, err  # the cameras' 2 cm-at-the-person detector noise, an ankle x1.6, 3 views
+
+
+def _run_with_pose_errors(rot_deg, cov_rot_deg, *, weighting, seed=11, F=30, P=4, n_cams=4, cov_centre_m=0.02):
+    """Fuse with each camera's estimated pose turned by ``rot_deg`` (a fixed error per camera, about a random axis
+    through its centre) and reporting ``pose_cov`` = (cov_rot_deg)^2 per rotation axis, cov_centre_m^2 per centre axis
+    (None: no covariance). Returns the mean fused joint error (m) after the first quarter of the frames."""
+    from freecap_core.geometry import rotvec_to_matrix
+
+    rng = np.random.default_rng(seed)
+    times = np.arange(F) * 0.05
+    truth, _ = make_people(rng, P, times)
+    cams = make_cameras(n_cams)
+    ids = np.arange(P, dtype=np.int64) * 3 + 1
+    rng_err = np.random.default_rng(seed + 5)
+    wrong = []
+    for _, pose, _ in cams:
+        axis = rng_err.normal(size=3)
+        dR = rotvec_to_matrix(np.deg2rad(rot_deg) * axis / np.linalg.norm(axis))
+        R = pose.R_cam_from_world @ dR.T  # the camera turned about its centre
+        wrong.append(CameraPose(R, -R @ pose.center_world))
+    cov = None if cov_rot_deg is None else np.diag([np.deg2rad(cov_rot_deg) ** 2] * 3 + [cov_centre_m**2] * 3)
+    fuser = Fuser(FusionConfig(pose_cov_weighting=weighting))
+    rng_l, rng_c = np.random.default_rng(seed + 1), np.random.default_rng(seed + 2)
+    errs = []
+    for f, t in enumerate(times):
+        lid = lidar_frame(rng_l, t, f, truth[f], ids)
+        views = []
+        for cam, est_pose in zip(cams, wrong):
+            v = camera_view(rng_c, cam, t, f, truth[f], ids, est_pose=est_pose)
+            views.append(CameraView(v.frame, dataclasses.replace(v.estimate, pose_cov=cov)))
+        out = fuser.process(lid, views)
+        errs.append(np.linalg.norm(out.joints - truth[f], axis=-1).mean())
+    return float(np.mean(errs[F // 4:]))
+
+
+@pytest.mark.parametrize("people", [1, 4])
+def test_a_cameras_pose_covariance_weighs_its_views_down_by_what_it_does_at_the_people(people):
+    """Four cameras whose poses are 1 deg off (8-14 cm at the people, 8 m away) and say so in their pose covariance
+    are weighed by it (pixel variance plus the projected pose variance): closer to the truth than the same views
+    weighed as if the poses were exact, with one person (too few joints for the fuser's camera refinement: measured
+    43.0 -> 40.4 mm) and with four (refined, then weighed by their detector noise: 33.2 -> 30.5 mm). A tight
+    covariance (0.01 deg, 0.1 mm) leaves the weights as they were."""
+    unweighted = _run_with_pose_errors(1.0, 1.0, weighting=False, P=people)
+    weighted = _run_with_pose_errors(1.0, 1.0, weighting=True, P=people)
+    assert weighted < 0.96 * unweighted
+    tight = _run_with_pose_errors(0.0, 0.01, weighting=True, P=people, cov_centre_m=1e-4)
+    exact = _run_with_pose_errors(0.0, None, weighting=True, P=people)
+    np.testing.assert_allclose(tight, exact, rtol=0.01)
+    print(f"1 deg off: {1000 * unweighted:.1f} mm unweighted, {1000 * weighted:.1f} weighted; exact pose "
+          f"{1000 * exact:.1f}, tight covariance {1000 * tight:.1f}")
