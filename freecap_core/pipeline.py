@@ -19,6 +19,11 @@ Flow per frame:
   (views kept, which bracket t, how long to wait) is :class:`~freecap_core.view_timing.ViewSelector`,
   shared with the live fuser service.
 
+Two-way matching (``PipelineConfig.two_way_matching``, default on): before fusion the matchers run over the
+frames forwards and, where some forward estimate is not fusable (a camera's warm-up before its acquisition, an
+ambiguous or lost stretch), backwards in time too; such a frame takes the backward matcher's estimate where that
+one is fusable. The frames are then held in memory (the iterable is read to its end first).
+
 The "calibration-based" setting of the benchmark replaces the matchers with
 :class:`OracleMatcher` (true camera poses, true clock offsets and true detection identities
 from a synthetic scene's ground truth).
