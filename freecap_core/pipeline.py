@@ -144,12 +144,15 @@ def run_offline(
     config: PipelineConfig | None = None,
     matcher_factory: Callable[[str], object] | None = None,
     progress: Callable[[float], None] | None = None,
+    matching_progress: Callable[[str, int, int], None] | None = None,
 ) -> OfflineResult:
     """Run matching + fusion + solver over time-ordered frames; see the module docstring.
 
     matcher_factory(camera_id) -> an object with ``add_lidar(LidarPersons)`` and
     ``process(CameraKeypoints) -> CameraEstimate`` (default: :class:`~freecap_core.matching.CameraMatcher`).
-    progress(t) is called with each fused LiDAR time (s).
+    progress(t) is called with each fused LiDAR time (s). matching_progress(pass, done, total), with two-way
+    matching: after each camera frame a matching pass has matched (``pass`` ``"forward"`` or ``"backward"``;
+    ``done`` of ``total`` camera frames of that pass), before any frame is fused.
     """
     cfg = config or PipelineConfig()
     factory = matcher_factory or _default_factory(cfg.matching)
@@ -193,7 +196,7 @@ def run_offline(
 
     if cfg.two_way_matching:
         frames = [fr for fr in frames if isinstance(fr, (LidarPersons, CameraKeypoints))]
-        matched = _match_two_way(frames, factory, cfg.cameras, cfg.backward_lead_s)
+        matched = _match_two_way(frames, factory, cfg.cameras, cfg.backward_lead_s, matching_progress)
     for pos, fr in enumerate(frames):
         if isinstance(fr, LidarPersons):
             for m in matchers.values():
@@ -229,13 +232,18 @@ def run_offline(
                          clock["fusion"], clock["solver"], int(clock["pf"]))
 
 
-def _match_one_way(frames, factory, cameras, positions) -> dict[int, CameraEstimate]:
+def _match_one_way(frames, factory, cameras, positions, progress=None) -> dict[int, CameraEstimate]:
     """Every camera frame at ``positions`` (the frames' indices, in the order to feed them) matched by one matcher
     per camera, created on first sight and primed with the 40 LiDAR frames before it (as the live matcher
-    service): {position: estimate}."""
+    service): {position: estimate}. ``progress(done, total)`` after each camera frame matched."""
     matchers: dict[str, object] = {}
     recent: deque = deque(maxlen=40)
     out: dict[int, CameraEstimate] = {}
+    total = 0
+    if progress is not None:
+        positions = list(positions)
+        total = sum(1 for pos in positions if isinstance(frames[pos], CameraKeypoints)
+                    and (cameras is None or frames[pos].camera_id in cameras))
     for pos in positions:
         fr = frames[pos]
         if isinstance(fr, LidarPersons):
@@ -252,6 +260,8 @@ def _match_one_way(frames, factory, cameras, positions) -> dict[int, CameraEstim
                 m.add_lidar(lf)
             matchers[cid] = m
         out[pos] = matchers[cid].process(fr)
+        if progress is not None:
+            progress(len(out), total)
     return out
 
 
@@ -269,7 +279,7 @@ def _forward_time(est: CameraEstimate, fr: CameraKeypoints) -> CameraEstimate:
                                clock_residual_s=neg)
 
 
-def _match_two_way(frames, factory, cameras, lead_s: float) -> dict[int, CameraEstimate]:
+def _match_two_way(frames, factory, cameras, lead_s: float, progress=None) -> dict[int, CameraEstimate]:
     """The estimate of every camera frame (``frames``: LidarPersons and CameraKeypoints in stream order, as
     :func:`run_offline` plays them): the forward matcher's, or, where that one is not fusable, the backward
     matcher's when that one is (:func:`freecap_core.fusion.fusable`). The backward pass (new matchers from the
@@ -277,7 +287,10 @@ def _match_two_way(frames, factory, cameras, lead_s: float) -> dict[int, CameraE
     ``lead_s`` after the last unfusable forward estimate's LiDAR time, and only runs where it is needed."""
     from .fusion import fusable
 
-    fwd = _match_one_way(frames, factory, cameras, range(len(frames)))
+    def pass_progress(name):
+        return None if progress is None else (lambda done, total: progress(name, done, total))
+
+    fwd = _match_one_way(frames, factory, cameras, range(len(frames)), pass_progress("forward"))
     unfit = [pos for pos, est in fwd.items() if not fusable(est)]
     if not unfit:
         return fwd
@@ -285,7 +298,7 @@ def _match_two_way(frames, factory, cameras, lead_s: float) -> dict[int, CameraE
     end = next((pos for pos, fr in enumerate(frames) if isinstance(fr, LidarPersons) and fr.t >= t_need), len(frames) - 1)
     end = max(end, max(unfit))
     rev = [_reversed_frame(fr) for fr in frames[: end + 1]]
-    bwd = _match_one_way(rev, factory, cameras, range(end, -1, -1))
+    bwd = _match_one_way(rev, factory, cameras, range(end, -1, -1), pass_progress("backward"))
     out = dict(fwd)
     for pos in unfit:
         b = bwd.get(pos)

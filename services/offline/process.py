@@ -54,11 +54,12 @@ def input_streams(rec: Recording, cameras: list[str] | None = None, lidar_only: 
 
 def process_recording(recording_dir: str | os.PathLike, results_dir: str | os.PathLike, *,
                       cameras: list[str] | None = None, lidar_only: bool = False, overwrite: bool = False,
-                      progress=None, config=None) -> dict:
+                      progress=None, matching_progress=None, config=None) -> dict:
     """Run the offline pipeline on RECORDING and write RESULTS; returns a summary dict.
 
     cameras: camera ids to use (None = all); lidar_only: no camera at all; progress(done, total)
-    is called with LiDAR frames fused so far and the total (or None); config: a
+    is called with LiDAR frames fused so far and the total (or None); matching_progress(pass, done, total):
+    during the matching passes that come before fusion (:func:`freecap_core.pipeline.run_offline`); config: a
     :class:`freecap_core.pipeline.PipelineConfig` (its matching and camera settings are
     overridden as described in the module docstring).
     """
@@ -83,7 +84,7 @@ def process_recording(recording_dir: str | os.PathLike, results_dir: str | os.Pa
         if progress is not None:
             progress(done[0], total)
 
-    out = run_offline(frames, config=cfg, progress=tick)
+    out = run_offline(frames, config=cfg, progress=tick, matching_progress=matching_progress)
     meta = {"processed_by": "freecap process", "source": str(Path(recording_dir)), "cameras": sorted(cams),
             "lidar_only": bool(lidar_only), "replay": f"lookahead {lookahead:g} s"}
     with RecordingWriter(results_dir, metadata=meta, overwrite=overwrite) as w:
