@@ -15,6 +15,10 @@ each method and scene, and scores it against the scene's ground truth with
 - ``freecap_novel_view``: the same people with the 4 cameras placed differently from every
   preset used while developing (other azimuths, distances, heights, trajectories).
 
+The calibration-free rows are the OFFLINE pipeline's: its matchers also run backwards in time over each
+camera's warm-up (``PipelineConfig.two_way_matching``, "Two-way matching" in ``docs/fusion.md``), which a live
+system cannot do; the live system's J Err on the same kind of scene is ``freecap bench live``'s.
+
 - ``--split validation``: instead of the presets, the held-out scenes of the wide distribution's
   validation split (``wide_validation_K``: ``freecap_core.synthetic.wide``, seed K, never tuned on),
   each with its full, ``+coco17`` and ``+drop20`` LiDAR skeletons: ``lidar_raw``, ``lidar_only`` and
