@@ -1,7 +1,8 @@
 """The scan simulator behind the LiDAR pose model's training and test data (and the tests' scenes).
 
 Bodies are spheres swept along the SMPL bones (:func:`body_spheres`), ray-cast by a multi-beam
-spinning LiDAR at the origin (:func:`scan_spheres`, :class:`ScanConfig`), posed by a random pose
+spinning LiDAR (:class:`ScanConfig`) or a solid-state rosette scanner (:class:`RosetteScanConfig`) at
+the origin (:func:`scan_spheres`), posed by a random pose
 generator (:func:`random_body_pose`, :func:`posed_people`). Metres, LiDAR/world frame (z up).
 """
 
@@ -102,9 +103,103 @@ class ScanConfig:
         return np.deg2rad(np.linspace(lo, hi, self.beams))
 
 
-def scan_spheres(centres: np.ndarray, radii: np.ndarray, *, ground_z_m: float | None, config: ScanConfig,
-                 rng: np.random.Generator, full_ground: bool = False) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class RosetteScanConfig:
+    """A non-spinning solid-state LiDAR at the origin (Livox-like rosette of two Risley prisms,
+    :func:`freecap_core.synthetic.solid_state.rosette_directions`): boresight +x, horizontal;
+    circular field of view ``fov_deg`` (full angle, deg); prism rates ``w1_hz``, ``w2_hz``;
+    ``points_per_s`` returns per second integrated over ``integration_s`` (s) from ``t0_s`` (s)
+    into one frame (a static scene); range noise, dropout and range limit as :class:`ScanConfig`."""
+
+    fov_deg: float = 70.4
+    w1_hz: float = 97.31
+    w2_hz: float = 61.87
+    points_per_s: float = 100_000.0
+    integration_s: float = 0.1
+    t0_s: float = 0.0
+    range_noise_m: float = 0.02
+    dropout: float = 0.03
+    max_range_m: float = 100.0
+
+    @property
+    def rays_az_el_rad(self) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's rays: azimuth, elevation (radians, (R,) each) -- the rosette scanner's own."""
+        from .synthetic.solid_state import rosette_directions
+
+        n = int(round(self.points_per_s * self.integration_s))
+        return rosette_directions(self.t0_s, n, self.points_per_s, np.deg2rad(self.fov_deg),
+                                  w1_hz=self.w1_hz, w2_hz=self.w2_hz)
+
+
+def random_rosette_config(rng: np.random.Generator) -> RosetteScanConfig:
+    """A rosette scanner with its parameters drawn at random (training data: the model should not
+    learn one product's pattern): field of view 38-85 deg (Mid-40 .. Avia/Mid-70 class), first
+    prism 50-160 Hz, the second at 0.45-0.9 of it (in a continuous ratio, so never repeating),
+    40 000-240 000 points per second, 0.05-0.3 s integrated per frame, a random start in the
+    pattern, range noise 5-30 mm, dropout 0-8 %."""
+    w1 = float(rng.uniform(50.0, 160.0))
+    return RosetteScanConfig(fov_deg=float(rng.uniform(38.0, 85.0)), w1_hz=w1,
+                             w2_hz=w1 * float(rng.uniform(0.45, 0.9)),
+                             points_per_s=float(rng.uniform(40_000.0, 240_000.0)),
+                             integration_s=float(rng.uniform(0.05, 0.3)), t0_s=float(rng.uniform(0.0, 100.0)),
+                             range_noise_m=float(rng.uniform(0.005, 0.03)), dropout=float(rng.uniform(0.0, 0.08)))
+
+
+def _cast_ray_set(c, r, ray_az, ray_el, ground_z_m, config, rng):
+    """:func:`scan_spheres` for an arbitrary set of rays (azimuth, elevation (R,) radians)."""
+    ids, ts, owners, windows = [], [], [], []
+    ce_all = np.cos(ray_el)
+    for p in range(len(c)):
+        rng_xy = np.maximum(np.hypot(c[p, :, 0], c[p, :, 1]), 1e-3)
+        az = np.arctan2(c[p, :, 1], c[p, :, 0])
+        half = np.arcsin(np.clip(r[p] / np.maximum(np.linalg.norm(c[p], axis=1), 1e-3), 0, 1))
+        rel = np.angle(np.exp(1j * (az - az[0])))
+        el = np.arctan2(c[p, :, 2], rng_xy)
+        daz = np.angle(np.exp(1j * (ray_az - az[0])))
+        sel = np.flatnonzero((daz >= (rel - half).min()) & (daz <= (rel + half).max())
+                             & (ray_el >= (el - half).min()) & (ray_el <= (el + half).max()))
+        windows.append(sel)
+        if len(sel) == 0:
+            continue
+        d = np.c_[ce_all[sel] * np.cos(ray_az[sel]), ce_all[sel] * np.sin(ray_az[sel]), np.sin(ray_el[sel])]
+        b = d @ c[p].T
+        disc = b * b - (np.sum(c[p] ** 2, 1) - r[p] ** 2)[None, :]
+        th = np.where(disc >= 0, b - np.sqrt(np.maximum(disc, 0)), np.inf)
+        th = np.where(th > 0.05, th, np.inf).min(axis=1)
+        ok = np.isfinite(th)
+        ids.append(sel[ok])
+        ts.append(th[ok])
+        owners.append(np.full(int(ok.sum()), p))
+    if ground_z_m is not None and windows:
+        g = np.unique(np.concatenate(windows))
+        g = g[ray_el[g] < -1e-6]
+        ids.append(g)
+        ts.append(ground_z_m / np.sin(ray_el[g]))
+        owners.append(np.full(len(g), -1))
+    if not ids or sum(len(i) for i in ids) == 0:  # no ray in any window: nothing seen
+        return np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
+    ids, ts, owners = np.concatenate(ids), np.concatenate(ts), np.concatenate(owners)
+    order = np.lexsort((ts, ids))
+    first = np.r_[True, ids[order][1:] != ids[order][:-1]]
+    sel = order[first]
+    ids, ts, owners = ids[sel], ts[sel], owners[sel]
+    keep = (ts < config.max_range_m) & (rng.random(len(ids)) >= config.dropout)
+    ids, ts, owners = ids[keep], ts[keep], owners[keep]
+    t = ts + rng.normal(0.0, config.range_noise_m, len(ts))
+    az, el = ray_az[ids], ray_el[ids]
+    xyz = np.c_[np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)] * t[:, None]
+    inten = np.where(owners >= 0, 40.0, 10.0) + rng.uniform(0, 20, len(t))
+    return np.c_[xyz, inten].astype(np.float32), owners.astype(np.int64)
+
+
+def scan_spheres(centres: np.ndarray, radii: np.ndarray, *, ground_z_m: float | None,
+                 config: ScanConfig | RosetteScanConfig, rng: np.random.Generator,
+                 full_ground: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Ray-cast people (spheres ``centres`` (P, S, 3), ``radii`` (P, S)) and the ground plane.
+
+    ``config`` a :class:`ScanConfig` (spinning multi-beam) or a :class:`RosetteScanConfig`
+    (solid-state rosette: its frame's rays; the ground is traced with the rays of the people's
+    windows, ``full_ground`` does not apply).
 
     Each person is traced only with the rays inside its angular window (azimuth and
     elevation); the ground (``z = ground_z_m``, None for none) with every ray of the people's
@@ -114,6 +209,9 @@ def scan_spheres(centres: np.ndarray, radii: np.ndarray, *, ground_z_m: float | 
     """
     c = np.asarray(centres, float)
     r = np.asarray(radii, float)
+    if isinstance(config, RosetteScanConfig):
+        ray_az, ray_el = config.rays_az_el_rad
+        return _cast_ray_set(c, r, ray_az, ray_el, ground_z_m, config, rng)
     elev = config.elevations_rad
     B = len(elev)
     res = np.deg2rad(config.azimuth_res_deg)
@@ -400,5 +498,5 @@ def person_points(scan_points: np.ndarray, labels: np.ndarray, person: int, grou
     return scan_points[sel, :3].astype(np.float64)
 
 
-__all__ = ["ScanConfig", "BEAM_VFOV_DEG", "body_spheres", "scan_spheres", "random_body_pose", "random_arms",
+__all__ = ["ScanConfig", "RosetteScanConfig", "random_rosette_config", "BEAM_VFOV_DEG", "body_spheres", "scan_spheres", "random_body_pose", "random_arms",
            "random_bone_scale", "random_build", "posed_people", "person_points", "POSE_KINDS", "POSE_KIND_WEIGHTS"]

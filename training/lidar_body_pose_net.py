@@ -176,10 +176,11 @@ def train_and_export(args, d, t0, argv):
             "sigma_vs_error_rank_corr": float(np.corrcoef(np.argsort(np.argsort(sig.ravel())),
                                                           np.argsort(np.argsort(ang.ravel())))[0, 1]),
             "by_beams": {}}
-    for b in (16, 32, 64, 128):
+    for b in (16, 32, 64, 128, 0):  # 0: solid-state rosette scans (train_lidar_pose.ROSETTE)
         m = d["bte"] == b
         if m.any():
-            figs["by_beams"][str(b)] = {"persons": int(m.sum()), "geodesic_deg_mean": float(ang[m].mean())}
+            figs["by_beams"][str(b) if b else "rosette"] = {"persons": int(m.sum()),
+                                                            "geodesic_deg_mean": float(ang[m].mean())}
     print(json.dumps(figs, indent=1), file=sys.stderr)
 
     out = Path(args.out)
@@ -211,7 +212,7 @@ def train_and_export(args, d, t0, argv):
     meta = {k: v for k, v in base_meta.items() if k not in ("training", "test_figures", "contract", "network",
                                                             "parameters")}
     meta.update({
-        "version": 5,
+        "version": args.version,
         "contract": "points (B, N, 3) float32 normalised (freecap_core.lidar_people.normalise_points) -> "
                     "joints (B, 24, 3) float32 SMPL-24 metres in the same frame; body_pose_6d (B, 24, 6) "
                     "float32: per joint the first two columns of its rotation matrix (row 0 the template's "
@@ -219,15 +220,16 @@ def train_and_export(args, d, t0, argv):
                     "radians, the expected angular error per joint",
         "joints_output": "joints", "body_pose_output": "body_pose_6d", "body_pose_format": "rot6d",
         "body_pose_sigma_output": "body_pose_sigma",
-        "network": (base_meta.get("network", "v4") + " (frozen, v4) + body-pose head: pooled features and the "
+        "network": (base_meta.get("network", "v4") + f" (frozen, {Path(args.base).name}) + body-pose head: pooled features and the "
                     f"joint head's hidden layer (896) | 896-{args.hidden} LayerNorm-{args.hidden}-168 "
                     "(24 x 6-D rotation + sigma)"),
         "parameters": int(sum(p.numel() for p in net.parameters())),
-        "base_model": {"file": "lidar_pose_v4.onnx", "training": base_meta.get("training"),
+        "base_model": {"file": Path(args.base).name, "training": base_meta.get("training"),
                        "test_figures": base_meta.get("test_figures")},
         "training": {"seed": args.seed, "train_scenes": args.train_scenes, "train_persons": int(len(Xtr)),
                      "test_scenes": args.test_scenes, "test_persons": int(len(Xte)), "epochs": args.epochs,
                      "batch": args.batch, "lr": args.lr, "hidden": args.hidden, "arm_mix": args.arm_mix, "threads": args.threads,
+                     "rosette_mix": args.rosette_mix, "sparse_mix": args.sparse_mix,
                      "data_s": float(d.get("data_s", np.nan)), "features_s": round(t_feat, 1),
                      "fit_s": round(t_fit, 1), "train_deg_per_joint_by_epoch": [round(h, 2) for h in history],
                      "val_deg_per_joint_by_epoch": [round(h, 2) for h in val_history],

@@ -67,10 +67,12 @@ def load_data(args):
         z = np.load(cache)
         return {k: z[k] for k in z.files}
     t0 = time.time()
-    tr = base.build_dataset(args.seed * 10_000_000, args.train_scenes, args.store_points, args.workers, args.arm_mix)
+    mix = dict(rosette_p=args.rosette_mix, sparse_p=args.sparse_mix)
+    tr = base.build_dataset(args.seed * 10_000_000, args.train_scenes, args.store_points, args.workers, args.arm_mix,
+                            **mix)
     print(f"train data: {len(tr[0])} persons in {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
     te = base.build_dataset(args.seed * 10_000_000 + 5_000_000, args.test_scenes, args.store_points, args.workers,
-                            args.arm_mix)
+                            args.arm_mix, **mix)
     d = dict(Xtr=tr[0], Ytr=tr[1], btr=tr[2], rtr=tr[3], Ttr=tr[4], Xte=te[0], Yte=te[1], bte=te[2], rte=te[3],
              Tte=te[4], data_s=np.array(time.time() - t0))
     if cache is not None:
@@ -85,12 +87,15 @@ def main(argv=None):
     ap.add_argument("--test-scenes", type=int, default=800)
     ap.add_argument("--store-points", type=int, default=96)
     ap.add_argument("--arm-mix", type=float, default=0.4)
+    ap.add_argument("--rosette-mix", type=float, default=0.0, help="as train_lidar_pose.py: solid-state rosette scenes")
+    ap.add_argument("--sparse-mix", type=float, default=0.0, help="as train_lidar_pose.py: sparse standing people")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", default=None)
     ap.add_argument("--data-only", action="store_true")
     ap.add_argument("--base", default=str(ROOT / "freecap_core/models/lidar_pose_v4.onnx"),
                     help="the v4 model whose network v5 keeps (committed as lidar_pose_v4.onnx)")
     ap.add_argument("--epochs", type=int, default=6)
+    ap.add_argument("--version", type=int, default=5, help="the model version written to the sidecar")
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--hidden", type=int, default=256, help="width of the body-pose head's hidden layers")
     ap.add_argument("--features-cache", default=None,

@@ -48,6 +48,7 @@ from freecap_core.lidar_people import normalise_points  # noqa: E402
 from freecap_core.lidar_pose import body_facing_xy, front_back_flip  # noqa: E402
 from freecap_core.lidar_scan_sim import (  # noqa: E402
     ScanConfig,
+    random_rosette_config,
     body_spheres,
     person_points,
     posed_people,
@@ -59,14 +60,31 @@ from freecap_core.skeleton import SMPL_MIRROR  # noqa: E402
 
 BEAMS = (16, 32, 64, 128)
 BEAM_P = (0.2, 0.4, 0.2, 0.2)
+#: the ``beams`` label of a solid-state rosette scan in the data and the sidecar's figures
+ROSETTE = 0
 GROUND_THRESHOLD_M = 0.08
+#: sparse scenes (``--sparse-mix``): people far out, standing or gesturing (few points, facing hard)
+SPARSE_RANGE_M = (12.0, 25.0)
+SPARSE_KINDS = ("stand", "gesture")
 
 
 def make_scene_samples(args):
-    """One random scene -> list of (points (N, 3) normalised, joints (24, 3) normalised, beams, range,
-    body pose (24, 3) local axis-angle radians with row 0 the orientation in the normalised frame)."""
-    seed, num_points, min_pts, arm_mix = args
+    """One random scene -> list of (points (N, 3) normalised, joints (24, 3) normalised, beams (0: rosette),
+    range, body pose (24, 3) local axis-angle radians with row 0 the orientation in the normalised frame).
+
+    ``args``: seed, num_points, min_pts, arm_mix[, rosette_p, sparse_p]. With probability ``rosette_p``
+    the scene is scanned by a solid-state rosette (:func:`random_rosette_config`, parameters drawn per
+    scene) with the people inside its field of view; with ``sparse_p`` its people stand or gesture
+    :data:`SPARSE_RANGE_M` out. Those two draws (and the rosette's parameters, the people's bearings
+    in its view and the sparse ranges) come from a stream of their own, ``default_rng([seed, 24])``,
+    so with both at 0 every scene is the one v4 was trained on.
+    """
+    seed, num_points, min_pts, arm_mix = args[:4]
+    rosette_p, sparse_p = (args[4], args[5]) if len(args) > 4 else (0.0, 0.0)
     rng = np.random.default_rng(seed)
+    extra = np.random.default_rng([seed, 24])
+    rosette = rosette_p > 0 and extra.random() < rosette_p
+    sparse = sparse_p > 0 and extra.random() < sparse_p
     beams = int(rng.choice(BEAMS, p=BEAM_P))
     cfg = ScanConfig(beams=beams, azimuth_res_deg=float(rng.choice([0.1, 0.2, 0.2, 0.35])),
                      range_noise_m=float(rng.uniform(0.005, 0.03)), dropout=float(rng.uniform(0.0, 0.08)))
@@ -77,9 +95,19 @@ def make_scene_samples(args):
     rr = rng.uniform(1.5, 22.0, n) ** 1.0
     rr = np.where(rng.random(n) < 0.5, rng.uniform(2.0, 16.0, n), rr)
     bb = bearing + rng.normal(0, 0.12, n)
+    kinds = None
+    if rosette:
+        cfg = random_rosette_config(extra)
+        beams = ROSETTE
+        # the cluster's bearing inside the field of view (boresight +x)
+        half_fov = 0.5 * np.deg2rad(cfg.fov_deg)
+        bb = extra.uniform(-0.8, 0.8) * half_fov + (bb - bearing)
+    if sparse:
+        rr = extra.uniform(*SPARSE_RANGE_M, n)
+        kinds = SPARSE_KINDS
     pos = np.c_[rr * np.cos(bb), rr * np.sin(bb)]
     joints, theta, heights = posed_people(rng, n, ground_z_m=ground, positions_xy=pos, arm_mix=arm_mix,
-                                      bone_scale=random_bone_scale(rng, n))
+                                          bone_scale=random_bone_scale(rng, n), kinds=kinds)
     girth = rng.uniform(0.85, 1.2, n)
     c, r = body_spheres(joints, heights, girth, shape=random_build(rng, n))
     pts, lab = scan_spheres(c, r, ground_z_m=ground, config=cfg, rng=rng)
@@ -103,10 +131,14 @@ def make_scene_samples(args):
     return out
 
 
-def build_dataset(first_seed, scenes, num_points, workers, arm_mix, min_pts=6):
-    tasks = [(first_seed + k, num_points, min_pts, arm_mix) for k in range(scenes)]
+def build_dataset(first_seed, scenes, num_points, workers, arm_mix, min_pts=6, rosette_p=0.0, sparse_p=0.0):
+    tasks = [(first_seed + k, num_points, min_pts, arm_mix, rosette_p, sparse_p) for k in range(scenes)]
+    res, t0 = [], time.time()
     with mp.get_context("fork").Pool(workers) as pool:
-        res = pool.map(make_scene_samples, tasks, chunksize=64)
+        for r in pool.imap(make_scene_samples, tasks, chunksize=64):  # in order: the same data as map
+            res.append(r)
+            if len(res) % max(1, scenes // 10) == 0:
+                print(f"  scenes {len(res)}/{scenes}, {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
     flat = [s for r in res for s in r]
     X = np.stack([s[0] for s in flat]).astype(np.float32)
     Y = np.stack([s[1] for s in flat]).astype(np.float32)
@@ -154,6 +186,56 @@ def build_net(torch, nn, w=NET_WIDTHS):
     return PointPose()
 
 
+def init_from_onnx(torch, net, path, x_calib):
+    """Start ``net`` (:func:`build_net`) from an exported model's weights (e.g. v4's ONNX file, whose
+    convolutions have their batch norms folded in): the convolutions get the folded weights and each
+    of their batch norms is set to give back its input, scale and shift the per-channel std and mean
+    of its input over ``x_calib`` (points (B, N, 3)) -- so the network answers as the file does, in
+    evaluation mode and (up to batch statistics) in training mode; the head's linear layers and
+    batch norm are copied. Returns the largest joint difference (m) to the file's answers on ``x_calib``."""
+    sys.path.insert(0, str(ROOT / "training"))
+    from lidar_body_pose_net import onnx_weights
+
+    convs, gemms, bn = onnx_weights(path)
+    layers = [(net.f1[0], net.f1[1]), (net.f1[3], net.f1[4]), (net.f2[0], net.f2[1]), (net.f2[3], net.f2[4])]
+    acts = {}
+    hooks = [cv.register_forward_hook(lambda m, i, o, k=k: acts.__setitem__(k, o.detach()))
+             for k, (cv, _) in enumerate(layers)]
+    with torch.no_grad():
+        for (cv, norm), (w, b) in zip(layers, convs):
+            cv.weight.copy_(torch.as_tensor(w))
+            cv.bias.copy_(torch.as_tensor(b))
+            norm.weight.fill_(1.0)
+            norm.bias.zero_()
+            norm.running_mean.zero_()
+            norm.running_var.fill_(1.0 - norm.eps)
+        lin, hbn, out = net.head[0], net.head[1], net.head[3]
+        lin.weight.copy_(torch.as_tensor(gemms[0][0]))
+        lin.bias.copy_(torch.as_tensor(gemms[0][1]))
+        for t, a in zip((hbn.weight, hbn.bias, hbn.running_mean, hbn.running_var), bn):
+            t.copy_(torch.as_tensor(a))
+        out.weight.copy_(torch.as_tensor(gemms[1][0]))
+        out.bias.copy_(torch.as_tensor(gemms[1][1]))
+        net.eval()
+        xc = torch.as_tensor(x_calib)
+        ref = net(xc).numpy()  # batch norms the identity: the file's network
+        for k, (_, norm) in enumerate(layers):
+            a = acts[k]
+            mu, sd = a.mean(dim=(0, 2)), a.std(dim=(0, 2)).clamp_min(1e-4)
+            norm.weight.copy_(sd)
+            norm.bias.copy_(mu)
+            norm.running_mean.copy_(mu)
+            norm.running_var.copy_(sd * sd)
+        diff = float(np.abs(net(xc).numpy() - ref).max())
+    for h in hooks:
+        h.remove()
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    ref_file = sess.run(None, {sess.get_inputs()[0].name: x_calib})[0]
+    return max(diff, float(np.abs(ref - ref_file).max()))
+
+
 def cpu_supports_bf16(torch) -> bool:
     """True where oneDNN runs bfloat16 natively (AMX / AVX512-BF16); elsewhere bf16 is emulated and slow."""
     try:
@@ -184,6 +266,11 @@ def main(argv=None):
                     help="farthest-point samples kept in the data (>= --num-points; FPS prefixes are FPS sets)")
     ap.add_argument("--arm-mix", type=float, default=0.4,
                     help="probability that a walk/stand/crouch/step pose gets independently drawn arms")
+    ap.add_argument("--rosette-mix", type=float, default=0.0,
+                    help="fraction of scenes scanned by a solid-state rosette with drawn parameters "
+                         "(lidar_scan_sim.random_rosette_config) instead of a spinning LiDAR")
+    ap.add_argument("--sparse-mix", type=float, default=0.0,
+                    help="fraction of scenes whose people stand or gesture 12-25 m out (few points)")
     ap.add_argument("--data-only", action="store_true", help="generate the --cache file and stop")
     ap.add_argument("--minutes", type=float, default=15.0, help="training wall-time budget (data generation excluded)")
     ap.add_argument("--max-epochs", type=int, default=24)
@@ -205,6 +292,9 @@ def main(argv=None):
     ap.add_argument("--init", default=None,
                     help="start from these weights (a --checkpoint of an earlier run: a warm restart of the "
                          "cosine schedule; its training record is kept under 'previous' in the sidecar)")
+    ap.add_argument("--init-onnx", default=None,
+                    help="start from an exported model's weights (init_from_onnx: e.g. the committed v4 file), "
+                         "a fine-tune with a fresh cosine schedule")
     ap.add_argument("--export-only", action="store_true",
                     help="load --checkpoint, evaluate and export (no training; keeps the sidecar's training record)")
     args = ap.parse_args(argv)
@@ -222,15 +312,18 @@ def main(argv=None):
     if cache is not None and cache.is_file():
         z = np.load(cache)
         Xtr, Ytr, btr, rtr, Xte, Yte, bte, rte = (z[k] for k in ("Xtr", "Ytr", "btr", "rtr", "Xte", "Yte", "bte", "rte"))
+        t_data = float(z["data_s"]) if "data_s" in z.files else time.time() - t0
     else:
-        Xtr, Ytr, btr, rtr, _ = build_dataset(args.seed * 10_000_000, args.train_scenes, args.store_points,
-                                              args.workers, args.arm_mix)
+        mix = dict(rosette_p=args.rosette_mix, sparse_p=args.sparse_mix)
+        Xtr, Ytr, btr, rtr, Ttr = build_dataset(args.seed * 10_000_000, args.train_scenes, args.store_points,
+                                                args.workers, args.arm_mix, **mix)
         print(f"train data: {len(Xtr)} persons in {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
-        Xte, Yte, bte, rte, _ = build_dataset(args.seed * 10_000_000 + 5_000_000, args.test_scenes,
-                                              args.store_points, args.workers, args.arm_mix)
-        if cache is not None:
-            np.savez(cache, Xtr=Xtr, Ytr=Ytr, btr=btr, rtr=rtr, Xte=Xte, Yte=Yte, bte=bte, rte=rte)
-    t_data = time.time() - t0
+        Xte, Yte, bte, rte, Tte = build_dataset(args.seed * 10_000_000 + 5_000_000, args.test_scenes,
+                                                args.store_points, args.workers, args.arm_mix, **mix)
+        t_data = time.time() - t0
+        if cache is not None:  # with the body poses: train_lidar_body_pose.py --cache reads the same file
+            np.savez(cache, Xtr=Xtr, Ytr=Ytr, btr=btr, rtr=rtr, Ttr=Ttr, Xte=Xte, Yte=Yte, bte=bte, rte=rte,
+                     Tte=Tte, data_s=np.array(t_data))
     print(f"data: {len(Xtr)} train / {len(Xte)} test persons in {t_data:.0f} s", file=sys.stderr, flush=True)
     if args.data_only:
         return 0
@@ -268,6 +361,15 @@ def main(argv=None):
 
     old_training = {}
     previous = None
+    if args.init_onnx:
+        diff = init_from_onnx(torch, net, args.init_onnx, Xtr[:2048])
+        print(f"started from {args.init_onnx}: joints within {diff * 1000:.3f} mm of the file's", file=sys.stderr,
+              flush=True)
+        prev_meta = Path(args.init_onnx).with_suffix(".json")
+        previous = {"init_onnx": Path(args.init_onnx).name,
+                    **({"training": json.loads(prev_meta.read_text()).get("training")} if prev_meta.is_file() else {})}
+        val_history.append(float(mpjpe_mm(predict(Xte[:1500]), Yte[:1500], root_relative=False).mean()))
+        print(f"epoch 0 (the start): held-out {val_history[-1]:.1f} mm/joint", file=sys.stderr, flush=True)
     if args.init:
         net.load_state_dict(torch.load(args.init))
         prev_meta = Path(args.init).with_suffix(".json")
@@ -332,10 +434,12 @@ def main(argv=None):
         wrong = mpjpe_mm(pte, front_back_flip(Yte)) < err
         fig = {"test_persons": int(len(Xte)), "mpjpe_mm": float(err.mean()), "abs_mpjpe_mm": float(err_abs.mean()),
                "facing_wrong": float(wrong.mean()), "by_beams": {}, "by_range_32_beams": {}}
-        for b in BEAMS:
+        for b in (*BEAMS, ROSETTE):
             m = bte == b
             if m.any():
-                fig["by_beams"][str(b)] = {"persons": int(m.sum()), "mpjpe_mm": float(err[m].mean())}
+                fig["by_beams"]["rosette" if b == ROSETTE else str(b)] = {"persons": int(m.sum()),
+                                                                          "mpjpe_mm": float(err[m].mean()),
+                                                                          "facing_wrong": float(wrong[m].mean())}
         for lo, hi in ((0, 5), (5, 10), (10, 15), (15, 20), (0, 15)):
             m = (bte == 32) & (rte >= lo) & (rte < hi)
             if m.any():
@@ -361,14 +465,17 @@ def main(argv=None):
         "test_time_mirror": bool(use_tta),
         "parameters": int(sum(p.numel() for p in net.parameters())),
         "training": {"seed": args.seed, "train_scenes": args.train_scenes, "train_persons": int(len(Xtr)),
-                     "test_scenes": args.test_scenes, "epochs": epoch, "batch": args.batch, "lr": args.lr,
+                     "test_scenes": args.test_scenes, "rosette_mix": args.rosette_mix,
+                     "sparse_mix": args.sparse_mix, "epochs": epoch, "batch": args.batch, "lr": args.lr,
                      "minutes_budget": args.minutes, "max_epochs": max_epochs,
                      "epochs_chosen_by_time": bool(args.auto_epochs), "arm_mix": args.arm_mix,
                      "time_truncated": epoch < max_epochs, "fit_s": round(t_fit, 1), "data_s": round(t_data, 1),
                      "threads": args.threads, "precision": "bf16" if bf16 else "fp32",
                      "train_mm_per_joint_by_epoch": [round(h, 1) for h in history],
                      "val_mm_per_joint_by_epoch": [round(h, 1) for h in val_history],
-                     "data": "freecap_core.lidar_pose scan simulator (sphere-swept SMPL bodies), seeds "
+                     "val_first_is_start": bool(args.init_onnx),
+                     "data": "freecap_core.lidar_scan_sim scan simulator (sphere-swept SMPL bodies; spinning and, "
+                             "with rosette_mix, drawn solid-state rosette scanners), seeds "
                              f"{args.seed * 10_000_000}+k train, {args.seed * 10_000_000 + 5_000_000}+k test",
                      "torch": torch.__version__},
         "test_figures": figures,

@@ -30,6 +30,17 @@ ROSETTE_W1_HZ = 97.31
 ROSETTE_W2_HZ = 61.87
 
 
+def rosette_directions(t0_s: float, n_rays: int, points_per_s: float, fov_rad: float, *,
+                       w1_hz: float = ROSETTE_W1_HZ, w2_hz: float = ROSETTE_W2_HZ) -> tuple[np.ndarray, np.ndarray]:
+    """The rosette's ``n_rays`` beam directions fired from ``t0_s`` (s) at ``points_per_s``:
+    azimuth and elevation (radians, each (n_rays,)) from the boresight (+x, horizontal), inside
+    the circular field of view ``fov_rad`` (full angle); prism rates ``w1_hz``, ``w2_hz`` (an
+    irrational ratio: the trace never repeats). See the module docstring for the equation."""
+    tt = t0_s + np.arange(int(n_rays)) / points_per_s
+    w = 0.25 * fov_rad * (np.exp(2j * np.pi * w1_hz * tt) + np.exp(-2j * np.pi * w2_hz * tt))
+    return w.real, w.imag
+
+
 class RosetteLidar(SpinningLidar):
     """The rosette scanner: ``cast(..., t=...)`` fires the ``points_per_s / lidar_hz`` rays of the frame at ``t``."""
 
@@ -46,9 +57,8 @@ class RosetteLidar(SpinningLidar):
         if self._frame_t == t:
             return
         self._frame_t = t
-        tt = t + np.arange(self.rays_per_frame) / (self.rays_per_frame * self.config.lidar_hz)
-        w = 0.25 * self.fov_rad * (np.exp(2j * np.pi * ROSETTE_W1_HZ * tt) + np.exp(-2j * np.pi * ROSETTE_W2_HZ * tt))
-        self.ray_az, self.ray_el = w.real, w.imag
+        self.ray_az, self.ray_el = rosette_directions(t, self.rays_per_frame, self.rays_per_frame * self.config.lidar_hz,
+                                                      self.fov_rad)
         ce = np.cos(self.ray_el)
         self.dirs = np.stack([ce * np.cos(self.ray_az), ce * np.sin(self.ray_az), np.sin(self.ray_el)], -1)[:, None]
         h = self.config.lidar_height_m
@@ -83,4 +93,4 @@ class RosetteLidar(SpinningLidar):
         return super().cast(joints, radii, person_ids, rng, t=t, seq=seq)
 
 
-__all__ = ["RosetteLidar", "ROSETTE_FOV_DEG", "ROSETTE_POINTS_PER_S"]
+__all__ = ["RosetteLidar", "rosette_directions", "ROSETTE_FOV_DEG", "ROSETTE_POINTS_PER_S"]
