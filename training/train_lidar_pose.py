@@ -48,12 +48,12 @@ from freecap_core.lidar_people import normalise_points  # noqa: E402
 from freecap_core.lidar_pose import body_facing_xy, front_back_flip  # noqa: E402
 from freecap_core.lidar_scan_sim import (  # noqa: E402
     ScanConfig,
-    random_rosette_config,
     body_spheres,
     person_points,
     posed_people,
     random_bone_scale,
     random_build,
+    random_rosette_config,
     scan_spheres,
 )
 from freecap_core.skeleton import SMPL_MIRROR  # noqa: E402
