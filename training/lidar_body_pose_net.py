@@ -230,6 +230,7 @@ def train_and_export(args, d, t0, argv):
                      "test_scenes": args.test_scenes, "test_persons": int(len(Xte)), "epochs": args.epochs,
                      "batch": args.batch, "lr": args.lr, "hidden": args.hidden, "arm_mix": args.arm_mix, "threads": args.threads,
                      "rosette_mix": args.rosette_mix, "sparse_mix": args.sparse_mix,
+                     "train_persons_used": args.train_persons,
                      "data_s": float(d.get("data_s", np.nan)), "features_s": round(t_feat, 1),
                      "fit_s": round(t_fit, 1), "train_deg_per_joint_by_epoch": [round(h, 2) for h in history],
                      "val_deg_per_joint_by_epoch": [round(h, 2) for h in val_history],

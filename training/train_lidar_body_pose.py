@@ -92,6 +92,9 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", default=None)
     ap.add_argument("--data-only", action="store_true")
+    ap.add_argument("--train-persons", type=int, default=None,
+                    help="train on the first N people of the data's train split only (the head needs fewer than "
+                         "the joint network; all by default)")
     ap.add_argument("--base", default=str(ROOT / "freecap_core/models/lidar_pose_v4.onnx"),
                     help="the v4 model whose network v5 keeps (committed as lidar_pose_v4.onnx)")
     ap.add_argument("--epochs", type=int, default=6)
@@ -106,6 +109,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     t0 = time.time()
     d = load_data(args)
+    if args.train_persons is not None:
+        d = {k: (v[:args.train_persons] if k in ("Xtr", "Ytr", "btr", "rtr", "Ttr") else v) for k, v in d.items()}
     print(f"data: {len(d['Xtr'])} train / {len(d['Xte'])} test persons, {time.time() - t0:.0f} s",
           file=sys.stderr, flush=True)
     if args.data_only:
