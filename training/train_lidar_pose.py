@@ -8,13 +8,21 @@ adds a body-pose head (``training/train_lidar_body_pose.py``).
     python training/train_lidar_pose.py --train-scenes 40000 --test-scenes 2000 --cache DATA.npz \
         --num-points 96 --max-epochs 32 --minutes 55 --lr 3e-3 --checkpoint ckpt.pt --out lidar_pose.onnx
 
+    # v6 (docs/experiments/lidar-v6-2026-12-21d.md): v4 fine-tuned on data with rosette scans and sparse people
+    python training/train_lidar_pose.py --seed 6 --train-scenes 24000 --test-scenes 1200 --store-points 96 \
+        --rosette-mix 0.35 --sparse-mix 0.2 --cache DATA6.npz --init-onnx freecap_core/models/lidar_pose_v4.onnx \
+        --max-epochs 4 --minutes 120 --lr 1e-3 --checkpoint ckpt6.pt --out lidar_pose_v6_joints.onnx
+
 Data: scans made by FreeCap's own simulator (:mod:`freecap_core.lidar_pose`: sphere-swept SMPL
 bodies ray-cast by a spinning multi-beam LiDAR), many people per scene (occluding each other),
 facing every way, heights 1.5-1.95 m, builds 0.85-1.2 with per-part shape factors and body
 proportions, the pose kinds of ``POSE_KINDS`` (walk, run, stand, gesture, crouch, step, random)
 with independently drawn arms for ``--arm-mix`` of the walk/stand/crouch/step poses, ranges
 1.5-22 m, sensor heights 0.6-3.0 m, 16/32/64/128 beams, azimuth steps 0.1-0.35 deg, range noise
-and dropout. Each person is preprocessed exactly as at run time (points > 0.08 m above the
+and dropout; ``--rosette-mix`` of the scenes instead scanned by a solid-state rosette (Livox-like,
+its field of view, prism rates, point rate and integration time drawn per scene,
+:func:`freecap_core.lidar_scan_sim.random_rosette_config`) with the people inside its view, and
+``--sparse-mix`` of them with standing or gesturing people 12-25 m out. Each person is preprocessed exactly as at run time (points > 0.08 m above the
 ground, :func:`freecap_core.lidar_people.normalise_points`, ``--store-points`` samples kept,
 the first ``--num-points`` used). The test split is drawn from a disjoint seed stream (other
 people, poses and sensor placements) and reported per beam count and range bin in the sidecar
