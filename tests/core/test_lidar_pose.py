@@ -19,7 +19,15 @@ from freecap_core.lidar_pose import (
     rot6d_to_rotvec,
     turn_persons_round,
 )
-from freecap_core.lidar_scan_sim import ScanConfig, body_spheres, person_points, posed_people, scan_spheres
+from freecap_core.lidar_scan_sim import (
+    RosetteScanConfig,
+    ScanConfig,
+    body_spheres,
+    person_points,
+    posed_people,
+    scan_spheres,
+)
+from freecap_core.model_contract import shipped_model
 from freecap_core.skeleton import template_joints
 
 
@@ -135,6 +143,44 @@ def test_default_model_on_unseen_scans(beams, ranges, tol_mm):
                      -1) + cent[:, None]
     err = _root_rel_mm(world, gts)
     assert len(err) > 50 and err.mean() < tol_mm, err.mean()
+
+
+def _rosette_scans(seed, n_scenes):
+    """Scans of two people 3-15 m out inside a Mid-70-like rosette's view (the benchmark's scanner)."""
+    rng = np.random.default_rng(seed)
+    sets, gts = [], []
+    for k in range(n_scenes):
+        r, b = rng.uniform(3.0, 15.0, 2), rng.uniform(-0.5, 0.5, 2)
+        ground = -rng.uniform(1.0, 2.5)
+        joints, _, h = posed_people(rng, 2, ground_z_m=ground, positions_xy=np.c_[r * np.cos(b), r * np.sin(b)])
+        c, rad = body_spheres(joints, h, rng.uniform(0.9, 1.15, 2))
+        pts, lab = scan_spheres(c, rad, ground_z_m=ground, config=RosetteScanConfig(t0_s=0.1 * k), rng=rng)
+        for p in range(2):
+            pp = person_points(pts, lab, p, ground)
+            if len(pp) >= 8:
+                sets.append(pp)
+                gts.append(joints[p])
+    return sets, np.array(gts)
+
+
+def _world_joints(est, sets):
+    pts, cent, yaw = normalise_points(sets, est.num_points)
+    local, _ = est.predict(pts)
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    return np.stack([c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1], local[..., 2]],
+                    -1) + cent[:, None]
+
+
+@pytest.mark.parametrize("seed", [515151, 616161])
+def test_the_rosette_trained_v6_reads_unseen_rosette_scans_better_than_the_default(seed):
+    # v6 saw drawn rosette scanners in training, v5 (v4's joints) spinning scans only; on the benchmark's
+    # own Mid-70-like pattern (never drawn as such) v6 measured 145 / 158 mm, v5 151 / 168 (seeds 515151 / 616161)
+    v6 = LidarPoseEstimator(shipped_model("lidar_pose_v6"))
+    assert v6.metadata["version"] == 6 and v6.metadata["training"]["rosette_mix"] > 0
+    sets, gts = _rosette_scans(seed, 40)
+    e5 = _root_rel_mm(_world_joints(LidarPoseEstimator(), sets), gts).mean()
+    e6 = _root_rel_mm(_world_joints(v6, sets), gts).mean()
+    assert len(gts) > 60 and e6 < e5 - 3.0, (e5, e6)
 
 
 def test_stage_on_a_synthetic_capsule_scene():
