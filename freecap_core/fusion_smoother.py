@@ -66,6 +66,25 @@ SYNTHETIC_JOINT_ACCEL_SCALE_MPS2: tuple[float, ...] = (
     2.64, 2.57, 2.57, 2.77, 2.63, 2.63, 4.92, 4.92, 8.4, 8.4, 9.94, 9.94)  # neck .. hands
 
 
+#: Each joint's acceleration scale by the person's speed, the same synthetic motions:
+#: :func:`fit_joint_accel_scale_by_speed` on 30 scenes of the wide distribution's **train** split (seeds 0-29, 10 s;
+#: ``freecap bench accuracy --fit-joint-accel 30``; the faster bins need more scenes than the pooled fit to reach
+#: 200 person-frames). ``(speeds (B,) m/s, scales (B, 24) m/s^2)``: a foot 2.4 m/s^2 standing, 9.0 at 1.2 m/s,
+#: 22.4 at 2.6 m/s, 29.2 at 3.2 m/s.
+SYNTHETIC_JOINT_ACCEL_SCALE_BY_SPEED: tuple[tuple[float, ...], tuple[tuple[float, ...], ...]] = (
+    (0.02, 0.39, 0.62, 0.87, 1.22, 1.72, 2.55, 3.16),
+    (
+    (1.87, 1.87, 1.87, 1.87, 2.47, 2.47, 1.96, 2.38, 2.38, 2.03, 2.41, 2.41, 2.25, 2.18, 2.18, 2.41, 2.24, 2.24, 4.87, 4.87, 8.87, 8.87, 10.68, 10.68),
+    (0.68, 0.7, 0.7, 0.68, 0.8, 0.8, 0.68, 1.45, 1.45, 0.69, 1.57, 1.57, 0.7, 0.71, 0.71, 0.73, 0.79, 0.79, 0.87, 0.87, 1.02, 1.02, 1.1, 1.1),
+    (1.28, 1.3, 1.3, 1.28, 1.45, 1.45, 1.29, 2.9, 2.9, 1.29, 3.17, 3.17, 1.31, 1.32, 1.32, 1.35, 1.39, 1.39, 1.48, 1.48, 1.69, 1.69, 1.81, 1.81),
+    (1.83, 1.84, 1.84, 1.83, 2.13, 2.13, 1.84, 4.79, 4.79, 1.85, 5.31, 5.31, 1.89, 1.88, 1.88, 1.93, 1.95, 1.95, 2.09, 2.09, 2.45, 2.45, 2.65, 2.65),
+    (2.42, 2.44, 2.44, 2.43, 3.07, 3.07, 2.45, 8.1, 8.1, 2.47, 9.01, 9.01, 2.58, 2.55, 2.55, 2.66, 2.63, 2.63, 2.84, 2.84, 3.56, 3.56, 3.94, 3.94),
+    (5.72, 5.73, 5.73, 5.72, 6.15, 6.15, 5.72, 12.05, 12.05, 5.73, 13.24, 13.24, 5.75, 5.75, 5.75, 5.78, 5.78, 5.78, 6.01, 6.01, 6.43, 6.43, 6.78, 6.78),
+    (7.17, 7.18, 7.18, 7.17, 8.18, 8.18, 7.2, 20.35, 20.35, 7.22, 22.4, 22.4, 7.32, 7.3, 7.3, 7.42, 7.36, 7.36, 7.91, 7.91, 8.87, 8.87, 9.68, 9.68),
+    (8.3, 8.32, 8.32, 8.31, 9.88, 9.88, 8.34, 26.46, 26.46, 8.36, 29.21, 29.21, 8.5, 8.46, 8.46, 8.62, 8.54, 8.54, 9.41, 9.41, 10.83, 10.83, 12.01, 12.01),
+    ))
+
+
 @dataclass(frozen=True)
 class FrameEvidence:
     """What one fused frame's own evidence says about each joint, the causal temporal prior taken out.
@@ -122,6 +141,60 @@ def fit_joint_accel_scale(joints: np.ndarray, dt: float) -> tuple[float, ...]:
     ms = np.mean(a * a, axis=(0, 2))  # (24,) mean square per axis
     ms = 0.5 * (ms + ms[SMPL_MIRROR])
     return tuple(round(float(v), 2) for v in np.sqrt(ms))
+
+
+#: The speed bins (m/s, the pelvis's horizontal speed) of :func:`fit_joint_accel_scale_by_speed`: a person standing,
+#: stepping, walking slowly, walking, walking fast, jogging, running.
+ACCEL_SPEED_EDGES_MPS: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, np.inf)
+
+
+def fit_joint_accel_scale_by_speed(joints: np.ndarray, dt: float, edges=ACCEL_SPEED_EDGES_MPS,
+                                   min_samples: int = 200) -> tuple[tuple[float, ...], tuple[tuple[float, ...], ...]]:
+    """Each joint's acceleration scale as a function of the person's speed: per bin of the pelvis's horizontal
+    speed (``edges`` m/s; central difference over the same three samples), the bin's mean speed (B,) m/s and the
+    RMS per axis of every joint's finite-difference acceleration (B, 24) m/s^2, left and right pooled, bins with
+    fewer than ``min_samples`` person-frames left out. joints (F, P, 24, 3) metres every ``dt`` s, as
+    :func:`fit_joint_accel_scale`. A running person's foot accelerates ten times a standing one's (the synthetic
+    train motions: 1.5 m/s^2 standing, 9.7 walking at 1-1.5 m/s, 21 running at 2.5-3.5 m/s), so one scale pooled
+    over all motions is too tight for a runner's feet and too loose for a standing person's.
+
+    >>> t = np.arange(50)[:, None, None, None] * 0.1
+    >>> J = np.zeros((50, 1, 24, 3)); J[..., 0] = 0.5 * 2.0 * t[..., 0] ** 2   # 2 m/s^2 along x: 0.2 .. 9.6 m/s
+    >>> v, s = fit_joint_accel_scale_by_speed(J, 0.1, edges=(0.0, 2.5, 9.0), min_samples=10)
+    >>> v, s[0][0], s[1][0]
+    ((1.3, 5.7), 1.15, 1.15)
+    """
+    from .skeleton import SMPL_MIRROR
+
+    G = np.asarray(joints, float)
+    if G.ndim != 4 or G.shape[2:] != (NUM_JOINTS, 3) or len(G) < 3 or not dt > 0:
+        raise FrameError(f"fit_joint_accel_scale_by_speed: joints (F >= 3, P, 24, 3) and dt > 0, got {G.shape}, {dt}")
+    a = ((G[2:] - 2.0 * G[1:-1] + G[:-2]) / dt**2).reshape(-1, NUM_JOINTS, 3)
+    v = (np.linalg.norm(G[2:, :, 0, :2] - G[:-2, :, 0, :2], axis=-1) / (2.0 * dt)).reshape(-1)
+    ok = np.all(np.isfinite(a), axis=(1, 2)) & np.isfinite(v)
+    a, v = a[ok], v[ok]
+    speeds, scales = [], []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = (v >= lo) & (v < hi)
+        if m.sum() < min_samples:
+            continue
+        ms = np.mean(a[m] ** 2, axis=(0, 2))
+        ms = 0.5 * (ms + ms[SMPL_MIRROR])
+        speeds.append(round(float(np.mean(v[m])), 2))
+        scales.append(tuple(round(float(x), 2) for x in np.sqrt(ms)))
+    if not speeds:
+        raise FrameError(f"fit_joint_accel_scale_by_speed: no speed bin with {min_samples} person-frames")
+    return tuple(speeds), tuple(scales)
+
+
+def joint_accel_scale_at_speed(table, speed_mps: np.ndarray) -> np.ndarray:
+    """The joints' acceleration scales (P, 24) m/s^2 at the people's speeds ``speed_mps`` (P,) m/s: the table
+    ``(speeds (B,), scales (B, 24))`` of :func:`fit_joint_accel_scale_by_speed` interpolated linearly in speed,
+    constant outside its bins; a NaN speed gets the fastest bin's scales (the loosest prior: the evidence decides)."""
+    speeds, scales = np.asarray(table[0], float), np.asarray(table[1], float)
+    v = np.asarray(speed_mps, float)
+    v = np.where(np.isfinite(v), v, speeds[-1])
+    return np.stack([np.interp(v, speeds, scales[:, j]) for j in range(NUM_JOINTS)], axis=-1)
 
 
 def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma: float,
@@ -283,7 +356,8 @@ class FixedLagSmoother:
     def __init__(self, lag_frames: int = 2, history_frames: int = 2, accel_sigma_mps2: float = 30.0,
                  max_gap_s: float = 0.5, noise_correlation_time_s: float = STAND_IN_NOISE_CORRELATION_TIME_S,
                  joint_accel_scale_mps2: tuple[float, ...] | None = SYNTHETIC_JOINT_ACCEL_SCALE_MPS2,
-                 robust_iterations: int = 3, bone_sigma_m: float | None = 0.005, bone_sweeps: int = 3):
+                 robust_iterations: int = 3, bone_sigma_m: float | None = 0.005, bone_sweeps: int = 3,
+                 joint_accel_scale_by_speed=SYNTHETIC_JOINT_ACCEL_SCALE_BY_SPEED):
         if lag_frames < 1 or history_frames < 0:
             raise FrameError(f"FixedLagSmoother: lag_frames >= 1 and history_frames >= 0, got {lag_frames}, "
                              f"{history_frames}")
@@ -304,6 +378,15 @@ class FixedLagSmoother:
         if robust_iterations < 0:
             raise FrameError(f"FixedLagSmoother: robust_iterations >= 0, got {robust_iterations}")
         self.robust_iterations = int(robust_iterations)
+        if joint_accel_scale_by_speed is not None:
+            speeds, scales = (np.asarray(x, float) for x in joint_accel_scale_by_speed)
+            if (speeds.ndim != 1 or scales.shape != (len(speeds), NUM_JOINTS) or not len(speeds)
+                    or np.any(np.diff(speeds) <= 0) or not np.all(np.isfinite(scales) & (scales > 0))):
+                raise FrameError("FixedLagSmoother: joint_accel_scale_by_speed must be (speeds (B,) increasing m/s, "
+                                 f"scales (B, {NUM_JOINTS}) > 0 m/s^2)")
+            self.joint_accel_scale_by_speed = (speeds, scales)
+        else:
+            self.joint_accel_scale_by_speed = None
         if bone_sigma_m is not None and not (np.isfinite(bone_sigma_m) and bone_sigma_m >= 0) or bone_sweeps < 0:
             raise FrameError(f"FixedLagSmoother: bone_sigma_m >= 0 (or None) and bone_sweeps >= 0, got {bone_sigma_m}, "
                              f"{bone_sweeps}")
@@ -345,7 +428,7 @@ class FixedLagSmoother:
                 groups.setdefault((tuple(times), m), []).append((k, np.stack(z), np.stack(cov), np.stack(sq)))
         for (times, m), members in groups.items():
             z, cov, sq = (np.concatenate([g[i] for g in members], axis=1) for i in (1, 2, 3))  # (n, G * 24, ...)
-            scale = None if self.joint_accel_scale_mps2 is None else np.tile(self.joint_accel_scale_mps2, len(members))
+            scale = self._accel_scales(np.array(times), [g[1] for g in members])
             y, cy = smooth_window(np.array(times), z, cov, self.accel_sigma_mps2, self.noise_correlation_time_s,
                                   cov_sqrt=sq, accel_scale=scale, robust_iterations=self.robust_iterations,
                                   posterior_at=m)
@@ -362,6 +445,20 @@ class FixedLagSmoother:
         if self.history_frames:
             self._history.append((fused, ev, half))
         return replace(fused, joints=joints)
+
+    def _accel_scales(self, times: np.ndarray, z: list) -> np.ndarray | None:
+        """The robust acceleration scales (G * 24,) m/s^2 of a group's people, z their windows' evidence joints
+        (n, 24, 3) each: the pooled scale, raised to the speed table's at the person's speed, the pelvis's
+        horizontal displacement over the window divided by its span (m/s, from the evidence). Never below the
+        pooled scale: a speed read from noisy evidence that is too high loosens the prior (the evidence decides),
+        one too low must not tighten it below what every motion needs (a standing person's gesturing wrist)."""
+        if self.joint_accel_scale_mps2 is None:
+            return None
+        pooled = np.tile(self.joint_accel_scale_mps2, len(z))
+        if self.joint_accel_scale_by_speed is None:
+            return pooled
+        speed = np.array([np.linalg.norm(w[-1, 0, :2] - w[0, 0, :2]) for w in z]) / (times[-1] - times[0])
+        return np.maximum(pooled, joint_accel_scale_at_speed(self.joint_accel_scale_by_speed, speed).reshape(-1))
 
     def _window(self, pid, t0, sample0, past, future):
         """The track's samples around t0: times, evidence joints, covariances, their square roots, and the index
@@ -397,4 +494,6 @@ class FixedLagSmoother:
 
 
 __all__ = ["FixedLagSmoother", "FrameEvidence", "smooth_window", "second_difference_matrix", "sqrt_cov",
-           "fit_joint_accel_scale", "limit_bone_stretch", "SYNTHETIC_JOINT_ACCEL_SCALE_MPS2"]
+           "fit_joint_accel_scale", "limit_bone_stretch", "SYNTHETIC_JOINT_ACCEL_SCALE_MPS2",
+           "fit_joint_accel_scale_by_speed", "joint_accel_scale_at_speed", "SYNTHETIC_JOINT_ACCEL_SCALE_BY_SPEED",
+           "ACCEL_SPEED_EDGES_MPS"]
