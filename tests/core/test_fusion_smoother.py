@@ -330,3 +330,65 @@ def test_a_weakly_seen_foot_in_a_kick_stays_on_its_bone_from_the_well_seen_ankle
     from freecap_core.fusion_smoother import limit_bone_stretch
     with pytest.raises(FrameError):
         limit_bone_stretch(truth[:1], np.zeros((1, 24, 3, 3)), ell[None, :22], 0.005)
+
+
+def test_fit_joint_accel_scale_by_speed_bins_by_the_pelvis_speed():
+    """Two people, one standing with a 3 m/s^2 wobble, one running at 3 m/s whose joints accelerate at 12 m/s^2:
+    each speed bin gets its own people's RMS per axis and mean speed; a bin too small is left out."""
+    from freecap_core.fusion_smoother import fit_joint_accel_scale_by_speed, joint_accel_scale_at_speed
+
+    t = np.arange(40) * 0.1
+    J = np.zeros((40, 2, 24, 3))
+    J[:, 0, :, 2] = 3.0 / (2 * np.pi * 2.0) ** 2 * np.sin(2 * np.pi * 2.0 * t)[:, None]  # a wobble, 3 m/s^2 peak
+    J[:, 1, :, 0] = 3.0 * t[:, None]
+    J[:, 1, :, 1] = 12.0 / (2 * np.pi * 1.0) ** 2 * np.sin(2 * np.pi * 1.0 * t)[:, None]  # side sway, 12 m/s^2 peak
+    speeds, scales = fit_joint_accel_scale_by_speed(J, 0.1, edges=(0.0, 1.0, 2.5, 9.0), min_samples=20)
+    assert len(speeds) == 2 and speeds[0] < 0.5 and 2.9 < speeds[1] < 3.4, speeds
+    assert scales[0][0] < 1.5 and 4.0 < scales[1][0] < 6.0, scales  # RMS of a sine / sqrt(3 axes), discretised
+    at = joint_accel_scale_at_speed((speeds, scales), np.array([0.0, 3.1, 10.0, np.nan]))
+    assert at.shape == (4, 24) and at[0, 0] == scales[0][0] and at[2, 0] == scales[1][0] == at[3, 0]
+    with pytest.raises(FrameError):
+        fit_joint_accel_scale_by_speed(J, 0.1, min_samples=10_000)
+    with pytest.raises(FrameError):
+        FixedLagSmoother(joint_accel_scale_by_speed=((1.0, 0.5), ((1.0,) * 24, (1.0,) * 24)))
+
+
+def test_a_runners_weakly_seen_feet_follow_their_swing_with_the_speed_scaled_prior():
+    """A person running (2.5 m/s), LiDAR only, whose legs are read weakly (confidence 0.2, readings 8 cm off
+    per axis) in every other frame for 2 s: through the fuser and the smoother the feet and ankles of those frames
+    stay nearer the truth with the acceleration scale at the runner's speed than with the scale pooled over every
+    motion, which holds them to a smooth path that a running foot (20-60 m/s^2) does not take."""
+    cfg = SceneConfig(name="run1", people=[PersonSpec("run", height_m=1.75, start_xy_m=(3.0, -3.0))],
+                      area_center_m=(6.0, 0.0), area_size_m=(8.0, 8.0), cameras=[])
+    scene = build_scene(cfg, seed=5, seconds=4.0)
+    gt = scene.ground_truth
+    legs = [SMPL_JOINT_INDEX[n] for n in ("left_knee", "right_knee", "left_ankle", "right_ankle", "left_foot",
+                                          "right_foot")]
+    weak = range(10, 30, 2)
+    rng = np.random.default_rng(5)
+    frames = []
+    for fr in scene.iter_frames():
+        if isinstance(fr, LidarPersons) and fr.seq in weak and fr.num_persons:
+            J, c = fr.joints.copy(), fr.confidence.copy()
+            J[:, legs] += rng.normal(0, 0.08, (fr.num_persons, len(legs), 3))
+            c[:, legs] = 0.2
+            fr = replace(fr, joints=J, confidence=c)
+        frames.append(fr)
+    lidar = [fr for fr in frames if isinstance(fr, LidarPersons)]
+    worst = {}
+    for name, kw in (("speed", {}), ("pooled", {"joint_accel_scale_by_speed": None})):
+        fuser = Fuser(FusionConfig(report_evidence=True))
+        sm = FixedLagSmoother(lag_frames=2, **kw)
+        out = []
+        for lid in lidar:
+            out += sm.push(fuser.process(lid, []), fuser.last_evidence)
+        out += sm.flush()
+        err = [np.linalg.norm(fr.joints[0, legs[2:]] - gt.joints[fr.seq, 0, legs[2:]], axis=-1)
+               for fr in out if fr.seq in weak and len(fr.person_ids)]
+        worst[name] = (float(np.max(err)), float(np.mean(err)))
+    speed = np.linalg.norm(np.diff(gt.joints[:, 0, 0, :2], axis=0), axis=-1).mean() * gt.lidar_hz
+    assert speed > 2.4, speed  # a runner: the speed table's fastest bins
+    # measured (seed 5): the weak frames' ankles and feet at most 0.23 m off (mean 0.100 m) with the speed-scaled
+    # prior, 0.30 m (mean 0.123 m) with the pooled one (seeds 6, 7: 0.22 / 0.117 against 0.23 / 0.129, 0.25 / 0.112
+    # against 0.28 / 0.139)
+    assert worst["speed"][0] < worst["pooled"][0] - 0.03 and worst["speed"][1] < worst["pooled"][1] - 0.015, worst
