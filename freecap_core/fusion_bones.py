@@ -74,7 +74,13 @@ class BoneSampleWindow:
         self._count += 1
 
 
-def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float) -> None:
+#: The population's height (m) and its std (m) that a track's height estimate is blended with: the template's
+#: 1.7 m at ``FusionConfig.bone_population_frac`` (7 %, the spread of adults' heights).
+POPULATION_HEIGHT_M: tuple[float, float] = (1.7, 0.07 * 1.7)
+
+
+def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float,
+                       population_height_m: tuple[float, float] | None = POPULATION_HEIGHT_M) -> None:
     """Add bone-length samples from the data-only estimate; update each track's link lengths.
 
     tracks: objects with ``bone_samples`` (a :class:`BoneSampleWindow`) and ``bone_lengths``
@@ -88,6 +94,16 @@ def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float) -
     the template proportions at the person's estimated height in proportion to the two
     precisions (``prior_frac``). The sibling links follow from the bone lengths and the
     template's directions, so the rigid groups are always geometrically consistent.
+
+    The height is itself an estimate from the track's few samples: the median of the long bones' ratios to the
+    template, its variance that of the median of their ratios (each bone's length variance over its fraction^2),
+    blended by precision with ``population_height_m`` (mean, std; None: the samples' height alone, as before); a
+    long bone whose de-biased squared length is floored (its samples do not rise above their variance) is left out
+    of the height. A
+    young, occluded track's samples (joint-pair variances near the 0.05 m^2 gate, their squared lengths minus those
+    variances at or below zero, floored at 0.3 of their raw length) gave heights of 0.6 m, and the prior's proportions at that height held a 0.6 m
+    skeleton (ankles 0.6 m off LiDAR readings 0.12 m off); the population's height keeps such a track near 1.7 m
+    until its samples say otherwise.
     """
     d = x[:, 1:] - x[:, SMPL_PARENTS[1:]]
     var = np.trace(cov, axis1=-2, axis2=-1)  # (P, 24)
@@ -116,12 +132,25 @@ def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float) -
     have = n_sym >= min_samples
     hb = have[:, _HEIGHT_BONES]
     # height from the long bones, then the template proportions as a prior
-    ratio = np.where(hb, est[:, _HEIGHT_BONES] / TEMPLATE_BONE_FRACTION[_HEIGHT_BONES], np.nan)
+    vbar = (sv + sv[:, _MIRROR_BONE]) / np.maximum(n_sym, 1)
+    hh = hb
+    if population_height_m is not None:
+        # a bone whose samples' squared length does not rise above their variance (the floor binds) has no
+        # length to give the height: the noise says nothing about it but "short"
+        hh = hb & (mean > 0.09 * med_sym)[:, _HEIGHT_BONES]
+    ratio = np.where(hh, est[:, _HEIGHT_BONES] / TEMPLATE_BONE_FRACTION[_HEIGHT_BONES], np.nan)
     h = nanmedian(ratio, axis=1)  # NaN for rows without any long bone yet
+    if population_height_m is not None:
+        h0, s0 = population_height_m
+        # each long bone's length variance (0.5 vbar / n, as below) in height units; the median of k of them
+        # about as precise as their mean (pi / 2 more variance, left out: a bound, not a fit)
+        var_ratio = np.where(hh, 0.5 * vbar[:, _HEIGHT_BONES] / np.maximum(n_sym[:, _HEIGHT_BONES], 1)
+                             / TEMPLATE_BONE_FRACTION[_HEIGHT_BONES] ** 2, np.inf)
+        p_h = np.sum(1.0 / var_ratio, axis=1)  # (P,) 1/m^2; 0 without long bones
+        h = (p_h * np.where(np.isfinite(h), h, 0.0) + h0 / s0**2) / (p_h + 1.0 / s0**2)  # h0 without long bones
     prior = np.where(np.isfinite(h), h, 1.7)[:, None] * TEMPLATE_BONE_FRACTION
     # precision-weighted blend: the estimate's variance ~ (mean joint-pair variance / 2) / n,
     # the prior's (bone_prior_frac * prior)^2 -- short, noisy bones lean on the prior
-    vbar = (sv + sv[:, _MIRROR_BONE]) / np.maximum(n_sym, 1)
     p_data = n_sym / np.maximum(0.5 * vbar, 1e-8)
     p_prior = 1.0 / (prior_frac * prior) ** 2
     w = np.where(have, p_data / (p_data + p_prior), 0.0)
@@ -133,4 +162,4 @@ def update_track_bones(tracks, x, cov, *, min_samples: int, prior_frac: float) -
 
 
 
-__all__ = ["update_track_bones", "nanmedian", "BoneSampleWindow", "template_link_lengths"]
+__all__ = ["update_track_bones", "nanmedian", "BoneSampleWindow", "template_link_lengths", "POPULATION_HEIGHT_M"]
