@@ -194,6 +194,18 @@ class LidarBuffer:
             return f.ids, f.joints, f.conf
         return self._blend(f0, f1, (t - f0.t) / (f1.t - f0.t), keep="near")
 
+    def brackets(self, t: float) -> bool:
+        """Whether ``t`` (LiDAR clock, s) is a held frame's time or two held frames bracket it no more than
+        ``max_gap_s`` apart: :meth:`at` then measures or interpolates, neither extrapolating past the newest frame
+        nor holding the oldest or the nearer one."""
+        n = len(self._frames)
+        if n < 2 or not np.isfinite(t):
+            return False
+        k = int(np.searchsorted(self._times, t, side="right"))  # times[k-1] <= t < times[k]
+        if k > 0 and t == self._times[k - 1]:
+            return True  # a sweep's own time: its joints as measured
+        return 0 < k < n and self._times[k] - self._times[k - 1] <= self.max_gap_s
+
     @staticmethod
     def _blend(f0: _LidarFrame, f1: _LidarFrame, a: float, keep: str):
         """(1 - a) f0 + a f1 for common tracks; other tracks copied from the frame they are in."""

@@ -414,7 +414,7 @@ class PoseTracker:
             if lidar_range is not None:
                 # pooled frames whose joints were extrapolated when pushed get them interpolated once a later sweep
                 # has arrived (extrapolated limbs overshoot: the camera sat farther back, StaticPool.reinterpolate)
-                self.pool.reinterpolate(lidar_range[1], self.calib.lidar.at)
+                self.pool.reinterpolate(lidar_range[1], self._bracketed_joints)
             # not for a camera without K: its pooled pose comes with the pool's own focal length, which trades with
             # depth and which the calibration may not have taken, so new pairs move that pose by tens of cm the focal
             # length in use does not follow (train wide seed 18, a hand-held camera held static: 85 cm; Known limits)
@@ -451,6 +451,15 @@ class PoseTracker:
                                max(gate, cfg.search_gate), self.scale_sys(ctx, pose_f), key=(ctx, rec.x2))
         margins = match_margins(c, rows, cols) if c is not None and c.shape == (len(lids), len(rec.x2)) else None
         return Refined(rows, cols, costs, pose_f, err, n_inl, margins)
+
+    def _bracketed_joints(self, t_l: float):
+        """The LiDAR buffer's joints at ``t_l`` (s, LiDAR clock) where two held sweeps bracket it, else empty (a time
+        older than the buffer, or across a gap, would give held or stale joints, not interpolated ones: the pooled
+        frame then keeps its extrapolated joints and their weight)."""
+        lidar = self.calib.lidar
+        if lidar.brackets(t_l):
+            return lidar.at(t_l)
+        return np.zeros(0, np.int64), np.zeros((0, 0, 3)), np.zeros((0, 0))
 
     def mirror_swapped(self, ctx: FrameContext, pose, gate: float) -> int:
         """The left-right swap as an explicit hypothesis: a detection whose mirror image (left and right joints

@@ -307,10 +307,7 @@ class FuserService(Service):
                 if self.hops is not None:
                     self.hops.mark("estimate_recv", est.camera_id, est.seq, est.t_lidar, item.t_recv)
                     self.hops.mark("estimate_start", est.camera_id, est.seq, est.t_lidar, wall0)
-                if _posed(est):
-                    self.posed_since.setdefault(est.camera_id, now)
-                else:
-                    self.posed_since.pop(est.camera_id, None)
+                self._track_pose(est, now)
                 (self.fusable_cameras.add if fusable(est) else self.fusable_cameras.discard)(est.camera_id)
                 kp = self.kp.get(est.camera_id, {}).get(est.seq)
                 if kp is not None:
@@ -318,6 +315,16 @@ class FuserService(Service):
                 else:
                     _bounded_put(self.unpaired.setdefault(est.camera_id, collections.OrderedDict()), est.seq, est)
         self.flush()
+
+    def _track_pose(self, est: CameraEstimate, now: float) -> None:
+        """Since when (wall s) the camera has held a pose; a camera that lost it also loses its matching delay: that
+        described its matching before, and after the re-acquisition and the settle it is measured again (waited for
+        until then, as a camera that just joined)."""
+        if _posed(est):
+            self.posed_since.setdefault(est.camera_id, now)
+        elif self.posed_since.pop(est.camera_id, None) is not None:
+            self.match_delays.pop(est.camera_id, None)
+            self._match_delay.pop(est.camera_id, None)
 
     def _pair(self, kp: CameraKeypoints, kp_arrived: float, est: CameraEstimate, est_arrived: float) -> None:
         """A camera view: the estimate with its own keypoint frame (same seq and capture time); the frame's
@@ -394,10 +401,10 @@ class FuserService(Service):
         # cameras would not make the matchers any faster); the frame's LiDAR time gives the frame interval
         level = self.shedder.observe(self.inbox.sizes().get("lidar", 0), t=float(fr.t))
         self.frames_by_level[level] += 1
-        self.cameras_shed = []
         if self._lean_config is not None:
             self.fuser.config = self._config if self.shedder.refine else self._lean_config
         if level < 2:
+            self.cameras_shed = []
             return views
         by_cam: dict[str, list] = {}
         for v in views:

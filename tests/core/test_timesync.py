@@ -165,3 +165,14 @@ def test_frame_interval_is_the_median_of_the_last_positive_gaps():
     assert iv.median_s == pytest.approx(0.1)
     with pytest.raises(ValueError, match="samples"):
         FrameInterval(samples=0)
+
+
+def test_brackets_says_where_at_interpolates():
+    buf = LidarBuffer(horizon_s=10.0, max_gap_s=0.5)
+    j = np.zeros((1, 24, 3))
+    for t in (1.0, 1.1, 2.0):  # a 0.9 s gap after 1.1
+        buf.push(t, np.array([3]), j, np.ones((1, 24)))
+    assert buf.brackets(1.05) and buf.brackets(1.0) and buf.brackets(1.1)
+    assert not buf.brackets(0.95)  # older than the buffer: at() holds the oldest sweep
+    assert not buf.brackets(1.5)  # across the gap: at() takes the nearer sweep
+    assert not buf.brackets(2.05) and not buf.brackets(float("nan"))  # past the newest: extrapolated

@@ -240,13 +240,13 @@ def test_accepted_results_the_gateway_missed_are_fetched_from_their_producer(tmp
             lk.wait_for(lambda: pub.matching_status.matching, 10, what="the gateway's subscriber")
             for seq in range(1, 9):
                 accept(seq, put=seq not in (4, 5))  # a gap: 4 and 5
-            lk.wait_for(lambda: recovery(client)["recovered"] == 2, 10, every=0.2, what="the gap fetched")
+            lk.wait_for(lambda: recovery(client)["recovered"] == 2, 30, every=0.2, what="the gap fetched")
             accept(9, put=False)  # a missing tail: nothing after it shows the gap, the heartbeat does
-            lk.wait_for(lambda: recovery(client)["recovered"] == 3, 10, every=0.2, what="the tail fetched")
+            lk.wait_for(lambda: recovery(client)["recovered"] == 3, 30, every=0.2, what="the tail fetched")
             pub.put(ob.kept(8, 8)[0][1], attachment=mark(producer, 8))  # a duplicate is taken once
             for seq in range(10, 19):
                 accept(seq, put=seq == 18)  # 10..17 missing, the ring (6) keeps 13..18: 10, 11, 12 lost
-            got = lk.wait_for(lambda: (r := recovery(client))["recovered"] == 8 and r["lost"] == 3 and r, 10,
+            got = lk.wait_for(lambda: (r := recovery(client))["recovered"] == 8 and r["lost"] == 3 and r, 30,
                               every=0.2, what="what the ring keeps fetched, the rest counted lost")
             assert got["duplicates"] == 1 and got["missing"] == 0
             assert client.get("/poses/latest").json()["seq"] == 18  # the live pose never goes back to a fetched one

@@ -509,6 +509,10 @@ def test_a_shed_level_names_the_cameras_it_leaves_out():
     st = svc.status_extra()
     assert st["cameras_shed"] == ["phone-1"] and "cameras not fused (shed): phone-1" in st["degraded"]
     assert st["views"]["phone-1"] == {"given": 0, "provisional": 0, "shed": 1} and st["views"]["cam0"]["given"] == 1
+    svc.lidar_end.take_ended = lambda ready=None: True  # the LiDAR stream ends: level 0, no camera left out
+    svc.flush = lambda: None  # (no inbox lanes in this test: nothing queued to fuse)
+    svc.tick()
+    assert svc.shedder.level == 0 and svc.status_extra()["cameras_shed"] == []
     svc.shedder.level = 0
     svc._fuse(_lidar(rng, 1.1, 1))
     assert svc.status_extra()["cameras_shed"] == [] and sorted(c for c, _ in double.calls[-1][1]) == ["cam0", "phone-1"]
@@ -539,3 +543,7 @@ def test_matching_delay_samples_come_from_fusable_estimates_of_a_settled_camera(
     assert svc.late_cameras() == []  # 3 samples: fewer than MATCH_DELAY_MIN_SAMPLES
     pair("ok")
     assert svc.late_cameras() == ["phone-1"] and abs(svc.matching_delay("phone-1") - 0.3) < 1e-9
+    # it loses its pose: the old delay goes with it, and it is waited for through the re-acquisition
+    _, lost = _camera(rng, "phone-1", 1.1, next(seq), 0.0)
+    svc._track_pose(dataclasses.replace(lost, status="searching"), time.time())
+    assert svc.late_cameras() == [] and svc.matching_delay("phone-1") == 0.0 and "phone-1" not in svc.posed_since
