@@ -284,7 +284,10 @@ def _match_two_way(frames, factory, cameras, lead_s: float, progress=None) -> di
     :func:`run_offline` plays them): the forward matcher's, or, where that one is not fusable, the backward
     matcher's when that one is (:func:`freecap_core.fusion.fusable`). The backward pass (new matchers from the
     same factory, fed the frames in reverse on a reversed time axis) starts at the first LiDAR frame
-    ``lead_s`` after the last unfusable forward estimate's LiDAR time, and only runs where it is needed."""
+    ``lead_s`` after the last unfusable forward estimate's LiDAR time and runs from there back to the start, every
+    camera (one late unfusable estimate makes it cover the whole recording before it). ``frames`` must be in
+    capture order (a replay that delivers camera frames late gives the backward pass frames ahead of their LiDAR),
+    and the factory's matchers must behave the same on a reversed time axis."""
     from .fusion import fusable
 
     def pass_progress(name):

@@ -17,28 +17,18 @@ def _run(args) -> int:
 
     cameras = [c for c in args.cameras.split(",") if c] if args.cameras else None
     bar = None
-    bar_label = None
-
-    def show(label, done, total, unit):
-        nonlocal bar, bar_label
-        if args.quiet:
-            return
-        if bar is None or bar_label != label:
-            if bar is not None:
-                bar.close()
-            bar, bar_label = ProgressBar(total, label, unit=unit), label
-        bar.update(done)
 
     def progress(done, total):
-        show("freecap process", done, total, " frames")
-
-    def matching_progress(name, done, total):
-        show(f"freecap process: matching {name}", done, total, " camera frames")
+        nonlocal bar
+        if args.quiet:
+            return
+        if bar is None:
+            bar = ProgressBar(total, "freecap process", unit=" frames")
+        bar.update(done)
 
     try:
         summary = process_recording(args.recording, args.output, cameras=cameras, lidar_only=args.lidar_only,
-                                    overwrite=args.overwrite, progress=progress,
-                                    matching_progress=matching_progress)
+                                    overwrite=args.overwrite, progress=progress)
     except (ProcessError, FileNotFoundError, FileExistsError, ValueError) as exc:
         if bar is not None:
             bar.close()

@@ -54,12 +54,11 @@ def input_streams(rec: Recording, cameras: list[str] | None = None, lidar_only: 
 
 def process_recording(recording_dir: str | os.PathLike, results_dir: str | os.PathLike, *,
                       cameras: list[str] | None = None, lidar_only: bool = False, overwrite: bool = False,
-                      progress=None, matching_progress=None, config=None) -> dict:
+                      progress=None, config=None) -> dict:
     """Run the offline pipeline on RECORDING and write RESULTS; returns a summary dict.
 
     cameras: camera ids to use (None = all); lidar_only: no camera at all; progress(done, total)
-    is called with LiDAR frames fused so far and the total (or None); matching_progress(pass, done, total):
-    during the matching passes that come before fusion (:func:`freecap_core.pipeline.run_offline`); config: a
+    is called with LiDAR frames fused so far and the total (or None); config: a
     :class:`freecap_core.pipeline.PipelineConfig` (its matching and camera settings are
     overridden as described in the module docstring).
     """
@@ -73,7 +72,10 @@ def process_recording(recording_dir: str | os.PathLike, results_dir: str | os.Pa
     cfg = config or PipelineConfig()
     matching = replace(cfg.matching or MatchingConfig(), refit_steps_per_frame=0)
     lookahead = float(matching.refit.max_offset_s)
-    cfg = replace(cfg, matching=matching, cameras=tuple(cams), camera_delay_s=2.0 * lookahead)
+    # two-way matching off: the backward pass needs the frames in capture order, and this replay delivers each camera
+    # frame up to the lookahead after its capture, which played backwards puts it before the LiDAR frames of its
+    # instant (review, 2026-12-21: 0 % of the backward estimates fusable on a lookahead replay)
+    cfg = replace(cfg, matching=matching, cameras=tuple(cams), camera_delay_s=2.0 * lookahead, two_way_matching=False)
     total = sum(int(rec.manifest.get("streams", {}).get(s, {}).get("frames", 0)) for s in lidar) or None
     streams = {s: rec.iter_frames(s) for s in lidar + list(cams.values())}
     frames = (fr for _, fr in lookahead_order(streams, lookahead))
@@ -84,7 +86,7 @@ def process_recording(recording_dir: str | os.PathLike, results_dir: str | os.Pa
         if progress is not None:
             progress(done[0], total)
 
-    out = run_offline(frames, config=cfg, progress=tick, matching_progress=matching_progress)
+    out = run_offline(frames, config=cfg, progress=tick)
     meta = {"processed_by": "freecap process", "source": str(Path(recording_dir)), "cameras": sorted(cams),
             "lidar_only": bool(lidar_only), "replay": f"lookahead {lookahead:g} s"}
     with RecordingWriter(results_dir, metadata=meta, overwrite=overwrite) as w:

@@ -47,7 +47,8 @@ while an in-process recorder (``freecap record``) captures the bus. Reported per
   each ``[frames, median camera_wait ms]``.
 - ``j_err_ps_mm``: of the live results (``services.offline.evaluation.evaluate`` on the recording), and
   ``offline_j_err_ps_mm`` of ``freecap_core.pipeline.run_offline`` on the same frames (``--offline``), causal
-  like the live fuser (no fixed-lag smoother: ``smoother_lag_frames=0``).
+  like the live fuser (no fixed-lag smoother: ``smoother_lag_frames=0``; no backward matching pass:
+  ``two_way_matching=False``).
 
 Default: two 60-s runs (10 people, 4 cameras at 30 fps, LiDAR 10 and 20 Hz), under 10 minutes;
 ``--quick``: 15-s runs, about a minute or two. Progress goes to stderr; ``--json`` prints ``{"rows": [...]}``.
@@ -527,7 +528,8 @@ def _offline_j_err(rec_dir: Path, workdir: Path):
     streams = [s for s in rec.streams if s.startswith(("lidar.", "camera.")) and s.endswith(("persons", "keypoints"))]
     frames = (fr for _, fr in _lidar_time_merge(rec, streams))
     _log("offline pipeline on the same frames ...")
-    res = run_offline(frames, config=PipelineConfig(smoother_lag_frames=0))  # causal, like the live fuser
+    # causal, like the live fuser: no fixed-lag smoother, no backward matching pass
+    res = run_offline(frames, config=PipelineConfig(smoother_lag_frames=0, two_way_matching=False))
     out = workdir / "offline"
     with RecordingWriter(out, overwrite=True) as w:
         for r in res.results:

@@ -523,6 +523,8 @@ def _causal_floor_rows(gt, frames, pairs, fit_pose) -> list[dict]:
                 R0, tv0 = ct.R_cam_from_world[0], ct.t_cam_from_world[0]
                 for tc in checkpoints:
                     sel = [d for _, t, d in data if t <= tc]
+                    if not sel:  # no usable frame yet at this checkpoint (people came into view later)
+                        continue
                     R, t, f = fit_pose(np.concatenate([d[0] for d in sel]), np.concatenate([d[1] for d in sel]), ct.K,
                                        R0, tv0, free_f)
                     errs.append(_pose_errors(R, t, R0, tv0))
@@ -534,6 +536,8 @@ def _causal_floor_rows(gt, frames, pairs, fit_pose) -> list[dict]:
             else:  # one f shared by every frame so far, refitted at each checkpoint; the next frames posed under it
                 for a, tc in enumerate(checkpoints):
                     sel = [(seq, d) for seq, t, d in data if t <= tc]
+                    if not sel:  # no usable frame yet: the frames up to the next checkpoint have no focal to be posed at
+                        continue
                     _, _, focal = fit_poses_shared_focal([d for _, d in sel], ct.K,
                                                          [ct.R_cam_from_world[q] for q, _ in sel],
                                                          [ct.t_cam_from_world[q] for q, _ in sel])
@@ -544,6 +548,9 @@ def _causal_floor_rows(gt, frames, pairs, fit_pose) -> list[dict]:
                         if tc <= t < t_next:
                             R, tv, _ = fit_pose(X, x, Kc, ct.R_cam_from_world[seq], ct.t_cam_from_world[seq], False)
                             errs.append(_pose_errors(R, tv, ct.R_cam_from_world[seq], ct.t_cam_from_world[seq]))
+            if not errs:  # no frame could be posed (none after the first checkpoint with data): no figure
+                row["rot_err" + key + "_deg"] = row["center_err" + key + "_cm"] = None
+                continue
             med = [round(float(v), 3) for v in np.median(errs, axis=0)]
             row["rot_err" + key + "_deg"], row["center_err" + key + "_cm"] = med
             if free_f and focal is not None:
@@ -711,7 +718,7 @@ def wide_rows(n: int, *, seconds: float = WIDE_SECONDS, config: MatchingConfig |
                      round(row["center_err_by_camera"][r["camera"]] / max(r["center_err_cm"], 1e-2), 2)]
                     for r in fl if row["center_err_by_camera"].get(r["camera"]) is not None]
             if floor and causal_floor:
-                cl = pose_floor(scene, causal=True)
+                cl = [r for r in pose_floor(scene, causal=True) if r.get("rot_err_deg") is not None]
                 if cl:
                     row["floor_rot_causal_deg"] = round(float(np.median([r["rot_err_deg"] for r in cl])), 3)
                     row["floor_center_causal_cm"] = round(float(np.median([r["center_err_cm"] for r in cl])), 2)

@@ -37,7 +37,6 @@ def test_process_then_eval_and_export(recording, tmp_path, capsys):
     summary = json.loads(cap.out)
     assert summary["lidar_frames"] == 30 and summary["cameras"] == ["cam0", "cam1"]
     assert "freecap process [" in cap.err and "100.0%" in cap.err  # the progress bar
-    assert "freecap process: matching forward [" in cap.err  # the matching pass before fusion has its own
     rec = Recording(res)
     assert {"results.smpl", "fused.joints", "camera.cam0.estimate", "camera.cam1.estimate"} <= set(rec.streams)
     got = _eval(recording, res, capsys)
