@@ -145,6 +145,20 @@ def random_rosette_config(rng: np.random.Generator) -> RosetteScanConfig:
                              range_noise_m=float(rng.uniform(0.005, 0.03)), dropout=float(rng.uniform(0.0, 0.08)))
 
 
+def _first_returns(ids, ts, owners, config, rng):
+    """Each ray's nearest hit among the candidate hits (lists of arrays: ray ids, ranges m, owners -1 ground / person
+    index), beyond-range hits and ``config.dropout`` of the rest dropped, range noise added: (ids, ranges m, owners)
+    of the returns."""
+    ids, ts, owners = np.concatenate(ids), np.concatenate(ts), np.concatenate(owners)
+    order = np.lexsort((ts, ids))
+    first = np.r_[True, ids[order][1:] != ids[order][:-1]]
+    sel = order[first]
+    ids, ts, owners = ids[sel], ts[sel], owners[sel]
+    keep = (ts < config.max_range_m) & (rng.random(len(ids)) >= config.dropout)
+    ids, ts, owners = ids[keep], ts[keep], owners[keep]
+    return ids, ts + rng.normal(0.0, config.range_noise_m, len(ts)), owners
+
+
 def _cast_ray_set(c, r, ray_az, ray_el, ground_z_m, config, rng):
     """:func:`scan_spheres` for an arbitrary set of rays (azimuth, elevation (R,) radians)."""
     ids, ts, owners, windows = [], [], [], []
@@ -178,14 +192,7 @@ def _cast_ray_set(c, r, ray_az, ray_el, ground_z_m, config, rng):
         owners.append(np.full(len(g), -1))
     if not ids or sum(len(i) for i in ids) == 0:  # no ray in any window: nothing seen
         return np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
-    ids, ts, owners = np.concatenate(ids), np.concatenate(ts), np.concatenate(owners)
-    order = np.lexsort((ts, ids))
-    first = np.r_[True, ids[order][1:] != ids[order][:-1]]
-    sel = order[first]
-    ids, ts, owners = ids[sel], ts[sel], owners[sel]
-    keep = (ts < config.max_range_m) & (rng.random(len(ids)) >= config.dropout)
-    ids, ts, owners = ids[keep], ts[keep], owners[keep]
-    t = ts + rng.normal(0.0, config.range_noise_m, len(ts))
+    ids, t, owners = _first_returns(ids, ts, owners, config, rng)
     az, el = ray_az[ids], ray_el[ids]
     xyz = np.c_[np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)] * t[:, None]
     inten = np.where(owners >= 0, 40.0, 10.0) + rng.uniform(0, 20, len(t))
@@ -253,14 +260,7 @@ def scan_spheres(centres: np.ndarray, radii: np.ndarray, *, ground_z_m: float | 
         owners.append(np.full(len(gid), -1))
     if not ids:
         return np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
-    ids, ts, owners = np.concatenate(ids), np.concatenate(ts), np.concatenate(owners)
-    order = np.lexsort((ts, ids))
-    first = np.r_[True, ids[order][1:] != ids[order][:-1]]
-    sel = order[first]
-    ids, ts, owners = ids[sel], ts[sel], owners[sel]
-    keep = (ts < config.max_range_m) & (rng.random(len(ids)) >= config.dropout)
-    ids, ts, owners = ids[keep], ts[keep], owners[keep]
-    t = ts + rng.normal(0.0, config.range_noise_m, len(ts))
+    ids, t, owners = _first_returns(ids, ts, owners, config, rng)
     azc, el = (ids // B) * res, elev[ids % B]
     xyz = np.c_[np.cos(el) * np.cos(azc), np.cos(el) * np.sin(azc), np.sin(el)] * t[:, None]
     inten = np.where(owners >= 0, 40.0, 10.0) + rng.uniform(0, 20, len(t))
