@@ -115,6 +115,11 @@ PER_CAMERA_BUFFER = 64
 VIEW_COUNTS_KEPT = 256
 #: A camera with no estimate for this long (wall s) is not waited for.
 STALE_CAMERA_S = 1.0
+#: A camera id with no liveliness token that sent nothing for this long (wall s) is forgotten like one that left: a
+#: straggler of a camera that left, or a publisher without a token (camera ids come from outside: every table keyed by
+#: them stays bounded). 10 s is beyond any wait of the fuser (--wait-ms, the source lag <= MAX_CAMERA_LAG_S) and the
+#: keypoint buffer's 2 s at 30 fps.
+ORPHAN_CAMERA_S = 10.0
 #: A camera is waited for the matching allowance only after this long (wall s) of usable estimates (module docstring).
 SETTLE_S = 2.0
 #: The longest source lag (s) a LiDAR frame waits for, beyond the matching allowance (module docstring).
@@ -198,6 +203,8 @@ class FuserService(Service):
         self.kp: dict[str, collections.OrderedDict] = {}
         self.unpaired: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraEstimate before its frame
         self.est_wall: dict[str, float] = {}
+        #: camera id -> wall s of its last keypoint frame or estimate (forgetting cameras without a token)
+        self.last_seen: dict[str, float] = {}
         #: camera -> its latest matching delays, s (module docstring: an estimate's arrival after its keypoint frame's)
         self.match_delays: dict[str, collections.deque] = {}
         #: camera -> its matching delay (their median), s, updated with each sample: read on every item, computed once
@@ -295,6 +302,7 @@ class FuserService(Service):
         elif item.lane == "keypoints":
             fr = self.decode(item, CameraKeypoints)
             if fr is not None:
+                self.last_seen[fr.camera_id] = time.time()
                 _bounded_put(self.kp.setdefault(fr.camera_id, collections.OrderedDict()), fr.seq, (fr, item.t_recv))
                 est = self.unpaired.get(fr.camera_id, {}).pop(fr.seq, None)
                 if est is not None:  # the estimate came first: no matching delay to speak of
@@ -303,7 +311,7 @@ class FuserService(Service):
             est = self.decode(item, CameraEstimate)
             if est is not None:
                 # the camera's state first: a view is the camera's newest once paired (tests wait on that)
-                self.est_wall[est.camera_id] = now = time.time()
+                self.est_wall[est.camera_id] = self.last_seen[est.camera_id] = now = time.time()
                 if self.hops is not None:
                     self.hops.mark("estimate_recv", est.camera_id, est.seq, est.t_lidar, item.t_recv)
                     self.hops.mark("estimate_start", est.camera_id, est.seq, est.t_lidar, wall0)
@@ -347,10 +355,13 @@ class FuserService(Service):
 
     def tick(self) -> None:
         # forget cameras that left
+        now = time.time()
         with self._alive_lock:
             left = [c for c, insts in self.alive.items() if not insts]
             for cam in left:
                 self.alive.pop(cam, None)
+            left += [c for c, w in self.last_seen.items()
+                     if now - w > ORPHAN_CAMERA_S and not self.alive.get(c) and c not in left]
         if self.lidar_end.take_ended(lambda: self.shedder is None or not self.inbox.sizes().get("lidar", 0)):
             if self.shedder is not None:
                 self.shedder.stream_ended()  # the LiDAR stream ended, its frames all fused: nothing to shed for
@@ -367,6 +378,7 @@ class FuserService(Service):
             self._match_delay.pop(cam, None)
             self.posed_since.pop(cam, None)
             self.fusable_cameras.discard(cam)
+            self.last_seen.pop(cam, None)
         self.flush()
 
     def next_deadline(self) -> float | None:

@@ -547,3 +547,23 @@ def test_matching_delay_samples_come_from_fusable_estimates_of_a_settled_camera(
     _, lost = _camera(rng, "phone-1", 1.1, next(seq), 0.0)
     svc._track_pose(dataclasses.replace(lost, status="searching"), time.time())
     assert svc.late_cameras() == [] and svc.matching_delay("phone-1") == 0.0 and "phone-1" not in svc.posed_since
+
+
+def test_a_camera_id_without_a_liveliness_token_is_forgotten_once_silent():
+    """Camera ids come from outside: an id that never declared a token (or a straggler of a camera that left) is
+    forgotten ORPHAN_CAMERA_S after it last sent anything, every table keyed by it with it; a camera with a token is
+    kept however long it is silent (its token says it is there)."""
+    from services.stages.fuser import ORPHAN_CAMERA_S
+
+    rng = np.random.default_rng(11)
+    svc = FuserService(BusConfig(hub=lk.hub_endpoint()), factory=lk.DoubleFuser, view_factory=lk._View)
+    svc.flush = lambda: None  # (no inbox lanes in this test)
+    for cam in ("ghost", "cam0"):
+        kp, est = _camera(rng, cam, 1.0, 0, 0.0)
+        svc._track_pose(est, time.time())
+        svc._pair(kp, 10.0, est, 10.0)
+        svc.est_wall[cam] = svc.last_seen[cam] = time.time() - ORPHAN_CAMERA_S - 1.0
+    svc.alive["cam0"].add("instance-1")
+    svc.tick()
+    assert "ghost" not in svc.last_seen and "ghost" not in svc.est_wall and "ghost" not in svc.posed_since
+    assert "cam0" in svc.last_seen and "cam0" in svc.est_wall
