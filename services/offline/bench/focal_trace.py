@@ -97,7 +97,7 @@ def trace_scene(scene, faults=None, fault_seed=0, config=None):
                                    None if cal.f_est is None else float(cal.f_est / ct.K[0, 0] - 1) * 100,
                                    cal.focal_rel_sigma() * 100, m.state.status if hasattr(m.state, "status") else "",
                                    int(m.tracker.tracked_frames),
-                                   n_people))
+                                   n_people, float(cal.offset - ct.clock_offset_s) * 1000))
     finally:
         undo()
     for cid, evs in log.items():
@@ -206,6 +206,10 @@ def summarise(name, tr, floor_rows):
                     "final_pct": round(last, 2), "median_abs_after_1s_pct": None if med_after1 is None else round(med_after1, 2),
                     "s_to_3pct": None if s3 is None else round(s3, 2), "frames_to_3pct": k3, "refits_to_3pct": n_by(s3),
                     "s_to_1pct": None if s1 is None else round(s1, 2), "frames_to_1pct": k1, "refits_to_1pct": n_by(s1),
+                    # the clock offset's error (ms, matcher - truth) at the last frame and when |focal| first stays <= 3 %
+                    "offset_err_final_ms": round(fr[-1][7], 1),
+                    "offset_err_at_3pct_ms": None if k3 is None else round(fr[k3][7], 1),
+                    "coarse_done_s": next((round(e["t_done"] - t_cam0, 2) for e in refits if e.get("coarse") and "t_done" in e), None),
                     "refits": len(refits), "rejected": sum(1 for e in refits if e.get("rejected")),
                     "pool_holds": sum(1 for e in refits if e.get("pool_holds")),
                     # every 10th frame: (s since the camera's first frame, focal error %, reported 1 sigma %, status)
@@ -259,6 +263,7 @@ def main(argv=None) -> int:
             print(f"{r['scene']:8s} {r['camera']:12s} {r['trajectory']:9s} floor {r['floor_pct']}% final {r['final_pct']:+.2f}% "
                   f"med>1s {r['median_abs_after_1s_pct']} | 3%: {r['s_to_3pct']} s {r['frames_to_3pct']} fr "
                   f"{r['refits_to_3pct']} refits | 1%: {r['s_to_1pct']} s {r['frames_to_1pct']} fr {r['refits_to_1pct']} "
+                  f"| offset err {r['offset_err_final_ms']} ms coarse done {r['coarse_done_s']} s "
                   f"refits | refits {r['refits']} rejected {r['rejected']} poolholds {r['pool_holds']}", flush=True)
             for e in r["refit_log"]:
                 print("     ", {k: e.get(k) for k in ("t_start", "t_done", "coarse", "walk", "pool_static", "err_before_pct",
