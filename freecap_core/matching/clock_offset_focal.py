@@ -45,6 +45,10 @@ OFFSET_PRIOR_DECAY = 0.8  # the fused offset information per refit (a clock may 
 OFFSET_PRIOR_STEP_S = 0.01  # the offset information is the objective's curvature at +-10 ms
 OFFSET_JUMP_S = 0.06  # a coarse re-search landing farther than this from a calibrated offset ...
 OFFSET_JUMP_RATIO = 0.9  # ... must cost less than this x the best offset within 40 ms (gait aliases)
+# the coarse offset grid (+-max_offset_s in 50-ms cells) is evaluated on every 3rd refit record (at least 3): it only
+# picks the cell; the Brent search within it, the jump test and the focal searches use all records (issue 18: at 10
+# steps a frame the full-record coarse refit took 2.3-2.8 s of camera time and finished on none of 17 wide cameras)
+COARSE_GRID_STRIDE = 3
 FRAME_INTERVALS = 9  # frame-to-frame intervals (camera clock) whose median is the camera's frame interval
 # a camera slower than reference / 4 (7.5 fps at 30) gets at most 4x a frame's refit budget per call, so that one
 # call stays within ~4 x 10 steps x 0.3 ms = 12 ms of refit CPU (a 1 fps camera would otherwise take 300 steps a call)
@@ -474,7 +478,8 @@ def calibrate_steps(recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: b
                     offset_known: bool = False, offset_prior=None):
     """The refit's searches as a generator (a step per record LM): 1-D searches (grid, then Brent)
     minimising :func:`calib_cost_steps` pooled over ``recs``, alternating focal and offset (coarse: the
-    whole ranges, twice). K (3, 3) and ``off`` (s) are the values when the refit started; f0 =
+    whole ranges, twice; the offset grid on every :data:`COARSE_GRID_STRIDE`-th record; with a calibrated focal
+    length (``focal_grid`` False) the offset first, so the order is offset, focal, offset). K (3, 3) and ``off`` (s) are the values when the refit started; f0 =
     sqrt(w^2 + h^2) px, the focal range's reference. ``focal_prior`` (log f, information): the focal
     length fused over earlier refits and its inverse variance (1 / log-units^2); the focal searches
     then minimise the objective plus that prior, and the information grows by this window's.
@@ -530,9 +535,26 @@ def calibrate_steps(recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: b
         curv = (cp + cm - 2.0 * cc) / (h * h)
         return n * curv / (2.0 * cc) if all(map(math.isfinite, (cc, cp, cm))) and cc > 0 and curv > 0 else 0.0
 
+    # the coarse grid's records: every COARSE_GRID_STRIDE-th, spread over the window, with their own cache
+    grid_recs = recs[::COARSE_GRID_STRIDE] if len(recs) >= 3 * COARSE_GRID_STRIDE else recs
+    grid_cache: dict = {}
+    grid_seen: dict = {}
+
+    def grid_cost(o, fv):
+        if grid_recs is recs:
+            return (yield from cost(o, fv))
+        hit = grid_seen.get((o, fv))
+        if hit is None:
+            hit = grid_seen[(o, fv)] = yield from calib_cost_steps(grid_recs, o, fv, K, lidar, grid_cache, joint=joint)
+        return hit
+
+    # a coarse refit of a calibrated focal length re-searches the offset first and the focal length then at the new
+    # offset (searching it first at the offset about to be re-searched cost ~12 evaluations and was biased by that
+    # offset: train wide18, +112 ms -> +4..+13 %)
+    offset_first = coarse and est_f and est_o and not focal_grid
     info = None
     for it in range(2 if coarse else 1):
-        if est_f:
+        if est_f and not (it == 0 and offset_first):
             # the focal length fused over earlier refits, as a penalty
             pen = (yield from prior_penalty(focal_prior, off, math.exp(focal_prior[0]))) \
                 if focal_prior is not None else None
@@ -566,7 +588,7 @@ def calibrate_steps(recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: b
         if est_o:
             m = cfg.max_offset_s
             if coarse and it == 0:  # grid over +-max_offset_s, then Brent within one grid step
-                o, val = yield from search_offset_steps(lambda o, f=f: cost(o, f), -m, m, coarse_step=0.05,
+                o, val = yield from search_offset_steps(lambda o, f=f: grid_cost(o, f), -m, m, coarse_step=0.05,
                                                         fine_step=0.05)
                 if not math.isfinite(o):
                     continue  # no offset in the range is covered by the LiDAR history: keep the offset

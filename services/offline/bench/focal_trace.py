@@ -45,7 +45,7 @@ def _instrument(log: dict):
         if ev is not None:
             ev.update(f_refit=float(out[1]), info_refit=None if out[3] is None else float(out[3][1]),
                       pool_holds=bool(out[2] and pool.holds_focal(out[1])), steps=self.steps - ev["steps0"],
-                      f_after_apply=float(self.f_est) if self.f_est is not None else None)
+                      f_after_apply=float(self.f_est) if self.f_est is not None else None, offset_after=float(self.offset))
         return ch
 
     cof.Calibration.start, cof.Calibration.apply = start, apply
@@ -106,6 +106,7 @@ def trace_scene(scene, faults=None, fault_seed=0, config=None):
                 if "f_refit" in ev:
                     ev["err_before_pct"] = float(ev["f_before"] / gt.cameras[cid].K[0, 0] - 1) * 100
                     ev["err_refit_pct"] = float(ev["f_refit"] / gt.cameras[cid].K[0, 0] - 1) * 100
+                    ev["offset_err_ms"] = float(ev["offset_after"] - gt.cameras[cid].clock_offset_s) * 1000
     return {cid: {"trajectory": gt.cameras[cid].trajectory, "frames": per_frame[cid], "refits": log.get(cid, [])}
             for cid in noK}
 
@@ -209,7 +210,9 @@ def summarise(name, tr, floor_rows):
                     # the clock offset's error (ms, matcher - truth) at the last frame and when |focal| first stays <= 3 %
                     "offset_err_final_ms": round(fr[-1][7], 1),
                     "offset_err_at_3pct_ms": None if k3 is None else round(fr[k3][7], 1),
-                    "coarse_done_s": next((round(e["t_done"] - t_cam0, 2) for e in refits if e.get("coarse") and "t_done" in e), None),
+                    # the first coarse refit after the acquisition's (slot 40)
+                    "coarse_done_s": next((round(e["t_done"] - t_cam0, 2) for e in refits[1:]
+                                           if e.get("coarse") and e.get("t_done") is not None), None),
                     "refits": len(refits), "rejected": sum(1 for e in refits if e.get("rejected")),
                     "pool_holds": sum(1 for e in refits if e.get("pool_holds")),
                     # every 10th frame: (s since the camera's first frame, focal error %, reported 1 sigma %, status)

@@ -323,3 +323,39 @@ def test_refit_slices_scale_with_the_camera_frame_interval():
     assert c.frame_interval() == pytest.approx(0.1) and c.slice_steps(10) == 30
     with pytest.raises(ShapeError):
         MatchingConfig(refit_reference_fps=-1.0)
+
+
+def test_a_coarse_refit_of_a_calibrated_focal_length_recovers_a_far_offset_on_a_subsampled_grid():
+    # issue 18 (train wide18: an offset left 112 ms off biased the focal length by 4-13 %): the coarse refit of a
+    # camera without K whose focal length is calibrated searches the offset first -- its grid on every
+    # COARSE_GRID_STRIDE-th record, the Brent search in the best cell on all of them -- then the focal length at the
+    # new offset. Started 110 ms off and 4 % off, it recovers both (-0.8 ms, -0.8 %) in 505 steps instead of 795.
+    from freecap_core.matching import clock_offset_focal as cof
+
+    sc = no_k_scene_seed1()
+    ct = sc.ground_truth.cameras["orbit_noK"]
+    last = []
+    m = stream_camera(sc, "orbit_noK", MatchingConfig(refit_steps_per_frame=0), 3.0, lambda f, est: last.append(f))
+    frame = last[-1]
+    cfg = RefitConfig()
+    K = np.array(m.intrinsics_for(frame), float)
+    f_true = float(ct.K[0, 0])
+    K[0, 0] = K[1, 1] = f_true * 1.04
+    recs = calibration_records(m.window, cfg.max_offset_s, m.lidar_buffer, cfg.frames)
+    assert len(recs) == cfg.frames
+    lidar = m.lidar_buffer.snapshot()
+    f0 = math.hypot(*frame.image_size)
+    start = float(ct.clock_offset_s) + 0.11
+    gen = calibrate_steps(recs, lidar, K, start, f0, True, True, True, cfg, focal_grid=False, offset_known=True)
+    steps = 0
+    try:
+        while True:
+            next(gen)
+            steps += 1
+    except StopIteration as stop:
+        off, f, *_ = stop.value
+    assert abs(off - ct.clock_offset_s) < 0.015
+    assert abs(f / f_true - 1) < 0.02
+    # counted work (deterministic): 505 steps; the old order (focal first, the grid on all 15 records) took 795
+    assert steps <= 600
+    assert len(recs[::cof.COARSE_GRID_STRIDE]) >= 3  # the grid's records
