@@ -223,6 +223,56 @@ def summarise(name, tr, floor_rows):
     return out
 
 
+def window_floor(scene, camera_id: str, frames: int = 15, window: int = 90, every: int = 30) -> list[tuple]:
+    """What one refit's window allows: the offline floor's fit (true pairs, true clock, LiDAR joints interpolated to
+    each frame's true LiDAR time, one pose per frame and one shared focal length; a static camera one pose) on
+    ``frames`` frames spread over the last ``window`` camera frames, every ``every`` frames
+    -> [(s since the first frame, focal error %)]. The scatter of these is the information a refit's window holds."""
+    from freecap_core.bodypose import camera_pcm_keypoints, lidar_pcm_joints
+    from freecap_core.timesync import LidarBuffer
+
+    from .matching import fit_poses_shared_focal
+
+    gt = scene.ground_truth
+    ct = gt.cameras[camera_id]
+    buf = LidarBuffer(horizon_s=1e6, reduce=lidar_pcm_joints)
+    fr = []
+    for f in scene.iter_frames():
+        if isinstance(f, LidarPersons):
+            buf.push(f.t, f.track_ids, f.joints, f.confidence)
+        elif isinstance(f, CameraKeypoints) and f.camera_id == camera_id:
+            fr.append(f)
+
+    def pairs(f):
+        ids, X3, w3 = buf.at(float(ct.t_lidar[f.seq]))
+        x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
+        Xs, xs = [], []
+        for d, p in enumerate(ct.detection_persons(f.seq)):
+            k = np.flatnonzero(ids == p)
+            if len(k):
+                ok = (w3[k[0]] >= 0.3) & (w2[d] >= 0.3) & np.isfinite(X3[k[0]]).all(-1)
+                Xs.append(X3[k[0]][ok])
+                xs.append(x2[d][ok])
+        return (np.concatenate(Xs), np.concatenate(xs)) if Xs else None
+
+    out = []
+    t0 = float(ct.t_lidar[fr[0].seq])
+    for end in range(every, len(fr) + 1, every):
+        sel = fr[max(0, end - window):end]
+        idx = np.linspace(0, len(sel) - 1, min(frames, len(sel))).round().astype(int)
+        data = [(sel[i].seq, pairs(sel[i])) for i in idx]
+        data = [(s, d) for s, d in data if d is not None and len(d[0]) >= 6]
+        if len(data) < 3:
+            continue
+        if ct.trajectory == "static":
+            data = [(data[0][0], (np.concatenate([d[0] for _, d in data]), np.concatenate([d[1] for _, d in data])))]
+        R0 = [ct.R_cam_from_world[s] for s, _ in data]
+        T0 = [ct.t_cam_from_world[s] for s, _ in data]
+        _, _, f = fit_poses_shared_focal([d for _, d in data], ct.K, R0, T0)
+        out.append((round(float(ct.t_lidar[sel[-1].seq]) - t0, 2), round(float(f / ct.K[0, 0] - 1) * 100, 2)))
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--wide", default="0-3", help="train wide seeds, 'a-b' or comma list ('' none)")
@@ -287,53 +337,3 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-
-
-def window_floor(scene, camera_id: str, frames: int = 15, window: int = 90, every: int = 30) -> list[tuple]:
-    """What one refit's window allows: the offline floor's fit (true pairs, true clock, LiDAR joints interpolated to
-    each frame's true LiDAR time, one pose per frame and one shared focal length; a static camera one pose) on
-    ``frames`` frames spread over the last ``window`` camera frames, every ``every`` frames
-    -> [(s since the first frame, focal error %)]. The scatter of these is the information a refit's window holds."""
-    from freecap_core.bodypose import camera_pcm_keypoints, lidar_pcm_joints
-    from freecap_core.timesync import LidarBuffer
-
-    from .matching import fit_poses_shared_focal
-
-    gt = scene.ground_truth
-    ct = gt.cameras[camera_id]
-    buf = LidarBuffer(horizon_s=1e6, reduce=lidar_pcm_joints)
-    fr = []
-    for f in scene.iter_frames():
-        if isinstance(f, LidarPersons):
-            buf.push(f.t, f.track_ids, f.joints, f.confidence)
-        elif isinstance(f, CameraKeypoints) and f.camera_id == camera_id:
-            fr.append(f)
-
-    def pairs(f):
-        ids, X3, w3 = buf.at(float(ct.t_lidar[f.seq]))
-        x2, w2 = camera_pcm_keypoints(f.keypoints, f.scores)
-        Xs, xs = [], []
-        for d, p in enumerate(ct.detection_persons(f.seq)):
-            k = np.flatnonzero(ids == p)
-            if len(k):
-                ok = (w3[k[0]] >= 0.3) & (w2[d] >= 0.3) & np.isfinite(X3[k[0]]).all(-1)
-                Xs.append(X3[k[0]][ok])
-                xs.append(x2[d][ok])
-        return (np.concatenate(Xs), np.concatenate(xs)) if Xs else None
-
-    out = []
-    t0 = float(ct.t_lidar[fr[0].seq])
-    for end in range(every, len(fr) + 1, every):
-        sel = fr[max(0, end - window):end]
-        idx = np.linspace(0, len(sel) - 1, min(frames, len(sel))).round().astype(int)
-        data = [(sel[i].seq, pairs(sel[i])) for i in idx]
-        data = [(s, d) for s, d in data if d is not None and len(d[0]) >= 6]
-        if len(data) < 3:
-            continue
-        if ct.trajectory == "static":
-            data = [(data[0][0], (np.concatenate([d[0] for _, d in data]), np.concatenate([d[1] for _, d in data])))]
-        R0 = [ct.R_cam_from_world[s] for s, _ in data]
-        T0 = [ct.t_cam_from_world[s] for s, _ in data]
-        _, _, f = fit_poses_shared_focal([d for _, d in data], ct.K, R0, T0)
-        out.append((round(float(ct.t_lidar[sel[-1].seq]) - t0, 2), round(float(f / ct.K[0, 0] - 1) * 100, 2)))
-    return out
