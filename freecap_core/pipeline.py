@@ -45,6 +45,10 @@ from .fusion_smoother import FixedLagSmoother
 from .smpl_solver import SmplSolver, SolverConfig
 from .view_timing import ViewSelector
 
+#: LiDAR frames a new camera's matcher is primed with (4 s at 10 Hz; the live matcher service primes it with the
+#: LiDAR frames of its last LIDAR_HISTORY_S, 2 s).
+PRIMING_LIDAR_FRAMES = 40
+
 
 @dataclass(frozen=True)
 class PipelineConfig:
@@ -161,10 +165,9 @@ def run_offline(
                 if cfg.smoother_lag_frames > 0 else None)
     fuser = Fuser(dataclasses.replace(cfg.fusion, report_evidence=True) if smoother else cfg.fusion)
     solver = SmplSolver(cfg.solver)
-    matchers: dict[str, object] = {}
+    matchers = _CameraMatchers(factory)
     views = ViewSelector(history=cfg.history, max_wait_s=cfg.max_wait_s + cfg.camera_delay_s)  # stream's LiDAR clock
     estimates: dict[str, list] = {}
-    recent_lidar: deque = deque(maxlen=40)
     results, fused_all = [], []
     clock = {"fusion": 0.0, "solver": 0.0, "pf": 0, "now": -np.inf}
 
@@ -199,9 +202,8 @@ def run_offline(
         matched = _match_two_way(frames, factory, cfg.cameras, cfg.backward_lead_s, matching_progress)
     for pos, fr in enumerate(frames):
         if isinstance(fr, LidarPersons):
-            for m in matchers.values():
-                m.add_lidar(fr)
-            recent_lidar.append(fr)
+            if not cfg.two_way_matching:
+                matchers.add_lidar(fr)
             views.wait(fr, t=fr.t, since=fr.t)
             clock["now"] = max(clock["now"], fr.t)
         elif isinstance(fr, CameraKeypoints):
@@ -210,15 +212,7 @@ def run_offline(
                 continue
             if cid not in estimates:
                 estimates[cid] = []
-            if cfg.two_way_matching:
-                est = matched[pos]
-            else:
-                if cid not in matchers:
-                    m = factory(cid)
-                    for lf in recent_lidar:
-                        m.add_lidar(lf)
-                    matchers[cid] = m
-                est = matchers[cid].process(fr)
+            est = matched[pos] if cfg.two_way_matching else matchers.process(fr)
             estimates[cid].append(est)
             views.add(cid, CameraView(fr, est))
             clock["now"] = max(clock["now"], est.t_lidar)
@@ -232,12 +226,35 @@ def run_offline(
                          clock["fusion"], clock["solver"], int(clock["pf"]))
 
 
+class _CameraMatchers:
+    """One matcher per camera from ``factory``, created on the camera's first frame and primed with the
+    :data:`PRIMING_LIDAR_FRAMES` LiDAR frames before it (as the live matcher service); every LiDAR frame goes to
+    every matcher."""
+
+    def __init__(self, factory):
+        self.factory = factory
+        self.matchers: dict[str, object] = {}
+        self.recent: deque = deque(maxlen=PRIMING_LIDAR_FRAMES)
+
+    def add_lidar(self, fr: LidarPersons) -> None:
+        for m in self.matchers.values():
+            m.add_lidar(fr)
+        self.recent.append(fr)
+
+    def process(self, fr: CameraKeypoints) -> CameraEstimate:
+        m = self.matchers.get(fr.camera_id)
+        if m is None:
+            m = self.matchers[fr.camera_id] = self.factory(fr.camera_id)
+            for lf in self.recent:
+                m.add_lidar(lf)
+        return m.process(fr)
+
+
 def _match_one_way(frames, factory, cameras, positions, progress=None) -> dict[int, CameraEstimate]:
     """Every camera frame at ``positions`` (the frames' indices, in the order to feed them) matched by one matcher
-    per camera, created on first sight and primed with the 40 LiDAR frames before it (as the live matcher
-    service): {position: estimate}. ``progress(done, total)`` after each camera frame matched."""
-    matchers: dict[str, object] = {}
-    recent: deque = deque(maxlen=40)
+    per camera (:class:`_CameraMatchers`): {position: estimate}. ``progress(done, total)`` after each camera frame
+    matched."""
+    matchers = _CameraMatchers(factory)
     out: dict[int, CameraEstimate] = {}
     total = 0
     if progress is not None:
@@ -247,19 +264,11 @@ def _match_one_way(frames, factory, cameras, positions, progress=None) -> dict[i
     for pos in positions:
         fr = frames[pos]
         if isinstance(fr, LidarPersons):
-            for m in matchers.values():
-                m.add_lidar(fr)
-            recent.append(fr)
+            matchers.add_lidar(fr)
             continue
-        cid = fr.camera_id
-        if cameras is not None and cid not in cameras:
+        if cameras is not None and fr.camera_id not in cameras:
             continue
-        if cid not in matchers:
-            m = factory(cid)
-            for lf in recent:
-                m.add_lidar(lf)
-            matchers[cid] = m
-        out[pos] = matchers[cid].process(fr)
+        out[pos] = matchers.process(fr)
         if progress is not None:
             progress(len(out), total)
     return out
