@@ -112,6 +112,13 @@ def _EXTREMITY_SCALE(factor: float) -> np.ndarray:
     return s
 
 
+def _keypoint_px_std(f, z, cfg: FusionConfig, ext: np.ndarray, quality):
+    """A camera's 2D keypoint std, px, at depth ``z`` m for focal length ``f`` px: ``cfg.camera_sigma_m`` at that
+    depth, floored at ``cfg.camera_floor_px``, times the joint's extremity scale ``ext`` (24,) and the camera's
+    ``quality`` (broadcast)."""
+    return np.maximum(f * cfg.camera_sigma_m / z, cfg.camera_floor_px) * ext * quality
+
+
 @dataclass(frozen=True)
 class FusionConfig:
     """Weights and gates of the fusion objective (units in each name).
@@ -620,7 +627,7 @@ class Fuser:
                        + Kc[:, None, None, :2, 2])
                 z1 = np.maximum(z, 0.1)
                 # the keypoints' pixel std at depth z (C, P, 24) px, and the LiDAR joint's std in pixels added
-                sig_c = np.maximum(fc * cfg.camera_sigma_m / z1, cfg.camera_floor_px) * ext * qc
+                sig_c = _keypoint_px_std(fc, z1, cfg, ext, qc)
                 sig = np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2)
                 r_all = np.linalg.norm(uvL - np.stack([cam.uv for cam in cams]), axis=-1) / sig
             r_all = np.where(valid_all, r_all, np.nan)  # (C, P, 24) normalised residuals, NaN where not valid
@@ -754,7 +761,7 @@ class Fuser:
             Jr = -skew(Xc) @ Jl  # (P, 24, 3, 3) d Xc / d rvec
             J = np.concatenate([A @ Jr, np.broadcast_to(A @ -R, A.shape)], -1)  # (P, 24, 2, 6)
             s_pose2 = 0.5 * np.einsum("pjak,kl,pjal->pj", J, S, J)
-            s_det = np.maximum(0.5 * (fx + fy) * cfg.camera_sigma_m / z, cfg.camera_floor_px) * ext * cam.quality
+            s_det = _keypoint_px_std(0.5 * (fx + fy), z, cfg, ext, cam.quality)
             out[c] = replace(cam, w=cam.w * s_det**2 / (s_det**2 + np.maximum(s_pose2, 0.0)), w_det=cam.w)
         return out
 
