@@ -128,16 +128,26 @@ def fit_joint_accel_scale(joints: np.ndarray, dt: float) -> tuple[float, ...]:
     >>> fit_joint_accel_scale(J, 0.1)[0]                                      # RMS over the 3 axes, 2 / sqrt(3)
     1.15
     """
-    from .skeleton import SMPL_MIRROR
-
-    G = np.asarray(joints, float)
-    if G.ndim != 4 or G.shape[2:] != (NUM_JOINTS, 3) or len(G) < 3 or not dt > 0:
-        raise FrameError(f"fit_joint_accel_scale: joints (F >= 3, P, 24, 3) and dt > 0, got {G.shape}, {dt}")
-    a = (G[2:] - 2.0 * G[1:-1] + G[:-2]) / dt**2  # (F-2, P, 24, 3)
-    a = a.reshape(-1, NUM_JOINTS, 3)
+    _, a = _finite_difference_accel(joints, dt, "fit_joint_accel_scale")
     a = a[np.all(np.isfinite(a), axis=(1, 2))]
     if len(a) == 0:
         raise FrameError("fit_joint_accel_scale: no person-frame with three finite samples")
+    return _mirror_pooled_rms(a)
+
+
+def _finite_difference_accel(joints, dt: float, who: str) -> tuple[np.ndarray, np.ndarray]:
+    """``joints`` (F >= 3, P, 24, 3) m every ``dt`` s checked, as an array, and their central second differences
+    (every person-frame of the middle samples: ((F - 2) P, 24, 3) m/s^2, NaN where a sample is)."""
+    G = np.asarray(joints, float)
+    if G.ndim != 4 or G.shape[2:] != (NUM_JOINTS, 3) or len(G) < 3 or not dt > 0:
+        raise FrameError(f"{who}: joints (F >= 3, P, 24, 3) and dt > 0, got {G.shape}, {dt}")
+    return G, ((G[2:] - 2.0 * G[1:-1] + G[:-2]) / dt**2).reshape(-1, NUM_JOINTS, 3)
+
+
+def _mirror_pooled_rms(a: np.ndarray) -> tuple[float, ...]:
+    """Each joint's RMS per axis (24,) of accelerations ``a`` (N, 24, 3), left and right pooled, rounded to 0.01."""
+    from .skeleton import SMPL_MIRROR
+
     ms = np.mean(a * a, axis=(0, 2))  # (24,) mean square per axis
     ms = 0.5 * (ms + ms[SMPL_MIRROR])
     return tuple(round(float(v), 2) for v in np.sqrt(ms))
@@ -164,12 +174,7 @@ def fit_joint_accel_scale_by_speed(joints: np.ndarray, dt: float, edges=ACCEL_SP
     >>> v, s[0][0], s[1][0]
     ((1.3, 5.7), 1.15, 1.15)
     """
-    from .skeleton import SMPL_MIRROR
-
-    G = np.asarray(joints, float)
-    if G.ndim != 4 or G.shape[2:] != (NUM_JOINTS, 3) or len(G) < 3 or not dt > 0:
-        raise FrameError(f"fit_joint_accel_scale_by_speed: joints (F >= 3, P, 24, 3) and dt > 0, got {G.shape}, {dt}")
-    a = ((G[2:] - 2.0 * G[1:-1] + G[:-2]) / dt**2).reshape(-1, NUM_JOINTS, 3)
+    G, a = _finite_difference_accel(joints, dt, "fit_joint_accel_scale_by_speed")
     v = (np.linalg.norm(G[2:, :, 0, :2] - G[:-2, :, 0, :2], axis=-1) / (2.0 * dt)).reshape(-1)
     ok = np.all(np.isfinite(a), axis=(1, 2)) & np.isfinite(v)
     a, v = a[ok], v[ok]
@@ -178,10 +183,8 @@ def fit_joint_accel_scale_by_speed(joints: np.ndarray, dt: float, edges=ACCEL_SP
         m = (v >= lo) & (v < hi)
         if m.sum() < min_samples:
             continue
-        ms = np.mean(a[m] ** 2, axis=(0, 2))
-        ms = 0.5 * (ms + ms[SMPL_MIRROR])
         speeds.append(round(float(np.mean(v[m])), 2))
-        scales.append(tuple(round(float(x), 2) for x in np.sqrt(ms)))
+        scales.append(_mirror_pooled_rms(a[m]))
     if not speeds:
         raise FrameError(f"fit_joint_accel_scale_by_speed: no speed bin with {min_samples} person-frames")
     return tuple(speeds), tuple(scales)
