@@ -491,19 +491,24 @@ def calibrate_steps(recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: b
     f = float(K[0, 0])
     big = 1e12  # Brent needs finite values: an uncovered offset is just very bad
 
-    cache: dict = {}
-    seen: dict = {}
-
-    def cost(o, fv):
+    def memoised_cost(records):
         # the searches revisit points (the prior's focal length, the curvature's centre): each (offset,
-        # focal) is evaluated once per refit, with its joint count
-        hit = seen.get((o, fv))
-        if hit is not None:
-            cache["n"] = hit[1]
-            return hit[0]
-        c = yield from calib_cost_steps(recs, o, fv, K, lidar, cache, joint=joint)
-        seen[(o, fv)] = (c, cache.get("n", 0))
-        return c
+        # focal) is evaluated once per refit and set of records, with its joint count (cache["n"])
+        cache: dict = {}
+        seen: dict = {}
+
+        def cost(o, fv):
+            hit = seen.get((o, fv))
+            if hit is not None:
+                cache["n"] = hit[1]
+                return hit[0]
+            c = yield from calib_cost_steps(records, o, fv, K, lidar, cache, joint=joint)
+            seen[(o, fv)] = (c, cache.get("n", 0))
+            return c
+
+        return cost, cache
+
+    cost, cache = memoised_cost(recs)
 
     def brent(fun, lo, hi, xatol):
         def fin(v):
@@ -536,17 +541,7 @@ def calibrate_steps(recs, lidar, K, off, f0, est_f: bool, est_o: bool, coarse: b
         return n * curv / (2.0 * cc) if all(map(math.isfinite, (cc, cp, cm))) and cc > 0 and curv > 0 else 0.0
 
     # the coarse grid's records: every COARSE_GRID_STRIDE-th, spread over the window, with their own cache
-    grid_recs = recs[::COARSE_GRID_STRIDE] if len(recs) >= 3 * COARSE_GRID_STRIDE else recs
-    grid_cache: dict = {}
-    grid_seen: dict = {}
-
-    def grid_cost(o, fv):
-        if grid_recs is recs:
-            return (yield from cost(o, fv))
-        hit = grid_seen.get((o, fv))
-        if hit is None:
-            hit = grid_seen[(o, fv)] = yield from calib_cost_steps(grid_recs, o, fv, K, lidar, grid_cache, joint=joint)
-        return hit
+    grid_cost = (memoised_cost(recs[::COARSE_GRID_STRIDE])[0] if len(recs) >= 3 * COARSE_GRID_STRIDE else cost)
 
     # a coarse refit of a calibrated focal length re-searches the offset first and the focal length then at the new
     # offset (searching it first at the offset about to be re-searched cost ~12 evaluations and was biased by that
