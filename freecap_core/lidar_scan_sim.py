@@ -145,6 +145,33 @@ def random_rosette_config(rng: np.random.Generator) -> RosetteScanConfig:
                              range_noise_m=float(rng.uniform(0.005, 0.03)), dropout=float(rng.uniform(0.0, 0.08)))
 
 
+def _angular_window(cp: np.ndarray, rp: np.ndarray):
+    """A person's spheres (centres (S, 3) m, radii (S,) m) seen from the origin: the first sphere's azimuth, each
+    sphere's azimuth relative to it (wrapped), each one's elevation and angular radius (radians, (S,) each)."""
+    rng_xy = np.maximum(np.hypot(cp[:, 0], cp[:, 1]), 1e-3)
+    az = np.arctan2(cp[:, 1], cp[:, 0])
+    half = np.arcsin(np.clip(rp / np.maximum(np.linalg.norm(cp, axis=1), 1e-3), 0, 1))
+    rel = np.angle(np.exp(1j * (az - az[0])))
+    return az[0], rel, np.arctan2(cp[:, 2], rng_xy), half
+
+
+def _nearest_sphere_hit(d: np.ndarray, cp: np.ndarray, rp: np.ndarray) -> np.ndarray:
+    """Range (R,) m of each unit ray ``d`` (R, 3) from the origin to its nearest hit on the spheres (centres (S, 3),
+    radii (S,)) beyond 5 cm; inf where it hits none."""
+    b = d @ cp.T  # (R, S): distance along each ray to each centre's foot point
+    disc = b * b - (np.sum(cp**2, 1) - rp**2)[None, :]
+    th = np.where(disc >= 0, b - np.sqrt(np.maximum(disc, 0)), np.inf)
+    return np.where(th > 0.05, th, np.inf).min(axis=1)
+
+
+def _points(az: np.ndarray, el: np.ndarray, t: np.ndarray, owners: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
+    """The returns (ray azimuth, elevation rad, range m, owner) as ``points (M, 4)`` float32 x, y, z, intensity and
+    ``labels (M,)`` int64 (the intensity drawn from ``rng``: people brighter than the ground)."""
+    xyz = np.c_[np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)] * t[:, None]
+    inten = np.where(owners >= 0, 40.0, 10.0) + rng.uniform(0, 20, len(t))
+    return np.c_[xyz, inten].astype(np.float32), owners.astype(np.int64)
+
+
 def _first_returns(ids, ts, owners, config, rng):
     """Each ray's nearest hit among the candidate hits (lists of arrays: ray ids, ranges m, owners -1 ground / person
     index), beyond-range hits and ``config.dropout`` of the rest dropped, range noise added: (ids, ranges m, owners)
@@ -164,22 +191,15 @@ def _cast_ray_set(c, r, ray_az, ray_el, ground_z_m, config, rng):
     ids, ts, owners, windows = [], [], [], []
     ce_all = np.cos(ray_el)
     for p in range(len(c)):
-        rng_xy = np.maximum(np.hypot(c[p, :, 0], c[p, :, 1]), 1e-3)
-        az = np.arctan2(c[p, :, 1], c[p, :, 0])
-        half = np.arcsin(np.clip(r[p] / np.maximum(np.linalg.norm(c[p], axis=1), 1e-3), 0, 1))
-        rel = np.angle(np.exp(1j * (az - az[0])))
-        el = np.arctan2(c[p, :, 2], rng_xy)
-        daz = np.angle(np.exp(1j * (ray_az - az[0])))
+        az0, rel, el, half = _angular_window(c[p], r[p])
+        daz = np.angle(np.exp(1j * (ray_az - az0)))
         sel = np.flatnonzero((daz >= (rel - half).min()) & (daz <= (rel + half).max())
                              & (ray_el >= (el - half).min()) & (ray_el <= (el + half).max()))
         windows.append(sel)
         if len(sel) == 0:
             continue
         d = np.c_[ce_all[sel] * np.cos(ray_az[sel]), ce_all[sel] * np.sin(ray_az[sel]), np.sin(ray_el[sel])]
-        b = d @ c[p].T
-        disc = b * b - (np.sum(c[p] ** 2, 1) - r[p] ** 2)[None, :]
-        th = np.where(disc >= 0, b - np.sqrt(np.maximum(disc, 0)), np.inf)
-        th = np.where(th > 0.05, th, np.inf).min(axis=1)
+        th = _nearest_sphere_hit(d, c[p], r[p])
         ok = np.isfinite(th)
         ids.append(sel[ok])
         ts.append(th[ok])
@@ -193,10 +213,7 @@ def _cast_ray_set(c, r, ray_az, ray_el, ground_z_m, config, rng):
     if not ids or sum(len(i) for i in ids) == 0:  # no ray in any window: nothing seen
         return np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
     ids, t, owners = _first_returns(ids, ts, owners, config, rng)
-    az, el = ray_az[ids], ray_el[ids]
-    xyz = np.c_[np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)] * t[:, None]
-    inten = np.where(owners >= 0, 40.0, 10.0) + rng.uniform(0, 20, len(t))
-    return np.c_[xyz, inten].astype(np.float32), owners.astype(np.int64)
+    return _points(ray_az[ids], ray_el[ids], t, owners, rng)
 
 
 def scan_spheres(centres: np.ndarray, radii: np.ndarray, *, ground_z_m: float | None,
@@ -226,13 +243,9 @@ def scan_spheres(centres: np.ndarray, radii: np.ndarray, *, ground_z_m: float | 
     ids, ts, owners = [], [], []
     person_cols = []
     for p in range(len(c)):  # a few people per scene; everything inside is vectorised
-        rng_xy = np.maximum(np.hypot(c[p, :, 0], c[p, :, 1]), 1e-3)
-        az = np.arctan2(c[p, :, 1], c[p, :, 0])
-        half = np.arcsin(np.clip(r[p] / np.maximum(np.linalg.norm(c[p], axis=1), 1e-3), 0, 1))
-        rel = np.angle(np.exp(1j * (az - az[0])))
-        col = np.arange(int(np.floor((az[0] + (rel - half).min()) / res)),
-                        int(np.ceil((az[0] + (rel + half).max()) / res)) + 1) % ncol
-        el = np.arctan2(c[p, :, 2], rng_xy)
+        az0, rel, el, half = _angular_window(c[p], r[p])
+        col = np.arange(int(np.floor((az0 + (rel - half).min()) / res)),
+                        int(np.ceil((az0 + (rel + half).max()) / res)) + 1) % ncol
         beams = np.flatnonzero((elev >= (el - half).min()) & (elev <= (el + half).max()))
         person_cols.append(col)
         if len(beams) == 0 or len(col) == 0:
@@ -241,10 +254,7 @@ def scan_spheres(centres: np.ndarray, radii: np.ndarray, *, ground_z_m: float | 
         ce, se = np.cos(elev[beams]), np.sin(elev[beams])
         d = np.stack([ce[None, :] * np.cos(azc)[:, None], ce[None, :] * np.sin(azc)[:, None],
                       np.broadcast_to(se[None, :], (len(col), len(beams)))], -1).reshape(-1, 3)
-        b = d @ c[p].T  # (R, S): distance along each ray to each centre's foot point
-        disc = b * b - (np.sum(c[p] ** 2, 1) - r[p] ** 2)[None, :]
-        th = np.where(disc >= 0, b - np.sqrt(np.maximum(disc, 0)), np.inf)
-        th = np.where(th > 0.05, th, np.inf).min(axis=1)
+        th = _nearest_sphere_hit(d, c[p], r[p])
         ok = np.isfinite(th)
         ids.append((col[:, None] * B + beams[None, :]).reshape(-1)[ok])
         ts.append(th[ok])
@@ -261,10 +271,7 @@ def scan_spheres(centres: np.ndarray, radii: np.ndarray, *, ground_z_m: float | 
     if not ids:
         return np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
     ids, t, owners = _first_returns(ids, ts, owners, config, rng)
-    azc, el = (ids // B) * res, elev[ids % B]
-    xyz = np.c_[np.cos(el) * np.cos(azc), np.cos(el) * np.sin(azc), np.sin(el)] * t[:, None]
-    inten = np.where(owners >= 0, 40.0, 10.0) + rng.uniform(0, 20, len(t))
-    return np.c_[xyz, inten].astype(np.float32), owners.astype(np.int64)
+    return _points((ids // B) * res, elev[ids % B], t, owners, rng)
 
 
 #: Pose kinds of :func:`random_body_pose` and the default mix (weights sum to 1).

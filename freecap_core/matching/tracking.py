@@ -354,7 +354,8 @@ class PoseTracker:
                 new = refine_gn(X, x, K, *new, iterations=2, clean=True) or new
         self.prev_matched = len(rows)
         e = _point_errors(project_pinhole(X, *new, K), x)
-        pair_row = np.nonzero(m)[0]  # the matched person (row of rows / cols) of each pair, in the order of X
+        # each pair's matched person (row of rows / cols) and PCM joint, in the order of X
+        pair_row, pair_jnt = np.nonzero(m)
         sz = rec.size[cols][pair_row]
         inl = e / sz < inlier_frac
         n_inl = int(inl.sum())
@@ -408,7 +409,7 @@ class PoseTracker:
             # (a bad frame is never followed); a camera without K gets its focal length from the same fit
             est_f = self.calib.estimate_focal(frame)
             pair_lids = lids[rows][pair_row[inl]]  # each inlier pair's person (the pool's honest focal sigma)
-            pair_joint = np.nonzero(m)[1][inl]  # ... and its PCM joint (the pool re-interpolates extrapolated joints)
+            pair_joint = pair_jnt[inl]  # ... and its PCM joint (the pool re-interpolates extrapolated joints)
             lidar_range = self.calib.lidar.t_range
             t_l = frame.t + self.calib.offset
             if lidar_range is not None:
@@ -434,7 +435,7 @@ class PoseTracker:
         self.pool_pose = pose_f if self.pool.static else None
         err = fast_median(ei)
         if cfg.tracking.keep_gate > 1.0 and self.pairs.pairs and len(rows) < min(len(X3), len(rec.x2)):
-            if len(np.unique(np.nonzero(m)[0][inl])) < JERK_MIN_PEOPLE:
+            if len(np.unique(pair_row[inl])) < JERK_MIN_PEOPLE:
                 # a fit on one body is no evidence of the pose (the filter never lets it move the pose alone), nor of
                 # the other people's pairs: they are kept by their cost under the pose reported (the filter's or the
                 # static pool's). On real MultiPerson cam01 the woman near the lens, fitted alone, put the pose 7-74
