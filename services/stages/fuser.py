@@ -509,8 +509,8 @@ class FuserService(Service):
                 "cameras_shed": list(self.cameras_shed),
                 "degraded": (([f"cameras not waited for (matched later than the wait): {', '.join(late)}"] if late else [])
                              + (self.shedder.describe() if self.shedder is not None else [])
-                             + ([f"cameras not fused (shed): {', '.join(self.cameras_shed)}"]
-                                if self.cameras_shed and self.shedder is not None and self.shedder.level else [])
+                             + ([f"cameras not fused (shed): {', '.join(self.cameras_shed)}"] if self.cameras_shed
+                                else [])
                              + (self.thinner.describe() if self.thinner is not None else [])),
                 "shed_level": self.shedder.level if self.shedder is not None else 0,
                 "frames_by_shed_level": {str(k): n for k, n in sorted(self.frames_by_level.items())},
