@@ -310,17 +310,16 @@ def run_config(*, scene: str, seconds: float, lidar_hz: float, camera_fps: float
     row["camera_frames_dropped_pct"] = round(100.0 * cam_drop / max(1, cam_in), 2)
     row["camera_frames_shed_pct"] = round(100.0 * cam_shed / max(1, cam_in), 2)
     views: dict[str, int] = {}  # the fusers' views handed in with LiDAR frames, and those under a provisional offset
-    for sv in status["services"]:
-        if sv["name"] == "fuser" and sv["alive"]:
-            for n in (sv.get("extra") or {}).get("views", {}).values():
-                for k, v in n.items():
-                    views[k] = views.get(k, 0) + v
-    row["fuser_views"] = views
     levels: dict[str, int] = {}  # LiDAR frames fused per shedding level (freecap_core.shedding.LoadShedder)
     for sv in status["services"]:
         if sv["name"] == "fuser" and sv["alive"]:
-            for k, v in ((sv.get("extra") or {}).get("frames_by_shed_level") or {}).items():
+            extra = sv.get("extra") or {}
+            for counts in extra.get("views", {}).values():
+                for k, v in counts.items():
+                    views[k] = views.get(k, 0) + v
+            for k, v in (extra.get("frames_by_shed_level") or {}).items():
                 levels[k] = levels.get(k, 0) + v
+    row["fuser_views"] = views
     row["fuser_shed_levels"] = dict(sorted(levels.items()))
     row["degraded"] = status.get("degraded", [])
     if not score:
