@@ -553,6 +553,16 @@ class FacingConfig:
        model gave it, and so is one seen side-on (``|f . h|`` small): turning it round would not
        make it right. :attr:`LidarPersonsStage.facing_evidence_s` reports each output's evidence.
 
+    4. status: the track's facing counts as *decided* only when ``E >= flip_evidence_s`` and the evidence
+       says more than a coin would. The model's votes relative to ``h`` (``k`` for, ``m`` against, each
+       forgotten with time constant ``vote_memory_s``; swapped when ``h`` turns round) are tested as a
+       mixture: a share ``reliable_share`` of tracks get answers right with probability
+       ``vote_reliability``, the others as a coin (a sparse waver, a scan the model never saw), so
+       ``LLR = log(w p^k (1-p)^m + (1-w) 2^-n) - log(w p^m (1-p)^k + (1-w) 2^-n)`` (nats, ``n = k + m``)
+       saturates where the votes split: decided when ``LLR >= decide_llr`` or the track has walked along
+       ``h`` for ``walk_decides_s`` (forgotten alike). :attr:`LidarPersonsStage.facing_decided` says so
+       per output; the turning of step 3 does not depend on it.
+
     So a walker's facing is set within a few sweeps of walking, kept when they stop and followed
     when they turn on the spot (no flip is needed: the axis turns with them); a person never seen
     walking gets the model's majority over about ``flip_evidence_s / model_weight`` seconds;
@@ -576,6 +586,24 @@ class FacingConfig:
     flip_below: float = -0.3
     turn_min_evidence_s: float = 0.0
     forget_after_s: float = 5.0
+    #: step 4, probability (0.5, 1) that a reliable track's model answer faces the right way (standing people
+    #: of the spinning development rows: 91-99 %)
+    vote_reliability: float = 0.9
+    #: step 4, the prior share (0, 1) of tracks whose answers are that reliable; the rest are taken for coins
+    reliable_share: float = 0.8
+    #: step 4, seconds (> 0): time constant with which the votes and the walked time are forgotten
+    vote_memory_s: float = 3.0
+    #: step 4, nats: the votes' mixture log-likelihood ratio for a decided facing (log 19: 95 %)
+    decide_llr: float = 2.94
+    #: step 4, seconds walked along the heading (forgotten as the votes) that decide by themselves
+    walk_decides_s: float = 0.3
+
+    def __post_init__(self):
+        if not 0.5 < self.vote_reliability < 1.0 or not 0.0 < self.reliable_share < 1.0:
+            raise ValueError("FacingConfig: vote_reliability must lie in (0.5, 1) and reliable_share in (0, 1), got "
+                             f"{self.vote_reliability!r}, {self.reliable_share!r}")
+        if not self.vote_memory_s > 0.0:
+            raise ValueError(f"FacingConfig.vote_memory_s: must be > 0 s, got {self.vote_memory_s!r}")
 
 
 def _sign(x: float) -> int:
@@ -590,6 +618,29 @@ class _FacingTrack:
     t: float
     fast_since: float | None  # since when the track's speed has been >= walk_speed_mps
     back_at: float = -np.inf  # when the track was last seen again after a gap of >= gap_s
+    votes_for: float = 0.0  # the model's answers along the heading, forgotten (FacingConfig step 4)
+    votes_against: float = 0.0  # ... against it
+    walked_s: float = 0.0  # seconds walked along the heading, forgotten alike
+
+
+def vote_llr(votes_for: float, votes_against: float, cfg: FacingConfig) -> float:
+    """:class:`FacingConfig` step 4: log p(votes | h is the front) - log p(votes | -h), nats, under the mixture
+    of reliable tracks (answers right with ``vote_reliability``, share ``reliable_share``) and coins.
+
+    >>> cfg = FacingConfig()
+    >>> round(vote_llr(3, 0, cfg), 2), round(vote_llr(10, 0, cfg), 2), round(vote_llr(24, 15, cfg), 2)  # 3 agreeing: decided
+    (3.16, 7.26, 0.0)
+    """
+    lp, lq = math.log(cfg.vote_reliability), math.log1p(-cfg.vote_reliability)
+    w, coin = math.log(cfg.reliable_share), math.log1p(-cfg.reliable_share) - (votes_for + votes_against) * math.log(2.0)
+    return (_logaddexp(w + votes_for * lp + votes_against * lq, coin)
+            - _logaddexp(w + votes_against * lp + votes_for * lq, coin))
+
+
+def _logaddexp(a: float, b: float) -> float:
+    """log(exp(a) + exp(b)) of two Python floats."""
+    hi, lo = (a, b) if a >= b else (b, a)
+    return hi + math.log1p(math.exp(lo - hi))
 
 
 class LidarPersonsStage:
@@ -599,12 +650,15 @@ class LidarPersonsStage:
     ``last_frame`` keeps the latest :class:`PeopleFrame` (per-point labels for benchmarks);
     ``stats`` merges the segmenter's counters with ``persons`` (estimates made) and
     ``facing_flips`` (predictions turned round by the track's facing) and ``facing_undecided`` (estimates that
-    came out without a decided facing: ``facing_evidence_s`` under ``flip_evidence_s``). ``facing_evidence_s``
+    came out without a decided facing: ``facing_decided`` false). ``facing_evidence_s``
     (P,) seconds, for the last sweep's output in its order: the track's evidence (:class:`FacingConfig`,
     step 2) for the facing each estimate comes out with -- positive: the evidence is for it (from
     ``flip_evidence_s`` up a decided facing, at most ``max_evidence_s``); negative: against it, the estimate
     left as the model gave it (the evidence not yet enough to turn the track's heading, or the estimate side-on
-    to it, step 3); 0: none (no facing given, or the votes so far cancel).
+    to it, step 3); 0: none (no facing given, or the votes so far cancel). ``facing_decided`` (P,) bool, same
+    order: the facing each estimate comes out with is decided (step 4: evidence for it of at least
+    ``flip_evidence_s`` and votes or a walk that say more than a coin); ``facing_vote_llr`` (P,) nats: the
+    votes' log-likelihood ratio (step 4) for that facing.
     """
 
     def __init__(self, estimator: LidarPoseEstimator | None = None, people_config: PeopleConfig | None = None,
@@ -619,6 +673,8 @@ class LidarPersonsStage:
         self._undecided = 0
         self._facing_state: dict[int, _FacingTrack] = {}
         self.facing_evidence_s = np.zeros(0)
+        self.facing_decided = np.zeros(0, bool)
+        self.facing_vote_llr = np.zeros(0)
 
     def process(self, sweep: LidarSweep) -> LidarPersons:
         frame = self.people.process(sweep)
@@ -632,6 +688,8 @@ class LidarPersonsStage:
         t = float(frame.t)
         self._facing_state = {k: v for k, v in self._facing_state.items() if t - v.t <= cfg.forget_after_s}
         self.facing_evidence_s = np.zeros(persons.num_persons)
+        self.facing_decided = np.zeros(persons.num_persons, bool)
+        self.facing_vote_llr = np.zeros(persons.num_persons)
         if not cfg.enabled or persons.num_persons == 0:
             return persons
         fwd = body_facing_xy(persons.joints)
@@ -643,7 +701,7 @@ class LidarPersonsStage:
         # from Python's in the last bit)
         seen = np.any(fwd, axis=1).tolist()
         tau, lo, hi = cfg.axis_tau_s, -cfg.max_evidence_s, cfg.max_evidence_s
-        evidence = self.facing_evidence_s
+        evidence, decided, llr_out = self.facing_evidence_s, self.facing_decided, self.facing_vote_llr
         for i, (tid, f_seen, sp) in enumerate(zip(persons.track_ids.tolist(), seen, speed.tolist())):
             f = fwd[i]
             tr = self._facing_state.get(tid)
@@ -673,13 +731,28 @@ class LidarPersonsStage:
             if walking:
                 e += cfg.walk_weight * dt * _sign(float(vel[i] @ h))
             e = min(max(e, lo), hi)
+            # step 4's counts, forgotten, then this sweep's vote (relative to h before any turn of h below)
+            keep = math.exp(-dt / cfg.vote_memory_s)
+            k_for, k_against, walked = tr.votes_for * keep, tr.votes_against * keep, tr.walked_s * keep
+            if fh > 0.0:
+                k_for += 1.0
+            elif fh < 0.0:
+                k_against += 1.0
+            if walking and float(vel[i] @ h) > 0.0:
+                walked += dt
             if e < -cfg.flip_evidence_s:
                 h, e, fh = -h, -e, -fh
-            self._facing_state[tid] = _FacingTrack(h, e, t, since, back_at)
+                k_for, k_against, walked = k_against, k_for, 0.0
+            self._facing_state[tid] = _FacingTrack(h, e, t, since, back_at, k_for, k_against, walked)
             flip[i] = fh < cfg.flip_below and e >= cfg.turn_min_evidence_s
             # the evidence for the facing the estimate comes out with (turned: -f, which faces along h)
+            along = flip[i] or fh > 0.0
             evidence[i] = e if flip[i] else _sign(fh) * e
-        self._undecided += int(np.count_nonzero(evidence < cfg.flip_evidence_s))
+            llr = vote_llr(k_for, k_against, cfg)
+            llr_out[i] = llr if along else -llr if fh < 0.0 else 0.0
+            decided[i] = along and evidence[i] >= cfg.flip_evidence_s and (llr >= cfg.decide_llr
+                                                                           or walked >= cfg.walk_decides_s)
+        self._undecided += int(np.count_nonzero(~decided))
         if not flip.any():
             return persons
         self._flips += int(flip.sum())
@@ -692,5 +765,5 @@ class LidarPersonsStage:
 
 
 __all__ = ["LidarPoseEstimator", "LidarPersonsStage", "FacingConfig", "body_facing_xy", "front_back_flip",
-           "front_back_flip_body_pose", "turn_persons_round", "DEFAULT_MODEL_PATH", "LidarPoseContract", "check_lidar_pose_contract",
+           "front_back_flip_body_pose", "turn_persons_round", "vote_llr", "DEFAULT_MODEL_PATH", "LidarPoseContract", "check_lidar_pose_contract",
            "rot6d_to_rotvec", "body_pose_to_world", "body_pose_facing_xy"]

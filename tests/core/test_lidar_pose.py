@@ -8,6 +8,7 @@ import pytest
 from freecap_core.errors import ModelError, ShapeError
 from freecap_core.lidar_people import PeopleFrame, normalise_points
 from freecap_core.lidar_pose import (
+    FacingConfig,
     LidarPersonsStage,
     LidarPoseEstimator,
     body_facing_xy,
@@ -772,7 +773,7 @@ def _waver_and_turner_facings(seed):
     facing a fixed way, track 2 turns round on the spot over 1 s (t 4-5 s). The model's facing is the true one
     plus 20 deg of noise, or in runs (a turned answer stays turned with probability 0.6, starts with 0.1) the
     other way round plus 29 deg: the way a sparse standing person's answers come on ``crowd20``. Returns
-    ({track: [(t, output facing . true facing, evidence_s)]}, the stage's stats)."""
+    ({track: [(t, output facing . true facing, evidence_s, decided)]}, the stage's stats)."""
     from freecap_core.frames import LidarPersons
 
     rng = np.random.default_rng(seed)
@@ -800,7 +801,8 @@ def _waver_and_turner_facings(seed):
                                np.full((2, 24), 0.5), c)
         facing = body_facing_xy(stage.resolve_facing(frame, persons).joints)
         for i, tid in enumerate((1, 2)):
-            out[tid].append((t, float(facing[i] @ [np.cos(true[i]), np.sin(true[i])]), stage.facing_evidence_s[i]))
+            out[tid].append((t, float(facing[i] @ [np.cos(true[i]), np.sin(true[i])]), stage.facing_evidence_s[i],
+                             bool(stage.facing_decided[i])))
     return out, stage.stats
 
 
@@ -812,11 +814,69 @@ def test_a_waver_keeps_the_right_facing_and_a_turn_on_the_spot_is_refaced_within
     raw_runs = []
     for seed in range(30):
         out, stats = _waver_and_turner_facings(seed)
-        # the stage counts the estimates it gave out undecided (their evidence under flip_evidence_s, 0.4 s)
-        assert stats["facing_undecided"] == sum(e < 0.4 for track in out.values() for _, _, e in track)
-        waver_ok += all(d > 0.0 for t, d, _ in out[1] if t >= 2.0)
-        turner_ok += all(d > 0.0 for t, d, _ in out[2] if t >= 6.0)
+        # the stage counts the estimates it gave out undecided; a decided one has evidence >= flip_evidence_s (0.4 s)
+        assert stats["facing_undecided"] == sum(not dec for track in out.values() for *_, dec in track)
+        assert all(e >= 0.4 for track in out.values() for _, _, e, dec in track if dec)
+        waver_ok += all(d > 0.0 for t, d, *_ in out[1] if t >= 2.0)
+        turner_ok += all(d > 0.0 for t, d, *_ in out[2] if t >= 6.0)
         raw_runs.append(out)
     assert waver_ok >= 28 and turner_ok >= 28, (waver_ok, turner_ok)
-    # the facing comes out with its evidence: decided (>= flip_evidence_s, 0.4 s) for the waver by the end
-    assert all(out[1][-1][2] >= 0.4 for out in raw_runs if all(d > 0.0 for t, d, _ in out[1] if t >= 2.0))
+    # the facing comes out with its status: never decided and wrong (measured: 0 of 4 800), and the waver, whose
+    # answers are turned round in runs 20 % of the time, decided in most of its sweeps from 2 s on (measured: 0.69
+    # on average over the seeds; a seed's share 0.18-1: runs of turned answers make its votes look like a coin's)
+    assert not any(dec and d < 0.0 for out in raw_runs for track in out.values() for _, d, _, dec in track)
+    assert np.mean([np.mean([dec for t, _, _, dec in out[1] if t >= 2.0]) for out in raw_runs]) >= 0.6
+
+
+def _standing_facings(p_right, seed, seconds=8.0):
+    """One standing person facing +y, 8 s at 10 Hz, through a stand-in model whose answer faces the right way
+    with probability ``p_right`` (20 deg of noise; else turned round, 40 deg of noise: a front/back flip's axis
+    is the noisier). Returns [(t, output facing . true facing, decided)] and the stage."""
+    from freecap_core.frames import LidarPersons
+
+    rng = np.random.default_rng(seed)
+    base = _asymmetric_body_facing_sensor()  # faces -x (angle pi)
+    stage = LidarPersonsStage(_FixedBodyEstimator(base))
+    c = np.array([[8.0, 0.0, 0.0]])
+    out = []
+    for k in range(int(seconds * 10)):
+        t = 0.1 * k
+        right = rng.random() < p_right
+        a = np.pi / 2 + (rng.normal(0.0, 0.35) if right else np.pi + rng.normal(0.0, 0.7)) - np.pi
+        rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        frame = PeopleFrame("l0", t, k, np.array([1]), c, np.zeros((1, 64, 3), np.float32), np.zeros(1),
+                            np.array([20]), np.zeros(0, np.int64), np.array([0.0, 0.0, 1.0, 1.6]),
+                            rng.normal(0.0, 0.05, (1, 2)))
+        persons = LidarPersons("l0", t, k, np.array([1]), (c[0] + base @ rot.T)[None], np.full((1, 24), 0.5), c)
+        f = body_facing_xy(stage.resolve_facing(frame, persons).joints)[0]
+        out.append((t, float(f[1]), bool(stage.facing_decided[0])))
+    return out, stage
+
+
+def test_a_coin_flip_track_is_reported_undecided_and_a_reliable_one_decided():
+    # FacingConfig step 4: the votes of a track whose model answers split about evenly say no more than a coin,
+    # however the running evidence happens to lean, so its facing comes out undecided; a track answered right
+    # in 90 % of the sweeps comes out decided, and rightly. 20 seeds each.
+    coin_decided, coin_decided_wrong, reliable_decided, reliable_decided_wrong, n = 0, 0, 0, 0, 0
+    for seed in range(20):
+        coin, _ = _standing_facings(0.5, seed)
+        good, stage = _standing_facings(0.9, 100 + seed)
+        late = [r for r in coin if r[0] >= 2.0]
+        n += len(late)
+        coin_decided += sum(d for _, _, d in late)
+        coin_decided_wrong += sum(d and c < 0.0 for _, c, d in late)
+        reliable = [r for r in good if r[0] >= 2.0]
+        reliable_decided += sum(d for _, _, d in reliable)
+        reliable_decided_wrong += sum(d and c < 0.0 for _, c, d in reliable)
+    assert coin_decided <= 0.1 * n and coin_decided_wrong <= 0.05 * n, (coin_decided, coin_decided_wrong, n)
+    assert reliable_decided >= 0.9 * n and reliable_decided_wrong <= 0.01 * n, (reliable_decided,
+                                                                                reliable_decided_wrong, n)
+    # the votes' log-likelihood ratio comes with each output, for the facing it comes out with
+    assert stage.facing_vote_llr.shape == (1,)
+
+
+def test_facing_config_refuses_a_vote_model_out_of_range():
+    with pytest.raises(ValueError, match="vote_reliability"):
+        FacingConfig(vote_reliability=0.5)
+    with pytest.raises(ValueError, match="vote_memory_s"):
+        FacingConfig(vote_memory_s=0.0)

@@ -20,8 +20,9 @@ rows compare against the ground truth:
   round (:func:`freecap_core.lidar_pose.front_back_flip` of the truth) than to the truth: the
   front/back ambiguity of one-sided scans; ``facing_flips``: estimates the stage's per-track
   facing consistency turned round; ``facing_decided``: the fraction of those estimates that come out with a
-  decided facing (:attr:`LidarPersonsStage.facing_evidence_s <freecap_core.lidar_pose.LidarPersonsStage>` at
-  least ``FacingConfig.flip_evidence_s``), ``facing_wrong_decided`` / ``facing_wrong_undecided``
+  decided facing (:attr:`LidarPersonsStage.facing_decided <freecap_core.lidar_pose.LidarPersonsStage>`: evidence
+  of at least ``FacingConfig.flip_evidence_s`` and votes or a walk that say more than a coin,
+  :class:`~freecap_core.lidar_pose.FacingConfig` step 4), ``facing_wrong_decided`` / ``facing_wrong_undecided``
   ``facing_wrong`` among the decided / the others (None when there are none);
 - ``ang_err_deg``: LiveHPS Ang Err (:func:`freecap_core.metrics.ang_err_livehps_deg`) of the SMPL
   solver's joint angles on the stage's output alone (LiDAR only: the solver gets the estimated
@@ -267,7 +268,7 @@ def evaluate(scene_name: str, beams: int, *, seconds: float, seed: int, estimato
                 bp_pred.append(persons.body_pose[k_est])
             gf = front_back_flip(gj)
             wrong_facing.append(1000 * np.linalg.norm((pj - pj[0]) - (gf - gf[0]), axis=1).mean() < e)
-            decided_facing.append(bool(stage.facing_evidence_s[k_est] >= stage.facing.flip_evidence_s))
+            decided_facing.append(bool(stage.facing_decided[k_est]))
             if faced is not None:
                 cj = faced.joints[k_est]
                 errs_cam.append(1000 * np.linalg.norm((cj - cj[0]) - (gj - gj[0]), axis=1).mean())
