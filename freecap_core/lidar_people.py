@@ -47,7 +47,7 @@ docs/conventions.md):
 
 Each person comes out as its centroid (mean of its points), its track id and a fixed-size
 **normalised point set** (:func:`normalise_points`): ``num_points`` points chosen by
-farthest-point sampling, minus the centroid, rotated about z by ``-yaw`` where ``yaw`` is the
+farthest-point sampling (a person of at most ``num_points`` points: all of them, repeated), minus the centroid, rotated about z by ``-yaw`` where ``yaw`` is the
 centroid's azimuth seen from the sensor (so the sensor always lies towards -x of the person).
 This is the input contract of :mod:`freecap_core.lidar_pose`.
 
@@ -334,7 +334,11 @@ def normalise_points(person_points: list[np.ndarray], num_points: int = 256):
     float32, centroids (P, 3), yaw_rad (P,))``: farthest-point samples minus the centroid (mean
     of all the person's points), rotated about z by ``-yaw`` with ``yaw = atan2(cy, cx)`` (the
     sensor then lies towards -x). World coordinates are recovered by
-    :func:`denormalise_points`.
+    :func:`denormalise_points`. A person of at most ``num_points`` points has all of them picked by any
+    sampling, so those are taken as they come, repeated cyclically (``i mod n_i``) to fill the rows,
+    without the sampling's ``num_points`` passes: the same set of points (its first ``n_i`` rows distinct)
+    as :func:`farthest_point_sample` gives, in another order -- the same answers from a model that reads
+    a set (max pooling over per-point layers: the module docstring of :mod:`freecap_core.lidar_pose`).
     """
     P = len(person_points)
     if P == 0:
@@ -347,7 +351,10 @@ def normalise_points(person_points: list[np.ndarray], num_points: int = 256):
     for i, p in enumerate(person_points):
         pad[i, : len(p)] = p
     centroids = pad.sum(1) / counts[:, None]
-    idx = farthest_point_sample(pad, counts, num_points)
+    idx = np.arange(num_points)[None, :] % counts[:, None]  # every point, cyclically: the sets of <= num_points
+    big = np.flatnonzero(counts > num_points)
+    if len(big):
+        idx[big] = farthest_point_sample(pad[big, :int(counts[big].max())], counts[big], num_points)
     sel = pad[np.arange(P)[:, None], idx] - centroids[:, None]
     yaw = np.arctan2(centroids[:, 1], centroids[:, 0])
     c, s = np.cos(-yaw), np.sin(-yaw)
