@@ -391,3 +391,28 @@ def test_a_sweep_with_a_new_ground_refits_it(move):
     truth = np.r_[0.0, -np.sin(tilt), np.cos(tilt), 1.8 + move.get("lift_m", 0.0)]
     assert _plane_gap_m(old, truth) > 0.3 and _plane_gap_m(seg.ground, truth) < 0.03
 
+
+
+def test_a_person_of_few_points_is_taken_whole_and_the_set_model_answers_as_on_the_sampled_order():
+    # normalise_points gives a person of at most num_points points all of them, repeated cyclically, without
+    # the sampling; a set model (the shipped one) reads the same answer, to the bit, as from farthest-point
+    # sampling's order of the same points
+    from freecap_core.lidar_pose import LidarPoseEstimator
+    from freecap_core.lidar_scan_sim import ScanConfig, body_spheres, posed_people, scan_spheres
+
+    rng = np.random.default_rng(3)
+    j, _, h = posed_people(rng, 1, ground_z_m=-1.6, positions_xy=np.array([[14.0, 2.0]]), heights_m=[1.7])
+    c, r = body_spheres(j, h)
+    pts, lab = scan_spheres(c, r, ground_z_m=-1.6, config=ScanConfig(beams=16), rng=rng)
+    person = pts[(lab == 0) & (pts[:, 2] > -1.6 + 0.08), :3].astype(float)
+    est = LidarPoseEstimator()
+    n = len(person)
+    assert 8 <= n <= est.num_points, n
+    norm, cent, yaw = normalise_points([person], est.num_points)
+    np.testing.assert_array_equal(norm[0, n:], norm[0, np.arange(n, est.num_points) % n])  # repeated cyclically
+    assert len(np.unique(norm[0, :n], axis=0)) == n  # its first n rows: every point once
+    # the sampled order of the same normalised points
+    idx = farthest_point_sample(norm[:, :n].astype(float), np.array([n]), est.num_points)
+    sampled = np.ascontiguousarray(norm[:, :n][0][idx[0]][None])
+    for distinct in (None, np.array([n])):
+        np.testing.assert_array_equal(est.predict(norm, distinct=distinct)[0], est.predict(sampled, distinct=distinct)[0])
