@@ -4,7 +4,7 @@ Model contract (any ONNX file that follows it drops in, e.g. an exported LiveHPS
 
 - input ``points``: float32 ``(B, N, 3)``, metres, one person per row, normalised by
   :func:`freecap_core.lidar_people.normalise_points`: farthest-point samples of the person's
-  points minus their centroid (mean of the person's points), rotated about z by ``-yaw`` where
+  points (a person of at most ``N`` points: all of them, repeated cyclically) minus their centroid (mean of the person's points), rotated about z by ``-yaw`` where
   ``yaw = atan2(cy, cx)`` is the centroid's azimuth from the sensor (the sensor lies towards -x),
   z up. Points within ``ground_threshold_m`` (0.08 m) of the ground are not among them.
 - output ``joints``: float32 ``(B, 24, 3)``, metres, SMPL-24 order, in that same normalised frame;
