@@ -327,7 +327,7 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
     return np.ascontiguousarray(out)
 
 
-def normalise_points(person_points: list[np.ndarray], num_points: int = 256):
+def normalise_points(person_points: list[np.ndarray], num_points: int = 256, *, take_small_whole: bool = True):
     """Fixed-size normalised point sets for the pose model (the :mod:`lidar_pose` input contract).
 
     person_points: list of P arrays (n_i, 3) metres world. Returns ``(points (P, num_points, 3)
@@ -339,6 +339,9 @@ def normalise_points(person_points: list[np.ndarray], num_points: int = 256):
     without the sampling's ``num_points`` passes: the same set of points (its first ``n_i`` rows distinct)
     as :func:`farthest_point_sample` gives, in another order -- the same answers from a model that reads
     a set (max pooling over per-point layers: the module docstring of :mod:`freecap_core.lidar_pose`).
+    ``take_small_whole=False`` samples every person (the order of :func:`farthest_point_sample`, whose first
+    ``k`` rows are a farthest-point sample of ``k``: what a consumer keeping a prefix needs, e.g.
+    ``training/train_lidar_pose.py``'s ``--store-points``).
     """
     P = len(person_points)
     if P == 0:
@@ -352,7 +355,7 @@ def normalise_points(person_points: list[np.ndarray], num_points: int = 256):
         pad[i, : len(p)] = p
     centroids = pad.sum(1) / counts[:, None]
     idx = np.arange(num_points)[None, :] % counts[:, None]  # every point, cyclically: the sets of <= num_points
-    big = np.flatnonzero(counts > num_points)
+    big = np.flatnonzero(counts > num_points) if take_small_whole else np.arange(P)
     if len(big):
         idx[big] = farthest_point_sample(pad[big, :int(counts[big].max())], counts[big], num_points)
     sel = pad[np.arange(P)[:, None], idx] - centroids[:, None]

@@ -127,7 +127,8 @@ def make_scene_samples(args):
             keep.append(p)
     if not sets:
         return []
-    norm, cent, yaw = normalise_points(sets, num_points)
+    # sampled in every case: the first --num-points of the stored samples must be a farthest-point sample
+    norm, cent, yaw = normalise_points(sets, num_points, take_small_whole=False)
     cy, sy = np.cos(-yaw), np.sin(-yaw)
     out = []
     for i, p in enumerate(keep):

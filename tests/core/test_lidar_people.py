@@ -416,3 +416,21 @@ def test_a_person_of_few_points_is_taken_whole_and_the_set_model_answers_as_on_t
     sampled = np.ascontiguousarray(norm[:, :n][0][idx[0]][None])
     for distinct in (None, np.array([n])):
         np.testing.assert_array_equal(est.predict(norm, distinct=distinct)[0], est.predict(sampled, distinct=distinct)[0])
+
+
+def test_normalise_points_can_sample_every_person_for_a_prefix():
+    # take_small_whole=False (the training data's --store-points): every person in farthest-point order, so a prefix
+    # of the rows is a farthest-point sample; the default takes a small person's points as they come
+    rng = np.random.default_rng(8)
+    pts = [rng.normal(size=(40, 3)) + [6.0, 1.0, -1.0], rng.normal(size=(300, 3)) + [9.0, -2.0, -1.0]]
+    sampled, cent, yaw = normalise_points(pts, 64, take_small_whole=False)
+    whole, cent2, yaw2 = normalise_points(pts, 64)
+    np.testing.assert_array_equal(cent, cent2)
+    np.testing.assert_array_equal(sampled[1], whole[1])  # a person over 64 points is sampled either way
+    pad = np.zeros((1, 40, 3))
+    pad[0] = pts[0]
+    idx = farthest_point_sample(pad, np.array([40]), 64)[0]
+    # the rows are the person's points in farthest-point order
+    np.testing.assert_allclose(denormalise_points(sampled[:1], cent[:1], yaw[:1])[0], pts[0][idx], atol=1e-5)
+    assert not np.array_equal(sampled[0, :40], whole[0, :40])  # another order ...
+    np.testing.assert_array_equal(np.unique(sampled[0, :40], axis=0), np.unique(whole[0, :40], axis=0))  # ... same set
