@@ -4,9 +4,9 @@ Model contract (any ONNX file that follows it drops in, e.g. an exported LiveHPS
 
 - input ``points``: float32 ``(B, N, 3)``, metres, one person per row, normalised by
   :func:`freecap_core.lidar_people.normalise_points`: farthest-point samples of the person's
-  points (a person of at most ``N`` points: all of them, repeated cyclically) minus their centroid (mean of the person's points), rotated about z by ``-yaw`` where
-  ``yaw = atan2(cy, cx)`` is the centroid's azimuth from the sensor (the sensor lies towards -x),
-  z up. Points within ``ground_threshold_m`` (0.08 m) of the ground are not among them.
+  points (a person of at most ``N`` points: all of them, repeated cyclically) minus their centroid
+  (mean of the person's points), rotated about z by ``-yaw`` where ``yaw = atan2(cy, cx)`` is the
+  centroid's azimuth from the sensor (the sensor lies towards -x), z up. Points within ``ground_threshold_m`` (0.08 m) of the ground are not among them.
 - output ``joints``: float32 ``(B, 24, 3)``, metres, SMPL-24 order, in that same normalised frame;
   optional output ``body_pose``: float32 ``(B, 24, 3)`` local axis-angle (radians).
 - a sidecar ``<model>.json`` (optional) may give ``num_points`` (default 256) and
@@ -652,8 +652,8 @@ class LidarPersonsStage:
     ``facing_flips`` (predictions turned round by the track's facing) and ``facing_undecided`` (estimates that
     came out without a decided facing: ``facing_decided`` false). ``facing_evidence_s``
     (P,) seconds, for the last sweep's output in its order: the track's evidence (:class:`FacingConfig`,
-    step 2) for the facing each estimate comes out with -- positive: the evidence is for it (from
-    ``flip_evidence_s`` up a decided facing, at most ``max_evidence_s``); negative: against it, the estimate
+    step 2) for the facing each estimate comes out with -- positive: the evidence is for it (at least
+    ``flip_evidence_s`` for a decided facing, at most ``max_evidence_s``); negative: against it, the estimate
     left as the model gave it (the evidence not yet enough to turn the track's heading, or the estimate side-on
     to it, step 3); 0: none (no facing given, or the votes so far cancel). ``facing_decided`` (P,) bool, same
     order: the facing each estimate comes out with is decided (step 4: evidence for it of at least
