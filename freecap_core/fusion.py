@@ -742,27 +742,34 @@ class Fuser:
         cfg = self.config
         ext = _EXTREMITY_SCALE(cfg.extremity_factor)
         out = list(cams)
-        for c, cam in enumerate(cams):
-            S = cam.pose_cov
-            if S is None or not np.all(np.isfinite(S)):
-                continue
-            R, K = cam.R, cam.K
-            r = matrix_to_rotvec(R)
-            th = float(np.linalg.norm(r))
-            Kx = skew(r)
-            Jl = np.eye(3) if th < 1e-8 else (np.eye(3) + (1 - np.cos(th)) / th**2 * Kx
-                                              + (th - np.sin(th)) / th**3 * Kx @ Kx)
-            Xc = X @ R.T + cam.t  # (P, 24, 3)
-            z = np.maximum(Xc[..., 2], 0.1)
-            fx, fy = K[0, 0], K[1, 1]
-            A = np.zeros(Xc.shape[:2] + (2, 3))
-            A[..., 0, 0], A[..., 0, 2] = fx / z, -fx * Xc[..., 0] / z**2
-            A[..., 1, 1], A[..., 1, 2] = fy / z, -fy * Xc[..., 1] / z**2
-            Jr = -skew(Xc) @ Jl  # (P, 24, 3, 3) d Xc / d rvec
-            J = np.concatenate([A @ Jr, np.broadcast_to(A @ -R, A.shape)], -1)  # (P, 24, 2, 6)
-            s_pose2 = 0.5 * np.einsum("pjak,kl,pjal->pj", J, S, J)
-            s_det = _keypoint_px_std(0.5 * (fx + fy), z, cfg, ext, cam.quality)
-            out[c] = replace(cam, w=cam.w * s_det**2 / (s_det**2 + np.maximum(s_pose2, 0.0)), w_det=cam.w)
+        # the cameras with a covariance, all at once: (C', P, 24) arrays
+        ks = [c for c, cam in enumerate(cams) if cam.pose_cov is not None and np.all(np.isfinite(cam.pose_cov))]
+        if not ks:
+            return out
+        R = np.stack([cams[c].R for c in ks])  # (C', 3, 3)
+        K = np.stack([cams[c].K for c in ks])
+        S = np.stack([cams[c].pose_cov for c in ks])  # (C', 6, 6)
+        r = matrix_to_rotvec(R)  # (C', 3)
+        th = np.linalg.norm(r, axis=-1)[:, None, None]
+        Kx = skew(r)
+        small = th < 1e-8
+        ths = np.where(small, 1.0, th)
+        Jl = np.where(small, np.eye(3), np.eye(3) + (1 - np.cos(ths)) / ths**2 * Kx
+                      + (ths - np.sin(ths)) / ths**3 * Kx @ Kx)  # (C', 3, 3)
+        Xc = X[None] @ np.swapaxes(R, -1, -2)[:, None] + np.stack([cams[c].t for c in ks])[:, None, None, :]
+        z = np.maximum(Xc[..., 2], 0.1)  # (C', P, 24)
+        fx, fy = K[:, 0, 0, None, None], K[:, 1, 1, None, None]
+        A = np.zeros(Xc.shape[:3] + (2, 3))
+        A[..., 0, 0], A[..., 0, 2] = fx / z, -fx * Xc[..., 0] / z**2
+        A[..., 1, 1], A[..., 1, 2] = fy / z, -fy * Xc[..., 1] / z**2
+        Jr = -skew(Xc) @ Jl[:, None, None]  # (C', P, 24, 3, 3) d Xc / d rvec
+        J = np.concatenate([A @ Jr, A @ -R[:, None, None]], -1)  # (C', P, 24, 2, 6)
+        s_pose2 = 0.5 * ((J @ S[:, None, None]) * J).sum(axis=(-2, -1))  # (C', P, 24): the trace of J S J^T, halved
+        q = np.array([cams[c].quality for c in ks])[:, None, None]
+        s_det = _keypoint_px_std(0.5 * (fx + fy), z, cfg, ext, q)
+        share = s_det**2 / (s_det**2 + np.maximum(s_pose2, 0.0))
+        for n, c in enumerate(ks):
+            out[c] = replace(cams[c], w=cams[c].w * share[n], w_det=cams[c].w)
         return out
 
     def _evidence(self, x, objective, w_t, pred, matrix=None) -> FrameEvidence:

@@ -38,11 +38,6 @@ LINKS = np.concatenate([
     np.array([[1, 2], [1, 3], [2, 3], [12, 13], [12, 14], [13, 14]]),
 ]).astype(np.int64)
 NUM_LINKS = len(LINKS)
-# Link incidence matrix (NL, 24): +1 at the first joint, -1 at the second.
-_INCIDENCE = np.zeros((NUM_LINKS, NUM_JOINTS))
-_INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 0]] = 1.0
-_INCIDENCE[np.arange(NUM_LINKS), LINKS[:, 1]] = -1.0
-_ABS_INCIDENCE_T = np.abs(_INCIDENCE).T  # (24, NL): a link's block adds to both joints' diagonal blocks
 _N = 3 * NUM_JOINTS
 _EYE3 = np.eye(3)
 
@@ -56,10 +51,6 @@ def _block_index(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
 
 
 _JOINTS = np.arange(NUM_JOINTS)
-#: flat positions of the diagonal blocks, of the links' (a, b) and (b, a) blocks (:func:`_block_index`)
-_DIAG_AT = _block_index(_JOINTS, _JOINTS)
-_LINK_AB_AT = _block_index(LINKS[:, 0], LINKS[:, 1])
-_LINK_BA_AT = _block_index(LINKS[:, 1], LINKS[:, 0])
 #: The hinges whose bend is limited, as (root, hinge, end) joints, left then right: knees (hip, knee,
 #: ankle), elbows (shoulder, elbow, wrist), ankles (knee, ankle, foot), wrists (elbow, wrist, hand).
 #: With the two bone lengths l1, l2 held by the links, a bend theta (0 = straight) gives
@@ -70,20 +61,31 @@ HINGES = np.array([[1, 4, 7], [2, 5, 8], [16, 18, 20], [17, 19, 21],
 #: The hinge kinds in :data:`HINGES` order (each appears left, right).
 HINGE_KINDS = ("knee", "knee", "elbow", "elbow", "ankle", "ankle", "wrist", "wrist")
 NUM_HINGES = len(HINGES)
-#: flat positions of the hinges' (root, end) and (end, root) blocks: no link joins a root and its end, so these
-#: blocks are empty before the hinges are added
-_HINGE_RC_AT = _block_index(HINGES[:, 0], HINGES[:, 2])
-_HINGE_CR_AT = _block_index(HINGES[:, 2], HINGES[:, 0])
-#: the hinges' ends then roots (16 distinct joints)
-_HINGE_END_ROOT = np.concatenate([HINGES[:, 2], HINGES[:, 0]])
+#: The pairs of joints the objective holds at a distance, as (a, b): the links, then the hinges as (end, root); a
+#: pair's residual is ``|X_a - X_b| - target`` (a link's length, a hinge's distance clipped to its range), and it
+#: adds one block w u u^T (u the unit vector from b to a) to the Gauss-Newton matrix at (a, a), (b, b) and, negated,
+#: at (a, b) and (b, a). The links and the hinges are computed as one set of pairs.
+_PAIRS = np.concatenate([LINKS, HINGES[:, [2, 0]]])
+_PAIR_A, _PAIR_B = _PAIRS[:, 0], _PAIRS[:, 1]
+NUM_PAIRS = len(_PAIRS)
+_IS_HINGE = np.arange(NUM_PAIRS) >= NUM_LINKS
+# Pair incidence matrix (NP, 24): +1 at the first joint, -1 at the second; transposed (24, NP) for the gradient, and
+# its absolute value for the diagonal blocks (a pair's block adds to both joints')
+_PAIR_INCIDENCE = np.zeros((NUM_PAIRS, NUM_JOINTS))
+_PAIR_INCIDENCE[np.arange(NUM_PAIRS), _PAIR_A] = 1.0
+_PAIR_INCIDENCE[np.arange(NUM_PAIRS), _PAIR_B] = -1.0
+_PAIR_INCIDENCE_T = _PAIR_INCIDENCE.T.copy()
+_ABS_PAIR_INCIDENCE_T = np.abs(_PAIR_INCIDENCE_T)
 #: The flat positions in a (72, 72) matrix of the nonzero blocks of the fusion objective's Gauss-Newton matrix, in
-#: the order of :meth:`FusionObjective.system_blocks`' values: the diagonal blocks, the links' (a, b) then (b, a)
-#: blocks, the hinges' (root, end) then (end, root) blocks (disjoint: no link joins a hinge's root and end)
-SYSTEM_AT = np.concatenate([_DIAG_AT, _LINK_AB_AT, _LINK_BA_AT, _HINGE_RC_AT, _HINGE_CR_AT])
+#: the order of :meth:`FusionObjective.system_blocks`' values: the diagonal blocks, the pairs' (a, b) then (b, a)
+#: blocks (:func:`_block_index`; all distinct: no link joins a hinge's root and end, no two pairs join the same
+#: joints)
+_DIAG_AT = _block_index(_JOINTS, _JOINTS)
+SYSTEM_AT = np.concatenate([_DIAG_AT, _block_index(_PAIR_A, _PAIR_B), _block_index(_PAIR_B, _PAIR_A)])
 SYSTEM_BLOCK_VALUES = len(SYSTEM_AT)
-_value_ranges = np.cumsum([0, len(_DIAG_AT), len(_LINK_AB_AT), len(_LINK_BA_AT), len(_HINGE_RC_AT), len(_HINGE_CR_AT)])
-_DIAG_VALUES, _LINK_AB_VALUES, _LINK_BA_VALUES, _HINGE_RC_VALUES, _HINGE_CR_VALUES = (
-    slice(int(a), int(b)) for a, b in zip(_value_ranges[:-1], _value_ranges[1:]))
+_DIAG_VALUES = slice(0, 9 * NUM_JOINTS)
+_PAIR_AB_VALUES = slice(9 * NUM_JOINTS, 9 * (NUM_JOINTS + NUM_PAIRS))
+_PAIR_BA_VALUES = slice(9 * (NUM_JOINTS + NUM_PAIRS), SYSTEM_BLOCK_VALUES)
 #: where the main diagonal of H (72,) is among the values: each diagonal block's entries (0, 0), (1, 1), (2, 2)
 _DIAG_OF_VALUES = (9 * np.arange(NUM_JOINTS)[:, None] + 4 * np.arange(3)[None, :]).reshape(-1)
 
@@ -143,7 +145,8 @@ class CameraObservations:
         new[idx] = np.arange(len(idx))
         q = new[self.p]
         keep = np.flatnonzero(q >= 0)
-        keep = keep[np.argsort(q[keep], kind="stable")]  # by the new person order, then joint and camera
+        if np.any(np.diff(idx) < 0):  # (increasing idx, the solve's active people: already in the new order)
+            keep = keep[np.argsort(q[keep], kind="stable")]  # by the new person order, then joint and camera
         p, j = q[keep], self.j[keep]
         slot, starts = _runs(p, j)
         return CameraObservations(p, j, self.R[keep], self.t[keep], self.f2[keep], self.c2[keep], self.uv0[keep],
@@ -268,9 +271,15 @@ class FusionObjective:
                                self.prior[idx], self.wP[idx], *(None if a is None else a[idx] for a in (self.dmin, self.dmax, self.wF)))
 
     @cached_property
-    def _has_hinges(self) -> bool:
-        """Whether any hinge range has a weight (the hinge terms are computed only then)."""
-        return self.wF is not None and bool(np.any(self.wF > 0))
+    def _pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The pairs' fixed parts (:data:`_PAIRS`): weights (P, NP) 1/m^2 (the links' ``wb``, the hinges' ``wF``, 0
+        without hinges), the links' lengths (P, NL) m, and the hinges' range dmin, dmax (P, 8) m."""
+        P = len(self.wb)
+        if self.wF is None:
+            wF, dmin, dmax = np.zeros((P, NUM_HINGES)), np.zeros((P, NUM_HINGES)), np.zeros((P, NUM_HINGES))
+        else:
+            wF, dmin, dmax = self.wF, self.dmin, self.dmax
+        return np.concatenate([self.wb, wF], axis=1), self.ell, dmin, dmax
 
     @cached_property
     def _diagonal_weight(self) -> np.ndarray:
@@ -280,55 +289,41 @@ class FusionObjective:
     def system_blocks(self, x: np.ndarray):
         """Cost (P,), the Gauss-Newton matrix's nonzero 3x3 blocks (P, SYSTEM_BLOCK_VALUES) and gradient g (P, 72)
         at x (P, 24, 3). The blocks are the values of H (P, 72, 72) at the flat positions :data:`SYSTEM_AT` (every
-        other entry is 0): the 24 diagonal blocks, the links' (a, b) and (b, a) blocks, the hinges' (root, end)
-        and (end, root) blocks (0 where a hinge is inside its range); :func:`dense_system` writes them out."""
+        other entry is 0): the 24 diagonal blocks, the pairs' (:data:`_PAIRS`: links, then hinges) (a, b) and (b, a)
+        blocks (0 where a hinge is inside its range); :func:`dense_system` writes them out."""
         P = len(x)
         Hd, g, cost = data_terms(x, self.L, self.wL, self.stack, self.cauchy_k, with_cost=True)
         dt, dp = x - self.pred, x - self.prior
         g += self.w_t[:, None, None] * dt  # g is data_terms' own array
         g += self.wP[..., None] * dp
-        cost = cost + 0.5 * (self.w_t * (dt * dt).sum(axis=(1, 2)) + (self.wP * (dp * dp).sum(-1)).sum(-1))
-        d = x[:, LINKS[:, 0]] - x[:, LINKS[:, 1]]  # (P, NL, 3)
+        # links and hinges as one set of pairs: d = X_a - X_b, n = |d|, residual n - target
+        w, ell, dmin, dmax = self._pairs
+        d = x[:, _PAIR_A] - x[:, _PAIR_B]  # (P, NP, 3)
         n = np.sqrt((d * d).sum(-1))  # as np.linalg.norm(d, axis=-1) computes it
         n9 = np.maximum(n, 1e-9)
         u = d / n9[..., None]
-        rb = n - self.ell  # (P, NL)
-        cost = cost + 0.5 * (self.wb * rb * rb).sum(-1)
-        # Gauss-Newton block wb u u^T, plus the exact curvature wb (rb / n) (I - u u^T) of a stretched
-        # link (positive; a compressed link's is negative and left out, so H stays positive definite):
-        # (wb - c) u u^T + c I, built in place
-        c = self.wb * np.maximum(rb, 0.0) / n9
-        Wb = u[..., :, None] * u[..., None, :]  # (P, NL, 3, 3)
-        Wb *= (self.wb - c)[..., None, None]
-        Wb9 = Wb.reshape(P, NUM_LINKS, 9)
-        Wb9[..., ::4] += c[..., None]
+        nF = n[:, NUM_LINKS:]
+        rb = n - np.concatenate([ell, np.clip(nF, dmin, dmax)], axis=1)  # (P, NP): a hinge's 0 inside its range
+        w = np.where(_IS_HINGE & (rb == 0.0), 0.0, w)  # a hinge weighs only outside its range
+        cost = cost + 0.5 * (self.w_t * (dt * dt).sum(axis=(1, 2)) + (self.wP * (dp * dp).sum(-1)).sum(-1)
+                             + (w * rb * rb).sum(-1))
+        # Gauss-Newton block w u u^T, plus the exact curvature w (rb / n) (I - u u^T) of a stretched link
+        # (positive; a compressed link's is negative and left out, so H stays positive definite; a hinge has none):
+        # (w - c) u u^T + c I, built in place
+        c = w * np.maximum(rb, 0.0) / n9
+        c[:, NUM_LINKS:] = 0.0
+        W = u[..., :, None] * u[..., None, :]  # (P, NP, 3, 3)
+        W *= (w - c)[..., None, None]
+        W9 = W.reshape(P, NUM_PAIRS, 9)
+        W9[..., ::4] += c[..., None]
         diag = Hd.reshape(P, NUM_JOINTS, 9)
-        diag += _ABS_INCIDENCE_T @ Wb9  # Hd is data_terms' own array
+        diag += _ABS_PAIR_INCIDENCE_T @ W9  # Hd is data_terms' own array
         diag[..., ::4] += self._diagonal_weight[..., None]  # the 3x3 blocks' diagonals
-        g += _INCIDENCE.T @ ((self.wb * rb)[..., None] * u)
+        g += _PAIR_INCIDENCE_T @ ((w * rb)[..., None] * u)
         blocks = np.empty((P, SYSTEM_BLOCK_VALUES))
-        blocks[:, _LINK_AB_VALUES] = -Wb9.reshape(P, NUM_LINKS * 9)  # symmetric blocks
-        blocks[:, _LINK_BA_VALUES] = blocks[:, _LINK_AB_VALUES]
-        flex = blocks[:, _HINGE_RC_VALUES]  # a view
-        flex[:] = 0.0
-        if self._has_hinges:
-            # hinge ranges: soft links root-end, active only outside [dmin, dmax] (bent beyond its range);
-            # Gauss-Newton block wF u u^T. The 8 roots and 8 ends are 16 distinct joints, none of them two
-            # hinges': one indexed add for both ends
-            dF = x[:, HINGES[:, 2]] - x[:, HINGES[:, 0]]  # (P, 8, 3)
-            nF = np.sqrt((dF * dF).sum(-1))
-            rF = nF - np.clip(nF, self.dmin, self.dmax)
-            wF = np.where(rF != 0, self.wF, 0.0)
-            if (wF > 0).any():
-                uF = dF / np.maximum(nF, 1e-9)[..., None]
-                cost = cost + 0.5 * (wF * rF * rF).sum(-1)
-                gF = (wF * rF)[..., None] * uF
-                g[:, _HINGE_END_ROOT] += np.concatenate([gF, -gF], axis=1)
-                WF = wF[..., None, None] * (uF[..., :, None] * uF[..., None, :])  # (P, 8, 3, 3)
-                diag.reshape(P, NUM_JOINTS, 3, 3)[:, _HINGE_END_ROOT] += np.concatenate([WF, WF], axis=1)
-                flex -= WF.reshape(P, NUM_HINGES * 9)  # root-end pairs are no links: their blocks are 0 before
-        blocks[:, _HINGE_CR_VALUES] = flex
         blocks[:, _DIAG_VALUES] = diag.reshape(P, NUM_JOINTS * 9)
+        blocks[:, _PAIR_AB_VALUES] = -W9.reshape(P, NUM_PAIRS * 9)  # symmetric blocks
+        blocks[:, _PAIR_BA_VALUES] = blocks[:, _PAIR_AB_VALUES]
         return cost, blocks, g.reshape(P, _N)
 
     def system(self, x: np.ndarray):
@@ -386,14 +381,19 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
     E, Hb, g = objective.system_blocks(x)
     buf = np.zeros((P, _N * _N))
     active = np.arange(P)
-    sub = objective  # the objective of the active people, cut again only when some of them stop
-    still = np.ones(P, bool)  # which of the previous iteration's active people are still active
+    # the objective of the people ``rows`` (a superset of the active ones), cut again only when the active people
+    # are half of them or fewer: a trial's system is evaluated for all of its rows (those that stopped at the x
+    # they stopped at, their values unused), which costs less than cutting the objective each time someone stops
+    # (its camera observations are gathered again) at the 10 people of a frame; every person's values are computed
+    # row by row, so the active people's are the same whichever rows are evaluated beside them
+    sub, rows = objective, np.arange(P)
     for _ in range(max_iterations):
         if len(active) == 0:
             break
+        if 2 * len(active) <= len(rows):
+            sub, rows = sub.rows(np.searchsorted(rows, active)), active
         every = len(active) == P
-        if len(sub.L) != len(active):
-            sub = sub.rows(np.flatnonzero(still))
+        whole = len(active) == len(rows)  # the trial's rows are the active people
         Hba, ga, Ea, xa, la = (Hb, g, E, x, lam) if every else (Hb[active], g[active], E[active], x[active], lam[active])
         dg = np.maximum(Hba[:, _DIAG_OF_VALUES], 1e-9)  # (A, 72) the diagonal of H
         A = dense_system(Hba, buf)
@@ -409,7 +409,13 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
         pred_dec = s * sg - 0.5 * s * s * (sg - sds)
         jn = np.minimum(jn, max_step_m)
         xt = xa - s3 * s[:, None, None]
-        Et, Hbt, gt = sub.system_blocks(xt)
+        if whole:
+            Et, Hbt, gt = sub.system_blocks(xt)
+        else:
+            at = np.searchsorted(rows, active)  # the active people among the trial's rows
+            xr = x[rows]
+            xr[at] = xt
+            Et, Hbt, gt = (a[at] for a in sub.system_blocks(xr))
         dec = Ea - Et
         acc = np.isfinite(Et) & (dec > 0)
         rho = dec / np.maximum(pred_dec, 1e-300)
@@ -427,8 +433,7 @@ def solve_damped(x0: np.ndarray, objective: FusionObjective, *, max_iterations: 
         small = jn < step_tol_m
         done = (acc & ((dec <= np.maximum(rel_tol * Ea, abs_tol)) | small)) | (~acc & small)
         conv[active[done]] = True
-        still = ~done
-        active = active[still]
+        active = active[~done]
     return x, SolveStats(iters, conv, E, Hb)
 
 
