@@ -131,6 +131,21 @@ class CameraObservations:
     slot: np.ndarray
     starts: np.ndarray
 
+    @cached_property
+    def flat(self) -> np.ndarray:
+        """(M,) each entry's row ``p * 24 + j`` in the joints as (P * 24, 3)."""
+        return self.p * NUM_JOINTS + self.j
+
+    @cached_property
+    def R01(self) -> np.ndarray:
+        """(M, 2, 3) the first two rows of each entry's R."""
+        return np.ascontiguousarray(self.R[:, :2])
+
+    @cached_property
+    def R2(self) -> np.ndarray:
+        """(M, 1, 3) the third row of each entry's R."""
+        return np.ascontiguousarray(self.R[:, None, 2])
+
     @classmethod
     def of(cls, st: CamStack) -> CameraObservations:
         """Gather the entries where ``st.has`` is true."""
@@ -213,22 +228,25 @@ def data_terms(x, L, wL, st: CamStack | None, cauchy_k: float, with_cost: bool =
     ob = st.observations
     if len(ob.p) == 0:
         return H, g, cost
-    pc = np.einsum("mij,mj->mi", ob.R, x[ob.p, ob.j]) + ob.t  # (M, 3) camera frame
+    pc = np.einsum("mij,mj->mi", ob.R, x.reshape(-1, 3)[ob.flat]) + ob.t  # (M, 3) camera frame
     z = pc[:, 2]
     ok = z > 0.1
-    zs = np.where(ok, z, 1.0)
+    every = bool(ok.all())  # (nearly always: then the masks below are left out, the same values)
+    zs = z if every else np.where(ok, z, 1.0)  # >= 0.1
     ab = pc[:, :2] / zs[:, None]  # (M, 2) normalised image coordinates
-    sig = np.maximum(ob.sig0 / np.maximum(zs, 0.1), ob.floor)  # (M,) px
-    r = (ob.f2 * ab + ob.c2 - ob.uv0) * (ok / sig)[:, None]  # (M, 2) normalised residuals
+    sig = np.maximum(ob.sig0 / zs, ob.floor)  # (M,) px
+    r = (ob.f2 * ab + ob.c2 - ob.uv0) * ((1.0 if every else ok) / sig)[:, None]  # (M, 2) normalised residuals
     # rows of d(u, v)/dx / sig: (f / z) (R_row - (x_c / z) R_2) / sig, (M, 2, 3)
-    B = (ob.f2 / (zs * sig)[:, None])[..., None] * (ob.R[:, :2] - ab[..., None] * ob.R[:, None, 2])
+    B = (ob.f2 / (zs * sig)[:, None])[..., None] * (ob.R01 - ab[..., None] * ob.R2)
     r2 = (r * r).sum(-1)
     k2 = cauchy_k**2
-    irls = 1.0 / (1.0 + r2 / k2)  # Cauchy weights
-    w = np.where(ok, ob.w * irls, 0.0)
+    s2 = r2 / k2
+    w = ob.w / (1.0 + s2)  # Cauchy (IRLS) weights times the observations'
+    if not every:
+        w = np.where(ok, w, 0.0)
     if with_cost:
-        cost = cost + 0.5 * np.bincount(ob.p, weights=np.where(ok, ob.w * k2 * np.log1p(r2 / k2), 0.0),
-                                        minlength=len(x))
+        c = ob.w * k2 * np.log1p(s2)
+        cost = cost + 0.5 * np.bincount(ob.p, weights=c if every else np.where(ok, c, 0.0), minlength=len(x))
     # each observation's block w B^T B and gradient B^T w r, summed over the cameras of each (person, joint): one
     # product w B^T [B | r] (M, 3, 4) and one sum over each run of entries
     wB = B * w[:, None, None]

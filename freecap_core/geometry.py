@@ -362,17 +362,17 @@ def weighted_kabsch(src, dst, w, *, translate: bool = True):
 def spd_solve(H, g) -> np.ndarray:
     """Solve the symmetric positive-definite systems H (P, n, n) x = g (P, n) -> x (P, n).
 
-    Cholesky (LAPACK potrf/potrs) per system: at n = 60-72 about 1.8x faster than the batched LU of
-    ``np.linalg.solve``; a system that is not numerically positive definite falls back to LU.
+    Cholesky (LAPACK posv: potrf and potrs in one call) per system, on the lower triangle of H: at n = 60-72
+    about 1.8x faster than the batched LU of ``np.linalg.solve``; a system that is not numerically positive
+    definite falls back to LU. Each (C-ordered) H is given to LAPACK as its transpose, which is Fortran-ordered
+    (no reordering copy): its upper triangle is H's lower one.
 
     >>> spd_solve(np.array([[[4.0, 2.0], [2.0, 3.0]]]), np.array([[2.0, 1.0]]))
     array([[0.5, 0. ]])
     """
     out = np.empty(g.shape)
     for i in range(len(H)):
-        c, info = lapack.dpotrf(H[i], lower=True, clean=False)
-        if info == 0:
-            out[i], info = lapack.dpotrs(c, g[i], lower=True)
+        _, out[i], info = lapack.dposv(H[i].T, g[i], lower=False)
         if info != 0:
             out[i] = np.linalg.solve(H[i], g[i])
     return out
