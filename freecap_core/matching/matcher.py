@@ -145,10 +145,14 @@ class CameraMatcher:
         self._held = None
         # a sliced degraded search (PoseTracker.degraded_search_steps) in progress: a tracking.SearchJob
         self._degraded = None
+        # the last estimated frame's deferred work (finish): (its FrameContext, its tracked fit) for the refit's slice
+        self._deferred = None
 
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
-        """Feed one LiDAR persons frame (LiDAR clock). Frames must come in time order."""
+        """Feed one LiDAR persons frame (LiDAR clock). Frames must come in time order. The last frame's deferred work
+        (:meth:`finish`) is done first: it sees the LiDAR history its frame saw."""
+        self.finish()
         try:
             self._lidar.push(frame.t, frame.track_ids, frame.joints, frame.confidence)
         except Exception as exc:  # never let a bad frame break the matcher
@@ -216,7 +220,8 @@ class CameraMatcher:
         self._start()
 
     def process(self, frame: CameraKeypoints) -> CameraEstimate:
-        """Match one camera frame and estimate the camera pose. Never raises.
+        """Match one camera frame and estimate the camera pose, then do the frame's deferred work: ``estimate(frame)``
+        followed by :meth:`finish`. Never raises.
 
         Returns a :class:`~freecap_core.frames.CameraEstimate`: matches (LiDAR track id, detection
         index), their confidence and 2D track ids, the pose (None unless status is "ok" or
@@ -224,6 +229,37 @@ class CameraMatcher:
         the inlier count. Bad input (no LiDAR yet, empty frame, NaN keypoints, too few points)
         gives status "no_solution" / "searching" / "lost" and no pose.
         """
+        est = self.estimate(frame)
+        self.finish()
+        return est
+
+    @property
+    def pending(self) -> bool:
+        """Whether the last estimated frame's deferred work (:meth:`finish`) is still to do."""
+        return self._deferred is not None
+
+    def finish(self) -> None:
+        """The deferred work of the last frame :meth:`estimate` returned: the clock / focal refit's slice on a tracked
+        frame (``refit_steps_per_frame``, scaled by the camera's frame interval) and, when the refit ends, taking its
+        answer (the filter restarted on that frame's fit under the new calibration: the next frame is matched with
+        it). None pending: nothing. Never raises.
+
+        The estimate does not wait for it: a live caller publishes the estimate first and calls this after (before the
+        camera's next frame and before the next LiDAR frame is added; :meth:`estimate` and :meth:`add_lidar` run it
+        first when it was not called, so the matcher's own sequence of work, and hence every estimate, is the same
+        whoever calls it and when: counted work, never the clock)."""
+        job, self._deferred = self._deferred, None
+        if job is None:
+            return
+        try:
+            self._refit_slice(*job)
+        except Exception as exc:  # the contract: never an exception escaping
+            log.exception("camera %s: deferred work failed: %s", self.camera_id, exc)
+
+    def estimate(self, frame: CameraKeypoints) -> CameraEstimate:
+        """The estimate of one camera frame (:meth:`process`), its deferred work (:meth:`finish`) left pending. The
+        previous frame's deferred work is done first if it still is. Never raises."""
+        self.finish()
         self._frames += 1
         self._search_units = 0
         self._explains_few = False
@@ -434,36 +470,49 @@ class CameraMatcher:
             tracker.state_hist.append((frame.t, tracker.filter.x[:6].copy()))
         self.pairs.count(lids[res.rows].tolist(), rec.tids[res.cols].tolist())
         calib.schedule(frame, ctx.K, tracker.tracked_frames, self._window, tracker.pool, tracker.pool_pose)
-        out = calib.advance_scheduled()
-        if out is not None:
-            off0, f0 = calib.offset, float(ctx.K[0, 0])
-            before = calib.estimates()
-            if calib.apply(out, ctx.K, tracker.pool):
-                new_ctx = FrameContext(frame, calib.intrinsics(frame), rec, self.lidar_people_at(frame.t))
-                if abs(float(new_ctx.K[0, 0]) - f0) > 1e-6 and not self._explains_as_well(ctx, new_ctx, res):
-                    # the refit's focal length (and offset) explain fewer of the people in view than the ones in use:
-                    # not taken (a wrong focal length fitted the window's pooled pairs -- a per-frame pose absorbs
-                    # much of a focal error -- and then lost half the people of a crowd)
-                    calib.restore(before)
-                    calib.rejected += 1
-                    log.info("camera %s: refit focal %.0f px not taken (explains fewer people than %.0f px)",
-                             self.camera_id, float(new_ctx.K[0, 0]), f0)
-                else:
-                    ctx = new_ctx
-                    keep = pool_survives(off0, calib.offset, f0, float(ctx.K[0, 0]), calib.offset_fused)
-                    if not keep or abs(float(ctx.K[0, 0]) - f0) > 1e-6:
-                        # the filter restarts on this frame's fit only when the refit made its poses stale (a new focal
-                        # length, an offset move the static pool does not survive); a small offset move keeps them (a
-                        # restart on a frame of one merged body re-seated the pose on that body: real cam03, 32 deg)
-                        res = tracker.refine(ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep) or res
         self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
+        if calib.running is not None:
+            self._deferred = (ctx, res)  # the refit's slice: after the estimate (finish)
         # the guard's rule (guards.explains_few): the pose in hand explains at most half the people in view -> not `ok`
         self._explains_few = explains_few(len(res.rows), n_usable)
         res = self._focal_robust(ctx, res)
         return self._estimate(frame, ctx.K, status="ok", rows=res.rows, cols=res.cols, lids=ctx.lids, tids=rec.tids,
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
+
+    def _refit_slice(self, ctx: FrameContext, res) -> None:
+        """The running refit's slice after the tracked frame ``ctx`` (fitted as ``res``) was estimated
+        (:meth:`finish`): :meth:`Calibration.advance_scheduled`; when it ends, its answer is taken unless its focal
+        length explains fewer of this frame's people (:meth:`_explains_as_well`), and the filter restarts on this
+        frame's fit when the new calibration made its poses stale. The next frame is matched under it."""
+        cfg, calib, tracker = self.config, self.calibration, self.tracker
+        if calib.running is None or not tracker.filter.ready:
+            return
+        frame, rec = ctx.frame, ctx.rec
+        out = calib.advance_scheduled()
+        if out is None:
+            return
+        off0, f0 = calib.offset, float(ctx.K[0, 0])
+        before = calib.estimates()
+        if not calib.apply(out, ctx.K, tracker.pool):
+            return
+        new_ctx = FrameContext(frame, calib.intrinsics(frame), rec, self.lidar_people_at(frame.t))
+        if abs(float(new_ctx.K[0, 0]) - f0) > 1e-6 and not self._explains_as_well(ctx, new_ctx, res):
+            # the refit's focal length (and offset) explain fewer of the people in view than the ones in use: not
+            # taken (a wrong focal length fitted the window's pooled pairs -- a per-frame pose absorbs much of a focal
+            # error -- and then lost half the people of a crowd)
+            calib.restore(before)
+            calib.rejected += 1
+            log.info("camera %s: refit focal %.0f px not taken (explains fewer people than %.0f px)",
+                     self.camera_id, float(new_ctx.K[0, 0]), f0)
+            return
+        keep = pool_survives(off0, calib.offset, f0, float(new_ctx.K[0, 0]), calib.offset_fused)
+        if not keep or abs(float(new_ctx.K[0, 0]) - f0) > 1e-6:
+            # the filter restarts on this frame's fit only when the refit made its poses stale (a new focal length, an
+            # offset move the static pool does not survive); a small offset move keeps them (a restart on a frame of
+            # one merged body re-seated the pose on that body: real cam03, 32 deg)
+            tracker.refine(new_ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep)
 
     def _units_left(self) -> int | None:
         """Units of counted work a sliced search (the degraded search, the rival search) may do in this call (None:

@@ -16,6 +16,13 @@ matcher declined work it could not do in time), and the newer one is matched ins
 (:class:`services.bus.inbox.Inbox`, a keyed lane's ``stale_s``). A camera's newest frame is always matched: the
 tracker keeps following it, at a lower rate. ``/status`` ``degraded`` says how many were shed since the last status.
 
+**Estimate first, deferred work after.** A matcher call is ``CameraMatcher.estimate`` (the frame's estimate,
+published at once) and ``CameraMatcher.finish`` (its deferred work: the slice of a clock / focal refit, 10-40 steps,
+about 3-25 ms of CPU at 5-10 people, against 2-10 ms for the estimate). The deferred work runs while no camera frame
+waits (:meth:`MatcherService.finish_pending`, from the worker's wake-up at :meth:`next_deadline`); a queued camera
+frame, of any camera, is matched first. The matcher itself runs it before its camera's next frame and before the
+next LiDAR frame is added, so the work it does, and every estimate, is the same as ``process()`` would give.
+
 **CPU priority.** Matching is the work the live system sheds first (docs/bus.md "Under overload"): the LiDAR path
 (fuser, solver, gateway) must keep the LiDAR rate whatever the cameras cost. Shedding stale frames makes the matcher
 work-conserving (it always has a newest frame to match), so on a CPU too small for everything it would take an equal
@@ -48,7 +55,7 @@ from freecap_core.frames import CameraKeypoints, LidarPersons
 
 from ..bus import keys, schema
 from ..bus.inbox import Item
-from ..bus.service import Service
+from ..bus.service import TICK_S, Service
 from ..bus.session import BusConfig, add_bus_arguments, bus_config_from_args, parse_alive
 
 #: LiDAR frames kept to warm up a matcher created for a newly joined camera, seconds.
@@ -121,6 +128,9 @@ class MatcherService(Service):
         self.last_estimate: dict[str, dict] = {}
         self._gone: collections.deque = collections.deque()  # cameras to drop (filled by liveliness callbacks)
         self._alive_lock = threading.Lock()
+        #: matchers whose last estimate's deferred work (CameraMatcher.finish) is still to do (module docstring)
+        self._pending: dict[str, object] = {}
+        self._housekeeping_wall = 0.0
 
     def mine(self, camera_id: str) -> bool:
         return shard_of(camera_id, self.shard[1]) == self.shard[0]
@@ -169,11 +179,30 @@ class MatcherService(Service):
         if had:
             self.log.info("camera %s: matcher dropped (%s)", cam, why)
 
+    def next_deadline(self) -> float | None:
+        """Now, while a matcher has deferred work to do (:meth:`finish_pending`), else None."""
+        return time.time() if self._pending else None
+
+    def finish_pending(self) -> int:
+        """The matchers' deferred work (``CameraMatcher.finish``: a refit's slice) while no camera frame waits; a
+        camera frame that waits is matched first (the worker calls this again after it) -> matchers finished."""
+        done = 0
+        while self._pending and not self.inbox.sizes().get("camera"):
+            cam = next(iter(self._pending))
+            self._pending.pop(cam).finish()
+            done += 1
+        return done
+
     def tick(self) -> None:
+        self.finish_pending()
+        now_wall = time.time()
+        if now_wall - self._housekeeping_wall < TICK_S:
+            return
+        self._housekeeping_wall = now_wall
         with self._alive_lock:
             gone, self._gone = list(self._gone), collections.deque()
             live = set(self.alive)
-        now = time.time()
+        now = now_wall
         for cam in gone:
             if cam not in live:
                 with self._alive_lock:
@@ -230,11 +259,16 @@ class MatcherService(Service):
         if fr is None:
             return
         t0, wall0 = time.perf_counter(), time.time()
-        est = self._matcher(fr.camera_id).process(fr)
+        matcher = self._matcher(fr.camera_id)
+        # the estimate first, its deferred work (a refit's slice) after the publish (finish_pending); a matcher without
+        # that split (a test double) does all in process()
+        est = matcher.estimate(fr) if hasattr(matcher, "estimate") else matcher.process(fr)
         self.latency.add(time.perf_counter() - t0)
         payload = schema.encode(est)
         wall1 = time.time()
         self.publish(keys.camera_estimate(self.site, fr.camera_id), payload)
+        if getattr(matcher, "pending", False):
+            self._pending[fr.camera_id] = matcher
         if self.hops is not None:
             for event, wall in (("recv", item.t_recv), ("start", wall0), ("publish", wall1)):
                 self.hops.mark(event, fr.camera_id, fr.seq, est.t_lidar, wall)

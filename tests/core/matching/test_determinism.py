@@ -9,6 +9,7 @@ import sys
 import numpy as np
 from fixtures.matching_scenes import make_scene, run
 
+from freecap_core.frames import LidarPersons
 from freecap_core.matching import CameraMatcher, MatchingConfig, RefitConfig
 
 
@@ -38,3 +39,33 @@ def test_same_stream_twice_under_load_is_bit_identical():
     for ea, eb in zip(a, b):
         assert _fields(ea) == _fields(eb)
     assert np.isfinite(m.clock_offset_s)
+
+
+def test_an_estimate_does_not_wait_for_its_refit_slice_and_deferring_it_changes_nothing():
+    # process() = estimate() + finish(): a live caller publishes the estimate before the frame's refit slice. Whether
+    # finish() is called right after each estimate (then the estimate calls do no refit step), never (the next add_lidar /
+    # estimate does it), or only on every third frame, the estimates are bit-identical to process()'s.
+    sc = make_scene(2, P=4, seconds=2.5, moving=True, offset=-0.08, report_K=False)
+    cfg = MatchingConfig(refit_steps_per_frame=4, refit=RefitConfig(early_steps_per_frame=4))
+    a = run(CameraMatcher("cam0", cfg), sc)
+    for finish_every in (1, 3, None):
+        m = CameraMatcher("cam0", cfg)
+        b, steps_in_estimates, pending = [], 0, 0
+        for f in sc.iter_frames():
+            if isinstance(f, LidarPersons):
+                m.add_lidar(f)
+                assert not m.pending  # the LiDAR frame saw the deferred work done first
+                continue
+            before = m.state.refit_steps
+            b.append(m.estimate(f))
+            steps_in_estimates += m.state.refit_steps - before
+            pending += m.pending
+            if finish_every is not None and len(b) % finish_every == 0:
+                m.finish()
+                assert not m.pending
+        if finish_every == 1:
+            assert steps_in_estimates == 0  # every refit step ran in finish(), after its estimate
+        assert pending > 10 and m.state.refit_steps > 50  # sliced refits did run, deferred
+        assert len(a) == len(b)
+        for ea, eb in zip(a, b):
+            assert _fields(ea) == _fields(eb)
