@@ -287,8 +287,12 @@ class Calibration:
         frame rate)."""
         if self.running is None:
             return None
-        early = self.running.slot <= self.config.refit.early_frames
-        return self.advance(self.slice_steps(self.early_steps() if early else self.config.refit_steps_per_frame))
+        return self.advance(self.scheduled_slice())
+
+    def scheduled_slice(self) -> int | None:
+        """The steps of the running refit's slice on this call (:meth:`advance_scheduled`; None / 0: to completion)."""
+        early = self.running is not None and self.running.slot <= self.config.refit.early_frames
+        return self.slice_steps(self.early_steps() if early else self.config.refit_steps_per_frame)
 
     def early_steps(self) -> int | None:
         """Steps per frame of the acquisition's and the early refits (``refit.early_steps_per_frame``, None: the

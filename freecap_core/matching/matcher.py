@@ -238,23 +238,28 @@ class CameraMatcher:
         """Whether the last estimated frame's deferred work (:meth:`finish`) is still to do."""
         return self._deferred is not None
 
-    def finish(self) -> None:
+    def finish(self, max_steps: int | None = None) -> bool:
         """The deferred work of the last frame :meth:`estimate` returned: the clock / focal refit's slice on a tracked
-        frame (``refit_steps_per_frame``, scaled by the camera's frame interval) and, when the refit ends, taking its
-        answer (the filter restarted on that frame's fit under the new calibration: the next frame is matched with
-        it). None pending: nothing. Never raises.
+        frame (:meth:`Calibration.scheduled_slice` steps: ``refit_steps_per_frame`` scaled by the camera's frame
+        interval) and, when the refit ends, taking its answer (the filter restarted on that frame's fit under the new
+        calibration: the next frame is matched with it). At most ``max_steps`` refit steps now (>= 1; None: all of
+        it) -> whether it is done (nothing pending: True). Never raises.
 
-        The estimate does not wait for it: a live caller publishes the estimate first and calls this after (before the
-        camera's next frame and before the next LiDAR frame is added; :meth:`estimate` and :meth:`add_lidar` run it
-        first when it was not called, so the matcher's own sequence of work, and hence every estimate, is the same
-        whoever calls it and when: counted work, never the clock)."""
-        job, self._deferred = self._deferred, None
+        The estimate does not wait for it: a live caller publishes the estimate first and calls this after, in pieces
+        if it likes (before the camera's next frame and before the next LiDAR frame is added, :meth:`estimate` and
+        :meth:`add_lidar` finish it first when it was not), so the matcher's own sequence of work, and hence every
+        estimate, is the same whoever calls it, when and in how many pieces: counted work, never the clock."""
+        job = self._deferred
         if job is None:
-            return
+            return True
         try:
-            self._refit_slice(*job)
+            done = self._refit_slice(job, max_steps)
         except Exception as exc:  # the contract: never an exception escaping
             log.exception("camera %s: deferred work failed: %s", self.camera_id, exc)
+            done = True
+        if done:
+            self._deferred = None
+        return done
 
     def estimate(self, frame: CameraKeypoints) -> CameraEstimate:
         """The estimate of one camera frame (:meth:`process`), its deferred work (:meth:`finish`) left pending. The
@@ -473,7 +478,7 @@ class CameraMatcher:
         self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
         if calib.running is not None:
-            self._deferred = (ctx, res)  # the refit's slice: after the estimate (finish)
+            self._deferred = [ctx, res, None]  # the refit's slice, after the estimate (finish): steps left
         # the guard's rule (guards.explains_few): the pose in hand explains at most half the people in view -> not `ok`
         self._explains_few = explains_few(len(res.rows), n_usable)
         res = self._focal_robust(ctx, res)
@@ -481,22 +486,31 @@ class CameraMatcher:
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
 
-    def _refit_slice(self, ctx: FrameContext, res) -> None:
-        """The running refit's slice after the tracked frame ``ctx`` (fitted as ``res``) was estimated
-        (:meth:`finish`): :meth:`Calibration.advance_scheduled`; when it ends, its answer is taken unless its focal
-        length explains fewer of this frame's people (:meth:`_explains_as_well`), and the filter restarts on this
-        frame's fit when the new calibration made its poses stale. The next frame is matched under it."""
+    def _refit_slice(self, job: list, max_steps: int | None) -> bool:
+        """Up to ``max_steps`` (None: all) of the running refit's slice after the tracked frame ``job[0]`` (a
+        FrameContext, fitted as ``job[1]``; ``job[2]``: the slice's steps left, None before it starts) was estimated
+        (:meth:`finish`) -> whether the slice is done. When the refit ends, its answer is taken unless its focal length
+        explains fewer of this frame's people (:meth:`_explains_as_well`), and the filter restarts on this frame's fit
+        when the new calibration made its poses stale. The next frame is matched under it."""
         cfg, calib, tracker = self.config, self.calibration, self.tracker
+        ctx, res, left = job
         if calib.running is None or not tracker.filter.ready:
-            return
+            return True
+        if left is None:
+            left = calib.scheduled_slice() or math.inf  # None / 0: to completion (blocking refits)
+        n = left if max_steps is None else min(left, max(1, int(max_steps)))
+        steps0 = calib.steps
+        out = calib.advance(0 if n == math.inf else int(n))
+        if calib.running is not None:  # the refit goes on: the slice is done once its steps are
+            job[2] = left - (calib.steps - steps0)
+            return job[2] <= 0
         frame, rec = ctx.frame, ctx.rec
-        out = calib.advance_scheduled()
         if out is None:
-            return
+            return True
         off0, f0 = calib.offset, float(ctx.K[0, 0])
         before = calib.estimates()
         if not calib.apply(out, ctx.K, tracker.pool):
-            return
+            return True
         new_ctx = FrameContext(frame, calib.intrinsics(frame), rec, self.lidar_people_at(frame.t))
         if abs(float(new_ctx.K[0, 0]) - f0) > 1e-6 and not self._explains_as_well(ctx, new_ctx, res):
             # the refit's focal length (and offset) explain fewer of the people in view than the ones in use: not
@@ -506,13 +520,14 @@ class CameraMatcher:
             calib.rejected += 1
             log.info("camera %s: refit focal %.0f px not taken (explains fewer people than %.0f px)",
                      self.camera_id, float(new_ctx.K[0, 0]), f0)
-            return
+            return True
         keep = pool_survives(off0, calib.offset, f0, float(new_ctx.K[0, 0]), calib.offset_fused)
         if not keep or abs(float(new_ctx.K[0, 0]) - f0) > 1e-6:
             # the filter restarts on this frame's fit only when the refit made its poses stale (a new focal length, an
             # offset move the static pool does not survive); a small offset move keeps them (a restart on a frame of
             # one merged body re-seated the pose on that body: real cam03, 32 deg)
             tracker.refine(new_ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep)
+        return True
 
     def _units_left(self) -> int | None:
         """Units of counted work a sliced search (the degraded search, the rival search) may do in this call (None:

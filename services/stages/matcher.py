@@ -19,8 +19,8 @@ tracker keeps following it, at a lower rate. ``/status`` ``degraded`` says how m
 **Estimate first, deferred work after.** A matcher call is ``CameraMatcher.estimate`` (the frame's estimate,
 published at once) and ``CameraMatcher.finish`` (its deferred work: the slice of a clock / focal refit, 10-40 steps,
 about 3-25 ms of CPU at 5-10 people, against 2-10 ms for the estimate). The deferred work runs while no camera frame
-waits (:meth:`MatcherService.finish_pending`, from the worker's wake-up at :meth:`next_deadline`); a queued camera
-frame, of any camera, is matched first. The matcher itself runs it before its camera's next frame and before the
+waits (:meth:`MatcherService.finish_pending`, from the worker's wake-up at :meth:`next_deadline`), in pieces of
+:data:`FINISH_PIECE_STEPS` refit steps; a queued camera frame, of any camera, is matched first. The matcher itself runs it before its camera's next frame and before the
 next LiDAR frame is added, so the work it does, and every estimate, is the same as ``process()`` would give.
 
 **CPU priority.** Matching is the work the live system sheds first (docs/bus.md "Under overload"): the LiDAR path
@@ -70,6 +70,10 @@ LEFT_CAMERAS = "camera/(left)"
 STARVED_S = 3.0
 #: A camera frame with a newer one of its camera queued is shed once it has waited this long, s (module docstring).
 CAMERA_STALE_S = 0.0
+#: Refit steps of a matcher's deferred work done at a time (module docstring "Estimate first"): ~1.5-4 ms of CPU at
+#: 5-10 people, so a camera frame that arrives meanwhile waits at most that long for it (the work done, and every
+#: estimate, is the same in any pieces)
+FINISH_PIECE_STEPS = 5
 #: The matcher's niceness (``os.nice`` increment, 0-19; module docstring "CPU priority"): 5 is a CFS weight of 335
 #: against the 1024 of a nice-0 process, so a busy fuser or solver gets three quarters of a core it shares with it.
 MATCHER_NICE = 5
@@ -184,13 +188,15 @@ class MatcherService(Service):
         return time.time() if self._pending else None
 
     def finish_pending(self) -> int:
-        """The matchers' deferred work (``CameraMatcher.finish``: a refit's slice) while no camera frame waits; a
-        camera frame that waits is matched first (the worker calls this again after it) -> matchers finished."""
+        """The matchers' deferred work (``CameraMatcher.finish``: a refit's slice), in pieces of
+        :data:`FINISH_PIECE_STEPS` refit steps, while no camera frame waits; a camera frame that waits is matched first
+        (the worker calls this again after it) -> matchers finished."""
         done = 0
         while self._pending and not self.inbox.sizes().get("camera"):
             cam = next(iter(self._pending))
-            self._pending.pop(cam).finish()
-            done += 1
+            if self._pending[cam].finish(FINISH_PIECE_STEPS):
+                del self._pending[cam]
+                done += 1
         return done
 
     def tick(self) -> None:

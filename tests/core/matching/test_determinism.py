@@ -43,12 +43,13 @@ def test_same_stream_twice_under_load_is_bit_identical():
 
 def test_an_estimate_does_not_wait_for_its_refit_slice_and_deferring_it_changes_nothing():
     # process() = estimate() + finish(): a live caller publishes the estimate before the frame's refit slice. Whether
-    # finish() is called right after each estimate (then the estimate calls do no refit step), never (the next add_lidar /
-    # estimate does it), or only on every third frame, the estimates are bit-identical to process()'s.
+    # finish() is called right after each estimate (then the estimate calls do no refit step), in pieces of 3 refit
+    # steps, never (the next add_lidar / estimate does it), or only on every third frame, the estimates are
+    # bit-identical to process()'s.
     sc = make_scene(2, P=4, seconds=2.5, moving=True, offset=-0.08, report_K=False)
     cfg = MatchingConfig(refit_steps_per_frame=4, refit=RefitConfig(early_steps_per_frame=4))
     a = run(CameraMatcher("cam0", cfg), sc)
-    for finish_every in (1, 3, None):
+    for finish_every, chunk in ((1, None), (3, None), (None, None), (1, 3)):
         m = CameraMatcher("cam0", cfg)
         b, steps_in_estimates, pending = [], 0, 0
         for f in sc.iter_frames():
@@ -61,7 +62,8 @@ def test_an_estimate_does_not_wait_for_its_refit_slice_and_deferring_it_changes_
             steps_in_estimates += m.state.refit_steps - before
             pending += m.pending
             if finish_every is not None and len(b) % finish_every == 0:
-                m.finish()
+                while not m.finish(chunk):  # in pieces of `chunk` refit steps (None: at once)
+                    assert m.pending
                 assert not m.pending
         if finish_every == 1:
             assert steps_in_estimates == 0  # every refit step ran in finish(), after its estimate

@@ -295,13 +295,16 @@ def test_a_matcher_behind_sheds_stale_frames_for_each_cameras_newest_at_a_lower_
 
 def test_a_matcher_s_deferred_work_waits_while_a_camera_frame_is_queued():
     """The estimate is published first; the matcher's deferred work (``CameraMatcher.finish``: a refit's slice) runs
-    only while no camera frame waits, so another camera's frame is never matched behind it."""
+    in pieces, only while no camera frame waits, so another camera's frame waits at most for one piece."""
 
     class Deferring:
         finished = 0
+        pieces = 0
 
-        def finish(self):
-            self.finished += 1
+        def finish(self, max_steps=None):  # two pieces
+            self.pieces += 1
+            self.finished += self.pieces == 2
+            return self.pieces == 2
 
     svc = MatcherService(BusConfig(hub="tcp/127.0.0.1:1"))
     svc.lane("camera", policy="keyed", maxlen=4, priority=1, stale_s=0.0)
@@ -310,5 +313,5 @@ def test_a_matcher_s_deferred_work_waits_while_a_camera_frame_is_queued():
     svc.inbox.put("camera", keys.camera_keypoints("default", "cam1"), b"")
     assert svc.finish_pending() == 0 and m.finished == 0  # cam1's frame first
     assert svc.inbox.get(timeout=0) is not None
-    assert svc.finish_pending() == 1 and m.finished == 1
+    assert svc.finish_pending() == 1 and (m.pieces, m.finished) == (2, 1)
     assert svc.next_deadline() is None and svc.finish_pending() == 0
