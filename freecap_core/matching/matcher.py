@@ -17,6 +17,10 @@ refits offset / focal length over the window and starts the filter), **tracking*
 degraded fit triggers a full search, the guard watches for wrong locks; scheduled refits), **lost**
 (nobody fits for ``tracking.lost_after_s``: the pose is dropped, the search restarts with a re-lock
 on the pose and motion held before the loss).
+
+A call is :meth:`CameraMatcher.estimate` (the frame's estimate) and :meth:`CameraMatcher.finish` (its deferred work:
+the running refit's slice, and taking its answer when it ends); :meth:`CameraMatcher.process` does both. A live caller
+publishes the estimate before it finishes; the work, and every estimate, is the same either way.
 """
 
 from __future__ import annotations
