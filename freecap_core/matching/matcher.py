@@ -20,7 +20,8 @@ on the pose and motion held before the loss).
 
 A call is :meth:`CameraMatcher.estimate` (the frame's estimate) and :meth:`CameraMatcher.finish` (its deferred work:
 the running refit's slice, and taking its answer when it ends); :meth:`CameraMatcher.process` does both. A live caller
-publishes the estimate before it finishes; the work, and every estimate, is the same either way.
+publishes the estimate before it finishes (LiDAR frames may come between: the deferred work keeps the history its
+frame saw); the work, and every estimate, is the same either way.
 """
 
 from __future__ import annotations
@@ -155,8 +156,11 @@ class CameraMatcher:
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
         """Feed one LiDAR persons frame (LiDAR clock). Frames must come in time order. The last frame's deferred work
-        (:meth:`finish`) is done first: it sees the LiDAR history its frame saw."""
-        self.finish()
+        (:meth:`finish`), if any is left, keeps the LiDAR history its frame saw (a snapshot, taken once: O(frames), the
+        frames are shared), so it gives the same answer whenever it runs."""
+        job = self._deferred
+        if job is not None and job[3] is None:
+            job[3] = self._lidar.snapshot()
         try:
             self._lidar.push(frame.t, frame.track_ids, frame.joints, frame.confidence)
         except Exception as exc:  # never let a bad frame break the matcher
@@ -250,9 +254,9 @@ class CameraMatcher:
         it) -> whether it is done (nothing pending: True). Never raises.
 
         The estimate does not wait for it: a live caller publishes the estimate first and calls this after, in pieces
-        if it likes (before the camera's next frame and before the next LiDAR frame is added, :meth:`estimate` and
-        :meth:`add_lidar` finish it first when it was not), so the matcher's own sequence of work, and hence every
-        estimate, is the same whoever calls it, when and in how many pieces: counted work, never the clock."""
+        if it likes, while LiDAR frames come (it keeps the LiDAR history its frame saw: :meth:`add_lidar`);
+        :meth:`estimate` finishes it first when it was not. So every estimate is the same whoever calls it, when and in
+        how many pieces: counted work, never the clock."""
         job = self._deferred
         if job is None:
             return True
@@ -482,7 +486,8 @@ class CameraMatcher:
         self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
         if calib.running is not None:
-            self._deferred = [ctx, res, None]  # the refit's slice, after the estimate (finish): steps left
+            # the refit's slice, after the estimate (finish): [ctx, res, its steps left, the LiDAR history it sees]
+            self._deferred = [ctx, res, None, None]
         # the guard's rule (guards.explains_few): the pose in hand explains at most half the people in view -> not `ok`
         self._explains_few = explains_few(len(res.rows), n_usable)
         res = self._focal_robust(ctx, res)
@@ -492,12 +497,12 @@ class CameraMatcher:
 
     def _refit_slice(self, job: list, max_steps: int | None) -> bool:
         """Up to ``max_steps`` (None: all) of the running refit's slice after the tracked frame ``job[0]`` (a
-        FrameContext, fitted as ``job[1]``; ``job[2]``: the slice's steps left, None before it starts) was estimated
-        (:meth:`finish`) -> whether the slice is done. When the refit ends, its answer is taken unless its focal length
-        explains fewer of this frame's people (:meth:`_explains_as_well`), and the filter restarts on this frame's fit
-        when the new calibration made its poses stale. The next frame is matched under it."""
-        cfg, calib, tracker = self.config, self.calibration, self.tracker
-        ctx, res, left = job
+        FrameContext, fitted as ``job[1]``; ``job[2]``: the slice's steps left, None before it starts; ``job[3]``: the
+        LiDAR history as the frame saw it when LiDAR frames came since, else None) was estimated (:meth:`finish`) ->
+        whether the slice is done. When the refit ends, its answer is taken (:meth:`_take_refit`). The next frame is
+        matched under it."""
+        calib, tracker = self.calibration, self.tracker
+        ctx, res, left, lidar = job
         if calib.running is None or not tracker.filter.ready:
             return True
         if left is None:
@@ -508,13 +513,29 @@ class CameraMatcher:
         if calib.running is not None:  # the refit goes on: the slice is done once its steps are
             job[2] = left - (calib.steps - steps0)
             return job[2] <= 0
-        frame, rec = ctx.frame, ctx.rec
         if out is None:
             return True
+        if lidar is None:
+            self._take_refit(ctx, res, out)
+            return True
+        live = self._lidar  # LiDAR frames came after the estimate: its answer is taken on the history the frame saw
+        self._lidar = calib.lidar = lidar
+        try:
+            self._take_refit(ctx, res, out)
+        finally:
+            self._lidar = calib.lidar = live
+        return True
+
+    def _take_refit(self, ctx: FrameContext, res, out) -> None:
+        """The ended refit's answer ``out`` after the tracked frame ``ctx`` (fitted as ``res``): taken unless its focal
+        length explains fewer of this frame's people (:meth:`_explains_as_well`); the filter restarts on this frame's
+        fit when the new calibration made its poses stale."""
+        cfg, calib, tracker = self.config, self.calibration, self.tracker
+        frame, rec = ctx.frame, ctx.rec
         off0, f0 = calib.offset, float(ctx.K[0, 0])
         before = calib.estimates()
         if not calib.apply(out, ctx.K, tracker.pool):
-            return True
+            return
         new_ctx = FrameContext(frame, calib.intrinsics(frame), rec, self.lidar_people_at(frame.t))
         if abs(float(new_ctx.K[0, 0]) - f0) > 1e-6 and not self._explains_as_well(ctx, new_ctx, res):
             # the refit's focal length (and offset) explain fewer of the people in view than the ones in use: not
@@ -524,14 +545,13 @@ class CameraMatcher:
             calib.rejected += 1
             log.info("camera %s: refit focal %.0f px not taken (explains fewer people than %.0f px)",
                      self.camera_id, float(new_ctx.K[0, 0]), f0)
-            return True
+            return
         keep = pool_survives(off0, calib.offset, f0, float(new_ctx.K[0, 0]), calib.offset_fused)
         if not keep or abs(float(new_ctx.K[0, 0]) - f0) > 1e-6:
             # the filter restarts on this frame's fit only when the refit made its poses stale (a new focal length, an
             # offset move the static pool does not survive); a small offset move keeps them (a restart on a frame of
             # one merged body re-seated the pose on that body: real cam03, 32 deg)
             tracker.refine(new_ctx, res.pose, cfg.gate, init_filter=True, keep_pool=keep)
-        return True
 
     def _units_left(self) -> int | None:
         """Units of counted work a sliced search (the degraded search, the rival search) may do in this call (None:

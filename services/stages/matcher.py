@@ -20,8 +20,9 @@ tracker keeps following it, at a lower rate. ``/status`` ``degraded`` says how m
 published at once) and ``CameraMatcher.finish`` (its deferred work: the slice of a clock / focal refit, 10-40 steps,
 about 3-25 ms of CPU at 5-10 people, against 2-10 ms for the estimate). The deferred work runs while no camera frame
 waits (:meth:`MatcherService.finish_pending`, from the worker's wake-up at :meth:`next_deadline`), in pieces of
-:data:`FINISH_PIECE_STEPS` refit steps; a queued camera frame, of any camera, is matched first. The matcher itself runs it before its camera's next frame and before the
-next LiDAR frame is added, so the work it does, and every estimate, is the same as ``process()`` would give.
+:data:`FINISH_PIECE_STEPS` refit steps; a queued camera frame, of any camera, is matched first. LiDAR frames are
+added meanwhile (the deferred work keeps the LiDAR history its frame saw), and the matcher finishes it before its
+camera's next frame, so the work it does, and every estimate, is the same as ``process()`` would give.
 
 **CPU priority.** Matching is the work the live system sheds first (docs/bus.md "Under overload"): the LiDAR path
 (fuser, solver, gateway) must keep the LiDAR rate whatever the cameras cost. Shedding stale frames makes the matcher

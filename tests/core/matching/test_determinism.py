@@ -44,18 +44,18 @@ def test_same_stream_twice_under_load_is_bit_identical():
 def test_an_estimate_does_not_wait_for_its_refit_slice_and_deferring_it_changes_nothing():
     # process() = estimate() + finish(): a live caller publishes the estimate before the frame's refit slice. Whether
     # finish() is called right after each estimate (then the estimate calls do no refit step), in pieces of 3 refit
-    # steps, never (the next add_lidar / estimate does it), or only on every third frame, the estimates are
-    # bit-identical to process()'s.
+    # steps, never (the next estimate does it, LiDAR frames coming in between), or only on every third frame, the
+    # estimates are bit-identical to process()'s.
     sc = make_scene(2, P=4, seconds=2.5, moving=True, offset=-0.08, report_K=False)
     cfg = MatchingConfig(refit_steps_per_frame=4, refit=RefitConfig(early_steps_per_frame=4))
     a = run(CameraMatcher("cam0", cfg), sc)
     for finish_every, chunk in ((1, None), (3, None), (None, None), (1, 3)):
         m = CameraMatcher("cam0", cfg)
-        b, steps_in_estimates, pending = [], 0, 0
+        b, steps_in_estimates, pending, lidar_while_pending = [], 0, 0, 0
         for f in sc.iter_frames():
             if isinstance(f, LidarPersons):
+                lidar_while_pending += m.pending  # the deferred work keeps the LiDAR history its frame saw
                 m.add_lidar(f)
-                assert not m.pending  # the LiDAR frame saw the deferred work done first
                 continue
             before = m.state.refit_steps
             b.append(m.estimate(f))
@@ -68,6 +68,31 @@ def test_an_estimate_does_not_wait_for_its_refit_slice_and_deferring_it_changes_
         if finish_every == 1:
             assert steps_in_estimates == 0  # every refit step ran in finish(), after its estimate
         assert pending > 10 and m.state.refit_steps > 50  # sliced refits did run, deferred
+        if finish_every is None:
+            assert lidar_while_pending > 10
         assert len(a) == len(b)
         for ea, eb in zip(a, b):
             assert _fields(ea) == _fields(eb)
+
+
+def test_a_refit_answer_taken_after_later_lidar_frames_is_the_one_process_takes():
+    # LiDAR at 20 Hz, the camera at 10 fps: LiDAR frames come between each estimate and the next, so a refit that ends
+    # in the deferred work is taken on the LiDAR history its frame saw (a snapshot), not the newer one: the same
+    # estimates as process(), where it ends before those LiDAR frames come.
+    sc = make_scene(2, P=4, seconds=4.0, lidar_hz=20.0, fps=10.0, moving=True, offset=-0.08, report_K=False)
+    a = run(CameraMatcher("cam0", MatchingConfig()), sc)
+    m = CameraMatcher("cam0", MatchingConfig())
+    b, taken_late, lidar_since = [], 0, False
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            lidar_since |= m.pending
+            m.add_lidar(f)
+            continue
+        e = m.estimate(f)  # the last frame's deferred work first, then this frame's
+        taken_late += lidar_since and bool(b) and e.clock_offset_s != b[-1].clock_offset_s
+        b.append(e)
+        lidar_since = False
+    assert taken_late >= 2  # refits ended in deferred work that LiDAR frames had come after
+    assert len(a) == len(b)
+    for ea, eb in zip(a, b):
+        assert _fields(ea) == _fields(eb)
