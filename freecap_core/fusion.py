@@ -50,6 +50,7 @@ from .camera_facing import CameraFacing
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from .fusion_bones import BoneSampleWindow, nanmedian, template_link_lengths, update_track_bones
+from .fusion_camera_noise import CameraNoiseEstimate, variance_ratio_samples
 from .fusion_hinges import STAND_IN_HINGE_LIMITS_DEG
 from .fusion_lidar_noise import LOW_CONFIDENCE, STAND_IN_NOISE_TABLE, STAND_IN_OCCLUSION_FACTOR, lidar_sigma
 from .fusion_smoother import FrameEvidence
@@ -61,6 +62,7 @@ from .fusion_solve import (
     FusionObjective,
     SolveStats,
     data_terms,
+    dense_system,
     hinge_distance,
     solve_damped,
 )
@@ -110,6 +112,12 @@ def _EXTREMITY_SCALE(factor: float) -> np.ndarray:
     s = np.ones(NUM_JOINTS)
     s[EXTREMITY_JOINTS] = factor
     return s
+
+
+def _camera_scale(cams, ext: np.ndarray) -> np.ndarray:
+    """(C, 24) each camera's per-joint pixel-std factor: the extremity scale ``ext`` (24,) times its measured noise
+    ratio (``_CamObs.noise``; 1 where none)."""
+    return np.stack([ext if c.noise is None else ext * c.noise for c in cams]) if cams else np.zeros((0, len(ext)))
 
 
 def _keypoint_px_std(f, z, cfg: FusionConfig, ext: np.ndarray, quality):
@@ -187,6 +195,13 @@ class FusionConfig:
     covariance (``CameraEstimate.pose_cov``, the matcher's) does at the joint, projected (``docs/fusion.md``,
     "Pose covariance in the 2D weights"); a camera the fuser refines is weighed by its detector noise alone after
     the refinement (its pose is then the unknown fitted, not noise); a camera without a covariance is unchanged.
+    camera_noise_memory / camera_noise_prior: each camera's modelled pixel std is multiplied by its measured ratio of
+    actual to modelled 2D error, per joint group (:mod:`freecap_core.fusion_camera_noise`: the fused joints'
+    re-projection residuals over their redundancy, the median of the last ``camera_noise_memory`` samples per camera
+    and group (>= 0; 0: off, the std as modelled) with ``camera_noise_prior`` (>= 0) pseudo-samples of the model's
+    ratio 1; ``docs/fusion.md``, "Camera noise measured while fusing"); camera_noise_leverage: "joint" (the data
+    terms at each joint) or "full" (the whole objective) for what the solution took up of each observation
+    (:meth:`Fuser._learn_camera_noise`).
     report_evidence: also give each frame's own evidence (the fused joints with the causal
     temporal prior taken out, and their covariance) in ``Fuser.last_evidence``, for the fixed-lag
     smoother (:mod:`freecap_core.fusion_smoother`); it costs one 72x72 inverse per person.
@@ -240,6 +255,9 @@ class FusionConfig:
     refiner_path: str | None = None
     report_evidence: bool = False
     pose_cov_weighting: bool = True
+    camera_noise_memory: int = 2000
+    camera_noise_prior: float = 100.0
+    camera_noise_leverage: str = "joint"
 
     def __post_init__(self):
         for name in ("lidar_sigma_m", "lidar_conf_power", "lidar_low_confidence", "bone_noise_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
@@ -262,6 +280,11 @@ class FusionConfig:
                                                           and self.bone_population_frac > 0):
             raise FrameError(f"FusionConfig.bone_population_frac: must be None or a finite number > 0, "
                              f"got {self.bone_population_frac!r}")
+        if self.camera_noise_memory < 0 or not 0 <= self.camera_noise_prior <= 1e5:
+            raise FrameError("FusionConfig: camera_noise_memory must be >= 0 and camera_noise_prior in [0, 1e5] "
+                             "pseudo-samples (held as an array)")
+        if self.camera_noise_leverage not in ("joint", "full"):
+            raise FrameError(f"FusionConfig.camera_noise_leverage: 'joint' or 'full', got {self.camera_noise_leverage!r}")
         if self.max_iterations < 1 or self.bone_window < 1 or self.bone_min_samples < 1:
             raise FrameError("FusionConfig: max_iterations, bone_window and bone_min_samples must be >= 1")
 
@@ -306,6 +329,7 @@ class _CamObs:
     quality: float  # multiplies the pixel std (>= 1)
     pose_cov: np.ndarray | None = None  # (6, 6) the matcher's pose covariance (rvec rad, centre m), None: unknown
     w_det: np.ndarray | None = None  # (P, 24) the weights before the pose covariance's share (None: not weighed)
+    noise: np.ndarray | None = None  # (24,) the measured ratio of actual to modelled pixel std (None: 1)
 
 
 class _IndexOf:
@@ -426,6 +450,13 @@ class Fuser:
         self.last_solve: SolveStats | None = None  # what the damped solve did on the last frame
         self.last_evidence: FrameEvidence | None = None  # with ``report_evidence``: the last frame's own evidence
         self.camera_facing = CameraFacing()  # the cameras' front/back test of the LiDAR persons, before fusion
+        #: each camera's measured 2D noise ratio (``camera_noise_memory``; None: off)
+        self.camera_noise = (CameraNoiseEstimate(self.config.camera_noise_memory, self.config.camera_noise_prior)
+                             if self.config.camera_noise_memory > 0 else None)
+        #: diagnostics of the last frame's noise samples: (observing camera (M,), the stack's observations, sample q
+        #: (M,), usable (M,), leverage (M,), residual over the modelled std (M, 2), ratio in use (M,), camera ids,
+        #: qualities (C,)); None until a frame with cameras
+        self.last_camera_noise_samples = None
         if self.config.refiner_path is not None:
             from .refiner import OnnxRefiner
 
@@ -526,7 +557,8 @@ class Fuser:
         for cid, uv, w, est, R, tc in pending:
             q = est.reproj_err_px / cfg.reproj_ref_px if np.isfinite(est.reproj_err_px) else 1.0
             out.append(_CamObs(cid, np.asarray(R, float), np.asarray(tc, float), np.asarray(est.K, float), uv, w, max(1.0, q),
-                               None if est.pose_cov is None else np.asarray(est.pose_cov, float)))
+                               None if est.pose_cov is None else np.asarray(est.pose_cov, float),
+                               noise=None if self.camera_noise is None else self.camera_noise.ratio(cid)))
         return out
 
     # ------------------------------------------------------------------ main entry point
@@ -622,12 +654,13 @@ class Fuser:
             valid_all = (np.stack([cam.w for cam in cams]) > 0) & (z > 0.1) & seen_c
             fc = (0.5 * (Kc[:, 0, 0] + Kc[:, 1, 1]))[:, None, None]  # (C, 1, 1) px
             qc = np.array([cam.quality for cam in cams])[:, None, None]
+            ext_c = _camera_scale(cams, ext)[:, None, :]  # (C, 1, 24)
             with np.errstate(invalid="ignore", divide="ignore"):
                 uvL = (pc[..., :2] / z[..., None] * np.stack([Kc[:, 0, 0], Kc[:, 1, 1]], -1)[:, None, None, :]
                        + Kc[:, None, None, :2, 2])
                 z1 = np.maximum(z, 0.1)
                 # the keypoints' pixel std at depth z (C, P, 24) px, and the LiDAR joint's std in pixels added
-                sig_c = _keypoint_px_std(fc, z1, cfg, ext, qc)
+                sig_c = _keypoint_px_std(fc, z1, cfg, ext_c, qc)
                 sig = np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2)
                 r_all = np.linalg.norm(uvL - np.stack([cam.uv for cam in cams]), axis=-1) / sig
             r_all = np.where(valid_all, r_all, np.nan)  # (C, P, 24) normalised residuals, NaN where not valid
@@ -704,6 +737,8 @@ class Fuser:
                 objective = replace(objective, stack=self._stack(cams, used))
                 x, stats2 = self._solve(x, objective)
                 stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost, stats2.blocks)
+        if self.camera_noise is not None and objective.stack is not None:
+            self._learn_camera_noise(x, objective, cams, stats)
         if cfg.report_evidence:
             self.last_evidence = self._evidence(x, objective, w_t, pred, stats.matrix)
         x = self._bound(x, L, sL, np.where(wP[..., None] > 0, prior, pred), wP > 0, w_t, s_evid)
@@ -730,6 +765,54 @@ class Fuser:
         return FusedPersons(t, lidar.seq, ids, x, conf, bones_out, sensors, lidar.body_pose, lidar.body_pose_sigma_rad)
 
     # ------------------------------------------------------------------ pieces
+    def _learn_camera_noise(self, x: np.ndarray, objective: FusionObjective, cams: list[_CamObs], stats: SolveStats):
+        """Add this frame's samples of each camera's noise ratio (:mod:`freecap_core.fusion_camera_noise`): every used
+        observation's whitened re-projection residual at the solution x (P, 24, 3) m over its redundancy, 2 minus its
+        leverage w_eff tr(B Sigma_j B^T) (w_eff the solve's weight, score x time x Cauchy; B (2, 3) its whitened
+        Jacobian; Sigma_j (3, 3) the joint's covariance). ``camera_noise_leverage`` "joint": Sigma_j from the data
+        terms at the joint alone (the LiDAR joint and every camera's observation of it, as the solve's first stage);
+        "full": the block of the solve's whole Gauss-Newton matrix inverted (links, time, priors too; one (72, 72)
+        inverse per person). On the development scenes "joint" reads the truth's ratio within +6 %, "full" 13 % low:
+        the LiDAR term is modelled at 1.33x its per-frame error and a person's 2D errors share a common shift, so the
+        solution takes up more of a camera's error than the whole objective's leverage says
+        (``docs/experiments/camera-noise-2026-12-21e.md``)."""
+        cfg = self.config
+        st = objective.stack
+        ob = st.observations
+        if len(ob.p) == 0:
+            return
+        _, _, c = np.nonzero(np.moveaxis(st.has, 0, -1))  # the observing camera, in the observations' order
+        pc = np.einsum("mij,mj->mi", ob.R, x[ob.p, ob.j]) + ob.t
+        z = pc[:, 2]
+        ok = z > 0.1
+        zs = np.where(ok, z, 1.0)
+        ab = pc[:, :2] / zs[:, None]
+        sig = np.maximum(ob.sig0 / np.maximum(zs, 0.1), ob.floor)
+        e = (ob.f2 * ab + ob.c2 - ob.uv0) / sig[:, None]  # (M, 2) residual over the modelled std
+        w_eff = np.where(ok, ob.w / (1.0 + (e * e).sum(-1) / cfg.cauchy_k**2), 0.0)  # the solve's weight (IRLS)
+        B = (ob.f2 / (zs * sig)[:, None])[..., None] * (ob.R[:, :2] - ab[..., None] * ob.R[:, None, 2])  # (M, 2, 3)
+        if cfg.camera_noise_leverage == "full":
+            n = x.shape[1]
+            cov = np.linalg.inv(dense_system(stats.blocks)).reshape(len(x), n, 3, n, 3)
+            Sj = cov[ob.p, ob.j, :, ob.j, :]  # (M, 3, 3)
+        else:  # the data terms at each observed joint: LiDAR + every camera's observation of it (+ stage 1's eps)
+            BtB = np.einsum("mai,maj->mij", B, B) * w_eff[:, None, None]
+            Hj = np.add.reduceat(BtB.reshape(-1, 9), ob.starts).reshape(-1, 3, 3)  # (U, 3, 3) per observed joint
+            wl = objective.wL.reshape(-1)[ob.slot] + 1e-2 / cfg.lidar_sigma_m**2
+            Hj = Hj + wl[:, None, None] * np.eye(3)
+            run = np.repeat(np.arange(len(ob.starts)), np.diff(np.r_[ob.starts, len(ob.p)]))  # (M,) joint of each
+            Sj = np.linalg.inv(Hj)[run]
+        lev = w_eff * np.einsum("mai,mij,maj->m", B, Sj, B)
+        q, good = variance_ratio_samples(e * np.sqrt(ob.w)[:, None], lev)
+        good &= ok & (ob.w > 0)
+        used = np.stack([np.ones(NUM_JOINTS) if cam.noise is None else cam.noise for cam in cams])[c, ob.j]  # (M,)
+        self.last_camera_noise_samples = (c, ob, q, good, lev, e, used, [cam.camera_id for cam in cams],
+                                          np.array([cam.quality for cam in cams]))
+        for k, cam in enumerate(cams):
+            sel = good & (c == k)
+            if sel.any():
+                self.camera_noise.update(cam.camera_id, ob.j[sel], q[sel], used[sel])
+
     def _pose_weighted(self, cams: list[_CamObs], X: np.ndarray) -> list[_CamObs]:
         """The cameras with each 2D weight scaled by ``s_det^2 / (s_det^2 + s_pose^2)``: s_det the keypoint's pixel
         std (``f camera_sigma_m / depth``, floored, x extremity x quality), s_pose the pixel std (per axis, the
@@ -761,6 +844,8 @@ class Fuser:
             Jr = -skew(Xc) @ Jl  # (P, 24, 3, 3) d Xc / d rvec
             J = np.concatenate([A @ Jr, np.broadcast_to(A @ -R, A.shape)], -1)  # (P, 24, 2, 6)
             s_pose2 = 0.5 * np.einsum("pjak,kl,pjal->pj", J, S, J)
+            # the modelled detector std, not times the measured noise ratio: the ratio is measured against the whole
+            # modelled std (detector and pose share, as the solve weighs) and multiplies both (``_stack``)
             s_det = _keypoint_px_std(0.5 * (fx + fy), z, cfg, ext, cam.quality)
             out[c] = replace(cam, w=cam.w * s_det**2 / (s_det**2 + np.maximum(s_pose2, 0.0)), w_det=cam.w)
         return out
@@ -898,7 +983,7 @@ class Fuser:
         K = np.stack([c.K for c in cams])
         f = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
         q = np.array([c.quality for c in cams])
-        ext = _EXTREMITY_SCALE(cfg.extremity_factor)
+        ext = _camera_scale(cams, _EXTREMITY_SCALE(cfg.extremity_factor))  # (C, 24)
         uv = np.stack([c.uv for c in cams])
         w = np.stack([c.w for c in cams])
         has = used.T[:, :, None] & (w > 0)

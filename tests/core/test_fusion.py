@@ -413,10 +413,12 @@ def test_cameras_correct_a_bad_low_confidence_lidar_joint_even_at_low_match_conf
     assert err < 0.12, err  # the cameras' 2 cm-at-the-person detector noise, an ankle x1.6, 3 views
 
 
-def _run_with_pose_errors(rot_deg, cov_rot_deg, *, weighting, seed=11, F=30, P=4, n_cams=4, cov_centre_m=0.02):
+def _run_with_pose_errors(rot_deg, cov_rot_deg, *, weighting, seed=11, F=30, P=4, n_cams=4, cov_centre_m=0.02,
+                          camera_noise_memory=0):
     """Fuse with each camera's estimated pose turned by ``rot_deg`` (a fixed error per camera, about a random axis
     through its centre) and reporting ``pose_cov`` = (cov_rot_deg)^2 per rotation axis, cov_centre_m^2 per centre axis
-    (None: no covariance). Returns the mean fused joint error (m) after the first quarter of the frames."""
+    (None: no covariance). Returns the mean fused joint error (m) after the first quarter of the frames. The cameras'
+    measured noise ratio is off by default (``camera_noise_memory``): it reads the pose error in the residuals too."""
     from freecap_core.geometry import rotvec_to_matrix
 
     rng = np.random.default_rng(seed)
@@ -432,7 +434,7 @@ def _run_with_pose_errors(rot_deg, cov_rot_deg, *, weighting, seed=11, F=30, P=4
         R = pose.R_cam_from_world @ dR.T  # the camera turned about its centre
         wrong.append(CameraPose(R, -R @ pose.center_world))
     cov = None if cov_rot_deg is None else np.diag([np.deg2rad(cov_rot_deg) ** 2] * 3 + [cov_centre_m**2] * 3)
-    fuser = Fuser(FusionConfig(pose_cov_weighting=weighting))
+    fuser = Fuser(FusionConfig(pose_cov_weighting=weighting, camera_noise_memory=camera_noise_memory))
     rng_l, rng_c = np.random.default_rng(seed + 1), np.random.default_rng(seed + 2)
     errs = []
     for f, t in enumerate(times):
@@ -452,10 +454,15 @@ def test_a_cameras_pose_covariance_weighs_its_views_down_by_what_it_does_at_the_
     are weighed by it (pixel variance plus the projected pose variance): closer to the truth than the same views
     weighed as if the poses were exact, with one person (too few joints for the fuser's camera refinement: measured
     43.0 -> 40.4 mm) and with four (refined, then weighed by their detector noise: 33.2 -> 30.5 mm). A tight
-    covariance (0.01 deg, 0.1 mm) leaves the weights as they were."""
+    covariance (0.01 deg, 0.1 mm) leaves the weights as they were. The mechanism alone (the cameras' measured noise
+    ratio off); with it on (``camera_noise_memory`` 2000), one person: 39.4 mm unweighted (the ratio reads the pose
+    error in the residuals and weighs the views down by itself), 40.2 weighted; four people 35.2 and 31.2 mm."""
     unweighted = _run_with_pose_errors(1.0, 1.0, weighting=False, P=people)
     weighted = _run_with_pose_errors(1.0, 1.0, weighting=True, P=people)
     assert weighted < 0.96 * unweighted
+    # with the measured noise ratio on too, no more than 3 % above the mechanism alone (four people: +2.3 %)
+    both = _run_with_pose_errors(1.0, 1.0, weighting=True, P=people, camera_noise_memory=2000)
+    assert both < 1.03 * weighted
     tight = _run_with_pose_errors(0.0, 0.01, weighting=True, P=people, cov_centre_m=1e-4)
     exact = _run_with_pose_errors(0.0, None, weighting=True, P=people)
     np.testing.assert_allclose(tight, exact, rtol=0.01)

@@ -1,0 +1,183 @@
+"""How far each camera's 2D keypoints are off, estimated while fusing (variance-component estimation).
+
+The fuser weighs a camera's 2D keypoint by a modelled pixel std, ``sigma_px = f * camera_sigma_m / depth`` (floored,
+times the joint's extremity factor and the camera's quality; ``docs/fusion.md``). ``camera_sigma_m`` is a guess for
+"a detector": a real camera's detector, image size, blur and the keypoint definition's offset from the skeleton's
+joint make it err more or less, and differently per keypoint. This module measures the ratio s of each camera's
+actual error to the modelled one from the fused joints themselves, as a running, robust, prior-anchored estimate,
+and the fuser multiplies the modelled std by it (``FusionConfig.camera_noise_memory``).
+
+**Residuals at the solution are too small.** At the fused joints x each observation's whitened residual
+r_i = (pi_c(x_j) - u_i) sqrt(w_i) / sigma_i (2,) is the observation's error minus what the solution absorbed of it:
+in a linear Gaussian model with every weight right, E[r_i r_i^T] = s^2 (I - H_i), H_i = w_i B_i Sigma_j B_i^T the
+observation's leverage (2, 2), B_i (2, 3) its whitened Jacobian d(pi)/dx / sigma_i and Sigma_j (3, 3) the solution's
+covariance at the joint (the inverse Gauss-Newton matrix's block). So
+
+    q_i = |r_i|^2 / (2 - tr H_i)                                                    (E[q_i] = s^2)
+
+is an unbiased sample of the variance ratio whatever the share of the joint the camera itself decided (a camera that
+alone places a joint leaves it almost no residual, tr H_i -> 2, and its sample is discounted accordingly). This is
+Foerstner's variance-component estimate (redundancy numbers), iterated over frames: the solution of the next frame
+uses the new ratio, its leverage changes, and the estimate converges to the consistent one. "Every weight right"
+is the catch: the other terms' errors enter the residuals too. Which Sigma_j the fuser uses
+(``FusionConfig.camera_noise_leverage``, :meth:`freecap_core.fusion.Fuser._learn_camera_noise`) was chosen by
+comparing the estimate with the synthetic truth's own ratio on the development scenes.
+
+**Robust and bounded.** Per camera, the last ``memory`` samples s_used^2 q_i (s_used the ratio the frame was solved
+with) are kept in a ring buffer; the estimate is the median of the buffer together with ``prior`` pseudo-samples of
+the prior ratio 1 (the model as configured: the quantiles of an exponential of mean 1), divided by the median of |N(0, I_2)|^2 / 2, ln 2 (an exponential's
+median over its mean): a wrong match or an occluded keypoint kept at 3x noise moves a median by its rank, not its
+size. With few samples the prior dominates; with ``memory`` samples it weighs ``prior / (memory + prior)``.
+Memory: ``memory`` floats per camera and joint group (below). Deterministic: no clock, no randomness.
+
+**Per keypoint.** A detector errs more on some keypoints than on others (wrists, ankles; a hip keypoint sits off the
+skeleton's hip joint). The ratio is kept per camera and per joint group (``JOINT_GROUPS``: the joint's slot in the
+skeleton's left/right symmetric pairs, e.g. both wrists one group), each with its own buffer and the same prior;
+a group seen little stays near the prior.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import FrameError
+from .skeleton import NUM_JOINTS, SMPL_JOINT_NAMES
+
+#: median of a chi-square with 2 degrees of freedom over its mean (|N(0, I_2)|^2 / 2 is exponential: ln 2)
+_MEDIAN_OVER_MEAN = float(np.log(2.0))
+
+
+def _joint_groups() -> np.ndarray:
+    """(24,) int: the group of each SMPL joint, a left/right pair sharing one (``left_x``/``right_x``, or ``l_x``/``r_x``)."""
+    keys = []
+    for name in SMPL_JOINT_NAMES:
+        base = name
+        for pre in ("left_", "right_", "l_", "r_"):
+            if name.startswith(pre):
+                base = name[len(pre):]
+                break
+        keys.append(base)
+    uniq = {k: n for n, k in enumerate(dict.fromkeys(keys))}
+    return np.array([uniq[k] for k in keys], dtype=np.int64)
+
+
+#: (24,) the joint group of each SMPL joint (left and right of a pair together)
+JOINT_GROUPS = _joint_groups()
+NUM_JOINT_GROUPS = int(JOINT_GROUPS.max()) + 1
+
+
+def variance_ratio_samples(r: np.ndarray, leverage: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Samples of the variance ratio q (M,) from whitened residuals r (M, 2) and the leverage traces tr H_i (M,)
+    (both in the units the fuser weighed with); and which are usable (M,) bool: finite, redundancy 2 - tr H_i above
+    0.05 (an observation that alone decided its joint says nothing about its own noise)."""
+    r = np.asarray(r, float)
+    h = np.asarray(leverage, float)
+    red = 2.0 - h
+    ok = np.isfinite(r).all(-1) & np.isfinite(red) & (red > 0.05)
+    q = np.where(ok, (r * r).sum(-1) / np.where(ok, red, 1.0), np.nan)
+    return q, ok
+
+
+class _Ring:
+    """The last ``memory`` values (ring buffer)."""
+
+    def __init__(self, memory: int):
+        self.values = np.empty(memory)
+        self.count = 0
+        self.next = 0
+
+    def add(self, v: np.ndarray) -> None:
+        m = len(self.values)
+        v = v[-m:]
+        pos = (self.next + np.arange(len(v))) % m
+        self.values[pos] = v
+        self.next = (self.next + len(v)) % m
+        self.count = min(m, self.count + len(v))
+
+    def held(self) -> np.ndarray:
+        return self.values[: self.count]
+
+
+class CameraNoiseEstimate:
+    """Running per-camera, per-joint-group estimate of the ratio s of a camera's actual 2D error to the modelled one.
+
+    Two levels, each the median of its last ``memory`` samples with ``prior`` pseudo-samples: the camera's ratio
+    (all its keypoints; pseudo-samples of ratio 1, the model as configured) and each joint group's (its keypoints;
+    pseudo-samples of the camera's ratio, so that a group seen little takes the camera's). memory (>= 1) samples
+    per ring buffer, prior (>= 0) pseudo-samples. ``ratio(camera_id)`` (24,) multiplies the camera's modelled pixel
+    std at each joint (1 for a camera never seen); ``update(camera_id, joints, q, used_ratio)`` adds one frame's
+    samples.
+
+    >>> est = CameraNoiseEstimate(memory=2000, prior=100)
+    >>> rng = np.random.default_rng(0)
+    >>> for _ in range(20):  # a camera whose keypoints err 1.8x the model, solved with the ratio estimated so far
+    ...     j = rng.integers(0, 24, 200)
+    ...     used = est.ratio("cam0")[j]
+    ...     r = rng.normal(size=(200, 2)) * 1.8 / used[:, None]
+    ...     est.update("cam0", j, (r * r).sum(-1) / 2.0, used)
+    >>> float(est.camera_ratio("cam0")).__round__(1), bool(np.all(np.abs(est.ratio("cam0") - 1.8) < 0.2))
+    (1.8, True)
+    """
+
+    def __init__(self, memory: int = 2000, prior: float = 100.0):
+        if not (int(memory) >= 1):
+            raise FrameError(f"CameraNoiseEstimate: memory must be >= 1 samples, got {memory!r}")
+        if not (np.isfinite(prior) and 0 <= prior <= 1e5):
+            raise FrameError(f"CameraNoiseEstimate: prior must be in [0, 1e5] pseudo-samples, got {prior!r}")
+        self.memory = int(memory)
+        self.prior = float(prior)
+        self._unit = _prior_samples(self.prior)  # pseudo-samples of ratio 1
+        self._cam: dict[str, _Ring] = {}
+        self._groups: dict[str, list[_Ring]] = {}
+        self._cam_ratio: dict[str, float] = {}
+        self._ratio: dict[str, np.ndarray] = {}  # (G,) the current estimate
+
+    def ratio(self, camera_id: str) -> np.ndarray:
+        """(24,) the estimated std ratio of each joint's keypoint in this camera (1: never seen)."""
+        g = self._ratio.get(camera_id)
+        return np.ones(NUM_JOINTS) if g is None else g[JOINT_GROUPS]
+
+    def camera_ratio(self, camera_id: str) -> float:
+        """The camera's estimated std ratio over all its keypoints (1: never seen)."""
+        return self._cam_ratio.get(camera_id, 1.0)
+
+    def samples(self, camera_id: str) -> np.ndarray:
+        """(G,) samples held per joint group for this camera."""
+        rings = self._groups.get(camera_id)
+        return np.zeros(NUM_JOINT_GROUPS, np.int64) if rings is None else np.array([r.count for r in rings])
+
+    def update(self, camera_id: str, joints: np.ndarray, q: np.ndarray, used_ratio: np.ndarray) -> None:
+        """Add samples: joints (M,) SMPL indices, q (M,) variance-ratio samples in the units the frame was weighed
+        with (:func:`variance_ratio_samples`; NaN skipped), used_ratio (M,) the std ratio the frame used at each."""
+        j = np.asarray(joints, np.int64).reshape(-1)
+        v = np.asarray(q, float).reshape(-1) * np.asarray(used_ratio, float).reshape(-1) ** 2
+        ok = np.isfinite(v)
+        if not ok.any():
+            return
+        j, v = j[ok], v[ok]
+        if camera_id not in self._cam:
+            self._cam[camera_id] = _Ring(self.memory)
+            self._groups[camera_id] = [_Ring(self.memory) for _ in range(NUM_JOINT_GROUPS)]
+            self._ratio[camera_id] = np.ones(NUM_JOINT_GROUPS)
+        cam = self._cam[camera_id]
+        cam.add(v)
+        c2 = float(np.median(np.concatenate([cam.held(), self._unit]))) / _MEDIAN_OVER_MEAN  # variance ratio
+        self._cam_ratio[camera_id] = float(np.sqrt(c2))
+        rings, rat = self._groups[camera_id], self._ratio[camera_id]
+        grp = JOINT_GROUPS[j]
+        scaled = self._unit * c2  # pseudo-samples of the camera's ratio
+        for g in range(NUM_JOINT_GROUPS):
+            sel = grp == g
+            if sel.any():
+                rings[g].add(v[sel])
+            rat[g] = (np.sqrt(np.median(np.concatenate([rings[g].held(), scaled])) / _MEDIAN_OVER_MEAN)
+                      if rings[g].count else np.sqrt(c2))
+
+
+def _prior_samples(prior: float) -> np.ndarray:
+    """``round(prior)`` pseudo-samples of ratio 1: the quantiles (k + 1/2) / n of |N(0, I_2)|^2 / 2 (exponential)."""
+    n = int(round(prior))
+    return -np.log1p(-(np.arange(n) + 0.5) / n) if n else np.zeros(0)
+
+
+__all__ = ["CameraNoiseEstimate", "JOINT_GROUPS", "NUM_JOINT_GROUPS", "variance_ratio_samples"]

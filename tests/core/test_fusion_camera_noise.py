@@ -1,0 +1,102 @@
+"""The cameras' 2D noise measured while fusing (freecap_core/fusion_camera_noise.py, FusionConfig.camera_noise_*)."""
+
+import numpy as np
+import pytest
+
+from freecap_core.errors import FrameError
+from freecap_core.fusion import Fuser, FusionConfig
+from freecap_core.fusion_camera_noise import JOINT_GROUPS, CameraNoiseEstimate, variance_ratio_samples
+from tests.core.test_fusion import camera_view, lidar_frame, make_cameras, make_people
+
+
+def _frame_samples(rng, n, ratio, leverage):
+    """Whitened residuals of n observations of true std ratio ``ratio`` (per axis) that a solution absorbed by
+    ``leverage`` (tr H, split evenly over the two axes): r ~ N(0, ratio^2 (1 - h/2) I)."""
+    r = rng.normal(size=(n, 2)) * (np.asarray(ratio, float) * np.sqrt(1.0 - leverage / 2.0)).reshape(-1, 1)
+    return variance_ratio_samples(r, np.full(n, leverage))
+
+
+def test_the_redundancy_undoes_what_the_solution_absorbed():
+    rng = np.random.default_rng(0)
+    for h in (0.0, 0.8, 1.6):
+        q, ok = _frame_samples(rng, 20000, 1.7, h)
+        assert ok.all()
+        # without the redundancy the residuals say 1.7 * sqrt(1 - h / 2): 1.7, 1.31, 0.76
+        assert np.sqrt(np.mean(q)) == pytest.approx(1.7, rel=0.02)
+    q, ok = variance_ratio_samples(np.ones((3, 2)), np.array([1.99, np.nan, 0.5]))
+    assert ok.tolist() == [False, False, True]  # an observation that alone decided its joint says nothing
+
+
+def test_running_estimate_starts_at_the_prior_converges_and_forgets():
+    rng = np.random.default_rng(1)
+    est = CameraNoiseEstimate(memory=500, prior=100)
+    assert np.all(est.ratio("cam0") == 1.0) and est.camera_ratio("cam0") == 1.0
+    est.update("cam0", np.full(5, 18), _frame_samples(rng, 5, 3.0, 0.5)[0], np.ones(5))
+    assert 1.0 <= est.camera_ratio("cam0") < 1.2  # five samples against 100 of the prior
+    for _ in range(30):  # elbows (group of joints 18, 19) 3x the model, solved with the estimate so far
+        j = np.full(50, 18)
+        used = est.ratio("cam0")[j]
+        q, _ = _frame_samples(rng, 50, 3.0 / used, 0.5)  # whitened by the ratio in use
+        est.update("cam0", j, q, used)
+    assert est.ratio("cam0")[18] == pytest.approx(3.0, rel=0.1)
+    assert est.ratio("cam0")[19] == est.ratio("cam0")[18]  # left and right are one group
+    # a group never seen takes the camera's ratio (its prior), the camera's own shrunk to 1 by 100 of 500 samples
+    assert est.samples("cam0")[JOINT_GROUPS[4]] == 0
+    assert est.ratio("cam0")[4] == pytest.approx(est.camera_ratio("cam0"))
+    assert 2.0 < est.camera_ratio("cam0") < 3.0
+    for _ in range(20):  # the detector gets better: the memory of 500 samples forgets the old noise
+        j = np.full(50, 18)
+        used = est.ratio("cam0")[j]
+        est.update("cam0", j, _frame_samples(rng, 50, 1.0 / used, 0.5)[0], used)
+    assert est.ratio("cam0")[18] == pytest.approx(1.0, rel=0.1)
+    assert np.all(est.ratio("other") == 1.0)
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(FrameError):
+        CameraNoiseEstimate(memory=0)
+    with pytest.raises(FrameError):
+        CameraNoiseEstimate(prior=-1)
+    with pytest.raises(FrameError):
+        FusionConfig(camera_noise_memory=-1)
+    with pytest.raises(FrameError):
+        FusionConfig(camera_noise_prior=1e9)
+
+
+def _run(noise_fracs, memory, seed=4, P=4, F=60, dt=0.05):
+    """Fuse F frames of P people seen by cameras whose detectors err ``noise_fracs`` of the person's pixel height
+    per axis (the fuser's model: 2 cm at the person, i.e. 1.18 % of 1.7 m); returns the mean fused joint error over
+    the last half (m) and the fuser."""
+    rng = np.random.default_rng(seed)
+    times = np.arange(F) * dt
+    truth, _ = make_people(rng, P, times)
+    cams = make_cameras(len(noise_fracs))
+    ids = np.arange(P, dtype=np.int64) * 3 + 1
+    fuser = Fuser(FusionConfig(camera_noise_memory=memory))
+    rng_cam = np.random.default_rng(seed + 1000)
+    err = []
+    for f, t in enumerate(times):
+        lid = lidar_frame(rng, t, f, truth[f], ids)
+        views = [camera_view(rng_cam, c, t, f, truth[f], ids, noise_frac=nf) for c, nf in zip(cams, noise_fracs)]
+        out = fuser.process(lid, views)
+        err.append(np.linalg.norm(out.joints - truth[f], axis=-1).mean())
+    return float(np.mean(err[F // 2:])), fuser
+
+
+def test_the_fuser_measures_each_cameras_noise_and_weighs_by_it():
+    # detectors at 0.5x, 1.7x and 3.4x the fuser's model (per axis, at the non-extremity joints; test helper:
+    # sigma = noise_frac x 1.7 m, x 1.6 at wrists and ankles as the model assumes)
+    fracs = (0.006, 0.02, 0.04, 0.02)
+    e_on, fuser = _run(fracs, memory=2000)
+    e_off, _ = _run(fracs, memory=0)
+    truth = np.array(fracs) * 1.7 / 0.02
+    est = np.array([fuser.camera_noise.camera_ratio(f"cam{k}") for k in range(len(fracs))])
+    # the estimate recovers the truth's ranking and, for the cameras at 1.7x, its size within 25 % (the LiDAR's
+    # 3.6 cm per axis against the model's 4.5 cm makes the residuals read low; the data-only leverage reads high);
+    # the noisiest camera's share beyond it is taken by the fuser's consistency factor (its residual against the
+    # LiDAR joints), which multiplies the same std
+    assert np.all(np.argsort(est) == np.argsort(truth, kind="stable")), (est, truth)
+    assert np.all(np.abs(est[[1, 3]] / truth[[1, 3]] - 1.0) < 0.25), (est, truth)
+    assert est[2] > 1.3 * est[1] and est[0] < 0.5 * est[1]
+    # weighing each camera by its own noise beats the one assumed for all
+    assert e_on < 0.97 * e_off, (e_on, e_off)
