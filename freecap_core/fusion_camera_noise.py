@@ -28,7 +28,8 @@ with) are kept in a ring buffer; the estimate is the median of the buffer togeth
 the prior ratio 1 (the model as configured: the quantiles of an exponential of mean 1), divided by the median of |N(0, I_2)|^2 / 2, ln 2 (an exponential's
 median over its mean): a wrong match or an occluded keypoint kept at 3x noise moves a median by its rank, not its
 size. With few samples the prior dominates; with ``memory`` samples it weighs ``prior / (memory + prior)``.
-Memory: ``memory`` floats per camera and joint group (below). Deterministic: no clock, no randomness.
+Memory: ``memory + prior`` floats per camera and per joint group (below), all of a camera's medians one partition
+per frame. Deterministic: no clock, no randomness.
 
 **Per keypoint.** A detector errs more on some keypoints than on others (wrists, ankles; a hip keypoint sits off the
 skeleton's hip joint). The ratio is kept per camera and per joint group (``JOINT_GROUPS``: the joint's slot in the
@@ -78,24 +79,15 @@ def variance_ratio_samples(r: np.ndarray, leverage: np.ndarray) -> tuple[np.ndar
     return q, ok
 
 
-class _Ring:
-    """The last ``memory`` values (ring buffer)."""
-
-    def __init__(self, memory: int):
-        self.values = np.empty(memory)
-        self.count = 0
-        self.next = 0
-
-    def add(self, v: np.ndarray) -> None:
-        m = len(self.values)
-        v = v[-m:]
-        pos = (self.next + np.arange(len(v))) % m
-        self.values[pos] = v
-        self.next = (self.next + len(v)) % m
-        self.count = min(m, self.count + len(v))
-
-    def held(self) -> np.ndarray:
-        return self.values[: self.count]
+def _empty(shape) -> np.ndarray:
+    """A ring buffer's empty slots: -1e300 at even and +1e300 at odd positions (each distinct: a selection among many
+    equal values is slow); the ring fills them in order, so a row's count says how many lie below its values."""
+    out = np.empty(shape)
+    n = shape[-1]
+    lo, hi = np.arange(0, n, 2), np.arange(1, n, 2)
+    out[..., lo] = -1e300 * (1.0 + 1e-6 * lo)  # distinct: a selection among many equal values is slow
+    out[..., hi] = 1e300 * (1.0 + 1e-6 * hi)
+    return out
 
 
 class CameraNoiseEstimate:
@@ -127,24 +119,38 @@ class CameraNoiseEstimate:
         self.memory = int(memory)
         self.prior = float(prior)
         self._unit = _prior_samples(self.prior)  # pseudo-samples of ratio 1
-        self._cam: dict[str, _Ring] = {}
-        self._groups: dict[str, list[_Ring]] = {}
-        self._cam_ratio: dict[str, float] = {}
-        self._ratio: dict[str, np.ndarray] = {}  # (G,) the current estimate
+        # per camera: (1 + G, memory + prior) rows of samples, row 0 the camera's, then each group's, each row's
+        # last ``prior`` columns its pseudo-samples; ring positions (1 + G,) and counts (1 + G,)
+        self._rows: dict[str, np.ndarray] = {}
+        self._next: dict[str, np.ndarray] = {}
+        self._count: dict[str, np.ndarray] = {}
+        self._ratio: dict[str, np.ndarray] = {}  # (1 + G,) the current estimate: the camera's, then each group's
 
     def ratio(self, camera_id: str) -> np.ndarray:
         """(24,) the estimated std ratio of each joint's keypoint in this camera (1: never seen)."""
         g = self._ratio.get(camera_id)
-        return np.ones(NUM_JOINTS) if g is None else g[JOINT_GROUPS]
+        return np.ones(NUM_JOINTS) if g is None else g[1:][JOINT_GROUPS]
 
     def camera_ratio(self, camera_id: str) -> float:
         """The camera's estimated std ratio over all its keypoints (1: never seen)."""
-        return self._cam_ratio.get(camera_id, 1.0)
+        g = self._ratio.get(camera_id)
+        return 1.0 if g is None else float(g[0])
 
     def samples(self, camera_id: str) -> np.ndarray:
         """(G,) samples held per joint group for this camera."""
-        rings = self._groups.get(camera_id)
-        return np.zeros(NUM_JOINT_GROUPS, np.int64) if rings is None else np.array([r.count for r in rings])
+        c = self._count.get(camera_id)
+        return np.zeros(NUM_JOINT_GROUPS, np.int64) if c is None else c[1:].copy()
+
+    def _medians(self, rows: np.ndarray, cnt: np.ndarray) -> np.ndarray:
+        """The median (R,) of each row's samples and pseudo-samples (np.median's, the mean of the two middle ones
+        of an even count): ranks among the row's empty slots known from its count, one partition for all rows."""
+        m = self.memory
+        lo = _low_slots(m, cnt)  # (R,) empty slots below every value
+        n = cnt + len(self._unit)  # (R,) values in each row
+        k1, k2 = lo + (n - 1) // 2, lo + n // 2
+        part = np.partition(rows, np.unique(np.r_[k1, k2]), axis=1)
+        r = np.arange(len(rows))
+        return 0.5 * (part[r, k1] + part[r, k2])
 
     def update(self, camera_id: str, joints: np.ndarray, q: np.ndarray, used_ratio: np.ndarray) -> None:
         """Add samples: joints (M,) SMPL indices, q (M,) variance-ratio samples in the units the frame was weighed
@@ -155,23 +161,38 @@ class CameraNoiseEstimate:
         if not ok.any():
             return
         j, v = j[ok], v[ok]
-        if camera_id not in self._cam:
-            self._cam[camera_id] = _Ring(self.memory)
-            self._groups[camera_id] = [_Ring(self.memory) for _ in range(NUM_JOINT_GROUPS)]
-            self._ratio[camera_id] = np.ones(NUM_JOINT_GROUPS)
-        cam = self._cam[camera_id]
-        cam.add(v)
-        c2 = float(np.median(np.concatenate([cam.held(), self._unit]))) / _MEDIAN_OVER_MEAN  # variance ratio
-        self._cam_ratio[camera_id] = float(np.sqrt(c2))
-        rings, rat = self._groups[camera_id], self._ratio[camera_id]
-        grp = JOINT_GROUPS[j]
-        scaled = self._unit * c2  # pseudo-samples of the camera's ratio
-        for g in range(NUM_JOINT_GROUPS):
-            sel = grp == g
-            if sel.any():
-                rings[g].add(v[sel])
-            rat[g] = (np.sqrt(np.median(np.concatenate([rings[g].held(), scaled])) / _MEDIAN_OVER_MEAN)
-                      if rings[g].count else np.sqrt(c2))
+        m = self.memory
+        if camera_id not in self._rows:
+            rows = _empty((1 + NUM_JOINT_GROUPS, m + len(self._unit)))
+            rows[:, m:] = self._unit
+            self._rows[camera_id] = rows
+            self._next[camera_id] = np.zeros(1 + NUM_JOINT_GROUPS, np.int64)
+            self._count[camera_id] = np.zeros(1 + NUM_JOINT_GROUPS, np.int64)
+        rows, nxt, cnt = self._rows[camera_id], self._next[camera_id], self._count[camera_id]
+        # every sample goes to the camera's row (0) and to its group's row, the newest ``memory`` of each kept
+        order = np.argsort(JOINT_GROUPS[j], kind="stable")
+        row = np.concatenate([np.zeros(len(v), np.int64), 1 + JOINT_GROUPS[j][order]])
+        val = np.concatenate([v, v[order]])
+        starts = np.searchsorted(row, np.arange(1 + NUM_JOINT_GROUPS))  # row is sorted: each row's first entry
+        rank = np.arange(len(row)) - starts[row]  # the entry's place among its row's new ones
+        n_new = np.bincount(row, minlength=1 + NUM_JOINT_GROUPS)
+        keep = rank >= n_new[row] - m
+        row, val, rank = row[keep], val[keep], rank[keep] - np.maximum(n_new[row[keep]] - m, 0)
+        rows[row, (nxt[row] + rank) % m] = val
+        n_new = np.minimum(n_new, m)
+        nxt[:] = (nxt + n_new) % m
+        cnt[:] = np.minimum(m, cnt + n_new)
+        # the camera's ratio (pseudo-samples of ratio 1), then each group's (pseudo-samples of the camera's ratio)
+        c2 = float(self._medians(rows[:1], cnt[:1])[0]) / _MEDIAN_OVER_MEAN
+        rows[1:, m:] = self._unit * c2
+        g2 = self._medians(rows[1:], cnt[1:]) / _MEDIAN_OVER_MEAN
+        g2 = np.where(cnt[1:] > 0, g2, c2)
+        self._ratio[camera_id] = np.sqrt(np.concatenate([[c2], g2]))
+
+
+def _low_slots(m: int, cnt: np.ndarray) -> np.ndarray:
+    """How many of a ring's empty slots (positions cnt..m-1, of :func:`_empty`) hold the low sentinel (even positions)."""
+    return (m + 1) // 2 - (cnt + 1) // 2
 
 
 def _prior_samples(prior: float) -> np.ndarray:

@@ -100,3 +100,30 @@ def test_the_fuser_measures_each_cameras_noise_and_weighs_by_it():
     assert est[2] > 1.3 * est[1] and est[0] < 0.5 * est[1]
     # weighing each camera by its own noise beats the one assumed for all
     assert e_on < 0.97 * e_off, (e_on, e_off)
+
+
+@pytest.mark.parametrize("memory, prior", [(2000, 100), (50, 7), (9, 0), (8, 3)])
+def test_the_running_medians_are_the_medians_of_what_is_held(memory, prior):
+    """The estimate is np.median of each buffer's newest ``memory`` samples with the prior's pseudo-samples (the
+    quantiles of an exponential, of ratio 1 for the camera and of the camera's ratio for each group), however
+    full the buffers are."""
+    rng = np.random.default_rng(memory)
+    est = CameraNoiseEstimate(memory, prior)
+    n0 = int(round(prior))
+    unit = -np.log1p(-(np.arange(n0) + 0.5) / n0)
+    held: dict = {}
+    for k in range(120):
+        n = int(rng.integers(1, 60))
+        j, q, used = rng.integers(0, 24, n), rng.exponential(size=n) * 2, rng.uniform(0.5, 2.0, n)
+        cid = f"c{k % 3}"
+        est.update(cid, j, q, used)
+        v = q * used**2
+        h = held.setdefault(cid, {"all": [], **{g: [] for g in range(int(JOINT_GROUPS.max()) + 1)}})
+        h["all"] = (h["all"] + v.tolist())[-memory:]
+        for g in np.unique(JOINT_GROUPS[j]).tolist():
+            h[g] = (h[g] + v[JOINT_GROUPS[j] == g].tolist())[-memory:]
+        c2 = np.median(np.r_[h["all"], unit]) / np.log(2.0)
+        assert est.camera_ratio(cid) == pytest.approx(np.sqrt(c2), rel=1e-12)
+        want = [np.sqrt(np.median(np.r_[h[g], unit * c2]) / np.log(2.0)) if h[g] else np.sqrt(c2)
+                for g in JOINT_GROUPS]
+        np.testing.assert_allclose(est.ratio(cid), want, rtol=1e-12)
