@@ -19,7 +19,9 @@ and scores every camera frame after a 1 s warm-up against the scene's ground tru
   cameras; ``reacquire_s`` (blackout scene): time from people reappearing to the first "ok" frame;
   ``fps_all_frames``: camera frames per CPU-second of ``process()`` over EVERY frame (acquisition and
   refits included; CPU time is measured here only, the matcher never reads a clock);
-  ``max_call_ms``: the longest ``process()`` call (CPU ms) over every frame; ``max_call_ms_steady`` /
+  ``max_call_ms``: the longest ``process()`` call (CPU ms) over every frame; ``max_estimate_ms``: the longest
+  ``estimate()`` part of a call (the live matcher publishes the estimate, then does the deferred refit slice,
+  ``finish()``: this is what an estimate waits for); ``max_call_ms_steady`` /
   ``refit_call_ms_max``: the same after the warm-up, of all calls and of calls that did clock/focal refit work (the refits are sliced, ``refit_steps_per_frame``);
   ``refit_steps_call_max``: the most refit steps (one window frame's LM pose each) done in one call;
   ``search_units_call_max``: the most counted search work in one call over every frame
@@ -147,6 +149,7 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
     max_call = refit_call = 0.0
     refit_steps = 0
     all_t, all_n, all_max = 0.0, 0, 0.0  # every frame, warm-up (acquisition) included
+    est_max = 0.0  # the longest estimate() of a call: what the estimate waits for (finish() runs after it)
     units_max = 0  # the most counted search work in one call (MatcherState.search_units_last), every frame
     n_scored = n_ok = n_ok_wrong = n_amb = 0
     # frames with a pose covariance; of them, the rotation error within 2 sigma (least certain axis), and the true
@@ -179,11 +182,14 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
             if f is None:  # a missed frame: it never arrives
                 continue
         t0 = time.process_time()
-        est = matchers[cid].process(f)
+        est = matchers[cid].estimate(f)
+        t_est = time.process_time() - t0
+        matchers[cid].finish()  # process() = estimate() + finish(): the call as a whole is timed as before
         dt = time.process_time() - t0
         all_t += dt
         all_n += 1
         all_max = max(all_max, dt)
+        est_max = max(est_max, t_est)
         units_max = max(units_max, int(matchers[cid].state.search_units_last))
         if t_l < ct.t_lidar[0] + WARMUP_S:
             continue
@@ -258,7 +264,8 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         "offset_err_ms": round(max(offset), 1) if offset else None,
         "reacquire_s": round(max(reacq), 3) if reacq else None,
         "fps_all_frames": round(all_n / all_t, 1) if all_t > 0 else None, "frames_all": all_n,
-        "max_call_ms": round(1e3 * all_max, 2), "max_call_ms_steady": round(1e3 * max_call, 2),
+        "max_call_ms": round(1e3 * all_max, 2), "max_estimate_ms": round(1e3 * est_max, 2),
+        "max_call_ms_steady": round(1e3 * max_call, 2),
         "refit_call_ms_max": round(1e3 * refit_call, 2),
         "refit_steps_call_max": refit_steps, "search_units_call_max": units_max,
         "status_ok_wrong_pct": round(100.0 * n_ok_wrong / max(n_ok, 1), 3),
@@ -766,6 +773,7 @@ def split_summary(rows: list[dict]) -> list[dict]:
                                                / max(sum(r.get("cov_frames", 0) for r in rs), 1), 2),
                     "fps_all_frames": round(sum(r["frames_all"] for r in rs) / cpu, 1) if cpu else None,
                     "max_call_ms": max(r["max_call_ms"] for r in rs),
+                    "max_estimate_ms": max((r["max_estimate_ms"] for r in rs if "max_estimate_ms" in r), default=None),
                     "conf_bins": bins.tolist(),
                     "rot_ratio_median": round(float(np.median(ratios_r)), 2) if ratios_r else None,
                     "center_ratio_median": round(float(np.median(ratios_c)), 2) if ratios_c else None,
@@ -793,7 +801,8 @@ def _print_split_summary(summary: list[dict]) -> None:
             ("ambiguous_pct", "ambiguous %", ".2f"), ("cov_cover_pct", "rot err <= 2 sigma %", ".2f"),
             ("cov_ellipsoid_pct", "rot in 95 % ellipsoid %", ".2f"),
             ("fps_all_frames", "fps_all_frames", ".1f"),
-            ("max_call_ms", "max_call_ms", ".1f"), ("rot_ratio_median", "rot / floor (median)", ".2f"),
+            ("max_call_ms", "max_call_ms", ".1f"), ("max_estimate_ms", "max_estimate_ms", ".1f"),
+            ("rot_ratio_median", "rot / floor (median)", ".2f"),
             ("rot_ratio_max", "rot / floor (max)", ".2f"), ("center_ratio_median", "ctr / floor (median)", ".2f"),
             ("center_ratio_max", "ctr / floor (max)", ".2f"),
             ("center_ratio_known_K_median", "ctr / known-K floor (med)", ".2f"),

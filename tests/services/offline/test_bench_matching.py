@@ -28,6 +28,9 @@ def test_seeds_rows_sum_per_seed_and_average_over_seeds(capsys):
         assert [r["scene"] for r in scene_rows] == ["people5"]
         assert o["correct"] == sum(r["correct"] for r in scene_rows) and o["truth"] == sum(r["truth"] for r in scene_rows)
         assert o["accuracy"] >= 97.0 and o["false_matches"] <= 1.0
+    for r in rows:  # the estimate is a part of the call: process() = estimate() + finish()
+        if r.get("max_estimate_ms") is not None:
+            assert 0.0 < r["max_estimate_ms"] <= r["max_call_ms"]
     mean = rows[-1]
     assert mean["scene"] == "mean over seeds"
     assert np.isclose(mean["accuracy"], np.mean([o["accuracy"] for o in overall]), atol=0.006)
