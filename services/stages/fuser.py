@@ -135,6 +135,10 @@ CAMERA_LANES = ("estimate", "keypoints")
 MATCH_DELAY_SAMPLES = 16
 #: Samples a camera needs before its matching delay can take it off the wait (fewer: it is waited for as before).
 MATCH_DELAY_MIN_SAMPLES = 4
+#: The quantile of a camera's matching delays that is its floor: a camera whose floor is beyond the wait is ``late``
+#: (not waited for: even its fast estimates come after the wait). The same quantile as the floor of its source lag
+#: (:class:`freecap_core.view_timing.ViewSelector` ``lag_quantile``): what its matching always takes, not its jitter.
+MATCH_DELAY_FLOOR_QUANTILE = 0.1
 
 
 def _posed(est: CameraEstimate) -> bool:
@@ -209,6 +213,8 @@ class FuserService(Service):
         self.match_delays: dict[str, collections.deque] = {}
         #: camera -> its matching delay (their median), s, updated with each sample: read on every item, computed once
         self._match_delay: dict[str, float] = {}
+        #: camera -> the floor of its matching delays (``MATCH_DELAY_FLOOR_QUANTILE``), s: beyond ``wait_s``, ``late``
+        self._match_floor: dict[str, float] = {}
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
         #: the live LiDAR tokens; when the last goes the shedder returns to level 0
         self.lidar_end = LidarStreamEnd()
@@ -264,10 +270,16 @@ class FuserService(Service):
         :data:`MATCH_DELAY_MIN_SAMPLES`."""
         return self._match_delay.get(camera_id, 0.0)
 
+    def matching_delay_floor(self, camera_id: str) -> float:
+        """The floor of the camera's matching delay, s: the ``MATCH_DELAY_FLOOR_QUANTILE`` of its latest samples;
+        0 with fewer than :data:`MATCH_DELAY_MIN_SAMPLES`."""
+        return self._match_floor.get(camera_id, 0.0)
+
     def late_cameras(self) -> list[str]:
-        """Cameras with views whose matching delay is beyond ``wait_s``: not waited for (module docstring)."""
+        """Cameras whose matching delay's floor is beyond ``wait_s`` (even their fast estimates come after the wait):
+        not waited for (module docstring)."""
         # a copy first (one C-level call under the GIL): the status thread asks while the worker adds and removes
-        return sorted(c for c, d in dict(self._match_delay).items() if d > self.wait_s)
+        return sorted(c for c, d in dict(self._match_floor).items() if d > self.wait_s)
 
     def live_cameras(self, now: float) -> tuple[list[str], list[str]]:
         """The cameras worth waiting for: those with a token and a recent estimate that has a usable pose, and a
@@ -333,6 +345,7 @@ class FuserService(Service):
         elif self.posed_since.pop(est.camera_id, None) is not None:
             self.match_delays.pop(est.camera_id, None)
             self._match_delay.pop(est.camera_id, None)
+            self._match_floor.pop(est.camera_id, None)
 
     def _pair(self, kp: CameraKeypoints, kp_arrived: float, est: CameraEstimate, est_arrived: float) -> None:
         """A camera view: the estimate with its own keypoint frame (same seq and capture time); the frame's
@@ -349,7 +362,9 @@ class FuserService(Service):
                     d = self.match_delays[est.camera_id] = collections.deque(maxlen=MATCH_DELAY_SAMPLES)
                 d.append(max(0.0, est_arrived - kp_arrived))
                 if len(d) >= MATCH_DELAY_MIN_SAMPLES:
-                    self._match_delay[est.camera_id] = float(np.median(d))
+                    a = np.asarray(d)
+                    self._match_delay[est.camera_id] = float(np.median(a))
+                    self._match_floor[est.camera_id] = float(np.quantile(a, MATCH_DELAY_FLOOR_QUANTILE))
             self.views.add(est.camera_id, self.view_factory(kp, est),
                            source_arrived=kp_arrived if fusable(est) and _clock_settled(est) else None)
 
@@ -376,6 +391,7 @@ class FuserService(Service):
             self.est_wall.pop(cam, None)
             self.match_delays.pop(cam, None)
             self._match_delay.pop(cam, None)
+            self._match_floor.pop(cam, None)
             self.posed_since.pop(cam, None)
             self.fusable_cameras.discard(cam)
             self.last_seen.pop(cam, None)
@@ -503,11 +519,12 @@ class FuserService(Service):
         return {"pending": self.views.pending, "fused": self.fused, "cameras": cams,
                 "camera_lag_ms": {c: round(1e3 * self.views.lag(c), 1) for c in cams},
                 "camera_matching_delay_ms": {c: round(1e3 * self.matching_delay(c), 1) for c in cams},
+                "camera_matching_floor_ms": {c: round(1e3 * self.matching_delay_floor(c), 1) for c in cams},
                 "cameras_late": late,
                 "last": self.last_views, "views": {c: dict(n) for c, n in sorted(self.view_counts.items())},
                 **(self.shards.status() if self.shards is not None else {}),
                 "cameras_shed": list(self.cameras_shed),
-                "degraded": (([f"cameras not waited for (matched later than the wait): {', '.join(late)}"] if late else [])
+                "degraded": (([f"cameras not waited for (even their fast estimates matched later than the wait): {', '.join(late)}"] if late else [])
                              + (self.shedder.describe() if self.shedder is not None else [])
                              + ([f"cameras not fused (shed): {', '.join(self.cameras_shed)}"] if self.cameras_shed
                                 else [])

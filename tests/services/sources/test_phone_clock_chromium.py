@@ -145,6 +145,7 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
     (matching delay, lag, late) at the first fusable estimate and at the first fused frame."""
     recv = {s: w for e, src, s, _, w in marks if e == "estimate_recv" and src == cid}
     release = {s: (t, w) for e, src, s, t, w in marks if e == "release" and not src.startswith(("phone", "cam"))}
+    lidar_recv = {s: w for e, src, s, _, w in marks if e == "recv" and not src.startswith(("phone", "cam"))}
     kind = {s: e[5:] for e, src, s, _, _ in marks if e.startswith("wait_") and src == cid}
     shed = {s for e, src, s, _, _ in marks if e == "shed_camera" and src == cid}  # LiDAR frames a level left it out of
     used = {f.seq for _, f, _ in fused_items if any(cid in s for s in f.sensors)}
@@ -159,7 +160,10 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
         if e.camera_id == cid:
             est_wall.setdefault(e.seq, w)
     out = collections.Counter()
-    per = []  # (seq, status, fusable, matching delay ms as the test saw it, verdict, est arrival - last release ms)
+    # (seq, status, matching delay ms as the test saw it, verdict, est arrival - last release ms, and for the LiDAR
+    # frame released last of those within max_dt: the view's LiDAR time after it ms (its phase), the keypoint frame's
+    # arrival after the LiDAR frame's ms (the source path and the phase), the LiDAR frame's hold ms (release - arrival))
+    per = []
     for e in es:
         if e.seq not in recv or recv[e.seq] > w_fused + 1.0:
             continue
@@ -177,7 +181,12 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
         else:
             v = f"missed:{kind.get(max(near, key=lambda s: release[s][1]), 'not_alive')}"
         out[v.split(":")[0] if v.startswith("no_lidar") else v] += 1
-        per.append((e.seq, e.status, delay, v, margin))
+        last = max(near, key=lambda s: release[s][1]) if len(near) else None
+        when = (round(1e3 * (e.t_lidar - release[last][0])),
+                round(1e3 * (kp_wall[e.seq] - lidar_recv[last])) if e.seq in kp_wall and last in lidar_recv else None,
+                round(1e3 * (release[last][1] - lidar_recv[last])) if last in lidar_recv else None) if last is not None \
+            else (None, None, None)
+        per.append((e.seq, e.status, delay, v, margin, *when))
     w0 = recv[fus[0].seq] if fus else math.inf
     span = collections.Counter(kind.get(s, "not_alive") for s, (_, w) in release.items() if w0 <= w <= w_fused)
 

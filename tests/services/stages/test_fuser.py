@@ -490,6 +490,51 @@ def test_a_phone_whose_acquisition_was_slow_is_waited_for_from_its_first_fusable
         s.close()
 
 
+def test_a_phone_whose_median_matching_delay_is_beyond_the_wait_is_still_waited_for_and_its_views_in_time_fused():
+    """No cliff at the median: a phone (source lag 3 LiDAR periods, 0.3 s; wait 0.1 s) whose estimates come, in turn,
+    with their keypoint frame and 2 periods after it (a matcher that is fast for one frame in three): its matching
+    delay's median is 0.2 s, beyond the wait, its floor 0, within it. Before (median rule) it was ``late`` from its 4th
+    sample on, not waited for at all, not even its lag, and none of its views reached a LiDAR frame after that (each
+    released at once). Now it is waited for its lag plus the wait, and its fast third is fused: the frames of its fast
+    estimates get its view (counted, in the test's own LiDAR periods; a loaded machine may push one past its wait)."""
+    rng = np.random.default_rng(11)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    double = RecordingFuser()
+    svc = FuserService(BusConfig(hub=hub), wait_s=0.1, max_dt_s=0.05, settle_s=0.0, factory=lambda: double,
+                       view_factory=lk._View)
+    th = _run(svc)
+    LAG, SLOW, N = 3, 2, 48
+    fast = [j % 3 == 0 for j in range(N)]
+    due = {j: j + LAG + (0 if fast[j] else SLOW) for j in range(N)}
+    try:
+        tok = declare_alive(s, "default", "camera", "phone-1", "1-a")
+        frames = {j: _camera(rng, "phone-1", 1.0 + 0.1 * j + 0.01, j, 0.0) for j in range(N)}
+        late_seen = []
+        for k in range(N + LAG + SLOW):  # one LiDAR period a step
+            if k < N:
+                s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0 + 0.1 * k, k)))
+            if 0 <= k - LAG < N:
+                s.put(keys.camera_keypoints("default", "phone-1"), schema.encode(frames[k - LAG][0]))
+            for j in sorted(j for j, d in due.items() if d == k):
+                s.put(keys.camera_estimate("default", "phone-1"), schema.encode(frames[j][1]))
+            time.sleep(0.1)
+            late_seen.append("phone-1" in svc.late_cameras())
+        lk.wait_for(lambda: len(double.calls) == N, 10, what="every LiDAR frame fused")
+        assert svc.matching_delay("phone-1") > svc.wait_s >= svc.matching_delay_floor("phone-1")
+        assert not any(late_seen), late_seen
+        with_phone = {seq for seq, views, _ in double.calls if any(c == "phone-1" for c, _ in views)}
+        counted = [j for j in range(12, N) if fast[j]]  # its lag and delays measured (4 samples) by then
+        assert len(with_phone & set(counted)) >= 0.75 * len(counted), (sorted(with_phone), counted)
+        # a slow estimate comes after its frame's wait (lag + wait): the frame goes without it
+        assert not with_phone & {j for j in range(12, N) if not fast[j]}, sorted(with_phone)
+        tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
+
+
 def test_a_shed_level_names_the_cameras_it_leaves_out():
     """At shedding level 2 (half the cameras) the camera with the larger reprojection error goes: the fuser's
     ``/status`` names it (``cameras_shed``, ``degraded``) and counts its views ``shed``, not ``given``; a phone that
