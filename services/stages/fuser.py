@@ -27,12 +27,20 @@ a camera that late would miss their frames until it settled (a phone would join 
 after it was matched instead of at once). Each camera holds a LiDAR frame for its own wait only (a settling
 camera's lag alone, not a settled camera's allowance beside it: ``ViewSelector``, "Max wait").
 
-A camera whose **matching delay** (the median, over its last :data:`MATCH_DELAY_SAMPLES` fusable estimates, of an
-estimate's arrival after its own keypoint frame's: the matcher's queue and work, not the source's path) is beyond
-``--wait-ms`` is not waited for (``/status`` ``cameras_late``, ``degraded``): its views would come after the wait of most frames, so
-waiting for it held every frame the whole wait for views it could not bring (a matcher behind on a CPU shared with
-other work: 106-128 of 150 frames released by the timeout). Its views are still fused whenever they are there when a
-frame goes; once its estimates come within the wait again it is waited for again (``docs/latency.md``). Only the
+A camera whose **matching delay** (an estimate's arrival after its own keypoint frame's: the matcher's queue and work,
+not the source's path) is beyond ``--wait-ms`` even for its fast estimates is not waited for (``/status``
+``cameras_late``, ``degraded``): the **floor** of its delay, the :data:`MATCH_DELAY_FLOOR_QUANTILE` (0.1, the quantile
+of the source lag's floor) of its last :data:`MATCH_DELAY_SAMPLES` fusable estimates, is beyond the wait, so its views
+practically never come within it, and waiting for it held every frame the whole wait for views it could not bring (a
+matcher behind on a CPU shared with other work: 106-128 of 150 frames released by the timeout). Its views are still
+fused whenever they are there when a frame goes; once its fast estimates come within the wait again it is waited for
+again (``docs/latency.md``). A camera whose floor is within the wait is waited for its lag plus ``--wait-ms`` like any
+settled camera, however slow its median, and those of its views that come in time are fused. Before (2026-12-21e)
+the median was compared with the wait: a cliff. A phone whose median was a few ms beyond it (55-64 ms against 60 at
+idle) was not waited for at all, not even for its 154-170 ms source lag, so every one of its views missed its LiDAR
+frame (23-27 in a row, first fused only when the median dipped), though 11 of those estimates came within the wait (``docs/experiments/phone-wait-2026-12-21e.md``). The cost is bounded as for any waited-for camera:
+a frame waits for it at most its lag plus ``--wait-ms``; while its median is beyond the wait most frames go at that
+deadline (the p50 moves towards it; the p99 is that deadline already as soon as 1 % of the frames go by it). Only the
 fusable estimates (:func:`freecap_core.fusion.fusable`: the views a camera is waited for) of a camera posed for
 ``--settle-s`` are samples: its steady matching, not its acquisition. A ``searching`` or ``ambiguous`` estimate costs the
 matcher's searches and ambiguity checks (140-880 ms each in a Chromium phone's first 10 frames at load 6-13), and its
@@ -40,7 +48,13 @@ first ``ok`` ones the refits that follow (31-245 ms); counted with them, every j
 fusable estimate (median 91-493 ms, 16 of 16 phones) and missed its LiDAR frames for 4-100 fusable estimates; counting
 the first ``ok`` ones, a phone went late for 4-10 of them right after joining
 (``docs/experiments/phone-join-2026-12-21d.md``). With fewer than :data:`MATCH_DELAY_MIN_SAMPLES` samples a camera is
-waited for as any other.
+waited for as any other. ``/status`` ``camera_matching_delay_ms`` is the median, ``camera_matching_floor_ms`` the floor.
+
+A view that came after its own LiDAR frame went is fused with a LiDAR frame still waiting only within ``--max-dt-ms``
+of it (:meth:`freecap_core.view_timing.ViewSelector.views_at` takes whatever views are there when a frame goes):
+at 10 Hz and 50 ms no other LiDAR frame is that close (the period is twice ``--max-dt-ms``), and a view paired with a
+LiDAR frame farther from its instant would carry the person's motion over the gap (1.4 m/s walking: 14 cm per
+100 ms, several times a camera ray's error) as error, which the core does not model; so it is not.
 
 A lag is measured only from views whose clock offset is the camera's: the estimate's ``clock_residual_s``
 (the offset the matcher observes) agrees with the offset in use (``clock_offset_s``) within 3 of its sigma.
@@ -153,6 +167,19 @@ def _clock_settled(est: CameraEstimate) -> bool:
     a declared) offset always does, a provisional one (0 before the first refit) only when the camera's clock
     happens to be there."""
     return math.isfinite(est.clock_residual_s) and not clock_provisional(est)
+
+
+def _quantiles(samples, *qs: float) -> tuple[float, ...]:
+    """The ``qs`` quantiles of a few samples, interpolated between the order statistics as ``np.quantile`` does (its
+    default, "linear"); sorted in Python once: for 16 samples 13 us against 390 us for ``np.median`` and
+    ``np.quantile`` on a loaded 2-core machine (taken once per fusable estimate: 12 a LiDAR frame at 4 cameras)."""
+    a = sorted(samples)
+    out = []
+    for q in qs:
+        x = q * (len(a) - 1)
+        i = int(x)
+        out.append(float(a[i] if i + 1 >= len(a) else a[i] + (a[i + 1] - a[i]) * (x - i)))
+    return tuple(out)
 
 
 def _bounded_put(buf: collections.OrderedDict, key, value) -> None:
@@ -362,9 +389,8 @@ class FuserService(Service):
                     d = self.match_delays[est.camera_id] = collections.deque(maxlen=MATCH_DELAY_SAMPLES)
                 d.append(max(0.0, est_arrived - kp_arrived))
                 if len(d) >= MATCH_DELAY_MIN_SAMPLES:
-                    a = np.asarray(d)
-                    self._match_delay[est.camera_id] = float(np.median(a))
-                    self._match_floor[est.camera_id] = float(np.quantile(a, MATCH_DELAY_FLOOR_QUANTILE))
+                    median, floor = _quantiles(d, 0.5, MATCH_DELAY_FLOOR_QUANTILE)
+                    self._match_delay[est.camera_id], self._match_floor[est.camera_id] = median, floor
             self.views.add(est.camera_id, self.view_factory(kp, est),
                            source_arrived=kp_arrived if fusable(est) and _clock_settled(est) else None)
 

@@ -198,9 +198,16 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
         return {**{k: s.get(k, {}).get(cid) if isinstance(s.get(k), dict) else (cid in s.get(k, ())) for k in
                    ("camera_lag_ms", "camera_matching_delay_ms", "cameras_late", "cameras_shed")},
                 "shed_level": s.get("shed_level"), "frames_by_shed_level": s.get("frames_by_shed_level")}
+    # after the first fused frame, to the end: the LiDAR frames fused with the phone among those released, and what
+    # the releases took the phone for (how it contributes once joined, not only when it first does)
+    after = [s for s, (_, w) in release.items() if w >= w_fused]
     return {"fusable_estimates": dict(sorted(out.items())), "releases_by_phone_kind": dict(sorted(span.items())),
             "status_at_first_fusable": st(w0), "status_at_first_fused": st(w_fused),
-            "s_fusable_to_fused": round(w_fused - w0, 2) if fus else None, "per_estimate": per}
+            "s_fusable_to_fused": round(w_fused - w0, 2) if fus else None,
+            "after_first_fused": {"releases": len(after), "fused_with_phone": sum(s in used for s in after),
+                                  "by_phone_kind": dict(sorted(collections.Counter(
+                                      kind.get(s, "not_alive").split("_")[0] for s in after).items()))},
+            "per_estimate": per}
 
 
 def test_the_frame_code_stand_in_gives_the_scene_people_through_the_shipped_pipeline(tmp_path):

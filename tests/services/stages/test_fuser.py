@@ -588,6 +588,17 @@ def test_matching_delay_samples_come_from_fusable_estimates_of_a_settled_camera(
     assert svc.late_cameras() == []  # 3 samples: fewer than MATCH_DELAY_MIN_SAMPLES
     pair("ok")
     assert svc.late_cameras() == ["phone-1"] and abs(svc.matching_delay("phone-1") - 0.3) < 1e-9
+    # late by its floor (10th percentile), not its median: of its last 16, 2 fast ones leave the floor beyond the wait
+    # (0.16 s: np.quantile's linear interpolation between the 2nd and 3rd smallest), 3 bring it within (0.02 s)
+    delays = [0.3] * 11 + [0.02, 0.3, 0.02]
+    for d in delays:
+        pair("ok", d)
+    window = ([0.3] * 5 + delays)[-16:]
+    assert abs(svc.matching_delay_floor("phone-1") - np.quantile(window, 0.1)) < 1e-9
+    assert svc.late_cameras() == ["phone-1"] and svc.matching_delay_floor("phone-1") > svc.wait_s
+    pair("ok", 0.02)
+    assert abs(svc.matching_delay_floor("phone-1") - 0.02) < 1e-9 and svc.matching_delay("phone-1") > svc.wait_s
+    assert svc.late_cameras() == []  # its median still 0.3 s: waited for (lag + wait), its fast views fused
     # it loses its pose: the old delay goes with it, and it is waited for through the re-acquisition
     _, lost = _camera(rng, "phone-1", 1.1, next(seq), 0.0)
     svc._track_pose(dataclasses.replace(lost, status="searching"), time.time())
