@@ -25,10 +25,14 @@ the live fuser service; it knows no transport and no clock of its own.
   ``since`` as its arrival: the LiDAR's arrival baseline is ``b = min(since - t)`` over its last
   ``LIDAR_BASELINE_FRAMES`` frames (the earliest a LiDAR frame arrives after its instant), a view's
   lag ``source_arrived - t_lidar - b`` (how much later than its instant's LiDAR frame the camera frame came,
-  before any matching), and a camera's lag the ``lag_quantile`` (0.1) of its last ``lag_history`` lags, clipped
-  to ``[0, max_lag_s]``: the floor of its delay, what its path always takes, not its jitter (which
-  ``max_wait_s`` budgets, as for any camera: a camera that is on time by design but late now and then under
-  load keeps lag ~0 and its latency budget, instead of holding every frame for its worst frames). A LiDAR
+  before any matching), and a camera's lag the ``lag_quantile`` (0.5: the median) of its last ``lag_history``
+  lags, clipped to ``[0, max_lag_s]``: the typical delay of its path, so that the camera's typical view comes
+  within the wait (``max_wait_s`` budgets its matching, as for any camera). A camera that is on time by design but
+  late now and then under load (in fewer than half of its frames) keeps lag ~0 and its latency budget, instead of
+  holding every frame for its worst frames. The floor of its delay (0.1, before 2026-12-21e) is not enough for a
+  path that spreads: a phone's keypoint frames came 180-300 ms after their LiDAR frame on an idle host, floor
+  155-170 ms, and a LiDAR frame waited for it the floor plus 60 ms and then went, in most frames, without its view
+  (its wait paid, its view missed; ``docs/experiments/phone-wait-2026-12-21e.md``). A LiDAR
   frame then waits for camera ``c`` until ``since + lag(c) + max_wait_s``;
   for a camera in ``lag_only`` (the live fuser's settling cameras, whose matching is known to be slow)
   until ``since + lag(c)``. A camera whose frames come on time has lag 0: its wait is ``max_wait_s`` as
@@ -92,7 +96,7 @@ class ViewSelector:
     """
 
     def __init__(self, *, history: int, max_wait_s: float, max_dt_s: float = math.inf, tolerance_s: float = 0.0,
-                 max_lag_s: float = 0.0, lag_history: int = 32, lag_quantile: float = 0.1):
+                 max_lag_s: float = 0.0, lag_history: int = 32, lag_quantile: float = 0.5):
         if history < 1:
             raise ValueError(f"ViewSelector: history must be >= 1, got {history}")
         if not max_lag_s >= 0.0:

@@ -29,8 +29,8 @@ camera's lag alone, not a settled camera's allowance beside it: ``ViewSelector``
 
 A camera whose **matching delay** (an estimate's arrival after its own keypoint frame's: the matcher's queue and work,
 not the source's path) is beyond ``--wait-ms`` even for its fast estimates is not waited for (``/status``
-``cameras_late``, ``degraded``): the **floor** of its delay, the :data:`MATCH_DELAY_FLOOR_QUANTILE` (0.1, the quantile
-of the source lag's floor) of its last :data:`MATCH_DELAY_SAMPLES` fusable estimates, is beyond the wait, so its views
+``cameras_late``, ``degraded``): the **floor** of its delay, the :data:`MATCH_DELAY_FLOOR_QUANTILE` (0.1: one estimate in ten is
+faster) of its last :data:`MATCH_DELAY_SAMPLES` fusable estimates, is beyond the wait, so its views
 practically never come within it, and waiting for it held every frame the whole wait for views it could not bring (a
 matcher behind on a CPU shared with other work: 106-128 of 150 frames released by the timeout). Its views are still
 fused whenever they are there when a frame goes; once its fast estimates come within the wait again it is waited for
@@ -150,8 +150,8 @@ MATCH_DELAY_SAMPLES = 16
 #: Samples a camera needs before its matching delay can take it off the wait (fewer: it is waited for as before).
 MATCH_DELAY_MIN_SAMPLES = 4
 #: The quantile of a camera's matching delays that is its floor: a camera whose floor is beyond the wait is ``late``
-#: (not waited for: even its fast estimates come after the wait). The same quantile as the floor of its source lag
-#: (:class:`freecap_core.view_timing.ViewSelector` ``lag_quantile``): what its matching always takes, not its jitter.
+#: (not waited for: even its fast estimates, one in ten, come after the wait, so waiting brings practically none of
+#: its views); one whose median alone is beyond it is waited for, and its views that come in time are fused.
 MATCH_DELAY_FLOOR_QUANTILE = 0.1
 
 

@@ -158,9 +158,27 @@ def test_a_late_camera_is_waited_for_its_measured_lag_on_top_of_the_wait():
     assert list(old.pop_ready(now=2.07)) == ["A"]
 
 
+def test_the_lag_is_the_typical_delay_of_a_path_that_spreads_so_its_typical_view_comes_within_the_wait():
+    """A phone whose keypoint frames come 0.18-0.42 s after their LiDAR frames (its path spreads: JPEG, Wi-Fi, the
+    host's pose model; 0.24-0.51 s in the Chromium test at load 9), matched at once: its lag is the median, 0.30 s,
+    and the views of at least half of the LiDAR frames (by construction: every one at or below the median; here 26
+    of 32) come within lag + wait. With the floor (the 10th percentile, before) the wait ended at 0.20 + 0.06 s and
+    11 of 32 came in time: two frames in three waited, and then went without the phone."""
+    spread = [0.18 + 0.24 * ((7 * k) % 13) / 12 for k in range(32)]  # 0.18 ... 0.42, in no order
+    shares = {}
+    for q in (None, 0.1):
+        sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=1.5, **({} if q is None else {"lag_quantile": q}))
+        _late_camera(sel, spread[0], n=1)  # a LiDAR frame: the arrival baseline
+        for lag in spread[1:]:
+            sel.add("phone-1", view("phone-1", 1.01), source_arrived=1.015 + lag)
+        shares[q] = sum(lag <= sel.lag("phone-1") + 0.06 for lag in spread) / len(spread)
+    assert shares[None] >= 0.75 and shares[0.1] <= 0.4, shares
+    assert ViewSelector(history=8, max_wait_s=0.06, max_lag_s=1.5).lag_quantile == 0.5
+
+
 def test_the_lag_is_the_floor_of_the_latest_lags_clipped_to_its_bounds():
-    """The lag is a low quantile (the floor: what the camera's path always takes), so a camera on time by design
-    that is held up now and then keeps lag 0 and its ``max_wait_s`` budget."""
+    """With a low quantile (the floor: what the camera's path always takes) a camera on time by design that is held
+    up now and then keeps lag 0 and its ``max_wait_s`` budget."""
     sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=0.5, lag_history=4, lag_quantile=0.1)
     _late_camera(sel, 0.2, n=10)
     assert sel.lag("phone-1") == pytest.approx(0.2)
