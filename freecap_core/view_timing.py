@@ -25,15 +25,16 @@ the live fuser service; it knows no transport and no clock of its own.
   ``since`` as its arrival: the LiDAR's arrival baseline is ``b = min(since - t)`` over its last
   ``LIDAR_BASELINE_FRAMES`` frames (the earliest a LiDAR frame arrives after its instant), a view's
   lag ``source_arrived - t_lidar - b`` (how much later than its instant's LiDAR frame the camera frame came,
-  before any matching), and a camera's lag the ``lag_quantile`` (0.5: the median) of its last ``lag_history``
-  lags, clipped to ``[0, max_lag_s]``: the typical delay of its path, so that the camera's typical view comes
-  within the wait (``max_wait_s`` budgets its matching, as for any camera). A camera that is on time by design but
-  late now and then under load (in fewer than half of its frames) keeps lag ~0 and its latency budget, instead of
-  holding every frame for its worst frames. The floor of its delay (0.1, before 2026-12-21e) is not enough for a
-  path that spreads: a phone's keypoint frames came 180-300 ms after their LiDAR frame on an idle host, floor
-  155-170 ms, and a LiDAR frame waited for it the floor plus 60 ms and then went, in most frames, without its view
-  (its wait paid, its view missed; ``docs/experiments/phone-wait-2026-12-21e.md``). A LiDAR
-  frame then waits for camera ``c`` until ``since + lag(c) + max_wait_s``;
+  before any matching). A camera's lag is the ``lag_quantile`` (0.1) of its last ``lag_history`` lags, the floor
+  of its delay, what its path always takes, not its jitter (which ``max_wait_s`` budgets, as for any camera: a
+  camera that is on time by design but late now and then under load keeps lag ~0 and its latency budget, instead
+  of holding every frame for its slow frames) -- unless that floor is itself beyond ``max_wait_s``: the camera is
+  late by its path (a phone), every frame waits for it anyway, and its lag is then the ``late_lag_quantile`` (0.5,
+  the median) of them, its typical delay, so that its typical view comes within the wait. With the floor alone a
+  phone's path spread past the wait: its keypoint frames came 180-300 ms after their LiDAR frame on an idle host,
+  floor 155-170 ms, and a LiDAR frame waited for it the floor plus 60 ms and then went, in most frames, without its
+  view (its wait paid, its view missed; ``docs/experiments/phone-wait-2026-12-21e.md``). Both clipped to
+  ``[0, max_lag_s]``. A LiDAR frame then waits for camera ``c`` until ``since + lag(c) + max_wait_s``;
   for a camera in ``lag_only`` (the live fuser's settling cameras, whose matching is known to be slow)
   until ``since + lag(c)``. A camera whose frames come on time has lag 0: its wait is ``max_wait_s`` as
   before. The lag counts the source's delay, not the matcher's (which ``max_wait_s`` is for), so a busy
@@ -79,10 +80,21 @@ import math
 from collections import deque
 from collections.abc import Collection, Iterator
 
-import numpy as np
-
 #: LiDAR frames whose arrival sets the baseline of the cameras' lags (6.4 s at 10 Hz).
 LIDAR_BASELINE_FRAMES = 64
+
+
+def sample_quantiles(samples, *qs: float) -> tuple[float, ...]:
+    """The ``qs`` quantiles (each in [0, 1]) of a few samples (non-empty), interpolated between the order statistics
+    as ``np.quantile``'s default ("linear") does; one Python sort: for 16-32 samples 13 us against 390 us for
+    ``np.median`` and ``np.quantile`` on a loaded 2-core machine (the live fuser takes them once per camera view)."""
+    a = sorted(samples)
+    out = []
+    for q in qs:
+        x = q * (len(a) - 1)
+        i = int(x)
+        out.append(float(a[i] if i + 1 >= len(a) else a[i] + (a[i + 1] - a[i]) * (x - i)))
+    return tuple(out)
 
 
 class ViewSelector:
@@ -92,18 +104,21 @@ class ViewSelector:
     caller's clock. max_dt_s: largest ``|t_lidar - t|`` of a chosen view, s (inf: no limit).
     tolerance_s: a camera whose newest view is this much before ``t`` counts as having passed it, s.
     max_lag_s: longest source lag waited for, s (0: lags are not measured, every camera waits ``max_wait_s``).
-    lag_history: lags kept per camera. lag_quantile: the quantile of them that is the camera's lag.
+    lag_history: lags kept per camera. lag_quantile: the quantile of them that is the camera's lag (its floor).
+    late_lag_quantile: the quantile that is the lag of a camera whose floor is beyond ``max_wait_s`` (late by its
+    path: module docstring, "Source lag").
     """
 
     def __init__(self, *, history: int, max_wait_s: float, max_dt_s: float = math.inf, tolerance_s: float = 0.0,
-                 max_lag_s: float = 0.0, lag_history: int = 32, lag_quantile: float = 0.5):
+                 max_lag_s: float = 0.0, lag_history: int = 32, lag_quantile: float = 0.1,
+                 late_lag_quantile: float = 0.5):
         if history < 1:
             raise ValueError(f"ViewSelector: history must be >= 1, got {history}")
         if not max_lag_s >= 0.0:
             raise ValueError(f"ViewSelector: max_lag_s must be >= 0, got {max_lag_s}")
-        if lag_history < 1 or not 0.0 <= lag_quantile <= 1.0:
-            raise ValueError(f"ViewSelector: need lag_history >= 1 and 0 <= lag_quantile <= 1, got {lag_history}, "
-                             f"{lag_quantile}")
+        if lag_history < 1 or not 0.0 <= lag_quantile <= late_lag_quantile <= 1.0:
+            raise ValueError(f"ViewSelector: need lag_history >= 1 and 0 <= lag_quantile <= late_lag_quantile <= 1, "
+                             f"got {lag_history}, {lag_quantile}, {late_lag_quantile}")
         self.history = int(history)
         self.max_wait_s = float(max_wait_s)
         self.max_dt_s = float(max_dt_s)
@@ -111,6 +126,7 @@ class ViewSelector:
         self.max_lag_s = float(max_lag_s)
         self.lag_history = int(lag_history)
         self.lag_quantile = float(lag_quantile)
+        self.late_lag_quantile = float(late_lag_quantile)
         self._views: dict[str, deque] = {}
         self._pending: deque = deque()  # (frame, t, since)
         self._lidar_delay: deque = deque(maxlen=LIDAR_BASELINE_FRAMES)  # since - t of the latest LiDAR frames
@@ -131,12 +147,13 @@ class ViewSelector:
             if math.isfinite(lag):
                 lags = self._lags.setdefault(camera_id, deque(maxlen=self.lag_history))
                 lags.append(lag)
-                q = float(np.quantile(np.asarray(lags), self.lag_quantile))
+                floor, typical = sample_quantiles(lags, self.lag_quantile, self.late_lag_quantile)
+                q = floor if floor <= self.max_wait_s else typical
                 self._lag[camera_id] = min(max(q, 0.0), self.max_lag_s)
 
     def lag(self, camera_id: str) -> float:
-        """The camera's source lag, s: the ``lag_quantile`` of its latest lags clipped to ``[0, max_lag_s]``;
-        0 without samples."""
+        """The camera's source lag, s: the ``lag_quantile`` of its latest lags (the ``late_lag_quantile`` where that
+        is beyond ``max_wait_s``) clipped to ``[0, max_lag_s]``; 0 without samples."""
         return self._lag.get(camera_id, 0.0)
 
     def drop_camera(self, camera_id: str) -> None:
@@ -232,4 +249,4 @@ class ViewSelector:
             yield self._pending.popleft()[0]
 
 
-__all__ = ["LIDAR_BASELINE_FRAMES", "ViewSelector"]
+__all__ = ["LIDAR_BASELINE_FRAMES", "ViewSelector", "sample_quantiles"]

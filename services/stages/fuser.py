@@ -114,7 +114,7 @@ from freecap_core.shedding import (
     LoadShedder,
     SeqGaps,
 )
-from freecap_core.view_timing import ViewSelector
+from freecap_core.view_timing import ViewSelector, sample_quantiles
 
 from ..bus import keys, schema
 from ..bus.inbox import Item
@@ -167,19 +167,6 @@ def _clock_settled(est: CameraEstimate) -> bool:
     a declared) offset always does, a provisional one (0 before the first refit) only when the camera's clock
     happens to be there."""
     return math.isfinite(est.clock_residual_s) and not clock_provisional(est)
-
-
-def _quantiles(samples, *qs: float) -> tuple[float, ...]:
-    """The ``qs`` quantiles of a few samples, interpolated between the order statistics as ``np.quantile`` does (its
-    default, "linear"); sorted in Python once: for 16 samples 13 us against 390 us for ``np.median`` and
-    ``np.quantile`` on a loaded 2-core machine (taken once per fusable estimate: 12 a LiDAR frame at 4 cameras)."""
-    a = sorted(samples)
-    out = []
-    for q in qs:
-        x = q * (len(a) - 1)
-        i = int(x)
-        out.append(float(a[i] if i + 1 >= len(a) else a[i] + (a[i + 1] - a[i]) * (x - i)))
-    return tuple(out)
 
 
 def _bounded_put(buf: collections.OrderedDict, key, value) -> None:
@@ -389,7 +376,7 @@ class FuserService(Service):
                     d = self.match_delays[est.camera_id] = collections.deque(maxlen=MATCH_DELAY_SAMPLES)
                 d.append(max(0.0, est_arrived - kp_arrived))
                 if len(d) >= MATCH_DELAY_MIN_SAMPLES:
-                    median, floor = _quantiles(d, 0.5, MATCH_DELAY_FLOOR_QUANTILE)
+                    median, floor = sample_quantiles(d, 0.5, MATCH_DELAY_FLOOR_QUANTILE)
                     self._match_delay[est.camera_id], self._match_floor[est.camera_id] = median, floor
             self.views.add(est.camera_id, self.view_factory(kp, est),
                            source_arrived=kp_arrived if fusable(est) and _clock_settled(est) else None)

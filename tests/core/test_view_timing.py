@@ -5,9 +5,10 @@ from __future__ import annotations
 import math
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
-from freecap_core.view_timing import ViewSelector
+from freecap_core.view_timing import ViewSelector, sample_quantiles
 
 
 def view(camera_id: str, t_lidar: float, seq: int = 0):
@@ -158,28 +159,43 @@ def test_a_late_camera_is_waited_for_its_measured_lag_on_top_of_the_wait():
     assert list(old.pop_ready(now=2.07)) == ["A"]
 
 
-def test_the_lag_is_the_typical_delay_of_a_path_that_spreads_so_its_typical_view_comes_within_the_wait():
+def test_a_camera_late_by_its_path_is_waited_for_its_typical_delay_one_on_time_keeps_its_floor():
     """A phone whose keypoint frames come 0.18-0.42 s after their LiDAR frames (its path spreads: JPEG, Wi-Fi, the
-    host's pose model; 0.24-0.51 s in the Chromium test at load 9), matched at once: its lag is the median, 0.30 s,
-    and the views of at least half of the LiDAR frames (by construction: every one at or below the median; here 26
-    of 32) come within lag + wait. With the floor (the 10th percentile, before) the wait ended at 0.20 + 0.06 s and
-    11 of 32 came in time: two frames in three waited, and then went without the phone."""
+    host's pose model; 0.24-0.51 s in the Chromium test at load 9): its floor, 0.20 s, is beyond the wait, so its lag
+    is the median, 0.30 s, and the views of at least half of the LiDAR frames (by construction: every one at or below
+    the median; here 26 of 32) come within lag + wait. With the floor (before) the wait ended at 0.20 + 0.06 s and 11
+    of 32 came in time: two frames in three waited, and then went without the phone. A camera on time by design whose
+    frames a loaded machine delays 40 ms in 3 of 5 (the bench's synthetic cameras at load 15: median 34-40 ms, floor
+    0-3) keeps its floor, lag 0, and its latency budget: with the median every frame would wait 40 ms more for it."""
     spread = [0.18 + 0.24 * ((7 * k) % 13) / 12 for k in range(32)]  # 0.18 ... 0.42, in no order
-    shares = {}
-    for q in (None, 0.1):
-        sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=1.5, **({} if q is None else {"lag_quantile": q}))
-        _late_camera(sel, spread[0], n=1)  # a LiDAR frame: the arrival baseline
-        for lag in spread[1:]:
-            sel.add("phone-1", view("phone-1", 1.01), source_arrived=1.015 + lag)
-        shares[q] = sum(lag <= sel.lag("phone-1") + 0.06 for lag in spread) / len(spread)
-    assert shares[None] >= 0.75 and shares[0.1] <= 0.4, shares
-    assert ViewSelector(history=8, max_wait_s=0.06, max_lag_s=1.5).lag_quantile == 0.5
+    loaded = [0.04 if k % 5 < 3 else -0.01 for k in range(32)]
+    got = {}
+    for name, kw in (("now", {}), ("floor", {"late_lag_quantile": 0.1})):
+        for cam, lags in (("phone-1", spread), ("cam0", loaded)):
+            sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=1.5, **kw)
+            sel.wait("lidar", t=1.0, since=1.005)  # the arrival baseline: 5 ms
+            for lag in lags:
+                sel.add(cam, view(cam, 1.01), source_arrived=1.015 + lag)
+            got[name, cam] = (sel.lag(cam), sum(lag <= sel.lag(cam) + 0.06 for lag in lags) / len(lags))
+    assert got["now", "phone-1"][0] == pytest.approx(0.30) and got["now", "phone-1"][1] >= 0.75, got
+    assert got["floor", "phone-1"][0] == pytest.approx(0.20) and got["floor", "phone-1"][1] <= 0.4, got
+    assert got["now", "cam0"][0] == 0.0 == got["floor", "cam0"][0], got
+    with pytest.raises(ValueError):
+        ViewSelector(history=4, max_wait_s=0.06, lag_quantile=0.6, late_lag_quantile=0.5)
+
+
+def test_sample_quantiles_are_numpys_linear_ones():
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 5, 16, 32):
+        x = rng.exponential(size=n)
+        assert sample_quantiles(x, 0.1, 0.5, 1.0) == pytest.approx(tuple(np.quantile(x, [0.1, 0.5, 1.0])))
 
 
 def test_the_lag_is_the_floor_of_the_latest_lags_clipped_to_its_bounds():
     """With a low quantile (the floor: what the camera's path always takes) a camera on time by design that is held
     up now and then keeps lag 0 and its ``max_wait_s`` budget."""
-    sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=0.5, lag_history=4, lag_quantile=0.1)
+    sel = ViewSelector(history=8, max_wait_s=0.06, max_lag_s=0.5, lag_history=4, lag_quantile=0.1,
+                       late_lag_quantile=0.1)  # the floor throughout (a path-late camera's median: the test above)
     _late_camera(sel, 0.2, n=10)
     assert sel.lag("phone-1") == pytest.approx(0.2)
     _late_camera(sel, 0.9, n=2)  # two frames held up: the floor stays
