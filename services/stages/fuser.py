@@ -14,7 +14,9 @@ not contribute, and waiting for it would only add latency while it acquires.
 A camera whose frames come late (a phone: capture, JPEG, Wi-Fi, the host's 2D pose model; 0.3-1.3 s after
 the LiDAR frame of the same instant) is waited for that much longer: its **source lag**, measured per camera
 from the arrival of its keypoint frames against the LiDAR frames' (:class:`freecap_core.view_timing.ViewSelector`,
-"Source lag"; ``/status`` ``camera_lag_ms``), is added to its wait, at most ``--max-camera-lag-ms`` (1500 ms).
+"Source lag": the floor of its delay, or its median where that floor is beyond ``--wait-ms``, a camera late by its
+path, so that its typical view comes within the wait; ``/status`` ``camera_lag_ms``), is added to its wait, at most
+``--max-camera-lag-ms`` (1500 ms).
 Without it such a camera's views came after their LiDAR frames had been fused and it was never fused on an
 idle machine (only when the fuser fell behind). A camera in its first ``--settle-s`` (2 s) of estimates that
 hold its pose (usable or ``ambiguous``: a flip to ``ambiguous`` and back is the same pose fit with a doubt flag, no
