@@ -14,7 +14,9 @@ not contribute, and waiting for it would only add latency while it acquires.
 A camera whose frames come late (a phone: capture, JPEG, Wi-Fi, the host's 2D pose model; 0.3-1.3 s after
 the LiDAR frame of the same instant) is waited for that much longer: its **source lag**, measured per camera
 from the arrival of its keypoint frames against the LiDAR frames' (:class:`freecap_core.view_timing.ViewSelector`,
-"Source lag"; ``/status`` ``camera_lag_ms``), is added to its wait, at most ``--max-camera-lag-ms`` (1500 ms).
+"Source lag": the floor of its delay, or its median where that floor is beyond ``--wait-ms``, a camera late by its
+path, so that its typical view comes within the wait; ``/status`` ``camera_lag_ms``), is added to its wait, at most
+``--max-camera-lag-ms`` (1500 ms).
 Without it such a camera's views came after their LiDAR frames had been fused and it was never fused on an
 idle machine (only when the fuser fell behind). A camera in its first ``--settle-s`` (2 s) of estimates that
 hold its pose (usable or ``ambiguous``: a flip to ``ambiguous`` and back is the same pose fit with a doubt flag, no
@@ -27,12 +29,20 @@ a camera that late would miss their frames until it settled (a phone would join 
 after it was matched instead of at once). Each camera holds a LiDAR frame for its own wait only (a settling
 camera's lag alone, not a settled camera's allowance beside it: ``ViewSelector``, "Max wait").
 
-A camera whose **matching delay** (the median, over its last :data:`MATCH_DELAY_SAMPLES` fusable estimates, of an
-estimate's arrival after its own keypoint frame's: the matcher's queue and work, not the source's path) is beyond
-``--wait-ms`` is not waited for (``/status`` ``cameras_late``, ``degraded``): its views would come after the wait of most frames, so
-waiting for it held every frame the whole wait for views it could not bring (a matcher behind on a CPU shared with
-other work: 106-128 of 150 frames released by the timeout). Its views are still fused whenever they are there when a
-frame goes; once its estimates come within the wait again it is waited for again (``docs/latency.md``). Only the
+A camera whose **matching delay** (an estimate's arrival after its own keypoint frame's: the matcher's queue and work,
+not the source's path) is beyond ``--wait-ms`` even for its fast estimates is not waited for (``/status``
+``cameras_late``, ``degraded``): the **floor** of its delay, the :data:`MATCH_DELAY_FLOOR_QUANTILE` (0.1: one estimate in ten is
+faster) of its last :data:`MATCH_DELAY_SAMPLES` fusable estimates, is beyond the wait, so its views
+practically never come within it, and waiting for it held every frame the whole wait for views it could not bring (a
+matcher behind on a CPU shared with other work: 106-128 of 150 frames released by the timeout). Its views are still
+fused whenever they are there when a frame goes; once its fast estimates come within the wait again it is waited for
+again (``docs/latency.md``). A camera whose floor is within the wait is waited for its lag plus ``--wait-ms`` like any
+settled camera, however slow its median, and those of its views that come in time are fused. Before (2026-12-21e)
+the median was compared with the wait: a cliff. A phone whose median was a few ms beyond it (55-64 ms against 60 at
+idle) was not waited for at all, not even for its 154-170 ms source lag, so every one of its views missed its LiDAR
+frame (23-27 in a row, first fused only when the median dipped), though 11 of those estimates came within the wait (``docs/experiments/phone-wait-2026-12-21e.md``). The cost is bounded as for any waited-for camera:
+a frame waits for it at most its lag plus ``--wait-ms``; while its median is beyond the wait most frames go at that
+deadline (the p50 moves towards it; the p99 is that deadline already as soon as 1 % of the frames go by it). Only the
 fusable estimates (:func:`freecap_core.fusion.fusable`: the views a camera is waited for) of a camera posed for
 ``--settle-s`` are samples: its steady matching, not its acquisition. A ``searching`` or ``ambiguous`` estimate costs the
 matcher's searches and ambiguity checks (140-880 ms each in a Chromium phone's first 10 frames at load 6-13), and its
@@ -40,7 +50,13 @@ first ``ok`` ones the refits that follow (31-245 ms); counted with them, every j
 fusable estimate (median 91-493 ms, 16 of 16 phones) and missed its LiDAR frames for 4-100 fusable estimates; counting
 the first ``ok`` ones, a phone went late for 4-10 of them right after joining
 (``docs/experiments/phone-join-2026-12-21d.md``). With fewer than :data:`MATCH_DELAY_MIN_SAMPLES` samples a camera is
-waited for as any other.
+waited for as any other. ``/status`` ``camera_matching_delay_ms`` is the median, ``camera_matching_floor_ms`` the floor.
+
+A view that came after its own LiDAR frame went is fused with a LiDAR frame still waiting only within ``--max-dt-ms``
+of it (:meth:`freecap_core.view_timing.ViewSelector.views_at` takes whatever views are there when a frame goes):
+at 10 Hz and 50 ms no other LiDAR frame is that close (the period is twice ``--max-dt-ms``), and a view paired with a
+LiDAR frame farther from its instant would carry the person's motion over the gap (1.4 m/s walking: 14 cm per
+100 ms, several times a camera ray's error) as error, which the core does not model; so it is not.
 
 A lag is measured only from views whose clock offset is the camera's: the estimate's ``clock_residual_s``
 (the offset the matcher observes) agrees with the offset in use (``clock_offset_s``) within 3 of its sigma.
@@ -100,7 +116,7 @@ from freecap_core.shedding import (
     LoadShedder,
     SeqGaps,
 )
-from freecap_core.view_timing import ViewSelector
+from freecap_core.view_timing import ViewSelector, sample_quantiles
 
 from ..bus import keys, schema
 from ..bus.inbox import Item
@@ -135,6 +151,10 @@ CAMERA_LANES = ("estimate", "keypoints")
 MATCH_DELAY_SAMPLES = 16
 #: Samples a camera needs before its matching delay can take it off the wait (fewer: it is waited for as before).
 MATCH_DELAY_MIN_SAMPLES = 4
+#: The quantile of a camera's matching delays that is its floor: a camera whose floor is beyond the wait is ``late``
+#: (not waited for: even its fast estimates, one in ten, come after the wait, so waiting brings practically none of
+#: its views); one whose median alone is beyond it is waited for, and its views that come in time are fused.
+MATCH_DELAY_FLOOR_QUANTILE = 0.1
 
 
 def _posed(est: CameraEstimate) -> bool:
@@ -209,6 +229,8 @@ class FuserService(Service):
         self.match_delays: dict[str, collections.deque] = {}
         #: camera -> its matching delay (their median), s, updated with each sample: read on every item, computed once
         self._match_delay: dict[str, float] = {}
+        #: camera -> the floor of its matching delays (``MATCH_DELAY_FLOOR_QUANTILE``), s: beyond ``wait_s``, ``late``
+        self._match_floor: dict[str, float] = {}
         self.alive: dict[str, set[str]] = collections.defaultdict(set)
         #: the live LiDAR tokens; when the last goes the shedder returns to level 0
         self.lidar_end = LidarStreamEnd()
@@ -264,10 +286,16 @@ class FuserService(Service):
         :data:`MATCH_DELAY_MIN_SAMPLES`."""
         return self._match_delay.get(camera_id, 0.0)
 
+    def matching_delay_floor(self, camera_id: str) -> float:
+        """The floor of the camera's matching delay, s: the ``MATCH_DELAY_FLOOR_QUANTILE`` of its latest samples;
+        0 with fewer than :data:`MATCH_DELAY_MIN_SAMPLES`."""
+        return self._match_floor.get(camera_id, 0.0)
+
     def late_cameras(self) -> list[str]:
-        """Cameras with views whose matching delay is beyond ``wait_s``: not waited for (module docstring)."""
+        """Cameras whose matching delay's floor is beyond ``wait_s`` (even their fast estimates come after the wait):
+        not waited for (module docstring)."""
         # a copy first (one C-level call under the GIL): the status thread asks while the worker adds and removes
-        return sorted(c for c, d in dict(self._match_delay).items() if d > self.wait_s)
+        return sorted(c for c, d in dict(self._match_floor).items() if d > self.wait_s)
 
     def live_cameras(self, now: float) -> tuple[list[str], list[str]]:
         """The cameras worth waiting for: those with a token and a recent estimate that has a usable pose, and a
@@ -333,6 +361,7 @@ class FuserService(Service):
         elif self.posed_since.pop(est.camera_id, None) is not None:
             self.match_delays.pop(est.camera_id, None)
             self._match_delay.pop(est.camera_id, None)
+            self._match_floor.pop(est.camera_id, None)
 
     def _pair(self, kp: CameraKeypoints, kp_arrived: float, est: CameraEstimate, est_arrived: float) -> None:
         """A camera view: the estimate with its own keypoint frame (same seq and capture time); the frame's
@@ -349,7 +378,8 @@ class FuserService(Service):
                     d = self.match_delays[est.camera_id] = collections.deque(maxlen=MATCH_DELAY_SAMPLES)
                 d.append(max(0.0, est_arrived - kp_arrived))
                 if len(d) >= MATCH_DELAY_MIN_SAMPLES:
-                    self._match_delay[est.camera_id] = float(np.median(d))
+                    median, floor = sample_quantiles(d, 0.5, MATCH_DELAY_FLOOR_QUANTILE)
+                    self._match_delay[est.camera_id], self._match_floor[est.camera_id] = median, floor
             self.views.add(est.camera_id, self.view_factory(kp, est),
                            source_arrived=kp_arrived if fusable(est) and _clock_settled(est) else None)
 
@@ -376,6 +406,7 @@ class FuserService(Service):
             self.est_wall.pop(cam, None)
             self.match_delays.pop(cam, None)
             self._match_delay.pop(cam, None)
+            self._match_floor.pop(cam, None)
             self.posed_since.pop(cam, None)
             self.fusable_cameras.discard(cam)
             self.last_seen.pop(cam, None)
@@ -503,11 +534,12 @@ class FuserService(Service):
         return {"pending": self.views.pending, "fused": self.fused, "cameras": cams,
                 "camera_lag_ms": {c: round(1e3 * self.views.lag(c), 1) for c in cams},
                 "camera_matching_delay_ms": {c: round(1e3 * self.matching_delay(c), 1) for c in cams},
+                "camera_matching_floor_ms": {c: round(1e3 * self.matching_delay_floor(c), 1) for c in cams},
                 "cameras_late": late,
                 "last": self.last_views, "views": {c: dict(n) for c, n in sorted(self.view_counts.items())},
                 **(self.shards.status() if self.shards is not None else {}),
                 "cameras_shed": list(self.cameras_shed),
-                "degraded": (([f"cameras not waited for (matched later than the wait): {', '.join(late)}"] if late else [])
+                "degraded": (([f"cameras not waited for (even their fast estimates matched later than the wait): {', '.join(late)}"] if late else [])
                              + (self.shedder.describe() if self.shedder is not None else [])
                              + ([f"cameras not fused (shed): {', '.join(self.cameras_shed)}"] if self.cameras_shed
                                 else [])
