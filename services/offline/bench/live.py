@@ -562,6 +562,8 @@ def register(sub) -> None:
     p.add_argument("--camera-fps", type=float, default=30.0, help="every camera's frame rate (default 30)")
     p.add_argument("--offline", action="store_true", help="also score the offline pipeline on the same frames")
     p.add_argument("--matchers", type=int, default=1, help="matcher processes (default 1)")
+    p.add_argument("--fusers", type=int, default=1, help="fuser shards sharing the persons, with a merger (default 1)")
+    p.add_argument("--solvers", type=int, default=1, help="solver shards sharing the persons (default 1)")
     p.add_argument("--hops", action="store_true",
                    help="the services mark every hop of every frame; rows get the per-hop latency (hops)")
     p.set_defaults(func=main)
@@ -580,7 +582,7 @@ def main(args) -> int:
             wd.mkdir()
             rows.append(run_config(scene=args.scene, seconds=seconds, lidar_hz=hz, camera_fps=args.camera_fps,
                                    workdir=wd, offline=args.offline, matchers=args.matchers,
-                                   hops=args.hops))
+                                   fusers=args.fusers, solvers=args.solvers, hops=args.hops))
             _log(json.dumps(rows[-1]))
     if args.json:
         print(json.dumps({"rows": rows}))
