@@ -462,6 +462,14 @@ class Fuser:
 
             self._refiner = OnnxRefiner(self.config.refiner_path)
 
+    def forget_camera(self, camera_id: str) -> None:
+        """Drop what the fuser keeps per camera (its last view, consistency and measured noise): the camera left.
+        A camera that comes back starts again as a new one."""
+        self._last_view.pop(camera_id, None)
+        self._consistency.pop(camera_id, None)
+        if self.camera_noise is not None:
+            self.camera_noise.forget(camera_id)
+
     # ------------------------------------------------------------------ camera alignment
     def _camera_obs(self, views: Sequence[CameraView], t: float, ids: np.ndarray) -> list[_CamObs]:
         cfg = self.config

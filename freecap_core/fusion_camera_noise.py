@@ -44,6 +44,11 @@ import numpy as np
 from .errors import FrameError
 from .skeleton import NUM_JOINTS, SMPL_JOINT_NAMES
 
+#: The most cameras whose samples are held ((1 + G) x (memory + prior) floats each, 250 kB at the defaults): beyond
+#: it the least recently updated is forgotten. Camera ids come from outside (phones that join and leave); a site runs
+#: tens of cameras, so 256 never evicts a live one.
+MAX_CAMERAS = 256
+
 #: median of a chi-square with 2 degrees of freedom over its mean (|N(0, I_2)|^2 / 2 is exponential: ln 2)
 _MEDIAN_OVER_MEAN = float(np.log(2.0))
 
@@ -111,13 +116,16 @@ class CameraNoiseEstimate:
     (1.8, True)
     """
 
-    def __init__(self, memory: int = 2000, prior: float = 100.0):
+    def __init__(self, memory: int = 2000, prior: float = 100.0, max_cameras: int = MAX_CAMERAS):
         if not (int(memory) >= 1):
             raise FrameError(f"CameraNoiseEstimate: memory must be >= 1 samples, got {memory!r}")
         if not (np.isfinite(prior) and 0 <= prior <= 1e5):
             raise FrameError(f"CameraNoiseEstimate: prior must be in [0, 1e5] pseudo-samples, got {prior!r}")
+        if not (int(max_cameras) >= 1):
+            raise FrameError(f"CameraNoiseEstimate: max_cameras must be >= 1, got {max_cameras!r}")
         self.memory = int(memory)
         self.prior = float(prior)
+        self.max_cameras = int(max_cameras)
         self._unit = _prior_samples(self.prior)  # pseudo-samples of ratio 1
         # per camera: (1 + G, memory + prior) rows of samples, row 0 the camera's, then each group's, each row's
         # last ``prior`` columns its pseudo-samples; ring positions (1 + G,) and counts (1 + G,)
@@ -125,6 +133,15 @@ class CameraNoiseEstimate:
         self._next: dict[str, np.ndarray] = {}
         self._count: dict[str, np.ndarray] = {}
         self._ratio: dict[str, np.ndarray] = {}  # (1 + G,) the current estimate: the camera's, then each group's
+
+    def cameras(self) -> list[str]:
+        """The camera ids held, least recently updated first."""
+        return list(self._rows)
+
+    def forget(self, camera_id: str) -> None:
+        """Drop a camera's samples (it left): if it comes back it starts again from the prior."""
+        for d in (self._rows, self._next, self._count, self._ratio):
+            d.pop(camera_id, None)
 
     def ratio(self, camera_id: str) -> np.ndarray:
         """(24,) the estimated std ratio of each joint's keypoint in this camera (1: never seen)."""
@@ -162,7 +179,13 @@ class CameraNoiseEstimate:
             return
         j, v = j[ok], v[ok]
         m = self.memory
-        if camera_id not in self._rows:
+        if camera_id in self._rows:  # the most recently updated last: the first is the one to evict
+            for d in (self._rows, self._next, self._count, self._ratio):
+                if camera_id in d:
+                    d[camera_id] = d.pop(camera_id)
+        else:
+            while len(self._rows) >= self.max_cameras:  # bounded: ids come from outside (phones join and leave)
+                self.forget(next(iter(self._rows)))
             rows = _empty((1 + NUM_JOINT_GROUPS, m + len(self._unit)))
             rows[:, m:] = self._unit
             self._rows[camera_id] = rows
@@ -201,4 +224,4 @@ def _prior_samples(prior: float) -> np.ndarray:
     return -np.log1p(-(np.arange(n) + 0.5) / n) if n else np.zeros(0)
 
 
-__all__ = ["CameraNoiseEstimate", "JOINT_GROUPS", "NUM_JOINT_GROUPS", "variance_ratio_samples"]
+__all__ = ["CameraNoiseEstimate", "JOINT_GROUPS", "MAX_CAMERAS", "NUM_JOINT_GROUPS", "variance_ratio_samples"]

@@ -399,6 +399,9 @@ class FuserService(Service):
             if self.thinner is not None:
                 self.thinner.stream_ended()
         for cam in left:
+            forget = getattr(self.fuser, "forget_camera", None)  # test doubles may not keep per-camera state
+            if forget is not None:
+                forget(cam)
             self.counters.forget(f"camera/{cam}")
             self.kp.pop(cam, None)
             self.unpaired.pop(cam, None)

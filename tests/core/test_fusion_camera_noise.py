@@ -127,3 +127,31 @@ def test_the_running_medians_are_the_medians_of_what_is_held(memory, prior):
         want = [np.sqrt(np.median(np.r_[h[g], unit * c2]) / np.log(2.0)) if h[g] else np.sqrt(c2)
                 for g in JOINT_GROUPS]
         np.testing.assert_allclose(est.ratio(cid), want, rtol=1e-12)
+
+
+def test_the_cameras_held_are_bounded_and_a_camera_that_left_is_forgotten():
+    """Camera ids come from outside: past ``max_cameras`` the least recently updated camera is dropped, never a
+    camera still sending; ``forget`` drops one at once and it comes back at the prior."""
+    est = CameraNoiseEstimate(memory=50, prior=10, max_cameras=3)
+    j, q, used = np.arange(24), np.full(24, 4.0), np.ones(24)  # a camera at twice the modelled std
+    for cid in ("a", "b", "c"):
+        est.update(cid, j, q, used)
+    est.update("a", j, q, used)  # a is the most recent now: b is the oldest
+    est.update("d", j, q, used)
+    assert est.cameras() == ["c", "a", "d"]
+    assert est.camera_ratio("b") == 1.0 and est.camera_ratio("a") > 1.5
+    est.forget("a")
+    assert est.cameras() == ["c", "d"] and est.camera_ratio("a") == 1.0
+    np.testing.assert_array_equal(est.ratio("a"), np.ones(24))
+    with pytest.raises(FrameError):
+        CameraNoiseEstimate(max_cameras=0)
+
+
+def test_a_fuser_forgets_a_camera_that_left():
+    """``Fuser.forget_camera`` drops the camera's measured noise (the fuser service calls it when a camera leaves)."""
+    _, fuser = _run([0.03, 0.012], memory=500, F=10)
+    assert sorted(fuser.camera_noise.cameras()) == ["cam0", "cam1"]
+    assert fuser.camera_noise.camera_ratio("cam0") > 1.0
+    fuser.forget_camera("cam0")
+    fuser.forget_camera("never-seen")  # no error
+    assert fuser.camera_noise.cameras() == ["cam1"] and fuser.camera_noise.camera_ratio("cam0") == 1.0
