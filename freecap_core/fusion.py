@@ -120,6 +120,14 @@ def _camera_scale(cams, ext: np.ndarray) -> np.ndarray:
     return np.stack([ext if c.noise is None else ext * c.noise for c in cams]) if cams else np.zeros((0, len(ext)))
 
 
+#: The measured camera noise ratio is used within this range (x the modelled std). Below 0.5 it would undo the pixel
+#: floor (``camera_floor_px``, applied before the ratio) and make a camera with exact keypoints (a replay, a bench)
+#: weigh up to 1e4x more; above 3 a camera is more likely wrong (a pose or K off) than noisy, and the gate and
+#: consistency test, which divide by the ratio, must still see it. The dev scenes' cameras measure 1.1-1.3, by joint
+#: 0.65-1.75 (docs/experiments/camera-noise-2026-12-21e.md): the range binds on neither.
+CAMERA_NOISE_RATIO_RANGE = (0.5, 3.0)
+
+
 def _keypoint_px_std(f, z, cfg: FusionConfig, ext: np.ndarray, quality):
     """A camera's 2D keypoint std, px, at depth ``z`` m for focal length ``f`` px: ``cfg.camera_sigma_m`` at that
     depth, floored at ``cfg.camera_floor_px``, times the joint's extremity scale ``ext`` (24,) and the camera's
@@ -566,7 +574,8 @@ class Fuser:
             q = est.reproj_err_px / cfg.reproj_ref_px if np.isfinite(est.reproj_err_px) else 1.0
             out.append(_CamObs(cid, np.asarray(R, float), np.asarray(tc, float), np.asarray(est.K, float), uv, w, max(1.0, q),
                                None if est.pose_cov is None else np.asarray(est.pose_cov, float),
-                               noise=None if self.camera_noise is None else self.camera_noise.ratio(cid)))
+                               noise=None if self.camera_noise is None
+                               else np.clip(self.camera_noise.ratio(cid), *CAMERA_NOISE_RATIO_RANGE)))
         return out
 
     # ------------------------------------------------------------------ main entry point

@@ -732,7 +732,9 @@ class LidarPersonsStage:
                 e += cfg.walk_weight * dt * _sign(float(vel[i] @ h))
             e = min(max(e, lo), hi)
             # step 4's counts, forgotten, then this sweep's vote (relative to h before any turn of h below)
-            keep = math.exp(-dt / cfg.vote_memory_s)
+            # over the real gap, not the clamped step: a track back from an occlusion (maybe another person by
+            # then) keeps little of its old votes
+            keep = math.exp(-max(t - tr.t, 0.0) / cfg.vote_memory_s)
             k_for, k_against, walked = tr.votes_for * keep, tr.votes_against * keep, tr.walked_s * keep
             if fh > 0.0:
                 k_for += 1.0

@@ -280,17 +280,11 @@ class Calibration:
             self.running = None
             return None
 
-    def advance_scheduled(self) -> RefitResult | None:
-        """Advance the running refit with its budget: the early refits (within ``refit.early_frames`` tracked
-        frames of an acquisition) get ``refit.early_steps_per_frame``, the later ones ``refit_steps_per_frame``, each
-        per frame at ``refit_reference_fps`` (:meth:`slice_steps`: the same steps per second of camera time at any
-        frame rate)."""
-        if self.running is None:
-            return None
-        return self.advance(self.scheduled_slice())
-
     def scheduled_slice(self) -> int | None:
-        """The steps of the running refit's slice on this call (:meth:`advance_scheduled`; None / 0: to completion)."""
+        """The steps of the running refit's slice on this frame (None / 0: to completion): the early refits (within
+        ``refit.early_frames`` tracked frames of an acquisition) get ``refit.early_steps_per_frame``, the later ones
+        ``refit_steps_per_frame``, each per frame at ``refit_reference_fps`` (:meth:`slice_steps`: the same steps per
+        second of camera time at any frame rate)."""
         early = self.running is not None and self.running.slot <= self.config.refit.early_frames
         return self.slice_steps(self.early_steps() if early else self.config.refit_steps_per_frame)
 

@@ -31,9 +31,9 @@ camera's lag alone, not a settled camera's allowance beside it: ``ViewSelector``
 
 A camera whose **matching delay** (an estimate's arrival after its own keypoint frame's: the matcher's queue and work,
 not the source's path) is beyond ``--wait-ms`` even for its fast estimates is not waited for (``/status``
-``cameras_late``, ``degraded``): the **floor** of its delay, the :data:`MATCH_DELAY_FLOOR_QUANTILE` (0.1: one estimate in ten is
-faster) of its last :data:`MATCH_DELAY_SAMPLES` fusable estimates, is beyond the wait, so its views
-practically never come within it, and waiting for it held every frame the whole wait for views it could not bring (a
+``cameras_late``, ``degraded``): the **floor** of its delay, the :data:`MATCH_DELAY_FLOOR_QUANTILE` (0.1) of its last :data:`MATCH_DELAY_SAMPLES` fusable estimates (linear
+interpolation: between the 2nd and 3rd fastest of 16), is beyond the wait, so at most 2 of its last 16 views came
+within it, and waiting for it held every frame the whole wait for views it could not bring (a
 matcher behind on a CPU shared with other work: 106-128 of 150 frames released by the timeout). Its views are still
 fused whenever they are there when a frame goes; once its fast estimates come within the wait again it is waited for
 again (``docs/latency.md``). A camera whose floor is within the wait is waited for its lag plus ``--wait-ms`` like any

@@ -20,8 +20,8 @@ tracker keeps following it, at a lower rate. ``/status`` ``degraded`` says how m
 published at once) and ``CameraMatcher.finish`` (its deferred work: the slice of a clock / focal refit, 10-40 steps,
 about 3-25 ms of CPU at 5-10 people, against 2-10 ms for the estimate). The deferred work runs while no camera frame
 waits (:meth:`MatcherService.finish_pending`, from the worker's wake-up at :meth:`next_deadline`), in pieces of
-:data:`FINISH_PIECE_STEPS` refit steps; a queued camera frame, of any camera, is matched first. LiDAR frames are
-added meanwhile (the deferred work keeps the LiDAR history its frame saw), and the matcher finishes it before its
+:data:`FINISH_PIECE_STEPS` refit steps; a queued frame, a camera's of any camera or a LiDAR frame, is taken first.
+LiDAR frames are added between pieces (the deferred work keeps the LiDAR history its frame saw), and the matcher finishes it before its
 camera's next frame, so the work it does, and every estimate, is the same as ``process()`` would give.
 
 **CPU priority.** Matching is the work the live system sheds first (docs/bus.md "Under overload"): the LiDAR path
@@ -135,7 +135,7 @@ class MatcherService(Service):
         self._alive_lock = threading.Lock()
         #: matchers whose last estimate's deferred work (CameraMatcher.finish) is still to do (module docstring)
         self._pending: dict[str, object] = {}
-        self._housekeeping_wall = 0.0
+        self._housekeeping_mono = -float("inf")  # monotonic: a system clock stepped back must not stop it
 
     def mine(self, camera_id: str) -> bool:
         return shard_of(camera_id, self.shard[1]) == self.shard[0]
@@ -178,6 +178,7 @@ class MatcherService(Service):
 
     def _forget(self, cam: str, why: str) -> None:
         had = self.matchers.pop(cam, None) is not None
+        self._pending.pop(cam, None)  # its deferred work goes with it
         self.last_estimate.pop(cam, None)
         self.fed_wall.pop(cam, None)
         self.counters.forget(f"camera/{cam}", into=LEFT_CAMERAS)
@@ -190,10 +191,10 @@ class MatcherService(Service):
 
     def finish_pending(self) -> int:
         """The matchers' deferred work (``CameraMatcher.finish``: a refit's slice), in pieces of
-        :data:`FINISH_PIECE_STEPS` refit steps, while no camera frame waits; a camera frame that waits is matched first
+        :data:`FINISH_PIECE_STEPS` refit steps, while no frame waits; a camera or LiDAR frame that waits is taken first
         (the worker calls this again after it) -> matchers finished."""
         done = 0
-        while self._pending and not self.inbox.sizes().get("camera"):
+        while self._pending and not any(self.inbox.sizes().values()):
             cam = next(iter(self._pending))
             if self._pending[cam].finish(FINISH_PIECE_STEPS):
                 del self._pending[cam]
@@ -202,10 +203,11 @@ class MatcherService(Service):
 
     def tick(self) -> None:
         self.finish_pending()
-        now_wall = time.time()
-        if now_wall - self._housekeeping_wall < TICK_S:
+        now_mono = time.monotonic()
+        if now_mono - self._housekeeping_mono < TICK_S:
             return
-        self._housekeeping_wall = now_wall
+        self._housekeeping_mono = now_mono
+        now_wall = time.time()
         with self._alive_lock:
             gone, self._gone = list(self._gone), collections.deque()
             live = set(self.alive)

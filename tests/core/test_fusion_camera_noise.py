@@ -155,3 +155,14 @@ def test_a_fuser_forgets_a_camera_that_left():
     fuser.forget_camera("cam0")
     fuser.forget_camera("never-seen")  # no error
     assert fuser.camera_noise.cameras() == ["cam1"] and fuser.camera_noise.camera_ratio("cam0") == 1.0
+
+
+def test_exact_keypoints_do_not_take_the_weights_past_the_ratio_range():
+    """Cameras without noise (a replay of exact keypoints) measure a ratio near 0; the fuser uses it only down to
+    ``CAMERA_NOISE_RATIO_RANGE[0]``, so the pixel floor still holds within that factor."""
+    from freecap_core.fusion import CAMERA_NOISE_RATIO_RANGE
+
+    err, fuser = _run([0.0, 0.0, 0.0], memory=500, F=40)
+    assert fuser.camera_noise.camera_ratio("cam0") < CAMERA_NOISE_RATIO_RANGE[0]  # the estimate itself goes lower
+    used = fuser.last_camera_noise_samples[6]  # the ratio each observation was weighed with
+    assert used.min() >= CAMERA_NOISE_RATIO_RANGE[0] and np.isfinite(err)

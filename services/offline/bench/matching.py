@@ -21,7 +21,8 @@ and scores every camera frame after a 1 s warm-up against the scene's ground tru
   refits included; CPU time is measured here only, the matcher never reads a clock);
   ``max_call_ms``: the longest ``process()`` call (CPU ms) over every frame; ``max_estimate_ms``: the longest
   ``estimate()`` part of a call (the live matcher publishes the estimate, then does the deferred refit slice,
-  ``finish()``: this is what an estimate waits for); ``max_call_ms_steady`` /
+  ``finish()``; the bench finishes every call at once, so when a live matcher is behind and its ``estimate()`` must
+  first finish the previous frame's slice, a live estimate can wait up to ``max_call_ms``); ``max_call_ms_steady`` /
   ``refit_call_ms_max``: the same after the warm-up, of all calls and of calls that did clock/focal refit work (the refits are sliced, ``refit_steps_per_frame``);
   ``refit_steps_call_max``: the most refit steps (one window frame's LM pose each) done in one call;
   ``search_units_call_max``: the most counted search work in one call over every frame

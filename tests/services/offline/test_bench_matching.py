@@ -28,6 +28,7 @@ def test_seeds_rows_sum_per_seed_and_average_over_seeds(capsys):
         assert [r["scene"] for r in scene_rows] == ["people5"]
         assert o["correct"] == sum(r["correct"] for r in scene_rows) and o["truth"] == sum(r["truth"] for r in scene_rows)
         assert o["accuracy"] >= 97.0 and o["false_matches"] <= 1.0
+    assert any(r.get("max_estimate_ms") is not None for r in rows)
     for r in rows:  # the estimate is a part of the call: process() = estimate() + finish()
         if r.get("max_estimate_ms") is not None:
             assert 0.0 < r["max_estimate_ms"] <= r["max_call_ms"]

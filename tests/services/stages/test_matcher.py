@@ -293,9 +293,9 @@ def test_a_matcher_behind_sheds_stale_frames_for_each_cameras_newest_at_a_lower_
         s.close()
 
 
-def test_a_matcher_s_deferred_work_waits_while_a_camera_frame_is_queued():
+def test_a_matcher_s_deferred_work_waits_while_a_frame_is_queued():
     """The estimate is published first; the matcher's deferred work (``CameraMatcher.finish``: a refit's slice) runs
-    in pieces, only while no camera frame waits, so another camera's frame waits at most for one piece."""
+    in pieces, only while no frame waits, so another camera's frame or a LiDAR frame waits at most for one piece."""
 
     class Deferring:
         finished = 0
@@ -315,3 +315,14 @@ def test_a_matcher_s_deferred_work_waits_while_a_camera_frame_is_queued():
     assert svc.inbox.get(timeout=0) is not None
     assert svc.finish_pending() == 1 and (m.pieces, m.finished) == (2, 1)
     assert svc.next_deadline() is None and svc.finish_pending() == 0
+    # a queued LiDAR frame is taken first too (the LiDAR lane is the matcher's first priority)
+    svc.lane("lidar", policy="fifo", maxlen=4, priority=0)
+    m2 = svc._pending["cam0"] = Deferring()
+    svc.inbox.put("lidar", keys.lidar_persons("default", "lidar0"), b"")
+    assert svc.finish_pending() == 0 and m2.pieces == 0
+    assert svc.inbox.get(timeout=0) is not None
+    assert svc.finish_pending() == 1
+    # a camera that is forgotten takes its deferred work with it
+    svc._pending["cam0"] = Deferring()
+    svc._forget("cam0", "left")
+    assert svc.next_deadline() is None
