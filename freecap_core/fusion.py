@@ -330,6 +330,7 @@ class _CamObs:
     pose_cov: np.ndarray | None = None  # (6, 6) the matcher's pose covariance (rvec rad, centre m), None: unknown
     w_det: np.ndarray | None = None  # (P, 24) the weights before the pose covariance's share (None: not weighed)
     noise: np.ndarray | None = None  # (24,) the measured ratio of actual to modelled pixel std (None: 1)
+    pose_var_px2: np.ndarray | None = None  # (P, 24) px^2 per axis: what the pose covariance gives at each joint
 
 
 class _IndexOf:
@@ -669,7 +670,12 @@ class Fuser:
                 z1 = np.maximum(z, 0.1)
                 # the keypoints' pixel std at depth z (C, P, 24) px, and the LiDAR joint's std in pixels added
                 sig_c = _keypoint_px_std(fc, z1, cfg, ext_c, qc)
-                sig = np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2)
+                # and the pixel variance the camera's own pose covariance gives at the joint (``_pose_weighted``):
+                # a camera whose pose is uncertain (a phone that just joined) is gated by what it says it knows,
+                # as its weights are; a pose wrong beyond its covariance still sits far out
+                s_pose2 = np.stack([np.zeros(z.shape[1:]) if cam.pose_var_px2 is None else cam.pose_var_px2
+                                    for cam in cams])
+                sig = np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2 + s_pose2)
                 r_all = np.linalg.norm(uvL - np.stack([cam.uv for cam in cams]), axis=-1) / sig
             r_all = np.where(valid_all, r_all, np.nan)  # (C, P, 24) normalised residuals, NaN where not valid
             cnt_all = valid_all.sum(2)  # (C, P)
@@ -862,7 +868,7 @@ class Fuser:
         s_det = _keypoint_px_std(0.5 * (fx + fy), z, cfg, ext, q)
         share = s_det**2 / (s_det**2 + np.maximum(s_pose2, 0.0))
         for n, c in enumerate(ks):
-            out[c] = replace(cams[c], w=cams[c].w * share[n], w_det=cams[c].w)
+            out[c] = replace(cams[c], w=cams[c].w * share[n], w_det=cams[c].w, pose_var_px2=np.maximum(s_pose2[n], 0.0))
         return out
 
     def _evidence(self, x, objective, w_t, pred, matrix=None) -> FrameEvidence:

@@ -468,3 +468,56 @@ def test_a_cameras_pose_covariance_weighs_its_views_down_by_what_it_does_at_the_
     np.testing.assert_allclose(tight, exact, rtol=0.01)
     print(f"1 deg off: {1000 * unweighted:.1f} mm unweighted, {1000 * weighted:.1f} weighted; exact pose "
           f"{1000 * exact:.1f}, tight covariance {1000 * tight:.1f}")
+
+
+def _phone_joins(rot_deg, cov_rot_deg, *, shift_m, cov_centre_m, seed=3, F=40, join=10, P=3):
+    """Three exact cameras from the first frame; a fourth (``phone-1``) joins at frame ``join`` with its estimated pose
+    turned ``rot_deg`` about a fixed axis and its centre ``shift_m`` off, reporting ``pose_cov`` (cov_rot_deg)^2 per
+    rotation axis and cov_centre_m^2 per centre axis (a just-joined phone's pose: a few degrees / cm off, and saying
+    so). Returns (frames the phone contributed to, frames it was given, mean fused joint error m over those frames)."""
+    from freecap_core.geometry import rotvec_to_matrix
+
+    rng = np.random.default_rng(seed)
+    times = np.arange(F) * 0.05
+    truth, _ = make_people(rng, P, times)
+    cams = make_cameras(3)
+    phone = ("phone-1",) + make_cameras(4)[3][1:]
+    ids = np.arange(P, dtype=np.int64) * 3 + 1
+    axis = np.array([0.3, -0.8, 0.5]) / np.linalg.norm([0.3, -0.8, 0.5])
+    pose = phone[1]
+    R = pose.R_cam_from_world @ rotvec_to_matrix(np.deg2rad(rot_deg) * axis).T
+    est_pose = CameraPose(R, -R @ (pose.center_world + shift_m * np.array([1.0, 0.5, 0.0])))
+    cov = np.diag([np.deg2rad(cov_rot_deg) ** 2] * 3 + [cov_centre_m**2] * 3)
+    fuser = Fuser(FusionConfig())
+    rng_l, rng_c = np.random.default_rng(seed + 1), np.random.default_rng(seed + 2)
+    used, given, errs = 0, 0, []
+    for f, t in enumerate(times):
+        lid = lidar_frame(rng_l, t, f, truth[f], ids)
+        views = [camera_view(rng_c, c, t, f, truth[f], ids) for c in cams]
+        if f >= join:
+            v = camera_view(rng_c, phone, t, f, truth[f], ids, est_pose=est_pose)
+            views.append(CameraView(v.frame, dataclasses.replace(v.estimate, pose_cov=cov)))
+            given += 1
+        out = fuser.process(lid, views)
+        used += any("phone-1" in s for s in out.sensors)
+        if f >= join:
+            errs.append(np.linalg.norm(out.joints - truth[f], axis=-1).mean())
+    return used, given, float(np.mean(errs))
+
+
+def test_a_just_joined_phone_is_gated_by_its_pose_covariance_and_a_pose_wrong_beyond_it_stays_out():
+    """The per-person gate and the camera's consistency read residuals normalised by the detector's and the LiDAR's
+    pixel std and the pixel std the camera's pose covariance gives at the joint (what ``_pose_weighted`` weighs the
+    views by). Before, the gate left the pose share out: a phone 2-3 deg / 3 cm off that said so (2-3 deg, 5 cm) was
+    given 30 views and used in 0 (its consistency 6.0-9.2, tightening its own gate); now in 30 (consistency ~1.07,
+    the Rayleigh 1.18 or under), the fused error 30.2 -> 29.4 mm (exact phone: 29.2). A pose 3-10 deg off that claims
+    0.2-0.5 deg stays out of every frame."""
+    exact_used, given, exact_err = _phone_joins(0.0, 0.1, shift_m=0.0, cov_centre_m=0.005)
+    assert exact_used == given == 30
+    for rot in (2.0, 3.0):
+        used, given, err = _phone_joins(rot, rot, shift_m=0.03, cov_centre_m=0.05)
+        assert used == given, (rot, used, given)
+        assert err < exact_err + 0.002, (rot, err, exact_err)
+    for rot, cov in ((3.0, 0.2), (6.0, 0.2), (10.0, 0.5)):  # wrong beyond what it says: never used
+        used, given, _ = _phone_joins(rot, cov, shift_m=0.03, cov_centre_m=0.005)
+        assert used == 0, (rot, cov, used)
