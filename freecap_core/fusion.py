@@ -160,7 +160,8 @@ class FusionConfig:
     time_tau_s / max_extrapolation: time alignment of camera views (see module doc).
     min_score: 2D keypoints below this score are ignored. consistency_alpha: smoothing of each
     camera's running consistency with the LiDAR (its pixel std is scaled by
-    ``max(1, running median normalised residual / 1.18)``). max_iterations: work bound of the
+    ``max(1, running median normalised residual / 1.18)``, residuals against the detector and LiDAR std; its gate
+    is tightened by the same ratio of residuals that also count its pose covariance's pixel std). max_iterations: work bound of the
     damped (Levenberg-Marquardt) solve, in iterations; max_step_m: no joint moves more per
     iteration; rel_tol / abs_tol / step_tol_m: its convergence test (an accepted step lowering the
     cost by less than ``max(rel_tol * cost, abs_tol)``, cost in normalised squared residuals / 2,
@@ -446,7 +447,10 @@ class Fuser:
         self.config = config or FusionConfig()
         self._tracks: dict[int, _Track] = {}
         self._last_view: dict[str, CameraView] = {}
-        self._consistency: dict[str, float] = {}
+        # per camera (gate, detector) running median normalised residuals: against everything the camera says it
+        # knows (detector, LiDAR, its pose covariance), for its gate; against the detector and LiDAR only, for its
+        # quality (the weights' std factor)
+        self._consistency: dict[str, tuple[float, float]] = {}
         self._refiner = None
         self.last_solve: SolveStats | None = None  # what the damped solve did on the last frame
         self.last_evidence: FrameEvidence | None = None  # with ``report_evidence``: the last frame's own evidence
@@ -676,7 +680,9 @@ class Fuser:
                 s_pose2 = np.stack([np.zeros(z.shape[1:]) if cam.pose_var_px2 is None else cam.pose_var_px2
                                     for cam in cams])
                 sig = np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2 + s_pose2)
-                r_all = np.linalg.norm(uvL - np.stack([cam.uv for cam in cams]), axis=-1) / sig
+                d_all = np.linalg.norm(uvL - np.stack([cam.uv for cam in cams]), axis=-1)  # (C, P, 24) px
+                r_all = d_all / sig
+                r_det = np.where(valid_all, d_all / np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2), np.nan)
             r_all = np.where(valid_all, r_all, np.nan)  # (C, P, 24) normalised residuals, NaN where not valid
             cnt_all = valid_all.sum(2)  # (C, P)
             # each person's median residual in each camera (C, P), all cameras in one sort
@@ -685,14 +691,21 @@ class Fuser:
             r, valid, med = r_all[c], valid_all[c], meds[c]
             used[:, c] = (cnt_all[c] >= 3) & (med <= cfg.gate)
             # camera-level consistency: running median normalised residual over all its people;
-            # a consistent camera sits at the Rayleigh median 1.18, a wrong K/pose/noisy one above
+            # a consistent camera sits at the Rayleigh median 1.18, a wrong K/pose/noisy one above.
+            # The gate's reads the residuals against what the camera says it knows (its pose covariance too): a
+            # phone that just joined with a pose a few degrees off and saying so is not gated out by its own
+            # honest uncertainty; a pose wrong beyond its covariance still sits far above 1.18. The quality's
+            # (the data weights' std factor) reads them against the detector and LiDAR only, as before: the
+            # weights take the pose share as independent per-joint noise (``_pose_weighted``), while a pose error
+            # is one systematic offset over all joints and frames, which the factor still absorbs
             if np.any(valid):
-                frame_med = float(np.median(r[valid]))
-                ema = self._consistency.get(cam.camera_id, frame_med)
-                ema = ema + cfg.consistency_alpha * (frame_med - ema)
-                self._consistency[cam.camera_id] = ema
-                q = max(1.0, ema / 1.18)
-                cams[c] = replace(cam, quality=cam.quality * q)
+                frame_gate, frame_det = float(np.median(r[valid])), float(np.median(r_det[c][valid]))
+                ema_gate, ema_det = self._consistency.get(cam.camera_id, (frame_gate, frame_det))
+                ema_gate += cfg.consistency_alpha * (frame_gate - ema_gate)
+                ema_det += cfg.consistency_alpha * (frame_det - ema_det)
+                self._consistency[cam.camera_id] = (ema_gate, ema_det)
+                cams[c] = replace(cam, quality=cam.quality * max(1.0, ema_det / 1.18))
+                q = max(1.0, ema_gate / 1.18)
                 used[:, c] &= med <= cfg.gate * min(q, 2.0) / q  # a doubtful camera gets a tighter gate
 
         # ---- stage 1: data-only estimate (block diagonal: LiDAR + cameras), for bone samples

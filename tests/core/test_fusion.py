@@ -506,18 +506,24 @@ def _phone_joins(rot_deg, cov_rot_deg, *, shift_m, cov_centre_m, seed=3, F=40, j
 
 
 def test_a_just_joined_phone_is_gated_by_its_pose_covariance_and_a_pose_wrong_beyond_it_stays_out():
-    """The per-person gate and the camera's consistency read residuals normalised by the detector's and the LiDAR's
-    pixel std and the pixel std the camera's pose covariance gives at the joint (what ``_pose_weighted`` weighs the
-    views by). Before, the gate left the pose share out: a phone 2-3 deg / 3 cm off that said so (2-3 deg, 5 cm) was
-    given 30 views and used in 0 (its consistency 6.0-9.2, tightening its own gate); now in 30 (consistency ~1.07,
-    the Rayleigh 1.18 or under), the fused error 30.2 -> 29.4 mm (exact phone: 29.2). A pose 3-10 deg off that claims
-    0.2-0.5 deg stays out of every frame."""
+    """The per-person gate and the camera's gate consistency read residuals normalised by the detector's and the
+    LiDAR's pixel std and the pixel std the camera's pose covariance gives at the joint (what ``_pose_weighted``
+    weighs the views by). Before, they left the pose share out: a phone 2-3 deg / 3 cm off that said so (2-3 deg,
+    5 cm) was given 30 views and used in 0 (its consistency 6.0-9.2 tightened its own gate to 1.3-0.9); now in 30
+    (gate consistency 1.07-1.08), the fused error 30.2 mm without it -> 29.8 / 30.1 mm (an exact phone: 29.2). A
+    pose 3-10 deg off that claims 0.2-0.5 deg stays out of every frame."""
     exact_used, given, exact_err = _phone_joins(0.0, 0.1, shift_m=0.0, cov_centre_m=0.005)
     assert exact_used == given == 30
+    out_errs = []
+    for rot, cov in ((3.0, 0.2), (6.0, 0.2), (10.0, 0.5)):  # wrong beyond what it says: never used
+        used, given, err = _phone_joins(rot, cov, shift_m=0.03, cov_centre_m=0.005)
+        assert used == 0, (rot, cov, used)
+        out_errs.append(err)
+    no_phone_err = out_errs[0]  # the phone left out: the three exact cameras alone
+    assert exact_err < no_phone_err
     for rot in (2.0, 3.0):
         used, given, err = _phone_joins(rot, rot, shift_m=0.03, cov_centre_m=0.05)
-        assert used == given, (rot, used, given)
-        assert err < exact_err + 0.002, (rot, err, exact_err)
-    for rot, cov in ((3.0, 0.2), (6.0, 0.2), (10.0, 0.5)):  # wrong beyond what it says: never used
-        used, given, _ = _phone_joins(rot, cov, shift_m=0.03, cov_centre_m=0.005)
-        assert used == 0, (rot, cov, used)
+        assert used == given == 30, (rot, used, given)
+        assert exact_err - 1e-4 < err < no_phone_err, (rot, err, exact_err, no_phone_err)
+        print(f"{rot} deg off, saying so: {used}/{given} used, {1000 * err:.1f} mm (exact phone "
+              f"{1000 * exact_err:.1f}, none {1000 * no_phone_err:.1f})")
