@@ -168,7 +168,8 @@ class FusionConfig:
     time_tau_s / max_extrapolation: time alignment of camera views (see module doc).
     min_score: 2D keypoints below this score are ignored. consistency_alpha: smoothing of each
     camera's running consistency with the LiDAR (its pixel std is scaled by
-    ``max(1, running median normalised residual / 1.18)``). max_iterations: work bound of the
+    ``max(1, running median normalised residual / 1.18)``, residuals against the detector and LiDAR std; its gate
+    is tightened by the same ratio of residuals that also count its pose covariance's pixel std). max_iterations: work bound of the
     damped (Levenberg-Marquardt) solve, in iterations; max_step_m: no joint moves more per
     iteration; rel_tol / abs_tol / step_tol_m: its convergence test (an accepted step lowering the
     cost by less than ``max(rel_tol * cost, abs_tol)``, cost in normalised squared residuals / 2,
@@ -338,6 +339,7 @@ class _CamObs:
     pose_cov: np.ndarray | None = None  # (6, 6) the matcher's pose covariance (rvec rad, centre m), None: unknown
     w_det: np.ndarray | None = None  # (P, 24) the weights before the pose covariance's share (None: not weighed)
     noise: np.ndarray | None = None  # (24,) the measured ratio of actual to modelled pixel std (None: 1)
+    pose_var_px2: np.ndarray | None = None  # (P, 24) px^2 per axis: what the pose covariance gives at each joint
 
 
 class _IndexOf:
@@ -453,7 +455,10 @@ class Fuser:
         self.config = config or FusionConfig()
         self._tracks: dict[int, _Track] = {}
         self._last_view: dict[str, CameraView] = {}
-        self._consistency: dict[str, float] = {}
+        # per camera (gate, detector) running median normalised residuals: against everything the camera says it
+        # knows (detector, LiDAR, its pose covariance), for its gate; against the detector and LiDAR only, for its
+        # quality (the weights' std factor)
+        self._consistency: dict[str, tuple[float, float]] = {}
         self._refiner = None
         self.last_solve: SolveStats | None = None  # what the damped solve did on the last frame
         self.last_evidence: FrameEvidence | None = None  # with ``report_evidence``: the last frame's own evidence
@@ -678,8 +683,15 @@ class Fuser:
                 z1 = np.maximum(z, 0.1)
                 # the keypoints' pixel std at depth z (C, P, 24) px, and the LiDAR joint's std in pixels added
                 sig_c = _keypoint_px_std(fc, z1, cfg, ext_c, qc)
-                sig = np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2)
-                r_all = np.linalg.norm(uvL - np.stack([cam.uv for cam in cams]), axis=-1) / sig
+                # and the pixel variance the camera's own pose covariance gives at the joint (``_pose_weighted``):
+                # a camera whose pose is uncertain (a phone that just joined) is gated by what it says it knows,
+                # as its weights are; a pose wrong beyond its covariance still sits far out
+                s_pose2 = np.stack([np.zeros(z.shape[1:]) if cam.pose_var_px2 is None else cam.pose_var_px2
+                                    for cam in cams])
+                sig = np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2 + s_pose2)
+                d_all = np.linalg.norm(uvL - np.stack([cam.uv for cam in cams]), axis=-1)  # (C, P, 24) px
+                r_all = d_all / sig
+                r_det = np.where(valid_all, d_all / np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2), np.nan)
             r_all = np.where(valid_all, r_all, np.nan)  # (C, P, 24) normalised residuals, NaN where not valid
             cnt_all = valid_all.sum(2)  # (C, P)
             # each person's median residual in each camera (C, P), all cameras in one sort
@@ -688,14 +700,21 @@ class Fuser:
             r, valid, med = r_all[c], valid_all[c], meds[c]
             used[:, c] = (cnt_all[c] >= 3) & (med <= cfg.gate)
             # camera-level consistency: running median normalised residual over all its people;
-            # a consistent camera sits at the Rayleigh median 1.18, a wrong K/pose/noisy one above
+            # a consistent camera sits at the Rayleigh median 1.18, a wrong K/pose/noisy one above.
+            # The gate's reads the residuals against what the camera says it knows (its pose covariance too): a
+            # phone that just joined with a pose a few degrees off and saying so is not gated out by its own
+            # honest uncertainty; a pose wrong beyond its covariance still sits far above 1.18. The quality's
+            # (the data weights' std factor) reads them against the detector and LiDAR only, as before: the
+            # weights take the pose share as independent per-joint noise (``_pose_weighted``), while a pose error
+            # is one systematic offset over all joints and frames, which the factor still absorbs
             if np.any(valid):
-                frame_med = float(np.median(r[valid]))
-                ema = self._consistency.get(cam.camera_id, frame_med)
-                ema = ema + cfg.consistency_alpha * (frame_med - ema)
-                self._consistency[cam.camera_id] = ema
-                q = max(1.0, ema / 1.18)
-                cams[c] = replace(cam, quality=cam.quality * q)
+                frame_gate, frame_det = float(np.median(r[valid])), float(np.median(r_det[c][valid]))
+                ema_gate, ema_det = self._consistency.get(cam.camera_id, (frame_gate, frame_det))
+                ema_gate += cfg.consistency_alpha * (frame_gate - ema_gate)
+                ema_det += cfg.consistency_alpha * (frame_det - ema_det)
+                self._consistency[cam.camera_id] = (ema_gate, ema_det)
+                cams[c] = replace(cam, quality=cam.quality * max(1.0, ema_det / 1.18))
+                q = max(1.0, ema_gate / 1.18)
                 used[:, c] &= med <= cfg.gate * min(q, 2.0) / q  # a doubtful camera gets a tighter gate
 
         # ---- stage 1: data-only estimate (block diagonal: LiDAR + cameras), for bone samples
@@ -871,7 +890,7 @@ class Fuser:
         s_det = _keypoint_px_std(0.5 * (fx + fy), z, cfg, ext, q)
         share = s_det**2 / (s_det**2 + np.maximum(s_pose2, 0.0))
         for n, c in enumerate(ks):
-            out[c] = replace(cams[c], w=cams[c].w * share[n], w_det=cams[c].w)
+            out[c] = replace(cams[c], w=cams[c].w * share[n], w_det=cams[c].w, pose_var_px2=np.maximum(s_pose2[n], 0.0))
         return out
 
     def _evidence(self, x, objective, w_t, pred, matrix=None) -> FrameEvidence:
