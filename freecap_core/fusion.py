@@ -844,10 +844,8 @@ class Fuser:
         used = np.stack([np.ones(NUM_JOINTS) if cam.noise is None else cam.noise for cam in cams])[c, ob.j]  # (M,)
         self.last_camera_noise_samples = (c, ob, q, good, lev, e, used, [cam.camera_id for cam in cams],
                                           np.array([cam.quality for cam in cams]))
-        for k, cam in enumerate(cams):
-            sel = good & (c == k)
-            if sel.any():
-                self.camera_noise.update(cam.camera_id, ob.j[sel], q[sel], used[sel])
+        # all cameras' samples in one update (the same as one update per camera in camera order, to the bit)
+        self.camera_noise.update_frame([cam.camera_id for cam in cams], c[good], ob.j[good], q[good], used[good])
 
     def _pose_weighted(self, cams: list[_CamObs], X: np.ndarray) -> list[_CamObs]:
         """The cameras with each 2D weight scaled by ``s_det^2 / (s_det^2 + s_pose^2)``: s_det the keypoint's pixel

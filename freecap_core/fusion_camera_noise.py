@@ -127,90 +127,146 @@ class CameraNoiseEstimate:
         self.prior = float(prior)
         self.max_cameras = int(max_cameras)
         self._unit = _prior_samples(self.prior)  # pseudo-samples of ratio 1
-        # per camera: (1 + G, memory + prior) rows of samples, row 0 the camera's, then each group's, each row's
-        # last ``prior`` columns its pseudo-samples; ring positions (1 + G,) and counts (1 + G,)
-        self._rows: dict[str, np.ndarray] = {}
-        self._next: dict[str, np.ndarray] = {}
-        self._count: dict[str, np.ndarray] = {}
-        self._ratio: dict[str, np.ndarray] = {}  # (1 + G,) the current estimate: the camera's, then each group's
+        # a new camera's rows (1 + G, memory + prior): empty ring slots, then the pseudo-samples of ratio 1
+        self._fresh = _empty((1 + NUM_JOINT_GROUPS, self.memory + len(self._unit)))
+        self._fresh[:, self.memory:] = self._unit
+        # all cameras' buffers in one array, one slot per camera (grown by doubling up to max_cameras): rows
+        # (slots, 1 + G, memory + prior), row 0 the camera's, then each group's, each row's last ``prior`` columns
+        # its pseudo-samples; ring positions and counts (slots, 1 + G); the current estimate (slots, 1 + G), the
+        # camera's, then each group's
+        self._slot: dict[str, int] = {}  # camera id -> slot, least recently updated first
+        self._free: list[int] = []
+        self._born: dict[str, int] = {}  # camera id -> when its slot was given (a count of slots given)
+        self._given = 0
+        self._rows = np.empty((0,) + self._fresh.shape)
+        self._next = np.zeros((0, 1 + NUM_JOINT_GROUPS), np.int64)
+        self._count = np.zeros((0, 1 + NUM_JOINT_GROUPS), np.int64)
+        self._ratio = np.ones((0, 1 + NUM_JOINT_GROUPS))
 
     def cameras(self) -> list[str]:
         """The camera ids held, least recently updated first."""
-        return list(self._rows)
+        return list(self._slot)
 
     def forget(self, camera_id: str) -> None:
         """Drop a camera's samples (it left): if it comes back it starts again from the prior."""
-        for d in (self._rows, self._next, self._count, self._ratio):
-            d.pop(camera_id, None)
+        s = self._slot.pop(camera_id, None)
+        self._born.pop(camera_id, None)
+        if s is not None:
+            self._free.append(s)
 
     def ratio(self, camera_id: str) -> np.ndarray:
         """(24,) the estimated std ratio of each joint's keypoint in this camera (1: never seen)."""
-        g = self._ratio.get(camera_id)
-        return np.ones(NUM_JOINTS) if g is None else g[1:][JOINT_GROUPS]
+        s = self._slot.get(camera_id)
+        return np.ones(NUM_JOINTS) if s is None else self._ratio[s, 1:][JOINT_GROUPS]
 
     def camera_ratio(self, camera_id: str) -> float:
         """The camera's estimated std ratio over all its keypoints (1: never seen)."""
-        g = self._ratio.get(camera_id)
-        return 1.0 if g is None else float(g[0])
+        s = self._slot.get(camera_id)
+        return 1.0 if s is None else float(self._ratio[s, 0])
 
     def samples(self, camera_id: str) -> np.ndarray:
         """(G,) samples held per joint group for this camera."""
-        c = self._count.get(camera_id)
-        return np.zeros(NUM_JOINT_GROUPS, np.int64) if c is None else c[1:].copy()
+        s = self._slot.get(camera_id)
+        return np.zeros(NUM_JOINT_GROUPS, np.int64) if s is None else self._count[s, 1:].copy()
 
     def _medians(self, rows: np.ndarray, cnt: np.ndarray) -> np.ndarray:
         """The median (R,) of each row's samples and pseudo-samples (np.median's, the mean of the two middle ones
-        of an even count): ranks among the row's empty slots known from its count, one partition for all rows."""
-        m = self.memory
-        lo = _low_slots(m, cnt)  # (R,) empty slots below every value
+        of an even count): ranks among the row's empty slots known from its count, one partition for all rows.
+        rows (R, memory + prior) is a copy, partitioned in place. The alternating empty slots keep every row's
+        middle ranks within a few places of the row's middle, so the partition has few distinct ranks to place."""
+        lo = _low_slots(self.memory, cnt)  # (R,) empty slots below every value
         n = cnt + len(self._unit)  # (R,) values in each row
-        k1, k2 = lo + (n - 1) // 2, lo + n // 2
-        part = np.partition(rows, np.unique(np.r_[k1, k2]), axis=1)
+        # a row with no value (no sample, no pseudo-sample) has no median: its ranks are clipped into the row and
+        # the caller discards it (one memory slot and no prior would otherwise rank past the row's end)
+        k1, k2 = (np.minimum(lo + (n - 1) // 2, rows.shape[1] - 1), np.minimum(lo + n // 2, rows.shape[1] - 1))
+        rows.partition(np.unique(np.concatenate([k1, k2])), axis=1)
         r = np.arange(len(rows))
-        return 0.5 * (part[r, k1] + part[r, k2])
+        return 0.5 * (rows[r, k1] + rows[r, k2])
+
+    def _take_slot(self, camera_id: str) -> int:
+        """The camera's slot, made the most recently updated; a new camera gets a fresh one (the least recently
+        updated camera forgotten when ``max_cameras`` are held)."""
+        s = self._slot.pop(camera_id, None)
+        if s is None:
+            while len(self._slot) >= self.max_cameras:  # bounded: ids come from outside (phones join and leave)
+                self.forget(next(iter(self._slot)))
+            if not self._free:  # grow: double the slots, at most max_cameras
+                old = len(self._rows)
+                new = min(self.max_cameras, max(4, 2 * old))
+                self._rows = np.concatenate([self._rows, np.empty((new - old,) + self._fresh.shape)])
+                self._next = np.concatenate([self._next, np.zeros((new - old, 1 + NUM_JOINT_GROUPS), np.int64)])
+                self._count = np.concatenate([self._count, np.zeros((new - old, 1 + NUM_JOINT_GROUPS), np.int64)])
+                self._ratio = np.concatenate([self._ratio, np.ones((new - old, 1 + NUM_JOINT_GROUPS))])
+                self._free.extend(range(new - 1, old - 1, -1))
+            s = self._free.pop()
+            self._rows[s] = self._fresh
+            self._next[s] = 0
+            self._count[s] = 0
+            self._given += 1
+            self._born[camera_id] = self._given
+        self._slot[camera_id] = s  # the most recently updated last: the first is the one to evict
+        return s
 
     def update(self, camera_id: str, joints: np.ndarray, q: np.ndarray, used_ratio: np.ndarray) -> None:
         """Add samples: joints (M,) SMPL indices, q (M,) variance-ratio samples in the units the frame was weighed
         with (:func:`variance_ratio_samples`; NaN skipped), used_ratio (M,) the std ratio the frame used at each."""
         j = np.asarray(joints, np.int64).reshape(-1)
+        self.update_frame([camera_id], np.zeros(len(j), np.int64), j, q, used_ratio)
+
+    def update_frame(self, camera_ids, camera: np.ndarray, joints: np.ndarray, q: np.ndarray,
+                     used_ratio: np.ndarray) -> None:
+        """Add one frame's samples of several cameras at once: camera (M,) each sample's index into camera_ids
+        (C,), joints (M,) SMPL indices, q (M,) and used_ratio (M,) as in :meth:`update`. The same as calling
+        :meth:`update` for each camera in the order of camera_ids with its samples (in their order), to the bit:
+        one write into all cameras' buffers and two partitions (the cameras' rows, then all their groups')."""
+        cam = np.asarray(camera, np.int64).reshape(-1)
+        j = np.asarray(joints, np.int64).reshape(-1)
         v = np.asarray(q, float).reshape(-1) * np.asarray(used_ratio, float).reshape(-1) ** 2
         ok = np.isfinite(v)
         if not ok.any():
             return
-        j, v = j[ok], v[ok]
-        m = self.memory
-        if camera_id in self._rows:  # the most recently updated last: the first is the one to evict
-            for d in (self._rows, self._next, self._count, self._ratio):
-                if camera_id in d:
-                    d[camera_id] = d.pop(camera_id)
-        else:
-            while len(self._rows) >= self.max_cameras:  # bounded: ids come from outside (phones join and leave)
-                self.forget(next(iter(self._rows)))
-            rows = _empty((1 + NUM_JOINT_GROUPS, m + len(self._unit)))
-            rows[:, m:] = self._unit
-            self._rows[camera_id] = rows
-            self._next[camera_id] = np.zeros(1 + NUM_JOINT_GROUPS, np.int64)
-            self._count[camera_id] = np.zeros(1 + NUM_JOINT_GROUPS, np.int64)
-        rows, nxt, cnt = self._rows[camera_id], self._next[camera_id], self._count[camera_id]
-        # every sample goes to the camera's row (0) and to its group's row, the newest ``memory`` of each kept
-        order = np.argsort(JOINT_GROUPS[j], kind="stable")
-        row = np.concatenate([np.zeros(len(v), np.int64), 1 + JOINT_GROUPS[j][order]])
-        val = np.concatenate([v, v[order]])
-        starts = np.searchsorted(row, np.arange(1 + NUM_JOINT_GROUPS))  # row is sorted: each row's first entry
-        rank = np.arange(len(row)) - starts[row]  # the entry's place among its row's new ones
-        n_new = np.bincount(row, minlength=1 + NUM_JOINT_GROUPS)
-        keep = rank >= n_new[row] - m
-        row, val, rank = row[keep], val[keep], rank[keep] - np.maximum(n_new[row[keep]] - m, 0)
-        rows[row, (nxt[row] + rank) % m] = val
-        n_new = np.minimum(n_new, m)
-        nxt[:] = (nxt + n_new) % m
-        cnt[:] = np.minimum(m, cnt + n_new)
-        # the camera's ratio (pseudo-samples of ratio 1), then each group's (pseudo-samples of the camera's ratio)
-        c2 = float(self._medians(rows[:1], cnt[:1])[0]) / _MEDIAN_OVER_MEAN
-        rows[1:, m:] = self._unit * c2
-        g2 = self._medians(rows[1:], cnt[1:]) / _MEDIAN_OVER_MEAN
-        g2 = np.where(cnt[1:] > 0, g2, c2)
-        self._ratio[camera_id] = np.sqrt(np.concatenate([[c2], g2]))
+        cam, j, v = cam[ok], j[ok], v[ok]
+        seen = np.zeros(len(camera_ids), bool)
+        seen[cam] = True
+        slot_of = np.full(len(camera_ids), -1, np.int64)
+        born = {}
+        for k in np.flatnonzero(seen).tolist():  # in camera order, as one update each: the same cameras evicted
+            slot_of[k] = self._take_slot(camera_ids[k])
+            born[k] = self._born[camera_ids[k]]
+        for k in born:  # samples given to a camera evicted later in the same frame are dropped with it
+            if self._born.get(camera_ids[k]) != born[k]:
+                slot_of[k] = -1
+        live = slot_of[cam] >= 0
+        cam, j, v = cam[live], j[live], v[live]
+        if len(v) == 0:
+            return
+        m, G1, C = self.memory, 1 + NUM_JOINT_GROUPS, len(camera_ids)
+        # every sample goes to its camera's row (0) and to its group's row, the newest ``memory`` of each kept; in
+        # each (slot, row) the samples in camera order, then in their order (a stable sort)
+        slot = slot_of[cam]
+        row = np.concatenate([np.zeros(len(v), np.int64), 1 + JOINT_GROUPS[j]])
+        key = (np.concatenate([slot, slot]) * G1 + row) * C + np.concatenate([cam, cam])
+        order = np.argsort(key, kind="stable")
+        cell = (key // C)[order]  # slot * (1 + G) + row, sorted
+        val = np.concatenate([v, v])[order]
+        cells, starts, n_cell = np.unique(cell, return_index=True, return_counts=True)
+        which = np.repeat(np.arange(len(cells)), n_cell)
+        rank = np.arange(len(cell)) - starts[which]  # the entry's place among its row's new ones
+        keep = rank >= n_cell[which] - m
+        cell, val, rank = cell[keep], val[keep], rank[keep] - np.maximum(n_cell[which[keep]] - m, 0)
+        nxt, cnt = self._next.reshape(-1), self._count.reshape(-1)  # views, (slots * (1 + G),)
+        self._rows.reshape(-1, self._rows.shape[-1])[cell, (nxt[cell] + rank) % m] = val
+        n_new = np.minimum(n_cell, m)
+        nxt[cells] = (nxt[cells] + n_new) % m
+        cnt[cells] = np.minimum(m, cnt[cells] + n_new)
+        # the cameras' ratios (pseudo-samples of ratio 1), then each group's (pseudo-samples of the camera's ratio)
+        s = np.unique(slot)  # (S,) the slots updated
+        c2 = self._medians(self._rows[s, 0], self._count[s, 0]) / _MEDIAN_OVER_MEAN  # (S,)
+        self._rows[s, 1:, m:] = self._unit * c2[:, None, None]
+        cg = self._count[s, 1:]  # (S, G)
+        g2 = self._medians(self._rows[s, 1:].reshape(-1, self._rows.shape[-1]), cg.reshape(-1)).reshape(cg.shape)
+        g2 = np.where(cg > 0, g2 / _MEDIAN_OVER_MEAN, c2[:, None])
+        self._ratio[s] = np.sqrt(np.concatenate([c2[:, None], g2], axis=1))
 
 
 def _low_slots(m: int, cnt: np.ndarray) -> np.ndarray:

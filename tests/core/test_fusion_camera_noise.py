@@ -166,3 +166,29 @@ def test_exact_keypoints_do_not_take_the_weights_past_the_ratio_range():
     assert fuser.camera_noise.camera_ratio("cam0") < CAMERA_NOISE_RATIO_RANGE[0]  # the estimate itself goes lower
     used = fuser.last_camera_noise_samples[6]  # the ratio each observation was weighed with
     assert used.min() >= CAMERA_NOISE_RATIO_RANGE[0] and np.isfinite(err)
+@pytest.mark.parametrize("memory, prior, max_cameras", [(2000, 100, 256), (50, 7, 3), (9, 0, 2), (8, 3, 5)])
+def test_one_update_of_a_frames_cameras_is_one_update_per_camera_to_the_bit(memory, prior, max_cameras):
+    """``update_frame`` (all cameras of a frame at once, as the fuser calls it) leaves every estimate, count and
+    held camera exactly as ``update`` called camera by camera in order: with repeated ids in a frame, cameras
+    evicted by later ones of the same frame, NaN samples, cameras without samples and forgotten ones."""
+    rng = np.random.default_rng(memory + max_cameras)
+    one, batch = CameraNoiseEstimate(memory, prior, max_cameras), CameraNoiseEstimate(memory, prior, max_cameras)
+    names = [f"c{i}" for i in range(7)]
+    for _ in range(150):
+        C = int(rng.integers(1, 6))
+        ids = [str(s) for s in rng.choice(names, C, replace=bool(rng.random() < 0.2))]
+        n = int(rng.integers(0, 300))
+        cam, j, q, used = rng.integers(0, C, n), rng.integers(0, 24, n), rng.exponential(size=n) * 2, rng.uniform(0.5, 2, n)
+        q[rng.random(n) < 0.05] = np.nan
+        for k, cid in enumerate(ids):
+            if np.any(cam == k):
+                one.update(cid, j[cam == k], q[cam == k], used[cam == k])
+        batch.update_frame(ids, cam, j, q, used)
+        if rng.random() < 0.05:
+            gone = str(rng.choice(names))
+            one.forget(gone)
+            batch.forget(gone)
+        assert batch.cameras() == one.cameras()
+        for cid in names:
+            np.testing.assert_array_equal(batch.ratio(cid), one.ratio(cid))
+            np.testing.assert_array_equal(batch.samples(cid), one.samples(cid))
