@@ -28,8 +28,11 @@ with) are kept in a ring buffer; the estimate is the median of the buffer togeth
 the prior ratio 1 (the model as configured: the quantiles of an exponential of mean 1), divided by the median of |N(0, I_2)|^2 / 2, ln 2 (an exponential's
 median over its mean): a wrong match or an occluded keypoint kept at 3x noise moves a median by its rank, not its
 size. With few samples the prior dominates; with ``memory`` samples it weighs ``prior / (memory + prior)``.
-Memory: ``memory + prior`` floats per camera and per joint group (below), all of a camera's medians one partition
-per frame. Deterministic: no clock, no randomness.
+Memory: ``memory + prior`` floats per camera and per joint group (below), all cameras' buffers in one array. Cost:
+one update per frame for all its cameras (:meth:`CameraNoiseEstimate.update_frame`); a median is found exactly by
+sorting only the values within the band that bracketed the row's middle at its last update (a frame replaces a few
+of a row's ``memory`` samples: the middle moves by at most that many ranks), a row whose middle left its band by a
+partition. Deterministic: no clock, no randomness.
 
 **Per keypoint.** A detector errs more on some keypoints than on others (wrists, ankles; a hip keypoint sits off the
 skeleton's hip joint). The ratio is kept per camera and per joint group (``JOINT_GROUPS``: the joint's slot in the
@@ -142,6 +145,10 @@ class CameraNoiseEstimate:
         self._next = np.zeros((0, 1 + NUM_JOINT_GROUPS), np.int64)
         self._count = np.zeros((0, 1 + NUM_JOINT_GROUPS), np.int64)
         self._ratio = np.ones((0, 1 + NUM_JOINT_GROUPS))
+        # per slot and row: the values (low, high) that bracketed its middle ranks at its last update, and how many
+        # samples that update added (the next band's width); a fresh row has none (an empty band: a full selection)
+        self._band = np.zeros((0, 1 + NUM_JOINT_GROUPS, 2))
+        self._last_new = np.zeros((0, 1 + NUM_JOINT_GROUPS), np.int64)
 
     def cameras(self) -> list[str]:
         """The camera ids held, least recently updated first."""
@@ -169,19 +176,25 @@ class CameraNoiseEstimate:
         s = self._slot.get(camera_id)
         return np.zeros(NUM_JOINT_GROUPS, np.int64) if s is None else self._count[s, 1:].copy()
 
-    def _medians(self, rows: np.ndarray, cnt: np.ndarray) -> np.ndarray:
-        """The median (R,) of each row's samples and pseudo-samples (np.median's, the mean of the two middle ones
-        of an even count): ranks among the row's empty slots known from its count, one partition for all rows.
-        rows (R, memory + prior) is a copy, partitioned in place. The alternating empty slots keep every row's
-        middle ranks within a few places of the row's middle, so the partition has few distinct ranks to place."""
-        lo = _low_slots(self.memory, cnt)  # (R,) empty slots below every value
-        n = cnt + len(self._unit)  # (R,) values in each row
+    def _medians(self, rows: np.ndarray, cnt: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """The median (...) of each row's samples and pseudo-samples (np.median's, the mean of the two middle
+        ones of an even count), exactly: ranks among the row's empty slots known from its count. rows (...,
+        memory + prior) (read only), cnt (...) their counts, cells (...) their places in the buffers (slot * (1 + G)
+        + row), where each keeps the band of values that brackets its middle ranks for the next update
+        (:func:`_select`)."""
+        width = rows.shape[-1]
+        lo = _low_slots(self.memory, cnt)  # empty slots below every value
+        n = cnt + len(self._unit)  # values in each row
         # a row with no value (no sample, no pseudo-sample) has no median: its ranks are clipped into the row and
         # the caller discards it (one memory slot and no prior would otherwise rank past the row's end)
-        k1, k2 = (np.minimum(lo + (n - 1) // 2, rows.shape[1] - 1), np.minimum(lo + n // 2, rows.shape[1] - 1))
-        rows.partition(np.unique(np.concatenate([k1, k2])), axis=1)
-        r = np.arange(len(rows))
-        return 0.5 * (rows[r, k1] + rows[r, k2])
+        k1, k2 = np.minimum(lo + (n - 1) // 2, width - 1), np.minimum(lo + n // 2, width - 1)
+        # the band for the next update: 3 times the samples this update added (and 16) either side of the middle
+        lo_b, hi_b = np.moveaxis(self._band.reshape(-1, 2)[cells], -1, 0)
+        half = 3 * self._last_new.reshape(-1)[cells] + 16
+        ks = np.stack([k1, k2, np.maximum(k1 - half, 0), np.minimum(k2 + half, width - 1)], axis=-1)
+        val = _select(rows, ks, lo_b, hi_b)
+        self._band.reshape(-1, 2)[cells] = val[..., 2:]
+        return 0.5 * (val[..., 0] + val[..., 1])
 
     def _take_slot(self, camera_id: str) -> int:
         """The camera's slot, made the most recently updated; a new camera gets a fresh one (the least recently
@@ -197,11 +210,14 @@ class CameraNoiseEstimate:
                 self._next = np.concatenate([self._next, np.zeros((new - old, 1 + NUM_JOINT_GROUPS), np.int64)])
                 self._count = np.concatenate([self._count, np.zeros((new - old, 1 + NUM_JOINT_GROUPS), np.int64)])
                 self._ratio = np.concatenate([self._ratio, np.ones((new - old, 1 + NUM_JOINT_GROUPS))])
+                self._band = np.concatenate([self._band, np.zeros((new - old, 1 + NUM_JOINT_GROUPS, 2))])
+                self._last_new = np.concatenate([self._last_new, np.zeros((new - old, 1 + NUM_JOINT_GROUPS), np.int64)])
                 self._free.extend(range(new - 1, old - 1, -1))
             s = self._free.pop()
             self._rows[s] = self._fresh
             self._next[s] = 0
             self._count[s] = 0
+            self._band[s] = (np.inf, -np.inf)
             self._given += 1
             self._born[camera_id] = self._given
         self._slot[camera_id] = s  # the most recently updated last: the first is the one to evict
@@ -259,14 +275,52 @@ class CameraNoiseEstimate:
         n_new = np.minimum(n_cell, m)
         nxt[cells] = (nxt[cells] + n_new) % m
         cnt[cells] = np.minimum(m, cnt[cells] + n_new)
+        self._last_new.reshape(-1)[cells] = n_new
         # the cameras' ratios (pseudo-samples of ratio 1), then each group's (pseudo-samples of the camera's ratio)
         s = np.unique(slot)  # (S,) the slots updated
-        c2 = self._medians(self._rows[s, 0], self._count[s, 0]) / _MEDIAN_OVER_MEAN  # (S,)
-        self._rows[s, 1:, m:] = self._unit * c2[:, None, None]
+        # their buffers: a view where they are the first S slots (the usual case: every camera sends every frame)
+        held = self._rows[:len(s)] if s[-1] == len(s) - 1 else self._rows[s]
+        c2 = self._medians(held[:, 0], self._count[s, 0], s * G1) / _MEDIAN_OVER_MEAN  # (S,)
+        held[:, 1:, m:] = self._unit * c2[:, None, None]
+        if held.base is not self._rows:  # a copy: the pseudo-samples kept in the buffers too
+            self._rows[s, 1:, m:] = held[:, 1:, m:]
         cg = self._count[s, 1:]  # (S, G)
-        g2 = self._medians(self._rows[s, 1:].reshape(-1, self._rows.shape[-1]), cg.reshape(-1)).reshape(cg.shape)
+        g_cells = (s[:, None] * G1 + np.arange(1, G1)).reshape(-1)
+        g2 = self._medians(held[:, 1:], cg, g_cells.reshape(cg.shape))
         g2 = np.where(cg > 0, g2 / _MEDIAN_OVER_MEAN, c2[:, None])
         self._ratio[s] = np.sqrt(np.concatenate([c2[:, None], g2], axis=1))
+
+
+def _select(rows: np.ndarray, ks: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray) -> np.ndarray:
+    """Each row's values (R, 4) at ranks ks (R, 4) of rows (R, N) (read only): the first two exactly
+    (the row's order statistics), the last two (the band for the next update) as near their ranks as the band held.
+    A row whose band [lo_b, hi_b] (R,) holds its first two ranks (fewer values below lo_b than the lower, more up to
+    hi_b than the higher) sorts only the band's values: a frame replaces a few of a row's ``memory`` samples, so the
+    band kept from its last update (:meth:`CameraNoiseEstimate._medians`) brackets the new middle; any other row
+    (a new one, or a frame that moved the middle out of its band) is partitioned, one partition for all of them."""
+    out = np.empty(ks.shape)
+    low = rows < lo_b[..., None]
+    below = np.count_nonzero(low, axis=-1)
+    inb = (rows <= hi_b[..., None]) & ~low
+    nb = np.count_nonzero(inb, axis=-1)
+    ok = (below <= ks[..., :2].min(-1)) & (ks[..., :2].max(-1) < below + nb)
+    if ok.any():
+        r = np.nonzero(ok)
+        nr = nb[r]
+        inb &= ok[..., None]
+        band = rows[inb]  # the rows' band values, row by row
+        which = np.repeat(np.arange(len(nr)), nr)
+        pad = np.full((len(nr), int(nr.max())), np.inf)
+        pad[which, np.arange(len(band)) - (np.cumsum(nr) - nr)[which]] = band
+        pad.sort(axis=1)
+        kr = np.clip(ks[r], below[r][:, None], (below[r] + nr - 1)[:, None]) - below[r][:, None]
+        out[r] = np.take_along_axis(pad, kr, axis=1)
+    if not ok.all():
+        r = np.nonzero(~ok)
+        part = rows[r]  # a copy (R', N)
+        part.partition(np.unique(ks[r]), axis=1)
+        out[r] = np.take_along_axis(part, ks[r], axis=1)
+    return out
 
 
 def _low_slots(m: int, cnt: np.ndarray) -> np.ndarray:
