@@ -285,9 +285,9 @@ class CameraNoiseEstimate:
         if held.base is not self._rows:  # a copy: the pseudo-samples kept in the buffers too
             self._rows[s, 1:, m:] = held[:, 1:, m:]
         cg = self._count[s, 1:]  # (S, G)
-        g_cells = (s[:, None] * G1 + np.arange(1, G1)).reshape(-1)
-        g2 = self._medians(held[:, 1:], cg, g_cells.reshape(cg.shape))
-        g2 = np.where(cg > 0, g2 / _MEDIAN_OVER_MEAN, c2[:, None])
+        g2 = np.repeat(c2[:, None], NUM_JOINT_GROUPS, axis=1)  # a group never seen: the camera's ratio
+        seen = np.nonzero(cg > 0)  # (the medians of the others only)
+        g2[seen] = self._medians(held[:, 1:][seen], cg[seen], s[seen[0]] * G1 + 1 + seen[1]) / _MEDIAN_OVER_MEAN
         self._ratio[s] = np.sqrt(np.concatenate([c2[:, None], g2], axis=1))
 
 
