@@ -166,6 +166,8 @@ def test_exact_keypoints_do_not_take_the_weights_past_the_ratio_range():
     assert fuser.camera_noise.camera_ratio("cam0") < CAMERA_NOISE_RATIO_RANGE[0]  # the estimate itself goes lower
     used = fuser.last_camera_noise_samples[6]  # the ratio each observation was weighed with
     assert used.min() >= CAMERA_NOISE_RATIO_RANGE[0] and np.isfinite(err)
+
+
 @pytest.mark.parametrize("memory, prior, max_cameras", [(2000, 100, 256), (50, 7, 3), (9, 0, 2), (8, 3, 5)])
 def test_one_update_of_a_frames_cameras_is_one_update_per_camera_to_the_bit(memory, prior, max_cameras):
     """``update_frame`` (all cameras of a frame at once, as the fuser calls it) leaves every estimate, count and
