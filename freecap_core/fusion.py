@@ -688,10 +688,10 @@ class Fuser:
                 # as its weights are; a pose wrong beyond its covariance still sits far out
                 s_pose2 = np.stack([np.zeros(z.shape[1:]) if cam.pose_var_px2 is None else cam.pose_var_px2
                                     for cam in cams])
-                sig = np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2 + s_pose2)
+                var_det = (sL1 * fc / z1) ** 2 + sig_c**2  # px^2: the LiDAR joint's and the detector's
                 d_all = np.linalg.norm(uvL - np.stack([cam.uv for cam in cams]), axis=-1)  # (C, P, 24) px
-                r_all = d_all / sig
-                r_det = np.where(valid_all, d_all / np.sqrt((sL1 * fc / z1) ** 2 + sig_c**2), np.nan)
+                r_all = d_all / np.sqrt(var_det + s_pose2)
+                r_det = np.where(valid_all, d_all / np.sqrt(var_det), np.nan)
             r_all = np.where(valid_all, r_all, np.nan)  # (C, P, 24) normalised residuals, NaN where not valid
             cnt_all = valid_all.sum(2)  # (C, P)
             # each person's median residual in each camera (C, P), all cameras in one sort
@@ -841,7 +841,7 @@ class Fuser:
         lev = w_eff * np.einsum("mai,mij,maj->m", B, Sj, B)
         q, good = variance_ratio_samples(e * np.sqrt(ob.w)[:, None], lev)
         good &= ok & (ob.w > 0)
-        used = np.stack([np.ones(NUM_JOINTS) if cam.noise is None else cam.noise for cam in cams])[c, ob.j]  # (M,)
+        used = _camera_scale(cams, np.ones(NUM_JOINTS))[c, ob.j]  # (M,) the ratio each was weighed with
         self.last_camera_noise_samples = (c, ob, q, good, lev, e, used, [cam.camera_id for cam in cams],
                                           np.array([cam.quality for cam in cams]))
         # all cameras' samples in one update (the same as one update per camera in camera order, to the bit)
