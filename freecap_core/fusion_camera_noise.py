@@ -203,20 +203,18 @@ class CameraNoiseEstimate:
         if s is None:
             while len(self._slot) >= self.max_cameras:  # bounded: ids come from outside (phones join and leave)
                 self.forget(next(iter(self._slot)))
-            if not self._free:  # grow: double the slots, at most max_cameras
+            if not self._free:  # grow: double the slots, at most max_cameras (a taken slot is set below)
                 old = len(self._rows)
                 new = min(self.max_cameras, max(4, 2 * old))
-                self._rows = np.concatenate([self._rows, np.empty((new - old,) + self._fresh.shape)])
-                self._next = np.concatenate([self._next, np.zeros((new - old, 1 + NUM_JOINT_GROUPS), np.int64)])
-                self._count = np.concatenate([self._count, np.zeros((new - old, 1 + NUM_JOINT_GROUPS), np.int64)])
-                self._ratio = np.concatenate([self._ratio, np.ones((new - old, 1 + NUM_JOINT_GROUPS))])
-                self._band = np.concatenate([self._band, np.zeros((new - old, 1 + NUM_JOINT_GROUPS, 2))])
-                self._last_new = np.concatenate([self._last_new, np.zeros((new - old, 1 + NUM_JOINT_GROUPS), np.int64)])
+                for name in ("_rows", "_next", "_count", "_ratio", "_band", "_last_new"):
+                    a = getattr(self, name)
+                    setattr(self, name, np.concatenate([a, np.zeros((new - old,) + a.shape[1:], a.dtype)]))
                 self._free.extend(range(new - 1, old - 1, -1))
             s = self._free.pop()
             self._rows[s] = self._fresh
             self._next[s] = 0
             self._count[s] = 0
+            self._ratio[s] = 1.0  # the model's, until its first medians (the same update)
             self._band[s] = (np.inf, -np.inf)
             self._given += 1
             self._born[camera_id] = self._given
