@@ -109,6 +109,18 @@ class MatcherState:
         return dict(self.__dict__)
 
 
+@dataclass
+class _DeferredRefit:
+    """A tracked frame's deferred work (:meth:`CameraMatcher.finish`): the running refit's slice after the frame
+    ``ctx`` (a FrameContext) fitted as ``res``; ``steps_left`` of the slice (None before it starts); ``lidar``: the
+    LiDAR history as the frame saw it, kept once LiDAR frames came after it (None: none came)."""
+
+    ctx: object
+    res: object
+    steps_left: float | None = None
+    lidar: object = None
+
+
 class CameraMatcher:
     """Streaming PCM for one camera (module docstring). Never raises from :meth:`process`; deterministic (the
     same stream gives bit-identical estimates whatever the machine's load: work is sliced by counted steps)."""
@@ -150,8 +162,8 @@ class CameraMatcher:
         self._held = None
         # a sliced degraded search (PoseTracker.degraded_search_steps) in progress: a tracking.SearchJob
         self._degraded = None
-        # the last estimated frame's deferred work (finish): (its FrameContext, its tracked fit) for the refit's slice
-        self._deferred = None
+        # the last estimated frame's deferred work (finish), None when there is none
+        self._deferred: _DeferredRefit | None = None
 
     # ------------------------------------------------------------------ public API
     def add_lidar(self, frame: LidarPersons) -> None:
@@ -159,8 +171,8 @@ class CameraMatcher:
         (:meth:`finish`), if any is left, keeps the LiDAR history its frame saw (a snapshot, taken once: O(frames), the
         frames are shared), so it gives the same answer whenever it runs."""
         job = self._deferred
-        if job is not None and job[3] is None:
-            job[3] = self._lidar.snapshot()
+        if job is not None and job.lidar is None:
+            job.lidar = self._lidar.snapshot()
         try:
             self._lidar.push(frame.t, frame.track_ids, frame.joints, frame.confidence)
         except Exception as exc:  # never let a bad frame break the matcher
@@ -486,8 +498,7 @@ class CameraMatcher:
         self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)
         if calib.running is not None:
-            # the refit's slice, after the estimate (finish): [ctx, res, its steps left, the LiDAR history it sees]
-            self._deferred = [ctx, res, None, None]
+            self._deferred = _DeferredRefit(ctx, res)  # the refit's slice, after the estimate (finish)
         # the guard's rule (guards.explains_few): the pose in hand explains at most half the people in view -> not `ok`
         self._explains_few = explains_few(len(res.rows), n_usable)
         res = self._focal_robust(ctx, res)
@@ -495,14 +506,12 @@ class CameraMatcher:
                               costs=res.costs, pose=res.pose, err=res.err, inliers=res.inliers,
                               margins=res.margins)
 
-    def _refit_slice(self, job: list, max_steps: int | None) -> bool:
-        """Up to ``max_steps`` (None: all) of the running refit's slice after the tracked frame ``job[0]`` (a
-        FrameContext, fitted as ``job[1]``; ``job[2]``: the slice's steps left, None before it starts; ``job[3]``: the
-        LiDAR history as the frame saw it when LiDAR frames came since, else None) was estimated (:meth:`finish`) ->
-        whether the slice is done. When the refit ends, its answer is taken (:meth:`_take_refit`). The next frame is
+    def _refit_slice(self, job: _DeferredRefit, max_steps: int | None) -> bool:
+        """Up to ``max_steps`` (None: all) of the running refit's slice after the tracked frame ``job.ctx`` was
+        estimated (:meth:`finish`) -> whether the slice is done. When the refit ends, its answer is taken (:meth:`_take_refit`). The next frame is
         matched under it."""
         calib, tracker = self.calibration, self.tracker
-        ctx, res, left, lidar = job
+        left = job.steps_left
         if calib.running is None or not tracker.filter.ready:
             return True
         if left is None:
@@ -511,17 +520,17 @@ class CameraMatcher:
         steps0 = calib.steps
         out = calib.advance(0 if n == math.inf else int(n))
         if calib.running is not None:  # the refit goes on: the slice is done once its steps are
-            job[2] = left - (calib.steps - steps0)
-            return job[2] <= 0
+            job.steps_left = left - (calib.steps - steps0)
+            return job.steps_left <= 0
         if out is None:
             return True
-        if lidar is None:
-            self._take_refit(ctx, res, out)
+        if job.lidar is None:
+            self._take_refit(job.ctx, job.res, out)
             return True
         live = self._lidar  # LiDAR frames came after the estimate: its answer is taken on the history the frame saw
-        self._lidar = calib.lidar = lidar
+        self._lidar = calib.lidar = job.lidar
         try:
-            self._take_refit(ctx, res, out)
+            self._take_refit(job.ctx, job.res, out)
         finally:
             self._lidar = calib.lidar = live
         return True

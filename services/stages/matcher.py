@@ -207,11 +207,10 @@ class MatcherService(Service):
         if now_mono - self._housekeeping_mono < TICK_S:
             return
         self._housekeeping_mono = now_mono
-        now_wall = time.time()
         with self._alive_lock:
             gone, self._gone = list(self._gone), collections.deque()
             live = set(self.alive)
-        now = now_wall
+        now = time.time()
         for cam in gone:
             if cam not in live:
                 with self._alive_lock:
