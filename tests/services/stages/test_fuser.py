@@ -61,6 +61,23 @@ def _newest_seq(svc, cam):
     return None if view is None else view.estimate.seq
 
 
+def _stream_phone(s, svc, rng, frames, due, *, n_lidar, lag, steps):
+    """Stream ``steps`` LiDAR periods (0.1 s each): LiDAR frame k (k < n_lidar) at step k, phone-1's keypoint frame j
+    at step j + ``lag``, its estimate at step ``due[j]`` (frames: j -> (keypoints, estimate)) -> whether phone-1 was
+    ``late`` after each step."""
+    late_seen = []
+    for k in range(steps):
+        if k < n_lidar:
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0 + 0.1 * k, k)))
+        if 0 <= k - lag < n_lidar:
+            s.put(keys.camera_keypoints("default", "phone-1"), schema.encode(frames[k - lag][0]))
+        for j in sorted(j for j, d in due.items() if d == k):
+            s.put(keys.camera_estimate("default", "phone-1"), schema.encode(frames[j][1]))
+        time.sleep(0.1)
+        late_seen.append("phone-1" in svc.late_cameras())
+    return late_seen
+
+
 def _run(svc):
     th = threading.Thread(target=svc.run, kwargs={"install_signals": False}, daemon=True)
     th.start()
@@ -465,16 +482,7 @@ def test_a_phone_whose_acquisition_was_slow_is_waited_for_from_its_first_fusable
             elif status.get(j) == "ambiguous":
                 est = dataclasses.replace(est, status="ambiguous")
             frames[j] = (kp, est)
-        late_seen = []
-        for k in range(N + LAG):  # one LiDAR period a step
-            if k < N:
-                s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0 + 0.1 * k, k)))
-            if 0 <= k - LAG < N:
-                s.put(keys.camera_keypoints("default", "phone-1"), schema.encode(frames[k - LAG][0]))
-            for j in sorted(j for j, d in due.items() if d == k):
-                s.put(keys.camera_estimate("default", "phone-1"), schema.encode(frames[j][1]))
-            time.sleep(0.1)
-            late_seen.append("phone-1" in svc.late_cameras())
+        late_seen = _stream_phone(s, svc, rng, frames, due, n_lidar=N, lag=LAG, steps=N + LAG)
         lk.wait_for(lambda: len(double.calls) == N, 10, what="every LiDAR frame fused")
         with_phone = [seq for seq, views, _ in double.calls if any(c == "phone-1" for c, _ in views)]
         assert with_phone and min(with_phone) <= first_ok + FUSED_WITHIN, (first_ok, with_phone, late_seen)
@@ -510,16 +518,7 @@ def test_a_phone_whose_median_matching_delay_is_beyond_the_wait_is_still_waited_
     try:
         tok = declare_alive(s, "default", "camera", "phone-1", "1-a")
         frames = {j: _camera(rng, "phone-1", 1.0 + 0.1 * j + 0.01, j, 0.0) for j in range(N)}
-        late_seen = []
-        for k in range(N + LAG + SLOW):  # one LiDAR period a step
-            if k < N:
-                s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0 + 0.1 * k, k)))
-            if 0 <= k - LAG < N:
-                s.put(keys.camera_keypoints("default", "phone-1"), schema.encode(frames[k - LAG][0]))
-            for j in sorted(j for j, d in due.items() if d == k):
-                s.put(keys.camera_estimate("default", "phone-1"), schema.encode(frames[j][1]))
-            time.sleep(0.1)
-            late_seen.append("phone-1" in svc.late_cameras())
+        late_seen = _stream_phone(s, svc, rng, frames, due, n_lidar=N, lag=LAG, steps=N + LAG + SLOW)
         lk.wait_for(lambda: len(double.calls) == N, 10, what="every LiDAR frame fused")
         assert svc.matching_delay("phone-1") > svc.wait_s >= svc.matching_delay_floor("phone-1")
         assert not any(late_seen), late_seen
