@@ -23,10 +23,14 @@ at most :data:`FETCH_MAX` a heartbeat, oldest first (a number is fetched from th
 the gap, that revealed it: a result still in flight is not fetched); at a heartbeat after :data:`FETCH_TRIES`
 fetches without it, or once the ring no longer holds it (``kept_from``), it is counted ``lost``. A fetched
 result is ``recovered``; one that arrives twice (live and fetched) is a counted ``duplicate`` and kept once.
-Everything counts heartbeats and numbers, never wall time. A consumer's first contact with a producer (a result
-or a heartbeat) is its baseline: what came before is not claimed, unless the consumer resumes from the marks it
+Everything counts heartbeats and numbers, never wall time. A consumer's first live result of a producer is its
+baseline: what came before is not claimed, unless the consumer resumes from the marks it
 kept (:meth:`OutboxTracker.marks`, :meth:`OutboxTracker.resume`: the gateway keeps them beside its results
-recording, so a restarted gateway fetches what it missed while down).
+recording, so a restarted gateway fetches what it missed while down). A heartbeat heard first sets a provisional
+baseline at its ``last`` (nothing earlier claimed, nothing fetched), moved back to the first live result received
+after it: a heartbeat travels on another key and can overtake the results published before it, and the live
+stream of one producer comes in order, so that result and every number after it were published while the
+consumer listened; those up to the heartbeat's ``last`` that have not come are missing like any other.
 
 **A producer that ends.** A producer's heartbeats stop with it, and a restarted one is a new producer (a new
 instance id): without more, the numbers missing when it stopped would stay missing for ever. When its liveliness
@@ -141,7 +145,7 @@ class ResultsOutbox:
 
 
 class _Producer:
-    __slots__ = ("high", "seen", "order", "missing", "given_up", "ended", "parked")
+    __slots__ = ("high", "seen", "order", "missing", "given_up", "ended", "parked", "provisional")
 
     def __init__(self):
         self.high = 0  # the highest number claimed (received, or announced by a heartbeat)
@@ -152,6 +156,8 @@ class _Producer:
         self.ended = False  # its liveliness token ended (and has not returned)
         #: numbers missing since its token ended, counted ``lost_ended`` (missing again if the token returns)
         self.parked: collections.OrderedDict[int, None] = collections.OrderedDict()
+        #: first heard by a heartbeat, no live result yet: ``high`` is the heartbeat's (module docstring)
+        self.provisional = False
 
 
 class OutboxTracker:
@@ -228,6 +234,12 @@ class OutboxTracker:
                 self._got(p, n)
             self.duplicates += 1
             return "duplicate"
+        if p.provisional and not fetched:  # the first live result after a heartbeat heard first: the baseline
+            p.provisional = False
+            if n < p.high:
+                high, p.high = p.high, n
+                self._note(p, high)  # published after it, up to what the heartbeat announced: missing until come
+                p.high = high
         self._got(p, n)
         if fetched:
             self.recovered += 1
@@ -250,6 +262,8 @@ class OutboxTracker:
 
     def heartbeat(self, producer: str, last: int, kept_from: int) -> None:
         """A producer's status says it published up to ``last`` and keeps ``kept_from`` .. ``last``."""
+        if producer not in self.producers:
+            self._get(producer, base=last).provisional = True  # first heard here: a provisional baseline
         p = self._get(producer, base=last)
         for k, fetches in list(p.missing.items()):
             if k < kept_from or fetches >= self.fetch_tries:
@@ -273,7 +287,7 @@ class OutboxTracker:
             if p.ended:
                 self._park(p, k)
             else:
-                p.missing[k] = -1
+                p.missing.setdefault(k, -1)  # one noted already keeps its fetch count
         over = len(p.missing) - SEEN_KEPT
         if over > 0:
             for k in sorted(p.missing)[:over]:
@@ -308,6 +322,7 @@ class OutboxTracker:
         announces beyond it is missing, so what was published while the consumer was down is fetched too."""
         p = self._get(keys._check("producer", producer), base=int(high))
         p.high = max(p.high, int(high))
+        p.provisional = False  # the marks say what was received
 
     def missing(self) -> int:
         return sum(len(p.missing) for p in self.producers.values())

@@ -74,6 +74,27 @@ def test_what_the_ring_no_longer_keeps_is_lost_at_once_and_first_contact_is_the_
     assert OutboxTracker().see("q", 50) == "new"  # a first result is a baseline too
 
 
+def test_a_heartbeat_that_overtakes_the_first_results_leaves_their_gap_found():
+    """The status heartbeat travels on another key and can arrive before results published earlier: the first
+    live result after it is the baseline, so a gap among those results is still fetched."""
+    tr = OutboxTracker()
+    tr.heartbeat("p", 8, 1)  # heard first: a provisional baseline at 8
+    assert tr.summary()["missing"] == 0
+    assert [tr.see("p", n) for n in (1, 2, 3, 6, 7, 8)] == ["new"] * 6  # in flight behind it; 4 and 5 never came
+    assert tr.summary()["missing"] == 2 and tr.due("p") == []  # noted, not yet due
+    tr.heartbeat("p", 8, 1)
+    assert tr.due("p") == [(4, 5)]
+    assert tr.see("p", 4, fetched=True) == "recovered" and tr.see("p", 5, fetched=True) == "recovered"
+    assert tr.summary()["missing"] == 0 and tr.summary()["lost"] == 0
+    later = OutboxTracker()  # a heartbeat that came first and a first live result after it: nothing claimed
+    later.heartbeat("q", 8, 1)
+    assert later.see("q", 9) == "new" and later.summary()["missing"] == 0
+    resumed = OutboxTracker()  # marks resumed are not provisional: an old result in flight claims nothing
+    resumed.resume("r", 8)
+    resumed.heartbeat("r", 8, 1)
+    assert resumed.see("r", 7) == "new" and resumed.summary()["missing"] == 0
+
+
 def test_a_gap_longer_than_anyone_keeps_is_bounded_and_counted():
     tr = OutboxTracker()
     tr.see("p", 1)
