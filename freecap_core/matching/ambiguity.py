@@ -57,6 +57,11 @@ DISTINCT_M = 1.0  # ... or centre (m) from the tracked one is a different soluti
 MARGIN_GATES = 0.3  # ambiguous while the best distinct solution costs less than this many gates more
 CHECK_EVERY = 5  # tracked frames between checks
 FLIP_PHASE = 2  # the flips are checked on the 2nd frame after each rival check (the same rate, another frame)
+# the flip checks' spacing in camera time: CHECK_EVERY frames of a 30 fps camera (the rate the cadence and the paired
+# test's independence of checks were set at); a slower camera checks its flips every max(1, round(CHECK_EVERY_S / its
+# frame interval)) frames -- a 5 fps phone every frame, a 10 fps one every 2nd -- so its evidence grows by the same
+# checks per second of camera time, instead of 6x fewer (flip_check_frames)
+CHECK_EVERY_S = CHECK_EVERY / 30.0
 CHECK_MAX_PEOPLE = 3  # proposal-rival checks run while at most this many are matched (the flips: always)
 # a rival search is spread over this many calls: those from its check to the next, less the flip check's and one
 # to spare (a check's call whose budget its commit took), so that it ends before the next check
@@ -72,6 +77,15 @@ CAUCHY_C = 2.385  # the robust cost's scale, in sigmas (Cauchy, 95 % efficient u
 MAD_TO_SIGMA = 1.1774  # median |e| of a 2D Gaussian error = 1.1774 sigma (per coordinate)
 FOLLOW_DEG = 45.0  # a tracked pose this far (deg) from the last checked one and its flips: the evidence starts over
 FLIP_REFITS = 2  # assign -> LM fit rounds of a flip hypothesis (a flip starts a few degrees off: 2 converge)
+
+
+def flip_check_frames(interval_s: float | None) -> int:
+    """Frames between two flip checks of a camera whose frame interval is ``interval_s`` s (None: not known yet):
+    :data:`CHECK_EVERY_S` of camera time, in frames, between 1 and :data:`CHECK_EVERY` (a camera faster than 30 fps
+    keeps the frame cadence)."""
+    if interval_s is None or not interval_s > 0:
+        return CHECK_EVERY
+    return int(min(CHECK_EVERY, max(1, round(CHECK_EVERY_S / interval_s))))
 
 
 def pose_total(X3, w3, x2, w2, size, K, pose, *, gate: float) -> float:
@@ -174,6 +188,7 @@ class AmbiguityCheck:
         self._last_pose = None
         self.young = 0  # checks since the track (re)started
         self.flips = FlipEvidence(inlier_frac)
+        self.flip_since = 0  # frames since the last flip check (a camera slower than 30 fps: flip_check_frames)
         self.pending = None  # the rival search in progress: [its step generator, units per call]
         self.spent = 0  # units of counted rival-search work done by the last call of update()
 
@@ -189,6 +204,7 @@ class AmbiguityCheck:
         self.since = CHECK_EVERY
         self._last_pose = None
         self.young = 0  # checks since the track (re)started
+        self.flip_since = 0
         self.pending = None
         if not keep_flips:
             self.flips.reset()
@@ -200,12 +216,14 @@ class AmbiguityCheck:
         self._last_pose = None
         self.pending = None
 
-    def update(self, ctx, pose, n_matched: int, units: int | None = None) -> None:
+    def update(self, ctx, pose, n_matched: int, units: int | None = None, interval_s: float | None = None) -> None:
         """A tracked frame with ``n_matched`` people matched under ``pose``: every :data:`CHECK_EVERY` frames the flip
         hypotheses (whatever the number of people; :attr:`flips`, whose ``take`` the matcher reads after this
-        call), and the proposals' rivals while at most :data:`CHECK_MAX_PEOPLE` are matched (more: rivals are
-        dropped; the search would cost a full OptMatch). ``units``: the counted work the rival search may do in this
-        call (None: unsliced, a check's search ends in its own call; 0: none this call)."""
+        call) -- every :func:`flip_check_frames` frames for a camera slower than 30 fps (``interval_s``: its frame
+        interval, s; None: not known, the frame cadence) -- and the proposals' rivals while at most
+        :data:`CHECK_MAX_PEOPLE` are matched (more: rivals are dropped; the search would cost a full OptMatch).
+        ``units``: the counted work the rival search may do in this call (None: unsliced, a check's search ends in its
+        own call; 0: none this call)."""
         self.flips.take = None
         self.spent = 0
         many = n_matched > CHECK_MAX_PEOPLE
@@ -216,11 +234,18 @@ class AmbiguityCheck:
         self.since += 1
         rec = ctx.rec
         args = (ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K)
-        flip_frame = self.since == FLIP_PHASE  # the flip check's own frame: no rival search work beside it
+        every = flip_check_frames(interval_s)
+        self.flip_since += 1
+        if every == CHECK_EVERY:
+            flip_frame = self.since == FLIP_PHASE  # the flip check's own frame: no rival search work beside it
+        else:
+            # a slow camera: by camera time; its frames are farther apart, the rival search advances beside it
+            flip_frame = self.flip_since >= every
         if flip_frame or not self.flips.scored:
             # on its own frame (the two checks' work is not added in one call), or at once on a new track
             self.flips.check(*args, pose)
-        if self.pending is not None and (units is None or not flip_frame):
+            self.flip_since = 0
+        if self.pending is not None and (units is None or not flip_frame or every < CHECK_EVERY):
             self._advance(units)
         if self.since < CHECK_EVERY or self.pending is not None:
             return  # a check waits for the search of the last one

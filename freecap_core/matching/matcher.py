@@ -609,7 +609,8 @@ class CameraMatcher:
         call's counted work leaves of ``search.steps_per_frame`` after the tracked frame's own work
         (:data:`~freecap_core.matching.guards.TRACKED_FRAME_STEPS`, at most half the budget; 0 = unsliced: the search
         ends in its check's call)."""
-        self.ambiguity.update(ctx, res.pose, len(res.rows), self._units_left())
+        self.ambiguity.update(ctx, res.pose, len(res.rows), self._units_left(),
+                              interval_s=self.calibration.frame_interval())
         self._search_units += self.ambiguity.spent
 
     def _explains_as_well(self, ctx: FrameContext, new_ctx: FrameContext, res) -> bool:

@@ -34,7 +34,11 @@ and scores every camera frame after a 1 s warm-up against the scene's ground tru
   ``conf_bins``: [matches, right] per match-confidence bin (:data:`CONF_BINS`), the reliability table;
   ``cov_cover_pct``: frames with a pose covariance whose rotation error is within 2 sigma of its least certain
   axis (the bound ``ok`` holds against 5 deg), % (~95 or more when the reported uncertainty is honest);
-  ``cov_ellipsoid_pct``: those whose true rotation lies inside the covariance's 95 % ellipsoid, % (its shape).
+  ``cov_ellipsoid_pct``: those whose true rotation lies inside the covariance's 95 % ellipsoid, % (its shape);
+- ``acquire_frames_median`` / ``_max`` (per camera, from its first frame with people, that one counted 1, to its
+  first ``ok`` estimate, every frame, no warm-up left out; ``acquire_frames_by_camera``), ``acquire_s_median`` (the
+  same in camera seconds), ``fusable_frames_median`` (to the first estimate :func:`~freecap_core.fusion.fusable`
+  takes), ``cameras_never_ok``: the acquisition's length, counted (deterministic).
 
 The "blackout" scene blanks every camera frame (no detections) for 2 s from t = 3 s: the
 camera pointed away. Ablations (P, P&T, KP, KPs, P&K) are per-frame methods without clock or focal
@@ -52,6 +56,7 @@ from dataclasses import replace
 import numpy as np
 
 from freecap_core.frames import CameraKeypoints, LidarPersons
+from freecap_core.fusion import fusable
 from freecap_core.geometry import angle_between_deg
 from freecap_core.matching import (
     CHI2_3_95,
@@ -158,6 +163,9 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
     n_cov = n_covered = n_ellipsoid = 0
     conf_n = np.zeros(len(CONF_BINS) - 1, np.int64)
     conf_right = np.zeros(len(CONF_BINS) - 1, np.int64)
+    # per camera: [its frames since its first with people (that one = 1), camera s of that frame, frames to the first
+    # "ok" estimate, camera s to it, frames to the first fusable one (fusion.fusable)]
+    acq: dict[str, list] = {cid: [0, None, None, None, None] for cid in matchers}
     for f in scene.iter_frames():
         if isinstance(f, LidarPersons):
             lidar_present.append((f.t, set(f.track_ids.tolist())))
@@ -192,6 +200,15 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         all_max = max(all_max, dt)
         est_max = max(est_max, t_est)
         units_max = max(units_max, int(matchers[cid].state.search_units_last))
+        a = acq[cid]
+        if a[1] is None and f.num_detections > 0:
+            a[1] = f.t
+        if a[1] is not None:
+            a[0] += 1
+            if a[2] is None and est.status == "ok" and est.has_pose:
+                a[2], a[3] = a[0], float(f.t - a[1])
+            if a[4] is None and fusable(est):
+                a[4] = a[0]
         if t_l < ct.t_lidar[0] + WARMUP_S:
             continue
         proc_t += dt
@@ -253,6 +270,10 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
     def med(v):
         return round(float(np.median(v)), 3) if v else None
 
+    acq_frames = [a[2] for a in acq.values() if a[2] is not None]
+    acq_s = [a[3] for a in acq.values() if a[3] is not None]
+    fus_frames = [a[4] for a in acq.values() if a[4] is not None]
+
     return {
         "persons": int(len(gt.person_ids)), "cameras": len(matchers),
         "accuracy": round(100.0 * correct / max(total, 1), 2),
@@ -264,6 +285,10 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         "focal_err_pct": round(max(focal), 2) if focal else None, "focal_err_by_camera": focal_by_camera,
         "offset_err_ms": round(max(offset), 1) if offset else None,
         "reacquire_s": round(max(reacq), 3) if reacq else None,
+        "acquire_frames_by_camera": {cid: a[2] for cid, a in acq.items()},
+        "acquire_frames_median": med(acq_frames), "acquire_frames_max": max(acq_frames) if acq_frames else None,
+        "acquire_s_median": med(acq_s), "fusable_frames_median": med(fus_frames),
+        "cameras_never_ok": sum(a[2] is None for a in acq.values()),
         "fps_all_frames": round(all_n / all_t, 1) if all_t > 0 else None, "frames_all": all_n,
         "max_call_ms": round(1e3 * all_max, 2), "max_estimate_ms": round(1e3 * est_max, 2),
         "max_call_ms_steady": round(1e3 * max_call, 2),
@@ -762,6 +787,7 @@ def split_summary(rows: list[dict]) -> list[dict]:
         # issue 18's focal target: a camera without K within FOCAL_TARGET_PCT wherever its floor is within
         # FOCAL_FLOOR_PCT
         held = [fv for r in rs for fv in r.get("focal_vs_floor", []) if fv[1] <= FOCAL_FLOOR_PCT and fv[2] is not None]
+        acq_cam = [v for r in rs for v in r.get("acquire_frames_by_camera", {}).values() if v is not None]
         out.append({"split": split, "scenes": len(rs), "accuracy": acc, "false_matches": false,
                     "status_ok_wrong_pct": round(100.0 * sum(r["ok_wrong_frames"] for r in rs)
                                                  / max(sum(r["ok_frames"] for r in rs), 1), 3),
@@ -786,6 +812,9 @@ def split_summary(rows: list[dict]) -> list[dict]:
                     "rot_ratio_causal_median": round(float(np.median(ratios_rc)), 2) if ratios_rc else None,
                     "center_ratio_causal_median": round(float(np.median(ratios_cc)), 2) if ratios_cc else None,
                     "center_ratio_causal_max": max(ratios_cc) if ratios_cc else None,
+                    "acquire_frames_median": round(float(np.median(acq_cam)), 1) if acq_cam else None,
+                    "acquire_frames_p90": round(float(np.percentile(acq_cam, 90)), 1) if acq_cam else None,
+                    "cameras_never_ok": sum(r.get("cameras_never_ok", 0) for r in rs),
                     "focal_floor_cameras": len(held),
                     "focal_within_target": int(sum(fv[2] <= FOCAL_TARGET_PCT for fv in held))})
     return out

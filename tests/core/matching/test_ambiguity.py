@@ -6,6 +6,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 from fixtures.matching_scenes import LidarPersons, make_scene, people_joints, run
 
 from freecap_core.camera import CameraPose
@@ -13,11 +14,13 @@ from freecap_core.frames import CameraKeypoints
 from freecap_core.geometry import angle_between_deg, project_pinhole
 from freecap_core.matching import CameraMatcher, MatchingConfig, person_sizes
 from freecap_core.matching.ambiguity import (
+    CHECK_EVERY,
     EVIDENCE_CHECKS,
     FLIP_Z,
     RIVAL_CALLS,
     AmbiguityCheck,
     FlipEvidence,
+    flip_check_frames,
     flip_hypotheses,
     rival_search_units,
     rival_solutions,
@@ -374,3 +377,37 @@ def test_a_flip_frame_scores_a_pose_at_any_sigma_from_its_errors_computed_once()
         assert np.array_equal(a.rows, [0, 1]) and np.array_equal(a.cols, [0, 1]) and not a.swapped.any()
     moved = (pose[0].copy(), pose[1] + np.array([0.3, 0.0, 0.0]))  # another pose: its own errors
     assert not np.array_equal(fr.joint_errors(*moved), e)
+
+
+def test_flip_checks_are_spaced_in_camera_time():
+    # CHECK_EVERY frames of a 30 fps camera; a slower camera checks its flips every frame its rate allows
+    assert flip_check_frames(None) == CHECK_EVERY and flip_check_frames(1 / 30) == CHECK_EVERY
+    assert flip_check_frames(1 / 60) == CHECK_EVERY  # a faster camera keeps the frame cadence
+    assert flip_check_frames(1 / 25) == 4 and flip_check_frames(0.1) == 2
+    assert flip_check_frames(0.2) == 1 and flip_check_frames(1.0) == 1
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_5_fps_camera_with_a_clock_offset_is_ok_within_8_frames_and_matches_the_truth(seed):
+    # 5 people, a camera at 5 fps whose clock is 0.15 s behind the 10 Hz LiDAR's, K given: its first "ok" estimate
+    # (acquired, flips told apart) within its first 8 frames. The flip evidence counted per 30 fps frames made it
+    # wait 3 checks x 5 frames: first ok at frame 16 / 7 / 12 / 8 (seeds 0-3); per camera time 7 / 6 / 7 / 8
+    sc = make_scene(seed, P=5, seconds=4.0, fps=5.0, offset=0.15)
+    m = CameraMatcher("cam0", MatchingConfig())
+    first_ok, wrong, right, people, n = None, 0, 0, 0, 0
+    for f in sc.iter_frames():
+        if isinstance(f, LidarPersons):
+            m.add_lidar(f)
+            continue
+        est = m.process(f)
+        n += 1
+        if first_ok is None and est.status == "ok":
+            first_ok = n
+            assert angle_between_deg(est.R_cam_from_world, sc.R[f.seq]) < 5.0  # not a wrong pose (the bench: > 5 deg)
+        if first_ok is not None:
+            pid = sc.det_person[f.seq]
+            wrong += sum(int(pid[d] != lid) for lid, d in est.matches)
+            right += sum(int(pid[d] == lid) for lid, d in est.matches)
+            people += int((pid >= 0).sum())
+    assert first_ok is not None and first_ok <= 8, first_ok
+    assert wrong == 0 and right >= 0.9 * people, (wrong, right, people)  # from its first ok on

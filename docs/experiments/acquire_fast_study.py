@@ -1,0 +1,160 @@
+"""Camera frames from a joining camera's first keypoint frame to its first ``ok`` and first fusable estimate, and why
+(docs/experiments/acquire-fast-2026-12-21f.md).
+
+The Chromium phone test's camera without the browser: scene ``mixed5`` (seed 0, 30 s), static ``cam0`` at 640 x 360
+px, at most 5 people a frame, at a LOW rate (every n-th frame of its 30 fps), alongside the scene's 10 Hz LiDAR; each
+camera frame reaches one :class:`~freecap_core.matching.CameraMatcher` ``lag`` s after the LiDAR frame of its instant;
+the camera's clock is ``offset`` s behind the LiDAR's. K given and without K. Per frame the matcher's state says what
+holds it: ``search`` (searched frames with evidence / pending sliced OptMatch / held commit / focal search),
+``amb:<why>`` (ok turned ambiguous: ``rival``/``flip`` (ambiguity check), ``cov`` (pose covariance), ``focal``
+(focal sigma), ``few``), ``prov`` (ok but its clock offset provisional), ``ok``. Deterministic (counted work).
+
+    python docs/experiments/acquire_fast_study.py [--fps 3 5 6 10] [--per-frame] [--json]   (repository root)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # this checkout's freecap_core
+
+import numpy as np
+
+from freecap_core.frames import CameraKeypoints, LidarPersons
+from freecap_core.fusion import USABLE_STATUSES, clock_provisional, fusable
+from freecap_core.matching import CameraMatcher, MatchingConfig
+from freecap_core.matching.ambiguity import pose_widely_uncertain
+
+SCENE, SEED, SECONDS, CAMERA = "mixed5", 0, 30.0, "cam0"
+W, H = 640, 360
+MAX_PEOPLE = 5
+JOINS = (0.0, 7.0, 15.0)
+LAG_S = 0.3
+OFFSET_S = 0.15
+MAX_FRAMES = 60
+
+
+def scene_frames(fps: float):
+    from freecap_core.synthetic import build_scene
+
+    scene = build_scene(SCENE, seed=SEED, seconds=SECONDS)
+    truth = scene.ground_truth.cameras[CAMERA]
+    s = W / truth.width
+    lidar, cams = [], []
+    for f in scene.iter_frames(points=False):
+        if isinstance(f, LidarPersons):
+            lidar.append(f)
+        elif isinstance(f, CameraKeypoints) and f.camera_id == CAMERA:
+            cams.append(f)
+    stride = max(1, int(round(30.0 / fps)))
+    out = []
+    for k, fr in enumerate(cams):
+        if k % stride:
+            continue
+        pid = truth.detection_persons(k)
+        keep = np.argsort(pid < 0, kind="stable")[:MAX_PEOPLE]
+        keep = keep[np.isfinite(fr.keypoints[keep]).all(axis=2).sum(axis=1) >= 2]
+        out.append((float(truth.t_lidar[k]), (fr.keypoints[keep] + 0.5) * s - 0.5, fr.scores[keep], pid[keep]))
+    K0 = np.asarray(truth.K, float)
+    K = np.array([[K0[0, 0] * s, 0.0, (K0[0, 2] + 0.5) * s - 0.5],
+                  [0.0, K0[1, 1] * s, (K0[1, 2] + 0.5) * s - 0.5], [0.0, 0.0, 1.0]])
+    return lidar, out, K
+
+
+def why(m: CameraMatcher, est, frame) -> str:
+    """What the estimate's state is held by (see the module docstring)."""
+    if est.status == "searching":
+        a = m.acquisition
+        if m._focal_search is not None:
+            return "search:focal"
+        if m._held is not None:
+            return "search:held"
+        if a.pending is not None:
+            return f"search:pending{a.search_frames}"
+        return f"search:{a.search_frames}"
+    if est.status == "ambiguous":
+        amb = m.ambiguity
+        rs = []
+        if amb.flips.undecided:
+            rs.append("flip")
+        if any(age >= 3 or amb.young <= 3 for _, age in amb.rivals):
+            rs.append("rival")
+        if pose_widely_uncertain(m.tracker.filter.honest_cov()):
+            rs.append("cov")
+        if m.calibration.estimate_focal(frame) and not m.calibration.focal_rel_sigma() <= 0.05:
+            rs.append("focal")
+        if m._explains_few:
+            rs.append("few")
+        return "amb:" + "+".join(rs or ["?"])
+    if est.status in USABLE_STATUSES and est.has_pose:
+        return "prov" if clock_provisional(est) else "ok"
+    return est.status
+
+
+def run_case(lidar, cams, K, *, join, fps, k_given, lag=LAG_S, offset=OFFSET_S, config=None, max_frames=MAX_FRAMES):
+    m = CameraMatcher(CAMERA, config or MatchingConfig())
+    li, seq = 0, 0
+    first_ok = first_fus = None
+    trace, wrong, right = [], 0, 0
+    for t_l, kp, sc, pid in cams:
+        if t_l < join:
+            continue
+        while li < len(lidar) and lidar[li].t <= t_l + lag:
+            m.add_lidar(lidar[li])
+            li += 1
+        fr = CameraKeypoints(CAMERA, t_l - offset, seq, (W, H), kp, sc, K=K if k_given else None)
+        seq += 1
+        est = m.process(fr)
+        w = why(m, est, fr)
+        trace.append(w)
+        if est.has_pose and est.status in USABLE_STATUSES and first_ok is None:
+            first_ok = seq
+        if fusable(est):
+            first_fus = first_fus or seq
+            for lid, d in np.asarray(est.matches):
+                right += int(pid[d] == lid)
+                wrong += int(pid[d] != lid)
+        if (first_fus is not None and seq >= first_fus + 10) or seq >= max_frames:
+            break
+    before = Counter(w.split(":")[0] if not w.startswith("amb") else w for w in trace[:(first_fus or len(trace)) - 1])
+    return {"fps": fps, "k_given": k_given, "join": join, "first_ok_frame": first_ok, "first_fusable_frame": first_fus,
+            "first_fusable_s": None if first_fus is None else round((first_fus - 1) / fps, 2),
+            "before_fusable": dict(before), "wrong_matches_10_after": wrong, "right_matches_10_after": right,
+            "trace": trace}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--fps", type=float, nargs="+", default=[3.0, 5.0, 6.0, 10.0])
+    p.add_argument("--per-frame", action="store_true")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    rows = []
+    for fps in args.fps:
+        lidar, cams, K = scene_frames(fps)
+        for k_given in (True, False):
+            for join in JOINS:
+                rows.append(run_case(lidar, cams, K, join=join, fps=fps, k_given=k_given))
+    if args.json:
+        print(json.dumps(rows if args.per_frame else [{k: v for k, v in r.items() if k != "trace"} for r in rows]))
+        return
+    print(f"{'fps':>4s} {'K':>2s} {'join':>5s} {'ok':>4s} {'fus':>4s} {'fus_s':>6s} {'wrong/right':>11s}  before fusable")
+    for r in rows:
+        print(f"{r['fps']:4.0f} {'K' if r['k_given'] else '-':>2s} {r['join']:5.1f} {str(r['first_ok_frame']):>4s} "
+              f"{str(r['first_fusable_frame']):>4s} {str(r['first_fusable_s']):>6s} "
+              f"{r['wrong_matches_10_after']:>5d}/{r['right_matches_10_after']:<5d}  {r['before_fusable']}")
+        if args.per_frame:
+            print("      " + " ".join(r["trace"][:(r["first_fusable_frame"] or 30)]))
+    fus = [r["first_fusable_frame"] for r in rows if r["first_fusable_frame"]]
+    print(f"first fusable frame: median {np.median(fus) if fus else None}, max {max(fus) if fus else None}, "
+          f"never {sum(r['first_fusable_frame'] is None for r in rows)} of {len(rows)}; wrong matches in the 10 "
+          f"frames after: {sum(r['wrong_matches_10_after'] for r in rows)} of "
+          f"{sum(r['wrong_matches_10_after'] + r['right_matches_10_after'] for r in rows)}")
+
+
+if __name__ == "__main__":
+    main()
