@@ -393,13 +393,11 @@ def test_a_5_fps_camera_with_a_clock_offset_is_ok_within_8_frames_and_matches_th
     # (acquired, flips told apart) within its first 8 frames. The flip evidence counted per 30 fps frames made it
     # wait 3 checks x 5 frames: first ok at frame 16 / 7 / 12 / 8 (seeds 0-3); per camera time 7 / 6 / 7 / 8
     sc = make_scene(seed, P=5, seconds=4.0, fps=5.0, offset=0.15)
-    m = CameraMatcher("cam0", MatchingConfig())
     first_ok, wrong, right, people, n = None, 0, 0, 0, 0
-    for f in sc.iter_frames():
-        if isinstance(f, LidarPersons):
-            m.add_lidar(f)
-            continue
-        est = m.process(f)
+    ests = run(CameraMatcher("cam0", MatchingConfig()), sc)
+    again = run(CameraMatcher("cam0", MatchingConfig()), sc)  # deterministic: counted work, the frames' own stamps
+    assert [(e.status, e.matches.tolist()) for e in ests] == [(e.status, e.matches.tolist()) for e in again]
+    for f, est in zip(sc.camera, ests):
         n += 1
         if first_ok is None and est.status == "ok":
             first_ok = n
