@@ -132,8 +132,12 @@ def test_up_with_pcd_lidar_and_video_camera_reaches_the_gateway(tmp_path):
         # segmented centroid of a one-sided scan plus the model's ~0.1 m joint error)
         gt = scene.ground_truth.joints
         n_files = len(gt) + 2  # the folder loops with its two bad files: sweep k of a pass is at k / 10 s
-        frames = [(f, int(round(f.t * 10)) % n_files) for f in lidar.frames() if len(f.track_ids)]
-        assert len(frames) >= 10 and all(k < len(gt) for _, k in frames)
+
+        def with_people():  # a loaded host publishes the sweeps more slowly: wait for ten, not for a time
+            got = [(f, int(round(f.t * 10)) % n_files) for f in lidar.frames() if len(f.track_ids)]
+            return got if len(got) >= 10 else None
+        frames = lk.wait_for(with_people, 60, every=0.5, what="ten LiDAR frames with the walker")
+        assert all(k < len(gt) for _, k in frames)
         err = [np.linalg.norm(f.joints[0].mean(0) - gt[k, 0].mean(0)) for f, k in frames]
         assert np.median(err) < 0.3, np.median(err)
         # video camera frames: the drawn box (MJPEG-compressed, letter-boxed and back) within 3 px
