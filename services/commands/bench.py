@@ -1,11 +1,11 @@
-"""``freecap bench NAME``: the benchmarks (matching, accuracy, live, scale, stage-cost, lidar, real, vmc)."""
+"""``freecap bench NAME``: the benchmarks (matching, matcher-cost, accuracy, live, scale, stage-cost, lidar, real, vmc)."""
 
 from __future__ import annotations
 
-from ..offline.bench import accuracy, lidar, live, matching, real, scale, stagecost, vmc
+from ..offline.bench import accuracy, lidar, live, matchercost, matching, real, scale, stagecost, vmc
 
 #: The benchmarks, in the order ``freecap bench --help`` lists them.
-BENCHMARKS = (matching, accuracy, live, scale, stagecost, lidar, real, vmc)
+BENCHMARKS = (matching, matchercost, accuracy, live, scale, stagecost, lidar, real, vmc)
 
 
 def register(sub) -> None:
