@@ -101,7 +101,8 @@ def scale_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarra
             res = np.hypot(pu - xd[..., 0], pv - xd[..., 1])                # (M, J) px
             seen &= res < OUTLIER_FRAC * sz[:, None]
             med = _nanmedian_rows(np.where(seen, res, np.nan))  # a pair with no joint seen: NaN, its sample NaN below
-            seen &= res <= OUTLIER_REL * np.maximum(np.nan_to_num(med), OUTLIER_FLOOR_FRAC * sz)[:, None]
+            # med is finite or NaN (no joint seen): NaN -> 0 as np.nan_to_num does, without its per-call cost
+            seen &= res <= OUTLIER_REL * np.maximum(np.where(med == med, med, 0.0), OUTLIER_FLOOR_FRAC * sz)[:, None]
         wj = np.where(seen, w3r * w2c, 0.0)
         gu, gv = pu[:, _JAB], pv[:, _JAB]                                  # (M, 2Q): the joints a, then the joints b
         dp = np.hypot(gu[:, :Q] - gu[:, Q:], gv[:, :Q] - gv[:, Q:])       # (M, Q) projected distances px
@@ -113,9 +114,9 @@ def scale_log_ratios(u: np.ndarray, v: np.ndarray, x2: np.ndarray, w3: np.ndarra
         longest = np.where(ok, dp, 0.0).max(1, initial=0.0)
         ok &= (dp >= MIN_BASE_FRAC * longest[:, None]) & (dd > 0) & (dp > 0)
         n_common = seen[:, SCALE_JOINTS].sum(1)
-        lr = np.where(ok, np.log(np.where(ok, dd, 1.0) / np.where(ok, dp, 1.0)), np.inf)
+        lr = np.where(ok, np.log(dd / dp), np.inf)  # taken where ok (dd, dp > 0); elsewhere discarded
         wjj = wj[:, _JAB]
-        wq = np.where(ok, wjj[:, :Q] * wjj[:, Q:] * np.where(ok, dp, 0.0), 0.0)
+        wq = np.where(ok, wjj[:, :Q] * wjj[:, Q:] * dp, 0.0)  # dp where ok: the product taken only there
         r = _weighted_median(lr, wq)
         dev = np.where(ok, np.abs(lr - r[:, None]), np.inf)
         mad = _weighted_median(dev, wq)
