@@ -113,6 +113,12 @@ class TrackingConfig:
     scale_evidence: each (LiDAR track, 2D track) pair's image-scale evidence over frames vetoes a pair whose
     detection is decisively larger than its LiDAR person looks at its depth (a nearer person the LiDAR does not
     report) and scales match confidences (:mod:`~freecap_core.matching.image_scale`); False: off.
+    withhold_tied: True: a match the assignment chose (cost under the gate) whose margin to the second-best assignment
+    is <= 0 -- another pairing explains it at least as well: the lower half of a split person beside its upper half, a
+    neighbour on the same ray -- is not reported (left unmatched: the frame cannot single it out; its confidence is 0
+    by the margin factor). Off by default: on the benchmark it withholds ~8 right matches per wrong one (train 99.14
+    -> 99.01 % accuracy, 0.181 -> 0.166 % false; docs/experiments/match-false-2026-12-21f.md). Pairs kept on past
+    evidence (``keep_gate``) are never affected.
     """
 
     lost_after_s: float = 0.5
@@ -121,6 +127,7 @@ class TrackingConfig:
     keep_gate: float = 2.0
     keep_min_hits: float = 10.0
     scale_evidence: bool = True
+    withhold_tied: bool = False
 
     def __post_init__(self):
         if not (self.lost_after_s > 0 and self.degrade_frames >= 1 and 0 < self.hysteresis <= 1):

@@ -750,6 +750,14 @@ class CameraMatcher:
                 # split person's other half, a neighbour behind) is doubtful
                 conf = conf * np.clip(np.asarray(margins, float) / (MARGIN_GATES_FULL * gate), 0.0, 1.0)
             ctids = tids[cols].astype(np.int64) if tids is not None else np.full(len(rows), -1, np.int64)
+            if (cfg.method == "P&T&K" and cfg.tracking.withhold_tied and margins is not None and costs is not None
+                    and len(margins) == len(conf)):
+                # a pair the assignment chose (cost under the gate) with no margin to the second-best assignment:
+                # another pairing explains it at least as well (the other half of a split person, a neighbour on the
+                # same ray), so the frame cannot single it out -- left unmatched, not asserted at confidence 0
+                tied = (np.asarray(margins, float) <= 0.0) & (np.asarray(costs, float) < gate)
+                if tied.any():
+                    matches, conf, ctids = matches[~tied], conf[~tied], ctids[~tied]
         R = t = None
         cov, f_sigma = None, float("nan")
         if pose is not None:
