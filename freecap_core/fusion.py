@@ -467,8 +467,8 @@ class Fuser:
         self.camera_noise = (CameraNoiseEstimate(self.config.camera_noise_memory, self.config.camera_noise_prior)
                              if self.config.camera_noise_memory > 0 else None)
         #: diagnostics of the last frame's noise samples: (observing camera (M,), the stack's observations, sample q
-        #: (M,), usable (M,), leverage (M,), residual over the modelled std (M, 2), ratio in use (M,), camera ids,
-        #: qualities (C,)); None until a frame with cameras
+        #: (M,), usable (M,), leverage 2 - tr R_i (M,), residual over the modelled std (M, 2), ratio in use (M,),
+        #: camera ids, qualities (C,), redundancy R_i (M, 2, 2)); None until a frame with cameras
         self.last_camera_noise_samples = None
         if self.config.refiner_path is not None:
             from .refiner import OnnxRefiner
@@ -803,15 +803,28 @@ class Fuser:
     # ------------------------------------------------------------------ pieces
     def _learn_camera_noise(self, x: np.ndarray, objective: FusionObjective, cams: list[_CamObs], stats: SolveStats):
         """Add this frame's samples of each camera's noise ratio (:mod:`freecap_core.fusion_camera_noise`): every used
-        observation's whitened re-projection residual at the solution x (P, 24, 3) m over its redundancy, 2 minus its
-        leverage w_eff tr(B Sigma_j B^T) (w_eff the solve's weight, score x time x Cauchy; B (2, 3) its whitened
-        Jacobian; Sigma_j (3, 3) the joint's covariance). ``camera_noise_leverage`` "joint": Sigma_j from the data
-        terms at the joint alone (the LiDAR joint and every camera's observation of it, as the solve's first stage);
-        "full": the block of the solve's whole Gauss-Newton matrix inverted (links, time, priors too; one (72, 72)
-        inverse per person). On the development scenes "joint" reads the truth's ratio within +6 %, "full" 13 % low:
-        the LiDAR term is modelled at 1.33x its per-frame error and a person's 2D errors share a common shift, so the
-        solution takes up more of a camera's error than the whole objective's leverage says
-        (``docs/experiments/camera-noise-2026-12-21e.md``)."""
+        observation's whitened re-projection residual r_i (2,) at the solution x (P, 24, 3) m, whitened by its own
+        redundancy R_i (2, 2), q_i = r_i^T R_i^-1 r_i / 2 (:func:`variance_ratio_samples`).
+
+        *Which weight where.* The residual is whitened by the observation's modelled weight w_i (score x time x the
+        pose covariance's share: the model's inverse variance, over the modelled std), r_i = sqrt(w_i) e_i: the
+        ratio s is the error's std over the model's, and the Cauchy factor is the solve's robustness, not a claim
+        about the error (a Gaussian inlier at 1.4 sigma already gets 0.82 of its weight): whitening by it would read
+        every camera ~10 % low. What the solution took up of the error is set by the weights the solve used,
+        w_eff,i = w_i / (1 + |e_i|^2 / k^2) (IRLS at convergence is the weighted least squares with these). With
+        weights that are not the inverse variances the residual's covariance is not I - H but the sandwich
+
+            R_i = I - 2 w_eff,i B_i S_j B_i^T + w_i B_i S_j M_j S_j B_i^T
+
+        (linearised, weights held fixed; B_i (2, 3) the whitened Jacobian, S_j the inverse of the solve's
+        information N with the weights used, S_j M_j S_j the solution's covariance at the joint with M = N - D,
+        D = sum_k w_eff,k (1 - w_eff,k / w_k) B_k^T B_k over the joint's observations: the information the weights
+        used claim beyond what they deliver). With w_eff = w it is I - w B_i S_j B_i^T, the usual redundancy; the old
+        form 2 - tr(w_eff B S B^T) mixed the two (w in the residual, w_eff in the leverage) and held only then.
+        ``camera_noise_leverage`` "joint": N from the data terms at the joint alone (the LiDAR joint and every
+        camera's observation of it, as the solve's first stage); "full": the solve's whole Gauss-Newton matrix
+        inverted (links, time, priors too; one (72, 72) inverse per person; (S M S)_jj = S_jj - sum_k S_jk D_k S_kj).
+        Figures: ``docs/experiments/camera-noise-exact-2026-12-21f.md``."""
         cfg = self.config
         st = objective.stack
         ob = st.observations
@@ -825,25 +838,34 @@ class Fuser:
         ab = pc[:, :2] / zs[:, None]
         sig = np.maximum(ob.sig0 / np.maximum(zs, 0.1), ob.floor)
         e = (ob.f2 * ab + ob.c2 - ob.uv0) / sig[:, None]  # (M, 2) residual over the modelled std
-        w_eff = np.where(ok, ob.w / (1.0 + (e * e).sum(-1) / cfg.cauchy_k**2), 0.0)  # the solve's weight (IRLS)
+        w = np.where(ok, ob.w, 0.0)  # the modelled weight (inverse variance over the modelled std)
+        w_eff = w / (1.0 + (e * e).sum(-1) / cfg.cauchy_k**2)  # the solve's weight (IRLS)
         B = (ob.f2 / (zs * sig)[:, None])[..., None] * (ob.R[:, :2] - ab[..., None] * ob.R[:, None, 2])  # (M, 2, 3)
+        BtB = np.einsum("mai,maj->mij", B, B)
+        # the information the weights used claim beyond what they deliver, per observed joint (U, 3, 3)
+        Dj = np.add.reduceat((BtB * (w_eff - np.where(w > 0, w_eff * w_eff / np.where(w > 0, w, 1.0), 0.0))[:, None, None])
+                             .reshape(-1, 9), ob.starts).reshape(-1, 3, 3)
+        run = np.repeat(np.arange(len(ob.starts)), np.diff(np.r_[ob.starts, len(ob.p)]))  # (M,) joint of each
         if cfg.camera_noise_leverage == "full":
             n = x.shape[1]
             cov = np.linalg.inv(dense_system(stats.blocks)).reshape(len(x), n, 3, n, 3)
+            D = np.zeros((len(x), n, 3, 3))
+            D.reshape(-1, 3, 3)[ob.slot] = Dj
             Sj = cov[ob.p, ob.j, :, ob.j, :]  # (M, 3, 3)
+            SMS = Sj - np.einsum("pjakb,pkbc,pkcjd->pjad", cov, D, cov, optimize=True)[ob.p, ob.j]
         else:  # the data terms at each observed joint: LiDAR + every camera's observation of it (+ stage 1's eps)
-            BtB = np.einsum("mai,maj->mij", B, B) * w_eff[:, None, None]
-            Hj = np.add.reduceat(BtB.reshape(-1, 9), ob.starts).reshape(-1, 3, 3)  # (U, 3, 3) per observed joint
+            Hj = np.add.reduceat((BtB * w_eff[:, None, None]).reshape(-1, 9), ob.starts).reshape(-1, 3, 3)
             wl = objective.wL.reshape(-1)[ob.slot] + 1e-2 / cfg.lidar_sigma_m**2
-            Hj = Hj + wl[:, None, None] * np.eye(3)
-            run = np.repeat(np.arange(len(ob.starts)), np.diff(np.r_[ob.starts, len(ob.p)]))  # (M,) joint of each
-            Sj = np.linalg.inv(Hj)[run]
-        lev = w_eff * np.einsum("mai,mij,maj->m", B, Sj, B)
-        q, good = variance_ratio_samples(e * np.sqrt(ob.w)[:, None], lev)
+            Sj_u = np.linalg.inv(Hj + wl[:, None, None] * np.eye(3))  # (U, 3, 3)
+            Sj, SMS = Sj_u[run], (Sj_u - Sj_u @ Dj @ Sj_u)[run]
+        red = (np.eye(2) - 2.0 * w_eff[:, None, None] * np.einsum("mai,mij,mbj->mab", B, Sj, B)
+               + w[:, None, None] * np.einsum("mai,mij,mbj->mab", B, SMS, B))  # (M, 2, 2) the redundancy R_i
+        lev = 2.0 - np.trace(red, axis1=1, axis2=2)  # (M,) its trace's complement (tr H_i when w_eff = w)
+        q, good = variance_ratio_samples(e * np.sqrt(w)[:, None], red)
         good &= ok & (ob.w > 0)
         used = _camera_scale(cams, np.ones(NUM_JOINTS))[c, ob.j]  # (M,) the ratio each was weighed with
         self.last_camera_noise_samples = (c, ob, q, good, lev, e, used, [cam.camera_id for cam in cams],
-                                          np.array([cam.quality for cam in cams]))
+                                          np.array([cam.quality for cam in cams]), red)
         # all cameras' samples in one update (the same as one update per camera in camera order, to the bit)
         self.camera_noise.update_frame([cam.camera_id for cam in cams], c[good], ob.j[good], q[good], used[good])
 

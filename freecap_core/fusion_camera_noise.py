@@ -75,15 +75,33 @@ JOINT_GROUPS = _joint_groups()
 NUM_JOINT_GROUPS = int(JOINT_GROUPS.max()) + 1
 
 
-def variance_ratio_samples(r: np.ndarray, leverage: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Samples of the variance ratio q (M,) from whitened residuals r (M, 2) and the leverage traces tr H_i (M,)
-    (both in the units the fuser weighed with); and which are usable (M,) bool: finite, redundancy 2 - tr H_i above
-    0.05 (an observation that alone decided its joint says nothing about its own noise)."""
+#: The smallest eigenvalue of an observation's redundancy (I - H_i, :func:`variance_ratio_samples`) for its sample to
+#: be used: along a direction the solution took up all but this share of, the residual is all model error (the
+#: other terms' weights, the linearisation), and whitening by it would magnify that. 0.025 per axis is the old test's
+#: 0.05 on the trace (2 - tr H_i) per axis; an observation that alone decided its joint (eigenvalues ~0) says nothing.
+MIN_REDUNDANCY = 0.025
+
+
+def variance_ratio_samples(r: np.ndarray, redundancy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Samples of the variance ratio q (M,) and which are usable (M,) bool.
+
+    r (M, 2) whitened residuals (in the units the fuser weighed with: over the modelled std); redundancy (M, 2, 2)
+    each residual's covariance over s^2 (I - H_i when the solve's weights are the inverse variances; the sandwich
+    otherwise: :meth:`freecap_core.fusion.Fuser._learn_camera_noise`). The sample is the residual whitened by its
+    own redundancy, q_i = r_i^T R_i^-1 r_i / 2: for Gaussian errors of ratio s, s^2 chi2_2 / 2 = s^2 Exp(1) whatever
+    R_i's two eigenvalues, so that a median over ln 2 is unbiased (|r_i|^2 / tr R_i, the trace's sample, has the
+    right mean but a narrower, skewed law when the eigenvalues differ: its median reads up to 19 % low in std at an
+    eigenvalue ratio of 0). Closed-form 2x2 inverse, vectorised. Usable: finite, both eigenvalues of R_i above
+    :data:`MIN_REDUNDANCY`."""
     r = np.asarray(r, float)
-    h = np.asarray(leverage, float)
-    red = 2.0 - h
-    ok = np.isfinite(r).all(-1) & np.isfinite(red) & (red > 0.05)
-    q = np.where(ok, (r * r).sum(-1) / np.where(ok, red, 1.0), np.nan)
+    R = np.asarray(redundancy, float)
+    a, b, d = R[..., 0, 0], 0.5 * (R[..., 0, 1] + R[..., 1, 0]), R[..., 1, 1]
+    half_tr, det = 0.5 * (a + d), a * d - b * b
+    lam_min = half_tr - np.sqrt(np.maximum(half_tr * half_tr - det, 0.0))
+    ok = np.isfinite(r).all(-1) & np.isfinite(lam_min) & np.isfinite(b) & (lam_min > MIN_REDUNDANCY)
+    r0, r1 = r[..., 0], r[..., 1]
+    quad = d * r0 * r0 - 2.0 * b * r0 * r1 + a * r1 * r1  # r^T adj(R) r
+    q = np.where(ok, quad / np.where(ok, 2.0 * det, 1.0), np.nan)
     return q, ok
 
 
@@ -332,4 +350,4 @@ def _prior_samples(prior: float) -> np.ndarray:
     return -np.log1p(-(np.arange(n) + 0.5) / n) if n else np.zeros(0)
 
 
-__all__ = ["CameraNoiseEstimate", "JOINT_GROUPS", "MAX_CAMERAS", "NUM_JOINT_GROUPS", "variance_ratio_samples"]
+__all__ = ["CameraNoiseEstimate", "JOINT_GROUPS", "MAX_CAMERAS", "MIN_REDUNDANCY", "NUM_JOINT_GROUPS", "variance_ratio_samples"]

@@ -72,7 +72,7 @@ def main():
         lid["c"].append(cL[seen])
         smp = getattr(self, "last_camera_noise_samples", None)
         if smp is not None and smp[1] is not None:
-            c, ob, q, good, lev, e, used, ids, qual = smp
+            c, ob, q, good, lev, e, used, ids, qual = smp[:9]
             rec["qual"].append(qual[c][good])
             self.last_camera_noise_samples = None
             Xt = G[ob.p, ob.j]

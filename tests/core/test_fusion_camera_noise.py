@@ -13,7 +13,12 @@ def _frame_samples(rng, n, ratio, leverage):
     """Whitened residuals of n observations of true std ratio ``ratio`` (per axis) that a solution absorbed by
     ``leverage`` (tr H, split evenly over the two axes): r ~ N(0, ratio^2 (1 - h/2) I)."""
     r = rng.normal(size=(n, 2)) * (np.asarray(ratio, float) * np.sqrt(1.0 - leverage / 2.0)).reshape(-1, 1)
-    return variance_ratio_samples(r, np.full(n, leverage))
+    return variance_ratio_samples(r, np.broadcast_to((1.0 - leverage / 2.0) * np.eye(2), (n, 2, 2)))
+
+
+def _rotation(theta):
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
 
 
 def test_the_redundancy_undoes_what_the_solution_absorbed():
@@ -23,8 +28,38 @@ def test_the_redundancy_undoes_what_the_solution_absorbed():
         assert ok.all()
         # without the redundancy the residuals say 1.7 * sqrt(1 - h / 2): 1.7, 1.31, 0.76
         assert np.sqrt(np.mean(q)) == pytest.approx(1.7, rel=0.02)
-    q, ok = variance_ratio_samples(np.ones((3, 2)), np.array([1.99, np.nan, 0.5]))
-    assert ok.tolist() == [False, False, True]  # an observation that alone decided its joint says nothing
+    # an observation that alone decided its joint (or one axis of it) says nothing; NaN is dropped
+    R = np.array([np.diag([0.005, 0.005]), np.diag([0.9, 0.01]), np.full((2, 2), np.nan), np.diag([0.5, 0.6])])
+    q, ok = variance_ratio_samples(np.ones((4, 2)), R)
+    assert ok.tolist() == [False, False, False, True]
+    assert q[3] == pytest.approx((1 / 0.5 + 1 / 0.6) / 2)
+
+
+def test_the_median_reads_the_ratio_when_the_two_axes_are_absorbed_unequally():
+    """A camera's residual is absorbed more along one image axis than the other (another camera or the LiDAR fixes
+    that direction): its redundancy I - H has unequal eigenvalues, rotated anyhow. The median over ln 2 of
+    r^T (I - H)^-1 r / 2 recovers the true ratio; that of the trace's sample |r|^2 / (2 - tr H), right in mean, does
+    not (its law is no longer exponential: the median reads low, ~19 % at one axis fully absorbed)."""
+    rng = np.random.default_rng(3)
+    n, ratio = 200000, 1.6
+    lam = np.stack([rng.uniform(0.7, 1.0, n), rng.uniform(0.03, 0.3, n)], -1)  # the redundancy's eigenvalues
+    U = _rotation(rng.uniform(0, np.pi, n))
+    R = U @ (lam[..., None] * np.eye(2)) @ np.swapaxes(U, -1, -2)  # (n, 2, 2)
+    r = ratio * np.einsum("nab,nb->na", U, np.sqrt(lam) * rng.normal(size=(n, 2)))  # ~ N(0, ratio^2 R)
+    q, ok = variance_ratio_samples(r, R)
+    assert ok.all()
+    ln2 = np.log(2.0)
+    assert np.sqrt(np.median(q) / ln2) == pytest.approx(ratio, rel=0.01)
+    q_trace = (r * r).sum(-1) / np.trace(R, axis1=1, axis2=2)  # the old sample
+    assert np.sqrt(np.mean(q_trace)) == pytest.approx(ratio, rel=0.01)  # right in mean ...
+    assert np.sqrt(np.median(q_trace) / ln2) < 0.93 * ratio  # ... and biased low in median
+    # the running estimate, solved with what it has so far, converges to the ratio
+    est = CameraNoiseEstimate(memory=2000, prior=100)
+    for k in range(40):
+        sl = slice(k * 500, (k + 1) * 500)
+        used = est.ratio("cam0")[np.full(500, 18)]
+        est.update("cam0", np.full(500, 18), variance_ratio_samples(r[sl] / used[:, None], R[sl])[0], used)
+    assert est.ratio("cam0")[18] == pytest.approx(ratio, rel=0.04)
 
 
 def test_running_estimate_starts_at_the_prior_converges_and_forgets():
