@@ -810,7 +810,7 @@ class Fuser:
         pose covariance's share: the model's inverse variance, over the modelled std), r_i = sqrt(w_i) e_i: the
         ratio s is the error's std over the model's, and the Cauchy factor is the solve's robustness, not a claim
         about the error (a Gaussian inlier at 1.4 sigma already gets 0.82 of its weight): whitening by it would read
-        every camera ~10 % low. What the solution took up of the error is set by the weights the solve used,
+        every camera 7 % low. What the solution took up of the error is set by the weights the solve used,
         w_eff,i = w_i / (1 + |e_i|^2 / k^2) (IRLS at convergence is the weighted least squares with these). With
         weights that are not the inverse variances the residual's covariance is not I - H but the sandwich
 
@@ -824,7 +824,13 @@ class Fuser:
         ``camera_noise_leverage`` "joint": N from the data terms at the joint alone (the LiDAR joint and every
         camera's observation of it, as the solve's first stage); "full": the solve's whole Gauss-Newton matrix
         inverted (links, time, priors too; one (72, 72) inverse per person; (S M S)_jj = S_jj - sum_k S_jk D_k S_kj).
-        Figures: ``docs/experiments/camera-noise-exact-2026-12-21f.md``."""
+        Against the synthetic truth's ratio (``docs/experiments/camera_noise_study.py --oracle``), "joint" reads
+        -2 to +7 % on ``ten_people_4cams`` (quick) and +10 / +20 % on ``mixed5`` (two cameras), "full" -7 to -15 %
+        and -13 / -17 %: leaving out the links and time over-states the leverage (reads high); the whole objective's
+        is exact only if every other weight is right, and the LiDAR's is modelled at 1.33x its per-frame error
+        (reads low). The exact sample and the sandwich moved each camera by -2 to +3 % (they nearly cancel there:
+        the redundancy's eigenvalue ratio is 0.6-0.8 at the median). Figures:
+        ``docs/experiments/camera-noise-exact-2026-12-21f.md``."""
         cfg = self.config
         st = objective.stack
         ob = st.observations

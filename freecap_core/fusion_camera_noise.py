@@ -11,17 +11,25 @@ and the fuser multiplies the modelled std by it (``FusionConfig.camera_noise_mem
 r_i = (pi_c(x_j) - u_i) sqrt(w_i) / sigma_i (2,) is the observation's error minus what the solution absorbed of it:
 in a linear Gaussian model with every weight right, E[r_i r_i^T] = s^2 (I - H_i), H_i = w_i B_i Sigma_j B_i^T the
 observation's leverage (2, 2), B_i (2, 3) its whitened Jacobian d(pi)/dx / sigma_i and Sigma_j (3, 3) the solution's
-covariance at the joint (the inverse Gauss-Newton matrix's block). So
+covariance at the joint (the inverse Gauss-Newton matrix's block). The solve's weights are not all the model's (its
+Cauchy factor), so the fuser uses the sandwich R_i of the weights used and the model's instead of I - H_i
+(:meth:`freecap_core.fusion.Fuser._learn_camera_noise`; R_i = I - H_i when they agree). The sample whitens the
+residual by its own redundancy,
 
-    q_i = |r_i|^2 / (2 - tr H_i)                                                    (E[q_i] = s^2)
+    q_i = r_i^T R_i^-1 r_i / 2                 (q_i ~ s^2 chi2_2 / 2 = s^2 Exp(1) for Gaussian errors)
 
-is an unbiased sample of the variance ratio whatever the share of the joint the camera itself decided (a camera that
-alone places a joint leaves it almost no residual, tr H_i -> 2, and its sample is discounted accordingly). This is
-Foerstner's variance-component estimate (redundancy numbers), iterated over frames: the solution of the next frame
+an unbiased sample of the variance ratio whatever the share of the joint the camera itself decided (a camera that
+alone places a joint leaves it almost no residual, R_i -> 0, and its sample is discounted accordingly), and one
+whose law is the same exponential whatever R_i's two eigenvalues: the median over ln 2 below is unbiased. (The
+trace's sample |r_i|^2 / tr R_i, used before, has the right mean but is exponential only at equal eigenvalues; one
+image axis absorbed more than the other, as where a second camera or the LiDAR fixes that direction, makes it
+narrower and its median reads low, by up to 19 % in std at an eigenvalue ratio of 0.) This is Foerstner's
+variance-component estimate (redundancy numbers), iterated over frames: the solution of the next frame
 uses the new ratio, its leverage changes, and the estimate converges to the consistent one. "Every weight right"
 is the catch: the other terms' errors enter the residuals too. Which Sigma_j the fuser uses
 (``FusionConfig.camera_noise_leverage``, :meth:`freecap_core.fusion.Fuser._learn_camera_noise`) was chosen by
-comparing the estimate with the synthetic truth's own ratio on the development scenes.
+comparing the estimate with the synthetic truth's own ratio on the development scenes
+(``docs/experiments/camera_noise_study.py``).
 
 **Robust and bounded.** Per camera, the last ``memory`` samples s_used^2 q_i (s_used the ratio the frame was solved
 with) are kept in a ring buffer; the estimate is the median of the buffer together with ``prior`` pseudo-samples of
