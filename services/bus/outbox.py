@@ -236,7 +236,7 @@ class OutboxTracker:
             return "duplicate"
         if p.provisional and not fetched:  # the first live result after a heartbeat heard first: the baseline
             p.provisional = False
-            if n < p.high:
+            if n < p.high and not p.ended:  # (an ended producer's would be counted lost_ended at once: claimed nothing)
                 high, p.high = p.high, n
                 self._note(p, high)  # published after it, up to what the heartbeat announced: missing until come
                 p.high = high
@@ -262,9 +262,9 @@ class OutboxTracker:
 
     def heartbeat(self, producer: str, last: int, kept_from: int) -> None:
         """A producer's status says it published up to ``last`` and keeps ``kept_from`` .. ``last``."""
-        if producer not in self.producers:
-            self._get(producer, base=last).provisional = True  # first heard here: a provisional baseline
+        first_heard = producer not in self.producers
         p = self._get(producer, base=last)
+        p.provisional |= first_heard  # first heard here: a provisional baseline
         for k, fetches in list(p.missing.items()):
             if k < kept_from or fetches >= self.fetch_tries:
                 del p.missing[k]
@@ -313,7 +313,9 @@ class OutboxTracker:
 
     def marks(self) -> dict[str, int]:
         """``{producer: n}`` with every number up to ``n`` received or given up (the highest claimed, less what is
-        still missing or missing since its token ended): what a consumer that restarts resumes from (:meth:`resume`)."""
+        still missing or missing since its token ended): what a consumer that restarts resumes from (:meth:`resume`).
+        A producer with a provisional baseline (heard by its heartbeat only) gives the heartbeat's ``last``: a
+        consumer restarted then claims nothing before it, as at a first contact."""
         return {name: min(min(p.missing, default=p.high + 1), min(p.parked, default=p.high + 1)) - 1
                 for name, p in self.producers.items()}
 

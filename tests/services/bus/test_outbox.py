@@ -89,6 +89,10 @@ def test_a_heartbeat_that_overtakes_the_first_results_leaves_their_gap_found():
     later = OutboxTracker()  # a heartbeat that came first and a first live result after it: nothing claimed
     later.heartbeat("q", 8, 1)
     assert later.see("q", 9) == "new" and later.summary()["missing"] == 0
+    ended = OutboxTracker()  # heard by its heartbeat, its token ended before any live result: nothing claimed
+    ended.heartbeat("e", 8, 1)
+    ended.token_ended("e")
+    assert ended.see("e", 3) == "new" and ended.summary()["lost_ended"] == 0 and ended.summary()["missing"] == 0
     resumed = OutboxTracker()  # marks resumed are not provisional: an old result in flight claims nothing
     resumed.resume("r", 8)
     resumed.heartbeat("r", 8, 1)
