@@ -56,7 +56,7 @@ DISTINCT_DEG = 5.0  # a competing pose this far in rotation (deg) ...
 DISTINCT_M = 1.0  # ... or centre (m) from the tracked one is a different solution
 MARGIN_GATES = 0.3  # ambiguous while the best distinct solution costs less than this many gates more
 CHECK_EVERY = 5  # tracked frames between checks
-FLIP_PHASE = 2  # the flips are checked on the 2nd frame after each rival check (the same rate, another frame)
+FLIP_PHASE = 2  # at the CHECK_EVERY cadence, the flips are checked on the 2nd frame after each rival check
 # the flip checks' spacing in camera time: CHECK_EVERY frames of a 30 fps camera (the rate the cadence and the paired
 # test's independence of checks were set at); a slower camera checks its flips every max(1, round(CHECK_EVERY_S / its
 # frame interval)) frames -- a 5 fps phone every frame, a 10 fps one every 2nd -- so its evidence grows by the same
@@ -72,7 +72,8 @@ COV_ROT_DEG = 5.0  # 2 sigma of the rotation wider than this: the data do not si
 COV_CENTRE_M = 1.0  # 2 sigma of the centre wider than this (m)
 FOCAL_REL_SIGMA = 0.05  # a focal length known to worse than 5 % (1 sigma) is ambiguous
 FLIP_Z = 2.576  # two poses are told apart when the paired log-likelihood test says so at 99 % (two-sided normal)
-EVIDENCE_CHECKS = 6  # the flip evidence of the last 6 checks (30 tracked frames) adds up; older checks are forgotten
+EVIDENCE_CHECKS = 6  # the flip evidence of the last 6 checks (30 tracked frames at 30 fps, ~1 s of camera time down
+# to 6 fps, 6 frames below) adds up; older checks are forgotten
 CAUCHY_C = 2.385  # the robust cost's scale, in sigmas (Cauchy, 95 % efficient under Gaussian noise; the static pool's)
 MAD_TO_SIGMA = 1.1774  # median |e| of a 2D Gaussian error = 1.1774 sigma (per coordinate)
 FOLLOW_DEG = 45.0  # a tracked pose this far (deg) from the last checked one and its flips: the evidence starts over
@@ -189,6 +190,10 @@ class AmbiguityCheck:
         self.young = 0  # checks since the track (re)started
         self.flips = FlipEvidence(inlier_frac)
         self.flip_since = 0  # frames since the last flip check (a camera slower than 30 fps: flip_check_frames)
+        #: the track's flip cadence, frames (flip_check_frames at its first update with a known frame interval), held
+        #: for the track's life: a camera near the rate where the two cadences meet, or with a jittery or shed-thinned
+        #: interval, does not switch between them (a switch could run two checks a frame apart)
+        self.flip_every: int | None = None
         self.pending = None  # the rival search in progress: [its step generator, units per call]
         self.spent = 0  # units of counted rival-search work done by the last call of update()
 
@@ -205,6 +210,7 @@ class AmbiguityCheck:
         self._last_pose = None
         self.young = 0  # checks since the track (re)started
         self.flip_since = 0
+        self.flip_every = None
         self.pending = None
         if not keep_flips:
             self.flips.reset()
@@ -234,7 +240,9 @@ class AmbiguityCheck:
         self.since += 1
         rec = ctx.rec
         args = (ctx.X3, ctx.w3, rec.x2, rec.w2, rec.size, ctx.K)
-        every = flip_check_frames(interval_s)
+        if self.flip_every is None and interval_s is not None and interval_s > 0:
+            self.flip_every = flip_check_frames(interval_s)
+        every = self.flip_every or CHECK_EVERY
         self.flip_since += 1
         if every == CHECK_EVERY:
             flip_frame = self.since == FLIP_PHASE  # the flip check's own frame: no rival search work beside it
