@@ -759,6 +759,7 @@ class CameraMatcher:
                 tied = (np.asarray(margins, float) <= 0.0) & (np.asarray(costs, float) < gate)
                 if tied.any():
                     matches, conf, ctids = matches[~tied], conf[~tied], ctids[~tied]
+                    inliers = max(int(inliers) - int(tied.sum()), 0)  # the reported inliers are those reported
         R = t = None
         cov, f_sigma = None, float("nan")
         if pose is not None:

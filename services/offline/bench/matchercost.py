@@ -10,7 +10,8 @@ it does to caches and clock rates: say the load with the figures.
 Reported (``--json``: ``{"rows": [...]}``, one row per run):
 
 - ``frames``: camera frames; ``ms_per_frame``: CPU ms per camera frame over every frame (acquisition and refits
-  included: ``1000 / ms_per_frame`` is ``bench matching``'s ``fps_all_frames`` for this scene);
+  included: ``1000 / ms_per_frame`` is about ``bench matching``'s ``fps_all_frames`` for this scene, which counts
+  process CPU of every thread where this counts the calling thread's);
   ``ms_per_frame_steady``: over the frames after the first :data:`WARMUP_S` s of the scene;
   ``estimate_ms_per_frame`` / ``finish_ms_per_frame``: the estimate (what the live matcher publishes) and the
   deferred refit slice after it; ``max_call_ms``: the longest call (estimate + finish);
@@ -28,6 +29,7 @@ cameras, one without K), 8 s, seed 0 (train split: the preset's development seed
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -137,10 +139,8 @@ def measure(frames: list, *, sections: bool = False, config=None) -> dict:
     t_first = next((f.t for f in frames if isinstance(f, LidarPersons)), 0.0)
     n = n_steady = 0
     tot = steady = est_tot = fin_tot = mx = 0.0
-    sec = _Sections() if sections else None
-    if sec is not None:
-        sec.__enter__()
-    try:
+    sec = _Sections() if sections else contextlib.nullcontext()
+    with sec:
         for f in frames:
             if isinstance(f, LidarPersons):
                 for m in matchers.values():
@@ -163,9 +163,6 @@ def measure(frames: list, *, sections: bool = False, config=None) -> dict:
             if f.t >= t_first + WARMUP_S:
                 n_steady += 1
                 steady += t2 - t0
-    finally:
-        if sec is not None:
-            sec.__exit__(None, None, None)
     row = {
         "frames": n,
         "ms_per_frame": round(1e3 * tot / max(n, 1), 3),
@@ -176,7 +173,7 @@ def measure(frames: list, *, sections: bool = False, config=None) -> dict:
         "digest": h.hexdigest()[:16],
         "load_1min": round(os.getloadavg()[0], 2),
     }
-    if sec is not None:
+    if sections:
         row["sections"] = {k: {"ms_per_frame": round(v / max(n, 1), 3), "calls_per_frame": round(sec.calls[k] / max(n, 1), 2)}
                            for k, v in sorted(sec.ms.items(), key=lambda kv: -kv[1])}
     return row

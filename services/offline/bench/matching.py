@@ -288,7 +288,7 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         "acquire_frames_by_camera": {cid: a[2] for cid, a in acq.items()},
         "acquire_frames_median": med(acq_frames), "acquire_frames_max": max(acq_frames) if acq_frames else None,
         "acquire_s_median": med(acq_s), "fusable_frames_median": med(fus_frames),
-        "cameras_never_ok": sum(a[2] is None for a in acq.values()),
+        "cameras_never_ok": sum(a[1] is not None and a[2] is None for a in acq.values()),  # saw people, never ok
         "fps_all_frames": round(all_n / all_t, 1) if all_t > 0 else None, "frames_all": all_n,
         "max_call_ms": round(1e3 * all_max, 2), "max_estimate_ms": round(1e3 * est_max, 2),
         "max_call_ms_steady": round(1e3 * max_call, 2),

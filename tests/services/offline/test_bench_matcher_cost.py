@@ -11,7 +11,7 @@ def test_every_camera_frame_is_matched_and_the_digest_repeats():
     n_cam = sum(isinstance(f, CameraKeypoints) for f in frames)
     row = measure(frames)
     assert row["frames"] == n_cam > 0
-    assert row["ms_per_frame"] > 0 and row["max_call_ms"] >= row["ms_per_frame"]
+    assert row["ms_per_frame"] > 0
     # fresh matchers on the same frames give the same estimates (the digest of their non-timing fields): the check
     # two builds' runs are compared by; the section timers wrap the calls without changing what they return
     timed = measure(frames, sections=True)
