@@ -9,7 +9,7 @@ holds it: ``search`` (searched frames with evidence / pending sliced OptMatch / 
 ``amb:<why>`` (ok turned ambiguous: ``rival``/``flip`` (ambiguity check), ``cov`` (pose covariance), ``focal``
 (focal sigma), ``few``), ``prov`` (ok but its clock offset provisional), ``ok``. Deterministic (counted work).
 
-    python docs/experiments/acquire_fast_study.py [--fps 3 5 6 10] [--per-frame] [--json]   (repository root)
+    python docs/experiments/acquire_fast_study.py [--fps 3 5 6 10] [--seeds 0 1 2] [--k none] [--per-frame] [--json]   (repository root)
 """
 
 from __future__ import annotations
@@ -38,10 +38,10 @@ OFFSET_S = 0.15
 MAX_FRAMES = 60
 
 
-def scene_frames(fps: float):
+def scene_frames(fps: float, seed: int = SEED):
     from freecap_core.synthetic import build_scene
 
-    scene = build_scene(SCENE, seed=SEED, seconds=SECONDS)
+    scene = build_scene(SCENE, seed=seed, seconds=SECONDS)
     truth = scene.ground_truth.cameras[CAMERA]
     s = W / truth.width
     lidar, cams = [], []
@@ -99,6 +99,7 @@ def run_case(lidar, cams, K, *, join, fps, k_given, lag=LAG_S, offset=OFFSET_S, 
     m = CameraMatcher(CAMERA, config or MatchingConfig())
     li, seq = 0, 0
     first_ok = first_fus = None
+    focal_err_ok = None
     trace, wrong, right = [], 0, 0
     for t_l, kp, sc, pid in cams:
         if t_l < join:
@@ -113,6 +114,8 @@ def run_case(lidar, cams, K, *, join, fps, k_given, lag=LAG_S, offset=OFFSET_S, 
         trace.append(w)
         if est.has_pose and est.status in USABLE_STATUSES and first_ok is None:
             first_ok = seq
+            if not k_given and m.calibration.f_est is not None:
+                focal_err_ok = round(100.0 * (m.calibration.f_est / K[0, 0] - 1.0), 2)
         if fusable(est):
             first_fus = first_fus or seq
             for lid, d in np.asarray(est.matches):
@@ -123,6 +126,7 @@ def run_case(lidar, cams, K, *, join, fps, k_given, lag=LAG_S, offset=OFFSET_S, 
     before = Counter(w.split(":")[0] if not w.startswith("amb") else w for w in trace[:(first_fus or len(trace)) - 1])
     return {"fps": fps, "k_given": k_given, "join": join, "first_ok_frame": first_ok, "first_fusable_frame": first_fus,
             "first_fusable_s": None if first_fus is None else round((first_fus - 1) / fps, 2),
+            "first_ok_s": None if first_ok is None else round((first_ok - 1) / fps, 2), "focal_err_pct_at_ok": focal_err_ok,
             "before_fusable": dict(before), "wrong_matches_10_after": wrong, "right_matches_10_after": right,
             "trace": trace}
 
@@ -132,19 +136,25 @@ def main(argv=None):
     p.add_argument("--fps", type=float, nargs="+", default=[3.0, 5.0, 6.0, 10.0])
     p.add_argument("--per-frame", action="store_true")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--seeds", type=int, nargs="+", default=[SEED], help="scene seeds (default: 0)")
+    p.add_argument("--k", choices=("both", "given", "none"), default="both", help="K given, without K, or both")
     args = p.parse_args(argv)
     rows = []
-    for fps in args.fps:
-        lidar, cams, K = scene_frames(fps)
-        for k_given in (True, False):
-            for join in JOINS:
-                rows.append(run_case(lidar, cams, K, join=join, fps=fps, k_given=k_given))
+    k_cases = {"both": (True, False), "given": (True,), "none": (False,)}[args.k]
+    for seed in args.seeds:
+        for fps in args.fps:
+            lidar, cams, K = scene_frames(fps, seed)
+            for k_given in k_cases:
+                for join in JOINS:
+                    rows.append({"seed": seed, **run_case(lidar, cams, K, join=join, fps=fps, k_given=k_given)})
     if args.json:
         print(json.dumps(rows if args.per_frame else [{k: v for k, v in r.items() if k != "trace"} for r in rows]))
         return
-    print(f"{'fps':>4s} {'K':>2s} {'join':>5s} {'ok':>4s} {'fus':>4s} {'fus_s':>6s} {'wrong/right':>11s}  before fusable")
+    print(f"{'seed':>4s} {'fps':>4s} {'K':>2s} {'join':>5s} {'ok':>4s} {'ok_s':>5s} {'f%':>6s} {'fus':>4s} {'fus_s':>6s} "
+          f"{'wrong/right':>11s}  before fusable")
     for r in rows:
-        print(f"{r['fps']:4.0f} {'K' if r['k_given'] else '-':>2s} {r['join']:5.1f} {str(r['first_ok_frame']):>4s} "
+        print(f"{r['seed']:4d} {r['fps']:4.0f} {'K' if r['k_given'] else '-':>2s} {r['join']:5.1f} "
+              f"{str(r['first_ok_frame']):>4s} {str(r['first_ok_s']):>5s} {str(r['focal_err_pct_at_ok']):>6s} "
               f"{str(r['first_fusable_frame']):>4s} {str(r['first_fusable_s']):>6s} "
               f"{r['wrong_matches_10_after']:>5d}/{r['right_matches_10_after']:<5d}  {r['before_fusable']}")
         if args.per_frame:

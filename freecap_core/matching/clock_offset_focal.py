@@ -35,10 +35,21 @@ from .types import CalibRecord, RefitResult, WindowRecord
 log = logging.getLogger(__name__)
 
 CALIB_LM_ITERATIONS = 10  # LM iterations of each record's pose at a candidate offset / focal length
-FIRST_REFIT_AT = 10  # tracked frames after an acquisition of the first refit; later ones at 20, 40, ... 240
+# The tracked refits' schedule is counted in SLOTS: frames of a camera at ``refit_reference_fps`` (30) since the
+# acquisition, i.e. an amount of camera time (slot / 30 s). A slot stands for time -- the window filling, the people
+# moving, the gait's period, how long matches have held -- not for a number of samples: a refit's evidence is its
+# records (``refit.frames`` window frames with matches, counted in frames wherever it runs). A camera slower than the
+# reference runs the refit of a slot after :func:`refit_slot_frames` tracked frames (the same camera time, never more
+# frames than the slot itself; 30 fps and faster: the slot's count), as the flip checks go by camera time
+# (``ambiguity.flip_check_frames``). Before: a 5 fps camera without K refitted its focal length at tracked frames
+# 10, 20, 40 = 2, 4, 8 s, and was not ``ok`` within 60 frames in 2 of 3 joins
+# (docs/experiments/focal-time-2026-12-21f.md).
+FIRST_REFIT_AT = 10  # slot of the first refit after an acquisition (0.33 s); later ones at 20, 40, ... 240, then +900
 COARSE_REFIT_AT = 40  # this refit re-searches the whole offset range (acquisition had a few frames; gait is periodic)
 FOCAL_WALK_STEPS = 3  # a local focal search whose minimum sits on a bound walks on by up to 3 (log) steps of 0.3
-FOCAL_WALK_AFTER = 80  # ... in the refits from this many tracked frames on (earlier ones may fit wrong matches)
+FOCAL_WALK_AFTER = 80  # ... in the refits from this slot on (2.7 s: earlier ones may fit wrong matches)
+LAST_DOUBLING_SLOT = 240  # the slots double up to here (8 s), then come every REFIT_EVERY_SLOTS
+REFIT_EVERY_SLOTS = 900  # 30 s of camera time between the late refits
 FOCAL_PRIOR_DECAY = 0.8  # the fused focal information is multiplied by this per refit (windows overlap; zoom)
 FOCAL_PRIOR_SETTLE = 0.05  # without information, a refit moving log f by more keeps none (still converging)
 OFFSET_PRIOR_DECAY = 0.8  # the fused offset information per refit (a clock may drift)
@@ -55,6 +66,24 @@ FRAME_INTERVALS = 9  # frame-to-frame intervals (camera clock) whose median is t
 MAX_SLICE_SCALE = 4.0
 
 
+def refit_slot_frames(slot: int, interval_s: float | None, reference_fps: float | None) -> int:
+    """Tracked frames that stand for ``slot`` frames of the refit schedule (slots: frames at ``reference_fps``, an
+    amount of camera time, see :data:`FIRST_REFIT_AT`) on a camera whose frame interval is ``interval_s`` (s, camera
+    clock): max(1, round(slot / reference_fps / interval_s)), never more than ``slot`` (a camera at or faster than the
+    reference rate: ``slot`` unchanged); ``slot`` unchanged too while the interval is not known yet or no reference
+    rate is set (0 / None); 0 stays 0.
+
+    >>> refit_slot_frames(10, 1 / 30, 30.0), refit_slot_frames(10, 1 / 60, 30.0), refit_slot_frames(240, 0.2, 30.0)
+    (10, 10, 40)
+    >>> refit_slot_frames(10, 0.2, 30.0), refit_slot_frames(20, 1.0, 30.0), refit_slot_frames(10, None, 30.0)
+    (2, 1, 10)
+    """
+    slot = int(slot)
+    if slot <= 0 or not reference_fps or interval_s is None or not interval_s > 0:
+        return slot
+    return int(min(slot, max(1, round(slot / float(reference_fps) / float(interval_s)))))
+
+
 @dataclass
 class Refit:
     """A clock/focal refit in progress: its step generator (returning a
@@ -66,11 +95,22 @@ class Refit:
     slot: int = 0
 
 
-def calibration_records(window, max_offset: float, lidar: LidarBuffer, frames: int) -> list[CalibRecord]:
+def calibration_records(window, max_offset: float, lidar: LidarBuffer, frames: int,
+                        window_s: float | None = None) -> list[CalibRecord]:
     """Window frames with matches for a refit, frozen: at most ``frames`` spread evenly, and only frames whose
     LiDAR data is interpolated (not extrapolated) for every offset up to ``max_offset`` -- extrapolated joints
-    are noisier, which would bias the search towards small offsets -- unless fewer than 3 such frames exist."""
+    are noisier, which would bias the search towards small offsets -- unless fewer than 3 such frames exist.
+
+    ``window_s`` (s of camera time, None: the whole window): only frames within this span of the window's newest
+    frame. The refit window stands for camera time (``refit.window`` frames at ``refit_reference_fps``: 3 s, which
+    the matcher's LiDAR history of ``LIDAR_HORIZON_S`` = 4 s is sized to cover with the offset range); ``frames`` is
+    the evidence (records) and stays a count. Without the span, a 5 fps camera's 90-frame window reached 18 s back,
+    past the LiDAR history, and every refit from its 4th second on found no offset covered (``calib_cost_steps``:
+    inf) and kept no focal information (docs/experiments/focal-time-2026-12-21f.md)."""
     recs: list[WindowRecord] = [r for r in window if r.match]
+    if window_s is not None and recs:
+        t_new = window[-1].t
+        recs = [r for r in recs if r.t >= t_new - window_s]
     span = lidar.t_range
     if span is not None:
         inner = [r for r in recs if r.t + max_offset <= span[1]]
@@ -110,7 +150,8 @@ class Calibration:
         self.rejected = 0  # refits whose focal length explained the frame worse than the one in use (not taken)
         self.steps = 0
         self.steps_last = 0
-        self.next_at = 0
+        self.next_at = 0  # the next refit's slot (frames at refit_reference_fps since the acquisition: camera time)
+        self.next_due = 0  # ... and the tracked-frame count it runs at on this camera (refit_slot_frames)
         self._interval = FrameInterval(FRAME_INTERVALS)
 
     def begin_frame(self, t: float | None = None) -> None:
@@ -231,7 +272,9 @@ class Calibration:
         cfg = self.config.refit
         self.refits += 1
         lidar = self.lidar.snapshot()  # the live buffer drops old frames while a time-sliced refit runs
-        recs = calibration_records(window, cfg.max_offset_s if coarse else self.offset + 0.05, lidar, cfg.frames)
+        ref = self.config.refit_reference_fps
+        recs = calibration_records(window, cfg.max_offset_s if coarse else self.offset + 0.05, lidar, cfg.frames,
+                                   window_s=cfg.window / ref if ref else None)
         if len(recs) < 3:
             return None
         est_f = self.estimate_focal(frame)
@@ -247,13 +290,25 @@ class Calibration:
                                 offset_known=self.o_calibrated)
         return Refit(steps, coarse)
 
+    def slot_frames(self, slot: int) -> int:
+        """Tracked frames of this camera that stand for ``slot`` (:func:`refit_slot_frames` at its frame interval)."""
+        return refit_slot_frames(slot, self.frame_interval(), self.config.refit_reference_fps)
+
     def schedule(self, frame: CameraKeypoints, K, tracked_frames: int, window, pool: StaticPool, pool_pose) -> None:
-        """Start the refit due at ``tracked_frames`` tracked frames, if none runs: early refits while the window
-        fills (offset / focal from few frames are rough), then rarely."""
-        if self.running is not None or tracked_frames < self.next_at:
+        """Start the refit due at ``tracked_frames`` tracked frames since the acquisition, if none runs: early refits
+        while the window fills (offset / focal from few frames are rough), then rarely. Due by camera time: the
+        slots 10, 20, 40, ... 240 (frames at ``refit_reference_fps``), then every 900 more, each after
+        :meth:`slot_frames` tracked frames (a 5 fps camera: 2, 3, 7, 13, 27, 40, then every 150). The slot, not the
+        frame count, says the refit's kind (coarse, focal walk, early budget)."""
+        if self.running is not None or tracked_frames < self.next_due:
             return
         slot = self.next_at
-        self.next_at = slot * 2 if slot < 240 else tracked_frames + 900
+        if slot < LAST_DOUBLING_SLOT:
+            self.next_at = slot * 2
+            self.next_due = self.slot_frames(self.next_at)
+        else:
+            self.next_at = slot + REFIT_EVERY_SLOTS
+            self.next_due = tracked_frames + self.slot_frames(REFIT_EVERY_SLOTS)
         self.running = self.start(frame, K, coarse=slot == COARSE_REFIT_AT, window=window, pool=pool,
                                   pool_pose=pool_pose, walk=slot >= FOCAL_WALK_AFTER)
         if self.running is not None:
@@ -281,8 +336,8 @@ class Calibration:
             return None
 
     def scheduled_slice(self) -> int | None:
-        """The steps of the running refit's slice on this frame (None / 0: to completion): the early refits (within
-        ``refit.early_frames`` tracked frames of an acquisition) get ``refit.early_steps_per_frame``, the later ones
+        """The steps of the running refit's slice on this frame (None / 0: to completion): the early refits (slot
+        within ``refit.early_frames``, frames at ``refit_reference_fps``: camera time since an acquisition) get ``refit.early_steps_per_frame``, the later ones
         ``refit_steps_per_frame``, each per frame at ``refit_reference_fps`` (:meth:`slice_steps`: the same steps per
         second of camera time at any frame rate)."""
         early = self.running is not None and self.running.slot <= self.config.refit.early_frames
@@ -332,8 +387,9 @@ class Calibration:
         return self.apply(self.run_now(refit), K, pool) if refit is not None else False
 
     def restart_schedule(self) -> None:
-        """A new acquisition: the tracked-frame refits start again at :data:`FIRST_REFIT_AT`."""
+        """A new acquisition: the tracked refits start again at slot :data:`FIRST_REFIT_AT`."""
         self.next_at = FIRST_REFIT_AT
+        self.next_due = self.slot_frames(FIRST_REFIT_AT)
 
 
 def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None = None, joint=None):
