@@ -359,3 +359,80 @@ def test_a_coarse_refit_of_a_calibrated_focal_length_recovers_a_far_offset_on_a_
     # counted work (deterministic): 505 steps; the old order (focal first, the grid on all 15 records) took 795
     assert steps <= 600
     assert len(recs[::cof.COARSE_GRID_STRIDE]) >= 3  # the grid's records
+
+
+def test_refit_records_stay_within_the_refit_window_s_camera_time():
+    # refit.window (90 frames at refit_reference_fps = 3 s) bounds the records by camera time: a 5 fps camera's
+    # 90-frame window reaches 18 s back, past the matcher's 4 s LiDAR history (every offset then uncovered: no refit)
+    from types import SimpleNamespace
+
+    from freecap_core.matching.clock_offset_focal import refit_slot_frames
+
+    window = [SimpleNamespace(t=0.2 * k, match={0: 0}, tids=None, x2=None, w2=None, pose=None) for k in range(90)]
+    lidar = SimpleNamespace(t_range=None)
+    recs = calibration_records(window, 0.3, lidar, 15, window_s=3.0)
+    assert len(recs) == 15 and recs[0].t >= window[-1].t - 3.0 - 1e-9 and recs[-1].t == window[-1].t
+    assert len(calibration_records(window, 0.3, lidar, 15)) == 15
+    assert calibration_records(window, 0.3, lidar, 15)[0].t == 0.0  # without a span: the whole window
+    # the schedule's slots (frames at 30 fps since the acquisition) by camera time, never more frames than the slot
+    assert [refit_slot_frames(s, 0.2, 30.0) for s in (10, 20, 40, 80, 160, 240, 900)] == [2, 3, 7, 13, 27, 40, 150]
+    assert [refit_slot_frames(s, 1 / 30, 30.0) for s in (10, 20, 40, 240, 900)] == [10, 20, 40, 240, 900]
+    assert refit_slot_frames(10, 1 / 60, 30.0) == 10 and refit_slot_frames(10, 0.2, 0) == 10
+
+
+def _joining_phone(fps: float, join_s: float):
+    # the Chromium phone test's camera offline (docs/experiments/acquire_fast_study.py): scene mixed5 seed 0, static
+    # cam0 scaled to 640 x 360 px, at most 5 people a frame, every n-th frame of its 30 fps, no K; the 10 Hz LiDAR
+    # reaches the matcher 0.3 s before the camera frame of its instant; the camera clock 0.15 s behind
+    from freecap_core.frames import CameraKeypoints, LidarPersons
+    from freecap_core.synthetic import build_scene
+
+    sc = build_scene("mixed5", seed=0, seconds=30.0)
+    truth = sc.ground_truth.cameras["cam0"]
+    s = 640 / truth.width
+    lidar, cams = [], []
+    for f in sc.iter_frames(points=False):
+        if isinstance(f, LidarPersons):
+            lidar.append(f)
+        elif isinstance(f, CameraKeypoints) and f.camera_id == "cam0":
+            cams.append(f)
+    stride = int(round(30.0 / fps))
+    m = CameraMatcher("cam0", MatchingConfig())
+    li, out = 0, []
+    for k in range(0, len(cams), stride):
+        t_l = float(truth.t_lidar[k])
+        if t_l < join_s:
+            continue
+        pid = truth.detection_persons(k)
+        keep = np.argsort(pid < 0, kind="stable")[:5]
+        keep = keep[np.isfinite(cams[k].keypoints[keep]).all(axis=2).sum(axis=1) >= 2]
+        while li < len(lidar) and lidar[li].t <= t_l + 0.3:
+            m.add_lidar(lidar[li])
+            li += 1
+        fr = CameraKeypoints("cam0", t_l - 0.15, len(out), (640, 360), (cams[k].keypoints[keep] + 0.5) * s - 0.5,
+                             cams[k].scores[keep], K=None)
+        out.append((m.process(fr), pid[keep]))
+        if len(out) == 60:
+            break
+    return out, float(truth.K[0, 0]) * s
+
+
+@pytest.mark.parametrize("join_s", [0.0, 7.0])
+def test_a_5_fps_camera_without_k_is_ok_within_45_frames_with_its_focal_length_within_its_2_sigma(join_s):
+    # issue 20: a joining 5 fps phone without K. Its refits ran at tracked frames 10, 20, 40 (slots of a 30 fps
+    # camera: 2, 4, 8 s here) over a 90-frame window (18 s, past the 4 s LiDAR history: from the 4th second on no
+    # refit found a covered offset and none kept focal information), so the focal length's sigma stayed > 5 %: never
+    # ok in 60 frames at either join. By camera time (slots 2, 3, 7, 13 frames; the window 3 s): first ok at 39 / 33.
+    out, f_true = _joining_phone(5.0, join_s)
+    again, _ = _joining_phone(5.0, join_s)  # deterministic: counted work, the frames' own stamps
+    assert [(e.status, e.matches.tolist()) for e, _ in out] == [(e.status, e.matches.tolist()) for e, _ in again]
+    first = next((n for n, (e, _) in enumerate(out, 1) if e.status == "ok"), None)
+    assert first is not None and first <= 45, first
+    est = out[first - 1][0]
+    rel_err = est.K[0, 0] / f_true - 1.0
+    sigma = est.focal_sigma_px / est.K[0, 0]
+    # pinned (1 sigma <= 5 %), and the error within the 2 sigma it reports: -3.1 % (sigma 4.7 %) / -5.2 % (3.2 %)
+    assert sigma <= 0.05 and abs(rel_err) <= 2.0 * sigma, (rel_err, sigma)
+    wrong = sum(int(pid[d] != lid) for e, pid in out[first - 1:first + 9] for lid, d in e.matches)
+    right = sum(int(pid[d] == lid) for e, pid in out[first - 1:first + 9] for lid, d in e.matches)
+    assert wrong == 0 and right >= 20, (wrong, right)  # its first 10 ok frames: no wrong match
