@@ -44,11 +44,11 @@ CALIB_LM_ITERATIONS = 10  # LM iterations of each record's pose at a candidate o
 # (``ambiguity.flip_check_frames``). Before: a 5 fps camera without K refitted its focal length at tracked frames
 # 10, 20, 40 = 2, 4, 8 s, and was not ``ok`` within 60 frames in 2 of 3 joins
 # (docs/experiments/focal-time-2026-12-21f.md).
-FIRST_REFIT_AT = 10  # slot of the first refit after an acquisition (0.33 s); later ones at 20, 40, ... 240, then +900
+FIRST_REFIT_AT = 10  # slot of the first refit after an acquisition (0.33 s); later ones at 20, 40, 80, 160, 320, +900
 COARSE_REFIT_AT = 40  # this refit re-searches the whole offset range (acquisition had a few frames; gait is periodic)
 FOCAL_WALK_STEPS = 3  # a local focal search whose minimum sits on a bound walks on by up to 3 (log) steps of 0.3
 FOCAL_WALK_AFTER = 80  # ... in the refits from this slot on (2.7 s: earlier ones may fit wrong matches)
-LAST_DOUBLING_SLOT = 240  # the slots double up to here (8 s), then come every REFIT_EVERY_SLOTS
+LAST_DOUBLING_SLOT = 240  # a slot below this (8 s) is followed by twice it (... 160 -> 320), then REFIT_EVERY_SLOTS on
 REFIT_EVERY_SLOTS = 900  # 30 s of camera time between the late refits
 FOCAL_PRIOR_DECAY = 0.8  # the fused focal information is multiplied by this per refit (windows overlap; zoom)
 FOCAL_PRIOR_SETTLE = 0.05  # without information, a refit moving log f by more keeps none (still converging)
@@ -297,8 +297,8 @@ class Calibration:
     def schedule(self, frame: CameraKeypoints, K, tracked_frames: int, window, pool: StaticPool, pool_pose) -> None:
         """Start the refit due at ``tracked_frames`` tracked frames since the acquisition, if none runs: early refits
         while the window fills (offset / focal from few frames are rough), then rarely. Due by camera time: the
-        slots 10, 20, 40, ... 240 (frames at ``refit_reference_fps``), then every 900 more, each after
-        :meth:`slot_frames` tracked frames (a 5 fps camera: 2, 3, 7, 13, 27, 40, then every 150). The slot, not the
+        slots 10, 20, 40, 80, 160, 320 (frames at ``refit_reference_fps``), then every 900 more, each after
+        :meth:`slot_frames` tracked frames (a 5 fps camera: 2, 3, 7, 13, 27, 53, then every 150). The slot, not the
         frame count, says the refit's kind (coarse, focal walk, early budget)."""
         if self.running is not None or tracked_frames < self.next_due:
             return
