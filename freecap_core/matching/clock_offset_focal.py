@@ -102,11 +102,12 @@ def calibration_records(window, max_offset: float, lidar: LidarBuffer, frames: i
     are noisier, which would bias the search towards small offsets -- unless fewer than 3 such frames exist.
 
     ``window_s`` (s of camera time, None: the whole window): only frames within this span of the window's newest
-    frame. The refit window stands for camera time (``refit.window`` frames at ``refit_reference_fps``: 3 s, which
-    the matcher's LiDAR history of ``LIDAR_HORIZON_S`` = 4 s is sized to cover with the offset range); ``frames`` is
-    the evidence (records) and stays a count. Without the span, a 5 fps camera's 90-frame window reached 18 s back,
-    past the LiDAR history, and every refit from its 4th second on found no offset covered (``calib_cost_steps``:
-    inf) and kept no focal information (docs/experiments/focal-time-2026-12-21f.md)."""
+    frame. The refit window stands for camera time -- ``refit.window`` frames at ``refit_reference_fps``, 3 s, the
+    span the matcher's LiDAR history of ``LIDAR_HORIZON_S`` = 4 s is sized to cover with the offset range -- so a
+    camera slower than the reference rate gets that span (:meth:`Calibration.start`; 30 fps and faster: the whole
+    window, as before); ``frames`` is the evidence (records) and stays a count. Without it, a 5 fps camera's 90-frame
+    window reached 18 s back, past the LiDAR history, and every refit from its 4th second on found no offset covered
+    (``calib_cost_steps``: inf) and kept no focal information (docs/experiments/focal-time-2026-12-21f.md)."""
     recs: list[WindowRecord] = [r for r in window if r.match]
     if window_s is not None and recs:
         t_new = window[-1].t
@@ -273,8 +274,9 @@ class Calibration:
         self.refits += 1
         lidar = self.lidar.snapshot()  # the live buffer drops old frames while a time-sliced refit runs
         ref = self.config.refit_reference_fps
+        slower = self.slot_frames(cfg.window) < cfg.window  # a camera slower than the reference rate
         recs = calibration_records(window, cfg.max_offset_s if coarse else self.offset + 0.05, lidar, cfg.frames,
-                                   window_s=cfg.window / ref if ref else None)
+                                   window_s=cfg.window / ref if slower else None)
         if len(recs) < 3:
             return None
         est_f = self.estimate_focal(frame)

@@ -362,8 +362,8 @@ def test_a_coarse_refit_of_a_calibrated_focal_length_recovers_a_far_offset_on_a_
 
 
 def test_refit_records_stay_within_the_refit_window_s_camera_time():
-    # refit.window (90 frames at refit_reference_fps = 3 s) bounds the records by camera time: a 5 fps camera's
-    # 90-frame window reaches 18 s back, past the matcher's 4 s LiDAR history (every offset then uncovered: no refit)
+    # refit.window (90 frames at refit_reference_fps = 3 s) stands for camera time: a 5 fps camera's refit looks back
+    # 15 frames; its 90-frame window reached 18 s back, past the matcher's 4 s LiDAR history (every offset uncovered)
     from types import SimpleNamespace
 
     from freecap_core.matching.clock_offset_focal import refit_slot_frames
@@ -371,8 +371,8 @@ def test_refit_records_stay_within_the_refit_window_s_camera_time():
     window = [SimpleNamespace(t=0.2 * k, match={0: 0}, tids=None, x2=None, w2=None, pose=None) for k in range(90)]
     lidar = SimpleNamespace(t_range=None)
     recs = calibration_records(window, 0.3, lidar, 15, window_s=3.0)
-    assert len(recs) == 15 and recs[0].t >= window[-1].t - 3.0 - 1e-9 and recs[-1].t == window[-1].t
-    assert len(calibration_records(window, 0.3, lidar, 15)) == 15
+    # the last 3 s hold 16 frames: 15 records (the evidence count) spread over them, none older
+    assert len(recs) == 15 and recs[0].t == window[-16].t and recs[-1].t == window[-1].t
     assert calibration_records(window, 0.3, lidar, 15)[0].t == 0.0  # without a span: the whole window
     # the schedule's slots (frames at 30 fps since the acquisition) by camera time, never more frames than the slot
     assert [refit_slot_frames(s, 0.2, 30.0) for s in (10, 20, 40, 80, 160, 240, 900)] == [2, 3, 7, 13, 27, 40, 150]
