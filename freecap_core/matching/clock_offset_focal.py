@@ -41,9 +41,9 @@ CALIB_LM_ITERATIONS = 10  # LM iterations of each record's pose at a candidate o
 # records (``refit.frames`` window frames with matches, counted in frames wherever it runs). A camera slower than the
 # reference runs the refit of a slot after :func:`refit_slot_frames` tracked frames (the same camera time, never more
 # frames than the slot itself; 30 fps and faster: the slot's count), as the flip checks go by camera time
-# (``ambiguity.flip_check_frames``). Before: a 5 fps camera without K refitted its focal length at tracked frames
-# 10, 20, 40 = 2, 4, 8 s, and was not ``ok`` within 60 frames in 2 of 3 joins
-# (docs/experiments/focal-time-2026-12-21f.md).
+# (``ambiguity.flip_check_frames``). Before, a 5 fps camera without K refitted at tracked frames 10, 20, 40 = 2, 4,
+# 8 s (and over a 90-frame window reaching past the LiDAR history, :func:`calibration_records`: what held its focal
+# sigma; docs/experiments/focal-time-2026-12-21f.md).
 FIRST_REFIT_AT = 10  # slot of the first refit after an acquisition (0.33 s); later ones at 20, 40, 80, 160, 320, +900
 COARSE_REFIT_AT = 40  # this refit re-searches the whole offset range (acquisition had a few frames; gait is periodic)
 FOCAL_WALK_STEPS = 3  # a local focal search whose minimum sits on a bound walks on by up to 3 (log) steps of 0.3
@@ -339,8 +339,8 @@ class Calibration:
 
     def scheduled_slice(self) -> int | None:
         """The steps of the running refit's slice on this frame (None / 0: to completion): the early refits (slot
-        within ``refit.early_frames``, frames at ``refit_reference_fps``: camera time since an acquisition) get ``refit.early_steps_per_frame``, the later ones
-        ``refit_steps_per_frame``, each per frame at ``refit_reference_fps`` (:meth:`slice_steps`: the same steps per
+        within ``refit.early_frames``, frames at ``refit_reference_fps``: camera time since an acquisition) get
+        ``refit.early_steps_per_frame``, the later ones ``refit_steps_per_frame``, each per frame at ``refit_reference_fps`` (:meth:`slice_steps`: the same steps per
         second of camera time at any frame rate)."""
         early = self.running is not None and self.running.slot <= self.config.refit.early_frames
         return self.slice_steps(self.early_steps() if early else self.config.refit_steps_per_frame)
