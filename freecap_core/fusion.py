@@ -127,6 +127,11 @@ def _camera_scale(cams, ext: np.ndarray) -> np.ndarray:
 #: 0.65-1.75 (docs/experiments/camera-noise-2026-12-21e.md): the range binds on neither.
 CAMERA_NOISE_RATIO_RANGE = (0.5, 3.0)
 
+#: The range the LiDAR's measured noise ratio (``lidar_noise_memory``) is held in: the same as the cameras'
+#: (:data:`CAMERA_NOISE_RATIO_RANGE`), so that a LiDAR model far off its configured table is followed at most 2x
+#: stiffer or 3x looser than configured.
+LIDAR_NOISE_RATIO_RANGE = CAMERA_NOISE_RATIO_RANGE
+
 
 def _keypoint_px_std(f, z, cfg: FusionConfig, ext: np.ndarray, quality):
     """A camera's 2D keypoint std, px, at depth ``z`` m for focal length ``f`` px: ``cfg.camera_sigma_m`` at that
@@ -211,6 +216,11 @@ class FusionConfig:
     ratio 1; ``docs/fusion.md``, "Camera noise measured while fusing"); camera_noise_leverage: "joint" (the data
     terms at each joint) or "full" (the whole objective) for what the solution took up of each observation
     (:meth:`Fuser._learn_camera_noise`).
+    lidar_noise_memory / lidar_noise_prior: the LiDAR's modelled std (``lidar_sigma_m`` x table x occlusion factor)
+    is multiplied by its measured ratio, per LiDAR sensor and joint group, estimated as the cameras' is (the same
+    estimator, 3-D samples: the fused joints' residuals against the LiDAR joints over their redundancy in the whole
+    objective; :meth:`Fuser._learn_lidar_noise`), memory (>= 0 samples; 0: off, the std as modelled) and prior
+    (>= 0 pseudo-samples of ratio 1), held in :data:`LIDAR_NOISE_RATIO_RANGE`.
     report_evidence: also give each frame's own evidence (the fused joints with the causal
     temporal prior taken out, and their covariance) in ``Fuser.last_evidence``, for the fixed-lag
     smoother (:mod:`freecap_core.fusion_smoother`); it costs one 72x72 inverse per person.
@@ -267,6 +277,8 @@ class FusionConfig:
     camera_noise_memory: int = 2000
     camera_noise_prior: float = 100.0
     camera_noise_leverage: str = "joint"
+    lidar_noise_memory: int = 2000
+    lidar_noise_prior: float = 100.0
 
     def __post_init__(self):
         for name in ("lidar_sigma_m", "lidar_conf_power", "lidar_low_confidence", "bone_noise_sigma_m", "camera_sigma_m", "extremity_factor", "camera_floor_px", "reproj_ref_px", "cauchy_k", "gate", "bone_sigma_m",
@@ -291,6 +303,9 @@ class FusionConfig:
                              f"got {self.bone_population_frac!r}")
         if self.camera_noise_memory < 0 or not 0 <= self.camera_noise_prior <= 1e5:
             raise FrameError("FusionConfig: camera_noise_memory must be >= 0 and camera_noise_prior in [0, 1e5] "
+                             "pseudo-samples (held as an array)")
+        if self.lidar_noise_memory < 0 or not 0 <= self.lidar_noise_prior <= 1e5:
+            raise FrameError("FusionConfig: lidar_noise_memory must be >= 0 and lidar_noise_prior in [0, 1e5] "
                              "pseudo-samples (held as an array)")
         if self.camera_noise_leverage not in ("joint", "full"):
             raise FrameError(f"FusionConfig.camera_noise_leverage: 'joint' or 'full', got {self.camera_noise_leverage!r}")
@@ -470,6 +485,12 @@ class Fuser:
         #: (M,), usable (M,), leverage 2 - tr R_i (M,), residual over the modelled std (M, 2), ratio in use (M,),
         #: camera ids, qualities (C,), redundancy R_i (M, 2, 2)); None until a frame with cameras
         self.last_camera_noise_samples = None
+        #: each LiDAR sensor's measured 3-D joint noise ratio (``lidar_noise_memory``; None: off), the same estimator
+        self.lidar_noise = (CameraNoiseEstimate(self.config.lidar_noise_memory, self.config.lidar_noise_prior, dof=3)
+                            if self.config.lidar_noise_memory > 0 else None)
+        #: diagnostics of the last frame's LiDAR samples: (person (M,), joint (M,), sample q (M,), usable (M,), ratio
+        #: in use (M,), redundancy (M, 3, 3)); None until a frame with LiDAR joints
+        self.last_lidar_noise_samples = None
         if self.config.refiner_path is not None:
             from .refiner import OnnxRefiner
 
@@ -616,6 +637,10 @@ class Fuser:
 
         sL = lidar_sigma(cL, cfg.lidar_sigma_m, cfg.lidar_noise_table, cfg.lidar_conf_power,
                          cfg.lidar_occlusion_factor, cfg.lidar_low_confidence)  # (P, 24), inf: not given
+        # the LiDAR's measured noise ratio per joint (1: off or never seen), held in its range
+        ratio_L = (np.ones(NUM_JOINTS) if self.lidar_noise is None
+                   else np.clip(self.lidar_noise.ratio(str(lidar.sensor_id)), *LIDAR_NOISE_RATIO_RANGE))
+        sL = sL * ratio_L
         any_unseen = bool(np.any(~seen))
         torso_gate = self._torso_fit_gate(sL, seen) if any_unseen else None
         # (P, 24) m: how far each joint's posture may have moved since the track's last fused frame
@@ -775,6 +800,8 @@ class Fuser:
                 stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost, stats2.blocks)
         if self.camera_noise is not None and objective.stack is not None:
             self._learn_camera_noise(x, objective, cams, stats)
+        if self.lidar_noise is not None:
+            self._learn_lidar_noise(x, objective, stats, str(lidar.sensor_id), ratio_L, w_t, pred)
         if cfg.report_evidence:
             self.last_evidence = self._evidence(x, objective, w_t, pred, stats.matrix)
         x = self._bound(x, L, sL, np.where(wP[..., None] > 0, prior, pred), wP > 0, w_t, s_evid)
@@ -874,6 +901,40 @@ class Fuser:
                                           np.array([cam.quality for cam in cams]), red)
         # all cameras' samples in one update (the same as one update per camera in camera order, to the bit)
         self.camera_noise.update_frame([cam.camera_id for cam in cams], c[good], ob.j[good], q[good], used[good])
+
+    def _learn_lidar_noise(self, x: np.ndarray, objective: FusionObjective, stats: SolveStats, sensor_id: str,
+                           used_ratio: np.ndarray, w_t: np.ndarray, pred: np.ndarray):
+        """Add this frame's samples of the LiDAR's noise ratio (the cameras' estimator, 3-D samples): every given
+        LiDAR joint's residual r = (z_j - L_j) sqrt(wL_j) (3,) at the frame's own evidence z (P, 24, 3) m (the
+        solution x with the temporal term, w_t (P,) 1/m^2 towards pred, taken out: :meth:`_evidence`), whitened by
+        the weight it was solved with, over its redundancy R = I - wL_j C_jj (3, 3), C the evidence's covariance
+        (the inverse of the objective's Gauss-Newton matrix without the temporal term: links, priors, cameras);
+        q = r^T R^-1 r / 3 (:func:`variance_ratio_samples`), used_ratio (24,) the ratio it was weighed with.
+
+        *Why without the temporal term.* The LiDAR model's errors are correlated from frame to frame (lag-one 0.6 at
+        10 Hz, :data:`~freecap_core.fusion_lidar_noise.STAND_IN_NOISE_CORRELATION_TIME_S`): the prediction, made from
+        the previous fused frames, carries much of this frame's error, so the residual against the full solution is
+        smaller than its redundancy says. Against the synthetic truth (``docs/experiments/camera_noise_study.py
+        --oracle``, ``ten_people_4cams`` 3 s, calibration-based, the ratio not applied) the full solution's samples
+        read 0.67 overall (feet and hands 0.54 against 0.95) and, applied, ran down towards the range's floor;
+        ``docs/experiments/lidar-noise-vc-2026-12-21f.md``. The LiDAR term has no robust loss (its weight is the
+        model's), so R is the plain redundancy; the cameras' Cauchy weights' share (the sandwich's D) is left out.
+        One (72, 72) inverse per person."""
+        if stats.blocks is None:
+            return
+        wL = objective.wL  # (P, 24) 1/m^2, 0 where not given
+        p, j = np.nonzero(wL > 0)
+        if len(p) == 0:
+            return
+        ev = self._evidence(x, objective, w_t, pred, stats.matrix)
+        S = ev.cov[p, j]  # (M, 3, 3) m^2
+        w = wL[p, j]
+        r = (ev.joints[p, j] - objective.L[p, j]) * np.sqrt(w)[:, None]
+        red = np.eye(3) - w[:, None, None] * S
+        q, good = variance_ratio_samples(r, red)
+        used = used_ratio[j]
+        self.last_lidar_noise_samples = (p, j, q, good, used, red)
+        self.lidar_noise.update(sensor_id, j[good], q[good], used[good])
 
     def _pose_weighted(self, cams: list[_CamObs], X: np.ndarray) -> list[_CamObs]:
         """The cameras with each 2D weight scaled by ``s_det^2 / (s_det^2 + s_pose^2)``: s_det the keypoint's pixel

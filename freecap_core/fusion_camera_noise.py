@@ -93,16 +93,28 @@ MIN_REDUNDANCY = 0.025
 def variance_ratio_samples(r: np.ndarray, redundancy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Samples of the variance ratio q (M,) and which are usable (M,) bool.
 
-    r (M, 2) whitened residuals (in the units the fuser weighed with: over the modelled std); redundancy (M, 2, 2)
+    r (M, d) whitened residuals (in the units the fuser weighed with: over the modelled std), d = 2 (a camera's
+    keypoint) or 3 (a LiDAR joint, :meth:`freecap_core.fusion.Fuser._learn_lidar_noise`); redundancy (M, d, d)
     each residual's covariance over s^2 (I - H_i when the solve's weights are the inverse variances; the sandwich
     otherwise: :meth:`freecap_core.fusion.Fuser._learn_camera_noise`). The sample is the residual whitened by its
-    own redundancy, q_i = r_i^T R_i^-1 r_i / 2: for Gaussian errors of ratio s, s^2 chi2_2 / 2 = s^2 Exp(1) whatever
-    R_i's two eigenvalues, so that a median over ln 2 is unbiased (|r_i|^2 / tr R_i, the trace's sample, has the
-    right mean but a narrower, skewed law when the eigenvalues differ: its median reads up to 19 % low in std at an
-    eigenvalue ratio of 0). Closed-form 2x2 inverse, vectorised. Usable: finite, both eigenvalues of R_i above
-    :data:`MIN_REDUNDANCY`."""
+    own redundancy, q_i = r_i^T R_i^-1 r_i / d: for Gaussian errors of ratio s, s^2 chi2_d / d whatever R_i's
+    eigenvalues, so that a median over chi2_d's median / d (ln 2 at d = 2) is unbiased (|r_i|^2 / tr R_i, the
+    trace's sample, has the right mean but a narrower, skewed law when the eigenvalues differ: its median reads up
+    to 19 % low in std at an eigenvalue ratio of 0, d = 2). d = 2: closed-form 2x2 inverse; d = 3: a symmetric
+    eigen-decomposition; vectorised. Usable: finite, every eigenvalue of R_i above :data:`MIN_REDUNDANCY`."""
     r = np.asarray(r, float)
     R = np.asarray(redundancy, float)
+    d_ = r.shape[-1]
+    if R.shape[-2:] != (d_, d_) or d_ not in (2, 3):
+        raise FrameError(f"variance_ratio_samples: r (M, d) with d 2 or 3 and redundancy (M, d, d), got {r.shape} and {R.shape}")
+    if d_ == 3:
+        Rs = 0.5 * (R + np.swapaxes(R, -1, -2))
+        fin = np.isfinite(Rs).all((-1, -2)) & np.isfinite(r).all(-1)
+        lam, V = np.linalg.eigh(np.where(fin[..., None, None], Rs, np.eye(3)))
+        ok = fin & (lam[..., 0] > MIN_REDUNDANCY)
+        y = np.einsum("...ij,...i->...j", V, np.where(fin[..., None], r, 0.0))  # r in R's eigenbasis
+        quad = np.sum(y * y / np.where(ok[..., None], lam, 1.0), -1)
+        return np.where(ok, quad / 3.0, np.nan), ok
     a, b, d = R[..., 0, 0], 0.5 * (R[..., 0, 1] + R[..., 1, 0]), R[..., 1, 1]
     half_tr, det = 0.5 * (a + d), a * d - b * b
     lam_min = half_tr - np.sqrt(np.maximum(half_tr * half_tr - det, 0.0))
@@ -130,7 +142,9 @@ class CameraNoiseEstimate:
     Two levels, each the median of its last ``memory`` samples with ``prior`` pseudo-samples: the camera's ratio
     (all its keypoints; pseudo-samples of ratio 1, the model as configured) and each joint group's (its keypoints;
     pseudo-samples of the camera's ratio, so that a group seen little takes the camera's). memory (>= 1) samples
-    per ring buffer, prior (>= 0) pseudo-samples. ``ratio(camera_id)`` (24,) multiplies the camera's modelled pixel
+    per ring buffer, prior (>= 0) pseudo-samples; dof the samples' degrees of freedom (2: a camera's keypoints, q ~ s^2
+    chi2_2 / 2; 3: a LiDAR's joints, the same estimate of a 3-D sensor's ratio, its pseudo-samples and median over
+    mean chi2_3's). ``ratio(camera_id)`` (24,) multiplies the camera's modelled pixel
     std at each joint (1 for a camera never seen); ``update(camera_id, joints, q, used_ratio)`` adds one frame's
     samples.
 
@@ -145,7 +159,7 @@ class CameraNoiseEstimate:
     (1.8, True)
     """
 
-    def __init__(self, memory: int = 2000, prior: float = 100.0, max_cameras: int = MAX_CAMERAS):
+    def __init__(self, memory: int = 2000, prior: float = 100.0, max_cameras: int = MAX_CAMERAS, dof: int = 2):
         if not (int(memory) >= 1):
             raise FrameError(f"CameraNoiseEstimate: memory must be >= 1 samples, got {memory!r}")
         if not (np.isfinite(prior) and 0 <= prior <= 1e5):
@@ -154,8 +168,12 @@ class CameraNoiseEstimate:
             raise FrameError(f"CameraNoiseEstimate: max_cameras must be >= 1, got {max_cameras!r}")
         self.memory = int(memory)
         self.prior = float(prior)
+        if dof not in (2, 3):
+            raise FrameError(f"CameraNoiseEstimate: dof must be 2 (a camera's keypoints) or 3 (a LiDAR's joints), got {dof!r}")
         self.max_cameras = int(max_cameras)
-        self._unit = _prior_samples(self.prior)  # pseudo-samples of ratio 1
+        self.dof = int(dof)
+        self._median_over_mean = _median_over_mean(self.dof)
+        self._unit = _prior_samples(self.prior, self.dof)  # pseudo-samples of ratio 1
         # a new camera's rows (1 + G, memory + prior): empty ring slots, then the pseudo-samples of ratio 1
         self._fresh = _empty((1 + NUM_JOINT_GROUPS, self.memory + len(self._unit)))
         self._fresh[:, self.memory:] = self._unit
@@ -304,14 +322,14 @@ class CameraNoiseEstimate:
         s = np.unique(slot)  # (S,) the slots updated
         # their buffers: a view where they are the first S slots (the usual case: every camera sends every frame)
         held = self._rows[:len(s)] if s[-1] == len(s) - 1 else self._rows[s]
-        c2 = self._medians(held[:, 0], self._count[s, 0], s * G1) / _MEDIAN_OVER_MEAN  # (S,)
+        c2 = self._medians(held[:, 0], self._count[s, 0], s * G1) / self._median_over_mean  # (S,)
         held[:, 1:, m:] = self._unit * c2[:, None, None]
         if held.base is not self._rows:  # a copy: the pseudo-samples kept in the buffers too
             self._rows[s, 1:, m:] = held[:, 1:, m:]
         cg = self._count[s, 1:]  # (S, G)
         g2 = np.repeat(c2[:, None], NUM_JOINT_GROUPS, axis=1)  # a group never seen: the camera's ratio
         seen = np.nonzero(cg > 0)  # (the medians of the others only)
-        g2[seen] = self._medians(held[:, 1:][seen], cg[seen], s[seen[0]] * G1 + 1 + seen[1]) / _MEDIAN_OVER_MEAN
+        g2[seen] = self._medians(held[:, 1:][seen], cg[seen], s[seen[0]] * G1 + 1 + seen[1]) / self._median_over_mean
         self._ratio[s] = np.sqrt(np.concatenate([c2[:, None], g2], axis=1))
 
 
@@ -352,10 +370,27 @@ def _low_slots(m: int, cnt: np.ndarray) -> np.ndarray:
     return (m + 1) // 2 - (cnt + 1) // 2
 
 
-def _prior_samples(prior: float) -> np.ndarray:
-    """``round(prior)`` pseudo-samples of ratio 1: the quantiles (k + 1/2) / n of |N(0, I_2)|^2 / 2 (exponential)."""
+def _prior_samples(prior: float, dof: int = 2) -> np.ndarray:
+    """``round(prior)`` pseudo-samples of ratio 1: the quantiles (k + 1/2) / n of chi2_dof / dof (d = 2: |N(0, I_2)|^2 / 2,
+    exponential, in closed form)."""
     n = int(round(prior))
-    return -np.log1p(-(np.arange(n) + 0.5) / n) if n else np.zeros(0)
+    if not n:
+        return np.zeros(0)
+    u = (np.arange(n) + 0.5) / n
+    if dof == 2:
+        return -np.log1p(-u)
+    from scipy.stats import chi2
+
+    return chi2.ppf(u, dof) / dof
+
+
+def _median_over_mean(dof: int) -> float:
+    """The median of chi2_dof / dof (its mean is 1): ln 2 at dof = 2."""
+    if dof == 2:
+        return _MEDIAN_OVER_MEAN
+    from scipy.stats import chi2
+
+    return float(chi2.median(dof) / dof)
 
 
 __all__ = ["CameraNoiseEstimate", "JOINT_GROUPS", "MAX_CAMERAS", "MIN_REDUNDANCY", "NUM_JOINT_GROUPS", "variance_ratio_samples"]

@@ -9,7 +9,10 @@ truth's ratio (median-based, as the estimator; RMS), the estimator's final ratio
 
 Usage: python docs/experiments/camera_noise_study.py [--scene ten_people_4cams] [--seconds 3] [--oracle]
        [--variant base|coco17|drop20] [--memory 2000] [--leverage full|joint] [--prior 100]
-       [--lidar-sigma M]
+       [--lidar-sigma M] [--lidar-memory 2000] [--lidar-frozen] [--no-cameras]
+
+With the LiDAR's own variance component (``FusionConfig.lidar_noise_memory``) the "lidar" entry also gives the
+estimator's final ratio per joint group against the truth's (median-based, chi2_3, and RMS).
 """
 
 import argparse
@@ -43,6 +46,9 @@ def main():
     ap.add_argument("--prior", type=float, default=100.0)
     ap.add_argument("--frozen", action="store_true", help="the samples are gathered, the ratio applied stays 1 (as off)")
     ap.add_argument("--lidar-sigma", type=float, default=None, help="FusionConfig.lidar_sigma_m (a diagnostic)")
+    ap.add_argument("--lidar-memory", type=int, default=None, help="FusionConfig.lidar_noise_memory (0: off)")
+    ap.add_argument("--lidar-frozen", action="store_true", help="the LiDAR samples are gathered, its ratio stays 1")
+    ap.add_argument("--no-cameras", action="store_true", help="LiDAR only (bench's lidar_only)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     cfg = A._scene_config(a.scene, a.seconds)
@@ -53,7 +59,7 @@ def main():
     gt = scene.ground_truth
     col = {int(p): k for k, p in enumerate(gt.person_ids)}
     rec = {"cam": [], "j": [], "v_est": [], "v_true": [], "lev": [], "qual": []}
-    lid = {"v": [], "c": []}
+    lid = {"v": [], "c": [], "j": []}
     orig = F.Fuser.process
 
     def process(self, lidar, views=()):
@@ -70,6 +76,7 @@ def main():
         d = lidar.joints - G
         lid["v"].append(((d * d).sum(-1) / (3 * sL**2))[seen])
         lid["c"].append(cL[seen])
+        lid["j"].append(np.nonzero(seen)[1])
         smp = getattr(self, "last_camera_noise_samples", None)
         if smp is not None and smp[1] is not None:
             c, ob, q, good, lev, e, used, ids, qual = smp[:9]
@@ -95,6 +102,10 @@ def main():
         CameraNoiseEstimate.ratio = lambda self, cid: np.ones(24)
     fc = dataclasses.replace(F.FusionConfig(), camera_noise_memory=a.memory, camera_noise_leverage=a.leverage,
                              camera_noise_prior=a.prior)
+    if a.lidar_memory is not None:
+        fc = dataclasses.replace(fc, lidar_noise_memory=a.lidar_memory)
+    if a.lidar_frozen:
+        F.LIDAR_NOISE_RATIO_RANGE = (1.0, 1.0)
     if a.lidar_sigma:
         fc = dataclasses.replace(fc, lidar_sigma_m=a.lidar_sigma)
     holder = {}
@@ -106,13 +117,13 @@ def main():
 
     F.Fuser.__init__ = init
     from freecap_core.matching import MatchingConfig, refit_steps_for_ms
-    res = run_offline(frames, config=PipelineConfig(fusion=fc, matching=MatchingConfig(refit_steps_per_frame=refit_steps_for_ms(0))),
+    res = run_offline(frames, config=PipelineConfig(fusion=fc, cameras=() if a.no_cameras else None, matching=MatchingConfig(refit_steps_per_frame=refit_steps_for_ms(0))),
                       matcher_factory=oracle_factory(gt) if a.oracle else None)
     row = A._score("study", a.scene, len(gt.cameras), gt, res, lidar_input=A._lidar_input(frames, gt))
     fu = holder["fuser"]
     cams = np.array(rec["cam"])
     j = np.concatenate(rec["j"]) if rec["j"] else np.zeros(0, int)
-    ve, vt, lev, qual = (np.concatenate(rec[k]) for k in ("v_est", "v_true", "lev", "qual"))
+    ve, vt, lev, qual = (np.concatenate(rec[k]) if rec[k] else np.zeros(0) for k in ("v_est", "v_true", "lev", "qual"))
     out = {"scene": a.scene, "variant": a.variant, "oracle": a.oracle, "memory": a.memory, "leverage": a.leverage,
            "j_err_ps_mm": round(row["j_err_ps_mm"], 2), "max_joint_err_mm": round(row["max_joint_err_mm"], 0), "cameras": {}}
     kp = {cid: c.kp_noise_frac for cid, c in ((s.camera_id, s) for s in cfg.cameras)} if hasattr(cfg, "cameras") else {}
@@ -137,6 +148,20 @@ def main():
                     "truth_rms_ratio": round(float(np.sqrt(np.mean(lv))), 3),
                     "by_conf": {f"{lo:.1f}-{hi:.1f}": round(float(np.sqrt(np.median(lv[(lc > lo) & (lc <= hi)]) / m3)), 3)
                                 for lo, hi in ((0, 0.3), (0.3, 0.8), (0.8, 0.9), (0.9, 1.0)) if ((lc > lo) & (lc <= hi)).sum() > 30}}
+    est = getattr(fu, "lidar_noise", None)
+    if est is not None:
+        lj = np.concatenate(lid["j"])
+        sid = est.cameras()[0] if est.cameras() else None
+        out["lidar"]["final"] = round(est.camera_ratio(sid), 3) if sid else 1.0
+        groups = {}
+        for k in range(NUM_JOINT_GROUPS):
+            sg = JOINT_GROUPS[lj] == k
+            if sg.sum() >= 30:
+                name = SMPL_JOINT_NAMES[int(np.flatnonzero(JOINT_GROUPS == k)[0])].replace("left_", "")
+                groups[name] = dict(n=int(sg.sum()), truth=round(float(np.sqrt(np.median(lv[sg]) / m3)), 3),
+                                    truth_rms=round(float(np.sqrt(np.mean(lv[sg]))), 3),
+                                    final=round(float(est.ratio(sid)[JOINT_GROUPS == k][0]) if sid else 1.0, 3))
+        out["lidar"]["groups"] = groups
     if a.json:
         print(json.dumps(out))
     else:
