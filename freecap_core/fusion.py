@@ -50,7 +50,7 @@ from .camera_facing import CameraFacing
 from .errors import FrameError
 from .frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
 from .fusion_bones import BoneSampleWindow, nanmedian, template_link_lengths, update_track_bones
-from .fusion_camera_noise import CameraNoiseEstimate, variance_ratio_samples
+from .fusion_camera_noise import CameraNoiseEstimate, direction_samples, variance_ratio_samples
 from .fusion_hinges import STAND_IN_HINGE_LIMITS_DEG
 from .fusion_lidar_noise import LOW_CONFIDENCE, STAND_IN_NOISE_TABLE, STAND_IN_OCCLUSION_FACTOR, lidar_sigma
 from .fusion_smoother import FrameEvidence
@@ -131,6 +131,13 @@ CAMERA_NOISE_RATIO_RANGE = (0.5, 3.0)
 #: (:data:`CAMERA_NOISE_RATIO_RANGE`), so that a LiDAR model far off its configured table is followed at most 2x
 #: stiffer or 3x looser than configured.
 LIDAR_NOISE_RATIO_RANGE = CAMERA_NOISE_RATIO_RANGE
+
+#: The smallest redundancy eigenvalue of a direction of a LiDAR joint's residual for its sample to be used
+#: (:func:`~freecap_core.fusion_camera_noise.direction_samples`): on white LiDAR noise of known ratio (the core test,
+#: ``tests/core/test_fusion_lidar_noise_vc.py``) the residuals along directions of redundancy 0.6-0.9 carry the
+#: variance the linearised model gives them (0.694 read for 0.70), those below 0.3 a fifth of it (the linearised
+#: objective overstates what links and priors take up there; ``docs/experiments/lidar-noise-vc-2026-12-21f.md``).
+LIDAR_NOISE_MIN_REDUNDANCY = 0.6
 
 
 def _keypoint_px_std(f, z, cfg: FusionConfig, ext: np.ndarray, quality):
@@ -277,7 +284,7 @@ class FusionConfig:
     camera_noise_memory: int = 2000
     camera_noise_prior: float = 100.0
     camera_noise_leverage: str = "joint"
-    lidar_noise_memory: int = 2000
+    lidar_noise_memory: int = 0
     lidar_noise_prior: float = 100.0
 
     def __post_init__(self):
@@ -486,10 +493,10 @@ class Fuser:
         #: camera ids, qualities (C,), redundancy R_i (M, 2, 2)); None until a frame with cameras
         self.last_camera_noise_samples = None
         #: each LiDAR sensor's measured 3-D joint noise ratio (``lidar_noise_memory``; None: off), the same estimator
-        self.lidar_noise = (CameraNoiseEstimate(self.config.lidar_noise_memory, self.config.lidar_noise_prior, dof=3)
+        self.lidar_noise = (CameraNoiseEstimate(self.config.lidar_noise_memory, self.config.lidar_noise_prior, dof=1)
                             if self.config.lidar_noise_memory > 0 else None)
         #: diagnostics of the last frame's LiDAR samples: (person (M,), joint (M,), sample q (M,), usable (M,), ratio
-        #: in use (M,), redundancy (M, 3, 3)); None until a frame with LiDAR joints
+        #: in use (M,), redundancy (M, 3, 3), whitened residual (M, 3)); None until a frame with LiDAR joints
         self.last_lidar_noise_samples = None
         if self.config.refiner_path is not None:
             from .refiner import OnnxRefiner
@@ -931,10 +938,11 @@ class Fuser:
         w = wL[p, j]
         r = (ev.joints[p, j] - objective.L[p, j]) * np.sqrt(w)[:, None]
         red = np.eye(3) - w[:, None, None] * S
-        q, good = variance_ratio_samples(r, red)
-        used = used_ratio[j]
-        self.last_lidar_noise_samples = (p, j, q, good, used, red)
-        self.lidar_noise.update(sensor_id, j[good], q[good], used[good])
+        q, good = direction_samples(r, red, LIDAR_NOISE_MIN_REDUNDANCY)  # (M, 3)
+        used = np.broadcast_to(used_ratio[j][:, None], q.shape)
+        jj = np.broadcast_to(j[:, None], q.shape)
+        self.last_lidar_noise_samples = (p, j, q, good, used, red, r)
+        self.lidar_noise.update(sensor_id, jj[good], q[good], used[good])
 
     def _pose_weighted(self, cams: list[_CamObs], X: np.ndarray) -> list[_CamObs]:
         """The cameras with each 2D weight scaled by ``s_det^2 / (s_det^2 + s_pose^2)``: s_det the keypoint's pixel

@@ -125,6 +125,23 @@ def variance_ratio_samples(r: np.ndarray, redundancy: np.ndarray) -> tuple[np.nd
     return q, ok
 
 
+def direction_samples(r: np.ndarray, redundancy: np.ndarray, min_redundancy: float) -> tuple[np.ndarray, np.ndarray]:
+    """Samples of the variance ratio along each eigen-direction of the redundancy: q (M, d) and usable (M, d) bool.
+
+    r (M, d) whitened residuals, redundancy (M, d, d) as in :func:`variance_ratio_samples`; with R_i = V diag(lam) V^T,
+    q_ik = (V^T r_i)_k^2 / lam_k ~ s^2 chi2_1 (the samples of one residual are independent for Gaussian errors), usable
+    where lam_k > ``min_redundancy`` (and finite). For a residual whose redundancy the linearised model gets right only
+    in its well-determined directions (a LiDAR joint's: :meth:`freecap_core.fusion.Fuser._learn_lidar_noise`)."""
+    r = np.asarray(r, float)
+    R = np.asarray(redundancy, float)
+    Rs = 0.5 * (R + np.swapaxes(R, -1, -2))
+    fin = np.isfinite(Rs).all((-1, -2)) & np.isfinite(r).all(-1)
+    lam, V = np.linalg.eigh(np.where(fin[..., None, None], Rs, np.eye(R.shape[-1])))
+    y = np.einsum("...ij,...i->...j", V, np.where(fin[..., None], r, 0.0))
+    ok = fin[..., None] & (lam > min_redundancy)
+    return np.where(ok, y * y / np.where(ok, lam, 1.0), np.nan), ok
+
+
 def _empty(shape) -> np.ndarray:
     """A ring buffer's empty slots: -1e300 at even and +1e300 at odd positions (each distinct: a selection among many
     equal values is slow); the ring fills them in order, so a row's count says how many lie below its values."""
@@ -143,8 +160,8 @@ class CameraNoiseEstimate:
     (all its keypoints; pseudo-samples of ratio 1, the model as configured) and each joint group's (its keypoints;
     pseudo-samples of the camera's ratio, so that a group seen little takes the camera's). memory (>= 1) samples
     per ring buffer, prior (>= 0) pseudo-samples; dof the samples' degrees of freedom (2: a camera's keypoints, q ~ s^2
-    chi2_2 / 2; 3: a LiDAR's joints, the same estimate of a 3-D sensor's ratio, its pseudo-samples and median over
-    mean chi2_3's). ``ratio(camera_id)`` (24,) multiplies the camera's modelled pixel
+    chi2_2 / 2; 1: a LiDAR's joints, one sample per well-determined direction, :func:`direction_samples`; 3: whole
+    3-D residuals), which sets the pseudo-samples and the median over mean (chi2_dof / dof's). ``ratio(camera_id)`` (24,) multiplies the camera's modelled pixel
     std at each joint (1 for a camera never seen); ``update(camera_id, joints, q, used_ratio)`` adds one frame's
     samples.
 
@@ -168,8 +185,8 @@ class CameraNoiseEstimate:
             raise FrameError(f"CameraNoiseEstimate: max_cameras must be >= 1, got {max_cameras!r}")
         self.memory = int(memory)
         self.prior = float(prior)
-        if dof not in (2, 3):
-            raise FrameError(f"CameraNoiseEstimate: dof must be 2 (a camera's keypoints) or 3 (a LiDAR's joints), got {dof!r}")
+        if dof not in (1, 2, 3):
+            raise FrameError(f"CameraNoiseEstimate: dof must be 1, 2 (a camera's keypoints) or 3, got {dof!r}")
         self.max_cameras = int(max_cameras)
         self.dof = int(dof)
         self._median_over_mean = _median_over_mean(self.dof)
@@ -370,7 +387,7 @@ def _low_slots(m: int, cnt: np.ndarray) -> np.ndarray:
     return (m + 1) // 2 - (cnt + 1) // 2
 
 
-def _prior_samples(prior: float, dof: int = 2) -> np.ndarray:
+def _prior_samples(prior: float, dof: int = 2) -> np.ndarray:  # noqa: D401
     """``round(prior)`` pseudo-samples of ratio 1: the quantiles (k + 1/2) / n of chi2_dof / dof (d = 2: |N(0, I_2)|^2 / 2,
     exponential, in closed form)."""
     n = int(round(prior))
@@ -393,4 +410,4 @@ def _median_over_mean(dof: int) -> float:
     return float(chi2.median(dof) / dof)
 
 
-__all__ = ["CameraNoiseEstimate", "JOINT_GROUPS", "MAX_CAMERAS", "MIN_REDUNDANCY", "NUM_JOINT_GROUPS", "variance_ratio_samples"]
+__all__ = ["CameraNoiseEstimate", "JOINT_GROUPS", "MAX_CAMERAS", "MIN_REDUNDANCY", "NUM_JOINT_GROUPS", "direction_samples", "variance_ratio_samples"]
