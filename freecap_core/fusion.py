@@ -226,8 +226,9 @@ class FusionConfig:
     lidar_noise_memory / lidar_noise_prior: the LiDAR's modelled std (``lidar_sigma_m`` x table x occlusion factor)
     is multiplied by its measured ratio, per LiDAR sensor and joint group, estimated as the cameras' is (the same
     estimator, 3-D samples: the fused joints' residuals against the LiDAR joints over their redundancy in the whole
-    objective; :meth:`Fuser._learn_lidar_noise`), memory (>= 0 samples; 0: off, the std as modelled) and prior
-    (>= 0 pseudo-samples of ratio 1), held in :data:`LIDAR_NOISE_RATIO_RANGE`.
+    objective; :meth:`Fuser._learn_lidar_noise`), memory (>= 0 samples; 0: off, the std as modelled, the default:
+    applied, it undoes the std's deliberate inflation for correlated error and costs 4-7 mm J Err (PS); ``docs/
+    fusion.md``) and prior (>= 0 pseudo-samples of ratio 1), held in :data:`LIDAR_NOISE_RATIO_RANGE`.
     report_evidence: also give each frame's own evidence (the fused joints with the causal
     temporal prior taken out, and their covariance) in ``Fuser.last_evidence``, for the fixed-lag
     smoother (:mod:`freecap_core.fusion_smoother`); it costs one 72x72 inverse per person.
@@ -920,12 +921,19 @@ class Fuser:
 
         *Why without the temporal term.* The LiDAR model's errors are correlated from frame to frame (lag-one 0.6 at
         10 Hz, :data:`~freecap_core.fusion_lidar_noise.STAND_IN_NOISE_CORRELATION_TIME_S`): the prediction, made from
-        the previous fused frames, carries much of this frame's error, so the residual against the full solution is
-        smaller than its redundancy says. Against the synthetic truth (``docs/experiments/camera_noise_study.py
-        --oracle``, ``ten_people_4cams`` 3 s, calibration-based, the ratio not applied) the full solution's samples
-        read 0.67 overall (feet and hands 0.54 against 0.95) and, applied, ran down towards the range's floor;
-        ``docs/experiments/lidar-noise-vc-2026-12-21f.md``. The LiDAR term has no robust loss (its weight is the
-        model's), so R is the plain redundancy; the cameras' Cauchy weights' share (the sandwich's D) is left out.
+        the previous fused frames, carries part of this frame's error and is no independent evidence on it.
+
+        *Per direction.* On white LiDAR noise of known ratio the linearised R holds along its well-determined
+        eigen-directions (eigenvalue 0.6-0.9: 0.694 read for 0.70) but not along weak ones (0.1-0.3: the residual a
+        fifth of the predicted variance; not explained), so each direction with eigenvalue above
+        :data:`LIDAR_NOISE_MIN_REDUNDANCY` gives one chi2_1 sample (:func:`direction_samples`; the whole 3-D
+        r^T R^-1 r / 3 read 0.52 for 0.70). The LiDAR term has no robust loss (its weight is the model's), so R is the
+        plain redundancy; the cameras' Cauchy weights' share (the sandwich's D) is left out.
+
+        *Off by default.* On the stand-in it reads the per-frame error (0.66-0.68 against 0.73-0.75 of the model,
+        not applied), which is not the weight the fuser needs (``lidar_sigma_m`` is 1.33x it for the error's
+        correlation): applied, J Err (PS) is 4-7 mm worse on every bench row
+        (``docs/experiments/lidar-noise-vc-2026-12-21f.md``).
         One (72, 72) inverse per person."""
         if stats.blocks is None:
             return
