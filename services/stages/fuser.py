@@ -429,13 +429,21 @@ class FuserService(Service):
 
     def flush(self) -> None:
         """Fuse the waiting LiDAR frames the live cameras have passed, or that waited ``wait_s`` (counting only
-        once the camera items that arrived within the wait have been taken: a fuser that is behind still fuses
-        the cameras that came in time)."""
+        once the camera items queued have been taken: a fuser that is behind still fuses the views that came
+        before their frame went, within the wait or after it)."""
         now = time.time()
         queued = self.inbox.oldest_arrival(CAMERA_LANES)
         settled, settling = self.live_cameras(now)
-        for fr, keep in self.views.pop_ready(now, cameras=settled, lag_only=settling, queued_since=queued):
+        # a camera item queued (come while the worker was busy, after a frame's wait ran out but before the frame
+        # went) is taken first: no frame goes by time until the camera lanes are empty (priority 0, the worker takes
+        # them next, each calling flush), and a burst of frames stops after each fused frame when items came during
+        # it. A view that has arrived is in the frames that go after it; the frames lose no time (handling an item:
+        # ~1 ms). Before, such a view missed its frame though it had come before the frame went (module docstring)
+        for fr, keep in self.views.pop_ready(now, cameras=settled, lag_only=settling,
+                                             queued_since=None if queued is None else -math.inf):
             self._fuse(fr, keep)
+            if self.inbox.oldest_arrival(CAMERA_LANES) is not None:
+                return
 
     def views_for(self, fr: LidarPersons) -> list:
         """Per alive camera, the views bracketing the frame's LiDAR time (``ViewSelector.views_at``)."""
@@ -497,6 +505,9 @@ class FuserService(Service):
                 views = self._shed(fr, views)
                 shed_level = self.shedder.level
             kept = set(map(id, views))
+            if self.hops is not None:  # the views handed to the core, by their LiDAR time: which ones it was given
+                for v in views:
+                    self.hops.mark("given_camera", v.estimate.camera_id, fr.seq, v.estimate.t_lidar)
             for v in offered:
                 cam = v.estimate.camera_id
                 c = self.view_counts.setdefault(cam, {"given": 0, "provisional": 0, "shed": 0})

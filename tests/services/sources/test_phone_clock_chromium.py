@@ -138,8 +138,11 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
 
     Per fusable estimate of ``cid`` that reached the fuser (its ``estimate_recv`` mark) up to the first fused
     frame with the phone: ``no_lidar``: no LiDAR frame within ``max_dt_s`` of its ``t_lidar``; ``given``: a LiDAR
-    frame within it was released after the estimate came (``used`` if that frame's fused persons name the phone,
-    ``shed`` if the fuser's shedding level left it out); else ``missed:<kind>_<state>``: every such frame was released before, the kind and state the fuser's
+    frame within it was released after the estimate came and the fuser handed the view to ``Fuser.process`` (its
+    ``given_camera`` mark: ``used`` if that frame's fused persons name the phone, ``not_used`` if the core left it
+    out), or the shedding level left it out (``shed``), or it was not handed (``not_taken``: the estimate waited in
+    the fuser's inbox while the frame went; before the fuser took queued camera items first, these read
+    ``given_not_used``: 6 of 6 such verdicts in 5 runs at load 2-8, docs/experiments/phone-unused-2026-12-21f.md); else ``missed:<kind>_<state>``: every such frame was released before, the kind and state the fuser's
     ``wait_*`` mark gave the phone at the last of those releases (``settled`` / ``settling`` / ``late`` /
     ``unusable``; ``open``: not passed). Also the kinds of all LiDAR releases in that span, and the fuser status
     (matching delay, lag, late) at the first fusable estimate and at the first fused frame."""
@@ -148,6 +151,7 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
     lidar_recv = {s: w for e, src, s, _, w in marks if e == "recv" and not src.startswith(("phone", "cam"))}
     kind = {s: e[5:] for e, src, s, _, _ in marks if e.startswith("wait_") and src == cid}
     shed = {s for e, src, s, _, _ in marks if e == "shed_camera" and src == cid}  # LiDAR frames a level left it out of
+    handed = {(s, round(t, 6)) for e, src, s, t, _ in marks if e == "given_camera" and src == cid}  # (LiDAR seq, view t)
     used = {f.seq for _, f, _ in fused_items if any(cid in s for s in f.sensors)}
     w_fused = min((w for _, f, w in fused_items if any(cid in s for s in f.sensors)), default=math.inf)
     es = sorted({e.seq: e for _, e, _ in est_items if e.camera_id == cid}.values(), key=lambda e: e.seq)
@@ -176,8 +180,9 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
         if not len(near):  # with the LiDAR-time gap to the nearest LiDAR frame the fuser took, ms
             v = f"no_lidar:{round(1e3 * float(np.min(np.abs(lid_t - e.t_lidar)))) if len(lid_t) else None}"
         elif any(release[s][1] >= recv[e.seq] for s in near):
-            v = ("given_used" if any(s in used for s in near) else
-                 "given_shed" if any(s in shed for s in near) else "given_not_used")
+            mine = [s for s in near if (s, round(e.t_lidar, 6)) in handed]
+            v = ("given_used" if any(s in used for s in mine) else "given_not_used" if mine else
+                 "given_shed" if any(s in shed for s in near) else "given_not_taken")
         else:
             v = f"missed:{kind.get(max(near, key=lambda s: release[s][1]), 'not_alive')}"
         out[v.split(":")[0] if v.startswith("no_lidar") else v] += 1

@@ -532,6 +532,50 @@ def test_a_phone_whose_median_matching_delay_is_beyond_the_wait_is_still_waited_
         s.close()
 
 
+def test_a_view_that_came_after_its_frames_wait_but_before_the_busy_worker_let_the_frame_go_is_fused_with_it(monkeypatch):
+    """Frame B's wait runs out while the worker is busy fusing frame A; only then does the camera view that passes B
+    arrive (after the wait: late by the rule), while B is still waiting for the worker. B is fused with it: the
+    worker takes the queued camera items before it lets a frame go by time. Before, B went at once without it, and
+    the view was lost though it had come before its frame went (the Chromium phones' ``given_not_used`` verdicts:
+    estimates that arrived 40-100 ms before the release and were taken 70-590 ms after it, at load 5-8)."""
+    import services.stages.fuser as fuser_mod
+
+    monkeypatch.setattr(fuser_mod, "STALE_CAMERA_S", 60.0)  # the held worker must not make cam0 look silent
+    rng = np.random.default_rng(6)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    double = BlockingFuser(hold_seq=10)
+    svc = FuserService(BusConfig(hub=hub), wait_s=0.3, max_dt_s=0.05, settle_s=0.0, factory=lambda: double,
+                       view_factory=lk._View)
+    th = _run(svc)
+    try:
+        tok = declare_alive(s, "default", "camera", "cam0", "1-a")
+        for seq, tc in enumerate((0.76, 0.78)):  # camera clock 0.2 s behind: LiDAR t 0.96, 0.98
+            _put_camera(s, rng, "cam0", tc, seq, 0.2)
+        lk.wait_for(lambda: _newest_seq(svc, "cam0") == 1, 5, what="the camera's views")
+        for t, seq in ((1.0, 10), (1.1, 11)):  # A and B, both waiting for cam0
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, seq)))
+        lk.wait_for(lambda: svc.views.pending == 2, 5, what="A and B waiting for cam0")
+        _put_camera(s, rng, "cam0", 0.82, 2, 0.2)  # LiDAR t 1.02: passes A, whose fusion holds the worker
+        lk.wait_for(double.holding.is_set, 5, what="the worker busy with A")
+        deadline = svc.views.deadline()  # B's
+        lk.wait_for(lambda: time.time() > deadline + 0.05, 5, what="B's wait over")
+        _put_camera(s, rng, "cam0", 0.92, 3, 0.2)  # LiDAR t 1.12: passes B, after B's wait, before B went
+        lk.wait_for(lambda: sum(svc.inbox.sizes()[lane] for lane in fuser_mod.CAMERA_LANES) == 2, 5,
+                    what="the view's two items queued")
+        assert svc.inbox.oldest_arrival(fuser_mod.CAMERA_LANES) > deadline  # it came after B's wait
+        double.release.set()
+        lk.wait_for(lambda: len(double.calls) == 2, 5, what="B fused")
+        assert double.calls[0][:2] == (10, [("cam0", 1), ("cam0", 2)])
+        assert double.calls[1][:2] == (11, [("cam0", 3)])  # main: (11, []), the view came after B's wait
+        tok.undeclare()
+    finally:
+        double.release.set()
+        svc.stop()
+        th.join(10)
+        s.close()
+
+
 def test_a_shed_level_names_the_cameras_it_leaves_out():
     """At shedding level 2 (half the cameras) the camera with the larger reprojection error goes: the fuser's
     ``/status`` names it (``cameras_shed``, ``degraded``) and counts its views ``shed``, not ``given``; a phone that
