@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
 import threading
@@ -232,17 +233,16 @@ class BlockingFuser(RecordingFuser):
         return super().process(lidar, views)
 
 
-def test_a_wait_that_runs_out_behind_a_busy_worker_still_takes_the_views_that_came_in_time(monkeypatch):
-    """Frame B's wait runs out while the worker is busy fusing frame A; the camera view that passes B arrived
-    within B's wait but is still queued: B is fused with it (before: released at once, without it)."""
-    import services.stages.fuser as fuser_mod
-
-    monkeypatch.setattr(fuser_mod, "STALE_CAMERA_S", 60.0)  # the held worker must not make cam0 look silent
-    rng = np.random.default_rng(5)
+@contextlib.contextmanager
+def _frame_b_waiting_behind_a_busy_worker(seed: int, wait_s: float):
+    """A fuser over Zenoh whose worker is held fusing frame A (LiDAR t 1.0, seq 10) while frame B (t 1.1, seq 11)
+    waits for cam0 (clock 0.2 s behind; its views up to LiDAR t 1.02 given). Yields (session, service, fuser double,
+    rng); the double is released and everything closed on exit."""
+    rng = np.random.default_rng(seed)
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
     double = BlockingFuser(hold_seq=10)
-    svc = FuserService(BusConfig(hub=hub), wait_s=0.6, max_dt_s=0.05, settle_s=0.0, factory=lambda: double,
+    svc = FuserService(BusConfig(hub=hub), wait_s=wait_s, max_dt_s=0.05, settle_s=0.0, factory=lambda: double,
                        view_factory=lk._View)
     th = _run(svc)
     try:
@@ -255,6 +255,22 @@ def test_a_wait_that_runs_out_behind_a_busy_worker_still_takes_the_views_that_ca
         lk.wait_for(lambda: svc.views.pending == 2, 5, what="A and B waiting for cam0")
         _put_camera(s, rng, "cam0", 0.82, 2, 0.2)  # LiDAR t 1.02: passes A, whose fusion holds the worker
         lk.wait_for(double.holding.is_set, 5, what="the worker busy with A")
+        yield s, svc, double, rng
+        tok.undeclare()
+    finally:
+        double.release.set()
+        svc.stop()
+        th.join(10)
+        s.close()
+
+
+def test_a_wait_that_runs_out_behind_a_busy_worker_still_takes_the_views_that_came_in_time(monkeypatch):
+    """Frame B's wait runs out while the worker is busy fusing frame A; the camera view that passes B arrived
+    within B's wait but is still queued: B is fused with it (before: released at once, without it)."""
+    import services.stages.fuser as fuser_mod
+
+    monkeypatch.setattr(fuser_mod, "STALE_CAMERA_S", 60.0)  # the held worker must not make cam0 look silent
+    with _frame_b_waiting_behind_a_busy_worker(seed=5, wait_s=0.6) as (s, svc, double, rng):
         _put_camera(s, rng, "cam0", 0.92, 3, 0.2)  # LiDAR t 1.12: passes B, queued behind A
         lk.wait_for(lambda: sum(svc.inbox.sizes()[lane] for lane in fuser_mod.CAMERA_LANES) == 2, 5,
                     what="the view's two items queued")
@@ -265,12 +281,6 @@ def test_a_wait_that_runs_out_behind_a_busy_worker_still_takes_the_views_that_ca
         lk.wait_for(lambda: len(double.calls) == 2, 5, what="B fused")
         assert double.calls[0][:2] == (10, [("cam0", 1), ("cam0", 2)])
         assert double.calls[1][:2] == (11, [("cam0", 3)])  # 1.02 is 80 ms before 1.1 (> max_dt): only 1.12
-        tok.undeclare()
-    finally:
-        double.release.set()
-        svc.stop()
-        th.join(10)
-        s.close()
 
 
 def test_a_camera_whose_frames_come_late_is_waited_for_its_lag_and_fused():
@@ -541,23 +551,7 @@ def test_a_view_that_came_after_its_frames_wait_but_before_the_busy_worker_let_t
     import services.stages.fuser as fuser_mod
 
     monkeypatch.setattr(fuser_mod, "STALE_CAMERA_S", 60.0)  # the held worker must not make cam0 look silent
-    rng = np.random.default_rng(6)
-    hub = lk.hub_endpoint()
-    s = lk.open_hub_session(hub)
-    double = BlockingFuser(hold_seq=10)
-    svc = FuserService(BusConfig(hub=hub), wait_s=0.3, max_dt_s=0.05, settle_s=0.0, factory=lambda: double,
-                       view_factory=lk._View)
-    th = _run(svc)
-    try:
-        tok = declare_alive(s, "default", "camera", "cam0", "1-a")
-        for seq, tc in enumerate((0.76, 0.78)):  # camera clock 0.2 s behind: LiDAR t 0.96, 0.98
-            _put_camera(s, rng, "cam0", tc, seq, 0.2)
-        lk.wait_for(lambda: _newest_seq(svc, "cam0") == 1, 5, what="the camera's views")
-        for t, seq in ((1.0, 10), (1.1, 11)):  # A and B, both waiting for cam0
-            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, seq)))
-        lk.wait_for(lambda: svc.views.pending == 2, 5, what="A and B waiting for cam0")
-        _put_camera(s, rng, "cam0", 0.82, 2, 0.2)  # LiDAR t 1.02: passes A, whose fusion holds the worker
-        lk.wait_for(double.holding.is_set, 5, what="the worker busy with A")
+    with _frame_b_waiting_behind_a_busy_worker(seed=6, wait_s=0.3) as (s, svc, double, rng):
         deadline = svc.views.deadline()  # B's
         lk.wait_for(lambda: time.time() > deadline + 0.05, 5, what="B's wait over")
         _put_camera(s, rng, "cam0", 0.92, 3, 0.2)  # LiDAR t 1.12: passes B, after B's wait, before B went
@@ -568,12 +562,6 @@ def test_a_view_that_came_after_its_frames_wait_but_before_the_busy_worker_let_t
         lk.wait_for(lambda: len(double.calls) == 2, 5, what="B fused")
         assert double.calls[0][:2] == (10, [("cam0", 1), ("cam0", 2)])
         assert double.calls[1][:2] == (11, [("cam0", 3)])  # main: (11, []), the view came after B's wait
-        tok.undeclare()
-    finally:
-        double.release.set()
-        svc.stop()
-        th.join(10)
-        s.close()
 
 
 def test_a_shed_level_names_the_cameras_it_leaves_out():
