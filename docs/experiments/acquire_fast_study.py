@@ -24,45 +24,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # this checkout's 
 
 import numpy as np
 
-from freecap_core.frames import CameraKeypoints, LidarPersons
+# the same scene, camera and image size as the phone-settle study (this script's folder is on sys.path)
+from phone_settle_study import CAMERA, SEED, H, W, scene_frames
+
+from freecap_core.frames import CameraKeypoints
 from freecap_core.fusion import USABLE_STATUSES, clock_provisional, fusable
 from freecap_core.matching import CameraMatcher, MatchingConfig
 from freecap_core.matching.ambiguity import pose_widely_uncertain
 
-SCENE, SEED, SECONDS, CAMERA = "mixed5", 0, 30.0, "cam0"
-W, H = 640, 360
-MAX_PEOPLE = 5
 JOINS = (0.0, 7.0, 15.0)
 LAG_S = 0.3
 OFFSET_S = 0.15
 MAX_FRAMES = 60
-
-
-def scene_frames(fps: float, seed: int = SEED):
-    from freecap_core.synthetic import build_scene
-
-    scene = build_scene(SCENE, seed=seed, seconds=SECONDS)
-    truth = scene.ground_truth.cameras[CAMERA]
-    s = W / truth.width
-    lidar, cams = [], []
-    for f in scene.iter_frames(points=False):
-        if isinstance(f, LidarPersons):
-            lidar.append(f)
-        elif isinstance(f, CameraKeypoints) and f.camera_id == CAMERA:
-            cams.append(f)
-    stride = max(1, int(round(30.0 / fps)))
-    out = []
-    for k, fr in enumerate(cams):
-        if k % stride:
-            continue
-        pid = truth.detection_persons(k)
-        keep = np.argsort(pid < 0, kind="stable")[:MAX_PEOPLE]
-        keep = keep[np.isfinite(fr.keypoints[keep]).all(axis=2).sum(axis=1) >= 2]
-        out.append((float(truth.t_lidar[k]), (fr.keypoints[keep] + 0.5) * s - 0.5, fr.scores[keep], pid[keep]))
-    K0 = np.asarray(truth.K, float)
-    K = np.array([[K0[0, 0] * s, 0.0, (K0[0, 2] + 0.5) * s - 0.5],
-                  [0.0, K0[1, 1] * s, (K0[1, 2] + 0.5) * s - 0.5], [0.0, 0.0, 1.0]])
-    return lidar, out, K
 
 
 def why(m: CameraMatcher, est, frame) -> str:

@@ -41,11 +41,12 @@ OFFSETS = (0.0, 0.15)
 MAX_FRAMES = 60  # frames watched after joining
 
 
-def scene_frames(fps: float):
-    """(LiDAR frames, [(true LiDAR time s, keypoints (D, 17, 2) px, scores (D, 17))], K (3, 3)) of cam0 at ``fps``."""
+def scene_frames(fps: float, seed: int = SEED):
+    """(LiDAR frames, [(true LiDAR time s, keypoints (D, 17, 2) px, scores (D, 17), true person of each detection
+    (D,))], K (3, 3)) of cam0 at ``fps`` (also docs/experiments/acquire_fast_study.py's)."""
     from freecap_core.synthetic import build_scene
 
-    scene = build_scene(SCENE, seed=SEED, seconds=SECONDS)
+    scene = build_scene(SCENE, seed=seed, seconds=SECONDS)
     truth = scene.ground_truth.cameras[CAMERA]
     s = W / truth.width
     lidar, cams = [], []
@@ -62,7 +63,7 @@ def scene_frames(fps: float):
         pid = truth.detection_persons(k)
         keep = np.argsort(pid < 0, kind="stable")[:MAX_PEOPLE]
         keep = keep[np.isfinite(fr.keypoints[keep]).all(axis=2).sum(axis=1) >= 2]
-        out.append((float(truth.t_lidar[k]), (fr.keypoints[keep] + 0.5) * s - 0.5, fr.scores[keep]))
+        out.append((float(truth.t_lidar[k]), (fr.keypoints[keep] + 0.5) * s - 0.5, fr.scores[keep], pid[keep]))
     K0 = np.asarray(truth.K, float)  # the same pixel mapping as the keypoints': (x + 0.5) s - 0.5
     K = np.array([[K0[0, 0] * s, 0.0, (K0[0, 2] + 0.5) * s - 0.5],
                   [0.0, K0[1, 1] * s, (K0[1, 2] + 0.5) * s - 0.5], [0.0, 0.0, 1.0]])
@@ -79,7 +80,7 @@ def run_case(lidar, cams, K, lag, join: float, true_offset: float, config: Match
     provisional = 0
     before = Counter()
     offset_at_usable = None
-    for t_l, kp, sc in cams:
+    for t_l, kp, sc, _ in cams:
         if t_l < join:
             continue
         lag_now = lag(t_l) if callable(lag) else lag
