@@ -74,6 +74,25 @@ class FrameInterval:
         return float(np.median(np.fromiter(self._gaps, float, len(self._gaps))))
 
 
+def frames_for_camera_time(frames: int, interval_s: float | None, reference_fps: float | None) -> int:
+    """Frames of a camera whose frame interval is ``interval_s`` (s, its clock; :class:`FrameInterval`) that stand
+    for the camera time of ``frames`` frames at ``reference_fps``: max(1, round(frames / reference_fps /
+    interval_s)), never more than ``frames`` (a camera at or faster than the reference rate: ``frames`` unchanged);
+    ``frames`` unchanged too while the interval is not known yet or no reference rate is set (0 / None); 0 stays 0.
+    Used for the matcher's schedules that stand for time, not for a number of samples (the refit slots, the flip
+    checks).
+
+    >>> frames_for_camera_time(10, 1 / 30, 30.0), frames_for_camera_time(10, 1 / 60, 30.0), frames_for_camera_time(240, 0.2, 30.0)
+    (10, 10, 40)
+    >>> frames_for_camera_time(10, 0.2, 30.0), frames_for_camera_time(20, 1.0, 30.0), frames_for_camera_time(10, None, 30.0)
+    (2, 1, 10)
+    """
+    frames = int(frames)
+    if frames <= 0 or not reference_fps or interval_s is None or not interval_s > 0:
+        return frames
+    return int(min(frames, max(1, round(frames / float(reference_fps) / float(interval_s)))))
+
+
 @dataclass(frozen=True)
 class _LidarFrame:
     t: float
@@ -364,4 +383,4 @@ def minimize_bounded_steps(objective_steps, lo: float, hi: float, *, xatol: floa
     return xf, fx
 
 
-__all__ = ["LidarBuffer", "minimize_bounded_steps", "run_steps", "search_offset", "search_offset_steps"]
+__all__ = ["FrameInterval", "LidarBuffer", "frames_for_camera_time", "minimize_bounded_steps", "run_steps", "search_offset", "search_offset_steps"]

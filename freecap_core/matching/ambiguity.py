@@ -35,7 +35,7 @@ from scipy.optimize import linear_sum_assignment
 
 from ..bodypose import PCM_MIRROR
 from ..geometry import angle_between_deg, project_pinhole_uv
-from ..timesync import run_steps
+from ..timesync import frames_for_camera_time, run_steps
 from .costs import MIN_JOINTS, assign, fast_median
 from .optmatch import (
     FIT_STEP_UNITS,
@@ -58,10 +58,10 @@ MARGIN_GATES = 0.3  # ambiguous while the best distinct solution costs less than
 CHECK_EVERY = 5  # tracked frames between checks
 FLIP_PHASE = 2  # at the CHECK_EVERY cadence, the flips are checked on the 2nd frame after each rival check
 # the flip checks' spacing in camera time: CHECK_EVERY frames of a 30 fps camera (the rate the cadence and the paired
-# test's independence of checks were set at); a slower camera checks its flips every max(1, round(CHECK_EVERY_S / its
-# frame interval)) frames -- a 5 fps phone every frame, a 10 fps one every 2nd -- so its evidence grows by the same
+# test's independence of checks were set at); a slower camera checks its flips every
+# max(1, round(CHECK_EVERY / CHECK_REFERENCE_FPS / its frame interval)) frames -- a 5 fps phone every frame, a 10 fps one every 2nd -- so its evidence grows by the same
 # checks per second of camera time, instead of 6x fewer (flip_check_frames)
-CHECK_EVERY_S = CHECK_EVERY / 30.0
+CHECK_REFERENCE_FPS = 30.0
 CHECK_MAX_PEOPLE = 3  # proposal-rival checks run while at most this many are matched (the flips: always)
 # a rival search is spread over this many calls: those from its check to the next, less the flip check's and one
 # to spare (a check's call whose budget its commit took), so that it ends before the next check
@@ -82,11 +82,9 @@ FLIP_REFITS = 2  # assign -> LM fit rounds of a flip hypothesis (a flip starts a
 
 def flip_check_frames(interval_s: float | None) -> int:
     """Frames between two flip checks of a camera whose frame interval is ``interval_s`` s (None: not known yet):
-    :data:`CHECK_EVERY_S` of camera time, in frames, between 1 and :data:`CHECK_EVERY` (a camera faster than 30 fps
-    keeps the frame cadence)."""
-    if interval_s is None or not interval_s > 0:
-        return CHECK_EVERY
-    return int(min(CHECK_EVERY, max(1, round(CHECK_EVERY_S / interval_s))))
+    the camera time of :data:`CHECK_EVERY` frames at :data:`CHECK_REFERENCE_FPS`, in frames, between 1 and
+    :data:`CHECK_EVERY` (a camera faster than 30 fps keeps the frame cadence; ``timesync.frames_for_camera_time``)."""
+    return frames_for_camera_time(CHECK_EVERY, interval_s, CHECK_REFERENCE_FPS)
 
 
 def pose_total(X3, w3, x2, w2, size, K, pose, *, gate: float) -> float:

@@ -26,7 +26,7 @@ import numpy as np
 from ..frames import CameraKeypoints
 from ..geometry import opencv_matrix_to_rvec
 from ..pnp import MIN_POINTS, refine_lm, solve_sqpnp
-from ..timesync import FrameInterval, LidarBuffer, minimize_bounded_steps, search_offset_steps
+from ..timesync import FrameInterval, LidarBuffer, frames_for_camera_time, minimize_bounded_steps, search_offset_steps
 from .config import MatchingConfig, RefitConfig
 from .costs import MAX_LM_POINTS, gather_pairs, quantile80, subsample
 from .static_camera import FOCAL_SIGMA, StaticPool
@@ -39,7 +39,7 @@ CALIB_LM_ITERATIONS = 10  # LM iterations of each record's pose at a candidate o
 # acquisition, i.e. an amount of camera time (slot / 30 s). A slot stands for time -- the window filling, the people
 # moving, the gait's period, how long matches have held -- not for a number of samples: a refit's evidence is its
 # records (``refit.frames`` window frames with matches, counted in frames wherever it runs). A camera slower than the
-# reference runs the refit of a slot after :func:`refit_slot_frames` tracked frames (the same camera time, never more
+# reference runs the refit of a slot after :meth:`Calibration.slot_frames` tracked frames (the same camera time, never more
 # frames than the slot itself; 30 fps and faster: the slot's count), as the flip checks go by camera time
 # (``ambiguity.flip_check_frames``). Before, a 5 fps camera without K refitted at tracked frames 10, 20, 40 = 2, 4,
 # 8 s (and over a 90-frame window reaching past the LiDAR history, :func:`calibration_records`: what held its focal
@@ -64,24 +64,6 @@ FRAME_INTERVALS = 9  # frame-to-frame intervals (camera clock) whose median is t
 # a camera slower than reference / 4 (7.5 fps at 30) gets at most 4x a frame's refit budget per call, so that one
 # call stays within ~4 x 10 steps x 0.3 ms = 12 ms of refit CPU (a 1 fps camera would otherwise take 300 steps a call)
 MAX_SLICE_SCALE = 4.0
-
-
-def refit_slot_frames(slot: int, interval_s: float | None, reference_fps: float | None) -> int:
-    """Tracked frames that stand for ``slot`` frames of the refit schedule (slots: frames at ``reference_fps``, an
-    amount of camera time, see :data:`FIRST_REFIT_AT`) on a camera whose frame interval is ``interval_s`` (s, camera
-    clock): max(1, round(slot / reference_fps / interval_s)), never more than ``slot`` (a camera at or faster than the
-    reference rate: ``slot`` unchanged); ``slot`` unchanged too while the interval is not known yet or no reference
-    rate is set (0 / None); 0 stays 0.
-
-    >>> refit_slot_frames(10, 1 / 30, 30.0), refit_slot_frames(10, 1 / 60, 30.0), refit_slot_frames(240, 0.2, 30.0)
-    (10, 10, 40)
-    >>> refit_slot_frames(10, 0.2, 30.0), refit_slot_frames(20, 1.0, 30.0), refit_slot_frames(10, None, 30.0)
-    (2, 1, 10)
-    """
-    slot = int(slot)
-    if slot <= 0 or not reference_fps or interval_s is None or not interval_s > 0:
-        return slot
-    return int(min(slot, max(1, round(slot / float(reference_fps) / float(interval_s)))))
 
 
 @dataclass
@@ -152,7 +134,7 @@ class Calibration:
         self.steps = 0
         self.steps_last = 0
         self.next_at = 0  # the next refit's slot (frames at refit_reference_fps since the acquisition: camera time)
-        self.next_due = 0  # ... and the tracked-frame count it runs at on this camera (refit_slot_frames)
+        self.next_due = 0  # ... and the tracked-frame count it runs at on this camera (slot_frames)
         self._interval = FrameInterval(FRAME_INTERVALS)
 
     def begin_frame(self, t: float | None = None) -> None:
@@ -293,8 +275,9 @@ class Calibration:
         return Refit(steps, coarse)
 
     def slot_frames(self, slot: int) -> int:
-        """Tracked frames of this camera that stand for ``slot`` (:func:`refit_slot_frames` at its frame interval)."""
-        return refit_slot_frames(slot, self.frame_interval(), self.config.refit_reference_fps)
+        """Tracked frames of this camera that stand for ``slot``: the same camera time at its frame interval
+        (``timesync.frames_for_camera_time``), never more frames than the slot."""
+        return frames_for_camera_time(slot, self.frame_interval(), self.config.refit_reference_fps)
 
     def schedule(self, frame: CameraKeypoints, K, tracked_frames: int, window, pool: StaticPool, pool_pose) -> None:
         """Start the refit due at ``tracked_frames`` tracked frames since the acquisition, if none runs: early refits

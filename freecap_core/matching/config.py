@@ -213,7 +213,7 @@ class RefitConfig:
     frames (raise frames: steadier estimates, each refit costs proportionally more CPU).
     early_frames / early_steps_per_frame: the refit at an acquisition and those scheduled within this many
     frames at ``refit_reference_fps`` of it (camera time: 40 = 1.33 s, the schedule's slots of
-    ``clock_offset_focal.refit_slot_frames``; the same tracked frames at 30 fps) get this budget (refit steps per frame; 0 = run to completion in the frame that
+    ``Calibration.slot_frames``; the same tracked frames at 30 fps) get this budget (refit steps per frame; 0 = run to completion in the frame that
     starts them; None = ``refit_steps_per_frame``, so that 0 there makes every refit blocking).
     """
 

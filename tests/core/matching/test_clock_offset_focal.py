@@ -366,7 +366,7 @@ def test_refit_records_stay_within_the_refit_window_s_camera_time():
     # 15 frames; its 90-frame window reached 18 s back, past the matcher's 4 s LiDAR history (every offset uncovered)
     from types import SimpleNamespace
 
-    from freecap_core.matching.clock_offset_focal import refit_slot_frames
+    from freecap_core.timesync import frames_for_camera_time
 
     window = [SimpleNamespace(t=0.2 * k, match={0: 0}, tids=None, x2=None, w2=None, pose=None) for k in range(90)]
     lidar = SimpleNamespace(t_range=None)
@@ -375,9 +375,9 @@ def test_refit_records_stay_within_the_refit_window_s_camera_time():
     assert len(recs) == 15 and recs[0].t == window[-16].t and recs[-1].t == window[-1].t
     assert calibration_records(window, 0.3, lidar, 15)[0].t == 0.0  # without a span: the whole window
     # the schedule's slots (frames at 30 fps since the acquisition) by camera time, never more frames than the slot
-    assert [refit_slot_frames(s, 0.2, 30.0) for s in (10, 20, 40, 80, 160, 240, 900)] == [2, 3, 7, 13, 27, 40, 150]
-    assert [refit_slot_frames(s, 1 / 30, 30.0) for s in (10, 20, 40, 240, 900)] == [10, 20, 40, 240, 900]
-    assert refit_slot_frames(10, 1 / 60, 30.0) == 10 and refit_slot_frames(10, 0.2, 0) == 10
+    assert [frames_for_camera_time(s, 0.2, 30.0) for s in (10, 20, 40, 80, 160, 240, 900)] == [2, 3, 7, 13, 27, 40, 150]
+    assert [frames_for_camera_time(s, 1 / 30, 30.0) for s in (10, 20, 40, 240, 900)] == [10, 20, 40, 240, 900]
+    assert frames_for_camera_time(10, 1 / 60, 30.0) == 10 and frames_for_camera_time(10, 0.2, 0) == 10
 
 
 def _joining_phone(fps: float, join_s: float):
