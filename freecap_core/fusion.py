@@ -808,10 +808,13 @@ class Fuser:
                 stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost, stats2.blocks)
         if self.camera_noise is not None and objective.stack is not None:
             self._learn_camera_noise(x, objective, cams, stats)
+        # the frame's own evidence (one 72 x 72 inverse per person), for the smoother and the LiDAR's noise samples
+        evidence = (self._evidence(x, objective, w_t, pred, stats.matrix)
+                    if cfg.report_evidence or (self.lidar_noise is not None and stats.blocks is not None) else None)
         if self.lidar_noise is not None:
-            self._learn_lidar_noise(x, objective, stats, str(lidar.sensor_id), ratio_L, w_t, pred)
+            self._learn_lidar_noise(objective, stats, evidence, str(lidar.sensor_id), ratio_L)
         if cfg.report_evidence:
-            self.last_evidence = self._evidence(x, objective, w_t, pred, stats.matrix)
+            self.last_evidence = evidence
         x = self._bound(x, L, sL, np.where(wP[..., None] > 0, prior, pred), wP > 0, w_t, s_evid)
         self.last_solve = stats
 
@@ -910,11 +913,11 @@ class Fuser:
         # all cameras' samples in one update (the same as one update per camera in camera order, to the bit)
         self.camera_noise.update_frame([cam.camera_id for cam in cams], c[good], ob.j[good], q[good], used[good])
 
-    def _learn_lidar_noise(self, x: np.ndarray, objective: FusionObjective, stats: SolveStats, sensor_id: str,
-                           used_ratio: np.ndarray, w_t: np.ndarray, pred: np.ndarray):
+    def _learn_lidar_noise(self, objective: FusionObjective, stats: SolveStats, ev, sensor_id: str,
+                           used_ratio: np.ndarray):
         """Add this frame's samples of the LiDAR's noise ratio (the cameras' estimator, 3-D samples): every given
-        LiDAR joint's residual r = (z_j - L_j) sqrt(wL_j) (3,) at the frame's own evidence z (P, 24, 3) m (the
-        solution x with the temporal term, w_t (P,) 1/m^2 towards pred, taken out: :meth:`_evidence`), whitened by
+        LiDAR joint's residual r = (z_j - L_j) sqrt(wL_j) (3,) at the frame's own evidence ``ev`` z (P, 24, 3) m (the
+        solution with the temporal term taken out: :meth:`_evidence`), whitened by
         the weight it was solved with, over its redundancy R = I - wL_j C_jj (3, 3), C the evidence's covariance
         (the inverse of the objective's Gauss-Newton matrix without the temporal term: links, priors, cameras);
         q = r^T R^-1 r / 3 (:func:`variance_ratio_samples`), used_ratio (24,) the ratio it was weighed with.
@@ -941,7 +944,6 @@ class Fuser:
         p, j = np.nonzero(wL > 0)
         if len(p) == 0:
             return
-        ev = self._evidence(x, objective, w_t, pred, stats.matrix)
         S = ev.cov[p, j]  # (M, 3, 3) m^2
         w = wL[p, j]
         r = (ev.joints[p, j] - objective.L[p, j]) * np.sqrt(w)[:, None]
