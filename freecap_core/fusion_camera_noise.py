@@ -107,14 +107,10 @@ def variance_ratio_samples(r: np.ndarray, redundancy: np.ndarray) -> tuple[np.nd
     d_ = r.shape[-1]
     if R.shape[-2:] != (d_, d_) or d_ not in (2, 3):
         raise FrameError(f"variance_ratio_samples: r (M, d) with d 2 or 3 and redundancy (M, d, d), got {r.shape} and {R.shape}")
-    if d_ == 3:
-        Rs = 0.5 * (R + np.swapaxes(R, -1, -2))
-        fin = np.isfinite(Rs).all((-1, -2)) & np.isfinite(r).all(-1)
-        lam, V = np.linalg.eigh(np.where(fin[..., None, None], Rs, np.eye(3)))
-        ok = fin & (lam[..., 0] > MIN_REDUNDANCY)
-        y = np.einsum("...ij,...i->...j", V, np.where(fin[..., None], r, 0.0))  # r in R's eigenbasis
-        quad = np.sum(y * y / np.where(ok[..., None], lam, 1.0), -1)
-        return np.where(ok, quad / 3.0, np.nan), ok
+    if d_ == 3:  # the three eigen-directions' samples summed, usable when all three are
+        qk, okk = direction_samples(r, R, MIN_REDUNDANCY)
+        ok = okk.all(-1)
+        return np.where(ok, np.sum(np.where(ok[..., None], qk, 0.0), -1) / 3.0, np.nan), ok
     a, b, d = R[..., 0, 0], 0.5 * (R[..., 0, 1] + R[..., 1, 0]), R[..., 1, 1]
     half_tr, det = 0.5 * (a + d), a * d - b * b
     lam_min = half_tr - np.sqrt(np.maximum(half_tr * half_tr - det, 0.0))
