@@ -51,7 +51,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -137,6 +137,20 @@ def _pose_errors(R, t, R_true, t_true) -> tuple[float, float]:
     return angle_between_deg(R, R_true), float(np.linalg.norm(-R.T @ t + R_true.T @ t_true)) * 100
 
 
+
+@dataclass
+class _Acquisition:
+    """One camera's acquisition, counted: its frames since its first with people (that one = 1) and that frame's
+    camera time (s), the frames and camera seconds to its first ``ok`` estimate, the frames to its first fusable one
+    (:func:`~freecap_core.fusion.fusable`); None: not yet."""
+
+    frames: int = 0
+    t_first: float | None = None
+    ok_frames: int | None = None
+    ok_s: float | None = None
+    fusable_frames: int | None = None
+
+
 def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: MatchingConfig | None = None,
              faults=None, fault_seed: int = 0) -> dict:
     """Run one method over every camera of a built scene; returns the row (without method/scene names).
@@ -163,9 +177,7 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
     n_cov = n_covered = n_ellipsoid = 0
     conf_n = np.zeros(len(CONF_BINS) - 1, np.int64)
     conf_right = np.zeros(len(CONF_BINS) - 1, np.int64)
-    # per camera: [its frames since its first with people (that one = 1), camera s of that frame, frames to the first
-    # "ok" estimate, camera s to it, frames to the first fusable one (fusion.fusable)]
-    acq: dict[str, list] = {cid: [0, None, None, None, None] for cid in matchers}
+    acq = {cid: _Acquisition() for cid in matchers}
     for f in scene.iter_frames():
         if isinstance(f, LidarPersons):
             lidar_present.append((f.t, set(f.track_ids.tolist())))
@@ -201,14 +213,14 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         est_max = max(est_max, t_est)
         units_max = max(units_max, int(matchers[cid].state.search_units_last))
         a = acq[cid]
-        if a[1] is None and f.num_detections > 0:
-            a[1] = f.t
-        if a[1] is not None:
-            a[0] += 1
-            if a[2] is None and est.status == "ok" and est.has_pose:
-                a[2], a[3] = a[0], float(f.t - a[1])
-            if a[4] is None and fusable(est):
-                a[4] = a[0]
+        if a.t_first is None and f.num_detections > 0:
+            a.t_first = f.t
+        if a.t_first is not None:
+            a.frames += 1
+            if a.ok_frames is None and est.status == "ok" and est.has_pose:
+                a.ok_frames, a.ok_s = a.frames, float(f.t - a.t_first)
+            if a.fusable_frames is None and fusable(est):
+                a.fusable_frames = a.frames
         if t_l < ct.t_lidar[0] + WARMUP_S:
             continue
         proc_t += dt
@@ -270,9 +282,9 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
     def med(v):
         return round(float(np.median(v)), 3) if v else None
 
-    acq_frames = [a[2] for a in acq.values() if a[2] is not None]
-    acq_s = [a[3] for a in acq.values() if a[3] is not None]
-    fus_frames = [a[4] for a in acq.values() if a[4] is not None]
+    acq_frames = [a.ok_frames for a in acq.values() if a.ok_frames is not None]
+    acq_s = [a.ok_s for a in acq.values() if a.ok_s is not None]
+    fus_frames = [a.fusable_frames for a in acq.values() if a.fusable_frames is not None]
 
     return {
         "persons": int(len(gt.person_ids)), "cameras": len(matchers),
@@ -285,10 +297,10 @@ def evaluate(scene, method: str, *, stride: int = 1, blackout=None, config: Matc
         "focal_err_pct": round(max(focal), 2) if focal else None, "focal_err_by_camera": focal_by_camera,
         "offset_err_ms": round(max(offset), 1) if offset else None,
         "reacquire_s": round(max(reacq), 3) if reacq else None,
-        "acquire_frames_by_camera": {cid: a[2] for cid, a in acq.items()},
+        "acquire_frames_by_camera": {cid: a.ok_frames for cid, a in acq.items()},
         "acquire_frames_median": med(acq_frames), "acquire_frames_max": max(acq_frames) if acq_frames else None,
         "acquire_s_median": med(acq_s), "fusable_frames_median": med(fus_frames),
-        "cameras_never_ok": sum(a[1] is not None and a[2] is None for a in acq.values()),  # saw people, never ok
+        "cameras_never_ok": sum(a.t_first is not None and a.ok_frames is None for a in acq.values()),  # saw people
         "fps_all_frames": round(all_n / all_t, 1) if all_t > 0 else None, "frames_all": all_n,
         "max_call_ms": round(1e3 * all_max, 2), "max_estimate_ms": round(1e3 * est_max, 2),
         "max_call_ms_steady": round(1e3 * max_call, 2),
