@@ -130,8 +130,12 @@ class LidarPersons:
     None / a NaN row where the source has none: then derived as the mean of the person's
     given joints; body_pose optional (P, 24, 3) local axis-angle (radians) from a 3D pose
     model, body_pose_sigma_rad optional (P, 24) its expected angular error per joint (radians,
-    only with body_pose). A source with fewer joints (COCO-17, a subset of SMPL-24) builds the frame with
-    :meth:`from_joint_set`.
+    only with body_pose). facing_llr optional (P,) nats: the source's own evidence that each person faces the
+    way its joints give rather than turned round (``log p(data | as given) - log p(data | turned round)``;
+    the LiDAR stage's votes, :attr:`freecap_core.lidar_pose.LidarPersonsStage.facing_vote_llr`, untempered),
+    NaN for a person without any; :func:`freecap_core.lidar_pose.turn_persons_round` negates it with the
+    person; the cameras' front/back test takes it as its prior (:mod:`freecap_core.camera_facing`). A source
+    with fewer joints (COCO-17, a subset of SMPL-24) builds the frame with :meth:`from_joint_set`.
     """
 
     sensor_id: str
@@ -143,6 +147,7 @@ class LidarPersons:
     centroids: np.ndarray | None = None
     body_pose: np.ndarray | None = None
     body_pose_sigma_rad: np.ndarray | None = None
+    facing_llr: np.ndarray | None = None
 
     def __post_init__(self):
         _check_id("sensor_id", self.sensor_id)
@@ -181,10 +186,12 @@ class LidarPersons:
         cen.setflags(write=False)
         object.__setattr__(self, "centroids", cen)
         _check_body_pose(self, n)
+        if self.facing_llr is not None:  # NaN: no evidence for that person; inf is refused (no evidence is certain)
+            object.__setattr__(self, "facing_llr", _arr("facing_llr", self.facing_llr, (n,), allow_nan=True))
 
     @classmethod
     def from_joint_set(cls, sensor_id: str, t: float, seq: int, track_ids, joints, confidence, joint_set,
-                       centroids=None, body_pose=None, body_pose_sigma_rad=None) -> LidarPersons:
+                       centroids=None, body_pose=None, body_pose_sigma_rad=None, facing_llr=None) -> LidarPersons:
         """A frame from a source with another joint set: joints (P, K, 3) metres world and confidence
         (P, K) of ``joint_set`` (``"coco17"``, ``"smpl24"`` or a list of SMPL-24 joint names; the
         mapping is :func:`freecap_core.joint_sets.to_smpl24`), missing joints NaN / confidence 0."""
@@ -198,7 +205,7 @@ class LidarPersons:
         if np.any(np.isinf(J)):
             raise FrameError("joints: contains inf")
         J24, c24 = to_smpl24(J, c, joint_set)
-        return cls(sensor_id, t, seq, track_ids, J24, c24, centroids, body_pose, body_pose_sigma_rad)
+        return cls(sensor_id, t, seq, track_ids, J24, c24, centroids, body_pose, body_pose_sigma_rad, facing_llr)
 
     @property
     def num_persons(self) -> int:

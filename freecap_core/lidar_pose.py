@@ -273,7 +273,8 @@ def front_back_flip(joints: np.ndarray) -> np.ndarray:
 
 def turn_persons_round(persons: LidarPersons, which: np.ndarray) -> LidarPersons:
     """The persons of ``which`` (P,) bool turned round: joints by :func:`front_back_flip`, the body pose by
-    :func:`front_back_flip_body_pose`, its sigma with left and right swapped; the others as they are."""
+    :func:`front_back_flip_body_pose`, its sigma with left and right swapped, the facing evidence
+    (``facing_llr``, for the facing as given) negated; the others as they are."""
     which = np.asarray(which, bool)
     if which.shape != (persons.num_persons,):
         raise ShapeError(f"which: expected ({persons.num_persons},) bool, got {which.shape}")
@@ -288,7 +289,10 @@ def turn_persons_round(persons: LidarPersons, which: np.ndarray) -> LidarPersons
     if sigma is not None:
         sigma = sigma.copy()
         sigma[which] = sigma[which][:, SMPL_MIRROR]
-    return replace(persons, joints=joints, body_pose=body, body_pose_sigma_rad=sigma)
+    llr = persons.facing_llr
+    if llr is not None:  # the evidence was for the facing as given: the turned person's is its opposite
+        llr = np.where(which, -llr, llr)
+    return replace(persons, joints=joints, body_pose=body, body_pose_sigma_rad=sigma, facing_llr=llr)
 
 
 def front_back_flip_body_pose(body_pose: np.ndarray) -> np.ndarray:
@@ -658,7 +662,9 @@ class LidarPersonsStage:
     to it, step 3); 0: none (no facing given, or the votes so far cancel). ``facing_decided`` (P,) bool, same
     order: the facing each estimate comes out with is decided (step 4: evidence for it of at least
     ``flip_evidence_s`` and votes or a walk that say more than a coin); ``facing_vote_llr`` (P,) nats: the
-    votes' log-likelihood ratio (step 4) for that facing.
+    votes' log-likelihood ratio (step 4) for that facing. The output frame carries that ratio as
+    ``LidarPersons.facing_llr`` (NaN for a person without a tracked facing), so a consumer in another process (the
+    fuser's cameras' test, :mod:`freecap_core.camera_facing`) gets the same evidence.
     """
 
     def __init__(self, estimator: LidarPoseEstimator | None = None, people_config: PeopleConfig | None = None,
@@ -692,6 +698,7 @@ class LidarPersonsStage:
         self.facing_vote_llr = np.zeros(persons.num_persons)
         if not cfg.enabled or persons.num_persons == 0:
             return persons
+        given = np.zeros(persons.num_persons, bool)  # the persons with a tracked facing (the others: NaN evidence)
         fwd = body_facing_xy(persons.joints)
         vel = frame.velocities_xy if frame.velocities_xy is not None else np.zeros((persons.num_persons, 2))
         speed = np.linalg.norm(vel, axis=1)
@@ -752,13 +759,15 @@ class LidarPersonsStage:
             evidence[i] = e if flip[i] else _sign(fh) * e
             llr = vote_llr(k_for, k_against, cfg)
             llr_out[i] = llr if along else -llr if fh < 0.0 else 0.0
+            given[i] = True
             decided[i] = along and evidence[i] >= cfg.flip_evidence_s and (llr >= cfg.decide_llr
                                                                            or walked >= cfg.walk_decides_s)
         self._undecided += int(np.count_nonzero(~decided))
-        if not flip.any():
-            return persons
         self._flips += int(flip.sum())
-        return turn_persons_round(persons, flip)
+        out = turn_persons_round(persons, flip) if flip.any() else persons
+        # the votes' evidence for each output's facing travels with it (LidarPersons.facing_llr, on the bus): the
+        # cameras' front/back test downstream takes it as its prior (freecap_core.camera_facing)
+        return replace(out, facing_llr=np.where(given, llr_out, np.nan))
 
     @property
     def stats(self) -> dict:

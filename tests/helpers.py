@@ -62,6 +62,7 @@ def sample_frames(rng: np.random.Generator, *, optional: bool = True) -> list:
         "lidar0", 10.05, 101, np.array([3, 7, 11]), rng.normal(size=(P, 24, 3)), rng.uniform(size=(P, 24)),
         rng.normal(size=(P, 3)), rng.normal(scale=0.2, size=(P, 24, 3)) if optional else None,
         rng.uniform(0.05, 0.8, size=(P, 24)) if optional else None,
+        np.array([2.5, np.nan, -7.25]) if optional else None,  # facing_llr: the second person has none
     )
     kp = rng.uniform(0, 640, size=(D, 17, 2))
     kp[1, 3] = np.nan  # a missing keypoint

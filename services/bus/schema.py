@@ -105,7 +105,8 @@ def _opt_float(obj, name) -> float | None:
 # ------------------------------------------------------------------ schemas
 SCHEMA_VERSIONS: dict[str, tuple[int, int]] = {
     "freecap.lidar_sweep": (1, 0),
-    "freecap.lidar_persons": (1, 2),  # 1.1: NaN joints, nil centroids, joint_set; 1.2: body_pose_sigma_rad
+    "freecap.lidar_persons": (1, 3),  # 1.1: NaN joints, nil centroids, joint_set; 1.2: body_pose_sigma_rad;
+    # 1.3: facing_llr
     "freecap.camera_keypoints": (1, 1),  # 1.1: t_sigma_s
     "freecap.camera_estimate": (1, 2),  # 1.1: pose_cov, focal_sigma_px, status "ambiguous"; 1.2: clock_residual_s,
     # clock_residual_sigma_s, clock_in_range, status "clock_out_of_range"
@@ -138,6 +139,8 @@ def frame_to_dict(frame) -> dict:
             body_pose=_opt_enc(_f32(frame.body_pose)),
             body_pose_sigma_rad=_opt_enc(_f32(frame.body_pose_sigma_rad)),
         )
+        if frame.facing_llr is not None:  # 1.3; absent where the source gives none (a 1.2 frame's bytes)
+            d["facing_llr"] = encode_array(frame.facing_llr.astype(np.float32))
     elif isinstance(frame, CameraKeypoints):
         d = _header("freecap.camera_keypoints", frame.t, frame.seq)
         d.update(
@@ -233,7 +236,8 @@ def dict_to_frame(d: dict):
             args = (d["sensor"], t, seq, decode_array(d["track_ids"], "track_ids"),
                     decode_array(d["joints"], "joints"), decode_array(d["confidence"], "confidence"))
             rest = (_opt_array(d.get("centroids"), "centroids"), _opt_array(d.get("body_pose"), "body_pose"),
-                    _opt_array(d.get("body_pose_sigma_rad"), "body_pose_sigma_rad"))
+                    _opt_array(d.get("body_pose_sigma_rad"), "body_pose_sigma_rad"),
+                    _opt_array(d.get("facing_llr"), "facing_llr"))
             joint_set = d.get("joint_set")
             if joint_set is None:
                 return LidarPersons(*args, *rest)

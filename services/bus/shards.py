@@ -101,7 +101,7 @@ def lidar_subset(fr: LidarPersons, mask) -> LidarPersons:
         return None if a is None else a[mask]
 
     return LidarPersons(fr.sensor_id, fr.t, fr.seq, fr.track_ids[mask], fr.joints[mask], fr.confidence[mask],
-                        pick(fr.centroids), pick(fr.body_pose), pick(fr.body_pose_sigma_rad))
+                        pick(fr.centroids), pick(fr.body_pose), pick(fr.body_pose_sigma_rad), pick(fr.facing_llr))
 
 
 class ShardSet:

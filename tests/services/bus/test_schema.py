@@ -204,6 +204,37 @@ def test_lidar_persons_nan_joints_joint_sets_and_no_centroids_on_the_wire():
         schema.decode(_pack(d))
 
 
+def test_lidar_persons_facing_evidence_travels_and_an_older_frame_without_it_still_decodes():
+    """lidar_persons 1.3: ``facing_llr`` (P,) nats for the facing as given, NaN = none for that person; a frame
+    without it (a 1.2 producer's, or a source that gives none) has no such key and decodes to None."""
+    rng = np.random.default_rng(5)
+    with_llr, without = sample_frames(rng, optional=True)[1], sample_frames(rng, optional=False)[1]
+    assert with_llr.facing_llr is not None and without.facing_llr is None
+    d = _wire(with_llr)
+    assert d["v"] == [1, 3] and d["facing_llr"]["nd"] == "<f4" and d["facing_llr"]["shape"] == [3]
+    back = schema.decode(_pack(d))
+    np.testing.assert_array_equal(back.facing_llr, [2.5, np.nan, -7.25])  # exact in float32, NaN kept
+    assert schema.encode(back) == schema.encode(with_llr)
+    d = _wire(without)
+    assert "facing_llr" not in d
+    assert schema.decode(_pack(d)).facing_llr is None
+    old = _wire(with_llr)
+    del old["facing_llr"]
+    old["v"] = [1, 2]  # an older producer: no evidence, everything else as before
+    fr = schema.decode(_pack(old))
+    assert fr.facing_llr is None
+    frames_equal(fr, LidarPersons(**{**{f: getattr(with_llr, f) for f in (
+        "sensor_id", "t", "seq", "track_ids", "joints", "confidence", "centroids", "body_pose",
+        "body_pose_sigma_rad")}}))
+    bad = _wire(with_llr)
+    bad["facing_llr"] = schema.encode_array(np.array([1.0, np.inf, 0.0], np.float32))
+    with pytest.raises(WireError, match="facing_llr: contains inf"):
+        schema.decode(_pack(bad))
+    bad["facing_llr"] = schema.encode_array(np.zeros(2, np.float32))
+    with pytest.raises(WireError, match="facing_llr"):
+        schema.decode(_pack(bad))
+
+
 def test_absurd_sizes():
     with pytest.raises(WireError, match="exceeds the limit"):
         schema.unpack(b"\x00" * (schema.MAX_FRAME_BYTES + 1))
