@@ -48,6 +48,18 @@ sigmas are scaled up by the ratio, never down; and each match's confidence ``c``
 a doubtful match may be of someone else, so each (camera, person) pair's evidence is multiplied by ``c``
 (a tempered likelihood; :func:`camera_facing_llr` is the figure at ``c = 1``).
 
+The LiDAR's own evidence is the prior: a LiDAR person may carry ``facing_llr`` (nats for the facing as given,
+:attr:`freecap_core.frames.LidarPersons.facing_llr`: the LiDAR stage's votes, ``FacingConfig`` step 4). Those
+votes are counted as independent, but consecutive sweeps of a standing person give the model nearly the same
+points, so its wrong answers come in runs, and some tracks' votes say nothing of the person at all (a heading
+that walked round with a sparse waver's answers, a track that took over another person's history). The prior is
+that LLR tempered and bounded: with ``l = facing_llr / lidar_vote_correlation``,
+``p = (1 - e) sigmoid(l) + e / 2`` the chance the facing as given is right (``e = lidar_outlier_share``: the
+share of tracks whose votes are no evidence), ``prior = log p - log(1 - p)``, so at most ``log((2 - e) / e)``
+either way. The verdict is on ``LLR + prior`` (a camera needs less to confirm a facing the LiDAR's votes
+support, more to overturn it), but only where a camera gave evidence: without one the LiDAR stage's own
+decision stands.
+
 What a view cannot tell: a camera that sees the person from the side (``c`` near 0) projects both
 hypotheses of a front/back-symmetric pose (standing, arms down) onto nearly the same pixels, with
 the left and right joints one behind the other, and its face cosine is 0 under both: its LLR is
@@ -124,6 +136,14 @@ class CameraFacingConfig:
     follow); memory_flip_below: an undecided estimate with ``facing . heading`` below this is turned
     round (the heading is one estimate's, itself some 30-60 deg off for a sparse person: only one
     clearly the other way is turned; side-on ones are left as they are).
+    lidar_vote_correlation: >= 1, the LiDAR's facing evidence (``LidarPersons.facing_llr``, its votes' LLR) is
+    divided by this before it is taken as the prior (a tempered likelihood): the stage counts its sweeps' votes
+    as independent, but a standing person's consecutive sweeps give the model nearly the same points, so n
+    votes are worth about n / this independent ones (raise it if LiDAR-decided facings that are wrong outlast
+    the cameras). lidar_outlier_share: in (0, 1), the share of tracks whose votes are no evidence of the
+    person's facing (its heading walked round with scattered answers, it took over another person's history):
+    the prior is bounded by ``log((2 - e) / e)`` nats either way, so enough camera evidence always overturns
+    it (raise it if cameras fail to turn wrong LiDAR facings, lower it if one weak view turns right ones).
     """
 
     joint_sigma_m: float = 0.06
@@ -145,6 +165,13 @@ class CameraFacingConfig:
     max_view_dt_s: float = 0.1
     memory_s: float = 1.0
     memory_flip_below: float = -0.7
+    #: the LiDAR votes' integrated autocorrelation time (1 + 2 x the positive lags' within-track correlation of
+    #: the model's wrong answers: 1.39 on the development rows, lag 1 0.17; the calibration of the prior by maximum
+    #: likelihood gives 1.25): docs/experiments/facing-prior-2026-12-22.md
+    lidar_vote_correlation: float = 1.4
+    #: the share of tracks whose votes are no evidence (maximum likelihood of the posterior, LiDAR prior + views, on
+    #: the development rows' 3 964 viewed estimates: 0.011; bound log 199 = 5.3 nats)
+    lidar_outlier_share: float = 0.01
 
     def __post_init__(self):
         for name in ("joint_sigma_m", "keypoint_sigma_m", "keypoint_floor_px", "facing_sigma_rad", "clip_sigmas",
@@ -165,6 +192,12 @@ class CameraFacingConfig:
                              f"{self.face_seen_away!r}, {self.face_seen_toward!r}")
         if self.min_keypoints < 1 or self.memory_s < 0:
             raise FrameError("CameraFacingConfig: min_keypoints must be >= 1 and memory_s >= 0")
+        if not (np.isfinite(self.lidar_vote_correlation) and self.lidar_vote_correlation >= 1.0):
+            raise FrameError("CameraFacingConfig.lidar_vote_correlation: must be a finite number >= 1, got "
+                             f"{self.lidar_vote_correlation!r}")
+        if not 0.0 < self.lidar_outlier_share < 1.0:
+            raise FrameError("CameraFacingConfig.lidar_outlier_share: must lie in (0, 1), got "
+                             f"{self.lidar_outlier_share!r}")
 
 
 @dataclass(frozen=True)
@@ -173,7 +206,9 @@ class FacingDecision:
 
     track_id: the LiDAR track; llr: ``log p(views | as given) - log p(views | turned round)``, nats
     (body_llr + face_llr, summed over cameras); cameras: the ids of the cameras that gave evidence;
-    verdict: ``kept`` | ``turned`` | ``undecided`` (:data:`VERDICTS`).
+    prior_llr: the LiDAR's evidence as the prior log-odds for the facing as given, nats (:func:`lidar_prior_llr`
+    of ``LidarPersons.facing_llr``; 0 without it); verdict: ``kept`` | ``turned`` | ``undecided``
+    (:data:`VERDICTS`), on ``llr + prior_llr`` (:attr:`log_odds`), and ``undecided`` where no camera gave evidence.
     """
 
     track_id: int
@@ -182,6 +217,31 @@ class FacingDecision:
     face_llr: float
     cameras: tuple[str, ...]
     verdict: str
+    prior_llr: float = 0.0
+
+    @property
+    def log_odds(self) -> float:
+        """The posterior log-odds, nats, that the person faces as given: the views' ``llr`` plus ``prior_llr``."""
+        return self.llr + self.prior_llr
+
+
+def lidar_prior_llr(facing_llr, config: CameraFacingConfig) -> np.ndarray:
+    """The LiDAR's facing evidence (..., nats, for the facing as given; NaN: none) -> the prior log-odds (...) nats.
+
+    ``l = facing_llr / lidar_vote_correlation`` (the votes' correlation), then the share
+    ``e = lidar_outlier_share`` of tracks whose votes are no evidence: ``p = (1 - e) sigmoid(l) + e / 2``,
+    ``log p - log(1 - p)``; odd in ``l``, bounded by ``log((2 - e) / e)``; 0 for NaN.
+
+    >>> cfg = CameraFacingConfig(lidar_vote_correlation=4.0, lidar_outlier_share=0.02)  # (not the defaults)
+    >>> [round(float(v), 2) for v in lidar_prior_llr(np.array([0.0, 4.0, -40.0, np.nan]), cfg)]
+    [0.0, 0.98, -4.59, 0.0]
+    """
+    llr = np.asarray(facing_llr, float)
+    l = np.where(np.isfinite(llr), llr, 0.0) / config.lidar_vote_correlation
+    e = config.lidar_outlier_share
+    a, b = np.log1p(-e), np.log(0.5 * e)
+    # log sigmoid(+-l) = -log(1 + exp(-+l)); each side's mixture with the outliers' coin
+    return np.logaddexp(a - np.logaddexp(0.0, -l), b) - np.logaddexp(a - np.logaddexp(0.0, l), b)
 
 
 def face_visibility_llr(face_seen, cos_to_camera, config: CameraFacingConfig):
@@ -411,7 +471,10 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
     matcher's estimate (``freecap_core.fusion.CameraView``: ``.frame`` CameraKeypoints, ``.estimate``
     CameraEstimate with ``matches`` (track id, detection index), pose and K). Per camera the usable
     view nearest to ``lidar.t`` is used; each (camera, person) pair's evidence is that of
-    :func:`camera_facing_llr` (with the camera's ``reproj_err_px``) times the match's confidence. Returns one :class:`FacingDecision` per person, in order.
+    :func:`camera_facing_llr` (with the camera's ``reproj_err_px``) times the match's confidence. The LiDAR's
+    own evidence (``lidar.facing_llr``, where given) is the prior (:func:`lidar_prior_llr`): the verdict is on
+    the views' LLR plus it, for a person some camera gave evidence on. Returns one :class:`FacingDecision` per
+    person, in order.
     """
     cfg = config or CameraFacingConfig()
     P = lidar.num_persons
@@ -459,11 +522,16 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
         for k, cam in zip(person[(b != 0) | (f != 0)].tolist(),
                           np.concatenate(pair_camera)[(b != 0) | (f != 0)].tolist()):
             cams[k].append(used[cam].camera_id)
+    prior = (lidar_prior_llr(lidar.facing_llr, cfg) if lidar.facing_llr is not None else np.zeros(P)).tolist()
     out = []
     for k, tid in enumerate(lidar.track_ids.tolist()):
         llr = float(body[k] + face[k])
-        verdict = "kept" if llr >= cfg.decide_llr else "turned" if llr <= -cfg.decide_llr else "undecided"
-        out.append(FacingDecision(int(tid), llr, float(body[k]), float(face[k]), tuple(cams[k]), verdict))
+        # the LiDAR's evidence is a prior, not a verdict of its own: with no camera's evidence the stage's decision
+        # stands (it has acted on it already)
+        post = llr + prior[k]
+        verdict = ("undecided" if not cams[k] else "kept" if post >= cfg.decide_llr else
+                   "turned" if post <= -cfg.decide_llr else "undecided")
+        out.append(FacingDecision(int(tid), llr, float(body[k]), float(face[k]), tuple(cams[k]), verdict, prior[k]))
     return out
 
 
@@ -487,14 +555,15 @@ class CameraFacing:
     whose own frame's LLR is positive (its views favour it as given) is never turned by the memory.
     ``last_decisions`` holds the frame's
     :class:`FacingDecision` list; ``stats`` counts ``decided``, ``turned`` (by a decision),
-    ``turned_by_memory`` and ``undecided`` person-frames.
+    ``turned_by_memory`` and ``undecided`` person-frames, and ``lidar_prior``: those that came with the LiDAR's
+    facing evidence (a finite ``LidarPersons.facing_llr``).
     """
 
     def __init__(self, config: CameraFacingConfig | None = None):
         self.config = config or CameraFacingConfig()
         self.last_decisions: list[FacingDecision] = []
         self._tracks: dict[int, _DecidedHeading] = {}
-        self.stats = {"decided": 0, "turned": 0, "turned_by_memory": 0, "undecided": 0}
+        self.stats = {"decided": 0, "turned": 0, "turned_by_memory": 0, "undecided": 0, "lidar_prior": 0}
 
     def process(self, lidar: LidarPersons, views: Sequence = ()) -> LidarPersons:
         cfg = self.config
@@ -502,6 +571,8 @@ class CameraFacing:
         self._tracks = {k: v for k, v in self._tracks.items() if t - v.t_decided <= cfg.memory_s}
         decisions = decide_facing(lidar, views, cfg) if lidar.num_persons else []
         self.last_decisions = decisions
+        if lidar.facing_llr is not None:
+            self.stats["lidar_prior"] += int(np.count_nonzero(np.isfinite(lidar.facing_llr)))
         if not decisions:
             return lidar
         # a person without pelvis, hips or shoulders has no facing to test or turn
@@ -517,7 +588,7 @@ class CameraFacing:
                 self.stats["decided"] += 1
                 turn[i] = d.verdict == "turned"
                 self.stats["turned"] += int(turn[i])
-                self._tracks[d.track_id] = _DecidedHeading(-f if turn[i] else f.copy(), t, abs(d.llr))
+                self._tracks[d.track_id] = _DecidedHeading(-f if turn[i] else f.copy(), t, abs(d.log_odds))
                 continue
             self.stats["undecided"] += 1
             if mem is None:
@@ -532,11 +603,13 @@ class CameraFacing:
                     del self._tracks[d.track_id]
                     continue
             # the memory bridges frames whose views do not speak against it (none, or weakly for turning): an
-            # estimate the frame's own views favour as given is left as it is (a person may have turned since)
-            turn[i] = along < cfg.memory_flip_below and d.llr <= 0.0
+            # estimate the frame's own views favour as given is left as it is (a person may have turned since), and
+            # so is one the LiDAR's evidence for it as given outweighs the memory's (its log-odds, this frame's
+            # views included) for the remembered front
+            turn[i] = along < cfg.memory_flip_below and d.llr <= 0.0 and d.prior_llr < mem.log_odds
             self.stats["turned_by_memory"] += int(turn[i])
         return turn_persons_round(lidar, turn) if turn.any() else lidar
 
 
 __all__ = ["CameraFacing", "CameraFacingConfig", "FacingDecision", "VERDICTS", "camera_facing_llr",
-           "decide_facing", "face_visibility_llr"]
+           "decide_facing", "face_visibility_llr", "lidar_prior_llr"]

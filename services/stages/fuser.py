@@ -565,7 +565,10 @@ class FuserService(Service):
                                          if self.shedder is not None else {}),
                 "shed_transitions": self.shedder.transitions if self.shedder is not None else 0,
                 **(self.thinner.status() if self.thinner is not None else {}),
-                "lidar_seq_gaps": dict(self.seq_gaps.missing)}
+                "lidar_seq_gaps": dict(self.seq_gaps.missing),
+                # the cameras' front/back test of the LiDAR persons (freecap_core.camera_facing): its counters, among
+                # them the person-frames that came with the LiDAR stage's facing evidence (lidar_prior)
+                "camera_facing": dict(getattr(getattr(self.fuser, "camera_facing", None), "stats", None) or {})}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

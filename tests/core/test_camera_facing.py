@@ -3,12 +3,18 @@
 import numpy as np
 import pytest
 
-from freecap_core.camera_facing import CameraFacing, CameraFacingConfig, camera_facing_llr, decide_facing
+from freecap_core.camera_facing import (
+    CameraFacing,
+    CameraFacingConfig,
+    camera_facing_llr,
+    decide_facing,
+    lidar_prior_llr,
+)
 from freecap_core.errors import FrameError
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
 from freecap_core.fusion import CameraView
 from freecap_core.kinematics import forward_kinematics, heading_orientation
-from freecap_core.lidar_pose import body_facing_xy, front_back_flip
+from freecap_core.lidar_pose import FacingConfig, body_facing_xy, front_back_flip, turn_persons_round, vote_llr
 from freecap_core.lidar_scan_sim import posed_people
 from freecap_core.skeleton import smpl_to_coco, template_offsets
 from freecap_core.synthetic.cameras import look_at_batch
@@ -369,3 +375,77 @@ def test_the_body_evidence_is_the_documented_likelihood_ratio(seed):
            for k in range(3)]
     assert np.any(np.abs(ref) > 0.1)
     np.testing.assert_allclose(body, ref, rtol=1e-9, atol=1e-9)
+
+
+def _with_evidence(lidar, facing_llr):
+    """The LiDAR person with the stage's facing evidence (nats, for the facing as given)."""
+    return LidarPersons("lidar0", lidar.t, lidar.seq, lidar.track_ids, lidar.joints, lidar.confidence,
+                        lidar.centroids, facing_llr=[facing_llr])
+
+
+def test_the_lidar_prior_is_the_votes_tempered_and_bounded():
+    cfg = CameraFacingConfig()
+    L = np.array([-1e4, -30.0, -3.0, 0.0, 3.0, 30.0, 1e4, np.nan])
+    prior = lidar_prior_llr(L, cfg)
+    np.testing.assert_allclose(prior, -prior[[6, 5, 4, 3, 2, 1, 0, 7]], atol=1e-12)  # odd; NaN: none (0)
+    assert prior[3] == 0.0 and prior[7] == 0.0 and np.all(np.diff(prior[:7]) > 0)
+    bound = np.log((2.0 - cfg.lidar_outlier_share) / cfg.lidar_outlier_share)
+    assert np.all(np.abs(prior) <= bound + 1e-12) and prior[6] == pytest.approx(bound)
+    # small evidence: the votes' LLR divided by their correlation (a tempered likelihood)
+    assert float(lidar_prior_llr(0.1, cfg)) == pytest.approx(0.1 / cfg.lidar_vote_correlation * (1 - cfg.lidar_outlier_share),
+                                                             rel=1e-2)
+    with pytest.raises(FrameError, match="lidar_vote_correlation"):
+        CameraFacingConfig(lidar_vote_correlation=0.5)
+    with pytest.raises(FrameError, match="lidar_outlier_share"):
+        CameraFacingConfig(lidar_outlier_share=0.0)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_decided_lidar_facing_is_kept_against_one_weak_wrong_view_and_a_strong_view_overturns_a_wrong_one(seed):
+    # the LiDAR's evidence is the prior: ten agreeing votes of the stage (a decided facing, 7.3 nats; FacingConfig
+    # step 4), tempered and bounded, weigh about one weak view
+    cfg = CameraFacingConfig()
+    L = vote_llr(10, 0, FacingConfig())
+    assert L >= FacingConfig().decide_llr
+    prior = float(lidar_prior_llr(L, cfg))
+    assert 0.0 < prior < cfg.decide_llr  # the prior alone decides nothing
+    joints, facing, h = _person(seed, kind="gesture")
+    right = _lidar(joints, seed, turned=False)  # the LiDAR faces the right way
+    turned_j = front_back_flip(joints)
+    misread = _view(turned_j, body_facing_xy(turned_j), h, 30.0, seed)  # a view that reads the person turned round
+    sure = decide_facing(right, [_matched_at(misread, 0.0, 1.0)])[0]
+    # one weak wrong view: its match doubted so that alone it would just turn the person round
+    conf = (cfg.decide_llr + 0.5 * prior) / -sure.llr
+    assert 0.0 < conf < 1.0, sure
+    weak = _matched_at(misread, 0.0, conf)
+    (alone,) = decide_facing(right, [weak])
+    assert alone.verdict == "turned" and alone.prior_llr == 0.0, alone
+    out = CameraFacing().process(right, [weak])
+    assert float(body_facing_xy(out.joints[0]) @ facing) < 0  # without the LiDAR's evidence: turned, wrongly
+    with_prior = _with_evidence(right, L)
+    (d,) = decide_facing(with_prior, [weak])
+    assert d.verdict == "undecided" and d.llr == pytest.approx(alone.llr) and d.prior_llr == pytest.approx(prior), d
+    out = CameraFacing().process(with_prior, [weak])
+    np.testing.assert_array_equal(out.joints, right.joints)  # kept as the LiDAR decided
+    # a wrong decided LiDAR facing and a strong view (matched for sure, seen from 30 deg): overturned
+    wrong = _with_evidence(_lidar(joints, seed, turned=True), L)
+    good = _view(joints, facing, h, 30.0, seed)
+    (d,) = decide_facing(wrong, [good])
+    assert d.verdict == "turned" and d.prior_llr == pytest.approx(prior) and d.log_odds <= -cfg.decide_llr, d
+    cf = CameraFacing()
+    out = cf.process(wrong, [good])
+    assert float(body_facing_xy(out.joints[0]) @ facing) > 0.8 and cf.stats["turned"] == 1
+    assert out.facing_llr[0] == pytest.approx(-L)  # turned round: the evidence given was for the other facing
+    # and the prior alone, with no view, decides nothing, even one past the threshold: the LiDAR stage's own
+    # decision stands
+    (d,) = decide_facing(_with_evidence(right, -1e3), [], CameraFacingConfig(lidar_outlier_share=1e-3))
+    assert d.verdict == "undecided" and d.cameras == () and d.prior_llr < -cfg.decide_llr
+
+
+def test_turning_a_person_round_negates_its_facing_evidence():
+    joints, _, _ = _person(2)
+    two = LidarPersons("lidar0", 0.0, 0, [7, 8], np.stack([joints, joints + [0.0, 2.0, 0.0]]), np.full((2, 24), 0.8),
+                       None, facing_llr=[3.0, np.nan])
+    out = turn_persons_round(two, np.array([True, True]))
+    np.testing.assert_array_equal(out.facing_llr, [-3.0, np.nan])
+    assert turn_persons_round(_lidar(joints, 2, turned=False), np.array([True])).facing_llr is None

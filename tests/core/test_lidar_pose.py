@@ -848,7 +848,10 @@ def _standing_facings(p_right, seed, seconds=8.0):
                             np.array([20]), np.zeros(0, np.int64), np.array([0.0, 0.0, 1.0, 1.6]),
                             rng.normal(0.0, 0.05, (1, 2)))
         persons = LidarPersons("l0", t, k, np.array([1]), (c[0] + base @ rot.T)[None], np.full((1, 24), 0.5), c)
-        f = body_facing_xy(stage.resolve_facing(frame, persons).joints)[0]
+        faced = stage.resolve_facing(frame, persons)
+        # the output frame carries the votes' evidence for the facing it comes out with (LidarPersons.facing_llr)
+        np.testing.assert_array_equal(faced.facing_llr, stage.facing_vote_llr)
+        f = body_facing_xy(faced.joints)[0]
         out.append((t, float(f[1]), bool(stage.facing_decided[0])))
     return out, stage
 

@@ -108,7 +108,9 @@ def test_replay_paces_camera_frames_at_their_lidar_time(tmp_path):
 
 def test_live_udp_lidar_runs_the_pose_stage_and_counts_truncated_packets(tmp_path):
     """--lidar udp:PORT: FreeCap point frames of a synthetic scene's sweeps -> LidarPersons; a truncated
-    datagram is dropped and counted in the status, the stream carries on."""
+    datagram is dropped and counted in the status, the stream carries on. The frames carry the stage's facing
+    evidence (``facing_llr``), and the fuser, over the same bus, gets it for its cameras' test (its status'
+    ``camera_facing.lidar_prior``)."""
     import socket
 
     from freecap_core.synthetic import build_scene
@@ -119,11 +121,13 @@ def test_live_udp_lidar_runs_the_pose_stage_and_counts_truncated_packets(tmp_pat
     hub, port = lk.hub_endpoint(), free_port()
     s = lk.open_hub_session(hub)
     col = lk.Collector(s, keys.lidar_persons("default"))
-    p = None
+    p = fuser = None
     sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
+        fuser = lk.Proc(["fuser", "--hub", hub, "--settle-s", "0"], name="fuser", logdir=tmp_path)
         p = lk.Proc(["lidar-ingest", "--hub", hub, "--lidar", f"udp:{port}"], name="lidar-udp", logdir=tmp_path)
         lk.latest_status(s, "default", "lidar-ingest", timeout=30)  # up and listening
+        lk.latest_status(s, "default", "fuser", timeout=30)
         for k in range(len(scene.lidar_t)):
             sweep, _ = scene.lidar_sweep(k)
             grams = encode_point_frame(sweep.points, float(scene.lidar_t[k]), k)
@@ -144,9 +148,18 @@ def test_live_udp_lidar_runs_the_pose_stage_and_counts_truncated_packets(tmp_pat
                if len(f.track_ids) == 1]
         assert len(err) >= len(frames) - 3 and np.median(err) < 0.3
         assert all(len(f.track_ids) <= 1 for f in frames) and 5 not in [round(f.t * 10) for f in frames]
-        assert p.alive()
+        # the stage's facing evidence travels with each person (nats for the facing as given): the walker's,
+        # once tracked, is for the facing it comes out with
+        llr = np.array([f.facing_llr[0] for f in frames if len(f.track_ids) == 1])
+        assert all(f.facing_llr is not None and f.facing_llr.shape == f.track_ids.shape for f in frames)
+        assert np.isfinite(llr).sum() >= len(llr) - 3 and np.nanmedian(llr) > 0, llr
+        st = lk.wait_for(lambda: (lambda x: x if (x or {}).get("camera_facing", {}).get("lidar_prior", 0) >= 5 else None)(
+            lk.latest_status(s, "default", "fuser")), 20, what="the fuser's facing test given the LiDAR's evidence")
+        assert st["fused"] >= 5
+        assert p.alive() and fuser.alive()
     finally:
         sk.close()
-        if p is not None:
-            p.stop()
+        for proc in (p, fuser):
+            if proc is not None:
+                proc.stop()
         s.close()
