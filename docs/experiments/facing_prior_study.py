@@ -8,7 +8,10 @@ benchmark's ``facing_wrong_cameras`` / ``mpjpe_cameras_mm`` to the digit, and th
 
     python docs/experiments/facing_prior_study.py record --rows presets     # the 12 development rows
     python docs/experiments/facing_prior_study.py calibrate                 # fit c, e on the development rows
-    python docs/experiments/facing_prior_study.py replay --corr 4 --outlier 0.02 [--rows heldout]
+    python docs/experiments/facing_prior_study.py autocorr                  # the votes' within-track correlation
+    python docs/experiments/facing_prior_study.py replay [--corr 1.4 --outlier 0.01] [--rows heldout] [--wire]
+
+(run from the repository root with PYTHONPATH=. so that the tree's own freecap_core is imported.)
 
 Cache: /tmp/facing/rec_<scene>_<pattern>_<beams>.pkl.
 """
@@ -81,13 +84,17 @@ def _err(a, b):
     return 1000 * np.linalg.norm((a - a[0]) - (b - b[0]), axis=1).mean()
 
 
-def replay(sweeps, config, with_prior=True):
-    """The benchmark's camera columns for one recorded row, and the per-estimate table."""
+def replay(sweeps, config, with_prior=True, wire=False):
+    """The benchmark's camera columns for one recorded row, and the per-estimate table. ``wire``: each frame as the
+    live fuser gets it, through the bus schema (float32 joints and evidence)."""
     from freecap_core.camera_facing import CameraFacing
+    from services.bus import schema
 
     cf = CameraFacing(config)
     wrong, errs, table = [], [], []
     for persons, views, pairs in sweeps:
+        if wire:
+            persons = schema.decode(schema.encode(persons))
         p_in = persons if with_prior else replace(persons, facing_llr=None)
         faced = cf.process(p_in, views)
         dec = {d.track_id: d for d in cf.last_decisions}
@@ -105,6 +112,58 @@ def replay(sweeps, config, with_prior=True):
     return float(np.mean(wrong)), float(np.mean(errs)), dict(cf.stats), table
 
 
+def vote_autocorrelation(rows):
+    """Within-track autocorrelation of the model's raw front/back answers being wrong (before the stage's facing),
+    each track's series centred on its own rate; prints lags 1-8 and the integrated autocorrelation time."""
+    from freecap_core.lidar_pose import LidarPersonsStage, LidarPoseEstimator, body_facing_xy
+    from freecap_core.synthetic import build_scene
+    from services.offline.bench.lidar import _match, scene_config
+
+    est = LidarPoseEstimator()
+    series = []
+    for scene_name, pattern, beams in rows:
+        cfg = replace(scene_config(scene_name, 6.0), lidar_beams=beams)
+        scene = build_scene(cfg, seed=0, seconds=6.0)
+        if pattern == "rosette":
+            from freecap_core.synthetic.solid_state import RosetteLidar
+
+            scene._lidar = RosetteLidar(cfg)
+        gt = scene.ground_truth
+        stage = LidarPersonsStage(est)
+        pid = {int(p): i for i, p in enumerate(gt.person_ids)}
+        seqs = {}
+        for seq in range(len(gt.lidar_t)):
+            sweep, lab = scene.lidar_sweep(seq)
+            frame = stage.people.process(sweep)
+            persons = est.persons(frame)
+            stage.resolve_facing(frame, persons)
+            if sweep.t - float(gt.lidar_t[0]) <= stage.people.config.background_seconds + 1e-6:
+                continue
+            for gid, tid in _match(frame.labels, lab, frame.track_ids).items():
+                gj = gt.joints[seq][pid[gid]]
+                if not np.all(np.isfinite(gj)):
+                    continue
+                k = int(np.flatnonzero(persons.track_ids == tid)[0])
+                d = float(body_facing_xy(persons.joints[k]) @ body_facing_xy(gj))
+                if abs(d) > 0.3:  # a vote, not side-on
+                    seqs.setdefault((gid, tid), []).append(d < 0)
+        series += [np.array(v, float) for v in seqs.values() if len(v) >= 10]
+
+    def acf(lag):
+        num = den = 0.0
+        for x in series:
+            if x.std() > 0:
+                y = x - x.mean()
+                num += float(y[:-lag] @ y[lag:])
+                den += float(y @ y) * (len(y) - lag) / len(y)
+        return num / den
+
+    rho = [acf(k) for k in range(1, 9)]
+    print(f"{len(series)} tracks with >= 10 votes ({sum(x.std() > 0 for x in series)} with a wrong one); "
+          f"autocorrelation, lags 1-8: {np.round(rho, 3).tolist()}; integrated time 1 + 2 sum(rho > 0) = "
+          f"{1 + 2 * sum(r for r in rho if r > 0):.2f}; AR(1) (1 + r1) / (1 - r1) = {(1 + rho[0]) / (1 - rho[0]):.2f}")
+
+
 def _rows(which):
     return PRESET_ROWS if which == "presets" else HELDOUT_ROWS
 
@@ -116,18 +175,22 @@ def _load(row):
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("cmd", choices=("record", "replay", "calibrate"))
+    ap.add_argument("cmd", choices=("record", "replay", "calibrate", "autocorr"))
     ap.add_argument("--rows", default="presets", choices=("presets", "heldout"))
     ap.add_argument("--only", default=None, help="scene,pattern,beams")
     ap.add_argument("--corr", type=float, default=None)
     ap.add_argument("--outlier", type=float, default=None)
     ap.add_argument("--no-prior", action="store_true")
+    ap.add_argument("--wire", action="store_true", help="replay the frames through the bus schema (as the fuser)")
     a = ap.parse_args(argv)
     CACHE.mkdir(exist_ok=True)
     rows = _rows(a.rows)
     if a.only:
         s, p, b = a.only.split(",")
         rows = [(s, p, int(b))]
+    if a.cmd == "autocorr":
+        vote_autocorrelation(rows)
+        return
     if a.cmd == "record":
         for row in rows:
             sw = record(*row)
@@ -146,7 +209,7 @@ def main(argv=None):
     if a.cmd == "replay":
         out = []
         for row in rows:
-            w, e, st, _ = replay(_load(row), cfg, with_prior=not a.no_prior)
+            w, e, st, _ = replay(_load(row), cfg, with_prior=not a.no_prior, wire=a.wire)
             out.append(dict(scene=row[0], pattern=row[1], beams=row[2], facing_wrong_cameras=round(w, 4),
                             mpjpe_cameras_mm=round(e, 2), camera_facing=st))
             print(json.dumps(out[-1]), flush=True)

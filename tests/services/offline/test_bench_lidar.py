@@ -48,6 +48,33 @@ def test_the_cameras_facing_test_gives_its_own_columns(capsys):
         assert rows["none"][key] == with_cams[key]
 
 
+def test_the_bench_hands_the_cameras_test_the_stages_evidence_as_the_live_fuser_gets_it(monkeypatch):
+    # the bench runs the cameras' test on the stage's output frame, facing_llr included; the live fuser gets the
+    # same frame from the bus (services/bus/schema.py: float32 joints and evidence): the same verdicts
+    from freecap_core import camera_facing
+    from freecap_core.camera_facing import decide_facing
+    from services.bus import schema
+
+    seen = []
+    real = camera_facing.CameraFacing.process
+
+    def recording(self, lidar_persons, views=()):
+        seen.append((lidar_persons, views))
+        return real(self, lidar_persons, views)
+
+    monkeypatch.setattr(camera_facing.CameraFacing, "process", recording)
+    row = lidar.evaluate("mixed5", 16, seconds=3.0, seed=0, estimator=None, cameras="truth")
+    assert seen and row["camera_facing"]["lidar_prior"] == sum(int(np.isfinite(p.facing_llr).sum()) for p, _ in seen)
+    assert row["camera_facing"]["lidar_prior"] >= 0.9 * sum(p.num_persons for p, _ in seen)
+    for persons, views in seen:
+        wire = schema.decode(schema.encode(persons))
+        np.testing.assert_allclose(wire.facing_llr, persons.facing_llr, rtol=1e-6)
+        here, there = decide_facing(persons, views), decide_facing(wire, views)
+        assert [d.verdict for d in here] == [d.verdict for d in there]
+        np.testing.assert_allclose([d.prior_llr for d in there], [d.prior_llr for d in here], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose([d.llr for d in there], [d.llr for d in here], rtol=1e-3, atol=1e-3)
+
+
 def test_timing_rounds_below_one_are_refused():
     with pytest.raises(ValueError, match="timing_rounds"):
         lidar.evaluate("mixed5", 16, seconds=3.0, seed=0, estimator=None, timing_rounds=0)
