@@ -552,7 +552,9 @@ class CameraFacing:
     holds the decision's ``|LLR|`` as log-odds for that front; each undecided frame with an estimate along it
     or against it (``|facing . heading| >= -memory_flip_below``) adds its own LLR, signed for the front, and
     at log-odds <= 0 the memory is forgotten (a verdict later views contradict is not carried); an estimate
-    whose own frame's LLR is positive (its views favour it as given) is never turned by the memory.
+    whose own frame's LLR is positive (its views favour it as given) is never turned by the memory, nor one whose
+    LiDAR prior for it as given (``FacingDecision.prior_llr``) exceeds the memory's log-odds; a decision's memory
+    starts at its posterior's ``|LLR + prior|``.
     ``last_decisions`` holds the frame's
     :class:`FacingDecision` list; ``stats`` counts ``decided``, ``turned`` (by a decision),
     ``turned_by_memory`` and ``undecided`` person-frames, and ``lidar_prior``: those that came with the LiDAR's
