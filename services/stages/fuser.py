@@ -417,30 +417,32 @@ class FuserService(Service):
 
     def next_deadline(self) -> float | None:
         """The oldest waiting LiDAR frame's wait ends then (plus 1 ms: ``pop_ready`` releases once it is past);
-        None while camera items that arrived before then are queued (taking them flushes, see :meth:`flush`)."""
-        if not self.views.pending:
+        None while camera items are queued (no frame goes until they are taken, and taking them flushes: see
+        :meth:`flush`)."""
+        if not self.views.pending or self.inbox.oldest_arrival(CAMERA_LANES) is not None:
             return None
         settled, settling = self.live_cameras(time.time())
         due = self.views.deadline(settled, lag_only=settling)
-        if due is None:
-            return None
-        queued = self.inbox.oldest_arrival(CAMERA_LANES)
-        return None if queued is not None and queued <= due else due + 1e-3
+        return None if due is None else due + 1e-3
 
     def flush(self) -> None:
-        """Fuse the waiting LiDAR frames the live cameras have passed, or that waited ``wait_s`` (counting only
-        once the camera items queued have been taken: a fuser that is behind still fuses the views that came
-        before their frame went, within the wait or after it)."""
+        """Fuse the waiting LiDAR frames the live cameras have passed, or that waited ``wait_s``, once the camera
+        items queued have been taken: a view that has arrived is in every frame that goes after it, whether the
+        frame goes by time, because its waited cameras have passed it, or because it waits for no camera at all."""
+        # a camera item queued (come while the worker was busy) is taken first: no frame goes until the camera lanes
+        # are empty (priority 0: the worker takes them next, each calling flush, and the last one lets the frames
+        # go), and a burst of frames stops after each fused frame when items came during it. The frames lose no
+        # time beyond the items' handling (~1 ms an item); ``max_pending`` still bounds the frames held. Before
+        # (2026-12-21f) only the releases by time were held back (``pop_ready``'s ``queued_since``): a frame whose
+        # waited cameras had all passed it, or that waited for none (every camera ``late``, ``unusable`` or
+        # settling with lag 0: a phone that just joined), went at the next camera item's flush, and a view still
+        # queued behind that item missed it though it had come before the frame went
+        # (``docs/experiments/given-not-taken-2026-12-21f.md``)
+        if self.inbox.oldest_arrival(CAMERA_LANES) is not None:
+            return
         now = time.time()
-        queued = self.inbox.oldest_arrival(CAMERA_LANES)
         settled, settling = self.live_cameras(now)
-        # a camera item queued (come while the worker was busy, after a frame's wait ran out but before the frame
-        # went) is taken first: no frame goes by time until the camera lanes are empty (priority 0, the worker takes
-        # them next, each calling flush), and a burst of frames stops after each fused frame when items came during
-        # it. A view that has arrived is in the frames that go after it; the frames lose no time (handling an item:
-        # ~1 ms). Before, such a view missed its frame though it had come before the frame went (module docstring)
-        for fr, keep in self.views.pop_ready(now, cameras=settled, lag_only=settling,
-                                             queued_since=None if queued is None else -math.inf):
+        for fr, keep in self.views.pop_ready(now, cameras=settled, lag_only=settling):
             self._fuse(fr, keep)
             if self.inbox.oldest_arrival(CAMERA_LANES) is not None:
                 return

@@ -652,3 +652,58 @@ def test_a_camera_id_without_a_liveliness_token_is_forgotten_once_silent():
     svc.tick()
     assert "ghost" not in svc.last_seen and "ghost" not in svc.est_wall and "ghost" not in svc.posed_since
     assert "cam0" in svc.last_seen and "cam0" in svc.est_wall
+
+
+def test_a_frame_no_camera_waits_for_does_not_go_while_a_queued_view_for_it_sits_unread(monkeypatch):
+    """cam0 is ``late`` (its estimates came 0.35 s after their keypoint frames, beyond the 0.3 s wait: not waited
+    for), cam1 on time. Frames A and B wait for cam1; the worker is held fusing A while cam1's view passing B and then
+    cam0's view of B's instant arrive. Once cam1's view is in, no camera B waits for is open, yet cam0's items still
+    sit in the inbox: B is fused after they have been taken, with cam0's view. Before, the flush after cam1's estimate
+    let B go (a frame every waited camera has passed went even with camera items queued; only the releases by time
+    were held back) and cam0's view, there before B went, missed it: the joining phones' ``given_not_taken`` (an
+    estimate queued 16 ms before its frame went and taken 125 ms after, ``docs/experiments/
+    given-not-taken-2026-12-21f.md``). Ordered by the inbox (camera items in arrival order), never timed."""
+    import services.stages.fuser as fuser_mod
+
+    monkeypatch.setattr(fuser_mod, "STALE_CAMERA_S", 60.0)  # the held worker must not make a camera look silent
+    rng = np.random.default_rng(12)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    double = BlockingFuser(hold_seq=10)
+    svc = FuserService(BusConfig(hub=hub), wait_s=0.3, max_dt_s=0.05, settle_s=0.0, factory=lambda: double,
+                       view_factory=lk._View)
+    th = _run(svc)
+    try:
+        toks = [declare_alive(s, "default", "camera", cam, "1-a") for cam in ("cam0", "cam1")]
+        lk.wait_for(lambda: svc.alive_cameras() == {"cam0", "cam1"}, 10, what="both tokens at the fuser")
+        for seq in range(fuser_mod.MATCH_DELAY_MIN_SAMPLES):  # cam0's matching delay: 0.35 s, beyond the wait
+            kp, est = _camera(rng, "cam0", 0.5 + seq / 30, seq, 0.0)
+            s.put(keys.camera_keypoints("default", "cam0"), schema.encode(kp))
+            time.sleep(0.35)
+            s.put(keys.camera_estimate("default", "cam0"), schema.encode(est))
+        lk.wait_for(lambda: svc.late_cameras() == ["cam0"], 10, what="cam0 late")
+        for seq, tc in enumerate((0.96, 0.98)):  # cam1 on the LiDAR's clock, up to t 0.98
+            _put_camera(s, rng, "cam1", tc, seq, 0.0)
+        lk.wait_for(lambda: _newest_seq(svc, "cam1") == 1, 5, what="cam1's views")
+        for t, seq in ((1.0, 10), (1.1, 11)):  # A and B, waiting for cam1 (cam0 is late: not waited for)
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, seq)))
+        lk.wait_for(lambda: svc.views.pending == 2, 5, what="A and B waiting for cam1")
+        _put_camera(s, rng, "cam1", 1.02, 2, 0.0)  # passes A, whose fusion holds the worker
+        lk.wait_for(double.holding.is_set, 5, what="the worker busy with A")
+        _put_camera(s, rng, "cam1", 1.12, 3, 0.0)  # passes B: taken first (it came first)
+        _put_camera(s, rng, "cam0", 1.11, 20, 0.0)  # cam0's view of B's instant, queued behind it
+        lk.wait_for(lambda: sum(svc.inbox.sizes()[lane] for lane in fuser_mod.CAMERA_LANES) == 4, 5,
+                    what="the two views' four items queued")
+        assert svc.late_cameras() == ["cam0"]  # B waits for cam1 alone
+        double.release.set()
+        lk.wait_for(lambda: len(double.calls) == 2, 5, what="B fused")
+        assert double.calls[0][:2] == (10, [("cam1", 1), ("cam1", 2)])
+        # main: (11, [("cam1", 3)]), cam0's view still queued when B went
+        assert double.calls[1][:2] == (11, [("cam0", 20), ("cam1", 3)])
+        for tok in toks:
+            tok.undeclare()
+    finally:
+        double.release.set()
+        svc.stop()
+        th.join(10)
+        s.close()
