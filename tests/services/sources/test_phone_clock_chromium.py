@@ -140,13 +140,18 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
     frame with the phone: ``no_lidar``: no LiDAR frame within ``max_dt_s`` of its ``t_lidar``; ``given``: a LiDAR
     frame within it was released after the estimate came and the fuser handed the view to ``Fuser.process`` (its
     ``given_camera`` mark: ``used`` if that frame's fused persons name the phone, ``not_used`` if the core left it
-    out), or the shedding level left it out (``shed``), or it was not handed (``not_taken``: the estimate waited in
-    the fuser's inbox while the frame went; before the fuser took queued camera items first, these read
-    ``given_not_used``: 6 of 6 such verdicts in 5 runs at load 2-8, docs/experiments/phone-unused-2026-12-21f.md); else ``missed:<kind>_<state>``: every such frame was released before, the kind and state the fuser's
+    out), or the shedding level left it out (``shed``), or it was not handed: ``queued`` (the worker took the
+    estimate from the inbox, its ``estimate_start`` mark, after every such frame went; before the fuser took queued
+    camera items first, these read ``given_not_used``: 6 of 6 such verdicts in 5 runs at load 2-8,
+    docs/experiments/phone-unused-2026-12-21f.md), ``not_alive`` (taken before one of them went, but the phone had
+    no liveliness token at the fuser then: no ``wait_*`` mark for it at that release; the fuser offers the views of
+    live cameras only), else ``not_taken`` (neither: not the frame's bracketing view, or its keypoint frame not yet
+    in; docs/experiments/given-not-taken-2026-12-21f.md); else ``missed:<kind>_<state>``: every such frame was released before, the kind and state the fuser's
     ``wait_*`` mark gave the phone at the last of those releases (``settled`` / ``settling`` / ``late`` /
     ``unusable``; ``open``: not passed). Also the kinds of all LiDAR releases in that span, and the fuser status
     (matching delay, lag, late) at the first fusable estimate and at the first fused frame."""
     recv = {s: w for e, src, s, _, w in marks if e == "estimate_recv" and src == cid}
+    taken = {s: w for e, src, s, _, w in marks if e == "estimate_start" and src == cid}  # the worker took it then
     release = {s: (t, w) for e, src, s, t, w in marks if e == "release" and not src.startswith(("phone", "cam"))}
     lidar_recv = {s: w for e, src, s, _, w in marks if e == "recv" and not src.startswith(("phone", "cam"))}
     kind = {s: e[5:] for e, src, s, _, _ in marks if e.startswith("wait_") and src == cid}
@@ -181,8 +186,12 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
             v = f"no_lidar:{round(1e3 * float(np.min(np.abs(lid_t - e.t_lidar)))) if len(lid_t) else None}"
         elif any(release[s][1] >= recv[e.seq] for s in near):
             mine = [s for s in near if (s, round(e.t_lidar, 6)) in handed]
+            went = [s for s in near if release[s][1] >= recv[e.seq]]  # the frames that went after it came
             v = ("given_used" if any(s in used for s in mine) else "given_not_used" if mine else
-                 "given_shed" if any(s in shed for s in near) else "given_not_taken")
+                 "given_shed" if any(s in shed for s in near) else
+                 "given_queued" if all(taken.get(e.seq, math.inf) > release[s][1] for s in went) else
+                 "given_not_alive" if any(s not in kind for s in went if taken.get(e.seq, math.inf) <= release[s][1])
+                 else "given_not_taken")
         else:
             v = f"missed:{kind.get(max(near, key=lambda s: release[s][1]), 'not_alive')}"
         out[v.split(":")[0] if v.startswith("no_lidar") else v] += 1
