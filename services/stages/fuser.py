@@ -65,7 +65,15 @@ Right after an acquisition the offset in use is provisional (0 until the first r
 the camera a "phone", waited for its lag plus ``--wait-ms`` at once, and the LiDAR frames of that second waited
 up to 0.24 s for views that the provisional offset dated 0.18 s early (``docs/latency.md``). Such a view is not
 fused either, nor is its camera waited for (``freecap_core.fusion.clock_provisional``: its ``t_lidar`` is off by up to
-the offset search's range, tens of cm of a walking person's motion; ``docs/fusion.md``).
+the offset search's range, tens of cm of a walking person's motion; ``docs/fusion.md``). Until the matcher has
+observed an offset at all (``clock_residual_s`` NaN: before its first refit and its first 10 frames' arrival
+residual) a view gives a lag sample only when its keypoint frame declares its offset: stamped with a known
+uncertainty (``CameraKeypoints.t_sigma_s``: a phone, stamped through its clock sync on the LiDAR's time base, needs
+offset 0) and the offset in use 0 within 3 of it. Before (2026-12-22) such a phone was fusable (a NaN residual is
+not provisional) but gave no sample: its lag stayed 0, so while settling it was not waited for at all and once
+settled for ``--wait-ms`` only, and every view of its first 2.7-3.3 s of fusable estimates (load ~10) missed its
+LiDAR frame, its keypoint frames coming 0.3-0.5 s after the LiDAR's (``docs/experiments/phone-join-lag-2026-12-22.md``).
+A camera on its own clock (a video file, a synthetic scene's camera) declares nothing and keeps the rule above.
 
 The timing policy (views kept per camera, the bracketing views, the bounded wait) is
 :class:`freecap_core.view_timing.ViewSelector`, the same as the offline pipeline's; this service adds
@@ -108,7 +116,7 @@ from collections.abc import Callable
 import numpy as np
 
 from freecap_core.frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
-from freecap_core.fusion import USABLE_STATUSES, clock_provisional, fusable
+from freecap_core.fusion import CLOCK_AGREE_SIGMA, CLOCK_AGREE_TOL_S, USABLE_STATUSES, clock_provisional, fusable
 from freecap_core.shedding import (
     RECOVER_FRAMES,
     THIN_RECOVER_FRAMES,
@@ -163,12 +171,18 @@ def _posed(est: CameraEstimate) -> bool:
     return est.has_pose and est.status in POSED_STATUSES
 
 
-def _clock_settled(est: CameraEstimate) -> bool:
-    """Is the estimate's clock offset (``t_lidar - t``) observed to be the camera's? Its observed offset
+def _clock_settled(est: CameraEstimate, kp: CameraKeypoints | None = None) -> bool:
+    """Is the estimate's clock offset (``t_lidar - t``) known to be the camera's? Its observed offset
     (``clock_residual_s``) is known and :func:`freecap_core.fusion.clock_provisional` says it agrees: a refit's (or
     a declared) offset always does, a provisional one (0 before the first refit) only when the camera's clock
-    happens to be there."""
-    return math.isfinite(est.clock_residual_s) and not clock_provisional(est)
+    happens to be there. Where the matcher has observed nothing yet (NaN), the keypoint frame ``kp`` may declare it:
+    a frame stamped with a known uncertainty (``t_sigma_s``: a phone, stamped on the host clock through its clock
+    sync and moved onto the LiDAR's time base) needs no offset, so the offset in use must be 0 within 3 of that sigma
+    (``CLOCK_AGREE_SIGMA``, plus ``CLOCK_AGREE_TOL_S``), as for an observed one (module docstring, "lag")."""
+    if math.isfinite(est.clock_residual_s):
+        return not clock_provisional(est)
+    sigma = None if kp is None else kp.t_sigma_s
+    return sigma is not None and abs(est.clock_offset_s) <= CLOCK_AGREE_SIGMA * sigma + CLOCK_AGREE_TOL_S
 
 
 def _bounded_put(buf: collections.OrderedDict, key, value) -> None:
@@ -381,7 +395,7 @@ class FuserService(Service):
                     median, floor = sample_quantiles(d, 0.5, MATCH_DELAY_FLOOR_QUANTILE)
                     self._match_delay[est.camera_id], self._match_floor[est.camera_id] = median, floor
             self.views.add(est.camera_id, self.view_factory(kp, est),
-                           source_arrived=kp_arrived if fusable(est) and _clock_settled(est) else None)
+                           source_arrived=kp_arrived if fusable(est) and _clock_settled(est, kp) else None)
 
     def tick(self) -> None:
         # forget cameras that left

@@ -707,3 +707,56 @@ def test_a_frame_no_camera_waits_for_does_not_go_while_a_queued_view_for_it_sits
         svc.stop()
         th.join(10)
         s.close()
+
+
+def test_a_phone_stamped_through_its_clock_sync_is_waited_for_its_lag_before_the_matcher_observes_its_offset():
+    """A phone's frames are stamped on the LiDAR's time base through its clock sync (``t_sigma_s``: 4 ms), so its
+    offset is 0 from the start; they reach the fuser 4 LiDAR periods (0.4 s) after their LiDAR frames. Its estimates
+    carry offset 0 and no observed offset yet (``clock_residual_s`` NaN: the matcher's first refit and its arrival
+    residual come later): fusable, and now lag samples too, so the LiDAR frames wait for the phone and are fused with
+    its views from its first view on. Before, a NaN residual gave no sample: lag 0, the phone (settling) was not waited
+    for at all and none of its views reached a LiDAR frame (the Chromium phones' first 2.7-3.3 s of fusable estimates).
+    phone-2, stamped on arrival (no ``t_sigma_s``: nothing declares its offset), still gives no sample under a NaN
+    residual (``test_a_provisional_clock_offset_gives_no_lag``)."""
+    rng = np.random.default_rng(13)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    double = RecordingFuser()
+    wait_s = 0.1
+    svc = FuserService(BusConfig(hub=hub), wait_s=wait_s, max_dt_s=0.05, factory=lambda: double,
+                       view_factory=lk._View)
+    th = _run(svc)
+
+    def put_phone(cam, tc, seq, t_sigma_s):
+        kp, est = _camera(rng, cam, tc, seq, 0.0, float("nan"))
+        s.put(keys.camera_keypoints("default", cam), schema.encode(dataclasses.replace(kp, t_sigma_s=t_sigma_s)))
+        s.put(keys.camera_estimate("default", cam), schema.encode(est))
+
+    try:
+        toks = [declare_alive(s, "default", "camera", cam, "1-a") for cam in ("phone-1", "phone-2")]
+        lk.wait_for(lambda: svc.alive_cameras() == {"phone-1", "phone-2"}, 10, what="both tokens at the fuser")
+        lag_frames, n = 4, 20
+        for k in range(n):  # a 10-Hz LiDAR; each phone's view of frame k (LiDAR t 10 ms after it) comes with k + 4
+            t = 1.0 + 0.1 * k
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, k)))
+            if k >= lag_frames:
+                put_phone("phone-1", t - 0.1 * lag_frames + 0.01, k - lag_frames, 0.004)
+                put_phone("phone-2", t - 0.1 * lag_frames + 0.02, k - lag_frames, None)
+            time.sleep(0.1)
+        for k in range(n - lag_frames, n):  # the phones' last views
+            put_phone("phone-1", 1.0 + 0.1 * k + 0.01, k, 0.004)
+            put_phone("phone-2", 1.0 + 0.1 * k + 0.02, k, None)
+        lk.wait_for(lambda: len(double.calls) == n, 10, what="every LiDAR frame fused")
+        assert svc.views.lag("phone-1") > wait_s  # measured from its first view: 0.4 s
+        assert svc.views.lag("phone-2") == 0.0  # nothing declares its offset: no sample before the matcher's
+        with_phone = [seq for seq, views, _ in double.calls if any(c == "phone-1" for c, _ in views)]
+        # main: [] (lag 0: not waited for). The first lag_frames + 1 frames went before any sample; a loaded machine
+        # may delay a view past its frame's wait now and then: most, not all
+        later = range(lag_frames + 1, n)
+        assert len([k for k in with_phone if k in later]) >= 0.75 * len(later), (with_phone, double.calls)
+        for tok in toks:
+            tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
