@@ -212,6 +212,20 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
         return {**{k: s.get(k, {}).get(cid) if isinstance(s.get(k), dict) else (cid in s.get(k, ())) for k in
                    ("camera_lag_ms", "camera_matching_delay_ms", "cameras_late", "cameras_shed")},
                 "shed_level": s.get("shed_level"), "frames_by_shed_level": s.get("frames_by_shed_level")}
+    # the phone's liveliness token at the fuser: runs of LiDAR releases after its first wait_* mark with none for it
+    # (its token gone there: the fuser offers and waits for live cameras only), as (first seq, last seq, s, estimates
+    # that came meanwhile; a run to the last release is the phone leaving at the end: not counted); one such 0.6-s gap
+    # was seen in 24 joins (docs/experiments/given-not-taken-2026-12-21f.md), none in 22 (phone-join-lag-2026-12-22.md)
+    token_gaps, gap = [], None
+    rel_order = sorted(release, key=lambda s: release[s][1])
+    first_alive = next((i for i, s in enumerate(rel_order) if s in kind), len(rel_order))
+    for s in rel_order[first_alive:]:  # a run to the last release is the phone leaving at the end: not a gap
+        if s not in kind:
+            gap = [s, s] if gap is None else [gap[0], s]
+        elif gap is not None:
+            w0g, w1g = release[gap[0]][1], release[gap[1]][1]
+            token_gaps.append((gap[0], gap[1], round(w1g - w0g, 2), sum(w0g <= w <= w1g for w in recv.values())))
+            gap = None
     # after the first fused frame, to the end: the LiDAR frames fused with the phone among those released, and what
     # the releases took the phone for (how it contributes once joined, not only when it first does)
     after = [s for s, (_, w) in release.items() if w >= w_fused]
@@ -221,7 +235,7 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
             "after_first_fused": {"releases": len(after), "fused_with_phone": sum(s in used for s in after),
                                   "by_phone_kind": dict(sorted(collections.Counter(
                                       kind.get(s, "not_alive").split("_")[0] for s in after).items()))},
-            "per_estimate": per}
+            "token_gaps": token_gaps, "per_estimate": per}
 
 
 def test_the_frame_code_stand_in_gives_the_scene_people_through_the_shipped_pipeline(tmp_path):
@@ -398,6 +412,9 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
     statuses = [(w, decode_status(b)) for w, b in fuser_status]
     for cid, row in report.items():
         row["join_trace"] = join_trace(cid, ests.items, fused.items, marks, statuses, kps.items)
+        # the phone hub's joins and leaves over the run (2 and 0 until the end: no page reconnected; a reconnect
+        # withdraws the phone's token until its new camera's first frame, services/stages/camera_ingest.py)
+        row["hub_joined_left"] = [live.get("phone", {}).get("joined"), live.get("phone", {}).get("left")]
     print("phone clock report:", json.dumps(report, default=str))
     for cid, row in report.items():  # the join, and no acquisition delay making the phone late at its first fusable one
         # counted, not timed: of its fusable estimates before the first fused one, those missed for the join itself
