@@ -140,13 +140,18 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
     frame with the phone: ``no_lidar``: no LiDAR frame within ``max_dt_s`` of its ``t_lidar``; ``given``: a LiDAR
     frame within it was released after the estimate came and the fuser handed the view to ``Fuser.process`` (its
     ``given_camera`` mark: ``used`` if that frame's fused persons name the phone, ``not_used`` if the core left it
-    out), or the shedding level left it out (``shed``), or it was not handed (``not_taken``: the estimate waited in
-    the fuser's inbox while the frame went; before the fuser took queued camera items first, these read
-    ``given_not_used``: 6 of 6 such verdicts in 5 runs at load 2-8, docs/experiments/phone-unused-2026-12-21f.md); else ``missed:<kind>_<state>``: every such frame was released before, the kind and state the fuser's
+    out), or the shedding level left it out (``shed``), or it was not handed: ``queued`` (the worker took the
+    estimate from the inbox, its ``estimate_start`` mark, after every such frame went; before the fuser took queued
+    camera items first, these read ``given_not_used``: 6 of 6 such verdicts in 5 runs at load 2-8,
+    docs/experiments/phone-unused-2026-12-21f.md), ``not_alive`` (taken before one of them went, but the phone had
+    no liveliness token at the fuser then: no ``wait_*`` mark for it at that release; the fuser offers the views of
+    live cameras only), else ``not_taken`` (neither: not the frame's bracketing view, or its keypoint frame not yet
+    in; docs/experiments/given-not-taken-2026-12-21f.md); else ``missed:<kind>_<state>``: every such frame was released before, the kind and state the fuser's
     ``wait_*`` mark gave the phone at the last of those releases (``settled`` / ``settling`` / ``late`` /
     ``unusable``; ``open``: not passed). Also the kinds of all LiDAR releases in that span, and the fuser status
     (matching delay, lag, late) at the first fusable estimate and at the first fused frame."""
     recv = {s: w for e, src, s, _, w in marks if e == "estimate_recv" and src == cid}
+    taken = {s: w for e, src, s, _, w in marks if e == "estimate_start" and src == cid}  # the worker took it then
     release = {s: (t, w) for e, src, s, t, w in marks if e == "release" and not src.startswith(("phone", "cam"))}
     lidar_recv = {s: w for e, src, s, _, w in marks if e == "recv" and not src.startswith(("phone", "cam"))}
     kind = {s: e[5:] for e, src, s, _, _ in marks if e.startswith("wait_") and src == cid}
@@ -181,8 +186,12 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
             v = f"no_lidar:{round(1e3 * float(np.min(np.abs(lid_t - e.t_lidar)))) if len(lid_t) else None}"
         elif any(release[s][1] >= recv[e.seq] for s in near):
             mine = [s for s in near if (s, round(e.t_lidar, 6)) in handed]
+            went = [s for s in near if release[s][1] >= recv[e.seq]]  # the frames that went after it came
             v = ("given_used" if any(s in used for s in mine) else "given_not_used" if mine else
-                 "given_shed" if any(s in shed for s in near) else "given_not_taken")
+                 "given_shed" if any(s in shed for s in near) else
+                 "given_queued" if all(taken.get(e.seq, math.inf) > release[s][1] for s in went) else
+                 "given_not_alive" if any(s not in kind for s in went if taken.get(e.seq, math.inf) <= release[s][1])
+                 else "given_not_taken")
         else:
             v = f"missed:{kind.get(max(near, key=lambda s: release[s][1]), 'not_alive')}"
         out[v.split(":")[0] if v.startswith("no_lidar") else v] += 1
@@ -203,6 +212,20 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
         return {**{k: s.get(k, {}).get(cid) if isinstance(s.get(k), dict) else (cid in s.get(k, ())) for k in
                    ("camera_lag_ms", "camera_matching_delay_ms", "cameras_late", "cameras_shed")},
                 "shed_level": s.get("shed_level"), "frames_by_shed_level": s.get("frames_by_shed_level")}
+    # the phone's liveliness token at the fuser: runs of LiDAR releases after its first wait_* mark with none for it
+    # (its token gone there: the fuser offers and waits for live cameras only), as (first seq, last seq, s, estimates
+    # that came meanwhile; a run to the last release is the phone leaving at the end: not counted); one such 0.6-s gap
+    # was seen in 24 joins (docs/experiments/given-not-taken-2026-12-21f.md), none in 22 (phone-join-lag-2026-12-22.md)
+    token_gaps, gap = [], None
+    rel_order = sorted(release, key=lambda s: release[s][1])
+    first_alive = next((i for i, s in enumerate(rel_order) if s in kind), len(rel_order))
+    for s in rel_order[first_alive:]:  # a run to the last release is the phone leaving at the end: not a gap
+        if s not in kind:
+            gap = [s, s] if gap is None else [gap[0], s]
+        elif gap is not None:
+            w0g, w1g = release[gap[0]][1], release[gap[1]][1]
+            token_gaps.append((gap[0], gap[1], round(w1g - w0g, 2), sum(w0g <= w <= w1g for w in recv.values())))
+            gap = None
     # after the first fused frame, to the end: the LiDAR frames fused with the phone among those released, and what
     # the releases took the phone for (how it contributes once joined, not only when it first does)
     after = [s for s, (_, w) in release.items() if w >= w_fused]
@@ -212,7 +235,7 @@ def join_trace(cid: str, est_items, fused_items, marks, statuses, kp_items=(), m
             "after_first_fused": {"releases": len(after), "fused_with_phone": sum(s in used for s in after),
                                   "by_phone_kind": dict(sorted(collections.Counter(
                                       kind.get(s, "not_alive").split("_")[0] for s in after).items()))},
-            "per_estimate": per}
+            "token_gaps": token_gaps, "per_estimate": per}
 
 
 def test_the_frame_code_stand_in_gives_the_scene_people_through_the_shipped_pipeline(tmp_path):
@@ -389,6 +412,9 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
     statuses = [(w, decode_status(b)) for w, b in fuser_status]
     for cid, row in report.items():
         row["join_trace"] = join_trace(cid, ests.items, fused.items, marks, statuses, kps.items)
+        # the phone hub's joins and leaves over the run (2 and 0 until the end: no page reconnected; a reconnect
+        # withdraws the phone's token until its new camera's first frame, services/stages/camera_ingest.py)
+        row["hub_joined_left"] = [live.get("phone", {}).get("joined"), live.get("phone", {}).get("left")]
     print("phone clock report:", json.dumps(report, default=str))
     for cid, row in report.items():  # the join, and no acquisition delay making the phone late at its first fusable one
         # counted, not timed: of its fusable estimates before the first fused one, those missed for the join itself
