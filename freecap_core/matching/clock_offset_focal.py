@@ -24,9 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..frames import CameraKeypoints
-from ..geometry import opencv_matrix_to_rvec
 from ..pnp import MIN_POINTS, refine_lm, solve_sqpnp
 from ..timesync import FrameInterval, LidarBuffer, frames_for_camera_time, minimize_bounded_steps, search_offset_steps
+from .batch_lm import pack_problems, refine_packed_lm
 from .config import MatchingConfig, RefitConfig
 from .costs import MAX_LM_POINTS, gather_pairs, quantile80, subsample
 from .static_camera import FOCAL_SIGMA, StaticPool
@@ -416,26 +416,23 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
         if cache is not None:
             cache["n"] = len(e2)
         return float(e2.mean())
+    # every record's pose at this candidate in one batched LM from the records' tracked poses (batch_lm: the same
+    # objective as OpenCV's solvePnPRefineLM at ~1/3 of 15 calls' CPU); the correspondences per offset are packed
+    # once per refit (the focal searches revisit offsets). Still one step per record with pairs, as before.
+    items = []
     for i, rec in enumerate(recs):
-        init = rec.pose
         Xx = _calib_pairs_cached(cache, i, rec, offset, lidar)
-        if not Xx:
-            continue
-        X, x = Xx
-        pose = None
-        if init is not None:
-            # the same start at every candidate: its rotation vector, and the pairs' finiteness, once per refit
-            rv = cache.get(("rvec", i)) if cache is not None else None
-            if rv is None:
-                rv = opencv_matrix_to_rvec(init[0])
-                if cache is not None:
-                    cache[("rvec", i)] = rv
-            clean = cache.get(("finite", i, offset)) if cache is not None else None
-            if clean is None:
-                clean = bool(np.isfinite(X).all() and np.isfinite(x).all())
-                if cache is not None:
-                    cache[("finite", i, offset)] = clean
-            pose = refine_lm(X, x, K, *init, iterations=CALIB_LM_ITERATIONS, clean=clean, rvec=rv)
+        if Xx:
+            items.append((rec.pose, *Xx))
+    packed = cache.get(("packed", offset)) if cache is not None else None
+    if packed is None:
+        packed = pack_problems([X for _, X, _ in items], [x for _, _, x in items])
+        if cache is not None:
+            cache[("packed", offset)] = packed
+    starts = [p for p, _, _ in items]
+    poses = refine_packed_lm(packed, K, [p[0] if p is not None else None for p in starts],
+                             [p[1] if p is not None else None for p in starts], iterations=CALIB_LM_ITERATIONS)
+    for (_, X, x), pose in zip(items, poses, strict=True):
         if pose is None:
             pose = solve_sqpnp(X, x, K)
             pose = refine_lm(X, x, K, *pose) if pose is not None else None

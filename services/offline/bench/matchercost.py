@@ -62,6 +62,8 @@ SECTIONS = (
     ("freecap_core.matching.clock_offset_focal", "refine_lm"),
     ("freecap_core.matching.optmatch", "refine_lm"),
     ("freecap_core.matching.tracking", "refine_lm"),
+    # the refits' per-record fits batched (numpy LM over every record of a candidate, batch_lm)
+    ("freecap_core.matching.clock_offset_focal", "refine_packed_lm"),
 )
 
 
