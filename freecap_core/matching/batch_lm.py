@@ -116,12 +116,15 @@ def refine_poses_lm(Xs, xs, K: np.ndarray, Rs, ts, *, iterations: int = 10, rel_
 class PackedProblems:
     """B PnP problems' correspondences padded to one array (built once, refined at many K and starts).
 
-    count: B; keep (nb,) int: the problems with at least ``pnp.MIN_POINTS`` finite joints, in order; Xh
-    (nb, N, 4) homogeneous world points m (0 at padding); x (nb, N, 2) px (0 at padding); mf (nb, N) 1 at real
-    joints, 0 at padding."""
+    count: B; keep (nb,) int: the problems with at least ``pnp.MIN_POINTS`` finite joints, in order; counts (nb,)
+    int: their finite joints (a problem's rows come first, padding after them); dropped (nb,) bool: a problem
+    had non-finite rows (left out); Xh (nb, N, 4) homogeneous world points m (0 at padding); x (nb, N, 2) px (0 at
+    padding); mf (nb, N) 1 at real joints, 0 at padding."""
 
     count: int
     keep: np.ndarray
+    counts: np.ndarray
+    dropped: np.ndarray
     Xh: np.ndarray
     x: np.ndarray
     mf: np.ndarray
@@ -130,16 +133,18 @@ class PackedProblems:
 def pack_problems(Xs, xs) -> PackedProblems:
     """:class:`PackedProblems` of world points Xs (B arrays (N_b, 3) m) and pixels xs (B arrays (N_b, 2) px): each
     problem's finite rows (both finite), padded to the largest."""
-    cleaned, keep = [], []
+    cleaned, keep, dropped = [], [], []
     for b in range(len(Xs)):
         X = np.asarray(Xs[b], np.float64).reshape(-1, 3)
         x = np.asarray(xs[b], np.float64).reshape(-1, 2)
         good = np.isfinite(X).all(1) & np.isfinite(x).all(1)
-        if not good.all():
+        some = not good.all()
+        if some:
             X, x = X[good], x[good]
         if len(X) >= MIN_POINTS:
             cleaned.append((X, x))
             keep.append(b)
+            dropped.append(some)
     nb = len(keep)
     N = max((len(X) for X, _ in cleaned), default=0)
     Xh = np.zeros((nb, N, 4))
@@ -149,7 +154,8 @@ def pack_problems(Xs, xs) -> PackedProblems:
         n = len(Xi)
         Xh[i, :n, :3], obs[i, :n], mf[i, :n] = Xi, xi, 1.0
     Xh[..., 3] = 1.0
-    return PackedProblems(len(Xs), np.array(keep, np.int64), Xh, obs, mf)
+    counts = np.array([len(X) for X, _ in cleaned], np.int64)
+    return PackedProblems(len(Xs), np.array(keep, np.int64), counts, np.array(dropped, bool), Xh, obs, mf)
 
 
 def refine_packed_lm(packed: PackedProblems, K: np.ndarray, Rs, ts, *, iterations: int = 10,
@@ -230,3 +236,47 @@ def refine_packed_lm(packed: PackedProblems, K: np.ndarray, Rs, ts, *, iteration
         if fin[i]:
             out[b] = (T[i, :3].T.copy(), T[i, 3].copy())
     return out
+
+
+def packed_squared_errors(packed: PackedProblems, K: np.ndarray, poses) -> np.ndarray:
+    """Squared re-projection errors (nb, N) px^2 of the packed problems' joints under ``poses`` (one (R, t) or None
+    per problem packed, as :func:`refine_packed_lm` returns them), row i for problem ``packed.keep[i]``: NaN at
+    padding, for a problem without a pose, and (as ``clock_offset_focal.squared_errors``) for a joint within 1 mm of
+    the camera plane or behind it."""
+    nb = len(packed.keep)
+    T = np.zeros((nb, 4, 3))
+    has = np.zeros(nb, bool)
+    for i, b in enumerate(packed.keep.tolist()):
+        p = poses[b]
+        if p is not None:
+            T[i, :3] = np.asarray(p[0], np.float64).T
+            T[i, 3] = np.asarray(p[1], np.float64).reshape(3)
+            has[i] = True
+    P = packed.Xh @ T
+    z = P[..., 2]
+    valid = (z > 1e-3) & (packed.mf > 0) & has[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(valid, z, np.nan)
+        du = K[0, 0] * P[..., 0] / z + K[0, 2] - packed.x[..., 0]
+        dv = K[1, 1] * P[..., 1] / z + K[1, 2] - packed.x[..., 1]
+    return du * du + dv * dv
+
+
+def trimmed_sums(e2: np.ndarray, counts: np.ndarray, factor: float = 4.0) -> np.ndarray:
+    """Per row of e2 (nb, N) (its first counts[i] entries real, NaN after them): the sum of the real entries each
+    capped at ``factor`` x the row's 80th percentile (numpy's linear interpolation; + 1e-9), as
+    ``np.minimum(v, quantile80(v) * factor + 1e-9).sum()`` of each row's real entries v. NaN among the real entries
+    sorts last (as ``np.partition`` puts it), and a NaN entry makes its row's sum NaN."""
+    s = np.sort(e2, axis=1)  # NaN last: the real values' order statistics come first
+    n = counts.astype(np.int64)
+    h = 0.8 * (n - 1)
+    lo = h.astype(np.int64)
+    hi = np.minimum(lo + 1, n - 1)
+    rows = np.arange(len(e2))
+    a, b = s[rows, lo], s[rows, hi]
+    g = h - lo
+    d = b - a
+    q = np.where(g >= 0.5, b - d * (1.0 - g), a + d * g)
+    capped = np.minimum(e2, q[:, None] * factor + 1e-9)
+    real = np.arange(e2.shape[1])[None, :] < n[:, None]
+    return np.where(real, capped, 0.0).sum(1)

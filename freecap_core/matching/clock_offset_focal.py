@@ -26,7 +26,7 @@ import numpy as np
 from ..frames import CameraKeypoints
 from ..pnp import MIN_POINTS, refine_lm, solve_sqpnp
 from ..timesync import FrameInterval, LidarBuffer, frames_for_camera_time, minimize_bounded_steps, search_offset_steps
-from .batch_lm import pack_problems, refine_packed_lm
+from .batch_lm import pack_problems, packed_squared_errors, refine_packed_lm, trimmed_sums
 from .config import MatchingConfig, RefitConfig
 from .costs import MAX_LM_POINTS, gather_pairs, quantile80, subsample
 from .static_camera import FOCAL_SIGMA, StaticPool
@@ -432,11 +432,27 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
     starts = [p for p, _, _ in items]
     poses = refine_packed_lm(packed, K, [p[0] if p is not None else None for p in starts],
                              [p[1] if p is not None else None for p in starts], iterations=CALIB_LM_ITERATIONS)
-    for (_, X, x), pose in zip(items, poses, strict=True):
-        if pose is None:
+    # the objective's per-record sums over the packed arrays at once (records packed whole and with a pose); the
+    # rest (a fallback pose, non-finite rows) record by record
+    sums = {}
+    fitted = [k for k, d in zip(packed.keep.tolist(), packed.dropped.tolist(), strict=True)
+              if not d and poses[k] is not None]
+    if fitted:
+        e2 = packed_squared_errors(packed, K, poses)
+        row = {k: i for i, k in enumerate(packed.keep.tolist())}
+        sel = np.array([row[k] for k in fitted])
+        s = trimmed_sums(e2[sel], packed.counts[sel])
+        sums = {k: (float(v), int(c)) for k, v, c in zip(fitted, s.tolist(), packed.counts[sel].tolist(), strict=True)}
+    for k, ((_, X, x), pose) in enumerate(zip(items, poses, strict=True)):
+        hit = sums.get(k)
+        if hit is None and pose is None:
             pose = solve_sqpnp(X, x, K)
             pose = refine_lm(X, x, K, *pose) if pose is not None else None
         yield
+        if hit is not None:
+            tot += hit[0]
+            n += hit[1]
+            continue
         if pose is None:
             continue
         e2 = squared_errors(X, x, *pose, K)

@@ -103,3 +103,26 @@ def test_never_worse_than_the_start():
 def test_rotations_from_rotvecs_matches_opencv(angle):
     w = np.array([[0.6, -0.3, 0.74]]) / np.linalg.norm([0.6, -0.3, 0.74]) * angle
     assert np.abs(rotations_from_rotvecs(w)[0] - opencv_rvec_to_matrix(w[0])).max() < 1e-12
+
+
+def test_packed_errors_and_trimmed_sums_equal_the_per_record_objective():
+    from freecap_core.matching.batch_lm import packed_squared_errors, trimmed_sums
+    from freecap_core.matching.clock_offset_focal import squared_errors
+    from freecap_core.matching.costs import quantile80
+
+    rng = np.random.default_rng(5)
+    recs = _records(rng, 7, noise_px=2.0)
+    Xs = [r[0] for r in recs]
+    Xs[4] = Xs[4] + [0.0, 0.0, -40.0]  # this record's joints behind its camera: NaN errors, a NaN sum
+    xs = [r[1] + rng.standard_t(2, r[1].shape) * 5 for r in recs]  # heavy-tailed: the trim acts
+    poses = [(r[2], r[3]) for r in recs]
+    packed = pack_problems(Xs, xs)
+    e2 = packed_squared_errors(packed, K, poses)
+    sums = trimmed_sums(e2, packed.counts)
+    for i, (X, x, (R, t)) in enumerate(zip(Xs, xs, poses, strict=True)):
+        v = squared_errors(X, x, R, t, K)
+        ref = float(np.minimum(v, quantile80(v) * 4.0 + 1e-9).sum())
+        if i == 4:
+            assert np.isnan(ref) and np.isnan(sums[i])
+        else:
+            assert sums[i] == pytest.approx(ref, rel=1e-12)
