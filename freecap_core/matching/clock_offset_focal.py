@@ -429,7 +429,8 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
         packed = pack_problems([X for _, X, _ in items], [x for _, _, x in items])
         if cache is not None:
             cache[("packed", offset)] = packed
-    starts = [p for p, _, _ in items]
+    # a record without a tracked pose starts from SQPnP at this candidate's K (before: SQPnP + its own LM)
+    starts = [p if p is not None else solve_sqpnp(X, x, K) for p, X, x in items]
     poses = refine_packed_lm(packed, K, [p[0] if p is not None else None for p in starts],
                              [p[1] if p is not None else None for p in starts], iterations=CALIB_LM_ITERATIONS)
     # the objective's per-record sums over the packed arrays at once (records packed whole and with a pose); the
@@ -445,7 +446,7 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
         sums = {k: (float(v), int(c)) for k, v, c in zip(fitted, s.tolist(), packed.counts[sel].tolist(), strict=True)}
     for k, ((_, X, x), pose) in enumerate(zip(items, poses, strict=True)):
         hit = sums.get(k)
-        if hit is None and pose is None:
+        if hit is None and pose is None and items[k][0] is not None:  # the batch failed from the tracked pose
             pose = solve_sqpnp(X, x, K)
             pose = refine_lm(X, x, K, *pose) if pose is not None else None
         yield
