@@ -12,18 +12,20 @@ Objective and model, per problem b: the sum over its joints of the squared re-pr
     e_bn = pi(K (R_b X_bn + t_b)) - x_bn,      C_b = sum_n |e_bn|^2,
 
 the same objective as ``cv2.solvePnPRefineLM`` (no weights, no robust loss, no distortion), so at convergence
-both land on the same minimum (to the solvers' tolerances). Parametrisation: a left rotation increment
-R <- exp([w]x) R and t <- t + dt (6 parameters per problem). The Jacobian of a joint's pixel (u, v) against
-(w, dt), with a = R X, P = a + t, z = P_z:
+both land on the same minimum (to the solvers' tolerances). Parametrisation: the camera-frame point rotated,
+R <- exp([w]x) R, t <- exp([w]x) t + dt (6 parameters per problem; dP/dw = -[P]x for P = R X + t). Residuals are
+taken in units of 1 / fx about the principal point (the pixel cost / fx^2: the LM step does not depend on the
+scale; v is scaled by fy / fx when they differ), so with xn = P_x / P_z, yn = P_y / P_z, iz = 1 / P_z:
 
-    du/dP = (fx / z, 0, -fx P_x / z^2),   dv/dP = (0, fy / z, -fy P_y / z^2),
-    du/dw = a x du/dP,  du/dt = du/dP      (and the same for v),
+    du/dw = (-xn yn, 1 + xn^2, -yn),     du/dt = (iz, 0, -xn iz),
+    dv/dw = (-(1 + yn^2), xn yn, xn),   dv/dt = (0, iz, -yn iz).
 
-since dP/dw = -[a]x and j . (w x a) = w . (a x j). Each iteration solves (J^T J + lambda diag(J^T J)) d = -J^T e
-per problem (Marquardt's scaling, lambda starting at 1e-3 as OpenCV's solver does), takes the step where it
-lowers C_b (lambda / 10) and keeps the pose otherwise (lambda x 10). A problem stops when a taken step lowers
-C_b by less than ``rel_tol`` of it or its largest parameter change is below ``step_tol``; the loop ends when
-all have stopped or after ``iterations``. Deterministic: fixed operations on the inputs (no clock, no random).
+Each iteration solves (J^T J + lambda diag(J^T J)) d = -J^T e per problem (Marquardt's scaling, lambda from
+:data:`LAMBDA0`), takes the step where it lowers C_b (lambda / 10) and keeps the pose otherwise (lambda x 10). A
+problem stops when a step (taken or not) changes C_b by less than ``rel_tol`` of it or moves no parameter by
+``step_tol``, or its damping passes 1e12; the loop ends when all have stopped or after ``iterations``.
+Deterministic: fixed operations on the inputs (no clock, no random); a problem's fit does not depend on its
+batch-mates beyond rounding (each solve is its own; padding rows are exact zeros, but the sums' order may change).
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ import numpy as np
 
 from ..pnp import MIN_POINTS
 
-LAMBDA0 = 1e-3  # initial Marquardt damping (OpenCV's LM starts at 1e-3 too)
-REL_TOL = 1e-10  # a taken step lowering the cost by less than this fraction of it: converged
+LAMBDA0 = 1e-3  # initial Marquardt damping (a close start: nearly Gauss-Newton from the first step)
+REL_TOL = 1e-10  # a step changing the cost by less than this fraction of it: converged
 STEP_TOL = 1e-10  # ... or changing no parameter (rad, m) by more than this
 
 
