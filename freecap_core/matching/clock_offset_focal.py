@@ -24,9 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..frames import CameraKeypoints
-from ..geometry import opencv_matrix_to_rvec
 from ..pnp import MIN_POINTS, refine_lm, solve_sqpnp
 from ..timesync import FrameInterval, LidarBuffer, frames_for_camera_time, minimize_bounded_steps, search_offset_steps
+from .batch_lm import pack_problems, packed_squared_errors, refine_packed_lm, trimmed_sums
 from .config import MatchingConfig, RefitConfig
 from .costs import MAX_LM_POINTS, gather_pairs, quantile80, subsample
 from .static_camera import FOCAL_SIGMA, StaticPool
@@ -416,30 +416,44 @@ def calib_cost_steps(recs, offset, f, Kc, lidar: LidarBuffer, cache: dict | None
         if cache is not None:
             cache["n"] = len(e2)
         return float(e2.mean())
+    # every record's pose at this candidate in one batched LM from the records' tracked poses (batch_lm: the same
+    # objective as OpenCV's solvePnPRefineLM at ~1/3 of 15 calls' CPU); the correspondences per offset are packed
+    # once per refit (the focal searches revisit offsets). Still one step per record with pairs, as before.
+    items = []
     for i, rec in enumerate(recs):
-        init = rec.pose
         Xx = _calib_pairs_cached(cache, i, rec, offset, lidar)
-        if not Xx:
-            continue
-        X, x = Xx
-        pose = None
-        if init is not None:
-            # the same start at every candidate: its rotation vector, and the pairs' finiteness, once per refit
-            rv = cache.get(("rvec", i)) if cache is not None else None
-            if rv is None:
-                rv = opencv_matrix_to_rvec(init[0])
-                if cache is not None:
-                    cache[("rvec", i)] = rv
-            clean = cache.get(("finite", i, offset)) if cache is not None else None
-            if clean is None:
-                clean = bool(np.isfinite(X).all() and np.isfinite(x).all())
-                if cache is not None:
-                    cache[("finite", i, offset)] = clean
-            pose = refine_lm(X, x, K, *init, iterations=CALIB_LM_ITERATIONS, clean=clean, rvec=rv)
-        if pose is None:
+        if Xx:
+            items.append((rec.pose, *Xx))
+    packed = cache.get(("packed", offset)) if cache is not None else None
+    if packed is None:
+        packed = pack_problems([X for _, X, _ in items], [x for _, _, x in items])
+        if cache is not None:
+            cache[("packed", offset)] = packed
+    # a record without a tracked pose starts from SQPnP at this candidate's K (before: SQPnP + its own LM)
+    starts = [p if p is not None else solve_sqpnp(X, x, K) for p, X, x in items]
+    poses = refine_packed_lm(packed, K, [p[0] if p is not None else None for p in starts],
+                             [p[1] if p is not None else None for p in starts], iterations=CALIB_LM_ITERATIONS)
+    # the objective's per-record sums over the packed arrays at once (records packed whole and with a pose); the
+    # rest (a fallback pose, non-finite rows) record by record
+    sums = {}
+    fitted = [k for k, d in zip(packed.keep.tolist(), packed.dropped.tolist(), strict=True)
+              if not d and poses[k] is not None]
+    if fitted:
+        e2 = packed_squared_errors(packed, K, poses)
+        row = {k: i for i, k in enumerate(packed.keep.tolist())}
+        sel = np.array([row[k] for k in fitted])
+        s = trimmed_sums(e2[sel], packed.counts[sel])
+        sums = {k: (float(v), int(c)) for k, v, c in zip(fitted, s.tolist(), packed.counts[sel].tolist(), strict=True)}
+    for k, ((_, X, x), pose) in enumerate(zip(items, poses, strict=True)):
+        hit = sums.get(k)
+        if hit is None and pose is None and items[k][0] is not None:  # the batch failed from the tracked pose
             pose = solve_sqpnp(X, x, K)
             pose = refine_lm(X, x, K, *pose) if pose is not None else None
         yield
+        if hit is not None:
+            tot += hit[0]
+            n += hit[1]
+            continue
         if pose is None:
             continue
         e2 = squared_errors(X, x, *pose, K)
