@@ -119,6 +119,14 @@ class TrackingConfig:
     by the margin factor). Off by default: on the benchmark it withholds ~8 right matches per wrong one (train 99.14
     -> 99.01 % accuracy, 0.181 -> 0.166 % false; docs/experiments/match-false-2026-12-21f.md). Pairs kept on past
     evidence (``keep_gate``) are never affected.
+    occlusion_cost: cost added to every pair of a LiDAR person per unit of its hidden fraction (the share of its
+    in-image joint weight hidden from the camera behind nearer LiDAR people under the pose,
+    :mod:`~freecap_core.matching.visibility`), in the pair cost's units (fractions of the person's size), >= 0; 0 = off.
+    A LiDAR person >= 0.7 hidden is detected on 12 % of frames against 89 % in the clear (wide train scenes), a
+    log-odds gap of ~4 (~5 per unit hidden fraction), and near the gate the right pairs' log-likelihood falls by ~60 per
+    unit cost: 0.09 per unit hidden fraction is that prior in cost units. Off by default (decided on train): on 20 wide
+    train seeds 0.09 took 14 false matches off 150 and 381 right ones off 27,556; on the bench presets it cost up to
+    0.5 pp of accuracy and no false match (docs/experiments/match-occlusion-2026-12-22.md).
     """
 
     lost_after_s: float = 0.5
@@ -128,10 +136,13 @@ class TrackingConfig:
     keep_min_hits: float = 10.0
     scale_evidence: bool = True
     withhold_tied: bool = False
+    occlusion_cost: float = 0.0
 
     def __post_init__(self):
         if not (self.lost_after_s > 0 and self.degrade_frames >= 1 and 0 < self.hysteresis <= 1):
             raise ConfigError("TrackingConfig: lost_after_s > 0, degrade_frames >= 1, 0 < hysteresis <= 1")
+        if not self.occlusion_cost >= 0:
+            raise ConfigError("TrackingConfig: occlusion_cost >= 0 (0 = off)")
         if not (self.keep_gate >= 1.0 and self.keep_min_hits >= 0):
             raise ConfigError("TrackingConfig: keep_gate >= 1 (a factor on the gate; 1 = off) and keep_min_hits >= 0")
 

@@ -40,6 +40,7 @@ from .image_scale import ScaleCheck, systematic_variance
 from .optmatch import ProposalSearch, advance_units
 from .static_camera import StaticPool
 from .types import FrameContext, MotionState, Refined, TrackedAssignment
+from .visibility import hidden_fraction, hidden_joints
 
 TRACK_MIN_JOINTS = 4  # joints a tracked person needs to be assigned (the pose pools everyone's joints)
 TRACK_LM_ITERATIONS = 2  # Gauss-Newton iterations from the filter's prediction: ~2 um of camera centre
@@ -50,6 +51,9 @@ JERK_SUPPORT = 2.5  # a frame whose median error under the prediction is this x 
 JERK_MIN_PEOPLE = 2  # people whose own pairs must each show a jerk before one frame restarts the filter
 JERK_MIN_JOINTS = 3  # inlier pairs a person needs to count in that test
 SWAP_RATIO = 0.5  # a detection is mirrored (left <-> right) when its mirror fits a LiDAR person at under this x the cost
+HIDDEN_REUSE_DEG = 0.5  # a frame's hidden joints are reused for a later pose of the frame within this many degrees ...
+HIDDEN_REUSE_M = 0.1  # ... and metres of camera centre (at 10 m and f = 1000 px: ~9 px, 1 % of depth)
+_HIDDEN_REUSE_COS = float(np.cos(np.deg2rad(HIDDEN_REUSE_DEG)))
 
 
 _JTJ_FLOOR = 1e-9 * np.eye(6)  # added to the frame's J^T J before its inverse (a degenerate fit stays invertible)
@@ -181,6 +185,7 @@ class PoseTracker:
         self.counts = {"mirrored": 0}  # detections mirrored (left <-> right) before assignment
         self.scale = ScaleCheck()  # the image-scale evidence of every pair (image_scale.py)
         self._scale_sys = None  # (frame context, systematic variance (P,)) of the scale evidence
+        self._hidden_cache = None  # (frame context, its X3, R, t, hidden joints (P, J)) of the last occlusion test
 
     @property
     def is_static(self) -> bool:
@@ -223,6 +228,13 @@ class PoseTracker:
             dist = joint_distances(uv[0], uv[1], rec.x2, rec.size)               # (P, D, J)
         cost = np.where(okp, (dist * W).sum(-1) / sw, 1.0)
         tcfg = self.config.tracking
+        if tcfg.occlusion_cost > 0:
+            # a LiDAR person hidden from the camera behind nearer LiDAR people is unlikely to be detected: its pairs
+            # need more evidence, the more of it is hidden (visibility.py)
+            hid = self.hidden(ctx, R, t, uv)
+            if hid.any():
+                frac = hidden_fraction(hid, w3, uv, ctx.frame.image_size)
+                cost = np.where(okp, np.minimum(cost + tcfg.occlusion_cost * frac[:, None], 1.0), cost)
         if tcfg.scale_evidence:  # a pair whose image scale says "another person" is not matched, nor kept (keep_gate)
             cost = self.scale.veto(lids, rec.tids, X3, w3, rec.x2, rec.w2, rec.size, pose, K, cost,
                                    gate * max(1.0, tcfg.keep_gate), self.scale_sys(ctx, pose), key=(ctx, rec.x2),
@@ -239,6 +251,23 @@ class PoseTracker:
         rows, cols = rows[keep], cols[keep]
         self.last_gate_cost = cost
         return TrackedAssignment(rows, cols, cost[rows, cols], dist[rows, cols])
+
+    def hidden(self, ctx: FrameContext, R, t, uv=None) -> np.ndarray:
+        """The LiDAR joints (P, J) bool of ``ctx`` hidden from the camera behind another LiDAR person under the pose
+        (R, t) (:func:`~freecap_core.matching.visibility.hidden_joints`). Once per frame context and pose: a later pose
+        of the same frame within :data:`HIDDEN_REUSE_DEG` / :data:`HIDDEN_REUSE_M` of the one it was computed under
+        (a frame's refinements move projections by a few px) reuses it."""
+        R = np.asarray(R, float)
+        t = np.asarray(t, float)
+        hc = self._hidden_cache
+        if hc is not None and hc[0] is ctx and hc[1] is ctx.X3:
+            R0, t0 = hc[2], hc[3]
+            dR = float(np.clip((np.trace(R0.T @ R) - 1.0) / 2.0, -1.0, 1.0))
+            if dR >= _HIDDEN_REUSE_COS and float(np.sum((R0.T @ t0 - R.T @ t) ** 2)) <= HIDDEN_REUSE_M ** 2:
+                return hc[4]
+        hid = hidden_joints(ctx.X3, ctx.w3, R, t, ctx.K, uv=uv)
+        self._hidden_cache = (ctx, ctx.X3, R, t, hid)
+        return hid
 
     def carry_fit(self, ctx: FrameContext, pose, gate: float, *, fits: int = 1, min_people: int = 1):
         """``pose`` refitted ``fits`` times on the people it matches in ``ctx``: each time every LiDAR person is

@@ -1,0 +1,122 @@
+"""visibility: which LiDAR joints the camera can see (depth order of the LiDAR people's bodies), and the tracked
+assignment that keeps a LiDAR person hidden behind another from taking the nearer person's detection."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from freecap_core.bodypose import lidar_pcm_joints
+from freecap_core.camera import CameraPose
+from freecap_core.frames import CameraKeypoints, LidarPersons
+from freecap_core.matching import MatchingConfig, TrackingConfig
+from freecap_core.matching.visibility import hidden_joints
+from freecap_core.skeleton import smpl_to_coco, template_joints
+from tests.core.matching.test_image_scale import _run
+from tests.fixtures.matching_scenes import people_joints
+
+K = np.array([[1000.0, 0, 640], [0, 1000, 360], [0, 0, 1]])
+# a camera at the origin, 1.2 m up, looking along world +y (x right, z up)
+R_LOOK_Y = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+T_LOOK_Y = np.array([0.0, 1.2, 0.0])
+
+
+def _standing(x: float, y: float) -> np.ndarray:
+    """A 1.7 m person in the rest (T) pose at (x, y) on the floor, facing the camera: PCM joints (15, 3) m, z up."""
+    tj = template_joints(1.7)
+    X, _ = lidar_pcm_joints(np.stack([tj[:, 0], tj[:, 2], tj[:, 1]], -1), np.ones(24))
+    return X + np.array([x, y, 0.0])
+
+
+def test_a_person_behind_another_is_hidden_where_the_nearer_body_covers_them_and_nowhere_else():
+    people = np.stack([_standing(0.0, 8.0),     # in front
+                       _standing(0.0, 10.0),    # right behind them on the camera ray
+                       _standing(2.0, 10.0),    # beside, in the clear
+                       _standing(0.0, 8.1)])    # 10 cm behind the first: one body, not an occluder's depth
+    hid = hidden_joints(people, np.ones(people.shape[:2]), R_LOOK_Y, T_LOOK_Y, K)
+    assert not hid[0].any() and not hid[2].any()
+    assert not hid[3].any()                    # within the depth margin of the body in front
+    # the person behind: torso, hips, shoulders and head are behind the nearer body, the T-pose's outstretched wrists not
+    assert hid[1, [0, 1, 6, 7, 12, 13, 14]].all() and not hid[1, 10:12].any(), hid[1]
+    # weightless joints hide nothing and are not tested
+    w = np.ones(people.shape[:2])
+    w[[0, 3]] = 0.0  # both bodies in front
+    assert not hidden_joints(people, w, R_LOOK_Y, T_LOOK_Y, K).any()
+    # the same order whatever the order of the people (the test is per pair)
+    perm = np.array([2, 3, 1, 0])
+    assert np.array_equal(hidden_joints(people[perm], np.ones((4, 15)), R_LOOK_Y, T_LOOK_Y, K), hid[perm])
+
+
+def test_people_behind_the_camera_hide_nothing():
+    people = np.stack([_standing(0.0, -3.0), _standing(0.0, 10.0)])   # the first behind the camera
+    assert not hidden_joints(people, np.ones((2, 15)), R_LOOK_Y, T_LOOK_Y, K).any()
+
+
+def _hidden_behind_reported_scene(seed: int, seconds: float = 3.0, behind_m: float = 0.8, front_sigma_m: float = 0.06):
+    """A static camera with K sees persons 0-4; the LiDAR reports them and person 5, person 0's double walking
+    ``behind_m`` behind them on the camera's ray and hidden from the camera by them. Person 0's LiDAR joints are
+    noisier (``front_sigma_m`` per joint and frame, the others 2 cm), as a person partly occluded from the LiDAR's own
+    viewpoint is: the hidden double's projection then fits person 0's detection about as well as person 0's own.
+    -> (LiDAR frames, camera frames, true person per detection (list of (D,)))."""
+    rng = np.random.default_rng(seed)
+    W, H = 1280, 720
+    f = 0.9 * np.hypot(W, H)
+    Kc = np.array([[f, 0, W / 2 - 0.5], [0, f, H / 2 - 0.5], [0, 0, 1.0]])
+    t_l = np.arange(0.0, seconds, 0.1)
+    t_c = np.arange(0.02, seconds - 0.05, 1 / 30)
+    J, h = people_joints(rng, 5, np.concatenate([t_l, t_c]))
+    centre = np.array([0.0, -2.0, 0.0])
+    pose = CameraPose.look_at(centre, J[0, :, 0].mean(0))
+    R, tv = pose.R_cam_from_world, pose.t_cam_from_world
+    ray = J[:, 0, 0] - centre
+    J = np.concatenate([J, (J[:, 0] + behind_m * (ray / np.linalg.norm(ray, axis=-1, keepdims=True))[:, None])[:, None]],
+                       axis=1)
+    h = np.append(h, h[0])
+    JL, JC = J[: len(t_l)], J[len(t_l):]
+    lidar_ids = np.arange(6)
+    sigma = np.full((6, 1, 1), 0.02)
+    sigma[0] = front_sigma_m
+    lidar = []
+    for k, t in enumerate(t_l):
+        jn = JL[k][lidar_ids] + rng.normal(0, 1, (6, 24, 3)) * sigma
+        lidar.append(LidarPersons("lidar0", float(t), k, lidar_ids, jn, np.ones((6, 24)), jn.mean(1)))
+    cams, truth = [], []
+    for k, t in enumerate(t_c):
+        ids = np.arange(5)  # person 5 is hidden behind person 0
+        pc = smpl_to_coco(JC[k][ids], height_m=h[ids]) @ R.T + tv
+        uv = pc[..., :2] / pc[..., 2:3] * f + Kc[:2, 2]
+        kp = uv + rng.normal(0, 1.5, uv.shape)
+        perm = rng.permutation(len(kp))
+        cams.append(CameraKeypoints("cam0", float(t), k, (W, H), kp[perm], np.full((len(kp), 17), 0.9), K=Kc))
+        truth.append(ids[perm])
+    return lidar, cams, truth
+
+
+def test_a_lidar_person_hidden_behind_a_reported_one_does_not_take_their_detection():
+    # person 5 walks 0.8 m behind person 0 on the camera's ray (hidden by them), person 0's LiDAR joints are noisy:
+    # without the occlusion cost person 5 takes person 0's detection on every frame after 1 s (the committed pair's
+    # hysteresis holds it); with 0.15 per unit hidden fraction on 1 of 58 (the first: then person 0 takes it back), and
+    # person 0 (and everyone else) keeps their own detection. At 0.09 (the log-odds prior) person 5 keeps it on 29 %.
+    out = {}
+    for on in (False, True):
+        lidar, cams, truth = _hidden_behind_reported_scene(SEED)
+        ests = _run(lidar, cams, MatchingConfig(tracking=TrackingConfig(occlusion_cost=OCCLUSION_COST if on else 0.0)))
+        taken = frames = right0 = others = others_right = 0
+        for e, pid in zip(ests, truth):
+            if e.t < 1.0:
+                continue
+            frames += 1
+            got = {int(d): int(lid) for lid, d in e.matches}
+            d0 = int(np.flatnonzero(pid == 0)[0])
+            taken += got.get(d0, -1) == 5
+            right0 += got.get(d0, -1) == 0
+            for d in np.flatnonzero(pid != 0):
+                others += 1
+                others_right += got.get(int(d), -1) == pid[d]
+        out[on] = (taken / frames, right0 / frames, others_right / others)
+    assert out[False][0] >= 0.1, out           # the false match this is about happens without the model
+    assert out[True][0] <= 0.05, out
+    assert out[True][1] >= 0.95 and out[True][2] >= 0.95, out
+
+
+SEED = 0
+OCCLUSION_COST = 0.15
