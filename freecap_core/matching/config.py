@@ -125,8 +125,8 @@ class TrackingConfig:
     A LiDAR person >= 0.7 hidden is detected on 12 % of frames against 89 % in the clear (wide train scenes), a
     log-odds gap of ~4 (~5 per unit hidden fraction), and near the gate the right pairs' log-likelihood falls by ~60 per
     unit cost: 0.09 per unit hidden fraction is that prior in cost units. Off by default (decided on train): on 20 wide
-    train seeds 0.09 took 14 false matches off 150 and 381 right ones off 27,556; on the bench presets it cost up to
-    0.5 pp of accuracy and no false match (docs/experiments/match-occlusion-2026-12-22.md).
+    train seeds 0.09 took 14 false matches off 150 and 381 right ones off 27,556; bench matching train 99.14 -> 98.36 %
+    accuracy, 0.181 -> 0.164 % false (docs/experiments/match-occlusion-2026-12-22.md).
     """
 
     lost_after_s: float = 0.5
