@@ -759,10 +759,11 @@ class Fuser:
             H = H + eps * np.eye(3)
             g = g + eps * (x - pred)
             x = x - np.linalg.solve(H, g[..., None])[..., 0]
-        # data-only joint covariance (P, 24, 3, 3), rescaled to the LiDAR's nominal per-joint noise
-        # for de-biasing bone samples (the weighting sigma also absorbs correlated noise)
-        cov = np.linalg.inv(H) * (cfg.bone_noise_sigma_m / cfg.lidar_sigma_m) ** 2
-        self._update_bones(tracks, x, cov)
+        # data-only joint covariance (P, 24, 3, 3) m^2: the camera refinement's target uncertainty; rescaled to the
+        # LiDAR's nominal per-joint noise for de-biasing bone samples (the weighting sigma also absorbs correlated noise)
+        cov_data = np.linalg.inv(H)
+        self._update_bones(tracks, x, cov_data * (cfg.bone_noise_sigma_m / cfg.lidar_sigma_m) ** 2)
+        x_data = x
 
         # ---- stage 2: the full objective (data, links, temporal, prior), damped and converged
         # a track without its own bone estimate yet (its first frames; an occluded person's, whose joints give no
@@ -793,19 +794,20 @@ class Fuser:
             wP = np.where(~seen & prior_ok, 1.0 / (cfg.prior_sigma_m**2 + s_evid**2), 0.0)
         prior = np.where(wP[..., None] > 0, prior, 0.0)
         dmin, dmax, wF = self._hinge_limits(ell, wb_hinge)  # hinges need the track's own lengths
+        if cfg.refine_cameras and cams:
+            # each camera's pose refined on the frame's data-only joints (stage 1) before the one damped solve, each
+            # target weighed by its own covariance (docs/fusion.md, "camera refinement"): the fused joints of a
+            # first solve made a target only as good, at a second solve's cost (docs/experiments/fuse-cost-2026-12-22.md).
+            # The pose is the unknown of the refinement, not noise: it weighs the views by their detector noise alone,
+            # and a refined camera's views are weighed so in the solve (its pose error is what was corrected)
+            base = [cam if cam.w_det is None else replace(cam, w=cam.w_det) for cam in cams]
+            refined = self._refine_cameras(base, x_data, used, cov_data)
+            if any(r is not b for r, b in zip(refined, base)):
+                cams = [cam if r is b else r for r, b, cam in zip(refined, base, cams)]
+                stack = self._stack(cams, used)
         objective = FusionObjective(L, wL, stack, cfg.cauchy_k, w_t + eps, pred, ell, wb, prior, wP, dmin, dmax, wF)
         x = np.where(wP[..., None] > 0, prior, x)  # start the joints the LiDAR did not give at their prior
         x, stats = self._solve(x, objective)
-        if cfg.refine_cameras and cams:
-            # the pose is the unknown of the refinement, not noise: it weighs the views by their detector noise alone,
-            # and a refined camera's views are weighed so in the re-solve (its pose error is what was corrected)
-            base = [cam if cam.w_det is None else replace(cam, w=cam.w_det) for cam in cams]
-            refined = self._refine_cameras(base, x, used)
-            if any(r is not b for r, b in zip(refined, base)):
-                cams = [cam if r is b else r for r, b, cam in zip(refined, base, cams)]
-                objective = replace(objective, stack=self._stack(cams, used))
-                x, stats2 = self._solve(x, objective)
-                stats = SolveStats(stats.iterations + stats2.iterations, stats2.converged, stats2.cost, stats2.blocks)
         if self.camera_noise is not None and objective.stack is not None:
             self._learn_camera_noise(x, objective, cams, stats)
         # the frame's own evidence (one 72 x 72 inverse per person), for the smoother and the LiDAR's noise samples
@@ -1147,13 +1149,19 @@ class Fuser:
         H, g, _ = data_terms(x, L, wL, st, self.config.cauchy_k)
         return H, g
 
-    def _refine_cameras(self, cams: list[_CamObs], x: np.ndarray, used: np.ndarray) -> list[_CamObs]:
-        """Refine every camera's pose on the fused joints of this frame (the people as calibration target), all
+    def _refine_cameras(self, cams: list[_CamObs], x: np.ndarray, used: np.ndarray,
+                        target_cov: np.ndarray | None = None) -> list[_CamObs]:
+        """Refine every camera's pose on this frame's joint estimates (the people as calibration target), all
         cameras at once.
 
         Per camera, Gauss-Newton on the 6-DOF correction (world-frame rotation of the camera frame, then a
-        translation) of the Cauchy-robust re-projection error of every used person's fused joints x (P, 24, 3)
-        metres (``used`` (P, C): the per-person camera gate), with a prior keeping it near the matcher's pose
+        translation) of the Cauchy-robust re-projection error of every used person's joints x (P, 24, 3)
+        metres (``used`` (P, C): the per-person camera gate), each residual's covariance the keypoint's pixel
+        variance s^2 I and, with ``target_cov`` (P, 24, 3, 3) m^2 (the joints' covariance), the target's own in
+        the image, ``s^2 I + J S J^T`` with J = d(u, v)/dX at the joint (errors in both variables: a joint known
+        to 20 cm along the ray and 1 cm across it weighs as its 1 cm across, more so off the optical axis, where
+        the depth error moves it in the image; one placed only by the temporal prediction weighs nearly nothing),
+        with a prior keeping it near the matcher's pose
         (``refine_sigma_rad``, ``refine_sigma_m``); 3 steps at most, a camera stopping once its step is below
         1e-6. The cameras' joints are laid out padded, (C', n_max) for the C' cameras refined (padding rows
         weigh 0), so that each step is one batched call per operation whatever the number of cameras. Returns
@@ -1173,10 +1181,13 @@ class Fuser:
         uv = np.zeros((nc, n_max, 2))
         w = np.zeros((nc, n_max))
         ext = np.ones((nc, n_max))
+        Sw = np.zeros((nc, n_max, 3, 3))  # the targets' covariance, world frame, m^2 (0: exact, and padding)
         ext_j = _EXTREMITY_SCALE(cfg.extremity_factor)
         for k, (c, pi, ji) in enumerate(picks):
             n, cam = len(pi), cams[c]
             Xw[k, :n], uv[k, :n], w[k, :n], ext[k, :n] = x[pi, ji], cam.uv[pi, ji], cam.w[pi, ji], ext_j[ji]
+            if target_cov is not None:
+                Sw[k, :n] = target_cov[pi, ji]
         R = np.stack([cams[c].R for c, _, _ in picks])  # (C', 3, 3)
         t = np.stack([cams[c].t for c, _, _ in picks])  # (C', 3)
         K = np.stack([cams[c].K for c, _, _ in picks])
@@ -1188,6 +1199,7 @@ class Fuser:
         sig_scale = ext * quality[:, None]  # (C', n_max)
         k2 = cfg.cauchy_k**2
         total = np.zeros((nc, 6))
+        S_cam = None if target_cov is None else np.einsum("cij,cnjk,clk->cnil", R, Sw, R)  # camera frame, (C', n_max, 3, 3)
         active = np.arange(nc)  # the cameras still stepping
         for _ in range(3):
             Ra, ta, Xa = R[active], t[active], Xw[active]
@@ -1210,6 +1222,20 @@ class Fuser:
                                                                                      -a0 * Y, a0, a2)
             Ja[..., 1, 0], Ja[..., 1, 1], Ja[..., 1, 2], Ja[..., 1, 4], Ja[..., 1, 5] = (b2 * Y - b1 * Zc, -b2 * X,
                                                                                      b1 * X, b1, b2)
+            if S_cam is not None:
+                # the target's own covariance in the image, J S J^T (J = (f / z) [I2 | -(x, y) / z] at the joint),
+                # over sig^2: the residual's covariance is sig^2 (I + Q) = sig^2 L L^T, and r, J are whitened by L^-1
+                Sa, fa, a, b = S_cam[active], f2[active] / (z * sig)[..., None], XY[..., 0] / z, XY[..., 1] / z
+                q00 = fa[..., 0] ** 2 * (Sa[..., 0, 0] - 2.0 * a * Sa[..., 0, 2] + a * a * Sa[..., 2, 2])
+                q11 = fa[..., 1] ** 2 * (Sa[..., 1, 1] - 2.0 * b * Sa[..., 1, 2] + b * b * Sa[..., 2, 2])
+                q01 = fa[..., 0] * fa[..., 1] * (Sa[..., 0, 1] - a * Sa[..., 1, 2] - b * Sa[..., 0, 2] + a * b * Sa[..., 2, 2])
+                l11 = np.sqrt(1.0 + q00)
+                l21 = q01 / l11
+                l22 = np.sqrt(np.maximum(1.0 + q11 - l21 * l21, 1e-12))
+                r0 = r[..., 0] / l11
+                r = np.stack([r0, (r[..., 1] - l21 * r0) / l22], -1)
+                Ja[..., 0, :] /= l11[..., None]
+                Ja[..., 1, :] = (Ja[..., 1, :] - l21[..., None] * Ja[..., 0, :]) / l22[..., None]
             irls = w[active] / (1.0 + np.sum(r * r, -1) / k2)  # padding rows: w 0
             J2a = Ja.reshape(len(active), -1, 6)
             Jw = (Ja * irls[..., None, None]).reshape(len(active), -1, 6)

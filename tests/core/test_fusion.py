@@ -414,11 +414,12 @@ def test_cameras_correct_a_bad_low_confidence_lidar_joint_even_at_low_match_conf
 
 
 def _run_with_pose_errors(rot_deg, cov_rot_deg, *, weighting, seed=11, F=30, P=4, n_cams=4, cov_centre_m=0.02,
-                          camera_noise_memory=0):
+                          camera_noise_memory=0, refine_cameras=True, fuser_out=None):
     """Fuse with each camera's estimated pose turned by ``rot_deg`` (a fixed error per camera, about a random axis
     through its centre) and reporting ``pose_cov`` = (cov_rot_deg)^2 per rotation axis, cov_centre_m^2 per centre axis
     (None: no covariance). Returns the mean fused joint error (m) after the first quarter of the frames. The cameras'
-    measured noise ratio is off by default (``camera_noise_memory``): it reads the pose error in the residuals too."""
+    measured noise ratio is off by default (``camera_noise_memory``): it reads the pose error in the residuals too.
+    ``fuser_out``: a list the fuser is appended to."""
     from freecap_core.geometry import rotvec_to_matrix
 
     rng = np.random.default_rng(seed)
@@ -434,7 +435,10 @@ def _run_with_pose_errors(rot_deg, cov_rot_deg, *, weighting, seed=11, F=30, P=4
         R = pose.R_cam_from_world @ dR.T  # the camera turned about its centre
         wrong.append(CameraPose(R, -R @ pose.center_world))
     cov = None if cov_rot_deg is None else np.diag([np.deg2rad(cov_rot_deg) ** 2] * 3 + [cov_centre_m**2] * 3)
-    fuser = Fuser(FusionConfig(pose_cov_weighting=weighting, camera_noise_memory=camera_noise_memory))
+    fuser = Fuser(FusionConfig(pose_cov_weighting=weighting, camera_noise_memory=camera_noise_memory,
+                               refine_cameras=refine_cameras))
+    if fuser_out is not None:
+        fuser_out.append(fuser)
     rng_l, rng_c = np.random.default_rng(seed + 1), np.random.default_rng(seed + 2)
     errs = []
     for f, t in enumerate(times):
@@ -468,6 +472,24 @@ def test_a_cameras_pose_covariance_weighs_its_views_down_by_what_it_does_at_the_
     np.testing.assert_allclose(tight, exact, rtol=0.01)
     print(f"1 deg off: {1000 * unweighted:.1f} mm unweighted, {1000 * weighted:.1f} weighted; exact pose "
           f"{1000 * exact:.1f}, tight covariance {1000 * tight:.1f}")
+
+
+def test_cameras_turned_1_deg_are_refined_on_the_frames_data_only_joints_before_its_one_solve():
+    """Each camera's pose is refined on the frame's data-only joint estimates (LiDAR and cameras per joint, each
+    target weighed by its own covariance in the image), then the full objective is solved once: four cameras whose
+    poses are 1 deg off (8-14 cm at the people, 8 m away), saying nothing of it, give fused joints closer to the
+    truth refined than not (measured 34.6 against 45.7 mm; exact poses 29.0; refined on the fused joints of a first
+    solve, the two solves before, 33.2), and a frame's solve is one solve (every person's
+    iterations at most ``max_iterations``; two solves counted up to twice that)."""
+    fusers = []
+    refined = _run_with_pose_errors(1.0, None, weighting=False, fuser_out=fusers)
+    unrefined = _run_with_pose_errors(1.0, None, weighting=False, refine_cameras=False)
+    exact = _run_with_pose_errors(0.0, None, weighting=False)
+    assert refined < 0.8 * unrefined
+    assert refined < 1.25 * exact
+    stats = fusers[0].last_solve
+    assert stats.iterations.max() <= fusers[0].config.max_iterations and stats.converged.all()
+    print(f"1 deg off: {1000 * refined:.1f} mm refined, {1000 * unrefined:.1f} unrefined, exact poses {1000 * exact:.1f}")
 
 
 def _phone_joins(rot_deg, cov_rot_deg, *, shift_m, cov_centre_m, seed=3, F=40, join=10, P=3):
