@@ -207,8 +207,9 @@ class FusionConfig:
     knees and elbows, fitted on the wide train split (:mod:`freecap_core.fusion_hinges`; use
     ``ANATOMICAL_HINGE_LIMITS_DEG`` for real people). hinge_sigma_m: std of the soft root-to-end
     distance bound that holds a hinge inside its range.
-    refine_cameras: refine each camera's pose on the fused joints every frame (a one-frame
-    bundle adjustment with the people as the target) and re-solve; refine_sigma_rad /
+    refine_cameras: refine each camera's pose every frame on the frame's data-only joint estimates,
+    each weighed by its own covariance (a one-frame bundle adjustment with the people as the target),
+    before the damped solve; refine_sigma_rad /
     refine_sigma_m: prior std of that correction around the matcher's pose; refine_min_points:
     joints a camera must see to be refined.
     refiner_path: optional ONNX refiner run after the optimisation.
@@ -796,7 +797,7 @@ class Fuser:
         dmin, dmax, wF = self._hinge_limits(ell, wb_hinge)  # hinges need the track's own lengths
         if cfg.refine_cameras and cams:
             # each camera's pose refined on the frame's data-only joints (stage 1) before the one damped solve, each
-            # target weighed by its own covariance (docs/fusion.md, "camera refinement"): the fused joints of a
+            # target weighed by its own covariance (docs/fusion.md, "Solver"): the fused joints of a
             # first solve made a target only as good, at a second solve's cost (docs/experiments/fuse-cost-2026-12-22.md).
             # The pose is the unknown of the refinement, not noise: it weighs the views by their detector noise alone,
             # and a refined camera's views are weighed so in the solve (its pose error is what was corrected)

@@ -457,7 +457,7 @@ def test_a_cameras_pose_covariance_weighs_its_views_down_by_what_it_does_at_the_
     """Four cameras whose poses are 1 deg off (8-14 cm at the people, 8 m away) and say so in their pose covariance
     are weighed by it (pixel variance plus the projected pose variance): closer to the truth than the same views
     weighed as if the poses were exact, with one person (too few joints for the fuser's camera refinement: measured
-    43.0 -> 40.4 mm) and with four (refined, then weighed by their detector noise: 33.2 -> 30.5 mm). A tight
+    43.1 -> 40.3 mm) and with four (refined, then weighed by their detector noise: 34.6 -> 29.9 mm). A tight
     covariance (0.01 deg, 0.1 mm) leaves the weights as they were. The mechanism alone (the cameras' measured noise
     ratio off); with it on (``camera_noise_memory`` 2000), one person: 39.4 mm unweighted (the ratio reads the pose
     error in the residuals and weighs the views down by itself), 40.2 weighted; four people 35.2 and 31.2 mm."""
