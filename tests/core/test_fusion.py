@@ -459,19 +459,18 @@ def test_a_cameras_pose_covariance_weighs_its_views_down_by_what_it_does_at_the_
     weighed as if the poses were exact, with one person (too few joints for the fuser's camera refinement: measured
     43.1 -> 40.3 mm) and with four (refined, then weighed by their detector noise: 34.6 -> 29.9 mm). A tight
     covariance (0.01 deg, 0.1 mm) leaves the weights as they were. The mechanism alone (the cameras' measured noise
-    ratio off); with it on (``camera_noise_memory`` 2000), one person: 39.4 mm unweighted (the ratio reads the pose
-    error in the residuals and weighs the views down by itself), 40.2 weighted; four people 35.2 and 31.2 mm."""
+    ratio off); with it on too (``camera_noise_memory`` 2000), weighted: one person 40.2 mm, four 29.4 mm."""
     unweighted = _run_with_pose_errors(1.0, 1.0, weighting=False, P=people)
     weighted = _run_with_pose_errors(1.0, 1.0, weighting=True, P=people)
     assert weighted < 0.96 * unweighted
-    # with the measured noise ratio on too, no more than 3 % above the mechanism alone (four people: +2.3 %)
+    # with the measured noise ratio on too, no more than 3 % above the mechanism alone (measured: below it)
     both = _run_with_pose_errors(1.0, 1.0, weighting=True, P=people, camera_noise_memory=2000)
     assert both < 1.03 * weighted
     tight = _run_with_pose_errors(0.0, 0.01, weighting=True, P=people, cov_centre_m=1e-4)
     exact = _run_with_pose_errors(0.0, None, weighting=True, P=people)
     np.testing.assert_allclose(tight, exact, rtol=0.01)
-    print(f"1 deg off: {1000 * unweighted:.1f} mm unweighted, {1000 * weighted:.1f} weighted; exact pose "
-          f"{1000 * exact:.1f}, tight covariance {1000 * tight:.1f}")
+    print(f"1 deg off: {1000 * unweighted:.1f} mm unweighted, {1000 * weighted:.1f} weighted, "
+          f"{1000 * both:.1f} with the noise ratio on; exact pose {1000 * exact:.1f}, tight covariance {1000 * tight:.1f}")
 
 
 def test_cameras_turned_1_deg_are_refined_on_the_frames_data_only_joints_before_its_one_solve():
