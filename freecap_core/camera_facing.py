@@ -539,7 +539,10 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
 class _DecidedHeading:
     heading: np.ndarray  # (2,) unit, world x/y: the front the cameras decided
     t_decided: float
-    log_odds: float  # nats for "faces along heading": the decision's |LLR|, plus the undecided frames' evidence since
+    # nats for "faces along heading", the views' evidence only (no LiDAR prior: the stage's facing_llr is its
+    # current belief, given afresh with each frame, so it is added per frame, never stored): the deciding frame's
+    # views' LLR signed for the heading, plus the undecided frames' views' LLR since
+    views_log_odds: float
 
 
 class CameraFacing:
@@ -549,12 +552,15 @@ class CameraFacing:
     (:func:`freecap_core.lidar_pose.turn_persons_round`: joints, body pose and its sigma); a decided
     track keeps its front (world x/y, as decided) for ``memory_s`` after its last decision, and an
     undecided estimate facing against it (below ``memory_flip_below``) is turned round too. The memory
-    holds the decision's ``|LLR|`` as log-odds for that front; each undecided frame with an estimate along it
-    or against it (``|facing . heading| >= -memory_flip_below``) adds its own LLR, signed for the front, and
-    at log-odds <= 0 the memory is forgotten (a verdict later views contradict is not carried); an estimate
-    whose own frame's LLR is positive (its views favour it as given) is never turned by the memory, nor one whose
-    LiDAR prior for it as given (``FacingDecision.prior_llr``) exceeds the memory's log-odds; a decision's memory
-    starts at its posterior's ``|LLR + prior|``.
+    holds the views' evidence only, as log-odds ``m`` (nats) for that front: the deciding frame's views' ``llr``
+    signed for the front (``-llr`` when turned, ``llr`` when kept), never the LiDAR prior, which each frame brings
+    afresh (``FacingDecision.prior_llr``, for the estimate as given) and which would be counted twice if the
+    memory held it too. Each undecided frame with an estimate along the front or against it
+    (``|facing . heading| >= -memory_flip_below``) adds its views' LLR, signed for the front; that frame's
+    posterior for the front is ``m + prior_llr`` (estimate along it) or ``m - prior_llr`` (against it), and at
+    a posterior <= 0 the memory is forgotten (a verdict later views, or the LiDAR's evidence, contradict is not
+    carried). An estimate against the front is turned round when ``m > prior_llr`` (the posterior for the front
+    positive), unless its own frame's LLR is positive (its views favour it as given: a person may have turned).
     ``last_decisions`` holds the frame's
     :class:`FacingDecision` list; ``stats`` counts ``decided``, ``turned`` (by a decision),
     ``turned_by_memory`` and ``undecided`` person-frames, and ``lidar_prior``: those that came with the LiDAR's
@@ -590,25 +596,29 @@ class CameraFacing:
                 self.stats["decided"] += 1
                 turn[i] = d.verdict == "turned"
                 self.stats["turned"] += int(turn[i])
-                self._tracks[d.track_id] = _DecidedHeading(-f if turn[i] else f.copy(), t, abs(d.log_odds))
+                # the views' evidence for the decided front (the prior, this frame's, is not stored: see above)
+                self._tracks[d.track_id] = _DecidedHeading(-f if turn[i] else f.copy(), t,
+                                                           -d.llr if turn[i] else d.llr)
                 continue
             self.stats["undecided"] += 1
             if mem is None:
                 continue
             along = float(f @ mem.heading)
             if abs(along) >= -cfg.memory_flip_below:
-                # this frame's own evidence, too weak to decide, still counts for or against the remembered
-                # front (an estimate along it: the LLR as given; against it: its opposite); a verdict the views
-                # since no longer support is forgotten, not carried
-                mem.log_odds += d.llr if along > 0 else -d.llr
-                if mem.log_odds <= 0.0:
+                # this frame's own views, too weak to decide, still count for or against the remembered front (an
+                # estimate along it: the LLR as given; against it: its opposite); the frame's posterior for the
+                # front adds this frame's LiDAR prior, signed the same way; a verdict the views since, or the
+                # LiDAR's evidence, no longer support is forgotten, not carried
+                sign = 1.0 if along > 0 else -1.0
+                mem.views_log_odds += sign * d.llr
+                if mem.views_log_odds + sign * d.prior_llr <= 0.0:
                     del self._tracks[d.track_id]
                     continue
             # the memory bridges frames whose views do not speak against it (none, or weakly for turning): an
             # estimate the frame's own views favour as given is left as it is (a person may have turned since), and
-            # so is one the LiDAR's evidence for it as given outweighs the memory's (its log-odds, this frame's
-            # views included) for the remembered front
-            turn[i] = along < cfg.memory_flip_below and d.llr <= 0.0 and d.prior_llr < mem.log_odds
+            # so is one the LiDAR's evidence for it as given outweighs the views' (remembered, this frame's
+            # included) for the remembered front
+            turn[i] = along < cfg.memory_flip_below and d.llr <= 0.0 and d.prior_llr < mem.views_log_odds
             self.stats["turned_by_memory"] += int(turn[i])
         return turn_persons_round(lidar, turn) if turn.any() else lidar
 

@@ -449,3 +449,67 @@ def test_turning_a_person_round_negates_its_facing_evidence():
     out = turn_persons_round(two, np.array([True, True]))
     np.testing.assert_array_equal(out.facing_llr, [-3.0, np.nan])
     assert turn_persons_round(_lidar(joints, 2, turned=False), np.array([True])).facing_llr is None
+
+
+def _at(lidar, t, seq, facing_llr):
+    """The same LiDAR person at time ``t`` s, frame ``seq``, with the stage's facing evidence (nats; None: none)."""
+    return LidarPersons("lidar0", t, seq, lidar.track_ids, lidar.joints, lidar.confidence, lidar.centroids,
+                        facing_llr=None if facing_llr is None else [facing_llr])
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("facing_llr", [None, 40.0])
+def test_a_turned_person_stays_turned_through_a_frame_without_a_view(seed, facing_llr):
+    # the LiDAR faces backwards and (facing_llr 40) is sure of it: the prior at its bound, 5.29 nats for the wrong
+    # facing. A view matched so that its evidence is -10 nats turns the person round (posterior -4.71 with that
+    # prior, threshold 4.6); the next frame, the same LiDAR answer and no view, is turned round by the memory:
+    # the memory holds the views' 10 nats, which outweigh the frame's prior (5.29), not the posterior's 4.71
+    # (which would hold the prior once and be weighed against it again)
+    cfg = CameraFacingConfig()
+    joints, facing, h = _person(seed, kind="gesture")
+    wrong = _at(_lidar(joints, seed, turned=True), 0.0, 0, facing_llr)
+    good = _view(joints, facing, h, 30.0, seed)
+    sure = decide_facing(wrong, [_matched_at(good, 0.0, 1.0)])[0]
+    assert sure.llr < -10.0, sure
+    view = _matched_at(good, 0.0, 10.0 / -sure.llr)
+    cf = CameraFacing()
+    out = cf.process(wrong, [view])
+    (d,) = cf.last_decisions
+    prior = 0.0 if facing_llr is None else float(lidar_prior_llr(facing_llr, cfg))
+    assert d.llr == pytest.approx(-10.0) and d.prior_llr == pytest.approx(prior) and d.verdict == "turned", d
+    if facing_llr is not None:
+        assert prior == pytest.approx(5.29, abs=0.01) and d.log_odds == pytest.approx(-4.71, abs=0.01)
+    assert float(body_facing_xy(out.joints[0]) @ facing) > 0.8
+    out = cf.process(_at(wrong, 0.1, 1, facing_llr), [])
+    (d,) = cf.last_decisions
+    assert d.verdict == "undecided" and d.cameras == (), d
+    assert float(body_facing_xy(out.joints[0]) @ facing) > 0.8  # still turned round: by the memory
+    assert cf.stats["turned"] == 1 and cf.stats["turned_by_memory"] == 1
+
+
+def test_the_memory_is_forgotten_once_the_lidars_evidence_outweighs_the_views():
+    # the views' -3 nats and the stage's doubt (facing_llr -4: prior -2.77) turn the person round; the memory holds
+    # the views' 3 nats. The next frame a weak view agrees with the LiDAR's answer (+1 nats) and so does the stage
+    # (facing_llr +4: prior +2.77): undecided (3.77 < 4.6), and the front's posterior, 3 - 1 - 2.77, is below 0:
+    # not turned, and forgotten, so the frame after, with no evidence at all, is left as given too
+    cfg = CameraFacingConfig()
+    joints, facing, h = _person(3, kind="gesture")
+    wrong = _lidar(joints, 3, turned=True)
+    good = _view(joints, facing, h, 30.0, 3)
+    sure = decide_facing(wrong, [_matched_at(good, 0.0, 1.0)])[0]
+    cf = CameraFacing()
+    out = cf.process(_at(wrong, 0.0, 0, -4.0), [_matched_at(good, 0.0, 3.0 / -sure.llr)])
+    (d,) = cf.last_decisions
+    assert d.verdict == "turned" and d.llr == pytest.approx(-3.0) and d.prior_llr == pytest.approx(-2.77, abs=0.01), d
+    faced = [float(body_facing_xy(out.joints[0]) @ facing) > 0]
+    # a view that reads the estimate as given (the turned-round person seen as it is), weighed to +1 nats
+    misread = _view(front_back_flip(joints), body_facing_xy(front_back_flip(joints)), h, 30.0, 3)
+    as_given = decide_facing(_at(wrong, 0.1, 1, None), [_matched_at(misread, 0.1, 1.0)])[0]
+    assert as_given.llr > 1.0, as_given
+    out = cf.process(_at(wrong, 0.1, 1, 4.0), [_matched_at(misread, 0.1, 1.0 / as_given.llr)])
+    (d,) = cf.last_decisions
+    assert d.verdict == "undecided" and d.llr == pytest.approx(1.0) and d.log_odds < cfg.decide_llr, d
+    faced.append(float(body_facing_xy(out.joints[0]) @ facing) > 0)
+    faced.append(float(body_facing_xy(cf.process(_at(wrong, 0.2, 2, None), []).joints[0]) @ facing) > 0)
+    assert faced == [True, False, False]
+    assert cf.stats["turned"] == 1 and cf.stats["turned_by_memory"] == 0
