@@ -25,6 +25,14 @@ from .skeleton import NUM_COCO, NUM_JOINTS
 MAX_PERSONS = 256
 MAX_POINTS = 2_000_000
 MAX_DETECTIONS = 256
+#: |LidarPersons.facing_llr| above this many nats is refused: no source's evidence is that strong (the LiDAR stage's
+#: votes give about 0.7 nats each and are forgotten over seconds; the cameras' prior saturates at 5.3 nats from
+#: |llr| ~ 10), and the wire carries float32 (a finite float64 beyond 3.4e38 would arrive as inf and the
+#: receiver would refuse the whole frame)
+MAX_FACING_LLR = 1e6
+#: |coordinate| above this is refused for LiDAR persons' joints and centroids (metres): the largest float32, the
+#: wire's type (beyond it a finite float64 arrives as inf and the whole frame is refused on the other side)
+MAX_WIRE_FLOAT = float(np.finfo(np.float32).max)
 
 
 def _immutable(a: np.ndarray) -> bool:
@@ -38,10 +46,11 @@ def _immutable(a: np.ndarray) -> bool:
     return type(base) is bytes
 
 
-def _arr(name, value, shape, dtype=np.float64, finite=True, allow_nan=False):
+def _arr(name, value, shape, dtype=np.float64, finite=True, allow_nan=False, bound=None):
     """Check one field and return it read-only: ``shape`` a tuple of sizes (None: any), converted to ``dtype``
     (C order). Never aliases the caller's array (a copy), except an immutable one (:func:`_immutable`).
-    ``finite``: floats must be finite; ``allow_nan`` lets missing keypoints be NaN (but never inf)."""
+    ``finite``: floats must be finite; ``allow_nan`` lets missing keypoints be NaN (but never inf); ``bound``:
+    a float value's magnitude must not exceed it (NaN, where allowed, passes)."""
     try:
         arr = np.ascontiguousarray(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
@@ -55,12 +64,17 @@ def _arr(name, value, shape, dtype=np.float64, finite=True, allow_nan=False):
     for s, a in zip(shape, got):
         if s is not None and s != a:
             _bad_shape(name, shape, got)
-    if finite and arr.dtype.kind == "f" and arr.size and not math.isfinite(np.vdot(arr, arr)):
-        # one BLAS call for the usual all-finite case (a NaN or inf makes the sum of squares NaN or inf); a
-        # non-finite one (or a finite array whose squares overflow) is checked element by element
-        bad = np.isinf(arr) if allow_nan else ~np.isfinite(arr)
-        if bad.any():
-            raise FrameError(f"{name}: contains {'inf' if allow_nan else 'NaN or inf'}")
+    if (finite or bound is not None) and arr.dtype.kind == "f" and arr.size:
+        # one BLAS call for the usual all-finite, in-bound case (a NaN or inf makes the sum of squares NaN or inf;
+        # a sum within bound**2 has every value within bound); any other is checked element by element
+        ss = np.vdot(arr, arr)
+        if not (math.isfinite(ss) and (bound is None or ss <= bound * bound)):
+            if finite:
+                bad = np.isinf(arr) if allow_nan else ~np.isfinite(arr)
+                if bad.any():
+                    raise FrameError(f"{name}: contains {'inf' if allow_nan else 'NaN or inf'}")
+            if bound is not None and np.any(np.abs(arr) > bound):
+                raise FrameError(f"{name}: a value beyond +-{bound:g}")
     if arr.flags.writeable:
         arr.setflags(write=False)
     return arr
@@ -133,7 +147,8 @@ class LidarPersons:
     only with body_pose). facing_llr optional (P,) nats: the source's own evidence that each person faces the
     way its joints give rather than turned round (``log p(data | as given) - log p(data | turned round)``;
     the LiDAR stage's votes, :attr:`freecap_core.lidar_pose.LidarPersonsStage.facing_vote_llr`, untempered),
-    NaN for a person without any; :func:`freecap_core.lidar_pose.turn_persons_round` negates it with the
+    NaN for a person without any, its magnitude at most :data:`MAX_FACING_LLR` (1e6 nats; joints and centroids
+    within :data:`MAX_WIRE_FLOAT`, float32's range, the wire's type); :func:`freecap_core.lidar_pose.turn_persons_round` negates it with the
     person; the cameras' front/back test takes it as its prior (:mod:`freecap_core.camera_facing`). A source
     with fewer joints (COCO-17, a subset of SMPL-24) builds the frame with :meth:`from_joint_set`.
     """
@@ -159,7 +174,7 @@ class LidarPersons:
         if len(np.unique(ids)) != n:
             raise FrameError("track_ids: duplicate track ids in one frame")
         object.__setattr__(self, "track_ids", ids)
-        joints = _arr("joints", self.joints, (n, NUM_JOINTS, 3), allow_nan=True)
+        joints = _arr("joints", self.joints, (n, NUM_JOINTS, 3), allow_nan=True, bound=MAX_WIRE_FLOAT)
         object.__setattr__(self, "joints", joints)
         conf = _arr("confidence", self.confidence, (n, NUM_JOINTS))
         if _outside_unit_interval(conf):
@@ -175,7 +190,7 @@ class LidarPersons:
         if self.centroids is None:
             cen = np.full((n, 3), np.nan)
         else:
-            cen = np.array(_arr("centroids", self.centroids, (n, 3), allow_nan=True))
+            cen = np.array(_arr("centroids", self.centroids, (n, 3), allow_nan=True, bound=MAX_WIRE_FLOAT))
         missing = ~np.all(np.isfinite(cen), axis=-1)
         if np.any(missing):
             if np.any(missing & ~np.any(given, axis=-1)):
@@ -186,8 +201,10 @@ class LidarPersons:
         cen.setflags(write=False)
         object.__setattr__(self, "centroids", cen)
         _check_body_pose(self, n)
-        if self.facing_llr is not None:  # NaN: no evidence for that person; inf is refused (no evidence is certain)
-            object.__setattr__(self, "facing_llr", _arr("facing_llr", self.facing_llr, (n,), allow_nan=True))
+        if self.facing_llr is not None:  # NaN: no evidence for that person; inf, or beyond MAX_FACING_LLR, is
+            # refused (no evidence is certain, nor that strong; and the wire's float32 would make it inf)
+            object.__setattr__(self, "facing_llr", _arr("facing_llr", self.facing_llr, (n,), allow_nan=True,
+                                                        bound=MAX_FACING_LLR))
 
     @classmethod
     def from_joint_set(cls, sensor_id: str, t: float, seq: int, track_ids, joints, confidence, joint_set,
@@ -522,5 +539,5 @@ class PoseResults:
 
 __all__ = [
     "LidarSweep", "LidarPersons", "CameraKeypoints", "CameraEstimate", "FusedPersons", "PersonResult", "PoseResults",
-    "FrameError", "ShapeError", "MAX_PERSONS", "MAX_POINTS", "MAX_DETECTIONS",
+    "FrameError", "ShapeError", "MAX_PERSONS", "MAX_POINTS", "MAX_DETECTIONS", "MAX_FACING_LLR", "MAX_WIRE_FLOAT",
 ]

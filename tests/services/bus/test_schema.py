@@ -9,7 +9,8 @@ from helpers import frames_equal, sample_frames
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from freecap_core.frames import CameraKeypoints, LidarPersons, LidarSweep
+from freecap_core.errors import FrameError
+from freecap_core.frames import MAX_FACING_LLR, MAX_WIRE_FLOAT, CameraKeypoints, LidarPersons, LidarSweep
 from services.bus import schema
 from services.bus.schema import WireError
 
@@ -223,9 +224,9 @@ def test_lidar_persons_facing_evidence_travels_and_an_older_frame_without_it_sti
     old["v"] = [1, 2]  # an older producer: no evidence, everything else as before
     fr = schema.decode(_pack(old))
     assert fr.facing_llr is None
-    frames_equal(fr, LidarPersons(**{**{f: getattr(with_llr, f) for f in (
+    frames_equal(fr, LidarPersons(**{f: getattr(with_llr, f) for f in (
         "sensor_id", "t", "seq", "track_ids", "joints", "confidence", "centroids", "body_pose",
-        "body_pose_sigma_rad")}}))
+        "body_pose_sigma_rad")}))
     bad = _wire(with_llr)
     bad["facing_llr"] = schema.encode_array(np.array([1.0, np.inf, 0.0], np.float32))
     with pytest.raises(WireError, match="facing_llr: contains inf"):
@@ -233,6 +234,35 @@ def test_lidar_persons_facing_evidence_travels_and_an_older_frame_without_it_sti
     bad["facing_llr"] = schema.encode_array(np.zeros(2, np.float32))
     with pytest.raises(WireError, match="facing_llr"):
         schema.decode(_pack(bad))
+
+
+def test_a_lidar_frame_whose_values_the_wire_cannot_carry_is_refused_where_it_is_built():
+    """A finite float64 beyond float32's range would arrive as inf, and the receiver would refuse the whole frame
+    (every person's pose lost for one value): such a frame is refused where it is built, with the field's name.
+    facing_llr is bounded at MAX_FACING_LLR (1e6 nats: no evidence is that strong); joints and centroids at
+    float32's largest value. Up to the bounds the frame travels, the values exact where float32 holds them."""
+    rng = np.random.default_rng(6)
+    fr = sample_frames(rng, optional=True)[1]
+    fields = {f: getattr(fr, f) for f in ("sensor_id", "t", "seq", "track_ids", "joints", "confidence", "centroids",
+                                          "body_pose", "body_pose_sigma_rad")}
+    assert MAX_FACING_LLR == 1e6 and MAX_WIRE_FLOAT == float(np.finfo(np.float32).max)
+    at_bound = LidarPersons(**fields, facing_llr=[MAX_FACING_LLR, np.nan, -MAX_FACING_LLR])
+    back = schema.decode(schema.encode(at_bound))
+    np.testing.assert_array_equal(back.facing_llr, [1e6, np.nan, -1e6])  # 1e6 is exact in float32
+    for llr in (1e39, -2e6, np.nextafter(1e6, np.inf)):
+        with pytest.raises(FrameError, match=r"facing_llr: a value beyond \+-1e\+06"):
+            LidarPersons(**fields, facing_llr=[0.0, llr, 1.0])
+    far = np.array(fr.joints)
+    far[1, 4, 0] = 3e38  # within float32: travels
+    back = schema.decode(schema.encode(LidarPersons(**{**fields, "joints": far})))
+    assert np.isfinite(back.joints[1, 4, 0]) and back.joints[1, 4, 0] == np.float32(3e38)
+    far[1, 4, 0] = 1e39  # finite in float64, inf in float32
+    with pytest.raises(FrameError, match="joints: a value beyond"):
+        LidarPersons(**{**fields, "joints": far})
+    cen = np.array(fr.centroids)
+    cen[0, 2] = -1e300
+    with pytest.raises(FrameError, match="centroids: a value beyond"):
+        LidarPersons(**{**fields, "centroids": cen})
 
 
 def test_absurd_sizes():

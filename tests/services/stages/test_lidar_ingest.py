@@ -106,6 +106,16 @@ def test_replay_paces_camera_frames_at_their_lidar_time(tmp_path):
     assert out == [fr] and abs(time.time() - (epoch + 0.2)) < 0.05
 
 
+def _status_once(session, service, done):
+    """A ``wait_for`` predicate: ``service``'s latest status (session "default") once ``done(status)`` holds, else None."""
+
+    def poll():
+        st = lk.latest_status(session, "default", service)
+        return st if st and done(st) else None
+
+    return poll
+
+
 def test_live_udp_lidar_runs_the_pose_stage_and_counts_truncated_packets(tmp_path):
     """--lidar udp:PORT: FreeCap point frames of a synthetic scene's sweeps -> LidarPersons; a truncated
     datagram is dropped and counted in the status, the stream carries on. The frames carry the stage's facing
@@ -138,8 +148,8 @@ def test_live_udp_lidar_runs_the_pose_stage_and_counts_truncated_packets(tmp_pat
                 sk.sendto(g, ("127.0.0.1", port))
             time.sleep(0.1)
         lk.wait_for(lambda: len(col) >= len(scene.lidar_t) - 2, 20, what="LiDAR persons from UDP")
-        st = lk.wait_for(lambda: (lambda x: x if (x.get("source_stats") or {}).get("dropped", 0) >= 1 else None)(
-            lk.latest_status(s, "default", "lidar-ingest")), 10, what="the dropped datagram in the status")
+        st = lk.wait_for(_status_once(s, "lidar-ingest", lambda st: (st.get("source_stats") or {}).get("dropped", 0) >= 1),
+                         10, what="the dropped datagram in the status")
         assert "truncated or inconsistent datagram" in st["source_stats"]["dropped_reasons"]
         frames = col.frames()
         gt = scene.ground_truth.joints
@@ -153,8 +163,8 @@ def test_live_udp_lidar_runs_the_pose_stage_and_counts_truncated_packets(tmp_pat
         llr = np.array([f.facing_llr[0] for f in frames if len(f.track_ids) == 1])
         assert all(f.facing_llr is not None and f.facing_llr.shape == f.track_ids.shape for f in frames)
         assert np.isfinite(llr).sum() >= len(llr) - 3 and np.nanmedian(llr) > 0, llr
-        st = lk.wait_for(lambda: (lambda x: x if (x or {}).get("camera_facing", {}).get("lidar_prior", 0) >= 5 else None)(
-            lk.latest_status(s, "default", "fuser")), 20, what="the fuser's facing test given the LiDAR's evidence")
+        st = lk.wait_for(_status_once(s, "fuser", lambda st: st.get("camera_facing", {}).get("lidar_prior", 0) >= 5),
+                         20, what="the fuser's facing test given the LiDAR's evidence")
         assert st["fused"] >= 5
         assert p.alive() and fuser.alive()
     finally:
