@@ -4,7 +4,9 @@ Off unless the environment variable :data:`HOP_TRACE_ENV` names a directory (the
 the processes it starts); then each service keeps, in memory, one mark per hop of every frame it handles —
 ``(event, source, seq, t, wall)``: the hop's name (``recv``, ``start``, ``publish``, ...), the frame's source
 (``lidar0``, ``cam2``), its ``seq``, its LiDAR time ``t`` (s; a camera frame's: its capture time on the
-LiDAR clock as its publisher or matcher knows it) and the wall time of the hop (s, ``time.time()``) —
+LiDAR clock as its publisher or matcher knows it) and the wall time of the hop (s, ``time.time()``; the matcher's
+``cpu`` mark is its ``start`` plus the match's thread CPU, so that ``cpu - start`` is CPU s where ``publish - start``
+is wall s) —
 and writes them as one JSON file ``<service>-<instance>.json`` when it stops. At most
 :data:`MAX_MARKS` marks are kept (later ones are counted, not stored). Marks never change what a
 service computes or publishes: they only read the clock.

@@ -266,11 +266,12 @@ class MatcherService(Service):
         fr = self.decode(item, CameraKeypoints)
         if fr is None:
             return
-        t0, wall0 = time.perf_counter(), time.time()
+        t0, wall0, cpu0 = time.perf_counter(), time.time(), time.thread_time()
         matcher = self._matcher(fr.camera_id)
         # the estimate first, its deferred work (a refit's slice) after the publish (finish_pending); a matcher without
         # that split (a test double) does all in process()
         est = matcher.estimate(fr) if hasattr(matcher, "estimate") else matcher.process(fr)
+        cpu_s = time.thread_time() - cpu0  # this worker thread's CPU for the match (the wall above includes waits)
         self.latency.add(time.perf_counter() - t0)
         payload = schema.encode(est)
         wall1 = time.time()
@@ -278,7 +279,9 @@ class MatcherService(Service):
         if getattr(matcher, "pending", False):
             self._pending[fr.camera_id] = matcher
         if self.hops is not None:
-            for event, wall in (("recv", item.t_recv), ("start", wall0), ("publish", wall1)):
+            # ``cpu``: ``start`` + the match's thread CPU (s), so cpu - start is its CPU and publish - start its wall
+            # (a loaded machine, or the matcher's lower priority, shows as the difference; issue 20)
+            for event, wall in (("recv", item.t_recv), ("start", wall0), ("publish", wall1), ("cpu", wall0 + cpu_s)):
                 self.hops.mark(event, fr.camera_id, fr.seq, est.t_lidar, wall)
         self.last_estimate[fr.camera_id] = {
             "t": est.t, "t_lidar": est.t_lidar, "status": est.status, "matches": int(len(est.matches)),

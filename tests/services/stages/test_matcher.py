@@ -326,3 +326,32 @@ def test_a_matcher_s_deferred_work_waits_while_a_frame_is_queued():
     svc._pending["cam0"] = Deferring()
     svc._forget("cam0", "left")
     assert svc.next_deadline() is None
+
+
+def test_the_hop_marks_give_each_estimate_s_thread_cpu_beside_its_wall(tmp_path):
+    """The ``cpu`` mark is ``start`` plus the match's thread CPU: a matcher that burns at least 30 ms of CPU in its
+    estimate shows at least that much between ``start`` and ``cpu``, for its camera frame (issue 20: CPU vs wall)."""
+    from services.bus.hoptrace import HopTrace
+    from services.bus.inbox import Item
+
+    burn_s = 0.03
+
+    class Burning(lk.DoubleMatcher):
+        def estimate(self, kp):
+            c0 = time.thread_time()
+            while time.thread_time() - c0 < burn_s:
+                pass
+            return self.process(kp)
+
+    svc = MatcherService(BusConfig(hub="tcp/127.0.0.1:1"), factory=Burning)
+    svc.hops = HopTrace(tmp_path, "matcher", "0")
+    svc.publish = lambda key, payload, source=None: None  # no session: the estimate goes nowhere
+    rng = np.random.default_rng(0)
+    svc.handle(Item("lidar", keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0, 0, [4, 7])),
+                    time.time()))
+    fr = _kp(rng, "cam0", 1.0, 3, 2)
+    svc.handle(Item("camera", keys.camera_keypoints("default", "cam0"), schema.encode(fr), time.time()))
+    marks = {ev: (src, seq, w) for ev, src, seq, _t, w in svc.hops.marks}
+    assert set(marks) == {"recv", "start", "publish", "cpu"}
+    assert marks["cpu"][:2] == ("cam0", 3) and marks["start"][:2] == ("cam0", 3)
+    assert marks["cpu"][2] - marks["start"][2] >= burn_s
