@@ -19,6 +19,12 @@ case are re-run (deterministic: the same stream) under cProfile and broken down 
 inclusive ms). Timings depend on the machine and its load: state ``uptime``; the estimates do not.
 
     python docs/experiments/acquire_cost_study.py [--fps 5 10] [--k both] [--frames 30] [--profile 3] [--json]
+
+``--hops DIR``: instead, the live figures from a run's hop marks (the matcher's ``start`` / ``cpu`` / ``publish``
+marks, e.g. ``DIR`` = ``<basetemp>/test_phone_pages_with_wrong_cl0/hops`` of ``python -m pytest
+tests/services/sources/test_phone_clock_chromium.py -m slow -s -k wrong_clocks --basetemp=<basetemp>``): per camera,
+its first ``--frames`` estimates and the rest, thread CPU and wall ms (``start`` -> ``publish``) and the queue
+(``recv`` -> ``start``).
 """
 
 from __future__ import annotations
@@ -168,6 +174,27 @@ def top_functions(stats: pstats.Stats, n=8) -> list:
     return [(f"{Path(f).name}:{ln}:{fn}", round(1e3 * tt, 1), nc) for (f, ln, fn), (_cc, nc, tt, _ct, _c) in rows]
 
 
+def hop_cpu(directory, n_first: int) -> None:
+    """Print the matcher's per-estimate CPU / wall / queue from the hop marks in ``directory`` (module docstring)."""
+    from collections import defaultdict
+
+    from services.bus.hoptrace import load_marks
+
+    by = defaultdict(dict)
+    for ev, src, seq, _t, w in load_marks(directory).get("matcher", []):
+        by[(src, seq)][ev] = w
+    for cam in sorted({c for c, _ in by}):
+        rows = [(1e3 * (m["cpu"] - m["start"]), 1e3 * (m["publish"] - m["start"]), 1e3 * (m["start"] - m["recv"]))
+                for (c, _s), m in sorted(by.items()) if c == cam and {"cpu", "start", "publish", "recv"} <= set(m)]
+        for name, part in (("first", rows[:n_first]), ("later", rows[n_first:])):
+            if not part:
+                continue
+            a = np.array(part)
+            q = [f"{k} med {np.median(a[:, i]):.1f} p90 {np.percentile(a[:, i], 90):.1f} max {a[:, i].max():.1f}"
+                 for i, k in enumerate(("cpu", "wall", "queue"))]
+            print(f"{cam} {name} {len(a)}: " + " | ".join(q) + f" | wall/cpu {a[:, 1].sum() / a[:, 0].sum():.2f}")
+
+
 def main(argv=None):
     import cv2
 
@@ -181,7 +208,11 @@ def main(argv=None):
     p.add_argument("--profile", type=int, default=0, help="cProfile the N slowest calls of each case")
     p.add_argument("--per-call", action="store_true")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--hops", default=None, help="a live run's hop-mark directory: its matcher CPU / wall instead")
     args = p.parse_args(argv)
+    if args.hops:
+        hop_cpu(args.hops, args.frames)
+        return
     k_cases = {"both": (True, False), "given": (True,), "none": (False,)}[args.k]
     out = []
     for fps in args.fps:

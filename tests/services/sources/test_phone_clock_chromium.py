@@ -289,7 +289,8 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
                  *gate.argv], name="lidar-ingest", logdir=tmp_path),
         lk.Proc(["camera-ingest", *bus, "--camera", "phone", "--pose-model", str(model), "--phone-http",
                  "--phone-host", "127.0.0.1", "--phone-port", str(pport)], name="camera-live", logdir=tmp_path, env=env),
-        lk.Proc(["matcher", *bus], name="matcher", logdir=tmp_path),
+        lk.Proc(["matcher", *bus], name="matcher", logdir=tmp_path,
+                env={HOP_TRACE_ENV: str(tmp_path / "hops")}),  # its start / cpu / publish marks: each estimate's CPU and wall
         # no load shedding, so that whether the phones reach fusion does not depend on this machine's load
         # (the shedding itself: tests/services/stages/test_fuser.py)
         lk.Proc(["fuser", *bus, "--no-shedding"], name="fuser", logdir=tmp_path,
