@@ -15,9 +15,9 @@ the live fuser service; it knows no transport and no clock of its own.
   below); ``since`` and ``now`` are on the caller's clock (offline: the stream's LiDAR time, ``since`` = the
   frame's own time; live: wall time of arrival). Each camera is waited for its own allowance only: a camera
   that is allowed a short wait (its lag alone) never holds a frame for the longer allowance of another.
-  Frames are released in queue order. A caller that is behind (camera views received but not yet added) says when
-  the oldest of those arrived (``queued_since``): a frame's wait is then over only once that is past its
-  deadline too, so the views that came within the wait are fused however late the caller adds them.
+  Frames are released in queue order. :meth:`ViewSelector.ready` says whether the oldest may go without releasing
+  it: a caller that is behind (camera views received but not yet added: the live fuser's inbox) takes those first
+  and then releases it with :meth:`ViewSelector.pop_oldest` (``services.stages.fuser``, ``FuserService.flush``).
 - **Source lag.** A camera whose frames reach the caller later than the LiDAR frames of the same instant
   (a phone: capture, JPEG, network, 2D pose on the host before its keypoints are on the bus; 0.3-1.3 s)
   would never be there within ``max_wait_s`` of its LiDAR frame. With ``max_lag_s > 0`` the caller gives,
@@ -231,21 +231,26 @@ class ViewSelector:
         """Release the oldest waiting LiDAR frame now (a caller bounding its queue)."""
         return self._pending.popleft()[0]
 
+    def _ready(self, now: float, waits: dict[str, float], final: bool) -> bool:
+        """May the oldest waiting frame go at ``now`` under ``waits`` (:meth:`_waits`)?"""
+        if not self._pending:
+            return False
+        _, t, since = self._pending[0]
+        return final or all(now > since + w or self.has_passed(c, t) for c, w in waits.items())
+
+    def ready(self, now: float, *, cameras: Collection[str] | None = None, lag_only: Collection[str] = ()) -> bool:
+        """Would :meth:`pop_ready` release the oldest waiting LiDAR frame at ``now`` (same arguments)? Nothing is
+        released; False when no frame waits."""
+        return self._ready(now, self._waits(cameras, lag_only), False)
+
     def pop_ready(self, now: float, *, cameras: Collection[str] | None = None, lag_only: Collection[str] = (),
-                  final: bool = False, queued_since: float | None = None) -> Iterator:
+                  final: bool = False) -> Iterator:
         """Release, in queue order, the waiting LiDAR frames that every camera waited for has passed or waited
         for as long as it is allowed at ``now`` (its own wait: module docstring, "Max wait"); ``final`` releases
         them all. ``cameras`` (default: all with views) are waited
-        for their lag plus ``max_wait_s``, ``lag_only`` for their lag alone (not at all while it is 0).
-        ``queued_since``: when (the caller's clock) the oldest camera view received but not yet added
-        arrived (None: none waits); a wait is over only once both ``now`` and that are past its deadline."""
-        if queued_since is not None:
-            now = min(now, queued_since)
+        for their lag plus ``max_wait_s``, ``lag_only`` for their lag alone (not at all while it is 0)."""
         waits = self._waits(cameras, lag_only)
-        while self._pending:
-            _, t, since = self._pending[0]
-            if not (final or all(now > since + w or self.has_passed(c, t) for c, w in waits.items())):
-                return
+        while self._ready(now, waits, final):
             yield self._pending.popleft()[0]
 
 

@@ -112,21 +112,17 @@ def test_deadline_is_the_oldest_waiting_frames():
     assert sel.deadline() == 10.1 + 0.06
 
 
-def test_a_wait_runs_out_only_once_the_views_that_came_within_it_are_added():
-    # a caller behind its inbox: at now = 1.30 the frame's wait (since 1.0 + 0.12) is long over, but a view
-    # that arrived at 1.05 is still queued: the frame waits for it, and is released once the oldest queued
-    # view arrived after the deadline
+def test_ready_says_whether_the_oldest_frame_would_go_and_releases_nothing():
+    # a caller behind its inbox asks before it releases (the live fuser takes its queued camera items first)
     sel = ViewSelector(history=6, max_wait_s=0.12)
+    assert not sel.ready(5.0)  # no frame waits
     sel.add("cam0", view("cam0", 0.98))
-    sel.add("cam1", view("cam1", 0.97))
     sel.wait("F", t=1.0, since=1.0)
-    assert list(sel.pop_ready(1.30, queued_since=1.05)) == []
-    sel.add("cam0", view("cam0", 1.01))  # the queued view, taken
-    assert list(sel.pop_ready(1.31, queued_since=1.11)) == []  # the next queued one came in time too
-    assert list(sel.pop_ready(1.32, queued_since=1.13)) == ["F"]  # only later ones queued: the wait is over
-    assert times(sel.views_at(1.0)) == [("cam0", 0.98), ("cam0", 1.01), ("cam1", 0.97)]
-    sel.wait("G", t=1.1, since=1.1)
-    assert list(sel.pop_ready(1.30)) == ["G"]  # nothing queued: the wait runs on the clock alone
+    assert not sel.ready(1.05)  # cam0 has not passed 1.0, its wait runs to 1.12
+    assert sel.ready(1.13) and sel.pending == 1  # its wait is over: it would go, and is still there
+    sel.add("cam0", view("cam0", 1.01))
+    assert sel.ready(1.05)  # cam0 passed it
+    assert list(sel.pop_ready(1.05)) == ["F"] and not sel.ready(1.05)
 
 
 def _late_camera(sel, lag_s, *, n=5, since_after_t=0.005):
