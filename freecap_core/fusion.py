@@ -78,6 +78,13 @@ CLOCK_AGREE_SIGMA = 3.0
 CLOCK_AGREE_TOL_S = 1e-3
 
 
+def clock_agrees(a: float, b: float, sigma: float) -> bool:
+    """Do two clock offsets (or times) ``a`` and ``b`` (s) agree: ``|a - b| <= CLOCK_AGREE_SIGMA * sigma +
+    CLOCK_AGREE_TOL_S``, ``sigma`` (s) the 1-sigma uncertainty of their difference? The one agreement test of a clock
+    offset: :func:`clock_provisional` and the live fuser's declared stamps (``services.stages.fuser``) use it."""
+    return abs(a - b) <= CLOCK_AGREE_SIGMA * sigma + CLOCK_AGREE_TOL_S
+
+
 def clock_provisional(est: CameraEstimate) -> bool:
     """Does the estimate carry a provisional clock offset, one the matcher's own observation contradicts? True when
     its observed offset (``clock_residual_s``, s) is known and farther than ``CLOCK_AGREE_SIGMA`` of its sigma
@@ -92,7 +99,7 @@ def clock_provisional(est: CameraEstimate) -> bool:
     if not np.isfinite(r):
         return False
     sigma = sigma if np.isfinite(sigma) else 0.0
-    return abs(r - est.clock_offset_s) > CLOCK_AGREE_SIGMA * sigma + CLOCK_AGREE_TOL_S
+    return not clock_agrees(r, est.clock_offset_s, sigma)
 
 
 def fusable(est: CameraEstimate) -> bool:
@@ -1269,4 +1276,4 @@ def _lengths(j: np.ndarray) -> np.ndarray:
     return np.linalg.norm(j[..., 1:, :] - j[..., SMPL_PARENTS[1:], :], axis=-1)
 
 
-__all__ = ["Fuser", "FusionConfig", "CameraView", "USABLE_STATUSES", "clock_provisional", "fusable"]
+__all__ = ["Fuser", "FusionConfig", "CameraView", "USABLE_STATUSES", "clock_agrees", "clock_provisional", "fusable"]
