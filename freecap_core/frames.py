@@ -223,6 +223,10 @@ class CameraKeypoints:
     t_sigma_s: the 1-sigma uncertainty (s) of ``t`` when the producer knows it (a phone stamped on the
     host clock through its clock sync: half the best round trip plus the drift since), else None
     (unknown: e.g. stamped on arrival, or a file's nominal frame times).
+    t_lidar_base: True when the producer moved ``t`` onto the LiDAR's declared time base (``t_host - epoch_wall +
+    t0``, ``services.bus.service.lidar_time_base``): the camera's clock offset to the LiDAR is then 0 within
+    ``t_sigma_s``. False (the default): ``t`` is on the camera's own clock (a file, a synthetic camera, a host-clock
+    source before the LiDAR declared its time base), and its offset is the matcher's to find.
     Detections come in no particular order and carry no identity otherwise.
     """
 
@@ -236,9 +240,13 @@ class CameraKeypoints:
     boxes: np.ndarray | None = None
     track_ids: np.ndarray | None = None
     t_sigma_s: float | None = None
+    t_lidar_base: bool = False
 
     def __post_init__(self):
         _check_id("camera_id", self.camera_id)
+        if not isinstance(self.t_lidar_base, (bool, np.bool_)):
+            raise FrameError(f"t_lidar_base: expected a bool, got {type(self.t_lidar_base).__name__}")
+        object.__setattr__(self, "t_lidar_base", bool(self.t_lidar_base))
         object.__setattr__(self, "t", _check_time("t", self.t))
         if self.t_sigma_s is not None:
             sig = _check_time("t_sigma_s", self.t_sigma_s)

@@ -471,9 +471,9 @@ class CameraPose2D:
         make_schedule = getattr(pose, "tile_schedule", None)
         self._schedule = make_schedule() if callable(make_schedule) else None
 
-    def process(self, image_bgr: np.ndarray, t: float, t_sigma_s: float | None = None):
-        """One image (H, W, 3) BGR uint8 captured at ``t`` (s, the camera's clock; ``t_sigma_s`` its 1-sigma
-        uncertainty when known) -> CameraKeypoints."""
+    def process(self, image_bgr: np.ndarray, t: float, t_sigma_s: float | None = None, t_lidar_base: bool = False):
+        """One image (H, W, 3) BGR uint8 captured at ``t`` (s, the camera's clock, or the LiDAR's declared time base
+        where ``t_lidar_base``; ``t_sigma_s`` its 1-sigma uncertainty when known) -> CameraKeypoints."""
         from .frames import CameraKeypoints
 
         res = self.pose.process(image_bgr) if self._schedule is None else self.pose.process(image_bgr, self._schedule)
@@ -487,6 +487,7 @@ class CameraPose2D:
         frame = CameraKeypoints(
             camera_id=self.camera_id, t=t, seq=self._seq, image_size=(w, h), keypoints=res.keypoints,
             scores=res.scores, K=self.K, boxes=res.boxes, track_ids=ids, t_sigma_s=t_sigma_s,
+            t_lidar_base=bool(t_lidar_base),
         )
         self._seq += 1
         return frame

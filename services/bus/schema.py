@@ -102,12 +102,21 @@ def _opt_float(obj, name) -> float | None:
     return float(obj)
 
 
+def _opt_bool(obj, name: str) -> bool:
+    """A bool field that may be absent (nil: False)."""
+    if obj is None:
+        return False
+    if not isinstance(obj, bool):
+        raise WireError(f"{name}: expected a bool or nil, got {type(obj).__name__}")
+    return obj
+
+
 # ------------------------------------------------------------------ schemas
 SCHEMA_VERSIONS: dict[str, tuple[int, int]] = {
     "freecap.lidar_sweep": (1, 0),
     "freecap.lidar_persons": (1, 3),  # 1.1: NaN joints, nil centroids, joint_set; 1.2: body_pose_sigma_rad;
     # 1.3: facing_llr
-    "freecap.camera_keypoints": (1, 1),  # 1.1: t_sigma_s
+    "freecap.camera_keypoints": (1, 2),  # 1.1: t_sigma_s; 1.2: t_lidar_base
     "freecap.camera_estimate": (1, 2),  # 1.1: pose_cov, focal_sigma_px, status "ambiguous"; 1.2: clock_residual_s,
     # clock_residual_sigma_s, clock_in_range, status "clock_out_of_range"
     "freecap.fused_persons": (1, 1),  # 1.1: body_pose_sigma_rad
@@ -150,6 +159,8 @@ def frame_to_dict(frame) -> dict:
             K=_opt_enc(frame.K), boxes=_opt_enc(_f32(frame.boxes)),
             track_ids=_opt_enc(frame.track_ids), t_sigma_s=frame.t_sigma_s,
         )
+        if frame.t_lidar_base:  # 1.2; absent: the camera's own clock (a 1.1 frame's bytes)
+            d["t_lidar_base"] = True
     elif isinstance(frame, CameraEstimate):
         d = _header("freecap.camera_estimate", frame.t, frame.seq)
         d.update(
@@ -249,7 +260,7 @@ def dict_to_frame(d: dict):
                 d["sensor"], t, seq, tuple(d["image_size"]), decode_array(d["keypoints"], "keypoints"),
                 decode_array(d["scores"], "scores"), _opt_array(d.get("K"), "K"),
                 _opt_array(d.get("boxes"), "boxes"), _opt_array(d.get("track_ids"), "track_ids"),
-                _opt_float(d.get("t_sigma_s"), "t_sigma_s"),
+                _opt_float(d.get("t_sigma_s"), "t_sigma_s"), _opt_bool(d.get("t_lidar_base"), "t_lidar_base"),
             )
         if name == "freecap.camera_estimate":
             return CameraEstimate(

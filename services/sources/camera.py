@@ -4,7 +4,8 @@ Every source yields ``(t, image)``: the capture time ``t`` in seconds on the **c
 (see docs/conventions.md, "Clocks"; the matcher estimates the offset to the LiDAR clock) and a
 ``(height, width, 3)`` uint8 BGR image, at the source's own frame rate (a source that knows the
 uncertainty of its stamps yields ``(t, image, t_sigma_s)``: the phone, stamped through its clock sync;
-:class:`LiveCamera` puts it on the frame as ``CameraKeypoints.t_sigma_s``)::
+:class:`LiveCamera` puts it on the frame as ``CameraKeypoints.t_sigma_s``; one that moved ``t`` onto the LiDAR's
+declared time base yields ``(t, image, t_sigma_s, True)``, put on the frame as ``CameraKeypoints.t_lidar_base``)::
 
     spec = parse_camera_spec("video:/data/hall.mp4", camera_id="cam0")
     with CameraSource.open(spec) as src:
@@ -432,7 +433,9 @@ class OnLidarTimeBase:
     time base (:func:`lidar_time`). ``time_base``: a callable returning the LiDAR ingestor's ``(epoch_wall,
     t0)`` or None while unknown, asked at each frame (a LiDAR that restarts declares a new one).
     ``status()`` is the source's plus ``clock`` {``source`` "host", ``lidar_time_base`` applied to the latest
-    frame or None}; everything else is the source's."""
+    frame or None}; everything else is the source's. ``frames()`` yields ``(t, image, None, on_base)``: no known
+    uncertainty (read on the host, its capture-to-read delay unknown), ``on_base`` whether a time base was applied
+    (False: ``t`` is host time, none declared yet)."""
 
     def __init__(self, source: CameraSource, time_base):
         if not getattr(source, "host_clock", False):
@@ -443,9 +446,9 @@ class OnLidarTimeBase:
         self.applied: tuple[float, float] | None = None  # the time base of the latest frame
 
     def frames(self) -> Iterator[tuple[float, np.ndarray]]:
-        for t, *rest in self.source.frames():
+        for t, img, *_ in self.source.frames():
             self.applied = self.time_base()
-            yield (lidar_time(t, self.applied), *rest)
+            yield lidar_time(t, self.applied), img, None, self.applied is not None
 
     def status(self) -> dict:
         return {**self.source.status(), "clock": {"source": "host", "lidar_time_base": time_base_map(self.applied)}}
@@ -511,7 +514,8 @@ class LiveCamera:
 
     ``source``: a :class:`CameraSource` or :class:`services.sources.phone.PhoneSource` (anything with
     ``camera_id``, ``frames()``, ``stop()``, ``close()``); ``producer``: a
-    ``freecap_core.pose2d.CameraPose2D`` (``process(image, t, t_sigma_s) -> CameraKeypoints``); ``publish``:
+    ``freecap_core.pose2d.CameraPose2D`` (``process(image, t, t_sigma_s, t_lidar_base) -> CameraKeypoints``; a
+    source yields ``(t, image)``, ``(t, image, t_sigma_s)`` or ``(t, image, t_sigma_s, t_lidar_base)``); ``publish``:
     called with each CameraKeypoints (e.g. ``lambda f: bus.put(keys.camera_keypoints(site,
     f.camera_id), schema.encode(f))``). Frames the pose model is too slow for are dropped and
     counted (:class:`FrameGrabber`). A phone's focal length (``source.last_frame.K``) is passed on
@@ -544,12 +548,14 @@ class LiveCamera:
                 if g.done.is_set():
                     break
                 continue
-            t, img, t_sigma_s = item if len(item) == 3 else (*item, None)
+            t, img, *extra = item
+            t_sigma_s = extra[0] if extra else None
+            t_lidar_base = bool(extra[1]) if len(extra) > 1 else False
             last = getattr(self.source, "last_frame", None)
             if last is not None and getattr(last, "K", None) is not None:
                 self.producer.K = last.K
             try:
-                frame = self.producer.process(img, t, t_sigma_s)
+                frame = self.producer.process(img, t, t_sigma_s, t_lidar_base)
                 self.publish(frame)
                 self.published += 1
             except Exception as exc:  # a bad frame or a bus hiccup must not kill the camera

@@ -400,8 +400,10 @@ class TokenThrottle:
 
 
 class PhoneSource:
-    """One phone as a camera source: ``frames()`` yields ``(t, image)`` like
-    :class:`services.sources.camera.CameraSource` until the phone leaves (or :meth:`stop`).
+    """One phone as a camera source: ``frames()`` yields ``(t, image, t_sigma_s, t_lidar_base)`` (like
+    :class:`services.sources.camera.CameraSource`'s ``(t, image)``, with the stamp's uncertainty, s, None while
+    stamped on arrival, and whether ``t`` is on the LiDAR's declared time base) until the phone leaves (or
+    :meth:`stop`).
 
     t is the capture time on the **host's clock** (s): the phone's capture time moved by its clock offset
     and drift from the WebSocket sync exchange (:mod:`services.sources.clock_sync`; uncertainty in
@@ -440,7 +442,8 @@ class PhoneSource:
                 continue
             self.frames_read += 1
             self.last_frame = fr
-            yield self.lidar_time(self.host_time(fr)), img, self.uncertainty_s
+            t = self.lidar_time(self.host_time(fr))
+            yield t, img, self.uncertainty_s, self.time_base is not None
 
     def host_time(self, fr: PhoneFrame) -> float:
         """The frame's capture time on the host clock: its synced stamp, else its arrival time -- before the

@@ -115,6 +115,20 @@ def test_camera_keypoints_time_uncertainty_travels_and_is_checked():
     assert schema.decode(_pack(d)).t_sigma_s is None
 
 
+def test_camera_keypoints_on_the_lidar_time_base_says_so_and_an_older_frame_is_on_its_own_clock():
+    kp, sc = np.zeros((1, 17, 2)), np.full((1, 17), 0.5)
+    on_base = CameraKeypoints("phone-1", 12.5, 3, (640, 360), kp, sc, t_sigma_s=0.004, t_lidar_base=True)
+    assert schema.decode(schema.encode(on_base)).t_lidar_base is True
+    own = CameraKeypoints("cam0", 12.5, 3, (640, 360), kp, sc, t_sigma_s=0.004)
+    assert schema.decode(schema.encode(own)).t_lidar_base is False
+    d = schema.unpack(schema.encode(on_base))
+    d["t_lidar_base"] = "yes"
+    with pytest.raises(WireError, match="bool"):
+        schema.decode(_pack(d))
+    d.pop("t_lidar_base")  # a 1.1 producer (no field): the camera's own clock
+    assert schema.decode(_pack(d)).t_lidar_base is False
+
+
 def test_bad_fields():
     d = _wire()
     del d["points"]

@@ -263,7 +263,7 @@ def test_a_host_clock_stream_is_moved_onto_the_lidar_time_base(video):
     assert src.camera_id == "door" and src.status()["clock"] == {"source": "host", "lidar_time_base": None}
     got = []
     with pytest.raises(SourceError, match="gave up"):
-        for t, _img in src.frames():
+        for t, _img, _sigma, _on_base in src.frames():
             got.append((time.time(), t))
     assert len(got) == 4
     for k, (after, t) in enumerate(got):

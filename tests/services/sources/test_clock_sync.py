@@ -100,7 +100,7 @@ def test_phone_with_a_wrong_clock_gets_host_clock_stamps_over_the_websocket():
             captured = time.time()
             ws.send(encode_frame_message(seq=0, t=captured + skew, jpeg=jpg, width=16, height=16))
             json.loads(ws.recv(timeout=10))
-            t, _, t_sigma_s = next(src.frames())
+            t, _, t_sigma_s, _on_base = next(src.frames())
             assert abs(t - captured) < 0.02, t - captured
             st = src.status()["clock"]
             assert st["synced"] and st["source"] == "sync" and abs(st["offset_ms"] + 5000) < 20

@@ -362,7 +362,8 @@ def test_a_stamp_that_cannot_be_the_capture_time_is_stamped_on_arrival_and_count
 
 def test_phone_stamps_go_onto_the_lidar_time_base_once_it_is_declared():
     """A LiDAR replayed from LiDAR time 0 at wall time epoch_wall: a phone frame at host time h is at LiDAR
-    time h - epoch_wall + t0 (services/bus/service.py LIDAR_TIME_BASE); before any is declared, host time."""
+    time h - epoch_wall + t0 (services/bus/service.py LIDAR_TIME_BASE), and says so (``t_lidar_base``, the frames'
+    4th element: the fuser reads the offset as known only then); before any is declared, host time, and says not."""
     hub = PhoneHub(token="t", queue_size=8)
     cid = hub.join()
     base = {"tb": None}
@@ -372,8 +373,11 @@ def test_phone_stamps_go_onto_the_lidar_time_base_once_it_is_declared():
         hub.put(parse_frame_message(cid, encode_frame_message(seq=seq, t=0.0, jpeg=jpg, width=8, height=8),
                                     received_t=1000.0 + seq))
     frames = src.frames()
-    assert next(frames)[0] == 1000.0 and src.status()["clock"]["lidar_time_base"] is None  # not declared yet
+    first = next(frames)
+    assert first[0] == 1000.0 and src.status()["clock"]["lidar_time_base"] is None  # not declared yet
+    assert first[3] is False  # host time: not the LiDAR's time base
     base["tb"] = (990.0, 2.0)
-    assert next(frames)[0] == 1001.0 - 990.0 + 2.0
+    second = next(frames)
+    assert second[0] == 1001.0 - 990.0 + 2.0 and second[3] is True
     assert src.status()["clock"]["lidar_time_base"] == {"epoch_wall": 990.0, "t0": 2.0}
     hub.leave(cid)
