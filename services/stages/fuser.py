@@ -67,9 +67,12 @@ up to 0.24 s for views that the provisional offset dated 0.18 s early (``docs/la
 fused either, nor is its camera waited for (``freecap_core.fusion.clock_provisional``: its ``t_lidar`` is off by up to
 the offset search's range, tens of cm of a walking person's motion; ``docs/fusion.md``). Until the matcher has
 observed an offset at all (``clock_residual_s`` NaN: before its first refit and its first 10 frames' arrival
-residual) a view gives a lag sample only when its keypoint frame declares its offset: stamped with a known
-uncertainty (``CameraKeypoints.t_sigma_s``: a phone, stamped through its clock sync on the LiDAR's time base, needs
-offset 0) and the offset in use 0 within 3 of it. Before (2026-12-22) such a phone was fusable (a NaN residual is
+residual) a view gives a lag sample only when its keypoint frame declares its offset (:func:`declared_offset_known`):
+stamped on the LiDAR's declared time base (``CameraKeypoints.t_lidar_base``: a phone through its clock sync, once the
+LiDAR ingestor has declared its base, needs offset 0) with a known uncertainty (``t_sigma_s``) whose bound
+``CLOCK_AGREE_SIGMA * t_sigma_s + CLOCK_AGREE_TOL_S`` is within :data:`DECLARED_OFFSET_TOL_WAITS` of ``--wait-ms``, and
+the offset in use 0 within that bound. ``t_sigma_s`` alone declares nothing: a phone synced before the LiDAR declared
+its base is stamped on the host clock. Before (2026-12-22) such a phone was fusable (a NaN residual is
 not provisional) but gave no sample: its lag stayed 0, so while settling it was not waited for at all and once
 settled for ``--wait-ms`` only, and every view of its first 2.7-3.3 s of fusable estimates (load ~10) missed its
 LiDAR frame, its keypoint frames coming 0.3-0.5 s after the LiDAR's (``docs/experiments/phone-join-lag-2026-12-22.md``).
@@ -116,7 +119,14 @@ from collections.abc import Callable
 import numpy as np
 
 from freecap_core.frames import CameraEstimate, CameraKeypoints, FusedPersons, LidarPersons
-from freecap_core.fusion import CLOCK_AGREE_SIGMA, CLOCK_AGREE_TOL_S, USABLE_STATUSES, clock_provisional, fusable
+from freecap_core.fusion import (
+    CLOCK_AGREE_SIGMA,
+    CLOCK_AGREE_TOL_S,
+    USABLE_STATUSES,
+    clock_agrees,
+    clock_provisional,
+    fusable,
+)
 from freecap_core.shedding import (
     RECOVER_FRAMES,
     THIN_RECOVER_FRAMES,
@@ -163,6 +173,13 @@ MATCH_DELAY_MIN_SAMPLES = 4
 #: (not waited for: even its fast estimates, one in ten, come after the wait, so waiting brings practically none of
 #: its views); one whose median alone is beyond it is waited for, and its views that come in time are fused.
 MATCH_DELAY_FLOOR_QUANTILE = 0.1
+#: A keypoint frame declares its camera's clock offset (``declared_offset_known``: stamped on the LiDAR's time base)
+#: only when its stamp's error bound (``CLOCK_AGREE_SIGMA * t_sigma_s + CLOCK_AGREE_TOL_S``) is within this fraction
+#: of ``--wait-ms`` (0.5: 30 ms at the default 60 ms, a phone's sync with sigma up to 9.7 ms, half a best Wi-Fi round
+#: trip up to 19 ms). A lag sample off by that bound moves the frames' wait for the camera by as much; within half the
+#: matching allowance a view whose matching takes the other half still comes in time. Beyond it the lag waits for the
+#: matcher's observed offset, as for a camera on its own clock.
+DECLARED_OFFSET_TOL_WAITS = 0.5
 
 
 def _posed(est: CameraEstimate) -> bool:
@@ -171,18 +188,30 @@ def _posed(est: CameraEstimate) -> bool:
     return est.has_pose and est.status in POSED_STATUSES
 
 
-def _clock_settled(est: CameraEstimate, kp: CameraKeypoints | None = None) -> bool:
+def _clock_settled(est: CameraEstimate, kp: CameraKeypoints | None = None,
+                   declared_tol_s: float = 0.0) -> bool:
     """Is the estimate's clock offset (``t_lidar - t``) known to be the camera's? Its observed offset
     (``clock_residual_s``) is known and :func:`freecap_core.fusion.clock_provisional` says it agrees: a refit's (or
     a declared) offset always does, a provisional one (0 before the first refit) only when the camera's clock
-    happens to be there. Where the matcher has observed nothing yet (NaN), the keypoint frame ``kp`` may declare it:
-    a frame stamped with a known uncertainty (``t_sigma_s``: a phone, stamped on the host clock through its clock
-    sync and moved onto the LiDAR's time base) needs no offset, so the offset in use must be 0 within 3 of that sigma
-    (``CLOCK_AGREE_SIGMA``, plus ``CLOCK_AGREE_TOL_S``), as for an observed one (module docstring, "lag")."""
+    happens to be there. Where the matcher has observed nothing yet (NaN), the keypoint frame ``kp`` may declare it
+    (:func:`declared_offset_known`, within ``declared_tol_s``; module docstring, "lag")."""
     if math.isfinite(est.clock_residual_s):
         return not clock_provisional(est)
-    sigma = None if kp is None else kp.t_sigma_s
-    return sigma is not None and abs(est.clock_offset_s) <= CLOCK_AGREE_SIGMA * sigma + CLOCK_AGREE_TOL_S
+    return kp is not None and declared_offset_known(est, kp, declared_tol_s)
+
+
+def declared_offset_known(est: CameraEstimate, kp: CameraKeypoints, tol_s: float) -> bool:
+    """Does the keypoint frame ``kp`` declare the estimate's clock offset, to within ``tol_s`` (s)? Its ``t`` is on the
+    LiDAR's declared time base (``t_lidar_base``: the producer moved its stamp there, so the offset is 0) with a
+    known uncertainty ``t_sigma_s`` whose bound ``CLOCK_AGREE_SIGMA * t_sigma_s + CLOCK_AGREE_TOL_S`` is within
+    ``tol_s``, and the offset in use is 0 within that bound (:func:`freecap_core.fusion.clock_agrees`). A stamp on
+    the camera's own clock (``t_lidar_base`` false: a file, a synthetic camera, a phone before the LiDAR declared its
+    time base) declares nothing whatever its sigma; a poor sync (sigma 1 s) declares nothing either: its lag samples
+    could be off by 3 s."""
+    sigma = kp.t_sigma_s
+    if not kp.t_lidar_base or sigma is None or CLOCK_AGREE_SIGMA * sigma + CLOCK_AGREE_TOL_S > tol_s:
+        return False
+    return clock_agrees(est.clock_offset_s, 0.0, sigma)
 
 
 def _bounded_put(buf: collections.OrderedDict, key, value) -> None:
@@ -233,6 +262,9 @@ class FuserService(Service):
         #: camera views and the LiDAR frames waiting for them (the wait runs on the wall clock of arrival)
         self.views = ViewSelector(history=PER_CAMERA_BUFFER, max_wait_s=wait_s, max_dt_s=max_dt_s,
                                   tolerance_s=PASSED_TOLERANCE_S, max_lag_s=max_camera_lag_s)
+        #: wall s at which the oldest waiting frame could first go while camera items were queued (None: it could
+        #: not, or nothing was queued): it goes once the items that arrived by then are taken (:meth:`flush`)
+        self._held_since: float | None = None
         #: camera -> seq -> (CameraKeypoints, wall time it arrived: the view's source lag is measured from it)
         self.kp: dict[str, collections.OrderedDict] = {}
         self.unpaired: dict[str, collections.OrderedDict] = {}  # camera -> seq -> CameraEstimate before its frame
@@ -340,6 +372,7 @@ class FuserService(Service):
                 # in LiDAR order behind the frames waiting for cameras: one shard's answers come in order
                 self.views.wait((fr, keep), t=fr.t, since=item.t_recv)
                 while self.views.pending > self.max_pending:
+                    self._held_since = None  # the oldest goes now: a frame behind it has its own moment
                     self._fuse(*self.views.pop_oldest())
         elif item.lane == "keypoints":
             fr = self.decode(item, CameraKeypoints)
@@ -394,8 +427,9 @@ class FuserService(Service):
                 if len(d) >= MATCH_DELAY_MIN_SAMPLES:
                     median, floor = sample_quantiles(d, 0.5, MATCH_DELAY_FLOOR_QUANTILE)
                     self._match_delay[est.camera_id], self._match_floor[est.camera_id] = median, floor
+            settled = _clock_settled(est, kp, DECLARED_OFFSET_TOL_WAITS * self.wait_s)
             self.views.add(est.camera_id, self.view_factory(kp, est),
-                           source_arrived=kp_arrived if fusable(est) and _clock_settled(est, kp) else None)
+                           source_arrived=kp_arrived if fusable(est) and settled else None)
 
     def tick(self) -> None:
         # forget cameras that left
@@ -441,25 +475,35 @@ class FuserService(Service):
 
     def flush(self) -> None:
         """Fuse the waiting LiDAR frames the live cameras have passed, or that waited ``wait_s``, once the camera
-        items queued have been taken: a view that has arrived is in every frame that goes after it, whether the
-        frame goes by time, because its waited cameras have passed it, or because it waits for no camera at all."""
-        # a camera item queued (come while the worker was busy) is taken first: no frame goes until the camera lanes
-        # are empty (priority 0: the worker takes them next, each calling flush, and the last one lets the frames
-        # go), and a burst of frames stops after each fused frame when items came during it. The frames lose no
-        # time beyond the items' handling (~1 ms an item); ``max_pending`` still bounds the frames held. Before
-        # (2026-12-21f) only the releases by time were held back (``pop_ready``'s ``queued_since``): a frame whose
-        # waited cameras had all passed it, or that waited for none (every camera ``late``, ``unusable`` or
-        # settling with lag 0: a phone that just joined), went at the next camera item's flush, and a view still
-        # queued behind that item missed it though it had come before the frame went
-        # (``docs/experiments/given-not-taken-2026-12-21f.md``)
-        if self.inbox.oldest_arrival(CAMERA_LANES) is not None:
-            return
+        items that arrived before the oldest would have gone are taken: a view that has arrived by the moment its
+        frame could go is in it, whether the frame goes by time, because its waited cameras have passed it, or
+        because it waits for no camera at all; a view that arrives later does not hold it (the hold is bounded)."""
+        # the oldest frame may go (``ViewSelector.ready``) while camera items are queued (they came while the worker
+        # was busy): that moment is recorded (``_held_since``) and the frame is held while the oldest queued item
+        # arrived at or before it. The worker takes the camera lanes first (priority 0, each item followed by a
+        # flush), so the frame goes once the items queued at that moment are taken, ~1 ms each, however many have
+        # come since: the hold lasts the handling of a backlog already there, never the arrival of new items (a
+        # steady stream, a camera flooding its lane: before, nothing went until the lanes were empty, and the output
+        # froze while they never were). A burst stops after each fused frame when items came during it (the next
+        # frame's own moment). Before (2026-12-21f) only the releases by time were held back: a frame whose waited
+        # cameras had all passed it, or that waited for none (every camera ``late``, ``unusable`` or settling with
+        # lag 0: a phone that just joined), went at the next camera item's flush, and a view still queued behind
+        # that item missed it though it had come before the frame went (``docs/experiments/given-not-taken-2026-12-21f.md``)
+        queued = self.inbox.oldest_arrival(CAMERA_LANES)
+        if queued is not None and self._held_since is not None and queued <= self._held_since:
+            return  # still taking the items that came before the oldest frame could go
         now = time.time()
         settled, settling = self.live_cameras(now)
-        for fr, keep in self.views.pop_ready(now, cameras=settled, lag_only=settling):
-            self._fuse(fr, keep)
-            if self.inbox.oldest_arrival(CAMERA_LANES) is not None:
-                return
+        while self.views.ready(now, cameras=settled, lag_only=settling):
+            queued = self.inbox.oldest_arrival(CAMERA_LANES)
+            if queued is not None:
+                if self._held_since is None:
+                    self._held_since = time.time()
+                if queued <= self._held_since:
+                    return
+            self._held_since = None
+            self._fuse(*self.views.pop_oldest())
+        self._held_since = None
 
     def views_for(self, fr: LidarPersons) -> list:
         """Per alive camera, the views bracketing the frame's LiDAR time (``ViewSelector.views_at``)."""

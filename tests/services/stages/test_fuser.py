@@ -709,54 +709,147 @@ def test_a_frame_no_camera_waits_for_does_not_go_while_a_queued_view_for_it_sits
         s.close()
 
 
-def test_a_phone_stamped_through_its_clock_sync_is_waited_for_its_lag_before_the_matcher_observes_its_offset():
-    """A phone's frames are stamped on the LiDAR's time base through its clock sync (``t_sigma_s``: 4 ms), so its
-    offset is 0 from the start; they reach the fuser 4 LiDAR periods (0.4 s) after their LiDAR frames. Its estimates
-    carry offset 0 and no observed offset yet (``clock_residual_s`` NaN: the matcher's first refit and its arrival
-    residual come later): fusable, and now lag samples too, so the LiDAR frames wait for the phone and are fused with
-    its views from its first view on. Before, a NaN residual gave no sample: lag 0, the phone (settling) was not waited
-    for at all and none of its views reached a LiDAR frame (the Chromium phones' first 2.7-3.3 s of fusable estimates).
-    phone-2, stamped on arrival (no ``t_sigma_s``: nothing declares its offset), still gives no sample under a NaN
-    residual (``test_a_provisional_clock_offset_gives_no_lag``)."""
+def test_a_phone_stamped_on_the_lidar_time_base_is_waited_for_its_lag_before_the_matcher_observes_its_offset(
+        monkeypatch):
+    """A phone's frames are stamped on the LiDAR's time base through its clock sync (``t_lidar_base``, ``t_sigma_s``
+    4 ms), so its offset is 0 from the start; each reaches the fuser after the LiDAR frame 4 periods later. Its
+    estimates carry offset 0 and no observed offset yet (``clock_residual_s`` NaN: the matcher's first refit and its
+    arrival residual come later): fusable, and lag samples too, so the LiDAR frames wait for the phone and are fused
+    with its views from its first view on. Before (2026-12-21), a NaN residual gave no sample: lag 0, the phone
+    (settling) was not waited for at all and none of its views reached a LiDAR frame (the Chromium phones' first
+    2.7-3.3 s of fusable estimates). phone-2 (own clock, no ``t_sigma_s``), phone-3 (``t_sigma_s`` but on its own
+    clock: a phone before the LiDAR declared its time base) and phone-4 (on the base, a poor sync: sigma 1 s) declare
+    nothing and give no sample under a NaN residual. Counted, not timed: each item is sent once the fuser has taken
+    the one before, the LiDAR period is 0.25 s of LiDAR time (the phone's lag is 1 s by count, whatever the wall time
+    between sends), and a frame that waits for the phone goes when its view passes it."""
+    import services.stages.fuser as fuser_mod
+
+    monkeypatch.setattr(fuser_mod, "STALE_CAMERA_S", 60.0)  # a slow sender must not make a phone look silent
     rng = np.random.default_rng(13)
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
     double = RecordingFuser()
     wait_s = 0.1
-    svc = FuserService(BusConfig(hub=hub), wait_s=wait_s, max_dt_s=0.05, factory=lambda: double,
+    svc = FuserService(BusConfig(hub=hub), wait_s=wait_s, max_dt_s=0.05, shedding=False, factory=lambda: double,
                        view_factory=lk._View)
     th = _run(svc)
+    phones = {"phone-1": (0.004, True), "phone-2": (None, False), "phone-3": (0.004, False), "phone-4": (1.0, True)}
 
-    def put_phone(cam, tc, seq, t_sigma_s):
-        kp, est = _camera(rng, cam, tc, seq, 0.0, float("nan"))
-        s.put(keys.camera_keypoints("default", cam), schema.encode(dataclasses.replace(kp, t_sigma_s=t_sigma_s)))
-        s.put(keys.camera_estimate("default", cam), schema.encode(est))
+    def put_phones(k):  # each phone's view of LiDAR frame k (10 ms after it); paired at the fuser before returning
+        for i, (cam, (t_sigma_s, on_base)) in enumerate(phones.items()):
+            kp, est = _camera(rng, cam, 1.0 + period * k + 0.01 * (i + 1), k, 0.0, float("nan"))
+            kp = dataclasses.replace(kp, t_sigma_s=t_sigma_s, t_lidar_base=on_base)
+            s.put(keys.camera_keypoints("default", cam), schema.encode(kp))
+            s.put(keys.camera_estimate("default", cam), schema.encode(est))
+            lk.wait_for(lambda cam=cam: _newest_seq(svc, cam) == k, 10, every=0.005, what=f"{cam}'s view {k}")
 
     try:
-        toks = [declare_alive(s, "default", "camera", cam, "1-a") for cam in ("phone-1", "phone-2")]
-        lk.wait_for(lambda: svc.alive_cameras() == {"phone-1", "phone-2"}, 10, what="both tokens at the fuser")
-        lag_frames, n = 4, 20
-        for k in range(n):  # a 10-Hz LiDAR; each phone's view of frame k (LiDAR t 10 ms after it) comes with k + 4
-            t = 1.0 + 0.1 * k
-            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, k)))
+        toks = [declare_alive(s, "default", "camera", cam, "1-a") for cam in phones]
+        lk.wait_for(lambda: svc.alive_cameras() == set(phones), 10, what="the tokens at the fuser")
+        lag_frames, n, period = 4, 20, 0.25
+        for k in range(n):
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0 + period * k, k)))
+            lk.wait_for(lambda k=k: svc.views.pending + len(double.calls) == k + 1, 10, every=0.005,
+                        what=f"LiDAR frame {k} taken")
             if k >= lag_frames:
-                put_phone("phone-1", t - 0.1 * lag_frames + 0.01, k - lag_frames, 0.004)
-                put_phone("phone-2", t - 0.1 * lag_frames + 0.02, k - lag_frames, None)
-            time.sleep(0.1)
+                put_phones(k - lag_frames)
         for k in range(n - lag_frames, n):  # the phones' last views
-            put_phone("phone-1", 1.0 + 0.1 * k + 0.01, k, 0.004)
-            put_phone("phone-2", 1.0 + 0.1 * k + 0.02, k, None)
+            put_phones(k)
         lk.wait_for(lambda: len(double.calls) == n, 10, what="every LiDAR frame fused")
-        assert svc.views.lag("phone-1") > wait_s  # measured from its first view: 0.4 s
-        assert svc.views.lag("phone-2") == 0.0  # nothing declares its offset: no sample before the matcher's
-        with_phone = [seq for seq, views, _ in double.calls if any(c == "phone-1" for c, _ in views)]
-        # main: [] (lag 0: not waited for). The first lag_frames + 1 frames went before any sample; a loaded machine
-        # may delay a view past its frame's wait now and then: most, not all
-        later = range(lag_frames + 1, n)
-        assert len([k for k in with_phone if k in later]) >= 0.75 * len(later), (with_phone, double.calls)
+        assert svc.views.lag("phone-1") > wait_s  # measured from its first view: 1 s by count
+        for cam in ("phone-2", "phone-3", "phone-4"):  # nothing declares their offset: no sample before the matcher's
+            assert svc.views.lag(cam) == 0.0, cam
+        with_phone = [seq for seq, views, _ in double.calls if ("phone-1", seq) in views]
+        # main (2026-12-21): [] (lag 0: not waited for). Frames 0-4 went before the phone's first sample (view 0,
+        # sent after frame 4); every later frame waited for the phone's view of its instant and has it
+        assert with_phone[-(n - lag_frames - 1):] == list(range(lag_frames + 1, n)), double.calls
         for tok in toks:
             tok.undeclare()
     finally:
+        svc.stop()
+        th.join(10)
+        s.close()
+
+
+def test_a_declared_offset_needs_the_lidar_time_base_a_tight_sigma_and_offset_zero():
+    """``declared_offset_known``: a stamp declares the offset (0) only on the LiDAR's time base, with a sigma whose
+    3-sigma bound is within the tolerance, and with the offset in use 0 within it."""
+    from services.stages.fuser import declared_offset_known
+
+    rng = np.random.default_rng(14)
+    kp, est = _camera(rng, "phone-1", 5.0, 0, 0.0, float("nan"))
+    on = dataclasses.replace(kp, t_sigma_s=0.004, t_lidar_base=True)
+    assert declared_offset_known(est, on, 0.03)  # 3 * 4 ms + 1 ms = 13 ms <= 30 ms
+    assert not declared_offset_known(est, dataclasses.replace(on, t_lidar_base=False), 0.03)  # its own clock
+    assert not declared_offset_known(est, dataclasses.replace(on, t_sigma_s=None), 0.03)  # unknown uncertainty
+    assert not declared_offset_known(est, dataclasses.replace(on, t_sigma_s=1.0), 0.03)  # 3 s bound: a poor sync
+    assert not declared_offset_known(est, on, 0.01)  # 13 ms > 10 ms
+    moved = dataclasses.replace(est, clock_offset_s=0.02)  # the matcher moved it: 20 ms > 13 ms from 0
+    assert not declared_offset_known(moved, on, 0.03)
+    assert declared_offset_known(dataclasses.replace(est, clock_offset_s=0.012), on, 0.03)  # within 13 ms
+
+
+def test_a_steady_stream_of_camera_items_does_not_hold_a_frame_beyond_those_queued_when_it_could_go(monkeypatch):
+    """The worker is held fusing frame A while cam0's view passing frame B (cam0 the only camera B waits for; its wait
+    is 30 s, so only that view lets it go) and the first item pair of a flooding camera (cam1, no token) queue. Each
+    cam1 view the worker takes sends the next (the fuser's view factory puts it and returns once it is queued): the
+    camera lanes are never empty while the flood lasts (``flood`` pairs). B could go once cam0's view was taken; it is
+    held for the cam1 items queued by then, not for those that came after: it is fused with cam0's view while the
+    flood goes on. Before (2026-12-22, no frame while any camera item was queued), B went only once the flood had
+    ended: output froze under a steady backlog. Ordered by the worker itself, never timed."""
+    import services.stages.fuser as fuser_mod
+
+    monkeypatch.setattr(fuser_mod, "STALE_CAMERA_S", 60.0)  # the held worker must not make cam0 look silent
+    rng = np.random.default_rng(15)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    flood, sent = 40, [0]
+
+    def queued():
+        return sum(svc.inbox.sizes()[lane] for lane in fuser_mod.CAMERA_LANES)
+
+    class StreamFuser(BlockingFuser):  # records, per frame, the flood pairs sent so far and the camera items queued
+        def process(self, lidar, views):
+            self.seen = getattr(self, "seen", {})
+            self.seen[lidar.seq] = (sent[0], queued())
+            return super().process(lidar, views)
+
+    def view_factory(kp, est):  # on the worker: each cam1 view taken sends the next pair, queued before it goes on
+        if est.camera_id == "cam1" and sent[0] < flood:
+            sent[0] += 1
+            before = queued()
+            _put_camera(s, rng, "cam1", 2.0 + sent[0] / 30, sent[0], 0.0)
+            lk.wait_for(lambda: queued() >= before + 2, 10, every=0.001, what="the next cam1 pair queued")
+        return lk._View(kp, est)
+
+    double = StreamFuser(hold_seq=10)
+    svc = FuserService(BusConfig(hub=hub), wait_s=30.0, max_dt_s=0.05, settle_s=0.0, shedding=False,
+                       factory=lambda: double, view_factory=view_factory)
+    th = _run(svc)
+    try:
+        tok = declare_alive(s, "default", "camera", "cam0", "1-a")
+        lk.wait_for(lambda: svc.alive_cameras() == {"cam0"}, 10, what="cam0's token at the fuser")
+        for seq, tc in enumerate((0.76, 0.78)):  # cam0's clock 0.2 s behind: LiDAR t 0.96, 0.98
+            _put_camera(s, rng, "cam0", tc, seq, 0.2)
+        lk.wait_for(lambda: _newest_seq(svc, "cam0") == 1, 5, what="cam0's views")
+        for t, seq in ((1.0, 10), (1.1, 11)):  # A and B, waiting for cam0
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, seq)))
+        lk.wait_for(lambda: svc.views.pending == 2, 5, what="A and B waiting for cam0")
+        _put_camera(s, rng, "cam0", 0.82, 2, 0.2)  # LiDAR t 1.02: passes A, whose fusion holds the worker
+        lk.wait_for(double.holding.is_set, 5, what="the worker busy with A")
+        _put_camera(s, rng, "cam0", 0.92, 3, 0.2)  # LiDAR t 1.12: passes B
+        _put_camera(s, rng, "cam1", 2.0, 0, 0.0)  # the flood's first pair, behind it
+        lk.wait_for(lambda: queued() == 4, 5, what="the four items queued")
+        double.release.set()
+        lk.wait_for(lambda: len(double.calls) == 2, 20, what="B fused")
+        assert double.calls[1][:2] == (11, [("cam0", 3)])
+        n_sent, n_queued = double.seen[11]
+        # main: (40, 0), B went once the flood had ended and the lanes were empty
+        assert n_sent < flood and n_queued > 0, double.seen
+        lk.wait_for(lambda: sent[0] == flood and queued() == 0, 20, what="the flood taken")
+        tok.undeclare()
+    finally:
+        double.release.set()
         svc.stop()
         th.join(10)
         s.close()
