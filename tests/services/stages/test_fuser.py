@@ -712,7 +712,7 @@ def test_a_frame_no_camera_waits_for_does_not_go_while_a_queued_view_for_it_sits
 def test_a_phone_stamped_on_the_lidar_time_base_is_waited_for_its_lag_before_the_matcher_observes_its_offset(
         monkeypatch):
     """A phone's frames are stamped on the LiDAR's time base through its clock sync (``t_lidar_base``, ``t_sigma_s``
-    4 ms), so its offset is 0 from the start; each reaches the fuser after the LiDAR frame 4 periods later. Its
+    4 ms), so its offset is 0 from the start; each reaches the fuser after the next LiDAR frame. Its
     estimates carry offset 0 and no observed offset yet (``clock_residual_s`` NaN: the matcher's first refit and its
     arrival residual come later): fusable, and lag samples too, so the LiDAR frames wait for the phone and are fused
     with its views from its first view on. Before (2026-12-21), a NaN residual gave no sample: lag 0, the phone
@@ -720,8 +720,9 @@ def test_a_phone_stamped_on_the_lidar_time_base_is_waited_for_its_lag_before_the
     2.7-3.3 s of fusable estimates). phone-2 (own clock, no ``t_sigma_s``), phone-3 (``t_sigma_s`` but on its own
     clock: a phone before the LiDAR declared its time base) and phone-4 (on the base, a poor sync: sigma 1 s) declare
     nothing and give no sample under a NaN residual. Counted, not timed: each item is sent once the fuser has taken
-    the one before, the LiDAR period is 0.25 s of LiDAR time (the phone's lag is 1 s by count, whatever the wall time
-    between sends), and a frame that waits for the phone goes when its view passes it."""
+    the one before, the LiDAR period is 2 s of LiDAR time (the phone's lag is 2 s by count, whatever the wall time
+    between sends: a frame waits that long for a view sent one LiDAR frame and four camera views later), and a frame
+    that waits for the phone goes when its view passes it."""
     import services.stages.fuser as fuser_mod
 
     monkeypatch.setattr(fuser_mod, "STALE_CAMERA_S", 60.0)  # a slow sender must not make a phone look silent
@@ -730,8 +731,8 @@ def test_a_phone_stamped_on_the_lidar_time_base_is_waited_for_its_lag_before_the
     s = lk.open_hub_session(hub)
     double = RecordingFuser()
     wait_s = 0.1
-    svc = FuserService(BusConfig(hub=hub), wait_s=wait_s, max_dt_s=0.05, shedding=False, factory=lambda: double,
-                       view_factory=lk._View)
+    svc = FuserService(BusConfig(hub=hub), wait_s=wait_s, max_dt_s=0.05, max_camera_lag_s=5.0, shedding=False,
+                       factory=lambda: double, view_factory=lk._View)
     th = _run(svc)
     phones = {"phone-1": (0.004, True), "phone-2": (None, False), "phone-3": (0.004, False), "phone-4": (1.0, True)}
 
@@ -746,7 +747,7 @@ def test_a_phone_stamped_on_the_lidar_time_base_is_waited_for_its_lag_before_the
     try:
         toks = [declare_alive(s, "default", "camera", cam, "1-a") for cam in phones]
         lk.wait_for(lambda: svc.alive_cameras() == set(phones), 10, what="the tokens at the fuser")
-        lag_frames, n, period = 4, 20, 0.25
+        lag_frames, n, period = 1, 20, 2.0
         for k in range(n):
             s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, 1.0 + period * k, k)))
             lk.wait_for(lambda k=k: svc.views.pending + len(double.calls) == k + 1, 10, every=0.005,
@@ -756,12 +757,12 @@ def test_a_phone_stamped_on_the_lidar_time_base_is_waited_for_its_lag_before_the
         for k in range(n - lag_frames, n):  # the phones' last views
             put_phones(k)
         lk.wait_for(lambda: len(double.calls) == n, 10, what="every LiDAR frame fused")
-        assert svc.views.lag("phone-1") > wait_s  # measured from its first view: 1 s by count
+        assert svc.views.lag("phone-1") > wait_s  # measured from its first view: 2 s by count
         for cam in ("phone-2", "phone-3", "phone-4"):  # nothing declares their offset: no sample before the matcher's
             assert svc.views.lag(cam) == 0.0, cam
         with_phone = [seq for seq, views, _ in double.calls if ("phone-1", seq) in views]
-        # main (2026-12-21): [] (lag 0: not waited for). Frames 0-4 went before the phone's first sample (view 0,
-        # sent after frame 4); every later frame waited for the phone's view of its instant and has it
+        # main (2026-12-21): [] (lag 0: not waited for). Frames 0-1 went before the phone's first sample (view 0,
+        # sent after frame 1); every later frame waited for the phone's view of its instant and has it
         assert with_phone[-(n - lag_frames - 1):] == list(range(lag_frames + 1, n)), double.calls
         for tok in toks:
             tok.undeclare()
