@@ -477,8 +477,7 @@ class FuserService(Service):
         """Fuse the waiting LiDAR frames the live cameras have passed, or that waited ``wait_s``, once the camera
         items that arrived before the oldest would have gone are taken: a view that has arrived by the moment its
         frame could go is in it, whether the frame goes by time, because its waited cameras have passed it, or
-        because it waits for no camera at all; a view that arrives later holds it only within the wait it was
-        granted (``ViewSelector.wait_end``), so past that the hold is bounded by the backlog already there."""
+        because it waits for no camera at all; a view that arrives later does not hold it (the hold is bounded)."""
         # the oldest frame may go (``ViewSelector.ready``) while camera items are queued (they came while the worker
         # was busy): that moment is recorded (``_held_since``) and the frame is held while the oldest queued item
         # arrived at or before it. The worker takes the camera lanes first (priority 0, each item followed by a

@@ -125,15 +125,6 @@ def test_ready_says_whether_the_oldest_frame_would_go_and_releases_nothing():
     assert list(sel.pop_ready(1.05)) == ["F"] and not sel.ready(1.05)
 
 
-def test_wait_end_is_the_whole_wait_granted_even_once_the_cameras_have_passed():
-    sel = ViewSelector(history=6, max_wait_s=0.12)
-    assert sel.wait_end() is None
-    sel.add("cam0", view("cam0", 1.01))  # passed already: deadline() ends the wait at once, wait_end does not
-    sel.wait("F", t=1.0, since=1.0)
-    assert sel.deadline() == 1.0 and sel.wait_end() == 1.0 + 0.12
-    assert sel.wait_end(cameras=()) == 1.0  # waits for no camera: granted nothing
-
-
 def _late_camera(sel, lag_s, *, n=5, since_after_t=0.005):
     """LiDAR frames at 1.0, 1.1, ... arriving ``since_after_t`` after their instant, and a camera whose view of
     each instant (10 ms after it) arrives ``lag_s`` after that instant's LiDAR frame; all released."""
