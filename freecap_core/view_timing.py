@@ -243,15 +243,6 @@ class ViewSelector:
         released; False when no frame waits."""
         return self._ready(now, self._waits(cameras, lag_only), False)
 
-    def wait_end(self, cameras: Collection[str] | None = None, lag_only: Collection[str] = ()) -> float | None:
-        """When the oldest waiting LiDAR frame's longest wait (for ``cameras`` and ``lag_only``, as in
-        :meth:`pop_ready`) ends, passed or not: its arrival plus the longest of its cameras' waits (``since`` with no
-        camera waited for); None when no frame waits. Unlike :meth:`deadline` it does not end early as cameras pass:
-        the latency the frame was granted."""
-        if not self._pending:
-            return None
-        return self._pending[0][2] + max(self._waits(cameras, lag_only).values(), default=0.0)
-
     def pop_ready(self, now: float, *, cameras: Collection[str] | None = None, lag_only: Collection[str] = (),
                   final: bool = False) -> Iterator:
         """Release, in queue order, the waiting LiDAR frames that every camera waited for has passed or waited

@@ -497,17 +497,9 @@ class FuserService(Service):
         while self.views.ready(now, cameras=settled, lag_only=settling):
             queued = self.inbox.oldest_arrival(CAMERA_LANES)
             if queued is not None:
-                wall = time.time()
                 if self._held_since is None:
-                    self._held_since = wall
+                    self._held_since = time.time()
                 if queued <= self._held_since:
-                    return
-                # within the wait it was granted (its cameras' longest: lag + wait_s) a frame also waits for the items
-                # that came after that moment: that latency was budgeted anyway, and the worker fuses it once the
-                # burst is taken, not in the middle of it (fused mid-burst on a loaded 2-core machine, frames took
-                # 46 against 40 ms and the LiDAR frames sat 11 against 2 ms in the inbox: bench live, 10 pairs,
-                # docs/experiments/fuser-hold-bound-2026-12-22.md); past it, only those queued when it could go
-                if wall <= self.views.wait_end(settled, lag_only=settling):
                     return
             self._held_since = None
             self._fuse(*self.views.pop_oldest())

@@ -791,12 +791,12 @@ def test_a_declared_offset_needs_the_lidar_time_base_a_tight_sigma_and_offset_ze
 
 
 def test_a_steady_stream_of_camera_items_does_not_hold_a_frame_beyond_those_queued_when_it_could_go(monkeypatch):
-    """The worker is held fusing frame A until frame B's whole wait (cam0's, 0.3 s) is over, while cam0's view passing
-    B and the first item pair of a flooding camera (cam1, no token) queue. Each cam1 view the worker takes sends the
-    next (the fuser's view factory puts it and returns once it is queued): the camera lanes are never empty while the
-    flood lasts (``flood`` pairs). B could go (by time) once A was fused; past its wait it is held for the items queued
-    by then (cam0's view among them), not for those that came after: it is fused with cam0's view while the flood goes
-    on. Before (2026-12-22, no frame while any camera item was queued), B went only once the flood had
+    """The worker is held fusing frame A while cam0's view passing frame B (cam0 the only camera B waits for; its wait
+    is 30 s, so only that view lets it go) and the first item pair of a flooding camera (cam1, no token) queue. Each
+    cam1 view the worker takes sends the next (the fuser's view factory puts it and returns once it is queued): the
+    camera lanes are never empty while the flood lasts (``flood`` pairs). B could go once cam0's view was taken; it is
+    held for the cam1 items queued by then, not for those that came after: it is fused with cam0's view while the
+    flood goes on. Before (2026-12-22, no frame while any camera item was queued), B went only once the flood had
     ended: output froze under a steady backlog. Ordered by the worker itself, never timed."""
     import services.stages.fuser as fuser_mod
 
@@ -824,7 +824,7 @@ def test_a_steady_stream_of_camera_items_does_not_hold_a_frame_beyond_those_queu
         return lk._View(kp, est)
 
     double = StreamFuser(hold_seq=10)
-    svc = FuserService(BusConfig(hub=hub), wait_s=0.3, max_dt_s=0.05, settle_s=0.0, shedding=False,
+    svc = FuserService(BusConfig(hub=hub), wait_s=30.0, max_dt_s=0.05, settle_s=0.0, shedding=False,
                        factory=lambda: double, view_factory=view_factory)
     th = _run(svc)
     try:
@@ -841,8 +841,6 @@ def test_a_steady_stream_of_camera_items_does_not_hold_a_frame_beyond_those_queu
         _put_camera(s, rng, "cam0", 0.92, 3, 0.2)  # LiDAR t 1.12: passes B
         _put_camera(s, rng, "cam1", 2.0, 0, 0.0)  # the flood's first pair, behind it
         lk.wait_for(lambda: queued() == 4, 5, what="the four items queued")
-        wait_end = svc.views.wait_end()  # B's whole wait (cam0's)
-        lk.wait_for(lambda: time.time() > wait_end + 0.05, 5, what="B's wait over")
         double.release.set()
         lk.wait_for(lambda: len(double.calls) == 2, 20, what="B fused")
         assert double.calls[1][:2] == (11, [("cam0", 3)])
