@@ -81,8 +81,11 @@ CLOCK_AGREE_TOL_S = 1e-3
 def clock_agrees(a: float, b: float, sigma: float) -> bool:
     """Do two clock offsets (or times) ``a`` and ``b`` (s) agree: ``|a - b| <= CLOCK_AGREE_SIGMA * sigma +
     CLOCK_AGREE_TOL_S``, ``sigma`` (s) the 1-sigma uncertainty of their difference? The one agreement test of a clock
-    offset: :func:`clock_provisional` and the live fuser's declared stamps (``services.stages.fuser``) use it."""
-    return abs(a - b) <= CLOCK_AGREE_SIGMA * sigma + CLOCK_AGREE_TOL_S
+    offset: :func:`clock_provisional` and the live fuser's declared stamps (``services.stages.fuser``) use it.
+    ``sigma`` must be finite and >= 0: anything else (and a NaN ``a`` or ``b``) agrees with nothing."""
+    if not (np.isfinite(sigma) and sigma >= 0.0):
+        return False
+    return bool(abs(a - b) <= CLOCK_AGREE_SIGMA * sigma + CLOCK_AGREE_TOL_S)
 
 
 def clock_provisional(est: CameraEstimate) -> bool:
@@ -94,8 +97,11 @@ def clock_provisional(est: CameraEstimate) -> bool:
     difference of the two pipelines' delays): the view's ``t_lidar`` is then wrong by up to the offset search's range
     (0.3 s), which for a walking person (1-1.5 m/s) is 0.3-0.45 m of motion against 2D joint noise of a few cm, so
     such a view is not fused (``docs/fusion.md``, "Provisional clock offsets"). Unknown (NaN, nothing observed yet,
-    or a source that reports no observation): not provisional, the offset in use stands."""
+    or a source that reports no observation): not provisional, the offset in use stands. An offset in use that is
+    itself not finite is provisional whatever was observed (it agrees with nothing)."""
     r, sigma = est.clock_residual_s, est.clock_residual_sigma_s
+    if not np.isfinite(est.clock_offset_s):
+        return True
     if not np.isfinite(r):
         return False
     sigma = sigma if np.isfinite(sigma) else 0.0
@@ -1237,9 +1243,12 @@ class Fuser:
                 q00 = fa[..., 0] ** 2 * (Sa[..., 0, 0] - 2.0 * a * Sa[..., 0, 2] + a * a * Sa[..., 2, 2])
                 q11 = fa[..., 1] ** 2 * (Sa[..., 1, 1] - 2.0 * b * Sa[..., 1, 2] + b * b * Sa[..., 2, 2])
                 q01 = fa[..., 0] * fa[..., 1] * (Sa[..., 0, 1] - a * Sa[..., 1, 2] - b * Sa[..., 0, 2] + a * b * Sa[..., 2, 2])
+                # Q is positive semi-definite (S is a covariance), so q00 >= 0 and l22^2 = 1 + q11 - q01^2 / (1 + q00)
+                # >= 1 + q11 / (1 + q00) >= 1: the clamps only undo rounding of S's inverse
+                q00 = np.maximum(q00, 0.0)
                 l11 = np.sqrt(1.0 + q00)
                 l21 = q01 / l11
-                l22 = np.sqrt(np.maximum(1.0 + q11 - l21 * l21, 1e-12))
+                l22 = np.sqrt(np.maximum(1.0 + q11 - l21 * l21, 1.0))
                 r0 = r[..., 0] / l11
                 r = np.stack([r0, (r[..., 1] - l21 * r0) / l22], -1)
                 Ja[..., 0, :] /= l11[..., None]
@@ -1251,11 +1260,15 @@ class Fuser:
             H = JwT @ J2a + prior_h
             g = (JwT @ r.reshape(len(active), -1, 1))[..., 0] + prior * total[active]
             step = -np.linalg.solve(H, g[..., None])[..., 0]  # (A, 6)
+            # a camera whose step is not finite (a non-finite target or covariance at a picked joint) keeps its pose
+            # and leaves the refinement, instead of turning its R, t into NaN for the frame's solve
+            finite = np.isfinite(step).all(-1)
+            step[~finite] = 0.0
             total[active] += step
             dR = rotvec_to_matrix(step[:, :3])
             R[active] = dR @ Ra
             t[active] = (dR @ ta[..., None])[..., 0] + step[:, 3:]
-            active = active[np.max(np.abs(step), -1) >= 1e-6]
+            active = active[finite & (np.max(np.abs(step), -1) >= 1e-6)]
             if not len(active):
                 break
         out = list(cams)

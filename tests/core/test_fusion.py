@@ -16,7 +16,7 @@ import pytest
 from freecap_core.camera import CameraPose, Intrinsics, project_points
 from freecap_core.errors import FrameError
 from freecap_core.frames import CameraEstimate, CameraKeypoints, LidarPersons
-from freecap_core.fusion import CameraView, Fuser, FusionConfig
+from freecap_core.fusion import CameraView, Fuser, FusionConfig, clock_agrees, clock_provisional, fusable
 from freecap_core.kinematics import forward_kinematics, heading_orientation
 from freecap_core.skeleton import bone_lengths, smpl_to_coco, template_offsets
 
@@ -190,6 +190,23 @@ def test_views_under_a_provisional_clock_offset_are_not_fused():
     assert all(s == ("lidar0",) for s in sensors[-1])
     e_adopted, _, _, _ = run(seed=7, n_cams=4, observed_offset_s=0.0)  # offset in use 0 = observed: settled
     np.testing.assert_allclose(e_adopted, e_right, rtol=1e-9)
+
+
+def test_clock_agreement_needs_finite_offsets_and_a_finite_sigma():
+    """``clock_agrees``: within 3 sigma + 1 ms; a NaN offset, a NaN, negative or infinite sigma agree with nothing.
+    ``clock_provisional``: an offset in use that is not finite is provisional, even with nothing observed."""
+    assert clock_agrees(0.10, 0.1005, 0.0) and not clock_agrees(0.10, 0.102, 0.0)
+    assert clock_agrees(0.10, 0.13, 0.01) and not clock_agrees(0.10, 0.132, 0.01)
+    for a, b, sigma in ((np.nan, 0.0, 0.01), (0.0, np.nan, 0.01), (0.0, 0.0, np.nan), (0.0, 0.0, -0.01),
+                        (0.0, 5.0, np.inf)):
+        assert not clock_agrees(a, b, sigma)
+    rng = np.random.default_rng(0)
+    truth, _ = make_people(rng, 1, np.zeros(1))
+    view = camera_view(rng, make_cameras(1)[0], 0.0, 0, truth[0], np.array([1]))
+    assert not clock_provisional(view.estimate)  # offset 0, nothing observed
+    for observed in (np.nan, 0.0):
+        est = dataclasses.replace(view.estimate, clock_offset_s=np.nan, clock_residual_s=observed)
+        assert clock_provisional(est) and not fusable(est)
 
 
 def test_half_period_time_offset_is_interpolated():
