@@ -1173,8 +1173,9 @@ class Fuser:
         metres (``used`` (P, C): the per-person camera gate), each residual's covariance the keypoint's pixel
         variance s^2 I and, with ``target_cov`` (P, 24, 3, 3) m^2 (the joints' covariance), the target's own in
         the image, ``s^2 I + J S J^T`` with J = d(u, v)/dX at the joint (errors in both variables: a joint known
-        to 20 cm along the ray and 1 cm across it weighs as its 1 cm across, more so off the optical axis, where
-        the depth error moves it in the image; one placed only by the temporal prediction weighs nearly nothing),
+        to 15 cm along the ray and 1 cm across it weighs as its 1 cm across, less so off the optical axis, where
+        the depth error moves it in the image; one placed only by the temporal prediction weighs nearly nothing; the
+        target includes this camera's own views, tried without them in docs/experiments/refine-leave-one-out-2026-12-22.md),
         with a prior keeping it near the matcher's pose
         (``refine_sigma_rad``, ``refine_sigma_m``); 3 steps at most, a camera stopping once its step is below
         1e-6. The cameras' joints are laid out padded, (C', n_max) for the C' cameras refined (padding rows
