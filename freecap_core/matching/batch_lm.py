@@ -183,12 +183,18 @@ def refine_packed_lm(packed: PackedProblems, K: np.ndarray, Rs, ts, *, iteration
         T[i, 3] = np.asarray(ts[b], np.float64).reshape(3)
     if vscale != 1.0:
         obs[..., 1] /= vscale  # compared with fy / fx * yn below: kept in fx units by scaling e and J
-    e, C, J = _residuals_jacobian(Xh, obs, mf, T)
-    if vscale != 1.0:
-        e[..., 1] *= vscale
-        J[..., 1, :] *= vscale
-        C = np.einsum("bi,bi->b", e.reshape(nb, -1), e.reshape(nb, -1))
-        C[~np.isfinite(C)] = np.inf
+
+    def residuals(T):
+        """(e, C, J) at poses T, the v rows in fx units (scaled back by fy / fx) and the cost of the scaled rows."""
+        e, C, J = _residuals_jacobian(Xh, obs, mf, T)
+        if vscale != 1.0:
+            e[..., 1] *= vscale
+            J[..., 1, :] *= vscale
+            C = np.einsum("bi,bi->b", e.reshape(nb, -1), e.reshape(nb, -1))
+            C[~np.isfinite(C)] = np.inf
+        return e, C, J
+
+    e, C, J = residuals(T)
     start_ok = np.isfinite(C)
     active = start_ok.copy()
     lam = np.full(nb, LAMBDA0)
@@ -215,12 +221,7 @@ def refine_packed_lm(packed: PackedProblems, K: np.ndarray, Rs, ts, *, iteration
         Et = rotations_from_rotvecs(d[:, :3]).transpose(0, 2, 1)
         Tn = T @ Et
         Tn[:, 3] += d[:, 3:]
-        en, Cn, Jn = _residuals_jacobian(Xh, obs, mf, Tn)
-        if vscale != 1.0:
-            en[..., 1] *= vscale
-            Jn[..., 1, :] *= vscale
-            Cn = np.einsum("bi,bi->b", en.reshape(nb, -1), en.reshape(nb, -1))
-            Cn[~np.isfinite(Cn)] = np.inf
+        en, Cn, Jn = residuals(Tn)
         take = active & (Cn < C)
         # converged: a step (taken or not) that changed the cost by less than rel_tol of it, or moved nothing
         dmax = np.abs(d).max(1)
