@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from freecap_core.camera import CameraPose
-from freecap_core.frames import CameraKeypoints, LidarPersons
 from freecap_core.matching import CameraMatcher, MatchingConfig, TrackingConfig
 from freecap_core.matching.image_scale import (
     TAU_LOG,
@@ -16,8 +14,7 @@ from freecap_core.matching.image_scale import (
     likelihood_ratio,
     scale_log_ratios,
 )
-from freecap_core.skeleton import smpl_to_coco
-from tests.fixtures.matching_scenes import people_joints
+from tests.fixtures.matching_scenes import hidden_double_scene
 
 
 def _pcm_pair(rng, scale: float, noise_px: float = 0.0):
@@ -136,39 +133,10 @@ def test_a_frames_scale_samples_are_taken_afresh_under_a_refits_new_intrinsics()
 
 
 def _hidden_behind_scene(seed: int, seconds: float = 3.0, behind_m: float = 2.5):
-    """A static camera with K sees 5 people; the LiDAR reports 4 of them (person 0 is lost behind someone, seen from
-    where the LiDAR stands) and person 5: person 0's double walking ``behind_m`` behind them on the camera's ray,
-    hidden from the camera by them. -> (LiDAR frames, camera frames, true person per detection (list of (D,)))."""
-    rng = np.random.default_rng(seed)
-    W, H = 1280, 720
-    f = 0.9 * np.hypot(W, H)
-    K = np.array([[f, 0, W / 2 - 0.5], [0, f, H / 2 - 0.5], [0, 0, 1.0]])
-    t_l = np.arange(0.0, seconds, 0.1)
-    t_c = np.arange(0.02, seconds - 0.05, 1 / 30)
-    J, h = people_joints(rng, 5, np.concatenate([t_l, t_c]))
-    centre = np.array([0.0, -2.0, 0.0])
-    pose = CameraPose.look_at(centre, J[0, :, 0].mean(0))
-    R, tv = pose.R_cam_from_world, pose.t_cam_from_world
-    ray = J[:, 0, 0] - centre                                         # (T, 3) to person 0's pelvis
-    J = np.concatenate([J, (J[:, 0] + behind_m * (ray / np.linalg.norm(ray, axis=-1, keepdims=True))[:, None])[:, None]],
-                       axis=1)                                        # person 5: person 0 moved along the ray
-    h = np.append(h, h[0])
-    JL, JC = J[: len(t_l)], J[len(t_l):]
-    lidar_ids = np.array([1, 2, 3, 4, 5])
-    lidar = []
-    for k, t in enumerate(t_l):
-        jn = JL[k][lidar_ids] + rng.normal(0, 0.02, (5, 24, 3))
-        lidar.append(LidarPersons("lidar0", float(t), k, lidar_ids, jn, np.ones((5, 24)), jn.mean(1)))
-    cams, truth = [], []
-    for k, t in enumerate(t_c):
-        ids = np.arange(5)  # person 5 is hidden behind person 0
-        pc = smpl_to_coco(JC[k][ids], height_m=h[ids]) @ R.T + tv
-        uv = pc[..., :2] / pc[..., 2:3] * f + K[:2, 2]
-        kp = uv + rng.normal(0, 1.5, uv.shape)
-        perm = rng.permutation(len(kp))
-        cams.append(CameraKeypoints("cam0", float(t), k, (W, H), kp[perm], np.full((len(kp), 17), 0.9), K=K))
-        truth.append(ids[perm])
-    return lidar, cams, truth
+    """The LiDAR reports 4 of the 5 people the camera sees (person 0 is lost behind someone, seen from where the
+    LiDAR stands) and person 5: person 0's double walking ``behind_m`` behind them on the camera's ray, hidden from
+    the camera by them. -> (LiDAR frames, camera frames, true person per detection (list of (D,)))."""
+    return hidden_double_scene(seed, [1, 2, 3, 4, 5], [0.02] * 5, seconds=seconds, behind_m=behind_m)
 
 
 def _run(lidar, cams, config):

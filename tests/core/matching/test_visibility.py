@@ -6,13 +6,11 @@ from __future__ import annotations
 import numpy as np
 
 from freecap_core.bodypose import lidar_pcm_joints
-from freecap_core.camera import CameraPose
-from freecap_core.frames import CameraKeypoints, LidarPersons
 from freecap_core.matching import MatchingConfig, TrackingConfig
 from freecap_core.matching.visibility import hidden_joints
-from freecap_core.skeleton import smpl_to_coco, template_joints
+from freecap_core.skeleton import template_joints
 from tests.core.matching.test_image_scale import _run
-from tests.fixtures.matching_scenes import people_joints
+from tests.fixtures.matching_scenes import hidden_double_scene
 
 K = np.array([[1000.0, 0, 640], [0, 1000, 360], [0, 0, 1]])
 # a camera at the origin, 1.2 m up, looking along world +y (x right, z up)
@@ -52,43 +50,12 @@ def test_people_behind_the_camera_hide_nothing():
 
 
 def _hidden_behind_reported_scene(seed: int, seconds: float = 3.0, behind_m: float = 0.8, front_sigma_m: float = 0.06):
-    """A static camera with K sees persons 0-4; the LiDAR reports them and person 5, person 0's double walking
-    ``behind_m`` behind them on the camera's ray and hidden from the camera by them. Person 0's LiDAR joints are
-    noisier (``front_sigma_m`` per joint and frame, the others 2 cm), as a person partly occluded from the LiDAR's own
-    viewpoint is: the hidden double's projection then fits person 0's detection about as well as person 0's own.
-    -> (LiDAR frames, camera frames, true person per detection (list of (D,)))."""
-    rng = np.random.default_rng(seed)
-    W, H = 1280, 720
-    f = 0.9 * np.hypot(W, H)
-    Kc = np.array([[f, 0, W / 2 - 0.5], [0, f, H / 2 - 0.5], [0, 0, 1.0]])
-    t_l = np.arange(0.0, seconds, 0.1)
-    t_c = np.arange(0.02, seconds - 0.05, 1 / 30)
-    J, h = people_joints(rng, 5, np.concatenate([t_l, t_c]))
-    centre = np.array([0.0, -2.0, 0.0])
-    pose = CameraPose.look_at(centre, J[0, :, 0].mean(0))
-    R, tv = pose.R_cam_from_world, pose.t_cam_from_world
-    ray = J[:, 0, 0] - centre
-    J = np.concatenate([J, (J[:, 0] + behind_m * (ray / np.linalg.norm(ray, axis=-1, keepdims=True))[:, None])[:, None]],
-                       axis=1)
-    h = np.append(h, h[0])
-    JL, JC = J[: len(t_l)], J[len(t_l):]
-    lidar_ids = np.arange(6)
-    sigma = np.full((6, 1, 1), 0.02)
-    sigma[0] = front_sigma_m
-    lidar = []
-    for k, t in enumerate(t_l):
-        jn = JL[k][lidar_ids] + rng.normal(0, 1, (6, 24, 3)) * sigma
-        lidar.append(LidarPersons("lidar0", float(t), k, lidar_ids, jn, np.ones((6, 24)), jn.mean(1)))
-    cams, truth = [], []
-    for k, t in enumerate(t_c):
-        ids = np.arange(5)  # person 5 is hidden behind person 0
-        pc = smpl_to_coco(JC[k][ids], height_m=h[ids]) @ R.T + tv
-        uv = pc[..., :2] / pc[..., 2:3] * f + Kc[:2, 2]
-        kp = uv + rng.normal(0, 1.5, uv.shape)
-        perm = rng.permutation(len(kp))
-        cams.append(CameraKeypoints("cam0", float(t), k, (W, H), kp[perm], np.full((len(kp), 17), 0.9), K=Kc))
-        truth.append(ids[perm])
-    return lidar, cams, truth
+    """The LiDAR reports persons 0-4 and person 5 (person 0's double ``behind_m`` behind them on the camera's ray,
+    hidden from the camera by them). Person 0's LiDAR joints are noisier (``front_sigma_m`` per joint and frame, the
+    others 2 cm), as a person partly occluded from the LiDAR's own viewpoint is: the hidden double's projection then
+    fits person 0's detection about as well as person 0's own. -> (LiDAR frames, camera frames, true person per
+    detection (list of (D,)))."""
+    return hidden_double_scene(seed, np.arange(6), [front_sigma_m] + [0.02] * 5, seconds=seconds, behind_m=behind_m)
 
 
 def test_a_lidar_person_hidden_behind_a_reported_one_does_not_take_their_detection():
