@@ -59,7 +59,9 @@ LiDAR frame farther from its instant would carry the person's motion over the ga
 100 ms, several times a camera ray's error) as error, which the core does not model; so it is not.
 
 A lag is measured only from views whose clock offset is the camera's: the estimate's ``clock_residual_s``
-(the offset the matcher observes) agrees with the offset in use (``clock_offset_s``) within 3 of its sigma.
+(the offset the matcher observes) agrees with the offset in use (``clock_offset_s``) within 3 of its sigma, and that
+bound (3 sigma + 1 ms) is itself within :data:`DECLARED_OFFSET_TOL_WAITS` of ``--wait-ms``, as for a declared offset
+(below): a wide observation (the first arrival residual, sigma ~50 ms) agrees with almost any offset and gives none.
 Right after an acquisition the offset in use is provisional (0 until the first refit): a camera whose clock is
 0.18 s off then reads a lag of 0.18 s, which is the offset's error, not its path's delay; taken as a lag it made
 the camera a "phone", waited for its lag plus ``--wait-ms`` at once, and the LiDAR frames of that second waited
@@ -190,13 +192,23 @@ def _posed(est: CameraEstimate) -> bool:
 
 def _clock_settled(est: CameraEstimate, kp: CameraKeypoints | None = None,
                    declared_tol_s: float = 0.0) -> bool:
-    """Is the estimate's clock offset (``t_lidar - t``) known to be the camera's? Its observed offset
-    (``clock_residual_s``) is known and :func:`freecap_core.fusion.clock_provisional` says it agrees: a refit's (or
-    a declared) offset always does, a provisional one (0 before the first refit) only when the camera's clock
-    happens to be there. Where the matcher has observed nothing yet (NaN), the keypoint frame ``kp`` may declare it
-    (:func:`declared_offset_known`, within ``declared_tol_s``; module docstring, "lag")."""
+    """Is the estimate's clock offset (``t_lidar - t``) known to be the camera's, to within ``declared_tol_s`` (s)?
+    Its observed offset (``clock_residual_s``) is known, :func:`freecap_core.fusion.clock_provisional` says it
+    agrees, and the agreement's bound ``CLOCK_AGREE_SIGMA * clock_residual_sigma_s + CLOCK_AGREE_TOL_S`` (sigma
+    unknown: 0, a refit's offset, reported as the observed one) is itself within ``declared_tol_s``: a refit's (or a
+    declared) offset always is, a provisional one (0 before the first refit) only when the camera's clock happens to
+    be there and the observation is tight. Where the matcher has observed nothing yet (NaN), the keypoint frame
+    ``kp`` may declare it (:func:`declared_offset_known`, the same bound; module docstring, "lag").
+
+    The bound is the same for both (2026-12-22): before, an observed offset agreed within any sigma, and the matcher's
+    first arrival residual of ``cam3`` (``ten_people_4cams``, clock 0.158 s off: observed 0.144 s, sigma 49 ms, bound
+    149 ms) let the provisional offset 0 give lag samples of ~0.16 s for 0.2-0.5 s of LiDAR time; the camera became
+    late by its path (median lag, waited for at once), and the frames of that second waited for it 118-230 ms, the
+    two or three longest results of a 150-frame ``bench live --quick`` run: its p99
+    (``docs/experiments/lat-p99-2026-12-22.md``)."""
     if math.isfinite(est.clock_residual_s):
-        return not clock_provisional(est)
+        sigma = est.clock_residual_sigma_s if math.isfinite(est.clock_residual_sigma_s) else 0.0
+        return not clock_provisional(est) and CLOCK_AGREE_SIGMA * sigma + CLOCK_AGREE_TOL_S <= declared_tol_s
     return kp is not None and declared_offset_known(est, kp, declared_tol_s)
 
 

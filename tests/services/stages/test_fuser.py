@@ -38,20 +38,20 @@ def _lidar(rng, t, seq):
     return LidarPersons("lidar0", t, seq, np.array([1, 2]), j, np.ones((2, 24)), j.mean(1))
 
 
-def _camera(rng, cam, t_cam, seq, offset, clock_residual_s=None):
+def _camera(rng, cam, t_cam, seq, offset, clock_residual_s=None, sigma_s=0.002):
     """A keypoint frame and its estimate, the clock offset in use ``offset``; the matcher observes
-    ``clock_residual_s`` (default: ``offset``, as after a refit; NaN: nothing observed yet), sigma 2 ms."""
+    ``clock_residual_s`` (default: ``offset``, as after a refit; NaN: nothing observed yet), sigma ``sigma_s``."""
     kp = CameraKeypoints(cam, t_cam, seq, (640, 480), rng.uniform(0, 600, (2, 17, 2)), np.full((2, 17), 0.9), K)
     est = CameraEstimate(cam, t_cam, t_cam + offset, seq, np.array([[1, 0]]), np.array([0.9]), np.array([0]),
                          np.eye(3), np.zeros(3), K, (640, 480), offset,
                          clock_residual_s=offset if clock_residual_s is None else clock_residual_s,
-                         clock_residual_sigma_s=0.002)
+                         clock_residual_sigma_s=sigma_s)
     return kp, est
 
 
-def _put_camera(s, rng, cam, tc, seq, offset, clock_residual_s=None):
+def _put_camera(s, rng, cam, tc, seq, offset, clock_residual_s=None, sigma_s=0.002):
     """Publish one camera frame and its estimate (LiDAR time ``tc + offset``)."""
-    for fr in _camera(rng, cam, tc, seq, offset, clock_residual_s):
+    for fr in _camera(rng, cam, tc, seq, offset, clock_residual_s, sigma_s):
         s.put(keys.camera_keypoints("default", cam) if isinstance(fr, CameraKeypoints)
               else keys.camera_estimate("default", cam), schema.encode(fr))
 
@@ -354,6 +354,43 @@ def test_a_provisional_clock_offset_gives_no_lag():
         assert svc.views.lag("phone-1") > 0.1
         for tok in toks:
             tok.undeclare()
+    finally:
+        svc.stop()
+        th.join(10)
+        s.close()
+
+
+def test_a_wide_clock_observation_that_agrees_with_offset_zero_gives_no_lag():
+    """The matcher's first observation of a camera's offset is its arrival residual, wide (``cam3`` of
+    ``ten_people_4cams``: 0.144 s, sigma 49 ms, clock 0.158 s off): offset 0 agrees with it within 3 sigma, so the
+    views are not provisional, yet they are dated 0.158 s early and their arrival read lags of ~0.16 s (the camera
+    then late by its path, the frames of that second held 118-230 ms). A lag sample needs the agreement's bound
+    within half the wait (as a declared offset does): none from those views; once the refit has adopted the offset
+    (observed = in use, tight) the camera reads its real lag (0 here: on the bus at its instant)."""
+    rng = np.random.default_rng(8)
+    hub = lk.hub_endpoint()
+    s = lk.open_hub_session(hub)
+    svc = FuserService(BusConfig(hub=hub), wait_s=0.06, max_dt_s=0.05, factory=RecordingFuser,
+                       view_factory=lk._View)
+    th = _run(svc)
+    try:
+        tok = declare_alive(s, "default", "camera", "cam3", "1-a")
+        off = 0.158
+        lag_before_refit = None
+        for k in range(10):  # each camera frame on the bus at its LiDAR instant, its own clock `off` behind
+            t = 1.0 + 0.1 * k
+            if k == 6:  # (one pace throughout: a pause would move the LiDAR baseline of the lags)
+                lag_before_refit = svc.views.lag("cam3")
+            s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, k)))
+            if k < 6:  # offset 0: agrees with the wide observation
+                _put_camera(s, rng, "cam3", t - off, k, 0.0, 0.144, sigma_s=0.049)
+            else:  # the refit: the offset adopted, reported as the observed one
+                _put_camera(s, rng, "cam3", t - off, k, off, off, sigma_s=float("nan"))
+            time.sleep(0.1)
+        lk.wait_for(lambda: _newest_seq(svc, "cam3") == 9, 10, what="every view at the fuser")
+        assert lag_before_refit == 0.0  # no sample from the wide views (they would read ~0.16 s)
+        assert svc.views.lag("cam3") < 0.03  # its real lag: a few ms of transport, not the offset's 0.158 s
+        tok.undeclare()
     finally:
         svc.stop()
         th.join(10)
