@@ -197,8 +197,9 @@ def _clock_settled(est: CameraEstimate, kp: CameraKeypoints | None = None,
     agrees, and the agreement's bound ``CLOCK_AGREE_SIGMA * clock_residual_sigma_s + CLOCK_AGREE_TOL_S`` (sigma
     unknown: 0, a refit's offset, reported as the observed one) is itself within ``declared_tol_s``: a refit's (or a
     declared) offset always is, a provisional one (0 before the first refit) only when the camera's clock happens to
-    be there and the observation is tight. Where the matcher has observed nothing yet (NaN), the keypoint frame
-    ``kp`` may declare it (:func:`declared_offset_known`, the same bound; module docstring, "lag").
+    be there and the observation is tight. The keypoint frame ``kp`` may declare it (:func:`declared_offset_known`, the
+    same bound; module docstring, "lag"): where the matcher has observed nothing yet (NaN), or only widely (a phone's
+    arrival residual), a declared offset stands; one the observation contradicts (provisional) does not.
 
     The bound is the same for both (2026-12-22): before, an observed offset agreed within any sigma, and the matcher's
     first arrival residual of ``cam3`` (``ten_people_4cams``, clock 0.158 s off: observed 0.144 s, sigma 49 ms, bound
@@ -206,10 +207,14 @@ def _clock_settled(est: CameraEstimate, kp: CameraKeypoints | None = None,
     late by its path (median lag, waited for at once), and the frames of that second waited for it 118-230 ms, the
     two or three longest results of a 150-frame ``bench live --quick`` run: its p99
     (``docs/experiments/lat-p99-2026-12-22.md``)."""
+    declared = kp is not None and declared_offset_known(est, kp, declared_tol_s)
     if math.isfinite(est.clock_residual_s):
+        if clock_provisional(est):
+            return False
         sigma = est.clock_residual_sigma_s if math.isfinite(est.clock_residual_sigma_s) else 0.0
-        return not clock_provisional(est) and CLOCK_AGREE_SIGMA * sigma + CLOCK_AGREE_TOL_S <= declared_tol_s
-    return kp is not None and declared_offset_known(est, kp, declared_tol_s)
+        # tight enough to date the view, or declared (a phone's sync: its own bound, whatever the observation's)
+        return CLOCK_AGREE_SIGMA * sigma + CLOCK_AGREE_TOL_S <= declared_tol_s or declared
+    return declared
 
 
 def declared_offset_known(est: CameraEstimate, kp: CameraKeypoints, tol_s: float) -> bool:

@@ -366,7 +366,8 @@ def test_a_wide_clock_observation_that_agrees_with_offset_zero_gives_no_lag():
     views are not provisional, yet they are dated 0.158 s early and their arrival read lags of ~0.16 s (the camera
     then late by its path, the frames of that second held 118-230 ms). A lag sample needs the agreement's bound
     within half the wait (as a declared offset does): none from those views; once the refit has adopted the offset
-    (observed = in use, tight) the camera reads its real lag (0 here: on the bus at its instant)."""
+    (observed = in use, tight) the camera reads its real lag (0 here: on the bus at its instant). A phone whose stamps
+    declare their offset (on the LiDAR's base, sigma 4 ms) reads its lag beside a wide observation all the same."""
     rng = np.random.default_rng(8)
     hub = lk.hub_endpoint()
     s = lk.open_hub_session(hub)
@@ -374,7 +375,7 @@ def test_a_wide_clock_observation_that_agrees_with_offset_zero_gives_no_lag():
                        view_factory=lk._View)
     th = _run(svc)
     try:
-        tok = declare_alive(s, "default", "camera", "cam3", "1-a")
+        toks = [declare_alive(s, "default", "camera", cam, "1-a") for cam in ("cam3", "phone-1")]
         off = 0.158
         lag_before_refit = None
         for k in range(10):  # each camera frame on the bus at its LiDAR instant, its own clock `off` behind
@@ -382,6 +383,11 @@ def test_a_wide_clock_observation_that_agrees_with_offset_zero_gives_no_lag():
             if k == 6:  # (one pace throughout: a pause would move the LiDAR baseline of the lags)
                 lag_before_refit = svc.views.lag("cam3")
             s.put(keys.lidar_persons("default", "lidar0"), schema.encode(_lidar(rng, t, k)))
+            if k >= 3:  # a phone synced to the LiDAR's base (declared, sigma 4 ms), 0.3 s late, observed widely
+                kp, est = _camera(rng, "phone-1", t - 0.3, k - 3, 0.0, 0.01, sigma_s=0.049)
+                s.put(keys.camera_keypoints("default", "phone-1"),
+                      schema.encode(dataclasses.replace(kp, t_sigma_s=0.004, t_lidar_base=True)))
+                s.put(keys.camera_estimate("default", "phone-1"), schema.encode(est))
             if k < 6:  # offset 0: agrees with the wide observation
                 _put_camera(s, rng, "cam3", t - off, k, 0.0, 0.144, sigma_s=0.049)
             else:  # the refit: the offset adopted, reported as the observed one
@@ -390,7 +396,9 @@ def test_a_wide_clock_observation_that_agrees_with_offset_zero_gives_no_lag():
         lk.wait_for(lambda: _newest_seq(svc, "cam3") == 9, 10, what="every view at the fuser")
         assert lag_before_refit == 0.0  # no sample from the wide views (they would read ~0.16 s)
         assert svc.views.lag("cam3") < 0.03  # its real lag: a few ms of transport, not the offset's 0.158 s
-        tok.undeclare()
+        assert svc.views.lag("phone-1") > 0.2  # its declared offset stands beside the wide observation: ~0.3 s
+        for tok in toks:
+            tok.undeclare()
     finally:
         svc.stop()
         th.join(10)
