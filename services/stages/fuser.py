@@ -204,8 +204,8 @@ def _clock_settled(est: CameraEstimate, kp: CameraKeypoints | None = None,
     The bound is the same for both (2026-12-22): before, an observed offset agreed within any sigma, and the matcher's
     first arrival residual of ``cam3`` (``ten_people_4cams``, clock 0.158 s off: observed 0.144 s, sigma 49 ms, bound
     149 ms) let the provisional offset 0 give lag samples of ~0.16 s for 0.2-0.5 s of LiDAR time; the camera became
-    late by its path (median lag, waited for at once), and the frames of that second waited for it 118-230 ms, the
-    two or three longest results of a 150-frame ``bench live --quick`` run: its p99
+    late by its path (median lag, waited for at once), and the frames of that second waited for it 75-269 ms (8 of 10
+    runs on main), the two or three longest results of a 150-frame ``bench live --quick`` run: its p99
     (``docs/experiments/lat-p99-2026-12-22.md``)."""
     declared = kp is not None and declared_offset_known(est, kp, declared_tol_s)
     if math.isfinite(est.clock_residual_s):
