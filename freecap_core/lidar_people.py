@@ -258,8 +258,18 @@ def farthest_point_sample(points: np.ndarray, counts: np.ndarray, num: int) -> n
     counts = np.asarray(counts)
     for rows in _size_buckets(counts):
         m = max(int(counts[rows].max()), 1)
-        out[rows] = _fps_padded(points[rows, :m], counts[rows], num)
+        fps = _fps_pairwise if len(rows) * m * m <= PAIRWISE_FPS_MAX_ELEMENTS else _fps_padded
+        out[rows] = fps(points[rows, :m], counts[rows], num)
     return out
+
+
+#: a group of P sets of at most M points is sampled from its squared distances of all pairs computed first
+#: (:func:`_fps_pairwise`, the same picks) when P M^2 is at most this: P M^2 distances instead of ``num`` P M, but
+#: then 4-5 numpy calls a pick instead of 9. Measured on this machine (2026-12-22) the two cost the same near
+#: P M^2 = 80 000-120 000 (P = 1, M = 300; P = 2, M = 200; P = 4, M = 150), the pairwise 0.5-0.7 times the loop at
+#: P M^2 <= 40 000; at 32 beams the sampled people of a sweep are usually one or two of 100-190 points, at 64
+#: beams four or five of up to ~530 (the loop)
+PAIRWISE_FPS_MAX_ELEMENTS = 65536
 
 
 def _size_buckets(counts: np.ndarray, *, min_elements: int = 16384) -> list[np.ndarray]:
@@ -319,6 +329,59 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
         argmax(axis=1, out=best)
         nxt = picks[k + 1]
         np.add(base, best, out=nxt)
+        if restart_at[k]:
+            done = restart[k]
+            mind[done] = fresh[done]
+            nxt[done] = base[done]
+    out = picks[:num].T - base[:, None]
+    return np.ascontiguousarray(out)
+
+
+def _fps_pairwise(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
+    """:func:`_fps_padded` with the squared distances of every pair of points computed first: the same picks.
+
+    ``D[p, j, i] = (x_i - x_j)^2 + (y_i - y_j)^2 + (z_i - z_j)^2`` summed in that order is, element by element,
+    the arithmetic :func:`_fps_padded` does for the pick ``j`` (a subtraction, a product, two adds: numpy's
+    elementwise operations round each element alone), so its row ``j`` is the bits the loop computes, and the
+    loop keeps only the running minimum, the masking of the picks and the ``argmax``. (P, M, 3), (P,) -> (P, num).
+    """
+    P, M, _ = points.shape
+    valid = np.arange(M)[None, :] < counts[:, None]
+    mean = np.where(valid[..., None], points, 0).sum(1) / np.maximum(counts, 1)[:, None]
+    d0 = np.where(valid, np.linalg.norm(points - mean[:, None], axis=-1), -np.inf)
+    cur = np.argmax(d0, axis=1)
+    mind = np.where(valid, np.inf, -np.inf)
+    base = np.arange(P) * M  # flat index of each set's first row in a (P, M) array
+    xyz = np.ascontiguousarray(np.moveaxis(points, 2, 0))  # (3, P, M)
+    diff = xyz[:, :, None, :] - xyz[:, :, :, None]  # (3, P, M, M): [c, p, j, i] = xyz[c, p, i] - xyz[c, p, j]
+    np.multiply(diff, diff, out=diff)
+    dist = np.add(diff[0], diff[1])
+    np.add(dist, diff[2], out=dist)
+    del diff
+    dist_rows = dist.reshape(P * M, M)  # row base[p] + j: set p's squared distances to its point j
+    mind_flat = mind.reshape(P * M)
+    picked = np.where(counts > 0, -1.0, -np.inf)
+    step = np.arange(1, num + 1)[:, None]
+    restart = (counts[None, :] > 0) & (step % np.maximum(counts, 1)[None, :] == 0)  # (num, P), as _fps_padded
+    restart_at = restart.any(axis=1).tolist()
+    fresh = mind.copy()
+    picks = np.empty((num + 1, P), dtype=np.int64)
+    np.add(base, cur, out=picks[0])
+    row = np.empty((P, M))
+    best = np.empty(P, dtype=np.int64)
+    take, argmax, put = dist_rows.take, mind.argmax, mind_flat.put
+    one = P == 1  # base is 0: the argmax is the flat index
+    for k in range(num):
+        at = picks[k]
+        take(at, axis=0, out=row)
+        np.minimum(mind, row, out=mind)
+        put(at, picked)
+        nxt = picks[k + 1]
+        if one:
+            argmax(axis=1, out=nxt)
+        else:
+            argmax(axis=1, out=best)
+            np.add(base, best, out=nxt)
         if restart_at[k]:
             done = restart[k]
             mind[done] = fresh[done]

@@ -9,6 +9,7 @@ from scipy.spatial import cKDTree
 from freecap_core.errors import FrameError, ShapeError
 from freecap_core.frames import LidarSweep
 from freecap_core.lidar_people import (
+    PAIRWISE_FPS_MAX_ELEMENTS,
     LidarPeople,
     PeopleConfig,
     denormalise_points,
@@ -254,6 +255,33 @@ def test_farthest_point_sampling_equals_the_one_set_rule_for_sets_that_cycle():
         assert together[i].tolist() == _fps_one_set(p, 96), f"set of {sizes[i]} points"
         alone = farthest_point_sample(pad[i:i + 1, :len(p)], np.array([len(p)]), 96)
         np.testing.assert_array_equal(together[i], alone[0])
+
+
+def test_farthest_point_sampling_gives_the_same_picks_from_all_pair_distances_as_pick_by_pick():
+    # a group of P sets of at most M points with P M^2 <= PAIRWISE_FPS_MAX_ELEMENTS is sampled from its pair
+    # distances computed first, a larger group pick by pick: the same picks, to the index, for sets of every size
+    # against the sample (cycling ones, duplicates, the largest that still takes the pairwise path)
+    rng = np.random.default_rng(21)
+    side = int(np.sqrt(PAIRWISE_FPS_MAX_ELEMENTS))
+    sizes = [2, 7, 60, 97, 150, 190, side, side + 1, 400]
+    sets = [rng.normal(size=(n, 3)) * [0.3, 0.2, 0.8] + rng.uniform(-15, 15, 3) for n in sizes]
+    sets[4][[3, 50, 120]] = sets[4][7]  # copies of one point
+    sets[5][100:] = sets[5][:90]  # a set that is half duplicates
+    for p in sets:
+        alone = farthest_point_sample(p[None], np.array([len(p)]), 96)[0]  # pairwise up to `side` points
+        assert alone.tolist() == _fps_one_set(p, 96), f"set of {len(p)} points"
+    # the same sets padded into one group far over the bound (pick by pick) and in pairs under it (pairwise)
+    pad = np.zeros((len(sets), max(sizes), 3))
+    for i, p in enumerate(sets):
+        pad[i, :len(p)] = p
+    together = farthest_point_sample(pad, np.array(sizes), 96)
+    for i in (0, 2, 4):  # (2, 7), (60, 97), (150, 190): 2 x 190^2 is over the bound, so that pair runs pick by pick
+        m = max(sizes[i], sizes[i + 1])
+        assert (2 * m * m <= PAIRWISE_FPS_MAX_ELEMENTS) == (i < 4)
+        pair = farthest_point_sample(pad[i:i + 2, :m], np.array(sizes[i:i + 2]), 96)
+        np.testing.assert_array_equal(pair, together[i:i + 2])
+    for i, p in enumerate(sets):
+        assert together[i].tolist() == _fps_one_set(p, 96), f"set of {len(p)} points, batched"
 
 
 def test_person_gesturing_in_place_through_startup_is_kept_pillar_is_not():
