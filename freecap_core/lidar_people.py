@@ -266,10 +266,11 @@ def farthest_point_sample(points: np.ndarray, counts: np.ndarray, num: int) -> n
 
 #: a group of P sets of at most M points is sampled from its squared distances of all pairs computed first
 #: (:func:`_fps_pairwise`, the same picks) when P M^2 is at most this: P M^2 distances instead of ``num`` P M, but
-#: then 4-5 numpy calls a pick instead of 9. Measured on this machine (2026-12-22) the two cost the same near
-#: P M^2 = 80 000-120 000 (P = 1, M = 300; P = 2, M = 200; P = 4, M = 150), the pairwise 0.5-0.7 times the loop at
-#: P M^2 <= 40 000; at 32 beams the sampled people of a sweep are usually one or two of 100-190 points, at 64
-#: beams four or five of up to ~530 (the loop)
+#: then 2 numpy calls a pick for one set, 5 for several, instead of 9. Measured on the shared 2-core machine
+#: (2026-12-22, 96 picks, load ~9) the two cost the same near M = 370 for one set and P M^2 = 80 000-100 000 for
+#: two to four; the pairwise is 0.37-0.63 times the loop for one set of 100-250 points, 0.68-0.78 for two of
+#: 100-150. At 32 beams the sampled people of a sweep are usually one or two of 100-190 points; at 64 beams four
+#: or five of up to ~530 (the loop)
 PAIRWISE_FPS_MAX_ELEMENTS = 65536
 
 
@@ -344,7 +345,8 @@ def _fps_pairwise(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarra
     ``D[p, j, i] = (x_i - x_j)^2 + (y_i - y_j)^2 + (z_i - z_j)^2`` summed in that order is, element by element,
     the arithmetic :func:`_fps_padded` does for the pick ``j`` (a subtraction, a product, two adds: numpy's
     elementwise operations round each element alone), so its row ``j`` is the bits the loop computes, and the
-    loop keeps only the running minimum, the masking of the picks and the ``argmax``. (P, M, 3), (P,) -> (P, num).
+    loop keeps only the running minimum, the masking of the picks and the ``argmax`` (for a single set on its
+    rows as views, the picks as Python ints). (P, M, 3), (P,) -> (P, num).
     """
     P, M, _ = points.shape
     valid = np.arange(M)[None, :] < counts[:, None]
@@ -359,30 +361,39 @@ def _fps_pairwise(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarra
     dist = np.add(diff[0], diff[1])
     np.add(dist, diff[2], out=dist)
     del diff
-    dist_rows = dist.reshape(P * M, M)  # row base[p] + j: set p's squared distances to its point j
-    mind_flat = mind.reshape(P * M)
     picked = np.where(counts > 0, -1.0, -np.inf)
     step = np.arange(1, num + 1)[:, None]
     restart = (counts[None, :] > 0) & (step % np.maximum(counts, 1)[None, :] == 0)  # (num, P), as _fps_padded
     restart_at = restart.any(axis=1).tolist()
     fresh = mind.copy()
+    if P == 1:  # one set (the usual case at 32 beams): its rows as views, the picks as Python ints
+        m0, d0, fresh0, mark = mind[0], dist[0], fresh[0], float(picked[0])
+        out = [int(cur[0])]
+        for k in range(num - 1):
+            at = out[-1]
+            np.minimum(m0, d0[at], out=m0)
+            m0[at] = mark
+            if restart_at[k]:
+                m0[:] = fresh0
+                out.append(0)
+            else:
+                out.append(int(m0.argmax()))
+        return np.array([out], dtype=np.int64)
+    dist_rows = dist.reshape(P * M, M)  # row base[p] + j: set p's squared distances to its point j
+    mind_flat = mind.reshape(P * M)
     picks = np.empty((num + 1, P), dtype=np.int64)
     np.add(base, cur, out=picks[0])
     row = np.empty((P, M))
     best = np.empty(P, dtype=np.int64)
     take, argmax, put = dist_rows.take, mind.argmax, mind_flat.put
-    one = P == 1  # base is 0: the argmax is the flat index
     for k in range(num):
         at = picks[k]
         take(at, axis=0, out=row)
         np.minimum(mind, row, out=mind)
         put(at, picked)
         nxt = picks[k + 1]
-        if one:
-            argmax(axis=1, out=nxt)
-        else:
-            argmax(axis=1, out=best)
-            np.add(base, best, out=nxt)
+        argmax(axis=1, out=best)
+        np.add(base, best, out=nxt)
         if restart_at[k]:
             done = restart[k]
             mind[done] = fresh[done]
