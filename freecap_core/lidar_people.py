@@ -518,12 +518,9 @@ def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
     rest = np.flatnonzero(~linked)
     pa, pb = sxy[ext[a[rest]]], sxy[ext[b[rest]]]  # (R, 8, 2)
     linked[rest] = ((pa[:, :, None, :] - pb[:, None, :, :]) ** 2).sum(-1).reshape(len(rest), 64).min(1) <= r2
-    for i in np.flatnonzero(~linked).tolist():  # undecided by the bounds: all point pairs (a few per sweep)
-        ca, cb = a[i], b[i]
-        qa = sxy[starts[ca]:ends[ca]]
-        qb = sxy[starts[cb]:ends[cb]]
-        if (((qa[:, None] - qb[None]) ** 2).sum(-1) <= r2).any():
-            linked[i] = True
+    undecided = np.flatnonzero(~linked)
+    if len(undecided):  # undecided by the bounds (a few pairs a sweep): all their point pairs, in one pass
+        linked[undecided] = _cells_touch(sxy, starts, ends, a[undecided], b[undecided], r2)
     root = _cell_components(nc, a[linked], b[linked])
     # number the components by their first point, as a point-level connected_components does
     # (a cell's first point is order[starts]: the argsort is stable, so per cell instead of per point)
@@ -533,6 +530,25 @@ def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
     rank = np.empty(nc, dtype=np.int64)
     rank[roots[np.argsort(first[roots])]] = np.arange(len(roots))
     return rank[root[cell]]
+
+
+def _cells_touch(sxy: np.ndarray, starts: np.ndarray, ends: np.ndarray, ca: np.ndarray, cb: np.ndarray,
+                 r2: float) -> np.ndarray:
+    """Whether cell ``ca[k]`` holds a point within ``sqrt(r2)`` of one of cell ``cb[k]``'s -> (K,) bool.
+
+    ``sxy`` (n, 2) the points sorted by cell, cell ``c`` its rows ``starts[c]:ends[c]``. Every point pair of
+    every cell pair at once, its squared distance ``dx^2 + dy^2`` as the pair-by-pair test summed it.
+    """
+    na, nb = ends[ca] - starts[ca], ends[cb] - starts[cb]
+    pairs = na * nb  # point pairs of each cell pair
+    owner = np.repeat(np.arange(len(ca)), pairs)
+    k = np.arange(int(pairs.sum())) - np.repeat(np.cumsum(pairs) - pairs, pairs)  # pair index within its cell pair
+    ia = starts[ca][owner] + k // nb[owner]
+    ib = starts[cb][owner] + k % nb[owner]
+    dx = sxy[ia, 0] - sxy[ib, 0]
+    dy = sxy[ia, 1] - sxy[ib, 1]
+    near = dx * dx + dy * dy <= r2
+    return np.bincount(owner[near], minlength=len(ca)) > 0
 
 
 def _cell_components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
