@@ -730,10 +730,11 @@ class LidarPeople:
         clusters, tiny = self._cluster(xyz[fg_idx, :2])
         clusters = self._split_merged(xyz[fg_idx, :2], clusters, sweep.t)
         self.stats["clusters"] += len(clusters)
-        shaped = self._human_shaped(xyz, h, [fg_idx[m] for m in clusters])
+        cluster_rows = [fg_idx[m] for m in clusters]  # point indices into the sweep
+        shaped = self._human_shaped(xyz, h, cluster_rows)
         self.stats["rejected"] += int((~shaped).sum())
-        people = [fg_idx[m] for m, ok in zip(clusters, shaped) if ok]
-        people = self._attach_fragments(xyz, people, [fg_idx[m] for m, ok in zip(clusters, shaped) if not ok]
+        people = [rows for rows, ok in zip(cluster_rows, shaped) if ok]
+        people = self._attach_fragments(xyz, people, [rows for rows, ok in zip(cluster_rows, shaped) if not ok]
                                         + [fg_idx[m] for m in tiny])
         person_pts = [xyz[idx] for idx in people]
         if learning:
@@ -753,8 +754,8 @@ class LidarPeople:
             return [], []
         lab = radius_components(xy, self.config.cluster_radius_m)
         order = np.argsort(lab, kind="stable")
-        splits = np.flatnonzero(np.diff(lab[order])) + 1
-        groups = np.split(order, splits)
+        bounds = [0, *(np.flatnonzero(np.diff(lab[order])) + 1).tolist(), len(order)]
+        groups = [order[a:b] for a, b in zip(bounds[:-1], bounds[1:])]  # np.split's pieces, without its per-piece calls
         least = max(3, self.config.min_points // 2)
         return [g_ for g_ in groups if len(g_) >= least], [g_ for g_ in groups if len(g_) < least]
 
