@@ -231,7 +231,8 @@ def _refine_ground(cand: np.ndarray, plane: np.ndarray, threshold_m: float, cos_
     The refit is kept only when its normal stays within the tilt limit (``n_z >= cos_tilt``);
     inliers counts the candidates within ``threshold_m`` of the plane given.
     """
-    inl = cand[np.abs(cand @ plane[:3] + plane[3]) < threshold_m]
+    # compress, not a boolean index: the same rows, a third of the time on 3 000 candidates
+    inl = cand.compress(np.abs(cand @ plane[:3] + plane[3]) < threshold_m, axis=0)
     if len(inl) >= 3:
         mu = inl.mean(axis=0)
         q = inl - mu
@@ -239,7 +240,7 @@ def _refine_ground(cand: np.ndarray, plane: np.ndarray, threshold_m: float, cos_
         _, evec = np.linalg.eigh(q.T @ q)
         nn = evec[:, 0] * np.sign(evec[2, 0] + 1e-12)
         if nn[2] >= cos_tilt:
-            plane = np.r_[nn, -nn @ mu]
+            plane = np.append(nn, -nn @ mu)
     return plane, len(inl)
 
 
@@ -258,8 +259,19 @@ def farthest_point_sample(points: np.ndarray, counts: np.ndarray, num: int) -> n
     counts = np.asarray(counts)
     for rows in _size_buckets(counts):
         m = max(int(counts[rows].max()), 1)
-        out[rows] = _fps_padded(points[rows, :m], counts[rows], num)
+        fps = _fps_pairwise if len(rows) * m * m <= PAIRWISE_FPS_MAX_ELEMENTS else _fps_padded
+        out[rows] = fps(points[rows, :m], counts[rows], num)
     return out
+
+
+#: a group of P sets of at most M points is sampled from its squared distances of all pairs computed first
+#: (:func:`_fps_pairwise`, the same picks) when P M^2 is at most this: P M^2 distances instead of ``num`` P M, but
+#: then 2 numpy calls a pick for one set, 5 for several, instead of 9. Measured on the shared 2-core machine
+#: (2026-12-22, 96 picks, load ~9) the two cost the same near M = 370 for one set and P M^2 = 80 000-100 000 for
+#: two to four; the pairwise is 0.37-0.63 times the loop for one set of 100-250 points, 0.68-0.78 for two of
+#: 100-150. At 32 beams the sampled people of a sweep are usually one or two of 100-190 points; at 64 beams four
+#: or five of up to ~530 (the loop)
+PAIRWISE_FPS_MAX_ELEMENTS = 65536
 
 
 def _size_buckets(counts: np.ndarray, *, min_elements: int = 16384) -> list[np.ndarray]:
@@ -318,6 +330,69 @@ def _fps_padded(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
         put(at, picked)
         argmax(axis=1, out=best)
         nxt = picks[k + 1]
+        np.add(base, best, out=nxt)
+        if restart_at[k]:
+            done = restart[k]
+            mind[done] = fresh[done]
+            nxt[done] = base[done]
+    out = picks[:num].T - base[:, None]
+    return np.ascontiguousarray(out)
+
+
+def _fps_pairwise(points: np.ndarray, counts: np.ndarray, num: int) -> np.ndarray:
+    """:func:`_fps_padded` with the squared distances of every pair of points computed first: the same picks.
+
+    ``D[p, j, i] = (x_i - x_j)^2 + (y_i - y_j)^2 + (z_i - z_j)^2`` summed in that order is, element by element,
+    the arithmetic :func:`_fps_padded` does for the pick ``j`` (a subtraction, a product, two adds: numpy's
+    elementwise operations round each element alone), so its row ``j`` is the bits the loop computes, and the
+    loop keeps only the running minimum, the masking of the picks and the ``argmax`` (for a single set on its
+    rows as views, the picks as Python ints). (P, M, 3), (P,) -> (P, num).
+    """
+    P, M, _ = points.shape
+    valid = np.arange(M)[None, :] < counts[:, None]
+    mean = np.where(valid[..., None], points, 0).sum(1) / np.maximum(counts, 1)[:, None]
+    d0 = np.where(valid, np.linalg.norm(points - mean[:, None], axis=-1), -np.inf)
+    cur = np.argmax(d0, axis=1)
+    mind = np.where(valid, np.inf, -np.inf)
+    base = np.arange(P) * M  # flat index of each set's first row in a (P, M) array
+    xyz = np.ascontiguousarray(np.moveaxis(points, 2, 0))  # (3, P, M)
+    diff = xyz[:, :, None, :] - xyz[:, :, :, None]  # (3, P, M, M): [c, p, j, i] = xyz[c, p, i] - xyz[c, p, j]
+    np.multiply(diff, diff, out=diff)
+    dist = np.add(diff[0], diff[1])
+    np.add(dist, diff[2], out=dist)
+    del diff
+    picked = np.where(counts > 0, -1.0, -np.inf)
+    step = np.arange(1, num + 1)[:, None]
+    restart = (counts[None, :] > 0) & (step % np.maximum(counts, 1)[None, :] == 0)  # (num, P), as _fps_padded
+    restart_at = restart.any(axis=1).tolist()
+    fresh = mind.copy()
+    if P == 1:  # one set (the usual case at 32 beams): its rows as views, the picks as Python ints
+        m0, d0, fresh0, mark = mind[0], dist[0], fresh[0], float(picked[0])
+        out = [int(cur[0])]
+        for k in range(num - 1):
+            at = out[-1]
+            np.minimum(m0, d0[at], out=m0)
+            m0[at] = mark
+            if restart_at[k]:
+                m0[:] = fresh0
+                out.append(0)
+            else:
+                out.append(int(m0.argmax()))
+        return np.array([out], dtype=np.int64)
+    dist_rows = dist.reshape(P * M, M)  # row base[p] + j: set p's squared distances to its point j
+    mind_flat = mind.reshape(P * M)
+    picks = np.empty((num + 1, P), dtype=np.int64)
+    np.add(base, cur, out=picks[0])
+    row = np.empty((P, M))
+    best = np.empty(P, dtype=np.int64)
+    take, argmax, put = dist_rows.take, mind.argmax, mind_flat.put
+    for k in range(num):
+        at = picks[k]
+        take(at, axis=0, out=row)
+        np.minimum(mind, row, out=mind)
+        put(at, picked)
+        nxt = picks[k + 1]
+        argmax(axis=1, out=best)
         np.add(base, best, out=nxt)
         if restart_at[k]:
             done = restart[k]
@@ -443,12 +518,9 @@ def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
     rest = np.flatnonzero(~linked)
     pa, pb = sxy[ext[a[rest]]], sxy[ext[b[rest]]]  # (R, 8, 2)
     linked[rest] = ((pa[:, :, None, :] - pb[:, None, :, :]) ** 2).sum(-1).reshape(len(rest), 64).min(1) <= r2
-    for i in np.flatnonzero(~linked).tolist():  # undecided by the bounds: all point pairs (a few per sweep)
-        ca, cb = a[i], b[i]
-        qa = sxy[starts[ca]:ends[ca]]
-        qb = sxy[starts[cb]:ends[cb]]
-        if (((qa[:, None] - qb[None]) ** 2).sum(-1) <= r2).any():
-            linked[i] = True
+    undecided = np.flatnonzero(~linked)
+    if len(undecided):  # undecided by the bounds (a few pairs a sweep): all their point pairs, in one pass
+        linked[undecided] = _cells_touch(sxy, starts, ends, a[undecided], b[undecided], r2)
     root = _cell_components(nc, a[linked], b[linked])
     # number the components by their first point, as a point-level connected_components does
     # (a cell's first point is order[starts]: the argsort is stable, so per cell instead of per point)
@@ -458,6 +530,25 @@ def radius_components(xy: np.ndarray, radius_m: float) -> np.ndarray:
     rank = np.empty(nc, dtype=np.int64)
     rank[roots[np.argsort(first[roots])]] = np.arange(len(roots))
     return rank[root[cell]]
+
+
+def _cells_touch(sxy: np.ndarray, starts: np.ndarray, ends: np.ndarray, ca: np.ndarray, cb: np.ndarray,
+                 r2: float) -> np.ndarray:
+    """Whether cell ``ca[k]`` holds a point within ``sqrt(r2)`` of one of cell ``cb[k]``'s -> (K,) bool.
+
+    ``sxy`` (n, 2) the points sorted by cell, cell ``c`` its rows ``starts[c]:ends[c]``. Every point pair of
+    every cell pair at once, its squared distance ``dx^2 + dy^2`` as the pair-by-pair test summed it.
+    """
+    na, nb = ends[ca] - starts[ca], ends[cb] - starts[cb]
+    pairs = na * nb  # point pairs of each cell pair
+    owner = np.repeat(np.arange(len(ca)), pairs)
+    k = np.arange(int(pairs.sum())) - np.repeat(np.cumsum(pairs) - pairs, pairs)  # pair index within its cell pair
+    ia = starts[ca][owner] + k // nb[owner]
+    ib = starts[cb][owner] + k % nb[owner]
+    dx = sxy[ia, 0] - sxy[ib, 0]
+    dy = sxy[ia, 1] - sxy[ib, 1]
+    near = dx * dx + dy * dy <= r2
+    return np.bincount(owner[near], minlength=len(ca)) > 0
 
 
 def _cell_components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -639,10 +730,11 @@ class LidarPeople:
         clusters, tiny = self._cluster(xyz[fg_idx, :2])
         clusters = self._split_merged(xyz[fg_idx, :2], clusters, sweep.t)
         self.stats["clusters"] += len(clusters)
-        shaped = self._human_shaped(xyz, h, [fg_idx[m] for m in clusters])
+        cluster_rows = [fg_idx[m] for m in clusters]  # point indices into the sweep
+        shaped = self._human_shaped(xyz, h, cluster_rows)
         self.stats["rejected"] += int((~shaped).sum())
-        people = [fg_idx[m] for m, ok in zip(clusters, shaped) if ok]
-        people = self._attach_fragments(xyz, people, [fg_idx[m] for m, ok in zip(clusters, shaped) if not ok]
+        people = [rows for rows, ok in zip(cluster_rows, shaped) if ok]
+        people = self._attach_fragments(xyz, people, [rows for rows, ok in zip(cluster_rows, shaped) if not ok]
                                         + [fg_idx[m] for m in tiny])
         person_pts = [xyz[idx] for idx in people]
         if learning:
@@ -662,8 +754,8 @@ class LidarPeople:
             return [], []
         lab = radius_components(xy, self.config.cluster_radius_m)
         order = np.argsort(lab, kind="stable")
-        splits = np.flatnonzero(np.diff(lab[order])) + 1
-        groups = np.split(order, splits)
+        bounds = [0, *(np.flatnonzero(np.diff(lab[order])) + 1).tolist(), len(order)]
+        groups = [order[a:b] for a, b in zip(bounds[:-1], bounds[1:])]  # np.split's pieces, without its per-piece calls
         least = max(3, self.config.min_points // 2)
         return [g_ for g_ in groups if len(g_) >= least], [g_ for g_ in groups if len(g_) < least]
 
