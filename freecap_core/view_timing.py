@@ -6,9 +6,17 @@ the live fuser service; it knows no transport and no clock of its own.
 - **History.** Each camera's views are kept in arrival order, at most ``history`` per camera. A view
   is anything with ``.estimate.t_lidar`` (a :class:`~freecap_core.fusion.CameraView`): the LiDAR
   time of the camera frame, s, with the camera's estimated clock offset applied.
-- **Before / after.** For a LiDAR frame at LiDAR time ``t`` each camera contributes the last view
-  with ``t_lidar <= t`` and the first with ``t_lidar > t`` (in arrival order), each only when
-  ``|t_lidar - t| <= max_dt_s``: the two views that bracket ``t``, so the fuser can interpolate.
+- **Before / after.** For a LiDAR frame at LiDAR time ``t`` each camera contributes its view with the
+  latest ``t_lidar <= t`` and its view with the earliest ``t_lidar > t`` (nearest in LiDAR time on each
+  side, whatever the order they arrived in; of equal ``t_lidar`` the later arrival), each only when
+  ``|t_lidar - t| <= max_dt_s``: the two views that bracket ``t``, so the fuser can interpolate
+  (:class:`freecap_core.fusion.Fuser` pairs them, or uses a single one down-weighted by its time error).
+  Before (2026-12-22) they were the last and the first *in arrival order*: one view kept in the history
+  whose ``t_lidar`` lay beyond ``t`` though it arrived earlier (a phone's first frames, stamped on the host
+  clock before the camera ingestor knew the LiDAR's time base: ``t`` ~1.8e9 s) took the "after" slot of
+  every frame for the whole history, was then left out by ``max_dt_s``, and the camera's real after view
+  (+43..+50 ms) was never offered: a joining phone whose views fell just after the LiDAR frames was not
+  fused for seconds (``docs/experiments/phone-take-2026-12-22.md``).
 - **Passed.** A camera has passed ``t`` once its newest view has ``t_lidar >= t - tolerance_s``.
 - **Max wait.** A queued LiDAR frame is released once every camera it waits for has passed it or is
   past its own wait, ``now > since + wait(c)`` (``max_wait_s``, or more for a late camera: "Source lag"
@@ -178,15 +186,24 @@ class ViewSelector:
 
     def views_at(self, t: float, cameras: Collection[str] | None = None) -> list:
         """The views to fuse with a LiDAR frame at ``t``: per camera (of ``cameras``, default all, in
-        first-seen order) the last view at or before ``t`` and the first after it, within ``max_dt_s``."""
+        first-seen order) the view nearest ``t`` in LiDAR time at or before it and the one nearest after it
+        (of equal ``t_lidar``: the later arrival), each within ``max_dt_s``; a view with a NaN ``t_lidar``
+        is never chosen (module docstring, "Before / after")."""
         chosen = []
         for camera_id, views in self._views.items():
             if cameras is not None and camera_id not in cameras:
                 continue
-            before = [v for v in views if v.estimate.t_lidar <= t]
-            after = [v for v in views if v.estimate.t_lidar > t]
-            for v in before[-1:] + after[:1]:
-                if abs(v.estimate.t_lidar - t) <= self.max_dt_s:
+            before = after = None
+            tb, ta = -math.inf, math.inf
+            for v in views:  # arrival order: ">=" / "<=" let the later of equal times win
+                tv = v.estimate.t_lidar
+                if tv <= t:
+                    if tv >= tb:
+                        before, tb = v, tv
+                elif tv <= ta:  # tv > t (a NaN fails both tests)
+                    after, ta = v, tv
+            for v, tv in ((before, tb), (after, ta)):
+                if v is not None and abs(tv - t) <= self.max_dt_s:
                     chosen.append(v)
         return chosen
 

@@ -4,8 +4,9 @@ Subscribes ``keys.lidar_persons`` (FIFO), ``keys.camera_keypoints`` and ``keys.c
 (FIFO, small per-camera buffers keyed by ``seq``) and the cameras' liveliness. For each LiDAR frame
 at LiDAR time ``t`` it waits until every live camera's newest view is at or past ``t`` — at most
 ``--wait-ms`` (default 60 ms: one 30-fps camera period plus matching) after the LiDAR frame arrived —
-then, per camera, takes the estimates bracketing ``t`` in LiDAR time (the last at or before, the first
-after; each ``|t_lidar - t| <= --max-dt-ms``) with the keypoint frames of the same camera id and ``seq`` as
+then, per camera, takes the estimates bracketing ``t`` in LiDAR time (the nearest at or before and the nearest
+after, by ``t_lidar`` whatever their arrival order; each ``|t_lidar - t| <= --max-dt-ms``) with the keypoint frames of
+the same camera id and ``seq`` as
 :class:`freecap_core.fusion.CameraView`, and publishes ``Fuser.process(lidar, views)`` on
 ``keys.fused_joints``. With no live camera it fuses LiDAR only, at once. A camera whose newest
 estimate has no usable pose (still searching, lost, no solution) is not waited for either: it could

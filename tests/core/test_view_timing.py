@@ -34,12 +34,33 @@ def test_views_at_take_the_last_before_and_the_first_after_per_camera_in_first_s
     assert times(sel.views_at(1.0, cameras={"cam0"})) == [("cam0", 1.00), ("cam0", 1.10)]
 
 
-def test_before_and_after_follow_arrival_order_not_time_order():
-    """A camera's clock offset can be re-estimated backwards: its views are taken in arrival order."""
+def test_before_and_after_are_the_nearest_in_lidar_time_whatever_the_arrival_order():
+    """A camera's clock offset can be re-estimated backwards: the views bracketing t are the nearest on each side by
+    their LiDAR time, not the last / first to arrive (before 2026-12-22 this gave 0.99 and 1.04, the stale view)."""
     sel = ViewSelector(history=6, max_wait_s=0.12)
     for t in (0.97, 1.04, 0.99, 1.01):  # the third view's offset moved 50 ms back
         sel.add("cam0", view("cam0", t))
-    assert times(sel.views_at(1.0)) == [("cam0", 0.99), ("cam0", 1.04)]
+    assert times(sel.views_at(1.0)) == [("cam0", 0.99), ("cam0", 1.01)]
+    # of two views of the same LiDAR time (an instant re-estimated), the later arrival
+    sel.add("cam0", view("cam0", 0.99, seq=7))
+    assert [v.seq for v in sel.views_at(1.0)][0] == 7
+    sel.add("cam0", view("cam0", math.nan))  # no LiDAR time: never chosen
+    assert times(sel.views_at(1.0)) == [("cam0", 0.99), ("cam0", 1.01)]
+
+
+def test_a_view_stamped_far_beyond_the_frame_does_not_hide_the_cameras_view_just_after_it():
+    """A phone's first frame, stamped on the host clock (1.8e9 s) before the camera ingestor knew the LiDAR's time
+    base, stays in the history. It is after every LiDAR time and out of ``max_dt_s``; taken as the first "after" view
+    in arrival order it hid the phone's view 48 ms after the frame, whose own before view is 77 ms off: the frame got
+    no view of the phone (the joining phones' ``given_not_taken`` with phase +43..+50 ms,
+    docs/experiments/phone-take-2026-12-22.md)."""
+    sel = ViewSelector(history=64, max_wait_s=0.06, max_dt_s=0.05)
+    sel.add("phone-1", view("phone-1", 1.797e9, seq=0))  # on the host clock
+    for seq, t in enumerate((0.798, 0.923, 1.048), start=1):  # 8 fps, on the LiDAR's time base
+        sel.add("phone-1", view("phone-1", t, seq=seq))
+    assert [v.seq for v in sel.views_at(1.0)] == [3]  # main: []
+    assert [v.seq for v in sel.views_at(0.9)] == [2]  # +23 ms: after
+    assert [v.seq for v in sel.views_at(0.8)] == [1]  # -2 ms: before; +123 ms after it is out of max_dt
 
 
 def test_max_dt_drops_views_too_far_from_the_lidar_frame():

@@ -854,3 +854,64 @@ def test_a_steady_stream_of_camera_items_does_not_hold_a_frame_beyond_those_queu
         svc.stop()
         th.join(10)
         s.close()
+
+
+def _offline_fuser(monkeypatch, **kw):
+    """A FuserService around a RecordingFuser that is handed its inbox items directly (:meth:`FuserService.handle`:
+    no bus, no worker thread); what it publishes is kept in ``published``. Its waits (``wait_s``, default 1e6 s) and
+    the staleness of a camera (``STALE_CAMERA_S``) are far beyond the test, so a frame goes only when the cameras it
+    waits for have passed it: the order of the items decides, never the clock."""
+    import services.stages.fuser as fuser_mod
+
+    monkeypatch.setattr(fuser_mod, "STALE_CAMERA_S", 1e9)
+    double = RecordingFuser()
+    svc = FuserService(BusConfig(), **{"wait_s": 1e6, "max_dt_s": 0.05, "settle_s": 0.0, **kw},
+                       factory=lambda: double, view_factory=lk._View)
+    monkeypatch.setattr(svc, "subscribe", lambda *a, **k: None)
+    monkeypatch.setattr(svc, "subscribe_liveliness", lambda *a, **k: None)
+    svc.setup()  # the inbox lanes
+    published = []
+    monkeypatch.setattr(svc, "publish", lambda key, payload, source=None: published.append(key))
+    return svc, double, published
+
+
+def _hand(svc, *frames, t_recv: float) -> None:
+    """Hand frames to the service as inbox items received at ``t_recv`` (wall s), in order."""
+    from services.bus.inbox import Item
+
+    for fr in frames:
+        if isinstance(fr, LidarPersons):
+            item = Item("lidar", keys.lidar_persons("default", fr.sensor_id), schema.encode(fr), t_recv)
+        elif isinstance(fr, CameraKeypoints):
+            item = Item("keypoints", keys.camera_keypoints("default", fr.camera_id), schema.encode(fr), t_recv)
+        else:
+            item = Item("estimate", keys.camera_estimate("default", fr.camera_id), schema.encode(fr), t_recv)
+        svc.handle(item)
+
+
+def test_a_phone_view_just_after_a_frame_is_fused_though_its_first_frames_were_stamped_on_the_host_clock(
+        monkeypatch):
+    """A phone that joins before the camera ingestor has the LiDAR's declared time base sends its first frames
+    stamped on the host clock (t ~1.8e9 s, ``t_lidar_base`` false; the matcher: ``no_solution``), the next ones on
+    the LiDAR's base. Its views come 8 a second, 48 ms after the LiDAR frames of their instants. LiDAR frame F (t 1.0)
+    waits for the phone; its view at 1.048 passes F and F goes with it: the phone's nearest view after F (the one
+    before, 0.923, is 77 ms off: beyond max_dt). Before (2026-12-22) the "after" view was the first in arrival order
+    with t_lidar beyond F, the host-clock one, left out by max_dt: F went with no view of the phone, and so did every
+    frame for the phone's next 64 views (its history) whose view was after it: the joining phones' ``given_not_taken``
+    with phase +43..+50 ms (docs/experiments/phone-take-2026-12-22.md). Ordered by the items, never timed."""
+    rng = np.random.default_rng(20)
+    svc, double, published = _offline_fuser(monkeypatch)
+    svc._on_alive(keys.alive("default", "camera", "phone-1", "1-a"), True)
+    now = time.time()
+    t_host = 1.797e9  # the host clock, s
+    kp0 = CameraKeypoints("phone-1", t_host, 0, (640, 480), rng.uniform(0, 600, (2, 17, 2)), np.full((2, 17), 0.9), K)
+    est0 = CameraEstimate("phone-1", t_host, t_host, 0, np.zeros((0, 2), int), np.zeros(0), np.zeros(0, int), None,
+                          None, K, (640, 480), 0.0, status="no_solution")
+    _hand(svc, kp0, est0, t_recv=now)
+    for seq, tc in ((1, 0.798), (2, 0.923)):  # on the LiDAR's time base, offset 0 (observed: not provisional)
+        _hand(svc, *_camera(rng, "phone-1", tc, seq, 0.0), t_recv=now)
+    _hand(svc, _lidar(rng, 1.0, 10), t_recv=now)
+    assert double.calls == [] and svc.views.pending == 1  # F waits for the phone (its newest view is 0.923)
+    _hand(svc, *_camera(rng, "phone-1", 1.048, 3, 0.0), t_recv=now)
+    assert [c[:2] for c in double.calls] == [(10, [("phone-1", 3)])]  # main: [(10, [])]
+    assert published == [keys.fused_joints("default")]
