@@ -127,6 +127,14 @@ class TrackingConfig:
     unit cost: 0.09 per unit hidden fraction is that prior in cost units. Off by default (decided on train): on 20 wide
     train seeds 0.09 took 14 false matches off 150 and 381 right ones off 27,556; bench matching train 99.14 -> 98.36 %
     accuracy, 0.181 -> 0.164 % false (docs/experiments/match-occlusion-2026-12-22.md).
+    split_jumps: a 2D track whose detection jumps from its previous frame by more than a continuous person moves (the
+    2D tracker carried it onto another body) continues under a new track id, so the new body does not inherit the
+    old body's committed pair and evidence (:mod:`~freecap_core.matching.continuity`); False: the tracker's ids.
+    ghost_s: a committed pair whose LiDAR track the LiDAR stopped reporting less than this long ago (s, >= 0; 0 = off)
+    stays a candidate of the assignment (a "ghost", at the pair's last cost with the hysteresis), so its 2D track's
+    detection is not given to another LiDAR person unless that one fits it better; a detection the ghost takes is
+    matched to nobody (counted ``ghosted``; :mod:`~freecap_core.matching.ghosts`). 1 s: of the people the LiDAR did not
+    report whose detections went to a neighbour on 20 wide train seeds, 47 of 76 had been reported within 1 s.
     """
 
     lost_after_s: float = 0.5
@@ -137,10 +145,14 @@ class TrackingConfig:
     scale_evidence: bool = True
     withhold_tied: bool = False
     occlusion_cost: float = 0.0
+    split_jumps: bool = True
+    ghost_s: float = 1.0
 
     def __post_init__(self):
         if not (self.lost_after_s > 0 and self.degrade_frames >= 1 and 0 < self.hysteresis <= 1):
             raise ConfigError("TrackingConfig: lost_after_s > 0, degrade_frames >= 1, 0 < hysteresis <= 1")
+        if not self.ghost_s >= 0:
+            raise ConfigError("TrackingConfig: ghost_s >= 0 (0 = off)")
         if not self.occlusion_cost >= 0:
             raise ConfigError("TrackingConfig: occlusion_cost >= 0 (0 = off)")
         if not (self.keep_gate >= 1.0 and self.keep_min_hits >= 0):

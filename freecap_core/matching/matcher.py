@@ -50,6 +50,7 @@ from .ambiguity import FOCAL_REL_SIGMA, AmbiguityCheck, pose_widely_uncertain
 from .clock_offset_focal import Calibration, Refit
 from .clock_range import ClockRangeCheck
 from .config import MatchingConfig
+from .continuity import TrackContinuity
 from .costs import MIN_JOINTS, person_sizes
 from .focal_doubt import focal_robust_keep, focal_robust_units, focal_span
 from .guards import FewPeopleGuard, explains_few, sliced_search_budget
@@ -136,6 +137,7 @@ class CameraMatcher:
     def _start(self) -> None:
         cfg = self.config
         self._tracker2d = Tracker2D(cfg.tracker)
+        self._continuity = TrackContinuity()
         self.proposals = ProposalSearch(cfg)
         self.calibration = Calibration(cfg, self._lidar, self.camera_id)
         self.clock_range = ClockRangeCheck(cfg.refit.max_offset_s)
@@ -311,6 +313,8 @@ class CameraMatcher:
         x2, w2 = camera_pcm_keypoints(kp, sc)
         w2 = np.where((tids >= 0)[:, None], w2, 0.0)
         size = person_sizes(x2, w2)
+        if cfg.tracking.split_jumps:  # a track carried onto another body continues under a new id (continuity.py)
+            tids = self._continuity.check(frame.t, tids, x2, w2, size)
         if len(self._lidar) == 0:
             return self._estimate(frame, K, status="no_solution")
         self.clock_range.observe(frame.t, self._lidar.t_range[1])
@@ -493,7 +497,7 @@ class CameraMatcher:
         tracker.tracked_frames += 1
         if tracker.filter.x is not None:
             tracker.state_hist.append((frame.t, tracker.filter.x[:6].copy()))
-        self.pairs.count(lids[res.rows].tolist(), rec.tids[res.cols].tolist())
+        self.pairs.count(lids[res.rows].tolist(), rec.tids[res.cols].tolist(), res.costs.tolist())
         calib.schedule(frame, ctx.K, tracker.tracked_frames, self._window, tracker.pool, tracker.pool_pose)
         self._update_ambiguity(ctx, res)
         res = self._take_flip(ctx, res)

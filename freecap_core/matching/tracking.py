@@ -36,6 +36,7 @@ from .costs import (
     same_branch,
     subsample,
 )
+from .ghosts import LostTracks
 from .image_scale import ScaleCheck, systematic_variance
 from .optmatch import ProposalSearch, advance_units
 from .static_camera import StaticPool
@@ -144,15 +145,22 @@ class PairBook:
     def __init__(self):
         self.pairs: dict[int, int] = {}
         self.hits: dict[tuple[int, int], float] = {}
+        self.cost: dict[int, float] = {}  # 2D track id -> the cost of its committed pair on its last matched frame
 
-    def count(self, lids, tids) -> None:
-        """One tracked frame's matches (LiDAR ids, 2D track ids): one more frame of evidence, and committed."""
+    def count(self, lids, tids, costs=None) -> None:
+        """One tracked frame's matches (LiDAR ids, 2D track ids, and their costs): one more frame of evidence, and
+        committed."""
         hits = self.hits
         for lid, tid in zip(lids, tids):
             hits[(lid, tid)] = min(hits.get((lid, tid), 0.0) + 1.0, MAX_HITS)
             self.pairs[tid] = lid
+        if costs is not None:
+            for tid, c in zip(tids, costs):
+                self.cost[tid] = float(c)
         if len(self.hits) > 4096:
             self.hits = dict(sorted(self.hits.items(), key=lambda kv: -kv[1])[:1024])
+        if len(self.cost) > 4096:
+            self.cost = {tid: c for tid, c in self.cost.items() if tid in self.pairs}
 
 
 class PoseTracker:
@@ -182,10 +190,12 @@ class PoseTracker:
         self.bad_frames = 0
         self.tracked_frames = 0
         self.last_good_t: float | None = None
-        self.counts = {"mirrored": 0}  # detections mirrored (left <-> right) before assignment
+        self.counts = {"mirrored": 0, "ghosted": 0}  # detections mirrored (left <-> right) before assignment
         self.scale = ScaleCheck()  # the image-scale evidence of every pair (image_scale.py)
         self._scale_sys = None  # (frame context, systematic variance (P,)) of the scale evidence
         self._hidden_cache = None  # (frame context, its X3, R, t, hidden joints (P, J)) of the last occlusion test
+        self.lost = LostTracks(config.tracking.ghost_s)  # when each LiDAR track was last seen (ghosts.py)
+        self.ghost_cols = np.zeros(0, np.int64)  # detections a ghost took in the last tracked assignment
 
     @property
     def is_static(self) -> bool:
@@ -246,6 +256,31 @@ class PoseTracker:
             want = np.array([pairs.get(tid, -1) for tid in rec.tids.tolist()], np.int64)
             committed = lids[:, None] == want[None, :]
             c = np.where(committed, cost * self.config.tracking.hysteresis, cost)
+        if hysteresis:
+            self.ghost_cols = np.zeros(0, np.int64)
+        if hysteresis and tcfg.ghost_s > 0:
+            self.lost.seen(ctx)
+            g = self.lost.candidates(ctx, pairs)
+            if g is not None:
+                # a lost LiDAR track's ghost keeps its committed 2D track's detection (ghosts.py): one more row, finite
+                # on that detection only, at the cost the pair had on its last matched frame with the committed pair's
+                # hysteresis
+                gid, gcol, _ = g
+                G = len(gid)
+                ar = np.arange(G)
+                last = self.pairs.cost
+                gcost = np.array([last.get(tid, gate) for tid in rec.tids[gcol].tolist()]) * tcfg.hysteresis
+                rows_g = np.ones((G, c.shape[1]))
+                rows_g[ar, gcol] = gcost
+                P = len(lids)
+                rows, cols, _ = assign(np.concatenate([c, rows_g]), gate)
+                ghost = rows >= P
+                self.ghost_cols = cols[ghost]
+                rows, cols = rows[~ghost], cols[~ghost]
+                keep = cost[rows, cols] < gate
+                rows, cols = rows[keep], cols[keep]
+                self.last_gate_cost = cost
+                return TrackedAssignment(rows, cols, cost[rows, cols], dist[rows, cols])
         rows, cols, _ = assign(c, gate)
         keep = cost[rows, cols] < gate
         rows, cols = rows[keep], cols[keep]
@@ -480,6 +515,7 @@ class PoseTracker:
             self.scale.observe(frame.t, lids, rec.tids, X3, w3, rec.x2, rec.w2, rec.size, pose_f, K, c,
                                max(gate, cfg.search_gate), self.scale_sys(ctx, pose_f), key=(ctx, rec.x2))
         margins = match_margins(c, rows, cols) if c is not None and c.shape == (len(lids), len(rec.x2)) else None
+        self.counts["ghosted"] += len(self.ghost_cols)
         return Refined(rows, cols, costs, pose_f, err, n_inl, margins)
 
     def _bracketed_joints(self, t_l: float):

@@ -1,0 +1,148 @@
+"""ghosts and continuity: a LiDAR track lost a moment ago keeps its committed 2D track's detection (it is not given
+to the LiDAR person hidden behind them), and a 2D track that jumps onto another body continues under a new id."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from freecap_core.bodypose import PCM_MIRROR
+from freecap_core.camera import CameraPose
+from freecap_core.frames import CameraKeypoints, LidarPersons
+from freecap_core.matching import MatchingConfig, TrackingConfig
+from freecap_core.matching.continuity import SPLIT_ID_BASE, TrackContinuity, held_displacement
+from freecap_core.matching.ghosts import LostTracks
+from freecap_core.matching.types import FrameContext, LidarPeople, WindowRecord
+from freecap_core.skeleton import smpl_to_coco
+from tests.core.matching.test_image_scale import _run
+from tests.fixtures.matching_scenes import people_joints
+
+
+def _body(x0: float, rng) -> tuple[np.ndarray, np.ndarray]:
+    """A 15-joint 2D body (PCM keypoints (15, 2) px, ~200 px tall) at x0 px, and its weights."""
+    x = np.stack([rng.uniform(-30, 30, 15) + x0, np.linspace(100, 300, 15)], -1)
+    return x, np.ones(15)
+
+
+def test_a_track_that_jumps_onto_another_body_continues_under_a_new_id_and_a_swapped_one_does_not():
+    rng = np.random.default_rng(0)
+    a, w = _body(300.0, rng)
+    b, _ = _body(360.0, rng)                      # another body 60 px (0.3 sizes) beside
+    cont = TrackContinuity()
+    size = np.array([200.0])
+    ids = [int(cont.check(k / 30, np.array([7]), (a + k)[None], w[None], size)[0]) for k in range(5)]
+    assert ids == [7] * 5                         # 1 px a frame: continuous
+    assert held_displacement(a[PCM_MIRROR], w, a, w, 200.0) == 0.0   # left <-> right swapped: the same body
+    assert int(cont.check(5 / 30, np.array([7]), a[PCM_MIRROR][None] + 5, w[None], size)[0]) == 7
+    new = int(cont.check(6 / 30, np.array([7]), b[None], w[None], size)[0])   # carried onto the other body
+    assert new >= SPLIT_ID_BASE and cont.splits == 1
+    assert int(cont.check(7 / 30, np.array([7]), b[None] + 1, w[None], size)[0]) == new   # and kept from there
+    assert int(cont.check(7 / 30, np.array([-1]), b[None], w[None], size)[0]) == -1       # unusable stays -1
+
+
+def _ctx(t: float, lids, tids) -> FrameContext:
+    P = len(lids)
+    X3 = np.arange(P * 15 * 3, dtype=float).reshape(P, 15, 3)
+    rec = WindowRecord(t, np.asarray(tids, np.int64), np.zeros((len(tids), 15, 2)), np.ones((len(tids), 15)),
+                       np.full(len(tids), 100.0))
+    frame = CameraKeypoints("cam0", t, 0, (640, 480), np.zeros((len(tids), 17, 2)), np.ones((len(tids), 17)))
+    return FrameContext(frame, np.eye(3), rec, LidarPeople(np.asarray(lids, np.int64), X3, np.ones((P, 15))))
+
+
+def test_a_lost_track_is_a_ghost_of_its_committed_detection_until_its_age_runs_out():
+    lost = LostTracks(max_age_s=1.0)
+    lost.seen(_ctx(0.0, [3, 4], [10, 11]))
+    pairs = {10: 3, 11: 4}
+    assert lost.candidates(_ctx(0.1, [3, 4], [10, 11]), pairs) is None       # nobody lost
+    g = lost.candidates(_ctx(0.5, [4], [11, 10]), pairs)                     # 3 lost, its 2D track 10 in column 1
+    assert g is not None
+    ids, cols, ages = g
+    assert ids.tolist() == [3] and cols.tolist() == [1] and np.allclose(ages, [0.5])
+    assert lost.candidates(_ctx(1.2, [4], [11, 10]), pairs) is None          # older than 1 s
+    assert lost.candidates(_ctx(0.5, [4], [11, 12]), pairs) is None          # its 2D track gone (or split off)
+    lost.seen(_ctx(3.0, [4], [11]))
+    assert 3 not in lost._last                                               # forgotten: the table is bounded
+
+
+def _lost_behind_scene(seed: int, seconds: float = 3.5, behind_m: float = 1.0, lost=(1.5, 2.1)):
+    """A static camera with K sees persons 0-4; the LiDAR reports them and person 5, walking ``behind_m`` behind person 0
+    on the camera's ray, hidden from the camera by them -- but not person 0 during ``lost``
+    (s: lost behind someone seen from where the LiDAR stands). -> (LiDAR frames, camera frames, true person per
+    detection (list of (D,)))."""
+    rng = np.random.default_rng(seed)
+    W, H = 1280, 720
+    f = 0.9 * np.hypot(W, H)
+    K = np.array([[f, 0, W / 2 - 0.5], [0, f, H / 2 - 0.5], [0, 0, 1.0]])
+    t_l = np.arange(0.0, seconds, 0.1)
+    t_c = np.arange(0.02, seconds - 0.05, 1 / 30)
+    J, h = people_joints(rng, 5, np.concatenate([t_l, t_c]))
+    centre = np.array([0.0, -2.0, 0.0])
+    pose = CameraPose.look_at(centre, J[0, :, 0].mean(0))
+    R, tv = pose.R_cam_from_world, pose.t_cam_from_world
+    ray = J[:, 0, 0] - centre
+    # person 5: person 1's limbs (another gait phase: a pair cost of ~0.1, as the false matches' neighbours) carried to
+    # person 0's pelvis and moved along the ray
+    J5 = J[:, 1] - J[:, 1, :1] + J[:, 0, :1] + behind_m * (ray / np.linalg.norm(ray, axis=-1, keepdims=True))[:, None]
+    J = np.concatenate([J, J5[:, None]], axis=1)
+    h = np.append(h, h[1])
+    JL, JC = J[: len(t_l)], J[len(t_l):]
+    lidar = []
+    for k, t in enumerate(t_l):
+        ids = np.arange(6) if not lost[0] <= t < lost[1] else np.arange(1, 6)
+        jn = JL[k][ids] + rng.normal(0, 0.02, (len(ids), 24, 3))
+        lidar.append(LidarPersons("lidar0", float(t), k, ids, jn, np.ones((len(ids), 24)), jn.mean(1)))
+    cams, truth = [], []
+    for k, t in enumerate(t_c):
+        ids = np.arange(5)  # person 5 is hidden behind person 0
+        pc = smpl_to_coco(JC[k][ids], height_m=h[ids]) @ R.T + tv
+        uv = pc[..., :2] / pc[..., 2:3] * f + K[:2, 2]
+        kp = uv + rng.normal(0, 1.5, uv.shape)
+        perm = rng.permutation(len(kp))
+        cams.append(CameraKeypoints("cam0", float(t), k, (W, H), kp[perm], np.full((len(kp), 17), 0.9), K=K))
+        truth.append(ids[perm])
+    return lidar, cams, truth
+
+
+def test_a_person_the_lidar_loses_for_a_moment_is_not_given_to_the_lidar_person_hidden_behind_them():
+    # person 0 is reported by the LiDAR but for 0.6 s (1.5-2.1 s); the LiDAR's person 5 walks 1 m behind them on the
+    # camera's ray (hidden from the camera). While person 0 is lost, person 5 takes their detection without ghosts;
+    # with them the detection stays person 0's ghost's (unmatched), and person 0 takes it back when the LiDAR does
+    tally = {0.0: [0, 0], GHOST_S: [0, 0]}  # (frames while person 0 is lost, frames person 5 took their detection)
+    for seed in SEEDS:
+        out = {}
+        for ghost_s in (0.0, GHOST_S):
+            lidar, cams, truth = _lost_behind_scene(seed)
+            ests = _run(lidar, cams, MatchingConfig(tracking=TrackingConfig(ghost_s=ghost_s)))
+            n = {"lost": 0, "taken": 0, "before": 0, "right_before": 0, "after": 0, "right_after": 0, "others": 0,
+                 "others_right": 0}
+            for e, pid in zip(ests, truth):
+                t_l = e.t_lidar
+                if e.t < 1.0:
+                    continue
+                got = {int(d): int(lid) for lid, d in e.matches}
+                d0 = int(np.flatnonzero(pid == 0)[0])
+                if 1.5 <= t_l < 2.1 - 0.05:     # the LiDAR's interpolation brackets the loss by one sweep
+                    if t_l >= 1.6:
+                        n["lost"] += 1
+                        n["taken"] += got.get(d0, -1) == 5
+                elif t_l < 1.45:
+                    n["before"] += 1
+                    n["right_before"] += got.get(d0, -1) == 0
+                elif t_l >= 2.3:
+                    n["after"] += 1
+                    n["right_after"] += got.get(d0, -1) == 0
+                for d in np.flatnonzero(pid != 0):
+                    n["others"] += 1
+                    n["others_right"] += got.get(int(d), -1) == pid[d]
+            out[ghost_s] = n
+            tally[ghost_s][0] += n["lost"]
+            tally[ghost_s][1] += n["taken"]
+        on = out[GHOST_S]
+        for k in ("before", "after", "others"):   # ground truth recovered: person 0 before and after, the others
+            assert on[f"right_{k}" if k != "others" else "others_right"] >= 0.95 * on[k], (seed, k, out)
+    print(tally)
+    assert tally[0.0][1] >= 0.3 * tally[0.0][0], tally      # the false match this is about happens without ghosts
+    assert tally[GHOST_S][1] <= 0.05 * tally[GHOST_S][0], tally
+
+
+SEEDS = (0, 1, 2)
+GHOST_S = 1.0
