@@ -8,7 +8,7 @@ For every reported match (LiDAR track p, detection d of 2D track tid): the 2D tr
 the frame (PairBook.pairs), its evidence hits(X, tid), whether X is among the frame's LiDAR people, the time since
 the LiDAR last reported X, whether the match is right, whether d is X's person, and the cost of d against X's joints
 carried from its last two reports at their velocity ("ghost cost") under the reported pose, in the assignment's units.
-out.pkl: {"rows": [dict per match]}.
+out.pkl: {"rows": [dict per match, and one per detection a ghost took (``ghosted``: True)]}.
 """
 import dataclasses
 import json
@@ -67,6 +67,11 @@ def run(scene, label, faults, fseed, cfg=None):
         if t_l < ct.t_lidar[0] + WARMUP_S or est.R_cam_from_world is None or not len(est.matches):
             continue
         lids_now = set(m.lidar_people_at(f.t)[0].tolist())
+        for d in m.tracker.ghost_cols.tolist() if m.tracker.tracked_frames else []:
+            # a detection a ghost took (matched to nobody): is it the ghost's person, or a person the LiDAR reports?
+            tid = int(rec.tids[d])
+            rows.append(dict(scene=label, cam=cid, seq=int(f.seq), ghosted=True, tid=tid, true=int(pid[d]),
+                             X=before.get(tid), true_in_lidar=int(pid[d]) in lids_now))
         rec = m._window[-1]
         # the 2D track's continuity: each detection against its own track's last two records (constant velocity)
         prevs = {}
@@ -128,5 +133,5 @@ if __name__ == "__main__":
         sc = build_scene(wide_scene_config(i, "train"), seed=i, seconds=WIDE_SECONDS)
         a = run(sc, f"wide_train_{i}", DetectorFaults(), i, cfg)
         A += a
-        print(f"wide_train_{i}", len(a), sum(not r["right"] for r in a), file=sys.stderr, flush=True)
+        print(f"wide_train_{i}", len(a), sum(not r.get("right", True) for r in a), file=sys.stderr, flush=True)
         pickle.dump(dict(rows=A), open(out, "wb"))

@@ -39,6 +39,22 @@ def test_a_track_that_jumps_onto_another_body_continues_under_a_new_id_and_a_swa
     assert int(cont.check(7 / 30, np.array([-1]), b[None], w[None], size)[0]) == -1       # unusable stays -1
 
 
+def test_a_camera_that_shakes_moves_every_body_alike_and_splits_none():
+    rng = np.random.default_rng(1)
+    bodies = [_body(x0, rng)[0] for x0 in (200.0, 500.0, 800.0, 1100.0)]
+    w = np.ones((4, 15))
+    size = np.full(4, 200.0)
+    cont = TrackContinuity()
+    tids = np.arange(4)
+    cont.check(0.0, tids, np.stack(bodies), w, size)
+    shake = np.array([55.0, -30.0])                               # 0.31 sizes in one frame: a hand-held camera's jerk
+    assert cont.check(1 / 30, tids, np.stack(bodies) + shake, w, size).tolist() == [0, 1, 2, 3]
+    moved = np.stack(bodies) + shake
+    moved[2] = bodies[1] + shake                                  # track 2 carried onto body 1 in the same frame
+    out = cont.check(2 / 30, tids, moved, w, size)
+    assert out[2] >= SPLIT_ID_BASE and out[[0, 1, 3]].tolist() == [0, 1, 3]
+
+
 def _ctx(t: float, lids, tids) -> FrameContext:
     P = len(lids)
     X3 = np.arange(P * 15 * 3, dtype=float).reshape(P, 15, 3)
