@@ -55,57 +55,76 @@ def held_displacement(x_now: np.ndarray, w_now: np.ndarray, x_prev: np.ndarray, 
     return best
 
 
+def _masked_median(a: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per row of ``a`` (N, J) the median of its ``valid`` (N, J) entries (np.median's: the mean of the two middle
+    ones), each row with at least one; a sort, not np.nanmedian's per-row masked arrays."""
+    srt = np.sort(np.where(valid, a, np.inf), axis=1)
+    n = valid.sum(1)
+    r = np.arange(len(a))
+    return 0.5 * (srt[r, (n - 1) // 2] + srt[r, n // 2])
+
+
 class TrackContinuity:
     """The continuity-checked 2D track ids of one camera (module docstring): ``check`` maps each frame's tracker ids
     to the matcher's, splitting a track whose detection jumped. ``splits``: how many detections started a new track."""
 
     def __init__(self):
-        # tracker id -> (time s, matcher id, PCM keypoints (J, 2) px, weights (J,))
-        self._last: dict[int, tuple[float, int, np.ndarray, np.ndarray]] = {}
+        # tracker id -> (time s, matcher id, its frame's PCM keypoints (D, J, 2) px and weights (D, J), its row there)
+        self._last: dict[int, tuple[float, int, np.ndarray, np.ndarray, int]] = {}
         self._next = SPLIT_ID_BASE
         self.splits = 0
 
     def reset(self) -> None:
         self.__init__()
 
-    def _common_shift(self, tids: np.ndarray, x2: np.ndarray, w2: np.ndarray) -> np.ndarray:
-        """The frame's common image motion (2,) px since each track's previous frame: the component-wise median over
-        the continuing tracks (at least :data:`MIN_SHIFT_TRACKS`) of each one's median joint displacement -- a turning
-        or shaking camera moves every body alike; zero with fewer tracks."""
-        v = []
-        for d, tid in enumerate(tids.tolist()):
-            prev = self._last.get(tid) if tid >= 0 else None
-            if prev is None:
-                continue
-            both = (w2[d] > 0) & (prev[3] > 0)
-            if both.sum() >= MIN_COMMON:
-                v.append(np.median(x2[d][both] - prev[2][both], axis=0))
-        if len(v) < MIN_SHIFT_TRACKS:
-            return np.zeros(2)
-        return np.median(np.array(v), axis=0)
-
     def check(self, t: float, tids: np.ndarray, x2: np.ndarray, w2: np.ndarray, size: np.ndarray) -> np.ndarray:
         """One frame's tracker ids ``tids`` (D,) (-1: unusable) with their PCM keypoints ``x2`` (D, J, 2) px, weights
         ``w2`` (D, J) and sizes ``size`` (D,) px at time ``t`` s -> the matcher's ids (D,): the tracker's id while
-        its track is continuous, a split-off id (kept from then on) from the frame its detection jumped."""
+        its track is continuous, a split-off id (kept from then on) from the frame its detection jumped. Vectorised
+        over the frame's detections (a few numpy calls a frame)."""
         last = self._last
         out = np.asarray(tids, np.int64).copy()
-        shift = self._common_shift(out, x2, w2)
-        for d, tid in enumerate(out.tolist()):
+        ids = out.tolist()
+        cont = [d for d, tid in enumerate(ids) if tid >= 0 and tid in last]
+        jumped = np.zeros(len(ids), bool)
+        if cont:
+            prev = [last[ids[d]] for d in cont]
+            x0 = np.stack([p[2][p[4]] for p in prev])                  # (C, J, 2) px
+            w0 = np.stack([p[3][p[4]] for p in prev]) > 0               # (C, J)
+            dt = np.maximum(t - np.array([p[0] for p in prev]), 0.0)    # (C,) s
+            xn, wn = x2[cont], w2[cont] > 0
+            both = wn & w0
+            enough = both.sum(1) >= MIN_COMMON
+            # the frame's common image motion: the median over the continuing tracks of their median joint displacement
+            shift = np.zeros(2)
+            if enough.sum() >= MIN_SHIFT_TRACKS:
+                dv = (xn - x0)[enough]                                  # (C', J, 2)
+                be = both[enough]
+                per = np.stack([_masked_median(dv[..., k], be) for k in (0, 1)], -1)   # (C', 2)
+                shift = np.median(per, axis=0)
+            xs = xn - shift
+            best = np.full(len(cont), np.inf)
+            for idx in (slice(None), PCM_MIRROR):                       # as detected, and left <-> right mirrored
+                b = wn[:, idx] & w0
+                e = np.linalg.norm(xs[:, idx] - x0, axis=-1)
+                ok = b.sum(1) >= MIN_COMMON
+                if ok.any():
+                    med = np.full(len(cont), np.inf)
+                    med[ok] = _masked_median(e[ok], b[ok]) / np.maximum(size[cont][ok], 1e-9)
+                    best = np.minimum(best, med)
+            # too few common joints either way (inf): no verdict, the track continues
+            jumped[cont] = np.isfinite(best) & (best > JUMP_NOISE + JUMP_SPEED * dt)
+        xf, wf = np.array(x2, float), np.array(w2, float)  # this frame's, kept for the next (one copy a frame)
+        for d, tid in enumerate(ids):
             if tid < 0:
                 continue
-            prev = last.get(tid)
-            mid = tid
-            if prev is not None:
-                t0, mid, x0, w0 = prev
-                dt = max(t - t0, 0.0)
-                jump = held_displacement(x2[d] - shift, w2[d], x0, w0, size[d])
-                if jump > JUMP_NOISE + JUMP_SPEED * dt:  # NaN (too few common joints): no verdict
-                    mid = self._next
-                    self._next += 1
-                    self.splits += 1
-                last.pop(tid)  # re-inserted below: the dict's order is the order last seen
-            last[tid] = (float(t), mid, x2[d].copy(), w2[d].copy())
+            prev = last.pop(tid, None)  # re-inserted below: the dict's order is the order last seen
+            mid = tid if prev is None else prev[1]
+            if jumped[d]:
+                mid = self._next
+                self._next += 1
+                self.splits += 1
+            last[tid] = (float(t), mid, xf, wf, d)
             out[d] = mid
         if last:
             old = [k for k, v in last.items() if t - v[0] > MAX_AGE_S]
