@@ -12,6 +12,7 @@ out.pkl: {"rows": [dict per match, and one per detection a ghost took (``ghosted
 """
 import dataclasses
 import json
+import os
 import pickle
 import sys
 
@@ -21,7 +22,7 @@ import numpy as np
 from freecap_core.bodypose import lidar_pcm_joints
 from freecap_core.frames import CameraKeypoints, LidarPersons
 from freecap_core.geometry import project_pinhole_uv
-from freecap_core.matching import CameraMatcher, MatchingConfig
+from freecap_core.matching import CameraMatcher, MatchingConfig, continuity
 from freecap_core.matching.costs import joint_distances, pair_weights
 from freecap_core.synthetic import build_scene
 from freecap_core.synthetic.wide import DetectorFaults, apply_faults, wide_scene_config
@@ -128,6 +129,8 @@ if __name__ == "__main__":
     # optional third argument: tracking overrides as JSON, e.g. '{"ghost_s": 1.0, "split_jumps": false}'
     tr = json.loads(sys.argv[3]) if len(sys.argv) > 3 else {}
     cfg = MatchingConfig(tracking=dataclasses.replace(MatchingConfig().tracking, **tr))
+    if os.environ.get("JUMP_NOISE"):  # sensitivity of the continuity test (train seeds only)
+        continuity.JUMP_NOISE = float(os.environ["JUMP_NOISE"])
     A = []
     for i in [int(v) for v in which.split(",")]:
         sc = build_scene(wide_scene_config(i, "train"), seed=i, seconds=WIDE_SECONDS)
