@@ -38,6 +38,14 @@ Gaussian stays (the prior is never looser than before). It is minimised by itera
 squares from the Gaussian-only solution (``robust_iterations`` reweightings, counted, never timed): per
 inner frame the quadratic weight 1 / sigma_a^2 + w_k / s_j^2, w_k = 1 / (1 + |a_k|^2 / (3 s_j^2)).
 
+**A prior on each joint's offset from its parent** (``parent_relative``, the default; :func:`smooth_skeleton_window`).
+A body moves together: a joint's offset from its parent accelerates far less than the joint (on the synthetic train
+motions a hand's offset from its wrist 1.7 m/s^2 RMS per axis where the hand does 9.9, a foot's from its ankle 1.7
+against 5.2, the torso's offsets 0.1-0.6 m/s^2; :data:`SYNTHETIC_RELATIVE_ACCEL_SCALE_MPS2`). Each offset
+y_c - y_p pays the same robust cost at its own scale, which couples the joints along the tree; the skeleton's
+(24 * 3n) system is solved exactly, leaves up, one (3n, 3n) inverse per joint. A weakly seen joint then follows
+its well-seen parent's path, and a weakly seen person's limbs hold their posture through the weak frames.
+
 **A bone-length limit after the solve** (``bone_sigma_m``, :func:`limit_bone_stretch`). Each joint is solved on
 its own, so a weakly seen foot held to its smooth path can end further from a well-seen ankle than its bone
 allows. The released frame's joints are then pulled in so that no bone is longer than the fused skeleton's
@@ -83,6 +91,42 @@ SYNTHETIC_JOINT_ACCEL_SCALE_BY_SPEED: tuple[tuple[float, ...], tuple[tuple[float
     (7.17, 7.18, 7.18, 7.17, 8.18, 8.18, 7.2, 20.35, 20.35, 7.22, 22.4, 22.4, 7.32, 7.3, 7.3, 7.42, 7.36, 7.36, 7.91, 7.91, 8.87, 8.87, 9.68, 9.68),
     (8.3, 8.32, 8.32, 8.31, 9.88, 9.88, 8.34, 26.46, 26.46, 8.36, 29.21, 29.21, 8.5, 8.46, 8.46, 8.62, 8.54, 8.54, 9.41, 9.41, 10.83, 10.83, 12.01, 12.01),
     ))
+
+
+#: Each joint's offset from its parent (pelvis: the point itself), its acceleration scale (m/s^2 per axis, RMS) on
+#: the synthetic motions at 10 Hz: :func:`fit_joint_accel_scale` of :func:`parent_relative` true skeletons, the same
+#: 12 train scenes as :data:`SYNTHETIC_JOINT_ACCEL_SCALE_MPS2`. A body moves together: a hand's offset from its
+#: wrist accelerates 1.7 m/s^2 where the hand itself does 9.9, the torso's offsets 0.1-0.6.
+SYNTHETIC_RELATIVE_ACCEL_SCALE_MPS2: tuple[float, ...] = (
+    2.28, 0.19, 0.19, 0.11, 2.58, 2.58, 0.29, 4.04, 4.04, 0.16, 1.67, 1.67,  # pelvis .. feet
+    0.63, 0.47, 0.47, 0.42, 0.26, 0.26, 4.45, 4.45, 4.4, 4.4, 1.73, 1.73)  # neck .. hands
+
+#: The same by the person's speed (:func:`fit_joint_accel_scale_by_speed` of :func:`parent_relative` skeletons, the
+#: 30 train scenes of :data:`SYNTHETIC_JOINT_ACCEL_SCALE_BY_SPEED`).
+SYNTHETIC_RELATIVE_ACCEL_SCALE_BY_SPEED: tuple[tuple[float, ...], tuple[tuple[float, ...], ...]] = (
+    (0.02, 0.39, 0.62, 0.87, 1.22, 1.72, 2.55, 3.16),
+    (
+    (1.87, 0.12, 0.12, 0.1, 2.42, 2.42, 0.28, 1.36, 1.36, 0.14, 0.77, 0.77, 0.62, 0.45, 0.45, 0.55, 0.2, 0.2, 4.56, 4.56, 5.17, 5.17, 2.05, 2.05),
+    (0.68, 0.18, 0.18, 0.03, 0.4, 0.4, 0.06, 1.12, 1.12, 0.05, 0.45, 0.45, 0.06, 0.15, 0.15, 0.13, 0.24, 0.24, 0.32, 0.32, 0.38, 0.38, 0.13, 0.13),
+    (1.28, 0.22, 0.22, 0.06, 0.72, 0.72, 0.09, 2.35, 2.35, 0.07, 0.92, 0.92, 0.12, 0.19, 0.19, 0.15, 0.28, 0.28, 0.54, 0.54, 0.56, 0.56, 0.2, 0.2),
+    (1.83, 0.26, 0.26, 0.09, 1.17, 1.17, 0.12, 4.05, 4.05, 0.08, 1.57, 1.57, 0.21, 0.24, 0.24, 0.18, 0.31, 0.31, 0.85, 0.85, 0.86, 0.86, 0.32, 0.32),
+    (2.42, 0.32, 0.32, 0.17, 2.05, 2.05, 0.2, 7.18, 7.18, 0.12, 2.79, 2.79, 0.39, 0.36, 0.36, 0.25, 0.37, 0.37, 1.44, 1.44, 1.43, 1.43, 0.53, 0.53),
+    (5.72, 0.31, 0.31, 0.14, 2.81, 2.81, 0.19, 10.5, 10.5, 0.12, 4.07, 4.07, 0.34, 0.33, 0.33, 0.26, 0.34, 0.34, 2.3, 2.3, 2.12, 2.12, 0.79, 0.79),
+    (7.17, 0.52, 0.52, 0.27, 5.3, 5.3, 0.34, 18.57, 18.57, 0.21, 7.13, 7.13, 0.63, 0.57, 0.57, 0.43, 0.54, 0.54, 4.3, 4.3, 3.9, 3.9, 1.48, 1.48),
+    (8.3, 0.62, 0.62, 0.36, 7.12, 7.12, 0.41, 24.44, 24.44, 0.25, 9.4, 9.4, 0.82, 0.7, 0.7, 0.49, 0.62, 0.62, 5.87, 5.87, 5.28, 5.28, 1.96, 1.96),
+    ))
+
+
+def parent_relative(joints: np.ndarray) -> np.ndarray:
+    """Skeletons (..., 24, 3) with every joint but the pelvis replaced by its offset from its parent (m)."""
+    X = np.asarray(joints, float)
+    R = np.array(X)
+    R[..., 1:, :] = X[..., 1:, :] - X[..., SMPL_PARENTS[1:], :]
+    return R
+
+
+#: SMPL joints by depth in the tree, root first.
+_DEPTH_LEVELS = tuple(np.flatnonzero(SMPL_DEPTH == k) for k in range(int(SMPL_DEPTH.max()) + 1))
 
 
 @dataclass(frozen=True)
@@ -272,6 +316,98 @@ def smooth_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma
     return y, 0.5 * (post + np.swapaxes(post, -1, -2))
 
 
+def smooth_skeleton_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, accel_sigma: float,
+                           noise_correlation_time_s: float = 0.0, world_scale: np.ndarray | None = None,
+                           offset_scale: np.ndarray | None = None, robust_iterations: int = 3,
+                           posterior_at: int = 0, cov_sqrt: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Whole skeletons smoothed over a window, each joint's motion prior on its world path and on its offset from
+    its parent: the joints (G, 24, 3) m at sample ``posterior_at`` and their covariances (G, 24, 3, 3) m^2.
+
+    times (n,) s; z (n, G, 24, 3) m the evidence of G people's skeletons, cov (n, G, 24, 3, 3) m^2 its per-joint
+    covariance (errors correlated between samples by ``exp(-|t_k - t_l| / noise_correlation_time_s)``, as
+    :func:`smooth_window`; cov_sqrt: :func:`sqrt_cov` of cov, when already known). The smoothed paths y minimise,
+    per person::
+
+        sum_j (y_j - z_j)^T S_j^-1 (y_j - z_j) + sum_j sum_k rho(a_k(y_j); s_j) + sum_{j > 0} sum_k rho(a_k(y_j - y_p(j)); o_j)
+
+    rho(a; s) = |a|^2 / sigma_a^2 + 3 log(1 + |a|^2 / (3 s^2)) (the Gaussian ``accel_sigma`` plus the Cauchy term
+    at the scale s; without a scale the Gaussian alone), a_k the finite-difference acceleration at the inner samples,
+    s_j = ``world_scale`` (G, 24) m/s^2 of the joint's path, o_j = ``offset_scale`` (G, 24) of its offset from its
+    parent p(j) (pelvis: no offset term). A body moves together: on the synthetic train motions a hand's offset from
+    its wrist accelerates 1.7 m/s^2 where the hand does 9.9, the torso's offsets 0.1-0.6 m/s^2, so a weakly seen
+    joint follows its parent's path where its own evidence is weak, and two well-seen neighbours are not held to
+    a common motion. The offset terms couple the joints along the tree: per quadratic subproblem the (24 * 3n)
+    system is solved exactly by eliminating the tree from the leaves up (one (3n, 3n) inverse per joint), the
+    robust terms by ``robust_iterations`` reweightings from the Gaussian solution, as :func:`smooth_window`.
+    """
+    t = np.asarray(times, float)
+    n, G = z.shape[:2]
+    N = 3 * n
+    D = second_difference_matrix(t)
+    DK = np.kron(D, np.eye(3))
+    corr = (np.exp(-np.abs(t[:, None] - t[None, :]) / noise_correlation_time_s) if noise_correlation_time_s > 0
+            else np.eye(n))
+    V = np.moveaxis(sqrt_cov(cov) if cov_sqrt is None else cov_sqrt, 0, 2).reshape(G, NUM_JOINTS, N, 3)
+    S_inv = np.linalg.inv((V @ np.swapaxes(V, -1, -2)) * np.kron(corr, np.ones((3, 3))))  # (G, 24, N, N)
+    b = np.einsum("gjkl,gjl->gjk", S_inv, np.moveaxis(z, 0, 2).reshape(G, NUM_JOINTS, N))
+    parent = SMPL_PARENTS
+    g0 = 1.0 / accel_sigma**2
+    DKT = DK.T
+
+    def precision(w):
+        """(G, 24, n-2) per-sample acceleration weights -> D^T W D (G, 24, N, N)."""
+        return (DKT * np.repeat(w, 3, axis=-1)[..., None, :]) @ DK
+
+    def solve(w_world, w_offset, with_cov):
+        Q = precision(w_offset)  # the offset terms' precision, between each joint and its parent
+        H = S_inv + precision(w_world) + Q
+        for c in range(1, NUM_JOINTS):
+            H[:, parent[c]] += Q[:, c]
+        bt = b.copy()
+        inv = {}
+        for js in reversed(_DEPTH_LEVELS[1:]):  # eliminate the leaves up
+            Hi = np.linalg.inv(H[:, js])
+            M = Q[:, js] @ Hi
+            MQ = M @ Q[:, js]
+            Mb = (M @ bt[:, js, :, None])[..., 0]
+            for i, c in enumerate(js):
+                H[:, parent[c]] -= MQ[:, i]
+                bt[:, parent[c]] += Mb[:, i]
+            inv[int(js[0])] = Hi
+        y = np.empty((G, NUM_JOINTS, N))
+        P = np.empty((G, NUM_JOINTS, N, N)) if with_cov else None
+        H0 = np.linalg.inv(H[:, 0])
+        y[:, 0] = (H0 @ bt[:, 0, :, None])[..., 0]
+        if with_cov:
+            P[:, 0] = H0
+        for js in _DEPTH_LEVELS[1:]:  # and back down: y_c = H_c^-1 (b_c + Q_c y_p), its covariance with y_p's
+            Hi = inv[int(js[0])]
+            y[:, js] = (Hi @ (bt[:, js] + (Q[:, js] @ y[:, parent[js], :, None])[..., 0])[..., None])[..., 0]
+            if with_cov:
+                A = Hi @ Q[:, js]
+                P[:, js] = Hi + A @ P[:, parent[js]] @ np.swapaxes(A, -1, -2)
+        return y.reshape(G, NUM_JOINTS, n, 3), P
+
+    w_world = np.full((G, NUM_JOINTS, n - 2), g0)
+    w_offset = np.full((G, NUM_JOINTS, n - 2), g0)
+    w_offset[:, 0] = 0.0
+    iterations = int(robust_iterations) if world_scale is not None or offset_scale is not None else 0
+    y, P = solve(w_world, w_offset, iterations == 0)
+    for it in range(iterations):
+        off = y.copy()
+        off[:, 1:] = y[:, 1:] - y[:, parent[1:]]
+        for w, path, scale in ((w_world, y, world_scale), (w_offset, off, offset_scale)):
+            if scale is not None:
+                s2 = 3.0 * np.asarray(scale, float)[..., None] ** 2  # (G, 24, 1)
+                a = np.einsum("kn,gjna->gjka", D, path)
+                w[:] = g0 + 3.0 / (1.0 + np.sum(a * a, -1) / s2) / s2
+        w_offset[:, 0] = 0.0
+        y, P = solve(w_world, w_offset, it == iterations - 1)
+    k = int(posterior_at)
+    post = P[:, :, 3 * k:3 * k + 3, 3 * k:3 * k + 3]
+    return y[:, :, k], 0.5 * (post + np.swapaxes(post, -1, -2))
+
+
 def _bone_batches() -> tuple[np.ndarray, ...]:
     """The 23 bones (named by their child joint) in batches that share no joint: a greedy edge colouring of
     the skeleton tree, root to leaves (4 batches for SMPL-24, its largest joint degree)."""
@@ -353,6 +489,11 @@ class FixedLagSmoother:
     reweightings (module doc); bone_sigma_m: after the per-joint solve no bone is left stretched past the
     fused skeleton's length (:func:`limit_bone_stretch`, ``bone_sweeps`` passes), the length's std this (m; the
     default is the fuser's own bone term, ``FusionConfig.bone_sigma_m``; None: joints left as solved).
+    parent_relative: each joint's offset from its parent has a motion prior too, and the whole skeleton is solved
+    at once (:func:`smooth_skeleton_window`; the default); its scales ``relative_accel_scale_mps2`` (24,) m/s^2 per
+    axis and ``relative_accel_scale_by_speed`` (speeds, scales), as the world ones (the synthetic train motions'
+    by default; None: the Gaussian sigma_a alone on the offsets; the pooled scale is the floor, as for the world
+    prior). False: each joint smoothed on its own (:func:`smooth_window`), as before 2026-12-22.
     :meth:`push` returns the frames released (in order), :meth:`flush` the rest at the end.
     """
 
@@ -360,7 +501,9 @@ class FixedLagSmoother:
                  max_gap_s: float = 0.5, noise_correlation_time_s: float = STAND_IN_NOISE_CORRELATION_TIME_S,
                  joint_accel_scale_mps2: tuple[float, ...] | None = SYNTHETIC_JOINT_ACCEL_SCALE_MPS2,
                  robust_iterations: int = 3, bone_sigma_m: float | None = 0.005, bone_sweeps: int = 3,
-                 joint_accel_scale_by_speed=SYNTHETIC_JOINT_ACCEL_SCALE_BY_SPEED):
+                 joint_accel_scale_by_speed=SYNTHETIC_JOINT_ACCEL_SCALE_BY_SPEED, parent_relative: bool = True,
+                 relative_accel_scale_mps2: tuple[float, ...] | None = SYNTHETIC_RELATIVE_ACCEL_SCALE_MPS2,
+                 relative_accel_scale_by_speed=SYNTHETIC_RELATIVE_ACCEL_SCALE_BY_SPEED):
         if lag_frames < 1 or history_frames < 0:
             raise FrameError(f"FixedLagSmoother: lag_frames >= 1 and history_frames >= 0, got {lag_frames}, "
                              f"{history_frames}")
@@ -395,6 +538,21 @@ class FixedLagSmoother:
                              f"{bone_sweeps}")
         self.bone_sigma_m = None if bone_sigma_m is None else float(bone_sigma_m)
         self.bone_sweeps = int(bone_sweeps)
+        self.parent_relative = bool(parent_relative)
+        self.relative_accel_scale_mps2 = (None if relative_accel_scale_mps2 is None
+                                          else np.asarray(relative_accel_scale_mps2, float))
+        if self.relative_accel_scale_mps2 is not None and (
+                self.relative_accel_scale_mps2.shape != (NUM_JOINTS,)
+                or not np.all(np.isfinite(self.relative_accel_scale_mps2) & (self.relative_accel_scale_mps2 > 0))):
+            raise FrameError(f"FixedLagSmoother: relative_accel_scale_mps2 must be {NUM_JOINTS} values > 0 m/s^2")
+        self.relative_accel_scale_by_speed = (None if relative_accel_scale_by_speed is None else
+                                              tuple(np.asarray(x, float) for x in relative_accel_scale_by_speed))
+        if self.relative_accel_scale_by_speed is not None:
+            speeds, scales = self.relative_accel_scale_by_speed
+            if (speeds.ndim != 1 or scales.shape != (len(speeds), NUM_JOINTS) or not len(speeds)
+                    or np.any(np.diff(speeds) <= 0) or not np.all(np.isfinite(scales) & (scales > 0))):
+                raise FrameError("FixedLagSmoother: relative_accel_scale_by_speed must be (speeds (B,) increasing m/s, "
+                                 f"scales (B, {NUM_JOINTS}) > 0 m/s^2)")
         self._pending: deque = deque()  # (FusedPersons, FrameEvidence) not yet released
         self._history: deque = deque()  # released (FusedPersons, FrameEvidence, cov sqrt), the last (history + 1) gaps
         self.frames_smoothed = 0  # person-frames that had a window of >= 3 frames
@@ -430,12 +588,16 @@ class FixedLagSmoother:
             if len(times) >= 3:
                 groups.setdefault((tuple(times), m), []).append((k, np.stack(z), np.stack(cov), np.stack(sq)))
         for (times, m), members in groups.items():
-            z, cov, sq = (np.concatenate([g[i] for g in members], axis=1) for i in (1, 2, 3))  # (n, G * 24, ...)
-            scale = self._accel_scales(np.array(times), [g[1] for g in members])
-            y, cy = smooth_window(np.array(times), z, cov, self.accel_sigma_mps2, self.noise_correlation_time_s,
-                                  cov_sqrt=sq, accel_scale=scale, robust_iterations=self.robust_iterations,
-                                  posterior_at=m)
-            y = y[m].reshape(len(members), NUM_JOINTS, 3)
+            if self.parent_relative:
+                y, cy = self._smooth_relative(np.array(times), m, members)
+            else:
+                z, cov, sq = (np.concatenate([g[i] for g in members], axis=1) for i in (1, 2, 3))  # (n, G * 24, ...)
+                scale = self._accel_scales(np.array(times), [g[1] for g in members])
+                y, cy = smooth_window(np.array(times), z, cov, self.accel_sigma_mps2, self.noise_correlation_time_s,
+                                      cov_sqrt=sq, accel_scale=scale, robust_iterations=self.robust_iterations,
+                                      posterior_at=m)
+                y = y[m]
+            y = y.reshape(len(members), NUM_JOINTS, 3)
             cy = cy.reshape(len(members), NUM_JOINTS, 3, 3)
             for (k, *_), yk, ck in zip(members, y, cy):
                 if np.all(np.isfinite(yk)):
@@ -449,19 +611,38 @@ class FixedLagSmoother:
             self._history.append((fused, ev, half))
         return replace(fused, joints=joints)
 
-    def _accel_scales(self, times: np.ndarray, z: list) -> np.ndarray | None:
+    def _smooth_relative(self, times: np.ndarray, m: int, members: list) -> tuple[np.ndarray, np.ndarray]:
+        """The released sample's smoothed joints (G * 24, 3) and their covariances (G * 24, 3, 3) of a group's
+        people (``members``: (row, z (n, 24, 3), cov (n, 24, 3, 3), cov sqrt) each): :func:`smooth_skeleton_window`
+        with each joint's world scale and its offset's (at the person's speed, :meth:`_accel_scales`)."""
+        G = len(members)
+        z = np.stack([g[1] for g in members], axis=1)  # (n, G, 24, 3)
+        cov = np.stack([g[2] for g in members], axis=1)
+        sq = np.stack([g[3] for g in members], axis=1) if self.noise_correlation_time_s > 0 else None
+        zs = [g[1] for g in members]
+        world = self._accel_scales(times, zs)
+        offset = self._accel_scales(times, zs, relative=True)
+        y, post = smooth_skeleton_window(times, z, cov, self.accel_sigma_mps2, self.noise_correlation_time_s,
+                                         None if world is None else world.reshape(G, NUM_JOINTS),
+                                         None if offset is None else offset.reshape(G, NUM_JOINTS),
+                                         self.robust_iterations, m, cov_sqrt=sq)
+        return y.reshape(G * NUM_JOINTS, 3), post.reshape(G * NUM_JOINTS, 3, 3)
+
+    def _accel_scales(self, times: np.ndarray, z: list, relative: bool = False) -> np.ndarray | None:
         """The robust acceleration scales (G * 24,) m/s^2 of a group's people, z their windows' evidence joints
         (n, 24, 3) each: the pooled scale, raised to the speed table's at the person's speed, the pelvis's
         horizontal displacement over the window divided by its span (m/s, from the evidence). Never below the
         pooled scale: a speed read from noisy evidence that is too high loosens the prior (the evidence decides),
         one too low must not tighten it below what every motion needs (a standing person's gesturing wrist)."""
-        if self.joint_accel_scale_mps2 is None:
+        base, table = ((self.relative_accel_scale_mps2, self.relative_accel_scale_by_speed) if relative
+                       else (self.joint_accel_scale_mps2, self.joint_accel_scale_by_speed))
+        if base is None:
             return None
-        pooled = np.tile(self.joint_accel_scale_mps2, len(z))
-        if self.joint_accel_scale_by_speed is None:
+        pooled = np.tile(base, len(z))
+        if table is None:
             return pooled
         speed = np.array([np.linalg.norm(w[-1, 0, :2] - w[0, 0, :2]) for w in z]) / (times[-1] - times[0])
-        return np.maximum(pooled, joint_accel_scale_at_speed(self.joint_accel_scale_by_speed, speed).reshape(-1))
+        return np.maximum(pooled, joint_accel_scale_at_speed(table, speed).reshape(-1))
 
     def _window(self, pid, t0, sample0, past, future):
         """The track's samples around t0: times, evidence joints, covariances, their square roots, and the index
@@ -496,7 +677,7 @@ class FixedLagSmoother:
         return times, z, cov, sq, m
 
 
-__all__ = ["FixedLagSmoother", "FrameEvidence", "smooth_window", "second_difference_matrix", "sqrt_cov",
+__all__ = ["FixedLagSmoother", "FrameEvidence", "smooth_window", "smooth_skeleton_window", "parent_relative", "second_difference_matrix", "sqrt_cov",
            "fit_joint_accel_scale", "limit_bone_stretch", "SYNTHETIC_JOINT_ACCEL_SCALE_MPS2",
            "fit_joint_accel_scale_by_speed", "joint_accel_scale_at_speed", "SYNTHETIC_JOINT_ACCEL_SCALE_BY_SPEED",
-           "ACCEL_SPEED_EDGES_MPS"]
+           "ACCEL_SPEED_EDGES_MPS", "SYNTHETIC_RELATIVE_ACCEL_SCALE_MPS2", "SYNTHETIC_RELATIVE_ACCEL_SCALE_BY_SPEED"]

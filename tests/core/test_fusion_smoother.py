@@ -204,8 +204,9 @@ def test_a_knee_dropped_for_20_frames_stays_near_the_truth():
 
 def _smooth_track(z, sig, **smoother_kw):
     """Push one person's joint-0 track z (F, 3) m with per-frame evidence std sig (F,) m through a
-    FixedLagSmoother (lag 2) and return the released joint-0 positions (F, 3)."""
-    sm = FixedLagSmoother(lag_frames=2, history_frames=2, **smoother_kw)
+    FixedLagSmoother (lag 2; world-frame priors: every joint carries the same track) and return the released
+    left-wrist positions (F, 3)."""
+    sm = FixedLagSmoother(lag_frames=2, history_frames=2, **{"parent_relative": False, **smoother_kw})
     out = []
     for f in range(len(z)):
         cov = np.tile(np.eye(3) * sig[f] ** 2, (1, 24, 1, 1))
@@ -306,7 +307,8 @@ def test_a_weakly_seen_foot_in_a_kick_stays_on_its_bone_from_the_well_seen_ankle
         z[8:11, foot] += np.array([0.3, 0.5, 0.3])[:, None] * way / np.linalg.norm(way)
         z[8:11, foot] += rng.normal(0, 0.15, (3, 3))
         for kw, fe, oe in (({}, foot_err, other), ({"bone_sigma_m": None}, foot_err_old, other_old)):
-            sm = FixedLagSmoother(lag_frames=2, history_frames=2, **kw)
+            # the per-joint (world-frame) smoother, whose independent joints the limit is for
+            sm = FixedLagSmoother(lag_frames=2, history_frames=2, parent_relative=False, **kw)
             out = []
             for f in range(F):
                 fr = FusedPersons(t[f], f, np.array([1]), z[f][None], np.ones((1, 24)), ell[None])
@@ -376,7 +378,9 @@ def test_a_runners_weakly_seen_feet_follow_their_swing_with_the_speed_scaled_pri
         frames.append(fr)
     lidar = [fr for fr in frames if isinstance(fr, LidarPersons)]
     worst = {}
-    for name, kw in (("speed", {}), ("pooled", {"joint_accel_scale_by_speed": None})):
+    for name, kw in (("speed", {"parent_relative": False}),
+                     ("pooled", {"parent_relative": False, "joint_accel_scale_by_speed": None}),
+                     ("relative", {}), ("relative_pooled", {"relative_accel_scale_by_speed": None})):
         fuser = Fuser(FusionConfig(report_evidence=True))
         sm = FixedLagSmoother(lag_frames=2, **kw)
         out = []
@@ -392,3 +396,112 @@ def test_a_runners_weakly_seen_feet_follow_their_swing_with_the_speed_scaled_pri
     # prior, 0.30 m (mean 0.123 m) with the pooled one (seeds 6, 7: 0.22 / 0.117 against 0.23 / 0.129, 0.25 / 0.112
     # against 0.28 / 0.139)
     assert worst["speed"][0] < worst["pooled"][0] - 0.03 and worst["speed"][1] < worst["pooled"][1] - 0.015, worst
+    # the default, with each joint's offset from its parent under a prior too (the offsets' own speed table): at most
+    # 0.22 m (mean 0.107 m), 0.24 m (0.122 m) with the offsets' pooled scale: the speed table matters as much, and the
+    # runner's weak feet end about where the world-frame prior alone puts them
+    rel, rel_pooled = worst["relative"], worst["relative_pooled"]
+    assert rel[0] < rel_pooled[0] - 0.015 and rel[1] < rel_pooled[1] - 0.01, worst
+    assert rel[0] <= worst["speed"][0] + 0.01 and rel[1] <= worst["speed"][1] + 0.01, worst
+
+
+def test_a_weakly_seen_hand_on_a_fast_swinging_arm_follows_its_wrist_as_an_offset():
+    """A walking skeleton (template, 1.2 m/s) whose left arm swings about the shoulder (0.8 rad at 1.2 Hz: the
+    wrist accelerates up to about 25 m/s^2, the hand rides rigidly on the forearm); in frames 9-11 the hand is
+    seen weakly (0.2 m std) and its readings drift 0.3-0.45 m off together, every other joint seen at 3 cm. Smoothed
+    as a point in the world, the hand's path is a fast arc whose acceleration the drift hides in; smoothed as its
+    offset from the wrist's smoothed path (the default: the offset turns slowly, 1.7 m/s^2 on the train motions
+    against the hand's own 9.9) it comes back near the truth, and the other joints are no worse."""
+    from freecap_core.skeleton import bone_lengths, template_joints
+
+    sh, hand = SMPL_JOINT_INDEX["left_shoulder"], SMPL_JOINT_INDEX["left_hand"]
+    arm = [SMPL_JOINT_INDEX[n] for n in ("left_elbow", "left_wrist", "left_hand")]
+    F = 24
+    t = np.arange(F) / HZ
+    base = template_joints(1.7)
+    ell = bone_lengths(base)
+    truth = np.tile(base, (F, 1, 1)) + np.array([1.2, 0.0, 0.0]) * t[:, None, None]
+    for f in range(F):
+        a = 0.8 * np.sin(2 * np.pi * 1.2 * t[f])
+        for j in arm:
+            truth[f, j] = truth[f, sh] + _rotate(base[j] - base[sh], [0.0, 0.0, 1.0], a)
+    sig = np.full((F, 24), 0.03)
+    sig[9:12, hand] = 0.2
+    hand_err, other = {}, {}
+    for name, kw in (("relative", {}), ("world", {"parent_relative": False})):
+        hand_err[name], other[name] = [], []
+        for seed in range(10):
+            rng = np.random.default_rng(seed)
+            z = truth + rng.normal(0, 0.03, truth.shape)
+            way = rng.normal(size=3)
+            z[9:12, hand] += np.array([0.3, 0.45, 0.35])[:, None] * way / np.linalg.norm(way)
+            sm = FixedLagSmoother(lag_frames=2, history_frames=2, **kw)
+            out = []
+            for f in range(F):
+                fr = FusedPersons(t[f], f, np.array([1]), z[f][None], np.ones((1, 24)), ell[None])
+                out += sm.push(fr, FrameEvidence(z[f][None], (np.eye(3) * sig[f][:, None, None] ** 2)[None]))
+            y = np.array([fr.joints[0] for fr in out + sm.flush()])
+            err = np.linalg.norm(y - truth, axis=-1)
+            hand_err[name].append(err[9:12, hand].max())
+            other[name].append(np.median(np.delete(err, hand, axis=1)))
+    # measured over the draws: the hand's worst error in the weak frames 0.08-0.17 m (mean 0.121) with the offset
+    # prior, 0.08-0.19 m (mean 0.141) with the world-frame one; the other joints' median error 23.0 against 27.5 mm
+    assert max(hand_err["relative"]) < 0.2, hand_err
+    assert np.mean(hand_err["relative"]) < np.mean(hand_err["world"]) - 0.015, hand_err
+    assert np.mean(other["relative"]) < np.mean(other["world"]) - 0.003, other
+
+
+def test_parent_relative_offsets_of_a_rigid_translating_body_do_not_accelerate():
+    """A skeleton translating with 2 m/s^2 along x: the world scales are the acceleration's per-axis RMS at every
+    joint, its parent-relative offsets' are 0 but the pelvis's (which stays a point)."""
+    from freecap_core.fusion_smoother import fit_joint_accel_scale, parent_relative
+    from freecap_core.skeleton import SMPL_PARENTS, template_joints
+
+    t = np.arange(30) * 0.1
+    J = np.tile(template_joints(1.7), (30, 1, 1, 1)) + (np.array([1.0, 0.0, 0.0]) * t[:, None] ** 2)[:, None, None]
+    R = parent_relative(J)
+    np.testing.assert_allclose(R[:, :, 0], J[:, :, 0])
+    np.testing.assert_allclose(R[:, :, 5], J[:, :, 5] - J[:, :, SMPL_PARENTS[5]])
+    world, rel = fit_joint_accel_scale(J, 0.1), fit_joint_accel_scale(R, 0.1)
+    assert all(abs(s - 1.15) < 0.01 for s in world), world
+    assert abs(rel[0] - 1.15) < 0.01 and max(rel[1:]) < 0.01, rel
+
+
+def test_smooth_skeleton_window_is_the_exact_minimiser_of_its_coupled_objective():
+    """The tree elimination solves the whole (24 * 3n) system exactly: the same joints and per-joint covariances as
+    a dense solve of the coupled Gaussian problem (two people, uneven times, correlated evidence)."""
+    from freecap_core.fusion_smoother import second_difference_matrix, smooth_skeleton_window, sqrt_cov
+    from freecap_core.skeleton import SMPL_PARENTS
+
+    rng = np.random.default_rng(0)
+    n, G, tau, sa = 5, 2, 0.194, 30.0
+    t = np.array([0.0, 0.1, 0.2, 0.35, 0.45])
+    z = rng.normal(size=(n, G, 24, 3)) * 0.1
+    A = rng.normal(size=(n, G, 24, 3, 3)) * 0.05
+    cov = A @ np.swapaxes(A, -1, -2) + np.eye(3) * 1e-3
+    y, P = smooth_skeleton_window(t, z, cov, sa, tau, robust_iterations=0, posterior_at=2)
+    N = 3 * n
+    D = np.kron(second_difference_matrix(t), np.eye(3))
+    Q = D.T @ D / sa**2
+    corr = np.kron(np.exp(-np.abs(t[:, None] - t[None, :]) / tau), np.ones((3, 3)))
+    for g in range(G):
+        H, b = np.zeros((24 * N, 24 * N)), np.zeros(24 * N)
+        for j in range(24):
+            V = sqrt_cov(cov[:, g, j]).reshape(N, 3)
+            Si = np.linalg.inv(V @ V.T * corr)
+            sj = slice(j * N, (j + 1) * N)
+            H[sj, sj] += Si + Q  # the joint's evidence and its world prior
+            b[sj] += Si @ z[:, g, j].reshape(-1)
+            if j:  # its offset's prior
+                sp = slice(SMPL_PARENTS[j] * N, (SMPL_PARENTS[j] + 1) * N)
+                H[sj, sj] += Q
+                H[sp, sp] += Q
+                H[sj, sp] -= Q
+                H[sp, sj] -= Q
+        dense = np.linalg.solve(H, b).reshape(24, n, 3)[:, 2]
+        Hi = np.linalg.inv(H)
+        np.testing.assert_allclose(y[g], dense, atol=1e-12)
+        for j in range(24):
+            np.testing.assert_allclose(P[g, j], Hi[j * N + 6:j * N + 9, j * N + 6:j * N + 9], atol=1e-14)
+    # the offset prior does couple the joints: the per-joint smoother (world prior alone) gives other joints
+    y1 = smooth_window(t, z.reshape(n, G * 24, 3), cov.reshape(n, G * 24, 3, 3), sa, tau)[2].reshape(G, 24, 3)
+    assert np.abs(y1 - y).max() > 1e-3

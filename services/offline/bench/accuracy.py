@@ -79,8 +79,9 @@ def register(sub) -> None:
                         "scenes of the wide distribution's train split and print them as JSON")
     p.add_argument("--fit-joint-accel", type=int, default=None, metavar="N",
                    help="instead: fit the synthetic motions' per-joint acceleration scale (the smoother's robust "
-                        "motion prior, m/s^2 per axis at the LiDAR rate), pooled and by the person's speed, on N scenes "
-                        "of the wide distribution's train split and print it as JSON")
+                        "motion prior, m/s^2 per axis at the LiDAR rate), pooled and by the person's speed, and the same "
+                        "of each joint's offset from its parent, on N scenes of the wide distribution's train split and "
+                        "print them as JSON")
     p.set_defaults(func=run)
 
 
@@ -100,8 +101,9 @@ def fit_stand_in_joint_accel(n_scenes: int, seconds: float, seed0: int = 0):
     """The synthetic motions' per-joint acceleration scale (:func:`freecap_core.fusion_smoother.fit_joint_accel_scale`)
     and the same by the person's speed (:func:`~freecap_core.fusion_smoother.fit_joint_accel_scale_by_speed`: speeds,
     scales) on ``n_scenes`` train-split scenes of the wide distribution (seeds seed0..), every true skeleton at the
-    LiDAR rate."""
-    from freecap_core.fusion_smoother import fit_joint_accel_scale, fit_joint_accel_scale_by_speed
+    LiDAR rate; then the same two of every joint's offset from its parent (:func:`~freecap_core.fusion_smoother.
+    parent_relative`: the smoother's offset prior)."""
+    from freecap_core.fusion_smoother import fit_joint_accel_scale, fit_joint_accel_scale_by_speed, parent_relative
     from freecap_core.synthetic import build_scene
     from freecap_core.synthetic.wide import wide_scene_config
 
@@ -115,7 +117,10 @@ def fit_stand_in_joint_accel(n_scenes: int, seconds: float, seed0: int = 0):
     # one (F, P, 24, 3) stack with a NaN frame between scenes, so that no acceleration spans two scenes
     sep = np.full((1, P, 24, 3), np.nan)
     joints = np.concatenate([x for j in pad for x in (j, sep)])
-    return fit_joint_accel_scale(joints, 1.0 / gts[0].lidar_hz), fit_joint_accel_scale_by_speed(joints, 1.0 / gts[0].lidar_hz)
+    dt = 1.0 / gts[0].lidar_hz
+    offsets = parent_relative(joints)
+    return (fit_joint_accel_scale(joints, dt), fit_joint_accel_scale_by_speed(joints, dt),
+            fit_joint_accel_scale(offsets, dt), fit_joint_accel_scale_by_speed(offsets, dt))
 
 
 def fit_stand_in_noise(n_scenes: int, seconds: float, seed0: int = 0):
@@ -359,9 +364,12 @@ def run(args) -> int:
         print(json.dumps({"split": "wide train", "scenes": args.fit_hinge_limits, "hinge_limits_deg": limits}))
         return 0
     if args.fit_joint_accel is not None:
-        scale, (speeds, by_speed) = fit_stand_in_joint_accel(args.fit_joint_accel, args.seconds or DEFAULT_SECONDS)
+        scale, (speeds, by_speed), rel, (rspeeds, rel_by_speed) = fit_stand_in_joint_accel(
+            args.fit_joint_accel, args.seconds or DEFAULT_SECONDS)
         print(json.dumps({"split": "wide train", "scenes": args.fit_joint_accel, "joint_accel_scale_mps2": scale,
-                          "joint_accel_scale_by_speed": {"speeds_mps": speeds, "scales_mps2": by_speed}}))
+                          "joint_accel_scale_by_speed": {"speeds_mps": speeds, "scales_mps2": by_speed},
+                          "relative_accel_scale_mps2": rel,
+                          "relative_accel_scale_by_speed": {"speeds_mps": rspeeds, "scales_mps2": rel_by_speed}}))
         return 0
     if args.fit_lidar_noise is not None:
         table, factor, tau = fit_stand_in_noise(args.fit_lidar_noise, args.seconds or DEFAULT_SECONDS)
