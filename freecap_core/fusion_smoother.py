@@ -323,7 +323,7 @@ def smooth_skeleton_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, ac
     """Whole skeletons smoothed over a window, each joint's motion prior on its world path and on its offset from
     its parent: the joints (G, 24, 3) m at sample ``posterior_at`` and their covariances (G, 24, 3, 3) m^2.
 
-    times (n,) s; z (n, G, 24, 3) m the evidence of G people's skeletons, cov (n, G, 24, 3, 3) m^2 its per-joint
+    times (n,) s, or (G, n) each person's own; z (n, G, 24, 3) m the evidence of G people's skeletons, cov (n, G, 24, 3, 3) m^2 its per-joint
     covariance (errors correlated between samples by ``exp(-|t_k - t_l| / noise_correlation_time_s)``, as
     :func:`smooth_window`; cov_sqrt: :func:`sqrt_cov` of cov, when already known). The smoothed paths y minimise,
     per person::
@@ -340,19 +340,25 @@ def smooth_skeleton_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, ac
     system is solved exactly by eliminating the tree from the leaves up (one (3n, 3n) inverse per joint), the
     robust terms by ``robust_iterations`` reweightings from the Gaussian solution, as :func:`smooth_window`.
     """
-    t = np.asarray(times, float)
     n, G = z.shape[:2]
     N = 3 * n
-    D = second_difference_matrix(t)
-    DK = np.kron(D, np.eye(3))
-    corr = (np.exp(-np.abs(t[:, None] - t[None, :]) / noise_correlation_time_s) if noise_correlation_time_s > 0
-            else np.eye(n))
+    t = np.broadcast_to(np.asarray(times, float), (G, n))  # one window's times, or each person's own
+    h1, h2 = t[:, 1:-1] - t[:, :-2], t[:, 2:] - t[:, 1:-1]  # (G, n-2): second differences on uneven times
+    sc = 2.0 / (h1 + h2)
+    D = np.zeros((G, n - 2, n))
+    k_in = np.arange(n - 2)
+    D[:, k_in, k_in], D[:, k_in, k_in + 1], D[:, k_in, k_in + 2] = sc / h1, -sc * (1.0 / h1 + 1.0 / h2), sc / h2
+    DK = (D[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]).reshape(G, 3 * (n - 2), N)  # kron(D, I3)
+    corr = (np.exp(-np.abs(t[:, :, None] - t[:, None, :]) / noise_correlation_time_s) if noise_correlation_time_s > 0
+            else np.broadcast_to(np.eye(n), (G, n, n)))
+    corr3 = np.repeat(np.repeat(corr, 3, axis=-1), 3, axis=-2)  # (G, N, N): kron(corr, ones(3, 3))
     V = np.moveaxis(sqrt_cov(cov) if cov_sqrt is None else cov_sqrt, 0, 2).reshape(G, NUM_JOINTS, N, 3)
-    S_inv = np.linalg.inv((V @ np.swapaxes(V, -1, -2)) * np.kron(corr, np.ones((3, 3))))  # (G, 24, N, N)
+    S_inv = np.linalg.inv((V @ np.swapaxes(V, -1, -2)) * corr3[:, None])  # (G, 24, N, N)
     b = np.einsum("gjkl,gjl->gjk", S_inv, np.moveaxis(z, 0, 2).reshape(G, NUM_JOINTS, N))
     parent = SMPL_PARENTS
     g0 = 1.0 / accel_sigma**2
-    DKT = DK.T
+    DKT = np.swapaxes(DK, -1, -2)[:, None]  # (G, 1, N, 3(n-2))
+    DK = DK[:, None]
 
     def precision(w):
         """(G, 24, n-2) per-sample acceleration weights -> D^T W D (G, 24, N, N)."""
@@ -399,7 +405,7 @@ def smooth_skeleton_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, ac
         for w, path, scale in ((w_world, y, world_scale), (w_offset, off, offset_scale)):
             if scale is not None:
                 s2 = 3.0 * np.asarray(scale, float)[..., None] ** 2  # (G, 24, 1)
-                a = np.einsum("kn,gjna->gjka", D, path)
+                a = np.einsum("gkn,gjna->gjka", D, path)
                 w[:] = g0 + 3.0 / (1.0 + np.sum(a * a, -1) / s2) / s2
         w_offset[:, 0] = 0.0
         y, P = solve(w_world, w_offset, it == iterations - 1)
@@ -585,11 +591,12 @@ class FixedLagSmoother:
         groups: dict = {}  # people with the same window times are smoothed in one batch
         for k, pid in enumerate(fused.person_ids):
             times, z, cov, sq, m = self._window(int(pid), fused.t, (ev.joints[k], ev.cov[k], half[k]), past, future)
-            if len(times) >= 3:
-                groups.setdefault((tuple(times), m), []).append((k, np.stack(z), np.stack(cov), np.stack(sq)))
+            if len(times) >= 3:  # batched by window times (the skeleton solve: by length, each its own times)
+                key = (len(times), m) if self.parent_relative else (tuple(times), m)
+                groups.setdefault(key, []).append((k, np.stack(z), np.stack(cov), np.stack(sq), np.array(times)))
         for (times, m), members in groups.items():
             if self.parent_relative:
-                y, cy = self._smooth_relative(np.array(times), m, members)
+                y, cy = self._smooth_relative(m, members)
             else:
                 z, cov, sq = (np.concatenate([g[i] for g in members], axis=1) for i in (1, 2, 3))  # (n, G * 24, ...)
                 scale = self._accel_scales(np.array(times), [g[1] for g in members])
@@ -611,11 +618,13 @@ class FixedLagSmoother:
             self._history.append((fused, ev, half))
         return replace(fused, joints=joints)
 
-    def _smooth_relative(self, times: np.ndarray, m: int, members: list) -> tuple[np.ndarray, np.ndarray]:
+    def _smooth_relative(self, m: int, members: list) -> tuple[np.ndarray, np.ndarray]:
         """The released sample's smoothed joints (G * 24, 3) and their covariances (G * 24, 3, 3) of a group's
-        people (``members``: (row, z (n, 24, 3), cov (n, 24, 3, 3), cov sqrt) each): :func:`smooth_skeleton_window`
-        with each joint's world scale and its offset's (at the person's speed, :meth:`_accel_scales`)."""
+        people (``members``: (row, z (n, 24, 3), cov (n, 24, 3, 3), cov sqrt, times (n,)) each, the released sample
+        at index m): :func:`smooth_skeleton_window` with each joint's world scale and its offset's (at the person's
+        speed, :meth:`_accel_scales`)."""
         G = len(members)
+        times = np.stack([g[4] for g in members])  # (G, n)
         z = np.stack([g[1] for g in members], axis=1)  # (n, G, 24, 3)
         cov = np.stack([g[2] for g in members], axis=1)
         sq = np.stack([g[3] for g in members], axis=1) if self.noise_correlation_time_s > 0 else None
@@ -641,7 +650,8 @@ class FixedLagSmoother:
         pooled = np.tile(base, len(z))
         if table is None:
             return pooled
-        speed = np.array([np.linalg.norm(w[-1, 0, :2] - w[0, 0, :2]) for w in z]) / (times[-1] - times[0])
+        span = times[..., -1] - times[..., 0]  # (times (n,): one window's; (G, n): each person's)
+        speed = np.array([np.linalg.norm(w[-1, 0, :2] - w[0, 0, :2]) for w in z]) / span
         return np.maximum(pooled, joint_accel_scale_at_speed(table, speed).reshape(-1))
 
     def _window(self, pid, t0, sample0, past, future):
