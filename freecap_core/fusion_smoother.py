@@ -337,80 +337,103 @@ def smooth_skeleton_window(times: np.ndarray, z: np.ndarray, cov: np.ndarray, ac
     its wrist accelerates 1.7 m/s^2 where the hand does 9.9, the torso's offsets 0.1-0.6 m/s^2, so a weakly seen
     joint follows its parent's path where its own evidence is weak, and two well-seen neighbours are not held to
     a common motion. The offset terms couple the joints along the tree: per quadratic subproblem the (24 * 3n)
-    system is solved exactly by eliminating the tree from the leaves up (one (3n, 3n) inverse per joint), the
-    robust terms by ``robust_iterations`` reweightings from the Gaussian solution, as :func:`smooth_window`.
+    system is solved exactly by eliminating the tree from the leaves up, in the accelerations' space (one
+    (3(n-2), 3(n-2)) inverse per joint and reweighting), the robust terms by ``robust_iterations`` reweightings from
+    the Gaussian solution, as :func:`smooth_window`.
     """
     n, G = z.shape[:2]
-    N = 3 * n
-    t = np.broadcast_to(np.asarray(times, float), (G, n))  # one window's times, or each person's own
-    h1, h2 = t[:, 1:-1] - t[:, :-2], t[:, 2:] - t[:, 1:-1]  # (G, n-2): second differences on uneven times
+    N, m3 = 3 * n, 3 * (n - 2)
+    t = np.broadcast_to(np.asarray(times, float), (G, n))
+    h1, h2 = t[:, 1:-1] - t[:, :-2], t[:, 2:] - t[:, 1:-1]
     sc = 2.0 / (h1 + h2)
     D = np.zeros((G, n - 2, n))
     k_in = np.arange(n - 2)
     D[:, k_in, k_in], D[:, k_in, k_in + 1], D[:, k_in, k_in + 2] = sc / h1, -sc * (1.0 / h1 + 1.0 / h2), sc / h2
-    DK = (D[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]).reshape(G, 3 * (n - 2), N)  # kron(D, I3)
+    DK = (D[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]).reshape(G, m3, N)
     corr = (np.exp(-np.abs(t[:, :, None] - t[:, None, :]) / noise_correlation_time_s) if noise_correlation_time_s > 0
             else np.broadcast_to(np.eye(n), (G, n, n)))
-    corr3 = np.repeat(np.repeat(corr, 3, axis=-1), 3, axis=-2)  # (G, N, N): kron(corr, ones(3, 3))
+    corr3 = np.repeat(np.repeat(corr, 3, axis=-1), 3, axis=-2)
     V = np.moveaxis(sqrt_cov(cov) if cov_sqrt is None else cov_sqrt, 0, 2).reshape(G, NUM_JOINTS, N, 3)
-    S_inv = np.linalg.inv((V @ np.swapaxes(V, -1, -2)) * corr3[:, None])  # (G, 24, N, N)
-    b = np.einsum("gjkl,gjl->gjk", S_inv, np.moveaxis(z, 0, 2).reshape(G, NUM_JOINTS, N))
+    S = (V @ np.swapaxes(V, -1, -2)) * corr3[:, None]  # (G, 24, N, N): each joint's window covariance
+    zz = np.moveaxis(z, 0, 2).reshape(G, NUM_JOINTS, N)
+    b = np.linalg.solve(S, zz[..., None])[..., 0]  # S^-1 z
+    DKg = DK[:, None]  # (G, 1, m, N), m = 3(n-2)
+    DKgT = np.swapaxes(DKg, -1, -2)
+    R = DKg @ S  # (G, 24, m, N): DK S
+    Psi_inv = np.linalg.inv(R @ DKgT)  # (G, 24, m, m): (DK S DK^T)^-1
     parent = SMPL_PARENTS
     g0 = 1.0 / accel_sigma**2
-    DKT = np.swapaxes(DK, -1, -2)[:, None]  # (G, 1, N, 3(n-2))
-    DK = DK[:, None]
-
-    def precision(w):
-        """(G, 24, n-2) per-sample acceleration weights -> D^T W D (G, 24, N, N)."""
-        return (DKT * np.repeat(w, 3, axis=-1)[..., None, :]) @ DK
+    k = int(posterior_at)
+    Rk = R[..., 3 * k:3 * k + 3]  # (G, 24, m, 3)
+    Skk = S[..., 3 * k:3 * k + 3, 3 * k:3 * k + 3]
 
     def solve(w_world, w_offset, with_cov):
-        Q = precision(w_offset)  # the offset terms' precision, between each joint and its parent
-        H = S_inv + precision(w_world) + Q
-        for c in range(1, NUM_JOINTS):
-            H[:, parent[c]] += Q[:, c]
+        """The quadratic subproblem at per-sample weights w_world, w_offset (G, 24, n-2): the paths (G, 24, n, 3)
+        and, with ``with_cov``, the covariances (G, 24, 3, 3) at sample k. Every prior term and every message of
+        the elimination is D^T C D (C (m, m) per joint), so H_c = S_c^-1 + D^T C_c D is handled through
+        Phi_c = D H_c^-1 D^T = (Psi_c^-1 + C_c)^-1 (Woodbury), one (m, m) inverse per joint:
+        the message to the parent is C_p += W_c - W_c Phi_c W_c, b_p += D^T W_c Phi_c Psi_c^-1 D S_c b_c, and
+        H_c^-1 r = S_c r - (D S_c)^T (C_c - C_c Phi_c C_c) D S_c r on the way back down."""
+        ww = np.repeat(w_world, 3, axis=-1)  # (G, 24, m)
+        wo = np.repeat(w_offset, 3, axis=-1)
+        C = np.zeros((G, NUM_JOINTS, m3, m3))
+        idx = np.arange(m3)
+        C[..., idx, idx] = ww + wo
         bt = b.copy()
-        inv = {}
-        for js in reversed(_DEPTH_LEVELS[1:]):  # eliminate the leaves up
-            Hi = np.linalg.inv(H[:, js])
-            M = Q[:, js] @ Hi
-            MQ = M @ Q[:, js]
-            Mb = (M @ bt[:, js, :, None])[..., 0]
+        Phi = np.empty_like(C)
+        for js in reversed(_DEPTH_LEVELS[1:]):  # leaves up
+            Ph = np.linalg.inv(Psi_inv[:, js] + C[:, js])
+            Phi[:, js] = Ph
+            W = wo[:, js]  # (G, k, m)
+            msgC = -(W[..., :, None] * Ph * W[..., None, :])
+            msgC[..., idx, idx] += W
+            u = (Ph @ (Psi_inv[:, js] @ (R[:, js] @ bt[:, js, :, None])))[..., 0]  # Phi Psi^-1 DK S b
+            msgb = (DKgT @ (W * u)[..., None])[..., 0]  # DK^T W (...)
             for i, c in enumerate(js):
-                H[:, parent[c]] -= MQ[:, i]
-                bt[:, parent[c]] += Mb[:, i]
-            inv[int(js[0])] = Hi
+                C[:, parent[c]] += msgC[:, i]
+                bt[:, parent[c]] += msgb[:, i]
+        Ph0 = np.linalg.inv(Psi_inv[:, 0] + C[:, 0])
+        Phi[:, 0] = Ph0
+        CPC = C - C @ Phi @ C  # (G, 24, m, m)
+        def apply_Hinv(j, r):  # H_j^-1 r for the joints j, r (G, len(j), N)
+            Rr = R[:, j] @ r[..., None]
+            return (S[:, j] @ r[..., None] - np.swapaxes(R[:, j], -1, -2) @ (CPC[:, j] @ Rr))[..., 0]
         y = np.empty((G, NUM_JOINTS, N))
-        P = np.empty((G, NUM_JOINTS, N, N)) if with_cov else None
-        H0 = np.linalg.inv(H[:, 0])
-        y[:, 0] = (H0 @ bt[:, 0, :, None])[..., 0]
-        if with_cov:
-            P[:, 0] = H0
-        for js in _DEPTH_LEVELS[1:]:  # and back down: y_c = H_c^-1 (b_c + Q_c y_p), its covariance with y_p's
-            Hi = inv[int(js[0])]
-            y[:, js] = (Hi @ (bt[:, js] + (Q[:, js] @ y[:, parent[js], :, None])[..., 0])[..., None])[..., 0]
+        y[:, [0]] = apply_Hinv([0], bt[:, [0]])
+        post = Pi = None
+        if with_cov:  # the covariance's (k, k) block per joint, and Pi = D P D^T for the children's
+            post = np.empty((G, NUM_JOINTS, 3, 3))
+            Pi = np.empty((G, NUM_JOINTS, m3, m3))
+            post[:, 0] = Skk[:, 0] - np.swapaxes(Rk[:, 0], -1, -2) @ CPC[:, 0] @ Rk[:, 0]
+            Pi[:, 0] = Phi[:, 0]
+        for js in _DEPTH_LEVELS[1:]:
+            W = wo[:, js]
+            r = bt[:, js] + (DKgT @ (W * (DKg @ y[:, parent[js], :, None])[..., 0])[..., None])[..., 0]
+            y[:, js] = apply_Hinv(js, r)
             if with_cov:
-                A = Hi @ Q[:, js]
-                P[:, js] = Hi + A @ P[:, parent[js]] @ np.swapaxes(A, -1, -2)
-        return y.reshape(G, NUM_JOINTS, n, 3), P
+                WPW = W[..., :, None] * Pi[:, parent[js]] * W[..., None, :]
+                Ph = Phi[:, js]
+                Pi[:, js] = Ph + Ph @ WPW @ Ph
+                L = Ph @ Psi_inv[:, js] @ Rk[:, js]  # (G, k, m, 3)
+                post[:, js] = (Skk[:, js] - np.swapaxes(Rk[:, js], -1, -2) @ CPC[:, js] @ Rk[:, js]
+                               + np.swapaxes(L, -1, -2) @ WPW @ L)
+        return y.reshape(G, NUM_JOINTS, n, 3), post
 
     w_world = np.full((G, NUM_JOINTS, n - 2), g0)
     w_offset = np.full((G, NUM_JOINTS, n - 2), g0)
     w_offset[:, 0] = 0.0
     iterations = int(robust_iterations) if world_scale is not None or offset_scale is not None else 0
-    y, P = solve(w_world, w_offset, iterations == 0)
+    y, post = solve(w_world, w_offset, iterations == 0)
     for it in range(iterations):
         off = y.copy()
         off[:, 1:] = y[:, 1:] - y[:, parent[1:]]
         for w, path, scale in ((w_world, y, world_scale), (w_offset, off, offset_scale)):
             if scale is not None:
-                s2 = 3.0 * np.asarray(scale, float)[..., None] ** 2  # (G, 24, 1)
+                s2 = 3.0 * np.asarray(scale, float)[..., None] ** 2
                 a = np.einsum("gkn,gjna->gjka", D, path)
                 w[:] = g0 + 3.0 / (1.0 + np.sum(a * a, -1) / s2) / s2
         w_offset[:, 0] = 0.0
-        y, P = solve(w_world, w_offset, it == iterations - 1)
-    k = int(posterior_at)
-    post = P[:, :, 3 * k:3 * k + 3, 3 * k:3 * k + 3]
+        y, post = solve(w_world, w_offset, it == iterations - 1)
     return y[:, :, k], 0.5 * (post + np.swapaxes(post, -1, -2))
 
 
