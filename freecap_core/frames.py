@@ -25,6 +25,9 @@ from .skeleton import NUM_COCO, NUM_JOINTS
 MAX_PERSONS = 256
 MAX_POINTS = 2_000_000
 MAX_DETECTIONS = 256
+#: A producer's 2D track ids (``CameraKeypoints.track_ids``) lie below this; the matcher numbers the tracks it splits
+#: off (a track carried onto another body: ``freecap_core.matching.continuity``) from here up.
+MAX_TRACK_ID = 1 << 40
 #: |LidarPersons.facing_llr| above this many nats is refused: no source's evidence is that strong (the LiDAR stage's
 #: votes give about 0.7 nats each and are forgotten over seconds; the cameras' prior saturates at 5.3 nats from
 #: |llr| ~ 10), and the wire carries float32 (a finite float64 beyond 3.4e38 would arrive as inf and the
@@ -236,7 +239,7 @@ class CameraKeypoints:
     t is the capture time on the camera's own clock (s). image_size (width, height) px.
     K (3, 3) px when the camera knows it, else None. keypoints (D, 17, 2) px COCO-17
     (NaN where not detected); scores (D, 17) in [0, 1] (0 where not detected); boxes
-    optional (D, 4) x0, y0, x1, y1 px; track_ids optional (D,) when the producer tracks.
+    optional (D, 4) x0, y0, x1, y1 px; track_ids optional (D,) when the producer tracks (< 2^40; -1: untracked).
     t_sigma_s: the 1-sigma uncertainty (s) of ``t`` when the producer knows it (a phone stamped on the
     host clock through its clock sync: half the best round trip plus the drift since), else None
     (unknown: e.g. stamped on arrival, or a file's nominal frame times).
@@ -288,7 +291,10 @@ class CameraKeypoints:
         if self.boxes is not None:
             object.__setattr__(self, "boxes", _arr("boxes", self.boxes, (d, 4)))
         if self.track_ids is not None:
-            object.__setattr__(self, "track_ids", _arr("track_ids", self.track_ids, (d,), np.int64))
+            tids = _arr("track_ids", self.track_ids, (d,), np.int64)
+            if len(tids) and int(tids.max()) >= MAX_TRACK_ID:
+                raise FrameError(f"track_ids: ids must be < 2^40 (from there up they are the matcher's), got {int(tids.max())}")
+            object.__setattr__(self, "track_ids", tids)
 
     @property
     def num_detections(self) -> int:

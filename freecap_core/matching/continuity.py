@@ -27,6 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..bodypose import PCM_MIRROR
+from ..frames import MAX_TRACK_ID
 
 JUMP_NOISE = 0.15  # sizes: a continuous detection's held displacement between frames at most (noise + a frame's motion)
 JUMP_SPEED = 1.0  # sizes per s: how far a person may move in the image per second beyond that (walking: ~0.9)
@@ -34,7 +35,7 @@ MIN_COMMON = 4  # joints seen on both frames for the test (fewer: no verdict, th
 MIN_SHIFT_TRACKS = 3  # continuing tracks a frame needs for its common image motion (fewer: none subtracted)
 MAX_AGE_S = 2.0  # a tracker id unseen this long is forgotten (the tracker drops its own after 1 s)
 MAX_TRACKS = 512  # at most this many tracker ids are kept (the least recently seen go first)
-SPLIT_ID_BASE = 1 << 40  # ids given to split-off tracks count up from here (never a tracker's or a producer's id)
+SPLIT_ID_BASE = MAX_TRACK_ID  # ids given to split-off tracks count up from here (never a tracker's: producers' are below)
 
 
 def held_displacement(x_now: np.ndarray, w_now: np.ndarray, x_prev: np.ndarray, w_prev: np.ndarray,
@@ -73,6 +74,7 @@ class TrackContinuity:
         self._last: dict[int, tuple[float, int, np.ndarray, np.ndarray, int]] = {}
         self._next = SPLIT_ID_BASE
         self.splits = 0
+        self.retired: list[int] = []  # the matcher ids the last check ended (each jumped detection's old id)
 
     def reset(self) -> None:
         self.__init__()
@@ -80,8 +82,10 @@ class TrackContinuity:
     def check(self, t: float, tids: np.ndarray, x2: np.ndarray, w2: np.ndarray, size: np.ndarray) -> np.ndarray:
         """One frame's tracker ids ``tids`` (D,) (-1: unusable) with their PCM keypoints ``x2`` (D, J, 2) px, weights
         ``w2`` (D, J) and sizes ``size`` (D,) px at time ``t`` s -> the matcher's ids (D,): the tracker's id while
-        its track is continuous, a split-off id (kept from then on) from the frame its detection jumped. Vectorised
-        over the frame's detections (a few numpy calls a frame)."""
+        its track is continuous, a split-off id (kept from then on) from the frame its detection jumped; the ids
+        that stopped naming their body are in ``retired`` until the next check (the matcher drops their committed
+        pairs: a tracker id forgotten and seen again later would otherwise come back with the left body's pair).
+        Vectorised over the frame's detections (a few numpy calls a frame)."""
         last = self._last
         out = np.asarray(tids, np.int64).copy()
         ids = out.tolist()
@@ -115,12 +119,14 @@ class TrackContinuity:
             # too few common joints either way (inf): no verdict, the track continues
             jumped[cont] = np.isfinite(best) & (best > JUMP_NOISE + JUMP_SPEED * dt)
         xf, wf = np.array(x2, float), np.array(w2, float)  # this frame's, kept for the next (one copy a frame)
+        self.retired = []
         for d, tid in enumerate(ids):
             if tid < 0:
                 continue
             prev = last.pop(tid, None)  # re-inserted below: the dict's order is the order last seen
             mid = tid if prev is None else prev[1]
             if jumped[d]:
+                self.retired.append(mid)  # it named the body the track left: its evidence is about that body
                 mid = self._next
                 self._next += 1
                 self.splits += 1

@@ -315,6 +315,7 @@ class CameraMatcher:
         size = person_sizes(x2, w2)
         if cfg.tracking.split_jumps:  # a track carried onto another body continues under a new id (continuity.py)
             tids = self._continuity.check(frame.t, tids, x2, w2, size)
+            self.pairs.retire(self._continuity.retired)  # their committed pairs were about the bodies they left
         if len(self._lidar) == 0:
             return self._estimate(frame, K, status="no_solution")
         self.clock_range.observe(frame.t, self._lidar.t_range[1])

@@ -138,29 +138,51 @@ def match_margins(cost: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.nd
     return np.where(np.isfinite(alt), alt, 1.0) - own
 
 
+#: PairBook's tables (keyed by outside ids: the producer's 2D track ids) are cut to their newest
+#: ``PAIRS_KEEP`` entries when they pass ``PAIRS_MAX`` (a camera tracks a few dozen people at once).
+PAIRS_MAX = 4096
+PAIRS_KEEP = 1024
+
+
 class PairBook:
     """Committed pairs ``pairs`` (2D track id -> LiDAR track id) and the evidence ``hits`` (frames, capped)
-    of every (LiDAR track id, 2D track id) seen matched."""
+    of every (LiDAR track id, 2D track id) seen matched. Bounded: ``pairs`` and ``cost`` keep the
+    ``PAIRS_KEEP`` 2D tracks matched last once they pass ``PAIRS_MAX``, ``hits`` its strongest."""
 
     def __init__(self):
-        self.pairs: dict[int, int] = {}
+        self.pairs: dict[int, int] = {}  # in the order last matched (oldest first)
         self.hits: dict[tuple[int, int], float] = {}
         self.cost: dict[int, float] = {}  # 2D track id -> the cost of its committed pair on its last matched frame
 
     def count(self, lids, tids, costs=None) -> None:
         """One tracked frame's matches (LiDAR ids, 2D track ids, and their costs): one more frame of evidence, and
         committed."""
-        hits = self.hits
+        hits, pairs = self.hits, self.pairs
         for lid, tid in zip(lids, tids):
             hits[(lid, tid)] = min(hits.get((lid, tid), 0.0) + 1.0, MAX_HITS)
-            self.pairs[tid] = lid
+            pairs.pop(tid, None)  # re-inserted: the dict's order is the order last matched
+            pairs[tid] = lid
         if costs is not None:
             for tid, c in zip(tids, costs):
+                self.cost.pop(tid, None)
                 self.cost[tid] = float(c)
-        if len(self.hits) > 4096:
-            self.hits = dict(sorted(self.hits.items(), key=lambda kv: -kv[1])[:1024])
-        if len(self.cost) > 4096:
-            self.cost = {tid: c for tid, c in self.cost.items() if tid in self.pairs}
+        if len(hits) > PAIRS_MAX:
+            self.hits = dict(sorted(hits.items(), key=lambda kv: -kv[1])[:PAIRS_KEEP])
+        if len(pairs) > PAIRS_MAX:
+            self.pairs = dict(list(pairs.items())[-PAIRS_KEEP:])
+        if len(self.cost) > PAIRS_MAX:
+            self.cost = dict(list(self.cost.items())[-PAIRS_KEEP:])
+
+    def retire(self, tids) -> None:
+        """2D track ids that no longer name the body they were matched as (a track split off: continuity.py):
+        their committed pairs, costs and evidence go."""
+        gone = set(int(t) for t in tids)
+        if not gone:
+            return
+        for tid in gone:
+            self.pairs.pop(tid, None)
+            self.cost.pop(tid, None)
+        self.hits = {k: v for k, v in self.hits.items() if k[1] not in gone}
 
 
 class PoseTracker:
@@ -211,6 +233,7 @@ class PoseTracker:
         self.bad_frames = 0
         self.last_good_t = None
         self.scale.clear()
+        self.lost.clear()  # the pairs its ghosts came from go too (the matcher's _lose)
 
     def start(self) -> None:
         """A new acquisition: the filter restarts and the tracked-frame count with it (and the scale evidence)."""

@@ -183,6 +183,10 @@ MATCH_DELAY_FLOOR_QUANTILE = 0.1
 #: matching allowance a view whose matching takes the other half still comes in time. Beyond it the lag waits for the
 #: matcher's observed offset, as for a camera on its own clock.
 DECLARED_OFFSET_TOL_WAITS = 0.5
+#: ... but never below this (s): a refit's offset (sigma 0.5-1.6 ms on the synthetic scenes, bound <= 6 ms) dates its
+#: views at any ``--wait-ms`` (at 2 ms, half the wait would refuse every camera a lag sample and no late camera would
+#: ever be waited for).
+DECLARED_OFFSET_TOL_FLOOR_S = 0.01
 
 
 def _posed(est: CameraEstimate) -> bool:
@@ -191,8 +195,7 @@ def _posed(est: CameraEstimate) -> bool:
     return est.has_pose and est.status in POSED_STATUSES
 
 
-def _clock_settled(est: CameraEstimate, kp: CameraKeypoints | None = None,
-                   declared_tol_s: float = 0.0) -> bool:
+def _clock_settled(est: CameraEstimate, kp: CameraKeypoints | None, declared_tol_s: float) -> bool:
     """Is the estimate's clock offset (``t_lidar - t``) known to be the camera's, to within ``declared_tol_s`` (s)?
     Its observed offset (``clock_residual_s``) is known, :func:`freecap_core.fusion.clock_provisional` says it
     agrees, and the agreement's bound ``CLOCK_AGREE_SIGMA * clock_residual_sigma_s + CLOCK_AGREE_TOL_S`` (sigma
@@ -445,7 +448,7 @@ class FuserService(Service):
                 if len(d) >= MATCH_DELAY_MIN_SAMPLES:
                     median, floor = sample_quantiles(d, 0.5, MATCH_DELAY_FLOOR_QUANTILE)
                     self._match_delay[est.camera_id], self._match_floor[est.camera_id] = median, floor
-            settled = _clock_settled(est, kp, DECLARED_OFFSET_TOL_WAITS * self.wait_s)
+            settled = _clock_settled(est, kp, max(DECLARED_OFFSET_TOL_WAITS * self.wait_s, DECLARED_OFFSET_TOL_FLOOR_S))
             self.views.add(est.camera_id, self.view_factory(kp, est),
                            source_arrived=kp_arrived if fusable(est) and settled else None)
 

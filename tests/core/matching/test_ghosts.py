@@ -4,13 +4,16 @@ to the LiDAR person hidden behind them), and a 2D track that jumps onto another 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from freecap_core.bodypose import PCM_MIRROR
 from freecap_core.camera import CameraPose
-from freecap_core.frames import CameraKeypoints, LidarPersons
+from freecap_core.errors import FrameError
+from freecap_core.frames import MAX_TRACK_ID, CameraKeypoints, LidarPersons
 from freecap_core.matching import MatchingConfig, TrackingConfig
 from freecap_core.matching.continuity import SPLIT_ID_BASE, TrackContinuity, held_displacement
 from freecap_core.matching.ghosts import LostTracks
+from freecap_core.matching.tracking import PAIRS_MAX, PairBook
 from freecap_core.matching.types import FrameContext, LidarPeople, WindowRecord
 from freecap_core.skeleton import smpl_to_coco
 from tests.core.matching.test_image_scale import _run
@@ -37,6 +40,42 @@ def test_a_track_that_jumps_onto_another_body_continues_under_a_new_id_and_a_swa
     assert new >= SPLIT_ID_BASE and cont.splits == 1
     assert int(cont.check(7 / 30, np.array([7]), b[None] + 1, w[None], size)[0]) == new   # and kept from there
     assert int(cont.check(7 / 30, np.array([-1]), b[None], w[None], size)[0]) == -1       # unusable stays -1
+
+
+def test_a_split_retires_the_old_id_whose_pair_does_not_come_back_when_the_tracker_reuses_it_after_a_gap():
+    # the producer's id 7 is matched to LiDAR person 3, jumps onto another body (split), that body is unseen for
+    # longer than the continuity table keeps ids (2 s), and the producer still calls it 7: without retiring, the
+    # stale pair 7 -> 3 would give person 3 the committed pair's discount on the other body's detection
+    rng = np.random.default_rng(1)
+    a, w = _body(300.0, rng)
+    b, _ = _body(360.0, rng)
+    cont, book = TrackContinuity(), PairBook()
+    size = np.array([200.0])
+    for k in range(3):
+        tid = cont.check(k / 30, np.array([7]), (a + k)[None], w[None], size)
+        book.retire(cont.retired)
+        book.count([3], tid.tolist(), [0.2])
+    assert book.pairs == {7: 3} and cont.retired == []
+    new = cont.check(3 / 30, np.array([7]), b[None], w[None], size)
+    assert int(new[0]) >= SPLIT_ID_BASE and cont.retired == [7]
+    book.retire(cont.retired)
+    assert 7 not in book.pairs and 7 not in book.cost and not any(k[1] == 7 for k in book.hits)
+    cont.check(3 / 30 + 2.2, np.array([8]), a[None], w[None], size)   # someone else's frame: 7 is forgotten (> 2 s)
+    back = cont.check(3 / 30 + 2.5, np.array([7]), b[None], w[None], size)   # after the gap: the tracker's 7 again
+    assert int(back[0]) == 7 and 7 not in book.pairs
+
+
+def test_producer_track_ids_from_the_split_range_up_are_refused_and_the_pair_tables_are_bounded():
+    kp = np.full((2, 17, 2), 100.0)
+    with pytest.raises(FrameError, match="2\\^40"):
+        CameraKeypoints("cam0", 0.0, 0, (640, 480), kp, np.ones((2, 17)), track_ids=np.array([1, MAX_TRACK_ID]))
+    CameraKeypoints("cam0", 0.0, 0, (640, 480), kp, np.ones((2, 17)), track_ids=np.array([-1, MAX_TRACK_ID - 1]))
+    book = PairBook()
+    for tid in range(3 * PAIRS_MAX):              # a camera that never loses tracking, new 2D ids forever
+        book.count([tid % 5], [tid], [0.1])
+    assert len(book.pairs) <= PAIRS_MAX and len(book.cost) <= PAIRS_MAX and len(book.hits) <= PAIRS_MAX
+    last = 3 * PAIRS_MAX - 1
+    assert book.pairs[last] == last % 5 and book.cost[last] == 0.1   # the newest kept
 
 
 def test_a_camera_that_shakes_moves_every_body_alike_and_splits_none():
