@@ -172,13 +172,6 @@ class CameraFacingConfig:
     #: the share of tracks whose votes are no evidence (maximum likelihood of the posterior, LiDAR prior + views, on
     #: the development rows' 3 964 viewed estimates: 0.011; bound log 199 = 5.3 nats)
     lidar_outlier_share: float = 0.01
-    #: the share of estimates whose facing is off by more than the normal turn prior allows (a body read side-on):
-    #: each hypothesis' turn prior is ``(1 - rho) N(0, facing_sigma_rad^2) + rho U(-90 deg, 90 deg)``, so a view of a
-    #: person the estimate faces some 60-90 deg wrong weighs the two half circles by their fit near where they meet
-    #: instead of picking the one whose +-3 std reaches nearer (maximum likelihood of the development rows' 4 324
-    #: matched estimates' facing errors, folded to +-90 deg, at facing_sigma_rad 0.3: 0.071;
-    #: docs/experiments/facing-view-2026-12-22.md). 0: the normal prior alone.
-    facing_outlier_share: float = 0.07
 
     def __post_init__(self):
         for name in ("joint_sigma_m", "keypoint_sigma_m", "keypoint_floor_px", "facing_sigma_rad", "clip_sigmas",
@@ -202,9 +195,6 @@ class CameraFacingConfig:
         if not (np.isfinite(self.lidar_vote_correlation) and self.lidar_vote_correlation >= 1.0):
             raise FrameError("CameraFacingConfig.lidar_vote_correlation: must be a finite number >= 1, got "
                              f"{self.lidar_vote_correlation!r}")
-        if not 0.0 <= self.facing_outlier_share < 1.0:
-            raise FrameError("CameraFacingConfig.facing_outlier_share: must lie in [0, 1), got "
-                             f"{self.facing_outlier_share!r}")
         if not 0.0 < self.lidar_outlier_share < 1.0:
             raise FrameError("CameraFacingConfig.lidar_outlier_share: must lie in (0, 1), got "
                              f"{self.lidar_outlier_share!r}")
@@ -327,28 +317,6 @@ def _turned_about_pelvis(X, pelvis, yaw_rad):
     return out
 
 
-#: the turns of the facing-outlier component: uniform over +-90 deg (the half circle either hypothesis stands for)
-_OUTLIER_TURNS = 9
-
-
-def _turn_grid(cfg: CameraFacingConfig):
-    """The turns (G,) radians about the pelvis that each hypothesis' likelihood is integrated over, and their log prior
-    weights (G,) (summing to 1): ``(1 - rho) N(0, facing_sigma_rad^2)`` on 2 * _HALF_GRID + 1 turns over +-3 std (the
-    unturned body at index _HALF_GRID), plus, where ``rho = facing_outlier_share > 0``, ``rho`` spread uniformly over
-    +-90 deg (_OUTLIER_TURNS turns, the end points at half weight: the two hypotheses meet there)."""
-    yaw = np.linspace(-3.0, 3.0, 2 * _HALF_GRID + 1) * cfg.facing_sigma_rad
-    log_prior = -0.5 * (yaw / cfg.facing_sigma_rad) ** 2
-    log_prior -= np.logaddexp.reduce(log_prior)
-    rho = cfg.facing_outlier_share
-    if rho <= 0.0:
-        return yaw, log_prior
-    wide = np.linspace(-0.5 * np.pi, 0.5 * np.pi, _OUTLIER_TURNS)
-    w = np.ones(_OUTLIER_TURNS)
-    w[[0, -1]] = 0.5
-    return (np.concatenate([yaw, wide]),
-            np.concatenate([np.log1p(-rho) + log_prior, np.log(rho) + np.log(w / w.sum())]))
-
-
 def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_world, K,
                       config: CameraFacingConfig | None = None, reproj_err_px: float = float("nan")):
     """One camera's front/back evidence for P people: (body_llr (P,), face_llr (P,), n_keypoints (P,)).
@@ -408,7 +376,8 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
     pair's keypoints; person (N,) its row of joints, camera (N,) its row of R (C, 3, 3), t (C, 3) metres and
     K (C, 3, 3) px; residual_px (C,) or None: each camera's measured median re-projection error (px, NaN: not
     known; it scales up the sigmas of a camera whose residuals are larger than predicted); the pairs in camera
-    order. Each pair's figures are :func:`camera_facing_llr`'s for that camera and person, bit for
+    order. diag: a dict to receive the intermediate terms (a study's diagnostics: each hypothesis' log-likelihood
+    ``lp`` (H, N), per turn ``ll`` (H, L, G, N) at turns ``yaw`` (G,), ``d2`` (H, L, G, N, 12), the face cosine). Each pair's figures are :func:`camera_facing_llr`'s for that camera and person, bit for
     bit: every operation is per pair, and each camera's projection the same matrix product.
     """
     core_p = np.all(np.isfinite(joints[:, [0, 1, 2, 16, 17]]), axis=(1, 2))
@@ -421,7 +390,9 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
     # the facing of either hypothesis is known to about facing_sigma_rad (and the turned-round body is
     # reflected across the estimate's own facing: an error d of it turns that body by 2 d about the pelvis):
     # both are integrated over a turn about the pelvis, on a grid with a normal prior
-    yaw, log_prior = _turn_grid(cfg)
+    yaw = np.linspace(-3.0, 3.0, 2 * _HALF_GRID + 1) * cfg.facing_sigma_rad
+    log_prior = -0.5 * (yaw / cfg.facing_sigma_rad) ** 2
+    log_prior -= np.logaddexp.reduce(log_prior)
     # (G, N, 2, 12) px and (G, N, 12) m: each pair's person turned, projected into its camera
     # (both hypotheses' turns stacked on the first axis: one projection, H0's 13 turns then H1's)
     G = len(yaw)
@@ -478,7 +449,7 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
     to_cam /= np.maximum(np.linalg.norm(to_cam, axis=1, keepdims=True), 1e-9)
     c = np.sum(body_facing_xy(J0_p)[person] * to_cam, axis=1)
     face = np.where(head_seen & core & (n_used >= 1), face_visibility_llr(face_seen, c, cfg), 0.0)
-    if diag is not None:  # (the study's diagnostics: each hypothesis' log-likelihood, per scale, the cosine)
+    if diag is not None:  # a study's diagnostics (docs/experiments/facing_view_study.py): not part of the result
         diag.update(lp=lp, ll=ll, yaw=yaw, per_scale=per_scale, n=n_used, cos=c, sigma=sigma, z=z0[_HALF_GRID], d2=d2)
     return body, face, n_used
 

@@ -33,6 +33,18 @@ from facing_prior_study import _load, _rows  # noqa: E402
 OUT = Path("/tmp/fv")
 
 
+def _config(rho):
+    """The default config with ``facing_outlier_share = rho`` (the field of commit d892a23, reverted after it; on a
+    tree without it only rho 0, the default, can be had)."""
+    from freecap_core.camera_facing import CameraFacingConfig
+
+    if hasattr(CameraFacingConfig(), "facing_outlier_share"):
+        return CameraFacingConfig(facing_outlier_share=rho)
+    if rho:
+        raise SystemExit("facing_outlier_share: run at commit d892a23 (git worktree add ... d892a23)")
+    return CameraFacingConfig()
+
+
 def _load_rec(row, seed):
     if seed == 0:
         return _load(row)
@@ -137,12 +149,12 @@ def residual(rows, seed, rho):
     . the truth's (a side-on estimate, |cos| < 0.5, is one neither front/back hypothesis describes)."""
     from facing_prior_study import _err
 
-    from freecap_core.camera_facing import CameraFacing, CameraFacingConfig
+    from freecap_core.camera_facing import CameraFacing
     from freecap_core.lidar_pose import body_facing_xy
 
     cos_wrong, n = [], 0
     for row in rows:
-        cf = CameraFacing(CameraFacingConfig(facing_outlier_share=rho))
+        cf = CameraFacing(_config(rho))
         for persons, views, pairs in _load_rec(row, seed):
             faced = cf.process(persons, views)
             for k, gj, gf, _, _, _ in pairs:
@@ -198,7 +210,7 @@ def yaw_map(rows, seed):
     from freecap_core.lidar_pose import front_back_flip
 
     q = 0.002
-    cfg = cfm.CameraFacingConfig(facing_outlier_share=0.999999, label_swap_prob=q)  # the 9 turns over +-90 deg
+    cfg = replace(_config(0.999999), label_swap_prob=q)  # the 9 turns over +-90 deg
     orig = cfm._facing_evidence
     box = {}
 
@@ -274,16 +286,14 @@ def main(argv=None):
     rows = _rows(a.rows)
     path = OUT / f"pairs_{a.rows}_seed{a.seed}.npz"
     if a.cmd == "residual":
-        for rho in (0.0, 0.07):
+        for rho in (0.0, 0.07) if hasattr(_config(0.0), "facing_outlier_share") else (0.0,):
             residual(rows, a.seed, rho)
         return
     if a.cmd == "yawmap":
         yaw_map(rows, a.seed)
         return
     if a.cmd == "collect":
-        from freecap_core.camera_facing import CameraFacingConfig
-
-        np.savez(path, **collect(rows, CameraFacingConfig(facing_outlier_share=0.0), seed=a.seed))
+        np.savez(path, **collect(rows, _config(0.0), seed=a.seed))
     d = dict(np.load(path))
     if a.cmd == "percam":
         per_camera_count(d)
