@@ -33,7 +33,10 @@ over the cameras (independent views):
    The estimate's facing is itself uncertain, and the turned-round body is reflected across it (a
    facing error ``d`` turns that body by ``2 d`` about the pelvis: two reflections make a rotation),
    so each hypothesis' likelihood is integrated over a turn ``y`` of the body about the vertical
-   through its pelvis, prior ``N(0, facing_sigma_rad^2)`` (13 turns over +-3 std);
+   through its pelvis, prior ``(1 - rho) N(0, facing_sigma_rad^2) + rho U(-90 deg, 90 deg)`` (13 turns over
+   +-3 std, and 9 over +-90 deg, the ends at half weight, where the two hypotheses meet; ``rho =
+   facing_outlier_share``: some estimates are read side-on, 52-90 deg off, where the normal prior reaches
+   neither hypothesis' body and a view would pick the one whose +-3 std lies nearer);
 2. face: when the camera sees the person's head (any of nose, eyes, ears at ``min_score``), whether
    it sees the face (the nose or an eye). With ``c`` the cosine between the hypothesis' facing
    (:func:`freecap_core.lidar_pose.body_facing_xy`) and the ground direction from the pelvis to the
@@ -60,6 +63,15 @@ either way. The verdict is on ``LLR + prior`` (a camera needs less to confirm a 
 support, more to overturn it), but only where a camera gave evidence: without one the LiDAR stage's own
 decision stands.
 
+Beyond front and back, the views say how far the decided body is turned (``turn_to_views``): each (camera, person)
+pair's likelihood per hypothesis and turn (the 22 turns above), tempered by its match confidence and summed over
+the cameras, is a likelihood of the body's facing over the circle (the two hypotheses' turns cover it). Where the
+most likely of all these bodies is one of the decided hypothesis (the estimate as given when ``kept`` or
+``undecided``, turned round when ``turned``) and beats that body unturned by ``decide_llr``, the person is turned
+to it too (:attr:`FacingDecision.turn_rad`; joints about the pelvis and the body pose's global orientation):
+an estimate read side-on is brought back, which turning it round could not do. A body of the other hypothesis
+being the views' best (a view that reads the person turned round, outweighed by the LiDAR's prior) turns nothing.
+
 What a view cannot tell: a camera that sees the person from the side (``c`` near 0) projects both
 hypotheses of a front/back-symmetric pose (standing, arms down) onto nearly the same pixels, with
 the left and right joints one behind the other, and its face cosine is 0 under both: its LLR is
@@ -82,7 +94,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -172,6 +184,17 @@ class CameraFacingConfig:
     #: the share of tracks whose votes are no evidence (maximum likelihood of the posterior, LiDAR prior + views, on
     #: the development rows' 3 964 viewed estimates: 0.011; bound log 199 = 5.3 nats)
     lidar_outlier_share: float = 0.01
+    #: the share of estimates whose facing is off by more than the normal turn prior allows (a body read side-on):
+    #: each hypothesis' turn prior is ``(1 - rho) N(0, facing_sigma_rad^2) + rho U(-90 deg, 90 deg)``, so a view of a
+    #: person the estimate faces some 60-90 deg wrong weighs the two half circles by their fit near where they meet
+    #: instead of picking the one whose +-3 std reaches nearer (maximum likelihood of the development rows' 4 324
+    #: matched estimates' facing errors, folded to +-90 deg, at facing_sigma_rad 0.3: 0.071;
+    #: docs/experiments/facing-view-2026-12-22.md). 0: the normal prior alone.
+    facing_outlier_share: float = 0.07
+    #: turn a person the views see to their most likely turn of the decided body (:attr:`FacingDecision.turn_rad`,
+    #: module docstring; the margin is decide_llr): False, front/back only (development rows, replay: wrong estimates
+    #: 53 -> 45 of 4 324 at seed 0, 82 -> 78 of 4 203 at seed 1; docs/experiments/facing-view-2026-12-22.md)
+    turn_to_views: bool = True
 
     def __post_init__(self):
         for name in ("joint_sigma_m", "keypoint_sigma_m", "keypoint_floor_px", "facing_sigma_rad", "clip_sigmas",
@@ -195,6 +218,9 @@ class CameraFacingConfig:
         if not (np.isfinite(self.lidar_vote_correlation) and self.lidar_vote_correlation >= 1.0):
             raise FrameError("CameraFacingConfig.lidar_vote_correlation: must be a finite number >= 1, got "
                              f"{self.lidar_vote_correlation!r}")
+        if not 0.0 <= self.facing_outlier_share < 1.0:
+            raise FrameError("CameraFacingConfig.facing_outlier_share: must lie in [0, 1), got "
+                             f"{self.facing_outlier_share!r}")
         if not 0.0 < self.lidar_outlier_share < 1.0:
             raise FrameError("CameraFacingConfig.lidar_outlier_share: must lie in (0, 1), got "
                              f"{self.lidar_outlier_share!r}")
@@ -218,6 +244,10 @@ class FacingDecision:
     cameras: tuple[str, ...]
     verdict: str
     prior_llr: float = 0.0
+    #: radians about the vertical through the pelvis (counter-clockwise seen from above): the views' most likely turn
+    #: of the decided hypothesis' body (the estimate as given when ``kept`` or ``undecided``, turned round when
+    #: ``turned``), where it beats that body unturned by ``decide_llr`` (body evidence only); else 0
+    turn_rad: float = 0.0
 
     @property
     def log_odds(self) -> float:
@@ -317,6 +347,28 @@ def _turned_about_pelvis(X, pelvis, yaw_rad):
     return out
 
 
+#: the turns of the facing-outlier component: uniform over +-90 deg (the half circle either hypothesis stands for)
+_OUTLIER_TURNS = 9
+
+
+def _turn_grid(cfg: CameraFacingConfig):
+    """The turns (G,) radians about the pelvis that each hypothesis' likelihood is integrated over, and their log prior
+    weights (G,) (summing to 1): ``(1 - rho) N(0, facing_sigma_rad^2)`` on 2 * _HALF_GRID + 1 turns over +-3 std (the
+    unturned body at index _HALF_GRID), plus, where ``rho = facing_outlier_share > 0``, ``rho`` spread uniformly over
+    +-90 deg (_OUTLIER_TURNS turns, the end points at half weight: the two hypotheses meet there)."""
+    yaw = np.linspace(-3.0, 3.0, 2 * _HALF_GRID + 1) * cfg.facing_sigma_rad
+    log_prior = -0.5 * (yaw / cfg.facing_sigma_rad) ** 2
+    log_prior -= np.logaddexp.reduce(log_prior)
+    rho = cfg.facing_outlier_share
+    if rho <= 0.0:
+        return yaw, log_prior
+    wide = np.linspace(-0.5 * np.pi, 0.5 * np.pi, _OUTLIER_TURNS)
+    w = np.ones(_OUTLIER_TURNS)
+    w[[0, -1]] = 0.5
+    return (np.concatenate([yaw, wide]),
+            np.concatenate([np.log1p(-rho) + log_prior, np.log(rho) + np.log(w / w.sum())]))
+
+
 def camera_facing_llr(joints, keypoints, scores, R_cam_from_world, t_cam_from_world, K,
                       config: CameraFacingConfig | None = None, reproj_err_px: float = float("nan")):
     """One camera's front/back evidence for P people: (body_llr (P,), face_llr (P,), n_keypoints (P,)).
@@ -376,8 +428,9 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
     pair's keypoints; person (N,) its row of joints, camera (N,) its row of R (C, 3, 3), t (C, 3) metres and
     K (C, 3, 3) px; residual_px (C,) or None: each camera's measured median re-projection error (px, NaN: not
     known; it scales up the sigmas of a camera whose residuals are larger than predicted); the pairs in camera
-    order. diag: a dict to receive the intermediate terms (a study's diagnostics: each hypothesis' log-likelihood
-    ``lp`` (H, N), per turn ``ll`` (H, L, G, N) at turns ``yaw`` (G,), ``d2`` (H, L, G, N, 12), the face cosine). Each pair's figures are :func:`camera_facing_llr`'s for that camera and person, bit for
+    order. diag: a dict that receives each pair's log-likelihood per hypothesis and turn, ``ll_turn`` (H, G, N)
+    (0 where its body evidence does not count), the turns ``yaw`` (G,) radians, and a study's intermediate terms.
+    Each pair's figures are :func:`camera_facing_llr`'s for that camera and person, bit for
     bit: every operation is per pair, and each camera's projection the same matrix product.
     """
     core_p = np.all(np.isfinite(joints[:, [0, 1, 2, 16, 17]]), axis=(1, 2))
@@ -390,9 +443,7 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
     # the facing of either hypothesis is known to about facing_sigma_rad (and the turned-round body is
     # reflected across the estimate's own facing: an error d of it turns that body by 2 d about the pelvis):
     # both are integrated over a turn about the pelvis, on a grid with a normal prior
-    yaw = np.linspace(-3.0, 3.0, 2 * _HALF_GRID + 1) * cfg.facing_sigma_rad
-    log_prior = -0.5 * (yaw / cfg.facing_sigma_rad) ** 2
-    log_prior -= np.logaddexp.reduce(log_prior)
+    yaw, log_prior = _turn_grid(cfg)
     # (G, N, 2, 12) px and (G, N, 12) m: each pair's person turned, projected into its camera
     # (both hypotheses' turns stacked on the first axis: one projection, H0's 13 turns then H1's)
     G = len(yaw)
@@ -449,7 +500,14 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
     to_cam /= np.maximum(np.linalg.norm(to_cam, axis=1, keepdims=True), 1e-9)
     c = np.sum(body_facing_xy(J0_p)[person] * to_cam, axis=1)
     face = np.where(head_seen & core & (n_used >= 1), face_visibility_llr(face_seen, c, cfg), 0.0)
-    if diag is not None:  # a study's diagnostics (docs/experiments/facing_view_study.py): not part of the result
+    if diag is not None:
+        # each pair's log-likelihood per hypothesis and turn (H, G, N), the labels' mixture taken; 0 where its body
+        # evidence does not count (too few keypoints, a detection of someone else)
+        ll_turn = np.logaddexp(ll[:, 0] + log_w[0, 0, 0], ll[:, 1] + log_w[0, 1, 0])
+        diag["ll_turn"] = np.where(n_used >= cfg.min_keypoints, ll_turn, 0.0)
+        diag["yaw"] = yaw
+        # (and a study's diagnostics, docs/experiments/facing_view_study.py: each hypothesis' log-likelihood, per
+        # scale and turn, the residuals, the cosine)
         diag.update(lp=lp, ll=ll, yaw=yaw, per_scale=per_scale, n=n_used, cos=c, sigma=sigma, z=z0[_HALF_GRID], d2=d2)
     return body, face, n_used
 
@@ -511,16 +569,21 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
         used.append(est)
     if used:
         person = np.concatenate(pair_person)
+        diag: dict = {}
         b, f, _ = _facing_evidence(
             np.asarray(lidar.joints, float), np.concatenate(pair_kp), np.concatenate(pair_sc), person,
             np.concatenate(pair_camera), *(np.stack([np.asarray(getattr(e, name), float) for e in used])
                                            for name in ("R_cam_from_world", "t_cam_from_world", "K")), cfg,
-            np.array([float(e.reproj_err_px) for e in used]))
+            np.array([float(e.reproj_err_px) for e in used]), diag=diag)
         # a match the matcher doubts (near its gate, or another pairing about as good: a neighbour, a split
         # person) may be of someone else, whose keypoints say nothing of this person's facing: each pair's
         # evidence is weighed by its match confidence (a tempered likelihood: 0 gives none, 1 all)
         w = np.concatenate(pair_weight)
         b, f = b * w, f * w
+        # each person's log-likelihood per hypothesis and turn, its cameras' tempered the same way
+        turn_ll = np.zeros(diag["ll_turn"].shape[:2] + (P,))
+        np.add.at(turn_ll.transpose(2, 0, 1), person, (diag["ll_turn"] * w).transpose(2, 0, 1))
+        turn_yaw = diag["yaw"]
         np.add.at(body, person, b)  # in pair order: each person's cameras summed in camera order
         np.add.at(face, person, f)
         for k, cam in zip(person[(b != 0) | (f != 0)].tolist(),
@@ -535,7 +598,18 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
         post = llr + prior[k]
         verdict = ("undecided" if not cams[k] else "kept" if post >= cfg.decide_llr else
                    "turned" if post <= -cfg.decide_llr else "undecided")
-        out.append(FacingDecision(int(tid), llr, float(body[k]), float(face[k]), tuple(cams[k]), verdict, prior[k]))
+        turn = 0.0
+        if cams[k] and cfg.turn_to_views:
+            h = 1 if verdict == "turned" else 0
+            g = int(np.argmax(turn_ll[h, :, k]))
+            # the views' most likely body of all (either hypothesis, any turn) must be this hypothesis' (a view that
+            # reads the other one, outweighed by the LiDAR's prior, would otherwise pull this body half way round: a
+            # compromise neither the views nor the prior support), and beat it unturned by decide_llr
+            if (turn_ll[h, g, k] >= turn_ll[1 - h, :, k].max()
+                    and turn_ll[h, g, k] - turn_ll[h, _HALF_GRID, k] >= cfg.decide_llr):
+                turn = float(turn_yaw[g])
+        out.append(FacingDecision(int(tid), llr, float(body[k]), float(face[k]), tuple(cams[k]), verdict, prior[k],
+                                  turn))
     return out
 
 
@@ -565,9 +639,11 @@ class CameraFacing:
     a posterior <= 0 the memory is forgotten (a verdict later views, or the LiDAR's evidence, contradict is not
     carried). An estimate against the front is turned round when ``m > prior_llr`` (the posterior for the front
     positive), unless its own frame's LLR is positive (its views favour it as given: a person may have turned).
-    ``last_decisions`` holds the frame's
+    A person's :attr:`FacingDecision.turn_rad` (the views' turn of the decided body) is applied after (not to a
+    person the memory turned round: that turn was of the estimate as given). ``last_decisions`` holds the frame's
     :class:`FacingDecision` list; ``stats`` counts ``decided``, ``turned`` (by a decision),
-    ``turned_by_memory`` and ``undecided`` person-frames, and ``lidar_prior``: those that came with the LiDAR's
+    ``turned_by_memory``, ``turned_by_views`` (turned by a ``turn_rad``) and ``undecided`` person-frames, and
+    ``lidar_prior``: those that came with the LiDAR's
     facing evidence (a finite ``LidarPersons.facing_llr``).
     """
 
@@ -575,7 +651,8 @@ class CameraFacing:
         self.config = config or CameraFacingConfig()
         self.last_decisions: list[FacingDecision] = []
         self._tracks: dict[int, _DecidedHeading] = {}
-        self.stats = {"decided": 0, "turned": 0, "turned_by_memory": 0, "undecided": 0, "lidar_prior": 0}
+        self.stats = {"decided": 0, "turned": 0, "turned_by_memory": 0, "undecided": 0, "lidar_prior": 0,
+                      "turned_by_views": 0}
 
     def process(self, lidar: LidarPersons, views: Sequence = ()) -> LidarPersons:
         cfg = self.config
@@ -624,7 +701,34 @@ class CameraFacing:
             # included) for the remembered front
             turn[i] = along < cfg.memory_flip_below and d.llr <= 0.0 and d.prior_llr < mem.views_log_odds
             self.stats["turned_by_memory"] += int(turn[i])
-        return turn_persons_round(lidar, turn) if turn.any() else lidar
+        out = turn_persons_round(lidar, turn) if turn.any() else lidar
+        # the views' turn is of the decided body (the estimate as given, or turned round by the verdict): not of one the
+        # memory turned round
+        yaw = np.array([d.turn_rad if core[i] and (d.verdict != "undecided" or not turn[i]) else 0.0
+                        for i, d in enumerate(decisions)])
+        self.stats["turned_by_views"] += int(np.count_nonzero(yaw))
+        return _turned_by(out, yaw) if np.any(yaw) else out
+
+
+def _turned_by(persons: LidarPersons, yaw_rad: np.ndarray) -> LidarPersons:
+    """Each person turned by yaw_rad (P,) radians about the vertical through its pelvis: joints, and the body pose's
+    global orientation (row 0) premultiplied by the turn about world z; the local pose, its sigma and the facing
+    evidence as they are."""
+    from scipy.spatial.transform import Rotation
+
+    which = np.flatnonzero(yaw_rad)
+    joints = persons.joints.copy()
+    c, s = np.cos(yaw_rad[which])[:, None], np.sin(yaw_rad[which])[:, None]
+    pel = joints[which, :1]
+    d = joints[which] - pel
+    joints[which, :, 0] = pel[..., 0] + c * d[..., 0] - s * d[..., 1]
+    joints[which, :, 1] = pel[..., 1] + s * d[..., 0] + c * d[..., 1]
+    body = persons.body_pose
+    if body is not None:
+        body = body.copy()
+        rz = Rotation.from_euler("z", yaw_rad[which][:, None])
+        body[which, 0] = (rz * Rotation.from_rotvec(body[which, 0])).as_rotvec()
+    return replace(persons, joints=joints, body_pose=body)
 
 
 __all__ = ["CameraFacing", "CameraFacingConfig", "FacingDecision", "VERDICTS", "camera_facing_llr",

@@ -300,6 +300,80 @@ def test_a_camera_whose_residuals_exceed_the_models_weighs_less():
     assert unknown < large < 0.0
 
 
+def _turned_by(joints, deg):
+    """The body turned by ``deg`` about the vertical through its pelvis (same bone lengths)."""
+    a = np.deg2rad(deg)
+    d = joints - joints[0]
+    out = joints.copy()
+    out[:, 0] = joints[0, 0] + np.cos(a) * d[:, 0] - np.sin(a) * d[:, 1]
+    out[:, 1] = joints[0, 1] + np.sin(a) * d[:, 0] + np.cos(a) * d[:, 1]
+    return out
+
+
+def test_an_estimate_facing_some_80_deg_off_is_not_turned_round():
+    # a LiDAR estimate whose facing is 80 deg off the person's (read side-on; some 4 % of the development rows'
+    # estimates are 52-90 deg off): turned round it would be 100 deg off, worse. The normal turn prior (+-3 std =
+    # +-52 deg) reaches neither hypothesis' body there, and a view then picks the one whose reach lies nearer,
+    # sometimes the turned one; with the facing outliers' share both are weighed where they meet (+-90 deg)
+    cams = [(seed, az) for seed in range(8) for az in (0.0, 30.0, 150.0, -60.0)]
+    verdicts = {}
+    for rho in (0.0, CameraFacingConfig().facing_outlier_share):
+        cfg = CameraFacingConfig(facing_outlier_share=rho)
+        out = []
+        for seed, az in cams:
+            joints, facing, h = _person(seed, kind=("stand", "gesture", "crouch")[seed % 3])
+            est = _turned_by(joints, 80.0) + np.random.default_rng(1000 + seed).normal(0.0, 0.04, joints.shape)
+            lidar = LidarPersons("lidar0", 0.0, 0, [7], est[None], np.full((1, 24), 0.8), est[None].mean(1))
+            out.append(decide_facing(lidar, [_view(joints, facing, h, az, seed)], cfg)[0].verdict)
+        verdicts[rho] = out
+    assert verdicts[0.0].count("turned") >= 3  # the normal prior alone turns some (5 of 32 at 80 deg)
+    assert verdicts[CameraFacingConfig().facing_outlier_share].count("turned") == 0
+    # the same people's views still decide an estimate facing as given or turned round (180 deg) as before
+    for seed, az in cams[::5]:
+        joints, facing, h = _person(seed, kind=("stand", "gesture", "crouch")[seed % 3])
+        view = _view(joints, facing, h, az, seed)
+        for turned in (False, True):
+            lidar = _lidar(joints, seed, turned=turned)
+            d0, d1 = (decide_facing(lidar, [view], CameraFacingConfig(facing_outlier_share=r))[0]
+                      for r in (0.0, CameraFacingConfig().facing_outlier_share))
+            assert d1.verdict == d0.verdict == ("turned" if turned else "kept"), (seed, az, turned, d0, d1)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("off_deg", [80.0, -60.0, 100.0])
+def test_an_estimate_facing_some_way_off_is_turned_to_the_views(seed, off_deg):
+    # the estimate is the person's body turned off_deg about the pelvis (its body pose's global orientation turned):
+    # the views' most likely turn of the decided body brings it back (a front/back flip alone cannot: 80 deg off
+    # would be 100 deg off turned round); its joints stay its body pose's forward kinematics
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    kind = ("stand", "gesture", "crouch")[seed % 3]
+    j, theta, hgt = posed_people(rng, 1, ground_z_m=-1.6, positions_xy=np.array([[8.0, 1.0]]), kinds=(kind,))
+    truth, facing, h = j[0], body_facing_xy(j[0]), float(hgt[0])
+    off = template_offsets(np.array([h]))
+    est_theta = theta.copy()
+    est_theta[0, 0] = (Rotation.from_euler("z", [np.deg2rad(off_deg)]) * Rotation.from_rotvec(theta[0, :1])).as_rotvec()
+    est = forward_kinematics(est_theta, truth[None, 0], off)[0]
+    np.testing.assert_allclose(est[0], truth[0], atol=1e-9)
+    lidar = LidarPersons("lidar0", 0.0, 0, [7], est[None], np.full((1, 24), 0.8), est[None].mean(1), est_theta)
+    views = [_view(truth, facing, h, az, seed, camera_id=f"cam{k}") for k, az in enumerate((20.0, -110.0))]
+    cos_before = float(body_facing_xy(est) @ facing)
+    for turn_to_views in (False, True):
+        cf = CameraFacing(CameraFacingConfig(turn_to_views=turn_to_views))
+        out = cf.process(lidar, views)
+        cos_after = float(body_facing_xy(out.joints[0]) @ facing)
+        if not turn_to_views:  # a front/back test at most turns it round: the facing as far off as before, or more
+            assert cos_after <= cos_before + 1e-9
+            continue
+        (d,) = cf.last_decisions
+        assert d.turn_rad != 0.0 and cf.stats["turned_by_views"] == 1, d
+        assert cos_after > np.cos(np.deg2rad(25.0)), (cos_before, cos_after, d)
+        assert _root_rel_mm(out.joints[0], truth) < 0.5 * _root_rel_mm(est, truth)
+        fk = forward_kinematics(out.body_pose, out.joints[None, 0, 0], off)[0]
+        np.testing.assert_allclose(fk, out.joints[0], atol=1e-6)  # joints and body pose turned alike
+
+
 def _reference_body_llr(J, kp, sc, R, t, Kc, cfg):
     """The body evidence of one (camera, person) pair as the module docstring states it, one hypothesis, label
     order, turn and scale at a time (np.nanmedian, a per-point pinhole projection): the vectorised test's ground
@@ -310,6 +384,11 @@ def _reference_body_llr(J, kp, sc, R, t, Kc, cfg):
     yaws = np.linspace(-3.0, 3.0, 13) * cfg.facing_sigma_rad
     log_prior = -0.5 * (yaws / cfg.facing_sigma_rad) ** 2
     log_prior -= np.logaddexp.reduce(log_prior)
+    # the facing outliers' share rho, uniform over +-90 deg (9 turns, the two ends at half weight)
+    rho = cfg.facing_outlier_share
+    w_wide = np.array([0.5] + [1.0] * 7 + [0.5]) / 8.0
+    yaws = np.r_[yaws, np.linspace(-0.5 * np.pi, 0.5 * np.pi, 9)]
+    log_prior = np.r_[np.log1p(-rho) + log_prior, np.log(rho) + np.log(w_wide)]
 
     def project(X):
         pc = np.array([R @ x + t for x in X])
