@@ -65,12 +65,16 @@ decision stands.
 
 Beyond front and back, the views say how far the decided body is turned (``turn_to_views``): each (camera, person)
 pair's likelihood per hypothesis and turn (the 22 turns above), tempered by its match confidence and summed over
-the cameras, is a likelihood of the body's facing over the circle (the two hypotheses' turns cover it). Where the
-most likely of all these bodies is one of the decided hypothesis (the estimate as given when ``kept`` or
-``undecided``, turned round when ``turned``) and beats that body unturned by ``decide_llr``, the person is turned
-to it too (:attr:`FacingDecision.turn_rad`; joints about the pelvis and the body pose's global orientation):
+the cameras, is a likelihood of the body's facing over the circle (the two hypotheses' turns cover it). Where at
+least two cameras gave evidence, the most likely of all these bodies is one of the decided hypothesis (the
+estimate as given when ``kept`` or ``undecided``, turned round when ``turned``) at one of the wide turns (+-22.5 to
++-90 deg: a body read side-on, not the normal prior's small error), and it beats that body unturned by
+``decide_llr``, the person is turned to it too (:attr:`FacingDecision.turn_rad`; joints about the pelvis and the body pose's global orientation):
 an estimate read side-on is brought back, which turning it round could not do. A body of the other hypothesis
-being the views' best (a view that reads the person turned round, outweighed by the LiDAR's prior) turns nothing.
+being the views' best (a view that reads the person turned round, outweighed by the LiDAR's prior) turns nothing,
+and one camera turns nothing either: a turn of the body absorbs part of an error of that camera's pose (a wrong
+extrinsic, a noisy detector) that a front/back flip cannot, and only a second view tells the two apart
+(``tests/core/test_fusion.py::test_a_bad_camera_never_makes_things_worse`` fails with one).
 
 What a view cannot tell: a camera that sees the person from the side (``c`` near 0) projects both
 hypotheses of a front/back-symmetric pose (standing, arms down) onto nearly the same pixels, with
@@ -192,7 +196,7 @@ class CameraFacingConfig:
     #: docs/experiments/facing-view-2026-12-22.md). 0: the normal prior alone.
     facing_outlier_share: float = 0.07
     #: turn a person the views see to their most likely turn of the decided body (:attr:`FacingDecision.turn_rad`,
-    #: module docstring; the margin is decide_llr): False, front/back only (development rows, replay: wrong estimates
+    #: module docstring; two cameras at least, the margin decide_llr): False, front/back only (development rows: wrong estimates
     #: 53 -> 45 of 4 324 at seed 0, 82 -> 78 of 4 203 at seed 1; docs/experiments/facing-view-2026-12-22.md)
     turn_to_views: bool = True
 
@@ -246,7 +250,8 @@ class FacingDecision:
     prior_llr: float = 0.0
     #: radians about the vertical through the pelvis (counter-clockwise seen from above): the views' most likely turn
     #: of the decided hypothesis' body (the estimate as given when ``kept`` or ``undecided``, turned round when
-    #: ``turned``), where it beats that body unturned by ``decide_llr`` (body evidence only); else 0
+    #: ``turned``), where two cameras or more see the person and it beats that body unturned by ``decide_llr`` (body
+    #: evidence only; see the module docstring); else 0
     turn_rad: float = 0.0
 
     @property
@@ -513,11 +518,15 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
 
 
 def _nearest_views(views, t: float, max_dt_s: float):
-    """Per camera, its usable view (a pose, a trusted status) nearest to LiDAR time t within max_dt_s."""
+    """Per camera, its usable view (a pose, a trusted status, a clock offset that is not provisional) nearest to
+    LiDAR time t within max_dt_s. A view under a provisional clock offset (:func:`freecap_core.fusion.clock_provisional`)
+    shows the people of another instant: the fusion does not fuse it, and it does not face or turn anyone here."""
+    from .fusion import clock_provisional  # (here: fusion imports this module)
+
     best: dict[str, tuple[float, object]] = {}
     for v in views:
         e = v.estimate
-        if not e.has_pose or e.status not in USABLE_STATUSES:
+        if not e.has_pose or e.status not in USABLE_STATUSES or clock_provisional(e):
             continue
         dt = abs(float(e.t_lidar) - t)
         if dt <= max_dt_s and (e.camera_id not in best or dt < best[e.camera_id][0]):
@@ -599,9 +608,10 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
         verdict = ("undecided" if not cams[k] else "kept" if post >= cfg.decide_llr else
                    "turned" if post <= -cfg.decide_llr else "undecided")
         turn = 0.0
-        if cams[k] and cfg.turn_to_views:
+        if len(cams[k]) >= 2 and cfg.turn_to_views:  # (one camera: its pose error and a turn are confounded)
             h = 1 if verdict == "turned" else 0
-            g = int(np.argmax(turn_ll[h, :, k]))
+            wide = slice(2 * _HALF_GRID + 1, None)  # only the wide turns (+-22.5 deg and beyond): a side-on reading
+            g = 2 * _HALF_GRID + 1 + int(np.argmax(turn_ll[h, wide, k])) if cfg.facing_outlier_share > 0 else _HALF_GRID
             # the views' most likely body of all (either hypothesis, any turn) must be this hypothesis' (a view that
             # reads the other one, outweighed by the LiDAR's prior, would otherwise pull this body half way round: a
             # compromise neither the views nor the prior support), and beat it unturned by decide_llr
