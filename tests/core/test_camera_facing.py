@@ -372,6 +372,24 @@ def test_an_estimate_facing_some_way_off_is_turned_to_the_views(seed, off_deg):
         assert _root_rel_mm(out.joints[0], truth) < 0.5 * _root_rel_mm(est, truth)
         fk = forward_kinematics(out.body_pose, out.joints[None, 0, 0], off)[0]
         np.testing.assert_allclose(fk, out.joints[0], atol=1e-6)  # joints and body pose turned alike
+    # one camera never turns a body by an angle (a turn absorbs part of that camera's pose error)
+    (one,) = decide_facing(lidar, views[:1])
+    assert one.turn_rad == 0.0, one
+
+
+def test_a_view_under_a_provisional_clock_offset_faces_no_one():
+    # a camera whose clock offset in use (0) contradicts the observed one (0.18 s): its views show another instant,
+    # the fusion does not fuse them, and the facing test does not use them either
+    import dataclasses
+
+    joints, facing, h = _person(0)
+    view = _view(joints, facing, h, 30.0, 0)
+    wrong = _lidar(joints, 0, turned=True)
+    assert decide_facing(wrong, [view])[0].verdict == "turned"
+    late = CameraView(view.frame, dataclasses.replace(view.estimate, clock_offset_s=0.0, clock_residual_s=0.18))
+    (d,) = decide_facing(wrong, [late])
+    assert d.verdict == "undecided" and d.cameras == () and d.llr == 0.0, d
+    np.testing.assert_array_equal(CameraFacing().process(wrong, [late]).joints, wrong.joints)
 
 
 def _reference_body_llr(J, kp, sc, R, t, Kc, cfg):
