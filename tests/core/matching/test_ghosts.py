@@ -7,17 +7,15 @@ import numpy as np
 import pytest
 
 from freecap_core.bodypose import PCM_MIRROR
-from freecap_core.camera import CameraPose
 from freecap_core.errors import FrameError
-from freecap_core.frames import MAX_TRACK_ID, CameraKeypoints, LidarPersons
+from freecap_core.frames import MAX_TRACK_ID, CameraKeypoints
 from freecap_core.matching import MatchingConfig, TrackingConfig
 from freecap_core.matching.continuity import SPLIT_ID_BASE, TrackContinuity, held_displacement
 from freecap_core.matching.ghosts import LostTracks
 from freecap_core.matching.tracking import PAIRS_MAX, PairBook
 from freecap_core.matching.types import FrameContext, LidarPeople, WindowRecord
-from freecap_core.skeleton import smpl_to_coco
 from tests.core.matching.test_image_scale import _run
-from tests.fixtures.matching_scenes import people_joints
+from tests.fixtures.matching_scenes import hidden_double_scene
 
 
 def _body(x0: float, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -121,40 +119,11 @@ def test_a_lost_track_is_a_ghost_of_its_committed_detection_until_its_age_runs_o
 def _lost_behind_scene(seed: int, seconds: float = 3.5, behind_m: float = 1.0, lost=(1.5, 2.1)):
     """A static camera with K sees persons 0-4; the LiDAR reports them and person 5, walking ``behind_m`` behind person 0
     on the camera's ray, hidden from the camera by them -- but not person 0 during ``lost``
-    (s: lost behind someone seen from where the LiDAR stands). -> (LiDAR frames, camera frames, true person per
+    (s: lost behind someone seen from where the LiDAR stands). Person 5 has person 1's limbs (another gait phase: a
+    pair cost of ~0.1, as the false matches' neighbours). -> (LiDAR frames, camera frames, true person per
     detection (list of (D,)))."""
-    rng = np.random.default_rng(seed)
-    W, H = 1280, 720
-    f = 0.9 * np.hypot(W, H)
-    K = np.array([[f, 0, W / 2 - 0.5], [0, f, H / 2 - 0.5], [0, 0, 1.0]])
-    t_l = np.arange(0.0, seconds, 0.1)
-    t_c = np.arange(0.02, seconds - 0.05, 1 / 30)
-    J, h = people_joints(rng, 5, np.concatenate([t_l, t_c]))
-    centre = np.array([0.0, -2.0, 0.0])
-    pose = CameraPose.look_at(centre, J[0, :, 0].mean(0))
-    R, tv = pose.R_cam_from_world, pose.t_cam_from_world
-    ray = J[:, 0, 0] - centre
-    # person 5: person 1's limbs (another gait phase: a pair cost of ~0.1, as the false matches' neighbours) carried to
-    # person 0's pelvis and moved along the ray
-    J5 = J[:, 1] - J[:, 1, :1] + J[:, 0, :1] + behind_m * (ray / np.linalg.norm(ray, axis=-1, keepdims=True))[:, None]
-    J = np.concatenate([J, J5[:, None]], axis=1)
-    h = np.append(h, h[1])
-    JL, JC = J[: len(t_l)], J[len(t_l):]
-    lidar = []
-    for k, t in enumerate(t_l):
-        ids = np.arange(6) if not lost[0] <= t < lost[1] else np.arange(1, 6)
-        jn = JL[k][ids] + rng.normal(0, 0.02, (len(ids), 24, 3))
-        lidar.append(LidarPersons("lidar0", float(t), k, ids, jn, np.ones((len(ids), 24)), jn.mean(1)))
-    cams, truth = [], []
-    for k, t in enumerate(t_c):
-        ids = np.arange(5)  # person 5 is hidden behind person 0
-        pc = smpl_to_coco(JC[k][ids], height_m=h[ids]) @ R.T + tv
-        uv = pc[..., :2] / pc[..., 2:3] * f + K[:2, 2]
-        kp = uv + rng.normal(0, 1.5, uv.shape)
-        perm = rng.permutation(len(kp))
-        cams.append(CameraKeypoints("cam0", float(t), k, (W, H), kp[perm], np.full((len(kp), 17), 0.9), K=K))
-        truth.append(ids[perm])
-    return lidar, cams, truth
+    return hidden_double_scene(seed, np.arange(6), [0.02] * 6, seconds=seconds, behind_m=behind_m, limbs_of=1,
+                               lost_s=lost)
 
 
 def test_a_person_the_lidar_loses_for_a_moment_is_not_given_to_the_lidar_person_hidden_behind_them():

@@ -136,7 +136,7 @@ def _hidden_behind_scene(seed: int, seconds: float = 3.0, behind_m: float = 2.5)
     """The LiDAR reports 4 of the 5 people the camera sees (person 0 is lost behind someone, seen from where the
     LiDAR stands) and person 5: person 0's double walking ``behind_m`` behind them on the camera's ray, hidden from
     the camera by them. -> (LiDAR frames, camera frames, true person per detection (list of (D,)))."""
-    return hidden_double_scene(seed, [1, 2, 3, 4, 5], [0.02] * 5, seconds=seconds, behind_m=behind_m)
+    return hidden_double_scene(seed, [1, 2, 3, 4, 5], [0.02] * 6, seconds=seconds, behind_m=behind_m)
 
 
 def _run(lidar, cams, config):
