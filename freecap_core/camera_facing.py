@@ -107,6 +107,7 @@ from .frames import LidarPersons
 from .fusion_bones import nanmedian
 from .lidar_pose import body_facing_xy, front_back_flip, turn_persons_round
 from .skeleton import COCO17_MIRROR, COCO_TO_SMPL_DIRECT, NUM_JOINTS
+from .view_clock import clock_provisional
 
 #: Camera statuses whose view is tested here: a pose fitted to this frame's matches (``tracking``, a pose coasted
 #: on its prediction, comes without matches; ``ambiguous``, a pose the data admit another of, is not used).
@@ -519,10 +520,8 @@ def _facing_evidence(joints, kp, sc, person, camera, R, t, K, cfg: CameraFacingC
 
 def _nearest_views(views, t: float, max_dt_s: float):
     """Per camera, its usable view (a pose, a trusted status, a clock offset that is not provisional) nearest to
-    LiDAR time t within max_dt_s. A view under a provisional clock offset (:func:`freecap_core.fusion.clock_provisional`)
+    LiDAR time t within max_dt_s. A view under a provisional clock offset (:func:`freecap_core.view_clock.clock_provisional`)
     shows the people of another instant: the fusion does not fuse it, and it does not face or turn anyone here."""
-    from .fusion import clock_provisional  # (here: fusion imports this module)
-
     best: dict[str, tuple[float, object]] = {}
     for v in views:
         e = v.estimate
