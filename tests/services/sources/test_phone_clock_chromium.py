@@ -356,11 +356,12 @@ def test_phone_pages_with_wrong_clocks_are_matched_and_fused_by_the_live_system(
         for cid in phone_cams:
             # a page that sends before the camera ingestor has the LiDAR's declared time base (the LiDAR ingestor's
             # status, once a second) is stamped on the host clock, flagged so (t_lidar_base false): only its first
-            # frames may be, and those are not on the scene's time (3 of 8 idle runs, 2026-12-22: 4 of 33 frames)
+            # frames may be, and those are not on the scene's time (3 of 8 idle runs, 2026-12-22: 4 of 33 frames);
+            # nor are frames stamped before the gate's epoch (LiDAR time < 0: the page shows no scene yet)
             mine = sorted((f for (c, _), f in by_seq.items() if c == cid), key=lambda f: f.seq)
             first_on_base = next((i for i, f in enumerate(mine) if f.t_lidar_base), len(mine))
             assert all(f.t_lidar_base for f in mine[first_on_base:]), (cid, "host-clock stamps after the base came")
-            seen = {f.seq: _identify(f, frames) for f in mine[first_on_base:]}
+            seen = {f.seq: _identify(f, frames) for f in mine[first_on_base:] if f.t >= 0.0}
             known = {s: v for s, v in seen.items() if v is not None}
             assert len(known) >= 0.9 * len(seen), (cid, len(known), len(seen))  # the people are the scene's
             # stamps (on the LiDAR's time base) against the instant their content was due
