@@ -40,7 +40,7 @@ rows compare against the ground truth:
   scene's cameras at their true poses and their detections matched to the tracks by the truth (a perfect
   matcher; a scene without cameras, the held-out ones, gets two static cameras, :func:`facing_cameras`:
   its people and sweeps stay the same); ``camera_facing`` its counters (decided, turned,
-  turned_by_memory, undecided person-sweeps, and lidar_prior: those given the stage's facing evidence, the
+  turned_by_memory, turned_by_views (turned by the views' most likely angle), undecided person-sweeps, and lidar_prior: those given the stage's facing evidence, the
   output frame's ``facing_llr``, as the live fuser gets it from the bus); None without ``--cameras``;
 - throughput, in people per CPU-second of this process (``time.process_time``: not wall clock,
   so other load on the machine slows it less; onnxruntime runs one intra-op thread, numpy's
