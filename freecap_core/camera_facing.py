@@ -578,7 +578,7 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
     if used:
         person = np.concatenate(pair_person)
         diag: dict = {}
-        b, f, _ = _facing_evidence(
+        b, f, n_used = _facing_evidence(
             np.asarray(lidar.joints, float), np.concatenate(pair_kp), np.concatenate(pair_sc), person,
             np.concatenate(pair_camera), *(np.stack([np.asarray(getattr(e, name), float) for e in used])
                                            for name in ("R_cam_from_world", "t_cam_from_world", "K")), cfg,
@@ -597,7 +597,13 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
         for k, cam in zip(person[(b != 0) | (f != 0)].tolist(),
                           np.concatenate(pair_camera)[(b != 0) | (f != 0)].tolist()):
             cams[k].append(used[cam].camera_id)
+        # the cameras whose body evidence counted, per person: a views' turn needs two (a face-only view adds
+        # nothing to the turn's likelihood)
+        body_cams = np.zeros(P, np.int64)
+        np.add.at(body_cams, person, ((n_used >= cfg.min_keypoints) & (w > 0)).astype(np.int64))
     prior = (lidar_prior_llr(lidar.facing_llr, cfg) if lidar.facing_llr is not None else np.zeros(P)).tolist()
+    if not used:
+        body_cams = np.zeros(P, np.int64)
     out = []
     for k, tid in enumerate(lidar.track_ids.tolist()):
         llr = float(body[k] + face[k])
@@ -607,7 +613,7 @@ def decide_facing(lidar: LidarPersons, views: Sequence,
         verdict = ("undecided" if not cams[k] else "kept" if post >= cfg.decide_llr else
                    "turned" if post <= -cfg.decide_llr else "undecided")
         turn = 0.0
-        if len(cams[k]) >= 2 and cfg.turn_to_views:  # (one camera: its pose error and a turn are confounded)
+        if body_cams[k] >= 2 and cfg.turn_to_views:  # (one camera: its pose error and a turn are confounded)
             h = 1 if verdict == "turned" else 0
             wide = slice(2 * _HALF_GRID + 1, None)  # only the wide turns (+-22.5 deg and beyond): a side-on reading
             g = 2 * _HALF_GRID + 1 + int(np.argmax(turn_ll[h, wide, k])) if cfg.facing_outlier_share > 0 else _HALF_GRID
@@ -687,8 +693,12 @@ class CameraFacing:
                 turn[i] = d.verdict == "turned"
                 self.stats["turned"] += int(turn[i])
                 # the views' evidence for the decided front (the prior, this frame's, is not stored: see above)
-                self._tracks[d.track_id] = _DecidedHeading(-f if turn[i] else f.copy(), t,
-                                                           -d.llr if turn[i] else d.llr)
+                # (the heading of the body as output: after the views' turn of it, below)
+                h = -f if turn[i] else f.copy()
+                if d.turn_rad:
+                    c, sn = np.cos(d.turn_rad), np.sin(d.turn_rad)
+                    h = np.array([c * h[0] - sn * h[1], sn * h[0] + c * h[1]])
+                self._tracks[d.track_id] = _DecidedHeading(h, t, -d.llr if turn[i] else d.llr)
                 continue
             self.stats["undecided"] += 1
             if mem is None:

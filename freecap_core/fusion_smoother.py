@@ -585,6 +585,9 @@ class FixedLagSmoother:
         self._pending: deque = deque()  # (FusedPersons, FrameEvidence) not yet released
         self._history: deque = deque()  # released (FusedPersons, FrameEvidence, cov sqrt), the last (history + 1) gaps
         self.frames_smoothed = 0  # person-frames that had a window of >= 3 frames
+        # person-frames whose skeleton solve was singular (two samples at one time, a rank-deficient covariance):
+        # smoothed by the per-joint prior instead
+        self.skeleton_solve_fallbacks = 0
 
     def push(self, fused: FusedPersons, evidence: FrameEvidence) -> list[FusedPersons]:
         """Add one fused frame with its evidence; returns the frames now released (0 or 1)."""
@@ -619,7 +622,17 @@ class FixedLagSmoother:
                 groups.setdefault(key, []).append((k, np.stack(z), np.stack(cov), np.stack(sq), np.array(times)))
         for (times, m), members in groups.items():
             if self.parent_relative:
-                y, cy = self._smooth_relative(m, members)
+                try:
+                    y, cy = self._smooth_relative(m, members)
+                except np.linalg.LinAlgError:  # one singular person fails the batch: each alone, the failing ones
+                    parts = []                 # by the per-joint prior
+                    for g in members:
+                        try:
+                            parts.append(self._smooth_relative(m, [g]))
+                        except np.linalg.LinAlgError:
+                            self.skeleton_solve_fallbacks += 1
+                            parts.append(self._smooth_each(m, [g]))
+                    y, cy = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
             else:
                 z, cov, sq = (np.concatenate([g[i] for g in members], axis=1) for i in (1, 2, 3))  # (n, G * 24, ...)
                 scale = self._accel_scales(np.array(times), [g[1] for g in members])
@@ -640,6 +653,20 @@ class FixedLagSmoother:
         if self.history_frames:
             self._history.append((fused, ev, half))
         return replace(fused, joints=joints)
+
+    def _smooth_each(self, m: int, members: list) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_smooth_relative`'s output by the per-joint prior (:func:`smooth_window`), each person with its own
+        window times: where the skeleton solve is singular. A window :func:`smooth_window` cannot smooth gives
+        non-finite joints, and that person keeps the frame's own."""
+        ys, cys = [], []
+        for _, z, cov, sq, times in members:
+            scale = self._accel_scales(times, [z])
+            y, cy = smooth_window(times, z, cov, self.accel_sigma_mps2, self.noise_correlation_time_s,
+                                  cov_sqrt=sq, accel_scale=scale, robust_iterations=self.robust_iterations,
+                                  posterior_at=m)
+            ys.append(y[m])
+            cys.append(cy)
+        return np.concatenate(ys), np.concatenate(cys)
 
     def _smooth_relative(self, m: int, members: list) -> tuple[np.ndarray, np.ndarray]:
         """The released sample's smoothed joints (G * 24, 3) and their covariances (G * 24, 3, 3) of a group's

@@ -610,3 +610,51 @@ def test_the_memory_is_forgotten_once_the_lidars_evidence_outweighs_the_views():
     faced.append(float(body_facing_xy(cf.process(_at(wrong, 0.2, 2, None), []).joints[0]) @ facing) > 0)
     assert faced == [True, False, False]
     assert cf.stats["turned"] == 1 and cf.stats["turned_by_memory"] == 0
+
+
+def _turned_estimate_scene(seed: int, off_deg: float):
+    """One person 8 m out, the LiDAR's estimate turned ``off_deg`` about the vertical from the truth, two cameras
+    (azimuths 20 and -110 deg) that see the truth. -> (truth (24, 3), truth's facing (2,), LidarPersons, views)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    j, theta, hgt = posed_people(rng, 1, ground_z_m=-1.6, positions_xy=np.array([[8.0, 1.0]]),
+                                 kinds=(("stand", "gesture", "crouch")[seed % 3],))
+    truth, facing, h = j[0], body_facing_xy(j[0]), float(hgt[0])
+    et = theta.copy()
+    et[0, 0] = (Rotation.from_euler("z", [np.deg2rad(off_deg)]) * Rotation.from_rotvec(theta[0, :1])).as_rotvec()
+    est = forward_kinematics(et, truth[None, 0], template_offsets(np.array([h])))[0]
+    lidar = LidarPersons("lidar0", 0.0, 0, [7], est[None], np.full((1, 24), 0.8), est[None].mean(1), et)
+    views = [_view(truth, facing, h, az, seed, camera_id=f"cam{k}") for k, az in enumerate((20.0, -110.0))]
+    return truth, facing, lidar, views
+
+
+def test_the_memory_keeps_the_heading_of_the_body_as_turned_by_the_views_and_re_faces_from_it():
+    # an estimate 80 deg off, kept and turned by the views: the memory must hold the output's heading, so a later
+    # frame the LiDAR turned round (no camera) is re-faced; before (the pre-turn heading, 90 deg from the output)
+    # the memory saw it side-on and left it facing away
+    truth, facing, lidar, views = _turned_estimate_scene(0, 80.0)
+    cf = CameraFacing()
+    out = cf.process(lidar, views)
+    assert cf.last_decisions[0].turn_rad != 0.0 and body_facing_xy(out.joints[0]) @ facing > 0.9
+    back = turn_persons_round(LidarPersons("lidar0", 0.1, 1, [7], truth[None], np.full((1, 24), 0.8),
+                                           truth[None].mean(1)), np.array([True]))
+    o2 = cf.process(back, [])
+    assert cf.stats["turned_by_memory"] == 1 and body_facing_xy(o2.joints[0]) @ facing > 0.9
+
+
+def test_a_camera_with_face_evidence_only_is_not_the_second_camera_a_views_turn_needs():
+    import dataclasses
+
+    for seed in range(3):
+        for off in (80.0, -60.0, 100.0):
+            _, _, lidar, views = _turned_estimate_scene(seed, off)
+            v = views[1]
+            sc = np.array(v.frame.scores, float)
+            sc[:, 7:] = 0.0  # head and shoulders only: face evidence, too few body keypoints
+            face_only = CameraView(dataclasses.replace(v.frame, scores=sc), v.estimate)
+            (one,) = decide_facing(lidar, [views[0]])
+            (two,) = decide_facing(lidar, [views[0], face_only])
+            assert one.turn_rad == 0.0 and two.turn_rad == 0.0, (seed, off, two.cameras, two.turn_rad)
+            (both,) = decide_facing(lidar, views)  # both cameras' bodies: the turn is allowed (and found)
+            assert both.cameras == ("cam0", "cam1")

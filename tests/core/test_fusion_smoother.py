@@ -505,3 +505,37 @@ def test_smooth_skeleton_window_is_the_exact_minimiser_of_its_coupled_objective(
     # the offset prior does couple the joints: the per-joint smoother (world prior alone) gives other joints
     y1 = smooth_window(t, z.reshape(n, G * 24, 3), cov.reshape(n, G * 24, 3, 3), sa, tau)[2].reshape(G, 24, 3)
     assert np.abs(y1 - y).max() > 1e-3
+
+
+def test_a_singular_skeleton_window_falls_back_to_the_per_joint_prior_for_that_person_only():
+    # two samples at one time, or a joint pinned on one axis (a rank-deficient covariance), make the skeleton solve
+    # singular: the smoother must not raise (it did: LinAlgError from push), the singular person is smoothed by the
+    # per-joint prior, the other people of the batch by the skeleton solve as before
+    from freecap_core.skeleton import bone_lengths, template_joints
+
+    ell = bone_lengths(template_joints(1.7))
+    sm = FixedLagSmoother(parent_relative=True)
+    out = []
+    for f, t in enumerate([0.0, 0.1, 0.1, 0.2, 0.3, 0.4]):
+        fr = FusedPersons(t, f, np.arange(1), template_joints(1.7)[None], np.ones((1, 24)), ell[None])
+        out += sm.push(fr, FrameEvidence(fr.joints.copy(), np.tile(np.eye(3) * 1e-4, (1, 24, 1, 1))))
+    out += sm.flush()
+    assert len(out) == 6 and all(np.isfinite(o.joints).all() for o in out)
+    sm = FixedLagSmoother(parent_relative=True)
+    alone = FixedLagSmoother(parent_relative=True)
+    out, ref = [], []
+    rng = np.random.default_rng(0)
+    for f in range(6):
+        J = np.tile(template_joints(1.7), (2, 1, 1)) + rng.normal(0, 0.01, (2, 24, 3))
+        fr = FusedPersons(f * 0.1, f, np.arange(2), J, np.ones((2, 24)), np.tile(ell, (2, 1)))
+        c = np.tile(np.eye(3) * 1e-4, (2, 24, 1, 1))
+        c[1, 23] = np.diag([1e-4, 1e-4, 0.0])  # person 1's hand pinned on z
+        out += sm.push(fr, FrameEvidence(fr.joints.copy(), c))
+        fr0 = FusedPersons(f * 0.1, f, np.arange(1), J[:1], np.ones((1, 24)), ell[None])
+        ref += alone.push(fr0, FrameEvidence(fr0.joints.copy(), c[:1]))
+    out += sm.flush()
+    ref += alone.flush()
+    assert sm.skeleton_solve_fallbacks >= 1 and sm.frames_smoothed == 12
+    for o, r in zip(out, ref):  # person 0 as if alone (the skeleton solve)
+        np.testing.assert_allclose(o.joints[0], r.joints[0], atol=1e-9)
+        assert np.isfinite(o.joints).all()
