@@ -620,7 +620,7 @@ class FixedLagSmoother:
             if len(times) >= 3:  # batched by window times (the skeleton solve: by length, each its own times)
                 key = (len(times), m) if self.parent_relative else (tuple(times), m)
                 groups.setdefault(key, []).append((k, np.stack(z), np.stack(cov), np.stack(sq), np.array(times)))
-        for (times, m), members in groups.items():
+        for (_, m), members in groups.items():
             if self.parent_relative:
                 try:
                     y, cy = self._smooth_relative(m, members)
@@ -631,15 +631,10 @@ class FixedLagSmoother:
                             parts.append(self._smooth_relative(m, [g]))
                         except np.linalg.LinAlgError:
                             self.skeleton_solve_fallbacks += 1
-                            parts.append(self._smooth_each(m, [g]))
+                            parts.append(self._smooth_per_joint(m, [g]))
                     y, cy = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
             else:
-                z, cov, sq = (np.concatenate([g[i] for g in members], axis=1) for i in (1, 2, 3))  # (n, G * 24, ...)
-                scale = self._accel_scales(np.array(times), [g[1] for g in members])
-                y, cy = smooth_window(np.array(times), z, cov, self.accel_sigma_mps2, self.noise_correlation_time_s,
-                                      cov_sqrt=sq, accel_scale=scale, robust_iterations=self.robust_iterations,
-                                      posterior_at=m)
-                y = y[m]
+                y, cy = self._smooth_per_joint(m, members)
             y = y.reshape(len(members), NUM_JOINTS, 3)
             cy = cy.reshape(len(members), NUM_JOINTS, 3, 3)
             for (k, *_), yk, ck in zip(members, y, cy):
@@ -654,19 +649,17 @@ class FixedLagSmoother:
             self._history.append((fused, ev, half))
         return replace(fused, joints=joints)
 
-    def _smooth_each(self, m: int, members: list) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`_smooth_relative`'s output by the per-joint prior (:func:`smooth_window`), each person with its own
-        window times: where the skeleton solve is singular. A window :func:`smooth_window` cannot smooth gives
-        non-finite joints, and that person keeps the frame's own."""
-        ys, cys = [], []
-        for _, z, cov, sq, times in members:
-            scale = self._accel_scales(times, [z])
-            y, cy = smooth_window(times, z, cov, self.accel_sigma_mps2, self.noise_correlation_time_s,
-                                  cov_sqrt=sq, accel_scale=scale, robust_iterations=self.robust_iterations,
-                                  posterior_at=m)
-            ys.append(y[m])
-            cys.append(cy)
-        return np.concatenate(ys), np.concatenate(cys)
+    def _smooth_per_joint(self, m: int, members: list) -> tuple[np.ndarray, np.ndarray]:
+        """The released sample's smoothed joints (G * 24, 3) and covariances (G * 24, 3, 3) of people with the same
+        window times (``members`` as :meth:`_smooth_relative`'s) by the per-joint prior (:func:`smooth_window`):
+        the smoother's path without ``parent_relative``, and a singular skeleton solve's fallback (one person). A
+        window it cannot smooth gives non-finite joints, and that person keeps the frame's own."""
+        z, cov, sq = (np.concatenate([g[i] for g in members], axis=1) for i in (1, 2, 3))  # (n, G * 24, ...)
+        times = members[0][4]
+        scale = self._accel_scales(times, [g[1] for g in members])
+        y, cy = smooth_window(times, z, cov, self.accel_sigma_mps2, self.noise_correlation_time_s, cov_sqrt=sq,
+                              accel_scale=scale, robust_iterations=self.robust_iterations, posterior_at=m)
+        return y[m], cy
 
     def _smooth_relative(self, m: int, members: list) -> tuple[np.ndarray, np.ndarray]:
         """The released sample's smoothed joints (G * 24, 3) and their covariances (G * 24, 3, 3) of a group's
