@@ -281,30 +281,25 @@ class PoseTracker:
             c = np.where(committed, cost * self.config.tracking.hysteresis, cost)
         if hysteresis:
             self.ghost_cols = np.zeros(0, np.int64)
+        g = None
         if hysteresis and tcfg.ghost_s > 0:
             self.lost.seen(ctx)
             g = self.lost.candidates(ctx, pairs)
-            if g is not None:
-                # a lost LiDAR track's ghost keeps its committed 2D track's detection (ghosts.py): one more row, finite
-                # on that detection only, at the cost the pair had on its last matched frame with the committed pair's
-                # hysteresis
-                gid, gcol, _ = g
-                G = len(gid)
-                ar = np.arange(G)
-                last = self.pairs.cost
-                gcost = np.array([last.get(tid, gate) for tid in rec.tids[gcol].tolist()]) * tcfg.hysteresis
-                rows_g = np.ones((G, c.shape[1]))
-                rows_g[ar, gcol] = gcost
-                P = len(lids)
-                rows, cols, _ = assign(np.concatenate([c, rows_g]), gate)
-                ghost = rows >= P
-                self.ghost_cols = cols[ghost]
-                rows, cols = rows[~ghost], cols[~ghost]
-                keep = cost[rows, cols] < gate
-                rows, cols = rows[keep], cols[keep]
-                self.last_gate_cost = cost
-                return TrackedAssignment(rows, cols, cost[rows, cols], dist[rows, cols])
-        rows, cols, _ = assign(c, gate)
+        if g is not None:
+            # a lost LiDAR track's ghost keeps its committed 2D track's detection (ghosts.py): one more row, finite on
+            # that detection only, at the cost the pair had on its last matched frame with the committed pair's
+            # hysteresis
+            gid, gcol, _ = g
+            last = self.pairs.cost
+            gcost = np.array([last.get(tid, gate) for tid in rec.tids[gcol].tolist()]) * tcfg.hysteresis
+            rows_g = np.ones((len(gid), c.shape[1]))
+            rows_g[np.arange(len(gid)), gcol] = gcost
+            rows, cols, _ = assign(np.concatenate([c, rows_g]), gate)
+            ghost = rows >= len(lids)
+            self.ghost_cols = cols[ghost]
+            rows, cols = rows[~ghost], cols[~ghost]
+        else:
+            rows, cols, _ = assign(c, gate)
         keep = cost[rows, cols] < gate
         rows, cols = rows[keep], cols[keep]
         self.last_gate_cost = cost
